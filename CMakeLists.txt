@@ -1,0 +1,34 @@
+cmake_minimum_required(VERSION 3.25)
+project(srdh VERSION 0.1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+# Where the third-party scenes live (../shared/scenes beside the checkout). Tests read
+# the SRDH_SCENES environment variable; this is its default when the caller sets none.
+set(SRDH_SCENES "${CMAKE_SOURCE_DIR}/../shared/scenes" CACHE PATH "shared scenes directory")
+
+find_package(embree 3 REQUIRED)
+find_package(TBB REQUIRED)
+find_package(TinyGLTF CONFIG REQUIRED)
+find_package(tinyobjloader CONFIG REQUIRED)
+find_package(nlohmann_json REQUIRED)
+find_package(absl CONFIG REQUIRED)
+find_package(CLI11 CONFIG REQUIRED)
+find_package(GTest CONFIG REQUIRED)
+# STACK.md traps 1 and 2: OpenImageIO's config exports /usr/include/opencv4, which exists
+# only with libopencv-dev. pkg-config gives the same library without that.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
+
+add_compile_options(-Wall -Wextra -Wno-unused-parameter)
+
+add_subdirectory(server)
+add_subdirectory(scenes)
+
+enable_testing()
+add_subdirectory(tests)

@@ -1,0 +1,25 @@
+add_library(srdh_core STATIC
+  core/scene/scene.cc
+  core/scene/alpha_texture.cc
+  core/scene/load_gltf.cc
+  core/scene/load_obj.cc
+  core/scene/load_scene.cc
+  core/bvh/bvh.cc
+  core/bvh/flatten.cc
+  core/bvh/sah_builder.cc
+  core/bvh/traverse.cc
+  core/rays/ray_io.cc
+  core/rays/view.cc
+  core/rays/shadow_rays.cc
+  core/embree/device.cc
+  core/embree/embree_scene.cc
+  core/trace.cc
+)
+target_include_directories(srdh_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_compile_options(srdh_core PRIVATE -march=x86-64-v3)
+target_link_libraries(srdh_core
+  PUBLIC embree TBB::tbb absl::status absl::statusor absl::strings nlohmann_json::nlohmann_json
+  PRIVATE TinyGLTF::TinyGLTF tinyobjloader::tinyobjloader PkgConfig::OIIO)
+
+add_executable(srdh-tool tools/srdh_tool.cc tools/tool_commands.cc)
+target_link_libraries(srdh-tool PRIVATE srdh_core CLI11::CLI11)

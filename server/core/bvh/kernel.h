@@ -1,0 +1,72 @@
+// Child-order policies for the any-hit traversal. Each answers one question per inner
+// node: does this ray visit the left child first? The traversal is a template over them,
+// so the choice costs no call and no branch on the kernel kind.
+#pragma once
+
+#include <cstdint>
+#include <optional>
+#include <string>
+#include <string_view>
+
+#include "core/bvh/intersect.h"
+#include "core/bvh/node.h"
+
+namespace srdh {
+
+struct LeftFirstKernel {
+  bool LeftFirst(const Node&, const RayPrecomp&) { return true; }
+};
+
+struct RightFirstKernel {
+  bool LeftFirst(const Node&, const RayPrecomp&) { return false; }
+};
+
+/// The left child has the smaller centre on the node's axis, so a ray going up that axis
+/// meets it first.
+struct FrontToBackKernel {
+  bool LeftFirst(const Node& n, const RayPrecomp& r) { return r.dir_neg[n.axis] == 0; }
+};
+
+struct BackToFrontKernel {
+  bool LeftFirst(const Node& n, const RayPrecomp& r) { return r.dir_neg[n.axis] != 0; }
+};
+
+/// kappa = 0.5: a fair coin per inner node, from a generator seeded by (seed, ray index),
+/// so that results do not depend on threads or batch boundaries.
+class RandomKernel {
+ public:
+  RandomKernel(uint64_t seed, uint64_t ray_index) : state_(Mix(seed ^ Mix(ray_index + 1))) {}
+  bool LeftFirst(const Node&, const RayPrecomp&) {
+    state_ ^= state_ << 13;
+    state_ ^= state_ >> 7;
+    state_ ^= state_ << 17;
+    return (state_ >> 63) != 0;
+  }
+
+ private:
+  static uint64_t Mix(uint64_t z) {  // splitmix64's finaliser
+    z += 0x9e3779b97f4a7c15ull;
+    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ull;
+    z = (z ^ (z >> 27)) * 0x94d049bb133111ebull;
+    return (z ^ (z >> 31)) | 1;  // xorshift state must not be 0
+  }
+  uint64_t state_;
+};
+
+/// Each node's own `order` field (what the SRDH builder writes).
+struct StoredKernel {
+  bool LeftFirst(const Node& n, const RayPrecomp& r) {
+    switch (static_cast<Kernel>(n.order)) {
+      case Kernel::kRightFirst: return false;
+      case Kernel::kFrontToBack: return r.dir_neg[n.axis] == 0;
+      case Kernel::kBackToFront: return r.dir_neg[n.axis] != 0;
+      default: return true;
+    }
+  }
+};
+
+/// The command-line and wire names: left, right, front-to-back, back-to-front, random, stored.
+std::string_view KernelName(Kernel k);
+std::optional<Kernel> ParseKernel(std::string_view name);
+
+}  // namespace srdh

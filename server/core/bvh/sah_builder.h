@@ -1,0 +1,29 @@
+// The SAH tree, built by Embree's BVH builder (rtcBuildBVH) into our own node type.
+#pragma once
+
+#include "absl/status/statusor.h"
+#include "core/bvh/bvh.h"
+#include "core/scene/scene.h"
+
+namespace srdh {
+
+struct SahBuildOptions {
+  /// Embree's HIGH quality builder with spatial splits (SBVH). A triangle may then sit in
+  /// several leaves. Off by default: STACK.md trap 10 measured 2-5x the build time for no
+  /// gain in tracing speed. Without splits Embree's binned SAH builder (MEDIUM) is used;
+  /// rtcBuildBVH's HIGH quality is only ever the spatial-split builder (trap 8).
+  bool spatial_splits = false;
+  /// Embree's SAH decides each leaf's size up to this many triangles.
+  int max_leaf_size = 8;
+  /// SAH constants: cost of one box test and of one triangle test (c_b and c_p).
+  float traversal_cost = 1.0f;
+  float intersection_cost = 1.0f;
+};
+
+/// Builds the binary SAH BVH of the scene and flattens it (depth-first, 32-byte nodes,
+/// triangles in leaf order, left child = smaller centre on the split axis, order field
+/// front-to-back). `build_ms`, if given, receives the build time (Embree plus flattening).
+absl::StatusOr<Bvh> BuildSahBvh(const Scene& scene, const SahBuildOptions& options = {},
+                                double* build_ms = nullptr);
+
+}  // namespace srdh

@@ -1,0 +1,80 @@
+// Any-hit and closest-hit traversal of a flattened BVH.
+#pragma once
+
+#include <cstdint>
+
+#include "core/bvh/bvh.h"
+#include "core/bvh/intersect.h"
+#include "core/bvh/kernel.h"
+#include "core/scene/scene.h"
+
+namespace srdh {
+
+/// Exact work counters. `traversal_steps` counts node boxes tested, the paper's measure.
+struct TraversalCounters {
+  uint64_t traversal_steps = 0;
+  uint64_t leaves_visited = 0;
+  uint64_t triangles_tested = 0;
+
+  TraversalCounters& operator+=(const TraversalCounters& o) {
+    traversal_steps += o.traversal_steps;
+    leaves_visited += o.leaves_visited;
+    triangles_tested += o.triangles_tested;
+    return *this;
+  }
+};
+
+/// Deepest tree any traversal accepts; builders keep trees within it.
+inline constexpr int kMaxTreeDepth = 120;
+
+/// Whether the ray hits any triangle in [tmin, tmax] that its alpha mask does not cut away.
+/// This is the paper's generalized kernel traversal: a node's box is tested when the node
+/// is popped, and the second child is reached only if the first child's subtree had no
+/// hit, so the step count follows the SRDH cost model exactly.
+template <class KernelT>
+bool Occluded(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kernel,
+              TraversalCounters& counters) {
+  RayPrecomp r(ray);
+  uint32_t stack[kMaxTreeDepth + 2];
+  int top = 0;
+  stack[top++] = 0;
+  uint64_t steps = 0, leaves = 0, tests = 0;
+  bool hit = false;
+  const Node* nodes = bvh.nodes.data();
+  while (top > 0) {
+    uint32_t index = stack[--top];
+    const Node& node = nodes[index];
+    ++steps;
+    float t_entry;
+    if (!IntersectBox(node, r, r.tmax, &t_entry)) continue;
+    if (node.IsLeaf()) {
+      ++leaves;
+      const LeafTriangle* tri = bvh.triangles.data() + node.offset;
+      for (uint32_t i = 0; i < node.count; ++i) {
+        ++tests;
+        float t, u, v;
+        if (IntersectTriangle(tri[i], r, r.tmax, &t, &u, &v) &&
+            (!tri[i].AlphaTested() || scene.AlphaPasses(tri[i].SceneId(), u, v))) {
+          hit = true;
+          break;
+        }
+      }
+      if (hit) break;
+      continue;
+    }
+    bool left_first = kernel.LeftFirst(node, r);
+    uint32_t left = index + 1, right = node.offset;
+    stack[top++] = left_first ? right : left;
+    stack[top++] = left_first ? left : right;
+  }
+  counters.traversal_steps += steps;
+  counters.leaves_visited += leaves;
+  counters.triangles_tested += tests;
+  return hit;
+}
+
+/// The nearest hit in [tmin, tmax], alpha honoured; front-to-back, and a popped node whose
+/// entry is beyond the nearest hit so far is skipped after its box test.
+Hit Intersect(const Bvh& bvh, const Scene& scene, const Ray& ray, TraversalCounters& counters);
+
+}  // namespace srdh

@@ -1,0 +1,21 @@
+// The process-wide Embree device and the per-thread float mode Embree wants.
+#pragma once
+
+#include <embree3/rtcore.h>
+
+#include "absl/status/statusor.h"
+
+namespace srdh {
+
+/// One device for the process, created on first use (thread-safe). Embree errors reported
+/// through its callback are kept per thread and read by EmbreeError().
+absl::StatusOr<RTCDevice> SharedEmbreeDevice();
+
+/// The last error Embree reported on this thread, as a status (OK if none since last call).
+absl::Status TakeEmbreeError(const char* what);
+
+/// Flush-to-zero and denormals-are-zero on the calling thread (STACK.md trap 9). Call
+/// where a thread starts tracing; cheap enough to call once per batch.
+void EnableFlushToZero();
+
+}  // namespace srdh

@@ -1,0 +1,109 @@
+#include "core/rays/ray_io.h"
+
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <cmath>
+#include <cstring>
+#include <fstream>
+
+#include "absl/strings/str_cat.h"
+
+namespace srdh {
+
+absl::Status ValidateRays(std::span<const Ray> rays) {
+  for (size_t i = 0; i < rays.size(); ++i) {
+    const Ray& r = rays[i];
+    const char* fault = nullptr;
+    if (!IsFinite(r.org)) fault = "origin is NaN or infinite";
+    else if (!IsFinite(r.dir)) fault = "direction is NaN or infinite";
+    else if (r.dir.x == 0 && r.dir.y == 0 && r.dir.z == 0) fault = "direction is zero";
+    else if (std::isnan(r.tmin) || std::isnan(r.tmax)) fault = "tmin or tmax is NaN";
+    else if (!(r.tmin >= 0)) fault = "tmin is negative";
+    else if (std::isinf(r.tmin)) fault = "tmin is infinite";
+    else if (r.tmin > r.tmax) fault = "tmin is greater than tmax";
+    if (fault)
+      return absl::InvalidArgumentError(absl::StrCat(
+          "ray ", i, ": ", fault, " (o = ", r.org.x, " ", r.org.y, " ", r.org.z, ", d = ",
+          r.dir.x, " ", r.dir.y, " ", r.dir.z, ", t = [", r.tmin, ", ", r.tmax, "])"));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::vector<Ray>> ParseRays(std::span<const uint8_t> bytes, const std::string& what) {
+  if (bytes.size() % sizeof(Ray) != 0)
+    return absl::InvalidArgumentError(absl::StrCat(what, ": ", bytes.size(),
+                                                   " bytes is not a whole number of 32-byte rays"));
+  std::vector<Ray> rays(bytes.size() / sizeof(Ray));
+  if (!bytes.empty()) std::memcpy(rays.data(), bytes.data(), bytes.size());
+  if (absl::Status s = ValidateRays(rays); !s.ok())
+    return absl::InvalidArgumentError(absl::StrCat(what, ": ", s.message()));
+  return rays;
+}
+
+absl::StatusOr<std::vector<uint8_t>> ReadFileBytes(const std::string& path) {
+  std::ifstream in(path, std::ios::binary | std::ios::ate);
+  if (!in) return absl::NotFoundError(absl::StrCat(path, ": cannot open: ", std::strerror(errno)));
+  std::streamoff size = in.tellg();
+  if (size < 0) return absl::InvalidArgumentError(absl::StrCat(path, ": cannot read its size"));
+  std::vector<uint8_t> bytes(static_cast<size_t>(size));
+  in.seekg(0);
+  if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size))
+    return absl::DataLossError(absl::StrCat(path, ": short read"));
+  return bytes;
+}
+
+absl::Status WriteFileAtomically(const std::string& path, std::span<const uint8_t> bytes) {
+  std::string tmp = absl::StrCat(path, ".tmp.", ::getpid());
+  int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+  if (fd < 0) return absl::PermissionDeniedError(absl::StrCat(path, ": cannot create: ", std::strerror(errno)));
+  size_t done = 0;
+  while (done < bytes.size()) {
+    ssize_t w = ::write(fd, bytes.data() + done, bytes.size() - done);
+    if (w < 0 && errno == EINTR) continue;
+    if (w <= 0) {
+      int e = errno;
+      ::close(fd);
+      ::unlink(tmp.c_str());
+      return absl::DataLossError(absl::StrCat(path, ": write failed: ", std::strerror(e)));
+    }
+    done += static_cast<size_t>(w);
+  }
+  if (::fsync(fd) != 0 || ::close(fd) != 0) {
+    ::unlink(tmp.c_str());
+    return absl::DataLossError(absl::StrCat(path, ": fsync failed: ", std::strerror(errno)));
+  }
+  if (::rename(tmp.c_str(), path.c_str()) != 0) {
+    int e = errno;
+    ::unlink(tmp.c_str());
+    return absl::DataLossError(absl::StrCat(path, ": rename failed: ", std::strerror(e)));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::vector<Ray>> ReadRaysFile(const std::string& path) {
+  absl::StatusOr<std::vector<uint8_t>> bytes = ReadFileBytes(path);
+  if (!bytes.ok()) return bytes.status();
+  return ParseRays(*bytes, path);
+}
+
+absl::Status WriteRaysFile(const std::string& path, std::span<const Ray> rays) {
+  return WriteFileAtomically(
+      path, {reinterpret_cast<const uint8_t*>(rays.data()), rays.size() * sizeof(Ray)});
+}
+
+absl::StatusOr<std::vector<uint8_t>> ReadOccFile(const std::string& path) {
+  absl::StatusOr<std::vector<uint8_t>> bytes = ReadFileBytes(path);
+  if (!bytes.ok()) return bytes.status();
+  for (size_t i = 0; i < bytes->size(); ++i)
+    if ((*bytes)[i] > 1)
+      return absl::InvalidArgumentError(absl::StrCat(path, ": byte ", i, " is ", (*bytes)[i], ", not 0 or 1"));
+  return bytes;
+}
+
+absl::Status WriteOccFile(const std::string& path, std::span<const uint8_t> occluded) {
+  return WriteFileAtomically(path, occluded);
+}
+
+}  // namespace srdh

@@ -1,0 +1,102 @@
+#include "core/trace.h"
+
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
+
+#include <atomic>
+#include <chrono>
+
+#include "core/embree/device.h"
+
+namespace srdh {
+namespace {
+
+constexpr size_t kChunk = 1024;
+
+template <class KernelT, class MakeKernel>
+TraversalCounters TraceRange(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
+                             size_t begin, size_t end, MakeKernel make, uint8_t* occluded,
+                             uint32_t* steps) {
+  TraversalCounters total;
+  for (size_t i = begin; i < end; ++i) {
+    KernelT kernel = make(i);
+    TraversalCounters c;
+    occluded[i] = Occluded(bvh, scene, rays[i], kernel, c);
+    if (steps) steps[i] = static_cast<uint32_t>(c.traversal_steps);
+    total += c;
+  }
+  return total;
+}
+
+/// Runs `body(begin, end)` over chunks of [0, n) on `threads` threads (1: inline) and
+/// returns the sum of what the chunks return.
+template <class Body>
+TraversalCounters ParallelChunks(size_t n, int threads, Body body) {
+  if (threads == 1 || n <= kChunk) {
+    EnableFlushToZero();
+    return body(size_t{0}, n);
+  }
+  std::atomic<uint64_t> steps{0}, leaves{0}, tests{0};
+  tbb::task_arena arena(threads > 0 ? threads : tbb::task_arena::automatic);
+  arena.execute([&] {
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, n, kChunk), [&](const tbb::blocked_range<size_t>& r) {
+      EnableFlushToZero();
+      TraversalCounters c = body(r.begin(), r.end());
+      steps += c.traversal_steps;
+      leaves += c.leaves_visited;
+      tests += c.triangles_tested;
+    });
+  });
+  return {steps.load(), leaves.load(), tests.load()};
+}
+
+template <class KernelT>
+TraversalCounters TraceWith(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
+                            const TraceOptions& o, uint8_t* occ, uint32_t* steps) {
+  return ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
+    return TraceRange<KernelT>(bvh, scene, rays, b, e, [](size_t) { return KernelT{}; }, occ, steps);
+  });
+}
+
+}  // namespace
+
+TraceStats TraceOccluded(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
+                         const TraceOptions& options, uint8_t* occluded, uint32_t* steps) {
+  auto start = std::chrono::steady_clock::now();
+  TraceStats stats;
+  switch (options.kernel) {
+    case Kernel::kLeftFirst: stats.counters = TraceWith<LeftFirstKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kRightFirst: stats.counters = TraceWith<RightFirstKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kFrontToBack: stats.counters = TraceWith<FrontToBackKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kBackToFront: stats.counters = TraceWith<BackToFrontKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kStored: stats.counters = TraceWith<StoredKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kRandom:
+      stats.counters = ParallelChunks(rays.size(), options.threads, [&](size_t b, size_t e) {
+        uint64_t seed = options.seed;
+        return TraceRange<RandomKernel>(bvh, scene, rays, b, e,
+                                        [seed](size_t i) { return RandomKernel(seed, i); }, occluded, steps);
+      });
+      break;
+  }
+  stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  stats.rays = rays.size();
+  for (size_t i = 0; i < rays.size(); ++i) stats.occluded += occluded[i];
+  return stats;
+}
+
+TraceStats TraceOccludedEmbree(const EmbreeScene& embree, std::span<const Ray> rays,
+                               EmbreeVariant variant, int threads, uint8_t* occluded) {
+  auto start = std::chrono::steady_clock::now();
+  ParallelChunks(rays.size(), threads, [&](size_t b, size_t e) {
+    embree.Occluded(rays.subspan(b, e - b), variant, occluded + b);
+    return TraversalCounters{};
+  });
+  TraceStats stats;
+  stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  stats.rays = rays.size();
+  for (size_t i = 0; i < rays.size(); ++i) stats.occluded += occluded[i];
+  return stats;
+}
+
+}  // namespace srdh

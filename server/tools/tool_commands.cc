@@ -1,0 +1,187 @@
+#include "tools/tool_commands.h"
+
+#include <cstdio>
+#include <fstream>
+#include <iostream>
+#include <nlohmann/json.hpp>
+#include <chrono>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "core/bvh/sah_builder.h"
+#include "core/rays/ray_io.h"
+#include "core/rays/shadow_rays.h"
+#include "core/scene/loaders.h"
+#include "core/trace.h"
+
+namespace srdh::tool {
+namespace {
+
+using nlohmann::json;
+
+double MsSince(std::chrono::steady_clock::time_point t) {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t).count();
+}
+
+/// Progress lines go to stderr so that stdout stays machine-readable.
+void Note(const CommonOptions& c, const std::string& line) {
+  if (!c.quiet) std::fprintf(stderr, "srdh-tool: %s\n", line.c_str());
+}
+
+struct Loaded {
+  Scene scene;
+  Bvh bvh;
+  double load_ms = 0, build_ms = 0;
+};
+
+absl::StatusOr<Loaded> LoadAndBuild(const CommonOptions& c, const std::string& path) {
+  Loaded out;
+  auto t0 = std::chrono::steady_clock::now();
+  Note(c, absl::StrCat("loading ", path));
+  absl::StatusOr<Scene> scene = LoadScene(path);
+  if (!scene.ok()) return scene.status();
+  out.scene = std::move(*scene);
+  out.load_ms = MsSince(t0);
+  for (const std::string& w : out.scene.warnings) Note(c, absl::StrCat("warning: ", w));
+  Note(c, absl::StrFormat("%zu triangles in %.0f ms; building the SAH tree", out.scene.TriangleCount(), out.load_ms));
+  SahBuildOptions bo;
+  bo.spatial_splits = c.spatial_splits;
+  absl::StatusOr<Bvh> bvh = BuildSahBvh(out.scene, bo, &out.build_ms);
+  if (!bvh.ok()) return bvh.status();
+  out.bvh = std::move(*bvh);
+  return out;
+}
+
+absl::Status WriteJson(const std::string& path, const json& j) {
+  std::string text = j.dump(2) + "\n";
+  if (path == "-") {
+    std::fwrite(text.data(), 1, text.size(), stdout);
+    return absl::OkStatus();
+  }
+  return WriteFileAtomically(path, {reinterpret_cast<const uint8_t*>(text.data()), text.size()});
+}
+
+}  // namespace
+
+absl::Status RunInfo(const CommonOptions& c, const InfoOptions& o) {
+  absl::StatusOr<Loaded> l = LoadAndBuild(c, o.scene);
+  if (!l.ok()) return l.status();
+  const Scene& s = l->scene;
+  const Bvh& b = l->bvh;
+  Bounds3 box = s.ComputeBounds();
+  size_t n = s.TriangleCount();
+  json j = {
+      {"scene", s.source},
+      {"triangles", n},
+      {"vertices", s.positions.size()},
+      {"alpha_tested_triangles", s.alpha_triangles.size()},
+      {"alpha_textures", s.alpha_textures.size()},
+      {"bounds", {{"min", {box.min.x, box.min.y, box.min.z}}, {"max", {box.max.x, box.max.y, box.max.z}}}},
+      {"diagonal", box.Diagonal()},
+      {"scene_bytes", s.MemoryBytes()},
+      {"scene_bytes_per_triangle", double(s.MemoryBytes()) / n},
+      {"load_ms", l->load_ms},
+      {"sah_build_ms", l->build_ms},
+      {"sah_triangles_per_second", n / (l->build_ms / 1000.0)},
+      {"spatial_splits", c.spatial_splits},
+      {"tree_nodes", b.nodes.size()},
+      {"tree_leaves", b.LeafCount()},
+      {"tree_depth", b.depth},
+      {"sah_cost", b.SahCost()},
+      {"tree_bytes", b.MemoryBytes()},
+      {"tree_bytes_per_triangle", double(b.MemoryBytes()) / n},
+      {"warnings", s.warnings},
+  };
+  if (o.json) return WriteJson("-", j);
+  std::printf("scene            %s\n", s.source.c_str());
+  std::printf("triangles        %zu (%zu vertices)\n", n, s.positions.size());
+  std::printf("alpha-tested     %zu triangles, %zu masks\n", s.alpha_triangles.size(), s.alpha_textures.size());
+  std::printf("bounds           (%g, %g, %g) - (%g, %g, %g), diagonal %g\n", box.min.x, box.min.y,
+              box.min.z, box.max.x, box.max.y, box.max.z, box.Diagonal());
+  std::printf("scene memory     %.2f MiB, %.1f bytes/triangle\n", s.MemoryBytes() / 1048576.0, double(s.MemoryBytes()) / n);
+  std::printf("load             %.1f ms\n", l->load_ms);
+  std::printf("SAH build        %.1f ms (%.2f Mtriangles/s)%s\n", l->build_ms, n / (l->build_ms * 1000.0),
+              c.spatial_splits ? ", spatial splits" : "");
+  std::printf("SAH tree         %zu nodes, %zu leaves, depth %d, SAH cost %.2f\n", b.nodes.size(),
+              b.LeafCount(), b.depth, b.SahCost());
+  std::printf("tree memory      %.2f MiB, %.1f bytes/triangle\n", b.MemoryBytes() / 1048576.0, double(b.MemoryBytes()) / n);
+  for (const std::string& w : s.warnings) std::printf("warning          %s\n", w.c_str());
+  return absl::OkStatus();
+}
+
+absl::Status RunRays(const CommonOptions& c, const RaysOptions& o) {
+  absl::StatusOr<View> view = LoadView(o.view);
+  if (!view.ok()) return view.status();
+  absl::StatusOr<Loaded> l = LoadAndBuild(c, o.scene);
+  if (!l.ok()) return l.status();
+  Note(c, absl::StrFormat("tracing %dx%d primary rays and %zu lights", o.resolution, o.resolution, view->lights.size()));
+  auto t0 = std::chrono::steady_clock::now();
+  ShadowRayOptions so;
+  so.resolution = o.resolution;
+  so.seed = o.seed;
+  so.threads = c.threads;
+  absl::StatusOr<ShadowRaySet> set = GenerateShadowRays(l->scene, l->bvh, *view, so);
+  if (!set.ok()) return set.status();
+  if (absl::Status s = WriteRaysFile(o.out, set->rays); !s.ok()) return s;
+  std::printf("%zu shadow rays from %zu of %d primary hits in %.0f ms -> %s\n", set->rays.size(),
+              set->primary_hits, o.resolution * o.resolution, MsSince(t0), o.out.c_str());
+  return absl::OkStatus();
+}
+
+absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
+  absl::StatusOr<std::vector<Ray>> rays = ReadRaysFile(o.rays);
+  if (!rays.ok()) return rays.status();
+  absl::StatusOr<Loaded> l = LoadAndBuild(c, o.scene);
+  if (!l.ok()) return l.status();
+  std::vector<uint8_t> occ(rays->size());
+  TraceStats stats;
+  json j;
+  if (o.tree == "embree") {
+    EmbreeVariant variant = o.embree_variant == "16" ? EmbreeVariant::kOccluded16
+                            : o.embree_variant == "1M" ? EmbreeVariant::kOccluded1M
+                                                       : EmbreeVariant::kOccluded1;
+    absl::StatusOr<std::unique_ptr<EmbreeScene>> embree = EmbreeScene::Create(l->scene, {o.embree_robust});
+    if (!embree.ok()) return embree.status();
+    Note(c, absl::StrFormat("tracing %zu rays with Embree rtcOccluded%s", rays->size(), o.embree_variant));
+    stats = TraceOccludedEmbree(**embree, *rays, variant, c.threads, occ.data());
+    j["traversal_steps"] = nullptr;  // Embree's traversal is not instrumented
+    j["embree_variant"] = "rtcOccluded" + o.embree_variant;
+    j["embree_robust"] = o.embree_robust;
+    j["build_ms"] = {{"embree", (*embree)->build_ms()}};
+  } else if (o.tree == "sah") {
+    std::optional<Kernel> kernel = ParseKernel(o.kernel);
+    if (!kernel) return absl::InvalidArgumentError(absl::StrCat("unknown kernel '", o.kernel, "'"));
+    TraceOptions to;
+    to.kernel = *kernel;
+    to.seed = o.seed;
+    to.threads = c.threads;
+    Note(c, absl::StrFormat("tracing %zu rays, SAH tree, kernel %s", rays->size(), KernelName(*kernel)));
+    stats = TraceOccluded(l->bvh, l->scene, *rays, to, occ.data());
+    j["traversal_steps"] = stats.counters.traversal_steps;
+    j["steps_per_ray"] = rays->empty() ? 0.0 : double(stats.counters.traversal_steps) / rays->size();
+    j["leaves_visited"] = stats.counters.leaves_visited;
+    j["triangles_tested"] = stats.counters.triangles_tested;
+    j["kernel"] = std::string(KernelName(*kernel));
+    j["build_ms"] = {{"sah", l->build_ms}};
+  } else {
+    return absl::InvalidArgumentError(absl::StrCat("unknown tree '", o.tree, "' (sah, embree)"));
+  }
+  if (absl::Status s = WriteOccFile(o.out, occ); !s.ok()) return s;
+  j["tree"] = o.tree;
+  j["rays"] = stats.rays;
+  j["occluded"] = stats.occluded;
+  j["occluded_fraction"] = stats.rays ? double(stats.occluded) / stats.rays : 0.0;
+  j["seconds"] = stats.seconds;
+  j["rays_per_second"] = stats.seconds > 0 ? stats.rays / stats.seconds : 0.0;
+  j["threads"] = c.threads;
+  std::printf("%llu rays, %llu occluded (%.1f%%), %.3f s, %.2f Mrays/s", (unsigned long long)stats.rays,
+              (unsigned long long)stats.occluded, stats.rays ? 100.0 * stats.occluded / stats.rays : 0.0,
+              stats.seconds, stats.seconds > 0 ? stats.rays / stats.seconds / 1e6 : 0.0);
+  if (o.tree != "embree")
+    std::printf(", %.2f steps/ray", rays->empty() ? 0.0 : double(stats.counters.traversal_steps) / rays->size());
+  std::printf(" -> %s\n", o.out.c_str());
+  if (!o.stats_json.empty()) return WriteJson(o.stats_json, j);
+  return absl::OkStatus();
+}
+
+}  // namespace srdh::tool

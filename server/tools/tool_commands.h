@@ -1,0 +1,41 @@
+// The srdh-tool subcommands, separate from argument parsing.
+#pragma once
+
+#include <cstdint>
+#include <string>
+
+#include "absl/status/status.h"
+
+namespace srdh::tool {
+
+struct CommonOptions {
+  bool spatial_splits = false;
+  int threads = 0;
+  bool quiet = false;
+};
+
+struct InfoOptions {
+  std::string scene;
+  bool json = false;
+};
+
+struct RaysOptions {
+  std::string scene, view, out;
+  int resolution = 64;
+  uint64_t seed = 1;
+};
+
+struct TraceCmdOptions {
+  std::string scene, rays, out, stats_json;
+  std::string tree = "sah";
+  std::string kernel = "front-to-back";
+  std::string embree_variant = "1";
+  bool embree_robust = false;
+  uint64_t seed = 1;
+};
+
+absl::Status RunInfo(const CommonOptions& common, const InfoOptions& o);
+absl::Status RunRays(const CommonOptions& common, const RaysOptions& o);
+absl::Status RunTrace(const CommonOptions& common, const TraceCmdOptions& o);
+
+}  // namespace srdh::tool
