@@ -184,7 +184,7 @@ void WriteRoom(const fs::path& out, const Placement& p) {
       {{"type", "quad"}, {"corner", at({24, 6, 2})}, {"edge1", len({0, 0, 8})}, {"edge2", len({0, 6, 0})}},
       {{"type", "directional"}, {"direction", {0.8, 0.5, 0.2}}, {"angle_deg", 0.5}},
   });
-  WriteView(dir, Camera(at({1.5, 6, 11}), at({12, 2, 4}), 70), lights,
+  WriteView(dir, Camera(at({2, 7, 11}), at({12, 2, 4}), 70), lights,
             std::string("closed room lit only through a window in the +x wall; ") + p.note);
 }
 

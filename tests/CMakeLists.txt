@@ -1,1 +1,27 @@
+# One ctest entry per test binary. Shared scenes come from SRDH_SCENES (set by .ci/run and
+# deploy/test.sh; the CMake cache default is ../shared/scenes beside the checkout).
+function(srdh_test name)
+  add_executable(${name} ${ARGN})
+  target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+  target_link_libraries(${name} PRIVATE srdh_core GTest::gtest_main GTest::gmock)
+  add_dependencies(${name} bundled_scenes srdh-tool)
+  add_test(NAME ${name} COMMAND ${name})
+  if(DEFINED ENV{SRDH_SCENES})
+    set(scenes "$ENV{SRDH_SCENES}")
+  else()
+    set(scenes "${SRDH_SCENES}")
+  endif()
+  set_tests_properties(${name} PROPERTIES
+    ENVIRONMENT "SRDH_SCENES=${scenes};SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES};SRDH_TOOL=$<TARGET_FILE:srdh-tool>"
+    TIMEOUT 600)
+endfunction()
 
+srdh_test(loaders_test core/scene/loaders_test.cc)
+srdh_test(bvh_test core/bvh/bvh_test.cc)
+srdh_test(intersect_test core/bvh/intersect_test.cc)
+srdh_test(traverse_test core/bvh/traverse_test.cc)
+srdh_test(ray_io_test core/rays/ray_io_test.cc)
+srdh_test(shadow_rays_test core/rays/shadow_rays_test.cc)
+srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
+
+add_subdirectory(bench)

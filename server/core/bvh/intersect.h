@@ -16,42 +16,46 @@ namespace srdh {
 /// (Pharr, Jakob, Humphreys, "Physically Based Rendering", 3rd ed., 3.9.2).
 inline constexpr float kBoxExitScale = 1.0f + 2.0f * (3 * 0x1p-24f) / (1 - 3 * 0x1p-24f);
 
-/// A direction component smaller than this in magnitude is replaced by it (with its sign)
-/// before taking the reciprocal, so that the slab test never computes 0 * inf = NaN when
-/// an origin lies exactly on a box plane (Embree does the same, `rcp_safe`).
-inline constexpr float kMinDirComponent = 1e-18f;
-
-/// Per-ray values the tests reuse at every node.
+/// Per-ray values the tests reuse at every node. `inv_dir` is the exact reciprocal, so a
+/// zero direction component gives +-inf (by the sign of the zero).
 struct RayPrecomp {
   Vec3 org;
   Vec3 dir;
   Vec3 inv_dir;
   float tmin;
   float tmax;
-  uint8_t dir_neg[3];  ///< 1 when the direction on that axis is negative
+  uint8_t dir_neg[3];  ///< 1 when the direction on that axis is negative (or -0)
 
   explicit RayPrecomp(const Ray& r) : org(r.org), dir(r.dir), tmin(r.tmin), tmax(r.tmax) {
     for (int a = 0; a < 3; ++a) {
-      float d = dir[a];
-      float safe = std::fabs(d) < kMinDirComponent ? std::copysign(kMinDirComponent, d) : d;
-      inv_dir[a] = 1.0f / safe;
-      dir_neg[a] = std::signbit(d) ? 1 : 0;
+      inv_dir[a] = 1.0f / dir[a];
+      dir_neg[a] = std::signbit(dir[a]) ? 1 : 0;
     }
   }
 };
 
-/// Slab test of `node`'s box against the ray's interval [tmin, t_max]. Inclusive at both
-/// ends; NaN-free for any finite origin and non-zero direction.
+/// max(a, b) that returns b when a is NaN; b is never NaN here.
+inline float MaxOrSecond(float a, float b) { return a > b ? a : b; }
+/// min(a, b) that returns b when a is NaN.
+inline float MinOrSecond(float a, float b) { return a < b ? a : b; }
+
+/// Slab test of `node`'s box against the ray's interval [tmin, t_max], inclusive at both
+/// ends (Williams, Barrus, Morley, Shirley, "An Efficient and Robust Ray-Box Intersection
+/// Algorithm", 2005: near and far planes picked by the direction's sign). The only NaN it
+/// can meet is 0 * inf, from a zero direction component whose origin lies exactly on that
+/// slab's plane; that plane is then dropped, so a ray lying in a face or along an edge of
+/// the box counts as inside.
 inline bool IntersectBox(const Node& node, const RayPrecomp& r, float t_max, float* t_entry) {
-  float t0x = (node.bounds_min[0] - r.org.x) * r.inv_dir.x;
-  float t1x = (node.bounds_max[0] - r.org.x) * r.inv_dir.x;
-  float t0y = (node.bounds_min[1] - r.org.y) * r.inv_dir.y;
-  float t1y = (node.bounds_max[1] - r.org.y) * r.inv_dir.y;
-  float t0z = (node.bounds_min[2] - r.org.z) * r.inv_dir.z;
-  float t1z = (node.bounds_max[2] - r.org.z) * r.inv_dir.z;
-  float tnear = std::max(std::max(std::min(t0x, t1x), std::min(t0y, t1y)),
-                         std::max(std::min(t0z, t1z), r.tmin));
-  float tfar = std::min(std::min(std::max(t0x, t1x), std::max(t0y, t1y)), std::max(t0z, t1z));
+  const float* b = node.bounds_min;  // bounds_min[3] then bounds_max[3]
+  float nx = (b[3 * r.dir_neg[0] + 0] - r.org.x) * r.inv_dir.x;
+  float fx = (b[3 * (1 - r.dir_neg[0]) + 0] - r.org.x) * r.inv_dir.x;
+  float ny = (b[3 * r.dir_neg[1] + 1] - r.org.y) * r.inv_dir.y;
+  float fy = (b[3 * (1 - r.dir_neg[1]) + 1] - r.org.y) * r.inv_dir.y;
+  float nz = (b[3 * r.dir_neg[2] + 2] - r.org.z) * r.inv_dir.z;
+  float fz = (b[3 * (1 - r.dir_neg[2]) + 2] - r.org.z) * r.inv_dir.z;
+  float tnear = MaxOrSecond(nx, MaxOrSecond(ny, MaxOrSecond(nz, r.tmin)));
+  constexpr float kInf = std::numeric_limits<float>::infinity();
+  float tfar = MinOrSecond(fx, MinOrSecond(fy, MinOrSecond(fz, kInf)));
   tfar = std::min(tfar * kBoxExitScale, t_max);
   *t_entry = tnear;
   return tnear <= tfar;

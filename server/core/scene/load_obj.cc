@@ -1,7 +1,10 @@
 // Wavefront OBJ loader (tinyobjloader).
 #include <tiny_obj_loader.h>
 
+#include <cmath>
+#include <cstdlib>
 #include <filesystem>
+#include <fstream>
 #include <map>
 
 #include "absl/strings/match.h"
@@ -39,6 +42,30 @@ std::vector<int> LoadAlphaMaps(const std::vector<tinyobj::material_t>& materials
   return texture_of_material;
 }
 
+/// tinyobjloader reads "nan" and "inf" as 0, so a NaN vertex would pass unseen; this scan
+/// finds the first vertex line with a coordinate that is not finite.
+absl::Status CheckVertexLines(const std::string& path) {
+  std::ifstream in(path);
+  std::string line;
+  size_t line_number = 0;
+  while (std::getline(in, line)) {
+    ++line_number;
+    size_t p = line.find_first_not_of(" \t");
+    if (p == std::string::npos || line.compare(p, 2, "v ") != 0) continue;
+    const char* s = line.c_str() + p + 2;
+    for (int k = 0; k < 3; ++k) {
+      char* end = nullptr;
+      float x = std::strtof(s, &end);
+      if (end == s) break;
+      if (!std::isfinite(x))
+        return absl::InvalidArgumentError(absl::StrCat(path, ": line ", line_number,
+                                                       ": vertex coordinate is NaN or infinite"));
+      s = end;
+    }
+  }
+  return absl::OkStatus();
+}
+
 }  // namespace
 
 absl::StatusOr<Scene> LoadObj(const std::string& path) {
@@ -54,6 +81,7 @@ absl::StatusOr<Scene> LoadObj(const std::string& path) {
     while (!err.empty() && (err.back() == '\n' || err.back() == ' ')) err.pop_back();
     return absl::InvalidArgumentError(absl::StrCat(path, ": ", err.empty() ? "cannot parse OBJ" : err));
   }
+  if (absl::Status s = CheckVertexLines(path); !s.ok()) return s;
   Scene scene;
   scene.source = path;
   for (absl::string_view line : absl::StrSplit(reader.Warning(), '\n', absl::SkipWhitespace())) {

@@ -1,0 +1,68 @@
+// Where tests find their inputs, and small helpers they share.
+#pragma once
+
+#include <gtest/gtest.h>
+
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <string>
+#include <vector>
+
+namespace srdh::testing {
+
+/// A required environment variable naming a directory; fails the test when absent, since
+/// a test that skips its real inputs cannot fail.
+inline std::string RequiredDir(const char* var) {
+  const char* v = std::getenv(var);
+  EXPECT_TRUE(v && std::filesystem::is_directory(v))
+      << var << " must name a directory (run through ctest, which sets it; got '" << (v ? v : "") << "')";
+  return v ? v : "";
+}
+
+inline std::string SharedScenes() { return RequiredDir("SRDH_SCENES"); }
+inline std::string BundledScenes() { return RequiredDir("SRDH_BUNDLED_SCENES"); }
+
+/// The shared scenes, by directory name (../shared/scenes/README.md).
+inline const std::vector<std::string>& SharedSceneNames() {
+  static const std::vector<std::string> names = {
+      "balloon-gltf", "bedroom", "classroom", "living-room", "pine-tree-gltf",
+      "sibenik", "sponza-dabrovic", "staircase", "stanford-bunny"};
+  return names;
+}
+
+inline const std::vector<std::string>& BundledSceneNames() {
+  static const std::vector<std::string> names = {"room", "room-tiny", "room-huge", "room-far",
+                                                 "courtyard", "foliage"};
+  return names;
+}
+
+/// A fresh empty directory under the system temp dir, removed at destruction.
+class TempDir {
+ public:
+  TempDir() {
+    std::string tmpl = (std::filesystem::temp_directory_path() / "srdh-test-XXXXXX").string();
+    path_ = mkdtemp(tmpl.data());
+  }
+  ~TempDir() { std::filesystem::remove_all(path_); }
+  std::string operator/(const std::string& name) const { return (path_ / name).string(); }
+  const std::filesystem::path& path() const { return path_; }
+
+ private:
+  std::filesystem::path path_;
+};
+
+inline void WriteText(const std::string& path, const std::string& text) {
+  std::ofstream(path, std::ios::binary) << text;
+}
+
+inline std::string ReadText(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return std::string(std::istreambuf_iterator<char>(in), {});
+}
+
+inline void WriteBytes(const std::string& path, const void* data, size_t size) {
+  std::ofstream(path, std::ios::binary).write(static_cast<const char*>(data), size);
+}
+
+}  // namespace srdh::testing
