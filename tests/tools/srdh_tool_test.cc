@@ -1,2 +1,101 @@
+// srdh-tool as users run it: a real process, real files.
+#include <gmock/gmock.h>
 #include <gtest/gtest.h>
-TEST(X,Y){}
+
+#include <sys/wait.h>
+
+#include <cstdio>
+#include <nlohmann/json.hpp>
+
+#include "test_env.h"
+
+namespace srdh {
+namespace {
+
+using ::testing::HasSubstr;
+
+struct Result {
+  int code;
+  std::string out;  ///< stdout
+  std::string err;  ///< stderr
+};
+
+Result RunTool(const std::string& args) {
+  srdh::testing::TempDir dir;
+  const char* tool = std::getenv("SRDH_TOOL");
+  EXPECT_TRUE(tool) << "SRDH_TOOL not set (run through ctest)";
+  std::string cmd = std::string(tool ? tool : "srdh-tool") + " " + args + " >" + (dir / "out") + " 2>" + (dir / "err");
+  int status = std::system(cmd.c_str());
+  return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, srdh::testing::ReadText(dir / "out"),
+          srdh::testing::ReadText(dir / "err")};
+}
+
+std::string Room() { return srdh::testing::BundledScenes() + "/room"; }
+
+TEST(SrdhToolTest, InfoJsonHasTheTriangleCount) {
+  Result r = RunTool("info " + Room() + " --json");
+  ASSERT_EQ(r.code, 0) << r.err;
+  nlohmann::json j = nlohmann::json::parse(r.out);
+  EXPECT_EQ(j["triangles"], 204);
+  EXPECT_GT(j["tree_depth"].get<int>(), 1);
+  EXPECT_GT(j["sah_cost"].get<double>(), 1.0);
+  EXPECT_GT(j["scene_bytes_per_triangle"].get<double>(), 12.0);  // 12 bytes of indices at least
+  EXPECT_GE(j["sah_build_ms"].get<double>(), 0.0);
+  Result text = RunTool("info " + Room());
+  EXPECT_THAT(text.out, HasSubstr("triangles        204"));
+  EXPECT_THAT(text.out, HasSubstr("bytes/triangle"));
+}
+
+TEST(SrdhToolTest, RaysThenTraceOnEveryTreeAndKernel) {
+  srdh::testing::TempDir dir;
+  Result rays = RunTool("rays " + Room() + " --view " + Room() + "/view.json --res 32 --out " + (dir / "r.rays"));
+  ASSERT_EQ(rays.code, 0) << rays.err;
+  size_t bytes = std::filesystem::file_size(dir / "r.rays");
+  ASSERT_GT(bytes, 0u);
+  ASSERT_EQ(bytes % 32, 0u);
+  std::string reference;
+  for (std::string tree_kernel : {"--tree embree", "--tree sah --kernel left", "--tree sah --kernel right",
+                                  "--tree sah --kernel random", "--tree sah --kernel front-to-back",
+                                  "--tree sah --kernel back-to-front"}) {
+    Result t = RunTool("trace " + Room() + " --rays " + (dir / "r.rays") + " --out " + (dir / "o.occ") + " " +
+                   tree_kernel + " --stats-json " + (dir / "s.json"));
+    ASSERT_EQ(t.code, 0) << tree_kernel << ": " << t.err;
+    std::string occ = srdh::testing::ReadText(dir / "o.occ");
+    EXPECT_EQ(occ.size(), bytes / 32);
+    if (reference.empty()) reference = occ;
+    EXPECT_EQ(occ, reference) << tree_kernel << " answers differently from Embree";
+    nlohmann::json s = nlohmann::json::parse(srdh::testing::ReadText(dir / "s.json"));
+    EXPECT_EQ(s["rays"], bytes / 32);
+    EXPECT_EQ(s["occluded"], std::count(occ.begin(), occ.end(), '\1'));
+    EXPECT_GT(s["seconds"].get<double>(), 0.0);
+    if (tree_kernel == "--tree embree") EXPECT_TRUE(s["traversal_steps"].is_null());
+    else EXPECT_GE(s["traversal_steps"].get<uint64_t>(), bytes / 32);
+  }
+}
+
+TEST(SrdhToolTest, ErrorsAreClearAndExitNonZero) {
+  srdh::testing::TempDir dir;
+  Result missing = RunTool("info " + (dir / "nothing.obj"));
+  EXPECT_EQ(missing.code, 1);
+  EXPECT_THAT(missing.err, HasSubstr("nothing.obj: no such file or directory"));
+  srdh::testing::WriteText(dir / "bad.rays", std::string(40, '\0'));
+  Result bad = RunTool("trace " + Room() + " --rays " + (dir / "bad.rays") + " --out " + (dir / "o.occ"));
+  EXPECT_EQ(bad.code, 1);
+  EXPECT_THAT(bad.err, HasSubstr("not a whole number of 32-byte rays"));
+  Result kernel = RunTool("trace " + Room() + " --rays x --out y --kernel sideways");
+  EXPECT_NE(kernel.code, 0);
+  EXPECT_THAT(kernel.err, HasSubstr("sideways"));
+  Result none = RunTool("");
+  EXPECT_NE(none.code, 0);
+}
+
+TEST(SrdhToolTest, HelpTeachesEachCommand) {
+  Result help = RunTool("--help");
+  EXPECT_EQ(help.code, 0);
+  for (const char* word : {"info", "rays", "trace", "Examples"}) EXPECT_THAT(help.out, HasSubstr(word));
+  Result trace = RunTool("trace --help");
+  for (const char* word : {"--kernel", "--tree", "--stats-json", "front-to-back"}) EXPECT_THAT(trace.out, HasSubstr(word));
+}
+
+}  // namespace
+}  // namespace srdh
