@@ -14,6 +14,8 @@ add_library(srdh_core STATIC
   core/embree/device.cc
   core/embree/embree_scene.cc
   core/trace.cc
+  core/srdh/all_hits.cc
+  core/srdh/srdh_builder.cc
 )
 target_include_directories(srdh_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_compile_options(srdh_core PRIVATE -march=x86-64-v3)

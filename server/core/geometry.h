@@ -79,4 +79,6 @@ struct Bounds3 {
   }
 };
 
+static_assert(sizeof(Bounds3) == 24, "min then max, 6 contiguous floats");
+
 }  // namespace srdh

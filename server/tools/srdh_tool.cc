@@ -11,9 +11,10 @@ int main(int argc, char** argv) {
       "srdh-tool: offline scene, BVH and shadow-ray tool of srdh.\n"
       "SCENE is a .gltf/.glb/.obj file, or a directory holding exactly one.\n"
       "Examples:\n"
-      "  srdh-tool info build/scenes/room --json\n"
-      "  srdh-tool rays build/scenes/room --view build/scenes/room/view.json --res 256 --out room.rays\n"
-      "  srdh-tool trace build/scenes/room --rays room.rays --out room.occ --kernel back-to-front --stats-json s.json\n"
+      "  srdh-tool info build/bundled-scenes/room --json\n"
+      "  srdh-tool rays build/bundled-scenes/room --view build/bundled-scenes/room/view.json --res 256 --out room.rays\n"
+      "  srdh-tool trace build/bundled-scenes/room --rays room.rays --out room.occ --kernel back-to-front --stats-json s.json\n"
+      "  srdh-tool trace build/bundled-scenes/room --rays room.rays --tree srdh --train room16.rays --out room.occ\n"
       "Ray files hold 32-byte records (ox oy oz tmin dx dy dz tmax, float32 LE); .occ files one byte per ray."};
   app.require_subcommand(1);
   CommonOptions common;
@@ -41,8 +42,26 @@ int main(int argc, char** argv) {
   trace_cmd->add_option("SCENE", trace.scene, "scene file or directory")->required();
   trace_cmd->add_option("--rays", trace.rays, "input .rays file")->required();
   trace_cmd->add_option("--out", trace.out, "output .occ file")->required();
-  trace_cmd->add_option("--tree", trace.tree, "sah: our traversal over the SAH tree; embree: rtcOccluded")
-      ->check(CLI::IsMember({"sah", "embree"}))->capture_default_str();
+  trace_cmd->add_option("--tree", trace.tree,
+                        "sah: our traversal over the SAH tree; srdh: build the SRDH tree from --train, then "
+                        "trace with its stored kernels; embree: rtcOccluded")
+      ->check(CLI::IsMember({"sah", "srdh", "embree"}))->capture_default_str();
+  trace_cmd->add_option("--train", trace.train, "--tree srdh: the representative rays (e.g. a 16x16 pre-render's)");
+  trace_cmd->add_option("--srdh-bins", trace.srdh_bins, "SRDH: candidate buckets per axis")
+      ->check(CLI::Range(2, 64))->capture_default_str();
+  trace_cmd->add_option("--srdh-kernels", trace.srdh_kernels, "SRDH: kernels tried per node")
+      ->check(CLI::IsMember({"left-right", "front-back", "all"}))->capture_default_str();
+  trace_cmd->add_option("--srdh-miss", trace.srdh_miss,
+                        "SRDH: weight of rays that hit nothing in a candidate child: exact box test, or area ratio")
+      ->check(CLI::IsMember({"exact", "area"}))->capture_default_str();
+  trace_cmd->add_option("--srdh-subtree", trace.srdh_subtree,
+                        "SRDH: a child's expected cost for an entering ray: its triangle count (the talk's), "
+                        "or hit-aware (2 log2 n + 1 when the ray hits in it)")
+      ->check(CLI::IsMember({"count", "hit-aware"}))->capture_default_str();
+  trace_cmd->add_option("--srdh-min-rays", trace.srdh_min_rays, "SRDH: fewer rays than this at a node: SAH below it")
+      ->capture_default_str();
+  trace_cmd->add_option("--all-hits", trace.all_hits, "SRDH stage 2 on our traversal or on Embree (context filter)")
+      ->check(CLI::IsMember({"ours", "embree"}))->capture_default_str();
   trace_cmd->add_option("--kernel", trace.kernel, "child order on the SAH tree")
       ->check(CLI::IsMember({"left", "right", "random", "front-to-back", "back-to-front"}))->capture_default_str();
   trace_cmd->add_option("--seed", trace.seed, "seed of the random kernel")->capture_default_str();

@@ -12,6 +12,7 @@
 #include "core/rays/ray_io.h"
 #include "core/rays/shadow_rays.h"
 #include "core/scene/loaders.h"
+#include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
 
 namespace srdh::tool {
@@ -59,6 +60,57 @@ absl::Status WriteJson(const std::string& path, const json& j) {
     return absl::OkStatus();
   }
   return WriteFileAtomically(path, {reinterpret_cast<const uint8_t*>(text.data()), text.size()});
+}
+
+struct SrdhTree {
+  Bvh bvh;
+};
+
+/// Stages 2 and 3 on the loaded scene's SAH tree; records their times and figures in `j`.
+absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCmdOptions& o, const Loaded& l,
+                                           std::vector<Ray> train, json* j) {
+  RaySet set;
+  set.rays = std::move(train);
+  Note(c, absl::StrFormat("all-hits pass over %zu training rays (%s)", set.rays.size(), o.all_hits));
+  auto t0 = std::chrono::steady_clock::now();
+  absl::StatusOr<RayHits> hits;
+  if (o.all_hits == "embree") {
+    auto embree = EmbreeScene::Create(l.scene, {.robust = true, .context_filter = true});
+    if (!embree.ok()) return embree.status();
+    t0 = std::chrono::steady_clock::now();
+    hits = AllHitsEmbree(**embree, set.rays, {.threads = c.threads});
+  } else {
+    hits = AllHits(l.bvh, l.scene, set.rays, {.threads = c.threads});
+  }
+  if (!hits.ok()) return hits.status();
+  double all_hits_ms = MsSince(t0);
+  set.hits = std::move(*hits);
+  SrdhBuildOptions bo;
+  bo.bins = o.srdh_bins;
+  bo.kernels = o.srdh_kernels == "front-back" ? SrdhBuildOptions::KernelSet::kFrontBack
+               : o.srdh_kernels == "all"      ? SrdhBuildOptions::KernelSet::kAll
+                                              : SrdhBuildOptions::KernelSet::kLeftRight;
+  bo.miss_weight = o.srdh_miss == "area" ? SrdhBuildOptions::MissWeight::kAreaRatio
+                                         : SrdhBuildOptions::MissWeight::kExact;
+  bo.min_rays = o.srdh_min_rays;
+  bo.subtree_cost = o.srdh_subtree == "count" ? SrdhBuildOptions::SubtreeCost::kTriangleCount
+                                              : SrdhBuildOptions::SubtreeCost::kHitAware;
+  bo.fallback_kernel = BestSahKernel(l.bvh, l.scene, set.rays, c.threads);
+  bo.threads = c.threads;
+  Note(c, absl::StrFormat("%zu hits in %.0f ms; building the SRDH tree", set.hits.triangles.size(), all_hits_ms));
+  SrdhBuildStats st;
+  absl::StatusOr<Bvh> bvh = BuildSrdhBvh(l.scene, set, bo, &st);
+  if (!bvh.ok()) return bvh.status();
+  (*j)["build_ms"] = {{"sah", l.build_ms}, {"all_hits", all_hits_ms}, {"srdh", st.build_ms}};
+  (*j)["training_rays"] = set.rays.size();
+  (*j)["training_hits"] = set.hits.triangles.size();
+  (*j)["srdh"] = {{"nodes", bvh->nodes.size()}, {"depth", bvh->depth}, {"bytes", bvh->MemoryBytes()},
+                  {"sah_fallback_nodes", st.sah_fallback_nodes}, {"bins", bo.bins},
+                  {"fallback_kernel", std::string(KernelName(bo.fallback_kernel))},
+                  {"kernels", o.srdh_kernels}, {"miss_weight", o.srdh_miss}, {"subtree_cost", o.srdh_subtree},
+                  {"stored_kernels", {{"left", st.kernel_count[0]}, {"right", st.kernel_count[1]},
+                                      {"front-to-back", st.kernel_count[2]}, {"back-to-front", st.kernel_count[3]}}}};
+  return SrdhTree{std::move(*bvh)};
 }
 
 }  // namespace
@@ -163,8 +215,21 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
     j["triangles_tested"] = stats.counters.triangles_tested;
     j["kernel"] = std::string(KernelName(*kernel));
     j["build_ms"] = {{"sah", l->build_ms}};
+  } else if (o.tree == "srdh") {
+    if (o.train.empty()) return absl::InvalidArgumentError("--tree srdh needs --train TRAIN.rays");
+    absl::StatusOr<std::vector<Ray>> train = ReadRaysFile(o.train);
+    if (!train.ok()) return train.status();
+    absl::StatusOr<SrdhTree> srdh = BuildSrdhFromRays(c, o, *l, std::move(*train), &j);
+    if (!srdh.ok()) return srdh.status();
+    Note(c, absl::StrFormat("tracing %zu rays, SRDH tree, stored kernels", rays->size()));
+    stats = TraceOccluded(srdh->bvh, l->scene, *rays, {.kernel = Kernel::kStored, .threads = c.threads}, occ.data());
+    j["traversal_steps"] = stats.counters.traversal_steps;
+    j["steps_per_ray"] = rays->empty() ? 0.0 : double(stats.counters.traversal_steps) / rays->size();
+    j["leaves_visited"] = stats.counters.leaves_visited;
+    j["triangles_tested"] = stats.counters.triangles_tested;
+    j["kernel"] = "stored";
   } else {
-    return absl::InvalidArgumentError(absl::StrCat("unknown tree '", o.tree, "' (sah, embree)"));
+    return absl::InvalidArgumentError(absl::StrCat("unknown tree '", o.tree, "' (sah, srdh, embree)"));
   }
   if (absl::Status s = WriteOccFile(o.out, occ); !s.ok()) return s;
   j["tree"] = o.tree;

@@ -32,6 +32,14 @@ struct TraceCmdOptions {
   std::string embree_variant = "1";
   bool embree_robust = false;
   uint64_t seed = 1;
+  // --tree srdh
+  std::string train;
+  int srdh_bins = 32;
+  std::string srdh_kernels = "left-right";
+  std::string srdh_miss = "exact";
+  int srdh_min_rays = 16;
+  std::string srdh_subtree = "count";
+  std::string all_hits = "embree";
 };
 
 absl::Status RunInfo(const CommonOptions& common, const InfoOptions& o);

@@ -35,7 +35,9 @@ class Flattener {
       Vec3 d = Abs(c1 - c0);
       axis = d.x >= d.y && d.x >= d.z ? 0 : (d.y >= d.z ? 1 : 2);
     }
-    bool swap = c0[axis] > c1[axis];
+    // A builder that names the axis has ordered its children (left = lower side of the
+    // split), and its stored kernel already refers to that order.
+    bool swap = n->axis < 0 && c0[axis] > c1[axis];
     uint8_t order = n->order;
     if (swap && order == static_cast<uint8_t>(Kernel::kLeftFirst)) order = static_cast<uint8_t>(Kernel::kRightFirst);
     else if (swap && order == static_cast<uint8_t>(Kernel::kRightFirst)) order = static_cast<uint8_t>(Kernel::kLeftFirst);

@@ -45,8 +45,8 @@ inline float MinOrSecond(float a, float b) { return a < b ? a : b; }
 /// can meet is 0 * inf, from a zero direction component whose origin lies exactly on that
 /// slab's plane; that plane is then dropped, so a ray lying in a face or along an edge of
 /// the box counts as inside.
-inline bool IntersectBox(const Node& node, const RayPrecomp& r, float t_max, float* t_entry) {
-  const float* b = node.bounds_min;  // bounds_min[3] then bounds_max[3]
+inline bool IntersectBox(const float* b, const RayPrecomp& r, float t_max, float* t_entry) {
+  // b: min x y z, then max x y z
   float nx = (b[3 * r.dir_neg[0] + 0] - r.org.x) * r.inv_dir.x;
   float fx = (b[3 * (1 - r.dir_neg[0]) + 0] - r.org.x) * r.inv_dir.x;
   float ny = (b[3 * r.dir_neg[1] + 1] - r.org.y) * r.inv_dir.y;
@@ -60,6 +60,17 @@ inline bool IntersectBox(const Node& node, const RayPrecomp& r, float t_max, flo
   *t_entry = tnear;
   return tnear <= tfar;
 }
+
+inline bool IntersectBox(const Node& node, const RayPrecomp& r, float t_max, float* t_entry) {
+  return IntersectBox(node.bounds, r, t_max, t_entry);
+}
+
+/// The same test for a builder's candidate box (6 floats: min then max).
+inline bool IntersectBox(const float* box, const RayPrecomp& r) {
+  float t;
+  return IntersectBox(box, r, r.tmax, &t);
+}
+inline bool IntersectBox(const Bounds3& box, const RayPrecomp& r) { return IntersectBox(&box.min.x, r); }
 
 /// Moller-Trumbore ("Fast, Minimum Storage Ray/Triangle Intersection", 1997), two-sided,
 /// edges inclusive. A hit needs t in [tmin, t_max]; writes t and barycentrics (u, v) of

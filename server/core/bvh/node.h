@@ -23,8 +23,7 @@ enum class Kernel : uint8_t {
 /// The builders put the child with the smaller box centre on `axis` on the left, so
 /// front-to-back needs only the sign of the ray's direction on that axis.
 struct alignas(32) Node {
-  float bounds_min[3];  ///< 12 bytes
-  float bounds_max[3];  ///< 12 bytes
+  float bounds[6];      ///< 24 bytes: min x, y, z, then max x, y, z
   uint32_t offset;      ///< 4 bytes: inner: index of the right child; leaf: first triangle
   uint16_t count;       ///< 2 bytes: leaf: triangle count (> 0); inner: 0
   uint8_t axis;         ///< 1 byte: inner: split axis (0 x, 1 y, 2 z)
@@ -32,13 +31,12 @@ struct alignas(32) Node {
 
   bool IsLeaf() const { return count != 0; }
   Bounds3 Box() const {
-    return {{bounds_min[0], bounds_min[1], bounds_min[2]},
-            {bounds_max[0], bounds_max[1], bounds_max[2]}};
+    return {{bounds[0], bounds[1], bounds[2]}, {bounds[3], bounds[4], bounds[5]}};
   }
   void SetBox(const Bounds3& b) {
     for (int a = 0; a < 3; ++a) {
-      bounds_min[a] = b.min[a];
-      bounds_max[a] = b.max[a];
+      bounds[a] = b.min[a];
+      bounds[3 + a] = b.max[a];
     }
   }
 };

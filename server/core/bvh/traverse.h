@@ -73,6 +73,35 @@ bool Occluded(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kerne
   return hit;
 }
 
+/// Calls fn(scene triangle id) for every hit in [tmin, tmax] that the alpha mask keeps:
+/// the all-hits traversal (no early exit, no order). With spatial splits a triangle may be
+/// reported more than once.
+template <class Fn>
+void ForEachHit(const Bvh& bvh, const Scene& scene, const Ray& ray, Fn&& fn) {
+  RayPrecomp r(ray);
+  uint32_t stack[kMaxTreeDepth + 2];
+  int top = 0;
+  stack[top++] = 0;
+  while (top > 0) {
+    uint32_t index = stack[--top];
+    const Node& node = bvh.nodes[index];
+    float t_entry;
+    if (!IntersectBox(node, r, r.tmax, &t_entry)) continue;
+    if (!node.IsLeaf()) {
+      stack[top++] = node.offset;
+      stack[top++] = index + 1;
+      continue;
+    }
+    for (uint32_t i = node.offset; i < node.offset + node.count; ++i) {
+      const LeafTriangle& tri = bvh.triangles[i];
+      float t, u, v;
+      if (IntersectTriangle(tri, r, r.tmax, &t, &u, &v) &&
+          (!tri.AlphaTested() || scene.AlphaPasses(tri.SceneId(), u, v)))
+        fn(tri.SceneId());
+    }
+  }
+}
+
 /// The nearest hit in [tmin, tmax], alpha honoured; front-to-back, and a popped node whose
 /// entry is beyond the nearest hit so far is skipped after its box test.
 Hit Intersect(const Bvh& bvh, const Scene& scene, const Ray& ray, TraversalCounters& counters);

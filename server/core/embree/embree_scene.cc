@@ -21,6 +21,23 @@ void AlphaFilter(const RTCFilterFunctionNArguments* args) {
   }
 }
 
+/// An intersect context that carries where AllHits1 records hits.
+struct RecordingContext {
+  RTCIntersectContext ctx;  // first member: Embree passes &ctx to the filter
+  std::vector<uint32_t>* out;
+};
+
+/// Records each hit that survived the geometry's alpha filter, then rejects it so that the
+/// occlusion query continues to the next hit.
+void RecordAndReject(const RTCFilterFunctionNArguments* args) {
+  auto* rc = reinterpret_cast<RecordingContext*>(args->context);
+  for (unsigned int i = 0; i < args->N; ++i) {
+    if (args->valid[i] != -1) continue;
+    rc->out->push_back(RTCHitN_primID(args->hit, args->N, i));
+    args->valid[i] = 0;
+  }
+}
+
 RTCRay ToRtc(const Ray& r) {
   RTCRay x;
   x.org_x = r.org.x; x.org_y = r.org.y; x.org_z = r.org.z; x.tnear = r.tmin;
@@ -38,7 +55,10 @@ absl::StatusOr<std::unique_ptr<EmbreeScene>> EmbreeScene::Create(const Scene& sc
   auto start = std::chrono::steady_clock::now();
   std::unique_ptr<EmbreeScene> out(new EmbreeScene());
   out->scene_ = rtcNewScene(*device);
-  if (options.robust) rtcSetSceneFlags(out->scene_, RTC_SCENE_FLAG_ROBUST);
+  int flags = (options.robust ? RTC_SCENE_FLAG_ROBUST : 0) |
+              (options.context_filter ? RTC_SCENE_FLAG_CONTEXT_FILTER_FUNCTION : 0);
+  rtcSetSceneFlags(out->scene_, static_cast<RTCSceneFlags>(flags));
+  out->context_filter_ = options.context_filter;
   RTCGeometry geom = rtcNewGeometry(*device, RTC_GEOMETRY_TYPE_TRIANGLE);
   // Embree's own buffers: it may read 16 bytes at the last vertex, which ours lack.
   auto* v = static_cast<float*>(rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3,
@@ -120,6 +140,15 @@ void EmbreeScene::Occluded(std::span<const Ray> rays, EmbreeVariant variant, uin
       return;
     }
   }
+}
+
+void EmbreeScene::AllHits1(const Ray& ray, std::vector<uint32_t>* out) const {
+  RecordingContext rc;
+  rtcInitIntersectContext(&rc.ctx);
+  rc.ctx.filter = RecordAndReject;
+  rc.out = out;
+  RTCRay r = ToRtc(ray);
+  rtcOccluded1(scene_, &rc.ctx, &r);
 }
 
 Hit EmbreeScene::Intersect1(const Ray& ray) const {

@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <memory>
 #include <span>
+#include <vector>
 
 #include "absl/status/statusor.h"
 #include "core/rays/ray.h"
@@ -19,6 +20,8 @@ enum class EmbreeVariant { kOccluded1, kOccluded16, kOccluded1M };
 
 struct EmbreeOptions {
   bool robust = false;  ///< RTC_SCENE_FLAG_ROBUST (what the reference fixtures used)
+  /// RTC_SCENE_FLAG_CONTEXT_FILTER_FUNCTION, needed by AllHits1.
+  bool context_filter = false;
 };
 
 /// An Embree scene over a Scene's triangles, alpha masks applied by filter functions.
@@ -38,11 +41,15 @@ class EmbreeScene {
   /// Answers `rays` into `occluded` (one byte per ray) with the chosen entry point.
   void Occluded(std::span<const Ray> rays, EmbreeVariant variant, uint8_t* occluded) const;
   Hit Intersect1(const Ray& ray) const;
+  /// Appends every triangle the ray hits in [tmin, tmax] (alpha honoured) to `out`.
+  void AllHits1(const Ray& ray, std::vector<uint32_t>* out) const;
+  bool has_context_filter() const { return context_filter_; }
 
  private:
   EmbreeScene() = default;
   RTCScene scene_ = nullptr;
   double build_ms_ = 0;
+  bool context_filter_ = false;
 };
 
 }  // namespace srdh

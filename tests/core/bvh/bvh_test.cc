@@ -62,7 +62,7 @@ TEST(SahBuilderTest, ValidatorCatchesBrokenTrees) {
   dup.triangles[1] = dup.triangles[0];  // one triangle twice, another lost
   EXPECT_FALSE(ValidateBvh(dup, scene).ok());
   Bvh grown = bvh;
-  grown.nodes[1].bounds_max[0] += 100;  // a child sticking out of its parent
+  grown.nodes[1].bounds[3] += 100;  // a child sticking out of its parent
   EXPECT_FALSE(ValidateBvh(grown, scene).ok());
 }
 

@@ -1,0 +1,442 @@
+// The SRDH builder: greedy, top-down, binned. See srdh_builder.h and DESIGN.md for the
+// cost; the choices the talk leaves open are documented on SrdhBuildOptions.
+#include "core/srdh/srdh_builder.h"
+
+#include <tbb/concurrent_vector.h>
+#include <tbb/parallel_for.h>
+#include <tbb/parallel_invoke.h>
+#include <tbb/task_arena.h>
+
+#include <atomic>
+#include <chrono>
+#include <limits>
+#include <mutex>
+
+#include "absl/strings/str_cat.h"
+#include "core/bvh/binning.h"
+#include "core/bvh/flatten.h"
+#include "core/bvh/intersect.h"
+#include "core/bvh/traverse.h"
+#include "core/embree/device.h"
+#include "core/trace.h"
+
+namespace srdh {
+namespace {
+
+constexpr float kInf = std::numeric_limits<float>::infinity();
+constexpr size_t kParallelRays = 8192;        // split a node's ray loop above this
+constexpr uint32_t kParallelTriangles = 2048; // build children concurrently above this
+
+/// Counts over a node's rays, per axis and per direction sign on that axis (group 0:
+/// non-negative, 1: negative), as histograms over candidate split indices. With
+/// S = bins - 1 candidates ("bins 0..i left"), for each ray:
+///   t_left  in [0, S]: first i whose left box the ray enters (S: none)
+///   t_right in [0, S]: the ray enters the right box of every i < t_right
+///   min_bin in [0, bins]: smallest bin of a triangle it hits in the node (bins: none)
+///   max_bin + 1 in [0, bins]: one past the largest (0: none)
+///   m1 = min(min_bin, t_right): no hit on the left and enters the right, for i < m1
+///   m2 = max(max_bin, t_left): no hit on the right and enters the left, for i >= m2
+struct RayCounts {
+  uint32_t t_left[3][2][kMaxBins + 1];
+  uint32_t t_right[3][2][kMaxBins + 1];
+  uint32_t min_bin[3][2][kMaxBins + 1];
+  uint32_t max_bin1[3][2][kMaxBins + 1];
+  uint32_t m1[3][2][kMaxBins + 1];
+  uint32_t m2[3][2][kMaxBins + 1];
+  uint32_t rays[3][2];
+  uint32_t hit_rays[3][2];
+
+  RayCounts() { std::memset(this, 0, sizeof(*this)); }
+  void Add(const RayCounts& o) {
+    const uint32_t* src = reinterpret_cast<const uint32_t*>(&o);
+    uint32_t* dst = reinterpret_cast<uint32_t*>(this);
+    for (size_t i = 0; i < sizeof(*this) / 4; ++i) dst[i] += src[i];
+  }
+};
+
+struct Choice {
+  float cost = kInf;
+  int axis = -1;
+  int split = -1;
+  Kernel kernel = Kernel::kLeftFirst;
+};
+
+/// Prefix sums turned into per-candidate queries.
+struct Cumulative {
+  uint32_t at_most[kMaxBins + 1];  ///< #values <= i
+  void From(const uint32_t* h, int n) {
+    uint32_t c = 0;
+    for (int i = 0; i < n; ++i) at_most[i] = (c += h[i]);
+  }
+};
+
+class SrdhBuilder {
+ public:
+  SrdhBuilder(const Scene& scene, const RaySet& set, const SrdhBuildOptions& o)
+      : scene_(scene), set_(set), o_(o), bins_(std::clamp(o.bins, 2, kMaxBins)) {}
+
+  absl::StatusOr<Bvh> Build(SrdhBuildStats* stats) {
+    uint32_t n = static_cast<uint32_t>(scene_.TriangleCount());
+    refs_.box.resize(n);
+    refs_.centroid.resize(n);
+    Bounds3 root_box;
+    for (uint32_t t = 0; t < n; ++t) {
+      refs_.box[t] = scene_.TriangleBounds(t);
+      refs_.centroid[t] = refs_.box[t].Center();
+      root_box.Extend(refs_.box[t]);
+    }
+    ids_.resize(n);
+    pos_.resize(n);
+    for (uint32_t t = 0; t < n; ++t) ids_[t] = pos_[t] = t;
+    pre_.reserve(set_.rays.size());
+    std::vector<uint32_t> rays;
+    for (uint32_t i = 0; i < set_.rays.size(); ++i) {
+      pre_.emplace_back(set_.rays[i]);
+      if (IntersectBox(root_box, pre_.back())) rays.push_back(i);
+    }
+    BuildNode* root = Node(0, n, root_box, std::move(rays), 1);
+    absl::StatusOr<Bvh> bvh = FlattenBuildTree(root, root_box, scene_);
+    if (stats) {
+      stats->inner_nodes = inner_;
+      stats->sah_fallback_nodes = fallback_;
+      for (int k = 0; k < 4; ++k) stats->kernel_count[k] = kernel_count_[k];
+    }
+    return bvh;
+  }
+
+ private:
+  uint32_t Pos(uint32_t t) const { return std::atomic_ref<const uint32_t>(pos_[t]).load(std::memory_order_relaxed); }
+  void SetPos(uint32_t t, uint32_t p) { std::atomic_ref<uint32_t>(pos_[t]).store(p, std::memory_order_relaxed); }
+
+  BuildNode* NewNode() { return &*nodes_.grow_by(1); }
+
+  /// Fewer candidate planes for small nodes: n triangles have at most n centroids.
+  int BinsFor(uint32_t n) const { return static_cast<int>(std::min<uint32_t>(bins_, std::max<uint32_t>(4, 2 * n))); }
+
+  BuildNode* Leaf(uint32_t begin, uint32_t end) {
+    BuildNode* n = NewNode();
+    n->triangles = ids_.data() + begin;
+    n->count = end - begin;
+    return n;
+  }
+
+  Bounds3 RangeBox(uint32_t begin, uint32_t end) const {
+    Bounds3 b;
+    for (uint32_t i = begin; i < end; ++i) b.Extend(refs_.box[ids_[i]]);
+    return b;
+  }
+
+  /// Splits [begin, end) at the median centroid of its largest axis (all centroids may
+  /// coincide; then any split is as good).
+  uint32_t MedianSplit(uint32_t begin, uint32_t end, int* axis) {
+    Bounds3 cb;
+    for (uint32_t i = begin; i < end; ++i) cb.Extend(refs_.centroid[ids_[i]]);
+    *axis = cb.LargestAxis();
+    uint32_t mid = begin + (end - begin) / 2;
+    std::nth_element(ids_.begin() + begin, ids_.begin() + mid, ids_.begin() + end,
+                     [&](uint32_t a, uint32_t b) { return refs_.centroid[a][*axis] < refs_.centroid[b][*axis]; });
+    return mid;
+  }
+
+  /// An inner node over [begin, mid) and [mid, end); the child boxes come from the bins
+  /// when the split did (`ab`, exact unions), otherwise from the triangles.
+  BuildNode* Inner(uint32_t begin, uint32_t mid, uint32_t end, int axis, Kernel kernel,
+                   const AxisBins* ab, int split, bool track_positions) {
+    if (!track_positions) {
+      // SAH subtrees see no rays, so nobody asks where their triangles are.
+    } else if (end - begin >= kParallelTriangles)
+      tbb::parallel_for(begin, end, [&](uint32_t i) { SetPos(ids_[i], i); });
+    else
+      for (uint32_t i = begin; i < end; ++i) SetPos(ids_[i], i);
+    BuildNode* n = NewNode();
+    n->axis = static_cast<int8_t>(axis);
+    n->order = static_cast<uint8_t>(kernel);
+    n->child_box[0] = ab ? ab->LeftBox(split) : RangeBox(begin, mid);
+    n->child_box[1] = ab ? ab->RightBox(split) : RangeBox(mid, end);
+    ++inner_;
+    ++kernel_count_[static_cast<int>(kernel)];
+    return n;
+  }
+
+  /// The binned SAH over [begin, end), for subtrees the rays do not reach.
+  BuildNode* Sah(uint32_t begin, uint32_t end, const Bounds3& box, int depth) {
+    uint32_t n = end - begin;
+    ++fallback_;
+    if (n == 1 || (depth >= kMaxTreeDepth - 1 && n <= 0xffff)) return Leaf(begin, end);
+    std::unique_ptr<AxisBins[]> bins(new AxisBins[3]);  // uninitialized; FillBins writes what is read
+    AxisBins* ab = bins.get();
+    FillBins(refs_, ids_.data() + begin, n, BinsFor(n), ab);
+    Choice best;
+    float inv_area = box.Area() > 0 ? 1.0f / box.Area() : 0.0f;
+    for (int a = 0; a < 3; ++a) {
+      if (!ab[a].usable) continue;
+      for (int i = 0; i < ab[a].bins - 1; ++i) {
+        if (!ab[a].left_count[i] || !ab[a].right_count[i]) continue;
+        float c = o_.cost_box + o_.cost_triangle * inv_area *
+                                    (ab[a].LeftBox(i).Area() * ab[a].left_count[i] +
+                                     ab[a].RightBox(i).Area() * ab[a].right_count[i]);
+        if (c < best.cost) best = {c, a, i, o_.fallback_kernel};
+      }
+    }
+    if (n <= static_cast<uint32_t>(o_.max_leaf_size) && o_.cost_triangle * n <= best.cost) return Leaf(begin, end);
+    int axis;
+    uint32_t mid = best.axis >= 0
+                       ? begin + PartitionByBin(refs_, ids_.data() + begin, n, ab[best.axis], best.axis, best.split)
+                       : MedianSplit(begin, end, &axis);
+    if (best.axis >= 0) axis = best.axis;
+    BuildNode* node = Inner(begin, mid, end, axis, o_.fallback_kernel, best.axis >= 0 ? &ab[best.axis] : nullptr,
+                            best.split, /*track_positions=*/false);
+    bins.reset();
+    Recurse(node, begin, mid, end, {}, {}, depth, /*sah=*/true);
+    return node;
+  }
+
+  /// Per-ray histogram entries at a node (the loop the build spends its time in).
+  void CountRay(uint32_t ray, uint32_t begin, uint32_t end, const AxisBins ab[3], RayCounts& c) const {
+    const int nb = ab[0].bins;
+    int mn[3] = {nb, nb, nb}, mx[3] = {-1, -1, -1};
+    for (uint32_t t : set_.hits.Of(ray)) {
+      uint32_t p = Pos(t);
+      if (p < begin || p >= end) continue;
+      for (int a = 0; a < 3; ++a) {
+        if (!ab[a].usable) continue;
+        int b = ab[a].Bin(refs_.centroid[t][a]);
+        mn[a] = std::min(mn[a], b);
+        mx[a] = std::max(mx[a], b);
+      }
+    }
+    const RayPrecomp& r = pre_[ray];
+    const int s = nb - 1;
+    for (int a = 0; a < 3; ++a) {
+      if (!ab[a].usable) continue;
+      int g = r.dir_neg[a];
+      int t_left = s, t_right = 0;
+      if (o_.miss_weight == SrdhBuildOptions::MissWeight::kExact) {
+        int lo = 0, hi = s;  // smallest i whose (growing) left box the ray enters
+        while (lo < hi) {
+          int mid = (lo + hi) / 2;
+          if (IntersectBox(ab[a].left_raw[mid].v, r)) hi = mid; else lo = mid + 1;
+        }
+        t_left = lo;
+        lo = 0, hi = s;  // smallest i whose (shrinking) right box it misses
+        while (lo < hi) {
+          int mid = (lo + hi) / 2;
+          if (!IntersectBox(ab[a].right_raw[mid].v, r)) hi = mid; else lo = mid + 1;
+        }
+        t_right = lo;
+        // A hit inside a box means the ray enters it, whatever rounding says.
+        t_left = std::min(t_left, std::min(mn[a], s));
+        t_right = std::max(t_right, std::min(mx[a], s));
+      }
+      ++c.rays[a][g];
+      c.hit_rays[a][g] += mn[a] < nb;
+      ++c.t_left[a][g][t_left];
+      ++c.t_right[a][g][t_right];
+      ++c.min_bin[a][g][mn[a]];
+      ++c.max_bin1[a][g][mx[a] + 1];
+      ++c.m1[a][g][std::min(mn[a], t_right)];
+      ++c.m2[a][g][std::min(std::max(mx[a], t_left), s)];
+    }
+  }
+
+  RayCounts Count(const std::vector<uint32_t>& rays, uint32_t begin, uint32_t end, const AxisBins ab[3]) const {
+    RayCounts total;  // returned by value: the caller keeps it on the heap
+    if (rays.size() < kParallelRays) {
+      for (uint32_t r : rays) CountRay(r, begin, end, ab, total);
+      return total;
+    }
+    std::mutex m;
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, rays.size(), 4096), [&](const tbb::blocked_range<size_t>& range) {
+      auto local = std::make_unique<RayCounts>();
+      for (size_t i = range.begin(); i < range.end(); ++i) CountRay(rays[i], begin, end, ab, *local);
+      std::lock_guard<std::mutex> lock(m);
+      total.Add(*local);
+    });
+    return total;
+  }
+
+  /// The SRDH cost of every candidate and allowed kernel; the cheapest.
+  Choice Evaluate(const RayCounts& c, const AxisBins ab[3], const Bounds3& box, int bins) const {
+    Choice best;
+    const float cb = o_.cost_box, cp = o_.cost_triangle;
+    const bool exact = o_.miss_weight == SrdhBuildOptions::MissWeight::kExact;
+    const bool hit_aware = o_.subtree_cost == SrdhBuildOptions::SubtreeCost::kHitAware;
+    float inv_area = box.Area() > 0 ? 1.0f / box.Area() : 0.0f;
+    for (int a = 0; a < 3; ++a) {
+      if (!ab[a].usable) continue;
+      Cumulative tl[2], tr[2], mnb[2], mxb[2], m1[2], m2[2];
+      for (int g = 0; g < 2; ++g) {
+        tl[g].From(c.t_left[a][g], bins + 1);
+        tr[g].From(c.t_right[a][g], bins + 1);
+        mnb[g].From(c.min_bin[a][g], bins + 1);
+        mxb[g].From(c.max_bin1[a][g], bins + 1);
+        m1[g].From(c.m1[a][g], bins + 1);
+        m2[g].From(c.m2[a][g], bins + 1);
+      }
+      for (int i = 0; i < bins - 1; ++i) {
+        float nl = static_cast<float>(ab[a].left_count[i]), nr = static_cast<float>(ab[a].right_count[i]);
+        if (nl == 0 || nr == 0) continue;
+        float pl = ab[a].LeftBox(i).Area() * inv_area, pr = ab[a].RightBox(i).Area() * inv_area;
+        float hit_l = hit_aware ? 2.0f * std::log2(nl) + 1.0f : nl;
+        float hit_r = hit_aware ? 2.0f * std::log2(nr) + 1.0f : nr;
+        float lf[2], rf[2];  // cost of each order, per direction group
+        for (int g = 0; g < 2; ++g) {
+          float rays = static_cast<float>(c.rays[a][g]);
+          float hit = static_cast<float>(c.hit_rays[a][g]);
+          float h_left = static_cast<float>(mnb[g].at_most[i]);              // #H(L)
+          float h_right = rays - static_cast<float>(mxb[g].at_most[i + 1]); // #H(R): max_bin > i
+          float i_left, i_right, nohl_ir, nohr_il;
+          if (exact) {
+            i_left = static_cast<float>(tl[g].at_most[i]);
+            i_right = rays - static_cast<float>(tr[g].at_most[i]);
+            nohl_ir = rays - static_cast<float>(m1[g].at_most[i]);
+            nohr_il = static_cast<float>(m2[g].at_most[i]);
+          } else {
+            i_left = h_left + (rays - h_left) * pl;
+            i_right = h_right + (rays - h_right) * pr;
+            nohl_ir = (hit - h_left) + (rays - hit) * pr;
+            nohr_il = (hit - h_right) + (rays - hit) * pl;
+          }
+          // Entering rays split into those that hit in the child (cost hit_*) and the rest
+          // (cost n): a ray with no hit on one side that enters the other either hits there
+          // (hit - h_side of them) or nowhere in the node.
+          float l_hit_enter = h_left, l_miss_enter = i_left - h_left;
+          float r_hit_enter = h_right, r_miss_enter = i_right - h_right;
+          float r_after_l_hit = hit - h_left, r_after_l_miss = nohl_ir - (hit - h_left);
+          float l_after_r_hit = hit - h_right, l_after_r_miss = nohr_il - (hit - h_right);
+          lf[g] = cb * rays + cp * (hit_l * l_hit_enter + nl * l_miss_enter) + cb * (rays - h_left) +
+                  cp * (hit_r * r_after_l_hit + nr * r_after_l_miss);
+          rf[g] = cb * rays + cp * (hit_r * r_hit_enter + nr * r_miss_enter) + cb * (rays - h_right) +
+                  cp * (hit_l * l_after_r_hit + nl * l_after_r_miss);
+        }
+        auto consider = [&](float cost, Kernel k) {
+          if (cost < best.cost) best = {cost, a, i, k};
+        };
+        if (o_.kernels != SrdhBuildOptions::KernelSet::kFrontBack) {
+          consider(lf[0] + lf[1], Kernel::kLeftFirst);
+          consider(rf[0] + rf[1], Kernel::kRightFirst);
+        }
+        if (o_.kernels != SrdhBuildOptions::KernelSet::kLeftRight) {
+          consider(lf[0] + rf[1], Kernel::kFrontToBack);  // non-negative direction: lower side first
+          consider(rf[0] + lf[1], Kernel::kBackToFront);
+        }
+      }
+    }
+    return best;
+  }
+
+  BuildNode* Node(uint32_t begin, uint32_t end, const Bounds3& box, std::vector<uint32_t> rays, int depth) {
+    uint32_t n = end - begin;
+    if (rays.size() < static_cast<size_t>(std::max(o_.min_rays, 1))) return Sah(begin, end, box, depth);
+    if (n == 1 || (depth >= kMaxTreeDepth - 1 && n <= 0xffff)) return Leaf(begin, end);
+    std::unique_ptr<AxisBins[]> bins(new AxisBins[3]);  // uninitialized; FillBins writes what is read
+    AxisBins* ab = bins.get();
+    FillBins(refs_, ids_.data() + begin, n, BinsFor(n), ab);
+    Choice best = Evaluate(*std::make_unique<RayCounts>(Count(rays, begin, end, ab)), ab, box, ab[0].bins);
+    float leaf_cost = o_.cost_triangle * n * rays.size();
+    if (n <= static_cast<uint32_t>(o_.max_leaf_size) && leaf_cost <= best.cost) return Leaf(begin, end);
+    int axis;
+    uint32_t mid = best.axis >= 0
+                       ? begin + PartitionByBin(refs_, ids_.data() + begin, n, ab[best.axis], best.axis, best.split)
+                       : MedianSplit(begin, end, &axis);
+    if (best.axis >= 0) axis = best.axis;
+    BuildNode* node = Inner(begin, mid, end, axis, best.axis >= 0 ? best.kernel : Kernel::kLeftFirst,
+                            best.axis >= 0 ? &ab[best.axis] : nullptr, best.split, /*track_positions=*/true);
+    bins.reset();
+    // The rays each child sees: the first child every ray that enters it; the second only
+    // those that found no hit in the first (the traversal stops at the first hit).
+    std::vector<uint8_t> to(rays.size());
+    auto route = [&](size_t k) {
+      uint32_t r = rays[k];
+      bool hit_l = false, hit_r = false;
+      for (uint32_t t : set_.hits.Of(r)) {
+        uint32_t p = Pos(t);
+        hit_l |= p >= begin && p < mid;
+        hit_r |= p >= mid && p < end;
+      }
+      bool in_l = hit_l || IntersectBox(node->child_box[0], pre_[r]);
+      bool in_r = hit_r || IntersectBox(node->child_box[1], pre_[r]);
+      StoredKernel kernel;
+      bool left_first = kernel.LeftFirst(FakeNode(*node), pre_[r]);
+      bool go_l = left_first ? in_l : in_l && !hit_r;
+      bool go_r = left_first ? in_r && !hit_l : in_r;
+      to[k] = static_cast<uint8_t>(go_l | (go_r << 1));
+    };
+    if (rays.size() >= kParallelRays) tbb::parallel_for(size_t{0}, rays.size(), route);
+    else for (size_t k = 0; k < rays.size(); ++k) route(k);
+    std::vector<uint32_t> left_rays, right_rays;
+    for (size_t k = 0; k < rays.size(); ++k) {
+      if (to[k] & 1) left_rays.push_back(rays[k]);
+      if (to[k] & 2) right_rays.push_back(rays[k]);
+    }
+    std::vector<uint32_t>().swap(rays);
+    Recurse(node, begin, mid, end, std::move(left_rays), std::move(right_rays), depth, false);
+    return node;
+  }
+
+  static srdh::Node FakeNode(const BuildNode& b) {
+    srdh::Node n{};
+    n.axis = static_cast<uint8_t>(b.axis);
+    n.order = b.order;
+    return n;
+  }
+
+  void Recurse(BuildNode* node, uint32_t begin, uint32_t mid, uint32_t end, std::vector<uint32_t> left_rays,
+               std::vector<uint32_t> right_rays, int depth, bool sah) {
+    auto left = [&] {
+      node->child[0] = sah ? Sah(begin, mid, node->child_box[0], depth + 1)
+                           : Node(begin, mid, node->child_box[0], std::move(left_rays), depth + 1);
+    };
+    auto right = [&] {
+      node->child[1] = sah ? Sah(mid, end, node->child_box[1], depth + 1)
+                           : Node(mid, end, node->child_box[1], std::move(right_rays), depth + 1);
+    };
+    if (end - begin >= kParallelTriangles) tbb::parallel_invoke(left, right);
+    else left(), right();
+  }
+
+  const Scene& scene_;
+  const RaySet& set_;
+  const SrdhBuildOptions o_;
+  const int bins_;
+  TriangleRefs refs_;
+  std::vector<uint32_t> ids_, pos_;
+  std::vector<RayPrecomp> pre_;
+  tbb::concurrent_vector<BuildNode> nodes_;
+  std::atomic<uint64_t> inner_{0}, fallback_{0};
+  std::atomic<uint64_t> kernel_count_[4] = {};
+};
+
+}  // namespace
+
+Kernel BestSahKernel(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, int threads) {
+  Kernel best = Kernel::kFrontToBack;
+  uint64_t best_steps = std::numeric_limits<uint64_t>::max();
+  std::vector<uint8_t> occ(rays.size());
+  for (Kernel k : {Kernel::kFrontToBack, Kernel::kBackToFront, Kernel::kLeftFirst, Kernel::kRightFirst}) {
+    uint64_t steps = TraceOccluded(bvh, scene, rays, {.kernel = k, .threads = threads}, occ.data()).counters.traversal_steps;
+    if (steps < best_steps) best_steps = steps, best = k;
+  }
+  return best;
+}
+
+absl::StatusOr<Bvh> BuildSrdhBvh(const Scene& scene, const RaySet& ray_set, const SrdhBuildOptions& options,
+                                 SrdhBuildStats* stats) {
+  if (scene.TriangleCount() == 0) return absl::InvalidArgumentError("cannot build a BVH over no triangles");
+  if (ray_set.hits.RayCount() != ray_set.rays.size())
+    return absl::InvalidArgumentError(absl::StrCat("ray set has ", ray_set.rays.size(), " rays but hits for ",
+                                                   ray_set.hits.RayCount()));
+  for (uint32_t t : ray_set.hits.triangles)
+    if (t >= scene.TriangleCount()) return absl::InvalidArgumentError(absl::StrCat("hit names triangle ", t));
+  auto start = std::chrono::steady_clock::now();
+  absl::StatusOr<Bvh> bvh;
+  tbb::task_arena arena(options.threads > 0 ? options.threads : tbb::task_arena::automatic);
+  arena.execute([&] {
+    SrdhBuilder builder(scene, ray_set, options);
+    bvh = builder.Build(stats);
+  });
+  if (stats) stats->build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+  return bvh;
+}
+
+}  // namespace srdh

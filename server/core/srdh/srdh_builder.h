@@ -1,0 +1,81 @@
+// Stage 3: the SRDH tree (Feltman, Lee, Fatahalian, "SRDH: Specializing BVH Construction
+// and Traversal Order Using Representative Shadow Ray Sets", HPG 2012).
+#pragma once
+
+#include <cstdint>
+
+#include "absl/status/statusor.h"
+#include "core/bvh/bvh.h"
+#include "core/srdh/ray_set.h"
+
+namespace srdh {
+
+struct SrdhBuildOptions {
+  /// Candidate planes: `bins` buckets per axis (the talk: up to 32).
+  int bins = 32;
+
+  /// How a ray that enters a node is weighted for a candidate child in which it hits nothing.
+  enum class MissWeight {
+    /// Test the ray against the candidate child's box. The prefix boxes of a sweep only
+    /// grow, so a binary search finds each ray's first entering candidate: 5 box tests per
+    /// axis and side for 32 bins.
+    kExact,
+    /// The SAH's estimate: the child's surface area over the node's.
+    kAreaRatio,
+  };
+  MissWeight miss_weight = MissWeight::kExact;
+
+  /// What a candidate child X (n triangles) is expected to cost a ray that enters it.
+  enum class SubtreeCost {
+    /// The talk's |X|: n for every entering ray (as the SAH uses the triangle count).
+    kTriangleCount,
+    /// n for a ray that hits nothing in X (it must look everywhere), but
+    /// 2 log2(n) + 1 for a ray that hits something in X: its traversal stops at the first
+    /// hit, about one path down the subtree, and the subtree below is built for it too.
+    kHitAware,
+  };
+  SubtreeCost subtree_cost = SubtreeCost::kTriangleCount;
+
+  /// The kernels every candidate partition is tried with.
+  enum class KernelSet { kLeftRight, kFrontBack, kAll };
+  KernelSet kernels = KernelSet::kLeftRight;
+
+  /// c_b, a box test, and c_p, a triangle test: both one unit, so that the cost is in the
+  /// units the traversal counts (steps, triangles tested), as the SAH tree's constants.
+  float cost_box = 1.0f;
+  float cost_triangle = 1.0f;
+
+  /// Leaf rule: a node becomes a leaf when it holds one triangle, or at most
+  /// `max_leaf_size` and no split is cheaper than testing them all.
+  int max_leaf_size = 8;
+
+  /// Below this many rays reaching a node, its subtree is built by the binned SAH (the ray
+  /// set is too thin there to say anything), with front-to-back stored.
+  int min_rays = 16;
+
+  /// The kernel stored in those SAH-built subtrees. Best chosen by the caller as the
+  /// cheapest order of the SAH tree on the same rays (BestSahKernel), so that where the ray
+  /// set is silent the tree is as good as the best SAH ordering.
+  Kernel fallback_kernel = Kernel::kFrontToBack;
+
+  int threads = 0;  ///< 0: all cores
+};
+
+struct SrdhBuildStats {
+  double build_ms = 0;
+  uint64_t inner_nodes = 0;
+  uint64_t sah_fallback_nodes = 0;  ///< nodes built by the SAH for lack of rays
+  uint64_t kernel_count[4] = {};    ///< stored kernels of inner nodes, by Kernel value
+};
+
+/// The fixed kernel (left, right, front-to-back or back-to-front) with the fewest traversal
+/// steps on `rays` over `bvh` (one traversal per kernel).
+Kernel BestSahKernel(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, int threads = 0);
+
+/// Builds the SRDH tree of `scene` from a ray set with its hits (stage 2). The tree uses
+/// the same nodes and traversal as the SAH tree, with Kernel::kStored. An empty ray set
+/// gives a plain binned SAH tree.
+absl::StatusOr<Bvh> BuildSrdhBvh(const Scene& scene, const RaySet& ray_set,
+                                 const SrdhBuildOptions& options = {}, SrdhBuildStats* stats = nullptr);
+
+}  // namespace srdh
