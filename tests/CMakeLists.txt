@@ -22,6 +22,7 @@ srdh_test(intersect_test core/bvh/intersect_test.cc)
 srdh_test(traverse_test core/bvh/traverse_test.cc)
 srdh_test(ray_io_test core/rays/ray_io_test.cc)
 srdh_test(shadow_rays_test core/rays/shadow_rays_test.cc)
+srdh_test(srdh_builder_test core/srdh/srdh_builder_test.cc)
 srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
 
 add_subdirectory(bench)
