@@ -8,6 +8,7 @@ add_library(srdh_core STATIC
   core/bvh/flatten.cc
   core/bvh/sah_builder.cc
   core/bvh/traverse.cc
+  core/bvh/oracle.cc
   core/rays/ray_io.cc
   core/rays/view.cc
   core/rays/shadow_rays.cc

@@ -4,6 +4,7 @@
 #include <cstdio>
 #include <memory>
 
+#include "core/bvh/oracle.h"
 #include "core/bvh/sah_builder.h"
 #include "core/rays/ray_io.h"
 #include "core/rays/shadow_rays.h"
@@ -192,6 +193,40 @@ TEST(ClosestHitTest, MatchesEmbreeOnPrimaryRays) {
     // Ties between coplanar triangles may pick either; t agrees regardless.
     EXPECT_GE(same_triangle, compared * 99 / 100) << name;
   }
+}
+
+}  // namespace
+}  // namespace srdh
+
+namespace srdh {
+namespace {
+
+TEST(OracleTest, NoKernelBeatsTheOracleOnAnyRay) {
+  std::string dir = srdh::testing::SharedScenes() + "/bedroom";
+  std::unique_ptr<Loaded> l = Load(dir);
+  ASSERT_TRUE(l);
+  std::vector<Ray> rays = *ReadRaysFile(dir + "/ref64.rays");
+  Bvh larger = LargerAreaFirst(l->bvh);
+  std::vector<uint8_t> occ(rays.size());
+  std::vector<uint32_t> steps(rays.size());
+  uint64_t oracle_total = 0;
+  std::vector<uint64_t> oracle(rays.size());
+  for (size_t i = 0; i < rays.size(); ++i) oracle_total += oracle[i] = OracleSteps(l->bvh, l->scene, rays[i]);
+  EXPECT_EQ(oracle_total, OracleSteps(l->bvh, l->scene, rays));
+  for (Kernel k : kAllKernels) {
+    TraceOccluded(l->bvh, l->scene, rays, {.kernel = k}, occ.data(), steps.data());
+    uint64_t total = 0;
+    for (size_t i = 0; i < rays.size(); ++i) {
+      ASSERT_GE(steps[i], oracle[i]) << KernelName(k) << " ray " << i;
+      if (!occ[i]) {
+        ASSERT_EQ(steps[i], oracle[i]) << "unoccluded rays look everywhere, whatever the order";
+      }
+      total += steps[i];
+    }
+    EXPECT_LT(oracle_total, total) << KernelName(k);
+  }
+  TraceStats la = TraceOccluded(larger, l->scene, rays, {.kernel = Kernel::kStored}, occ.data());
+  EXPECT_GE(la.counters.traversal_steps, oracle_total);
 }
 
 }  // namespace
