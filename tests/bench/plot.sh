@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Turns srdh-experiment's output into PNGs with gnuplot (Debian: gnuplot-nox):
+#   bars.png          steps per shadow ray per scene: best SAH order, SRDH (16x16), SRDH (all), oracle
+#   curve.png         ray-set size against step reduction and SRDH build time
+#   heatmap-<s>.png   per-pixel steps per shadow ray, SAH (best order) next to SRDH, one colour scale
+# Usage: tests/bench/plot.sh [DIR]   (default tests/bench/results)
+set -euo pipefail
+dir="${1:-$(dirname "$0")/results}"
+command -v gnuplot >/dev/null || { echo "plot.sh: gnuplot missing (apt-get install gnuplot-nox)" >&2; exit 1; }
+cd "$dir"
+
+gnuplot <<'GP'
+set terminal pngcairo size 1400,560 font ",11"
+set output "bars.png"
+set title "Traversal steps per shadow ray (1024x1024 view rays; lower is better)"
+set style data histograms
+set style histogram clustered gap 1
+set style fill solid 0.85 border -1
+set boxwidth 0.9
+set xtics rotate by -35 scale 0
+set ylabel "steps per ray"
+set key top left
+set grid ytics
+set xrange [-0.6:*]
+plot "bars.dat" using 2:xtic(1) title "SAH, best fixed order", \
+     "" using 3 title "SRDH, 16x16 pre-render", \
+     "" using 4 title "SRDH, all rays", \
+     "" using 5 title "oracle order on the SAH tree"
+GP
+
+scenes=$(tail -n +2 curve.csv | cut -d, -f1 | sort -u | tr '\n' ' ')
+gnuplot -e "scenes='$scenes'" - <<'GP'
+set terminal pngcairo size 1400,560 font ",11"
+set output "curve.png"
+set datafile separator ","
+set multiplot layout 1,2 title "Speed for accuracy: SRDH trained on pre-render ray sets of 8^2..128^2 pixels and on all rays"
+set logscale x
+set xlabel "training rays"
+set ylabel "step reduction vs best SAH order (%)"
+set grid
+set key bottom right font ",9"
+plot for [s in scenes] "curve.csv" using ($3):(strcol(1) eq s ? 100*$5 : 1/0) with linespoints title s
+set ylabel "SRDH build time / SAH build time"
+set logscale y
+set key top left font ",9"
+plot for [s in scenes] "curve.csv" using ($3):(strcol(1) eq s ? $8 : 1/0) with linespoints title s
+unset multiplot
+GP
+
+for sah in *_sah.dat; do
+  [[ -e $sah ]] || continue
+  s=${sah%_sah.dat}
+  # One colour scale for both: up to the 99th percentile of all pixels (a few outliers
+  # would otherwise darken everything).
+  max=$(cat "$sah" "${s}_srdh.dat" | tr ' ' '\n' | sort -g | awk '{v[NR]=$1} END{print v[int(NR*0.99)]}')
+  gnuplot -e "s='$s'; cmax=$max" - <<'GP'
+set terminal pngcairo size 1300,620 font ",11"
+set output "heatmap-".s.".png"
+set multiplot layout 1,2 title "Traversal steps per shadow ray, per pixel: ".s
+set size ratio -1
+set yrange [*:*] reverse
+unset xtics; unset ytics
+set palette defined (0 "#000004", 0.25 "#51127c", 0.5 "#b73779", 0.75 "#fc8961", 1 "#fcfdbf")
+set cbrange [0:cmax]
+set cblabel "steps per shadow ray"
+set title "SAH tree, best fixed order"
+plot s."_sah.dat" matrix with image notitle
+set title "SRDH tree (trained on all rays)"
+plot s."_srdh.dat" matrix with image notitle
+unset multiplot
+GP
+done
+ls -1 "$PWD"/*.png
