@@ -73,6 +73,30 @@ TEST(SrdhToolTest, RaysThenTraceOnEveryTreeAndKernel) {
   }
 }
 
+TEST(SrdhToolTest, TraceWithAnSrdhTreeTrainedOnAPreRender) {
+  srdh::testing::TempDir dir;
+  ASSERT_EQ(RunTool("rays " + Room() + " --view " + Room() + "/view.json --res 16 --out " + (dir / "t.rays")).code, 0);
+  ASSERT_EQ(RunTool("rays " + Room() + " --view " + Room() + "/view.json --res 64 --out " + (dir / "e.rays")).code, 0);
+  Result embree = RunTool("trace " + Room() + " --rays " + (dir / "e.rays") + " --out " + (dir / "ref.occ") + " --tree embree");
+  ASSERT_EQ(embree.code, 0) << embree.err;
+  Result sah = RunTool("trace " + Room() + " --rays " + (dir / "e.rays") + " --out " + (dir / "sah.occ") +
+                       " --kernel right --stats-json " + (dir / "sah.json"));
+  ASSERT_EQ(sah.code, 0) << sah.err;
+  Result srdh = RunTool("trace " + Room() + " --rays " + (dir / "e.rays") + " --tree srdh --train " + (dir / "t.rays") +
+                        " --out " + (dir / "srdh.occ") + " --stats-json " + (dir / "srdh.json"));
+  ASSERT_EQ(srdh.code, 0) << srdh.err;
+  EXPECT_EQ(srdh::testing::ReadText(dir / "srdh.occ"), srdh::testing::ReadText(dir / "ref.occ"));
+  nlohmann::json j = nlohmann::json::parse(srdh::testing::ReadText(dir / "srdh.json"));
+  for (const char* stage : {"sah", "all_hits", "srdh"}) EXPECT_GE(j["build_ms"][stage].get<double>(), 0.0) << stage;
+  EXPECT_EQ(j["kernel"], "stored");
+  nlohmann::json base = nlohmann::json::parse(srdh::testing::ReadText(dir / "sah.json"));
+  // The room's best SAH order is right-first; SRDH from a 16x16 pre-render beats it.
+  EXPECT_LT(j["traversal_steps"].get<uint64_t>(), base["traversal_steps"].get<uint64_t>());
+  Result no_train = RunTool("trace " + Room() + " --rays " + (dir / "e.rays") + " --tree srdh --out " + (dir / "x.occ"));
+  EXPECT_EQ(no_train.code, 1);
+  EXPECT_THAT(no_train.err, HasSubstr("--train"));
+}
+
 TEST(SrdhToolTest, ErrorsAreClearAndExitNonZero) {
   srdh::testing::TempDir dir;
   Result missing = RunTool("info " + (dir / "nothing.obj"));
