@@ -20,6 +20,9 @@ find_package(nlohmann_json REQUIRED)
 find_package(absl CONFIG REQUIRED)
 find_package(CLI11 CONFIG REQUIRED)
 find_package(GTest CONFIG REQUIRED)
+find_package(Protobuf REQUIRED)
+find_package(gRPC CONFIG REQUIRED)
+find_package(prometheus-cpp CONFIG REQUIRED)
 # STACK.md traps 1 and 2: OpenImageIO's config exports /usr/include/opencv4, which exists
 # only with libopencv-dev. pkg-config gives the same library without that.
 find_package(PkgConfig REQUIRED)
@@ -27,7 +30,9 @@ pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
 
 add_compile_options(-Wall -Wextra -Wno-unused-parameter)
 
+add_subdirectory(proto)
 add_subdirectory(server)
+add_subdirectory(client)
 add_subdirectory(scenes)
 
 enable_testing()

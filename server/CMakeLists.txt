@@ -17,6 +17,7 @@ add_library(srdh_core STATIC
   core/trace.cc
   core/srdh/all_hits.cc
   core/srdh/srdh_builder.cc
+  core/util/sha256.cc
 )
 target_include_directories(srdh_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_compile_options(srdh_core PRIVATE -march=x86-64-v3)
@@ -26,3 +27,17 @@ target_link_libraries(srdh_core
 
 add_executable(srdh-tool tools/srdh_tool.cc tools/tool_commands.cc)
 target_link_libraries(srdh-tool PRIVATE srdh_core CLI11::CLI11)
+
+add_library(srdh_service STATIC
+  service/convert.cc
+  service/metrics.cc
+  service/rebuild.cc
+  service/scene_store.cc
+  service/srdh_service.cc
+  service/stats.cc
+)
+target_include_directories(srdh_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(srdh_service PUBLIC srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core)
+
+add_executable(srdh-server srdh_server.cc)
+target_link_libraries(srdh-server PRIVATE srdh_service gRPC::grpc++_reflection prometheus-cpp::pull CLI11::CLI11)

@@ -113,7 +113,10 @@ class SrdhBuilder {
   /// Fewer candidate planes for small nodes: n triangles have at most n centroids.
   int BinsFor(uint32_t n) const { return static_cast<int>(std::min<uint32_t>(bins_, std::max<uint32_t>(4, 2 * n))); }
 
+  bool Cancelled() const { return o_.cancel && o_.cancel->load(std::memory_order_relaxed); }
+
   BuildNode* Leaf(uint32_t begin, uint32_t end) {
+    if (o_.triangles_done) o_.triangles_done->fetch_add(end - begin, std::memory_order_relaxed);
     BuildNode* n = NewNode();
     n->triangles = ids_.data() + begin;
     n->count = end - begin;
@@ -162,7 +165,7 @@ class SrdhBuilder {
   BuildNode* Sah(uint32_t begin, uint32_t end, const Bounds3& box, int depth) {
     uint32_t n = end - begin;
     ++fallback_;
-    if (n == 1 || (depth >= kMaxTreeDepth - 1 && n <= 0xffff)) return Leaf(begin, end);
+    if (n == 1 || ((depth >= kMaxTreeDepth - 1 || Cancelled()) && n <= 0xffff)) return Leaf(begin, end);
     std::unique_ptr<AxisBins[]> bins(new AxisBins[3]);  // uninitialized; FillBins writes what is read
     AxisBins* ab = bins.get();
     FillBins(refs_, ids_.data() + begin, n, BinsFor(n), ab);
@@ -327,7 +330,7 @@ class SrdhBuilder {
 
   BuildNode* Node(uint32_t begin, uint32_t end, const Bounds3& box, std::vector<uint32_t> rays, int depth) {
     uint32_t n = end - begin;
-    if (rays.size() < static_cast<size_t>(std::max(o_.min_rays, 1))) return Sah(begin, end, box, depth);
+    if (rays.size() < static_cast<size_t>(std::max(o_.min_rays, 1)) || Cancelled()) return Sah(begin, end, box, depth);
     if (n == 1 || (depth >= kMaxTreeDepth - 1 && n <= 0xffff)) return Leaf(begin, end);
     std::unique_ptr<AxisBins[]> bins(new AxisBins[3]);  // uninitialized; FillBins writes what is read
     AxisBins* ab = bins.get();
@@ -435,6 +438,7 @@ absl::StatusOr<Bvh> BuildSrdhBvh(const Scene& scene, const RaySet& ray_set, cons
     SrdhBuilder builder(scene, ray_set, options);
     bvh = builder.Build(stats);
   });
+  if (options.cancel && options.cancel->load()) return absl::CancelledError("SRDH build cancelled");
   if (stats) stats->build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
   return bvh;
 }

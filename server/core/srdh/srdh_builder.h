@@ -2,6 +2,7 @@
 // and Traversal Order Using Representative Shadow Ray Sets", HPG 2012).
 #pragma once
 
+#include <atomic>
 #include <cstdint>
 
 #include "absl/status/statusor.h"
@@ -59,6 +60,11 @@ struct SrdhBuildOptions {
   Kernel fallback_kernel = Kernel::kFrontToBack;
 
   int threads = 0;  ///< 0: all cores
+
+  /// Polled during the build: when set, the build winds down quickly and returns CANCELLED.
+  const std::atomic<bool>* cancel = nullptr;
+  /// Incremented by the triangles each finished leaf holds: progress is this / triangles.
+  std::atomic<uint64_t>* triangles_done = nullptr;
 };
 
 struct SrdhBuildStats {

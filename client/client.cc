@@ -1,0 +1,323 @@
+#include "client/client.h"
+
+#include <algorithm>
+#include <cstdlib>
+#include <deque>
+#include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <sstream>
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/str_cat.h"
+
+namespace srdh::client {
+namespace fs = std::filesystem;
+
+namespace {
+
+absl::Status FromGrpc(const grpc::Status& s) {
+  if (s.ok()) return absl::OkStatus();
+  return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+}
+
+bool IsSceneFile(const fs::path& p) {
+  std::string e = absl::AsciiStrToLower(p.extension().string());
+  return e == ".gltf" || e == ".glb" || e == ".obj";
+}
+
+void AddIfExists(const fs::path& root, const std::string& rel, std::vector<std::string>* out) {
+  if (rel.empty() || rel.rfind("data:", 0) == 0) return;
+  std::string clean = fs::path(rel).lexically_normal().generic_string();
+  if (clean.empty() || clean.rfind("..", 0) == 0 || fs::path(clean).is_absolute()) return;
+  if (!fs::is_regular_file(root / clean)) return;  // the server warns about what is missing
+  if (std::find(out->begin(), out->end(), clean) == out->end()) out->push_back(clean);
+}
+
+/// .bin buffers and images a .gltf names by URI (percent-encoded spaces decoded).
+void GltfCompanions(const fs::path& root, const std::string& main, std::vector<std::string>* out) {
+  std::ifstream in(root / main);
+  nlohmann::json doc = nlohmann::json::parse(in, nullptr, false);
+  if (doc.is_discarded()) return;  // the server names the fault
+  for (const char* key : {"buffers", "images"}) {
+    if (!doc.contains(key) || !doc[key].is_array()) continue;
+    for (const auto& item : doc[key]) {
+      if (!item.is_object() || !item.contains("uri") || !item["uri"].is_string()) continue;
+      std::string uri = item["uri"].get<std::string>();
+      std::string decoded;
+      for (size_t i = 0; i < uri.size(); ++i) {
+        if (uri[i] == '%' && i + 2 < uri.size()) decoded.push_back(static_cast<char>(std::stoi(uri.substr(i + 1, 2), nullptr, 16))), i += 2;
+        else decoded.push_back(uri[i]);
+      }
+      AddIfExists(root, decoded, out);
+    }
+  }
+}
+
+/// .mtl libraries an OBJ names, and the texture maps those name.
+void ObjCompanions(const fs::path& root, const std::string& main, std::vector<std::string>* out) {
+  std::ifstream in(root / main);
+  std::string line;
+  std::vector<std::string> mtls;
+  while (std::getline(in, line)) {
+    if (line.rfind("mtllib", 0) != 0) continue;
+    std::istringstream ss(line.substr(6));
+    std::string name;
+    while (ss >> name) mtls.push_back(name);
+  }
+  for (const std::string& m : mtls) {
+    AddIfExists(root, m, out);
+    std::ifstream mtl(root / m);
+    while (std::getline(mtl, line)) {
+      std::istringstream ss(line);
+      std::string key, last, tok;
+      ss >> key;
+      if (key.rfind("map_", 0) != 0 && key != "bump" && key != "disp" && key != "decal" && key != "norm") continue;
+      while (ss >> tok) last = tok;  // options come first, the file name last
+      AddIfExists(root, last, out);
+    }
+  }
+}
+
+}  // namespace
+
+std::string ServerAddress(const std::string& flag) {
+  if (!flag.empty()) return flag;
+  const char* env = std::getenv("SRDH_SERVER");
+  return env && *env ? env : "127.0.0.1:50051";
+}
+
+absl::StatusOr<std::string> ReadFile(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return absl::NotFoundError(absl::StrCat(path, ": cannot open"));
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  return ss.str();
+}
+
+absl::StatusOr<UploadPlan> PlanUpload(const std::string& path) {
+  fs::path p(path);
+  std::error_code ec;
+  if (fs::is_directory(p, ec)) {
+    std::vector<fs::path> found;
+    for (const auto& e : fs::directory_iterator(p, ec))
+      if (e.is_regular_file() && IsSceneFile(e.path())) found.push_back(e.path());
+    if (found.empty()) return absl::NotFoundError(absl::StrCat(path, ": no .gltf, .glb or .obj file in it"));
+    if (found.size() > 1) return absl::InvalidArgumentError(absl::StrCat(path, ": several scene files; name one"));
+    p = found[0];
+  } else if (!fs::is_regular_file(p, ec)) {
+    return absl::NotFoundError(absl::StrCat(path, ": no such file or directory"));
+  }
+  UploadPlan plan;
+  plan.root = p.parent_path().empty() ? "." : p.parent_path().string();
+  plan.main_file = p.filename().string();
+  plan.files = {plan.main_file};
+  std::string ext = absl::AsciiStrToLower(p.extension().string());
+  if (ext == ".gltf") GltfCompanions(plan.root, plan.main_file, &plan.files);
+  if (ext == ".obj") ObjCompanions(plan.root, plan.main_file, &plan.files);
+  return plan;
+}
+
+Client::Client(const std::string& target, int max_message_bytes) {
+  grpc::ChannelArguments args;
+  args.SetMaxReceiveMessageSize(max_message_bytes);
+  args.SetMaxSendMessageSize(max_message_bytes);
+  stub_ = v1::Srdh::NewStub(grpc::CreateCustomChannel(target, grpc::InsecureChannelCredentials(), args));
+}
+
+absl::StatusOr<v1::SceneInfo> Client::Upload(const std::string& path, const std::string& name,
+                                             std::function<void(uint64_t, uint64_t)> progress) {
+  absl::StatusOr<UploadPlan> plan = PlanUpload(path);
+  if (!plan.ok()) return plan.status();
+  grpc::ClientContext ctx;
+  v1::SceneInfo info;
+  auto writer = stub_->UploadScene(&ctx, &info);
+  v1::UploadSceneChunk head;
+  head.mutable_header()->set_main_file(plan->main_file);
+  head.mutable_header()->set_name(name.empty() ? fs::path(plan->main_file).stem().string() : name);
+  uint64_t total = 0;
+  for (const std::string& f : plan->files) {
+    auto* e = head.mutable_header()->add_files();
+    e->set_path(f);
+    e->set_size(fs::file_size(fs::path(plan->root) / f));
+    total += e->size();
+  }
+  bool ok = writer->Write(head);
+  uint64_t sent = 0;
+  std::vector<char> buf(1 << 20);
+  for (size_t i = 0; ok && i < plan->files.size(); ++i) {
+    std::ifstream in(fs::path(plan->root) / plan->files[i], std::ios::binary);
+    while (ok && in) {
+      in.read(buf.data(), buf.size());
+      std::streamsize n = in.gcount();
+      if (n <= 0) break;
+      v1::UploadSceneChunk c;
+      c.mutable_data()->set_path(plan->files[i]);
+      c.mutable_data()->set_data(buf.data(), static_cast<size_t>(n));
+      ok = writer->Write(c);
+      sent += static_cast<uint64_t>(n);
+      if (progress) progress(sent, total);
+    }
+  }
+  writer->WritesDone();
+  absl::Status s = FromGrpc(writer->Finish());
+  if (!s.ok()) return s;
+  return info;
+}
+
+absl::StatusOr<v1::SceneInfo> Client::UploadRaw(const std::string& positions, const std::string& indices, const std::string& name) {
+  grpc::ClientContext ctx;
+  v1::SceneInfo info;
+  auto writer = stub_->UploadScene(&ctx, &info);
+  v1::UploadSceneChunk head;
+  head.mutable_header()->set_positions(positions);
+  head.mutable_header()->set_indices(indices);
+  head.mutable_header()->set_name(name);
+  writer->Write(head);
+  writer->WritesDone();
+  absl::Status s = FromGrpc(writer->Finish());
+  if (!s.ok()) return s;
+  return info;
+}
+
+absl::StatusOr<std::vector<v1::SceneInfo>> Client::ListScenes() {
+  grpc::ClientContext ctx;
+  v1::ListScenesResponse r;
+  if (absl::Status s = FromGrpc(stub_->ListScenes(&ctx, {}, &r)); !s.ok()) return s;
+  return std::vector<v1::SceneInfo>(r.scenes().begin(), r.scenes().end());
+}
+
+absl::StatusOr<v1::SceneInfo> Client::GetScene(const std::string& id) {
+  grpc::ClientContext ctx;
+  v1::GetSceneRequest req;
+  req.set_scene_id(id);
+  v1::SceneInfo r;
+  if (absl::Status s = FromGrpc(stub_->GetScene(&ctx, req, &r)); !s.ok()) return s;
+  return r;
+}
+
+absl::Status Client::DeleteScene(const std::string& id) {
+  grpc::ClientContext ctx;
+  v1::DeleteSceneRequest req;
+  req.set_scene_id(id);
+  v1::DeleteSceneResponse r;
+  return FromGrpc(stub_->DeleteScene(&ctx, req, &r));
+}
+
+absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, const std::string& rays, v1::Tree tree,
+                                                      v1::Kernel kernel, bool want_steps) {
+  grpc::ClientContext ctx;
+  v1::OccludedRequest req;
+  req.set_scene_id(id);
+  req.set_rays(rays);
+  req.set_tree(tree);
+  req.set_kernel(kernel);
+  req.set_want_steps(want_steps);
+  v1::OccludedResponse r;
+  if (absl::Status s = FromGrpc(stub_->Occluded(&ctx, req, &r)); !s.ok()) return s;
+  return r;
+}
+
+absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string& id, const std::string& rays, size_t batch_rays,
+                                                              int in_flight, v1::Tree tree, v1::Kernel kernel) {
+  if (rays.size() % 32 != 0) return absl::InvalidArgumentError(absl::StrCat("rays: ", rays.size(), " bytes is not a whole number of 32-byte rays"));
+  size_t n = rays.size() / 32, batches = (n + batch_rays - 1) / batch_rays;
+  grpc::ClientContext ctx;
+  auto stream = stub_->OccludedStream(&ctx);
+  StreamResult out;
+  out.occluded.resize(n);
+  size_t sent = 0, received = 0;
+  auto send = [&]() {
+    v1::OccludedRequest req;
+    if (sent == 0) req.set_scene_id(id);
+    size_t begin = sent * batch_rays, count = std::min(batch_rays, n - begin);
+    req.set_rays(rays.substr(begin * 32, count * 32));
+    req.set_tree(tree);
+    req.set_kernel(kernel);
+    req.set_batch(sent);
+    ++sent;
+    return stream->Write(req);
+  };
+  bool ok = true;
+  while (received < batches && ok) {
+    while (ok && sent < batches && sent - received < static_cast<size_t>(std::max(1, in_flight))) ok = send();
+    if (sent == batches) stream->WritesDone();
+    v1::OccludedResponse r;
+    if (!stream->Read(&r)) break;
+    if (r.batch() != received) return absl::InternalError(absl::StrCat("answer for batch ", r.batch(), " arrived when ", received, " was due"));
+    size_t begin = received * batch_rays;
+    for (size_t i = 0; i < r.ray_count(); ++i) out.occluded[begin + i] = Bit(r.occluded(), i);
+    out.traversal_steps += r.traversal_steps();
+    out.version = r.version();
+    out.tree = r.tree();
+    ++received;
+  }
+  if (sent < batches || received < batches) stream->WritesDone();
+  absl::Status s = FromGrpc(stream->Finish());
+  if (!s.ok()) return s;
+  if (received < batches) return absl::InternalError("stream ended early");
+  return out;
+}
+
+absl::StatusOr<v1::IntersectResponse> Client::Intersect(const std::string& id, const std::string& rays) {
+  grpc::ClientContext ctx;
+  v1::IntersectRequest req;
+  req.set_scene_id(id);
+  req.set_rays(rays);
+  v1::IntersectResponse r;
+  if (absl::Status s = FromGrpc(stub_->Intersect(&ctx, req, &r)); !s.ok()) return s;
+  return r;
+}
+
+absl::StatusOr<v1::SubmitRaysResponse> Client::SubmitRays(const std::string& id, const std::string& rays, size_t chunk_rays) {
+  grpc::ClientContext ctx;
+  v1::SubmitRaysResponse r;
+  auto writer = stub_->SubmitRays(&ctx, &r);
+  for (size_t off = 0; off < rays.size() || off == 0; off += chunk_rays * 32) {
+    v1::SubmitRaysRequest req;
+    if (off == 0) req.set_scene_id(id);
+    req.set_rays(rays.substr(off, chunk_rays * 32));
+    if (!writer->Write(req)) break;
+    if (rays.empty()) break;
+  }
+  writer->WritesDone();
+  if (absl::Status s = FromGrpc(writer->Finish()); !s.ok()) return s;
+  return r;
+}
+
+absl::StatusOr<std::string> Client::Rebuild(const std::string& id) {
+  grpc::ClientContext ctx;
+  v1::RebuildRequest req;
+  req.set_scene_id(id);
+  v1::RebuildResponse r;
+  if (absl::Status s = FromGrpc(stub_->Rebuild(&ctx, req, &r)); !s.ok()) return s;
+  return r.job_id();
+}
+
+absl::StatusOr<v1::RebuildStatus> Client::WatchRebuild(const std::string& job, std::function<void(const v1::RebuildStatus&)> on_status) {
+  grpc::ClientContext ctx;
+  v1::WatchRebuildRequest req;
+  req.set_job_id(job);
+  auto reader = stub_->WatchRebuild(&ctx, req);
+  v1::RebuildStatus st, last;
+  bool any = false;
+  while (reader->Read(&st)) {
+    if (on_status) on_status(st);
+    last = st;
+    any = true;
+  }
+  if (absl::Status s = FromGrpc(reader->Finish()); !s.ok()) return s;
+  if (!any) return absl::InternalError("no status received");
+  return last;
+}
+
+absl::StatusOr<v1::GetStatsResponse> Client::Stats(const std::string& id) {
+  grpc::ClientContext ctx;
+  v1::GetStatsRequest req;
+  req.set_scene_id(id);
+  v1::GetStatsResponse r;
+  if (absl::Status s = FromGrpc(stub_->GetStats(&ctx, req, &r)); !s.ok()) return s;
+  return r;
+}
+
+}  // namespace srdh::client

@@ -1,0 +1,78 @@
+// The srdh C++ client: upload scenes, query (blocking and pipelined), submit rays, rebuild
+// and watch, stats. It speaks srdh.v1 and knows nothing of the server's core.
+#pragma once
+
+#include <grpcpp/grpcpp.h>
+
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "srdh/v1/srdh.grpc.pb.h"
+
+namespace srdh::client {
+
+/// The server address: `flag` if set, else $SRDH_SERVER, else 127.0.0.1:50051.
+std::string ServerAddress(const std::string& flag);
+
+/// The files an upload of `path` sends: the scene file (or the one scene file in a
+/// directory) first, then the companions it names that exist (.bin and images of a glTF,
+/// .mtl files and their textures of an OBJ), with paths relative to the scene file.
+struct UploadPlan {
+  std::string root;                 ///< directory the paths are relative to
+  std::string main_file;
+  std::vector<std::string> files;   ///< main file first
+};
+absl::StatusOr<UploadPlan> PlanUpload(const std::string& path);
+
+absl::StatusOr<std::string> ReadFile(const std::string& path);
+
+class Client {
+ public:
+  /// A channel with large enough messages for big ray batches (gRPC's default is 4 MiB).
+  explicit Client(const std::string& target, int max_message_bytes = 64 << 20);
+
+  absl::StatusOr<v1::SceneInfo> Upload(const std::string& path, const std::string& name = "",
+                                       std::function<void(uint64_t sent, uint64_t total)> progress = nullptr);
+  absl::StatusOr<v1::SceneInfo> UploadRaw(const std::string& positions, const std::string& indices, const std::string& name = "");
+  absl::StatusOr<std::vector<v1::SceneInfo>> ListScenes();
+  absl::StatusOr<v1::SceneInfo> GetScene(const std::string& scene_id);
+  absl::Status DeleteScene(const std::string& scene_id);
+
+  /// One blocking batch. `rays` is packed 32-byte records.
+  absl::StatusOr<v1::OccludedResponse> Occluded(const std::string& scene_id, const std::string& rays,
+                                                v1::Tree tree = v1::TREE_AUTO, v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK,
+                                                bool want_steps = false);
+
+  struct StreamResult {
+    std::vector<uint8_t> occluded;  ///< one byte per ray
+    uint64_t traversal_steps = 0;
+    uint64_t version = 0;
+    v1::Tree tree = v1::TREE_AUTO;
+  };
+  /// Many batches on one stream with up to `in_flight` outstanding (pipelining), answers in
+  /// order.
+  absl::StatusOr<StreamResult> OccludedStreamed(const std::string& scene_id, const std::string& rays, size_t batch_rays = 65536,
+                                                int in_flight = 4, v1::Tree tree = v1::TREE_AUTO,
+                                                v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK);
+
+  absl::StatusOr<v1::IntersectResponse> Intersect(const std::string& scene_id, const std::string& rays);
+  absl::StatusOr<v1::SubmitRaysResponse> SubmitRays(const std::string& scene_id, const std::string& rays, size_t chunk_rays = 65536);
+  absl::StatusOr<std::string> Rebuild(const std::string& scene_id);
+  /// Calls `on_status` for every update until the job ends; returns its final status.
+  absl::StatusOr<v1::RebuildStatus> WatchRebuild(const std::string& job_id, std::function<void(const v1::RebuildStatus&)> on_status);
+  absl::StatusOr<v1::GetStatsResponse> Stats(const std::string& scene_id = "");
+
+  v1::Srdh::Stub& stub() { return *stub_; }
+
+ private:
+  std::unique_ptr<v1::Srdh::Stub> stub_;
+};
+
+/// The bit of ray i in a packed answer.
+inline bool Bit(const std::string& bits, size_t i) { return (static_cast<uint8_t>(bits[i / 8]) >> (i % 8)) & 1; }
+
+}  // namespace srdh::client

@@ -1,0 +1,244 @@
+// srdh: the command-line client of srdh-server.
+#include <unistd.h>
+
+#include <CLI/CLI.hpp>
+#include <chrono>
+#include <cstdio>
+#include <fstream>
+#include <nlohmann/json.hpp>
+#include <thread>
+
+#include "absl/strings/str_format.h"
+#include "client/client.h"
+
+namespace {
+
+using namespace srdh;
+using nlohmann::json;
+
+int Fail(const absl::Status& s) {
+  std::fprintf(stderr, "srdh: error: %s: %s\n", absl::StatusCodeToString(s.code()).c_str(), std::string(s.message()).c_str());
+  return 1;
+}
+
+v1::Tree ParseTree(const std::string& t) {
+  return t == "srdh" ? v1::TREE_SRDH : t == "sah" ? v1::TREE_SAH : t == "embree" ? v1::TREE_EMBREE : v1::TREE_AUTO;
+}
+
+v1::Kernel ParseKernel(const std::string& k) {
+  return k == "back-to-front" ? v1::KERNEL_BACK_TO_FRONT
+         : k == "left"        ? v1::KERNEL_LEFT_FIRST
+         : k == "right"       ? v1::KERNEL_RIGHT_FIRST
+         : k == "random"      ? v1::KERNEL_RANDOM
+                              : v1::KERNEL_FRONT_TO_BACK;
+}
+
+const char* TreeLabel(v1::Tree t) {
+  switch (t) {
+    case v1::TREE_SRDH: return "srdh";
+    case v1::TREE_SAH: return "sah";
+    case v1::TREE_EMBREE: return "embree";
+    default: return "auto";
+  }
+}
+
+void PrintScene(const v1::SceneInfo& s) {
+  std::printf("scene     %s  (%s)\n", s.scene_id().c_str(), s.name().c_str());
+  std::printf("triangles %llu, version %llu, SRDH %s, ray set %llu, SAH build %.1f ms\n",
+              (unsigned long long)s.triangles(), (unsigned long long)s.version(), s.has_srdh() ? "yes" : "no",
+              (unsigned long long)s.ray_set_size(), s.sah_build_ms());
+  for (const auto& w : s.warnings()) std::printf("warning   %s\n", w.c_str());
+}
+
+json StatsJson(const v1::GetStatsResponse& r) {
+  json out = json::array();
+  for (const auto& s : r.scenes()) {
+    json trees = json::array(), rebuilds = json::array();
+    for (const auto& t : s.trees())
+      trees.push_back({{"version", t.version()}, {"tree", t.tree()}, {"queries", t.queries()}, {"rays", t.rays()},
+                       {"occluded_fraction", t.occluded_fraction()}, {"traversal_steps", t.traversal_steps()},
+                       {"steps_per_ray", t.steps_per_ray()}, {"rays_per_second", t.rays_per_second()},
+                       {"latency_ms", {{"p50", t.latency().p50_ms()}, {"p90", t.latency().p90_ms()}, {"p99", t.latency().p99_ms()}}}});
+    for (const auto& b : s.rebuilds())
+      rebuilds.push_back({{"job_id", b.job_id()}, {"version", b.version()}, {"phase", v1::Phase_Name(b.phase())},
+                          {"ray_set_size", b.ray_set_size()}, {"build_ms", b.build_ms()},
+                          {"predicted_step_reduction", b.predicted_step_reduction()}, {"error", b.error()}});
+    out.push_back({{"scene_id", s.scene_id()}, {"trees", trees}, {"rebuilds", rebuilds}});
+  }
+  return out;
+}
+
+void PrintStatsTable(const v1::GetStatsResponse& r) {
+  std::printf("%-16s %7s %-6s %9s %12s %9s %10s %10s %9s %9s\n", "scene", "version", "tree", "queries", "rays", "occluded",
+              "steps/ray", "Mrays/s", "p50 ms", "p99 ms");
+  for (const auto& s : r.scenes()) {
+    if (s.trees_size() == 0) std::printf("%-16.16s %7s %-6s %9s\n", s.scene_id().c_str(), "-", "-", "0");
+    for (const auto& t : s.trees())
+      std::printf("%-16.16s %7llu %-6s %9llu %12llu %8.1f%% %10.2f %10.2f %9.3f %9.3f\n", s.scene_id().c_str(),
+                  (unsigned long long)t.version(), t.tree().c_str(), (unsigned long long)t.queries(), (unsigned long long)t.rays(),
+                  100 * t.occluded_fraction(), t.steps_per_ray(), t.rays_per_second() / 1e6, t.latency().p50_ms(), t.latency().p99_ms());
+    for (const auto& b : s.rebuilds())
+      std::printf("%-16.16s rebuild %s -> version %llu: %s, %llu rays, %.0f ms, predicted %.1f%% fewer steps%s%s\n", "",
+                  b.job_id().c_str(), (unsigned long long)b.version(), v1::Phase_Name(b.phase()).c_str(),
+                  (unsigned long long)b.ray_set_size(), b.build_ms(), 100 * b.predicted_step_reduction(),
+                  b.error().empty() ? "" : ", ", b.error().c_str());
+  }
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"srdh: client of srdh-server, the srdh.v1 visibility service.\n"
+               "The server is --server, else $SRDH_SERVER, else 127.0.0.1:50051.\n"
+               "Examples:\n"
+               "  id=$(srdh upload build/bundled-scenes/room | tail -n 1)\n"
+               "  srdh query $id --rays view.rays --out view.occ --tree auto\n"
+               "  srdh rays submit $id --rays prerender16.rays && srdh rebuild $id --wait\n"
+               "  srdh stats $id --watch"};
+  app.require_subcommand(1);
+  std::string server;
+  app.add_option("--server", server, "host:port of srdh-server");
+
+  std::string scene_path, name;
+  CLI::App* upload = app.add_subcommand("upload", "upload a scene (file, or directory holding one) with its companions; prints the id last");
+  upload->add_option("SCENE", scene_path, ".gltf/.glb/.obj file or directory")->required();
+  upload->add_option("--name", name, "a name for listings");
+
+  bool long_list = false;
+  CLI::App* scenes = app.add_subcommand("scenes", "list the stored scene ids");
+  scenes->add_flag("-l,--long", long_list, "with triangles, version and ray set");
+
+  std::string id;
+  CLI::App* scene = app.add_subcommand("scene", "one scene's figures");
+  scene->add_option("SCENE_ID", id)->required();
+  CLI::App* del = app.add_subcommand("delete", "delete a scene, its ray set and trees");
+  del->add_option("SCENE_ID", id)->required();
+
+  std::string rays_path, out_path, tree = "auto", kernel = "front-to-back", stats_json;
+  size_t batch_rays = 65536;
+  int in_flight = 4;
+  CLI::App* query = app.add_subcommand("query", "answer shadow rays: one byte per ray in OUT (1 occluded)");
+  query->add_option("SCENE_ID", id)->required();
+  query->add_option("--rays", rays_path, "input .rays file (32-byte records)")->required();
+  query->add_option("--out", out_path, "output .occ file")->required();
+  query->add_option("--tree", tree, "auto: the best the server measured; srdh; sah (with --kernel); embree")
+      ->check(CLI::IsMember({"auto", "srdh", "sah", "embree"}))->capture_default_str();
+  query->add_option("--kernel", kernel, "child order for --tree sah")
+      ->check(CLI::IsMember({"front-to-back", "back-to-front", "left", "right", "random"}))->capture_default_str();
+  query->add_option("--batch-rays", batch_rays, "rays per batch on the stream")->capture_default_str();
+  query->add_option("--in-flight", in_flight, "batches outstanding at once (pipelining)")->capture_default_str();
+  query->add_option("--stats-json", stats_json, "write rays, occluded, traversal_steps, seconds, tree, version");
+
+  CLI::App* rays = app.add_subcommand("rays", "representative rays");
+  rays->require_subcommand(1);
+  CLI::App* submit = rays->add_subcommand("submit", "add rays to the scene's ray set (a bounded reservoir)");
+  submit->add_option("SCENE_ID", id)->required();
+  submit->add_option("--rays", rays_path, "input .rays file")->required();
+
+  bool wait = false;
+  CLI::App* rebuild = app.add_subcommand("rebuild", "start an SRDH rebuild from the scene's ray set");
+  rebuild->add_option("SCENE_ID", id)->required();
+  rebuild->add_flag("--wait", wait, "follow it to the end (a progress bar on a terminal, lines otherwise)");
+
+  bool as_json = false, watch = false;
+  double interval = 1.0;
+  CLI::App* stats = app.add_subcommand("stats", "query statistics per scene and tree version");
+  stats->add_option("SCENE_ID", id, "one scene (default: all)");
+  stats->add_flag("--json", as_json, "JSON instead of a table");
+  stats->add_flag("--watch", watch, "refresh like top until interrupted");
+  stats->add_option("--interval", interval, "seconds between refreshes")->capture_default_str();
+
+  CLI11_PARSE(app, argc, argv);
+  client::Client c(client::ServerAddress(server));
+
+  if (*upload) {
+    bool tty = isatty(STDERR_FILENO);
+    auto info = c.Upload(scene_path, name, [&](uint64_t sent, uint64_t total) {
+      if (tty) std::fprintf(stderr, "\rsrdh: uploading %.1f / %.1f MiB", sent / 1048576.0, total / 1048576.0);
+    });
+    if (tty) std::fprintf(stderr, "\n");
+    if (!info.ok()) return Fail(info.status());
+    PrintScene(*info);
+    if (info->already_stored()) std::printf("(already stored)\n");
+    std::printf("%s\n", info->scene_id().c_str());
+  } else if (*scenes) {
+    auto list = c.ListScenes();
+    if (!list.ok()) return Fail(list.status());
+    for (const auto& s : *list) {
+      if (long_list) std::printf("%s  %10llu triangles  v%llu  srdh=%s  rays=%llu  %s\n", s.scene_id().c_str(),
+                                 (unsigned long long)s.triangles(), (unsigned long long)s.version(), s.has_srdh() ? "yes" : "no",
+                                 (unsigned long long)s.ray_set_size(), s.name().c_str());
+      else std::printf("%s\n", s.scene_id().c_str());
+    }
+  } else if (*scene) {
+    auto s = c.GetScene(id);
+    if (!s.ok()) return Fail(s.status());
+    PrintScene(*s);
+  } else if (*del) {
+    if (absl::Status s = c.DeleteScene(id); !s.ok()) return Fail(s);
+    std::printf("deleted %s\n", id.c_str());
+  } else if (*query) {
+    auto bytes = client::ReadFile(rays_path);
+    if (!bytes.ok()) return Fail(bytes.status());
+    auto t0 = std::chrono::steady_clock::now();
+    auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, ParseTree(tree), ParseKernel(kernel));
+    double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    if (!r.ok()) return Fail(r.status());
+    std::ofstream(out_path, std::ios::binary).write(reinterpret_cast<const char*>(r->occluded.data()), r->occluded.size());
+    uint64_t occluded = std::count(r->occluded.begin(), r->occluded.end(), 1);
+    std::printf("%zu rays, %llu occluded, tree %s v%llu, %.2f steps/ray, %.3f s, %.2f Mrays/s -> %s\n", r->occluded.size(),
+                (unsigned long long)occluded, TreeLabel(r->tree), (unsigned long long)r->version,
+                r->occluded.empty() ? 0.0 : double(r->traversal_steps) / r->occluded.size(), seconds,
+                r->occluded.size() / seconds / 1e6, out_path.c_str());
+    if (!stats_json.empty()) {
+      json j = {{"rays", r->occluded.size()}, {"occluded", occluded}, {"traversal_steps", r->traversal_steps},
+                {"seconds", seconds}, {"tree", TreeLabel(r->tree)}, {"version", r->version}};
+      std::ofstream(stats_json) << j.dump(2) << "\n";
+    }
+  } else if (*submit) {
+    auto bytes = client::ReadFile(rays_path);
+    if (!bytes.ok()) return Fail(bytes.status());
+    auto r = c.SubmitRays(id, *bytes);
+    if (!r.ok()) return Fail(r.status());
+    std::printf("%llu rays sent; ray set holds %llu of %llu\n", (unsigned long long)r->accepted(),
+                (unsigned long long)r->ray_set_size(), (unsigned long long)r->capacity());
+  } else if (*rebuild) {
+    auto job = c.Rebuild(id);
+    if (!job.ok()) return Fail(job.status());
+    std::printf("rebuild job %s\n", job->c_str());
+    if (!wait) return 0;
+    bool tty = isatty(STDOUT_FILENO);
+    int last_phase = -1;
+    auto final_status = c.WatchRebuild(*job, [&](const v1::RebuildStatus& s) {
+      std::string phase = v1::Phase_Name(s.phase()).substr(6);
+      if (tty) {
+        int filled = static_cast<int>(s.progress() * 30);
+        std::printf("\r[%-30s] %3.0f%% %-10s %s", std::string(filled, '#').c_str(), 100 * s.progress(), phase.c_str(),
+                    s.eta_seconds() > 0 ? absl::StrFormat("ETA %.1f s   ", s.eta_seconds()).c_str() : "            ");
+        std::fflush(stdout);
+      } else if (s.phase() != last_phase) {
+        std::printf("%s %.0f%%\n", phase.c_str(), 100 * s.progress());
+      }
+      last_phase = s.phase();
+    });
+    if (tty) std::printf("\n");
+    if (!final_status.ok()) return Fail(final_status.status());
+    if (final_status->phase() != v1::PHASE_DONE)
+      return Fail(absl::AbortedError(absl::StrCat("rebuild ", v1::Phase_Name(final_status->phase()), ": ", final_status->error())));
+    std::printf("done: version %llu, %llu rays, all-hits %.0f ms, build %.0f ms, predicted %.1f%% fewer steps on the ray set\n",
+                (unsigned long long)final_status->version(), (unsigned long long)final_status->ray_set_size(),
+                final_status->all_hits_ms(), final_status->build_ms(), 100 * final_status->predicted_step_reduction());
+  } else if (*stats) {
+    for (;;) {
+      auto r = c.Stats(id);
+      if (!r.ok()) return Fail(r.status());
+      if (watch && !as_json) std::printf("\033[H\033[2J");  // clear, like top
+      if (as_json) std::printf("%s\n", StatsJson(*r).dump(watch ? -1 : 2).c_str());
+      else PrintStatsTable(*r);
+      std::fflush(stdout);
+      if (!watch) break;
+      std::this_thread::sleep_for(std::chrono::milliseconds(static_cast<int>(interval * 1000)));
+    }
+  }
+  return 0;
+}

@@ -1,0 +1,63 @@
+#include "service/convert.h"
+
+#include "absl/strings/str_cat.h"
+#include "core/rays/ray_io.h"
+
+namespace srdh::service {
+
+grpc::Status ToGrpc(const absl::Status& s) {
+  if (s.ok()) return grpc::Status::OK;
+  return grpc::Status(static_cast<grpc::StatusCode>(s.code()), std::string(s.message()));
+}
+
+absl::StatusOr<std::vector<Ray>> UnpackRays(const std::string& bytes, const char* field) {
+  return ParseRays({reinterpret_cast<const uint8_t*>(bytes.data()), bytes.size()}, field);
+}
+
+std::string PackBits(const std::vector<uint8_t>& occluded) {
+  std::string bits((occluded.size() + 7) / 8, '\0');
+  for (size_t i = 0; i < occluded.size(); ++i)
+    if (occluded[i]) bits[i / 8] = static_cast<char>(bits[i / 8] | (1 << (i % 8)));
+  return bits;
+}
+
+std::optional<Kernel> ToKernel(v1::Kernel k) {
+  switch (k) {
+    case v1::KERNEL_FRONT_TO_BACK: return Kernel::kFrontToBack;
+    case v1::KERNEL_BACK_TO_FRONT: return Kernel::kBackToFront;
+    case v1::KERNEL_LEFT_FIRST: return Kernel::kLeftFirst;
+    case v1::KERNEL_RIGHT_FIRST: return Kernel::kRightFirst;
+    case v1::KERNEL_RANDOM: return Kernel::kRandom;
+    default: return std::nullopt;
+  }
+}
+
+const char* TreeName(v1::Tree t) {
+  switch (t) {
+    case v1::TREE_SRDH: return "srdh";
+    case v1::TREE_SAH: return "sah";
+    case v1::TREE_EMBREE: return "embree";
+    default: return "auto";
+  }
+}
+
+void FillSceneInfo(const SceneEntry& e, v1::SceneInfo* out) {
+  std::shared_ptr<const SceneSnapshot> s = e.Snapshot();
+  out->set_scene_id(e.id());
+  out->set_name(e.name());
+  out->set_triangles(s->scene->TriangleCount());
+  Bounds3 b = s->scene->ComputeBounds();
+  for (int a = 0; a < 3; ++a) {
+    out->mutable_bounds()->add_min(b.min[a]);
+    out->mutable_bounds()->add_max(b.max[a]);
+  }
+  out->set_sah_build_ms(s->sah_build_ms);
+  out->set_version(s->version);
+  out->set_has_srdh(s->srdh != nullptr);
+  out->set_ray_set_size(e.RaySetSize());
+  out->set_scene_bytes(s->scene->MemoryBytes());
+  out->set_tree_bytes(s->sah->MemoryBytes() + (s->srdh ? s->srdh->MemoryBytes() : 0));
+  for (const std::string& w : e.warnings) out->add_warnings(w);
+}
+
+}  // namespace srdh::service

@@ -1,0 +1,165 @@
+#include "service/rebuild.h"
+
+#include "absl/strings/str_cat.h"
+#include "core/srdh/srdh_builder.h"
+#include "core/trace.h"
+
+namespace srdh::service {
+namespace {
+constexpr int kQueued = 0, kAllHits = 1, kBuilding = 2, kEvaluating = 3, kDone = 4, kFailed = 5, kCancelled = 6;
+double MsSince(std::chrono::steady_clock::time_point t) {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t).count();
+}
+}  // namespace
+
+RebuildManager::RebuildManager(SceneStore& store, RebuildOptions options) : store_(store), options_(options) {
+  for (int i = 0; i < std::max(1, options_.workers); ++i) workers_.emplace_back([this] { WorkerLoop(); });
+}
+
+RebuildManager::~RebuildManager() { Stop(); }
+
+void RebuildManager::Stop() {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (stopping_) return;
+    stopping_ = true;
+    for (auto& [id, job] : jobs_) job->cancel = true;
+  }
+  queued_.notify_all();
+  changed_.notify_all();
+  for (auto& t : workers_) t.join();
+}
+
+absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEntry>& entry) {
+  uint64_t rays = entry->RaySetSize();
+  if (rays < options_.min_rays)
+    return absl::FailedPreconditionError(absl::StrCat("scene ", entry->id(), " holds ", rays, " representative rays; a rebuild needs at least ",
+                                                      options_.min_rays, " (send some with SubmitRays)"));
+  auto job = std::make_shared<Job>();
+  job->entry = entry;
+  job->triangles = std::max<uint64_t>(1, entry->Snapshot()->scene->TriangleCount());
+  std::lock_guard<std::mutex> lock(mu_);
+  if (stopping_) return absl::UnavailableError("server is shutting down");
+  job->status.job_id = absl::StrCat("rb-", next_id_++);
+  job->status.scene_id = entry->id();
+  job->status.ray_set_size = rays;
+  if (auto it = latest_.find(entry->id()); it != latest_.end() && !it->second->status.Final()) it->second->cancel = true;
+  latest_[entry->id()] = job;
+  jobs_[job->status.job_id] = job;
+  queue_.push_back(job);
+  queued_.notify_one();
+  return job->status.job_id;
+}
+
+bool RebuildManager::Busy(const std::string& scene_id) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  auto it = latest_.find(scene_id);
+  return it != latest_.end() && !it->second->status.Final();
+}
+
+absl::StatusOr<JobStatus> RebuildManager::Wait(const std::string& job_id, uint64_t seen_seq,
+                                               std::chrono::steady_clock::time_point deadline) {
+  std::unique_lock<std::mutex> lock(mu_);
+  auto it = jobs_.find(job_id);
+  if (it == jobs_.end()) return absl::NotFoundError(absl::StrCat("rebuild job '", job_id, "' not found"));
+  std::shared_ptr<Job> job = it->second;
+  changed_.wait_until(lock, deadline, [&] { return job->status.seq != seen_seq || stopping_; });
+  JobStatus s = job->status;
+  if (s.phase == kBuilding) {
+    double built = double(job->triangles_done.load()) / job->triangles;
+    s.progress = 0.3 + 0.6 * std::min(1.0, built);
+  }
+  double elapsed = MsSince(job->started) / 1000.0;
+  if (!s.Final() && s.progress > 0.05 && s.phase != kQueued) s.eta_seconds = elapsed * (1 - s.progress) / s.progress;
+  return s;
+}
+
+void RebuildManager::SetPhase(Job& job, int phase, const std::string& error) {
+  std::lock_guard<std::mutex> lock(mu_);
+  job.status.phase = phase;
+  job.status.error = error;
+  job.status.progress = phase == kAllHits ? 0.05 : phase == kBuilding ? 0.3 : phase == kEvaluating ? 0.9 : phase >= kDone ? 1.0 : 0.0;
+  if (phase >= kDone) job.status.eta_seconds = 0;
+  ++job.status.seq;
+  changed_.notify_all();
+}
+
+void RebuildManager::WorkerLoop() {
+  for (;;) {
+    std::shared_ptr<Job> job;
+    {
+      std::unique_lock<std::mutex> lock(mu_);
+      queued_.wait(lock, [&] { return stopping_ || !queue_.empty(); });
+      if (stopping_ && queue_.empty()) return;
+      job = queue_.front();
+      queue_.pop_front();
+    }
+    Run(*job);
+    RebuildRecord rec{job->status.job_id, job->status.version, job->status.phase, job->status.ray_set_size,
+                      job->status.build_ms, job->status.predicted_step_reduction, job->status.error};
+    job->entry->AddRebuildRecord(rec);
+  }
+}
+
+void RebuildManager::Run(Job& job) {
+  job.started = std::chrono::steady_clock::now();
+  if (job.cancel) return SetPhase(job, kCancelled, "superseded by a newer rebuild request");
+  std::shared_ptr<const SceneSnapshot> base = job.entry->Snapshot();
+  RaySet set;
+  set.rays = job.entry->RaySetCopy();
+  job.status.ray_set_size = set.rays.size();
+  SetPhase(job, kAllHits);
+  auto t = std::chrono::steady_clock::now();
+  absl::StatusOr<RayHits> hits = AllHitsEmbree(*base->embree, set.rays, {.threads = options_.build_threads});
+  if (!hits.ok()) return SetPhase(job, kFailed, std::string(hits.status().message()));
+  set.hits = std::move(*hits);
+  job.status.all_hits_ms = MsSince(t);
+  if (job.cancel) return SetPhase(job, kCancelled, "superseded by a newer rebuild request");
+  SetPhase(job, kBuilding);
+  SrdhBuildOptions bo;
+  bo.threads = options_.build_threads;
+  bo.cancel = &job.cancel;
+  bo.triangles_done = &job.triangles_done;
+  bo.fallback_kernel = BestSahKernel(*base->sah, *base->scene, set.rays, options_.build_threads);
+  t = std::chrono::steady_clock::now();
+  SrdhBuildStats st;
+  absl::StatusOr<Bvh> srdh = BuildSrdhBvh(*base->scene, set, bo, &st);
+  if (!srdh.ok()) {
+    bool cancelled = srdh.status().code() == absl::StatusCode::kCancelled;
+    return SetPhase(job, cancelled ? kCancelled : kFailed,
+                    cancelled ? "superseded by a newer rebuild request" : std::string(srdh.status().message()));
+  }
+  job.status.build_ms = MsSince(t);
+  SetPhase(job, kEvaluating);
+  // Predicted gain: exact steps on the training rays, SRDH against the best SAH order.
+  std::vector<uint8_t> occ(set.rays.size());
+  uint64_t sah_steps = TraceOccluded(*base->sah, *base->scene, set.rays, {.kernel = bo.fallback_kernel, .threads = options_.build_threads}, occ.data()).counters.traversal_steps;
+  uint64_t srdh_steps = TraceOccluded(*srdh, *base->scene, set.rays, {.kernel = Kernel::kStored, .threads = options_.build_threads}, occ.data()).counters.traversal_steps;
+  if (job.cancel) return SetPhase(job, kCancelled, "superseded by a newer rebuild request");
+  auto next = std::make_shared<SceneSnapshot>(*base);
+  next->srdh = std::make_shared<const Bvh>(std::move(*srdh));
+  next->version = base->version + 1;
+  next->sah_kernel = bo.fallback_kernel;
+  next->auto_uses_srdh = srdh_steps < sah_steps;
+  next->stats = std::make_shared<VersionStats>(next->version);
+  {
+    // Only the newest job of a scene may publish, and never an older version over a newer.
+    std::lock_guard<std::mutex> lock(mu_);
+    if (job.cancel || latest_[job.status.scene_id].get() != &job) {
+      job.status.phase = kCancelled;
+      job.status.error = "superseded by a newer rebuild request";
+      ++job.status.seq;
+      changed_.notify_all();
+      return;
+    }
+    next->version = job.entry->Snapshot()->version + 1;
+    next->stats = std::make_shared<VersionStats>(next->version);
+    job.entry->Publish(next);
+    job.entry->MarkBuilt();
+    job.status.version = next->version;
+    job.status.predicted_step_reduction = sah_steps ? 1.0 - double(srdh_steps) / sah_steps : 0.0;
+  }
+  SetPhase(job, kDone);
+}
+
+}  // namespace srdh::service

@@ -1,0 +1,82 @@
+// Background SRDH rebuilds: a bounded pool, one job per request, the newest request per
+// scene superseding older ones, results published by an atomic snapshot swap.
+#pragma once
+
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <deque>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "service/scene_store.h"
+
+namespace srdh::service {
+
+/// What a watcher sees. `phase` is srdh.v1.Phase.
+struct JobStatus {
+  std::string job_id, scene_id;
+  int phase = 0;
+  double progress = 0, eta_seconds = -1;
+  uint64_t ray_set_size = 0;
+  double predicted_step_reduction = 0;
+  uint64_t version = 0;
+  std::string error;
+  double all_hits_ms = 0, build_ms = 0;
+  uint64_t seq = 0;  ///< bumped on every phase change
+  bool Final() const { return phase >= 4; }
+};
+
+struct RebuildOptions {
+  int workers = 1;              ///< builds at once (each uses the server's cores)
+  int build_threads = 0;        ///< 0: all cores
+  uint64_t min_rays = 16;       ///< below: FAILED_PRECONDITION
+};
+
+class RebuildManager {
+ public:
+  RebuildManager(SceneStore& store, RebuildOptions options);
+  ~RebuildManager();
+
+  /// Queues a rebuild of the scene from its ray set and returns the job id at once. An
+  /// older queued or running job of the same scene is cancelled.
+  absl::StatusOr<std::string> Start(const std::shared_ptr<SceneEntry>& entry);
+  /// Whether a job of this scene is queued or running.
+  bool Busy(const std::string& scene_id) const;
+  /// The job's status once it differs from `seen_seq` (or at `deadline`, whichever first),
+  /// progress and ETA filled in as of now.
+  absl::StatusOr<JobStatus> Wait(const std::string& job_id, uint64_t seen_seq, std::chrono::steady_clock::time_point deadline);
+  /// Cancels everything and joins the workers.
+  void Stop();
+
+ private:
+  struct Job {
+    JobStatus status;
+    std::shared_ptr<SceneEntry> entry;
+    std::atomic<bool> cancel{false};
+    std::atomic<uint64_t> triangles_done{0};
+    uint64_t triangles = 1;
+    std::chrono::steady_clock::time_point started;
+  };
+  void WorkerLoop();
+  void Run(Job& job);
+  void SetPhase(Job& job, int phase, const std::string& error = "");
+
+  SceneStore& store_;
+  const RebuildOptions options_;
+  mutable std::mutex mu_;
+  std::condition_variable queued_, changed_;
+  std::deque<std::shared_ptr<Job>> queue_;
+  std::map<std::string, std::shared_ptr<Job>> jobs_;
+  std::map<std::string, std::shared_ptr<Job>> latest_;  // scene id -> newest job
+  std::vector<std::thread> workers_;
+  bool stopping_ = false;
+  uint64_t next_id_ = 1;
+};
+
+}  // namespace srdh::service

@@ -1,0 +1,445 @@
+#include "service/scene_store.h"
+
+#include <dirent.h>
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <chrono>
+#include <cstring>
+#include <filesystem>
+#include <nlohmann/json.hpp>
+
+#include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
+#include "core/bvh/sah_builder.h"
+#include "core/rays/ray_io.h"
+#include "core/scene/loaders.h"
+#include "core/util/sha256.h"
+
+namespace srdh::service {
+namespace fs = std::filesystem;
+using nlohmann::json;
+
+namespace {
+
+constexpr const char* kManifest = "manifest.json";
+constexpr const char* kRaySet = "rayset.rays";
+constexpr const char* kRawPositions = "positions.f32";
+constexpr const char* kRawIndices = "indices.u32";
+
+absl::Status Errno(const std::string& what) {
+  return absl::InternalError(absl::StrCat(what, ": ", std::strerror(errno)));
+}
+
+/// fsync on a directory, so that a rename inside it is durable.
+void SyncDir(const std::string& dir) {
+  int fd = ::open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (fd >= 0) ::fsync(fd), ::close(fd);
+}
+
+/// A relative path that stays inside the upload: no absolute paths, no "..", no empties.
+bool SafeRelativePath(const std::string& p) {
+  if (p.empty() || p.size() > 512 || p[0] == '/' || p.find('\0') != std::string::npos || p.find('\\') != std::string::npos) return false;
+  for (const auto& part : fs::path(p)) {
+    std::string s = part.string();
+    if (s.empty() || s == ".." || s == ".") return false;
+  }
+  return true;
+}
+
+/// The content hash: every file's path, size and bytes, in header order.
+absl::StatusOr<std::string> HashFiles(const std::string& root, const std::vector<StoredFile>& files) {
+  Sha256 h;
+  std::vector<char> buf(1 << 20);
+  for (const StoredFile& f : files) {
+    std::string head = absl::StrCat(f.path, std::string(1, '\0'), f.size, std::string(1, '\0'));
+    h.Update(head.data(), head.size());
+    int fd = ::open((fs::path(root) / f.path).c_str(), O_RDONLY | O_CLOEXEC);
+    if (fd < 0) return absl::DataLossError(absl::StrCat(f.path, ": missing"));
+    uint64_t total = 0;
+    for (;;) {
+      ssize_t n = ::read(fd, buf.data(), buf.size());
+      if (n < 0 && errno == EINTR) continue;
+      if (n <= 0) break;
+      h.Update(buf.data(), static_cast<size_t>(n));
+      total += static_cast<uint64_t>(n);
+    }
+    ::close(fd);
+    if (total != f.size) return absl::DataLossError(absl::StrCat(f.path, ": ", total, " bytes, expected ", f.size));
+  }
+  return h.HexDigest();
+}
+
+absl::StatusOr<Scene> LoadRaw(const std::string& dir) {
+  auto pos = ReadFileBytes((fs::path(dir) / kRawPositions).string());
+  auto idx = ReadFileBytes((fs::path(dir) / kRawIndices).string());
+  if (!pos.ok()) return pos.status();
+  if (!idx.ok()) return idx.status();
+  if (pos->size() % 12 != 0) return absl::InvalidArgumentError(absl::StrCat("positions: ", pos->size(), " bytes is not a whole number of float32 xyz"));
+  if (idx->size() % 12 != 0) return absl::InvalidArgumentError(absl::StrCat("indices: ", idx->size(), " bytes is not a whole number of uint32 triangles"));
+  Scene s;
+  s.source = "raw triangles";
+  s.positions.resize(pos->size() / 12);
+  s.indices.resize(idx->size() / 4);
+  if (!pos->empty()) std::memcpy(s.positions.data(), pos->data(), pos->size());
+  if (!idx->empty()) std::memcpy(s.indices.data(), idx->data(), idx->size());
+  if (absl::Status st = s.Validate(); !st.ok()) return st;
+  return s;
+}
+
+}  // namespace
+
+// --- SceneEntry ---------------------------------------------------------------------------
+
+void SceneEntry::Publish(std::shared_ptr<const SceneSnapshot> s) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    history_.push_back(s->stats);
+  }
+  snapshot_.store(std::move(s), std::memory_order_release);
+}
+
+std::vector<std::shared_ptr<VersionStats>> SceneEntry::History() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return history_;
+}
+
+absl::StatusOr<uint64_t> SceneEntry::AddRays(std::span<const Ray> rays, uint64_t cap) {
+  std::vector<Ray> copy;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    for (const Ray& r : rays) {
+      ++rays_seen_;
+      if (ray_set_.size() < cap) {
+        ray_set_.push_back(r);
+      } else {
+        uint64_t j = std::uniform_int_distribution<uint64_t>(0, rays_seen_ - 1)(rng_);
+        if (j < cap) ray_set_[j] = r;
+      }
+    }
+    copy = ray_set_;
+  }
+  rays_since_build_ += rays.size();
+  if (absl::Status s = WriteRaysFile((fs::path(dir_) / kRaySet).string(), copy); !s.ok()) return s;
+  return copy.size();
+}
+
+std::vector<Ray> SceneEntry::RaySetCopy() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return ray_set_;
+}
+
+uint64_t SceneEntry::RaySetSize() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return ray_set_.size();
+}
+
+absl::Status SceneEntry::LoadRaySet() {
+  std::string path = (fs::path(dir_) / kRaySet).string();
+  if (!fs::exists(path)) return absl::OkStatus();
+  absl::StatusOr<std::vector<Ray>> rays = ReadRaysFile(path);
+  if (!rays.ok()) return rays.status();
+  std::lock_guard<std::mutex> lock(mu_);
+  ray_set_ = std::move(*rays);
+  rays_seen_ = ray_set_.size();
+  rays_since_build_ = ray_set_.size();
+  return absl::OkStatus();
+}
+
+void SceneEntry::AddRebuildRecord(RebuildRecord r) {
+  std::lock_guard<std::mutex> lock(mu_);
+  rebuilds_.push_back(std::move(r));
+  if (rebuilds_.size() > 64) rebuilds_.erase(rebuilds_.begin());
+}
+
+std::vector<RebuildRecord> SceneEntry::Rebuilds() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return rebuilds_;
+}
+
+// --- PendingUpload ------------------------------------------------------------------------
+
+PendingUpload::~PendingUpload() {
+  if (fd_ >= 0) ::close(fd_);
+  std::error_code ec;
+  if (!staging_.empty()) fs::remove_all(staging_, ec);
+}
+
+absl::Status PendingUpload::Begin(const std::string& main_file, std::vector<StoredFile> files, const std::string& name) {
+  if (begun_) return absl::InvalidArgumentError("header: sent twice");
+  begun_ = true;
+  name_ = name;
+  main_file_ = main_file;
+  if (files.empty()) return absl::InvalidArgumentError("header.files: empty (and no raw positions)");
+  uint64_t total = 0;
+  bool has_main = false;
+  for (size_t i = 0; i < files.size(); ++i) {
+    if (!SafeRelativePath(files[i].path))
+      return absl::InvalidArgumentError(absl::StrCat("header.files[", i, "].path: '", files[i].path, "' must be relative, without '..'"));
+    for (size_t j = 0; j < i; ++j)
+      if (files[j].path == files[i].path) return absl::InvalidArgumentError(absl::StrCat("header.files[", i, "].path: '", files[i].path, "' twice"));
+    total += files[i].size;
+    has_main |= files[i].path == main_file;
+  }
+  if (!has_main) return absl::InvalidArgumentError(absl::StrCat("header.main_file: '", main_file, "' is not among header.files"));
+  if (total > limits_.max_scene_bytes)
+    return absl::ResourceExhaustedError(absl::StrCat("scene bytes limit: upload of ", total, " bytes exceeds --max-scene-bytes ", limits_.max_scene_bytes));
+  files_ = std::move(files);
+  return absl::OkStatus();
+}
+
+absl::Status PendingUpload::BeginRaw(std::string positions, std::string indices, const std::string& name) {
+  if (begun_) return absl::InvalidArgumentError("header: sent twice");
+  begun_ = raw_ = true;
+  name_ = name;
+  if (positions.size() + indices.size() > limits_.max_scene_bytes)
+    return absl::ResourceExhaustedError(absl::StrCat("scene bytes limit: ", positions.size() + indices.size(), " bytes exceeds --max-scene-bytes ", limits_.max_scene_bytes));
+  files_ = {{kRawPositions, positions.size()}, {kRawIndices, indices.size()}};
+  for (int i = 0; i < 2; ++i) {
+    const std::string& data = i == 0 ? positions : indices;
+    absl::Status s = WriteFileAtomically((fs::path(staging_) / files_[i].path).string(),
+                                         {reinterpret_cast<const uint8_t*>(data.data()), data.size()});
+    if (!s.ok()) return s;
+  }
+  current_ = files_.size();
+  return absl::OkStatus();
+}
+
+absl::Status PendingUpload::CloseCurrent() {
+  if (fd_ < 0) return absl::OkStatus();
+  if (::fsync(fd_) != 0) return Errno("fsync");
+  ::close(fd_);
+  fd_ = -1;
+  if (written_ != files_[current_].size)
+    return absl::InvalidArgumentError(absl::StrCat("file '", files_[current_].path, "': ", written_, " bytes sent, header said ", files_[current_].size));
+  ++current_;
+  written_ = 0;
+  return absl::OkStatus();
+}
+
+absl::Status PendingUpload::Append(const std::string& path, const std::string& data) {
+  if (!begun_) return absl::InvalidArgumentError("the first chunk must be the header");
+  if (raw_) return absl::InvalidArgumentError("a raw-triangle upload takes no file data");
+  while (current_ < files_.size() && files_[current_].path != path) {
+    if (fd_ < 0 && files_[current_].size == 0) {  // an empty file needs no data chunk
+      srdh::WriteFileAtomically((fs::path(staging_) / files_[current_].path).string(), {});
+      ++current_;
+      continue;
+    }
+    if (fd_ < 0) return absl::InvalidArgumentError(absl::StrCat("data for '", path, "' but '", files_[current_].path, "' comes first"));
+    if (absl::Status s = CloseCurrent(); !s.ok()) return s;
+  }
+  if (current_ >= files_.size()) return absl::InvalidArgumentError(absl::StrCat("data for '", path, "', which is not (or no longer) expected"));
+  if (fd_ < 0) {
+    fs::path p = fs::path(staging_) / path;
+    std::error_code ec;
+    fs::create_directories(p.parent_path(), ec);
+    fd_ = ::open(p.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+    if (fd_ < 0) return Errno(p.string());
+  }
+  if (written_ + data.size() > files_[current_].size)
+    return absl::InvalidArgumentError(absl::StrCat("file '", path, "': more bytes than the header's ", files_[current_].size));
+  size_t done = 0;
+  while (done < data.size()) {
+    ssize_t w = ::write(fd_, data.data() + done, data.size() - done);
+    if (w < 0 && errno == EINTR) continue;
+    if (w <= 0) return Errno("write");
+    done += static_cast<size_t>(w);
+  }
+  written_ += data.size();
+  return absl::OkStatus();
+}
+
+// --- SceneStore ---------------------------------------------------------------------------
+
+absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene) {
+  auto snap = std::make_shared<SceneSnapshot>();
+  double ms = 0;
+  absl::StatusOr<Bvh> sah = BuildSahBvh(*scene, {}, &ms);
+  if (!sah.ok()) return sah.status();
+  absl::StatusOr<std::unique_ptr<EmbreeScene>> embree = EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+  if (!embree.ok()) return embree.status();
+  snap->scene = std::move(scene);
+  snap->sah = std::make_shared<const Bvh>(std::move(*sah));
+  snap->embree = std::shared_ptr<const EmbreeScene>(std::move(*embree));
+  snap->sah_build_ms = ms;
+  snap->stats = std::make_shared<VersionStats>(1);
+  return snap;
+}
+
+uint64_t SnapshotBytes(const SceneSnapshot& s) {
+  uint64_t b = s.scene->MemoryBytes() + s.sah->MemoryBytes() * 2;  // ours + Embree's (about as big)
+  if (s.srdh) b += s.srdh->MemoryBytes();
+  return b;
+}
+
+uint64_t SceneStore::MemoryInUse() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  uint64_t total = 0;
+  for (const auto& [id, e] : scenes_) total += SnapshotBytes(*e->Snapshot());
+  return total;
+}
+
+absl::StatusOr<size_t> SceneStore::Open() {
+  std::error_code ec;
+  fs::create_directories(fs::path(data_dir_) / "scenes", ec);
+  if (ec) return absl::InternalError(absl::StrCat(data_dir_, ": cannot create: ", ec.message()));
+  fs::remove_all(fs::path(data_dir_) / "staging", ec);  // torn uploads from before a crash
+  fs::create_directories(fs::path(data_dir_) / "staging", ec);
+  size_t loaded = 0;
+  for (const auto& e : fs::directory_iterator(fs::path(data_dir_) / "scenes", ec)) {
+    if (!e.is_directory()) continue;
+    std::string id = e.path().filename().string();
+    double ms = 0;
+    absl::StatusOr<std::shared_ptr<SceneEntry>> entry = LoadEntry(id, e.path().string(), &ms);
+    if (!entry.ok()) {
+      std::fprintf(stderr, "srdh-server: skipping stored scene %s: %s\n", id.c_str(), std::string(entry.status().message()).c_str());
+      continue;
+    }
+    std::lock_guard<std::mutex> lock(mu_);
+    scenes_[id] = *entry;
+    ++loaded;
+  }
+  return loaded;
+}
+
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::string& id, const std::string& dir, double* ms) {
+  auto t0 = std::chrono::steady_clock::now();
+  auto text = ReadFileBytes((fs::path(dir) / kManifest).string());
+  if (!text.ok()) return absl::DataLossError("no manifest (an upload that never finished)");
+  json m = json::parse(text->begin(), text->end(), nullptr, false);
+  if (m.is_discarded() || !m.contains("files") || m.value("id", "") != id) return absl::DataLossError("manifest unreadable");
+  std::vector<StoredFile> files;
+  for (const auto& f : m["files"]) files.push_back({f.value("path", ""), f.value("size", uint64_t{0})});
+  absl::StatusOr<std::string> hash = HashFiles((fs::path(dir) / "files").string(), files);
+  if (!hash.ok()) return hash.status();
+  if (*hash != id) return absl::DataLossError(absl::StrCat("content hash ", *hash, " does not match"));
+  std::string main = m.value("main_file", "");
+  absl::StatusOr<Scene> scene = main.empty() ? LoadRaw((fs::path(dir) / "files").string())
+                                             : LoadScene((fs::path(dir) / "files" / main).string());
+  if (!scene.ok()) return scene.status();
+  auto entry = std::make_shared<SceneEntry>(id, m.value("name", ""), dir);
+  entry->files = files;
+  entry->main_file = main;
+  entry->warnings = scene->warnings;
+  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
+  if (!snap.ok()) return snap.status();
+  entry->Publish(*snap);
+  if (absl::Status s = entry->LoadRaySet(); !s.ok())
+    std::fprintf(stderr, "srdh-server: scene %s: ray set dropped: %s\n", id.c_str(), std::string(s.message()).c_str());
+  *ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  return entry;
+}
+
+absl::StatusOr<std::unique_ptr<PendingUpload>> SceneStore::StartUpload() {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (scenes_.size() >= limits_.max_scenes)
+      return absl::ResourceExhaustedError(absl::StrCat("scene count limit: ", scenes_.size(), " scenes stored, --max-scenes is ", limits_.max_scenes));
+  }
+  std::string staging = (fs::path(data_dir_) / "staging" / absl::StrCat("upload-", ::getpid(), "-", upload_counter_++)).string();
+  std::error_code ec;
+  fs::create_directories(fs::path(staging) / "files", ec);
+  if (ec) return absl::InternalError(absl::StrCat(staging, ": ", ec.message()));
+  std::unique_ptr<PendingUpload> up(new PendingUpload((fs::path(staging) / "files").string(), limits_));
+  return up;
+}
+
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<PendingUpload> up, bool* already_stored) {
+  *already_stored = false;
+  if (!up->begun_) return absl::InvalidArgumentError("upload: no header");
+  if (!up->raw_) {
+    if (absl::Status s = up->CloseCurrent(); !s.ok()) return s;
+    // Zero-byte files at the end need no chunk.
+    while (up->current_ < up->files_.size() && up->files_[up->current_].size == 0) {
+      WriteFileAtomically((fs::path(up->staging_) / up->files_[up->current_].path).string(), {});
+      ++up->current_;
+    }
+    if (up->current_ < up->files_.size())
+      return absl::InvalidArgumentError(absl::StrCat("upload ended before file '", up->files_[up->current_].path, "' was sent"));
+  }
+  absl::StatusOr<std::string> id = HashFiles(up->staging_, up->files_);
+  if (!id.ok()) return id.status();
+  if (auto existing = Get(*id); existing.ok()) {
+    *already_stored = true;
+    return existing;
+  }
+  absl::StatusOr<Scene> scene = up->raw_ ? LoadRaw(up->staging_) : LoadScene((fs::path(up->staging_) / up->main_file_).string());
+  if (!scene.ok()) {
+    // Name the file as the client knows it, not our staging path.
+    std::string msg(scene.status().message());
+    size_t at = msg.find(up->staging_ + "/");
+    if (at != std::string::npos) msg.erase(at, up->staging_.size() + 1);
+    return absl::InvalidArgumentError(msg);
+  }
+  if (scene->TriangleCount() > limits_.max_triangles)
+    return absl::ResourceExhaustedError(absl::StrCat("triangle limit: ", scene->TriangleCount(), " triangles exceeds --max-triangles ", limits_.max_triangles));
+  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
+  if (!snap.ok()) return snap.status();
+  uint64_t need = SnapshotBytes(**snap);
+  if (MemoryInUse() + need > limits_.memory_budget_bytes)
+    return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs ", need, " bytes, ", MemoryInUse(),
+                                                     " of --memory-budget ", limits_.memory_budget_bytes, " are in use"));
+  // Durable: manifest written and synced, then the staging directory renamed into place.
+  std::string staging_root = fs::path(up->staging_).parent_path().string();
+  json manifest = {{"id", *id}, {"name", up->name_}, {"main_file", up->raw_ ? "" : up->main_file_}, {"files", json::array()}};
+  for (const StoredFile& f : up->files_) manifest["files"].push_back({{"path", f.path}, {"size", f.size}});
+  std::string text = manifest.dump(2);
+  if (absl::Status s = WriteFileAtomically((fs::path(staging_root) / kManifest).string(),
+                                           {reinterpret_cast<const uint8_t*>(text.data()), text.size()});
+      !s.ok())
+    return s;
+  for (const StoredFile& f : up->files_) SyncDir((fs::path(up->staging_) / f.path).parent_path().string());
+  SyncDir(staging_root);
+  std::string final_dir = (fs::path(data_dir_) / "scenes" / *id).string();
+  std::lock_guard<std::mutex> lock(mu_);
+  if (auto it = scenes_.find(*id); it != scenes_.end()) {  // a concurrent upload of the same content won
+    *already_stored = true;
+    return it->second;
+  }
+  if (::rename(staging_root.c_str(), final_dir.c_str()) != 0) return Errno("rename into the store");
+  SyncDir((fs::path(data_dir_) / "scenes").string());
+  up->staging_.clear();  // nothing left to clean up
+  auto entry = std::make_shared<SceneEntry>(*id, up->name_, final_dir);
+  entry->files = up->files_;
+  entry->main_file = up->raw_ ? "" : up->main_file_;
+  entry->warnings = (*snap)->scene->warnings;
+  entry->Publish(*snap);
+  scenes_[*id] = entry;
+  return entry;
+}
+
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& id) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  auto it = scenes_.find(id);
+  if (it == scenes_.end()) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found"));
+  return it->second;
+}
+
+std::vector<std::shared_ptr<SceneEntry>> SceneStore::List() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  std::vector<std::shared_ptr<SceneEntry>> out;
+  for (const auto& [id, e] : scenes_) out.push_back(e);
+  return out;
+}
+
+absl::Status SceneStore::Delete(const std::string& id) {
+  std::shared_ptr<SceneEntry> e;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = scenes_.find(id);
+    if (it == scenes_.end()) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found"));
+    e = it->second;
+    scenes_.erase(it);
+  }
+  // Rename first (atomic: the scene is gone from disk in one step), then remove.
+  std::string trash = (fs::path(data_dir_) / "staging" / absl::StrCat("deleted-", id, "-", upload_counter_++)).string();
+  if (::rename(e->dir().c_str(), trash.c_str()) != 0) return Errno("remove from the store");
+  SyncDir((fs::path(data_dir_) / "scenes").string());
+  std::error_code ec;
+  fs::remove_all(trash, ec);
+  return absl::OkStatus();
+}
+
+}  // namespace srdh::service

@@ -1,0 +1,159 @@
+// Scenes, their ray sets and their trees: content-addressed on disk, immutable snapshots in
+// memory.
+#pragma once
+
+#include <atomic>
+#include <cstdint>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <random>
+#include <span>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "core/bvh/bvh.h"
+#include "core/bvh/node.h"
+#include "core/embree/embree_scene.h"
+#include "core/rays/ray.h"
+#include "core/scene/scene.h"
+#include "service/limits.h"
+#include "service/stats.h"
+
+namespace srdh::service {
+
+/// One version of a scene's trees. Immutable once published: a query holds a shared_ptr to
+/// it for its own duration; a rebuild publishes a new one with one atomic swap.
+struct SceneSnapshot {
+  std::shared_ptr<const Scene> scene;
+  std::shared_ptr<const Bvh> sah;
+  std::shared_ptr<const EmbreeScene> embree;
+  std::shared_ptr<const Bvh> srdh;   ///< null until a rebuild has published one
+  uint64_t version = 1;
+  Kernel sah_kernel = Kernel::kFrontToBack;  ///< the SAH tree's best measured fixed order
+  bool auto_uses_srdh = false;       ///< what TREE_AUTO answers with
+  double sah_build_ms = 0;
+  std::shared_ptr<VersionStats> stats;
+};
+
+/// A file of an upload, as stored.
+struct StoredFile {
+  std::string path;
+  uint64_t size = 0;
+};
+
+/// A finished rebuild, for GetStats' history.
+struct RebuildRecord {
+  std::string job_id;
+  uint64_t version = 0;
+  int phase = 0;  ///< srdh.v1.Phase
+  uint64_t ray_set_size = 0;
+  double build_ms = 0;
+  double predicted_step_reduction = 0;
+  std::string error;
+};
+
+class SceneEntry {
+ public:
+  SceneEntry(std::string id, std::string name, std::string dir) : id_(std::move(id)), name_(std::move(name)), dir_(std::move(dir)) {}
+
+  const std::string& id() const { return id_; }
+  const std::string& name() const { return name_; }
+  const std::string& dir() const { return dir_; }
+
+  std::shared_ptr<const SceneSnapshot> Snapshot() const { return snapshot_.load(std::memory_order_acquire); }
+  void Publish(std::shared_ptr<const SceneSnapshot> s);
+  /// Every version's counters, oldest first.
+  std::vector<std::shared_ptr<VersionStats>> History() const;
+
+  /// Reservoir sampling (Vitter's algorithm R) into a set of at most `cap` rays; persists the
+  /// set (atomic write) and returns its size.
+  absl::StatusOr<uint64_t> AddRays(std::span<const Ray> rays, uint64_t cap);
+  std::vector<Ray> RaySetCopy() const;
+  uint64_t RaySetSize() const;
+  /// Rays offered since the last successful rebuild.
+  uint64_t RaysSinceBuild() const { return rays_since_build_.load(); }
+  void MarkBuilt() { rays_since_build_ = 0; }
+  absl::Status LoadRaySet();
+
+  void AddRebuildRecord(RebuildRecord r);
+  std::vector<RebuildRecord> Rebuilds() const;
+
+  std::vector<std::string> warnings;
+  std::vector<StoredFile> files;
+  std::string main_file;
+
+ private:
+  const std::string id_, name_, dir_;
+  std::atomic<std::shared_ptr<const SceneSnapshot>> snapshot_;
+  mutable std::mutex mu_;  // guards everything below
+  std::vector<std::shared_ptr<VersionStats>> history_;
+  std::vector<Ray> ray_set_;
+  uint64_t rays_seen_ = 0;
+  std::mt19937_64 rng_{0x5eed};
+  std::atomic<uint64_t> rays_since_build_{0};
+  std::vector<RebuildRecord> rebuilds_;
+};
+
+/// An upload in progress: files stream into a private staging directory; nothing is visible
+/// until Commit, which renames the finished directory into place.
+class PendingUpload {
+ public:
+  ~PendingUpload();
+  /// The header: which files follow (checked against the limits first).
+  absl::Status Begin(const std::string& main_file, std::vector<StoredFile> files, const std::string& name);
+  absl::Status BeginRaw(std::string positions, std::string indices, const std::string& name);
+  /// The next bytes of `path`, which must be the current or the next file of the header.
+  absl::Status Append(const std::string& path, const std::string& data);
+
+ private:
+  friend class SceneStore;
+  PendingUpload(std::string staging, const ServerLimits& limits) : staging_(std::move(staging)), limits_(limits) {}
+  absl::Status CloseCurrent();
+  std::string staging_;
+  const ServerLimits& limits_;
+  std::string name_, main_file_;
+  std::vector<StoredFile> files_;
+  size_t current_ = 0;      ///< index of the file being written
+  uint64_t written_ = 0;    ///< bytes of the current file so far
+  int fd_ = -1;
+  bool raw_ = false, begun_ = false;
+};
+
+class SceneStore {
+ public:
+  SceneStore(std::string data_dir, ServerLimits limits) : data_dir_(std::move(data_dir)), limits_(limits) {}
+
+  /// Creates the layout, removes torn uploads, and loads every stored scene (each checked
+  /// against its content hash). Returns how many scenes were loaded.
+  absl::StatusOr<size_t> Open();
+
+  absl::StatusOr<std::unique_ptr<PendingUpload>> StartUpload();
+  /// Hashes, loads and validates the upload, builds its trees, and makes it durable (fsync,
+  /// rename). The same content again returns the stored entry with `already_stored`.
+  absl::StatusOr<std::shared_ptr<SceneEntry>> Commit(std::unique_ptr<PendingUpload> upload, bool* already_stored);
+
+  absl::StatusOr<std::shared_ptr<SceneEntry>> Get(const std::string& id) const;
+  std::vector<std::shared_ptr<SceneEntry>> List() const;
+  absl::Status Delete(const std::string& id);
+
+  const ServerLimits& limits() const { return limits_; }
+  uint64_t MemoryInUse() const;
+
+ private:
+  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const std::string& dir, double* ms);
+  std::string data_dir_;
+  ServerLimits limits_;
+  mutable std::mutex mu_;
+  std::map<std::string, std::shared_ptr<SceneEntry>> scenes_;
+  std::atomic<uint64_t> upload_counter_{0};
+};
+
+/// The snapshot of a freshly loaded scene: SAH tree, Embree scene, version 1.
+absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene);
+
+/// Bytes a snapshot holds (scene, trees; Embree's BVH estimated like ours).
+uint64_t SnapshotBytes(const SceneSnapshot& s);
+
+}  // namespace srdh::service

@@ -1,0 +1,317 @@
+#include "service/srdh_service.h"
+
+#include <chrono>
+#include <limits>
+
+#include "absl/strings/str_cat.h"
+#include "core/bvh/traverse.h"
+#include "core/embree/device.h"
+#include "core/trace.h"
+#include "service/convert.h"
+
+namespace srdh::service {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+absl::Status CheckBatch(size_t rays, const ServerLimits& limits) {
+  if (rays > limits.max_rays_per_batch)
+    return absl::ResourceExhaustedError(absl::StrCat("rays per batch limit: ", rays, " rays exceeds --max-rays-per-batch ", limits.max_rays_per_batch));
+  return absl::OkStatus();
+}
+
+absl::Status Cancelled(grpc::ServerContext* ctx) {
+  if (ctx && ctx->IsCancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
+  return absl::OkStatus();
+}
+
+}  // namespace
+
+grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerReader<v1::UploadSceneChunk>* reader, v1::SceneInfo* out) {
+  absl::StatusOr<std::unique_ptr<PendingUpload>> up = store_.StartUpload();
+  if (!up.ok()) return ToGrpc(up.status());
+  v1::UploadSceneChunk chunk;
+  bool first = true;
+  while (reader->Read(&chunk)) {
+    absl::Status s;
+    if (first) {
+      if (!chunk.has_header()) return ToGrpc(absl::InvalidArgumentError("the first chunk must be the header"));
+      const v1::UploadHeader& h = chunk.header();
+      if (h.files_size() == 0 && !h.positions().empty()) {
+        s = (*up)->BeginRaw(h.positions(), h.indices(), h.name());
+      } else {
+        std::vector<StoredFile> files;
+        for (const auto& f : h.files()) files.push_back({f.path(), f.size()});
+        s = (*up)->Begin(h.main_file(), std::move(files), h.name());
+      }
+      first = false;
+    } else if (chunk.has_data()) {
+      s = (*up)->Append(chunk.data().path(), chunk.data().data());
+    } else {
+      s = absl::InvalidArgumentError("a header after the first chunk");
+    }
+    if (!s.ok()) return ToGrpc(s);
+    if (absl::Status c = Cancelled(ctx); !c.ok()) return ToGrpc(c);
+  }
+  if (first) return ToGrpc(absl::InvalidArgumentError("empty upload: no header"));
+  bool already = false;
+  absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Commit(std::move(*up), &already);
+  if (!e.ok()) return ToGrpc(e.status());
+  FillSceneInfo(**e, out);
+  out->set_already_stored(already);
+  return grpc::Status::OK;
+}
+
+grpc::Status SrdhService::ListScenes(grpc::ServerContext*, const v1::ListScenesRequest*, v1::ListScenesResponse* out) {
+  for (const auto& e : store_.List()) FillSceneInfo(*e, out->add_scenes());
+  return grpc::Status::OK;
+}
+
+grpc::Status SrdhService::GetScene(grpc::ServerContext*, const v1::GetSceneRequest* req, v1::SceneInfo* out) {
+  auto e = store_.Get(req->scene_id());
+  if (!e.ok()) return ToGrpc(e.status());
+  FillSceneInfo(**e, out);
+  return grpc::Status::OK;
+}
+
+grpc::Status SrdhService::DeleteScene(grpc::ServerContext*, const v1::DeleteSceneRequest* req, v1::DeleteSceneResponse*) {
+  return ToGrpc(store_.Delete(req->scene_id()));
+}
+
+absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out) {
+  auto t0 = Clock::now();
+  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id());
+  if (!entry.ok()) return entry.status();
+  if (req.rays().size() / sizeof(Ray) > store_.limits().max_rays_per_batch) return CheckBatch(req.rays().size() / sizeof(Ray), store_.limits());
+  absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
+  if (!rays.ok()) return rays.status();
+  std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call
+  v1::Tree tree = req.tree();
+  if (tree == v1::TREE_AUTO) tree = snap->auto_uses_srdh ? v1::TREE_SRDH : v1::TREE_SAH;
+  if (tree == v1::TREE_SRDH && !snap->srdh)
+    return absl::FailedPreconditionError(absl::StrCat("scene ", req.scene_id(), " has no SRDH tree yet (SubmitRays, then Rebuild)"));
+  std::optional<Kernel> kernel = req.tree() == v1::TREE_AUTO ? std::optional<Kernel>(snap->sah_kernel) : ToKernel(req.kernel());
+  if (!kernel) return absl::InvalidArgumentError(absl::StrCat("kernel: unknown value ", static_cast<int>(req.kernel())));
+  if (tree != v1::TREE_SAH && tree != v1::TREE_SRDH && tree != v1::TREE_EMBREE)
+    return absl::InvalidArgumentError(absl::StrCat("tree: unknown value ", static_cast<int>(req.tree())));
+  if (req.want_steps() && tree == v1::TREE_EMBREE) return absl::InvalidArgumentError("want_steps: Embree's traversal is not counted");
+  int threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
+  std::vector<uint8_t> occ(rays->size());
+  std::vector<uint32_t> steps(req.want_steps() ? rays->size() : 0);
+  TraceStats st;
+  TreeCounters* counters;
+  if (tree == v1::TREE_EMBREE) {
+    st = TraceOccludedEmbree(*snap->embree, *rays, EmbreeVariant::kOccluded1M, threads, occ.data());
+    counters = &snap->stats->embree;
+  } else {
+    const Bvh& bvh = tree == v1::TREE_SRDH ? *snap->srdh : *snap->sah;
+    TraceOptions to{.kernel = tree == v1::TREE_SRDH ? Kernel::kStored : *kernel, .seed = req.batch() + 1, .threads = threads};
+    st = TraceOccluded(bvh, *snap->scene, *rays, to, occ.data(), steps.empty() ? nullptr : steps.data());
+    counters = tree == v1::TREE_SRDH ? &snap->stats->srdh : &snap->stats->sah;
+  }
+  if (absl::Status c = Cancelled(ctx); !c.ok()) return c;
+  out->set_occluded(PackBits(occ));
+  out->set_batch(req.batch());
+  out->set_ray_count(static_cast<uint32_t>(rays->size()));
+  out->set_occluded_count(st.occluded);
+  out->set_traversal_steps(st.counters.traversal_steps);
+  for (uint32_t s : steps) out->add_steps(s);
+  out->set_version(snap->version);
+  out->set_tree(tree);
+  counters->Record(st.rays, st.occluded, st.counters.traversal_steps,
+                   std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - t0).count());
+  double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
+  if (fraction > 0 && !rays->empty()) {
+    size_t stride = std::max<size_t>(1, static_cast<size_t>(1.0 / std::min(1.0, fraction)));
+    std::vector<Ray> sample;
+    for (size_t i = req.batch() % stride; i < rays->size(); i += stride) sample.push_back((*rays)[i]);
+    if ((*entry)->AddRays(sample, store_.limits().ray_set_cap).ok()) MaybeAutoRebuild(*entry);
+  }
+  return absl::OkStatus();
+}
+
+grpc::Status SrdhService::Occluded(grpc::ServerContext* ctx, const v1::OccludedRequest* req, v1::OccludedResponse* out) {
+  return ToGrpc(AnswerOccluded(ctx, *req, out));
+}
+
+grpc::Status SrdhService::OccludedStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::OccludedResponse, v1::OccludedRequest>* stream) {
+  v1::OccludedRequest req;
+  std::string scene;
+  while (stream->Read(&req)) {
+    if (req.scene_id().empty()) req.set_scene_id(scene);  // later batches may leave it out
+    scene = req.scene_id();
+    v1::OccludedResponse out;
+    absl::Status s = AnswerOccluded(ctx, req, &out);
+    if (!s.ok()) return ToGrpc(absl::Status(s.code(), absl::StrCat("batch ", req.batch(), ": ", s.message())));
+    if (!stream->Write(out)) break;
+  }
+  return grpc::Status::OK;
+}
+
+absl::Status SrdhService::AnswerIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out) {
+  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id());
+  if (!entry.ok()) return entry.status();
+  if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
+  absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
+  if (!rays.ok()) return rays.status();
+  std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();
+  EnableFlushToZero();
+  TraversalCounters c;
+  for (const Ray& r : *rays) {
+    Hit h = srdh::Intersect(*snap->sah, *snap->scene, r, c);
+    v1::HitRecord* rec = out->add_hits();
+    if (!h.Valid()) {
+      rec->set_t(std::numeric_limits<float>::infinity());
+      rec->set_triangle(Hit::kNone);
+      continue;
+    }
+    rec->set_t(h.t);
+    rec->set_triangle(h.triangle);
+    rec->set_u(h.u);
+    rec->set_v(h.v);
+    Vec3 n = Normalize(Cross(snap->scene->Vertex(h.triangle, 1) - snap->scene->Vertex(h.triangle, 0),
+                             snap->scene->Vertex(h.triangle, 2) - snap->scene->Vertex(h.triangle, 0)));
+    rec->add_normal(n.x), rec->add_normal(n.y), rec->add_normal(n.z);
+  }
+  out->set_batch(req.batch());
+  return Cancelled(ctx);
+}
+
+grpc::Status SrdhService::Intersect(grpc::ServerContext* ctx, const v1::IntersectRequest* req, v1::IntersectResponse* out) {
+  return ToGrpc(AnswerIntersect(ctx, *req, out));
+}
+
+grpc::Status SrdhService::IntersectStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::IntersectResponse, v1::IntersectRequest>* stream) {
+  v1::IntersectRequest req;
+  std::string scene;
+  while (stream->Read(&req)) {
+    if (req.scene_id().empty()) req.set_scene_id(scene);
+    scene = req.scene_id();
+    v1::IntersectResponse out;
+    absl::Status s = AnswerIntersect(ctx, req, &out);
+    if (!s.ok()) return ToGrpc(absl::Status(s.code(), absl::StrCat("batch ", req.batch(), ": ", s.message())));
+    if (!stream->Write(out)) break;
+  }
+  return grpc::Status::OK;
+}
+
+void SrdhService::MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e) {
+  if (!options_.auto_rebuild || rebuilds_.Busy(e->id())) return;
+  uint64_t size = e->RaySetSize(), fresh = e->RaysSinceBuild();
+  if (fresh >= std::max<uint64_t>(options_.auto_rebuild_min_rays, size / 4)) rebuilds_.Start(e).IgnoreError();
+}
+
+grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReader<v1::SubmitRaysRequest>* reader, v1::SubmitRaysResponse* out) {
+  v1::SubmitRaysRequest req;
+  std::shared_ptr<SceneEntry> entry;
+  uint64_t accepted = 0, size = 0, index = 0;
+  // Validate every message before any is applied? Each message is applied whole or not at
+  // all; a bad one ends the call, naming it, and the ones before it stay in.
+  while (reader->Read(&req)) {
+    if (!entry || (!req.scene_id().empty() && req.scene_id() != entry->id())) {
+      absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req.scene_id());
+      if (!e.ok()) return ToGrpc(e.status());
+      entry = *e;
+    }
+    if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return ToGrpc(s);
+    absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), absl::StrCat("message ", index, " rays").c_str());
+    if (!rays.ok()) return ToGrpc(rays.status());
+    absl::StatusOr<uint64_t> n = entry->AddRays(*rays, store_.limits().ray_set_cap);
+    if (!n.ok()) return ToGrpc(n.status());
+    accepted += rays->size();
+    size = *n;
+    ++index;
+    if (absl::Status c = Cancelled(ctx); !c.ok()) return ToGrpc(c);
+  }
+  if (!entry) return ToGrpc(absl::InvalidArgumentError("scene_id: no message named a scene"));
+  out->set_accepted(accepted);
+  out->set_ray_set_size(size);
+  out->set_capacity(store_.limits().ray_set_cap);
+  MaybeAutoRebuild(entry);
+  return grpc::Status::OK;
+}
+
+grpc::Status SrdhService::Rebuild(grpc::ServerContext*, const v1::RebuildRequest* req, v1::RebuildResponse* out) {
+  absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req->scene_id());
+  if (!e.ok()) return ToGrpc(e.status());
+  absl::StatusOr<std::string> job = rebuilds_.Start(*e);
+  if (!job.ok()) return ToGrpc(job.status());
+  out->set_job_id(*job);
+  return grpc::Status::OK;
+}
+
+grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::WatchRebuildRequest* req, grpc::ServerWriter<v1::RebuildStatus>* writer) {
+  uint64_t seen = std::numeric_limits<uint64_t>::max();
+  double last_progress = -1;
+  for (;;) {
+    if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "watch cancelled");
+    absl::StatusOr<JobStatus> s = rebuilds_.Wait(req->job_id(), seen, Clock::now() + std::chrono::milliseconds(250));
+    if (!s.ok()) return ToGrpc(s.status());
+    if (s->seq != seen || s->progress != last_progress) {
+      v1::RebuildStatus m;
+      m.set_job_id(s->job_id);
+      m.set_scene_id(s->scene_id);
+      m.set_phase(static_cast<v1::Phase>(s->phase));
+      m.set_progress(s->progress);
+      m.set_eta_seconds(s->eta_seconds);
+      m.set_ray_set_size(s->ray_set_size);
+      m.set_predicted_step_reduction(s->predicted_step_reduction);
+      m.set_version(s->version);
+      m.set_error(s->error);
+      m.set_all_hits_ms(s->all_hits_ms);
+      m.set_build_ms(s->build_ms);
+      if (!writer->Write(m)) return grpc::Status::OK;
+      seen = s->seq;
+      last_progress = s->progress;
+    }
+    if (s->Final()) return grpc::Status::OK;
+  }
+}
+
+void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse* out) const {
+  for (const auto& e : store_.List()) {
+    if (!scene_id.empty() && e->id() != scene_id) continue;
+    v1::SceneStats* ss = out->add_scenes();
+    ss->set_scene_id(e->id());
+    for (const auto& vs : e->History()) {
+      for (auto [name, c] : {std::pair{"sah", &vs->sah}, std::pair{"srdh", &vs->srdh}, std::pair{"embree", &vs->embree}}) {
+        uint64_t q = c->queries.load();
+        if (q == 0) continue;
+        v1::TreeStats* t = ss->add_trees();
+        uint64_t rays = c->rays.load(), occ = c->occluded.load(), steps = c->traversal_steps.load(), ns = c->busy_ns.load();
+        t->set_version(vs->version);
+        t->set_tree(name);
+        t->set_queries(q);
+        t->set_rays(rays);
+        t->set_occluded(occ);
+        t->set_occluded_fraction(rays ? double(occ) / rays : 0);
+        t->set_traversal_steps(steps);
+        t->set_steps_per_ray(rays ? double(steps) / rays : 0);
+        t->set_rays_per_second(ns ? rays / (ns / 1e9) : 0);
+        t->mutable_latency()->set_p50_ms(c->latency.QuantileMs(0.5));
+        t->mutable_latency()->set_p90_ms(c->latency.QuantileMs(0.9));
+        t->mutable_latency()->set_p99_ms(c->latency.QuantileMs(0.99));
+      }
+    }
+    for (const RebuildRecord& r : e->Rebuilds()) {
+      v1::RebuildRecord* rr = ss->add_rebuilds();
+      rr->set_job_id(r.job_id);
+      rr->set_version(r.version);
+      rr->set_phase(static_cast<v1::Phase>(r.phase));
+      rr->set_ray_set_size(r.ray_set_size);
+      rr->set_build_ms(r.build_ms);
+      rr->set_predicted_step_reduction(r.predicted_step_reduction);
+      rr->set_error(r.error);
+    }
+  }
+}
+
+grpc::Status SrdhService::GetStats(grpc::ServerContext*, const v1::GetStatsRequest* req, v1::GetStatsResponse* out) {
+  if (!req->scene_id().empty()) {
+    if (auto e = store_.Get(req->scene_id()); !e.ok()) return ToGrpc(e.status());
+  }
+  CollectStats(req->scene_id(), out);
+  return grpc::Status::OK;
+}
+
+}  // namespace srdh::service
