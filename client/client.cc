@@ -238,10 +238,14 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     ++sent;
     return stream->Write(req);
   };
-  bool ok = true;
+  bool ok = true, writes_done = false;
+  auto finish_writes = [&] {
+    if (!writes_done) stream->WritesDone();
+    writes_done = true;
+  };
   while (received < batches && ok) {
     while (ok && sent < batches && sent - received < static_cast<size_t>(std::max(1, in_flight))) ok = send();
-    if (sent == batches) stream->WritesDone();
+    if (sent == batches) finish_writes();
     v1::OccludedResponse r;
     if (!stream->Read(&r)) break;
     if (r.batch() != received) return absl::InternalError(absl::StrCat("answer for batch ", r.batch(), " arrived when ", received, " was due"));
@@ -252,7 +256,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     out.tree = r.tree();
     ++received;
   }
-  if (sent < batches || received < batches) stream->WritesDone();
+  finish_writes();
   absl::Status s = FromGrpc(stream->Finish());
   if (!s.ok()) return s;
   if (received < batches) return absl::InternalError("stream ended early");

@@ -4,7 +4,7 @@ function(srdh_test name)
   add_executable(${name} ${ARGN})
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   target_link_libraries(${name} PRIVATE srdh_core GTest::gtest_main GTest::gmock)
-  add_dependencies(${name} bundled_scenes srdh-tool)
+  add_dependencies(${name} bundled_scenes srdh-tool srdh-server srdh)
   add_test(NAME ${name} COMMAND ${name})
   if(DEFINED ENV{SRDH_SCENES})
     set(scenes "$ENV{SRDH_SCENES}")
@@ -12,7 +12,7 @@ function(srdh_test name)
     set(scenes "${SRDH_SCENES}")
   endif()
   set_tests_properties(${name} PROPERTIES
-    ENVIRONMENT "SRDH_SCENES=${scenes};SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES};SRDH_TOOL=$<TARGET_FILE:srdh-tool>"
+    ENVIRONMENT "SRDH_SCENES=${scenes};SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES};SRDH_TOOL=$<TARGET_FILE:srdh-tool>;SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_CLI=$<TARGET_FILE:srdh>;SRDH_TOOLS_DIR=${CMAKE_SOURCE_DIR}/.tools"
     TIMEOUT 600)
 endfunction()
 
@@ -24,5 +24,8 @@ srdh_test(ray_io_test core/rays/ray_io_test.cc)
 srdh_test(shadow_rays_test core/rays/shadow_rays_test.cc)
 srdh_test(srdh_builder_test core/srdh/srdh_builder_test.cc)
 srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
+
+srdh_test(server_test service/server_test.cc)
+target_link_libraries(server_test PRIVATE srdh_client)
 
 add_subdirectory(bench)

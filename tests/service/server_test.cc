@@ -1,0 +1,353 @@
+// srdh-server as a real process on loopback, driven through the client library.
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <cmath>
+#include <limits>
+#include <thread>
+
+#include "client/client.h"
+#include "core/rays/ray_io.h"
+#include "server_process.h"
+#include "test_env.h"
+
+namespace srdh {
+namespace {
+
+using ::testing::HasSubstr;
+using srdh::testing::ServerProcess;
+using srdh::testing::TempDir;
+
+std::string Bytes(const std::vector<Ray>& rays) {
+  return std::string(reinterpret_cast<const char*>(rays.data()), rays.size() * sizeof(Ray));
+}
+
+std::string RefRays(const std::string& scene) {
+  return *client::ReadFile(srdh::testing::SharedScenes() + "/" + scene + "/ref64.rays");
+}
+
+/// Answers that differ from ref64.occ on rays not marked ambiguous.
+size_t WrongAnswers(const std::string& scene, const std::vector<uint8_t>& occ) {
+  std::string dir = srdh::testing::SharedScenes() + "/" + scene;
+  std::vector<uint8_t> ref = *ReadOccFile(dir + "/ref64.occ"), dc = *ReadFileBytes(dir + "/ref64.dc");
+  EXPECT_EQ(ref.size(), occ.size());
+  size_t wrong = 0;
+  for (size_t i = 0; i < ref.size() && i < occ.size(); ++i) wrong += !dc[i] && occ[i] != ref[i];
+  return wrong;
+}
+
+std::vector<uint8_t> Unpack(const v1::OccludedResponse& r) {
+  std::vector<uint8_t> out(r.ray_count());
+  for (size_t i = 0; i < out.size(); ++i) out[i] = client::Bit(r.occluded(), i);
+  return out;
+}
+
+TEST(ServerTest, EverySharedSceneOnEveryTreeMatchesTheReference) {
+  TempDir dir;
+  ServerProcess server(dir / "data");
+  client::Client c(server.Address());
+  for (const std::string& scene : srdh::testing::SharedSceneNames()) {
+    SCOPED_TRACE(scene);
+    absl::StatusOr<v1::SceneInfo> info = c.Upload(srdh::testing::SharedScenes() + "/" + scene);
+    ASSERT_TRUE(info.ok()) << info.status();
+    EXPECT_EQ(info->scene_id().size(), 64u);
+    EXPECT_GT(info->triangles(), 1000u);
+    EXPECT_FALSE(info->already_stored());
+    std::string rays = RefRays(scene);
+    for (v1::Tree tree : {v1::TREE_AUTO, v1::TREE_SAH, v1::TREE_EMBREE}) {
+      auto r = c.Occluded(info->scene_id(), rays, tree, v1::KERNEL_BACK_TO_FRONT);
+      ASSERT_TRUE(r.ok()) << r.status();
+      EXPECT_EQ(WrongAnswers(scene, Unpack(*r)), 0u) << "tree " << tree;
+    }
+    // Train on the reference rays themselves, then ask the SRDH tree, streamed.
+    ASSERT_TRUE(c.SubmitRays(info->scene_id(), rays).ok());
+    auto job = c.Rebuild(info->scene_id());
+    ASSERT_TRUE(job.ok()) << job.status();
+    auto done = c.WatchRebuild(*job, nullptr);
+    ASSERT_TRUE(done.ok()) << done.status();
+    // An automatic rebuild may have started first and been superseded by ours.
+    ASSERT_EQ(done->phase(), v1::PHASE_DONE) << done->error();
+    auto s = c.OccludedStreamed(info->scene_id(), rays, 1000, 3, v1::TREE_SRDH);
+    ASSERT_TRUE(s.ok()) << s.status();
+    EXPECT_EQ(s->tree, v1::TREE_SRDH);
+    EXPECT_EQ(WrongAnswers(scene, s->occluded), 0u);
+  }
+  auto list = c.ListScenes();
+  ASSERT_TRUE(list.ok());
+  EXPECT_EQ(list->size(), srdh::testing::SharedSceneNames().size());
+  // Uploading the same scene again is idempotent.
+  auto again = c.Upload(srdh::testing::SharedScenes() + "/sponza-dabrovic");
+  ASSERT_TRUE(again.ok());
+  EXPECT_TRUE(again->already_stored());
+  EXPECT_EQ(c.ListScenes()->size(), list->size());
+}
+
+TEST(ServerTest, RebuildWhileAnotherClientQueries) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+  client::Client c(server.Address());
+  std::string scene = "bedroom";
+  auto info = c.Upload(srdh::testing::SharedScenes() + "/" + scene);
+  ASSERT_TRUE(info.ok()) << info.status();
+  std::string rays = RefRays(scene);
+  auto before = c.Occluded(info->scene_id(), rays, v1::TREE_AUTO, v1::KERNEL_FRONT_TO_BACK, true);
+  ASSERT_TRUE(before.ok());
+  EXPECT_EQ(before->version(), 1u);
+  std::atomic<bool> stop{false};
+  std::atomic<int> queries{0}, errors{0}, wrong{0};
+  std::thread reader([&] {
+    client::Client other(server.Address());
+    while (!stop) {
+      auto r = other.Occluded(info->scene_id(), rays, v1::TREE_AUTO);
+      if (!r.ok()) { ++errors; continue; }
+      if (WrongAnswers(scene, Unpack(*r)) != 0) ++wrong;
+      ++queries;
+    }
+  });
+  ASSERT_TRUE(c.SubmitRays(info->scene_id(), rays).ok());
+  auto job = c.Rebuild(info->scene_id());
+  ASSERT_TRUE(job.ok());
+  std::vector<v1::Phase> phases;
+  auto done = c.WatchRebuild(*job, [&](const v1::RebuildStatus& s) { phases.push_back(s.phase()); });
+  while (queries < 5) std::this_thread::sleep_for(std::chrono::milliseconds(10));
+  stop = true;
+  reader.join();
+  ASSERT_TRUE(done.ok()) << done.status();
+  EXPECT_EQ(done->phase(), v1::PHASE_DONE);
+  EXPECT_GT(done->predicted_step_reduction(), 0.0);
+  EXPECT_THAT(phases, ::testing::Contains(v1::PHASE_BUILDING));
+  EXPECT_EQ(errors, 0);
+  EXPECT_EQ(wrong, 0);
+  auto after = c.Occluded(info->scene_id(), rays, v1::TREE_AUTO, v1::KERNEL_FRONT_TO_BACK, true);
+  ASSERT_TRUE(after.ok());
+  EXPECT_EQ(after->version(), 2u);
+  EXPECT_EQ(after->tree(), v1::TREE_SRDH);
+  EXPECT_EQ(after->occluded(), before->occluded());
+  EXPECT_LT(after->traversal_steps(), before->traversal_steps()) << "steps per ray go down on the training rays";
+  // Statistics know both versions and the rebuild.
+  auto stats = c.Stats(info->scene_id());
+  ASSERT_TRUE(stats.ok());
+  ASSERT_EQ(stats->scenes_size(), 1);
+  bool v1_seen = false, v2_seen = false;
+  for (const auto& t : stats->scenes(0).trees()) {
+    v1_seen |= t.version() == 1 && t.queries() > 0;
+    v2_seen |= t.version() == 2 && t.tree() == "srdh" && t.queries() > 0;
+    EXPECT_GT(t.latency().p50_ms(), 0.0);
+    EXPECT_LE(t.latency().p50_ms(), t.latency().p99_ms());
+  }
+  EXPECT_TRUE(v1_seen && v2_seen);
+  ASSERT_EQ(stats->scenes(0).rebuilds_size(), 1);
+  EXPECT_EQ(stats->scenes(0).rebuilds(0).version(), 2u);
+}
+
+TEST(ServerTest, NewerRebuildSupersedesOlder) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+  client::Client c(server.Address());
+  auto info = c.Upload(srdh::testing::SharedScenes() + "/bedroom");
+  ASSERT_TRUE(info.ok());
+  ASSERT_TRUE(c.SubmitRays(info->scene_id(), RefRays("bedroom")).ok());
+  auto first = c.Rebuild(info->scene_id());
+  auto second = c.Rebuild(info->scene_id());
+  ASSERT_TRUE(first.ok() && second.ok());
+  auto a = c.WatchRebuild(*first, nullptr);
+  auto b = c.WatchRebuild(*second, nullptr);
+  ASSERT_TRUE(a.ok() && b.ok());
+  EXPECT_EQ(a->phase(), v1::PHASE_CANCELLED);
+  EXPECT_THAT(a->error(), HasSubstr("superseded"));
+  EXPECT_EQ(b->phase(), v1::PHASE_DONE);
+  EXPECT_EQ(c.GetScene(info->scene_id())->version(), 2u);
+}
+
+TEST(ServerTest, RestartKeepsFinishedScenesAndDropsTornUploads) {
+  TempDir dir;
+  ServerProcess server(dir / "data");
+  std::string room_id, sponza_id;
+  {
+    client::Client c(server.Address());
+    room_id = c.Upload(srdh::testing::BundledScenes() + "/room")->scene_id();
+    sponza_id = c.Upload(srdh::testing::SharedScenes() + "/sponza-dabrovic")->scene_id();
+    ASSERT_TRUE(c.SubmitRays(sponza_id, RefRays("sponza-dabrovic")).ok());
+  }
+  EXPECT_EQ(server.Restart(), 0) << "SIGTERM exits cleanly";
+  {
+    client::Client c(server.Address());
+    auto list = c.ListScenes();
+    ASSERT_TRUE(list.ok());
+    EXPECT_EQ(list->size(), 2u);
+    auto sponza = c.GetScene(sponza_id);
+    ASSERT_TRUE(sponza.ok());
+    EXPECT_EQ(sponza->ray_set_size(), 4096u) << "the ray set survives";
+    auto r = c.Occluded(sponza_id, RefRays("sponza-dabrovic"), v1::TREE_SAH);
+    ASSERT_TRUE(r.ok());
+    EXPECT_EQ(WrongAnswers("sponza-dabrovic", Unpack(*r)), 0u);
+    // Start uploading the bedroom and kill -9 the server halfway.
+    grpc::ClientContext ctx;
+    v1::SceneInfo out;
+    auto writer = c.stub().UploadScene(&ctx, &out);
+    v1::UploadSceneChunk head;
+    head.mutable_header()->set_main_file("scene.obj");
+    auto* f = head.mutable_header()->add_files();
+    f->set_path("scene.obj");
+    f->set_size(17284391);
+    ASSERT_TRUE(writer->Write(head));
+    std::string data = *client::ReadFile(srdh::testing::SharedScenes() + "/bedroom/scene.obj");
+    v1::UploadSceneChunk chunk;
+    chunk.mutable_data()->set_path("scene.obj");
+    chunk.mutable_data()->set_data(data.substr(0, 8 << 20));
+    ASSERT_TRUE(writer->Write(chunk));
+    std::this_thread::sleep_for(std::chrono::milliseconds(300));
+    EXPECT_EQ(server.Stop(SIGKILL), -SIGKILL);
+    writer->WritesDone();
+    EXPECT_FALSE(writer->Finish().ok());
+  }
+  server.Start();
+  client::Client c(server.Address());
+  auto list = c.ListScenes();
+  ASSERT_TRUE(list.ok());
+  std::vector<std::string> ids;
+  for (const auto& s : *list) ids.push_back(s.scene_id());
+  EXPECT_THAT(ids, ::testing::UnorderedElementsAre(room_id, sponza_id));
+  EXPECT_TRUE(std::filesystem::is_empty(dir.path() / "data" / "staging")) << "torn upload cleaned away";
+  // A corrupted stored file is detected by its content hash and not served.
+  server.Stop(SIGTERM);
+  std::filesystem::path obj = dir.path() / "data" / "scenes" / sponza_id / "files" / "scene.obj";
+  {
+    std::fstream f(obj, std::ios::in | std::ios::out | std::ios::binary);
+    f.seekp(1000);
+    f.put('#');  // same size, different content
+  }
+  server.Start();
+  client::Client c2(server.Address());
+  EXPECT_EQ(c2.GetScene(sponza_id).status().code(), absl::StatusCode::kNotFound);
+  EXPECT_TRUE(c2.GetScene(room_id).ok());
+  EXPECT_THAT(server.Log(), HasSubstr("does not match"));
+}
+
+class BadInputTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    server_ = std::make_unique<ServerProcess>(dir_ / "data", std::vector<std::string>{"--max-rays-per-batch", "5000", "--max-scene-mib", "8", "--auto-rebuild", "false"});
+    c_ = std::make_unique<client::Client>(server_->Address());
+    auto info = c_->Upload(srdh::testing::SharedScenes() + "/sponza-dabrovic");
+    ASSERT_TRUE(info.ok()) << info.status();
+    id_ = info->scene_id();
+  }
+  void ExpectError(const absl::Status& s, absl::StatusCode code, const std::string& text) {
+    EXPECT_EQ(s.code(), code) << s;
+    EXPECT_THAT(std::string(s.message()), HasSubstr(text));
+  }
+  /// Nothing stored was lost or changed by the bad calls.
+  void TearDown() override {
+    if (!c_) return;
+    auto r = c_->Occluded(id_, RefRays("sponza-dabrovic"), v1::TREE_SAH);
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_EQ(WrongAnswers("sponza-dabrovic", Unpack(*r)), 0u);
+    EXPECT_EQ(c_->ListScenes()->size(), 1u);
+    EXPECT_EQ(server_->pid() > 0 && kill(server_->pid(), 0) == 0, true) << "server still running";
+  }
+  TempDir dir_;
+  std::unique_ptr<ServerProcess> server_;
+  std::unique_ptr<client::Client> c_;
+  std::string id_;
+};
+
+TEST_F(BadInputTest, Queries) {
+  std::vector<Ray> rays(10, Ray{{0, 1, 0}, 0, {0, 1, 0}, 10});
+  rays[3].dir.y = std::numeric_limits<float>::quiet_NaN();
+  ExpectError(c_->Occluded(id_, Bytes(rays)).status(), absl::StatusCode::kInvalidArgument, "rays: ray 3: direction is NaN");
+  rays[3].dir.y = 1;
+  rays[7].tmin = 20;
+  ExpectError(c_->Occluded(id_, Bytes(rays)).status(), absl::StatusCode::kInvalidArgument, "ray 7: tmin is greater than tmax");
+  ExpectError(c_->Occluded(id_, std::string(33, '\0')).status(), absl::StatusCode::kInvalidArgument, "not a whole number of 32-byte rays");
+  ExpectError(c_->Occluded("nope", Bytes({})).status(), absl::StatusCode::kNotFound, "scene 'nope' not found");
+  std::vector<Ray> many(6000, Ray{{0, 1, 0}, 0, {0, 1, 0}, 10});
+  ExpectError(c_->Occluded(id_, Bytes(many)).status(), absl::StatusCode::kResourceExhausted, "--max-rays-per-batch 5000");
+  ExpectError(c_->Occluded(id_, Bytes({}), v1::TREE_SRDH).status(), absl::StatusCode::kFailedPrecondition, "no SRDH tree yet");
+  ExpectError(c_->Occluded(id_, Bytes({}), v1::TREE_EMBREE, v1::KERNEL_FRONT_TO_BACK, true).status(),
+              absl::StatusCode::kInvalidArgument, "want_steps");
+  ExpectError(c_->Occluded(id_, Bytes({}), static_cast<v1::Tree>(9)).status(), absl::StatusCode::kInvalidArgument, "tree");
+  rays[7].tmin = 0;
+  rays[2].org.x = std::numeric_limits<float>::infinity();
+  std::string good = RefRays("sponza-dabrovic").substr(0, 32 * 3000);
+  auto stream = c_->OccludedStreamed(id_, good + Bytes(rays), 3000, 2);
+  ExpectError(stream.status(), absl::StatusCode::kInvalidArgument, "batch 1: rays: ray 2: origin is NaN or infinite");
+  ExpectError(c_->Intersect(id_, Bytes(rays)).status(), absl::StatusCode::kInvalidArgument, "ray 2");
+  ExpectError(c_->Intersect("nope", Bytes({})).status(), absl::StatusCode::kNotFound, "nope");
+  // Deadlines are honoured.
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::microseconds(1));
+  v1::OccludedRequest req;
+  req.set_scene_id(id_);
+  req.set_rays(good);
+  v1::OccludedResponse resp;
+  EXPECT_EQ(c_->stub().Occluded(&ctx, req, &resp).error_code(), grpc::StatusCode::DEADLINE_EXCEEDED);
+}
+
+TEST_F(BadInputTest, Uploads) {
+  TempDir files;
+  srdh::testing::WriteText(files / "bad.gltf", "{\"asset\": {\"version\": \"2.0\"}, \"buffers\": [{\"uri\": \"missing.bin\"");
+  ExpectError(c_->Upload(files / "bad.gltf").status(), absl::StatusCode::kInvalidArgument, "bad.gltf");
+  srdh::testing::WriteText(files / "nan.obj", "v 0 0 0\nv nan 1 0\nv 0 1 0\nf 1 2 3\n");
+  ExpectError(c_->Upload(files / "nan.obj").status(), absl::StatusCode::kInvalidArgument, "nan.obj: line 2");
+  ExpectError(c_->Upload(srdh::testing::SharedScenes() + "/bedroom").status(), absl::StatusCode::kResourceExhausted,
+              "--max-scene-bytes");
+  ExpectError(c_->Upload(files / "absent.obj").status(), absl::StatusCode::kNotFound, "absent.obj");
+  // Headers that lie.
+  auto raw = [&](const v1::UploadSceneChunk& head, const std::vector<v1::UploadSceneChunk>& rest) {
+    grpc::ClientContext ctx;
+    v1::SceneInfo out;
+    auto w = c_->stub().UploadScene(&ctx, &out);
+    w->Write(head);
+    for (const auto& r : rest) w->Write(r);
+    w->WritesDone();
+    grpc::Status s = w->Finish();
+    return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+  };
+  v1::UploadSceneChunk head;
+  head.mutable_header()->set_main_file("a.obj");
+  auto* f = head.mutable_header()->add_files();
+  f->set_path("../a.obj");
+  f->set_size(3);
+  ExpectError(raw(head, {}), absl::StatusCode::kInvalidArgument, "must be relative, without '..'");
+  f->set_path("b.obj");
+  ExpectError(raw(head, {}), absl::StatusCode::kInvalidArgument, "main_file: 'a.obj' is not among header.files");
+  f->set_path("a.obj");
+  v1::UploadSceneChunk data;
+  data.mutable_data()->set_path("a.obj");
+  data.mutable_data()->set_data("v 0 0 0\n");
+  ExpectError(raw(head, {data}), absl::StatusCode::kInvalidArgument, "more bytes than the header's 3");
+  data.mutable_data()->set_data("v ");
+  ExpectError(raw(head, {data}), absl::StatusCode::kInvalidArgument, "2 bytes sent, header said 3");
+  ExpectError(raw(data, {}), absl::StatusCode::kInvalidArgument, "first chunk must be the header");
+  v1::UploadSceneChunk tri;
+  float pos[9] = {0, 0, 0, 1, 0, 0, 0, 1, 0};
+  uint32_t idx[3] = {0, 1, 5};
+  tri.mutable_header()->set_positions(std::string(reinterpret_cast<char*>(pos), sizeof(pos)));
+  tri.mutable_header()->set_indices(std::string(reinterpret_cast<char*>(idx), sizeof(idx)));
+  ExpectError(raw(tri, {}), absl::StatusCode::kInvalidArgument, "uses vertex 5 but there are only 3");
+  idx[2] = 2;
+  tri.mutable_header()->set_indices(std::string(reinterpret_cast<char*>(idx), sizeof(idx)));
+  EXPECT_TRUE(raw(tri, {}).ok()) << "raw triangles upload";
+  EXPECT_EQ(c_->ListScenes()->size(), 2u);
+  ASSERT_TRUE(c_->DeleteScene(c_->ListScenes()->at(0).scene_id() == id_ ? c_->ListScenes()->at(1).scene_id()
+                                                                         : c_->ListScenes()->at(0).scene_id()).ok());
+}
+
+TEST_F(BadInputTest, ScenesRaysRebuildsStats) {
+  ExpectError(c_->GetScene("nope").status(), absl::StatusCode::kNotFound, "scene 'nope' not found");
+  ExpectError(c_->DeleteScene("nope"), absl::StatusCode::kNotFound, "nope");
+  ExpectError(c_->Rebuild(id_).status(), absl::StatusCode::kFailedPrecondition, "representative rays");
+  ExpectError(c_->Rebuild("nope").status(), absl::StatusCode::kNotFound, "nope");
+  ExpectError(c_->WatchRebuild("rb-404", nullptr).status(), absl::StatusCode::kNotFound, "rb-404");
+  ExpectError(c_->Stats("nope").status(), absl::StatusCode::kNotFound, "nope");
+  std::vector<Ray> rays(4, Ray{{0, 1, 0}, 0, {0, 1, 0}, 10});
+  rays[1].dir = {0, 0, 0};
+  ExpectError(c_->SubmitRays(id_, Bytes(rays)).status(), absl::StatusCode::kInvalidArgument, "message 0 rays: ray 1: direction is zero");
+  EXPECT_EQ(c_->GetScene(id_)->ray_set_size(), 0u) << "a bad batch is not half-applied";
+  ExpectError(c_->SubmitRays("nope", Bytes(rays)).status(), absl::StatusCode::kNotFound, "nope");
+}
+
+}  // namespace
+}  // namespace srdh
