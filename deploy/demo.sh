@@ -1,24 +1,41 @@
 #!/usr/bin/env bash
-# The main job on the bundled default scene: installs what is missing, builds, generates
-# the bundled scenes, then shoots a 256x256 view's shadow rays at the room and answers
-# them on our SAH traversal (every kernel) and on Embree.
+# The main job on the bundled default scene: installs what is missing, builds, generates the
+# bundled scenes, starts srdh-server on loopback, and runs the srdh client against it:
+# upload the room, answer a 256x256 view's shadow rays on the SAH tree, send a 16x16
+# pre-render's rays, rebuild the SRDH tree, answer again, and show the statistics.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 "$root/deploy/install-deps.sh"
 "$root/deploy/build.sh"
-tool="$root/build/server/srdh-tool"
-scene="${1:-$root/build/bundled-scenes/room}"
-out="$root/build/demo"
-mkdir -p "$out"
-echo "== scene"
-"$tool" -q info "$scene"
-echo "== shadow rays of the view"
-"$tool" -q rays "$scene" --view "$scene/view.json" --res 256 --out "$out/view.rays"
-for kernel in front-to-back back-to-front left right random; do
-  printf '%-14s ' "$kernel"
-  "$tool" -q trace "$scene" --rays "$out/view.rays" --out "$out/$kernel.occ" --kernel "$kernel" --stats-json "$out/$kernel.json"
-done
-printf '%-14s ' "embree"
-"$tool" -q trace "$scene" --rays "$out/view.rays" --out "$out/embree.occ" --tree embree --stats-json "$out/embree.json"
-cmp -s "$out/front-to-back.occ" "$out/embree.occ" && echo "answers: identical to Embree's" || { echo "answers differ from Embree's"; exit 1; }
+bin="$root/build"
+scene="${1:-$bin/bundled-scenes/room}"
+out="$bin/demo"
+rm -rf "$out" && mkdir -p "$out"
+
+"$bin/server/srdh-server" --listen 127.0.0.1:0 --data-dir "$out/data" --port-file "$out/port" \
+  --metrics-listen 127.0.0.1:0 --auto-rebuild false 2>"$out/server.log" &
+server=$!
+trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true' EXIT
+for _ in $(seq 100); do [[ -s $out/port ]] && break; sleep 0.1; done
+[[ -s $out/port ]] || { cat "$out/server.log"; exit 1; }
+export SRDH_SERVER="127.0.0.1:$(cat "$out/port")"
+echo "== srdh-server on $SRDH_SERVER (log: $out/server.log)"
+
+srdh="$bin/client/srdh"
+echo "== upload $scene"
+id=$("$srdh" upload "$scene" | tee /dev/stderr | tail -n 1)
+"$bin/server/srdh-tool" -q rays "$scene" --view "$scene/view.json" --res 256 --out "$out/view.rays"
+"$bin/server/srdh-tool" -q rays "$scene" --view "$scene/view.json" --res 16 --out "$out/pre16.rays" --seed 7
+echo "== query on the SAH tree"
+"$srdh" query "$id" --rays "$out/view.rays" --out "$out/sah.occ" --tree sah
+echo "== representative rays and a rebuild"
+"$srdh" rays submit "$id" --rays "$out/pre16.rays"
+"$srdh" rebuild "$id" --wait
+echo "== query with tree auto (the SRDH tree once it measured better)"
+"$srdh" query "$id" --rays "$out/view.rays" --out "$out/auto.occ" --tree auto
+"$srdh" query "$id" --rays "$out/view.rays" --out "$out/embree.occ" --tree embree
+cmp -s "$out/auto.occ" "$out/embree.occ" && cmp -s "$out/sah.occ" "$out/embree.occ" \
+  && echo "answers: identical on every tree" || { echo "answers differ between trees"; exit 1; }
+echo "== statistics"
+"$srdh" stats "$id"
 echo "outputs in $out"

@@ -1,0 +1,199 @@
+// srdh-bench-service: service throughput against in-process tracing on the same rays,
+// batches of 256..65536 rays, 1 and 2 client streams, p50/p99 batch latency; the cost of
+// the statistics counters; restart time. Starts its own srdh-server on loopback.
+#include <signal.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <CLI/CLI.hpp>
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <thread>
+
+#include "client/client.h"
+#include "core/bvh/sah_builder.h"
+#include "core/rays/shadow_rays.h"
+#include "core/scene/loaders.h"
+#include "core/trace.h"
+#include "service/stats.h"
+
+namespace {
+
+using namespace srdh;
+using Clock = std::chrono::steady_clock;
+namespace fs = std::filesystem;
+
+double Seconds(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
+double Median(std::vector<double> v) {
+  std::sort(v.begin(), v.end());
+  return v[v.size() / 2];
+}
+double Quantile(std::vector<double> v, double q) {
+  std::sort(v.begin(), v.end());
+  return v[std::min(v.size() - 1, static_cast<size_t>(q * v.size()))];
+}
+
+struct Server {
+  pid_t pid = -1;
+  std::string address;
+  double start_seconds = 0;
+  void Start(const std::string& bin, const std::string& data, int threads) {
+    std::string port_file = data + ".port";
+    fs::remove(port_file);
+    auto t0 = Clock::now();
+    pid = fork();
+    if (pid == 0) {
+      std::string th = std::to_string(threads);
+      FILE* f = std::freopen((data + ".log").c_str(), "a", stderr);
+      (void)f;
+      execl(bin.c_str(), bin.c_str(), "--listen", "127.0.0.1:0", "--data-dir", data.c_str(), "--port-file", port_file.c_str(),
+            "--threads", th.c_str(), "--auto-rebuild", "false", "--max-rays-per-batch", "1048576", nullptr);
+      _exit(127);
+    }
+    while (!fs::exists(port_file)) std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    start_seconds = Seconds(t0);
+    int port;
+    std::ifstream(port_file) >> port;
+    address = "127.0.0.1:" + std::to_string(port);
+  }
+  void Stop() {
+    if (pid > 0) kill(pid, SIGTERM), waitpid(pid, nullptr, 0);
+    pid = -1;
+  }
+};
+
+struct Run {
+  double rays_per_second;
+  std::vector<double> latency_ms;
+};
+
+/// Every stream sends all rays in batches of `batch`, 2 batches in flight, and records each
+/// batch's round trip.
+Run Service(const std::string& address, const std::string& id, const std::string& rays, size_t batch, int streams) {
+  std::vector<std::vector<double>> lat(streams);
+  auto t0 = Clock::now();
+  std::vector<std::thread> threads;
+  for (int s = 0; s < streams; ++s)
+    threads.emplace_back([&, s] {
+      client::Client c(address);
+      grpc::ClientContext ctx;
+      auto stream = c.stub().OccludedStream(&ctx);
+      size_t n = rays.size() / 32, batches = (n + batch - 1) / batch, sent = 0, got = 0;
+      std::vector<Clock::time_point> at(batches);
+      while (got < batches) {
+        while (sent < batches && sent - got < 2) {
+          v1::OccludedRequest req;
+          req.set_scene_id(id);
+          size_t b = sent * batch;
+          req.set_rays(rays.substr(b * 32, std::min(batch, n - b) * 32));
+          req.set_tree(v1::TREE_SAH);
+          req.set_batch(sent);
+          at[sent] = Clock::now();
+          stream->Write(req);
+          ++sent;
+        }
+        v1::OccludedResponse r;
+        if (!stream->Read(&r)) break;
+        lat[s].push_back(Seconds(at[r.batch()]) * 1000);
+        ++got;
+      }
+      stream->WritesDone();
+      stream->Finish();
+    });
+  for (auto& t : threads) t.join();
+  Run out;
+  out.rays_per_second = double(rays.size() / 32) * streams / Seconds(t0);
+  for (auto& l : lat) out.latency_ms.insert(out.latency_ms.end(), l.begin(), l.end());
+  return out;
+}
+
+/// The same work in this process: each "stream" a thread tracing the same batches.
+double InProcess(const Bvh& bvh, const Scene& scene, const std::vector<Ray>& rays, size_t batch, int streams) {
+  auto t0 = Clock::now();
+  std::vector<std::thread> threads;
+  for (int s = 0; s < streams; ++s)
+    threads.emplace_back([&] {
+      std::vector<uint8_t> occ(batch);
+      for (size_t b = 0; b < rays.size(); b += batch) {
+        size_t n = std::min(batch, rays.size() - b);
+        TraceOccluded(bvh, scene, std::span<const Ray>(rays).subspan(b, n), {.kernel = Kernel::kFrontToBack, .threads = 1}, occ.data());
+      }
+    });
+  for (auto& t : threads) t.join();
+  return double(rays.size()) * streams / Seconds(t0);
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"srdh-bench-service: srdh-server throughput and latency against in-process tracing on the same rays.\n"
+               "Starts its own server (--server-bin) on loopback with a scratch --data-dir."};
+  std::string scene_dir, server_bin = "build/server/srdh-server", data = "/tmp/srdh-bench-data";
+  int res = 256, repeats = 3;
+  app.add_option("--scene", scene_dir, "scene directory with view.json")->required();
+  app.add_option("--server-bin", server_bin, "srdh-server binary")->capture_default_str();
+  app.add_option("--data-dir", data, "scratch data directory (removed first)")->capture_default_str();
+  app.add_option("--res", res, "view resolution of the rays")->capture_default_str();
+  app.add_option("--repeats", repeats, "runs per figure (medians)")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  Scene scene = *LoadScene(scene_dir);
+  Bvh bvh = *BuildSahBvh(scene);
+  ShadowRaySet set = *GenerateShadowRays(scene, bvh, *LoadView(scene_dir + "/view.json"), {.resolution = res});
+  std::string bytes(reinterpret_cast<const char*>(set.rays.data()), set.rays.size() * sizeof(Ray));
+  fs::remove_all(data);
+  Server server;
+  server.Start(server_bin, data, 1);  // one tracing thread per call, like the in-process side
+  client::Client c(server.address);
+  auto info = c.Upload(scene_dir);
+  if (!info.ok()) return std::fprintf(stderr, "upload: %s\n", std::string(info.status().message()).c_str()), 1;
+
+  std::printf("Rays: %zu (%s at %dx%d), SAH tree, front-to-back; server --threads 1; medians of %d.\n\n", set.rays.size(),
+              fs::path(scene_dir).filename().c_str(), res, res, repeats);
+  std::printf("| batch rays | streams | in-process Mrays/s | service Mrays/s | service / in-process | p50 ms | p99 ms |\n");
+  std::printf("|---:|---:|---:|---:|---:|---:|---:|\n");
+  for (size_t batch : {256, 1024, 4096, 16384, 65536}) {
+    for (int streams : {1, 2}) {
+      std::vector<double> in, svc, p50, p99;
+      for (int r = 0; r < repeats; ++r) {
+        in.push_back(InProcess(bvh, scene, set.rays, batch, streams));
+        Run run = Service(server.address, info->scene_id(), bytes, batch, streams);
+        svc.push_back(run.rays_per_second);
+        p50.push_back(Quantile(run.latency_ms, 0.5));
+        p99.push_back(Quantile(run.latency_ms, 0.99));
+      }
+      std::printf("| %zu | %d | %.2f | %.2f | %.2f | %.3f | %.3f |\n", batch, streams, Median(in) / 1e6, Median(svc) / 1e6,
+                  Median(svc) / Median(in), Median(p50), Median(p99));
+      std::fflush(stdout);
+    }
+  }
+  // The statistics counters: what one batch's Record costs, against tracing a 256-ray batch.
+  service::TreeCounters counters;
+  auto t0 = Clock::now();
+  const int kRecords = 1000000;
+  for (int i = 0; i < kRecords; ++i) counters.Record(256, 100, 9000, 120000 + i);
+  double record_ns = Seconds(t0) * 1e9 / kRecords;
+  std::vector<uint8_t> occ(256);
+  t0 = Clock::now();
+  int batches = 0;
+  for (size_t b = 0; b + 256 <= set.rays.size(); b += 256, ++batches)
+    TraceOccluded(bvh, scene, std::span<const Ray>(set.rays).subspan(b, 256), {.threads = 1}, occ.data());
+  double batch_ns = Seconds(t0) * 1e9 / batches;
+  std::printf("\nStatistics: %.1f ns per batch recorded (counters + latency histogram), %.4f%% of tracing one 256-ray batch (%.0f ns).\n",
+              record_ns, 100 * record_ns / batch_ns, batch_ns);
+  // Restart: the scene is reloaded from disk, hash-checked, and its SAH tree rebuilt.
+  std::vector<double> restarts;
+  for (int r = 0; r < repeats; ++r) {
+    server.Stop();
+    server.Start(server_bin, data, 0);
+    restarts.push_back(server.start_seconds);
+  }
+  std::printf("Restart to listening with this scene stored (%llu triangles): %.0f ms (median of %d).\n",
+              (unsigned long long)info->triangles(), Median(restarts) * 1000, repeats);
+  server.Stop();
+  fs::remove_all(data);
+  return 0;
+}
