@@ -7,6 +7,12 @@
 #include <limits>
 #include <thread>
 
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
+#include <fstream>
+#include <nlohmann/json.hpp>
+
 #include "client/client.h"
 #include "core/rays/ray_io.h"
 #include "server_process.h"
@@ -347,6 +353,133 @@ TEST_F(BadInputTest, ScenesRaysRebuildsStats) {
   ExpectError(c_->SubmitRays(id_, Bytes(rays)).status(), absl::StatusCode::kInvalidArgument, "message 0 rays: ray 1: direction is zero");
   EXPECT_EQ(c_->GetScene(id_)->ray_set_size(), 0u) << "a bad batch is not half-applied";
   ExpectError(c_->SubmitRays("nope", Bytes(rays)).status(), absl::StatusCode::kNotFound, "nope");
+}
+
+}  // namespace
+}  // namespace srdh
+
+namespace srdh {
+namespace {
+
+TEST(ServerTest, IntersectFindsTheNearestHit) {
+  TempDir dir;
+  ServerProcess server(dir / "data");
+  client::Client c(server.Address());
+  std::string scene_dir = srdh::testing::SharedScenes() + "/living-room";
+  auto info = c.Upload(scene_dir);
+  ASSERT_TRUE(info.ok()) << info.status();
+  // Rays from the view's camera through a grid of pixels.
+  std::ifstream view(scene_dir + "/view.json");
+  nlohmann::json v = nlohmann::json::parse(view);
+  Vec3 eye{v["camera"]["eye"][0], v["camera"]["eye"][1], v["camera"]["eye"][2]};
+  Vec3 target{v["camera"]["target"][0], v["camera"]["target"][1], v["camera"]["target"][2]};
+  std::vector<Ray> rays;
+  for (int i = 0; i < 20; ++i)
+    for (int j = 0; j < 20; ++j)
+      rays.push_back({eye, 0, Normalize(target - eye + Vec3{(i - 10) * 0.2f, (j - 10) * 0.2f, 0}), std::numeric_limits<float>::infinity()});
+  auto r = c.Intersect(info->scene_id(), Bytes(rays));
+  ASSERT_TRUE(r.ok()) << r.status();
+  ASSERT_EQ(r->hits_size(), 400);
+  // Shadow rays from each hit back to the eye are not occluded by the hit surface itself,
+  // and a ray stopped just short of each hit is not occluded at all.
+  std::vector<Ray> shorter;
+  int hits = 0;
+  for (int k = 0; k < 400; ++k) {
+    const auto& h = r->hits(k);
+    if (h.triangle() == 0xffffffffu) continue;
+    ++hits;
+    EXPECT_GT(h.t(), 0);
+    EXPECT_EQ(h.normal_size(), 3);
+    EXPECT_NEAR(h.normal(0) * h.normal(0) + h.normal(1) * h.normal(1) + h.normal(2) * h.normal(2), 1.0, 1e-4);
+    shorter.push_back({rays[k].org, 0, rays[k].dir, h.t() * 0.999f});
+  }
+  EXPECT_GT(hits, 300);
+  auto occ = c.Occluded(info->scene_id(), Bytes(shorter), v1::TREE_EMBREE);
+  ASSERT_TRUE(occ.ok());
+  EXPECT_EQ(occ->occluded_count(), 0u) << "nothing lies before the closest hit";
+}
+
+TEST(ServerTest, SampledTrafficFillsTheRaySet) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+  client::Client c(server.Address());
+  auto info = c.Upload(srdh::testing::SharedScenes() + "/sponza-dabrovic");
+  ASSERT_TRUE(info.ok());
+  grpc::ClientContext ctx;
+  v1::OccludedRequest req;
+  req.set_scene_id(info->scene_id());
+  req.set_rays(RefRays("sponza-dabrovic"));
+  req.set_sample_fraction(0.25f);
+  v1::OccludedResponse resp;
+  ASSERT_TRUE(c.stub().Occluded(&ctx, req, &resp).ok());
+  EXPECT_EQ(c.GetScene(info->scene_id())->ray_set_size(), 1024u);  // a quarter of 4096
+}
+
+TEST(ServerTest, LimitsNameThemselves) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--max-scenes", "1", "--max-triangles", "100000"});
+  client::Client c(server.Address());
+  auto big = c.Upload(srdh::testing::SharedScenes() + "/staircase");  // 262,661 triangles
+  EXPECT_EQ(big.status().code(), absl::StatusCode::kResourceExhausted);
+  EXPECT_THAT(std::string(big.status().message()), HasSubstr("--max-triangles 100000"));
+  ASSERT_TRUE(c.Upload(srdh::testing::BundledScenes() + "/room").ok());
+  auto second = c.Upload(srdh::testing::BundledScenes() + "/courtyard");
+  EXPECT_EQ(second.status().code(), absl::StatusCode::kResourceExhausted);
+  EXPECT_THAT(std::string(second.status().message()), HasSubstr("--max-scenes is 1"));
+  TempDir dir2;
+  ServerProcess tight(dir2 / "data", {"--memory-budget-mib", "1"});
+  client::Client c2(tight.Address());
+  auto mem = c2.Upload(srdh::testing::SharedScenes() + "/sponza-dabrovic");
+  EXPECT_EQ(mem.status().code(), absl::StatusCode::kResourceExhausted);
+  EXPECT_THAT(std::string(mem.status().message()), HasSubstr("--memory-budget"));
+  EXPECT_TRUE(c2.ListScenes()->empty());
+}
+
+TEST(ServerTest, SigtermDrainsInFlightCalls) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--threads", "1"});
+  client::Client c(server.Address());
+  auto info = c.Upload(srdh::testing::SharedScenes() + "/bedroom");
+  ASSERT_TRUE(info.ok());
+  std::string rays;
+  for (int i = 0; i < 60; ++i) rays += RefRays("bedroom");  // ~490k rays: a few hundred ms
+  absl::StatusOr<v1::OccludedResponse> answer;
+  std::thread call([&] { answer = c.Occluded(info->scene_id(), rays, v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK); });
+  std::this_thread::sleep_for(std::chrono::milliseconds(150));
+  EXPECT_EQ(server.Stop(SIGTERM), 0);
+  call.join();
+  ASSERT_TRUE(answer.ok()) << answer.status();
+  EXPECT_EQ(answer->ray_count(), rays.size() / 32);
+  EXPECT_THAT(server.Log(), HasSubstr("SIGTERM: draining"));
+}
+
+TEST(ServerTest, MetricsEndpointHasTheSameFiguresAsGetStats) {
+  TempDir dir;
+  int port = 20000 + getpid() % 20000;
+  ServerProcess server(dir / "data", {"--metrics-listen", "127.0.0.1:" + std::to_string(port)});
+  client::Client c(server.Address());
+  auto info = c.Upload(srdh::testing::BundledScenes() + "/room");
+  ASSERT_TRUE(info.ok());
+  std::string rays = RefRays("sponza-dabrovic");
+  ASSERT_TRUE(c.Occluded(info->scene_id(), rays, v1::TREE_SAH).ok());
+  int fd = socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in addr{};
+  addr.sin_family = AF_INET;
+  addr.sin_port = htons(port);
+  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  ASSERT_EQ(connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)), 0);
+  std::string get = "GET /metrics HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n";
+  ASSERT_EQ(write(fd, get.data(), get.size()), static_cast<ssize_t>(get.size()));
+  std::string body;
+  char buf[4096];
+  for (ssize_t n; (n = read(fd, buf, sizeof buf)) > 0;) body.append(buf, n);
+  close(fd);
+  std::string line = "srdh_rays_total{scene=\"" + info->scene_id() + "\",tree=\"sah\",version=\"1\"} 4096";
+  EXPECT_THAT(body, HasSubstr(line));
+  auto stats = c.Stats(info->scene_id());
+  ASSERT_TRUE(stats.ok());
+  EXPECT_EQ(stats->scenes(0).trees(0).rays(), 4096u);
+  EXPECT_THAT(body, HasSubstr("srdh_batch_latency_ms"));
 }
 
 }  // namespace
