@@ -25,6 +25,23 @@ absl::Status Cancelled(grpc::ServerContext* ctx) {
   return absl::OkStatus();
 }
 
+/// A bidirectional batch stream: each request answered in order; later requests may leave
+/// the scene id out; the first bad batch ends the call, naming its batch number.
+template <class Request, class Response, class Answer>
+grpc::Status ServeStream(grpc::ServerReaderWriter<Response, Request>* stream, Answer answer) {
+  Request req;
+  std::string scene;
+  while (stream->Read(&req)) {
+    if (req.scene_id().empty()) req.set_scene_id(scene);
+    scene = req.scene_id();
+    Response out;
+    absl::Status s = answer(req, &out);
+    if (!s.ok()) return ToGrpc(absl::Status(s.code(), absl::StrCat("batch ", req.batch(), ": ", s.message())));
+    if (!stream->Write(out)) break;
+  }
+  return grpc::Status::OK;
+}
+
 }  // namespace
 
 grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerReader<v1::UploadSceneChunk>* reader, v1::SceneInfo* out) {
@@ -135,17 +152,7 @@ grpc::Status SrdhService::Occluded(grpc::ServerContext* ctx, const v1::OccludedR
 }
 
 grpc::Status SrdhService::OccludedStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::OccludedResponse, v1::OccludedRequest>* stream) {
-  v1::OccludedRequest req;
-  std::string scene;
-  while (stream->Read(&req)) {
-    if (req.scene_id().empty()) req.set_scene_id(scene);  // later batches may leave it out
-    scene = req.scene_id();
-    v1::OccludedResponse out;
-    absl::Status s = AnswerOccluded(ctx, req, &out);
-    if (!s.ok()) return ToGrpc(absl::Status(s.code(), absl::StrCat("batch ", req.batch(), ": ", s.message())));
-    if (!stream->Write(out)) break;
-  }
-  return grpc::Status::OK;
+  return ServeStream(stream, [&](const v1::OccludedRequest& req, v1::OccludedResponse* out) { return AnswerOccluded(ctx, req, out); });
 }
 
 absl::Status SrdhService::AnswerIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out) {
@@ -182,17 +189,7 @@ grpc::Status SrdhService::Intersect(grpc::ServerContext* ctx, const v1::Intersec
 }
 
 grpc::Status SrdhService::IntersectStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::IntersectResponse, v1::IntersectRequest>* stream) {
-  v1::IntersectRequest req;
-  std::string scene;
-  while (stream->Read(&req)) {
-    if (req.scene_id().empty()) req.set_scene_id(scene);
-    scene = req.scene_id();
-    v1::IntersectResponse out;
-    absl::Status s = AnswerIntersect(ctx, req, &out);
-    if (!s.ok()) return ToGrpc(absl::Status(s.code(), absl::StrCat("batch ", req.batch(), ": ", s.message())));
-    if (!stream->Write(out)) break;
-  }
-  return grpc::Status::OK;
+  return ServeStream(stream, [&](const v1::IntersectRequest& req, v1::IntersectResponse* out) { return AnswerIntersect(ctx, req, out); });
 }
 
 void SrdhService::MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e) {
