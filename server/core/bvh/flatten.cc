@@ -39,8 +39,9 @@ class Flattener {
     // split), and its stored kernel already refers to that order.
     bool swap = n->axis < 0 && c0[axis] > c1[axis];
     uint8_t order = n->order;
-    if (swap && order == static_cast<uint8_t>(Kernel::kLeftFirst)) order = static_cast<uint8_t>(Kernel::kRightFirst);
-    else if (swap && order == static_cast<uint8_t>(Kernel::kRightFirst)) order = static_cast<uint8_t>(Kernel::kLeftFirst);
+    bool keep_meaning = swap && !n->geometric_order;
+    if (keep_meaning && order == static_cast<uint8_t>(Kernel::kLeftFirst)) order = static_cast<uint8_t>(Kernel::kRightFirst);
+    else if (keep_meaning && order == static_cast<uint8_t>(Kernel::kRightFirst)) order = static_cast<uint8_t>(Kernel::kLeftFirst);
     int first = swap ? 1 : 0;
     node.axis = static_cast<uint8_t>(axis);
     node.order = order;

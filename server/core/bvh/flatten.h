@@ -18,6 +18,9 @@ struct BuildNode {
   uint32_t count = 0;
   int8_t axis = -1;                     ///< split axis; -1: derive from the child boxes
   uint8_t order = static_cast<uint8_t>(Kernel::kFrontToBack);  ///< stored kernel
+  /// When set, a left/right-first `order` means "lower/upper centre first" after
+  /// flattening, not "child[0]/child[1] first" (for subtrees whose child order is arbitrary).
+  bool geometric_order = false;
 };
 
 /// Flattens depth-first. Children are swapped where needed so that the left child has the

@@ -3,7 +3,9 @@
 #include <embree3/rtcore.h>
 #include <embree3/rtcore_builder.h>
 
+#include <algorithm>
 #include <chrono>
+#include <mutex>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
@@ -82,25 +84,30 @@ void SplitTriangle(const RTCBuildPrimitive* prim, unsigned int dim, float pos, R
 
 }  // namespace
 
-absl::StatusOr<Bvh> BuildSahBvh(const Scene& scene, const SahBuildOptions& options, double* build_ms) {
-  auto start = std::chrono::steady_clock::now();
+EmbreeSubtrees::~EmbreeSubtrees() {
+  for (RTCBVH h : handles_) rtcReleaseBVH(h);
+}
+
+absl::StatusOr<BuildNode*> EmbreeSubtrees::Build(const Scene& scene, std::span<const uint32_t> ids,
+                                                 const SahBuildOptions& options, int max_depth) {
   absl::StatusOr<RTCDevice> device = SharedEmbreeDevice();
   if (!device.ok()) return device.status();
-  size_t n = scene.TriangleCount();
+  size_t n = ids.size();
   if (n == 0) return absl::InvalidArgumentError("cannot build a BVH over no triangles");
-
   std::vector<RTCBuildPrimitive> prims(options.spatial_splits ? 2 * n : n);
-  Bounds3 root_box;
-  for (uint32_t i = 0; i < n; ++i) {
-    Bounds3 b = scene.TriangleBounds(i);
-    root_box.Extend(b);
-    prims[i] = {b.min.x, b.min.y, b.min.z, 0, b.max.x, b.max.y, b.max.z, i};
+  for (size_t i = 0; i < n; ++i) {
+    Bounds3 b = scene.TriangleBounds(ids[i]);
+    prims[i] = {b.min.x, b.min.y, b.min.z, 0, b.max.x, b.max.y, b.max.z, ids[i]};
   }
   RTCBVH rtc_bvh = rtcNewBVH(*device);
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    handles_.push_back(rtc_bvh);
+  }
   RTCBuildArguments args = rtcDefaultBuildArguments();
   args.buildQuality = options.spatial_splits ? RTC_BUILD_QUALITY_HIGH : RTC_BUILD_QUALITY_MEDIUM;
   args.maxBranchingFactor = 2;
-  args.maxDepth = 64;
+  args.maxDepth = static_cast<unsigned>(std::clamp(max_depth, 1, 64));
   args.sahBlockSize = 1;
   args.minLeafSize = 1;
   args.maxLeafSize = std::max(1, std::min(options.max_leaf_size, int{RTC_BUILD_MAX_PRIMITIVES_PER_LEAF}));
@@ -119,11 +126,25 @@ absl::StatusOr<Bvh> BuildSahBvh(const Scene& scene, const SahBuildOptions& optio
   auto* root = static_cast<BuildNode*>(rtcBuildBVH(&args));
   if (!root) {
     absl::Status err = TakeEmbreeError("rtcBuildBVH");
-    rtcReleaseBVH(rtc_bvh);
     return err.ok() ? absl::InternalError("rtcBuildBVH returned no tree") : err;
   }
-  absl::StatusOr<Bvh> bvh = FlattenBuildTree(root, root_box, scene);
-  rtcReleaseBVH(rtc_bvh);
+  return root;
+}
+
+absl::StatusOr<Bvh> BuildSahBvh(const Scene& scene, const SahBuildOptions& options, double* build_ms) {
+  auto start = std::chrono::steady_clock::now();
+  size_t n = scene.TriangleCount();
+  if (n == 0) return absl::InvalidArgumentError("cannot build a BVH over no triangles");
+  std::vector<uint32_t> ids(n);
+  Bounds3 root_box;
+  for (uint32_t i = 0; i < n; ++i) {
+    ids[i] = i;
+    root_box.Extend(scene.TriangleBounds(i));
+  }
+  EmbreeSubtrees trees;
+  absl::StatusOr<BuildNode*> root = trees.Build(scene, ids, options, 64);
+  if (!root.ok()) return root.status();
+  absl::StatusOr<Bvh> bvh = FlattenBuildTree(*root, root_box, scene);
   if (build_ms)
     *build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
   return bvh;

@@ -1,7 +1,14 @@
 // The SAH tree, built by Embree's BVH builder (rtcBuildBVH) into our own node type.
 #pragma once
 
+#include <embree3/rtcore.h>
+
+#include <mutex>
+#include <span>
+#include <vector>
+
 #include "absl/status/statusor.h"
+#include "core/bvh/flatten.h"
 #include "core/bvh/bvh.h"
 #include "core/scene/scene.h"
 
@@ -18,6 +25,24 @@ struct SahBuildOptions {
   /// SAH constants: cost of one box test and of one triangle test (c_b and c_p).
   float traversal_cost = 1.0f;
   float intersection_cost = 1.0f;
+};
+
+/// Binned-SAH subtrees built by Embree's builder into BuildNodes (flatten.h). The nodes live
+/// in Embree's allocators, released with this object: keep it until the tree is flattened.
+class EmbreeSubtrees {
+ public:
+  EmbreeSubtrees() = default;
+  ~EmbreeSubtrees();
+  EmbreeSubtrees(const EmbreeSubtrees&) = delete;
+  EmbreeSubtrees& operator=(const EmbreeSubtrees&) = delete;
+
+  /// The subtree over scene triangles `ids`, at most `max_depth` levels. Thread-safe.
+  absl::StatusOr<BuildNode*> Build(const Scene& scene, std::span<const uint32_t> ids,
+                                   const SahBuildOptions& options, int max_depth);
+
+ private:
+  std::mutex mu_;
+  std::vector<RTCBVH> handles_;
 };
 
 /// Builds the binary SAH BVH of the scene and flattens it (depth-first, 32-byte nodes,

@@ -16,6 +16,7 @@
 #include "core/bvh/binning.h"
 #include "core/bvh/flatten.h"
 #include "core/bvh/intersect.h"
+#include "core/bvh/sah_builder.h"
 #include "core/bvh/traverse.h"
 #include "core/embree/device.h"
 #include "core/trace.h"
@@ -26,6 +27,7 @@ namespace {
 constexpr float kInf = std::numeric_limits<float>::infinity();
 constexpr size_t kParallelRays = 8192;        // split a node's ray loop above this
 constexpr uint32_t kParallelTriangles = 2048; // build children concurrently above this
+constexpr uint32_t kEmbreeSubtreeTriangles = 4096;  // SAH subtrees this big go to Embree
 
 /// Counts over a node's rays, per axis and per direction sign on that axis (group 0:
 /// non-negative, 1: negative), as histograms over candidate split indices. With
@@ -161,9 +163,34 @@ class SrdhBuilder {
     return n;
   }
 
-  /// The binned SAH over [begin, end), for subtrees the rays do not reach.
+  /// Marks an Embree-built subtree with the fallback kernel, counts it, reports progress.
+  void AdoptSubtree(BuildNode* n) {
+    if (n->count > 0) {
+      if (o_.triangles_done) o_.triangles_done->fetch_add(n->count, std::memory_order_relaxed);
+      return;
+    }
+    ++fallback_;
+    n->order = static_cast<uint8_t>(o_.fallback_kernel);
+    n->geometric_order = true;  // left/right-first mean lower/upper side, as on the SAH tree
+    AdoptSubtree(n->child[0]);
+    AdoptSubtree(n->child[1]);
+  }
+
+  /// The binned SAH over [begin, end), for subtrees the rays do not reach. Large ones go to
+  /// Embree's SAH builder (several times faster than ours), small ones stay here.
   BuildNode* Sah(uint32_t begin, uint32_t end, const Bounds3& box, int depth) {
     uint32_t n = end - begin;
+    if (n >= kEmbreeSubtreeTriangles && !Cancelled()) {
+      SahBuildOptions so;
+      so.max_leaf_size = o_.max_leaf_size;
+      so.traversal_cost = o_.cost_box;
+      so.intersection_cost = o_.cost_triangle;
+      absl::StatusOr<BuildNode*> sub = embree_.Build(scene_, {ids_.data() + begin, n}, so, kMaxTreeDepth - depth - 1);
+      if (sub.ok()) {
+        AdoptSubtree(*sub);
+        return *sub;
+      }
+    }
     ++fallback_;
     if (n == 1 || ((depth >= kMaxTreeDepth - 1 || Cancelled()) && n <= 0xffff)) return Leaf(begin, end);
     std::unique_ptr<AxisBins[]> bins(new AxisBins[3]);  // uninitialized; FillBins writes what is read
@@ -406,6 +433,7 @@ class SrdhBuilder {
   std::vector<uint32_t> ids_, pos_;
   std::vector<RayPrecomp> pre_;
   tbb::concurrent_vector<BuildNode> nodes_;
+  EmbreeSubtrees embree_;  // owns the Embree-built subtrees until the builder is gone
   std::atomic<uint64_t> inner_{0}, fallback_{0};
   std::atomic<uint64_t> kernel_count_[4] = {};
 };
