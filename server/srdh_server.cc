@@ -127,6 +127,9 @@ int main(int argc, char** argv) {
   server->GetHealthCheckService()->SetServingStatus(false);
   server->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000)));
   rebuilds.Stop();
+  for (const auto& e : store.List())
+    if (absl::Status s = e->PersistRaySet(); !s.ok())
+      std::fprintf(stderr, "srdh-server: scene %s: ray set not saved: %s\n", e->id().c_str(), std::string(s.message()).c_str());
   std::fprintf(stderr, "srdh-server: stopped\n");
   return 0;
 }

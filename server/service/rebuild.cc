@@ -46,6 +46,9 @@ absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEnt
   if (auto it = latest_.find(entry->id()); it != latest_.end() && !it->second->status.Final()) it->second->cancel = true;
   latest_[entry->id()] = job;
   jobs_[job->status.job_id] = job;
+  // Keep the last 1000 jobs for watchers; forget older finished ones.
+  for (auto it = jobs_.begin(); jobs_.size() > 1000 && it != jobs_.end();)
+    it = it->second->status.Final() ? jobs_.erase(it) : std::next(it);
   queue_.push_back(job);
   queued_.notify_one();
   return job->status.job_id;
@@ -105,6 +108,7 @@ void RebuildManager::Run(Job& job) {
   job.started = std::chrono::steady_clock::now();
   if (job.cancel) return SetPhase(job, kCancelled, "superseded by a newer rebuild request");
   std::shared_ptr<const SceneSnapshot> base = job.entry->Snapshot();
+  job.entry->PersistRaySet().IgnoreError();  // sampled traffic, if any, becomes durable here
   RaySet set;
   set.rays = job.entry->RaySetCopy();
   job.status.ray_set_size = set.rays.size();

@@ -105,10 +105,11 @@ std::vector<std::shared_ptr<VersionStats>> SceneEntry::History() const {
   return history_;
 }
 
-absl::StatusOr<uint64_t> SceneEntry::AddRays(std::span<const Ray> rays, uint64_t cap) {
-  std::vector<Ray> copy;
+uint64_t SceneEntry::AddRays(std::span<const Ray> rays, uint64_t cap) {
+  uint64_t size;
   {
     std::lock_guard<std::mutex> lock(mu_);
+    dirty_ |= !rays.empty();
     for (const Ray& r : rays) {
       ++rays_seen_;
       if (ray_set_.size() < cap) {
@@ -118,11 +119,26 @@ absl::StatusOr<uint64_t> SceneEntry::AddRays(std::span<const Ray> rays, uint64_t
         if (j < cap) ray_set_[j] = r;
       }
     }
-    copy = ray_set_;
+    size = ray_set_.size();
   }
   rays_since_build_ += rays.size();
-  if (absl::Status s = WriteRaysFile((fs::path(dir_) / kRaySet).string(), copy); !s.ok()) return s;
-  return copy.size();
+  return size;
+}
+
+absl::Status SceneEntry::PersistRaySet() {
+  std::vector<Ray> copy;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (!dirty_) return absl::OkStatus();
+    copy = ray_set_;
+    dirty_ = false;
+  }
+  absl::Status s = WriteRaysFile((fs::path(dir_) / kRaySet).string(), copy);
+  if (!s.ok()) {
+    std::lock_guard<std::mutex> lock(mu_);
+    dirty_ = true;
+  }
+  return s;
 }
 
 std::vector<Ray> SceneEntry::RaySetCopy() const {

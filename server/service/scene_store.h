@@ -67,9 +67,11 @@ class SceneEntry {
   /// Every version's counters, oldest first.
   std::vector<std::shared_ptr<VersionStats>> History() const;
 
-  /// Reservoir sampling (Vitter's algorithm R) into a set of at most `cap` rays; persists the
-  /// set (atomic write) and returns its size.
-  absl::StatusOr<uint64_t> AddRays(std::span<const Ray> rays, uint64_t cap);
+  /// Reservoir sampling (Vitter's algorithm R) into a set of at most `cap` rays; returns the
+  /// set's size. In memory only: PersistRaySet writes it.
+  uint64_t AddRays(std::span<const Ray> rays, uint64_t cap);
+  /// Writes the ray set atomically (temp file, fsync, rename) if it changed since last time.
+  absl::Status PersistRaySet();
   std::vector<Ray> RaySetCopy() const;
   uint64_t RaySetSize() const;
   /// Rays offered since the last successful rebuild.
@@ -93,6 +95,7 @@ class SceneEntry {
   uint64_t rays_seen_ = 0;
   std::mt19937_64 rng_{0x5eed};
   std::atomic<uint64_t> rays_since_build_{0};
+  bool dirty_ = false;
   std::vector<RebuildRecord> rebuilds_;
 };
 

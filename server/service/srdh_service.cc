@@ -142,7 +142,8 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
     size_t stride = std::max<size_t>(1, static_cast<size_t>(1.0 / std::min(1.0, fraction)));
     std::vector<Ray> sample;
     for (size_t i = req.batch() % stride; i < rays->size(); i += stride) sample.push_back((*rays)[i]);
-    if ((*entry)->AddRays(sample, store_.limits().ray_set_cap).ok()) MaybeAutoRebuild(*entry);
+    (*entry)->AddRays(sample, store_.limits().ray_set_cap);  // written at the next SubmitRays, rebuild or shutdown
+    MaybeAutoRebuild(*entry);
   }
   return absl::OkStatus();
 }
@@ -213,14 +214,13 @@ grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReade
     if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return ToGrpc(s);
     absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), absl::StrCat("message ", index, " rays").c_str());
     if (!rays.ok()) return ToGrpc(rays.status());
-    absl::StatusOr<uint64_t> n = entry->AddRays(*rays, store_.limits().ray_set_cap);
-    if (!n.ok()) return ToGrpc(n.status());
+    size = entry->AddRays(*rays, store_.limits().ray_set_cap);
     accepted += rays->size();
-    size = *n;
     ++index;
     if (absl::Status c = Cancelled(ctx); !c.ok()) return ToGrpc(c);
   }
   if (!entry) return ToGrpc(absl::InvalidArgumentError("scene_id: no message named a scene"));
+  if (absl::Status s = entry->PersistRaySet(); !s.ok()) return ToGrpc(s);  // durable before we say so
   out->set_accepted(accepted);
   out->set_ray_set_size(size);
   out->set_capacity(store_.limits().ray_set_cap);
