@@ -413,6 +413,10 @@ TEST(ServerTest, SampledTrafficFillsTheRaySet) {
   v1::OccludedResponse resp;
   ASSERT_TRUE(c.stub().Occluded(&ctx, req, &resp).ok());
   EXPECT_EQ(c.GetScene(info->scene_id())->ray_set_size(), 1024u);  // a quarter of 4096
+  // Sampled rays are kept in memory and written at shutdown: they survive a restart.
+  EXPECT_EQ(server.Restart(), 0);
+  client::Client after(server.Address());
+  EXPECT_EQ(after.GetScene(info->scene_id())->ray_set_size(), 1024u);
 }
 
 TEST(ServerTest, LimitsNameThemselves) {

@@ -10,6 +10,7 @@
 
 #include "core/bvh/intersect.h"
 #include "core/bvh/node.h"
+#include "core/util/hash.h"
 
 namespace srdh {
 
@@ -35,7 +36,8 @@ struct BackToFrontKernel {
 /// so that results do not depend on threads or batch boundaries.
 class RandomKernel {
  public:
-  RandomKernel(uint64_t seed, uint64_t ray_index) : state_(Mix(seed ^ Mix(ray_index + 1))) {}
+  // (The "| 1"s keep the streams of the published results; the outer one keeps xorshift off 0.)
+  RandomKernel(uint64_t seed, uint64_t ray_index) : state_(SplitMix64(seed ^ (SplitMix64(ray_index + 1) | 1)) | 1) {}
   bool LeftFirst(const Node&, const RayPrecomp&) {
     state_ ^= state_ << 13;
     state_ ^= state_ >> 7;
@@ -44,12 +46,6 @@ class RandomKernel {
   }
 
  private:
-  static uint64_t Mix(uint64_t z) {  // splitmix64's finaliser
-    z += 0x9e3779b97f4a7c15ull;
-    z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ull;
-    z = (z ^ (z >> 27)) * 0x94d049bb133111ebull;
-    return (z ^ (z >> 31)) | 1;  // xorshift state must not be 0
-  }
   uint64_t state_;
 };
 

@@ -10,20 +10,14 @@
 #include "absl/strings/str_cat.h"
 #include "core/bvh/traverse.h"
 #include "core/embree/device.h"
+#include "core/util/hash.h"
 
 namespace srdh {
 namespace {
 
-uint64_t Mix(uint64_t z) {
-  z += 0x9e3779b97f4a7c15ull;
-  z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ull;
-  z = (z ^ (z >> 27)) * 0x94d049bb133111ebull;
-  return z ^ (z >> 31);
-}
-
 /// Two uniform numbers in [0, 1) for (seed, pixel, light).
 void Sample2(uint64_t seed, uint32_t pixel, size_t light, float* a, float* b) {
-  uint64_t h = Mix(seed ^ Mix((uint64_t{pixel} << 8) | light));
+  uint64_t h = SplitMix64(seed ^ SplitMix64((uint64_t{pixel} << 8) | light));
   *a = static_cast<float>(h >> 40) * 0x1p-24f;
   *b = static_cast<float>((h >> 16) & 0xffffff) * 0x1p-24f;
 }
