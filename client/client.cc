@@ -21,6 +21,22 @@ absl::Status FromGrpc(const grpc::Status& s) {
   return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
 }
 
+/// One unary call on `stub`: the request in, the response or the call's status out.
+template <class Response, class Request, class Method>
+absl::StatusOr<Response> Unary(v1::Srdh::Stub& stub, Method method, const Request& req) {
+  grpc::ClientContext ctx;
+  Response r;
+  if (absl::Status s = FromGrpc((stub.*method)(&ctx, req, &r)); !s.ok()) return s;
+  return r;
+}
+
+template <class Request>
+Request ForScene(const std::string& id) {
+  Request req;
+  req.set_scene_id(id);
+  return req;
+}
+
 bool IsSceneFile(const fs::path& p) {
   std::string e = absl::AsciiStrToLower(p.extension().string());
   return e == ".gltf" || e == ".glb" || e == ".obj";
@@ -181,41 +197,27 @@ absl::StatusOr<v1::SceneInfo> Client::UploadRaw(const std::string& positions, co
 }
 
 absl::StatusOr<std::vector<v1::SceneInfo>> Client::ListScenes() {
-  grpc::ClientContext ctx;
-  v1::ListScenesResponse r;
-  if (absl::Status s = FromGrpc(stub_->ListScenes(&ctx, {}, &r)); !s.ok()) return s;
-  return std::vector<v1::SceneInfo>(r.scenes().begin(), r.scenes().end());
+  auto r = Unary<v1::ListScenesResponse>(*stub_, &v1::Srdh::Stub::ListScenes, v1::ListScenesRequest());
+  if (!r.ok()) return r.status();
+  return std::vector<v1::SceneInfo>(r->scenes().begin(), r->scenes().end());
 }
 
 absl::StatusOr<v1::SceneInfo> Client::GetScene(const std::string& id) {
-  grpc::ClientContext ctx;
-  v1::GetSceneRequest req;
-  req.set_scene_id(id);
-  v1::SceneInfo r;
-  if (absl::Status s = FromGrpc(stub_->GetScene(&ctx, req, &r)); !s.ok()) return s;
-  return r;
+  return Unary<v1::SceneInfo>(*stub_, &v1::Srdh::Stub::GetScene, ForScene<v1::GetSceneRequest>(id));
 }
 
 absl::Status Client::DeleteScene(const std::string& id) {
-  grpc::ClientContext ctx;
-  v1::DeleteSceneRequest req;
-  req.set_scene_id(id);
-  v1::DeleteSceneResponse r;
-  return FromGrpc(stub_->DeleteScene(&ctx, req, &r));
+  return Unary<v1::DeleteSceneResponse>(*stub_, &v1::Srdh::Stub::DeleteScene, ForScene<v1::DeleteSceneRequest>(id)).status();
 }
 
 absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, const std::string& rays, v1::Tree tree,
                                                       v1::Kernel kernel, bool want_steps) {
-  grpc::ClientContext ctx;
-  v1::OccludedRequest req;
-  req.set_scene_id(id);
+  v1::OccludedRequest req = ForScene<v1::OccludedRequest>(id);
   req.set_rays(rays);
   req.set_tree(tree);
   req.set_kernel(kernel);
   req.set_want_steps(want_steps);
-  v1::OccludedResponse r;
-  if (absl::Status s = FromGrpc(stub_->Occluded(&ctx, req, &r)); !s.ok()) return s;
-  return r;
+  return Unary<v1::OccludedResponse>(*stub_, &v1::Srdh::Stub::Occluded, req);
 }
 
 absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string& id, const std::string& rays, size_t batch_rays,
@@ -264,13 +266,9 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
 }
 
 absl::StatusOr<v1::IntersectResponse> Client::Intersect(const std::string& id, const std::string& rays) {
-  grpc::ClientContext ctx;
-  v1::IntersectRequest req;
-  req.set_scene_id(id);
+  v1::IntersectRequest req = ForScene<v1::IntersectRequest>(id);
   req.set_rays(rays);
-  v1::IntersectResponse r;
-  if (absl::Status s = FromGrpc(stub_->Intersect(&ctx, req, &r)); !s.ok()) return s;
-  return r;
+  return Unary<v1::IntersectResponse>(*stub_, &v1::Srdh::Stub::Intersect, req);
 }
 
 absl::StatusOr<v1::SubmitRaysResponse> Client::SubmitRays(const std::string& id, const std::string& rays, size_t chunk_rays) {
@@ -290,12 +288,9 @@ absl::StatusOr<v1::SubmitRaysResponse> Client::SubmitRays(const std::string& id,
 }
 
 absl::StatusOr<std::string> Client::Rebuild(const std::string& id) {
-  grpc::ClientContext ctx;
-  v1::RebuildRequest req;
-  req.set_scene_id(id);
-  v1::RebuildResponse r;
-  if (absl::Status s = FromGrpc(stub_->Rebuild(&ctx, req, &r)); !s.ok()) return s;
-  return r.job_id();
+  auto r = Unary<v1::RebuildResponse>(*stub_, &v1::Srdh::Stub::Rebuild, ForScene<v1::RebuildRequest>(id));
+  if (!r.ok()) return r.status();
+  return r->job_id();
 }
 
 absl::StatusOr<v1::RebuildStatus> Client::WatchRebuild(const std::string& job, std::function<void(const v1::RebuildStatus&)> on_status) {
@@ -316,12 +311,7 @@ absl::StatusOr<v1::RebuildStatus> Client::WatchRebuild(const std::string& job, s
 }
 
 absl::StatusOr<v1::GetStatsResponse> Client::Stats(const std::string& id) {
-  grpc::ClientContext ctx;
-  v1::GetStatsRequest req;
-  req.set_scene_id(id);
-  v1::GetStatsResponse r;
-  if (absl::Status s = FromGrpc(stub_->GetStats(&ctx, req, &r)); !s.ok()) return s;
-  return r;
+  return Unary<v1::GetStatsResponse>(*stub_, &v1::Srdh::Stub::GetStats, ForScene<v1::GetStatsRequest>(id));
 }
 
 }  // namespace srdh::client

@@ -12,6 +12,7 @@
 #include <memory>
 #include <thread>
 
+#include "core/util/timer.h"
 #include "grpc/health/v1/health.pb.h"
 #include "service/metrics.h"
 #include "service/rebuild.h"
@@ -73,7 +74,7 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "srdh-server: %s\n", std::string(loaded.status().message()).c_str());
     return 1;
   }
-  double open_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  double open_ms = srdh::MsSince(t0);
   std::fprintf(stderr, "srdh-server: %zu scenes loaded from %s in %.0f ms\n", *loaded, data_dir.c_str(), open_ms);
   RebuildManager rebuilds(store, rebuild_options);
   SrdhService service(store, rebuilds, service_options);

@@ -3,13 +3,11 @@
 #include "absl/strings/str_cat.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
+#include "core/util/timer.h"
 
 namespace srdh::service {
 namespace {
 constexpr int kQueued = 0, kAllHits = 1, kBuilding = 2, kEvaluating = 3, kDone = 4, kFailed = 5, kCancelled = 6;
-double MsSince(std::chrono::steady_clock::time_point t) {
-  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t).count();
-}
 }  // namespace
 
 RebuildManager::RebuildManager(SceneStore& store, RebuildOptions options) : store_(store), options_(options) {
@@ -142,10 +140,8 @@ void RebuildManager::Run(Job& job) {
   if (job.cancel) return SetPhase(job, kCancelled, "superseded by a newer rebuild request");
   auto next = std::make_shared<SceneSnapshot>(*base);
   next->srdh = std::make_shared<const Bvh>(std::move(*srdh));
-  next->version = base->version + 1;
   next->sah_kernel = bo.fallback_kernel;
   next->auto_uses_srdh = srdh_steps < sah_steps;
-  next->stats = std::make_shared<VersionStats>(next->version);
   {
     // Only the newest job of a scene may publish, and never an older version over a newer.
     std::lock_guard<std::mutex> lock(mu_);

@@ -16,6 +16,7 @@
 #include "core/rays/ray_io.h"
 #include "core/scene/loaders.h"
 #include "core/util/sha256.h"
+#include "core/util/timer.h"
 
 namespace srdh::service {
 namespace fs = std::filesystem;
@@ -234,17 +235,27 @@ absl::Status PendingUpload::CloseCurrent() {
   return absl::OkStatus();
 }
 
+void PendingUpload::SkipEmptyFiles() {
+  while (fd_ < 0 && current_ < files_.size() && files_[current_].size == 0) {
+    fs::path p = fs::path(staging_) / files_[current_].path;
+    std::error_code ec;
+    fs::create_directories(p.parent_path(), ec);
+    WriteFileAtomically(p.string(), {}).IgnoreError();  // a missing file fails the hash check
+    ++current_;
+  }
+}
+
 absl::Status PendingUpload::Append(const std::string& path, const std::string& data) {
   if (!begun_) return absl::InvalidArgumentError("the first chunk must be the header");
   if (raw_) return absl::InvalidArgumentError("a raw-triangle upload takes no file data");
   while (current_ < files_.size() && files_[current_].path != path) {
-    if (fd_ < 0 && files_[current_].size == 0) {  // an empty file needs no data chunk
-      srdh::WriteFileAtomically((fs::path(staging_) / files_[current_].path).string(), {});
-      ++current_;
-      continue;
+    if (fd_ >= 0) {
+      if (absl::Status s = CloseCurrent(); !s.ok()) return s;
+    } else if (files_[current_].size == 0) {
+      SkipEmptyFiles();
+    } else {
+      return absl::InvalidArgumentError(absl::StrCat("data for '", path, "' but '", files_[current_].path, "' comes first"));
     }
-    if (fd_ < 0) return absl::InvalidArgumentError(absl::StrCat("data for '", path, "' but '", files_[current_].path, "' comes first"));
-    if (absl::Status s = CloseCurrent(); !s.ok()) return s;
   }
   if (current_ >= files_.size()) return absl::InvalidArgumentError(absl::StrCat("data for '", path, "', which is not (or no longer) expected"));
   if (fd_ < 0) {
@@ -344,7 +355,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   entry->Publish(*snap);
   if (absl::Status s = entry->LoadRaySet(); !s.ok())
     std::fprintf(stderr, "srdh-server: scene %s: ray set dropped: %s\n", id.c_str(), std::string(s.message()).c_str());
-  *ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  *ms = MsSince(t0);
   return entry;
 }
 
@@ -367,11 +378,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   if (!up->begun_) return absl::InvalidArgumentError("upload: no header");
   if (!up->raw_) {
     if (absl::Status s = up->CloseCurrent(); !s.ok()) return s;
-    // Zero-byte files at the end need no chunk.
-    while (up->current_ < up->files_.size() && up->files_[up->current_].size == 0) {
-      WriteFileAtomically((fs::path(up->staging_) / up->files_[up->current_].path).string(), {});
-      ++up->current_;
-    }
+    up->SkipEmptyFiles();
     if (up->current_ < up->files_.size())
       return absl::InvalidArgumentError(absl::StrCat("upload ended before file '", up->files_[up->current_].path, "' was sent"));
   }
@@ -393,9 +400,9 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     return absl::ResourceExhaustedError(absl::StrCat("triangle limit: ", scene->TriangleCount(), " triangles exceeds --max-triangles ", limits_.max_triangles));
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
   if (!snap.ok()) return snap.status();
-  uint64_t need = SnapshotBytes(**snap);
-  if (MemoryInUse() + need > limits_.memory_budget_bytes)
-    return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs ", need, " bytes, ", MemoryInUse(),
+  uint64_t need = SnapshotBytes(**snap), in_use = MemoryInUse();
+  if (in_use + need > limits_.memory_budget_bytes)
+    return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs ", need, " bytes, ", in_use,
                                                      " of --memory-budget ", limits_.memory_budget_bytes, " are in use"));
   // Durable: manifest written and synced, then the staging directory renamed into place.
   std::string staging_root = fs::path(up->staging_).parent_path().string();

@@ -114,6 +114,8 @@ class PendingUpload {
   friend class SceneStore;
   PendingUpload(std::string staging, const ServerLimits& limits) : staging_(std::move(staging)), limits_(limits) {}
   absl::Status CloseCurrent();
+  /// Empty files need no data chunk: creates them and moves past them.
+  void SkipEmptyFiles();
   std::string staging_;
   const ServerLimits& limits_;
   std::string name_, main_file_;

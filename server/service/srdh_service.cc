@@ -99,7 +99,7 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   auto t0 = Clock::now();
   absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id());
   if (!entry.ok()) return entry.status();
-  if (req.rays().size() / sizeof(Ray) > store_.limits().max_rays_per_batch) return CheckBatch(req.rays().size() / sizeof(Ray), store_.limits());
+  if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
   absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call

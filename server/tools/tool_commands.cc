@@ -14,15 +14,12 @@
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
+#include "core/util/timer.h"
 
 namespace srdh::tool {
 namespace {
 
 using nlohmann::json;
-
-double MsSince(std::chrono::steady_clock::time_point t) {
-  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t).count();
-}
 
 /// Progress lines go to stderr so that stdout stays machine-readable.
 void Note(const CommonOptions& c, const std::string& line) {

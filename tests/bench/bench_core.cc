@@ -16,15 +16,12 @@
 #include "core/rays/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/trace.h"
+#include "bench_util.h"
 
 namespace {
 
 using namespace srdh;
-
-double Median(std::vector<double> v) {
-  std::sort(v.begin(), v.end());
-  return v.empty() ? 0 : v[v.size() / 2];
-}
+using bench::Median;
 
 struct Row {
   std::string name;

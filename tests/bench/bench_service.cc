@@ -19,6 +19,7 @@
 #include "core/scene/loaders.h"
 #include "core/trace.h"
 #include "service/stats.h"
+#include "bench_util.h"
 
 namespace {
 
@@ -27,14 +28,8 @@ using Clock = std::chrono::steady_clock;
 namespace fs = std::filesystem;
 
 double Seconds(Clock::time_point t) { return std::chrono::duration<double>(Clock::now() - t).count(); }
-double Median(std::vector<double> v) {
-  std::sort(v.begin(), v.end());
-  return v[v.size() / 2];
-}
-double Quantile(std::vector<double> v, double q) {
-  std::sort(v.begin(), v.end());
-  return v[std::min(v.size() - 1, static_cast<size_t>(q * v.size()))];
-}
+using bench::Median;
+using bench::Quantile;
 
 struct Server {
   pid_t pid = -1;

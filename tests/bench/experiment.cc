@@ -21,6 +21,8 @@
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
+#include "core/util/timer.h"
+#include "bench_util.h"
 
 namespace {
 
@@ -28,11 +30,7 @@ using namespace srdh;
 namespace fs = std::filesystem;
 using Clock = std::chrono::steady_clock;
 
-double Ms(Clock::time_point t) { return std::chrono::duration<double, std::milli>(Clock::now() - t).count(); }
-double Median(std::vector<double> v) {
-  std::sort(v.begin(), v.end());
-  return v[v.size() / 2];
-}
+using bench::Median;
 
 const int kPreRenders[] = {8, 16, 32, 64, 128};
 
@@ -112,10 +110,10 @@ class Experiment {
     RaySet all;
     all.rays = eval.rays;
     all.hits = *AllHits(sah, *scene, all.rays);
-    r->all_hits_ours_ms = Ms(t0);
+    r->all_hits_ours_ms = MsSince(t0);
     t0 = Clock::now();
     all.hits = *AllHitsEmbree(*embree, all.rays);
-    r->all_hits_ms = Ms(t0);
+    r->all_hits_ms = MsSince(t0);
     r->hits = all.hits.triangles.size();
     SrdhBuildOptions bo;
     bo.fallback_kernel = BestSahKernel(sah, *scene, all.rays);
@@ -139,7 +137,7 @@ class Experiment {
       set.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = pre, .seed = 7})->rays;
       auto t = Clock::now();
       set.hits = *AllHitsEmbree(*embree, set.rays);
-      double hits_ms = Ms(t);
+      double hits_ms = MsSince(t);
       SrdhBuildOptions po;
       po.fallback_kernel = BestSahKernel(sah, *scene, set.rays);
       SrdhBuildStats ps;

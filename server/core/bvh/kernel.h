@@ -50,15 +50,19 @@ class RandomKernel {
 };
 
 /// Each node's own `order` field (what the SRDH builder writes).
-struct StoredKernel {
-  bool LeftFirst(const Node& n, const RayPrecomp& r) {
-    switch (static_cast<Kernel>(n.order)) {
-      case Kernel::kRightFirst: return false;
-      case Kernel::kFrontToBack: return r.dir_neg[n.axis] == 0;
-      case Kernel::kBackToFront: return r.dir_neg[n.axis] != 0;
-      default: return true;
-    }
+/// What a storable kernel (left, right, front-to-back, back-to-front) decides for a ray at a
+/// node split on `axis`. Builders use it to route their rays as the traversal will.
+inline bool StoredLeftFirst(Kernel k, int axis, const RayPrecomp& r) {
+  switch (k) {
+    case Kernel::kRightFirst: return false;
+    case Kernel::kFrontToBack: return r.dir_neg[axis] == 0;
+    case Kernel::kBackToFront: return r.dir_neg[axis] != 0;
+    default: return true;
   }
+}
+
+struct StoredKernel {
+  bool LeftFirst(const Node& n, const RayPrecomp& r) { return StoredLeftFirst(static_cast<Kernel>(n.order), n.axis, r); }
 };
 
 /// The command-line and wire names: left, right, front-to-back, back-to-front, random, stored.

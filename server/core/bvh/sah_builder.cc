@@ -11,6 +11,7 @@
 #include "absl/strings/str_cat.h"
 #include "core/bvh/flatten.h"
 #include "core/embree/device.h"
+#include "core/util/timer.h"
 
 namespace srdh {
 namespace {
@@ -146,7 +147,7 @@ absl::StatusOr<Bvh> BuildSahBvh(const Scene& scene, const SahBuildOptions& optio
   if (!root.ok()) return root.status();
   absl::StatusOr<Bvh> bvh = FlattenBuildTree(*root, root_box, scene);
   if (build_ms)
-    *build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+    *build_ms = MsSince(start);
   return bvh;
 }
 

@@ -32,8 +32,8 @@ Hit Intersect(const Bvh& bvh, const Scene& scene, const Ray& ray, TraversalCount
   float t_best = ray.tmax;
   TraversalCounters c;
   while (top > 0) {
-    const Node& node = bvh.nodes[stack[--top]];
-    uint32_t index = static_cast<uint32_t>(&node - bvh.nodes.data());
+    uint32_t index = stack[--top];
+    const Node& node = bvh.nodes[index];
     ++c.traversal_steps;
     float t_entry;
     if (!IntersectBox(node, r, t_best, &t_entry)) continue;

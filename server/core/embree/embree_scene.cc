@@ -5,6 +5,7 @@
 #include <vector>
 
 #include "core/embree/device.h"
+#include "core/util/timer.h"
 
 namespace srdh {
 namespace {
@@ -82,7 +83,7 @@ absl::StatusOr<std::unique_ptr<EmbreeScene>> EmbreeScene::Create(const Scene& sc
   rtcReleaseGeometry(geom);
   rtcCommitScene(out->scene_);
   if (absl::Status s = TakeEmbreeError("rtcCommitScene"); !s.ok()) return s;
-  out->build_ms_ = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+  out->build_ms_ = MsSince(start);
   return out;
 }
 

@@ -20,6 +20,7 @@
 #include "core/bvh/traverse.h"
 #include "core/embree/device.h"
 #include "core/trace.h"
+#include "core/util/timer.h"
 
 namespace srdh {
 namespace {
@@ -386,8 +387,7 @@ class SrdhBuilder {
       }
       bool in_l = hit_l || IntersectBox(node->child_box[0], pre_[r]);
       bool in_r = hit_r || IntersectBox(node->child_box[1], pre_[r]);
-      StoredKernel kernel;
-      bool left_first = kernel.LeftFirst(FakeNode(*node), pre_[r]);
+      bool left_first = StoredLeftFirst(static_cast<Kernel>(node->order), node->axis, pre_[r]);
       bool go_l = left_first ? in_l : in_l && !hit_r;
       bool go_r = left_first ? in_r && !hit_l : in_r;
       to[k] = static_cast<uint8_t>(go_l | (go_r << 1));
@@ -402,13 +402,6 @@ class SrdhBuilder {
     std::vector<uint32_t>().swap(rays);
     Recurse(node, begin, mid, end, std::move(left_rays), std::move(right_rays), depth, false);
     return node;
-  }
-
-  static srdh::Node FakeNode(const BuildNode& b) {
-    srdh::Node n{};
-    n.axis = static_cast<uint8_t>(b.axis);
-    n.order = b.order;
-    return n;
   }
 
   void Recurse(BuildNode* node, uint32_t begin, uint32_t mid, uint32_t end, std::vector<uint32_t> left_rays,
@@ -467,7 +460,7 @@ absl::StatusOr<Bvh> BuildSrdhBvh(const Scene& scene, const RaySet& ray_set, cons
     bvh = builder.Build(stats);
   });
   if (options.cancel && options.cancel->load()) return absl::CancelledError("SRDH build cancelled");
-  if (stats) stats->build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start).count();
+  if (stats) stats->build_ms = MsSince(start);
   return bvh;
 }
 

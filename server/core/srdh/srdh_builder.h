@@ -51,7 +51,7 @@ struct SrdhBuildOptions {
   int max_leaf_size = 8;
 
   /// Below this many rays reaching a node, its subtree is built by the binned SAH (the ray
-  /// set is too thin there to say anything), with front-to-back stored.
+  /// set is too thin there to say anything), storing `fallback_kernel`.
   int min_rays = 16;
 
   /// The kernel stored in those SAH-built subtrees. Best chosen by the caller as the
