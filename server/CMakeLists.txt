@@ -4,6 +4,7 @@ add_library(srdh_core STATIC
   core/scene/load_gltf.cc
   core/scene/load_obj.cc
   core/scene/load_scene.cc
+  core/scene/file_source.cc
   core/bvh/bvh.cc
   core/bvh/flatten.cc
   core/bvh/sah_builder.cc

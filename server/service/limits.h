@@ -13,6 +13,7 @@ struct ServerLimits {
   uint64_t max_scenes = 256;
   uint64_t memory_budget_bytes = 16ull << 30; ///< scenes + trees held in memory
   uint64_t ray_set_cap = 65536;               ///< representative rays kept per scene
+  uint64_t max_texture_texels = 1ull << 24;   ///< one alpha mask's width x height
 };
 
 }  // namespace srdh::service

@@ -72,6 +72,13 @@ absl::StatusOr<std::string> HashFiles(const std::string& root, const std::vector
   return h.HexDigest();
 }
 
+/// The closed set of an upload's files, for the loaders.
+UploadFileSource SourceOf(const std::string& root, const std::vector<StoredFile>& files) {
+  std::map<std::string, uint64_t> set;
+  for (const StoredFile& f : files) set[f.path] = f.size;
+  return UploadFileSource(root, std::move(set));
+}
+
 absl::StatusOr<Scene> LoadRaw(const std::string& dir) {
   auto pos = ReadFileBytes((fs::path(dir) / kRawPositions).string());
   auto idx = ReadFileBytes((fs::path(dir) / kRawIndices).string());
@@ -201,7 +208,7 @@ absl::Status PendingUpload::Begin(const std::string& main_file, std::vector<Stor
   }
   if (!has_main) return absl::InvalidArgumentError(absl::StrCat("header.main_file: '", main_file, "' is not among header.files"));
   if (total > limits_.max_scene_bytes)
-    return absl::ResourceExhaustedError(absl::StrCat("scene bytes limit: upload of ", total, " bytes exceeds --max-scene-bytes ", limits_.max_scene_bytes));
+    return absl::ResourceExhaustedError(absl::StrCat("scene size limit: upload of ", total, " bytes exceeds --max-scene-mib ", limits_.max_scene_bytes >> 20));
   files_ = std::move(files);
   return absl::OkStatus();
 }
@@ -211,7 +218,7 @@ absl::Status PendingUpload::BeginRaw(std::string positions, std::string indices,
   begun_ = raw_ = true;
   name_ = name;
   if (positions.size() + indices.size() > limits_.max_scene_bytes)
-    return absl::ResourceExhaustedError(absl::StrCat("scene bytes limit: ", positions.size() + indices.size(), " bytes exceeds --max-scene-bytes ", limits_.max_scene_bytes));
+    return absl::ResourceExhaustedError(absl::StrCat("scene size limit: ", positions.size() + indices.size(), " bytes exceeds --max-scene-mib ", limits_.max_scene_bytes >> 20));
   files_ = {{kRawPositions, positions.size()}, {kRawIndices, indices.size()}};
   for (int i = 0; i < 2; ++i) {
     const std::string& data = i == 0 ? positions : indices;
@@ -308,6 +315,15 @@ uint64_t SceneStore::MemoryInUse() const {
   return total;
 }
 
+LoadLimits SceneStore::LoadLimitsNow() const {
+  LoadLimits l;
+  uint64_t in_use = MemoryInUse();
+  l.max_load_bytes = limits_.memory_budget_bytes > in_use ? limits_.memory_budget_bytes - in_use : 0;
+  l.max_triangles = limits_.max_triangles;
+  l.max_texture_texels = limits_.max_texture_texels;
+  return l;
+}
+
 absl::StatusOr<size_t> SceneStore::Open() {
   std::error_code ec;
   fs::create_directories(fs::path(data_dir_) / "scenes", ec);
@@ -344,7 +360,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   if (*hash != id) return absl::DataLossError(absl::StrCat("content hash ", *hash, " does not match"));
   std::string main = m.value("main_file", "");
   absl::StatusOr<Scene> scene = main.empty() ? LoadRaw((fs::path(dir) / "files").string())
-                                             : LoadScene((fs::path(dir) / "files" / main).string());
+                                             : LoadScene(SourceOf((fs::path(dir) / "files").string(), files), main, LoadLimitsNow());
   if (!scene.ok()) return scene.status();
   auto entry = std::make_shared<SceneEntry>(id, m.value("name", ""), dir);
   entry->files = files;
@@ -388,13 +404,14 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     *already_stored = true;
     return existing;
   }
-  absl::StatusOr<Scene> scene = up->raw_ ? LoadRaw(up->staging_) : LoadScene((fs::path(up->staging_) / up->main_file_).string());
+  absl::StatusOr<Scene> scene = up->raw_ ? LoadRaw(up->staging_) : LoadScene(SourceOf(up->staging_, up->files_), up->main_file_, LoadLimitsNow());
   if (!scene.ok()) {
     // Name the file as the client knows it, not our staging path.
     std::string msg(scene.status().message());
     size_t at = msg.find(up->staging_ + "/");
     if (at != std::string::npos) msg.erase(at, up->staging_.size() + 1);
-    return absl::InvalidArgumentError(msg);
+    return absl::Status(scene.status().code() == absl::StatusCode::kResourceExhausted ? absl::StatusCode::kResourceExhausted
+                                                                                       : absl::StatusCode::kInvalidArgument, msg);
   }
   if (scene->TriangleCount() > limits_.max_triangles)
     return absl::ResourceExhaustedError(absl::StrCat("triangle limit: ", scene->TriangleCount(), " triangles exceeds --max-triangles ", limits_.max_triangles));
@@ -403,7 +420,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   uint64_t need = SnapshotBytes(**snap), in_use = MemoryInUse();
   if (in_use + need > limits_.memory_budget_bytes)
     return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs ", need, " bytes, ", in_use,
-                                                     " of --memory-budget ", limits_.memory_budget_bytes, " are in use"));
+                                                     " of --memory-budget-mib ", limits_.memory_budget_bytes >> 20, " MiB are in use"));
   // Durable: manifest written and synced, then the staging directory renamed into place.
   std::string staging_root = fs::path(up->staging_).parent_path().string();
   json manifest = {{"id", *id}, {"name", up->name_}, {"main_file", up->raw_ ? "" : up->main_file_}, {"files", json::array()}};

@@ -17,6 +17,7 @@
 #include "core/bvh/node.h"
 #include "core/embree/embree_scene.h"
 #include "core/rays/ray.h"
+#include "core/scene/file_source.h"
 #include "core/scene/scene.h"
 #include "service/limits.h"
 #include "service/stats.h"
@@ -147,6 +148,8 @@ class SceneStore {
   uint64_t MemoryInUse() const;
 
  private:
+  /// What a loader may use now: the memory budget left, the triangle and texture limits.
+  LoadLimits LoadLimitsNow() const;
   absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const std::string& dir, double* ms);
   std::string data_dir_;
   ServerLimits limits_;

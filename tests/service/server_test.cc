@@ -298,7 +298,7 @@ TEST_F(BadInputTest, Uploads) {
   srdh::testing::WriteText(files / "nan.obj", "v 0 0 0\nv nan 1 0\nv 0 1 0\nf 1 2 3\n");
   ExpectError(c_->Upload(files / "nan.obj").status(), absl::StatusCode::kInvalidArgument, "nan.obj: line 2");
   ExpectError(c_->Upload(srdh::testing::SharedScenes() + "/bedroom").status(), absl::StatusCode::kResourceExhausted,
-              "--max-scene-bytes");
+              "--max-scene-mib");
   ExpectError(c_->Upload(files / "absent.obj").status(), absl::StatusCode::kNotFound, "absent.obj");
   // Headers that lie.
   auto raw = [&](const v1::UploadSceneChunk& head, const std::vector<v1::UploadSceneChunk>& rest) {
@@ -435,7 +435,7 @@ TEST(ServerTest, LimitsNameThemselves) {
   client::Client c2(tight.Address());
   auto mem = c2.Upload(srdh::testing::SharedScenes() + "/sponza-dabrovic");
   EXPECT_EQ(mem.status().code(), absl::StatusCode::kResourceExhausted);
-  EXPECT_THAT(std::string(mem.status().message()), HasSubstr("--memory-budget"));
+  EXPECT_THAT(std::string(mem.status().message()), HasSubstr("--memory-budget-mib"));
   EXPECT_TRUE(c2.ListScenes()->empty());
 }
 

@@ -1,4 +1,4 @@
-// Reading alpha masks with OpenImageIO.
+// Reading alpha masks with OpenImageIO, from bytes a FileSource handed out.
 #pragma once
 
 #include <cstddef>
@@ -10,13 +10,13 @@
 
 namespace srdh {
 
-/// Reads the alpha mask of an image file. The mask is the image's alpha channel when it
-/// has one, otherwise its first channel (a grey-scale OBJ map_d).
-absl::StatusOr<AlphaTexture> LoadAlphaTexture(const std::string& path);
-
-/// The same for an image held in memory (a GLB buffer view or a data URI). `name` is used
-/// for messages and its extension, if any, as the format hint.
-absl::StatusOr<AlphaTexture> DecodeAlphaTexture(const std::string& name, const uint8_t* data,
-                                                size_t size);
+/// Decodes the alpha mask of an image held in memory (a file of the scene, a GLB buffer view
+/// or a data URI). The mask is the image's alpha channel when it has one, otherwise its first
+/// channel (a grey-scale OBJ map_d). `name` is used for messages and its extension, if any,
+/// as the format hint. The declared size is checked against `max_texels` and the decode's
+/// working memory against `max_bytes` from the image header, before any pixel is decoded
+/// (a 96-byte PNG can declare 16k x 16k).
+absl::StatusOr<AlphaTexture> DecodeAlphaTexture(const std::string& name, const uint8_t* data, size_t size,
+                                                uint64_t max_texels, uint64_t max_bytes);
 
 }  // namespace srdh

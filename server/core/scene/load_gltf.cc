@@ -5,7 +5,10 @@
 #include <array>
 #include <cmath>
 #include <filesystem>
+#include <cstring>
 #include <map>
+
+#include "absl/strings/ascii.h"
 
 #include "absl/strings/str_cat.h"
 #include "core/scene/alpha_texture.h"
@@ -60,12 +63,81 @@ Vec3 TransformPoint(const Mat4& m, const float* p) {
   return {static_cast<float>(r[0]), static_cast<float>(r[1]), static_cast<float>(r[2])};
 }
 
+/// What the tinygltf callbacks share: the file source, the first refused reference, and
+/// the bytes read so far against the load budget.
+struct GltfIo {
+  const FileSource* files = nullptr;
+  std::string main;          ///< the glTF file's own name (references resolve beside it)
+  LoadLimits limits;
+  uint64_t bytes_read = 0;
+  absl::Status refused;      ///< the first reference that left the source: always fatal
+  absl::Status missing;      ///< the first that named no file of it: fatal where it was needed
+  void Refuse(absl::Status s) {
+    absl::Status& slot = s.code() == absl::StatusCode::kNotFound ? missing : refused;
+    if (slot.ok()) slot = std::move(s);
+  }
+};
+
+/// tinygltf joins every URI to this base directory; the prefix marks paths that came from
+/// the document, so a lookup tinygltf tries against "." (its second search path) fails.
+constexpr const char* kUploadPrefix = "\x01srdh-ref/";
+
+absl::StatusOr<std::string> ReferenceOf(const std::string& joined, GltfIo& io) {
+  if (joined.rfind(kUploadPrefix, 0) != 0) return absl::NotFoundError("outside the document");
+  return io.files->Resolve(io.main, joined.substr(std::strlen(kUploadPrefix)));
+}
+
+bool FsFileExists(const std::string& joined, void* user) {
+  auto& io = *static_cast<GltfIo*>(user);
+  if (joined.rfind(kUploadPrefix, 0) != 0) return false;
+  absl::StatusOr<std::string> name = ReferenceOf(joined, io);
+  if (!name.ok()) {
+    io.Refuse(name.status());
+    return false;
+  }
+  if (!io.files->Strict() && !std::filesystem::exists(*name)) {
+    io.Refuse(absl::NotFoundError(absl::StrCat(io.main, ": reference '", joined.substr(std::strlen(kUploadPrefix)), "' not found")));
+    return false;
+  }
+  return true;
+}
+
+std::string FsExpand(const std::string& path, void*) { return path; }  // no ~ or $VAR expansion
+
+bool FsReadWholeFile(std::vector<unsigned char>* out, std::string* err, const std::string& joined, void* user) {
+  auto& io = *static_cast<GltfIo*>(user);
+  absl::StatusOr<std::string> name = ReferenceOf(joined, io);
+  absl::StatusOr<std::string> bytes = name.ok() ? io.files->Read(*name, io.limits.max_load_bytes - std::min(io.limits.max_load_bytes, io.bytes_read))
+                                                : absl::StatusOr<std::string>(name.status());
+  if (!bytes.ok()) {
+    io.Refuse(bytes.status());
+    if (err) *err = std::string(bytes.status().message());
+    return false;
+  }
+  io.bytes_read += bytes->size();
+  out->assign(bytes->begin(), bytes->end());
+  return true;
+}
+
+bool FsWriteWholeFile(std::string* err, const std::string&, const std::vector<unsigned char>&, void*) {
+  if (err) *err = "writing is not allowed";
+  return false;
+}
+
 /// tinygltf hands every image's encoded bytes here; only alpha-tested materials' images
-/// are decoded later, so base-colour textures of opaque materials cost nothing.
-bool KeepEncodedImage(tinygltf::Image* image, const int, std::string*, std::string*, int, int,
-                      const unsigned char* bytes, int size, void*) {
-  image->image.assign(bytes, bytes + size);
+/// are decoded later, so base-colour textures of opaque materials cost nothing. Images in
+/// a bufferView are skipped: tinygltf 2.7 passes their range unchecked (STACK.md trap 14),
+/// so the reader takes them from the checked buffer itself.
+bool KeepEncodedImage(tinygltf::Image* image, const int, std::string* err, std::string*, int, int,
+                      const unsigned char* bytes, int size, void* user) {
   image->width = image->height = 0;
+  if (image->bufferView >= 0) return true;
+  auto& io = *static_cast<GltfIo*>(user);
+  if (size < 0 || !CheckedAdd(io.bytes_read, static_cast<uint64_t>(size), &io.bytes_read) || io.bytes_read > io.limits.max_load_bytes) {
+    if (err) *err = "image bytes exceed the load budget";
+    return false;
+  }
+  image->image.assign(bytes, bytes + size);
   return true;
 }
 
@@ -80,8 +152,8 @@ struct AccessorView {
 
 class GltfReader {
  public:
-  GltfReader(const tinygltf::Model& model, std::string path)
-      : model_(model), path_(std::move(path)) {
+  GltfReader(const tinygltf::Model& model, std::string path, const LoadLimits& limits, bool strict)
+      : model_(model), path_(std::move(path)), limits_(limits), strict_(strict) {
     scene_.source = path_;
   }
 
@@ -156,14 +228,16 @@ class GltfReader {
     v.count = acc.count;
     v.component_type = acc.componentType;
     v.normalized = acc.normalized;
-    size_t elem = static_cast<size_t>(comp) * ncomp;
+    uint64_t elem = static_cast<uint64_t>(comp) * ncomp;
     v.stride = bv.byteStride ? bv.byteStride : elem;
-    size_t start = bv.byteOffset + acc.byteOffset;
-    size_t end = v.count == 0 ? start : start + v.stride * (v.count - 1) + elem;
-    if (end > bv.byteOffset + bv.byteLength || end > buf.size() || end < start)
-      return Error(absl::StrCat(what, ": accessor ", accessor, " reads bytes up to ", end,
-                                " but buffer ", bv.buffer, " holds ", buf.size(),
-                                " (truncated buffer?)"));
+    uint64_t start = 0, span = 0, end = 0, view_end = 0;
+    bool fits = CheckedAdd(bv.byteOffset, acc.byteOffset, &start) && CheckedAdd(bv.byteOffset, bv.byteLength, &view_end);
+    if (fits && v.count > 0) fits = CheckedMul(v.stride, v.count - 1, &span) && CheckedAdd(span, elem, &span);
+    if (fits) fits = CheckedAdd(start, span, &end);
+    if (!fits || end > view_end || end > buf.size())
+      return Error(absl::StrCat(what, ": accessor ", accessor, " (count ", acc.count, ", stride ", v.stride,
+                                ") reads past its bufferView or buffer ", bv.buffer, ", which holds ", buf.size(),
+                                " bytes (truncated buffer?)"));
     v.data = buf.data() + start;
     return v;
   }
@@ -231,29 +305,57 @@ class GltfReader {
     return tris;
   }
 
-  /// The scene texture index of image `image`, decoding it on first use; -1 if missing.
-  int AlphaTextureOf(int image, const std::string& what) {
+  /// The encoded bytes of an image: its URI's file (read by tinygltf through the source),
+  /// or its bufferView, checked against its buffer here.
+  absl::StatusOr<std::pair<const uint8_t*, size_t>> ImageBytes(const tinygltf::Image& img, int image) const {
+    if (img.bufferView < 0) return std::pair<const uint8_t*, size_t>{img.image.data(), img.image.size()};
+    if (img.bufferView >= static_cast<int>(model_.bufferViews.size()))
+      return Error(absl::StrCat("image ", image, ": bufferView ", img.bufferView, " does not exist"));
+    const tinygltf::BufferView& bv = model_.bufferViews[img.bufferView];
+    if (bv.buffer < 0 || bv.buffer >= static_cast<int>(model_.buffers.size()))
+      return Error(absl::StrCat("image ", image, ": bufferView ", img.bufferView, " has no valid buffer"));
+    const std::vector<unsigned char>& buf = model_.buffers[bv.buffer].data;
+    uint64_t end = 0;
+    if (!CheckedAdd(bv.byteOffset, bv.byteLength, &end) || end > buf.size())
+      return Error(absl::StrCat("image ", image, ": bufferView ", img.bufferView, " (offset ", bv.byteOffset, ", length ",
+                                bv.byteLength, ") runs past buffer ", bv.buffer, ", which holds ", buf.size(), " bytes"));
+    return std::pair<const uint8_t*, size_t>{buf.data() + bv.byteOffset, bv.byteLength};
+  }
+
+  /// The scene texture index of image `image`, decoding it on first use; -1 if missing
+  /// (a warning for local files; an error for an upload, which must be whole).
+  absl::StatusOr<int> AlphaTextureOf(int image, const std::string& what) {
     auto it = texture_of_image_.find(image);
     if (it != texture_of_image_.end()) return it->second;
     int result = -1;
+    std::string problem;
     if (image >= 0 && image < static_cast<int>(model_.images.size())) {
       const tinygltf::Image& img = model_.images[image];
       std::string name = img.uri.empty() ? absl::StrCat(path_, "#image", image,
                                                         img.mimeType == "image/jpeg" ? ".jpg" : ".png")
-                                         : img.uri;
-      if (img.image.empty()) {
-        scene_.warnings.push_back(absl::StrCat(what, ": alpha texture '", name,
-                                               "' is missing; treated as opaque"));
-      } else if (auto tex = DecodeAlphaTexture(name, img.image.data(), img.image.size()); tex.ok()) {
-        result = static_cast<int>(scene_.alpha_textures.size());
-        scene_.alpha_textures.push_back(std::move(*tex));
+                                         : img.uri.substr(0, 200);
+      auto bytes = ImageBytes(img, image);
+      if (!bytes.ok()) return bytes.status();
+      if (bytes->second == 0) {
+        problem = absl::StrCat(what, ": alpha texture '", name, "' is missing", strict_ ? " (not a file of this upload)" : "");
       } else {
-        scene_.warnings.push_back(absl::StrCat(what, ": ", tex.status().message(),
-                                               "; treated as opaque"));
+        uint64_t used = scene_.MemoryBytes();
+        uint64_t room = limits_.max_load_bytes > used ? limits_.max_load_bytes - used : 0;
+        auto tex = DecodeAlphaTexture(name, bytes->first, bytes->second, limits_.max_texture_texels, room);
+        if (!tex.ok() && tex.status().code() == absl::StatusCode::kResourceExhausted) return tex.status();
+        if (tex.ok()) {
+          result = static_cast<int>(scene_.alpha_textures.size());
+          scene_.alpha_textures.push_back(std::move(*tex));
+        } else {
+          problem = absl::StrCat(what, ": ", tex.status().message());
+        }
       }
     } else {
-      scene_.warnings.push_back(absl::StrCat(what, ": texture names image ", image,
-                                             " which does not exist; treated as opaque"));
+      problem = absl::StrCat(what, ": texture names image ", image, " which does not exist");
+    }
+    if (!problem.empty()) {
+      if (strict_) return absl::InvalidArgumentError(problem);
+      scene_.warnings.push_back(problem + "; treated as opaque");
     }
     texture_of_image_[image] = result;
     return result;
@@ -299,7 +401,9 @@ class GltfReader {
         }
       } else {
         int image = ti.index < static_cast<int>(model_.textures.size()) ? model_.textures[ti.index].source : -1;
-        texture = AlphaTextureOf(image, what);
+        absl::StatusOr<int> t = AlphaTextureOf(image, what);
+        if (!t.ok()) return t.status();
+        texture = *t;
         auto uv_it = prim.attributes.find(absl::StrCat("TEXCOORD_", ti.texCoord));
         if (texture >= 0 && uv_it == prim.attributes.end()) {
           scene_.warnings.push_back(what + ": alpha-tested but has no texture coordinates; treated as opaque");
@@ -312,8 +416,20 @@ class GltfReader {
         }
       }
     }
-    if (alpha && texture >= 0 && scene_.alpha_slot.empty())
+    // The first alpha-tested primitive gives every earlier triangle an opaque slot, and
+    // every later triangle a slot of its own (even when it is the very first primitive).
+    if (alpha && texture >= 0 && !has_alpha_) {
+      has_alpha_ = true;
       scene_.alpha_slot.assign(scene_.TriangleCount(), Scene::kOpaque);
+    }
+    uint64_t triangles = scene_.TriangleCount() + tris->size();
+    if (triangles > limits_.max_triangles)
+      return absl::ResourceExhaustedError(absl::StrCat(path_, ": ", what, " brings the scene to ", triangles,
+                                                       " triangles, which exceeds --max-triangles ", limits_.max_triangles));
+    uint64_t grow = pos->count * sizeof(Vec3) + tris->size() * (12 + (has_alpha_ ? 4 + sizeof(AlphaTriangle) : 0));
+    if (scene_.MemoryBytes() + grow > limits_.max_load_bytes)
+      return absl::ResourceExhaustedError(absl::StrCat(path_, ": ", what, " brings the scene to ", scene_.MemoryBytes() + grow,
+                                                       " bytes, over the load budget left by --memory-budget-mib: ", limits_.max_load_bytes));
 
     uint32_t base = static_cast<uint32_t>(scene_.positions.size());
     for (size_t i = 0; i < pos->count; ++i) {
@@ -327,7 +443,7 @@ class GltfReader {
     }
     for (const auto& t : *tris) {
       for (uint32_t c : t) scene_.indices.push_back(base + c);
-      if (!scene_.alpha_slot.empty()) {
+      if (has_alpha_) {
         uint32_t slot = Scene::kOpaque;
         if (alpha && texture >= 0) {
           AlphaTriangle at{};
@@ -347,6 +463,9 @@ class GltfReader {
 
   const tinygltf::Model& model_;
   std::string path_;
+  const LoadLimits limits_;
+  const bool strict_;
+  bool has_alpha_ = false;
   Scene scene_;
   std::vector<bool> on_path_;
   std::map<int, int> texture_of_image_;
@@ -354,25 +473,72 @@ class GltfReader {
 
 }  // namespace
 
-absl::StatusOr<Scene> LoadGltf(const std::string& path) {
+namespace {
+
+/// A JSON document's peak parse cost per byte of text: tinygltf holds the text, nlohmann's
+/// DOM (16-byte values plus containers; measured about 6x on number-heavy files), and the
+/// decoded data: URIs.
+constexpr uint64_t kJsonPeakFactor = 8;
+
+/// The JSON chunk of a GLB (glTF 2.0 spec, 4.4): checks the header, returns the chunk.
+absl::StatusOr<std::pair<const char*, size_t>> GlbJson(const std::string& bytes, const std::string& name) {
+  auto u32 = [&](size_t at) { uint32_t x; std::memcpy(&x, bytes.data() + at, 4); return x; };
+  if (bytes.size() < 20 || bytes.compare(0, 4, "glTF") != 0)
+    return absl::InvalidArgumentError(absl::StrCat(name, ": not a GLB file (no 'glTF' header)"));
+  uint64_t chunk = u32(12);
+  if (u32(16) != 0x4E4F534Au || chunk > bytes.size() - 20)
+    return absl::InvalidArgumentError(absl::StrCat(name, ": GLB JSON chunk of ", chunk, " bytes does not fit the file's ", bytes.size()));
+  return std::pair<const char*, size_t>{bytes.data() + 20, static_cast<size_t>(chunk)};
+}
+
+}  // namespace
+
+absl::StatusOr<Scene> LoadGltf(const FileSource& files, const std::string& path, const LoadLimits& limits) {
+  absl::StatusOr<std::string> bytes = files.Read(path, limits.max_load_bytes);
+  if (!bytes.ok()) return bytes.status();
+  std::string ext = absl::AsciiStrToLower(std::filesystem::path(path).extension().string());
+  bool binary = ext == ".glb";
+  std::pair<const char*, size_t> json{bytes->data(), bytes->size()};
+  if (binary) {
+    auto chunk = GlbJson(*bytes, path);
+    if (!chunk.ok()) return chunk.status();
+    json = *chunk;
+  }
+  if (int depth = JsonDepth(json.first, json.second, limits.max_json_depth); depth > limits.max_json_depth)
+    return absl::InvalidArgumentError(absl::StrCat(path, ": JSON nested deeper than ", limits.max_json_depth, " levels"));
+  GltfIo io;
+  io.files = &files;
+  io.main = path;
+  io.limits = limits;
+  io.bytes_read = json.second * kJsonPeakFactor + (bytes->size() - json.second) * 2;  // a GLB's BIN chunk is copied once
+  if (io.bytes_read > limits.max_load_bytes)
+    return absl::ResourceExhaustedError(absl::StrCat(path, ": parsing ", bytes->size(), " bytes needs about ", io.bytes_read,
+                                                     " bytes of memory; the load budget left by --memory-budget-mib is ", limits.max_load_bytes));
   tinygltf::TinyGLTF loader;
-  loader.SetImageLoader(KeepEncodedImage, nullptr);
+  loader.SetImageLoader(KeepEncodedImage, &io);
+  loader.SetFsCallbacks({FsFileExists, FsExpand, FsReadWholeFile, FsWriteWholeFile, &io});
   tinygltf::Model model;
   std::string err, warn;
   bool ok = false;
   try {
-    bool binary = std::filesystem::path(path).extension() == ".glb" ||
-                  std::filesystem::path(path).extension() == ".GLB";
-    ok = binary ? loader.LoadBinaryFromFile(&model, &err, &warn, path)
-                : loader.LoadASCIIFromFile(&model, &err, &warn, path);
+    const auto* data = reinterpret_cast<const unsigned char*>(bytes->data());
+    ok = binary ? loader.LoadBinaryFromMemory(&model, &err, &warn, data, static_cast<unsigned>(bytes->size()), kUploadPrefix)
+                : loader.LoadASCIIFromString(&model, &err, &warn, bytes->data(), static_cast<unsigned>(bytes->size()), kUploadPrefix);
+  } catch (const std::bad_alloc&) {
+    return absl::ResourceExhaustedError(absl::StrCat(path, ": out of memory while parsing"));
   } catch (const std::exception& e) {
     err = e.what();
   }
+  bytes->clear();
+  bytes->shrink_to_fit();
+  if (!io.refused.ok() && (files.Strict() || !ok)) return absl::InvalidArgumentError(io.refused.message());
+  if (!ok && !io.missing.ok()) return absl::InvalidArgumentError(io.missing.message());
   if (!ok) {
     while (!err.empty() && (err.back() == '\n' || err.back() == ' ')) err.pop_back();
+    if (err.size() > 500) err = err.substr(0, 500) + "...";
     return absl::InvalidArgumentError(absl::StrCat(path, ": ", err.empty() ? "cannot parse glTF" : err));
   }
-  GltfReader reader(model, path);
+  GltfReader reader(model, path, limits, files.Strict());
   absl::StatusOr<Scene> scene = reader.Read();
   if (scene.ok() && !warn.empty()) {
     size_t start = 0;

@@ -4,7 +4,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <filesystem>
-#include <fstream>
+#include <sstream>
 #include <map>
 
 #include "absl/strings/match.h"
@@ -16,51 +16,109 @@
 namespace srdh {
 namespace {
 
+/// A peak estimate of tinyobjloader's working memory per byte of OBJ text (an "f 1 2 3"
+/// line of 8 bytes becomes three 12-byte index records plus the shape's face tables).
+constexpr uint64_t kObjPeakFactor = 8;
+
+/// mtllib through the file source: a material library outside the source is refused (an
+/// upload) or missing (local files), never opened.
+class SourceMaterialReader final : public tinyobj::MaterialReader {
+ public:
+  SourceMaterialReader(const FileSource& files, std::string obj, uint64_t max_bytes)
+      : files_(files), obj_(std::move(obj)), max_bytes_(max_bytes) {}
+  bool operator()(const std::string& mat_id, std::vector<tinyobj::material_t>* materials,
+                  std::map<std::string, int>* mat_map, std::string* warn, std::string* err) override {
+    absl::StatusOr<std::string> name = files_.Resolve(obj_, mat_id);
+    absl::StatusOr<std::string> text = name.ok() ? files_.Read(*name, max_bytes_) : absl::StatusOr<std::string>(name.status());
+    if (!text.ok()) {
+      if (refused.ok()) refused = text.status();
+      if (warn) *warn += absl::StrCat("material library: ", text.status().message(), "\n");
+      return false;
+    }
+    std::istringstream in(*text);
+    tinyobj::LoadMtl(mat_map, materials, &in, warn, err);
+    return true;
+  }
+  absl::Status refused;
+
+ private:
+  const FileSource& files_;
+  std::string obj_;
+  uint64_t max_bytes_;
+};
+
 /// Loads the map_d masks of the materials that have one; index -1 where none or missing.
-std::vector<int> LoadAlphaMaps(const std::vector<tinyobj::material_t>& materials,
-                               const std::filesystem::path& dir, Scene& scene) {
+absl::StatusOr<std::vector<int>> LoadAlphaMaps(const std::vector<tinyobj::material_t>& materials, const FileSource& files,
+                                               const std::string& obj, const LoadLimits& limits, Scene& scene) {
   std::vector<int> texture_of_material(materials.size(), -1);
   std::map<std::string, int> loaded;
   for (size_t m = 0; m < materials.size(); ++m) {
-    const std::string& name = materials[m].alpha_texname;
-    if (name.empty()) continue;
-    auto it = loaded.find(name);
+    const std::string& ref = materials[m].alpha_texname;
+    if (ref.empty()) continue;
+    auto it = loaded.find(ref);
     if (it == loaded.end()) {
-      std::string full = (dir / name).string();
       int index = -1;
-      if (auto tex = LoadAlphaTexture(full); tex.ok()) {
+      uint64_t used = scene.MemoryBytes();
+      uint64_t room = limits.max_load_bytes > used ? limits.max_load_bytes - used : 0;
+      absl::StatusOr<std::string> name = files.Resolve(obj, ref);
+      absl::StatusOr<std::string> bytes = name.ok() ? files.Read(*name, room) : absl::StatusOr<std::string>(name.status());
+      absl::StatusOr<AlphaTexture> tex = bytes.ok() ? DecodeAlphaTexture(*name, reinterpret_cast<const uint8_t*>(bytes->data()),
+                                                                         bytes->size(), limits.max_texture_texels, room)
+                                                    : absl::StatusOr<AlphaTexture>(bytes.status());
+      if (tex.ok()) {
         index = static_cast<int>(scene.alpha_textures.size());
         scene.alpha_textures.push_back(std::move(*tex));
+      } else if (files.Strict() || tex.status().code() == absl::StatusCode::kResourceExhausted) {
+        absl::StatusCode code = tex.status().code() == absl::StatusCode::kResourceExhausted ? absl::StatusCode::kResourceExhausted
+                                                                                            : absl::StatusCode::kInvalidArgument;
+        return absl::Status(code, absl::StrCat("material '", materials[m].name.substr(0, 100), "': map_d ", tex.status().message()));
       } else {
         scene.warnings.push_back(absl::StrCat("material '", materials[m].name, "': map_d ",
                                               tex.status().message(), "; treated as opaque"));
       }
-      it = loaded.emplace(name, index).first;
+      it = loaded.emplace(ref, index).first;
     }
     texture_of_material[m] = it->second;
   }
   return texture_of_material;
 }
 
-/// tinyobjloader reads "nan" and "inf" as 0, so a NaN vertex would pass unseen; this scan
-/// finds the first vertex line with a coordinate that is not finite.
-absl::Status CheckVertexLines(const std::string& path) {
-  std::ifstream in(path);
-  std::string line;
-  size_t line_number = 0;
-  while (std::getline(in, line)) {
+/// tinyobjloader reads "nan" and "inf" as 0, so a NaN vertex would pass unseen, and it casts
+/// face indices to int, so 99999999999999999999 wraps (UBSan). This scan finds the first
+/// vertex coordinate that is not finite and the first face index that does not fit.
+absl::Status CheckLines(const std::string& path, const std::string& text) {
+  size_t line_number = 0, pos = 0;
+  while (pos < text.size()) {
+    size_t eol = text.find('\n', pos);
+    if (eol == std::string::npos) eol = text.size();
+    std::string line = text.substr(pos, eol - pos);
+    pos = eol + 1;
     ++line_number;
     size_t p = line.find_first_not_of(" \t");
-    if (p == std::string::npos || line.compare(p, 2, "v ") != 0) continue;
-    const char* s = line.c_str() + p + 2;
-    for (int k = 0; k < 3; ++k) {
-      char* end = nullptr;
-      float x = std::strtof(s, &end);
-      if (end == s) break;
-      if (!std::isfinite(x))
-        return absl::InvalidArgumentError(absl::StrCat(path, ": line ", line_number,
-                                                       ": vertex coordinate is NaN or infinite"));
-      s = end;
+    if (p == std::string::npos) continue;
+    if (line.compare(p, 2, "v ") == 0) {
+      const char* s = line.c_str() + p + 2;
+      for (int k = 0; k < 3; ++k) {
+        char* end = nullptr;
+        float x = std::strtof(s, &end);
+        if (end == s) break;
+        if (!std::isfinite(x))
+          return absl::InvalidArgumentError(absl::StrCat(path, ": line ", line_number, ": vertex coordinate is NaN or infinite"));
+        s = end;
+      }
+    } else if (line.compare(p, 2, "f ") == 0 || line.compare(p, 2, "l ") == 0 || line.compare(p, 2, "p ") == 0) {
+      uint64_t value = 0;
+      int digits = 0;
+      for (size_t i = p + 2; i <= line.size(); ++i) {
+        char c = i < line.size() ? line[i] : ' ';
+        if (c >= '0' && c <= '9') {
+          if (++digits > 10 || (value = value * 10 + (c - '0')) > 2147483647u)
+            return absl::InvalidArgumentError(absl::StrCat(path, ": line ", line_number, ": index ",
+                                                           line.substr(i + 1 - digits, 24), " does not fit a 32-bit index"));
+        } else {
+          value = 0, digits = 0;
+        }
+      }
     }
   }
   return absl::OkStatus();
@@ -68,32 +126,44 @@ absl::Status CheckVertexLines(const std::string& path) {
 
 }  // namespace
 
-absl::StatusOr<Scene> LoadObj(const std::string& path) {
-  std::filesystem::path dir = std::filesystem::path(path).parent_path();
-  tinyobj::ObjReaderConfig config;
-  config.triangulate = true;
-  config.vertex_color = false;
-  config.mtl_search_path = dir.string();
-  tinyobj::ObjReader reader;
-  bool ok = reader.ParseFromFile(path, config);
+absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, const LoadLimits& limits) {
+  absl::StatusOr<std::string> text = files.Read(path, limits.max_load_bytes);
+  if (!text.ok()) return text.status();
+  if (uint64_t need = text->size() * kObjPeakFactor; need > limits.max_load_bytes)
+    return absl::ResourceExhaustedError(absl::StrCat(path, ": parsing ", text->size(), " bytes of OBJ needs about ", need,
+                                                     " bytes of memory; the load budget left by --memory-budget-mib is ",
+                                                     limits.max_load_bytes));
+  if (absl::Status s = CheckLines(path, *text); !s.ok()) return s;
+  tinyobj::attrib_t attrib;
+  std::vector<tinyobj::shape_t> shapes;
+  std::vector<tinyobj::material_t> materials;
+  std::string warn, err;
+  SourceMaterialReader mtl(files, path, limits.max_load_bytes / kObjPeakFactor);
+  bool ok;
+  {
+    std::istringstream in(*text);
+    text->clear();
+    ok = tinyobj::LoadObj(&attrib, &shapes, &materials, &warn, &err, &in, &mtl, /*triangulate=*/true, /*default_vcols_fallback=*/false);
+  }
+  if (!mtl.refused.ok() && files.Strict() && mtl.refused.code() != absl::StatusCode::kNotFound)
+    return mtl.refused;  // a library outside the upload; one merely not sent leaves default materials
   if (!ok) {
-    std::string err = reader.Error();
     while (!err.empty() && (err.back() == '\n' || err.back() == ' ')) err.pop_back();
+    if (err.size() > 500) err = err.substr(0, 500) + "...";
     return absl::InvalidArgumentError(absl::StrCat(path, ": ", err.empty() ? "cannot parse OBJ" : err));
   }
-  if (absl::Status s = CheckVertexLines(path); !s.ok()) return s;
   Scene scene;
   scene.source = path;
-  for (absl::string_view line : absl::StrSplit(reader.Warning(), '\n', absl::SkipWhitespace())) {
+  for (absl::string_view line : absl::StrSplit(warn, '\n', absl::SkipWhitespace())) {
     // tinyobjloader only warns about faces that name missing vertices; for us that is a
     // broken file, not a detail.
     if (absl::StrContains(line, "out of bounds") || absl::StrContains(line, "invalid vertex index"))
       return absl::InvalidArgumentError(absl::StrCat(path, ": ", line));
     if (scene.warnings.size() < 20) scene.warnings.emplace_back(line);
   }
-  const tinyobj::attrib_t& attrib = reader.GetAttrib();
-  const auto& materials = reader.GetMaterials();
-  std::vector<int> texture_of_material = LoadAlphaMaps(materials, dir, scene);
+  absl::StatusOr<std::vector<int>> maps = LoadAlphaMaps(materials, files, path, limits, scene);
+  if (!maps.ok()) return maps.status();
+  const std::vector<int>& texture_of_material = *maps;
 
   size_t vertex_count = attrib.vertices.size() / 3;
   scene.positions.resize(vertex_count);
@@ -101,7 +171,11 @@ absl::StatusOr<Scene> LoadObj(const std::string& path) {
     scene.positions[i] = {attrib.vertices[3 * i], attrib.vertices[3 * i + 1], attrib.vertices[3 * i + 2]};
   size_t texcoord_count = attrib.texcoords.size() / 2;
 
-  for (const tinyobj::shape_t& shape : reader.GetShapes()) {
+  uint64_t triangles = 0;
+  for (const tinyobj::shape_t& shape : shapes) triangles += shape.mesh.num_face_vertices.size();
+  if (triangles > limits.max_triangles)
+    return absl::ResourceExhaustedError(absl::StrCat(path, ": ", triangles, " triangles, which exceeds --max-triangles ", limits.max_triangles));
+  for (const tinyobj::shape_t& shape : shapes) {
     const auto& idx = shape.mesh.indices;
     for (size_t f = 0; f < shape.mesh.num_face_vertices.size(); ++f) {
       if (shape.mesh.num_face_vertices[f] != 3)

@@ -11,15 +11,16 @@ namespace srdh {
 namespace fs = std::filesystem;
 namespace {
 
-std::string LowerExtension(const fs::path& p) {
-  return absl::AsciiStrToLower(p.extension().string());
-}
-
-bool IsSceneExtension(const std::string& ext) {
-  return ext == ".gltf" || ext == ".glb" || ext == ".obj";
+std::string LowerExtension(const std::string& p) {
+  return absl::AsciiStrToLower(fs::path(p).extension().string());
 }
 
 }  // namespace
+
+bool IsSceneFileName(const std::string& name) {
+  std::string ext = LowerExtension(name);
+  return ext == ".gltf" || ext == ".glb" || ext == ".obj";
+}
 
 absl::StatusOr<std::string> ResolveScenePath(const std::string& path) {
   std::error_code ec;
@@ -28,7 +29,7 @@ absl::StatusOr<std::string> ResolveScenePath(const std::string& path) {
   if (fs::is_directory(st)) {
     std::vector<std::string> found;
     for (const auto& entry : fs::directory_iterator(path, ec)) {
-      if (entry.is_regular_file() && IsSceneExtension(LowerExtension(entry.path())))
+      if (entry.is_regular_file() && IsSceneFileName(entry.path().string()))
         found.push_back(entry.path().string());
     }
     std::sort(found.begin(), found.end());
@@ -40,21 +41,33 @@ absl::StatusOr<std::string> ResolveScenePath(const std::string& path) {
           "); name one"));
     return found.front();
   }
-  std::string ext = LowerExtension(path);
-  if (!IsSceneExtension(ext))
+  if (!IsSceneFileName(path))
     return absl::InvalidArgumentError(absl::StrCat(
-        path, ": unknown scene extension '", ext, "' (expected .gltf, .glb or .obj)"));
+        path, ": unknown scene extension '", LowerExtension(path), "' (expected .gltf, .glb or .obj)"));
   return path;
+}
+
+absl::StatusOr<Scene> LoadScene(const FileSource& files, const std::string& name, const LoadLimits& limits) {
+  if (!IsSceneFileName(name))
+    return absl::InvalidArgumentError(absl::StrCat(
+        name, ": unknown scene extension '", LowerExtension(name), "' (expected .gltf, .glb or .obj)"));
+  absl::StatusOr<Scene> scene;
+  try {
+    scene = LowerExtension(name) == ".obj" ? LoadObj(files, name, limits) : LoadGltf(files, name, limits);
+  } catch (const std::bad_alloc&) {
+    return absl::ResourceExhaustedError(absl::StrCat(name, ": out of memory while loading"));
+  } catch (const std::exception& e) {
+    return absl::InvalidArgumentError(absl::StrCat(name, ": cannot load: ", e.what()));
+  }
+  if (!scene.ok()) return scene.status();
+  if (absl::Status s = scene->Validate(); !s.ok()) return s;
+  return scene;
 }
 
 absl::StatusOr<Scene> LoadScene(const std::string& path) {
   absl::StatusOr<std::string> file = ResolveScenePath(path);
   if (!file.ok()) return file.status();
-  std::string ext = LowerExtension(*file);
-  absl::StatusOr<Scene> scene = ext == ".obj" ? LoadObj(*file) : LoadGltf(*file);
-  if (!scene.ok()) return scene.status();
-  if (absl::Status s = scene->Validate(); !s.ok()) return s;
-  return scene;
+  return LoadScene(LocalFileSource(), *file, LoadLimits{});
 }
 
 }  // namespace srdh
