@@ -4,6 +4,7 @@
 #include <grpcpp/health_check_service_interface.h>
 #include <prometheus/exposer.h>
 #include <signal.h>
+#include <sys/stat.h>
 
 #include <CLI/CLI.hpp>
 #include <chrono>
@@ -14,6 +15,7 @@
 
 #include "core/util/timer.h"
 #include "grpc/health/v1/health.pb.h"
+#include "service/convert.h"
 #include "service/metrics.h"
 #include "service/rebuild.h"
 #include "service/scene_store.h"
@@ -67,6 +69,9 @@ int main(int argc, char** argv) {
   sigaddset(&signals, SIGINT);
   pthread_sigmask(SIG_BLOCK, &signals, nullptr);
 
+  // The data directory is the server's alone: files 0600, directories 0700.
+  ::umask(0077);
+  HidePathsInMessages(data_dir);
   auto t0 = std::chrono::steady_clock::now();
   SceneStore store(data_dir, limits);
   absl::StatusOr<size_t> loaded = store.Open();

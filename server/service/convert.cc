@@ -1,13 +1,36 @@
 #include "service/convert.h"
 
+#include <filesystem>
+
 #include "absl/strings/str_cat.h"
 #include "core/rays/ray_io.h"
 
 namespace srdh::service {
 
+namespace {
+std::vector<std::string>& HiddenPrefixes() {
+  static std::vector<std::string> prefixes;
+  return prefixes;
+}
+}  // namespace
+
+void HidePathsInMessages(const std::string& data_dir) {
+  std::error_code ec;
+  for (std::string p : {data_dir, std::filesystem::absolute(data_dir, ec).lexically_normal().string()}) {
+    while (p.size() > 1 && p.back() == '/') p.pop_back();
+    if (!p.empty() && p != "." ) HiddenPrefixes().push_back(p);
+  }
+}
+
 grpc::Status ToGrpc(const absl::Status& s) {
   if (s.ok()) return grpc::Status::OK;
-  return grpc::Status(static_cast<grpc::StatusCode>(s.code()), std::string(s.message()));
+  std::string msg(s.message());
+  for (const std::string& p : HiddenPrefixes())
+    for (size_t at; (at = msg.find(p)) != std::string::npos;) msg.replace(at, p.size(), "<data-dir>");
+  // gRPC puts the message in trailing metadata, whose hard limit turns a long message into
+  // RESOURCE_EXHAUSTED "metadata size exceeds hard limit"; echoed input is cut here.
+  if (msg.size() > kMaxStatusMessageBytes) msg = msg.substr(0, kMaxStatusMessageBytes) + "... (message truncated)";
+  return grpc::Status(static_cast<grpc::StatusCode>(s.code()), msg);
 }
 
 absl::StatusOr<std::vector<Ray>> UnpackRays(const std::string& bytes, const char* field) {

@@ -17,8 +17,16 @@
 
 namespace srdh::service {
 
-/// absl and gRPC share the canonical codes; the message is kept.
+/// Longest status message sent; longer ones (echoed input) are cut.
+inline constexpr size_t kMaxStatusMessageBytes = 1024;
+
+/// absl and gRPC share the canonical codes. The message is kept, with the server's data
+/// directory replaced by "<data-dir>" (no server path reaches a client) and cut to
+/// kMaxStatusMessageBytes.
 grpc::Status ToGrpc(const absl::Status& s);
+
+/// Registers the data directory that ToGrpc hides. Call once at start-up.
+void HidePathsInMessages(const std::string& data_dir);
 
 /// Unpacks and validates a `bytes` field of 32-byte rays; errors name `field` and the first
 /// bad ray's index.

@@ -7,6 +7,9 @@
 
 namespace srdh::service {
 namespace {
+std::string CancelReason(const auto& job) {
+  return job.entry && job.entry->Deleted() ? "the scene was deleted" : "superseded by a newer rebuild request";
+}
 constexpr int kQueued = 0, kAllHits = 1, kBuilding = 2, kEvaluating = 3, kDone = 4, kFailed = 5, kCancelled = 6;
 }  // namespace
 
@@ -33,6 +36,13 @@ absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEnt
   if (rays < options_.min_rays)
     return absl::FailedPreconditionError(absl::StrCat("scene ", entry->id(), " holds ", rays, " representative rays; a rebuild needs at least ",
                                                       options_.min_rays, " (send some with SubmitRays)"));
+  // The new tree is about the size of the SAH tree; the all-hits pass holds a few hits per ray.
+  std::shared_ptr<const SceneSnapshot> snap = entry->Snapshot();
+  uint64_t need = snap->sah->MemoryBytes() + rays * (sizeof(Ray) + 64), in_use = store_.MemoryInUse();
+  if (in_use + need > store_.limits().memory_budget_bytes)
+    return absl::ResourceExhaustedError(absl::StrCat("memory budget: a rebuild of scene ", entry->id(), " needs about ", need, " bytes, ",
+                                                     in_use, " of --memory-budget-mib ", store_.limits().memory_budget_bytes >> 20,
+                                                     " MiB are in use"));
   auto job = std::make_shared<Job>();
   job->entry = entry;
   job->triangles = std::max<uint64_t>(1, entry->Snapshot()->scene->TriangleCount());
@@ -44,12 +54,28 @@ absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEnt
   if (auto it = latest_.find(entry->id()); it != latest_.end() && !it->second->status.Final()) it->second->cancel = true;
   latest_[entry->id()] = job;
   jobs_[job->status.job_id] = job;
-  // Keep the last 1000 jobs for watchers; forget older finished ones.
-  for (auto it = jobs_.begin(); jobs_.size() > 1000 && it != jobs_.end();)
-    it = it->second->status.Final() ? jobs_.erase(it) : std::next(it);
+  // Keep the last kJobsKept jobs for watchers; forget older finished ones (ids are
+  // rb-<n>, so the map's order is not their age: erase by number).
+  while (jobs_.size() > kJobsKept) {
+    auto oldest = jobs_.end();
+    uint64_t oldest_n = UINT64_MAX;
+    for (auto it = jobs_.begin(); it != jobs_.end(); ++it) {
+      uint64_t n = std::stoull(it->first.substr(3));
+      if (it->second->status.Final() && n < oldest_n) oldest = it, oldest_n = n;
+    }
+    if (oldest == jobs_.end()) break;
+    jobs_.erase(oldest);
+  }
   queue_.push_back(job);
   queued_.notify_one();
   return job->status.job_id;
+}
+
+void RebuildManager::CancelScene(const std::string& scene_id) {
+  std::lock_guard<std::mutex> lock(mu_);
+  for (auto& [id, job] : jobs_)
+    if (job->status.scene_id == scene_id && !job->status.Final()) job->cancel = true;
+  latest_.erase(scene_id);
 }
 
 bool RebuildManager::Busy(const std::string& scene_id) const {
@@ -96,27 +122,35 @@ void RebuildManager::WorkerLoop() {
       queue_.pop_front();
     }
     Run(*job);
-    RebuildRecord rec{job->status.job_id, job->status.version, job->status.phase, job->status.ray_set_size,
-                      job->status.build_ms, job->status.predicted_step_reduction, job->status.error};
-    job->entry->AddRebuildRecord(rec);
+    RebuildRecord rec;
+    std::shared_ptr<SceneEntry> entry;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      rec = {job->status.job_id, job->status.version, job->status.phase, job->status.ray_set_size,
+             job->status.build_ms, job->status.predicted_step_reduction, job->status.error};
+      entry = std::move(job->entry);  // the job keeps its status, not the scene
+      if (auto it = latest_.find(job->status.scene_id); it != latest_.end() && it->second == job && entry->Deleted())
+        latest_.erase(it);
+    }
+    entry->AddRebuildRecord(rec);
   }
 }
 
 void RebuildManager::Run(Job& job) {
   job.started = std::chrono::steady_clock::now();
-  if (job.cancel) return SetPhase(job, kCancelled, "superseded by a newer rebuild request");
+  if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
   std::shared_ptr<const SceneSnapshot> base = job.entry->Snapshot();
   job.entry->PersistRaySet().IgnoreError();  // sampled traffic, if any, becomes durable here
   RaySet set;
   set.rays = job.entry->RaySetCopy();
-  job.status.ray_set_size = set.rays.size();
+  Update(job, [&](JobStatus& s) { s.ray_set_size = set.rays.size(); });
   SetPhase(job, kAllHits);
   auto t = std::chrono::steady_clock::now();
   absl::StatusOr<RayHits> hits = AllHitsEmbree(*base->embree, set.rays, {.threads = options_.build_threads});
   if (!hits.ok()) return SetPhase(job, kFailed, std::string(hits.status().message()));
   set.hits = std::move(*hits);
-  job.status.all_hits_ms = MsSince(t);
-  if (job.cancel) return SetPhase(job, kCancelled, "superseded by a newer rebuild request");
+  Update(job, [&, ms = MsSince(t)](JobStatus& s) { s.all_hits_ms = ms; });
+  if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
   SetPhase(job, kBuilding);
   SrdhBuildOptions bo;
   bo.threads = options_.build_threads;
@@ -129,15 +163,15 @@ void RebuildManager::Run(Job& job) {
   if (!srdh.ok()) {
     bool cancelled = srdh.status().code() == absl::StatusCode::kCancelled;
     return SetPhase(job, cancelled ? kCancelled : kFailed,
-                    cancelled ? "superseded by a newer rebuild request" : std::string(srdh.status().message()));
+                    cancelled ? CancelReason(job) : std::string(srdh.status().message()));
   }
-  job.status.build_ms = MsSince(t);
+  Update(job, [&, ms = MsSince(t)](JobStatus& s) { s.build_ms = ms; });
   SetPhase(job, kEvaluating);
   // Predicted gain: exact steps on the training rays, SRDH against the best SAH order.
   std::vector<uint8_t> occ(set.rays.size());
   uint64_t sah_steps = TraceOccluded(*base->sah, *base->scene, set.rays, {.kernel = bo.fallback_kernel, .threads = options_.build_threads}, occ.data()).counters.traversal_steps;
   uint64_t srdh_steps = TraceOccluded(*srdh, *base->scene, set.rays, {.kernel = Kernel::kStored, .threads = options_.build_threads}, occ.data()).counters.traversal_steps;
-  if (job.cancel) return SetPhase(job, kCancelled, "superseded by a newer rebuild request");
+  if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
   auto next = std::make_shared<SceneSnapshot>(*base);
   next->srdh = std::make_shared<const Bvh>(std::move(*srdh));
   next->sah_kernel = bo.fallback_kernel;
@@ -145,9 +179,10 @@ void RebuildManager::Run(Job& job) {
   {
     // Only the newest job of a scene may publish, and never an older version over a newer.
     std::lock_guard<std::mutex> lock(mu_);
-    if (job.cancel || latest_[job.status.scene_id].get() != &job) {
+    auto latest = latest_.find(job.status.scene_id);
+    if (job.cancel || latest == latest_.end() || latest->second.get() != &job || job.entry->Deleted()) {
       job.status.phase = kCancelled;
-      job.status.error = "superseded by a newer rebuild request";
+      job.status.error = CancelReason(job);
       ++job.status.seq;
       changed_.notify_all();
       return;

@@ -38,6 +38,9 @@ struct RebuildOptions {
   uint64_t min_rays = 16;       ///< below: FAILED_PRECONDITION
 };
 
+/// Finished jobs kept for WatchRebuild; older ones are forgotten (NOT_FOUND).
+inline constexpr size_t kJobsKept = 256;
+
 class RebuildManager {
  public:
   RebuildManager(SceneStore& store, RebuildOptions options);
@@ -46,6 +49,8 @@ class RebuildManager {
   /// Queues a rebuild of the scene from its ray set and returns the job id at once. An
   /// older queued or running job of the same scene is cancelled.
   absl::StatusOr<std::string> Start(const std::shared_ptr<SceneEntry>& entry);
+  /// Cancels the scene's queued and running jobs (the scene was deleted).
+  void CancelScene(const std::string& scene_id);
   /// Whether a job of this scene is queued or running.
   bool Busy(const std::string& scene_id) const;
   /// The job's status once it differs from `seen_seq` (or at `deadline`, whichever first),
@@ -57,7 +62,7 @@ class RebuildManager {
  private:
   struct Job {
     JobStatus status;
-    std::shared_ptr<SceneEntry> entry;
+    std::shared_ptr<SceneEntry> entry;  ///< released when the job ends: a finished job holds no scene
     std::atomic<bool> cancel{false};
     std::atomic<uint64_t> triangles_done{0};
     uint64_t triangles = 1;
@@ -66,13 +71,19 @@ class RebuildManager {
   void WorkerLoop();
   void Run(Job& job);
   void SetPhase(Job& job, int phase, const std::string& error = "");
+  /// Sets status fields under the mutex that Wait reads them under.
+  template <class F>
+  void Update(Job& job, F f) {
+    std::lock_guard<std::mutex> lock(mu_);
+    f(job.status);
+  }
 
   SceneStore& store_;
   const RebuildOptions options_;
   mutable std::mutex mu_;
   std::condition_variable queued_, changed_;
   std::deque<std::shared_ptr<Job>> queue_;
-  std::map<std::string, std::shared_ptr<Job>> jobs_;
+  std::map<std::string, std::shared_ptr<Job>> jobs_;  // at most kJobsKept finished ones
   std::map<std::string, std::shared_ptr<Job>> latest_;  // scene id -> newest job
   std::vector<std::thread> workers_;
   bool stopping_ = false;

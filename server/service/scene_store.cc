@@ -1,6 +1,7 @@
 #include "service/scene_store.h"
 
 #include <dirent.h>
+#include <malloc.h>
 #include <fcntl.h>
 #include <sys/stat.h>
 #include <unistd.h>
@@ -8,6 +9,7 @@
 #include <chrono>
 #include <cstring>
 #include <filesystem>
+#include <set>
 #include <nlohmann/json.hpp>
 
 #include "absl/strings/match.h"
@@ -29,8 +31,13 @@ constexpr const char* kRaySet = "rayset.rays";
 constexpr const char* kRawPositions = "positions.f32";
 constexpr const char* kRawIndices = "indices.u32";
 
+/// A failed system call: RESOURCE_EXHAUSTED when the disk is full, INTERNAL otherwise; the
+/// message names what failed as the client knows it, never a server path.
 absl::Status Errno(const std::string& what) {
-  return absl::InternalError(absl::StrCat(what, ": ", std::strerror(errno)));
+  int e = errno;
+  std::string msg = absl::StrCat(what, ": ", std::strerror(e));
+  if (e == ENOSPC || e == EDQUOT) return absl::ResourceExhaustedError(absl::StrCat(msg, " (the server's data directory is full)"));
+  return absl::InternalError(msg);
 }
 
 /// fsync on a directory, so that a rename inside it is durable.
@@ -104,6 +111,7 @@ void SceneEntry::Publish(std::shared_ptr<const SceneSnapshot> s) {
   {
     std::lock_guard<std::mutex> lock(mu_);
     history_.push_back(s->stats);
+    if (history_.size() > kStatsVersionsKept) history_.erase(history_.begin(), history_.end() - kStatsVersionsKept);
   }
   snapshot_.store(std::move(s), std::memory_order_release);
 }
@@ -113,30 +121,81 @@ std::vector<std::shared_ptr<VersionStats>> SceneEntry::History() const {
   return history_;
 }
 
-uint64_t SceneEntry::AddRays(std::span<const Ray> rays, uint64_t cap) {
+namespace {
+/// Algorithm R over `rays` into `set`, `seen` rays offered before.
+void Sample(std::span<const Ray> rays, uint64_t cap, std::vector<Ray>& set, uint64_t& seen, std::mt19937_64& rng) {
+  for (const Ray& r : rays) {
+    ++seen;
+    if (set.size() < cap) {
+      set.push_back(r);
+    } else {
+      uint64_t j = std::uniform_int_distribution<uint64_t>(0, seen - 1)(rng);
+      if (j < cap) set[j] = r;
+    }
+  }
+}
+
+absl::Status Gone(const std::string& id) {
+  return absl::NotFoundError(absl::StrCat("scene '", id, "' not found (it was deleted)"));
+}
+}  // namespace
+
+absl::StatusOr<uint64_t> SceneEntry::AddRays(std::span<const Ray> rays, uint64_t cap) {
   uint64_t size;
   {
     std::lock_guard<std::mutex> lock(mu_);
+    if (deleted_) return Gone(id_);
     dirty_ |= !rays.empty();
-    for (const Ray& r : rays) {
-      ++rays_seen_;
-      if (ray_set_.size() < cap) {
-        ray_set_.push_back(r);
-      } else {
-        uint64_t j = std::uniform_int_distribution<uint64_t>(0, rays_seen_ - 1)(rng_);
-        if (j < cap) ray_set_[j] = r;
-      }
-    }
+    Sample(rays, cap, ray_set_, rays_seen_, rng_);
     size = ray_set_.size();
   }
   rays_since_build_ += rays.size();
   return size;
 }
 
+absl::StatusOr<uint64_t> SceneEntry::AddRaysDurably(std::span<const Ray> rays, uint64_t cap) {
+  std::lock_guard<std::mutex> persist(persist_mu_);
+  std::vector<Ray> set;
+  uint64_t seen;
+  std::mt19937_64 rng;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (deleted_) return Gone(id_);
+    set = ray_set_, seen = rays_seen_, rng = rng_;
+  }
+  Sample(rays, cap, set, seen, rng);
+  // Written outside mu_ (queries that sample traffic never wait for the disk); persist_mu_
+  // keeps writers in order, and deleted_ is checked again before the swap.
+  if (absl::Status s = WriteRaysFile((fs::path(dir_) / kRaySet).string(), set); !s.ok()) return s;
+  std::lock_guard<std::mutex> lock(mu_);
+  if (deleted_) return Gone(id_);
+  // Traffic sampled into the set while the file was written is replaced by the durable
+  // set (a sample of a sample: the reservoir stays a fair sample of what was submitted).
+  ray_set_ = std::move(set);
+  rays_seen_ = std::max(rays_seen_, seen);
+  rng_ = rng;
+  size_t size = ray_set_.size();
+  rays_since_build_ += rays.size();
+  return size;
+}
+
+void SceneEntry::MarkDeleted() {
+  std::lock_guard<std::mutex> persist(persist_mu_);
+  std::lock_guard<std::mutex> lock(mu_);
+  deleted_ = true;
+}
+
+bool SceneEntry::Deleted() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return deleted_;
+}
+
 absl::Status SceneEntry::PersistRaySet() {
+  std::lock_guard<std::mutex> persist(persist_mu_);
   std::vector<Ray> copy;
   {
     std::lock_guard<std::mutex> lock(mu_);
+    if (deleted_) return Gone(id_);
     if (!dirty_) return absl::OkStatus();
     copy = ray_set_;
     dirty_ = false;
@@ -187,7 +246,7 @@ std::vector<RebuildRecord> SceneEntry::Rebuilds() const {
 PendingUpload::~PendingUpload() {
   if (fd_ >= 0) ::close(fd_);
   std::error_code ec;
-  if (!staging_.empty()) fs::remove_all(staging_, ec);
+  if (!root_.empty()) fs::remove_all(root_, ec);  // the whole upload-N directory, not only files/
 }
 
 absl::Status PendingUpload::Begin(const std::string& main_file, std::vector<StoredFile> files, const std::string& name) {
@@ -196,19 +255,25 @@ absl::Status PendingUpload::Begin(const std::string& main_file, std::vector<Stor
   name_ = name;
   main_file_ = main_file;
   if (files.empty()) return absl::InvalidArgumentError("header.files: empty (and no raw positions)");
+  if (files.size() > kMaxUploadFiles)
+    return absl::InvalidArgumentError(absl::StrCat("header.files: ", files.size(), " files; an upload holds at most ", kMaxUploadFiles));
   uint64_t total = 0;
   bool has_main = false;
+  std::set<std::string> seen;
   for (size_t i = 0; i < files.size(); ++i) {
     if (!SafeRelativePath(files[i].path))
-      return absl::InvalidArgumentError(absl::StrCat("header.files[", i, "].path: '", files[i].path, "' must be relative, without '..'"));
-    for (size_t j = 0; j < i; ++j)
-      if (files[j].path == files[i].path) return absl::InvalidArgumentError(absl::StrCat("header.files[", i, "].path: '", files[i].path, "' twice"));
-    total += files[i].size;
+      return absl::InvalidArgumentError(absl::StrCat("header.files[", i, "].path: '", files[i].path.substr(0, 200), "' must be relative, without '..'"));
+    if (!seen.insert(files[i].path).second)
+      return absl::InvalidArgumentError(absl::StrCat("header.files[", i, "].path: '", files[i].path, "' twice"));
+    // Checked: sizes of 2^63 + 2^63 must not wrap to 0 and slip under the limit.
+    if (!CheckedAdd(total, files[i].size, &total) || total > limits_.max_scene_bytes)
+      return absl::ResourceExhaustedError(absl::StrCat("scene size limit: the header declares more than ", limits_.max_scene_bytes,
+                                                       " bytes (--max-scene-mib ", limits_.max_scene_bytes >> 20, ") by file ", i));
     has_main |= files[i].path == main_file;
   }
-  if (!has_main) return absl::InvalidArgumentError(absl::StrCat("header.main_file: '", main_file, "' is not among header.files"));
-  if (total > limits_.max_scene_bytes)
-    return absl::ResourceExhaustedError(absl::StrCat("scene size limit: upload of ", total, " bytes exceeds --max-scene-mib ", limits_.max_scene_bytes >> 20));
+  if (!has_main) return absl::InvalidArgumentError(absl::StrCat("header.main_file: '", main_file.substr(0, 200), "' is not among header.files"));
+  if (!IsSceneFileName(main_file))
+    return absl::InvalidArgumentError(absl::StrCat("header.main_file: '", main_file.substr(0, 200), "' is not a .gltf, .glb or .obj file"));
   files_ = std::move(files);
   return absl::OkStatus();
 }
@@ -232,7 +297,7 @@ absl::Status PendingUpload::BeginRaw(std::string positions, std::string indices,
 
 absl::Status PendingUpload::CloseCurrent() {
   if (fd_ < 0) return absl::OkStatus();
-  if (::fsync(fd_) != 0) return Errno("fsync");
+  if (::fsync(fd_) != 0) return Errno(absl::StrCat("file '", files_[current_].path, "': fsync failed"));
   ::close(fd_);
   fd_ = -1;
   if (written_ != files_[current_].size)
@@ -269,8 +334,8 @@ absl::Status PendingUpload::Append(const std::string& path, const std::string& d
     fs::path p = fs::path(staging_) / path;
     std::error_code ec;
     fs::create_directories(p.parent_path(), ec);
-    fd_ = ::open(p.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
-    if (fd_ < 0) return Errno(p.string());
+    fd_ = ::open(p.c_str(), O_WRONLY | O_CREAT | O_EXCL | O_NOFOLLOW | O_CLOEXEC, 0600);
+    if (fd_ < 0) return Errno(absl::StrCat("file '", path, "': cannot create"));
   }
   if (written_ + data.size() > files_[current_].size)
     return absl::InvalidArgumentError(absl::StrCat("file '", path, "': more bytes than the header's ", files_[current_].size));
@@ -278,7 +343,7 @@ absl::Status PendingUpload::Append(const std::string& path, const std::string& d
   while (done < data.size()) {
     ssize_t w = ::write(fd_, data.data() + done, data.size() - done);
     if (w < 0 && errno == EINTR) continue;
-    if (w <= 0) return Errno("write");
+    if (w <= 0) return Errno(absl::StrCat("file '", path, "': write failed"));
     done += static_cast<size_t>(w);
   }
   written_ += data.size();
@@ -300,6 +365,13 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr
   snap->sah_build_ms = ms;
   snap->stats = std::make_shared<VersionStats>(1);
   return snap;
+}
+
+uint64_t EstimateFirstSnapshotBytes(const Scene& scene) {
+  // A binary tree of n triangles has at most 2n - 1 nodes of 32 bytes plus a 4-byte index
+  // per triangle; Embree's tree and its copy of the vertices are counted at about as much.
+  uint64_t n = scene.TriangleCount();
+  return scene.MemoryBytes() + 2 * (n * 64 + n * 4) + scene.positions.size() * 16;
 }
 
 uint64_t SnapshotBytes(const SceneSnapshot& s) {
@@ -335,7 +407,12 @@ absl::StatusOr<size_t> SceneStore::Open() {
     if (!e.is_directory()) continue;
     std::string id = e.path().filename().string();
     double ms = 0;
-    absl::StatusOr<std::shared_ptr<SceneEntry>> entry = LoadEntry(id, e.path().string(), &ms);
+    absl::StatusOr<std::shared_ptr<SceneEntry>> entry;
+    try {
+      entry = LoadEntry(id, e.path().string(), &ms);
+    } catch (const std::exception& ex) {
+      entry = absl::DataLossError(absl::StrCat("cannot load: ", ex.what()));
+    }
     if (!entry.ok()) {
       std::fprintf(stderr, "srdh-server: skipping stored scene %s: %s\n", id.c_str(), std::string(entry.status().message()).c_str());
       continue;
@@ -352,9 +429,20 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   auto text = ReadFileBytes((fs::path(dir) / kManifest).string());
   if (!text.ok()) return absl::DataLossError("no manifest (an upload that never finished)");
   json m = json::parse(text->begin(), text->end(), nullptr, false);
-  if (m.is_discarded() || !m.contains("files") || m.value("id", "") != id) return absl::DataLossError("manifest unreadable");
+  // Every field is checked for its type: a manifest such as {"id":5,"files":[]} is skipped
+  // with a message, never an uncaught exception at start-up.
+  auto is_string = [&](const char* k) { return m.contains(k) && m[k].is_string(); };
+  if (m.is_discarded() || !m.is_object() || !is_string("id") || !m.contains("files") || !m["files"].is_array() ||
+      (m.contains("name") && !m["name"].is_string()) || (m.contains("main_file") && !m["main_file"].is_string()))
+    return absl::DataLossError("manifest unreadable or malformed");
+  if (m["id"].get<std::string>() != id) return absl::DataLossError("manifest names another scene id");
   std::vector<StoredFile> files;
-  for (const auto& f : m["files"]) files.push_back({f.value("path", ""), f.value("size", uint64_t{0})});
+  for (const auto& f : m["files"]) {
+    if (!f.is_object() || !f.contains("path") || !f["path"].is_string() || !f.contains("size") || !f["size"].is_number_unsigned() ||
+        !SafeRelativePath(f["path"].get<std::string>()))
+      return absl::DataLossError("manifest: a malformed file entry");
+    files.push_back({f["path"].get<std::string>(), f["size"].get<uint64_t>()});
+  }
   absl::StatusOr<std::string> hash = HashFiles((fs::path(dir) / "files").string(), files);
   if (!hash.ok()) return hash.status();
   if (*hash != id) return absl::DataLossError(absl::StrCat("content hash ", *hash, " does not match"));
@@ -384,8 +472,11 @@ absl::StatusOr<std::unique_ptr<PendingUpload>> SceneStore::StartUpload() {
   std::string staging = (fs::path(data_dir_) / "staging" / absl::StrCat("upload-", ::getpid(), "-", upload_counter_++)).string();
   std::error_code ec;
   fs::create_directories(fs::path(staging) / "files", ec);
-  if (ec) return absl::InternalError(absl::StrCat(staging, ": ", ec.message()));
-  std::unique_ptr<PendingUpload> up(new PendingUpload((fs::path(staging) / "files").string(), limits_));
+  if (ec) {
+    fs::remove_all(staging, ec);
+    return absl::InternalError(absl::StrCat("staging directory: ", ec.message()));
+  }
+  std::unique_ptr<PendingUpload> up(new PendingUpload(staging, limits_));
   return up;
 }
 
@@ -404,6 +495,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     *already_stored = true;
     return existing;
   }
+  std::lock_guard<std::mutex> one_load(load_mu_);
   absl::StatusOr<Scene> scene = up->raw_ ? LoadRaw(up->staging_) : LoadScene(SourceOf(up->staging_, up->files_), up->main_file_, LoadLimitsNow());
   if (!scene.ok()) {
     // Name the file as the client knows it, not our staging path.
@@ -415,6 +507,10 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   }
   if (scene->TriangleCount() > limits_.max_triangles)
     return absl::ResourceExhaustedError(absl::StrCat("triangle limit: ", scene->TriangleCount(), " triangles exceeds --max-triangles ", limits_.max_triangles));
+  // The budget is checked before the trees are built, and again with their real size.
+  if (uint64_t need = EstimateFirstSnapshotBytes(*scene), in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
+    return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs about ", need, " bytes, ", in_use,
+                                                     " of --memory-budget-mib ", limits_.memory_budget_bytes >> 20, " MiB are in use"));
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
   if (!snap.ok()) return snap.status();
   uint64_t need = SnapshotBytes(**snap), in_use = MemoryInUse();
@@ -433,20 +529,22 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   for (const StoredFile& f : up->files_) SyncDir((fs::path(up->staging_) / f.path).parent_path().string());
   SyncDir(staging_root);
   std::string final_dir = (fs::path(data_dir_) / "scenes" / *id).string();
-  std::lock_guard<std::mutex> lock(mu_);
-  if (auto it = scenes_.find(*id); it != scenes_.end()) {  // a concurrent upload of the same content won
-    *already_stored = true;
-    return it->second;
-  }
-  if (::rename(staging_root.c_str(), final_dir.c_str()) != 0) return Errno("rename into the store");
-  SyncDir((fs::path(data_dir_) / "scenes").string());
-  up->staging_.clear();  // nothing left to clean up
   auto entry = std::make_shared<SceneEntry>(*id, up->name_, final_dir);
   entry->files = up->files_;
   entry->main_file = up->raw_ ? "" : up->main_file_;
   entry->warnings = (*snap)->scene->warnings;
   entry->Publish(*snap);
-  scenes_[*id] = entry;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (auto it = scenes_.find(*id); it != scenes_.end()) {  // a concurrent upload of the same content won
+      *already_stored = true;
+      return it->second;
+    }
+    if (::rename(staging_root.c_str(), final_dir.c_str()) != 0) return Errno("rename into the store");
+    up->root_.clear();  // nothing left to clean up
+    scenes_[*id] = entry;
+  }
+  SyncDir((fs::path(data_dir_) / "scenes").string());  // durable before we answer; not under mu_
   return entry;
 }
 
@@ -473,12 +571,15 @@ absl::Status SceneStore::Delete(const std::string& id) {
     e = it->second;
     scenes_.erase(it);
   }
+  e->MarkDeleted();
   // Rename first (atomic: the scene is gone from disk in one step), then remove.
   std::string trash = (fs::path(data_dir_) / "staging" / absl::StrCat("deleted-", id, "-", upload_counter_++)).string();
   if (::rename(e->dir().c_str(), trash.c_str()) != 0) return Errno("remove from the store");
   SyncDir((fs::path(data_dir_) / "scenes").string());
   std::error_code ec;
   fs::remove_all(trash, ec);
+  e.reset();
+  ::malloc_trim(0);  // hand the scene's pages back, so RSS follows what is stored (glibc keeps them otherwise)
   return absl::OkStatus();
 }
 

@@ -69,8 +69,15 @@ class SceneEntry {
   std::vector<std::shared_ptr<VersionStats>> History() const;
 
   /// Reservoir sampling (Vitter's algorithm R) into a set of at most `cap` rays; returns the
-  /// set's size. In memory only: PersistRaySet writes it.
-  uint64_t AddRays(std::span<const Ray> rays, uint64_t cap);
+  /// set's size. In memory only: PersistRaySet writes it. NOT_FOUND once deleted.
+  absl::StatusOr<uint64_t> AddRays(std::span<const Ray> rays, uint64_t cap);
+  /// All or nothing: the rays are sampled into a copy of the set, the copy is written
+  /// (temp file, fsync, rename), and only then does it replace the set in memory.
+  absl::StatusOr<uint64_t> AddRaysDurably(std::span<const Ray> rays, uint64_t cap);
+  /// Marks the entry deleted: later AddRays and PersistRaySet answer NOT_FOUND and write
+  /// nothing (a stream left open across a delete must not bring its rays back).
+  void MarkDeleted();
+  bool Deleted() const;
   /// Writes the ray set atomically (temp file, fsync, rename) if it changed since last time.
   absl::Status PersistRaySet();
   std::vector<Ray> RaySetCopy() const;
@@ -98,7 +105,13 @@ class SceneEntry {
   std::atomic<uint64_t> rays_since_build_{0};
   bool dirty_ = false;
   std::vector<RebuildRecord> rebuilds_;
+  bool deleted_ = false;
+  std::mutex persist_mu_;  // one writer of rayset.rays at a time, in order
 };
+
+/// Versions whose counters GetStats and /metrics keep per scene (older ones are dropped,
+/// so a rebuild loop cannot grow the tables or the Prometheus label set without bound).
+inline constexpr size_t kStatsVersionsKept = 8;
 
 /// An upload in progress: files stream into a private staging directory; nothing is visible
 /// until Commit, which renames the finished directory into place.
@@ -113,11 +126,13 @@ class PendingUpload {
 
  private:
   friend class SceneStore;
-  PendingUpload(std::string staging, const ServerLimits& limits) : staging_(std::move(staging)), limits_(limits) {}
+  PendingUpload(std::string root, const ServerLimits& limits)
+      : staging_(root + "/files"), root_(std::move(root)), limits_(limits) {}
   absl::Status CloseCurrent();
   /// Empty files need no data chunk: creates them and moves past them.
   void SkipEmptyFiles();
-  std::string staging_;
+  std::string staging_;  ///< the files/ directory the upload writes into
+  std::string root_;     ///< its parent, removed whole when the upload fails
   const ServerLimits& limits_;
   std::string name_, main_file_;
   std::vector<StoredFile> files_;
@@ -154,6 +169,7 @@ class SceneStore {
   std::string data_dir_;
   ServerLimits limits_;
   mutable std::mutex mu_;
+  std::mutex load_mu_;  // one upload loads and builds at a time: peak memory stays within the budget
   std::map<std::string, std::shared_ptr<SceneEntry>> scenes_;
   std::atomic<uint64_t> upload_counter_{0};
 };
@@ -163,5 +179,11 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr
 
 /// Bytes a snapshot holds (scene, trees; Embree's BVH estimated like ours).
 uint64_t SnapshotBytes(const SceneSnapshot& s);
+
+/// Bytes the first snapshot of `scene` will hold, estimated before its trees are built.
+uint64_t EstimateFirstSnapshotBytes(const Scene& scene);
+
+/// Most files in one upload.
+inline constexpr size_t kMaxUploadFiles = 4096;
 
 }  // namespace srdh::service

@@ -92,7 +92,9 @@ grpc::Status SrdhService::GetScene(grpc::ServerContext*, const v1::GetSceneReque
 }
 
 grpc::Status SrdhService::DeleteScene(grpc::ServerContext*, const v1::DeleteSceneRequest* req, v1::DeleteSceneResponse*) {
-  return ToGrpc(store_.Delete(req->scene_id()));
+  absl::Status s = store_.Delete(req->scene_id());
+  if (s.ok()) rebuilds_.CancelScene(req->scene_id());  // its running rebuild stops and lets go of the scene
+  return ToGrpc(s);
 }
 
 absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out) {
@@ -142,7 +144,7 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
     size_t stride = std::max<size_t>(1, static_cast<size_t>(1.0 / std::min(1.0, fraction)));
     std::vector<Ray> sample;
     for (size_t i = req.batch() % stride; i < rays->size(); i += stride) sample.push_back((*rays)[i]);
-    (*entry)->AddRays(sample, store_.limits().ray_set_cap);  // written at the next SubmitRays, rebuild or shutdown
+    (*entry)->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted
     MaybeAutoRebuild(*entry);
   }
   return absl::OkStatus();
@@ -202,27 +204,33 @@ void SrdhService::MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e) {
 grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReader<v1::SubmitRaysRequest>* reader, v1::SubmitRaysResponse* out) {
   v1::SubmitRaysRequest req;
   std::shared_ptr<SceneEntry> entry;
-  uint64_t accepted = 0, size = 0, index = 0;
-  // Validate every message before any is applied? Each message is applied whole or not at
-  // all; a bad one ends the call, naming it, and the ones before it stay in.
+  std::vector<Ray> staged;
+  uint64_t index = 0;
+  // All or nothing: every message is checked and staged first; the set changes (in memory
+  // and on disk, in that order of durability) only when the whole stream was good.
+  const uint64_t max_rays = std::max(store_.limits().max_rays_per_batch, store_.limits().ray_set_cap);
   while (reader->Read(&req)) {
-    if (!entry || (!req.scene_id().empty() && req.scene_id() != entry->id())) {
+    if (!entry) {
       absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req.scene_id());
       if (!e.ok()) return ToGrpc(e.status());
       entry = *e;
+    } else if (!req.scene_id().empty() && req.scene_id() != entry->id()) {
+      return ToGrpc(absl::InvalidArgumentError(absl::StrCat("message ", index, ": scene_id differs from the stream's first; one stream feeds one scene")));
     }
-    if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return ToGrpc(s);
     absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), absl::StrCat("message ", index, " rays").c_str());
     if (!rays.ok()) return ToGrpc(rays.status());
-    size = entry->AddRays(*rays, store_.limits().ray_set_cap);
-    accepted += rays->size();
+    if (staged.size() + rays->size() > max_rays)
+      return ToGrpc(absl::ResourceExhaustedError(absl::StrCat("message ", index, ": one SubmitRays call takes at most ", max_rays,
+                                                              " rays (max of --max-rays-per-batch and --ray-set-cap); nothing was applied")));
+    staged.insert(staged.end(), rays->begin(), rays->end());
     ++index;
     if (absl::Status c = Cancelled(ctx); !c.ok()) return ToGrpc(c);
   }
   if (!entry) return ToGrpc(absl::InvalidArgumentError("scene_id: no message named a scene"));
-  if (absl::Status s = entry->PersistRaySet(); !s.ok()) return ToGrpc(s);  // durable before we say so
-  out->set_accepted(accepted);
-  out->set_ray_set_size(size);
+  absl::StatusOr<uint64_t> size = entry->AddRaysDurably(staged, store_.limits().ray_set_cap);  // durable before we say so
+  if (!size.ok()) return ToGrpc(size.status());
+  out->set_accepted(staged.size());
+  out->set_ray_set_size(*size);
   out->set_capacity(store_.limits().ray_set_cap);
   MaybeAutoRebuild(entry);
   return grpc::Status::OK;

@@ -95,6 +95,7 @@ absl::StatusOr<BuildNode*> EmbreeSubtrees::Build(const Scene& scene, std::span<c
   if (!device.ok()) return device.status();
   size_t n = ids.size();
   if (n == 0) return absl::InvalidArgumentError("cannot build a BVH over no triangles");
+  ClearEmbreeError();
   std::vector<RTCBuildPrimitive> prims(options.spatial_splits ? 2 * n : n);
   for (size_t i = 0; i < n; ++i) {
     Bounds3 b = scene.TriangleBounds(ids[i]);

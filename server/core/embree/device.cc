@@ -36,6 +36,8 @@ absl::StatusOr<RTCDevice> SharedEmbreeDevice() {
   return device;
 }
 
+void ClearEmbreeError() { last_error.clear(); }
+
 absl::Status TakeEmbreeError(const char* what) {
   if (last_error.empty()) return absl::OkStatus();
   absl::Status s = absl::InternalError(absl::StrCat(what, ": ", last_error));

@@ -11,6 +11,10 @@ namespace srdh {
 /// through its callback are kept per thread and read by EmbreeError().
 absl::StatusOr<RTCDevice> SharedEmbreeDevice();
 
+/// Forgets an error left on this thread by an earlier call, so that it is not blamed on the
+/// next one. Call where an Embree operation starts.
+void ClearEmbreeError();
+
 /// The last error Embree reported on this thread, as a status (OK if none since last call).
 absl::Status TakeEmbreeError(const char* what);
 

@@ -53,6 +53,7 @@ absl::StatusOr<std::unique_ptr<EmbreeScene>> EmbreeScene::Create(const Scene& sc
                                                                   const EmbreeOptions& options) {
   absl::StatusOr<RTCDevice> device = SharedEmbreeDevice();
   if (!device.ok()) return device.status();
+  ClearEmbreeError();
   auto start = std::chrono::steady_clock::now();
   std::unique_ptr<EmbreeScene> out(new EmbreeScene());
   out->scene_ = rtcNewScene(*device);

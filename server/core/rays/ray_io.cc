@@ -54,10 +54,20 @@ absl::StatusOr<std::vector<uint8_t>> ReadFileBytes(const std::string& path) {
   return bytes;
 }
 
+namespace {
+/// A failed write: RESOURCE_EXHAUSTED when the disk or quota is full (the caller can free
+/// space and retry), INTERNAL otherwise; both name the file and the system's reason.
+absl::Status WriteError(const std::string& path, const char* what, int e) {
+  std::string msg = absl::StrCat(path, ": ", what, ": ", std::strerror(e));
+  if (e == ENOSPC || e == EDQUOT) return absl::ResourceExhaustedError(absl::StrCat(msg, " (the disk is full)"));
+  return absl::InternalError(msg);
+}
+}  // namespace
+
 absl::Status WriteFileAtomically(const std::string& path, std::span<const uint8_t> bytes) {
   std::string tmp = absl::StrCat(path, ".tmp.", ::getpid());
   int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
-  if (fd < 0) return absl::PermissionDeniedError(absl::StrCat(path, ": cannot create: ", std::strerror(errno)));
+  if (fd < 0) return WriteError(path, "cannot create", errno);
   size_t done = 0;
   while (done < bytes.size()) {
     ssize_t w = ::write(fd, bytes.data() + done, bytes.size() - done);
@@ -66,18 +76,19 @@ absl::Status WriteFileAtomically(const std::string& path, std::span<const uint8_
       int e = errno;
       ::close(fd);
       ::unlink(tmp.c_str());
-      return absl::DataLossError(absl::StrCat(path, ": write failed: ", std::strerror(e)));
+      return WriteError(path, "write failed", e);
     }
     done += static_cast<size_t>(w);
   }
   if (::fsync(fd) != 0 || ::close(fd) != 0) {
+    int e = errno;
     ::unlink(tmp.c_str());
-    return absl::DataLossError(absl::StrCat(path, ": fsync failed: ", std::strerror(errno)));
+    return WriteError(path, "fsync failed", e);
   }
   if (::rename(tmp.c_str(), path.c_str()) != 0) {
     int e = errno;
     ::unlink(tmp.c_str());
-    return absl::DataLossError(absl::StrCat(path, ": rename failed: ", std::strerror(e)));
+    return WriteError(path, "rename failed", e);
   }
   return absl::OkStatus();
 }
