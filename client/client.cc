@@ -42,12 +42,28 @@ bool IsSceneFile(const fs::path& p) {
   return e == ".gltf" || e == ".glb" || e == ".obj";
 }
 
+/// Adds a companion file when it is a regular file inside the scene folder, reached without
+/// following a symlink: a link out of the folder is never read and sent (the server then
+/// refuses the reference, naming it).
 void AddIfExists(const fs::path& root, const std::string& rel, std::vector<std::string>* out) {
   if (rel.empty() || rel.rfind("data:", 0) == 0) return;
   std::string clean = fs::path(rel).lexically_normal().generic_string();
   if (clean.empty() || clean.rfind("..", 0) == 0 || fs::path(clean).is_absolute()) return;
-  if (!fs::is_regular_file(root / clean)) return;  // the server warns about what is missing
+  std::error_code ec;
+  fs::path at = root;
+  for (const auto& part : fs::path(clean)) {
+    at /= part;
+    if (fs::is_symlink(fs::symlink_status(at, ec))) return;
+  }
+  if (!fs::is_regular_file(fs::symlink_status(at, ec))) return;
   if (std::find(out->begin(), out->end(), clean) == out->end()) out->push_back(clean);
+}
+
+int HexDigit(char c) {
+  if (c >= '0' && c <= '9') return c - '0';
+  if (c >= 'a' && c <= 'f') return c - 'a' + 10;
+  if (c >= 'A' && c <= 'F') return c - 'A' + 10;
+  return -1;
 }
 
 /// .bin buffers and images a .gltf names by URI (percent-encoded spaces decoded).
@@ -62,8 +78,9 @@ void GltfCompanions(const fs::path& root, const std::string& main, std::vector<s
       std::string uri = item["uri"].get<std::string>();
       std::string decoded;
       for (size_t i = 0; i < uri.size(); ++i) {
-        if (uri[i] == '%' && i + 2 < uri.size()) decoded.push_back(static_cast<char>(std::stoi(uri.substr(i + 1, 2), nullptr, 16))), i += 2;
-        else decoded.push_back(uri[i]);
+        int hi = uri[i] == '%' && i + 2 < uri.size() ? HexDigit(uri[i + 1]) : -1, lo = hi >= 0 ? HexDigit(uri[i + 2]) : -1;
+        if (lo >= 0) decoded.push_back(static_cast<char>(hi * 16 + lo)), i += 2;
+        else decoded.push_back(uri[i]);  // "%zz" stays as written; the server names it if it matters
       }
       AddIfExists(root, decoded, out);
     }

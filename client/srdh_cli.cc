@@ -3,6 +3,7 @@
 
 #include <CLI/CLI.hpp>
 #include <chrono>
+#include <cstring>
 #include <cstdio>
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -125,8 +126,8 @@ int main(int argc, char** argv) {
       ->check(CLI::IsMember({"auto", "srdh", "sah", "embree"}))->capture_default_str();
   query->add_option("--kernel", kernel, "child order for --tree sah")
       ->check(CLI::IsMember({"front-to-back", "back-to-front", "left", "right", "random"}))->capture_default_str();
-  query->add_option("--batch-rays", batch_rays, "rays per batch on the stream")->capture_default_str();
-  query->add_option("--in-flight", in_flight, "batches outstanding at once (pipelining)")->capture_default_str();
+  query->add_option("--batch-rays", batch_rays, "rays per batch on the stream")->capture_default_str()->check(CLI::Range(1, 1 << 24));
+  query->add_option("--in-flight", in_flight, "batches outstanding at once (pipelining)")->capture_default_str()->check(CLI::Range(1, 1024));
   query->add_option("--stats-json", stats_json, "write rays, occluded, traversal_steps, seconds, tree, version");
 
   CLI::App* rays = app.add_subcommand("rays", "representative rays");
@@ -184,7 +185,12 @@ int main(int argc, char** argv) {
     auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, ParseTree(tree), ParseKernel(kernel));
     double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     if (!r.ok()) return Fail(r.status());
-    std::ofstream(out_path, std::ios::binary).write(reinterpret_cast<const char*>(r->occluded.data()), r->occluded.size());
+    {
+      std::ofstream out(out_path, std::ios::binary);
+      out.write(reinterpret_cast<const char*>(r->occluded.data()), r->occluded.size());
+      out.close();
+      if (!out) return Fail(absl::PermissionDeniedError(absl::StrCat(out_path, ": cannot write the answers: ", std::strerror(errno))));
+    }
     uint64_t occluded = std::count(r->occluded.begin(), r->occluded.end(), 1);
     std::printf("%zu rays, %llu occluded, tree %s v%llu, %.2f steps/ray, %.3f s, %.2f Mrays/s -> %s\n", r->occluded.size(),
                 (unsigned long long)occluded, TreeLabel(r->tree), (unsigned long long)r->version,

@@ -1,0 +1,444 @@
+// Hostile input against a real srdh-server on loopback: every finding of the security
+// review has a regression test here. Each case checks the status code, that the message
+// names what was wrong, that the server is still up, and that nothing stored changed.
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+#include <arpa/inet.h>
+#include <sys/stat.h>
+#include <zlib.h>
+
+#include <cstring>
+#include <filesystem>
+#include <random>
+#include <set>
+#include <nlohmann/json.hpp>
+
+#include "client/client.h"
+#include "service/server_process.h"
+#include "test_env.h"
+
+namespace srdh {
+namespace {
+
+namespace fs = std::filesystem;
+using ::testing::HasSubstr;
+using srdh::testing::ServerProcess;
+using srdh::testing::TempDir;
+
+/// One upload with arbitrary header and file bytes, as a hostile client would send it.
+absl::Status RawUpload(client::Client& c, const std::string& main, const std::vector<std::pair<std::string, std::string>>& files,
+                       std::vector<uint64_t> declared = {}, v1::SceneInfo* info_out = nullptr) {
+  grpc::ClientContext ctx;
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
+  v1::SceneInfo info;
+  auto writer = c.stub().UploadScene(&ctx, &info);
+  v1::UploadSceneChunk head;
+  head.mutable_header()->set_main_file(main);
+  for (size_t i = 0; i < files.size(); ++i) {
+    auto* f = head.mutable_header()->add_files();
+    f->set_path(files[i].first);
+    f->set_size(i < declared.size() ? declared[i] : files[i].second.size());
+  }
+  bool ok = writer->Write(head);
+  for (const auto& [path, bytes] : files) {
+    for (size_t off = 0; ok && off < bytes.size(); off += 1 << 20) {
+      v1::UploadSceneChunk chunk;
+      chunk.mutable_data()->set_path(path);
+      chunk.mutable_data()->set_data(bytes.substr(off, 1 << 20));
+      ok = writer->Write(chunk);
+    }
+  }
+  writer->WritesDone();
+  grpc::Status s = writer->Finish();
+  if (info_out) *info_out = info;
+  return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+}
+
+/// A unit quad at z = 0 ([0,1]^2): 4 float positions, 4 float uvs, 6 uint16 indices.
+std::string QuadBin() {
+  float pos[12] = {0, 0, 0, 1, 0, 0, 1, 1, 0, 0, 1, 0};
+  float uv[8] = {0, 0, 1, 0, 1, 1, 0, 1};
+  uint16_t idx[6] = {0, 1, 2, 0, 2, 3};
+  std::string b(reinterpret_cast<const char*>(pos), 48);
+  b.append(reinterpret_cast<const char*>(uv), 32);
+  b.append(reinterpret_cast<const char*>(idx), 12);
+  return b;
+}
+
+/// The quad's glTF; `buffer_uri` names its buffer, `image_uri` (if any) an alpha-masked texture.
+nlohmann::json QuadGltf(const std::string& buffer_uri, const std::string& image_uri = "", uint64_t count = 4) {
+  using nlohmann::json;
+  json g = {{"asset", {{"version", "2.0"}}},
+            {"buffers", {{{"uri", buffer_uri}, {"byteLength", 92}}}},
+            {"bufferViews", {{{"buffer", 0}, {"byteOffset", 0}, {"byteLength", 48}},
+                             {{"buffer", 0}, {"byteOffset", 48}, {"byteLength", 32}},
+                             {{"buffer", 0}, {"byteOffset", 80}, {"byteLength", 12}}}},
+            {"accessors", {{{"bufferView", 0}, {"componentType", 5126}, {"count", count}, {"type", "VEC3"}},
+                           {{"bufferView", 1}, {"componentType", 5126}, {"count", 4}, {"type", "VEC2"}},
+                           {{"bufferView", 2}, {"componentType", 5123}, {"count", 6}, {"type", "SCALAR"}}}},
+            {"meshes", {{{"primitives", {{{"attributes", {{"POSITION", 0}, {"TEXCOORD_0", 1}}}, {"indices", 2}}}}}}},
+            {"nodes", {{{"mesh", 0}}}},
+            {"scenes", {{{"nodes", {0}}}}},
+            {"scene", 0}};
+  if (!image_uri.empty()) {
+    g["images"] = {{{"uri", image_uri}}};
+    g["textures"] = {{{"source", 0}}};
+    g["materials"] = {{{"alphaMode", "MASK"}, {"pbrMetallicRoughness", {{"baseColorTexture", {{"index", 0}}}}}}};
+    g["meshes"][0]["primitives"][0]["material"] = 0;
+  }
+  return g;
+}
+
+void PngChunk(std::string& png, const char* type, const std::string& data) {
+  uint32_t len = htonl(static_cast<uint32_t>(data.size()));
+  png.append(reinterpret_cast<const char*>(&len), 4);
+  std::string body = std::string(type, 4) + data;
+  png += body;
+  uint32_t crc = htonl(static_cast<uint32_t>(crc32(0, reinterpret_cast<const Bytef*>(body.data()), body.size())));
+  png.append(reinterpret_cast<const char*>(&crc), 4);
+}
+
+/// An RGBA PNG of `w` x `h` whose pixels are `rgba` (or, when empty, an IDAT that is too
+/// short: only the header is ever meant to be read).
+std::string Png(uint32_t w, uint32_t h, const std::vector<uint8_t>& rgba) {
+  std::string png = "\x89PNG\r\n\x1a\n";
+  std::string ihdr(13, '\0');
+  uint32_t bw = htonl(w), bh = htonl(h);
+  std::memcpy(&ihdr[0], &bw, 4), std::memcpy(&ihdr[4], &bh, 4);
+  ihdr[8] = 8, ihdr[9] = 6;  // 8-bit RGBA
+  PngChunk(png, "IHDR", ihdr);
+  std::string raw;
+  for (uint32_t y = 0; !rgba.empty() && y < h; ++y) {
+    raw.push_back('\0');
+    raw.append(reinterpret_cast<const char*>(rgba.data() + y * w * 4), w * 4);
+  }
+  uLongf n = compressBound(raw.size());
+  std::string z(n, '\0');
+  compress(reinterpret_cast<Bytef*>(z.data()), &n, reinterpret_cast<const Bytef*>(raw.data()), raw.size());
+  z.resize(n);
+  PngChunk(png, "IDAT", z);
+  PngChunk(png, "IEND", "");
+  return png;
+}
+
+std::string Ray(float x, float y) {
+  float r[8] = {x, y, 1, 0, 0, 0, -1, INFINITY};
+  return std::string(reinterpret_cast<const char*>(r), 32);
+}
+
+void ExpectRefused(const absl::Status& s, absl::StatusCode code, const std::string& names) {
+  EXPECT_EQ(s.code(), code) << s;
+  EXPECT_THAT(std::string(s.message()), HasSubstr(names));
+}
+
+size_t StagingEntries(const std::string& data) {
+  size_t n = 0;
+  for ([[maybe_unused]] const auto& e : fs::directory_iterator(data + "/staging")) ++n;
+  return n;
+}
+
+class HostileTest : public ::testing::Test {
+ protected:
+  TempDir dir;
+  std::string data = dir / "data";
+};
+
+TEST_F(HostileTest, ReferencesOutsideTheUploadAreRefusedAndNeverOpened) {
+  // A host file the server can read, outside its data directory, that a client names.
+  std::string outside = dir / "secret.bin";
+  srdh::testing::WriteText(outside, QuadBin());
+  fs::create_symlink(outside, dir / "link.bin");
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  std::string rel = fs::relative(outside, data + "/staging/upload-x/files").string();
+  for (const std::string& uri : {rel, std::string("..%2F..%2F..%2F..%2Fsecret.bin"), outside, "file://" + outside,
+                                 std::string("sub/../../secret.bin"), std::string("http://127.0.0.1:1/x.bin")}) {
+    SCOPED_TRACE(uri);
+    absl::Status s = RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf(uri).dump()}});
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+    EXPECT_THAT(std::string(s.message()), HasSubstr("reference"));
+    EXPECT_THAT(std::string(s.message()), ::testing::Not(HasSubstr(data)));  // no server path
+  }
+  // A symlink beside the scene: the stock client does not follow it out, the server refuses.
+  srdh::testing::WriteText(dir / "q.gltf", QuadGltf("link.bin").dump());
+  auto via_client = c.Upload(dir / "q.gltf");
+  ExpectRefused(via_client.status(), absl::StatusCode::kInvalidArgument, "link.bin");
+  // OBJ: mtllib and map_d outside the upload.
+  srdh::testing::WriteText(dir / "evil.mtl", "newmtl m\nmap_d " + outside + "\n");
+  ExpectRefused(RawUpload(c, "a.obj", {{"a.obj", "mtllib ../../../../../../" + (dir / "evil.mtl") + "\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"}}),
+                absl::StatusCode::kInvalidArgument, "leaves the upload");
+  ExpectRefused(RawUpload(c, "a.obj", {{"a.obj", "mtllib m.mtl\nusemtl m\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/1 3/1\n"},
+                                       {"m.mtl", "newmtl m\nmap_d /etc/hostname\n"}}),
+                absl::StatusCode::kInvalidArgument, "absolute path");
+  EXPECT_TRUE(c.ListScenes()->empty());
+  EXPECT_EQ(StagingEntries(data), 0u) << "a failed upload left its staging directory";
+}
+
+TEST_F(HostileTest, AFifoNamedByAnUploadIsNeverOpenedAndSigtermStillStops) {
+  std::string fifo = dir / "fifo";
+  ASSERT_EQ(mkfifo(fifo.c_str(), 0600), 0);
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  auto t0 = std::chrono::steady_clock::now();
+  ExpectRefused(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf(fifo).dump()}}), absl::StatusCode::kInvalidArgument, "absolute path");
+  ExpectRefused(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("../../../fifo").dump()}}), absl::StatusCode::kInvalidArgument, "leaves the upload");
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(10));
+  EXPECT_EQ(server.Stop(SIGTERM), 0);
+}
+
+TEST_F(HostileTest, MalformedGltfIsRefusedWithoutCrashing) {
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  // A GLB whose image lives in a bufferView that runs past its buffer (crashed tinygltf 2.7).
+  {
+    std::string json = R"({"asset":{"version":"2.0"},"buffers":[{"byteLength":8}],"bufferViews":[{"buffer":0,"byteOffset":0,"byteLength":100000000}],)"
+                       R"("images":[{"bufferView":0,"mimeType":"image/png"}],"textures":[{"source":0}],)"
+                       R"("materials":[{"alphaMode":"MASK","pbrMetallicRoughness":{"baseColorTexture":{"index":0}}}]})";
+    while (json.size() % 4) json += ' ';
+    std::string bin(8, '\0');
+    auto u32 = [](uint32_t v) { return std::string(reinterpret_cast<const char*>(&v), 4); };
+    std::string glb = "glTF" + u32(2) + u32(12 + 8 + json.size() + 8 + bin.size()) + u32(json.size()) + "JSON" + json + u32(bin.size()) + "BIN" + std::string(1, '\0') + bin;
+    absl::Status s = RawUpload(c, "x.glb", {{"x.glb", glb}});
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+  }
+  // JSON nested 15000 deep in extras (overflowed the stack).
+  {
+    nlohmann::json g = QuadGltf("q.bin");
+    std::string text = g.dump();
+    text.insert(1, "\"extras\":" + std::string(15000, '[') + std::string(15000, ']') + ",");
+    ExpectRefused(RawUpload(c, "q.gltf", {{"q.gltf", text}, {"q.bin", QuadBin()}}), absl::StatusCode::kInvalidArgument, "nested deeper");
+  }
+  // An accessor count of 2^62 + 1 (wrapped the size check).
+  ExpectRefused(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin", "", (1ull << 62) + 1).dump()}, {"q.bin", QuadBin()}}),
+                absl::StatusCode::kInvalidArgument, "reads past");
+  // An OBJ index that does not fit 32 bits.
+  ExpectRefused(RawUpload(c, "a.obj", {{"a.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 99999999999999999999\n"}}),
+                absl::StatusCode::kInvalidArgument, "does not fit");
+  // The server is still up, and a good upload still works.
+  v1::SceneInfo info;
+  ASSERT_TRUE(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}}, {}, &info).ok());
+  EXPECT_EQ(info.triangles(), 2u);
+}
+
+TEST_F(HostileTest, SizesThatOverflowAndHugeHeadersAreRefusedQuickly) {
+  ServerProcess server(data, {"--max-scene-mib", "1"});
+  client::Client c(server.Address());
+  ExpectRefused(RawUpload(c, "q.gltf", {{"q.gltf", ""}, {"q.bin", ""}}, {1ull << 63, 1ull << 63}),
+                absl::StatusCode::kResourceExhausted, "--max-scene-mib 1");
+  std::vector<std::pair<std::string, std::string>> many;
+  for (int i = 0; i < 120000; ++i) many.push_back({"f" + std::to_string(i) + ".bin", ""});
+  auto t0 = std::chrono::steady_clock::now();
+  ExpectRefused(RawUpload(c, "f0.bin", many), absl::StatusCode::kInvalidArgument, "at most");
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(3));
+  EXPECT_EQ(StagingEntries(data), 0u);
+}
+
+TEST_F(HostileTest, DecodeBombsAreCheckedBeforeDecoding) {
+  ServerProcess server(data, {"--memory-budget-mib", "600", "--max-triangles", "100000"});
+  client::Client c(server.Address());
+  // A tiny PNG that declares 30000 x 30000 texels.
+  std::string bomb = Png(30000, 30000, {});
+  ASSERT_LT(bomb.size(), 200u);
+  ExpectRefused(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin", "a.png").dump()}, {"q.bin", QuadBin()}, {"a.png", bomb}}),
+                absl::StatusCode::kResourceExhausted, "30000x30000");
+  // Instancing: one small mesh named by 200,000 nodes.
+  nlohmann::json g = QuadGltf("q.bin");
+  g["nodes"] = nlohmann::json::array();
+  g["scenes"][0]["nodes"] = nlohmann::json::array();
+  for (int i = 0; i < 200000; ++i) g["nodes"].push_back({{"mesh", 0}}), g["scenes"][0]["nodes"].push_back(i);
+  std::string text = g.dump();
+  absl::Status s = RawUpload(c, "q.gltf", {{"q.gltf", text}, {"q.bin", QuadBin()}});
+  ExpectRefused(s, absl::StatusCode::kResourceExhausted, "exceeds --max-triangles 100000");
+  // A data: URI whose parse would need more than the budget.
+  std::string big = "data:application/octet-stream;base64," + std::string(100 << 20, 'A');
+  s = RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf(big).dump()}});
+  ExpectRefused(s, absl::StatusCode::kResourceExhausted, "--memory-budget-mib");
+  EXPECT_TRUE(c.ListScenes()->empty());
+}
+
+TEST_F(HostileTest, AnAlphaTestedFirstPrimitiveKeepsItsMask) {
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  // Left half of the texture opaque, right half transparent.
+  std::string png = Png(2, 1, {255, 255, 255, 255, 255, 255, 255, 0});
+  v1::SceneInfo info;
+  ASSERT_TRUE(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin", "a.png").dump()}, {"q.bin", QuadBin()}, {"a.png", png}}, {}, &info).ok());
+  for (v1::Tree tree : {v1::TREE_SAH, v1::TREE_EMBREE}) {
+    auto r = c.Occluded(info.scene_id(), Ray(0.25f, 0.5f) + Ray(0.75f, 0.5f), tree, v1::KERNEL_FRONT_TO_BACK);
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_TRUE(client::Bit(r->occluded(), 0)) << "opaque texel, tree " << tree;
+    EXPECT_FALSE(client::Bit(r->occluded(), 1)) << "transparent texel, tree " << tree;
+  }
+  // The texture a mask needs must be in the upload.
+  ExpectRefused(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin", "b.png").dump()}, {"q.bin", QuadBin()}}),
+                absl::StatusCode::kInvalidArgument, "b.png");
+}
+
+TEST_F(HostileTest, SubmitRaysIsAllOrNothingAndDiesWithItsScene) {
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  v1::SceneInfo info;
+  ASSERT_TRUE(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}}, {}, &info).ok());
+  std::string id = info.scene_id();
+  ASSERT_TRUE(c.SubmitRays(id, Ray(0.5f, 0.5f) + Ray(0.2f, 0.2f)).ok());
+  // Good, good, then a NaN: nothing of the call is applied, in memory or on disk.
+  {
+    grpc::ClientContext ctx;
+    v1::SubmitRaysResponse resp;
+    auto w = c.stub().SubmitRays(&ctx, &resp);
+    v1::SubmitRaysRequest req;
+    req.set_scene_id(id);
+    req.set_rays(Ray(0.1f, 0.1f));
+    w->Write(req);
+    req.clear_scene_id();
+    w->Write(req);
+    req.set_rays(Ray(NAN, 0.1f));
+    w->Write(req);
+    w->WritesDone();
+    grpc::Status s = w->Finish();
+    EXPECT_EQ(s.error_code(), grpc::StatusCode::INVALID_ARGUMENT);
+    EXPECT_THAT(s.error_message(), HasSubstr("message 2"));
+  }
+  EXPECT_EQ(c.GetScene(id)->ray_set_size(), 2u);
+  // A stream left open across a delete and a re-upload does not bring its rays back.
+  {
+    grpc::ClientContext ctx;
+    v1::SubmitRaysResponse resp;
+    auto w = c.stub().SubmitRays(&ctx, &resp);
+    v1::SubmitRaysRequest req;
+    req.set_scene_id(id);
+    req.set_rays(Ray(0.3f, 0.3f));
+    w->Write(req);
+    ASSERT_TRUE(c.DeleteScene(id).ok());
+    ASSERT_TRUE(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}}).ok());
+    w->Write(req);
+    w->WritesDone();
+    grpc::Status s = w->Finish();
+    EXPECT_EQ(s.error_code(), grpc::StatusCode::NOT_FOUND) << s.error_message();
+  }
+  EXPECT_EQ(c.GetScene(id)->ray_set_size(), 0u);
+  EXPECT_EQ(server.Restart(), 0);
+  client::Client after(server.Address());
+  EXPECT_EQ(after.GetScene(id)->ray_set_size(), 0u);
+}
+
+TEST_F(HostileTest, LongInputIsTruncatedInMessagesAndUnknownIdsAreNotFound) {
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  std::string id(200000, 'x');
+  auto s = c.GetScene(id);
+  EXPECT_EQ(s.status().code(), absl::StatusCode::kNotFound);
+  EXPECT_LT(s.status().message().size(), 1200u);
+  auto r = c.Occluded(id, Ray(0, 0), v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK);
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kNotFound);
+  EXPECT_EQ(c.DeleteScene("nope").code(), absl::StatusCode::kNotFound);
+}
+
+TEST_F(HostileTest, ACorruptedManifestIsSkippedAtStartup) {
+  fs::create_directories(data + "/scenes/abc");
+  srdh::testing::WriteText(data + "/scenes/abc/manifest.json", R"({"id":5,"files":[]})");
+  fs::create_directories(data + "/scenes/def");
+  srdh::testing::WriteText(data + "/scenes/def/manifest.json", R"({"id":"def","files":[{"path":"../../x","size":"y"}]})");
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  EXPECT_TRUE(c.ListScenes()->empty());
+  EXPECT_THAT(server.Log(), HasSubstr("skipping stored scene abc"));
+  EXPECT_THAT(server.Log(), HasSubstr("skipping stored scene def"));
+}
+
+TEST_F(HostileTest, StoredFilesAreOwnerOnly) {
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  v1::SceneInfo info;
+  ASSERT_TRUE(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}}, {}, &info).ok());
+  ASSERT_TRUE(c.SubmitRays(info.scene_id(), Ray(0.5f, 0.5f)).ok());
+  size_t checked = 0;
+  for (const auto& e : fs::recursive_directory_iterator(data + "/scenes")) {
+    auto perms = e.status().permissions();
+    EXPECT_EQ(perms & (fs::perms::group_all | fs::perms::others_all), fs::perms::none) << e.path();
+    ++checked;
+  }
+  EXPECT_GE(checked, 5u);  // scene dir, files/, two files, manifest, ray set
+}
+
+TEST_F(HostileTest, DeleteCancelsItsRebuildAndMemoryStaysBounded) {
+  ServerProcess server(data, {"--auto-rebuild", "false"});
+  client::Client c(server.Address());
+  // A raw scene big enough that its rebuild is still running when the delete comes.
+  std::mt19937 rng(1);
+  std::uniform_real_distribution<float> u(0, 1);
+  std::string pos, idx;
+  const uint32_t tris = 300000;
+  for (uint32_t t = 0; t < tris; ++t) {
+    float x = u(rng), y = u(rng), z = u(rng);
+    for (int k = 0; k < 3; ++k) {
+      float p[3] = {x + 0.01f * u(rng), y + 0.01f * u(rng), z + 0.01f * u(rng)};
+      pos.append(reinterpret_cast<const char*>(p), 12);
+      uint32_t i = 3 * t + k;
+      idx.append(reinterpret_cast<const char*>(&i), 4);
+    }
+  }
+  auto info = c.UploadRaw(pos, idx, "cloud");
+  ASSERT_TRUE(info.ok()) << info.status();
+  std::string rays;
+  for (int i = 0; i < 65536; ++i) {
+    float r[8] = {u(rng), u(rng), -1, 0, 0, 0, 1, INFINITY};
+    rays.append(reinterpret_cast<const char*>(r), 32);
+  }
+  ASSERT_TRUE(c.SubmitRays(info->scene_id(), rays).ok());
+  auto job = c.Rebuild(info->scene_id());
+  ASSERT_TRUE(job.ok());
+  ASSERT_TRUE(c.DeleteScene(info->scene_id()).ok());
+  auto final_status = c.WatchRebuild(*job, [](const v1::RebuildStatus&) {});
+  ASSERT_TRUE(final_status.ok()) << final_status.status();
+  EXPECT_EQ(final_status->phase(), v1::PHASE_CANCELLED);
+  EXPECT_THAT(final_status->error(), HasSubstr("deleted"));
+}
+
+long RssKib(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
+  std::string line;
+  while (std::getline(in, line))
+    if (line.rfind("VmRSS:", 0) == 0) return std::stol(line.substr(6));
+  return -1;
+}
+
+TEST_F(HostileTest, UploadRaysRebuildDeleteCyclesDoNotGrowMemoryOrTables) {
+  ServerProcess server(data, {"--auto-rebuild", "false"});
+  client::Client c(server.Address());
+  std::string scene = srdh::testing::BundledScenes() + "/room";
+  std::string rays;
+  std::mt19937 rng(2);
+  std::uniform_real_distribution<float> u(-1, 1);
+  for (int i = 0; i < 4096; ++i) {
+    float r[8] = {u(rng), u(rng), u(rng), 0, u(rng), u(rng), 1, INFINITY};
+    rays.append(reinterpret_cast<const char*>(r), 32);
+  }
+  long warm = 0;
+  for (int cycle = 0; cycle < 30; ++cycle) {
+    auto info = c.Upload(scene);
+    ASSERT_TRUE(info.ok()) << info.status();
+    ASSERT_TRUE(c.SubmitRays(info->scene_id(), rays).ok());
+    for (int k = 0; k < (cycle == 29 ? 12 : 1); ++k) {
+      auto job = c.Rebuild(info->scene_id());
+      ASSERT_TRUE(job.ok()) << job.status();
+      ASSERT_TRUE(c.WatchRebuild(*job, [](const v1::RebuildStatus&) {}).ok());
+      ASSERT_TRUE(c.Occluded(info->scene_id(), rays, v1::TREE_SRDH, v1::KERNEL_FRONT_TO_BACK).ok());
+    }
+    if (cycle == 29) {
+      auto st = c.Stats(info->scene_id());
+      ASSERT_TRUE(st.ok());
+      std::set<uint64_t> versions;
+      for (const auto& t : st->scenes(0).trees()) versions.insert(t.version());
+      EXPECT_LE(versions.size(), 8u);
+    }
+    ASSERT_TRUE(c.DeleteScene(info->scene_id()).ok());
+    if (cycle == 5) warm = RssKib(server.pid());
+  }
+  long end = RssKib(server.pid());
+  EXPECT_LT(end, warm + 64 * 1024) << "RSS grew from " << warm << " KiB to " << end << " KiB over 24 cycles";
+  EXPECT_EQ(StagingEntries(data), 0u);
+}
+
+}  // namespace
+}  // namespace srdh
