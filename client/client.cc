@@ -151,6 +151,68 @@ absl::StatusOr<UploadPlan> PlanUpload(const std::string& path) {
   return plan;
 }
 
+namespace {
+
+/// Adds the bearer token to every call's initial metadata. An interceptor rather than call
+/// credentials, because gRPC sends call credentials only over TLS, and a token over a
+/// loopback plaintext channel is a valid set-up.
+class TokenInterceptor final : public grpc::experimental::Interceptor {
+ public:
+  explicit TokenInterceptor(std::string header) : header_(std::move(header)) {}
+  void Intercept(grpc::experimental::InterceptorBatchMethods* methods) override {
+    if (methods->QueryInterceptionHookPoint(grpc::experimental::InterceptionHookPoints::PRE_SEND_INITIAL_METADATA))
+      methods->GetSendInitialMetadata()->insert({"authorization", header_});
+    methods->Proceed();
+  }
+
+ private:
+  std::string header_;
+};
+
+class TokenInterceptorFactory final : public grpc::experimental::ClientInterceptorFactoryInterface {
+ public:
+  explicit TokenInterceptorFactory(std::string token) : header_("Bearer " + std::move(token)) {}
+  grpc::experimental::Interceptor* CreateClientInterceptor(grpc::experimental::ClientRpcInfo*) override {
+    return new TokenInterceptor(header_);
+  }
+
+ private:
+  std::string header_;
+};
+
+}  // namespace
+
+std::string TokenFrom(const std::string& flag) {
+  if (!flag.empty()) return flag;
+  const char* env = std::getenv("SRDH_TOKEN");
+  return env ? env : "";
+}
+
+absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const std::string& target, const ConnectOptions& options) {
+  std::shared_ptr<grpc::ChannelCredentials> creds = grpc::InsecureChannelCredentials();
+  if (!options.tls_cert_file.empty() != !options.tls_key_file.empty())
+    return absl::InvalidArgumentError("--tls-cert and --tls-key go together");
+  if (!options.tls_ca_file.empty() || !options.tls_cert_file.empty()) {
+    grpc::SslCredentialsOptions ssl;
+    for (auto [path, field] : {std::pair{&options.tls_ca_file, &ssl.pem_root_certs}, std::pair{&options.tls_cert_file, &ssl.pem_cert_chain},
+                               std::pair{&options.tls_key_file, &ssl.pem_private_key}}) {
+      if (path->empty()) continue;
+      absl::StatusOr<std::string> pem = ReadFile(*path);
+      if (!pem.ok()) return pem.status();
+      *field = *pem;
+    }
+    creds = grpc::SslCredentials(ssl);
+  }
+  grpc::ChannelArguments args;
+  args.SetMaxReceiveMessageSize(options.max_message_bytes);
+  args.SetMaxSendMessageSize(options.max_message_bytes);
+  std::vector<std::unique_ptr<grpc::experimental::ClientInterceptorFactoryInterface>> interceptors;
+  if (!options.token.empty()) interceptors.push_back(std::make_unique<TokenInterceptorFactory>(options.token));
+  std::unique_ptr<Client> c(new Client());
+  c->stub_ = v1::Srdh::NewStub(grpc::experimental::CreateCustomChannelWithInterceptors(target, creds, args, std::move(interceptors)));
+  return c;
+}
+
 Client::Client(const std::string& target, int max_message_bytes) {
   grpc::ChannelArguments args;
   args.SetMaxReceiveMessageSize(max_message_bytes);

@@ -30,10 +30,25 @@ absl::StatusOr<UploadPlan> PlanUpload(const std::string& path);
 
 absl::StatusOr<std::string> ReadFile(const std::string& path);
 
+/// How a client connects: TLS (server CA, and a client certificate for mutual TLS) and a
+/// bearer token. Empty fields: plaintext, no token.
+struct ConnectOptions {
+  std::string tls_ca_file;    ///< PEM CA that signed the server's certificate; turns TLS on
+  std::string tls_cert_file;  ///< PEM client certificate (mutual TLS), with tls_key_file
+  std::string tls_key_file;
+  std::string token;          ///< sent as `authorization: Bearer TOKEN` on every call
+  int max_message_bytes = 64 << 20;  ///< large enough for big ray batches (gRPC's default is 4 MiB)
+};
+
+/// The token: `flag` if set, else $SRDH_TOKEN, else none.
+std::string TokenFrom(const std::string& flag);
+
 class Client {
  public:
-  /// A channel with large enough messages for big ray batches (gRPC's default is 4 MiB).
+  /// A plaintext channel with large enough messages for big ray batches.
   explicit Client(const std::string& target, int max_message_bytes = 64 << 20);
+  /// A channel per `options`; fails when a TLS file cannot be read.
+  static absl::StatusOr<std::unique_ptr<Client>> Connect(const std::string& target, const ConnectOptions& options);
 
   absl::StatusOr<v1::SceneInfo> Upload(const std::string& path, const std::string& name = "",
                                        std::function<void(uint64_t sent, uint64_t total)> progress = nullptr);
@@ -69,6 +84,7 @@ class Client {
   v1::Srdh::Stub& stub() { return *stub_; }
 
  private:
+  Client() = default;
   std::unique_ptr<v1::Srdh::Stub> stub_;
 };
 

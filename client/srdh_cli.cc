@@ -97,8 +97,12 @@ int main(int argc, char** argv) {
                "  srdh rays submit $id --rays prerender16.rays && srdh rebuild $id --wait\n"
                "  srdh stats $id --watch"};
   app.require_subcommand(1);
-  std::string server;
+  std::string server, tls_ca, tls_cert, tls_key, token;
   app.add_option("--server", server, "host:port of srdh-server");
+  app.add_option("--tls-ca", tls_ca, "PEM CA of the server's certificate: connect over TLS")->check(CLI::ExistingFile);
+  app.add_option("--tls-cert", tls_cert, "PEM client certificate for mutual TLS (with --tls-key)")->check(CLI::ExistingFile);
+  app.add_option("--tls-key", tls_key, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
+  app.add_option("--token", token, "bearer token (default: $SRDH_TOKEN); prefer the variable, a flag shows in ps");
 
   std::string scene_path, name;
   CLI::App* upload = app.add_subcommand("upload", "upload a scene (file, or directory holding one) with its companions; prints the id last");
@@ -150,7 +154,11 @@ int main(int argc, char** argv) {
   stats->add_option("--interval", interval, "seconds between refreshes")->capture_default_str();
 
   CLI11_PARSE(app, argc, argv);
-  client::Client c(client::ServerAddress(server));
+  auto connected = client::Client::Connect(client::ServerAddress(server),
+                                           {.tls_ca_file = tls_ca, .tls_cert_file = tls_cert, .tls_key_file = tls_key,
+                                            .token = client::TokenFrom(token)});
+  if (!connected.ok()) return Fail(connected.status());
+  client::Client& c = **connected;
 
   if (*upload) {
     bool tty = isatty(STDERR_FILENO);

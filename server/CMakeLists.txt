@@ -30,6 +30,7 @@ add_executable(srdh-tool tools/srdh_tool.cc tools/tool_commands.cc)
 target_link_libraries(srdh-tool PRIVATE srdh_core CLI11::CLI11)
 
 add_library(srdh_service STATIC
+  service/auth.cc
   service/convert.cc
   service/metrics.cc
   service/rebuild.cc

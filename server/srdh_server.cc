@@ -15,6 +15,7 @@
 
 #include "core/util/timer.h"
 #include "grpc/health/v1/health.pb.h"
+#include "service/auth.h"
 #include "service/convert.h"
 #include "service/metrics.h"
 #include "service/rebuild.h"
@@ -36,6 +37,8 @@ int main(int argc, char** argv) {
   uint64_t max_message_mib = limits.max_message_bytes >> 20, max_scene_mib = limits.max_scene_bytes >> 20,
            memory_mib = limits.memory_budget_bytes >> 20;
   double drain_seconds = 10;
+  std::string tls_cert, tls_key, tls_client_ca, auth_tokens;
+  bool insecure_listen = false, reflection = true;
   app.add_option("--listen", listen, "address:port to serve gRPC on (port 0: any free port)")->capture_default_str();
   app.add_option("--data-dir", data_dir, "where scenes and ray sets are kept")->capture_default_str();
   app.add_option("--metrics-listen", metrics_listen, "address:port of a Prometheus /metrics endpoint (off if empty)");
@@ -55,7 +58,54 @@ int main(int argc, char** argv) {
   app.add_option("--auto-rebuild-min-rays", service_options.auto_rebuild_min_rays, "see --auto-rebuild")->capture_default_str();
   app.add_option("--rebuild-workers", rebuild_options.workers, "rebuilds running at once")->capture_default_str();
   app.add_option("--drain-seconds", drain_seconds, "on SIGTERM, how long in-flight calls may finish")->capture_default_str();
+  app.add_option("--tls-cert", tls_cert, "PEM certificate chain: serve gRPC over TLS (with --tls-key)")->check(CLI::ExistingFile);
+  app.add_option("--tls-key", tls_key, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
+  app.add_option("--tls-client-ca", tls_client_ca, "PEM CA bundle: require and verify client certificates (mutual TLS)")
+      ->check(CLI::ExistingFile);
+  app.add_option("--auth-tokens", auth_tokens,
+                 "token file: one 'TOKEN ROLE' a line (roles: query < write < admin; '#' comments); calls then need "
+                 "'authorization: Bearer TOKEN' metadata")->check(CLI::ExistingFile);
+  app.add_flag("--insecure-listen", insecure_listen,
+               "allow a non-loopback --listen without TLS and tokens (anyone who can reach the port can upload and delete)");
+  app.add_option("--reflection", reflection, "serve gRPC server reflection (grpcurl list/describe)")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
+  if (tls_cert.empty() != tls_key.empty()) {
+    std::fprintf(stderr, "srdh-server: --tls-cert and --tls-key go together\n");
+    return 2;
+  }
+  if (!tls_client_ca.empty() && tls_cert.empty()) {
+    std::fprintf(stderr, "srdh-server: --tls-client-ca needs --tls-cert and --tls-key\n");
+    return 2;
+  }
+  if (!IsLoopbackListen(listen) && (tls_cert.empty() || auth_tokens.empty()) && !insecure_listen) {
+    std::fprintf(stderr,
+                 "srdh-server: refusing to listen on %s without TLS and tokens: anyone who reaches it could upload, read\n"
+                 "answers and delete. Give --tls-cert, --tls-key and --auth-tokens, or --insecure-listen to accept that.\n",
+                 listen.c_str());
+    return 2;
+  }
+  Authorizer authorizer;
+  if (!auth_tokens.empty()) {
+    absl::StatusOr<TokenTable> tokens = TokenTable::Load(auth_tokens);
+    if (!tokens.ok()) {
+      std::fprintf(stderr, "srdh-server: --auth-tokens: %s\n", std::string(tokens.status().message()).c_str());
+      return 2;
+    }
+    std::fprintf(stderr, "srdh-server: %zu tokens loaded; calls need a bearer token\n", tokens->size());
+    authorizer = Authorizer(std::move(*tokens));
+  }
+  std::shared_ptr<grpc::ServerCredentials> credentials = grpc::InsecureServerCredentials();
+  if (!tls_cert.empty()) {
+    auto read = [](const std::string& path) {
+      std::ifstream in(path);
+      return std::string(std::istreambuf_iterator<char>(in), {});
+    };
+    grpc::SslServerCredentialsOptions ssl(tls_client_ca.empty() ? GRPC_SSL_DONT_REQUEST_CLIENT_CERTIFICATE
+                                                                : GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY);
+    ssl.pem_key_cert_pairs.push_back({read(tls_key), read(tls_cert)});
+    if (!tls_client_ca.empty()) ssl.pem_root_certs = read(tls_client_ca);
+    credentials = grpc::SslServerCredentials(ssl);
+  }
   limits.max_message_bytes = max_message_mib << 20;
   limits.max_scene_bytes = max_scene_mib << 20;
   limits.memory_budget_bytes = memory_mib << 20;
@@ -82,7 +132,7 @@ int main(int argc, char** argv) {
   double open_ms = srdh::MsSince(t0);
   std::fprintf(stderr, "srdh-server: %zu scenes loaded from %s in %.0f ms\n", *loaded, data_dir.c_str(), open_ms);
   RebuildManager rebuilds(store, rebuild_options);
-  SrdhService service(store, rebuilds, service_options);
+  SrdhService service(store, rebuilds, service_options, std::move(authorizer));
   // Trees are not cached on disk (a SAH build is cheaper than reading one back, measured in
   // tests/bench/RESULTS.md); scenes whose ray set survived get their SRDH tree rebuilt in the
   // background, and answer from the SAH tree until then.
@@ -94,10 +144,10 @@ int main(int argc, char** argv) {
   // health service (STACK.md trap 6).
   (void)grpc::health::v1::HealthCheckRequest::descriptor();
   grpc::EnableDefaultHealthCheckService(true);
-  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  if (reflection) grpc::reflection::InitProtoReflectionServerBuilderPlugin();
   grpc::ServerBuilder builder;
   int port = 0;
-  builder.AddListeningPort(listen, grpc::InsecureServerCredentials(), &port);
+  builder.AddListeningPort(listen, credentials, &port);
   builder.SetMaxReceiveMessageSize(static_cast<int>(std::min<uint64_t>(limits.max_message_bytes, INT32_MAX)));
   builder.SetMaxSendMessageSize(static_cast<int>(std::min<uint64_t>(limits.max_message_bytes, INT32_MAX)));
   builder.RegisterService(&service);
@@ -118,8 +168,12 @@ int main(int argc, char** argv) {
     }
   }
   std::string host = listen.substr(0, listen.rfind(':'));
-  std::fprintf(stderr, "srdh-server: listening on %s:%d%s\n", host.c_str(), port,
+  std::fprintf(stderr, "srdh-server: listening on %s:%d (%s%s, %s)%s\n", host.c_str(), port, tls_cert.empty() ? "plaintext" : "TLS",
+               tls_client_ca.empty() ? "" : " with client certificates", auth_tokens.empty() ? "no tokens" : "bearer tokens",
                metrics_listen.empty() ? "" : (", metrics on " + metrics_listen).c_str());
+  if (!IsLoopbackListen(listen) && (tls_cert.empty() || auth_tokens.empty()))
+    std::fprintf(stderr, "srdh-server: WARNING: %s is reachable from other machines without TLS and tokens (--insecure-listen)\n",
+                 listen.c_str());
   if (!port_file.empty()) {
     std::string tmp = port_file + ".tmp";
     std::ofstream(tmp) << port << "\n";

@@ -45,6 +45,7 @@ grpc::Status ServeStream(grpc::ServerReaderWriter<Response, Request>* stream, An
 }  // namespace
 
 grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerReader<v1::UploadSceneChunk>* reader, v1::SceneInfo* out) {
+  if (absl::Status a = auth_.Check(ctx, Role::kWrite, "UploadScene"); !a.ok()) return ToGrpc(a);
   absl::StatusOr<std::unique_ptr<PendingUpload>> up = store_.StartUpload();
   if (!up.ok()) return ToGrpc(up.status());
   v1::UploadSceneChunk chunk;
@@ -79,19 +80,22 @@ grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerRead
   return grpc::Status::OK;
 }
 
-grpc::Status SrdhService::ListScenes(grpc::ServerContext*, const v1::ListScenesRequest*, v1::ListScenesResponse* out) {
+grpc::Status SrdhService::ListScenes(grpc::ServerContext* ctx, const v1::ListScenesRequest*, v1::ListScenesResponse* out) {
+  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "ListScenes"); !a.ok()) return ToGrpc(a);
   for (const auto& e : store_.List()) FillSceneInfo(*e, out->add_scenes());
   return grpc::Status::OK;
 }
 
-grpc::Status SrdhService::GetScene(grpc::ServerContext*, const v1::GetSceneRequest* req, v1::SceneInfo* out) {
+grpc::Status SrdhService::GetScene(grpc::ServerContext* ctx, const v1::GetSceneRequest* req, v1::SceneInfo* out) {
+  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "GetScene"); !a.ok()) return ToGrpc(a);
   auto e = store_.Get(req->scene_id());
   if (!e.ok()) return ToGrpc(e.status());
   FillSceneInfo(**e, out);
   return grpc::Status::OK;
 }
 
-grpc::Status SrdhService::DeleteScene(grpc::ServerContext*, const v1::DeleteSceneRequest* req, v1::DeleteSceneResponse*) {
+grpc::Status SrdhService::DeleteScene(grpc::ServerContext* ctx, const v1::DeleteSceneRequest* req, v1::DeleteSceneResponse*) {
+  if (absl::Status a = auth_.Check(ctx, Role::kAdmin, "DeleteScene"); !a.ok()) return ToGrpc(a);
   absl::Status s = store_.Delete(req->scene_id());
   if (s.ok()) rebuilds_.CancelScene(req->scene_id());  // its running rebuild stops and lets go of the scene
   return ToGrpc(s);
@@ -151,10 +155,12 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
 }
 
 grpc::Status SrdhService::Occluded(grpc::ServerContext* ctx, const v1::OccludedRequest* req, v1::OccludedResponse* out) {
+  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "Occluded"); !a.ok()) return ToGrpc(a);
   return ToGrpc(AnswerOccluded(ctx, *req, out));
 }
 
 grpc::Status SrdhService::OccludedStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::OccludedResponse, v1::OccludedRequest>* stream) {
+  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "OccludedStream"); !a.ok()) return ToGrpc(a);
   return ServeStream(stream, [&](const v1::OccludedRequest& req, v1::OccludedResponse* out) { return AnswerOccluded(ctx, req, out); });
 }
 
@@ -188,10 +194,12 @@ absl::Status SrdhService::AnswerIntersect(grpc::ServerContext* ctx, const v1::In
 }
 
 grpc::Status SrdhService::Intersect(grpc::ServerContext* ctx, const v1::IntersectRequest* req, v1::IntersectResponse* out) {
+  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "Intersect"); !a.ok()) return ToGrpc(a);
   return ToGrpc(AnswerIntersect(ctx, *req, out));
 }
 
 grpc::Status SrdhService::IntersectStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::IntersectResponse, v1::IntersectRequest>* stream) {
+  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "IntersectStream"); !a.ok()) return ToGrpc(a);
   return ServeStream(stream, [&](const v1::IntersectRequest& req, v1::IntersectResponse* out) { return AnswerIntersect(ctx, req, out); });
 }
 
@@ -202,6 +210,7 @@ void SrdhService::MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e) {
 }
 
 grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReader<v1::SubmitRaysRequest>* reader, v1::SubmitRaysResponse* out) {
+  if (absl::Status a = auth_.Check(ctx, Role::kWrite, "SubmitRays"); !a.ok()) return ToGrpc(a);
   v1::SubmitRaysRequest req;
   std::shared_ptr<SceneEntry> entry;
   std::vector<Ray> staged;
@@ -236,7 +245,8 @@ grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReade
   return grpc::Status::OK;
 }
 
-grpc::Status SrdhService::Rebuild(grpc::ServerContext*, const v1::RebuildRequest* req, v1::RebuildResponse* out) {
+grpc::Status SrdhService::Rebuild(grpc::ServerContext* ctx, const v1::RebuildRequest* req, v1::RebuildResponse* out) {
+  if (absl::Status a = auth_.Check(ctx, Role::kWrite, "Rebuild"); !a.ok()) return ToGrpc(a);
   absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req->scene_id());
   if (!e.ok()) return ToGrpc(e.status());
   absl::StatusOr<std::string> job = rebuilds_.Start(*e);
@@ -246,6 +256,7 @@ grpc::Status SrdhService::Rebuild(grpc::ServerContext*, const v1::RebuildRequest
 }
 
 grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::WatchRebuildRequest* req, grpc::ServerWriter<v1::RebuildStatus>* writer) {
+  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "WatchRebuild"); !a.ok()) return ToGrpc(a);
   uint64_t seen = std::numeric_limits<uint64_t>::max();
   double last_progress = -1;
   for (;;) {
@@ -311,7 +322,8 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
   }
 }
 
-grpc::Status SrdhService::GetStats(grpc::ServerContext*, const v1::GetStatsRequest* req, v1::GetStatsResponse* out) {
+grpc::Status SrdhService::GetStats(grpc::ServerContext* ctx, const v1::GetStatsRequest* req, v1::GetStatsResponse* out) {
+  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "GetStats"); !a.ok()) return ToGrpc(a);
   if (!req->scene_id().empty()) {
     if (auto e = store_.Get(req->scene_id()); !e.ok()) return ToGrpc(e.status());
   }

@@ -4,6 +4,7 @@
 #include <atomic>
 #include <memory>
 
+#include "service/auth.h"
 #include "service/rebuild.h"
 #include "service/scene_store.h"
 #include "srdh/v1/srdh.grpc.pb.h"
@@ -26,8 +27,8 @@ struct ServiceOptions {
 
 class SrdhService final : public v1::Srdh::Service {
  public:
-  SrdhService(SceneStore& store, RebuildManager& rebuilds, ServiceOptions options)
-      : store_(store), rebuilds_(rebuilds), options_(options) {}
+  SrdhService(SceneStore& store, RebuildManager& rebuilds, ServiceOptions options, Authorizer auth = {})
+      : store_(store), rebuilds_(rebuilds), options_(options), auth_(std::move(auth)) {}
 
   grpc::Status UploadScene(grpc::ServerContext*, grpc::ServerReader<v1::UploadSceneChunk>*, v1::SceneInfo*) override;
   grpc::Status ListScenes(grpc::ServerContext*, const v1::ListScenesRequest*, v1::ListScenesResponse*) override;
@@ -53,6 +54,7 @@ class SrdhService final : public v1::Srdh::Service {
   SceneStore& store_;
   RebuildManager& rebuilds_;
   const ServiceOptions options_;
+  const Authorizer auth_;
 };
 
 }  // namespace srdh::service

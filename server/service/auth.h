@@ -1,0 +1,61 @@
+// Token authentication and roles: `authorization: Bearer TOKEN` metadata, checked by every
+// srdh.v1 handler before it does anything. grpc.health.v1 stays open (it is not ours);
+// reflection is a server flag.
+#pragma once
+
+#include <grpcpp/grpcpp.h>
+
+#include <map>
+#include <optional>
+#include <string>
+
+#include "absl/status/statusor.h"
+
+namespace srdh::service {
+
+/// What a token may do. Each role includes the ones below it: admin > write > query.
+enum class Role {
+  kQuery = 1,  ///< Occluded, Intersect (and streams), ListScenes, GetScene, GetStats, WatchRebuild
+  kWrite = 2,  ///< UploadScene, SubmitRays, Rebuild
+  kAdmin = 3,  ///< DeleteScene
+};
+
+const char* RoleName(Role r);
+
+/// The token table of --auth-tokens: one `TOKEN ROLE` pair a line, '#' starts a comment.
+/// Tokens are kept only as SHA-256 digests, so a lookup does not compare secrets byte by byte.
+class TokenTable {
+ public:
+  /// Parses the file's text; errors name the line. `source` names it in messages.
+  static absl::StatusOr<TokenTable> Parse(const std::string& text, const std::string& source);
+  static absl::StatusOr<TokenTable> Load(const std::string& path);
+
+  size_t size() const { return role_of_digest_.size(); }
+  /// The role of a presented token, or nullopt.
+  std::optional<Role> Lookup(const std::string& token) const;
+
+ private:
+  std::map<std::string, Role> role_of_digest_;
+};
+
+/// Checks calls against a token table; with no table every call is allowed.
+class Authorizer {
+ public:
+  Authorizer() = default;
+  explicit Authorizer(TokenTable tokens) : tokens_(std::move(tokens)), enabled_(true) {}
+  bool enabled() const { return enabled_; }
+
+  /// OK when the call's token has at least `needed`; UNAUTHENTICATED when the token is
+  /// missing, malformed or unknown; PERMISSION_DENIED when its role is too low. `what`
+  /// names the rpc in the message.
+  absl::Status Check(const grpc::ServerContext* ctx, Role needed, const char* what) const;
+
+ private:
+  TokenTable tokens_;
+  bool enabled_ = false;
+};
+
+/// Whether `listen` (host:port, [v6]:port or unix:path) binds only the loopback interface.
+bool IsLoopbackListen(const std::string& listen);
+
+}  // namespace srdh::service

@@ -1,0 +1,175 @@
+// TLS, mutual TLS and bearer tokens against a real srdh-server on loopback, with
+// certificates made in the test by openssl; the stock CLI and grpcurl as outside clients.
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include <cstdlib>
+#include <filesystem>
+
+#include "client/client.h"
+#include "grpc/health/v1/health.grpc.pb.h"
+#include "service/server_process.h"
+#include "test_env.h"
+
+namespace srdh {
+namespace {
+
+namespace fs = std::filesystem;
+using ::testing::HasSubstr;
+using srdh::testing::ServerProcess;
+using srdh::testing::TempDir;
+
+constexpr const char* kQueryToken = "query-token-0123456789";
+constexpr const char* kWriteToken = "write-token-0123456789";
+constexpr const char* kAdminToken = "admin-token-0123456789";
+
+/// Runs a shell command; returns its exit status and fills `out` with stdout and stderr.
+int Shell(const std::string& cmd, std::string* out = nullptr) {
+  std::string full = cmd + " 2>&1";
+  FILE* p = popen(full.c_str(), "r");
+  std::string text;
+  char buf[4096];
+  for (size_t n; (n = fread(buf, 1, sizeof(buf), p)) > 0;) text.append(buf, n);
+  int rc = pclose(p);
+  if (out) *out = text;
+  return WIFEXITED(rc) ? WEXITSTATUS(rc) : -1;
+}
+
+/// A CA, a server certificate for 127.0.0.1 and localhost, and a client certificate.
+class Certificates {
+ public:
+  explicit Certificates(const TempDir& dir) : d_(dir.path().string()) {
+    std::string ext = d_ + "/san.ext";
+    srdh::testing::WriteText(ext, "subjectAltName=IP:127.0.0.1,DNS:localhost\n");
+    std::string cmds =
+        "cd " + d_ + " && set -e && "
+        "openssl req -x509 -newkey rsa:2048 -nodes -keyout ca.key -out ca.pem -days 2 -subj /CN=srdh-test-ca && "
+        "openssl req -newkey rsa:2048 -nodes -keyout server.key -out server.csr -subj /CN=localhost && "
+        "openssl x509 -req -in server.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out server.pem -days 2 -extfile san.ext && "
+        "openssl req -newkey rsa:2048 -nodes -keyout client.key -out client.csr -subj /CN=srdh-test-client && "
+        "openssl x509 -req -in client.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out client.pem -days 2";
+    std::string out;
+    ok_ = Shell(cmds, &out) == 0;
+    EXPECT_TRUE(ok_) << out;
+  }
+  std::string operator()(const std::string& name) const { return d_ + "/" + name; }
+
+ private:
+  std::string d_;
+  bool ok_ = false;
+};
+
+std::string WriteTokens(const TempDir& dir) {
+  std::string path = dir / "tokens";
+  srdh::testing::WriteText(path, std::string("# token role\n") + kQueryToken + " query\n" + kWriteToken + " write\n" +
+                                     kAdminToken + " admin  # may delete\n");
+  return path;
+}
+
+std::unique_ptr<client::Client> Connect(const std::string& address, client::ConnectOptions o) {
+  auto c = client::Client::Connect(address, o);
+  EXPECT_TRUE(c.ok()) << c.status();
+  return std::move(*c);
+}
+
+TEST(AuthTest, TokensAndRoles) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auth-tokens", WriteTokens(dir)});
+  std::string room = srdh::testing::BundledScenes() + "/room";
+  auto none = Connect(server.Address(), {});
+  auto wrong = Connect(server.Address(), {.token = "not-a-token-at-all-xx"});
+  auto query = Connect(server.Address(), {.token = kQueryToken});
+  auto write = Connect(server.Address(), {.token = kWriteToken});
+  auto admin = Connect(server.Address(), {.token = kAdminToken});
+
+  auto s = none->ListScenes();
+  EXPECT_EQ(s.status().code(), absl::StatusCode::kUnauthenticated);
+  EXPECT_THAT(std::string(s.status().message()), HasSubstr("Bearer"));
+  EXPECT_EQ(wrong->ListScenes().status().code(), absl::StatusCode::kUnauthenticated);
+  EXPECT_TRUE(query->ListScenes().ok());
+
+  auto up = query->Upload(room);
+  EXPECT_EQ(up.status().code(), absl::StatusCode::kPermissionDenied);
+  EXPECT_THAT(std::string(up.status().message()), HasSubstr("needs the write role"));
+  up = write->Upload(room);
+  ASSERT_TRUE(up.ok()) << up.status();
+  std::string id = up->scene_id();
+  float ray[8] = {0, 1, 0, 0, 0, 1, 0, INFINITY};
+  EXPECT_TRUE(query->Occluded(id, std::string(reinterpret_cast<char*>(ray), 32)).ok());
+  EXPECT_EQ(query->DeleteScene(id).code(), absl::StatusCode::kPermissionDenied);
+  EXPECT_EQ(write->DeleteScene(id).code(), absl::StatusCode::kPermissionDenied);
+  EXPECT_EQ(none->DeleteScene(id).code(), absl::StatusCode::kUnauthenticated);
+  EXPECT_EQ(query->ListScenes()->size(), 1u);  // nothing was deleted
+  EXPECT_TRUE(admin->DeleteScene(id).ok());
+
+  // Health stays open.
+  auto channel = grpc::CreateChannel(server.Address(), grpc::InsecureChannelCredentials());
+  auto health = grpc::health::v1::Health::NewStub(channel);
+  grpc::ClientContext ctx;
+  grpc::health::v1::HealthCheckRequest hreq;
+  grpc::health::v1::HealthCheckResponse hresp;
+  EXPECT_TRUE(health->Check(&ctx, hreq, &hresp).ok());
+  EXPECT_EQ(hresp.status(), grpc::health::v1::HealthCheckResponse::SERVING);
+}
+
+TEST(AuthTest, TlsAndMutualTls) {
+  TempDir dir;
+  Certificates certs(dir);
+  ServerProcess tls(dir / "data", {"--tls-cert", certs("server.pem"), "--tls-key", certs("server.key"), "--auth-tokens", WriteTokens(dir)});
+  // Plaintext to a TLS port fails; TLS with the CA and a token works.
+  EXPECT_EQ(Connect(tls.Address(), {.token = kQueryToken})->ListScenes().status().code(), absl::StatusCode::kUnavailable);
+  EXPECT_TRUE(Connect(tls.Address(), {.tls_ca_file = certs("ca.pem"), .token = kQueryToken})->ListScenes().ok());
+  // A CA that did not sign the server's certificate is refused.
+  EXPECT_EQ(Connect(tls.Address(), {.tls_ca_file = certs("client.pem"), .token = kQueryToken})->ListScenes().status().code(),
+            absl::StatusCode::kUnavailable);
+
+  // The stock CLI: --tls-ca and $SRDH_TOKEN.
+  std::string cli = std::getenv("SRDH_CLI");
+  std::string out;
+  std::string base = cli + " --server " + tls.Address() + " --tls-ca " + certs("ca.pem");
+  EXPECT_EQ(Shell("SRDH_TOKEN=" + std::string(kWriteToken) + " " + base + " upload " + srdh::testing::BundledScenes() + "/room", &out), 0) << out;
+  EXPECT_NE(Shell(base + " scenes", &out), 0);
+  EXPECT_THAT(out, HasSubstr("UNAUTHENTICATED"));
+  EXPECT_EQ(Shell(base + " --token " + kQueryToken + " scenes", &out), 0) << out;
+  EXPECT_EQ(out.size(), 65u) << out;  // one scene id and a newline
+
+  // grpcurl with TLS and a token, when the outside tools are installed.
+  std::string grpcurl = std::string(std::getenv("SRDH_TOOLS_DIR")) + "/grpcurl";
+  if (fs::exists(grpcurl)) {
+    std::string g = grpcurl + " -cacert " + certs("ca.pem") + " ";
+    EXPECT_EQ(Shell(g + "-H 'authorization: Bearer " + kQueryToken + "' " + tls.Address() + " srdh.v1.Srdh/ListScenes", &out), 0) << out;
+    EXPECT_THAT(out, HasSubstr("scene_id"));
+    EXPECT_NE(Shell(g + tls.Address() + " srdh.v1.Srdh/ListScenes", &out), 0);
+    EXPECT_THAT(out, HasSubstr("Unauthenticated"));
+  } else {
+    ADD_FAILURE() << grpcurl << " missing (deploy/install-go-tools.sh installs it)";
+  }
+
+  // Mutual TLS: a client without a certificate is turned away at the handshake.
+  TempDir dir2;
+  ServerProcess mtls(dir2 / "data", {"--tls-cert", certs("server.pem"), "--tls-key", certs("server.key"), "--tls-client-ca", certs("ca.pem")});
+  EXPECT_EQ(Connect(mtls.Address(), {.tls_ca_file = certs("ca.pem")})->ListScenes().status().code(), absl::StatusCode::kUnavailable);
+  EXPECT_TRUE(Connect(mtls.Address(), {.tls_ca_file = certs("ca.pem"), .tls_cert_file = certs("client.pem"), .tls_key_file = certs("client.key")})
+                  ->ListScenes()
+                  .ok());
+}
+
+TEST(AuthTest, NonLoopbackListenNeedsTlsAndTokensOrInsecureListen) {
+  TempDir dir;
+  std::string server = std::getenv("SRDH_SERVER_BIN");
+  std::string out;
+  EXPECT_EQ(Shell(server + " --listen 0.0.0.0:0 --data-dir " + (dir / "data"), &out), 2);
+  EXPECT_THAT(out, HasSubstr("refusing to listen on 0.0.0.0:0 without TLS and tokens"));
+  EXPECT_THAT(out, HasSubstr("--insecure-listen"));
+  EXPECT_EQ(Shell(server + " --listen [::]:0 --data-dir " + (dir / "data"), &out), 2);
+  // Bad token files are named.
+  srdh::testing::WriteText(dir / "tokens", "short admin\n");
+  EXPECT_EQ(Shell(server + " --auth-tokens " + (dir / "tokens") + " --data-dir " + (dir / "data"), &out), 2);
+  EXPECT_THAT(out, HasSubstr("line 1: token shorter than 16 characters"));
+  srdh::testing::WriteText(dir / "tokens", "0123456789abcdef0123 root\n");
+  EXPECT_EQ(Shell(server + " --auth-tokens " + (dir / "tokens") + " --data-dir " + (dir / "data"), &out), 2);
+  EXPECT_THAT(out, HasSubstr("role 'root' is not query, write or admin"));
+}
+
+}  // namespace
+}  // namespace srdh
