@@ -105,6 +105,28 @@ absl::StatusOr<Scene> LoadRaw(const std::string& dir) {
 
 }  // namespace
 
+absl::StatusOr<Manifest> ParseManifest(const std::string& text, const std::string& id) {
+  json m = json::parse(text, nullptr, false);
+  // Every field is checked for its type: a manifest such as {"id":5,"files":[]} is skipped
+  // with a message, never an uncaught exception at start-up.
+  auto is_string = [&](const char* k) { return m.contains(k) && m[k].is_string(); };
+  if (m.is_discarded() || !m.is_object() || !is_string("id") || !m.contains("files") || !m["files"].is_array() ||
+      (m.contains("name") && !m["name"].is_string()) || (m.contains("main_file") && !m["main_file"].is_string()))
+    return absl::DataLossError("manifest unreadable or malformed");
+  if (m["id"].get<std::string>() != id) return absl::DataLossError("manifest names another scene id");
+  Manifest out;
+  out.name = m.value("name", "");
+  out.main_file = m.value("main_file", "");
+  for (const auto& f : m["files"]) {
+    if (!f.is_object() || !f.contains("path") || !f["path"].is_string() || !f.contains("size") || !f["size"].is_number_unsigned() ||
+        !SafeRelativePath(f["path"].get<std::string>()))
+      return absl::DataLossError("manifest: a malformed file entry");
+    out.files.push_back({f["path"].get<std::string>(), f["size"].get<uint64_t>()});
+  }
+  if (!out.main_file.empty() && !SafeRelativePath(out.main_file)) return absl::DataLossError("manifest: a malformed main_file");
+  return out;
+}
+
 // --- SceneEntry ---------------------------------------------------------------------------
 
 void SceneEntry::Publish(std::shared_ptr<const SceneSnapshot> s) {
@@ -428,29 +450,17 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   auto t0 = std::chrono::steady_clock::now();
   auto text = ReadFileBytes((fs::path(dir) / kManifest).string());
   if (!text.ok()) return absl::DataLossError("no manifest (an upload that never finished)");
-  json m = json::parse(text->begin(), text->end(), nullptr, false);
-  // Every field is checked for its type: a manifest such as {"id":5,"files":[]} is skipped
-  // with a message, never an uncaught exception at start-up.
-  auto is_string = [&](const char* k) { return m.contains(k) && m[k].is_string(); };
-  if (m.is_discarded() || !m.is_object() || !is_string("id") || !m.contains("files") || !m["files"].is_array() ||
-      (m.contains("name") && !m["name"].is_string()) || (m.contains("main_file") && !m["main_file"].is_string()))
-    return absl::DataLossError("manifest unreadable or malformed");
-  if (m["id"].get<std::string>() != id) return absl::DataLossError("manifest names another scene id");
-  std::vector<StoredFile> files;
-  for (const auto& f : m["files"]) {
-    if (!f.is_object() || !f.contains("path") || !f["path"].is_string() || !f.contains("size") || !f["size"].is_number_unsigned() ||
-        !SafeRelativePath(f["path"].get<std::string>()))
-      return absl::DataLossError("manifest: a malformed file entry");
-    files.push_back({f["path"].get<std::string>(), f["size"].get<uint64_t>()});
-  }
+  absl::StatusOr<Manifest> manifest = ParseManifest(std::string(text->begin(), text->end()), id);
+  if (!manifest.ok()) return manifest.status();
+  const std::vector<StoredFile>& files = manifest->files;
   absl::StatusOr<std::string> hash = HashFiles((fs::path(dir) / "files").string(), files);
   if (!hash.ok()) return hash.status();
   if (*hash != id) return absl::DataLossError(absl::StrCat("content hash ", *hash, " does not match"));
-  std::string main = m.value("main_file", "");
+  std::string main = manifest->main_file;
   absl::StatusOr<Scene> scene = main.empty() ? LoadRaw((fs::path(dir) / "files").string())
                                              : LoadScene(SourceOf((fs::path(dir) / "files").string(), files), main, LoadLimitsNow());
   if (!scene.ok()) return scene.status();
-  auto entry = std::make_shared<SceneEntry>(id, m.value("name", ""), dir);
+  auto entry = std::make_shared<SceneEntry>(id, manifest->name, dir);
   entry->files = files;
   entry->main_file = main;
   entry->warnings = scene->warnings;

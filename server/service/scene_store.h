@@ -44,6 +44,15 @@ struct StoredFile {
   uint64_t size = 0;
 };
 
+/// A stored scene's manifest.json: its name, main file and files.
+struct Manifest {
+  std::string name, main_file;
+  std::vector<StoredFile> files;
+};
+/// Parses a manifest, checking every field's type and every path; DATA_LOSS naming the
+/// fault otherwise. `id` is the directory it was found in.
+absl::StatusOr<Manifest> ParseManifest(const std::string& text, const std::string& id);
+
 /// A finished rebuild, for GetStats' history.
 struct RebuildRecord {
   std::string job_id;

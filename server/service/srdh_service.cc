@@ -118,6 +118,8 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   if (tree != v1::TREE_SAH && tree != v1::TREE_SRDH && tree != v1::TREE_EMBREE)
     return absl::InvalidArgumentError(absl::StrCat("tree: unknown value ", static_cast<int>(req.tree())));
   if (req.want_steps() && tree == v1::TREE_EMBREE) return absl::InvalidArgumentError("want_steps: Embree's traversal is not counted");
+  if (!(req.sample_fraction() >= 0 && req.sample_fraction() <= 1))  // NaN fails both
+    return absl::InvalidArgumentError(absl::StrCat("sample_fraction: ", req.sample_fraction(), " is not in [0, 1]"));
   int threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
   std::vector<uint8_t> occ(rays->size());
   std::vector<uint32_t> steps(req.want_steps() ? rays->size() : 0);
@@ -145,7 +147,9 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
                    std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - t0).count());
   double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
   if (fraction > 0 && !rays->empty()) {
-    size_t stride = std::max<size_t>(1, static_cast<size_t>(1.0 / std::min(1.0, fraction)));
+    // Clamped before the cast: a fraction of 1e-37 made 1/f overflow size_t (found by fuzz_rpc).
+    double inverse = std::min(1.0 / std::min(1.0, fraction), static_cast<double>(rays->size()) + 1);
+    size_t stride = std::max<size_t>(1, static_cast<size_t>(inverse));
     std::vector<Ray> sample;
     for (size_t i = req.batch() % stride; i < rays->size(); i += stride) sample.push_back((*rays)[i]);
     (*entry)->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted

@@ -334,6 +334,35 @@ TEST_F(HostileTest, LongInputIsTruncatedInMessagesAndUnknownIdsAreNotFound) {
   EXPECT_EQ(c.DeleteScene("nope").code(), absl::StatusCode::kNotFound);
 }
 
+TEST_F(HostileTest, SampleFractionOutOfRangeIsRefused) {
+  // fuzz_rpc found 1e-37 overflowing the sampling stride (undefined behaviour).
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  v1::SceneInfo info;
+  ASSERT_TRUE(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}}, {}, &info).ok());
+  for (float f : {1e-37f, NAN, -0.5f, 2.0f}) {
+    grpc::ClientContext ctx;
+    v1::OccludedRequest req;
+    req.set_scene_id(info.scene_id());
+    req.set_rays(Ray(0.5f, 0.5f) + Ray(0.2f, 0.2f));
+    req.set_sample_fraction(f);
+    v1::OccludedResponse resp;
+    grpc::Status s = c.stub().Occluded(&ctx, req, &resp);
+    if (f == 1e-37f) {
+      EXPECT_TRUE(s.ok()) << s.error_message();
+    } else {
+      EXPECT_EQ(s.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << f;
+      EXPECT_THAT(s.error_message(), HasSubstr("sample_fraction"));
+    }
+  }
+  EXPECT_LE(c.GetScene(info.scene_id())->ray_set_size(), 1u);
+  // Components beyond Embree's 1.844e18 abort Debian's Embree (an assertion): refused first.
+  float huge[8] = {1e30f, 0.5f, 1, 0, 0, 0, -1, INFINITY};
+  auto r = c.Occluded(info.scene_id(), std::string(reinterpret_cast<char*>(huge), 32), v1::TREE_EMBREE);
+  ExpectRefused(r.status(), absl::StatusCode::kInvalidArgument, "Embree's limit");
+  EXPECT_TRUE(c.ListScenes().ok());
+}
+
 TEST_F(HostileTest, ACorruptedManifestIsSkippedAtStartup) {
   fs::create_directories(data + "/scenes/abc");
   srdh::testing::WriteText(data + "/scenes/abc/manifest.json", R"({"id":5,"files":[]})");

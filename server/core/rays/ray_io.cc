@@ -12,12 +12,24 @@
 
 namespace srdh {
 
+namespace {
+/// Embree's FLT_LARGE (common/math/constants.h): rays with a larger origin or direction
+/// component fail its ray.valid() assertion, which Debian's build keeps on; fuzz_rpc found
+/// that aborting the server through a sampled ray and a rebuild.
+constexpr float kMaxRayComponent = 1.844e18f;
+bool Beyond(const Vec3& v) {
+  return std::fabs(v.x) > kMaxRayComponent || std::fabs(v.y) > kMaxRayComponent || std::fabs(v.z) > kMaxRayComponent;
+}
+}  // namespace
+
 absl::Status ValidateRays(std::span<const Ray> rays) {
   for (size_t i = 0; i < rays.size(); ++i) {
     const Ray& r = rays[i];
     const char* fault = nullptr;
     if (!IsFinite(r.org)) fault = "origin is NaN or infinite";
     else if (!IsFinite(r.dir)) fault = "direction is NaN or infinite";
+    else if (Beyond(r.org)) fault = "origin has a component beyond +-1.844e18 (Embree's limit)";
+    else if (Beyond(r.dir)) fault = "direction has a component beyond +-1.844e18 (Embree's limit)";
     else if (r.dir.x == 0 && r.dir.y == 0 && r.dir.z == 0) fault = "direction is zero";
     else if (std::isnan(r.tmin) || std::isnan(r.tmax)) fault = "tmin or tmax is NaN";
     else if (!(r.tmin >= 0)) fault = "tmin is negative";

@@ -12,8 +12,9 @@
 
 namespace srdh {
 
-/// Checks each ray as DESIGN.md requires: finite origin and direction, non-zero direction,
-/// 0 <= tmin <= tmax (tmax may be +inf, not NaN). The message names the first bad ray's
+/// Checks each ray as DESIGN.md requires: finite origin and direction, each component at most
+/// 1.844e18 in magnitude (Embree's FLT_LARGE), non-zero direction, 0 <= tmin <= tmax (tmax may
+/// be +inf, not NaN). The message names the first bad ray's
 /// index and what is wrong with it. Rays are checked once here, so the traversal loop has
 /// no error path.
 absl::Status ValidateRays(std::span<const Ray> rays);

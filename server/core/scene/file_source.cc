@@ -126,6 +126,22 @@ absl::StatusOr<std::string> UploadFileSource::Read(const std::string& name, uint
   return bytes;
 }
 
+absl::StatusOr<std::string> MemoryFileSource::Resolve(const std::string& referrer, const std::string& reference) const {
+  absl::StatusOr<std::string> name = NormalizeInside(referrer, reference);
+  if (!name.ok()) return name.status();
+  if (!files_.contains(*name))
+    return absl::NotFoundError(absl::StrCat(referrer, ": reference ", Quote(reference), " names no file of this set"));
+  return name;
+}
+
+absl::StatusOr<std::string> MemoryFileSource::Read(const std::string& name, uint64_t max_bytes) const {
+  auto it = files_.find(name);
+  if (it == files_.end()) return absl::InvalidArgumentError(absl::StrCat(Quote(name), " is not a file of this set"));
+  if (it->second.size() > max_bytes)
+    return absl::ResourceExhaustedError(absl::StrCat(name, ": ", it->second.size(), " bytes exceeds the load budget of ", max_bytes));
+  return it->second;
+}
+
 absl::StatusOr<std::string> LocalFileSource::Resolve(const std::string& referrer, const std::string& reference) const {
   if (reference.empty()) return absl::InvalidArgumentError(absl::StrCat(referrer, ": empty reference"));
   std::string ref = reference;

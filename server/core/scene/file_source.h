@@ -79,6 +79,19 @@ class LocalFileSource final : public FileSource {
   bool Strict() const override { return false; }
 };
 
+/// Files held in memory, with the closed-set rules of an upload: for the fuzz targets and
+/// tests, and for any client that hands over bytes rather than paths.
+class MemoryFileSource final : public FileSource {
+ public:
+  explicit MemoryFileSource(std::map<std::string, std::string> files) : files_(std::move(files)) {}
+  absl::StatusOr<std::string> Resolve(const std::string& referrer, const std::string& reference) const override;
+  absl::StatusOr<std::string> Read(const std::string& name, uint64_t max_bytes) const override;
+  bool Strict() const override { return true; }
+
+ private:
+  std::map<std::string, std::string> files_;
+};
+
 /// Lexically normalises `reference` relative to the directory of `referrer` (both relative
 /// paths with '/' separators). Fails, naming the reference, on absolute paths, URI schemes
 /// (file:, http:, ...), backslashes, NUL bytes, and '..' that climbs above the root.
