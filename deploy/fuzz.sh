@@ -22,8 +22,8 @@ targets=("$@")
 rm -rf "$b/seeds" && python3 tests/fuzz/make_seeds.py "$b/seeds" "$b/bundled-scenes"
 mkdir -p "$b/findings" "$b/logs"
 export ASAN_OPTIONS="detect_leaks=1:allocator_may_return_null=1:abort_on_error=0"
-export LSAN_OPTIONS="suppressions=$root/tests/fuzz/lsan.supp:print_suppressions=0"
-export UBSAN_OPTIONS="print_stacktrace=1:halt_on_error=1:suppressions=$root/tests/fuzz/ubsan.supp"
+export LSAN_OPTIONS="suppressions=$root/tests/sanitizers/lsan.supp:print_suppressions=0"
+export UBSAN_OPTIONS="print_stacktrace=1:halt_on_error=1:suppressions=$root/tests/sanitizers/ubsan.supp"
 
 run() {  # target
   local t=$1

@@ -30,6 +30,8 @@ target_link_libraries(server_test PRIVATE srdh_client)
 srdh_test(tools_test service/tools_test.cc)
 srdh_test(hostile_test service/hostile_test.cc)
 target_link_libraries(hostile_test PRIVATE srdh_client ZLIB::ZLIB)
+srdh_test(concurrency_test service/concurrency_test.cc)
+target_link_libraries(concurrency_test PRIVATE srdh_service)
 srdh_test(auth_test service/auth_test.cc)
 target_link_libraries(auth_test PRIVATE srdh_client)
 

@@ -1,0 +1,154 @@
+// The store, the rebuild manager, the stats and the snapshot swap under many threads, without
+// gRPC, so that ThreadSanitizer can see all of it (deploy/sanitize.sh --tsan runs this).
+// Readers query while rebuilds publish, rays stream in, other scenes are uploaded and
+// deleted, and stats are read; every answer is checked against the SAH tree of the same
+// snapshot, and versions only grow.
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <random>
+#include <thread>
+
+#include "core/trace.h"
+#include "service/rebuild.h"
+#include "service/scene_store.h"
+#include "service/srdh_service.h"
+#include "test_env.h"
+
+namespace srdh::service {
+namespace {
+
+using srdh::testing::TempDir;
+
+/// A raw-triangle upload of `tris` small random triangles in the unit cube.
+std::shared_ptr<SceneEntry> UploadCloud(SceneStore& store, uint32_t tris, uint32_t seed) {
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<float> u(0, 1);
+  std::string pos, idx;
+  for (uint32_t t = 0; t < tris; ++t) {
+    float x = u(rng), y = u(rng), z = u(rng);
+    for (uint32_t k = 0; k < 3; ++k) {
+      float p[3] = {x + 0.05f * u(rng), y + 0.05f * u(rng), z + 0.05f * u(rng)};
+      pos.append(reinterpret_cast<const char*>(p), 12);
+      uint32_t i = 3 * t + k;
+      idx.append(reinterpret_cast<const char*>(&i), 4);
+    }
+  }
+  auto up = store.StartUpload();
+  EXPECT_TRUE(up.ok()) << up.status();
+  EXPECT_TRUE((*up)->BeginRaw(pos, idx, "cloud").ok());
+  bool already = false;
+  auto e = store.Commit(std::move(*up), &already);
+  EXPECT_TRUE(e.ok()) << e.status();
+  return e.ok() ? *e : nullptr;
+}
+
+std::vector<Ray> RandomRays(size_t n, uint32_t seed) {
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<float> u(0, 1);
+  std::vector<Ray> rays(n);
+  for (Ray& r : rays) {
+    r.org = {u(rng), u(rng), -0.5f};
+    r.dir = {u(rng) - 0.5f, u(rng) - 0.5f, 1};
+    r.tmin = 0;
+    r.tmax = INFINITY;
+  }
+  return rays;
+}
+
+TEST(ConcurrencyTest, QueriesRebuildsRaysUploadsDeletesAndStatsAtOnce) {
+  TempDir dir;
+  ServerLimits limits;
+  limits.ray_set_cap = 4096;
+  SceneStore store(dir / "data", limits);
+  ASSERT_TRUE(store.Open().ok());
+  RebuildManager rebuilds(store, {.workers = 2, .build_threads = 1, .min_rays = 16});
+  SrdhService service(store, rebuilds, {.threads = 1, .auto_rebuild = false});
+  std::shared_ptr<SceneEntry> main = UploadCloud(store, 2000, 1);
+  ASSERT_TRUE(main);
+  ASSERT_TRUE(main->AddRaysDurably(RandomRays(1024, 2), limits.ray_set_cap).ok());
+
+  std::atomic<bool> stop{false};
+  std::atomic<uint64_t> queries{0}, wrong{0}, version_went_back{0}, published{0}, stats_reads{0}, churned{0};
+  std::vector<std::thread> threads;
+  for (int q = 0; q < 3; ++q) {
+    threads.emplace_back([&, q] {
+      std::vector<Ray> rays = RandomRays(256, 100 + q);
+      std::vector<uint8_t> sah(rays.size()), srdh(rays.size());
+      uint64_t last_version = 0;
+      while (!stop) {
+        std::shared_ptr<const SceneSnapshot> snap = main->Snapshot();
+        if (snap->version < last_version) ++version_went_back;
+        last_version = snap->version;
+        TraceOccluded(*snap->sah, *snap->scene, rays, {.threads = 1}, sah.data());
+        if (snap->srdh) {
+          TraceOccluded(*snap->srdh, *snap->scene, rays, {.kernel = Kernel::kStored, .threads = 1}, srdh.data());
+          wrong += sah != srdh;
+        }
+        snap->stats->sah.Record(rays.size(), 0, 0, 1000);
+        main->AddRays({rays.data(), 8}, limits.ray_set_cap).IgnoreError();  // sampled traffic
+        ++queries;
+      }
+    });
+  }
+  threads.emplace_back([&] {  // rebuilds, one after another and superseding each other
+    while (!stop) {
+      auto job = rebuilds.Start(main);
+      if (!job.ok()) continue;
+      for (uint64_t seen = UINT64_MAX;;) {
+        auto s = rebuilds.Wait(*job, seen, std::chrono::steady_clock::now() + std::chrono::milliseconds(50));
+        if (!s.ok() || s->Final()) {
+          if (s.ok() && s->phase == 4) ++published;
+          break;
+        }
+        seen = s->seq;
+      }
+    }
+  });
+  threads.emplace_back([&] {  // representative rays, durably, and the sampled set persisted
+    uint32_t seed = 1000;
+    while (!stop) {
+      EXPECT_TRUE(main->AddRaysDurably(RandomRays(64, seed++), limits.ray_set_cap).ok());
+      EXPECT_TRUE(main->PersistRaySet().ok());
+    }
+  });
+  threads.emplace_back([&] {  // other scenes come and go, with rays and rebuilds of their own
+    uint32_t seed = 5000;
+    while (!stop) {
+      std::shared_ptr<SceneEntry> e = UploadCloud(store, 300, seed++);
+      if (!e) break;
+      e->AddRaysDurably(RandomRays(64, seed), limits.ray_set_cap).IgnoreError();
+      rebuilds.Start(e).IgnoreError();
+      EXPECT_TRUE(store.Delete(e->id()).ok());
+      rebuilds.CancelScene(e->id());
+      EXPECT_FALSE(e->AddRays(RandomRays(4, seed), limits.ray_set_cap).ok());  // NOT_FOUND once deleted
+      ++churned;
+    }
+  });
+  threads.emplace_back([&] {  // dashboards
+    while (!stop) {
+      v1::GetStatsResponse r;
+      service.CollectStats("", &r);
+      for (const auto& s : r.scenes()) EXPECT_LE(s.trees_size(), 3 * static_cast<int>(kStatsVersionsKept));
+      store.MemoryInUse();
+      ++stats_reads;
+    }
+  });
+  std::this_thread::sleep_for(std::chrono::seconds(std::getenv("SRDH_STRESS_SECONDS") ? std::atoi(std::getenv("SRDH_STRESS_SECONDS")) : 4));
+  stop = true;
+  for (auto& t : threads) t.join();
+  rebuilds.Stop();
+  EXPECT_EQ(wrong.load(), 0u) << "SRDH answers differed from the SAH tree's on the same snapshot";
+  EXPECT_EQ(version_went_back.load(), 0u);
+  EXPECT_GT(queries.load(), 10u);
+  EXPECT_GT(published.load(), 0u);
+  EXPECT_GT(churned.load(), 0u);
+  EXPECT_GT(stats_reads.load(), 0u);
+  EXPECT_EQ(store.List().size(), 1u);
+  std::printf("%llu queries, %llu rebuilds published, %llu scenes uploaded and deleted, %llu stats reads\n",
+              (unsigned long long)queries, (unsigned long long)published, (unsigned long long)churned,
+              (unsigned long long)stats_reads);
+}
+
+}  // namespace
+}  // namespace srdh::service
