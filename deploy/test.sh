@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The test command: installs what is missing, builds, runs every ctest.
+# The test command: installs what is missing, builds, runs every ctest, then short runs of the
+# fuzz targets, the TSan tests and the fault campaign.
 # Shared scenes come from SRDH_SCENES (default: ../shared/scenes beside the checkout).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -7,5 +8,8 @@ export SRDH_SCENES="${SRDH_SCENES:-$root/../shared/scenes}"
 "$root/deploy/install-deps.sh"
 "$root/deploy/install-go-tools.sh"
 "$root/deploy/build.sh"
-cd "$root/build"
-ctest --output-on-failure -j "$(nproc)" --timeout 900
+(cd "$root/build" && ctest --output-on-failure -j "$(nproc)" --timeout 900)
+# Smokes of the campaigns (full runs and their figures: tests/bench/RESULTS.md):
+"$root/deploy/fuzz.sh" 20              # every libFuzzer target, 20 s each, ASan + UBSan
+"$root/deploy/sanitize.sh" --tsan      # the store, rebuilds, stats and snapshot swap under TSan
+"$root/deploy/faults.sh" 3             # kill -9 mid-operation, 3 tries each; a full disk

@@ -39,6 +39,7 @@ int main(int argc, char** argv) {
   double drain_seconds = 10;
   std::string tls_cert, tls_key, tls_client_ca, auth_tokens;
   bool insecure_listen = false, reflection = true;
+  int max_threads = 64;
   app.add_option("--listen", listen, "address:port to serve gRPC on (port 0: any free port)")->capture_default_str();
   app.add_option("--data-dir", data_dir, "where scenes and ray sets are kept")->capture_default_str();
   app.add_option("--metrics-listen", metrics_listen, "address:port of a Prometheus /metrics endpoint (off if empty)");
@@ -67,6 +68,10 @@ int main(int argc, char** argv) {
                  "'authorization: Bearer TOKEN' metadata")->check(CLI::ExistingFile);
   app.add_flag("--insecure-listen", insecure_listen,
                "allow a non-loopback --listen without TLS and tokens (anyone who can reach the port can upload and delete)");
+  app.add_option("--max-threads", max_threads,
+                 "gRPC handler threads (the synchronous server holds one per call in flight); calls beyond them are "
+                 "answered RESOURCE_EXHAUSTED at once instead of queueing without bound")
+      ->capture_default_str()->check(CLI::Range(4, 4096));
   app.add_option("--reflection", reflection, "serve gRPC server reflection (grpcurl list/describe)")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
   if (tls_cert.empty() != tls_key.empty()) {
@@ -150,6 +155,9 @@ int main(int argc, char** argv) {
   builder.AddListeningPort(listen, credentials, &port);
   builder.SetMaxReceiveMessageSize(static_cast<int>(std::min<uint64_t>(limits.max_message_bytes, INT32_MAX)));
   builder.SetMaxSendMessageSize(static_cast<int>(std::min<uint64_t>(limits.max_message_bytes, INT32_MAX)));
+  grpc::ResourceQuota quota("srdh-server");
+  quota.SetMaxThreads(max_threads);
+  builder.SetResourceQuota(quota);
   builder.RegisterService(&service);
   std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
   if (!server || port == 0) {

@@ -137,7 +137,7 @@ void RebuildManager::WorkerLoop() {
 }
 
 void RebuildManager::Run(Job& job) {
-  job.started = std::chrono::steady_clock::now();
+  Update(job, [&](JobStatus&) { job.started = std::chrono::steady_clock::now(); });  // Wait reads it under mu_
   if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
   std::shared_ptr<const SceneSnapshot> base = job.entry->Snapshot();
   job.entry->PersistRaySet().IgnoreError();  // sampled traffic, if any, becomes durable here

@@ -363,6 +363,38 @@ TEST_F(HostileTest, SampleFractionOutOfRangeIsRefused) {
   EXPECT_TRUE(c.ListScenes().ok());
 }
 
+int Shell(const std::string& cmd, std::string* out) {
+  FILE* p = popen((cmd + " 2>&1").c_str(), "r");
+  std::string text;
+  char buf[4096];
+  for (size_t n; (n = fread(buf, 1, sizeof(buf), p)) > 0;) text.append(buf, n);
+  int rc = pclose(p);
+  *out = text;
+  return WIFEXITED(rc) ? WEXITSTATUS(rc) : 128 + WTERMSIG(rc);
+}
+
+TEST_F(HostileTest, TheCliFailsCleanlyOnBadInput) {
+  ServerProcess server(data);
+  std::string cli = std::string(std::getenv("SRDH_CLI")) + " --server " + server.Address();
+  std::string out;
+  // A URI with a bad escape: the client neither aborts nor sends anything outside the folder.
+  fs::create_directories(dir / "s");
+  srdh::testing::WriteText(dir / "s/q.gltf", QuadGltf("q%zz.bin").dump());
+  EXPECT_EQ(Shell(cli + " upload " + (dir / "s/q.gltf"), &out), 1) << out;
+  EXPECT_THAT(out, HasSubstr("INVALID_ARGUMENT: q.gltf: reference"));  // tinygltf decodes %zz to a NUL byte
+  srdh::testing::WriteText(dir / "s/q.gltf", QuadGltf("q.bin").dump());
+  srdh::testing::WriteText(dir / "s/q.bin", QuadBin());
+  ASSERT_EQ(Shell(cli + " upload " + (dir / "s"), &out), 0) << out;
+  std::string id = out.substr(out.rfind('\n', out.size() - 2) + 1, 64);
+  srdh::testing::WriteText(dir / "r.rays", Ray(0.5f, 0.5f));
+  EXPECT_NE(Shell(cli + " query " + id + " --rays " + (dir / "r.rays") + " --out " + (dir / "r.occ") + " --batch-rays 0", &out), 0);
+  EXPECT_THAT(out, HasSubstr("--batch-rays"));
+  EXPECT_EQ(Shell(cli + " query " + id + " --rays " + (dir / "r.rays") + " --out /nonexistent/x.occ", &out), 1);
+  EXPECT_THAT(out, HasSubstr("/nonexistent/x.occ: cannot write"));
+  EXPECT_EQ(Shell(cli + " query " + id + " --rays " + (dir / "r.rays") + " --out " + (dir / "r.occ"), &out), 0) << out;
+  EXPECT_EQ(srdh::testing::ReadText(dir / "r.occ"), std::string(1, '\x01'));
+}
+
 TEST_F(HostileTest, ACorruptedManifestIsSkippedAtStartup) {
   fs::create_directories(data + "/scenes/abc");
   srdh::testing::WriteText(data + "/scenes/abc/manifest.json", R"({"id":5,"files":[]})");
