@@ -29,7 +29,8 @@ baseline=$(rss_mib "$server_pid")
 sampler=$!
 "$root/.tools/ghz" --insecure --proto "$root/proto/srdh/v1/srdh.proto" --import-paths "$root/proto" \
   --call srdh.v1.Srdh.Occluded -D "$work/request.json" --connections 4 --concurrency 8 \
-  --duration "${seconds}s" --max-recv-message-size 64MB --max-send-message-size 64MB --format json -o "$work/ghz.json" &
+  --duration "${seconds}s" --duration-stop wait --max-recv-message-size 64MB --max-send-message-size 64MB --format json -o "$work/ghz.json" \
+  "$SRDH_SERVER" &
 ghz=$!
 cycles=0 failed=0
 end=$((SECONDS + seconds))

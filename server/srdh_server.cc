@@ -3,6 +3,7 @@
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <prometheus/exposer.h>
+#include <malloc.h>
 #include <signal.h>
 #include <sys/stat.h>
 
@@ -124,6 +125,10 @@ int main(int argc, char** argv) {
   sigaddset(&signals, SIGINT);
   pthread_sigmask(SIG_BLOCK, &signals, nullptr);
 
+  // glibc gives each of up to 8 x cores threads its own malloc arena; with 50 handler threads
+  // that made RSS swing by 14% under a steady ghz load (deploy/load.sh). Two arenas per core
+  // kept it within 4% and 20 MiB lower, at the same throughput (tests/bench/RESULTS.md).
+  ::mallopt(M_ARENA_MAX, static_cast<int>(std::max(2u, 2 * std::thread::hardware_concurrency())));
   // The data directory is the server's alone: files 0600, directories 0700.
   ::umask(0077);
   HidePathsInMessages(data_dir);
