@@ -7,6 +7,7 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 export SRDH_SCENES="${SRDH_SCENES:-$root/../shared/scenes}"
 "$root/deploy/install-deps.sh"
 "$root/deploy/install-go-tools.sh"
+"$root/deploy/install-python.sh"
 "$root/deploy/build.sh"
 (cd "$root/build" && ctest --output-on-failure -j "$(nproc)" --timeout 900)
 # Smokes of the campaigns (full runs and their figures: tests/bench/RESULTS.md):

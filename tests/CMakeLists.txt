@@ -35,4 +35,8 @@ target_link_libraries(concurrency_test PRIVATE srdh_service)
 srdh_test(auth_test service/auth_test.cc)
 target_link_libraries(auth_test PRIVATE srdh_client)
 
+# The Python client over TLS with tokens (grpcio from .venv: deploy/install-python.sh).
+add_test(NAME python_client_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${CMAKE_CURRENT_SOURCE_DIR}/service/python_client_test.py)
+set_tests_properties(python_client_test PROPERTIES ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>" TIMEOUT 300)
+
 add_subdirectory(bench)
