@@ -18,10 +18,7 @@ start_server "$work/data" --auto-rebuild false
 trap 'stop_server' EXIT
 id=$("$srdh" upload "$scene" | tail -n 1)
 view_rays "$scene" "$work/batch.rays" 4096
-python3 - "$work/batch.rays" "$id" >"$work/request.json" <<'PY'
-import base64, json, sys
-print(json.dumps({"scene_id": sys.argv[2], "rays": base64.b64encode(open(sys.argv[1], "rb").read()).decode(), "tree": "TREE_SAH"}))
-PY
+ghz_request "$id" "$work/batch.rays" TREE_SAH "$work/request.json"
 ( t=0; while kill -0 "$server_pid" 2>/dev/null; do echo "$t $(rss_mib "$server_pid")"; sleep 1; t=$((t + 1)); done ) >"$work/rss.txt" &
 sampler=$!
 "$root/.tools/ghz" --insecure --proto "$root/proto/srdh/v1/srdh.proto" --import-paths "$root/proto" \

@@ -20,10 +20,7 @@ trap 'stop_server' EXIT
 room="$bin/bundled-scenes/room"
 id=$("$srdh" upload "$room" | tail -n 1)
 view_rays "$room" "$work/batch.rays" 4096
-python3 - "$work/batch.rays" "$id" >"$work/request.json" <<'PY'
-import base64, json, sys
-print(json.dumps({"scene_id": sys.argv[2], "rays": base64.b64encode(open(sys.argv[1], "rb").read()).decode(), "tree": "TREE_AUTO"}))
-PY
+ghz_request "$id" "$work/batch.rays" TREE_AUTO "$work/request.json"
 baseline=$(rss_mib "$server_pid")
 ( t=0; while kill -0 "$server_pid" 2>/dev/null; do echo "$t $(rss_mib "$server_pid")"; sleep 1; t=$((t + 1)); done ) >"$work/rss.txt" &
 sampler=$!

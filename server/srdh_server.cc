@@ -52,6 +52,8 @@ int main(int argc, char** argv) {
   app.add_option("--max-triangles", limits.max_triangles, "triangles of one scene")->capture_default_str();
   app.add_option("--max-scenes", limits.max_scenes, "scenes stored")->capture_default_str();
   app.add_option("--memory-budget-mib", memory_mib, "scenes and trees held in memory, MiB")->capture_default_str();
+  app.add_option("--max-texture-texels", limits.max_texture_texels,
+                 "width x height of one alpha mask, checked from the image header before decoding")->capture_default_str();
   app.add_option("--ray-set-cap", limits.ray_set_cap, "representative rays kept per scene (reservoir)")->capture_default_str();
   app.add_option("--sample-traffic", service_options.sample_traffic,
                  "fraction of query rays sampled into the ray set when a request does not say")->capture_default_str();

@@ -17,23 +17,12 @@ namespace {
 namespace fs = std::filesystem;
 using ::testing::HasSubstr;
 using srdh::testing::ServerProcess;
+using srdh::testing::Shell;
 using srdh::testing::TempDir;
 
 constexpr const char* kQueryToken = "query-token-0123456789";
 constexpr const char* kWriteToken = "write-token-0123456789";
 constexpr const char* kAdminToken = "admin-token-0123456789";
-
-/// Runs a shell command; returns its exit status and fills `out` with stdout and stderr.
-int Shell(const std::string& cmd, std::string* out = nullptr) {
-  std::string full = cmd + " 2>&1";
-  FILE* p = popen(full.c_str(), "r");
-  std::string text;
-  char buf[4096];
-  for (size_t n; (n = fread(buf, 1, sizeof(buf), p)) > 0;) text.append(buf, n);
-  int rc = pclose(p);
-  if (out) *out = text;
-  return WIFEXITED(rc) ? WEXITSTATUS(rc) : -1;
-}
 
 /// A CA, a server certificate for 127.0.0.1 and localhost, and a client certificate.
 class Certificates {

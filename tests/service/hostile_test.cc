@@ -23,6 +23,7 @@ namespace {
 namespace fs = std::filesystem;
 using ::testing::HasSubstr;
 using srdh::testing::ServerProcess;
+using srdh::testing::Shell;
 using srdh::testing::TempDir;
 
 /// One upload with arbitrary header and file bytes, as a hostile client would send it.
@@ -361,16 +362,6 @@ TEST_F(HostileTest, SampleFractionOutOfRangeIsRefused) {
   auto r = c.Occluded(info.scene_id(), std::string(reinterpret_cast<char*>(huge), 32), v1::TREE_EMBREE);
   ExpectRefused(r.status(), absl::StatusCode::kInvalidArgument, "Embree's limit");
   EXPECT_TRUE(c.ListScenes().ok());
-}
-
-int Shell(const std::string& cmd, std::string* out) {
-  FILE* p = popen((cmd + " 2>&1").c_str(), "r");
-  std::string text;
-  char buf[4096];
-  for (size_t n; (n = fread(buf, 1, sizeof(buf), p)) > 0;) text.append(buf, n);
-  int rc = pclose(p);
-  *out = text;
-  return WIFEXITED(rc) ? WEXITSTATUS(rc) : 128 + WTERMSIG(rc);
 }
 
 TEST_F(HostileTest, TheCliFailsCleanlyOnBadInput) {
