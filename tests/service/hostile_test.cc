@@ -386,6 +386,40 @@ TEST_F(HostileTest, TheCliFailsCleanlyOnBadInput) {
   EXPECT_EQ(srdh::testing::ReadText(dir / "r.occ"), std::string(1, '\x01'));
 }
 
+TEST_F(HostileTest, CallsBeyondTheThreadLimitAreRefusedNotQueued) {
+  ServerProcess server(data, {"--max-threads", "4"});
+  client::Client c(server.Address());
+  v1::SceneInfo info;
+  ASSERT_TRUE(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}}, {}, &info).ok());
+  // Streams held open each keep a handler thread; beyond the limit, calls fail fast.
+  constexpr int kStreams = 16;
+  std::vector<std::unique_ptr<grpc::ClientContext>> ctx;
+  std::vector<std::unique_ptr<grpc::ClientReaderWriter<v1::OccludedRequest, v1::OccludedResponse>>> streams;
+  int answered = 0, exhausted = 0;
+  for (int i = 0; i < kStreams; ++i) {
+    ctx.push_back(std::make_unique<grpc::ClientContext>());
+    ctx.back()->set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
+    streams.push_back(c.stub().OccludedStream(ctx.back().get()));
+    v1::OccludedRequest req;
+    req.set_scene_id(info.scene_id());
+    req.set_rays(Ray(0.5f, 0.5f));
+    v1::OccludedResponse resp;
+    if (streams.back()->Write(req) && streams.back()->Read(&resp)) {
+      ++answered;
+    } else {
+      grpc::Status s = streams.back()->Finish();
+      EXPECT_EQ(s.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << s.error_message();
+      ++exhausted;
+    }
+  }
+  EXPECT_GT(answered, 0);
+  EXPECT_GT(exhausted, 0) << "all " << kStreams << " streams were served with --max-threads 4";
+  for (auto& s : streams) s->WritesDone();
+  streams.clear();
+  ctx.clear();
+  EXPECT_TRUE(c.ListScenes().ok());  // served again once the streams are gone
+}
+
 TEST_F(HostileTest, ACorruptedManifestIsSkippedAtStartup) {
   fs::create_directories(data + "/scenes/abc");
   srdh::testing::WriteText(data + "/scenes/abc/manifest.json", R"({"id":5,"files":[]})");
