@@ -11,6 +11,7 @@
 #include <filesystem>
 #include <random>
 #include <set>
+#include <thread>
 #include <nlohmann/json.hpp>
 
 #include "client/client.h"
@@ -414,10 +415,16 @@ TEST_F(HostileTest, CallsBeyondTheThreadLimitAreRefusedNotQueued) {
   }
   EXPECT_GT(answered, 0);
   EXPECT_GT(exhausted, 0) << "all " << kStreams << " streams were served with --max-threads 4";
-  for (auto& s : streams) s->WritesDone();
+  for (auto& x : ctx) x->TryCancel();
   streams.clear();
   ctx.clear();
-  EXPECT_TRUE(c.ListScenes().ok());  // served again once the streams are gone
+  // Served again once the server has seen the streams go (their threads return to the pool).
+  bool served = false;
+  for (int i = 0; i < 100 && !served; ++i) {
+    served = c.ListScenes().ok();
+    if (!served) std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  }
+  EXPECT_TRUE(served);
 }
 
 TEST_F(HostileTest, ACorruptedManifestIsSkippedAtStartup) {
