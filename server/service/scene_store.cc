@@ -405,7 +405,7 @@ uint64_t SnapshotBytes(const SceneSnapshot& s) {
 uint64_t SceneStore::MemoryInUse() const {
   std::lock_guard<std::mutex> lock(mu_);
   uint64_t total = 0;
-  for (const auto& [id, e] : scenes_) total += SnapshotBytes(*e->Snapshot());
+  for (const auto& [id, e] : scenes_) total += SnapshotBytes(*e->Snapshot()) + e->RaySetSize() * sizeof(Ray);
   return total;
 }
 

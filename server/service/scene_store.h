@@ -169,6 +169,8 @@ class SceneStore {
   absl::Status Delete(const std::string& id);
 
   const ServerLimits& limits() const { return limits_; }
+  /// Bytes of every stored scene's snapshot (scene and trees) and ray set: what
+  /// --memory-budget-mib bounds.
   uint64_t MemoryInUse() const;
 
  private:
