@@ -10,6 +10,7 @@
 #include <cstring>
 #include <filesystem>
 #include <set>
+#include <utility>
 #include <nlohmann/json.hpp>
 
 #include "absl/strings/match.h"
@@ -135,7 +136,11 @@ void SceneEntry::Publish(std::shared_ptr<const SceneSnapshot> s) {
     history_.push_back(s->stats);
     if (history_.size() > kStatsVersionsKept) history_.erase(history_.begin(), history_.end() - kStatsVersionsKept);
   }
-  snapshot_.store(std::move(s), std::memory_order_release);
+  std::shared_ptr<const SceneSnapshot> old;
+  {
+    std::lock_guard<std::mutex> lock(snapshot_mu_);
+    old = std::exchange(snapshot_, std::move(s));
+  }  // the old snapshot, if this was its last holder, is freed outside the lock
 }
 
 std::vector<std::shared_ptr<VersionStats>> SceneEntry::History() const {

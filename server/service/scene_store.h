@@ -72,7 +72,10 @@ class SceneEntry {
   const std::string& name() const { return name_; }
   const std::string& dir() const { return dir_; }
 
-  std::shared_ptr<const SceneSnapshot> Snapshot() const { return snapshot_.load(std::memory_order_acquire); }
+  std::shared_ptr<const SceneSnapshot> Snapshot() const {
+    std::lock_guard<std::mutex> lock(snapshot_mu_);
+    return snapshot_;
+  }
   void Publish(std::shared_ptr<const SceneSnapshot> s);
   /// Every version's counters, oldest first.
   std::vector<std::shared_ptr<VersionStats>> History() const;
@@ -105,7 +108,11 @@ class SceneEntry {
 
  private:
   const std::string id_, name_, dir_;
-  std::atomic<std::shared_ptr<const SceneSnapshot>> snapshot_;
+  // The published snapshot. A mutex held only for the pointer copy, not std::atomic<shared_ptr>:
+  // libstdc++ 12's atomic<shared_ptr> load releases its lock bit with relaxed order, which
+  // ThreadSanitizer reports as a race with the next store (concurrency_test, --tsan).
+  mutable std::mutex snapshot_mu_;
+  std::shared_ptr<const SceneSnapshot> snapshot_;
   mutable std::mutex mu_;  // guards everything below
   std::vector<std::shared_ptr<VersionStats>> history_;
   std::vector<Ray> ray_set_;
