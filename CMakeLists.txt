@@ -29,7 +29,11 @@ find_package(ZLIB REQUIRED)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
 
-add_compile_options(-Wall -Wextra -Wno-unused-parameter)
+add_compile_options(-Wall -Wextra -Wno-unused-parameter -Wno-missing-field-initializers)
+# The same arithmetic everywhere: no multiply-add is contracted into an FMA in one place and
+# not in another, so the tests run the bits that ship and every SIMD path agrees with the
+# scalar traversal (server/core/simd/wide_kernels_impl.h).
+add_compile_options(-ffp-contract=off)
 
 add_subdirectory(proto)
 add_subdirectory(server)

@@ -10,6 +10,11 @@ add_library(srdh_core STATIC
   core/bvh/sah_builder.cc
   core/bvh/traverse.cc
   core/bvh/oracle.cc
+  core/bvh/wide_build.cc
+  core/simd/simd.cc
+  core/simd/wide_kernels_sse.cc
+  core/simd/wide_kernels_avx2.cc
+  core/simd/wide_kernels_avx512.cc
   core/rays/ray_io.cc
   core/rays/view.cc
   core/rays/shadow_rays.cc
@@ -21,7 +26,11 @@ add_library(srdh_core STATIC
   core/util/sha256.cc
 )
 target_include_directories(srdh_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_compile_options(srdh_core PRIVATE -march=x86-64-v3)
+# One binary for any x86-64 CPU: the library is built for the baseline, and only the wide
+# kernels' own translation units get wider instruction sets; core/simd/simd.cc picks one
+# at run time from the CPU's features.
+set_source_files_properties(core/simd/wide_kernels_avx2.cc PROPERTIES COMPILE_OPTIONS "-mavx2;-mfma;-mbmi;-mbmi2;-mlzcnt;-mpopcnt;-mf16c")
+set_source_files_properties(core/simd/wide_kernels_avx512.cc PROPERTIES COMPILE_OPTIONS "-mavx512f;-mavx512vl;-mavx512dq;-mavx512bw;-mavx2;-mfma;-mbmi;-mbmi2;-mlzcnt;-mpopcnt;-mf16c")
 target_link_libraries(srdh_core
   PUBLIC embree TBB::tbb absl::status absl::statusor absl::strings nlohmann_json::nlohmann_json
   PRIVATE TinyGLTF::TinyGLTF tinyobjloader::tinyobjloader PkgConfig::OIIO)

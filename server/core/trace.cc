@@ -5,6 +5,7 @@
 #include <tbb/task_arena.h>
 
 #include <atomic>
+#include <mutex>
 #include <chrono>
 
 #include "core/embree/device.h"
@@ -97,6 +98,120 @@ TraceStats TraceOccludedEmbree(const EmbreeScene& embree, std::span<const Ray> r
   stats.rays = rays.size();
   for (size_t i = 0; i < rays.size(); ++i) stats.occluded += occluded[i];
   return stats;
+}
+
+}  // namespace srdh
+
+namespace srdh {
+namespace {
+
+template <int W>
+WideView<W> ViewOf(const WideBvh<W>& w) {
+  return {w.nodes.data(), w.packs.data(), w.orders.data()};
+}
+
+template <int W>
+TraceStats TraceWide(const WideBvh<W>& wide, const Scene& scene, std::span<const Ray> rays,
+                     const TraceOptions& o, uint8_t* occluded, WideCounters* counted) {
+  auto start = std::chrono::steady_clock::now();
+  const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
+  WideView<W> view = ViewOf(wide);
+  std::mutex mu;
+  ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
+    if (counted) {
+      WideCounters c;
+      if constexpr (W == 4) k.occluded4_counted(view, scene, rays.data() + b, e - b, occluded + b, &c);
+      else k.occluded8_counted(view, scene, rays.data() + b, e - b, occluded + b, &c);
+      std::lock_guard<std::mutex> lock(mu);
+      *counted += c;
+    } else {
+      if constexpr (W == 4) k.occluded4(view, scene, rays.data() + b, e - b, occluded + b);
+      else k.occluded8(view, scene, rays.data() + b, e - b, occluded + b);
+    }
+    return TraversalCounters{};
+  });
+  TraceStats stats;
+  stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  stats.rays = rays.size();
+  for (size_t i = 0; i < rays.size(); ++i) stats.occluded += occluded[i];
+  return stats;
+}
+
+template <int W>
+void IntersectWide(const WideBvh<W>& wide, const Scene& scene, std::span<const Ray> rays, const TraceOptions& o, Hit* hits) {
+  const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
+  WideView<W> view = ViewOf(wide);
+  ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
+    if constexpr (W == 4) k.intersect4(view, scene, rays.data() + b, e - b, hits + b);
+    else k.intersect8(view, scene, rays.data() + b, e - b, hits + b);
+    return TraversalCounters{};
+  });
+}
+
+struct LeafRecorder {
+  const TrianglePack* packs;
+  std::vector<uint32_t>* out;
+  static void Visit(void* ctx, uint32_t first_pack, uint32_t) {
+    auto* self = static_cast<LeafRecorder*>(ctx);
+    self->out->push_back(self->packs[first_pack].id[0] & ~LeafTriangle::kAlphaBit);
+  }
+};
+
+struct BinaryLeafRecorder : NoTraversalVisit {
+  const Bvh* bvh;
+  std::vector<uint32_t>* out;
+  void Leaf(const Node& n) { out->push_back(bvh->triangles[n.offset].SceneId()); }
+};
+
+template <class KernelT>
+std::vector<uint32_t> BinaryLeaves(const Bvh& bvh, const Scene& scene, const Ray& ray) {
+  std::vector<uint32_t> out;
+  BinaryLeafRecorder rec;
+  rec.bvh = &bvh;
+  rec.out = &out;
+  KernelT kernel;
+  OccludedVisit(bvh, scene, ray, kernel, rec);
+  return out;
+}
+
+}  // namespace
+
+TraceStats TraceOccluded(const Wide4Bvh& wide, const Scene& scene, std::span<const Ray> rays,
+                         const TraceOptions& options, uint8_t* occluded, WideCounters* counted) {
+  return TraceWide(wide, scene, rays, options, occluded, counted);
+}
+TraceStats TraceOccluded(const Wide8Bvh& wide, const Scene& scene, std::span<const Ray> rays,
+                         const TraceOptions& options, uint8_t* occluded, WideCounters* counted) {
+  return TraceWide(wide, scene, rays, options, occluded, counted);
+}
+void TraceIntersect(const Wide4Bvh& wide, const Scene& scene, std::span<const Ray> rays, const TraceOptions& options, Hit* hits) {
+  IntersectWide(wide, scene, rays, options, hits);
+}
+void TraceIntersect(const Wide8Bvh& wide, const Scene& scene, std::span<const Ray> rays, const TraceOptions& options, Hit* hits) {
+  IntersectWide(wide, scene, rays, options, hits);
+}
+
+std::vector<uint32_t> LeafSequence(const Bvh& bvh, const Scene& scene, const Ray& ray, Kernel kernel) {
+  switch (kernel) {
+    case Kernel::kLeftFirst: return BinaryLeaves<LeftFirstKernel>(bvh, scene, ray);
+    case Kernel::kRightFirst: return BinaryLeaves<RightFirstKernel>(bvh, scene, ray);
+    case Kernel::kFrontToBack: return BinaryLeaves<FrontToBackKernel>(bvh, scene, ray);
+    case Kernel::kBackToFront: return BinaryLeaves<BackToFrontKernel>(bvh, scene, ray);
+    default: return BinaryLeaves<StoredKernel>(bvh, scene, ray);
+  }
+}
+
+std::vector<uint32_t> LeafSequence(const Wide4Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd) {
+  std::vector<uint32_t> out;
+  LeafRecorder rec{wide.packs.data(), &out};
+  KernelsFor(simd).leaves4(ViewOf(wide), scene, ray, &LeafRecorder::Visit, &rec);
+  return out;
+}
+std::vector<uint32_t> LeafSequence(const Wide8Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd) {
+  std::vector<uint32_t> out;
+  LeafRecorder rec{wide.packs.data(), &out};
+  KernelsFor(simd).leaves8(ViewOf(wide), scene, ray, &LeafRecorder::Visit, &rec);
+  return out;
 }
 
 }  // namespace srdh

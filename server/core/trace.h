@@ -6,6 +6,8 @@
 
 #include "core/bvh/bvh.h"
 #include "core/bvh/traverse.h"
+#include "core/bvh/wide.h"
+#include "core/simd/simd.h"
 #include "core/embree/embree_scene.h"
 #include "core/rays/ray.h"
 #include "core/scene/scene.h"
@@ -16,6 +18,7 @@ struct TraceOptions {
   Kernel kernel = Kernel::kFrontToBack;
   uint64_t seed = 1;  ///< for Kernel::kRandom
   int threads = 0;    ///< 0: all cores; 1: the calling thread only
+  std::optional<SimdPath> simd;  ///< wide layouts: the SIMD path (default ActiveSimdPath())
 };
 
 struct TraceStats {
@@ -29,6 +32,23 @@ struct TraceStats {
 /// `steps`, if given, receives each ray's traversal steps.
 TraceStats TraceOccluded(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
                          const TraceOptions& options, uint8_t* occluded, uint32_t* steps = nullptr);
+
+/// The same on a wide tree (its order was fixed when it was collapsed; `options.kernel` is
+/// not read). With `counted`, the counted variant of the same kernel adds its exact work.
+TraceStats TraceOccluded(const Wide4Bvh& wide, const Scene& scene, std::span<const Ray> rays,
+                         const TraceOptions& options, uint8_t* occluded, WideCounters* counted = nullptr);
+TraceStats TraceOccluded(const Wide8Bvh& wide, const Scene& scene, std::span<const Ray> rays,
+                         const TraceOptions& options, uint8_t* occluded, WideCounters* counted = nullptr);
+
+/// Closest hits on a wide tree (alpha honoured), into hits[i].
+void TraceIntersect(const Wide4Bvh& wide, const Scene& scene, std::span<const Ray> rays, const TraceOptions& options, Hit* hits);
+void TraceIntersect(const Wide8Bvh& wide, const Scene& scene, std::span<const Ray> rays, const TraceOptions& options, Hit* hits);
+
+/// The scene triangle ids of the leaves a ray's any-hit traversal visits, in order, each
+/// leaf as its first triangle's id (the leaf-order equivalence check of the tests).
+std::vector<uint32_t> LeafSequence(const Bvh& bvh, const Scene& scene, const Ray& ray, Kernel kernel);
+std::vector<uint32_t> LeafSequence(const Wide4Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd);
+std::vector<uint32_t> LeafSequence(const Wide8Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd);
 
 /// The same through Embree's own BVH and entry point.
 TraceStats TraceOccludedEmbree(const EmbreeScene& embree, std::span<const Ray> rays,

@@ -27,39 +27,48 @@ struct TraversalCounters {
 /// Deepest tree any traversal accepts; builders keep trees within it.
 inline constexpr int kMaxTreeDepth = 120;
 
+/// What a traversal reports as it goes: the counted variants count, the leaf-order check
+/// records, the fast paths pass NoTraversalVisit and carry no counter.
+struct NoTraversalVisit {
+  void Step() {}
+  void Leaf(const Node&) {}
+  void Triangle() {}
+};
+
+struct CountingVisit {
+  TraversalCounters c;
+  void Step() { ++c.traversal_steps; }
+  void Leaf(const Node&) { ++c.leaves_visited; }
+  void Triangle() { ++c.triangles_tested; }
+};
+
 /// Whether the ray hits any triangle in [tmin, tmax] that its alpha mask does not cut away.
 /// This is the paper's generalized kernel traversal: a node's box is tested when the node
 /// is popped, and the second child is reached only if the first child's subtree had no
 /// hit, so the step count follows the SRDH cost model exactly.
-template <class KernelT>
-bool Occluded(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kernel,
-              TraversalCounters& counters) {
+template <class KernelT, class Visit>
+bool OccludedVisit(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kernel, Visit& visit) {
   RayPrecomp r(ray);
   uint32_t stack[kMaxTreeDepth + 2];
   int top = 0;
   stack[top++] = 0;
-  uint64_t steps = 0, leaves = 0, tests = 0;
-  bool hit = false;
   const Node* nodes = bvh.nodes.data();
   while (top > 0) {
     uint32_t index = stack[--top];
     const Node& node = nodes[index];
-    ++steps;
+    visit.Step();
     float t_entry;
     if (!IntersectBox(node, r, r.tmax, &t_entry)) continue;
     if (node.IsLeaf()) {
-      ++leaves;
+      visit.Leaf(node);
       const LeafTriangle* tri = bvh.triangles.data() + node.offset;
       for (uint32_t i = 0; i < node.count; ++i) {
-        ++tests;
+        visit.Triangle();
         float t, u, v;
         if (IntersectTriangle(tri[i], r, r.tmax, &t, &u, &v) &&
-            (!tri[i].AlphaTested() || scene.AlphaPasses(tri[i].SceneId(), u, v))) {
-          hit = true;
-          break;
-        }
+            (!tri[i].AlphaTested() || scene.AlphaPasses(tri[i].SceneId(), u, v)))
+          return true;
       }
-      if (hit) break;
       continue;
     }
     bool left_first = kernel.LeftFirst(node, r);
@@ -67,9 +76,16 @@ bool Occluded(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kerne
     stack[top++] = left_first ? right : left;
     stack[top++] = left_first ? left : right;
   }
-  counters.traversal_steps += steps;
-  counters.leaves_visited += leaves;
-  counters.triangles_tested += tests;
+  return false;
+}
+
+/// The counted any-hit traversal (the paper's step count).
+template <class KernelT>
+bool Occluded(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kernel,
+              TraversalCounters& counters) {
+  CountingVisit visit;
+  bool hit = OccludedVisit(bvh, scene, ray, kernel, visit);
+  counters += visit.c;
   return hit;
 }
 

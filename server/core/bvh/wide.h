@@ -1,0 +1,116 @@
+// Wide BVHs: 4- or 8-wide nodes collapsed from a binary tree (SAH or SRDH), with SoA child
+// boxes, triangles in packs of four, and the binary tree's child order kept per node.
+//
+// The collapse keeps every binary leaf as a leaf and every binary box as a child box, and
+// each wide node stores the order in which the binary traversal (under its kernel) would
+// reach the node's children: one permutation when that order does not depend on the ray's
+// direction, else one per direction octant (in a side table). A wide any-hit traversal that
+// tests all child boxes at once and pushes the hit ones in that order therefore visits the
+// same leaves in the same sequence as the binary traversal: the learned order survives.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <span>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "core/bvh/bvh.h"
+#include "core/bvh/node.h"
+#include "core/rays/ray.h"
+#include "core/scene/scene.h"
+
+namespace srdh {
+
+/// A reference to a wide child: an inner node's index, or (with kLeafBit) a leaf's first
+/// triangle pack in bits 0..23 and its pack count in bits 24..30.
+inline constexpr uint32_t kWideLeafBit = 0x80000000u;
+inline constexpr uint32_t kWideMaxPacks = 127;
+inline constexpr uint32_t kWideMaxFirstPack = (1u << 24) - 1;
+inline constexpr uint32_t kWideEmpty = 0xffffffffu;
+
+/// A wide node. Child boxes are SoA: bounds[0..2] the min x, y, z of each child, bounds[3..5]
+/// the max, so a ray picks its near and far planes per axis once. Unused slots hold empty
+/// boxes (min +inf, max -inf) that no ray hits.
+template <int W>
+struct alignas(64) WideNode {
+  static_assert(W == 4 || W == 8);
+  float bounds[6][W];
+  uint32_t child[W];
+  /// The order in which the binary traversal reaches the children: slot of the k-th child
+  /// in bits 3k..3k+2. With kPerOctant in `flags`, the index of 8 such words in
+  /// WideBvh::orders, one per direction octant (bit a set when the direction on axis a is
+  /// negative).
+  uint32_t order;
+  uint8_t count;  ///< children in use (1..W)
+  uint8_t flags;
+  static constexpr uint8_t kPerOctant = 1;
+};
+static_assert(sizeof(WideNode<4>) == 128);
+static_assert(sizeof(WideNode<8>) == 256);
+
+/// Four triangles, SoA, in Moller-Trumbore form (corner, two edges), as the binary tree's
+/// LeafTriangle. Unused lanes are degenerate (zero edges): no ray hits them.
+struct alignas(16) TrianglePack {
+  float v0[3][4];
+  float e1[3][4];
+  float e2[3][4];
+  uint32_t id[4];  ///< LeafTriangle::id (alpha bit included); kWideEmpty when unused
+};
+static_assert(sizeof(TrianglePack) == 160);
+
+template <int W>
+struct WideBvh {
+  std::vector<WideNode<W>> nodes;  ///< root at 0
+  std::vector<TrianglePack> packs;
+  std::vector<uint32_t> orders;    ///< per-octant orders of the nodes that need them
+  int depth = 0;                   ///< wide levels
+  uint64_t leaves = 0;
+  uint64_t triangles = 0;          ///< triangles in leaves (duplicates counted)
+  uint64_t per_octant_nodes = 0;   ///< nodes whose order depends on the ray's direction
+  double build_ms = 0;
+
+  size_t MemoryBytes() const {
+    return nodes.size() * sizeof(WideNode<W>) + packs.size() * sizeof(TrianglePack) +
+           orders.size() * sizeof(uint32_t);
+  }
+};
+using Wide4Bvh = WideBvh<4>;
+using Wide8Bvh = WideBvh<8>;
+
+/// Collapses `bvh` into a W-wide tree that keeps the order of `kernel` (a fixed kernel, or
+/// Kernel::kStored for each node's own order; not kRandom). Greedy: a wide node opens the
+/// binary child with the largest box area until it has W children.
+template <int W>
+absl::StatusOr<WideBvh<W>> CollapseBvh(const Bvh& bvh, Kernel kernel);
+
+/// Checks the wide layout's invariants against its binary source: links in range; each
+/// child box inside its node's box; each scene triangle in exactly one leaf (at least one
+/// with `allow_duplicates`); pack lanes equal to the source's triangles. Names the first fault.
+template <int W>
+absl::Status ValidateWide(const WideBvh<W>& wide, const Bvh& source, const Scene& scene,
+                          bool allow_duplicates = false);
+
+/// Tree layouts a traversal can run on.
+enum class Layout : uint8_t { kBinary = 0, kWide4 = 1, kWide8 = 2 };
+std::string_view LayoutName(Layout l);  ///< binary, wide4, wide8
+std::optional<Layout> ParseLayout(std::string_view name);
+
+/// Exact counters of the wide traversal's counted variant.
+struct WideCounters {
+  uint64_t nodes_visited = 0;    ///< wide nodes whose child boxes were tested
+  uint64_t boxes_tested = 0;     ///< child boxes tested (children in use)
+  uint64_t leaves_visited = 0;
+  uint64_t triangles_tested = 0; ///< real triangles in the packs tested
+  WideCounters& operator+=(const WideCounters& o) {
+    nodes_visited += o.nodes_visited;
+    boxes_tested += o.boxes_tested;
+    leaves_visited += o.leaves_visited;
+    triangles_tested += o.triangles_tested;
+    return *this;
+  }
+};
+
+}  // namespace srdh

@@ -1,0 +1,384 @@
+// The wide traversal kernels, written once and compiled once per SIMD path: each including
+// translation unit defines SRDH_SIMD_NS (its namespace) and is built with that path's flags
+// (server/CMakeLists.txt). Everything here lives in an anonymous namespace and touches
+// shared code only through plain data and out-of-line calls (Scene::AlphaPasses), so no
+// inline function is emitted with one path's instructions and picked by the linker for
+// another.
+//
+// Numerics are the binary traversal's, operation for operation (intersect.h), and every
+// translation unit is built with -ffp-contract=off, so that a wide kernel computes the same
+// bits as the scalar code it replaces:
+//  - the slab test takes near and far planes by the direction's sign, drops a NaN plane
+//    (maxps/minps return their second operand when the first is NaN, as MaxOrSecond does),
+//    widens the exit distance by kBoxExitScale, and is inclusive at tmin and tmax;
+//  - the triangle test is the same Moller-Trumbore, two-sided, edges inclusive.
+#ifndef SRDH_SIMD_NS
+#error "define SRDH_SIMD_NS before including wide_kernels_impl.h"
+#endif
+
+#include <immintrin.h>
+
+#include <cstddef>
+#include <cstdint>
+
+#include "core/bvh/intersect.h"  // kBoxExitScale only (a constant)
+#include "core/simd/simd.h"
+
+namespace srdh::SRDH_SIMD_NS {
+namespace {
+
+constexpr int kStackSize = 1024;  // wide depth <= binary depth <= kMaxTreeDepth, W-1 per level
+
+/// Per-ray values for the kernels.
+struct RayS {
+  float org[3], dir[3], inv[3];
+  float tmin, tmax;
+  int near_row[3], far_row[3];  ///< rows of WideNode::bounds for the near and far planes
+  uint32_t octant;
+
+  explicit RayS(const Ray& r) {
+    const float o[3] = {r.org.x, r.org.y, r.org.z};
+    const float d[3] = {r.dir.x, r.dir.y, r.dir.z};
+    octant = 0;
+    for (int a = 0; a < 3; ++a) {
+      org[a] = o[a];
+      dir[a] = d[a];
+      inv[a] = 1.0f / d[a];
+      bool neg = __builtin_signbit(d[a]);
+      near_row[a] = a + (neg ? 3 : 0);
+      far_row[a] = a + (neg ? 0 : 3);
+      octant |= (neg ? 1u : 0u) << a;
+    }
+    tmin = r.tmin;
+    tmax = r.tmax;
+  }
+};
+
+/// Broadcast ray values for box tests.
+struct Ray4 {
+  __m128 org[3], inv[3], tmin;
+  explicit Ray4(const RayS& r) {
+    for (int a = 0; a < 3; ++a) {
+      org[a] = _mm_set1_ps(r.org[a]);
+      inv[a] = _mm_set1_ps(r.inv[a]);
+    }
+    tmin = _mm_set1_ps(r.tmin);
+  }
+};
+
+/// Slab test of 4 child boxes starting at column `col`; returns the hit mask and, if asked,
+/// the entry distances.
+inline uint32_t BoxMask4(const float* bounds, int stride, int col, const RayS& r, const Ray4& v,
+                         __m128 t_max, __m128* t_entry) {
+  const __m128 inf = _mm_set1_ps(__builtin_inff());
+  const __m128 scale = _mm_set1_ps(kBoxExitScale);
+  __m128 n[3], f[3];
+  for (int a = 0; a < 3; ++a) {
+    n[a] = _mm_mul_ps(_mm_sub_ps(_mm_load_ps(bounds + r.near_row[a] * stride + col), v.org[a]), v.inv[a]);
+    f[a] = _mm_mul_ps(_mm_sub_ps(_mm_load_ps(bounds + r.far_row[a] * stride + col), v.org[a]), v.inv[a]);
+  }
+  __m128 tnear = _mm_max_ps(n[0], _mm_max_ps(n[1], _mm_max_ps(n[2], v.tmin)));
+  __m128 tfar = _mm_min_ps(f[0], _mm_min_ps(f[1], _mm_min_ps(f[2], inf)));
+  tfar = _mm_min_ps(t_max, _mm_mul_ps(tfar, scale));
+  if (t_entry) *t_entry = tnear;
+  return static_cast<uint32_t>(_mm_movemask_ps(_mm_cmple_ps(tnear, tfar)));
+}
+
+#if defined(__AVX2__)
+struct Ray8 {
+  __m256 org[3], inv[3], tmin;
+  explicit Ray8(const RayS& r) {
+    for (int a = 0; a < 3; ++a) {
+      org[a] = _mm256_set1_ps(r.org[a]);
+      inv[a] = _mm256_set1_ps(r.inv[a]);
+    }
+    tmin = _mm256_set1_ps(r.tmin);
+  }
+};
+
+inline uint32_t BoxMask8(const float* bounds, const RayS& r, const Ray8& v, __m256 t_max, __m256* t_entry) {
+  const __m256 inf = _mm256_set1_ps(__builtin_inff());
+  const __m256 scale = _mm256_set1_ps(kBoxExitScale);
+  __m256 n[3], f[3];
+  for (int a = 0; a < 3; ++a) {
+    n[a] = _mm256_mul_ps(_mm256_sub_ps(_mm256_load_ps(bounds + r.near_row[a] * 8), v.org[a]), v.inv[a]);
+    f[a] = _mm256_mul_ps(_mm256_sub_ps(_mm256_load_ps(bounds + r.far_row[a] * 8), v.org[a]), v.inv[a]);
+  }
+  __m256 tnear = _mm256_max_ps(n[0], _mm256_max_ps(n[1], _mm256_max_ps(n[2], v.tmin)));
+  __m256 tfar = _mm256_min_ps(f[0], _mm256_min_ps(f[1], _mm256_min_ps(f[2], inf)));
+  tfar = _mm256_min_ps(t_max, _mm256_mul_ps(tfar, scale));
+  if (t_entry) *t_entry = tnear;
+#if defined(__AVX512VL__)
+  return static_cast<uint32_t>(_mm256_cmp_ps_mask(tnear, tfar, _CMP_LE_OQ));
+#else
+  return static_cast<uint32_t>(_mm256_movemask_ps(_mm256_cmp_ps(tnear, tfar, _CMP_LE_OQ)));
+#endif
+}
+#endif
+
+/// The ray's values for a W-wide node, and the node's box test.
+template <int W>
+struct BoxTester;
+
+template <>
+struct BoxTester<4> {
+  Ray4 v;
+  explicit BoxTester(const RayS& r) : v(r) {}
+  uint32_t Mask(const WideNode<4>& n, const RayS& r, float t_max, float* t_entry) const {
+    __m128 e;
+    uint32_t m = BoxMask4(&n.bounds[0][0], 4, 0, r, v, _mm_set1_ps(t_max), t_entry ? &e : nullptr);
+    if (t_entry) _mm_storeu_ps(t_entry, e);
+    return m;
+  }
+};
+
+template <>
+struct BoxTester<8> {
+#if defined(__AVX2__)
+  Ray8 v;
+  explicit BoxTester(const RayS& r) : v(r) {}
+  uint32_t Mask(const WideNode<8>& n, const RayS& r, float t_max, float* t_entry) const {
+    __m256 e;
+    uint32_t m = BoxMask8(&n.bounds[0][0], r, v, _mm256_set1_ps(t_max), t_entry ? &e : nullptr);
+    if (t_entry) _mm256_storeu_ps(t_entry, e);
+    return m;
+  }
+#else
+  Ray4 v;
+  explicit BoxTester(const RayS& r) : v(r) {}
+  uint32_t Mask(const WideNode<8>& n, const RayS& r, float t_max, float* t_entry) const {
+    __m128 tm = _mm_set1_ps(t_max), e0, e1;
+    uint32_t lo = BoxMask4(&n.bounds[0][0], 8, 0, r, v, tm, t_entry ? &e0 : nullptr);
+    uint32_t hi = BoxMask4(&n.bounds[0][0], 8, 4, r, v, tm, t_entry ? &e1 : nullptr);
+    if (t_entry) {
+      _mm_storeu_ps(t_entry, e0);
+      _mm_storeu_ps(t_entry + 4, e1);
+    }
+    return lo | (hi << 4);
+  }
+#endif
+};
+
+/// Moller-Trumbore on four triangles, exactly as IntersectTriangle: returns the lanes hit in
+/// [tmin, t_max] and writes their t, u, v.
+inline uint32_t TriangleMask(const TrianglePack& p, const RayS& r, float t_max, float* t, float* u, float* v) {
+  const __m128 dx = _mm_set1_ps(r.dir[0]), dy = _mm_set1_ps(r.dir[1]), dz = _mm_set1_ps(r.dir[2]);
+  const __m128 e1x = _mm_load_ps(p.e1[0]), e1y = _mm_load_ps(p.e1[1]), e1z = _mm_load_ps(p.e1[2]);
+  const __m128 e2x = _mm_load_ps(p.e2[0]), e2y = _mm_load_ps(p.e2[1]), e2z = _mm_load_ps(p.e2[2]);
+  // pvec = dir x e2
+  __m128 px = _mm_sub_ps(_mm_mul_ps(dy, e2z), _mm_mul_ps(dz, e2y));
+  __m128 py = _mm_sub_ps(_mm_mul_ps(dz, e2x), _mm_mul_ps(dx, e2z));
+  __m128 pz = _mm_sub_ps(_mm_mul_ps(dx, e2y), _mm_mul_ps(dy, e2x));
+  __m128 det = _mm_add_ps(_mm_add_ps(_mm_mul_ps(e1x, px), _mm_mul_ps(e1y, py)), _mm_mul_ps(e1z, pz));
+  const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.0f);
+  const __m128 abs_mask = _mm_castsi128_ps(_mm_set1_epi32(0x7fffffff));
+  __m128 ok = _mm_and_ps(_mm_cmpneq_ps(det, zero), _mm_cmplt_ps(_mm_and_ps(det, abs_mask), _mm_set1_ps(__builtin_inff())));
+  if (_mm_movemask_ps(ok) == 0) return 0;
+  __m128 inv_det = _mm_div_ps(one, det);
+  __m128 tx = _mm_sub_ps(_mm_set1_ps(r.org[0]), _mm_load_ps(p.v0[0]));
+  __m128 ty = _mm_sub_ps(_mm_set1_ps(r.org[1]), _mm_load_ps(p.v0[1]));
+  __m128 tz = _mm_sub_ps(_mm_set1_ps(r.org[2]), _mm_load_ps(p.v0[2]));
+  __m128 bu = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(tx, px), _mm_mul_ps(ty, py)), _mm_mul_ps(tz, pz)), inv_det);
+  ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(bu, zero), _mm_cmple_ps(bu, one)));
+  if (_mm_movemask_ps(ok) == 0) return 0;
+  // qvec = tvec x e1
+  __m128 qx = _mm_sub_ps(_mm_mul_ps(ty, e1z), _mm_mul_ps(tz, e1y));
+  __m128 qy = _mm_sub_ps(_mm_mul_ps(tz, e1x), _mm_mul_ps(tx, e1z));
+  __m128 qz = _mm_sub_ps(_mm_mul_ps(tx, e1y), _mm_mul_ps(ty, e1x));
+  __m128 bv = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, qx), _mm_mul_ps(dy, qy)), _mm_mul_ps(dz, qz)), inv_det);
+  ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(bv, zero), _mm_cmple_ps(_mm_add_ps(bu, bv), one)));
+  __m128 th = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(e2x, qx), _mm_mul_ps(e2y, qy)), _mm_mul_ps(e2z, qz)), inv_det);
+  ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(th, _mm_set1_ps(r.tmin)), _mm_cmple_ps(th, _mm_set1_ps(t_max))));
+  uint32_t mask = static_cast<uint32_t>(_mm_movemask_ps(ok));
+  if (mask) {
+    _mm_storeu_ps(t, th);
+    _mm_storeu_ps(u, bu);
+    _mm_storeu_ps(v, bv);
+  }
+  return mask;
+}
+
+inline uint32_t LeafPacks(uint32_t ref) { return (ref >> 24) & 0x7f; }
+inline uint32_t LeafFirst(uint32_t ref) { return ref & 0xffffff; }
+
+/// Whether any triangle of a leaf blocks the ray (alpha honoured, lanes in leaf order).
+inline bool LeafOccludes(const TrianglePack* packs, uint32_t ref, const Scene& scene, const RayS& r) {
+  const TrianglePack* p = packs + LeafFirst(ref);
+  for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k) {
+    float t[4], u[4], v[4];
+    uint32_t m = TriangleMask(p[k], r, r.tmax, t, u, v);
+    while (m) {
+      int lane = __builtin_ctz(m);
+      m &= m - 1;
+      uint32_t id = p[k].id[lane];
+      if (!(id & LeafTriangle::kAlphaBit) || scene.AlphaPasses(id & ~LeafTriangle::kAlphaBit, u[lane], v[lane])) return true;
+    }
+  }
+  return false;
+}
+
+struct NoVisit {
+  void Node(uint32_t) {}
+  void Leaf(const TrianglePack*, uint32_t) {}
+};
+
+struct CountVisit {
+  WideCounters c;
+  void Node(uint32_t children) {
+    ++c.nodes_visited;
+    c.boxes_tested += children;
+  }
+  void Leaf(const TrianglePack* packs, uint32_t ref) {
+    ++c.leaves_visited;
+    const TrianglePack* p = packs + LeafFirst(ref);
+    for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k)
+      for (int lane = 0; lane < 4; ++lane) c.triangles_tested += p[k].id[lane] != kWideEmpty;
+  }
+};
+
+struct RecordVisit {
+  LeafVisitFn fn;
+  void* ctx;
+  void Node(uint32_t) {}
+  void Leaf(const TrianglePack*, uint32_t ref) { fn(ctx, LeafFirst(ref), LeafPacks(ref)); }
+};
+
+/// The any-hit skeleton: test every child box of a node at once, go on with the first hit
+/// child in the node's stored order and push the others behind it (last first), so that
+/// the children are reached in exactly the binary traversal's order. Nothing is sorted.
+template <int W, class Visit>
+inline bool Occluded(WideView<W> t, const Scene& scene, const Ray& ray, Visit& visit) {
+  RayS r(ray);
+  BoxTester<W> boxes(r);
+  uint32_t stack[kStackSize];
+  int top = 0;
+  uint32_t ref = 0;
+  for (;;) {
+    if (ref & kWideLeafBit) {
+      visit.Leaf(t.packs, ref);
+      if (LeafOccludes(t.packs, ref, scene, r)) return true;
+    } else {
+      const WideNode<W>& n = t.nodes[ref];
+      visit.Node(n.count);
+      uint32_t mask = boxes.Mask(n, r, r.tmax, nullptr);
+      if (mask != 0) {
+        if ((mask & (mask - 1)) == 0) {  // one child hit: no order to keep
+          ref = n.child[__builtin_ctz(mask)];
+          continue;
+        }
+        uint32_t order = (n.flags & WideNode<W>::kPerOctant) ? t.orders[n.order + r.octant] : n.order;
+        uint32_t hit[W];
+        int count = 0;
+        for (int k = 0; k < n.count; ++k) {
+          uint32_t slot = order & 7;
+          order >>= 3;
+          hit[count] = n.child[slot];
+          count += (mask >> slot) & 1;
+        }
+        for (int k = count - 1; k > 0; --k) stack[top++] = hit[k];
+        ref = hit[0];
+        continue;
+      }
+    }
+    if (top == 0) return false;
+    ref = stack[--top];
+  }
+}
+
+/// The closest-hit traversal on the same layout: hit children nearest first, and a popped
+/// entry beyond the nearest hit so far is dropped. Ties take the later triangle in leaf
+/// order, as the binary Intersect does.
+template <int W>
+inline Hit Intersect(WideView<W> t, const Scene& scene, const Ray& ray) {
+  RayS r(ray);
+  BoxTester<W> boxes(r);
+  struct Entry {
+    uint32_t ref;
+    float t;
+  };
+  Entry stack[kStackSize];
+  int top = 0;
+  stack[top++] = {0, r.tmin};
+  Hit best;
+  float t_best = r.tmax;
+  while (top > 0) {
+    Entry e = stack[--top];
+    if (e.t > t_best) continue;
+    if (e.ref & kWideLeafBit) {
+      const TrianglePack* p = t.packs + LeafFirst(e.ref);
+      for (uint32_t k = 0, n = LeafPacks(e.ref); k < n; ++k) {
+        float th[4], u[4], v[4];
+        uint32_t m = TriangleMask(p[k], r, t_best, th, u, v);
+        while (m) {
+          int lane = __builtin_ctz(m);
+          m &= m - 1;
+          uint32_t id = p[k].id[lane];
+          if (th[lane] <= t_best &&
+              (!(id & LeafTriangle::kAlphaBit) || scene.AlphaPasses(id & ~LeafTriangle::kAlphaBit, u[lane], v[lane]))) {
+            t_best = th[lane];
+            best = {th[lane], id & ~LeafTriangle::kAlphaBit, u[lane], v[lane]};
+          }
+        }
+      }
+      continue;
+    }
+    const WideNode<W>& n = t.nodes[e.ref];
+    float entry[W];
+    uint32_t mask = boxes.Mask(n, r, t_best, entry);
+    // Insertion by entry distance, farthest pushed first.
+    Entry hit[W];
+    int count = 0;
+    while (mask) {
+      int slot = __builtin_ctz(mask);
+      mask &= mask - 1;
+      Entry c{n.child[slot], entry[slot]};
+      int k = count++;
+      while (k > 0 && hit[k - 1].t < c.t) {
+        hit[k] = hit[k - 1];
+        --k;
+      }
+      hit[k] = c;
+    }
+    for (int k = 0; k < count; ++k) stack[top++] = hit[k];
+  }
+  return best;
+}
+
+template <int W>
+void OccludedRange(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ) {
+  NoVisit none;
+  for (size_t i = 0; i < n; ++i) occ[i] = Occluded<W>(t, scene, rays[i], none);
+}
+
+template <int W>
+void OccludedCountedRange(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, WideCounters* c) {
+  CountVisit count;
+  for (size_t i = 0; i < n; ++i) occ[i] = Occluded<W>(t, scene, rays[i], count);
+  c->nodes_visited += count.c.nodes_visited;
+  c->boxes_tested += count.c.boxes_tested;
+  c->leaves_visited += count.c.leaves_visited;
+  c->triangles_tested += count.c.triangles_tested;
+}
+
+template <int W>
+void IntersectRange(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, Hit* hits) {
+  for (size_t i = 0; i < n; ++i) hits[i] = Intersect<W>(t, scene, rays[i]);
+}
+
+template <int W>
+bool RecordLeaves(WideView<W> t, const Scene& scene, const Ray& ray, LeafVisitFn fn, void* ctx) {
+  RecordVisit visit{fn, ctx};
+  return Occluded<W>(t, scene, ray, visit);
+}
+
+}  // namespace
+
+const WideKernels& Kernels() {
+  static const WideKernels k = {
+      OccludedRange<4>, OccludedRange<8>, OccludedCountedRange<4>, OccludedCountedRange<8>,
+      IntersectRange<4>, IntersectRange<8>, RecordLeaves<4>, RecordLeaves<8>,
+  };
+  return k;
+}
+
+}  // namespace srdh::SRDH_SIMD_NS
