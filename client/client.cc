@@ -290,17 +290,19 @@ absl::Status Client::DeleteScene(const std::string& id) {
 }
 
 absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, const std::string& rays, v1::Tree tree,
-                                                      v1::Kernel kernel, bool want_steps) {
+                                                      v1::Kernel kernel, bool want_steps, v1::Layout layout) {
   v1::OccludedRequest req = ForScene<v1::OccludedRequest>(id);
   req.set_rays(rays);
   req.set_tree(tree);
   req.set_kernel(kernel);
   req.set_want_steps(want_steps);
+  req.set_layout(layout);
   return Unary<v1::OccludedResponse>(*stub_, &v1::Srdh::Stub::Occluded, req);
 }
 
 absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string& id, const std::string& rays, size_t batch_rays,
-                                                              int in_flight, v1::Tree tree, v1::Kernel kernel) {
+                                                              int in_flight, v1::Tree tree, v1::Kernel kernel,
+                                                              v1::Layout layout) {
   if (rays.size() % 32 != 0) return absl::InvalidArgumentError(absl::StrCat("rays: ", rays.size(), " bytes is not a whole number of 32-byte rays"));
   size_t n = rays.size() / 32, batches = (n + batch_rays - 1) / batch_rays;
   grpc::ClientContext ctx;
@@ -315,6 +317,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     req.set_rays(rays.substr(begin * 32, count * 32));
     req.set_tree(tree);
     req.set_kernel(kernel);
+    req.set_layout(layout);
     req.set_batch(sent);
     ++sent;
     return stream->Write(req);
@@ -335,6 +338,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     out.traversal_steps += r.traversal_steps();
     out.version = r.version();
     out.tree = r.tree();
+    out.layout = r.layout();
     ++received;
   }
   finish_writes();

@@ -60,19 +60,21 @@ class Client {
   /// One blocking batch. `rays` is packed 32-byte records.
   absl::StatusOr<v1::OccludedResponse> Occluded(const std::string& scene_id, const std::string& rays,
                                                 v1::Tree tree = v1::TREE_AUTO, v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK,
-                                                bool want_steps = false);
+                                                bool want_steps = false, v1::Layout layout = v1::LAYOUT_DEFAULT);
 
   struct StreamResult {
     std::vector<uint8_t> occluded;  ///< one byte per ray
     uint64_t traversal_steps = 0;
     uint64_t version = 0;
     v1::Tree tree = v1::TREE_AUTO;
+    v1::Layout layout = v1::LAYOUT_DEFAULT;  ///< of the last batch
   };
   /// Many batches on one stream with up to `in_flight` outstanding (pipelining), answers in
   /// order.
   absl::StatusOr<StreamResult> OccludedStreamed(const std::string& scene_id, const std::string& rays, size_t batch_rays = 65536,
                                                 int in_flight = 4, v1::Tree tree = v1::TREE_AUTO,
-                                                v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK);
+                                                v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK,
+                                                v1::Layout layout = v1::LAYOUT_DEFAULT);
 
   absl::StatusOr<v1::IntersectResponse> Intersect(const std::string& scene_id, const std::string& rays);
   absl::StatusOr<v1::SubmitRaysResponse> SubmitRays(const std::string& scene_id, const std::string& rays, size_t chunk_rays = 65536);

@@ -58,18 +58,23 @@ json StatsJson(const v1::GetStatsResponse& r) {
     for (const auto& t : s.trees())
       trees.push_back({{"version", t.version()}, {"tree", t.tree()}, {"queries", t.queries()}, {"rays", t.rays()},
                        {"occluded_fraction", t.occluded_fraction()}, {"traversal_steps", t.traversal_steps()},
-                       {"steps_per_ray", t.steps_per_ray()}, {"rays_per_second", t.rays_per_second()},
+                       {"steps_per_ray", t.steps_per_ray()}, {"counted_rays", t.counted_rays()}, {"rays_per_second", t.rays_per_second()},
                        {"latency_ms", {{"p50", t.latency().p50_ms()}, {"p90", t.latency().p90_ms()}, {"p99", t.latency().p99_ms()}}}});
     for (const auto& b : s.rebuilds())
       rebuilds.push_back({{"job_id", b.job_id()}, {"version", b.version()}, {"phase", v1::Phase_Name(b.phase())},
                           {"ray_set_size", b.ray_set_size()}, {"build_ms", b.build_ms()},
                           {"predicted_step_reduction", b.predicted_step_reduction()}, {"error", b.error()}});
-    out.push_back({{"scene_id", s.scene_id()}, {"trees", trees}, {"rebuilds", rebuilds}});
+    json timings = json::array();
+    for (const auto& t : s.timings())
+      timings.push_back({{"tree", t.tree()}, {"layout", t.layout()}, {"rays_per_second", t.rays_per_second()}, {"sample_rays", t.sample_rays()}});
+    out.push_back({{"scene_id", s.scene_id()}, {"auto_tree", s.auto_tree()}, {"auto_reason", s.auto_reason()}, {"simd", s.simd()},
+                   {"timings", timings}, {"trees", trees}, {"rebuilds", rebuilds}});
   }
   return out;
 }
 
 void PrintStatsTable(const v1::GetStatsResponse& r) {
+  // steps/ray is over the rays answered on the counted (binary) path; "-" when none were.
   std::printf("%-16s %7s %-6s %9s %12s %9s %10s %10s %9s %9s\n", "scene", "version", "tree", "queries", "rays", "occluded",
               "steps/ray", "Mrays/s", "p50 ms", "p99 ms");
   for (const auto& s : r.scenes()) {
@@ -77,7 +82,12 @@ void PrintStatsTable(const v1::GetStatsResponse& r) {
     for (const auto& t : s.trees())
       std::printf("%-16.16s %7llu %-6s %9llu %12llu %8.1f%% %10.2f %10.2f %9.3f %9.3f\n", s.scene_id().c_str(),
                   (unsigned long long)t.version(), t.tree().c_str(), (unsigned long long)t.queries(), (unsigned long long)t.rays(),
-                  100 * t.occluded_fraction(), t.steps_per_ray(), t.rays_per_second() / 1e6, t.latency().p50_ms(), t.latency().p99_ms());
+                  100 * t.occluded_fraction(), t.counted_rays() ? t.steps_per_ray() : std::nan(""), t.rays_per_second() / 1e6,
+                  t.latency().p50_ms(), t.latency().p99_ms());
+    std::printf("%-16.16s auto answers with %s: %s\n", "", s.auto_tree().c_str(), s.auto_reason().c_str());
+    for (const auto& t : s.timings())
+      std::printf("%-16.16s   measured %-6s %-6s %8.2f Mrays/s on %llu rays%s\n", "", t.tree().c_str(), t.layout().c_str(),
+                  t.rays_per_second() / 1e6, (unsigned long long)t.sample_rays(), t.tree() == s.auto_tree() ? "  <- auto" : "");
     for (const auto& b : s.rebuilds())
       std::printf("%-16.16s rebuild %s -> version %llu: %s, %llu rays, %.0f ms, predicted %.1f%% fewer steps%s%s\n", "",
                   b.job_id().c_str(), (unsigned long long)b.version(), v1::Phase_Name(b.phase()).c_str(),
@@ -119,7 +129,7 @@ int main(int argc, char** argv) {
   CLI::App* del = app.add_subcommand("delete", "delete a scene, its ray set and trees");
   del->add_option("SCENE_ID", id)->required();
 
-  std::string rays_path, out_path, tree = "auto", kernel = "front-to-back", stats_json;
+  std::string rays_path, out_path, tree = "auto", kernel = "front-to-back", layout = "default", stats_json;
   size_t batch_rays = 65536;
   int in_flight = 4;
   CLI::App* query = app.add_subcommand("query", "answer shadow rays: one byte per ray in OUT (1 occluded)");
@@ -130,6 +140,9 @@ int main(int argc, char** argv) {
       ->check(CLI::IsMember({"auto", "srdh", "sah", "embree"}))->capture_default_str();
   query->add_option("--kernel", kernel, "child order for --tree sah")
       ->check(CLI::IsMember({"front-to-back", "back-to-front", "left", "right", "random"}))->capture_default_str();
+  query->add_option("--layout", layout, "default: wide (the fast path), binary for a --kernel the wide SAH tree does not keep; "
+                                       "binary: the paper's counted traversal (steps/ray reported); wide: 8 or 4 wide by the server's CPU")
+      ->check(CLI::IsMember({"default", "binary", "wide"}))->capture_default_str();
   query->add_option("--batch-rays", batch_rays, "rays per batch on the stream")->capture_default_str()->check(CLI::Range(1, 1 << 24));
   query->add_option("--in-flight", in_flight, "batches outstanding at once (pipelining)")->capture_default_str()->check(CLI::Range(1, 1024));
   query->add_option("--stats-json", stats_json, "write rays, occluded, traversal_steps, seconds, tree, version");
@@ -190,7 +203,8 @@ int main(int argc, char** argv) {
     auto bytes = client::ReadFile(rays_path);
     if (!bytes.ok()) return Fail(bytes.status());
     auto t0 = std::chrono::steady_clock::now();
-    auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, ParseTree(tree), ParseKernel(kernel));
+    auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, ParseTree(tree), ParseKernel(kernel),
+                                 layout == "binary" ? v1::LAYOUT_BINARY : layout == "wide" ? v1::LAYOUT_WIDE : v1::LAYOUT_DEFAULT);
     double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     if (!r.ok()) return Fail(r.status());
     {
@@ -200,13 +214,16 @@ int main(int argc, char** argv) {
       if (!out) return Fail(absl::PermissionDeniedError(absl::StrCat(out_path, ": cannot write the answers: ", std::strerror(errno))));
     }
     uint64_t occluded = std::count(r->occluded.begin(), r->occluded.end(), 1);
-    std::printf("%zu rays, %llu occluded, tree %s v%llu, %.2f steps/ray, %.3f s, %.2f Mrays/s -> %s\n", r->occluded.size(),
-                (unsigned long long)occluded, TreeLabel(r->tree), (unsigned long long)r->version,
-                r->occluded.empty() ? 0.0 : double(r->traversal_steps) / r->occluded.size(), seconds,
+    const char* layout_name = r->layout == v1::LAYOUT_BINARY ? "binary" : r->layout == v1::LAYOUT_WIDE ? "wide" : "embree's";
+    std::string steps = r->layout == v1::LAYOUT_BINARY && !r->occluded.empty()
+                            ? absl::StrFormat("%.2f steps/ray", double(r->traversal_steps) / r->occluded.size())
+                            : std::string("steps not counted");
+    std::printf("%zu rays, %llu occluded, tree %s v%llu (%s layout), %s, %.3f s, %.2f Mrays/s -> %s\n", r->occluded.size(),
+                (unsigned long long)occluded, TreeLabel(r->tree), (unsigned long long)r->version, layout_name, steps.c_str(), seconds,
                 r->occluded.size() / seconds / 1e6, out_path.c_str());
     if (!stats_json.empty()) {
       json j = {{"rays", r->occluded.size()}, {"occluded", occluded}, {"traversal_steps", r->traversal_steps},
-                {"seconds", seconds}, {"tree", TreeLabel(r->tree)}, {"version", r->version}};
+                {"seconds", seconds}, {"tree", TreeLabel(r->tree)}, {"version", r->version}, {"layout", layout_name}};
       std::ofstream(stats_json) << j.dump(2) << "\n";
     }
   } else if (*submit) {

@@ -8,6 +8,9 @@
 #include <sys/stat.h>
 
 #include <CLI/CLI.hpp>
+
+#include "core/simd/simd.h"
+#include "core/trace.h"
 #include <chrono>
 #include <cstdio>
 #include <fstream>
@@ -46,6 +49,9 @@ int main(int argc, char** argv) {
   app.add_option("--metrics-listen", metrics_listen, "address:port of a Prometheus /metrics endpoint (off if empty)");
   app.add_option("--port-file", port_file, "write the bound gRPC port here once listening (for tests and scripts)");
   app.add_option("--threads", threads, "cores for large batches and rebuilds (0: all)")->capture_default_str();
+  std::string simd = "auto";
+  app.add_option("--simd", simd, "SIMD path of the wide traversal: auto (the best this CPU has), sse2, avx2, avx512 "
+                                 "(the SRDH_SIMD environment variable sets the same)")->capture_default_str();
   app.add_option("--max-message-mib", max_message_mib, "largest gRPC message accepted, MiB")->capture_default_str();
   app.add_option("--max-rays-per-batch", limits.max_rays_per_batch, "rays in one query batch")->capture_default_str();
   app.add_option("--max-scene-mib", max_scene_mib, "bytes of one upload, MiB")->capture_default_str();
@@ -77,6 +83,12 @@ int main(int argc, char** argv) {
       ->capture_default_str()->check(CLI::Range(4, 4096));
   app.add_option("--reflection", reflection, "serve gRPC server reflection (grpcurl list/describe)")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
+  if (absl::Status s = srdh::ForceSimdPath(simd); !s.ok()) {
+    std::fprintf(stderr, "srdh-server: --simd: %s\n", std::string(s.message()).c_str());
+    return 2;
+  }
+  std::fprintf(stderr, "srdh-server: traversal %s, wide layout %s\n", srdh::SimdSummary().c_str(),
+               std::string(srdh::LayoutName(srdh::DefaultWideLayout())).c_str());
   if (tls_cert.empty() != tls_key.empty()) {
     std::fprintf(stderr, "srdh-server: --tls-cert and --tls-key go together\n");
     return 2;

@@ -107,7 +107,7 @@ namespace {
 
 template <int W>
 WideView<W> ViewOf(const WideBvh<W>& w) {
-  return {w.nodes.data(), w.packs.data(), w.orders.data()};
+  return {w.nodes.data(), w.packs.data()};
 }
 
 template <int W>
@@ -213,5 +213,37 @@ std::vector<uint32_t> LeafSequence(const Wide8Bvh& wide, const Scene& scene, con
   KernelsFor(simd).leaves8(ViewOf(wide), scene, ray, &LeafRecorder::Visit, &rec);
   return out;
 }
+
+Layout DefaultWideLayout() { return ActiveSimdPath() == SimdPath::kSse ? Layout::kWide4 : Layout::kWide8; }
+
+absl::StatusOr<WideTree> WideTree::Build(const Bvh& bvh, Kernel kernel, Layout layout) {
+  WideTree t;
+  t.layout = layout;
+  if (layout == Layout::kWide4) {
+    absl::StatusOr<Wide4Bvh> w = CollapseBvh<4>(bvh, kernel);
+    if (!w.ok()) return w.status();
+    t.w4 = std::move(*w);
+  } else if (layout == Layout::kWide8) {
+    absl::StatusOr<Wide8Bvh> w = CollapseBvh<8>(bvh, kernel);
+    if (!w.ok()) return w.status();
+    t.w8 = std::move(*w);
+  } else {
+    return absl::InvalidArgumentError("a wide tree is wide4 or wide8");
+  }
+  return t;
+}
+
+TraceStats WideTree::Occluded(const Scene& scene, std::span<const Ray> rays, const TraceOptions& o, uint8_t* occluded,
+                              WideCounters* counted) const {
+  return w8 ? TraceOccluded(*w8, scene, rays, o, occluded, counted) : TraceOccluded(*w4, scene, rays, o, occluded, counted);
+}
+
+void WideTree::Intersect(const Scene& scene, std::span<const Ray> rays, const TraceOptions& o, Hit* hits) const {
+  if (w8) TraceIntersect(*w8, scene, rays, o, hits);
+  else TraceIntersect(*w4, scene, rays, o, hits);
+}
+
+size_t WideTree::MemoryBytes() const { return w8 ? w8->MemoryBytes() : w4 ? w4->MemoryBytes() : 0; }
+double WideTree::BuildMs() const { return w8 ? w8->build_ms : w4 ? w4->build_ms : 0; }
 
 }  // namespace srdh

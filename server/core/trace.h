@@ -50,6 +50,25 @@ std::vector<uint32_t> LeafSequence(const Bvh& bvh, const Scene& scene, const Ray
 std::vector<uint32_t> LeafSequence(const Wide4Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd);
 std::vector<uint32_t> LeafSequence(const Wide8Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd);
 
+/// The wide layout the CPU runs fastest: wide8 where the SIMD path is AVX2 or better (one
+/// 8-lane box test per node), wide4 with SSE2.
+Layout DefaultWideLayout();
+
+/// One wide tree in either width, as the service and srdh-tool hold it.
+struct WideTree {
+  Layout layout = Layout::kWide8;
+  std::optional<Wide4Bvh> w4;
+  std::optional<Wide8Bvh> w8;
+
+  /// Collapses `bvh` under `kernel` into `layout` (kWide4 or kWide8).
+  static absl::StatusOr<WideTree> Build(const Bvh& bvh, Kernel kernel, Layout layout = DefaultWideLayout());
+  TraceStats Occluded(const Scene& scene, std::span<const Ray> rays, const TraceOptions& o, uint8_t* occluded,
+                      WideCounters* counted = nullptr) const;
+  void Intersect(const Scene& scene, std::span<const Ray> rays, const TraceOptions& o, Hit* hits) const;
+  size_t MemoryBytes() const;
+  double BuildMs() const;
+};
+
 /// The same through Embree's own BVH and entry point.
 TraceStats TraceOccludedEmbree(const EmbreeScene& embree, std::span<const Ray> rays,
                                EmbreeVariant variant, int threads, uint8_t* occluded);

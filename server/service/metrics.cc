@@ -24,6 +24,7 @@ std::vector<prometheus::MetricFamily> StatsCollectable::Collect() const {
   MetricFamily spr = family("srdh_steps_per_ray", "Traversal steps per ray", MetricType::Gauge);
   MetricFamily rps = family("srdh_rays_per_second", "Rays per second of time spent answering", MetricType::Gauge);
   MetricFamily lat = family("srdh_batch_latency_ms", "Batch latency quantiles", MetricType::Gauge);
+  MetricFamily timed = family("srdh_tree_measured_rays_per_second", "Each tree's rate on a sample of the ray set after the last rebuild (one thread); auto=1 marks what TREE_AUTO answers with", MetricType::Gauge);
   MetricFamily scenes = family("srdh_scenes", "Scenes stored", MetricType::Gauge);
   MetricFamily memory = family("srdh_memory_bytes", "Bytes held by scenes and trees", MetricType::Gauge);
   MetricFamily rebuilds = family("srdh_rebuilds_total", "Rebuild jobs finished, by phase", MetricType::Counter);
@@ -35,6 +36,12 @@ std::vector<prometheus::MetricFamily> StatsCollectable::Collect() const {
       m.label = {{"scene", s.scene_id()}, {"phase", phase}};
       m.counter.value = n;
       rebuilds.metric.push_back(m);
+    }
+    for (const auto& t : s.timings()) {
+      ClientMetric m;
+      m.label = {{"scene", s.scene_id()}, {"tree", t.tree()}, {"layout", t.layout()}, {"auto", t.tree() == s.auto_tree() ? "1" : "0"}};
+      m.gauge.value = t.rays_per_second();
+      timed.metric.push_back(m);
     }
     for (const auto& t : s.trees()) {
       std::vector<ClientMetric::Label> labels = {{"scene", s.scene_id()}, {"tree", t.tree()}, {"version", std::to_string(t.version())}};
@@ -65,7 +72,7 @@ std::vector<prometheus::MetricFamily> StatsCollectable::Collect() const {
   ClientMetric mem;
   mem.gauge.value = static_cast<double>(store_.MemoryInUse());
   memory.metric.push_back(mem);
-  return {queries, rays, occluded, steps, spr, rps, lat, scenes, memory, rebuilds};
+  return {queries, rays, occluded, steps, spr, rps, lat, timed, scenes, memory, rebuilds};
 }
 
 }  // namespace srdh::service

@@ -1,6 +1,8 @@
 #include "service/rebuild.h"
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+#include "srdh/v1/srdh.pb.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
 #include "core/util/timer.h"
@@ -136,6 +138,45 @@ void RebuildManager::WorkerLoop() {
   }
 }
 
+void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
+  // An even sample of the ray set, one thread, best of 5 runs per tree: what TREE_AUTO
+  // serves is chosen by measured time, not by steps.
+  constexpr size_t kSample = 16384;
+  std::vector<Ray> sample;
+  size_t stride = std::max<size_t>(1, rays.size() / kSample);
+  for (size_t i = 0; i < rays.size() && sample.size() < kSample; i += stride) sample.push_back(rays[i]);
+  snap.timings.clear();
+  if (sample.empty()) {
+    snap.auto_tree = v1::TREE_EMBREE;
+    snap.auto_reason = "the ray set is empty: Embree answers until a rebuild has rays to time the trees on";
+    return;
+  }
+  std::vector<uint8_t> occ(sample.size());
+  auto best_rate = [&](auto&& run) {
+    double best = 0;
+    for (int i = 0; i < 5; ++i) {
+      TraceStats st = run();
+      if (st.seconds > 0) best = std::max(best, st.rays / st.seconds);
+    }
+    return best;
+  };
+  TraceOptions one{.threads = 1};
+  std::string layout(LayoutName(snap.srdh_wide->layout));
+  snap.timings.push_back({"srdh", layout, best_rate([&] { return snap.srdh_wide->Occluded(*snap.scene, sample, one, occ.data()); }), sample.size()});
+  snap.timings.push_back({"sah", std::string(LayoutName(snap.sah_wide->layout)),
+                          best_rate([&] { return snap.sah_wide->Occluded(*snap.scene, sample, one, occ.data()); }), sample.size()});
+  snap.timings.push_back({"embree", "", best_rate([&] { return TraceOccludedEmbree(*snap.embree, sample, EmbreeVariant::kOccluded1M, 1, occ.data()); }), sample.size()});
+  const TreeTiming* best = &snap.timings[0];
+  for (const TreeTiming& t : snap.timings)
+    if (t.rays_per_second > best->rays_per_second) best = &t;
+  snap.auto_tree = best->tree == "srdh" ? v1::TREE_SRDH : best->tree == "sah" ? v1::TREE_SAH : v1::TREE_EMBREE;
+  std::string others;
+  for (const TreeTiming& t : snap.timings)
+    if (&t != best) absl::StrAppend(&others, others.empty() ? "" : ", ", t.tree, " ", absl::StrFormat("%.2f", t.rays_per_second / 1e6));
+  snap.auto_reason = absl::StrFormat("fastest on %zu rays of the ray set, one thread: %s%s %.2f Mrays/s (%s)", sample.size(),
+                                     best->tree, best->layout.empty() ? "" : " " + best->layout, best->rays_per_second / 1e6, others);
+}
+
 void RebuildManager::Run(Job& job) {
   Update(job, [&](JobStatus&) { job.started = std::chrono::steady_clock::now(); });  // Wait reads it under mu_
   if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
@@ -165,6 +206,12 @@ void RebuildManager::Run(Job& job) {
     return SetPhase(job, cancelled ? kCancelled : kFailed,
                     cancelled ? CancelReason(job) : std::string(srdh.status().message()));
   }
+  // The wide trees are part of the build: the SRDH tree collapsed keeping its order, and
+  // the SAH tree re-collapsed under its best fixed order.
+  absl::StatusOr<WideTree> srdh_wide = WideTree::Build(*srdh, Kernel::kStored);
+  if (!srdh_wide.ok()) return SetPhase(job, kFailed, std::string(srdh_wide.status().message()));
+  absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base->sah, bo.fallback_kernel);
+  if (!sah_wide.ok()) return SetPhase(job, kFailed, std::string(sah_wide.status().message()));
   Update(job, [&, ms = MsSince(t)](JobStatus& s) { s.build_ms = ms; });
   SetPhase(job, kEvaluating);
   // Predicted gain: exact steps on the training rays, SRDH against the best SAH order.
@@ -175,7 +222,9 @@ void RebuildManager::Run(Job& job) {
   auto next = std::make_shared<SceneSnapshot>(*base);
   next->srdh = std::make_shared<const Bvh>(std::move(*srdh));
   next->sah_kernel = bo.fallback_kernel;
-  next->auto_uses_srdh = srdh_steps < sah_steps;
+  next->srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
+  next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
+  ChooseAutoTree(*next, set.rays);
   {
     // Only the newest job of a scene may publish, and never an older version over a newer.
     std::lock_guard<std::mutex> lock(mu_);

@@ -387,6 +387,9 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr
   absl::StatusOr<std::unique_ptr<EmbreeScene>> embree = EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
   if (!embree.ok()) return embree.status();
   snap->scene = std::move(scene);
+  absl::StatusOr<WideTree> wide = WideTree::Build(*sah, snap->sah_kernel);
+  if (!wide.ok()) return wide.status();
+  snap->sah_wide = std::make_shared<const WideTree>(std::move(*wide));
   snap->sah = std::make_shared<const Bvh>(std::move(*sah));
   snap->embree = std::shared_ptr<const EmbreeScene>(std::move(*embree));
   snap->sah_build_ms = ms;
@@ -398,12 +401,15 @@ uint64_t EstimateFirstSnapshotBytes(const Scene& scene) {
   // A binary tree of n triangles has at most 2n - 1 nodes of 32 bytes plus a 4-byte index
   // per triangle; Embree's tree and its copy of the vertices are counted at about as much.
   uint64_t n = scene.TriangleCount();
-  return scene.MemoryBytes() + 2 * (n * 64 + n * 4) + scene.positions.size() * 16;
+  // The wide SAH tree adds about 1.5 times the binary one (its packs hold 4 triangles each).
+  return scene.MemoryBytes() + 2 * (n * 64 + n * 4) + n * 96 + scene.positions.size() * 16;
 }
 
 uint64_t SnapshotBytes(const SceneSnapshot& s) {
   uint64_t b = s.scene->MemoryBytes() + s.sah->MemoryBytes() * 2;  // ours + Embree's (about as big)
   if (s.srdh) b += s.srdh->MemoryBytes();
+  if (s.sah_wide) b += s.sah_wide->MemoryBytes();
+  if (s.srdh_wide) b += s.srdh_wide->MemoryBytes();
   return b;
 }
 

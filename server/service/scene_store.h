@@ -16,6 +16,7 @@
 #include "core/bvh/bvh.h"
 #include "core/bvh/node.h"
 #include "core/embree/embree_scene.h"
+#include "core/trace.h"
 #include "core/rays/ray.h"
 #include "core/scene/file_source.h"
 #include "core/scene/scene.h"
@@ -33,7 +34,13 @@ struct SceneSnapshot {
   std::shared_ptr<const Bvh> srdh;   ///< null until a rebuild has published one
   uint64_t version = 1;
   Kernel sah_kernel = Kernel::kFrontToBack;  ///< the SAH tree's best measured fixed order
-  bool auto_uses_srdh = false;       ///< what TREE_AUTO answers with
+  std::shared_ptr<const WideTree> sah_wide;   ///< the SAH tree collapsed under sah_kernel
+  std::shared_ptr<const WideTree> srdh_wide;  ///< the SRDH tree collapsed (null until a rebuild)
+  /// What TREE_AUTO answers with (a srdh.v1.Tree value): Embree until a rebuild has timed
+  /// the trees on the ray set, then the fastest.
+  int auto_tree = 3;
+  std::string auto_reason = "no ray set timed yet: Embree answers until the first rebuild measures the trees";
+  std::vector<TreeTiming> timings;   ///< the measurements behind auto_tree
   double sah_build_ms = 0;
   std::shared_ptr<VersionStats> stats;
 };

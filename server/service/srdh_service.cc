@@ -110,7 +110,11 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call
   v1::Tree tree = req.tree();
-  if (tree == v1::TREE_AUTO) tree = snap->auto_uses_srdh ? v1::TREE_SRDH : v1::TREE_SAH;
+  if (tree == v1::TREE_AUTO) {
+    tree = static_cast<v1::Tree>(snap->auto_tree);
+    // Steps are counted on our trees only: AUTO with want_steps is the best of those.
+    if (req.want_steps() && tree == v1::TREE_EMBREE) tree = snap->srdh ? v1::TREE_SRDH : v1::TREE_SAH;
+  }
   if (tree == v1::TREE_SRDH && !snap->srdh)
     return absl::FailedPreconditionError(absl::StrCat("scene ", req.scene_id(), " has no SRDH tree yet (SubmitRays, then Rebuild)"));
   std::optional<Kernel> kernel = req.tree() == v1::TREE_AUTO ? std::optional<Kernel>(snap->sah_kernel) : ToKernel(req.kernel());
@@ -120,19 +124,46 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   if (req.want_steps() && tree == v1::TREE_EMBREE) return absl::InvalidArgumentError("want_steps: Embree's traversal is not counted");
   if (!(req.sample_fraction() >= 0 && req.sample_fraction() <= 1))  // NaN fails both
     return absl::InvalidArgumentError(absl::StrCat("sample_fraction: ", req.sample_fraction(), " is not in [0, 1]"));
+  // Layout: wide unless the paper's step counts are asked for, or the SAH order asked for is
+  // not the one the wide SAH tree keeps.
+  v1::Layout layout = req.layout();
+  if (layout != v1::LAYOUT_DEFAULT && layout != v1::LAYOUT_BINARY && layout != v1::LAYOUT_WIDE)
+    return absl::InvalidArgumentError(absl::StrCat("layout: unknown value ", static_cast<int>(layout)));
+  if (layout == v1::LAYOUT_WIDE && req.want_steps())
+    return absl::InvalidArgumentError("want_steps counts the binary traversal's steps; ask for layout binary (or default)");
+  if (layout == v1::LAYOUT_WIDE && tree == v1::TREE_SAH && *kernel != snap->sah_kernel)
+    return absl::InvalidArgumentError(absl::StrCat("layout wide: the wide SAH tree keeps the order ", std::string(KernelName(snap->sah_kernel)),
+                                                   "; kernel ", std::string(KernelName(*kernel)), " needs layout binary"));
+  if (layout == v1::LAYOUT_DEFAULT)
+    layout = req.want_steps() || (tree == v1::TREE_SAH && *kernel != snap->sah_kernel) ? v1::LAYOUT_BINARY : v1::LAYOUT_WIDE;
+  if (tree == v1::TREE_EMBREE) layout = v1::LAYOUT_DEFAULT;
   int threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
   std::vector<uint8_t> occ(rays->size());
   std::vector<uint32_t> steps(req.want_steps() ? rays->size() : 0);
   TraceStats st;
-  TreeCounters* counters;
-  if (tree == v1::TREE_EMBREE) {
-    st = TraceOccludedEmbree(*snap->embree, *rays, EmbreeVariant::kOccluded1M, threads, occ.data());
-    counters = &snap->stats->embree;
-  } else {
-    const Bvh& bvh = tree == v1::TREE_SRDH ? *snap->srdh : *snap->sah;
-    TraceOptions to{.kernel = tree == v1::TREE_SRDH ? Kernel::kStored : *kernel, .seed = req.batch() + 1, .threads = threads};
-    st = TraceOccluded(bvh, *snap->scene, *rays, to, occ.data(), steps.empty() ? nullptr : steps.data());
-    counters = tree == v1::TREE_SRDH ? &snap->stats->srdh : &snap->stats->sah;
+  TreeCounters* counters = tree == v1::TREE_EMBREE ? &snap->stats->embree : tree == v1::TREE_SRDH ? &snap->stats->srdh : &snap->stats->sah;
+  // Large batches go in chunks, so that a cancelled call or a passed deadline stops between them.
+  constexpr size_t kChunk = 65536;
+  for (size_t b = 0; b < rays->size(); b += kChunk) {
+    if (b > 0) {
+      if (absl::Status c = Cancelled(ctx); !c.ok()) return c;
+    }
+    std::span<const Ray> part = std::span<const Ray>(*rays).subspan(b, std::min(kChunk, rays->size() - b));
+    TraceStats p;
+    if (tree == v1::TREE_EMBREE) {
+      p = TraceOccludedEmbree(*snap->embree, part, EmbreeVariant::kOccluded1M, threads, occ.data() + b);
+    } else if (layout == v1::LAYOUT_WIDE) {
+      const WideTree& wide = tree == v1::TREE_SRDH ? *snap->srdh_wide : *snap->sah_wide;
+      p = wide.Occluded(*snap->scene, part, {.threads = threads}, occ.data() + b);
+    } else {
+      const Bvh& bvh = tree == v1::TREE_SRDH ? *snap->srdh : *snap->sah;
+      TraceOptions to{.kernel = tree == v1::TREE_SRDH ? Kernel::kStored : *kernel, .seed = req.batch() + 1, .threads = threads};
+      p = TraceOccluded(bvh, *snap->scene, part, to, occ.data() + b, steps.empty() ? nullptr : steps.data() + b);
+    }
+    st.rays += p.rays;
+    st.occluded += p.occluded;
+    st.counters += p.counters;
+    st.seconds += p.seconds;
   }
   if (absl::Status c = Cancelled(ctx); !c.ok()) return c;
   out->set_occluded(PackBits(occ));
@@ -143,8 +174,9 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   for (uint32_t s : steps) out->add_steps(s);
   out->set_version(snap->version);
   out->set_tree(tree);
+  out->set_layout(layout);
   counters->Record(st.rays, st.occluded, st.counters.traversal_steps,
-                   std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - t0).count());
+                   std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - t0).count(), layout == v1::LAYOUT_BINARY);
   double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
   if (fraction > 0 && !rays->empty()) {
     // Clamped before the cast: a fraction of 1e-37 made 1/f overflow size_t (found by fuzz_rpc).
@@ -175,10 +207,9 @@ absl::Status SrdhService::AnswerIntersect(grpc::ServerContext* ctx, const v1::In
   absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();
-  EnableFlushToZero();
-  TraversalCounters c;
-  for (const Ray& r : *rays) {
-    Hit h = srdh::Intersect(*snap->sah, *snap->scene, r, c);
+  std::vector<Hit> found(rays->size());
+  snap->sah_wide->Intersect(*snap->scene, *rays, {.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1}, found.data());
+  for (const Hit& h : found) {
     v1::HitRecord* rec = out->add_hits();
     if (!h.Valid()) {
       rec->set_t(std::numeric_limits<float>::infinity());
@@ -311,8 +342,22 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
         t->mutable_latency()->set_p50_ms(c->latency.QuantileMs(0.5));
         t->mutable_latency()->set_p90_ms(c->latency.QuantileMs(0.9));
         t->mutable_latency()->set_p99_ms(c->latency.QuantileMs(0.99));
+        uint64_t counted = c->counted_rays.load();
+        t->set_counted_rays(counted);
+        t->set_steps_per_ray(counted ? double(steps) / counted : 0);
       }
     }
+    std::shared_ptr<const SceneSnapshot> snap = e->Snapshot();
+    ss->set_auto_tree(TreeName(static_cast<v1::Tree>(snap->auto_tree)));
+    ss->set_auto_reason(snap->auto_reason);
+    for (const TreeTiming& tt : snap->timings) {
+      v1::TreeTiming* t = ss->add_timings();
+      t->set_tree(tt.tree);
+      t->set_layout(tt.layout);
+      t->set_rays_per_second(tt.rays_per_second);
+      t->set_sample_rays(tt.sample_rays);
+    }
+    ss->set_simd(std::string(SimdPathName(ActiveSimdPath())));
     for (const RebuildRecord& r : e->Rebuilds()) {
       v1::RebuildRecord* rr = ss->add_rebuilds();
       rr->set_job_id(r.job_id);

@@ -24,12 +24,21 @@ class LatencyHistogram {
   std::array<std::atomic<uint64_t>, kSub * kOctaves> counts_{};
 };
 
+/// One tree's measured speed on a sample of a scene's ray set.
+struct TreeTiming {
+  std::string tree, layout;
+  double rays_per_second = 0;
+  uint64_t sample_rays = 0;
+};
+
 /// One tree of one version.
 struct TreeCounters {
-  std::atomic<uint64_t> queries{0}, rays{0}, occluded{0}, traversal_steps{0}, busy_ns{0};
+  std::atomic<uint64_t> queries{0}, rays{0}, occluded{0}, traversal_steps{0}, busy_ns{0}, counted_rays{0};
   LatencyHistogram latency;
 
-  void Record(uint64_t ray_count, uint64_t occluded_count, uint64_t steps, uint64_t nanos) {
+  /// `counted`: whether the batch ran on the counted (binary) path, whose steps these are.
+  void Record(uint64_t ray_count, uint64_t occluded_count, uint64_t steps, uint64_t nanos, bool counted = true) {
+    if (counted) counted_rays.fetch_add(ray_count, std::memory_order_relaxed);
     queries.fetch_add(1, std::memory_order_relaxed);
     rays.fetch_add(ray_count, std::memory_order_relaxed);
     occluded.fetch_add(occluded_count, std::memory_order_relaxed);

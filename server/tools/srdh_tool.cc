@@ -3,6 +3,7 @@
 
 #include <cstdio>
 
+#include "core/simd/simd.h"
 #include "tools/tool_commands.h"
 
 int main(int argc, char** argv) {
@@ -22,6 +23,9 @@ int main(int argc, char** argv) {
                "build the SAH tree with Embree's spatial-split (HIGH quality) builder");
   app.add_option("--threads", common.threads, "worker threads (0: all cores)")->check(CLI::NonNegativeNumber);
   app.add_flag("-q,--quiet", common.quiet, "no progress lines on stderr");
+  std::string simd = "auto";
+  app.add_option("--simd", simd, "SIMD path of the wide traversal: auto (the best this CPU has), sse2, avx2, avx512; "
+                                 "the SRDH_SIMD environment variable sets the same")->capture_default_str();
 
   InfoOptions info;
   CLI::App* info_cmd = app.add_subcommand("info", "triangles, bounds, memory, SAH build time, depth and cost");
@@ -62,6 +66,9 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   trace_cmd->add_option("--all-hits", trace.all_hits, "SRDH stage 2 on our traversal or on Embree (context filter)")
       ->check(CLI::IsMember({"ours", "embree"}))->capture_default_str();
+  trace_cmd->add_option("--layout", trace.layout, "node layout: binary (the paper's counted traversal), wide4, wide8; "
+                                                  "default: the fastest for this CPU (binary for --kernel random)")
+      ->check(CLI::IsMember({"default", "binary", "wide4", "wide8"}))->capture_default_str();
   trace_cmd->add_option("--kernel", trace.kernel, "child order on the SAH tree")
       ->check(CLI::IsMember({"left", "right", "random", "front-to-back", "back-to-front"}))->capture_default_str();
   trace_cmd->add_option("--seed", trace.seed, "seed of the random kernel")->capture_default_str();
@@ -72,6 +79,10 @@ int main(int argc, char** argv) {
                         "write rays, occluded, traversal_steps (null for embree), seconds, ... ('-': stdout)");
 
   CLI11_PARSE(app, argc, argv);
+  if (absl::Status s = srdh::ForceSimdPath(simd); !s.ok()) {
+    std::fprintf(stderr, "srdh-tool: --simd: %s\n", std::string(s.message()).c_str());
+    return 2;
+  }
   absl::Status status;
   if (*info_cmd) status = RunInfo(common, info);
   else if (*rays_cmd) status = RunRays(common, rays);

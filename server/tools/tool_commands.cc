@@ -14,6 +14,7 @@
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
+#include "core/simd/simd.h"
 #include "core/util/timer.h"
 
 namespace srdh::tool {
@@ -110,6 +111,41 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
   return SrdhTree{std::move(*bvh)};
 }
 
+/// Traces `rays` on `bvh` (binary under `kernel`) or its wide collapse, as --layout asks, and
+/// records the work in `j`: the binary traversal's steps, or the wide counted variant's.
+absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdOptions& o, const Bvh& bvh, const Scene& scene,
+                                         std::span<const Ray> rays, Kernel kernel, uint64_t seed, uint8_t* occ, json* j) {
+  std::optional<Layout> layout = o.layout == "default" ? std::optional<Layout>(kernel == Kernel::kRandom ? Layout::kBinary : DefaultWideLayout())
+                                                       : ParseLayout(o.layout);
+  if (!layout) return absl::InvalidArgumentError(absl::StrCat("unknown layout '", o.layout, "' (binary, wide4, wide8, default)"));
+  (*j)["layout"] = std::string(LayoutName(*layout));
+  if (*layout == Layout::kBinary) {
+    Note(c, absl::StrFormat("tracing %zu rays, binary layout, kernel %s", rays.size(), KernelName(kernel)));
+    TraceStats stats = TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads}, occ);
+    (*j)["traversal_steps"] = stats.counters.traversal_steps;
+    (*j)["steps_per_ray"] = rays.empty() ? 0.0 : double(stats.counters.traversal_steps) / rays.size();
+    (*j)["leaves_visited"] = stats.counters.leaves_visited;
+    (*j)["triangles_tested"] = stats.counters.triangles_tested;
+    return stats;
+  }
+  absl::StatusOr<WideTree> wide = WideTree::Build(bvh, kernel, *layout);
+  if (!wide.ok()) return wide.status();
+  Note(c, absl::StrFormat("collapsed to %s in %.1f ms (%.1f MiB); tracing %zu rays with %s", LayoutName(*layout), wide->BuildMs(),
+                          wide->MemoryBytes() / 1048576.0, rays.size(), SimdSummary()));
+  TraceStats stats = wide->Occluded(scene, rays, {.threads = c.threads}, occ);
+  // The timed pass carries no counter; the counted variant of the same code gives the work.
+  std::vector<uint8_t> again(rays.size());
+  WideCounters w;
+  wide->Occluded(scene, rays, {.threads = c.threads}, again.data(), &w);
+  double n = std::max<size_t>(1, rays.size());
+  (*j)["traversal_steps"] = nullptr;  // the binary measure; see wide
+  (*j)["wide"] = {{"nodes_visited", w.nodes_visited}, {"boxes_tested", w.boxes_tested}, {"leaves_visited", w.leaves_visited},
+                  {"triangles_tested", w.triangles_tested}, {"nodes_per_ray", w.nodes_visited / n},
+                  {"boxes_per_ray", w.boxes_tested / n}, {"bytes", wide->MemoryBytes()}, {"collapse_ms", wide->BuildMs()},
+                  {"simd", std::string(SimdPathName(ActiveSimdPath()))}};
+  return stats;
+}
+
 }  // namespace
 
 absl::Status RunInfo(const CommonOptions& c, const InfoOptions& o) {
@@ -140,6 +176,9 @@ absl::Status RunInfo(const CommonOptions& c, const InfoOptions& o) {
       {"tree_bytes", b.MemoryBytes()},
       {"tree_bytes_per_triangle", double(b.MemoryBytes()) / n},
       {"warnings", s.warnings},
+      {"simd", std::string(SimdPathName(ActiveSimdPath()))},
+      {"simd_supported", [] { std::vector<std::string> v; for (SimdPath p : SupportedSimdPaths()) v.emplace_back(SimdPathName(p)); return v; }()},
+      {"wide_layout", std::string(LayoutName(DefaultWideLayout()))},
   };
   if (o.json) return WriteJson("-", j);
   std::printf("scene            %s\n", s.source.c_str());
@@ -154,6 +193,7 @@ absl::Status RunInfo(const CommonOptions& c, const InfoOptions& o) {
   std::printf("SAH tree         %zu nodes, %zu leaves, depth %d, SAH cost %.2f\n", b.nodes.size(),
               b.LeafCount(), b.depth, b.SahCost());
   std::printf("tree memory      %.2f MiB, %.1f bytes/triangle\n", b.MemoryBytes() / 1048576.0, double(b.MemoryBytes()) / n);
+  std::printf("traversal        %s, default layout %s\n", SimdSummary().c_str(), std::string(LayoutName(DefaultWideLayout())).c_str());
   for (const std::string& w : s.warnings) std::printf("warning          %s\n", w.c_str());
   return absl::OkStatus();
 }
@@ -200,16 +240,9 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
   } else if (o.tree == "sah") {
     std::optional<Kernel> kernel = ParseKernel(o.kernel);
     if (!kernel) return absl::InvalidArgumentError(absl::StrCat("unknown kernel '", o.kernel, "'"));
-    TraceOptions to;
-    to.kernel = *kernel;
-    to.seed = o.seed;
-    to.threads = c.threads;
-    Note(c, absl::StrFormat("tracing %zu rays, SAH tree, kernel %s", rays->size(), KernelName(*kernel)));
-    stats = TraceOccluded(l->bvh, l->scene, *rays, to, occ.data());
-    j["traversal_steps"] = stats.counters.traversal_steps;
-    j["steps_per_ray"] = rays->empty() ? 0.0 : double(stats.counters.traversal_steps) / rays->size();
-    j["leaves_visited"] = stats.counters.leaves_visited;
-    j["triangles_tested"] = stats.counters.triangles_tested;
+    absl::StatusOr<TraceStats> st = TraceOnLayout(c, o, l->bvh, l->scene, *rays, *kernel, o.seed, occ.data(), &j);
+    if (!st.ok()) return st.status();
+    stats = *st;
     j["kernel"] = std::string(KernelName(*kernel));
     j["build_ms"] = {{"sah", l->build_ms}};
   } else if (o.tree == "srdh") {
@@ -218,12 +251,9 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
     if (!train.ok()) return train.status();
     absl::StatusOr<SrdhTree> srdh = BuildSrdhFromRays(c, o, *l, std::move(*train), &j);
     if (!srdh.ok()) return srdh.status();
-    Note(c, absl::StrFormat("tracing %zu rays, SRDH tree, stored kernels", rays->size()));
-    stats = TraceOccluded(srdh->bvh, l->scene, *rays, {.kernel = Kernel::kStored, .threads = c.threads}, occ.data());
-    j["traversal_steps"] = stats.counters.traversal_steps;
-    j["steps_per_ray"] = rays->empty() ? 0.0 : double(stats.counters.traversal_steps) / rays->size();
-    j["leaves_visited"] = stats.counters.leaves_visited;
-    j["triangles_tested"] = stats.counters.triangles_tested;
+    absl::StatusOr<TraceStats> st = TraceOnLayout(c, o, srdh->bvh, l->scene, *rays, Kernel::kStored, o.seed, occ.data(), &j);
+    if (!st.ok()) return st.status();
+    stats = *st;
     j["kernel"] = "stored";
   } else {
     return absl::InvalidArgumentError(absl::StrCat("unknown tree '", o.tree, "' (sah, srdh, embree)"));
@@ -239,8 +269,10 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
   std::printf("%llu rays, %llu occluded (%.1f%%), %.3f s, %.2f Mrays/s", (unsigned long long)stats.rays,
               (unsigned long long)stats.occluded, stats.rays ? 100.0 * stats.occluded / stats.rays : 0.0,
               stats.seconds, stats.seconds > 0 ? stats.rays / stats.seconds / 1e6 : 0.0);
-  if (o.tree != "embree")
+  if (j.value("layout", "") == "binary")
     std::printf(", %.2f steps/ray", rays->empty() ? 0.0 : double(stats.counters.traversal_steps) / rays->size());
+  else if (j.contains("wide"))
+    std::printf(", %s %.2f nodes/ray", j["layout"].get<std::string>().c_str(), j["wide"]["nodes_per_ray"].get<double>());
   std::printf(" -> %s\n", o.out.c_str());
   if (!o.stats_json.empty()) return WriteJson(o.stats_json, j);
   return absl::OkStatus();

@@ -274,6 +274,33 @@ TEST_F(BadInputTest, Queries) {
   ExpectError(c_->Occluded(id_, Bytes({}), v1::TREE_EMBREE, v1::KERNEL_FRONT_TO_BACK, true).status(),
               absl::StatusCode::kInvalidArgument, "want_steps");
   ExpectError(c_->Occluded(id_, Bytes({}), static_cast<v1::Tree>(9)).status(), absl::StatusCode::kInvalidArgument, "tree");
+  // Layouts: unknown values, and combinations the wide tree cannot serve, are named.
+  ExpectError(c_->Occluded(id_, Bytes({}), v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, false, static_cast<v1::Layout>(7)).status(),
+              absl::StatusCode::kInvalidArgument, "layout: unknown value 7");
+  ExpectError(c_->Occluded(id_, Bytes({}), v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, true, v1::LAYOUT_WIDE).status(),
+              absl::StatusCode::kInvalidArgument, "want_steps counts the binary traversal's steps");
+  ExpectError(c_->Occluded(id_, Bytes({}), v1::TREE_SAH, v1::KERNEL_RANDOM, false, v1::LAYOUT_WIDE).status(),
+              absl::StatusCode::kInvalidArgument, "the wide SAH tree keeps the order front-to-back");
+  {
+    // Every tree and layout answers the reference rays alike; auto resolves to Embree before a
+    // rebuild has timed the trees, and want_steps moves it to a counted tree.
+    std::string ref = RefRays("sponza-dabrovic");
+    auto wide = c_->Occluded(id_, ref, v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, false, v1::LAYOUT_WIDE);
+    auto binary = c_->Occluded(id_, ref, v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, false, v1::LAYOUT_BINARY);
+    auto deflt = c_->Occluded(id_, ref, v1::TREE_AUTO);
+    auto counted = c_->Occluded(id_, ref, v1::TREE_AUTO, v1::KERNEL_FRONT_TO_BACK, true);
+    ASSERT_TRUE(wide.ok() && binary.ok() && deflt.ok() && counted.ok());
+    EXPECT_EQ(wide->layout(), v1::LAYOUT_WIDE);
+    EXPECT_EQ(wide->traversal_steps(), 0u) << "the fast path carries no counter";
+    EXPECT_EQ(binary->layout(), v1::LAYOUT_BINARY);
+    EXPECT_GT(binary->traversal_steps(), 0u);
+    EXPECT_EQ(deflt->tree(), v1::TREE_EMBREE);
+    EXPECT_EQ(counted->tree(), v1::TREE_SAH);
+    EXPECT_EQ(counted->steps_size(), static_cast<int>(ref.size() / 32));
+    EXPECT_EQ(WrongAnswers("sponza-dabrovic", Unpack(*wide)), 0u);
+    EXPECT_EQ(wide->occluded(), binary->occluded());
+    EXPECT_EQ(wide->occluded(), deflt->occluded());
+  }
   rays[7].tmin = 0;
   rays[2].org.x = std::numeric_limits<float>::infinity();
   std::string good = RefRays("sponza-dabrovic").substr(0, 32 * 3000);
@@ -287,6 +314,9 @@ TEST_F(BadInputTest, Queries) {
   v1::OccludedRequest req;
   req.set_scene_id(id_);
   req.set_rays(good);
+  req.set_tree(v1::TREE_SAH);  // the slowest path (binary, counted), so that the call outlasts gRPC's timer
+  req.set_layout(v1::LAYOUT_BINARY);
+  req.set_want_steps(true);
   v1::OccludedResponse resp;
   EXPECT_EQ(c_->stub().Occluded(&ctx, req, &resp).error_code(), grpc::StatusCode::DEADLINE_EXCEEDED);
 }

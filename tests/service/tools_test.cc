@@ -70,18 +70,38 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
   ASSERT_EQ(rb.code, 0) << rb.err;
   EXPECT_THAT(rb.out, HasSubstr("BUILDING"));
   EXPECT_THAT(rb.out, HasSubstr("done: version 2"));
+  // After the rebuild, auto answers with the tree the server timed fastest, and says why.
+  Result st0 = Sh(Cli() + srv + "stats " + id + " --json");
+  ASSERT_EQ(st0.code, 0) << st0.err;
+  nlohmann::json sj0 = nlohmann::json::parse(st0.out);
+  std::string auto_tree = sj0[0]["auto_tree"];
+  EXPECT_THAT(std::vector<std::string>({"srdh", "sah", "embree"}), ::testing::Contains(auto_tree));
+  ASSERT_EQ(sj0[0]["timings"].size(), 3u);
+  double best = 0;
+  for (const auto& t : sj0[0]["timings"]) best = std::max(best, t["rays_per_second"].get<double>());
+  for (const auto& t : sj0[0]["timings"])
+    if (t["tree"] == auto_tree) EXPECT_EQ(t["rays_per_second"].get<double>(), best) << "auto is the fastest measured";
+  EXPECT_THAT(sj0[0]["auto_reason"].get<std::string>(), HasSubstr("fastest on"));
   Result q2 = Sh(Cli() + srv + "query " + id + " --rays " + scene + "/ref64.rays --out " + (dir / "o2.occ"));
   ASSERT_EQ(q2.code, 0) << q2.err;
-  EXPECT_THAT(q2.out, HasSubstr("tree srdh v2"));
+  EXPECT_THAT(q2.out, HasSubstr("tree " + auto_tree + " v2"));
   EXPECT_EQ(srdh::testing::ReadText(dir / "o2.occ"), got);
+  // Every tree and layout gives the same answers.
+  for (std::string args : {"--tree srdh --layout wide", "--tree srdh --layout binary", "--tree sah --layout binary", "--tree embree"}) {
+    Result q3 = Sh(Cli() + srv + "query " + id + " --rays " + scene + "/ref64.rays --out " + (dir / "o3.occ") + " " + args);
+    ASSERT_EQ(q3.code, 0) << args << ": " << q3.err;
+    EXPECT_EQ(srdh::testing::ReadText(dir / "o3.occ"), got) << args;
+    if (args.find("binary") != std::string::npos) EXPECT_THAT(q3.out, HasSubstr("steps/ray")) << args;
+  }
   Result st = Sh(Cli() + srv + "stats " + id + " --json");
   ASSERT_EQ(st.code, 0) << st.err;
   nlohmann::json sj = nlohmann::json::parse(st.out);
   ASSERT_EQ(sj.size(), 1u);
-  EXPECT_EQ(sj[0]["trees"].size(), 2u);  // SAH at v1, SRDH at v2
+  EXPECT_GE(sj[0]["trees"].size(), 3u);  // SAH at v1; SRDH, SAH and Embree at v2
   EXPECT_EQ(sj[0]["rebuilds"][0]["phase"], "PHASE_DONE");
   Result table = Sh(Cli() + srv + "stats");
   EXPECT_THAT(table.out, HasSubstr("steps/ray"));
+  EXPECT_THAT(table.out, HasSubstr("auto answers with " + auto_tree));
   Result bad = Sh(Cli() + srv + "query nope --rays " + scene + "/ref64.rays --out " + (dir / "x.occ"));
   EXPECT_EQ(bad.code, 1);
   EXPECT_THAT(bad.err, HasSubstr("NOT_FOUND"));

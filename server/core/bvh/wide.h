@@ -11,6 +11,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <optional>
 #include <span>
 #include <string>
 #include <string_view>
@@ -39,11 +40,15 @@ struct alignas(64) WideNode {
   static_assert(W == 4 || W == 8);
   float bounds[6][W];
   uint32_t child[W];
-  /// The order in which the binary traversal reaches the children: slot of the k-th child
-  /// in bits 3k..3k+2. With kPerOctant in `flags`, the index of 8 such words in
-  /// WideBvh::orders, one per direction octant (bit a set when the direction on axis a is
-  /// negative).
-  uint32_t order;
+  /// The order in which the binary traversal reaches the children, per direction octant
+  /// (octant bit a set when the ray's direction on axis a is negative): for octant o, the
+  /// slot of the k-th child is bits kSlotBits*k.. of the kOrderBytes-byte word at
+  /// orders[kOrderBytes * o]. Eight words fit in the padding that the 64-byte alignment
+  /// leaves anyway, so a node whose order depends on the direction costs no extra memory
+  /// and no extra load; kPerOctant in `flags` marks such nodes (for statistics).
+  static constexpr int kSlotBits = W == 8 ? 3 : 2;
+  static constexpr int kOrderBytes = W == 8 ? 3 : 1;
+  uint8_t orders[8 * kOrderBytes];
   uint8_t count;  ///< children in use (1..W)
   uint8_t flags;
   static constexpr uint8_t kPerOctant = 1;
@@ -65,7 +70,6 @@ template <int W>
 struct WideBvh {
   std::vector<WideNode<W>> nodes;  ///< root at 0
   std::vector<TrianglePack> packs;
-  std::vector<uint32_t> orders;    ///< per-octant orders of the nodes that need them
   int depth = 0;                   ///< wide levels
   uint64_t leaves = 0;
   uint64_t triangles = 0;          ///< triangles in leaves (duplicates counted)
@@ -73,8 +77,7 @@ struct WideBvh {
   double build_ms = 0;
 
   size_t MemoryBytes() const {
-    return nodes.size() * sizeof(WideNode<W>) + packs.size() * sizeof(TrianglePack) +
-           orders.size() * sizeof(uint32_t);
+    return nodes.size() * sizeof(WideNode<W>) + packs.size() * sizeof(TrianglePack);
   }
 };
 using Wide4Bvh = WideBvh<4>;

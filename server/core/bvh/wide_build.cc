@@ -26,7 +26,11 @@ class Collapser {
  public:
   Collapser(const Bvh& bvh, Kernel kernel, WideBvh<W>& out) : bvh_(bvh), kernel_(kernel), out_(out) {}
 
-  absl::StatusOr<uint32_t> Emit(uint32_t bin, int depth) {
+  /// Fills nodes[index] from the treelet rooted at binary node `bin`. A node's inner
+  /// children are allocated next to each other, so that the siblings a ray goes on to share
+  /// pages and cache-line prefetches.
+  absl::Status Emit(uint32_t bin, uint32_t index, int depth) {
+    if (depth > kMaxTreeDepth) return absl::ResourceExhaustedError(absl::StrCat("wide tree deeper than ", kMaxTreeDepth));
     out_.depth = std::max(out_.depth, depth);
     // The treelet: open the inner child of largest area until W children.
     uint32_t children[W];
@@ -54,8 +58,6 @@ class Collapser {
         ++count;
       }
     }
-    uint32_t index = static_cast<uint32_t>(out_.nodes.size());
-    out_.nodes.emplace_back();
     WideNode<W> node{};
     for (int row = 0; row < 3; ++row)
       for (int s = 0; s < W; ++s) {
@@ -65,28 +67,27 @@ class Collapser {
     for (int s = 0; s < W; ++s) node.child[s] = kWideEmpty;
     node.count = static_cast<uint8_t>(count);
     // Orders per octant, from the binary decisions inside the treelet.
-    uint32_t orders[8];
-    if (root.IsLeaf()) {
-      for (uint32_t& o : orders) o = 0;
-    } else {
+    uint32_t orders[8] = {};
+    if (!root.IsLeaf())
       for (uint32_t oct = 0; oct < 8; ++oct) {
-        uint32_t word = 0;
         int k = 0;
-        Walk(bin, oct, children, count, &word, &k);
-        orders[oct] = word;
+        Walk(bin, oct, children, count, &orders[oct], &k);
       }
-    }
     bool same = true;
-    for (uint32_t oct = 1; oct < 8; ++oct) same = same && orders[oct] == orders[0];
-    if (same) {
-      node.order = orders[0];
-    } else {
+    for (uint32_t oct = 0; oct < 8; ++oct) {
+      same = same && orders[oct] == orders[0];
+      for (int b = 0; b < WideNode<W>::kOrderBytes; ++b)
+        node.orders[WideNode<W>::kOrderBytes * oct + b] = static_cast<uint8_t>(orders[oct] >> (8 * b));
+    }
+    if (!same) {
       node.flags |= WideNode<W>::kPerOctant;
-      node.order = static_cast<uint32_t>(out_.orders.size());
-      out_.orders.insert(out_.orders.end(), orders, orders + 8);
       ++out_.per_octant_nodes;
     }
-    // Children: boxes as the binary tree has them; leaves to packs; inner ones recursively.
+    // Children: boxes as the binary tree has them; leaves to packs; inner ones next.
+    uint32_t inner = 0;
+    for (int s = 0; s < count; ++s) inner += !bvh_.nodes[children[s]].IsLeaf();
+    uint32_t next = static_cast<uint32_t>(out_.nodes.size());
+    out_.nodes.resize(next + inner);
     uint32_t kids[W];
     for (int s = 0; s < count; ++s) kids[s] = children[s];
     for (int s = 0; s < count; ++s) {
@@ -97,13 +98,14 @@ class Collapser {
         if (!ref.ok()) return ref.status();
         node.child[s] = *ref;
       } else {
-        absl::StatusOr<uint32_t> child = Emit(kids[s], depth + 1);
-        if (!child.ok()) return child.status();
-        node.child[s] = *child;
+        node.child[s] = next++;
       }
     }
     out_.nodes[index] = node;
-    return index;
+    for (int s = 0; s < count; ++s)
+      if (!(node.child[s] & kWideLeafBit))
+        if (absl::Status st = Emit(kids[s], node.child[s], depth + 1); !st.ok()) return st;
+    return absl::OkStatus();
   }
 
  private:
@@ -112,7 +114,7 @@ class Collapser {
   void Walk(uint32_t b, uint32_t octant, const uint32_t* children, int count, uint32_t* word, int* k) {
     for (int s = 0; s < count; ++s)
       if (children[s] == b) {
-        *word |= static_cast<uint32_t>(s) << (3 * (*k)++);
+        *word |= static_cast<uint32_t>(s) << (WideNode<W>::kSlotBits * (*k)++);
         return;
       }
     const Node& n = bvh_.nodes[b];
@@ -169,8 +171,8 @@ absl::StatusOr<WideBvh<W>> CollapseBvh(const Bvh& bvh, Kernel kernel) {
   out.nodes.reserve(bvh.nodes.size() / (W - 1) + 1);
   out.packs.reserve(bvh.triangles.size() / 2 + 1);
   Collapser<W> c(bvh, kernel, out);
-  absl::StatusOr<uint32_t> root = c.Emit(0, 1);
-  if (!root.ok()) return root.status();
+  out.nodes.resize(1);
+  if (absl::Status s = c.Emit(0, 0, 1); !s.ok()) return s;
   out.nodes.shrink_to_fit();
   out.packs.shrink_to_fit();
   out.build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
@@ -184,8 +186,11 @@ absl::Status ValidateWide(const WideBvh<W>& wide, const Bvh& source, const Scene
   for (size_t i = 0; i < wide.nodes.size(); ++i) {
     const WideNode<W>& n = wide.nodes[i];
     if (n.count < 1 || n.count > W) return absl::InternalError(absl::StrCat("wide node ", i, ": ", int(n.count), " children"));
-    if (n.flags & WideNode<W>::kPerOctant) {
-      if (n.order + 8 > wide.orders.size()) return absl::InternalError(absl::StrCat("wide node ", i, ": order table index out of range"));
+    for (uint32_t oct = 0; oct < 8; ++oct) {  // each octant's order a permutation of the children
+      uint32_t word = 0, used = 0;
+      for (int b = 0; b < WideNode<W>::kOrderBytes; ++b) word |= uint32_t(n.orders[WideNode<W>::kOrderBytes * oct + b]) << (8 * b);
+      for (int k = 0; k < n.count; ++k) used |= 1u << ((word >> (WideNode<W>::kSlotBits * k)) & (W - 1));
+      if (used != (1u << n.count) - 1) return absl::InternalError(absl::StrCat("wide node ", i, ": octant ", oct, "'s order is no permutation"));
     }
     for (int s = 0; s < W; ++s) {
       uint32_t ref = n.child[s];

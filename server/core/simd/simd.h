@@ -40,7 +40,6 @@ template <int W>
 struct WideView {
   const WideNode<W>* nodes;
   const TrianglePack* packs;
-  const uint32_t* orders;
 };
 
 /// Called with each leaf's first pack, in visiting order (tests' leaf-order check).

@@ -243,45 +243,68 @@ struct RecordVisit {
   void Leaf(const TrianglePack*, uint32_t ref) { fn(ctx, LeafFirst(ref), LeafPacks(ref)); }
 };
 
-/// The any-hit skeleton: test every child box of a node at once, go on with the first hit
-/// child in the node's stored order and push the others behind it (last first), so that
-/// the children are reached in exactly the binary traversal's order. Nothing is sorted.
+/// One ray's any-hit traversal in progress.
+template <int W>
+struct RayState {
+  RayS r;
+  BoxTester<W> boxes;
+  uint32_t ref = 0;  ///< what the next step looks at (the root first)
+  int top = 0;
+  uint32_t* stack;
+  RayState(const Ray& ray, uint32_t* stack_memory) : r(ray), boxes(r), stack(stack_memory) {}
+};
+
+enum StepResult { kGoOn, kHit, kMiss };
+
+/// The any-hit skeleton, one step: a leaf's triangles, or a node's child boxes all at once.
+/// It goes on with the first hit child in the node's stored order and pushes the others
+/// behind it (last first), so that children are reached in exactly the binary traversal's
+/// order. Nothing is sorted.
+template <int W, class Visit>
+inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit& visit) {
+  if (s.ref & kWideLeafBit) {
+    visit.Leaf(t.packs, s.ref);
+    if (LeafOccludes(t.packs, s.ref, scene, s.r)) return kHit;
+  } else {
+    const WideNode<W>& n = t.nodes[s.ref];
+    visit.Node(n.count);
+    uint32_t mask = s.boxes.Mask(n, s.r, s.r.tmax, nullptr);
+    if (mask != 0) {
+      if ((mask & (mask - 1)) == 0) {  // one child hit: no order to keep
+        s.ref = n.child[__builtin_ctz(mask)];
+        return kGoOn;
+      }
+      uint32_t order;
+      if constexpr (W == 8) {
+        __builtin_memcpy(&order, n.orders + 3 * s.r.octant, 4);  // 3 bytes wanted; the 4th is in the node
+      } else {
+        order = n.orders[s.r.octant];
+      }
+      uint32_t hit[W];
+      int count = 0;
+      for (int k = 0; k < n.count; ++k) {
+        uint32_t slot = order & (W - 1);
+        order >>= WideNode<W>::kSlotBits;
+        hit[count] = n.child[slot];
+        count += (mask >> slot) & 1;
+      }
+      for (int k = count - 1; k > 0; --k) s.stack[s.top++] = hit[k];
+      s.ref = hit[0];
+      return kGoOn;
+    }
+  }
+  if (s.top == 0) return kMiss;
+  s.ref = s.stack[--s.top];
+  return kGoOn;
+}
+
 template <int W, class Visit>
 inline bool Occluded(WideView<W> t, const Scene& scene, const Ray& ray, Visit& visit) {
-  RayS r(ray);
-  BoxTester<W> boxes(r);
   uint32_t stack[kStackSize];
-  int top = 0;
-  uint32_t ref = 0;
+  RayState<W> s(ray, stack);
   for (;;) {
-    if (ref & kWideLeafBit) {
-      visit.Leaf(t.packs, ref);
-      if (LeafOccludes(t.packs, ref, scene, r)) return true;
-    } else {
-      const WideNode<W>& n = t.nodes[ref];
-      visit.Node(n.count);
-      uint32_t mask = boxes.Mask(n, r, r.tmax, nullptr);
-      if (mask != 0) {
-        if ((mask & (mask - 1)) == 0) {  // one child hit: no order to keep
-          ref = n.child[__builtin_ctz(mask)];
-          continue;
-        }
-        uint32_t order = (n.flags & WideNode<W>::kPerOctant) ? t.orders[n.order + r.octant] : n.order;
-        uint32_t hit[W];
-        int count = 0;
-        for (int k = 0; k < n.count; ++k) {
-          uint32_t slot = order & 7;
-          order >>= 3;
-          hit[count] = n.child[slot];
-          count += (mask >> slot) & 1;
-        }
-        for (int k = count - 1; k > 0; --k) stack[top++] = hit[k];
-        ref = hit[0];
-        continue;
-      }
-    }
-    if (top == 0) return false;
-    ref = stack[--top];
+    StepResult r = Step<W>(t, scene, s, visit);
+    if (r != kGoOn) return r == kHit;
   }
 }
 

@@ -1,0 +1,218 @@
+// srdh-bench-wide: the issue-8 benchmark. Per scene and view resolution, on the same shadow
+// rays and in one run: binary SAH (best fixed order), binary SRDH (16x16 ray set), wide SAH
+// and wide SRDH (4 and 8 wide), and Embree's rtcOccluded1/16/1M; one thread (and two);
+// memory per tree and build time of the wide trees. Medians of --repeats, interleaved so
+// that machine noise hits every variant alike. Prints markdown.
+#include <CLI/CLI.hpp>
+
+#include <algorithm>
+#include <cstdio>
+#include <filesystem>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "absl/strings/str_format.h"
+#include "bench_util.h"
+#include "core/bvh/sah_builder.h"
+#include "core/bvh/wide.h"
+#include "core/rays/shadow_rays.h"
+#include "core/scene/loaders.h"
+#include "core/simd/simd.h"
+#include "core/srdh/srdh_builder.h"
+#include "core/trace.h"
+#include "core/util/timer.h"
+
+namespace {
+
+using namespace srdh;
+using bench::Median;
+
+const char* kVariants[] = {"bin-sah", "bin-srdh", "w4-sah", "w8-sah", "w4-srdh", "w8-srdh", "e1", "e16", "e1m"};
+
+struct Row {
+  std::string name;
+  int res = 0;
+  size_t rays = 0, triangles = 0;
+  double occluded = 0;
+  std::string sah_kernel;
+  std::map<std::string, double> mrays;    // one thread
+  std::map<std::string, double> mrays2;   // two threads
+  std::map<std::string, double> mib;
+  std::map<std::string, double> build_ms;
+  double steps_sah = 0, steps_srdh = 0;  ///< binary steps per ray (the paper's measure)
+  WideCounters w8_sah, w8_srdh;          ///< wide work, totals
+};
+
+struct Trees {
+  Scene scene;
+  Bvh sah, srdh;
+  Kernel sah_kernel;
+  Wide4Bvh w4_sah, w4_srdh;
+  Wide8Bvh w8_sah, w8_srdh;
+  std::unique_ptr<EmbreeScene> embree;
+  double sah_ms = 0, srdh_ms = 0;
+};
+
+double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int threads, uint8_t* occ) {
+  TraceStats s;
+  TraceOptions o{.threads = threads};
+  if (v == "bin-sah") o.kernel = t.sah_kernel, s = TraceOccluded(t.sah, t.scene, rays, o, occ);
+  else if (v == "bin-srdh") o.kernel = Kernel::kStored, s = TraceOccluded(t.srdh, t.scene, rays, o, occ);
+  else if (v == "w4-sah") s = TraceOccluded(t.w4_sah, t.scene, rays, o, occ);
+  else if (v == "w8-sah") s = TraceOccluded(t.w8_sah, t.scene, rays, o, occ);
+  else if (v == "w4-srdh") s = TraceOccluded(t.w4_srdh, t.scene, rays, o, occ);
+  else if (v == "w8-srdh") s = TraceOccluded(t.w8_srdh, t.scene, rays, o, occ);
+  else if (v == "e1") s = TraceOccludedEmbree(*t.embree, rays, EmbreeVariant::kOccluded1, threads, occ);
+  else if (v == "e16") s = TraceOccludedEmbree(*t.embree, rays, EmbreeVariant::kOccluded16, threads, occ);
+  else s = TraceOccludedEmbree(*t.embree, rays, EmbreeVariant::kOccluded1M, threads, occ);
+  return s.rays / s.seconds / 1e6;
+}
+
+bool Prepare(const std::string& dir, Trees* t, View* view) {
+  absl::StatusOr<Scene> scene = LoadScene(dir);
+  if (!scene.ok()) return std::fprintf(stderr, "%s\n", std::string(scene.status().message()).c_str()), false;
+  t->scene = std::move(*scene);
+  absl::StatusOr<View> v = LoadView(dir + "/view.json");
+  if (!v.ok()) return std::fprintf(stderr, "%s\n", std::string(v.status().message()).c_str()), false;
+  *view = *v;
+  t->sah = *BuildSahBvh(t->scene, {}, &t->sah_ms);
+  // The SRDH tree from a 16x16 pre-render, as a renderer would give the service.
+  RaySet set;
+  set.rays = GenerateShadowRays(t->scene, t->sah, *view, {.resolution = 16, .seed = 7})->rays;
+  auto filtered = *EmbreeScene::Create(t->scene, {.robust = true, .context_filter = true});
+  set.hits = *AllHitsEmbree(*filtered, set.rays);
+  SrdhBuildOptions bo;
+  t->sah_kernel = bo.fallback_kernel = BestSahKernel(t->sah, t->scene, set.rays);
+  SrdhBuildStats st;
+  t->srdh = *BuildSrdhBvh(t->scene, set, bo, &st);
+  t->srdh_ms = st.build_ms;
+  t->w4_sah = *CollapseBvh<4>(t->sah, t->sah_kernel);
+  t->w8_sah = *CollapseBvh<8>(t->sah, t->sah_kernel);
+  t->w4_srdh = *CollapseBvh<4>(t->srdh, Kernel::kStored);
+  t->w8_srdh = *CollapseBvh<8>(t->srdh, Kernel::kStored);
+  t->embree = *EmbreeScene::Create(t->scene);
+  return true;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"srdh-bench-wide: wide and binary trees (SAH best order, SRDH from a 16x16 ray set) against\n"
+               "Embree's rtcOccluded1/16/1M on the same view shadow rays, one and two threads, with memory\n"
+               "and build times. Every scene directory with a view.json under --scenes. Prints markdown."};
+  std::vector<std::string> scene_roots;
+  std::string only, simd = "auto";
+  std::vector<int> resolutions = {256, 1024};
+  int repeats = 5;
+  bool two_threads = true;
+  app.add_option("--scenes", scene_roots, "directories of scene directories")->required();
+  app.add_option("--only", only, "one scene directory name");
+  app.add_option("--res", resolutions, "view resolutions")->capture_default_str();
+  app.add_option("--repeats", repeats, "timed runs per figure (the median is reported)")->capture_default_str();
+  app.add_option("--simd", simd, "SIMD path of the wide kernels: auto, sse2, avx2, avx512")->capture_default_str();
+  app.add_flag("!--no-two-threads", two_threads, "skip the two-thread column");
+  CLI11_PARSE(app, argc, argv);
+  if (absl::Status s = ForceSimdPath(simd); !s.ok()) return std::fprintf(stderr, "srdh-bench-wide: %s\n", std::string(s.message()).c_str()), 2;
+  std::vector<std::string> dirs;
+  for (const std::string& root : scene_roots)
+    for (const auto& e : std::filesystem::directory_iterator(root))
+      if (e.is_directory() && std::filesystem::exists(e.path() / "view.json") && (only.empty() || e.path().filename() == only))
+        dirs.push_back(e.path().string());
+  std::sort(dirs.begin(), dirs.end(), [](const std::string& a, const std::string& b) {
+    return std::filesystem::path(a).filename() < std::filesystem::path(b).filename();
+  });
+  std::fprintf(stderr, "srdh-bench-wide: %s\n", SimdSummary().c_str());
+  std::vector<Row> rows;
+  for (const std::string& d : dirs) {
+    std::string name = std::filesystem::path(d).filename().string();
+    std::fprintf(stderr, "srdh-bench-wide: %s: building\n", name.c_str());
+    Trees t;
+    View view;
+    if (!Prepare(d, &t, &view)) continue;
+    for (int res : resolutions) {
+      Row row;
+      row.name = name;
+      row.res = res;
+      row.triangles = t.scene.TriangleCount();
+      row.sah_kernel = std::string(KernelName(t.sah_kernel));
+      ShadowRaySet set = *GenerateShadowRays(t.scene, t.sah, view, {.resolution = res});
+      row.rays = set.rays.size();
+      std::vector<uint8_t> occ(set.rays.size()), ref(set.rays.size());
+      Time(t, "e1m", set.rays, 1, ref.data());
+      for (uint8_t o : ref) row.occluded += o;
+      row.occluded /= std::max<size_t>(1, ref.size());
+      std::fprintf(stderr, "srdh-bench-wide: %s %dx%d: %zu rays\n", name.c_str(), res, res, set.rays.size());
+      for (int threads : two_threads ? std::vector<int>{1, 2} : std::vector<int>{1}) {
+        std::map<std::string, std::vector<double>> runs;
+        for (int i = 0; i < repeats; ++i)
+          for (const char* v : kVariants) {
+            runs[v].push_back(Time(t, v, set.rays, threads, occ.data()));
+            if (occ != ref) {
+              size_t differ = 0;
+              for (size_t k = 0; k < occ.size(); ++k) differ += occ[k] != ref[k];
+              if (differ > occ.size() / 1000) std::fprintf(stderr, "srdh-bench-wide: %s %s: %zu answers differ from rtcOccluded1M\n", name.c_str(), v, differ);
+            }
+          }
+        for (auto& [v, r] : runs) (threads == 1 ? row.mrays : row.mrays2)[v] = Median(r);
+      }
+      {
+        TraceStats a = TraceOccluded(t.sah, t.scene, set.rays, {.kernel = t.sah_kernel}, occ.data());
+        TraceStats b = TraceOccluded(t.srdh, t.scene, set.rays, {.kernel = Kernel::kStored}, occ.data());
+        row.steps_sah = double(a.counters.traversal_steps) / row.rays;
+        row.steps_srdh = double(b.counters.traversal_steps) / row.rays;
+        TraceOccluded(t.w8_sah, t.scene, set.rays, {}, occ.data(), &row.w8_sah);
+        TraceOccluded(t.w8_srdh, t.scene, set.rays, {}, occ.data(), &row.w8_srdh);
+      }
+      row.mib = {{"bin-sah", t.sah.MemoryBytes() / 1048576.0}, {"bin-srdh", t.srdh.MemoryBytes() / 1048576.0},
+                 {"w4-sah", t.w4_sah.MemoryBytes() / 1048576.0}, {"w8-sah", t.w8_sah.MemoryBytes() / 1048576.0},
+                 {"w4-srdh", t.w4_srdh.MemoryBytes() / 1048576.0}, {"w8-srdh", t.w8_srdh.MemoryBytes() / 1048576.0}};
+      row.build_ms = {{"sah", t.sah_ms}, {"srdh", t.srdh_ms}, {"w4-sah", t.w4_sah.build_ms}, {"w8-sah", t.w8_sah.build_ms},
+                      {"w4-srdh", t.w4_srdh.build_ms}, {"w8-srdh", t.w8_srdh.build_ms}};
+      rows.push_back(row);
+    }
+  }
+  std::printf("SIMD path: %s\n\n", SimdSummary().c_str());
+  std::printf("### One thread, M rays/s (medians of %d) and ratio to rtcOccluded1M\n\n", repeats);
+  std::printf("| scene | res | rays | occluded | SAH order | binary SAH | binary SRDH | wide4 SAH | wide8 SAH | wide4 SRDH | wide8 SRDH | rtcOccluded1 | rtcOccluded16 | rtcOccluded1M | binary SAH / 1M | binary SRDH / 1M | wide8 SAH / 1M | wide4 SRDH / 1M | wide8 SRDH / 1M | best ours / 1M |\n");
+  std::printf("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+  for (const Row& r : rows) {
+    const auto& m = r.mrays;
+    double e = m.at("e1m");
+    double best = std::max({m.at("w4-sah"), m.at("w8-sah"), m.at("w4-srdh"), m.at("w8-srdh")});
+    std::printf("| %s | %d | %zu | %.1f%% | %s | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f |\n",
+                r.name.c_str(), r.res, r.rays, 100 * r.occluded, r.sah_kernel.c_str(), m.at("bin-sah"), m.at("bin-srdh"),
+                m.at("w4-sah"), m.at("w8-sah"), m.at("w4-srdh"), m.at("w8-srdh"), m.at("e1"), m.at("e16"), e,
+                m.at("bin-sah") / e, m.at("bin-srdh") / e, m.at("w8-sah") / e, m.at("w4-srdh") / e, m.at("w8-srdh") / e, best / e);
+  }
+  if (two_threads) {
+    std::printf("\n### Two threads, M rays/s (medians of %d)\n\n", repeats);
+    std::printf("| scene | res | wide8 SAH | wide4 SRDH | wide8 SRDH | rtcOccluded1M | wide8 SRDH / 1M | best ours / 1M |\n|---|---:|---:|---:|---:|---:|---:|---:|\n");
+    for (const Row& r : rows) {
+      const auto& m = r.mrays2;
+      double best = std::max({m.at("w4-sah"), m.at("w8-sah"), m.at("w4-srdh"), m.at("w8-srdh")});
+      std::printf("| %s | %d | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f |\n", r.name.c_str(), r.res, m.at("w8-sah"), m.at("w4-srdh"),
+                  m.at("w8-srdh"), m.at("e1m"), m.at("w8-srdh") / m.at("e1m"), best / m.at("e1m"));
+    }
+  }
+  std::printf("\n### Work per ray (exact counts; binary steps are the paper's measure)\n\n");
+  std::printf("| scene | res | binary SAH steps | binary SRDH steps | wide8 SAH nodes | wide8 SAH boxes | wide8 SAH leaves | wide8 SAH triangles | wide8 SRDH nodes | wide8 SRDH boxes | wide8 SRDH leaves | wide8 SRDH triangles |\n");
+  std::printf("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+  for (const Row& r : rows) {
+    double n = std::max<size_t>(1, r.rays);
+    std::printf("| %s | %d | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f |\n", r.name.c_str(), r.res, r.steps_sah, r.steps_srdh,
+                r.w8_sah.nodes_visited / n, r.w8_sah.boxes_tested / n, r.w8_sah.leaves_visited / n, r.w8_sah.triangles_tested / n,
+                r.w8_srdh.nodes_visited / n, r.w8_srdh.boxes_tested / n, r.w8_srdh.leaves_visited / n, r.w8_srdh.triangles_tested / n);
+  }
+  std::printf("\n### Memory (MiB) and build time (ms)\n\n");
+  std::printf("| scene | triangles | binary SAH MiB | binary SRDH MiB | wide4 SAH MiB | wide8 SAH MiB | wide4 SRDH MiB | wide8 SRDH MiB | SAH build | SRDH 16x16 build | wide4 collapse | wide8 collapse | wide8 SRDH total / SAH build |\n");
+  std::printf("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+  for (const Row& r : rows) {
+    if (r.res != resolutions.front()) continue;
+    const auto& b = r.build_ms;
+    std::printf("| %s | %zu | %.1f | %.1f | %.1f | %.1f | %.1f | %.1f | %.1f | %.1f | %.2f | %.2f | %.2fx |\n", r.name.c_str(), r.triangles,
+                r.mib.at("bin-sah"), r.mib.at("bin-srdh"), r.mib.at("w4-sah"), r.mib.at("w8-sah"), r.mib.at("w4-srdh"), r.mib.at("w8-srdh"),
+                b.at("sah"), b.at("srdh"), b.at("w4-srdh"), b.at("w8-srdh"), (b.at("srdh") + b.at("w8-srdh")) / b.at("sah"));
+  }
+  return 0;
+}
