@@ -25,39 +25,12 @@ std::optional<Kernel> ParseKernel(std::string_view name) {
 
 Hit Intersect(const Bvh& bvh, const Scene& scene, const Ray& ray, TraversalCounters& counters) {
   RayPrecomp r(ray);
-  uint32_t stack[kMaxTreeDepth + 2];
-  int top = 0;
-  stack[top++] = 0;
-  Hit best;
-  float t_best = ray.tmax;
-  TraversalCounters c;
-  while (top > 0) {
-    uint32_t index = stack[--top];
-    const Node& node = bvh.nodes[index];
-    ++c.traversal_steps;
-    float t_entry;
-    if (!IntersectBox(node, r, t_best, &t_entry)) continue;
-    if (node.IsLeaf()) {
-      ++c.leaves_visited;
-      for (uint32_t i = node.offset; i < node.offset + node.count; ++i) {
-        const LeafTriangle& tri = bvh.triangles[i];
-        ++c.triangles_tested;
-        float t, u, v;
-        if (IntersectTriangle(tri, r, t_best, &t, &u, &v) &&
-            (!tri.AlphaTested() || scene.AlphaPasses(tri.SceneId(), u, v))) {
-          t_best = t;
-          best = {t, tri.SceneId(), u, v};
-        }
-      }
-      continue;
-    }
-    bool left_near = r.dir_neg[node.axis] == 0;
-    uint32_t left = index + 1, right = node.offset;
-    stack[top++] = left_near ? right : left;
-    stack[top++] = left_near ? left : right;
-  }
-  counters += c;
-  return best;
+  ClosestHitLeaf leaf{bvh, scene, ray.tmax, Hit{}};
+  FrontToBackKernel near_first;
+  CountingVisit visit;
+  Traverse(bvh, r, near_first, leaf, visit);
+  counters += visit.c;
+  return leaf.best;
 }
 
 }  // namespace srdh

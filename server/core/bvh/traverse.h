@@ -42,13 +42,17 @@ struct CountingVisit {
   void Triangle() { ++c.triangles_tested; }
 };
 
-/// Whether the ray hits any triangle in [tmin, tmax] that its alpha mask does not cut away.
-/// This is the paper's generalized kernel traversal: a node's box is tested when the node
-/// is popped, and the second child is reached only if the first child's subtree had no
-/// hit, so the step count follows the SRDH cost model exactly.
-template <class KernelT, class Visit>
-bool OccludedVisit(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kernel, Visit& visit) {
-  RayPrecomp r(ray);
+/// The binary traversal skeleton, which every binary traversal uses: a stack loop over the
+/// flat nodes, parameterised by
+///  - the child-order policy (`kernel.LeftFirst(node, ray)`),
+///  - the leaf action (`leaf(node, ray, visit)` tests the leaf's triangles and returns true
+///    to stop; `leaf.TMax()` is the far end boxes are tested against, which a closest-hit
+///    action shrinks),
+///  - the visitor (counters, the leaf-order record, or nothing).
+/// A node's box is tested when it is popped, and the second child is reached only after the
+/// first child's subtree, so the step count follows the SRDH cost model exactly.
+template <class KernelT, class LeafAction, class Visit>
+bool Traverse(const Bvh& bvh, const RayPrecomp& r, KernelT& kernel, LeafAction& leaf, Visit& visit) {
   uint32_t stack[kMaxTreeDepth + 2];
   int top = 0;
   stack[top++] = 0;
@@ -58,17 +62,10 @@ bool OccludedVisit(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& 
     const Node& node = nodes[index];
     visit.Step();
     float t_entry;
-    if (!IntersectBox(node, r, r.tmax, &t_entry)) continue;
+    if (!IntersectBox(node, r, leaf.TMax(), &t_entry)) continue;
     if (node.IsLeaf()) {
       visit.Leaf(node);
-      const LeafTriangle* tri = bvh.triangles.data() + node.offset;
-      for (uint32_t i = 0; i < node.count; ++i) {
-        visit.Triangle();
-        float t, u, v;
-        if (IntersectTriangle(tri[i], r, r.tmax, &t, &u, &v) &&
-            (!tri[i].AlphaTested() || scene.AlphaPasses(tri[i].SceneId(), u, v)))
-          return true;
-      }
+      if (leaf(node, r, visit)) return true;
       continue;
     }
     bool left_first = kernel.LeftFirst(node, r);
@@ -77,6 +74,78 @@ bool OccludedVisit(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& 
     stack[top++] = left_first ? left : right;
   }
   return false;
+}
+
+/// Leaf action of the any-hit traversal: stop at the first triangle the alpha mask keeps.
+struct AnyHitLeaf {
+  const Bvh& bvh;
+  const Scene& scene;
+  float t_max;
+  float TMax() const { return t_max; }
+  template <class Visit>
+  bool operator()(const Node& node, const RayPrecomp& r, Visit& visit) const {
+    const LeafTriangle* tri = bvh.triangles.data() + node.offset;
+    for (uint32_t i = 0; i < node.count; ++i) {
+      visit.Triangle();
+      float t, u, v;
+      if (IntersectTriangle(tri[i], r, t_max, &t, &u, &v) &&
+          (!tri[i].AlphaTested() || scene.AlphaPasses(tri[i].SceneId(), u, v)))
+        return true;
+    }
+    return false;
+  }
+};
+
+/// Leaf action of the all-hits traversal: every hit the alpha mask keeps, no early exit.
+template <class Fn>
+struct AllHitsLeaf {
+  const Bvh& bvh;
+  const Scene& scene;
+  Fn& fn;
+  float t_max;
+  float TMax() const { return t_max; }
+  template <class Visit>
+  bool operator()(const Node& node, const RayPrecomp& r, Visit&) const {
+    for (uint32_t i = node.offset; i < node.offset + node.count; ++i) {
+      const LeafTriangle& tri = bvh.triangles[i];
+      float t, u, v;
+      if (IntersectTriangle(tri, r, t_max, &t, &u, &v) && (!tri.AlphaTested() || scene.AlphaPasses(tri.SceneId(), u, v)))
+        fn(tri.SceneId());
+    }
+    return false;
+  }
+};
+
+/// Leaf action of the closest-hit traversal: keep the nearest hit, and test later boxes
+/// against it. Ties take the later triangle in leaf order.
+struct ClosestHitLeaf {
+  const Bvh& bvh;
+  const Scene& scene;
+  float t_best;
+  Hit best;
+  float TMax() const { return t_best; }
+  template <class Visit>
+  bool operator()(const Node& node, const RayPrecomp& r, Visit& visit) {
+    for (uint32_t i = node.offset; i < node.offset + node.count; ++i) {
+      const LeafTriangle& tri = bvh.triangles[i];
+      visit.Triangle();
+      float t, u, v;
+      if (IntersectTriangle(tri, r, t_best, &t, &u, &v) && (!tri.AlphaTested() || scene.AlphaPasses(tri.SceneId(), u, v))) {
+        t_best = t;
+        best = {t, tri.SceneId(), u, v};
+      }
+    }
+    return false;
+  }
+};
+
+/// Whether the ray hits any triangle in [tmin, tmax] that its alpha mask does not cut away:
+/// the paper's generalized kernel traversal.
+template <class KernelT, class Visit>
+bool OccludedVisit(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kernel, Visit& visit) {
+  RayPrecomp r(ray);
+  AnyHitLeaf leaf{bvh, scene, r.tmax};
+  return Traverse(bvh, r, kernel, leaf, visit);
 }
 
 /// The counted any-hit traversal (the paper's step count).
@@ -95,27 +164,10 @@ bool Occluded(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kerne
 template <class Fn>
 void ForEachHit(const Bvh& bvh, const Scene& scene, const Ray& ray, Fn&& fn) {
   RayPrecomp r(ray);
-  uint32_t stack[kMaxTreeDepth + 2];
-  int top = 0;
-  stack[top++] = 0;
-  while (top > 0) {
-    uint32_t index = stack[--top];
-    const Node& node = bvh.nodes[index];
-    float t_entry;
-    if (!IntersectBox(node, r, r.tmax, &t_entry)) continue;
-    if (!node.IsLeaf()) {
-      stack[top++] = node.offset;
-      stack[top++] = index + 1;
-      continue;
-    }
-    for (uint32_t i = node.offset; i < node.offset + node.count; ++i) {
-      const LeafTriangle& tri = bvh.triangles[i];
-      float t, u, v;
-      if (IntersectTriangle(tri, r, r.tmax, &t, &u, &v) &&
-          (!tri.AlphaTested() || scene.AlphaPasses(tri.SceneId(), u, v)))
-        fn(tri.SceneId());
-    }
-  }
+  AllHitsLeaf<Fn> leaf{bvh, scene, fn, r.tmax};
+  LeftFirstKernel kernel;
+  NoTraversalVisit none;
+  Traverse(bvh, r, kernel, leaf, none);
 }
 
 /// The nearest hit in [tmin, tmax], alpha honoured; front-to-back, and a popped node whose
