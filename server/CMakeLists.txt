@@ -46,6 +46,7 @@ add_library(srdh_service STATIC
   service/scene_store.cc
   service/srdh_service.cc
   service/stats.cc
+  service/query_engine.cc
 )
 target_include_directories(srdh_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(srdh_service PUBLIC srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core)

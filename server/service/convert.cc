@@ -1,4 +1,5 @@
 #include "service/convert.h"
+#include "service/query_engine.h"
 
 #include <filesystem>
 
@@ -55,14 +56,7 @@ std::optional<Kernel> ToKernel(v1::Kernel k) {
   }
 }
 
-const char* TreeName(v1::Tree t) {
-  switch (t) {
-    case v1::TREE_SRDH: return "srdh";
-    case v1::TREE_SAH: return "sah";
-    case v1::TREE_EMBREE: return "embree";
-    default: return "auto";
-  }
-}
+const char* TreeName(v1::Tree t) { return TreeIdName(static_cast<TreeId>(t)); }
 
 void FillSceneInfo(const SceneEntry& e, v1::SceneInfo* out) {
   std::shared_ptr<const SceneSnapshot> s = e.Snapshot();
@@ -83,4 +77,10 @@ void FillSceneInfo(const SceneEntry& e, v1::SceneInfo* out) {
   for (const std::string& w : e.warnings) out->add_warnings(w);
 }
 
+}  // namespace srdh::service
+
+namespace srdh::service {
+static_assert(static_cast<int>(TreeId::kAuto) == v1::TREE_AUTO && static_cast<int>(TreeId::kSrdh) == v1::TREE_SRDH &&
+                  static_cast<int>(TreeId::kSah) == v1::TREE_SAH && static_cast<int>(TreeId::kEmbree) == v1::TREE_EMBREE,
+              "TreeId mirrors srdh.v1.Tree");
 }  // namespace srdh::service

@@ -2,7 +2,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
-#include "srdh/v1/srdh.pb.h"
+#include "service/query_engine.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
 #include "core/util/timer.h"
@@ -136,45 +136,6 @@ void RebuildManager::WorkerLoop() {
     }
     entry->AddRebuildRecord(rec);
   }
-}
-
-void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
-  // An even sample of the ray set, one thread, best of 5 runs per tree: what TREE_AUTO
-  // serves is chosen by measured time, not by steps.
-  constexpr size_t kSample = 16384;
-  std::vector<Ray> sample;
-  size_t stride = std::max<size_t>(1, rays.size() / kSample);
-  for (size_t i = 0; i < rays.size() && sample.size() < kSample; i += stride) sample.push_back(rays[i]);
-  snap.timings.clear();
-  if (sample.empty()) {
-    snap.auto_tree = v1::TREE_EMBREE;
-    snap.auto_reason = "the ray set is empty: Embree answers until a rebuild has rays to time the trees on";
-    return;
-  }
-  std::vector<uint8_t> occ(sample.size());
-  auto best_rate = [&](auto&& run) {
-    double best = 0;
-    for (int i = 0; i < 5; ++i) {
-      TraceStats st = run();
-      if (st.seconds > 0) best = std::max(best, st.rays / st.seconds);
-    }
-    return best;
-  };
-  TraceOptions one{.threads = 1};
-  std::string layout(LayoutName(snap.srdh_wide->layout));
-  snap.timings.push_back({"srdh", layout, best_rate([&] { return snap.srdh_wide->Occluded(*snap.scene, sample, one, occ.data()); }), sample.size()});
-  snap.timings.push_back({"sah", std::string(LayoutName(snap.sah_wide->layout)),
-                          best_rate([&] { return snap.sah_wide->Occluded(*snap.scene, sample, one, occ.data()); }), sample.size()});
-  snap.timings.push_back({"embree", "", best_rate([&] { return TraceOccludedEmbree(*snap.embree, sample, EmbreeVariant::kOccluded1M, 1, occ.data()); }), sample.size()});
-  const TreeTiming* best = &snap.timings[0];
-  for (const TreeTiming& t : snap.timings)
-    if (t.rays_per_second > best->rays_per_second) best = &t;
-  snap.auto_tree = best->tree == "srdh" ? v1::TREE_SRDH : best->tree == "sah" ? v1::TREE_SAH : v1::TREE_EMBREE;
-  std::string others;
-  for (const TreeTiming& t : snap.timings)
-    if (&t != best) absl::StrAppend(&others, others.empty() ? "" : ", ", t.tree, " ", absl::StrFormat("%.2f", t.rays_per_second / 1e6));
-  snap.auto_reason = absl::StrFormat("fastest on %zu rays of the ray set, one thread: %s%s %.2f Mrays/s (%s)", sample.size(),
-                                     best->tree, best->layout.empty() ? "" : " " + best->layout, best->rays_per_second / 1e6, others);
 }
 
 void RebuildManager::Run(Job& job) {

@@ -41,10 +41,6 @@ struct RebuildOptions {
 /// Finished jobs kept for WatchRebuild; older ones are forgotten (NOT_FOUND).
 inline constexpr size_t kJobsKept = 256;
 
-/// Times the snapshot's wide SRDH, wide SAH and Embree trees on an even sample of `rays`
-/// (one thread, best of 5) and sets auto_tree, auto_reason and timings to the fastest.
-void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays);
-
 class RebuildManager {
  public:
   RebuildManager(SceneStore& store, RebuildOptions options);

@@ -1,4 +1,5 @@
 #include "service/scene_store.h"
+#include "service/query_engine.h"
 
 #include <dirent.h>
 #include <malloc.h>
@@ -406,11 +407,7 @@ uint64_t EstimateFirstSnapshotBytes(const Scene& scene) {
 }
 
 uint64_t SnapshotBytes(const SceneSnapshot& s) {
-  uint64_t b = s.scene->MemoryBytes() + s.sah->MemoryBytes() * 2;  // ours + Embree's (about as big)
-  if (s.srdh) b += s.srdh->MemoryBytes();
-  if (s.sah_wide) b += s.sah_wide->MemoryBytes();
-  if (s.srdh_wide) b += s.srdh_wide->MemoryBytes();
-  return b;
+  return s.scene->MemoryBytes() + TreeBytes(s);
 }
 
 uint64_t SceneStore::MemoryInUse() const {

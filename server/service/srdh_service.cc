@@ -8,6 +8,8 @@
 #include "core/embree/device.h"
 #include "core/trace.h"
 #include "service/convert.h"
+#include "service/query_engine.h"
+#include <algorithm>
 
 namespace srdh::service {
 namespace {
@@ -109,63 +111,32 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call
-  v1::Tree tree = req.tree();
-  if (tree == v1::TREE_AUTO) {
-    tree = static_cast<v1::Tree>(snap->auto_tree);
-    // Steps are counted on our trees only: AUTO with want_steps is the best of those.
-    if (req.want_steps() && tree == v1::TREE_EMBREE) tree = snap->srdh ? v1::TREE_SRDH : v1::TREE_SAH;
-  }
-  if (tree == v1::TREE_SRDH && !snap->srdh)
-    return absl::FailedPreconditionError(absl::StrCat("scene ", req.scene_id(), " has no SRDH tree yet (SubmitRays, then Rebuild)"));
-  std::optional<Kernel> kernel = req.tree() == v1::TREE_AUTO ? std::optional<Kernel>(snap->sah_kernel) : ToKernel(req.kernel());
-  if (!kernel) return absl::InvalidArgumentError(absl::StrCat("kernel: unknown value ", static_cast<int>(req.kernel())));
-  if (tree != v1::TREE_SAH && tree != v1::TREE_SRDH && tree != v1::TREE_EMBREE)
-    return absl::InvalidArgumentError(absl::StrCat("tree: unknown value ", static_cast<int>(req.tree())));
-  if (req.want_steps() && tree == v1::TREE_EMBREE) return absl::InvalidArgumentError("want_steps: Embree's traversal is not counted");
   if (!(req.sample_fraction() >= 0 && req.sample_fraction() <= 1))  // NaN fails both
     return absl::InvalidArgumentError(absl::StrCat("sample_fraction: ", req.sample_fraction(), " is not in [0, 1]"));
-  // Layout: wide unless the paper's step counts are asked for, or the SAH order asked for is
-  // not the one the wide SAH tree keeps.
-  v1::Layout layout = req.layout();
-  if (layout != v1::LAYOUT_DEFAULT && layout != v1::LAYOUT_BINARY && layout != v1::LAYOUT_WIDE)
-    return absl::InvalidArgumentError(absl::StrCat("layout: unknown value ", static_cast<int>(layout)));
-  if (layout == v1::LAYOUT_WIDE && req.want_steps())
-    return absl::InvalidArgumentError("want_steps counts the binary traversal's steps; ask for layout binary (or default)");
-  if (layout == v1::LAYOUT_WIDE && tree == v1::TREE_SAH && *kernel != snap->sah_kernel)
-    return absl::InvalidArgumentError(absl::StrCat("layout wide: the wide SAH tree keeps the order ", std::string(KernelName(snap->sah_kernel)),
-                                                   "; kernel ", std::string(KernelName(*kernel)), " needs layout binary"));
-  if (layout == v1::LAYOUT_DEFAULT)
-    layout = req.want_steps() || (tree == v1::TREE_SAH && *kernel != snap->sah_kernel) ? v1::LAYOUT_BINARY : v1::LAYOUT_WIDE;
-  if (tree == v1::TREE_EMBREE) layout = v1::LAYOUT_DEFAULT;
-  int threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
-  std::vector<uint8_t> occ(rays->size());
-  std::vector<uint32_t> steps(req.want_steps() ? rays->size() : 0);
-  TraceStats st;
-  TreeCounters* counters = tree == v1::TREE_EMBREE ? &snap->stats->embree : tree == v1::TREE_SRDH ? &snap->stats->srdh : &snap->stats->sah;
-  // Large batches go in chunks, so that a cancelled call or a passed deadline stops between them.
-  constexpr size_t kChunk = 65536;
-  for (size_t b = 0; b < rays->size(); b += kChunk) {
-    if (b > 0) {
-      if (absl::Status c = Cancelled(ctx); !c.ok()) return c;
-    }
-    std::span<const Ray> part = std::span<const Ray>(*rays).subspan(b, std::min(kChunk, rays->size() - b));
-    TraceStats p;
-    if (tree == v1::TREE_EMBREE) {
-      p = TraceOccludedEmbree(*snap->embree, part, EmbreeVariant::kOccluded1M, threads, occ.data() + b);
-    } else if (layout == v1::LAYOUT_WIDE) {
-      const WideTree& wide = tree == v1::TREE_SRDH ? *snap->srdh_wide : *snap->sah_wide;
-      p = wide.Occluded(*snap->scene, part, {.threads = threads}, occ.data() + b);
-    } else {
-      const Bvh& bvh = tree == v1::TREE_SRDH ? *snap->srdh : *snap->sah;
-      TraceOptions to{.kernel = tree == v1::TREE_SRDH ? Kernel::kStored : *kernel, .seed = req.batch() + 1, .threads = threads};
-      p = TraceOccluded(bvh, *snap->scene, part, to, occ.data() + b, steps.empty() ? nullptr : steps.data() + b);
-    }
-    st.rays += p.rays;
-    st.occluded += p.occluded;
-    st.counters += p.counters;
-    st.seconds += p.seconds;
+  QueryOptions o;
+  o.scene_id = req.scene_id();
+  o.tree = static_cast<TreeId>(req.tree());
+  if (req.tree() != v1::TREE_AUTO) {
+    o.kernel = ToKernel(req.kernel());
+    if (!o.kernel) return absl::InvalidArgumentError(absl::StrCat("kernel: unknown value ", static_cast<int>(req.kernel())));
   }
-  if (absl::Status c = Cancelled(ctx); !c.ok()) return c;
+  switch (req.layout()) {
+    case v1::LAYOUT_DEFAULT: break;
+    case v1::LAYOUT_BINARY: o.layout = KindLayout::kBinary; break;
+    case v1::LAYOUT_WIDE: o.layout = KindLayout::kWide; break;
+    default: return absl::InvalidArgumentError(absl::StrCat("layout: unknown value ", static_cast<int>(req.layout())));
+  }
+  o.want_steps = req.want_steps();
+  o.seed = req.batch() + 1;
+  o.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
+  o.cancelled = [ctx] { return ctx && ctx->IsCancelled(); };
+  absl::StatusOr<QueryResult> r = srdh::service::AnswerOccluded(*snap, *rays, o, t0);
+  if (!r.ok()) return r.status();
+  const std::vector<uint8_t>& occ = r->occluded;
+  const std::vector<uint32_t>& steps = r->steps;
+  const TraceStats& st = r->stats;
+  v1::Tree tree = static_cast<v1::Tree>(r->kind->tree);
+  v1::Layout layout = r->kind->layout == KindLayout::kBinary ? v1::LAYOUT_BINARY : r->kind->layout == KindLayout::kWide ? v1::LAYOUT_WIDE : v1::LAYOUT_DEFAULT;
   out->set_occluded(PackBits(occ));
   out->set_batch(req.batch());
   out->set_ray_count(static_cast<uint32_t>(rays->size()));
@@ -175,8 +146,6 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   out->set_version(snap->version);
   out->set_tree(tree);
   out->set_layout(layout);
-  counters->Record(st.rays, st.occluded, st.counters.traversal_steps,
-                   std::chrono::duration_cast<std::chrono::nanoseconds>(Clock::now() - t0).count(), layout == v1::LAYOUT_BINARY);
   double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
   if (fraction > 0 && !rays->empty()) {
     // Clamped before the cast: a fraction of 1e-37 made 1/f overflow size_t (found by fuzz_rpc).
@@ -325,7 +294,12 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
     v1::SceneStats* ss = out->add_scenes();
     ss->set_scene_id(e->id());
     for (const auto& vs : e->History()) {
-      for (auto [name, c] : {std::pair{"sah", &vs->sah}, std::pair{"srdh", &vs->srdh}, std::pair{"embree", &vs->embree}}) {
+      std::vector<std::pair<const char*, const TreeCounters*>> trees;  // one entry per tree, in the registry's order
+      for (const TreeKind& k : TreeKinds()) {
+        const TreeCounters* c = &((*vs).*(k.counters));
+        if (std::none_of(trees.begin(), trees.end(), [&](const auto& t) { return t.second == c; })) trees.push_back({TreeIdName(k.tree), c});
+      }
+      for (auto [name, c] : trees) {
         uint64_t q = c->queries.load();
         if (q == 0) continue;
         v1::TreeStats* t = ss->add_trees();

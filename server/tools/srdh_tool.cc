@@ -18,6 +18,7 @@ int main(int argc, char** argv) {
       "  srdh-tool trace build/bundled-scenes/room --rays room.rays --tree srdh --train room16.rays --out room.occ\n"
       "Ray files hold 32-byte records (ox oy oz tmin dx dy dz tmax, float32 LE); .occ files one byte per ray."};
   app.require_subcommand(1);
+  app.fallthrough();  // --simd, --threads, -q also after the command
   CommonOptions common;
   app.add_flag("--spatial-splits", common.spatial_splits,
                "build the SAH tree with Embree's spatial-split (HIGH quality) builder");

@@ -119,13 +119,16 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
                                                        : ParseLayout(o.layout);
   if (!layout) return absl::InvalidArgumentError(absl::StrCat("unknown layout '", o.layout, "' (binary, wide4, wide8, default)"));
   (*j)["layout"] = std::string(LayoutName(*layout));
-  if (*layout == Layout::kBinary) {
-    Note(c, absl::StrFormat("tracing %zu rays, binary layout, kernel %s", rays.size(), KernelName(kernel)));
-    TraceStats stats = TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads}, occ);
+  auto binary_counts = [&](const TraceStats& stats) {
     (*j)["traversal_steps"] = stats.counters.traversal_steps;
     (*j)["steps_per_ray"] = rays.empty() ? 0.0 : double(stats.counters.traversal_steps) / rays.size();
     (*j)["leaves_visited"] = stats.counters.leaves_visited;
     (*j)["triangles_tested"] = stats.counters.triangles_tested;
+  };
+  if (*layout == Layout::kBinary) {
+    Note(c, absl::StrFormat("tracing %zu rays, binary layout, kernel %s", rays.size(), KernelName(kernel)));
+    TraceStats stats = TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads}, occ);
+    binary_counts(stats);
     return stats;
   }
   absl::StatusOr<WideTree> wide = WideTree::Build(bvh, kernel, *layout);
@@ -138,7 +141,9 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
   WideCounters w;
   wide->Occluded(scene, rays, {.threads = c.threads}, again.data(), &w);
   double n = std::max<size_t>(1, rays.size());
-  (*j)["traversal_steps"] = nullptr;  // the binary measure; see wide
+  // The paper's measure stays the binary traversal's steps, from an untimed counted pass on
+  // the binary tree the wide one was collapsed from (same order, same leaves).
+  binary_counts(TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads}, again.data()));
   (*j)["wide"] = {{"nodes_visited", w.nodes_visited}, {"boxes_tested", w.boxes_tested}, {"leaves_visited", w.leaves_visited},
                   {"triangles_tested", w.triangles_tested}, {"nodes_per_ray", w.nodes_visited / n},
                   {"boxes_per_ray", w.boxes_tested / n}, {"bytes", wide->MemoryBytes()}, {"collapse_ms", wide->BuildMs()},
@@ -269,10 +274,8 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
   std::printf("%llu rays, %llu occluded (%.1f%%), %.3f s, %.2f Mrays/s", (unsigned long long)stats.rays,
               (unsigned long long)stats.occluded, stats.rays ? 100.0 * stats.occluded / stats.rays : 0.0,
               stats.seconds, stats.seconds > 0 ? stats.rays / stats.seconds / 1e6 : 0.0);
-  if (j.value("layout", "") == "binary")
-    std::printf(", %.2f steps/ray", rays->empty() ? 0.0 : double(stats.counters.traversal_steps) / rays->size());
-  else if (j.contains("wide"))
-    std::printf(", %s %.2f nodes/ray", j["layout"].get<std::string>().c_str(), j["wide"]["nodes_per_ray"].get<double>());
+  if (j.contains("steps_per_ray")) std::printf(", %.2f steps/ray", j["steps_per_ray"].get<double>());
+  if (j.contains("wide")) std::printf(", %s %.2f nodes/ray", j["layout"].get<std::string>().c_str(), j["wide"]["nodes_per_ray"].get<double>());
   std::printf(" -> %s\n", o.out.c_str());
   if (!o.stats_json.empty()) return WriteJson(o.stats_json, j);
   return absl::OkStatus();

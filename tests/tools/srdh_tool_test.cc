@@ -56,7 +56,9 @@ TEST(SrdhToolTest, RaysThenTraceOnEveryTreeAndKernel) {
   std::string reference;
   for (std::string tree_kernel : {"--tree embree", "--tree sah --kernel left", "--tree sah --kernel right",
                                   "--tree sah --kernel random", "--tree sah --kernel front-to-back",
-                                  "--tree sah --kernel back-to-front"}) {
+                                  "--tree sah --kernel back-to-front", "--tree sah --kernel right --layout binary",
+                                  "--tree sah --kernel right --layout wide4", "--tree sah --kernel right --layout wide8",
+                                  "--tree sah --layout wide8 --simd sse2"}) {
     Result t = RunTool("trace " + Room() + " --rays " + (dir / "r.rays") + " --out " + (dir / "o.occ") + " " +
                    tree_kernel + " --stats-json " + (dir / "s.json"));
     ASSERT_EQ(t.code, 0) << tree_kernel << ": " << t.err;
@@ -70,7 +72,19 @@ TEST(SrdhToolTest, RaysThenTraceOnEveryTreeAndKernel) {
     EXPECT_GT(s["seconds"].get<double>(), 0.0);
     if (tree_kernel == "--tree embree") EXPECT_TRUE(s["traversal_steps"].is_null());
     else EXPECT_GE(s["traversal_steps"].get<uint64_t>(), bytes / 32);
+    if (tree_kernel.find("--layout wide") != std::string::npos) {
+      EXPECT_EQ(s["layout"], tree_kernel.find("wide4") != std::string::npos ? "wide4" : "wide8") << tree_kernel;
+      EXPECT_GE(s["wide"]["nodes_visited"].get<uint64_t>(), bytes / 32) << "the counted wide variant";
+      if (tree_kernel.find("sse2") != std::string::npos) EXPECT_EQ(s["wide"]["simd"], "sse2");
+    }
+    if (tree_kernel.find("random") != std::string::npos) EXPECT_EQ(s["layout"], "binary") << "random has no wide layout";
   }
+  // A SIMD path the name of which is unknown is refused, naming it.
+  Result bad = RunTool("--simd avx9 trace " + Room() + " --rays " + (dir / "r.rays") + " --out " + (dir / "o.occ"));
+  EXPECT_EQ(bad.code, 2);
+  EXPECT_THAT(bad.err, HasSubstr("unknown SIMD path 'avx9'"));
+  Result info = RunTool("info " + Room());
+  EXPECT_THAT(info.out, HasSubstr("cpu supports: sse2"));
 }
 
 TEST(SrdhToolTest, TraceWithAnSrdhTreeTrainedOnAPreRender) {

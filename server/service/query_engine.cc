@@ -1,0 +1,159 @@
+#include "service/query_engine.h"
+
+#include <algorithm>
+#include <chrono>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
+
+namespace srdh::service {
+namespace {
+
+TraceStats WideOccluded(const WideTree& t, const SceneSnapshot& s, std::span<const Ray> rays, const KindQuery& q, uint8_t* occ) {
+  return t.Occluded(*s.scene, rays, {.threads = q.threads}, occ);
+}
+
+const std::vector<TreeKind> kKinds = {
+    {"srdh-wide", TreeId::kSrdh, KindLayout::kWide, false, &VersionStats::srdh,
+     [](const SceneSnapshot& s) { return s.srdh_wide != nullptr; },
+     [](const SceneSnapshot& s) -> uint64_t { return s.srdh_wide ? s.srdh_wide->MemoryBytes() : 0; },
+     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.srdh_wide, s, r, q, occ); },
+     [](const SceneSnapshot& s) { return std::string(LayoutName(s.srdh_wide->layout)); }},
+    {"sah-wide", TreeId::kSah, KindLayout::kWide, false, &VersionStats::sah,
+     [](const SceneSnapshot& s) { return s.sah_wide != nullptr; },
+     [](const SceneSnapshot& s) -> uint64_t { return s.sah_wide ? s.sah_wide->MemoryBytes() : 0; },
+     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.sah_wide, s, r, q, occ); },
+     [](const SceneSnapshot& s) { return std::string(LayoutName(s.sah_wide->layout)); }},
+    {"embree", TreeId::kEmbree, KindLayout::kEmbree, false, &VersionStats::embree,
+     [](const SceneSnapshot& s) { return s.embree != nullptr; },
+     [](const SceneSnapshot& s) -> uint64_t { return s.sah ? s.sah->MemoryBytes() : 0; },  // Embree's own tree: about the binary tree's size
+     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) {
+       return TraceOccludedEmbree(*s.embree, r, EmbreeVariant::kOccluded1M, q.threads, occ);
+     },
+     [](const SceneSnapshot&) { return std::string(); }},
+    {"srdh", TreeId::kSrdh, KindLayout::kBinary, true, &VersionStats::srdh,
+     [](const SceneSnapshot& s) { return s.srdh != nullptr; },
+     [](const SceneSnapshot& s) -> uint64_t { return s.srdh ? s.srdh->MemoryBytes() : 0; },
+     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t* steps) {
+       return TraceOccluded(*s.srdh, *s.scene, r, {.kernel = Kernel::kStored, .seed = q.seed, .threads = q.threads}, occ, steps);
+     },
+     [](const SceneSnapshot&) { return std::string("binary"); }},
+    {"sah", TreeId::kSah, KindLayout::kBinary, true, &VersionStats::sah,
+     [](const SceneSnapshot& s) { return s.sah != nullptr; },
+     [](const SceneSnapshot& s) -> uint64_t { return s.sah ? s.sah->MemoryBytes() : 0; },
+     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t* steps) {
+       return TraceOccluded(*s.sah, *s.scene, r, {.kernel = q.kernel, .seed = q.seed, .threads = q.threads}, occ, steps);
+     },
+     [](const SceneSnapshot&) { return std::string("binary"); }},
+};
+
+}  // namespace
+
+const char* TreeIdName(TreeId t) {
+  switch (t) {
+    case TreeId::kSrdh: return "srdh";
+    case TreeId::kSah: return "sah";
+    case TreeId::kEmbree: return "embree";
+    default: return "auto";
+  }
+}
+
+const std::vector<TreeKind>& TreeKinds() { return kKinds; }
+
+const TreeKind* FindKind(TreeId tree, KindLayout layout) {
+  for (const TreeKind& k : kKinds)
+    if (k.tree == tree && k.layout == layout) return &k;
+  return nullptr;
+}
+
+absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<const Ray> rays, const QueryOptions& o,
+                                           std::chrono::steady_clock::time_point started) {
+  TreeId tree = o.tree;
+  if (tree == TreeId::kAuto) {
+    tree = static_cast<TreeId>(snap.auto_tree);
+    // Steps are counted on our trees only: AUTO with want_steps is the best of those.
+    if (o.want_steps && tree == TreeId::kEmbree) tree = snap.srdh ? TreeId::kSrdh : TreeId::kSah;
+  }
+  if (tree != TreeId::kSah && tree != TreeId::kSrdh && tree != TreeId::kEmbree)
+    return absl::InvalidArgumentError(absl::StrCat("tree: unknown value ", static_cast<int>(o.tree)));
+  if (tree == TreeId::kSrdh && !snap.srdh)
+    return absl::FailedPreconditionError(absl::StrCat("scene ", o.scene_id, " has no SRDH tree yet (SubmitRays, then Rebuild)"));
+  if (o.want_steps && tree == TreeId::kEmbree) return absl::InvalidArgumentError("want_steps: Embree's traversal is not counted");
+  // With AUTO, the SAH tree answers under its best measured order.
+  Kernel kernel = o.tree == TreeId::kAuto || !o.kernel ? snap.sah_kernel : *o.kernel;
+  std::optional<KindLayout> layout = o.layout;
+  if (layout == KindLayout::kEmbree) return absl::InvalidArgumentError("layout: Embree's layout is only Embree's");
+  if (layout == KindLayout::kWide && o.want_steps)
+    return absl::InvalidArgumentError("want_steps counts the binary traversal's steps; ask for layout binary (or default)");
+  if (layout == KindLayout::kWide && tree == TreeId::kSah && kernel != snap.sah_kernel)
+    return absl::InvalidArgumentError(absl::StrCat("layout wide: the wide SAH tree keeps the order ", std::string(KernelName(snap.sah_kernel)),
+                                                   "; kernel ", std::string(KernelName(kernel)), " needs layout binary"));
+  if (!layout) layout = o.want_steps || (tree == TreeId::kSah && kernel != snap.sah_kernel) ? KindLayout::kBinary : KindLayout::kWide;
+  if (tree == TreeId::kEmbree) layout = KindLayout::kEmbree;
+  const TreeKind* kind = FindKind(tree, *layout);
+  if (!kind || !kind->available(snap))
+    return absl::FailedPreconditionError(absl::StrCat("scene ", o.scene_id, " has no ", kind ? kind->name : TreeIdName(tree), " tree"));
+  QueryResult out;
+  out.kind = kind;
+  out.occluded.resize(rays.size());
+  if (o.want_steps) out.steps.resize(rays.size());
+  KindQuery q{.kernel = kernel, .seed = o.seed, .threads = o.threads};
+  size_t chunk = std::max<size_t>(1, o.chunk_rays);
+  for (size_t b = 0; b < rays.size(); b += chunk) {
+    if (b > 0 && o.cancelled && o.cancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
+    std::span<const Ray> part = rays.subspan(b, std::min(chunk, rays.size() - b));
+    TraceStats p = kind->occluded(snap, part, q, out.occluded.data() + b, out.steps.empty() ? nullptr : out.steps.data() + b);
+    out.stats.rays += p.rays;
+    out.stats.occluded += p.occluded;
+    out.stats.counters += p.counters;
+    out.stats.seconds += p.seconds;
+  }
+  if (o.cancelled && o.cancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
+  (snap.stats.get()->*(kind->counters))
+      .Record(out.stats.rays, out.stats.occluded, out.stats.counters.traversal_steps,
+              std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - started).count(), kind->counted);
+  return out;
+}
+
+void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
+  // An even sample of the ray set, one thread, best of 5 runs per kind: what TREE_AUTO
+  // serves is chosen by measured time, not by steps.
+  constexpr size_t kSample = 16384;
+  std::vector<Ray> sample;
+  size_t stride = std::max<size_t>(1, rays.size() / kSample);
+  for (size_t i = 0; i < rays.size() && sample.size() < kSample; i += stride) sample.push_back(rays[i]);
+  snap.timings.clear();
+  if (sample.empty()) {
+    snap.auto_tree = static_cast<int>(TreeId::kEmbree);
+    snap.auto_reason = "the ray set is empty: Embree answers until a rebuild has rays to time the trees on";
+    return;
+  }
+  std::vector<uint8_t> occ(sample.size());
+  const TreeKind* best = nullptr;
+  double best_rate = 0;
+  for (const TreeKind& k : kKinds) {
+    if (k.counted || !k.available(snap)) continue;  // the fast paths only
+    double rate = 0;
+    for (int i = 0; i < 5; ++i) {
+      TraceStats st = k.occluded(snap, sample, {.kernel = snap.sah_kernel, .threads = 1}, occ.data(), nullptr);
+      if (st.seconds > 0) rate = std::max(rate, st.rays / st.seconds);
+    }
+    snap.timings.push_back({TreeIdName(k.tree), k.layout_name(snap), rate, sample.size()});
+    if (!best || rate > best_rate) best = &k, best_rate = rate;
+  }
+  snap.auto_tree = static_cast<int>(best->tree);
+  std::string others;
+  for (const TreeTiming& t : snap.timings)
+    if (t.tree != TreeIdName(best->tree)) absl::StrAppend(&others, others.empty() ? "" : ", ", t.tree, " ", absl::StrFormat("%.2f", t.rays_per_second / 1e6));
+  std::string layout = best->layout_name(snap);
+  snap.auto_reason = absl::StrFormat("fastest on %zu rays of the ray set, one thread: %s%s %.2f Mrays/s (%s)", sample.size(),
+                                     TreeIdName(best->tree), layout.empty() ? "" : " " + layout, best_rate / 1e6, others);
+}
+
+uint64_t TreeBytes(const SceneSnapshot& snap) {
+  uint64_t b = 0;
+  for (const TreeKind& k : kKinds) b += k.memory(snap);
+  return b;
+}
+
+}  // namespace srdh::service

@@ -1,0 +1,89 @@
+// The query engine and the one registry of tree kinds. The engine knows no proto: it takes
+// a snapshot, rays and options, and returns answers and counters; the gRPC handlers convert
+// and check. Every tree kind is one entry in TreeKinds(): its name, the tree and layout it
+// serves, whether its steps are counted, its counters, its memory and its occlusion path.
+// Stats, Prometheus labels, TREE_AUTO's timing and the handlers all read that table.
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <optional>
+#include <span>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "core/bvh/kernel.h"
+#include "core/rays/ray.h"
+#include "core/trace.h"
+#include "service/scene_store.h"
+#include "service/stats.h"
+
+namespace srdh::service {
+
+/// The trees, with srdh.v1.Tree's values.
+enum class TreeId : uint8_t { kAuto = 0, kSrdh = 1, kSah = 2, kEmbree = 3 };
+const char* TreeIdName(TreeId t);  ///< auto, srdh, sah, embree
+
+/// How a kind lays out its nodes: the counted binary tree, the wide tree (wide8 or wide4 by
+/// the CPU), or Embree's own.
+enum class KindLayout : uint8_t { kBinary, kWide, kEmbree };
+
+/// What a kind's occlusion path needs besides the rays.
+struct KindQuery {
+  Kernel kernel = Kernel::kFrontToBack;  ///< binary SAH only
+  uint64_t seed = 1;                     ///< Kernel::kRandom
+  int threads = 1;
+};
+
+struct TreeKind {
+  const char* name;  ///< "srdh-wide", "srdh", "sah-wide", "sah", "embree"
+  TreeId tree;
+  KindLayout layout;
+  bool counted;      ///< exact traversal steps (the paper's measure) come with the answers
+  TreeCounters VersionStats::*counters;
+  bool (*available)(const SceneSnapshot&);
+  uint64_t (*memory)(const SceneSnapshot&);
+  TraceStats (*occluded)(const SceneSnapshot&, std::span<const Ray>, const KindQuery&, uint8_t* occluded, uint32_t* steps);
+  std::string (*layout_name)(const SceneSnapshot&);  ///< "binary", "wide8", "wide4", ""
+};
+
+/// Every kind, fastest paths first.
+const std::vector<TreeKind>& TreeKinds();
+/// The kind serving `tree` in `layout`, or null.
+const TreeKind* FindKind(TreeId tree, KindLayout layout);
+
+struct QueryOptions {
+  std::string scene_id;                  ///< for messages only
+  TreeId tree = TreeId::kAuto;
+  std::optional<KindLayout> layout;      ///< nullopt: wide, unless steps are wanted or the SAH order asked for is not the wide tree's
+  std::optional<Kernel> kernel;          ///< SAH child order; nullopt: the scene's best measured
+  bool want_steps = false;
+  uint64_t seed = 1;
+  int threads = 1;
+  size_t chunk_rays = 65536;             ///< cancellation is checked between chunks
+  std::function<bool()> cancelled;       ///< true: stop with CANCELLED
+};
+
+struct QueryResult {
+  std::vector<uint8_t> occluded;  ///< one byte per ray
+  std::vector<uint32_t> steps;    ///< per ray, when asked
+  TraceStats stats;
+  const TreeKind* kind = nullptr;
+};
+
+/// Answers `rays` (validated) on `snap`, and records the batch in the snapshot's stats
+/// (latency from `started`). Errors: FAILED_PRECONDITION without an SRDH tree,
+/// INVALID_ARGUMENT for options that do not fit together, CANCELLED between chunks.
+absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<const Ray> rays, const QueryOptions& o,
+                                           std::chrono::steady_clock::time_point started);
+
+/// Times every fast kind the snapshot has on an even sample of `rays` (one thread, best of
+/// 5) and sets auto_tree, auto_reason and timings to the fastest.
+void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays);
+
+/// Bytes the snapshot's trees hold, by the registry (Embree's own tree estimated at the
+/// binary SAH tree's size).
+uint64_t TreeBytes(const SceneSnapshot& snap);
+
+}  // namespace srdh::service
