@@ -73,6 +73,9 @@ class Collapser {
         int k = 0;
         Walk(bin, oct, children, count, &orders[oct], &k);
       }
+    // Positions past the children name the empty slots, so that a traversal may read all W.
+    for (uint32_t oct = 0; oct < 8; ++oct)
+      for (int k = count; k < W; ++k) orders[oct] |= static_cast<uint32_t>(k) << (WideNode<W>::kSlotBits * k);
     bool same = true;
     for (uint32_t oct = 0; oct < 8; ++oct) {
       same = same && orders[oct] == orders[0];
@@ -189,8 +192,8 @@ absl::Status ValidateWide(const WideBvh<W>& wide, const Bvh& source, const Scene
     for (uint32_t oct = 0; oct < 8; ++oct) {  // each octant's order a permutation of the children
       uint32_t word = 0, used = 0;
       for (int b = 0; b < WideNode<W>::kOrderBytes; ++b) word |= uint32_t(n.orders[WideNode<W>::kOrderBytes * oct + b]) << (8 * b);
-      for (int k = 0; k < n.count; ++k) used |= 1u << ((word >> (WideNode<W>::kSlotBits * k)) & (W - 1));
-      if (used != (1u << n.count) - 1) return absl::InternalError(absl::StrCat("wide node ", i, ": octant ", oct, "'s order is no permutation"));
+      for (int k = 0; k < W; ++k) used |= 1u << ((word >> (WideNode<W>::kSlotBits * k)) & (W - 1));
+      if (used != (1u << W) - 1) return absl::InternalError(absl::StrCat("wide node ", i, ": octant ", oct, "'s order is no permutation"));
     }
     for (int s = 0; s < W; ++s) {
       uint32_t ref = n.child[s];

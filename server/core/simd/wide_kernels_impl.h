@@ -36,7 +36,9 @@ struct RayS {
   int near_row[3], far_row[3];  ///< rows of WideNode::bounds for the near and far planes
   uint32_t octant;
 
-  explicit RayS(const Ray& r) {
+  RayS() = default;
+  explicit RayS(const Ray& r) { Init(r); }
+  void Init(const Ray& r) {
     const float o[3] = {r.org.x, r.org.y, r.org.z};
     const float d[3] = {r.dir.x, r.dir.y, r.dir.z};
     octant = 0;
@@ -87,7 +89,9 @@ inline uint32_t BoxMask4(const float* bounds, int stride, int col, const RayS& r
 #if defined(__AVX2__)
 struct Ray8 {
   __m256 org[3], inv[3], tmin;
-  explicit Ray8(const RayS& r) {
+  Ray8() = default;
+  explicit Ray8(const RayS& r) { Init(r); }
+  void Init(const RayS& r) {
     for (int a = 0; a < 3; ++a) {
       org[a] = _mm256_set1_ps(r.org[a]);
       inv[a] = _mm256_set1_ps(r.inv[a]);
@@ -282,7 +286,10 @@ inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit&
       }
       uint32_t hit[W];
       int count = 0;
-      for (int k = 0; k < n.count; ++k) {
+      // All W positions, unrolled: positions past the node's children name its empty
+      // slots, whose mask bit is 0.
+#pragma GCC unroll 8
+      for (int k = 0; k < W; ++k) {
         uint32_t slot = order & (W - 1);
         order >>= WideNode<W>::kSlotBits;
         hit[count] = n.child[slot];
