@@ -278,6 +278,32 @@ inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit&
         s.ref = n.child[__builtin_ctz(mask)];
         return kGoOn;
       }
+#if defined(__AVX2__)
+      if constexpr (W == 8) {
+        // The hit children in the stored order, pushed last first with one store: the
+        // octant's order (3 bits per position) spread to bytes, the children and the hit
+        // bits permuted by it, reversed, and the hit ones packed to the front.
+        uint32_t order;
+        __builtin_memcpy(&order, n.orders + 3 * s.r.octant, 4);  // 3 bytes wanted; the 4th is in the node
+        __m256i perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(static_cast<long long>(_pdep_u64(order, 0x0707070707070707ull))));
+        perm = _mm256_permutevar8x32_epi32(perm, _mm256_setr_epi32(7, 6, 5, 4, 3, 2, 1, 0));  // last position first
+        __m256i kids = _mm256_permutevar8x32_epi32(_mm256_load_si256(reinterpret_cast<const __m256i*>(n.child)), perm);
+        __m256i bits = _mm256_srlv_epi32(_mm256_set1_epi32(static_cast<int>(mask)), perm);
+        uint32_t taken = static_cast<uint32_t>(_mm256_movemask_ps(_mm256_castsi256_ps(_mm256_slli_epi32(bits, 31))));
+        int count = __builtin_popcount(taken);
+#if defined(__AVX512VL__)
+        _mm256_storeu_si256(reinterpret_cast<__m256i*>(s.stack + s.top), _mm256_maskz_compress_epi32(static_cast<__mmask8>(taken), kids));
+#else
+        // Lane indices of the set bits of `taken`, 3 bits each, spread to bytes.
+        uint64_t lanes = _pext_u64(0x0706050403020100ull, _pdep_u64(taken, 0x0101010101010101ull) * 0xff);
+        __m256i pick = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(static_cast<long long>(lanes)));
+        _mm256_storeu_si256(reinterpret_cast<__m256i*>(s.stack + s.top), _mm256_permutevar8x32_epi32(kids, pick));
+#endif
+        s.top += count - 1;
+        s.ref = s.stack[s.top];
+        return kGoOn;
+      }
+#endif
       uint32_t order;
       if constexpr (W == 8) {
         __builtin_memcpy(&order, n.orders + 3 * s.r.octant, 4);  // 3 bytes wanted; the 4th is in the node
