@@ -2,7 +2,8 @@
 # The main job on the bundled default scene: installs what is missing, builds, generates the
 # bundled scenes, starts srdh-server on loopback, and runs the srdh client against it:
 # upload the room, answer a 256x256 view's shadow rays on the SAH tree, send a 16x16
-# pre-render's rays, rebuild the SRDH tree, answer again, and show the statistics.
+# pre-render's rays, rebuild the SRDH tree (binary and wide), answer with whichever tree the
+# rebuild timed fastest, and show the statistics (which tree auto chose, and why).
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 "$root/deploy/install-deps.sh"
@@ -31,8 +32,10 @@ echo "== query on the SAH tree"
 echo "== representative rays and a rebuild"
 "$srdh" rays submit "$id" --rays "$out/pre16.rays"
 "$srdh" rebuild "$id" --wait
-echo "== query with tree auto (the SRDH tree once it measured better)"
+echo "== query with tree auto (the tree the rebuild timed fastest), then the binary SRDH tree (its steps counted)"
 "$srdh" query "$id" --rays "$out/view.rays" --out "$out/auto.occ" --tree auto
+"$srdh" query "$id" --rays "$out/view.rays" --out "$out/srdh.occ" --tree srdh --layout binary
+cmp -s "$out/srdh.occ" "$out/auto.occ" || { echo "answers differ between trees"; exit 1; }
 "$srdh" query "$id" --rays "$out/view.rays" --out "$out/embree.occ" --tree embree
 cmp -s "$out/auto.occ" "$out/embree.occ" && cmp -s "$out/sah.occ" "$out/embree.occ" \
   && echo "answers: identical on every tree" || { echo "answers differ between trees"; exit 1; }

@@ -67,7 +67,8 @@ struct Run {
 
 /// Every stream sends all rays in batches of `batch`, 2 batches in flight, and records each
 /// batch's round trip.
-Run Service(const std::string& address, const std::string& id, const std::string& rays, size_t batch, int streams) {
+Run Service(const std::string& address, const std::string& id, const std::string& rays, size_t batch, int streams,
+            v1::Tree tree = v1::TREE_SAH, v1::Layout layout = v1::LAYOUT_BINARY) {
   std::vector<std::vector<double>> lat(streams);
   auto t0 = Clock::now();
   std::vector<std::thread> threads;
@@ -84,7 +85,8 @@ Run Service(const std::string& address, const std::string& id, const std::string
           req.set_scene_id(id);
           size_t b = sent * batch;
           req.set_rays(rays.substr(b * 32, std::min(batch, n - b) * 32));
-          req.set_tree(v1::TREE_SAH);
+          req.set_tree(tree);
+          req.set_layout(layout);
           req.set_batch(sent);
           at[sent] = Clock::now();
           stream->Write(req);
@@ -128,6 +130,8 @@ int main(int argc, char** argv) {
                "Starts its own server (--server-bin) on loopback with a scratch --data-dir."};
   std::string scene_dir, server_bin = "build/server/srdh-server", data = "/tmp/srdh-bench-data";
   int res = 256, repeats = 3;
+  bool auto_only = false;
+  app.add_flag("--auto-only", auto_only, "only the TREE_AUTO section: rebuild from a 16x16 pre-render, then AUTO against Embree in 4096-ray batches");
   app.add_option("--scene", scene_dir, "scene directory with view.json")->required();
   app.add_option("--server-bin", server_bin, "srdh-server binary")->capture_default_str();
   app.add_option("--data-dir", data, "scratch data directory (removed first)")->capture_default_str();
@@ -146,7 +150,8 @@ int main(int argc, char** argv) {
   auto info = c.Upload(scene_dir);
   if (!info.ok()) return std::fprintf(stderr, "upload: %s\n", std::string(info.status().message()).c_str()), 1;
 
-  std::printf("Rays: %zu (%s at %dx%d), SAH tree, front-to-back; server --threads 1; medians of %d.\n\n", set.rays.size(),
+  if (!auto_only) {
+  std::printf("Rays: %zu (%s at %dx%d), binary SAH tree, front-to-back; server --threads 1; medians of %d.\n\n", set.rays.size(),
               fs::path(scene_dir).filename().c_str(), res, res, repeats);
   std::printf("| batch rays | streams | in-process Mrays/s | service Mrays/s | service / in-process | p50 ms | p99 ms |\n");
   std::printf("|---:|---:|---:|---:|---:|---:|---:|\n");
@@ -188,6 +193,44 @@ int main(int argc, char** argv) {
   }
   std::printf("Restart to listening with this scene stored (%llu triangles): %.0f ms (median of %d).\n",
               (unsigned long long)info->triangles(), Median(restarts) * 1000, repeats);
+  }
+  // TREE_AUTO after a rebuild from a 16x16 pre-render, against the Embree tree, through the
+  // service in 4096-ray batches (one stream), as GetStats reports them.
+  {
+    ShadowRaySet pre = *GenerateShadowRays(scene, bvh, *LoadView(scene_dir + "/view.json"), {.resolution = 16, .seed = 7});
+    std::string pre_bytes(reinterpret_cast<const char*>(pre.rays.data()), pre.rays.size() * sizeof(Ray));
+    if (auto sub = c.SubmitRays(info->scene_id(), pre_bytes); !sub.ok())
+      return std::fprintf(stderr, "submit: %s\n", std::string(sub.status().message()).c_str()), 1;
+    auto job = c.Rebuild(info->scene_id());
+    if (!job.ok()) return std::fprintf(stderr, "rebuild: %s\n", std::string(job.status().message()).c_str()), 1;
+    auto done = c.WatchRebuild(*job, nullptr);
+    if (!done.ok() || done->phase() != v1::PHASE_DONE) return std::fprintf(stderr, "rebuild did not finish\n"), 1;
+    std::vector<double> auto_runs, embree_runs;
+    for (int r = 0; r < repeats; ++r) {
+      auto_runs.push_back(Service(server.address, info->scene_id(), bytes, 4096, 1, v1::TREE_AUTO, v1::LAYOUT_DEFAULT).rays_per_second);
+      embree_runs.push_back(Service(server.address, info->scene_id(), bytes, 4096, 1, v1::TREE_EMBREE, v1::LAYOUT_DEFAULT).rays_per_second);
+    }
+    auto stats = c.Stats(info->scene_id());
+    if (!stats.ok() || stats->scenes_size() != 1) return std::fprintf(stderr, "stats failed\n"), 1;
+    const v1::SceneStats& ss = stats->scenes(0);
+    std::printf("\nTREE_AUTO after a rebuild from a 16x16 pre-render (%zu rays), 4096-ray batches, one stream, medians of %d:\n\n",
+                pre.rays.size(), repeats);
+    std::printf("- auto answers with **%s**: %s\n", ss.auto_tree().c_str(), ss.auto_reason().c_str());
+    double auto_rate = 0, embree_rate = 0;
+    for (const auto& t : ss.trees())
+      if (t.version() == done->version()) {
+        std::printf("- GetStats, version %llu, tree %s: %.2f Mrays/s over the time spent answering, %llu rays\n",
+                    (unsigned long long)t.version(), t.tree().c_str(), t.rays_per_second() / 1e6, (unsigned long long)t.rays());
+        if (t.tree() == "embree") embree_rate = t.rays_per_second();
+        if (t.tree() == ss.auto_tree()) auto_rate = t.rays_per_second();
+      }
+    std::printf("- client-side: auto %.2f Mrays/s, embree %.2f Mrays/s (ratio %.2f)\n", Median(auto_runs) / 1e6,
+                Median(embree_runs) / 1e6, Median(auto_runs) / Median(embree_runs));
+    if (ss.auto_tree() != "embree")
+      std::printf("- GetStats: auto's tree (%s) / embree = %.2f\n", ss.auto_tree().c_str(), embree_rate > 0 ? auto_rate / embree_rate : 0.0);
+    else
+      std::printf("- GetStats: auto is the Embree tree itself (one row for both)\n");
+  }
   server.Stop();
   fs::remove_all(data);
   return 0;

@@ -85,6 +85,15 @@ TEST(SrdhToolTest, RaysThenTraceOnEveryTreeAndKernel) {
   EXPECT_THAT(bad.err, HasSubstr("unknown SIMD path 'avx9'"));
   Result info = RunTool("info " + Room());
   EXPECT_THAT(info.out, HasSubstr("cpu supports: sse2"));
+  // SRDH_SIMD naming no path is ignored, and the line says so.
+  setenv("SRDH_SIMD", "bogus", 1);
+  Result ignored = RunTool("info " + Room());
+  unsetenv("SRDH_SIMD");
+  EXPECT_THAT(ignored.out, HasSubstr("SRDH_SIMD=bogus ignored: unknown"));
+  setenv("SRDH_SIMD", "sse2", 1);
+  Result forced = RunTool("info " + Room() + " --json");
+  unsetenv("SRDH_SIMD");
+  EXPECT_THAT(forced.out, HasSubstr("\"simd\": \"sse2\""));
 }
 
 TEST(SrdhToolTest, TraceWithAnSrdhTreeTrainedOnAPreRender) {

@@ -91,8 +91,13 @@ std::string SimdSummary() {
   std::string supported;
   for (SimdPath p : SupportedSimdPaths()) absl::StrAppend(&supported, supported.empty() ? "" : " ", std::string(SimdPathName(p)));
   const char* env = std::getenv("SRDH_SIMD");
-  return absl::StrCat("simd ", std::string(SimdPathName(ActiveSimdPath())), " (cpu supports: ", supported,
-                      env && *env ? absl::StrCat("; SRDH_SIMD=", env) : "", ")");
+  std::string note;
+  if (env && *env) {
+    std::optional<SimdPath> p = ParseSimdPath(env);
+    bool used = std::string_view(env) == "auto" || (p && CpuSupports(*p));
+    note = absl::StrCat("; SRDH_SIMD=", env, used ? "" : p ? " ignored: this CPU lacks it" : " ignored: unknown (auto, sse2, avx2, avx512)");
+  }
+  return absl::StrCat("simd ", std::string(SimdPathName(ActiveSimdPath())), " (cpu supports: ", supported, note, ")");
 }
 
 const WideKernels& KernelsFor(SimdPath p) {
