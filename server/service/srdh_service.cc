@@ -129,8 +129,13 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   o.want_steps = req.want_steps();
   o.seed = req.batch() + 1;
   o.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
-  o.cancelled = [ctx] { return ctx && ctx->IsCancelled(); };
+  // The deadline is checked here too, not only through IsCancelled(): gRPC's timer may fire
+  // after a fast batch is done, and a passed deadline must not answer OK.
+  auto deadline_passed = [ctx] { return ctx && ctx->deadline() <= std::chrono::system_clock::now(); };
+  o.cancelled = [ctx, deadline_passed] { return ctx && (ctx->IsCancelled() || deadline_passed()); };
   absl::StatusOr<QueryResult> r = srdh::service::AnswerOccluded(*snap, *rays, o, t0);
+  if (!r.ok() && r.status().code() == absl::StatusCode::kCancelled && deadline_passed())
+    return absl::DeadlineExceededError("the call's deadline passed before its rays were answered");
   if (!r.ok()) return r.status();
   const std::vector<uint8_t>& occ = r->occluded;
   const std::vector<uint32_t>& steps = r->steps;

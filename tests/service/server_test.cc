@@ -308,17 +308,30 @@ TEST_F(BadInputTest, Queries) {
   ExpectError(stream.status(), absl::StatusCode::kInvalidArgument, "batch 1: rays: ray 2: origin is NaN or infinite");
   ExpectError(c_->Intersect(id_, Bytes(rays)).status(), absl::StatusCode::kInvalidArgument, "ray 2");
   ExpectError(c_->Intersect("nope", Bytes({})).status(), absl::StatusCode::kNotFound, "nope");
-  // Deadlines are honoured.
-  grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::microseconds(1));
-  v1::OccludedRequest req;
-  req.set_scene_id(id_);
-  req.set_rays(good);
-  req.set_tree(v1::TREE_SAH);  // the slowest path (binary, counted), so that the call outlasts gRPC's timer
-  req.set_layout(v1::LAYOUT_BINARY);
-  req.set_want_steps(true);
-  v1::OccludedResponse resp;
-  EXPECT_EQ(c_->stub().Occluded(&ctx, req, &resp).error_code(), grpc::StatusCode::DEADLINE_EXCEEDED);
+  // Deadlines are honoured: a stream of batches that would take far longer than its
+  // deadline ends with DEADLINE_EXCEEDED. (A single 1 us call is no test: gRPC's deadline
+  // timer is coarser than a fast batch, and such a call may well answer OK.)
+  {
+    grpc::ClientContext ctx;
+    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(50));
+    auto stream = c_->stub().OccludedStream(&ctx);
+    v1::OccludedRequest req;
+    req.set_scene_id(id_);
+    req.set_rays(good);
+    req.set_tree(v1::TREE_SAH);
+    req.set_layout(v1::LAYOUT_BINARY);
+    req.set_kernel(v1::KERNEL_RANDOM);
+    req.set_want_steps(true);
+    v1::OccludedResponse resp;
+    auto started = std::chrono::steady_clock::now();
+    for (int i = 0; i < 2000; ++i) {  // 6M rays: seconds of work
+      req.set_batch(i);
+      if (!stream->Write(req) || !stream->Read(&resp)) break;
+    }
+    stream->WritesDone();
+    EXPECT_EQ(stream->Finish().error_code(), grpc::StatusCode::DEADLINE_EXCEEDED);
+    EXPECT_LT(std::chrono::steady_clock::now() - started, std::chrono::seconds(2)) << "the stream stopped at its deadline";
+  }
 }
 
 TEST_F(BadInputTest, Uploads) {
