@@ -8,9 +8,6 @@ if(NOT CMAKE_BUILD_TYPE)
   set(CMAKE_BUILD_TYPE Release)
 endif()
 
-# Where the third-party scenes live (../shared/scenes beside the checkout). Tests read
-# the SRDH_SCENES environment variable; this is its default when the caller sets none.
-set(SRDH_SCENES "${CMAKE_SOURCE_DIR}/../shared/scenes" CACHE PATH "shared scenes directory")
 
 find_package(embree 3 REQUIRED)
 find_package(TBB REQUIRED)

@@ -24,7 +24,10 @@ echo "== srdh-server on $SRDH_SERVER (log: $out/server.log)"
 
 srdh="$bin/client/srdh"
 echo "== upload $scene"
-id=$("$srdh" upload "$scene" | tee /dev/stderr | tail -n 1)
+# (Not `tee /dev/stderr`: when stderr is a file, tee opens it anew at offset 0 and truncates it.)
+upload=$("$srdh" upload "$scene")
+echo "$upload"
+id=$(tail -n 1 <<<"$upload")
 "$bin/server/srdh-tool" -q rays "$scene" --view "$scene/view.json" --res 256 --out "$out/view.rays"
 "$bin/server/srdh-tool" -q rays "$scene" --view "$scene/view.json" --res 16 --out "$out/pre16.rays" --seed 7
 echo "== query on the SAH tree"

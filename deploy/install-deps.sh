@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Installs the Debian 12 packages srdh builds against (../shared/STACK.md), only those
+# Installs the Debian 12 packages srdh builds against (listed below), only those
 # missing. Uses sudo when not root.
 set -euo pipefail
 packages=(cmake ninja-build pkg-config g++

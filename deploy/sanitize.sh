@@ -11,7 +11,6 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
 "$root/deploy/install-deps.sh"
 "$root/deploy/install-go-tools.sh"
-export SRDH_SCENES="${SRDH_SCENES:-$root/../shared/scenes}"
 supp="$root/tests/sanitizers"
 if [[ ${1:-} == --tsan ]]; then
   b="$root/build-tsan"

@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # The test command: installs what is missing, builds, runs every ctest, then short runs of the
 # fuzz targets, the TSan tests and the fault campaign.
-# Shared scenes come from SRDH_SCENES (default: ../shared/scenes beside the checkout).
+# The tests that need the third-party scenes run when SRDH_SCENES names their directory, and
+# skip (saying so) otherwise; everything else runs on the bundled generated scenes.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
-export SRDH_SCENES="${SRDH_SCENES:-$root/../shared/scenes}"
 "$root/deploy/install-deps.sh"
 "$root/deploy/install-go-tools.sh"
 "$root/deploy/install-python.sh"

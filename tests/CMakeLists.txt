@@ -1,18 +1,14 @@
-# One ctest entry per test binary. Shared scenes come from SRDH_SCENES (set by .ci/run and
-# deploy/test.sh; the CMake cache default is ../shared/scenes beside the checkout).
+# One ctest entry per test binary. The third-party scenes come from SRDH_SCENES in the
+# environment ctest runs in, read when the tests run (not fixed here); without it the tests
+# that need them skip, saying so.
 function(srdh_test name)
   add_executable(${name} ${ARGN})
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   target_link_libraries(${name} PRIVATE srdh_core GTest::gtest_main GTest::gmock)
   add_dependencies(${name} bundled_scenes srdh-tool srdh-server srdh)
   add_test(NAME ${name} COMMAND ${name})
-  if(DEFINED ENV{SRDH_SCENES})
-    set(scenes "$ENV{SRDH_SCENES}")
-  else()
-    set(scenes "${SRDH_SCENES}")
-  endif()
   set_tests_properties(${name} PROPERTIES
-    ENVIRONMENT "SRDH_SCENES=${scenes};SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES};SRDH_TOOL=$<TARGET_FILE:srdh-tool>;SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_CLI=$<TARGET_FILE:srdh>;SRDH_TOOLS_DIR=${CMAKE_SOURCE_DIR}/.tools"
+    ENVIRONMENT "SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES};SRDH_TOOL=$<TARGET_FILE:srdh-tool>;SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_CLI=$<TARGET_FILE:srdh>;SRDH_TOOLS_DIR=${CMAKE_SOURCE_DIR}/.tools"
     TIMEOUT 600)
 endfunction()
 

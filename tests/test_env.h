@@ -23,10 +23,37 @@ inline std::string RequiredDir(const char* var) {
   return v ? v : "";
 }
 
+/// Whether SRDH_SCENES names a directory: the third-party scenes, read when the tests run
+/// (.ci/run sets it). Without them the tests that
+/// need them skip; everything else runs on the bundled generated scenes.
+inline bool HaveSharedScenes() {
+  const char* v = std::getenv("SRDH_SCENES");
+  return v && *v && std::filesystem::is_directory(v);
+}
+
+/// Says once per test binary why its shared-scene tests skip.
+inline void NoteSharedScenesMissing() {
+  static bool said = false;
+  if (said) return;
+  said = true;
+  const char* v = std::getenv("SRDH_SCENES");
+  std::fprintf(stderr, "skipping the tests that need the shared scenes: SRDH_SCENES %s\n",
+               v && *v ? ("names no directory: " + std::string(v)).c_str() : "is not set");
+}
+
 inline std::string SharedScenes() { return RequiredDir("SRDH_SCENES"); }
 inline std::string BundledScenes() { return RequiredDir("SRDH_BUNDLED_SCENES"); }
 
-/// The shared scenes, by directory name (../shared/scenes/README.md).
+/// At the top of a test (or a fixture's SetUp) that needs the shared scenes.
+#define SRDH_NEED_SHARED_SCENES()                                             \
+  do {                                                                        \
+    if (!::srdh::testing::HaveSharedScenes()) {                               \
+      ::srdh::testing::NoteSharedScenesMissing();                             \
+      GTEST_SKIP() << "needs the shared scenes (SRDH_SCENES)";                \
+    }                                                                         \
+  } while (0)
+
+/// The shared scenes, by directory name.
 inline const std::vector<std::string>& SharedSceneNames() {
   static const std::vector<std::string> names = {
       "balloon-gltf", "bedroom", "classroom", "living-room", "pine-tree-gltf",

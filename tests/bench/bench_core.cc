@@ -76,7 +76,7 @@ int main(int argc, char** argv) {
                "for every scene directory (with view.json) under --scenes. Prints markdown."};
   std::string scenes, only;
   int res = 256, repeats = 5;
-  app.add_option("--scenes", scenes, "directory of scene directories (e.g. ../shared/scenes)")->required();
+  app.add_option("--scenes", scenes, "directory of scene directories (e.g. $SRDH_SCENES)")->required();
   app.add_option("--only", only, "one scene directory name");
   app.add_option("--res", res, "view resolution")->capture_default_str();
   app.add_option("--repeats", repeats, "timed runs per figure (the median is reported)")->capture_default_str();

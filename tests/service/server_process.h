@@ -3,6 +3,7 @@
 
 #include <gtest/gtest.h>
 #include <signal.h>
+#include <sys/prctl.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -36,6 +37,8 @@ class ServerProcess {
     args.insert(args.end(), flags_.begin(), flags_.end());
     pid_ = fork();
     if (pid_ == 0) {
+      // The server dies with its test, even one that crashed before its destructor ran.
+      prctl(PR_SET_PDEATHSIG, SIGKILL);
       FILE* f = std::freopen(log_.c_str(), "a", stderr);
       (void)f;
       std::vector<char*> argv;
@@ -54,7 +57,13 @@ class ServerProcess {
     if (pid_ <= 0) return 0;
     kill(pid_, sig);
     int status = 0;
-    waitpid(pid_, &status, 0);
+    // A server that has not exited 20 s after SIGTERM is killed, so that no test waits on it.
+    for (int i = 0; i < 400 && waitpid(pid_, &status, WNOHANG) == 0; ++i) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    if (waitpid(pid_, &status, WNOHANG) == 0) {
+      ADD_FAILURE() << "srdh-server (pid " << pid_ << ") did not exit 20 s after signal " << sig << "; killed";
+      kill(pid_, SIGKILL);
+      waitpid(pid_, &status, 0);
+    }
     pid_ = -1;
     return WIFEXITED(status) ? WEXITSTATUS(status) : -WTERMSIG(status);
   }

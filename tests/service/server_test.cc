@@ -5,6 +5,7 @@
 #include <atomic>
 #include <cmath>
 #include <limits>
+#include <map>
 #include <thread>
 
 #include <arpa/inet.h>
@@ -14,7 +15,12 @@
 #include <nlohmann/json.hpp>
 
 #include "client/client.h"
+#include "core/bvh/sah_builder.h"
+#include "core/embree/embree_scene.h"
 #include "core/rays/ray_io.h"
+#include "core/rays/shadow_rays.h"
+#include "core/rays/view.h"
+#include "core/scene/loaders.h"
 #include "server_process.h"
 #include "test_env.h"
 
@@ -29,17 +35,61 @@ std::string Bytes(const std::vector<Ray>& rays) {
   return std::string(reinterpret_cast<const char*>(rays.data()), rays.size() * sizeof(Ray));
 }
 
-std::string RefRays(const std::string& scene) {
-  return *client::ReadFile(srdh::testing::SharedScenes() + "/" + scene + "/ref64.rays");
+/// A scene with reference rays and answers. With the shared scenes: `name` and its ref64
+/// fixtures. Without them (a fresh clone): the bundled room, with its view's 64x64 shadow rays
+/// and Embree's robust answers, a ray marked ambiguous when a 1e-5 nudge of its direction
+/// flips that answer (as ref64.dc marks grazing rays).
+struct Fixture {
+  std::string dir, rays;
+  std::vector<uint8_t> ref, dc;
+};
+
+const Fixture& SceneFixture(const std::string& name) {
+  static std::map<std::string, Fixture> cache;
+  std::string key = srdh::testing::HaveSharedScenes() ? name : "room";
+  if (auto it = cache.find(key); it != cache.end()) return it->second;
+  Fixture f;
+  if (srdh::testing::HaveSharedScenes()) {
+    f.dir = srdh::testing::SharedScenes() + "/" + name;
+    f.rays = *client::ReadFile(f.dir + "/ref64.rays");
+    f.ref = *ReadOccFile(f.dir + "/ref64.occ");
+    f.dc = *ReadFileBytes(f.dir + "/ref64.dc");
+  } else {
+    f.dir = srdh::testing::BundledScenes() + "/room";
+    Scene scene = *LoadScene(f.dir);
+    Bvh bvh = *BuildSahBvh(scene);
+    std::vector<Ray> rays = GenerateShadowRays(scene, bvh, *LoadView(f.dir + "/view.json"), {.resolution = 64})->rays;
+    rays.resize(std::min<size_t>(rays.size(), 4096));  // as many as ref64 has
+    auto embree = *EmbreeScene::Create(scene, {.robust = true});
+    for (const Ray& r : rays) {
+      bool base = embree->Occluded1(r);
+      bool flips = false;
+      float eps = 1e-5f * Length(r.dir);
+      for (int axis = 0; axis < 3; ++axis)
+        for (float sign : {-1.0f, 1.0f}) {
+          Ray n = r;
+          n.dir[axis] += sign * eps;
+          flips |= embree->Occluded1(n) != base;
+        }
+      f.ref.push_back(base);
+      f.dc.push_back(flips);
+    }
+    f.rays = Bytes(rays);
+  }
+  return cache.emplace(key, std::move(f)).first->second;
 }
 
-/// Answers that differ from ref64.occ on rays not marked ambiguous.
+/// The scene's directory: the shared one, or the bundled room without them.
+std::string SceneDir(const std::string& name) { return SceneFixture(name).dir; }
+
+std::string RefRays(const std::string& scene) { return SceneFixture(scene).rays; }
+
+/// Answers that differ from the reference on rays not marked ambiguous.
 size_t WrongAnswers(const std::string& scene, const std::vector<uint8_t>& occ) {
-  std::string dir = srdh::testing::SharedScenes() + "/" + scene;
-  std::vector<uint8_t> ref = *ReadOccFile(dir + "/ref64.occ"), dc = *ReadFileBytes(dir + "/ref64.dc");
-  EXPECT_EQ(ref.size(), occ.size());
+  const Fixture& f = SceneFixture(scene);
+  EXPECT_EQ(f.ref.size(), occ.size());
   size_t wrong = 0;
-  for (size_t i = 0; i < ref.size() && i < occ.size(); ++i) wrong += !dc[i] && occ[i] != ref[i];
+  for (size_t i = 0; i < f.ref.size() && i < occ.size(); ++i) wrong += !f.dc[i] && occ[i] != f.ref[i];
   return wrong;
 }
 
@@ -50,6 +100,7 @@ std::vector<uint8_t> Unpack(const v1::OccludedResponse& r) {
 }
 
 TEST(ServerTest, EverySharedSceneOnEveryTreeMatchesTheReference) {
+  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data");
   client::Client c(server.Address());
@@ -94,7 +145,7 @@ TEST(ServerTest, RebuildWhileAnotherClientQueries) {
   ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
   client::Client c(server.Address());
   std::string scene = "bedroom";
-  auto info = c.Upload(srdh::testing::SharedScenes() + "/" + scene);
+  auto info = c.Upload(SceneDir(scene));
   ASSERT_TRUE(info.ok()) << info.status();
   std::string rays = RefRays(scene);
   auto before = c.Occluded(info->scene_id(), rays, v1::TREE_AUTO, v1::KERNEL_FRONT_TO_BACK, true);
@@ -148,6 +199,7 @@ TEST(ServerTest, RebuildWhileAnotherClientQueries) {
 }
 
 TEST(ServerTest, NewerRebuildSupersedesOlder) {
+  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
   client::Client c(server.Address());
@@ -167,6 +219,7 @@ TEST(ServerTest, NewerRebuildSupersedesOlder) {
 }
 
 TEST(ServerTest, RestartKeepsFinishedScenesAndDropsTornUploads) {
+  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data");
   std::string room_id, sponza_id;
@@ -236,7 +289,7 @@ class BadInputTest : public ::testing::Test {
   void SetUp() override {
     server_ = std::make_unique<ServerProcess>(dir_ / "data", std::vector<std::string>{"--max-rays-per-batch", "5000", "--max-scene-mib", "8", "--auto-rebuild", "false"});
     c_ = std::make_unique<client::Client>(server_->Address());
-    auto info = c_->Upload(srdh::testing::SharedScenes() + "/sponza-dabrovic");
+    auto info = c_->Upload(SceneDir("sponza-dabrovic"));
     ASSERT_TRUE(info.ok()) << info.status();
     id_ = info->scene_id();
   }
@@ -340,8 +393,10 @@ TEST_F(BadInputTest, Uploads) {
   ExpectError(c_->Upload(files / "bad.gltf").status(), absl::StatusCode::kInvalidArgument, "bad.gltf");
   srdh::testing::WriteText(files / "nan.obj", "v 0 0 0\nv nan 1 0\nv 0 1 0\nf 1 2 3\n");
   ExpectError(c_->Upload(files / "nan.obj").status(), absl::StatusCode::kInvalidArgument, "nan.obj: line 2");
-  ExpectError(c_->Upload(srdh::testing::SharedScenes() + "/bedroom").status(), absl::StatusCode::kResourceExhausted,
-              "--max-scene-mib");
+  if (srdh::testing::HaveSharedScenes()) {  // the bedroom is over --max-scene-mib 8
+    ExpectError(c_->Upload(srdh::testing::SharedScenes() + "/bedroom").status(), absl::StatusCode::kResourceExhausted,
+                "--max-scene-mib");
+  }
   ExpectError(c_->Upload(files / "absent.obj").status(), absl::StatusCode::kNotFound, "absent.obj");
   // Headers that lie.
   auto raw = [&](const v1::UploadSceneChunk& head, const std::vector<v1::UploadSceneChunk>& rest) {
@@ -405,6 +460,7 @@ namespace srdh {
 namespace {
 
 TEST(ServerTest, IntersectFindsTheNearestHit) {
+  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data");
   client::Client c(server.Address());
@@ -446,7 +502,7 @@ TEST(ServerTest, SampledTrafficFillsTheRaySet) {
   TempDir dir;
   ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
   client::Client c(server.Address());
-  auto info = c.Upload(srdh::testing::SharedScenes() + "/sponza-dabrovic");
+  auto info = c.Upload(SceneDir("sponza-dabrovic"));
   ASSERT_TRUE(info.ok());
   grpc::ClientContext ctx;
   v1::OccludedRequest req;
@@ -463,6 +519,7 @@ TEST(ServerTest, SampledTrafficFillsTheRaySet) {
 }
 
 TEST(ServerTest, LimitsNameThemselves) {
+  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data", {"--max-scenes", "1", "--max-triangles", "100000"});
   client::Client c(server.Address());
@@ -483,6 +540,7 @@ TEST(ServerTest, LimitsNameThemselves) {
 }
 
 TEST(ServerTest, SigtermDrainsInFlightCalls) {
+  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data", {"--threads", "1"});
   client::Client c(server.Address());
@@ -491,7 +549,8 @@ TEST(ServerTest, SigtermDrainsInFlightCalls) {
   std::string rays;
   for (int i = 0; i < 60; ++i) rays += RefRays("bedroom");  // ~490k rays: a few hundred ms
   absl::StatusOr<v1::OccludedResponse> answer;
-  std::thread call([&] { answer = c.Occluded(info->scene_id(), rays, v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK); });
+  // The counted binary path, so that the call is still running when SIGTERM comes.
+  std::thread call([&] { answer = c.Occluded(info->scene_id(), rays, v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, true); });
   std::this_thread::sleep_for(std::chrono::milliseconds(150));
   EXPECT_EQ(server.Stop(SIGTERM), 0);
   call.join();

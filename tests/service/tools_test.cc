@@ -43,6 +43,7 @@ std::string LastLine(const std::string& s) {
 }
 
 TEST(CliTest, UploadQuerySubmitRebuildStats) {
+  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
   std::string srv = " --server " + server.Address() + " ";
@@ -60,7 +61,9 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
   std::string got = srdh::testing::ReadText(dir / "o.occ");
   ASSERT_EQ(got.size(), ref.size());
   for (size_t i = 0; i < ref.size(); ++i)
-    if (!dc[i]) ASSERT_EQ(got[i], ref[i]) << "ray " << i;
+    if (!dc[i]) {
+      ASSERT_EQ(got[i], ref[i]) << "ray " << i;
+    }
   nlohmann::json qj = nlohmann::json::parse(srdh::testing::ReadText(dir / "q.json"));
   EXPECT_EQ(qj["rays"], ref.size());
   Result sub = Sh(Cli() + srv + "rays submit " + id + " --rays " + scene + "/ref64.rays");
@@ -80,7 +83,9 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
   double best = 0;
   for (const auto& t : sj0[0]["timings"]) best = std::max(best, t["rays_per_second"].get<double>());
   for (const auto& t : sj0[0]["timings"])
-    if (t["tree"] == auto_tree) EXPECT_EQ(t["rays_per_second"].get<double>(), best) << "auto is the fastest measured";
+    if (t["tree"] == auto_tree) {
+      EXPECT_EQ(t["rays_per_second"].get<double>(), best) << "auto is the fastest measured";
+    }
   EXPECT_THAT(sj0[0]["auto_reason"].get<std::string>(), HasSubstr("fastest on"));
   Result q2 = Sh(Cli() + srv + "query " + id + " --rays " + scene + "/ref64.rays --out " + (dir / "o2.occ"));
   ASSERT_EQ(q2.code, 0) << q2.err;
@@ -91,7 +96,9 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
     Result q3 = Sh(Cli() + srv + "query " + id + " --rays " + scene + "/ref64.rays --out " + (dir / "o3.occ") + " " + args);
     ASSERT_EQ(q3.code, 0) << args << ": " << q3.err;
     EXPECT_EQ(srdh::testing::ReadText(dir / "o3.occ"), got) << args;
-    if (args.find("binary") != std::string::npos) EXPECT_THAT(q3.out, HasSubstr("steps/ray")) << args;
+    if (args.find("binary") != std::string::npos) {
+      EXPECT_THAT(q3.out, HasSubstr("steps/ray")) << args;
+    }
   }
   Result st = Sh(Cli() + srv + "stats " + id + " --json");
   ASSERT_EQ(st.code, 0) << st.err;
@@ -109,6 +116,7 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
 }
 
 TEST(OutsideToolsTest, GrpcurlHealthProbeAndGhz) {
+  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data");
   std::string addr = server.Address();

@@ -70,14 +70,20 @@ TEST(SrdhToolTest, RaysThenTraceOnEveryTreeAndKernel) {
     EXPECT_EQ(s["rays"], bytes / 32);
     EXPECT_EQ(s["occluded"], std::count(occ.begin(), occ.end(), '\1'));
     EXPECT_GT(s["seconds"].get<double>(), 0.0);
-    if (tree_kernel == "--tree embree") EXPECT_TRUE(s["traversal_steps"].is_null());
+    if (tree_kernel == "--tree embree") {
+      EXPECT_TRUE(s["traversal_steps"].is_null());
+    }
     else EXPECT_GE(s["traversal_steps"].get<uint64_t>(), bytes / 32);
     if (tree_kernel.find("--layout wide") != std::string::npos) {
       EXPECT_EQ(s["layout"], tree_kernel.find("wide4") != std::string::npos ? "wide4" : "wide8") << tree_kernel;
       EXPECT_GE(s["wide"]["nodes_visited"].get<uint64_t>(), bytes / 32) << "the counted wide variant";
-      if (tree_kernel.find("sse2") != std::string::npos) EXPECT_EQ(s["wide"]["simd"], "sse2");
+      if (tree_kernel.find("sse2") != std::string::npos) {
+        EXPECT_EQ(s["wide"]["simd"], "sse2");
+      }
     }
-    if (tree_kernel.find("random") != std::string::npos) EXPECT_EQ(s["layout"], "binary") << "random has no wide layout";
+    if (tree_kernel.find("random") != std::string::npos) {
+      EXPECT_EQ(s["layout"], "binary") << "random has no wide layout";
+    }
   }
   // A SIMD path the name of which is unknown is refused, naming it.
   Result bad = RunTool("--simd avx9 trace " + Room() + " --rays " + (dir / "r.rays") + " --out " + (dir / "o.occ"));

@@ -1,4 +1,4 @@
-// The ray, exactly as the wire and the .rays file carry it (DESIGN.md).
+// The ray, exactly as the wire and the .rays file carry it (docs/design.md).
 #pragma once
 
 #include <cstdint>

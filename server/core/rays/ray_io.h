@@ -1,4 +1,4 @@
-// .rays and .occ files (DESIGN.md, "Wire and file formats"), and ray validation.
+// .rays and .occ files (docs/design.md, "Wire and file formats"), and ray validation.
 #pragma once
 
 #include <cstdint>
@@ -12,7 +12,7 @@
 
 namespace srdh {
 
-/// Checks each ray as DESIGN.md requires: finite origin and direction, each component at most
+/// Checks each ray as docs/design.md requires: finite origin and direction, each component at most
 /// 1.844e18 in magnitude (Embree's FLT_LARGE), non-zero direction, 0 <= tmin <= tmax (tmax may
 /// be +inf, not NaN). The message names the first bad ray's
 /// index and what is wrong with it. Rays are checked once here, so the traversal loop has

@@ -1,4 +1,4 @@
-// view.json: one camera and its lights (schema: ../shared/scenes/*/view.json).
+// view.json: one camera and its lights (schema: docs/design.md, "Scenes and views").
 #pragma once
 
 #include <string>

@@ -1,4 +1,4 @@
-// The SRDH builder: greedy, top-down, binned. See srdh_builder.h and DESIGN.md for the
+// The SRDH builder: greedy, top-down, binned. See srdh_builder.h and docs/design.md for the
 // cost; the choices the talk leaves open are documented on SrdhBuildOptions.
 #include "core/srdh/srdh_builder.h"
 

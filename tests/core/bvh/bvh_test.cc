@@ -45,11 +45,13 @@ TEST(SahBuilderTest, InvariantsOnBundledScenes) {
 }
 
 TEST(SahBuilderTest, InvariantsOnSharedScenes) {
+  SRDH_NEED_SHARED_SCENES();
   for (const std::string& name : srdh::testing::SharedSceneNames())
     ExpectInvariants(srdh::testing::SharedScenes() + "/" + name, false);
 }
 
 TEST(SahBuilderTest, SpatialSplitsKeepEveryTriangleInSomeLeaf) {
+  SRDH_NEED_SHARED_SCENES();
   ExpectInvariants(srdh::testing::BundledScenes() + "/foliage", true);
   ExpectInvariants(srdh::testing::SharedScenes() + "/sponza-dabrovic", true);
 }

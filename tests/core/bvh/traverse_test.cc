@@ -46,6 +46,7 @@ std::vector<uint8_t> Trace(const Loaded& l, const std::vector<Ray>& rays, Kernel
 class SharedSceneTest : public ::testing::TestWithParam<std::string> {};
 
 TEST_P(SharedSceneTest, EveryKernelAgreesWithEmbreeAndTheReference) {
+  SRDH_NEED_SHARED_SCENES();
   std::string dir = srdh::testing::SharedScenes() + "/" + GetParam();
   std::unique_ptr<Loaded> l = Load(dir);
   ASSERT_TRUE(l);
@@ -129,6 +130,7 @@ TEST(BundledSceneTest, EveryKernelAgreesWithEmbreeOnViewRays) {
 }
 
 TEST(CountersTest, KernelsChangeTheWorkNotTheAnswer) {
+  SRDH_NEED_SHARED_SCENES();
   std::string dir = srdh::testing::SharedScenes() + "/bedroom";
   std::unique_ptr<Loaded> l = Load(dir);
   ASSERT_TRUE(l);
@@ -155,6 +157,7 @@ TEST(CountersTest, KernelsChangeTheWorkNotTheAnswer) {
 }
 
 TEST(CountersTest, RandomKernelIsSeededAndReproducible) {
+  SRDH_NEED_SHARED_SCENES();
   std::string dir = srdh::testing::SharedScenes() + "/sponza-dabrovic";
   std::unique_ptr<Loaded> l = Load(dir);
   ASSERT_TRUE(l);
@@ -170,6 +173,7 @@ TEST(CountersTest, RandomKernelIsSeededAndReproducible) {
 }
 
 TEST(ClosestHitTest, MatchesEmbreeOnPrimaryRays) {
+  SRDH_NEED_SHARED_SCENES();
   for (std::string name : {"bedroom", "living-room", "pine-tree-gltf"}) {
     std::string dir = srdh::testing::SharedScenes() + "/" + name;
     std::unique_ptr<Loaded> l = Load(dir);
@@ -209,6 +213,7 @@ namespace srdh {
 namespace {
 
 TEST(OracleTest, NoKernelBeatsTheOracleOnAnyRay) {
+  SRDH_NEED_SHARED_SCENES();
   std::string dir = srdh::testing::SharedScenes() + "/bedroom";
   std::unique_ptr<Loaded> l = Load(dir);
   ASSERT_TRUE(l);

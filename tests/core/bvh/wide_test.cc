@@ -169,6 +169,7 @@ TEST(WideTest, RandomKernelHasNoWideLayout) {
 class SharedWideTest : public ::testing::TestWithParam<std::string> {};
 
 TEST_P(SharedWideTest, EveryKernelAndLayoutAgreesWithTheReferenceAndEmbree) {
+  SRDH_NEED_SHARED_SCENES();
   std::string dir = srdh::testing::SharedScenes() + "/" + GetParam();
   std::unique_ptr<Loaded> l = Load(dir);
   ASSERT_TRUE(l);

@@ -88,7 +88,8 @@ TEST(ShadowRaysTest, ScaledRoomsGiveTheSameAnswers) {
 }
 
 TEST(ShadowRaysTest, MatchesTheReferenceOccludedFractionOnSharedScenes) {
-  // ../shared/scenes/README.md gives each scene's occluded fraction at 256x256; at 64x64
+  SRDH_NEED_SHARED_SCENES();
+  // The shared scenes' README gives each scene's occluded fraction at 256x256; at 64x64
   // with our own light samples it must be close.
   const std::map<std::string, double> expected = {{"bedroom", 0.972}, {"classroom", 0.953},
                                                   {"staircase", 0.506}, {"stanford-bunny", 0.267}};

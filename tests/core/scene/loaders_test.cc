@@ -65,7 +65,8 @@ TEST(LoadersTest, FoliageLeavesAreAlphaTested) {
 }
 
 TEST(LoadersTest, SharedScenesLoadWithTheReadmeTriangleCounts) {
-  // ../shared/scenes/README.md, "triangles" column.
+  SRDH_NEED_SHARED_SCENES();
+  // The shared scenes' README, "triangles" column.
   const std::map<std::string, size_t> expected = {
       {"sibenik", 73564},      {"sponza-dabrovic", 66445}, {"living-room", 143163},
       {"classroom", 103832},   {"staircase", 262661},      {"bedroom", 449386},
@@ -81,6 +82,7 @@ TEST(LoadersTest, SharedScenesLoadWithTheReadmeTriangleCounts) {
 }
 
 TEST(LoadersTest, MissingTextureIsAWarningNotAFailure) {
+  SRDH_NEED_SHARED_SCENES();
   // The pine tree's normal map is not shipped (shared README); its alpha atlas is.
   absl::StatusOr<Scene> scene = LoadScene(srdh::testing::SharedScenes() + "/pine-tree-gltf");
   ASSERT_TRUE(scene.ok()) << scene.status();

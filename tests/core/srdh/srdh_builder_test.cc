@@ -68,6 +68,7 @@ size_t DisagreementsWithEmbree(const Loaded& l, const Bvh& tree, const std::vect
 }
 
 TEST(AllHitsTest, OursAndEmbreeRecordTheSameHits) {
+  SRDH_NEED_SHARED_SCENES();
   std::string dir = srdh::testing::SharedScenes();
   for (const std::string& name : {std::string("living-room"), std::string("sponza-dabrovic")}) {
     auto l = Load(dir + "/" + name, true);
@@ -89,6 +90,7 @@ TEST(AllHitsTest, OursAndEmbreeRecordTheSameHits) {
 }
 
 TEST(AllHitsTest, MemoryBoundIsEnforced) {
+  SRDH_NEED_SHARED_SCENES();
   auto l = Load(srdh::testing::SharedScenes() + "/bedroom", true);
   absl::StatusOr<RayHits> hits = AllHits(l->sah, l->scene, l->ref_rays, {.max_hits = 100});
   ASSERT_EQ(hits.status().code(), absl::StatusCode::kResourceExhausted);
@@ -98,6 +100,7 @@ TEST(AllHitsTest, MemoryBoundIsEnforced) {
 class SrdhSharedTest : public ::testing::TestWithParam<std::string> {};
 
 TEST_P(SrdhSharedTest, AnswersEqualEmbreeOnRef64) {
+  SRDH_NEED_SHARED_SCENES();
   std::string dir = srdh::testing::SharedScenes() + "/" + GetParam();
   auto l = Load(dir, true);
   Bvh tree = BuildSrdh(*l, Train(*l, ViewRays(*l, dir, 16)));
@@ -118,6 +121,7 @@ INSTANTIATE_TEST_SUITE_P(AllShared, SrdhSharedTest, ::testing::ValuesIn(srdh::te
                          });
 
 TEST(SrdhCostTest, NoWorseThanSahFrontToBackOnItsTrainingRays) {
+  SRDH_NEED_SHARED_SCENES();
   struct Case { std::string dir; bool shared; };
   std::vector<Case> cases = {{srdh::testing::BundledScenes() + "/room", false},
                              {srdh::testing::BundledScenes() + "/foliage", false},
@@ -144,6 +148,7 @@ TEST(SrdhCostTest, NoWorseThanSahFrontToBackOnItsTrainingRays) {
 }
 
 TEST(SrdhDegenerateTest, DegenerateRaySetsBuildValidTreesThatAnswerCorrectly) {
+  SRDH_NEED_SHARED_SCENES();
   std::string dir = srdh::testing::SharedScenes() + "/sponza-dabrovic";
   auto l = Load(dir, true);
   std::vector<Ray> view = ViewRays(*l, dir, 32);
