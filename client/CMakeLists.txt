@@ -4,3 +4,7 @@ target_link_libraries(srdh_client PUBLIC srdh_proto absl::status absl::statusor 
 
 add_executable(srdh srdh_cli.cc)
 target_link_libraries(srdh PRIVATE srdh_client CLI11::CLI11 nlohmann_json::nlohmann_json)
+
+# The renderer: the scene read locally for shading, all visibility from the service.
+add_executable(srdh-render srdh_render.cc)
+target_link_libraries(srdh-render PRIVATE srdh_client srdh_core CLI11::CLI11 PkgConfig::OIIO)

@@ -302,13 +302,14 @@ absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, con
 
 absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string& id, const std::string& rays, size_t batch_rays,
                                                               int in_flight, v1::Tree tree, v1::Kernel kernel,
-                                                              v1::Layout layout) {
+                                                              v1::Layout layout, bool want_steps) {
   if (rays.size() % 32 != 0) return absl::InvalidArgumentError(absl::StrCat("rays: ", rays.size(), " bytes is not a whole number of 32-byte rays"));
   size_t n = rays.size() / 32, batches = (n + batch_rays - 1) / batch_rays;
   grpc::ClientContext ctx;
   auto stream = stub_->OccludedStream(&ctx);
   StreamResult out;
   out.occluded.resize(n);
+  if (want_steps) out.steps.resize(n);
   size_t sent = 0, received = 0;
   auto send = [&]() {
     v1::OccludedRequest req;
@@ -318,6 +319,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     req.set_tree(tree);
     req.set_kernel(kernel);
     req.set_layout(layout);
+    req.set_want_steps(want_steps);
     req.set_batch(sent);
     ++sent;
     return stream->Write(req);
@@ -335,6 +337,8 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     if (r.batch() != received) return absl::InternalError(absl::StrCat("answer for batch ", r.batch(), " arrived when ", received, " was due"));
     size_t begin = received * batch_rays;
     for (size_t i = 0; i < r.ray_count(); ++i) out.occluded[begin + i] = Bit(r.occluded(), i);
+    if (want_steps)
+      for (int i = 0; i < r.steps_size() && begin + i < n; ++i) out.steps[begin + i] = r.steps(i);
     out.traversal_steps += r.traversal_steps();
     out.version = r.version();
     out.tree = r.tree();
@@ -342,6 +346,43 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     ++received;
   }
   finish_writes();
+  absl::Status s = FromGrpc(stream->Finish());
+  if (!s.ok()) return s;
+  if (received < batches) return absl::InternalError("stream ended early");
+  return out;
+}
+
+absl::StatusOr<std::vector<Client::HitResult>> Client::IntersectStreamed(const std::string& id, const std::string& rays,
+                                                                        size_t batch_rays, int in_flight) {
+  if (rays.size() % 32 != 0) return absl::InvalidArgumentError(absl::StrCat("rays: ", rays.size(), " bytes is not a whole number of 32-byte rays"));
+  size_t n = rays.size() / 32, batches = (n + batch_rays - 1) / batch_rays;
+  grpc::ClientContext ctx;
+  auto stream = stub_->IntersectStream(&ctx);
+  std::vector<HitResult> out(n);
+  size_t sent = 0, received = 0;
+  bool ok = true, writes_done = false;
+  while (received < batches && ok) {
+    while (ok && sent < batches && sent - received < static_cast<size_t>(std::max(1, in_flight))) {
+      v1::IntersectRequest req;
+      if (sent == 0) req.set_scene_id(id);
+      size_t begin = sent * batch_rays, count = std::min(batch_rays, n - begin);
+      req.set_rays(rays.substr(begin * 32, count * 32));
+      req.set_batch(sent);
+      ++sent;
+      ok = stream->Write(req);
+    }
+    if (sent == batches && !writes_done) stream->WritesDone(), writes_done = true;
+    v1::IntersectResponse r;
+    if (!stream->Read(&r)) break;
+    if (r.batch() != received) return absl::InternalError(absl::StrCat("hits for batch ", r.batch(), " arrived when ", received, " was due"));
+    size_t begin = received * batch_rays;
+    for (int i = 0; i < r.hits_size() && begin + i < n; ++i) {
+      const v1::HitRecord& h = r.hits(i);
+      out[begin + i] = {h.t(), h.triangle(), h.u(), h.v()};
+    }
+    ++received;
+  }
+  if (!writes_done) stream->WritesDone();
   absl::Status s = FromGrpc(stream->Finish());
   if (!s.ok()) return s;
   if (received < batches) return absl::InternalError("stream ended early");

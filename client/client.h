@@ -68,13 +68,24 @@ class Client {
     uint64_t version = 0;
     v1::Tree tree = v1::TREE_AUTO;
     v1::Layout layout = v1::LAYOUT_DEFAULT;  ///< of the last batch
+    std::vector<uint32_t> steps;             ///< per ray, with want_steps
   };
   /// Many batches on one stream with up to `in_flight` outstanding (pipelining), answers in
   /// order.
   absl::StatusOr<StreamResult> OccludedStreamed(const std::string& scene_id, const std::string& rays, size_t batch_rays = 65536,
                                                 int in_flight = 4, v1::Tree tree = v1::TREE_AUTO,
                                                 v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK,
-                                                v1::Layout layout = v1::LAYOUT_DEFAULT);
+                                                v1::Layout layout = v1::LAYOUT_DEFAULT, bool want_steps = false);
+
+  /// A closest hit as the client keeps it.
+  struct HitResult {
+    float t;  ///< +inf for a miss
+    uint32_t triangle;
+    float u, v;
+  };
+  /// Closest hits for many batches on one IntersectStream, `in_flight` outstanding.
+  absl::StatusOr<std::vector<HitResult>> IntersectStreamed(const std::string& scene_id, const std::string& rays,
+                                                           size_t batch_rays = 65536, int in_flight = 4);
 
   absl::StatusOr<v1::IntersectResponse> Intersect(const std::string& scene_id, const std::string& rays);
   absl::StatusOr<v1::SubmitRaysResponse> SubmitRays(const std::string& scene_id, const std::string& rays, size_t chunk_rays = 65536);

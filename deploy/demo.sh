@@ -44,4 +44,7 @@ cmp -s "$out/auto.occ" "$out/embree.occ" && cmp -s "$out/sah.occ" "$out/embree.o
   && echo "answers: identical on every tree" || { echo "answers differ between trees"; exit 1; }
 echo "== statistics"
 "$srdh" stats "$id"
+echo "== a picture: srdh-render asks the service for every primary hit and shadow ray"
+"$bin/client/srdh-render" "$scene" --res 256 --spp 8 --out "$out/render.png" --heatmap "$out/steps.png" -q
+echo "image: $out/render.png (traversal steps per pixel: $out/steps.png)"
 echo "outputs in $out"

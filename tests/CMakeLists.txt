@@ -37,3 +37,10 @@ add_test(NAME python_client_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${
 set_tests_properties(python_client_test PROPERTIES ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>" TIMEOUT 300)
 
 add_subdirectory(bench)
+
+# srdh-render against a real server (tests/data holds its reference image).
+srdh_test(render_test service/render_test.cc)
+target_link_libraries(render_test PRIVATE PkgConfig::OIIO)
+target_compile_definitions(render_test PRIVATE SRDH_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data")
+add_dependencies(render_test srdh-render)
+set_property(TEST render_test APPEND PROPERTY ENVIRONMENT "SRDH_RENDER=$<TARGET_FILE:srdh-render>")

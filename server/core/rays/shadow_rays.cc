@@ -70,6 +70,10 @@ bool ShadowRayTo(const Light& light, Vec3 origin, Vec3 normal, float s, float t,
 
 }  // namespace
 
+bool ShadowRayToLight(const Light& light, Vec3 origin, Vec3 normal, float s, float t, Ray* out) {
+  return ShadowRayTo(light, origin, normal, s, t, out);
+}
+
 Ray PrimaryRay(const Camera& camera, int resolution, int x, int y) {
   Vec3 forward = Normalize(camera.target - camera.eye);
   Vec3 right = Normalize(Cross(forward, camera.up));

@@ -39,6 +39,11 @@ Ray PrimaryRay(const Camera& camera, int resolution, int x, int y);
 /// and each coordinate is then rounded one more ulp away from the surface.
 Vec3 OffsetOrigin(Vec3 p, Vec3 n, float scene_diagonal);
 
+/// The shadow ray from `origin` (offset already) with surface normal `normal` towards
+/// `light`, for the sample (s, t) in [0, 1)^2 (quad: the point on the quad; directional: in
+/// its cone; environment: cosine-weighted about the normal). False when there is none.
+bool ShadowRayToLight(const Light& light, Vec3 origin, Vec3 normal, float s, float t, Ray* out);
+
 /// Shoots the primary rays with the closest-hit traversal of `bvh`, then one shadow ray
 /// per light for every pixel that hit something:
 /// - point: to the light, tmax = distance * (1 - 1e-4);

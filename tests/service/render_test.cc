@@ -1,0 +1,126 @@
+// srdh-render as a user runs it, against a real srdh-server on loopback: the same image from
+// every tree, the pre-render pipeline in one command, a stored reference, and clear errors.
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstdlib>
+#include <string>
+#include <vector>
+
+#include "server_process.h"
+#include "test_env.h"
+#include <OpenImageIO/imageio.h>
+
+namespace srdh {
+namespace {
+
+using ::testing::HasSubstr;
+using srdh::testing::ServerProcess;
+using srdh::testing::TempDir;
+
+struct Result {
+  int code;
+  std::string out, err;
+};
+
+Result Sh(const std::string& cmd) {
+  TempDir d;
+  int status = std::system((cmd + " >" + (d / "o") + " 2>" + (d / "e")).c_str());
+  return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, srdh::testing::ReadText(d / "o"), srdh::testing::ReadText(d / "e")};
+}
+
+std::string Render() {
+  const char* r = std::getenv("SRDH_RENDER");
+  EXPECT_TRUE(r) << "SRDH_RENDER not set (run through ctest)";
+  return r ? r : "srdh-render";
+}
+
+struct Image {
+  int width = 0, height = 0, channels = 0;
+  std::vector<float> data;
+};
+
+Image Read(const std::string& path) {
+  Image img;
+  auto in = OIIO::ImageInput::open(path);
+  EXPECT_TRUE(in) << path << ": " << OIIO::geterror();
+  if (!in) return img;
+  const OIIO::ImageSpec& spec = in->spec();
+  img.width = spec.width, img.height = spec.height, img.channels = spec.nchannels;
+  img.data.resize(size_t(img.width) * img.height * img.channels);
+  in->read_image(0, 0, 0, img.channels, OIIO::TypeDesc::FLOAT, img.data.data());
+  in->close();
+  return img;
+}
+
+TEST(RenderTest, EveryTreeRendersTheSameImageAndThePipelineRunsInOneCommand) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+  std::string room = srdh::testing::BundledScenes() + "/room";
+  std::string base = Render() + " " + room + " --server " + server.Address() + " --res 48 --spp 2 -q";
+  // Before any rebuild: sah, embree and auto.
+  for (std::string tree : {"sah", "embree", "auto"}) {
+    Result r = Sh(base + " --tree " + tree + " --out " + (dir / (tree + ".exr")));
+    ASSERT_EQ(r.code, 0) << tree << ": " << r.err;
+    EXPECT_THAT(r.out, HasSubstr("shadow rays")) << tree;
+  }
+  // The paper's pipeline: render, pre-render 16x16, submit, rebuild, render again.
+  Result pipe = Sh(base + " --prerender 16 --tree srdh --out " + (dir / "srdh.exr") + " --heatmap " + (dir / "heat.png"));
+  ASSERT_EQ(pipe.code, 0) << pipe.err;
+  EXPECT_THAT(pipe.out, HasSubstr("before: 48x48"));
+  EXPECT_THAT(pipe.out, HasSubstr("pre-render 16x16"));
+  EXPECT_THAT(pipe.out, HasSubstr("rebuild: version 2"));
+  EXPECT_THAT(pipe.out, HasSubstr("after: 48x48"));
+  EXPECT_THAT(pipe.out, HasSubstr("tree srdh v2"));
+  EXPECT_THAT(pipe.out, HasSubstr("steps/ray"));
+  Image ref = Read(dir / "embree.exr");
+  ASSERT_EQ(ref.width, 48);
+  double sum = 0;
+  for (float v : ref.data) sum += v;
+  EXPECT_GT(sum, 0.0) << "the room is lit";
+  for (std::string tree : {"sah", "auto", "srdh"}) {
+    Image img = Read(dir / (tree + ".exr"));
+    EXPECT_EQ(img.data, ref.data) << tree << " renders a different image from embree";
+  }
+  Image heat = Read(dir / "heat.png");
+  EXPECT_EQ(heat.width, 48);
+  EXPECT_GT(heat.height, 48) << "the legend below the image";
+}
+
+TEST(RenderTest, MatchesTheStoredReference) {
+  TempDir dir;
+  ServerProcess server(dir / "data");
+  std::string out = dir / "room.png";
+  Result r = Sh(Render() + " " + srdh::testing::BundledScenes() + "/room --server " + server.Address() +
+                " --res 64 --spp 4 --tree embree -q --out " + out);
+  ASSERT_EQ(r.code, 0) << r.err;
+  Image got = Read(out), want = Read(std::string(SRDH_TEST_DATA) + "/room64.png");
+  ASSERT_EQ(got.width, want.width);
+  ASSERT_EQ(got.data.size(), want.data.size());
+  double diff = 0;
+  for (size_t i = 0; i < got.data.size(); ++i) diff += std::fabs(got.data[i] - want.data[i]);
+  EXPECT_LT(diff / got.data.size(), 2.0 / 255) << "mean absolute difference from tests/data/room64.png";
+}
+
+TEST(RenderTest, BadArgumentsAndAMissingServerSayWhatIsWrong) {
+  TempDir dir;
+  std::string room = srdh::testing::BundledScenes() + "/room";
+  Result no_out = Sh(Render() + " " + room);
+  EXPECT_NE(no_out.code, 0);
+  EXPECT_THAT(no_out.err, HasSubstr("--out"));
+  Result bad_tree = Sh(Render() + " " + room + " --out x.png --tree fastest");
+  EXPECT_NE(bad_tree.code, 0);
+  EXPECT_THAT(bad_tree.err, HasSubstr("fastest"));
+  Result no_view = Sh(Render() + " " + room + " --out x.png --view " + (dir / "none.json"));
+  EXPECT_EQ(no_view.code, 1);
+  EXPECT_THAT(no_view.err, HasSubstr("none.json"));
+  Result no_server = Sh(Render() + " " + room + " --out " + (dir / "x.png") + " --server 127.0.0.1:1");
+  EXPECT_EQ(no_server.code, 1);
+  EXPECT_THAT(no_server.err, HasSubstr("server 127.0.0.1:1"));
+  EXPECT_EQ(Sh(Render() + " --help").code, 0);
+  EXPECT_THAT(Sh(Render() + " --help").out, HasSubstr("--prerender"));
+}
+
+}  // namespace
+}  // namespace srdh
