@@ -1,5 +1,8 @@
 #include "client/client.h"
 
+#include "core/util/scene_id.h"
+#include "core/util/sha256.h"
+
 #include <algorithm>
 #include <cstdlib>
 #include <deque>
@@ -218,6 +221,28 @@ Client::Client(const std::string& target, int max_message_bytes) {
   args.SetMaxReceiveMessageSize(max_message_bytes);
   args.SetMaxSendMessageSize(max_message_bytes);
   stub_ = v1::Srdh::NewStub(grpc::CreateCustomChannel(target, grpc::InsecureChannelCredentials(), args));
+}
+
+absl::StatusOr<std::string> Client::SceneIdOf(const std::string& path) {
+  absl::StatusOr<UploadPlan> plan = PlanUpload(path);
+  if (!plan.ok()) return plan.status();
+  std::vector<FileDigest> digests;
+  std::vector<char> buf(1 << 20);
+  for (const std::string& f : plan->files) {
+    std::ifstream in(fs::path(plan->root) / f, std::ios::binary);
+    if (!in) return absl::NotFoundError(absl::StrCat(f, ": cannot read"));
+    Sha256 h;
+    uint64_t size = 0;
+    while (in) {
+      in.read(buf.data(), buf.size());
+      std::streamsize n = in.gcount();
+      if (n <= 0) break;
+      h.Update(buf.data(), static_cast<size_t>(n));
+      size += static_cast<uint64_t>(n);
+    }
+    digests.push_back({f, h.HexDigest(), size});
+  }
+  return srdh::SceneIdOf(plan->main_file, digests);
 }
 
 absl::StatusOr<v1::SceneInfo> Client::Upload(const std::string& path, const std::string& name,

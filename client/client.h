@@ -50,6 +50,10 @@ class Client {
   /// A channel per `options`; fails when a TLS file cannot be read.
   static absl::StatusOr<std::unique_ptr<Client>> Connect(const std::string& target, const ConnectOptions& options);
 
+  /// The id the server will give the scene at `path` (the same companion files Upload sends),
+  /// computed here without uploading: core/util/scene_id.h documents how.
+  static absl::StatusOr<std::string> SceneIdOf(const std::string& path);
+
   absl::StatusOr<v1::SceneInfo> Upload(const std::string& path, const std::string& name = "",
                                        std::function<void(uint64_t sent, uint64_t total)> progress = nullptr);
   absl::StatusOr<v1::SceneInfo> UploadRaw(const std::string& positions, const std::string& indices, const std::string& name = "");

@@ -5,6 +5,7 @@
 #include <chrono>
 #include <cstring>
 #include <cstdio>
+#include <filesystem>
 #include <fstream>
 #include <nlohmann/json.hpp>
 #include <thread>
@@ -118,6 +119,8 @@ int main(int argc, char** argv) {
   CLI::App* upload = app.add_subcommand("upload", "upload a scene (file, or directory holding one) with its companions; prints the id last");
   upload->add_option("SCENE", scene_path, ".gltf/.glb/.obj file or directory")->required();
   upload->add_option("--name", name, "a name for listings");
+  bool dry_run = false;
+  upload->add_flag("--dry-run", dry_run, "print the scene's id (computed here, as the server will) without uploading or connecting");
 
   bool long_list = false;
   CLI::App* scenes = app.add_subcommand("scenes", "list the stored scene ids");
@@ -167,6 +170,12 @@ int main(int argc, char** argv) {
   stats->add_option("--interval", interval, "seconds between refreshes")->capture_default_str();
 
   CLI11_PARSE(app, argc, argv);
+  if (*upload && dry_run) {
+    auto id = client::Client::SceneIdOf(scene_path);
+    if (!id.ok()) return Fail(id.status());
+    std::printf("%s\n", id->c_str());
+    return 0;
+  }
   auto connected = client::Client::Connect(client::ServerAddress(server),
                                            {.tls_ca_file = tls_ca, .tls_cert_file = tls_cert, .tls_key_file = tls_key,
                                             .token = client::TokenFrom(token)});
@@ -181,7 +190,12 @@ int main(int argc, char** argv) {
     if (tty) std::fprintf(stderr, "\n");
     if (!info.ok()) return Fail(info.status());
     PrintScene(*info);
-    if (info->already_stored()) std::printf("(already stored)\n");
+    if (info->already_stored()) {
+      if (!name.empty() && info->name() != name)
+        std::printf("(already stored, under the name '%s': that name is kept, '%s' is not)\n", info->name().c_str(), name.c_str());
+      else
+        std::printf("(already stored, as '%s')\n", info->name().c_str());
+    }
     std::printf("%s\n", info->scene_id().c_str());
   } else if (*scenes) {
     auto list = c.ListScenes();

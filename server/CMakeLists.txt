@@ -1,3 +1,8 @@
+# Content ids (SHA-256 and the canonical manifest): shared with the client library, which
+# computes a scene's id without uploading it.
+add_library(srdh_util STATIC core/util/sha256.cc core/util/scene_id.cc)
+target_include_directories(srdh_util PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+
 add_library(srdh_core STATIC
   core/scene/scene.cc
   core/scene/alpha_texture.cc
@@ -23,7 +28,6 @@ add_library(srdh_core STATIC
   core/trace.cc
   core/srdh/all_hits.cc
   core/srdh/srdh_builder.cc
-  core/util/sha256.cc
 )
 target_include_directories(srdh_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 # One binary for any x86-64 CPU: the library is built for the baseline, and only the wide
@@ -32,7 +36,7 @@ target_include_directories(srdh_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 set_source_files_properties(core/simd/wide_kernels_avx2.cc PROPERTIES COMPILE_OPTIONS "-mavx2;-mfma;-mbmi;-mbmi2;-mlzcnt;-mpopcnt;-mf16c")
 set_source_files_properties(core/simd/wide_kernels_avx512.cc PROPERTIES COMPILE_OPTIONS "-mavx512f;-mavx512vl;-mavx512dq;-mavx512bw;-mavx2;-mfma;-mbmi;-mbmi2;-mlzcnt;-mpopcnt;-mf16c")
 target_link_libraries(srdh_core
-  PUBLIC embree TBB::tbb absl::status absl::statusor absl::strings nlohmann_json::nlohmann_json
+  PUBLIC srdh_util embree TBB::tbb absl::status absl::statusor absl::strings nlohmann_json::nlohmann_json
   PRIVATE TinyGLTF::TinyGLTF tinyobjloader::tinyobjloader PkgConfig::OIIO)
 
 add_executable(srdh-tool tools/srdh_tool.cc tools/tool_commands.cc)

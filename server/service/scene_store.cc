@@ -19,6 +19,7 @@
 #include "core/bvh/sah_builder.h"
 #include "core/rays/ray_io.h"
 #include "core/scene/loaders.h"
+#include "core/util/scene_id.h"
 #include "core/util/sha256.h"
 #include "core/util/timer.h"
 
@@ -58,27 +59,37 @@ bool SafeRelativePath(const std::string& p) {
   return true;
 }
 
-/// The content hash: every file's path, size and bytes, in header order.
-absl::StatusOr<std::string> HashFiles(const std::string& root, const std::vector<StoredFile>& files) {
-  Sha256 h;
+/// The content id (core/util/scene_id.h): the SHA-256 of the canonical manifest of sorted
+/// paths with each file's own SHA-256 and size, so that it does not depend on the order in
+/// which the files were sent. `legacy`, if given, receives the id that versions before the
+/// canonical manifest made (one hash over path, size and bytes in header order), which a
+/// data directory written by them still holds.
+absl::StatusOr<std::string> HashFiles(const std::string& root, const std::vector<StoredFile>& files, const std::string& main_file,
+                                      std::string* legacy = nullptr) {
+  Sha256 old_scheme;
+  std::vector<FileDigest> digests;
   std::vector<char> buf(1 << 20);
   for (const StoredFile& f : files) {
     std::string head = absl::StrCat(f.path, std::string(1, '\0'), f.size, std::string(1, '\0'));
-    h.Update(head.data(), head.size());
+    old_scheme.Update(head.data(), head.size());
     int fd = ::open((fs::path(root) / f.path).c_str(), O_RDONLY | O_CLOEXEC);
     if (fd < 0) return absl::DataLossError(absl::StrCat(f.path, ": missing"));
+    Sha256 one;
     uint64_t total = 0;
     for (;;) {
       ssize_t n = ::read(fd, buf.data(), buf.size());
       if (n < 0 && errno == EINTR) continue;
       if (n <= 0) break;
-      h.Update(buf.data(), static_cast<size_t>(n));
+      one.Update(buf.data(), static_cast<size_t>(n));
+      old_scheme.Update(buf.data(), static_cast<size_t>(n));
       total += static_cast<uint64_t>(n);
     }
     ::close(fd);
     if (total != f.size) return absl::DataLossError(absl::StrCat(f.path, ": ", total, " bytes, expected ", f.size));
+    digests.push_back({f.path, one.HexDigest(), f.size});
   }
-  return h.HexDigest();
+  if (legacy) *legacy = old_scheme.HexDigest();
+  return SceneIdOf(main_file, digests);
 }
 
 /// The closed set of an upload's files, for the loaders.
@@ -461,9 +472,10 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   absl::StatusOr<Manifest> manifest = ParseManifest(std::string(text->begin(), text->end()), id);
   if (!manifest.ok()) return manifest.status();
   const std::vector<StoredFile>& files = manifest->files;
-  absl::StatusOr<std::string> hash = HashFiles((fs::path(dir) / "files").string(), files);
+  std::string legacy;
+  absl::StatusOr<std::string> hash = HashFiles((fs::path(dir) / "files").string(), files, manifest->main_file, &legacy);
   if (!hash.ok()) return hash.status();
-  if (*hash != id) return absl::DataLossError(absl::StrCat("content hash ", *hash, " does not match"));
+  if (*hash != id && legacy != id) return absl::DataLossError(absl::StrCat("content hash ", *hash, " does not match"));
   std::string main = manifest->main_file;
   absl::StatusOr<Scene> scene = main.empty() ? LoadRaw((fs::path(dir) / "files").string())
                                              : LoadScene(SourceOf((fs::path(dir) / "files").string(), files), main, LoadLimitsNow());
@@ -507,7 +519,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     if (up->current_ < up->files_.size())
       return absl::InvalidArgumentError(absl::StrCat("upload ended before file '", up->files_[up->current_].path, "' was sent"));
   }
-  absl::StatusOr<std::string> id = HashFiles(up->staging_, up->files_);
+  absl::StatusOr<std::string> id = HashFiles(up->staging_, up->files_, up->raw_ ? std::string() : up->main_file_);
   if (!id.ok()) return id.status();
   if (auto existing = Get(*id); existing.ok()) {
     *already_stored = true;
@@ -567,6 +579,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
 }
 
 absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& id) const {
+  if (id.empty()) return absl::InvalidArgumentError("scene_id: empty (the id UploadScene returned, 64 hex digits)");
   std::lock_guard<std::mutex> lock(mu_);
   auto it = scenes_.find(id);
   if (it == scenes_.end()) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found"));
@@ -581,6 +594,7 @@ std::vector<std::shared_ptr<SceneEntry>> SceneStore::List() const {
 }
 
 absl::Status SceneStore::Delete(const std::string& id) {
+  if (id.empty()) return absl::InvalidArgumentError("scene_id: empty (the id UploadScene returned, 64 hex digits)");
   std::shared_ptr<SceneEntry> e;
   {
     std::lock_guard<std::mutex> lock(mu_);

@@ -2,6 +2,7 @@
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <limits>
@@ -437,6 +438,48 @@ TEST_F(BadInputTest, Uploads) {
   EXPECT_EQ(c_->ListScenes()->size(), 2u);
   ASSERT_TRUE(c_->DeleteScene(c_->ListScenes()->at(0).scene_id() == id_ ? c_->ListScenes()->at(1).scene_id()
                                                                          : c_->ListScenes()->at(0).scene_id()).ok());
+}
+
+TEST_F(BadInputTest, ContentIdsDoNotDependOnFileOrder) {
+  // The foliage is three files (glTF, its buffer, a texture): sent in reverse order, the id
+  // is the same, and it is what the client computes without uploading.
+  std::string foliage = srdh::testing::BundledScenes() + "/foliage";
+  absl::StatusOr<std::string> local = client::Client::SceneIdOf(foliage);
+  ASSERT_TRUE(local.ok()) << local.status();
+  auto forward = c_->Upload(foliage);
+  ASSERT_TRUE(forward.ok()) << forward.status();
+  EXPECT_EQ(forward->scene_id(), *local);
+  ASSERT_TRUE(c_->DeleteScene(forward->scene_id()).ok());
+  std::vector<std::string> files;
+  for (const auto& e : std::filesystem::recursive_directory_iterator(foliage))
+    if (e.is_regular_file() && e.path().filename() != "view.json") files.push_back(std::filesystem::relative(e.path(), foliage).string());
+  std::sort(files.rbegin(), files.rend());
+  ASSERT_GE(files.size(), 3u);
+  grpc::ClientContext ctx;
+  v1::SceneInfo info;
+  auto writer = c_->stub().UploadScene(&ctx, &info);
+  v1::UploadSceneChunk head;
+  head.mutable_header()->set_main_file("scene.gltf");
+  for (const std::string& f : files) {
+    auto* e = head.mutable_header()->add_files();
+    e->set_path(f);
+    e->set_size(std::filesystem::file_size(std::filesystem::path(foliage) / f));
+  }
+  ASSERT_TRUE(writer->Write(head));
+  for (const std::string& f : files) {
+    v1::UploadSceneChunk chunk;
+    chunk.mutable_data()->set_path(f);
+    chunk.mutable_data()->set_data(*client::ReadFile((std::filesystem::path(foliage) / f).string()));
+    ASSERT_TRUE(writer->Write(chunk));
+  }
+  writer->WritesDone();
+  ASSERT_TRUE(writer->Finish().ok());
+  EXPECT_EQ(info.scene_id(), *local) << "reverse order, same id";
+  ASSERT_TRUE(c_->DeleteScene(info.scene_id()).ok());  // TearDown counts the fixture's scene only
+  // An empty scene id is a bad argument, not an unknown scene.
+  ExpectError(c_->GetScene("").status(), absl::StatusCode::kInvalidArgument, "scene_id: empty");
+  ExpectError(c_->Occluded("", Bytes({})).status(), absl::StatusCode::kInvalidArgument, "scene_id: empty");
+  ExpectError(c_->DeleteScene(""), absl::StatusCode::kInvalidArgument, "scene_id: empty");
 }
 
 TEST_F(BadInputTest, ScenesRaysRebuildsStats) {

@@ -115,6 +115,22 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
   EXPECT_EQ(Sh(Cli() + " --help").code, 0);
 }
 
+TEST(CliTest, DryRunIdEqualsTheServersAndANewNameIsNotKept) {
+  TempDir dir;
+  ServerProcess server(dir / "data");
+  std::string srv = " --server " + server.Address() + " ";
+  std::string room = srdh::testing::BundledScenes() + "/room";
+  Result dry = Sh(Cli() + " upload --dry-run " + room);  // no server needed
+  ASSERT_EQ(dry.code, 0) << dry.err;
+  Result up = Sh(Cli() + srv + "upload " + room + " --name first");
+  ASSERT_EQ(up.code, 0) << up.err;
+  EXPECT_EQ(LastLine(dry.out), LastLine(up.out));
+  EXPECT_EQ(LastLine(dry.out).size(), 64u);
+  Result again = Sh(Cli() + srv + "upload " + room + " --name second");
+  ASSERT_EQ(again.code, 0) << again.err;
+  EXPECT_THAT(again.out, HasSubstr("already stored, under the name 'first': that name is kept, 'second' is not"));
+}
+
 TEST(OutsideToolsTest, GrpcurlHealthProbeAndGhz) {
   SRDH_NEED_SHARED_SCENES();
   TempDir dir;
