@@ -7,6 +7,7 @@
 #include <cstdlib>
 #include <deque>
 #include <filesystem>
+#include <cstring>
 #include <fstream>
 #include <nlohmann/json.hpp>
 #include <sstream>
@@ -393,6 +394,7 @@ absl::StatusOr<std::vector<Client::HitResult>> Client::IntersectStreamed(const s
       size_t begin = sent * batch_rays, count = std::min(batch_rays, n - begin);
       req.set_rays(rays.substr(begin * 32, count * 32));
       req.set_batch(sent);
+      req.set_packed_only(true);
       ++sent;
       ok = stream->Write(req);
     }
@@ -401,9 +403,15 @@ absl::StatusOr<std::vector<Client::HitResult>> Client::IntersectStreamed(const s
     if (!stream->Read(&r)) break;
     if (r.batch() != received) return absl::InternalError(absl::StrCat("hits for batch ", r.batch(), " arrived when ", received, " was due"));
     size_t begin = received * batch_rays;
-    for (int i = 0; i < r.hits_size() && begin + i < n; ++i) {
-      const v1::HitRecord& h = r.hits(i);
-      out[begin + i] = {h.t(), h.triangle(), h.u(), h.v()};
+    size_t count = r.t().size() / 4;
+    if (r.triangle().size() != count * 4 || r.uv().size() != count * 8 || begin + count > n)
+      return absl::InternalError(absl::StrCat("batch ", r.batch(), ": packed hit arrays of inconsistent sizes"));
+    for (size_t i = 0; i < count; ++i) {
+      HitResult& h = out[begin + i];
+      std::memcpy(&h.t, r.t().data() + 4 * i, 4);
+      std::memcpy(&h.triangle, r.triangle().data() + 4 * i, 4);
+      std::memcpy(&h.u, r.uv().data() + 8 * i, 4);
+      std::memcpy(&h.v, r.uv().data() + 8 * i + 4, 4);
     }
     ++received;
   }

@@ -183,21 +183,35 @@ absl::Status SrdhService::AnswerIntersect(grpc::ServerContext* ctx, const v1::In
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();
   std::vector<Hit> found(rays->size());
   snap->sah_wide->Intersect(*snap->scene, *rays, {.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1}, found.data());
-  for (const Hit& h : found) {
-    v1::HitRecord* rec = out->add_hits();
-    if (!h.Valid()) {
-      rec->set_t(std::numeric_limits<float>::infinity());
-      rec->set_triangle(Hit::kNone);
-      continue;
+  size_t n = found.size();
+  std::vector<float> t(n), uv(2 * n), normal(3 * n, 0.0f);
+  std::vector<uint32_t> tri(n);
+  for (size_t i = 0; i < n; ++i) {
+    const Hit& h = found[i];
+    bool valid = h.Valid();
+    t[i] = valid ? h.t : std::numeric_limits<float>::infinity();
+    tri[i] = valid ? h.triangle : Hit::kNone;
+    uv[2 * i] = valid ? h.u : 0;
+    uv[2 * i + 1] = valid ? h.v : 0;
+    if (valid) {
+      Vec3 nrm = Normalize(Cross(snap->scene->Vertex(h.triangle, 1) - snap->scene->Vertex(h.triangle, 0),
+                                 snap->scene->Vertex(h.triangle, 2) - snap->scene->Vertex(h.triangle, 0)));
+      normal[3 * i] = nrm.x, normal[3 * i + 1] = nrm.y, normal[3 * i + 2] = nrm.z;
     }
-    rec->set_t(h.t);
-    rec->set_triangle(h.triangle);
+    if (req.packed_only()) continue;
+    v1::HitRecord* rec = out->add_hits();
+    rec->set_t(t[i]);
+    rec->set_triangle(tri[i]);
+    if (!valid) continue;
     rec->set_u(h.u);
     rec->set_v(h.v);
-    Vec3 n = Normalize(Cross(snap->scene->Vertex(h.triangle, 1) - snap->scene->Vertex(h.triangle, 0),
-                             snap->scene->Vertex(h.triangle, 2) - snap->scene->Vertex(h.triangle, 0)));
-    rec->add_normal(n.x), rec->add_normal(n.y), rec->add_normal(n.z);
+    rec->add_normal(normal[3 * i]), rec->add_normal(normal[3 * i + 1]), rec->add_normal(normal[3 * i + 2]);
   }
+  auto bytes = [](const auto& v) { return std::string(reinterpret_cast<const char*>(v.data()), v.size() * sizeof(v[0])); };
+  out->set_t(bytes(t));
+  out->set_triangle(bytes(tri));
+  out->set_uv(bytes(uv));
+  out->set_normal(bytes(normal));
   out->set_batch(req.batch());
   return Cancelled(ctx);
 }

@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <array>
 #include <atomic>
 #include <cmath>
 #include <limits>
@@ -480,6 +481,44 @@ TEST_F(BadInputTest, ContentIdsDoNotDependOnFileOrder) {
   ExpectError(c_->GetScene("").status(), absl::StatusCode::kInvalidArgument, "scene_id: empty");
   ExpectError(c_->Occluded("", Bytes({})).status(), absl::StatusCode::kInvalidArgument, "scene_id: empty");
   ExpectError(c_->DeleteScene(""), absl::StatusCode::kInvalidArgument, "scene_id: empty");
+}
+
+TEST_F(BadInputTest, IntersectCarriesPackedArrays) {
+  std::string rays = RefRays("sponza-dabrovic").substr(0, 32 * 1000);
+  for (Ray& r : *reinterpret_cast<std::array<Ray, 1000>*>(rays.data())) r.tmax = std::numeric_limits<float>::infinity();
+  auto full = c_->Intersect(id_, rays);
+  ASSERT_TRUE(full.ok()) << full.status();
+  ASSERT_EQ(full->hits_size(), 1000);
+  ASSERT_EQ(full->t().size(), 4u * 1000);
+  ASSERT_EQ(full->triangle().size(), 4u * 1000);
+  ASSERT_EQ(full->uv().size(), 8u * 1000);
+  ASSERT_EQ(full->normal().size(), 12u * 1000);
+  const float* t = reinterpret_cast<const float*>(full->t().data());
+  const uint32_t* tri = reinterpret_cast<const uint32_t*>(full->triangle().data());
+  const float* uv = reinterpret_cast<const float*>(full->uv().data());
+  size_t hits = 0;
+  for (int i = 0; i < 1000; ++i) {
+    EXPECT_EQ(t[i], full->hits(i).t());
+    EXPECT_EQ(tri[i], full->hits(i).triangle());
+    if (tri[i] == Hit::kNone) continue;
+    ++hits;
+    EXPECT_EQ(uv[2 * i], full->hits(i).u());
+    EXPECT_EQ(uv[2 * i + 1], full->hits(i).v());
+  }
+  EXPECT_GT(hits, 0u);
+  grpc::ClientContext ctx;
+  v1::IntersectRequest req;
+  req.set_scene_id(id_);
+  req.set_rays(rays);
+  req.set_packed_only(true);
+  v1::IntersectResponse packed;
+  ASSERT_TRUE(c_->stub().Intersect(&ctx, req, &packed).ok());
+  EXPECT_EQ(packed.hits_size(), 0) << "packed_only: no per-hit messages";
+  EXPECT_EQ(packed.t(), full->t());
+  EXPECT_EQ(packed.normal(), full->normal());
+  auto streamed = c_->IntersectStreamed(id_, rays, 300, 2);
+  ASSERT_TRUE(streamed.ok()) << streamed.status();
+  for (int i = 0; i < 1000; ++i) EXPECT_EQ((*streamed)[i].triangle, tri[i]) << i;
 }
 
 TEST_F(BadInputTest, ScenesRaysRebuildsStats) {
