@@ -44,3 +44,9 @@ target_link_libraries(render_test PRIVATE PkgConfig::OIIO)
 target_compile_definitions(render_test PRIVATE SRDH_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}/data")
 add_dependencies(render_test srdh-render)
 set_property(TEST render_test APPEND PROPERTY ENVIRONMENT "SRDH_RENDER=$<TARGET_FILE:srdh-render>")
+
+# The Python package (client/python, installed into .venv by deploy/install-python.sh) with
+# pytest against a real server.
+add_test(NAME python_package_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python -m pytest -q ${CMAKE_SOURCE_DIR}/client/python/tests)
+set_tests_properties(python_package_test PROPERTIES
+  ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES}" TIMEOUT 300)

@@ -1,0 +1,9 @@
+"""Client of srdh-server, the srdh.v1 visibility service, with a numpy API.
+
+Rays are (N, 8) float32 arrays: ox, oy, oz, tmin, dx, dy, dz, tmax (the wire's 32-byte
+record). Answers are numpy arrays. Errors are srdh.Error with the server's status code and
+message.
+"""
+from .client import Client, Error, scene_id_of, upload_plan
+
+__all__ = ["Client", "Error", "scene_id_of", "upload_plan"]

@@ -1,0 +1,270 @@
+"""srdh.Client: the srdh.v1 service from Python, numpy in and out."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import urllib.parse
+from typing import Callable, Iterator, Optional
+
+import grpc
+import numpy as np
+
+from .v1 import srdh_pb2 as pb
+from .v1 import srdh_pb2_grpc as pb_grpc
+
+_TREES = {"auto": pb.TREE_AUTO, "srdh": pb.TREE_SRDH, "sah": pb.TREE_SAH, "embree": pb.TREE_EMBREE}
+_KERNELS = {"front-to-back": pb.KERNEL_FRONT_TO_BACK, "back-to-front": pb.KERNEL_BACK_TO_FRONT,
+            "left": pb.KERNEL_LEFT_FIRST, "right": pb.KERNEL_RIGHT_FIRST, "random": pb.KERNEL_RANDOM}
+_LAYOUTS = {"default": pb.LAYOUT_DEFAULT, "binary": pb.LAYOUT_BINARY, "wide": pb.LAYOUT_WIDE}
+_SCENE_FILES = (".gltf", ".glb", ".obj")
+_MAX_MESSAGE = 64 << 20
+
+
+class Error(Exception):
+    """A failed call: `code` is the gRPC status code, the message the server's."""
+
+    def __init__(self, code: grpc.StatusCode, message: str):
+        super().__init__(f"{code.name}: {message}")
+        self.code = code
+        self.message = message
+
+
+def _call(fn, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except grpc.RpcError as e:  # noqa: PERF203
+        raise Error(e.code(), e.details() or "") from None
+
+
+def _rays_bytes(rays) -> bytes:
+    a = np.ascontiguousarray(rays, dtype="<f4")
+    if a.ndim != 2 or a.shape[1] != 8:
+        raise ValueError(f"rays: shape {a.shape}; want (N, 8) float32: ox oy oz tmin dx dy dz tmax")
+    return a.tobytes()
+
+
+def _add_if_exists(root: str, rel: str, out: list):
+    """A companion file the scene names, kept only if it lies inside `root` and is a regular
+    file that is not a symlink (as the C++ client and the server require)."""
+    if not rel or os.path.isabs(rel) or "://" in rel:
+        return
+    clean = os.path.normpath(rel).replace(os.sep, "/")
+    if clean.startswith("../") or clean == "..":
+        return
+    at = os.path.join(root, clean)
+    parts = clean.split("/")
+    for i in range(1, len(parts) + 1):
+        if os.path.islink(os.path.join(root, *parts[:i])):
+            return
+    if os.path.isfile(at) and clean not in out:
+        out.append(clean)
+
+
+def upload_plan(path: str):
+    """(root, main_file, files): the scene file (or the one scene file in a directory) and the
+    companions it names (glTF buffers and images; OBJ mtllib files and their texture maps)."""
+    p = path
+    if os.path.isdir(p):
+        found = sorted(f for f in os.listdir(p) if os.path.isfile(os.path.join(p, f)) and f.lower().endswith(_SCENE_FILES))
+        if not found:
+            raise FileNotFoundError(f"{path}: no .gltf, .glb or .obj file in it")
+        if len(found) > 1:
+            raise ValueError(f"{path}: several scene files; name one")
+        p = os.path.join(p, found[0])
+    elif not os.path.isfile(p):
+        raise FileNotFoundError(f"{path}: no such file or directory")
+    root = os.path.dirname(p) or "."
+    main = os.path.basename(p)
+    files = [main]
+    ext = os.path.splitext(main)[1].lower()
+    if ext == ".gltf":
+        try:
+            with open(p, "rb") as f:
+                doc = json.loads(f.read())
+        except (ValueError, OSError):
+            doc = {}  # the server names the fault
+        for key in ("buffers", "images"):
+            for item in doc.get(key, []) if isinstance(doc.get(key), list) else []:
+                if isinstance(item, dict) and isinstance(item.get("uri"), str):
+                    _add_if_exists(root, urllib.parse.unquote(item["uri"]), files)
+    elif ext == ".obj":
+        mtls = []
+        with open(p, "r", errors="replace") as f:
+            for line in f:
+                if line.startswith("mtllib"):
+                    mtls += line[6:].split()
+        for m in mtls:
+            _add_if_exists(root, m, files)
+            try:
+                with open(os.path.join(root, m), "r", errors="replace") as f:
+                    for line in f:
+                        tok = line.split()
+                        if tok and (tok[0].startswith("map_") or tok[0] in ("bump", "disp", "decal", "norm")) and len(tok) > 1:
+                            _add_if_exists(root, tok[-1], files)
+            except OSError:
+                pass
+    return root, main, files
+
+
+def scene_id_of(path: str) -> str:
+    """The id the server gives the scene at `path`, computed here: the SHA-256 of the canonical
+    manifest ("srdh-scene-v2", the main file, then "SHA256 SIZE PATH" per file sorted by path)."""
+    root, main, files = upload_plan(path)
+    lines = []
+    for rel in files:
+        h = hashlib.sha256()
+        size = 0
+        with open(os.path.join(root, rel), "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+                size += len(block)
+        lines.append((rel, f"{h.hexdigest()} {size} {rel}\n"))
+    text = f"srdh-scene-v2\nmain {main}\n" + "".join(line for _, line in sorted(lines, key=lambda x: x[0].encode()))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+class Client:
+    """A channel to srdh-server.
+
+    target: host:port (default $SRDH_SERVER, else 127.0.0.1:50051).
+    credentials: grpc.ChannelCredentials for TLS (e.g. grpc.ssl_channel_credentials(ca)); None
+    for plaintext on loopback. token: a bearer token (default $SRDH_TOKEN). timeout: seconds per
+    call (None: no deadline).
+    """
+
+    def __init__(self, target: Optional[str] = None, credentials: Optional[grpc.ChannelCredentials] = None,
+                 timeout: Optional[float] = None, token: Optional[str] = None):
+        self.target = target or os.environ.get("SRDH_SERVER") or "127.0.0.1:50051"
+        options = [("grpc.max_send_message_length", _MAX_MESSAGE), ("grpc.max_receive_message_length", _MAX_MESSAGE)]
+        self._channel = (grpc.secure_channel(self.target, credentials, options) if credentials
+                         else grpc.insecure_channel(self.target, options))
+        self._stub = pb_grpc.SrdhStub(self._channel)
+        self.timeout = timeout
+        token = token if token is not None else os.environ.get("SRDH_TOKEN")
+        self._metadata = [("authorization", f"Bearer {token}")] if token else None
+
+    def close(self):
+        self._channel.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _kw(self):
+        return {"timeout": self.timeout, "metadata": self._metadata}
+
+    # --- scenes ---------------------------------------------------------------------------
+
+    def upload(self, path: str, name: Optional[str] = None, chunk_bytes: int = 1 << 20) -> str:
+        """Uploads the scene at `path` with its companion files; returns its id (the same
+        content again returns the stored scene's id)."""
+        root, main, files = upload_plan(path)
+
+        def chunks() -> Iterator[pb.UploadSceneChunk]:
+            header = pb.UploadHeader(main_file=main, name=name or os.path.splitext(main)[0])
+            for rel in files:
+                header.files.add(path=rel, size=os.path.getsize(os.path.join(root, rel)))
+            yield pb.UploadSceneChunk(header=header)
+            for rel in files:
+                with open(os.path.join(root, rel), "rb") as f:
+                    for block in iter(lambda: f.read(chunk_bytes), b""):
+                        yield pb.UploadSceneChunk(data=pb.FileData(path=rel, data=block))
+
+        return _call(self._stub.UploadScene, chunks(), **self._kw()).scene_id
+
+    def scene(self, scene_id: str) -> pb.SceneInfo:
+        return _call(self._stub.GetScene, pb.GetSceneRequest(scene_id=scene_id), **self._kw())
+
+    def scenes(self) -> list:
+        return list(_call(self._stub.ListScenes, pb.ListScenesRequest(), **self._kw()).scenes)
+
+    def delete(self, scene_id: str):
+        _call(self._stub.DeleteScene, pb.DeleteSceneRequest(scene_id=scene_id), **self._kw())
+
+    # --- queries ---------------------------------------------------------------------------
+
+    def _occluded_request(self, scene, data, tree, kernel, layout, want_steps, batch=0):
+        return pb.OccludedRequest(scene_id=scene, rays=data, tree=_TREES[tree], kernel=_KERNELS[kernel],
+                                  layout=_LAYOUTS[layout], want_steps=want_steps, batch=batch)
+
+    def occluded(self, scene: str, rays, tree: str = "auto", kernel: str = "front-to-back", layout: str = "default",
+                 want_steps: bool = False):
+        """One batch: a bool array, True where the ray is occluded. With want_steps, also the
+        per-ray traversal steps (uint32) of the binary counted traversal: (occluded, steps)."""
+        data = _rays_bytes(rays)
+        r = _call(self._stub.Occluded, self._occluded_request(scene, data, tree, kernel, layout, want_steps), **self._kw())
+        occ = np.unpackbits(np.frombuffer(r.occluded, dtype=np.uint8), bitorder="little")[: r.ray_count].astype(bool)
+        if want_steps:
+            return occ, np.array(r.steps, dtype=np.uint32)
+        return occ
+
+    def occluded_stream(self, scene: str, rays, batch_rays: int = 65536, in_flight: int = 4, tree: str = "auto",
+                        kernel: str = "front-to-back", layout: str = "default") -> np.ndarray:
+        """Many batches on one OccludedStream with up to `in_flight` outstanding; answers in
+        order, as one bool array."""
+        data = _rays_bytes(rays)
+        n = len(data) // 32
+        batches = max(1, (n + batch_rays - 1) // batch_rays) if n else 0
+        out = np.zeros(n, dtype=bool)
+        import threading
+        window = threading.Semaphore(max(1, in_flight))
+
+        def requests():
+            for b in range(batches):
+                window.acquire()
+                req = self._occluded_request(scene if b == 0 else "", data[b * batch_rays * 32:(b + 1) * batch_rays * 32],
+                                             tree, kernel, layout, False, batch=b)
+                yield req
+
+        got = 0
+        for r in _call(self._stub.OccludedStream, requests(), **self._kw()):
+            begin = r.batch * batch_rays
+            bits = np.unpackbits(np.frombuffer(r.occluded, dtype=np.uint8), bitorder="little")[: r.ray_count]
+            out[begin:begin + r.ray_count] = bits.astype(bool)
+            got += 1
+            window.release()
+        if got != batches:
+            raise Error(grpc.StatusCode.INTERNAL, f"stream ended after {got} of {batches} batches")
+        return out
+
+    def intersect(self, scene: str, rays) -> dict:
+        """Closest hits: a dict of arrays, t (float32, inf for a miss), triangle (uint32,
+        0xffffffff for a miss), uv (N, 2) float32, normal (N, 3) float32."""
+        r = _call(self._stub.Intersect, pb.IntersectRequest(scene_id=scene, rays=_rays_bytes(rays), packed_only=True), **self._kw())
+        return {"t": np.frombuffer(r.t, dtype="<f4"), "triangle": np.frombuffer(r.triangle, dtype="<u4"),
+                "uv": np.frombuffer(r.uv, dtype="<f4").reshape(-1, 2), "normal": np.frombuffer(r.normal, dtype="<f4").reshape(-1, 3)}
+
+    # --- ray sets, rebuilds, statistics --------------------------------------------------
+
+    def submit_rays(self, scene: str, rays, chunk_rays: int = 65536) -> pb.SubmitRaysResponse:
+        data = _rays_bytes(rays)
+
+        def requests():
+            yield pb.SubmitRaysRequest(scene_id=scene, rays=data[: chunk_rays * 32])
+            for off in range(chunk_rays * 32, len(data), chunk_rays * 32):
+                yield pb.SubmitRaysRequest(rays=data[off:off + chunk_rays * 32])
+
+        return _call(self._stub.SubmitRays, requests(), **self._kw())
+
+    def rebuild(self, scene: str, wait: bool = True, on_status: Optional[Callable[[pb.RebuildStatus], None]] = None):
+        """Starts a rebuild; returns its job id, or with wait=True its final RebuildStatus
+        (Error if it failed or was cancelled)."""
+        job = _call(self._stub.Rebuild, pb.RebuildRequest(scene_id=scene), **self._kw()).job_id
+        if not wait:
+            return job
+        last = None
+        for s in _call(self._stub.WatchRebuild, pb.WatchRebuildRequest(job_id=job), **self._kw()):
+            last = s
+            if on_status:
+                on_status(s)
+        if last is None or last.phase != pb.PHASE_DONE:
+            raise Error(grpc.StatusCode.ABORTED, f"rebuild {job}: {pb.Phase.Name(last.phase) if last else 'no status'}"
+                        f"{': ' + last.error if last and last.error else ''}")
+        return last
+
+    def stats(self, scene: str = "") -> pb.GetStatsResponse:
+        return _call(self._stub.GetStats, pb.GetStatsRequest(scene_id=scene), **self._kw())
+
