@@ -7,6 +7,7 @@
 #include <cstdlib>
 #include <deque>
 #include <filesystem>
+#include <chrono>
 #include <cstring>
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -26,9 +27,16 @@ absl::Status FromGrpc(const grpc::Status& s) {
 }
 
 /// One unary call on `stub`: the request in, the response or the call's status out.
+void Apply(grpc::ClientContext& ctx, const CallOptions& call) {
+  if (call.timeout_seconds > 0)
+    ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::microseconds(static_cast<int64_t>(call.timeout_seconds * 1e6)));
+  for (const auto& [k, v] : call.metadata) ctx.AddMetadata(k, v);
+}
+
 template <class Response, class Request, class Method>
-absl::StatusOr<Response> Unary(v1::Srdh::Stub& stub, Method method, const Request& req) {
+absl::StatusOr<Response> Unary(v1::Srdh::Stub& stub, const CallOptions& call, Method method, const Request& req) {
   grpc::ClientContext ctx;
+  Apply(ctx, call);
   Response r;
   if (absl::Status s = FromGrpc((stub.*method)(&ctx, req, &r)); !s.ok()) return s;
   return r;
@@ -214,6 +222,7 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const std::string& targe
   if (!options.token.empty()) interceptors.push_back(std::make_unique<TokenInterceptorFactory>(options.token));
   std::unique_ptr<Client> c(new Client());
   c->stub_ = v1::Srdh::NewStub(grpc::experimental::CreateCustomChannelWithInterceptors(target, creds, args, std::move(interceptors)));
+  c->call_ = options.call;
   return c;
 }
 
@@ -251,6 +260,7 @@ absl::StatusOr<v1::SceneInfo> Client::Upload(const std::string& path, const std:
   absl::StatusOr<UploadPlan> plan = PlanUpload(path);
   if (!plan.ok()) return plan.status();
   grpc::ClientContext ctx;
+  Apply(ctx, call_);
   v1::SceneInfo info;
   auto writer = stub_->UploadScene(&ctx, &info);
   v1::UploadSceneChunk head;
@@ -260,7 +270,10 @@ absl::StatusOr<v1::SceneInfo> Client::Upload(const std::string& path, const std:
   for (const std::string& f : plan->files) {
     auto* e = head.mutable_header()->add_files();
     e->set_path(f);
-    e->set_size(fs::file_size(fs::path(plan->root) / f));
+    std::error_code ec;
+    uint64_t size = fs::file_size(fs::path(plan->root) / f, ec);
+    if (ec) return absl::NotFoundError(absl::StrCat(f, ": ", ec.message()));
+    e->set_size(size);
     total += e->size();
   }
   bool ok = writer->Write(head);
@@ -288,6 +301,7 @@ absl::StatusOr<v1::SceneInfo> Client::Upload(const std::string& path, const std:
 
 absl::StatusOr<v1::SceneInfo> Client::UploadRaw(const std::string& positions, const std::string& indices, const std::string& name) {
   grpc::ClientContext ctx;
+  Apply(ctx, call_);
   v1::SceneInfo info;
   auto writer = stub_->UploadScene(&ctx, &info);
   v1::UploadSceneChunk head;
@@ -302,17 +316,17 @@ absl::StatusOr<v1::SceneInfo> Client::UploadRaw(const std::string& positions, co
 }
 
 absl::StatusOr<std::vector<v1::SceneInfo>> Client::ListScenes() {
-  auto r = Unary<v1::ListScenesResponse>(*stub_, &v1::Srdh::Stub::ListScenes, v1::ListScenesRequest());
+  auto r = Unary<v1::ListScenesResponse>(*stub_, call_, &v1::Srdh::Stub::ListScenes, v1::ListScenesRequest());
   if (!r.ok()) return r.status();
   return std::vector<v1::SceneInfo>(r->scenes().begin(), r->scenes().end());
 }
 
 absl::StatusOr<v1::SceneInfo> Client::GetScene(const std::string& id) {
-  return Unary<v1::SceneInfo>(*stub_, &v1::Srdh::Stub::GetScene, ForScene<v1::GetSceneRequest>(id));
+  return Unary<v1::SceneInfo>(*stub_, call_, &v1::Srdh::Stub::GetScene, ForScene<v1::GetSceneRequest>(id));
 }
 
 absl::Status Client::DeleteScene(const std::string& id) {
-  return Unary<v1::DeleteSceneResponse>(*stub_, &v1::Srdh::Stub::DeleteScene, ForScene<v1::DeleteSceneRequest>(id)).status();
+  return Unary<v1::DeleteSceneResponse>(*stub_, call_, &v1::Srdh::Stub::DeleteScene, ForScene<v1::DeleteSceneRequest>(id)).status();
 }
 
 absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, const std::string& rays, v1::Tree tree,
@@ -323,7 +337,7 @@ absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, con
   req.set_kernel(kernel);
   req.set_want_steps(want_steps);
   req.set_layout(layout);
-  return Unary<v1::OccludedResponse>(*stub_, &v1::Srdh::Stub::Occluded, req);
+  return Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, req);
 }
 
 absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string& id, const std::string& rays, size_t batch_rays,
@@ -332,6 +346,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
   if (rays.size() % 32 != 0) return absl::InvalidArgumentError(absl::StrCat("rays: ", rays.size(), " bytes is not a whole number of 32-byte rays"));
   size_t n = rays.size() / 32, batches = (n + batch_rays - 1) / batch_rays;
   grpc::ClientContext ctx;
+  Apply(ctx, call_);
   auto stream = stub_->OccludedStream(&ctx);
   StreamResult out;
   out.occluded.resize(n);
@@ -361,8 +376,11 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     v1::OccludedResponse r;
     if (!stream->Read(&r)) break;
     if (r.batch() != received) return absl::InternalError(absl::StrCat("answer for batch ", r.batch(), " arrived when ", received, " was due"));
-    size_t begin = received * batch_rays;
-    for (size_t i = 0; i < r.ray_count(); ++i) out.occluded[begin + i] = Bit(r.occluded(), i);
+    size_t begin = received * batch_rays, expect = std::min(batch_rays, n - begin);
+    if (r.ray_count() != expect || r.occluded().size() < (expect + 7) / 8 || (want_steps && static_cast<size_t>(r.steps_size()) != expect))
+      return absl::InternalError(absl::StrCat("batch ", r.batch(), ": a reply of ", r.ray_count(), " rays (", r.occluded().size(),
+                                              " bytes, ", r.steps_size(), " steps) for ", expect, " rays sent"));
+    for (size_t i = 0; i < expect; ++i) out.occluded[begin + i] = Bit(r.occluded(), i);
     if (want_steps)
       for (int i = 0; i < r.steps_size() && begin + i < n; ++i) out.steps[begin + i] = r.steps(i);
     out.traversal_steps += r.traversal_steps();
@@ -383,6 +401,7 @@ absl::StatusOr<std::vector<Client::HitResult>> Client::IntersectStreamed(const s
   if (rays.size() % 32 != 0) return absl::InvalidArgumentError(absl::StrCat("rays: ", rays.size(), " bytes is not a whole number of 32-byte rays"));
   size_t n = rays.size() / 32, batches = (n + batch_rays - 1) / batch_rays;
   grpc::ClientContext ctx;
+  Apply(ctx, call_);
   auto stream = stub_->IntersectStream(&ctx);
   std::vector<HitResult> out(n);
   size_t sent = 0, received = 0;
@@ -425,11 +444,12 @@ absl::StatusOr<std::vector<Client::HitResult>> Client::IntersectStreamed(const s
 absl::StatusOr<v1::IntersectResponse> Client::Intersect(const std::string& id, const std::string& rays) {
   v1::IntersectRequest req = ForScene<v1::IntersectRequest>(id);
   req.set_rays(rays);
-  return Unary<v1::IntersectResponse>(*stub_, &v1::Srdh::Stub::Intersect, req);
+  return Unary<v1::IntersectResponse>(*stub_, call_, &v1::Srdh::Stub::Intersect, req);
 }
 
 absl::StatusOr<v1::SubmitRaysResponse> Client::SubmitRays(const std::string& id, const std::string& rays, size_t chunk_rays) {
   grpc::ClientContext ctx;
+  Apply(ctx, call_);
   v1::SubmitRaysResponse r;
   auto writer = stub_->SubmitRays(&ctx, &r);
   for (size_t off = 0; off < rays.size() || off == 0; off += chunk_rays * 32) {
@@ -445,13 +465,14 @@ absl::StatusOr<v1::SubmitRaysResponse> Client::SubmitRays(const std::string& id,
 }
 
 absl::StatusOr<std::string> Client::Rebuild(const std::string& id) {
-  auto r = Unary<v1::RebuildResponse>(*stub_, &v1::Srdh::Stub::Rebuild, ForScene<v1::RebuildRequest>(id));
+  auto r = Unary<v1::RebuildResponse>(*stub_, call_, &v1::Srdh::Stub::Rebuild, ForScene<v1::RebuildRequest>(id));
   if (!r.ok()) return r.status();
   return r->job_id();
 }
 
 absl::StatusOr<v1::RebuildStatus> Client::WatchRebuild(const std::string& job, std::function<void(const v1::RebuildStatus&)> on_status) {
   grpc::ClientContext ctx;
+  Apply(ctx, call_);
   v1::WatchRebuildRequest req;
   req.set_job_id(job);
   auto reader = stub_->WatchRebuild(&ctx, req);
@@ -468,7 +489,7 @@ absl::StatusOr<v1::RebuildStatus> Client::WatchRebuild(const std::string& job, s
 }
 
 absl::StatusOr<v1::GetStatsResponse> Client::Stats(const std::string& id) {
-  return Unary<v1::GetStatsResponse>(*stub_, &v1::Srdh::Stub::GetStats, ForScene<v1::GetStatsRequest>(id));
+  return Unary<v1::GetStatsResponse>(*stub_, call_, &v1::Srdh::Stub::GetStats, ForScene<v1::GetStatsRequest>(id));
 }
 
 }  // namespace srdh::client

@@ -8,6 +8,7 @@
 #include <functional>
 #include <memory>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "absl/status/statusor.h"
@@ -32,12 +33,19 @@ absl::StatusOr<std::string> ReadFile(const std::string& path);
 
 /// How a client connects: TLS (server CA, and a client certificate for mutual TLS) and a
 /// bearer token. Empty fields: plaintext, no token.
+/// Set on every call's context: a deadline (0: none) and extra metadata (key, value).
+struct CallOptions {
+  double timeout_seconds = 0;
+  std::vector<std::pair<std::string, std::string>> metadata;
+};
+
 struct ConnectOptions {
   std::string tls_ca_file;    ///< PEM CA that signed the server's certificate; turns TLS on
   std::string tls_cert_file;  ///< PEM client certificate (mutual TLS), with tls_key_file
   std::string tls_key_file;
   std::string token;          ///< sent as `authorization: Bearer TOKEN` on every call
   int max_message_bytes = 64 << 20;  ///< large enough for big ray batches (gRPC's default is 4 MiB)
+  CallOptions call;                  ///< the per-call deadline and metadata
 };
 
 /// The token: `flag` if set, else $SRDH_TOKEN, else none.
@@ -99,10 +107,14 @@ class Client {
   absl::StatusOr<v1::GetStatsResponse> Stats(const std::string& scene_id = "");
 
   v1::Srdh::Stub& stub() { return *stub_; }
+  /// The deadline and metadata of the calls that follow.
+  void SetCallOptions(CallOptions call) { call_ = std::move(call); }
+  const CallOptions& call_options() const { return call_; }
 
  private:
   Client() = default;
   std::unique_ptr<v1::Srdh::Stub> stub_;
+  CallOptions call_;
 };
 
 /// The bit of ray i in a packed answer.

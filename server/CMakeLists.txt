@@ -1,7 +1,7 @@
 # Content ids (SHA-256 and the canonical manifest): shared with the client library, which
 # computes a scene's id without uploading it.
 add_library(srdh_util STATIC core/util/sha256.cc core/util/scene_id.cc)
-target_include_directories(srdh_util PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_include_directories(srdh_util PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}> $<INSTALL_INTERFACE:include>)
 
 add_library(srdh_core STATIC
   core/scene/scene.cc

@@ -621,6 +621,27 @@ TEST(ServerTest, LimitsNameThemselves) {
   EXPECT_TRUE(c2.ListScenes()->empty());
 }
 
+TEST(ServerTest, ClientSetsDeadlinesAndMetadataPerCall) {
+  TempDir dir;
+  srdh::testing::WriteText(dir / "tokens", "query-token-for-the-test-0001 write\n");
+  ServerProcess server(dir / "data", {"--auth-tokens", dir / "tokens"});
+  client::Client plain(server.Address());
+  EXPECT_EQ(plain.ListScenes().status().code(), absl::StatusCode::kUnauthenticated);
+  plain.SetCallOptions({.metadata = {{"authorization", "Bearer query-token-for-the-test-0001"}}});
+  ASSERT_TRUE(plain.ListScenes().ok()) << "the metadata goes with every call";
+  auto info = plain.Upload(SceneDir("sponza-dabrovic"));
+  ASSERT_TRUE(info.ok()) << info.status();
+  std::string rays;
+  for (int i = 0; i < 150; ++i) rays += RefRays("sponza-dabrovic");  // 600k rays: far more than 50 ms counted
+  client::CallOptions short_deadline = plain.call_options();
+  short_deadline.timeout_seconds = 0.05;
+  plain.SetCallOptions(short_deadline);
+  auto t0 = std::chrono::steady_clock::now();
+  auto r = plain.OccludedStreamed(info->scene_id(), rays, 4096, 2, v1::TREE_SAH, v1::KERNEL_RANDOM, v1::LAYOUT_BINARY, true);
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kDeadlineExceeded) << r.status();
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(5));
+}
+
 TEST(ServerTest, SigtermDrainsInFlightCalls) {
   SRDH_NEED_SHARED_SCENES();
   TempDir dir;
