@@ -7,6 +7,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cstring>
 #include <filesystem>
@@ -90,6 +91,18 @@ absl::StatusOr<std::string> HashFiles(const std::string& root, const std::vector
   }
   if (legacy) *legacy = old_scheme.HexDigest();
   return SceneIdOf(main_file, digests);
+}
+
+/// An upload's warnings as a client sees them: each once, in first-seen order, with the
+/// server's own directories cut so that a file is named as the client sent it.
+std::vector<std::string> CleanWarnings(const std::vector<std::string>& in, const std::string& root) {
+  std::vector<std::string> out;
+  for (std::string w : in) {
+    for (size_t at; (at = w.find(root + "/")) != std::string::npos;) w.erase(at, root.size() + 1);
+    for (size_t at; (at = w.find(root)) != std::string::npos;) w.replace(at, root.size(), "<upload>");
+    if (std::find(out.begin(), out.end(), w) == out.end()) out.push_back(std::move(w));
+  }
+  return out;
 }
 
 /// The closed set of an upload's files, for the loaders.
@@ -483,7 +496,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   auto entry = std::make_shared<SceneEntry>(id, manifest->name, dir);
   entry->files = files;
   entry->main_file = main;
-  entry->warnings = scene->warnings;
+  entry->warnings = CleanWarnings(scene->warnings, (fs::path(dir) / "files").string());
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
   if (!snap.ok()) return snap.status();
   entry->Publish(*snap);
@@ -562,7 +575,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   auto entry = std::make_shared<SceneEntry>(*id, up->name_, final_dir);
   entry->files = up->files_;
   entry->main_file = up->raw_ ? "" : up->main_file_;
-  entry->warnings = (*snap)->scene->warnings;
+  entry->warnings = CleanWarnings((*snap)->scene->warnings, up->staging_);
   entry->Publish(*snap);
   {
     std::lock_guard<std::mutex> lock(mu_);

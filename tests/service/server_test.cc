@@ -521,6 +521,22 @@ TEST_F(BadInputTest, IntersectCarriesPackedArrays) {
   for (int i = 0; i < 1000; ++i) EXPECT_EQ((*streamed)[i].triangle, tri[i]) << i;
 }
 
+TEST_F(BadInputTest, WarningsComeOnceAndNameNoServerPath) {
+  TempDir files;
+  srdh::testing::WriteText(files / "w.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nusemtl nothere\nf 1 2 3\nusemtl nothere\nf 2 4 3\n"
+                                            "usemtl other\nf 1 2 4\n");
+  auto info = c_->Upload(files / "w.obj");
+  ASSERT_TRUE(info.ok()) << info.status();
+  std::vector<std::string> w(info->warnings().begin(), info->warnings().end());
+  EXPECT_EQ(std::count_if(w.begin(), w.end(), [](const std::string& s) { return s.find("nothere") != std::string::npos; }), 1) << "once each";
+  EXPECT_EQ(std::count_if(w.begin(), w.end(), [](const std::string& s) { return s.find("'other'") != std::string::npos; }), 1) << ::testing::PrintToString(w);
+  for (const std::string& s : w) {
+    EXPECT_EQ(s.find("staging"), std::string::npos) << s;
+    EXPECT_EQ(s.find(std::string(dir_ / "data")), std::string::npos) << s;
+  }
+  ASSERT_TRUE(c_->DeleteScene(info->scene_id()).ok());
+}
+
 TEST_F(BadInputTest, ScenesRaysRebuildsStats) {
   ExpectError(c_->GetScene("nope").status(), absl::StatusCode::kNotFound, "scene 'nope' not found");
   ExpectError(c_->DeleteScene("nope"), absl::StatusCode::kNotFound, "nope");
