@@ -1,5 +1,5 @@
 // srdh-render: a renderer that asks srdh-server for all of its visibility. It reads the scene
-// locally only for shading (geometric normals), shoots primary rays through IntersectStream
+// locally only for shading (geometric normals, each material's base colour), shoots primary rays through IntersectStream
 // and every shadow ray through OccludedStream, and shades with next-event estimation to each
 // light of the view. With --prerender N it runs the paper's pipeline in one command: render
 // the full frame, render an N x N pre-render, submit its shadow rays, rebuild and wait, render
@@ -94,6 +94,7 @@ absl::StatusOr<Frame> Render(client::Client& c, const std::string& id, const Sce
   std::vector<Ray> rays;
   std::vector<uint32_t> pixel_of;
   std::vector<float> weight;
+  std::vector<Vec3> colour_of;  // the hit surface's base colour, per shadow ray
   for (size_t p = 0; p < pixels; ++p) {
     const client::Client::HitResult& h = (*hits)[p];
     if (h.triangle == Hit::kNone || h.triangle >= scene.TriangleCount()) continue;
@@ -104,6 +105,7 @@ absl::StatusOr<Frame> Render(client::Client& c, const std::string& id, const Sce
     Vec3 n = Normalize(Cross(c1 - c0, c2 - c0));
     if (Dot(n, primary[p].dir) > 0) n = -n;
     Vec3 origin = OffsetOrigin(pos, n, diagonal);
+    Vec3 base = h.triangle < scene.base_colour.size() ? scene.base_colour[h.triangle] : Vec3{1, 1, 1};
     for (size_t l = 0; l < view.lights.size(); ++l) {
       const Light& light = view.lights[l];
       bool area = light.type == Light::Type::kQuad || light.type == Light::Type::kEnvironment;
@@ -139,6 +141,7 @@ absl::StatusOr<Frame> Render(client::Client& c, const std::string& id, const Sce
         rays.push_back(r);
         pixel_of.push_back(static_cast<uint32_t>(p));
         weight.push_back(w * o.albedo);
+        colour_of.push_back(base);
       }
     }
   }
@@ -153,7 +156,7 @@ absl::StatusOr<Frame> Render(client::Client& c, const std::string& id, const Sce
   for (size_t i = 0; i < rays.size(); ++i) {
     if (want_steps) f.steps[pixel_of[i]] += occ->steps[i];
     if (occ->occluded[i]) continue;
-    for (int ch = 0; ch < 3; ++ch) f.rgb[pixel_of[i] * 3 + ch] += weight[i];
+    for (int ch = 0; ch < 3; ++ch) f.rgb[pixel_of[i] * 3 + ch] += weight[i] * colour_of[i][ch];
   }
   f.traversal_steps = occ->traversal_steps;
   f.tree = occ->tree;

@@ -493,6 +493,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   absl::StatusOr<Scene> scene = main.empty() ? LoadRaw((fs::path(dir) / "files").string())
                                              : LoadScene(SourceOf((fs::path(dir) / "files").string(), files), main, LoadLimitsNow());
   if (!scene.ok()) return scene.status();
+  std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
   auto entry = std::make_shared<SceneEntry>(id, manifest->name, dir);
   entry->files = files;
   entry->main_file = main;
@@ -550,6 +551,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   }
   if (scene->TriangleCount() > limits_.max_triangles)
     return absl::ResourceExhaustedError(absl::StrCat("triangle limit: ", scene->TriangleCount(), " triangles exceeds --max-triangles ", limits_.max_triangles));
+  std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
   // The budget is checked before the trees are built, and again with their real size.
   if (uint64_t need = EstimateFirstSnapshotBytes(*scene), in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
     return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs about ", need, " bytes, ", in_use,

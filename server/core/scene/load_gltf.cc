@@ -441,8 +441,12 @@ class GltfReader {
                                   p[1], ", ", p[2], ") after its node transform"));
       scene_.positions.push_back(w);
     }
+    Vec3 colour{1, 1, 1};
+    if (mat && mat->pbrMetallicRoughness.baseColorFactor.size() >= 3)
+      for (int c = 0; c < 3; ++c) colour[c] = static_cast<float>(mat->pbrMetallicRoughness.baseColorFactor[c]);
     for (const auto& t : *tris) {
       for (uint32_t c : t) scene_.indices.push_back(base + c);
+      scene_.base_colour.push_back(colour);
       if (has_alpha_) {
         uint32_t slot = Scene::kOpaque;
         if (alpha && texture >= 0) {

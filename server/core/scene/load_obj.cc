@@ -190,6 +190,10 @@ absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, 
         scene.indices.push_back(static_cast<uint32_t>(vi));
       }
       int mat = f < shape.mesh.material_ids.size() ? shape.mesh.material_ids[f] : -1;
+      if (mat >= 0 && mat < static_cast<int>(materials.size()))
+        scene.base_colour.push_back({materials[mat].diffuse[0], materials[mat].diffuse[1], materials[mat].diffuse[2]});
+      else
+        scene.base_colour.push_back({1, 1, 1});
       int tex = mat >= 0 && mat < static_cast<int>(texture_of_material.size()) ? texture_of_material[mat] : -1;
       bool has_uv = true;
       AlphaTriangle at{};

@@ -30,7 +30,7 @@ Bounds3 Scene::TriangleBounds(uint32_t triangle) const {
 size_t Scene::MemoryBytes() const {
   size_t bytes = positions.size() * sizeof(Vec3) + indices.size() * sizeof(uint32_t) +
                  alpha_slot.size() * sizeof(uint32_t) +
-                 alpha_triangles.size() * sizeof(AlphaTriangle);
+                 alpha_triangles.size() * sizeof(AlphaTriangle) + base_colour.size() * sizeof(Vec3);
   for (const AlphaTexture& t : alpha_textures) bytes += t.alpha.size();
   return bytes;
 }

@@ -48,6 +48,10 @@ struct Scene {
   std::vector<uint32_t> alpha_slot;
   std::vector<AlphaTriangle> alpha_triangles;
   std::vector<AlphaTexture> alpha_textures;
+  /// Shading only (renderers; visibility never reads it): each triangle's base colour as
+  /// linear RGB, from the glTF material's baseColorFactor or the OBJ material's Kd. Empty
+  /// when the file names none; otherwise one entry per triangle.
+  std::vector<Vec3> base_colour;
   /// Non-fatal problems met while loading (a missing texture, an ignored primitive mode).
   std::vector<std::string> warnings;
 

@@ -64,6 +64,24 @@ TEST(LoadersTest, FoliageLeavesAreAlphaTested) {
   EXPECT_EQ(tex.Sample(0.01f, 0.01f), 0.0f);
 }
 
+TEST(LoadersTest, BaseColoursForRenderersComeFromTheMaterials) {
+  TempDir dir;
+  WriteText(dir / "c.mtl", "newmtl red\nKd 0.8 0.1 0.1\nnewmtl blue\nKd 0.1 0.2 0.9\n");
+  WriteText(dir / "c.obj", "mtllib c.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nusemtl red\nf 1 2 3\nusemtl blue\nf 2 4 3\nf 1 2 4\n");
+  absl::StatusOr<Scene> s = LoadScene(dir / "c.obj");
+  ASSERT_TRUE(s.ok()) << s.status();
+  ASSERT_EQ(s->base_colour.size(), 3u);
+  EXPECT_FLOAT_EQ(s->base_colour[0].x, 0.8f);
+  EXPECT_FLOAT_EQ(s->base_colour[0].y, 0.1f);
+  EXPECT_FLOAT_EQ(s->base_colour[1].z, 0.9f);
+  EXPECT_FLOAT_EQ(s->base_colour[2].z, 0.9f);
+  // The bundled glTF room names no colour: white, one per triangle.
+  absl::StatusOr<Scene> room = LoadScene(srdh::testing::BundledScenes() + "/room");
+  ASSERT_TRUE(room.ok());
+  ASSERT_EQ(room->base_colour.size(), room->TriangleCount());
+  EXPECT_EQ(room->base_colour[0].x, 1.0f);
+}
+
 TEST(LoadersTest, SharedScenesLoadWithTheReadmeTriangleCounts) {
   SRDH_NEED_SHARED_SCENES();
   // The shared scenes' README, "triangles" column.
