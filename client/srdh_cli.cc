@@ -80,11 +80,12 @@ void PrintStatsTable(const v1::GetStatsResponse& r) {
               "steps/ray", "Mrays/s", "p50 ms", "p99 ms");
   for (const auto& s : r.scenes()) {
     if (s.trees_size() == 0) std::printf("%-16.16s %7s %-6s %9s\n", s.scene_id().c_str(), "-", "-", "0");
-    for (const auto& t : s.trees())
-      std::printf("%-16.16s %7llu %-6s %9llu %12llu %8.1f%% %10.2f %10.2f %9.3f %9.3f\n", s.scene_id().c_str(),
+    for (const auto& t : s.trees()) {
+      std::string spr = t.counted_rays() ? absl::StrFormat("%.2f", t.steps_per_ray()) : "-";  // no counted rays: no steps
+      std::printf("%-16.16s %7llu %-6s %9llu %12llu %8.1f%% %10s %10.2f %9.3f %9.3f\n", s.scene_id().c_str(),
                   (unsigned long long)t.version(), t.tree().c_str(), (unsigned long long)t.queries(), (unsigned long long)t.rays(),
-                  100 * t.occluded_fraction(), t.counted_rays() ? t.steps_per_ray() : std::nan(""), t.rays_per_second() / 1e6,
-                  t.latency().p50_ms(), t.latency().p99_ms());
+                  100 * t.occluded_fraction(), spr.c_str(), t.rays_per_second() / 1e6, t.latency().p50_ms(), t.latency().p99_ms());
+    }
     std::printf("%-16.16s auto answers with %s: %s\n", "", s.auto_tree().c_str(), s.auto_reason().c_str());
     for (const auto& t : s.timings())
       std::printf("%-16.16s   measured %-6s %-6s %8.2f Mrays/s on %llu rays%s\n", "", t.tree().c_str(), t.layout().c_str(),
