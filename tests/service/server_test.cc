@@ -201,13 +201,15 @@ TEST(ServerTest, RebuildWhileAnotherClientQueries) {
 }
 
 TEST(ServerTest, NewerRebuildSupersedesOlder) {
-  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
   client::Client c(server.Address());
-  auto info = c.Upload(srdh::testing::SharedScenes() + "/bedroom");
+  auto info = c.Upload(SceneDir("bedroom"));
   ASSERT_TRUE(info.ok());
-  ASSERT_TRUE(c.SubmitRays(info->scene_id(), RefRays("bedroom")).ok());
+  // The bedroom's rebuild takes long enough by itself; the small room's needs many rays.
+  std::string rays;
+  for (int i = 0; i < (srdh::testing::HaveSharedScenes() ? 1 : 16); ++i) rays += RefRays("bedroom");
+  ASSERT_TRUE(c.SubmitRays(info->scene_id(), rays).ok());
   auto first = c.Rebuild(info->scene_id());
   auto second = c.Rebuild(info->scene_id());
   ASSERT_TRUE(first.ok() && second.ok());
@@ -558,14 +560,16 @@ namespace srdh {
 namespace {
 
 TEST(ServerTest, IntersectFindsTheNearestHit) {
-  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data");
   client::Client c(server.Address());
-  std::string scene_dir = srdh::testing::SharedScenes() + "/living-room";
+  // The living room (alpha-masked leaves) with the shared scenes; the closed bundled room without.
+  std::string scene_dir = srdh::testing::HaveSharedScenes() ? srdh::testing::SharedScenes() + "/living-room"
+                                                            : srdh::testing::BundledScenes() + "/room";
   auto info = c.Upload(scene_dir);
   ASSERT_TRUE(info.ok()) << info.status();
-  // Rays from the view's camera through a grid of pixels.
+  // Rays from the view's camera through a grid of pixels (off the bundled room's integer grid,
+  // whose edges a grid-aligned ray would graze).
   std::ifstream view(scene_dir + "/view.json");
   nlohmann::json v = nlohmann::json::parse(view);
   Vec3 eye{v["camera"]["eye"][0], v["camera"]["eye"][1], v["camera"]["eye"][2]};
@@ -573,7 +577,7 @@ TEST(ServerTest, IntersectFindsTheNearestHit) {
   std::vector<Ray> rays;
   for (int i = 0; i < 20; ++i)
     for (int j = 0; j < 20; ++j)
-      rays.push_back({eye, 0, Normalize(target - eye + Vec3{(i - 10) * 0.2f, (j - 10) * 0.2f, 0}), std::numeric_limits<float>::infinity()});
+      rays.push_back({eye, 0, Normalize(target - eye + Vec3{(i - 10) * 0.2f + 0.0137f, (j - 10) * 0.2f + 0.0071f, 0}), std::numeric_limits<float>::infinity()});
   auto r = c.Intersect(info->scene_id(), Bytes(rays));
   ASSERT_TRUE(r.ok()) << r.status();
   ASSERT_EQ(r->hits_size(), 400);
@@ -617,17 +621,21 @@ TEST(ServerTest, SampledTrafficFillsTheRaySet) {
 }
 
 TEST(ServerTest, LimitsNameThemselves) {
-  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
-  ServerProcess server(dir / "data", {"--max-scenes", "1", "--max-triangles", "100000"});
+  bool shared = srdh::testing::HaveSharedScenes();
+  // The staircase (262,661 triangles) over 100,000; without the shared scenes, the foliage
+  // (824) over 500.
+  std::string limit = shared ? "100000" : "500";
+  ServerProcess server(dir / "data", {"--max-scenes", "1", "--max-triangles", limit});
   client::Client c(server.Address());
-  auto big = c.Upload(srdh::testing::SharedScenes() + "/staircase");  // 262,661 triangles
+  auto big = c.Upload(shared ? srdh::testing::SharedScenes() + "/staircase" : srdh::testing::BundledScenes() + "/foliage");
   EXPECT_EQ(big.status().code(), absl::StatusCode::kResourceExhausted);
-  EXPECT_THAT(std::string(big.status().message()), HasSubstr("--max-triangles 100000"));
+  EXPECT_THAT(std::string(big.status().message()), HasSubstr("--max-triangles " + limit));
   ASSERT_TRUE(c.Upload(srdh::testing::BundledScenes() + "/room").ok());
   auto second = c.Upload(srdh::testing::BundledScenes() + "/courtyard");
   EXPECT_EQ(second.status().code(), absl::StatusCode::kResourceExhausted);
   EXPECT_THAT(std::string(second.status().message()), HasSubstr("--max-scenes is 1"));
+  if (!shared) return;  // the memory budget needs a scene bigger than 1 MiB
   TempDir dir2;
   ServerProcess tight(dir2 / "data", {"--memory-budget-mib", "1"});
   client::Client c2(tight.Address());

@@ -24,6 +24,7 @@ struct Loaded {
   Bvh sah, srdh;
   std::unique_ptr<EmbreeScene> embree;
   std::vector<Ray> view_rays;  ///< 64x64 shadow rays of the scene's view
+  Vec3 eye, target;
 };
 
 std::unique_ptr<Loaded> Load(const std::string& dir) {
@@ -35,6 +36,8 @@ std::unique_ptr<Loaded> Load(const std::string& dir) {
   l->sah = *BuildSahBvh(l->scene);
   l->embree = *EmbreeScene::Create(l->scene, {.robust = true, .context_filter = true});
   View view = *LoadView(dir + "/view.json");
+  l->eye = view.camera.eye;
+  l->target = view.camera.target;
   l->view_rays = GenerateShadowRays(l->scene, l->sah, view, {.resolution = 64})->rays;
   RaySet set;
   set.rays = GenerateShadowRays(l->scene, l->sah, view, {.resolution = 16, .seed = 7})->rays;
@@ -108,6 +111,10 @@ void CheckClosest(const Loaded& l, const std::string& where) {
     r.tmax = std::numeric_limits<float>::infinity();
     rays.push_back(r);
   }
+  // And rays from the camera, over and beyond its frame.
+  for (int i = 0; i < 20; ++i)
+    for (int j = 0; j < 20; ++j)
+      rays.push_back({l.eye, 0, Normalize(l.target - l.eye + Vec3{(i - 10) * 0.2f + 0.0137f, (j - 10) * 0.2f + 0.0071f, 0}), std::numeric_limits<float>::infinity()});
   for (SimdPath path : SupportedSimdPaths()) {
     std::vector<Hit> hits(rays.size());
     TraceIntersect(wide, l.scene, rays, {.simd = path}, hits.data());
