@@ -126,6 +126,19 @@ void ObjCompanions(const fs::path& root, const std::string& main, std::vector<st
 
 }  // namespace
 
+v1::Tree ParseTree(const std::string& t) {
+  return t == "srdh" ? v1::TREE_SRDH : t == "sah" ? v1::TREE_SAH : t == "embree" ? v1::TREE_EMBREE : v1::TREE_AUTO;
+}
+
+const char* TreeLabel(v1::Tree t) {
+  switch (t) {
+    case v1::TREE_SRDH: return "srdh";
+    case v1::TREE_SAH: return "sah";
+    case v1::TREE_EMBREE: return "embree";
+    default: return "auto";
+  }
+}
+
 std::string ServerAddress(const std::string& flag) {
   if (!flag.empty()) return flag;
   const char* env = std::getenv("SRDH_SERVER");

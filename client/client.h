@@ -117,6 +117,10 @@ class Client {
   CallOptions call_;
 };
 
+/// The CLI and renderer names of the trees: auto, srdh, sah, embree (anything else: auto).
+v1::Tree ParseTree(const std::string& name);
+const char* TreeLabel(v1::Tree t);
+
 /// The bit of ray i in a packed answer.
 inline bool Bit(const std::string& bits, size_t i) { return (static_cast<uint8_t>(bits[i / 8]) >> (i % 8)) & 1; }
 

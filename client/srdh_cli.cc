@@ -23,10 +23,6 @@ int Fail(const absl::Status& s) {
   return 1;
 }
 
-v1::Tree ParseTree(const std::string& t) {
-  return t == "srdh" ? v1::TREE_SRDH : t == "sah" ? v1::TREE_SAH : t == "embree" ? v1::TREE_EMBREE : v1::TREE_AUTO;
-}
-
 v1::Kernel ParseKernel(const std::string& k) {
   return k == "back-to-front" ? v1::KERNEL_BACK_TO_FRONT
          : k == "left"        ? v1::KERNEL_LEFT_FIRST
@@ -35,14 +31,6 @@ v1::Kernel ParseKernel(const std::string& k) {
                               : v1::KERNEL_FRONT_TO_BACK;
 }
 
-const char* TreeLabel(v1::Tree t) {
-  switch (t) {
-    case v1::TREE_SRDH: return "srdh";
-    case v1::TREE_SAH: return "sah";
-    case v1::TREE_EMBREE: return "embree";
-    default: return "auto";
-  }
-}
 
 void PrintScene(const v1::SceneInfo& s) {
   std::printf("scene     %s  (%s)\n", s.scene_id().c_str(), s.name().c_str());
@@ -218,7 +206,7 @@ int main(int argc, char** argv) {
     auto bytes = client::ReadFile(rays_path);
     if (!bytes.ok()) return Fail(bytes.status());
     auto t0 = std::chrono::steady_clock::now();
-    auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, ParseTree(tree), ParseKernel(kernel),
+    auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, client::ParseTree(tree), ParseKernel(kernel),
                                  layout == "binary" ? v1::LAYOUT_BINARY : layout == "wide" ? v1::LAYOUT_WIDE : v1::LAYOUT_DEFAULT);
     double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     if (!r.ok()) return Fail(r.status());
@@ -234,11 +222,11 @@ int main(int argc, char** argv) {
                             ? absl::StrFormat("%.2f steps/ray", double(r->traversal_steps) / r->occluded.size())
                             : std::string("steps not counted");
     std::printf("%zu rays, %llu occluded, tree %s v%llu (%s layout), %s, %.3f s, %.2f Mrays/s -> %s\n", r->occluded.size(),
-                (unsigned long long)occluded, TreeLabel(r->tree), (unsigned long long)r->version, layout_name, steps.c_str(), seconds,
+                (unsigned long long)occluded, client::TreeLabel(r->tree), (unsigned long long)r->version, layout_name, steps.c_str(), seconds,
                 r->occluded.size() / seconds / 1e6, out_path.c_str());
     if (!stats_json.empty()) {
       json j = {{"rays", r->occluded.size()}, {"occluded", occluded}, {"traversal_steps", r->traversal_steps},
-                {"seconds", seconds}, {"tree", TreeLabel(r->tree)}, {"version", r->version}, {"layout", layout_name}};
+                {"seconds", seconds}, {"tree", client::TreeLabel(r->tree)}, {"version", r->version}, {"layout", layout_name}};
       std::ofstream(stats_json) << j.dump(2) << "\n";
     }
   } else if (*submit) {

@@ -63,13 +63,6 @@ void Progress(const Options& o, const std::string& what, double fraction) {
 
 float Uniform(uint64_t key) { return static_cast<float>(SplitMix64(key) >> 40) * 0x1p-24f; }
 
-v1::Tree ParseTree(const std::string& t) {
-  return t == "srdh" ? v1::TREE_SRDH : t == "sah" ? v1::TREE_SAH : t == "embree" ? v1::TREE_EMBREE : v1::TREE_AUTO;
-}
-const char* TreeLabel(v1::Tree t) {
-  return t == v1::TREE_SRDH ? "srdh" : t == v1::TREE_SAH ? "sah" : t == v1::TREE_EMBREE ? "embree" : "auto";
-}
-
 /// One frame: primary hits from the service, shadow rays to every light (one sample for point
 /// and directional lights, `spp` for quad and environment lights), their answers from the
 /// service, and direct lighting from the unoccluded ones.
@@ -242,7 +235,7 @@ int Fail(const absl::Status& s) {
 
 void Report(const char* label, const Frame& f) {
   std::printf("%s: %dx%d, %zu primary hits, %zu shadow rays, tree %s v%llu%s, %.3f s", label, f.res, f.res, f.primary_hits, f.rays,
-              TreeLabel(f.tree), (unsigned long long)f.version, f.layout == v1::LAYOUT_BINARY ? " (binary, counted)" : "", f.seconds);
+              client::TreeLabel(f.tree), (unsigned long long)f.version, f.layout == v1::LAYOUT_BINARY ? " (binary, counted)" : "", f.seconds);
   if (f.layout == v1::LAYOUT_BINARY && f.rays) std::printf(", %.2f steps/ray", double(f.traversal_steps) / f.rays);
   std::printf("\n");
 }
@@ -296,7 +289,7 @@ int main(int argc, char** argv) {
   if (info->triangles() != scene->TriangleCount())
     return Fail(absl::FailedPreconditionError(absl::StrCat("the server's scene has ", info->triangles(), " triangles, the local one ", scene->TriangleCount())));
   std::printf("scene %s (%llu triangles) on %s\n", info->scene_id().c_str(), (unsigned long long)info->triangles(), target.c_str());
-  v1::Tree tree = ParseTree(o.tree);
+  v1::Tree tree = client::ParseTree(o.tree);
   bool want_steps = !o.heatmap.empty() || o.prerender > 0;
   if (o.prerender > 0) {
     // Before: the full frame on the tree the scene has now, counted.

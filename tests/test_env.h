@@ -107,4 +107,17 @@ inline int Shell(const std::string& cmd, std::string* out = nullptr) {
   return WIFEXITED(rc) ? WEXITSTATUS(rc) : 128 + WTERMSIG(rc);
 }
 
+/// A command's exit status and its stdout and stderr, kept apart.
+struct CommandResult {
+  int code;
+  std::string out, err;
+};
+
+/// Runs a shell command; the exit status is -1 when it did not exit normally.
+inline CommandResult Sh(const std::string& cmd) {
+  TempDir d;
+  int status = std::system((cmd + " >" + (d / "o") + " 2>" + (d / "e")).c_str());
+  return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, ReadText(d / "o"), ReadText(d / "e")};
+}
+
 }  // namespace srdh::testing

@@ -15,6 +15,15 @@ namespace {
 
 constexpr size_t kChunk = 1024;
 
+/// A batch's figures once its answers are in: wall time since `start`, rays, occluded.
+TraceStats Finished(std::chrono::steady_clock::time_point start, size_t rays, const uint8_t* occluded) {
+  TraceStats stats;
+  stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+  stats.rays = rays;
+  for (size_t i = 0; i < rays; ++i) stats.occluded += occluded[i];
+  return stats;
+}
+
 template <class KernelT, class MakeKernel>
 TraversalCounters TraceRange(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
                              size_t begin, size_t end, MakeKernel make, uint8_t* occluded,
@@ -65,24 +74,23 @@ TraversalCounters TraceWith(const Bvh& bvh, const Scene& scene, std::span<const 
 TraceStats TraceOccluded(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
                          const TraceOptions& options, uint8_t* occluded, uint32_t* steps) {
   auto start = std::chrono::steady_clock::now();
-  TraceStats stats;
+  TraversalCounters counters;
   switch (options.kernel) {
-    case Kernel::kLeftFirst: stats.counters = TraceWith<LeftFirstKernel>(bvh, scene, rays, options, occluded, steps); break;
-    case Kernel::kRightFirst: stats.counters = TraceWith<RightFirstKernel>(bvh, scene, rays, options, occluded, steps); break;
-    case Kernel::kFrontToBack: stats.counters = TraceWith<FrontToBackKernel>(bvh, scene, rays, options, occluded, steps); break;
-    case Kernel::kBackToFront: stats.counters = TraceWith<BackToFrontKernel>(bvh, scene, rays, options, occluded, steps); break;
-    case Kernel::kStored: stats.counters = TraceWith<StoredKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kLeftFirst: counters = TraceWith<LeftFirstKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kRightFirst: counters = TraceWith<RightFirstKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kFrontToBack: counters = TraceWith<FrontToBackKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kBackToFront: counters = TraceWith<BackToFrontKernel>(bvh, scene, rays, options, occluded, steps); break;
+    case Kernel::kStored: counters = TraceWith<StoredKernel>(bvh, scene, rays, options, occluded, steps); break;
     case Kernel::kRandom:
-      stats.counters = ParallelChunks(rays.size(), options.threads, [&](size_t b, size_t e) {
+      counters = ParallelChunks(rays.size(), options.threads, [&](size_t b, size_t e) {
         uint64_t seed = options.seed;
         return TraceRange<RandomKernel>(bvh, scene, rays, b, e,
                                         [seed](size_t i) { return RandomKernel(seed, i); }, occluded, steps);
       });
       break;
   }
-  stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-  stats.rays = rays.size();
-  for (size_t i = 0; i < rays.size(); ++i) stats.occluded += occluded[i];
+  TraceStats stats = Finished(start, rays.size(), occluded);
+  stats.counters = counters;
   return stats;
 }
 
@@ -93,11 +101,7 @@ TraceStats TraceOccludedEmbree(const EmbreeScene& embree, std::span<const Ray> r
     embree.Occluded(rays.subspan(b, e - b), variant, occluded + b);
     return TraversalCounters{};
   });
-  TraceStats stats;
-  stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-  stats.rays = rays.size();
-  for (size_t i = 0; i < rays.size(); ++i) stats.occluded += occluded[i];
-  return stats;
+  return Finished(start, rays.size(), occluded);
 }
 
 }  // namespace srdh
@@ -130,11 +134,7 @@ TraceStats TraceWide(const WideBvh<W>& wide, const Scene& scene, std::span<const
     }
     return TraversalCounters{};
   });
-  TraceStats stats;
-  stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-  stats.rays = rays.size();
-  for (size_t i = 0; i < rays.size(); ++i) stats.occluded += occluded[i];
-  return stats;
+  return Finished(start, rays.size(), occluded);
 }
 
 template <int W>

@@ -1,7 +1,6 @@
 #include "service/rebuild.h"
 
 #include "absl/strings/str_cat.h"
-#include "absl/strings/str_format.h"
 #include "service/query_engine.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"

@@ -71,8 +71,10 @@ absl::StatusOr<std::string> HashFiles(const std::string& root, const std::vector
   std::vector<FileDigest> digests;
   std::vector<char> buf(1 << 20);
   for (const StoredFile& f : files) {
-    std::string head = absl::StrCat(f.path, std::string(1, '\0'), f.size, std::string(1, '\0'));
-    old_scheme.Update(head.data(), head.size());
+    if (legacy) {  // only a stored scene's load asks for the old id
+      std::string head = absl::StrCat(f.path, std::string(1, '\0'), f.size, std::string(1, '\0'));
+      old_scheme.Update(head.data(), head.size());
+    }
     int fd = ::open((fs::path(root) / f.path).c_str(), O_RDONLY | O_CLOEXEC);
     if (fd < 0) return absl::DataLossError(absl::StrCat(f.path, ": missing"));
     Sha256 one;
@@ -82,7 +84,7 @@ absl::StatusOr<std::string> HashFiles(const std::string& root, const std::vector
       if (n < 0 && errno == EINTR) continue;
       if (n <= 0) break;
       one.Update(buf.data(), static_cast<size_t>(n));
-      old_scheme.Update(buf.data(), static_cast<size_t>(n));
+      if (legacy) old_scheme.Update(buf.data(), static_cast<size_t>(n));
       total += static_cast<uint64_t>(n);
     }
     ::close(fd);

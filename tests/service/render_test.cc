@@ -19,16 +19,8 @@ using ::testing::HasSubstr;
 using srdh::testing::ServerProcess;
 using srdh::testing::TempDir;
 
-struct Result {
-  int code;
-  std::string out, err;
-};
-
-Result Sh(const std::string& cmd) {
-  TempDir d;
-  int status = std::system((cmd + " >" + (d / "o") + " 2>" + (d / "e")).c_str());
-  return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, srdh::testing::ReadText(d / "o"), srdh::testing::ReadText(d / "e")};
-}
+using Result = srdh::testing::CommandResult;
+using srdh::testing::Sh;
 
 std::string Render() {
   const char* r = std::getenv("SRDH_RENDER");
