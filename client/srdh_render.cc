@@ -98,7 +98,7 @@ absl::StatusOr<Frame> Render(client::Client& c, const std::string& id, const Sce
     Vec3 n = Normalize(Cross(c1 - c0, c2 - c0));
     if (Dot(n, primary[p].dir) > 0) n = -n;
     Vec3 origin = OffsetOrigin(pos, n, diagonal);
-    Vec3 base = h.triangle < scene.base_colour.size() ? scene.base_colour[h.triangle] : Vec3{1, 1, 1};
+    Vec3 base = scene.BaseColour(h.triangle, h.u, h.v);
     for (size_t l = 0; l < view.lights.size(); ++l) {
       const Light& light = view.lights[l];
       bool area = light.type == Light::Type::kQuad || light.type == Light::Type::kEnvironment;
@@ -277,7 +277,7 @@ int main(int argc, char** argv) {
   absl::StatusOr<View> view = LoadView(view_path);
   if (!view.ok()) return Fail(absl::Status(view.status().code(), absl::StrCat(view.status().message(), " (give --view)")));
   if (view->lights.empty()) return Fail(absl::InvalidArgumentError(absl::StrCat(view_path, ": no lights to render with")));
-  absl::StatusOr<Scene> scene = LoadScene(scene_path);
+  absl::StatusOr<Scene> scene = LoadScene(scene_path, LoadLimits{.shading = true});
   if (!scene.ok()) return Fail(scene.status());
   std::string target = !o.server.empty() ? o.server : std::getenv("SRDH_SERVER") ? std::getenv("SRDH_SERVER") : "127.0.0.1:50051";
   client::ConnectOptions co{o.tls_ca, o.tls_cert, o.tls_key, client::TokenFrom(o.token)};

@@ -1,10 +1,15 @@
 # One ctest entry per test binary. The third-party scenes come from SRDH_SCENES in the
 # environment ctest runs in, read when the tests run (not fixed here); without it the tests
 # that need them skip, saying so.
+# Reference rays with known answers, shared by the tests (tests/ref_fixture.h).
+add_library(srdh_test_support STATIC ref_fixture.cc)
+target_include_directories(srdh_test_support PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(srdh_test_support PUBLIC srdh_core GTest::gtest)
+
 function(srdh_test name)
   add_executable(${name} ${ARGN})
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
-  target_link_libraries(${name} PRIVATE srdh_core GTest::gtest_main GTest::gmock)
+  target_link_libraries(${name} PRIVATE srdh_core srdh_test_support GTest::gtest_main GTest::gmock)
   add_dependencies(${name} bundled_scenes srdh-tool srdh-server srdh)
   add_test(NAME ${name} COMMAND ${name})
   set_tests_properties(${name} PROPERTIES

@@ -67,6 +67,31 @@ inline const std::vector<std::string>& BundledSceneNames() {
   return names;
 }
 
+inline bool IsBundledScene(const std::string& name) {
+  for (const std::string& n : BundledSceneNames())
+    if (n == name) return true;
+  return false;
+}
+
+/// The shared scenes, then the bundled ones: for tests that run on every scene they find.
+/// Without room-far: at its offset of 1e7 a float step is 1 unit, and 51 of its 4096 reference
+/// rays (all of them flipped by a 1e-5 nudge) get another answer from our Moller-Trumbore
+/// test than from Embree's robust mode, so the 1-in-1000 bound on ambiguous rays that these
+/// tests hold does not apply; WideTest.BundledScenesAtEveryScale checks it against the binary
+/// traversal instead.
+inline std::vector<std::string> AllSceneNames() {
+  std::vector<std::string> all = SharedSceneNames();
+  for (const std::string& n : BundledSceneNames())
+    if (n != "room-far") all.push_back(n);
+  return all;
+}
+
+/// At the top of a test on scene `name`: skips when it is a shared scene and they are absent.
+#define SRDH_NEED_SCENE(name)                                                 \
+  do {                                                                        \
+    if (!::srdh::testing::IsBundledScene(name)) SRDH_NEED_SHARED_SCENES();    \
+  } while (0)
+
 /// A fresh empty directory under the system temp dir, removed at destruction.
 class TempDir {
  public:

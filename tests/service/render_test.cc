@@ -95,6 +95,30 @@ TEST(RenderTest, MatchesTheStoredReference) {
   EXPECT_LT(diff / got.data.size(), 2.0 / 255) << "mean absolute difference from tests/data/room64.png";
 }
 
+TEST(RenderTest, LeavesTakeTheirColourFromTheBaseColourTexture) {
+  // foliage's leaf material is white with a green leaf.png (sRGB 40, 140, 40); its ground is
+  // white. Green pixels can only come from the texture.
+  TempDir dir;
+  ServerProcess server(dir / "data");
+  std::string out = dir / "foliage.exr";
+  Result r = Sh(Render() + " " + srdh::testing::BundledScenes() + "/foliage --server " + server.Address() +
+                " --res 64 --spp 2 --tree embree -q --out " + out);
+  ASSERT_EQ(r.code, 0) << r.err;
+  Image img = Read(out);
+  ASSERT_GE(img.channels, 3);
+  size_t green = 0, grey = 0, lit = 0;
+  for (size_t p = 0; p < size_t(img.width) * img.height; ++p) {
+    const float* c = &img.data[p * img.channels];
+    if (c[1] <= 1e-4f) continue;
+    ++lit;
+    green += c[1] > 5 * c[0] && c[1] > 5 * c[2];
+    grey += std::fabs(c[0] - c[1]) < 1e-3f * c[1] && std::fabs(c[2] - c[1]) < 1e-3f * c[1];
+  }
+  std::printf("lit pixels %zu: %zu green (leaves), %zu grey (ground, trunk)\n", lit, green, grey);
+  EXPECT_GT(green, lit / 40) << "leaf pixels shaded with the texture";
+  EXPECT_GT(grey, lit / 20) << "untextured surfaces stay white-lit";
+}
+
 TEST(RenderTest, BadArgumentsAndAMissingServerSayWhatIsWrong) {
   TempDir dir;
   std::string room = srdh::testing::BundledScenes() + "/room";

@@ -24,6 +24,7 @@
 #include "core/rays/view.h"
 #include "core/scene/loaders.h"
 #include "server_process.h"
+#include "ref_fixture.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -37,63 +38,16 @@ std::string Bytes(const std::vector<Ray>& rays) {
   return std::string(reinterpret_cast<const char*>(rays.data()), rays.size() * sizeof(Ray));
 }
 
-/// A scene with reference rays and answers. With the shared scenes: `name` and its ref64
-/// fixtures. Without them (a fresh clone): the bundled room, with its view's 64x64 shadow rays
-/// and Embree's robust answers, a ray marked ambiguous when a 1e-5 nudge of its direction
-/// flips that answer (as ref64.dc marks grazing rays).
-struct Fixture {
-  std::string dir, rays;
-  std::vector<uint8_t> ref, dc;
-};
-
-const Fixture& SceneFixture(const std::string& name) {
-  static std::map<std::string, Fixture> cache;
-  std::string key = srdh::testing::HaveSharedScenes() ? name : "room";
-  if (auto it = cache.find(key); it != cache.end()) return it->second;
-  Fixture f;
-  if (srdh::testing::HaveSharedScenes()) {
-    f.dir = srdh::testing::SharedScenes() + "/" + name;
-    f.rays = *client::ReadFile(f.dir + "/ref64.rays");
-    f.ref = *ReadOccFile(f.dir + "/ref64.occ");
-    f.dc = *ReadFileBytes(f.dir + "/ref64.dc");
-  } else {
-    f.dir = srdh::testing::BundledScenes() + "/room";
-    Scene scene = *LoadScene(f.dir);
-    Bvh bvh = *BuildSahBvh(scene);
-    std::vector<Ray> rays = GenerateShadowRays(scene, bvh, *LoadView(f.dir + "/view.json"), {.resolution = 64})->rays;
-    rays.resize(std::min<size_t>(rays.size(), 4096));  // as many as ref64 has
-    auto embree = *EmbreeScene::Create(scene, {.robust = true});
-    for (const Ray& r : rays) {
-      bool base = embree->Occluded1(r);
-      bool flips = false;
-      float eps = 1e-5f * Length(r.dir);
-      for (int axis = 0; axis < 3; ++axis)
-        for (float sign : {-1.0f, 1.0f}) {
-          Ray n = r;
-          n.dir[axis] += sign * eps;
-          flips |= embree->Occluded1(n) != base;
-        }
-      f.ref.push_back(base);
-      f.dc.push_back(flips);
-    }
-    f.rays = Bytes(rays);
-  }
-  return cache.emplace(key, std::move(f)).first->second;
-}
+/// The shared scene `name` with its ref64 fixtures, or the bundled room without them.
+const srdh::testing::RefFixture& SceneFixture(const std::string& name) { return srdh::testing::SharedOrBundled(name); }
 
 /// The scene's directory: the shared one, or the bundled room without them.
 std::string SceneDir(const std::string& name) { return SceneFixture(name).dir; }
 
-std::string RefRays(const std::string& scene) { return SceneFixture(scene).rays; }
+std::string RefRays(const std::string& scene) { return SceneFixture(scene).RayBytes(); }
 
 /// Answers that differ from the reference on rays not marked ambiguous.
-size_t WrongAnswers(const std::string& scene, const std::vector<uint8_t>& occ) {
-  const Fixture& f = SceneFixture(scene);
-  EXPECT_EQ(f.ref.size(), occ.size());
-  size_t wrong = 0;
-  for (size_t i = 0; i < f.ref.size() && i < occ.size(); ++i) wrong += !f.dc[i] && occ[i] != f.ref[i];
-  return wrong;
-}
+size_t WrongAnswers(const std::string& scene, const std::vector<uint8_t>& occ) { return SceneFixture(scene).WrongAnswers(occ); }
 
 std::vector<uint8_t> Unpack(const v1::OccludedResponse& r) {
   std::vector<uint8_t> out(r.ray_count());
@@ -223,15 +177,17 @@ TEST(ServerTest, NewerRebuildSupersedesOlder) {
 }
 
 TEST(ServerTest, RestartKeepsFinishedScenesAndDropsTornUploads) {
-  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data");
   std::string room_id, sponza_id;
+  // The second scene: sponza with the shared scenes, else the bundled courtyard.
+  const srdh::testing::RefFixture& second = srdh::testing::SharedOrBundled("sponza-dabrovic", "courtyard");
   {
     client::Client c(server.Address());
     room_id = c.Upload(srdh::testing::BundledScenes() + "/room")->scene_id();
-    sponza_id = c.Upload(srdh::testing::SharedScenes() + "/sponza-dabrovic")->scene_id();
-    ASSERT_TRUE(c.SubmitRays(sponza_id, RefRays("sponza-dabrovic")).ok());
+    sponza_id = c.Upload(second.dir)->scene_id();
+    ASSERT_NE(room_id, sponza_id);
+    ASSERT_TRUE(c.SubmitRays(sponza_id, second.RayBytes()).ok());
   }
   EXPECT_EQ(server.Restart(), 0) << "SIGTERM exits cleanly";
   {
@@ -241,11 +197,11 @@ TEST(ServerTest, RestartKeepsFinishedScenesAndDropsTornUploads) {
     EXPECT_EQ(list->size(), 2u);
     auto sponza = c.GetScene(sponza_id);
     ASSERT_TRUE(sponza.ok());
-    EXPECT_EQ(sponza->ray_set_size(), 4096u) << "the ray set survives";
-    auto r = c.Occluded(sponza_id, RefRays("sponza-dabrovic"), v1::TREE_SAH);
+    EXPECT_EQ(sponza->ray_set_size(), second.rays.size()) << "the ray set survives";
+    auto r = c.Occluded(sponza_id, second.RayBytes(), v1::TREE_SAH);
     ASSERT_TRUE(r.ok());
-    EXPECT_EQ(WrongAnswers("sponza-dabrovic", Unpack(*r)), 0u);
-    // Start uploading the bedroom and kill -9 the server halfway.
+    EXPECT_EQ(second.WrongAnswers(Unpack(*r)), 0u);
+    // Start uploading a 17 MB scene and kill -9 the server halfway.
     grpc::ClientContext ctx;
     v1::SceneInfo out;
     auto writer = c.stub().UploadScene(&ctx, &out);
@@ -255,7 +211,8 @@ TEST(ServerTest, RestartKeepsFinishedScenesAndDropsTornUploads) {
     f->set_path("scene.obj");
     f->set_size(17284391);
     ASSERT_TRUE(writer->Write(head));
-    std::string data = *client::ReadFile(srdh::testing::SharedScenes() + "/bedroom/scene.obj");
+    std::string data;
+    while (data.size() < (8u << 20)) data += "v 0.25 0.5 0.75\n";
     v1::UploadSceneChunk chunk;
     chunk.mutable_data()->set_path("scene.obj");
     chunk.mutable_data()->set_data(data.substr(0, 8 << 20));
@@ -275,7 +232,8 @@ TEST(ServerTest, RestartKeepsFinishedScenesAndDropsTornUploads) {
   EXPECT_TRUE(std::filesystem::is_empty(dir.path() / "data" / "staging")) << "torn upload cleaned away";
   // A corrupted stored file is detected by its content hash and not served.
   server.Stop(SIGTERM);
-  std::filesystem::path obj = dir.path() / "data" / "scenes" / sponza_id / "files" / "scene.obj";
+  std::string main_file = srdh::testing::HaveSharedScenes() ? "scene.obj" : "scene.bin";
+  std::filesystem::path obj = dir.path() / "data" / "scenes" / sponza_id / "files" / main_file;
   {
     std::fstream f(obj, std::ios::in | std::ios::out | std::ios::binary);
     f.seekp(1000);
@@ -667,23 +625,55 @@ TEST(ServerTest, ClientSetsDeadlinesAndMetadataPerCall) {
 }
 
 TEST(ServerTest, SigtermDrainsInFlightCalls) {
-  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data", {"--threads", "1"});
   client::Client c(server.Address());
-  auto info = c.Upload(srdh::testing::SharedScenes() + "/bedroom");
+  const srdh::testing::RefFixture& f = srdh::testing::SharedOrBundled("bedroom", "room");
+  auto info = c.Upload(f.dir);
   ASSERT_TRUE(info.ok());
-  std::string rays;
-  for (int i = 0; i < 60; ++i) rays += RefRays("bedroom");  // ~490k rays: a few hundred ms
-  absl::StatusOr<v1::OccludedResponse> answer;
-  // The counted binary path, so that the call is still running when SIGTERM comes.
-  std::thread call([&] { answer = c.Occluded(info->scene_id(), rays, v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, true); });
-  std::this_thread::sleep_for(std::chrono::milliseconds(150));
-  EXPECT_EQ(server.Stop(SIGTERM), 0);
-  call.join();
-  ASSERT_TRUE(answer.ok()) << answer.status();
-  EXPECT_EQ(answer->ray_count(), rays.size() / 32);
+  // A stream known to be open on the server (its first answer came back) when SIGTERM comes;
+  // then more batches, each counted on the binary path so that the drain has work to wait for.
+  grpc::ClientContext ctx;
+  auto stream = c.stub().OccludedStream(&ctx);
+  auto request = [&](uint64_t batch, int copies) {
+    v1::OccludedRequest r;
+    r.set_scene_id(info->scene_id());
+    std::string rays;
+    for (int i = 0; i < copies; ++i) rays += f.RayBytes();
+    r.set_rays(rays);
+    r.set_tree(v1::TREE_SAH);
+    r.set_kernel(v1::KERNEL_FRONT_TO_BACK);
+    r.set_layout(v1::LAYOUT_BINARY);
+    r.set_want_steps(true);
+    r.set_batch(batch);
+    return r;
+  };
+  ASSERT_TRUE(stream->Write(request(0, 1)));
+  v1::OccludedResponse first;
+  ASSERT_TRUE(stream->Read(&first));
+  EXPECT_EQ(first.ray_count(), f.rays.size());
+  int code = -1;
+  std::thread term([&] { code = server.Stop(SIGTERM); });  // returns when the server has exited
+  std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  constexpr int kBatches = 6, kCopies = 16;
+  for (int b = 1; b <= kBatches; ++b) ASSERT_TRUE(stream->Write(request(b, kCopies))) << "batch " << b;
+  stream->WritesDone();
+  for (int b = 1; b <= kBatches; ++b) {
+    v1::OccludedResponse r;
+    ASSERT_TRUE(stream->Read(&r)) << "batch " << b;
+    EXPECT_EQ(r.batch(), static_cast<uint64_t>(b));
+    ASSERT_EQ(r.ray_count(), kCopies * f.rays.size());
+    std::vector<uint8_t> copy(f.rays.size());
+    for (size_t i = 0; i < copy.size(); ++i) copy[i] = client::Bit(r.occluded(), (kCopies - 1) * f.rays.size() + i);
+    EXPECT_EQ(f.WrongAnswers(copy), 0u) << "batch " << b;
+  }
+  grpc::Status done = stream->Finish();
+  EXPECT_TRUE(done.ok()) << done.error_message();
+  term.join();
+  EXPECT_EQ(code, 0);
   EXPECT_THAT(server.Log(), HasSubstr("SIGTERM: draining"));
+  // A call that starts after SIGTERM is refused, not hung: the server is gone.
+  EXPECT_FALSE(c.ListScenes().ok());
 }
 
 TEST(ServerTest, MetricsEndpointHasTheSameFiguresAsGetStats) {

@@ -7,6 +7,7 @@
 #include <nlohmann/json.hpp>
 
 #include "server_process.h"
+#include "ref_fixture.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -35,11 +36,17 @@ std::string LastLine(const std::string& s) {
 }
 
 TEST(CliTest, UploadQuerySubmitRebuildStats) {
-  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
   std::string srv = " --server " + server.Address() + " ";
-  std::string scene = srdh::testing::SharedScenes() + "/sponza-dabrovic";
+  // Sponza and its ref64 files, or the bundled courtyard with the same files made here.
+  const srdh::testing::RefFixture& fixture = srdh::testing::SharedOrBundled("sponza-dabrovic", "courtyard");
+  std::string scene = fixture.dir, refs = scene;
+  if (!srdh::testing::HaveSharedScenes()) {
+    refs = dir / "refs";
+    std::filesystem::create_directories(refs);
+    fixture.WriteFiles(refs);
+  }
   Result up = Sh(Cli() + srv + "upload " + scene);
   ASSERT_EQ(up.code, 0) << up.err;
   std::string id = LastLine(up.out);
@@ -47,9 +54,9 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
   Result list = Sh("SRDH_SERVER=" + server.Address() + " " + Cli() + " scenes");  // the server from the environment
   ASSERT_EQ(list.code, 0) << list.err;
   EXPECT_EQ(LastLine(list.out), id);
-  Result q = Sh(Cli() + srv + "query " + id + " --rays " + scene + "/ref64.rays --out " + (dir / "o.occ") + " --tree sah --stats-json " + (dir / "q.json"));
+  Result q = Sh(Cli() + srv + "query " + id + " --rays " + refs + "/ref64.rays --out " + (dir / "o.occ") + " --tree sah --stats-json " + (dir / "q.json"));
   ASSERT_EQ(q.code, 0) << q.err;
-  std::string ref = srdh::testing::ReadText(scene + "/ref64.occ"), dc = srdh::testing::ReadText(scene + "/ref64.dc");
+  std::string ref = srdh::testing::ReadText(refs + "/ref64.occ"), dc = srdh::testing::ReadText(refs + "/ref64.dc");
   std::string got = srdh::testing::ReadText(dir / "o.occ");
   ASSERT_EQ(got.size(), ref.size());
   for (size_t i = 0; i < ref.size(); ++i)
@@ -58,9 +65,9 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
     }
   nlohmann::json qj = nlohmann::json::parse(srdh::testing::ReadText(dir / "q.json"));
   EXPECT_EQ(qj["rays"], ref.size());
-  Result sub = Sh(Cli() + srv + "rays submit " + id + " --rays " + scene + "/ref64.rays");
+  Result sub = Sh(Cli() + srv + "rays submit " + id + " --rays " + refs + "/ref64.rays");
   ASSERT_EQ(sub.code, 0) << sub.err;
-  EXPECT_THAT(sub.out, HasSubstr("ray set holds 4096"));
+  EXPECT_THAT(sub.out, HasSubstr("ray set holds " + std::to_string(fixture.rays.size())));
   Result rb = Sh(Cli() + srv + "rebuild " + id + " --wait");  // not a terminal: plain lines
   ASSERT_EQ(rb.code, 0) << rb.err;
   EXPECT_THAT(rb.out, HasSubstr("BUILDING"));
@@ -79,13 +86,13 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
       EXPECT_EQ(t["rays_per_second"].get<double>(), best) << "auto is the fastest measured";
     }
   EXPECT_THAT(sj0[0]["auto_reason"].get<std::string>(), HasSubstr("fastest on"));
-  Result q2 = Sh(Cli() + srv + "query " + id + " --rays " + scene + "/ref64.rays --out " + (dir / "o2.occ"));
+  Result q2 = Sh(Cli() + srv + "query " + id + " --rays " + refs + "/ref64.rays --out " + (dir / "o2.occ"));
   ASSERT_EQ(q2.code, 0) << q2.err;
   EXPECT_THAT(q2.out, HasSubstr("tree " + auto_tree + " v2"));
   EXPECT_EQ(srdh::testing::ReadText(dir / "o2.occ"), got);
   // Every tree and layout gives the same answers.
   for (std::string args : {"--tree srdh --layout wide", "--tree srdh --layout binary", "--tree sah --layout binary", "--tree embree"}) {
-    Result q3 = Sh(Cli() + srv + "query " + id + " --rays " + scene + "/ref64.rays --out " + (dir / "o3.occ") + " " + args);
+    Result q3 = Sh(Cli() + srv + "query " + id + " --rays " + refs + "/ref64.rays --out " + (dir / "o3.occ") + " " + args);
     ASSERT_EQ(q3.code, 0) << args << ": " << q3.err;
     EXPECT_EQ(srdh::testing::ReadText(dir / "o3.occ"), got) << args;
     if (args.find("binary") != std::string::npos) {
@@ -124,7 +131,6 @@ TEST(CliTest, DryRunIdEqualsTheServersAndANewNameIsNotKept) {
 }
 
 TEST(OutsideToolsTest, GrpcurlHealthProbeAndGhz) {
-  SRDH_NEED_SHARED_SCENES();
   TempDir dir;
   ServerProcess server(dir / "data");
   std::string addr = server.Address();
@@ -148,7 +154,7 @@ TEST(OutsideToolsTest, GrpcurlHealthProbeAndGhz) {
   Result up = Sh(std::string(Cli()) + " --server " + addr + " upload " + srdh::testing::BundledScenes() + "/room");
   ASSERT_EQ(up.code, 0) << up.err;
   std::string id = LastLine(up.out);
-  std::string rays = srdh::testing::ReadText(srdh::testing::SharedScenes() + "/sponza-dabrovic/ref64.rays").substr(0, 32 * 512);
+  std::string rays = srdh::testing::LoadRefFixture("room").RayBytes().substr(0, 32 * 512);
   static const char* kB64 = "ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
   std::string b64;
   for (size_t i = 0; i < rays.size(); i += 3) {

@@ -19,4 +19,9 @@ namespace srdh {
 absl::StatusOr<AlphaTexture> DecodeAlphaTexture(const std::string& name, const uint8_t* data, size_t size,
                                                 uint64_t max_texels, uint64_t max_bytes);
 
+/// Decodes a base-colour texture for shading (renderers only): its first three channels (a
+/// grey image gives all three), from sRGB to linear. Limits as for DecodeAlphaTexture.
+absl::StatusOr<ColourTexture> DecodeColourTexture(const std::string& name, const uint8_t* data, size_t size,
+                                                  uint64_t max_texels, uint64_t max_bytes);
+
 }  // namespace srdh

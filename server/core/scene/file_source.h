@@ -27,6 +27,9 @@ struct LoadLimits {
   /// Triangles of the scene, checked as each primitive or shape is added (node instancing
   /// lets a small file name billions).
   uint64_t max_triangles = 50'000'000;
+  /// Also keep what only shading needs: base-colour textures and their texture coordinates
+  /// (Scene::colour_textures). Renderers ask for it; the server does not.
+  bool shading = false;
 };
 
 /// Where a scene's files come from. Names are the source's own: relative paths inside an

@@ -176,6 +176,10 @@ class GltfReader {
     for (int r : roots)
       if (absl::Status s = VisitNode(r, kIdentity, 0); !s.ok()) return s;
     if (scene_.TriangleCount() == 0) return Error("no triangles in the default scene");
+    if (scene_.colour_textures.empty()) {
+      scene_.colour_texture.clear();
+      scene_.colour_uv.clear();
+    }
     return std::move(scene_);
   }
 
@@ -361,6 +365,39 @@ class GltfReader {
     return result;
   }
 
+  /// The scene colour-texture index of image `image` (LoadLimits::shading), decoding it on
+  /// first use; -1 with a warning when it cannot be read: shading degrades, visibility does not.
+  int ColourTextureOf(int image, const std::string& what) {
+    auto it = colour_of_image_.find(image);
+    if (it != colour_of_image_.end()) return it->second;
+    int result = -1;
+    std::string problem;
+    if (image >= 0 && image < static_cast<int>(model_.images.size())) {
+      const tinygltf::Image& img = model_.images[image];
+      std::string name = img.uri.empty() ? absl::StrCat(path_, "#image", image, img.mimeType == "image/jpeg" ? ".jpg" : ".png")
+                                         : img.uri.substr(0, 200);
+      auto bytes = ImageBytes(img, image);
+      if (!bytes.ok() || bytes->second == 0) {
+        problem = absl::StrCat("base-colour texture '", name, "' is missing");
+      } else {
+        uint64_t used = scene_.MemoryBytes();
+        uint64_t room = limits_.max_load_bytes > used ? limits_.max_load_bytes - used : 0;
+        auto tex = DecodeColourTexture(name, bytes->first, bytes->second, limits_.max_texture_texels, room);
+        if (tex.ok()) {
+          result = static_cast<int>(scene_.colour_textures.size());
+          scene_.colour_textures.push_back(std::move(*tex));
+        } else {
+          problem = std::string(tex.status().message());
+        }
+      }
+    } else {
+      problem = absl::StrCat("texture names image ", image, " which does not exist");
+    }
+    if (!problem.empty()) scene_.warnings.push_back(absl::StrCat(what, ": ", problem, "; shaded with the base colour factor only"));
+    colour_of_image_[image] = result;
+    return result;
+  }
+
   absl::Status AddPrimitive(const tinygltf::Primitive& prim, const Mat4& world,
                             const std::string& what) {
     int mode = prim.mode < 0 ? TINYGLTF_MODE_TRIANGLES : prim.mode;
@@ -441,12 +478,34 @@ class GltfReader {
                                   p[1], ", ", p[2], ") after its node transform"));
       scene_.positions.push_back(w);
     }
+    // Shading only: the base-colour texture and its coordinates.
+    int colour_texture = -1;
+    AccessorView colour_uv;
+    if (limits_.shading && mat && mat->pbrMetallicRoughness.baseColorTexture.index >= 0) {
+      const tinygltf::TextureInfo& ti = mat->pbrMetallicRoughness.baseColorTexture;
+      auto uv_it = prim.attributes.find(absl::StrCat("TEXCOORD_", ti.texCoord));
+      if (uv_it != prim.attributes.end()) {
+        auto v = View(uv_it->second, TINYGLTF_TYPE_VEC2, what + " TEXCOORD");
+        if (v.ok() && v->count >= pos->count) {
+          int image = ti.index < static_cast<int>(model_.textures.size()) ? model_.textures[ti.index].source : -1;
+          colour_texture = ColourTextureOf(image, what);
+          colour_uv = *v;
+        }
+      }
+    }
     Vec3 colour{1, 1, 1};
     if (mat && mat->pbrMetallicRoughness.baseColorFactor.size() >= 3)
       for (int c = 0; c < 3; ++c) colour[c] = static_cast<float>(mat->pbrMetallicRoughness.baseColorFactor[c]);
     for (const auto& t : *tris) {
       for (uint32_t c : t) scene_.indices.push_back(base + c);
       scene_.base_colour.push_back(colour);
+      if (limits_.shading) {
+        std::array<float, 6> uv{};
+        bool textured = colour_texture >= 0;
+        for (int c = 0; c < 3 && textured; ++c) textured = ReadTexcoord(colour_uv, t[c], &uv[2 * c]);
+        scene_.colour_texture.push_back(textured ? static_cast<uint32_t>(colour_texture) : Scene::kOpaque);
+        scene_.colour_uv.push_back(uv);
+      }
       if (has_alpha_) {
         uint32_t slot = Scene::kOpaque;
         if (alpha && texture >= 0) {
@@ -473,6 +532,7 @@ class GltfReader {
   Scene scene_;
   std::vector<bool> on_path_;
   std::map<int, int> texture_of_image_;
+  std::map<int, int> colour_of_image_;
 };
 
 }  // namespace

@@ -5,6 +5,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <sstream>
+#include <array>
 #include <map>
 
 #include "absl/strings/match.h"
@@ -46,6 +47,40 @@ class SourceMaterialReader final : public tinyobj::MaterialReader {
   std::string obj_;
   uint64_t max_bytes_;
 };
+
+/// Shading only (LoadLimits::shading): the map_Kd textures of the materials; index -1 where
+/// none, or, with a warning, where one cannot be read. Empty when no material has one.
+std::vector<int> LoadColourMaps(const std::vector<tinyobj::material_t>& materials, const FileSource& files,
+                                const std::string& obj, const LoadLimits& limits, Scene& scene) {
+  std::vector<int> colour_of_material(materials.size(), -1);
+  std::map<std::string, int> loaded;
+  for (size_t m = 0; m < materials.size(); ++m) {
+    const std::string& ref = materials[m].diffuse_texname;
+    if (ref.empty()) continue;
+    auto it = loaded.find(ref);
+    if (it == loaded.end()) {
+      uint64_t used = scene.MemoryBytes();
+      uint64_t room = limits.max_load_bytes > used ? limits.max_load_bytes - used : 0;
+      absl::StatusOr<std::string> name = files.Resolve(obj, ref);
+      absl::StatusOr<std::string> bytes = name.ok() ? files.Read(*name, room) : absl::StatusOr<std::string>(name.status());
+      absl::StatusOr<ColourTexture> tex = bytes.ok() ? DecodeColourTexture(*name, reinterpret_cast<const uint8_t*>(bytes->data()),
+                                                                           bytes->size(), limits.max_texture_texels, room)
+                                                     : absl::StatusOr<ColourTexture>(bytes.status());
+      int index = -1;
+      if (tex.ok()) {
+        index = static_cast<int>(scene.colour_textures.size());
+        scene.colour_textures.push_back(std::move(*tex));
+      } else {
+        scene.warnings.push_back(absl::StrCat("material '", materials[m].name, "': map_Kd ", tex.status().message(),
+                                              "; shaded with Kd only"));
+      }
+      it = loaded.emplace(ref, index).first;
+    }
+    colour_of_material[m] = it->second;
+  }
+  if (scene.colour_textures.empty()) colour_of_material.clear();
+  return colour_of_material;
+}
 
 /// Loads the map_d masks of the materials that have one; index -1 where none or missing.
 absl::StatusOr<std::vector<int>> LoadAlphaMaps(const std::vector<tinyobj::material_t>& materials, const FileSource& files,
@@ -161,6 +196,7 @@ absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, 
       return absl::InvalidArgumentError(absl::StrCat(path, ": ", line));
     if (scene.warnings.size() < 20) scene.warnings.emplace_back(line);
   }
+  std::vector<int> colour_of_material = limits.shading ? LoadColourMaps(materials, files, path, limits, scene) : std::vector<int>();
   absl::StatusOr<std::vector<int>> maps = LoadAlphaMaps(materials, files, path, limits, scene);
   if (!maps.ok()) return maps.status();
   const std::vector<int>& texture_of_material = *maps;
@@ -194,6 +230,18 @@ absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, 
         scene.base_colour.push_back({materials[mat].diffuse[0], materials[mat].diffuse[1], materials[mat].diffuse[2]});
       else
         scene.base_colour.push_back({1, 1, 1});
+      if (!colour_of_material.empty()) {
+        int colour = mat >= 0 && mat < static_cast<int>(colour_of_material.size()) ? colour_of_material[mat] : -1;
+        std::array<float, 6> uv{};
+        for (int c = 0; colour >= 0 && c < 3; ++c) {
+          int ti = idx[3 * f + c].texcoord_index;
+          if (ti < 0 || static_cast<size_t>(ti) >= texcoord_count) { colour = -1; break; }
+          uv[2 * c] = attrib.texcoords[2 * ti];
+          uv[2 * c + 1] = 1.0f - attrib.texcoords[2 * ti + 1];
+        }
+        scene.colour_texture.push_back(colour >= 0 ? static_cast<uint32_t>(colour) : Scene::kOpaque);
+        scene.colour_uv.push_back(uv);
+      }
       int tex = mat >= 0 && mat < static_cast<int>(texture_of_material.size()) ? texture_of_material[mat] : -1;
       bool has_uv = true;
       AlphaTriangle at{};

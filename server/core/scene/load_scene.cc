@@ -64,10 +64,10 @@ absl::StatusOr<Scene> LoadScene(const FileSource& files, const std::string& name
   return scene;
 }
 
-absl::StatusOr<Scene> LoadScene(const std::string& path) {
+absl::StatusOr<Scene> LoadScene(const std::string& path, const LoadLimits& limits) {
   absl::StatusOr<std::string> file = ResolveScenePath(path);
   if (!file.ok()) return file.status();
-  return LoadScene(LocalFileSource(), *file, LoadLimits{});
+  return LoadScene(LocalFileSource(), *file, limits);
 }
 
 }  // namespace srdh

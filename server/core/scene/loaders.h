@@ -21,7 +21,8 @@ namespace srdh {
 absl::StatusOr<Scene> LoadGltf(const FileSource& files, const std::string& name, const LoadLimits& limits);
 
 /// Wavefront OBJ through tinyobjloader: polygons triangulated; materials with map_d are
-/// alpha-tested at kDefaultAlphaCutoff. mtllib and map_d resolve through `files`.
+/// alpha-tested at kDefaultAlphaCutoff. mtllib, map_d (and map_Kd with LoadLimits::shading)
+/// resolve through `files`.
 absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& name, const LoadLimits& limits);
 
 /// Resolves SCENE as the command-line tools accept it: a .gltf/.glb/.obj file, or a
@@ -34,7 +35,8 @@ bool IsSceneFileName(const std::string& name);
 /// The loader for the extension of `name`, then Scene::Validate.
 absl::StatusOr<Scene> LoadScene(const FileSource& files, const std::string& name, const LoadLimits& limits);
 
-/// A local file or directory (ResolveScenePath) through LocalFileSource, default limits.
-absl::StatusOr<Scene> LoadScene(const std::string& path);
+/// A local file or directory (ResolveScenePath) through LocalFileSource; default limits
+/// unless given (LoadLimits::shading for renderers).
+absl::StatusOr<Scene> LoadScene(const std::string& path, const LoadLimits& limits = {});
 
 }  // namespace srdh

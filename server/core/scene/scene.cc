@@ -15,6 +15,30 @@ float AlphaTexture::Sample(float u, float v) const {
   return alpha[static_cast<size_t>(y) * width + x] * (1.0f / 255.0f);
 }
 
+Vec3 ColourTexture::Sample(float u, float v) const {
+  if (width <= 0 || height <= 0) return {1, 1, 1};
+  float x = (u - std::floor(u)) * width - 0.5f, y = (v - std::floor(v)) * height - 0.5f;
+  float fx = std::floor(x), fy = std::floor(y);
+  float wx = x - fx, wy = y - fy;
+  auto wrap = [](int i, int n) { return ((i % n) + n) % n; };
+  int x0 = wrap(static_cast<int>(fx), width), x1 = wrap(static_cast<int>(fx) + 1, width);
+  int y0 = wrap(static_cast<int>(fy), height), y1 = wrap(static_cast<int>(fy) + 1, height);
+  auto at = [&](int tx, int ty) {
+    const float* p = &rgb[3 * (static_cast<size_t>(ty) * width + tx)];
+    return Vec3{p[0], p[1], p[2]};
+  };
+  return (1 - wy) * ((1 - wx) * at(x0, y0) + wx * at(x1, y0)) + wy * ((1 - wx) * at(x0, y1) + wx * at(x1, y1));
+}
+
+Vec3 Scene::BaseColour(uint32_t triangle, float u, float v) const {
+  Vec3 c = triangle < base_colour.size() ? base_colour[triangle] : Vec3{1, 1, 1};
+  if (triangle >= colour_texture.size() || colour_texture[triangle] >= colour_textures.size()) return c;
+  const std::array<float, 6>& uv = colour_uv[triangle];
+  float w = 1.0f - u - v;
+  Vec3 t = colour_textures[colour_texture[triangle]].Sample(w * uv[0] + u * uv[2] + v * uv[4], w * uv[1] + u * uv[3] + v * uv[5]);
+  return {c.x * t.x, c.y * t.y, c.z * t.z};
+}
+
 Bounds3 Scene::ComputeBounds() const {
   Bounds3 b;
   for (uint32_t i : indices) b.Extend(positions[i]);
@@ -32,6 +56,8 @@ size_t Scene::MemoryBytes() const {
                  alpha_slot.size() * sizeof(uint32_t) +
                  alpha_triangles.size() * sizeof(AlphaTriangle) + base_colour.size() * sizeof(Vec3);
   for (const AlphaTexture& t : alpha_textures) bytes += t.alpha.size();
+  bytes += colour_texture.size() * sizeof(uint32_t) + colour_uv.size() * sizeof(colour_uv[0]);
+  for (const ColourTexture& t : colour_textures) bytes += t.rgb.size() * sizeof(float);
   return bytes;
 }
 
@@ -71,6 +97,11 @@ absl::Status Scene::Validate() const {
         return absl::InternalError(absl::StrCat(source, ": alpha slot out of range"));
     }
   }
+  if (!colour_texture.empty() && (colour_texture.size() != TriangleCount() || colour_uv.size() != TriangleCount()))
+    return absl::InternalError(absl::StrCat(source, ": colour texture table size mismatch"));
+  for (uint32_t t : colour_texture)
+    if (t != kOpaque && t >= colour_textures.size())
+      return absl::InternalError(absl::StrCat(source, ": colour texture out of range"));
   return absl::OkStatus();
 }
 

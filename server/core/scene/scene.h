@@ -1,6 +1,7 @@
 // The scene model: only what visibility needs.
 #pragma once
 
+#include <array>
 #include <cstdint>
 #include <string>
 #include <vector>
@@ -20,6 +21,17 @@ struct AlphaTexture {
 
   /// Nearest-texel lookup with repeat wrapping (the reference fixtures' rule).
   float Sample(float u, float v) const;
+};
+
+/// A base-colour texture for shading: linear RGB floats (decoded from sRGB), row 0 at the top.
+struct ColourTexture {
+  std::string name;
+  int width = 0;
+  int height = 0;
+  std::vector<float> rgb;  ///< 3 * width * height
+
+  /// Bilinear lookup with repeat wrapping.
+  Vec3 Sample(float u, float v) const;
 };
 
 /// Per-triangle data kept only for triangles of alpha-tested materials.
@@ -52,6 +64,12 @@ struct Scene {
   /// linear RGB, from the glTF material's baseColorFactor or the OBJ material's Kd. Empty
   /// when the file names none; otherwise one entry per triangle.
   std::vector<Vec3> base_colour;
+  /// Shading only, loaded with LoadLimits::shading: base-colour textures (glTF
+  /// baseColorTexture, OBJ map_Kd), and per triangle its texture (kOpaque for none) and the
+  /// texture coordinates of its three corners. Empty when no material has one.
+  std::vector<ColourTexture> colour_textures;
+  std::vector<uint32_t> colour_texture;
+  std::vector<std::array<float, 6>> colour_uv;
   /// Non-fatal problems met while loading (a missing texture, an ignored primitive mode).
   std::vector<std::string> warnings;
 
@@ -63,6 +81,8 @@ struct Scene {
   Vec3 Vertex(uint32_t triangle, int corner) const {
     return positions[indices[3 * triangle + corner]];
   }
+  /// The base colour at barycentric (u, v) of `triangle`: base_colour times its texture.
+  Vec3 BaseColour(uint32_t triangle, float u, float v) const;
   Bounds3 ComputeBounds() const;
   Bounds3 TriangleBounds(uint32_t triangle) const;
   /// Bytes held by the scene (positions, indices, alpha data).

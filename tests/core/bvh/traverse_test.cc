@@ -10,6 +10,7 @@
 #include "core/rays/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/trace.h"
+#include "ref_fixture.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -43,16 +44,16 @@ std::vector<uint8_t> Trace(const Loaded& l, const std::vector<Ray>& rays, Kernel
   return occ;
 }
 
-class SharedSceneTest : public ::testing::TestWithParam<std::string> {};
+class EverySceneTest : public ::testing::TestWithParam<std::string> {};
 
-TEST_P(SharedSceneTest, EveryKernelAgreesWithEmbreeAndTheReference) {
-  SRDH_NEED_SHARED_SCENES();
-  std::string dir = srdh::testing::SharedScenes() + "/" + GetParam();
-  std::unique_ptr<Loaded> l = Load(dir);
+TEST_P(EverySceneTest, EveryKernelAgreesWithEmbreeAndTheReference) {
+  SRDH_NEED_SCENE(GetParam());
+  const srdh::testing::RefFixture& f = srdh::testing::LoadRefFixture(GetParam());
+  std::unique_ptr<Loaded> l = Load(f.dir);
   ASSERT_TRUE(l);
-  std::vector<Ray> rays = *ReadRaysFile(dir + "/ref64.rays");
-  std::vector<uint8_t> ref = *ReadOccFile(dir + "/ref64.occ");
-  std::vector<uint8_t> dont_care = *ReadFileBytes(dir + "/ref64.dc");
+  const std::vector<Ray>& rays = f.rays;
+  const std::vector<uint8_t>& ref = f.ref;
+  const std::vector<uint8_t>& dont_care = f.dc;
   ASSERT_EQ(rays.size(), ref.size());
   ASSERT_EQ(rays.size(), dont_care.size());
   std::vector<uint8_t> embree(rays.size());
@@ -78,8 +79,8 @@ TEST_P(SharedSceneTest, EveryKernelAgreesWithEmbreeAndTheReference) {
   }
 }
 
-INSTANTIATE_TEST_SUITE_P(AllShared, SharedSceneTest,
-                         ::testing::ValuesIn(srdh::testing::SharedSceneNames()),
+INSTANTIATE_TEST_SUITE_P(AllScenes, EverySceneTest,
+                         ::testing::ValuesIn(srdh::testing::AllSceneNames()),
                          [](const auto& info) {
                            std::string n = info.param;
                            for (char& c : n) if (c == '-') c = '_';

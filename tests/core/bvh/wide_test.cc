@@ -14,6 +14,7 @@
 #include "core/simd/simd.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
+#include "ref_fixture.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -173,16 +174,16 @@ TEST(WideTest, RandomKernelHasNoWideLayout) {
   EXPECT_GT(CollapseBvh<8>(l->sah, Kernel::kFrontToBack)->per_octant_nodes, 0u);
 }
 
-class SharedWideTest : public ::testing::TestWithParam<std::string> {};
+class EverySceneWideTest : public ::testing::TestWithParam<std::string> {};
 
-TEST_P(SharedWideTest, EveryKernelAndLayoutAgreesWithTheReferenceAndEmbree) {
-  SRDH_NEED_SHARED_SCENES();
-  std::string dir = srdh::testing::SharedScenes() + "/" + GetParam();
-  std::unique_ptr<Loaded> l = Load(dir);
+TEST_P(EverySceneWideTest, EveryKernelAndLayoutAgreesWithTheReferenceAndEmbree) {
+  SRDH_NEED_SCENE(GetParam());
+  const srdh::testing::RefFixture& f = srdh::testing::LoadRefFixture(GetParam());
+  std::unique_ptr<Loaded> l = Load(f.dir);
   ASSERT_TRUE(l);
-  std::vector<Ray> rays = *ReadRaysFile(dir + "/ref64.rays");
-  std::vector<uint8_t> ref = *ReadOccFile(dir + "/ref64.occ");
-  std::vector<uint8_t> dont_care = *ReadFileBytes(dir + "/ref64.dc");
+  const std::vector<Ray>& rays = f.rays;
+  const std::vector<uint8_t>& ref = f.ref;
+  const std::vector<uint8_t>& dont_care = f.dc;
   ASSERT_EQ(rays.size(), ref.size());
   std::vector<uint8_t> embree(rays.size());
   l->embree->Occluded(rays, EmbreeVariant::kOccluded1, embree.data());
@@ -211,7 +212,7 @@ TEST_P(SharedWideTest, EveryKernelAndLayoutAgreesWithTheReferenceAndEmbree) {
   CheckClosest<8>(*l, GetParam());
 }
 
-INSTANTIATE_TEST_SUITE_P(AllShared, SharedWideTest, ::testing::ValuesIn(srdh::testing::SharedSceneNames()),
+INSTANTIATE_TEST_SUITE_P(AllScenes, EverySceneWideTest, ::testing::ValuesIn(srdh::testing::AllSceneNames()),
                          [](const auto& info) {
                            std::string n = info.param;
                            for (char& c : n) if (c == '-') c = '_';

@@ -4,6 +4,7 @@
 
 #include <cmath>
 #include <cstring>
+#include <filesystem>
 #include <limits>
 #include <map>
 #include <nlohmann/json.hpp>
@@ -80,6 +81,51 @@ TEST(LoadersTest, BaseColoursForRenderersComeFromTheMaterials) {
   ASSERT_TRUE(room.ok());
   ASSERT_EQ(room->base_colour.size(), room->TriangleCount());
   EXPECT_EQ(room->base_colour[0].x, 1.0f);
+}
+
+float SrgbToLinear(float c) { return c <= 0.04045f ? c / 12.92f : std::pow((c + 0.055f) / 1.055f, 2.4f); }
+
+TEST(LoadersTest, BaseColourTexturesLoadOnlyForShading) {
+  std::string foliage = srdh::testing::BundledScenes() + "/foliage";
+  absl::StatusOr<Scene> plain = LoadScene(foliage);
+  ASSERT_TRUE(plain.ok()) << plain.status();
+  EXPECT_TRUE(plain->colour_textures.empty()) << "visibility does not decode colour";
+  EXPECT_TRUE(plain->colour_texture.empty());
+  absl::StatusOr<Scene> s = LoadScene(foliage, LoadLimits{.shading = true});
+  ASSERT_TRUE(s.ok()) << s.status();
+  ASSERT_EQ(s->colour_textures.size(), 1u);
+  ASSERT_EQ(s->colour_texture.size(), s->TriangleCount());
+  size_t textured = 0;
+  for (uint32_t t = 0; t < s->TriangleCount(); ++t) textured += s->colour_texture[t] != Scene::kOpaque;
+  EXPECT_EQ(textured, 800u) << "the leaf cards, as for alpha";
+  // leaf.png is sRGB (40, 140, 40) everywhere; the ground is untextured white.
+  Vec3 leaf = s->BaseColour(24, 0.3f, 0.3f);
+  EXPECT_NEAR(leaf.x, SrgbToLinear(40 / 255.0f), 1e-4f);
+  EXPECT_NEAR(leaf.y, SrgbToLinear(140 / 255.0f), 1e-4f);
+  EXPECT_EQ(s->BaseColour(0, 0.3f, 0.3f).y, 1.0f);
+  // OBJ map_Kd, times Kd.
+  TempDir dir;
+  std::filesystem::copy_file(foliage + "/textures/leaf.png", dir / "leaf.png");
+  WriteText(dir / "m.mtl", "newmtl leaf\nKd 0.5 0.5 0.5\nmap_Kd leaf.png\nnewmtl gone\nmap_Kd nope.png\n");
+  WriteText(dir / "a.obj", "mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl leaf\nf 1/1 2/2 3/3\nusemtl gone\nf 1/1 3/3 2/2\n");
+  absl::StatusOr<Scene> obj = LoadScene(dir / "a.obj", LoadLimits{.shading = true});
+  ASSERT_TRUE(obj.ok()) << obj.status();
+  ASSERT_EQ(obj->colour_texture.size(), 2u);
+  EXPECT_NEAR(obj->BaseColour(0, 0.2f, 0.2f).y, 0.5f * SrgbToLinear(140 / 255.0f), 1e-4f);
+  EXPECT_EQ(obj->colour_texture[1], Scene::kOpaque) << "a missing map_Kd leaves the colour untextured";
+  ASSERT_FALSE(obj->warnings.empty());
+  EXPECT_THAT(obj->warnings.back(), HasSubstr("nope.png"));
+}
+
+TEST(LoadersTest, ColourTexturesAreBilinearAndRepeat) {
+  ColourTexture t;
+  t.width = 2, t.height = 1;
+  t.rgb = {0, 0, 0, 1, 1, 1};  // black, white
+  EXPECT_NEAR(t.Sample(0.25f, 0.5f).x, 0.0f, 1e-6f) << "a texel centre";
+  EXPECT_NEAR(t.Sample(0.75f, 0.5f).x, 1.0f, 1e-6f);
+  EXPECT_NEAR(t.Sample(0.5f, 0.5f).x, 0.5f, 1e-6f) << "halfway between centres";
+  EXPECT_NEAR(t.Sample(0.0f, 0.5f).x, 0.5f, 1e-6f) << "wraps to the last texel";
+  EXPECT_NEAR(t.Sample(1.25f, -3.5f).x, 0.0f, 1e-6f) << "repeats";
 }
 
 TEST(LoadersTest, SharedScenesLoadWithTheReadmeTriangleCounts) {
