@@ -353,91 +353,108 @@ absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, con
   return Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, req);
 }
 
+namespace {
+
+/// The pipelined loop both streamed queries share: up to `in_flight` batches of `batch_rays`
+/// rays written ahead of their answers, which must come back in batch order. `make(batch,
+/// begin, count)` builds a request; `take(response, begin, count)` checks one and stores it.
+template <typename Req, typename Resp, typename Make, typename Take>
+absl::Status Pipelined(grpc::ClientReaderWriter<Req, Resp>& stream, size_t n, size_t batch_rays, int in_flight, Make make,
+                       Take take) {
+  size_t batches = (n + batch_rays - 1) / batch_rays, sent = 0, received = 0;
+  bool ok = true, writes_done = false;
+  auto finish_writes = [&] {
+    if (!writes_done) stream.WritesDone();
+    writes_done = true;
+  };
+  while (received < batches && ok) {
+    while (ok && sent < batches && sent - received < static_cast<size_t>(std::max(1, in_flight))) {
+      size_t begin = sent * batch_rays;
+      ok = stream.Write(make(sent, begin, std::min(batch_rays, n - begin)));
+      ++sent;
+    }
+    if (sent == batches) finish_writes();
+    Resp r;
+    if (!stream.Read(&r)) break;
+    if (r.batch() != received)
+      return absl::InternalError(absl::StrCat("answer for batch ", r.batch(), " arrived when ", received, " was due"));
+    size_t begin = received * batch_rays;
+    if (absl::Status s = take(r, begin, std::min(batch_rays, n - begin)); !s.ok()) return s;
+    ++received;
+  }
+  finish_writes();
+  if (absl::Status s = FromGrpc(stream.Finish()); !s.ok()) return s;
+  if (received < batches) return absl::InternalError("stream ended early");
+  return absl::OkStatus();
+}
+
+absl::Status CheckWholeRays(const std::string& rays) {
+  if (rays.size() % 32 != 0) return absl::InvalidArgumentError(absl::StrCat("rays: ", rays.size(), " bytes is not a whole number of 32-byte rays"));
+  return absl::OkStatus();
+}
+
+}  // namespace
+
 absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string& id, const std::string& rays, size_t batch_rays,
                                                               int in_flight, v1::Tree tree, v1::Kernel kernel,
                                                               v1::Layout layout, bool want_steps) {
-  if (rays.size() % 32 != 0) return absl::InvalidArgumentError(absl::StrCat("rays: ", rays.size(), " bytes is not a whole number of 32-byte rays"));
-  size_t n = rays.size() / 32, batches = (n + batch_rays - 1) / batch_rays;
+  if (absl::Status s = CheckWholeRays(rays); !s.ok()) return s;
+  size_t n = rays.size() / 32;
   grpc::ClientContext ctx;
   Apply(ctx, call_);
   auto stream = stub_->OccludedStream(&ctx);
   StreamResult out;
   out.occluded.resize(n);
   if (want_steps) out.steps.resize(n);
-  size_t sent = 0, received = 0;
-  auto send = [&]() {
+  auto make = [&](size_t batch, size_t begin, size_t count) {
     v1::OccludedRequest req;
-    if (sent == 0) req.set_scene_id(id);
-    size_t begin = sent * batch_rays, count = std::min(batch_rays, n - begin);
+    if (batch == 0) req.set_scene_id(id);
     req.set_rays(rays.substr(begin * 32, count * 32));
     req.set_tree(tree);
     req.set_kernel(kernel);
     req.set_layout(layout);
     req.set_want_steps(want_steps);
-    req.set_batch(sent);
-    ++sent;
-    return stream->Write(req);
+    req.set_batch(batch);
+    return req;
   };
-  bool ok = true, writes_done = false;
-  auto finish_writes = [&] {
-    if (!writes_done) stream->WritesDone();
-    writes_done = true;
-  };
-  while (received < batches && ok) {
-    while (ok && sent < batches && sent - received < static_cast<size_t>(std::max(1, in_flight))) ok = send();
-    if (sent == batches) finish_writes();
-    v1::OccludedResponse r;
-    if (!stream->Read(&r)) break;
-    if (r.batch() != received) return absl::InternalError(absl::StrCat("answer for batch ", r.batch(), " arrived when ", received, " was due"));
-    size_t begin = received * batch_rays, expect = std::min(batch_rays, n - begin);
+  auto take = [&](const v1::OccludedResponse& r, size_t begin, size_t expect) {
     if (r.ray_count() != expect || r.occluded().size() < (expect + 7) / 8 || (want_steps && static_cast<size_t>(r.steps_size()) != expect))
       return absl::InternalError(absl::StrCat("batch ", r.batch(), ": a reply of ", r.ray_count(), " rays (", r.occluded().size(),
                                               " bytes, ", r.steps_size(), " steps) for ", expect, " rays sent"));
     for (size_t i = 0; i < expect; ++i) out.occluded[begin + i] = Bit(r.occluded(), i);
     if (want_steps)
-      for (int i = 0; i < r.steps_size() && begin + i < n; ++i) out.steps[begin + i] = r.steps(i);
+      for (size_t i = 0; i < expect; ++i) out.steps[begin + i] = r.steps(static_cast<int>(i));
     out.traversal_steps += r.traversal_steps();
     out.version = r.version();
     out.tree = r.tree();
     out.layout = r.layout();
-    ++received;
-  }
-  finish_writes();
-  absl::Status s = FromGrpc(stream->Finish());
-  if (!s.ok()) return s;
-  if (received < batches) return absl::InternalError("stream ended early");
+    return absl::OkStatus();
+  };
+  if (absl::Status s = Pipelined(*stream, n, batch_rays, in_flight, make, take); !s.ok()) return s;
   return out;
 }
 
 absl::StatusOr<std::vector<Client::HitResult>> Client::IntersectStreamed(const std::string& id, const std::string& rays,
                                                                         size_t batch_rays, int in_flight) {
-  if (rays.size() % 32 != 0) return absl::InvalidArgumentError(absl::StrCat("rays: ", rays.size(), " bytes is not a whole number of 32-byte rays"));
-  size_t n = rays.size() / 32, batches = (n + batch_rays - 1) / batch_rays;
+  if (absl::Status s = CheckWholeRays(rays); !s.ok()) return s;
+  size_t n = rays.size() / 32;
   grpc::ClientContext ctx;
   Apply(ctx, call_);
   auto stream = stub_->IntersectStream(&ctx);
   std::vector<HitResult> out(n);
-  size_t sent = 0, received = 0;
-  bool ok = true, writes_done = false;
-  while (received < batches && ok) {
-    while (ok && sent < batches && sent - received < static_cast<size_t>(std::max(1, in_flight))) {
-      v1::IntersectRequest req;
-      if (sent == 0) req.set_scene_id(id);
-      size_t begin = sent * batch_rays, count = std::min(batch_rays, n - begin);
-      req.set_rays(rays.substr(begin * 32, count * 32));
-      req.set_batch(sent);
-      req.set_packed_only(true);
-      ++sent;
-      ok = stream->Write(req);
-    }
-    if (sent == batches && !writes_done) stream->WritesDone(), writes_done = true;
-    v1::IntersectResponse r;
-    if (!stream->Read(&r)) break;
-    if (r.batch() != received) return absl::InternalError(absl::StrCat("hits for batch ", r.batch(), " arrived when ", received, " was due"));
-    size_t begin = received * batch_rays;
+  auto make = [&](size_t batch, size_t begin, size_t count) {
+    v1::IntersectRequest req;
+    if (batch == 0) req.set_scene_id(id);
+    req.set_rays(rays.substr(begin * 32, count * 32));
+    req.set_batch(batch);
+    req.set_packed_only(true);
+    return req;
+  };
+  auto take = [&](const v1::IntersectResponse& r, size_t begin, size_t expect) {
     size_t count = r.t().size() / 4;
-    if (r.triangle().size() != count * 4 || r.uv().size() != count * 8 || begin + count > n)
-      return absl::InternalError(absl::StrCat("batch ", r.batch(), ": packed hit arrays of inconsistent sizes"));
+    if (count != expect || r.t().size() != count * 4 || r.triangle().size() != count * 4 || r.uv().size() != count * 8)
+      return absl::InternalError(absl::StrCat("batch ", r.batch(), ": packed hit arrays of ", r.t().size(), ", ", r.triangle().size(),
+                                              " and ", r.uv().size(), " bytes for ", expect, " rays sent"));
     for (size_t i = 0; i < count; ++i) {
       HitResult& h = out[begin + i];
       std::memcpy(&h.t, r.t().data() + 4 * i, 4);
@@ -445,12 +462,9 @@ absl::StatusOr<std::vector<Client::HitResult>> Client::IntersectStreamed(const s
       std::memcpy(&h.u, r.uv().data() + 8 * i, 4);
       std::memcpy(&h.v, r.uv().data() + 8 * i + 4, 4);
     }
-    ++received;
-  }
-  if (!writes_done) stream->WritesDone();
-  absl::Status s = FromGrpc(stream->Finish());
-  if (!s.ok()) return s;
-  if (received < batches) return absl::InternalError("stream ended early");
+    return absl::OkStatus();
+  };
+  if (absl::Status s = Pipelined(*stream, n, batch_rays, in_flight, make, take); !s.ok()) return s;
   return out;
 }
 

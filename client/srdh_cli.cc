@@ -12,6 +12,7 @@
 
 #include "absl/strings/str_format.h"
 #include "client/client.h"
+#include "client/progress.h"
 
 namespace {
 
@@ -246,10 +247,9 @@ int main(int argc, char** argv) {
     auto final_status = c.WatchRebuild(*job, [&](const v1::RebuildStatus& s) {
       std::string phase = v1::Phase_Name(s.phase()).substr(6);
       if (tty) {
-        int filled = static_cast<int>(s.progress() * 30);
-        std::printf("\r[%-30s] %3.0f%% %-10s %s", std::string(filled, '#').c_str(), 100 * s.progress(), phase.c_str(),
-                    s.eta_seconds() > 0 ? absl::StrFormat("ETA %.1f s   ", s.eta_seconds()).c_str() : "            ");
-        std::fflush(stdout);
+        client::DrawProgressBar(stdout, "", s.progress(),
+                                absl::StrFormat("%-10s %s", phase, s.eta_seconds() > 0 ? absl::StrFormat("ETA %.1f s   ", s.eta_seconds()) : "            "),
+                                false);
       } else if (s.phase() != last_phase) {
         std::printf("%s %.0f%%\n", phase.c_str(), 100 * s.progress());
       }

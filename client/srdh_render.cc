@@ -19,6 +19,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "client/client.h"
+#include "client/progress.h"
 #include "core/rays/shadow_rays.h"
 #include "core/rays/view.h"
 #include "core/scene/loaders.h"
@@ -55,10 +56,7 @@ struct Frame {
 
 void Progress(const Options& o, const std::string& what, double fraction) {
   if (o.quiet || !isatty(STDERR_FILENO)) return;
-  int filled = static_cast<int>(fraction * 30);
-  std::fprintf(stderr, "\r%-28s [%-30s] %3.0f%%", what.c_str(), std::string(filled, '#').c_str(), 100 * fraction);
-  if (fraction >= 1) std::fprintf(stderr, "\n");
-  std::fflush(stderr);
+  client::DrawProgressBar(stderr, absl::StrFormat("%-28s", what), fraction);
 }
 
 float Uniform(uint64_t key) { return static_cast<float>(SplitMix64(key) >> 40) * 0x1p-24f; }
