@@ -25,6 +25,7 @@ srdh_test(wide_test core/bvh/wide_test.cc)
 srdh_test(ray_io_test core/rays/ray_io_test.cc)
 srdh_test(shadow_rays_test core/rays/shadow_rays_test.cc)
 srdh_test(srdh_builder_test core/srdh/srdh_builder_test.cc)
+srdh_test(refine_test core/srdh/refine_test.cc)
 srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
 
 srdh_test(server_test service/server_test.cc)

@@ -157,7 +157,9 @@ void RebuildManager::Run(Job& job) {
   bo.threads = options_.build_threads;
   bo.cancel = &job.cancel;
   bo.triangles_done = &job.triangles_done;
-  bo.fallback_kernel = BestSahKernel(*base->sah, *base->scene, set.rays, options_.build_threads);
+  // The SAH tree's best fixed order (what it answers with), and for the SRDH tree's silent
+  // subtrees that or larger-area-first, whichever is cheaper on the ray set.
+  ChooseFallbackOrder(*base->sah, *base->scene, set.rays, &bo, options_.build_threads);
   t = std::chrono::steady_clock::now();
   SrdhBuildStats st;
   absl::StatusOr<Bvh> srdh = BuildSrdhBvh(*base->scene, set, bo, &st);

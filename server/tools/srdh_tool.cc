@@ -63,6 +63,10 @@ int main(int argc, char** argv) {
                         "SRDH: a child's expected cost for an entering ray: its triangle count (the talk's), "
                         "or hit-aware (2 log2 n + 1 when the ray hits in it)")
       ->check(CLI::IsMember({"count", "hit-aware"}))->capture_default_str();
+  trace_cmd->add_option("--srdh-refine", trace.srdh_refine,
+                         "SRDH: after the build, choose every node's order again by the exact steps of the training rays "
+                         "(never raises them; 2-16% fewer steps on unseen rays on the shared scenes)")
+      ->capture_default_str();
   trace_cmd->add_option("--srdh-min-rays", trace.srdh_min_rays, "SRDH: fewer rays than this at a node: SAH below it")
       ->capture_default_str();
   trace_cmd->add_option("--all-hits", trace.all_hits, "SRDH stage 2 on our traversal or on Embree (context filter)")

@@ -93,8 +93,9 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
   bo.min_rays = o.srdh_min_rays;
   bo.subtree_cost = o.srdh_subtree == "count" ? SrdhBuildOptions::SubtreeCost::kTriangleCount
                                               : SrdhBuildOptions::SubtreeCost::kHitAware;
-  bo.fallback_kernel = BestSahKernel(l.bvh, l.scene, set.rays, c.threads);
   bo.threads = c.threads;
+  bo.refine = o.srdh_refine;
+  ChooseFallbackOrder(l.bvh, l.scene, set.rays, &bo, c.threads);
   Note(c, absl::StrFormat("%zu hits in %.0f ms; building the SRDH tree", set.hits.triangles.size(), all_hits_ms));
   SrdhBuildStats st;
   absl::StatusOr<Bvh> bvh = BuildSrdhBvh(l.scene, set, bo, &st);
@@ -104,7 +105,9 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
   (*j)["training_hits"] = set.hits.triangles.size();
   (*j)["srdh"] = {{"nodes", bvh->nodes.size()}, {"depth", bvh->depth}, {"bytes", bvh->MemoryBytes()},
                   {"sah_fallback_nodes", st.sah_fallback_nodes}, {"bins", bo.bins},
-                  {"fallback_kernel", std::string(KernelName(bo.fallback_kernel))},
+                  {"fallback_kernel", bo.fallback_larger_area_first ? std::string("larger-area-first") : std::string(KernelName(bo.fallback_kernel))},
+                  {"refine", {{"on", bo.refine}, {"ms", st.refine_ms}, {"training_steps_built", st.steps_built},
+                              {"training_steps_refined", st.steps_refined}}},
                   {"kernels", o.srdh_kernels}, {"miss_weight", o.srdh_miss}, {"subtree_cost", o.srdh_subtree},
                   {"stored_kernels", {{"left", st.kernel_count[0]}, {"right", st.kernel_count[1]},
                                       {"front-to-back", st.kernel_count[2]}, {"back-to-front", st.kernel_count[3]}}}};

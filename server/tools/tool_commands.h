@@ -39,6 +39,7 @@ struct TraceCmdOptions {
   std::string srdh_kernels = "left-right";
   std::string srdh_miss = "exact";
   int srdh_min_rays = 16;
+  bool srdh_refine = true;
   std::string srdh_subtree = "count";
   std::string all_hits = "embree";
 };

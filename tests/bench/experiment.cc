@@ -23,6 +23,7 @@
 #include "core/trace.h"
 #include "core/util/timer.h"
 #include "bench_util.h"
+#include "heldout.h"
 
 namespace {
 
@@ -289,6 +290,10 @@ int main(int argc, char** argv) {
   app.add_option("--res", res, "evaluation resolution (the paper: 1024)")->capture_default_str();
   app.add_option("--repeats", repeats, "timed runs per figure (medians)")->capture_default_str();
   app.add_option("--heatmaps", heatmaps, "scenes to write per-pixel step maps for");
+  bool held_out = false;
+  app.add_flag("--held-out", held_out,
+               "instead: train on a 16x16 pre-render and evaluate on rays the trees never saw (other seeds, moved "
+               "cameras, a camera path); writes heldout.md, heldout.csv and staleness.csv (use --res 256)");
   CLI11_PARSE(app, argc, argv);
   std::string command;
   for (int i = 0; i < argc; ++i) command += (i ? " " : "") + std::string(i ? argv[i] : "srdh-experiment");
@@ -301,6 +306,7 @@ int main(int argc, char** argv) {
   std::sort(dirs.begin(), dirs.end(), [](const std::string& a, const std::string& b) {
     return fs::path(a).filename() < fs::path(b).filename();
   });
+  if (held_out) return srdh::bench::RunHeldOut(dirs, out, res, command);
   Experiment experiment(out, res, repeats);
   std::vector<SceneResult> results;
   for (const std::string& d : dirs) {

@@ -16,9 +16,11 @@
 #include "core/bvh/binning.h"
 #include "core/bvh/flatten.h"
 #include "core/bvh/intersect.h"
+#include "core/bvh/oracle.h"
 #include "core/bvh/sah_builder.h"
 #include "core/bvh/traverse.h"
 #include "core/embree/device.h"
+#include "core/srdh/refine.h"
 #include "core/trace.h"
 #include "core/util/timer.h"
 
@@ -164,6 +166,18 @@ class SrdhBuilder {
     return n;
   }
 
+  /// The fallback order of an SAH-built node: the fixed kernel (left/right-first meaning
+  /// lower/upper side, as on the SAH tree), or the child with the larger box first.
+  void SetFallbackOrder(BuildNode* n) const {
+    if (o_.fallback_larger_area_first) {
+      n->order = static_cast<uint8_t>(n->child_box[0].Area() >= n->child_box[1].Area() ? Kernel::kLeftFirst : Kernel::kRightFirst);
+      n->geometric_order = false;  // child[0] / child[1], whichever side they flatten to
+    } else {
+      n->order = static_cast<uint8_t>(o_.fallback_kernel);
+      n->geometric_order = true;
+    }
+  }
+
   /// Marks an Embree-built subtree with the fallback kernel, counts it, reports progress.
   void AdoptSubtree(BuildNode* n) {
     if (n->count > 0) {
@@ -171,8 +185,7 @@ class SrdhBuilder {
       return;
     }
     ++fallback_;
-    n->order = static_cast<uint8_t>(o_.fallback_kernel);
-    n->geometric_order = true;  // left/right-first mean lower/upper side, as on the SAH tree
+    SetFallbackOrder(n);
     AdoptSubtree(n->child[0]);
     AdoptSubtree(n->child[1]);
   }
@@ -217,6 +230,11 @@ class SrdhBuilder {
     if (best.axis >= 0) axis = best.axis;
     BuildNode* node = Inner(begin, mid, end, axis, o_.fallback_kernel, best.axis >= 0 ? &ab[best.axis] : nullptr,
                             best.split, /*track_positions=*/false);
+    if (o_.fallback_larger_area_first) {
+      --kernel_count_[static_cast<int>(o_.fallback_kernel)];
+      SetFallbackOrder(node);
+      ++kernel_count_[node->order];
+    }
     bins.reset();
     Recurse(node, begin, mid, end, {}, {}, depth, /*sah=*/true);
     return node;
@@ -444,6 +462,21 @@ Kernel BestSahKernel(const Bvh& bvh, const Scene& scene, std::span<const Ray> ra
   return best;
 }
 
+uint64_t ChooseFallbackOrder(const Bvh& sah, const Scene& scene, std::span<const Ray> rays, SrdhBuildOptions* o,
+                             int threads) {
+  o->fallback_kernel = Kernel::kFrontToBack;
+  o->fallback_larger_area_first = false;
+  uint64_t best = std::numeric_limits<uint64_t>::max();
+  std::vector<uint8_t> occ(rays.size());
+  for (Kernel k : {Kernel::kFrontToBack, Kernel::kBackToFront, Kernel::kLeftFirst, Kernel::kRightFirst}) {
+    uint64_t steps = TraceOccluded(sah, scene, rays, {.kernel = k, .threads = threads}, occ.data()).counters.traversal_steps;
+    if (steps < best) best = steps, o->fallback_kernel = k;
+  }
+  uint64_t larger = StoredSteps(LargerAreaFirst(sah), scene, rays, threads);
+  if (larger < best) best = larger, o->fallback_larger_area_first = true;
+  return best;
+}
+
 absl::StatusOr<Bvh> BuildSrdhBvh(const Scene& scene, const RaySet& ray_set, const SrdhBuildOptions& options,
                                  SrdhBuildStats* stats) {
   if (scene.TriangleCount() == 0) return absl::InvalidArgumentError("cannot build a BVH over no triangles");
@@ -460,6 +493,19 @@ absl::StatusOr<Bvh> BuildSrdhBvh(const Scene& scene, const RaySet& ray_set, cons
     bvh = builder.Build(stats);
   });
   if (options.cancel && options.cancel->load()) return absl::CancelledError("SRDH build cancelled");
+  if (bvh.ok() && options.refine && !ray_set.rays.empty()) {
+    absl::StatusOr<RefineStats> r = RefineOrders(*bvh, scene, ray_set.rays,
+                                                 {.time_budget_ms = options.refine_budget_ms, .threads = options.threads, .cancel = options.cancel});
+    if (!r.ok()) return r.status();
+    if (stats) {
+      stats->refine_ms = r->ms;
+      stats->steps_built = r->steps_before;
+      stats->steps_refined = r->steps_after;
+      for (uint64_t& k : stats->kernel_count) k = 0;
+      for (const Node& n : bvh->nodes)
+        if (!n.IsLeaf()) ++stats->kernel_count[n.order];
+    }
+  }
   if (stats) stats->build_ms = MsSince(start);
   return bvh;
 }

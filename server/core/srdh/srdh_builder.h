@@ -58,6 +58,17 @@ struct SrdhBuildOptions {
   /// cheapest order of the SAH tree on the same rays (BestSahKernel), so that where the ray
   /// set is silent the tree is as good as the best SAH ordering.
   Kernel fallback_kernel = Kernel::kFrontToBack;
+  /// Instead of `fallback_kernel`, store in those subtrees "the child with the larger box
+  /// first" per node (left- or right-first): the best fixed order on some scenes (the
+  /// classroom). ChooseFallbackOrder picks between the two.
+  bool fallback_larger_area_first = false;
+
+  /// After the build, choose every inner node's stored order again by the exact cost on the
+  /// ray set (RefineOrders, core/srdh/refine.h), among all four storable orders. It never
+  /// raises the cost on the ray set; on rays it never saw it took 2-16% fewer steps than the
+  /// unrefined tree on the shared scenes (tests/bench/RESULTS.md, "Held-out evaluation").
+  bool refine = true;
+  double refine_budget_ms = 0;  ///< 0: no budget (3 passes at most)
 
   int threads = 0;  ///< 0: all cores
 
@@ -71,12 +82,21 @@ struct SrdhBuildStats {
   double build_ms = 0;
   uint64_t inner_nodes = 0;
   uint64_t sah_fallback_nodes = 0;  ///< nodes built by the SAH for lack of rays
-  uint64_t kernel_count[4] = {};    ///< stored kernels of inner nodes, by Kernel value
+  uint64_t kernel_count[4] = {};    ///< stored kernels of inner nodes, by Kernel value (after refinement)
+  double refine_ms = 0;             ///< of build_ms
+  uint64_t steps_built = 0;         ///< exact steps on the ray set before refinement
+  uint64_t steps_refined = 0;       ///< and after (equal when refinement is off)
 };
 
 /// The fixed kernel (left, right, front-to-back or back-to-front) with the fewest traversal
 /// steps on `rays` over `bvh` (one traversal per kernel).
 Kernel BestSahKernel(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, int threads = 0);
+
+/// The best fixed order of the SAH tree on `rays` among the four storable kernels and
+/// larger-area-first, written into `o` (fallback_kernel, fallback_larger_area_first); returns
+/// its steps on `rays`.
+uint64_t ChooseFallbackOrder(const Bvh& sah, const Scene& scene, std::span<const Ray> rays, SrdhBuildOptions* o,
+                             int threads = 0);
 
 /// Builds the SRDH tree of `scene` from a ray set with its hits (stage 2). The tree uses
 /// the same nodes and traversal as the SAH tree, with Kernel::kStored. An empty ray set

@@ -1,0 +1,274 @@
+// srdh-experiment --held-out: trees trained on one ray set and judged on rays they never saw.
+// Training: a 16x16 pre-render of the scene's view (light-sample seed 7). Evaluation: the same
+// view at --res with another seed, and moved cameras (translated by a few percent of the scene's
+// diagonal and turned by a few degrees). Staleness: a camera path of 10 views moving steadily
+// away from the training view. Every figure is an exact count of traversal steps per ray.
+#include "heldout.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <map>
+
+#include "absl/strings/str_format.h"
+#include "core/bvh/oracle.h"
+#include "core/bvh/sah_builder.h"
+#include "core/rays/shadow_rays.h"
+#include "core/scene/loaders.h"
+#include "core/srdh/refine.h"
+#include "core/srdh/srdh_builder.h"
+#include "core/embree/embree_scene.h"
+#include "core/trace.h"
+#include "core/util/timer.h"
+
+namespace srdh::bench {
+namespace {
+
+namespace fs = std::filesystem;
+
+/// The view with its camera moved sideways by `shift` (a fraction of `diagonal`, along the
+/// image's right; negative: left), forward by `forward`, and turned by `yaw_deg` about `up`.
+View MovedView(const View& base, float diagonal, float shift, float forward, float yaw_deg) {
+  View v = base;
+  Camera& c = v.camera;
+  Vec3 dir = Normalize(c.target - c.eye), up = Normalize(c.up);
+  Vec3 right = Normalize(Cross(dir, up));
+  Vec3 ahead = Normalize(Cross(up, right));
+  Vec3 offset = diagonal * (shift * right + forward * ahead);
+  float dist = Length(c.target - c.eye), a = yaw_deg * 3.14159265f / 180;
+  Vec3 turned = std::cos(a) * dir + std::sin(a) * right;
+  c.eye = c.eye + offset;
+  c.target = c.eye + dist * Normalize(turned);
+  return v;
+}
+
+/// 1 when the camera can move by (shift, forward) of the diagonal without passing through a
+/// surface; otherwise the largest of 1/2, 1/4, 1/8 that can (keeping 10% clear of the wall);
+/// 0 when none can.
+float InsideScale(const EmbreeScene& embree, const View& view, float diagonal, float shift, float forward) {
+  for (float scale : {1.0f, 0.5f, 0.25f, 0.125f}) {
+    Vec3 eye = view.camera.eye, to = MovedView(view, diagonal, scale * shift, scale * forward, 0).camera.eye;
+    float len = Length(to - eye);
+    if (len == 0) return scale;
+    Ray r{eye, 0, (to - eye) * (1 / len), 1.1f * len};
+    if (!embree.Occluded1(r)) return scale;
+  }
+  return 0;
+}
+
+struct Tree {
+  std::string name;
+  Bvh bvh;
+  Kernel kernel = Kernel::kStored;
+  double build_ms = 0;
+};
+
+double StepsPerRay(const Tree& t, const Scene& scene, const std::vector<Ray>& rays) {
+  if (rays.empty()) return 0;
+  std::vector<uint8_t> occ(rays.size());
+  return double(TraceOccluded(t.bvh, scene, rays, {.kernel = t.kernel}, occ.data()).counters.traversal_steps) / rays.size();
+}
+
+const Kernel kFixed[] = {Kernel::kLeftFirst, Kernel::kRightFirst, Kernel::kFrontToBack, Kernel::kBackToFront};
+
+struct SetResult {
+  std::string name;
+  size_t rays = 0;
+  double occluded = 0;
+  double best_fixed = 0;  ///< the best fixed order on this very set (the strongest baseline)
+  std::string best_fixed_name;
+  std::map<std::string, double> steps;  ///< tree name -> steps per ray
+};
+
+struct SceneHeldOut {
+  std::string name;
+  size_t triangles = 0, train_rays = 0;
+  double sah_ms = 0;
+  std::vector<std::string> trees;
+  std::map<std::string, double> train_steps, build_ms;
+  std::vector<SetResult> sets;    ///< A (other seed), moved views
+  std::vector<SetResult> path;    ///< staleness: distance index 0..10
+  std::vector<float> path_distance;  ///< fraction of the diagonal
+};
+
+SetResult Evaluate(const std::string& name, const std::vector<Tree>& trees, const Scene& scene, const Bvh& sah,
+                   const std::vector<Ray>& rays, const Bvh& larger) {
+  SetResult s;
+  s.name = name;
+  s.rays = rays.size();
+  std::vector<uint8_t> occ(rays.size());
+  s.best_fixed = 1e30;
+  for (Kernel k : kFixed) {
+    TraceStats st = TraceOccluded(sah, scene, rays, {.kernel = k}, occ.data());
+    s.occluded = double(st.occluded) / std::max<size_t>(1, rays.size());
+    double v = double(st.counters.traversal_steps) / std::max<size_t>(1, rays.size());
+    if (v < s.best_fixed) s.best_fixed = v, s.best_fixed_name = std::string(KernelName(k));
+  }
+  double la = StepsPerRay({"", larger, Kernel::kStored}, scene, rays);
+  if (la < s.best_fixed) s.best_fixed = la, s.best_fixed_name = "larger-area-first";
+  for (const Tree& t : trees) s.steps[t.name] = StepsPerRay(t, scene, rays);
+  return s;
+}
+
+void Note(const std::string& s) { std::fprintf(stderr, "srdh-experiment --held-out: %s\n", s.c_str()); }
+
+bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
+  out->name = fs::path(dir).filename().string();
+  absl::StatusOr<Scene> scene = LoadScene(dir);
+  absl::StatusOr<View> view = LoadView(dir + "/view.json");
+  if (!scene.ok() || !view.ok()) {
+    std::fprintf(stderr, "%s: %s\n", out->name.c_str(), std::string((scene.ok() ? view.status() : scene.status()).message()).c_str());
+    return false;
+  }
+  out->triangles = scene->TriangleCount();
+  Note(out->name + ": SAH tree, training rays");
+  Bvh sah = *BuildSahBvh(*scene, {}, &out->sah_ms);
+  Bvh larger = LargerAreaFirst(sah);
+  float diagonal = scene->ComputeBounds().Diagonal();
+  auto embree = *EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+
+  RaySet train;
+  train.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = 16, .seed = 7})->rays;
+  train.hits = *AllHitsEmbree(*embree, train.rays);
+  out->train_rays = train.rays.size();
+  Kernel train_best = BestSahKernel(sah, *scene, train.rays);
+
+  std::vector<Tree> trees;
+  trees.push_back({"sah-train-order", sah, train_best, 0});
+  auto build = [&](const std::string& name, SrdhBuildOptions o) {
+    SrdhBuildStats st;
+    trees.push_back({name, *BuildSrdhBvh(*scene, train, o, &st), Kernel::kStored, st.build_ms});
+  };
+  SrdhBuildOptions paper{.fallback_kernel = train_best};
+  paper.refine = false;
+  build("srdh-unrefined", paper);
+  SrdhBuildOptions dflt;
+  ChooseFallbackOrder(sah, *scene, train.rays, &dflt);
+  build("srdh", dflt);
+  SrdhBuildOptions four = dflt;
+  four.kernels = SrdhBuildOptions::KernelSet::kAll;
+  build("srdh-4-kernels", four);
+  {
+    auto t0 = std::chrono::steady_clock::now();
+    Tree t{"sah+refine", dflt.fallback_larger_area_first ? larger : sah, Kernel::kStored, 0};
+    if (!dflt.fallback_larger_area_first) StoreOrder(t.bvh, dflt.fallback_kernel);
+    RefineOrders(t.bvh, *scene, train.rays).IgnoreError();
+    t.build_ms = MsSince(t0);
+    trees.push_back(std::move(t));
+  }
+  for (const Tree& t : trees) {
+    out->trees.push_back(t.name);
+    out->train_steps[t.name] = StepsPerRay(t, *scene, train.rays);
+    out->build_ms[t.name] = t.build_ms;
+  }
+  out->train_steps["best-fixed"] = 1e30;
+  for (Kernel k : kFixed) out->train_steps["best-fixed"] = std::min(out->train_steps["best-fixed"], StepsPerRay({"", sah, k}, *scene, train.rays));
+
+  Note(out->name + ": evaluation sets");
+  out->sets.push_back(Evaluate("same view, seed 2", trees, *scene, sah,
+                               GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays, larger));
+  struct Move { const char* name; float shift, forward, yaw; };
+  const Move moves[] = {{"moved right 3%, 3 deg", 0.03f, 0, 3}, {"moved left 3%, -3 deg", -0.03f, 0, -3},
+                        {"moved forward 3%, 5 deg", 0, 0.03f, 5}};
+  uint64_t seed = 3;
+  for (const Move& m : moves) {
+    float scale = InsideScale(*embree, *view, diagonal, m.shift, m.forward);
+    if (scale == 0) {
+      Note(absl::StrFormat("%s: %s: every such move passes through geometry; skipped", out->name, m.name));
+      continue;
+    }
+    std::string name = scale == 1 ? std::string(m.name) : absl::StrFormat("%s (x%.2f: a wall was nearer)", m.name, scale);
+    out->sets.push_back(Evaluate(name, trees, *scene, sah,
+                                 GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw),
+                                                    {.resolution = res, .seed = seed++})->rays,
+                                 larger));
+  }
+  Note(out->name + ": staleness path");
+  float path_scale = InsideScale(*embree, *view, diagonal, 0.10f, 0);
+  for (int i = 0; i <= 10; ++i) {
+    float d = 0.01f * i * path_scale;
+    View v = MovedView(*view, diagonal, d, 0, 1.0f * i);
+    out->path_distance.push_back(d);
+    out->path.push_back(Evaluate(absl::StrFormat("%.0f%%", 100 * d), trees, *scene, sah,
+                                 GenerateShadowRays(*scene, sah, v, {.resolution = std::max(32, res / 2), .seed = 20 + uint64_t(i)})->rays,
+                                 larger));
+  }
+  return true;
+}
+
+void Write(const std::string& out, const std::vector<SceneHeldOut>& results, const std::string& command) {
+  std::ofstream md(fs::path(out) / "heldout.md");
+  md << "Command: `" << command << "`\n\n";
+  md << "Trees trained on a 16x16 pre-render (seed 7) of each scene's view; steps per ray (exact) on that training set and on\n"
+        "sets they never saw. `best fixed` is the best fixed SAH order chosen on each set itself (the strongest baseline);\n"
+        "`sah-train-order` is the fixed order a server would pick from the training rays. Percentages: against best fixed.\n\n";
+  if (results.empty()) return;
+  const std::vector<std::string>& trees = results[0].trees;
+  md << "| scene | set | rays | occluded | best fixed |";
+  for (const auto& t : trees) md << " " << t << " |";
+  md << "\n|---|---|---:|---:|---:|";
+  for (size_t i = 0; i < trees.size(); ++i) md << "---:|";
+  md << "\n";
+  for (const auto& r : results) {
+    md << "| " << r.name << " | training (" << r.train_rays << " rays) | " << r.train_rays << " | | " << absl::StrFormat("%.2f", r.train_steps.at("best-fixed")) << " |";
+    for (const auto& t : trees)
+      md << absl::StrFormat(" %.2f (%+.1f%%) |", r.train_steps.at(t), 100 * (r.train_steps.at(t) / r.train_steps.at("best-fixed") - 1));
+    md << "\n";
+    for (const auto& s : r.sets) {
+      md << absl::StrFormat("| %s | %s | %zu | %.1f%% | %.2f (%s) |", r.name, s.name, s.rays, 100 * s.occluded, s.best_fixed, s.best_fixed_name);
+      for (const auto& t : trees) md << absl::StrFormat(" %.2f (%+.1f%%) |", s.steps.at(t), 100 * (s.steps.at(t) / s.best_fixed - 1));
+      md << "\n";
+    }
+  }
+  md << "\n### Build and refinement time (ms)\n\n| scene | triangles | SAH build |";
+  for (const auto& t : trees) md << " " << t << " |";
+  md << "\n|---|---:|---:|";
+  for (size_t i = 0; i < trees.size(); ++i) md << "---:|";
+  md << "\n";
+  for (const auto& r : results) {
+    md << absl::StrFormat("| %s | %zu | %.1f |", r.name, r.triangles, r.sah_ms);
+    for (const auto& t : trees) md << absl::StrFormat(" %.1f |", r.build_ms.at(t));
+    md << "\n";
+  }
+  std::ofstream csv(fs::path(out) / "heldout.csv");
+  csv << "scene,set,rays,occluded,best_fixed,best_fixed_order";
+  for (const auto& t : trees) csv << "," << t;
+  csv << "\n";
+  for (const auto& r : results) {
+    csv << r.name << ",training," << r.train_rays << ",," << r.train_steps.at("best-fixed") << ",";
+    for (const auto& t : trees) csv << "," << r.train_steps.at(t);
+    csv << "\n";
+    for (const auto& s : r.sets) {
+      csv << r.name << ",\"" << s.name << "\"," << s.rays << "," << s.occluded << "," << s.best_fixed << "," << s.best_fixed_name;
+      for (const auto& t : trees) csv << "," << s.steps.at(t);
+      csv << "\n";
+    }
+  }
+  std::ofstream path(fs::path(out) / "staleness.csv");
+  path << "scene,distance,rays,best_fixed";
+  for (const auto& t : trees) path << "," << t;
+  path << "\n";
+  for (const auto& r : results)
+    for (size_t i = 0; i < r.path.size(); ++i) {
+      path << r.name << "," << r.path_distance[i] << "," << r.path[i].rays << "," << r.path[i].best_fixed;
+      for (const auto& t : trees) path << "," << r.path[i].steps.at(t);
+      path << "\n";
+    }
+}
+
+}  // namespace
+
+int RunHeldOut(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
+  std::vector<SceneHeldOut> results;
+  for (const std::string& d : dirs) {
+    SceneHeldOut r;
+    if (RunScene(d, res, &r)) results.push_back(std::move(r));
+    Write(out, results, command);
+  }
+  std::printf("%s\n", (fs::path(out) / "heldout.md").string().c_str());
+  return 0;
+}
+
+}  // namespace srdh::bench

@@ -1,0 +1,13 @@
+// srdh-experiment --held-out (heldout.cc).
+#pragma once
+
+#include <string>
+#include <vector>
+
+namespace srdh::bench {
+
+/// Trains on a 16x16 pre-render of each scene's view and evaluates on other seeds, moved
+/// cameras and a camera path; writes heldout.md, heldout.csv and staleness.csv into `out`.
+int RunHeldOut(const std::vector<std::string>& scene_dirs, const std::string& out, int res, const std::string& command);
+
+}  // namespace srdh::bench
