@@ -53,7 +53,9 @@ json StatsJson(const v1::GetStatsResponse& r) {
     for (const auto& b : s.rebuilds())
       rebuilds.push_back({{"job_id", b.job_id()}, {"version", b.version()}, {"phase", v1::Phase_Name(b.phase())},
                           {"ray_set_size", b.ray_set_size()}, {"build_ms", b.build_ms()},
-                          {"predicted_step_reduction", b.predicted_step_reduction()}, {"error", b.error()}});
+                          {"predicted_step_reduction", b.predicted_step_reduction()},
+                          {"observed_step_reduction", b.observed_rays() ? json(b.observed_step_reduction()) : json(nullptr)},
+                          {"observed_rays", b.observed_rays()}, {"error", b.error()}});
     json timings = json::array();
     for (const auto& t : s.timings())
       timings.push_back({{"tree", t.tree()}, {"layout", t.layout()}, {"rays_per_second", t.rays_per_second()}, {"sample_rays", t.sample_rays()}});
@@ -80,9 +82,12 @@ void PrintStatsTable(const v1::GetStatsResponse& r) {
       std::printf("%-16.16s   measured %-6s %-6s %8.2f Mrays/s on %llu rays%s\n", "", t.tree().c_str(), t.layout().c_str(),
                   t.rays_per_second() / 1e6, (unsigned long long)t.sample_rays(), t.tree() == s.auto_tree() ? "  <- auto" : "");
     for (const auto& b : s.rebuilds())
-      std::printf("%-16.16s rebuild %s -> version %llu: %s, %llu rays, %.0f ms, predicted %.1f%% fewer steps%s%s\n", "",
+      std::printf("%-16.16s rebuild %s -> version %llu: %s, %llu rays, %.0f ms, predicted %.1f%% fewer steps, observed %s%s%s\n", "",
                   b.job_id().c_str(), (unsigned long long)b.version(), v1::Phase_Name(b.phase()).c_str(),
                   (unsigned long long)b.ray_set_size(), b.build_ms(), 100 * b.predicted_step_reduction(),
+                  b.observed_rays() ? absl::StrFormat("%.1f%% on %llu live rays", 100 * b.observed_step_reduction(),
+                                                      (unsigned long long)b.observed_rays()).c_str()
+                                    : "n/a (no sampled traffic yet)",
                   b.error().empty() ? "" : ", ", b.error().c_str());
   }
 }

@@ -66,6 +66,13 @@ int main(int argc, char** argv) {
   app.add_option("--auto-rebuild", service_options.auto_rebuild,
                  "rebuild on its own once the ray set grew by max(--auto-rebuild-min-rays, 25%)")->capture_default_str();
   app.add_option("--auto-rebuild-min-rays", service_options.auto_rebuild_min_rays, "see --auto-rebuild")->capture_default_str();
+  app.add_option("--rebuild-drift", service_options.rebuild_drift,
+                 "with --auto-rebuild: also rebuild when the step reduction of the SRDH tree over the SAH tree, measured on "
+                 "sampled live rays (--sample-traffic), falls by this much (0.10: ten points) from the first window of "
+                 "--drift-window-rays rays after a rebuild to the latest window; 0: never")
+      ->check(CLI::Range(0.0, 1.0))->capture_default_str();
+  app.add_option("--drift-window-rays", service_options.drift_window_rays, "see --rebuild-drift")
+      ->check(CLI::PositiveNumber)->capture_default_str();
   app.add_option("--rebuild-workers", rebuild_options.workers, "rebuilds running at once")->capture_default_str();
   app.add_option("--drain-seconds", drain_seconds, "on SIGTERM, how long in-flight calls may finish")->capture_default_str();
   app.add_option("--tls-cert", tls_cert, "PEM certificate chain: serve gRPC over TLS (with --tls-key)")->check(CLI::ExistingFile);

@@ -1,5 +1,7 @@
 #include "service/srdh_service.h"
 
+#include "core/util/hash.h"
+
 #include <chrono>
 #include <limits>
 
@@ -153,11 +155,16 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   out->set_layout(layout);
   double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
   if (fraction > 0 && !rays->empty()) {
-    // Clamped before the cast: a fraction of 1e-37 made 1/f overflow size_t (found by fuzz_rpc).
-    double inverse = std::min(1.0 / std::min(1.0, fraction), static_cast<double>(rays->size()) + 1);
-    size_t stride = std::max<size_t>(1, static_cast<size_t>(inverse));
+    // Each ray independently with probability `fraction` (a hash of a per-call salt and its
+    // index): a fixed stride would keep one light of every pixel when it divides the number
+    // of lights.
+    static std::atomic<uint64_t> calls{0};
+    uint64_t salt = SplitMix64(calls.fetch_add(1, std::memory_order_relaxed) + 0x5a17);
+    double p = std::min(1.0, fraction);
     std::vector<Ray> sample;
-    for (size_t i = req.batch() % stride; i < rays->size(); i += stride) sample.push_back((*rays)[i]);
+    for (size_t i = 0; i < rays->size(); ++i)
+      if (static_cast<double>(SplitMix64(salt ^ i) >> 11) * 0x1p-53 < p) sample.push_back((*rays)[i]);
+    ObserveSteps(*snap, sample);
     (*entry)->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted
     MaybeAutoRebuild(*entry);
   }
@@ -226,10 +233,37 @@ grpc::Status SrdhService::IntersectStream(grpc::ServerContext* ctx, grpc::Server
   return ServeStream(stream, [&](const v1::IntersectRequest& req, v1::IntersectResponse* out) { return AnswerIntersect(ctx, req, out); });
 }
 
+void SrdhService::ObserveSteps(const SceneSnapshot& snap, std::span<const Ray> sample) {
+  if (!snap.srdh || !snap.stats || sample.empty()) return;
+  ObservedSteps& o = snap.stats->observed;
+  if (o.Rays() >= ObservedSteps::kMaxRays) return;
+  std::vector<uint8_t> occ(sample.size());
+  uint64_t srdh = TraceOccluded(*snap.srdh, *snap.scene, sample, {.kernel = Kernel::kStored, .threads = 1}, occ.data()).counters.traversal_steps;
+  uint64_t sah = TraceOccluded(*snap.sah, *snap.scene, sample, {.kernel = snap.sah_kernel, .threads = 1}, occ.data()).counters.traversal_steps;
+  o.Add(sample.size(), srdh, sah, options_.drift_window_rays);
+}
+
 void SrdhService::MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e) {
   if (!options_.auto_rebuild || rebuilds_.Busy(e->id())) return;
   uint64_t size = e->RaySetSize(), fresh = e->RaysSinceBuild();
-  if (fresh >= std::max<uint64_t>(options_.auto_rebuild_min_rays, size / 4)) rebuilds_.Start(e).IgnoreError();
+  if (fresh >= std::max<uint64_t>(options_.auto_rebuild_min_rays, size / 4)) {
+    rebuilds_.Start(e).IgnoreError();
+    return;
+  }
+  // Drift: the traffic has moved away from what the tree was trained on (a camera that
+  // moved). The staleness curve (tests/bench/RESULTS.md) says how the SRDH tree's gain fades
+  // with the camera's distance; once the latest window of sampled live rays shows a gain more
+  // than --rebuild-drift below the first window's, and a window of fresh rays has come into
+  // the ray set, rebuild.
+  std::shared_ptr<const SceneSnapshot> snap = e->Snapshot();
+  if (!snap->srdh || !snap->stats || options_.rebuild_drift <= 0 || fresh < options_.drift_window_rays) return;
+  const ObservedSteps& o = snap->stats->observed;
+  std::optional<double> drift = o.Drift();
+  if (drift && *drift > options_.rebuild_drift) {
+    std::fprintf(stderr, "srdh-server: scene %s v%llu: the step reduction on live rays fell from %.1f%% to %.1f%%: rebuilding\n",
+                 e->id().c_str(), (unsigned long long)snap->version, 100 * o.Baseline(), 100 * o.LastWindow());
+    rebuilds_.Start(e).IgnoreError();
+  }
 }
 
 grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReader<v1::SubmitRaysRequest>* reader, v1::SubmitRaysResponse* out) {
@@ -295,6 +329,10 @@ grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::Watch
       m.set_eta_seconds(s->eta_seconds);
       m.set_ray_set_size(s->ray_set_size);
       m.set_predicted_step_reduction(s->predicted_step_reduction);
+      if (s->phase == v1::PHASE_DONE)
+        if (absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(s->scene_id); e.ok())
+          for (const auto& v : (*e)->History())
+            if (v->version == s->version) m.set_observed_step_reduction(v->observed.Reduction());
       m.set_version(s->version);
       m.set_error(s->error);
       m.set_all_hits_ms(s->all_hits_ms);
@@ -360,6 +398,11 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
       rr->set_build_ms(r.build_ms);
       rr->set_predicted_step_reduction(r.predicted_step_reduction);
       rr->set_error(r.error);
+      for (const auto& v : e->History())
+        if (v->version == r.version && r.phase == v1::PHASE_DONE) {
+          rr->set_observed_rays(v->observed.Rays());
+          rr->set_observed_step_reduction(v->observed.Reduction());
+        }
     }
   }
 }

@@ -23,6 +23,12 @@ struct ServiceOptions {
   /// since the last build.
   bool auto_rebuild = true;
   uint64_t auto_rebuild_min_rays = 256;
+  /// Rebuild also when the step reduction observed on sampled live traffic (ObservedSteps) has
+  /// fallen this far (a fraction of the SAH tree's steps) from its first window of
+  /// drift_window_rays rays to its latest, and drift_window_rays fresh rays have come in.
+  /// 0: never.
+  double rebuild_drift = 0.10;
+  uint64_t drift_window_rays = 4096;
 };
 
 class SrdhService final : public v1::Srdh::Service {
@@ -50,6 +56,8 @@ class SrdhService final : public v1::Srdh::Service {
   absl::Status AnswerOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out);
   absl::Status AnswerIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out);
   void MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e);
+  /// Traces a query's sampled rays counted on the SRDH and the SAH tree (ObservedSteps).
+  void ObserveSteps(const SceneSnapshot& snap, std::span<const Ray> sample);
 
   SceneStore& store_;
   RebuildManager& rebuilds_;

@@ -5,6 +5,8 @@
 #include <array>
 #include <atomic>
 #include <cstdint>
+#include <mutex>
+#include <optional>
 #include <string>
 
 namespace srdh::service {
@@ -50,10 +52,54 @@ struct TreeCounters {
 
 /// Counters of one tree version; a snapshot holds its own, so the query path never looks
 /// anything up.
+/// The step reduction a rebuild bought, observed on live traffic: the sampled rays of each
+/// query (--sample-traffic, or a request's sample_fraction) traced counted on the SRDH tree and
+/// on the SAH tree under its best fixed order, whatever tree answered the query. Kept in
+/// total, and in windows of `window` rays: the first window is the baseline that later
+/// windows are compared with, so that drift is measured against what the tree did on live
+/// traffic, not against its (optimistic) training prediction.
+class ObservedSteps {
+ public:
+  static constexpr uint64_t kMaxRays = 1u << 22;  ///< per version: the cost stays bounded
+
+  void Add(uint64_t rays, uint64_t srdh, uint64_t sah, uint64_t window) {
+    std::lock_guard<std::mutex> lock(mu_);
+    rays_ += rays, srdh_ += srdh, sah_ += sah;
+    w_rays_ += rays, w_srdh_ += srdh, w_sah_ += sah;
+    if (w_rays_ >= window && w_sah_ > 0) {
+      last_window_ = 1.0 - double(w_srdh_) / double(w_sah_);
+      if (!has_baseline_) baseline_ = last_window_, has_baseline_ = true;
+      ++windows_;
+      w_rays_ = w_srdh_ = w_sah_ = 0;
+    }
+  }
+  uint64_t Rays() const { std::lock_guard<std::mutex> lock(mu_); return rays_; }
+  /// 1 - srdh / sah over every observed ray; 0 while nothing was observed.
+  double Reduction() const {
+    std::lock_guard<std::mutex> lock(mu_);
+    return sah_ ? 1.0 - double(srdh_) / double(sah_) : 0.0;
+  }
+  /// The drop from the first window's reduction to the latest window's, once there are two.
+  std::optional<double> Drift() const {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (windows_ < 2) return std::nullopt;
+    return baseline_ - last_window_;
+  }
+  double Baseline() const { std::lock_guard<std::mutex> lock(mu_); return baseline_; }
+  double LastWindow() const { std::lock_guard<std::mutex> lock(mu_); return last_window_; }
+
+ private:
+  mutable std::mutex mu_;
+  uint64_t rays_ = 0, srdh_ = 0, sah_ = 0, w_rays_ = 0, w_srdh_ = 0, w_sah_ = 0, windows_ = 0;
+  bool has_baseline_ = false;
+  double baseline_ = 0, last_window_ = 0;
+};
+
 struct VersionStats {
   explicit VersionStats(uint64_t v) : version(v) {}
   const uint64_t version;
   TreeCounters sah, srdh, embree;
+  ObservedSteps observed;
 };
 
 }  // namespace srdh::service

@@ -571,11 +571,14 @@ TEST(ServerTest, SampledTrafficFillsTheRaySet) {
   req.set_sample_fraction(0.25f);
   v1::OccludedResponse resp;
   ASSERT_TRUE(c.stub().Occluded(&ctx, req, &resp).ok());
-  EXPECT_EQ(c.GetScene(info->scene_id())->ray_set_size(), 1024u);  // a quarter of 4096
+  // Each ray with probability 1/4: about a quarter of them (5 standard deviations).
+  size_t rays = RefRays("sponza-dabrovic").size() / 32;
+  uint64_t sampled = c.GetScene(info->scene_id())->ray_set_size();
+  EXPECT_NEAR(double(sampled), rays / 4.0, 5 * std::sqrt(rays * 0.25 * 0.75));
   // Sampled rays are kept in memory and written at shutdown: they survive a restart.
   EXPECT_EQ(server.Restart(), 0);
   client::Client after(server.Address());
-  EXPECT_EQ(after.GetScene(info->scene_id())->ray_set_size(), 1024u);
+  EXPECT_EQ(after.GetScene(info->scene_id())->ray_set_size(), sampled);
 }
 
 TEST(ServerTest, LimitsNameThemselves) {
@@ -674,6 +677,75 @@ TEST(ServerTest, SigtermDrainsInFlightCalls) {
   EXPECT_THAT(server.Log(), HasSubstr("SIGTERM: draining"));
   // A call that starts after SIGTERM is refused, not hung: the server is gone.
   EXPECT_FALSE(c.ListScenes().ok());
+}
+
+/// One Occluded call whose rays are sampled into the ray set at `fraction`.
+v1::OccludedResponse Query(client::Client& c, const std::string& id, const std::vector<Ray>& rays, v1::Tree tree, float fraction,
+                           bool counted = false) {
+  grpc::ClientContext ctx;
+  v1::OccludedRequest req;
+  req.set_scene_id(id);
+  req.set_rays(Bytes(rays));
+  req.set_tree(tree);
+  req.set_sample_fraction(fraction);
+  if (counted) req.set_layout(v1::LAYOUT_BINARY), req.set_want_steps(true);
+  v1::OccludedResponse out;
+  grpc::Status s = c.stub().Occluded(&ctx, req, &out);
+  EXPECT_TRUE(s.ok()) << s.error_message();
+  return out;
+}
+
+TEST(ServerTest, DriftOnLiveTrafficStartsARebuildAndStepsThenFall) {
+  // Train on the room's view A; then the camera moves to B, across the room looking back.
+  std::string room = srdh::testing::BundledScenes() + "/room";
+  Scene scene = *LoadScene(room);
+  Bvh sah = *BuildSahBvh(scene);
+  View a = *LoadView(room + "/view.json"), b = a;
+  Vec3 centre = scene.ComputeBounds().Center();
+  b.camera.eye = centre + 0.6f * (centre - a.camera.eye);
+  b.camera.eye.y = a.camera.eye.y;
+  b.camera.target = a.camera.eye;
+  std::vector<Ray> rays_a = GenerateShadowRays(scene, sah, a, {.resolution = 48, .seed = 2})->rays;
+  std::vector<Ray> rays_b = GenerateShadowRays(scene, sah, b, {.resolution = 48, .seed = 3})->rays;
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "true", "--auto-rebuild-min-rays", "100000000", "--rebuild-drift", "0.05",
+                                      "--drift-window-rays", "1024"});
+  client::Client c(server.Address());
+  std::string id = c.Upload(room)->scene_id();
+  ASSERT_TRUE(c.SubmitRays(id, Bytes(rays_a)).ok());
+  auto job = c.Rebuild(id);
+  ASSERT_TRUE(job.ok());
+  ASSERT_EQ(c.WatchRebuild(*job, nullptr)->phase(), v1::PHASE_DONE);
+  ASSERT_EQ(c.GetScene(id)->version(), 2u);
+  uint64_t b_before = Query(c, id, rays_b, v1::TREE_SRDH, 0, true).traversal_steps();
+  // Traffic from A: the first windows of sampled rays; the gain holds, nothing rebuilds.
+  for (int i = 0; i < 4; ++i) Query(c, id, rays_a, v1::TREE_AUTO, 0.25f);
+  std::this_thread::sleep_for(std::chrono::milliseconds(200));
+  EXPECT_EQ(c.GetScene(id)->version(), 2u) << "no drift on the view it was trained on";
+  auto stats = c.Stats(id);
+  ASSERT_TRUE(stats.ok());
+  ASSERT_GE(stats->scenes(0).rebuilds_size(), 1);
+  const v1::RebuildRecord& rec = stats->scenes(0).rebuilds(stats->scenes(0).rebuilds_size() - 1);
+  EXPECT_GT(rec.observed_rays(), 2000u);
+  EXPECT_GT(rec.observed_step_reduction(), 0.1) << "the SRDH tree's gain, seen on live rays";
+  std::printf("on view A: predicted %.1f%%, observed %.1f%% on %llu live rays\n", 100 * rec.predicted_step_reduction(),
+              100 * rec.observed_step_reduction(), (unsigned long long)rec.observed_rays());
+  // Traffic from B: the gain falls, a rebuild starts on its own, and B then takes fewer steps.
+  auto t0 = std::chrono::steady_clock::now();
+  while (c.GetScene(id)->version() < 3 && std::chrono::steady_clock::now() - t0 < std::chrono::seconds(30)) {
+    Query(c, id, rays_b, v1::TREE_AUTO, 0.25f);
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  auto after = c.Stats(id);
+  for (const auto& r : after->scenes(0).rebuilds())
+    std::printf("rebuild to v%llu: predicted %.1f%%, observed %.1f%% on %llu live rays\n", (unsigned long long)r.version(),
+                100 * r.predicted_step_reduction(), 100 * r.observed_step_reduction(), (unsigned long long)r.observed_rays());
+  ASSERT_EQ(c.GetScene(id)->version(), 3u) << server.Log();
+  EXPECT_THAT(server.Log(), HasSubstr("the step reduction on live rays fell from"));
+  uint64_t b_after = Query(c, id, rays_b, v1::TREE_SRDH, 0, true).traversal_steps();
+  std::printf("view B: %llu steps on the tree trained on A, %llu after the drift rebuild\n", (unsigned long long)b_before,
+              (unsigned long long)b_after);
+  EXPECT_LT(b_after, b_before);
 }
 
 TEST(ServerTest, MetricsEndpointHasTheSameFiguresAsGetStats) {
