@@ -79,6 +79,7 @@ struct SetResult {
   double occluded = 0;
   double best_fixed = 0;  ///< the best fixed order on this very set (the strongest baseline)
   std::string best_fixed_name;
+  double oracle = 0;  ///< the oracle order on the SAH tree (first set only; 0 elsewhere)
   std::map<std::string, double> steps;  ///< tree name -> steps per ray
 };
 
@@ -91,6 +92,7 @@ struct SceneHeldOut {
   std::vector<SetResult> sets;    ///< A (other seed), moved views
   std::vector<SetResult> path;    ///< staleness: distance index 0..10
   std::vector<float> path_distance;  ///< fraction of the diagonal
+  std::string path_direction;
 };
 
 SetResult Evaluate(const std::string& name, const std::vector<Tree>& trees, const Scene& scene, const Bvh& sah,
@@ -167,8 +169,11 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
   for (Kernel k : kFixed) out->train_steps["best-fixed"] = std::min(out->train_steps["best-fixed"], StepsPerRay({"", sah, k}, *scene, train.rays));
 
   Note(out->name + ": evaluation sets");
-  out->sets.push_back(Evaluate("same view, seed 2", trees, *scene, sah,
-                               GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays, larger));
+  {
+    std::vector<Ray> same = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays;
+    out->sets.push_back(Evaluate("same view, seed 2", trees, *scene, sah, same, larger));
+    out->sets.back().oracle = double(OracleSteps(sah, *scene, same)) / std::max<size_t>(1, same.size());
+  }
   struct Move { const char* name; float shift, forward, yaw; };
   const Move moves[] = {{"moved right 3%, 3 deg", 0.03f, 0, 3}, {"moved left 3%, -3 deg", -0.03f, 0, -3},
                         {"moved forward 3%, 5 deg", 0, 0.03f, 5}};
@@ -186,10 +191,17 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
                                  larger));
   }
   Note(out->name + ": staleness path");
-  float path_scale = InsideScale(*embree, *view, diagonal, 0.10f, 0);
+  // The path: sideways (right, else left), else forward, whichever is clear for the farthest.
+  float best_scale = 0, sx = 0, sz = 0;
+  for (auto [x, z] : {std::pair{0.10f, 0.0f}, std::pair{-0.10f, 0.0f}, std::pair{0.0f, 0.10f}}) {
+    float scale = InsideScale(*embree, *view, diagonal, x, z);
+    if (scale > best_scale) best_scale = scale, sx = x, sz = z;
+  }
+  out->path_direction = sx > 0 ? "right" : sx < 0 ? "left" : "forward";
   for (int i = 0; i <= 10; ++i) {
-    float d = 0.01f * i * path_scale;
-    View v = MovedView(*view, diagonal, d, 0, 1.0f * i);
+    float f = 0.1f * i * best_scale;  // of the clear distance
+    float d = f * std::max(std::fabs(sx), std::fabs(sz));
+    View v = MovedView(*view, diagonal, f * sx, f * sz, 1.0f * i);
     out->path_distance.push_back(d);
     out->path.push_back(Evaluate(absl::StrFormat("%.0f%%", 100 * d), trees, *scene, sah,
                                  GenerateShadowRays(*scene, sah, v, {.resolution = std::max(32, res / 2), .seed = 20 + uint64_t(i)})->rays,
@@ -208,18 +220,19 @@ void Write(const std::string& out, const std::vector<SceneHeldOut>& results, con
   const std::vector<std::string>& trees = results[0].trees;
   md << "| scene | set | rays | occluded | best fixed |";
   for (const auto& t : trees) md << " " << t << " |";
-  md << "\n|---|---|---:|---:|---:|";
+  md << " oracle on SAH | srdh / oracle |\n|---|---|---:|---:|---:|";
   for (size_t i = 0; i < trees.size(); ++i) md << "---:|";
-  md << "\n";
+  md << "---:|---:|\n";
   for (const auto& r : results) {
     md << "| " << r.name << " | training (" << r.train_rays << " rays) | " << r.train_rays << " | | " << absl::StrFormat("%.2f", r.train_steps.at("best-fixed")) << " |";
     for (const auto& t : trees)
       md << absl::StrFormat(" %.2f (%+.1f%%) |", r.train_steps.at(t), 100 * (r.train_steps.at(t) / r.train_steps.at("best-fixed") - 1));
-    md << "\n";
+    md << " | |\n";
     for (const auto& s : r.sets) {
       md << absl::StrFormat("| %s | %s | %zu | %.1f%% | %.2f (%s) |", r.name, s.name, s.rays, 100 * s.occluded, s.best_fixed, s.best_fixed_name);
       for (const auto& t : trees) md << absl::StrFormat(" %.2f (%+.1f%%) |", s.steps.at(t), 100 * (s.steps.at(t) / s.best_fixed - 1));
-      md << "\n";
+      if (s.oracle > 0) md << absl::StrFormat(" %.2f | %.2fx |\n", s.oracle, s.steps.at("srdh") / s.oracle);
+      else md << " | |\n";
     }
   }
   md << "\n### Build and refinement time (ms)\n\n| scene | triangles | SAH build |";

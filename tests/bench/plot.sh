@@ -71,3 +71,28 @@ unset multiplot
 GP
 done
 ls -1 "$PWD"/*.png
+
+# staleness.png (srdh-experiment --held-out): steps per ray along a camera path moving away
+# from the training view, SRDH tree against the best fixed SAH order, one panel per scene.
+if [ -f staleness.csv ]; then
+  scenes=$(tail -n +2 staleness.csv | cut -d, -f1 | sort -u)
+  n=$(echo "$scenes" | wc -l)
+  rows=$(( (n + 4) / 5 ))
+  {
+    echo "set terminal pngcairo size 1600,$((rows * 300)) font ',9'"
+    echo "set output 'staleness.png'"
+    echo "set datafile separator ','"
+    echo "set multiplot layout $rows,5 title 'Staleness: steps per shadow ray as the camera moves away from the training view (16x16 training rays)'"
+    echo "set xlabel 'camera moved (% of the scene diagonal)'"
+    echo "set ylabel 'steps/ray'"
+    echo "set key bottom right"
+    echo "set grid"
+    for s in $scenes; do
+      col=$(head -1 staleness.csv | tr ',' '\n' | grep -nx srdh | cut -d: -f1)
+      echo "set title '$s'"
+      echo "plot 'staleness.csv' using (stringcolumn(1) eq '$s' ? 100*\$2 : 1/0):4 with linespoints title 'best fixed SAH', \
+                '' using (stringcolumn(1) eq '$s' ? 100*\$2 : 1/0):$col with linespoints title 'SRDH'"
+    done
+    echo "unset multiplot"
+  } | gnuplot
+fi
