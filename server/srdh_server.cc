@@ -74,6 +74,13 @@ int main(int argc, char** argv) {
   app.add_option("--drift-window-rays", service_options.drift_window_rays, "see --rebuild-drift")
       ->check(CLI::PositiveNumber)->capture_default_str();
   app.add_option("--rebuild-workers", rebuild_options.workers, "rebuilds running at once")->capture_default_str();
+  app.add_option("--srdh-rotate-passes", rebuild_options.rotate_passes,
+                 "after each SRDH build, passes of tree rotations chosen by the exact steps of the ray set (0: none; "
+                 "from 16x16 rays: 3-24% fewer steps on unseen rays, 10-30 ms on 100k-450k triangles)")
+      ->check(CLI::Range(0, 16))->capture_default_str();
+  app.add_option("--srdh-refine", rebuild_options.refine,
+                 "after each SRDH build (and its rotations), every node's order chosen again by the exact steps of the ray set")
+      ->capture_default_str();
   app.add_option("--drain-seconds", drain_seconds, "on SIGTERM, how long in-flight calls may finish")->capture_default_str();
   app.add_option("--tls-cert", tls_cert, "PEM certificate chain: serve gRPC over TLS (with --tls-key)")->check(CLI::ExistingFile);
   app.add_option("--tls-key", tls_key, "PEM private key of --tls-cert")->check(CLI::ExistingFile);

@@ -157,6 +157,9 @@ void RebuildManager::Run(Job& job) {
   bo.threads = options_.build_threads;
   bo.cancel = &job.cancel;
   bo.triangles_done = &job.triangles_done;
+  bo.rotate = options_.rotate_passes > 0;
+  bo.rotate_passes = options_.rotate_passes;
+  bo.refine = options_.refine;
   // The SAH tree's best fixed order (what it answers with), and for the SRDH tree's silent
   // subtrees that or larger-area-first, whichever is cheaper on the ray set.
   ChooseFallbackOrder(*base->sah, *base->scene, set.rays, &bo, options_.build_threads);

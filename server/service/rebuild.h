@@ -36,6 +36,8 @@ struct RebuildOptions {
   int workers = 1;              ///< builds at once (each uses the server's cores)
   int build_threads = 0;        ///< 0: all cores
   uint64_t min_rays = 16;       ///< below: FAILED_PRECONDITION
+  int rotate_passes = 4;        ///< SrdhBuildOptions::rotate_passes; 0: no rotations
+  bool refine = true;           ///< SrdhBuildOptions::refine
 };
 
 /// Finished jobs kept for WatchRebuild; older ones are forgotten (NOT_FOUND).

@@ -63,6 +63,9 @@ int main(int argc, char** argv) {
                         "SRDH: a child's expected cost for an entering ray: its triangle count (the talk's), "
                         "or hit-aware (2 log2 n + 1 when the ray hits in it)")
       ->check(CLI::IsMember({"count", "hit-aware"}))->capture_default_str();
+  trace_cmd->add_option("--srdh-rotate-passes", trace.srdh_rotate_passes,
+                         "SRDH: after the build, passes of tree rotations chosen by the exact steps of the training rays (0: none)")
+      ->check(CLI::Range(0, 16))->capture_default_str();
   trace_cmd->add_option("--srdh-refine", trace.srdh_refine,
                          "SRDH: after the build, choose every node's order again by the exact steps of the training rays "
                          "(never raises them; 2-16% fewer steps on unseen rays on the shared scenes)")

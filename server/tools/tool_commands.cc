@@ -95,6 +95,8 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
                                               : SrdhBuildOptions::SubtreeCost::kHitAware;
   bo.threads = c.threads;
   bo.refine = o.srdh_refine;
+  bo.rotate = o.srdh_rotate_passes > 0;
+  bo.rotate_passes = o.srdh_rotate_passes;
   ChooseFallbackOrder(l.bvh, l.scene, set.rays, &bo, c.threads);
   Note(c, absl::StrFormat("%zu hits in %.0f ms; building the SRDH tree", set.hits.triangles.size(), all_hits_ms));
   SrdhBuildStats st;
@@ -106,7 +108,8 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
   (*j)["srdh"] = {{"nodes", bvh->nodes.size()}, {"depth", bvh->depth}, {"bytes", bvh->MemoryBytes()},
                   {"sah_fallback_nodes", st.sah_fallback_nodes}, {"bins", bo.bins},
                   {"fallback_kernel", bo.fallback_larger_area_first ? std::string("larger-area-first") : std::string(KernelName(bo.fallback_kernel))},
-                  {"refine", {{"on", bo.refine}, {"ms", st.refine_ms}, {"training_steps_built", st.steps_built},
+                  {"refine", {{"orders", bo.refine}, {"rotate_passes", bo.rotate ? bo.rotate_passes : 0}, {"rotations", st.rotations},
+                              {"ms", st.refine_ms}, {"training_steps_built", st.steps_built},
                               {"training_steps_refined", st.steps_refined}}},
                   {"kernels", o.srdh_kernels}, {"miss_weight", o.srdh_miss}, {"subtree_cost", o.srdh_subtree},
                   {"stored_kernels", {{"left", st.kernel_count[0]}, {"right", st.kernel_count[1]},

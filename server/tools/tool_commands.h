@@ -40,6 +40,7 @@ struct TraceCmdOptions {
   std::string srdh_miss = "exact";
   int srdh_min_rays = 16;
   bool srdh_refine = true;
+  int srdh_rotate_passes = 4;
   std::string srdh_subtree = "count";
   std::string all_hits = "embree";
 };

@@ -144,18 +144,22 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
     trees.push_back({name, *BuildSrdhBvh(*scene, train, o, &st), Kernel::kStored, st.build_ms});
   };
   SrdhBuildOptions paper{.fallback_kernel = train_best};
-  paper.refine = false;
-  build("srdh-unrefined", paper);
+  paper.refine = paper.rotate = false;
+  build("srdh-paper", paper);
   SrdhBuildOptions dflt;
   ChooseFallbackOrder(sah, *scene, train.rays, &dflt);
+  SrdhBuildOptions orders_only = dflt;
+  orders_only.rotate = false;
+  build("srdh-orders-refined", orders_only);
   build("srdh", dflt);
   SrdhBuildOptions four = dflt;
   four.kernels = SrdhBuildOptions::KernelSet::kAll;
   build("srdh-4-kernels", four);
   {
     auto t0 = std::chrono::steady_clock::now();
-    Tree t{"sah+refine", dflt.fallback_larger_area_first ? larger : sah, Kernel::kStored, 0};
+    Tree t{"sah+rotate+refine", dflt.fallback_larger_area_first ? larger : sah, Kernel::kStored, 0};
     if (!dflt.fallback_larger_area_first) StoreOrder(t.bvh, dflt.fallback_kernel);
+    RotateByExactCost(t.bvh, *scene, train.rays).IgnoreError();
     RefineOrders(t.bvh, *scene, train.rays).IgnoreError();
     t.build_ms = MsSince(t0);
     trees.push_back(std::move(t));
@@ -215,7 +219,11 @@ void Write(const std::string& out, const std::vector<SceneHeldOut>& results, con
   md << "Command: `" << command << "`\n\n";
   md << "Trees trained on a 16x16 pre-render (seed 7) of each scene's view; steps per ray (exact) on that training set and on\n"
         "sets they never saw. `best fixed` is the best fixed SAH order chosen on each set itself (the strongest baseline);\n"
-        "`sah-train-order` is the fixed order a server would pick from the training rays. Percentages: against best fixed.\n\n";
+        "`sah-train-order` is the fixed order a server would pick from the training rays. `srdh-paper`: the paper's greedy\n"
+        "builder alone; `srdh-orders-refined`: plus every node's order chosen again by the exact training cost; `srdh`: the\n"
+        "default, tree rotations by the exact cost first, then the orders; `srdh-4-kernels`: the same built with all four\n"
+        "kernels; `sah+rotate+refine`: the SAH tree under the best fixed order, rotated and refined the same way.\n"
+        "Percentages: against best fixed.\n\n";
   if (results.empty()) return;
   const std::vector<std::string>& trees = results[0].trees;
   md << "| scene | set | rays | occluded | best fixed |";

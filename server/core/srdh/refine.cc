@@ -20,6 +20,7 @@ namespace srdh {
 namespace {
 
 constexpr size_t kParallelRays = 2048;
+constexpr int kParallelDepth = 10;  // the top levels in parallel, whatever their ray counts
 
 /// Steps of one ray popped at `start`, under the stored orders, and whether it found a hit
 /// in that subtree: the counted any-hit traversal begun at an inner node.
@@ -70,7 +71,7 @@ class Refiner {
     changed_ = 0;
     std::vector<uint32_t> all(pre_.size());
     for (uint32_t i = 0; i < all.size(); ++i) all[i] = i;
-    Visit(0, std::move(all));
+    Visit(0, std::move(all), 0);
     return changed_;
   }
 
@@ -80,7 +81,7 @@ class Refiner {
   }
 
  private:
-  void Visit(uint32_t index, std::vector<uint32_t> rays) {
+  void Visit(uint32_t index, std::vector<uint32_t> rays, int depth) {
     Node& node = bvh_.nodes[index];
     if (node.IsLeaf() || rays.empty() || OutOfTime()) return;
     // The rays that pass this node's box reach both children's box tests in some order.
@@ -133,10 +134,10 @@ class Refiner {
     std::vector<uint32_t>().swap(inside);
     std::vector<SubtreeResult>().swap(in_left);
     std::vector<SubtreeResult>().swap(in_right);
-    if (work >= kParallelRays)
-      tbb::parallel_invoke([&] { Visit(left, std::move(to_left)); }, [&] { Visit(right, std::move(to_right)); });
+    if (work >= kParallelRays || depth < kParallelDepth)
+      tbb::parallel_invoke([&] { Visit(left, std::move(to_left), depth + 1); }, [&] { Visit(right, std::move(to_right), depth + 1); });
     else
-      Visit(left, std::move(to_left)), Visit(right, std::move(to_right));
+      Visit(left, std::move(to_left), depth + 1), Visit(right, std::move(to_right), depth + 1);
   }
 
   Bvh& bvh_;

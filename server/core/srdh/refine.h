@@ -52,3 +52,28 @@ void StoreOrder(Bvh& bvh, Kernel kernel);
 uint64_t StoredSteps(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, int threads = 0);
 
 }  // namespace srdh
+
+namespace srdh {
+
+struct RotateOptions {
+  int max_passes = 4;
+  /// Nodes fewer rays reach keep their shape: there the ray set is too thin to tell (a
+  /// rotation fitted to a handful of rays loses on the rays it did not see).
+  int min_rays = 16;
+  double time_budget_ms = 0;  ///< 0: none
+  int threads = 0;
+  const std::atomic<bool>* cancel = nullptr;
+};
+
+/// Tree rotations (Kensler, "Tree Rotations for Improving Bounding Volume Hierarchies",
+/// 2008) under the exact cost of `rays`, top-down: at each inner node, the four rotations
+/// that swap a child with a grandchild are tried with every storable order at the node and
+/// at the new inner node, the exact steps of the rays that reach the node counted for each
+/// (the subtrees below are unchanged, so their steps are measured once per ray), and the
+/// cheapest is kept if it is strictly cheaper. Leaves and answers are unchanged. The result is
+/// kept only if its exact steps on `rays` are below the input's; otherwise `bvh` is left as
+/// it was. steps_before/after and nodes_changed (rotations) are reported as for RefineOrders.
+absl::StatusOr<RefineStats> RotateByExactCost(Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
+                                              const RotateOptions& options = {});
+
+}  // namespace srdh

@@ -493,14 +493,34 @@ absl::StatusOr<Bvh> BuildSrdhBvh(const Scene& scene, const RaySet& ray_set, cons
     bvh = builder.Build(stats);
   });
   if (options.cancel && options.cancel->load()) return absl::CancelledError("SRDH build cancelled");
-  if (bvh.ok() && options.refine && !ray_set.rays.empty()) {
-    absl::StatusOr<RefineStats> r = RefineOrders(*bvh, scene, ray_set.rays,
-                                                 {.time_budget_ms = options.refine_budget_ms, .threads = options.threads, .cancel = options.cancel});
-    if (!r.ok()) return r.status();
+  if (bvh.ok() && !ray_set.rays.empty() && (options.rotate || options.refine)) {
+    auto refine_start = std::chrono::steady_clock::now();
+    uint64_t before = 0, rotations = 0;
+    if (options.rotate) {
+      absl::StatusOr<RefineStats> r = RotateByExactCost(*bvh, scene, ray_set.rays,
+                                                        {.max_passes = options.rotate_passes, .min_rays = std::max(1, options.min_rays),
+                                                         .time_budget_ms = options.refine_budget_ms, .threads = options.threads,
+                                                         .cancel = options.cancel});
+      if (!r.ok()) return r.status();
+      before = r->steps_before;
+      rotations = r->nodes_changed;
+    }
+    uint64_t after = before;
+    if (options.refine) {
+      double left = options.refine_budget_ms > 0 ? std::max(1.0, options.refine_budget_ms - MsSince(refine_start)) : 0;
+      absl::StatusOr<RefineStats> r = RefineOrders(*bvh, scene, ray_set.rays,
+                                                   {.time_budget_ms = left, .threads = options.threads, .cancel = options.cancel});
+      if (!r.ok()) return r.status();
+      if (!options.rotate) before = r->steps_before;
+      after = r->steps_after;
+    } else {
+      after = StoredSteps(*bvh, scene, ray_set.rays, options.threads);
+    }
     if (stats) {
-      stats->refine_ms = r->ms;
-      stats->steps_built = r->steps_before;
-      stats->steps_refined = r->steps_after;
+      stats->refine_ms = MsSince(refine_start);
+      stats->steps_built = before;
+      stats->steps_refined = after;
+      stats->rotations = rotations;
       for (uint64_t& k : stats->kernel_count) k = 0;
       for (const Node& n : bvh->nodes)
         if (!n.IsLeaf()) ++stats->kernel_count[n.order];

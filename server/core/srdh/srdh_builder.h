@@ -68,7 +68,12 @@ struct SrdhBuildOptions {
   /// raises the cost on the ray set; on rays it never saw it took 2-16% fewer steps than the
   /// unrefined tree on the shared scenes (tests/bench/RESULTS.md, "Held-out evaluation").
   bool refine = true;
-  double refine_budget_ms = 0;  ///< 0: no budget (3 passes at most)
+  /// Before that, tree rotations under the same exact cost (RotateByExactCost), at nodes at
+  /// least `min_rays` training rays reach. On unseen rays from 16x16 training sets it took
+  /// a further 3-24% fewer steps on the shared scenes (tests/bench/RESULTS.md).
+  bool rotate = true;
+  int rotate_passes = 4;
+  double refine_budget_ms = 0;  ///< for rotations and refinement together; 0: no budget
 
   int threads = 0;  ///< 0: all cores
 
@@ -83,7 +88,8 @@ struct SrdhBuildStats {
   uint64_t inner_nodes = 0;
   uint64_t sah_fallback_nodes = 0;  ///< nodes built by the SAH for lack of rays
   uint64_t kernel_count[4] = {};    ///< stored kernels of inner nodes, by Kernel value (after refinement)
-  double refine_ms = 0;             ///< of build_ms
+  double refine_ms = 0;             ///< of build_ms: rotations and order refinement
+  uint64_t rotations = 0;
   uint64_t steps_built = 0;         ///< exact steps on the ray set before refinement
   uint64_t steps_refined = 0;       ///< and after (equal when refinement is off)
 };

@@ -10,6 +10,7 @@
 #include "core/rays/shadow_rays.h"
 #include "core/rays/view.h"
 #include "core/scene/loaders.h"
+#include "core/bvh/bvh.h"
 #include "core/srdh/refine.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
@@ -81,6 +82,41 @@ TEST_P(RefineTest, NeverRaisesTheTrainingCostAndNeverChangesAnAnswer) {
   EXPECT_EQ(Answers(srdh, *c, c->eval), before);
 }
 
+TEST_P(RefineTest, RotationsNeverRaiseTheTrainingCostAndKeepTheTreeValid) {
+  SRDH_NEED_SCENE(GetParam());
+  std::string dir = (srdh::testing::IsBundledScene(GetParam()) ? srdh::testing::BundledScenes() : srdh::testing::SharedScenes()) +
+                    "/" + GetParam();
+  std::unique_ptr<Case> c = Load(dir);
+  RaySet set;
+  set.rays = c->train;
+  auto embree = *EmbreeScene::Create(c->scene, {.robust = true, .context_filter = true});
+  set.hits = *AllHitsEmbree(*embree, set.rays);
+  SrdhBuildOptions o;
+  o.rotate = o.refine = false;
+  ChooseFallbackOrder(c->sah, c->scene, set.rays, &o);
+  Bvh tree = *BuildSrdhBvh(c->scene, set, o);
+  std::vector<uint8_t> before = Answers(tree, *c, c->eval);
+  absl::StatusOr<RefineStats> s = RotateByExactCost(tree, c->scene, c->train);
+  ASSERT_TRUE(s.ok()) << s.status();
+  EXPECT_LE(s->steps_after, s->steps_before);
+  EXPECT_EQ(s->steps_after, StoredSteps(tree, c->scene, c->train));
+  if (s->nodes_changed > 0) EXPECT_LT(s->steps_after, s->steps_before) << "kept only when strictly cheaper";
+  absl::Status valid = ValidateBvh(tree, c->scene);
+  EXPECT_TRUE(valid.ok()) << valid;
+  EXPECT_EQ(Answers(tree, *c, c->eval), before) << "rotations change the work, not the answer";
+  // And through the builder, which rotates then refines by default.
+  SrdhBuildStats st;
+  o.rotate = o.refine = true;
+  Bvh built = *BuildSrdhBvh(c->scene, set, o, &st);
+  EXPECT_LE(st.steps_refined, st.steps_built);
+  EXPECT_EQ(st.steps_refined, StoredSteps(built, c->scene, c->train));
+  EXPECT_TRUE(ValidateBvh(built, c->scene).ok());
+  std::printf("%s: rotations %llu, training steps %llu -> %llu; built %llu -> rotated and refined %llu in %.1f ms\n",
+              GetParam().c_str(), (unsigned long long)s->nodes_changed, (unsigned long long)s->steps_before,
+              (unsigned long long)s->steps_after, (unsigned long long)st.steps_built, (unsigned long long)st.steps_refined,
+              st.refine_ms);
+}
+
 INSTANTIATE_TEST_SUITE_P(AllScenes, RefineTest, ::testing::ValuesIn(srdh::testing::AllSceneNames()), [](const auto& info) {
   std::string n = info.param;
   for (char& ch : n)
@@ -95,6 +131,18 @@ TEST(RefineTest, LeftRightOnlyStoresNoDirectionalOrder) {
   ASSERT_TRUE(RefineOrders(tree, c->scene, c->train, {.all_kernels = false}).ok());
   for (const Node& n : tree.nodes)
     if (!n.IsLeaf()) EXPECT_LE(n.order, static_cast<uint8_t>(Kernel::kRightFirst));
+}
+
+TEST(RefineTest, RotationsHonourMinRaysAndCancel) {
+  std::unique_ptr<Case> c = Load(srdh::testing::BundledScenes() + "/room");
+  Bvh tree = c->sah;
+  StoreOrder(tree, Kernel::kLeftFirst);
+  absl::StatusOr<RefineStats> none = RotateByExactCost(tree, c->scene, c->train, {.min_rays = 1 << 30});
+  ASSERT_TRUE(none.ok());
+  EXPECT_EQ(none->nodes_changed, 0u) << "no node is reached by that many rays";
+  EXPECT_EQ(none->steps_after, none->steps_before);
+  std::atomic<bool> cancel{true};
+  EXPECT_EQ(RotateByExactCost(tree, c->scene, c->train, {.cancel = &cancel}).status().code(), absl::StatusCode::kCancelled);
 }
 
 TEST(RefineTest, RefusesTreesWithoutStoredOrdersAndHonoursCancel) {

@@ -1,0 +1,350 @@
+// Tree rotations under the exact cost of training rays (refine.h).
+#include <tbb/parallel_for.h>
+#include <tbb/parallel_invoke.h>
+#include <tbb/task_arena.h>
+
+#include <array>
+#include <chrono>
+#include <deque>
+#include <memory>
+#include <mutex>
+#include <vector>
+
+#include "absl/strings/str_cat.h"
+#include "core/bvh/kernel.h"
+#include "core/bvh/traverse.h"
+#include "core/srdh/refine.h"
+#include "core/util/timer.h"
+
+namespace srdh {
+namespace {
+
+constexpr size_t kParallelRays = 1024;
+constexpr int kParallelDepth = 10;
+constexpr Kernel kOrders[4] = {Kernel::kLeftFirst, Kernel::kRightFirst, Kernel::kFrontToBack, Kernel::kBackToFront};
+
+/// A node of the tree being rotated. Leaves keep their range of the input's leaf triangles.
+struct TNode {
+  Bounds3 box;
+  TNode* child[2] = {nullptr, nullptr};
+  uint8_t axis = 0, order = 0;
+  uint32_t first = 0, count = 0;  ///< leaf: bvh.triangles[first, first + count)
+  bool IsLeaf() const { return count != 0; }
+};
+
+/// What a ray costs in a subtree it is popped at (its box test included), and whether it
+/// finds a hit there.
+struct Cost {
+  uint32_t steps = 0;
+  bool found = false;
+};
+
+/// The axis on which the children's centres lie farthest apart; the child with the smaller
+/// centre on it goes left (as the builders do, so that front-to-back keeps its meaning).
+void Arrange(TNode* n) {
+  Vec3 a = n->child[0]->box.Center(), b = n->child[1]->box.Center();
+  int axis = 0;
+  float best = -1;
+  for (int k = 0; k < 3; ++k)
+    if (std::fabs(a[k] - b[k]) > best) best = std::fabs(a[k] - b[k]), axis = k;
+  n->axis = static_cast<uint8_t>(axis);
+  if (b[axis] < a[axis]) std::swap(n->child[0], n->child[1]);
+}
+
+Bounds3 Union(const Bounds3& a, const Bounds3& b) {
+  Bounds3 u = a;
+  u.Extend(b);
+  return u;
+}
+
+class Rotator {
+ public:
+  Rotator(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, const RotateOptions& o)
+      : bvh_(bvh), scene_(scene), o_(o), start_(std::chrono::steady_clock::now()) {
+    for (const Ray& r : rays) pre_.emplace_back(r);
+    nodes_.reserve(2 * bvh.nodes.size() + 16);
+    root_ = Import(0);
+  }
+
+  bool OutOfTime() const {
+    if (o_.cancel && o_.cancel->load(std::memory_order_relaxed)) return true;
+    return o_.time_budget_ms > 0 && MsSince(start_) > o_.time_budget_ms;
+  }
+
+  uint64_t Pass() {
+    rotations_ = 0;
+    std::vector<uint32_t> all(pre_.size());
+    for (uint32_t i = 0; i < all.size(); ++i) all[i] = i;
+    Visit(root_, std::move(all), 0);
+    return rotations_;
+  }
+
+  /// Depth-first flat layout, leaves' triangles copied in their new order.
+  absl::StatusOr<Bvh> Export() const {
+    Bvh out;
+    out.nodes.reserve(bvh_.nodes.size());
+    out.triangles.reserve(bvh_.triangles.size());
+    int depth = 0;
+    struct Item { const TNode* n; int depth; int64_t parent; };
+    std::vector<Item> stack = {{root_, 1, -1}};
+    while (!stack.empty()) {
+      Item it = stack.back();
+      stack.pop_back();
+      if (it.depth > kMaxTreeDepth) return absl::ResourceExhaustedError("rotations made the tree deeper than the traversal allows");
+      depth = std::max(depth, it.depth);
+      uint32_t index = static_cast<uint32_t>(out.nodes.size());
+      if (it.parent >= 0) out.nodes[it.parent].offset = index;  // a right child: its parent points here
+      Node node{};
+      node.SetBox(it.n->box);
+      if (it.n->IsLeaf()) {
+        node.offset = static_cast<uint32_t>(out.triangles.size());
+        node.count = static_cast<uint16_t>(it.n->count);
+        out.triangles.insert(out.triangles.end(), bvh_.triangles.begin() + it.n->first,
+                             bvh_.triangles.begin() + it.n->first + it.n->count);
+      } else {
+        node.axis = it.n->axis;
+        node.order = it.n->order;
+        stack.push_back({it.n->child[1], it.depth + 1, index});
+        stack.push_back({it.n->child[0], it.depth + 1, -1});
+      }
+      out.nodes.push_back(node);
+    }
+    out.depth = depth;
+    return out;
+  }
+
+ private:
+  TNode* New() {
+    std::lock_guard<std::mutex> lock(new_mu_);
+    nodes_.emplace_back(std::make_unique<TNode>());
+    return nodes_.back().get();
+  }
+
+  TNode* Import(uint32_t index) {
+    const Node& n = bvh_.nodes[index];
+    TNode* t = New();
+    t->box = n.Box();
+    if (n.IsLeaf()) {
+      t->first = n.offset;
+      t->count = n.count;
+      return t;
+    }
+    t->axis = n.axis;
+    t->order = n.order;
+    t->child[0] = Import(index + 1);
+    t->child[1] = Import(n.offset);
+    return t;
+  }
+
+  bool LeftFirst(Kernel k, int axis, const RayPrecomp& r) const { return StoredLeftFirst(k, axis, r); }
+
+  /// The any-hit traversal of the subtree at `start` under its stored orders.
+  Cost Measure(const TNode* start, const RayPrecomp& r) const {
+    const TNode* stack[kMaxTreeDepth + 4];
+    int top = 0;
+    stack[top++] = start;
+    Cost c;
+    AnyHitLeaf leaf{bvh_, scene_, r.tmax};
+    NoTraversalVisit none;
+    while (top > 0) {
+      const TNode* n = stack[--top];
+      ++c.steps;
+      float t;
+      if (!IntersectBox(&n->box.min.x, r, r.tmax, &t)) continue;
+      if (n->IsLeaf()) {
+        Node flat{};
+        flat.offset = n->first;
+        flat.count = static_cast<uint16_t>(n->count);
+        if (leaf(flat, r, none)) {
+          c.found = true;
+          return c;
+        }
+        continue;
+      }
+      bool lf = LeftFirst(static_cast<Kernel>(n->order), n->axis, r);
+      stack[top++] = n->child[lf ? 1 : 0];
+      stack[top++] = n->child[lf ? 0 : 1];
+    }
+    return c;
+  }
+
+  /// One candidate shape at a node: its two children, each either an existing subtree
+  /// (`part` index into the node's parts) or the new inner node over two parts.
+  struct Shape {
+    int a = -1, b = -1;   ///< parts under the node directly (b = -1: the new node is there)
+    int p = -1, q = -1;   ///< parts under the new inner node (when there is one)
+  };
+
+  void Visit(TNode* n, std::vector<uint32_t> rays, int depth) {
+    if (n->IsLeaf() || rays.empty() || OutOfTime()) return;
+    std::vector<uint32_t> inside;
+    for (uint32_t r : rays) {
+      float t;
+      if (IntersectBox(&n->box.min.x, pre_[r], pre_[r].tmax, &t)) inside.push_back(r);
+    }
+    std::vector<uint32_t>().swap(rays);
+    // The parts: children, and grandchildren of an inner child. Part 0 = child 0, 1 = child 1,
+    // 2, 3 = child 0's children, 4, 5 = child 1's children.
+    TNode* parts[6] = {n->child[0], n->child[1], nullptr, nullptr, nullptr, nullptr};
+    if (!n->child[0]->IsLeaf()) parts[2] = n->child[0]->child[0], parts[3] = n->child[0]->child[1];
+    if (!n->child[1]->IsLeaf()) parts[4] = n->child[1]->child[0], parts[5] = n->child[1]->child[1];
+    bool any_rotation = parts[2] || parts[4];
+    if (any_rotation && inside.size() >= static_cast<size_t>(std::max(1, o_.min_rays))) TryRotations(n, parts, inside);
+    // Route the rays to the children under the node's (possibly new) shape and order.
+    std::vector<uint32_t> to[2];
+    for (uint32_t r : inside) {
+      bool lf = LeftFirst(static_cast<Kernel>(n->order), n->axis, pre_[r]);
+      int first = lf ? 0 : 1;
+      to[first].push_back(r);
+      if (!Measure(n->child[first], pre_[r]).found) to[1 - first].push_back(r);
+    }
+    // Disjoint subtrees: the top levels in parallel, whatever their ray counts.
+    if (depth < kParallelDepth)
+      tbb::parallel_invoke([&] { Visit(n->child[0], std::move(to[0]), depth + 1); },
+                           [&] { Visit(n->child[1], std::move(to[1]), depth + 1); });
+    else
+      Visit(n->child[0], std::move(to[0]), depth + 1), Visit(n->child[1], std::move(to[1]), depth + 1);
+  }
+
+  void TryRotations(TNode* n, TNode* const parts[6], const std::vector<uint32_t>& inside) {
+    const size_t m = inside.size();
+    // Each ray's cost and hit in every part, measured once.
+    std::vector<std::array<Cost, 6>> cost(m);
+    auto measure = [&](size_t k) {
+      for (int p = 0; p < 6; ++p)
+        if (parts[p]) cost[k][p] = Measure(parts[p], pre_[inside[k]]);
+    };
+    if (m >= kParallelRays) tbb::parallel_for(size_t{0}, m, measure);
+    else for (size_t k = 0; k < m; ++k) measure(k);
+    // The current shape's cost under the current order, the bar to beat.
+    uint64_t current = 0;
+    for (size_t k = 0; k < m; ++k) {
+      bool lf = LeftFirst(static_cast<Kernel>(n->order), n->axis, pre_[inside[k]]);
+      const Cost& f = cost[k][lf ? 0 : 1];
+      current += f.steps + (f.found ? 0 : cost[k][lf ? 1 : 0].steps);
+    }
+    // Rotations: swap child `keep`'s sibling with one of `keep`'s... Kensler's four: the node
+    // keeps one part directly and a new inner node over the other two of three.
+    struct Candidate { int direct, p, q; };
+    std::vector<Candidate> candidates;
+    if (parts[4]) candidates.push_back({4, 0, 5}), candidates.push_back({5, 0, 4});  // child 0 swapped into child 1
+    if (parts[2]) candidates.push_back({2, 1, 3}), candidates.push_back({3, 1, 2});  // child 1 swapped into child 0
+    uint64_t best = current;
+    int best_c = -1;
+    Kernel best_outer = Kernel::kLeftFirst, best_inner = Kernel::kLeftFirst;
+    bool best_new_left = false;
+    int best_outer_axis = 0, best_inner_axis = 0;
+    bool best_inner_swap = false;
+    for (size_t ci = 0; ci < candidates.size(); ++ci) {
+      const Candidate& c = candidates[ci];
+      Bounds3 inner_box = Union(parts[c.p]->box, parts[c.q]->box);
+      // Arrangement of the new inner node and of the node, as Export will see them.
+      TNode inner_probe;
+      inner_probe.box = inner_box;
+      inner_probe.child[0] = parts[c.p];
+      inner_probe.child[1] = parts[c.q];
+      Arrange(&inner_probe);
+      bool inner_swap = inner_probe.child[0] != parts[c.p];
+      int ip = inner_swap ? c.q : c.p, iq = inner_swap ? c.p : c.q;  // left, right of the new node
+      TNode outer_probe;
+      outer_probe.box = n->box;
+      outer_probe.child[0] = parts[c.direct];
+      outer_probe.child[1] = &inner_probe;
+      Arrange(&outer_probe);
+      bool new_left = outer_probe.child[0] == &inner_probe;
+      // Per ray: whether it enters the new node's box.
+      std::vector<uint8_t> enters(m);
+      for (size_t k = 0; k < m; ++k) {
+        float t;
+        enters[k] = IntersectBox(&inner_box.min.x, pre_[inside[k]], pre_[inside[k]].tmax, &t);
+      }
+      for (Kernel inner_order : kOrders) {
+        // Cost and hit of the new node per ray.
+        std::vector<Cost> in(m);
+        for (size_t k = 0; k < m; ++k) {
+          in[k].steps = 1;
+          if (!enters[k]) continue;
+          bool lf = LeftFirst(inner_order, inner_probe.axis, pre_[inside[k]]);
+          const Cost& f = cost[k][lf ? ip : iq];
+          const Cost& s = cost[k][lf ? iq : ip];
+          in[k].steps += f.steps + (f.found ? 0 : s.steps);
+          in[k].found = f.found || s.found;
+        }
+        for (Kernel outer_order : kOrders) {
+          uint64_t total = 0;
+          for (size_t k = 0; k < m && total < best; ++k) {
+            bool lf = LeftFirst(outer_order, outer_probe.axis, pre_[inside[k]]);
+            bool new_first = lf == new_left;
+            const Cost& d = cost[k][c.direct];
+            if (new_first) total += in[k].steps + (in[k].found ? 0 : d.steps);
+            else total += d.steps + (d.found ? 0 : in[k].steps);
+          }
+          if (total < best) {
+            best = total, best_c = static_cast<int>(ci), best_outer = outer_order, best_inner = inner_order;
+            best_new_left = new_left, best_outer_axis = outer_probe.axis, best_inner_axis = inner_probe.axis;
+            best_inner_swap = inner_swap;
+          }
+        }
+      }
+    }
+    if (best_c < 0) return;
+    const Candidate& c = candidates[best_c];
+    TNode* inner = New();
+    inner->box = Union(parts[c.p]->box, parts[c.q]->box);
+    inner->child[0] = parts[best_inner_swap ? c.q : c.p];
+    inner->child[1] = parts[best_inner_swap ? c.p : c.q];
+    inner->axis = static_cast<uint8_t>(best_inner_axis);
+    inner->order = static_cast<uint8_t>(best_inner);
+    n->child[best_new_left ? 0 : 1] = inner;
+    n->child[best_new_left ? 1 : 0] = parts[c.direct];
+    n->axis = static_cast<uint8_t>(best_outer_axis);
+    n->order = static_cast<uint8_t>(best_outer);
+    ++rotations_;
+  }
+
+  const Bvh& bvh_;
+  const Scene& scene_;
+  const RotateOptions o_;
+  std::chrono::steady_clock::time_point start_;
+  std::vector<RayPrecomp> pre_;
+  std::vector<std::unique_ptr<TNode>> nodes_;
+  TNode* root_ = nullptr;
+  std::atomic<uint64_t> rotations_{0};
+  std::mutex new_mu_;
+};
+
+}  // namespace
+
+absl::StatusOr<RefineStats> RotateByExactCost(Bvh& bvh, const Scene& scene, std::span<const Ray> rays, const RotateOptions& options) {
+  if (bvh.nodes.empty()) return absl::InvalidArgumentError("cannot rotate an empty tree");
+  auto start = std::chrono::steady_clock::now();
+  RefineStats stats;
+  absl::Status status;
+  tbb::task_arena arena(options.threads > 0 ? options.threads : tbb::task_arena::automatic);
+  arena.execute([&] {
+    stats.steps_before = StoredSteps(bvh, scene, rays);
+    stats.steps_after = stats.steps_before;
+    Rotator rotator(bvh, scene, rays, options);
+    for (int p = 0; p < options.max_passes && !rotator.OutOfTime(); ++p) {
+      uint64_t changed = rotator.Pass();
+      ++stats.passes;
+      stats.nodes_changed += changed;
+      if (changed == 0) break;
+    }
+    if (stats.nodes_changed == 0) return;
+    absl::StatusOr<Bvh> out = rotator.Export();
+    if (!out.ok()) return;  // too deep: keep the input
+    uint64_t after = StoredSteps(*out, scene, rays);
+    if (after < stats.steps_before) {
+      bvh = std::move(*out);
+      stats.steps_after = after;
+    } else {
+      stats.nodes_changed = 0;
+    }
+  });
+  if (options.cancel && options.cancel->load()) return absl::CancelledError("rotation cancelled");
+  stats.ms = MsSince(start);
+  return stats;
+}
+
+}  // namespace srdh
