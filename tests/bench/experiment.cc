@@ -116,7 +116,7 @@ class Experiment {
     all.hits = *AllHitsEmbree(*embree, all.rays);
     r->all_hits_ms = MsSince(t0);
     r->hits = all.hits.triangles.size();
-    SrdhBuildOptions bo;
+    SrdhBuildOptions bo = PaperBuildOptions();  // the paper's experiment; heldout.cc has the defaults
     bo.fallback_kernel = BestSahKernel(sah, *scene, all.rays);
     SrdhBuildStats st;
     Bvh srdh = *BuildSrdhBvh(*scene, all, bo, &st);
@@ -139,7 +139,7 @@ class Experiment {
       auto t = Clock::now();
       set.hits = *AllHitsEmbree(*embree, set.rays);
       double hits_ms = MsSince(t);
-      SrdhBuildOptions po;
+      SrdhBuildOptions po = PaperBuildOptions();
       po.fallback_kernel = BestSahKernel(sah, *scene, set.rays);
       SrdhBuildStats ps;
       Bvh tree = *BuildSrdhBvh(*scene, set, po, &ps);

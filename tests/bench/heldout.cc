@@ -143,18 +143,35 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
     SrdhBuildStats st;
     trees.push_back({name, *BuildSrdhBvh(*scene, train, o, &st), Kernel::kStored, st.build_ms});
   };
-  SrdhBuildOptions paper{.fallback_kernel = train_best};
-  paper.refine = paper.rotate = false;
+  SrdhBuildOptions paper = PaperBuildOptions();
+  paper.fallback_kernel = train_best;
   build("srdh-paper", paper);
   SrdhBuildOptions dflt;
   ChooseFallbackOrder(sah, *scene, train.rays, &dflt);
   SrdhBuildOptions orders_only = dflt;
   orders_only.rotate = false;
+  orders_only.min_rays = 16, orders_only.prior_rays = 0;
   build("srdh-orders-refined", orders_only);
+  SrdhBuildOptions rotated = dflt;
+  rotated.min_rays = 16, rotated.prior_rays = 0;
+  build("srdh-rotated", rotated);
   build("srdh", dflt);
   SrdhBuildOptions four = dflt;
   four.kernels = SrdhBuildOptions::KernelSet::kAll;
   build("srdh-4-kernels", four);
+  {
+    // The same builder on every ray of the view at --res (seed 1): the all-rays tree a 16x16
+    // pre-render is measured against. Still held out: the evaluation sets use other seeds.
+    RaySet all;
+    all.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 1})->rays;
+    all.hits = *AllHitsEmbree(*embree, all.rays);
+    SrdhBuildOptions o;
+    ChooseFallbackOrder(sah, *scene, all.rays, &o);
+    SrdhBuildStats st;
+    trees.push_back({"srdh-all-rays", *BuildSrdhBvh(*scene, all, o, &st), Kernel::kStored, st.build_ms});
+    Note(absl::StrFormat("%s: all-rays tree on %zu rays: %.0f ms, %.0f of them rotations and orders", out->name, all.rays.size(),
+                         st.build_ms, st.refine_ms));
+  }
   {
     auto t0 = std::chrono::steady_clock::now();
     Tree t{"sah+rotate+refine", dflt.fallback_larger_area_first ? larger : sah, Kernel::kStored, 0};
@@ -220,9 +237,12 @@ void Write(const std::string& out, const std::vector<SceneHeldOut>& results, con
   md << "Trees trained on a 16x16 pre-render (seed 7) of each scene's view; steps per ray (exact) on that training set and on\n"
         "sets they never saw. `best fixed` is the best fixed SAH order chosen on each set itself (the strongest baseline);\n"
         "`sah-train-order` is the fixed order a server would pick from the training rays. `srdh-paper`: the paper's greedy\n"
-        "builder alone; `srdh-orders-refined`: plus every node's order chosen again by the exact training cost; `srdh`: the\n"
-        "default, tree rotations by the exact cost first, then the orders; `srdh-4-kernels`: the same built with all four\n"
-        "kernels; `sah+rotate+refine`: the SAH tree under the best fixed order, rotated and refined the same way.\n"
+        "builder alone; `srdh-orders-refined`: plus every node's order chosen again by the exact training cost; then tree\n"
+        "rotations by the exact cost first, then the orders (`srdh-rotated`: with the paper's hard threshold of 16 rays; `srdh`,\n"
+        "the default: 12 rays, and at a node n rays reach their cost blended with the SAH's, weight n/(n+16)); `srdh-4-kernels`:\n"
+        "the default built with all four kernels; `srdh-all-rays`: the default trained on every ray of the view at the\n"
+        "evaluation resolution (seed 1), the tree a 16x16 pre-render is compared with; `sah+rotate+refine`: the SAH tree\n"
+        "under the best fixed order, rotated and refined the same way.\n"
         "Percentages: against best fixed.\n\n";
   if (results.empty()) return;
   const std::vector<std::string>& trees = results[0].trees;

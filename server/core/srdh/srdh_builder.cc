@@ -358,7 +358,12 @@ class SrdhBuilder {
           rf[g] = cb * rays + cp * (hit_r * r_hit_enter + nr * r_miss_enter) + cb * (rays - h_right) +
                   cp * (hit_l * l_after_r_hit + nl * l_after_r_miss);
         }
+        // The SAH's estimate for a ray entering the node, blended in where rays are few.
+        float total_rays = static_cast<float>(c.rays[a][0] + c.rays[a][1]);
+        float w = o_.prior_rays > 0 ? total_rays / (total_rays + o_.prior_rays) : 1.0f;
+        float sah = cb + cp * (pl * nl + pr * nr);
         auto consider = [&](float cost, Kernel k) {
+          if (w < 1.0f) cost = total_rays * (w * cost / std::max(total_rays, 1.0f) + (1 - w) * sah);
           if (cost < best.cost) best = {cost, a, i, k};
         };
         if (o_.kernels != SrdhBuildOptions::KernelSet::kFrontBack) {

@@ -51,8 +51,16 @@ struct SrdhBuildOptions {
   int max_leaf_size = 8;
 
   /// Below this many rays reaching a node, its subtree is built by the binned SAH (the ray
-  /// set is too thin there to say anything), storing `fallback_kernel`.
-  int min_rays = 16;
+  /// set is too thin there to say anything), storing `fallback_kernel`. Rotations too leave
+  /// such nodes alone. 12 with prior_rays 16 took the fewest steps on unseen rays over the
+  /// shared scenes (tests/bench/RESULTS.md, "Held-out evaluation"; the paper's 16 without a
+  /// blend is +14 points worse summed over 9 scenes).
+  int min_rays = 12;
+
+  /// Where few rays reach a node, blend their cost with the SAH's: a candidate's cost per
+  /// entering ray is w * (the rays' cost / their count) + (1 - w) * (its SAH cost), with
+  /// w = rays / (rays + prior_rays). 0: no blend (the rays' cost alone above min_rays).
+  float prior_rays = 16;
 
   /// The kernel stored in those SAH-built subtrees. Best chosen by the caller as the
   /// cheapest order of the SAH tree on the same rays (BestSahKernel), so that where the ray
@@ -82,6 +90,16 @@ struct SrdhBuildOptions {
   /// Incremented by the triangles each finished leaf holds: progress is this / triangles.
   std::atomic<uint64_t>* triangles_done = nullptr;
 };
+
+/// The paper's builder alone, as issue 3 reproduced it: no rotations, no order refinement, the
+/// hard threshold of 16 rays, no blend (srdh-experiment's paper tables use it).
+inline SrdhBuildOptions PaperBuildOptions() {
+  SrdhBuildOptions o;
+  o.rotate = o.refine = false;
+  o.min_rays = 16;
+  o.prior_rays = 0;
+  return o;
+}
 
 struct SrdhBuildStats {
   double build_ms = 0;
