@@ -72,6 +72,9 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   trace_cmd->add_option("--srdh-min-rays", trace.srdh_min_rays, "SRDH: fewer rays than this at a node: SAH below it")
       ->capture_default_str();
+  trace_cmd->add_option("--srdh-prior-rays", trace.srdh_prior_rays,
+                        "SRDH: at a node n rays reach, weigh their cost n/(n+K) against the SAH's (0: the rays' cost alone)")
+      ->check(CLI::NonNegativeNumber)->capture_default_str();
   trace_cmd->add_option("--all-hits", trace.all_hits, "SRDH stage 2 on our traversal or on Embree (context filter)")
       ->check(CLI::IsMember({"ours", "embree"}))->capture_default_str();
   trace_cmd->add_option("--layout", trace.layout, "node layout: binary (the paper's counted traversal), wide4, wide8; "

@@ -91,6 +91,7 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
   bo.miss_weight = o.srdh_miss == "area" ? SrdhBuildOptions::MissWeight::kAreaRatio
                                          : SrdhBuildOptions::MissWeight::kExact;
   bo.min_rays = o.srdh_min_rays;
+  bo.prior_rays = o.srdh_prior_rays;
   bo.subtree_cost = o.srdh_subtree == "count" ? SrdhBuildOptions::SubtreeCost::kTriangleCount
                                               : SrdhBuildOptions::SubtreeCost::kHitAware;
   bo.threads = c.threads;

@@ -38,7 +38,8 @@ struct TraceCmdOptions {
   int srdh_bins = 32;
   std::string srdh_kernels = "left-right";
   std::string srdh_miss = "exact";
-  int srdh_min_rays = 16;
+  int srdh_min_rays = 12;
+  float srdh_prior_rays = 16;
   bool srdh_refine = true;
   int srdh_rotate_passes = 4;
   std::string srdh_subtree = "count";
