@@ -30,6 +30,7 @@ add_library(srdh_core STATIC
   core/srdh/srdh_builder.cc
   core/srdh/refine.cc
   core/srdh/rotate.cc
+  core/bvh/watertight.cc
 )
 target_include_directories(srdh_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 # One binary for any x86-64 CPU: the library is built for the baseline, and only the wide

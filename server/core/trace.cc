@@ -27,12 +27,13 @@ TraceStats Finished(std::chrono::steady_clock::time_point start, size_t rays, co
 template <class KernelT, class MakeKernel>
 TraversalCounters TraceRange(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
                              size_t begin, size_t end, MakeKernel make, uint8_t* occluded,
-                             uint32_t* steps) {
+                             uint32_t* steps, Precision precision) {
   TraversalCounters total;
   for (size_t i = begin; i < end; ++i) {
     KernelT kernel = make(i);
     TraversalCounters c;
-    occluded[i] = Occluded(bvh, scene, rays[i], kernel, c);
+    occluded[i] = precision == Precision::kRobust ? OccludedRobust(bvh, scene, rays[i], kernel, c)
+                                                  : Occluded(bvh, scene, rays[i], kernel, c);
     if (steps) steps[i] = static_cast<uint32_t>(c.traversal_steps);
     total += c;
   }
@@ -65,7 +66,7 @@ template <class KernelT>
 TraversalCounters TraceWith(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
                             const TraceOptions& o, uint8_t* occ, uint32_t* steps) {
   return ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
-    return TraceRange<KernelT>(bvh, scene, rays, b, e, [](size_t) { return KernelT{}; }, occ, steps);
+    return TraceRange<KernelT>(bvh, scene, rays, b, e, [](size_t) { return KernelT{}; }, occ, steps, o.precision);
   });
 }
 
@@ -85,7 +86,7 @@ TraceStats TraceOccluded(const Bvh& bvh, const Scene& scene, std::span<const Ray
       counters = ParallelChunks(rays.size(), options.threads, [&](size_t b, size_t e) {
         uint64_t seed = options.seed;
         return TraceRange<RandomKernel>(bvh, scene, rays, b, e,
-                                        [seed](size_t i) { return RandomKernel(seed, i); }, occluded, steps);
+                                        [seed](size_t i) { return RandomKernel(seed, i); }, occluded, steps, options.precision);
       });
       break;
   }
@@ -122,15 +123,16 @@ TraceStats TraceWide(const WideBvh<W>& wide, const Scene& scene, std::span<const
   WideView<W> view = ViewOf(wide);
   std::mutex mu;
   ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
+    const bool robust = o.precision == Precision::kRobust;
     if (counted) {
       WideCounters c;
-      if constexpr (W == 4) k.occluded4_counted(view, scene, rays.data() + b, e - b, occluded + b, &c);
-      else k.occluded8_counted(view, scene, rays.data() + b, e - b, occluded + b, &c);
+      if constexpr (W == 4) (robust ? k.occluded4_counted_robust : k.occluded4_counted)(view, scene, rays.data() + b, e - b, occluded + b, &c);
+      else (robust ? k.occluded8_counted_robust : k.occluded8_counted)(view, scene, rays.data() + b, e - b, occluded + b, &c);
       std::lock_guard<std::mutex> lock(mu);
       *counted += c;
     } else {
-      if constexpr (W == 4) k.occluded4(view, scene, rays.data() + b, e - b, occluded + b);
-      else k.occluded8(view, scene, rays.data() + b, e - b, occluded + b);
+      if constexpr (W == 4) (robust ? k.occluded4_robust : k.occluded4)(view, scene, rays.data() + b, e - b, occluded + b);
+      else (robust ? k.occluded8_robust : k.occluded8)(view, scene, rays.data() + b, e - b, occluded + b);
     }
     return TraversalCounters{};
   });

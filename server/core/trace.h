@@ -19,6 +19,7 @@ struct TraceOptions {
   uint64_t seed = 1;  ///< for Kernel::kRandom
   int threads = 0;    ///< 0: all cores; 1: the calling thread only
   std::optional<SimdPath> simd;  ///< wide layouts: the SIMD path (default ActiveSimdPath())
+  Precision precision = Precision::kFast;  ///< our trees; Embree's has its own scene flag
 };
 
 struct TraceStats {

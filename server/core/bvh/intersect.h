@@ -3,6 +3,7 @@
 #pragma once
 
 #include <cmath>
+#include <utility>
 #include <cstdint>
 #include <limits>
 
@@ -92,6 +93,58 @@ inline bool IntersectTriangle(const LeafTriangle& tri, const RayPrecomp& r, floa
   *t = th;
   *u = bu;
   *v = bv;
+  return true;
+}
+
+/// Per-ray values of the watertight ray/triangle test (Woop, Benthin and Wald, "Watertight
+/// Ray/Triangle Intersection", JCGT 2013): the axis the ray moves along most becomes z, and a
+/// shear maps the ray onto the z axis. Every triangle's vertices are transformed by exactly
+/// the same operations, so two triangles sharing an edge see the same edge: a ray cannot pass
+/// between them.
+struct WatertightRay {
+  Vec3 org;
+  float tmin, tmax;
+  int kx, ky, kz;
+  float sx, sy, sz;
+  WatertightRay() = default;
+  explicit WatertightRay(const Ray& r) : org(r.org), tmin(r.tmin), tmax(r.tmax) {
+    float ax = std::fabs(r.dir.x), ay = std::fabs(r.dir.y), az = std::fabs(r.dir.z);
+    kz = ax > ay ? (ax > az ? 0 : 2) : (ay > az ? 1 : 2);
+    kx = kz == 2 ? 0 : kz + 1;
+    ky = kx == 2 ? 0 : kx + 1;
+    if (r.dir[kz] < 0) std::swap(kx, ky);  // keeps the winding, so that signs mean sides
+    sx = r.dir[kx] / r.dir[kz];
+    sy = r.dir[ky] / r.dir[kz];
+    sz = 1.0f / r.dir[kz];
+  }
+};
+
+/// The watertight test, two-sided, edges and vertices inclusive, on the triangle's own
+/// vertices (a, b, c: corners 0, 1, 2). Where an edge function is exactly 0 in float, the
+/// three are recomputed in double, as the paper does. A hit needs t in [tmin, t_max]; writes t
+/// and barycentrics (u, v) of corners 1 and 2, as IntersectTriangle does.
+inline bool IntersectTriangleWatertight(const WatertightRay& r, const Vec3& a, const Vec3& b, const Vec3& c, float t_max,
+                                        float* t, float* u, float* v) {
+  const Vec3 A = a - r.org, B = b - r.org, C = c - r.org;
+  const float ax = A[r.kx] - r.sx * A[r.kz], ay = A[r.ky] - r.sy * A[r.kz];
+  const float bx = B[r.kx] - r.sx * B[r.kz], by = B[r.ky] - r.sy * B[r.kz];
+  const float cx = C[r.kx] - r.sx * C[r.kz], cy = C[r.ky] - r.sy * C[r.kz];
+  float U = cx * by - cy * bx, V = ax * cy - ay * cx, W = bx * ay - by * ax;
+  if (U == 0.0f || V == 0.0f || W == 0.0f) {
+    U = static_cast<float>(double{cx} * double{by} - double{cy} * double{bx});
+    V = static_cast<float>(double{ax} * double{cy} - double{ay} * double{cx});
+    W = static_cast<float>(double{bx} * double{ay} - double{by} * double{ax});
+  }
+  if ((U < 0.0f || V < 0.0f || W < 0.0f) && (U > 0.0f || V > 0.0f || W > 0.0f)) return false;
+  const float det = U + V + W;
+  if (det == 0.0f || !std::isfinite(det)) return false;
+  const float T = U * (r.sz * A[r.kz]) + V * (r.sz * B[r.kz]) + W * (r.sz * C[r.kz]);
+  const float inv_det = 1.0f / det;
+  const float th = T * inv_det;
+  if (!(th >= r.tmin && th <= t_max)) return false;
+  *t = th;
+  *u = V * inv_det;
+  *v = W * inv_det;
   return true;
 }
 

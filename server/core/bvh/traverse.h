@@ -96,6 +96,28 @@ struct AnyHitLeaf {
   }
 };
 
+/// Leaf action of the any-hit traversal at Precision::kRobust: the watertight test on the
+/// scene's vertices (the leaf's stored edges are rounded; shared edges must be exact).
+struct AnyHitLeafRobust {
+  const Bvh& bvh;
+  const Scene& scene;
+  WatertightRay w;
+  float TMax() const { return w.tmax; }
+  template <class Visit>
+  bool operator()(const Node& node, const RayPrecomp&, Visit& visit) const {
+    const LeafTriangle* tri = bvh.triangles.data() + node.offset;
+    for (uint32_t i = 0; i < node.count; ++i) {
+      visit.Triangle();
+      uint32_t id = tri[i].SceneId();
+      float t, u, v;
+      if (IntersectTriangleWatertight(w, scene.Vertex(id, 0), scene.Vertex(id, 1), scene.Vertex(id, 2), w.tmax, &t, &u, &v) &&
+          (!tri[i].AlphaTested() || scene.AlphaPasses(id, u, v)))
+        return true;
+    }
+    return false;
+  }
+};
+
 /// Leaf action of the all-hits traversal: every hit the alpha mask keeps, no early exit.
 template <class Fn>
 struct AllHitsLeaf {
@@ -154,6 +176,17 @@ bool Occluded(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kerne
               TraversalCounters& counters) {
   CountingVisit visit;
   bool hit = OccludedVisit(bvh, scene, ray, kernel, visit);
+  counters += visit.c;
+  return hit;
+}
+
+/// The same at Precision::kRobust: the same boxes and order, the watertight triangle test.
+template <class KernelT>
+bool OccludedRobust(const Bvh& bvh, const Scene& scene, const Ray& ray, KernelT& kernel, TraversalCounters& counters) {
+  RayPrecomp r(ray);
+  AnyHitLeafRobust leaf{bvh, scene, WatertightRay(ray)};
+  CountingVisit visit;
+  bool hit = Traverse(bvh, r, kernel, leaf, visit);
   counters += visit.c;
   return hit;
 }

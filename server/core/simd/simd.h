@@ -55,6 +55,11 @@ struct WideKernels {
   void (*intersect8)(WideView<8>, const Scene&, const Ray*, size_t, Hit* hits);
   bool (*leaves4)(WideView<4>, const Scene&, const Ray&, LeafVisitFn, void* ctx);
   bool (*leaves8)(WideView<8>, const Scene&, const Ray&, LeafVisitFn, void* ctx);
+  /// Precision::kRobust: the same traversal, the watertight triangle test.
+  void (*occluded4_robust)(WideView<4>, const Scene&, const Ray*, size_t, uint8_t* occluded);
+  void (*occluded8_robust)(WideView<8>, const Scene&, const Ray*, size_t, uint8_t* occluded);
+  void (*occluded4_counted_robust)(WideView<4>, const Scene&, const Ray*, size_t, uint8_t*, WideCounters*);
+  void (*occluded8_counted_robust)(WideView<8>, const Scene&, const Ray*, size_t, uint8_t*, WideCounters*);
 };
 
 /// The kernels of `p` (which the CPU must support).

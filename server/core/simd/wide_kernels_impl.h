@@ -21,7 +21,8 @@
 #include <cstddef>
 #include <cstdint>
 
-#include "core/bvh/intersect.h"  // kBoxExitScale only (a constant)
+#include "core/bvh/intersect.h"  // kBoxExitScale (a constant) and WatertightRay (plain data)
+#include "core/bvh/watertight.h"  // the watertight test, out of line
 #include "core/simd/simd.h"
 
 namespace srdh::SRDH_SIMD_NS {
@@ -221,6 +222,21 @@ inline bool LeafOccludes(const TrianglePack* packs, uint32_t ref, const Scene& s
   return false;
 }
 
+/// The same at Precision::kRobust: the watertight test on the scene's vertices, out of line.
+inline bool LeafOccludesRobust(const TrianglePack* packs, uint32_t ref, const Scene& scene, const WatertightRay& w) {
+  const TrianglePack* p = packs + LeafFirst(ref);
+  for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k)
+    for (int lane = 0; lane < 4; ++lane) {
+      uint32_t id = p[k].id[lane];
+      if (id == kWideEmpty) continue;
+      uint32_t tri = id & ~LeafTriangle::kAlphaBit;
+      float t, u, v;
+      if (WatertightHit(scene, tri, w, w.tmax, &t, &u, &v) && (!(id & LeafTriangle::kAlphaBit) || scene.AlphaPasses(tri, u, v)))
+        return true;
+    }
+  return false;
+}
+
 struct NoVisit {
   void Node(uint32_t) {}
   void Leaf(const TrianglePack*, uint32_t) {}
@@ -264,11 +280,15 @@ enum StepResult { kGoOn, kHit, kMiss };
 /// It goes on with the first hit child in the node's stored order and pushes the others
 /// behind it (last first), so that children are reached in exactly the binary traversal's
 /// order. Nothing is sorted.
-template <int W, class Visit>
-inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit& visit) {
+template <int W, class Visit, bool kRobust = false>
+inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit& visit, const WatertightRay* w = nullptr) {
   if (s.ref & kWideLeafBit) {
     visit.Leaf(t.packs, s.ref);
-    if (LeafOccludes(t.packs, s.ref, scene, s.r)) return kHit;
+    if constexpr (kRobust) {
+      if (LeafOccludesRobust(t.packs, s.ref, scene, *w)) return kHit;
+    } else {
+      if (LeafOccludes(t.packs, s.ref, scene, s.r)) return kHit;
+    }
   } else {
     const WideNode<W>& n = t.nodes[s.ref];
     visit.Node(n.count);
@@ -331,12 +351,14 @@ inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit&
   return kGoOn;
 }
 
-template <int W, class Visit>
+template <int W, class Visit, bool kRobust = false>
 inline bool Occluded(WideView<W> t, const Scene& scene, const Ray& ray, Visit& visit) {
   uint32_t stack[kStackSize];
   RayState<W> s(ray, stack);
+  WatertightRay w;
+  if constexpr (kRobust) w = MakeWatertightRay(ray);
   for (;;) {
-    StepResult r = Step<W>(t, scene, s, visit);
+    StepResult r = Step<W, Visit, kRobust>(t, scene, s, visit, &w);
     if (r != kGoOn) return r == kHit;
   }
 }
@@ -400,16 +422,16 @@ inline Hit Intersect(WideView<W> t, const Scene& scene, const Ray& ray) {
   return best;
 }
 
-template <int W>
+template <int W, bool kRobust = false>
 void OccludedRange(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ) {
   NoVisit none;
-  for (size_t i = 0; i < n; ++i) occ[i] = Occluded<W>(t, scene, rays[i], none);
+  for (size_t i = 0; i < n; ++i) occ[i] = Occluded<W, NoVisit, kRobust>(t, scene, rays[i], none);
 }
 
-template <int W>
+template <int W, bool kRobust = false>
 void OccludedCountedRange(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, WideCounters* c) {
   CountVisit count;
-  for (size_t i = 0; i < n; ++i) occ[i] = Occluded<W>(t, scene, rays[i], count);
+  for (size_t i = 0; i < n; ++i) occ[i] = Occluded<W, CountVisit, kRobust>(t, scene, rays[i], count);
   c->nodes_visited += count.c.nodes_visited;
   c->boxes_tested += count.c.boxes_tested;
   c->leaves_visited += count.c.leaves_visited;
@@ -433,6 +455,7 @@ const WideKernels& Kernels() {
   static const WideKernels k = {
       OccludedRange<4>, OccludedRange<8>, OccludedCountedRange<4>, OccludedCountedRange<8>,
       IntersectRange<4>, IntersectRange<8>, RecordLeaves<4>, RecordLeaves<8>,
+      OccludedRange<4, true>, OccludedRange<8, true>, OccludedCountedRange<4, true>, OccludedCountedRange<8, true>,
   };
   return k;
 }
