@@ -343,13 +343,14 @@ absl::Status Client::DeleteScene(const std::string& id) {
 }
 
 absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, const std::string& rays, v1::Tree tree,
-                                                      v1::Kernel kernel, bool want_steps, v1::Layout layout) {
+                                                      v1::Kernel kernel, bool want_steps, v1::Layout layout, v1::Precision precision) {
   v1::OccludedRequest req = ForScene<v1::OccludedRequest>(id);
   req.set_rays(rays);
   req.set_tree(tree);
   req.set_kernel(kernel);
   req.set_want_steps(want_steps);
   req.set_layout(layout);
+  req.set_precision(precision);
   return Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, req);
 }
 
@@ -397,7 +398,7 @@ absl::Status CheckWholeRays(const std::string& rays) {
 
 absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string& id, const std::string& rays, size_t batch_rays,
                                                               int in_flight, v1::Tree tree, v1::Kernel kernel,
-                                                              v1::Layout layout, bool want_steps) {
+                                                              v1::Layout layout, bool want_steps, v1::Precision precision) {
   if (absl::Status s = CheckWholeRays(rays); !s.ok()) return s;
   size_t n = rays.size() / 32;
   grpc::ClientContext ctx;
@@ -414,6 +415,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     req.set_kernel(kernel);
     req.set_layout(layout);
     req.set_want_steps(want_steps);
+    req.set_precision(precision);
     req.set_batch(batch);
     return req;
   };
@@ -428,6 +430,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     out.version = r.version();
     out.tree = r.tree();
     out.layout = r.layout();
+    out.precision = r.precision();
     return absl::OkStatus();
   };
   if (absl::Status s = Pipelined(*stream, n, batch_rays, in_flight, make, take); !s.ok()) return s;

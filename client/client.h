@@ -72,7 +72,8 @@ class Client {
   /// One blocking batch. `rays` is packed 32-byte records.
   absl::StatusOr<v1::OccludedResponse> Occluded(const std::string& scene_id, const std::string& rays,
                                                 v1::Tree tree = v1::TREE_AUTO, v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK,
-                                                bool want_steps = false, v1::Layout layout = v1::LAYOUT_DEFAULT);
+                                                bool want_steps = false, v1::Layout layout = v1::LAYOUT_DEFAULT,
+                                                v1::Precision precision = v1::PRECISION_DEFAULT);
 
   struct StreamResult {
     std::vector<uint8_t> occluded;  ///< one byte per ray
@@ -80,6 +81,7 @@ class Client {
     uint64_t version = 0;
     v1::Tree tree = v1::TREE_AUTO;
     v1::Layout layout = v1::LAYOUT_DEFAULT;  ///< of the last batch
+    v1::Precision precision = v1::PRECISION_DEFAULT;  ///< that answered the last batch
     std::vector<uint32_t> steps;             ///< per ray, with want_steps
   };
   /// Many batches on one stream with up to `in_flight` outstanding (pipelining), answers in
@@ -87,7 +89,8 @@ class Client {
   absl::StatusOr<StreamResult> OccludedStreamed(const std::string& scene_id, const std::string& rays, size_t batch_rays = 65536,
                                                 int in_flight = 4, v1::Tree tree = v1::TREE_AUTO,
                                                 v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK,
-                                                v1::Layout layout = v1::LAYOUT_DEFAULT, bool want_steps = false);
+                                                v1::Layout layout = v1::LAYOUT_DEFAULT, bool want_steps = false,
+                                                v1::Precision precision = v1::PRECISION_DEFAULT);
 
   /// A closest hit as the client keeps it.
   struct HitResult {

@@ -141,6 +141,9 @@ int main(int argc, char** argv) {
   query->add_option("--layout", layout, "default: wide (the fast path), binary for a --kernel the wide SAH tree does not keep; "
                                        "binary: the paper's counted traversal (steps/ray reported); wide: 8 or 4 wide by the server's CPU")
       ->check(CLI::IsMember({"default", "binary", "wide"}))->capture_default_str();
+  std::string precision = "default";
+  query->add_option("--precision", precision, "triangle test on our trees: fast, robust (watertight), or the server's default")
+      ->check(CLI::IsMember({"default", "fast", "robust"}))->capture_default_str();
   query->add_option("--batch-rays", batch_rays, "rays per batch on the stream")->capture_default_str()->check(CLI::Range(1, 1 << 24));
   query->add_option("--in-flight", in_flight, "batches outstanding at once (pipelining)")->capture_default_str()->check(CLI::Range(1, 1024));
   query->add_option("--stats-json", stats_json, "write rays, occluded, traversal_steps, seconds, tree, version");
@@ -213,7 +216,8 @@ int main(int argc, char** argv) {
     if (!bytes.ok()) return Fail(bytes.status());
     auto t0 = std::chrono::steady_clock::now();
     auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, client::ParseTree(tree), ParseKernel(kernel),
-                                 layout == "binary" ? v1::LAYOUT_BINARY : layout == "wide" ? v1::LAYOUT_WIDE : v1::LAYOUT_DEFAULT);
+                                 layout == "binary" ? v1::LAYOUT_BINARY : layout == "wide" ? v1::LAYOUT_WIDE : v1::LAYOUT_DEFAULT, false,
+                                 precision == "robust" ? v1::PRECISION_ROBUST : precision == "fast" ? v1::PRECISION_FAST : v1::PRECISION_DEFAULT);
     double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     if (!r.ok()) return Fail(r.status());
     {
@@ -227,8 +231,9 @@ int main(int argc, char** argv) {
     std::string steps = r->layout == v1::LAYOUT_BINARY && !r->occluded.empty()
                             ? absl::StrFormat("%.2f steps/ray", double(r->traversal_steps) / r->occluded.size())
                             : std::string("steps not counted");
-    std::printf("%zu rays, %llu occluded, tree %s v%llu (%s layout), %s, %.3f s, %.2f Mrays/s -> %s\n", r->occluded.size(),
-                (unsigned long long)occluded, client::TreeLabel(r->tree), (unsigned long long)r->version, layout_name, steps.c_str(), seconds,
+    std::printf("%zu rays, %llu occluded, tree %s v%llu (%s layout, %s precision), %s, %.3f s, %.2f Mrays/s -> %s\n", r->occluded.size(),
+                (unsigned long long)occluded, client::TreeLabel(r->tree), (unsigned long long)r->version, layout_name,
+                r->precision == v1::PRECISION_ROBUST ? "robust" : "fast", steps.c_str(), seconds,
                 r->occluded.size() / seconds / 1e6, out_path.c_str());
     if (!stats_json.empty()) {
       json j = {{"rays", r->occluded.size()}, {"occluded", occluded}, {"traversal_steps", r->traversal_steps},

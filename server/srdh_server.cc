@@ -66,6 +66,11 @@ int main(int argc, char** argv) {
   app.add_option("--auto-rebuild", service_options.auto_rebuild,
                  "rebuild on its own once the ray set grew by max(--auto-rebuild-min-rays, 25%)")->capture_default_str();
   app.add_option("--auto-rebuild-min-rays", service_options.auto_rebuild_min_rays, "see --auto-rebuild")->capture_default_str();
+  std::string precision = "fast";
+  app.add_option("--precision", precision,
+                 "triangle test of queries that do not say: fast (Moller-Trumbore) or robust (watertight: no ray passes "
+                 "between triangles sharing an edge; 0.6-1.0x fast's speed)")
+      ->check(CLI::IsMember({"fast", "robust"}))->capture_default_str();
   app.add_option("--rebuild-drift", service_options.rebuild_drift,
                  "with --auto-rebuild: also rebuild when the step reduction of the SRDH tree over the SAH tree, measured on "
                  "sampled live rays (--sample-traffic), falls by this much (0.10: ten points) from the first window of "
@@ -97,6 +102,7 @@ int main(int argc, char** argv) {
       ->capture_default_str()->check(CLI::Range(4, 4096));
   app.add_option("--reflection", reflection, "serve gRPC server reflection (grpcurl list/describe)")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
+  service_options.precision = precision == "robust" ? srdh::Precision::kRobust : srdh::Precision::kFast;
   if (absl::Status s = srdh::ForceSimdPath(simd); !s.ok()) {
     std::fprintf(stderr, "srdh-server: --simd: %s\n", std::string(s.message()).c_str());
     return 2;

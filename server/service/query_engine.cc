@@ -10,7 +10,7 @@ namespace srdh::service {
 namespace {
 
 TraceStats WideOccluded(const WideTree& t, const SceneSnapshot& s, std::span<const Ray> rays, const KindQuery& q, uint8_t* occ) {
-  return t.Occluded(*s.scene, rays, {.threads = q.threads}, occ);
+  return t.Occluded(*s.scene, rays, {.threads = q.threads, .precision = q.precision}, occ);
 }
 
 const std::vector<TreeKind> kKinds = {
@@ -35,14 +35,14 @@ const std::vector<TreeKind> kKinds = {
      [](const SceneSnapshot& s) { return s.srdh != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.srdh ? s.srdh->MemoryBytes() : 0; },
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t* steps) {
-       return TraceOccluded(*s.srdh, *s.scene, r, {.kernel = Kernel::kStored, .seed = q.seed, .threads = q.threads}, occ, steps);
+       return TraceOccluded(*s.srdh, *s.scene, r, {.kernel = Kernel::kStored, .seed = q.seed, .threads = q.threads, .precision = q.precision}, occ, steps);
      },
      [](const SceneSnapshot&) { return std::string("binary"); }},
     {"sah", TreeId::kSah, KindLayout::kBinary, true, &VersionStats::sah,
      [](const SceneSnapshot& s) { return s.sah != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.sah ? s.sah->MemoryBytes() : 0; },
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t* steps) {
-       return TraceOccluded(*s.sah, *s.scene, r, {.kernel = q.kernel, .seed = q.seed, .threads = q.threads}, occ, steps);
+       return TraceOccluded(*s.sah, *s.scene, r, {.kernel = q.kernel, .seed = q.seed, .threads = q.threads, .precision = q.precision}, occ, steps);
      },
      [](const SceneSnapshot&) { return std::string("binary"); }},
 };
@@ -97,7 +97,7 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
   out.kind = kind;
   out.occluded.resize(rays.size());
   if (o.want_steps) out.steps.resize(rays.size());
-  KindQuery q{.kernel = kernel, .seed = o.seed, .threads = o.threads};
+  KindQuery q{.kernel = kernel, .seed = o.seed, .threads = o.threads, .precision = o.precision};
   size_t chunk = std::max<size_t>(1, o.chunk_rays);
   for (size_t b = 0; b < rays.size(); b += chunk) {
     if (b > 0 && o.cancelled && o.cancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");

@@ -34,6 +34,7 @@ struct KindQuery {
   Kernel kernel = Kernel::kFrontToBack;  ///< binary SAH only
   uint64_t seed = 1;                     ///< Kernel::kRandom
   int threads = 1;
+  Precision precision = Precision::kFast;  ///< our trees; the server's Embree scene is always robust
 };
 
 struct TreeKind {
@@ -59,6 +60,7 @@ struct QueryOptions {
   std::optional<KindLayout> layout;      ///< nullopt: wide, unless steps are wanted or the SAH order asked for is not the wide tree's
   std::optional<Kernel> kernel;          ///< SAH child order; nullopt: the scene's best measured
   bool want_steps = false;
+  Precision precision = Precision::kFast;
   uint64_t seed = 1;
   int threads = 1;
   size_t chunk_rays = 65536;             ///< cancellation is checked between chunks

@@ -129,6 +129,12 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
     default: return absl::InvalidArgumentError(absl::StrCat("layout: unknown value ", static_cast<int>(req.layout())));
   }
   o.want_steps = req.want_steps();
+  switch (req.precision()) {
+    case v1::PRECISION_DEFAULT: o.precision = options_.precision; break;
+    case v1::PRECISION_FAST: o.precision = Precision::kFast; break;
+    case v1::PRECISION_ROBUST: o.precision = Precision::kRobust; break;
+    default: return absl::InvalidArgumentError(absl::StrCat("precision: unknown value ", static_cast<int>(req.precision())));
+  }
   o.seed = req.batch() + 1;
   o.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
   // The deadline is checked here too, not only through IsCancelled(): gRPC's timer may fire
@@ -153,6 +159,7 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   out->set_version(snap->version);
   out->set_tree(tree);
   out->set_layout(layout);
+  out->set_precision(tree == v1::TREE_EMBREE || o.precision == Precision::kRobust ? v1::PRECISION_ROBUST : v1::PRECISION_FAST);
   double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
   if (fraction > 0 && !rays->empty()) {
     // Each ray independently with probability `fraction` (a hash of a per-call salt and its

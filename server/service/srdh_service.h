@@ -28,6 +28,8 @@ struct ServiceOptions {
   /// drift_window_rays rays to its latest, and drift_window_rays fresh rays have come in.
   /// 0: never.
   double rebuild_drift = 0.10;
+  /// The triangle test of a query that does not say (PRECISION_DEFAULT).
+  Precision precision = Precision::kFast;
   uint64_t drift_window_rays = 4096;
 };
 

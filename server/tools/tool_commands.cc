@@ -126,6 +126,8 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
                                                        : ParseLayout(o.layout);
   if (!layout) return absl::InvalidArgumentError(absl::StrCat("unknown layout '", o.layout, "' (binary, wide4, wide8, default)"));
   (*j)["layout"] = std::string(LayoutName(*layout));
+  const Precision precision = o.precision == "robust" ? Precision::kRobust : Precision::kFast;
+  (*j)["precision"] = o.precision;
   auto binary_counts = [&](const TraceStats& stats) {
     (*j)["traversal_steps"] = stats.counters.traversal_steps;
     (*j)["steps_per_ray"] = rays.empty() ? 0.0 : double(stats.counters.traversal_steps) / rays.size();
@@ -133,8 +135,8 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
     (*j)["triangles_tested"] = stats.counters.triangles_tested;
   };
   if (*layout == Layout::kBinary) {
-    Note(c, absl::StrFormat("tracing %zu rays, binary layout, kernel %s", rays.size(), KernelName(kernel)));
-    TraceStats stats = TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads}, occ);
+    Note(c, absl::StrFormat("tracing %zu rays, binary layout, kernel %s, %s precision", rays.size(), KernelName(kernel), o.precision));
+    TraceStats stats = TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads, .precision = precision}, occ);
     binary_counts(stats);
     return stats;
   }
@@ -142,15 +144,15 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
   if (!wide.ok()) return wide.status();
   Note(c, absl::StrFormat("collapsed to %s in %.1f ms (%.1f MiB); tracing %zu rays with %s", LayoutName(*layout), wide->BuildMs(),
                           wide->MemoryBytes() / 1048576.0, rays.size(), SimdSummary()));
-  TraceStats stats = wide->Occluded(scene, rays, {.threads = c.threads}, occ);
+  TraceStats stats = wide->Occluded(scene, rays, {.threads = c.threads, .precision = precision}, occ);
   // The timed pass carries no counter; the counted variant of the same code gives the work.
   std::vector<uint8_t> again(rays.size());
   WideCounters w;
-  wide->Occluded(scene, rays, {.threads = c.threads}, again.data(), &w);
+  wide->Occluded(scene, rays, {.threads = c.threads, .precision = precision}, again.data(), &w);
   double n = std::max<size_t>(1, rays.size());
   // The paper's measure stays the binary traversal's steps, from an untimed counted pass on
   // the binary tree the wide one was collapsed from (same order, same leaves).
-  binary_counts(TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads}, again.data()));
+  binary_counts(TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads, .precision = precision}, again.data()));
   (*j)["wide"] = {{"nodes_visited", w.nodes_visited}, {"boxes_tested", w.boxes_tested}, {"leaves_visited", w.leaves_visited},
                   {"triangles_tested", w.triangles_tested}, {"nodes_per_ray", w.nodes_visited / n},
                   {"boxes_per_ray", w.boxes_tested / n}, {"bytes", wide->MemoryBytes()}, {"collapse_ms", wide->BuildMs()},

@@ -16,6 +16,7 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
+#include "absl/strings/str_format.h"
 #include "client/client.h"
 #include "core/bvh/sah_builder.h"
 #include "core/embree/embree_scene.h"
@@ -746,6 +747,72 @@ TEST(ServerTest, DriftOnLiveTrafficStartsARebuildAndStepsThenFall) {
   std::printf("view B: %llu steps on the tree trained on A, %llu after the drift rebuild\n", (unsigned long long)b_before,
               (unsigned long long)b_after);
   EXPECT_LT(b_after, b_before);
+}
+
+TEST(ServerTest, RobustPrecisionLetsNoRayOutOfAClosedMesh) {
+  // A cube whose faces are 6x6 grids of quads (two triangles each, vertices shared), written
+  // as OBJ; rays from its centre aimed exactly at every vertex and edge midpoint.
+  TempDir dir;
+  std::map<std::tuple<int, int, int>, int> vid;
+  std::vector<Vec3> verts;
+  std::string obj;
+  const int n = 6;
+  auto vertex = [&](int x, int y, int z) {
+    auto key = std::make_tuple(x, y, z);
+    if (auto it = vid.find(key); it != vid.end()) return it->second;
+    verts.push_back({2.0f * x / n - 1, 2.0f * y / n - 1, 2.0f * z / n - 1});
+    obj += absl::StrFormat("v %.9g %.9g %.9g\n", verts.back().x, verts.back().y, verts.back().z);
+    return vid[key] = static_cast<int>(verts.size());
+  };
+  std::vector<std::array<int, 3>> faces;
+  for (int axis = 0; axis < 3; ++axis)
+    for (int side = 0; side <= n; side += n)
+      for (int i = 0; i < n; ++i)
+        for (int j = 0; j < n; ++j) {
+          auto at = [&](int a, int b) {
+            int c[3];
+            c[axis] = side, c[(axis + 1) % 3] = a, c[(axis + 2) % 3] = b;
+            return vertex(c[0], c[1], c[2]);
+          };
+          faces.push_back({at(i, j), at(i + 1, j), at(i + 1, j + 1)});
+          faces.push_back({at(i, j), at(i + 1, j + 1), at(i, j + 1)});
+        }
+  for (const auto& f : faces) obj += absl::StrFormat("f %d %d %d\n", f[0], f[1], f[2]);
+  std::filesystem::create_directories(dir / "cube");
+  srdh::testing::WriteText(dir / "cube/cube.obj", obj);
+  std::vector<Ray> rays;
+  for (const Vec3& v : verts) rays.push_back({{0, 0, 0}, 0, v, 2});
+  for (const auto& f : faces)
+    for (int e = 0; e < 3; ++e) {
+      Vec3 a = verts[f[e] - 1], b = verts[f[(e + 1) % 3] - 1];
+      rays.push_back({{0, 0, 0}, 0, 0.5f * (a + b), 2});
+    }
+  ServerProcess server(dir / "data", {"--precision", "robust", "--auto-rebuild", "false"});
+  client::Client c(server.Address());
+  auto info = c.Upload(dir / "cube");
+  ASSERT_TRUE(info.ok()) << info.status();
+  for (v1::Tree tree : {v1::TREE_SAH, v1::TREE_EMBREE, v1::TREE_AUTO})
+    for (v1::Layout layout : {v1::LAYOUT_DEFAULT, v1::LAYOUT_BINARY}) {
+      if (tree == v1::TREE_EMBREE && layout == v1::LAYOUT_BINARY) continue;
+      auto r = c.Occluded(info->scene_id(), Bytes(rays), tree, v1::KERNEL_FRONT_TO_BACK, false, layout, v1::PRECISION_ROBUST);
+      ASSERT_TRUE(r.ok()) << r.status();
+      EXPECT_EQ(r->occluded_count(), rays.size()) << "tree " << tree << " layout " << layout << ": no ray leaves";
+      EXPECT_EQ(r->precision(), v1::PRECISION_ROBUST);
+    }
+  // The server's default (--precision robust) answers a query that does not say.
+  auto d = c.Occluded(info->scene_id(), Bytes(rays), v1::TREE_SAH);
+  ASSERT_TRUE(d.ok());
+  EXPECT_EQ(d->precision(), v1::PRECISION_ROBUST);
+  EXPECT_EQ(d->occluded_count(), rays.size());
+  auto f = c.Occluded(info->scene_id(), Bytes(rays), v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, false, v1::LAYOUT_DEFAULT, v1::PRECISION_FAST);
+  ASSERT_TRUE(f.ok());
+  EXPECT_EQ(f->precision(), v1::PRECISION_FAST);
+  std::printf("%zu rays at the vertices and edge midpoints of a tiled cube: FAST lets %llu out, ROBUST none\n", rays.size(),
+              (unsigned long long)(rays.size() - f->occluded_count()));
+  auto bad = c.Occluded(info->scene_id(), Bytes(rays), v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, false, v1::LAYOUT_DEFAULT,
+                        static_cast<v1::Precision>(7));
+  EXPECT_EQ(bad.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(std::string(bad.status().message()), HasSubstr("precision: unknown value 7"));
 }
 
 TEST(ServerTest, MetricsEndpointHasTheSameFiguresAsGetStats) {

@@ -17,6 +17,7 @@ _TREES = {"auto": pb.TREE_AUTO, "srdh": pb.TREE_SRDH, "sah": pb.TREE_SAH, "embre
 _KERNELS = {"front-to-back": pb.KERNEL_FRONT_TO_BACK, "back-to-front": pb.KERNEL_BACK_TO_FRONT,
             "left": pb.KERNEL_LEFT_FIRST, "right": pb.KERNEL_RIGHT_FIRST, "random": pb.KERNEL_RANDOM}
 _LAYOUTS = {"default": pb.LAYOUT_DEFAULT, "binary": pb.LAYOUT_BINARY, "wide": pb.LAYOUT_WIDE}
+_PRECISIONS = {"default": pb.PRECISION_DEFAULT, "fast": pb.PRECISION_FAST, "robust": pb.PRECISION_ROBUST}
 _SCENE_FILES = (".gltf", ".glb", ".obj")
 _MAX_MESSAGE = 64 << 20
 
@@ -186,16 +187,21 @@ class Client:
 
     # --- queries ---------------------------------------------------------------------------
 
-    def _occluded_request(self, scene, data, tree, kernel, layout, want_steps, batch=0):
+    def _occluded_request(self, scene, data, tree, kernel, layout, want_steps, batch=0, precision="default"):
+        if precision not in _PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(_PRECISIONS)}, not {precision!r}")
         return pb.OccludedRequest(scene_id=scene, rays=data, tree=_TREES[tree], kernel=_KERNELS[kernel],
-                                  layout=_LAYOUTS[layout], want_steps=want_steps, batch=batch)
+                                  layout=_LAYOUTS[layout], want_steps=want_steps, batch=batch,
+                                  precision=_PRECISIONS[precision])
 
     def occluded(self, scene: str, rays, tree: str = "auto", kernel: str = "front-to-back", layout: str = "default",
-                 want_steps: bool = False):
+                 want_steps: bool = False, precision: str = "default"):
         """One batch: a bool array, True where the ray is occluded. With want_steps, also the
-        per-ray traversal steps (uint32) of the binary counted traversal: (occluded, steps)."""
+        per-ray traversal steps (uint32) of the binary counted traversal: (occluded, steps).
+        precision: "fast" (Moller-Trumbore), "robust" (watertight) or the server's default."""
         data = _rays_bytes(rays)
-        r = _call(self._stub.Occluded, self._occluded_request(scene, data, tree, kernel, layout, want_steps), **self._kw())
+        r = _call(self._stub.Occluded, self._occluded_request(scene, data, tree, kernel, layout, want_steps, precision=precision),
+                  **self._kw())
         occ = np.unpackbits(np.frombuffer(r.occluded, dtype=np.uint8), bitorder="little")[: r.ray_count].astype(bool)
         if want_steps:
             return occ, np.array(r.steps, dtype=np.uint32)

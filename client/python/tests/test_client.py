@@ -83,6 +83,18 @@ def test_occluded_batch_stream_and_trees_agree(server):
         assert steps.dtype == np.uint32 and steps.shape == (len(rays),) and steps.min() >= 1
 
 
+def test_precision_robust_and_fast(server):
+    with srdh.Client(server) as c:
+        sid = c.upload(ROOM)
+        rays = view_rays()
+        fast = c.occluded(sid, rays, tree="sah", precision="fast")
+        robust = c.occluded(sid, rays, tree="sah", precision="robust")
+        # The room's view rays are not aimed at edges: the two tests agree on nearly all.
+        assert np.mean(fast == robust) > 0.99
+        with pytest.raises(ValueError, match="precision"):
+            c.occluded(sid, rays, precision="exact")
+
+
 def test_intersect_returns_arrays(server):
     with srdh.Client(server) as c:
         sid = c.upload(ROOM)

@@ -222,11 +222,56 @@ inline bool LeafOccludes(const TrianglePack* packs, uint32_t ref, const Scene& s
   return false;
 }
 
-/// The same at Precision::kRobust: the watertight test on the scene's vertices, out of line.
-inline bool LeafOccludesRobust(const TrianglePack* packs, uint32_t ref, const Scene& scene, const WatertightRay& w) {
+/// Lanes that may hit under the watertight test: Moller-Trumbore with a margin of 1e-3 on the
+/// barycentrics and on t, and every lane whose determinant is small against its edges and
+/// the direction (near edge-on, where Moller-Trumbore's barycentrics mean nothing). Most tests
+/// miss by far more; only the lanes left are decided by the exact test.
+inline uint32_t CandidateMask(const TrianglePack& p, const RayS& r, float t_max) {
+  const __m128 dx = _mm_set1_ps(r.dir[0]), dy = _mm_set1_ps(r.dir[1]), dz = _mm_set1_ps(r.dir[2]);
+  const __m128 e1x = _mm_load_ps(p.e1[0]), e1y = _mm_load_ps(p.e1[1]), e1z = _mm_load_ps(p.e1[2]);
+  const __m128 e2x = _mm_load_ps(p.e2[0]), e2y = _mm_load_ps(p.e2[1]), e2z = _mm_load_ps(p.e2[2]);
+  __m128 px = _mm_sub_ps(_mm_mul_ps(dy, e2z), _mm_mul_ps(dz, e2y));
+  __m128 py = _mm_sub_ps(_mm_mul_ps(dz, e2x), _mm_mul_ps(dx, e2z));
+  __m128 pz = _mm_sub_ps(_mm_mul_ps(dx, e2y), _mm_mul_ps(dy, e2x));
+  __m128 det = _mm_add_ps(_mm_add_ps(_mm_mul_ps(e1x, px), _mm_mul_ps(e1y, py)), _mm_mul_ps(e1z, pz));
+  const __m128 abs_mask = _mm_castsi128_ps(_mm_set1_epi32(0x7fffffff));
+  // |det| against |e1| |e2| |dir| (squared): below 1e-4 of it, the lane goes to the exact test.
+  __m128 e1n = _mm_add_ps(_mm_add_ps(_mm_mul_ps(e1x, e1x), _mm_mul_ps(e1y, e1y)), _mm_mul_ps(e1z, e1z));
+  __m128 e2n = _mm_add_ps(_mm_add_ps(_mm_mul_ps(e2x, e2x), _mm_mul_ps(e2y, e2y)), _mm_mul_ps(e2z, e2z));
+  __m128 dn = _mm_set1_ps(r.dir[0] * r.dir[0] + r.dir[1] * r.dir[1] + r.dir[2] * r.dir[2]);
+  __m128 scale = _mm_mul_ps(_mm_mul_ps(e1n, e2n), dn);
+  __m128 small = _mm_cmple_ps(_mm_mul_ps(det, det), _mm_mul_ps(scale, _mm_set1_ps(1e-8f)));
+  // Non-finite products (huge coordinates) go to the exact test too.
+  small = _mm_or_ps(small, _mm_cmpunord_ps(scale, scale));
+  small = _mm_or_ps(small, _mm_cmpeq_ps(_mm_and_ps(scale, abs_mask), _mm_set1_ps(__builtin_inff())));
+  const __m128 inv_det = _mm_div_ps(_mm_set1_ps(1.0f), det);
+  __m128 tx = _mm_sub_ps(_mm_set1_ps(r.org[0]), _mm_load_ps(p.v0[0]));
+  __m128 ty = _mm_sub_ps(_mm_set1_ps(r.org[1]), _mm_load_ps(p.v0[1]));
+  __m128 tz = _mm_sub_ps(_mm_set1_ps(r.org[2]), _mm_load_ps(p.v0[2]));
+  __m128 bu = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(tx, px), _mm_mul_ps(ty, py)), _mm_mul_ps(tz, pz)), inv_det);
+  __m128 qx = _mm_sub_ps(_mm_mul_ps(ty, e1z), _mm_mul_ps(tz, e1y));
+  __m128 qy = _mm_sub_ps(_mm_mul_ps(tz, e1x), _mm_mul_ps(tx, e1z));
+  __m128 qz = _mm_sub_ps(_mm_mul_ps(tx, e1y), _mm_mul_ps(ty, e1x));
+  __m128 bv = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, qx), _mm_mul_ps(dy, qy)), _mm_mul_ps(dz, qz)), inv_det);
+  __m128 th = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(e2x, qx), _mm_mul_ps(e2y, qy)), _mm_mul_ps(e2z, qz)), inv_det);
+  const __m128 lo = _mm_set1_ps(-1e-3f), hi = _mm_set1_ps(1.0f + 1e-3f);
+  __m128 ok = _mm_and_ps(_mm_cmpge_ps(bu, lo), _mm_cmpge_ps(bv, lo));
+  ok = _mm_and_ps(ok, _mm_cmple_ps(_mm_add_ps(bu, bv), hi));
+  __m128 slack = _mm_mul_ps(_mm_and_ps(th, abs_mask), _mm_set1_ps(1e-3f));
+  ok = _mm_and_ps(ok, _mm_cmpge_ps(_mm_add_ps(th, slack), _mm_set1_ps(r.tmin)));
+  ok = _mm_and_ps(ok, _mm_cmple_ps(_mm_sub_ps(th, slack), _mm_set1_ps(t_max)));
+  return static_cast<uint32_t>(_mm_movemask_ps(_mm_or_ps(ok, small)));
+}
+
+/// The same at Precision::kRobust: the candidates' watertight test on the scene's vertices,
+/// out of line, in lane order.
+inline bool LeafOccludesRobust(const TrianglePack* packs, uint32_t ref, const Scene& scene, const RayS& r, const WatertightRay& w) {
   const TrianglePack* p = packs + LeafFirst(ref);
-  for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k)
-    for (int lane = 0; lane < 4; ++lane) {
+  for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k) {
+    uint32_t m = CandidateMask(p[k], r, w.tmax);
+    while (m) {
+      int lane = __builtin_ctz(m);
+      m &= m - 1;
       uint32_t id = p[k].id[lane];
       if (id == kWideEmpty) continue;
       uint32_t tri = id & ~LeafTriangle::kAlphaBit;
@@ -234,6 +279,7 @@ inline bool LeafOccludesRobust(const TrianglePack* packs, uint32_t ref, const Sc
       if (WatertightHit(scene, tri, w, w.tmax, &t, &u, &v) && (!(id & LeafTriangle::kAlphaBit) || scene.AlphaPasses(tri, u, v)))
         return true;
     }
+  }
   return false;
 }
 
@@ -285,7 +331,7 @@ inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit&
   if (s.ref & kWideLeafBit) {
     visit.Leaf(t.packs, s.ref);
     if constexpr (kRobust) {
-      if (LeafOccludesRobust(t.packs, s.ref, scene, *w)) return kHit;
+      if (LeafOccludesRobust(t.packs, s.ref, scene, s.r, *w)) return kHit;
     } else {
       if (LeafOccludes(t.packs, s.ref, scene, s.r)) return kHit;
     }

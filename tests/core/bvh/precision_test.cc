@@ -16,6 +16,7 @@
 #include "core/scene/loaders.h"
 #include "core/simd/simd.h"
 #include "core/trace.h"
+#include "ref_fixture.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -142,7 +143,7 @@ size_t Leaks(const std::vector<uint8_t>& occ) {
   return n;
 }
 
-TEST(PrecisionTest, RobustLetsNoRayOutOfAClosedMeshOnAnyLayoutFastLeaksNoMoreThanEmbree) {
+TEST(PrecisionTest, RobustLetsNoRayOutOfAClosedMeshOnAnyLayout) {
   struct Placement { double scale, offset; };
   std::vector<Placement> placements;
   for (double scale : {1e-6, 1e-3, 1.0, 1e3, 1e6})
@@ -183,6 +184,74 @@ TEST(PrecisionTest, RobustLetsNoRayOutOfAClosedMeshOnAnyLayoutFastLeaksNoMoreTha
   std::printf("per million rays: FAST %.0f, ROBUST 0, Embree fast %.0f, Embree robust %.0f (%zu rays)\n", 1e6 * fast_leaks / total,
               1e6 * embree_fast_leaks / total, 1e6 * embree_robust_leaks / total, total);
 }
+
+/// Three bedroom shadow rays (32-byte records, hex, as in a .rays file) that issue 11 reported
+/// as called free by our traversal while Embree in both modes calls them occluded. On this code
+/// every tree, order, layout, SIMD path and precision calls them occluded; ray 2's nearest hit
+/// lies 7e-6 (barycentric) from an edge, where FAST misses that triangle and finds its neighbour.
+TEST(PrecisionTest, BedroomRaysOnceReportedFreeAreOccludedEverywhere) {
+  SRDH_NEED_SHARED_SCENES();
+  const char* hex[] = {"0aff07c038549a3f5d13163f00000000e8d7623f3b9d443e48fbd7be7b988c40",
+                       "d5082a3e4a0cea3e47cadc3e00000000d7dbe03e186a143ff7b12fbf84611e40",
+                       "087be7bf7d44d63d0677913f00000000c4fc3c3f5ab2a83ea6ae16bffbab8240"};
+  std::vector<Ray> rays;
+  for (const char* h : hex) {
+    uint8_t b[32];
+    for (int i = 0; i < 32; ++i) b[i] = static_cast<uint8_t>(std::stoi(std::string(h + 2 * i, 2), nullptr, 16));
+    Ray r;
+    std::memcpy(&r, b, sizeof r);
+    rays.push_back(r);
+  }
+  Scene scene = *LoadScene(srdh::testing::SharedScenes() + "/bedroom");
+  Bvh bvh = *BuildSahBvh(scene);
+  auto embree = *EmbreeScene::Create(scene, {.robust = false});
+  std::vector<uint8_t> occ(rays.size());
+  embree->Occluded(rays, EmbreeVariant::kOccluded1, occ.data());
+  EXPECT_EQ(Leaks(occ), 0u) << "Embree's fast mode";
+  for (Precision precision : {Precision::kFast, Precision::kRobust})
+    for (Kernel k : {Kernel::kLeftFirst, Kernel::kRightFirst, Kernel::kFrontToBack, Kernel::kBackToFront, Kernel::kRandom}) {
+      TraceOccluded(bvh, scene, rays, {.kernel = k, .precision = precision}, occ.data());
+      EXPECT_EQ(Leaks(occ), 0u) << KernelName(k) << " binary, precision " << static_cast<int>(precision);
+      if (k == Kernel::kRandom) continue;
+      Wide4Bvh w4 = *CollapseBvh<4>(bvh, k);
+      Wide8Bvh w8 = *CollapseBvh<8>(bvh, k);
+      for (SimdPath path : SupportedSimdPaths()) {
+        TraceOccluded(w4, scene, rays, {.simd = path, .precision = precision}, occ.data());
+        EXPECT_EQ(Leaks(occ), 0u) << KernelName(k) << " wide4 " << SimdPathName(path);
+        TraceOccluded(w8, scene, rays, {.simd = path, .precision = precision}, occ.data());
+        EXPECT_EQ(Leaks(occ), 0u) << KernelName(k) << " wide8 " << SimdPathName(path);
+      }
+    }
+}
+
+/// ROBUST agrees with the reference answers wherever a ray is not ambiguous, and the wide
+/// layouts give exactly the binary tree's ROBUST answers.
+class PrecisionSceneTest : public ::testing::TestWithParam<std::string> {};
+
+TEST_P(PrecisionSceneTest, RobustMatchesTheReferenceAndEveryLayoutAgrees) {
+  SRDH_NEED_SCENE(GetParam());
+  const srdh::testing::RefFixture& f = srdh::testing::LoadRefFixture(GetParam());
+  Scene scene = *LoadScene(f.dir);
+  Bvh bvh = *BuildSahBvh(scene);
+  std::vector<uint8_t> binary(f.rays.size()), wide(f.rays.size());
+  TraceOccluded(bvh, scene, f.rays, {.precision = Precision::kRobust}, binary.data());
+  EXPECT_EQ(f.WrongAnswers(binary), 0u);
+  Wide8Bvh w8 = *CollapseBvh<8>(bvh, Kernel::kFrontToBack);
+  Wide4Bvh w4 = *CollapseBvh<4>(bvh, Kernel::kFrontToBack);
+  for (SimdPath path : SupportedSimdPaths()) {
+    TraceOccluded(w8, scene, f.rays, {.simd = path, .precision = Precision::kRobust}, wide.data());
+    EXPECT_EQ(wide, binary) << "wide8 " << SimdPathName(path);
+    TraceOccluded(w4, scene, f.rays, {.simd = path, .precision = Precision::kRobust}, wide.data());
+    EXPECT_EQ(wide, binary) << "wide4 " << SimdPathName(path);
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P(AllScenes, PrecisionSceneTest, ::testing::ValuesIn(srdh::testing::AllSceneNames()), [](const auto& info) {
+  std::string n = info.param;
+  for (char& ch : n)
+    if (ch == '-') ch = '_';
+  return n;
+});
 
 }  // namespace
 }  // namespace srdh
