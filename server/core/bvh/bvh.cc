@@ -28,8 +28,8 @@ LeafTriangle MakeLeafTriangle(const Scene& scene, uint32_t triangle) {
   Vec3 v0 = scene.Vertex(triangle, 0);
   LeafTriangle t;
   t.v0 = v0;
-  t.e1 = scene.Vertex(triangle, 1) - v0;
-  t.e2 = scene.Vertex(triangle, 2) - v0;
+  t.v1 = scene.Vertex(triangle, 1);
+  t.v2 = scene.Vertex(triangle, 2);
   t.id = triangle | (scene.IsAlphaTested(triangle) ? LeafTriangle::kAlphaBit : 0u);
   return t;
 }

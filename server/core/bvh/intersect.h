@@ -78,17 +78,18 @@ inline bool IntersectBox(const Bounds3& box, const RayPrecomp& r) { return Inter
 /// corners 1 and 2.
 inline bool IntersectTriangle(const LeafTriangle& tri, const RayPrecomp& r, float t_max,
                               float* t, float* u, float* v) {
-  Vec3 pvec = Cross(r.dir, tri.e2);
-  float det = Dot(tri.e1, pvec);
+  const Vec3 e1 = tri.v1 - tri.v0, e2 = tri.v2 - tri.v0;
+  Vec3 pvec = Cross(r.dir, e2);
+  float det = Dot(e1, pvec);
   if (det == 0.0f || !std::isfinite(det)) return false;
   float inv_det = 1.0f / det;
   Vec3 tvec = r.org - tri.v0;
   float bu = Dot(tvec, pvec) * inv_det;
   if (!(bu >= 0.0f && bu <= 1.0f)) return false;
-  Vec3 qvec = Cross(tvec, tri.e1);
+  Vec3 qvec = Cross(tvec, e1);
   float bv = Dot(r.dir, qvec) * inv_det;
   if (!(bv >= 0.0f && bu + bv <= 1.0f)) return false;
-  float th = Dot(tri.e2, qvec) * inv_det;
+  float th = Dot(e2, qvec) * inv_det;
   if (!(th >= r.tmin && th <= t_max)) return false;
   *t = th;
   *u = bu;

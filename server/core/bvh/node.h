@@ -48,12 +48,14 @@ struct alignas(32) Node {
 };
 static_assert(sizeof(Node) == 32, "a node is 32 bytes");
 
-/// A triangle as the traversal reads it, in leaf order: one corner and two edges
-/// (Moller-Trumbore's precomputation), and the scene's triangle id.
+/// A triangle as the traversal reads it, in leaf order: its three corners exactly as the
+/// scene has them (Moller-Trumbore forms its edges v1 - v0 and v2 - v0 when it tests; the
+/// watertight test needs the vertices themselves, the same floats in every triangle that
+/// shares them), and the scene's triangle id.
 struct LeafTriangle {
   Vec3 v0;       ///< 12 bytes
-  Vec3 e1;       ///< 12 bytes: v1 - v0
-  Vec3 e2;       ///< 12 bytes: v2 - v0
+  Vec3 v1;       ///< 12 bytes
+  Vec3 v2;       ///< 12 bytes
   uint32_t id;   ///< 4 bytes: scene triangle index, kAlphaBit set if alpha-tested
   static constexpr uint32_t kAlphaBit = 0x80000000u;
   uint32_t SceneId() const { return id & ~kAlphaBit; }

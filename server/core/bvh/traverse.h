@@ -97,7 +97,7 @@ struct AnyHitLeaf {
 };
 
 /// Leaf action of the any-hit traversal at Precision::kRobust: the watertight test on the
-/// scene's vertices (the leaf's stored edges are rounded; shared edges must be exact).
+/// leaf's vertices (the scene's own floats, shared exactly by neighbouring triangles).
 struct AnyHitLeafRobust {
   const Bvh& bvh;
   const Scene& scene;
@@ -108,10 +108,9 @@ struct AnyHitLeafRobust {
     const LeafTriangle* tri = bvh.triangles.data() + node.offset;
     for (uint32_t i = 0; i < node.count; ++i) {
       visit.Triangle();
-      uint32_t id = tri[i].SceneId();
       float t, u, v;
-      if (IntersectTriangleWatertight(w, scene.Vertex(id, 0), scene.Vertex(id, 1), scene.Vertex(id, 2), w.tmax, &t, &u, &v) &&
-          (!tri[i].AlphaTested() || scene.AlphaPasses(id, u, v)))
+      if (IntersectTriangleWatertight(w, tri[i].v0, tri[i].v1, tri[i].v2, w.tmax, &t, &u, &v) &&
+          (!tri[i].AlphaTested() || scene.AlphaPasses(tri[i].SceneId(), u, v)))
         return true;
     }
     return false;

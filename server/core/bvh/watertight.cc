@@ -9,9 +9,10 @@ namespace srdh {
 
 WatertightRay MakeWatertightRay(const Ray& ray) { return WatertightRay(ray); }
 
-bool WatertightHit(const Scene& scene, uint32_t triangle, const WatertightRay& ray, float t_max, float* t, float* u, float* v) {
-  return IntersectTriangleWatertight(ray, scene.Vertex(triangle, 0), scene.Vertex(triangle, 1), scene.Vertex(triangle, 2), t_max,
-                                     t, u, v);
+bool WatertightHit(const WatertightRay& ray, const TrianglePack& p, int lane, float t_max, float* t, float* u, float* v) {
+  const Vec3 a{p.v0[0][lane], p.v0[1][lane], p.v0[2][lane]}, b{p.v1[0][lane], p.v1[1][lane], p.v1[2][lane]},
+      c{p.v2[0][lane], p.v2[1][lane], p.v2[2][lane]};
+  return IntersectTriangleWatertight(ray, a, b, c, t_max, t, u, v);
 }
 
 }  // namespace srdh

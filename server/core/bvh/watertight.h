@@ -5,13 +5,13 @@
 #include <cstdint>
 
 #include "core/bvh/intersect.h"  // WatertightRay: plain data here; its inline functions are not called
-#include "core/scene/scene.h"
+#include "core/bvh/wide.h"
 
 namespace srdh {
 
 WatertightRay MakeWatertightRay(const Ray& ray);
 
-/// IntersectTriangleWatertight on the scene's triangle `triangle`.
-bool WatertightHit(const Scene& scene, uint32_t triangle, const WatertightRay& ray, float t_max, float* t, float* u, float* v);
+/// IntersectTriangleWatertight on lane `lane` of a wide leaf's pack.
+bool WatertightHit(const WatertightRay& ray, const TrianglePack& pack, int lane, float t_max, float* t, float* u, float* v);
 
 }  // namespace srdh

@@ -56,12 +56,13 @@ struct alignas(64) WideNode {
 static_assert(sizeof(WideNode<4>) == 128);
 static_assert(sizeof(WideNode<8>) == 256);
 
-/// Four triangles, SoA, in Moller-Trumbore form (corner, two edges), as the binary tree's
-/// LeafTriangle. Unused lanes are degenerate (zero edges): no ray hits them.
+/// Four triangles, SoA, their corners as the binary tree's LeafTriangle holds them (the
+/// kernels form the edges as it does). Unused lanes are degenerate (all corners 0): no ray
+/// hits them.
 struct alignas(16) TrianglePack {
   float v0[3][4];
-  float e1[3][4];
-  float e2[3][4];
+  float v1[3][4];
+  float v2[3][4];
   uint32_t id[4];  ///< LeafTriangle::id (alpha bit included); kWideEmpty when unused
 };
 static_assert(sizeof(TrianglePack) == 160);

@@ -145,8 +145,8 @@ class Collapser {
         const LeafTriangle& t = bvh_.triangles[leaf.offset + i];
         for (int a = 0; a < 3; ++a) {
           pack.v0[a][lane] = t.v0[a];
-          pack.e1[a][lane] = t.e1[a];
-          pack.e2[a][lane] = t.e2[a];
+          pack.v1[a][lane] = t.v1[a];
+          pack.v2[a][lane] = t.v2[a];
         }
         pack.id[lane] = t.id;
       }
