@@ -45,14 +45,14 @@ TraversalCounters TraceRange(const Bvh& bvh, const Scene& scene, std::span<const
 template <class Body>
 TraversalCounters ParallelChunks(size_t n, int threads, Body body) {
   if (threads == 1 || n <= kChunk) {
-    EnableFlushToZero();
+    FlushToZeroScope flush_to_zero;
     return body(size_t{0}, n);
   }
   std::atomic<uint64_t> steps{0}, leaves{0}, tests{0};
   tbb::task_arena arena(threads > 0 ? threads : tbb::task_arena::automatic);
   arena.execute([&] {
     tbb::parallel_for(tbb::blocked_range<size_t>(0, n, kChunk), [&](const tbb::blocked_range<size_t>& r) {
-      EnableFlushToZero();
+      FlushToZeroScope flush_to_zero;
       TraversalCounters c = body(r.begin(), r.end());
       steps += c.traversal_steps;
       leaves += c.leaves_visited;

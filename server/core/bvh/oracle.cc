@@ -49,7 +49,7 @@ uint64_t OracleSteps(const Bvh& bvh, const Scene& scene, std::span<const Ray> ra
     return tbb::parallel_reduce(
         tbb::blocked_range<size_t>(0, rays.size(), 1024), uint64_t{0},
         [&](const tbb::blocked_range<size_t>& range, uint64_t sum) {
-          EnableFlushToZero();
+          FlushToZeroScope flush_to_zero;
           for (size_t i = range.begin(); i < range.end(); ++i) sum += OracleSteps(bvh, scene, rays[i]);
           return sum;
         },

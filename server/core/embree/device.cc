@@ -45,9 +45,11 @@ absl::Status TakeEmbreeError(const char* what) {
   return s;
 }
 
-void EnableFlushToZero() {
+FlushToZeroScope::FlushToZeroScope() : saved_(_mm_getcsr()) {
   _MM_SET_FLUSH_ZERO_MODE(_MM_FLUSH_ZERO_ON);
   _MM_SET_DENORMALS_ZERO_MODE(_MM_DENORMALS_ZERO_ON);
 }
+
+FlushToZeroScope::~FlushToZeroScope() { _mm_setcsr(saved_); }
 
 }  // namespace srdh

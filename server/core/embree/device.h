@@ -20,6 +20,18 @@ absl::Status TakeEmbreeError(const char* what);
 
 /// Flush-to-zero and denormals-are-zero on the calling thread (STACK.md trap 9). Call
 /// where a thread starts tracing; cheap enough to call once per batch.
-void EnableFlushToZero();
+/// Flush-to-zero and denormals-are-zero on this thread (what Embree asks for around its
+/// traversal) for the scope's lifetime; the thread's previous MXCSR is restored after it, so
+/// work that follows on the same thread (a gRPC handler parsing a scene) sees denormals.
+class FlushToZeroScope {
+ public:
+  FlushToZeroScope();
+  ~FlushToZeroScope();
+  FlushToZeroScope(const FlushToZeroScope&) = delete;
+  FlushToZeroScope& operator=(const FlushToZeroScope&) = delete;
+
+ private:
+  unsigned int saved_;
+};
 
 }  // namespace srdh

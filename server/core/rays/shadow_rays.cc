@@ -114,7 +114,7 @@ absl::StatusOr<ShadowRaySet> GenerateShadowRays(const Scene& scene, const Bvh& b
   tbb::task_arena arena(options.threads > 0 ? options.threads : tbb::task_arena::automatic);
   arena.execute([&] {
     tbb::parallel_for(tbb::blocked_range<int>(0, res), [&](const tbb::blocked_range<int>& rows) {
-      EnableFlushToZero();
+      FlushToZeroScope flush_to_zero;
       TraversalCounters counters;
       for (int y = rows.begin(); y < rows.end(); ++y) {
         for (int x = 0; x < res; ++x) {

@@ -25,7 +25,7 @@ absl::StatusOr<RayHits> Collect(std::span<const Ray> rays, const AllHitsOptions&
   tbb::task_arena arena(o.threads > 0 ? o.threads : tbb::task_arena::automatic);
   arena.execute([&] {
     tbb::parallel_for(size_t{0}, chunks, [&](size_t c) {
-      EnableFlushToZero();
+      FlushToZeroScope flush_to_zero;
       std::vector<uint32_t>& out = chunk_hits[c];
       std::vector<uint32_t> one;
       for (size_t i = c * kChunk; i < std::min(rays.size(), (c + 1) * kChunk) && !over; ++i) {

@@ -2,6 +2,8 @@
 // offsets up to 1e7; FAST (Moller-Trumbore) against ROBUST (watertight) on every layout and
 // SIMD path, and Embree in both its modes. Plus rays that once leaked.
 #include <gtest/gtest.h>
+#include <pmmintrin.h>
+#include <xmmintrin.h>
 
 #include <cmath>
 #include <cstdio>
@@ -67,6 +69,22 @@ TEST(PrecisionTest, RobustLetsNoRayOutOfAClosedMeshOnAnyLayout) {
   }
   std::printf("per million rays: FAST %.0f, ROBUST 0, Embree fast %.0f, Embree robust %.0f (%zu rays)\n", 1e6 * fast_leaks / total,
               1e6 * embree_fast_leaks / total, 1e6 * embree_robust_leaks / total, total);
+}
+
+TEST(PrecisionTest, FlushToZeroIsRestoredAfterTracing) {
+  Scene scene = *LoadScene(srdh::testing::BundledScenes() + "/room");
+  Bvh bvh = *BuildSahBvh(scene);
+  Wide8Bvh w8 = *CollapseBvh<8>(bvh, Kernel::kFrontToBack);
+  std::vector<Ray> rays(2000, Ray{{0.5f, 0.5f, 0.5f}, 0, {0.3f, 1, 0.2f}, 100});
+  std::vector<uint8_t> occ(rays.size());
+  const unsigned int before = _mm_getcsr();
+  ASSERT_EQ(before & (_MM_FLUSH_ZERO_MASK | _MM_DENORMALS_ZERO_MASK), 0u) << "a test thread starts with denormals on";
+  TraceOccluded(bvh, scene, rays, {.threads = 1}, occ.data());
+  EXPECT_EQ(_mm_getcsr(), before) << "binary, on the calling thread";
+  TraceOccluded(w8, scene, rays, {.threads = 1, .precision = Precision::kRobust}, occ.data());
+  EXPECT_EQ(_mm_getcsr(), before) << "wide, on the calling thread";
+  volatile float tiny = 1e-39f;  // a denormal: still one after tracing
+  EXPECT_GT(tiny * 1.0f, 0.0f);
 }
 
 /// Three bedroom shadow rays (32-byte records, hex, as in a .rays file) that issue 11 reported
