@@ -69,7 +69,7 @@ int main(int argc, char** argv) {
   std::string precision = "fast";
   app.add_option("--precision", precision,
                  "triangle test of queries that do not say: fast (Moller-Trumbore) or robust (watertight: no ray passes "
-                 "between triangles sharing an edge; 0.91-1.05x fast's speed)")
+                 "between triangles sharing an edge; 0.89-1.05x fast's speed)")
       ->check(CLI::IsMember({"fast", "robust"}))->capture_default_str();
   app.add_option("--rebuild-drift", service_options.rebuild_drift,
                  "with --auto-rebuild: also rebuild when the step reduction of the SRDH tree over the SAH tree, measured on "

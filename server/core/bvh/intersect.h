@@ -73,8 +73,13 @@ inline bool IntersectBox(const float* box, const RayPrecomp& r) {
 }
 inline bool IntersectBox(const Bounds3& box, const RayPrecomp& r) { return IntersectBox(&box.min.x, r); }
 
+/// The margin of FAST's edge tests, in barycentrics: a ray that rounding puts just outside a
+/// triangle's edge still hits it, so that a ray through an edge shared by two triangles is not
+/// lost to both (it may hit both, which any-hit does not mind). 2^-20, about 64 float ulps of 1.
+inline constexpr float kEdgeMargin = 0x1p-20f;
+
 /// Moller-Trumbore ("Fast, Minimum Storage Ray/Triangle Intersection", 1997), two-sided,
-/// edges inclusive. A hit needs t in [tmin, t_max]; writes t and barycentrics (u, v) of
+/// edges inclusive, widened by kEdgeMargin. A hit needs t in [tmin, t_max]; writes t and barycentrics (u, v) of
 /// corners 1 and 2.
 inline bool IntersectTriangle(const LeafTriangle& tri, const RayPrecomp& r, float t_max,
                               float* t, float* u, float* v) {
@@ -85,10 +90,10 @@ inline bool IntersectTriangle(const LeafTriangle& tri, const RayPrecomp& r, floa
   float inv_det = 1.0f / det;
   Vec3 tvec = r.org - tri.v0;
   float bu = Dot(tvec, pvec) * inv_det;
-  if (!(bu >= 0.0f && bu <= 1.0f)) return false;
+  if (!(bu >= -kEdgeMargin && bu <= 1.0f + kEdgeMargin)) return false;
   Vec3 qvec = Cross(tvec, e1);
   float bv = Dot(r.dir, qvec) * inv_det;
-  if (!(bv >= 0.0f && bu + bv <= 1.0f)) return false;
+  if (!(bv >= -kEdgeMargin && bu + bv <= 1.0f + kEdgeMargin)) return false;
   float th = Dot(e2, qvec) * inv_det;
   if (!(th >= r.tmin && th <= t_max)) return false;
   *t = th;

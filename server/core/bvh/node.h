@@ -18,9 +18,8 @@ enum class Kernel : uint8_t {
   kStored = 5,       ///< each node's own `order` field (traversal only)
 };
 
-/// How exactly a ray/triangle hit is decided. FAST: Moller-Trumbore on the leaf's stored
-/// corner and edges (edges inclusive; two triangles sharing an edge can both miss a ray
-/// through it). ROBUST: the watertight test (Woop, Benthin, Wald 2013) on the scene's own
+/// How exactly a ray/triangle hit is decided. FAST: Moller-Trumbore, edges widened by
+/// kEdgeMargin (two triangles sharing an edge can still both miss a ray through it, rarely). ROBUST: the watertight test (Woop, Benthin, Wald 2013) on the scene's own
 /// vertices, with the double-precision fallback. Box tests are conservative in both.
 enum class Precision : uint8_t { kFast = 0, kRobust = 1 };
 

@@ -187,14 +187,15 @@ inline uint32_t TriangleMask(const TrianglePack& p, const RayS& r, float t_max, 
   __m128 ty = _mm_sub_ps(_mm_set1_ps(r.org[1]), v0y);
   __m128 tz = _mm_sub_ps(_mm_set1_ps(r.org[2]), v0z);
   __m128 bu = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(tx, px), _mm_mul_ps(ty, py)), _mm_mul_ps(tz, pz)), inv_det);
-  ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(bu, zero), _mm_cmple_ps(bu, one)));
+  const __m128 lo = _mm_set1_ps(-kEdgeMargin), hi = _mm_set1_ps(1.0f + kEdgeMargin);
+  ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(bu, lo), _mm_cmple_ps(bu, hi)));
   if (_mm_movemask_ps(ok) == 0) return 0;
   // qvec = tvec x e1
   __m128 qx = _mm_sub_ps(_mm_mul_ps(ty, e1z), _mm_mul_ps(tz, e1y));
   __m128 qy = _mm_sub_ps(_mm_mul_ps(tz, e1x), _mm_mul_ps(tx, e1z));
   __m128 qz = _mm_sub_ps(_mm_mul_ps(tx, e1y), _mm_mul_ps(ty, e1x));
   __m128 bv = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(dx, qx), _mm_mul_ps(dy, qy)), _mm_mul_ps(dz, qz)), inv_det);
-  ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(bv, zero), _mm_cmple_ps(_mm_add_ps(bu, bv), one)));
+  ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(bv, lo), _mm_cmple_ps(_mm_add_ps(bu, bv), hi)));
   __m128 th = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(e2x, qx), _mm_mul_ps(e2y, qy)), _mm_mul_ps(e2z, qz)), inv_det);
   ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(th, _mm_set1_ps(r.tmin)), _mm_cmple_ps(th, _mm_set1_ps(t_max))));
   uint32_t mask = static_cast<uint32_t>(_mm_movemask_ps(ok));

@@ -64,11 +64,13 @@ TEST(PrecisionTest, RobustLetsNoRayOutOfAClosedMeshOnAnyLayout) {
       size_t er = Leaks(occ);
       std::printf("%-40s %6zu rays: leaks FAST %4zu, ROBUST 0, Embree fast %4zu, Embree robust %zu\n", where.c_str(), rays.size(),
                   fast, ef, er);
+      EXPECT_LE(fast, ef) << where << ": FAST lets out no more than Embree's fast mode";
       total += rays.size(), fast_leaks += fast, embree_fast_leaks += ef, embree_robust_leaks += er;
     }
   }
   std::printf("per million rays: FAST %.0f, ROBUST 0, Embree fast %.0f, Embree robust %.0f (%zu rays)\n", 1e6 * fast_leaks / total,
               1e6 * embree_fast_leaks / total, 1e6 * embree_robust_leaks / total, total);
+  EXPECT_LT(1e6 * fast_leaks / total, 1000.0) << "FAST's edge margin closes nearly every gap (249 per million when measured)";
 }
 
 TEST(PrecisionTest, FlushToZeroIsRestoredAfterTracing) {
