@@ -25,6 +25,7 @@
 #include "core/rays/view.h"
 #include "core/scene/loaders.h"
 #include "server_process.h"
+#include "closed_meshes.h"
 #include "ref_fixture.h"
 #include "test_env.h"
 
@@ -750,41 +751,21 @@ TEST(ServerTest, DriftOnLiveTrafficStartsARebuildAndStepsThenFall) {
 }
 
 TEST(ServerTest, RobustPrecisionLetsNoRayOutOfAClosedMesh) {
-  // A cube whose faces are 6x6 grids of quads (two triangles each, vertices shared), written
-  // as OBJ; rays from its centre aimed exactly at every vertex and edge midpoint.
+  // The leak test's tiled cube (tests/closed_meshes.h), 6x6 quads per face, written as OBJ;
+  // rays from its centre aimed exactly at every vertex and edge midpoint.
   TempDir dir;
-  std::map<std::tuple<int, int, int>, int> vid;
-  std::vector<Vec3> verts;
+  Scene cube = srdh::testing::Place(srdh::testing::TiledCube(6), 1, 0);
   std::string obj;
-  const int n = 6;
-  auto vertex = [&](int x, int y, int z) {
-    auto key = std::make_tuple(x, y, z);
-    if (auto it = vid.find(key); it != vid.end()) return it->second;
-    verts.push_back({2.0f * x / n - 1, 2.0f * y / n - 1, 2.0f * z / n - 1});
-    obj += absl::StrFormat("v %.9g %.9g %.9g\n", verts.back().x, verts.back().y, verts.back().z);
-    return vid[key] = static_cast<int>(verts.size());
-  };
-  std::vector<std::array<int, 3>> faces;
-  for (int axis = 0; axis < 3; ++axis)
-    for (int side = 0; side <= n; side += n)
-      for (int i = 0; i < n; ++i)
-        for (int j = 0; j < n; ++j) {
-          auto at = [&](int a, int b) {
-            int c[3];
-            c[axis] = side, c[(axis + 1) % 3] = a, c[(axis + 2) % 3] = b;
-            return vertex(c[0], c[1], c[2]);
-          };
-          faces.push_back({at(i, j), at(i + 1, j), at(i + 1, j + 1)});
-          faces.push_back({at(i, j), at(i + 1, j + 1), at(i, j + 1)});
-        }
-  for (const auto& f : faces) obj += absl::StrFormat("f %d %d %d\n", f[0], f[1], f[2]);
+  for (const Vec3& v : cube.positions) obj += absl::StrFormat("v %.9g %.9g %.9g\n", v.x, v.y, v.z);
+  for (size_t f = 0; f < cube.indices.size(); f += 3)
+    obj += absl::StrFormat("f %d %d %d\n", cube.indices[f] + 1, cube.indices[f + 1] + 1, cube.indices[f + 2] + 1);
   std::filesystem::create_directories(dir / "cube");
   srdh::testing::WriteText(dir / "cube/cube.obj", obj);
   std::vector<Ray> rays;
-  for (const Vec3& v : verts) rays.push_back({{0, 0, 0}, 0, v, 2});
-  for (const auto& f : faces)
+  for (const Vec3& v : cube.positions) rays.push_back({{0, 0, 0}, 0, v, 2});
+  for (size_t f = 0; f < cube.indices.size(); f += 3)
     for (int e = 0; e < 3; ++e) {
-      Vec3 a = verts[f[e] - 1], b = verts[f[(e + 1) % 3] - 1];
+      Vec3 a = cube.positions[cube.indices[f + e]], b = cube.positions[cube.indices[f + (e + 1) % 3]];
       rays.push_back({{0, 0, 0}, 0, 0.5f * (a + b), 2});
     }
   ServerProcess server(dir / "data", {"--precision", "robust", "--auto-rebuild", "false"});

@@ -51,10 +51,6 @@ void StoreOrder(Bvh& bvh, Kernel kernel);
 /// Exact traversal steps of `rays` under the stored orders (Kernel::kStored).
 uint64_t StoredSteps(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, int threads = 0);
 
-}  // namespace srdh
-
-namespace srdh {
-
 struct RotateOptions {
   int max_passes = 4;
   /// Nodes fewer rays reach keep their shape: there the ray set is too thin to tell (a
