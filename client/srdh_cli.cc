@@ -38,6 +38,7 @@ void PrintScene(const v1::SceneInfo& s) {
   std::printf("triangles %llu, version %llu, SRDH %s, ray set %llu, SAH build %.1f ms\n",
               (unsigned long long)s.triangles(), (unsigned long long)s.version(), s.has_srdh() ? "yes" : "no",
               (unsigned long long)s.ray_set_size(), s.sah_build_ms());
+  for (const auto& ch : s.choices()) std::printf("chosen    %s\n", ch.c_str());
   for (const auto& w : s.warnings()) std::printf("warning   %s\n", w.c_str());
 }
 

@@ -5,6 +5,7 @@ target_include_directories(srdh_util PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SO
 
 add_library(srdh_core STATIC
   core/scene/scene.cc
+  core/scene/frame.cc
   core/scene/alpha_texture.cc
   core/scene/load_gltf.cc
   core/scene/load_obj.cc

@@ -2,7 +2,7 @@
 # environment ctest runs in, read when the tests run (not fixed here); without it the tests
 # that need them skip, saying so.
 # Reference rays with known answers, shared by the tests (tests/ref_fixture.h).
-add_library(srdh_test_support STATIC ref_fixture.cc)
+add_library(srdh_test_support STATIC ref_fixture.cc reference_tracer.cc)
 target_include_directories(srdh_test_support PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(srdh_test_support PUBLIC srdh_core GTest::gtest)
 
@@ -23,6 +23,7 @@ srdh_test(intersect_test core/bvh/intersect_test.cc)
 srdh_test(traverse_test core/bvh/traverse_test.cc)
 srdh_test(wide_test core/bvh/wide_test.cc)
 srdh_test(precision_test core/bvh/precision_test.cc)
+srdh_test(reference_test core/bvh/reference_test.cc)
 srdh_test(ray_io_test core/rays/ray_io_test.cc)
 srdh_test(shadow_rays_test core/rays/shadow_rays_test.cc)
 srdh_test(srdh_builder_test core/srdh/srdh_builder_test.cc)

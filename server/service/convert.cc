@@ -63,7 +63,7 @@ void FillSceneInfo(const SceneEntry& e, v1::SceneInfo* out) {
   out->set_scene_id(e.id());
   out->set_name(e.name());
   out->set_triangles(s->scene->TriangleCount());
-  Bounds3 b = s->scene->ComputeBounds();
+  Bounds3 b = s->scene->frame.BoundsToWorld(s->scene->ComputeBounds());
   for (int a = 0; a < 3; ++a) {
     out->mutable_bounds()->add_min(b.min[a]);
     out->mutable_bounds()->add_max(b.max[a]);
@@ -75,6 +75,7 @@ void FillSceneInfo(const SceneEntry& e, v1::SceneInfo* out) {
   out->set_scene_bytes(s->scene->MemoryBytes());
   out->set_tree_bytes(s->sah->MemoryBytes() + (s->srdh ? s->srdh->MemoryBytes() : 0));
   for (const std::string& w : e.warnings) out->add_warnings(w);
+  for (const std::string& c : DescribeSceneChoices(*s->scene)) out->add_choices(c);
 }
 
 }  // namespace srdh::service

@@ -20,6 +20,7 @@
 #include "core/bvh/sah_builder.h"
 #include "core/rays/ray_io.h"
 #include "core/scene/loaders.h"
+#include "core/scene/frame.h"
 #include "core/util/scene_id.h"
 #include "core/util/sha256.h"
 #include "core/util/timer.h"
@@ -496,6 +497,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
                                              : LoadScene(SourceOf((fs::path(dir) / "files").string(), files), main, LoadLimitsNow());
   if (!scene.ok()) return scene.status();
   std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
+  ApplySceneFrame(*scene);  // tiny or huge scenes: scaled by a power of two (core/scene/frame.h)
   auto entry = std::make_shared<SceneEntry>(id, manifest->name, dir);
   entry->files = files;
   entry->main_file = main;
@@ -554,6 +556,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   if (scene->TriangleCount() > limits_.max_triangles)
     return absl::ResourceExhaustedError(absl::StrCat("triangle limit: ", scene->TriangleCount(), " triangles exceeds --max-triangles ", limits_.max_triangles));
   std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
+  ApplySceneFrame(*scene);  // tiny or huge scenes: scaled by a power of two (core/scene/frame.h)
   // The budget is checked before the trees are built, and again with their real size.
   if (uint64_t need = EstimateFirstSnapshotBytes(*scene), in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
     return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs about ", need, " bytes, ", in_use,

@@ -113,6 +113,7 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call
+  if (absl::Status f = snap->scene->frame.ToLocal(*rays); !f.ok()) return f;  // identity for nearly every scene
   if (!(req.sample_fraction() >= 0 && req.sample_fraction() <= 1))  // NaN fails both
     return absl::InvalidArgumentError(absl::StrCat("sample_fraction: ", req.sample_fraction(), " is not in [0, 1]"));
   QueryOptions o;
@@ -195,6 +196,7 @@ absl::Status SrdhService::AnswerIntersect(grpc::ServerContext* ctx, const v1::In
   absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();
+  if (absl::Status f = snap->scene->frame.ToLocal(*rays); !f.ok()) return f;  // t is the same in both frames
   std::vector<Hit> found(rays->size());
   snap->sah_wide->Intersect(*snap->scene, *rays, {.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1}, found.data());
   size_t n = found.size();
@@ -292,6 +294,9 @@ grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReade
     }
     absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), absl::StrCat("message ", index, " rays").c_str());
     if (!rays.ok()) return ToGrpc(rays.status());
+    // The ray set is kept in the scene's frame, as the trees are.
+    if (absl::Status f = entry->Snapshot()->scene->frame.ToLocal(*rays); !f.ok())
+      return ToGrpc(absl::InvalidArgumentError(absl::StrCat("message ", index, " rays: ", f.message())));
     if (staged.size() + rays->size() > max_rays)
       return ToGrpc(absl::ResourceExhaustedError(absl::StrCat("message ", index, ": one SubmitRays call takes at most ", max_rays,
                                                               " rays (max of --max-rays-per-batch and --ray-set-cap); nothing was applied")));

@@ -33,13 +33,16 @@ struct Loaded {
   double load_ms = 0, build_ms = 0;
 };
 
-absl::StatusOr<Loaded> LoadAndBuild(const CommonOptions& c, const std::string& path) {
+/// With `frame`, the scene is moved into the frame it needs (core/scene/frame.h), as the
+/// server does; rays traced against it must then be moved too (SceneFrame::ToLocal).
+absl::StatusOr<Loaded> LoadAndBuild(const CommonOptions& c, const std::string& path, bool frame = false) {
   Loaded out;
   auto t0 = std::chrono::steady_clock::now();
   Note(c, absl::StrCat("loading ", path));
   absl::StatusOr<Scene> scene = LoadScene(path);
   if (!scene.ok()) return scene.status();
   out.scene = std::move(*scene);
+  if (frame) ApplySceneFrame(out.scene);
   out.load_ms = MsSince(t0);
   for (const std::string& w : out.scene.warnings) Note(c, absl::StrCat("warning: ", w));
   Note(c, absl::StrFormat("%zu triangles in %.0f ms; building the SAH tree", out.scene.TriangleCount(), out.load_ms));
@@ -163,11 +166,12 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
 }  // namespace
 
 absl::Status RunInfo(const CommonOptions& c, const InfoOptions& o) {
-  absl::StatusOr<Loaded> l = LoadAndBuild(c, o.scene);
+  absl::StatusOr<Loaded> l = LoadAndBuild(c, o.scene, /*frame=*/true);
   if (!l.ok()) return l.status();
   const Scene& s = l->scene;
   const Bvh& b = l->bvh;
-  Bounds3 box = s.ComputeBounds();
+  Bounds3 box = s.frame.BoundsToWorld(s.ComputeBounds());
+  std::vector<std::string> choices = DescribeSceneChoices(s);
   size_t n = s.TriangleCount();
   json j = {
       {"scene", s.source},
@@ -193,6 +197,8 @@ absl::Status RunInfo(const CommonOptions& c, const InfoOptions& o) {
       {"simd", std::string(SimdPathName(ActiveSimdPath()))},
       {"simd_supported", [] { std::vector<std::string> v; for (SimdPath p : SupportedSimdPaths()) v.emplace_back(SimdPathName(p)); return v; }()},
       {"wide_layout", std::string(LayoutName(DefaultWideLayout()))},
+      {"frame", {{"centre", s.frame.centre}, {"scale_exponent", s.frame.exponent}, {"reason", s.frame.reason}}},
+      {"choices", choices},
   };
   if (o.json) return WriteJson("-", j);
   std::printf("scene            %s\n", s.source.c_str());
@@ -208,6 +214,7 @@ absl::Status RunInfo(const CommonOptions& c, const InfoOptions& o) {
               b.LeafCount(), b.depth, b.SahCost());
   std::printf("tree memory      %.2f MiB, %.1f bytes/triangle\n", b.MemoryBytes() / 1048576.0, double(b.MemoryBytes()) / n);
   std::printf("traversal        %s, default layout %s\n", SimdSummary().c_str(), std::string(LayoutName(DefaultWideLayout())).c_str());
+  for (const std::string& ch : choices) std::printf("chosen           %s\n", ch.c_str());
   for (const std::string& w : s.warnings) std::printf("warning          %s\n", w.c_str());
   return absl::OkStatus();
 }
@@ -234,8 +241,9 @@ absl::Status RunRays(const CommonOptions& c, const RaysOptions& o) {
 absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
   absl::StatusOr<std::vector<Ray>> rays = ReadRaysFile(o.rays);
   if (!rays.ok()) return rays.status();
-  absl::StatusOr<Loaded> l = LoadAndBuild(c, o.scene);
+  absl::StatusOr<Loaded> l = LoadAndBuild(c, o.scene, /*frame=*/true);
   if (!l.ok()) return l.status();
+  if (absl::Status f = l->scene.frame.ToLocal(*rays); !f.ok()) return f;
   std::vector<uint8_t> occ(rays->size());
   TraceStats stats;
   json j;
@@ -263,6 +271,7 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
     if (o.train.empty()) return absl::InvalidArgumentError("--tree srdh needs --train TRAIN.rays");
     absl::StatusOr<std::vector<Ray>> train = ReadRaysFile(o.train);
     if (!train.ok()) return train.status();
+    if (absl::Status f = l->scene.frame.ToLocal(*train); !f.ok()) return f;
     absl::StatusOr<SrdhTree> srdh = BuildSrdhFromRays(c, o, *l, std::move(*train), &j);
     if (!srdh.ok()) return srdh.status();
     absl::StatusOr<TraceStats> st = TraceOnLayout(c, o, srdh->bvh, l->scene, *rays, Kernel::kStored, o.seed, occ.data(), &j);

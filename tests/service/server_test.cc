@@ -16,6 +16,7 @@
 #include <fstream>
 #include <nlohmann/json.hpp>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_format.h"
 #include "client/client.h"
 #include "core/bvh/sah_builder.h"
@@ -748,6 +749,59 @@ TEST(ServerTest, DriftOnLiveTrafficStartsARebuildAndStepsThenFall) {
   std::printf("view B: %llu steps on the tree trained on A, %llu after the drift rebuild\n", (unsigned long long)b_before,
               (unsigned long long)b_after);
   EXPECT_LT(b_after, b_before);
+}
+
+TEST(ServerTest, ATinySceneIsScaledIntoFloatsRange) {
+  // The tiled cube at 1e-25: the products of its coordinates underflow float. The server
+  // stores it scaled by a power of two and says so; answers and hit distances are those of
+  // the world scene, on every tree, and after a rebuild.
+  TempDir dir;
+  const double scale = 1e-25;
+  Scene cube = srdh::testing::Place(srdh::testing::TiledCube(4), scale, 0);
+  std::string obj;
+  for (const Vec3& v : cube.positions) obj += absl::StrFormat("v %.9g %.9g %.9g\n", v.x, v.y, v.z);
+  for (size_t f = 0; f < cube.indices.size(); f += 3)
+    obj += absl::StrFormat("f %d %d %d\n", cube.indices[f] + 1, cube.indices[f + 1] + 1, cube.indices[f + 2] + 1);
+  std::filesystem::create_directories(dir / "tiny");
+  srdh::testing::WriteText(dir / "tiny/tiny.obj", obj);
+  // From the centre to the middle of every triangle (t = 1 there), and twice as far.
+  std::vector<Ray> rays;
+  for (size_t f = 0; f < cube.indices.size(); f += 3) {
+    Vec3 a = cube.positions[cube.indices[f]], b = cube.positions[cube.indices[f + 1]], c = cube.positions[cube.indices[f + 2]];
+    rays.push_back({{0, 0, 0}, 0, (1.0f / 3) * (a + b + c), 2});
+  }
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+  client::Client c(server.Address());
+  auto info = c.Upload(dir / "tiny");
+  ASSERT_TRUE(info.ok()) << info.status();
+  bool scaled = false;
+  for (const std::string& ch : info->choices()) scaled |= absl::StrContains(ch, "scaled by 2^");
+  EXPECT_TRUE(scaled) << "GetScene says what was chosen";
+  EXPECT_NEAR(info->bounds().max(0), scale, scale * 1e-6) << "bounds are reported in world coordinates";
+  auto all_occluded = [&](v1::Tree tree) {
+    auto r = c.Occluded(info->scene_id(), Bytes(rays), tree);
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_EQ(r->occluded_count(), rays.size()) << "tree " << tree;
+  };
+  all_occluded(v1::TREE_SAH);
+  all_occluded(v1::TREE_EMBREE);
+  auto hits = c.Intersect(info->scene_id(), Bytes(rays));
+  ASSERT_TRUE(hits.ok()) << hits.status();
+  ASSERT_EQ(hits->t().size(), rays.size() * sizeof(float));
+  const float* t = reinterpret_cast<const float*>(hits->t().data());
+  for (size_t i = 0; i < rays.size(); ++i) ASSERT_NEAR(t[i], 1.0f, 1e-5f) << "ray " << i << ": t is that of the world ray";
+  ASSERT_TRUE(c.SubmitRays(info->scene_id(), Bytes(rays)).ok());
+  auto job = c.Rebuild(info->scene_id());
+  ASSERT_TRUE(job.ok()) << job.status();
+  auto done = c.WatchRebuild(*job, nullptr);
+  ASSERT_TRUE(done.ok()) << done.status();
+  ASSERT_EQ(done->phase(), v1::PHASE_DONE) << done->error();
+  all_occluded(v1::TREE_SRDH);
+  // A direction beyond float's range once scaled is refused, naming the ray.
+  std::vector<Ray> huge = {{{0, 0, 0}, 0, {1e17f, 0, 0}, 1}};
+  auto bad = c.Occluded(info->scene_id(), Bytes(huge), v1::TREE_SAH);
+  EXPECT_EQ(bad.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_THAT(std::string(bad.status().message()), HasSubstr("ray 0: beyond float's range in the scene's frame"));
 }
 
 TEST(ServerTest, RobustPrecisionLetsNoRayOutOfAClosedMesh) {

@@ -8,6 +8,7 @@
 
 #include "absl/status/status.h"
 #include "core/geometry.h"
+#include "core/scene/frame.h"
 
 namespace srdh {
 
@@ -70,6 +71,9 @@ struct Scene {
   std::vector<ColourTexture> colour_textures;
   std::vector<uint32_t> colour_texture;
   std::vector<std::array<float, 6>> colour_uv;
+  /// The frame `positions` are stored in (core/scene/frame.h): the identity unless
+  /// ApplySceneFrame chose one; rays must then be moved into it (SceneFrame::ToLocal).
+  SceneFrame frame;
   /// Non-fatal problems met while loading (a missing texture, an ignored primitive mode).
   std::vector<std::string> warnings;
 

@@ -11,6 +11,7 @@
 #include "core/scene/loaders.h"
 #include "core/trace.h"
 #include "ref_fixture.h"
+#include "reference_tracer.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -192,11 +193,20 @@ TEST(ClosestHitTest, MatchesEmbreeOnPrimaryRays) {
         ++hits;
         ++compared;
         if (std::fabs(ours.t - ref.t) > 1e-4f * ref.t) {
-          // An alpha cutout's edge: the texel a hit samples can flip with the last bit of
-          // its barycentrics, and the ray goes on to the next surface.
+          // Another t than Embree's: the double-precision reference (brute force, alpha
+          // masks at exact barycentrics) must allow ours. On the pine tree at pixel 38,22 the
+          // hit's texel coordinate is 318.0008 in double and 318.00007 in our float, both
+          // texel 318 (alpha 218: a hit at t 159.024); Embree's barycentrics land in texel 317
+          // (alpha 7) and it goes on to t 159.744. Float's error bound 159 units from the
+          // camera spans more than that 0.0008 texel, so the reference calls the pixel
+          // ambiguous: either answer is right, ours is the exact one. Our answer is the same
+          // in the -O1, ASan and Release builds (one contraction setting, -ffp-contract=off).
+          srdh::testing::ReferenceHit exact = srdh::testing::ReferenceClosestHit(l->scene, r);
+          bool ours_right = exact.valid && std::fabs(ours.t - exact.t) <= 1e-4 * exact.t;
+          std::printf("  %s pixel %d,%d: t %g, Embree %g; double reference: %s (alpha %d)\n", name.c_str(), x, y, ours.t, ref.t,
+                      exact.ambiguous ? "ambiguous" : ours_right ? "ours" : "not ours", l->scene.IsAlphaTested(ref.triangle));
+          EXPECT_TRUE(ours_right || exact.ambiguous) << name << " pixel " << x << "," << y << ": the reference disagrees with us";
           ++far_off;
-          std::printf("  %s pixel %d,%d: t %g, Embree %g (alpha %d)\n", name.c_str(), x, y, ours.t, ref.t,
-                      l->scene.IsAlphaTested(ref.triangle));
         }
         same_triangle += ours.triangle == ref.triangle;
       }
