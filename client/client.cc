@@ -343,7 +343,8 @@ absl::Status Client::DeleteScene(const std::string& id) {
 }
 
 absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, const std::string& rays, v1::Tree tree,
-                                                      v1::Kernel kernel, bool want_steps, v1::Layout layout, v1::Precision precision) {
+                                                      v1::Kernel kernel, bool want_steps, v1::Layout layout, v1::Precision precision,
+                                                      QueryModes modes) {
   v1::OccludedRequest req = ForScene<v1::OccludedRequest>(id);
   req.set_rays(rays);
   req.set_tree(tree);
@@ -351,6 +352,8 @@ absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, con
   req.set_want_steps(want_steps);
   req.set_layout(layout);
   req.set_precision(precision);
+  req.set_alpha(modes.alpha);
+  req.set_stats(modes.stats);
   return Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, req);
 }
 
@@ -398,7 +401,8 @@ absl::Status CheckWholeRays(const std::string& rays) {
 
 absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string& id, const std::string& rays, size_t batch_rays,
                                                               int in_flight, v1::Tree tree, v1::Kernel kernel,
-                                                              v1::Layout layout, bool want_steps, v1::Precision precision) {
+                                                              v1::Layout layout, bool want_steps, v1::Precision precision,
+                                                              QueryModes modes) {
   if (absl::Status s = CheckWholeRays(rays); !s.ok()) return s;
   size_t n = rays.size() / 32;
   grpc::ClientContext ctx;
@@ -416,6 +420,8 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     req.set_layout(layout);
     req.set_want_steps(want_steps);
     req.set_precision(precision);
+    req.set_alpha(modes.alpha);
+    req.set_stats(modes.stats);
     req.set_batch(batch);
     return req;
   };
@@ -431,6 +437,8 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     out.tree = r.tree();
     out.layout = r.layout();
     out.precision = r.precision();
+    out.alpha = r.alpha();
+    out.wide_nodes += r.wide_nodes();
     return absl::OkStatus();
   };
   if (absl::Status s = Pipelined(*stream, n, batch_rays, in_flight, make, take); !s.ok()) return s;

@@ -51,6 +51,12 @@ struct ConnectOptions {
 /// The token: `flag` if set, else $SRDH_TOKEN, else none.
 std::string TokenFrom(const std::string& flag);
 
+/// The approximations a query may ask for besides precision (srdh.v1.Alpha, StatsMode).
+struct QueryModes {
+  v1::Alpha alpha = v1::ALPHA_DEFAULT;
+  v1::StatsMode stats = v1::STATS_DEFAULT;
+};
+
 class Client {
  public:
   /// A plaintext channel with large enough messages for big ray batches.
@@ -73,7 +79,7 @@ class Client {
   absl::StatusOr<v1::OccludedResponse> Occluded(const std::string& scene_id, const std::string& rays,
                                                 v1::Tree tree = v1::TREE_AUTO, v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK,
                                                 bool want_steps = false, v1::Layout layout = v1::LAYOUT_DEFAULT,
-                                                v1::Precision precision = v1::PRECISION_DEFAULT);
+                                                v1::Precision precision = v1::PRECISION_DEFAULT, QueryModes modes = {});
 
   struct StreamResult {
     std::vector<uint8_t> occluded;  ///< one byte per ray
@@ -82,6 +88,8 @@ class Client {
     v1::Tree tree = v1::TREE_AUTO;
     v1::Layout layout = v1::LAYOUT_DEFAULT;  ///< of the last batch
     v1::Precision precision = v1::PRECISION_DEFAULT;  ///< that answered the last batch
+    v1::Alpha alpha = v1::ALPHA_DEFAULT;              ///< that answered the last batch
+    uint64_t wide_nodes = 0;                 ///< with STATS_EXACT on a wide layout
     std::vector<uint32_t> steps;             ///< per ray, with want_steps
   };
   /// Many batches on one stream with up to `in_flight` outstanding (pipelining), answers in
@@ -90,7 +98,7 @@ class Client {
                                                 int in_flight = 4, v1::Tree tree = v1::TREE_AUTO,
                                                 v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK,
                                                 v1::Layout layout = v1::LAYOUT_DEFAULT, bool want_steps = false,
-                                                v1::Precision precision = v1::PRECISION_DEFAULT);
+                                                v1::Precision precision = v1::PRECISION_DEFAULT, QueryModes modes = {});
 
   /// A closest hit as the client keeps it.
   struct HitResult {

@@ -145,6 +145,14 @@ int main(int argc, char** argv) {
   std::string precision = "default";
   query->add_option("--precision", precision, "triangle test on our trees: fast, robust (watertight), or the server's default")
       ->check(CLI::IsMember({"default", "fast", "robust"}))->capture_default_str();
+  std::string alpha = "default";
+  query->add_option("--alpha", alpha, "alpha-tested triangles: exact (masks honoured), opaque (solid: faster, wrong on foliage), "
+                                     "or the server's default")
+      ->check(CLI::IsMember({"default", "exact", "opaque"}))->capture_default_str();
+  std::string stats_mode = "default";
+  query->add_option("--stats", stats_mode, "what the queries add to the server's statistics: sampled, exact (every ray's wide "
+                                          "node visits, counted), off (nothing), or the server's default")
+      ->check(CLI::IsMember({"default", "sampled", "exact", "off"}))->capture_default_str();
   query->add_option("--batch-rays", batch_rays, "rays per batch on the stream")->capture_default_str()->check(CLI::Range(1, 1 << 24));
   query->add_option("--in-flight", in_flight, "batches outstanding at once (pipelining)")->capture_default_str()->check(CLI::Range(1, 1024));
   query->add_option("--stats-json", stats_json, "write rays, occluded, traversal_steps, seconds, tree, version");
@@ -218,7 +226,10 @@ int main(int argc, char** argv) {
     auto t0 = std::chrono::steady_clock::now();
     auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, client::ParseTree(tree), ParseKernel(kernel),
                                  layout == "binary" ? v1::LAYOUT_BINARY : layout == "wide" ? v1::LAYOUT_WIDE : v1::LAYOUT_DEFAULT, false,
-                                 precision == "robust" ? v1::PRECISION_ROBUST : precision == "fast" ? v1::PRECISION_FAST : v1::PRECISION_DEFAULT);
+                                 precision == "robust" ? v1::PRECISION_ROBUST : precision == "fast" ? v1::PRECISION_FAST : v1::PRECISION_DEFAULT,
+                                 {.alpha = alpha == "exact" ? v1::ALPHA_EXACT : alpha == "opaque" ? v1::ALPHA_OPAQUE : v1::ALPHA_DEFAULT,
+                                  .stats = stats_mode == "sampled" ? v1::STATS_SAMPLED : stats_mode == "exact" ? v1::STATS_EXACT
+                                           : stats_mode == "off"   ? v1::STATS_OFF : v1::STATS_DEFAULT});
     double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     if (!r.ok()) return Fail(r.status());
     {
@@ -231,10 +242,11 @@ int main(int argc, char** argv) {
     const char* layout_name = r->layout == v1::LAYOUT_BINARY ? "binary" : r->layout == v1::LAYOUT_WIDE ? "wide" : "embree's";
     std::string steps = r->layout == v1::LAYOUT_BINARY && !r->occluded.empty()
                             ? absl::StrFormat("%.2f steps/ray", double(r->traversal_steps) / r->occluded.size())
-                            : std::string("steps not counted");
-    std::printf("%zu rays, %llu occluded, tree %s v%llu (%s layout, %s precision), %s, %.3f s, %.2f Mrays/s -> %s\n", r->occluded.size(),
-                (unsigned long long)occluded, client::TreeLabel(r->tree), (unsigned long long)r->version, layout_name,
-                r->precision == v1::PRECISION_ROBUST ? "robust" : "fast", steps.c_str(), seconds,
+                        : r->wide_nodes && !r->occluded.empty() ? absl::StrFormat("%.2f wide nodes/ray", double(r->wide_nodes) / r->occluded.size())
+                                                                : std::string("steps not counted");
+    std::printf("%zu rays, %llu occluded, tree %s v%llu (%s layout, %s precision, %s alpha), %s, %.3f s, %.2f Mrays/s -> %s\n",
+                r->occluded.size(), (unsigned long long)occluded, client::TreeLabel(r->tree), (unsigned long long)r->version, layout_name,
+                r->precision == v1::PRECISION_ROBUST ? "robust" : "fast", r->alpha == v1::ALPHA_OPAQUE ? "opaque" : "exact", steps.c_str(), seconds,
                 r->occluded.size() / seconds / 1e6, out_path.c_str());
     if (!stats_json.empty()) {
       json j = {{"rays", r->occluded.size()}, {"occluded", occluded}, {"traversal_steps", r->traversal_steps},

@@ -71,6 +71,17 @@ int main(int argc, char** argv) {
                  "triangle test of queries that do not say: fast (Moller-Trumbore) or robust (watertight: no ray passes "
                  "between triangles sharing an edge; 0.89-1.05x fast's speed)")
       ->check(CLI::IsMember({"fast", "robust"}))->capture_default_str();
+  std::string alpha = "exact";
+  app.add_option("--alpha", alpha,
+                 "alpha-tested triangles in queries that do not say: exact (a hit counts where the mask lets it) or opaque "
+                 "(solid: faster where foliage is, and wrong there; measured in docs/TRADES.md)")
+      ->check(CLI::IsMember({"exact", "opaque"}))->capture_default_str();
+  std::string stats = "sampled";
+  app.add_option("--stats", stats,
+                 "what queries that do not say add to GetStats and /metrics: sampled (each batch's counts and latency, and "
+                 "the observed steps of the rays --sample-traffic samples), exact (also every ray's wide node visits, on the "
+                 "counted wide kernels) or off (no statistics work at all)")
+      ->check(CLI::IsMember({"sampled", "exact", "off"}))->capture_default_str();
   app.add_option("--rebuild-drift", service_options.rebuild_drift,
                  "with --auto-rebuild: also rebuild when the step reduction of the SRDH tree over the SAH tree, measured on "
                  "sampled live rays (--sample-traffic), falls by this much (0.10: ten points) from the first window of "
@@ -103,6 +114,10 @@ int main(int argc, char** argv) {
   app.add_option("--reflection", reflection, "serve gRPC server reflection (grpcurl list/describe)")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
   service_options.precision = precision == "robust" ? srdh::Precision::kRobust : srdh::Precision::kFast;
+  service_options.alpha = alpha == "opaque" ? srdh::AlphaMode::kOpaque : srdh::AlphaMode::kExact;
+  service_options.stats = stats == "exact" ? srdh::service::StatsMode::kExact
+                          : stats == "off" ? srdh::service::StatsMode::kOff
+                                           : srdh::service::StatsMode::kSampled;
   if (absl::Status s = srdh::ForceSimdPath(simd); !s.ok()) {
     std::fprintf(stderr, "srdh-server: --simd: %s\n", std::string(s.message()).c_str());
     return 2;

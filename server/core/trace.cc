@@ -72,9 +72,18 @@ TraversalCounters TraceWith(const Bvh& bvh, const Scene& scene, std::span<const 
 
 }  // namespace
 
-TraceStats TraceOccluded(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays,
+/// The scene the kernels consult for alpha: the kernels read vertices from the tree and the
+/// scene only through Scene::AlphaPasses, so AlphaMode::kOpaque hands them a scene without
+/// alpha data, where every hit passes. Nothing changes on the path of opaque triangles.
+static const Scene& AlphaSceneFor(const Scene& scene, AlphaMode alpha) {
+  static const Scene kNoAlpha;
+  return alpha == AlphaMode::kOpaque ? kNoAlpha : scene;
+}
+
+TraceStats TraceOccluded(const Bvh& bvh, const Scene& real_scene, std::span<const Ray> rays,
                          const TraceOptions& options, uint8_t* occluded, uint32_t* steps) {
   auto start = std::chrono::steady_clock::now();
+  const Scene& scene = AlphaSceneFor(real_scene, options.alpha);
   TraversalCounters counters;
   switch (options.kernel) {
     case Kernel::kLeftFirst: counters = TraceWith<LeftFirstKernel>(bvh, scene, rays, options, occluded, steps); break;
@@ -96,10 +105,10 @@ TraceStats TraceOccluded(const Bvh& bvh, const Scene& scene, std::span<const Ray
 }
 
 TraceStats TraceOccludedEmbree(const EmbreeScene& embree, std::span<const Ray> rays,
-                               EmbreeVariant variant, int threads, uint8_t* occluded) {
+                               EmbreeVariant variant, int threads, uint8_t* occluded, AlphaMode alpha) {
   auto start = std::chrono::steady_clock::now();
   ParallelChunks(rays.size(), threads, [&](size_t b, size_t e) {
-    embree.Occluded(rays.subspan(b, e - b), variant, occluded + b);
+    embree.Occluded(rays.subspan(b, e - b), variant, occluded + b, alpha == AlphaMode::kOpaque);
     return TraversalCounters{};
   });
   return Finished(start, rays.size(), occluded);
@@ -116,9 +125,10 @@ WideView<W> ViewOf(const WideBvh<W>& w) {
 }
 
 template <int W>
-TraceStats TraceWide(const WideBvh<W>& wide, const Scene& scene, std::span<const Ray> rays,
+TraceStats TraceWide(const WideBvh<W>& wide, const Scene& real_scene, std::span<const Ray> rays,
                      const TraceOptions& o, uint8_t* occluded, WideCounters* counted) {
   auto start = std::chrono::steady_clock::now();
+  const Scene& scene = AlphaSceneFor(real_scene, o.alpha);
   const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
   WideView<W> view = ViewOf(wide);
   std::mutex mu;

@@ -20,12 +20,14 @@ struct TraceOptions {
   int threads = 0;    ///< 0: all cores; 1: the calling thread only
   std::optional<SimdPath> simd;  ///< wide layouts: the SIMD path (default ActiveSimdPath())
   Precision precision = Precision::kFast;  ///< our trees; Embree's has its own scene flag
+  AlphaMode alpha = AlphaMode::kExact;
 };
 
 struct TraceStats {
   uint64_t rays = 0;
   uint64_t occluded = 0;
   TraversalCounters counters;  ///< zero for Embree, whose traversal is not ours to count
+  uint64_t wide_nodes = 0;     ///< wide nodes visited, when a wide layout ran counted
   double seconds = 0;
 };
 
@@ -72,6 +74,7 @@ struct WideTree {
 
 /// The same through Embree's own BVH and entry point.
 TraceStats TraceOccludedEmbree(const EmbreeScene& embree, std::span<const Ray> rays,
-                               EmbreeVariant variant, int threads, uint8_t* occluded);
+                               EmbreeVariant variant, int threads, uint8_t* occluded,
+                               AlphaMode alpha = AlphaMode::kExact);
 
 }  // namespace srdh

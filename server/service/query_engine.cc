@@ -10,7 +10,11 @@ namespace srdh::service {
 namespace {
 
 TraceStats WideOccluded(const WideTree& t, const SceneSnapshot& s, std::span<const Ray> rays, const KindQuery& q, uint8_t* occ) {
-  return t.Occluded(*s.scene, rays, {.threads = q.threads, .precision = q.precision}, occ);
+  if (!q.count_wide) return t.Occluded(*s.scene, rays, {.threads = q.threads, .precision = q.precision, .alpha = q.alpha}, occ);
+  WideCounters wc;
+  TraceStats st = t.Occluded(*s.scene, rays, {.threads = q.threads, .precision = q.precision, .alpha = q.alpha}, occ, &wc);
+  st.wide_nodes = wc.nodes_visited;
+  return st;
 }
 
 const std::vector<TreeKind> kKinds = {
@@ -28,26 +32,35 @@ const std::vector<TreeKind> kKinds = {
      [](const SceneSnapshot& s) { return s.embree != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.sah ? s.sah->MemoryBytes() : 0; },  // Embree's own tree: about the binary tree's size
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) {
-       return TraceOccludedEmbree(*s.embree, r, EmbreeVariant::kOccluded1M, q.threads, occ);
+       return TraceOccludedEmbree(*s.embree, r, EmbreeVariant::kOccluded1M, q.threads, occ, q.alpha);
      },
      [](const SceneSnapshot&) { return std::string(); }},
     {"srdh", TreeId::kSrdh, KindLayout::kBinary, true, &VersionStats::srdh,
      [](const SceneSnapshot& s) { return s.srdh != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.srdh ? s.srdh->MemoryBytes() : 0; },
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t* steps) {
-       return TraceOccluded(*s.srdh, *s.scene, r, {.kernel = Kernel::kStored, .seed = q.seed, .threads = q.threads, .precision = q.precision}, occ, steps);
+       return TraceOccluded(*s.srdh, *s.scene, r, {.kernel = Kernel::kStored, .seed = q.seed, .threads = q.threads, .precision = q.precision, .alpha = q.alpha}, occ, steps);
      },
      [](const SceneSnapshot&) { return std::string("binary"); }},
     {"sah", TreeId::kSah, KindLayout::kBinary, true, &VersionStats::sah,
      [](const SceneSnapshot& s) { return s.sah != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.sah ? s.sah->MemoryBytes() : 0; },
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t* steps) {
-       return TraceOccluded(*s.sah, *s.scene, r, {.kernel = q.kernel, .seed = q.seed, .threads = q.threads, .precision = q.precision}, occ, steps);
+       return TraceOccluded(*s.sah, *s.scene, r, {.kernel = q.kernel, .seed = q.seed, .threads = q.threads, .precision = q.precision, .alpha = q.alpha}, occ, steps);
      },
      [](const SceneSnapshot&) { return std::string("binary"); }},
 };
 
 }  // namespace
+
+const char* StatsModeName(StatsMode m) {
+  switch (m) {
+    case StatsMode::kSampled: return "sampled";
+    case StatsMode::kExact: return "exact";
+    case StatsMode::kOff: return "off";
+  }
+  return "?";
+}
 
 const char* TreeIdName(TreeId t) {
   switch (t) {
@@ -97,7 +110,8 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
   out.kind = kind;
   out.occluded.resize(rays.size());
   if (o.want_steps) out.steps.resize(rays.size());
-  KindQuery q{.kernel = kernel, .seed = o.seed, .threads = o.threads, .precision = o.precision};
+  KindQuery q{.kernel = kernel, .seed = o.seed, .threads = o.threads, .precision = o.precision, .alpha = o.alpha,
+              .count_wide = o.stats == StatsMode::kExact};
   size_t chunk = std::max<size_t>(1, o.chunk_rays);
   for (size_t b = 0; b < rays.size(); b += chunk) {
     if (b > 0 && o.cancelled && o.cancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
@@ -107,11 +121,14 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
     out.stats.occluded += p.occluded;
     out.stats.counters += p.counters;
     out.stats.seconds += p.seconds;
+    out.stats.wide_nodes += p.wide_nodes;
   }
   if (o.cancelled && o.cancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
-  (snap.stats.get()->*(kind->counters))
-      .Record(out.stats.rays, out.stats.occluded, out.stats.counters.traversal_steps,
-              std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - started).count(), kind->counted);
+  if (o.stats == StatsMode::kOff) return out;  // no statistics work at all
+  TreeCounters& c = snap.stats.get()->*(kind->counters);
+  c.Record(out.stats.rays, out.stats.occluded, out.stats.counters.traversal_steps,
+           std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - started).count(), kind->counted);
+  if (q.count_wide && kind->layout == KindLayout::kWide) c.RecordWide(out.stats.rays, out.stats.wide_nodes);
   return out;
 }
 

@@ -35,6 +35,8 @@ struct KindQuery {
   uint64_t seed = 1;                     ///< Kernel::kRandom
   int threads = 1;
   Precision precision = Precision::kFast;  ///< our trees; the server's Embree scene is always robust
+  AlphaMode alpha = AlphaMode::kExact;
+  bool count_wide = false;                 ///< wide layouts: the counted kernel (StatsMode::kExact)
 };
 
 struct TreeKind {
@@ -54,6 +56,10 @@ const std::vector<TreeKind>& TreeKinds();
 /// The kind serving `tree` in `layout`, or null.
 const TreeKind* FindKind(TreeId tree, KindLayout layout);
 
+/// What a query adds to the statistics (srdh.v1.StatsMode).
+enum class StatsMode : uint8_t { kSampled = 1, kExact = 2, kOff = 3 };
+const char* StatsModeName(StatsMode m);
+
 struct QueryOptions {
   std::string scene_id;                  ///< for messages only
   TreeId tree = TreeId::kAuto;
@@ -61,6 +67,8 @@ struct QueryOptions {
   std::optional<Kernel> kernel;          ///< SAH child order; nullopt: the scene's best measured
   bool want_steps = false;
   Precision precision = Precision::kFast;
+  AlphaMode alpha = AlphaMode::kExact;
+  StatsMode stats = StatsMode::kSampled;
   uint64_t seed = 1;
   int threads = 1;
   size_t chunk_rays = 65536;             ///< cancellation is checked between chunks

@@ -136,6 +136,19 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
     case v1::PRECISION_ROBUST: o.precision = Precision::kRobust; break;
     default: return absl::InvalidArgumentError(absl::StrCat("precision: unknown value ", static_cast<int>(req.precision())));
   }
+  switch (req.alpha()) {
+    case v1::ALPHA_DEFAULT: o.alpha = options_.alpha; break;
+    case v1::ALPHA_EXACT: o.alpha = AlphaMode::kExact; break;
+    case v1::ALPHA_OPAQUE: o.alpha = AlphaMode::kOpaque; break;
+    default: return absl::InvalidArgumentError(absl::StrCat("alpha: unknown value ", static_cast<int>(req.alpha())));
+  }
+  switch (req.stats()) {
+    case v1::STATS_DEFAULT: o.stats = options_.stats; break;
+    case v1::STATS_SAMPLED: o.stats = StatsMode::kSampled; break;
+    case v1::STATS_EXACT: o.stats = StatsMode::kExact; break;
+    case v1::STATS_OFF: o.stats = StatsMode::kOff; break;
+    default: return absl::InvalidArgumentError(absl::StrCat("stats: unknown value ", static_cast<int>(req.stats())));
+  }
   o.seed = req.batch() + 1;
   o.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
   // The deadline is checked here too, not only through IsCancelled(): gRPC's timer may fire
@@ -161,6 +174,9 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   out->set_tree(tree);
   out->set_layout(layout);
   out->set_precision(tree == v1::TREE_EMBREE || o.precision == Precision::kRobust ? v1::PRECISION_ROBUST : v1::PRECISION_FAST);
+  out->set_alpha(o.alpha == AlphaMode::kOpaque ? v1::ALPHA_OPAQUE : v1::ALPHA_EXACT);
+  out->set_stats(static_cast<v1::StatsMode>(o.stats));
+  out->set_wide_nodes(st.wide_nodes);
   double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
   if (fraction > 0 && !rays->empty()) {
     // Each ray independently with probability `fraction` (a hash of a per-call salt and its
@@ -172,7 +188,7 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
     std::vector<Ray> sample;
     for (size_t i = 0; i < rays->size(); ++i)
       if (static_cast<double>(SplitMix64(salt ^ i) >> 11) * 0x1p-53 < p) sample.push_back((*rays)[i]);
-    ObserveSteps(*snap, sample);
+    if (o.stats != StatsMode::kOff) ObserveSteps(*snap, sample);
     (*entry)->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted
     MaybeAutoRebuild(*entry);
   }
@@ -387,6 +403,8 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
         t->mutable_latency()->set_p99_ms(c->latency.QuantileMs(0.99));
         uint64_t counted = c->counted_rays.load();
         t->set_counted_rays(counted);
+        t->set_wide_nodes(c->wide_nodes.load());
+        t->set_wide_counted_rays(c->wide_counted_rays.load());
         t->set_steps_per_ray(counted ? double(steps) / counted : 0);
       }
     }

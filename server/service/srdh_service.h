@@ -5,6 +5,7 @@
 #include <memory>
 
 #include "service/auth.h"
+#include "service/query_engine.h"
 #include "service/rebuild.h"
 #include "service/scene_store.h"
 #include "srdh/v1/srdh.grpc.pb.h"
@@ -30,6 +31,10 @@ struct ServiceOptions {
   double rebuild_drift = 0.10;
   /// The triangle test of a query that does not say (PRECISION_DEFAULT).
   Precision precision = Precision::kFast;
+  /// How alpha-tested triangles count in a query that does not say (ALPHA_DEFAULT).
+  AlphaMode alpha = AlphaMode::kExact;
+  /// What a query that does not say adds to the statistics (STATS_DEFAULT).
+  StatsMode stats = StatsMode::kSampled;
   uint64_t drift_window_rays = 4096;
 };
 

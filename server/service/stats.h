@@ -36,7 +36,13 @@ struct TreeTiming {
 /// One tree of one version.
 struct TreeCounters {
   std::atomic<uint64_t> queries{0}, rays{0}, occluded{0}, traversal_steps{0}, busy_ns{0}, counted_rays{0};
+  std::atomic<uint64_t> wide_nodes{0}, wide_counted_rays{0};  ///< StatsMode::kExact on the wide layouts
   LatencyHistogram latency;
+
+  void RecordWide(uint64_t ray_count, uint64_t nodes) {
+    wide_counted_rays.fetch_add(ray_count, std::memory_order_relaxed);
+    wide_nodes.fetch_add(nodes, std::memory_order_relaxed);
+  }
 
   /// `counted`: whether the batch ran on the counted (binary) path, whose steps these are.
   void Record(uint64_t ray_count, uint64_t occluded_count, uint64_t steps, uint64_t nanos, bool counted = true) {

@@ -81,9 +81,13 @@ int main(int argc, char** argv) {
                                                   "default: the fastest for this CPU (binary for --kernel random)")
       ->check(CLI::IsMember({"default", "binary", "wide4", "wide8"}))->capture_default_str();
   trace_cmd->add_option("--precision", trace.precision,
-                        "triangle test on our trees: fast (Moller-Trumbore on stored edges) or robust (watertight, Woop et al. "
+                        "triangle test on our trees: fast (Moller-Trumbore, edges widened by 2^-20) or robust (watertight, Woop et al. "
                         "2013, on the scene's vertices: no ray passes between triangles that share an edge)")
       ->check(CLI::IsMember({"fast", "robust"}))->capture_default_str();
+  trace_cmd->add_option("--alpha", trace.alpha,
+                        "alpha-tested triangles: exact (a hit counts where the mask lets it) or opaque (solid: faster, and wrong "
+                        "on foliage; every tree, Embree included)")
+      ->check(CLI::IsMember({"exact", "opaque"}))->capture_default_str();
   trace_cmd->add_option("--kernel", trace.kernel, "child order on the SAH tree")
       ->check(CLI::IsMember({"left", "right", "random", "front-to-back", "back-to-front"}))->capture_default_str();
   trace_cmd->add_option("--seed", trace.seed, "seed of the random kernel")->capture_default_str();

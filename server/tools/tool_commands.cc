@@ -131,6 +131,8 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
   (*j)["layout"] = std::string(LayoutName(*layout));
   const Precision precision = o.precision == "robust" ? Precision::kRobust : Precision::kFast;
   (*j)["precision"] = o.precision;
+  (*j)["alpha"] = o.alpha;
+  const AlphaMode alpha = o.alpha == "opaque" ? AlphaMode::kOpaque : AlphaMode::kExact;
   auto binary_counts = [&](const TraceStats& stats) {
     (*j)["traversal_steps"] = stats.counters.traversal_steps;
     (*j)["steps_per_ray"] = rays.empty() ? 0.0 : double(stats.counters.traversal_steps) / rays.size();
@@ -139,7 +141,7 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
   };
   if (*layout == Layout::kBinary) {
     Note(c, absl::StrFormat("tracing %zu rays, binary layout, kernel %s, %s precision", rays.size(), KernelName(kernel), o.precision));
-    TraceStats stats = TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads, .precision = precision}, occ);
+    TraceStats stats = TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads, .precision = precision, .alpha = alpha}, occ);
     binary_counts(stats);
     return stats;
   }
@@ -147,15 +149,15 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
   if (!wide.ok()) return wide.status();
   Note(c, absl::StrFormat("collapsed to %s in %.1f ms (%.1f MiB); tracing %zu rays with %s", LayoutName(*layout), wide->BuildMs(),
                           wide->MemoryBytes() / 1048576.0, rays.size(), SimdSummary()));
-  TraceStats stats = wide->Occluded(scene, rays, {.threads = c.threads, .precision = precision}, occ);
+  TraceStats stats = wide->Occluded(scene, rays, {.threads = c.threads, .precision = precision, .alpha = alpha}, occ);
   // The timed pass carries no counter; the counted variant of the same code gives the work.
   std::vector<uint8_t> again(rays.size());
   WideCounters w;
-  wide->Occluded(scene, rays, {.threads = c.threads, .precision = precision}, again.data(), &w);
+  wide->Occluded(scene, rays, {.threads = c.threads, .precision = precision, .alpha = alpha}, again.data(), &w);
   double n = std::max<size_t>(1, rays.size());
   // The paper's measure stays the binary traversal's steps, from an untimed counted pass on
   // the binary tree the wide one was collapsed from (same order, same leaves).
-  binary_counts(TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads, .precision = precision}, again.data()));
+  binary_counts(TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads, .precision = precision, .alpha = alpha}, again.data()));
   (*j)["wide"] = {{"nodes_visited", w.nodes_visited}, {"boxes_tested", w.boxes_tested}, {"leaves_visited", w.leaves_visited},
                   {"triangles_tested", w.triangles_tested}, {"nodes_per_ray", w.nodes_visited / n},
                   {"boxes_per_ray", w.boxes_tested / n}, {"bytes", wide->MemoryBytes()}, {"collapse_ms", wide->BuildMs()},
@@ -254,7 +256,9 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
     absl::StatusOr<std::unique_ptr<EmbreeScene>> embree = EmbreeScene::Create(l->scene, {o.embree_robust});
     if (!embree.ok()) return embree.status();
     Note(c, absl::StrFormat("tracing %zu rays with Embree rtcOccluded%s", rays->size(), o.embree_variant));
-    stats = TraceOccludedEmbree(**embree, *rays, variant, c.threads, occ.data());
+    stats = TraceOccludedEmbree(**embree, *rays, variant, c.threads, occ.data(),
+                                o.alpha == "opaque" ? AlphaMode::kOpaque : AlphaMode::kExact);
+    j["alpha"] = o.alpha;
     j["traversal_steps"] = nullptr;  // Embree's traversal is not instrumented
     j["embree_variant"] = "rtcOccluded" + o.embree_variant;
     j["embree_robust"] = o.embree_robust;

@@ -31,6 +31,7 @@ struct TraceCmdOptions {
   std::string kernel = "front-to-back";
   std::string layout = "default";  ///< binary, wide4, wide8; default: the fastest for the CPU
   std::string precision = "fast";  ///< fast (Moller-Trumbore) or robust (watertight)
+  std::string alpha = "exact";     ///< exact (masks honoured) or opaque (alpha-tested triangles solid)
   std::string embree_variant = "1";
   bool embree_robust = false;
   uint64_t seed = 1;

@@ -751,6 +751,69 @@ TEST(ServerTest, DriftOnLiveTrafficStartsARebuildAndStepsThenFall) {
   EXPECT_LT(b_after, b_before);
 }
 
+TEST(ServerTest, AlphaOpaqueAndStatsModes) {
+  // The bundled foliage: alpha-tested leaves over a ground.
+  const srdh::testing::RefFixture& f = srdh::testing::LoadRefFixture("foliage");
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0"});
+  client::Client c(server.Address());
+  auto info = c.Upload(f.dir);
+  ASSERT_TRUE(info.ok()) << info.status();
+  std::string rays = f.RayBytes();
+  auto ask = [&](v1::Tree tree, client::QueryModes modes, v1::Layout layout = v1::LAYOUT_DEFAULT) {
+    auto r = c.Occluded(info->scene_id(), rays, tree, v1::KERNEL_FRONT_TO_BACK, false, layout, v1::PRECISION_DEFAULT, modes);
+    EXPECT_TRUE(r.ok()) << r.status();
+    return r.ok() ? *r : v1::OccludedResponse();
+  };
+  for (v1::Tree tree : {v1::TREE_SAH, v1::TREE_EMBREE}) {
+    v1::OccludedResponse exact = ask(tree, {.alpha = v1::ALPHA_EXACT}), opaque = ask(tree, {.alpha = v1::ALPHA_OPAQUE});
+    EXPECT_EQ(exact.alpha(), v1::ALPHA_EXACT);
+    EXPECT_EQ(opaque.alpha(), v1::ALPHA_OPAQUE);
+    EXPECT_EQ(f.WrongAnswers(Unpack(exact)), 0u) << "tree " << tree << ": exact is the reference";
+    std::vector<uint8_t> e = Unpack(exact), o = Unpack(opaque);
+    size_t flipped = 0;
+    for (size_t i = 0; i < e.size(); ++i) {
+      ASSERT_GE(o[i], e[i]) << "tree " << tree << " ray " << i << ": solid leaves never free a ray";
+      flipped += o[i] != e[i];
+    }
+    EXPECT_GT(flipped, e.size() / 100) << "tree " << tree << ": the leaves' cutouts let light through";
+    std::printf("foliage, tree %d: opaque flips %zu of %zu answers\n", tree, flipped, e.size());
+  }
+  // The server's default is exact, unless told otherwise.
+  EXPECT_EQ(ask(v1::TREE_SAH, {}).alpha(), v1::ALPHA_EXACT);
+
+  auto rays_counted = [&](const char* tree) {
+    auto st = c.Stats(info->scene_id());
+    EXPECT_TRUE(st.ok());
+    uint64_t n = 0, wide = 0;
+    for (const v1::TreeStats& t : st->scenes(0).trees())
+      if (t.tree() == tree) n += t.rays(), wide += t.wide_counted_rays();
+    return std::make_pair(n, wide);
+  };
+  const uint64_t batch = rays.size() / sizeof(Ray);
+  auto before = rays_counted("sah");
+  v1::OccludedResponse off = ask(v1::TREE_SAH, {.stats = v1::STATS_OFF});
+  EXPECT_EQ(off.stats(), v1::STATS_OFF);
+  EXPECT_EQ(rays_counted("sah"), before) << "stats off: nothing recorded";
+  ask(v1::TREE_SAH, {.stats = v1::STATS_SAMPLED});
+  EXPECT_EQ(rays_counted("sah").first, before.first + batch);
+  EXPECT_EQ(rays_counted("sah").second, before.second) << "sampled counts no wide nodes";
+  v1::OccludedResponse exact = ask(v1::TREE_SAH, {.stats = v1::STATS_EXACT}, v1::LAYOUT_WIDE);
+  EXPECT_EQ(exact.stats(), v1::STATS_EXACT);
+  EXPECT_GE(exact.wide_nodes(), batch) << "every ray visits the root at least";
+  EXPECT_EQ(rays_counted("sah").second, before.second + batch);
+  EXPECT_EQ(Unpack(exact), Unpack(off)) << "the counted kernel gives the same answers";
+
+  for (auto [field, value] : {std::pair<int, int>{10, 9}, {11, 9}}) {
+    auto bad = c.Occluded(info->scene_id(), rays.substr(0, 32), v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, false, v1::LAYOUT_DEFAULT,
+                          v1::PRECISION_DEFAULT,
+                          {.alpha = field == 10 ? static_cast<v1::Alpha>(value) : v1::ALPHA_DEFAULT,
+                           .stats = field == 11 ? static_cast<v1::StatsMode>(value) : v1::STATS_DEFAULT});
+    EXPECT_EQ(bad.status().code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_THAT(std::string(bad.status().message()), HasSubstr(field == 10 ? "alpha: unknown value 9" : "stats: unknown value 9"));
+  }
+}
+
 TEST(ServerTest, ATinySceneIsScaledIntoFloatsRange) {
   // The tiled cube at 1e-25: the products of its coordinates underflow float. The server
   // stores it scaled by a power of two and says so; answers and hit distances are those of

@@ -18,6 +18,8 @@ _KERNELS = {"front-to-back": pb.KERNEL_FRONT_TO_BACK, "back-to-front": pb.KERNEL
             "left": pb.KERNEL_LEFT_FIRST, "right": pb.KERNEL_RIGHT_FIRST, "random": pb.KERNEL_RANDOM}
 _LAYOUTS = {"default": pb.LAYOUT_DEFAULT, "binary": pb.LAYOUT_BINARY, "wide": pb.LAYOUT_WIDE}
 _PRECISIONS = {"default": pb.PRECISION_DEFAULT, "fast": pb.PRECISION_FAST, "robust": pb.PRECISION_ROBUST}
+_ALPHAS = {"default": pb.ALPHA_DEFAULT, "exact": pb.ALPHA_EXACT, "opaque": pb.ALPHA_OPAQUE}
+_STATS = {"default": pb.STATS_DEFAULT, "sampled": pb.STATS_SAMPLED, "exact": pb.STATS_EXACT, "off": pb.STATS_OFF}
 _SCENE_FILES = (".gltf", ".glb", ".obj")
 _MAX_MESSAGE = 64 << 20
 
@@ -187,20 +189,26 @@ class Client:
 
     # --- queries ---------------------------------------------------------------------------
 
-    def _occluded_request(self, scene, data, tree, kernel, layout, want_steps, batch=0, precision="default"):
-        if precision not in _PRECISIONS:
-            raise ValueError(f"precision must be one of {sorted(_PRECISIONS)}, not {precision!r}")
+    def _occluded_request(self, scene, data, tree, kernel, layout, want_steps, batch=0, precision="default",
+                          alpha="default", stats="default"):
+        for name, value, table in (("precision", precision, _PRECISIONS), ("alpha", alpha, _ALPHAS), ("stats", stats, _STATS)):
+            if value not in table:
+                raise ValueError(f"{name} must be one of {sorted(table)}, not {value!r}")
         return pb.OccludedRequest(scene_id=scene, rays=data, tree=_TREES[tree], kernel=_KERNELS[kernel],
                                   layout=_LAYOUTS[layout], want_steps=want_steps, batch=batch,
-                                  precision=_PRECISIONS[precision])
+                                  precision=_PRECISIONS[precision], alpha=_ALPHAS[alpha], stats=_STATS[stats])
 
     def occluded(self, scene: str, rays, tree: str = "auto", kernel: str = "front-to-back", layout: str = "default",
-                 want_steps: bool = False, precision: str = "default"):
+                 want_steps: bool = False, precision: str = "default", alpha: str = "default", stats: str = "default"):
         """One batch: a bool array, True where the ray is occluded. With want_steps, also the
         per-ray traversal steps (uint32) of the binary counted traversal: (occluded, steps).
-        precision: "fast" (Moller-Trumbore), "robust" (watertight) or the server's default."""
+        precision: "fast" (Moller-Trumbore), "robust" (watertight) or the server's default.
+        alpha: "exact" (masks honoured), "opaque" (alpha-tested triangles solid) or the server's.
+        stats: what the query adds to the server's statistics: "sampled", "exact", "off", or the
+        server's default."""
         data = _rays_bytes(rays)
-        r = _call(self._stub.Occluded, self._occluded_request(scene, data, tree, kernel, layout, want_steps, precision=precision),
+        r = _call(self._stub.Occluded, self._occluded_request(scene, data, tree, kernel, layout, want_steps, precision=precision,
+                                                              alpha=alpha, stats=stats),
                   **self._kw())
         occ = np.unpackbits(np.frombuffer(r.occluded, dtype=np.uint8), bitorder="little")[: r.ray_count].astype(bool)
         if want_steps:

@@ -95,6 +95,22 @@ def test_precision_robust_and_fast(server):
             c.occluded(sid, rays, precision="exact")
 
 
+def test_alpha_and_stats_modes(server):
+    with srdh.Client(server) as c:
+        sid = c.upload(ROOM)
+        rays = view_rays()
+        # The room has no alpha-tested triangle: opaque answers the same.
+        assert np.array_equal(c.occluded(sid, rays, tree="sah", alpha="opaque"), c.occluded(sid, rays, tree="sah", alpha="exact"))
+        before = {(t.version, t.tree): t.rays for s in c.stats().scenes if s.scene_id == sid for t in s.trees}
+        c.occluded(sid, rays, tree="sah", stats="off")
+        after = {(t.version, t.tree): t.rays for s in c.stats().scenes if s.scene_id == sid for t in s.trees}
+        assert before == after, "stats off adds nothing"
+        with pytest.raises(ValueError, match="alpha"):
+            c.occluded(sid, rays, alpha="half")
+        with pytest.raises(ValueError, match="stats"):
+            c.occluded(sid, rays, stats="some")
+
+
 def test_intersect_returns_arrays(server):
     with srdh.Client(server) as c:
         sid = c.upload(ROOM)

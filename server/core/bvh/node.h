@@ -23,6 +23,10 @@ enum class Kernel : uint8_t {
 /// vertices, with the double-precision fallback. Box tests are conservative in both.
 enum class Precision : uint8_t { kFast = 0, kRobust = 1 };
 
+/// How alpha-tested triangles count. EXACT: a hit counts where the mask lets it (the
+/// default). OPAQUE: every alpha-tested triangle is solid; faster, and wrong on foliage.
+enum class AlphaMode : uint8_t { kExact = 0, kOpaque = 1 };
+
 /// One node of a binary BVH in depth-first order: 32 bytes, two to a cache line.
 /// An inner node's left child is the next node; its right child is at `offset`.
 /// The builders put the child with the smaller box centre on `axis` on the left, so

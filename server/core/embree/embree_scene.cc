@@ -10,8 +10,23 @@
 namespace srdh {
 namespace {
 
+/// Every intersect context we hand Embree starts with this: `opaque` asks the alpha filter
+/// to let every hit stand (AlphaMode::kOpaque).
+struct AlphaContext {
+  RTCIntersectContext ctx;  // first member: Embree passes &ctx to the filters
+  bool opaque = false;
+};
+
+AlphaContext MakeContext(bool opaque) {
+  AlphaContext c;
+  rtcInitIntersectContext(&c.ctx);
+  c.opaque = opaque;
+  return c;
+}
+
 /// Rejects hits that an alpha mask cuts away; used for both intersect and occluded.
 void AlphaFilter(const RTCFilterFunctionNArguments* args) {
+  if (reinterpret_cast<const AlphaContext*>(args->context)->opaque) return;
   const auto* scene = static_cast<const Scene*>(args->geometryUserPtr);
   for (unsigned int i = 0; i < args->N; ++i) {
     if (args->valid[i] != -1) continue;
@@ -24,7 +39,7 @@ void AlphaFilter(const RTCFilterFunctionNArguments* args) {
 
 /// An intersect context that carries where AllHits1 records hits.
 struct RecordingContext {
-  RTCIntersectContext ctx;  // first member: Embree passes &ctx to the filter
+  AlphaContext alpha;  // first member: Embree passes &alpha.ctx to the filters
   std::vector<uint32_t>* out;
 };
 
@@ -93,16 +108,15 @@ EmbreeScene::~EmbreeScene() {
 }
 
 bool EmbreeScene::Occluded1(const Ray& ray) const {
-  RTCIntersectContext ctx;
-  rtcInitIntersectContext(&ctx);
+  AlphaContext ac = MakeContext(false);
   RTCRay r = ToRtc(ray);
-  rtcOccluded1(scene_, &ctx, &r);
+  rtcOccluded1(scene_, &ac.ctx, &r);
   return r.tfar < 0;  // Embree sets tfar to -inf on a hit
 }
 
-void EmbreeScene::Occluded(std::span<const Ray> rays, EmbreeVariant variant, uint8_t* occluded) const {
-  RTCIntersectContext ctx;
-  rtcInitIntersectContext(&ctx);
+void EmbreeScene::Occluded(std::span<const Ray> rays, EmbreeVariant variant, uint8_t* occluded, bool opaque) const {
+  AlphaContext ac = MakeContext(opaque);
+  RTCIntersectContext& ctx = ac.ctx;
   switch (variant) {
     case EmbreeVariant::kOccluded1:
       for (size_t i = 0; i < rays.size(); ++i) {
@@ -146,16 +160,16 @@ void EmbreeScene::Occluded(std::span<const Ray> rays, EmbreeVariant variant, uin
 
 void EmbreeScene::AllHits1(const Ray& ray, std::vector<uint32_t>* out) const {
   RecordingContext rc;
-  rtcInitIntersectContext(&rc.ctx);
-  rc.ctx.filter = RecordAndReject;
+  rc.alpha = MakeContext(false);
+  rc.alpha.ctx.filter = RecordAndReject;
   rc.out = out;
   RTCRay r = ToRtc(ray);
-  rtcOccluded1(scene_, &rc.ctx, &r);
+  rtcOccluded1(scene_, &rc.alpha.ctx, &r);
 }
 
 Hit EmbreeScene::Intersect1(const Ray& ray) const {
-  RTCIntersectContext ctx;
-  rtcInitIntersectContext(&ctx);
+  AlphaContext ac = MakeContext(false);
+  RTCIntersectContext& ctx = ac.ctx;
   RTCRayHit rh;
   rh.ray = ToRtc(ray);
   rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;

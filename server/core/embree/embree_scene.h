@@ -38,8 +38,9 @@ class EmbreeScene {
   double build_ms() const { return build_ms_; }
 
   bool Occluded1(const Ray& ray) const;
-  /// Answers `rays` into `occluded` (one byte per ray) with the chosen entry point.
-  void Occluded(std::span<const Ray> rays, EmbreeVariant variant, uint8_t* occluded) const;
+  /// Answers `rays` into `occluded` (one byte per ray) with the chosen entry point; with
+  /// `opaque`, alpha-tested triangles are solid (AlphaMode::kOpaque).
+  void Occluded(std::span<const Ray> rays, EmbreeVariant variant, uint8_t* occluded, bool opaque = false) const;
   Hit Intersect1(const Ray& ray) const;
   /// Appends every triangle the ray hits in [tmin, tmax] (alpha honoured) to `out`.
   void AllHits1(const Ray& ray, std::vector<uint32_t>* out) const;

@@ -47,7 +47,8 @@ struct Tally {
 /// errors.
 /// With `reference_in_frame`, the reference answers the framed scene and rays instead (the
 /// same problem where the move is exact, with the error bounds of small coordinates).
-Tally Check(const Case& c, Precision precision, bool frame = true, bool reference_in_frame = false, bool rebase_far = false) {
+Tally Check(const Case& c, Precision precision, bool frame = true, bool reference_in_frame = false, bool rebase_far = false,
+            AlphaMode alpha = AlphaMode::kExact) {
   Scene framed = c.scene;
   std::vector<Ray> framed_rays = c.rays;
   ApplySceneFrame(framed, {.rebase_far = rebase_far});
@@ -61,6 +62,7 @@ Tally Check(const Case& c, Precision precision, bool frame = true, bool referenc
   Wide8Bvh w8 = *CollapseBvh<8>(bvh, Kernel::kFrontToBack);
   ReferenceOptions ro;
   if (precision == Precision::kFast) ro.edge_margin = kEdgeMargin;
+  ro.alpha = alpha == AlphaMode::kExact;
   std::vector<Verdict> verdict(c.rays.size());
   for (size_t i = 0; i < c.rays.size(); ++i) verdict[i] = ReferenceOccluded(ref_scene, ref_rays[i], ro);
   Tally worst;
@@ -82,12 +84,12 @@ Tally Check(const Case& c, Precision precision, bool frame = true, bool referenc
     if (t.real_errors >= worst.real_errors) worst = t;
   };
   std::vector<uint8_t> occ(c.rays.size());
-  TraceOccluded(bvh, local, rays, {.precision = precision}, occ.data());
+  TraceOccluded(bvh, local, rays, {.precision = precision, .alpha = alpha}, occ.data());
   tally("binary", occ);
   for (SimdPath path : SupportedSimdPaths()) {
-    TraceOccluded(w4, local, rays, {.simd = path, .precision = precision}, occ.data());
+    TraceOccluded(w4, local, rays, {.simd = path, .precision = precision, .alpha = alpha}, occ.data());
     tally("wide4 " + std::string(SimdPathName(path)), occ);
-    TraceOccluded(w8, local, rays, {.simd = path, .precision = precision}, occ.data());
+    TraceOccluded(w8, local, rays, {.simd = path, .precision = precision, .alpha = alpha}, occ.data());
     tally("wide8 " + std::string(SimdPathName(path)), occ);
   }
   return worst;
@@ -272,6 +274,21 @@ TEST(ReferenceTest, FarSceneRoomFar) {
     EXPECT_EQ(world.real_errors, 0u) << "in world coordinates too, every error is within the bound";
     EXPECT_EQ(world_tight.real_errors, 0u) << "the tests subtract the ray origin first: the offset costs no precision";
   }
+}
+
+TEST(ReferenceTest, AlphaExactAndOpaqueOnTheFoliage) {
+  // The bundled foliage's alpha-tested leaves: EXACT against the reference with masks, OPAQUE
+  // against the reference with every triangle solid, on every layout and SIMD path.
+  const RefFixture& f = LoadRefFixture("foliage");
+  Case c{"foliage", *LoadScene(f.dir), f.rays};
+  ASSERT_TRUE(c.scene.HasAlpha());
+  for (Precision p : {Precision::kFast, Precision::kRobust})
+    for (AlphaMode a : {AlphaMode::kExact, AlphaMode::kOpaque}) {
+      Tally t = Check(c, p, true, false, false, a);
+      std::printf("foliage %-6s alpha %-6s %zu rays: %zu ambiguous, %zu real errors\n", p == Precision::kFast ? "FAST" : "ROBUST",
+                  a == AlphaMode::kExact ? "exact" : "opaque", t.rays, t.ambiguous, t.real_errors);
+      EXPECT_EQ(t.real_errors, 0u);
+    }
 }
 
 TEST(ReferenceTest, TheReferenceItselfSeesClosedMeshesClosed) {
