@@ -269,7 +269,8 @@ absl::StatusOr<std::string> Client::SceneIdOf(const std::string& path) {
 }
 
 absl::StatusOr<v1::SceneInfo> Client::Upload(const std::string& path, const std::string& name,
-                                             std::function<void(uint64_t, uint64_t)> progress) {
+                                             std::function<void(uint64_t, uint64_t)> progress,
+                                             v1::Precision default_precision) {
   absl::StatusOr<UploadPlan> plan = PlanUpload(path);
   if (!plan.ok()) return plan.status();
   grpc::ClientContext ctx;
@@ -279,6 +280,7 @@ absl::StatusOr<v1::SceneInfo> Client::Upload(const std::string& path, const std:
   v1::UploadSceneChunk head;
   head.mutable_header()->set_main_file(plan->main_file);
   head.mutable_header()->set_name(name.empty() ? fs::path(plan->main_file).stem().string() : name);
+  head.mutable_header()->set_default_precision(default_precision);
   uint64_t total = 0;
   for (const std::string& f : plan->files) {
     auto* e = head.mutable_header()->add_files();

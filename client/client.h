@@ -68,8 +68,11 @@ class Client {
   /// computed here without uploading: core/util/scene_id.h documents how.
   static absl::StatusOr<std::string> SceneIdOf(const std::string& path);
 
+  /// `default_precision`: the scene's precision for its queries that do not say (DEFAULT:
+  /// the server's); uploading stored content again with another value replaces it.
   absl::StatusOr<v1::SceneInfo> Upload(const std::string& path, const std::string& name = "",
-                                       std::function<void(uint64_t sent, uint64_t total)> progress = nullptr);
+                                       std::function<void(uint64_t sent, uint64_t total)> progress = nullptr,
+                                       v1::Precision default_precision = v1::PRECISION_DEFAULT);
   absl::StatusOr<v1::SceneInfo> UploadRaw(const std::string& positions, const std::string& indices, const std::string& name = "");
   absl::StatusOr<std::vector<v1::SceneInfo>> ListScenes();
   absl::StatusOr<v1::SceneInfo> GetScene(const std::string& scene_id);

@@ -115,6 +115,11 @@ int main(int argc, char** argv) {
   CLI::App* upload = app.add_subcommand("upload", "upload a scene (file, or directory holding one) with its companions; prints the id last");
   upload->add_option("SCENE", scene_path, ".gltf/.glb/.obj file or directory")->required();
   upload->add_option("--name", name, "a name for listings");
+  std::string upload_precision = "default";
+  upload->add_option("--precision", upload_precision,
+                     "the scene's precision for queries that do not say: fast, robust (watertight), or the server's --precision; "
+                     "uploading the same scene again with another value replaces it")
+      ->check(CLI::IsMember({"default", "fast", "robust"}))->capture_default_str();
   bool dry_run = false;
   upload->add_flag("--dry-run", dry_run, "print the scene's id (computed here, as the server will) without uploading or connecting");
 
@@ -193,7 +198,7 @@ int main(int argc, char** argv) {
     bool tty = isatty(STDERR_FILENO);
     auto info = c.Upload(scene_path, name, [&](uint64_t sent, uint64_t total) {
       if (tty) std::fprintf(stderr, "\rsrdh: uploading %.1f / %.1f MiB", sent / 1048576.0, total / 1048576.0);
-    });
+    }, upload_precision == "robust" ? v1::PRECISION_ROBUST : upload_precision == "fast" ? v1::PRECISION_FAST : v1::PRECISION_DEFAULT);
     if (tty) std::fprintf(stderr, "\n");
     if (!info.ok()) return Fail(info.status());
     PrintScene(*info);

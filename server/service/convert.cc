@@ -76,6 +76,11 @@ void FillSceneInfo(const SceneEntry& e, v1::SceneInfo* out) {
   out->set_tree_bytes(s->sah->MemoryBytes() + (s->srdh ? s->srdh->MemoryBytes() : 0));
   for (const std::string& w : e.warnings) out->add_warnings(w);
   for (const std::string& c : DescribeSceneChoices(*s->scene)) out->add_choices(c);
+  std::optional<Precision> p = e.DefaultPrecision();
+  out->set_default_precision(!p ? v1::PRECISION_DEFAULT : *p == Precision::kRobust ? v1::PRECISION_ROBUST : v1::PRECISION_FAST);
+  out->add_choices(!p ? "precision: the server's --precision for queries that do not say"
+                      : *p == Precision::kRobust ? "precision: robust for queries that do not say (this scene's default, set at upload)"
+                                                 : "precision: fast for queries that do not say (this scene's default, set at upload)");
 }
 
 }  // namespace srdh::service

@@ -140,12 +140,14 @@ absl::StatusOr<Manifest> ParseManifest(const std::string& text, const std::strin
   // with a message, never an uncaught exception at start-up.
   auto is_string = [&](const char* k) { return m.contains(k) && m[k].is_string(); };
   if (m.is_discarded() || !m.is_object() || !is_string("id") || !m.contains("files") || !m["files"].is_array() ||
-      (m.contains("name") && !m["name"].is_string()) || (m.contains("main_file") && !m["main_file"].is_string()))
+      (m.contains("name") && !m["name"].is_string()) || (m.contains("main_file") && !m["main_file"].is_string()) ||
+      (m.contains("precision") && !(m["precision"] == "fast" || m["precision"] == "robust")))
     return absl::DataLossError("manifest unreadable or malformed");
   if (m["id"].get<std::string>() != id) return absl::DataLossError("manifest names another scene id");
   Manifest out;
   out.name = m.value("name", "");
   out.main_file = m.value("main_file", "");
+  if (m.contains("precision")) out.precision = m["precision"] == "robust" ? Precision::kRobust : Precision::kFast;
   for (const auto& f : m["files"]) {
     if (!f.is_object() || !f.contains("path") || !f["path"].is_string() || !f.contains("size") || !f["size"].is_number_unsigned() ||
         !SafeRelativePath(f["path"].get<std::string>()))
@@ -501,6 +503,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   auto entry = std::make_shared<SceneEntry>(id, manifest->name, dir);
   entry->files = files;
   entry->main_file = main;
+  entry->SetDefaultPrecisionInMemory(manifest->precision);
   entry->warnings = CleanWarnings(scene->warnings, (fs::path(dir) / "files").string());
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
   if (!snap.ok()) return snap.status();
@@ -541,6 +544,8 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   if (!id.ok()) return id.status();
   if (auto existing = Get(*id); existing.ok()) {
     *already_stored = true;
+    if (up->precision_ && (*existing)->DefaultPrecision() != up->precision_)
+      if (absl::Status s = SetDefaultPrecision(**existing, up->precision_); !s.ok()) return s;
     return existing;
   }
   std::lock_guard<std::mutex> one_load(load_mu_);
@@ -570,6 +575,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   // Durable: manifest written and synced, then the staging directory renamed into place.
   std::string staging_root = fs::path(up->staging_).parent_path().string();
   json manifest = {{"id", *id}, {"name", up->name_}, {"main_file", up->raw_ ? "" : up->main_file_}, {"files", json::array()}};
+  if (up->precision_) manifest["precision"] = *up->precision_ == Precision::kRobust ? "robust" : "fast";
   for (const StoredFile& f : up->files_) manifest["files"].push_back({{"path", f.path}, {"size", f.size}});
   std::string text = manifest.dump(2);
   if (absl::Status s = WriteFileAtomically((fs::path(staging_root) / kManifest).string(),
@@ -582,6 +588,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   auto entry = std::make_shared<SceneEntry>(*id, up->name_, final_dir);
   entry->files = up->files_;
   entry->main_file = up->raw_ ? "" : up->main_file_;
+  entry->SetDefaultPrecisionInMemory(up->precision_);
   entry->warnings = CleanWarnings((*snap)->scene->warnings, up->staging_);
   entry->Publish(*snap);
   {
@@ -596,6 +603,22 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   }
   SyncDir((fs::path(data_dir_) / "scenes").string());  // durable before we answer; not under mu_
   return entry;
+}
+
+absl::Status SceneStore::SetDefaultPrecision(SceneEntry& entry, std::optional<Precision> p) {
+  std::lock_guard<std::mutex> one_writer(load_mu_);
+  std::string path = (fs::path(entry.dir()) / kManifest).string();
+  auto text = ReadFileBytes(path);
+  if (!text.ok()) return text.status();
+  json m = json::parse(text->begin(), text->end(), nullptr, false);
+  if (m.is_discarded() || !m.is_object()) return absl::DataLossError(absl::StrCat("scene ", entry.id(), ": manifest unreadable"));
+  if (p) m["precision"] = *p == Precision::kRobust ? "robust" : "fast";
+  else m.erase("precision");
+  std::string out = m.dump(2);
+  if (absl::Status s = WriteFileAtomically(path, {reinterpret_cast<const uint8_t*>(out.data()), out.size()}); !s.ok()) return s;
+  SyncDir(entry.dir());
+  entry.SetDefaultPrecisionInMemory(p);
+  return absl::OkStatus();
 }
 
 absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& id) const {

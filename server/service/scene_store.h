@@ -7,6 +7,7 @@
 #include <map>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <random>
 #include <span>
 #include <string>
@@ -55,6 +56,7 @@ struct StoredFile {
 struct Manifest {
   std::string name, main_file;
   std::vector<StoredFile> files;
+  std::optional<Precision> precision;  ///< the scene's default precision, when its upload set one
 };
 /// Parses a manifest, checking every field's type and every path; DATA_LOSS naming the
 /// fault otherwise. `id` is the directory it was found in.
@@ -78,6 +80,15 @@ class SceneEntry {
   const std::string& id() const { return id_; }
   const std::string& name() const { return name_; }
   const std::string& dir() const { return dir_; }
+
+  /// The precision of this scene's queries that do not say; nullopt: the server's --precision.
+  std::optional<Precision> DefaultPrecision() const {
+    int p = default_precision_.load(std::memory_order_relaxed);
+    return p < 0 ? std::nullopt : std::optional<Precision>(static_cast<Precision>(p));
+  }
+  void SetDefaultPrecisionInMemory(std::optional<Precision> p) {
+    default_precision_.store(p ? static_cast<int>(*p) : -1, std::memory_order_relaxed);
+  }
 
   std::shared_ptr<const SceneSnapshot> Snapshot() const {
     std::lock_guard<std::mutex> lock(snapshot_mu_);
@@ -126,6 +137,7 @@ class SceneEntry {
   uint64_t rays_seen_ = 0;
   std::mt19937_64 rng_{0x5eed};
   std::atomic<uint64_t> rays_since_build_{0};
+  std::atomic<int> default_precision_{-1};  // -1: the server's
   bool dirty_ = false;
   std::vector<RebuildRecord> rebuilds_;
   bool deleted_ = false;
@@ -144,6 +156,9 @@ class PendingUpload {
   /// The header: which files follow (checked against the limits first).
   absl::Status Begin(const std::string& main_file, std::vector<StoredFile> files, const std::string& name);
   absl::Status BeginRaw(std::string positions, std::string indices, const std::string& name);
+  /// The scene's default precision (UploadHeader.default_precision); for content already
+  /// stored, it replaces the stored default.
+  void SetDefaultPrecision(std::optional<Precision> p) { precision_ = p; }
   /// The next bytes of `path`, which must be the current or the next file of the header.
   absl::Status Append(const std::string& path, const std::string& data);
 
@@ -163,6 +178,7 @@ class PendingUpload {
   uint64_t written_ = 0;    ///< bytes of the current file so far
   int fd_ = -1;
   bool raw_ = false, begun_ = false;
+  std::optional<Precision> precision_;
 };
 
 class SceneStore {
@@ -181,6 +197,9 @@ class SceneStore {
   absl::StatusOr<std::shared_ptr<SceneEntry>> Get(const std::string& id) const;
   std::vector<std::shared_ptr<SceneEntry>> List() const;
   absl::Status Delete(const std::string& id);
+  /// Replaces the scene's default precision, durably (its manifest is rewritten atomically)
+  /// before in memory.
+  absl::Status SetDefaultPrecision(SceneEntry& entry, std::optional<Precision> p);
 
   const ServerLimits& limits() const { return limits_; }
   /// Bytes of every stored scene's snapshot (scene and trees) and ray set: what

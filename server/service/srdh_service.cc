@@ -66,6 +66,13 @@ grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerRead
         for (const auto& f : h.files()) files.push_back({f.path(), f.size()});
         s = (*up)->Begin(h.main_file(), std::move(files), h.name());
       }
+      switch (h.default_precision()) {
+        case v1::PRECISION_DEFAULT: break;
+        case v1::PRECISION_FAST: (*up)->SetDefaultPrecision(Precision::kFast); break;
+        case v1::PRECISION_ROBUST: (*up)->SetDefaultPrecision(Precision::kRobust); break;
+        default:
+          return ToGrpc(absl::InvalidArgumentError(absl::StrCat("default_precision: unknown value ", static_cast<int>(h.default_precision()))));
+      }
       first = false;
     } else if (chunk.has_data()) {
       s = (*up)->Append(chunk.data().path(), chunk.data().data());
@@ -131,7 +138,7 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   }
   o.want_steps = req.want_steps();
   switch (req.precision()) {
-    case v1::PRECISION_DEFAULT: o.precision = options_.precision; break;
+    case v1::PRECISION_DEFAULT: o.precision = (*entry)->DefaultPrecision().value_or(options_.precision); break;
     case v1::PRECISION_FAST: o.precision = Precision::kFast; break;
     case v1::PRECISION_ROBUST: o.precision = Precision::kRobust; break;
     default: return absl::InvalidArgumentError(absl::StrCat("precision: unknown value ", static_cast<int>(req.precision())));

@@ -3,6 +3,7 @@
 #   bars.png          steps per shadow ray per scene: best SAH order, SRDH (16x16), SRDH (all), oracle
 #   curve.png         ray-set size against step reduction and SRDH build time
 #   heatmap-<s>.png   per-pixel steps per shadow ray, SAH (best order) next to SRDH, one colour scale
+#   trades.png        speed against accuracy for the query switches (srdh-bench-trades: trades.csv)
 # Usage: tests/bench/plot.sh [DIR]   (default tests/bench/results)
 set -euo pipefail
 dir="${1:-$(dirname "$0")/results}"
@@ -95,4 +96,38 @@ if [ -f staleness.csv ]; then
     done
     echo "unset multiplot"
   } | gnuplot
+fi
+
+# trades.png (srdh-bench-trades --csv trades.csv, srdh-experiment's curve.csv): speed against
+# accuracy, one panel per trade with more than two settings, and alpha's two settings per scene.
+if [ -f trades.csv ] && [ -f curve.csv ]; then
+  scenes=$(tail -n +2 trades.csv | cut -d, -f1 | sort -u | tr '\n' ' ')
+  curve_scenes=$(tail -n +2 curve.csv | cut -d, -f1 | sort -u | tr '\n' ' ')
+  gnuplot <<GP
+set terminal pngcairo size 1800,560 font ",10"
+set output "trades.png"
+set datafile separator ","
+set multiplot layout 1,3 title "Speed against accuracy (docs/TRADES.md)"
+set grid
+set key outside right top
+set title "Ray set size (srdh-experiment's curve): steps saved against training rays"
+set xlabel "training rays (log); the build's price grows with them (curve.png, right)"
+set ylabel "steps per ray below the best SAH order (%)"
+set logscale x
+plot for [s in "$curve_scenes"] "curve.csv" using (strcol(1) eq s ? \$3 : 1/0):(strcol(1) eq s ? 100*\$5 : 1/0) with linespoints title s
+unset logscale x
+set title "stats: off, sampled 1%, sampled 10%, exact"
+set xlabel "rays whose work is counted (%)"
+set ylabel "speed relative to stats off"
+set yrange [0.6:1.1]
+plot for [s in "$scenes"] "trades.csv" using (strcol(1) eq s && strcol(2) eq "stats" ? 100*(1-\$6) : 1/0):(\$5) with linespoints title s
+set title "alpha: exact (0 wrong) and opaque"
+set xlabel "answers that differ from exact (%)"
+set ylabel "speed relative to exact (wide8)"
+set yrange [0.8:*]
+set logscale x
+set xrange [0.001:100]
+plot for [s in "$scenes"] "trades.csv" using (strcol(1) eq s && strcol(2) eq "alpha" ? (\$6 > 0 ? 100*\$6 : 0.001) : 1/0):(\$5) with linespoints title s
+unset multiplot
+GP
 fi

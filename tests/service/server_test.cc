@@ -751,6 +751,54 @@ TEST(ServerTest, DriftOnLiveTrafficStartsARebuildAndStepsThenFall) {
   EXPECT_LT(b_after, b_before);
 }
 
+TEST(ServerTest, ASceneKeepsItsDefaultPrecisionAcrossRestarts) {
+  TempDir dir;
+  std::string room = srdh::testing::BundledScenes() + "/room";
+  std::string rays = srdh::testing::LoadRefFixture("room").RayBytes().substr(0, 64 * 32);
+  std::string id;
+  {
+    ServerProcess server(dir / "data", {"--auto-rebuild", "false"});  // the server's default: fast
+    client::Client c(server.Address());
+    auto info = c.Upload(room, "", nullptr, v1::PRECISION_ROBUST);
+    ASSERT_TRUE(info.ok()) << info.status();
+    id = info->scene_id();
+    EXPECT_EQ(info->default_precision(), v1::PRECISION_ROBUST);
+    auto r = c.Occluded(id, rays, v1::TREE_SAH);
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_EQ(r->precision(), v1::PRECISION_ROBUST) << "the scene's default, not the server's";
+    auto f = c.Occluded(id, rays, v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, false, v1::LAYOUT_DEFAULT, v1::PRECISION_FAST);
+    ASSERT_TRUE(f.ok());
+    EXPECT_EQ(f->precision(), v1::PRECISION_FAST) << "a query that says wins";
+  }
+  {
+    ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+    client::Client c(server.Address());
+    auto info = c.GetScene(id);
+    ASSERT_TRUE(info.ok()) << info.status();
+    EXPECT_EQ(info->default_precision(), v1::PRECISION_ROBUST) << "kept in the manifest";
+    bool said = false;
+    for (const std::string& ch : info->choices()) said |= absl::StrContains(ch, "precision: robust");
+    EXPECT_TRUE(said);
+    // The same content again with another default replaces it; without one, it stays.
+    auto again = c.Upload(room, "", nullptr, v1::PRECISION_FAST);
+    ASSERT_TRUE(again.ok());
+    EXPECT_TRUE(again->already_stored());
+    EXPECT_EQ(again->default_precision(), v1::PRECISION_FAST);
+    auto plain = c.Upload(room);
+    ASSERT_TRUE(plain.ok());
+    EXPECT_EQ(plain->default_precision(), v1::PRECISION_FAST);
+    auto r = c.Occluded(id, rays, v1::TREE_SAH);
+    ASSERT_TRUE(r.ok());
+    EXPECT_EQ(r->precision(), v1::PRECISION_FAST);
+    auto bad = c.Upload(room, "", nullptr, static_cast<v1::Precision>(7));
+    EXPECT_EQ(bad.status().code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_THAT(std::string(bad.status().message()), HasSubstr("default_precision: unknown value 7"));
+    auto still = c.GetScene(id);
+    ASSERT_TRUE(still.ok());
+    EXPECT_EQ(still->default_precision(), v1::PRECISION_FAST) << "a refused upload changes nothing";
+  }
+}
+
 TEST(ServerTest, AlphaOpaqueAndStatsModes) {
   // The bundled foliage: alpha-tested leaves over a ground.
   const srdh::testing::RefFixture& f = srdh::testing::LoadRefFixture("foliage");

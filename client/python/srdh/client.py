@@ -161,13 +161,18 @@ class Client:
 
     # --- scenes ---------------------------------------------------------------------------
 
-    def upload(self, path: str, name: Optional[str] = None, chunk_bytes: int = 1 << 20) -> str:
+    def upload(self, path: str, name: Optional[str] = None, chunk_bytes: int = 1 << 20, precision: str = "default") -> str:
         """Uploads the scene at `path` with its companion files; returns its id (the same
-        content again returns the stored scene's id)."""
+        content again returns the stored scene's id). precision: the scene's default for
+        queries that do not say ("fast", "robust", or the server's); uploading again with
+        another value replaces it."""
+        if precision not in _PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(_PRECISIONS)}, not {precision!r}")
         root, main, files = upload_plan(path)
 
         def chunks() -> Iterator[pb.UploadSceneChunk]:
-            header = pb.UploadHeader(main_file=main, name=name or os.path.splitext(main)[0])
+            header = pb.UploadHeader(main_file=main, name=name or os.path.splitext(main)[0],
+                                     default_precision=_PRECISIONS[precision])
             for rel in files:
                 header.files.add(path=rel, size=os.path.getsize(os.path.join(root, rel)))
             yield pb.UploadSceneChunk(header=header)
