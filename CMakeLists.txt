@@ -20,6 +20,7 @@ find_package(GTest CONFIG REQUIRED)
 find_package(Protobuf REQUIRED)
 find_package(gRPC CONFIG REQUIRED)
 find_package(prometheus-cpp CONFIG REQUIRED)
+find_package(civetweb CONFIG REQUIRED)  # the HTTP endpoint: /metrics, /api/stats, the dashboard
 # STACK.md traps 1 and 2: OpenImageIO's config exports /usr/include/opencv4, which exists
 # only with libopencv-dev. pkg-config gives the same library without that.
 find_package(ZLIB REQUIRED)

@@ -49,7 +49,8 @@ json StatsJson(const v1::GetStatsResponse& r) {
     for (const auto& t : s.trees())
       trees.push_back({{"version", t.version()}, {"tree", t.tree()}, {"queries", t.queries()}, {"rays", t.rays()},
                        {"occluded_fraction", t.occluded_fraction()}, {"traversal_steps", t.traversal_steps()},
-                       {"steps_per_ray", t.steps_per_ray()}, {"counted_rays", t.counted_rays()}, {"rays_per_second", t.rays_per_second()},
+                       {"steps_per_ray", t.counted_rays() ? json(t.steps_per_ray()) : json(nullptr)},  // null: not counted (Embree, wide)
+                       {"counted_rays", t.counted_rays()}, {"rays_per_second", t.rays_per_second()},
                        {"latency_ms", {{"p50", t.latency().p50_ms()}, {"p90", t.latency().p90_ms()}, {"p99", t.latency().p99_ms()}}}});
     for (const auto& b : s.rebuilds())
       rebuilds.push_back({{"job_id", b.job_id()}, {"version", b.version()}, {"phase", v1::Phase_Name(b.phase())},
@@ -60,7 +61,8 @@ json StatsJson(const v1::GetStatsResponse& r) {
     json timings = json::array();
     for (const auto& t : s.timings())
       timings.push_back({{"tree", t.tree()}, {"layout", t.layout()}, {"rays_per_second", t.rays_per_second()}, {"sample_rays", t.sample_rays()}});
-    out.push_back({{"scene_id", s.scene_id()}, {"auto_tree", s.auto_tree()}, {"auto_reason", s.auto_reason()}, {"simd", s.simd()},
+    out.push_back({{"scene_id", s.scene_id()}, {"name", s.name()}, {"ray_set_size", s.ray_set_size()},
+                   {"rays_since_rebuild", s.rays_since_rebuild()}, {"auto_tree", s.auto_tree()}, {"auto_reason", s.auto_reason()}, {"simd", s.simd()},
                    {"timings", timings}, {"trees", trees}, {"rebuilds", rebuilds}});
   }
   return out;

@@ -7,8 +7,9 @@ packages=(cmake ninja-build pkg-config g++
   libtinygltf-dev nlohmann-json3-dev libstb-dev libtinyobjloader-dev
   libgrpc++-dev libgrpc-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler grpc-proto
   libgtest-dev libgmock-dev libbenchmark-dev libabsl-dev
-  libspdlog-dev libcli11-dev prometheus-cpp-dev zlib1g-dev openssl
-  clang libclang-rt-14-dev)
+  libspdlog-dev libcli11-dev prometheus-cpp-dev libcivetweb-dev zlib1g-dev openssl
+  clang libclang-rt-14-dev
+  chromium)  # the dashboard's browser test: Debian's chromium (driven from Node.js 20, with npm)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -8,6 +8,7 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 "$root/deploy/install-deps.sh"
 "$root/deploy/install-go-tools.sh"
 "$root/deploy/install-python.sh"
+"$root/deploy/install-browser-tests.sh"
 "$root/deploy/build.sh"
 (cd "$root/build" && ctest --output-on-failure -j "$(nproc)" --timeout 900)
 # Smokes of the campaigns (full runs and their figures: tests/bench/RESULTS.md):

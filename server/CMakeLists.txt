@@ -49,6 +49,8 @@ target_link_libraries(srdh-tool PRIVATE srdh_core CLI11::CLI11)
 add_library(srdh_service STATIC
   service/auth.cc
   service/convert.cc
+  service/dashboard_page.cc
+  service/http_endpoint.cc
   service/metrics.cc
   service/rebuild.cc
   service/scene_store.cc
@@ -57,7 +59,7 @@ add_library(srdh_service STATIC
   service/query_engine.cc
 )
 target_include_directories(srdh_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(srdh_service PUBLIC srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core)
+target_link_libraries(srdh_service PUBLIC srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core civetweb::civetweb)
 
 add_executable(srdh-server srdh_server.cc)
-target_link_libraries(srdh-server PRIVATE srdh_service gRPC::grpc++_reflection prometheus-cpp::pull CLI11::CLI11)
+target_link_libraries(srdh-server PRIVATE srdh_service gRPC::grpc++_reflection CLI11::CLI11)

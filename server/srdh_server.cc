@@ -2,7 +2,6 @@
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
-#include <prometheus/exposer.h>
 #include <malloc.h>
 #include <signal.h>
 #include <sys/stat.h>
@@ -21,6 +20,7 @@
 #include "grpc/health/v1/health.pb.h"
 #include "service/auth.h"
 #include "service/convert.h"
+#include "service/http_endpoint.h"
 #include "service/metrics.h"
 #include "service/rebuild.h"
 #include "service/scene_store.h"
@@ -46,8 +46,13 @@ int main(int argc, char** argv) {
   int max_threads = 64;
   app.add_option("--listen", listen, "address:port to serve gRPC on (port 0: any free port)")->capture_default_str();
   app.add_option("--data-dir", data_dir, "where scenes and ray sets are kept")->capture_default_str();
-  app.add_option("--metrics-listen", metrics_listen, "address:port of a Prometheus /metrics endpoint (off if empty)");
+  app.add_option("--metrics-listen", metrics_listen,
+                 "address:port of the HTTP side (off if empty): the dashboard at /, GetStats as JSON at /api/stats, "
+                 "Prometheus text at /metrics; with --auth-tokens each asks for a query-role token (header "
+                 "'Authorization: Bearer TOKEN', or ?token=TOKEN on the page's address)");
   app.add_option("--port-file", port_file, "write the bound gRPC port here once listening (for tests and scripts)");
+  std::string http_port_file;
+  app.add_option("--http-port-file", http_port_file, "write the bound port of --metrics-listen here (written before --port-file)");
   app.add_option("--threads", threads, "cores for large batches and rebuilds (0: all)")->capture_default_str();
   std::string simd = "auto";
   app.add_option("--simd", simd, "SIMD path of the wide traversal: auto (the best this CPU has), sse2, avx2, avx512 "
@@ -218,29 +223,32 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "srdh-server: cannot listen on %s\n", listen.c_str());
     return 1;
   }
-  std::unique_ptr<prometheus::Exposer> exposer;
+  std::unique_ptr<HttpEndpoint> http;
   auto collectable = std::make_shared<StatsCollectable>(service, store);
   if (!metrics_listen.empty()) {
-    try {
-      exposer = std::make_unique<prometheus::Exposer>(metrics_listen);
-      exposer->RegisterCollectable(collectable);
-    } catch (const std::exception& e) {
-      std::fprintf(stderr, "srdh-server: cannot serve metrics on %s: %s\n", metrics_listen.c_str(), e.what());
+    absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(metrics_listen, service, collectable, service.auth());
+    if (!h.ok()) {
+      std::fprintf(stderr, "srdh-server: %s\n", std::string(h.status().message()).c_str());
       return 1;
     }
+    http = std::move(*h);
   }
   std::string host = listen.substr(0, listen.rfind(':'));
   std::fprintf(stderr, "srdh-server: listening on %s:%d (%s%s, %s)%s\n", host.c_str(), port, tls_cert.empty() ? "plaintext" : "TLS",
                tls_client_ca.empty() ? "" : " with client certificates", auth_tokens.empty() ? "no tokens" : "bearer tokens",
-               metrics_listen.empty() ? "" : (", metrics on " + metrics_listen).c_str());
+               metrics_listen.empty() ? ""
+                                      : absl::StrCat(", dashboard and metrics on http://", metrics_listen.substr(0, metrics_listen.rfind(':')),
+                                                     ":", http->port(), "/").c_str());
   if (!IsLoopbackListen(listen) && (tls_cert.empty() || auth_tokens.empty()))
     std::fprintf(stderr, "srdh-server: WARNING: %s is reachable from other machines without TLS and tokens (--insecure-listen)\n",
                  listen.c_str());
-  if (!port_file.empty()) {
-    std::string tmp = port_file + ".tmp";
-    std::ofstream(tmp) << port << "\n";
-    std::rename(tmp.c_str(), port_file.c_str());
-  }
+  auto write_port = [](const std::string& file, int p) {
+    std::string tmp = file + ".tmp";
+    std::ofstream(tmp) << p << "\n";
+    std::rename(tmp.c_str(), file.c_str());
+  };
+  if (!http_port_file.empty() && http) write_port(http_port_file, http->port());
+  if (!port_file.empty()) write_port(port_file, port);  // last: a script waiting on it finds both
   server->GetHealthCheckService()->SetServingStatus(true);
 
   int sig = 0;

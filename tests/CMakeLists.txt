@@ -62,3 +62,10 @@ set_tests_properties(python_package_test PROPERTIES
 # A project outside the tree that installs the client and links it (CMake and pkg-config).
 add_test(NAME consumer_test COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/consumer/run.sh ${CMAKE_BINARY_DIR} $<TARGET_FILE:srdh-server> ${SRDH_BUNDLED_SCENES}/room)
 set_tests_properties(consumer_test PROPERTIES TIMEOUT 300)
+
+# The built-in dashboard in Debian's chromium, driven by playwright-core
+# (deploy/install-browser-tests.sh); screenshots into the build's tests/browser/.
+add_test(NAME dashboard_test COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/browser/dashboard_test.sh)
+set_tests_properties(dashboard_test PROPERTIES
+  ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_CLI=$<TARGET_FILE:srdh>;SRDH_TOOL=$<TARGET_FILE:srdh-tool>;SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES};SRDH_SCREENSHOTS=${CMAKE_CURRENT_BINARY_DIR}/browser"
+  TIMEOUT 300)

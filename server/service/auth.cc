@@ -74,10 +74,14 @@ absl::Status Authorizer::Check(const grpc::ServerContext* ctx, Role needed, cons
   auto it = md.find("authorization");
   if (it == md.end())
     return absl::UnauthenticatedError(absl::StrCat(what, ": no token; send 'authorization: Bearer TOKEN' metadata (srdh --token or $SRDH_TOKEN)"));
-  std::string value(it->second.data(), it->second.size());
+  return CheckAuthorization(std::string(it->second.data(), it->second.size()), needed, what);
+}
+
+absl::Status Authorizer::CheckAuthorization(const std::string& value, Role needed, const char* what) const {
+  if (!enabled_) return absl::OkStatus();
   constexpr absl::string_view kBearer = "Bearer ";
   if (!absl::StartsWithIgnoreCase(value, kBearer))
-    return absl::UnauthenticatedError(absl::StrCat(what, ": the authorization metadata is not 'Bearer TOKEN'"));
+    return absl::UnauthenticatedError(absl::StrCat(what, ": the authorization is not 'Bearer TOKEN'"));
   std::optional<Role> role = tokens_.Lookup(value.substr(kBearer.size()));
   if (!role) return absl::UnauthenticatedError(absl::StrCat(what, ": unknown token"));
   if (static_cast<int>(*role) < static_cast<int>(needed))

@@ -49,6 +49,8 @@ class Authorizer {
   /// missing, malformed or unknown; PERMISSION_DENIED when its role is too low. `what`
   /// names the rpc in the message.
   absl::Status Check(const grpc::ServerContext* ctx, Role needed, const char* what) const;
+  /// The same on an authorization value ("Bearer TOKEN"), e.g. an HTTP header.
+  absl::Status CheckAuthorization(const std::string& value, Role needed, const char* what) const;
 
  private:
   TokenTable tokens_;

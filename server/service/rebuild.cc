@@ -92,14 +92,25 @@ absl::StatusOr<JobStatus> RebuildManager::Wait(const std::string& job_id, uint64
   if (it == jobs_.end()) return absl::NotFoundError(absl::StrCat("rebuild job '", job_id, "' not found"));
   std::shared_ptr<Job> job = it->second;
   changed_.wait_until(lock, deadline, [&] { return job->status.seq != seen_seq || stopping_; });
-  JobStatus s = job->status;
+  return Now(*job);
+}
+
+JobStatus RebuildManager::Now(const Job& job) const {
+  JobStatus s = job.status;
   if (s.phase == kBuilding) {
-    double built = double(job->triangles_done.load()) / job->triangles;
+    double built = double(job.triangles_done.load()) / job.triangles;
     s.progress = 0.3 + 0.6 * std::min(1.0, built);
   }
-  double elapsed = MsSince(job->started) / 1000.0;
+  double elapsed = MsSince(job.started) / 1000.0;
   if (!s.Final() && s.progress > 0.05 && s.phase != kQueued) s.eta_seconds = elapsed * (1 - s.progress) / s.progress;
   return s;
+}
+
+std::optional<JobStatus> RebuildManager::Latest(const std::string& scene_id) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  auto it = latest_.find(scene_id);
+  if (it == latest_.end()) return std::nullopt;
+  return Now(*it->second);
 }
 
 void RebuildManager::SetPhase(Job& job, int phase, const std::string& error) {

@@ -7,6 +7,7 @@
 #include <condition_variable>
 #include <deque>
 #include <map>
+#include <optional>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -58,6 +59,8 @@ class RebuildManager {
   /// The job's status once it differs from `seen_seq` (or at `deadline`, whichever first),
   /// progress and ETA filled in as of now.
   absl::StatusOr<JobStatus> Wait(const std::string& job_id, uint64_t seen_seq, std::chrono::steady_clock::time_point deadline);
+  /// The scene's newest job, queued, running or finished, as of now; nullopt: none.
+  std::optional<JobStatus> Latest(const std::string& scene_id) const;
   /// Cancels everything and joins the workers.
   void Stop();
 
@@ -73,6 +76,8 @@ class RebuildManager {
   void WorkerLoop();
   void Run(Job& job);
   void SetPhase(Job& job, int phase, const std::string& error = "");
+  /// The job's status with progress and ETA as of now (mu_ held).
+  JobStatus Now(const Job& job) const;
   /// Sets status fields under the mutex that Wait reads them under.
   template <class F>
   void Update(Job& job, F f) {

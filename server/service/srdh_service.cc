@@ -347,6 +347,24 @@ grpc::Status SrdhService::Rebuild(grpc::ServerContext* ctx, const v1::RebuildReq
   return grpc::Status::OK;
 }
 
+void SrdhService::FillRebuildStatus(const JobStatus& s, v1::RebuildStatus* m) const {
+  m->set_job_id(s.job_id);
+  m->set_scene_id(s.scene_id);
+  m->set_phase(static_cast<v1::Phase>(s.phase));
+  m->set_progress(s.progress);
+  m->set_eta_seconds(s.eta_seconds);
+  m->set_ray_set_size(s.ray_set_size);
+  m->set_predicted_step_reduction(s.predicted_step_reduction);
+  if (s.phase == v1::PHASE_DONE)
+    if (absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(s.scene_id); e.ok())
+      for (const auto& v : (*e)->History())
+        if (v->version == s.version) m->set_observed_step_reduction(v->observed.Reduction());
+  m->set_version(s.version);
+  m->set_error(s.error);
+  m->set_all_hits_ms(s.all_hits_ms);
+  m->set_build_ms(s.build_ms);
+}
+
 grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::WatchRebuildRequest* req, grpc::ServerWriter<v1::RebuildStatus>* writer) {
   if (absl::Status a = auth_.Check(ctx, Role::kQuery, "WatchRebuild"); !a.ok()) return ToGrpc(a);
   uint64_t seen = std::numeric_limits<uint64_t>::max();
@@ -357,21 +375,7 @@ grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::Watch
     if (!s.ok()) return ToGrpc(s.status());
     if (s->seq != seen || s->progress != last_progress) {
       v1::RebuildStatus m;
-      m.set_job_id(s->job_id);
-      m.set_scene_id(s->scene_id);
-      m.set_phase(static_cast<v1::Phase>(s->phase));
-      m.set_progress(s->progress);
-      m.set_eta_seconds(s->eta_seconds);
-      m.set_ray_set_size(s->ray_set_size);
-      m.set_predicted_step_reduction(s->predicted_step_reduction);
-      if (s->phase == v1::PHASE_DONE)
-        if (absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(s->scene_id); e.ok())
-          for (const auto& v : (*e)->History())
-            if (v->version == s->version) m.set_observed_step_reduction(v->observed.Reduction());
-      m.set_version(s->version);
-      m.set_error(s->error);
-      m.set_all_hits_ms(s->all_hits_ms);
-      m.set_build_ms(s->build_ms);
+      FillRebuildStatus(*s, &m);
       if (!writer->Write(m)) return grpc::Status::OK;
       seen = s->seq;
       last_progress = s->progress;
@@ -412,6 +416,16 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
         t->set_counted_rays(counted);
         t->set_wide_nodes(c->wide_nodes.load());
         t->set_wide_counted_rays(c->wide_counted_rays.load());
+        for (size_t b = 0; b < c->latency_by_batch.size(); ++b) {
+          uint64_t n = c->batches_by_class[b].load();
+          if (n == 0) continue;
+          v1::BatchLatency* bl = t->add_by_batch();
+          bl->set_max_rays(TreeCounters::kBatchClasses[b] == ~0ull ? 0 : TreeCounters::kBatchClasses[b]);
+          bl->set_batches(n);
+          bl->mutable_latency()->set_p50_ms(c->latency_by_batch[b].QuantileMs(0.5));
+          bl->mutable_latency()->set_p90_ms(c->latency_by_batch[b].QuantileMs(0.9));
+          bl->mutable_latency()->set_p99_ms(c->latency_by_batch[b].QuantileMs(0.99));
+        }
         t->set_steps_per_ray(counted ? double(steps) / counted : 0);
       }
     }
@@ -426,6 +440,10 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
       t->set_sample_rays(tt.sample_rays);
     }
     ss->set_simd(std::string(SimdPathName(ActiveSimdPath())));
+    ss->set_name(e->name());
+    ss->set_ray_set_size(e->RaySetSize());
+    ss->set_rays_since_rebuild(e->RaysSinceBuild());
+    if (std::optional<JobStatus> j = rebuilds_.Latest(e->id())) FillRebuildStatus(*j, ss->mutable_rebuild());
     for (const RebuildRecord& r : e->Rebuilds()) {
       v1::RebuildRecord* rr = ss->add_rebuilds();
       rr->set_job_id(r.job_id);

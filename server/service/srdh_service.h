@@ -58,6 +58,9 @@ class SrdhService final : public v1::Srdh::Service {
 
   /// Fills GetStats' answer; also what the Prometheus endpoint exports.
   void CollectStats(const std::string& scene_id, v1::GetStatsResponse* out) const;
+  const Authorizer& auth() const { return auth_; }
+  /// A rebuild job's status as WatchRebuild and GetStats send it.
+  void FillRebuildStatus(const JobStatus& s, v1::RebuildStatus* out) const;
 
  private:
   absl::Status AnswerOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out);

@@ -38,6 +38,10 @@ struct TreeCounters {
   std::atomic<uint64_t> queries{0}, rays{0}, occluded{0}, traversal_steps{0}, busy_ns{0}, counted_rays{0};
   std::atomic<uint64_t> wide_nodes{0}, wide_counted_rays{0};  ///< StatsMode::kExact on the wide layouts
   LatencyHistogram latency;
+  /// Latency by the batch's size: up to kBatchClasses[i] rays (the last: any larger).
+  static constexpr uint64_t kBatchClasses[4] = {256, 4096, 65536, ~0ull};
+  std::array<LatencyHistogram, 4> latency_by_batch;
+  std::array<std::atomic<uint64_t>, 4> batches_by_class{};
 
   void RecordWide(uint64_t ray_count, uint64_t nodes) {
     wide_counted_rays.fetch_add(ray_count, std::memory_order_relaxed);
@@ -53,6 +57,10 @@ struct TreeCounters {
     traversal_steps.fetch_add(steps, std::memory_order_relaxed);
     busy_ns.fetch_add(nanos, std::memory_order_relaxed);
     latency.Record(nanos / 1000.0);
+    int c = 0;
+    while (ray_count > kBatchClasses[c]) ++c;
+    latency_by_batch[c].Record(nanos / 1000.0);
+    batches_by_class[c].fetch_add(1, std::memory_order_relaxed);
   }
 };
 

@@ -9,6 +9,7 @@
 // Writes markdown to stdout and, with --csv, one row per scene and trade for the plot.
 #include <CLI/CLI.hpp>
 
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
@@ -24,6 +25,7 @@
 #include "core/scene/loaders.h"
 #include "core/simd/simd.h"
 #include "core/srdh/srdh_builder.h"
+#include "core/scene/frame.h"
 #include "core/trace.h"
 #include "service/stats.h"
 
@@ -40,16 +42,19 @@ int main(int argc, char** argv) {
   app.add_option("--res", res, "view rays at RES x RES")->capture_default_str();
   app.add_option("--repeats", repeats, "timed repeats (medians)")->capture_default_str();
   app.add_option("--csv", csv, "also write scene,trade,setting,mrays,relative_speed,error_share rows here");
+  std::vector<std::string> sections = {"alpha", "stats", "frame"};
+  app.add_option("--sections", sections, "which to run: alpha, stats, frame")->delimiter(',')->capture_default_str();
   CLI11_PARSE(app, argc, argv);
+  auto want = [&](const char* s) { return std::find(sections.begin(), sections.end(), s) != sections.end(); };
   std::ofstream out_csv;
   if (!csv.empty()) {
     out_csv.open(csv);
     out_csv << "scene,trade,setting,mrays,relative_speed,error_share\n";
   }
   std::printf("SIMD path: %s\n\n", SimdSummary().c_str());
-  std::printf("### alpha: EXACT against OPAQUE, one thread, M rays/s (medians of %d)\n\n", repeats);
-  std::printf("| scene | rays | alpha-tested triangles | wide8 EXACT | wide8 OPAQUE | OPAQUE / EXACT | Embree EXACT | Embree OPAQUE | OPAQUE / EXACT | answers that flip |\n");
-  std::printf("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+  if (want("alpha")) std::printf("### alpha: EXACT against OPAQUE, one thread, M rays/s (medians of %d)\n\n", repeats);
+  if (want("alpha")) std::printf("| scene | rays | alpha-tested triangles | wide8 EXACT | wide8 OPAQUE | OPAQUE / EXACT | Embree EXACT | Embree OPAQUE | OPAQUE / EXACT | answers that flip |\n");
+  if (want("alpha")) std::printf("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
   struct Loaded {
     std::string name;
     Scene scene;
@@ -74,6 +79,7 @@ int main(int argc, char** argv) {
     loaded.push_back(std::move(l));
   }
   for (const Loaded& l : loaded) {
+    if (!want("alpha")) break;
     auto embree = *EmbreeScene::Create(l.scene, {.robust = true});
     std::vector<double> t[4];
     std::vector<uint8_t> exact(l.rays.size()), opaque(l.rays.size()), e_exact(l.rays.size()), e_opaque(l.rays.size());
@@ -98,10 +104,11 @@ int main(int argc, char** argv) {
     }
   }
 
-  std::printf("\n### stats: exact counters on the fast path, one thread, ns per ray (medians of %d)\n\n", repeats);
-  std::printf("| scene | rays | wide8 uncounted | wide8 counted | added per ray | counted / uncounted | binary counted (one sampled tree) | "
+  if (want("stats")) std::printf("\n### stats: exact counters on the fast path, one thread, ns per ray (medians of %d)\n\n", repeats);
+  if (want("stats")) std::printf("| scene | rays | wide8 uncounted | wide8 counted | added per ray | counted / uncounted | binary counted (one sampled tree) | "
               "SAMPLED at 1%% | SAMPLED at 10%% |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
   for (const Loaded& l : loaded) {
+    if (!want("stats")) break;
     std::vector<double> t[3];
     std::vector<uint8_t> a(l.rays.size()), b(l.rays.size());
     Kernel k = BestSahKernel(l.sah, l.scene, l.rays);
@@ -133,16 +140,47 @@ int main(int argc, char** argv) {
   }
   // A batch's record (counts, steps, busy time, the latency histogram): what SAMPLED and
   // EXACT add per batch and OFF skips. Per ray it is this over the batch's size.
-  service::TreeCounters counters;
-  constexpr int kRecords = 2'000'000;
-  std::vector<double> per;
-  for (int r = 0; r < repeats; ++r) {
-    auto t0 = std::chrono::steady_clock::now();
-    for (int i = 0; i < kRecords; ++i) counters.Record(4096, 1000 + (i & 7), 90000, 1'000'000 + 1000 * (i & 63));
-    per.push_back(std::chrono::duration<double, std::nano>(std::chrono::steady_clock::now() - t0).count() / kRecords);
+  if (want("stats")) {
+    service::TreeCounters counters;
+    constexpr int kRecords = 2'000'000;
+    std::vector<double> per;
+    for (int r = 0; r < repeats; ++r) {
+      auto t0 = std::chrono::steady_clock::now();
+      for (int i = 0; i < kRecords; ++i) counters.Record(4096, 1000 + (i & 7), 90000, 1'000'000 + 1000 * (i & 63));
+      per.push_back(std::chrono::duration<double, std::nano>(std::chrono::steady_clock::now() - t0).count() / kRecords);
+    }
+    double rec = bench::Median(per);
+    std::printf("\nOne batch's record into the statistics: %.1f ns (%.4f ns per ray in a 4096-ray batch, %.2f ns per ray in a 64-ray batch); "
+                "STATS_OFF skips it.\n", rec, rec / 4096, rec / 64);
   }
-  double rec = bench::Median(per);
-  std::printf("\nOne batch's record into the statistics: %.1f ns (%.4f ns per ray in a 4096-ray batch, %.2f ns per ray in a 64-ray batch); "
-              "STATS_OFF skips it.\n", rec, rec / 4096, rec / 64);
+
+  if (want("frame")) {
+    // What moving rays into a scene's frame costs per ray (SceneFrame::ToLocal; the server
+    // does it for every ray of a scene whose frame is not the identity): a power-of-two
+    // scale (what tiny and huge scenes get), and that with a centre (rebase_far, not used).
+    std::printf("\n### The scene's frame: moving rays into it, ns per ray (medians of %d)\n\n", repeats);
+    std::printf("| scene | rays | identity | scaled | centred and scaled | trace (wide8, one thread) |\n|---|---:|---:|---:|---:|---:|\n");
+    for (const Loaded& l : loaded) {
+      SceneFrame id, scaled, centred;
+      scaled.exponent = 20;
+      centred.exponent = 20;
+      for (int a = 0; a < 3; ++a) centred.centre[a] = 1000.0;
+      std::vector<double> t[4];
+      std::vector<uint8_t> occ(l.rays.size());
+      for (int i = 0; i < repeats; ++i) {
+        for (int f = 0; f < 3; ++f) {
+          std::vector<Ray> copy = l.rays;
+          const SceneFrame& fr = f == 0 ? id : f == 1 ? scaled : centred;
+          auto t0 = std::chrono::steady_clock::now();
+          fr.ToLocal(copy).IgnoreError();
+          t[f].push_back(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count());
+        }
+        t[3].push_back(TraceOccluded(l.w8, l.scene, l.rays, {.threads = 1}, occ.data()).seconds);
+      }
+      double ns[4];
+      for (int v = 0; v < 4; ++v) ns[v] = 1e9 * bench::Median(t[v]) / l.rays.size();
+      std::printf("| %s | %zu | %.2f | %.2f | %.2f | %.1f |\n", l.name.c_str(), l.rays.size(), ns[0], ns[1], ns[2], ns[3]);
+    }
+  }
   return 0;
 }
