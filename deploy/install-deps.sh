@@ -9,7 +9,7 @@ packages=(cmake ninja-build pkg-config g++
   libgtest-dev libgmock-dev libbenchmark-dev libabsl-dev
   libspdlog-dev libcli11-dev prometheus-cpp-dev libcivetweb-dev zlib1g-dev openssl
   clang libclang-rt-14-dev
-  chromium)  # the dashboard's browser test: Debian's chromium (driven from Node.js 20, with npm)
+  chromium prometheus)  # tests: the dashboard in chromium (driven from Node.js 20 and npm), a real Prometheus
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -69,3 +69,10 @@ add_test(NAME dashboard_test COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/browser/dashboa
 set_tests_properties(dashboard_test PROPERTIES
   ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_CLI=$<TARGET_FILE:srdh>;SRDH_TOOL=$<TARGET_FILE:srdh-tool>;SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES};SRDH_SCREENSHOTS=${CMAKE_CURRENT_BINARY_DIR}/browser"
   TIMEOUT 300)
+
+# A real Prometheus (Debian's package) scraping a real server, with deploy/prometheus's rules
+# and deploy/grafana's dashboard queries.
+add_test(NAME prometheus_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${CMAKE_CURRENT_SOURCE_DIR}/prometheus/prometheus_test.py)
+set_tests_properties(prometheus_test PROPERTIES
+  ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_TOOL=$<TARGET_FILE:srdh-tool>;SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES}"
+  TIMEOUT 300)

@@ -2,77 +2,129 @@
 
 #include <prometheus/metric_family.h>
 
-namespace srdh::service {
+#include <map>
 
-std::vector<prometheus::MetricFamily> StatsCollectable::Collect() const {
-  using prometheus::ClientMetric;
-  using prometheus::MetricFamily;
-  using prometheus::MetricType;
+namespace srdh::service {
+namespace {
+
+using prometheus::ClientMetric;
+using prometheus::MetricFamily;
+using prometheus::MetricType;
+
+MetricFamily Family(const char* name, const char* help, MetricType type) {
+  MetricFamily f;
+  f.name = name;
+  f.help = help;
+  f.type = type;
+  return f;
+}
+
+void Add(MetricFamily& f, std::vector<ClientMetric::Label> labels, double v) {
+  ClientMetric m;
+  m.label = std::move(labels);
+  (f.type == MetricType::Counter ? m.counter.value : m.gauge.value) = v;
+  f.metric.push_back(std::move(m));
+}
+
+/// One tree of one scene, summed over its versions (counters), with the latency of its newest
+/// version that answered anything.
+struct TreeSum {
+  double queries = 0, rays = 0, occluded = 0, steps = 0, counted = 0, busy_seconds = 0;
+  const v1::TreeStats* newest = nullptr;
+};
+
+}  // namespace
+
+// Names follow Prometheus' conventions: base units in the names (seconds, bytes, rays,
+// ratios), `_total` on counters. Labels stay bounded: scene, tree (srdh, sah, embree), and
+// per family a fixed set more (phase, quantile, batch size class, layout); no label per tree
+// version, which would grow with every rebuild: counters are summed over a scene's versions
+// and `srdh_tree_version` says which version serves.
+std::vector<MetricFamily> StatsCollectable::Collect() const {
   v1::GetStatsResponse stats;
   service_.CollectStats("", &stats);
-  auto family = [](const char* name, const char* help, MetricType type) {
-    MetricFamily f;
-    f.name = name;
-    f.help = help;
-    f.type = type;
-    return f;
-  };
-  MetricFamily queries = family("srdh_queries_total", "Occlusion batches answered", MetricType::Counter);
-  MetricFamily rays = family("srdh_rays_total", "Shadow rays answered", MetricType::Counter);
-  MetricFamily occluded = family("srdh_occluded_rays_total", "Shadow rays answered occluded", MetricType::Counter);
-  MetricFamily steps = family("srdh_traversal_steps_total", "Node boxes tested (0 for embree)", MetricType::Counter);
-  MetricFamily spr = family("srdh_steps_per_ray", "Traversal steps per ray", MetricType::Gauge);
-  MetricFamily rps = family("srdh_rays_per_second", "Rays per second of time spent answering", MetricType::Gauge);
-  MetricFamily lat = family("srdh_batch_latency_ms", "Batch latency quantiles", MetricType::Gauge);
-  MetricFamily timed = family("srdh_tree_measured_rays_per_second", "Each tree's rate on a sample of the ray set after the last rebuild (one thread); auto=1 marks what TREE_AUTO answers with", MetricType::Gauge);
-  MetricFamily scenes = family("srdh_scenes", "Scenes stored", MetricType::Gauge);
-  MetricFamily memory = family("srdh_memory_bytes", "Bytes held by scenes and trees", MetricType::Gauge);
-  MetricFamily rebuilds = family("srdh_rebuilds_total", "Rebuild jobs finished, by phase", MetricType::Counter);
+  MetricFamily queries = Family("srdh_queries_total", "Occlusion batches answered", MetricType::Counter);
+  MetricFamily rays = Family("srdh_rays_total", "Shadow rays answered", MetricType::Counter);
+  MetricFamily occluded = Family("srdh_occluded_rays_total", "Shadow rays answered occluded", MetricType::Counter);
+  MetricFamily steps = Family("srdh_traversal_steps_total", "Traversal steps of the rays answered on the counted (binary) path",
+                              MetricType::Counter);
+  MetricFamily counted = Family("srdh_counted_rays_total", "Rays answered on the counted (binary) path: steps per ray is "
+                                "rate(srdh_traversal_steps_total) / rate(srdh_counted_rays_total)", MetricType::Counter);
+  MetricFamily busy = Family("srdh_busy_seconds_total", "Time spent answering batches", MetricType::Counter);
+  MetricFamily latency = Family("srdh_batch_latency_seconds", "Batch latency quantiles of the newest version that answered, "
+                                "by batch size class (batch_rays: up to that many rays; +Inf: any)", MetricType::Gauge);
+  MetricFamily version = Family("srdh_tree_version", "The tree version that answers the scene's queries now", MetricType::Gauge);
+  MetricFamily answering = Family("srdh_auto_tree", "1 for the tree that TREE_AUTO answers with", MetricType::Gauge);
+  MetricFamily timed = Family("srdh_tree_measured_rays_per_second", "Each tree's rate on a sample of the ray set after the last "
+                              "rebuild (one thread): what TREE_AUTO chose by", MetricType::Gauge);
+  MetricFamily ray_set = Family("srdh_ray_set_rays", "Representative rays held", MetricType::Gauge);
+  MetricFamily growth = Family("srdh_ray_set_added_since_rebuild_rays", "Rays added to the ray set since the serving version was built",
+                               MetricType::Gauge);
+  MetricFamily rebuilds = Family("srdh_rebuilds_total", "Rebuild jobs finished, by phase", MetricType::Counter);
+  MetricFamily running = Family("srdh_rebuild_running", "1 while a rebuild of the scene is queued or running", MetricType::Gauge);
+  MetricFamily progress = Family("srdh_rebuild_progress_ratio", "The newest rebuild's progress (0..1)", MetricType::Gauge);
+  MetricFamily predicted = Family("srdh_predicted_step_reduction_ratio", "The serving version's step reduction over the SAH tree "
+                                  "on its training rays", MetricType::Gauge);
+  MetricFamily observed = Family("srdh_observed_step_reduction_ratio", "The serving version's step reduction over the SAH tree on "
+                                 "sampled live traffic (--sample-traffic; absent until observed)", MetricType::Gauge);
+  MetricFamily scenes = Family("srdh_scenes", "Scenes stored", MetricType::Gauge);
+  MetricFamily memory = Family("srdh_memory_bytes", "Bytes held by scenes, trees and ray sets", MetricType::Gauge);
   for (const auto& s : stats.scenes()) {
-    std::map<std::string, double> by_phase;
-    for (const auto& r : s.rebuilds()) by_phase[v1::Phase_Name(r.phase())] += 1;
-    for (const auto& [phase, n] : by_phase) {
-      ClientMetric m;
-      m.label = {{"scene", s.scene_id()}, {"phase", phase}};
-      m.counter.value = n;
-      rebuilds.metric.push_back(m);
-    }
-    for (const auto& t : s.timings()) {
-      ClientMetric m;
-      m.label = {{"scene", s.scene_id()}, {"tree", t.tree()}, {"layout", t.layout()}, {"auto", t.tree() == s.auto_tree() ? "1" : "0"}};
-      m.gauge.value = t.rays_per_second();
-      timed.metric.push_back(m);
-    }
+    const std::string& id = s.scene_id();
+    std::map<std::string, TreeSum> trees;
+    uint64_t newest_version = 1;
     for (const auto& t : s.trees()) {
-      std::vector<ClientMetric::Label> labels = {{"scene", s.scene_id()}, {"tree", t.tree()}, {"version", std::to_string(t.version())}};
-      auto add = [&](MetricFamily& f, double v, bool counter) {
-        ClientMetric m;
-        m.label = labels;
-        (counter ? m.counter.value : m.gauge.value) = v;
-        f.metric.push_back(m);
-      };
-      add(queries, t.queries(), true);
-      add(rays, t.rays(), true);
-      add(occluded, t.occluded(), true);
-      add(steps, t.traversal_steps(), true);
-      add(spr, t.steps_per_ray(), false);
-      add(rps, t.rays_per_second(), false);
-      for (auto [q, v] : {std::pair{"0.5", t.latency().p50_ms()}, std::pair{"0.9", t.latency().p90_ms()}, std::pair{"0.99", t.latency().p99_ms()}}) {
-        ClientMetric m;
-        m.label = labels;
-        m.label.push_back({"quantile", q});
-        m.gauge.value = v;
-        lat.metric.push_back(m);
-      }
+      TreeSum& ts = trees[t.tree()];
+      ts.queries += t.queries(), ts.rays += t.rays(), ts.occluded += t.occluded(), ts.steps += t.traversal_steps();
+      ts.counted += t.counted_rays();
+      if (t.rays_per_second() > 0) ts.busy_seconds += t.rays() / t.rays_per_second();
+      if (!ts.newest || t.version() > ts.newest->version()) ts.newest = &t;
     }
+    for (const auto& r : s.rebuilds())
+      if (r.phase() == v1::PHASE_DONE) newest_version = std::max<uint64_t>(newest_version, r.version());
+    for (const auto& [tree, ts] : trees) {
+      std::vector<ClientMetric::Label> l = {{"scene", id}, {"tree", tree}};
+      Add(queries, l, ts.queries);
+      Add(rays, l, ts.rays);
+      Add(occluded, l, ts.occluded);
+      Add(busy, l, ts.busy_seconds);
+      if (tree != "embree") {  // Embree's traversal is not ours to count: no series, not 0
+        Add(steps, l, ts.steps);
+        Add(counted, l, ts.counted);
+      }
+      auto quantiles = [&](const v1::LatencyPercentiles& p, const std::string& batch) {
+        for (auto [q, v] : {std::pair{"0.5", p.p50_ms()}, std::pair{"0.9", p.p90_ms()}, std::pair{"0.99", p.p99_ms()}}) {
+          std::vector<ClientMetric::Label> ql = l;
+          ql.push_back({"batch_rays", batch});
+          ql.push_back({"quantile", q});
+          Add(latency, ql, v / 1000);
+        }
+      };
+      quantiles(ts.newest->latency(), "+Inf");
+      for (const auto& b : ts.newest->by_batch())
+        if (b.max_rays() != 0) quantiles(b.latency(), std::to_string(b.max_rays()));
+    }
+    Add(version, {{"scene", id}}, static_cast<double>(newest_version));
+    for (const char* tree : {"srdh", "sah", "embree"}) Add(answering, {{"scene", id}, {"tree", tree}}, s.auto_tree() == tree ? 1 : 0);
+    for (const auto& t : s.timings()) Add(timed, {{"scene", id}, {"tree", t.tree()}, {"layout", t.layout()}}, t.rays_per_second());
+    Add(ray_set, {{"scene", id}}, static_cast<double>(s.ray_set_size()));
+    Add(growth, {{"scene", id}}, static_cast<double>(s.rays_since_rebuild()));
+    std::map<std::string, double> by_phase = {{"PHASE_DONE", 0}, {"PHASE_FAILED", 0}, {"PHASE_CANCELLED", 0}};
+    for (const auto& r : s.rebuilds()) by_phase[v1::Phase_Name(r.phase())] += 1;
+    for (const auto& [phase, n] : by_phase) Add(rebuilds, {{"scene", id}, {"phase", phase}}, n);
+    bool busy_now = s.has_rebuild() && s.rebuild().phase() < v1::PHASE_DONE;
+    Add(running, {{"scene", id}}, busy_now ? 1 : 0);
+    if (s.has_rebuild()) Add(progress, {{"scene", id}}, s.rebuild().progress());
+    for (const auto& r : s.rebuilds())
+      if (r.phase() == v1::PHASE_DONE && r.version() == newest_version) {
+        Add(predicted, {{"scene", id}}, r.predicted_step_reduction());
+        if (r.observed_rays() > 0) Add(observed, {{"scene", id}}, r.observed_step_reduction());
+      }
   }
-  ClientMetric n;
-  n.gauge.value = stats.scenes_size();
-  scenes.metric.push_back(n);
-  ClientMetric mem;
-  mem.gauge.value = static_cast<double>(store_.MemoryInUse());
-  memory.metric.push_back(mem);
-  return {queries, rays, occluded, steps, spr, rps, lat, timed, scenes, memory, rebuilds};
+  Add(scenes, {}, stats.scenes_size());
+  Add(memory, {}, static_cast<double>(store_.MemoryInUse()));
+  return {queries, rays,     occluded, steps,    counted,   busy,      latency,   version, answering, timed,
+          ray_set, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  memory};
 }
 
 }  // namespace srdh::service

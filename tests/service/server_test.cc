@@ -982,12 +982,14 @@ TEST(ServerTest, MetricsEndpointHasTheSameFiguresAsGetStats) {
   char buf[4096];
   for (ssize_t n; (n = read(fd, buf, sizeof buf)) > 0;) body.append(buf, n);
   close(fd);
-  std::string line = "srdh_rays_total{scene=\"" + info->scene_id() + "\",tree=\"sah\",version=\"1\"} 4096";
+  std::string line = "srdh_rays_total{scene=\"" + info->scene_id() + "\",tree=\"sah\"} 4096";
   EXPECT_THAT(body, HasSubstr(line));
   auto stats = c.Stats(info->scene_id());
   ASSERT_TRUE(stats.ok());
   EXPECT_EQ(stats->scenes(0).trees(0).rays(), 4096u);
-  EXPECT_THAT(body, HasSubstr("srdh_batch_latency_ms"));
+  EXPECT_THAT(body, HasSubstr("srdh_batch_latency_seconds{scene=\"" + info->scene_id() + "\",tree=\"sah\",batch_rays=\"+Inf\",quantile=\"0.99\"}"));
+  EXPECT_THAT(body, HasSubstr("srdh_tree_version{scene=\"" + info->scene_id() + "\"} 1"));
+  EXPECT_THAT(body, Not(HasSubstr("version=\""))) << "no label per tree version: it would grow with every rebuild";
 }
 
 }  // namespace
