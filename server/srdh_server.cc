@@ -49,7 +49,8 @@ int main(int argc, char** argv) {
   app.add_option("--metrics-listen", metrics_listen,
                  "address:port of the HTTP side (off if empty): the dashboard at /, GetStats as JSON at /api/stats, "
                  "Prometheus text at /metrics; with --auth-tokens each asks for a query-role token (header "
-                 "'Authorization: Bearer TOKEN', or ?token=TOKEN on the page's address)");
+                 "'Authorization: Bearer TOKEN', or ?token=TOKEN on the page's address); plain HTTP, so loopback only unless "
+                 "--insecure-listen (put a TLS-terminating proxy in front to expose it)");
   app.add_option("--port-file", port_file, "write the bound gRPC port here once listening (for tests and scripts)");
   std::string http_port_file;
   app.add_option("--http-port-file", http_port_file, "write the bound port of --metrics-listen here (written before --port-file)");
@@ -135,6 +136,15 @@ int main(int argc, char** argv) {
   }
   if (!tls_client_ca.empty() && tls_cert.empty()) {
     std::fprintf(stderr, "srdh-server: --tls-client-ca needs --tls-cert and --tls-key\n");
+    return 2;
+  }
+  if (!metrics_listen.empty() && !IsLoopbackListen(metrics_listen) && !insecure_listen) {
+    // The HTTP side is plain HTTP: Debian 12's CivetWeb crashes in its TLS worker with
+    // OpenSSL 3, so it offers no HTTPS. Off loopback it needs a TLS-terminating proxy.
+    std::fprintf(stderr,
+                 "srdh-server: refusing to serve the dashboard and metrics on %s: that side is plain HTTP (no TLS), readable\n"
+                 "by anyone on the path. Keep it on loopback behind a TLS-terminating proxy, or give --insecure-listen.\n",
+                 metrics_listen.c_str());
     return 2;
   }
   if (!IsLoopbackListen(listen) && (tls_cert.empty() || auth_tokens.empty()) && !insecure_listen) {

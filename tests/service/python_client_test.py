@@ -43,10 +43,13 @@ class PythonClientOverTls(unittest.TestCase):
         with open(os.path.join(d, "tokens"), "w") as f:
             f.write(f"{QUERY} query\n{WRITE} write\n{ADMIN} admin\n")
         port_file = os.path.join(d, "port")
+        cls.http_port_file = os.path.join(d, "http-port")
+        cls.ca = os.path.join(d, "ca.pem")
         cls.log = open(os.path.join(d, "server.log"), "w")
         cls.server = subprocess.Popen([SERVER, "--listen", "127.0.0.1:0", "--data-dir", os.path.join(d, "data"), "--port-file", port_file,
                                        "--tls-cert", os.path.join(d, "server.pem"), "--tls-key", os.path.join(d, "server.key"),
-                                       "--auth-tokens", os.path.join(d, "tokens")], stderr=cls.log)
+                                       "--auth-tokens", os.path.join(d, "tokens"), "--metrics-listen", "127.0.0.1:0",
+                                       "--http-port-file", cls.http_port_file], stderr=cls.log)
         for _ in range(200):
             if os.path.exists(port_file) and open(port_file).read().strip():
                 break
@@ -67,6 +70,33 @@ class PythonClientOverTls(unittest.TestCase):
     def call(self, method, request, token=None):
         md = [("authorization", "Bearer " + token)] if token else []
         return method(request, metadata=md, timeout=30)
+
+    def test_dashboard_asks_for_a_query_token(self):
+        # The HTTP side (plain HTTP on loopback) asks for a token of the query role.
+        import json
+        import urllib.error
+        import urllib.request
+        with open(self.http_port_file) as f:
+            base = "http://127.0.0.1:" + f.read().strip()
+
+        def get(path, token=None):
+            req = urllib.request.Request(base + path, headers={"Authorization": "Bearer " + token} if token else {})
+            with urllib.request.urlopen(req, timeout=10) as r:
+                return r.status, r.read().decode()
+
+        for path in ("/", "/api/stats", "/metrics"):
+            for token in (None, "wrong-token-0000000000"):
+                with self.assertRaises(urllib.error.HTTPError) as e:
+                    get(path, token)
+                self.assertEqual(e.exception.code, 401, path)
+        status, body = get("/api/stats", QUERY)
+        self.assertEqual(status, 200)
+        self.assertIn("scenes", json.loads(body))
+        status, body = get("/?token=" + QUERY)  # the page's own address carries it
+        self.assertEqual(status, 200)
+        self.assertIn("srdh dashboard", body)
+        status, body = get("/metrics", QUERY)
+        self.assertIn("srdh_scenes", body)
 
     def test_tokens_and_roles(self):
         with self.assertRaises(grpc.RpcError) as e:
