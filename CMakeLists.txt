@@ -20,12 +20,14 @@ find_package(GTest CONFIG REQUIRED)
 find_package(Protobuf REQUIRED)
 find_package(gRPC CONFIG REQUIRED)
 find_package(prometheus-cpp CONFIG REQUIRED)
-find_package(civetweb CONFIG REQUIRED)  # the HTTP endpoint: /metrics, /api/stats, the dashboard
+
 # STACK.md traps 1 and 2: OpenImageIO's config exports /usr/include/opencv4, which exists
 # only with libopencv-dev. pkg-config gives the same library without that.
 find_package(ZLIB REQUIRED)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
+# The HTTP side (/metrics, /api/stats, the dashboard; HTTPS with the server's certificate).
+pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 
 add_compile_options(-Wall -Wextra -Wno-unused-parameter -Wno-missing-field-initializers)
 # The same arithmetic everywhere: no multiply-add is contracted into an FMA in one place and

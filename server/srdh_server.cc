@@ -49,8 +49,8 @@ int main(int argc, char** argv) {
   app.add_option("--metrics-listen", metrics_listen,
                  "address:port of the HTTP side (off if empty): the dashboard at /, GetStats as JSON at /api/stats, "
                  "Prometheus text at /metrics; with --auth-tokens each asks for a query-role token (header "
-                 "'Authorization: Bearer TOKEN', or ?token=TOKEN on the page's address); plain HTTP, so loopback only unless "
-                 "--insecure-listen (put a TLS-terminating proxy in front to expose it)");
+                 "'Authorization: Bearer TOKEN', or ?token=TOKEN on the page's address); with --tls-cert, HTTPS with the same "
+                 "certificate; off loopback it needs TLS and tokens, as --listen does");
   app.add_option("--port-file", port_file, "write the bound gRPC port here once listening (for tests and scripts)");
   std::string http_port_file;
   app.add_option("--http-port-file", http_port_file, "write the bound port of --metrics-listen here (written before --port-file)");
@@ -138,12 +138,10 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "srdh-server: --tls-client-ca needs --tls-cert and --tls-key\n");
     return 2;
   }
-  if (!metrics_listen.empty() && !IsLoopbackListen(metrics_listen) && !insecure_listen) {
-    // The HTTP side is plain HTTP: Debian 12's CivetWeb crashes in its TLS worker with
-    // OpenSSL 3, so it offers no HTTPS. Off loopback it needs a TLS-terminating proxy.
+  if (!metrics_listen.empty() && !IsLoopbackListen(metrics_listen) && (tls_cert.empty() || auth_tokens.empty()) && !insecure_listen) {
     std::fprintf(stderr,
-                 "srdh-server: refusing to serve the dashboard and metrics on %s: that side is plain HTTP (no TLS), readable\n"
-                 "by anyone on the path. Keep it on loopback behind a TLS-terminating proxy, or give --insecure-listen.\n",
+                 "srdh-server: refusing to serve the dashboard and metrics on %s without TLS and tokens: anyone who reaches it\n"
+                 "could read every scene's statistics. Give --tls-cert, --tls-key and --auth-tokens, or --insecure-listen.\n",
                  metrics_listen.c_str());
     return 2;
   }
@@ -236,7 +234,8 @@ int main(int argc, char** argv) {
   std::unique_ptr<HttpEndpoint> http;
   auto collectable = std::make_shared<StatsCollectable>(service, store);
   if (!metrics_listen.empty()) {
-    absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(metrics_listen, service, collectable, service.auth());
+    absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(metrics_listen, service, collectable, service.auth(),
+                                                                           {.cert_file = tls_cert, .key_file = tls_key});
     if (!h.ok()) {
       std::fprintf(stderr, "srdh-server: %s\n", std::string(h.status().message()).c_str());
       return 1;
@@ -247,7 +246,7 @@ int main(int argc, char** argv) {
   std::fprintf(stderr, "srdh-server: listening on %s:%d (%s%s, %s)%s\n", host.c_str(), port, tls_cert.empty() ? "plaintext" : "TLS",
                tls_client_ca.empty() ? "" : " with client certificates", auth_tokens.empty() ? "no tokens" : "bearer tokens",
                metrics_listen.empty() ? ""
-                                      : absl::StrCat(", dashboard and metrics on http://", metrics_listen.substr(0, metrics_listen.rfind(':')),
+                                      : absl::StrCat(", dashboard and metrics on ", tls_cert.empty() ? "http" : "https", "://", metrics_listen.substr(0, metrics_listen.rfind(':')),
                                                      ":", http->port(), "/").c_str());
   if (!IsLoopbackListen(listen) && (tls_cert.empty() || auth_tokens.empty()))
     std::fprintf(stderr, "srdh-server: WARNING: %s is reachable from other machines without TLS and tokens (--insecure-listen)\n",

@@ -71,17 +71,20 @@ class PythonClientOverTls(unittest.TestCase):
         md = [("authorization", "Bearer " + token)] if token else []
         return method(request, metadata=md, timeout=30)
 
-    def test_dashboard_asks_for_a_query_token(self):
-        # The HTTP side (plain HTTP on loopback) asks for a token of the query role.
+    def test_dashboard_over_https_with_a_query_token(self):
+        # The HTTP side speaks HTTPS with the gRPC side's certificate and asks for a token of
+        # the query role.
         import json
+        import ssl
         import urllib.error
         import urllib.request
         with open(self.http_port_file) as f:
-            base = "http://127.0.0.1:" + f.read().strip()
+            base = "https://localhost:" + f.read().strip()
+        ctx = ssl.create_default_context(cafile=self.ca)
 
         def get(path, token=None):
             req = urllib.request.Request(base + path, headers={"Authorization": "Bearer " + token} if token else {})
-            with urllib.request.urlopen(req, timeout=10) as r:
+            with urllib.request.urlopen(req, context=ctx, timeout=10) as r:
                 return r.status, r.read().decode()
 
         for path in ("/", "/api/stats", "/metrics"):
@@ -97,6 +100,9 @@ class PythonClientOverTls(unittest.TestCase):
         self.assertIn("srdh dashboard", body)
         status, body = get("/metrics", QUERY)
         self.assertIn("srdh_scenes", body)
+        # Plain HTTP to the HTTPS port gets no answer.
+        with self.assertRaises(Exception):
+            urllib.request.urlopen(base.replace("https://", "http://") + "/api/stats", timeout=5).read()
 
     def test_tokens_and_roles(self):
         with self.assertRaises(grpc.RpcError) as e:
