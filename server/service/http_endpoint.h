@@ -34,7 +34,7 @@ class HttpEndpoint {
   ~HttpEndpoint();
   int port() const { return port_; }
 
-  // Request handlers (CivetWeb calls them on its own threads).
+  // What the request handlers (on cpp-httplib's thread pool) read.
   const SrdhService& service() const { return service_; }
   const StatsCollectable& metrics() const { return *metrics_; }
   const Authorizer& auth() const { return auth_; }
