@@ -61,7 +61,8 @@ set_tests_properties(python_package_test PROPERTIES
 
 # A project outside the tree that installs the client and links it (CMake and pkg-config).
 add_test(NAME consumer_test COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/consumer/run.sh ${CMAKE_BINARY_DIR} $<TARGET_FILE:srdh-server> ${SRDH_BUNDLED_SCENES}/room)
-set_tests_properties(consumer_test PROPERTIES TIMEOUT 300)
+set_tests_properties(consumer_test PROPERTIES TIMEOUT 300
+  ENVIRONMENT "SRDH_CONSUMER_CXXFLAGS=${CMAKE_CXX_FLAGS};SRDH_CONSUMER_LDFLAGS=${CMAKE_EXE_LINKER_FLAGS}")
 
 # The built-in dashboard in Debian's chromium, driven by playwright-core
 # (deploy/install-browser-tests.sh); screenshots into the build's tests/browser/.

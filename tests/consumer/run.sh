@@ -2,6 +2,8 @@
 # Installs the client into a scratch prefix, builds tests/consumer against it twice (CMake's
 # find_package, and plain g++ with pkg-config), and runs both against a real server.
 # Usage: run.sh BUILD_DIR SERVER_BIN SCENE
+# SRDH_CONSUMER_CXXFLAGS / SRDH_CONSUMER_LDFLAGS: the flags the library was built with (a
+# sanitizer build's -fsanitize=...), so that the consumer links against it.
 set -euo pipefail
 build=$1 server_bin=$2 scene=$3
 here="$(cd "$(dirname "$0")" && pwd)"
@@ -9,9 +11,11 @@ tmp=$(mktemp -d /tmp/srdh-consumer-XXXXXX)
 pid=""
 trap '[[ -n $pid ]] && kill $pid 2>/dev/null || true; rm -rf "$tmp"' EXIT
 cmake --install "$build" --prefix "$tmp/prefix" >/dev/null
-cmake -S "$here" -B "$tmp/build" -G Ninja -DCMAKE_PREFIX_PATH="$tmp/prefix" >/dev/null
+cxxflags="${SRDH_CONSUMER_CXXFLAGS:-}" ldflags="${SRDH_CONSUMER_LDFLAGS:-}"
+cmake -S "$here" -B "$tmp/build" -G Ninja -DCMAKE_PREFIX_PATH="$tmp/prefix" -DCMAKE_CXX_FLAGS="$cxxflags" \
+  -DCMAKE_EXE_LINKER_FLAGS="$ldflags" >/dev/null
 cmake --build "$tmp/build" >/dev/null
-PKG_CONFIG_PATH="$tmp/prefix/lib/pkgconfig" g++ -std=c++20 "$here/main.cc" -o "$tmp/consumer-pc" \
+PKG_CONFIG_PATH="$tmp/prefix/lib/pkgconfig" g++ -std=c++20 $cxxflags $ldflags "$here/main.cc" -o "$tmp/consumer-pc" \
   $(PKG_CONFIG_PATH="$tmp/prefix/lib/pkgconfig" pkg-config --cflags --libs srdh-client)
 "$server_bin" --listen 127.0.0.1:0 --data-dir "$tmp/data" --port-file "$tmp/port" 2>"$tmp/server.log" &
 pid=$!
