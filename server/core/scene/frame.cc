@@ -33,11 +33,12 @@ SceneFrame SceneFrame::Choose(const Scene& scene, const ChooseOptions& options) 
 
 absl::Status SceneFrame::ToLocal(std::span<Ray> rays) const {
   if (Identity()) return absl::OkStatus();
+  const double scale = std::ldexp(1.0, exponent);  // a power of two: the products are exact (ldexp's)
   for (size_t i = 0; i < rays.size(); ++i) {
     Ray& r = rays[i];
     for (int a = 0; a < 3; ++a) {
-      r.org[a] = static_cast<float>(std::ldexp(double{r.org[a]} - centre[a], exponent));
-      r.dir[a] = static_cast<float>(std::ldexp(double{r.dir[a]}, exponent));
+      r.org[a] = static_cast<float>((double{r.org[a]} - centre[a]) * scale);
+      r.dir[a] = static_cast<float>(double{r.dir[a]} * scale);
     }
     // The limits ParseRays holds world rays to (Embree's FLT_LARGE, a non-zero direction)
     // hold for the moved ray too.
