@@ -8,7 +8,8 @@ major=$(node -p 'process.versions.node.split(".")[0]')
 ((major >= 20)) || { echo "install-browser-tests: Node.js $(node -v) is too old for playwright-core (needs 20 or newer)" >&2; exit 1; }
 cd "$root/tests/browser"
 want=$(sed -n 's/.*"playwright-core": "\(.*\)".*/\1/p' package.json | head -1)
-have=$(sed -n 's/^  "version": "\(.*\)",$/\1/p' node_modules/playwright-core/package.json 2>/dev/null | head -1)
+have=""
+[[ -f node_modules/playwright-core/package.json ]] && have=$(sed -n 's/^  "version": "\(.*\)",$/\1/p' node_modules/playwright-core/package.json | head -1)
 if [[ -n $want && $want == "$have" ]]; then
   echo "install-browser-tests: playwright-core $have present"
   exit 0
