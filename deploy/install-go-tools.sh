@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# grpcurl, grpc-health-probe and ghz (STACK.md), into ./.tools, for the service tests and
+# grpcurl, grpc-health-probe and ghz (STACK.md), and kustomize where kubectl is missing, into ./.tools, for the service tests and
 # for poking a running server by hand. Skips what is already there.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -17,3 +17,5 @@ install() {  # name module@version [fallback version]
 install grpcurl github.com/fullstorydev/grpcurl/cmd/grpcurl@v1.9.3
 install grpc-health-probe github.com/grpc-ecosystem/grpc-health-probe@v0.4.63
 install ghz github.com/bojand/ghz/cmd/ghz@v0.120.0 github.com/bojand/ghz/cmd/ghz@v0.93.0
+# The manifests' render check (tests/deploy) uses `kubectl kustomize`; without kubectl, kustomize.
+command -v kubectl >/dev/null || install kustomize sigs.k8s.io/kustomize/kustomize/v5@v5.5.0

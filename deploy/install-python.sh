@@ -1,19 +1,20 @@
 #!/usr/bin/env bash
 # A Python virtual environment in ./.venv with grpcio, grpcio-tools, numpy and pytest (Debian's
-# python3 has no grpcio), and the project's own package (client/python, imported as `srdh`),
+# python3 has no grpcio), kubernetes-validate (the manifests' offline schema check), and the
+# project's own package (client/python, imported as `srdh`),
 # reinstalled each run so that it matches the checkout. Skips what is there.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 venv="$root/.venv"
 pip=("$venv/bin/pip" install -q --disable-pip-version-check)
-if ! { [[ -x $venv/bin/python ]] && "$venv/bin/python" -c "import grpc, grpc_tools, numpy, pytest" 2>/dev/null; }; then
+if ! { [[ -x $venv/bin/python ]] && "$venv/bin/python" -c "import grpc, grpc_tools, numpy, pytest, kubernetes_validate" 2>/dev/null; }; then
   command -v python3 >/dev/null || { sudo=""; [[ $(id -u) -eq 0 ]] || sudo="sudo"; $sudo apt-get install -y -qq python3 python3-venv; }
   python3 -m venv "$venv" 2>/dev/null || {
     sudo=""; [[ $(id -u) -eq 0 ]] || sudo="sudo"
     $sudo apt-get install -y -qq --no-install-recommends python3-venv && python3 -m venv "$venv"
   }
-  "${pip[@]}" grpcio==1.85.1 grpcio-tools==1.85.1 numpy pytest
-  echo "install-python: installed grpcio, grpcio-tools, numpy and pytest into .venv"
+  "${pip[@]}" grpcio==1.85.1 grpcio-tools==1.85.1 numpy pytest kubernetes-validate==1.37.0
+  echo "install-python: installed grpcio, grpcio-tools, numpy, pytest and kubernetes-validate into .venv"
 fi
 # The package, its stubs generated from proto/ at build time.
 "${pip[@]}" --force-reinstall --no-deps "$root/client/python"

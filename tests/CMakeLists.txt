@@ -77,3 +77,8 @@ add_test(NAME prometheus_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${CMA
 set_tests_properties(prometheus_test PROPERTIES
   ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_TOOL=$<TARGET_FILE:srdh-tool>;SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES}"
   TIMEOUT 300)
+
+# deploy/: the Kubernetes manifests rendered and validated offline, the Dockerfile's build steps.
+add_test(NAME deploy_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${CMAKE_CURRENT_SOURCE_DIR}/deploy/deploy_test.py)
+set_tests_properties(deploy_test PROPERTIES TIMEOUT 120)
+

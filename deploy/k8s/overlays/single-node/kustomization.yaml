@@ -1,0 +1,34 @@
+# One node (a workstation, kind or minikube): smaller requests, a local image, and no
+# PodDisruptionBudget, which would block draining the only node.
+apiVersion: kustomize.config.k8s.io/v1beta1
+kind: Kustomization
+resources:
+  - ../../base
+patches:
+  - target:
+      kind: StatefulSet
+      name: srdh
+    patch: |-
+      - op: replace
+        path: /spec/template/spec/containers/0/resources
+        value:
+          requests:
+            cpu: "1"
+            memory: 1Gi
+          limits:
+            memory: 4Gi
+      - op: replace
+        path: /spec/template/spec/containers/0/args/6
+        value: --memory-budget-mib=3072
+      - op: replace
+        path: /spec/volumeClaimTemplates/0/spec/resources/requests/storage
+        value: 5Gi
+  - target:
+      kind: PodDisruptionBudget
+      name: srdh
+    patch: |-
+      $patch: delete
+      apiVersion: policy/v1
+      kind: PodDisruptionBudget
+      metadata:
+        name: srdh
