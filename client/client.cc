@@ -14,6 +14,7 @@
 #include <sstream>
 
 #include "absl/strings/ascii.h"
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 
 namespace srdh::client {
@@ -207,6 +208,39 @@ class TokenInterceptorFactory final : public grpc::experimental::ClientIntercept
 
 }  // namespace
 
+std::string ChannelTarget(const std::string& target) {
+  if (target.find(',') == std::string::npos || target.find("://") != std::string::npos || absl::StartsWith(target, "ipv4:") ||
+      absl::StartsWith(target, "ipv6:"))
+    return target;
+  return (target.front() == '[' ? "ipv6:" : "ipv4:") + target;
+}
+
+const std::string& ServiceConfigJson() {
+  static const std::string kConfig = R"json({
+  "loadBalancingConfig": [{"round_robin": {}}],
+  "methodConfig": [{
+    "name": [{"service": "srdh.v1.Srdh", "method": "Occluded"}, {"service": "srdh.v1.Srdh", "method": "Intersect"},
+             {"service": "srdh.v1.Srdh", "method": "GetScene"}, {"service": "srdh.v1.Srdh", "method": "ListScenes"},
+             {"service": "srdh.v1.Srdh", "method": "GetStats"}, {"service": "srdh.v1.Srdh", "method": "WatchRebuild"},
+             {"service": "srdh.v1.Srdh", "method": "UploadScene"}],
+    "retryPolicy": {"maxAttempts": 5, "initialBackoff": "0.05s", "maxBackoff": "1s", "backoffMultiplier": 2,
+                    "retryableStatusCodes": ["UNAVAILABLE"]}
+  }]
+})json";
+  return kConfig;
+}
+
+namespace {
+
+void SetChannelArgs(grpc::ChannelArguments& args, int max_message_bytes) {
+  args.SetMaxReceiveMessageSize(max_message_bytes);
+  args.SetMaxSendMessageSize(max_message_bytes);
+  args.SetServiceConfigJSON(ServiceConfigJson());
+  args.SetInt(GRPC_ARG_ENABLE_RETRIES, 1);
+}
+
+}  // namespace
+
 std::string TokenFrom(const std::string& flag) {
   if (!flag.empty()) return flag;
   const char* env = std::getenv("SRDH_TOKEN");
@@ -229,21 +263,19 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const std::string& targe
     creds = grpc::SslCredentials(ssl);
   }
   grpc::ChannelArguments args;
-  args.SetMaxReceiveMessageSize(options.max_message_bytes);
-  args.SetMaxSendMessageSize(options.max_message_bytes);
+  SetChannelArgs(args, options.max_message_bytes);
   std::vector<std::unique_ptr<grpc::experimental::ClientInterceptorFactoryInterface>> interceptors;
   if (!options.token.empty()) interceptors.push_back(std::make_unique<TokenInterceptorFactory>(options.token));
   std::unique_ptr<Client> c(new Client());
-  c->stub_ = v1::Srdh::NewStub(grpc::experimental::CreateCustomChannelWithInterceptors(target, creds, args, std::move(interceptors)));
+  c->stub_ = v1::Srdh::NewStub(grpc::experimental::CreateCustomChannelWithInterceptors(ChannelTarget(target), creds, args, std::move(interceptors)));
   c->call_ = options.call;
   return c;
 }
 
 Client::Client(const std::string& target, int max_message_bytes) {
   grpc::ChannelArguments args;
-  args.SetMaxReceiveMessageSize(max_message_bytes);
-  args.SetMaxSendMessageSize(max_message_bytes);
-  stub_ = v1::Srdh::NewStub(grpc::CreateCustomChannel(target, grpc::InsecureChannelCredentials(), args));
+  SetChannelArgs(args, max_message_bytes);
+  stub_ = v1::Srdh::NewStub(grpc::CreateCustomChannel(ChannelTarget(target), grpc::InsecureChannelCredentials(), args));
 }
 
 absl::StatusOr<std::string> Client::SceneIdOf(const std::string& path) {

@@ -48,6 +48,17 @@ struct ConnectOptions {
   CallOptions call;                  ///< the per-call deadline and metadata
 };
 
+/// gRPC's name for `target`. A comma-separated list of replicas ("10.0.0.1:50051,10.0.0.2:50051")
+/// becomes the ipv4:/ipv6: resolver's list; anything else is passed as given
+/// (dns:///srdh-headless:50051 resolves every ready pod behind a headless Service).
+std::string ChannelTarget(const std::string& target);
+
+/// The service config every channel gets: round_robin over all the addresses the target
+/// resolves to, and the idempotent calls (Occluded, Intersect, GetScene, ListScenes, GetStats,
+/// WatchRebuild, UploadScene: content-addressed) retried on UNAVAILABLE, as when a replica
+/// dies or drains. SubmitRays, Rebuild and DeleteScene are not retried.
+const std::string& ServiceConfigJson();
+
 /// The token: `flag` if set, else $SRDH_TOKEN, else none.
 std::string TokenFrom(const std::string& flag);
 
@@ -59,7 +70,8 @@ struct QueryModes {
 
 class Client {
  public:
-  /// A plaintext channel with large enough messages for big ray batches.
+  /// A plaintext channel with large enough messages for big ray batches. `target`: host:port,
+  /// a comma-separated list of them, or any gRPC target (ChannelTarget).
   explicit Client(const std::string& target, int max_message_bytes = 64 << 20);
   /// A channel per `options`; fails when a TLS file cannot be read.
   static absl::StatusOr<std::unique_ptr<Client>> Connect(const std::string& target, const ConnectOptions& options);

@@ -32,6 +32,8 @@ srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
 
 srdh_test(server_test service/server_test.cc)
 target_link_libraries(server_test PRIVATE srdh_client)
+srdh_test(replicas_test service/replicas_test.cc)
+target_link_libraries(replicas_test PRIVATE srdh_client)
 srdh_test(tools_test service/tools_test.cc)
 srdh_test(hostile_test service/hostile_test.cc)
 target_link_libraries(hostile_test PRIVATE srdh_client ZLIB::ZLIB)

@@ -21,6 +21,26 @@ _PRECISIONS = {"default": pb.PRECISION_DEFAULT, "fast": pb.PRECISION_FAST, "robu
 _ALPHAS = {"default": pb.ALPHA_DEFAULT, "exact": pb.ALPHA_EXACT, "opaque": pb.ALPHA_OPAQUE}
 _STATS = {"default": pb.STATS_DEFAULT, "sampled": pb.STATS_SAMPLED, "exact": pb.STATS_EXACT, "off": pb.STATS_OFF}
 _SCENE_FILES = (".gltf", ".glb", ".obj")
+# As the C++ client's (client/client.h): round_robin over every address the target resolves to,
+# idempotent calls retried on UNAVAILABLE (a replica that died or drains).
+_RETRIED = ("Occluded", "Intersect", "GetScene", "ListScenes", "GetStats", "WatchRebuild", "UploadScene")
+_SERVICE_CONFIG = json.dumps({
+    "loadBalancingConfig": [{"round_robin": {}}],
+    "methodConfig": [{
+        "name": [{"service": "srdh.v1.Srdh", "method": m} for m in _RETRIED],
+        "retryPolicy": {"maxAttempts": 5, "initialBackoff": "0.05s", "maxBackoff": "1s", "backoffMultiplier": 2,
+                        "retryableStatusCodes": ["UNAVAILABLE"]},
+    }],
+})
+
+
+def channel_target(target: str) -> str:
+    """gRPC's name for `target`: a comma-separated list of replicas ("10.0.0.1:50051,10.0.0.2:50051")
+    becomes the ipv4:/ipv6: resolver's list; anything else (host:port, dns:///srdh-headless:50051)
+    is passed as given."""
+    if "," not in target or "://" in target or target.startswith(("ipv4:", "ipv6:")):
+        return target
+    return ("ipv6:" if target.startswith("[") else "ipv4:") + target
 _MAX_MESSAGE = 64 << 20
 
 
@@ -139,9 +159,11 @@ class Client:
     def __init__(self, target: Optional[str] = None, credentials: Optional[grpc.ChannelCredentials] = None,
                  timeout: Optional[float] = None, token: Optional[str] = None):
         self.target = target or os.environ.get("SRDH_SERVER") or "127.0.0.1:50051"
-        options = [("grpc.max_send_message_length", _MAX_MESSAGE), ("grpc.max_receive_message_length", _MAX_MESSAGE)]
-        self._channel = (grpc.secure_channel(self.target, credentials, options) if credentials
-                         else grpc.insecure_channel(self.target, options))
+        options = [("grpc.max_send_message_length", _MAX_MESSAGE), ("grpc.max_receive_message_length", _MAX_MESSAGE),
+                   ("grpc.service_config", _SERVICE_CONFIG), ("grpc.enable_retries", 1)]
+        address = channel_target(self.target)
+        self._channel = (grpc.secure_channel(address, credentials, options) if credentials
+                         else grpc.insecure_channel(address, options))
         self._stub = pb_grpc.SrdhStub(self._channel)
         self.timeout = timeout
         token = token if token is not None else os.environ.get("SRDH_TOKEN")

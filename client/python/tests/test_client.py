@@ -111,6 +111,15 @@ def test_alpha_and_stats_modes(server):
             c.occluded(sid, rays, stats="some")
 
 
+def test_a_list_of_replicas_is_one_target(server):
+    # The same server named twice: the ipv4: resolver's list, balanced round_robin.
+    assert srdh.client.channel_target("127.0.0.1:1,127.0.0.1:2") == "ipv4:127.0.0.1:1,127.0.0.1:2"
+    assert srdh.client.channel_target("dns:///srdh-headless:50051") == "dns:///srdh-headless:50051"
+    with srdh.Client(f"{server},{server}") as c:
+        sid = c.upload(ROOM)
+        assert len(c.occluded(sid, view_rays(), tree="sah")) == len(view_rays())
+
+
 def test_intersect_returns_arrays(server):
     with srdh.Client(server) as c:
         sid = c.upload(ROOM)

@@ -1,0 +1,85 @@
+// Clients across replicas: one client target naming three srdh-server replicas on loopback
+// spreads its calls over all of them (gRPC's round_robin), and when one replica is killed -9
+// during a stream of queries, the client goes on with no failed call (the service config's
+// retry policy for UNAVAILABLE). Each replica has its own data directory here: the scene is
+// uploaded to each (the same content id); a shared store is issue 13's next step.
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include <atomic>
+#include <csignal>
+#include <thread>
+
+#include "client/client.h"
+#include "ref_fixture.h"
+#include "server_process.h"
+#include "test_env.h"
+
+namespace srdh {
+namespace {
+
+using srdh::testing::ServerProcess;
+using srdh::testing::TempDir;
+namespace v1 = srdh::v1;
+
+uint64_t Queries(client::Client& c, const std::string& id) {
+  auto st = c.Stats(id);
+  EXPECT_TRUE(st.ok()) << st.status();
+  uint64_t n = 0;
+  if (st.ok())
+    for (const auto& t : st->scenes(0).trees()) n += t.queries();
+  return n;
+}
+
+TEST(ReplicasTest, RoundRobinOverThreeAndNoFailedCallWhenOneDies) {
+  TempDir dir;
+  std::vector<std::unique_ptr<ServerProcess>> replicas;
+  for (int i = 0; i < 3; ++i)
+    replicas.push_back(std::make_unique<ServerProcess>(dir / ("r" + std::to_string(i)), std::vector<std::string>{"--auto-rebuild", "false"}));
+  std::string room = srdh::testing::BundledScenes() + "/room", id;
+  std::string target;
+  for (auto& r : replicas) {
+    client::Client one(r->Address());
+    auto info = one.Upload(room);
+    ASSERT_TRUE(info.ok()) << info.status();
+    id = info->scene_id();
+    target += (target.empty() ? "" : ",") + r->Address();
+  }
+  EXPECT_EQ(client::ChannelTarget(target), "ipv4:" + target);
+  const std::string rays = srdh::testing::LoadRefFixture("room").RayBytes().substr(0, 256 * 32);
+  client::Client many(target);
+  for (int i = 0; i < 30; ++i) ASSERT_TRUE(many.Occluded(id, rays, v1::TREE_SAH).ok());
+  for (auto& r : replicas) {
+    client::Client one(r->Address());
+    EXPECT_GE(Queries(one, id), 5u) << r->Address() << ": round_robin reaches every replica";
+  }
+  // Queries from two threads while replica 1 is killed -9.
+  std::atomic<int> failed{0}, done{0};
+  std::atomic<bool> stop{false};
+  std::vector<std::thread> load;
+  for (int t = 0; t < 2; ++t)
+    load.emplace_back([&] {
+      while (!stop) {
+        auto r = many.Occluded(id, rays, v1::TREE_SAH);
+        if (!r.ok()) {
+          ++failed;
+          std::printf("failed: %s\n", r.status().ToString().c_str());
+        } else {
+          EXPECT_EQ(r->ray_count(), 256u);
+        }
+        ++done;
+      }
+    });
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  int before = done;
+  replicas[1]->Stop(SIGKILL);
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));
+  stop = true;
+  for (auto& t : load) t.join();
+  EXPECT_GT(done.load(), before + 20) << "the load went on after the kill";
+  EXPECT_EQ(failed.load(), 0) << "retries on UNAVAILABLE hide the dead replica";
+  std::printf("%d calls across 3 replicas, one killed -9 mid-stream: %d failed\n", done.load(), failed.load());
+}
+
+}  // namespace
+}  // namespace srdh
