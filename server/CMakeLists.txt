@@ -12,6 +12,7 @@ add_library(srdh_core STATIC
   core/scene/load_scene.cc
   core/scene/file_source.cc
   core/bvh/bvh.cc
+  core/bvh/tree_file.cc
   core/bvh/flatten.cc
   core/bvh/sah_builder.cc
   core/bvh/traverse.cc

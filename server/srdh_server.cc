@@ -205,12 +205,12 @@ int main(int argc, char** argv) {
   std::fprintf(stderr, "srdh-server: %zu scenes loaded from %s in %.0f ms\n", *loaded, data_dir.c_str(), open_ms);
   RebuildManager rebuilds(store, rebuild_options);
   SrdhService service(store, rebuilds, service_options, std::move(authorizer));
-  // Trees are not cached on disk (a SAH build is cheaper than reading one back, measured in
-  // tests/bench/RESULTS.md); scenes whose ray set survived get their SRDH tree rebuilt in the
-  // background, and answer from the SAH tree until then.
+  // A scene's SRDH tree is stored with its version at each rebuild and loaded at start; a
+  // scene whose ray set survived but whose tree did not gets it rebuilt in the background,
+  // and answers from the SAH tree until then.
   if (service_options.auto_rebuild)
     for (const auto& e : store.List())
-      if (e->RaySetSize() >= rebuild_options.min_rays) rebuilds.Start(e).IgnoreError();
+      if (e->RaySetSize() >= rebuild_options.min_rays && !e->Snapshot()->srdh) rebuilds.Start(e).IgnoreError();
 
   // Link grpc.health.v1's descriptor in, so that reflection can describe the built-in
   // health service (STACK.md trap 6).

@@ -219,6 +219,10 @@ void RebuildManager::Run(Job& job) {
     job.status.version = next->version;
     job.status.predicted_step_reduction = sah_steps ? 1.0 - double(srdh_steps) / sah_steps : 0.0;
   }
+  // Durable: a restart loads this tree, and its version, instead of rebuilding.
+  if (absl::Status s = StoreTree(*job.entry, *next); !s.ok())
+    std::fprintf(stderr, "srdh-server: scene %s: SRDH tree v%llu not stored (a restart rebuilds it): %s\n", job.status.scene_id.c_str(),
+                 (unsigned long long)next->version, std::string(s.message()).c_str());
   SetPhase(job, kDone);
 }
 

@@ -18,6 +18,7 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "core/bvh/sah_builder.h"
+#include "core/bvh/tree_file.h"
 #include "core/rays/ray_io.h"
 #include "core/scene/loaders.h"
 #include "core/scene/frame.h"
@@ -409,6 +410,11 @@ absl::Status PendingUpload::Append(const std::string& path, const std::string& d
 
 // --- SceneStore ---------------------------------------------------------------------------
 
+absl::Status StoreTree(const SceneEntry& entry, const SceneSnapshot& snap) {
+  if (!snap.srdh) return absl::OkStatus();
+  return WriteTreeFile((fs::path(entry.dir()) / kTreeFile).string(), *snap.srdh, snap.version, snap.sah_kernel, entry.id());
+}
+
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene) {
   auto snap = std::make_shared<SceneSnapshot>();
   double ms = 0;
@@ -510,6 +516,28 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   entry->Publish(*snap);
   if (absl::Status s = entry->LoadRaySet(); !s.ok())
     std::fprintf(stderr, "srdh-server: scene %s: ray set dropped: %s\n", id.c_str(), std::string(s.message()).c_str());
+  // The stored SRDH tree, if any: loaded instead of rebuilt, its version continued.
+  std::string tree_path = (fs::path(dir) / kTreeFile).string();
+  if (fs::exists(tree_path)) {
+    absl::StatusOr<StoredTree> stored = ReadTreeFile(tree_path, *(*snap)->scene, id);
+    absl::StatusOr<WideTree> srdh_wide = stored.ok() ? WideTree::Build(stored->bvh, Kernel::kStored) : absl::StatusOr<WideTree>(stored.status());
+    absl::StatusOr<WideTree> sah_wide = stored.ok() ? WideTree::Build(*(*snap)->sah, stored->sah_kernel) : absl::StatusOr<WideTree>(stored.status());
+    if (srdh_wide.ok() && sah_wide.ok()) {
+      auto next = std::make_shared<SceneSnapshot>(**snap);
+      next->srdh = std::make_shared<const Bvh>(std::move(stored->bvh));
+      next->srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
+      next->sah_kernel = stored->sah_kernel;
+      next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
+      next->version = stored->version;
+      next->stats = std::make_shared<VersionStats>(next->version);
+      ChooseAutoTree(*next, entry->RaySetCopy());
+      entry->Publish(next);
+      entry->MarkBuilt();
+    } else {
+      std::fprintf(stderr, "srdh-server: scene %s: stored SRDH tree not used (rebuilt from the ray set instead): %s\n", id.c_str(),
+                   std::string((!srdh_wide.ok() ? srdh_wide.status() : sah_wide.status()).message()).c_str());
+    }
+  }
   *ms = MsSince(t0);
   return entry;
 }

@@ -221,6 +221,11 @@ class SceneStore {
 /// The snapshot of a freshly loaded scene: SAH tree, Embree scene, version 1.
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene);
 
+/// Where a scene's newest SRDH tree is stored (core/bvh/tree_file.h), in its directory.
+inline constexpr const char* kTreeFile = "srdh.tree";
+/// Writes the snapshot's SRDH tree with its version into the scene's directory.
+absl::Status StoreTree(const SceneEntry& entry, const SceneSnapshot& snap);
+
 /// Bytes a snapshot holds (scene, trees; Embree's BVH estimated like ours).
 uint64_t SnapshotBytes(const SceneSnapshot& s);
 

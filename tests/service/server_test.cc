@@ -751,6 +751,69 @@ TEST(ServerTest, DriftOnLiveTrafficStartsARebuildAndStepsThenFall) {
   EXPECT_LT(b_after, b_before);
 }
 
+TEST(ServerTest, ARestartLoadsTheStoredSrdhTreeAndContinuesItsVersion) {
+  TempDir dir;
+  const srdh::testing::RefFixture& f = srdh::testing::LoadRefFixture("room");
+  std::string rays = f.RayBytes(), id;
+  auto srdh_answers = [&](client::Client& c) {
+    auto r = c.Occluded(id, rays, v1::TREE_SRDH);
+    EXPECT_TRUE(r.ok()) << r.status();
+    return r.ok() ? Unpack(*r) : std::vector<uint8_t>();
+  };
+  std::vector<uint8_t> before;
+  {
+    ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+    client::Client c(server.Address());
+    auto info = c.Upload(f.dir);
+    ASSERT_TRUE(info.ok()) << info.status();
+    id = info->scene_id();
+    ASSERT_TRUE(c.SubmitRays(id, rays.substr(0, 600 * 32)).ok());
+    auto job = c.Rebuild(id);
+    ASSERT_TRUE(job.ok());
+    auto done = c.WatchRebuild(*job, nullptr);
+    ASSERT_TRUE(done.ok());
+    ASSERT_EQ(done->phase(), v1::PHASE_DONE) << done->error();
+    EXPECT_EQ(done->version(), 2u);
+    before = srdh_answers(c);
+    EXPECT_EQ(f.WrongAnswers(before), 0u);
+  }
+  std::string tree = dir / ("data/scenes/" + id + "/srdh.tree");
+  ASSERT_TRUE(std::filesystem::exists(tree)) << "the rebuild stored its tree";
+  {
+    // Auto-rebuild on: with the tree loaded there is nothing to rebuild at start.
+    ServerProcess server(dir / "data");
+    client::Client c(server.Address());
+    auto info = c.GetScene(id);
+    ASSERT_TRUE(info.ok());
+    EXPECT_TRUE(info->has_srdh()) << "the SRDH tree is there at once, loaded, not rebuilt";
+    EXPECT_EQ(info->version(), 2u) << "its version continues";
+    EXPECT_EQ(srdh_answers(c), before) << "the same tree";
+    auto stats = c.Stats(id);
+    ASSERT_TRUE(stats.ok());
+    EXPECT_EQ(stats->scenes(0).rebuilds_size(), 0) << "no rebuild ran at start";
+    auto job = c.Rebuild(id);
+    ASSERT_TRUE(job.ok());
+    auto done = c.WatchRebuild(*job, nullptr);
+    ASSERT_TRUE(done.ok());
+    EXPECT_EQ(done->version(), 3u) << "versions stay strictly increasing across restarts";
+  }
+  {
+    // A damaged tree file is refused, logged and left for a rebuild; the scene still serves.
+    std::string bytes = srdh::testing::ReadText(tree);
+    bytes[bytes.size() / 2] ^= 0x5a;
+    srdh::testing::WriteText(tree, bytes);
+    ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+    client::Client c(server.Address());
+    auto info = c.GetScene(id);
+    ASSERT_TRUE(info.ok());
+    EXPECT_FALSE(info->has_srdh());
+    EXPECT_THAT(server.Log(), HasSubstr("stored SRDH tree not used"));
+    auto r = c.Occluded(id, rays, v1::TREE_SAH);
+    ASSERT_TRUE(r.ok());
+    EXPECT_EQ(f.WrongAnswers(Unpack(*r)), 0u);
+  }
+}
+
 TEST(ServerTest, ASceneKeepsItsDefaultPrecisionAcrossRestarts) {
   TempDir dir;
   std::string room = srdh::testing::BundledScenes() + "/room";
