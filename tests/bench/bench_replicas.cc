@@ -1,0 +1,131 @@
+// srdh-bench-replicas: throughput of 1, 2 and 3 srdh-server replicas behind one client target
+// (a list of loopback addresses, gRPC round_robin), in one run, against one replica. Each
+// replica is its own process with its own data directory and the scene uploaded to it; the
+// client runs T threads of blocking Occluded calls of B rays for S seconds per setting.
+// Replicas run with --threads R (default 1: one core's worth each), so the curve shows what
+// adding replicas buys while cores are free, and where this machine's cores run out.
+#include <CLI/CLI.hpp>
+#include <signal.h>
+#include <sys/prctl.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <atomic>
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <thread>
+#include <vector>
+
+#include "bench_util.h"
+#include "client/client.h"
+#include "core/bvh/sah_builder.h"
+#include "core/rays/shadow_rays.h"
+#include "core/rays/view.h"
+#include "core/scene/loaders.h"
+
+namespace fs = std::filesystem;
+using namespace srdh;
+
+namespace {
+
+struct Replica {
+  pid_t pid = -1;
+  std::string address;
+};
+
+Replica StartReplica(const std::string& bin, const std::string& dir, int threads) {
+  fs::create_directories(dir);
+  std::string port_file = dir + "/port";
+  fs::remove(port_file);
+  pid_t pid = fork();
+  if (pid == 0) {
+    prctl(PR_SET_PDEATHSIG, SIGKILL);
+    std::freopen((dir + "/log").c_str(), "w", stderr);
+    std::string t = std::to_string(threads);
+    execl(bin.c_str(), bin.c_str(), "--listen", "127.0.0.1:0", "--data-dir", (dir + "/data").c_str(), "--port-file", port_file.c_str(),
+          "--auto-rebuild", "false", "--threads", t.c_str(), static_cast<char*>(nullptr));
+    _exit(127);
+  }
+  for (int i = 0; i < 600 && !fs::exists(port_file); ++i) std::this_thread::sleep_for(std::chrono::milliseconds(20));
+  int port = 0;
+  std::ifstream(port_file) >> port;
+  return {pid, "127.0.0.1:" + std::to_string(port)};
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"srdh-bench-replicas: rays/s of 1, 2 and 3 srdh-server replicas behind one round_robin client target."};
+  std::string server_bin, scene_dir;
+  int seconds = 5, client_threads = 4, batch = 4096, replica_threads = 1, repeats = 3, max_replicas = 3;
+  app.add_option("--server-bin", server_bin, "srdh-server")->required();
+  app.add_option("--scene", scene_dir, "scene directory with view.json")->required();
+  app.add_option("--seconds", seconds, "per measurement")->capture_default_str();
+  app.add_option("--client-threads", client_threads, "threads of blocking Occluded calls")->capture_default_str();
+  app.add_option("--batch", batch, "rays per call")->capture_default_str();
+  app.add_option("--replica-threads", replica_threads, "each replica's --threads")->capture_default_str();
+  app.add_option("--replicas", max_replicas, "up to this many replicas")->capture_default_str();
+  app.add_option("--repeats", repeats, "measurements per setting, interleaved (medians)")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+  absl::StatusOr<Scene> scene = LoadScene(scene_dir);
+  absl::StatusOr<View> view = LoadView(scene_dir + "/view.json");
+  if (!scene.ok() || !view.ok()) {
+    std::fprintf(stderr, "srdh-bench-replicas: %s: cannot load the scene or its view\n", scene_dir.c_str());
+    return 1;
+  }
+  Bvh sah = *BuildSahBvh(*scene);
+  std::vector<Ray> rays = GenerateShadowRays(*scene, sah, *view, {.resolution = 256})->rays;
+  std::string bytes(reinterpret_cast<const char*>(rays.data()), std::min<size_t>(rays.size(), batch) * sizeof(Ray));
+  std::string work = (fs::temp_directory_path() / ("srdh-bench-replicas-" + std::to_string(getpid()))).string();
+  std::vector<Replica> replicas;
+  std::string id;
+  for (int i = 0; i < max_replicas; ++i) {
+    replicas.push_back(StartReplica(server_bin, work + "/r" + std::to_string(i), replica_threads));
+    client::Client one(replicas.back().address);
+    auto info = one.Upload(scene_dir);
+    if (!info.ok()) {
+      std::fprintf(stderr, "srdh-bench-replicas: upload to replica %d: %s\n", i, info.status().ToString().c_str());
+      return 1;
+    }
+    id = info->scene_id();
+  }
+  std::printf("Scene %s, %d-ray batches of its view's shadow rays, %d client threads, replicas with --threads %d, %d s per "
+              "measurement, medians of %d; machine cores: %u\n\n",
+              fs::path(scene_dir).filename().c_str(), static_cast<int>(bytes.size() / sizeof(Ray)), client_threads, replica_threads,
+              seconds, repeats, std::thread::hardware_concurrency());
+  std::vector<std::vector<double>> rate(max_replicas + 1);
+  for (int rep = 0; rep < repeats; ++rep)
+    for (int n = 1; n <= max_replicas; ++n) {
+      std::string target;
+      for (int i = 0; i < n; ++i) target += (i ? "," : "") + replicas[i].address;
+      client::Client c(target);
+      for (int i = 0; i < 3 * n; ++i) c.Occluded(id, bytes, v1::TREE_AUTO).IgnoreError();  // connect to every replica
+      std::atomic<uint64_t> answered{0}, failed{0};
+      std::atomic<bool> stop{false};
+      std::vector<std::thread> load;
+      auto t0 = std::chrono::steady_clock::now();
+      for (int t = 0; t < client_threads; ++t)
+        load.emplace_back([&] {
+          while (!stop) {
+            auto r = c.Occluded(id, bytes, v1::TREE_AUTO);
+            if (r.ok()) answered += r->ray_count(); else ++failed;
+          }
+        });
+      std::this_thread::sleep_for(std::chrono::seconds(seconds));
+      stop = true;
+      for (auto& t : load) t.join();
+      double s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      rate[n].push_back(answered / s);
+      if (failed) std::fprintf(stderr, "srdh-bench-replicas: %llu failed calls with %d replicas\n", (unsigned long long)failed.load(), n);
+    }
+  std::printf("| replicas | M rays/s | against one |\n|---:|---:|---:|\n");
+  double one = bench::Median(rate[1]);
+  for (int n = 1; n <= max_replicas; ++n)
+    std::printf("| %d | %.2f | %.2fx |\n", n, bench::Median(rate[n]) / 1e6, bench::Median(rate[n]) / one);
+  for (Replica& r : replicas) kill(r.pid, SIGTERM);
+  for (Replica& r : replicas) waitpid(r.pid, nullptr, 0);
+  fs::remove_all(work);
+  return 0;
+}
