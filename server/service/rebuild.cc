@@ -1,6 +1,9 @@
 #include "service/rebuild.h"
 
+#include <random>
+
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "service/query_engine.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
@@ -14,7 +17,8 @@ std::string CancelReason(const auto& job) {
 constexpr int kQueued = 0, kAllHits = 1, kBuilding = 2, kEvaluating = 3, kDone = 4, kFailed = 5, kCancelled = 6;
 }  // namespace
 
-RebuildManager::RebuildManager(SceneStore& store, RebuildOptions options) : store_(store), options_(options) {
+RebuildManager::RebuildManager(SceneStore& store, RebuildOptions options)
+    : store_(store), options_(options), replica_tag_(absl::StrFormat("%012x", std::random_device{}() ^ (uint64_t{std::random_device{}()} << 16))) {
   for (int i = 0; i < std::max(1, options_.workers); ++i) workers_.emplace_back([this] { WorkerLoop(); });
 }
 
@@ -49,19 +53,20 @@ absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEnt
   job->triangles = std::max<uint64_t>(1, entry->Snapshot()->scene->TriangleCount());
   std::lock_guard<std::mutex> lock(mu_);
   if (stopping_) return absl::UnavailableError("server is shutting down");
-  job->status.job_id = absl::StrCat("rb-", next_id_++);
+  job->number = next_id_++;
+  job->status.job_id = absl::StrCat("rb-", replica_tag_, "-", job->number);
   job->status.scene_id = entry->id();
   job->status.ray_set_size = rays;
   if (auto it = latest_.find(entry->id()); it != latest_.end() && !it->second->status.Final()) it->second->cancel = true;
   latest_[entry->id()] = job;
   jobs_[job->status.job_id] = job;
-  // Keep the last kJobsKept jobs for watchers; forget older finished ones (ids are
-  // rb-<n>, so the map's order is not their age: erase by number).
+  // Keep the last kJobsKept jobs for watchers; forget older finished ones (the map's order
+  // is not their age: erase by number).
   while (jobs_.size() > kJobsKept) {
     auto oldest = jobs_.end();
     uint64_t oldest_n = UINT64_MAX;
     for (auto it = jobs_.begin(); it != jobs_.end(); ++it) {
-      uint64_t n = std::stoull(it->first.substr(3));
+      uint64_t n = it->second->number;
       if (it->second->status.Final() && n < oldest_n) oldest = it, oldest_n = n;
     }
     if (oldest == jobs_.end()) break;

@@ -72,6 +72,7 @@ class RebuildManager {
     std::atomic<uint64_t> triangles_done{0};
     uint64_t triangles = 1;
     std::chrono::steady_clock::time_point started;
+    uint64_t number = 0;  ///< this process's sequence number of the job
   };
   void WorkerLoop();
   void Run(Job& job);
@@ -95,6 +96,9 @@ class RebuildManager {
   std::vector<std::thread> workers_;
   bool stopping_ = false;
   uint64_t next_id_ = 1;
+  /// Job ids are rb-<tag>-<n>: the tag is random per process, so that replicas (and restarts)
+  /// never hand out the same id.
+  const std::string replica_tag_;
 };
 
 }  // namespace srdh::service

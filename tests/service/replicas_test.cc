@@ -7,6 +7,7 @@
 #include <gtest/gtest.h>
 
 #include <atomic>
+#include <set>
 #include <csignal>
 #include <thread>
 
@@ -46,6 +47,18 @@ TEST(ReplicasTest, RoundRobinOverThreeAndNoFailedCallWhenOneDies) {
     target += (target.empty() ? "" : ",") + r->Address();
   }
   EXPECT_EQ(client::ChannelTarget(target), "ipv4:" + target);
+  // Rebuild ids never collide across replicas: each replica's first job is rb-<its tag>-1.
+  std::set<std::string> jobs;
+  for (int i = 0; i < 2; ++i) {
+    client::Client one(replicas[i]->Address());
+    ASSERT_TRUE(one.SubmitRays(id, srdh::testing::LoadRefFixture("room").RayBytes().substr(0, 64 * 32)).ok());
+    auto job = one.Rebuild(id);
+    ASSERT_TRUE(job.ok()) << job.status();
+    EXPECT_THAT(*job, ::testing::MatchesRegex("rb-[0-9a-f]{12}-1"));
+    jobs.insert(*job);
+    ASSERT_TRUE(one.WatchRebuild(*job, nullptr).ok());
+  }
+  EXPECT_EQ(jobs.size(), 2u) << "two replicas, two different job ids";
   const std::string rays = srdh::testing::LoadRefFixture("room").RayBytes().substr(0, 256 * 32);
   client::Client many(target);
   for (int i = 0; i < 30; ++i) ASSERT_TRUE(many.Occluded(id, rays, v1::TREE_SAH).ok());
