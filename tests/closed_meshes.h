@@ -3,6 +3,7 @@
 #pragma once
 
 #include <cmath>
+#include <cstdio>
 #include <map>
 #include <random>
 #include <string>
@@ -92,6 +93,16 @@ inline Scene Place(const Mesh& m, double scale, double offset) {
                            static_cast<float>(m.pos[i + 2] * scale + offset)});
   s.indices = m.idx;
   return s;
+}
+
+/// Writes `s` as an OBJ file (vertices at 9 significant digits, which round-trip float).
+inline std::string ObjText(const Scene& s) {
+  std::string obj;
+  char line[96];
+  for (const Vec3& v : s.positions) obj += (std::snprintf(line, sizeof line, "v %.9g %.9g %.9g\n", v.x, v.y, v.z), line);
+  for (size_t f = 0; f < s.indices.size(); f += 3)
+    obj += (std::snprintf(line, sizeof line, "f %u %u %u\n", s.indices[f] + 1, s.indices[f + 1] + 1, s.indices[f + 2] + 1), line);
+  return obj;
 }
 
 /// Rays from inside the mesh aimed exactly at its (float) vertices, at points on its edges

@@ -61,7 +61,7 @@ const POLL_MS = 2000, KEEP = 300;  // a point per poll, the last 10 minutes
 const token = new URLSearchParams(location.search).get("token");
 const history = {};  // scene id -> tree -> [{t, steps, mrays}]
 const colours = ["var(--c0)", "var(--c1)", "var(--c2)", "var(--c3)"];
-const PHASES = {PHASE_UNSPECIFIED: "unknown", PHASE_QUEUED: "queued", PHASE_ALL_HITS: "all-hits pass", PHASE_BUILDING: "building",
+const PHASES = {PHASE_QUEUED: "queued", PHASE_ALL_HITS: "all-hits pass", PHASE_BUILDING: "building",
                 PHASE_EVALUATING: "evaluating", PHASE_DONE: "done", PHASE_FAILED: "failed", PHASE_CANCELLED: "cancelled"};
 
 function el(tag, attrs, ...kids) {

@@ -72,7 +72,7 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
   for (const auto& s : stats.scenes()) {
     const std::string& id = s.scene_id();
     std::map<std::string, TreeSum> trees;
-    uint64_t newest_version = 1;
+    const uint64_t newest_version = s.version();  // the serving one, also after a restart loaded a stored tree
     for (const auto& t : s.trees()) {
       TreeSum& ts = trees[t.tree()];
       ts.queries += t.queries(), ts.rays += t.rays(), ts.occluded += t.occluded(), ts.steps += t.traversal_steps();
@@ -80,8 +80,6 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
       if (t.rays_per_second() > 0) ts.busy_seconds += t.rays() / t.rays_per_second();
       if (!ts.newest || t.version() > ts.newest->version()) ts.newest = &t;
     }
-    for (const auto& r : s.rebuilds())
-      if (r.phase() == v1::PHASE_DONE) newest_version = std::max<uint64_t>(newest_version, r.version());
     for (const auto& [tree, ts] : trees) {
       std::vector<ClientMetric::Label> l = {{"scene", id}, {"tree", tree}};
       Add(queries, l, ts.queries);

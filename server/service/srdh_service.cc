@@ -441,6 +441,7 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
     }
     ss->set_simd(std::string(SimdPathName(ActiveSimdPath())));
     ss->set_name(e->name());
+    ss->set_version(snap->version);
     ss->set_ray_set_size(e->RaySetSize());
     ss->set_rays_since_rebuild(e->RaysSinceBuild());
     if (std::optional<JobStatus> j = rebuilds_.Latest(e->id())) FillRebuildStatus(*j, ss->mutable_rebuild());

@@ -791,6 +791,7 @@ TEST(ServerTest, ARestartLoadsTheStoredSrdhTreeAndContinuesItsVersion) {
     auto stats = c.Stats(id);
     ASSERT_TRUE(stats.ok());
     EXPECT_EQ(stats->scenes(0).rebuilds_size(), 0) << "no rebuild ran at start";
+    EXPECT_EQ(stats->scenes(0).version(), 2u) << "GetStats (and srdh_tree_version) name the loaded version";
     auto job = c.Rebuild(id);
     ASSERT_TRUE(job.ok());
     auto done = c.WatchRebuild(*job, nullptr);
@@ -932,12 +933,8 @@ TEST(ServerTest, ATinySceneIsScaledIntoFloatsRange) {
   TempDir dir;
   const double scale = 1e-25;
   Scene cube = srdh::testing::Place(srdh::testing::TiledCube(4), scale, 0);
-  std::string obj;
-  for (const Vec3& v : cube.positions) obj += absl::StrFormat("v %.9g %.9g %.9g\n", v.x, v.y, v.z);
-  for (size_t f = 0; f < cube.indices.size(); f += 3)
-    obj += absl::StrFormat("f %d %d %d\n", cube.indices[f] + 1, cube.indices[f + 1] + 1, cube.indices[f + 2] + 1);
   std::filesystem::create_directories(dir / "tiny");
-  srdh::testing::WriteText(dir / "tiny/tiny.obj", obj);
+  srdh::testing::WriteText(dir / "tiny/tiny.obj", srdh::testing::ObjText(cube));
   // From the centre to the middle of every triangle (t = 1 there), and twice as far.
   std::vector<Ray> rays;
   for (size_t f = 0; f < cube.indices.size(); f += 3) {
@@ -983,12 +980,8 @@ TEST(ServerTest, RobustPrecisionLetsNoRayOutOfAClosedMesh) {
   // rays from its centre aimed exactly at every vertex and edge midpoint.
   TempDir dir;
   Scene cube = srdh::testing::Place(srdh::testing::TiledCube(6), 1, 0);
-  std::string obj;
-  for (const Vec3& v : cube.positions) obj += absl::StrFormat("v %.9g %.9g %.9g\n", v.x, v.y, v.z);
-  for (size_t f = 0; f < cube.indices.size(); f += 3)
-    obj += absl::StrFormat("f %d %d %d\n", cube.indices[f] + 1, cube.indices[f + 1] + 1, cube.indices[f + 2] + 1);
   std::filesystem::create_directories(dir / "cube");
-  srdh::testing::WriteText(dir / "cube/cube.obj", obj);
+  srdh::testing::WriteText(dir / "cube/cube.obj", srdh::testing::ObjText(cube));
   std::vector<Ray> rays;
   for (const Vec3& v : cube.positions) rays.push_back({{0, 0, 0}, 0, v, 2});
   for (size_t f = 0; f < cube.indices.size(); f += 3)
