@@ -17,7 +17,9 @@ TraceStats WideOccluded(const WideTree& t, const SceneSnapshot& s, std::span<con
   return st;
 }
 
-const std::vector<TreeKind> kKinds = {
+// Never destroyed: a rebuild worker still running at process exit (a harness that exits
+// without stopping its RebuildManager, fuzz_rpc) must not read a destroyed registry.
+const std::vector<TreeKind>& kKinds = *new std::vector<TreeKind>{
     {"srdh-wide", TreeId::kSrdh, KindLayout::kWide, false, &VersionStats::srdh,
      [](const SceneSnapshot& s) { return s.srdh_wide != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.srdh_wide ? s.srdh_wide->MemoryBytes() : 0; },
