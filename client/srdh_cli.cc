@@ -35,9 +35,9 @@ v1::Kernel ParseKernel(const std::string& k) {
 
 void PrintScene(const v1::SceneInfo& s) {
   std::printf("scene     %s  (%s)\n", s.scene_id().c_str(), s.name().c_str());
-  std::printf("triangles %llu, version %llu, SRDH %s, ray set %llu, SAH build %.1f ms\n",
+  std::printf("triangles %llu, version %llu, SRDH %s, ray set %llu, SAH build %.1f ms, memory %.1f MiB\n",
               (unsigned long long)s.triangles(), (unsigned long long)s.version(), s.has_srdh() ? "yes" : "no",
-              (unsigned long long)s.ray_set_size(), s.sah_build_ms());
+              (unsigned long long)s.ray_set_size(), s.sah_build_ms(), s.memory_bytes() / 1048576.0);
   for (const auto& ch : s.choices()) std::printf("chosen    %s\n", ch.c_str());
   for (const auto& w : s.warnings()) std::printf("warning   %s\n", w.c_str());
 }
@@ -215,7 +215,9 @@ int main(int argc, char** argv) {
     auto list = c.ListScenes();
     if (!list.ok()) return Fail(list.status());
     for (const auto& s : *list) {
-      if (long_list) std::printf("%s  %10llu triangles  v%llu  srdh=%s  rays=%llu  %s\n", s.scene_id().c_str(),
+      if (long_list && !s.resident())
+        std::printf("%s  (not in this replica's memory: it loads on its first query)  %s\n", s.scene_id().c_str(), s.name().c_str());
+      else if (long_list) std::printf("%s  %10llu triangles  v%llu  srdh=%s  rays=%llu  %s\n", s.scene_id().c_str(),
                                  (unsigned long long)s.triangles(), (unsigned long long)s.version(), s.has_srdh() ? "yes" : "no",
                                  (unsigned long long)s.ray_set_size(), s.name().c_str());
       else std::printf("%s\n", s.scene_id().c_str());
@@ -274,8 +276,11 @@ int main(int argc, char** argv) {
     if (!wait) return 0;
     bool tty = isatty(STDOUT_FILENO);
     int last_phase = -1;
+    std::string last_note;
     auto final_status = c.WatchRebuild(*job, [&](const v1::RebuildStatus& s) {
       std::string phase = v1::Phase_Name(s.phase()).substr(6);
+      if (!s.note().empty() && s.note() != last_note) std::printf("%s%s\n", tty ? "\n" : "", s.note().c_str());
+      last_note = s.note();
       if (tty) {
         client::DrawProgressBar(stdout, "", s.progress(),
                                 absl::StrFormat("%-10s %s", phase, s.eta_seconds() > 0 ? absl::StrFormat("ETA %.1f s   ", s.eta_seconds()) : "            "),
@@ -289,8 +294,8 @@ int main(int argc, char** argv) {
     if (!final_status.ok()) return Fail(final_status.status());
     if (final_status->phase() != v1::PHASE_DONE)
       return Fail(absl::AbortedError(absl::StrCat("rebuild ", v1::Phase_Name(final_status->phase()), ": ", final_status->error())));
-    std::printf("done: version %llu, %llu rays, all-hits %.0f ms, build %.0f ms, predicted %.1f%% fewer steps on the ray set\n",
-                (unsigned long long)final_status->version(), (unsigned long long)final_status->ray_set_size(),
+    std::printf("done: version %llu on replica %s, %llu rays, all-hits %.0f ms, build %.0f ms, predicted %.1f%% fewer steps on the ray set\n",
+                (unsigned long long)final_status->version(), final_status->replica().c_str(), (unsigned long long)final_status->ray_set_size(),
                 final_status->all_hits_ms(), final_status->build_ms(), 100 * final_status->predicted_step_reduction());
   } else if (*stats) {
     for (;;) {

@@ -55,6 +55,8 @@ add_library(srdh_service STATIC
   service/metrics.cc
   service/rebuild.cc
   service/scene_store.cc
+  service/store_lease.cc
+  service/store_poller.cc
   service/srdh_service.cc
   service/stats.cc
   service/query_engine.cc

@@ -5,6 +5,7 @@
 #include <malloc.h>
 #include <signal.h>
 #include <sys/stat.h>
+#include <unistd.h>
 
 #include <CLI/CLI.hpp>
 
@@ -25,6 +26,7 @@
 #include "service/rebuild.h"
 #include "service/scene_store.h"
 #include "service/srdh_service.h"
+#include "service/store_poller.h"
 
 int main(int argc, char** argv) {
   using namespace srdh::service;
@@ -45,7 +47,26 @@ int main(int argc, char** argv) {
   bool insecure_listen = false, reflection = true;
   int max_threads = 64;
   app.add_option("--listen", listen, "address:port to serve gRPC on (port 0: any free port)")->capture_default_str();
-  app.add_option("--data-dir", data_dir, "where scenes and ray sets are kept")->capture_default_str();
+  app.add_option("--data-dir", data_dir,
+                 "where scenes, ray sets and SRDH trees are kept; replicas may share one (a ReadWriteMany volume: NFSv4, "
+                 "CephFS), each with its own --replica-name")->capture_default_str();
+  StoreOptions store_options;
+  {
+    char host[256] = {0};
+    if (::gethostname(host, sizeof host - 1) == 0 && ValidReplicaName(host)) store_options.replica = host;
+  }
+  app.add_option("--replica-name", store_options.replica,
+                 "this replica's name in --data-dir: its part of each ray set, its staging area, and the holder named in "
+                 "rebuild leases (default: the host name, which a StatefulSet keeps per pod); replicas sharing a data "
+                 "directory need different names")->capture_default_str();
+  double poll_seconds = 2;
+  app.add_option("--poll-seconds", poll_seconds,
+                 "how often to look in --data-dir for what other replicas did: new and deleted scenes, newer SRDH trees, "
+                 "default precisions, their ray set parts, rebuilds whose replica died (taken over here); 0: never")
+      ->check(CLI::Range(0.0, 3600.0))->capture_default_str();
+  app.add_option("--preload", store_options.preload,
+                 "at start, load every stored scene that fits in --memory-budget-mib (and, at each poll, new ones that fit "
+                 "beside them); false: each scene loads on its first query")->capture_default_str();
   app.add_option("--metrics-listen", metrics_listen,
                  "address:port of the HTTP side (off if empty): the dashboard at /, GetStats as JSON at /api/stats, "
                  "Prometheus text at /metrics; with --auth-tokens each asks for a query-role token (header "
@@ -63,7 +84,9 @@ int main(int argc, char** argv) {
   app.add_option("--max-scene-mib", max_scene_mib, "bytes of one upload, MiB")->capture_default_str();
   app.add_option("--max-triangles", limits.max_triangles, "triangles of one scene")->capture_default_str();
   app.add_option("--max-scenes", limits.max_scenes, "scenes stored")->capture_default_str();
-  app.add_option("--memory-budget-mib", memory_mib, "scenes and trees held in memory, MiB")->capture_default_str();
+  app.add_option("--memory-budget-mib", memory_mib,
+                 "scenes, trees and ray sets held in memory, MiB; past it, the least recently used scenes that no call holds "
+                 "are evicted, and reload from --data-dir on their next query")->capture_default_str();
   app.add_option("--max-texture-texels", limits.max_texture_texels,
                  "width x height of one alpha mask, checked from the image header before decoding")->capture_default_str();
   app.add_option("--ray-set-cap", limits.ray_set_cap, "representative rays kept per scene (reservoir)")->capture_default_str();
@@ -195,15 +218,22 @@ int main(int argc, char** argv) {
   ::umask(0077);
   HidePathsInMessages(data_dir);
   auto t0 = std::chrono::steady_clock::now();
-  SceneStore store(data_dir, limits);
+  if (!ValidReplicaName(store_options.replica)) {
+    std::fprintf(stderr, "srdh-server: --replica-name '%s': use 1-64 of A-Z a-z 0-9 . _ - (not starting with '.')\n", store_options.replica.c_str());
+    return 2;
+  }
+  SceneStore store(data_dir, limits, store_options);
   absl::StatusOr<size_t> loaded = store.Open();
   if (!loaded.ok()) {
     std::fprintf(stderr, "srdh-server: %s\n", std::string(loaded.status().message()).c_str());
     return 1;
   }
   double open_ms = srdh::MsSince(t0);
-  std::fprintf(stderr, "srdh-server: %zu scenes loaded from %s in %.0f ms\n", *loaded, data_dir.c_str(), open_ms);
+  std::fprintf(stderr, "srdh-server: replica %s: %zu of %zu stored scenes loaded from %s in %.0f ms\n", store.replica().c_str(), *loaded,
+               store.Stored(), data_dir.c_str(), open_ms);
   RebuildManager rebuilds(store, rebuild_options);
+  std::unique_ptr<StorePoller> poller;
+  if (poll_seconds > 0) poller = std::make_unique<StorePoller>(store, rebuilds, poll_seconds);
   SrdhService service(store, rebuilds, service_options, std::move(authorizer));
   // A scene's SRDH tree is stored with its version at each rebuild and loaded at start; a
   // scene whose ray set survived but whose tree did not gets it rebuilt in the background,
@@ -265,6 +295,7 @@ int main(int argc, char** argv) {
   std::fprintf(stderr, "srdh-server: %s: draining (up to %.0f s)\n", sig == SIGTERM ? "SIGTERM" : "SIGINT", drain_seconds);
   server->GetHealthCheckService()->SetServingStatus(false);
   server->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000)));
+  if (poller) poller->Stop();
   rebuilds.Stop();
   for (const auto& e : store.List())
     if (absl::Status s = e->PersistRaySet(); !s.ok())

@@ -62,6 +62,8 @@ void FillSceneInfo(const SceneEntry& e, v1::SceneInfo* out) {
   std::shared_ptr<const SceneSnapshot> s = e.Snapshot();
   out->set_scene_id(e.id());
   out->set_name(e.name());
+  out->set_resident(true);
+  out->set_memory_bytes(SnapshotBytes(*s) + e.LocalRaySetSize() * sizeof(Ray));
   out->set_triangles(s->scene->TriangleCount());
   Bounds3 b = s->scene->frame.BoundsToWorld(s->scene->ComputeBounds());
   for (int a = 0; a < 3; ++a) {

@@ -67,7 +67,10 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
                                   "on its training rays", MetricType::Gauge);
   MetricFamily observed = Family("srdh_observed_step_reduction_ratio", "The serving version's step reduction over the SAH tree on "
                                  "sampled live traffic (--sample-traffic; absent until observed)", MetricType::Gauge);
-  MetricFamily scenes = Family("srdh_scenes", "Scenes stored", MetricType::Gauge);
+  MetricFamily scenes = Family("srdh_scenes", "Scenes stored (in the data directory, as of the last poll)", MetricType::Gauge);
+  MetricFamily resident = Family("srdh_scenes_resident", "Scenes in this replica's memory", MetricType::Gauge);
+  MetricFamily loads = Family("srdh_scene_loads_total", "Scenes loaded into memory (at start, on a first query, at a poll, by an upload)", MetricType::Counter);
+  MetricFamily evictions = Family("srdh_scene_evictions_total", "Scenes evicted under --memory-budget-mib (least recently used first)", MetricType::Counter);
   MetricFamily memory = Family("srdh_memory_bytes", "Bytes held by scenes, trees and ray sets", MetricType::Gauge);
   for (const auto& s : stats.scenes()) {
     const std::string& id = s.scene_id();
@@ -119,10 +122,13 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
         if (r.observed_rays() > 0) Add(observed, {{"scene", id}}, r.observed_step_reduction());
       }
   }
-  Add(scenes, {}, stats.scenes_size());
+  Add(scenes, {}, static_cast<double>(store_.Stored()));
+  Add(resident, {}, static_cast<double>(store_.List().size()));
+  Add(loads, {}, static_cast<double>(store_.Loads()));
+  Add(evictions, {}, static_cast<double>(store_.Evictions()));
   Add(memory, {}, static_cast<double>(store_.MemoryInUse()));
   return {queries, rays,     occluded, steps,    counted,   busy,      latency,   version, answering, timed,
-          ray_set, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  memory};
+          ray_set, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  resident, loads, evictions, memory};
 }
 
 }  // namespace srdh::service

@@ -1,5 +1,6 @@
 #include "service/rebuild.h"
 
+#include <filesystem>
 #include <random>
 
 #include "absl/strings/str_cat.h"
@@ -8,6 +9,9 @@
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
 #include "core/util/timer.h"
+#include "core/bvh/tree_file.h"
+#include "core/rays/ray_io.h"
+#include "service/store_lease.h"
 
 namespace srdh::service {
 namespace {
@@ -32,11 +36,13 @@ void RebuildManager::Stop() {
     for (auto& [id, job] : jobs_) job->cancel = true;
   }
   queued_.notify_all();
+  stop_cv_.notify_all();
   changed_.notify_all();
   for (auto& t : workers_) t.join();
 }
 
-absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEntry>& entry) {
+absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEntry>& entry, bool takeover) {
+  entry->CountOtherParts();  // other replicas' rays count too
   uint64_t rays = entry->RaySetSize();
   if (rays < options_.min_rays)
     return absl::FailedPreconditionError(absl::StrCat("scene ", entry->id(), " holds ", rays, " representative rays; a rebuild needs at least ",
@@ -50,6 +56,8 @@ absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEnt
                                                      " MiB are in use"));
   auto job = std::make_shared<Job>();
   job->entry = entry;
+  job->takeover = takeover;
+  job->requested_ns = std::chrono::system_clock::now().time_since_epoch() / std::chrono::nanoseconds(1);
   job->triangles = std::max<uint64_t>(1, entry->Snapshot()->scene->TriangleCount());
   std::lock_guard<std::mutex> lock(mu_);
   if (stopping_) return absl::UnavailableError("server is shutting down");
@@ -57,6 +65,14 @@ absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEnt
   job->status.job_id = absl::StrCat("rb-", replica_tag_, "-", job->number);
   job->status.scene_id = entry->id();
   job->status.ray_set_size = rays;
+  if (takeover) job->status.note = "taking over a rebuild that a replica asked for and did not finish";
+  if (!takeover) {
+    // The request, in the store: another replica takes it over if this one dies first.
+    std::string text = absl::StrCat("job ", job->status.job_id, " replica ", store_.replica(), "\n");
+    if (absl::Status s = WriteFileAtomically(absl::StrCat(entry->dir(), "/", kRebuildWanted), {reinterpret_cast<const uint8_t*>(text.data()), text.size()});
+        !s.ok())
+      std::fprintf(stderr, "srdh-server: scene %s: rebuild request not written to the store: %s\n", entry->id().c_str(), std::string(s.message()).c_str());
+  }
   if (auto it = latest_.find(entry->id()); it != latest_.end() && !it->second->status.Final()) it->second->cancel = true;
   latest_[entry->id()] = job;
   jobs_[job->status.job_id] = job;
@@ -153,13 +169,74 @@ void RebuildManager::WorkerLoop() {
   }
 }
 
+namespace {
+/// Wall-clock nanoseconds of a file's last change; -1 without one.
+int64_t MtimeNs(const std::string& path) { return StampOf(path).mtime_ns; }
+}  // namespace
+
 void RebuildManager::Run(Job& job) {
-  Update(job, [&](JobStatus&) { job.started = std::chrono::steady_clock::now(); });  // Wait reads it under mu_
+  Update(job, [&](JobStatus& s) { job.started = std::chrono::steady_clock::now(); s.note.clear(); });  // Wait reads it under mu_
   if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
+  // One rebuild of a scene at a time across the replicas that share the store.
+  const std::string dir = job.entry->dir(), lease_path = dir + "/" + kRebuildLease, wanted_path = dir + "/" + kRebuildWanted;
+  std::optional<StoreLease> lease;
+  for (bool waited = false;;) {
+    absl::StatusOr<std::optional<StoreLease>> got =
+        StoreLease::TryAcquire(lease_path, absl::StrCat("replica ", store_.replica(), " job ", job.status.job_id, "\n"));
+    if (!got.ok()) return SetPhase(job, job.entry->Deleted() || !std::filesystem::exists(dir) ? kCancelled : kFailed,
+                                   job.entry->Deleted() || !std::filesystem::exists(dir) ? "the scene was deleted" : std::string(got.status().message()));
+    if (*got) {
+      lease.emplace(std::move(**got));
+      break;
+    }
+    if (!waited) {
+      std::string holder = StoreLease::Holder(lease_path);
+      while (!holder.empty() && holder.back() == '\n') holder.pop_back();
+      Update(job, [&](JobStatus& s) {
+        s.note = absl::StrCat("waiting for the rebuild lease held by ", holder.empty() ? "another replica" : holder);
+        ++s.seq;
+      });
+      changed_.notify_all();
+      waited = true;
+    }
+    std::unique_lock<std::mutex> lock(mu_);
+    stop_cv_.wait_for(lock, std::chrono::milliseconds(100), [&] { return stopping_ || job.cancel.load(); });
+    if (stopping_ || job.cancel) {
+      lock.unlock();
+      return SetPhase(job, kCancelled, stopping_ ? "the server is shutting down (another replica takes the request over)" : CancelReason(job));
+    }
+  }
+  // Built elsewhere since this request (another replica held the lease, or took this one's
+  // request over)? Then that tree answers, and nothing is built twice.
+  int64_t stored_at = MtimeNs(dir + "/" + kTreeFile);
+  if (!std::filesystem::exists(wanted_path) && stored_at > job.requested_ns) {
+    absl::StatusOr<uint64_t> v = store_.LoadStoredTree(*job.entry);
+    if (v.ok()) {
+      Update(job, [&](JobStatus& s) {
+        s.version = *v;
+        s.note = absl::StrCat("another replica built v", *v, " after this request; it answers here too");
+      });
+      return SetPhase(job, kDone);
+    }
+  }
+  if (job.takeover && !std::filesystem::exists(wanted_path)) return SetPhase(job, kCancelled, "another replica finished the rebuild it took over");
+  RunLeased(job);
+  // Failed, the request is answered (done, RunLeased removed it); cancelled (superseded
+  // here, or shutting down), it stays for the next job or another replica.
+  std::error_code ec;
+  if (job.status.phase == kFailed) std::filesystem::remove(wanted_path, ec);
+}
+
+void RebuildManager::RunLeased(Job& job) {
   std::shared_ptr<const SceneSnapshot> base = job.entry->Snapshot();
   job.entry->PersistRaySet().IgnoreError();  // sampled traffic, if any, becomes durable here
   RaySet set;
-  set.rays = job.entry->RaySetCopy();
+  std::vector<std::string> skipped;
+  set.rays = job.entry->MergedRaySet(&skipped);  // every replica's part
+  for (const std::string& why : skipped)
+    std::fprintf(stderr, "srdh-server: scene %s: a ray set part skipped: %s\n", job.status.scene_id.c_str(), why.c_str());
+  if (set.rays.size() < options_.min_rays)
+    return SetPhase(job, kFailed, absl::StrCat("the ray set holds ", set.rays.size(), " rays; a rebuild needs at least ", options_.min_rays));
   Update(job, [&](JobStatus& s) { s.ray_set_size = set.rays.size(); });
   SetPhase(job, kAllHits);
   auto t = std::chrono::steady_clock::now();
@@ -217,7 +294,10 @@ void RebuildManager::Run(Job& job) {
       changed_.notify_all();
       return;
     }
-    next->version = job.entry->Snapshot()->version + 1;
+    // Above the serving version and every stored one: strictly increasing across replicas
+    // (the stored tree is written only under the lease this job holds).
+    absl::StatusOr<uint64_t> stored = ReadTreeFileVersion(job.entry->dir() + "/" + kTreeFile);
+    next->version = std::max(job.entry->Snapshot()->version, stored.ok() ? *stored : 0) + 1;
     next->stats = std::make_shared<VersionStats>(next->version);
     job.entry->Publish(next);
     job.entry->MarkBuilt();
@@ -228,6 +308,9 @@ void RebuildManager::Run(Job& job) {
   if (absl::Status s = StoreTree(*job.entry, *next); !s.ok())
     std::fprintf(stderr, "srdh-server: scene %s: SRDH tree v%llu not stored (a restart rebuilds it): %s\n", job.status.scene_id.c_str(),
                  (unsigned long long)next->version, std::string(s.message()).c_str());
+  // The request is answered before the watcher hears so (the lease is still held).
+  std::error_code ec;
+  std::filesystem::remove(job.entry->dir() + "/" + kRebuildWanted, ec);
   SetPhase(job, kDone);
 }
 

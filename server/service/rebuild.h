@@ -28,6 +28,7 @@ struct JobStatus {
   double predicted_step_reduction = 0;
   uint64_t version = 0;
   std::string error;
+  std::string note;  ///< across replicas: what the job waits for, or who did its work
   double all_hits_ms = 0, build_ms = 0;
   uint64_t seq = 0;  ///< bumped on every phase change
   bool Final() const { return phase >= 4; }
@@ -50,8 +51,16 @@ class RebuildManager {
   ~RebuildManager();
 
   /// Queues a rebuild of the scene from its ray set and returns the job id at once. An
-  /// older queued or running job of the same scene is cancelled.
-  absl::StatusOr<std::string> Start(const std::shared_ptr<SceneEntry>& entry);
+  /// older queued or running job of the same scene is cancelled. The request is written
+  /// into the store (rebuild.wanted), so that if this replica dies before it finishes,
+  /// another takes it over (`takeover`: this job is such a one).
+  ///
+  /// Across replicas sharing the store, one rebuild of a scene runs at a time: a job takes
+  /// the scene's lease (rebuild.lease) before it reads the merged ray set, and stores its
+  /// tree with a version above every stored one before it lets go. A job that gets the
+  /// lease after another replica built the scene since the request ends DONE with that
+  /// version and builds nothing.
+  absl::StatusOr<std::string> Start(const std::shared_ptr<SceneEntry>& entry, bool takeover = false);
   /// Cancels the scene's queued and running jobs (the scene was deleted).
   void CancelScene(const std::string& scene_id);
   /// Whether a job of this scene is queued or running.
@@ -73,9 +82,13 @@ class RebuildManager {
     uint64_t triangles = 1;
     std::chrono::steady_clock::time_point started;
     uint64_t number = 0;  ///< this process's sequence number of the job
+    bool takeover = false;
+    int64_t requested_ns = 0;  ///< wall clock of the request (compared with the stored tree's time)
   };
   void WorkerLoop();
   void Run(Job& job);
+  /// Run's work once the lease is held.
+  void RunLeased(Job& job);
   void SetPhase(Job& job, int phase, const std::string& error = "");
   /// The job's status with progress and ETA as of now (mu_ held).
   JobStatus Now(const Job& job) const;
@@ -94,6 +107,7 @@ class RebuildManager {
   std::map<std::string, std::shared_ptr<Job>> jobs_;  // at most kJobsKept finished ones
   std::map<std::string, std::shared_ptr<Job>> latest_;  // scene id -> newest job
   std::vector<std::thread> workers_;
+  std::condition_variable stop_cv_;  // wakes jobs waiting for a lease when the server stops
   bool stopping_ = false;
   uint64_t next_id_ = 1;
   /// Job ids are rb-<tag>-<n>: the tag is random per process, so that replicas (and restarts)

@@ -8,6 +8,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <cctype>
 #include <chrono>
 #include <cstring>
 #include <filesystem>
@@ -25,6 +26,7 @@
 #include "core/util/scene_id.h"
 #include "core/util/sha256.h"
 #include "core/util/timer.h"
+#include "service/store_lease.h"
 
 namespace srdh::service {
 namespace fs = std::filesystem;
@@ -33,7 +35,8 @@ using nlohmann::json;
 namespace {
 
 constexpr const char* kManifest = "manifest.json";
-constexpr const char* kRaySet = "rayset.rays";
+constexpr const char* kRaySet = "rayset.rays";  // one server's ray set, before replicas
+constexpr const char* kRayParts = "rays";        // rays/<replica>.rays and .seen: each replica's part
 constexpr const char* kRawPositions = "positions.f32";
 constexpr const char* kRawIndices = "indices.u32";
 
@@ -135,6 +138,30 @@ absl::StatusOr<Scene> LoadRaw(const std::string& dir) {
 
 }  // namespace
 
+bool ValidReplicaName(const std::string& name) {
+  if (name.empty() || name.size() > 64 || name[0] == '.') return false;
+  for (char c : name)
+    if (!(std::isalnum(static_cast<unsigned char>(c)) || c == '.' || c == '_' || c == '-')) return false;
+  return true;
+}
+
+FileStamp StampOf(const std::string& path) {
+  struct stat st;
+  if (::stat(path.c_str(), &st) != 0) return {};
+  return {int64_t{st.st_mtim.tv_sec} * 1'000'000'000 + st.st_mtim.tv_nsec, static_cast<uint64_t>(st.st_size)};
+}
+
+namespace {
+/// A directory name that can be a scene id: 64 lowercase hex digits. Anything else never
+/// reaches the file system (an id from a client is a path component).
+bool IsSceneIdName(const std::string& id) {
+  if (id.size() != 64) return false;
+  for (char c : id)
+    if (!((c >= '0' && c <= '9') || (c >= 'a' && c <= 'f'))) return false;
+  return true;
+}
+}  // namespace
+
 absl::StatusOr<Manifest> ParseManifest(const std::string& text, const std::string& id) {
   json m = json::parse(text, nullptr, false);
   // Every field is checked for its type: a manifest such as {"id":5,"files":[]} is skipped
@@ -172,6 +199,13 @@ void SceneEntry::Publish(std::shared_ptr<const SceneSnapshot> s) {
     std::lock_guard<std::mutex> lock(snapshot_mu_);
     old = std::exchange(snapshot_, std::move(s));
   }  // the old snapshot, if this was its last holder, is freed outside the lock
+}
+
+bool SceneEntry::PublishIfNewer(std::shared_ptr<const SceneSnapshot> s) {
+  std::lock_guard<std::mutex> one(publish_mu_);
+  if (std::shared_ptr<const SceneSnapshot> now = Snapshot(); now && now->version >= s->version) return false;
+  Publish(std::move(s));
+  return true;
 }
 
 std::vector<std::shared_ptr<VersionStats>> SceneEntry::History() const {
@@ -224,7 +258,7 @@ absl::StatusOr<uint64_t> SceneEntry::AddRaysDurably(std::span<const Ray> rays, u
   Sample(rays, cap, set, seen, rng);
   // Written outside mu_ (queries that sample traffic never wait for the disk); persist_mu_
   // keeps writers in order, and deleted_ is checked again before the swap.
-  if (absl::Status s = WriteRaysFile((fs::path(dir_) / kRaySet).string(), set); !s.ok()) return s;
+  if (absl::Status s = WritePart(set, seen); !s.ok()) return s;
   std::lock_guard<std::mutex> lock(mu_);
   if (deleted_) return Gone(id_);
   // Traffic sampled into the set while the file was written is replaced by the durable
@@ -251,14 +285,16 @@ bool SceneEntry::Deleted() const {
 absl::Status SceneEntry::PersistRaySet() {
   std::lock_guard<std::mutex> persist(persist_mu_);
   std::vector<Ray> copy;
+  uint64_t seen;
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (deleted_) return Gone(id_);
     if (!dirty_) return absl::OkStatus();
     copy = ray_set_;
+    seen = rays_seen_;
     dirty_ = false;
   }
-  absl::Status s = WriteRaysFile((fs::path(dir_) / kRaySet).string(), copy);
+  absl::Status s = WritePart(copy, seen);
   if (!s.ok()) {
     std::lock_guard<std::mutex> lock(mu_);
     dirty_ = true;
@@ -271,19 +307,132 @@ std::vector<Ray> SceneEntry::RaySetCopy() const {
   return ray_set_;
 }
 
-uint64_t SceneEntry::RaySetSize() const {
+uint64_t SceneEntry::LocalRaySetSize() const {
   std::lock_guard<std::mutex> lock(mu_);
   return ray_set_.size();
 }
 
+uint64_t SceneEntry::RaySetSize() const { return std::min(ray_cap_, LocalRaySetSize() + other_rays_.load()); }
+
+std::string SceneEntry::PartPath(const std::string& replica, const char* ext) const {
+  return (fs::path(dir_) / kRayParts / (replica + ext)).string();
+}
+
+namespace {
+/// The count of rays a part's replica was sent (its .seen file); the part's size when the
+/// file is missing or unreadable.
+uint64_t SeenOf(const std::string& path, uint64_t size) {
+  absl::StatusOr<std::vector<uint8_t>> text = ReadFileBytes(path);
+  if (!text.ok()) return size;
+  std::string digits(text->begin(), text->end());
+  char* end = nullptr;
+  uint64_t n = std::strtoull(digits.c_str(), &end, 10);
+  if (end == digits.c_str() || (*end != '\0' && *end != '\n')) return size;
+  return std::max<uint64_t>(n, size);
+}
+
+/// Other replicas' parts in rays/: (replica name, path).
+std::vector<std::pair<std::string, std::string>> OtherParts(const std::string& dir, const std::string& self) {
+  std::vector<std::pair<std::string, std::string>> out;
+  std::error_code ec;
+  for (const auto& f : fs::directory_iterator(fs::path(dir) / kRayParts, ec)) {
+    std::string name = f.path().filename().string();
+    if (name.size() <= 5 || name.substr(name.size() - 5) != ".rays") continue;
+    std::string replica = name.substr(0, name.size() - 5);
+    if (replica == self || !ValidReplicaName(replica)) continue;
+    out.emplace_back(replica, f.path().string());
+  }
+  std::sort(out.begin(), out.end());
+  return out;
+}
+}  // namespace
+
+absl::Status SceneEntry::WritePart(std::span<const Ray> set, uint64_t seen) {
+  // rays/ is made here, never the scene's directory: a part written after another replica
+  // deleted the scene fails (ENOENT) instead of bringing the directory back.
+  if (::mkdir((fs::path(dir_) / kRayParts).c_str(), 0700) != 0 && errno != EEXIST) {
+    if (errno == ENOENT) return Gone(id_);
+    return Errno("ray set directory");
+  }
+  if (absl::Status s = WriteRaysFile(PartPath(replica_, ".rays"), set); !s.ok()) return s;
+  std::string n = absl::StrCat(seen, "\n");
+  return WriteFileAtomically(PartPath(replica_, ".seen"), {reinterpret_cast<const uint8_t*>(n.data()), n.size()});
+}
+
+uint64_t SceneEntry::CountOtherParts() {
+  uint64_t n = 0;
+  for (const auto& [replica, path] : OtherParts(dir_, replica_)) {
+    std::error_code ec;
+    uint64_t bytes = fs::file_size(path, ec);
+    if (!ec) n += bytes / sizeof(Ray);
+  }
+  other_rays_ = n;
+  return n;
+}
+
+std::vector<Ray> SceneEntry::MergedRaySet(std::vector<std::string>* skipped) {
+  struct Part {
+    std::vector<Ray> rays;
+    uint64_t seen;
+  };
+  std::vector<Part> parts;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    parts.push_back({ray_set_, std::max<uint64_t>(rays_seen_, ray_set_.size())});
+  }
+  for (const auto& [replica, path] : OtherParts(dir_, replica_)) {
+    absl::StatusOr<std::vector<Ray>> rays = ReadRaysFile(path);
+    if (!rays.ok()) {
+      if (skipped) skipped->push_back(absl::StrCat(replica, ": ", rays.status().message()));
+      continue;
+    }
+    uint64_t seen = SeenOf(PartPath(replica, ".seen"), rays->size());
+    parts.push_back({std::move(*rays), seen});
+  }
+  uint64_t total = 0, seen_total = 0;
+  for (const Part& p : parts) total += p.rays.size(), seen_total += p.seen;
+  other_rays_ = total - parts[0].rays.size();
+  std::vector<Ray> out;
+  out.reserve(std::min(total, ray_cap_));
+  if (total <= ray_cap_) {
+    for (const Part& p : parts) out.insert(out.end(), p.rays.begin(), p.rays.end());
+    return out;
+  }
+  // Each part's share of the cap follows the rays its replica was sent; within a part, a
+  // uniform subset (a partial Fisher-Yates shuffle, seeded for a repeatable rebuild).
+  std::mt19937_64 rng(0x5eedULL ^ seen_total);
+  uint64_t left = ray_cap_;
+  for (size_t i = 0; i < parts.size(); ++i) {
+    Part& p = parts[i];
+    uint64_t take = i + 1 == parts.size() ? left : std::min<uint64_t>(left, std::llround(double(ray_cap_) * double(p.seen) / double(seen_total)));
+    take = std::min<uint64_t>(take, p.rays.size());
+    for (uint64_t k = 0; k < take; ++k) {
+      uint64_t j = k + std::uniform_int_distribution<uint64_t>(0, p.rays.size() - 1 - k)(rng);
+      std::swap(p.rays[k], p.rays[j]);
+      out.push_back(p.rays[k]);
+    }
+    left -= take;
+  }
+  return out;
+}
+
 absl::Status SceneEntry::LoadRaySet() {
-  std::string path = (fs::path(dir_) / kRaySet).string();
+  std::string path = PartPath(replica_, ".rays");
+  // A data directory from before replicas holds one rayset.rays: the first replica to load
+  // the scene adopts it as its part (a rename: only one can).
+  std::string legacy = (fs::path(dir_) / kRaySet).string();
+  if (!fs::exists(path) && fs::exists(legacy)) {
+    if ((::mkdir((fs::path(dir_) / kRayParts).c_str(), 0700) == 0 || errno == EEXIST) && ::rename(legacy.c_str(), path.c_str()) == 0)
+      SyncDir((fs::path(dir_) / kRayParts).string());
+  }
+  CountOtherParts();
   if (!fs::exists(path)) return absl::OkStatus();
   absl::StatusOr<std::vector<Ray>> rays = ReadRaysFile(path);
   if (!rays.ok()) return rays.status();
+  uint64_t seen = SeenOf(PartPath(replica_, ".seen"), rays->size());
   std::lock_guard<std::mutex> lock(mu_);
   ray_set_ = std::move(*rays);
-  rays_seen_ = ray_set_.size();
+  rays_seen_ = seen;
   rays_since_build_ = ray_set_.size();
   return absl::OkStatus();
 }
@@ -415,6 +564,23 @@ absl::Status StoreTree(const SceneEntry& entry, const SceneSnapshot& snap) {
   return WriteTreeFile((fs::path(entry.dir()) / kTreeFile).string(), *snap.srdh, snap.version, snap.sah_kernel, entry.id());
 }
 
+absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id) {
+  absl::StatusOr<StoredTree> stored = ReadTreeFile(path, *base.scene, id);
+  if (!stored.ok()) return stored.status();
+  absl::StatusOr<WideTree> srdh_wide = WideTree::Build(stored->bvh, Kernel::kStored);
+  if (!srdh_wide.ok()) return srdh_wide.status();
+  absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base.sah, stored->sah_kernel);
+  if (!sah_wide.ok()) return sah_wide.status();
+  auto next = std::make_shared<SceneSnapshot>(base);
+  next->srdh = std::make_shared<const Bvh>(std::move(stored->bvh));
+  next->srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
+  next->sah_kernel = stored->sah_kernel;
+  next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
+  next->version = stored->version;
+  next->stats = std::make_shared<VersionStats>(next->version);
+  return next;
+}
+
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene) {
   auto snap = std::make_shared<SceneSnapshot>();
   double ms = 0;
@@ -448,7 +614,7 @@ uint64_t SnapshotBytes(const SceneSnapshot& s) {
 uint64_t SceneStore::MemoryInUse() const {
   std::lock_guard<std::mutex> lock(mu_);
   uint64_t total = 0;
-  for (const auto& [id, e] : scenes_) total += SnapshotBytes(*e->Snapshot()) + e->RaySetSize() * sizeof(Ray);
+  for (const auto& [id, e] : scenes_) total += SnapshotBytes(*e->Snapshot()) + e->LocalRaySetSize() * sizeof(Ray);
   return total;
 }
 
@@ -461,32 +627,230 @@ LoadLimits SceneStore::LoadLimitsNow() const {
   return l;
 }
 
+std::string SceneStore::SceneDir(const std::string& id) const { return (fs::path(data_dir_) / "scenes" / id).string(); }
+std::string SceneStore::StagingDir() const { return (fs::path(data_dir_) / "staging" / options_.replica).string(); }
+
 absl::StatusOr<size_t> SceneStore::Open() {
+  if (!ValidReplicaName(options_.replica))
+    return absl::InvalidArgumentError(absl::StrCat("replica name '", options_.replica, "': use 1-64 of A-Z a-z 0-9 . _ -"));
   std::error_code ec;
   fs::create_directories(fs::path(data_dir_) / "scenes", ec);
   if (ec) return absl::InternalError(absl::StrCat(data_dir_, ": cannot create: ", ec.message()));
-  fs::remove_all(fs::path(data_dir_) / "staging", ec);  // torn uploads from before a crash
-  fs::create_directories(fs::path(data_dir_) / "staging", ec);
-  size_t loaded = 0;
+  // Torn uploads from before a crash: this replica's own, and those of a server from before
+  // replicas (staging/upload-*, staging/deleted-*). Other replicas' staging areas are theirs.
+  fs::remove_all(StagingDir(), ec);
+  for (const auto& e : fs::directory_iterator(fs::path(data_dir_) / "staging", ec)) {
+    std::string name = e.path().filename().string();
+    if (absl::StartsWith(name, "upload-") || absl::StartsWith(name, "deleted-")) fs::remove_all(e.path(), ec);
+  }
+  fs::create_directories(StagingDir(), ec);
+  if (ec) return absl::InternalError(absl::StrCat(data_dir_, ": cannot create the staging directory: ", ec.message()));
+  std::vector<std::string> ids;
   for (const auto& e : fs::directory_iterator(fs::path(data_dir_) / "scenes", ec)) {
     if (!e.is_directory()) continue;
     std::string id = e.path().filename().string();
+    auto text = ReadFileBytes((e.path() / kManifest).string());
+    absl::StatusOr<Manifest> manifest = !IsSceneIdName(id) ? absl::DataLossError("not a scene id (64 hex digits)")
+                                        : !text.ok()        ? absl::DataLossError("no manifest (an upload that never finished)")
+                                                            : ParseManifest(std::string(text->begin(), text->end()), id);
+    if (!manifest.ok()) {
+      std::fprintf(stderr, "srdh-server: skipping stored scene %s: %s\n", id.c_str(), std::string(manifest.status().message()).c_str());
+      continue;
+    }
+    std::lock_guard<std::mutex> lock(mu_);
+    known_[id] = manifest->name;
+    ids.push_back(id);
+  }
+  size_t loaded = 0;
+  if (!options_.preload) return loaded;
+  for (const std::string& id : ids) {
+    std::lock_guard<std::mutex> one_load(load_mu_);
+    absl::StatusOr<std::shared_ptr<SceneEntry>> entry = LoadLazily(id, /*may_evict=*/false);
+    if (entry.ok()) {
+      ++loaded;
+    } else if (entry.status().code() == absl::StatusCode::kResourceExhausted) {
+      std::fprintf(stderr, "srdh-server: stored scene %s not loaded now (it loads on its first query): %s\n", id.c_str(),
+                   std::string(entry.status().message()).c_str());
+    }
+  }
+  return loaded;
+}
+
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::string& id, bool may_evict) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (auto it = scenes_.find(id); it != scenes_.end()) return it->second;
+    if (auto it = broken_.find(id); it != broken_.end())
+      return absl::DataLossError(absl::StrCat("stored scene '", id, "' cannot be loaded: ", it->second));
+  }
+  std::string dir = SceneDir(id);
+  auto text = ReadFileBytes((fs::path(dir) / kManifest).string());
+  if (!text.ok()) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found"));
+  // Room first, from the files' size (a scene in memory is about its files' size, plus its
+  // trees); LoadEntry's own limit then refuses a scene that is larger than estimated.
+  if (absl::StatusOr<Manifest> m = ParseManifest(std::string(text->begin(), text->end()), id); m.ok() && may_evict) {
+    uint64_t bytes = 0;
+    for (const StoredFile& f : m->files) bytes += f.size;
+    while (MemoryInUse() + 2 * bytes > limits_.memory_budget_bytes && EvictOne(id)) {
+    }
+  }
+  for (;;) {
     double ms = 0;
     absl::StatusOr<std::shared_ptr<SceneEntry>> entry;
     try {
-      entry = LoadEntry(id, e.path().string(), &ms);
+      entry = LoadEntry(id, dir, &ms);
     } catch (const std::exception& ex) {
       entry = absl::DataLossError(absl::StrCat("cannot load: ", ex.what()));
     }
     if (!entry.ok()) {
+      if (entry.status().code() == absl::StatusCode::kResourceExhausted && may_evict && EvictOne(id)) continue;
+      if (entry.status().code() == absl::StatusCode::kResourceExhausted) return entry.status();
       std::fprintf(stderr, "srdh-server: skipping stored scene %s: %s\n", id.c_str(), std::string(entry.status().message()).c_str());
-      continue;
+      std::lock_guard<std::mutex> lock(mu_);
+      broken_[id] = std::string(entry.status().message());
+      known_.erase(id);  // not listed: it cannot answer
+      return absl::DataLossError(absl::StrCat("stored scene '", id, "' cannot be loaded: ", entry.status().message()));
     }
+    uint64_t need = SnapshotBytes(*(*entry)->Snapshot()) + (*entry)->LocalRaySetSize() * sizeof(Ray);
+    while (MemoryInUse() + need > limits_.memory_budget_bytes && may_evict && EvictOne(id)) {
+    }
+    if (uint64_t in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
+      return absl::ResourceExhaustedError(absl::StrCat("memory budget: scene ", id, " needs ", need, " bytes, ", in_use, " of --memory-budget-mib ",
+                                                       limits_.memory_budget_bytes >> 20, " MiB are held by scenes in use"));
     std::lock_guard<std::mutex> lock(mu_);
+    if (!fs::exists(dir)) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found (it was deleted)"));
     scenes_[id] = *entry;
-    ++loaded;
+    known_[id] = (*entry)->name();
+    manifest_stamps_[id] = StampOf((fs::path(dir) / kManifest).string());
+    ++loads_;
+    std::fprintf(stderr, "srdh-server: scene %s loaded in %.0f ms (v%llu)\n", id.c_str(), ms,
+                 (unsigned long long)(*entry)->Snapshot()->version);
+    return *entry;
   }
-  return loaded;
+}
+
+bool SceneStore::EvictOne(const std::string& keep) {
+  std::shared_ptr<SceneEntry> victim;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto pick = scenes_.end();
+    for (auto it = scenes_.begin(); it != scenes_.end(); ++it) {
+      // use_count 1: only this map holds it; a call or a rebuild in flight keeps its scene.
+      if (it->first == keep || it->second.use_count() != 1) continue;
+      if (pick == scenes_.end() || it->second->LastUsed() < pick->second->LastUsed()) pick = it;
+    }
+    if (pick == scenes_.end()) return false;
+    victim = pick->second;
+    scenes_.erase(pick);
+    manifest_stamps_.erase(victim->id());
+  }
+  if (absl::Status s = victim->PersistRaySet(); !s.ok())
+    std::fprintf(stderr, "srdh-server: scene %s: ray set not saved at eviction: %s\n", victim->id().c_str(), std::string(s.message()).c_str());
+  std::fprintf(stderr, "srdh-server: scene %s evicted (least recently used; it reloads on its next query)\n", victim->id().c_str());
+  ++evictions_;
+  victim.reset();
+  ::malloc_trim(0);
+  return true;
+}
+
+absl::StatusOr<uint64_t> SceneStore::LoadStoredTree(SceneEntry& entry) {
+  std::shared_ptr<const SceneSnapshot> base = entry.Snapshot();
+  std::string path = (fs::path(entry.dir()) / kTreeFile).string();
+  absl::StatusOr<uint64_t> stored = ReadTreeFileVersion(path);
+  if (!stored.ok() || *stored <= base->version) return base->version;
+  absl::StatusOr<std::shared_ptr<SceneSnapshot>> next = WithStoredTree(*base, path, entry.id());
+  if (!next.ok()) return next.status();
+  ChooseAutoTree(**next, entry.MergedRaySet());
+  entry.PublishIfNewer(*next);
+  entry.MarkBuilt();
+  return entry.Snapshot()->version;
+}
+
+PollResult SceneStore::Poll() {
+  PollResult r;
+  std::set<std::string> on_disk;
+  std::error_code ec;
+  for (const auto& e : fs::directory_iterator(fs::path(data_dir_) / "scenes", ec)) {
+    std::string id = e.path().filename().string();
+    if (IsSceneIdName(id) && fs::exists(e.path() / kManifest)) on_disk.insert(id);
+  }
+  if (ec) return r;  // the store is unreachable now: change nothing
+  std::vector<std::shared_ptr<SceneEntry>> gone, loaded;
+  std::vector<std::string> fresh;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    for (auto it = known_.begin(); it != known_.end();) {
+      if (on_disk.count(it->first)) {
+        ++it;
+        continue;
+      }
+      r.removed.push_back(it->first);
+      if (auto s = scenes_.find(it->first); s != scenes_.end()) gone.push_back(s->second), scenes_.erase(s);
+      manifest_stamps_.erase(it->first);
+      it = known_.erase(it);
+    }
+    for (const std::string& id : on_disk)
+      if (!known_.count(id) && !broken_.count(id)) fresh.push_back(id);
+    for (const auto& [id, e] : scenes_) loaded.push_back(e);
+  }
+  for (auto& e : gone) e->MarkDeleted();
+  for (const std::string& id : fresh) {
+    auto text = ReadFileBytes((fs::path(SceneDir(id)) / kManifest).string());
+    absl::StatusOr<Manifest> m = text.ok() ? ParseManifest(std::string(text->begin(), text->end()), id) : absl::StatusOr<Manifest>(text.status());
+    if (!m.ok()) continue;  // an upload being renamed in, or damaged: the next poll sees
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      known_[id] = m->name;
+    }
+    r.added.push_back(id);
+    if (options_.preload) {  // warm, when it fits beside what is loaded
+      std::lock_guard<std::mutex> one_load(load_mu_);
+      LoadLazily(id, /*may_evict=*/false).IgnoreError();
+    }
+  }
+  for (const auto& e : loaded) {
+    if (e->Deleted()) continue;
+    uint64_t before = e->Snapshot()->version;
+    absl::StatusOr<uint64_t> v = LoadStoredTree(*e);
+    if (!v.ok())
+      std::fprintf(stderr, "srdh-server: scene %s: stored SRDH tree not loaded: %s\n", e->id().c_str(), std::string(v.status().message()).c_str());
+    else if (*v > before)
+      r.new_versions.emplace_back(e->id(), *v);
+    std::string manifest = (fs::path(e->dir()) / kManifest).string();
+    FileStamp stamp = StampOf(manifest);
+    bool changed;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      changed = manifest_stamps_[e->id()] != stamp;
+      manifest_stamps_[e->id()] = stamp;
+    }
+    if (changed)
+      if (auto text = ReadFileBytes(manifest); text.ok())
+        if (absl::StatusOr<Manifest> m = ParseManifest(std::string(text->begin(), text->end()), e->id()); m.ok())
+          e->SetDefaultPrecisionInMemory(m->precision);
+    e->CountOtherParts();
+  }
+  for (const std::string& id : on_disk) {
+    std::string dir = SceneDir(id);
+    if (fs::exists(fs::path(dir) / kRebuildWanted) && !StoreLease::Held((fs::path(dir) / kRebuildLease).string()))
+      r.orphaned_rebuilds.push_back(id);
+  }
+  return r;
+}
+
+std::vector<SceneStore::Listed> SceneStore::Catalog() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  std::vector<Listed> out;
+  for (const auto& [id, name] : known_) {
+    auto it = scenes_.find(id);
+    out.push_back({id, name, it == scenes_.end() ? nullptr : it->second});
+  }
+  return out;
+}
+
+size_t SceneStore::Stored() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return known_.size();
 }
 
 absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::string& id, const std::string& dir, double* ms) {
@@ -506,7 +870,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   if (!scene.ok()) return scene.status();
   std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
   ApplySceneFrame(*scene);  // tiny or huge scenes: scaled by a power of two (core/scene/frame.h)
-  auto entry = std::make_shared<SceneEntry>(id, manifest->name, dir);
+  auto entry = std::make_shared<SceneEntry>(id, manifest->name, dir, options_.replica, limits_.ray_set_cap);
   entry->files = files;
   entry->main_file = main;
   entry->SetDefaultPrecisionInMemory(manifest->precision);
@@ -519,23 +883,14 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   // The stored SRDH tree, if any: loaded instead of rebuilt, its version continued.
   std::string tree_path = (fs::path(dir) / kTreeFile).string();
   if (fs::exists(tree_path)) {
-    absl::StatusOr<StoredTree> stored = ReadTreeFile(tree_path, *(*snap)->scene, id);
-    absl::StatusOr<WideTree> srdh_wide = stored.ok() ? WideTree::Build(stored->bvh, Kernel::kStored) : absl::StatusOr<WideTree>(stored.status());
-    absl::StatusOr<WideTree> sah_wide = stored.ok() ? WideTree::Build(*(*snap)->sah, stored->sah_kernel) : absl::StatusOr<WideTree>(stored.status());
-    if (srdh_wide.ok() && sah_wide.ok()) {
-      auto next = std::make_shared<SceneSnapshot>(**snap);
-      next->srdh = std::make_shared<const Bvh>(std::move(stored->bvh));
-      next->srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
-      next->sah_kernel = stored->sah_kernel;
-      next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
-      next->version = stored->version;
-      next->stats = std::make_shared<VersionStats>(next->version);
-      ChooseAutoTree(*next, entry->RaySetCopy());
-      entry->Publish(next);
+    absl::StatusOr<std::shared_ptr<SceneSnapshot>> next = WithStoredTree(**snap, tree_path, id);
+    if (next.ok()) {
+      ChooseAutoTree(**next, entry->MergedRaySet());
+      entry->Publish(*next);
       entry->MarkBuilt();
     } else {
       std::fprintf(stderr, "srdh-server: scene %s: stored SRDH tree not used (rebuilt from the ray set instead): %s\n", id.c_str(),
-                   std::string((!srdh_wide.ok() ? srdh_wide.status() : sah_wide.status()).message()).c_str());
+                   std::string(next.status().message()).c_str());
     }
   }
   *ms = MsSince(t0);
@@ -545,10 +900,10 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
 absl::StatusOr<std::unique_ptr<PendingUpload>> SceneStore::StartUpload() {
   {
     std::lock_guard<std::mutex> lock(mu_);
-    if (scenes_.size() >= limits_.max_scenes)
-      return absl::ResourceExhaustedError(absl::StrCat("scene count limit: ", scenes_.size(), " scenes stored, --max-scenes is ", limits_.max_scenes));
+    if (known_.size() >= limits_.max_scenes)
+      return absl::ResourceExhaustedError(absl::StrCat("scene count limit: ", known_.size(), " scenes stored, --max-scenes is ", limits_.max_scenes));
   }
-  std::string staging = (fs::path(data_dir_) / "staging" / absl::StrCat("upload-", ::getpid(), "-", upload_counter_++)).string();
+  std::string staging = (fs::path(StagingDir()) / absl::StrCat("upload-", upload_counter_++)).string();
   std::error_code ec;
   fs::create_directories(fs::path(staging) / "files", ec);
   if (ec) {
@@ -578,6 +933,9 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   }
   std::lock_guard<std::mutex> one_load(load_mu_);
   absl::StatusOr<Scene> scene = up->raw_ ? LoadRaw(up->staging_) : LoadScene(SourceOf(up->staging_, up->files_), up->main_file_, LoadLimitsNow());
+  // Over the budget left: evict the least recently used scenes no call holds, and try again.
+  while (!scene.ok() && scene.status().code() == absl::StatusCode::kResourceExhausted && !up->raw_ && EvictOne(*id))
+    scene = LoadScene(SourceOf(up->staging_, up->files_), up->main_file_, LoadLimitsNow());
   if (!scene.ok()) {
     // Name the file as the client knows it, not our staging path.
     std::string msg(scene.status().message());
@@ -591,13 +949,19 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
   ApplySceneFrame(*scene);  // tiny or huge scenes: scaled by a power of two (core/scene/frame.h)
   // The budget is checked before the trees are built, and again with their real size.
+  // Room for it: the least recently used scenes that no call holds are evicted (they
+  // reload on their next query); what is held stays.
+  while (MemoryInUse() + EstimateFirstSnapshotBytes(*scene) > limits_.memory_budget_bytes && EvictOne(*id)) {
+  }
   if (uint64_t need = EstimateFirstSnapshotBytes(*scene), in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
     return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs about ", need, " bytes, ", in_use,
                                                      " of --memory-budget-mib ", limits_.memory_budget_bytes >> 20, " MiB are in use"));
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
   if (!snap.ok()) return snap.status();
-  uint64_t need = SnapshotBytes(**snap), in_use = MemoryInUse();
-  if (in_use + need > limits_.memory_budget_bytes)
+  uint64_t need = SnapshotBytes(**snap);
+  while (MemoryInUse() + need > limits_.memory_budget_bytes && EvictOne(*id)) {
+  }
+  if (uint64_t in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
     return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs ", need, " bytes, ", in_use,
                                                      " of --memory-budget-mib ", limits_.memory_budget_bytes >> 20, " MiB are in use"));
   // Durable: manifest written and synced, then the staging directory renamed into place.
@@ -613,7 +977,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   for (const StoredFile& f : up->files_) SyncDir((fs::path(up->staging_) / f.path).parent_path().string());
   SyncDir(staging_root);
   std::string final_dir = (fs::path(data_dir_) / "scenes" / *id).string();
-  auto entry = std::make_shared<SceneEntry>(*id, up->name_, final_dir);
+  auto entry = std::make_shared<SceneEntry>(*id, up->name_, final_dir, options_.replica, limits_.ray_set_cap);
   entry->files = up->files_;
   entry->main_file = up->raw_ ? "" : up->main_file_;
   entry->SetDefaultPrecisionInMemory(up->precision_);
@@ -625,9 +989,18 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
       *already_stored = true;
       return it->second;
     }
-    if (::rename(staging_root.c_str(), final_dir.c_str()) != 0) return Errno("rename into the store");
-    up->root_.clear();  // nothing left to clean up
+    if (::rename(staging_root.c_str(), final_dir.c_str()) != 0) {
+      // Another replica stored the same content first: the same bytes, so the same scene.
+      if (errno != EEXIST && errno != ENOTEMPTY) return Errno("rename into the store");
+      *already_stored = true;
+    } else {
+      up->root_.clear();  // nothing left to clean up
+    }
     scenes_[*id] = entry;
+    known_[*id] = up->name_;
+    manifest_stamps_[*id] = StampOf((fs::path(final_dir) / kManifest).string());
+    broken_.erase(*id);
+    ++loads_;
   }
   SyncDir((fs::path(data_dir_) / "scenes").string());  // durable before we answer; not under mu_
   return entry;
@@ -649,12 +1022,30 @@ absl::Status SceneStore::SetDefaultPrecision(SceneEntry& entry, std::optional<Pr
   return absl::OkStatus();
 }
 
-absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& id) const {
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& id) {
   if (id.empty()) return absl::InvalidArgumentError("scene_id: empty (the id UploadScene returned, 64 hex digits)");
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (auto it = scenes_.find(id); it != scenes_.end()) {
+      it->second->Touch();
+      return it->second;
+    }
+  }
+  if (!IsSceneIdName(id)) return absl::NotFoundError(absl::StrCat("scene '", id.substr(0, 100), "' not found"));
+  // Stored but not in memory: evicted, or stored by another replica since the last poll.
+  std::lock_guard<std::mutex> one_load(load_mu_);
+  return LoadLazily(id, /*may_evict=*/true);
+}
+
+std::shared_ptr<SceneEntry> SceneStore::Find(const std::string& id) const {
   std::lock_guard<std::mutex> lock(mu_);
   auto it = scenes_.find(id);
-  if (it == scenes_.end()) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found"));
-  return it->second;
+  return it == scenes_.end() ? nullptr : it->second;
+}
+
+bool SceneStore::Has(const std::string& id) const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return scenes_.count(id) || known_.count(id);
 }
 
 std::vector<std::shared_ptr<SceneEntry>> SceneStore::List() const {
@@ -670,14 +1061,19 @@ absl::Status SceneStore::Delete(const std::string& id) {
   {
     std::lock_guard<std::mutex> lock(mu_);
     auto it = scenes_.find(id);
-    if (it == scenes_.end()) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found"));
-    e = it->second;
-    scenes_.erase(it);
+    if (it == scenes_.end() && !known_.count(id)) return absl::NotFoundError(absl::StrCat("scene '", id.substr(0, 100), "' not found"));
+    if (it != scenes_.end()) e = it->second, scenes_.erase(it);
+    known_.erase(id);
+    broken_.erase(id);
+    manifest_stamps_.erase(id);
   }
-  e->MarkDeleted();
+  if (e) e->MarkDeleted();
   // Rename first (atomic: the scene is gone from disk in one step), then remove.
-  std::string trash = (fs::path(data_dir_) / "staging" / absl::StrCat("deleted-", id, "-", upload_counter_++)).string();
-  if (::rename(e->dir().c_str(), trash.c_str()) != 0) return Errno("remove from the store");
+  std::string trash = (fs::path(StagingDir()) / absl::StrCat("deleted-", id, "-", upload_counter_++)).string();
+  if (::rename(SceneDir(id).c_str(), trash.c_str()) != 0) {
+    if (errno == ENOENT) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found (another replica deleted it)"));
+    return Errno("remove from the store");
+  }
   SyncDir((fs::path(data_dir_) / "scenes").string());
   std::error_code ec;
   fs::remove_all(trash, ec);

@@ -3,6 +3,7 @@
 #pragma once
 
 #include <atomic>
+#include <chrono>
 #include <cstdint>
 #include <map>
 #include <memory>
@@ -73,9 +74,35 @@ struct RebuildRecord {
   std::string error;
 };
 
+/// The replicas that share a data directory (issue 13): what one replica calls itself there,
+/// and whether it loads stored scenes before it serves.
+struct StoreOptions {
+  /// This replica's name in the store: its part of each ray set is rays/<replica>.rays, its
+  /// staging area staging/<replica>/. Replicas sharing a directory need different names
+  /// (srdh-server's default is the host name, which a StatefulSet keeps per pod).
+  std::string replica = "local";
+  /// At Open, load every stored scene that fits in the memory budget; the rest (and all
+  /// of them without it) load on their first query.
+  bool preload = true;
+};
+
+/// Whether `name` may name a replica: 1-64 of [A-Za-z0-9._-], not starting with '.'.
+bool ValidReplicaName(const std::string& name);
+
+/// A file's modification time and size, to notice another replica's write.
+struct FileStamp {
+  int64_t mtime_ns = -1;
+  uint64_t size = 0;
+  bool operator==(const FileStamp&) const = default;
+};
+FileStamp StampOf(const std::string& path);
+
 class SceneEntry {
  public:
-  SceneEntry(std::string id, std::string name, std::string dir) : id_(std::move(id)), name_(std::move(name)), dir_(std::move(dir)) {}
+  SceneEntry(std::string id, std::string name, std::string dir, std::string replica = "local", uint64_t ray_cap = 65536)
+      : id_(std::move(id)), name_(std::move(name)), dir_(std::move(dir)), replica_(std::move(replica)), ray_cap_(ray_cap) {
+    Touch();
+  }
 
   const std::string& id() const { return id_; }
   const std::string& name() const { return name_; }
@@ -95,6 +122,12 @@ class SceneEntry {
     return snapshot_;
   }
   void Publish(std::shared_ptr<const SceneSnapshot> s);
+  /// Publishes `s` only if its version is newer than the one serving (a tree another replica
+  /// stored, met by a poll, never replaces a newer one); returns whether it did.
+  bool PublishIfNewer(std::shared_ptr<const SceneSnapshot> s);
+  /// Marks the scene used now (least recently used scenes are evicted first).
+  void Touch() { last_used_.store(std::chrono::steady_clock::now().time_since_epoch().count(), std::memory_order_relaxed); }
+  int64_t LastUsed() const { return last_used_.load(std::memory_order_relaxed); }
   /// Every version's counters, oldest first.
   std::vector<std::shared_ptr<VersionStats>> History() const;
 
@@ -110,8 +143,20 @@ class SceneEntry {
   bool Deleted() const;
   /// Writes the ray set atomically (temp file, fsync, rename) if it changed since last time.
   absl::Status PersistRaySet();
+  /// This replica's part of the ray set.
   std::vector<Ray> RaySetCopy() const;
+  /// The ray set across replicas: this replica's part and the others' as of the last count
+  /// (CountOtherParts), at most the cap.
   uint64_t RaySetSize() const;
+  /// This replica's part only (what its memory holds).
+  uint64_t LocalRaySetSize() const;
+  /// Counts the rays of the other replicas' parts in the store now.
+  uint64_t CountOtherParts();
+  /// The merged ray set: this replica's part and every other replica's part in the store,
+  /// each a uniform sample of what its replica was sent; over the cap, each part gives rays
+  /// in proportion to the rays its replica was sent, so the result is a uniform sample of
+  /// all of them. Parts that cannot be read are skipped and named in `skipped`.
+  std::vector<Ray> MergedRaySet(std::vector<std::string>* skipped = nullptr);
   /// Rays offered since the last successful rebuild.
   uint64_t RaysSinceBuild() const { return rays_since_build_.load(); }
   void MarkBuilt() { rays_since_build_ = 0; }
@@ -125,7 +170,14 @@ class SceneEntry {
   std::string main_file;
 
  private:
-  const std::string id_, name_, dir_;
+  /// Writes this replica's part and its count of rays sent (rays/<replica>.rays, .seen).
+  absl::Status WritePart(std::span<const Ray> set, uint64_t seen);
+  std::string PartPath(const std::string& replica, const char* ext) const;
+  const std::string id_, name_, dir_, replica_;
+  const uint64_t ray_cap_;
+  std::atomic<int64_t> last_used_{0};
+  std::atomic<uint64_t> other_rays_{0};  // rays in other replicas' parts at the last count
+  std::mutex publish_mu_;                // PublishIfNewer's compare and swap
   // The published snapshot. A mutex held only for the pointer copy, not std::atomic<shared_ptr>:
   // libstdc++ 12's atomic<shared_ptr> load releases its lock bit with relaxed order, which
   // ThreadSanitizer reports as a race with the next store (concurrency_test, --tsan).
@@ -181,21 +233,62 @@ class PendingUpload {
   std::optional<Precision> precision_;
 };
 
+/// What a poll of the store found (SceneStore::Poll).
+struct PollResult {
+  std::vector<std::string> added;    ///< scenes another replica stored
+  std::vector<std::string> removed;  ///< scenes another replica deleted (dropped here)
+  std::vector<std::pair<std::string, uint64_t>> new_versions;  ///< stored trees now serving here
+  /// Scenes with a rebuild asked for (rebuild.wanted) whose lease no one holds: the replica
+  /// that asked died or stopped before it finished.
+  std::vector<std::string> orphaned_rebuilds;
+};
+
+/// In a scene's directory: a rebuild asked for and not finished, and the lease of its builder.
+inline constexpr const char* kRebuildWanted = "rebuild.wanted";
+inline constexpr const char* kRebuildLease = "rebuild.lease";
+
 class SceneStore {
  public:
-  SceneStore(std::string data_dir, ServerLimits limits) : data_dir_(std::move(data_dir)), limits_(limits) {}
+  SceneStore(std::string data_dir, ServerLimits limits, StoreOptions options = {})
+      : data_dir_(std::move(data_dir)), limits_(limits), options_(std::move(options)) {}
 
-  /// Creates the layout, removes torn uploads, and loads every stored scene (each checked
-  /// against its content hash). Returns how many scenes were loaded.
+  /// Creates the layout, removes this replica's torn uploads, lists every stored scene, and
+  /// (with preload) loads those that fit in the memory budget, each checked against its
+  /// content hash. Returns how many scenes were loaded; Stored() says how many there are.
   absl::StatusOr<size_t> Open();
+  /// Scans the store for what other replicas did: new scenes (loaded if they fit in the
+  /// budget without evicting another), deleted scenes, newer stored trees, changed default
+  /// precisions, the other parts of each ray set, and rebuilds left without a builder.
+  PollResult Poll();
+  /// Loads the scene's stored SRDH tree and publishes it if it is newer than the serving
+  /// version; returns the version serving afterwards.
+  absl::StatusOr<uint64_t> LoadStoredTree(SceneEntry& entry);
 
   absl::StatusOr<std::unique_ptr<PendingUpload>> StartUpload();
   /// Hashes, loads and validates the upload, builds its trees, and makes it durable (fsync,
   /// rename). The same content again returns the stored entry with `already_stored`.
   absl::StatusOr<std::shared_ptr<SceneEntry>> Commit(std::unique_ptr<PendingUpload> upload, bool* already_stored);
 
-  absl::StatusOr<std::shared_ptr<SceneEntry>> Get(const std::string& id) const;
+  /// A stored scene, loaded now if it is not in memory (evicting the least recently used
+  /// scenes that no call holds, when the budget asks). NOT_FOUND for an id not stored.
+  absl::StatusOr<std::shared_ptr<SceneEntry>> Get(const std::string& id);
+  /// The scene if it is in memory now, never loading it; nullptr otherwise.
+  std::shared_ptr<SceneEntry> Find(const std::string& id) const;
+  /// Whether the scene is stored (as of the last scan) or in memory.
+  bool Has(const std::string& id) const;
+  /// The scenes in memory.
   std::vector<std::shared_ptr<SceneEntry>> List() const;
+  /// Every stored scene as of the last scan: id, name, and its entry if in memory.
+  struct Listed {
+    std::string id, name;
+    std::shared_ptr<SceneEntry> loaded;
+  };
+  std::vector<Listed> Catalog() const;
+  size_t Stored() const;
+  const std::string& replica() const { return options_.replica; }
+  const std::string& data_dir() const { return data_dir_; }
+  uint64_t Loads() const { return loads_.load(); }
+  uint64_t Evictions() const { return evictions_.load(); }
   absl::Status Delete(const std::string& id);
   /// Replaces the scene's default precision, durably (its manifest is rewritten atomically)
   /// before in memory.
@@ -210,13 +303,29 @@ class SceneStore {
   /// What a loader may use now: the memory budget left, the triangle and texture limits.
   LoadLimits LoadLimitsNow() const;
   absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const std::string& dir, double* ms);
+  /// Loads a stored scene into memory (load_mu_ held), evicting for it if need be.
+  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadLazily(const std::string& id, bool may_evict);
+  /// Drops the least recently used scene in memory that no call holds, other than `keep`,
+  /// its ray set part written first; false when there is none.
+  bool EvictOne(const std::string& keep);
+  std::string SceneDir(const std::string& id) const;
+  std::string StagingDir() const;
   std::string data_dir_;
   ServerLimits limits_;
+  const StoreOptions options_;
   mutable std::mutex mu_;
-  std::mutex load_mu_;  // one upload loads and builds at a time: peak memory stays within the budget
-  std::map<std::string, std::shared_ptr<SceneEntry>> scenes_;
+  std::mutex load_mu_;  // one upload or load builds at a time: peak memory stays within the budget
+  std::map<std::string, std::shared_ptr<SceneEntry>> scenes_;  // in memory
+  std::map<std::string, std::string> known_;   // id -> name: every stored scene as of the last scan
+  std::map<std::string, std::string> broken_;  // id -> why: stored scenes that failed to load
+  std::map<std::string, FileStamp> manifest_stamps_;  // of scenes in memory, to notice a new default precision
+  std::atomic<uint64_t> loads_{0}, evictions_{0};
   std::atomic<uint64_t> upload_counter_{0};
 };
+
+/// `base` with the SRDH tree stored at `path` (its version, and the SAH tree's order it
+/// names), both collapsed to wide trees; the auto choice is left to the caller.
+absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id);
 
 /// The snapshot of a freshly loaded scene: SAH tree, Embree scene, version 1.
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene);

@@ -93,7 +93,16 @@ grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerRead
 
 grpc::Status SrdhService::ListScenes(grpc::ServerContext* ctx, const v1::ListScenesRequest*, v1::ListScenesResponse* out) {
   if (absl::Status a = auth_.Check(ctx, Role::kQuery, "ListScenes"); !a.ok()) return ToGrpc(a);
-  for (const auto& e : store_.List()) FillSceneInfo(*e, out->add_scenes());
+  // Every stored scene; those not in this replica's memory with their id and name only.
+  for (const SceneStore::Listed& l : store_.Catalog()) {
+    v1::SceneInfo* info = out->add_scenes();
+    if (l.loaded) {
+      FillSceneInfo(*l.loaded, info);
+    } else {
+      info->set_scene_id(l.id);
+      info->set_name(l.name);
+    }
+  }
   return grpc::Status::OK;
 }
 
@@ -356,13 +365,15 @@ void SrdhService::FillRebuildStatus(const JobStatus& s, v1::RebuildStatus* m) co
   m->set_ray_set_size(s.ray_set_size);
   m->set_predicted_step_reduction(s.predicted_step_reduction);
   if (s.phase == v1::PHASE_DONE)
-    if (absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(s.scene_id); e.ok())
-      for (const auto& v : (*e)->History())
+    if (std::shared_ptr<SceneEntry> e = store_.Find(s.scene_id))
+      for (const auto& v : e->History())
         if (v->version == s.version) m->set_observed_step_reduction(v->observed.Reduction());
   m->set_version(s.version);
   m->set_error(s.error);
   m->set_all_hits_ms(s.all_hits_ms);
   m->set_build_ms(s.build_ms);
+  m->set_note(s.note);
+  m->set_replica(store_.replica());
 }
 
 grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::WatchRebuildRequest* req, grpc::ServerWriter<v1::RebuildStatus>* writer) {
@@ -466,7 +477,7 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
 grpc::Status SrdhService::GetStats(grpc::ServerContext* ctx, const v1::GetStatsRequest* req, v1::GetStatsResponse* out) {
   if (absl::Status a = auth_.Check(ctx, Role::kQuery, "GetStats"); !a.ok()) return ToGrpc(a);
   if (!req->scene_id().empty()) {
-    if (auto e = store_.Get(req->scene_id()); !e.ok()) return ToGrpc(e.status());
+    if (!store_.Has(req->scene_id())) return ToGrpc(absl::NotFoundError(absl::StrCat("scene '", req->scene_id().substr(0, 100), "' not found")));
   }
   CollectStats(req->scene_id(), out);
   return grpc::Status::OK;

@@ -135,7 +135,9 @@ void ExpectRefused(const absl::Status& s, absl::StatusCode code, const std::stri
 
 size_t StagingEntries(const std::string& data) {
   size_t n = 0;
-  for ([[maybe_unused]] const auto& e : fs::directory_iterator(data + "/staging")) ++n;
+  // staging/<replica>/ holds each replica's uploads in progress (and deleted scenes on their way out)
+  for (const auto& r : fs::directory_iterator(data + "/staging"))
+    for ([[maybe_unused]] const auto& e : fs::directory_iterator(r.path())) ++n;
   return n;
 }
 

@@ -21,8 +21,10 @@ class ServerProcess {
  public:
   /// Starts srdh-server ($SRDH_SERVER_BIN) on 127.0.0.1:0 with `data_dir` and extra flags,
   /// and waits until it listens.
-  ServerProcess(std::string data_dir, std::vector<std::string> flags = {})
-      : data_dir_(std::move(data_dir)), flags_(std::move(flags)) {
+  /// `files`: where its port and log files go (default: beside the data directory), for
+  /// replicas that share one data directory.
+  ServerProcess(std::string data_dir, std::vector<std::string> flags = {}, std::string files = "")
+      : data_dir_(std::move(data_dir)), flags_(std::move(flags)), files_(files.empty() ? data_dir_ : std::move(files)) {
     Start();
   }
   ~ServerProcess() { Stop(SIGTERM); }
@@ -30,9 +32,9 @@ class ServerProcess {
   void Start() {
     const char* bin = std::getenv("SRDH_SERVER_BIN");
     ASSERT_TRUE(bin) << "SRDH_SERVER_BIN not set (run through ctest)";
-    port_file_ = data_dir_ + ".port";
+    port_file_ = files_ + ".port";
     std::filesystem::remove(port_file_);
-    log_ = data_dir_ + ".log";
+    log_ = files_ + ".log";
     std::vector<std::string> args = {bin, "--listen", "127.0.0.1:0", "--data-dir", data_dir_, "--port-file", port_file_};
     args.insert(args.end(), flags_.begin(), flags_.end());
     pid_ = fork();
@@ -82,8 +84,9 @@ class ServerProcess {
   }
 
  private:
-  std::string data_dir_, port_file_, log_;
+  std::string data_dir_;
   std::vector<std::string> flags_;
+  std::string files_, port_file_, log_;
   pid_t pid_ = -1;
   int port_ = 0;
 };

@@ -232,7 +232,10 @@ TEST(ServerTest, RestartKeepsFinishedScenesAndDropsTornUploads) {
   std::vector<std::string> ids;
   for (const auto& s : *list) ids.push_back(s.scene_id());
   EXPECT_THAT(ids, ::testing::UnorderedElementsAre(room_id, sponza_id));
-  EXPECT_TRUE(std::filesystem::is_empty(dir.path() / "data" / "staging")) << "torn upload cleaned away";
+  size_t staged = 0;  // staging/<replica>/ holds each replica's uploads in progress
+  for (const auto& r : std::filesystem::directory_iterator(dir.path() / "data" / "staging"))
+    for ([[maybe_unused]] const auto& e : std::filesystem::directory_iterator(r.path())) ++staged;
+  EXPECT_EQ(staged, 0u) << "torn upload cleaned away";
   // A corrupted stored file is detected by its content hash and not served.
   server.Stop(SIGTERM);
   std::string main_file = srdh::testing::HaveSharedScenes() ? "scene.obj" : "scene.bin";
@@ -244,7 +247,13 @@ TEST(ServerTest, RestartKeepsFinishedScenesAndDropsTornUploads) {
   }
   server.Start();
   client::Client c2(server.Address());
-  EXPECT_EQ(c2.GetScene(sponza_id).status().code(), absl::StatusCode::kNotFound);
+  auto damaged = c2.GetScene(sponza_id);
+  EXPECT_EQ(damaged.status().code(), absl::StatusCode::kDataLoss);
+  EXPECT_THAT(damaged.status().message(), HasSubstr("does not match"));
+  auto listed = c2.ListScenes();
+  ASSERT_TRUE(listed.ok());
+  ASSERT_EQ(listed->size(), 1u) << "a damaged scene is not listed";
+  EXPECT_EQ((*listed)[0].scene_id(), room_id);
   EXPECT_TRUE(c2.GetScene(room_id).ok());
   EXPECT_THAT(server.Log(), HasSubstr("does not match"));
 }

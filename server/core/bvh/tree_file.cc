@@ -1,5 +1,8 @@
 #include "core/bvh/tree_file.h"
 
+#include <fcntl.h>
+#include <unistd.h>
+
 #include <cstring>
 #include <vector>
 
@@ -59,6 +62,17 @@ absl::Status WriteTreeFile(const std::string& path, const Bvh& tree, uint64_t ve
   std::string digest = Digest(out.data(), out.size());
   out.insert(out.end(), digest.begin(), digest.end());
   return WriteFileAtomically(path, out);
+}
+
+absl::StatusOr<uint64_t> ReadTreeFileVersion(const std::string& path) {
+  int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) return absl::NotFoundError("tree file: none");
+  Header h;
+  ssize_t n = ::pread(fd, &h, sizeof h, 0);
+  ::close(fd);
+  if (n != static_cast<ssize_t>(sizeof h) || std::memcmp(h.magic, kMagic, sizeof kMagic) != 0 || h.format != kFormat)
+    return absl::DataLossError("tree file: not an srdh tree (format 1)");
+  return h.version;
 }
 
 absl::StatusOr<StoredTree> ReadTreeFile(const std::string& path, const Scene& scene, const std::string& scene_id) {

@@ -34,4 +34,8 @@ absl::Status WriteTreeFile(const std::string& path, const Bvh& tree, uint64_t ve
 /// does not describe a valid tree over the scene's triangles.
 absl::StatusOr<StoredTree> ReadTreeFile(const std::string& path, const Scene& scene, const std::string& scene_id);
 
+/// The version in a tree file's header, without reading or checking the rest (whether a
+/// replica's poll has a newer tree to load). NOT_FOUND when there is no file.
+absl::StatusOr<uint64_t> ReadTreeFileVersion(const std::string& path);
+
 }  // namespace srdh

@@ -3,7 +3,9 @@
 #include <fcntl.h>
 #include <unistd.h>
 
+#include <atomic>
 #include <cerrno>
+#include <random>
 #include <cmath>
 #include <cstring>
 #include <fstream>
@@ -77,7 +79,11 @@ absl::Status WriteError(const std::string& path, const char* what, int e) {
 }  // namespace
 
 absl::Status WriteFileAtomically(const std::string& path, std::span<const uint8_t> bytes) {
-  std::string tmp = absl::StrCat(path, ".tmp.", ::getpid());
+  // Unique per writer: replicas in containers may all be pid 1 over one shared directory,
+  // and one process may write the same path from two threads.
+  static const uint64_t process_tag = std::random_device{}() ^ (uint64_t{std::random_device{}()} << 32);
+  static std::atomic<uint64_t> counter{0};
+  std::string tmp = absl::StrCat(path, ".tmp.", ::getpid(), ".", absl::Hex(process_tag), ".", counter++);
   int fd = ::open(tmp.c_str(), O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
   if (fd < 0) return WriteError(path, "cannot create", errno);
   size_t done = 0;

@@ -1,0 +1,66 @@
+#include "service/store_lease.h"
+
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <cstring>
+
+#include "absl/strings/str_cat.h"
+
+namespace srdh::service {
+namespace {
+/// Tries a write lock on the whole file; true if taken.
+bool TryLock(int fd) {
+  struct flock fl;
+  std::memset(&fl, 0, sizeof fl);
+  fl.l_type = F_WRLCK;
+  fl.l_whence = SEEK_SET;
+  return ::fcntl(fd, F_OFD_SETLK, &fl) == 0;
+}
+}  // namespace
+
+StoreLease::~StoreLease() {
+  if (fd_ >= 0) ::close(fd_);  // closing the last descriptor of the description drops the lock
+}
+
+absl::StatusOr<std::optional<StoreLease>> StoreLease::TryAcquire(const std::string& path, const std::string& holder) {
+  int fd = ::open(path.c_str(), O_RDWR | O_CREAT | O_CLOEXEC, 0600);
+  if (fd < 0) return absl::UnavailableError(absl::StrCat("lease: cannot open: ", std::strerror(errno)));
+  if (!TryLock(fd)) {
+    int e = errno;
+    ::close(fd);
+    if (e == EAGAIN || e == EACCES) return std::optional<StoreLease>();
+    return absl::UnavailableError(absl::StrCat("lease: cannot lock: ", std::strerror(e)));
+  }
+  StoreLease lease(fd);
+  // The holder's name, for whoever waits; the lock, not this text, is the lease.
+  if (::ftruncate(fd, 0) == 0) {
+    ssize_t w = ::pwrite(fd, holder.data(), holder.size(), 0);
+    (void)w;
+  }
+  return std::optional<StoreLease>(std::move(lease));
+}
+
+bool StoreLease::Held(const std::string& path) {
+  int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) return false;
+  struct flock fl;
+  std::memset(&fl, 0, sizeof fl);
+  fl.l_type = F_WRLCK;
+  fl.l_whence = SEEK_SET;
+  bool held = ::fcntl(fd, F_OFD_GETLK, &fl) == 0 && fl.l_type != F_UNLCK;
+  ::close(fd);
+  return held;
+}
+
+std::string StoreLease::Holder(const std::string& path) {
+  int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) return "";
+  char buf[512];
+  ssize_t n = ::pread(fd, buf, sizeof buf, 0);
+  ::close(fd);
+  return n > 0 ? std::string(buf, static_cast<size_t>(n)) : "";
+}
+
+}  // namespace srdh::service
