@@ -581,11 +581,31 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapsho
   return next;
 }
 
-absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene) {
+absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene, const std::string& dir,
+                                                                  const std::string& id) {
   auto snap = std::make_shared<SceneSnapshot>();
   double ms = 0;
-  absl::StatusOr<Bvh> sah = BuildSahBvh(*scene, {}, &ms);
-  if (!sah.ok()) return sah.status();
+  // The stored SAH tree reads in 0.62-0.83x the time of building it (srdh-bench-store); a
+  // missing or damaged one is built, and written for the next load (any replica's).
+  std::string path = dir.empty() ? "" : (fs::path(dir) / kSahTreeFile).string();
+  absl::StatusOr<Bvh> sah = absl::NotFoundError("no stored SAH tree");
+  if (!path.empty() && fs::exists(path)) {
+    auto t0 = std::chrono::steady_clock::now();
+    absl::StatusOr<StoredTree> stored = ReadTreeFile(path, *scene, id);
+    if (stored.ok()) {
+      sah = std::move(stored->bvh);
+      ms = MsSince(t0);
+    } else {
+      std::fprintf(stderr, "srdh-server: scene %s: stored SAH tree not used (built instead): %s\n", id.c_str(), std::string(stored.status().message()).c_str());
+    }
+  }
+  if (!sah.ok()) {
+    sah = BuildSahBvh(*scene, {}, &ms);
+    if (!sah.ok()) return sah.status();
+    if (!path.empty())
+      if (absl::Status w = WriteTreeFile(path, *sah, 1, Kernel::kFrontToBack, id); !w.ok())
+        std::fprintf(stderr, "srdh-server: scene %s: SAH tree not stored: %s\n", id.c_str(), std::string(w.message()).c_str());
+  }
   absl::StatusOr<std::unique_ptr<EmbreeScene>> embree = EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
   if (!embree.ok()) return embree.status();
   snap->scene = std::move(scene);
@@ -636,6 +656,16 @@ absl::StatusOr<size_t> SceneStore::Open() {
   std::error_code ec;
   fs::create_directories(fs::path(data_dir_) / "scenes", ec);
   if (ec) return absl::InternalError(absl::StrCat(data_dir_, ": cannot create: ", ec.message()));
+  // One running server per replica name in a data directory: two would write the same ray
+  // set parts and clean each other's uploads away.
+  fs::create_directories(fs::path(data_dir_) / "replicas", ec);
+  absl::StatusOr<std::optional<StoreLease>> name = StoreLease::TryAcquire(
+      (fs::path(data_dir_) / "replicas" / (options_.replica + ".lock")).string(), absl::StrCat("pid ", ::getpid(), "\n"));
+  if (!name.ok()) return name.status();
+  if (!*name)
+    return absl::FailedPreconditionError(absl::StrCat("replica name '", options_.replica, "' is in use in ", data_dir_,
+                                                      " by a running server: give each replica sharing a data directory its own --replica-name"));
+  name_lease_.emplace(std::move(**name));
   // Torn uploads from before a crash: this replica's own, and those of a server from before
   // replicas (staging/upload-*, staging/deleted-*). Other replicas' staging areas are theirs.
   fs::remove_all(StagingDir(), ec);
@@ -875,7 +905,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   entry->main_file = main;
   entry->SetDefaultPrecisionInMemory(manifest->precision);
   entry->warnings = CleanWarnings(scene->warnings, (fs::path(dir) / "files").string());
-  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
+  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), dir, id);
   if (!snap.ok()) return snap.status();
   entry->Publish(*snap);
   if (absl::Status s = entry->LoadRaySet(); !s.ok())
@@ -956,7 +986,8 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   if (uint64_t need = EstimateFirstSnapshotBytes(*scene), in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
     return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs about ", need, " bytes, ", in_use,
                                                      " of --memory-budget-mib ", limits_.memory_budget_bytes >> 20, " MiB are in use"));
-  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
+  // The SAH tree is stored with the upload (staging, then renamed in with it).
+  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), fs::path(up->staging_).parent_path().string(), *id);
   if (!snap.ok()) return snap.status();
   uint64_t need = SnapshotBytes(**snap);
   while (MemoryInUse() + need > limits_.memory_budget_bytes && EvictOne(*id)) {

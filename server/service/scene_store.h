@@ -24,6 +24,7 @@
 #include "core/scene/scene.h"
 #include "service/limits.h"
 #include "service/stats.h"
+#include "service/store_lease.h"
 
 namespace srdh::service {
 
@@ -320,6 +321,7 @@ class SceneStore {
   std::map<std::string, std::string> broken_;  // id -> why: stored scenes that failed to load
   std::map<std::string, FileStamp> manifest_stamps_;  // of scenes in memory, to notice a new default precision
   std::atomic<uint64_t> loads_{0}, evictions_{0};
+  std::optional<StoreLease> name_lease_;  // replicas/<replica>.lock: one running server per name
   std::atomic<uint64_t> upload_counter_{0};
 };
 
@@ -327,11 +329,16 @@ class SceneStore {
 /// names), both collapsed to wide trees; the auto choice is left to the caller.
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id);
 
-/// The snapshot of a freshly loaded scene: SAH tree, Embree scene, version 1.
-absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene);
+/// The snapshot of a freshly loaded scene: SAH tree, Embree scene, version 1. With `dir`,
+/// the SAH tree is read from the scene's sah.tree when it is there and sound, and built and
+/// written there otherwise.
+absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene, const std::string& dir = "",
+                                                                  const std::string& id = "");
 
 /// Where a scene's newest SRDH tree is stored (core/bvh/tree_file.h), in its directory.
 inline constexpr const char* kTreeFile = "srdh.tree";
+/// Its SAH tree, in the same format (version 1).
+inline constexpr const char* kSahTreeFile = "sah.tree";
 /// Writes the snapshot's SRDH tree with its version into the scene's directory.
 absl::Status StoreTree(const SceneEntry& entry, const SceneSnapshot& snap);
 

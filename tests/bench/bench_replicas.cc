@@ -1,9 +1,16 @@
 // srdh-bench-replicas: throughput of 1, 2 and 3 srdh-server replicas behind one client target
-// (a list of loopback addresses, gRPC round_robin), in one run, against one replica. Each
-// replica is its own process with its own data directory and the scene uploaded to it; the
-// client runs T threads of blocking Occluded calls of B rays for S seconds per setting.
-// Replicas run with --threads R (default 1: one core's worth each), so the curve shows what
-// adding replicas buys while cores are free, and where this machine's cores run out.
+// (a list of loopback addresses, gRPC round_robin), in one run, against one replica. The
+// replicas share one data directory (each its own --replica-name); the scene is uploaded
+// through the first, and the others load it from the store. The client runs T threads of
+// blocking Occluded calls of B rays for S seconds per setting. Replicas run with --threads R
+// (default 1: one core's worth each), so the curve shows what adding replicas buys while
+// cores are free, and where this machine's cores run out.
+//
+// Then the cold scene: after a rebuild has stored an SRDH tree, a fresh replica with
+// --preload false answers its first query by reading the scene and the tree from the store,
+// building the SAH tree and Embree's, and loading the stored tree; that first query's
+// latency, against the next one's, is the cost of a cold scene, and the store's bytes over
+// it the read rate a cold scene needs.
 #include <CLI/CLI.hpp>
 #include <signal.h>
 #include <sys/prctl.h>
@@ -35,7 +42,7 @@ struct Replica {
   std::string address;
 };
 
-Replica StartReplica(const std::string& bin, const std::string& dir, int threads) {
+Replica StartReplica(const std::string& bin, const std::string& dir, const std::string& data, int threads, bool preload = true) {
   fs::create_directories(dir);
   std::string port_file = dir + "/port";
   fs::remove(port_file);
@@ -44,8 +51,9 @@ Replica StartReplica(const std::string& bin, const std::string& dir, int threads
     prctl(PR_SET_PDEATHSIG, SIGKILL);
     std::freopen((dir + "/log").c_str(), "w", stderr);
     std::string t = std::to_string(threads);
-    execl(bin.c_str(), bin.c_str(), "--listen", "127.0.0.1:0", "--data-dir", (dir + "/data").c_str(), "--port-file", port_file.c_str(),
-          "--auto-rebuild", "false", "--threads", t.c_str(), static_cast<char*>(nullptr));
+    std::string name = fs::path(dir).filename().string();
+    execl(bin.c_str(), bin.c_str(), "--listen", "127.0.0.1:0", "--data-dir", data.c_str(), "--port-file", port_file.c_str(), "--replica-name",
+          name.c_str(), "--auto-rebuild", "false", "--threads", t.c_str(), "--preload", preload ? "true" : "false", static_cast<char*>(nullptr));
     _exit(127);
   }
   for (int i = 0; i < 600 && !fs::exists(port_file); ++i) std::this_thread::sleep_for(std::chrono::milliseconds(20));
@@ -81,15 +89,21 @@ int main(int argc, char** argv) {
   std::string work = (fs::temp_directory_path() / ("srdh-bench-replicas-" + std::to_string(getpid()))).string();
   std::vector<Replica> replicas;
   std::string id;
+  const std::string data = work + "/data";
   for (int i = 0; i < max_replicas; ++i) {
-    replicas.push_back(StartReplica(server_bin, work + "/r" + std::to_string(i), replica_threads));
+    replicas.push_back(StartReplica(server_bin, work + "/r" + std::to_string(i), data, replica_threads));
     client::Client one(replicas.back().address);
-    auto info = one.Upload(scene_dir);
-    if (!info.ok()) {
-      std::fprintf(stderr, "srdh-bench-replicas: upload to replica %d: %s\n", i, info.status().ToString().c_str());
+    if (i == 0) {  // through the first; the others load it from the shared store when they start
+      auto info = one.Upload(scene_dir);
+      if (!info.ok()) {
+        std::fprintf(stderr, "srdh-bench-replicas: upload: %s\n", info.status().ToString().c_str());
+        return 1;
+      }
+      id = info->scene_id();
+    } else if (!one.GetScene(id).ok()) {
+      std::fprintf(stderr, "srdh-bench-replicas: replica %d does not find the scene in the shared store\n", i);
       return 1;
     }
-    id = info->scene_id();
   }
   std::printf("Scene %s, %d-ray batches of its view's shadow rays, %d client threads, replicas with --threads %d, %d s per "
               "measurement, medians of %d; machine cores: %u\n\n",
@@ -124,6 +138,43 @@ int main(int argc, char** argv) {
   double one = bench::Median(rate[1]);
   for (int n = 1; n <= max_replicas; ++n)
     std::printf("| %d | %.2f | %.2fx |\n", n, bench::Median(rate[n]) / 1e6, bench::Median(rate[n]) / one);
+
+  // The cold scene, with a stored SRDH tree.
+  {
+    client::Client first(replicas[0].address);
+    std::string train(reinterpret_cast<const char*>(rays.data()), std::min<size_t>(rays.size(), 4096) * sizeof(Ray));
+    auto job = first.SubmitRays(id, train).ok() ? first.Rebuild(id) : absl::StatusOr<std::string>(absl::InternalError("SubmitRays"));
+    if (!job.ok() || !first.WatchRebuild(*job, nullptr).ok()) {
+      std::fprintf(stderr, "srdh-bench-replicas: rebuild for the cold-scene run failed\n");
+      return 1;
+    }
+  }
+  uint64_t stored_bytes = 0;
+  for (const auto& f : fs::recursive_directory_iterator(data + "/scenes/" + id))
+    if (f.is_regular_file()) stored_bytes += f.file_size();
+  std::vector<double> cold_ms, warm_ms;
+  for (int rep = 0; rep < repeats; ++rep) {
+    Replica fresh = StartReplica(server_bin, work + "/cold" + std::to_string(rep), data, replica_threads, /*preload=*/false);
+    client::Client c(fresh.address);
+    c.ListScenes().IgnoreError();  // connected before the clock starts
+    for (int k = 0; k < 2; ++k) {
+      auto t0 = std::chrono::steady_clock::now();
+      auto r = c.Occluded(id, bytes, v1::TREE_AUTO);
+      double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+      if (!r.ok()) {
+        std::fprintf(stderr, "srdh-bench-replicas: cold query: %s\n", r.status().ToString().c_str());
+        return 1;
+      }
+      (k == 0 ? cold_ms : warm_ms).push_back(ms);
+    }
+    kill(fresh.pid, SIGTERM);
+    waitpid(fresh.pid, nullptr, 0);
+  }
+  double cold = bench::Median(cold_ms), warm = bench::Median(warm_ms);
+  std::printf("\nCold scene (a fresh replica, --preload false, the scene and its stored SRDH tree in the shared store: %.1f MB), medians of %d:\n\n",
+              stored_bytes / 1e6, repeats);
+  std::printf("| first query | next query | load | store bytes over the load |\n|---:|---:|---:|---:|\n");
+  std::printf("| %.0f ms | %.1f ms | %.0f ms | %.1f MB/s |\n", cold, warm, cold - warm, stored_bytes / 1e6 / ((cold - warm) / 1e3));
   for (Replica& r : replicas) kill(r.pid, SIGTERM);
   for (Replica& r : replicas) waitpid(r.pid, nullptr, 0);
   fs::remove_all(work);

@@ -40,7 +40,7 @@ class Manifests(unittest.TestCase):
 
     def test_base(self):
         kinds = self.check(kustomize(os.path.join(K8S, "base")))
-        self.assertEqual(set(kinds), {"StatefulSet", "Service", "PodDisruptionBudget", "NetworkPolicy"})
+        self.assertEqual(set(kinds), {"StatefulSet", "Service", "PodDisruptionBudget", "NetworkPolicy", "PersistentVolumeClaim"})
         sts = kinds["StatefulSet"]
         labels = sts["spec"]["template"]["metadata"]["labels"]
         for kind in ("Service", "PodDisruptionBudget", "NetworkPolicy"):
@@ -65,6 +65,18 @@ class Manifests(unittest.TestCase):
         self.assertIn(f"--data-dir={mounts['data']}", args)
         secrets = {v["name"]: v["secret"]["secretName"] for v in pod["volumes"] if "secret" in v}
         self.assertEqual(secrets, {"tls": "srdh-tls", "tokens": "srdh-tokens"})
+        # Replicas over one shared store: every pod mounts the same ReadWriteMany claim, and
+        # names itself in it by its pod name.
+        self.assertGreater(sts["spec"]["replicas"], 1)
+        self.assertNotIn("volumeClaimTemplates", sts["spec"], "a claim per pod would give each its own store")
+        claims = {v["name"]: v["persistentVolumeClaim"]["claimName"] for v in pod["volumes"] if "persistentVolumeClaim" in v}
+        pvc = kinds["PersistentVolumeClaim"]
+        self.assertEqual(claims, {"data": pvc["metadata"]["name"]})
+        self.assertEqual(pvc["spec"]["accessModes"], ["ReadWriteMany"])
+        env = {e["name"]: e for e in c["env"]}
+        self.assertEqual(env["POD_NAME"]["valueFrom"]["fieldRef"]["fieldPath"], "metadata.name")
+        self.assertIn("--replica-name=$(POD_NAME)", c["args"])
+        self.assertRegex(args, r"--poll-seconds=\d")
         annotations = sts["spec"]["template"]["metadata"]["annotations"]
         self.assertEqual(annotations["prometheus.io/scrape"], "true")
         self.assertIn(f"--metrics-listen=0.0.0.0:{annotations['prometheus.io/port']}", args)
@@ -77,6 +89,8 @@ class Manifests(unittest.TestCase):
         c = kinds["StatefulSet"]["spec"]["template"]["spec"]["containers"][0]
         self.assertEqual(c["resources"]["limits"]["memory"], "4Gi")
         self.assertIn("--memory-budget-mib=3072", c["args"])
+        self.assertEqual(kinds["StatefulSet"]["spec"]["replicas"], 1)
+        self.assertEqual(kinds["PersistentVolumeClaim"]["spec"]["accessModes"], ["ReadWriteOnce"])
 
     def test_a_bad_manifest_is_refused(self):
         # The validator is not a no-op: a misspelt field fails.

@@ -220,6 +220,28 @@ TEST(SharedStoreTest, AReplicaKilledHoldingTheLeaseLeavesItsRebuildToAnother) {
   std::printf("takeover after %.1f s; %d calls across the replicas, %d failed\n", t, done.load(), failed.load());
 }
 
+TEST(SharedStoreTest, TwoServersWithOneReplicaNameInOneDirectoryAreRefused) {
+  TempDir dir;
+  ServerProcess first(dir / "data", {"--replica-name", "same"});
+  std::string cmd = std::string(std::getenv("SRDH_SERVER_BIN")) + " --listen 127.0.0.1:0 --data-dir " + dir / "data" +
+                    " --replica-name same 2>&1";
+  FILE* p = popen(cmd.c_str(), "r");
+  ASSERT_TRUE(p);
+  std::string out;
+  char buf[512];
+  while (fgets(buf, sizeof buf, p)) out += buf;
+  int rc = pclose(p);
+  EXPECT_NE(rc, 0);
+  EXPECT_THAT(out, ::testing::HasSubstr("replica name 'same' is in use"));
+  EXPECT_TRUE(client::Client(first.Address()).ListScenes().ok()) << "the first goes on";
+  // A bad name is refused before it touches the directory.
+  FILE* q = popen((std::string(std::getenv("SRDH_SERVER_BIN")) + " --data-dir " + dir / "data" + " --replica-name ../x 2>&1").c_str(), "r");
+  out.clear();
+  while (fgets(buf, sizeof buf, q)) out += buf;
+  EXPECT_NE(pclose(q), 0);
+  EXPECT_THAT(out, ::testing::HasSubstr("--replica-name '../x'"));
+}
+
 TEST(SharedStoreTest, ScenesPastTheMemoryBudgetAreEvictedAndReloadOnDemand) {
   TempDir dir;
   // Three scenes of 49,152 triangles each; a budget for two and a half, from what one holds.

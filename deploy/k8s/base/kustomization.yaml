@@ -2,8 +2,8 @@
 # Before applying, create the two Secrets the pods mount (names below):
 #   kubectl create secret tls srdh-tls --cert=server.pem --key=server.key
 #   kubectl create secret generic srdh-tokens --from-file=tokens=tokens.txt   # "TOKEN ROLE" lines
-# Replicas: 1. Serving N replicas from one shared store is issue 13's work in progress; until
-# then each replica would hold its own data directory.
+# Replicas: 3, over one ReadWriteMany volume (pvc.yaml: set its storageClassName to one
+# that offers ReadWriteMany with POSIX locks, such as NFSv4 or CephFS).
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 labels:
@@ -13,6 +13,7 @@ labels:
     includeSelectors: true
 resources:
   - statefulset.yaml
+  - pvc.yaml
   - service.yaml
   - poddisruptionbudget.yaml
   - networkpolicy.yaml

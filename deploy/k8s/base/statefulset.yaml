@@ -1,10 +1,16 @@
+# N replicas over one shared store: every pod mounts the same ReadWriteMany volume
+# (pvc.yaml) at --data-dir and names itself in it by its pod name (--replica-name). A scene
+# uploaded through one pod reaches the others within --poll-seconds; rebuilds take a lease
+# in the store, so one pod builds a scene's tree and all serve it; a pod that dies while
+# building leaves the rebuild to another. A StatefulSet keeps the pod names stable, so each
+# pod finds its own part of the ray sets again after a restart.
 apiVersion: apps/v1
 kind: StatefulSet
 metadata:
   name: srdh
 spec:
   serviceName: srdh-headless
-  replicas: 1
+  replicas: 3
   podManagementPolicy: Parallel
   selector:
     matchLabels: {}
@@ -30,6 +36,11 @@ spec:
         - name: srdh-server
           image: srdh-server:latest
           imagePullPolicy: IfNotPresent
+          env:
+            - name: POD_NAME
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.name
           args:
             - --listen=0.0.0.0:50051
             - --metrics-listen=0.0.0.0:9464
@@ -39,6 +50,8 @@ spec:
             - --auth-tokens=/etc/srdh/tokens/tokens
             - --memory-budget-mib=12288
             - --drain-seconds=20
+            - --replica-name=$(POD_NAME)
+            - --poll-seconds=2
           ports:
             - name: grpc
               containerPort: 50051
@@ -87,11 +100,6 @@ spec:
           secret:
             secretName: srdh-tokens
             defaultMode: 0400
-  volumeClaimTemplates:
-    - metadata:
-        name: data
-      spec:
-        accessModes: ["ReadWriteOnce"]
-        resources:
-          requests:
-            storage: 20Gi
+        - name: data
+          persistentVolumeClaim:
+            claimName: srdh-store

@@ -1,5 +1,5 @@
-# One node (a workstation, kind or minikube): smaller requests, a local image, and no
-# PodDisruptionBudget, which would block draining the only node.
+# One node (a workstation, kind or minikube): one replica, smaller requests, a
+# ReadWriteOnce volume, and no PodDisruptionBudget, which would block draining the only node.
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 resources:
@@ -21,7 +21,18 @@ patches:
         path: /spec/template/spec/containers/0/args/6
         value: --memory-budget-mib=3072
       - op: replace
-        path: /spec/volumeClaimTemplates/0/spec/resources/requests/storage
+        path: /spec/replicas
+        value: 1
+  # One node: a ReadWriteOnce volume is enough (every pod is on it), and smaller.
+  - target:
+      kind: PersistentVolumeClaim
+      name: srdh-store
+    patch: |-
+      - op: replace
+        path: /spec/accessModes
+        value: ["ReadWriteOnce"]
+      - op: replace
+        path: /spec/resources/requests/storage
         value: 5Gi
   - target:
       kind: PodDisruptionBudget
