@@ -24,6 +24,7 @@ find_package(prometheus-cpp CONFIG REQUIRED)
 # STACK.md traps 1 and 2: OpenImageIO's config exports /usr/include/opencv4, which exists
 # only with libopencv-dev. pkg-config gives the same library without that.
 find_package(ZLIB REQUIRED)
+find_package(OpenSSL REQUIRED)  # libcrypto: SHA-256 (core/util/sha256.h); libssl: the HTTP side's TLS
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
 # The HTTP side (/metrics, /api/stats, the dashboard; HTTPS with the server's certificate).

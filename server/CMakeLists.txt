@@ -2,6 +2,7 @@
 # computes a scene's id without uploading it.
 add_library(srdh_util STATIC core/util/sha256.cc core/util/scene_id.cc)
 target_include_directories(srdh_util PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}> $<INSTALL_INTERFACE:include>)
+target_link_libraries(srdh_util PUBLIC OpenSSL::Crypto)
 
 add_library(srdh_core STATIC
   core/scene/scene.cc

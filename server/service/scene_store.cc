@@ -18,6 +18,7 @@
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_format.h"
 #include "core/bvh/sah_builder.h"
 #include "core/bvh/tree_file.h"
 #include "core/rays/ray_io.h"
@@ -726,9 +727,10 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
   }
   for (;;) {
     double ms = 0;
+    std::string phases;
     absl::StatusOr<std::shared_ptr<SceneEntry>> entry;
     try {
-      entry = LoadEntry(id, dir, &ms);
+      entry = LoadEntry(id, dir, &ms, &phases);
     } catch (const std::exception& ex) {
       entry = absl::DataLossError(absl::StrCat("cannot load: ", ex.what()));
     }
@@ -753,8 +755,8 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
     known_[id] = (*entry)->name();
     manifest_stamps_[id] = StampOf((fs::path(dir) / kManifest).string());
     ++loads_;
-    std::fprintf(stderr, "srdh-server: scene %s loaded in %.0f ms (v%llu)\n", id.c_str(), ms,
-                 (unsigned long long)(*entry)->Snapshot()->version);
+    std::fprintf(stderr, "srdh-server: scene %s loaded in %.0f ms (v%llu; ms: %s)\n", id.c_str(), ms,
+                 (unsigned long long)(*entry)->Snapshot()->version, phases.c_str());
     return *entry;
   }
 }
@@ -883,8 +885,13 @@ size_t SceneStore::Stored() const {
   return known_.size();
 }
 
-absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::string& id, const std::string& dir, double* ms) {
-  auto t0 = std::chrono::steady_clock::now();
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::string& id, const std::string& dir, double* ms,
+                                                                   std::string* phases) {
+  auto t0 = std::chrono::steady_clock::now(), t = t0;
+  auto lap = [&](const char* what) {  // where a load's time goes, for the log line
+    if (phases) *phases += absl::StrFormat("%s%s %.0f", phases->empty() ? "" : ", ", what, MsSince(t));
+    t = std::chrono::steady_clock::now();
+  };
   auto text = ReadFileBytes((fs::path(dir) / kManifest).string());
   if (!text.ok()) return absl::DataLossError("no manifest (an upload that never finished)");
   absl::StatusOr<Manifest> manifest = ParseManifest(std::string(text->begin(), text->end()), id);
@@ -894,6 +901,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   absl::StatusOr<std::string> hash = HashFiles((fs::path(dir) / "files").string(), files, manifest->main_file, &legacy);
   if (!hash.ok()) return hash.status();
   if (*hash != id && legacy != id) return absl::DataLossError(absl::StrCat("content hash ", *hash, " does not match"));
+  lap("hash");
   std::string main = manifest->main_file;
   absl::StatusOr<Scene> scene = main.empty() ? LoadRaw((fs::path(dir) / "files").string())
                                              : LoadScene(SourceOf((fs::path(dir) / "files").string(), files), main, LoadLimitsNow());
@@ -905,17 +913,22 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   entry->main_file = main;
   entry->SetDefaultPrecisionInMemory(manifest->precision);
   entry->warnings = CleanWarnings(scene->warnings, (fs::path(dir) / "files").string());
+  lap("parse");
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), dir, id);
   if (!snap.ok()) return snap.status();
+  lap("SAH and Embree trees");
   entry->Publish(*snap);
   if (absl::Status s = entry->LoadRaySet(); !s.ok())
     std::fprintf(stderr, "srdh-server: scene %s: ray set dropped: %s\n", id.c_str(), std::string(s.message()).c_str());
+  lap("ray set");
   // The stored SRDH tree, if any: loaded instead of rebuilt, its version continued.
   std::string tree_path = (fs::path(dir) / kTreeFile).string();
   if (fs::exists(tree_path)) {
     absl::StatusOr<std::shared_ptr<SceneSnapshot>> next = WithStoredTree(**snap, tree_path, id);
+    lap("stored SRDH tree");
     if (next.ok()) {
       ChooseAutoTree(**next, entry->MergedRaySet());
+      lap("auto's timing");
       entry->Publish(*next);
       entry->MarkBuilt();
     } else {

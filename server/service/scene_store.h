@@ -303,7 +303,8 @@ class SceneStore {
  private:
   /// What a loader may use now: the memory budget left, the triangle and texture limits.
   LoadLimits LoadLimitsNow() const;
-  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const std::string& dir, double* ms);
+  /// `phases`, if given, receives where the time went ("hash 88, parse 216, ...", ms).
+  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const std::string& dir, double* ms, std::string* phases = nullptr);
   /// Loads a stored scene into memory (load_mu_ held), evicting for it if need be.
   absl::StatusOr<std::shared_ptr<SceneEntry>> LoadLazily(const std::string& id, bool may_evict);
   /// Drops the least recently used scene in memory that no call holds, other than `keep`,

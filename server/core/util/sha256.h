@@ -1,7 +1,8 @@
-// SHA-256 (FIPS 180-4), for content-addressed scene ids. No package of the stack ships one.
+// SHA-256 (FIPS 180-4), for content-addressed scene ids and the store's checksums: OpenSSL's
+// EVP implementation, which takes the CPU's SHA extensions where it has them (about 1 GB/s
+// here against 88 MB/s of the portable code it replaced: tests/bench/RESULTS.md, issue 13).
 #pragma once
 
-#include <array>
 #include <cstddef>
 #include <cstdint>
 #include <string>
@@ -12,16 +13,15 @@ namespace srdh {
 class Sha256 {
  public:
   Sha256();
+  ~Sha256();
+  Sha256(const Sha256&) = delete;
+  Sha256& operator=(const Sha256&) = delete;
   void Update(const void* data, size_t size);
   /// The digest as 64 lowercase hex digits. Call once.
   std::string HexDigest();
 
  private:
-  void Block(const uint8_t* p);
-  std::array<uint32_t, 8> h_;
-  uint8_t buf_[64];
-  size_t buf_len_ = 0;
-  uint64_t total_ = 0;
+  void* ctx_;  // EVP_MD_CTX
 };
 
 }  // namespace srdh
