@@ -13,6 +13,7 @@
 
 #include "client/client.h"
 #include "ref_fixture.h"
+#include "query_load.h"
 #include "server_process.h"
 #include "test_env.h"
 
@@ -67,31 +68,15 @@ TEST(ReplicasTest, RoundRobinOverThreeAndNoFailedCallWhenOneDies) {
     EXPECT_GE(Queries(one, id), 5u) << r->Address() << ": round_robin reaches every replica";
   }
   // Queries from two threads while replica 1 is killed -9.
-  std::atomic<int> failed{0}, done{0};
-  std::atomic<bool> stop{false};
-  std::vector<std::thread> load;
-  for (int t = 0; t < 2; ++t)
-    load.emplace_back([&] {
-      while (!stop) {
-        auto r = many.Occluded(id, rays, v1::TREE_SAH);
-        if (!r.ok()) {
-          ++failed;
-          std::printf("failed: %s\n", r.status().ToString().c_str());
-        } else {
-          EXPECT_EQ(r->ray_count(), 256u);
-        }
-        ++done;
-      }
-    });
+  srdh::testing::QueryLoad load(many, id, rays);
   std::this_thread::sleep_for(std::chrono::milliseconds(500));
-  int before = done;
+  int before = load.done();
   replicas[1]->Stop(SIGKILL);
   std::this_thread::sleep_for(std::chrono::milliseconds(1500));
-  stop = true;
-  for (auto& t : load) t.join();
-  EXPECT_GT(done.load(), before + 20) << "the load went on after the kill";
-  EXPECT_EQ(failed.load(), 0) << "retries on UNAVAILABLE hide the dead replica";
-  std::printf("%d calls across 3 replicas, one killed -9 mid-stream: %d failed\n", done.load(), failed.load());
+  load.Stop();
+  EXPECT_GT(load.done(), before + 20) << "the load went on after the kill";
+  EXPECT_EQ(load.failed(), 0) << "retries on UNAVAILABLE hide the dead replica";
+  std::printf("%d calls across 3 replicas, one killed -9 mid-stream: %d failed\n", load.done(), load.failed());
 }
 
 }  // namespace

@@ -19,6 +19,7 @@
 #include "client/client.h"
 #include "closed_meshes.h"
 #include "ref_fixture.h"
+#include "query_load.h"
 #include "server_process.h"
 #include "test_env.h"
 
@@ -171,21 +172,7 @@ TEST(SharedStoreTest, AReplicaKilledHoldingTheLeaseLeavesItsRebuildToAnother) {
 
   // Queries across the three replicas throughout.
   client::Client many(rs.Target());
-  std::atomic<int> failed{0}, done{0};
-  std::atomic<bool> stop{false};
-  std::vector<std::thread> load;
-  for (int t = 0; t < 2; ++t)
-    load.emplace_back([&] {
-      while (!stop) {
-        auto r = many.Occluded(small->scene_id(), room.RayBytes().substr(0, 256 * 32), v1::TREE_SAH);
-        if (!r.ok()) {
-          ++failed;
-          std::printf("failed: %s\n", r.status().ToString().c_str());
-        } else {
-          ++done;
-        }
-      }
-    });
+  testing::QueryLoad load(many, small->scene_id(), room.RayBytes().substr(0, 256 * 32));
 
   auto job = rs.c[0]->Rebuild(id);
   ASSERT_TRUE(job.ok()) << job.status();
@@ -213,33 +200,31 @@ TEST(SharedStoreTest, AReplicaKilledHoldingTheLeaseLeavesItsRebuildToAnother) {
   ASSERT_TRUE(r.ok()) << r.status();
   EXPECT_EQ(r->occluded_count(), 4096u) << "rays from inside a closed cube are all occluded";
 
-  stop = true;
-  for (auto& th : load) th.join();
-  EXPECT_GT(done.load(), 20);
-  EXPECT_EQ(failed.load(), 0) << "retries on UNAVAILABLE hide the dead replica";
-  std::printf("takeover after %.1f s; %d calls across the replicas, %d failed\n", t, done.load(), failed.load());
+  load.Stop();
+  EXPECT_GT(load.done(), 20);
+  EXPECT_EQ(load.failed(), 0) << "retries on UNAVAILABLE hide the dead replica";
+  std::printf("takeover after %.1f s; %d calls across the replicas, %d failed\n", t, load.done(), load.failed());
 }
 
 TEST(SharedStoreTest, TwoServersWithOneReplicaNameInOneDirectoryAreRefused) {
   TempDir dir;
   ServerProcess first(dir / "data", {"--replica-name", "same"});
-  std::string cmd = std::string(std::getenv("SRDH_SERVER_BIN")) + " --listen 127.0.0.1:0 --data-dir " + dir / "data" +
-                    " --replica-name same 2>&1";
-  FILE* p = popen(cmd.c_str(), "r");
-  ASSERT_TRUE(p);
-  std::string out;
-  char buf[512];
-  while (fgets(buf, sizeof buf, p)) out += buf;
-  int rc = pclose(p);
+  // A second server's output and exit status (it must exit, refusing).
+  auto second = [&](const std::string& name, int* rc) {
+    FILE* p = popen((std::string(std::getenv("SRDH_SERVER_BIN")) + " --listen 127.0.0.1:0 --data-dir " + dir / "data" + " --replica-name " + name + " 2>&1").c_str(), "r");
+    std::string out;
+    char buf[512];
+    while (p && fgets(buf, sizeof buf, p)) out += buf;
+    *rc = p ? pclose(p) : -1;
+    return out;
+  };
+  int rc = 0;
+  EXPECT_THAT(second("same", &rc), ::testing::HasSubstr("replica name 'same' is in use"));
   EXPECT_NE(rc, 0);
-  EXPECT_THAT(out, ::testing::HasSubstr("replica name 'same' is in use"));
   EXPECT_TRUE(client::Client(first.Address()).ListScenes().ok()) << "the first goes on";
   // A bad name is refused before it touches the directory.
-  FILE* q = popen((std::string(std::getenv("SRDH_SERVER_BIN")) + " --data-dir " + dir / "data" + " --replica-name ../x 2>&1").c_str(), "r");
-  out.clear();
-  while (fgets(buf, sizeof buf, q)) out += buf;
-  EXPECT_NE(pclose(q), 0);
-  EXPECT_THAT(out, ::testing::HasSubstr("--replica-name '../x'"));
+  EXPECT_THAT(second("../x", &rc), ::testing::HasSubstr("--replica-name '../x'"));
+  EXPECT_NE(rc, 0);
 }
 
 TEST(SharedStoreTest, ScenesPastTheMemoryBudgetAreEvictedAndReloadOnDemand) {
