@@ -13,6 +13,8 @@
 #include "service/rebuild.h"
 #include "service/scene_store.h"
 #include "service/srdh_service.h"
+#include "service/store_poller.h"
+#include "core/bvh/tree_file.h"
 #include "test_env.h"
 
 namespace srdh::service {
@@ -148,6 +150,97 @@ TEST(ConcurrencyTest, QueriesRebuildsRaysUploadsDeletesAndStatsAtOnce) {
   std::printf("%llu queries, %llu rebuilds published, %llu scenes uploaded and deleted, %llu stats reads\n",
               (unsigned long long)queries, (unsigned long long)published, (unsigned long long)churned,
               (unsigned long long)stats_reads);
+}
+
+// Two replicas in one process over one data directory (each its own store, rebuild manager
+// and poller), so that ThreadSanitizer sees the shared-store paths too: both rebuild the same
+// scene at once (one at a time under the lease), both answer it, and the second, on a small
+// memory budget, loads and evicts other scenes all the while. Answers are checked against
+// the SAH tree of the same snapshot, and no reader sees a version go back.
+TEST(ConcurrencyTest, TwoReplicasOverOneStoreRebuildAnswerLoadAndEvictAtOnce) {
+  TempDir dir;
+  ServerLimits limits;
+  limits.ray_set_cap = 2048;
+  SceneStore a(dir / "data", limits, {.replica = "a"});
+  ASSERT_TRUE(a.Open().ok());
+  std::shared_ptr<SceneEntry> main = UploadCloud(a, 2000, 1);
+  ASSERT_TRUE(main);
+  std::vector<std::string> others;
+  for (uint32_t i = 0; i < 3; ++i) others.push_back(UploadCloud(a, 1500, 10 + i)->id());
+  // b holds about two of the four scenes.
+  ServerLimits small = limits;
+  small.memory_budget_bytes = 5 * SnapshotBytes(*main->Snapshot()) / 2;
+  SceneStore b(dir / "data", small, {.replica = "b"});
+  ASSERT_TRUE(b.Open().ok());
+  RebuildManager ra(a, {.workers = 1, .build_threads = 1, .min_rays = 16}), rb(b, {.workers = 1, .build_threads = 1, .min_rays = 16});
+  StorePoller pa(a, ra, 0.05), pb(b, rb, 0.05);
+  ASSERT_TRUE(main->AddRaysDurably(RandomRays(512, 2), limits.ray_set_cap).ok());
+
+  std::atomic<bool> stop{false};
+  std::atomic<uint64_t> queries{0}, wrong{0}, went_back{0}, published{0}, loads{0};
+  std::vector<std::thread> threads;
+  for (SceneStore* store : {&a, &b})
+    threads.emplace_back([&, store] {  // a reader on each replica
+      std::vector<Ray> rays = RandomRays(128, 7);
+      std::vector<uint8_t> sah(rays.size()), srdh(rays.size());
+      uint64_t last = 0;
+      while (!stop) {
+        auto e = store->Get(main->id());
+        if (!e.ok()) continue;  // b may be between an eviction and a reload of it
+        std::shared_ptr<const SceneSnapshot> snap = (*e)->Snapshot();
+        went_back += snap->version < last;
+        last = snap->version;
+        TraceOccluded(*snap->sah, *snap->scene, rays, {.threads = 1}, sah.data());
+        if (snap->srdh) {
+          TraceOccluded(*snap->srdh, *snap->scene, rays, {.kernel = Kernel::kStored, .threads = 1}, srdh.data());
+          wrong += sah != srdh;
+        }
+        (*e)->AddRays({rays.data(), 4}, limits.ray_set_cap).IgnoreError();
+        ++queries;
+      }
+    });
+  for (auto* pair : {&ra, &rb})
+    threads.emplace_back([&, pair] {  // rebuilds asked of both replicas
+      SceneStore& store = pair == &ra ? a : b;
+      while (!stop) {
+        auto e = store.Get(main->id());
+        if (!e.ok()) continue;
+        auto job = pair->Start(*e);
+        if (!job.ok()) continue;
+        for (uint64_t seen = UINT64_MAX;;) {
+          auto st = pair->Wait(*job, seen, std::chrono::steady_clock::now() + std::chrono::milliseconds(50));
+          if (!st.ok() || st->Final()) {
+            if (st.ok() && st->phase == 4) ++published;
+            break;
+          }
+          seen = st->seq;
+        }
+      }
+    });
+  threads.emplace_back([&] {  // b's other scenes, loaded and evicted under its budget
+    for (size_t i = 0; !stop; ++i) {
+      auto e = b.Get(others[i % others.size()]);
+      if (e.ok()) ++loads;
+    }
+  });
+  std::this_thread::sleep_for(std::chrono::seconds(std::getenv("SRDH_STRESS_SECONDS") ? std::atoi(std::getenv("SRDH_STRESS_SECONDS")) : 4));
+  stop = true;
+  for (auto& t : threads) t.join();
+  pa.Stop(), pb.Stop();
+  ra.Stop(), rb.Stop();
+  EXPECT_EQ(wrong.load(), 0u);
+  EXPECT_EQ(went_back.load(), 0u);
+  EXPECT_GT(published.load(), 1u);
+  EXPECT_GT(b.Evictions(), 0u) << "b's budget holds fewer scenes than it was asked for";
+  // Both serve the newest stored version once they have polled.
+  pa.PollOnce(), pb.PollOnce();
+  absl::StatusOr<uint64_t> stored = ReadTreeFileVersion(main->dir() + "/" + kTreeFile);
+  ASSERT_TRUE(stored.ok());
+  EXPECT_EQ((*a.Get(main->id()))->Snapshot()->version, *stored);
+  EXPECT_EQ((*b.Get(main->id()))->Snapshot()->version, *stored);
+  std::printf("%llu queries, %llu rebuilds published across two replicas, up to v%llu, %llu loads on b with %llu evictions\n",
+              (unsigned long long)queries, (unsigned long long)published, (unsigned long long)*stored, (unsigned long long)loads,
+              (unsigned long long)b.Evictions());
 }
 
 }  // namespace
