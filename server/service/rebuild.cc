@@ -175,7 +175,7 @@ int64_t MtimeNs(const std::string& path) { return StampOf(path).mtime_ns; }
 }  // namespace
 
 void RebuildManager::Run(Job& job) {
-  Update(job, [&](JobStatus& s) { job.started = std::chrono::steady_clock::now(); s.note.clear(); });  // Wait reads it under mu_
+  Update(job, [&](JobStatus&) { job.started = std::chrono::steady_clock::now(); });  // Wait reads it under mu_
   if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
   // One rebuild of a scene at a time across the replicas that share the store.
   const std::string dir = job.entry->dir(), lease_path = dir + "/" + kRebuildLease, wanted_path = dir + "/" + kRebuildWanted;
@@ -187,6 +187,8 @@ void RebuildManager::Run(Job& job) {
                                    job.entry->Deleted() || !std::filesystem::exists(dir) ? "the scene was deleted" : std::string(got.status().message()));
     if (*got) {
       lease.emplace(std::move(**got));
+      if (waited)  // what it waited for is over; a takeover keeps saying what it is
+        Update(job, [&](JobStatus& s) { s.note = job.takeover ? "took over a rebuild that a replica asked for and did not finish" : ""; });
       break;
     }
     if (!waited) {
