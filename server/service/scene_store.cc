@@ -570,13 +570,15 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapsho
   if (!stored.ok()) return stored.status();
   absl::StatusOr<WideTree> srdh_wide = WideTree::Build(stored->bvh, Kernel::kStored);
   if (!srdh_wide.ok()) return srdh_wide.status();
-  absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base.sah, stored->sah_kernel);
-  if (!sah_wide.ok()) return sah_wide.status();
   auto next = std::make_shared<SceneSnapshot>(base);
+  if (stored->sah_kernel != base.sah_kernel || !base.sah_wide) {  // the SAH tree answers under the order its rebuild chose
+    absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base.sah, stored->sah_kernel);
+    if (!sah_wide.ok()) return sah_wide.status();
+    next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
+  }
   next->srdh = std::make_shared<const Bvh>(std::move(stored->bvh));
   next->srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
   next->sah_kernel = stored->sah_kernel;
-  next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
   next->version = stored->version;
   next->stats = std::make_shared<VersionStats>(next->version);
   return next;
