@@ -80,7 +80,7 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
       TreeSum& ts = trees[t.tree()];
       ts.queries += t.queries(), ts.rays += t.rays(), ts.occluded += t.occluded(), ts.steps += t.traversal_steps();
       ts.counted += t.counted_rays();
-      if (t.rays_per_second() > 0) ts.busy_seconds += t.rays() / t.rays_per_second();
+      ts.busy_seconds += t.busy_seconds();
       if (!ts.newest || t.version() > ts.newest->version()) ts.newest = &t;
     }
     for (const auto& [tree, ts] : trees) {

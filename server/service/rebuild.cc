@@ -57,7 +57,9 @@ absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEnt
   auto job = std::make_shared<Job>();
   job->entry = entry;
   job->takeover = takeover;
-  job->requested_ns = std::chrono::system_clock::now().time_since_epoch() / std::chrono::nanoseconds(1);
+  // The stored version when asked: a newer one found under the lease was built after this request.
+  absl::StatusOr<uint64_t> stored_now = ReadTreeFileVersion(entry->dir() + "/" + kTreeFile);
+  job->stored_version_at_request = stored_now.ok() ? *stored_now : 0;
   job->triangles = std::max<uint64_t>(1, entry->Snapshot()->scene->TriangleCount());
   std::lock_guard<std::mutex> lock(mu_);
   if (stopping_) return absl::UnavailableError("server is shutting down");
@@ -169,11 +171,6 @@ void RebuildManager::WorkerLoop() {
   }
 }
 
-namespace {
-/// Wall-clock nanoseconds of a file's last change; -1 without one.
-int64_t MtimeNs(const std::string& path) { return StampOf(path).mtime_ns; }
-}  // namespace
-
 void RebuildManager::Run(Job& job) {
   Update(job, [&](JobStatus&) { job.started = std::chrono::steady_clock::now(); });  // Wait reads it under mu_
   if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
@@ -210,8 +207,9 @@ void RebuildManager::Run(Job& job) {
   }
   // Built elsewhere since this request (another replica held the lease, or took this one's
   // request over)? Then that tree answers, and nothing is built twice.
-  int64_t stored_at = MtimeNs(dir + "/" + kTreeFile);
-  if (!std::filesystem::exists(wanted_path) && stored_at > job.requested_ns) {
+  // (Versions, not file times: the replicas' clocks and the store's need not agree.)
+  absl::StatusOr<uint64_t> stored = ReadTreeFileVersion(dir + "/" + kTreeFile);
+  if (!std::filesystem::exists(wanted_path) && stored.ok() && *stored > job.stored_version_at_request) {
     absl::StatusOr<uint64_t> v = store_.LoadStoredTree(*job.entry);
     if (v.ok()) {
       Update(job, [&](JobStatus& s) {

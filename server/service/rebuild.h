@@ -83,7 +83,7 @@ class RebuildManager {
     std::chrono::steady_clock::time_point started;
     uint64_t number = 0;  ///< this process's sequence number of the job
     bool takeover = false;
-    int64_t requested_ns = 0;  ///< wall clock of the request (compared with the stored tree's time)
+    uint64_t stored_version_at_request = 0;  ///< the store's SRDH tree version when the job was asked for
   };
   void WorkerLoop();
   void Run(Job& job);

@@ -187,6 +187,18 @@ absl::StatusOr<Manifest> ParseManifest(const std::string& text, const std::strin
   return out;
 }
 
+namespace {
+/// A stored scene's manifest.json, read and parsed; `stamp`, if given, receives the file's
+/// stamp (the poll re-reads it when that changes).
+absl::StatusOr<Manifest> ReadManifest(const std::string& dir, const std::string& id, FileStamp* stamp = nullptr) {
+  std::string path = (fs::path(dir) / kManifest).string();
+  if (stamp) *stamp = StampOf(path);
+  auto text = ReadFileBytes(path);
+  if (!text.ok()) return absl::DataLossError("no manifest (an upload that never finished)");
+  return ParseManifest(std::string(text->begin(), text->end()), id);
+}
+}  // namespace
+
 // --- SceneEntry ---------------------------------------------------------------------------
 
 void SceneEntry::Publish(std::shared_ptr<const SceneSnapshot> s) {
@@ -682,10 +694,8 @@ absl::StatusOr<size_t> SceneStore::Open() {
   for (const auto& e : fs::directory_iterator(fs::path(data_dir_) / "scenes", ec)) {
     if (!e.is_directory()) continue;
     std::string id = e.path().filename().string();
-    auto text = ReadFileBytes((e.path() / kManifest).string());
-    absl::StatusOr<Manifest> manifest = !IsSceneIdName(id) ? absl::DataLossError("not a scene id (64 hex digits)")
-                                        : !text.ok()        ? absl::DataLossError("no manifest (an upload that never finished)")
-                                                            : ParseManifest(std::string(text->begin(), text->end()), id);
+    absl::StatusOr<Manifest> manifest = IsSceneIdName(id) ? ReadManifest(e.path().string(), id)
+                                                          : absl::DataLossError("not a scene id (64 hex digits)");
     if (!manifest.ok()) {
       std::fprintf(stderr, "srdh-server: skipping stored scene %s: %s\n", id.c_str(), std::string(manifest.status().message()).c_str());
       continue;
@@ -717,13 +727,14 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
       return absl::DataLossError(absl::StrCat("stored scene '", id, "' cannot be loaded: ", it->second));
   }
   std::string dir = SceneDir(id);
-  auto text = ReadFileBytes((fs::path(dir) / kManifest).string());
-  if (!text.ok()) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found"));
+  if (!fs::exists(fs::path(dir) / kManifest)) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found"));
+  FileStamp stamp;
+  absl::StatusOr<Manifest> manifest = ReadManifest(dir, id, &stamp);
   // Room first, from the files' size (a scene in memory is about its files' size, plus its
   // trees); LoadEntry's own limit then refuses a scene that is larger than estimated.
-  if (absl::StatusOr<Manifest> m = ParseManifest(std::string(text->begin(), text->end()), id); m.ok() && may_evict) {
+  if (manifest.ok() && may_evict) {
     uint64_t bytes = 0;
-    for (const StoredFile& f : m->files) bytes += f.size;
+    for (const StoredFile& f : manifest->files) bytes += f.size;
     while (MemoryInUse() + 2 * bytes > limits_.memory_budget_bytes && EvictOne(id)) {
     }
   }
@@ -732,7 +743,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
     std::string phases;
     absl::StatusOr<std::shared_ptr<SceneEntry>> entry;
     try {
-      entry = LoadEntry(id, dir, &ms, &phases);
+      entry = manifest.ok() ? LoadEntry(id, dir, *manifest, &ms, &phases) : absl::StatusOr<std::shared_ptr<SceneEntry>>(manifest.status());
     } catch (const std::exception& ex) {
       entry = absl::DataLossError(absl::StrCat("cannot load: ", ex.what()));
     }
@@ -753,9 +764,9 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
                                                        limits_.memory_budget_bytes >> 20, " MiB are held by scenes in use"));
     std::lock_guard<std::mutex> lock(mu_);
     if (!fs::exists(dir)) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found (it was deleted)"));
+    (*entry)->manifest_stamp = stamp;
     scenes_[id] = *entry;
     known_[id] = (*entry)->name();
-    manifest_stamps_[id] = StampOf((fs::path(dir) / kManifest).string());
     ++loads_;
     std::fprintf(stderr, "srdh-server: scene %s loaded in %.0f ms (v%llu; ms: %s)\n", id.c_str(), ms,
                  (unsigned long long)(*entry)->Snapshot()->version, phases.c_str());
@@ -776,7 +787,6 @@ bool SceneStore::EvictOne(const std::string& keep) {
     if (pick == scenes_.end()) return false;
     victim = pick->second;
     scenes_.erase(pick);
-    manifest_stamps_.erase(victim->id());
   }
   if (absl::Status s = victim->PersistRaySet(); !s.ok())
     std::fprintf(stderr, "srdh-server: scene %s: ray set not saved at eviction: %s\n", victim->id().c_str(), std::string(s.message()).c_str());
@@ -820,7 +830,6 @@ PollResult SceneStore::Poll() {
       }
       r.removed.push_back(it->first);
       if (auto s = scenes_.find(it->first); s != scenes_.end()) gone.push_back(s->second), scenes_.erase(s);
-      manifest_stamps_.erase(it->first);
       it = known_.erase(it);
     }
     for (const std::string& id : on_disk)
@@ -829,8 +838,7 @@ PollResult SceneStore::Poll() {
   }
   for (auto& e : gone) e->MarkDeleted();
   for (const std::string& id : fresh) {
-    auto text = ReadFileBytes((fs::path(SceneDir(id)) / kManifest).string());
-    absl::StatusOr<Manifest> m = text.ok() ? ParseManifest(std::string(text->begin(), text->end()), id) : absl::StatusOr<Manifest>(text.status());
+    absl::StatusOr<Manifest> m = ReadManifest(SceneDir(id), id);
     if (!m.ok()) continue;  // an upload being renamed in, or damaged: the next poll sees
     {
       std::lock_guard<std::mutex> lock(mu_);
@@ -850,18 +858,8 @@ PollResult SceneStore::Poll() {
       std::fprintf(stderr, "srdh-server: scene %s: stored SRDH tree not loaded: %s\n", e->id().c_str(), std::string(v.status().message()).c_str());
     else if (*v > before)
       r.new_versions.emplace_back(e->id(), *v);
-    std::string manifest = (fs::path(e->dir()) / kManifest).string();
-    FileStamp stamp = StampOf(manifest);
-    bool changed;
-    {
-      std::lock_guard<std::mutex> lock(mu_);
-      changed = manifest_stamps_[e->id()] != stamp;
-      manifest_stamps_[e->id()] = stamp;
-    }
-    if (changed)
-      if (auto text = ReadFileBytes(manifest); text.ok())
-        if (absl::StatusOr<Manifest> m = ParseManifest(std::string(text->begin(), text->end()), e->id()); m.ok())
-          e->SetDefaultPrecisionInMemory(m->precision);
+    if (StampOf((fs::path(e->dir()) / kManifest).string()) != e->manifest_stamp)  // another replica set a default precision
+      if (absl::StatusOr<Manifest> m = ReadManifest(e->dir(), e->id(), &e->manifest_stamp); m.ok()) e->SetDefaultPrecisionInMemory(m->precision);
     e->CountOtherParts();
   }
   for (const std::string& id : on_disk) {
@@ -887,33 +885,29 @@ size_t SceneStore::Stored() const {
   return known_.size();
 }
 
-absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::string& id, const std::string& dir, double* ms,
-                                                                   std::string* phases) {
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::string& id, const std::string& dir, const Manifest& manifest,
+                                                                   double* ms, std::string* phases) {
   auto t0 = std::chrono::steady_clock::now(), t = t0;
   auto lap = [&](const char* what) {  // where a load's time goes, for the log line
     if (phases) *phases += absl::StrFormat("%s%s %.0f", phases->empty() ? "" : ", ", what, MsSince(t));
     t = std::chrono::steady_clock::now();
   };
-  auto text = ReadFileBytes((fs::path(dir) / kManifest).string());
-  if (!text.ok()) return absl::DataLossError("no manifest (an upload that never finished)");
-  absl::StatusOr<Manifest> manifest = ParseManifest(std::string(text->begin(), text->end()), id);
-  if (!manifest.ok()) return manifest.status();
-  const std::vector<StoredFile>& files = manifest->files;
+  const std::vector<StoredFile>& files = manifest.files;
   std::string legacy;
-  absl::StatusOr<std::string> hash = HashFiles((fs::path(dir) / "files").string(), files, manifest->main_file, &legacy);
+  absl::StatusOr<std::string> hash = HashFiles((fs::path(dir) / "files").string(), files, manifest.main_file, &legacy);
   if (!hash.ok()) return hash.status();
   if (*hash != id && legacy != id) return absl::DataLossError(absl::StrCat("content hash ", *hash, " does not match"));
   lap("hash");
-  std::string main = manifest->main_file;
+  std::string main = manifest.main_file;
   absl::StatusOr<Scene> scene = main.empty() ? LoadRaw((fs::path(dir) / "files").string())
                                              : LoadScene(SourceOf((fs::path(dir) / "files").string(), files), main, LoadLimitsNow());
   if (!scene.ok()) return scene.status();
   std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
   ApplySceneFrame(*scene);  // tiny or huge scenes: scaled by a power of two (core/scene/frame.h)
-  auto entry = std::make_shared<SceneEntry>(id, manifest->name, dir, options_.replica, limits_.ray_set_cap);
+  auto entry = std::make_shared<SceneEntry>(id, manifest.name, dir, options_.replica, limits_.ray_set_cap);
   entry->files = files;
   entry->main_file = main;
-  entry->SetDefaultPrecisionInMemory(manifest->precision);
+  entry->SetDefaultPrecisionInMemory(manifest.precision);
   entry->warnings = CleanWarnings(scene->warnings, (fs::path(dir) / "files").string());
   lap("parse");
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), dir, id);
@@ -1042,9 +1036,9 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     } else {
       up->root_.clear();  // nothing left to clean up
     }
+    entry->manifest_stamp = StampOf((fs::path(final_dir) / kManifest).string());
     scenes_[*id] = entry;
     known_[*id] = up->name_;
-    manifest_stamps_[*id] = StampOf((fs::path(final_dir) / kManifest).string());
     broken_.erase(*id);
     ++loads_;
   }
@@ -1077,8 +1071,10 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& i
       return it->second;
     }
   }
-  if (!IsSceneIdName(id)) return absl::NotFoundError(absl::StrCat("scene '", id.substr(0, 100), "' not found"));
-  // Stored but not in memory: evicted, or stored by another replica since the last poll.
+  // Stored but not in memory: evicted, or stored by another replica since the last poll. An
+  // id that is not stored is answered without waiting for a load in progress.
+  if (!IsSceneIdName(id) || !fs::exists(fs::path(SceneDir(id)) / kManifest))
+    return absl::NotFoundError(absl::StrCat("scene '", id.substr(0, 100), "' not found"));
   std::lock_guard<std::mutex> one_load(load_mu_);
   return LoadLazily(id, /*may_evict=*/true);
 }
@@ -1111,7 +1107,6 @@ absl::Status SceneStore::Delete(const std::string& id) {
     if (it != scenes_.end()) e = it->second, scenes_.erase(it);
     known_.erase(id);
     broken_.erase(id);
-    manifest_stamps_.erase(id);
   }
   if (e) e->MarkDeleted();
   // Rename first (atomic: the scene is gone from disk in one step), then remove.

@@ -169,6 +169,9 @@ class SceneEntry {
   std::vector<std::string> warnings;
   std::vector<StoredFile> files;
   std::string main_file;
+  /// manifest.json's stamp when it was last read: set at load, then read and written by the
+  /// poll only (a change is another replica's new default precision).
+  FileStamp manifest_stamp;
 
  private:
   /// Writes this replica's part and its count of rays sent (rays/<replica>.rays, .seen).
@@ -304,7 +307,8 @@ class SceneStore {
   /// What a loader may use now: the memory budget left, the triangle and texture limits.
   LoadLimits LoadLimitsNow() const;
   /// `phases`, if given, receives where the time went ("hash 88, parse 216, ...", ms).
-  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const std::string& dir, double* ms, std::string* phases = nullptr);
+  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const std::string& dir, const Manifest& manifest, double* ms,
+                                                        std::string* phases = nullptr);
   /// Loads a stored scene into memory (load_mu_ held), evicting for it if need be.
   absl::StatusOr<std::shared_ptr<SceneEntry>> LoadLazily(const std::string& id, bool may_evict);
   /// Drops the least recently used scene in memory that no call holds, other than `keep`,
@@ -320,7 +324,6 @@ class SceneStore {
   std::map<std::string, std::shared_ptr<SceneEntry>> scenes_;  // in memory
   std::map<std::string, std::string> known_;   // id -> name: every stored scene as of the last scan
   std::map<std::string, std::string> broken_;  // id -> why: stored scenes that failed to load
-  std::map<std::string, FileStamp> manifest_stamps_;  // of scenes in memory, to notice a new default precision
   std::atomic<uint64_t> loads_{0}, evictions_{0};
   std::optional<StoreLease> name_lease_;  // replicas/<replica>.lock: one running server per name
   std::atomic<uint64_t> upload_counter_{0};

@@ -420,6 +420,7 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
         t->set_traversal_steps(steps);
         t->set_steps_per_ray(rays ? double(steps) / rays : 0);
         t->set_rays_per_second(ns ? rays / (ns / 1e9) : 0);
+        t->set_busy_seconds(ns / 1e9);
         t->mutable_latency()->set_p50_ms(c->latency.QuantileMs(0.5));
         t->mutable_latency()->set_p90_ms(c->latency.QuantileMs(0.9));
         t->mutable_latency()->set_p99_ms(c->latency.QuantileMs(0.99));
@@ -428,7 +429,7 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
         t->set_wide_nodes(c->wide_nodes.load());
         t->set_wide_counted_rays(c->wide_counted_rays.load());
         for (size_t b = 0; b < c->latency_by_batch.size(); ++b) {
-          uint64_t n = c->batches_by_class[b].load();
+          uint64_t n = c->latency_by_batch[b].Count();
           if (n == 0) continue;
           v1::BatchLatency* bl = t->add_by_batch();
           bl->set_max_rays(TreeCounters::kBatchClasses[b] == ~0ull ? 0 : TreeCounters::kBatchClasses[b]);

@@ -19,9 +19,14 @@ double LatencyHistogram::BucketMid(int b) {
 
 void LatencyHistogram::Record(double micros) { counts_[Bucket(micros)].fetch_add(1, std::memory_order_relaxed); }
 
-double LatencyHistogram::QuantileMs(double q) const {
+uint64_t LatencyHistogram::Count() const {
   uint64_t total = 0;
   for (const auto& c : counts_) total += c.load(std::memory_order_relaxed);
+  return total;
+}
+
+double LatencyHistogram::QuantileMs(double q) const {
+  uint64_t total = Count();
   if (total == 0) return 0;
   uint64_t want = static_cast<uint64_t>(std::ceil(q * total)), seen = 0;
   for (int b = 0; b < kSub * kOctaves; ++b) {

@@ -18,6 +18,8 @@ class LatencyHistogram {
   void Record(double micros);
   /// The q-quantile in milliseconds (0 when empty).
   double QuantileMs(double q) const;
+  /// Values recorded (read-time work: the record path bumps one bucket only).
+  uint64_t Count() const;
 
  private:
   static constexpr int kSub = 8, kOctaves = 40;
@@ -39,9 +41,8 @@ struct TreeCounters {
   std::atomic<uint64_t> wide_nodes{0}, wide_counted_rays{0};  ///< StatsMode::kExact on the wide layouts
   LatencyHistogram latency;
   /// Latency by the batch's size: up to kBatchClasses[i] rays (the last: any larger).
-  static constexpr uint64_t kBatchClasses[4] = {256, 4096, 65536, ~0ull};
-  std::array<LatencyHistogram, 4> latency_by_batch;
-  std::array<std::atomic<uint64_t>, 4> batches_by_class{};
+  static constexpr std::array<uint64_t, 4> kBatchClasses = {256, 4096, 65536, ~0ull};
+  std::array<LatencyHistogram, kBatchClasses.size()> latency_by_batch;
 
   void RecordWide(uint64_t ray_count, uint64_t nodes) {
     wide_counted_rays.fetch_add(ray_count, std::memory_order_relaxed);
@@ -60,7 +61,6 @@ struct TreeCounters {
     int c = 0;
     while (ray_count > kBatchClasses[c]) ++c;
     latency_by_batch[c].Record(nanos / 1000.0);
-    batches_by_class[c].fetch_add(1, std::memory_order_relaxed);
   }
 };
 

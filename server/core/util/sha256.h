@@ -1,6 +1,6 @@
 // SHA-256 (FIPS 180-4), for content-addressed scene ids and the store's checksums: OpenSSL's
-// EVP implementation, which takes the CPU's SHA extensions where it has them (about 1 GB/s
-// here against 88 MB/s of the portable code it replaced: tests/bench/RESULTS.md, issue 13).
+// EVP implementation, which takes the CPU's SHA extensions where it has them (the bedroom's
+// files: 23 ms against 122 with the portable code it replaced; tests/bench/RESULTS.md, issue 13).
 #pragma once
 
 #include <cstddef>
