@@ -103,8 +103,10 @@ absl::StatusOr<std::string> HashFiles(const std::string& root, const std::vector
 
 /// An upload's warnings as a client sees them: each once, in first-seen order, with the
 /// server's own directories cut so that a file is named as the client sent it.
-std::vector<std::string> CleanWarnings(const std::vector<std::string>& in, const std::string& root) {
+std::vector<std::string> CleanWarnings(const Scene& scene, const std::string& root) {
   std::vector<std::string> out;
+  std::vector<std::string> in = scene.warnings;
+  if (scene.warnings_dropped > 0) in.push_back(absl::StrCat(scene.warnings_dropped, " more warnings not kept (the first ", Scene::kMaxWarnings, " distinct ones are)"));
   for (std::string w : in) {
     for (size_t at; (at = w.find(root + "/")) != std::string::npos;) w.erase(at, root.size() + 1);
     for (size_t at; (at = w.find(root)) != std::string::npos;) w.replace(at, root.size(), "<upload>");
@@ -597,7 +599,8 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapsho
 }
 
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene, const std::string& dir,
-                                                                  const std::string& id) {
+                                                                  const std::string& id, const LoadCancel& cancelled) {
+  auto stopped = [&] { return cancelled && cancelled(); };
   auto snap = std::make_shared<SceneSnapshot>();
   double ms = 0;
   // The stored SAH tree reads in 0.62-0.83x the time of building it (srdh-bench-store); a
@@ -621,8 +624,10 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr
       if (absl::Status w = WriteTreeFile(path, *sah, 1, Kernel::kFrontToBack, id); !w.ok())
         std::fprintf(stderr, "srdh-server: scene %s: SAH tree not stored: %s\n", id.c_str(), std::string(w.message()).c_str());
   }
+  if (stopped()) return absl::CancelledError("load cancelled");
   absl::StatusOr<std::unique_ptr<EmbreeScene>> embree = EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
   if (!embree.ok()) return embree.status();
+  if (stopped()) return absl::CancelledError("load cancelled");
   snap->scene = std::move(scene);
   absl::StatusOr<WideTree> wide = WideTree::Build(*sah, snap->sah_kernel);
   if (!wide.ok()) return wide.status();
@@ -653,13 +658,108 @@ uint64_t SceneStore::MemoryInUse() const {
   return total;
 }
 
-LoadLimits SceneStore::LoadLimitsNow() const {
+uint64_t SceneStore::Reserved() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return reserved_;
+}
+
+LoadCancel SceneStore::CancelOf(const LoadCancel& cancelled) const {
+  return [this, cancelled] { return stopping_.load() || (cancelled && cancelled()); };
+}
+
+LoadLimits SceneStore::LoadLimitsFor(uint64_t reserved, const LoadCancel& cancelled) const {
   LoadLimits l;
-  uint64_t in_use = MemoryInUse();
-  l.max_load_bytes = limits_.memory_budget_bytes > in_use ? limits_.memory_budget_bytes - in_use : 0;
+  l.max_load_bytes = reserved;
   l.max_triangles = limits_.max_triangles;
   l.max_texture_texels = limits_.max_texture_texels;
+  l.cancelled = CancelOf(cancelled);
   return l;
+}
+
+namespace {
+absl::Status LoadCancelled(const std::string& id) {
+  return absl::CancelledError(absl::StrCat("the load of scene ", id.substr(0, 100),
+                                           " stopped: the call was cancelled or its deadline passed, or the server is stopping"));
+}
+}  // namespace
+
+/// Bytes of the memory budget held for one load while it runs: loads of different scenes
+/// run side by side, each bounded by what it holds, so together they stay within the budget.
+class SceneStore::Reservation {
+ public:
+  explicit Reservation(SceneStore& store) : store_(store) {}
+  ~Reservation() { Release(); }
+  Reservation(const Reservation&) = delete;
+  Reservation& operator=(const Reservation&) = delete;
+  uint64_t bytes() const { return bytes_; }
+  /// Holds `want` bytes (at most the whole budget), waiting while other loads hold what
+  /// is missing; with no other load in progress, takes what is free even if less.
+  /// CANCELLED when `cancelled` says so first.
+  absl::Status Take(uint64_t want, const std::string& id, const LoadCancel& cancelled) {
+    want = std::min(want, store_.limits_.memory_budget_bytes);
+    for (;;) {
+      uint64_t in_use = store_.MemoryInUse();
+      std::unique_lock<std::mutex> lock(store_.mu_);
+      uint64_t others = store_.reserved_ - bytes_;
+      uint64_t budget = store_.limits_.memory_budget_bytes;
+      uint64_t free = budget > in_use + others ? budget - in_use - others : 0;
+      if (free >= want || others == 0) {
+        uint64_t take = std::min(want, free);
+        store_.reserved_ = store_.reserved_ - bytes_ + take;
+        bytes_ = take;
+        return absl::OkStatus();
+      }
+      if (cancelled && cancelled()) return LoadCancelled(id);
+      store_.released_.wait_for(lock, std::chrono::milliseconds(100));
+    }
+  }
+  /// Holds everything free now (a loader that needed more than estimated).
+  absl::Status Grow(const std::string& id, const LoadCancel& cancelled) { return Take(store_.limits_.memory_budget_bytes, id, cancelled); }
+  void Release() {
+    if (bytes_ == 0) return;
+    {
+      std::lock_guard<std::mutex> lock(store_.mu_);
+      store_.reserved_ -= bytes_;
+      bytes_ = 0;
+    }
+    store_.released_.notify_all();
+  }
+
+ private:
+  SceneStore& store_;
+  uint64_t bytes_ = 0;
+};
+
+struct SceneStore::LoadSlot {
+  std::timed_mutex mu;
+};
+struct SceneStore::LoadGuard {
+  std::shared_ptr<LoadSlot> slot;
+  std::unique_lock<std::timed_mutex> lock;
+};
+
+absl::StatusOr<SceneStore::LoadGuard> SceneStore::LockLoad(const std::string& id, const LoadCancel& cancelled) {
+  LoadGuard g;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (loading_.size() > 64) std::erase_if(loading_, [](const auto& kv) { return kv.second.expired(); });
+    std::weak_ptr<LoadSlot>& w = loading_[id];
+    g.slot = w.lock();
+    if (!g.slot) w = g.slot = std::make_shared<LoadSlot>();
+  }
+  g.lock = std::unique_lock<std::timed_mutex>(g.slot->mu, std::defer_lock);
+  LoadCancel stop = CancelOf(cancelled);
+  while (!g.lock.try_lock_for(std::chrono::milliseconds(100)))
+    if (stop()) return LoadCancelled(id);
+  return g;
+}
+
+/// What a load of stored files of `bytes` bytes reserves at first: a JSON document's
+/// parse peaks near 8 times its size; a loader that needs more grows its reservation.
+static uint64_t FirstReservation(uint64_t bytes) {
+  uint64_t want = 0;
+  if (!CheckedMul(bytes, 8, &want)) want = UINT64_MAX;
+  return std::max<uint64_t>(want, 64ull << 20);
 }
 
 std::string SceneStore::SceneDir(const std::string& id) const { return (fs::path(data_dir_) / "scenes" / id).string(); }
@@ -707,7 +807,8 @@ absl::StatusOr<size_t> SceneStore::Open() {
   size_t loaded = 0;
   if (!options_.preload) return loaded;
   for (const std::string& id : ids) {
-    std::lock_guard<std::mutex> one_load(load_mu_);
+    absl::StatusOr<LoadGuard> one_load = LockLoad(id, nullptr);
+    if (!one_load.ok()) break;  // stopping
     absl::StatusOr<std::shared_ptr<SceneEntry>> entry = LoadLazily(id, /*may_evict=*/false);
     if (entry.ok()) {
       ++loaded;
@@ -719,7 +820,7 @@ absl::StatusOr<size_t> SceneStore::Open() {
   return loaded;
 }
 
-absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::string& id, bool may_evict) {
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::string& id, bool may_evict, const LoadCancel& cancelled) {
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (auto it = scenes_.find(id); it != scenes_.end()) return it->second;
@@ -732,30 +833,46 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
   absl::StatusOr<Manifest> manifest = ReadManifest(dir, id, &stamp);
   // Room first, from the files' size (a scene in memory is about its files' size, plus its
   // trees); LoadEntry's own limit then refuses a scene that is larger than estimated.
-  if (manifest.ok() && may_evict) {
-    uint64_t bytes = 0;
+  uint64_t bytes = 0;
+  if (manifest.ok())
     for (const StoredFile& f : manifest->files) bytes += f.size;
-    while (MemoryInUse() + 2 * bytes > limits_.memory_budget_bytes && EvictOne(id)) {
+  if (manifest.ok() && may_evict) {
+    while (MemoryInUse() + Reserved() + 2 * bytes > limits_.memory_budget_bytes && EvictOne(id)) {
     }
   }
+  LoadCancel stop = CancelOf(cancelled);
+  Reservation reserved(*this);
+  if (absl::Status r = reserved.Take(FirstReservation(bytes), id, stop); !r.ok()) return r;
   for (;;) {
     double ms = 0;
     std::string phases;
     absl::StatusOr<std::shared_ptr<SceneEntry>> entry;
     try {
-      entry = manifest.ok() ? LoadEntry(id, dir, *manifest, &ms, &phases) : absl::StatusOr<std::shared_ptr<SceneEntry>>(manifest.status());
+      entry = manifest.ok() ? LoadEntry(id, dir, *manifest, &ms, LoadLimitsFor(reserved.bytes(), cancelled), &phases)
+                            : absl::StatusOr<std::shared_ptr<SceneEntry>>(manifest.status());
     } catch (const std::exception& ex) {
       entry = absl::DataLossError(absl::StrCat("cannot load: ", ex.what()));
     }
     if (!entry.ok()) {
-      if (entry.status().code() == absl::StatusCode::kResourceExhausted && may_evict && EvictOne(id)) continue;
-      if (entry.status().code() == absl::StatusCode::kResourceExhausted) return entry.status();
+      if (entry.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(id);
+      if (entry.status().code() == absl::StatusCode::kResourceExhausted) {
+        // More than reserved: take what is free, then what evictions free, before refusing.
+        uint64_t held = reserved.bytes();
+        if (absl::Status r = reserved.Grow(id, stop); !r.ok()) return r;
+        if (reserved.bytes() > held) continue;
+        if (may_evict && EvictOne(id)) {
+          if (absl::Status r = reserved.Grow(id, stop); !r.ok()) return r;
+          continue;
+        }
+        return entry.status();
+      }
       std::fprintf(stderr, "srdh-server: skipping stored scene %s: %s\n", id.c_str(), std::string(entry.status().message()).c_str());
       std::lock_guard<std::mutex> lock(mu_);
       broken_[id] = std::string(entry.status().message());
       known_.erase(id);  // not listed: it cannot answer
       return absl::DataLossError(absl::StrCat("stored scene '", id, "' cannot be loaded: ", entry.status().message()));
     }
+    reserved.Release();  // what the scene holds now counts in MemoryInUse
     uint64_t need = SnapshotBytes(*(*entry)->Snapshot()) + (*entry)->LocalRaySetSize() * sizeof(Ray);
     while (MemoryInUse() + need > limits_.memory_budget_bytes && may_evict && EvictOne(id)) {
     }
@@ -846,8 +963,7 @@ PollResult SceneStore::Poll() {
     }
     r.added.push_back(id);
     if (options_.preload) {  // warm, when it fits beside what is loaded
-      std::lock_guard<std::mutex> one_load(load_mu_);
-      LoadLazily(id, /*may_evict=*/false).IgnoreError();
+      if (absl::StatusOr<LoadGuard> one_load = LockLoad(id, nullptr); one_load.ok()) LoadLazily(id, /*may_evict=*/false).IgnoreError();
     }
   }
   for (const auto& e : loaded) {
@@ -886,7 +1002,7 @@ size_t SceneStore::Stored() const {
 }
 
 absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::string& id, const std::string& dir, const Manifest& manifest,
-                                                                   double* ms, std::string* phases) {
+                                                                   double* ms, const LoadLimits& limits, std::string* phases) {
   auto t0 = std::chrono::steady_clock::now(), t = t0;
   auto lap = [&](const char* what) {  // where a load's time goes, for the log line
     if (phases) *phases += absl::StrFormat("%s%s %.0f", phases->empty() ? "" : ", ", what, MsSince(t));
@@ -900,7 +1016,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   lap("hash");
   std::string main = manifest.main_file;
   absl::StatusOr<Scene> scene = main.empty() ? LoadRaw((fs::path(dir) / "files").string())
-                                             : LoadScene(SourceOf((fs::path(dir) / "files").string(), files), main, LoadLimitsNow());
+                                             : LoadScene(SourceOf((fs::path(dir) / "files").string(), files), main, limits);
   if (!scene.ok()) return scene.status();
   std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
   ApplySceneFrame(*scene);  // tiny or huge scenes: scaled by a power of two (core/scene/frame.h)
@@ -908,9 +1024,10 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   entry->files = files;
   entry->main_file = main;
   entry->SetDefaultPrecisionInMemory(manifest.precision);
-  entry->warnings = CleanWarnings(scene->warnings, (fs::path(dir) / "files").string());
+  entry->warnings = CleanWarnings(*scene, (fs::path(dir) / "files").string());
   lap("parse");
-  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), dir, id);
+  if (limits.Cancelled()) return absl::CancelledError("load cancelled");
+  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), dir, id, limits.cancelled);
   if (!snap.ok()) return snap.status();
   lap("SAH and Embree trees");
   entry->Publish(*snap);
@@ -953,7 +1070,8 @@ absl::StatusOr<std::unique_ptr<PendingUpload>> SceneStore::StartUpload() {
   return up;
 }
 
-absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<PendingUpload> up, bool* already_stored) {
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<PendingUpload> up, bool* already_stored,
+                                                                const LoadCancel& cancelled) {
   *already_stored = false;
   if (!up->begun_) return absl::InvalidArgumentError("upload: no header");
   if (!up->raw_) {
@@ -964,17 +1082,35 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   }
   absl::StatusOr<std::string> id = HashFiles(up->staging_, up->files_, up->raw_ ? std::string() : up->main_file_);
   if (!id.ok()) return id.status();
-  if (auto existing = Get(*id); existing.ok()) {
+  if (auto existing = Get(*id, cancelled); existing.ok()) {
     *already_stored = true;
     if (up->precision_ && (*existing)->DefaultPrecision() != up->precision_)
       if (absl::Status s = SetDefaultPrecision(**existing, up->precision_); !s.ok()) return s;
     return existing;
   }
-  std::lock_guard<std::mutex> one_load(load_mu_);
-  absl::StatusOr<Scene> scene = up->raw_ ? LoadRaw(up->staging_) : LoadScene(SourceOf(up->staging_, up->files_), up->main_file_, LoadLimitsNow());
-  // Over the budget left: evict the least recently used scenes no call holds, and try again.
-  while (!scene.ok() && scene.status().code() == absl::StatusCode::kResourceExhausted && !up->raw_ && EvictOne(*id))
-    scene = LoadScene(SourceOf(up->staging_, up->files_), up->main_file_, LoadLimitsNow());
+  // One upload or load of this content at a time; other scenes load and upload meanwhile.
+  absl::StatusOr<LoadGuard> one_load = LockLoad(*id, cancelled);
+  if (!one_load.ok()) return one_load.status();
+  uint64_t upload_bytes = 0;
+  for (const StoredFile& f : up->files_) upload_bytes += f.size;
+  LoadCancel stop = CancelOf(cancelled);
+  Reservation reserved(*this);
+  if (absl::Status r = reserved.Take(FirstReservation(upload_bytes), *id, stop); !r.ok()) return r;
+  auto parse = [&] {
+    return up->raw_ ? LoadRaw(up->staging_) : LoadScene(SourceOf(up->staging_, up->files_), up->main_file_, LoadLimitsFor(reserved.bytes(), cancelled));
+  };
+  absl::StatusOr<Scene> scene = parse();
+  // Over what it holds: take what is free, then evict the least recently used scenes no
+  // call holds, and try again.
+  while (!scene.ok() && scene.status().code() == absl::StatusCode::kResourceExhausted && !up->raw_) {
+    uint64_t held = reserved.bytes();
+    if (absl::Status r = reserved.Grow(*id, stop); !r.ok()) return r;
+    if (reserved.bytes() <= held && !EvictOne(*id)) break;
+    if (absl::Status r = reserved.Grow(*id, stop); !r.ok()) return r;
+    scene = parse();
+  }
+  if (!scene.ok() && scene.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(*id);
+  reserved.Release();
   if (!scene.ok()) {
     // Name the file as the client knows it, not our staging path.
     std::string msg(scene.status().message());
@@ -990,13 +1126,14 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   // The budget is checked before the trees are built, and again with their real size.
   // Room for it: the least recently used scenes that no call holds are evicted (they
   // reload on their next query); what is held stays.
-  while (MemoryInUse() + EstimateFirstSnapshotBytes(*scene) > limits_.memory_budget_bytes && EvictOne(*id)) {
+  while (MemoryInUse() + Reserved() + EstimateFirstSnapshotBytes(*scene) > limits_.memory_budget_bytes && EvictOne(*id)) {
   }
-  if (uint64_t need = EstimateFirstSnapshotBytes(*scene), in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
+  if (uint64_t need = EstimateFirstSnapshotBytes(*scene), in_use = MemoryInUse() + Reserved(); in_use + need > limits_.memory_budget_bytes)
     return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs about ", need, " bytes, ", in_use,
                                                      " of --memory-budget-mib ", limits_.memory_budget_bytes >> 20, " MiB are in use"));
   // The SAH tree is stored with the upload (staging, then renamed in with it).
-  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), fs::path(up->staging_).parent_path().string(), *id);
+  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), fs::path(up->staging_).parent_path().string(), *id, stop);
+  if (!snap.ok() && snap.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(*id);
   if (!snap.ok()) return snap.status();
   uint64_t need = SnapshotBytes(**snap);
   while (MemoryInUse() + need > limits_.memory_budget_bytes && EvictOne(*id)) {
@@ -1021,7 +1158,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   entry->files = up->files_;
   entry->main_file = up->raw_ ? "" : up->main_file_;
   entry->SetDefaultPrecisionInMemory(up->precision_);
-  entry->warnings = CleanWarnings((*snap)->scene->warnings, up->staging_);
+  entry->warnings = CleanWarnings(*(*snap)->scene, up->staging_);
   entry->Publish(*snap);
   {
     std::lock_guard<std::mutex> lock(mu_);
@@ -1047,7 +1184,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
 }
 
 absl::Status SceneStore::SetDefaultPrecision(SceneEntry& entry, std::optional<Precision> p) {
-  std::lock_guard<std::mutex> one_writer(load_mu_);
+  std::lock_guard<std::mutex> one_writer(manifest_mu_);
   std::string path = (fs::path(entry.dir()) / kManifest).string();
   auto text = ReadFileBytes(path);
   if (!text.ok()) return text.status();
@@ -1062,7 +1199,7 @@ absl::Status SceneStore::SetDefaultPrecision(SceneEntry& entry, std::optional<Pr
   return absl::OkStatus();
 }
 
-absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& id) {
+absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& id, const LoadCancel& cancelled) {
   if (id.empty()) return absl::InvalidArgumentError("scene_id: empty (the id UploadScene returned, 64 hex digits)");
   {
     std::lock_guard<std::mutex> lock(mu_);
@@ -1075,8 +1212,9 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& i
   // id that is not stored is answered without waiting for a load in progress.
   if (!IsSceneIdName(id) || !fs::exists(fs::path(SceneDir(id)) / kManifest))
     return absl::NotFoundError(absl::StrCat("scene '", id.substr(0, 100), "' not found"));
-  std::lock_guard<std::mutex> one_load(load_mu_);
-  return LoadLazily(id, /*may_evict=*/true);
+  absl::StatusOr<LoadGuard> one_load = LockLoad(id, cancelled);
+  if (!one_load.ok()) return one_load.status();
+  return LoadLazily(id, /*may_evict=*/true, cancelled);
 }
 
 std::shared_ptr<SceneEntry> SceneStore::Find(const std::string& id) const {

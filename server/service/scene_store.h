@@ -4,7 +4,9 @@
 
 #include <atomic>
 #include <chrono>
+#include <condition_variable>
 #include <cstdint>
+#include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -251,6 +253,10 @@ struct PollResult {
 inline constexpr const char* kRebuildWanted = "rebuild.wanted";
 inline constexpr const char* kRebuildLease = "rebuild.lease";
 
+/// Asked while a scene loads: true stops the load (the call's deadline passed or its client
+/// went away). Null: never.
+using LoadCancel = std::function<bool()>;
+
 class SceneStore {
  public:
   SceneStore(std::string data_dir, ServerLimits limits, StoreOptions options = {})
@@ -271,11 +277,15 @@ class SceneStore {
   absl::StatusOr<std::unique_ptr<PendingUpload>> StartUpload();
   /// Hashes, loads and validates the upload, builds its trees, and makes it durable (fsync,
   /// rename). The same content again returns the stored entry with `already_stored`.
-  absl::StatusOr<std::shared_ptr<SceneEntry>> Commit(std::unique_ptr<PendingUpload> upload, bool* already_stored);
+  absl::StatusOr<std::shared_ptr<SceneEntry>> Commit(std::unique_ptr<PendingUpload> upload, bool* already_stored,
+                                                      const LoadCancel& cancelled = nullptr);
 
   /// A stored scene, loaded now if it is not in memory (evicting the least recently used
   /// scenes that no call holds, when the budget asks). NOT_FOUND for an id not stored.
-  absl::StatusOr<std::shared_ptr<SceneEntry>> Get(const std::string& id);
+  /// Loads of different scenes run side by side, each within the memory it reserved from
+  /// the budget; a second load of the same scene waits for the first. `cancelled` stops the
+  /// wait and the load (CANCELLED).
+  absl::StatusOr<std::shared_ptr<SceneEntry>> Get(const std::string& id, const LoadCancel& cancelled = nullptr);
   /// The scene if it is in memory now, never loading it; nullptr otherwise.
   std::shared_ptr<SceneEntry> Find(const std::string& id) const;
   /// Whether the scene is stored (as of the last scan) or in memory.
@@ -302,15 +312,26 @@ class SceneStore {
   /// Bytes of every stored scene's snapshot (scene and trees) and ray set: what
   /// --memory-budget-mib bounds.
   uint64_t MemoryInUse() const;
+  /// Bytes reserved now by loads in progress (part of the budget, not yet in MemoryInUse).
+  uint64_t Reserved() const;
+  /// Stops every load in progress and every later one (CANCELLED): the server is stopping.
+  void CancelLoads() { stopping_ = true; }
 
  private:
-  /// What a loader may use now: the memory budget left, the triangle and texture limits.
-  LoadLimits LoadLimitsNow() const;
+  class Reservation;
+  struct LoadSlot;
+  struct LoadGuard;
+  /// Waits (until `cancelled`) to be the one loader of `id`.
+  absl::StatusOr<LoadGuard> LockLoad(const std::string& id, const LoadCancel& cancelled);
+  /// `cancelled`, or the server stopping.
+  LoadCancel CancelOf(const LoadCancel& cancelled) const;
+  /// What a loader may use: the bytes it reserved, the triangle, node and texture limits.
+  LoadLimits LoadLimitsFor(uint64_t reserved, const LoadCancel& cancelled) const;
   /// `phases`, if given, receives where the time went ("hash 88, parse 216, ...", ms).
   absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const std::string& dir, const Manifest& manifest, double* ms,
-                                                        std::string* phases = nullptr);
-  /// Loads a stored scene into memory (load_mu_ held), evicting for it if need be.
-  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadLazily(const std::string& id, bool may_evict);
+                                                        const LoadLimits& limits, std::string* phases = nullptr);
+  /// Loads a stored scene into memory (its LockLoad held), evicting for it if need be.
+  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadLazily(const std::string& id, bool may_evict, const LoadCancel& cancelled = nullptr);
   /// Drops the least recently used scene in memory that no call holds, other than `keep`,
   /// its ray set part written first; false when there is none.
   bool EvictOne(const std::string& keep);
@@ -320,7 +341,11 @@ class SceneStore {
   ServerLimits limits_;
   const StoreOptions options_;
   mutable std::mutex mu_;
-  std::mutex load_mu_;  // one upload or load builds at a time: peak memory stays within the budget
+  std::map<std::string, std::weak_ptr<LoadSlot>> loading_;  // under mu_: scenes being loaded or uploaded
+  uint64_t reserved_ = 0;                                   // under mu_: bytes reserved by loads in progress
+  std::condition_variable released_;                        // a reservation was given back
+  std::mutex manifest_mu_;  // one writer of a manifest at a time
+  std::atomic<bool> stopping_{false};
   std::map<std::string, std::shared_ptr<SceneEntry>> scenes_;  // in memory
   std::map<std::string, std::string> known_;   // id -> name: every stored scene as of the last scan
   std::map<std::string, std::string> broken_;  // id -> why: stored scenes that failed to load
@@ -337,7 +362,7 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapsho
 /// the SAH tree is read from the scene's sah.tree when it is there and sound, and built and
 /// written there otherwise.
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene, const std::string& dir = "",
-                                                                  const std::string& id = "");
+                                                                  const std::string& id = "", const LoadCancel& cancelled = nullptr);
 
 /// Where a scene's newest SRDH tree is stored (core/bvh/tree_file.h), in its directory.
 inline constexpr const char* kTreeFile = "srdh.tree";

@@ -7,8 +7,11 @@
 #include <sys/stat.h>
 #include <zlib.h>
 
+#include <atomic>
 #include <cstring>
 #include <filesystem>
+#include <fstream>
+#include <sstream>
 #include <random>
 #include <set>
 #include <thread>
@@ -29,9 +32,10 @@ using srdh::testing::TempDir;
 
 /// One upload with arbitrary header and file bytes, as a hostile client would send it.
 absl::Status RawUpload(client::Client& c, const std::string& main, const std::vector<std::pair<std::string, std::string>>& files,
-                       std::vector<uint64_t> declared = {}, v1::SceneInfo* info_out = nullptr) {
+                       std::vector<uint64_t> declared = {}, v1::SceneInfo* info_out = nullptr,
+                       std::chrono::milliseconds deadline = std::chrono::seconds(30)) {
   grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(30));
+  ctx.set_deadline(std::chrono::system_clock::now() + deadline);
   v1::SceneInfo info;
   auto writer = c.stub().UploadScene(&ctx, &info);
   v1::UploadSceneChunk head;
@@ -537,6 +541,129 @@ TEST_F(HostileTest, UploadRaysRebuildDeleteCyclesDoNotGrowMemoryOrTables) {
 #endif
   EXPECT_LT(end, warm + 64 * 1024) << "RSS grew from " << warm << " KiB to " << end << " KiB over 24 cycles";
   EXPECT_EQ(StagingEntries(data), 0u);
+}
+
+
+/// A glTF whose nodes form a DAG: node i lists node i+1 `fanout` times, `levels` deep, and
+/// the last node holds `mesh`: a grid of `cells` x 1 quads (and, with `points`, a POINTS
+/// primitive too, which is skipped with a warning at each visit). It expands to
+/// fanout^(levels-1) instances of the mesh from a few hundred bytes of JSON.
+std::pair<std::string, std::string> DagGltf(int levels, int fanout, int cells, bool points) {
+  using nlohmann::json;
+  std::string bin;
+  for (int i = 0; i <= cells; ++i)
+    for (int y = 0; y < 2; ++y) {
+      float p[3] = {static_cast<float>(i) / cells, static_cast<float>(y), 0};
+      bin.append(reinterpret_cast<const char*>(p), 12);
+    }
+  size_t pos_bytes = bin.size();
+  for (int i = 0; i < cells; ++i) {
+    uint32_t a = 2 * i, b = 2 * i + 1, c2 = 2 * i + 2, d = 2 * i + 3;
+    uint32_t t[6] = {a, c2, d, a, d, b};
+    bin.append(reinterpret_cast<const char*>(t), 24);
+  }
+  json g = {{"asset", {{"version", "2.0"}}},
+            {"buffers", {{{"uri", "d.bin"}, {"byteLength", bin.size()}}}},
+            {"bufferViews", {{{"buffer", 0}, {"byteOffset", 0}, {"byteLength", pos_bytes}},
+                             {{"buffer", 0}, {"byteOffset", pos_bytes}, {"byteLength", bin.size() - pos_bytes}}}},
+            {"accessors", {{{"bufferView", 0}, {"componentType", 5126}, {"count", 2 * (cells + 1)}, {"type", "VEC3"}},
+                           {{"bufferView", 1}, {"componentType", 5125}, {"count", 6 * cells}, {"type", "SCALAR"}}}},
+            {"meshes", {{{"primitives", {{{"attributes", {{"POSITION", 0}}}, {"indices", 1}}}}}}},
+            {"scenes", {{{"nodes", {0}}}}},
+            {"scene", 0}};
+  if (points) g["meshes"][0]["primitives"].push_back({{"attributes", {{"POSITION", 0}}}, {"mode", 0}});
+  json nodes = json::array();
+  for (int i = 0; i + 1 < levels; ++i) nodes.push_back({{"children", json(std::vector<int>(fanout, i + 1))}});
+  nodes.push_back({{"mesh", 0}});
+  g["nodes"] = nodes;
+  return {g.dump(), bin};
+}
+
+/// CPU seconds the process has used (user and system).
+double CpuSeconds(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/stat");
+  std::string all((std::istreambuf_iterator<char>(in)), {});
+  std::istringstream rest(all.substr(all.rfind(')') + 2));
+  std::string field;
+  double ticks = 0;
+  for (int i = 3; i <= 15 && rest >> field; ++i)
+    if (i == 14 || i == 15) ticks += std::stod(field);
+  return ticks / sysconf(_SC_CLK_TCK);
+}
+
+TEST_F(HostileTest, NodeGraphsThatShareChildrenAreCountedBeforeTheyAreExpanded) {
+  ServerProcess server(data, {"--max-triangles", "100000"});
+  client::Client c(server.Address());
+  long rss_before = RssKib(server.pid());
+  // 2^59 instances in about 2 KB, with a POINTS primitive at the leaf (one warning a visit):
+  // refused at once, naming the node instances, before any is expanded.
+  for (auto [levels, fanout] : {std::pair{60, 2}, std::pair{40, 3}, std::pair{25, 2}}) {
+    SCOPED_TRACE(::testing::Message() << levels << " levels, fan-out " << fanout);
+    auto [json, bin] = DagGltf(levels, fanout, 1, /*points=*/true);
+    auto t0 = std::chrono::steady_clock::now();
+    ExpectRefused(RawUpload(c, "d.gltf", {{"d.gltf", json}, {"d.bin", bin}}), absl::StatusCode::kResourceExhausted, "node instances");
+    EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(5));
+  }
+  // Within the visit limit but over --max-triangles once instanced: refused before expanding.
+  {
+    auto [json, bin] = DagGltf(17, 2, 4, false);  // 2^16 instances of 8 triangles
+    ExpectRefused(RawUpload(c, "d.gltf", {{"d.gltf", json}, {"d.bin", bin}}), absl::StatusCode::kResourceExhausted, "--max-triangles 100000");
+  }
+  // A DAG within every limit loads, each instance in place; its warning is kept once.
+  {
+    auto [json, bin] = DagGltf(11, 2, 1, true);  // 1024 instances of 2 triangles
+    v1::SceneInfo info;
+    absl::Status s = RawUpload(c, "d.gltf", {{"d.gltf", json}, {"d.bin", bin}}, {}, &info);
+    ASSERT_TRUE(s.ok()) << s;
+    EXPECT_EQ(info.triangles(), 2048u);
+    EXPECT_EQ(info.warnings_size(), 1) << "the POINTS primitive's warning, once: " << info.DebugString();
+  }
+  EXPECT_LT(RssKib(server.pid()), rss_before + 64 * 1024) << "the refused DAGs grew the server's memory";
+  EXPECT_EQ(StagingEntries(data), 0u);
+  EXPECT_EQ(server.Stop(SIGTERM), 0);
+}
+
+TEST_F(HostileTest, ASlowLoadStopsAtItsDeadlineAndNeverBlocksOtherScenes) {
+  ServerProcess server(data, {"--drain-seconds", "1"});
+  client::Client c(server.Address());
+  // About 2.4M triangles from 2^17 instances of an 18-triangle mesh: seconds to parse and build.
+  auto [slow_json, slow_bin] = DagGltf(18, 2, 9, false);
+  std::atomic<bool> slow_done{false};
+  absl::Status slow;
+  auto t0 = std::chrono::steady_clock::now();
+  std::thread uploader([&, json = slow_json, bin = slow_bin] {
+    slow = RawUpload(c, "d.gltf", {{"d.gltf", json}, {"d.bin", bin}}, {}, nullptr, std::chrono::milliseconds(1500));
+    slow_done = true;
+  });
+  std::this_thread::sleep_for(std::chrono::milliseconds(300));
+  // Another scene uploads, and is queried, while the slow one loads.
+  v1::SceneInfo quad;
+  absl::Status s = RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}}, {}, &quad, std::chrono::seconds(5));
+  EXPECT_TRUE(s.ok()) << s;
+  bool overlapped = !slow_done;
+  uploader.join();
+  auto slow_ms = std::chrono::duration_cast<std::chrono::milliseconds>(std::chrono::steady_clock::now() - t0).count();
+  if (slow.code() == absl::StatusCode::kOk) {
+    std::printf("the slow upload finished within its 1.5 s deadline (%lld ms): this machine is too fast to check cancellation\n", (long long)slow_ms);
+  } else {
+    EXPECT_EQ(slow.code(), absl::StatusCode::kDeadlineExceeded) << slow;
+    EXPECT_TRUE(overlapped) << "the small upload waited for the slow one";
+    // The server stops working on it once the deadline passes (not minutes later).
+    std::this_thread::sleep_for(std::chrono::milliseconds(2500));
+    double cpu0 = CpuSeconds(server.pid());
+    std::this_thread::sleep_for(std::chrono::seconds(1));
+    EXPECT_LT(CpuSeconds(server.pid()) - cpu0, 0.3) << "the server still works on a load whose call has gone";
+  }
+  EXPECT_TRUE(c.GetScene(quad.scene_id()).ok());
+  // SIGTERM during a slow load: the server stops within its drain time and a little more.
+  std::thread again([&, json = slow_json, bin = slow_bin] {
+    RawUpload(c, "d.gltf", {{"d.gltf", json}, {"d.bin", bin}}, {}, nullptr, std::chrono::seconds(60)).IgnoreError();
+  });
+  std::this_thread::sleep_for(std::chrono::milliseconds(500));
+  auto t1 = std::chrono::steady_clock::now();
+  EXPECT_EQ(server.Stop(SIGTERM), 0);
+  EXPECT_LT(std::chrono::steady_clock::now() - t1, std::chrono::seconds(8)) << server.Log();
+  again.join();
 }
 
 }  // namespace

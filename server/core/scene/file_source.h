@@ -4,6 +4,7 @@
 #pragma once
 
 #include <cstdint>
+#include <functional>
 #include <map>
 #include <memory>
 #include <string>
@@ -27,6 +28,14 @@ struct LoadLimits {
   /// Triangles of the scene, checked as each primitive or shape is added (node instancing
   /// lets a small file name billions).
   uint64_t max_triangles = 50'000'000;
+  /// Node instances a glTF scene may expand to: every path from a root to a node counts
+  /// once, so a node graph that shares children (a DAG) is counted, with its triangles,
+  /// before anything is expanded.
+  uint64_t max_node_visits = 1'000'000;
+  /// Asked between steps of a load; true stops it with CANCELLED (the server's: the call's
+  /// deadline passed, the client went away, or the server is shutting down).
+  std::function<bool()> cancelled;
+  bool Cancelled() const { return cancelled && cancelled(); }
   /// Also keep what only shading needs: base-colour textures and their texture coordinates
   /// (Scene::colour_textures). Renderers ask for it; the server does not.
   bool shading = false;

@@ -2,6 +2,7 @@
 // coordinates and the alpha mask of alpha-tested materials.
 #include <tiny_gltf.h>
 
+#include <algorithm>
 #include <array>
 #include <cmath>
 #include <filesystem>
@@ -172,6 +173,27 @@ class GltfReader {
       for (size_t i = 0; i < model_.nodes.size(); ++i)
         if (!is_child[i]) roots.push_back(static_cast<int>(i));
     }
+    // Counted before anything is expanded: a node listed twice by its parent, 60 levels
+    // deep, is 2^60 instances in a few hundred bytes of JSON.
+    reach_.assign(model_.nodes.size(), Reach{});
+    state_.assign(model_.nodes.size(), 0);
+    Reach total;
+    for (int r : roots) {
+      absl::StatusOr<Reach> reach = CountReach(r, 0);
+      if (!reach.ok()) return reach.status();
+      total.Add(*reach);
+    }
+    if (total.visits > limits_.max_node_visits)
+      return absl::ResourceExhaustedError(absl::StrCat(path_, ": the default scene expands to ", Shown(total.visits),
+                                                       " node instances (nodes reached by several paths count once per path), over the limit of ",
+                                                       limits_.max_node_visits));
+    if (total.triangles > limits_.max_triangles)
+      return absl::ResourceExhaustedError(absl::StrCat(path_, ": the default scene instances ", Shown(total.triangles),
+                                                       " triangles, which exceeds --max-triangles ", limits_.max_triangles));
+    if (uint64_t bytes = total.triangles > kSaturated / 32 ? kSaturated : total.triangles * 24; bytes > limits_.max_load_bytes)
+      return absl::ResourceExhaustedError(absl::StrCat(path_, ": the default scene instances ", Shown(total.triangles), " triangles, about ",
+                                                       Shown(bytes), " bytes, over the load budget left by --memory-budget-mib: ",
+                                                       limits_.max_load_bytes));
     on_path_.assign(model_.nodes.size(), false);
     for (int r : roots)
       if (absl::Status s = VisitNode(r, kIdentity, 0); !s.ok()) return s;
@@ -188,11 +210,63 @@ class GltfReader {
     return absl::InvalidArgumentError(absl::StrCat(path_, ": ", what));
   }
 
+  /// What a node brings when it is instanced once: itself and every descendant instance,
+  /// and their triangles (an upper bound from the accessors' counts). Saturates.
+  struct Reach {
+    uint64_t visits = 0, triangles = 0;
+    void Add(const Reach& r) {
+      visits = std::min(kSaturated, visits + r.visits);
+      triangles = std::min(kSaturated, triangles + r.triangles);
+    }
+  };
+  static constexpr uint64_t kSaturated = uint64_t{1} << 62;
+  static std::string Shown(uint64_t n) { return n >= kSaturated ? absl::StrCat("more than ", kSaturated) : absl::StrCat(n); }
+
+  /// The triangles a primitive can yield, from its accessors' counts alone.
+  uint64_t PrimitiveTriangles(const tinygltf::Primitive& prim) const {
+    int mode = prim.mode < 0 ? TINYGLTF_MODE_TRIANGLES : prim.mode;
+    int accessor = prim.indices;
+    if (accessor < 0) {
+      auto it = prim.attributes.find("POSITION");
+      accessor = it == prim.attributes.end() ? -1 : it->second;
+    }
+    if (accessor < 0 || accessor >= static_cast<int>(model_.accessors.size())) return 0;
+    uint64_t n = model_.accessors[accessor].count;
+    if (mode == TINYGLTF_MODE_TRIANGLES) return n / 3;
+    if (mode == TINYGLTF_MODE_TRIANGLE_STRIP || mode == TINYGLTF_MODE_TRIANGLE_FAN) return n >= 3 ? n - 2 : 0;
+    return 0;
+  }
+
+  /// Each node's Reach, once per node (memoized), with the cycle and depth checks that
+  /// VisitNode repeats.
+  absl::StatusOr<Reach> CountReach(int index, int depth) {
+    if (index < 0 || index >= static_cast<int>(model_.nodes.size()))
+      return Error(absl::StrCat("node index ", index, " out of range"));
+    if (state_[index] == 1) return Error(absl::StrCat("node cycle: node ", index, " is its own ancestor"));
+    if (depth > kMaxNodeDepth) return Error("node hierarchy deeper than 1024");
+    if (state_[index] == 2) return reach_[index];
+    if (limits_.Cancelled()) return absl::CancelledError(absl::StrCat(path_, ": load cancelled"));
+    state_[index] = 1;
+    const tinygltf::Node& node = model_.nodes[index];
+    Reach r{1, 0};
+    if (node.mesh >= 0 && node.mesh < static_cast<int>(model_.meshes.size()))
+      for (const tinygltf::Primitive& p : model_.meshes[node.mesh].primitives) r.Add({0, PrimitiveTriangles(p)});
+    for (int child : node.children) {
+      absl::StatusOr<Reach> c = CountReach(child, depth + 1);
+      if (!c.ok()) return c.status();
+      r.Add(*c);
+    }
+    state_[index] = 2;
+    reach_[index] = r;
+    return r;
+  }
+
   absl::Status VisitNode(int index, const Mat4& parent, int depth) {
     if (index < 0 || index >= static_cast<int>(model_.nodes.size()))
       return Error(absl::StrCat("node index ", index, " out of range"));
     if (on_path_[index]) return Error(absl::StrCat("node cycle: node ", index, " is its own ancestor"));
     if (depth > kMaxNodeDepth) return Error("node hierarchy deeper than 1024");
+    if ((++visits_ & 1023) == 0 && limits_.Cancelled()) return absl::CancelledError(absl::StrCat(path_, ": load cancelled"));
     const tinygltf::Node& node = model_.nodes[index];
     Mat4 world = Multiply(parent, LocalMatrix(node));
     on_path_[index] = true;
@@ -359,7 +433,7 @@ class GltfReader {
     }
     if (!problem.empty()) {
       if (strict_) return absl::InvalidArgumentError(problem);
-      scene_.warnings.push_back(problem + "; treated as opaque");
+      scene_.Warn(problem + "; treated as opaque");
     }
     texture_of_image_[image] = result;
     return result;
@@ -393,7 +467,7 @@ class GltfReader {
     } else {
       problem = absl::StrCat("texture names image ", image, " which does not exist");
     }
-    if (!problem.empty()) scene_.warnings.push_back(absl::StrCat(what, ": ", problem, "; shaded with the base colour factor only"));
+    if (!problem.empty()) scene_.Warn(absl::StrCat(what, ": ", problem, "; shaded with the base colour factor only"));
     colour_of_image_[image] = result;
     return result;
   }
@@ -403,7 +477,7 @@ class GltfReader {
     int mode = prim.mode < 0 ? TINYGLTF_MODE_TRIANGLES : prim.mode;
     if (mode != TINYGLTF_MODE_TRIANGLES && mode != TINYGLTF_MODE_TRIANGLE_STRIP &&
         mode != TINYGLTF_MODE_TRIANGLE_FAN) {
-      scene_.warnings.push_back(absl::StrCat(what, ": mode ", mode, " is not triangles; skipped"));
+      scene_.Warn(absl::StrCat(what, ": mode ", mode, " is not triangles; skipped"));
       return absl::OkStatus();
     }
     auto pos_it = prim.attributes.find("POSITION");
@@ -432,7 +506,7 @@ class GltfReader {
         if (scale >= cutoff) {
           alpha = false;  // constant alpha above the cutoff: opaque
         } else {
-          scene_.warnings.push_back(absl::StrCat(what, ": material '", mat->name,
+          scene_.Warn(absl::StrCat(what, ": material '", mat->name,
                                                  "' is fully transparent; its triangles are skipped"));
           return absl::OkStatus();
         }
@@ -443,7 +517,7 @@ class GltfReader {
         texture = *t;
         auto uv_it = prim.attributes.find(absl::StrCat("TEXCOORD_", ti.texCoord));
         if (texture >= 0 && uv_it == prim.attributes.end()) {
-          scene_.warnings.push_back(what + ": alpha-tested but has no texture coordinates; treated as opaque");
+          scene_.Warn(what + ": alpha-tested but has no texture coordinates; treated as opaque");
           texture = -1;
         } else if (texture >= 0) {
           auto v = View(uv_it->second, TINYGLTF_TYPE_VEC2, what + " TEXCOORD");
@@ -468,6 +542,7 @@ class GltfReader {
       return absl::ResourceExhaustedError(absl::StrCat(path_, ": ", what, " brings the scene to ", scene_.MemoryBytes() + grow,
                                                        " bytes, over the load budget left by --memory-budget-mib: ", limits_.max_load_bytes));
 
+    if (limits_.Cancelled()) return absl::CancelledError(absl::StrCat(path_, ": load cancelled"));
     uint32_t base = static_cast<uint32_t>(scene_.positions.size());
     for (size_t i = 0; i < pos->count; ++i) {
       float p[3];
@@ -531,6 +606,9 @@ class GltfReader {
   bool has_alpha_ = false;
   Scene scene_;
   std::vector<bool> on_path_;
+  std::vector<Reach> reach_;
+  std::vector<uint8_t> state_;  // CountReach: 0 not seen, 1 on the current path, 2 counted
+  uint64_t visits_ = 0;
   std::map<int, int> texture_of_image_;
   std::map<int, int> colour_of_image_;
 };
@@ -602,6 +680,7 @@ absl::StatusOr<Scene> LoadGltf(const FileSource& files, const std::string& path,
     if (err.size() > 500) err = err.substr(0, 500) + "...";
     return absl::InvalidArgumentError(absl::StrCat(path, ": ", err.empty() ? "cannot parse glTF" : err));
   }
+  if (limits.Cancelled()) return absl::CancelledError(absl::StrCat(path, ": load cancelled"));
   GltfReader reader(model, path, limits, files.Strict());
   absl::StatusOr<Scene> scene = reader.Read();
   if (scene.ok() && !warn.empty()) {
@@ -609,7 +688,7 @@ absl::StatusOr<Scene> LoadGltf(const FileSource& files, const std::string& path,
     while (start < warn.size()) {
       size_t end = warn.find('\n', start);
       if (end == std::string::npos) end = warn.size();
-      if (end > start) scene->warnings.push_back(warn.substr(start, end - start));
+      if (end > start) scene->Warn(warn.substr(start, end - start));
       start = end + 1;
     }
   }

@@ -71,7 +71,7 @@ std::vector<int> LoadColourMaps(const std::vector<tinyobj::material_t>& material
         index = static_cast<int>(scene.colour_textures.size());
         scene.colour_textures.push_back(std::move(*tex));
       } else {
-        scene.warnings.push_back(absl::StrCat("material '", materials[m].name, "': map_Kd ", tex.status().message(),
+        scene.Warn(absl::StrCat("material '", materials[m].name, "': map_Kd ", tex.status().message(),
                                               "; shaded with Kd only"));
       }
       it = loaded.emplace(ref, index).first;
@@ -108,7 +108,7 @@ absl::StatusOr<std::vector<int>> LoadAlphaMaps(const std::vector<tinyobj::materi
                                                                                             : absl::StatusCode::kInvalidArgument;
         return absl::Status(code, absl::StrCat("material '", materials[m].name.substr(0, 100), "': map_d ", tex.status().message()));
       } else {
-        scene.warnings.push_back(absl::StrCat("material '", materials[m].name, "': map_d ",
+        scene.Warn(absl::StrCat("material '", materials[m].name, "': map_d ",
                                               tex.status().message(), "; treated as opaque"));
       }
       it = loaded.emplace(ref, index).first;
@@ -194,7 +194,7 @@ absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, 
     // broken file, not a detail.
     if (absl::StrContains(line, "out of bounds") || absl::StrContains(line, "invalid vertex index"))
       return absl::InvalidArgumentError(absl::StrCat(path, ": ", line));
-    if (scene.warnings.size() < 20) scene.warnings.emplace_back(line);
+    scene.Warn(std::string(line));
   }
   std::vector<int> colour_of_material = limits.shading ? LoadColourMaps(materials, files, path, limits, scene) : std::vector<int>();
   absl::StatusOr<std::vector<int>> maps = LoadAlphaMaps(materials, files, path, limits, scene);

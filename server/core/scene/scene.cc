@@ -51,6 +51,16 @@ Bounds3 Scene::TriangleBounds(uint32_t triangle) const {
   return b;
 }
 
+void Scene::Warn(std::string warning) {
+  for (const std::string& w : warnings)
+    if (w == warning) return;
+  if (warnings.size() >= kMaxWarnings) {
+    ++warnings_dropped;
+    return;
+  }
+  warnings.push_back(std::move(warning));
+}
+
 size_t Scene::MemoryBytes() const {
   size_t bytes = positions.size() * sizeof(Vec3) + indices.size() * sizeof(uint32_t) +
                  alpha_slot.size() * sizeof(uint32_t) +

@@ -74,8 +74,13 @@ struct Scene {
   /// The frame `positions` are stored in (core/scene/frame.h): the identity unless
   /// ApplySceneFrame chose one; rays must then be moved into it (SceneFrame::ToLocal).
   SceneFrame frame;
-  /// Non-fatal problems met while loading (a missing texture, an ignored primitive mode).
+  /// Non-fatal problems met while loading (a missing texture, an ignored primitive mode):
+  /// each once, at most kMaxWarnings; the rest are counted in warnings_dropped.
   std::vector<std::string> warnings;
+  uint64_t warnings_dropped = 0;
+  static constexpr size_t kMaxWarnings = 64;
+  /// Adds a warning unless it is already there or the list is full (then it is counted).
+  void Warn(std::string warning);
 
   size_t TriangleCount() const { return indices.size() / 3; }
   bool HasAlpha() const { return !alpha_slot.empty(); }
