@@ -12,11 +12,14 @@
 #include <chrono>
 #include <cstring>
 #include <filesystem>
+#include <random>
 #include <set>
 #include <utility>
 #include <nlohmann/json.hpp>
 
+#include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "core/bvh/sah_builder.h"
@@ -24,6 +27,7 @@
 #include "core/rays/ray_io.h"
 #include "core/scene/loaders.h"
 #include "core/scene/frame.h"
+#include "core/util/hash.h"
 #include "core/util/scene_id.h"
 #include "core/util/sha256.h"
 #include "core/util/timer.h"
@@ -81,8 +85,8 @@ absl::StatusOr<std::string> HashFiles(const std::string& root, const std::vector
       std::string head = absl::StrCat(f.path, std::string(1, '\0'), f.size, std::string(1, '\0'));
       old_scheme.Update(head.data(), head.size());
     }
-    int fd = ::open((fs::path(root) / f.path).c_str(), O_RDONLY | O_CLOEXEC);
-    if (fd < 0) return absl::DataLossError(absl::StrCat(f.path, ": missing"));
+    int fd = OpenRegularFile((fs::path(root) / f.path).string());
+    if (fd < 0) return absl::DataLossError(absl::StrCat(f.path, errno == EINVAL ? ": not a regular file" : ": missing"));
     Sha256 one;
     uint64_t total = 0;
     for (;;) {
@@ -179,6 +183,15 @@ absl::StatusOr<Manifest> ParseManifest(const std::string& text, const std::strin
   out.name = m.value("name", "");
   out.main_file = m.value("main_file", "");
   if (m.contains("precision")) out.precision = m["precision"] == "robust" ? Precision::kRobust : Precision::kFast;
+  if (m.contains("generation")) {
+    if (!m["generation"].is_string() || m["generation"].get<std::string>().size() > 64) return absl::DataLossError("manifest: a malformed generation");
+    out.generation = m["generation"].get<std::string>();
+  }
+  if (m.contains("first_version")) {
+    if (!m["first_version"].is_number_unsigned() || m["first_version"].get<uint64_t>() == 0 || m["first_version"].get<uint64_t>() > (uint64_t{1} << 62))
+      return absl::DataLossError("manifest: a malformed first_version");
+    out.first_version = m["first_version"].get<uint64_t>();
+  }
   for (const auto& f : m["files"]) {
     if (!f.is_object() || !f.contains("path") || !f["path"].is_string() || !f.contains("size") || !f["size"].is_number_unsigned() ||
         !SafeRelativePath(f["path"].get<std::string>()))
@@ -202,6 +215,13 @@ absl::StatusOr<Manifest> ReadManifest(const std::string& dir, const std::string&
 }  // namespace
 
 // --- SceneEntry ---------------------------------------------------------------------------
+
+bool SceneEntry::SameGeneration() const {
+  absl::StatusOr<Manifest> m = ReadManifest(dir_, id_);
+  // A manifest that cannot be read now (damaged, being repaired) is not another generation.
+  if (!m.ok()) return fs::exists(fs::path(dir_) / kManifest);
+  return m->generation == generation;
+}
 
 void SceneEntry::Publish(std::shared_ptr<const SceneSnapshot> s) {
   {
@@ -254,6 +274,10 @@ absl::StatusOr<uint64_t> SceneEntry::AddRays(std::span<const Ray> rays, uint64_t
     if (deleted_) return Gone(id_);
     dirty_ |= !rays.empty();
     Sample(rays, cap, ray_set_, rays_seen_, rng_);
+    // A durable write in progress replaces the set when it is done: what is sampled
+    // meanwhile is kept aside (at most a set's worth) and sampled in again after it.
+    if (durable_writes_ > 0)
+      for (size_t i = 0; i < rays.size() && traffic_during_write_.size() < cap; ++i) traffic_during_write_.push_back(rays[i]);
     size = ray_set_.size();
   }
   rays_since_build_ += rays.size();
@@ -269,18 +293,28 @@ absl::StatusOr<uint64_t> SceneEntry::AddRaysDurably(std::span<const Ray> rays, u
     std::lock_guard<std::mutex> lock(mu_);
     if (deleted_) return Gone(id_);
     set = ray_set_, seen = rays_seen_, rng = rng_;
+    ++durable_writes_;
   }
   Sample(rays, cap, set, seen, rng);
   // Written outside mu_ (queries that sample traffic never wait for the disk); persist_mu_
   // keeps writers in order, and deleted_ is checked again before the swap.
-  if (absl::Status s = WritePart(set, seen); !s.ok()) return s;
+  absl::Status written = WritePart(set, seen);
   std::lock_guard<std::mutex> lock(mu_);
+  --durable_writes_;
+  std::vector<Ray> traffic;
+  traffic.swap(traffic_during_write_);
+  if (!written.ok()) return written;
   if (deleted_) return Gone(id_);
-  // Traffic sampled into the set while the file was written is replaced by the durable
-  // set (a sample of a sample: the reservoir stays a fair sample of what was submitted).
+  // The durable set replaces the one in memory; traffic sampled while it was written is
+  // sampled into it again (kept in memory, written with the next write or at eviction).
+  uint64_t traffic_seen = std::min<uint64_t>(rays_seen_, traffic.size());
   ray_set_ = std::move(set);
-  rays_seen_ = std::max(rays_seen_, seen);
+  rays_seen_ = std::max(rays_seen_ - traffic_seen, seen);
   rng_ = rng;
+  if (!traffic.empty()) {
+    Sample(traffic, cap, ray_set_, rays_seen_, rng_);
+    dirty_ = true;
+  }
   size_t size = ray_set_.size();
   rays_since_build_ += rays.size();
   return size;
@@ -369,9 +403,17 @@ absl::Status SceneEntry::WritePart(std::span<const Ray> set, uint64_t seen) {
     if (errno == ENOENT) return Gone(id_);
     return Errno("ray set directory");
   }
-  if (absl::Status s = WriteRaysFile(PartPath(replica_, ".rays"), set); !s.ok()) return s;
-  std::string n = absl::StrCat(seen, "\n");
-  return WriteFileAtomically(PartPath(replica_, ".seen"), {reinterpret_cast<const uint8_t*>(n.data()), n.size()});
+  // A scene deleted (or deleted and stored again) while this replica held it: its part is
+  // not written into the directory that now stands under its id.
+  if (!SameGeneration()) return Gone(id_);
+  absl::Status s = WriteRaysFile(PartPath(replica_, ".rays"), set);
+  if (s.ok()) {
+    std::string n = absl::StrCat(seen, "\n");
+    s = WriteFileAtomically(PartPath(replica_, ".seen"), {reinterpret_cast<const uint8_t*>(n.data()), n.size()});
+  }
+  // Deleted under the write (its directory renamed away by this or another replica).
+  if (!s.ok() && !fs::exists(fs::path(dir_) / kManifest)) return Gone(id_);
+  return s;
 }
 
 uint64_t SceneEntry::CountOtherParts() {
@@ -881,7 +923,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
                                                        limits_.memory_budget_bytes >> 20, " MiB are held by scenes in use"));
     std::lock_guard<std::mutex> lock(mu_);
     if (!fs::exists(dir)) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found (it was deleted)"));
-    (*entry)->manifest_stamp = stamp;
+    (*entry)->SetManifestStamp(stamp);
     scenes_[id] = *entry;
     known_[id] = (*entry)->name();
     ++loads_;
@@ -893,17 +935,32 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
 
 bool SceneStore::EvictOne(const std::string& keep) {
   std::shared_ptr<SceneEntry> victim;
+  // The victim's load lock is held until its ray set part is written: a query that reloads
+  // it meanwhile waits, and reads the part with every ray sampled into it.
+  std::shared_ptr<LoadSlot> slot;
+  std::unique_lock<std::timed_mutex> slot_lock;
   {
     std::lock_guard<std::mutex> lock(mu_);
-    auto pick = scenes_.end();
+    std::vector<std::map<std::string, std::shared_ptr<SceneEntry>>::iterator> candidates;
     for (auto it = scenes_.begin(); it != scenes_.end(); ++it) {
       // use_count 1: only this map holds it; a call or a rebuild in flight keeps its scene.
       if (it->first == keep || it->second.use_count() != 1) continue;
-      if (pick == scenes_.end() || it->second->LastUsed() < pick->second->LastUsed()) pick = it;
+      candidates.push_back(it);
     }
-    if (pick == scenes_.end()) return false;
-    victim = pick->second;
-    scenes_.erase(pick);
+    std::sort(candidates.begin(), candidates.end(), [](auto a, auto b) { return a->second->LastUsed() < b->second->LastUsed(); });
+    for (auto it : candidates) {
+      std::weak_ptr<LoadSlot>& w = loading_[it->first];
+      std::shared_ptr<LoadSlot> s = w.lock();
+      if (!s) w = s = std::make_shared<LoadSlot>();
+      std::unique_lock<std::timed_mutex> l(s->mu, std::try_to_lock);
+      if (!l.owns_lock()) continue;  // being loaded: not a victim now
+      slot = std::move(s);
+      slot_lock = std::move(l);
+      victim = it->second;
+      scenes_.erase(it);
+      break;
+    }
+    if (!victim) return false;
   }
   if (absl::Status s = victim->PersistRaySet(); !s.ok())
     std::fprintf(stderr, "srdh-server: scene %s: ray set not saved at eviction: %s\n", victim->id().c_str(), std::string(s.message()).c_str());
@@ -968,14 +1025,28 @@ PollResult SceneStore::Poll() {
   }
   for (const auto& e : loaded) {
     if (e->Deleted()) continue;
+    if (StampOf((fs::path(e->dir()) / kManifest).string()) != e->ManifestStamp()) {
+      // Another replica set a default precision, or deleted the scene and stored the same
+      // content again (another generation: what this replica holds of it is stale).
+      FileStamp stamp;
+      absl::StatusOr<Manifest> m = ReadManifest(e->dir(), e->id(), &stamp);
+      if (m.ok() && m->generation != e->generation) {
+        DropStale(e);
+        r.removed.push_back(e->id());
+        r.added.push_back(e->id());
+        continue;
+      }
+      if (m.ok()) {
+        e->SetManifestStamp(stamp);
+        e->SetDefaultPrecisionInMemory(m->precision);
+      }
+    }
     uint64_t before = e->Snapshot()->version;
     absl::StatusOr<uint64_t> v = LoadStoredTree(*e);
     if (!v.ok())
       std::fprintf(stderr, "srdh-server: scene %s: stored SRDH tree not loaded: %s\n", e->id().c_str(), std::string(v.status().message()).c_str());
     else if (*v > before)
       r.new_versions.emplace_back(e->id(), *v);
-    if (StampOf((fs::path(e->dir()) / kManifest).string()) != e->manifest_stamp)  // another replica set a default precision
-      if (absl::StatusOr<Manifest> m = ReadManifest(e->dir(), e->id(), &e->manifest_stamp); m.ok()) e->SetDefaultPrecisionInMemory(m->precision);
     e->CountOtherParts();
   }
   for (const std::string& id : on_disk) {
@@ -984,6 +1055,84 @@ PollResult SceneStore::Poll() {
       r.orphaned_rebuilds.push_back(id);
   }
   return r;
+}
+
+void SceneStore::DropStale(const std::shared_ptr<SceneEntry>& e) {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (auto it = scenes_.find(e->id()); it != scenes_.end() && it->second == e) scenes_.erase(it);
+  }
+  e->MarkDeleted();  // its ray set and trees belong to the deleted generation: never written
+  std::fprintf(stderr, "srdh-server: scene %s was deleted and stored again elsewhere: the old copy in memory is dropped\n", e->id().c_str());
+}
+
+namespace {
+std::string NewGeneration() {
+  static std::atomic<uint64_t> counter{0};
+  std::random_device rd;
+  uint64_t x = (uint64_t{rd()} << 32 ^ rd()) + counter.fetch_add(1);
+  return absl::StrFormat("%016x", SplitMix64(x));
+}
+
+std::string TombstonePath(const std::string& data_dir, const std::string& id) {
+  return (fs::path(data_dir) / kTombstones / id).string();
+}
+
+/// The highest version a deleted generation of `id` served (0: none is recorded).
+uint64_t TombstoneVersion(const std::string& data_dir, const std::string& id) {
+  absl::StatusOr<std::vector<uint8_t>> text = ReadFileBytes(TombstonePath(data_dir, id));
+  uint64_t v = 0;
+  if (!text.ok() || !absl::SimpleAtoi(absl::StripAsciiWhitespace(std::string(text->begin(), text->end())), &v)) return 0;
+  return std::min<uint64_t>(v, uint64_t{1} << 61);
+}
+
+/// What a manifest written now says.
+struct PendingManifest {
+  std::string name, main_file;
+  const std::vector<StoredFile>* files;
+  std::optional<Precision> precision;
+  std::string generation;
+  uint64_t first_version = 1;
+};
+
+std::string ManifestText(const std::string& id, const PendingManifest& m) {
+  json manifest = {{"id", id}, {"name", m.name}, {"main_file", m.main_file}, {"files", json::array()},
+                   {"generation", m.generation}, {"first_version", m.first_version}};
+  if (m.precision) manifest["precision"] = *m.precision == Precision::kRobust ? "robust" : "fast";
+  for (const StoredFile& f : *m.files) manifest["files"].push_back({{"path", f.path}, {"size", f.size}});
+  return manifest.dump(2);
+}
+}  // namespace
+
+absl::Status SceneStore::RepairStored(const std::string& id, PendingUpload& up, const std::string& generation, uint64_t first_version) {
+  std::string dir = SceneDir(id);
+  absl::StatusOr<Manifest> stored = ReadManifest(dir, id);
+  absl::StatusOr<std::string> hash = stored.ok() ? HashFiles((fs::path(dir) / "files").string(), stored->files, stored->main_file)
+                                                 : absl::StatusOr<std::string>(stored.status());
+  bool files_ok = hash.ok() && *hash == id;
+  if (stored.ok() && files_ok) return absl::OkStatus();
+  std::lock_guard<std::mutex> one_writer(manifest_mu_);
+  if (!files_ok) {  // each file of the upload renamed over the stored one (same content: the same name and bytes)
+    absl::StatusOr<std::string> mine = HashFiles((fs::path(up.staging_)).string(), up.files_, up.raw_ ? std::string() : up.main_file_);
+    if (!mine.ok() || *mine != id) return absl::InternalError("repair: the upload's files do not hash to the scene id");
+    for (const StoredFile& f : up.files_) {
+      fs::path to = fs::path(dir) / "files" / f.path;
+      std::error_code ec;
+      fs::create_directories(to.parent_path(), ec);
+      if (::rename((fs::path(up.staging_) / f.path).c_str(), to.c_str()) != 0) return Errno("repair: replace a stored file");
+      SyncDir(to.parent_path().string());
+    }
+  }
+  PendingManifest pm{up.name_, up.raw_ ? "" : up.main_file_, &up.files_, up.precision_, generation, first_version};
+  if (stored.ok()) pm.precision = stored->precision, pm.name = stored->name;
+  std::string text = ManifestText(id, pm);
+  if (absl::Status s = WriteFileAtomically((fs::path(dir) / kManifest).string(), {reinterpret_cast<const uint8_t*>(text.data()), text.size()});
+      !s.ok())
+    return s;
+  SyncDir(dir);
+  std::fprintf(stderr, "srdh-server: scene %s repaired from an upload of the same content (%s)\n", id.c_str(),
+               !files_ok ? "its files were damaged" : "its manifest was damaged");
+  return absl::OkStatus();
 }
 
 std::vector<SceneStore::Listed> SceneStore::Catalog() const {
@@ -1024,11 +1173,15 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   entry->files = files;
   entry->main_file = main;
   entry->SetDefaultPrecisionInMemory(manifest.precision);
+  entry->generation = manifest.generation;
+  entry->first_version = manifest.first_version;
   entry->warnings = CleanWarnings(*scene, (fs::path(dir) / "files").string());
   lap("parse");
   if (limits.Cancelled()) return absl::CancelledError("load cancelled");
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), dir, id, limits.cancelled);
   if (!snap.ok()) return snap.status();
+  (*snap)->version = manifest.first_version;
+  (*snap)->stats = std::make_shared<VersionStats>(manifest.first_version);
   lap("SAH and Embree trees");
   entry->Publish(*snap);
   if (absl::Status s = entry->LoadRaySet(); !s.ok())
@@ -1084,6 +1237,8 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   if (!id.ok()) return id.status();
   if (auto existing = Get(*id, cancelled); existing.ok()) {
     *already_stored = true;
+    // The same content again repairs a stored copy whose manifest or files were damaged.
+    if (absl::Status s = RepairStored(*id, *up, (*existing)->generation, (*existing)->first_version); !s.ok()) return s;
     if (up->precision_ && (*existing)->DefaultPrecision() != up->precision_)
       if (absl::Status s = SetDefaultPrecision(**existing, up->precision_); !s.ok()) return s;
     return existing;
@@ -1135,6 +1290,11 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), fs::path(up->staging_).parent_path().string(), *id, stop);
   if (!snap.ok() && snap.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(*id);
   if (!snap.ok()) return snap.status();
+  // A new generation; its versions continue above a deleted earlier one's.
+  uint64_t first_version = TombstoneVersion(data_dir_, *id) + 1;
+  std::string generation = NewGeneration();
+  (*snap)->version = first_version;
+  (*snap)->stats = std::make_shared<VersionStats>(first_version);
   uint64_t need = SnapshotBytes(**snap);
   while (MemoryInUse() + need > limits_.memory_budget_bytes && EvictOne(*id)) {
   }
@@ -1143,10 +1303,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
                                                      " of --memory-budget-mib ", limits_.memory_budget_bytes >> 20, " MiB are in use"));
   // Durable: manifest written and synced, then the staging directory renamed into place.
   std::string staging_root = fs::path(up->staging_).parent_path().string();
-  json manifest = {{"id", *id}, {"name", up->name_}, {"main_file", up->raw_ ? "" : up->main_file_}, {"files", json::array()}};
-  if (up->precision_) manifest["precision"] = *up->precision_ == Precision::kRobust ? "robust" : "fast";
-  for (const StoredFile& f : up->files_) manifest["files"].push_back({{"path", f.path}, {"size", f.size}});
-  std::string text = manifest.dump(2);
+  std::string text = ManifestText(*id, {up->name_, up->raw_ ? "" : up->main_file_, &up->files_, up->precision_, generation, first_version});
   if (absl::Status s = WriteFileAtomically((fs::path(staging_root) / kManifest).string(),
                                            {reinterpret_cast<const uint8_t*>(text.data()), text.size()});
       !s.ok())
@@ -1159,21 +1316,30 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   entry->main_file = up->raw_ ? "" : up->main_file_;
   entry->SetDefaultPrecisionInMemory(up->precision_);
   entry->warnings = CleanWarnings(*(*snap)->scene, up->staging_);
+  // Under this id's load lock: no other upload or load of it in this process runs now.
+  if (::rename(staging_root.c_str(), final_dir.c_str()) != 0) {
+    // Stored already: by another replica first (the same bytes, so the same scene), or a
+    // damaged copy that failed to load, which this upload repairs.
+    if (errno != EEXIST && errno != ENOTEMPTY) return Errno("rename into the store");
+    *already_stored = true;
+    absl::StatusOr<Manifest> stored = ReadManifest(final_dir, *id);
+    if (stored.ok()) generation = stored->generation, first_version = stored->first_version;
+    if (absl::Status s = RepairStored(*id, *up, generation, first_version); !s.ok()) return s;
+    (*snap)->version = first_version;
+    (*snap)->stats = std::make_shared<VersionStats>(first_version);
+  } else {
+    up->root_.clear();  // nothing left to clean up
+  }
+  entry->generation = generation;
+  entry->first_version = first_version;
   entry->Publish(*snap);
   {
     std::lock_guard<std::mutex> lock(mu_);
-    if (auto it = scenes_.find(*id); it != scenes_.end()) {  // a concurrent upload of the same content won
+    if (auto it = scenes_.find(*id); it != scenes_.end()) {  // loaded meanwhile (a poll, before this upload took the lock)
       *already_stored = true;
       return it->second;
     }
-    if (::rename(staging_root.c_str(), final_dir.c_str()) != 0) {
-      // Another replica stored the same content first: the same bytes, so the same scene.
-      if (errno != EEXIST && errno != ENOTEMPTY) return Errno("rename into the store");
-      *already_stored = true;
-    } else {
-      up->root_.clear();  // nothing left to clean up
-    }
-    entry->manifest_stamp = StampOf((fs::path(final_dir) / kManifest).string());
+    entry->SetManifestStamp(StampOf((fs::path(final_dir) / kManifest).string()));
     scenes_[*id] = entry;
     known_[*id] = up->name_;
     broken_.erase(*id);
@@ -1196,17 +1362,39 @@ absl::Status SceneStore::SetDefaultPrecision(SceneEntry& entry, std::optional<Pr
   if (absl::Status s = WriteFileAtomically(path, {reinterpret_cast<const uint8_t*>(out.data()), out.size()}); !s.ok()) return s;
   SyncDir(entry.dir());
   entry.SetDefaultPrecisionInMemory(p);
+  entry.SetManifestStamp(StampOf(path));
   return absl::OkStatus();
 }
 
 absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& id, const LoadCancel& cancelled) {
   if (id.empty()) return absl::InvalidArgumentError("scene_id: empty (the id UploadScene returned, 64 hex digits)");
+  std::shared_ptr<SceneEntry> held;
   {
     std::lock_guard<std::mutex> lock(mu_);
-    if (auto it = scenes_.find(id); it != scenes_.end()) {
-      it->second->Touch();
-      return it->second;
+    if (auto it = scenes_.find(id); it != scenes_.end()) held = it->second;
+  }
+  if (held) {
+    // A changed manifest may be another generation: the scene deleted and stored again by
+    // another replica since this one loaded it. A stale copy is dropped and the stored one
+    // loaded, so that no replica serves, or writes rays into, what was deleted.
+    std::string manifest = (fs::path(held->dir()) / kManifest).string();
+    FileStamp now = StampOf(manifest);
+    if (now == held->ManifestStamp()) {
+      held->Touch();
+      return held;
     }
+    absl::StatusOr<Manifest> m = ReadManifest(held->dir(), id);
+    bool gone = now == FileStamp{}, stale = gone || (m.ok() && m->generation != held->generation);
+    if (!stale) {
+      if (m.ok()) {  // another replica's new default precision, or a repaired manifest
+        held->SetManifestStamp(now);
+        held->SetDefaultPrecisionInMemory(m->precision);
+      }
+      held->Touch();
+      return held;
+    }
+    DropStale(held);
+    if (gone) return absl::NotFoundError(absl::StrCat("scene '", id.substr(0, 100), "' not found (it was deleted)"));
   }
   // Stored but not in memory: evicted, or stored by another replica since the last poll. An
   // id that is not stored is answered without waiting for a load in progress.
@@ -1247,6 +1435,19 @@ absl::Status SceneStore::Delete(const std::string& id) {
     broken_.erase(id);
   }
   if (e) e->MarkDeleted();
+  // The highest version this scene served, kept past the delete: the same content stored
+  // again starts above it, so that a version never names two trees.
+  uint64_t highest = e ? e->Snapshot()->version : 0;
+  if (absl::StatusOr<uint64_t> v = ReadTreeFileVersion((fs::path(SceneDir(id)) / kTreeFile).string()); v.ok()) highest = std::max(highest, *v);
+  if (absl::StatusOr<Manifest> m = ReadManifest(SceneDir(id), id); m.ok()) highest = std::max(highest, m->first_version);
+  highest = std::max(highest, TombstoneVersion(data_dir_, id));
+  if (highest > 0 && fs::exists(SceneDir(id))) {
+    std::error_code ec;
+    fs::create_directories(fs::path(data_dir_) / kTombstones, ec);
+    std::string text = absl::StrCat(highest, "\n");
+    if (absl::Status w = WriteFileAtomically(TombstonePath(data_dir_, id), {reinterpret_cast<const uint8_t*>(text.data()), text.size()}); !w.ok())
+      std::fprintf(stderr, "srdh-server: scene %s: highest version not kept past its delete: %s\n", id.c_str(), std::string(w.message()).c_str());
+  }
   // Rename first (atomic: the scene is gone from disk in one step), then remove.
   std::string trash = (fs::path(StagingDir()) / absl::StrCat("deleted-", id, "-", upload_counter_++)).string();
   if (::rename(SceneDir(id).c_str(), trash.c_str()) != 0) {

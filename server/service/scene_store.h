@@ -61,6 +61,13 @@ struct Manifest {
   std::string name, main_file;
   std::vector<StoredFile> files;
   std::optional<Precision> precision;  ///< the scene's default precision, when its upload set one
+  /// Which upload stored it: a random token made when the content is stored anew, so that a
+  /// delete followed by an upload of the same content is seen by every replica as both.
+  /// Empty in manifests written before it existed.
+  std::string generation;
+  /// The version its first tree serves as: above every version a deleted earlier
+  /// generation of the same id served, so that a version never names two trees.
+  uint64_t first_version = 1;
 };
 /// Parses a manifest, checking every field's type and every path; DATA_LOSS naming the
 /// fault otherwise. `id` is the directory it was found in.
@@ -171,9 +178,22 @@ class SceneEntry {
   std::vector<std::string> warnings;
   std::vector<StoredFile> files;
   std::string main_file;
-  /// manifest.json's stamp when it was last read: set at load, then read and written by the
-  /// poll only (a change is another replica's new default precision).
-  FileStamp manifest_stamp;
+  /// The manifest's generation this entry was loaded from, and the version its first
+  /// snapshot serves as (both set before it is shared).
+  std::string generation;
+  uint64_t first_version = 1;
+  /// manifest.json's stamp when it was last read (a change is another replica's new default
+  /// precision, or a delete and a new upload of the same content: another generation).
+  FileStamp ManifestStamp() const {
+    std::lock_guard<std::mutex> lock(mu_);
+    return manifest_stamp_;
+  }
+  void SetManifestStamp(FileStamp s) {
+    std::lock_guard<std::mutex> lock(mu_);
+    manifest_stamp_ = s;
+  }
+  /// Whether the scene's directory still holds this entry's generation.
+  bool SameGeneration() const;
 
  private:
   /// Writes this replica's part and its count of rays sent (rays/<replica>.rays, .seen).
@@ -199,6 +219,9 @@ class SceneEntry {
   bool dirty_ = false;
   std::vector<RebuildRecord> rebuilds_;
   bool deleted_ = false;
+  FileStamp manifest_stamp_;
+  int durable_writes_ = 0;                   // AddRaysDurably writes in progress
+  std::vector<Ray> traffic_during_write_;    // rays sampled by AddRays meanwhile
   std::mutex persist_mu_;  // one writer of rayset.rays at a time, in order
 };
 
@@ -330,6 +353,11 @@ class SceneStore {
   /// `phases`, if given, receives where the time went ("hash 88, parse 216, ...", ms).
   absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const std::string& dir, const Manifest& manifest, double* ms,
                                                         const LoadLimits& limits, std::string* phases = nullptr);
+  /// Drops `e` from memory if it is still the entry held for its id (a stale generation).
+  void DropStale(const std::shared_ptr<SceneEntry>& e);
+  /// Makes the stored copy of `id` whole again from an upload of the same content: a
+  /// damaged or missing manifest is rewritten, damaged files are replaced.
+  absl::Status RepairStored(const std::string& id, PendingUpload& up, const std::string& generation, uint64_t first_version);
   /// Loads a stored scene into memory (its LockLoad held), evicting for it if need be.
   absl::StatusOr<std::shared_ptr<SceneEntry>> LoadLazily(const std::string& id, bool may_evict, const LoadCancel& cancelled = nullptr);
   /// Drops the least recently used scene in memory that no call holds, other than `keep`,
@@ -376,6 +404,10 @@ uint64_t SnapshotBytes(const SceneSnapshot& s);
 
 /// Bytes the first snapshot of `scene` will hold, estimated before its trees are built.
 uint64_t EstimateFirstSnapshotBytes(const Scene& scene);
+
+/// Where a deleted scene's highest version is kept (data/tombstones/<id>), so that the
+/// same content stored again continues above it.
+inline constexpr const char* kTombstones = "tombstones";
 
 /// Most files in one upload.
 inline constexpr size_t kMaxUploadFiles = 4096;

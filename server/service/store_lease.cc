@@ -7,6 +7,7 @@
 #include <cstring>
 
 #include "absl/strings/str_cat.h"
+#include "core/scene/file_source.h"
 
 namespace srdh::service {
 namespace {
@@ -25,8 +26,8 @@ StoreLease::~StoreLease() {
 }
 
 absl::StatusOr<std::optional<StoreLease>> StoreLease::TryAcquire(const std::string& path, const std::string& holder) {
-  int fd = ::open(path.c_str(), O_RDWR | O_CREAT | O_CLOEXEC, 0600);
-  if (fd < 0) return absl::UnavailableError(absl::StrCat("lease: cannot open: ", std::strerror(errno)));
+  int fd = OpenRegularFile(path, O_RDWR | O_CREAT);
+  if (fd < 0) return absl::UnavailableError(absl::StrCat("lease ", path, ": cannot open", errno == EINVAL ? " (not a regular file)" : "", ": ", std::strerror(errno)));
   if (!TryLock(fd)) {
     int e = errno;
     ::close(fd);
@@ -43,7 +44,7 @@ absl::StatusOr<std::optional<StoreLease>> StoreLease::TryAcquire(const std::stri
 }
 
 bool StoreLease::Held(const std::string& path) {
-  int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  int fd = OpenRegularFile(path);
   if (fd < 0) return false;
   struct flock fl;
   std::memset(&fl, 0, sizeof fl);
@@ -55,7 +56,7 @@ bool StoreLease::Held(const std::string& path) {
 }
 
 std::string StoreLease::Holder(const std::string& path) {
-  int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  int fd = OpenRegularFile(path);
   if (fd < 0) return "";
   char buf[512];
   ssize_t n = ::pread(fd, buf, sizeof buf, 0);

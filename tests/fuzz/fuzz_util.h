@@ -33,6 +33,7 @@ inline LoadLimits FuzzLimits() {
   l.max_load_bytes = 256ull << 20;
   l.max_texture_texels = 1 << 20;
   l.max_triangles = 1 << 20;
+  l.max_node_visits = 1 << 16;
   return l;
 }
 

@@ -51,6 +51,49 @@ for scene in sorted(os.listdir(bundled)):
         parts.append(open(leaf, "rb").read())
     put("fuzz_gltf", scene, SEP.join(parts))
 
+# glTF node graphs: DAGs (a node listing its child twice, many levels deep), deep chains,
+# cycles, shared meshes, many roots, transforms, and a POINTS primitive at the leaf (a
+# warning at every visit), so that the instancing class is searched, not one file.
+def node_graph_gltf(nodes, roots, points=False):
+    import json
+    bin_ = quad_pos + quad_idx32
+    prims = [{"attributes": {"POSITION": 0}, "indices": 1}]
+    if points:
+        prims.append({"attributes": {"POSITION": 0}, "mode": 0})
+    doc = {"asset": {"version": "2.0"},
+           "buffers": [{"uri": "scene.bin", "byteLength": len(bin_)}],
+           "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": 48},
+                           {"buffer": 0, "byteOffset": 48, "byteLength": 24}],
+           "accessors": [{"bufferView": 0, "componentType": 5126, "count": 4, "type": "VEC3"},
+                         {"bufferView": 1, "componentType": 5125, "count": 6, "type": "SCALAR"}],
+           "meshes": [{"primitives": prims}],
+           "nodes": nodes, "scenes": [{"nodes": roots}], "scene": 0}
+    return SEP.join([json.dumps(doc).encode(), bin_])
+
+
+def dag(levels, fanout, leaf_extra=None):
+    nodes = [{"children": [i + 1] * fanout} for i in range(levels - 1)]
+    nodes.append(dict({"mesh": 0}, **(leaf_extra or {})))
+    return nodes
+
+
+put("fuzz_gltf", "graph-dag-60x2-points", node_graph_gltf(dag(60, 2), [0], points=True))
+put("fuzz_gltf", "graph-dag-30x3", node_graph_gltf(dag(30, 3), [0]))
+put("fuzz_gltf", "graph-dag-10x2-fits", node_graph_gltf(dag(10, 2), [0], points=True))
+put("fuzz_gltf", "graph-dag-mesh-everywhere", node_graph_gltf([dict(n, mesh=0) for n in dag(20, 2)], [0]))
+put("fuzz_gltf", "graph-chain-1000", node_graph_gltf(dag(1000, 1), [0]))
+put("fuzz_gltf", "graph-chain-1030", node_graph_gltf(dag(1030, 1), [0]))
+put("fuzz_gltf", "graph-cycle", node_graph_gltf([{"children": [1]}, {"children": [2], "mesh": 0}, {"children": [0]}], [0]))
+put("fuzz_gltf", "graph-self", node_graph_gltf([{"children": [0], "mesh": 0}], [0]))
+put("fuzz_gltf", "graph-diamond", node_graph_gltf([{"children": [1, 2]}, {"children": [3]}, {"children": [3]}, {"mesh": 0}], [0]))
+put("fuzz_gltf", "graph-roots-repeated", node_graph_gltf([{"mesh": 0}], [0] * 5000))
+put("fuzz_gltf", "graph-no-scene-shared", node_graph_gltf([{"children": [2, 2]}, {"children": [2]}, {"mesh": 0}], [0, 1]))
+put("fuzz_gltf", "graph-bad-child", node_graph_gltf([{"children": [7, -1], "mesh": 0}], [0]))
+put("fuzz_gltf", "graph-transforms", node_graph_gltf(
+    [{"children": [1, 1], "translation": [1, 0, 0], "scale": [2, 2, 2]},
+     {"children": [2, 2], "rotation": [0, 0.7071068, 0, 0.7071068]},
+     {"mesh": 0, "matrix": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 5, 1]}], [0]))
+
 # GLB: the room's JSON and buffer in one binary file.
 room = os.path.join(bundled, "room")
 if os.path.isdir(room):

@@ -8,6 +8,7 @@
 #include <zlib.h>
 
 #include <atomic>
+#include <cmath>
 #include <cstring>
 #include <filesystem>
 #include <fstream>
@@ -18,6 +19,7 @@
 #include <nlohmann/json.hpp>
 
 #include "client/client.h"
+#include "closed_meshes.h"
 #include "service/server_process.h"
 #include "test_env.h"
 
@@ -664,6 +666,136 @@ TEST_F(HostileTest, ASlowLoadStopsAtItsDeadlineAndNeverBlocksOtherScenes) {
   EXPECT_EQ(server.Stop(SIGTERM), 0);
   EXPECT_LT(std::chrono::steady_clock::now() - t1, std::chrono::seconds(8)) << server.Log();
   again.join();
+}
+
+
+TEST_F(HostileTest, AnUploadOfTheSameContentRepairsADamagedStoredScene) {
+  auto server = std::make_unique<ServerProcess>(data);
+  auto c = std::make_unique<client::Client>(server->Address());
+  std::vector<std::pair<std::string, std::string>> files = {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}};
+  v1::SceneInfo info;
+  ASSERT_TRUE(RawUpload(*c, "q.gltf", files, {}, &info).ok());
+  const std::string dir = data + "/scenes/" + info.scene_id();
+  // A truncated manifest while the scene is in memory: the same upload repairs it.
+  fs::resize_file(dir + "/manifest.json", 10);
+  v1::SceneInfo again;
+  ASSERT_TRUE(RawUpload(*c, "q.gltf", files, {}, &again).ok());
+  EXPECT_TRUE(again.already_stored());
+  std::ifstream in(dir + "/manifest.json");
+  nlohmann::json m = nlohmann::json::parse(in, nullptr, false);
+  ASSERT_FALSE(m.is_discarded()) << "the manifest was not repaired";
+  EXPECT_EQ(m["id"], info.scene_id());
+  server->Restart();
+  c = std::make_unique<client::Client>(server->Address());
+  auto after = c->GetScene(info.scene_id());
+  ASSERT_TRUE(after.ok()) << "gone after a restart: " << after.status() << "\n" << server->Log();
+  // A damaged file, met at a restart: the scene answers DATA_LOSS, then the same upload
+  // replaces the file, and the scene survives the next restart.
+  server->Stop(SIGTERM);
+  fs::resize_file(dir + "/files/q.bin", 10);
+  server->Start();
+  c = std::make_unique<client::Client>(server->Address());
+  ExpectRefused(c->GetScene(info.scene_id()).status(), absl::StatusCode::kDataLoss, "cannot be loaded");
+  ASSERT_TRUE(RawUpload(*c, "q.gltf", files, {}, &again).ok());
+  EXPECT_EQ(fs::file_size(dir + "/files/q.bin"), QuadBin().size());
+  server->Restart();
+  c = std::make_unique<client::Client>(server->Address());
+  auto repaired = c->GetScene(info.scene_id());
+  ASSERT_TRUE(repaired.ok()) << repaired.status() << "\n" << server->Log();
+  EXPECT_EQ(repaired->triangles(), 2u);
+  EXPECT_THAT(server->Log(), HasSubstr("repaired"));
+}
+
+TEST_F(HostileTest, FifosInTheStoreNeverBlockStartOrLoads) {
+  std::string a_id, b_id;
+  {
+    ServerProcess server(data, {"--auto-rebuild", "false"});
+    client::Client c(server.Address());
+    v1::SceneInfo a, b;
+    ASSERT_TRUE(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}}, {}, &a).ok());
+    ASSERT_TRUE(RawUpload(c, "r.gltf", {{"r.gltf", QuadGltf("r.bin").dump()}, {"r.bin", QuadBin()}}, {}, &b).ok());
+    std::string rays;
+    for (int i = 0; i < 32; ++i) rays += Ray(0.03f * i, 0.5f);
+    ASSERT_TRUE(c.SubmitRays(a.scene_id(), rays).ok());
+    auto job = c.Rebuild(a.scene_id());
+    ASSERT_TRUE(job.ok()) << job.status();
+    ASSERT_TRUE(c.WatchRebuild(*job, nullptr).ok());
+    a_id = a.scene_id(), b_id = b.scene_id();
+  }
+  // Every kind of stored file of scene a replaced by a FIFO but its own files; b's buffer too.
+  std::string a = data + "/scenes/" + a_id, b = data + "/scenes/" + b_id;
+  ASSERT_TRUE(fs::exists(a + "/srdh.tree"));
+  for (const std::string& f : {a + "/srdh.tree", a + "/sah.tree", a + "/rays/local.rays", a + "/rays/local.seen", a + "/rebuild.lease", b + "/files/r.bin"}) {
+    fs::remove(f);
+    ASSERT_EQ(mkfifo(f.c_str(), 0600), 0) << f;
+  }
+  auto t0 = std::chrono::steady_clock::now();
+  ServerProcess server(data, {"--auto-rebuild", "false"});
+  client::Client c(server.Address());
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(15)) << server.Log();
+  auto sa = c.GetScene(a_id);
+  ASSERT_TRUE(sa.ok()) << sa.status() << "\n" << server.Log();  // its trees are rebuilt, its ray set dropped
+  EXPECT_TRUE(c.Occluded(a_id, Ray(0.5f, 0.5f)).ok());
+  ExpectRefused(c.GetScene(b_id).status(), absl::StatusCode::kDataLoss, "not a regular file");
+  auto job = c.Rebuild(a_id);  // the lease file is a FIFO: refused or answered, never hung
+  if (job.ok()) EXPECT_TRUE(c.WatchRebuild(*job, nullptr).ok());
+  EXPECT_EQ(server.Stop(SIGTERM), 0);
+}
+
+TEST_F(HostileTest, TrafficSampledDuringSubmitRaysAndEvictionIsKept) {
+  // Three closed cubes and a budget that holds two of them (as the eviction test sizes it).
+  std::vector<std::string> cubes;
+  for (int i = 0; i < 3; ++i) {
+    cubes.push_back(dir / ("cube" + std::to_string(i) + ".obj"));
+    srdh::testing::WriteText(cubes.back(), srdh::testing::ObjText(srdh::testing::Place(srdh::testing::TiledCube(64), 1.0 + i, 0.0)));
+  }
+  uint64_t one = 0;
+  {
+    ServerProcess probe(dir / "probe", {"--poll-seconds", "0"});
+    auto m = client::Client(probe.Address()).Upload(cubes[0]);
+    ASSERT_TRUE(m.ok()) << m.status();
+    one = m->memory_bytes();
+  }
+  const double bytes = std::max(2.6 * double(one), 8.8 * double(fs::file_size(cubes[0])));
+  ASSERT_LT(bytes, 3.0 * double(one)) << "the cubes no longer fit the test's arithmetic";
+  ServerProcess server(data, {"--auto-rebuild", "false", "--poll-seconds", "0", "--memory-budget-mib",
+                              std::to_string(static_cast<uint64_t>(std::ceil(bytes / (1 << 20))))});
+  client::Client c(server.Address());
+  auto info = c.Upload(cubes[0]);
+  ASSERT_TRUE(info.ok()) << info.status();
+  std::string ten;
+  for (int i = 0; i < 10; ++i) {
+    float r[8] = {0.1f * i, 0.3f, -3, 0, 1.0f, 0.1f, 1, INFINITY};
+    ten.append(reinterpret_cast<const char*>(r), 32);
+  }
+  constexpr int kBatches = 150;
+  std::thread submitter([&] {
+    for (int i = 0; i < kBatches; ++i) EXPECT_TRUE(c.SubmitRays(info->scene_id(), ten).ok());
+  });
+  std::thread sampler([&] {
+    for (int i = 0; i < kBatches; ++i) {
+      grpc::ClientContext ctx;
+      v1::OccludedRequest req;
+      req.set_scene_id(info->scene_id());
+      req.set_rays(ten);
+      req.set_sample_fraction(1);
+      v1::OccludedResponse resp;
+      grpc::Status st = c.stub().Occluded(&ctx, req, &resp);
+      EXPECT_TRUE(st.ok()) << st.error_message();
+    }
+  });
+  submitter.join();
+  sampler.join();
+  auto s = c.GetScene(info->scene_id());
+  ASSERT_TRUE(s.ok());
+  EXPECT_EQ(s->ray_set_size(), 2u * kBatches * 10) << "rays sampled from queries while SubmitRays wrote the set were lost";
+  // Evicted by two more uploads (the least recently used), then reloaded: every ray is kept.
+  ASSERT_TRUE(c.Upload(cubes[1]).ok());
+  ASSERT_TRUE(c.Upload(cubes[2]).ok());
+  EXPECT_THAT(server.Log(), HasSubstr(info->scene_id() + " evicted"));
+  auto back = c.GetScene(info->scene_id());
+  ASSERT_TRUE(back.ok()) << back.status();
+  EXPECT_EQ(back->ray_set_size(), 2u * kBatches * 10) << "the eviction dropped rays";
 }
 
 }  // namespace

@@ -14,7 +14,9 @@
 #include <csignal>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <thread>
+#include <cstring>
 
 #include "client/client.h"
 #include "closed_meshes.h"
@@ -291,6 +293,95 @@ TEST(SharedStoreTest, ScenesPastTheMemoryBudgetAreEvictedAndReloadOnDemand) {
   for (const auto& x : *l2) EXPECT_FALSE(x.resident());
   EXPECT_TRUE(cl.GetScene(ids[2]).ok());
   EXPECT_THAT(lazy.Log(), ::testing::HasSubstr("0 of 3 stored scenes loaded"));
+}
+
+
+TEST(SharedStoreTest, ADeleteAndAReuploadWithinOnePollAreSeenByEveryReplicaAsBoth) {
+  // Polls far apart: everything below happens between two polls of r1.
+  TempDir dir;
+  std::string data = dir / "data";
+  auto flags = [](const char* name) {
+    return std::vector<std::string>{"--auto-rebuild", "false", "--poll-seconds", "60", "--replica-name", name, "--threads", "1"};
+  };
+  ServerProcess r0(data, flags("r0"), dir / "r0"), r1(data, flags("r1"), dir / "r1");
+  client::Client c0(r0.Address()), c1(r1.Address());
+  const testing::RefFixture& room = testing::LoadRefFixture("room");
+  auto info = c0.Upload(room.dir);
+  ASSERT_TRUE(info.ok()) << info.status();
+  const std::string id = info->scene_id();
+  // r1 loads it on its first query, takes 1024 rays, and builds v2.
+  ASSERT_TRUE(c1.SubmitRays(id, room.RayBytes().substr(0, 1024 * 32)).ok());
+  auto job = c1.Rebuild(id);
+  ASSERT_TRUE(job.ok()) << job.status();
+  auto done = c1.WatchRebuild(*job, nullptr);
+  ASSERT_TRUE(done.ok() && done->phase() == v1::PHASE_DONE) << (done.ok() ? done->error() : done.status().ToString());
+  ASSERT_EQ(Version(c1, id), 2u);
+  // r0 deletes it and stores the same content again before r1 polls.
+  ASSERT_TRUE(c0.DeleteScene(id).ok());
+  auto again = c0.Upload(room.dir);
+  ASSERT_TRUE(again.ok()) << again.status();
+  EXPECT_EQ(again->scene_id(), id);
+  EXPECT_FALSE(again->already_stored());
+  EXPECT_GT(again->version(), 2u) << "the new upload's first version must not name a tree the deleted one served";
+  // r1 sees both: it serves the new upload (no tree, no rays), not the deleted scene's v2.
+  auto s1 = c1.GetScene(id);
+  ASSERT_TRUE(s1.ok()) << s1.status();
+  EXPECT_EQ(s1->version(), again->version());
+  EXPECT_FALSE(s1->has_srdh()) << "r1 still serves the deleted scene's SRDH tree";
+  EXPECT_EQ(s1->ray_set_size(), 0u) << "r1 still holds the deleted scene's rays";
+  // Rays sent through r1 go into the new scene alone.
+  ASSERT_TRUE(c1.SubmitRays(id, room.RayBytes().substr(0, 16 * 32)).ok());
+  EXPECT_EQ(fs::file_size(data + "/scenes/" + id + "/rays/r1.rays"), 16u * 32) << "the deleted scene's rays were written into the new one";
+  // Versions only go up, and one version names one tree on every replica.
+  auto job2 = c0.Rebuild(id);
+  ASSERT_TRUE(job2.ok()) << job2.status();
+  auto done2 = c0.WatchRebuild(*job2, nullptr);
+  ASSERT_TRUE(done2.ok() && done2->phase() == v1::PHASE_DONE);
+  EXPECT_GT(done2->version(), again->version());
+  EXPECT_EQ(done2->ray_set_size(), 16u);
+  // A restart keeps it so.
+  r1.Restart();
+  client::Client c1b(r1.Address());
+  EXPECT_GE(WaitFor(10, [&] { return Version(c1b, id) == done2->version(); }), 0) << r1.Log();
+  auto s1b = c1b.GetScene(id);
+  ASSERT_TRUE(s1b.ok());
+  EXPECT_EQ(s1b->ray_set_size(), 16u);
+}
+
+TEST(SharedStoreTest, RaysRacingADeleteOnAnotherReplicaAreAnsweredNotFound) {
+  Replicas rs(2);
+  std::string pos(12 * 4, '\0'), idx(12, '\0');
+  float p[12] = {0, 0, 0, 1, 0, 0, 1, 1, 0, 0, 1, 0};
+  uint32_t t[3] = {0, 1, 2};
+  std::memcpy(pos.data(), p, sizeof p);
+  std::memcpy(idx.data(), t, sizeof t);
+  std::string rays;
+  for (int i = 0; i < 64; ++i) {
+    float r[8] = {0.2f, 0.2f, 1, 0, 0, 0, -1, INFINITY};
+    rays.append(reinterpret_cast<const char*>(r), 32);
+  }
+  std::map<int, int> codes;
+  for (int cycle = 0; cycle < 60; ++cycle) {
+    auto info = rs.c[0]->UploadRaw(pos, idx, "race");
+    ASSERT_TRUE(info.ok()) << info.status();
+    ASSERT_TRUE(rs.c[1]->SubmitRays(info->scene_id(), rays).ok());
+    std::atomic<bool> stop{false};
+    std::thread sender([&] {
+      while (!stop) {
+        auto r = rs.c[1]->SubmitRays(info->scene_id(), rays);
+        ++codes[static_cast<int>(r.status().code())];
+        if (r.status().code() == absl::StatusCode::kNotFound) break;
+        EXPECT_TRUE(r.ok()) << r.status();
+      }
+    });
+    std::this_thread::sleep_for(std::chrono::milliseconds(5 + cycle % 7));
+    ASSERT_TRUE(rs.c[0]->DeleteScene(info->scene_id()).ok());
+    stop = true;
+    sender.join();
+  }
+  for (auto [code, n] : codes)
+    EXPECT_TRUE(code == 0 || code == static_cast<int>(absl::StatusCode::kNotFound)) << n << " calls answered code " << code;
+  std::printf("SubmitRays racing deletes: %d OK, %d NOT_FOUND\n", codes[0], codes[static_cast<int>(absl::StatusCode::kNotFound)]);
 }
 
 }  // namespace

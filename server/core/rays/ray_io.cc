@@ -1,6 +1,7 @@
 #include "core/rays/ray_io.h"
 
 #include <fcntl.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -11,6 +12,7 @@
 #include <fstream>
 
 #include "absl/strings/str_cat.h"
+#include "core/scene/file_source.h"
 
 namespace srdh {
 
@@ -57,14 +59,27 @@ absl::StatusOr<std::vector<Ray>> ParseRays(std::span<const uint8_t> bytes, const
 }
 
 absl::StatusOr<std::vector<uint8_t>> ReadFileBytes(const std::string& path) {
-  std::ifstream in(path, std::ios::binary | std::ios::ate);
-  if (!in) return absl::NotFoundError(absl::StrCat(path, ": cannot open: ", std::strerror(errno)));
-  std::streamoff size = in.tellg();
-  if (size < 0) return absl::InvalidArgumentError(absl::StrCat(path, ": cannot read its size"));
-  std::vector<uint8_t> bytes(static_cast<size_t>(size));
-  in.seekg(0);
-  if (size > 0 && !in.read(reinterpret_cast<char*>(bytes.data()), size))
-    return absl::DataLossError(absl::StrCat(path, ": short read"));
+  // Never blocking, regular files only: a FIFO or a device in the store cannot pin a thread.
+  int fd = OpenRegularFile(path);
+  if (fd < 0) {
+    if (errno == EINVAL) return absl::DataLossError(absl::StrCat(path, ": not a regular file"));
+    return absl::NotFoundError(absl::StrCat(path, ": cannot open: ", std::strerror(errno)));
+  }
+  struct stat st {};
+  if (::fstat(fd, &st) != 0) {
+    ::close(fd);
+    return absl::InvalidArgumentError(absl::StrCat(path, ": cannot read its size"));
+  }
+  std::vector<uint8_t> bytes(static_cast<size_t>(st.st_size));
+  size_t done = 0;
+  while (done < bytes.size()) {
+    ssize_t n = ::read(fd, bytes.data() + done, bytes.size() - done);
+    if (n < 0 && errno == EINTR) continue;
+    if (n <= 0) break;
+    done += static_cast<size_t>(n);
+  }
+  ::close(fd);
+  if (done != bytes.size()) return absl::DataLossError(absl::StrCat(path, ": short read"));
   return bytes;
 }
 

@@ -118,6 +118,11 @@ absl::StatusOr<std::string> ReadRegularFile(const std::string& path, uint64_t ma
 int JsonDepth(const char* text, size_t size, int limit);
 
 /// Checked arithmetic for sizes computed from input: false on overflow.
+/// Opens `path` (O_RDONLY unless `flags` say otherwise) only if it is a regular file, never
+/// blocking on the way: a FIFO or a device put in its place cannot pin the thread. -1 with
+/// errno set otherwise (EINVAL: not a regular file).
+int OpenRegularFile(const std::string& path, int flags = 0);
+
 inline bool CheckedMul(uint64_t a, uint64_t b, uint64_t* out) { return !__builtin_mul_overflow(a, b, out); }
 inline bool CheckedAdd(uint64_t a, uint64_t b, uint64_t* out) { return !__builtin_add_overflow(a, b, out); }
 
