@@ -91,7 +91,11 @@ int main(int argc, char** argv) {
                  "width x height of one alpha mask, checked from the image header before decoding")->capture_default_str();
   app.add_option("--ray-set-cap", limits.ray_set_cap, "representative rays kept per scene (reservoir)")->capture_default_str();
   app.add_option("--sample-traffic", service_options.sample_traffic,
-                 "fraction of query rays sampled into the ray set when a request does not say")->capture_default_str();
+                 "fraction of query rays sampled into the ray set when a request does not say; also the most that a token "
+                 "below the write role may sample (sampling writes the ray set, as SubmitRays does): its larger "
+                 "sample_fraction is lowered to this, the query is answered all the same, and the answer's trailing "
+                 "metadata 'srdh-sample-fraction-clamped' says so")
+      ->check(CLI::Range(0.0, 1.0))->capture_default_str();
   app.add_option("--auto-rebuild", service_options.auto_rebuild,
                  "rebuild on its own once the ray set grew by max(--auto-rebuild-min-rays, 25%)")->capture_default_str();
   app.add_option("--auto-rebuild-min-rays", service_options.auto_rebuild_min_rays, "see --auto-rebuild")->capture_default_str();
@@ -140,6 +144,20 @@ int main(int argc, char** argv) {
                  "gRPC handler threads (the synchronous server holds one per call in flight); calls beyond them are "
                  "answered RESOURCE_EXHAUSTED at once instead of queueing without bound")
       ->capture_default_str()->check(CLI::Range(4, 4096));
+  double stream_idle_seconds = 60;
+  app.add_option("--stream-idle-seconds", stream_idle_seconds,
+                 "a stream (OccludedStream, IntersectStream, SubmitRays, UploadScene, WatchRebuild) that waits this long on "
+                 "its client, for its next message or for it to take an answer, is ended DEADLINE_EXCEEDED, and its handler "
+                 "thread goes back to the pool; time spent answering does not count, nor a WatchRebuild waiting for its job; "
+                 "0: never")
+      ->check(CLI::Range(0.0, 86400.0))->capture_default_str();
+  int max_streams_per_client = 0;
+  app.add_option("--max-streams-per-client", max_streams_per_client,
+                 "streams one client may hold open at once, so that one client cannot hold every --max-threads handler "
+                 "thread: a client is a token with --auth-tokens, else a host (the peer address without its port: behind a "
+                 "proxy that hides client addresses, every client is one); the next stream is refused RESOURCE_EXHAUSTED "
+                 "naming this flag; unary calls are not counted; 0: a quarter of --max-threads (16 of the default 64)")
+      ->check(CLI::Range(0, 4096))->capture_default_str();
   app.add_option("--reflection", reflection, "serve gRPC server reflection (grpcurl list/describe)")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
   service_options.precision = precision == "robust" ? srdh::Precision::kRobust : srdh::Precision::kFast;
@@ -201,6 +219,9 @@ int main(int argc, char** argv) {
   limits.max_scene_bytes = max_scene_mib << 20;
   limits.memory_budget_bytes = memory_mib << 20;
   service_options.threads = threads;
+  service_options.max_threads = max_threads;
+  service_options.stream_idle_seconds = stream_idle_seconds;
+  service_options.max_streams_per_client = max_streams_per_client > 0 ? max_streams_per_client : std::max(1, max_threads / 4);
   rebuild_options.build_threads = threads;
 
   // SIGTERM/SIGINT are taken by a waiting thread, never by a handler mid-call.
@@ -288,6 +309,10 @@ int main(int argc, char** argv) {
   };
   if (!http_port_file.empty() && http) write_port(http_port_file, http->port());
   if (!port_file.empty()) write_port(port_file, port);  // last: a script waiting on it finds both
+  // SERVING until the drain: a server whose handler threads are all held still is this
+  // replica's to answer (a NOT_SERVING there would let one client take every replica out of
+  // its load balancer); /metrics shows it (srdh_calls_in_flight against srdh_handler_threads,
+  // srdh_streams_refused_total), and --max-streams-per-client and --stream-idle-seconds bound it.
   server->GetHealthCheckService()->SetServingStatus(true);
 
   int sig = 0;

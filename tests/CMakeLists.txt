@@ -87,3 +87,7 @@ set_tests_properties(prometheus_test PROPERTIES
 add_test(NAME deploy_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${CMAKE_CURRENT_SOURCE_DIR}/deploy/deploy_test.py)
 set_tests_properties(deploy_test PROPERTIES TIMEOUT 120)
 
+# Roles and sampling, per-client stream bounds and idle streams, tree file versions.
+srdh_test(tree_file_test core/bvh/tree_file_test.cc)
+srdh_test(roles_streams_test service/roles_streams_test.cc)
+target_link_libraries(roles_streams_test PRIVATE srdh_client)

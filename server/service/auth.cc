@@ -10,15 +10,12 @@
 #include "core/util/sha256.h"
 
 namespace srdh::service {
-namespace {
 
-std::string Digest(const std::string& token) {
+std::string TokenTable::Digest(const std::string& token) {
   Sha256 h;
   h.Update(token.data(), token.size());
   return h.HexDigest();
 }
-
-}  // namespace
 
 const char* RoleName(Role r) {
   switch (r) {
@@ -62,31 +59,54 @@ absl::StatusOr<TokenTable> TokenTable::Load(const std::string& path) {
   return Parse(ss.str(), path);
 }
 
-std::optional<Role> TokenTable::Lookup(const std::string& token) const {
-  auto it = role_of_digest_.find(Digest(token));
+std::optional<Role> TokenTable::Lookup(const std::string& token) const { return LookupDigest(Digest(token)); }
+
+std::optional<Role> TokenTable::LookupDigest(const std::string& digest) const {
+  auto it = role_of_digest_.find(digest);
   if (it == role_of_digest_.end()) return std::nullopt;
   return it->second;
 }
 
 absl::Status Authorizer::Check(const grpc::ServerContext* ctx, Role needed, const char* what) const {
   if (!enabled_) return absl::OkStatus();
+  return Authenticate(ctx, needed, what).status();
+}
+
+absl::StatusOr<Caller> Authorizer::Authenticate(const grpc::ServerContext* ctx, Role needed, const char* what) const {
+  if (!enabled_) return Caller{Role::kAdmin, absl::StrCat("peer ", PeerHost(ctx->peer()))};
   const auto& md = ctx->client_metadata();
   auto it = md.find("authorization");
   if (it == md.end())
     return absl::UnauthenticatedError(absl::StrCat(what, ": no token; send 'authorization: Bearer TOKEN' metadata (srdh --token or $SRDH_TOKEN)"));
-  return CheckAuthorization(std::string(it->second.data(), it->second.size()), needed, what);
+  return AuthenticateAuthorization(std::string(it->second.data(), it->second.size()), needed, what);
 }
 
 absl::Status Authorizer::CheckAuthorization(const std::string& value, Role needed, const char* what) const {
   if (!enabled_) return absl::OkStatus();
+  return AuthenticateAuthorization(value, needed, what).status();
+}
+
+absl::StatusOr<Caller> Authorizer::AuthenticateAuthorization(const std::string& value, Role needed, const char* what) const {
+  if (!enabled_) return Caller{Role::kAdmin, "peer unknown"};
   constexpr absl::string_view kBearer = "Bearer ";
   if (!absl::StartsWithIgnoreCase(value, kBearer))
     return absl::UnauthenticatedError(absl::StrCat(what, ": the authorization is not 'Bearer TOKEN'"));
-  std::optional<Role> role = tokens_.Lookup(value.substr(kBearer.size()));
+  std::string digest = TokenTable::Digest(value.substr(kBearer.size()));
+  std::optional<Role> role = tokens_.LookupDigest(digest);
   if (!role) return absl::UnauthenticatedError(absl::StrCat(what, ": unknown token"));
   if (static_cast<int>(*role) < static_cast<int>(needed))
     return absl::PermissionDeniedError(absl::StrCat(what, " needs the ", RoleName(needed), " role; this token has ", RoleName(*role)));
-  return absl::OkStatus();
+  return Caller{*role, absl::StrCat("token sha256:", digest.substr(0, 12))};
+}
+
+std::string PeerHost(const std::string& peer) {
+  if (absl::StartsWith(peer, "unix:") || peer.empty()) return peer.empty() ? "unknown" : peer;
+  size_t colon = peer.rfind(':');
+  size_t scheme = peer.find(':');
+  if (colon == std::string::npos || colon == scheme) return peer;  // no port
+  std::string host = peer.substr(scheme + 1, colon - scheme - 1);
+  if (host.size() >= 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
+  return host;
 }
 
 bool IsLoopbackListen(const std::string& listen) {

@@ -33,9 +33,23 @@ class TokenTable {
   size_t size() const { return role_of_digest_.size(); }
   /// The role of a presented token, or nullopt.
   std::optional<Role> Lookup(const std::string& token) const;
+  /// The SHA-256 of a token, as 64 hex digits: the table's key, and what names a caller.
+  static std::string Digest(const std::string& token);
+  /// The role of a token given by its Digest, or nullopt.
+  std::optional<Role> LookupDigest(const std::string& digest) const;
 
  private:
   std::map<std::string, Role> role_of_digest_;
+};
+
+/// Who made a call, once it passed the check.
+struct Caller {
+  /// The token's role; admin when the server has no tokens (every call is allowed then).
+  Role role = Role::kAdmin;
+  /// The caller's name for per-client bounds and log lines, never a secret: with tokens
+  /// "token sha256:" and the first 12 hex digits of the token's digest; without, "peer " and
+  /// the client's address without its port (every connection from one host is one client).
+  std::string identity;
 };
 
 /// Checks calls against a token table; with no table every call is allowed.
@@ -49,13 +63,21 @@ class Authorizer {
   /// missing, malformed or unknown; PERMISSION_DENIED when its role is too low. `what`
   /// names the rpc in the message.
   absl::Status Check(const grpc::ServerContext* ctx, Role needed, const char* what) const;
+  /// Check, and on OK who the caller is (its role and identity).
+  absl::StatusOr<Caller> Authenticate(const grpc::ServerContext* ctx, Role needed, const char* what) const;
   /// The same on an authorization value ("Bearer TOKEN"), e.g. an HTTP header.
   absl::Status CheckAuthorization(const std::string& value, Role needed, const char* what) const;
+  /// CheckAuthorization, and on OK the caller (its identity is the token's).
+  absl::StatusOr<Caller> AuthenticateAuthorization(const std::string& value, Role needed, const char* what) const;
 
  private:
   TokenTable tokens_;
   bool enabled_ = false;
 };
+
+/// A peer address as gRPC writes it ("ipv4:10.0.0.7:51234", "ipv6:[::1]:51234", "unix:/run/s")
+/// without its port: the host that connected.
+std::string PeerHost(const std::string& peer);
 
 /// Whether `listen` (host:port, [v6]:port or unix:path) binds only the loopback interface.
 bool IsLoopbackListen(const std::string& listen);

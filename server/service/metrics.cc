@@ -72,6 +72,19 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
   MetricFamily loads = Family("srdh_scene_loads_total", "Scenes loaded into memory (at start, on a first query, at a poll, by an upload)", MetricType::Counter);
   MetricFamily evictions = Family("srdh_scene_evictions_total", "Scenes evicted under --memory-budget-mib (least recently used first)", MetricType::Counter);
   MetricFamily memory = Family("srdh_memory_bytes", "Bytes held by scenes, trees and ray sets", MetricType::Gauge);
+  // Handler threads: the synchronous server holds one per call in flight, and answers calls
+  // beyond --max-threads RESOURCE_EXHAUSTED before any handler (so those are not counted here).
+  MetricFamily in_flight = Family("srdh_calls_in_flight", "srdh.v1 calls being handled now; each holds a handler thread "
+                                  "(near srdh_handler_threads: new calls are being refused)", MetricType::Gauge);
+  MetricFamily threads = Family("srdh_handler_threads", "gRPC handler threads (--max-threads)", MetricType::Gauge);
+  MetricFamily streams_open = Family("srdh_streams_open", "Streams open now (OccludedStream, IntersectStream, SubmitRays, UploadScene, "
+                                     "WatchRebuild)", MetricType::Gauge);
+  MetricFamily streams_refused = Family("srdh_streams_refused_total", "Streams refused RESOURCE_EXHAUSTED: their client held "
+                                        "--max-streams-per-client already", MetricType::Counter);
+  MetricFamily streams_idle = Family("srdh_streams_idle_ended_total", "Streams ended after --stream-idle-seconds blocked on their "
+                                     "client", MetricType::Counter);
+  MetricFamily clamped = Family("srdh_sample_fraction_clamped_total", "Occluded requests below the write role whose sample_fraction "
+                                "was lowered to --sample-traffic", MetricType::Counter);
   for (const auto& s : stats.scenes()) {
     const std::string& id = s.scene_id();
     std::map<std::string, TreeSum> trees;
@@ -127,8 +140,16 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
   Add(loads, {}, static_cast<double>(store_.Loads()));
   Add(evictions, {}, static_cast<double>(store_.Evictions()));
   Add(memory, {}, static_cast<double>(store_.MemoryInUse()));
+  CallCounts calls = service_.Counts();
+  Add(in_flight, {}, static_cast<double>(calls.calls_in_flight));
+  Add(threads, {}, static_cast<double>(service_.options().max_threads));
+  Add(streams_open, {}, static_cast<double>(calls.streams_open));
+  Add(streams_refused, {}, static_cast<double>(calls.streams_refused));
+  Add(streams_idle, {}, static_cast<double>(calls.streams_idle_ended));
+  Add(clamped, {}, static_cast<double>(calls.sample_clamped));
   return {queries, rays,     occluded, steps,    counted,   busy,      latency,   version, answering, timed,
-          ray_set, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  resident, loads, evictions, memory};
+          ray_set, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  resident, loads, evictions, memory,
+          in_flight, threads, streams_open, streams_refused, streams_idle, clamped};
 }
 
 }  // namespace srdh::service

@@ -1,6 +1,7 @@
 #include "service/rebuild.h"
 
 #include <filesystem>
+#include <limits>
 #include <random>
 
 #include "absl/strings/str_cat.h"
@@ -283,6 +284,13 @@ void RebuildManager::RunLeased(Job& job) {
   next->srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
   next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
   ChooseAutoTree(*next, set.rays);
+  // The versions this tree has had: its file's (when the checksum holds, either format) and
+  // its version record's, so that a damaged or lost tree file never takes the versions back.
+  const std::string tree_path = job.entry->dir() + "/" + kTreeFile;
+  std::vector<std::string> unread;
+  const uint64_t recorded = HighestTreeVersion(tree_path, &unread);
+  for (const std::string& why : unread)
+    std::fprintf(stderr, "srdh-server: scene %s: %s (the next version stays above every one known)\n", job.status.scene_id.c_str(), why.c_str());
   {
     // Only the newest job of a scene may publish, and never an older version over a newer.
     std::lock_guard<std::mutex> lock(mu_);
@@ -295,16 +303,28 @@ void RebuildManager::RunLeased(Job& job) {
       return;
     }
     // Above the serving version and every stored one: strictly increasing across replicas
-    // (the stored tree is written only under the lease this job holds).
-    absl::StatusOr<uint64_t> stored = ReadTreeFileVersion(job.entry->dir() + "/" + kTreeFile);
-    next->version = std::max(job.entry->Snapshot()->version, stored.ok() ? *stored : 0) + 1;
+    // (the stored tree and its record are written only under the lease this job holds), and
+    // never past 2^64 - 2: 2^64 - 1 would leave no next, and 0 is what a wrap would give.
+    const uint64_t above = std::max(job.entry->Snapshot()->version, recorded);
+    if (above >= std::numeric_limits<uint64_t>::max() - 1) {
+      job.status.phase = kFailed;
+      job.status.error = absl::StrCat("scene ", job.status.scene_id, ": tree version ", above, " leaves no higher version to publish");
+      ++job.status.seq;
+      changed_.notify_all();
+      return;
+    }
+    next->version = above + 1;
     next->stats = std::make_shared<VersionStats>(next->version);
     job.entry->Publish(next);
     job.entry->MarkBuilt();
     job.status.version = next->version;
     job.status.predicted_step_reduction = sah_steps ? 1.0 - double(srdh_steps) / sah_steps : 0.0;
   }
-  // Durable: a restart loads this tree, and its version, instead of rebuilding.
+  // Durable: a restart loads this tree, and its version, instead of rebuilding. The record
+  // first: it must never be below the stored tree.
+  if (absl::Status s = WriteTreeVersionRecord(tree_path, next->version); !s.ok())
+    std::fprintf(stderr, "srdh-server: scene %s: version record of v%llu not written: %s\n", job.status.scene_id.c_str(),
+                 (unsigned long long)next->version, std::string(s.message()).c_str());
   if (absl::Status s = StoreTree(*job.entry, *next); !s.ok())
     std::fprintf(stderr, "srdh-server: scene %s: SRDH tree v%llu not stored (a restart rebuilds it): %s\n", job.status.scene_id.c_str(),
                  (unsigned long long)next->version, std::string(s.message()).c_str());

@@ -1,8 +1,11 @@
 #include "service/srdh_service.h"
 
+#include <grpc/grpc.h>
+
 #include "core/util/hash.h"
 
 #include <chrono>
+#include <cstdio>
 #include <limits>
 
 #include "absl/strings/str_cat.h"
@@ -24,6 +27,20 @@ absl::Status CheckBatch(size_t rays, const ServerLimits& limits) {
   return absl::OkStatus();
 }
 
+/// What a scene load asks while it runs: whether the call has gone (cancelled, or its
+/// deadline passed).
+LoadCancel CallGone(grpc::ServerContext* ctx) {
+  if (!ctx) return nullptr;
+  return [ctx] { return ctx->IsCancelled() || ctx->deadline() <= std::chrono::system_clock::now(); };
+}
+
+/// A load stopped because its call's deadline passed answers DEADLINE_EXCEEDED.
+absl::Status LoadStatus(grpc::ServerContext* ctx, absl::Status s) {
+  if (s.code() == absl::StatusCode::kCancelled && ctx && ctx->deadline() <= std::chrono::system_clock::now())
+    return absl::DeadlineExceededError(absl::StrCat("the call's deadline passed: ", s.message()));
+  return s;
+}
+
 absl::Status Cancelled(grpc::ServerContext* ctx) {
   if (ctx && ctx->IsCancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
   return absl::OkStatus();
@@ -32,29 +49,156 @@ absl::Status Cancelled(grpc::ServerContext* ctx) {
 /// A bidirectional batch stream: each request answered in order; later requests may leave
 /// the scene id out; the first bad batch ends the call, naming its batch number.
 template <class Request, class Response, class Answer>
-grpc::Status ServeStream(grpc::ServerReaderWriter<Response, Request>* stream, Answer answer) {
+grpc::Status ServeStream(grpc::ServerReaderWriter<Response, Request>* stream, StreamTable::Handle& h, Answer answer) {
   Request req;
   std::string scene;
-  while (stream->Read(&req)) {
+  while (h.Wait(true, [&] { return stream->Read(&req); })) {
     if (req.scene_id().empty()) req.set_scene_id(scene);
     scene = req.scene_id();
     Response out;
     absl::Status s = answer(req, &out);
     if (!s.ok()) return ToGrpc(absl::Status(s.code(), absl::StrCat("batch ", req.batch(), ": ", s.message())));
-    if (!stream->Write(out)) break;
+    if (!h.Wait(false, [&] { return stream->Write(out); })) break;
   }
-  return grpc::Status::OK;
+  return h.Finish(grpc::Status::OK);
+}
+
+/// Counts a handler in flight for its duration.
+class InFlight {
+ public:
+  explicit InFlight(std::atomic<uint64_t>& n) : n_(n) { n_.fetch_add(1, std::memory_order_relaxed); }
+  ~InFlight() { n_.fetch_sub(1, std::memory_order_relaxed); }
+
+ private:
+  std::atomic<uint64_t>& n_;
+};
+
+/// Whether a log line of a kind last written at `last` (steady ns) may be written now: at
+/// most one a minute, so that a client repeating a refused thing cannot flood the log.
+bool LogAllowed(std::atomic<int64_t>& last) {
+  int64_t now = Clock::now().time_since_epoch().count(), prev = last.load(std::memory_order_relaxed);
+  constexpr int64_t kMinute = std::chrono::duration_cast<Clock::duration>(std::chrono::minutes(1)).count();
+  return (prev == 0 || now - prev >= kMinute) && last.compare_exchange_strong(prev, now);
 }
 
 }  // namespace
 
+// --- StreamTable ---------------------------------------------------------------------------
+
+StreamTable::StreamTable(double idle_seconds, int max_per_client) : idle_seconds_(idle_seconds), max_per_client_(max_per_client) {
+  if (idle_seconds_ > 0) watchdog_ = std::thread([this] { Watch(); });
+}
+
+StreamTable::~StreamTable() {
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    stopping_ = true;
+  }
+  cv_.notify_all();
+  if (watchdog_.joinable()) watchdog_.join();
+}
+
+int64_t StreamTable::Now() { return Clock::now().time_since_epoch().count(); }
+
+absl::StatusOr<std::unique_ptr<StreamTable::Handle>> StreamTable::Open(grpc::ServerContext* ctx, const std::string& identity, const char* rpc) {
+  auto e = std::make_shared<Entry>();
+  e->ctx = ctx;
+  e->identity = identity;
+  e->rpc = rpc;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    int& held = per_client_[identity];
+    if (max_per_client_ > 0 && held >= max_per_client_) {
+      if (held == 0) per_client_.erase(identity);
+      refused_.fetch_add(1, std::memory_order_relaxed);
+      return absl::ResourceExhaustedError(absl::StrCat("streams per client limit: ", rpc, ": this client (", identity, ") holds ", held,
+                                                       " streams open, --max-streams-per-client ", max_per_client_,
+                                                       "; finish or close one first"));
+    }
+    ++held;
+    entries_.emplace(e.get(), e);
+  }
+  return std::make_unique<Handle>(*this, std::move(e));
+}
+
+void StreamTable::Close(const std::shared_ptr<Entry>& e) {
+  std::lock_guard<std::mutex> lock(mu_);  // the watchdog ends calls under it: the context lives until here
+  entries_.erase(e.get());
+  auto it = per_client_.find(e->identity);
+  if (it != per_client_.end() && --it->second <= 0) per_client_.erase(it);
+}
+
+uint64_t StreamTable::open() const {
+  std::lock_guard<std::mutex> lock(mu_);
+  return entries_.size();
+}
+
+std::string StreamTable::IdleMessage(const Entry& e) const {
+  return absl::StrCat(e.rpc, ": idle for ", idle_seconds_, " s (", e.reading ? "no message from the client" : "the client took no answer",
+                      "; --stream-idle-seconds ", idle_seconds_, "): the stream was ended to free its handler thread; open a new one when there is work");
+}
+
+void StreamTable::Watch() {
+  const int64_t idle_ns = static_cast<int64_t>(idle_seconds_ * 1e9);
+  const auto period = std::chrono::duration<double>(std::clamp(idle_seconds_ / 4, 0.05, 1.0));
+  std::atomic<int64_t> last_log{0};
+  std::unique_lock<std::mutex> lock(mu_);
+  while (!cv_.wait_for(lock, period, [&] { return stopping_; })) {
+    const int64_t now = Now();
+    uint64_t ended = 0;
+    std::string example;
+    for (auto& [p, e] : entries_) {
+      int64_t since = e->waiting_since_ns.load(std::memory_order_relaxed);
+      if (since == 0 || now - since < idle_ns || e->ended_idle) continue;
+      e->ended_idle = true;
+      std::string message = IdleMessage(*e);
+      // What TryCancel does, with a status that says why (TryCancel's is a bare CANCELLED).
+      if (grpc_call* call = e->ctx ? e->ctx->c_call() : nullptr) grpc_call_cancel_with_status(call, GRPC_STATUS_DEADLINE_EXCEEDED, message.c_str(), nullptr);
+      idle_ended_.fetch_add(1, std::memory_order_relaxed);
+      if (ended++ == 0) example = absl::StrCat(e->rpc, " of ", e->identity);
+    }
+    if (ended > 0 && LogAllowed(last_log))
+      std::fprintf(stderr, "srdh-server: %llu stream(s) idle past --stream-idle-seconds %g ended (e.g. %s); %llu since start\n",
+                   (unsigned long long)ended, idle_seconds_, example.c_str(), (unsigned long long)idle_ended_.load());
+  }
+}
+
+StreamTable::Handle::~Handle() { table_.Close(e_); }
+
+grpc::Status StreamTable::Handle::Finish(grpc::Status s) const {
+  if (e_->ended_idle) return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED, table_.IdleMessage(*e_));
+  return s;
+}
+
+// --- SrdhService ----------------------------------------------------------------------------
+
+absl::StatusOr<std::unique_ptr<StreamTable::Handle>> SrdhService::OpenStream(grpc::ServerContext* ctx, Role needed, const char* what,
+                                                                             Caller* caller) {
+  absl::StatusOr<Caller> c = auth_.Authenticate(ctx, needed, what);
+  if (!c.ok()) return c.status();
+  if (caller) *caller = *c;
+  return streams_.Open(ctx, c->identity, what);
+}
+
+CallCounts SrdhService::Counts() const {
+  CallCounts c;
+  c.calls_in_flight = calls_in_flight_.load(std::memory_order_relaxed);
+  c.streams_open = streams_.open();
+  c.streams_refused = streams_.refused();
+  c.streams_idle_ended = streams_.idle_ended();
+  c.sample_clamped = sample_clamped_.load(std::memory_order_relaxed);
+  return c;
+}
+
 grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerReader<v1::UploadSceneChunk>* reader, v1::SceneInfo* out) {
-  if (absl::Status a = auth_.Check(ctx, Role::kWrite, "UploadScene"); !a.ok()) return ToGrpc(a);
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, Role::kWrite, "UploadScene");
+  if (!h.ok()) return ToGrpc(h.status());
   absl::StatusOr<std::unique_ptr<PendingUpload>> up = store_.StartUpload();
   if (!up.ok()) return ToGrpc(up.status());
   v1::UploadSceneChunk chunk;
   bool first = true;
-  while (reader->Read(&chunk)) {
+  while ((*h)->Wait(true, [&] { return reader->Read(&chunk); })) {
     absl::Status s;
     if (first) {
       if (!chunk.has_header()) return ToGrpc(absl::InvalidArgumentError("the first chunk must be the header"));
@@ -80,18 +224,20 @@ grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerRead
       s = absl::InvalidArgumentError("a header after the first chunk");
     }
     if (!s.ok()) return ToGrpc(s);
-    if (absl::Status c = Cancelled(ctx); !c.ok()) return ToGrpc(c);
+    if (absl::Status c = Cancelled(ctx); !c.ok()) return (*h)->Finish(ToGrpc(c));
   }
+  if (grpc::Status idle = (*h)->Finish(grpc::Status::OK); !idle.ok()) return idle;  // ended idle: nothing is committed
   if (first) return ToGrpc(absl::InvalidArgumentError("empty upload: no header"));
   bool already = false;
-  absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Commit(std::move(*up), &already);
-  if (!e.ok()) return ToGrpc(e.status());
+  absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Commit(std::move(*up), &already, CallGone(ctx));
+  if (!e.ok()) return ToGrpc(LoadStatus(ctx, e.status()));
   FillSceneInfo(**e, out);
   out->set_already_stored(already);
   return grpc::Status::OK;
 }
 
 grpc::Status SrdhService::ListScenes(grpc::ServerContext* ctx, const v1::ListScenesRequest*, v1::ListScenesResponse* out) {
+  InFlight in_flight(calls_in_flight_);
   if (absl::Status a = auth_.Check(ctx, Role::kQuery, "ListScenes"); !a.ok()) return ToGrpc(a);
   // Every stored scene; those not in this replica's memory with their id and name only.
   for (const SceneStore::Listed& l : store_.Catalog()) {
@@ -107,24 +253,27 @@ grpc::Status SrdhService::ListScenes(grpc::ServerContext* ctx, const v1::ListSce
 }
 
 grpc::Status SrdhService::GetScene(grpc::ServerContext* ctx, const v1::GetSceneRequest* req, v1::SceneInfo* out) {
+  InFlight in_flight(calls_in_flight_);
   if (absl::Status a = auth_.Check(ctx, Role::kQuery, "GetScene"); !a.ok()) return ToGrpc(a);
-  auto e = store_.Get(req->scene_id());
-  if (!e.ok()) return ToGrpc(e.status());
+  auto e = store_.Get(req->scene_id(), CallGone(ctx));
+  if (!e.ok()) return ToGrpc(LoadStatus(ctx, e.status()));
   FillSceneInfo(**e, out);
   return grpc::Status::OK;
 }
 
 grpc::Status SrdhService::DeleteScene(grpc::ServerContext* ctx, const v1::DeleteSceneRequest* req, v1::DeleteSceneResponse*) {
+  InFlight in_flight(calls_in_flight_);
   if (absl::Status a = auth_.Check(ctx, Role::kAdmin, "DeleteScene"); !a.ok()) return ToGrpc(a);
   absl::Status s = store_.Delete(req->scene_id());
   if (s.ok()) rebuilds_.CancelScene(req->scene_id());  // its running rebuild stops and lets go of the scene
   return ToGrpc(s);
 }
 
-absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out) {
+absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out,
+                                         const Caller& caller, bool* clamp_noted) {
   auto t0 = Clock::now();
-  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id());
-  if (!entry.ok()) return entry.status();
+  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), CallGone(ctx));
+  if (!entry.ok()) return LoadStatus(ctx, entry.status());
   if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
   absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
   if (!rays.ok()) return rays.status();
@@ -194,6 +343,22 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   out->set_stats(static_cast<v1::StatsMode>(o.stats));
   out->set_wide_nodes(st.wide_nodes);
   double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
+  // Sampling a query's rays in writes the ray set (and may start a rebuild): SubmitRays'
+  // role. Below it, a caller samples at most what the server's --sample-traffic does; the
+  // query is answered all the same, and its trailing metadata says what applied.
+  if (static_cast<int>(caller.role) < static_cast<int>(Role::kWrite) && fraction > options_.sample_traffic) {
+    sample_clamped_.fetch_add(1, std::memory_order_relaxed);
+    if (ctx && !*clamp_noted) {
+      ctx->AddTrailingMetadata(kSampleClampedKey, absl::StrCat("asked ", fraction, ", applied ", options_.sample_traffic,
+                                                                " (--sample-traffic): sampling more needs the write role"));
+      *clamp_noted = true;
+    }
+    if (LogAllowed(last_clamp_log_ns_))
+      std::fprintf(stderr, "srdh-server: %s (role %s) asked sample_fraction %g; lowered to --sample-traffic %g (%llu such requests since start)\n",
+                   caller.identity.c_str(), RoleName(caller.role), fraction, options_.sample_traffic,
+                   (unsigned long long)sample_clamped_.load());
+    fraction = options_.sample_traffic;
+  }
   if (fraction > 0 && !rays->empty()) {
     // Each ray independently with probability `fraction` (a hash of a per-call salt and its
     // index): a fixed stride would keep one light of every pixel when it divides the number
@@ -212,18 +377,27 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
 }
 
 grpc::Status SrdhService::Occluded(grpc::ServerContext* ctx, const v1::OccludedRequest* req, v1::OccludedResponse* out) {
-  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "Occluded"); !a.ok()) return ToGrpc(a);
-  return ToGrpc(AnswerOccluded(ctx, *req, out));
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<Caller> caller = auth_.Authenticate(ctx, Role::kQuery, "Occluded");
+  if (!caller.ok()) return ToGrpc(caller.status());
+  bool clamp_noted = false;
+  return ToGrpc(AnswerOccluded(ctx, *req, out, *caller, &clamp_noted));
 }
 
 grpc::Status SrdhService::OccludedStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::OccludedResponse, v1::OccludedRequest>* stream) {
-  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "OccludedStream"); !a.ok()) return ToGrpc(a);
-  return ServeStream(stream, [&](const v1::OccludedRequest& req, v1::OccludedResponse* out) { return AnswerOccluded(ctx, req, out); });
+  InFlight in_flight(calls_in_flight_);
+  Caller caller;
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, Role::kQuery, "OccludedStream", &caller);
+  if (!h.ok()) return ToGrpc(h.status());
+  bool clamp_noted = false;
+  return ServeStream(stream, **h, [&](const v1::OccludedRequest& req, v1::OccludedResponse* out) {
+    return AnswerOccluded(ctx, req, out, caller, &clamp_noted);
+  });
 }
 
 absl::Status SrdhService::AnswerIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out) {
-  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id());
-  if (!entry.ok()) return entry.status();
+  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), CallGone(ctx));
+  if (!entry.ok()) return LoadStatus(ctx, entry.status());
   if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
   absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
   if (!rays.ok()) return rays.status();
@@ -265,13 +439,16 @@ absl::Status SrdhService::AnswerIntersect(grpc::ServerContext* ctx, const v1::In
 }
 
 grpc::Status SrdhService::Intersect(grpc::ServerContext* ctx, const v1::IntersectRequest* req, v1::IntersectResponse* out) {
+  InFlight in_flight(calls_in_flight_);
   if (absl::Status a = auth_.Check(ctx, Role::kQuery, "Intersect"); !a.ok()) return ToGrpc(a);
   return ToGrpc(AnswerIntersect(ctx, *req, out));
 }
 
 grpc::Status SrdhService::IntersectStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::IntersectResponse, v1::IntersectRequest>* stream) {
-  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "IntersectStream"); !a.ok()) return ToGrpc(a);
-  return ServeStream(stream, [&](const v1::IntersectRequest& req, v1::IntersectResponse* out) { return AnswerIntersect(ctx, req, out); });
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, Role::kQuery, "IntersectStream");
+  if (!h.ok()) return ToGrpc(h.status());
+  return ServeStream(stream, **h, [&](const v1::IntersectRequest& req, v1::IntersectResponse* out) { return AnswerIntersect(ctx, req, out); });
 }
 
 void SrdhService::ObserveSteps(const SceneSnapshot& snap, std::span<const Ray> sample) {
@@ -308,7 +485,9 @@ void SrdhService::MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e) {
 }
 
 grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReader<v1::SubmitRaysRequest>* reader, v1::SubmitRaysResponse* out) {
-  if (absl::Status a = auth_.Check(ctx, Role::kWrite, "SubmitRays"); !a.ok()) return ToGrpc(a);
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, Role::kWrite, "SubmitRays");
+  if (!h.ok()) return ToGrpc(h.status());
   v1::SubmitRaysRequest req;
   std::shared_ptr<SceneEntry> entry;
   std::vector<Ray> staged;
@@ -316,7 +495,7 @@ grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReade
   // All or nothing: every message is checked and staged first; the set changes (in memory
   // and on disk, in that order of durability) only when the whole stream was good.
   const uint64_t max_rays = std::max(store_.limits().max_rays_per_batch, store_.limits().ray_set_cap);
-  while (reader->Read(&req)) {
+  while ((*h)->Wait(true, [&] { return reader->Read(&req); })) {
     if (!entry) {
       absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req.scene_id());
       if (!e.ok()) return ToGrpc(e.status());
@@ -334,8 +513,9 @@ grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReade
                                                               " rays (max of --max-rays-per-batch and --ray-set-cap); nothing was applied")));
     staged.insert(staged.end(), rays->begin(), rays->end());
     ++index;
-    if (absl::Status c = Cancelled(ctx); !c.ok()) return ToGrpc(c);
+    if (absl::Status c = Cancelled(ctx); !c.ok()) return (*h)->Finish(ToGrpc(c));
   }
+  if (grpc::Status idle = (*h)->Finish(grpc::Status::OK); !idle.ok()) return idle;  // ended idle: nothing was applied
   if (!entry) return ToGrpc(absl::InvalidArgumentError("scene_id: no message named a scene"));
   absl::StatusOr<uint64_t> size = entry->AddRaysDurably(staged, store_.limits().ray_set_cap);  // durable before we say so
   if (!size.ok()) return ToGrpc(size.status());
@@ -347,9 +527,10 @@ grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReade
 }
 
 grpc::Status SrdhService::Rebuild(grpc::ServerContext* ctx, const v1::RebuildRequest* req, v1::RebuildResponse* out) {
+  InFlight in_flight(calls_in_flight_);
   if (absl::Status a = auth_.Check(ctx, Role::kWrite, "Rebuild"); !a.ok()) return ToGrpc(a);
-  absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req->scene_id());
-  if (!e.ok()) return ToGrpc(e.status());
+  absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req->scene_id(), CallGone(ctx));
+  if (!e.ok()) return ToGrpc(LoadStatus(ctx, e.status()));
   absl::StatusOr<std::string> job = rebuilds_.Start(*e);
   if (!job.ok()) return ToGrpc(job.status());
   out->set_job_id(*job);
@@ -377,17 +558,20 @@ void SrdhService::FillRebuildStatus(const JobStatus& s, v1::RebuildStatus* m) co
 }
 
 grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::WatchRebuildRequest* req, grpc::ServerWriter<v1::RebuildStatus>* writer) {
-  if (absl::Status a = auth_.Check(ctx, Role::kQuery, "WatchRebuild"); !a.ok()) return ToGrpc(a);
+  InFlight in_flight(calls_in_flight_);
+  // The client sends nothing after its request: only a Write it does not take counts as idle.
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, Role::kQuery, "WatchRebuild");
+  if (!h.ok()) return ToGrpc(h.status());
   uint64_t seen = std::numeric_limits<uint64_t>::max();
   double last_progress = -1;
   for (;;) {
-    if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "watch cancelled");
+    if (ctx->IsCancelled()) return (*h)->Finish(grpc::Status(grpc::StatusCode::CANCELLED, "watch cancelled"));
     absl::StatusOr<JobStatus> s = rebuilds_.Wait(req->job_id(), seen, Clock::now() + std::chrono::milliseconds(250));
     if (!s.ok()) return ToGrpc(s.status());
     if (s->seq != seen || s->progress != last_progress) {
       v1::RebuildStatus m;
       FillRebuildStatus(*s, &m);
-      if (!writer->Write(m)) return grpc::Status::OK;
+      if (!(*h)->Wait(false, [&] { return writer->Write(m); })) return (*h)->Finish(grpc::Status::OK);
       seen = s->seq;
       last_progress = s->progress;
     }
@@ -476,6 +660,7 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
 }
 
 grpc::Status SrdhService::GetStats(grpc::ServerContext* ctx, const v1::GetStatsRequest* req, v1::GetStatsResponse* out) {
+  InFlight in_flight(calls_in_flight_);
   if (absl::Status a = auth_.Check(ctx, Role::kQuery, "GetStats"); !a.ok()) return ToGrpc(a);
   if (!req->scene_id().empty()) {
     if (!store_.Has(req->scene_id())) return ToGrpc(absl::NotFoundError(absl::StrCat("scene '", req->scene_id().substr(0, 100), "' not found")));

@@ -2,7 +2,11 @@
 #pragma once
 
 #include <atomic>
+#include <condition_variable>
+#include <map>
 #include <memory>
+#include <mutex>
+#include <thread>
 
 #include "service/auth.h"
 #include "service/query_engine.h"
@@ -18,7 +22,10 @@ struct ServiceOptions {
   uint64_t parallel_batch_rays = 16384;
   int threads = 0;
   /// Fraction of query rays sampled into the scene's ray set when a request leaves
-  /// sample_fraction unset (0: none).
+  /// sample_fraction unset (0: none). Also the most a caller below the write role may sample:
+  /// sampling a query's rays in writes the ray set, which is SubmitRays' role; such a caller's
+  /// larger sample_fraction is lowered to this, and the answer's trailing metadata
+  /// (kSampleClampedKey) says so.
   double sample_traffic = 0;
   /// Rebuild on its own once the ray set has grown by max(auto_rebuild_min_rays, 25%)
   /// since the last build.
@@ -36,12 +43,103 @@ struct ServiceOptions {
   /// What a query that does not say adds to the statistics (STATS_DEFAULT).
   StatsMode stats = StatsMode::kSampled;
   uint64_t drift_window_rays = 4096;
+  /// A stream blocked on its client this long (waiting for its next message, or for it to
+  /// take an answer) is ended DEADLINE_EXCEEDED, freeing its handler thread. 0: never.
+  double stream_idle_seconds = 0;
+  /// Streams (OccludedStream, IntersectStream, SubmitRays, UploadScene, WatchRebuild) one
+  /// caller (Caller::identity) may hold open at once; the next is RESOURCE_EXHAUSTED. 0: no bound.
+  int max_streams_per_client = 0;
+  /// The server's handler threads (--max-threads), reported beside the calls in flight.
+  int max_threads = 0;
+};
+
+/// The trailing metadata key of an Occluded answer (or OccludedStream) whose sample_fraction
+/// was lowered to --sample-traffic because the caller is below the write role.
+inline constexpr const char* kSampleClampedKey = "srdh-sample-fraction-clamped";
+
+/// What the streams and handlers hold now, for /metrics.
+struct CallCounts {
+  uint64_t calls_in_flight = 0;     ///< srdh.v1 handlers running (each holds a handler thread)
+  uint64_t streams_open = 0;
+  uint64_t streams_refused = 0;     ///< by max_streams_per_client, since start
+  uint64_t streams_idle_ended = 0;  ///< by stream_idle_seconds, since start
+  uint64_t sample_clamped = 0;      ///< requests whose sample_fraction was lowered, since start
+};
+
+/// The streams open now: the per-caller bound, and a watchdog that ends a stream blocked on
+/// its client past the idle time. The synchronous server's Read blocks until a message comes
+/// or the call ends, so the watchdog ends the call (grpc_call_cancel_with_status, which
+/// TryCancel calls with CANCELLED), and the blocked Read returns false.
+class StreamTable {
+ public:
+  StreamTable(double idle_seconds, int max_per_client);
+  ~StreamTable();
+  StreamTable(const StreamTable&) = delete;
+  StreamTable& operator=(const StreamTable&) = delete;
+
+  struct Entry {
+    grpc::ServerContext* ctx = nullptr;
+    std::string identity;
+    const char* rpc = "";
+    std::atomic<int64_t> waiting_since_ns{0};  ///< steady clock; 0: not waiting on the client
+    std::atomic<bool> reading{false};          ///< waiting for a message (else: for the client to take one)
+    std::atomic<bool> ended_idle{false};
+  };
+
+  /// An open stream, registered until it is destroyed (before its handler returns).
+  class Handle {
+   public:
+    Handle(StreamTable& table, std::shared_ptr<Entry> e) : table_(table), e_(std::move(e)) {}
+    ~Handle();
+    Handle(const Handle&) = delete;
+    Handle& operator=(const Handle&) = delete;
+    /// `io` (the stream's Read, or Write) counted as waiting on the client.
+    template <class F>
+    bool Wait(bool reading, F io) {
+      e_->reading.store(reading, std::memory_order_relaxed);
+      e_->waiting_since_ns.store(Now(), std::memory_order_relaxed);
+      bool ok = io();
+      e_->waiting_since_ns.store(0, std::memory_order_relaxed);
+      return ok;
+    }
+    /// `s`, or the idle status when the watchdog ended the stream.
+    grpc::Status Finish(grpc::Status s) const;
+
+   private:
+    StreamTable& table_;
+    std::shared_ptr<Entry> e_;
+  };
+
+  /// Registers a stream of `identity`; RESOURCE_EXHAUSTED naming the bound when it holds
+  /// max_per_client already.
+  absl::StatusOr<std::unique_ptr<Handle>> Open(grpc::ServerContext* ctx, const std::string& identity, const char* rpc);
+  uint64_t open() const;
+  uint64_t refused() const { return refused_.load(); }
+  uint64_t idle_ended() const { return idle_ended_.load(); }
+  double idle_seconds() const { return idle_seconds_; }
+
+ private:
+  static int64_t Now();
+  std::string IdleMessage(const Entry& e) const;
+  void Watch();
+  void Close(const std::shared_ptr<Entry>& e);
+
+  const double idle_seconds_;
+  const int max_per_client_;
+  mutable std::mutex mu_;
+  std::condition_variable cv_;
+  bool stopping_ = false;
+  std::map<Entry*, std::shared_ptr<Entry>> entries_;
+  std::map<std::string, int> per_client_;
+  std::atomic<uint64_t> refused_{0}, idle_ended_{0};
+  std::thread watchdog_;
 };
 
 class SrdhService final : public v1::Srdh::Service {
  public:
   SrdhService(SceneStore& store, RebuildManager& rebuilds, ServiceOptions options, Authorizer auth = {})
-      : store_(store), rebuilds_(rebuilds), options_(options), auth_(std::move(auth)) {}
+      : store_(store), rebuilds_(rebuilds), options_(options), auth_(std::move(auth)),
+        streams_(options.stream_idle_seconds, options.max_streams_per_client) {}
 
   grpc::Status UploadScene(grpc::ServerContext*, grpc::ServerReader<v1::UploadSceneChunk>*, v1::SceneInfo*) override;
   grpc::Status ListScenes(grpc::ServerContext*, const v1::ListScenesRequest*, v1::ListScenesResponse*) override;
@@ -61,9 +159,17 @@ class SrdhService final : public v1::Srdh::Service {
   const Authorizer& auth() const { return auth_; }
   /// A rebuild job's status as WatchRebuild and GetStats send it.
   void FillRebuildStatus(const JobStatus& s, v1::RebuildStatus* out) const;
+  /// Calls and streams now, and the refusals since start.
+  CallCounts Counts() const;
+  const ServiceOptions& options() const { return options_; }
 
  private:
-  absl::Status AnswerOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out);
+  /// `caller` decides how much of the batch may be sampled into the ray set; `clamp_noted`:
+  /// whether this call's trailing metadata already says its sample_fraction was lowered.
+  absl::Status AnswerOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out, const Caller& caller,
+                              bool* clamp_noted);
+  /// The caller's check, then its stream registered (the per-caller bound).
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> OpenStream(grpc::ServerContext* ctx, Role needed, const char* what, Caller* caller = nullptr);
   absl::Status AnswerIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out);
   void MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e);
   /// Traces a query's sampled rays counted on the SRDH and the SAH tree (ObservedSteps).
@@ -73,6 +179,9 @@ class SrdhService final : public v1::Srdh::Service {
   RebuildManager& rebuilds_;
   const ServiceOptions options_;
   const Authorizer auth_;
+  StreamTable streams_;
+  std::atomic<uint64_t> calls_in_flight_{0}, sample_clamped_{0};
+  std::atomic<int64_t> last_clamp_log_ns_{0};
 };
 
 }  // namespace srdh::service
