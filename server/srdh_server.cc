@@ -320,6 +320,7 @@ int main(int argc, char** argv) {
   std::fprintf(stderr, "srdh-server: %s: draining (up to %.0f s)\n", sig == SIGTERM ? "SIGTERM" : "SIGINT", drain_seconds);
   server->GetHealthCheckService()->SetServingStatus(false);
   server->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000)));
+  store.CancelLoads();  // a poll's load of another replica's scene stops too
   if (poller) poller->Stop();
   rebuilds.Stop();
   for (const auto& e : store.List())

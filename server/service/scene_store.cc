@@ -734,8 +734,9 @@ class SceneStore::Reservation {
   Reservation(const Reservation&) = delete;
   Reservation& operator=(const Reservation&) = delete;
   uint64_t bytes() const { return bytes_; }
-  /// Holds `want` bytes (at most the whole budget), waiting while other loads hold what
-  /// is missing; with no other load in progress, takes what is free even if less.
+  /// Holds `want` bytes (at most the whole budget). A load that holds nothing waits while
+  /// other loads hold what is missing; one that holds some, or is alone, takes what is free
+  /// even if less.
   /// CANCELLED when `cancelled` says so first.
   absl::Status Take(uint64_t want, const std::string& id, const LoadCancel& cancelled) {
     want = std::min(want, store_.limits_.memory_budget_bytes);
@@ -745,7 +746,9 @@ class SceneStore::Reservation {
       uint64_t others = store_.reserved_ - bytes_;
       uint64_t budget = store_.limits_.memory_budget_bytes;
       uint64_t free = budget > in_use + others ? budget - in_use - others : 0;
-      if (free >= want || others == 0) {
+      // Only a load that holds nothing waits: two loads that each held some and waited for
+      // the other's would wait for ever.
+      if (free >= want || others == 0 || bytes_ > 0) {
         uint64_t take = std::min(want, free);
         store_.reserved_ = store_.reserved_ - bytes_ + take;
         bytes_ = take;
@@ -755,8 +758,10 @@ class SceneStore::Reservation {
       store_.released_.wait_for(lock, std::chrono::milliseconds(100));
     }
   }
-  /// Holds everything free now (a loader that needed more than estimated).
-  absl::Status Grow(const std::string& id, const LoadCancel& cancelled) { return Take(store_.limits_.memory_budget_bytes, id, cancelled); }
+  /// Holds everything free now (a loader that needed more than estimated); never waits.
+  absl::Status Grow(const std::string& id, const LoadCancel& cancelled) {
+    return Take(store_.limits_.memory_budget_bytes, id, cancelled);
+  }
   void Release() {
     if (bytes_ == 0) return;
     {
@@ -1189,6 +1194,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   lap("ray set");
   // The stored SRDH tree, if any: loaded instead of rebuilt, its version continued.
   std::string tree_path = (fs::path(dir) / kTreeFile).string();
+  bool stored_tree = false;
   if (fs::exists(tree_path)) {
     absl::StatusOr<std::shared_ptr<SceneSnapshot>> next = WithStoredTree(**snap, tree_path, id);
     lap("stored SRDH tree");
@@ -1197,10 +1203,19 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
       lap("auto's timing");
       entry->Publish(*next);
       entry->MarkBuilt();
+      stored_tree = true;
     } else {
       std::fprintf(stderr, "srdh-server: scene %s: stored SRDH tree not used (rebuilt from the ray set instead): %s\n", id.c_str(),
                    std::string(next.status().message()).c_str());
     }
+  }
+  // Without its stored tree (refused, or lost), the scene serves above every version it is
+  // known to have stored: a version never goes back, nor names another tree.
+  if (uint64_t highest = stored_tree ? 0 : HighestTreeVersion(tree_path); highest >= (*snap)->version) {
+    auto above = std::make_shared<SceneSnapshot>(**snap);
+    above->version = highest + 1;
+    above->stats = std::make_shared<VersionStats>(above->version);
+    entry->Publish(above);
   }
   *ms = MsSince(t0);
   return entry;
@@ -1438,7 +1453,7 @@ absl::Status SceneStore::Delete(const std::string& id) {
   // The highest version this scene served, kept past the delete: the same content stored
   // again starts above it, so that a version never names two trees.
   uint64_t highest = e ? e->Snapshot()->version : 0;
-  if (absl::StatusOr<uint64_t> v = ReadTreeFileVersion((fs::path(SceneDir(id)) / kTreeFile).string()); v.ok()) highest = std::max(highest, *v);
+  highest = std::max(highest, HighestTreeVersion((fs::path(SceneDir(id)) / kTreeFile).string()));
   if (absl::StatusOr<Manifest> m = ReadManifest(SceneDir(id), id); m.ok()) highest = std::max(highest, m->first_version);
   highest = std::max(highest, TombstoneVersion(data_dir_, id));
   if (highest > 0 && fs::exists(SceneDir(id))) {

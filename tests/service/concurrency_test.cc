@@ -217,12 +217,13 @@ TEST(ConcurrencyTest, TwoReplicasOverOneStoreRebuildAnswerLoadAndEvictAtOnce) {
         }
       }
     });
-  threads.emplace_back([&] {  // b's other scenes, loaded and evicted under its budget
-    for (size_t i = 0; !stop; ++i) {
-      auto e = b.Get(others[i % others.size()]);
-      if (e.ok()) ++loads;
-    }
-  });
+  for (size_t start : {0, 1})
+    threads.emplace_back([&, start] {  // b's other scenes, two loaders at once, evicted under its budget
+      for (size_t i = start; !stop; ++i) {
+        auto e = b.Get(others[i % others.size()]);
+        if (e.ok()) ++loads;
+      }
+    });
   std::this_thread::sleep_for(std::chrono::seconds(std::getenv("SRDH_STRESS_SECONDS") ? std::atoi(std::getenv("SRDH_STRESS_SECONDS")) : 4));
   stop = true;
   for (auto& t : threads) t.join();
