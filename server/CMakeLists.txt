@@ -53,6 +53,7 @@ add_library(srdh_service STATIC
   service/convert.cc
   service/dashboard_page.cc
   service/http_endpoint.cc
+  service/http_server.cc
   service/metrics.cc
   service/rebuild.cc
   service/scene_store.cc

@@ -87,6 +87,10 @@ set_tests_properties(prometheus_test PROPERTIES
 add_test(NAME deploy_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${CMAKE_CURRENT_SOURCE_DIR}/deploy/deploy_test.py)
 set_tests_properties(deploy_test PROPERTIES TIMEOUT 120)
 
+# The HTTP side against hostile clients: bodies, slow and idle connections, over HTTP and HTTPS.
+srdh_test(http_test service/http_test.cc)
+target_link_libraries(http_test PRIVATE OpenSSL::SSL ZLIB::ZLIB)
+
 # Roles and sampling, per-client stream bounds and idle streams, tree file versions.
 srdh_test(tree_file_test core/bvh/tree_file_test.cc)
 srdh_test(roles_streams_test service/roles_streams_test.cc)
