@@ -4,6 +4,10 @@
 #include <grpcpp/health_check_service_interface.h>
 #include <malloc.h>
 #include <signal.h>
+
+#include <condition_variable>
+#include <mutex>
+#include <thread>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -83,6 +87,10 @@ int main(int argc, char** argv) {
   app.add_option("--max-rays-per-batch", limits.max_rays_per_batch, "rays in one query batch")->capture_default_str();
   app.add_option("--max-scene-mib", max_scene_mib, "bytes of one upload, MiB")->capture_default_str();
   app.add_option("--max-triangles", limits.max_triangles, "triangles of one scene")->capture_default_str();
+  app.add_option("--max-node-instances", limits.max_node_instances,
+                 "node instances one glTF scene may expand to (a node reached by k paths from the roots counts k times), "
+                 "counted before anything is expanded")
+      ->capture_default_str();
   app.add_option("--max-scenes", limits.max_scenes, "scenes stored")->capture_default_str();
   app.add_option("--memory-budget-mib", memory_mib,
                  "scenes, trees and ray sets held in memory, MiB; past it, the least recently used scenes that no call holds "
@@ -319,8 +327,23 @@ int main(int argc, char** argv) {
   sigwait(&signals, &sig);
   std::fprintf(stderr, "srdh-server: %s: draining (up to %.0f s)\n", sig == SIGTERM ? "SIGTERM" : "SIGINT", drain_seconds);
   server->GetHealthCheckService()->SetServingStatus(false);
+  // At the drain's end, every load still running stops (a call's sees its cancellation too,
+  // a poll's does not): Shutdown then returns without waiting for them.
+  std::mutex drain_mu;
+  std::condition_variable drained;
+  bool drain_over = false;
+  std::thread canceller([&] {
+    std::unique_lock<std::mutex> lock(drain_mu);
+    drained.wait_for(lock, std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000)), [&] { return drain_over; });
+    store.CancelLoads();
+  });
   server->Shutdown(std::chrono::system_clock::now() + std::chrono::milliseconds(static_cast<int64_t>(drain_seconds * 1000)));
-  store.CancelLoads();  // a poll's load of another replica's scene stops too
+  {
+    std::lock_guard<std::mutex> lock(drain_mu);
+    drain_over = true;
+  }
+  drained.notify_all();
+  canceller.join();
   if (poller) poller->Stop();
   rebuilds.Stop();
   for (const auto& e : store.List())

@@ -10,6 +10,7 @@ struct ServerLimits {
   uint64_t max_rays_per_batch = 1u << 20;     ///< rays in one Occluded/Intersect batch
   uint64_t max_scene_bytes = 1ull << 30;      ///< sum of an upload's file sizes
   uint64_t max_triangles = 50'000'000;        ///< per scene
+  uint64_t max_node_instances = 1'000'000;    ///< glTF node instances one scene expands to
   uint64_t max_scenes = 256;
   uint64_t memory_budget_bytes = 16ull << 30; ///< scenes + trees held in memory
   uint64_t ray_set_cap = 65536;               ///< representative rays kept per scene

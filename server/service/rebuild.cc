@@ -291,13 +291,16 @@ void RebuildManager::RunLeased(Job& job) {
   const uint64_t recorded = HighestTreeVersion(tree_path, &unread);
   for (const std::string& why : unread)
     std::fprintf(stderr, "srdh-server: scene %s: %s (the next version stays above every one known)\n", job.status.scene_id.c_str(), why.c_str());
+  // A scene deleted and stored again meanwhile (another generation in its directory): this
+  // tree belongs to the deleted one and is neither published nor written there.
+  const bool same_generation = job.entry->SameGeneration();
   {
     // Only the newest job of a scene may publish, and never an older version over a newer.
     std::lock_guard<std::mutex> lock(mu_);
     auto latest = latest_.find(job.status.scene_id);
-    if (job.cancel || latest == latest_.end() || latest->second.get() != &job || job.entry->Deleted()) {
+    if (job.cancel || latest == latest_.end() || latest->second.get() != &job || job.entry->Deleted() || !same_generation) {
       job.status.phase = kCancelled;
-      job.status.error = CancelReason(job);
+      job.status.error = same_generation ? CancelReason(job) : "the scene was deleted (and its content stored again) while it was rebuilt";
       ++job.status.seq;
       changed_.notify_all();
       return;

@@ -155,7 +155,8 @@ bool ValidReplicaName(const std::string& name) {
 FileStamp StampOf(const std::string& path) {
   struct stat st;
   if (::stat(path.c_str(), &st) != 0) return {};
-  return {int64_t{st.st_mtim.tv_sec} * 1'000'000'000 + st.st_mtim.tv_nsec, static_cast<uint64_t>(st.st_size)};
+  return {int64_t{st.st_mtim.tv_sec} * 1'000'000'000 + st.st_mtim.tv_nsec, static_cast<uint64_t>(st.st_size), static_cast<uint64_t>(st.st_ino),
+          static_cast<uint64_t>(st.st_dev)};
 }
 
 namespace {
@@ -713,6 +714,7 @@ LoadLimits SceneStore::LoadLimitsFor(uint64_t reserved, const LoadCancel& cancel
   LoadLimits l;
   l.max_load_bytes = reserved;
   l.max_triangles = limits_.max_triangles;
+  l.max_node_visits = limits_.max_node_instances;
   l.max_texture_texels = limits_.max_texture_texels;
   l.cancelled = CancelOf(cancelled);
   return l;
@@ -720,6 +722,8 @@ LoadLimits SceneStore::LoadLimitsFor(uint64_t reserved, const LoadCancel& cancel
 
 namespace {
 absl::Status LoadCancelled(const std::string& id) {
+  std::fprintf(stderr, "srdh-server: scene %s: load cancelled (its call went away or passed its deadline, or the server is stopping)\n",
+               id.substr(0, 100).c_str());
   return absl::CancelledError(absl::StrCat("the load of scene ", id.substr(0, 100),
                                            " stopped: the call was cancelled or its deadline passed, or the server is stopping"));
 }
@@ -734,33 +738,45 @@ class SceneStore::Reservation {
   Reservation(const Reservation&) = delete;
   Reservation& operator=(const Reservation&) = delete;
   uint64_t bytes() const { return bytes_; }
-  /// Holds `want` bytes (at most the whole budget). A load that holds nothing waits while
-  /// other loads hold what is missing; one that holds some, or is alone, takes what is free
-  /// even if less.
-  /// CANCELLED when `cancelled` says so first.
+  /// Holds `want` bytes (at most the whole budget), never less than it holds already. While
+  /// other loads hold what is missing, it gives back what it holds and waits for them (only
+  /// loads that hold nothing wait, so no two wait for each other), for at most 30 s; alone,
+  /// or after that, it takes what is free even if less. CANCELLED when `cancelled` says so.
   absl::Status Take(uint64_t want, const std::string& id, const LoadCancel& cancelled) {
     want = std::min(want, store_.limits_.memory_budget_bytes);
+    auto give_up = std::chrono::steady_clock::now() + std::chrono::seconds(30);
     for (;;) {
       uint64_t in_use = store_.MemoryInUse();
       std::unique_lock<std::mutex> lock(store_.mu_);
       uint64_t others = store_.reserved_ - bytes_;
       uint64_t budget = store_.limits_.memory_budget_bytes;
       uint64_t free = budget > in_use + others ? budget - in_use - others : 0;
-      // Only a load that holds nothing waits: two loads that each held some and waited for
-      // the other's would wait for ever.
-      if (free >= want || others == 0 || bytes_ > 0) {
-        uint64_t take = std::min(want, free);
+      if (free >= want || others == 0 || std::chrono::steady_clock::now() >= give_up) {
+        uint64_t take = std::max(bytes_, std::min(want, free));
         store_.reserved_ = store_.reserved_ - bytes_ + take;
         bytes_ = take;
         return absl::OkStatus();
+      }
+      if (bytes_ > 0) {  // give back, then wait holding nothing
+        store_.reserved_ -= bytes_;
+        bytes_ = 0;
+        lock.unlock();
+        store_.released_.notify_all();
+        continue;
       }
       if (cancelled && cancelled()) return LoadCancelled(id);
       store_.released_.wait_for(lock, std::chrono::milliseconds(100));
     }
   }
-  /// Holds everything free now (a loader that needed more than estimated); never waits.
+  /// Twice what it holds (at least 64 MiB): a loader that needed more than estimated.
   absl::Status Grow(const std::string& id, const LoadCancel& cancelled) {
-    return Take(store_.limits_.memory_budget_bytes, id, cancelled);
+    return Take(std::max<uint64_t>(64ull << 20, bytes_ > UINT64_MAX / 2 ? UINT64_MAX : 2 * bytes_), id, cancelled);
+  }
+  /// The bytes become the scene's, counted in MemoryInUse from now: called with the store's
+  /// mu_ held, in the same section that puts the scene into memory.
+  void HandOverLocked() {
+    store_.reserved_ -= bytes_;
+    bytes_ = 0;
   }
   void Release() {
     if (bytes_ == 0) return;
@@ -871,8 +887,13 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (auto it = scenes_.find(id); it != scenes_.end()) return it->second;
-    if (auto it = broken_.find(id); it != broken_.end())
-      return absl::DataLossError(absl::StrCat("stored scene '", id, "' cannot be loaded: ", it->second));
+    // A scene that failed to load stays refused until its manifest changes (a repair, or
+    // another generation stored under its id).
+    if (auto it = broken_.find(id); it != broken_.end()) {
+      if (StampOf((fs::path(SceneDir(id)) / kManifest).string()) == it->second.manifest)
+        return absl::DataLossError(absl::StrCat("stored scene '", id, "' cannot be loaded: ", it->second.why));
+      broken_.erase(it);
+    }
   }
   std::string dir = SceneDir(id);
   if (!fs::exists(fs::path(dir) / kManifest)) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found"));
@@ -884,7 +905,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
   if (manifest.ok())
     for (const StoredFile& f : manifest->files) bytes += f.size;
   if (manifest.ok() && may_evict) {
-    while (MemoryInUse() + Reserved() + 2 * bytes > limits_.memory_budget_bytes && EvictOne(id)) {
+    while (MemoryInUse() + 2 * bytes > limits_.memory_budget_bytes && EvictOne(id)) {
     }
   }
   LoadCancel stop = CancelOf(cancelled);
@@ -897,6 +918,8 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
     try {
       entry = manifest.ok() ? LoadEntry(id, dir, *manifest, &ms, LoadLimitsFor(reserved.bytes(), cancelled), &phases)
                             : absl::StatusOr<std::shared_ptr<SceneEntry>>(manifest.status());
+    } catch (const std::bad_alloc&) {
+      entry = absl::ResourceExhaustedError(absl::StrCat("scene ", id, ": out of memory while loading"));
     } catch (const std::exception& ex) {
       entry = absl::DataLossError(absl::StrCat("cannot load: ", ex.what()));
     }
@@ -915,23 +938,29 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
       }
       std::fprintf(stderr, "srdh-server: skipping stored scene %s: %s\n", id.c_str(), std::string(entry.status().message()).c_str());
       std::lock_guard<std::mutex> lock(mu_);
-      broken_[id] = std::string(entry.status().message());
+      broken_[id] = {std::string(entry.status().message()), stamp};
       known_.erase(id);  // not listed: it cannot answer
       return absl::DataLossError(absl::StrCat("stored scene '", id, "' cannot be loaded: ", entry.status().message()));
     }
-    reserved.Release();  // what the scene holds now counts in MemoryInUse
+    // What the scene holds stays reserved until it counts in MemoryInUse.
     uint64_t need = SnapshotBytes(*(*entry)->Snapshot()) + (*entry)->LocalRaySetSize() * sizeof(Ray);
-    while (MemoryInUse() + need > limits_.memory_budget_bytes && may_evict && EvictOne(id)) {
-    }
-    if (uint64_t in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
-      return absl::ResourceExhaustedError(absl::StrCat("memory budget: scene ", id, " needs ", need, " bytes, ", in_use, " of --memory-budget-mib ",
-                                                       limits_.memory_budget_bytes >> 20, " MiB are held by scenes in use"));
-    std::lock_guard<std::mutex> lock(mu_);
+    if (absl::Status r = reserved.Take(need, id, stop); !r.ok()) return r;
+    while (reserved.bytes() < need && may_evict && EvictOne(id))
+      if (absl::Status r = reserved.Take(need, id, stop); !r.ok()) return r;
+    if (reserved.bytes() < need)
+      return absl::ResourceExhaustedError(absl::StrCat("memory budget: scene ", id, " needs ", need, " bytes, ", MemoryInUse(), " of --memory-budget-mib ",
+                                                       limits_.memory_budget_bytes >> 20, " MiB are held by scenes in use and ", Reserved(),
+                                                       " by loads in progress"));
     if (!fs::exists(dir)) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found (it was deleted)"));
     (*entry)->SetManifestStamp(stamp);
-    scenes_[id] = *entry;
-    known_[id] = (*entry)->name();
-    ++loads_;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      scenes_[id] = *entry;
+      known_[id] = (*entry)->name();
+      reserved.HandOverLocked();
+      ++loads_;
+    }
+    released_.notify_all();
     std::fprintf(stderr, "srdh-server: scene %s loaded in %.0f ms (v%llu; ms: %s)\n", id.c_str(), ms,
                  (unsigned long long)(*entry)->Snapshot()->version, phases.c_str());
     return *entry;
@@ -1109,28 +1138,53 @@ std::string ManifestText(const std::string& id, const PendingManifest& m) {
 }
 }  // namespace
 
-absl::Status SceneStore::RepairStored(const std::string& id, PendingUpload& up, const std::string& generation, uint64_t first_version) {
+/// What can be read of a damaged manifest's generation and first version (a truncated
+/// file keeps its first fields), so that a repair does not make every replica drop its copy.
+void RecoverIdentity(const std::string& dir, StoredIdentity* who) {
+  absl::StatusOr<std::vector<uint8_t>> bytes = ReadFileBytes((fs::path(dir) / kManifest).string());
+  if (!bytes.ok()) return;
+  std::string text(bytes->begin(), bytes->end());
+  auto field = [&](const char* key) -> std::string {
+    size_t at = text.find(absl::StrCat("\"", key, "\""));
+    if (at == std::string::npos) return "";
+    at = text.find(':', at);
+    if (at == std::string::npos) return "";
+    size_t begin = text.find_first_not_of(" \t\n\"", at + 1), end = begin == std::string::npos ? begin : text.find_first_of("\",\n}", begin);
+    return begin == std::string::npos || end == std::string::npos ? "" : text.substr(begin, end - begin);
+  };
+  std::string g = field("generation");
+  if (!g.empty() && g.size() <= 64 && std::all_of(g.begin(), g.end(), [](char c) { return std::isxdigit(static_cast<unsigned char>(c)); }))
+    who->generation = g;
+  uint64_t v = 0;
+  if (absl::SimpleAtoi(field("first_version"), &v) && v > 0 && v < (uint64_t{1} << 62)) who->first_version = v;
+}
+
+absl::Status SceneStore::RepairStored(const std::string& id, PendingUpload& up, const StoredIdentity& who) {
   std::string dir = SceneDir(id);
+  if (!fs::is_directory(fs::path(dir) / "files")) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found (it was deleted)"));
   absl::StatusOr<Manifest> stored = ReadManifest(dir, id);
-  absl::StatusOr<std::string> hash = stored.ok() ? HashFiles((fs::path(dir) / "files").string(), stored->files, stored->main_file)
-                                                 : absl::StatusOr<std::string>(stored.status());
+  bool sizes_ok = stored.ok() && stored->files.size() == up.files_.size();
+  for (size_t i = 0; sizes_ok && i < stored->files.size(); ++i) {
+    std::error_code ec;
+    sizes_ok = fs::file_size(fs::path(dir) / "files" / stored->files[i].path, ec) == stored->files[i].size && !ec;
+  }
+  absl::StatusOr<std::string> hash = sizes_ok ? HashFiles((fs::path(dir) / "files").string(), stored->files, stored->main_file)
+                                              : absl::StatusOr<std::string>(absl::DataLossError("sizes differ"));
   bool files_ok = hash.ok() && *hash == id;
   if (stored.ok() && files_ok) return absl::OkStatus();
   std::lock_guard<std::mutex> one_writer(manifest_mu_);
   if (!files_ok) {  // each file of the upload renamed over the stored one (same content: the same name and bytes)
-    absl::StatusOr<std::string> mine = HashFiles((fs::path(up.staging_)).string(), up.files_, up.raw_ ? std::string() : up.main_file_);
+    absl::StatusOr<std::string> mine = HashFiles(up.staging_, up.files_, up.raw_ ? std::string() : up.main_file_);
     if (!mine.ok() || *mine != id) return absl::InternalError("repair: the upload's files do not hash to the scene id");
     for (const StoredFile& f : up.files_) {
       fs::path to = fs::path(dir) / "files" / f.path;
       std::error_code ec;
-      fs::create_directories(to.parent_path(), ec);
+      fs::create_directories(to.parent_path(), ec);  // below files/, which exists
       if (::rename((fs::path(up.staging_) / f.path).c_str(), to.c_str()) != 0) return Errno("repair: replace a stored file");
       SyncDir(to.parent_path().string());
     }
   }
-  PendingManifest pm{up.name_, up.raw_ ? "" : up.main_file_, &up.files_, up.precision_, generation, first_version};
-  if (stored.ok()) pm.precision = stored->precision, pm.name = stored->name;
-  std::string text = ManifestText(id, pm);
+  std::string text = ManifestText(id, {who.name, up.raw_ ? "" : up.main_file_, &up.files_, who.precision, who.generation, who.first_version});
   if (absl::Status s = WriteFileAtomically((fs::path(dir) / kManifest).string(), {reinterpret_cast<const uint8_t*>(text.data()), text.size()});
       !s.ok())
     return s;
@@ -1154,6 +1208,33 @@ size_t SceneStore::Stored() const {
   std::lock_guard<std::mutex> lock(mu_);
   return known_.size();
 }
+
+namespace {
+/// Publishes a scene's stored SRDH tree over its first snapshot `first` when the tree is
+/// there and sound (its version continued); otherwise, when the store is known to have held
+/// trees up to some version (a refused or lost file), `first` again above that version, so
+/// that a version never goes back nor names another tree.
+void PublishStoredTreeOrAbove(SceneEntry& entry, const std::shared_ptr<SceneSnapshot>& first, const std::string& dir, const std::string& id) {
+  std::string tree_path = (fs::path(dir) / kTreeFile).string();
+  if (fs::exists(tree_path)) {
+    absl::StatusOr<std::shared_ptr<SceneSnapshot>> next = WithStoredTree(*first, tree_path, id);
+    if (next.ok()) {
+      ChooseAutoTree(**next, entry.MergedRaySet());
+      entry.Publish(*next);
+      entry.MarkBuilt();
+      return;
+    }
+    std::fprintf(stderr, "srdh-server: scene %s: stored SRDH tree not used (rebuilt from the ray set instead): %s\n", id.c_str(),
+                 std::string(next.status().message()).c_str());
+  }
+  if (uint64_t highest = HighestTreeVersion(tree_path); highest >= first->version) {
+    auto above = std::make_shared<SceneSnapshot>(*first);
+    above->version = highest + 1;
+    above->stats = std::make_shared<VersionStats>(above->version);
+    entry.Publish(above);
+  }
+}
+}  // namespace
 
 absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::string& id, const std::string& dir, const Manifest& manifest,
                                                                    double* ms, const LoadLimits& limits, std::string* phases) {
@@ -1193,30 +1274,8 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
     std::fprintf(stderr, "srdh-server: scene %s: ray set dropped: %s\n", id.c_str(), std::string(s.message()).c_str());
   lap("ray set");
   // The stored SRDH tree, if any: loaded instead of rebuilt, its version continued.
-  std::string tree_path = (fs::path(dir) / kTreeFile).string();
-  bool stored_tree = false;
-  if (fs::exists(tree_path)) {
-    absl::StatusOr<std::shared_ptr<SceneSnapshot>> next = WithStoredTree(**snap, tree_path, id);
-    lap("stored SRDH tree");
-    if (next.ok()) {
-      ChooseAutoTree(**next, entry->MergedRaySet());
-      lap("auto's timing");
-      entry->Publish(*next);
-      entry->MarkBuilt();
-      stored_tree = true;
-    } else {
-      std::fprintf(stderr, "srdh-server: scene %s: stored SRDH tree not used (rebuilt from the ray set instead): %s\n", id.c_str(),
-                   std::string(next.status().message()).c_str());
-    }
-  }
-  // Without its stored tree (refused, or lost), the scene serves above every version it is
-  // known to have stored: a version never goes back, nor names another tree.
-  if (uint64_t highest = stored_tree ? 0 : HighestTreeVersion(tree_path); highest >= (*snap)->version) {
-    auto above = std::make_shared<SceneSnapshot>(**snap);
-    above->version = highest + 1;
-    above->stats = std::make_shared<VersionStats>(above->version);
-    entry->Publish(above);
-  }
+  PublishStoredTreeOrAbove(*entry, *snap, dir, id);
+  lap("stored SRDH tree");
   *ms = MsSince(t0);
   return entry;
 }
@@ -1252,8 +1311,13 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   if (!id.ok()) return id.status();
   if (auto existing = Get(*id, cancelled); existing.ok()) {
     *already_stored = true;
-    // The same content again repairs a stored copy whose manifest or files were damaged.
-    if (absl::Status s = RepairStored(*id, *up, (*existing)->generation, (*existing)->first_version); !s.ok()) return s;
+    // The same content again repairs a stored copy whose manifest or files were damaged
+    // (under the id's load lock: a delete of it waits).
+    absl::StatusOr<LoadGuard> one = LockLoad(*id, cancelled);
+    if (!one.ok()) return one.status();
+    if (absl::Status s = RepairStored(*id, *up, {(*existing)->name(), (*existing)->DefaultPrecision(), (*existing)->generation, (*existing)->first_version});
+        !s.ok())
+      return s;
     if (up->precision_ && (*existing)->DefaultPrecision() != up->precision_)
       if (absl::Status s = SetDefaultPrecision(**existing, up->precision_); !s.ok()) return s;
     return existing;
@@ -1280,7 +1344,6 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     scene = parse();
   }
   if (!scene.ok() && scene.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(*id);
-  reserved.Release();
   if (!scene.ok()) {
     // Name the file as the client knows it, not our staging path.
     std::string msg(scene.status().message());
@@ -1293,14 +1356,18 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     return absl::ResourceExhaustedError(absl::StrCat("triangle limit: ", scene->TriangleCount(), " triangles exceeds --max-triangles ", limits_.max_triangles));
   std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
   ApplySceneFrame(*scene);  // tiny or huge scenes: scaled by a power of two (core/scene/frame.h)
-  // The budget is checked before the trees are built, and again with their real size.
-  // Room for it: the least recently used scenes that no call holds are evicted (they
-  // reload on their next query); what is held stays.
-  while (MemoryInUse() + Reserved() + EstimateFirstSnapshotBytes(*scene) > limits_.memory_budget_bytes && EvictOne(*id)) {
-  }
-  if (uint64_t need = EstimateFirstSnapshotBytes(*scene), in_use = MemoryInUse() + Reserved(); in_use + need > limits_.memory_budget_bytes)
-    return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs about ", need, " bytes, ", in_use,
-                                                     " of --memory-budget-mib ", limits_.memory_budget_bytes >> 20, " MiB are in use"));
+  // The budget is reserved before the trees are built, and again for their real size, and
+  // held until the scene counts in MemoryInUse. Room for it: the least recently used scenes
+  // that no call holds are evicted (they reload on their next query); what is held stays.
+  auto room = [&](uint64_t need, const char* about) -> absl::Status {
+    if (absl::Status r = reserved.Take(need, *id, stop); !r.ok()) return r;
+    while (reserved.bytes() < need && EvictOne(*id))
+      if (absl::Status r = reserved.Take(need, *id, stop); !r.ok()) return r;
+    if (reserved.bytes() >= need) return absl::OkStatus();
+    return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs ", about, need, " bytes, ", MemoryInUse(), " of --memory-budget-mib ",
+                                                     limits_.memory_budget_bytes >> 20, " MiB are in use and ", Reserved(), " reserved by loads in progress"));
+  };
+  if (absl::Status r = room(EstimateFirstSnapshotBytes(*scene), "about "); !r.ok()) return r;
   // The SAH tree is stored with the upload (staging, then renamed in with it).
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), fs::path(up->staging_).parent_path().string(), *id, stop);
   if (!snap.ok() && snap.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(*id);
@@ -1310,12 +1377,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   std::string generation = NewGeneration();
   (*snap)->version = first_version;
   (*snap)->stats = std::make_shared<VersionStats>(first_version);
-  uint64_t need = SnapshotBytes(**snap);
-  while (MemoryInUse() + need > limits_.memory_budget_bytes && EvictOne(*id)) {
-  }
-  if (uint64_t in_use = MemoryInUse(); in_use + need > limits_.memory_budget_bytes)
-    return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs ", need, " bytes, ", in_use,
-                                                     " of --memory-budget-mib ", limits_.memory_budget_bytes >> 20, " MiB are in use"));
+  if (absl::Status r = room(SnapshotBytes(**snap), ""); !r.ok()) return r;
   // Durable: manifest written and synced, then the staging directory renamed into place.
   std::string staging_root = fs::path(up->staging_).parent_path().string();
   std::string text = ManifestText(*id, {up->name_, up->raw_ ? "" : up->main_file_, &up->files_, up->precision_, generation, first_version});
@@ -1337,17 +1399,28 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     // damaged copy that failed to load, which this upload repairs.
     if (errno != EEXIST && errno != ENOTEMPTY) return Errno("rename into the store");
     *already_stored = true;
-    absl::StatusOr<Manifest> stored = ReadManifest(final_dir, *id);
-    if (stored.ok()) generation = stored->generation, first_version = stored->first_version;
-    if (absl::Status s = RepairStored(*id, *up, generation, first_version); !s.ok()) return s;
+    StoredIdentity who{up->name_, up->precision_, generation, first_version};
+    if (absl::StatusOr<Manifest> stored = ReadManifest(final_dir, *id); stored.ok())
+      who = {stored->name, stored->precision, stored->generation, stored->first_version};
+    else
+      RecoverIdentity(final_dir, &who);  // a damaged manifest: keep what of it can be read
+    if (absl::Status s = RepairStored(*id, *up, who); !s.ok()) return s;
+    generation = who.generation, first_version = who.first_version;
     (*snap)->version = first_version;
     (*snap)->stats = std::make_shared<VersionStats>(first_version);
+    entry->generation = generation;
+    entry->first_version = first_version;
+    entry->Publish(*snap);
+    PublishStoredTreeOrAbove(*entry, *snap, final_dir, *id);
   } else {
     up->root_.clear();  // nothing left to clean up
+    // The new manifest carries the version floor now; a later delete writes a new tombstone.
+    std::error_code ec;
+    if (fs::remove(TombstonePath(data_dir_, *id), ec)) SyncDir((fs::path(data_dir_) / kTombstones).string());
+    entry->generation = generation;
+    entry->first_version = first_version;
+    entry->Publish(*snap);
   }
-  entry->generation = generation;
-  entry->first_version = first_version;
-  entry->Publish(*snap);
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (auto it = scenes_.find(*id); it != scenes_.end()) {  // loaded meanwhile (a poll, before this upload took the lock)
@@ -1358,8 +1431,10 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     scenes_[*id] = entry;
     known_[*id] = up->name_;
     broken_.erase(*id);
+    reserved.HandOverLocked();
     ++loads_;
   }
+  released_.notify_all();
   SyncDir((fs::path(data_dir_) / "scenes").string());  // durable before we answer; not under mu_
   return entry;
 }
@@ -1392,6 +1467,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& i
     // A changed manifest may be another generation: the scene deleted and stored again by
     // another replica since this one loaded it. A stale copy is dropped and the stored one
     // loaded, so that no replica serves, or writes rays into, what was deleted.
+    // One stat per call (about 3 us here); a ray set part is checked again before it is written.
     std::string manifest = (fs::path(held->dir()) / kManifest).string();
     FileStamp now = StampOf(manifest);
     if (now == held->ManifestStamp()) {
@@ -1399,12 +1475,12 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Get(const std::string& i
       return held;
     }
     absl::StatusOr<Manifest> m = ReadManifest(held->dir(), id);
-    bool gone = now == FileStamp{}, stale = gone || (m.ok() && m->generation != held->generation);
+    // Deleted: the manifest and the scene's directory are gone (not a stat that failed).
+    bool gone = now == FileStamp{} && !fs::exists(manifest) && !fs::exists(held->dir());
+    bool stale = gone || (m.ok() && m->generation != held->generation);
     if (!stale) {
-      if (m.ok()) {  // another replica's new default precision, or a repaired manifest
-        held->SetManifestStamp(now);
-        held->SetDefaultPrecisionInMemory(m->precision);
-      }
+      held->SetManifestStamp(now);  // read once per change, even when it cannot be parsed
+      if (m.ok()) held->SetDefaultPrecisionInMemory(m->precision);  // another replica's new default
       held->Touch();
       return held;
     }
@@ -1438,8 +1514,12 @@ std::vector<std::shared_ptr<SceneEntry>> SceneStore::List() const {
   return out;
 }
 
-absl::Status SceneStore::Delete(const std::string& id) {
+absl::Status SceneStore::Delete(const std::string& id, const LoadCancel& cancelled) {
   if (id.empty()) return absl::InvalidArgumentError("scene_id: empty (the id UploadScene returned, 64 hex digits)");
+  if (!IsSceneIdName(id)) return absl::NotFoundError(absl::StrCat("scene '", id.substr(0, 100), "' not found"));
+  // Under the id's load lock: no load, upload or repair of it runs while it goes.
+  absl::StatusOr<LoadGuard> one = LockLoad(id, cancelled);
+  if (!one.ok()) return one.status();
   std::shared_ptr<SceneEntry> e;
   {
     std::lock_guard<std::mutex> lock(mu_);

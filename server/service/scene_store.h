@@ -103,6 +103,7 @@ bool ValidReplicaName(const std::string& name);
 struct FileStamp {
   int64_t mtime_ns = -1;
   uint64_t size = 0;
+  uint64_t inode = 0, device = 0;  ///< an atomic rename gives the file a new inode
   bool operator==(const FileStamp&) const = default;
 };
 FileStamp StampOf(const std::string& path);
@@ -185,11 +186,11 @@ class SceneEntry {
   /// manifest.json's stamp when it was last read (a change is another replica's new default
   /// precision, or a delete and a new upload of the same content: another generation).
   FileStamp ManifestStamp() const {
-    std::lock_guard<std::mutex> lock(mu_);
+    std::lock_guard<std::mutex> lock(stamp_mu_);
     return manifest_stamp_;
   }
   void SetManifestStamp(FileStamp s) {
-    std::lock_guard<std::mutex> lock(mu_);
+    std::lock_guard<std::mutex> lock(stamp_mu_);
     manifest_stamp_ = s;
   }
   /// Whether the scene's directory still holds this entry's generation.
@@ -219,6 +220,7 @@ class SceneEntry {
   bool dirty_ = false;
   std::vector<RebuildRecord> rebuilds_;
   bool deleted_ = false;
+  mutable std::mutex stamp_mu_;  // guards manifest_stamp_ only (never held with mu_)
   FileStamp manifest_stamp_;
   int durable_writes_ = 0;                   // AddRaysDurably writes in progress
   std::vector<Ray> traffic_during_write_;    // rays sampled by AddRays meanwhile
@@ -276,6 +278,15 @@ struct PollResult {
 inline constexpr const char* kRebuildWanted = "rebuild.wanted";
 inline constexpr const char* kRebuildLease = "rebuild.lease";
 
+/// What a repaired manifest keeps of the stored scene: its name, default precision,
+/// generation and first version.
+struct StoredIdentity {
+  std::string name;
+  std::optional<Precision> precision;
+  std::string generation;
+  uint64_t first_version = 1;
+};
+
 /// Asked while a scene loads: true stops the load (the call's deadline passed or its client
 /// went away). Null: never.
 using LoadCancel = std::function<bool()>;
@@ -326,7 +337,7 @@ class SceneStore {
   const std::string& data_dir() const { return data_dir_; }
   uint64_t Loads() const { return loads_.load(); }
   uint64_t Evictions() const { return evictions_.load(); }
-  absl::Status Delete(const std::string& id);
+  absl::Status Delete(const std::string& id, const LoadCancel& cancelled = nullptr);
   /// Replaces the scene's default precision, durably (its manifest is rewritten atomically)
   /// before in memory.
   absl::Status SetDefaultPrecision(SceneEntry& entry, std::optional<Precision> p);
@@ -357,7 +368,7 @@ class SceneStore {
   void DropStale(const std::shared_ptr<SceneEntry>& e);
   /// Makes the stored copy of `id` whole again from an upload of the same content: a
   /// damaged or missing manifest is rewritten, damaged files are replaced.
-  absl::Status RepairStored(const std::string& id, PendingUpload& up, const std::string& generation, uint64_t first_version);
+  absl::Status RepairStored(const std::string& id, PendingUpload& up, const struct StoredIdentity& who);
   /// Loads a stored scene into memory (its LockLoad held), evicting for it if need be.
   absl::StatusOr<std::shared_ptr<SceneEntry>> LoadLazily(const std::string& id, bool may_evict, const LoadCancel& cancelled = nullptr);
   /// Drops the least recently used scene in memory that no call holds, other than `keep`,
@@ -376,7 +387,11 @@ class SceneStore {
   std::atomic<bool> stopping_{false};
   std::map<std::string, std::shared_ptr<SceneEntry>> scenes_;  // in memory
   std::map<std::string, std::string> known_;   // id -> name: every stored scene as of the last scan
-  std::map<std::string, std::string> broken_;  // id -> why: stored scenes that failed to load
+  struct Broken {
+    std::string why;
+    FileStamp manifest;  ///< a changed manifest (a repair, another generation) is tried again
+  };
+  std::map<std::string, Broken> broken_;  // stored scenes that failed to load
   std::atomic<uint64_t> loads_{0}, evictions_{0};
   std::optional<StoreLease> name_lease_;  // replicas/<replica>.lock: one running server per name
   std::atomic<uint64_t> upload_counter_{0};

@@ -264,7 +264,7 @@ grpc::Status SrdhService::GetScene(grpc::ServerContext* ctx, const v1::GetSceneR
 grpc::Status SrdhService::DeleteScene(grpc::ServerContext* ctx, const v1::DeleteSceneRequest* req, v1::DeleteSceneResponse*) {
   InFlight in_flight(calls_in_flight_);
   if (absl::Status a = auth_.Check(ctx, Role::kAdmin, "DeleteScene"); !a.ok()) return ToGrpc(a);
-  absl::Status s = store_.Delete(req->scene_id());
+  absl::Status s = LoadStatus(ctx, store_.Delete(req->scene_id(), CallGone(ctx)));
   if (s.ok()) rebuilds_.CancelScene(req->scene_id());  // its running rebuild stops and lets go of the scene
   return ToGrpc(s);
 }
@@ -497,7 +497,7 @@ grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReade
   const uint64_t max_rays = std::max(store_.limits().max_rays_per_batch, store_.limits().ray_set_cap);
   while ((*h)->Wait(true, [&] { return reader->Read(&req); })) {
     if (!entry) {
-      absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req.scene_id());
+      absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req.scene_id(), CallGone(ctx));
       if (!e.ok()) return ToGrpc(e.status());
       entry = *e;
     } else if (!req.scene_id().empty() && req.scene_id() != entry->id()) {

@@ -27,7 +27,7 @@ StoreLease::~StoreLease() {
 
 absl::StatusOr<std::optional<StoreLease>> StoreLease::TryAcquire(const std::string& path, const std::string& holder) {
   int fd = OpenRegularFile(path, O_RDWR | O_CREAT);
-  if (fd < 0) return absl::UnavailableError(absl::StrCat("lease ", path, ": cannot open", errno == EINVAL ? " (not a regular file)" : "", ": ", std::strerror(errno)));
+  if (fd < 0) return absl::UnavailableError(absl::StrCat("lease: cannot open", errno == EINVAL ? " (not a regular file)" : "", ": ", std::strerror(errno)));
   if (!TryLock(fd)) {
     int e = errno;
     ::close(fd);

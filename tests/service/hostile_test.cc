@@ -650,6 +650,13 @@ TEST_F(HostileTest, ASlowLoadStopsAtItsDeadlineAndNeverBlocksOtherScenes) {
   } else {
     EXPECT_EQ(slow.code(), absl::StatusCode::kDeadlineExceeded) << slow;
     EXPECT_TRUE(overlapped) << "the small upload waited for the slow one";
+    // The server itself stops the load (the client's own deadline is not evidence of that).
+    bool logged = false;
+    for (int i = 0; i < 100 && !logged; ++i) {
+      logged = server.Log().find("load cancelled") != std::string::npos;
+      if (!logged) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    }
+    EXPECT_TRUE(logged) << server.Log();
     // The server stops working on it once the deadline passes (not minutes later).
     std::this_thread::sleep_for(std::chrono::milliseconds(2500));
     double cpu0 = CpuSeconds(server.pid());

@@ -186,7 +186,7 @@ class GltfReader {
     if (total.visits > limits_.max_node_visits)
       return absl::ResourceExhaustedError(absl::StrCat(path_, ": the default scene expands to ", Shown(total.visits),
                                                        " node instances (nodes reached by several paths count once per path), over the limit of ",
-                                                       limits_.max_node_visits));
+                                                       limits_.max_node_visits, " (srdh-server --max-node-instances)"));
     if (total.triangles > limits_.max_triangles)
       return absl::ResourceExhaustedError(absl::StrCat(path_, ": the default scene instances ", Shown(total.triangles),
                                                        " triangles, which exceeds --max-triangles ", limits_.max_triangles));
@@ -231,7 +231,7 @@ class GltfReader {
       accessor = it == prim.attributes.end() ? -1 : it->second;
     }
     if (accessor < 0 || accessor >= static_cast<int>(model_.accessors.size())) return 0;
-    uint64_t n = model_.accessors[accessor].count;
+    uint64_t n = std::min<uint64_t>(model_.accessors[accessor].count, kSaturated);
     if (mode == TINYGLTF_MODE_TRIANGLES) return n / 3;
     if (mode == TINYGLTF_MODE_TRIANGLE_STRIP || mode == TINYGLTF_MODE_TRIANGLE_FAN) return n >= 3 ? n - 2 : 0;
     return 0;
