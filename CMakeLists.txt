@@ -28,7 +28,6 @@ find_package(OpenSSL REQUIRED)  # libcrypto: SHA-256 (core/util/sha256.h); libss
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(OIIO REQUIRED IMPORTED_TARGET OpenImageIO)
 # The HTTP side (/metrics, /api/stats, the dashboard; HTTPS with the server's certificate).
-pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 
 add_compile_options(-Wall -Wextra -Wno-unused-parameter -Wno-missing-field-initializers)
 # The same arithmetic everywhere: no multiply-add is contracted into an FMA in one place and

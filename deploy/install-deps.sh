@@ -7,7 +7,7 @@ packages=(cmake ninja-build pkg-config g++
   libtinygltf-dev nlohmann-json3-dev libstb-dev libtinyobjloader-dev
   libgrpc++-dev libgrpc-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler grpc-proto
   libgtest-dev libgmock-dev libbenchmark-dev libabsl-dev
-  libspdlog-dev libcli11-dev prometheus-cpp-dev libcpp-httplib-dev zlib1g-dev openssl libssl-dev
+  libspdlog-dev libcli11-dev prometheus-cpp-dev zlib1g-dev openssl libssl-dev
   clang libclang-rt-14-dev
   chromium prometheus)  # tests: the dashboard in chromium (driven from Node.js 20 and npm), a real Prometheus
 missing=()

@@ -64,7 +64,7 @@ add_library(srdh_service STATIC
   service/query_engine.cc
 )
 target_include_directories(srdh_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(srdh_service PUBLIC srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core PkgConfig::HTTPLIB)
+target_link_libraries(srdh_service PUBLIC srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core OpenSSL::SSL ZLIB::ZLIB)
 
 add_executable(srdh-server srdh_server.cc)
 target_link_libraries(srdh-server PRIVATE srdh_service gRPC::grpc++_reflection CLI11::CLI11)

@@ -79,6 +79,21 @@ int main(int argc, char** argv) {
   app.add_option("--port-file", port_file, "write the bound gRPC port here once listening (for tests and scripts)");
   std::string http_port_file;
   app.add_option("--http-port-file", http_port_file, "write the bound port of --metrics-listen here (written before --port-file)");
+  srdh::service::HttpLimits http_limits;
+  app.add_option("--http-head-timeout", http_limits.head_timeout_s,
+                 "seconds a client of --metrics-listen has from connecting (or a kept-alive request's first byte) to the end of its "
+                 "request head, TLS handshake included: one deadline for the whole head, so a client trickling bytes is cut off")
+      ->capture_default_str()->check(CLI::Range(0.1, 600.0));
+  app.add_option("--http-keep-alive", http_limits.keep_alive_s, "seconds a kept-alive HTTP connection may stay silent between requests")
+      ->capture_default_str()->check(CLI::Range(0.0, 3600.0));
+  app.add_option("--http-write-timeout", http_limits.write_timeout_s, "seconds an HTTP client has to take a whole response")
+      ->capture_default_str()->check(CLI::Range(0.1, 3600.0));
+  app.add_option("--http-max-connections", http_limits.max_connections,
+                 "HTTP connections held at once; beyond it a new one pushes out the one waiting longest for its request head")
+      ->capture_default_str()->check(CLI::Range(8, 65536));
+  app.add_option("--http-threads", http_limits.workers,
+                 "HTTP worker threads; they see only complete requests (one event loop holds every connection)")
+      ->capture_default_str()->check(CLI::Range(1, 256));
   app.add_option("--threads", threads, "cores for large batches and rebuilds (0: all)")->capture_default_str();
   std::string simd = "auto";
   app.add_option("--simd", simd, "SIMD path of the wide traversal: auto (the best this CPU has), sse2, avx2, avx512 "
@@ -294,7 +309,7 @@ int main(int argc, char** argv) {
   auto collectable = std::make_shared<StatsCollectable>(service, store);
   if (!metrics_listen.empty()) {
     absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(metrics_listen, service, collectable, service.auth(),
-                                                                           {.cert_file = tls_cert, .key_file = tls_key});
+                                                                           {.cert_file = tls_cert, .key_file = tls_key}, http_limits);
     if (!h.ok()) {
       std::fprintf(stderr, "srdh-server: %s\n", std::string(h.status().message()).c_str());
       return 1;

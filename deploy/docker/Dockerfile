@@ -17,7 +17,7 @@ FROM debian:12-slim
 # The shared libraries srdh-server links (Debian 12's runtime packages of deploy/install-deps.sh).
 RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends \
       ca-certificates libembree3-3 libtbb12 libopenimageio2.4 libgrpc++1.51 libprotobuf32 libabsl20220623 \
-      libcpp-httplib0.11 libprometheus-cpp-core1.0 libtinygltf2d libtinyobjloader2rc10 libssl3 \
+      zlib1g libprometheus-cpp-core1.0 libtinygltf2d libtinyobjloader2rc10 libssl3 \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --home-dir /var/lib/srdh --create-home srdh
 COPY --from=build /opt/srdh/bin/ /usr/local/bin/
