@@ -604,7 +604,10 @@ TEST_F(HostileTest, NodeGraphsThatShareChildrenAreCountedBeforeTheyAreExpanded) 
     auto [json, bin] = DagGltf(levels, fanout, 1, /*points=*/true);
     auto t0 = std::chrono::steady_clock::now();
     ExpectRefused(RawUpload(c, "d.gltf", {{"d.gltf", json}, {"d.bin", bin}}), absl::StatusCode::kResourceExhausted, "node instances");
-    EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(5));
+    auto took = std::chrono::steady_clock::now() - t0;
+    EXPECT_LT(took, std::chrono::seconds(5));
+    std::printf("%d levels, fan-out %d (%zu bytes of JSON): refused in %.1f ms\n", levels, fanout, json.size(),
+                std::chrono::duration<double, std::milli>(took).count());
   }
   // Within the visit limit but over --max-triangles once instanced: refused before expanding.
   {
