@@ -95,3 +95,11 @@ target_link_libraries(http_test PRIVATE OpenSSL::SSL ZLIB::ZLIB)
 srdh_test(tree_file_test core/bvh/tree_file_test.cc)
 srdh_test(roles_streams_test service/roles_streams_test.cc)
 target_link_libraries(roles_streams_test PRIVATE srdh_client)
+
+# Images decoded from memory only (format from the bytes), one interval convention on every
+# tree, and a real server whose working directory holds a FIFO named like a texture.
+srdh_test(images_test core/scene/images_test.cc)
+target_link_libraries(images_test PRIVATE PkgConfig::OIIO)
+srdh_test(boundary_test core/embree/boundary_test.cc)
+srdh_test(images_server_test service/images_server_test.cc)
+target_link_libraries(images_server_test PRIVATE srdh_client)

@@ -18,7 +18,7 @@ void ClearEmbreeError();
 /// The last error Embree reported on this thread, as a status (OK if none since last call).
 absl::Status TakeEmbreeError(const char* what);
 
-/// Flush-to-zero and denormals-are-zero on this thread (STACK.md trap 9) (what Embree asks for around its
+/// Flush-to-zero and denormals-are-zero on this thread (what Embree asks for around its
 /// traversal) for the scope's lifetime; the thread's previous MXCSR is restored after it, so
 /// work that follows on the same thread (a gRPC handler parsing a scene) sees denormals.
 class FlushToZeroScope {
