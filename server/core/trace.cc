@@ -105,10 +105,11 @@ TraceStats TraceOccluded(const Bvh& bvh, const Scene& real_scene, std::span<cons
 }
 
 TraceStats TraceOccludedEmbree(const EmbreeScene& embree, std::span<const Ray> rays,
-                               EmbreeVariant variant, int threads, uint8_t* occluded, AlphaMode alpha) {
+                               EmbreeVariant variant, int threads, uint8_t* occluded, AlphaMode alpha,
+                               std::optional<Precision> precision) {
   auto start = std::chrono::steady_clock::now();
   ParallelChunks(rays.size(), threads, [&](size_t b, size_t e) {
-    embree.Occluded(rays.subspan(b, e - b), variant, occluded + b, alpha == AlphaMode::kOpaque);
+    embree.Occluded(rays.subspan(b, e - b), variant, occluded + b, alpha == AlphaMode::kOpaque, precision);
     return TraversalCounters{};
   });
   return Finished(start, rays.size(), occluded);

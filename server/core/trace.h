@@ -75,6 +75,6 @@ struct WideTree {
 /// The same through Embree's own BVH and entry point.
 TraceStats TraceOccludedEmbree(const EmbreeScene& embree, std::span<const Ray> rays,
                                EmbreeVariant variant, int threads, uint8_t* occluded,
-                               AlphaMode alpha = AlphaMode::kExact);
+                               AlphaMode alpha = AlphaMode::kExact, std::optional<Precision> precision = std::nullopt);
 
 }  // namespace srdh

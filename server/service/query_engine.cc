@@ -34,7 +34,8 @@ const std::vector<TreeKind>& kKinds = *new std::vector<TreeKind>{
      [](const SceneSnapshot& s) { return s.embree != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.sah ? s.sah->MemoryBytes() : 0; },  // Embree's own tree: about the binary tree's size
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) {
-       return TraceOccludedEmbree(*s.embree, r, EmbreeVariant::kOccluded1M, q.threads, occ, q.alpha);
+       // Embree's scene is built robust and answers robust: the ends of [tmin, tmax] too.
+       return TraceOccludedEmbree(*s.embree, r, EmbreeVariant::kOccluded1M, q.threads, occ, q.alpha, Precision::kRobust);
      },
      [](const SceneSnapshot&) { return std::string(); }},
     {"srdh", TreeId::kSrdh, KindLayout::kBinary, true, &VersionStats::srdh,

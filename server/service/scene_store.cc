@@ -668,14 +668,17 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr
         std::fprintf(stderr, "srdh-server: scene %s: SAH tree not stored: %s\n", id.c_str(), std::string(w.message()).c_str());
   }
   if (stopped()) return absl::CancelledError("load cancelled");
-  absl::StatusOr<std::unique_ptr<EmbreeScene>> embree = EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+  snap->sah = std::make_shared<const Bvh>(std::move(*sah));
+  // Robust, as it answers; rays Embree is not given (far or degenerate) go to the SAH tree,
+  // which the budget already counts.
+  absl::StatusOr<std::unique_ptr<EmbreeScene>> embree =
+      EmbreeScene::Create(*scene, {.robust = true, .context_filter = true, .precision = Precision::kRobust, .reference = snap->sah});
   if (!embree.ok()) return embree.status();
   if (stopped()) return absl::CancelledError("load cancelled");
   snap->scene = std::move(scene);
-  absl::StatusOr<WideTree> wide = WideTree::Build(*sah, snap->sah_kernel);
+  absl::StatusOr<WideTree> wide = WideTree::Build(*snap->sah, snap->sah_kernel);
   if (!wide.ok()) return wide.status();
   snap->sah_wide = std::make_shared<const WideTree>(std::move(*wide));
-  snap->sah = std::make_shared<const Bvh>(std::move(*sah));
   snap->embree = std::shared_ptr<const EmbreeScene>(std::move(*embree));
   snap->sah_build_ms = ms;
   snap->stats = std::make_shared<VersionStats>(1);

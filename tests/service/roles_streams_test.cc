@@ -360,7 +360,9 @@ TEST(RolesStreamsTest, ADamagedTreeFileNeverTakesTheVersionBack) {
   const std::string tree = dir / ("data/scenes/" + id + "/srdh.tree");
   ASSERT_TRUE(fs::exists(tree));
   ASSERT_TRUE(fs::exists(tree + ".version")) << "the rebuild recorded its version beside the tree";
-  // Restarted with auto-rebuild on: a refused tree is rebuilt at start, above every version served.
+  // Restarted with auto-rebuild on: the scene serves its SAH tree above every version known
+  // (highest + 1, never a version an earlier tree had), and the refused tree is rebuilt at
+  // start above that (highest + 2).
   auto restart_expect = [&](uint64_t want, const std::string& why) {
     ServerProcess server(dir / "data");
     client::Client c(server.Address());
@@ -386,17 +388,17 @@ TEST(RolesStreamsTest, ADamagedTreeFileNeverTakesTheVersionBack) {
   uint64_t max = std::numeric_limits<uint64_t>::max();
   std::memcpy(&bytes[kVersionOffset], &max, 8);
   srdh::testing::WriteText(tree, bytes);
-  restart_expect(4, "header checksum mismatch");
+  restart_expect(5, "header checksum mismatch");
   // Byte 0 flipped: before, the rebuild went back from v3 to v2.
   bytes = srdh::testing::ReadText(tree);
   bytes[0] ^= 0x01;
   srdh::testing::WriteText(tree, bytes);
-  restart_expect(5, "not an srdh tree");
+  restart_expect(7, "not an srdh tree");
   // A format 1 file (a server before the header checksum) and no record: refused, rebuilt
   // above the version its own checksum vouches for.
   srdh::testing::WriteText(tree, AsFormat1(srdh::testing::ReadText(tree)));
   fs::remove(tree + ".version");
-  restart_expect(6, "format 1");
+  restart_expect(9, "format 1");
 }
 
 }  // namespace

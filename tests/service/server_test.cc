@@ -135,10 +135,16 @@ TEST(ServerTest, RebuildWhileAnotherClientQueries) {
   EXPECT_THAT(phases, ::testing::Contains(v1::PHASE_BUILDING));
   EXPECT_EQ(errors, 0);
   EXPECT_EQ(wrong, 0);
-  auto after = c.Occluded(info->scene_id(), rays, v1::TREE_AUTO, v1::KERNEL_FRONT_TO_BACK, true);
+  // What auto answers with after the rebuild is the fastest tree as measured on this machine
+  // (timing, not asserted here); the SRDH tree is asked for by name.
+  auto after = c.Occluded(info->scene_id(), rays, v1::TREE_SRDH, v1::KERNEL_FRONT_TO_BACK, true);
   ASSERT_TRUE(after.ok());
   EXPECT_EQ(after->version(), 2u);
   EXPECT_EQ(after->tree(), v1::TREE_SRDH);
+  auto chosen = c.Occluded(info->scene_id(), rays, v1::TREE_AUTO);
+  ASSERT_TRUE(chosen.ok());
+  EXPECT_EQ(chosen->version(), 2u);
+  EXPECT_EQ(chosen->occluded(), before->occluded());
   EXPECT_EQ(after->occluded(), before->occluded());
   EXPECT_LT(after->traversal_steps(), before->traversal_steps()) << "steps per ray go down on the training rays";
   // Statistics know both versions and the rebuild.
@@ -148,7 +154,7 @@ TEST(ServerTest, RebuildWhileAnotherClientQueries) {
   bool v1_seen = false, v2_seen = false;
   for (const auto& t : stats->scenes(0).trees()) {
     v1_seen |= t.version() == 1 && t.queries() > 0;
-    v2_seen |= t.version() == 2 && t.tree() == "srdh" && t.queries() > 0;
+    v2_seen |= t.version() == 2 && t.queries() > 0;
     EXPECT_GT(t.latency().p50_ms(), 0.0);
     EXPECT_LE(t.latency().p50_ms(), t.latency().p99_ms());
   }
