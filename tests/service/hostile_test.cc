@@ -808,5 +808,43 @@ TEST_F(HostileTest, TrafficSampledDuringSubmitRaysAndEvictionIsKept) {
   EXPECT_EQ(back->ray_set_size(), 2u * kBatches * 10) << "the eviction dropped rays";
 }
 
+
+TEST_F(HostileTest, BoundaryRaysAnswerTheSameOnEveryTree) {
+  ServerProcess server(data, {"--auto-rebuild", "false"});
+  client::Client c(server.Address());
+  v1::SceneInfo info;
+  ASSERT_TRUE(RawUpload(c, "q.gltf", {{"q.gltf", QuadGltf("q.bin").dump()}, {"q.bin", QuadBin()}}, {}, &info).ok());
+  auto ray = [](float ox, float oy, float oz, float dx, float dy, float dz, float tmin, float tmax) {
+    float r[8] = {ox, oy, oz, tmin, dx, dy, dz, tmax};
+    return std::string(reinterpret_cast<const char*>(r), 32);
+  };
+  // The quad is z = 0 over [0,1]^2; each ray hits it at t = 1 unless said otherwise.
+  struct Case {
+    const char* what;
+    std::string bytes;
+    int want;  // -1: not asserted, only that every tree agrees
+  };
+  std::vector<Case> cases = {
+      {"tmin = tmax = the hit's t", ray(0.5f, 0.5f, 1, 0, 0, -1, 1, 1), 1},
+      {"tmax one ulp short of the surface", ray(0.5f, 0.5f, 1, 0, 0, -1, 0, std::nextafter(1.0f, 0.0f)), 0},
+      {"|d| = 1e-30", ray(0.5f, 0.5f, 1, 0, 0, -1e-30f, 0, INFINITY), 1},
+      {"through a vertex from 1e18 away", ray(0, 0, 1e18f, 0, 0, -1, 0, INFINITY), -1},
+      {"through an edge from 1e18 away", ray(0.5f, 0, 1e18f, 0, 0, -1, 0, INFINITY), -1},
+  };
+  for (const Case& k : cases) {
+    SCOPED_TRACE(k.what);
+    std::set<int> answers;
+    for (v1::Tree tree : {v1::TREE_SAH, v1::TREE_EMBREE, v1::TREE_AUTO})
+      for (v1::Precision p : {v1::PRECISION_FAST, v1::PRECISION_ROBUST}) {
+        auto r = c.Occluded(info.scene_id(), k.bytes, tree, v1::KERNEL_FRONT_TO_BACK, false, v1::LAYOUT_DEFAULT, p);
+        ASSERT_TRUE(r.ok()) << r.status();
+        int got = client::Bit(r->occluded(), 0);
+        answers.insert(got);
+        if (k.want >= 0) EXPECT_EQ(got, k.want) << "tree " << tree << " precision " << p;
+      }
+    EXPECT_EQ(answers.size(), 1u) << "the trees answer differently";
+  }
+}
+
 }  // namespace
 }  // namespace srdh
