@@ -796,28 +796,63 @@ class SceneStore::Reservation {
   uint64_t bytes_ = 0;
 };
 
+/// One loader of a scene id at a time: a flag under a mutex (not a timed mutex, whose timed
+/// lock ThreadSanitizer cannot follow), waited on in slices so that a wait can be cancelled.
 struct SceneStore::LoadSlot {
-  std::timed_mutex mu;
+  std::mutex mu;
+  std::condition_variable freed;
+  bool busy = false;
+  /// Takes the slot if it is free now.
+  bool TryTake() {
+    std::lock_guard<std::mutex> lock(mu);
+    if (busy) return false;
+    busy = true;
+    return true;
+  }
+  void Give() {
+    {
+      std::lock_guard<std::mutex> lock(mu);
+      busy = false;
+    }
+    freed.notify_all();
+  }
 };
 struct SceneStore::LoadGuard {
-  std::shared_ptr<LoadSlot> slot;
-  std::unique_lock<std::timed_mutex> lock;
+  std::shared_ptr<LoadSlot> slot;  ///< held (taken) while non-null
+  LoadGuard() = default;
+  explicit LoadGuard(std::shared_ptr<LoadSlot> s) : slot(std::move(s)) {}
+  LoadGuard(LoadGuard&& o) noexcept : slot(std::move(o.slot)) {}
+  LoadGuard& operator=(LoadGuard&& o) noexcept {
+    if (this != &o) {
+      if (slot) slot->Give();
+      slot = std::move(o.slot);
+    }
+    return *this;
+  }
+  ~LoadGuard() {
+    if (slot) slot->Give();
+  }
 };
 
 absl::StatusOr<SceneStore::LoadGuard> SceneStore::LockLoad(const std::string& id, const LoadCancel& cancelled) {
-  LoadGuard g;
+  std::shared_ptr<LoadSlot> slot;
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (loading_.size() > 64) std::erase_if(loading_, [](const auto& kv) { return kv.second.expired(); });
     std::weak_ptr<LoadSlot>& w = loading_[id];
-    g.slot = w.lock();
-    if (!g.slot) w = g.slot = std::make_shared<LoadSlot>();
+    slot = w.lock();
+    if (!slot) w = slot = std::make_shared<LoadSlot>();
   }
-  g.lock = std::unique_lock<std::timed_mutex>(g.slot->mu, std::defer_lock);
   LoadCancel stop = CancelOf(cancelled);
-  while (!g.lock.try_lock_for(std::chrono::milliseconds(100)))
-    if (stop()) return LoadCancelled(id);
-  return g;
+  {
+    std::unique_lock<std::mutex> lock(slot->mu);
+    while (slot->busy) {
+      if (stop()) return LoadCancelled(id);
+      slot->freed.wait_for(lock, std::chrono::milliseconds(100));
+    }
+    slot->busy = true;
+  }
+  return LoadGuard(std::move(slot));
 }
 
 /// What a load of stored files of `bytes` bytes reserves at first: a JSON document's
@@ -974,8 +1009,7 @@ bool SceneStore::EvictOne(const std::string& keep) {
   std::shared_ptr<SceneEntry> victim;
   // The victim's load lock is held until its ray set part is written: a query that reloads
   // it meanwhile waits, and reads the part with every ray sampled into it.
-  std::shared_ptr<LoadSlot> slot;
-  std::unique_lock<std::timed_mutex> slot_lock;
+  LoadGuard slot_held;
   {
     std::lock_guard<std::mutex> lock(mu_);
     std::vector<std::map<std::string, std::shared_ptr<SceneEntry>>::iterator> candidates;
@@ -989,10 +1023,8 @@ bool SceneStore::EvictOne(const std::string& keep) {
       std::weak_ptr<LoadSlot>& w = loading_[it->first];
       std::shared_ptr<LoadSlot> s = w.lock();
       if (!s) w = s = std::make_shared<LoadSlot>();
-      std::unique_lock<std::timed_mutex> l(s->mu, std::try_to_lock);
-      if (!l.owns_lock()) continue;  // being loaded: not a victim now
-      slot = std::move(s);
-      slot_lock = std::move(l);
+      if (!s->TryTake()) continue;  // being loaded: not a victim now
+      slot_held = LoadGuard(std::move(s));
       victim = it->second;
       scenes_.erase(it);
       break;
