@@ -21,7 +21,7 @@ find_package(Protobuf REQUIRED)
 find_package(gRPC CONFIG REQUIRED)
 find_package(prometheus-cpp CONFIG REQUIRED)
 
-# STACK.md traps 1 and 2: OpenImageIO's config exports /usr/include/opencv4, which exists
+# OpenImageIO's CMake config needs openimageio-tools and exports /usr/include/opencv4, which exists
 # only with libopencv-dev. pkg-config gives the same library without that.
 find_package(ZLIB REQUIRED)
 find_package(OpenSSL REQUIRED)  # libcrypto: SHA-256 (core/util/sha256.h); libssl: the HTTP side's TLS

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# grpcurl, grpc-health-probe and ghz (STACK.md), and kustomize where kubectl is missing, into ./.tools, for the service tests and
+# grpcurl, grpc-health-probe and ghz (from the Go module proxy), and kustomize where kubectl is missing, into ./.tools, for the service tests and
 # for poking a running server by hand. Skips what is already there.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"

@@ -1,5 +1,5 @@
 # srdh.v1 and grpc.health.v1 (compiled in so that reflection can describe the health
-# service: STACK.md trap 6), generated with protoc and the gRPC C++ plugin (trap 4).
+# service: Debian's gRPC serves it without a descriptor), generated with protoc and the gRPC C++ plugin.
 set(SRDH_HEALTH_PROTO_DIR /usr/share/grpc-proto)
 set(gen "${CMAKE_CURRENT_BINARY_DIR}")
 set(srcs)

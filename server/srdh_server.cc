@@ -287,7 +287,7 @@ int main(int argc, char** argv) {
       if (e->RaySetSize() >= rebuild_options.min_rays && !e->Snapshot()->srdh) rebuilds.Start(e).IgnoreError();
 
   // Link grpc.health.v1's descriptor in, so that reflection can describe the built-in
-  // health service (STACK.md trap 6).
+  // health service (Debian's gRPC links it without one).
   (void)grpc::health::v1::HealthCheckRequest::descriptor();
   grpc::EnableDefaultHealthCheckService(true);
   if (reflection) grpc::reflection::InitProtoReflectionServerBuilderPlugin();

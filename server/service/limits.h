@@ -6,7 +6,7 @@
 namespace srdh::service {
 
 struct ServerLimits {
-  uint64_t max_message_bytes = 64ull << 20;   ///< gRPC receive limit (STACK.md trap 7)
+  uint64_t max_message_bytes = 64ull << 20;   ///< gRPC receive limit (gRPC's default is 4 MiB)
   uint64_t max_rays_per_batch = 1u << 20;     ///< rays in one Occluded/Intersect batch
   uint64_t max_scene_bytes = 1ull << 30;      ///< sum of an upload's file sizes
   uint64_t max_triangles = 50'000'000;        ///< per scene

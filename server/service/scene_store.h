@@ -84,7 +84,7 @@ struct RebuildRecord {
   std::string error;
 };
 
-/// The replicas that share a data directory (issue 13): what one replica calls itself there,
+/// The replicas that share a data directory: what one replica calls itself there,
 /// and whether it loads stored scenes before it serves.
 struct StoreOptions {
   /// This replica's name in the store: its part of each ray set is rays/<replica>.rays, its

@@ -12,7 +12,7 @@ add_executable(srdh-bench-wide bench_wide.cc)
 target_link_libraries(srdh-bench-wide PRIVATE srdh_core CLI11::CLI11)
 add_executable(srdh-bench-trades bench_trades.cc)
 target_link_libraries(srdh-bench-trades PRIVATE srdh_core srdh_service CLI11::CLI11)
-# Quantized child boxes, an experiment (issue 11): the kernel is built with the AVX2 path's
+# Quantized child boxes, an experiment: the kernel is built with the AVX2 path's
 # flags and run only where the CPU has AVX2.
 add_executable(srdh-bench-quantized bench_quantized.cc quantized.cc quantized_avx2.cc)
 set_source_files_properties(quantized_avx2.cc PROPERTIES COMPILE_OPTIONS "-mavx2;-mfma;-mbmi;-mbmi2;-mlzcnt;-mpopcnt;-mf16c")

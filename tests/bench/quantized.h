@@ -1,5 +1,5 @@
 // srdh-bench-quantized's layout: a wide8 tree whose child boxes are quantized to 8 bits per
-// plane against their node's box (the experiment issue 11 asks for: do quantized boxes
+// plane against their node's box (an experiment: do quantized boxes
 // measure faster, and on which scenes?). Not a shipped layout.
 #pragma once
 

@@ -2,7 +2,7 @@
 // spreads its calls over all of them (gRPC's round_robin), and when one replica is killed -9
 // during a stream of queries, the client goes on with no failed call (the service config's
 // retry policy for UNAVAILABLE). Each replica has its own data directory here: the scene is
-// uploaded to each (the same content id); a shared store is issue 13's next step.
+// uploaded to each (the same content id); a shared store is shared_store_test's.
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 

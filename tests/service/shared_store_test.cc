@@ -1,4 +1,4 @@
-// Replicas over one shared store (issue 13): three srdh-server processes on loopback, one
+// Replicas over one shared store: three srdh-server processes on loopback, one
 // --data-dir, each its own --replica-name. A scene uploaded through one is answered by all
 // within the poll interval; rays submitted through a second and a rebuild asked of a third
 // make one tree that all three serve; a replica killed -9 while it holds a scene's rebuild

@@ -16,7 +16,7 @@
 namespace srdh {
 namespace {
 
-// rtcBuildBVH callbacks (STACK.md trap 8). They run on Embree's threads and allocate from
+// rtcBuildBVH callbacks (createNode, setNodeChildren, setNodeBounds, createLeaf). They run on Embree's threads and allocate from
 // its thread-local allocator; the memory lives until rtcReleaseBVH.
 
 void* CreateNode(RTCThreadLocalAllocator alloc, unsigned int, void*) {

@@ -16,9 +16,9 @@ namespace srdh {
 
 struct SahBuildOptions {
   /// Embree's HIGH quality builder with spatial splits (SBVH). A triangle may then sit in
-  /// several leaves. Off by default: STACK.md trap 10 measured 2-5x the build time for no
+  /// several leaves. Off by default: it measured 2-5x the build time for no
   /// gain in tracing speed. Without splits Embree's binned SAH builder (MEDIUM) is used;
-  /// rtcBuildBVH's HIGH quality is only ever the spatial-split builder (trap 8).
+  /// rtcBuildBVH's HIGH quality without a splitPrimitive callback silently builds MEDIUM.
   bool spatial_splits = false;
   /// Embree's SAH decides each leaf's size up to this many triangles.
   int max_leaf_size = 8;

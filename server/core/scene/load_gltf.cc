@@ -127,7 +127,7 @@ bool FsWriteWholeFile(std::string* err, const std::string&, const std::vector<un
 
 /// tinygltf hands every image's encoded bytes here; only alpha-tested materials' images
 /// are decoded later, so base-colour textures of opaque materials cost nothing. Images in
-/// a bufferView are skipped: tinygltf 2.7 passes their range unchecked (STACK.md trap 14),
+/// a bufferView are skipped: tinygltf 2.7 passes their range unchecked against the buffer,
 /// so the reader takes them from the checked buffer itself.
 bool KeepEncodedImage(tinygltf::Image* image, const int, std::string* err, std::string*, int, int,
                       const unsigned char* bytes, int size, void* user) {

@@ -15,7 +15,8 @@ namespace srdh {
 /// glTF 2.0 (.gltf with its .bin, or .glb) through tinygltf: the default scene's node
 /// hierarchy (matrix or TRS), primitives of mode TRIANGLES, TRIANGLE_STRIP and
 /// TRIANGLE_FAN, indexed or not; alphaMode MASK (alphaCutoff) and BLEND (kDefaultAlphaCutoff).
-/// tinygltf 2.7 trusts its input (STACK.md trap 14); before it parses, the JSON depth and
+/// tinygltf 2.7 trusts its input (image bufferViews unchecked, unbounded JSON recursion, URIs
+/// resolved as given); before it parses, the JSON depth and
 /// the load budget are checked, and every bufferView is checked against its buffer before
 /// anything reads through it.
 absl::StatusOr<Scene> LoadGltf(const FileSource& files, const std::string& name, const LoadLimits& limits);

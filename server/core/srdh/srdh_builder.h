@@ -91,7 +91,7 @@ struct SrdhBuildOptions {
   std::atomic<uint64_t>* triangles_done = nullptr;
 };
 
-/// The paper's builder alone, as issue 3 reproduced it: no rotations, no order refinement, the
+/// The paper's builder alone, as the reproduction of its experiment used it: no rotations, no order refinement, the
 /// hard threshold of 16 rays, no blend (srdh-experiment's paper tables use it).
 inline SrdhBuildOptions PaperBuildOptions() {
   SrdhBuildOptions o;

@@ -89,7 +89,7 @@ TEST(PrecisionTest, FlushToZeroIsRestoredAfterTracing) {
   EXPECT_GT(tiny * 1.0f, 0.0f);
 }
 
-/// Three bedroom shadow rays (32-byte records, hex, as in a .rays file) that issue 11 reported
+/// Three bedroom shadow rays (32-byte records, hex, as in a .rays file) that were reported
 /// as called free by our traversal while Embree in both modes calls them occluded. On this code
 /// every tree, order, layout, SIMD path and precision calls them occluded; ray 2's nearest hit
 /// lies 7e-6 (barycentric) from an edge, where FAST misses that triangle and finds its neighbour.
