@@ -17,6 +17,7 @@
 #include <nlohmann/json.hpp>
 
 #include "client/client.h"
+#include "service/raw_upload.h"
 #include "service/server_process.h"
 #include "test_env.h"
 
@@ -29,39 +30,7 @@ using srdh::testing::TempDir;
 
 /// One upload of `files` (path, bytes), the first being the scene file.
 absl::Status Upload(client::Client& c, const std::vector<std::pair<std::string, std::string>>& files, v1::SceneInfo* info = nullptr) {
-  grpc::ClientContext ctx;
-  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
-  v1::SceneInfo got;
-  auto writer = c.stub().UploadScene(&ctx, &got);
-  v1::UploadSceneChunk head;
-  head.mutable_header()->set_main_file(files[0].first);
-  for (const auto& [path, bytes] : files) {
-    auto* f = head.mutable_header()->add_files();
-    f->set_path(path);
-    f->set_size(bytes.size());
-  }
-  bool ok = writer->Write(head);
-  for (const auto& [path, bytes] : files) {
-    v1::UploadSceneChunk chunk;
-    chunk.mutable_data()->set_path(path);
-    chunk.mutable_data()->set_data(bytes);
-    ok = ok && writer->Write(chunk);
-  }
-  writer->WritesDone();
-  grpc::Status s = writer->Finish();
-  if (info) *info = got;
-  return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
-}
-
-/// A unit quad at z = 0 with texture coordinates: 4 positions, 4 uvs, 6 uint16 indices.
-std::string QuadBin() {
-  float pos[12] = {0, 0, 0, 1, 0, 0, 1, 1, 0, 0, 1, 0};
-  float uv[8] = {0, 0, 1, 0, 1, 1, 0, 1};
-  uint16_t idx[6] = {0, 1, 2, 0, 2, 3};
-  std::string b(reinterpret_cast<const char*>(pos), 48);
-  b.append(reinterpret_cast<const char*>(uv), 32);
-  b.append(reinterpret_cast<const char*>(idx), 12);
-  return b;
+  return RawUpload(c, files[0].first, files, {}, info, std::chrono::seconds(20));
 }
 
 /// The quad's glTF, alpha-masked by the image `image_uri`.

@@ -19,6 +19,7 @@
 #include "ref_fixture.h"
 #include "service/server_process.h"
 #include "test_env.h"
+#include "tree_file_bytes.h"
 
 namespace srdh {
 namespace {
@@ -323,19 +324,8 @@ TEST(RolesStreamsTest, IdleStreamsHoldingEveryThreadAreEndedAndTheServerServesAg
 
 // --- Tree file versions across restarts ------------------------------------------------------
 
-constexpr size_t kVersionOffset = 16, kFieldsSize = 112, kHeaderSize = 176, kDigestSize = 64;
-
-/// A format 2 tree file as format 1 wrote it (no header checksum; the whole-file one over the rest).
-std::string AsFormat1(const std::string& format2) {
-  std::string f = format2.substr(0, kFieldsSize);
-  f[7] = '1';
-  uint32_t one = 1;
-  std::memcpy(&f[8], &one, 4);
-  f += format2.substr(kHeaderSize, format2.size() - kHeaderSize - kDigestSize);
-  Sha256 h;
-  h.Update(f.data(), f.size());
-  return f + h.HexDigest();
-}
+using srdh::testing::AsFormat1;
+constexpr size_t kVersionOffset = srdh::testing::kTreeVersionOffset;
 
 TEST(RolesStreamsTest, ADamagedTreeFileNeverTakesTheVersionBack) {
   TempDir dir;

@@ -10,6 +10,7 @@
 #include "core/scene/loaders.h"
 #include "core/util/sha256.h"
 #include "test_env.h"
+#include "tree_file_bytes.h"
 
 namespace srdh {
 namespace {
@@ -19,29 +20,12 @@ using srdh::testing::ReadText;
 using srdh::testing::TempDir;
 using srdh::testing::WriteText;
 
-constexpr size_t kVersionOffset = 16;   // magic 8, format 4, SAH order 4
-constexpr size_t kFieldsSize = 112;     // the header before its checksum
-constexpr size_t kHeaderSize = 176;     // with it
-constexpr size_t kDigestSize = 64;
-
-std::string Hex(const std::string& bytes) {
-  Sha256 h;
-  h.Update(bytes.data(), bytes.size());
-  return h.HexDigest();
-}
+using srdh::testing::AsFormat1;
+constexpr size_t kVersionOffset = srdh::testing::kTreeVersionOffset, kFieldsSize = srdh::testing::kTreeFieldsSize,
+                 kHeaderSize = srdh::testing::kTreeHeaderSize, kDigestSize = srdh::testing::kTreeDigestSize;
+std::string Hex(const std::string& bytes) { return srdh::testing::Sha256Hex(bytes); }
 
 void SetVersion(std::string& bytes, uint64_t v) { std::memcpy(&bytes[kVersionOffset], &v, 8); }
-
-/// `format2` rewritten as format 1 wrote it: the same fields under "SRDHTRE1", no header
-/// checksum, the whole-file checksum over the rest.
-std::string AsFormat1(const std::string& format2) {
-  std::string f = format2.substr(0, kFieldsSize);
-  f[7] = '1';
-  uint32_t one = 1;
-  std::memcpy(&f[8], &one, 4);
-  f += format2.substr(kHeaderSize, format2.size() - kHeaderSize - kDigestSize);
-  return f + Hex(f);
-}
 
 /// `bytes` with both checksums made right again: what a forger (not a disk) would write.
 std::string Resealed(std::string bytes) {
