@@ -43,15 +43,15 @@ TraversalCounters TraceRange(const Bvh& bvh, const Scene& scene, std::span<const
 /// Runs `body(begin, end)` over chunks of [0, n) on `threads` threads (1: inline) and
 /// returns the sum of what the chunks return.
 template <class Body>
-TraversalCounters ParallelChunks(size_t n, int threads, Body body) {
-  if (threads == 1 || n <= kChunk) {
+TraversalCounters ParallelChunks(size_t n, int threads, Body body, size_t chunk = kChunk) {
+  if (threads == 1 || n <= chunk) {
     FlushToZeroScope flush_to_zero;
     return body(size_t{0}, n);
   }
   std::atomic<uint64_t> steps{0}, leaves{0}, tests{0};
   tbb::task_arena arena(threads > 0 ? threads : tbb::task_arena::automatic);
   arena.execute([&] {
-    tbb::parallel_for(tbb::blocked_range<size_t>(0, n, kChunk), [&](const tbb::blocked_range<size_t>& r) {
+    tbb::parallel_for(tbb::blocked_range<size_t>(0, n, chunk), [&](const tbb::blocked_range<size_t>& r) {
       FlushToZeroScope flush_to_zero;
       TraversalCounters c = body(r.begin(), r.end());
       steps += c.traversal_steps;
@@ -125,9 +125,41 @@ WideView<W> ViewOf(const WideBvh<W>& w) {
   return {w.nodes.data(), w.packs.data()};
 }
 
+/// Rays per task of the stream kernel: enough for full octant buckets.
+constexpr size_t kStreamChunk = 16384;
+
+template <int W>
+TraceStats TraceStream(const WideBvh<W>& wide, const Scene& real_scene, std::span<const Ray> rays,
+                       const TraceOptions& o, uint8_t* occluded, StreamCounters* counted) {
+  auto start = std::chrono::steady_clock::now();
+  const Scene& scene = AlphaSceneFor(real_scene, o.alpha);
+  const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
+  WideView<W> view = ViewOf(wide);
+  const StreamParams params = o.stream.value_or(StreamParams{});
+  const int index = (o.precision == Precision::kRobust ? 2 : 0) + (counted ? 1 : 0);
+  std::mutex mu;
+  ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
+    StreamCounters c;
+    if constexpr (W == 4) k.stream4[index](view, scene, rays.data() + b, e - b, occluded + b, params, &c);
+    else k.stream8[index](view, scene, rays.data() + b, e - b, occluded + b, params, &c);
+    if (counted) {
+      std::lock_guard<std::mutex> lock(mu);
+      *counted += c;
+    }
+    return TraversalCounters{};
+  }, kStreamChunk);
+  return Finished(start, rays.size(), occluded);
+}
+
 template <int W>
 TraceStats TraceWide(const WideBvh<W>& wide, const Scene& real_scene, std::span<const Ray> rays,
                      const TraceOptions& o, uint8_t* occluded, WideCounters* counted) {
+  if (o.stream) {
+    StreamCounters sc;
+    TraceStats st = TraceStream(wide, real_scene, rays, o, occluded, counted ? &sc : nullptr);
+    if (counted) *counted += sc.wide;
+    return st;
+  }
   auto start = std::chrono::steady_clock::now();
   const Scene& scene = AlphaSceneFor(real_scene, o.alpha);
   const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
@@ -196,6 +228,14 @@ TraceStats TraceOccluded(const Wide4Bvh& wide, const Scene& scene, std::span<con
 TraceStats TraceOccluded(const Wide8Bvh& wide, const Scene& scene, std::span<const Ray> rays,
                          const TraceOptions& options, uint8_t* occluded, WideCounters* counted) {
   return TraceWide(wide, scene, rays, options, occluded, counted);
+}
+TraceStats TraceOccludedStream(const Wide4Bvh& wide, const Scene& scene, std::span<const Ray> rays,
+                               const TraceOptions& options, uint8_t* occluded, StreamCounters* counted) {
+  return TraceStream(wide, scene, rays, options, occluded, counted);
+}
+TraceStats TraceOccludedStream(const Wide8Bvh& wide, const Scene& scene, std::span<const Ray> rays,
+                               const TraceOptions& options, uint8_t* occluded, StreamCounters* counted) {
+  return TraceStream(wide, scene, rays, options, occluded, counted);
 }
 void TraceIntersect(const Wide4Bvh& wide, const Scene& scene, std::span<const Ray> rays, const TraceOptions& options, Hit* hits) {
   IntersectWide(wide, scene, rays, options, hits);

@@ -21,6 +21,8 @@ struct TraceOptions {
   std::optional<SimdPath> simd;  ///< wide layouts: the SIMD path (default ActiveSimdPath())
   Precision precision = Precision::kFast;  ///< our trees; Embree's has its own scene flag
   AlphaMode alpha = AlphaMode::kExact;
+  /// Wide layouts: walk the rays as octant streams (same answers) instead of one by one.
+  std::optional<StreamParams> stream;
 };
 
 struct TraceStats {
@@ -42,6 +44,13 @@ TraceStats TraceOccluded(const Wide4Bvh& wide, const Scene& scene, std::span<con
                          const TraceOptions& options, uint8_t* occluded, WideCounters* counted = nullptr);
 TraceStats TraceOccluded(const Wide8Bvh& wide, const Scene& scene, std::span<const Ray> rays,
                          const TraceOptions& options, uint8_t* occluded, WideCounters* counted = nullptr);
+
+/// The stream kernel on a wide tree (options.stream, or the default StreamParams), with its
+/// exact counters added to `counted` if given.
+TraceStats TraceOccludedStream(const Wide4Bvh& wide, const Scene& scene, std::span<const Ray> rays,
+                               const TraceOptions& options, uint8_t* occluded, StreamCounters* counted = nullptr);
+TraceStats TraceOccludedStream(const Wide8Bvh& wide, const Scene& scene, std::span<const Ray> rays,
+                               const TraceOptions& options, uint8_t* occluded, StreamCounters* counted = nullptr);
 
 /// Closest hits on a wide tree (alpha honoured), into hits[i].
 void TraceIntersect(const Wide4Bvh& wide, const Scene& scene, std::span<const Ray> rays, const TraceOptions& options, Hit* hits);

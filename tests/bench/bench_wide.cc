@@ -54,10 +54,29 @@ struct Trees {
   double sah_ms = 0, srdh_ms = 0;
 };
 
-double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int threads, uint8_t* occ) {
+/// A stream variant's name: w4|w8 - sah|srdh - s<width> - c<cache>, e.g. w8-srdh-s32-c4.
+bool ParseStream(const std::string& v, int* width, bool* srdh_tree, StreamParams* p) {
+  int w = 0, s = 0, c = 0;
+  char tree[8] = {};
+  if (std::sscanf(v.c_str(), "w%d-%4[a-z]-s%d-c%d", &w, tree, &s, &c) != 4) return false;
+  *width = w;
+  *srdh_tree = std::string(tree) == "srdh";
+  *p = {.width = s, .cache = c};
+  return true;
+}
+
+double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int threads, uint8_t* occ,
+            StreamCounters* counted = nullptr) {
   TraceStats s;
   TraceOptions o{.threads = threads};
-  if (v == "bin-sah") o.kernel = t.sah_kernel, s = TraceOccluded(t.sah, t.scene, rays, o, occ);
+  int width = 0;
+  bool srdh_tree = false;
+  StreamParams sp;
+  if (ParseStream(v, &width, &srdh_tree, &sp)) {
+    o.stream = sp;
+    if (width == 4) s = TraceOccludedStream(srdh_tree ? t.w4_srdh : t.w4_sah, t.scene, rays, o, occ, counted);
+    else s = TraceOccludedStream(srdh_tree ? t.w8_srdh : t.w8_sah, t.scene, rays, o, occ, counted);
+  } else if (v == "bin-sah") o.kernel = t.sah_kernel, s = TraceOccluded(t.sah, t.scene, rays, o, occ);
   else if (v == "bin-srdh") o.kernel = Kernel::kStored, s = TraceOccluded(t.srdh, t.scene, rays, o, occ);
   else if (v == "w4-sah") s = TraceOccluded(t.w4_sah, t.scene, rays, o, occ);
   else if (v == "w8-sah") s = TraceOccluded(t.w8_sah, t.scene, rays, o, occ);
@@ -112,6 +131,10 @@ int main(int argc, char** argv) {
   app.add_option("--repeats", repeats, "timed runs per figure (the median is reported)")->capture_default_str();
   app.add_option("--simd", simd, "SIMD path of the wide kernels: auto, sse2, avx2, avx512")->capture_default_str();
   app.add_flag("!--no-two-threads", two_threads, "skip the two-thread column");
+  std::vector<std::string> explore;
+  app.add_option("--explore", explore,
+                 "only time these variants against rtcOccluded1M, one thread, and print one table (names as in\n"
+                 "the tables, or stream variants w4|w8-sah|srdh-s<width>-c<cache>, e.g. w8-srdh-s32-c4)");
   CLI11_PARSE(app, argc, argv);
   if (absl::Status s = ForceSimdPath(simd); !s.ok()) return std::fprintf(stderr, "srdh-bench-wide: %s\n", std::string(s.message()).c_str()), 2;
   std::vector<std::string> dirs;
@@ -130,6 +153,44 @@ int main(int argc, char** argv) {
     Trees t;
     View view;
     if (!Prepare(d, &t, &view)) continue;
+    if (!explore.empty()) {
+      for (int res : resolutions) {
+        ShadowRaySet set = *GenerateShadowRays(t.scene, t.sah, view, {.resolution = res});
+        std::vector<uint8_t> occ(set.rays.size()), ref(set.rays.size());
+        Time(t, "e1m", set.rays, 1, ref.data());
+        std::map<std::string, std::vector<double>> runs;
+        for (int i = 0; i < repeats; ++i)
+          for (const std::string& v : explore) {
+            runs[v].push_back(Time(t, v, set.rays, 1, occ.data()));
+            if (v != "e1m" && v.rfind("e1", 0) != 0 && occ != ref) {
+              size_t differ = 0;
+              for (size_t k = 0; k < occ.size(); ++k) differ += occ[k] != ref[k];
+              std::fprintf(stderr, "srdh-bench-wide: %s %s: %zu answers differ from rtcOccluded1M\n", name.c_str(), v.c_str(), differ);
+            }
+          }
+        double e = Median(runs["e1m"]);
+        std::printf("| %s | %d | rtcOccluded1M | %.2f | 1.00 | |\n", name.c_str(), res, e);
+        for (const std::string& v : explore) {
+          if (v == "e1m") continue;
+          std::string extra;
+          StreamCounters sc;
+          int w;
+          bool b;
+          StreamParams sp;
+          if (ParseStream(v, &w, &b, &sp)) {
+            Time(t, v, set.rays, 1, occ.data(), &sc);
+            double n = std::max<size_t>(1, set.rays.size());
+            extra = absl::StrFormat("nodes/ray %.2f, group nodes/ray %.3f, leaves/ray %.2f, group leaves/ray %.3f, cache hits %.1f%% of rays, cache boxes/ray %.2f, cache leaves/ray %.2f",
+                                    sc.wide.nodes_visited / n, sc.group_nodes / n, sc.wide.leaves_visited / n, sc.group_leaves / n, 100.0 * sc.cache_hits / n,
+                                    sc.cache_boxes / n, sc.cache_leaves / n);
+          }
+          double m = Median(runs[v]);
+          std::printf("| %s | %d | %s | %.2f | %.2f | %s |\n", name.c_str(), res, v.c_str(), m, m / e, extra.c_str());
+        }
+        std::fflush(stdout);
+      }
+      continue;
+    }
     for (int res : resolutions) {
       Row row;
       row.name = name;

@@ -117,4 +117,39 @@ struct WideCounters {
   }
 };
 
+/// Settings of the stream kernel: rays are bucketed by direction octant in arrival order and
+/// walk the tree together in groups, each group following its octant's stored child order.
+struct StreamParams {
+  int width = 32;  ///< rays per group, 1..64
+  int cache = 4;   ///< occluder-cache entries per octant (0: no cache)
+};
+inline constexpr int kMaxStreamWidth = 64;
+inline constexpr int kMaxOccluderCache = 16;
+
+/// Exact counters of the stream kernel's counted variant. `wide` counts per ray as the
+/// single-ray kernel does (a node tested for 5 rays counts 5), so the two compare directly.
+struct StreamCounters {
+  WideCounters wide;
+  uint64_t groups = 0;          ///< ray groups walked
+  uint64_t group_nodes = 0;     ///< wide nodes loaded (once per group)
+  uint64_t group_leaves = 0;    ///< leaves reached (once per group)
+  uint64_t cache_probes = 0;    ///< rays tested against the occluder cache
+  uint64_t cache_hits = 0;      ///< of those, rays the cache answered (no descent)
+  uint64_t cache_boxes = 0;     ///< cached leaf boxes tested
+  uint64_t cache_leaves = 0;    ///< cached leaves whose triangles were tested
+  uint64_t occluded = 0;
+  StreamCounters& operator+=(const StreamCounters& o) {
+    wide += o.wide;
+    groups += o.groups;
+    group_nodes += o.group_nodes;
+    group_leaves += o.group_leaves;
+    cache_probes += o.cache_probes;
+    cache_hits += o.cache_hits;
+    cache_boxes += o.cache_boxes;
+    cache_leaves += o.cache_leaves;
+    occluded += o.occluded;
+    return *this;
+  }
+};
+
 }  // namespace srdh

@@ -60,6 +60,10 @@ struct WideKernels {
   void (*occluded8_robust)(WideView<8>, const Scene&, const Ray*, size_t, uint8_t* occluded);
   void (*occluded4_counted_robust)(WideView<4>, const Scene&, const Ray*, size_t, uint8_t*, WideCounters*);
   void (*occluded8_counted_robust)(WideView<8>, const Scene&, const Ray*, size_t, uint8_t*, WideCounters*);
+  /// The stream kernel (answers identical to the single-ray kernel's), indexed by
+  /// 2 * robust + counted; the counted ones add to the StreamCounters they are given.
+  void (*stream4[4])(WideView<4>, const Scene&, const Ray*, size_t, uint8_t*, const StreamParams&, StreamCounters*);
+  void (*stream8[4])(WideView<8>, const Scene&, const Ray*, size_t, uint8_t*, const StreamParams&, StreamCounters*);
 };
 
 /// The kernels of `p` (which the CPU must support).

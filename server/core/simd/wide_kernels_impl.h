@@ -60,7 +60,9 @@ struct RayS {
 /// Broadcast ray values for box tests.
 struct Ray4 {
   __m128 org[3], inv[3], tmin;
-  explicit Ray4(const RayS& r) {
+  Ray4() = default;
+  explicit Ray4(const RayS& r) { Init(r); }
+  void Init(const RayS& r) {
     for (int a = 0; a < 3; ++a) {
       org[a] = _mm_set1_ps(r.org[a]);
       inv[a] = _mm_set1_ps(r.inv[a]);
@@ -89,7 +91,7 @@ inline uint32_t BoxMask4(const float* bounds, int stride, int col, const RayS& r
 
 #if defined(__AVX2__)
 struct Ray8 {
-  __m256 org[3], inv[3], tmin;
+  __m256 org[3], inv[3], tmin, tmax;
   Ray8() = default;
   explicit Ray8(const RayS& r) { Init(r); }
   void Init(const RayS& r) {
@@ -98,6 +100,33 @@ struct Ray8 {
       inv[a] = _mm256_set1_ps(r.inv[a]);
     }
     tmin = _mm256_set1_ps(r.tmin);
+    tmax = _mm256_set1_ps(r.tmax);
+  }
+};
+
+/// A node's near and far planes for one octant, loaded once for a group of rays.
+struct Planes8 {
+  __m256 n[3], f[3];
+  Planes8(const float* bounds, const int* near_row, const int* far_row) {
+    for (int a = 0; a < 3; ++a) {
+      n[a] = _mm256_load_ps(bounds + near_row[a] * 8);
+      f[a] = _mm256_load_ps(bounds + far_row[a] * 8);
+    }
+  }
+  /// BoxMask8's test, operation for operation, as a lane mask (all ones where hit).
+  __m256 Hit(const Ray8& v) const {
+    const __m256 inf = _mm256_set1_ps(__builtin_inff());
+    const __m256 scale = _mm256_set1_ps(kBoxExitScale);
+    __m256 n0 = _mm256_mul_ps(_mm256_sub_ps(n[0], v.org[0]), v.inv[0]);
+    __m256 n1 = _mm256_mul_ps(_mm256_sub_ps(n[1], v.org[1]), v.inv[1]);
+    __m256 n2 = _mm256_mul_ps(_mm256_sub_ps(n[2], v.org[2]), v.inv[2]);
+    __m256 f0 = _mm256_mul_ps(_mm256_sub_ps(f[0], v.org[0]), v.inv[0]);
+    __m256 f1 = _mm256_mul_ps(_mm256_sub_ps(f[1], v.org[1]), v.inv[1]);
+    __m256 f2 = _mm256_mul_ps(_mm256_sub_ps(f[2], v.org[2]), v.inv[2]);
+    __m256 tnear = _mm256_max_ps(n0, _mm256_max_ps(n1, _mm256_max_ps(n2, v.tmin)));
+    __m256 tfar = _mm256_min_ps(f0, _mm256_min_ps(f1, _mm256_min_ps(f2, inf)));
+    tfar = _mm256_min_ps(v.tmax, _mm256_mul_ps(tfar, scale));
+    return _mm256_cmp_ps(tnear, tfar, _CMP_LE_OQ);
   }
 };
 
@@ -128,7 +157,9 @@ struct BoxTester;
 template <>
 struct BoxTester<4> {
   Ray4 v;
+  BoxTester() = default;
   explicit BoxTester(const RayS& r) : v(r) {}
+  void Init(const RayS& r) { v.Init(r); }
   uint32_t Mask(const WideNode<4>& n, const RayS& r, float t_max, float* t_entry) const {
     __m128 e;
     uint32_t m = BoxMask4(&n.bounds[0][0], 4, 0, r, v, _mm_set1_ps(t_max), t_entry ? &e : nullptr);
@@ -141,7 +172,9 @@ template <>
 struct BoxTester<8> {
 #if defined(__AVX2__)
   Ray8 v;
+  BoxTester() = default;
   explicit BoxTester(const RayS& r) : v(r) {}
+  void Init(const RayS& r) { v.Init(r); }
   uint32_t Mask(const WideNode<8>& n, const RayS& r, float t_max, float* t_entry) const {
     __m256 e;
     uint32_t m = BoxMask8(&n.bounds[0][0], r, v, _mm256_set1_ps(t_max), t_entry ? &e : nullptr);
@@ -150,7 +183,9 @@ struct BoxTester<8> {
   }
 #else
   Ray4 v;
+  BoxTester() = default;
   explicit BoxTester(const RayS& r) : v(r) {}
+  void Init(const RayS& r) { v.Init(r); }
   uint32_t Mask(const WideNode<8>& n, const RayS& r, float t_max, float* t_entry) const {
     __m128 tm = _mm_set1_ps(t_max), e0, e1;
     uint32_t lo = BoxMask4(&n.bounds[0][0], 8, 0, r, v, tm, t_entry ? &e0 : nullptr);
@@ -504,6 +539,566 @@ bool RecordLeaves(WideView<W> t, const Scene& scene, const Ray& ray, LeafVisitFn
   return Occluded<W>(t, scene, ray, visit);
 }
 
+
+// ---- The stream kernel ----------------------------------------------------------------
+//
+// Rays are put into 8 buckets by direction octant, in arrival order (one counting pass),
+// and walk the tree in groups of up to 64. A stack entry is a node and the mask of the
+// group's rays that entered its box. A node is loaded once per group; each ray of the entry
+// tests all its child boxes at once (the single-ray test, bit for bit), which gives one ray
+// mask per child; the children are pushed in the octant's stored order, shared by every
+// ray of the bucket, so the group follows the learned order exactly as each of its rays
+// would. Leaves are tested ray by ray; an occluded ray leaves every mask at once.
+//
+// The occluder cache: per octant, the last leaves that occluded a ray (most recent first),
+// each with its box as its parent node stores it. A new ray tests those first. A ray that
+// passes a cached box (the same float test) passes every box above it as well: child boxes
+// lie inside their parents' (ValidateWide checks it) and the slab test is monotone in the
+// planes (a NaN plane counts as unbounded on both). So a triangle the cache finds is one the
+// full traversal would reach, tmax never shrinks in any-hit, and the answer is the
+// traversal's, bit for bit. A ray the cache does not answer walks the tree as usual.
+
+struct CachedLeaf {
+  float box[6];  ///< min x y z, max x y z
+  uint32_t ref;
+};
+
+/// The single-ray slab test on one box, operation for operation as BoxMask4/8 lane does it
+/// (maxps/minps keep their second operand when the first is NaN).
+inline bool BoxHit(const float* box, const RayS& r) {
+  auto max2 = [](float a, float b) { return a > b ? a : b; };
+  auto min2 = [](float a, float b) { return a < b ? a : b; };
+  float n[3], f[3];
+  for (int a = 0; a < 3; ++a) {
+    n[a] = (box[r.near_row[a]] - r.org[a]) * r.inv[a];
+    f[a] = (box[r.far_row[a]] - r.org[a]) * r.inv[a];
+  }
+  float tnear = max2(n[0], max2(n[1], max2(n[2], r.tmin)));
+  float tfar = min2(f[0], min2(f[1], min2(f[2], __builtin_inff())));
+  tfar = min2(r.tmax, tfar * kBoxExitScale);
+  return tnear <= tfar;
+}
+
+template <int W>
+inline void SlotBox(const WideNode<W>& n, int slot, float* box) {
+  for (int k = 0; k < 6; ++k) box[k] = n.bounds[k][slot];
+}
+
+inline uint32_t OctantOf(const Ray& r) {
+  return (__builtin_signbit(r.dir.x) ? 1u : 0u) | (__builtin_signbit(r.dir.y) ? 2u : 0u) | (__builtin_signbit(r.dir.z) ? 4u : 0u);
+}
+
+constexpr size_t kStreamBlock = 4096;
+/// From this many rays at one leaf on, its triangles are tested 8 rays at a time.
+constexpr int kRaysPerLeafForSoa = 3;
+
+struct StreamEntry {
+  uint32_t ref;
+  uint32_t parent;  ///< for a leaf: its node * 8 + slot (where its box is stored)
+  uint64_t mask;
+};
+
+/// The per-octant occluder cache, most recent first.
+struct OccluderCache {
+  CachedLeaf entry[kMaxOccluderCache];
+  int count = 0;
+  void Promote(int k) {
+    if (k == 0) return;
+    CachedLeaf e = entry[k];
+    for (int i = k; i > 0; --i) entry[i] = entry[i - 1];
+    entry[0] = e;
+  }
+  void Insert(uint32_t ref, const float* box, int capacity) {
+    for (int k = 0; k < count; ++k)
+      if (entry[k].ref == ref) return Promote(k);
+    if (count < capacity) ++count;
+    for (int i = count - 1; i > 0; --i) entry[i] = entry[i - 1];
+    for (int k = 0; k < 6; ++k) entry[0].box[k] = box[k];
+    entry[0].ref = ref;
+  }
+};
+
+
+#if defined(__AVX2__)
+/// A group's rays, structure of arrays, for tests of one box or one triangle against 8 rays
+/// at once. Each lane computes what the single-ray tests compute for its ray, operation for
+/// operation, so the answers are the same bits.
+struct GroupRays {
+  alignas(32) float org[3][kMaxStreamWidth], dir[3][kMaxStreamWidth], inv[3][kMaxStreamWidth];
+  alignas(32) float tmin[kMaxStreamWidth], tmax[kMaxStreamWidth];
+  void Set(int j, const RayS& r) {
+    for (int a = 0; a < 3; ++a) {
+      org[a][j] = r.org[a];
+      dir[a][j] = r.dir[a];
+      inv[a][j] = r.inv[a];
+    }
+    tmin[j] = r.tmin;
+    tmax[j] = r.tmax;
+  }
+};
+
+/// Rays 8b..8b+7 against one box (min x y z, max x y z): the lanes that enter it, as BoxMask8.
+inline uint32_t BoxRays8(const GroupRays& g, int b, const float* box, const int* near_row, const int* far_row) {
+  const __m256 inf = _mm256_set1_ps(__builtin_inff());
+  const __m256 scale = _mm256_set1_ps(kBoxExitScale);
+  __m256 n[3], f[3];
+  for (int a = 0; a < 3; ++a) {
+    const __m256 o = _mm256_load_ps(g.org[a] + 8 * b), inv = _mm256_load_ps(g.inv[a] + 8 * b);
+    n[a] = _mm256_mul_ps(_mm256_sub_ps(_mm256_set1_ps(box[near_row[a]]), o), inv);
+    f[a] = _mm256_mul_ps(_mm256_sub_ps(_mm256_set1_ps(box[far_row[a]]), o), inv);
+  }
+  __m256 tnear = _mm256_max_ps(n[0], _mm256_max_ps(n[1], _mm256_max_ps(n[2], _mm256_load_ps(g.tmin + 8 * b))));
+  __m256 tfar = _mm256_min_ps(f[0], _mm256_min_ps(f[1], _mm256_min_ps(f[2], inf)));
+  tfar = _mm256_min_ps(_mm256_load_ps(g.tmax + 8 * b), _mm256_mul_ps(tfar, scale));
+  return static_cast<uint32_t>(_mm256_movemask_ps(_mm256_cmp_ps(tnear, tfar, _CMP_LE_OQ)));
+}
+
+/// Rays 8b..8b+7 (those in `lanes`) against a leaf's triangles, each triangle as TriangleMask
+/// tests it: the lanes occluded, alpha honoured.
+inline uint32_t LeafRays8(const GroupRays& g, int b, const TrianglePack* packs, uint32_t ref, const Scene& scene, uint32_t lanes) {
+  const __m256 dx = _mm256_load_ps(g.dir[0] + 8 * b), dy = _mm256_load_ps(g.dir[1] + 8 * b), dz = _mm256_load_ps(g.dir[2] + 8 * b);
+  const __m256 ox = _mm256_load_ps(g.org[0] + 8 * b), oy = _mm256_load_ps(g.org[1] + 8 * b), oz = _mm256_load_ps(g.org[2] + 8 * b);
+  const __m256 tmin = _mm256_load_ps(g.tmin + 8 * b), tmax = _mm256_load_ps(g.tmax + 8 * b);
+  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f), inf = _mm256_set1_ps(__builtin_inff());
+  const __m256 abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+  const __m256 lo = _mm256_set1_ps(-kEdgeMargin), hi = _mm256_set1_ps(1.0f + kEdgeMargin);
+  uint32_t occluded = 0;
+  const TrianglePack* p = packs + LeafFirst(ref);
+  for (uint32_t k = 0, np = LeafPacks(ref); k < np; ++k) {
+    for (int l = 0; l < 4; ++l) {
+      const uint32_t id = p[k].id[l];
+      if (id == kWideEmpty) continue;
+      const float v0[3] = {p[k].v0[0][l], p[k].v0[1][l], p[k].v0[2][l]};
+      const __m256 e1x = _mm256_set1_ps(p[k].v1[0][l] - v0[0]), e1y = _mm256_set1_ps(p[k].v1[1][l] - v0[1]),
+                   e1z = _mm256_set1_ps(p[k].v1[2][l] - v0[2]);
+      const __m256 e2x = _mm256_set1_ps(p[k].v2[0][l] - v0[0]), e2y = _mm256_set1_ps(p[k].v2[1][l] - v0[1]),
+                   e2z = _mm256_set1_ps(p[k].v2[2][l] - v0[2]);
+      __m256 px = _mm256_sub_ps(_mm256_mul_ps(dy, e2z), _mm256_mul_ps(dz, e2y));
+      __m256 py = _mm256_sub_ps(_mm256_mul_ps(dz, e2x), _mm256_mul_ps(dx, e2z));
+      __m256 pz = _mm256_sub_ps(_mm256_mul_ps(dx, e2y), _mm256_mul_ps(dy, e2x));
+      __m256 det = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(e1x, px), _mm256_mul_ps(e1y, py)), _mm256_mul_ps(e1z, pz));
+      __m256 ok = _mm256_and_ps(_mm256_cmp_ps(det, zero, _CMP_NEQ_UQ), _mm256_cmp_ps(_mm256_and_ps(det, abs_mask), inf, _CMP_LT_OQ));
+      if (_mm256_movemask_ps(ok) == 0) continue;
+      __m256 inv_det = _mm256_div_ps(one, det);
+      __m256 tx = _mm256_sub_ps(ox, _mm256_set1_ps(v0[0]));
+      __m256 ty = _mm256_sub_ps(oy, _mm256_set1_ps(v0[1]));
+      __m256 tz = _mm256_sub_ps(oz, _mm256_set1_ps(v0[2]));
+      __m256 bu = _mm256_mul_ps(_mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(tx, px), _mm256_mul_ps(ty, py)), _mm256_mul_ps(tz, pz)), inv_det);
+      ok = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(bu, lo, _CMP_GE_OQ), _mm256_cmp_ps(bu, hi, _CMP_LE_OQ)));
+      if (_mm256_movemask_ps(ok) == 0) continue;
+      __m256 qx = _mm256_sub_ps(_mm256_mul_ps(ty, e1z), _mm256_mul_ps(tz, e1y));
+      __m256 qy = _mm256_sub_ps(_mm256_mul_ps(tz, e1x), _mm256_mul_ps(tx, e1z));
+      __m256 qz = _mm256_sub_ps(_mm256_mul_ps(tx, e1y), _mm256_mul_ps(ty, e1x));
+      __m256 bv = _mm256_mul_ps(_mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, qx), _mm256_mul_ps(dy, qy)), _mm256_mul_ps(dz, qz)), inv_det);
+      ok = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(bv, lo, _CMP_GE_OQ), _mm256_cmp_ps(_mm256_add_ps(bu, bv), hi, _CMP_LE_OQ)));
+      __m256 th = _mm256_mul_ps(_mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(e2x, qx), _mm256_mul_ps(e2y, qy)), _mm256_mul_ps(e2z, qz)), inv_det);
+      ok = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(th, tmin, _CMP_GE_OQ), _mm256_cmp_ps(th, tmax, _CMP_LE_OQ)));
+      uint32_t m = static_cast<uint32_t>(_mm256_movemask_ps(ok)) & lanes & ~occluded;
+      if (m == 0) continue;
+      if (id & LeafTriangle::kAlphaBit) {
+        alignas(32) float u[8], v[8];
+        _mm256_store_ps(u, bu);
+        _mm256_store_ps(v, bv);
+        for (uint32_t a = m; a; a &= a - 1) {
+          int lane = __builtin_ctz(a);
+          if (!scene.AlphaPasses(id & ~LeafTriangle::kAlphaBit, u[lane], v[lane])) m &= ~(1u << lane);
+        }
+      }
+      occluded |= m;
+      if (occluded == lanes) return occluded;
+    }
+  }
+  return occluded;
+}
+#endif
+
+template <int W, bool kRobust, bool kCounted>
+void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& params,
+                    StreamCounters* out) {
+  const int width = params.width < 1 ? 1 : params.width > kMaxStreamWidth ? kMaxStreamWidth : params.width;
+  const int capacity = params.cache < 0 ? 0 : params.cache > kMaxOccluderCache ? kMaxOccluderCache : params.cache;
+  StreamCounters c;
+  CountVisit count;
+  NoVisit none;
+  RayS rs[kMaxStreamWidth];
+  BoxTester<W> bt[kMaxStreamWidth];
+  WatertightRay wr[kRobust ? kMaxStreamWidth : 1];
+  uint32_t idx[kMaxStreamWidth];
+#if defined(__AVX2__)
+  GroupRays soa;
+#endif
+  StreamEntry stack[kStackSize];
+  OccluderCache caches[8];
+  uint32_t order[kStreamBlock];
+  auto leaf_occludes = [&](uint32_t ref, int j) {
+    if constexpr (kRobust) return LeafOccludesRobust(t.packs, ref, scene, wr[j]);
+    else return LeafOccludes(t.packs, ref, scene, rs[j]);
+  };
+  for (size_t block = 0; block < n; block += kStreamBlock) {
+  // Octant buckets in arrival order (blocks of kStreamBlock rays; the caches carry over).
+  const size_t bn = n - block < kStreamBlock ? n - block : kStreamBlock;
+  const Ray* brays = rays + block;
+  uint8_t* bocc = occ + block;
+  size_t start[9] = {};
+  for (size_t i = 0; i < bn; ++i) ++start[OctantOf(brays[i]) + 1];
+  for (int o = 0; o < 8; ++o) start[o + 1] += start[o];
+  size_t fill[8];
+  for (int o = 0; o < 8; ++o) fill[o] = start[o];
+  for (size_t i = 0; i < bn; ++i) order[fill[OctantOf(brays[i])]++] = static_cast<uint32_t>(i);
+  for (int o = 0; o < 8; ++o) {
+    OccluderCache& cache = caches[o];
+    int near_row[3], far_row[3];
+    for (int a = 0; a < 3; ++a) {
+      bool neg = (o >> a) & 1;
+      near_row[a] = a + (neg ? 3 : 0);
+      far_row[a] = a + (neg ? 0 : 3);
+    }
+    for (size_t g = start[o]; g < start[o + 1]; g += width) {
+      const int m = static_cast<int>(start[o + 1] - g < size_t(width) ? start[o + 1] - g : width);
+      uint64_t live = 0;
+      if constexpr (kCounted) ++c.groups;
+      for (int j = 0; j < m; ++j) {
+        idx[j] = order[g + j];
+        const Ray& ray = brays[idx[j]];
+        rs[j].Init(ray);
+        if constexpr (kRobust) wr[j] = MakeWatertightRay(ray);
+#if defined(__AVX2__)
+        if constexpr (!kRobust) soa.Set(j, rs[j]);
+#endif
+        bool hit = false;
+        if (capacity > 0) {
+          if constexpr (kCounted) ++c.cache_probes;
+          for (int k = 0; k < cache.count; ++k) {
+            if constexpr (kCounted) ++c.cache_boxes;
+            if (!BoxHit(cache.entry[k].box, rs[j])) continue;
+            if constexpr (kCounted) ++c.cache_leaves;
+            if (leaf_occludes(cache.entry[k].ref, j)) {
+              hit = true;
+              cache.Promote(k);
+              break;
+            }
+          }
+          if constexpr (kCounted) c.cache_hits += hit;
+        }
+        bocc[idx[j]] = hit;
+        if (!hit) {
+          bt[j].Init(rs[j]);
+          live |= uint64_t{1} << j;
+        }
+      }
+      if (live == 0) continue;
+      int top = 0;
+      stack[top++] = {0, 0, live};
+      while (top > 0) {
+        const StreamEntry e = stack[--top];
+        uint64_t active = e.mask & live;
+        if (active == 0) continue;
+        if (e.ref & kWideLeafBit) {
+          if constexpr (kCounted) ++c.group_leaves;
+          bool stopped = false;
+#if defined(__AVX2__)
+          if (!kRobust && __builtin_popcountll(active) >= kRaysPerLeafForSoa) {
+            // Many rays at one leaf: each triangle against 8 rays at once.
+            for (int b = 0; b < kMaxStreamWidth / 8; ++b) {
+              uint32_t lanes = static_cast<uint32_t>(active >> (8 * b)) & 0xff;
+              if (lanes == 0) continue;
+              if constexpr (kCounted)
+                for (uint32_t a = lanes; a; a &= a - 1) count.Leaf(t.packs, e.ref);
+              uint32_t hit = LeafRays8(soa, b, t.packs, e.ref, scene, lanes);
+              for (uint32_t a = hit; a; a &= a - 1) {
+                int j = 8 * b + __builtin_ctz(a);
+                live &= ~(uint64_t{1} << j);
+                bocc[idx[j]] = 1;
+                stopped = true;
+              }
+            }
+          } else
+#endif
+          for (uint64_t a = active; a; a &= a - 1) {
+            int j = __builtin_ctzll(a);
+            if constexpr (kCounted) count.Leaf(t.packs, e.ref);
+            if (leaf_occludes(e.ref, j)) {
+              live &= ~(uint64_t{1} << j);
+              bocc[idx[j]] = 1;
+              stopped = true;
+            }
+          }
+          if (stopped && capacity > 0) {
+            float box[6];
+            SlotBox(t.nodes[e.parent / 8], static_cast<int>(e.parent % 8), box);
+            cache.Insert(e.ref, box, capacity);
+          }
+          if (live == 0) break;
+          continue;
+        }
+        const WideNode<W>& node = t.nodes[e.ref];
+        if constexpr (kCounted) ++c.group_nodes;
+        uint64_t cm[W] = {};
+#if defined(__AVX2__)
+        if constexpr (W == 8) {
+          // The node's planes stay in registers; each ray's hit lanes are or-ed into the
+          // child masks (rays 0..31 and 32..63 in two halves).
+          const Planes8 planes(&node.bounds[0][0], near_row, far_row);
+          __m256i acc[2] = {_mm256_setzero_si256(), _mm256_setzero_si256()};
+          for (int half = 0; half < 2; ++half) {
+            for (uint32_t a = static_cast<uint32_t>(active >> (32 * half)); a; a &= a - 1) {
+              int j = __builtin_ctz(a);
+              if constexpr (kCounted) count.Node(node.count);
+              __m256 hit = planes.Hit(bt[32 * half + j].v);
+              acc[half] = _mm256_or_si256(acc[half], _mm256_and_si256(_mm256_castps_si256(hit), _mm256_set1_epi32(static_cast<int>(1u << j))));
+            }
+          }
+          alignas(32) uint32_t lo[8], hi[8];
+          _mm256_store_si256(reinterpret_cast<__m256i*>(lo), acc[0]);
+          _mm256_store_si256(reinterpret_cast<__m256i*>(hi), acc[1]);
+          for (int k = 0; k < 8; ++k) cm[k] = lo[k] | (uint64_t{hi[k]} << 32);
+        } else
+#endif
+        {
+          for (uint64_t a = active; a; a &= a - 1) {
+            int j = __builtin_ctzll(a);
+            if constexpr (kCounted) count.Node(node.count);
+            uint32_t hit = bt[j].Mask(node, rs[j], rs[j].tmax, nullptr);
+#pragma GCC unroll 8
+            for (int k = 0; k < W; ++k) cm[k] |= uint64_t((hit >> k) & 1) << j;
+          }
+        }
+        uint32_t ord;
+        if constexpr (W == 8) {
+          __builtin_memcpy(&ord, node.orders + 3 * o, 4);  // 3 bytes wanted; the 4th is in the node
+        } else {
+          ord = node.orders[o];
+        }
+        // Push last position first, so that the first position is popped first.
+#pragma GCC unroll 8
+        for (int k = W - 1; k >= 0; --k) {
+          uint32_t slot = (ord >> (WideNode<W>::kSlotBits * k)) & (W - 1);
+          if (cm[slot]) stack[top++] = {node.child[slot], e.ref * 8 + slot, cm[slot]};
+        }
+      }
+    }
+  }
+  }
+  (void)none;
+  if constexpr (kCounted) {
+    c.wide += count.c;
+    for (size_t i = 0; i < n; ++i) c.occluded += occ[i];
+    *out += c;
+  }
+}
+
+#if defined(__AVX2__)
+/// Rays 8b..8b+7 of `g` from 8 rays (AoS, 32 bytes each): one 8x8 transpose, and the
+/// reciprocals of the directions as RayS takes them (1 / d, IEEE division).
+inline void LoadRays8(GroupRays& g, int b, const Ray* const* r) {
+  __m256 row[8];
+  for (int i = 0; i < 8; ++i) row[i] = _mm256_loadu_ps(reinterpret_cast<const float*>(r[i]));
+  // row i: ox oy oz tmin dx dy dz tmax of ray i; columns wanted.
+  __m256 t0 = _mm256_unpacklo_ps(row[0], row[1]), t1 = _mm256_unpackhi_ps(row[0], row[1]);
+  __m256 t2 = _mm256_unpacklo_ps(row[2], row[3]), t3 = _mm256_unpackhi_ps(row[2], row[3]);
+  __m256 t4 = _mm256_unpacklo_ps(row[4], row[5]), t5 = _mm256_unpackhi_ps(row[4], row[5]);
+  __m256 t6 = _mm256_unpacklo_ps(row[6], row[7]), t7 = _mm256_unpackhi_ps(row[6], row[7]);
+  __m256 u0 = _mm256_shuffle_ps(t0, t2, 0x44), u1 = _mm256_shuffle_ps(t0, t2, 0xee);
+  __m256 u2 = _mm256_shuffle_ps(t1, t3, 0x44), u3 = _mm256_shuffle_ps(t1, t3, 0xee);
+  __m256 u4 = _mm256_shuffle_ps(t4, t6, 0x44), u5 = _mm256_shuffle_ps(t4, t6, 0xee);
+  __m256 u6 = _mm256_shuffle_ps(t5, t7, 0x44), u7 = _mm256_shuffle_ps(t5, t7, 0xee);
+  const __m256 ox = _mm256_permute2f128_ps(u0, u4, 0x20), oy = _mm256_permute2f128_ps(u1, u5, 0x20);
+  const __m256 oz = _mm256_permute2f128_ps(u2, u6, 0x20), tmin = _mm256_permute2f128_ps(u3, u7, 0x20);
+  const __m256 dx = _mm256_permute2f128_ps(u0, u4, 0x31), dy = _mm256_permute2f128_ps(u1, u5, 0x31);
+  const __m256 dz = _mm256_permute2f128_ps(u2, u6, 0x31), tmax = _mm256_permute2f128_ps(u3, u7, 0x31);
+  const __m256 one = _mm256_set1_ps(1.0f);
+  _mm256_store_ps(g.org[0] + 8 * b, ox);
+  _mm256_store_ps(g.org[1] + 8 * b, oy);
+  _mm256_store_ps(g.org[2] + 8 * b, oz);
+  _mm256_store_ps(g.dir[0] + 8 * b, dx);
+  _mm256_store_ps(g.dir[1] + 8 * b, dy);
+  _mm256_store_ps(g.dir[2] + 8 * b, dz);
+  _mm256_store_ps(g.inv[0] + 8 * b, _mm256_div_ps(one, dx));
+  _mm256_store_ps(g.inv[1] + 8 * b, _mm256_div_ps(one, dy));
+  _mm256_store_ps(g.inv[2] + 8 * b, _mm256_div_ps(one, dz));
+  _mm256_store_ps(g.tmin + 8 * b, tmin);
+  _mm256_store_ps(g.tmax + 8 * b, tmax);
+}
+
+/// BoxMask8's test of a node's 8 child boxes (planes in registers) for ray j of `g`.
+inline __m256 PlanesHit(const Planes8& p, const GroupRays& g, int j) {
+  const __m256 inf = _mm256_set1_ps(__builtin_inff());
+  const __m256 scale = _mm256_set1_ps(kBoxExitScale);
+  const __m256 ox = _mm256_broadcast_ss(g.org[0] + j), oy = _mm256_broadcast_ss(g.org[1] + j), oz = _mm256_broadcast_ss(g.org[2] + j);
+  const __m256 ix = _mm256_broadcast_ss(g.inv[0] + j), iy = _mm256_broadcast_ss(g.inv[1] + j), iz = _mm256_broadcast_ss(g.inv[2] + j);
+  __m256 n0 = _mm256_mul_ps(_mm256_sub_ps(p.n[0], ox), ix);
+  __m256 n1 = _mm256_mul_ps(_mm256_sub_ps(p.n[1], oy), iy);
+  __m256 n2 = _mm256_mul_ps(_mm256_sub_ps(p.n[2], oz), iz);
+  __m256 f0 = _mm256_mul_ps(_mm256_sub_ps(p.f[0], ox), ix);
+  __m256 f1 = _mm256_mul_ps(_mm256_sub_ps(p.f[1], oy), iy);
+  __m256 f2 = _mm256_mul_ps(_mm256_sub_ps(p.f[2], oz), iz);
+  __m256 tnear = _mm256_max_ps(n0, _mm256_max_ps(n1, _mm256_max_ps(n2, _mm256_broadcast_ss(g.tmin + j))));
+  __m256 tfar = _mm256_min_ps(f0, _mm256_min_ps(f1, _mm256_min_ps(f2, inf)));
+  tfar = _mm256_min_ps(_mm256_broadcast_ss(g.tmax + j), _mm256_mul_ps(tfar, scale));
+  return _mm256_cmp_ps(tnear, tfar, _CMP_LE_OQ);
+}
+
+/// The ray fields TriangleMask reads, for ray j of `g`.
+inline RayS RayOf(const GroupRays& g, int j) {
+  RayS r;
+  for (int a = 0; a < 3; ++a) {
+    r.org[a] = g.org[a][j];
+    r.dir[a] = g.dir[a][j];
+  }
+  r.tmin = g.tmin[j];
+  r.tmax = g.tmax[j];
+  return r;
+}
+
+/// The stream kernel for wide8 at FAST on AVX2 and up: the group's rays are held as
+/// structure of arrays, loaded 8 at a time with one transpose, and every test reads them
+/// from there; the occluder cache is probed for the whole group at once, 8 rays per test.
+template <bool kCounted>
+void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& params,
+                     StreamCounters* out) {
+  const int width = params.width < 1 ? 1 : params.width > kMaxStreamWidth ? kMaxStreamWidth : params.width;
+  const int capacity = params.cache < 0 ? 0 : params.cache > kMaxOccluderCache ? kMaxOccluderCache : params.cache;
+  StreamCounters c;
+  CountVisit count;
+  GroupRays soa;
+  uint32_t idx[kMaxStreamWidth];
+  StreamEntry stack[kStackSize];
+  OccluderCache caches[8];
+  uint32_t order[kStreamBlock];
+  uint8_t octant[kStreamBlock];
+  for (size_t block = 0; block < n; block += kStreamBlock) {
+    const size_t bn = n - block < kStreamBlock ? n - block : kStreamBlock;
+    const Ray* brays = rays + block;
+    uint8_t* bocc = occ + block;
+    size_t start[9] = {};
+    for (size_t i = 0; i < bn; ++i) {
+      octant[i] = static_cast<uint8_t>(OctantOf(brays[i]));
+      ++start[octant[i] + 1];
+      bocc[i] = 0;
+    }
+    for (int o = 0; o < 8; ++o) start[o + 1] += start[o];
+    size_t fill[8];
+    for (int o = 0; o < 8; ++o) fill[o] = start[o];
+    for (size_t i = 0; i < bn; ++i) order[fill[octant[i]]++] = static_cast<uint32_t>(i);
+    for (int o = 0; o < 8; ++o) {
+      OccluderCache& cache = caches[o];
+      int near_row[3], far_row[3];
+      for (int a = 0; a < 3; ++a) {
+        bool neg = (o >> a) & 1;
+        near_row[a] = a + (neg ? 3 : 0);
+        far_row[a] = a + (neg ? 0 : 3);
+      }
+      for (size_t g = start[o]; g < start[o + 1]; g += width) {
+        const int m = static_cast<int>(start[o + 1] - g < size_t(width) ? start[o + 1] - g : width);
+        if constexpr (kCounted) ++c.groups;
+        for (int j = 0; j < m; ++j) idx[j] = order[g + j];
+        for (int b = 0; 8 * b < m; ++b) {
+          const Ray* r8[8];
+          for (int i = 0; i < 8; ++i) r8[i] = brays + idx[8 * b + i < m ? 8 * b + i : m - 1];
+          LoadRays8(soa, b, r8);
+        }
+        uint64_t live = m == 64 ? ~uint64_t{0} : (uint64_t{1} << m) - 1;
+        // The occluder cache, most recent first, for all the group's rays.
+        if (capacity > 0) {
+          if constexpr (kCounted) c.cache_probes += m;
+          for (int k = 0; k < cache.count && live; ++k) {
+            bool used = false;
+            for (int b = 0; 8 * b < m; ++b) {
+              uint32_t lanes = static_cast<uint32_t>(live >> (8 * b)) & 0xff;
+              if (lanes == 0) continue;
+              if constexpr (kCounted) c.cache_boxes += __builtin_popcount(lanes);
+              lanes &= BoxRays8(soa, b, cache.entry[k].box, near_row, far_row);
+              if (lanes == 0) continue;
+              if constexpr (kCounted) c.cache_leaves += __builtin_popcount(lanes);
+              uint32_t hit = LeafRays8(soa, b, t.packs, cache.entry[k].ref, scene, lanes);
+              if constexpr (kCounted) c.cache_hits += __builtin_popcount(hit);
+              for (uint32_t a = hit; a; a &= a - 1) {
+                int j = 8 * b + __builtin_ctz(a);
+                live &= ~(uint64_t{1} << j);
+                bocc[idx[j]] = 1;
+                used = true;
+              }
+            }
+            if (used) cache.Promote(k);
+          }
+        }
+        if (live == 0) continue;
+        int top = 0;
+        stack[top++] = {0, 0, live};
+        while (top > 0) {
+          const StreamEntry e = stack[--top];
+          const uint64_t active = e.mask & live;
+          if (active == 0) continue;
+          if (e.ref & kWideLeafBit) {
+            if constexpr (kCounted) ++c.group_leaves;
+            bool stopped = false;
+            if (__builtin_popcountll(active) >= kRaysPerLeafForSoa) {
+              for (int b = 0; 8 * b < m; ++b) {
+                uint32_t lanes = static_cast<uint32_t>(active >> (8 * b)) & 0xff;
+                if (lanes == 0) continue;
+                if constexpr (kCounted)
+                  for (uint32_t a = lanes; a; a &= a - 1) count.Leaf(t.packs, e.ref);
+                uint32_t hit = LeafRays8(soa, b, t.packs, e.ref, scene, lanes);
+                for (uint32_t a = hit; a; a &= a - 1) {
+                  int j = 8 * b + __builtin_ctz(a);
+                  live &= ~(uint64_t{1} << j);
+                  bocc[idx[j]] = 1;
+                  stopped = true;
+                }
+              }
+            } else {
+              for (uint64_t a = active; a; a &= a - 1) {
+                int j = __builtin_ctzll(a);
+                if constexpr (kCounted) count.Leaf(t.packs, e.ref);
+                if (LeafOccludes(t.packs, e.ref, scene, RayOf(soa, j))) {
+                  live &= ~(uint64_t{1} << j);
+                  bocc[idx[j]] = 1;
+                  stopped = true;
+                }
+              }
+            }
+            if (stopped && capacity > 0) {
+              float box[6];
+              SlotBox(t.nodes[e.parent / 8], static_cast<int>(e.parent % 8), box);
+              cache.Insert(e.ref, box, capacity);
+            }
+            if (live == 0) break;
+            continue;
+          }
+          const WideNode<8>& node = t.nodes[e.ref];
+          if constexpr (kCounted) ++c.group_nodes;
+          const Planes8 planes(&node.bounds[0][0], near_row, far_row);
+          __m256i acc[2] = {_mm256_setzero_si256(), _mm256_setzero_si256()};
+          for (int half = 0; half < 2; ++half) {
+            for (uint32_t a = static_cast<uint32_t>(active >> (32 * half)); a; a &= a - 1) {
+              int j = __builtin_ctz(a);
+              if constexpr (kCounted) count.Node(node.count);
+              __m256 hit = PlanesHit(planes, soa, 32 * half + j);
+              acc[half] = _mm256_or_si256(acc[half], _mm256_and_si256(_mm256_castps_si256(hit), _mm256_set1_epi32(static_cast<int>(1u << j))));
+            }
+          }
+          alignas(32) uint32_t lo[8], hi[8];
+          _mm256_store_si256(reinterpret_cast<__m256i*>(lo), acc[0]);
+          _mm256_store_si256(reinterpret_cast<__m256i*>(hi), acc[1]);
+          uint32_t ord;
+          __builtin_memcpy(&ord, node.orders + 3 * o, 4);  // 3 bytes wanted; the 4th is in the node
+#pragma GCC unroll 8
+          for (int k = 7; k >= 0; --k) {
+            uint32_t slot = (ord >> (3 * k)) & 7;
+            uint64_t cm = lo[slot] | (uint64_t{hi[slot]} << 32);
+            if (cm) stack[top++] = {node.child[slot], e.ref * 8 + slot, cm};
+          }
+        }
+      }
+    }
+  }
+  if constexpr (kCounted) {
+    c.wide += count.c;
+    for (size_t i = 0; i < n; ++i) c.occluded += occ[i];
+    *out += c;
+  }
+}
+#endif
 }  // namespace
 
 const WideKernels& Kernels() {
@@ -511,6 +1106,12 @@ const WideKernels& Kernels() {
       OccludedRange<4>, OccludedRange<8>, OccludedCountedRange<4>, OccludedCountedRange<8>,
       IntersectRange<4>, IntersectRange<8>, RecordLeaves<4>, RecordLeaves<8>,
       OccludedRange<4, true>, OccludedRange<8, true>, OccludedCountedRange<4, true>, OccludedCountedRange<8, true>,
+      {OccludedStream<4, false, false>, OccludedStream<4, false, true>, OccludedStream<4, true, false>, OccludedStream<4, true, true>},
+#if defined(__AVX2__)
+      {OccludedStream8<false>, OccludedStream8<true>, OccludedStream<8, true, false>, OccludedStream<8, true, true>},
+#else
+      {OccludedStream<8, false, false>, OccludedStream<8, false, true>, OccludedStream<8, true, false>, OccludedStream<8, true, true>},
+#endif
   };
   return k;
 }
