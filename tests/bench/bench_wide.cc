@@ -56,12 +56,13 @@ struct Trees {
 
 /// A stream variant's name: w4|w8 - sah|srdh - s<width> - c<cache>, e.g. w8-srdh-s32-c4.
 bool ParseStream(const std::string& v, int* width, bool* srdh_tree, StreamParams* p) {
-  int w = 0, s = 0, c = 0;
+  int w = 0, s = 0, c = 0, one = 0;
   char tree[8] = {};
-  if (std::sscanf(v.c_str(), "w%d-%4[a-z]-s%d-c%d", &w, tree, &s, &c) != 4) return false;
+  int got = std::sscanf(v.c_str(), "w%d-%4[a-z]-s%d-c%d-o%d", &w, tree, &s, &c, &one);
+  if (got < 4) return false;
   *width = w;
   *srdh_tree = std::string(tree) == "srdh";
-  *p = {.width = s, .cache = c};
+  *p = {.width = s, .cache = c, .single_below = got == 5 ? one : 0};
   return true;
 }
 

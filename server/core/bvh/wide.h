@@ -122,6 +122,7 @@ struct WideCounters {
 struct StreamParams {
   int width = 32;  ///< rays per group, 1..64
   int cache = 4;   ///< occluder-cache entries per octant (0: no cache)
+  int single_below = 0;  ///< a node reached by at most this many of a group's rays: they go on one by one
 };
 inline constexpr int kMaxStreamWidth = 64;
 inline constexpr int kMaxOccluderCache = 16;

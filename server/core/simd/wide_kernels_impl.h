@@ -201,6 +201,7 @@ struct BoxTester<8> {
 
 /// Moller-Trumbore on four triangles, exactly as IntersectTriangle: returns the lanes hit in
 /// [tmin, t_max] and writes their t, u, v.
+template <bool kEarlyExit = true>
 inline uint32_t TriangleMask(const TrianglePack& p, const RayS& r, float t_max, float* t, float* u, float* v) {
   const __m128 dx = _mm_set1_ps(r.dir[0]), dy = _mm_set1_ps(r.dir[1]), dz = _mm_set1_ps(r.dir[2]);
   const __m128 v0x = _mm_load_ps(p.v0[0]), v0y = _mm_load_ps(p.v0[1]), v0z = _mm_load_ps(p.v0[2]);
@@ -216,7 +217,7 @@ inline uint32_t TriangleMask(const TrianglePack& p, const RayS& r, float t_max, 
   const __m128 zero = _mm_setzero_ps(), one = _mm_set1_ps(1.0f);
   const __m128 abs_mask = _mm_castsi128_ps(_mm_set1_epi32(0x7fffffff));
   __m128 ok = _mm_and_ps(_mm_cmpneq_ps(det, zero), _mm_cmplt_ps(_mm_and_ps(det, abs_mask), _mm_set1_ps(__builtin_inff())));
-  if (_mm_movemask_ps(ok) == 0) return 0;
+  if (kEarlyExit && _mm_movemask_ps(ok) == 0) return 0;
   __m128 inv_det = _mm_div_ps(one, det);
   __m128 tx = _mm_sub_ps(_mm_set1_ps(r.org[0]), v0x);
   __m128 ty = _mm_sub_ps(_mm_set1_ps(r.org[1]), v0y);
@@ -224,7 +225,7 @@ inline uint32_t TriangleMask(const TrianglePack& p, const RayS& r, float t_max, 
   __m128 bu = _mm_mul_ps(_mm_add_ps(_mm_add_ps(_mm_mul_ps(tx, px), _mm_mul_ps(ty, py)), _mm_mul_ps(tz, pz)), inv_det);
   const __m128 lo = _mm_set1_ps(-kEdgeMargin), hi = _mm_set1_ps(1.0f + kEdgeMargin);
   ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(bu, lo), _mm_cmple_ps(bu, hi)));
-  if (_mm_movemask_ps(ok) == 0) return 0;
+  if (kEarlyExit && _mm_movemask_ps(ok) == 0) return 0;
   // qvec = tvec x e1
   __m128 qx = _mm_sub_ps(_mm_mul_ps(ty, e1z), _mm_mul_ps(tz, e1y));
   __m128 qy = _mm_sub_ps(_mm_mul_ps(tz, e1x), _mm_mul_ps(tx, e1z));
@@ -246,11 +247,12 @@ inline uint32_t LeafPacks(uint32_t ref) { return (ref >> 24) & 0x7f; }
 inline uint32_t LeafFirst(uint32_t ref) { return ref & 0xffffff; }
 
 /// Whether any triangle of a leaf blocks the ray (alpha honoured, lanes in leaf order).
+template <bool kEarlyExit = true>
 inline bool LeafOccludes(const TrianglePack* packs, uint32_t ref, const Scene& scene, const RayS& r) {
   const TrianglePack* p = packs + LeafFirst(ref);
   for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k) {
     float t[4], u[4], v[4];
-    uint32_t m = TriangleMask(p[k], r, r.tmax, t, u, v);
+    uint32_t m = TriangleMask<kEarlyExit>(p[k], r, r.tmax, t, u, v);
     while (m) {
       int lane = __builtin_ctz(m);
       m &= m - 1;
@@ -362,9 +364,12 @@ struct RayState {
   int top = 0;
   uint32_t* stack;
   RayState(const Ray& ray, uint32_t* stack_memory) : r(ray), boxes(r), stack(stack_memory) {}
+  RayState(const RayS& ray, uint32_t* stack_memory) : r(ray), boxes(r), stack(stack_memory) {}
 };
 
 enum StepResult { kGoOn, kHit, kMiss };
+
+constexpr bool kBranchyNext = true;
 
 /// The any-hit skeleton, one step: a leaf's triangles, or a node's child boxes all at once.
 /// It goes on with the first hit child in the node's stored order and pushes the others
@@ -410,7 +415,20 @@ inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit&
         _mm256_storeu_si256(reinterpret_cast<__m256i*>(s.stack + s.top), _mm256_permutevar8x32_epi32(kids, pick));
 #endif
         s.top += count - 1;
-        s.ref = s.stack[s.top];
+        if constexpr (kBranchyNext) {
+          // The next node from the node's own data and a branch on the mask (as tinybvh's
+          // "branchy" selection): a correct prediction starts the next node's load before
+          // the permutes above are done. It is the entry just stored on top.
+          uint32_t ord = order;
+          uint32_t slot = ord & 7;
+          while (!((mask >> slot) & 1)) {
+            ord >>= 3;
+            slot = ord & 7;
+          }
+          s.ref = n.child[slot];
+        } else {
+          s.ref = s.stack[s.top];
+        }
         return kGoOn;
       }
 #endif
@@ -590,7 +608,7 @@ inline uint32_t OctantOf(const Ray& r) {
 
 constexpr size_t kStreamBlock = 4096;
 /// From this many rays at one leaf on, its triangles are tested 8 rays at a time.
-constexpr int kRaysPerLeafForSoa = 3;
+constexpr int kRaysPerLeafForSoa = 8;
 
 struct StreamEntry {
   uint32_t ref;
@@ -678,14 +696,12 @@ inline uint32_t LeafRays8(const GroupRays& g, int b, const TrianglePack* packs, 
       __m256 pz = _mm256_sub_ps(_mm256_mul_ps(dx, e2y), _mm256_mul_ps(dy, e2x));
       __m256 det = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(e1x, px), _mm256_mul_ps(e1y, py)), _mm256_mul_ps(e1z, pz));
       __m256 ok = _mm256_and_ps(_mm256_cmp_ps(det, zero, _CMP_NEQ_UQ), _mm256_cmp_ps(_mm256_and_ps(det, abs_mask), inf, _CMP_LT_OQ));
-      if (_mm256_movemask_ps(ok) == 0) continue;
       __m256 inv_det = _mm256_div_ps(one, det);
       __m256 tx = _mm256_sub_ps(ox, _mm256_set1_ps(v0[0]));
       __m256 ty = _mm256_sub_ps(oy, _mm256_set1_ps(v0[1]));
       __m256 tz = _mm256_sub_ps(oz, _mm256_set1_ps(v0[2]));
       __m256 bu = _mm256_mul_ps(_mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(tx, px), _mm256_mul_ps(ty, py)), _mm256_mul_ps(tz, pz)), inv_det);
       ok = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(bu, lo, _CMP_GE_OQ), _mm256_cmp_ps(bu, hi, _CMP_LE_OQ)));
-      if (_mm256_movemask_ps(ok) == 0) continue;
       __m256 qx = _mm256_sub_ps(_mm256_mul_ps(ty, e1z), _mm256_mul_ps(tz, e1y));
       __m256 qy = _mm256_sub_ps(_mm256_mul_ps(tz, e1x), _mm256_mul_ps(tx, e1z));
       __m256 qz = _mm256_sub_ps(_mm256_mul_ps(tx, e1y), _mm256_mul_ps(ty, e1x));
@@ -963,6 +979,7 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
   GroupRays soa;
   uint32_t idx[kMaxStreamWidth];
   StreamEntry stack[kStackSize];
+  uint32_t single_stack[kStackSize];
   OccluderCache caches[8];
   uint32_t order[kStreamBlock];
   uint8_t octant[kStreamBlock];
@@ -1050,7 +1067,7 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
               for (uint64_t a = active; a; a &= a - 1) {
                 int j = __builtin_ctzll(a);
                 if constexpr (kCounted) count.Leaf(t.packs, e.ref);
-                if (LeafOccludes(t.packs, e.ref, scene, RayOf(soa, j))) {
+                if (LeafOccludes<false>(t.packs, e.ref, scene, RayOf(soa, j))) {
                   live &= ~(uint64_t{1} << j);
                   bocc[idx[j]] = 1;
                   stopped = true;
@@ -1061,6 +1078,35 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
               float box[6];
               SlotBox(t.nodes[e.parent / 8], static_cast<int>(e.parent % 8), box);
               cache.Insert(e.ref, box, capacity);
+            }
+            if (live == 0) break;
+            continue;
+          }
+          if (params.single_below > 0 && __builtin_popcountll(active) <= params.single_below) {
+            // Few rays left under this node: each finishes the subtree alone, on the
+            // single-ray step (no masks to keep).
+            for (uint64_t a = active; a; a &= a - 1) {
+              const int j = __builtin_ctzll(a);
+              RayS r = RayOf(soa, j);
+              for (int k = 0; k < 3; ++k) {
+                r.inv[k] = soa.inv[k][j];
+                r.near_row[k] = near_row[k];
+                r.far_row[k] = far_row[k];
+              }
+              r.octant = static_cast<uint32_t>(o);
+              RayState<8> rs(r, single_stack);
+              rs.ref = e.ref;
+              StepResult res;
+              if constexpr (kCounted) {
+                do res = Step<8, CountVisit>(t, scene, rs, count); while (res == kGoOn);
+              } else {
+                NoVisit none;
+                do res = Step<8, NoVisit>(t, scene, rs, none); while (res == kGoOn);
+              }
+              if (res == kHit) {
+                live &= ~(uint64_t{1} << j);
+                bocc[idx[j]] = 1;
+              }
             }
             if (live == 0) break;
             continue;
@@ -1086,7 +1132,11 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
           for (int k = 7; k >= 0; --k) {
             uint32_t slot = (ord >> (3 * k)) & 7;
             uint64_t cm = lo[slot] | (uint64_t{hi[slot]} << 32);
-            if (cm) stack[top++] = {node.child[slot], e.ref * 8 + slot, cm};
+            // Without a branch: the entry is written anyway and kept when it has rays.
+            const uint32_t child = node.child[slot];
+            stack[top] = {child, e.ref * 8 + slot, cm};
+            top += cm != 0;
+
           }
         }
       }
