@@ -22,6 +22,13 @@
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
 #include "core/util/timer.h"
+#include <tbb/blocked_range.h>
+#include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
+#include "core/embree/device.h"
+
+#include <embree3/rtcore.h>
+#include <chrono>
 
 namespace {
 
@@ -44,6 +51,52 @@ struct Row {
   WideCounters w8_sah, w8_srdh;          ///< wide work, totals
 };
 
+/// Embree as a renderer calls it in-process, with nothing of ours around it: a plain scene of
+/// the triangles (no filter functions: alpha masks are not applied), rays copied straight into
+/// RTCRay, rtcOccluded1M with the incoherent flag, 256 rays per call. Embree's own convention
+/// at the ends of [tmin, tmax] and at edges; the fastest Embree there is for these rays.
+struct RawEmbree {
+  RTCDevice device = nullptr;
+  RTCScene scene = nullptr;
+  ~RawEmbree() {
+    if (scene) rtcReleaseScene(scene);
+    if (device) rtcReleaseDevice(device);
+  }
+  bool Create(const Scene& s, const std::string& isa) {
+    std::string config = isa.empty() ? "" : "isa=" + isa;
+    device = rtcNewDevice(config.empty() ? nullptr : config.c_str());
+    if (!device) return false;
+    scene = rtcNewScene(device);
+    RTCGeometry g = rtcNewGeometry(device, RTC_GEOMETRY_TYPE_TRIANGLE);
+    float* v = static_cast<float*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 3 * sizeof(float), s.positions.size()));
+    for (size_t i = 0; i < s.positions.size(); ++i) v[3 * i] = s.positions[i].x, v[3 * i + 1] = s.positions[i].y, v[3 * i + 2] = s.positions[i].z;
+    unsigned* idx = static_cast<unsigned*>(rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 3 * sizeof(unsigned), s.TriangleCount()));
+    for (size_t i = 0; i < s.indices.size(); ++i) idx[i] = s.indices[i];
+    rtcCommitGeometry(g);
+    rtcAttachGeometry(scene, g);
+    rtcReleaseGeometry(g);
+    rtcCommitScene(scene);
+    return rtcGetDeviceError(device) == RTC_ERROR_NONE;
+  }
+  void Occluded(std::span<const Ray> rays, uint8_t* occ) const {
+    FlushToZeroScope ftz;
+    RTCIntersectContext ctx;
+    rtcInitIntersectContext(&ctx);
+    ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_INCOHERENT;
+    constexpr size_t kChunk = 256;
+    RTCRay buf[kChunk];
+    for (size_t base = 0; base < rays.size(); base += kChunk) {
+      const size_t n = std::min(kChunk, rays.size() - base);
+      for (size_t k = 0; k < n; ++k) {
+        const Ray& r = rays[base + k];
+        buf[k] = RTCRay{r.org.x, r.org.y, r.org.z, r.tmin, r.dir.x, r.dir.y, r.dir.z, 0, r.tmax, 0xffffffffu, 0, 0};
+      }
+      rtcOccluded1M(scene, &ctx, buf, static_cast<unsigned>(n), sizeof(RTCRay));
+      for (size_t k = 0; k < n; ++k) occ[base + k] = buf[k].tfar < 0;
+    }
+  }
+};
+
 struct Trees {
   Scene scene;
   Bvh sah, srdh;
@@ -51,8 +104,11 @@ struct Trees {
   Wide4Bvh w4_sah, w4_srdh;
   Wide8Bvh w8_sah, w8_srdh;
   std::unique_ptr<EmbreeScene> embree;
+  RawEmbree raw;
   double sah_ms = 0, srdh_ms = 0;
 };
+
+std::string embree_isa;  ///< --embree-isa
 
 /// A stream variant's name: w4|w8 - sah|srdh - s<width> - c<cache>, e.g. w8-srdh-s32-c4.
 bool ParseStream(const std::string& v, int* width, bool* srdh_tree, StreamParams* p) {
@@ -77,6 +133,20 @@ double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int
     o.stream = sp;
     if (width == 4) s = TraceOccludedStream(srdh_tree ? t.w4_srdh : t.w4_sah, t.scene, rays, o, occ, counted);
     else s = TraceOccludedStream(srdh_tree ? t.w8_srdh : t.w8_sah, t.scene, rays, o, occ, counted);
+  } else if (v == "e1m-raw") {
+    auto start = std::chrono::steady_clock::now();
+    if (threads == 1) {
+      t.raw.Occluded(rays, occ);
+    } else {
+      tbb::task_arena arena(threads);
+      arena.execute([&] {
+        tbb::parallel_for(tbb::blocked_range<size_t>(0, rays.size(), 16384), [&](const tbb::blocked_range<size_t>& r) {
+          t.raw.Occluded(rays.subspan(r.begin(), r.size()), occ + r.begin());
+        });
+      });
+    }
+    s.rays = rays.size();
+    s.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
   } else if (v == "bin-sah") o.kernel = t.sah_kernel, s = TraceOccluded(t.sah, t.scene, rays, o, occ);
   else if (v == "bin-srdh") o.kernel = Kernel::kStored, s = TraceOccluded(t.srdh, t.scene, rays, o, occ);
   else if (v == "w4-sah") s = TraceOccluded(t.w4_sah, t.scene, rays, o, occ);
@@ -112,6 +182,7 @@ bool Prepare(const std::string& dir, Trees* t, View* view) {
   t->w4_srdh = *CollapseBvh<4>(t->srdh, Kernel::kStored);
   t->w8_srdh = *CollapseBvh<8>(t->srdh, Kernel::kStored);
   t->embree = *EmbreeScene::Create(t->scene);
+  if (!t->raw.Create(t->scene, embree_isa)) return std::fprintf(stderr, "srdh-bench-wide: Embree (isa=%s) failed\n", embree_isa.c_str()), false;
   return true;
 }
 
@@ -132,6 +203,7 @@ int main(int argc, char** argv) {
   app.add_option("--repeats", repeats, "timed runs per figure (the median is reported)")->capture_default_str();
   app.add_option("--simd", simd, "SIMD path of the wide kernels: auto, sse2, avx2, avx512")->capture_default_str();
   app.add_flag("!--no-two-threads", two_threads, "skip the two-thread column");
+  app.add_option("--embree-isa", embree_isa, "ISA of the plain Embree device (rtcNewDevice(\"isa=...\")): sse2, sse4.2, avx, avx2, avx512; empty: Embree's best");
   std::vector<std::string> explore;
   app.add_option("--explore", explore,
                  "only time these variants against rtcOccluded1M, one thread, and print one table (names as in\n"
