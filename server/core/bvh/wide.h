@@ -120,9 +120,9 @@ struct WideCounters {
 /// Settings of the stream kernel: rays are bucketed by direction octant in arrival order and
 /// walk the tree together in groups, each group following its octant's stored child order.
 struct StreamParams {
-  int width = 32;  ///< rays per group, 1..64
-  int cache = 4;   ///< occluder-cache entries per octant (0: no cache)
-  int single_below = 0;  ///< a node reached by at most this many of a group's rays: they go on one by one
+  int width = 64;        ///< rays per group, 1..64
+  int cache = 1;         ///< occluder-cache entries per octant (0: no cache)
+  int single_below = 2;  ///< a node reached by at most this many of a group's rays: they go on one by one
 };
 inline constexpr int kMaxStreamWidth = 64;
 inline constexpr int kMaxOccluderCache = 16;
