@@ -87,6 +87,38 @@ void CheckWide(const Loaded& l, const Case& c, const std::vector<Ray>& rays, con
     for (size_t i = 0; i < rays.size(); ++i) differ += fast[i] != binary[i];
     EXPECT_EQ(differ, 0u) << "rays whose wide answer differs from the binary one";
     EXPECT_EQ(fast, counted) << "the counted variant answers as the fast one";
+    // The stream kernel: the same answers, bit for bit, at every group width, cache size
+    // and single-ray threshold, FAST and ROBUST, counted or not.
+    std::vector<uint8_t> robust(rays.size());
+    TraceOccluded(*wide, l.scene, rays, {.threads = 1, .simd = path, .precision = Precision::kRobust}, robust.data());
+    for (StreamParams sp : {StreamParams{}, StreamParams{.width = 1, .cache = 0, .single_below = 0}, StreamParams{.width = 8, .cache = 16, .single_below = 0},
+                            StreamParams{.width = 64, .cache = 0, .single_below = 64}, StreamParams{.width = 33, .cache = 3, .single_below = 5}}) {
+      SCOPED_TRACE(::testing::Message() << "stream width " << sp.width << " cache " << sp.cache << " single below " << sp.single_below);
+      for (Precision precision : {Precision::kFast, Precision::kRobust}) {
+        std::vector<uint8_t> stream(rays.size()), stream_counted(rays.size());
+        TraceOptions so{.threads = 1, .simd = path, .precision = precision, .stream = sp};
+        TraceOccludedStream(*wide, l.scene, rays, so, stream.data());
+        StreamCounters sc;
+        TraceOccludedStream(*wide, l.scene, rays, so, stream_counted.data(), &sc);
+        const std::vector<uint8_t>& single = precision == Precision::kFast ? fast : robust;
+        EXPECT_EQ(stream, single) << "stream answers differ from the single-ray kernel's (" << (precision == Precision::kFast ? "fast" : "robust") << ")";
+        EXPECT_EQ(stream_counted, single) << "counted stream answers (" << (precision == Precision::kFast ? "fast" : "robust") << ")";
+        size_t occluded = 0;
+        for (uint8_t o : single) occluded += o;
+        EXPECT_EQ(sc.occluded, occluded);
+        EXPECT_LE(sc.cache_hits, sc.cache_probes);
+        EXPECT_LE(sc.cache_hits, occluded);
+        if (sp.cache == 0) EXPECT_EQ(sc.cache_probes, 0u);
+        EXPECT_LE(sc.group_nodes, sc.wide.nodes_visited) << "a group loads a node once for all its rays";
+        if (!rays.empty()) EXPECT_GE(sc.groups, (rays.size() + sp.width - 1) / sp.width);
+      }
+    }
+    // Across threads (chunks of the batch) too.
+    {
+      std::vector<uint8_t> stream(rays.size());
+      TraceOccluded(*wide, l.scene, rays, {.threads = 0, .simd = path, .stream = StreamParams{}}, stream.data());
+      EXPECT_EQ(stream, fast) << "stream over all cores";
+    }
     EXPECT_GE(wc.nodes_visited, rays.size()) << "at least the root per ray";
     EXPECT_GE(wc.boxes_tested, wc.nodes_visited);
     EXPECT_LE(wc.leaves_visited, wc.boxes_tested);
