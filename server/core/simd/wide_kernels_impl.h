@@ -744,6 +744,7 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
   GroupRays soa;
 #endif
   StreamEntry stack[kStackSize];
+  uint32_t single_stack[kStackSize];
   OccluderCache caches[8];
   uint32_t order[kStreamBlock];
   auto leaf_occludes = [&](uint32_t ref, int j) {
@@ -843,6 +844,25 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
             float box[6];
             SlotBox(t.nodes[e.parent / 8], static_cast<int>(e.parent % 8), box);
             cache.Insert(e.ref, box, capacity);
+          }
+          if (live == 0) break;
+          continue;
+        }
+        if (params.single_below > 0 && __builtin_popcountll(active) <= params.single_below) {
+          for (uint64_t a = active; a; a &= a - 1) {
+            const int j = __builtin_ctzll(a);
+            RayState<W> one(rs[j], single_stack);
+            one.ref = e.ref;
+            StepResult res;
+            if constexpr (kCounted) {
+              do res = Step<W, CountVisit, kRobust>(t, scene, one, count, &wr[kRobust ? j : 0]); while (res == kGoOn);
+            } else {
+              do res = Step<W, NoVisit, kRobust>(t, scene, one, none, &wr[kRobust ? j : 0]); while (res == kGoOn);
+            }
+            if (res == kHit) {
+              live &= ~(uint64_t{1} << j);
+              bocc[idx[j]] = 1;
+            }
           }
           if (live == 0) break;
           continue;
