@@ -1134,18 +1134,24 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
           const WideNode<8>& node = t.nodes[e.ref];
           if constexpr (kCounted) ++c.group_nodes;
           const Planes8 planes(&node.bounds[0][0], near_row, far_row);
-          __m256i acc[2] = {_mm256_setzero_si256(), _mm256_setzero_si256()};
-          for (int half = 0; half < 2; ++half) {
-            for (uint32_t a = static_cast<uint32_t>(active >> (32 * half)); a; a &= a - 1) {
-              int j = __builtin_ctz(a);
-              if constexpr (kCounted) count.Node(node.count);
-              __m256 hit = PlanesHit(planes, soa, 32 * half + j);
-              acc[half] = _mm256_or_si256(acc[half], _mm256_and_si256(_mm256_castps_si256(hit), _mm256_set1_epi32(static_cast<int>(1u << j))));
-            }
+          // Two accumulators held in registers (an array of them would go through memory,
+          // and the store-to-load chain would serialise the rays).
+          __m256i acc_lo = _mm256_setzero_si256(), acc_hi = _mm256_setzero_si256();
+          for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
+            const int j = __builtin_ctz(a);
+            if constexpr (kCounted) count.Node(node.count);
+            const __m256 hit = PlanesHit(planes, soa, j);
+            acc_lo = _mm256_or_si256(acc_lo, _mm256_and_si256(_mm256_castps_si256(hit), _mm256_set1_epi32(static_cast<int>(1u << j))));
+          }
+          for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
+            const int j = __builtin_ctz(a);
+            if constexpr (kCounted) count.Node(node.count);
+            const __m256 hit = PlanesHit(planes, soa, 32 + j);
+            acc_hi = _mm256_or_si256(acc_hi, _mm256_and_si256(_mm256_castps_si256(hit), _mm256_set1_epi32(static_cast<int>(1u << j))));
           }
           alignas(32) uint32_t lo[8], hi[8];
-          _mm256_store_si256(reinterpret_cast<__m256i*>(lo), acc[0]);
-          _mm256_store_si256(reinterpret_cast<__m256i*>(hi), acc[1]);
+          _mm256_store_si256(reinterpret_cast<__m256i*>(lo), acc_lo);
+          _mm256_store_si256(reinterpret_cast<__m256i*>(hi), acc_hi);
           uint32_t ord;
           __builtin_memcpy(&ord, node.orders + 3 * o, 4);  // 3 bytes wanted; the 4th is in the node
 #pragma GCC unroll 8
