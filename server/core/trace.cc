@@ -122,7 +122,7 @@ namespace {
 
 template <int W>
 WideView<W> ViewOf(const WideBvh<W>& w) {
-  return {w.nodes.data(), w.packs.data()};
+  return {w.nodes.data(), w.packs.data(), w.hot.data(), w.hot_count};
 }
 
 /// Rays per task of the stream kernel: enough for full octant buckets.

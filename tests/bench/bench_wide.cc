@@ -112,13 +112,13 @@ std::string embree_isa;  ///< --embree-isa
 
 /// A stream variant's name: w4|w8 - sah|srdh - s<width> - c<cache>, e.g. w8-srdh-s32-c4.
 bool ParseStream(const std::string& v, int* width, bool* srdh_tree, StreamParams* p) {
-  int w = 0, s = 0, c = 0, one = 0;
+  int w = 0, s = 0, c = 0, one = 0, hot = 0;
   char tree[8] = {};
-  int got = std::sscanf(v.c_str(), "w%d-%4[a-z]-s%d-c%d-o%d", &w, tree, &s, &c, &one);
+  int got = std::sscanf(v.c_str(), "w%d-%4[a-z]-s%d-c%d-o%d-h%d", &w, tree, &s, &c, &one, &hot);
   if (got < 4) return false;
   *width = w;
   *srdh_tree = std::string(tree) == "srdh";
-  *p = {.width = s, .cache = c, .single_below = got == 5 ? one : 0};
+  *p = {.width = s, .cache = c, .single_below = got >= 5 ? one : 0, .hot = got >= 6 ? hot : 0};
   return true;
 }
 
@@ -181,6 +181,13 @@ bool Prepare(const std::string& dir, Trees* t, View* view) {
   t->w8_sah = *CollapseBvh<8>(t->sah, t->sah_kernel);
   t->w4_srdh = *CollapseBvh<4>(t->srdh, Kernel::kStored);
   t->w8_srdh = *CollapseBvh<8>(t->srdh, Kernel::kStored);
+  // The learned test-first sets, from the same 16x16 ray set.
+  LearnOccluders(t->w4_sah, t->scene, set.rays, kMaxHotLeaves);
+  LearnOccluders(t->w8_sah, t->scene, set.rays, kMaxHotLeaves);
+  LearnOccluders(t->w4_srdh, t->scene, set.rays, kMaxHotLeaves);
+  LearnOccluders(t->w8_srdh, t->scene, set.rays, kMaxHotLeaves);
+  std::fprintf(stderr, "srdh-bench-wide: learned sets: %.1f%% of the %llu training rays stopped first by one of them (wide8 SRDH)\n",
+               100.0 * t->w8_srdh.hot_stopped / std::max<uint64_t>(1, t->w8_srdh.hot_rays), (unsigned long long)t->w8_srdh.hot_rays);
   t->embree = *EmbreeScene::Create(t->scene);
   if (!t->raw.Create(t->scene, embree_isa)) return std::fprintf(stderr, "srdh-bench-wide: Embree (isa=%s) failed\n", embree_isa.c_str()), false;
   return true;
@@ -253,9 +260,9 @@ int main(int argc, char** argv) {
           if (ParseStream(v, &w, &b, &sp)) {
             Time(t, v, set.rays, 1, occ.data(), &sc);
             double n = std::max<size_t>(1, set.rays.size());
-            extra = absl::StrFormat("nodes/ray %.2f, group nodes/ray %.3f, leaves/ray %.2f, group leaves/ray %.3f, cache hits %.1f%% of rays, cache boxes/ray %.2f, cache leaves/ray %.2f",
+            extra = absl::StrFormat("nodes/ray %.2f, group nodes/ray %.3f, leaves/ray %.2f, group leaves/ray %.3f, cache hits %.1f%% of rays, cache boxes/ray %.2f, cache leaves/ray %.2f, learned-set hits %.1f%%",
                                     sc.wide.nodes_visited / n, sc.group_nodes / n, sc.wide.leaves_visited / n, sc.group_leaves / n, 100.0 * sc.cache_hits / n,
-                                    sc.cache_boxes / n, sc.cache_leaves / n);
+                                    sc.cache_boxes / n, sc.cache_leaves / n, 100.0 * sc.hot_hits / n);
           }
           double m = Median(runs[v]);
           std::printf("| %s | %d | %s | %.2f | %.2f | %s |\n", name.c_str(), res, v.c_str(), m, m / e, extra.c_str());

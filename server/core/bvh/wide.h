@@ -67,6 +67,14 @@ struct alignas(16) TrianglePack {
 };
 static_assert(sizeof(TrianglePack) == 160);
 
+/// A leaf with its box as its parent node stores it: an entry of the occluder cache and of
+/// the learned test-first set.
+struct OccluderLeaf {
+  float box[6];  ///< min x y z, max x y z
+  uint32_t ref;  ///< the leaf's child reference (kWideLeafBit set)
+};
+inline constexpr int kMaxHotLeaves = 8;
+
 template <int W>
 struct WideBvh {
   std::vector<WideNode<W>> nodes;  ///< root at 0
@@ -76,6 +84,12 @@ struct WideBvh {
   uint64_t triangles = 0;          ///< triangles in leaves (duplicates counted)
   uint64_t per_octant_nodes = 0;   ///< nodes whose order depends on the ray's direction
   double build_ms = 0;
+  /// The learned test-first set (LearnOccluders): per direction octant, the leaves that
+  /// stopped the most training rays, most first; hot[kMaxHotLeaves * o + k], hot_count[o] used.
+  std::vector<OccluderLeaf> hot = std::vector<OccluderLeaf>(8 * kMaxHotLeaves);
+  uint8_t hot_count[8] = {};
+  uint64_t hot_rays = 0;           ///< training rays the set was learned from
+  uint64_t hot_stopped = 0;        ///< of those, rays a leaf of the set stops first
 
   size_t MemoryBytes() const {
     return nodes.size() * sizeof(WideNode<W>) + packs.size() * sizeof(TrianglePack);
@@ -89,6 +103,14 @@ using Wide8Bvh = WideBvh<8>;
 /// binary child with the largest box area until it has W children.
 template <int W>
 absl::StatusOr<WideBvh<W>> CollapseBvh(const Bvh& bvh, Kernel kernel);
+
+/// Learns the test-first set from `rays` (a renderer's representative shadow rays): each
+/// ray's any-hit traversal in the stored order, the leaf that stops it first counted per
+/// octant, the `per_octant` (<= kMaxHotLeaves) most frequent kept with their boxes. The stream
+/// kernel tests them before the descent, exactly (see OccludedStream), so a poor set costs
+/// time, never answers.
+template <int W>
+void LearnOccluders(WideBvh<W>& wide, const Scene& scene, std::span<const Ray> rays, int per_octant = 4);
 
 /// Checks the wide layout's invariants against its binary source: links in range; each
 /// child box inside its node's box; each scene triangle in exactly one leaf (at least one
@@ -123,6 +145,7 @@ struct StreamParams {
   int width = 64;        ///< rays per group, 1..64
   int cache = 1;         ///< occluder-cache entries per octant (0: no cache)
   int single_below = 2;  ///< a node reached by at most this many of a group's rays: they go on one by one
+  int hot = 0;           ///< leaves of the learned test-first set to test first (0: none)
 };
 inline constexpr int kMaxStreamWidth = 64;
 inline constexpr int kMaxOccluderCache = 16;
@@ -138,6 +161,7 @@ struct StreamCounters {
   uint64_t cache_hits = 0;      ///< of those, rays the cache answered (no descent)
   uint64_t cache_boxes = 0;     ///< cached leaf boxes tested
   uint64_t cache_leaves = 0;    ///< cached leaves whose triangles were tested
+  uint64_t hot_hits = 0;        ///< rays the learned set answered
   uint64_t occluded = 0;
   StreamCounters& operator+=(const StreamCounters& o) {
     wide += o.wide;
@@ -148,6 +172,7 @@ struct StreamCounters {
     cache_hits += o.cache_hits;
     cache_boxes += o.cache_boxes;
     cache_leaves += o.cache_leaves;
+    hot_hits += o.hot_hits;
     occluded += o.occluded;
     return *this;
   }

@@ -1,7 +1,10 @@
+#include <algorithm>
 #include <chrono>
+#include <unordered_map>
 #include <limits>
 
 #include "absl/strings/str_cat.h"
+#include "core/bvh/intersect.h"
 #include "core/bvh/kernel.h"
 #include "core/bvh/traverse.h"
 #include "core/bvh/wide.h"
@@ -245,10 +248,92 @@ absl::Status ValidateWide(const WideBvh<W>& wide, const Bvh& source, const Scene
   return absl::OkStatus();
 }
 
+
+template <int W>
+void LearnOccluders(WideBvh<W>& wide, const Scene& scene, std::span<const Ray> rays, int per_octant) {
+  per_octant = std::clamp(per_octant, 0, kMaxHotLeaves);
+  for (uint8_t& c : wide.hot_count) c = 0;
+  wide.hot_rays = rays.size();
+  wide.hot_stopped = 0;
+  if (wide.nodes.empty() || per_octant == 0) return;
+  struct Seen {
+    uint64_t rays = 0;
+    OccluderLeaf leaf;
+  };
+  std::unordered_map<uint32_t, Seen> seen[8];
+  struct Entry {
+    uint32_t ref, parent, slot;
+  };
+  std::vector<Entry> stack;
+  for (const Ray& ray : rays) {
+    const RayPrecomp r(ray);
+    const uint32_t octant = r.dir_neg[0] | (r.dir_neg[1] << 1) | (r.dir_neg[2] << 2);
+    stack.assign(1, {0, 0, 0});
+    while (!stack.empty()) {
+      const Entry e = stack.back();
+      stack.pop_back();
+      if (e.ref & kWideLeafBit) {
+        bool stops = false;
+        const TrianglePack* p = wide.packs.data() + (e.ref & 0xffffff);
+        for (uint32_t k = 0, n = (e.ref >> 24) & 0x7f; k < n && !stops; ++k)
+          for (int lane = 0; lane < 4 && !stops; ++lane) {
+            const uint32_t id = p[k].id[lane];
+            if (id == kWideEmpty) continue;
+            LeafTriangle tri{{p[k].v0[0][lane], p[k].v0[1][lane], p[k].v0[2][lane]},
+                             {p[k].v1[0][lane], p[k].v1[1][lane], p[k].v1[2][lane]},
+                             {p[k].v2[0][lane], p[k].v2[1][lane], p[k].v2[2][lane]}, id};
+            float t, u, v;
+            stops = IntersectTriangle(tri, r, r.tmax, &t, &u, &v) && (!tri.AlphaTested() || scene.AlphaPasses(tri.SceneId(), u, v));
+          }
+        if (stops) {
+          Seen& s = seen[octant][e.ref];
+          if (s.rays++ == 0) {
+            const WideNode<W>& parent = wide.nodes[e.parent];
+            for (int k = 0; k < 6; ++k) s.leaf.box[k] = parent.bounds[k][e.slot];
+            s.leaf.ref = e.ref;
+          }
+          break;
+        }
+        continue;
+      }
+      const WideNode<W>& n = wide.nodes[e.ref];
+      uint32_t order;
+      if constexpr (W == 8) {
+        order = n.orders[3 * octant] | (n.orders[3 * octant + 1] << 8) | (n.orders[3 * octant + 2] << 16);
+      } else {
+        order = n.orders[octant];
+      }
+      uint32_t slots[W];
+      int hits = 0;
+      for (int k = 0; k < W; ++k) {
+        const uint32_t slot = (order >> (WideNode<W>::kSlotBits * k)) & (W - 1);
+        if (slot >= n.count || n.child[slot] == kWideEmpty) continue;
+        float box[6], entry;
+        for (int b = 0; b < 6; ++b) box[b] = n.bounds[b][slot];
+        if (IntersectBox(box, r, r.tmax, &entry)) slots[hits++] = slot;
+      }
+      for (int k = hits - 1; k >= 0; --k) stack.push_back({n.child[slots[k]], e.ref, slots[k]});
+    }
+  }
+  for (int o = 0; o < 8; ++o) {
+    std::vector<const Seen*> best;
+    for (const auto& [ref, s] : seen[o]) best.push_back(&s);
+    std::sort(best.begin(), best.end(), [](const Seen* a, const Seen* b) { return a->rays != b->rays ? a->rays > b->rays : a->leaf.ref < b->leaf.ref; });
+    const int n = std::min<int>(per_octant, static_cast<int>(best.size()));
+    for (int k = 0; k < n; ++k) {
+      wide.hot[kMaxHotLeaves * o + k] = best[k]->leaf;
+      wide.hot_stopped += best[k]->rays;
+    }
+    wide.hot_count[o] = static_cast<uint8_t>(n);
+  }
+}
+
 template absl::StatusOr<WideBvh<4>> CollapseBvh<4>(const Bvh&, Kernel);
 template absl::StatusOr<WideBvh<8>> CollapseBvh<8>(const Bvh&, Kernel);
 template absl::Status ValidateWide<4>(const WideBvh<4>&, const Bvh&, const Scene&, bool);
 template absl::Status ValidateWide<8>(const WideBvh<8>&, const Bvh&, const Scene&, bool);
+template void LearnOccluders<4>(WideBvh<4>&, const Scene&, std::span<const Ray>, int);
+template void LearnOccluders<8>(WideBvh<8>&, const Scene&, std::span<const Ray>, int);
 
 std::string_view LayoutName(Layout l) {
   switch (l) {

@@ -40,6 +40,8 @@ template <int W>
 struct WideView {
   const WideNode<W>* nodes;
   const TrianglePack* packs;
+  const OccluderLeaf* hot = nullptr;   ///< 8 * kMaxHotLeaves, the learned test-first set
+  const uint8_t* hot_count = nullptr;  ///< per octant
 };
 
 /// Called with each leaf's first pack, in visiting order (tests' leaf-order check).

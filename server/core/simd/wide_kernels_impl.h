@@ -576,10 +576,6 @@ bool RecordLeaves(WideView<W> t, const Scene& scene, const Ray& ray, LeafVisitFn
 // full traversal would reach, tmax never shrinks in any-hit, and the answer is the
 // traversal's, bit for bit. A ray the cache does not answer walks the tree as usual.
 
-struct CachedLeaf {
-  float box[6];  ///< min x y z, max x y z
-  uint32_t ref;
-};
 
 /// The single-ray slab test on one box, operation for operation as BoxMask4/8 lane does it
 /// (maxps/minps keep their second operand when the first is NaN).
@@ -610,6 +606,13 @@ constexpr size_t kStreamBlock = 4096;
 /// From this many rays at one leaf on, its triangles are tested 8 rays at a time.
 constexpr int kRaysPerLeafForSoa = 8;
 
+/// Leaves of the learned set to test for octant o.
+template <int W>
+inline int HotCount(WideView<W> t, const StreamParams& p, int o) {
+  if (!t.hot || !t.hot_count || p.hot <= 0) return 0;
+  return p.hot < t.hot_count[o] ? p.hot : t.hot_count[o];
+}
+
 struct StreamEntry {
   uint32_t ref;
   uint32_t parent;  ///< for a leaf: its node * 8 + slot (where its box is stored)
@@ -618,11 +621,11 @@ struct StreamEntry {
 
 /// The per-octant occluder cache, most recent first.
 struct OccluderCache {
-  CachedLeaf entry[kMaxOccluderCache];
+  OccluderLeaf entry[kMaxOccluderCache];
   int count = 0;
   void Promote(int k) {
     if (k == 0) return;
-    CachedLeaf e = entry[k];
+    OccluderLeaf e = entry[k];
     for (int i = k; i > 0; --i) entry[i] = entry[i - 1];
     entry[0] = e;
   }
@@ -796,6 +799,14 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
             }
           }
           if constexpr (kCounted) c.cache_hits += hit;
+        }
+        const int hot = HotCount(t, params, o);
+        for (int k = 0; k < hot && !hit; ++k) {
+          const OccluderLeaf& leaf = t.hot[kMaxHotLeaves * o + k];
+          if (BoxHit(leaf.box, rs[j]) && leaf_occludes(leaf.ref, j)) {
+            hit = true;
+            if constexpr (kCounted) ++c.hot_hits;
+          }
         }
         bocc[idx[j]] = hit;
         if (!hit) {
@@ -1057,6 +1068,23 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
               }
             }
             if (used) cache.Promote(k);
+          }
+        }
+        // The learned test-first set, the same way.
+        for (int k = 0, hot = HotCount(t, params, o); k < hot && live; ++k) {
+          const OccluderLeaf& leaf = t.hot[kMaxHotLeaves * o + k];
+          for (int b = 0; 8 * b < m; ++b) {
+            uint32_t lanes = static_cast<uint32_t>(live >> (8 * b)) & 0xff;
+            if (lanes == 0) continue;
+            lanes &= BoxRays8(soa, b, leaf.box, near_row, far_row);
+            if (lanes == 0) continue;
+            uint32_t hit = LeafRays8(soa, b, t.packs, leaf.ref, scene, lanes);
+            if constexpr (kCounted) c.hot_hits += __builtin_popcount(hit);
+            for (uint32_t a = hit; a; a &= a - 1) {
+              int j = 8 * b + __builtin_ctz(a);
+              live &= ~(uint64_t{1} << j);
+              bocc[idx[j]] = 1;
+            }
           }
         }
         if (live == 0) continue;
