@@ -118,7 +118,7 @@ bool ParseStream(const std::string& v, int* width, bool* srdh_tree, StreamParams
   if (got < 4) return false;
   *width = w;
   *srdh_tree = std::string(tree) == "srdh";
-  *p = {.width = s, .cache = c, .single_below = got >= 5 ? one : 0, .hot = got >= 6 ? hot : 0};
+  *p = {.width = s, .cache = c, .single_below = got >= 5 ? one : 0, .hot = got >= 6 ? hot : 0, .cells = v.find("-x") != std::string::npos};
   return true;
 }
 

@@ -375,14 +375,14 @@ constexpr bool kBranchyNext = true;
 /// It goes on with the first hit child in the node's stored order and pushes the others
 /// behind it (last first), so that children are reached in exactly the binary traversal's
 /// order. Nothing is sorted.
-template <int W, class Visit, bool kRobust = false>
+template <int W, class Visit, bool kRobust = false, bool kEarlyExit = true>
 inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit& visit, const WatertightRay* w = nullptr) {
   if (s.ref & kWideLeafBit) {
     visit.Leaf(t.packs, s.ref);
     if constexpr (kRobust) {
       if (LeafOccludesRobust(t.packs, s.ref, scene, *w)) return kHit;
     } else {
-      if (LeafOccludes(t.packs, s.ref, scene, s.r)) return kHit;
+      if (LeafOccludes<kEarlyExit>(t.packs, s.ref, scene, s.r)) return kHit;
     }
   } else {
     const WideNode<W>& n = t.nodes[s.ref];
@@ -611,6 +611,15 @@ template <int W>
 inline int HotCount(WideView<W> t, const StreamParams& p, int o) {
   if (!t.hot || !t.hot_count || p.hot <= 0) return 0;
   return p.hot < t.hot_count[o] ? p.hot : t.hot_count[o];
+}
+
+/// Finer buckets: the octant (bits 0..2) and the axis the direction is largest on, and
+/// whether the next axis beats the last (bits 3..5; 6 of 8 values used).
+constexpr int kBuckets = 64;
+inline uint32_t BucketOf(const Ray& r) {
+  const float ax = __builtin_fabsf(r.dir.x), ay = __builtin_fabsf(r.dir.y), az = __builtin_fabsf(r.dir.z);
+  const uint32_t cell = (ax > ay ? 1u : 0u) | (ay > az ? 2u : 0u) | (ax > az ? 4u : 0u);
+  return OctantOf(r) | (cell << 3);
 }
 
 struct StreamEntry {
@@ -1011,33 +1020,37 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
   uint32_t idx[kMaxStreamWidth];
   StreamEntry stack[kStackSize];
   uint32_t single_stack[kStackSize];
-  OccluderCache caches[8];
+  OccluderCache caches[kBuckets];
   uint32_t order[kStreamBlock];
   uint8_t octant[kStreamBlock];
+  const bool cells = params.cells;
   for (size_t block = 0; block < n; block += kStreamBlock) {
     const size_t bn = n - block < kStreamBlock ? n - block : kStreamBlock;
     const Ray* brays = rays + block;
     uint8_t* bocc = occ + block;
-    size_t start[9] = {};
+    size_t start[kBuckets + 1] = {};
     for (size_t i = 0; i < bn; ++i) {
-      octant[i] = static_cast<uint8_t>(OctantOf(brays[i]));
+      octant[i] = static_cast<uint8_t>(cells ? BucketOf(brays[i]) : OctantOf(brays[i]));
       ++start[octant[i] + 1];
       bocc[i] = 0;
     }
-    for (int o = 0; o < 8; ++o) start[o + 1] += start[o];
-    size_t fill[8];
-    for (int o = 0; o < 8; ++o) fill[o] = start[o];
+    const int buckets = cells ? kBuckets : 8;
+    for (int o = 0; o < buckets; ++o) start[o + 1] += start[o];
+    size_t fill[kBuckets];
+    for (int o = 0; o < buckets; ++o) fill[o] = start[o];
     for (size_t i = 0; i < bn; ++i) order[fill[octant[i]]++] = static_cast<uint32_t>(i);
-    for (int o = 0; o < 8; ++o) {
-      OccluderCache& cache = caches[o];
+    for (int bucket = 0; bucket < buckets; ++bucket) {
+      OccluderCache& cache = caches[bucket];
+      const int o = bucket & 7;
+      const size_t bucket_end = start[bucket + 1];
       int near_row[3], far_row[3];
       for (int a = 0; a < 3; ++a) {
         bool neg = (o >> a) & 1;
         near_row[a] = a + (neg ? 3 : 0);
         far_row[a] = a + (neg ? 0 : 3);
       }
-      for (size_t g = start[o]; g < start[o + 1]; g += width) {
-        const int m = static_cast<int>(start[o + 1] - g < size_t(width) ? start[o + 1] - g : width);
+      for (size_t g = start[bucket]; g < bucket_end; g += width) {
+        const int m = static_cast<int>(bucket_end - g < size_t(width) ? bucket_end - g : width);
         if constexpr (kCounted) ++c.groups;
         for (int j = 0; j < m; ++j) idx[j] = order[g + j];
         for (int b = 0; 8 * b < m; ++b) {
@@ -1146,10 +1159,10 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
               rs.ref = e.ref;
               StepResult res;
               if constexpr (kCounted) {
-                do res = Step<8, CountVisit>(t, scene, rs, count); while (res == kGoOn);
+                do res = Step<8, CountVisit, false, false>(t, scene, rs, count); while (res == kGoOn);
               } else {
                 NoVisit none;
-                do res = Step<8, NoVisit>(t, scene, rs, none); while (res == kGoOn);
+                do res = Step<8, NoVisit, false, false>(t, scene, rs, none); while (res == kGoOn);
               }
               if (res == kHit) {
                 live &= ~(uint64_t{1} << j);
