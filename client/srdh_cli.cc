@@ -62,7 +62,8 @@ json StatsJson(const v1::GetStatsResponse& r) {
     for (const auto& t : s.timings())
       timings.push_back({{"tree", t.tree()}, {"layout", t.layout()}, {"rays_per_second", t.rays_per_second()}, {"sample_rays", t.sample_rays()}});
     out.push_back({{"scene_id", s.scene_id()}, {"name", s.name()}, {"ray_set_size", s.ray_set_size()},
-                   {"rays_since_rebuild", s.rays_since_rebuild()}, {"auto_tree", s.auto_tree()}, {"auto_reason", s.auto_reason()}, {"simd", s.simd()},
+                   {"rays_since_rebuild", s.rays_since_rebuild()}, {"auto_tree", s.auto_tree()}, {"auto_layout", s.auto_layout()},
+                   {"auto_reason", s.auto_reason()}, {"simd", s.simd()},
                    {"timings", timings}, {"trees", trees}, {"rebuilds", rebuilds}});
   }
   return out;
@@ -80,10 +81,12 @@ void PrintStatsTable(const v1::GetStatsResponse& r) {
                   (unsigned long long)t.version(), t.tree().c_str(), (unsigned long long)t.queries(), (unsigned long long)t.rays(),
                   100 * t.occluded_fraction(), spr.c_str(), t.rays_per_second() / 1e6, t.latency().p50_ms(), t.latency().p99_ms());
     }
-    std::printf("%-16.16s auto answers with %s: %s\n", "", s.auto_tree().c_str(), s.auto_reason().c_str());
+    std::printf("%-16.16s auto answers with %s%s%s: %s\n", "", s.auto_tree().c_str(), s.auto_layout().empty() ? "" : " ",
+                s.auto_layout().c_str(), s.auto_reason().c_str());
     for (const auto& t : s.timings())
-      std::printf("%-16.16s   measured %-6s %-6s %8.2f Mrays/s on %llu rays%s\n", "", t.tree().c_str(), t.layout().c_str(),
-                  t.rays_per_second() / 1e6, (unsigned long long)t.sample_rays(), t.tree() == s.auto_tree() ? "  <- auto" : "");
+      std::printf("%-16.16s   measured %-6s %-12s %8.2f Mrays/s on %llu rays%s\n", "", t.tree().c_str(), t.layout().c_str(),
+                  t.rays_per_second() / 1e6, (unsigned long long)t.sample_rays(),
+                  t.tree() == s.auto_tree() && t.layout() == s.auto_layout() ? "  <- auto" : "");
     for (const auto& b : s.rebuilds())
       std::printf("%-16.16s rebuild %s -> version %llu: %s, %llu rays, %.0f ms, predicted %.1f%% fewer steps, observed %s%s%s\n", "",
                   b.job_id().c_str(), (unsigned long long)b.version(), v1::Phase_Name(b.phase()).c_str(),
@@ -146,9 +149,12 @@ int main(int argc, char** argv) {
       ->check(CLI::IsMember({"auto", "srdh", "sah", "embree"}))->capture_default_str();
   query->add_option("--kernel", kernel, "child order for --tree sah")
       ->check(CLI::IsMember({"front-to-back", "back-to-front", "left", "right", "random"}))->capture_default_str();
-  query->add_option("--layout", layout, "default: wide (the fast path), binary for a --kernel the wide SAH tree does not keep; "
-                                       "binary: the paper's counted traversal (steps/ray reported); wide: 8 or 4 wide by the server's CPU")
-      ->check(CLI::IsMember({"default", "binary", "wide"}))->capture_default_str();
+  query->add_option("--layout", layout, "default: wide (the fast path), binary for a --kernel the wide SAH tree does not keep, and "
+                                       "with --tree auto the layout the server measured fastest; binary: the paper's counted "
+                                       "traversal (steps/ray reported); wide: 8 or 4 wide by the server's CPU, one ray at a time; "
+                                       "stream: the same wide tree walked by octant ray streams (the same answers, faster on "
+                                       "coherent shadow rays)")
+      ->check(CLI::IsMember({"default", "binary", "wide", "stream"}))->capture_default_str();
   std::string precision = "default";
   query->add_option("--precision", precision, "triangle test on our trees: fast, robust (watertight), or the server's default")
       ->check(CLI::IsMember({"default", "fast", "robust"}))->capture_default_str();
@@ -234,7 +240,8 @@ int main(int argc, char** argv) {
     if (!bytes.ok()) return Fail(bytes.status());
     auto t0 = std::chrono::steady_clock::now();
     auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, client::ParseTree(tree), ParseKernel(kernel),
-                                 layout == "binary" ? v1::LAYOUT_BINARY : layout == "wide" ? v1::LAYOUT_WIDE : v1::LAYOUT_DEFAULT, false,
+                                 layout == "binary" ? v1::LAYOUT_BINARY : layout == "wide" ? v1::LAYOUT_WIDE
+                                         : layout == "stream" ? v1::LAYOUT_STREAM : v1::LAYOUT_DEFAULT, false,
                                  precision == "robust" ? v1::PRECISION_ROBUST : precision == "fast" ? v1::PRECISION_FAST : v1::PRECISION_DEFAULT,
                                  {.alpha = alpha == "exact" ? v1::ALPHA_EXACT : alpha == "opaque" ? v1::ALPHA_OPAQUE : v1::ALPHA_DEFAULT,
                                   .stats = stats_mode == "sampled" ? v1::STATS_SAMPLED : stats_mode == "exact" ? v1::STATS_EXACT
@@ -248,7 +255,8 @@ int main(int argc, char** argv) {
       if (!out) return Fail(absl::PermissionDeniedError(absl::StrCat(out_path, ": cannot write the answers: ", std::strerror(errno))));
     }
     uint64_t occluded = std::count(r->occluded.begin(), r->occluded.end(), 1);
-    const char* layout_name = r->layout == v1::LAYOUT_BINARY ? "binary" : r->layout == v1::LAYOUT_WIDE ? "wide" : "embree's";
+    const char* layout_name = r->layout == v1::LAYOUT_BINARY ? "binary" : r->layout == v1::LAYOUT_WIDE ? "wide"
+                              : r->layout == v1::LAYOUT_STREAM ? "stream" : "embree's";
     std::string steps = r->layout == v1::LAYOUT_BINARY && !r->occluded.empty()
                             ? absl::StrFormat("%.2f steps/ray", double(r->traversal_steps) / r->occluded.size())
                         : r->wide_nodes && !r->occluded.empty() ? absl::StrFormat("%.2f wide nodes/ray", double(r->wide_nodes) / r->occluded.size())

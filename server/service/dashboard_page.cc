@@ -153,6 +153,21 @@ function treeTable(scene) {
     el("thead", {}, el("tr", {}, ...["tree", "queries", "rays", "occluded", "steps/ray", "Mrays/s", "p50 ms", "p99 ms"].map((h) => el("th", {}, h)))), tbody);
 }
 
+// The kinds TREE_AUTO timed after the last rebuild, one row per tree and layout; the row it
+// answers on (auto_tree and auto_layout) is marked.
+function timingTable(scene) {
+  const tbody = el("tbody");
+  for (const t of scene.timings || []) {
+    const row = el("tr", {"data-tree": t.tree, "data-layout": t.layout || ""},
+      cell("tree", t.tree), cell("layout", t.layout || "embree's"), cell("mrays", fmt(num(t.rays_per_second) / 1e6, 2)),
+      cell("sample_rays", num(t.sample_rays).toLocaleString()));
+    if (t.tree === scene.auto_tree && (t.layout || "") === (scene.auto_layout || "")) row.classList.add("answering");
+    tbody.append(row);
+  }
+  return el("table", {"data-table": "timings"},
+    el("thead", {}, el("tr", {}, ...["tree", "layout", "Mrays/s", "sample rays"].map((h) => el("th", {}, h)))), tbody);
+}
+
 function batchTable(scene) {
   const tbody = el("tbody");
   for (const [tree, t] of Object.entries(latestPerTree(scene)))
@@ -199,13 +214,13 @@ function render(data) {
     const series = history[s.scene_id] || {};
     root.append(el("section", {class: "card", "data-scene-id": s.scene_id},
       el("h2", {}, s.name || "scene"), el("div", {class: "id"}, s.scene_id),
-      el("p", {"data-field": "auto"}, "Answering now (tree auto): ", el("b", {"data-field": "auto-tree"}, s.auto_tree), ". Why: ", s.auto_reason),
-      (s.timings || []).length ? el("p", {"data-field": "timings"}, "Measured on the ray set: ",
-        (s.timings || []).map((t) => `${t.tree} ${t.layout || ""} ${fmt(num(t.rays_per_second) / 1e6, 2)} Mrays/s`).join(", "), ".") : "",
+      el("p", {"data-field": "auto"}, "Answering now (tree auto): ", el("b", {"data-field": "auto-tree"}, s.auto_tree),
+        s.auto_layout ? " " : "", el("span", {"data-field": "auto-layout"}, s.auto_layout || ""), ". Why: ", s.auto_reason),
       el("p", {}, "Ray set: ", el("b", {"data-field": "ray-set-size"}, num(s.ray_set_size).toLocaleString()), " rays, ",
         el("span", {"data-field": "rays-since-rebuild"}, num(s.rays_since_rebuild).toLocaleString()), ` added since this version was built (${growth}).`),
       el("div", {class: "grid"},
         el("div", {}, el("h3", {}, "Trees"), treeTable(s)),
+        (s.timings || []).length ? el("div", {}, el("h3", {}, "Measured on the ray set (one thread): what auto chose by"), timingTable(s)) : "",
         el("div", {}, el("h3", {}, "Latency by batch size"), batchTable(s)),
         el("div", {}, el("h3", {}, "Steps per ray (counted trees; Embree n/a)"), plot("steps", series, "steps", "steps/ray"), legend(series)),
         el("div", {}, el("h3", {}, "Rays per second"), plot("mrays", series, "mrays", "Mrays/s"), legend(series)),

@@ -55,8 +55,10 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
                                 "by batch size class (batch_rays: up to that many rays; +Inf: any)", MetricType::Gauge);
   MetricFamily version = Family("srdh_tree_version", "The tree version that answers the scene's queries now", MetricType::Gauge);
   MetricFamily answering = Family("srdh_auto_tree", "1 for the tree that TREE_AUTO answers with", MetricType::Gauge);
-  MetricFamily timed = Family("srdh_tree_measured_rays_per_second", "Each tree's rate on a sample of the ray set after the last "
-                              "rebuild (one thread): what TREE_AUTO chose by", MetricType::Gauge);
+  MetricFamily answering_layout = Family("srdh_auto_layout", "1 for the measured tree and layout that TREE_AUTO answers on, 0 for "
+                                         "the other measured ones (the series of srdh_tree_measured_rays_per_second)", MetricType::Gauge);
+  MetricFamily timed = Family("srdh_tree_measured_rays_per_second", "Each tree's rate in each layout on a sample of the ray set after "
+                              "the last rebuild (one thread): what TREE_AUTO chose by", MetricType::Gauge);
   MetricFamily ray_set = Family("srdh_ray_set_rays", "Representative rays held", MetricType::Gauge);
   MetricFamily growth = Family("srdh_ray_set_added_since_rebuild_rays", "Rays added to the ray set since the serving version was built",
                                MetricType::Gauge);
@@ -120,7 +122,11 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
     }
     Add(version, {{"scene", id}}, static_cast<double>(newest_version));
     for (const char* tree : {"srdh", "sah", "embree"}) Add(answering, {{"scene", id}, {"tree", tree}}, s.auto_tree() == tree ? 1 : 0);
-    for (const auto& t : s.timings()) Add(timed, {{"scene", id}, {"tree", t.tree()}, {"layout", t.layout()}}, t.rays_per_second());
+    for (const auto& t : s.timings()) {
+      std::vector<ClientMetric::Label> l = {{"scene", id}, {"tree", t.tree()}, {"layout", t.layout()}};
+      Add(timed, l, t.rays_per_second());
+      Add(answering_layout, l, t.tree() == s.auto_tree() && t.layout() == s.auto_layout() ? 1 : 0);
+    }
     Add(ray_set, {{"scene", id}}, static_cast<double>(s.ray_set_size()));
     Add(growth, {{"scene", id}}, static_cast<double>(s.rays_since_rebuild()));
     std::map<std::string, double> by_phase = {{"PHASE_DONE", 0}, {"PHASE_FAILED", 0}, {"PHASE_CANCELLED", 0}};
@@ -147,7 +153,7 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
   Add(streams_refused, {}, static_cast<double>(calls.streams_refused));
   Add(streams_idle, {}, static_cast<double>(calls.streams_idle_ended));
   Add(clamped, {}, static_cast<double>(calls.sample_clamped));
-  return {queries, rays,     occluded, steps,    counted,   busy,      latency,   version, answering, timed,
+  return {queries, rays,     occluded, steps,    counted,   busy,      latency,   version, answering, answering_layout, timed,
           ray_set, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  resident, loads, evictions, memory,
           in_flight, threads, streams_open, streams_refused, streams_idle, clamped};
 }

@@ -9,13 +9,20 @@
 namespace srdh::service {
 namespace {
 
-TraceStats WideOccluded(const WideTree& t, const SceneSnapshot& s, std::span<const Ray> rays, const KindQuery& q, uint8_t* occ) {
-  if (!q.count_wide) return t.Occluded(*s.scene, rays, {.threads = q.threads, .precision = q.precision, .alpha = q.alpha}, occ);
+/// The wide tree one ray at a time, or with `stream` as octant ray streams (the default
+/// StreamParams; the same answers). Counted, both give the nodes visited per ray.
+TraceStats WideOccluded(const WideTree& t, const SceneSnapshot& s, std::span<const Ray> rays, const KindQuery& q, bool stream,
+                        uint8_t* occ) {
+  TraceOptions o{.threads = q.threads, .precision = q.precision, .alpha = q.alpha};
+  if (stream) o.stream = StreamParams{};
+  if (!q.count_wide) return t.Occluded(*s.scene, rays, o, occ);
   WideCounters wc;
-  TraceStats st = t.Occluded(*s.scene, rays, {.threads = q.threads, .precision = q.precision, .alpha = q.alpha}, occ, &wc);
+  TraceStats st = t.Occluded(*s.scene, rays, o, occ, &wc);
   st.wide_nodes = wc.nodes_visited;
   return st;
 }
+
+bool WalksWide(KindLayout l) { return l == KindLayout::kWide || l == KindLayout::kStream; }
 
 // Never destroyed: a rebuild worker still running at process exit (a harness that exits
 // without stopping its RebuildManager, fuzz_rpc) must not read a destroyed registry.
@@ -23,13 +30,25 @@ const std::vector<TreeKind>& kKinds = *new std::vector<TreeKind>{
     {"srdh-wide", TreeId::kSrdh, KindLayout::kWide, false, &VersionStats::srdh,
      [](const SceneSnapshot& s) { return s.srdh_wide != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.srdh_wide ? s.srdh_wide->MemoryBytes() : 0; },
-     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.srdh_wide, s, r, q, occ); },
+     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.srdh_wide, s, r, q, false, occ); },
      [](const SceneSnapshot& s) { return std::string(LayoutName(s.srdh_wide->layout)); }},
+    // The stream kinds walk the wide kinds' trees: they hold no memory of their own (0 here,
+    // so that TreeBytes counts each wide tree once) and add to the same counters.
+    {"srdh-stream", TreeId::kSrdh, KindLayout::kStream, false, &VersionStats::srdh,
+     [](const SceneSnapshot& s) { return s.srdh_wide != nullptr; },
+     [](const SceneSnapshot&) -> uint64_t { return 0; },
+     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.srdh_wide, s, r, q, true, occ); },
+     [](const SceneSnapshot& s) { return std::string(LayoutName(s.srdh_wide->layout)) + "-stream"; }},
     {"sah-wide", TreeId::kSah, KindLayout::kWide, false, &VersionStats::sah,
      [](const SceneSnapshot& s) { return s.sah_wide != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.sah_wide ? s.sah_wide->MemoryBytes() : 0; },
-     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.sah_wide, s, r, q, occ); },
+     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.sah_wide, s, r, q, false, occ); },
      [](const SceneSnapshot& s) { return std::string(LayoutName(s.sah_wide->layout)); }},
+    {"sah-stream", TreeId::kSah, KindLayout::kStream, false, &VersionStats::sah,
+     [](const SceneSnapshot& s) { return s.sah_wide != nullptr; },
+     [](const SceneSnapshot&) -> uint64_t { return 0; },  // sah-wide's tree
+     [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.sah_wide, s, r, q, true, occ); },
+     [](const SceneSnapshot& s) { return std::string(LayoutName(s.sah_wide->layout)) + "-stream"; }},
     {"embree", TreeId::kEmbree, KindLayout::kEmbree, false, &VersionStats::embree,
      [](const SceneSnapshot& s) { return s.embree != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.sah ? s.sah->MemoryBytes() : 0; },  // Embree's own tree: about the binary tree's size
@@ -85,10 +104,13 @@ const TreeKind* FindKind(TreeId tree, KindLayout layout) {
 absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<const Ray> rays, const QueryOptions& o,
                                            std::chrono::steady_clock::time_point started) {
   TreeId tree = o.tree;
+  std::optional<KindLayout> layout = o.layout;
   if (tree == TreeId::kAuto) {
     tree = static_cast<TreeId>(snap.auto_tree);
     // Steps are counted on our trees only: AUTO with want_steps is the best of those.
     if (o.want_steps && tree == TreeId::kEmbree) tree = snap.srdh ? TreeId::kSrdh : TreeId::kSah;
+    // With no layout named, the kind that measured fastest (wide or stream) answers.
+    else if (!layout && !o.want_steps && tree != TreeId::kEmbree) layout = snap.auto_layout;
   }
   if (tree != TreeId::kSah && tree != TreeId::kSrdh && tree != TreeId::kEmbree)
     return absl::InvalidArgumentError(absl::StrCat("tree: unknown value ", static_cast<int>(o.tree)));
@@ -97,12 +119,12 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
   if (o.want_steps && tree == TreeId::kEmbree) return absl::InvalidArgumentError("want_steps: Embree's traversal is not counted");
   // With AUTO, the SAH tree answers under its best measured order.
   Kernel kernel = o.tree == TreeId::kAuto || !o.kernel ? snap.sah_kernel : *o.kernel;
-  std::optional<KindLayout> layout = o.layout;
   if (layout == KindLayout::kEmbree) return absl::InvalidArgumentError("layout: Embree's layout is only Embree's");
-  if (layout == KindLayout::kWide && o.want_steps)
+  if (layout && WalksWide(*layout) && o.want_steps)
     return absl::InvalidArgumentError("want_steps counts the binary traversal's steps; ask for layout binary (or default)");
-  if (layout == KindLayout::kWide && tree == TreeId::kSah && kernel != snap.sah_kernel)
-    return absl::InvalidArgumentError(absl::StrCat("layout wide: the wide SAH tree keeps the order ", std::string(KernelName(snap.sah_kernel)),
+  if (layout && WalksWide(*layout) && tree == TreeId::kSah && kernel != snap.sah_kernel)
+    return absl::InvalidArgumentError(absl::StrCat("layout ", *layout == KindLayout::kStream ? "stream" : "wide",
+                                                   ": the wide SAH tree keeps the order ", std::string(KernelName(snap.sah_kernel)),
                                                    "; kernel ", std::string(KernelName(kernel)), " needs layout binary"));
   if (!layout) layout = o.want_steps || (tree == TreeId::kSah && kernel != snap.sah_kernel) ? KindLayout::kBinary : KindLayout::kWide;
   if (tree == TreeId::kEmbree) layout = KindLayout::kEmbree;
@@ -131,7 +153,7 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
   TreeCounters& c = snap.stats.get()->*(kind->counters);
   c.Record(out.stats.rays, out.stats.occluded, out.stats.counters.traversal_steps,
            std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - started).count(), kind->counted);
-  if (q.count_wide && kind->layout == KindLayout::kWide) c.RecordWide(out.stats.rays, out.stats.wide_nodes);
+  if (q.count_wide && WalksWide(kind->layout)) c.RecordWide(out.stats.rays, out.stats.wide_nodes);
   return out;
 }
 
@@ -145,11 +167,13 @@ void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
   snap.timings.clear();
   if (sample.empty()) {
     snap.auto_tree = static_cast<int>(TreeId::kEmbree);
+    snap.auto_layout = KindLayout::kEmbree;
     snap.auto_reason = "the ray set is empty: Embree answers until a rebuild has rays to time the trees on";
     return;
   }
   std::vector<uint8_t> occ(sample.size());
   const TreeKind* best = nullptr;
+  size_t best_row = 0;
   double best_rate = 0;
   for (const TreeKind& k : kKinds) {
     if (k.counted || !k.available(snap)) continue;  // the fast paths only
@@ -159,15 +183,23 @@ void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
       if (st.seconds > 0) rate = std::max(rate, st.rays / st.seconds);
     }
     snap.timings.push_back({TreeIdName(k.tree), k.layout_name(snap), rate, sample.size()});
-    if (!best || rate > best_rate) best = &k, best_rate = rate;
+    if (!best || rate > best_rate) best = &k, best_row = snap.timings.size() - 1, best_rate = rate;
   }
   snap.auto_tree = static_cast<int>(best->tree);
+  snap.auto_layout = best->layout;
+  auto label = [](const TreeTiming& t) { return t.layout.empty() ? t.tree : absl::StrCat(t.tree, " ", t.layout); };
   std::string others;
-  for (const TreeTiming& t : snap.timings)
-    if (t.tree != TreeIdName(best->tree)) absl::StrAppend(&others, others.empty() ? "" : ", ", t.tree, " ", absl::StrFormat("%.2f", t.rays_per_second / 1e6));
-  std::string layout = best->layout_name(snap);
-  snap.auto_reason = absl::StrFormat("fastest on %zu rays of the ray set, one thread: %s%s %.2f Mrays/s (%s)", sample.size(),
-                                     TreeIdName(best->tree), layout.empty() ? "" : " " + layout, best_rate / 1e6, others);
+  for (size_t i = 0; i < snap.timings.size(); ++i)
+    if (i != best_row)
+      absl::StrAppend(&others, others.empty() ? "" : ", ", label(snap.timings[i]), " ", absl::StrFormat("%.2f", snap.timings[i].rays_per_second / 1e6));
+  snap.auto_reason = absl::StrFormat("fastest on %zu rays of the ray set, one thread: %s %.2f Mrays/s (%s)", sample.size(),
+                                     label(snap.timings[best_row]), best_rate / 1e6, others);
+}
+
+const TreeKind* AutoKind(const SceneSnapshot& snap) {
+  TreeId tree = static_cast<TreeId>(snap.auto_tree);
+  if (tree == TreeId::kEmbree) return FindKind(tree, KindLayout::kEmbree);
+  return FindKind(tree, snap.auto_layout.value_or(KindLayout::kWide));
 }
 
 uint64_t TreeBytes(const SceneSnapshot& snap) {

@@ -26,8 +26,9 @@ enum class TreeId : uint8_t { kAuto = 0, kSrdh = 1, kSah = 2, kEmbree = 3 };
 const char* TreeIdName(TreeId t);  ///< auto, srdh, sah, embree
 
 /// How a kind lays out its nodes: the counted binary tree, the wide tree (wide8 or wide4 by
-/// the CPU), or Embree's own.
-enum class KindLayout : uint8_t { kBinary, kWide, kEmbree };
+/// the CPU) one ray at a time, the same wide tree walked as octant ray streams, or Embree's own.
+/// (Declared ahead in scene_store.h, which keeps TREE_AUTO's choice.)
+enum class KindLayout : uint8_t { kBinary, kWide, kStream, kEmbree };
 
 /// What a kind's occlusion path needs besides the rays.
 struct KindQuery {
@@ -36,11 +37,11 @@ struct KindQuery {
   int threads = 1;
   Precision precision = Precision::kFast;  ///< our trees; the server's Embree scene is always robust
   AlphaMode alpha = AlphaMode::kExact;
-  bool count_wide = false;                 ///< wide layouts: the counted kernel (StatsMode::kExact)
+  bool count_wide = false;                 ///< wide and stream layouts: the counted kernel (StatsMode::kExact)
 };
 
 struct TreeKind {
-  const char* name;  ///< "srdh-wide", "srdh", "sah-wide", "sah", "embree"
+  const char* name;  ///< "srdh-wide", "srdh-stream", "srdh", "sah-wide", "sah-stream", "sah", "embree"
   TreeId tree;
   KindLayout layout;
   bool counted;      ///< exact traversal steps (the paper's measure) come with the answers
@@ -48,7 +49,7 @@ struct TreeKind {
   bool (*available)(const SceneSnapshot&);
   uint64_t (*memory)(const SceneSnapshot&);
   TraceStats (*occluded)(const SceneSnapshot&, std::span<const Ray>, const KindQuery&, uint8_t* occluded, uint32_t* steps);
-  std::string (*layout_name)(const SceneSnapshot&);  ///< "binary", "wide8", "wide4", ""
+  std::string (*layout_name)(const SceneSnapshot&);  ///< "binary", "wide8", "wide4", "wide8-stream", "wide4-stream", ""
 };
 
 /// Every kind, fastest paths first.
@@ -63,7 +64,9 @@ const char* StatsModeName(StatsMode m);
 struct QueryOptions {
   std::string scene_id;                  ///< for messages only
   TreeId tree = TreeId::kAuto;
-  std::optional<KindLayout> layout;      ///< nullopt: wide, unless steps are wanted or the SAH order asked for is not the wide tree's
+  /// nullopt: wide, unless steps are wanted or the SAH order asked for is not the wide tree's;
+  /// with TreeId::kAuto, the layout of the kind ChooseAutoTree measured fastest.
+  std::optional<KindLayout> layout;
   std::optional<Kernel> kernel;          ///< SAH child order; nullopt: the scene's best measured
   bool want_steps = false;
   Precision precision = Precision::kFast;
@@ -89,8 +92,11 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
                                            std::chrono::steady_clock::time_point started);
 
 /// Times every fast kind the snapshot has on an even sample of `rays` (one thread, best of
-/// 5) and sets auto_tree, auto_reason and timings to the fastest.
+/// 5) and sets auto_tree, auto_layout, auto_reason and timings to the fastest.
 void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays);
+
+/// The kind TREE_AUTO answers on when a query names no layout and wants no steps.
+const TreeKind* AutoKind(const SceneSnapshot& snap);
 
 /// Bytes the snapshot's trees hold, by the registry (Embree's own tree estimated at the
 /// binary SAH tree's size).

@@ -30,6 +30,8 @@
 
 namespace srdh::service {
 
+enum class KindLayout : uint8_t;  // service/query_engine.h
+
 /// One version of a scene's trees. Immutable once published: a query holds a shared_ptr to
 /// it for its own duration; a rebuild publishes a new one with one atomic swap.
 struct SceneSnapshot {
@@ -44,6 +46,9 @@ struct SceneSnapshot {
   /// What TREE_AUTO answers with (a srdh.v1.Tree value): Embree until a rebuild has timed
   /// the trees on the ray set, then the fastest.
   int auto_tree = 3;
+  /// The layout of the kind measured fastest, which TREE_AUTO answers on when a query names
+  /// none (nullopt: the tree's default).
+  std::optional<KindLayout> auto_layout;
   std::string auto_reason = "no ray set timed yet: Embree answers until the first rebuild measures the trees";
   std::vector<TreeTiming> timings;   ///< the measurements behind auto_tree
   double sah_build_ms = 0;

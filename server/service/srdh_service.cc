@@ -292,6 +292,7 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
     case v1::LAYOUT_DEFAULT: break;
     case v1::LAYOUT_BINARY: o.layout = KindLayout::kBinary; break;
     case v1::LAYOUT_WIDE: o.layout = KindLayout::kWide; break;
+    case v1::LAYOUT_STREAM: o.layout = KindLayout::kStream; break;
     default: return absl::InvalidArgumentError(absl::StrCat("layout: unknown value ", static_cast<int>(req.layout())));
   }
   o.want_steps = req.want_steps();
@@ -328,7 +329,13 @@ absl::Status SrdhService::AnswerOccluded(grpc::ServerContext* ctx, const v1::Occ
   const std::vector<uint32_t>& steps = r->steps;
   const TraceStats& st = r->stats;
   v1::Tree tree = static_cast<v1::Tree>(r->kind->tree);
-  v1::Layout layout = r->kind->layout == KindLayout::kBinary ? v1::LAYOUT_BINARY : r->kind->layout == KindLayout::kWide ? v1::LAYOUT_WIDE : v1::LAYOUT_DEFAULT;
+  v1::Layout layout = v1::LAYOUT_DEFAULT;  // Embree's
+  switch (r->kind->layout) {
+    case KindLayout::kBinary: layout = v1::LAYOUT_BINARY; break;
+    case KindLayout::kWide: layout = v1::LAYOUT_WIDE; break;
+    case KindLayout::kStream: layout = v1::LAYOUT_STREAM; break;
+    case KindLayout::kEmbree: break;
+  }
   out->set_occluded(PackBits(occ));
   out->set_batch(req.batch());
   out->set_ray_count(static_cast<uint32_t>(rays->size()));
@@ -628,6 +635,8 @@ void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse
     std::shared_ptr<const SceneSnapshot> snap = e->Snapshot();
     ss->set_auto_tree(TreeName(static_cast<v1::Tree>(snap->auto_tree)));
     ss->set_auto_reason(snap->auto_reason);
+    const TreeKind* auto_kind = AutoKind(*snap);
+    ss->set_auto_layout(auto_kind && auto_kind->available(*snap) ? auto_kind->layout_name(*snap) : "");
     for (const TreeTiming& tt : snap->timings) {
       v1::TreeTiming* t = ss->add_timings();
       t->set_tree(tt.tree);

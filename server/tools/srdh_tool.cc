@@ -16,6 +16,7 @@ int main(int argc, char** argv) {
       "  srdh-tool rays build/bundled-scenes/room --view build/bundled-scenes/room/view.json --res 256 --out room.rays\n"
       "  srdh-tool trace build/bundled-scenes/room --rays room.rays --out room.occ --kernel back-to-front --stats-json s.json\n"
       "  srdh-tool trace build/bundled-scenes/room --rays room.rays --tree srdh --train room16.rays --out room.occ\n"
+      "  srdh-tool trace build/bundled-scenes/room --rays room.rays --out room.occ --layout wide8-stream --stream-width 32 --stats-json s.json\n"
       "Ray files hold 32-byte records (ox oy oz tmin dx dy dz tmax, float32 LE); .occ files one byte per ray."};
   app.require_subcommand(1);
   app.fallthrough();  // --simd, --threads, -q also after the command
@@ -77,9 +78,26 @@ int main(int argc, char** argv) {
       ->check(CLI::NonNegativeNumber)->capture_default_str();
   trace_cmd->add_option("--all-hits", trace.all_hits, "SRDH stage 2 on our traversal or on Embree (context filter)")
       ->check(CLI::IsMember({"ours", "embree"}))->capture_default_str();
-  trace_cmd->add_option("--layout", trace.layout, "node layout: binary (the paper's counted traversal), wide4, wide8; "
-                                                  "default: the fastest for this CPU (binary for --kernel random)")
-      ->check(CLI::IsMember({"default", "binary", "wide4", "wide8"}))->capture_default_str();
+  trace_cmd->add_option("--layout", trace.layout,
+                        "node layout: binary (the paper's counted traversal), wide4, wide8 (one ray at a time); wide4-stream, "
+                        "wide8-stream: the same wide tree walked by octant ray streams (--stream-*; the same answers), stream: "
+                        "that on this CPU's wide width; default: the fastest wide width for this CPU (binary for --kernel random)")
+      ->check(CLI::IsMember({"default", "binary", "wide4", "wide8", "wide4-stream", "wide8-stream", "stream"}))->capture_default_str();
+  // The stream walk: rays bucketed by direction octant in arrival order walk the tree in groups.
+  trace_cmd->add_option("--stream-width", trace.stream.width,
+                        "stream layouts: rays per group, 1-64; wider groups load each node once for more rays (coherent rays "
+                        "gain), and carry more rays that have left the node's box (incoherent rays lose)")
+      ->check(CLI::Range(1, srdh::kMaxStreamWidth))->capture_default_str();
+  trace_cmd->add_option("--stream-cache", trace.stream.cache,
+                        "stream layouts: occluding leaves remembered per octant, 0-16 (0: none); a ray first tests those leaves' "
+                        "boxes and triangles and, when one blocks it, is answered without a descent: neighbouring shadow rays "
+                        "often share an occluder, and each entry costs every ray of the octant a box test")
+      ->check(CLI::Range(0, srdh::kMaxOccluderCache))->capture_default_str();
+  trace_cmd->add_option("--stream-single-below", trace.stream.single_below,
+                        "stream layouts: at a node that this many of a group's rays or fewer reach, they go on one by one "
+                        "with the single-ray step (0: never); the group walk pays off where many rays share a node, the "
+                        "single-ray step where few do")
+      ->check(CLI::Range(0, srdh::kMaxStreamWidth))->capture_default_str();
   trace_cmd->add_option("--precision", trace.precision,
                         "triangle test on our trees: fast (Moller-Trumbore, edges widened by 2^-20) or robust (watertight, Woop et al. "
                         "2013, on the scene's vertices: no ray passes between triangles that share an edge)")
@@ -98,6 +116,7 @@ int main(int argc, char** argv) {
                         "write rays, occluded, traversal_steps (null for embree), seconds, ... ('-': stdout)");
 
   CLI11_PARSE(app, argc, argv);
+  trace.stream_set = trace_cmd->count("--stream-width") + trace_cmd->count("--stream-cache") + trace_cmd->count("--stream-single-below") > 0;
   if (absl::Status s = srdh::ForceSimdPath(simd); !s.ok()) {
     std::fprintf(stderr, "srdh-tool: --simd: %s\n", std::string(s.message()).c_str());
     return 2;

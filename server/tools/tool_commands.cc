@@ -121,14 +121,25 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
   return SrdhTree{std::move(*bvh)};
 }
 
-/// Traces `rays` on `bvh` (binary under `kernel`) or its wide collapse, as --layout asks, and
-/// records the work in `j`: the binary traversal's steps, or the wide counted variant's.
+/// Traces `rays` on `bvh` (binary under `kernel`) or its wide collapse, one ray at a time or
+/// as octant streams, as --layout asks, and records the work in `j`: the binary traversal's
+/// steps, the wide counted variant's, and the stream kernel's own counters.
 absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdOptions& o, const Bvh& bvh, const Scene& scene,
                                          std::span<const Ray> rays, Kernel kernel, uint64_t seed, uint8_t* occ, json* j) {
-  std::optional<Layout> layout = o.layout == "default" ? std::optional<Layout>(kernel == Kernel::kRandom ? Layout::kBinary : DefaultWideLayout())
-                                                       : ParseLayout(o.layout);
-  if (!layout) return absl::InvalidArgumentError(absl::StrCat("unknown layout '", o.layout, "' (binary, wide4, wide8, default)"));
-  (*j)["layout"] = std::string(LayoutName(*layout));
+  std::string_view name = o.layout;
+  const bool stream = name == "stream" || name.ends_with("-stream");
+  if (name.ends_with("-stream")) name.remove_suffix(std::string_view("-stream").size());
+  std::optional<Layout> layout = name == "default" ? std::optional<Layout>(kernel == Kernel::kRandom ? Layout::kBinary : DefaultWideLayout())
+                                 : name == "stream"  ? std::optional<Layout>(DefaultWideLayout())
+                                                     : ParseLayout(name);
+  if (!layout || (stream && *layout == Layout::kBinary))
+    return absl::InvalidArgumentError(absl::StrCat("unknown layout '", o.layout,
+                                                   "' (binary, wide4, wide8, wide4-stream, wide8-stream, stream, default)"));
+  if (o.stream_set && !stream)
+    return absl::InvalidArgumentError(absl::StrCat("--stream-width, --stream-cache and --stream-single-below set the stream walk; layout ",
+                                                   std::string(LayoutName(*layout)), " is walked one ray at a time (use --layout stream, wide4-stream "
+                                                   "or wide8-stream)"));
+  (*j)["layout"] = std::string(LayoutName(*layout)) + (stream ? "-stream" : "");
   const Precision precision = o.precision == "robust" ? Precision::kRobust : Precision::kFast;
   (*j)["precision"] = o.precision;
   (*j)["alpha"] = o.alpha;
@@ -147,13 +158,25 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
   }
   absl::StatusOr<WideTree> wide = WideTree::Build(bvh, kernel, *layout);
   if (!wide.ok()) return wide.status();
-  Note(c, absl::StrFormat("collapsed to %s in %.1f ms (%.1f MiB); tracing %zu rays with %s", LayoutName(*layout), wide->BuildMs(),
-                          wide->MemoryBytes() / 1048576.0, rays.size(), SimdSummary()));
-  TraceStats stats = wide->Occluded(scene, rays, {.threads = c.threads, .precision = precision, .alpha = alpha}, occ);
+  Note(c, absl::StrFormat("collapsed to %s in %.1f ms (%.1f MiB); tracing %zu rays with %s%s", LayoutName(*layout), wide->BuildMs(),
+                          wide->MemoryBytes() / 1048576.0, rays.size(), SimdSummary(),
+                          stream ? absl::StrFormat(", as octant streams (groups of %d, %d cached occluders per octant, one by one "
+                                                   "at %d rays or fewer)", o.stream.width, o.stream.cache, o.stream.single_below)
+                                 : std::string()));
+  TraceOptions to{.threads = c.threads, .precision = precision, .alpha = alpha};
+  if (stream) to.stream = o.stream;
+  TraceStats stats = wide->Occluded(scene, rays, to, occ);
   // The timed pass carries no counter; the counted variant of the same code gives the work.
   std::vector<uint8_t> again(rays.size());
   WideCounters w;
-  wide->Occluded(scene, rays, {.threads = c.threads, .precision = precision, .alpha = alpha}, again.data(), &w);
+  StreamCounters sc;
+  if (stream) {
+    if (wide->w8) TraceOccludedStream(*wide->w8, scene, rays, to, again.data(), &sc);
+    else TraceOccludedStream(*wide->w4, scene, rays, to, again.data(), &sc);
+    w = sc.wide;
+  } else {
+    wide->Occluded(scene, rays, to, again.data(), &w);
+  }
   double n = std::max<size_t>(1, rays.size());
   // The paper's measure stays the binary traversal's steps, from an untimed counted pass on
   // the binary tree the wide one was collapsed from (same order, same leaves).
@@ -162,6 +185,13 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
                   {"triangles_tested", w.triangles_tested}, {"nodes_per_ray", w.nodes_visited / n},
                   {"boxes_per_ray", w.boxes_tested / n}, {"bytes", wide->MemoryBytes()}, {"collapse_ms", wide->BuildMs()},
                   {"simd", std::string(SimdPathName(ActiveSimdPath()))}};
+  if (stream)
+    (*j)["stream"] = {{"width", o.stream.width}, {"cache", o.stream.cache}, {"single_below", o.stream.single_below},
+                      {"groups", sc.groups}, {"rays_per_group", sc.groups ? double(rays.size()) / sc.groups : 0.0},
+                      {"group_nodes", sc.group_nodes}, {"group_nodes_per_ray", sc.group_nodes / n},
+                      {"group_leaves", sc.group_leaves}, {"cache_probes", sc.cache_probes}, {"cache_hits", sc.cache_hits},
+                      {"cache_hit_rate", sc.cache_probes ? double(sc.cache_hits) / sc.cache_probes : 0.0},
+                      {"cache_boxes", sc.cache_boxes}, {"cache_leaves", sc.cache_leaves}};
   return stats;
 }
 
@@ -298,6 +328,9 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
               stats.seconds, stats.seconds > 0 ? stats.rays / stats.seconds / 1e6 : 0.0);
   if (j.contains("steps_per_ray")) std::printf(", %.2f steps/ray", j["steps_per_ray"].get<double>());
   if (j.contains("wide")) std::printf(", %s %.2f nodes/ray", j["layout"].get<std::string>().c_str(), j["wide"]["nodes_per_ray"].get<double>());
+  if (j.contains("stream"))
+    std::printf(" (%.2f group nodes/ray, cache hits %.1f%%)", j["stream"]["group_nodes_per_ray"].get<double>(),
+                100 * j["stream"]["cache_hit_rate"].get<double>());
   std::printf(" -> %s\n", o.out.c_str());
   if (!o.stats_json.empty()) return WriteJson(o.stats_json, j);
   return absl::OkStatus();

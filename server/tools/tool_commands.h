@@ -5,6 +5,7 @@
 #include <string>
 
 #include "absl/status/status.h"
+#include "core/bvh/wide.h"
 
 namespace srdh::tool {
 
@@ -29,7 +30,11 @@ struct TraceCmdOptions {
   std::string scene, rays, out, stats_json;
   std::string tree = "sah";
   std::string kernel = "front-to-back";
-  std::string layout = "default";  ///< binary, wide4, wide8; default: the fastest for the CPU
+  /// binary, wide4, wide8, wide4-stream, wide8-stream, stream (the CPU's wide width, as a
+  /// stream); default: the fastest wide width for the CPU, one ray at a time
+  std::string layout = "default";
+  StreamParams stream;              ///< the stream layouts' walk (--stream-*)
+  bool stream_set = false;          ///< a --stream-* option was given
   std::string precision = "fast";  ///< fast (Moller-Trumbore) or robust (watertight)
   std::string alpha = "exact";     ///< exact (masks honoured) or opaque (alpha-tested triangles solid)
   std::string embree_variant = "1";

@@ -34,6 +34,12 @@ try {
       else if (t.counted_rays > 0) assert.equal(Number(steps), Number(t.steps_per_ray.toFixed(2)), `steps/ray of ${t.tree}`);
     }
     assert.equal((await card.locator('[data-field="auto-tree"]').innerText()).trim(), scene.auto_tree);
+    // The kinds auto timed, one row per tree and layout; the one it answers on is marked.
+    assert.equal(await card.locator('table[data-table="timings"] tbody tr').count(), scene.timings.length);
+    const marked = card.locator('table[data-table="timings"] tr.answering');
+    assert.equal(await marked.count(), 1, "one timed kind answers");
+    assert.equal(await marked.getAttribute("data-tree"), scene.auto_tree);
+    assert.equal(await marked.getAttribute("data-layout"), scene.auto_layout);
     assert.equal((await card.locator('[data-field="ray-set-size"]').innerText()).replace(/[^0-9]/g, ""), String(scene.ray_set_size));
     // History: the rebuild with its predicted reduction; latency by batch size has rows.
     const rebuilt = card.locator('table[data-table="rebuilds"] tbody tr');

@@ -144,6 +144,12 @@ scrape_configs:
         got = self.query(f'srdh_rays_total{{scene="{self.scene}", tree="sah"}}')
         self.assertAlmostEqual(float(got[0]["value"][1]), sah_rays, delta=sah_rays * 0.5)  # scraped a moment apart
         self.assertTrue(self.query(f'srdh_auto_tree{{scene="{self.scene}", tree="{stats.auto_tree}"}} == 1'))
+        # One measured kind (tree and layout) answers TREE_AUTO: GetStats' auto_tree and auto_layout.
+        answering = self.query(f'srdh_auto_layout{{scene="{self.scene}"}} == 1')
+        self.assertEqual(len(answering), 1, answering)
+        self.assertEqual(answering[0]["metric"]["tree"], stats.auto_tree)
+        self.assertEqual(answering[0]["metric"].get("layout", ""), stats.auto_layout)
+        self.assertEqual(len(self.query(f'srdh_auto_layout{{scene="{self.scene}"}}')), len(stats.timings))
         # Embree has no step count: no series, rather than a 0.
         self.assertEqual(self.query('srdh_traversal_steps_total{tree="embree"}'), [])
 

@@ -163,6 +163,122 @@ TEST(ServerTest, RebuildWhileAnotherClientQueries) {
   EXPECT_EQ(stats->scenes(0).rebuilds(0).version(), 2u);
 }
 
+TEST(ServerTest, StreamLayoutAnswersAsWideAndAutoAnswersOnTheKindItTimedFastest) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0"});
+  client::Client c(server.Address());
+  const std::string scene = "bedroom";
+  auto info = c.Upload(SceneDir(scene));
+  ASSERT_TRUE(info.ok()) << info.status();
+  const std::string id = info->scene_id(), rays = RefRays(scene);
+  const uint64_t batch = rays.size() / sizeof(Ray);
+  auto ask = [&](v1::Tree tree, v1::Layout layout, bool want_steps = false, client::QueryModes modes = {}) {
+    auto r = c.Occluded(id, rays, tree, v1::KERNEL_FRONT_TO_BACK, want_steps, layout, v1::PRECISION_DEFAULT, modes);
+    EXPECT_TRUE(r.ok()) << "tree " << tree << " layout " << layout << ": " << r.status();
+    return r.ok() ? *r : v1::OccludedResponse();
+  };
+  auto expect_error = [&](v1::Tree tree, v1::Kernel kernel, bool want_steps, v1::Layout layout, const std::string& text) {
+    auto r = c.Occluded(id, rays.substr(0, 32 * 4), tree, kernel, want_steps, layout);
+    EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument) << text << ": " << r.status();
+    EXPECT_THAT(std::string(r.status().message()), HasSubstr(text));
+  };
+  // Stream, wide and binary give the same answers on the SAH tree; each says which answered.
+  v1::OccludedResponse binary = ask(v1::TREE_SAH, v1::LAYOUT_BINARY), wide = ask(v1::TREE_SAH, v1::LAYOUT_WIDE),
+                       stream = ask(v1::TREE_SAH, v1::LAYOUT_STREAM);
+  EXPECT_EQ(WrongAnswers(scene, Unpack(binary)), 0u);
+  EXPECT_EQ(stream.occluded(), wide.occluded());
+  EXPECT_EQ(stream.occluded(), binary.occluded());
+  EXPECT_EQ(stream.occluded_count(), binary.occluded_count());
+  EXPECT_EQ(stream.tree(), v1::TREE_SAH);
+  EXPECT_EQ(stream.layout(), v1::LAYOUT_STREAM);
+  EXPECT_EQ(wide.layout(), v1::LAYOUT_WIDE);
+  EXPECT_EQ(stream.traversal_steps(), 0u) << "the stream path carries no step counter";
+  EXPECT_EQ(ask(v1::TREE_SAH, v1::LAYOUT_DEFAULT).layout(), v1::LAYOUT_WIDE) << "a named tree's default stays wide";
+  // STATS_EXACT counts the stream kernel's node visits, per ray, into the SAH tree's counters.
+  auto wide_counted = [&](const char* tree) {
+    auto st = c.Stats(id);
+    EXPECT_TRUE(st.ok()) << st.status();
+    uint64_t n = 0;
+    if (st.ok())
+      for (const v1::TreeStats& t : st->scenes(0).trees())
+        if (t.tree() == tree) n += t.wide_counted_rays();
+    return n;
+  };
+  const uint64_t counted_before = wide_counted("sah");
+  v1::OccludedResponse exact = ask(v1::TREE_SAH, v1::LAYOUT_STREAM, false, {.stats = v1::STATS_EXACT});
+  EXPECT_EQ(exact.layout(), v1::LAYOUT_STREAM);
+  EXPECT_EQ(exact.occluded(), wide.occluded()) << "the counted stream kernel gives the same answers";
+  EXPECT_GT(exact.wide_nodes(), 0u);
+  EXPECT_EQ(wide_counted("sah"), counted_before + batch);
+  // What the stream layout cannot serve is named, as for wide; an unknown layout names its value.
+  expect_error(v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, true, v1::LAYOUT_STREAM, "want_steps counts the binary traversal's steps");
+  expect_error(v1::TREE_SAH, v1::KERNEL_RANDOM, false, v1::LAYOUT_STREAM, "layout stream: the wide SAH tree keeps the order");
+  expect_error(v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, false, static_cast<v1::Layout>(4), "layout: unknown value 4");
+  expect_error(v1::TREE_AUTO, v1::KERNEL_FRONT_TO_BACK, false, static_cast<v1::Layout>(-1), "layout: unknown value -1");
+  // Before a rebuild has timed the kinds, auto answers on Embree, with no layout of ours.
+  auto stats0 = c.Stats(id);
+  ASSERT_TRUE(stats0.ok()) << stats0.status();
+  EXPECT_EQ(stats0->scenes(0).auto_tree(), "embree");
+  EXPECT_EQ(stats0->scenes(0).auto_layout(), "");
+  EXPECT_EQ(stats0->scenes(0).timings_size(), 0);
+
+  ASSERT_TRUE(c.SubmitRays(id, rays).ok());
+  auto job = c.Rebuild(id);
+  ASSERT_TRUE(job.ok()) << job.status();
+  auto done = c.WatchRebuild(*job, nullptr);
+  ASSERT_TRUE(done.ok()) << done.status();
+  ASSERT_EQ(done->phase(), v1::PHASE_DONE) << done->error();
+  // The SRDH tree: stream, wide and binary agree with each other and with the SAH tree.
+  v1::OccludedResponse srdh_stream = ask(v1::TREE_SRDH, v1::LAYOUT_STREAM), srdh_wide = ask(v1::TREE_SRDH, v1::LAYOUT_WIDE),
+                       srdh_binary = ask(v1::TREE_SRDH, v1::LAYOUT_BINARY);
+  EXPECT_EQ(srdh_stream.tree(), v1::TREE_SRDH);
+  EXPECT_EQ(srdh_stream.layout(), v1::LAYOUT_STREAM);
+  EXPECT_EQ(srdh_stream.version(), 2u);
+  EXPECT_EQ(srdh_stream.occluded(), srdh_wide.occluded());
+  EXPECT_EQ(srdh_stream.occluded(), srdh_binary.occluded());
+  EXPECT_EQ(srdh_stream.occluded(), binary.occluded());
+  EXPECT_EQ(ask(v1::TREE_SRDH, v1::LAYOUT_DEFAULT).layout(), v1::LAYOUT_WIDE);
+  // Every fast kind was timed, stream ones included; auto's tree and layout are one of them,
+  // the fastest (which one wins is the machine's measurement, not asserted).
+  auto stats = c.Stats(id);
+  ASSERT_TRUE(stats.ok()) << stats.status();
+  const v1::SceneStats& ss = stats->scenes(0);
+  std::vector<std::pair<std::string, std::string>> timed;
+  double best = 0, auto_rate = -1;
+  for (const v1::TreeTiming& t : ss.timings()) {
+    timed.push_back({t.tree(), t.layout()});
+    best = std::max(best, t.rays_per_second());
+    if (t.tree() == ss.auto_tree() && t.layout() == ss.auto_layout()) auto_rate = t.rays_per_second();
+  }
+  ASSERT_EQ(timed.size(), 5u) << "srdh and sah, wide and stream, and Embree";
+  std::string wide_name;  // wide8 or wide4, by the server's CPU
+  for (const auto& [tree, layout] : timed)
+    if (tree == "sah" && !absl::EndsWith(layout, "-stream")) wide_name = layout;
+  ASSERT_THAT(wide_name, ::testing::AnyOf("wide8", "wide4"));
+  const std::vector<std::pair<std::string, std::string>> kinds = {
+      {"srdh", wide_name}, {"srdh", wide_name + "-stream"}, {"sah", wide_name}, {"sah", wide_name + "-stream"}, {"embree", ""}};
+  EXPECT_THAT(timed, ::testing::UnorderedElementsAreArray(kinds));
+  EXPECT_EQ(auto_rate, best) << "auto answers on the fastest timed kind: " << ss.auto_tree() << " " << ss.auto_layout();
+  EXPECT_THAT(ss.auto_reason(), HasSubstr(ss.auto_layout().empty() ? ss.auto_tree() + " " : ss.auto_tree() + " " + ss.auto_layout() + " "));
+  // TREE_AUTO without a layout answers on exactly that kind; a layout asked for is honoured.
+  v1::OccludedResponse chosen = ask(v1::TREE_AUTO, v1::LAYOUT_DEFAULT);
+  EXPECT_EQ(client::TreeLabel(chosen.tree()), ss.auto_tree());
+  const v1::Layout auto_layout = ss.auto_layout().empty()                    ? v1::LAYOUT_DEFAULT
+                                 : absl::EndsWith(ss.auto_layout(), "-stream") ? v1::LAYOUT_STREAM
+                                                                               : v1::LAYOUT_WIDE;
+  EXPECT_EQ(chosen.layout(), auto_layout);
+  EXPECT_EQ(chosen.version(), 2u);
+  EXPECT_EQ(chosen.occluded(), binary.occluded());
+  if (chosen.tree() != v1::TREE_EMBREE) {
+    EXPECT_EQ(ask(v1::TREE_AUTO, v1::LAYOUT_STREAM).layout(), v1::LAYOUT_STREAM);
+    EXPECT_EQ(ask(v1::TREE_AUTO, v1::LAYOUT_WIDE).layout(), v1::LAYOUT_WIDE);
+  }
+  v1::OccludedResponse steps = ask(v1::TREE_AUTO, v1::LAYOUT_DEFAULT, true);
+  EXPECT_EQ(steps.layout(), v1::LAYOUT_BINARY) << "steps are counted on the binary layout only";
+  EXPECT_EQ(steps.steps_size(), static_cast<int>(batch));
+  EXPECT_EQ(steps.occluded(), binary.occluded());
+}
+
 TEST(ServerTest, NewerRebuildSupersedesOlder) {
   TempDir dir;
   ServerProcess server(dir / "data", {"--auto-rebuild", "false"});

@@ -76,27 +76,34 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
   Result st0 = Sh(Cli() + srv + "stats " + id + " --json");
   ASSERT_EQ(st0.code, 0) << st0.err;
   nlohmann::json sj0 = nlohmann::json::parse(st0.out);
-  std::string auto_tree = sj0[0]["auto_tree"];
+  std::string auto_tree = sj0[0]["auto_tree"], auto_layout = sj0[0]["auto_layout"];
   EXPECT_THAT(std::vector<std::string>({"srdh", "sah", "embree"}), ::testing::Contains(auto_tree));
-  ASSERT_EQ(sj0[0]["timings"].size(), 3u);
+  ASSERT_EQ(sj0[0]["timings"].size(), 5u) << "srdh and sah, wide and stream, and Embree";
   double best = 0;
+  int auto_rows = 0;
   for (const auto& t : sj0[0]["timings"]) best = std::max(best, t["rays_per_second"].get<double>());
   for (const auto& t : sj0[0]["timings"])
-    if (t["tree"] == auto_tree) {
+    if (t["tree"] == auto_tree && t["layout"] == auto_layout) {
+      ++auto_rows;
       EXPECT_EQ(t["rays_per_second"].get<double>(), best) << "auto is the fastest measured";
     }
+  EXPECT_EQ(auto_rows, 1) << "auto's tree and layout are one timed kind: " << auto_tree << " " << auto_layout;
   EXPECT_THAT(sj0[0]["auto_reason"].get<std::string>(), HasSubstr("fastest on"));
   Result q2 = Sh(Cli() + srv + "query " + id + " --rays " + refs + "/ref64.rays --out " + (dir / "o2.occ"));
   ASSERT_EQ(q2.code, 0) << q2.err;
   EXPECT_THAT(q2.out, HasSubstr("tree " + auto_tree + " v2"));
   EXPECT_EQ(srdh::testing::ReadText(dir / "o2.occ"), got);
   // Every tree and layout gives the same answers.
-  for (std::string args : {"--tree srdh --layout wide", "--tree srdh --layout binary", "--tree sah --layout binary", "--tree embree"}) {
+  for (std::string args : {"--tree srdh --layout wide", "--tree srdh --layout stream", "--tree srdh --layout binary",
+                           "--tree sah --layout binary", "--tree embree"}) {
     Result q3 = Sh(Cli() + srv + "query " + id + " --rays " + refs + "/ref64.rays --out " + (dir / "o3.occ") + " " + args);
     ASSERT_EQ(q3.code, 0) << args << ": " << q3.err;
     EXPECT_EQ(srdh::testing::ReadText(dir / "o3.occ"), got) << args;
     if (args.find("binary") != std::string::npos) {
       EXPECT_THAT(q3.out, HasSubstr("steps/ray")) << args;
+    }
+    if (args.find("stream") != std::string::npos) {
+      EXPECT_THAT(q3.out, HasSubstr("(stream layout")) << args;
     }
   }
   Result st = Sh(Cli() + srv + "stats " + id + " --json");
@@ -107,7 +114,9 @@ TEST(CliTest, UploadQuerySubmitRebuildStats) {
   EXPECT_EQ(sj[0]["rebuilds"][0]["phase"], "PHASE_DONE");
   Result table = Sh(Cli() + srv + "stats");
   EXPECT_THAT(table.out, HasSubstr("steps/ray"));
-  EXPECT_THAT(table.out, HasSubstr("auto answers with " + auto_tree));
+  EXPECT_THAT(table.out, HasSubstr("auto answers with " + auto_tree + (auto_layout.empty() ? ": " : " " + auto_layout + ": ")));
+  EXPECT_THAT(table.out, HasSubstr("-stream"));
+  EXPECT_THAT(table.out, HasSubstr("<- auto"));
   Result bad = Sh(Cli() + srv + "query nope --rays " + scene + "/ref64.rays --out " + (dir / "x.occ"));
   EXPECT_EQ(bad.code, 1);
   EXPECT_THAT(bad.err, HasSubstr("NOT_FOUND"));

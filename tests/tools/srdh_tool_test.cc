@@ -102,6 +102,70 @@ TEST(SrdhToolTest, RaysThenTraceOnEveryTreeAndKernel) {
   EXPECT_THAT(forced.out, HasSubstr("\"simd\": \"sse2\""));
 }
 
+TEST(SrdhToolTest, StreamLayoutsAnswerAsWideAndReportTheirCounters) {
+  srdh::testing::TempDir dir;
+  ASSERT_EQ(RunTool("rays " + Room() + " --view " + Room() + "/view.json --res 48 --out " + (dir / "r.rays")).code, 0);
+  const uint64_t n = std::filesystem::file_size(dir / "r.rays") / 32;
+  auto trace = [&](const std::string& name, const std::string& args) {
+    Result t = RunTool("trace " + Room() + " --rays " + (dir / "r.rays") + " --out " + (dir / (name + ".occ")) + " " + args +
+                       " --stats-json " + (dir / (name + ".json")));
+    EXPECT_EQ(t.code, 0) << args << ": " << t.err;
+    return t.code == 0 ? nlohmann::json::parse(srdh::testing::ReadText(dir / (name + ".json"))) : nlohmann::json::object();
+  };
+  auto occ = [&](const std::string& name) { return srdh::testing::ReadText(dir / (name + ".occ")); };
+  nlohmann::json wide = trace("wide", "--layout wide8"), stream = trace("stream", "--layout wide8-stream");
+  ASSERT_TRUE(stream.contains("stream")) << stream.dump();
+  EXPECT_EQ(stream["layout"], "wide8-stream");
+  EXPECT_EQ(stream["occluded"], wide["occluded"]);
+  EXPECT_GT(stream["occluded"].get<uint64_t>(), 0u);
+  EXPECT_EQ(occ("stream"), occ("wide")) << "the same answer for every ray";
+  EXPECT_EQ(stream["traversal_steps"], wide["traversal_steps"]) << "the binary tree's steps, from the same order";
+  EXPECT_FALSE(wide.contains("stream"));
+  // The defaults (StreamParams): groups of 64, one cached occluder per octant, one by one at 2 rays or fewer.
+  const nlohmann::json& sc = stream["stream"];
+  EXPECT_EQ(sc["width"], 64);
+  EXPECT_EQ(sc["cache"], 1);
+  EXPECT_EQ(sc["single_below"], 2);
+  EXPECT_GE(sc["groups"].get<uint64_t>(), (n + 63) / 64);
+  EXPECT_GT(sc["group_nodes"].get<uint64_t>(), 0u);
+  EXPECT_DOUBLE_EQ(sc["group_nodes_per_ray"].get<double>(), sc["group_nodes"].get<double>() / n);
+  EXPECT_EQ(sc["cache_probes"], n) << "every ray asks the cache first";
+  // The room's shadow rays are mostly blocked by the same walls: the cache answers many.
+  EXPECT_GT(sc["cache_hits"].get<uint64_t>(), 0u);
+  EXPECT_LE(sc["cache_hits"].get<uint64_t>(), sc["cache_probes"].get<uint64_t>());
+  EXPECT_DOUBLE_EQ(sc["cache_hit_rate"].get<double>(), sc["cache_hits"].get<double>() / sc["cache_probes"].get<double>());
+  EXPECT_GT(stream["wide"]["nodes_visited"].get<uint64_t>(), 0u);
+  // Other settings walk differently, never answer differently.
+  nlohmann::json single = trace("single", "--layout wide8-stream --stream-width 1 --stream-cache 0 --stream-single-below 0");
+  EXPECT_EQ(occ("single"), occ("wide"));
+  EXPECT_EQ(single["stream"]["width"], 1);
+  EXPECT_EQ(single["stream"]["groups"], n) << "groups of one ray";
+  EXPECT_EQ(single["stream"]["cache_probes"], 0) << "no cache, no probe";
+  EXPECT_EQ(single["wide"]["nodes_visited"], wide["wide"]["nodes_visited"]) << "no cache: each ray's own walk";
+  nlohmann::json narrow = trace("narrow", "--layout wide4-stream --stream-width 16 --stream-cache 16 --stream-single-below 64 --precision robust");
+  nlohmann::json robust = trace("robust", "--layout wide4 --precision robust");
+  EXPECT_EQ(narrow["layout"], "wide4-stream");
+  EXPECT_EQ(occ("narrow"), occ("robust"));
+  // `stream` is the wide tree of this CPU's width, as a stream.
+  Result info = RunTool("info " + Room() + " --json");
+  ASSERT_EQ(info.code, 0) << info.err;
+  nlohmann::json deflt = trace("default", "--layout stream");
+  EXPECT_EQ(deflt["layout"], nlohmann::json::parse(info.out)["wide_layout"].get<std::string>() + "-stream");
+  EXPECT_EQ(occ("default"), occ("wide"));
+  // Settings out of range, or for a walk that does not read them, are refused, naming the option.
+  for (const char* bad : {"--stream-width 0", "--stream-width 65", "--stream-cache 17", "--stream-single-below -1"}) {
+    Result r = RunTool("trace " + Room() + " --rays " + (dir / "r.rays") + " --out " + (dir / "x.occ") + " --layout wide8-stream " + bad);
+    EXPECT_NE(r.code, 0) << bad;
+    EXPECT_THAT(r.err, HasSubstr(std::string(bad).substr(0, std::string(bad).find(' ')) + ": Value")) << bad;
+    EXPECT_THAT(r.err, HasSubstr("not in range")) << bad;
+  }
+  Result unread = RunTool("trace " + Room() + " --rays " + (dir / "r.rays") + " --out " + (dir / "x.occ") + " --layout wide8 --stream-cache 4");
+  EXPECT_EQ(unread.code, 1);
+  EXPECT_THAT(unread.err, HasSubstr("layout wide8 is walked one ray at a time"));
+  Result help = RunTool("trace --help");
+  for (const char* word : {"wide8-stream", "--stream-width", "--stream-cache", "--stream-single-below"}) EXPECT_THAT(help.out, HasSubstr(word));
+}
+
 TEST(SrdhToolTest, TraceWithAnSrdhTreeTrainedOnAPreRender) {
   srdh::testing::TempDir dir;
   ASSERT_EQ(RunTool("rays " + Room() + " --view " + Room() + "/view.json --res 16 --out " + (dir / "t.rays")).code, 0);

@@ -16,7 +16,7 @@ from .v1 import srdh_pb2_grpc as pb_grpc
 _TREES = {"auto": pb.TREE_AUTO, "srdh": pb.TREE_SRDH, "sah": pb.TREE_SAH, "embree": pb.TREE_EMBREE}
 _KERNELS = {"front-to-back": pb.KERNEL_FRONT_TO_BACK, "back-to-front": pb.KERNEL_BACK_TO_FRONT,
             "left": pb.KERNEL_LEFT_FIRST, "right": pb.KERNEL_RIGHT_FIRST, "random": pb.KERNEL_RANDOM}
-_LAYOUTS = {"default": pb.LAYOUT_DEFAULT, "binary": pb.LAYOUT_BINARY, "wide": pb.LAYOUT_WIDE}
+_LAYOUTS = {"default": pb.LAYOUT_DEFAULT, "binary": pb.LAYOUT_BINARY, "wide": pb.LAYOUT_WIDE, "stream": pb.LAYOUT_STREAM}
 _PRECISIONS = {"default": pb.PRECISION_DEFAULT, "fast": pb.PRECISION_FAST, "robust": pb.PRECISION_ROBUST}
 _ALPHAS = {"default": pb.ALPHA_DEFAULT, "exact": pb.ALPHA_EXACT, "opaque": pb.ALPHA_OPAQUE}
 _STATS = {"default": pb.STATS_DEFAULT, "sampled": pb.STATS_SAMPLED, "exact": pb.STATS_EXACT, "off": pb.STATS_OFF}
@@ -218,7 +218,8 @@ class Client:
 
     def _occluded_request(self, scene, data, tree, kernel, layout, want_steps, batch=0, precision="default",
                           alpha="default", stats="default"):
-        for name, value, table in (("precision", precision, _PRECISIONS), ("alpha", alpha, _ALPHAS), ("stats", stats, _STATS)):
+        for name, value, table in (("layout", layout, _LAYOUTS), ("precision", precision, _PRECISIONS), ("alpha", alpha, _ALPHAS),
+                                   ("stats", stats, _STATS)):
             if value not in table:
                 raise ValueError(f"{name} must be one of {sorted(table)}, not {value!r}")
         return pb.OccludedRequest(scene_id=scene, rays=data, tree=_TREES[tree], kernel=_KERNELS[kernel],
@@ -229,6 +230,9 @@ class Client:
                  want_steps: bool = False, precision: str = "default", alpha: str = "default", stats: str = "default"):
         """One batch: a bool array, True where the ray is occluded. With want_steps, also the
         per-ray traversal steps (uint32) of the binary counted traversal: (occluded, steps).
+        layout: "wide" (one ray at a time), "stream" (the same wide tree walked by octant ray
+        streams: the same answers), "binary" (counted), or "default" (wide for a named tree; with
+        tree "auto", the layout the server measured fastest).
         precision: "fast" (Moller-Trumbore), "robust" (watertight) or the server's default.
         alpha: "exact" (masks honoured), "opaque" (alpha-tested triangles solid) or the server's.
         stats: what the query adds to the server's statistics: "sampled", "exact", "off", or the

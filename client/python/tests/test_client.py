@@ -78,6 +78,10 @@ def test_occluded_batch_stream_and_trees_agree(server):
         assert np.array_equal(one, streamed)
         for tree in ("sah", "embree"):
             assert np.array_equal(c.occluded(sid, rays, tree=tree), one), tree
+        for layout in ("wide", "stream", "binary"):
+            assert np.array_equal(c.occluded(sid, rays, tree="sah", layout=layout), one), layout
+        with pytest.raises(ValueError, match="layout"):
+            c.occluded(sid, rays, layout="wide16")
         occ, steps = c.occluded(sid, rays, tree="sah", want_steps=True)
         assert np.array_equal(occ, one)
         assert steps.dtype == np.uint32 and steps.shape == (len(rays),) and steps.min() >= 1
@@ -144,9 +148,14 @@ def test_submit_rebuild_stats(server):
         assert seen
         occ = c.occluded(sid, view_rays(), tree="srdh")
         assert np.array_equal(occ, c.occluded(sid, view_rays(), tree="embree"))
+        assert np.array_equal(occ, c.occluded(sid, view_rays(), tree="srdh", layout="stream"))
         st = c.stats(sid)
         assert st.scenes[0].auto_tree in ("srdh", "sah", "embree")
         assert "fastest" in st.scenes[0].auto_reason
+        # auto answers on one of the kinds it timed: its tree and layout are a row of the timings.
+        timed = [(t.tree, t.layout) for t in st.scenes[0].timings]
+        assert (st.scenes[0].auto_tree, st.scenes[0].auto_layout) in timed
+        assert any(layout.endswith("-stream") for _, layout in timed)
 
 
 def test_errors_are_named(server):
