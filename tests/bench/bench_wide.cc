@@ -212,6 +212,8 @@ int main(int argc, char** argv) {
   app.add_flag("!--no-two-threads", two_threads, "skip the two-thread column");
   app.add_option("--embree-isa", embree_isa, "ISA of the plain Embree device (rtcNewDevice(\"isa=...\")): sse2, sse4.2, avx, avx2, avx512; empty: Embree's best");
   std::vector<std::string> explore;
+  std::vector<int> explore_threads = {1};
+  app.add_option("--explore-threads", explore_threads, "threads for --explore (each a run of its own)")->capture_default_str();
   app.add_option("--explore", explore,
                  "only time these variants against rtcOccluded1M, one thread, and print one table (names as in\n"
                  "the tables, or stream variants w4|w8-sah|srdh-s<width>-c<cache>, e.g. w8-srdh-s32-c4)");
@@ -235,13 +237,14 @@ int main(int argc, char** argv) {
     if (!Prepare(d, &t, &view)) continue;
     if (!explore.empty()) {
       for (int res : resolutions) {
+       for (int threads : explore_threads) {
         ShadowRaySet set = *GenerateShadowRays(t.scene, t.sah, view, {.resolution = res});
         std::vector<uint8_t> occ(set.rays.size()), ref(set.rays.size());
         Time(t, "e1m", set.rays, 1, ref.data());
         std::map<std::string, std::vector<double>> runs;
         for (int i = 0; i < repeats; ++i)
           for (const std::string& v : explore) {
-            runs[v].push_back(Time(t, v, set.rays, 1, occ.data()));
+            runs[v].push_back(Time(t, v, set.rays, threads, occ.data()));
             if (v != "e1m" && v.rfind("e1", 0) != 0 && occ != ref) {
               size_t differ = 0;
               for (size_t k = 0; k < occ.size(); ++k) differ += occ[k] != ref[k];
@@ -249,7 +252,7 @@ int main(int argc, char** argv) {
             }
           }
         double e = Median(runs["e1m"]);
-        std::printf("| %s | %d | rtcOccluded1M | %.2f | 1.00 | |\n", name.c_str(), res, e);
+        std::printf("| %s | %d | %d | rtcOccluded1M | %.2f | 1.00 | |\n", name.c_str(), res, threads, e);
         for (const std::string& v : explore) {
           if (v == "e1m") continue;
           std::string extra;
@@ -265,9 +268,10 @@ int main(int argc, char** argv) {
                                     sc.cache_boxes / n, sc.cache_leaves / n, 100.0 * sc.hot_hits / n);
           }
           double m = Median(runs[v]);
-          std::printf("| %s | %d | %s | %.2f | %.2f | %s |\n", name.c_str(), res, v.c_str(), m, m / e, extra.c_str());
+          std::printf("| %s | %d | %d | %s | %.2f | %.2f | %s |\n", name.c_str(), res, threads, v.c_str(), m, m / e, extra.c_str());
         }
         std::fflush(stdout);
+       }
       }
       continue;
     }

@@ -59,7 +59,7 @@ struct RayS {
 
 /// Broadcast ray values for box tests.
 struct Ray4 {
-  __m128 org[3], inv[3], tmin;
+  __m128 org[3], inv[3], tmin, tmax;
   Ray4() = default;
   explicit Ray4(const RayS& r) { Init(r); }
   void Init(const RayS& r) {
@@ -68,6 +68,7 @@ struct Ray4 {
       inv[a] = _mm_set1_ps(r.inv[a]);
     }
     tmin = _mm_set1_ps(r.tmin);
+    tmax = _mm_set1_ps(r.tmax);
   }
 };
 
@@ -88,6 +89,33 @@ inline uint32_t BoxMask4(const float* bounds, int stride, int col, const RayS& r
   if (t_entry) *t_entry = tnear;
   return static_cast<uint32_t>(_mm_movemask_ps(_mm_cmple_ps(tnear, tfar)));
 }
+
+/// Four child boxes' near and far planes for one octant (columns col..col+3 of a node with
+/// `stride` columns), loaded once for a group of rays.
+struct Planes4 {
+  __m128 n[3], f[3];
+  Planes4(const float* bounds, int stride, int col, const int* near_row, const int* far_row) {
+    for (int a = 0; a < 3; ++a) {
+      n[a] = _mm_load_ps(bounds + near_row[a] * stride + col);
+      f[a] = _mm_load_ps(bounds + far_row[a] * stride + col);
+    }
+  }
+  /// BoxMask4's test, operation for operation, as a lane mask (all ones where hit).
+  __m128 Hit(const Ray4& v) const {
+    const __m128 inf = _mm_set1_ps(__builtin_inff());
+    const __m128 scale = _mm_set1_ps(kBoxExitScale);
+    __m128 n0 = _mm_mul_ps(_mm_sub_ps(n[0], v.org[0]), v.inv[0]);
+    __m128 n1 = _mm_mul_ps(_mm_sub_ps(n[1], v.org[1]), v.inv[1]);
+    __m128 n2 = _mm_mul_ps(_mm_sub_ps(n[2], v.org[2]), v.inv[2]);
+    __m128 f0 = _mm_mul_ps(_mm_sub_ps(f[0], v.org[0]), v.inv[0]);
+    __m128 f1 = _mm_mul_ps(_mm_sub_ps(f[1], v.org[1]), v.inv[1]);
+    __m128 f2 = _mm_mul_ps(_mm_sub_ps(f[2], v.org[2]), v.inv[2]);
+    __m128 tnear = _mm_max_ps(n0, _mm_max_ps(n1, _mm_max_ps(n2, v.tmin)));
+    __m128 tfar = _mm_min_ps(f0, _mm_min_ps(f1, _mm_min_ps(f2, inf)));
+    tfar = _mm_min_ps(v.tmax, _mm_mul_ps(tfar, scale));
+    return _mm_cmple_ps(tnear, tfar);
+  }
+};
 
 #if defined(__AVX2__)
 struct Ray8 {
@@ -892,31 +920,44 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
         uint64_t cm[W] = {};
 #if defined(__AVX2__)
         if constexpr (W == 8) {
-          // The node's planes stay in registers; each ray's hit lanes are or-ed into the
-          // child masks (rays 0..31 and 32..63 in two halves).
-          const Planes8 planes(&node.bounds[0][0], near_row, far_row);
-          __m256i acc[2] = {_mm256_setzero_si256(), _mm256_setzero_si256()};
-          for (int half = 0; half < 2; ++half) {
-            for (uint32_t a = static_cast<uint32_t>(active >> (32 * half)); a; a &= a - 1) {
-              int j = __builtin_ctz(a);
-              if constexpr (kCounted) count.Node(node.count);
-              __m256 hit = planes.Hit(bt[32 * half + j].v);
-              acc[half] = _mm256_or_si256(acc[half], _mm256_and_si256(_mm256_castps_si256(hit), _mm256_set1_epi32(static_cast<int>(1u << j))));
-            }
+          const Planes8 planes(&node.bounds[0][0], rs[0].near_row, rs[0].far_row);
+          __m256i acc_lo = _mm256_setzero_si256(), acc_hi = _mm256_setzero_si256();
+          for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
+            const int j = __builtin_ctz(a);
+            if constexpr (kCounted) count.Node(node.count);
+            acc_lo = _mm256_or_si256(acc_lo, _mm256_and_si256(_mm256_castps_si256(planes.Hit(bt[j].v)), _mm256_set1_epi32(static_cast<int>(1u << j))));
+          }
+          for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
+            const int j = __builtin_ctz(a);
+            if constexpr (kCounted) count.Node(node.count);
+            acc_hi = _mm256_or_si256(acc_hi, _mm256_and_si256(_mm256_castps_si256(planes.Hit(bt[32 + j].v)), _mm256_set1_epi32(static_cast<int>(1u << j))));
           }
           alignas(32) uint32_t lo[8], hi[8];
-          _mm256_store_si256(reinterpret_cast<__m256i*>(lo), acc[0]);
-          _mm256_store_si256(reinterpret_cast<__m256i*>(hi), acc[1]);
+          _mm256_store_si256(reinterpret_cast<__m256i*>(lo), acc_lo);
+          _mm256_store_si256(reinterpret_cast<__m256i*>(hi), acc_hi);
           for (int k = 0; k < 8; ++k) cm[k] = lo[k] | (uint64_t{hi[k]} << 32);
         } else
 #endif
         {
-          for (uint64_t a = active; a; a &= a - 1) {
-            int j = __builtin_ctzll(a);
-            if constexpr (kCounted) count.Node(node.count);
-            uint32_t hit = bt[j].Mask(node, rs[j], rs[j].tmax, nullptr);
-#pragma GCC unroll 8
-            for (int k = 0; k < W; ++k) cm[k] |= uint64_t((hit >> k) & 1) << j;
+          // 4 children per SSE test; each ray's hit lanes or-ed into 4-lane accumulators of
+          // the rays 0..31 and 32..63.
+          for (int q = 0; q < W / 4; ++q) {
+            const Planes4 planes(&node.bounds[0][0], W, 4 * q, rs[0].near_row, rs[0].far_row);
+            __m128i acc_lo = _mm_setzero_si128(), acc_hi = _mm_setzero_si128();
+            for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
+              const int j = __builtin_ctz(a);
+              if (kCounted && q == 0) count.Node(node.count);
+              acc_lo = _mm_or_si128(acc_lo, _mm_and_si128(_mm_castps_si128(planes.Hit(bt[j].v)), _mm_set1_epi32(static_cast<int>(1u << j))));
+            }
+            for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
+              const int j = __builtin_ctz(a);
+              if (kCounted && q == 0) count.Node(node.count);
+              acc_hi = _mm_or_si128(acc_hi, _mm_and_si128(_mm_castps_si128(planes.Hit(bt[32 + j].v)), _mm_set1_epi32(static_cast<int>(1u << j))));
+            }
+            alignas(16) uint32_t lo[4], hi[4];
+            _mm_store_si128(reinterpret_cast<__m128i*>(lo), acc_lo);
+            _mm_store_si128(reinterpret_cast<__m128i*>(hi), acc_hi);
+            for (int k = 0; k < 4; ++k) cm[4 * q + k] = lo[k] | (uint64_t{hi[k]} << 32);
           }
         }
         uint32_t ord;
@@ -929,7 +970,8 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
 #pragma GCC unroll 8
         for (int k = W - 1; k >= 0; --k) {
           uint32_t slot = (ord >> (WideNode<W>::kSlotBits * k)) & (W - 1);
-          if (cm[slot]) stack[top++] = {node.child[slot], e.ref * 8 + slot, cm[slot]};
+          stack[top] = {node.child[slot], e.ref * 8 + slot, cm[slot]};
+          top += cm[slot] != 0;
         }
       }
     }
