@@ -768,222 +768,85 @@ inline uint32_t LeafRays8(const GroupRays& g, int b, const TrianglePack* packs, 
 }
 #endif
 
-template <int W, bool kRobust, bool kCounted>
-void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& params,
-                    StreamCounters* out) {
-  const int width = params.width < 1 ? 1 : params.width > kMaxStreamWidth ? kMaxStreamWidth : params.width;
-  const int capacity = params.cache < 0 ? 0 : params.cache > kMaxOccluderCache ? kMaxOccluderCache : params.cache;
-  StreamCounters c;
-  CountVisit count;
-  NoVisit none;
+/// A group's rays as the generic paths hold them: each ray's values, its broadcasts for the
+/// node test, and at ROBUST its watertight setup. Every test is the single-ray kernel's.
+template <int W, bool kRobust>
+struct RowGroup {
   RayS rs[kMaxStreamWidth];
   BoxTester<W> bt[kMaxStreamWidth];
   WatertightRay wr[kRobust ? kMaxStreamWidth : 1];
-  uint32_t idx[kMaxStreamWidth];
-#if defined(__AVX2__)
-  GroupRays soa;
-#endif
-  StreamEntry stack[kStackSize];
-  uint32_t single_stack[kStackSize];
-  OccluderCache caches[8];
-  uint32_t order[kStreamBlock];
-  auto leaf_occludes = [&](uint32_t ref, int j) {
-    if constexpr (kRobust) return LeafOccludesRobust(t.packs, ref, scene, wr[j]);
-    else return LeafOccludes(t.packs, ref, scene, rs[j]);
-  };
-  for (size_t block = 0; block < n; block += kStreamBlock) {
-  // Octant buckets in arrival order (blocks of kStreamBlock rays; the caches carry over).
-  const size_t bn = n - block < kStreamBlock ? n - block : kStreamBlock;
-  const Ray* brays = rays + block;
-  uint8_t* bocc = occ + block;
-  size_t start[9] = {};
-  for (size_t i = 0; i < bn; ++i) ++start[OctantOf(brays[i]) + 1];
-  for (int o = 0; o < 8; ++o) start[o + 1] += start[o];
-  size_t fill[8];
-  for (int o = 0; o < 8; ++o) fill[o] = start[o];
-  for (size_t i = 0; i < bn; ++i) order[fill[OctantOf(brays[i])]++] = static_cast<uint32_t>(i);
-  for (int o = 0; o < 8; ++o) {
-    OccluderCache& cache = caches[o];
-    int near_row[3], far_row[3];
-    for (int a = 0; a < 3; ++a) {
-      bool neg = (o >> a) & 1;
-      near_row[a] = a + (neg ? 3 : 0);
-      far_row[a] = a + (neg ? 0 : 3);
-    }
-    for (size_t g = start[o]; g < start[o + 1]; g += width) {
-      const int m = static_cast<int>(start[o + 1] - g < size_t(width) ? start[o + 1] - g : width);
-      uint64_t live = 0;
-      if constexpr (kCounted) ++c.groups;
-      for (int j = 0; j < m; ++j) {
-        idx[j] = order[g + j];
-        const Ray& ray = brays[idx[j]];
-        rs[j].Init(ray);
-        if constexpr (kRobust) wr[j] = MakeWatertightRay(ray);
-#if defined(__AVX2__)
-        if constexpr (!kRobust) soa.Set(j, rs[j]);
-#endif
-        bool hit = false;
-        if (capacity > 0) {
-          if constexpr (kCounted) ++c.cache_probes;
-          for (int k = 0; k < cache.count; ++k) {
-            if constexpr (kCounted) ++c.cache_boxes;
-            if (!BoxHit(cache.entry[k].box, rs[j])) continue;
-            if constexpr (kCounted) ++c.cache_leaves;
-            if (leaf_occludes(cache.entry[k].ref, j)) {
-              hit = true;
-              cache.Promote(k);
-              break;
-            }
-          }
-          if constexpr (kCounted) c.cache_hits += hit;
-        }
-        const int hot = HotCount(t, params, o);
-        for (int k = 0; k < hot && !hit; ++k) {
-          const OccluderLeaf& leaf = t.hot[kMaxHotLeaves * o + k];
-          if (BoxHit(leaf.box, rs[j]) && leaf_occludes(leaf.ref, j)) {
-            hit = true;
-            if constexpr (kCounted) ++c.hot_hits;
-          }
-        }
-        bocc[idx[j]] = hit;
-        if (!hit) {
-          bt[j].Init(rs[j]);
-          live |= uint64_t{1} << j;
-        }
-      }
-      if (live == 0) continue;
-      int top = 0;
-      stack[top++] = {0, 0, live};
-      while (top > 0) {
-        const StreamEntry e = stack[--top];
-        uint64_t active = e.mask & live;
-        if (active == 0) continue;
-        if (e.ref & kWideLeafBit) {
-          if constexpr (kCounted) ++c.group_leaves;
-          bool stopped = false;
-#if defined(__AVX2__)
-          if (!kRobust && __builtin_popcountll(active) >= kRaysPerLeafForSoa) {
-            // Many rays at one leaf: each triangle against 8 rays at once.
-            for (int b = 0; b < kMaxStreamWidth / 8; ++b) {
-              uint32_t lanes = static_cast<uint32_t>(active >> (8 * b)) & 0xff;
-              if (lanes == 0) continue;
-              if constexpr (kCounted)
-                for (uint32_t a = lanes; a; a &= a - 1) count.Leaf(t.packs, e.ref);
-              uint32_t hit = LeafRays8(soa, b, t.packs, e.ref, scene, lanes);
-              for (uint32_t a = hit; a; a &= a - 1) {
-                int j = 8 * b + __builtin_ctz(a);
-                live &= ~(uint64_t{1} << j);
-                bocc[idx[j]] = 1;
-                stopped = true;
-              }
-            }
-          } else
-#endif
-          for (uint64_t a = active; a; a &= a - 1) {
-            int j = __builtin_ctzll(a);
-            if constexpr (kCounted) count.Leaf(t.packs, e.ref);
-            if (leaf_occludes(e.ref, j)) {
-              live &= ~(uint64_t{1} << j);
-              bocc[idx[j]] = 1;
-              stopped = true;
-            }
-          }
-          if (stopped && capacity > 0) {
-            float box[6];
-            SlotBox(t.nodes[e.parent / 8], static_cast<int>(e.parent % 8), box);
-            cache.Insert(e.ref, box, capacity);
-          }
-          if (live == 0) break;
-          continue;
-        }
-        if (params.single_below > 0 && __builtin_popcountll(active) <= params.single_below) {
-          for (uint64_t a = active; a; a &= a - 1) {
-            const int j = __builtin_ctzll(a);
-            RayState<W> one(rs[j], single_stack);
-            one.ref = e.ref;
-            StepResult res;
-            if constexpr (kCounted) {
-              do res = Step<W, CountVisit, kRobust>(t, scene, one, count, &wr[kRobust ? j : 0]); while (res == kGoOn);
-            } else {
-              do res = Step<W, NoVisit, kRobust>(t, scene, one, none, &wr[kRobust ? j : 0]); while (res == kGoOn);
-            }
-            if (res == kHit) {
-              live &= ~(uint64_t{1} << j);
-              bocc[idx[j]] = 1;
-            }
-          }
-          if (live == 0) break;
-          continue;
-        }
-        const WideNode<W>& node = t.nodes[e.ref];
-        if constexpr (kCounted) ++c.group_nodes;
-        uint64_t cm[W] = {};
-#if defined(__AVX2__)
-        if constexpr (W == 8) {
-          const Planes8 planes(&node.bounds[0][0], rs[0].near_row, rs[0].far_row);
-          __m256i acc_lo = _mm256_setzero_si256(), acc_hi = _mm256_setzero_si256();
-          for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
-            const int j = __builtin_ctz(a);
-            if constexpr (kCounted) count.Node(node.count);
-            acc_lo = _mm256_or_si256(acc_lo, _mm256_and_si256(_mm256_castps_si256(planes.Hit(bt[j].v)), _mm256_set1_epi32(static_cast<int>(1u << j))));
-          }
-          for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
-            const int j = __builtin_ctz(a);
-            if constexpr (kCounted) count.Node(node.count);
-            acc_hi = _mm256_or_si256(acc_hi, _mm256_and_si256(_mm256_castps_si256(planes.Hit(bt[32 + j].v)), _mm256_set1_epi32(static_cast<int>(1u << j))));
-          }
-          alignas(32) uint32_t lo[8], hi[8];
-          _mm256_store_si256(reinterpret_cast<__m256i*>(lo), acc_lo);
-          _mm256_store_si256(reinterpret_cast<__m256i*>(hi), acc_hi);
-          for (int k = 0; k < 8; ++k) cm[k] = lo[k] | (uint64_t{hi[k]} << 32);
-        } else
-#endif
-        {
-          // 4 children per SSE test; each ray's hit lanes or-ed into 4-lane accumulators of
-          // the rays 0..31 and 32..63.
-          for (int q = 0; q < W / 4; ++q) {
-            const Planes4 planes(&node.bounds[0][0], W, 4 * q, rs[0].near_row, rs[0].far_row);
-            __m128i acc_lo = _mm_setzero_si128(), acc_hi = _mm_setzero_si128();
-            for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
-              const int j = __builtin_ctz(a);
-              if (kCounted && q == 0) count.Node(node.count);
-              acc_lo = _mm_or_si128(acc_lo, _mm_and_si128(_mm_castps_si128(planes.Hit(bt[j].v)), _mm_set1_epi32(static_cast<int>(1u << j))));
-            }
-            for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
-              const int j = __builtin_ctz(a);
-              if (kCounted && q == 0) count.Node(node.count);
-              acc_hi = _mm_or_si128(acc_hi, _mm_and_si128(_mm_castps_si128(planes.Hit(bt[32 + j].v)), _mm_set1_epi32(static_cast<int>(1u << j))));
-            }
-            alignas(16) uint32_t lo[4], hi[4];
-            _mm_store_si128(reinterpret_cast<__m128i*>(lo), acc_lo);
-            _mm_store_si128(reinterpret_cast<__m128i*>(hi), acc_hi);
-            for (int k = 0; k < 4; ++k) cm[4 * q + k] = lo[k] | (uint64_t{hi[k]} << 32);
-          }
-        }
-        uint32_t ord;
-        if constexpr (W == 8) {
-          __builtin_memcpy(&ord, node.orders + 3 * o, 4);  // 3 bytes wanted; the 4th is in the node
-        } else {
-          ord = node.orders[o];
-        }
-        // Push last position first, so that the first position is popped first.
-#pragma GCC unroll 8
-        for (int k = W - 1; k >= 0; --k) {
-          uint32_t slot = (ord >> (WideNode<W>::kSlotBits * k)) & (W - 1);
-          stack[top] = {node.child[slot], e.ref * 8 + slot, cm[slot]};
-          top += cm[slot] != 0;
-        }
-      }
+
+  void Load(const Ray* const* rays, int m) {
+    for (int j = 0; j < m; ++j) {
+      rs[j].Init(*rays[j]);
+      bt[j].Init(rs[j]);
+      if constexpr (kRobust) wr[j] = MakeWatertightRay(*rays[j]);
     }
   }
+  /// The rays of `rays` (a mask) that enter `box`.
+  uint64_t BoxHits(const float* box, uint64_t rays, const int*, const int*) const {
+    uint64_t out = 0;
+    for (uint64_t a = rays; a; a &= a - 1) {
+      const int j = __builtin_ctzll(a);
+      if (BoxHit(box, rs[j])) out |= uint64_t{1} << j;
+    }
+    return out;
   }
-  (void)none;
-  if constexpr (kCounted) {
-    c.wide += count.c;
-    for (size_t i = 0; i < n; ++i) c.occluded += occ[i];
-    *out += c;
+  /// The rays of `rays` that the leaf `ref` occludes.
+  uint64_t LeafHits(const TrianglePack* packs, uint32_t ref, const Scene& scene, uint64_t rays) const {
+    uint64_t out = 0;
+    for (uint64_t a = rays; a; a &= a - 1) {
+      const int j = __builtin_ctzll(a);
+      bool hit;
+      if constexpr (kRobust) hit = LeafOccludesRobust(packs, ref, scene, wr[j]);
+      else hit = LeafOccludes<false>(packs, ref, scene, rs[j]);
+      if (hit) out |= uint64_t{1} << j;
+    }
+    return out;
   }
-}
+  /// cm[slot]: the rays of `active` that enter child `slot` of `node` (planes for the octant
+  /// loaded once, each ray's hit lanes or-ed into accumulators of rays 0..31 and 32..63).
+  void NodeMasks(const WideNode<W>& node, uint64_t active, const int* near_row, const int* far_row, uint64_t* cm) const {
+#if defined(__AVX2__)
+    if constexpr (W == 8) {
+      const Planes8 planes(&node.bounds[0][0], near_row, far_row);
+      __m256i lo = _mm256_setzero_si256(), hi = _mm256_setzero_si256();
+      for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
+        const int j = __builtin_ctz(a);
+        lo = _mm256_or_si256(lo, _mm256_and_si256(_mm256_castps_si256(planes.Hit(bt[j].v)), _mm256_set1_epi32(static_cast<int>(1u << j))));
+      }
+      for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
+        const int j = __builtin_ctz(a);
+        hi = _mm256_or_si256(hi, _mm256_and_si256(_mm256_castps_si256(planes.Hit(bt[32 + j].v)), _mm256_set1_epi32(static_cast<int>(1u << j))));
+      }
+      alignas(32) uint32_t l[8], h[8];
+      _mm256_store_si256(reinterpret_cast<__m256i*>(l), lo);
+      _mm256_store_si256(reinterpret_cast<__m256i*>(h), hi);
+      for (int k = 0; k < 8; ++k) cm[k] = l[k] | (uint64_t{h[k]} << 32);
+      return;
+    } else
+#endif
+    for (int q = 0; q < W / 4; ++q) {
+      const Planes4 planes(&node.bounds[0][0], W, 4 * q, near_row, far_row);
+      __m128i lo = _mm_setzero_si128(), hi = _mm_setzero_si128();
+      for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
+        const int j = __builtin_ctz(a);
+        lo = _mm_or_si128(lo, _mm_and_si128(_mm_castps_si128(planes.Hit(bt[j].v)), _mm_set1_epi32(static_cast<int>(1u << j))));
+      }
+      for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
+        const int j = __builtin_ctz(a);
+        hi = _mm_or_si128(hi, _mm_and_si128(_mm_castps_si128(planes.Hit(bt[32 + j].v)), _mm_set1_epi32(static_cast<int>(1u << j))));
+      }
+      alignas(16) uint32_t l[4], h[4];
+      _mm_store_si128(reinterpret_cast<__m128i*>(l), lo);
+      _mm_store_si128(reinterpret_cast<__m128i*>(h), hi);
+      for (int k = 0; k < 4; ++k) cm[4 * q + k] = l[k] | (uint64_t{h[k]} << 32);
+    }
+  }
+  /// Ray j for the single-ray step.
+  RayS Single(int j, int, const int*, const int*) const { return rs[j]; }
+  const WatertightRay* Watertight(int j) const { return &wr[kRobust ? j : 0]; }
+};
 
 #if defined(__AVX2__)
 /// Rays 8b..8b+7 of `g` from 8 rays (AoS, 32 bytes each): one 8x8 transpose, and the
@@ -1048,99 +911,154 @@ inline RayS RayOf(const GroupRays& g, int j) {
   return r;
 }
 
-/// The stream kernel for wide8 at FAST on AVX2 and up: the group's rays are held as
-/// structure of arrays, loaded 8 at a time with one transpose, and every test reads them
-/// from there; the occluder cache is probed for the whole group at once, 8 rays per test.
-template <bool kCounted>
-void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& params,
-                     StreamCounters* out) {
+/// A group's rays as the wide8 FAST kernel on AVX2 and up holds them: structure of arrays,
+/// loaded 8 at a time with one transpose; node tests broadcast a ray's values from there, and
+/// box and triangle tests of one box or triangle run on 8 rays at once.
+struct ColumnGroup8 {
+  GroupRays soa;
+  int m = 0;
+
+  void Load(const Ray* const* rays, int count) {
+    m = count;
+    for (int b = 0; 8 * b < m; ++b) {
+      const Ray* r8[8];
+      for (int i = 0; i < 8; ++i) r8[i] = rays[8 * b + i < m ? 8 * b + i : m - 1];
+      LoadRays8(soa, b, r8);
+    }
+  }
+  uint64_t BoxHits(const float* box, uint64_t rays, const int* near_row, const int* far_row) const {
+    uint64_t out = 0;
+    for (int b = 0; 8 * b < m; ++b) {
+      const uint32_t lanes = static_cast<uint32_t>(rays >> (8 * b)) & 0xff;
+      if (lanes) out |= uint64_t{BoxRays8(soa, b, box, near_row, far_row) & lanes} << (8 * b);
+    }
+    return out;
+  }
+  uint64_t LeafHits(const TrianglePack* packs, uint32_t ref, const Scene& scene, uint64_t rays) const {
+    uint64_t out = 0;
+    if (__builtin_popcountll(rays) >= kRaysPerLeafForSoa) {
+      // Many rays at one leaf: each triangle against 8 rays at once.
+      for (int b = 0; 8 * b < m; ++b) {
+        const uint32_t lanes = static_cast<uint32_t>(rays >> (8 * b)) & 0xff;
+        if (lanes) out |= uint64_t{LeafRays8(soa, b, packs, ref, scene, lanes)} << (8 * b);
+      }
+      return out;
+    }
+    for (uint64_t a = rays; a; a &= a - 1) {
+      const int j = __builtin_ctzll(a);
+      if (LeafOccludes<false>(packs, ref, scene, RayOf(soa, j))) out |= uint64_t{1} << j;
+    }
+    return out;
+  }
+  void NodeMasks(const WideNode<8>& node, uint64_t active, const int* near_row, const int* far_row, uint64_t* cm) const {
+    // The node's planes stay in registers, and so do the two accumulators (an array of them
+    // would go through memory, and the store-to-load chain would serialise the rays).
+    const Planes8 planes(&node.bounds[0][0], near_row, far_row);
+    __m256i lo = _mm256_setzero_si256(), hi = _mm256_setzero_si256();
+    for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
+      const int j = __builtin_ctz(a);
+      lo = _mm256_or_si256(lo, _mm256_and_si256(_mm256_castps_si256(PlanesHit(planes, soa, j)), _mm256_set1_epi32(static_cast<int>(1u << j))));
+    }
+    for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
+      const int j = __builtin_ctz(a);
+      hi = _mm256_or_si256(hi, _mm256_and_si256(_mm256_castps_si256(PlanesHit(planes, soa, 32 + j)), _mm256_set1_epi32(static_cast<int>(1u << j))));
+    }
+    alignas(32) uint32_t l[8], h[8];
+    _mm256_store_si256(reinterpret_cast<__m256i*>(l), lo);
+    _mm256_store_si256(reinterpret_cast<__m256i*>(h), hi);
+    for (int k = 0; k < 8; ++k) cm[k] = l[k] | (uint64_t{h[k]} << 32);
+  }
+  RayS Single(int j, int octant, const int* near_row, const int* far_row) const {
+    RayS r = RayOf(soa, j);
+    for (int k = 0; k < 3; ++k) {
+      r.inv[k] = soa.inv[k][j];
+      r.near_row[k] = near_row[k];
+      r.far_row[k] = far_row[k];
+    }
+    r.octant = static_cast<uint32_t>(octant);
+    return r;
+  }
+  const WatertightRay* Watertight(int) const { return nullptr; }
+};
+#endif
+
+/// The stream kernel, over a group policy (RowGroup, or ColumnGroup8 for wide8 FAST on AVX2).
+template <int W, bool kRobust, bool kCounted, class Group>
+void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& params,
+                    StreamCounters* out) {
   const int width = params.width < 1 ? 1 : params.width > kMaxStreamWidth ? kMaxStreamWidth : params.width;
   const int capacity = params.cache < 0 ? 0 : params.cache > kMaxOccluderCache ? kMaxOccluderCache : params.cache;
+  const bool cells = params.cells;
   StreamCounters c;
   CountVisit count;
-  GroupRays soa;
+  NoVisit none;
+  Group group;
   uint32_t idx[kMaxStreamWidth];
+  const Ray* ptr[kMaxStreamWidth];
   StreamEntry stack[kStackSize];
   uint32_t single_stack[kStackSize];
   OccluderCache caches[kBuckets];
   uint32_t order[kStreamBlock];
-  uint8_t octant[kStreamBlock];
-  const bool cells = params.cells;
+  uint8_t bucket_of[kStreamBlock];
   for (size_t block = 0; block < n; block += kStreamBlock) {
+    // Buckets in arrival order (blocks of kStreamBlock rays; the caches carry over).
     const size_t bn = n - block < kStreamBlock ? n - block : kStreamBlock;
     const Ray* brays = rays + block;
     uint8_t* bocc = occ + block;
     size_t start[kBuckets + 1] = {};
     for (size_t i = 0; i < bn; ++i) {
-      octant[i] = static_cast<uint8_t>(cells ? BucketOf(brays[i]) : OctantOf(brays[i]));
-      ++start[octant[i] + 1];
+      bucket_of[i] = static_cast<uint8_t>(cells ? BucketOf(brays[i]) : OctantOf(brays[i]));
+      ++start[bucket_of[i] + 1];
       bocc[i] = 0;
     }
     const int buckets = cells ? kBuckets : 8;
     for (int o = 0; o < buckets; ++o) start[o + 1] += start[o];
     size_t fill[kBuckets];
     for (int o = 0; o < buckets; ++o) fill[o] = start[o];
-    for (size_t i = 0; i < bn; ++i) order[fill[octant[i]]++] = static_cast<uint32_t>(i);
+    for (size_t i = 0; i < bn; ++i) order[fill[bucket_of[i]]++] = static_cast<uint32_t>(i);
     for (int bucket = 0; bucket < buckets; ++bucket) {
       OccluderCache& cache = caches[bucket];
       const int o = bucket & 7;
-      const size_t bucket_end = start[bucket + 1];
       int near_row[3], far_row[3];
       for (int a = 0; a < 3; ++a) {
-        bool neg = (o >> a) & 1;
+        const bool neg = (o >> a) & 1;
         near_row[a] = a + (neg ? 3 : 0);
         far_row[a] = a + (neg ? 0 : 3);
       }
-      for (size_t g = start[bucket]; g < bucket_end; g += width) {
-        const int m = static_cast<int>(bucket_end - g < size_t(width) ? bucket_end - g : width);
+      for (size_t g = start[bucket]; g < start[bucket + 1]; g += width) {
+        const int m = static_cast<int>(start[bucket + 1] - g < size_t(width) ? start[bucket + 1] - g : width);
         if constexpr (kCounted) ++c.groups;
-        for (int j = 0; j < m; ++j) idx[j] = order[g + j];
-        for (int b = 0; 8 * b < m; ++b) {
-          const Ray* r8[8];
-          for (int i = 0; i < 8; ++i) r8[i] = brays + idx[8 * b + i < m ? 8 * b + i : m - 1];
-          LoadRays8(soa, b, r8);
+        for (int j = 0; j < m; ++j) {
+          idx[j] = order[g + j];
+          ptr[j] = brays + idx[j];
         }
+        group.Load(ptr, m);
         uint64_t live = m == 64 ? ~uint64_t{0} : (uint64_t{1} << m) - 1;
-        // The occluder cache, most recent first, for all the group's rays.
+        auto stop = [&](uint64_t hit) {
+          live &= ~hit;
+          for (uint64_t a = hit; a; a &= a - 1) bocc[idx[__builtin_ctzll(a)]] = 1;
+        };
+        // A cached or learned leaf, tested for the group's live rays: box, then triangles.
+        auto probe = [&](const OccluderLeaf& leaf) -> uint64_t {
+          if constexpr (kCounted) c.cache_boxes += __builtin_popcountll(live);
+          const uint64_t enter = group.BoxHits(leaf.box, live, near_row, far_row);
+          if (!enter) return 0;
+          if constexpr (kCounted) c.cache_leaves += __builtin_popcountll(enter);
+          const uint64_t hit = group.LeafHits(t.packs, leaf.ref, scene, enter);
+          stop(hit);
+          return hit;
+        };
         if (capacity > 0) {
           if constexpr (kCounted) c.cache_probes += m;
           for (int k = 0; k < cache.count && live; ++k) {
-            bool used = false;
-            for (int b = 0; 8 * b < m; ++b) {
-              uint32_t lanes = static_cast<uint32_t>(live >> (8 * b)) & 0xff;
-              if (lanes == 0) continue;
-              if constexpr (kCounted) c.cache_boxes += __builtin_popcount(lanes);
-              lanes &= BoxRays8(soa, b, cache.entry[k].box, near_row, far_row);
-              if (lanes == 0) continue;
-              if constexpr (kCounted) c.cache_leaves += __builtin_popcount(lanes);
-              uint32_t hit = LeafRays8(soa, b, t.packs, cache.entry[k].ref, scene, lanes);
-              if constexpr (kCounted) c.cache_hits += __builtin_popcount(hit);
-              for (uint32_t a = hit; a; a &= a - 1) {
-                int j = 8 * b + __builtin_ctz(a);
-                live &= ~(uint64_t{1} << j);
-                bocc[idx[j]] = 1;
-                used = true;
-              }
-            }
-            if (used) cache.Promote(k);
+            const uint64_t hit = probe(cache.entry[k]);
+            if constexpr (kCounted) c.cache_hits += __builtin_popcountll(hit);
+            if (hit) cache.Promote(k);  // entries after k keep their places
           }
         }
-        // The learned test-first set, the same way.
         for (int k = 0, hot = HotCount(t, params, o); k < hot && live; ++k) {
-          const OccluderLeaf& leaf = t.hot[kMaxHotLeaves * o + k];
-          for (int b = 0; 8 * b < m; ++b) {
-            uint32_t lanes = static_cast<uint32_t>(live >> (8 * b)) & 0xff;
-            if (lanes == 0) continue;
-            lanes &= BoxRays8(soa, b, leaf.box, near_row, far_row);
-            if (lanes == 0) continue;
-            uint32_t hit = LeafRays8(soa, b, t.packs, leaf.ref, scene, lanes);
-            if constexpr (kCounted) c.hot_hits += __builtin_popcount(hit);
-            for (uint32_t a = hit; a; a &= a - 1) {
-              int j = 8 * b + __builtin_ctz(a);
-              live &= ~(uint64_t{1} << j);
-              bocc[idx[j]] = 1;
-            }
-          }
+          const uint64_t hit = probe(t.hot[kMaxHotLeaves * o + k]);
+          if constexpr (kCounted) c.hot_hits += __builtin_popcountll(hit);
         }
         if (live == 0) continue;
         int top = 0;
@@ -1150,102 +1068,60 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
           const uint64_t active = e.mask & live;
           if (active == 0) continue;
           if (e.ref & kWideLeafBit) {
-            if constexpr (kCounted) ++c.group_leaves;
-            bool stopped = false;
-            if (__builtin_popcountll(active) >= kRaysPerLeafForSoa) {
-              for (int b = 0; 8 * b < m; ++b) {
-                uint32_t lanes = static_cast<uint32_t>(active >> (8 * b)) & 0xff;
-                if (lanes == 0) continue;
-                if constexpr (kCounted)
-                  for (uint32_t a = lanes; a; a &= a - 1) count.Leaf(t.packs, e.ref);
-                uint32_t hit = LeafRays8(soa, b, t.packs, e.ref, scene, lanes);
-                for (uint32_t a = hit; a; a &= a - 1) {
-                  int j = 8 * b + __builtin_ctz(a);
-                  live &= ~(uint64_t{1} << j);
-                  bocc[idx[j]] = 1;
-                  stopped = true;
-                }
-              }
-            } else {
-              for (uint64_t a = active; a; a &= a - 1) {
-                int j = __builtin_ctzll(a);
-                if constexpr (kCounted) count.Leaf(t.packs, e.ref);
-                if (LeafOccludes<false>(t.packs, e.ref, scene, RayOf(soa, j))) {
-                  live &= ~(uint64_t{1} << j);
-                  bocc[idx[j]] = 1;
-                  stopped = true;
-                }
-              }
+            if constexpr (kCounted) {
+              ++c.group_leaves;
+              for (int k = __builtin_popcountll(active); k > 0; --k) count.Leaf(t.packs, e.ref);
             }
-            if (stopped && capacity > 0) {
-              float box[6];
-              SlotBox(t.nodes[e.parent / 8], static_cast<int>(e.parent % 8), box);
-              cache.Insert(e.ref, box, capacity);
+            const uint64_t hit = group.LeafHits(t.packs, e.ref, scene, active);
+            if (hit) {
+              stop(hit);
+              if (capacity > 0) {
+                float box[6];
+                SlotBox(t.nodes[e.parent / 8], static_cast<int>(e.parent % 8), box);
+                cache.Insert(e.ref, box, capacity);
+              }
+              if (live == 0) break;
             }
-            if (live == 0) break;
             continue;
           }
           if (params.single_below > 0 && __builtin_popcountll(active) <= params.single_below) {
-            // Few rays left under this node: each finishes the subtree alone, on the
-            // single-ray step (no masks to keep).
+            // Few rays left under this node: each finishes the subtree alone on the
+            // single-ray step, where there are no masks to keep.
             for (uint64_t a = active; a; a &= a - 1) {
               const int j = __builtin_ctzll(a);
-              RayS r = RayOf(soa, j);
-              for (int k = 0; k < 3; ++k) {
-                r.inv[k] = soa.inv[k][j];
-                r.near_row[k] = near_row[k];
-                r.far_row[k] = far_row[k];
-              }
-              r.octant = static_cast<uint32_t>(o);
-              RayState<8> rs(r, single_stack);
-              rs.ref = e.ref;
+              RayState<W> one(group.Single(j, o, near_row, far_row), single_stack);
+              one.ref = e.ref;
               StepResult res;
               if constexpr (kCounted) {
-                do res = Step<8, CountVisit, false, false>(t, scene, rs, count); while (res == kGoOn);
+                do res = Step<W, CountVisit, kRobust, false>(t, scene, one, count, group.Watertight(j)); while (res == kGoOn);
               } else {
-                NoVisit none;
-                do res = Step<8, NoVisit, false, false>(t, scene, rs, none); while (res == kGoOn);
+                do res = Step<W, NoVisit, kRobust, false>(t, scene, one, none, group.Watertight(j)); while (res == kGoOn);
               }
-              if (res == kHit) {
-                live &= ~(uint64_t{1} << j);
-                bocc[idx[j]] = 1;
-              }
+              if (res == kHit) stop(uint64_t{1} << j);
             }
             if (live == 0) break;
             continue;
           }
-          const WideNode<8>& node = t.nodes[e.ref];
-          if constexpr (kCounted) ++c.group_nodes;
-          const Planes8 planes(&node.bounds[0][0], near_row, far_row);
-          // Two accumulators held in registers (an array of them would go through memory,
-          // and the store-to-load chain would serialise the rays).
-          __m256i acc_lo = _mm256_setzero_si256(), acc_hi = _mm256_setzero_si256();
-          for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
-            const int j = __builtin_ctz(a);
-            if constexpr (kCounted) count.Node(node.count);
-            const __m256 hit = PlanesHit(planes, soa, j);
-            acc_lo = _mm256_or_si256(acc_lo, _mm256_and_si256(_mm256_castps_si256(hit), _mm256_set1_epi32(static_cast<int>(1u << j))));
+          const WideNode<W>& node = t.nodes[e.ref];
+          if constexpr (kCounted) {
+            ++c.group_nodes;
+            for (int k = __builtin_popcountll(active); k > 0; --k) count.Node(node.count);
           }
-          for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
-            const int j = __builtin_ctz(a);
-            if constexpr (kCounted) count.Node(node.count);
-            const __m256 hit = PlanesHit(planes, soa, 32 + j);
-            acc_hi = _mm256_or_si256(acc_hi, _mm256_and_si256(_mm256_castps_si256(hit), _mm256_set1_epi32(static_cast<int>(1u << j))));
-          }
-          alignas(32) uint32_t lo[8], hi[8];
-          _mm256_store_si256(reinterpret_cast<__m256i*>(lo), acc_lo);
-          _mm256_store_si256(reinterpret_cast<__m256i*>(hi), acc_hi);
+          uint64_t cm[W];
+          group.NodeMasks(node, active, near_row, far_row, cm);
           uint32_t ord;
-          __builtin_memcpy(&ord, node.orders + 3 * o, 4);  // 3 bytes wanted; the 4th is in the node
+          if constexpr (W == 8) {
+            __builtin_memcpy(&ord, node.orders + 3 * o, 4);  // 3 bytes wanted; the 4th is in the node
+          } else {
+            ord = node.orders[o];
+          }
+          // Last position first, so that the first is popped first. Without a branch: each
+          // entry is written and kept when it has rays.
 #pragma GCC unroll 8
-          for (int k = 7; k >= 0; --k) {
-            uint32_t slot = (ord >> (3 * k)) & 7;
-            uint64_t cm = lo[slot] | (uint64_t{hi[slot]} << 32);
-            // Without a branch: the entry is written anyway and kept when it has rays.
-            const uint32_t child = node.child[slot];
-            stack[top] = {child, e.ref * 8 + slot, cm};
-            top += cm != 0;
-
+          for (int k = W - 1; k >= 0; --k) {
+            const uint32_t slot = (ord >> (WideNode<W>::kSlotBits * k)) & (W - 1);
+            stack[top] = {node.child[slot], e.ref * 8 + slot, cm[slot]};
+            top += cm[slot] != 0;
           }
         }
       }
@@ -1257,7 +1133,7 @@ void OccludedStream8(WideView<8> t, const Scene& scene, const Ray* rays, size_t 
     *out += c;
   }
 }
-#endif
+
 }  // namespace
 
 const WideKernels& Kernels() {
@@ -1265,12 +1141,14 @@ const WideKernels& Kernels() {
       OccludedRange<4>, OccludedRange<8>, OccludedCountedRange<4>, OccludedCountedRange<8>,
       IntersectRange<4>, IntersectRange<8>, RecordLeaves<4>, RecordLeaves<8>,
       OccludedRange<4, true>, OccludedRange<8, true>, OccludedCountedRange<4, true>, OccludedCountedRange<8, true>,
-      {OccludedStream<4, false, false>, OccludedStream<4, false, true>, OccludedStream<4, true, false>, OccludedStream<4, true, true>},
+      {OccludedStream<4, false, false, RowGroup<4, false>>, OccludedStream<4, false, true, RowGroup<4, false>>,
+       OccludedStream<4, true, false, RowGroup<4, true>>, OccludedStream<4, true, true, RowGroup<4, true>>},
 #if defined(__AVX2__)
-      {OccludedStream8<false>, OccludedStream8<true>, OccludedStream<8, true, false>, OccludedStream<8, true, true>},
+      {OccludedStream<8, false, false, ColumnGroup8>, OccludedStream<8, false, true, ColumnGroup8>,
 #else
-      {OccludedStream<8, false, false>, OccludedStream<8, false, true>, OccludedStream<8, true, false>, OccludedStream<8, true, true>},
+      {OccludedStream<8, false, false, RowGroup<8, false>>, OccludedStream<8, false, true, RowGroup<8, false>>,
 #endif
+       OccludedStream<8, true, false, RowGroup<8, true>>, OccludedStream<8, true, true, RowGroup<8, true>>},
   };
   return k;
 }
