@@ -215,7 +215,8 @@ int main(int argc, char** argv) {
     const v1::SceneStats& ss = stats->scenes(0);
     std::printf("\nTREE_AUTO after a rebuild from a 16x16 pre-render (%zu rays), 4096-ray batches, one stream, medians of %d:\n\n",
                 pre.rays.size(), repeats);
-    std::printf("- auto answers with **%s**: %s\n", ss.auto_tree().c_str(), ss.auto_reason().c_str());
+    std::printf("- auto answers with **%s%s%s**: %s\n", ss.auto_tree().c_str(), ss.auto_layout().empty() ? "" : " ", ss.auto_layout().c_str(),
+                ss.auto_reason().c_str());
     double auto_rate = 0, embree_rate = 0;
     for (const auto& t : ss.trees())
       if (t.version() == done->version()) {
@@ -227,7 +228,8 @@ int main(int argc, char** argv) {
     std::printf("- client-side: auto %.2f Mrays/s, embree %.2f Mrays/s (ratio %.2f)\n", Median(auto_runs) / 1e6,
                 Median(embree_runs) / 1e6, Median(auto_runs) / Median(embree_runs));
     if (ss.auto_tree() != "embree")
-      std::printf("- GetStats: auto's tree (%s) / embree = %.2f\n", ss.auto_tree().c_str(), embree_rate > 0 ? auto_rate / embree_rate : 0.0);
+      std::printf("- GetStats: auto's tree (%s, every layout of it counted together) / embree = %.2f\n", ss.auto_tree().c_str(),
+                  embree_rate > 0 ? auto_rate / embree_rate : 0.0);
     else
       std::printf("- GetStats: auto is the Embree tree itself (one row for both)\n");
   }
