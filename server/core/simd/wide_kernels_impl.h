@@ -230,7 +230,7 @@ struct BoxTester<8> {
 /// Moller-Trumbore on four triangles, exactly as IntersectTriangle: returns the lanes hit in
 /// [tmin, t_max] and writes their t, u, v.
 template <bool kEarlyExit = true>
-inline uint32_t TriangleMask(const TrianglePack& p, const RayS& r, float t_max, float* t, float* u, float* v) {
+__attribute__((always_inline)) inline uint32_t TriangleMask(const TrianglePack& p, const RayS& r, float t_max, float* t, float* u, float* v) {
   const __m128 dx = _mm_set1_ps(r.dir[0]), dy = _mm_set1_ps(r.dir[1]), dz = _mm_set1_ps(r.dir[2]);
   const __m128 v0x = _mm_load_ps(p.v0[0]), v0y = _mm_load_ps(p.v0[1]), v0z = _mm_load_ps(p.v0[2]);
   const __m128 e1x = _mm_sub_ps(_mm_load_ps(p.v1[0]), v0x), e1y = _mm_sub_ps(_mm_load_ps(p.v1[1]), v0y),
@@ -276,7 +276,7 @@ inline uint32_t LeafFirst(uint32_t ref) { return ref & 0xffffff; }
 
 /// Whether any triangle of a leaf blocks the ray (alpha honoured, lanes in leaf order).
 template <bool kEarlyExit = true>
-inline bool LeafOccludes(const TrianglePack* packs, uint32_t ref, const Scene& scene, const RayS& r) {
+__attribute__((always_inline)) inline bool LeafOccludes(const TrianglePack* packs, uint32_t ref, const Scene& scene, const RayS& r) {
   const TrianglePack* p = packs + LeafFirst(ref);
   for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k) {
     float t[4], u[4], v[4];
