@@ -1,8 +1,10 @@
-// srdh-bench-wide: the issue-8 benchmark. Per scene and view resolution, on the same shadow
-// rays and in one run: binary SAH (best fixed order), binary SRDH (16x16 ray set), wide SAH
-// and wide SRDH (4 and 8 wide), and Embree's rtcOccluded1/16/1M; one thread (and two);
-// memory per tree and build time of the wide trees. Medians of --repeats, interleaved so
-// that machine noise hits every variant alike. Prints markdown.
+// srdh-bench-wide: our traversals against Embree's. Per scene and view resolution, on the same
+// shadow rays and in one run: binary SAH (best fixed order), binary SRDH (16x16 ray set), wide
+// SAH and wide SRDH (4 and 8 wide) one ray at a time and as streams, Embree's
+// rtcOccluded1/16/1M as the service runs them and plain rtcOccluded1M; one thread (and two);
+// memory per tree and build time of the wide trees. Medians of --repeats, interleaved so that
+// machine noise hits every variant alike. Prints markdown. --explore times chosen variants
+// (any stream settings) with their exact counters.
 #include <CLI/CLI.hpp>
 
 #include <algorithm>
@@ -35,7 +37,9 @@ namespace {
 using namespace srdh;
 using bench::Median;
 
-const char* kVariants[] = {"bin-sah", "bin-srdh", "w4-sah", "w8-sah", "w4-srdh", "w8-srdh", "e1", "e16", "e1m"};
+const char* kVariants[] = {"bin-sah", "bin-srdh", "w4-sah", "w8-sah", "w4-srdh", "w8-srdh", "w8-sah-stream", "w4-srdh-stream",
+                           "w8-srdh-stream", "e1", "e16", "e1m", "e1m-raw"};
+const char* kOurs[] = {"w4-sah", "w8-sah", "w4-srdh", "w8-srdh", "w8-sah-stream", "w4-srdh-stream", "w8-srdh-stream"};
 
 struct Row {
   std::string name;
@@ -78,11 +82,20 @@ struct RawEmbree {
     rtcCommitScene(scene);
     return rtcGetDeviceError(device) == RTC_ERROR_NONE;
   }
-  void Occluded(std::span<const Ray> rays, uint8_t* occ) const {
+  void Occluded(std::span<const Ray> rays, uint8_t* occ, bool coherent = false, bool single = false) const {
     FlushToZeroScope ftz;
     RTCIntersectContext ctx;
     rtcInitIntersectContext(&ctx);
-    ctx.flags = RTC_INTERSECT_CONTEXT_FLAG_INCOHERENT;
+    ctx.flags = coherent ? RTC_INTERSECT_CONTEXT_FLAG_COHERENT : RTC_INTERSECT_CONTEXT_FLAG_INCOHERENT;
+    if (single) {
+      for (size_t i = 0; i < rays.size(); ++i) {
+        const Ray& r = rays[i];
+        RTCRay q{r.org.x, r.org.y, r.org.z, r.tmin, r.dir.x, r.dir.y, r.dir.z, 0, r.tmax, 0xffffffffu, 0, 0};
+        rtcOccluded1(scene, &ctx, &q);
+        occ[i] = q.tfar < 0;
+      }
+      return;
+    }
     constexpr size_t kChunk = 256;
     RTCRay buf[kChunk];
     for (size_t base = 0; base < rays.size(); base += kChunk) {
@@ -112,6 +125,12 @@ std::string embree_isa;  ///< --embree-isa
 
 /// A stream variant's name: w4|w8 - sah|srdh - s<width> - c<cache>, e.g. w8-srdh-s32-c4.
 bool ParseStream(const std::string& v, int* width, bool* srdh_tree, StreamParams* p) {
+  if (v.size() > 7 && v.substr(v.size() - 7) == "-stream") {  // the defaults
+    *width = v[1] - '0';
+    *srdh_tree = v.find("srdh") != std::string::npos;
+    *p = StreamParams{};
+    return true;
+  }
   int w = 0, s = 0, c = 0, one = 0, hot = 0;
   char tree[8] = {};
   int got = std::sscanf(v.c_str(), "w%d-%4[a-z]-s%d-c%d-o%d-h%d", &w, tree, &s, &c, &one, &hot);
@@ -133,15 +152,16 @@ double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int
     o.stream = sp;
     if (width == 4) s = TraceOccludedStream(srdh_tree ? t.w4_srdh : t.w4_sah, t.scene, rays, o, occ, counted);
     else s = TraceOccludedStream(srdh_tree ? t.w8_srdh : t.w8_sah, t.scene, rays, o, occ, counted);
-  } else if (v == "e1m-raw") {
+  } else if (v == "e1m-raw" || v == "e1m-raw-coherent" || v == "e1-raw") {
     auto start = std::chrono::steady_clock::now();
+    const bool coherent = v == "e1m-raw-coherent", single = v == "e1-raw";
     if (threads == 1) {
-      t.raw.Occluded(rays, occ);
+      t.raw.Occluded(rays, occ, coherent, single);
     } else {
       tbb::task_arena arena(threads);
       arena.execute([&] {
         tbb::parallel_for(tbb::blocked_range<size_t>(0, rays.size(), 16384), [&](const tbb::blocked_range<size_t>& r) {
-          t.raw.Occluded(rays.subspan(r.begin(), r.size()), occ + r.begin());
+          t.raw.Occluded(rays.subspan(r.begin(), r.size()), occ + r.begin(), coherent, single);
         });
       });
     }
@@ -196,9 +216,11 @@ bool Prepare(const std::string& dir, Trees* t, View* view) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  CLI::App app{"srdh-bench-wide: wide and binary trees (SAH best order, SRDH from a 16x16 ray set) against\n"
-               "Embree's rtcOccluded1/16/1M on the same view shadow rays, one and two threads, with memory\n"
-               "and build times. Every scene directory with a view.json under --scenes. Prints markdown."};
+  CLI::App app{"srdh-bench-wide: wide and binary trees (SAH best order, SRDH from a 16x16 ray set), one ray at a time\n"
+               "and as octant ray streams, against Embree's rtcOccluded1/16/1M (the service's Embree path) and plain\n"
+               "rtcOccluded1M on the same view shadow rays, one and two threads, with memory and build times. Every\n"
+               "scene directory with a view.json under --scenes. Prints markdown.\n"
+               "Example: srdh-bench-wide --scenes $SRDH_SCENES --only bedroom --res 1024 --explore e1m e1m-raw w8-srdh w8-srdh-s64-c4-o2"};
   std::vector<std::string> scene_roots;
   std::string only, simd = "auto";
   std::vector<int> resolutions = {256, 1024};
@@ -215,8 +237,12 @@ int main(int argc, char** argv) {
   std::vector<int> explore_threads = {1};
   app.add_option("--explore-threads", explore_threads, "threads for --explore (each a run of its own)")->capture_default_str();
   app.add_option("--explore", explore,
-                 "only time these variants against rtcOccluded1M, one thread, and print one table (names as in\n"
-                 "the tables, or stream variants w4|w8-sah|srdh-s<width>-c<cache>, e.g. w8-srdh-s32-c4)");
+                 "only time these variants against rtcOccluded1M (--explore-threads) and print one table with the stream\n"
+                 "counters. Names: bin-sah, bin-srdh, w4-sah, w8-sah, w4-srdh, w8-srdh (one ray at a time), w8-srdh-stream\n"
+                 "(the stream defaults), e1, e16, e1m (the service's Embree), e1m-raw, e1m-raw-coherent, e1-raw (plain\n"
+                 "Embree); any stream setting as w4|w8-sah|srdh-s<width>-c<cache>[-o<single below>[-h<learned>]][-x],\n"
+                 "e.g. w8-srdh-s64-c4-o2-h4 (groups of 64, 4 cached occluders per octant, rays go on alone at nodes 2\n"
+                 "or fewer reach, 4 learned leaves per octant; -x: buckets by octant and dominant axis)")
   CLI11_PARSE(app, argc, argv);
   if (absl::Status s = ForceSimdPath(simd); !s.ok()) return std::fprintf(stderr, "srdh-bench-wide: %s\n", std::string(s.message()).c_str()), 2;
   std::vector<std::string> dirs;
@@ -293,7 +319,7 @@ int main(int argc, char** argv) {
         for (int i = 0; i < repeats; ++i)
           for (const char* v : kVariants) {
             runs[v].push_back(Time(t, v, set.rays, threads, occ.data()));
-            if (occ != ref) {
+            if (std::string(v) != "e1m-raw" && occ != ref) {
               size_t differ = 0;
               for (size_t k = 0; k < occ.size(); ++k) differ += occ[k] != ref[k];
               if (differ > occ.size() / 1000) std::fprintf(stderr, "srdh-bench-wide: %s %s: %zu answers differ from rtcOccluded1M\n", name.c_str(), v, differ);
@@ -318,26 +344,40 @@ int main(int argc, char** argv) {
     }
   }
   std::printf("SIMD path: %s\n\n", SimdSummary().c_str());
-  std::printf("### One thread, M rays/s (medians of %d) and ratio to rtcOccluded1M\n\n", repeats);
-  std::printf("| scene | res | rays | occluded | SAH order | binary SAH | binary SRDH | wide4 SAH | wide8 SAH | wide4 SRDH | wide8 SRDH | rtcOccluded1 | rtcOccluded16 | rtcOccluded1M | binary SAH / 1M | binary SRDH / 1M | wide8 SAH / 1M | wide4 SRDH / 1M | wide8 SRDH / 1M | best ours / 1M |\n");
-  std::printf("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+  auto best_ours = [](const std::map<std::string, double>& m, std::string* which) {
+    double best = 0;
+    for (const char* v : kOurs)
+      if (m.at(v) > best) best = m.at(v), *which = v;
+    return best;
+  };
+  std::printf("### One thread, M rays/s (medians of %d) and ratios to rtcOccluded1M\n\n", repeats);
+  std::printf("`rtcOccluded1M` is the service's Embree path (our interval convention, filters); `plain 1M` is\n"
+              "rtcOccluded1M with nothing of ours around it (no filters, no alpha, Embree's own convention).\n"
+              "Stream: the stream kernel with its defaults (groups of %d, %d cached occluder(s) per octant, the\n"
+              "single-ray step at nodes %d or fewer rays of a group reach).\n\n",
+              StreamParams{}.width, StreamParams{}.cache, StreamParams{}.single_below);
+  std::printf("| scene | res | rays | occluded | SAH order | binary SAH | binary SRDH | wide8 SAH | wide4 SRDH | wide8 SRDH | wide8 SAH stream | wide4 SRDH stream | wide8 SRDH stream | rtcOccluded1 | rtcOccluded16 | rtcOccluded1M | plain 1M | wide8 SRDH / 1M | wide8 SRDH stream / 1M | best ours | best ours / 1M | best ours / plain 1M |\n");
+  std::printf("|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|\n");
   for (const Row& r : rows) {
     const auto& m = r.mrays;
-    double e = m.at("e1m");
-    double best = std::max({m.at("w4-sah"), m.at("w8-sah"), m.at("w4-srdh"), m.at("w8-srdh")});
-    std::printf("| %s | %d | %zu | %.1f%% | %s | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f |\n",
-                r.name.c_str(), r.res, r.rays, 100 * r.occluded, r.sah_kernel.c_str(), m.at("bin-sah"), m.at("bin-srdh"),
-                m.at("w4-sah"), m.at("w8-sah"), m.at("w4-srdh"), m.at("w8-srdh"), m.at("e1"), m.at("e16"), e,
-                m.at("bin-sah") / e, m.at("bin-srdh") / e, m.at("w8-sah") / e, m.at("w4-srdh") / e, m.at("w8-srdh") / e, best / e);
+    double e = m.at("e1m"), plain = m.at("e1m-raw");
+    std::string which;
+    double best = best_ours(m, &which);
+    std::printf("| %s | %d | %zu | %.1f%% | %s | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %s | %.2f | %.2f |\n",
+                r.name.c_str(), r.res, r.rays, 100 * r.occluded, r.sah_kernel.c_str(), m.at("bin-sah"), m.at("bin-srdh"), m.at("w8-sah"),
+                m.at("w4-srdh"), m.at("w8-srdh"), m.at("w8-sah-stream"), m.at("w4-srdh-stream"), m.at("w8-srdh-stream"), m.at("e1"), m.at("e16"), e,
+                plain, m.at("w8-srdh") / e, m.at("w8-srdh-stream") / e, which.c_str(), best / e, best / plain);
   }
   if (two_threads) {
     std::printf("\n### Two threads, M rays/s (medians of %d)\n\n", repeats);
-    std::printf("| scene | res | wide8 SAH | wide4 SRDH | wide8 SRDH | rtcOccluded1M | wide8 SRDH / 1M | best ours / 1M |\n|---|---:|---:|---:|---:|---:|---:|---:|\n");
+    std::printf("| scene | res | wide8 SRDH | wide8 SRDH stream | rtcOccluded1M | plain 1M | stream 2 threads / 1 | plain 1M 2 threads / 1 | best ours | best ours / 1M | best ours / plain 1M |\n|---|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|\n");
     for (const Row& r : rows) {
       const auto& m = r.mrays2;
-      double best = std::max({m.at("w4-sah"), m.at("w8-sah"), m.at("w4-srdh"), m.at("w8-srdh")});
-      std::printf("| %s | %d | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f |\n", r.name.c_str(), r.res, m.at("w8-sah"), m.at("w4-srdh"),
-                  m.at("w8-srdh"), m.at("e1m"), m.at("w8-srdh") / m.at("e1m"), best / m.at("e1m"));
+      std::string which;
+      double best = best_ours(m, &which);
+      std::printf("| %s | %d | %.2f | %.2f | %.2f | %.2f | %.2f | %.2f | %s | %.2f | %.2f |\n", r.name.c_str(), r.res, m.at("w8-srdh"), m.at("w8-srdh-stream"),
+                  m.at("e1m"), m.at("e1m-raw"), m.at("w8-srdh-stream") / r.mrays.at("w8-srdh-stream"), m.at("e1m-raw") / r.mrays.at("e1m-raw"),
+                  which.c_str(), best / m.at("e1m"), best / m.at("e1m-raw"));
     }
   }
   std::printf("\n### Work per ray (exact counts; binary steps are the paper's measure)\n\n");
