@@ -242,7 +242,7 @@ int main(int argc, char** argv) {
                  "(the stream defaults), e1, e16, e1m (the service's Embree), e1m-raw, e1m-raw-coherent, e1-raw (plain\n"
                  "Embree); any stream setting as w4|w8-sah|srdh-s<width>-c<cache>[-o<single below>[-h<learned>]][-x],\n"
                  "e.g. w8-srdh-s64-c4-o2-h4 (groups of 64, 4 cached occluders per octant, rays go on alone at nodes 2\n"
-                 "or fewer reach, 4 learned leaves per octant; -x: buckets by octant and dominant axis)")
+                 "or fewer reach, 4 learned leaves per octant; -x: buckets by octant and dominant axis)");
   CLI11_PARSE(app, argc, argv);
   if (absl::Status s = ForceSimdPath(simd); !s.ok()) return std::fprintf(stderr, "srdh-bench-wide: %s\n", std::string(s.message()).c_str()), 2;
   std::vector<std::string> dirs;
