@@ -91,9 +91,28 @@ void CheckWide(const Loaded& l, const Case& c, const std::vector<Ray>& rays, con
     // and single-ray threshold, FAST and ROBUST, counted or not.
     std::vector<uint8_t> robust(rays.size());
     TraceOccluded(*wide, l.scene, rays, {.threads = 1, .simd = path, .precision = Precision::kRobust}, robust.data());
+    // The learned test-first set, from every other ray (a poor set costs time, not answers).
+    std::vector<Ray> training;
+    for (size_t i = 0; i < rays.size(); i += 2) training.push_back(rays[i]);
+    LearnOccluders(*wide, l.scene, training, 4);
+    EXPECT_EQ(wide->hot_rays, training.size());
+    EXPECT_LE(wide->hot_stopped, training.size());
+    for (int o = 0; o < 8; ++o) {
+      EXPECT_LE(wide->hot_count[o], 4);
+      for (int k = 0; k < wide->hot_count[o]; ++k) {
+        const OccluderLeaf& leaf = wide->hot[kMaxHotLeaves * o + k];
+        EXPECT_TRUE(leaf.ref & kWideLeafBit) << "a learned entry is a leaf";
+        EXPECT_LE(leaf.box[0], leaf.box[3]);
+        EXPECT_LE(leaf.box[1], leaf.box[4]);
+        EXPECT_LE(leaf.box[2], leaf.box[5]);
+      }
+    }
     for (StreamParams sp : {StreamParams{}, StreamParams{.width = 1, .cache = 0, .single_below = 0}, StreamParams{.width = 8, .cache = 16, .single_below = 0},
-                            StreamParams{.width = 64, .cache = 0, .single_below = 64}, StreamParams{.width = 33, .cache = 3, .single_below = 5}}) {
-      SCOPED_TRACE(::testing::Message() << "stream width " << sp.width << " cache " << sp.cache << " single below " << sp.single_below);
+                            StreamParams{.width = 64, .cache = 0, .single_below = 64}, StreamParams{.width = 33, .cache = 3, .single_below = 5},
+                            StreamParams{.width = 64, .cache = 4, .single_below = 2, .hot = 4},
+                            StreamParams{.width = 17, .cache = 0, .single_below = 0, .hot = 8, .cells = true}}) {
+      SCOPED_TRACE(::testing::Message() << "stream width " << sp.width << " cache " << sp.cache << " single below " << sp.single_below
+                                        << " learned " << sp.hot << (sp.cells ? " axis buckets" : ""));
       for (Precision precision : {Precision::kFast, Precision::kRobust}) {
         std::vector<uint8_t> stream(rays.size()), stream_counted(rays.size());
         TraceOptions so{.threads = 1, .simd = path, .precision = precision, .stream = sp};
@@ -107,7 +126,10 @@ void CheckWide(const Loaded& l, const Case& c, const std::vector<Ray>& rays, con
         for (uint8_t o : single) occluded += o;
         EXPECT_EQ(sc.occluded, occluded);
         EXPECT_LE(sc.cache_hits, sc.cache_probes);
-        EXPECT_LE(sc.cache_hits, occluded);
+        EXPECT_LE(sc.cache_hits + sc.hot_hits, occluded);
+        if (sp.hot == 0) EXPECT_EQ(sc.hot_hits, 0u);
+        // Without a cache in front, every training ray the learned set stops first is stopped by it here.
+        if (sp.hot >= 4 && sp.cache == 0 && wide->hot_stopped > 0) EXPECT_GT(sc.hot_hits, 0u) << "the learned set answers rays";
         if (sp.cache == 0) EXPECT_EQ(sc.cache_probes, 0u);
         EXPECT_LE(sc.group_nodes, sc.wide.nodes_visited) << "a group loads a node once for all its rays";
         if (!rays.empty()) EXPECT_GE(sc.groups, (rays.size() + sp.width - 1) / sp.width);
