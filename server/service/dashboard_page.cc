@@ -15,7 +15,8 @@ const std::string& DashboardPage() {
 <title>srdh dashboard</title>
 <link rel="icon" href="data:,">
 <style>
-:root { --bg: #fafafa; --fg: #1d1d1f; --muted: #6b6b70; --card: #ffffff; --line: #d9d9de; --accent: #1f6feb;
+:root { color-scheme: light dark;
+        --bg: #fafafa; --fg: #1d1d1f; --muted: #6b6b70; --card: #ffffff; --line: #d9d9de; --accent: #1f6feb;
         --good: #1a7f37; --bad: #cf222e; --c0: #1f6feb; --c1: #d4710c; --c2: #1a7f37; --c3: #8250df; }
 @media (prefers-color-scheme: dark) {
   :root { --bg: #0d1117; --fg: #e6edf3; --muted: #8b949e; --card: #161b22; --line: #30363d; --accent: #58a6ff;
@@ -27,10 +28,16 @@ header { display: flex; gap: 1em; align-items: baseline; flex-wrap: wrap; paddin
 header h1 { font-size: 18px; margin: 0; }
 header .muted { color: var(--muted); }
 main { padding: 16px 20px; display: grid; gap: 16px; max-width: 1400px; }
+main > * { min-width: 0; }
 .card { background: var(--card); border: 1px solid var(--line); border-radius: 8px; padding: 14px 16px; }
 .card h2 { font-size: 16px; margin: 0 0 4px; }
 .id { font-family: ui-monospace, monospace; font-size: 12px; color: var(--muted); word-break: break-all; }
-.grid { display: grid; grid-template-columns: repeat(auto-fit, minmax(420px, 1fr)); gap: 12px 20px; margin-top: 10px; }
+/* Two columns at most (a 420 px minimum gave three at 1400 px, too narrow for the tables), one
+   on a narrow window; min-width: 0 keeps a wide child from stretching its column over the
+   next, and a table wider than its column scrolls sideways in its own box (.scroll). */
+.grid { display: grid; grid-template-columns: repeat(auto-fit, minmax(min(100%, 560px), 1fr)); gap: 12px 20px; margin-top: 10px; }
+.grid > * { min-width: 0; }
+.scroll { overflow-x: auto; max-width: 100%; }
 table { border-collapse: collapse; width: 100%; font-variant-numeric: tabular-nums; }
 th, td { text-align: right; padding: 3px 8px; border-bottom: 1px solid var(--line); white-space: nowrap; }
 th:first-child, td:first-child { text-align: left; }
@@ -76,6 +83,8 @@ const num = (v) => Number(v || 0);
 function fmt(v, digits) { return Number.isFinite(v) ? v.toLocaleString(undefined, {maximumFractionDigits: digits, minimumFractionDigits: digits}) : "n/a"; }
 function na() { return el("span", {class: "na"}, "n/a"); }
 function cell(field, value) { return el("td", {"data-field": field}, value); }
+// A table in a box of its own that scrolls sideways when the table is wider than its column.
+function scroll(table) { return el("div", {class: "scroll"}, table); }
 
 // Steps are counted on our binary trees only: Embree, and rays answered on the wide layout
 // without exact statistics, have none. Unknown is "n/a", never 0.
@@ -149,8 +158,8 @@ function treeTable(scene) {
     if (t.tree === scene.auto_tree) row.classList.add("answering");
     tbody.append(row);
   }
-  return el("table", {"data-table": "trees"},
-    el("thead", {}, el("tr", {}, ...["tree", "queries", "rays", "occluded", "steps/ray", "Mrays/s", "p50 ms", "p99 ms"].map((h) => el("th", {}, h)))), tbody);
+  return scroll(el("table", {"data-table": "trees"},
+    el("thead", {}, el("tr", {}, ...["tree", "queries", "rays", "occluded", "steps/ray", "Mrays/s", "p50 ms", "p99 ms"].map((h) => el("th", {}, h)))), tbody));
 }
 
 // The kinds TREE_AUTO timed after the last rebuild, one row per tree and layout; the row it
@@ -164,8 +173,8 @@ function timingTable(scene) {
     if (t.tree === scene.auto_tree && (t.layout || "") === (scene.auto_layout || "")) row.classList.add("answering");
     tbody.append(row);
   }
-  return el("table", {"data-table": "timings"},
-    el("thead", {}, el("tr", {}, ...["tree", "layout", "Mrays/s", "sample rays"].map((h) => el("th", {}, h)))), tbody);
+  return scroll(el("table", {"data-table": "timings"},
+    el("thead", {}, el("tr", {}, ...["tree", "layout", "Mrays/s", "sample rays"].map((h) => el("th", {}, h)))), tbody));
 }
 
 function batchTable(scene) {
@@ -174,8 +183,8 @@ function batchTable(scene) {
     for (const b of t.by_batch || [])
       tbody.append(el("tr", {"data-tree": tree}, el("td", {}, tree), el("td", {}, num(b.max_rays) ? `<= ${num(b.max_rays).toLocaleString()}` : "> 65,536"),
         el("td", {}, num(b.batches).toLocaleString()), el("td", {}, fmt(num(b.latency.p50_ms), 3)), el("td", {}, fmt(num(b.latency.p99_ms), 3))));
-  return el("table", {"data-table": "batches"},
-    el("thead", {}, el("tr", {}, ...["tree", "batch rays", "batches", "p50 ms", "p99 ms"].map((h) => el("th", {}, h)))), tbody);
+  return scroll(el("table", {"data-table": "batches"},
+    el("thead", {}, el("tr", {}, ...["tree", "batch rays", "batches", "p50 ms", "p99 ms"].map((h) => el("th", {}, h)))), tbody));
 }
 
 function rebuildBox(scene) {
@@ -198,8 +207,8 @@ function historyTable(scene) {
       el("td", {}, fmt(num(r.build_ms), 0)), el("td", {"data-field": "predicted"}, fmt(100 * num(r.predicted_step_reduction), 1) + " %"),
       el("td", {"data-field": "observed"}, observed)));
   }
-  return el("table", {"data-table": "rebuilds"},
-    el("thead", {}, el("tr", {}, ...["job", "version", "phase", "ray set", "build ms", "predicted", "observed"].map((h) => el("th", {}, h)))), tbody);
+  return scroll(el("table", {"data-table": "rebuilds"},
+    el("thead", {}, el("tr", {}, ...["job", "version", "phase", "ray set", "build ms", "predicted", "observed"].map((h) => el("th", {}, h)))), tbody));
 }
 
 function render(data) {

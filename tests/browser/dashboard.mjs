@@ -1,7 +1,8 @@
 // The dashboard in a real browser (Debian's chromium through playwright-core), against a real
 // srdh-server that tests/browser/dashboard_test.sh started and fed. Asserts what a user looks
 // for: the scene is there, its numbers are GetStats', the rebuild's progress reaches done,
-// the plots have points, unknown figures read "n/a". Saves a screenshot.
+// the plots have points, unknown figures read "n/a", and at wide and narrow widths the tables
+// neither overlap nor are cut off (checkLayout). Saves a screenshot.
 import { chromium } from "playwright-core";
 import assert from "node:assert/strict";
 import { readFileSync } from "node:fs";
@@ -10,6 +11,77 @@ const url = process.env.DASHBOARD_URL, sceneId = process.env.SCENE_ID, shot = pr
 const stats = JSON.parse(readFileSync(process.env.STATS_JSON, "utf8"));  // `srdh stats --json` after the traffic
 const browser = await chromium.launch({ executablePath: process.env.CHROMIUM || "/usr/bin/chromium", args: ["--no-sandbox"] });
 let failed = false;
+
+// What is wrong with the layout of the scene's tables at the page's present width, as a list of
+// sentences (empty: nothing). Measured with bounding boxes in the page itself:
+// - the part of each table that can be seen (its box clipped by every ancestor that clips
+//   overflow) overlaps no other table's, and the tables' containers overlap no other's;
+// - each table lies within its container's box, or the container scrolls sideways
+//   (overflow-x auto or scroll, scrollWidth > clientWidth) and scrolled to its end shows the
+//   table's right edge: nothing is cut off without a way to reach it;
+// - each container lies within the scene's card, and the page is no wider than the window.
+function layoutProblems(id) {
+  const problems = [];
+  const card = document.querySelector(`[data-scene-id="${id}"]`);
+  const tables = [...card.querySelectorAll("table[data-table]")];
+  const rect = (e) => { const b = e.getBoundingClientRect(); return { l: b.left, r: b.right, t: b.top, b: b.bottom }; };
+  // The box overflow is clipped to: the padding box.
+  const clip = (e) => { const b = e.getBoundingClientRect(), l = b.left + e.clientLeft, t = b.top + e.clientTop;
+                        return { l, r: l + e.clientWidth, t, b: t + e.clientHeight }; };
+  const meet = (a, b) => ({ l: Math.max(a.l, b.l), r: Math.min(a.r, b.r), t: Math.max(a.t, b.t), b: Math.min(a.b, b.b) });
+  const overlap = (a, b) => { const m = meet(a, b); return m.r - m.l > 0.5 && m.b - m.t > 0.5; };
+  const px = (b) => `[${b.l.toFixed(0)}..${b.r.toFixed(0)} x ${b.t.toFixed(0)}..${b.b.toFixed(0)}]`;
+  const name = (t) => t.dataset.table;
+  const visible = (t) => {
+    let v = rect(t);
+    for (let a = t.parentElement; a && a !== document.body; a = a.parentElement)
+      if (getComputedStyle(a).overflowX !== "visible") v = meet(v, clip(a));
+    return v;
+  };
+  if (tables.length < 3) problems.push(`only ${tables.length} tables: nothing to compare`);
+  for (let i = 0; i < tables.length; ++i)
+    for (let j = i + 1; j < tables.length; ++j) {
+      const a = tables[i], b = tables[j];
+      const va = visible(a), vb = visible(b);
+      if (overlap(va, vb)) problems.push(`table ${name(a)} ${px(va)} overlaps table ${name(b)} ${px(vb)}`);
+      const ca = rect(a.parentElement), cb = rect(b.parentElement);
+      if (overlap(ca, cb)) problems.push(`the box of ${name(a)} ${px(ca)} overlaps the box of ${name(b)} ${px(cb)}`);
+    }
+  const cardBox = clip(card);
+  for (const t of tables) {
+    const box = t.parentElement, style = getComputedStyle(box), c = clip(box);
+    if (t.tBodies[0].rows.length === 0) problems.push(`table ${name(t)} has no rows`);
+    const b = rect(t);
+    if (b.l < c.l - 0.5) problems.push(`table ${name(t)} starts at ${b.l.toFixed(0)}, left of its box ${px(c)}`);
+    if (b.r > c.r + 0.5) {
+      const scrolls = ["auto", "scroll"].includes(style.overflowX) && box.scrollWidth > box.clientWidth;
+      if (!scrolls) {
+        problems.push(`table ${name(t)} ends at ${b.r.toFixed(0)}, past its box ${px(c)}, which does not scroll ` +
+                      `(overflow-x ${style.overflowX}, scrollWidth ${box.scrollWidth}, clientWidth ${box.clientWidth})`);
+      } else {
+        const was = box.scrollLeft;
+        box.scrollLeft = box.scrollWidth;
+        const end = rect(t).r;
+        box.scrollLeft = was;
+        if (end > c.r + 0.5) problems.push(`table ${name(t)} scrolled to the end still ends at ${end.toFixed(0)}, past its box ${px(c)}`);
+      }
+    }
+    const o = rect(box);
+    if (o.l < cardBox.l - 0.5 || o.r > cardBox.r + 0.5) problems.push(`the box of ${name(t)} ${px(o)} is not within the card ${px(cardBox)}`);
+  }
+  const doc = document.documentElement;
+  if (doc.scrollWidth > doc.clientWidth) problems.push(`the page is ${doc.scrollWidth} px wide in a ${doc.clientWidth} px window`);
+  return problems;
+}
+
+async function checkLayout(page, scheme) {
+  for (const width of [1400, 1366, 1100, 800, 480]) {
+    await page.setViewportSize({ width, height: 900 });
+    await page.evaluate(() => new Promise((done) => requestAnimationFrame(() => requestAnimationFrame(done))));
+    const problems = await page.evaluate(layoutProblems, sceneId);
+    assert.deepEqual(problems, [], `layout at ${width} px (${scheme}): ${problems.join("; ")}`);
+  }
+}
 try {
   for (const scheme of ["light", "dark"]) {
     const page = await browser.newPage({ viewport: { width: 1366, height: 900 }, colorScheme: scheme });
@@ -54,8 +126,11 @@ try {
     }
     assert.deepEqual(errors, [], "no script errors");
     if (shot) await page.screenshot({ path: shot.replace(/\.png$/, `-${scheme}.png`), fullPage: true });
+    // The tables at wide and narrow widths: none runs into another, none is cut off.
+    await checkLayout(page, scheme);
+    assert.deepEqual(errors, [], "no script errors while resizing");
     await page.close();
-    console.log(`dashboard (${scheme}): scene, numbers, rebuild, plots: ok`);
+    console.log(`dashboard (${scheme}): scene, numbers, rebuild, plots, layout: ok`);
   }
 } catch (e) {
   failed = true;
