@@ -48,6 +48,16 @@ target_link_libraries(srdh_core
 add_executable(srdh-tool tools/srdh_tool.cc tools/tool_commands.cc)
 target_link_libraries(srdh-tool PRIVATE srdh_core CLI11::CLI11)
 
+# The engine: snapshots of a scene's trees, the registry of tree kinds, the query path and its
+# statistics. No gRPC, no HTTP, no store: the service builds on it, never the other way.
+add_library(srdh_engine STATIC
+  engine/query_engine.cc
+  engine/snapshot.cc
+  engine/stats.cc
+)
+target_include_directories(srdh_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(srdh_engine PUBLIC srdh_core absl::status absl::statusor absl::strings)
+
 add_library(srdh_service STATIC
   service/auth.cc
   service/convert.cc
@@ -60,11 +70,9 @@ add_library(srdh_service STATIC
   service/store_lease.cc
   service/store_poller.cc
   service/srdh_service.cc
-  service/stats.cc
-  service/query_engine.cc
 )
 target_include_directories(srdh_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(srdh_service PUBLIC srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core OpenSSL::SSL ZLIB::ZLIB)
+target_link_libraries(srdh_service PUBLIC srdh_engine srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core OpenSSL::SSL ZLIB::ZLIB)
 
 add_executable(srdh-server srdh_server.cc)
 target_link_libraries(srdh-server PRIVATE srdh_service gRPC::grpc++_reflection CLI11::CLI11)

@@ -30,6 +30,9 @@ srdh_test(shadow_rays_test core/rays/shadow_rays_test.cc)
 srdh_test(srdh_builder_test core/srdh/srdh_builder_test.cc)
 srdh_test(refine_test core/srdh/refine_test.cc)
 srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
+# The engine alone: no gRPC, no HTTP, no store linked in.
+srdh_test(engine_test engine/engine_test.cc)
+target_link_libraries(engine_test PRIVATE srdh_engine)
 
 srdh_test(server_test service/server_test.cc)
 target_link_libraries(server_test PRIVATE srdh_client)

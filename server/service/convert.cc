@@ -1,5 +1,5 @@
 #include "service/convert.h"
-#include "service/query_engine.h"
+#include "engine/query_engine.h"
 
 #include <filesystem>
 

@@ -6,7 +6,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
-#include "service/query_engine.h"
+#include "engine/query_engine.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
 #include "core/util/timer.h"

@@ -1,5 +1,4 @@
 #include "service/scene_store.h"
-#include "service/query_engine.h"
 
 #include <dirent.h>
 #include <malloc.h>
@@ -31,6 +30,7 @@
 #include "core/util/scene_id.h"
 #include "core/util/sha256.h"
 #include "core/util/timer.h"
+#include "engine/query_engine.h"
 #include "service/store_lease.h"
 
 namespace srdh::service {
@@ -620,81 +620,6 @@ absl::Status PendingUpload::Append(const std::string& path, const std::string& d
 absl::Status StoreTree(const SceneEntry& entry, const SceneSnapshot& snap) {
   if (!snap.srdh) return absl::OkStatus();
   return WriteTreeFile((fs::path(entry.dir()) / kTreeFile).string(), *snap.srdh, snap.version, snap.sah_kernel, entry.id());
-}
-
-absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id) {
-  absl::StatusOr<StoredTree> stored = ReadTreeFile(path, *base.scene, id);
-  if (!stored.ok()) return stored.status();
-  absl::StatusOr<WideTree> srdh_wide = WideTree::Build(stored->bvh, Kernel::kStored);
-  if (!srdh_wide.ok()) return srdh_wide.status();
-  auto next = std::make_shared<SceneSnapshot>(base);
-  if (stored->sah_kernel != base.sah_kernel || !base.sah_wide) {  // the SAH tree answers under the order its rebuild chose
-    absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base.sah, stored->sah_kernel);
-    if (!sah_wide.ok()) return sah_wide.status();
-    next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
-  }
-  next->srdh = std::make_shared<const Bvh>(std::move(stored->bvh));
-  next->srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
-  next->sah_kernel = stored->sah_kernel;
-  next->version = stored->version;
-  next->stats = std::make_shared<VersionStats>(next->version);
-  return next;
-}
-
-absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene, const std::string& dir,
-                                                                  const std::string& id, const LoadCancel& cancelled) {
-  auto stopped = [&] { return cancelled && cancelled(); };
-  auto snap = std::make_shared<SceneSnapshot>();
-  double ms = 0;
-  // The stored SAH tree reads in 0.62-0.83x the time of building it (srdh-bench-store); a
-  // missing or damaged one is built, and written for the next load (any replica's).
-  std::string path = dir.empty() ? "" : (fs::path(dir) / kSahTreeFile).string();
-  absl::StatusOr<Bvh> sah = absl::NotFoundError("no stored SAH tree");
-  if (!path.empty() && fs::exists(path)) {
-    auto t0 = std::chrono::steady_clock::now();
-    absl::StatusOr<StoredTree> stored = ReadTreeFile(path, *scene, id);
-    if (stored.ok()) {
-      sah = std::move(stored->bvh);
-      ms = MsSince(t0);
-    } else {
-      std::fprintf(stderr, "srdh-server: scene %s: stored SAH tree not used (built instead): %s\n", id.c_str(), std::string(stored.status().message()).c_str());
-    }
-  }
-  if (!sah.ok()) {
-    sah = BuildSahBvh(*scene, {}, &ms);
-    if (!sah.ok()) return sah.status();
-    if (!path.empty())
-      if (absl::Status w = WriteTreeFile(path, *sah, 1, Kernel::kFrontToBack, id); !w.ok())
-        std::fprintf(stderr, "srdh-server: scene %s: SAH tree not stored: %s\n", id.c_str(), std::string(w.message()).c_str());
-  }
-  if (stopped()) return absl::CancelledError("load cancelled");
-  snap->sah = std::make_shared<const Bvh>(std::move(*sah));
-  // Robust, as it answers; rays Embree is not given (far or degenerate) go to the SAH tree,
-  // which the budget already counts.
-  absl::StatusOr<std::unique_ptr<EmbreeScene>> embree =
-      EmbreeScene::Create(*scene, {.robust = true, .context_filter = true, .precision = Precision::kRobust, .reference = snap->sah});
-  if (!embree.ok()) return embree.status();
-  if (stopped()) return absl::CancelledError("load cancelled");
-  snap->scene = std::move(scene);
-  absl::StatusOr<WideTree> wide = WideTree::Build(*snap->sah, snap->sah_kernel);
-  if (!wide.ok()) return wide.status();
-  snap->sah_wide = std::make_shared<const WideTree>(std::move(*wide));
-  snap->embree = std::shared_ptr<const EmbreeScene>(std::move(*embree));
-  snap->sah_build_ms = ms;
-  snap->stats = std::make_shared<VersionStats>(1);
-  return snap;
-}
-
-uint64_t EstimateFirstSnapshotBytes(const Scene& scene) {
-  // A binary tree of n triangles has at most 2n - 1 nodes of 32 bytes plus a 4-byte index
-  // per triangle; Embree's tree and its copy of the vertices are counted at about as much.
-  uint64_t n = scene.TriangleCount();
-  // The wide SAH tree adds about 1.5 times the binary one (its packs hold 4 triangles each).
-  return scene.MemoryBytes() + 2 * (n * 64 + n * 4) + n * 96 + scene.positions.size() * 16;
-}
-
-uint64_t SnapshotBytes(const SceneSnapshot& s) {
-  return s.scene->MemoryBytes() + TreeBytes(s);
 }
 
 uint64_t SceneStore::MemoryInUse() const {
@@ -1299,7 +1224,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
   entry->warnings = CleanWarnings(*scene, (fs::path(dir) / "files").string());
   lap("parse");
   if (limits.Cancelled()) return absl::CancelledError("load cancelled");
-  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), dir, id, limits.cancelled);
+  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), (fs::path(dir) / kSahTreeFile).string(), id, limits.cancelled);
   if (!snap.ok()) return snap.status();
   (*snap)->version = manifest.first_version;
   (*snap)->stats = std::make_shared<VersionStats>(manifest.first_version);
@@ -1404,7 +1329,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   };
   if (absl::Status r = room(EstimateFirstSnapshotBytes(*scene), "about "); !r.ok()) return r;
   // The SAH tree is stored with the upload (staging, then renamed in with it).
-  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), fs::path(up->staging_).parent_path().string(), *id, stop);
+  auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), (fs::path(up->staging_).parent_path() / kSahTreeFile).string(), *id, stop);
   if (!snap.ok() && snap.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(*id);
   if (!snap.ok()) return snap.status();
   // A new generation; its versions continue above a deleted earlier one's.

@@ -24,36 +24,12 @@
 #include "core/rays/ray.h"
 #include "core/scene/file_source.h"
 #include "core/scene/scene.h"
+#include "engine/snapshot.h"
 #include "service/limits.h"
-#include "service/stats.h"
+#include "engine/stats.h"
 #include "service/store_lease.h"
 
 namespace srdh::service {
-
-enum class KindLayout : uint8_t;  // service/query_engine.h
-
-/// One version of a scene's trees. Immutable once published: a query holds a shared_ptr to
-/// it for its own duration; a rebuild publishes a new one with one atomic swap.
-struct SceneSnapshot {
-  std::shared_ptr<const Scene> scene;
-  std::shared_ptr<const Bvh> sah;
-  std::shared_ptr<const EmbreeScene> embree;
-  std::shared_ptr<const Bvh> srdh;   ///< null until a rebuild has published one
-  uint64_t version = 1;
-  Kernel sah_kernel = Kernel::kFrontToBack;  ///< the SAH tree's best measured fixed order
-  std::shared_ptr<const WideTree> sah_wide;   ///< the SAH tree collapsed under sah_kernel
-  std::shared_ptr<const WideTree> srdh_wide;  ///< the SRDH tree collapsed (null until a rebuild)
-  /// What TREE_AUTO answers with (a srdh.v1.Tree value): Embree until a rebuild has timed
-  /// the trees on the ray set, then the fastest.
-  int auto_tree = 3;
-  /// The layout of the kind measured fastest, which TREE_AUTO answers on when a query names
-  /// none (nullopt: the tree's default).
-  std::optional<KindLayout> auto_layout;
-  std::string auto_reason = "no ray set timed yet: Embree answers until the first rebuild measures the trees";
-  std::vector<TreeTiming> timings;   ///< the measurements behind auto_tree
-  double sah_build_ms = 0;
-  std::shared_ptr<VersionStats> stats;
-};
 
 /// A file of an upload, as stored.
 struct StoredFile {
@@ -292,9 +268,6 @@ struct StoredIdentity {
   uint64_t first_version = 1;
 };
 
-/// Asked while a scene loads: true stops the load (the call's deadline passed or its client
-/// went away). Null: never.
-using LoadCancel = std::function<bool()>;
 
 class SceneStore {
  public:
@@ -402,28 +375,12 @@ class SceneStore {
   std::atomic<uint64_t> upload_counter_{0};
 };
 
-/// `base` with the SRDH tree stored at `path` (its version, and the SAH tree's order it
-/// names), both collapsed to wide trees; the auto choice is left to the caller.
-absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id);
-
-/// The snapshot of a freshly loaded scene: SAH tree, Embree scene, version 1. With `dir`,
-/// the SAH tree is read from the scene's sah.tree when it is there and sound, and built and
-/// written there otherwise.
-absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene, const std::string& dir = "",
-                                                                  const std::string& id = "", const LoadCancel& cancelled = nullptr);
-
 /// Where a scene's newest SRDH tree is stored (core/bvh/tree_file.h), in its directory.
 inline constexpr const char* kTreeFile = "srdh.tree";
 /// Its SAH tree, in the same format (version 1).
 inline constexpr const char* kSahTreeFile = "sah.tree";
 /// Writes the snapshot's SRDH tree with its version into the scene's directory.
 absl::Status StoreTree(const SceneEntry& entry, const SceneSnapshot& snap);
-
-/// Bytes a snapshot holds (scene, trees; Embree's BVH estimated like ours).
-uint64_t SnapshotBytes(const SceneSnapshot& s);
-
-/// Bytes the first snapshot of `scene` will hold, estimated before its trees are built.
-uint64_t EstimateFirstSnapshotBytes(const Scene& scene);
 
 /// Where a deleted scene's highest version is kept (data/tombstones/<id>), so that the
 /// same content stored again continues above it.

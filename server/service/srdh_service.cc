@@ -13,7 +13,7 @@
 #include "core/embree/device.h"
 #include "core/trace.h"
 #include "service/convert.h"
-#include "service/query_engine.h"
+#include "engine/query_engine.h"
 #include <algorithm>
 
 namespace srdh::service {

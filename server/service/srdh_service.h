@@ -9,7 +9,7 @@
 #include <thread>
 
 #include "service/auth.h"
-#include "service/query_engine.h"
+#include "engine/query_engine.h"
 #include "service/rebuild.h"
 #include "service/scene_store.h"
 #include "srdh/v1/srdh.grpc.pb.h"

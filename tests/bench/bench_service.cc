@@ -18,7 +18,7 @@
 #include "core/rays/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/trace.h"
-#include "service/stats.h"
+#include "engine/stats.h"
 #include "bench_util.h"
 
 namespace {

@@ -27,7 +27,7 @@
 #include "core/srdh/srdh_builder.h"
 #include "core/scene/frame.h"
 #include "core/trace.h"
-#include "service/stats.h"
+#include "engine/stats.h"
 
 namespace fs = std::filesystem;
 using namespace srdh;

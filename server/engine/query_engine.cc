@@ -1,4 +1,4 @@
-#include "service/query_engine.h"
+#include "engine/query_engine.h"
 
 #include <algorithm>
 #include <chrono>

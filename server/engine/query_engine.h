@@ -16,8 +16,8 @@
 #include "core/bvh/kernel.h"
 #include "core/rays/ray.h"
 #include "core/trace.h"
-#include "service/scene_store.h"
-#include "service/stats.h"
+#include "engine/snapshot.h"
+#include "engine/stats.h"
 
 namespace srdh::service {
 

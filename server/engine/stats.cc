@@ -1,4 +1,4 @@
-#include "service/stats.h"
+#include "engine/stats.h"
 
 #include <cmath>
 

@@ -1,0 +1,134 @@
+// The engine in process, linked without gRPC, HTTP or the store (the link would fail if it
+// needed them): every kind of the registry is built, answered, counted, timed and sized.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <memory>
+#include <set>
+#include <string>
+
+#include "core/bvh/sah_builder.h"
+#include "core/rays/shadow_rays.h"
+#include "core/scene/loaders.h"
+#include "core/srdh/srdh_builder.h"
+#include "core/trace.h"
+#include "engine/query_engine.h"
+#include "engine/snapshot.h"
+#include "test_env.h"
+
+namespace srdh::service {
+namespace {
+
+struct Fixture {
+  std::shared_ptr<SceneSnapshot> snap;
+  std::vector<Ray> rays;      ///< 48x48 view shadow rays
+  std::vector<Ray> training;  ///< a 16x16 pre-render, another seed
+};
+
+/// The first snapshot of the bundled room, and a second with an SRDH tree, as a rebuild makes
+/// it (in memory).
+Fixture Load() {
+  Fixture f;
+  const std::string dir = srdh::testing::BundledScenes() + "/room";
+  absl::StatusOr<Scene> scene = LoadScene(dir);
+  EXPECT_TRUE(scene.ok()) << scene.status();
+  if (!scene.ok()) return f;
+  auto first = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)));
+  EXPECT_TRUE(first.ok()) << first.status();
+  if (!first.ok()) return f;
+  View view = *LoadView(dir + "/view.json");
+  f.rays = GenerateShadowRays(*(*first)->scene, *(*first)->sah, view, {.resolution = 48})->rays;
+  RaySet set;
+  set.rays = GenerateShadowRays(*(*first)->scene, *(*first)->sah, view, {.resolution = 16, .seed = 7})->rays;
+  f.training = set.rays;
+  set.hits = *AllHitsEmbree(*(*first)->embree, set.rays);
+  SrdhBuildOptions o;
+  o.fallback_kernel = BestSahKernel(*(*first)->sah, *(*first)->scene, set.rays);
+  auto next = std::make_shared<SceneSnapshot>(**first);
+  next->srdh = std::make_shared<const Bvh>(*BuildSrdhBvh(*next->scene, set, o));
+  next->srdh_wide = std::make_shared<const WideTree>(*WideTree::Build(*next->srdh, Kernel::kStored));
+  next->sah_kernel = o.fallback_kernel;
+  next->sah_wide = std::make_shared<const WideTree>(*WideTree::Build(*next->sah, next->sah_kernel));
+  next->version = 2;
+  next->stats = std::make_shared<VersionStats>(2);
+  f.snap = next;
+  return f;
+}
+
+TEST(EngineTest, EveryKindIsBuiltAnsweredCountedAndSized) {
+  Fixture f = Load();
+  ASSERT_TRUE(f.snap);
+  const SceneSnapshot& s = *f.snap;
+  std::vector<uint8_t> reference(f.rays.size());
+  TraceOccluded(*s.sah, *s.scene, f.rays, {.kernel = s.sah_kernel, .threads = 1}, reference.data());
+  std::set<std::string> names;
+  uint64_t bytes = 0;
+  for (const TreeKind& k : TreeKinds()) {
+    SCOPED_TRACE(k.name);
+    EXPECT_TRUE(names.insert(k.name).second) << "kind names are unique";
+    ASSERT_TRUE(k.available(s)) << "a snapshot after a rebuild has every kind";
+    bytes += k.memory(s);
+    if (k.layout == KindLayout::kStream) EXPECT_EQ(k.memory(s), 0u) << "the stream kinds walk the wide kinds' trees";
+    else EXPECT_GT(k.memory(s), 0u);
+    EXPECT_EQ(FindKind(k.tree, k.layout), &k);
+    // Answered through the engine, as a query names it; recorded in that tree's counters.
+    QueryOptions o{.scene_id = "room", .tree = k.tree};
+    if (k.layout != KindLayout::kEmbree) o.layout = k.layout;
+    const TreeCounters& counters = s.stats.get()->*(k.counters);
+    const uint64_t before = counters.rays.load();
+    absl::StatusOr<QueryResult> r = AnswerOccluded(s, f.rays, o, std::chrono::steady_clock::now());
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_EQ(r->kind, &k) << "the kind that answered is the one asked for";
+    ASSERT_EQ(r->occluded.size(), f.rays.size());
+    size_t differ = 0;
+    for (size_t i = 0; i < f.rays.size(); ++i) differ += r->occluded[i] != reference[i];
+    // Ours answer as the binary SAH tree; Embree (robust) may differ on a ray through an edge.
+    if (k.tree == TreeId::kEmbree) EXPECT_LE(differ, f.rays.size() / 500);
+    else EXPECT_EQ(differ, 0u);
+    EXPECT_EQ(counters.rays.load(), before + f.rays.size());
+    EXPECT_EQ(r->stats.rays, f.rays.size());
+  }
+  EXPECT_EQ(TreeBytes(s), bytes) << "the snapshot's tree memory is the registry's sum";
+  EXPECT_EQ(SnapshotBytes(s), s.scene->MemoryBytes() + bytes);
+}
+
+TEST(EngineTest, AutoAnswersOnTheKindItTimedFastest) {
+  Fixture f = Load();
+  ASSERT_TRUE(f.snap);
+  SceneSnapshot& s = *f.snap;
+  ChooseAutoTree(s, f.training);
+  size_t fast_kinds = 0;
+  for (const TreeKind& k : TreeKinds()) fast_kinds += !k.counted;
+  ASSERT_EQ(s.timings.size(), fast_kinds) << "one timing per fast kind";
+  auto best = std::max_element(s.timings.begin(), s.timings.end(),
+                               [](const TreeTiming& a, const TreeTiming& b) { return a.rays_per_second < b.rays_per_second; });
+  EXPECT_EQ(best->tree, TreeIdName(static_cast<TreeId>(s.auto_tree)));
+  EXPECT_NE(s.auto_reason.find(best->tree), std::string::npos) << s.auto_reason;
+  absl::StatusOr<QueryResult> r = AnswerOccluded(s, f.rays, {.scene_id = "room"}, std::chrono::steady_clock::now());
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(std::string(TreeIdName(r->kind->tree)), best->tree) << "AUTO answers on the timed kind's tree";
+  EXPECT_EQ(r->kind->layout_name(s), best->layout) << "AUTO answers on the timed kind's layout";
+}
+
+TEST(EngineTest, OptionsThatDoNotFitAreRefusedNamingThem) {
+  Fixture f = Load();
+  ASSERT_TRUE(f.snap);
+  auto refused = [&](QueryOptions o, const std::string& words) {
+    absl::StatusOr<QueryResult> r = AnswerOccluded(*f.snap, f.rays, o, std::chrono::steady_clock::now());
+    ASSERT_FALSE(r.ok());
+    EXPECT_EQ(r.status().code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_NE(r.status().message().find(words), std::string::npos) << r.status();
+  };
+  refused({.tree = TreeId::kEmbree, .want_steps = true}, "want_steps");
+  refused({.tree = TreeId::kSrdh, .layout = KindLayout::kStream, .want_steps = true}, "want_steps");
+  refused({.tree = TreeId::kSrdh, .layout = KindLayout::kEmbree}, "layout");
+  // No SRDH tree in a first snapshot.
+  auto first = std::make_shared<SceneSnapshot>(*f.snap);
+  first->srdh.reset();
+  first->srdh_wide.reset();
+  absl::StatusOr<QueryResult> r = AnswerOccluded(*first, f.rays, {.scene_id = "room", .tree = TreeId::kSrdh}, std::chrono::steady_clock::now());
+  EXPECT_EQ(r.status().code(), absl::StatusCode::kFailedPrecondition);
+}
+
+}  // namespace
+}  // namespace srdh::service
