@@ -136,12 +136,12 @@ TraceStats TraceStream(const WideBvh<W>& wide, const Scene& real_scene, std::spa
   const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
   WideView<W> view = ViewOf(wide);
   const StreamParams params = o.stream.value_or(StreamParams{});
-  const int index = (o.precision == Precision::kRobust ? 2 : 0) + (counted ? 1 : 0);
+  const WidthKernels<W>& kw = k.template Width<W>();
+  const int robust = o.precision == Precision::kRobust ? 1 : 0;
   std::mutex mu;
   ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
     StreamCounters c;
-    if constexpr (W == 4) k.stream4[index](view, scene, rays.data() + b, e - b, occluded + b, params, &c);
-    else k.stream8[index](view, scene, rays.data() + b, e - b, occluded + b, params, &c);
+    kw.stream[robust][counted ? 1 : 0](view, scene, rays.data() + b, e - b, occluded + b, params, &c);
     if (counted) {
       std::lock_guard<std::mutex> lock(mu);
       *counted += c;
@@ -165,17 +165,16 @@ TraceStats TraceWide(const WideBvh<W>& wide, const Scene& real_scene, std::span<
   const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
   WideView<W> view = ViewOf(wide);
   std::mutex mu;
+  const WidthKernels<W>& kw = k.template Width<W>();
+  const int robust = o.precision == Precision::kRobust ? 1 : 0;
   ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
-    const bool robust = o.precision == Precision::kRobust;
     if (counted) {
       WideCounters c;
-      if constexpr (W == 4) (robust ? k.occluded4_counted_robust : k.occluded4_counted)(view, scene, rays.data() + b, e - b, occluded + b, &c);
-      else (robust ? k.occluded8_counted_robust : k.occluded8_counted)(view, scene, rays.data() + b, e - b, occluded + b, &c);
+      kw.occluded[robust][1](view, scene, rays.data() + b, e - b, occluded + b, &c);
       std::lock_guard<std::mutex> lock(mu);
       *counted += c;
     } else {
-      if constexpr (W == 4) (robust ? k.occluded4_robust : k.occluded4)(view, scene, rays.data() + b, e - b, occluded + b);
-      else (robust ? k.occluded8_robust : k.occluded8)(view, scene, rays.data() + b, e - b, occluded + b);
+      kw.occluded[robust][0](view, scene, rays.data() + b, e - b, occluded + b, nullptr);
     }
     return TraversalCounters{};
   });
@@ -187,8 +186,7 @@ void IntersectWide(const WideBvh<W>& wide, const Scene& scene, std::span<const R
   const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
   WideView<W> view = ViewOf(wide);
   ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
-    if constexpr (W == 4) k.intersect4(view, scene, rays.data() + b, e - b, hits + b);
-    else k.intersect8(view, scene, rays.data() + b, e - b, hits + b);
+    k.template Width<W>().intersect(view, scene, rays.data() + b, e - b, hits + b);
     return TraversalCounters{};
   });
 }
@@ -257,13 +255,13 @@ std::vector<uint32_t> LeafSequence(const Bvh& bvh, const Scene& scene, const Ray
 std::vector<uint32_t> LeafSequence(const Wide4Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd) {
   std::vector<uint32_t> out;
   LeafRecorder rec{wide.packs.data(), &out};
-  KernelsFor(simd).leaves4(ViewOf(wide), scene, ray, &LeafRecorder::Visit, &rec);
+  KernelsFor(simd).w4.leaves(ViewOf(wide), scene, ray, &LeafRecorder::Visit, &rec);
   return out;
 }
 std::vector<uint32_t> LeafSequence(const Wide8Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd) {
   std::vector<uint32_t> out;
   LeafRecorder rec{wide.packs.data(), &out};
-  KernelsFor(simd).leaves8(ViewOf(wide), scene, ray, &LeafRecorder::Visit, &rec);
+  KernelsFor(simd).w8.leaves(ViewOf(wide), scene, ray, &LeafRecorder::Visit, &rec);
   return out;
 }
 

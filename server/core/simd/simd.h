@@ -1,5 +1,5 @@
 // Run-time choice of the SIMD path. One binary runs on any x86-64 CPU: the wide traversal is
-// compiled three times (SSE4.1, AVX2+FMA, AVX-512), each in its own translation unit and
+// compiled three times (SSE2, AVX2+FMA, AVX-512), each in its own translation unit and
 // namespace, and the best path the CPU supports is picked at start. SRDH_SIMD (or a tool's
 // --simd flag) forces a path, so that tests can run every path the CPU has.
 #pragma once
@@ -20,7 +20,7 @@ namespace srdh {
 
 enum class SimdPath : uint8_t { kSse = 0, kAvx2 = 1, kAvx512 = 2 };
 
-std::string_view SimdPathName(SimdPath p);                 ///< sse4.1, avx2, avx512
+std::string_view SimdPathName(SimdPath p);                 ///< sse2, avx2, avx512
 std::optional<SimdPath> ParseSimdPath(std::string_view s);  ///< those names, or sse, avx-512
 bool CpuSupports(SimdPath p);
 std::vector<SimdPath> SupportedSimdPaths();                 ///< in increasing order
@@ -47,25 +47,31 @@ struct WideView {
 /// Called with each leaf's first pack, in visiting order (tests' leaf-order check).
 using LeafVisitFn = void (*)(void* ctx, uint32_t first_pack, uint32_t packs);
 
-/// The kernels of one path. Every function takes a range of rays (already validated).
+/// The kernels of one width on one path. Every function takes a range of rays (already
+/// validated). Indexed [precision][counted]: 1 is Precision::kRobust (the watertight triangle
+/// test, the same traversal) and the counted variant of the same code, which adds its exact
+/// work to the counters it is given (the others ignore them).
+template <int W>
+struct WidthKernels {
+  /// Any-hit, one ray at a time.
+  void (*occluded[2][2])(WideView<W>, const Scene&, const Ray*, size_t, uint8_t* occluded, WideCounters*);
+  /// Any-hit as octant ray streams: the same answers, bit for bit.
+  void (*stream[2][2])(WideView<W>, const Scene&, const Ray*, size_t, uint8_t* occluded, const StreamParams&, StreamCounters*);
+  /// Closest hits (FAST), into hits[i].
+  void (*intersect)(WideView<W>, const Scene&, const Ray*, size_t, Hit* hits);
+  /// One ray's any-hit traversal, each leaf reported in visiting order; whether it is occluded.
+  bool (*leaves)(WideView<W>, const Scene&, const Ray&, LeafVisitFn, void* ctx);
+};
+
+/// The kernels of one path, both widths.
 struct WideKernels {
-  void (*occluded4)(WideView<4>, const Scene&, const Ray*, size_t, uint8_t* occluded);
-  void (*occluded8)(WideView<8>, const Scene&, const Ray*, size_t, uint8_t* occluded);
-  void (*occluded4_counted)(WideView<4>, const Scene&, const Ray*, size_t, uint8_t*, WideCounters*);
-  void (*occluded8_counted)(WideView<8>, const Scene&, const Ray*, size_t, uint8_t*, WideCounters*);
-  void (*intersect4)(WideView<4>, const Scene&, const Ray*, size_t, Hit* hits);
-  void (*intersect8)(WideView<8>, const Scene&, const Ray*, size_t, Hit* hits);
-  bool (*leaves4)(WideView<4>, const Scene&, const Ray&, LeafVisitFn, void* ctx);
-  bool (*leaves8)(WideView<8>, const Scene&, const Ray&, LeafVisitFn, void* ctx);
-  /// Precision::kRobust: the same traversal, the watertight triangle test.
-  void (*occluded4_robust)(WideView<4>, const Scene&, const Ray*, size_t, uint8_t* occluded);
-  void (*occluded8_robust)(WideView<8>, const Scene&, const Ray*, size_t, uint8_t* occluded);
-  void (*occluded4_counted_robust)(WideView<4>, const Scene&, const Ray*, size_t, uint8_t*, WideCounters*);
-  void (*occluded8_counted_robust)(WideView<8>, const Scene&, const Ray*, size_t, uint8_t*, WideCounters*);
-  /// The stream kernel (answers identical to the single-ray kernel's), indexed by
-  /// 2 * robust + counted; the counted ones add to the StreamCounters they are given.
-  void (*stream4[4])(WideView<4>, const Scene&, const Ray*, size_t, uint8_t*, const StreamParams&, StreamCounters*);
-  void (*stream8[4])(WideView<8>, const Scene&, const Ray*, size_t, uint8_t*, const StreamParams&, StreamCounters*);
+  WidthKernels<4> w4;
+  WidthKernels<8> w8;
+  template <int W>
+  const WidthKernels<W>& Width() const {
+    if constexpr (W == 4) return w4;
+    else return w8;
+  }
 };
 
 /// The kernels of `p` (which the CPU must support).

@@ -1134,22 +1134,41 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
   }
 }
 
+/// The group policy of the stream kernel for a width and precision.
+template <int W, bool kRobust>
+struct GroupFor {
+  using type = RowGroup<W, kRobust>;
+};
+#if defined(__AVX2__)
+template <>
+struct GroupFor<8, false> {
+  using type = ColumnGroup8;
+};
+#endif
+
+template <int W, bool kRobust, bool kCounted>
+void OccludedEntry(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, WideCounters* c) {
+  if constexpr (kCounted) OccludedCountedRange<W, kRobust>(t, scene, rays, n, occ, c);
+  else OccludedRange<W, kRobust>(t, scene, rays, n, occ);
+}
+
+template <int W, bool kRobust, bool kCounted>
+void StreamEntryPoint(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& p, StreamCounters* c) {
+  OccludedStream<W, kRobust, kCounted, typename GroupFor<W, kRobust>::type>(t, scene, rays, n, occ, p, c);
+}
+
+template <int W>
+WidthKernels<W> Table() {
+  return {{{OccludedEntry<W, false, false>, OccludedEntry<W, false, true>}, {OccludedEntry<W, true, false>, OccludedEntry<W, true, true>}},
+          {{StreamEntryPoint<W, false, false>, StreamEntryPoint<W, false, true>}, {StreamEntryPoint<W, true, false>, StreamEntryPoint<W, true, true>}},
+          IntersectRange<W>,
+          RecordLeaves<W>};
+}
+
 }  // namespace
 
 const WideKernels& Kernels() {
-  static const WideKernels k = {
-      OccludedRange<4>, OccludedRange<8>, OccludedCountedRange<4>, OccludedCountedRange<8>,
-      IntersectRange<4>, IntersectRange<8>, RecordLeaves<4>, RecordLeaves<8>,
-      OccludedRange<4, true>, OccludedRange<8, true>, OccludedCountedRange<4, true>, OccludedCountedRange<8, true>,
-      {OccludedStream<4, false, false, RowGroup<4, false>>, OccludedStream<4, false, true, RowGroup<4, false>>,
-       OccludedStream<4, true, false, RowGroup<4, true>>, OccludedStream<4, true, true, RowGroup<4, true>>},
-#if defined(__AVX2__)
-      {OccludedStream<8, false, false, ColumnGroup8>, OccludedStream<8, false, true, ColumnGroup8>,
-#else
-      {OccludedStream<8, false, false, RowGroup<8, false>>, OccludedStream<8, false, true, RowGroup<8, false>>,
-#endif
-       OccludedStream<8, true, false, RowGroup<8, true>>, OccludedStream<8, true, true, RowGroup<8, true>>},
-  };
+  static const WideKernels k = {Table<4>(), Table<8>()};
   return k;
 }
 
