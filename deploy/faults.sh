@@ -70,7 +70,7 @@ for op in upload rays rebuild delete; do
   echo "faults: kill -9 during $op: $tries tries, failures so far: $failures"
 done
 
-# A full disk. The data directory is a 3 MiB tmpfs in a private mount namespace (unshare -m;
+# A full disk. The data directory is a 2100 KiB tmpfs in a private mount namespace (unshare -m;
 # -r maps us to root there when we are not).
 cat >"$work/full.sh" <<'INNER'
 set -euo pipefail
