@@ -95,6 +95,13 @@ const char* TreeIdName(TreeId t) {
 
 const std::vector<TreeKind>& TreeKinds() { return kKinds; }
 
+std::vector<std::string> TreeNames() {
+  std::vector<std::string> out;
+  for (const TreeKind& k : kKinds)
+    if (std::find(out.begin(), out.end(), TreeIdName(k.tree)) == out.end()) out.push_back(TreeIdName(k.tree));
+  return out;
+}
+
 const TreeKind* FindKind(TreeId tree, KindLayout layout) {
   for (const TreeKind& k : kKinds)
     if (k.tree == tree && k.layout == layout) return &k;

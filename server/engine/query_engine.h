@@ -54,6 +54,8 @@ struct TreeKind {
 
 /// Every kind, fastest paths first.
 const std::vector<TreeKind>& TreeKinds();
+/// The trees the kinds serve, each once, in the registry's order.
+std::vector<std::string> TreeNames();
 /// The kind serving `tree` in `layout`, or null.
 const TreeKind* FindKind(TreeId tree, KindLayout layout);
 

@@ -4,6 +4,8 @@
 
 #include <map>
 
+#include "engine/query_engine.h"
+
 namespace srdh::service {
 namespace {
 
@@ -121,7 +123,7 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
         if (b.max_rays() != 0) quantiles(b.latency(), std::to_string(b.max_rays()));
     }
     Add(version, {{"scene", id}}, static_cast<double>(newest_version));
-    for (const char* tree : {"srdh", "sah", "embree"}) Add(answering, {{"scene", id}, {"tree", tree}}, s.auto_tree() == tree ? 1 : 0);
+    for (const std::string& tree : TreeNames()) Add(answering, {{"scene", id}, {"tree", tree}}, s.auto_tree() == tree ? 1 : 0);
     for (const auto& t : s.timings()) {
       std::vector<ClientMetric::Label> l = {{"scene", id}, {"tree", t.tree()}, {"layout", t.layout()}};
       Add(timed, l, t.rays_per_second());

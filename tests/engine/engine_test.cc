@@ -89,6 +89,11 @@ TEST(EngineTest, EveryKindIsBuiltAnsweredCountedAndSized) {
     EXPECT_EQ(r->stats.rays, f.rays.size());
   }
   EXPECT_EQ(TreeBytes(s), bytes) << "the snapshot's tree memory is the registry's sum";
+  // Every tree a kind serves is named once (what /metrics labels srdh_auto_tree by).
+  std::vector<std::string> trees = TreeNames();
+  std::set<std::string> unique(trees.begin(), trees.end());
+  EXPECT_EQ(unique.size(), trees.size());
+  for (const TreeKind& k : TreeKinds()) EXPECT_TRUE(unique.count(TreeIdName(k.tree))) << k.name;
   EXPECT_EQ(SnapshotBytes(s), s.scene->MemoryBytes() + bytes);
 }
 
