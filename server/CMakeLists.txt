@@ -58,6 +58,15 @@ add_library(srdh_engine STATIC
 target_include_directories(srdh_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(srdh_engine PUBLIC srdh_core absl::status absl::statusor absl::strings)
 
+# The store: content-addressed scenes on disk, uploads, ray sets and their replica parts, the
+# catalog with lazy load and eviction. It publishes the engine's snapshots; no gRPC, no HTTP.
+add_library(srdh_store STATIC
+  store/scene_store.cc
+  store/store_lease.cc
+)
+target_include_directories(srdh_store PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(srdh_store PUBLIC srdh_engine srdh_core absl::status absl::statusor absl::strings)
+
 add_library(srdh_service STATIC
   service/auth.cc
   service/convert.cc
@@ -66,13 +75,11 @@ add_library(srdh_service STATIC
   service/http_server.cc
   service/metrics.cc
   service/rebuild.cc
-  service/scene_store.cc
-  service/store_lease.cc
   service/store_poller.cc
   service/srdh_service.cc
 )
 target_include_directories(srdh_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(srdh_service PUBLIC srdh_engine srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core OpenSSL::SSL ZLIB::ZLIB)
+target_link_libraries(srdh_service PUBLIC srdh_store srdh_engine srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core OpenSSL::SSL ZLIB::ZLIB)
 
 add_executable(srdh-server srdh_server.cc)
 target_link_libraries(srdh-server PRIVATE srdh_service gRPC::grpc++_reflection CLI11::CLI11)

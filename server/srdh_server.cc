@@ -28,7 +28,7 @@
 #include "service/http_endpoint.h"
 #include "service/metrics.h"
 #include "service/rebuild.h"
-#include "service/scene_store.h"
+#include "store/scene_store.h"
 #include "service/srdh_service.h"
 #include "service/store_poller.h"
 

@@ -12,7 +12,7 @@
 #include "absl/status/statusor.h"
 #include "core/bvh/node.h"
 #include "core/rays/ray.h"
-#include "service/scene_store.h"
+#include "store/scene_store.h"
 #include "srdh/v1/srdh.pb.h"
 
 namespace srdh::service {

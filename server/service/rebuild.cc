@@ -12,7 +12,7 @@
 #include "core/util/timer.h"
 #include "core/bvh/tree_file.h"
 #include "core/rays/ray_io.h"
-#include "service/store_lease.h"
+#include "store/store_lease.h"
 
 namespace srdh::service {
 namespace {

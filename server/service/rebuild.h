@@ -15,7 +15,7 @@
 #include <vector>
 
 #include "absl/status/statusor.h"
-#include "service/scene_store.h"
+#include "store/scene_store.h"
 
 namespace srdh::service {
 

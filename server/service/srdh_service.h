@@ -11,7 +11,7 @@
 #include "service/auth.h"
 #include "engine/query_engine.h"
 #include "service/rebuild.h"
-#include "service/scene_store.h"
+#include "store/scene_store.h"
 #include "srdh/v1/srdh.grpc.pb.h"
 
 namespace srdh::service {

@@ -9,7 +9,7 @@
 #include <thread>
 
 #include "service/rebuild.h"
-#include "service/scene_store.h"
+#include "store/scene_store.h"
 
 namespace srdh::service {
 

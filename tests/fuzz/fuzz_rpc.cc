@@ -8,7 +8,7 @@
 #include <filesystem>
 
 #include "service/rebuild.h"
-#include "service/scene_store.h"
+#include "store/scene_store.h"
 #include "service/srdh_service.h"
 
 namespace {

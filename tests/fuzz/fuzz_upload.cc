@@ -5,7 +5,7 @@
 
 #include <filesystem>
 
-#include "service/scene_store.h"
+#include "store/scene_store.h"
 #include "srdh/v1/srdh.pb.h"
 
 namespace {

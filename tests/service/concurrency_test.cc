@@ -11,7 +11,7 @@
 
 #include "core/trace.h"
 #include "service/rebuild.h"
-#include "service/scene_store.h"
+#include "store/scene_store.h"
 #include "service/srdh_service.h"
 #include "service/store_poller.h"
 #include "core/bvh/tree_file.h"

@@ -1,4 +1,4 @@
-#include "service/scene_store.h"
+#include "store/scene_store.h"
 
 #include <dirent.h>
 #include <malloc.h>
@@ -31,7 +31,7 @@
 #include "core/util/sha256.h"
 #include "core/util/timer.h"
 #include "engine/query_engine.h"
-#include "service/store_lease.h"
+#include "store/store_lease.h"
 
 namespace srdh::service {
 namespace fs = std::filesystem;

@@ -25,9 +25,9 @@
 #include "core/scene/file_source.h"
 #include "core/scene/scene.h"
 #include "engine/snapshot.h"
-#include "service/limits.h"
+#include "store/limits.h"
 #include "engine/stats.h"
-#include "service/store_lease.h"
+#include "store/store_lease.h"
 
 namespace srdh::service {
 

@@ -1,4 +1,4 @@
-#include "service/store_lease.h"
+#include "store/store_lease.h"
 
 #include <fcntl.h>
 #include <unistd.h>
