@@ -24,8 +24,8 @@ add_library(srdh_core STATIC
   core/simd/wide_kernels_avx2.cc
   core/simd/wide_kernels_avx512.cc
   core/rays/ray_io.cc
-  core/rays/view.cc
-  core/rays/shadow_rays.cc
+  core/workload/view.cc
+  core/workload/shadow_rays.cc
   core/embree/device.cc
   core/embree/embree_scene.cc
   core/trace.cc

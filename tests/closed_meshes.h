@@ -10,7 +10,7 @@
 #include <tuple>
 #include <vector>
 
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "core/scene/scene.h"
 
 namespace srdh::testing {

@@ -10,8 +10,8 @@
 #include "core/bvh/sah_builder.h"
 #include "core/embree/embree_scene.h"
 #include "core/rays/ray_io.h"
-#include "core/rays/shadow_rays.h"
-#include "core/rays/view.h"
+#include "core/workload/shadow_rays.h"
+#include "core/workload/view.h"
 #include "core/scene/loaders.h"
 #include "test_env.h"
 

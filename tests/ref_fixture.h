@@ -6,7 +6,7 @@
 #include <string>
 #include <vector>
 
-#include "core/rays/ray.h"
+#include "core/ray.h"
 
 namespace srdh::testing {
 

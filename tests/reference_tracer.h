@@ -8,7 +8,7 @@
 
 #include <cstdint>
 
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "core/scene/scene.h"
 
 namespace srdh::testing {

@@ -9,7 +9,7 @@
 #include "core/bvh/wide.h"
 #include "core/simd/simd.h"
 #include "core/embree/embree_scene.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "core/scene/scene.h"
 
 namespace srdh {

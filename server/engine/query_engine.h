@@ -14,7 +14,7 @@
 
 #include "absl/status/statusor.h"
 #include "core/bvh/kernel.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "core/trace.h"
 #include "engine/snapshot.h"
 #include "engine/stats.h"

@@ -11,7 +11,7 @@
 
 #include "absl/status/statusor.h"
 #include "core/bvh/node.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "store/scene_store.h"
 #include "srdh/v1/srdh.pb.h"
 

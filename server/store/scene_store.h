@@ -21,7 +21,7 @@
 #include "core/bvh/node.h"
 #include "core/embree/embree_scene.h"
 #include "core/trace.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "core/scene/file_source.h"
 #include "core/scene/scene.h"
 #include "engine/snapshot.h"

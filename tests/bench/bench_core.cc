@@ -13,7 +13,7 @@
 
 #include "absl/strings/str_format.h"
 #include "core/bvh/sah_builder.h"
-#include "core/rays/shadow_rays.h"
+#include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/trace.h"
 #include "bench_util.h"

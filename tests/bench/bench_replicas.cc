@@ -28,8 +28,8 @@
 #include "bench_util.h"
 #include "client/client.h"
 #include "core/bvh/sah_builder.h"
-#include "core/rays/shadow_rays.h"
-#include "core/rays/view.h"
+#include "core/workload/shadow_rays.h"
+#include "core/workload/view.h"
 #include "core/scene/loaders.h"
 
 namespace fs = std::filesystem;

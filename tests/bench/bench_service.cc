@@ -15,7 +15,7 @@
 
 #include "client/client.h"
 #include "core/bvh/sah_builder.h"
-#include "core/rays/shadow_rays.h"
+#include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/trace.h"
 #include "engine/stats.h"

@@ -17,7 +17,7 @@
 #include "absl/strings/str_format.h"
 #include "core/bvh/oracle.h"
 #include "core/bvh/sah_builder.h"
-#include "core/rays/shadow_rays.h"
+#include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"

@@ -8,7 +8,7 @@
 #include <string>
 
 #include "core/bvh/sah_builder.h"
-#include "core/rays/shadow_rays.h"
+#include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"

@@ -8,7 +8,7 @@
 #include <limits>
 
 #include "core/bvh/node.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 
 namespace srdh {
 

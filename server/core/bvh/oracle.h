@@ -5,7 +5,7 @@
 #include <span>
 
 #include "core/bvh/bvh.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "core/scene/scene.h"
 
 namespace srdh {

@@ -20,7 +20,7 @@
 #include "absl/status/statusor.h"
 #include "core/bvh/bvh.h"
 #include "core/bvh/node.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "core/scene/scene.h"
 
 namespace srdh {

@@ -52,7 +52,7 @@
 
 #include "absl/status/statusor.h"
 #include "core/bvh/bvh.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "core/scene/scene.h"
 
 namespace srdh {

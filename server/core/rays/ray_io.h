@@ -8,7 +8,7 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 
 namespace srdh {
 

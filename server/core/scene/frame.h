@@ -16,7 +16,7 @@
 
 #include "absl/status/status.h"
 #include "core/geometry.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 
 namespace srdh {
 

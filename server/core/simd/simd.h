@@ -13,7 +13,7 @@
 
 #include "absl/status/status.h"
 #include "core/bvh/wide.h"
-#include "core/rays/ray.h"
+#include "core/ray.h"
 #include "core/scene/scene.h"
 
 namespace srdh {

@@ -9,7 +9,7 @@
 #include "core/bvh/sah_builder.h"
 #include "core/bvh/wide.h"
 #include "core/rays/ray_io.h"
-#include "core/rays/shadow_rays.h"
+#include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/simd/simd.h"
 #include "core/srdh/srdh_builder.h"

@@ -7,8 +7,8 @@
 
 #include "core/bvh/oracle.h"
 #include "core/bvh/sah_builder.h"
-#include "core/rays/shadow_rays.h"
-#include "core/rays/view.h"
+#include "core/workload/shadow_rays.h"
+#include "core/workload/view.h"
 #include "core/scene/loaders.h"
 #include "core/bvh/bvh.h"
 #include "core/srdh/refine.h"

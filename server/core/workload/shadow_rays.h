@@ -6,8 +6,8 @@
 
 #include "absl/status/statusor.h"
 #include "core/bvh/bvh.h"
-#include "core/rays/ray.h"
-#include "core/rays/view.h"
+#include "core/ray.h"
+#include "core/workload/view.h"
 #include "core/scene/scene.h"
 
 namespace srdh {

@@ -1,4 +1,4 @@
-#include "core/rays/shadow_rays.h"
+#include "core/workload/shadow_rays.h"
 
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>

@@ -1,4 +1,4 @@
-#include "core/rays/view.h"
+#include "core/workload/view.h"
 
 #include <nlohmann/json.hpp>
 

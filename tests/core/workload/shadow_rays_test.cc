@@ -6,7 +6,7 @@
 
 #include "core/bvh/sah_builder.h"
 #include "core/rays/ray_io.h"
-#include "core/rays/shadow_rays.h"
+#include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/trace.h"
 #include "test_env.h"
