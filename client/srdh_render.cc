@@ -20,8 +20,8 @@
 #include "absl/strings/str_format.h"
 #include "client/client.h"
 #include "client/progress.h"
-#include "core/rays/shadow_rays.h"
-#include "core/rays/view.h"
+#include "core/workload/shadow_rays.h"
+#include "core/workload/view.h"
 #include "core/scene/loaders.h"
 #include "core/util/hash.h"
 // After the proto headers: OpenImageIO's headers hide protobuf's byte-swap helpers otherwise.
