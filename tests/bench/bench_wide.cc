@@ -137,7 +137,7 @@ bool ParseStream(const std::string& v, int* width, bool* srdh_tree, StreamParams
   if (got < 4) return false;
   *width = w;
   *srdh_tree = std::string(tree) == "srdh";
-  *p = {.width = s, .cache = c, .single_below = got >= 5 ? one : 0, .hot = got >= 6 ? hot : 0, .cells = v.find("-x") != std::string::npos};
+  *p = {.width = s, .cache = c, .single_below = got >= 5 ? one : 0, .hot = got >= 6 ? hot : 0};
   return true;
 }
 
@@ -240,9 +240,9 @@ int main(int argc, char** argv) {
                  "only time these variants against rtcOccluded1M (--explore-threads) and print one table with the stream\n"
                  "counters. Names: bin-sah, bin-srdh, w4-sah, w8-sah, w4-srdh, w8-srdh (one ray at a time), w8-srdh-stream\n"
                  "(the stream defaults), e1, e16, e1m (the service's Embree), e1m-raw, e1m-raw-coherent, e1-raw (plain\n"
-                 "Embree); any stream setting as w4|w8-sah|srdh-s<width>-c<cache>[-o<single below>[-h<learned>]][-x],\n"
+                 "Embree); any stream setting as w4|w8-sah|srdh-s<width>-c<cache>[-o<single below>[-h<learned>]],\n"
                  "e.g. w8-srdh-s64-c4-o2-h4 (groups of 64, 4 cached occluders per octant, rays go on alone at nodes 2\n"
-                 "or fewer reach, 4 learned leaves per octant; -x: buckets by octant and dominant axis)");
+                 "or fewer reach, 4 learned leaves per octant)");
   CLI11_PARSE(app, argc, argv);
   if (absl::Status s = ForceSimdPath(simd); !s.ok()) return std::fprintf(stderr, "srdh-bench-wide: %s\n", std::string(s.message()).c_str()), 2;
   std::vector<std::string> dirs;

@@ -146,7 +146,6 @@ struct StreamParams {
   int cache = 1;         ///< occluder-cache entries per octant (0: no cache)
   int single_below = 2;  ///< a node reached by at most this many of a group's rays: they go on one by one
   int hot = 0;           ///< leaves of the learned test-first set to test first (0: none)
-  bool cells = false;    ///< finer buckets: octant and dominant direction axis
 };
 inline constexpr int kMaxStreamWidth = 64;
 inline constexpr int kMaxOccluderCache = 16;

@@ -72,26 +72,11 @@ struct Ray4 {
   }
 };
 
-/// Slab test of 4 child boxes starting at column `col`; returns the hit mask and, if asked,
-/// the entry distances.
-inline uint32_t BoxMask4(const float* bounds, int stride, int col, const RayS& r, const Ray4& v,
-                         __m128 t_max, __m128* t_entry) {
-  const __m128 inf = _mm_set1_ps(__builtin_inff());
-  const __m128 scale = _mm_set1_ps(kBoxExitScale);
-  __m128 n[3], f[3];
-  for (int a = 0; a < 3; ++a) {
-    n[a] = _mm_mul_ps(_mm_sub_ps(_mm_load_ps(bounds + r.near_row[a] * stride + col), v.org[a]), v.inv[a]);
-    f[a] = _mm_mul_ps(_mm_sub_ps(_mm_load_ps(bounds + r.far_row[a] * stride + col), v.org[a]), v.inv[a]);
-  }
-  __m128 tnear = _mm_max_ps(n[0], _mm_max_ps(n[1], _mm_max_ps(n[2], v.tmin)));
-  __m128 tfar = _mm_min_ps(f[0], _mm_min_ps(f[1], _mm_min_ps(f[2], inf)));
-  tfar = _mm_min_ps(t_max, _mm_mul_ps(tfar, scale));
-  if (t_entry) *t_entry = tnear;
-  return static_cast<uint32_t>(_mm_movemask_ps(_mm_cmple_ps(tnear, tfar)));
-}
-
-/// Four child boxes' near and far planes for one octant (columns col..col+3 of a node with
-/// `stride` columns), loaded once for a group of rays.
+/// The near and far planes of 4 boxes for one octant, and the slab test on them: the one
+/// implementation of the 4-lane box test. A node's child boxes (columns col..col+3 of a node
+/// with `stride` columns) are tested against one ray's broadcast values; one box's planes,
+/// broadcast, against 4 rays' values. Either way each lane computes the binary traversal's
+/// test (intersect.h) operation for operation.
 struct Planes4 {
   __m128 n[3], f[3];
   Planes4(const float* bounds, int stride, int col, const int* near_row, const int* far_row) {
@@ -100,22 +85,31 @@ struct Planes4 {
       f[a] = _mm_load_ps(bounds + far_row[a] * stride + col);
     }
   }
-  /// BoxMask4's test, operation for operation, as a lane mask (all ones where hit).
-  __m128 Hit(const Ray4& v) const {
+  /// All ones in the lanes that enter [tmin, t_max]; their entry distances in `t_entry` if asked.
+  __m128 Test(const __m128* org, const __m128* inv, __m128 tmin, __m128 t_max, __m128* t_entry = nullptr) const {
     const __m128 inf = _mm_set1_ps(__builtin_inff());
     const __m128 scale = _mm_set1_ps(kBoxExitScale);
-    __m128 n0 = _mm_mul_ps(_mm_sub_ps(n[0], v.org[0]), v.inv[0]);
-    __m128 n1 = _mm_mul_ps(_mm_sub_ps(n[1], v.org[1]), v.inv[1]);
-    __m128 n2 = _mm_mul_ps(_mm_sub_ps(n[2], v.org[2]), v.inv[2]);
-    __m128 f0 = _mm_mul_ps(_mm_sub_ps(f[0], v.org[0]), v.inv[0]);
-    __m128 f1 = _mm_mul_ps(_mm_sub_ps(f[1], v.org[1]), v.inv[1]);
-    __m128 f2 = _mm_mul_ps(_mm_sub_ps(f[2], v.org[2]), v.inv[2]);
-    __m128 tnear = _mm_max_ps(n0, _mm_max_ps(n1, _mm_max_ps(n2, v.tmin)));
-    __m128 tfar = _mm_min_ps(f0, _mm_min_ps(f1, _mm_min_ps(f2, inf)));
-    tfar = _mm_min_ps(v.tmax, _mm_mul_ps(tfar, scale));
+    __m128 nt[3], ft[3];
+    for (int a = 0; a < 3; ++a) {
+      nt[a] = _mm_mul_ps(_mm_sub_ps(n[a], org[a]), inv[a]);
+      ft[a] = _mm_mul_ps(_mm_sub_ps(f[a], org[a]), inv[a]);
+    }
+    const __m128 tnear = _mm_max_ps(nt[0], _mm_max_ps(nt[1], _mm_max_ps(nt[2], tmin)));
+    __m128 tfar = _mm_min_ps(ft[0], _mm_min_ps(ft[1], _mm_min_ps(ft[2], inf)));
+    tfar = _mm_min_ps(t_max, _mm_mul_ps(tfar, scale));
+    if (t_entry) *t_entry = tnear;
     return _mm_cmple_ps(tnear, tfar);
   }
+  __m128 Hit(const Ray4& v) const { return Test(v.org, v.inv, v.tmin, v.tmax); }
 };
+
+/// Slab test of 4 child boxes starting at column `col`; returns the hit mask and, if asked,
+/// the entry distances.
+inline uint32_t BoxMask4(const float* bounds, int stride, int col, const RayS& r, const Ray4& v,
+                         __m128 t_max, __m128* t_entry) {
+  const Planes4 p(bounds, stride, col, r.near_row, r.far_row);
+  return static_cast<uint32_t>(_mm_movemask_ps(p.Test(v.org, v.inv, v.tmin, t_max, t_entry)));
+}
 
 #if defined(__AVX2__)
 struct Ray8 {
@@ -132,7 +126,7 @@ struct Ray8 {
   }
 };
 
-/// A node's near and far planes for one octant, loaded once for a group of rays.
+/// The same for 8 boxes: a node's 8 child boxes against one ray, or one box against 8 rays.
 struct Planes8 {
   __m256 n[3], f[3];
   Planes8(const float* bounds, const int* near_row, const int* far_row) {
@@ -141,40 +135,38 @@ struct Planes8 {
       f[a] = _mm256_load_ps(bounds + far_row[a] * 8);
     }
   }
-  /// BoxMask8's test, operation for operation, as a lane mask (all ones where hit).
-  __m256 Hit(const Ray8& v) const {
+  /// One box (min x y z, max x y z) in every lane.
+  static Planes8 Broadcast(const float* box, const int* near_row, const int* far_row) {
+    Planes8 p;
+    for (int a = 0; a < 3; ++a) {
+      p.n[a] = _mm256_set1_ps(box[near_row[a]]);
+      p.f[a] = _mm256_set1_ps(box[far_row[a]]);
+    }
+    return p;
+  }
+  __m256 Test(const __m256* org, const __m256* inv, __m256 tmin, __m256 t_max, __m256* t_entry = nullptr) const {
     const __m256 inf = _mm256_set1_ps(__builtin_inff());
     const __m256 scale = _mm256_set1_ps(kBoxExitScale);
-    __m256 n0 = _mm256_mul_ps(_mm256_sub_ps(n[0], v.org[0]), v.inv[0]);
-    __m256 n1 = _mm256_mul_ps(_mm256_sub_ps(n[1], v.org[1]), v.inv[1]);
-    __m256 n2 = _mm256_mul_ps(_mm256_sub_ps(n[2], v.org[2]), v.inv[2]);
-    __m256 f0 = _mm256_mul_ps(_mm256_sub_ps(f[0], v.org[0]), v.inv[0]);
-    __m256 f1 = _mm256_mul_ps(_mm256_sub_ps(f[1], v.org[1]), v.inv[1]);
-    __m256 f2 = _mm256_mul_ps(_mm256_sub_ps(f[2], v.org[2]), v.inv[2]);
-    __m256 tnear = _mm256_max_ps(n0, _mm256_max_ps(n1, _mm256_max_ps(n2, v.tmin)));
-    __m256 tfar = _mm256_min_ps(f0, _mm256_min_ps(f1, _mm256_min_ps(f2, inf)));
-    tfar = _mm256_min_ps(v.tmax, _mm256_mul_ps(tfar, scale));
+    __m256 nt[3], ft[3];
+    for (int a = 0; a < 3; ++a) {
+      nt[a] = _mm256_mul_ps(_mm256_sub_ps(n[a], org[a]), inv[a]);
+      ft[a] = _mm256_mul_ps(_mm256_sub_ps(f[a], org[a]), inv[a]);
+    }
+    const __m256 tnear = _mm256_max_ps(nt[0], _mm256_max_ps(nt[1], _mm256_max_ps(nt[2], tmin)));
+    __m256 tfar = _mm256_min_ps(ft[0], _mm256_min_ps(ft[1], _mm256_min_ps(ft[2], inf)));
+    tfar = _mm256_min_ps(t_max, _mm256_mul_ps(tfar, scale));
+    if (t_entry) *t_entry = tnear;
     return _mm256_cmp_ps(tnear, tfar, _CMP_LE_OQ);
   }
+  __m256 Hit(const Ray8& v) const { return Test(v.org, v.inv, v.tmin, v.tmax); }
+
+ private:
+  Planes8() = default;
 };
 
 inline uint32_t BoxMask8(const float* bounds, const RayS& r, const Ray8& v, __m256 t_max, __m256* t_entry) {
-  const __m256 inf = _mm256_set1_ps(__builtin_inff());
-  const __m256 scale = _mm256_set1_ps(kBoxExitScale);
-  __m256 n[3], f[3];
-  for (int a = 0; a < 3; ++a) {
-    n[a] = _mm256_mul_ps(_mm256_sub_ps(_mm256_load_ps(bounds + r.near_row[a] * 8), v.org[a]), v.inv[a]);
-    f[a] = _mm256_mul_ps(_mm256_sub_ps(_mm256_load_ps(bounds + r.far_row[a] * 8), v.org[a]), v.inv[a]);
-  }
-  __m256 tnear = _mm256_max_ps(n[0], _mm256_max_ps(n[1], _mm256_max_ps(n[2], v.tmin)));
-  __m256 tfar = _mm256_min_ps(f[0], _mm256_min_ps(f[1], _mm256_min_ps(f[2], inf)));
-  tfar = _mm256_min_ps(t_max, _mm256_mul_ps(tfar, scale));
-  if (t_entry) *t_entry = tnear;
-#if defined(__AVX512VL__)
-  return static_cast<uint32_t>(_mm256_cmp_ps_mask(tnear, tfar, _CMP_LE_OQ));
-#else
-  return static_cast<uint32_t>(_mm256_movemask_ps(_mm256_cmp_ps(tnear, tfar, _CMP_LE_OQ)));
-#endif
+  const Planes8 p(bounds, r.near_row, r.far_row);
+  return static_cast<uint32_t>(_mm256_movemask_ps(p.Test(v.org, v.inv, v.tmin, t_max, t_entry)));
 }
 #endif
 
@@ -397,8 +389,6 @@ struct RayState {
 
 enum StepResult { kGoOn, kHit, kMiss };
 
-constexpr bool kBranchyNext = true;
-
 /// The any-hit skeleton, one step: a leaf's triangles, or a node's child boxes all at once.
 /// It goes on with the first hit child in the node's stored order and pushes the others
 /// behind it (last first), so that children are reached in exactly the binary traversal's
@@ -443,20 +433,16 @@ inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit&
         _mm256_storeu_si256(reinterpret_cast<__m256i*>(s.stack + s.top), _mm256_permutevar8x32_epi32(kids, pick));
 #endif
         s.top += count - 1;
-        if constexpr (kBranchyNext) {
-          // The next node from the node's own data and a branch on the mask (as tinybvh's
-          // "branchy" selection): a correct prediction starts the next node's load before
-          // the permutes above are done. It is the entry just stored on top.
-          uint32_t ord = order;
-          uint32_t slot = ord & 7;
-          while (!((mask >> slot) & 1)) {
-            ord >>= 3;
-            slot = ord & 7;
-          }
-          s.ref = n.child[slot];
-        } else {
-          s.ref = s.stack[s.top];
+        // The next node from the node's own data and a branch on the mask (as tinybvh's
+        // "branchy" selection): a correct prediction starts the next node's load before
+        // the permutes above are done. It is the entry just stored on top.
+        uint32_t ord = order;
+        uint32_t slot = ord & 7;
+        while (!((mask >> slot) & 1)) {
+          ord >>= 3;
+          slot = ord & 7;
         }
+        s.ref = n.child[slot];
         return kGoOn;
       }
 #endif
@@ -641,15 +627,6 @@ inline int HotCount(WideView<W> t, const StreamParams& p, int o) {
   return p.hot < t.hot_count[o] ? p.hot : t.hot_count[o];
 }
 
-/// Finer buckets: the octant (bits 0..2) and the axis the direction is largest on, and
-/// whether the next axis beats the last (bits 3..5; 6 of 8 values used).
-constexpr int kBuckets = 64;
-inline uint32_t BucketOf(const Ray& r) {
-  const float ax = __builtin_fabsf(r.dir.x), ay = __builtin_fabsf(r.dir.y), az = __builtin_fabsf(r.dir.z);
-  const uint32_t cell = (ax > ay ? 1u : 0u) | (ay > az ? 2u : 0u) | (ax > az ? 4u : 0u);
-  return OctantOf(r) | (cell << 3);
-}
-
 struct StreamEntry {
   uint32_t ref;
   uint32_t parent;  ///< for a leaf: its node * 8 + slot (where its box is stored)
@@ -684,31 +661,14 @@ struct OccluderCache {
 struct GroupRays {
   alignas(32) float org[3][kMaxStreamWidth], dir[3][kMaxStreamWidth], inv[3][kMaxStreamWidth];
   alignas(32) float tmin[kMaxStreamWidth], tmax[kMaxStreamWidth];
-  void Set(int j, const RayS& r) {
-    for (int a = 0; a < 3; ++a) {
-      org[a][j] = r.org[a];
-      dir[a][j] = r.dir[a];
-      inv[a][j] = r.inv[a];
-    }
-    tmin[j] = r.tmin;
-    tmax[j] = r.tmax;
-  }
 };
 
-/// Rays 8b..8b+7 against one box (min x y z, max x y z): the lanes that enter it, as BoxMask8.
+/// Rays 8b..8b+7 against one box (min x y z, max x y z): the lanes that enter it.
 inline uint32_t BoxRays8(const GroupRays& g, int b, const float* box, const int* near_row, const int* far_row) {
-  const __m256 inf = _mm256_set1_ps(__builtin_inff());
-  const __m256 scale = _mm256_set1_ps(kBoxExitScale);
-  __m256 n[3], f[3];
-  for (int a = 0; a < 3; ++a) {
-    const __m256 o = _mm256_load_ps(g.org[a] + 8 * b), inv = _mm256_load_ps(g.inv[a] + 8 * b);
-    n[a] = _mm256_mul_ps(_mm256_sub_ps(_mm256_set1_ps(box[near_row[a]]), o), inv);
-    f[a] = _mm256_mul_ps(_mm256_sub_ps(_mm256_set1_ps(box[far_row[a]]), o), inv);
-  }
-  __m256 tnear = _mm256_max_ps(n[0], _mm256_max_ps(n[1], _mm256_max_ps(n[2], _mm256_load_ps(g.tmin + 8 * b))));
-  __m256 tfar = _mm256_min_ps(f[0], _mm256_min_ps(f[1], _mm256_min_ps(f[2], inf)));
-  tfar = _mm256_min_ps(_mm256_load_ps(g.tmax + 8 * b), _mm256_mul_ps(tfar, scale));
-  return static_cast<uint32_t>(_mm256_movemask_ps(_mm256_cmp_ps(tnear, tfar, _CMP_LE_OQ)));
+  const __m256 org[3] = {_mm256_load_ps(g.org[0] + 8 * b), _mm256_load_ps(g.org[1] + 8 * b), _mm256_load_ps(g.org[2] + 8 * b)};
+  const __m256 inv[3] = {_mm256_load_ps(g.inv[0] + 8 * b), _mm256_load_ps(g.inv[1] + 8 * b), _mm256_load_ps(g.inv[2] + 8 * b)};
+  const __m256 hit = Planes8::Broadcast(box, near_row, far_row).Test(org, inv, _mm256_load_ps(g.tmin + 8 * b), _mm256_load_ps(g.tmax + 8 * b));
+  return static_cast<uint32_t>(_mm256_movemask_ps(hit));
 }
 
 /// Rays 8b..8b+7 (those in `lanes`) against a leaf's triangles, each triangle as TriangleMask
@@ -881,22 +841,11 @@ inline void LoadRays8(GroupRays& g, int b, const Ray* const* r) {
   _mm256_store_ps(g.tmax + 8 * b, tmax);
 }
 
-/// BoxMask8's test of a node's 8 child boxes (planes in registers) for ray j of `g`.
+/// A node's 8 child boxes (planes in registers) for ray j of `g`, its values broadcast.
 inline __m256 PlanesHit(const Planes8& p, const GroupRays& g, int j) {
-  const __m256 inf = _mm256_set1_ps(__builtin_inff());
-  const __m256 scale = _mm256_set1_ps(kBoxExitScale);
-  const __m256 ox = _mm256_broadcast_ss(g.org[0] + j), oy = _mm256_broadcast_ss(g.org[1] + j), oz = _mm256_broadcast_ss(g.org[2] + j);
-  const __m256 ix = _mm256_broadcast_ss(g.inv[0] + j), iy = _mm256_broadcast_ss(g.inv[1] + j), iz = _mm256_broadcast_ss(g.inv[2] + j);
-  __m256 n0 = _mm256_mul_ps(_mm256_sub_ps(p.n[0], ox), ix);
-  __m256 n1 = _mm256_mul_ps(_mm256_sub_ps(p.n[1], oy), iy);
-  __m256 n2 = _mm256_mul_ps(_mm256_sub_ps(p.n[2], oz), iz);
-  __m256 f0 = _mm256_mul_ps(_mm256_sub_ps(p.f[0], ox), ix);
-  __m256 f1 = _mm256_mul_ps(_mm256_sub_ps(p.f[1], oy), iy);
-  __m256 f2 = _mm256_mul_ps(_mm256_sub_ps(p.f[2], oz), iz);
-  __m256 tnear = _mm256_max_ps(n0, _mm256_max_ps(n1, _mm256_max_ps(n2, _mm256_broadcast_ss(g.tmin + j))));
-  __m256 tfar = _mm256_min_ps(f0, _mm256_min_ps(f1, _mm256_min_ps(f2, inf)));
-  tfar = _mm256_min_ps(_mm256_broadcast_ss(g.tmax + j), _mm256_mul_ps(tfar, scale));
-  return _mm256_cmp_ps(tnear, tfar, _CMP_LE_OQ);
+  const __m256 org[3] = {_mm256_broadcast_ss(g.org[0] + j), _mm256_broadcast_ss(g.org[1] + j), _mm256_broadcast_ss(g.org[2] + j)};
+  const __m256 inv[3] = {_mm256_broadcast_ss(g.inv[0] + j), _mm256_broadcast_ss(g.inv[1] + j), _mm256_broadcast_ss(g.inv[2] + j)};
+  return p.Test(org, inv, _mm256_broadcast_ss(g.tmin + j), _mm256_broadcast_ss(g.tmax + j));
 }
 
 /// The ray fields TriangleMask reads, for ray j of `g`.
@@ -988,7 +937,6 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
                     StreamCounters* out) {
   const int width = params.width < 1 ? 1 : params.width > kMaxStreamWidth ? kMaxStreamWidth : params.width;
   const int capacity = params.cache < 0 ? 0 : params.cache > kMaxOccluderCache ? kMaxOccluderCache : params.cache;
-  const bool cells = params.cells;
   StreamCounters c;
   CountVisit count;
   NoVisit none;
@@ -997,36 +945,34 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
   const Ray* ptr[kMaxStreamWidth];
   StreamEntry stack[kStackSize];
   uint32_t single_stack[kStackSize];
-  OccluderCache caches[kBuckets];
+  OccluderCache caches[8];
   uint32_t order[kStreamBlock];
-  uint8_t bucket_of[kStreamBlock];
+  uint8_t octant_of[kStreamBlock];
   for (size_t block = 0; block < n; block += kStreamBlock) {
-    // Buckets in arrival order (blocks of kStreamBlock rays; the caches carry over).
+    // Octant buckets in arrival order (blocks of kStreamBlock rays; the caches carry over).
     const size_t bn = n - block < kStreamBlock ? n - block : kStreamBlock;
     const Ray* brays = rays + block;
     uint8_t* bocc = occ + block;
-    size_t start[kBuckets + 1] = {};
+    size_t start[9] = {};
     for (size_t i = 0; i < bn; ++i) {
-      bucket_of[i] = static_cast<uint8_t>(cells ? BucketOf(brays[i]) : OctantOf(brays[i]));
-      ++start[bucket_of[i] + 1];
+      octant_of[i] = static_cast<uint8_t>(OctantOf(brays[i]));
+      ++start[octant_of[i] + 1];
       bocc[i] = 0;
     }
-    const int buckets = cells ? kBuckets : 8;
-    for (int o = 0; o < buckets; ++o) start[o + 1] += start[o];
-    size_t fill[kBuckets];
-    for (int o = 0; o < buckets; ++o) fill[o] = start[o];
-    for (size_t i = 0; i < bn; ++i) order[fill[bucket_of[i]]++] = static_cast<uint32_t>(i);
-    for (int bucket = 0; bucket < buckets; ++bucket) {
-      OccluderCache& cache = caches[bucket];
-      const int o = bucket & 7;
+    for (int o = 0; o < 8; ++o) start[o + 1] += start[o];
+    size_t fill[8];
+    for (int o = 0; o < 8; ++o) fill[o] = start[o];
+    for (size_t i = 0; i < bn; ++i) order[fill[octant_of[i]]++] = static_cast<uint32_t>(i);
+    for (int o = 0; o < 8; ++o) {
+      OccluderCache& cache = caches[o];
       int near_row[3], far_row[3];
       for (int a = 0; a < 3; ++a) {
         const bool neg = (o >> a) & 1;
         near_row[a] = a + (neg ? 3 : 0);
         far_row[a] = a + (neg ? 0 : 3);
       }
-      for (size_t g = start[bucket]; g < start[bucket + 1]; g += width) {
-        const int m = static_cast<int>(start[bucket + 1] - g < size_t(width) ? start[bucket + 1] - g : width);
+      for (size_t g = start[o]; g < start[o + 1]; g += width) {
+        const int m = static_cast<int>(start[o + 1] - g < size_t(width) ? start[o + 1] - g : width);
         if constexpr (kCounted) ++c.groups;
         for (int j = 0; j < m; ++j) {
           idx[j] = order[g + j];

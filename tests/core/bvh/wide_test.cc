@@ -110,9 +110,9 @@ void CheckWide(const Loaded& l, const Case& c, const std::vector<Ray>& rays, con
     for (StreamParams sp : {StreamParams{}, StreamParams{.width = 1, .cache = 0, .single_below = 0}, StreamParams{.width = 8, .cache = 16, .single_below = 0},
                             StreamParams{.width = 64, .cache = 0, .single_below = 64}, StreamParams{.width = 33, .cache = 3, .single_below = 5},
                             StreamParams{.width = 64, .cache = 4, .single_below = 2, .hot = 4},
-                            StreamParams{.width = 17, .cache = 0, .single_below = 0, .hot = 8, .cells = true}}) {
+                            StreamParams{.width = 17, .cache = 0, .single_below = 0, .hot = 8}}) {
       SCOPED_TRACE(::testing::Message() << "stream width " << sp.width << " cache " << sp.cache << " single below " << sp.single_below
-                                        << " learned " << sp.hot << (sp.cells ? " axis buckets" : ""));
+                                        << " learned " << sp.hot);
       for (Precision precision : {Precision::kFast, Precision::kRobust}) {
         std::vector<uint8_t> stream(rays.size()), stream_counted(rays.size());
         TraceOptions so{.threads = 1, .simd = path, .precision = precision, .stream = sp};
