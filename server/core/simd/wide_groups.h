@@ -1,0 +1,302 @@
+// Part of the wide kernels (core/simd/wide_kernels_impl.h), compiled once per SIMD path: the
+// group policies of the stream kernel (wide_stream.h), which hold a group's rays and test
+// boxes, leaves and nodes for them. RowGroup keeps each ray's single-ray values (every width
+// and precision); ColumnGroup8 (wide8 FAST, AVX2 and up) keeps them as structure of arrays and
+// tests one box or triangle against 8 rays at once.
+#pragma once
+
+#ifndef SRDH_SIMD_NS
+#error "define SRDH_SIMD_NS (the path's namespace) before including the wide kernels"
+#endif
+
+#include <immintrin.h>
+
+#include <cstdint>
+
+#include "core/simd/wide_leaves.h"
+
+namespace srdh::SRDH_SIMD_NS {
+namespace {
+
+/// From this many rays at one leaf on, its triangles are tested 8 rays at a time.
+constexpr int kRaysPerLeafForSoa = 8;
+
+#if defined(__AVX2__)
+/// A group's rays, structure of arrays, for tests of one box or one triangle against 8 rays
+/// at once. Each lane computes what the single-ray tests compute for its ray, operation for
+/// operation, so the answers are the same bits.
+struct GroupRays {
+  alignas(32) float org[3][kMaxStreamWidth], dir[3][kMaxStreamWidth], inv[3][kMaxStreamWidth];
+  alignas(32) float tmin[kMaxStreamWidth], tmax[kMaxStreamWidth];
+};
+
+/// Rays 8b..8b+7 against one box (min x y z, max x y z): the lanes that enter it.
+inline uint32_t BoxRays8(const GroupRays& g, int b, const float* box, const int* near_row, const int* far_row) {
+  const __m256 org[3] = {_mm256_load_ps(g.org[0] + 8 * b), _mm256_load_ps(g.org[1] + 8 * b), _mm256_load_ps(g.org[2] + 8 * b)};
+  const __m256 inv[3] = {_mm256_load_ps(g.inv[0] + 8 * b), _mm256_load_ps(g.inv[1] + 8 * b), _mm256_load_ps(g.inv[2] + 8 * b)};
+  const __m256 hit = Planes8::Broadcast(box, near_row, far_row).Test(org, inv, _mm256_load_ps(g.tmin + 8 * b), _mm256_load_ps(g.tmax + 8 * b));
+  return static_cast<uint32_t>(_mm256_movemask_ps(hit));
+}
+
+/// Rays 8b..8b+7 (those in `lanes`) against a leaf's triangles, each triangle as TriangleMask
+/// tests it: the lanes occluded, alpha honoured.
+inline uint32_t LeafRays8(const GroupRays& g, int b, const TrianglePack* packs, uint32_t ref, const Scene& scene, uint32_t lanes) {
+  const __m256 dx = _mm256_load_ps(g.dir[0] + 8 * b), dy = _mm256_load_ps(g.dir[1] + 8 * b), dz = _mm256_load_ps(g.dir[2] + 8 * b);
+  const __m256 ox = _mm256_load_ps(g.org[0] + 8 * b), oy = _mm256_load_ps(g.org[1] + 8 * b), oz = _mm256_load_ps(g.org[2] + 8 * b);
+  const __m256 tmin = _mm256_load_ps(g.tmin + 8 * b), tmax = _mm256_load_ps(g.tmax + 8 * b);
+  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f), inf = _mm256_set1_ps(__builtin_inff());
+  const __m256 abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+  const __m256 lo = _mm256_set1_ps(-kEdgeMargin), hi = _mm256_set1_ps(1.0f + kEdgeMargin);
+  uint32_t occluded = 0;
+  const TrianglePack* p = packs + LeafFirst(ref);
+  for (uint32_t k = 0, np = LeafPacks(ref); k < np; ++k) {
+    for (int l = 0; l < 4; ++l) {
+      const uint32_t id = p[k].id[l];
+      if (id == kWideEmpty) continue;
+      const float v0[3] = {p[k].v0[0][l], p[k].v0[1][l], p[k].v0[2][l]};
+      const __m256 e1x = _mm256_set1_ps(p[k].v1[0][l] - v0[0]), e1y = _mm256_set1_ps(p[k].v1[1][l] - v0[1]),
+                   e1z = _mm256_set1_ps(p[k].v1[2][l] - v0[2]);
+      const __m256 e2x = _mm256_set1_ps(p[k].v2[0][l] - v0[0]), e2y = _mm256_set1_ps(p[k].v2[1][l] - v0[1]),
+                   e2z = _mm256_set1_ps(p[k].v2[2][l] - v0[2]);
+      __m256 px = _mm256_sub_ps(_mm256_mul_ps(dy, e2z), _mm256_mul_ps(dz, e2y));
+      __m256 py = _mm256_sub_ps(_mm256_mul_ps(dz, e2x), _mm256_mul_ps(dx, e2z));
+      __m256 pz = _mm256_sub_ps(_mm256_mul_ps(dx, e2y), _mm256_mul_ps(dy, e2x));
+      __m256 det = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(e1x, px), _mm256_mul_ps(e1y, py)), _mm256_mul_ps(e1z, pz));
+      __m256 ok = _mm256_and_ps(_mm256_cmp_ps(det, zero, _CMP_NEQ_UQ), _mm256_cmp_ps(_mm256_and_ps(det, abs_mask), inf, _CMP_LT_OQ));
+      __m256 inv_det = _mm256_div_ps(one, det);
+      __m256 tx = _mm256_sub_ps(ox, _mm256_set1_ps(v0[0]));
+      __m256 ty = _mm256_sub_ps(oy, _mm256_set1_ps(v0[1]));
+      __m256 tz = _mm256_sub_ps(oz, _mm256_set1_ps(v0[2]));
+      __m256 bu = _mm256_mul_ps(_mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(tx, px), _mm256_mul_ps(ty, py)), _mm256_mul_ps(tz, pz)), inv_det);
+      ok = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(bu, lo, _CMP_GE_OQ), _mm256_cmp_ps(bu, hi, _CMP_LE_OQ)));
+      __m256 qx = _mm256_sub_ps(_mm256_mul_ps(ty, e1z), _mm256_mul_ps(tz, e1y));
+      __m256 qy = _mm256_sub_ps(_mm256_mul_ps(tz, e1x), _mm256_mul_ps(tx, e1z));
+      __m256 qz = _mm256_sub_ps(_mm256_mul_ps(tx, e1y), _mm256_mul_ps(ty, e1x));
+      __m256 bv = _mm256_mul_ps(_mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(dx, qx), _mm256_mul_ps(dy, qy)), _mm256_mul_ps(dz, qz)), inv_det);
+      ok = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(bv, lo, _CMP_GE_OQ), _mm256_cmp_ps(_mm256_add_ps(bu, bv), hi, _CMP_LE_OQ)));
+      __m256 th = _mm256_mul_ps(_mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(e2x, qx), _mm256_mul_ps(e2y, qy)), _mm256_mul_ps(e2z, qz)), inv_det);
+      ok = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(th, tmin, _CMP_GE_OQ), _mm256_cmp_ps(th, tmax, _CMP_LE_OQ)));
+      uint32_t m = static_cast<uint32_t>(_mm256_movemask_ps(ok)) & lanes & ~occluded;
+      if (m == 0) continue;
+      if (id & LeafTriangle::kAlphaBit) {
+        alignas(32) float u[8], v[8];
+        _mm256_store_ps(u, bu);
+        _mm256_store_ps(v, bv);
+        for (uint32_t a = m; a; a &= a - 1) {
+          int lane = __builtin_ctz(a);
+          if (!scene.AlphaPasses(id & ~LeafTriangle::kAlphaBit, u[lane], v[lane])) m &= ~(1u << lane);
+        }
+      }
+      occluded |= m;
+      if (occluded == lanes) return occluded;
+    }
+  }
+  return occluded;
+}
+#endif
+
+/// A group's rays as the generic paths hold them: each ray's values, its broadcasts for the
+/// node test, and at ROBUST its watertight setup. Every test is the single-ray kernel's.
+template <int W, bool kRobust>
+struct RowGroup {
+  RayS rs[kMaxStreamWidth];
+  BoxTester<W> bt[kMaxStreamWidth];
+  WatertightRay wr[kRobust ? kMaxStreamWidth : 1];
+
+  void Load(const Ray* const* rays, int m) {
+    for (int j = 0; j < m; ++j) {
+      rs[j].Init(*rays[j]);
+      bt[j].Init(rs[j]);
+      if constexpr (kRobust) wr[j] = MakeWatertightRay(*rays[j]);
+    }
+  }
+  /// The rays of `rays` (a mask) that enter `box`.
+  uint64_t BoxHits(const float* box, uint64_t rays, const int*, const int*) const {
+    uint64_t out = 0;
+    for (uint64_t a = rays; a; a &= a - 1) {
+      const int j = __builtin_ctzll(a);
+      if (BoxHit(box, rs[j])) out |= uint64_t{1} << j;
+    }
+    return out;
+  }
+  /// The rays of `rays` that the leaf `ref` occludes.
+  uint64_t LeafHits(const TrianglePack* packs, uint32_t ref, const Scene& scene, uint64_t rays) const {
+    uint64_t out = 0;
+    for (uint64_t a = rays; a; a &= a - 1) {
+      const int j = __builtin_ctzll(a);
+      bool hit;
+      if constexpr (kRobust) hit = LeafOccludesRobust(packs, ref, scene, wr[j]);
+      else hit = LeafOccludes<false>(packs, ref, scene, rs[j]);
+      if (hit) out |= uint64_t{1} << j;
+    }
+    return out;
+  }
+  /// cm[slot]: the rays of `active` that enter child `slot` of `node` (planes for the octant
+  /// loaded once, each ray's hit lanes or-ed into accumulators of rays 0..31 and 32..63).
+  void NodeMasks(const WideNode<W>& node, uint64_t active, const int* near_row, const int* far_row, uint64_t* cm) const {
+#if defined(__AVX2__)
+    if constexpr (W == 8) {
+      const Planes8 planes(&node.bounds[0][0], near_row, far_row);
+      __m256i lo = _mm256_setzero_si256(), hi = _mm256_setzero_si256();
+      for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
+        const int j = __builtin_ctz(a);
+        lo = _mm256_or_si256(lo, _mm256_and_si256(_mm256_castps_si256(planes.Hit(bt[j].v)), _mm256_set1_epi32(static_cast<int>(1u << j))));
+      }
+      for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
+        const int j = __builtin_ctz(a);
+        hi = _mm256_or_si256(hi, _mm256_and_si256(_mm256_castps_si256(planes.Hit(bt[32 + j].v)), _mm256_set1_epi32(static_cast<int>(1u << j))));
+      }
+      alignas(32) uint32_t l[8], h[8];
+      _mm256_store_si256(reinterpret_cast<__m256i*>(l), lo);
+      _mm256_store_si256(reinterpret_cast<__m256i*>(h), hi);
+      for (int k = 0; k < 8; ++k) cm[k] = l[k] | (uint64_t{h[k]} << 32);
+      return;
+    } else
+#endif
+    for (int q = 0; q < W / 4; ++q) {
+      const Planes4 planes(&node.bounds[0][0], W, 4 * q, near_row, far_row);
+      __m128i lo = _mm_setzero_si128(), hi = _mm_setzero_si128();
+      for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
+        const int j = __builtin_ctz(a);
+        lo = _mm_or_si128(lo, _mm_and_si128(_mm_castps_si128(planes.Hit(bt[j].v)), _mm_set1_epi32(static_cast<int>(1u << j))));
+      }
+      for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
+        const int j = __builtin_ctz(a);
+        hi = _mm_or_si128(hi, _mm_and_si128(_mm_castps_si128(planes.Hit(bt[32 + j].v)), _mm_set1_epi32(static_cast<int>(1u << j))));
+      }
+      alignas(16) uint32_t l[4], h[4];
+      _mm_store_si128(reinterpret_cast<__m128i*>(l), lo);
+      _mm_store_si128(reinterpret_cast<__m128i*>(h), hi);
+      for (int k = 0; k < 4; ++k) cm[4 * q + k] = l[k] | (uint64_t{h[k]} << 32);
+    }
+  }
+  /// Ray j for the single-ray step.
+  RayS Single(int j, int, const int*, const int*) const { return rs[j]; }
+  const WatertightRay* Watertight(int j) const { return &wr[kRobust ? j : 0]; }
+};
+
+#if defined(__AVX2__)
+/// Rays 8b..8b+7 of `g` from 8 rays (AoS, 32 bytes each): one 8x8 transpose, and the
+/// reciprocals of the directions as RayS takes them (1 / d, IEEE division).
+inline void LoadRays8(GroupRays& g, int b, const Ray* const* r) {
+  __m256 row[8];
+  for (int i = 0; i < 8; ++i) row[i] = _mm256_loadu_ps(reinterpret_cast<const float*>(r[i]));
+  // row i: ox oy oz tmin dx dy dz tmax of ray i; columns wanted.
+  __m256 t0 = _mm256_unpacklo_ps(row[0], row[1]), t1 = _mm256_unpackhi_ps(row[0], row[1]);
+  __m256 t2 = _mm256_unpacklo_ps(row[2], row[3]), t3 = _mm256_unpackhi_ps(row[2], row[3]);
+  __m256 t4 = _mm256_unpacklo_ps(row[4], row[5]), t5 = _mm256_unpackhi_ps(row[4], row[5]);
+  __m256 t6 = _mm256_unpacklo_ps(row[6], row[7]), t7 = _mm256_unpackhi_ps(row[6], row[7]);
+  __m256 u0 = _mm256_shuffle_ps(t0, t2, 0x44), u1 = _mm256_shuffle_ps(t0, t2, 0xee);
+  __m256 u2 = _mm256_shuffle_ps(t1, t3, 0x44), u3 = _mm256_shuffle_ps(t1, t3, 0xee);
+  __m256 u4 = _mm256_shuffle_ps(t4, t6, 0x44), u5 = _mm256_shuffle_ps(t4, t6, 0xee);
+  __m256 u6 = _mm256_shuffle_ps(t5, t7, 0x44), u7 = _mm256_shuffle_ps(t5, t7, 0xee);
+  const __m256 ox = _mm256_permute2f128_ps(u0, u4, 0x20), oy = _mm256_permute2f128_ps(u1, u5, 0x20);
+  const __m256 oz = _mm256_permute2f128_ps(u2, u6, 0x20), tmin = _mm256_permute2f128_ps(u3, u7, 0x20);
+  const __m256 dx = _mm256_permute2f128_ps(u0, u4, 0x31), dy = _mm256_permute2f128_ps(u1, u5, 0x31);
+  const __m256 dz = _mm256_permute2f128_ps(u2, u6, 0x31), tmax = _mm256_permute2f128_ps(u3, u7, 0x31);
+  const __m256 one = _mm256_set1_ps(1.0f);
+  _mm256_store_ps(g.org[0] + 8 * b, ox);
+  _mm256_store_ps(g.org[1] + 8 * b, oy);
+  _mm256_store_ps(g.org[2] + 8 * b, oz);
+  _mm256_store_ps(g.dir[0] + 8 * b, dx);
+  _mm256_store_ps(g.dir[1] + 8 * b, dy);
+  _mm256_store_ps(g.dir[2] + 8 * b, dz);
+  _mm256_store_ps(g.inv[0] + 8 * b, _mm256_div_ps(one, dx));
+  _mm256_store_ps(g.inv[1] + 8 * b, _mm256_div_ps(one, dy));
+  _mm256_store_ps(g.inv[2] + 8 * b, _mm256_div_ps(one, dz));
+  _mm256_store_ps(g.tmin + 8 * b, tmin);
+  _mm256_store_ps(g.tmax + 8 * b, tmax);
+}
+
+/// A node's 8 child boxes (planes in registers) for ray j of `g`, its values broadcast.
+inline __m256 PlanesHit(const Planes8& p, const GroupRays& g, int j) {
+  const __m256 org[3] = {_mm256_broadcast_ss(g.org[0] + j), _mm256_broadcast_ss(g.org[1] + j), _mm256_broadcast_ss(g.org[2] + j)};
+  const __m256 inv[3] = {_mm256_broadcast_ss(g.inv[0] + j), _mm256_broadcast_ss(g.inv[1] + j), _mm256_broadcast_ss(g.inv[2] + j)};
+  return p.Test(org, inv, _mm256_broadcast_ss(g.tmin + j), _mm256_broadcast_ss(g.tmax + j));
+}
+
+/// The ray fields TriangleMask reads, for ray j of `g`.
+inline RayS RayOf(const GroupRays& g, int j) {
+  RayS r;
+  for (int a = 0; a < 3; ++a) {
+    r.org[a] = g.org[a][j];
+    r.dir[a] = g.dir[a][j];
+  }
+  r.tmin = g.tmin[j];
+  r.tmax = g.tmax[j];
+  return r;
+}
+
+/// A group's rays as the wide8 FAST kernel on AVX2 and up holds them: structure of arrays,
+/// loaded 8 at a time with one transpose; node tests broadcast a ray's values from there, and
+/// box and triangle tests of one box or triangle run on 8 rays at once.
+struct ColumnGroup8 {
+  GroupRays soa;
+  int m = 0;
+
+  void Load(const Ray* const* rays, int count) {
+    m = count;
+    for (int b = 0; 8 * b < m; ++b) {
+      const Ray* r8[8];
+      for (int i = 0; i < 8; ++i) r8[i] = rays[8 * b + i < m ? 8 * b + i : m - 1];
+      LoadRays8(soa, b, r8);
+    }
+  }
+  uint64_t BoxHits(const float* box, uint64_t rays, const int* near_row, const int* far_row) const {
+    uint64_t out = 0;
+    for (int b = 0; 8 * b < m; ++b) {
+      const uint32_t lanes = static_cast<uint32_t>(rays >> (8 * b)) & 0xff;
+      if (lanes) out |= uint64_t{BoxRays8(soa, b, box, near_row, far_row) & lanes} << (8 * b);
+    }
+    return out;
+  }
+  uint64_t LeafHits(const TrianglePack* packs, uint32_t ref, const Scene& scene, uint64_t rays) const {
+    uint64_t out = 0;
+    if (__builtin_popcountll(rays) >= kRaysPerLeafForSoa) {
+      // Many rays at one leaf: each triangle against 8 rays at once.
+      for (int b = 0; 8 * b < m; ++b) {
+        const uint32_t lanes = static_cast<uint32_t>(rays >> (8 * b)) & 0xff;
+        if (lanes) out |= uint64_t{LeafRays8(soa, b, packs, ref, scene, lanes)} << (8 * b);
+      }
+      return out;
+    }
+    for (uint64_t a = rays; a; a &= a - 1) {
+      const int j = __builtin_ctzll(a);
+      if (LeafOccludes<false>(packs, ref, scene, RayOf(soa, j))) out |= uint64_t{1} << j;
+    }
+    return out;
+  }
+  void NodeMasks(const WideNode<8>& node, uint64_t active, const int* near_row, const int* far_row, uint64_t* cm) const {
+    // The node's planes stay in registers, and so do the two accumulators (an array of them
+    // would go through memory, and the store-to-load chain would serialise the rays).
+    const Planes8 planes(&node.bounds[0][0], near_row, far_row);
+    __m256i lo = _mm256_setzero_si256(), hi = _mm256_setzero_si256();
+    for (uint32_t a = static_cast<uint32_t>(active); a; a &= a - 1) {
+      const int j = __builtin_ctz(a);
+      lo = _mm256_or_si256(lo, _mm256_and_si256(_mm256_castps_si256(PlanesHit(planes, soa, j)), _mm256_set1_epi32(static_cast<int>(1u << j))));
+    }
+    for (uint32_t a = static_cast<uint32_t>(active >> 32); a; a &= a - 1) {
+      const int j = __builtin_ctz(a);
+      hi = _mm256_or_si256(hi, _mm256_and_si256(_mm256_castps_si256(PlanesHit(planes, soa, 32 + j)), _mm256_set1_epi32(static_cast<int>(1u << j))));
+    }
+    alignas(32) uint32_t l[8], h[8];
+    _mm256_store_si256(reinterpret_cast<__m256i*>(l), lo);
+    _mm256_store_si256(reinterpret_cast<__m256i*>(h), hi);
+    for (int k = 0; k < 8; ++k) cm[k] = l[k] | (uint64_t{h[k]} << 32);
+  }
+  RayS Single(int j, int octant, const int* near_row, const int* far_row) const {
+    RayS r = RayOf(soa, j);
+    for (int k = 0; k < 3; ++k) {
+      r.inv[k] = soa.inv[k][j];
+      r.near_row[k] = near_row[k];
+      r.far_row[k] = far_row[k];
+    }
+    r.octant = static_cast<uint32_t>(octant);
+    return r;
+  }
+  const WatertightRay* Watertight(int) const { return nullptr; }
+};
+#endif
+
+}  // namespace
+}  // namespace srdh::SRDH_SIMD_NS
