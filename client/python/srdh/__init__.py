@@ -5,5 +5,6 @@ record). Answers are numpy arrays. Errors are srdh.Error with the server's statu
 message.
 """
 from .client import Client, Error, scene_id_of, upload_plan
+from .client import mesh_arrays, raw_scene_id_of
 
-__all__ = ["Client", "Error", "scene_id_of", "upload_plan"]
+__all__ = ["Client", "Error", "scene_id_of", "upload_plan", "mesh_arrays", "raw_scene_id_of"]

@@ -147,6 +147,104 @@ def scene_id_of(path: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+# A raw-triangle upload is one UploadSceneChunk (the header carries both arrays), so it must fit
+# one gRPC message: this channel's send limit, which is also the server's default
+# --max-message-mib. The server's --max-scene-mib and --max-triangles apply after it.
+_RAW_FRAMING = 64  # the message's tags and lengths, with room for the name
+_MAX_VERTICES = (1 << 32) - 1
+
+
+def mesh_arrays(positions, indices):
+    """The wire's two arrays for a raw-triangle upload, checked: (positions as (N, 3) '<f4',
+    indices as (M, 3) '<u4'), both C-contiguous. Arrays that are already so are returned as they
+    are (no copy); int32 indices are viewed as uint32 once checked non-negative; float64
+    positions are rounded to float32. TypeError for a wrong kind of array, ValueError for a
+    wrong shape, a NaN or infinite coordinate, an index that is negative or past the vertices,
+    no triangles, or more than one message can carry."""
+    if isinstance(positions, (str, bytes)) or isinstance(indices, (str, bytes)):
+        raise TypeError("positions and indices must be numpy arrays, not strings or bytes")
+    try:
+        p = np.asarray(positions)
+        t = np.asarray(indices)
+    except Exception as e:  # noqa: BLE001 - whatever numpy refuses, named
+        raise TypeError(f"positions and indices must be array-like: {e}") from None
+    if p.dtype.kind != "f":
+        raise TypeError(f"positions: dtype {p.dtype}; want float32 (or float64, rounded to float32)")
+    if t.dtype.kind not in "iu":
+        raise TypeError(f"indices: dtype {t.dtype}; want an integer type (uint32 or int32 are sent without a copy)")
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"positions: shape {p.shape}; want (N, 3): x y z per vertex")
+    if t.ndim != 2 or t.shape[1] != 3:
+        raise ValueError(f"indices: shape {t.shape}; want (M, 3): three vertex indices per triangle")
+    if t.shape[0] == 0:
+        raise ValueError("indices: no triangles")
+    if p.shape[0] > _MAX_VERTICES:
+        raise ValueError(f"positions: {p.shape[0]} vertices; uint32 indices reach at most {_MAX_VERTICES}")
+    size = p.shape[0] * 12 + t.shape[0] * 12 + _RAW_FRAMING
+    if size > _MAX_MESSAGE:
+        raise ValueError(f"mesh: {p.shape[0]} vertices and {t.shape[0]} triangles are {size} bytes, past the {_MAX_MESSAGE >> 20} MiB "
+                         "of one message (a raw upload is one message); upload it as an OBJ or glTF file instead")
+    if p.dtype != np.dtype("<f4") or not p.flags.c_contiguous:
+        with np.errstate(over="ignore"):
+            p = np.ascontiguousarray(p, dtype="<f4")
+    if not np.isfinite(p.sum(dtype=np.float64)):  # no float32 sum overflows float64: only NaN or inf get here
+        i = int(np.flatnonzero(~np.isfinite(p).all(axis=1))[0])
+        was = np.asarray(positions)[i]
+        why = "overflows float32" if np.isfinite(was).all() else "is not finite"
+        raise ValueError(f"positions: vertex {i} ({', '.join(repr(float(x)) for x in was)}) {why}")
+    if t.size and t.dtype.kind == "i":
+        lo = int(t.min())
+        if lo < 0:
+            k = int(np.flatnonzero((t < 0).any(axis=1))[0])
+            raise ValueError(f"indices: triangle {k} has a negative index ({', '.join(str(int(x)) for x in t[k])})")
+    hi = int(t.max())
+    if hi >= p.shape[0]:
+        k = int(np.flatnonzero((t >= p.shape[0]).any(axis=1))[0])
+        raise ValueError(f"indices: triangle {k} uses vertex {int(t[k].max())} but there are only {p.shape[0]} vertices")
+    if t.flags.c_contiguous and t.dtype in (np.dtype("<u4"), np.dtype("<i4")):
+        t = t.view("<u4")
+    else:
+        t = np.ascontiguousarray(t, dtype="<u4")
+    return p, t
+
+
+def raw_scene_id_of(positions, indices) -> str:
+    """The id the server gives a raw-triangle upload of these arrays (Client.upload_mesh),
+    computed here: the canonical manifest with an empty main file and the two files the server
+    stores, indices.u32 and positions.f32, each the arrays' little-endian bytes."""
+    p, t = mesh_arrays(positions, indices)
+    lines = "".join(f"{hashlib.sha256(memoryview(a).cast('B')).hexdigest()} {a.nbytes} {rel}\n"
+                    for rel, a in (("indices.u32", t), ("positions.f32", p)))
+    return hashlib.sha256(f"srdh-scene-v2\nmain \n{lines}".encode()).hexdigest()
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+def _raw_upload_message(p: np.ndarray, t: np.ndarray, name: str, precision: int) -> bytes:
+    """An UploadSceneChunk holding the header with raw triangles, encoded here so that the
+    arrays are copied once, into the message (protobuf's own path copies them into bytes
+    fields first). Fields: header = 1; in it positions = 3, indices = 4, name = 5,
+    default_precision = 6."""
+    name_bytes = name.encode()
+    parts = [b"\x1a", _varint(p.nbytes), memoryview(p).cast("B"), b"\x22", _varint(t.nbytes), memoryview(t).cast("B")]
+    if name_bytes:
+        parts += [b"\x2a", _varint(len(name_bytes)), name_bytes]
+    if precision:
+        parts += [b"\x30", _varint(precision)]
+    inner = sum(len(x) for x in parts)
+    return b"".join([b"\x0a", _varint(inner)] + parts)
+
+
 class Client:
     """A channel to srdh-server.
 
@@ -204,6 +302,22 @@ class Client:
                         yield pb.UploadSceneChunk(data=pb.FileData(path=rel, data=block))
 
         return _call(self._stub.UploadScene, chunks(), **self._kw()).scene_id
+
+    def upload_mesh(self, positions, indices, name: Optional[str] = None, precision: str = "default") -> str:
+        """Uploads raw triangles: positions (N, 3) float32 (float64 is rounded), indices (M, 3)
+        integers, triangle k = indices[k]. Returns the id, the one raw_scene_id_of computes: a
+        hash of the arrays' bytes, so the same arrays give the same id however they were made,
+        but not the id of an OBJ or glTF file holding the same triangles (that id hashes the
+        file). Arrays already C-contiguous little-endian float32 and uint32 (or int32) are not
+        copied before the message is made. Errors as mesh_arrays; the server's own limits
+        (--max-triangles, --max-scene-mib) come back as srdh.Error RESOURCE_EXHAUSTED."""
+        if precision not in _PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(_PRECISIONS)}, not {precision!r}")
+        p, t = mesh_arrays(positions, indices)
+        message = _raw_upload_message(p, t, name or "mesh", _PRECISIONS[precision])
+        call = self._channel.stream_unary("/srdh.v1.Srdh/UploadScene", request_serializer=None,
+                                          response_deserializer=pb.SceneInfo.FromString)
+        return _call(call, iter((message,)), **self._kw()).scene_id
 
     def scene(self, scene_id: str) -> pb.SceneInfo:
         return _call(self._stub.GetScene, pb.GetSceneRequest(scene_id=scene_id), **self._kw())
