@@ -1,0 +1,421 @@
+"""srdh for Mitsuba 3: a loaded scene's triangles uploaded to srdh-server, Mitsuba rays answered
+there, and a direct-lighting integrator, `srdh_direct`, whose shadow rays all go to the server.
+
+    import mitsuba as mi, srdh, srdh.mitsuba as smi
+    mi.set_variant("llvm_ad_rgb")          # or any variant: the arrays go through numpy
+    scene = mi.load_file("scene.xml")
+    client = srdh.Client("127.0.0.1:50051")
+    sid = smi.upload(client, scene)        # world-space triangles of every mesh and instance
+    occluded = smi.ray_test(client, sid, rays)            # mi.Bool, as scene.ray_test(rays)
+    integrator = smi.integrator(client, sid)              # or {"type": "srdh_direct", ...}
+    image = mi.render(scene, integrator=integrator, spp=16)
+
+Mitsuba is imported when a function here is first called (install it with the package's
+`mitsuba` extra), so `import srdh` never needs it. What is modelled and what is not:
+docs/clients.md, "Mitsuba 3".
+"""
+from __future__ import annotations
+
+import sys
+import time
+from typing import Callable, Optional
+
+import numpy as np
+
+from .client import Client
+
+# Past this magnitude the server refuses a ray (docs/design.md: Embree's FLT_LARGE); such rays,
+# and rays with a NaN, no direction or a negative maxt, are answered "not occluded" here without
+# being sent, which is what Mitsuba's own traversal answers for them in practice.
+_LARGE = 1.844e18
+
+
+def _modules():
+    try:
+        import drjit as dr
+        import mitsuba as mi
+    except ImportError as e:
+        raise ImportError(f"srdh.mitsuba needs Mitsuba 3 ({e}); install the package's extra: "
+                          "pip install \"./client/python[mitsuba]\"") from None
+    if mi.variant() is None:
+        raise RuntimeError("srdh.mitsuba: no Mitsuba variant is set; call mi.set_variant(...) first")
+    return mi, dr
+
+
+# --- the scene's triangles -----------------------------------------------------------------
+
+
+def _children(obj):
+    """The objects `obj.traverse` reports, as (name, object) pairs."""
+    mi, _ = _modules()
+    found = []
+
+    class Callback(mi.TraversalCallback):
+        def put(self, name, value, *rest):  # (name, value, flags[, ...]) across Mitsuba releases
+            if isinstance(value, mi.Object):
+                found.append((name, value))
+
+    obj.traverse(Callback())
+    return found
+
+
+def _mesh_arrays(mesh):
+    """A mesh's vertex positions (N, 3) float32 and faces (M, 3) uint32, as Mitsuba holds them
+    (world space: Mitsuba applies a mesh's to_world when it loads it)."""
+    p = np.asarray(mesh.vertex_positions_buffer().numpy(), dtype=np.float32).reshape(-1, 3)
+    f = np.asarray(mesh.faces_buffer().numpy(), dtype=np.uint32).reshape(-1, 3)
+    return p, f
+
+
+def _refuse(shape, where: str):
+    kind = shape.class_name()
+    sid = shape.id() or "(no id)"
+    raise ValueError(f"srdh.mitsuba: shape {sid!r}{where} is a {kind}, not a triangle mesh; srdh holds triangles only "
+                     "(replace it by a mesh, e.g. an OBJ or PLY of it, or leave it out of the scene)")
+
+
+def _group_arrays(group):
+    """A shapegroup's meshes, in its local space, as one (positions, faces) pair."""
+    ps, fs, base = [], [], 0
+    for name, child in _children(group):
+        if not hasattr(child, "is_mesh"):
+            continue
+        if not child.is_mesh():
+            _refuse(child, f" in shapegroup {group.id()!r}")
+        p, f = _mesh_arrays(child)
+        ps.append(p)
+        fs.append(f + np.uint32(base))
+        base += len(p)
+    if not ps:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32)
+    return np.concatenate(ps), np.concatenate(fs)
+
+
+def _bbox(b):
+    return np.array([b.min.x, b.min.y, b.min.z], np.float64).ravel(), np.array([b.max.x, b.max.y, b.max.z], np.float64).ravel()
+
+
+def _transformed_bbox(m, lo, hi):
+    corners = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    w = corners @ m.T
+    w = w[:, :3] / w[:, 3:4]
+    return w.min(axis=0), w.max(axis=0)
+
+
+def _instance_matrix(inst):
+    mi, _ = _modules()
+    m = mi.traverse(inst)["to_world"].matrix
+    return np.array(m, dtype=np.float64).reshape(4, 4)
+
+
+def _instance_group(inst, groups):
+    """The shapegroup an instance draws. Mitsuba's Python API does not name it, so it is found
+    by what it must match: the instance's primitive count and its bounding box (the group's box
+    under the instance's to_world). Several groups that match with different triangles are
+    refused rather than guessed."""
+    m = _instance_matrix(inst)
+    want_lo, want_hi = _bbox(inst.bbox())
+    count = inst.effective_primitive_count()
+    matches = []
+    for g in groups:
+        if g["count"] != count or len(g["faces"]) == 0:
+            continue
+        lo, hi = _transformed_bbox(m, g["lo"], g["hi"])
+        tol = 1e-4 * max(1.0, float(np.abs(np.concatenate([want_lo, want_hi])).max()))
+        if np.all(np.abs(lo - want_lo) <= tol) and np.all(np.abs(hi - want_hi) <= tol):
+            matches.append(g)
+    distinct = {(g["positions"].tobytes(), g["faces"].tobytes()) for g in matches}
+    if len(distinct) != 1:
+        why = "no shapegroup" if not matches else f"{len(distinct)} different shapegroups"
+        raise ValueError(f"srdh.mitsuba: instance {inst.id()!r}: {why} match its box and primitive count; "
+                         "cannot tell which triangles it draws")
+    return m, matches[0]
+
+
+def scene_triangles(scene):
+    """The scene's world-space triangles: (positions (N, 3) float32, indices (M, 3) uint32).
+    Every mesh as Mitsuba holds it (rectangles and cubes are meshes in Mitsuba 3), then every
+    instance's shapegroup under its to_world (the product taken in double, rounded once to
+    float32). Other shapes (sphere, disk, cylinder, curves, SDF grids, ellipsoids) are refused
+    with a ValueError naming them."""
+    ps, fs, base = [], [], 0
+    groups = None
+    for shape in scene.shapes():
+        name = shape.class_name()
+        if shape.is_mesh():
+            p, f = _mesh_arrays(shape)
+        elif name == "Instance":
+            if groups is None:
+                groups = []
+                for _, obj in _children(scene):
+                    if hasattr(obj, "is_mesh") and "ShapeGroup" in obj.class_name():
+                        gp, gf = _group_arrays(obj)
+                        lo, hi = _bbox(obj.bbox())
+                        groups.append({"positions": gp, "faces": gf, "count": len(gf), "lo": lo, "hi": hi})
+            m, g = _instance_group(shape, groups)
+            local = g["positions"].astype(np.float64)
+            w = local @ m[:3, :3].T + m[:3, 3]
+            p, f = w.astype(np.float32), g["faces"]
+        else:
+            _refuse(shape, "")
+        ps.append(p)
+        fs.append(f + np.uint32(base))
+        base += len(p)
+    if not ps:
+        raise ValueError("srdh.mitsuba: the scene has no shapes")
+    return np.concatenate(ps), np.concatenate(fs)
+
+
+def upload(client: Client, scene, name: Optional[str] = None, precision: str = "default") -> str:
+    """Uploads the world-space triangles of `scene` (a loaded mi.Scene; see scene_triangles) as
+    one raw-triangle upload; returns the scene id. Writes no files. Alpha (a `mask` BSDF's
+    opacity) is not sent: a raw upload has no alpha, and every triangle is opaque, as
+    scene.ray_test also treats it."""
+    positions, indices = scene_triangles(scene)
+    return client.upload_mesh(positions, indices, name=name or "mitsuba", precision=precision)
+
+
+# --- rays ----------------------------------------------------------------------------------
+
+
+def pack_rays(rays, active=True):
+    """The rays of a mi.Ray3f that are worth sending, packed as the wire's (M, 8) float32
+    records (ox oy oz tmin dx dy dz tmax, tmin 0: Mitsuba's rays start at their origin), and
+    their lanes (a mi.UInt32 of M indices). Packed by one Dr.Jit kernel; the numpy array is a
+    view of its result. Lanes left out: inactive ones, and those with a NaN or huge coordinate,
+    no direction, or a NaN or negative maxt."""
+    mi, dr = _modules()
+    o, d, maxt = rays.o, rays.d, mi.Float(rays.maxt)
+    n = dr.width(rays)
+    keep = mi.Bool(active) & (maxt >= 0)
+    for v in (o.x, o.y, o.z, d.x, d.y, d.z):
+        keep &= dr.abs(v) <= _LARGE  # false for NaN
+    keep &= (d.x != 0) | (d.y != 0) | (d.z != 0)
+    if dr.width(keep) != n:
+        keep = dr.full(mi.Bool, True, n) & keep
+    lanes = dr.compress(keep)
+    m = dr.width(lanes)
+    if m == 0:
+        return lanes, np.zeros((0, 8), np.float32)
+    packed = dr.zeros(mi.Float, 8 * m)
+    at = dr.arange(mi.UInt32, m) * 8
+    for k, v in ((0, o.x), (1, o.y), (2, o.z), (4, d.x), (5, d.y), (6, d.z), (7, maxt)):
+        dr.scatter(packed, dr.gather(mi.Float, v, lanes), at + k)
+    dr.eval(packed)
+    return lanes, packed.numpy().reshape(m, 8)
+
+
+def unpack_answers(lanes, occluded: np.ndarray, n: int):
+    """A mi.Bool of n lanes: True at lanes[i] where occluded[i]."""
+    mi, dr = _modules()
+    out = dr.zeros(mi.Bool, n)
+    if len(occluded):
+        dr.scatter(out, mi.Bool(np.ascontiguousarray(occluded, dtype=bool)), lanes)
+    return out
+
+
+def srdh_transport(client: Client, scene_id: str, batch_rays: int = 1 << 20, in_flight: int = 4, **query) -> Callable:
+    """A transport over the client's channel: one Occluded call for up to batch_rays rays, an
+    OccludedStream of batches past that. `query`: Client.occluded's tree, layout, precision,
+    alpha, stats."""
+
+    def send(packed: np.ndarray) -> np.ndarray:
+        if len(packed) <= batch_rays:
+            return client.occluded(scene_id, packed, **query)
+        keep = {k: v for k, v in query.items() if k in ("tree", "kernel", "layout")}
+        return client.occluded_stream(scene_id, packed, batch_rays=batch_rays, in_flight=in_flight, **keep)
+
+    return send
+
+
+def ray_test(client: Optional[Client], scene_id: str, rays, active=True, transport: Optional[Callable] = None,
+             timings: Optional[dict] = None, **query):
+    """scene.ray_test(rays, active) answered by srdh-server: a mi.Bool, True where a ray hits a
+    triangle within [0, rays.maxt]. Mitsuba's shadow rays (Interaction.spawn_ray_to) already
+    end a shadow epsilon short of their target, so their maxt is sent as it is. Inactive lanes
+    are not sent and answer False.
+
+    transport: a callable taking the packed (M, 8) float32 rays and returning M bools; default
+    srdh_transport(client, scene_id, **query) over gRPC (the hook for other transports).
+    timings: a dict to which "pack", "rpc" and "unpack" seconds are added."""
+    mi, dr = _modules()
+    t0 = time.perf_counter()
+    n = dr.width(rays)
+    lanes, packed = pack_rays(rays, active)
+    t1 = time.perf_counter()
+    send = transport or srdh_transport(client, scene_id, **query)
+    occluded = send(packed) if len(packed) else np.zeros(0, bool)
+    if len(occluded) != len(packed):
+        raise RuntimeError(f"srdh.mitsuba: the transport answered {len(occluded)} rays of {len(packed)}")
+    t2 = time.perf_counter()
+    out = unpack_answers(lanes, occluded, n)
+    dr.eval(out)
+    t3 = time.perf_counter()
+    if timings is not None:
+        for k, v in (("pack", t1 - t0), ("rpc", t2 - t1), ("unpack", t3 - t2)):
+            timings[k] = timings.get(k, 0.0) + v
+    return out
+
+
+# --- the integrator ------------------------------------------------------------------------
+
+
+def _mis(a, b):
+    """The power heuristic, 0 where both are 0."""
+    mi, dr = _modules()
+    a2, b2 = a * a, b * b
+    return dr.select(a2 + b2 > 0, a2 / (a2 + b2), 0)
+
+
+def _integrator_class():
+    mi, dr = _modules()
+
+    class SrdhDirect(mi.SamplingIntegrator):
+        """Direct lighting: emitters seen directly, plus `emitter_samples` emitter samples per
+        hit (and `bsdf_samples` BSDF samples, with MIS, if asked), every emitter sample's shadow
+        ray answered by srdh-server in one batch per sample pass.
+
+        Properties: server (host:port; default $SRDH_SERVER), scene_id (default: the scene is
+        uploaded at its first render), emitter_samples (1), bsdf_samples (0), hide_emitters
+        (false), visibility ("srdh", or "mitsuba": scene.ray_test on the same rays, a
+        baseline), precision ("default", "fast", "robust"), batch_rays (1048576).
+        Attributes: client (a srdh.Client, made from `server` if not set), transport (see
+        ray_test), on_shadow_rays (a callable given each batch's packed rays, lanes and
+        answers)."""
+
+        def __init__(self, props):
+            super().__init__(props)
+            self.server = props.get("server", "") or None
+            self.scene_id = props.get("scene_id", "") or None
+            self.emitter_samples = int(props.get("emitter_samples", 1))
+            self.bsdf_samples = int(props.get("bsdf_samples", 0))
+            self.hide_emitters = bool(props.get("hide_emitters", False))
+            self.visibility = props.get("visibility", "srdh")
+            self.precision = props.get("precision", "default")
+            self.batch_rays = int(props.get("batch_rays", 1 << 20))
+            if self.visibility not in ("srdh", "mitsuba"):
+                raise ValueError(f"srdh_direct: visibility must be 'srdh' or 'mitsuba', not {self.visibility!r}")
+            if self.emitter_samples < 0 or self.bsdf_samples < 0 or self.emitter_samples + self.bsdf_samples == 0:
+                raise ValueError("srdh_direct: emitter_samples and bsdf_samples must be >= 0 and not both 0")
+            self.client = None
+            self.transport = None
+            self.on_shadow_rays = None
+            self._uploaded = {}  # id(scene) -> (scene, scene id)
+            self.shadow_rays = 0
+
+        def _scene_id(self, scene):
+            if self.scene_id:
+                return self.scene_id
+            got = self._uploaded.get(id(scene))
+            if got is None or got[0] is not scene:
+                got = (scene, upload(self._client(), scene, precision=self.precision))
+                self._uploaded[id(scene)] = got
+            return got[1]
+
+        def _client(self):
+            if self.client is None:
+                self.client = Client(self.server)
+            return self.client
+
+        def occluded(self, scene, rays, active):
+            """The shadow rays' answers from the chosen source; `on_shadow_rays` sees them."""
+            n = dr.width(active)
+            if self.visibility == "mitsuba" and self.on_shadow_rays is None:
+                return scene.ray_test(rays, active)
+            lanes, packed = pack_rays(rays, active)
+            if self.visibility == "mitsuba":
+                occ = scene.ray_test(rays, active)
+                answers = dr.gather(mi.Bool, occ, lanes).numpy() if len(packed) else np.zeros(0, bool)
+                out = occ
+            else:
+                send = self.transport or srdh_transport(self._client(), self._scene_id(scene), batch_rays=self.batch_rays,
+                                                        precision=self.precision)
+                answers = send(packed) if len(packed) else np.zeros(0, bool)
+                out = unpack_answers(lanes, answers, n)
+            self.shadow_rays += len(packed)
+            if self.on_shadow_rays is not None:
+                self.on_shadow_rays(packed, lanes.numpy(), np.asarray(answers, dtype=bool))
+            return out
+
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            active = mi.Bool(active)
+            si = scene.ray_intersect(ray, active)
+            result = mi.Spectrum(0.0)
+            if not self.hide_emitters:
+                result += si.emitter(scene, active).eval(si, active)
+            bsdf = si.bsdf(ray)
+            ctx = mi.BSDFContext()
+            smooth = active & si.is_valid() & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            ne, nb = self.emitter_samples, self.bsdf_samples
+            frac_e, frac_b = ne / (ne + nb), nb / (ne + nb)
+            for _ in range(ne):
+                ds, emitter_weight = scene.sample_emitter_direction(si, sampler.next_2d(smooth), False, smooth)
+                act = smooth & (ds.pdf != 0)
+                shadow = si.spawn_ray_to(ds.p)
+                wo = si.to_local(ds.d)
+                bsdf_val, bsdf_pdf = bsdf.eval_pdf(ctx, si, wo, act)
+                weight = dr.select(ds.delta, 1.0, _mis(ds.pdf * frac_e, bsdf_pdf * frac_b)) if nb else 1.0
+                contribution = bsdf_val * emitter_weight * weight / ne
+                # The rays and what they would add are evaluated before the visibility, on
+                # either source, so that both renders run the same kernels.
+                dr.eval(shadow, contribution, act)
+                occluded = self.occluded(scene, shadow, act)
+                result += dr.select(act & ~occluded, contribution, 0.0)
+            for _ in range(nb):
+                # A BSDF sample reaches an emitter by a closest hit (Mitsuba's), not a shadow ray.
+                bs, bsdf_weight = bsdf.sample(ctx, si, sampler.next_1d(smooth), sampler.next_2d(smooth), smooth)
+                ray_b = si.spawn_ray(si.to_world(bs.wo))
+                si_b = scene.ray_intersect(ray_b, smooth)
+                emitter = si_b.emitter(scene, smooth)
+                hit = smooth & (emitter != None)  # noqa: E711 - Dr.Jit compares pointer arrays so
+                value = emitter.eval(si_b, hit)
+                delta = mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
+                ds = mi.DirectionSample3f(scene, si_b, si)
+                emitter_pdf = dr.select(delta, 0.0, scene.pdf_emitter_direction(si, ds, hit & ~delta))
+                weight = _mis(bs.pdf * frac_b, emitter_pdf * frac_e) if ne else 1.0
+                result += dr.select(hit, bsdf_weight * value * weight / nb, 0.0)
+            return result, si.is_valid() | ~active, []
+
+        def to_string(self):
+            return (f"SrdhDirect[visibility={self.visibility}, emitter_samples={self.emitter_samples}, "
+                    f"bsdf_samples={self.bsdf_samples}]")
+
+    return SrdhDirect
+
+
+_registered = set()
+
+
+def register():
+    """Registers `srdh_direct` for the current Mitsuba variant (done by integrator(); call it
+    before loading a scene description that names srdh_direct)."""
+    mi, _ = _modules()
+    variant = mi.variant()
+    if variant not in _registered:
+        cls = _integrator_class()
+        mi.register_integrator("srdh_direct", lambda props: cls(props))
+        _registered.add(variant)
+
+
+def integrator(client: Optional[Client] = None, scene_id: Optional[str] = None, **props):
+    """An srdh_direct integrator using `client` (and `scene_id`, or the scene uploaded at its
+    first render). props: the integrator's properties (emitter_samples=4, visibility="mitsuba",
+    ...)."""
+    mi, _ = _modules()
+    register()
+    d = {"type": "srdh_direct", **props}
+    if scene_id:
+        d["scene_id"] = scene_id
+    it = mi.load_dict(d)
+    if client is not None:
+        it.client = client
+    return it
+
+
+# A scene description may name srdh_direct once the variant is set: registered on import when
+# Mitsuba is already imported with a variant.
+if "mitsuba" in sys.modules:
+    try:
+        register()
+    except (ImportError, RuntimeError):
+        pass
