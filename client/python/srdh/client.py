@@ -163,8 +163,8 @@ def mesh_arrays(positions, indices):
     no triangles, or more than one message can carry."""
     if isinstance(positions, (str, bytes)) or isinstance(indices, (str, bytes)):
         raise TypeError("positions and indices must be numpy arrays, not strings or bytes")
-    try:
-        p = np.asarray(positions)
+    try:  # a list of numbers is taken as float positions; an ndarray's dtype must be right
+        p = positions if isinstance(positions, np.ndarray) else np.asarray(positions, dtype=np.float64)
         t = np.asarray(indices)
     except Exception as e:  # noqa: BLE001 - whatever numpy refuses, named
         raise TypeError(f"positions and indices must be array-like: {e}") from None
@@ -201,7 +201,9 @@ def mesh_arrays(positions, indices):
     if hi >= p.shape[0]:
         k = int(np.flatnonzero((t >= p.shape[0]).any(axis=1))[0])
         raise ValueError(f"indices: triangle {k} uses vertex {int(t[k].max())} but there are only {p.shape[0]} vertices")
-    if t.flags.c_contiguous and t.dtype in (np.dtype("<u4"), np.dtype("<i4")):
+    if t.flags.c_contiguous and t.dtype == np.dtype("<u4"):
+        pass
+    elif t.flags.c_contiguous and t.dtype == np.dtype("<i4"):
         t = t.view("<u4")
     else:
         t = np.ascontiguousarray(t, dtype="<u4")
