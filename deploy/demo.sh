@@ -13,13 +13,10 @@ scene="${1:-$bin/bundled-scenes/room}"
 out="$bin/demo"
 rm -rf "$out" && mkdir -p "$out"
 
-"$bin/server/srdh-server" --listen 127.0.0.1:0 --data-dir "$out/data" --port-file "$out/port" \
-  --metrics-listen 127.0.0.1:0 --auto-rebuild false 2>"$out/server.log" &
-server=$!
-trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true' EXIT
-for _ in $(seq 100); do [[ -s $out/port ]] && break; sleep 0.1; done
-[[ -s $out/port ]] || { cat "$out/server.log"; exit 1; }
-export SRDH_SERVER="127.0.0.1:$(cat "$out/port")"
+source "$root/tests/fixtures/server.sh"
+server_bin="$bin/server/srdh-server" server_files="$out"
+trap 'stop_server' EXIT
+start_server "$out/data" --metrics-listen 127.0.0.1:0 --auto-rebuild false
 echo "== srdh-server on $SRDH_SERVER (log: $out/server.log)"
 
 srdh="$bin/client/srdh"

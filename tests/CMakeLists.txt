@@ -66,7 +66,7 @@ set_property(TEST render_test APPEND PROPERTY ENVIRONMENT "SRDH_RENDER=$<TARGET_
 # pytest against a real server.
 add_test(NAME python_package_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python -m pytest -q ${CMAKE_SOURCE_DIR}/client/python/tests)
 set_tests_properties(python_package_test PROPERTIES
-  ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES}" TIMEOUT 300)
+  ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>;SRDH_BUNDLED_SCENES=${SRDH_BUNDLED_SCENES};SRDH_FIXTURES=${CMAKE_CURRENT_SOURCE_DIR}/fixtures" TIMEOUT 300)
 
 # A project outside the tree that installs the client and links it (CMake and pkg-config).
 add_test(NAME consumer_test COMMAND ${CMAKE_CURRENT_SOURCE_DIR}/consumer/run.sh ${CMAKE_BINARY_DIR} $<TARGET_FILE:srdh-server> ${SRDH_BUNDLED_SCENES}/room)

@@ -120,29 +120,20 @@ inline void WriteBytes(const std::string& path, const void* data, size_t size) {
   std::ofstream(path, std::ios::binary).write(static_cast<const char*>(data), size);
 }
 
-/// Runs a shell command; returns its exit status (128 + signal when killed) and fills `out`
-/// with its stdout and stderr.
-inline int Shell(const std::string& cmd, std::string* out = nullptr) {
-  FILE* p = popen((cmd + " 2>&1").c_str(), "r");
-  std::string text;
-  char buf[4096];
-  for (size_t n; (n = fread(buf, 1, sizeof(buf), p)) > 0;) text.append(buf, n);
-  int rc = pclose(p);
-  if (out) *out = text;
-  return WIFEXITED(rc) ? WEXITSTATUS(rc) : 128 + WTERMSIG(rc);
-}
-
 /// A command's exit status and its stdout and stderr, kept apart.
 struct CommandResult {
-  int code;
+  int code;  ///< the exit status; 128 + the signal when a signal ended it, as the shell says
   std::string out, err;
+  std::string all() const { return out + err; }  ///< stdout, then stderr: for messages
 };
 
-/// Runs a shell command; the exit status is -1 when it did not exit normally.
+/// Runs a shell command line (`sh -c`; all of it, when it has several commands, writes to the
+/// captured stdout and stderr) and waits for it: the one way the tests run commands.
 inline CommandResult Sh(const std::string& cmd) {
   TempDir d;
-  int status = std::system((cmd + " >" + (d / "o") + " 2>" + (d / "e")).c_str());
-  return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, ReadText(d / "o"), ReadText(d / "e")};
+  int status = std::system(("{ " + cmd + "\n} >" + (d / "o") + " 2>" + (d / "e")).c_str());
+  int code = status == -1 ? -1 : WIFEXITED(status) ? WEXITSTATUS(status) : WIFSIGNALED(status) ? 128 + WTERMSIG(status) : -1;
+  return {code, ReadText(d / "o"), ReadText(d / "e")};
 }
 
 }  // namespace srdh::testing

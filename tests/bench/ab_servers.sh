@@ -10,17 +10,16 @@ set -euo pipefail
 root="$(cd "$(dirname "$0")/../.." && pwd)"
 a=$1 b=$2 scene=${3:-$root/build/bundled-scenes/room} rounds=${4:-3} seconds=${5:-6}
 work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
+source "$root/tests/fixtures/server.sh"
+trap 'stop_server; rm -rf "$work"' EXIT
 "$root/build/server/srdh-tool" -q rays "$scene" --view "$scene/view.json" --res 64 --out "$work/all.rays"
 head -c $((4096 * 32)) "$work/all.rays" >"$work/batch.rays"
 for round in $(seq "$rounds"); do
   for which in A B; do
-    binary=$([[ $which == A ]] && echo "$a" || echo "$b")
-    rm -rf "$work/data" "$work/port"
-    "$binary" --listen 127.0.0.1:0 --data-dir "$work/data" --port-file "$work/port" --auto-rebuild false 2>"$work/log" &
-    pid=$!
-    for _ in $(seq 100); do [[ -s $work/port ]] && break; sleep 0.1; done
-    addr="127.0.0.1:$(cat "$work/port")"
+    server_bin=$([[ $which == A ]] && echo "$a" || echo "$b")
+    rm -rf "$work/data" "$work/server.log"
+    start_server "$work/data" --auto-rebuild false
+    addr=$SRDH_SERVER
     id=$("$root/build/client/srdh" --server "$addr" upload "$scene" | tail -n 1)
     python3 -c "import base64, json, sys; print(json.dumps({'scene_id': sys.argv[1], 'tree': 'TREE_AUTO',
       'rays': base64.b64encode(open(sys.argv[2], 'rb').read()).decode()}))" "$id" "$work/batch.rays" >"$work/req.json"
@@ -29,7 +28,6 @@ for round in $(seq "$rounds"); do
       --max-send-message-size 64MB --format json -o "$work/ghz.json" "$addr" >/dev/null 2>&1 || true
     python3 -c "import json, sys; r = json.load(open(sys.argv[1])); print(f'round {sys.argv[2]} {sys.argv[3]}: {r[\"rps\"] * 4096 / 1e6:.2f} M rays/s')" \
       "$work/ghz.json" "$round" "$which"
-    kill "$pid"
-    wait "$pid" 2>/dev/null || true
+    stop_server
   done
 done

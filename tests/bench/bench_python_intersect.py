@@ -1,18 +1,25 @@
 #!/usr/bin/env python3
 """Intersect from Python: the packed arrays (packed_only) against copying the per-hit messages
-into numpy, 65,536 rays on the bundled room; medians of 5. Needs a running srdh-server.
+into numpy, 65,536 rays on the bundled room; medians of 5. Against --server, else a server it
+starts on loopback (tests/fixtures/server.py: $SRDH_SERVER_BIN, else the build's).
 
+    .venv/bin/python tests/bench/bench_python_intersect.py --scene build/bundled-scenes/room
     .venv/bin/python tests/bench/bench_python_intersect.py --server 127.0.0.1:PORT --scene build/bundled-scenes/room
 """
 import argparse
+import contextlib
 import json
 import os
+import sys
 import time
 
 import numpy as np
 
 import srdh
 from srdh.v1 import srdh_pb2 as pb
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # tests/
+from fixtures.server import ServerProcess  # noqa: E402
 
 
 def median_ms(f, k=5):
@@ -26,11 +33,16 @@ def median_ms(f, k=5):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--server", required=True)
+    ap.add_argument("--server", help="host:port of a running server (default: start one)")
     ap.add_argument("--scene", required=True)
     ap.add_argument("--rays", type=int, default=65536)
     a = ap.parse_args()
-    c = srdh.Client(a.server)
+    with contextlib.ExitStack() as stack:
+        server = a.server or stack.enter_context(ServerProcess(["--auto-rebuild", "false"])).address
+        run(srdh.Client(server), a)
+
+
+def run(c, a):
     sid = c.upload(a.scene)
     with open(os.path.join(a.scene, "view.json")) as f:
         cam = json.load(f)["camera"]

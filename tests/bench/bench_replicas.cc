@@ -12,21 +12,19 @@
 // latency, against the next one's, is the cost of a cold scene, and the store's bytes over
 // it the read rate a cold scene needs.
 #include <CLI/CLI.hpp>
-#include <signal.h>
-#include <sys/prctl.h>
-#include <sys/wait.h>
 #include <unistd.h>
 
 #include <atomic>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
-#include <fstream>
+#include <memory>
 #include <thread>
 #include <vector>
 
 #include "bench_util.h"
 #include "client/client.h"
+#include "fixtures/server_process.h"
 #include "core/bvh/sah_builder.h"
 #include "core/workload/shadow_rays.h"
 #include "core/workload/view.h"
@@ -37,29 +35,17 @@ using namespace srdh;
 
 namespace {
 
-struct Replica {
-  pid_t pid = -1;
-  std::string address;
-};
-
-Replica StartReplica(const std::string& bin, const std::string& dir, const std::string& data, int threads, bool preload = true) {
+/// A replica over the shared data directory `data`, its port and log files in `dir`.
+std::unique_ptr<srdh::testing::ServerProcess> StartReplica(const std::string& bin, const std::string& dir, const std::string& data,
+                                                          int threads, bool preload = true) {
   fs::create_directories(dir);
-  std::string port_file = dir + "/port";
-  fs::remove(port_file);
-  pid_t pid = fork();
-  if (pid == 0) {
-    prctl(PR_SET_PDEATHSIG, SIGKILL);
-    std::freopen((dir + "/log").c_str(), "w", stderr);
-    std::string t = std::to_string(threads);
-    std::string name = fs::path(dir).filename().string();
-    execl(bin.c_str(), bin.c_str(), "--listen", "127.0.0.1:0", "--data-dir", data.c_str(), "--port-file", port_file.c_str(), "--replica-name",
-          name.c_str(), "--auto-rebuild", "false", "--threads", t.c_str(), "--preload", preload ? "true" : "false", static_cast<char*>(nullptr));
-    _exit(127);
-  }
-  for (int i = 0; i < 600 && !fs::exists(port_file); ++i) std::this_thread::sleep_for(std::chrono::milliseconds(20));
-  int port = 0;
-  std::ifstream(port_file) >> port;
-  return {pid, "127.0.0.1:" + std::to_string(port)};
+  auto replica = std::make_unique<srdh::testing::ServerProcess>(
+      data,
+      std::vector<std::string>{"--replica-name", fs::path(dir).filename().string(), "--auto-rebuild", "false", "--threads",
+                               std::to_string(threads), "--preload", preload ? "true" : "false"},
+      dir + "/server", bin);
+  if (!replica->ok()) std::exit(1);
+  return replica;
 }
 
 }  // namespace
@@ -87,12 +73,12 @@ int main(int argc, char** argv) {
   std::vector<Ray> rays = GenerateShadowRays(*scene, sah, *view, {.resolution = 256})->rays;
   std::string bytes(reinterpret_cast<const char*>(rays.data()), std::min<size_t>(rays.size(), batch) * sizeof(Ray));
   std::string work = (fs::temp_directory_path() / ("srdh-bench-replicas-" + std::to_string(getpid()))).string();
-  std::vector<Replica> replicas;
+  std::vector<std::unique_ptr<srdh::testing::ServerProcess>> replicas;
   std::string id;
   const std::string data = work + "/data";
   for (int i = 0; i < max_replicas; ++i) {
     replicas.push_back(StartReplica(server_bin, work + "/r" + std::to_string(i), data, replica_threads));
-    client::Client one(replicas.back().address);
+    client::Client one(replicas.back()->Address());
     if (i == 0) {  // through the first; the others load it from the shared store when they start
       auto info = one.Upload(scene_dir);
       if (!info.ok()) {
@@ -113,7 +99,7 @@ int main(int argc, char** argv) {
   for (int rep = 0; rep < repeats; ++rep)
     for (int n = 1; n <= max_replicas; ++n) {
       std::string target;
-      for (int i = 0; i < n; ++i) target += (i ? "," : "") + replicas[i].address;
+      for (int i = 0; i < n; ++i) target += (i ? "," : "") + replicas[i]->Address();
       client::Client c(target);
       for (int i = 0; i < 3 * n; ++i) c.Occluded(id, bytes, v1::TREE_AUTO).IgnoreError();  // connect to every replica
       std::atomic<uint64_t> answered{0}, failed{0};
@@ -141,7 +127,7 @@ int main(int argc, char** argv) {
 
   // The cold scene, with a stored SRDH tree.
   {
-    client::Client first(replicas[0].address);
+    client::Client first(replicas[0]->Address());
     std::string train(reinterpret_cast<const char*>(rays.data()), std::min<size_t>(rays.size(), 4096) * sizeof(Ray));
     auto job = first.SubmitRays(id, train).ok() ? first.Rebuild(id) : absl::StatusOr<std::string>(absl::InternalError("SubmitRays"));
     if (!job.ok() || !first.WatchRebuild(*job, nullptr).ok()) {
@@ -154,8 +140,8 @@ int main(int argc, char** argv) {
     if (f.is_regular_file()) stored_bytes += f.file_size();
   std::vector<double> cold_ms, warm_ms;
   for (int rep = 0; rep < repeats; ++rep) {
-    Replica fresh = StartReplica(server_bin, work + "/cold" + std::to_string(rep), data, replica_threads, /*preload=*/false);
-    client::Client c(fresh.address);
+    auto fresh = StartReplica(server_bin, work + "/cold" + std::to_string(rep), data, replica_threads, /*preload=*/false);
+    client::Client c(fresh->Address());
     c.ListScenes().IgnoreError();  // connected before the clock starts
     for (int k = 0; k < 2; ++k) {
       auto t0 = std::chrono::steady_clock::now();
@@ -167,16 +153,14 @@ int main(int argc, char** argv) {
       }
       (k == 0 ? cold_ms : warm_ms).push_back(ms);
     }
-    kill(fresh.pid, SIGTERM);
-    waitpid(fresh.pid, nullptr, 0);
+    fresh.reset();
   }
   double cold = bench::Median(cold_ms), warm = bench::Median(warm_ms);
   std::printf("\nCold scene (a fresh replica, --preload false, the scene and its stored SRDH tree in the shared store: %.1f MB), medians of %d:\n\n",
               stored_bytes / 1e6, repeats);
   std::printf("| first query | next query | load | store bytes over the load |\n|---:|---:|---:|---:|\n");
   std::printf("| %.0f ms | %.1f ms | %.0f ms | %.1f MB/s |\n", cold, warm, cold - warm, stored_bytes / 1e6 / ((cold - warm) / 1e3));
-  for (Replica& r : replicas) kill(r.pid, SIGTERM);
-  for (Replica& r : replicas) waitpid(r.pid, nullptr, 0);
+  replicas.clear();  // each stopped (SIGTERM) and waited for
   fs::remove_all(work);
   return 0;
 }

@@ -1,16 +1,12 @@
 // srdh-bench-service: service throughput against in-process tracing on the same rays,
 // batches of 256..65536 rays, 1 and 2 client streams, p50/p99 batch latency; the cost of
 // the statistics counters; restart time. Starts its own srdh-server on loopback.
-#include <signal.h>
-#include <sys/wait.h>
-#include <unistd.h>
-
 #include <CLI/CLI.hpp>
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
-#include <fstream>
+#include <memory>
 #include <thread>
 
 #include "client/client.h"
@@ -20,6 +16,7 @@
 #include "core/trace.h"
 #include "engine/stats.h"
 #include "bench_util.h"
+#include "fixtures/server_process.h"
 
 namespace {
 
@@ -31,34 +28,15 @@ double Seconds(Clock::time_point t) { return std::chrono::duration<double>(Clock
 using bench::Median;
 using bench::Quantile;
 
-struct Server {
-  pid_t pid = -1;
-  std::string address;
-  double start_seconds = 0;
-  void Start(const std::string& bin, const std::string& data, int threads) {
-    std::string port_file = data + ".port";
-    fs::remove(port_file);
-    auto t0 = Clock::now();
-    pid = fork();
-    if (pid == 0) {
-      std::string th = std::to_string(threads);
-      FILE* f = std::freopen((data + ".log").c_str(), "a", stderr);
-      (void)f;
-      execl(bin.c_str(), bin.c_str(), "--listen", "127.0.0.1:0", "--data-dir", data.c_str(), "--port-file", port_file.c_str(),
-            "--threads", th.c_str(), "--auto-rebuild", "false", "--max-rays-per-batch", "1048576", nullptr);
-      _exit(127);
-    }
-    while (!fs::exists(port_file)) std::this_thread::sleep_for(std::chrono::milliseconds(5));
-    start_seconds = Seconds(t0);
-    int port;
-    std::ifstream(port_file) >> port;
-    address = "127.0.0.1:" + std::to_string(port);
-  }
-  void Stop() {
-    if (pid > 0) kill(pid, SIGTERM), waitpid(pid, nullptr, 0);
-    pid = -1;
-  }
-};
+/// The server, started on a scratch data directory: one tracing thread per call for the
+/// throughput runs, the default for the restarts.
+std::unique_ptr<srdh::testing::ServerProcess> StartServer(const std::string& bin, const std::string& data, int threads) {
+  auto server = std::make_unique<srdh::testing::ServerProcess>(
+      data, std::vector<std::string>{"--threads", std::to_string(threads), "--auto-rebuild", "false", "--max-rays-per-batch", "1048576"}, "",
+      bin);
+  if (!server->ok()) std::exit(1);
+  return server;
+}
 
 struct Run {
   double rays_per_second;
@@ -144,9 +122,8 @@ int main(int argc, char** argv) {
   ShadowRaySet set = *GenerateShadowRays(scene, bvh, *LoadView(scene_dir + "/view.json"), {.resolution = res});
   std::string bytes(reinterpret_cast<const char*>(set.rays.data()), set.rays.size() * sizeof(Ray));
   fs::remove_all(data);
-  Server server;
-  server.Start(server_bin, data, 1);  // one tracing thread per call, like the in-process side
-  client::Client c(server.address);
+  auto server = StartServer(server_bin, data, 1);  // one tracing thread per call, like the in-process side
+  client::Client c(server->Address());
   auto info = c.Upload(scene_dir);
   if (!info.ok()) return std::fprintf(stderr, "upload: %s\n", std::string(info.status().message()).c_str()), 1;
 
@@ -160,7 +137,7 @@ int main(int argc, char** argv) {
       std::vector<double> in, svc, p50, p99;
       for (int r = 0; r < repeats; ++r) {
         in.push_back(InProcess(bvh, scene, set.rays, batch, streams));
-        Run run = Service(server.address, info->scene_id(), bytes, batch, streams);
+        Run run = Service(server->Address(), info->scene_id(), bytes, batch, streams);
         svc.push_back(run.rays_per_second);
         p50.push_back(Quantile(run.latency_ms, 0.5));
         p99.push_back(Quantile(run.latency_ms, 0.99));
@@ -187,9 +164,9 @@ int main(int argc, char** argv) {
   // Restart: the scene is reloaded from disk, hash-checked, and its SAH tree rebuilt.
   std::vector<double> restarts;
   for (int r = 0; r < repeats; ++r) {
-    server.Stop();
-    server.Start(server_bin, data, 0);
-    restarts.push_back(server.start_seconds);
+    server.reset();
+    server = StartServer(server_bin, data, 0);
+    restarts.push_back(server->start_seconds());
   }
   std::printf("Restart to listening with this scene stored (%llu triangles): %.0f ms (median of %d).\n",
               (unsigned long long)info->triangles(), Median(restarts) * 1000, repeats);
@@ -207,8 +184,8 @@ int main(int argc, char** argv) {
     if (!done.ok() || done->phase() != v1::PHASE_DONE) return std::fprintf(stderr, "rebuild did not finish\n"), 1;
     std::vector<double> auto_runs, embree_runs;
     for (int r = 0; r < repeats; ++r) {
-      auto_runs.push_back(Service(server.address, info->scene_id(), bytes, 4096, 1, v1::TREE_AUTO, v1::LAYOUT_DEFAULT).rays_per_second);
-      embree_runs.push_back(Service(server.address, info->scene_id(), bytes, 4096, 1, v1::TREE_EMBREE, v1::LAYOUT_DEFAULT).rays_per_second);
+      auto_runs.push_back(Service(server->Address(), info->scene_id(), bytes, 4096, 1, v1::TREE_AUTO, v1::LAYOUT_DEFAULT).rays_per_second);
+      embree_runs.push_back(Service(server->Address(), info->scene_id(), bytes, 4096, 1, v1::TREE_EMBREE, v1::LAYOUT_DEFAULT).rays_per_second);
     }
     auto stats = c.Stats(info->scene_id());
     if (!stats.ok() || stats->scenes_size() != 1) return std::fprintf(stderr, "stats failed\n"), 1;
@@ -233,7 +210,7 @@ int main(int argc, char** argv) {
     else
       std::printf("- GetStats: auto is the Embree tree itself (one row for both)\n");
   }
-  server.Stop();
+  server.reset();
   fs::remove_all(data);
   return 0;
 }

@@ -13,15 +13,11 @@ chromium="${CHROMIUM:-/usr/bin/chromium}"
 work="$(mktemp -d)"
 shots="${SRDH_SCREENSHOTS:-$work}"
 mkdir -p "$shots"
-server_pid=""
-cleanup() { [[ -n $server_pid ]] && kill "$server_pid" 2>/dev/null; wait 2>/dev/null; rm -rf "$work"; }
+source "$here/../fixtures/server.sh"
+cleanup() { stop_server; wait 2>/dev/null; rm -rf "$work"; }
 trap cleanup EXIT
-"$SRDH_SERVER_BIN" --listen 127.0.0.1:0 --data-dir "$work/data" --metrics-listen 127.0.0.1:0 --auto-rebuild false \
-  --port-file "$work/port" --http-port-file "$work/http-port" 2>"$work/server.log" &
-server_pid=$!
-for _ in $(seq 100); do [[ -s $work/port ]] && break; sleep 0.1; done
-[[ -s $work/port ]] || { cat "$work/server.log" >&2; exit 1; }
-srv="--server 127.0.0.1:$(cat "$work/port")"
+start_server "$work/data" --metrics-listen 127.0.0.1:0 --auto-rebuild false --http-port-file "$work/http-port"
+srv="--server $SRDH_SERVER"
 url="http://127.0.0.1:$(cat "$work/http-port")/"
 room="$SRDH_BUNDLED_SCENES/room"
 id=$("$SRDH_CLI" $srv upload "$room" | tail -1)

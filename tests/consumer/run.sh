@@ -8,8 +8,8 @@ set -euo pipefail
 build=$1 server_bin=$2 scene=$3
 here="$(cd "$(dirname "$0")" && pwd)"
 tmp=$(mktemp -d /tmp/srdh-consumer-XXXXXX)
-pid=""
-trap '[[ -n $pid ]] && kill $pid 2>/dev/null || true; rm -rf "$tmp"' EXIT
+source "$here/../fixtures/server.sh"
+trap 'stop_server; rm -rf "$tmp"' EXIT
 cmake --install "$build" --prefix "$tmp/prefix" >/dev/null
 cxxflags="${SRDH_CONSUMER_CXXFLAGS:-}" ldflags="${SRDH_CONSUMER_LDFLAGS:-}"
 cmake -S "$here" -B "$tmp/build" -G Ninja -DCMAKE_PREFIX_PATH="$tmp/prefix" -DCMAKE_CXX_FLAGS="$cxxflags" \
@@ -17,9 +17,8 @@ cmake -S "$here" -B "$tmp/build" -G Ninja -DCMAKE_PREFIX_PATH="$tmp/prefix" -DCM
 cmake --build "$tmp/build" >/dev/null
 PKG_CONFIG_PATH="$tmp/prefix/lib/pkgconfig" g++ -std=c++20 $cxxflags $ldflags "$here/main.cc" -o "$tmp/consumer-pc" \
   $(PKG_CONFIG_PATH="$tmp/prefix/lib/pkgconfig" pkg-config --cflags --libs srdh-client)
-"$server_bin" --listen 127.0.0.1:0 --data-dir "$tmp/data" --port-file "$tmp/port" 2>"$tmp/server.log" &
-pid=$!
-for _ in $(seq 100); do [[ -s $tmp/port ]] && break; sleep 0.1; done
-addr="127.0.0.1:$(cat "$tmp/port")"
+server_files="$tmp"
+start_server "$tmp/data"
+addr=$SRDH_SERVER
 "$tmp/build/consumer" "$addr" "$scene"
 "$tmp/consumer-pc" "$addr" "$scene"

@@ -1,5 +1,6 @@
-# Shared by the load and fault campaigns: a release srdh-server on loopback, its RSS, and
-# the rays and answers the campaigns compare. Source it; it needs $root and $work set.
+# Shared by the load and fault campaigns: a release srdh-server on loopback (start_server and
+# stop_server, from tests/fixtures/server.sh), its RSS, and the rays and answers the campaigns
+# compare. Source it; it needs $root and $work set.
 bin="$root/build"
 # Private copies of the binaries: a rebuild while a campaign runs must not swap them under it.
 mkdir -p "$work/bin"
@@ -7,22 +8,7 @@ cp "$bin/server/srdh-server" "$bin/server/srdh-tool" "$bin/client/srdh" "$work/b
 server_bin="$work/bin/srdh-server"
 srdh="$work/bin/srdh"
 tool="$work/bin/srdh-tool"
-
-start_server() {  # data-dir [flags...]; sets $server_pid and $SRDH_SERVER
-  local data=$1
-  shift
-  rm -f "$work/port"
-  "$server_bin" --listen 127.0.0.1:0 --data-dir "$data" --port-file "$work/port" "$@" 2>>"$work/server.log" &
-  server_pid=$!
-  for _ in $(seq 200); do [[ -s $work/port ]] && break; sleep 0.05; done
-  [[ -s $work/port ]] || { echo "server did not start:"; tail -20 "$work/server.log"; return 1; }
-  export SRDH_SERVER="127.0.0.1:$(cat "$work/port")"
-}
-
-stop_server() {  # [signal]
-  kill "-${1:-TERM}" "$server_pid" 2>/dev/null || true
-  wait "$server_pid" 2>/dev/null || true
-}
+source "$root/tests/fixtures/server.sh"
 
 rss_mib() {  # pid
   awk '/^VmRSS:/ {printf "%.1f", $2 / 1024}' "/proc/$1/status" 2>/dev/null || echo 0

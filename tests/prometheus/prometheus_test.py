@@ -9,6 +9,7 @@ import os
 import re
 import socket
 import subprocess
+import sys
 import tempfile
 import time
 import unittest
@@ -19,6 +20,9 @@ import numpy as np
 import srdh
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+from fixtures.server import ServerProcess  # noqa: E402
+
 SERVER = os.environ["SRDH_SERVER_BIN"]
 TOOL = os.environ["SRDH_TOOL"]
 ROOM = os.path.join(os.environ["SRDH_BUNDLED_SCENES"], "room")
@@ -32,30 +36,14 @@ def free_port():
         return s.getsockname()[1]
 
 
-def wait_file(path, proc, what):
-    for _ in range(300):
-        if os.path.exists(path) and os.path.getsize(path) > 0:
-            with open(path) as f:
-                return int(f.read())
-        if proc.poll() is not None:
-            break
-        time.sleep(0.05)
-    raise RuntimeError(f"{what} did not start")
-
-
 class PrometheusScrapesSrdh(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
         cls.tmp = tempfile.TemporaryDirectory(prefix="srdh-prom-")
         d = cls.tmp.name
-        cls.server_log = open(os.path.join(d, "server.log"), "w")
-        cls.server = subprocess.Popen(
-            [SERVER, "--listen", "127.0.0.1:0", "--data-dir", os.path.join(d, "data"), "--metrics-listen", "127.0.0.1:0",
-             "--http-port-file", os.path.join(d, "http-port"), "--port-file", os.path.join(d, "port"),
-             "--auto-rebuild", "false", "--sample-traffic", "0.5"], stderr=cls.server_log)
-        port = wait_file(os.path.join(d, "port"), cls.server, "srdh-server")
-        cls.http_port = wait_file(os.path.join(d, "http-port"), cls.server, "srdh-server's HTTP side")
-        cls.client = srdh.Client(f"127.0.0.1:{port}")
+        cls.server = ServerProcess(["--auto-rebuild", "false", "--sample-traffic", "0.5"], directory=d, bin=SERVER, http=True)
+        cls.http_port = cls.server.http_port
+        cls.client = srdh.Client(cls.server.address)
         cls.scene = cls.client.upload(ROOM)
         subprocess.run([TOOL, "-q", "rays", ROOM, "--view", os.path.join(ROOM, "view.json"), "--res", "48", "--out",
                         os.path.join(d, "view.rays")], check=True)
@@ -106,10 +94,11 @@ scrape_configs:
 
     @classmethod
     def tearDownClass(cls):
-        for p in (getattr(cls, "prom", None), cls.server):
-            if p:
-                p.terminate()
-                p.wait(timeout=30)
+        prom = getattr(cls, "prom", None)
+        if prom:
+            prom.terminate()
+            prom.wait(timeout=30)
+        cls.server.stop()
         cls.tmp.cleanup()
 
     @classmethod

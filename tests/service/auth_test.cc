@@ -8,7 +8,7 @@
 
 #include "client/client.h"
 #include "grpc/health/v1/health.grpc.pb.h"
-#include "service/server_process.h"
+#include "fixtures/server_process.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -17,7 +17,7 @@ namespace {
 namespace fs = std::filesystem;
 using ::testing::HasSubstr;
 using srdh::testing::ServerProcess;
-using srdh::testing::Shell;
+using srdh::testing::Sh;
 using srdh::testing::TempDir;
 
 constexpr const char* kQueryToken = "query-token-0123456789";
@@ -37,9 +37,9 @@ class Certificates {
         "openssl x509 -req -in server.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out server.pem -days 2 -extfile san.ext && "
         "openssl req -newkey rsa:2048 -nodes -keyout client.key -out client.csr -subj /CN=srdh-test-client && "
         "openssl x509 -req -in client.csr -CA ca.pem -CAkey ca.key -CAcreateserial -out client.pem -days 2";
-    std::string out;
-    ok_ = Shell(cmds, &out) == 0;
-    EXPECT_TRUE(ok_) << out;
+    auto r = Sh(cmds);
+    ok_ = r.code == 0;
+    EXPECT_TRUE(ok_) << r.all();
   }
   std::string operator()(const std::string& name) const { return d_ + "/" + name; }
 
@@ -114,22 +114,27 @@ TEST(AuthTest, TlsAndMutualTls) {
 
   // The stock CLI: --tls-ca and $SRDH_TOKEN.
   std::string cli = std::getenv("SRDH_CLI");
-  std::string out;
+  srdh::testing::CommandResult r;
   std::string base = cli + " --server " + tls.Address() + " --tls-ca " + certs("ca.pem");
-  EXPECT_EQ(Shell("SRDH_TOKEN=" + std::string(kWriteToken) + " " + base + " upload " + srdh::testing::BundledScenes() + "/room", &out), 0) << out;
-  EXPECT_NE(Shell(base + " scenes", &out), 0);
-  EXPECT_THAT(out, HasSubstr("UNAUTHENTICATED"));
-  EXPECT_EQ(Shell(base + " --token " + kQueryToken + " scenes", &out), 0) << out;
-  EXPECT_EQ(out.size(), 65u) << out;  // one scene id and a newline
+  r = Sh("SRDH_TOKEN=" + std::string(kWriteToken) + " " + base + " upload " + srdh::testing::BundledScenes() + "/room");
+  EXPECT_EQ(r.code, 0) << r.all();
+  r = Sh(base + " scenes");
+  EXPECT_NE(r.code, 0);
+  EXPECT_THAT(r.all(), HasSubstr("UNAUTHENTICATED"));
+  r = Sh(base + " --token " + kQueryToken + " scenes");
+  EXPECT_EQ(r.code, 0) << r.all();
+  EXPECT_EQ(r.all().size(), 65u) << r.all();  // one scene id and a newline
 
   // grpcurl with TLS and a token, when the outside tools are installed.
   std::string grpcurl = std::string(std::getenv("SRDH_TOOLS_DIR")) + "/grpcurl";
   if (fs::exists(grpcurl)) {
     std::string g = grpcurl + " -cacert " + certs("ca.pem") + " ";
-    EXPECT_EQ(Shell(g + "-H 'authorization: Bearer " + kQueryToken + "' " + tls.Address() + " srdh.v1.Srdh/ListScenes", &out), 0) << out;
-    EXPECT_THAT(out, HasSubstr("scene_id"));
-    EXPECT_NE(Shell(g + tls.Address() + " srdh.v1.Srdh/ListScenes", &out), 0);
-    EXPECT_THAT(out, HasSubstr("Unauthenticated"));
+    r = Sh(g + "-H 'authorization: Bearer " + kQueryToken + "' " + tls.Address() + " srdh.v1.Srdh/ListScenes");
+    EXPECT_EQ(r.code, 0) << r.all();
+    EXPECT_THAT(r.all(), HasSubstr("scene_id"));
+    r = Sh(g + tls.Address() + " srdh.v1.Srdh/ListScenes");
+    EXPECT_NE(r.code, 0);
+    EXPECT_THAT(r.all(), HasSubstr("Unauthenticated"));
   } else {
     ADD_FAILURE() << grpcurl << " missing (deploy/install-go-tools.sh installs it)";
   }
@@ -146,18 +151,22 @@ TEST(AuthTest, TlsAndMutualTls) {
 TEST(AuthTest, NonLoopbackListenNeedsTlsAndTokensOrInsecureListen) {
   TempDir dir;
   std::string server = std::getenv("SRDH_SERVER_BIN");
-  std::string out;
-  EXPECT_EQ(Shell(server + " --listen 0.0.0.0:0 --data-dir " + (dir / "data"), &out), 2);
-  EXPECT_THAT(out, HasSubstr("refusing to listen on 0.0.0.0:0 without TLS and tokens"));
-  EXPECT_THAT(out, HasSubstr("--insecure-listen"));
-  EXPECT_EQ(Shell(server + " --listen [::]:0 --data-dir " + (dir / "data"), &out), 2);
+  srdh::testing::CommandResult r;
+  r = Sh(server + " --listen 0.0.0.0:0 --data-dir " + (dir / "data"));
+  EXPECT_EQ(r.code, 2);
+  EXPECT_THAT(r.all(), HasSubstr("refusing to listen on 0.0.0.0:0 without TLS and tokens"));
+  EXPECT_THAT(r.all(), HasSubstr("--insecure-listen"));
+  r = Sh(server + " --listen [::]:0 --data-dir " + (dir / "data"));
+  EXPECT_EQ(r.code, 2);
   // Bad token files are named.
   srdh::testing::WriteText(dir / "tokens", "short admin\n");
-  EXPECT_EQ(Shell(server + " --auth-tokens " + (dir / "tokens") + " --data-dir " + (dir / "data"), &out), 2);
-  EXPECT_THAT(out, HasSubstr("line 1: token shorter than 16 characters"));
+  r = Sh(server + " --auth-tokens " + (dir / "tokens") + " --data-dir " + (dir / "data"));
+  EXPECT_EQ(r.code, 2);
+  EXPECT_THAT(r.all(), HasSubstr("line 1: token shorter than 16 characters"));
   srdh::testing::WriteText(dir / "tokens", "0123456789abcdef0123 root\n");
-  EXPECT_EQ(Shell(server + " --auth-tokens " + (dir / "tokens") + " --data-dir " + (dir / "data"), &out), 2);
-  EXPECT_THAT(out, HasSubstr("role 'root' is not query, write or admin"));
+  r = Sh(server + " --auth-tokens " + (dir / "tokens") + " --data-dir " + (dir / "data"));
+  EXPECT_EQ(r.code, 2);
+  EXPECT_THAT(r.all(), HasSubstr("role 'root' is not query, write or admin"));
 }
 
 }  // namespace

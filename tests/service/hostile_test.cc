@@ -21,7 +21,7 @@
 #include "client/client.h"
 #include "closed_meshes.h"
 #include "service/raw_upload.h"
-#include "service/server_process.h"
+#include "fixtures/server_process.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -30,7 +30,7 @@ namespace {
 namespace fs = std::filesystem;
 using ::testing::HasSubstr;
 using srdh::testing::ServerProcess;
-using srdh::testing::Shell;
+using srdh::testing::Sh;
 using srdh::testing::TempDir;
 
 /// The quad's glTF; `buffer_uri` names its buffer, `image_uri` (if any) an alpha-masked texture.
@@ -336,22 +336,27 @@ TEST_F(HostileTest, SampleFractionOutOfRangeIsRefused) {
 TEST_F(HostileTest, TheCliFailsCleanlyOnBadInput) {
   ServerProcess server(data);
   std::string cli = std::string(std::getenv("SRDH_CLI")) + " --server " + server.Address();
-  std::string out;
+  srdh::testing::CommandResult r;
   // A URI with a bad escape: the client neither aborts nor sends anything outside the folder.
   fs::create_directories(dir / "s");
   srdh::testing::WriteText(dir / "s/q.gltf", QuadGltf("q%zz.bin").dump());
-  EXPECT_EQ(Shell(cli + " upload " + (dir / "s/q.gltf"), &out), 1) << out;
-  EXPECT_THAT(out, HasSubstr("INVALID_ARGUMENT: q.gltf: reference"));  // tinygltf decodes %zz to a NUL byte
+  r = Sh(cli + " upload " + (dir / "s/q.gltf"));
+  EXPECT_EQ(r.code, 1) << r.all();
+  EXPECT_THAT(r.all(), HasSubstr("INVALID_ARGUMENT: q.gltf: reference"));  // tinygltf decodes %zz to a NUL byte
   srdh::testing::WriteText(dir / "s/q.gltf", QuadGltf("q.bin").dump());
   srdh::testing::WriteText(dir / "s/q.bin", QuadBin());
-  ASSERT_EQ(Shell(cli + " upload " + (dir / "s"), &out), 0) << out;
-  std::string id = out.substr(out.rfind('\n', out.size() - 2) + 1, 64);
+  r = Sh(cli + " upload " + (dir / "s"));
+  ASSERT_EQ(r.code, 0) << r.all();
+  std::string id = r.out.substr(r.out.rfind('\n', r.out.size() - 2) + 1, 64);
   srdh::testing::WriteText(dir / "r.rays", Ray(0.5f, 0.5f));
-  EXPECT_NE(Shell(cli + " query " + id + " --rays " + (dir / "r.rays") + " --out " + (dir / "r.occ") + " --batch-rays 0", &out), 0);
-  EXPECT_THAT(out, HasSubstr("--batch-rays"));
-  EXPECT_EQ(Shell(cli + " query " + id + " --rays " + (dir / "r.rays") + " --out /nonexistent/x.occ", &out), 1);
-  EXPECT_THAT(out, HasSubstr("/nonexistent/x.occ: cannot write"));
-  EXPECT_EQ(Shell(cli + " query " + id + " --rays " + (dir / "r.rays") + " --out " + (dir / "r.occ"), &out), 0) << out;
+  r = Sh(cli + " query " + id + " --rays " + (dir / "r.rays") + " --out " + (dir / "r.occ") + " --batch-rays 0");
+  EXPECT_NE(r.code, 0);
+  EXPECT_THAT(r.all(), HasSubstr("--batch-rays"));
+  r = Sh(cli + " query " + id + " --rays " + (dir / "r.rays") + " --out /nonexistent/x.occ");
+  EXPECT_EQ(r.code, 1);
+  EXPECT_THAT(r.all(), HasSubstr("/nonexistent/x.occ: cannot write"));
+  r = Sh(cli + " query " + id + " --rays " + (dir / "r.rays") + " --out " + (dir / "r.occ"));
+  EXPECT_EQ(r.code, 0) << r.all();
   EXPECT_EQ(srdh::testing::ReadText(dir / "r.occ"), std::string(1, '\x01'));
 }
 

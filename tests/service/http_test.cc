@@ -28,7 +28,7 @@
 #include <thread>
 #include <vector>
 
-#include "service/server_process.h"
+#include "fixtures/server_process.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -36,7 +36,7 @@ namespace {
 
 using ::testing::HasSubstr;
 using srdh::testing::ServerProcess;
-using srdh::testing::Shell;
+using srdh::testing::Sh;
 using srdh::testing::TempDir;
 using Clock = std::chrono::steady_clock;
 
@@ -238,13 +238,10 @@ Reply Get(int port, const std::string& path, const std::string& token = kToken, 
 
 /// A self-signed certificate for 127.0.0.1 and localhost.
 void MakeCertificate(const TempDir& dir) {
-  std::string out;
-  ASSERT_EQ(Shell("cd " + dir.path().string() +
-                      " && openssl req -x509 -newkey rsa:2048 -nodes -keyout key.pem -out cert.pem -days 2 -subj /CN=localhost "
-                      "-addext subjectAltName=IP:127.0.0.1,DNS:localhost",
-                  &out),
-            0)
-      << out;
+  auto r = Sh("cd " + dir.path().string() +
+               " && openssl req -x509 -newkey rsa:2048 -nodes -keyout key.pem -out cert.pem -days 2 -subj /CN=localhost "
+               "-addext subjectAltName=IP:127.0.0.1,DNS:localhost");
+  ASSERT_EQ(r.code, 0) << r.all();
 }
 
 /// A server with the HTTP side on an ephemeral port: with tokens, and with TLS when asked.

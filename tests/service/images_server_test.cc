@@ -18,7 +18,7 @@
 
 #include "client/client.h"
 #include "service/raw_upload.h"
-#include "service/server_process.h"
+#include "fixtures/server_process.h"
 #include "test_env.h"
 
 namespace srdh {

@@ -9,13 +9,15 @@ import struct
 import subprocess
 import sys
 import tempfile
-import time
 import unittest
 
 import grpc
 from grpc_tools import protoc
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(ROOT, "tests"))
+from fixtures.server import ServerProcess  # noqa: E402
+
 SERVER = os.environ["SRDH_SERVER_BIN"]
 QUERY, WRITE, ADMIN = "query-token-python-0001", "write-token-python-0001", "admin-token-python-0001"
 
@@ -42,19 +44,10 @@ class PythonClientOverTls(unittest.TestCase):
             shell=True, cwd=d, check=True, capture_output=True)
         with open(os.path.join(d, "tokens"), "w") as f:
             f.write(f"{QUERY} query\n{WRITE} write\n{ADMIN} admin\n")
-        port_file = os.path.join(d, "port")
-        cls.http_port_file = os.path.join(d, "http-port")
         cls.ca = os.path.join(d, "ca.pem")
-        cls.log = open(os.path.join(d, "server.log"), "w")
-        cls.server = subprocess.Popen([SERVER, "--listen", "127.0.0.1:0", "--data-dir", os.path.join(d, "data"), "--port-file", port_file,
-                                       "--tls-cert", os.path.join(d, "server.pem"), "--tls-key", os.path.join(d, "server.key"),
-                                       "--auth-tokens", os.path.join(d, "tokens"), "--metrics-listen", "127.0.0.1:0",
-                                       "--http-port-file", cls.http_port_file], stderr=cls.log)
-        for _ in range(200):
-            if os.path.exists(port_file) and open(port_file).read().strip():
-                break
-            time.sleep(0.05)
-        cls.address = "127.0.0.1:" + open(port_file).read().strip()
+        cls.server = ServerProcess(["--tls-cert", os.path.join(d, "server.pem"), "--tls-key", os.path.join(d, "server.key"),
+                                    "--auth-tokens", os.path.join(d, "tokens")], directory=d, bin=SERVER, http=True)
+        cls.address = cls.server.address
         creds = grpc.ssl_channel_credentials(root_certificates=open(os.path.join(d, "ca.pem"), "rb").read())
         cls.channel = grpc.secure_channel(cls.address, creds)
         cls.stub = srdh_pb2_grpc.SrdhStub(cls.channel)
@@ -62,9 +55,7 @@ class PythonClientOverTls(unittest.TestCase):
     @classmethod
     def tearDownClass(cls):
         cls.channel.close()
-        cls.server.terminate()
-        assert cls.server.wait(timeout=30) == 0
-        cls.log.close()
+        assert cls.server.stop() == 0
         cls.tmp.cleanup()
 
     def call(self, method, request, token=None):
@@ -78,8 +69,7 @@ class PythonClientOverTls(unittest.TestCase):
         import ssl
         import urllib.error
         import urllib.request
-        with open(self.http_port_file) as f:
-            base = "https://localhost:" + f.read().strip()
+        base = f"https://localhost:{self.server.http_port}"
         ctx = ssl.create_default_context(cafile=self.ca)
 
         def get(path, token=None):

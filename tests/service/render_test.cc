@@ -8,7 +8,7 @@
 #include <string>
 #include <vector>
 
-#include "server_process.h"
+#include "fixtures/server_process.h"
 #include "test_env.h"
 #include <OpenImageIO/imageio.h>
 

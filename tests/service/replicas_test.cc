@@ -14,7 +14,7 @@
 #include "client/client.h"
 #include "ref_fixture.h"
 #include "query_load.h"
-#include "server_process.h"
+#include "fixtures/server_process.h"
 #include "test_env.h"
 
 namespace srdh {

@@ -17,7 +17,7 @@
 #include "core/util/sha256.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "ref_fixture.h"
-#include "service/server_process.h"
+#include "fixtures/server_process.h"
 #include "test_env.h"
 #include "tree_file_bytes.h"
 

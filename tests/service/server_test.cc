@@ -25,7 +25,7 @@
 #include "core/workload/shadow_rays.h"
 #include "core/workload/view.h"
 #include "core/scene/loaders.h"
-#include "server_process.h"
+#include "fixtures/server_process.h"
 #include "closed_meshes.h"
 #include "ref_fixture.h"
 #include "test_env.h"

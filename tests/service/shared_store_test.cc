@@ -22,7 +22,7 @@
 #include "closed_meshes.h"
 #include "ref_fixture.h"
 #include "query_load.h"
-#include "server_process.h"
+#include "fixtures/server_process.h"
 #include "test_env.h"
 
 namespace srdh {
@@ -213,12 +213,9 @@ TEST(SharedStoreTest, TwoServersWithOneReplicaNameInOneDirectoryAreRefused) {
   ServerProcess first(dir / "data", {"--replica-name", "same"});
   // A second server's output and exit status (it must exit, refusing).
   auto second = [&](const std::string& name, int* rc) {
-    FILE* p = popen((std::string(std::getenv("SRDH_SERVER_BIN")) + " --listen 127.0.0.1:0 --data-dir " + dir / "data" + " --replica-name " + name + " 2>&1").c_str(), "r");
-    std::string out;
-    char buf[512];
-    while (p && fgets(buf, sizeof buf, p)) out += buf;
-    *rc = p ? pclose(p) : -1;
-    return out;
+    auto r = srdh::testing::Sh(std::string(std::getenv("SRDH_SERVER_BIN")) + " --listen 127.0.0.1:0 --data-dir " + dir / "data" + " --replica-name " + name);
+    *rc = r.code;
+    return r.all();
   };
   int rc = 0;
   EXPECT_THAT(second("same", &rc), ::testing::HasSubstr("replica name 'same' is in use"));

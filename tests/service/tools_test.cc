@@ -6,7 +6,7 @@
 
 #include <nlohmann/json.hpp>
 
-#include "server_process.h"
+#include "fixtures/server_process.h"
 #include "ref_fixture.h"
 #include "test_env.h"
 

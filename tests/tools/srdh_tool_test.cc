@@ -2,8 +2,6 @@
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
-#include <sys/wait.h>
-
 #include <cstdio>
 #include <nlohmann/json.hpp>
 
@@ -14,20 +12,12 @@ namespace {
 
 using ::testing::HasSubstr;
 
-struct Result {
-  int code;
-  std::string out;  ///< stdout
-  std::string err;  ///< stderr
-};
+using Result = srdh::testing::CommandResult;
 
 Result RunTool(const std::string& args) {
-  srdh::testing::TempDir dir;
   const char* tool = std::getenv("SRDH_TOOL");
   EXPECT_TRUE(tool) << "SRDH_TOOL not set (run through ctest)";
-  std::string cmd = std::string(tool ? tool : "srdh-tool") + " " + args + " >" + (dir / "out") + " 2>" + (dir / "err");
-  int status = std::system(cmd.c_str());
-  return {WIFEXITED(status) ? WEXITSTATUS(status) : -1, srdh::testing::ReadText(dir / "out"),
-          srdh::testing::ReadText(dir / "err")};
+  return srdh::testing::Sh(std::string(tool ? tool : "srdh-tool") + " " + args);
 }
 
 std::string Room() { return srdh::testing::BundledScenes() + "/room"; }

@@ -1,12 +1,11 @@
 """The srdh package against a real srdh-server on loopback (started here): upload and the id
 computed locally, occluded one batch and streamed, every tree alike, intersect's arrays,
 submit, rebuild, stats, and errors named."""
+import importlib.util
 import json
 import os
 import subprocess
 import sys
-import tempfile
-import time
 import zlib
 
 import grpc
@@ -21,26 +20,26 @@ SCENES = os.environ.get("SRDH_BUNDLED_SCENES", os.path.join(ROOT, "build", "bund
 ROOM = os.path.join(SCENES, "room")
 
 
+def _server_fixture():
+    """The repository's server fixture (tests/fixtures/server.py): from $SRDH_FIXTURES (ctest
+    sets it), else beside this package in the checkout."""
+    path = os.path.join(os.environ.get("SRDH_FIXTURES") or os.path.join(ROOT, "tests", "fixtures"), "server.py")
+    if not os.path.isfile(path):
+        raise ImportError(f"{path} not found: these tests start srdh-server with the repository's tests/fixtures/server.py; "
+                          "set SRDH_FIXTURES to that directory (ctest sets it)")
+    spec = importlib.util.spec_from_file_location("srdh_fixtures_server", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+ServerProcess = _server_fixture().ServerProcess
+
+
 @pytest.fixture(scope="module")
 def server():
-    d = tempfile.TemporaryDirectory(prefix="srdh-pytest-")
-    port_file = os.path.join(d.name, "port")
-    log = open(os.path.join(d.name, "server.log"), "w")
-    p = subprocess.Popen([SERVER, "--listen", "127.0.0.1:0", "--data-dir", os.path.join(d.name, "data"), "--port-file", port_file,
-                          "--auto-rebuild", "false"], stderr=log)
-    for _ in range(200):
-        if os.path.exists(port_file) and os.path.getsize(port_file) > 0:
-            break
-        time.sleep(0.05)
-    else:
-        p.kill()
-        raise RuntimeError("srdh-server did not start")
-    with open(port_file) as f:
-        address = f"127.0.0.1:{int(f.read())}"
-    yield address
-    p.terminate()
-    p.wait(timeout=30)
-    d.cleanup()
+    with ServerProcess(["--auto-rebuild", "false"], bin=SERVER) as s:
+        yield s.address
 
 
 def view_rays(n=4000, seed=1):
