@@ -10,12 +10,16 @@
 #include <chrono>
 #include <cstring>
 #include <fstream>
+#include <map>
+#include <mutex>
 #include <nlohmann/json.hpp>
 #include <sstream>
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "google/protobuf/descriptor.h"
 
 namespace srdh::client {
 namespace fs = std::filesystem;
@@ -127,17 +131,69 @@ void ObjCompanions(const fs::path& root, const std::string& main, std::vector<st
 
 }  // namespace
 
-v1::Tree ParseTree(const std::string& t) {
-  return t == "srdh" ? v1::TREE_SRDH : t == "sah" ? v1::TREE_SAH : t == "embree" ? v1::TREE_EMBREE : v1::TREE_AUTO;
+std::vector<std::string> EnumLabels(const google::protobuf::EnumDescriptor* e) {
+  std::vector<std::string> out;
+  for (int i = 0; i < e->value_count(); ++i) out.push_back(EnumLabel(e, e->value(i)->number()));
+  return out;
+}
+
+std::string EnumLabel(const google::protobuf::EnumDescriptor* e, int value) {
+  const google::protobuf::EnumValueDescriptor* v = e->FindValueByNumber(value);
+  if (!v) return "";
+  const std::string& name = v->name();
+  size_t prefix = name.find('_');
+  return absl::AsciiStrToLower(prefix == std::string::npos ? name : name.substr(prefix + 1));
+}
+
+int ParseEnumLabel(const google::protobuf::EnumDescriptor* e, const std::string& label) {
+  for (int i = 0; i < e->value_count(); ++i)
+    if (EnumLabel(e, e->value(i)->number()) == label) return e->value(i)->number();
+  return -1;
+}
+
+std::string JoinLabels(const std::vector<std::string>& labels) { return absl::StrJoin(labels, ", "); }
+
+namespace {
+
+/// `value`'s name in `e`, kept for the life of the process (for printf's %s); null for a number
+/// the proto does not name.
+const char* KeptLabel(const google::protobuf::EnumDescriptor* e, int value) {
+  static std::mutex mu;
+  static auto* kept = new std::map<std::pair<const google::protobuf::EnumDescriptor*, int>, std::string>;
+  std::lock_guard<std::mutex> lock(mu);
+  auto it = kept->find({e, value});
+  if (it == kept->end()) {
+    std::string label = EnumLabel(e, value);
+    if (label.empty()) return nullptr;
+    it = kept->emplace(std::make_pair(e, value), std::move(label)).first;
+  }
+  return it->second.c_str();
+}
+
+}  // namespace
+
+std::vector<std::string> TreeLabels() { return EnumLabels(v1::Tree_descriptor()); }
+
+v1::Tree ParseTree(const std::string& name) {
+  int v = ParseEnumLabel(v1::Tree_descriptor(), name);
+  return v < 0 ? v1::TREE_AUTO : static_cast<v1::Tree>(v);
 }
 
 const char* TreeLabel(v1::Tree t) {
-  switch (t) {
-    case v1::TREE_SRDH: return "srdh";
-    case v1::TREE_SAH: return "sah";
-    case v1::TREE_EMBREE: return "embree";
-    default: return "auto";
-  }
+  const char* label = KeptLabel(v1::Tree_descriptor(), t);
+  return label ? label : KeptLabel(v1::Tree_descriptor(), v1::TREE_AUTO);
+}
+
+std::vector<std::string> LayoutLabels() { return EnumLabels(v1::Layout_descriptor()); }
+
+v1::Layout ParseLayout(const std::string& name) {
+  int v = ParseEnumLabel(v1::Layout_descriptor(), name);
+  return v < 0 ? v1::LAYOUT_DEFAULT : static_cast<v1::Layout>(v);
+}
+
+const char* LayoutLabel(v1::Layout l) {
+  const char* label = KeptLabel(v1::Layout_descriptor(), l);
+  return label ? label : KeptLabel(v1::Layout_descriptor(), v1::LAYOUT_DEFAULT);
 }
 
 std::string ServerAddress(const std::string& flag) {

@@ -143,9 +143,25 @@ class Client {
   CallOptions call_;
 };
 
-/// The CLI and renderer names of the trees: auto, srdh, sah, embree (anything else: auto).
+/// The names the CLI, the renderer and the Python package give a srdh.v1 enum's values: the
+/// proto name in lower case without its prefix (TREE_SRDH: srdh, LAYOUT_STREAM: stream), in
+/// the proto's order, so that a value the proto adds is a name here without more code.
+std::vector<std::string> EnumLabels(const google::protobuf::EnumDescriptor* e);
+/// One value's name ("" for a number the proto does not name).
+std::string EnumLabel(const google::protobuf::EnumDescriptor* e, int value);
+/// The value a name names (-1 for none).
+int ParseEnumLabel(const google::protobuf::EnumDescriptor* e, const std::string& label);
+/// The names joined by ", " (for help texts).
+std::string JoinLabels(const std::vector<std::string>& labels);
+
+/// The trees by name: auto, srdh, sah, embree (from v1::Tree; anything else: auto).
+std::vector<std::string> TreeLabels();
 v1::Tree ParseTree(const std::string& name);
 const char* TreeLabel(v1::Tree t);
+/// The layouts by name: default, binary, wide, stream (from v1::Layout; anything else: default).
+std::vector<std::string> LayoutLabels();
+v1::Layout ParseLayout(const std::string& name);
+const char* LayoutLabel(v1::Layout l);
 
 /// The bit of ray i in a packed answer.
 inline bool Bit(const std::string& bits, size_t i) { return (static_cast<uint8_t>(bits[i / 8]) >> (i % 8)) & 1; }

@@ -2,6 +2,7 @@
 #include <unistd.h>
 
 #include <CLI/CLI.hpp>
+#include <algorithm>
 #include <chrono>
 #include <cstring>
 #include <cstdio>
@@ -24,6 +25,12 @@ int Fail(const absl::Status& s) {
   return 1;
 }
 
+/// The value of a name an option's check (IsMember of the enum's EnumLabels) let through.
+int EnumValue(const google::protobuf::EnumDescriptor* e, const std::string& label) {
+  return std::max(0, client::ParseEnumLabel(e, label));
+}
+
+// The child orders keep their own spellings (front-to-back, left: not front_to_back, left_first).
 v1::Kernel ParseKernel(const std::string& k) {
   return k == "back-to-front" ? v1::KERNEL_BACK_TO_FRONT
          : k == "left"        ? v1::KERNEL_LEFT_FIRST
@@ -124,7 +131,7 @@ int main(int argc, char** argv) {
   upload->add_option("--precision", upload_precision,
                      "the scene's precision for queries that do not say: fast, robust (watertight), or the server's --precision; "
                      "uploading the same scene again with another value replaces it")
-      ->check(CLI::IsMember({"default", "fast", "robust"}))->capture_default_str();
+      ->check(CLI::IsMember(client::EnumLabels(v1::Precision_descriptor())))->capture_default_str();
   bool dry_run = false;
   upload->add_flag("--dry-run", dry_run, "print the scene's id (computed here, as the server will) without uploading or connecting");
 
@@ -146,7 +153,7 @@ int main(int argc, char** argv) {
   query->add_option("--rays", rays_path, "input .rays file (32-byte records)")->required();
   query->add_option("--out", out_path, "output .occ file")->required();
   query->add_option("--tree", tree, "auto: the best the server measured; srdh; sah (with --kernel); embree")
-      ->check(CLI::IsMember({"auto", "srdh", "sah", "embree"}))->capture_default_str();
+      ->check(CLI::IsMember(client::TreeLabels()))->capture_default_str();
   query->add_option("--kernel", kernel, "child order for --tree sah")
       ->check(CLI::IsMember({"front-to-back", "back-to-front", "left", "right", "random"}))->capture_default_str();
   query->add_option("--layout", layout, "default: wide (the fast path), binary for a --kernel the wide SAH tree does not keep, and "
@@ -154,18 +161,18 @@ int main(int argc, char** argv) {
                                        "traversal (steps/ray reported); wide: 8 or 4 wide by the server's CPU, one ray at a time; "
                                        "stream: the same wide tree walked by octant ray streams (the same answers, faster on "
                                        "coherent shadow rays)")
-      ->check(CLI::IsMember({"default", "binary", "wide", "stream"}))->capture_default_str();
+      ->check(CLI::IsMember(client::LayoutLabels()))->capture_default_str();
   std::string precision = "default";
   query->add_option("--precision", precision, "triangle test on our trees: fast, robust (watertight), or the server's default")
-      ->check(CLI::IsMember({"default", "fast", "robust"}))->capture_default_str();
+      ->check(CLI::IsMember(client::EnumLabels(v1::Precision_descriptor())))->capture_default_str();
   std::string alpha = "default";
   query->add_option("--alpha", alpha, "alpha-tested triangles: exact (masks honoured), opaque (solid: faster, wrong on foliage), "
                                      "or the server's default")
-      ->check(CLI::IsMember({"default", "exact", "opaque"}))->capture_default_str();
+      ->check(CLI::IsMember(client::EnumLabels(v1::Alpha_descriptor())))->capture_default_str();
   std::string stats_mode = "default";
   query->add_option("--stats", stats_mode, "what the queries add to the server's statistics: sampled, exact (every ray's wide "
                                           "node visits, counted), off (nothing), or the server's default")
-      ->check(CLI::IsMember({"default", "sampled", "exact", "off"}))->capture_default_str();
+      ->check(CLI::IsMember(client::EnumLabels(v1::StatsMode_descriptor())))->capture_default_str();
   query->add_option("--batch-rays", batch_rays, "rays per batch on the stream")->capture_default_str()->check(CLI::Range(1, 1 << 24));
   query->add_option("--in-flight", in_flight, "batches outstanding at once (pipelining)")->capture_default_str()->check(CLI::Range(1, 1024));
   query->add_option("--stats-json", stats_json, "write rays, occluded, traversal_steps, seconds, tree, version");
@@ -206,7 +213,7 @@ int main(int argc, char** argv) {
     bool tty = isatty(STDERR_FILENO);
     auto info = c.Upload(scene_path, name, [&](uint64_t sent, uint64_t total) {
       if (tty) std::fprintf(stderr, "\rsrdh: uploading %.1f / %.1f MiB", sent / 1048576.0, total / 1048576.0);
-    }, upload_precision == "robust" ? v1::PRECISION_ROBUST : upload_precision == "fast" ? v1::PRECISION_FAST : v1::PRECISION_DEFAULT);
+    }, static_cast<v1::Precision>(EnumValue(v1::Precision_descriptor(), upload_precision)));
     if (tty) std::fprintf(stderr, "\n");
     if (!info.ok()) return Fail(info.status());
     PrintScene(*info);
@@ -240,12 +247,10 @@ int main(int argc, char** argv) {
     if (!bytes.ok()) return Fail(bytes.status());
     auto t0 = std::chrono::steady_clock::now();
     auto r = c.OccludedStreamed(id, *bytes, batch_rays, in_flight, client::ParseTree(tree), ParseKernel(kernel),
-                                 layout == "binary" ? v1::LAYOUT_BINARY : layout == "wide" ? v1::LAYOUT_WIDE
-                                         : layout == "stream" ? v1::LAYOUT_STREAM : v1::LAYOUT_DEFAULT, false,
-                                 precision == "robust" ? v1::PRECISION_ROBUST : precision == "fast" ? v1::PRECISION_FAST : v1::PRECISION_DEFAULT,
-                                 {.alpha = alpha == "exact" ? v1::ALPHA_EXACT : alpha == "opaque" ? v1::ALPHA_OPAQUE : v1::ALPHA_DEFAULT,
-                                  .stats = stats_mode == "sampled" ? v1::STATS_SAMPLED : stats_mode == "exact" ? v1::STATS_EXACT
-                                           : stats_mode == "off"   ? v1::STATS_OFF : v1::STATS_DEFAULT});
+                                 client::ParseLayout(layout), false,
+                                 static_cast<v1::Precision>(EnumValue(v1::Precision_descriptor(), precision)),
+                                 {.alpha = static_cast<v1::Alpha>(EnumValue(v1::Alpha_descriptor(), alpha)),
+                                  .stats = static_cast<v1::StatsMode>(EnumValue(v1::StatsMode_descriptor(), stats_mode))});
     double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
     if (!r.ok()) return Fail(r.status());
     {
@@ -255,8 +260,7 @@ int main(int argc, char** argv) {
       if (!out) return Fail(absl::PermissionDeniedError(absl::StrCat(out_path, ": cannot write the answers: ", std::strerror(errno))));
     }
     uint64_t occluded = std::count(r->occluded.begin(), r->occluded.end(), 1);
-    const char* layout_name = r->layout == v1::LAYOUT_BINARY ? "binary" : r->layout == v1::LAYOUT_WIDE ? "wide"
-                              : r->layout == v1::LAYOUT_STREAM ? "stream" : "embree's";
+    const char* layout_name = r->layout == v1::LAYOUT_DEFAULT ? "embree's" : client::LayoutLabel(r->layout);
     std::string steps = r->layout == v1::LAYOUT_BINARY && !r->occluded.empty()
                             ? absl::StrFormat("%.2f steps/ray", double(r->traversal_steps) / r->occluded.size())
                         : r->wide_nodes && !r->occluded.empty() ? absl::StrFormat("%.2f wide nodes/ray", double(r->wide_nodes) / r->occluded.size())

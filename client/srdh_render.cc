@@ -254,8 +254,8 @@ int main(int argc, char** argv) {
   app.add_option("--view", o.view, "view.json (default: beside the scene)");
   app.add_option("--res", o.res, "square resolution N (N x N pixels)")->capture_default_str()->check(CLI::Range(1, 8192));
   app.add_option("--spp", o.spp, "samples per pixel for quad and environment lights")->capture_default_str()->check(CLI::Range(1, 4096));
-  app.add_option("--tree", o.tree, "which tree answers: auto, sah, srdh, embree")
-      ->check(CLI::IsMember({"auto", "sah", "srdh", "embree"}))->capture_default_str();
+  app.add_option("--tree", o.tree, "which tree answers: " + client::JoinLabels(client::TreeLabels()))
+      ->check(CLI::IsMember(client::TreeLabels()))->capture_default_str();
   app.add_option("--prerender", o.prerender, "the paper's pipeline: render, pre-render N x N, submit its shadow rays, rebuild, render again (0: off)")
       ->capture_default_str()->check(CLI::Range(0, 1024));
   app.add_option("--heatmap", o.heatmap, "also write traversal steps per pixel (binary counted traversal) as a PNG with a legend");

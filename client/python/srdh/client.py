@@ -13,13 +13,22 @@ import numpy as np
 from .v1 import srdh_pb2 as pb
 from .v1 import srdh_pb2_grpc as pb_grpc
 
-_TREES = {"auto": pb.TREE_AUTO, "srdh": pb.TREE_SRDH, "sah": pb.TREE_SAH, "embree": pb.TREE_EMBREE}
+
+def enum_labels(enum) -> dict:
+    """A srdh.v1 enum's values by the names this client takes (as the srdh CLI does): the proto
+    name in lower case without its prefix, in the proto's order (TREE_SRDH: "srdh"), so that a
+    value the proto adds is taken here without more code."""
+    return {name.split("_", 1)[1].lower(): value for name, value in enum.items()}
+
+
+_TREES = enum_labels(pb.Tree)  # auto, srdh, sah, embree
+# The child orders keep the CLI's own spellings (front-to-back, left: not front_to_back, left_first).
 _KERNELS = {"front-to-back": pb.KERNEL_FRONT_TO_BACK, "back-to-front": pb.KERNEL_BACK_TO_FRONT,
             "left": pb.KERNEL_LEFT_FIRST, "right": pb.KERNEL_RIGHT_FIRST, "random": pb.KERNEL_RANDOM}
-_LAYOUTS = {"default": pb.LAYOUT_DEFAULT, "binary": pb.LAYOUT_BINARY, "wide": pb.LAYOUT_WIDE, "stream": pb.LAYOUT_STREAM}
-_PRECISIONS = {"default": pb.PRECISION_DEFAULT, "fast": pb.PRECISION_FAST, "robust": pb.PRECISION_ROBUST}
-_ALPHAS = {"default": pb.ALPHA_DEFAULT, "exact": pb.ALPHA_EXACT, "opaque": pb.ALPHA_OPAQUE}
-_STATS = {"default": pb.STATS_DEFAULT, "sampled": pb.STATS_SAMPLED, "exact": pb.STATS_EXACT, "off": pb.STATS_OFF}
+_LAYOUTS = enum_labels(pb.Layout)  # default, binary, wide, stream
+_PRECISIONS = enum_labels(pb.Precision)  # default, fast, robust
+_ALPHAS = enum_labels(pb.Alpha)  # default, exact, opaque
+_STATS = enum_labels(pb.StatsMode)  # default, sampled, exact, off
 _SCENE_FILES = (".gltf", ".glb", ".obj")
 # As the C++ client's (client/client.h): round_robin over every address the target resolves to,
 # idempotent calls retried on UNAVAILABLE (a replica that died or drains).
