@@ -54,6 +54,11 @@ add_library(srdh_engine STATIC
   engine/query_engine.cc
   engine/snapshot.cc
   engine/stats.cc
+  engine/stats_report.cc
+  engine/intersect.cc
+  engine/traffic.cc
+  engine/drift.cc
+  engine/tokens.cc
 )
 target_include_directories(srdh_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(srdh_engine PUBLIC srdh_core absl::status absl::statusor absl::strings)
@@ -61,25 +66,67 @@ target_link_libraries(srdh_engine PUBLIC srdh_core absl::status absl::statusor a
 # The store: content-addressed scenes on disk, uploads, ray sets and their replica parts, the
 # catalog with lazy load and eviction. It publishes the engine's snapshots; no gRPC, no HTTP.
 add_library(srdh_store STATIC
+  store/content_hash.cc
+  store/file_lock.cc
+  store/layout.cc
+  store/load_budget.cc
+  store/manifest.cc
+  store/posix_file.cc
+  store/ray_reservoir.cc
+  store/scene_commit.cc
+  store/scene_entry.cc
+  store/scene_files.cc
+  store/scene_load.cc
   store/scene_store.cc
-  store/store_lease.cc
+  store/store_poll.cc
+  store/upload.cc
 )
 target_include_directories(srdh_store PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(srdh_store PUBLIC srdh_engine srdh_core absl::status absl::statusor absl::strings)
 
-add_library(srdh_service STATIC
-  service/auth.cc
-  service/convert.cc
-  service/dashboard_page.cc
-  service/http_endpoint.cc
-  service/http_server.cc
-  service/metrics.cc
-  service/rebuild.cc
-  service/store_poller.cc
-  service/srdh_service.cc
+# Replicas over one data directory: a scene's rebuild lease and the rebuild claim (request,
+# claim, check the stored version, store, finish). On the store; no gRPC, no HTTP.
+add_library(srdh_replica STATIC
+  replica/rebuild_claim.cc
+  replica/store_lease.cc
 )
-target_include_directories(srdh_service PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(srdh_service PUBLIC srdh_store srdh_engine srdh_core srdh_proto gRPC::grpc++ prometheus-cpp::core OpenSSL::SSL ZLIB::ZLIB)
+target_include_directories(srdh_replica PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(srdh_replica PUBLIC srdh_store srdh_engine srdh_core)
+
+# Background SRDH rebuilds and the store poller, on the replicas' claim. No gRPC, no HTTP.
+add_library(srdh_rebuild STATIC
+  rebuild/rebuild.cc
+  rebuild/store_poller.cc
+)
+target_include_directories(srdh_rebuild PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(srdh_rebuild PUBLIC srdh_replica srdh_store srdh_engine srdh_core)
+
+# What service/ was: nothing of its own now, the rebuilds for what still links it.
+add_library(srdh_service INTERFACE)
+target_link_libraries(srdh_service INTERFACE srdh_rebuild)
+
+# The gRPC side: the srdh.v1 handlers, proto conversion (rpc/convert.cc), the method-to-role
+# table and the stream bounds. gRPC and the proto live here and in nothing below.
+add_library(srdh_rpc STATIC
+  rpc/auth.cc
+  rpc/convert.cc
+  rpc/srdh_service.cc
+  rpc/stream_table.cc
+)
+target_include_directories(srdh_rpc PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(srdh_rpc PUBLIC srdh_service srdh_store srdh_engine srdh_core srdh_proto gRPC::grpc++)
+
+# The HTTP side: the epoll server, the dashboard, /api/stats and /metrics, formatted from the
+# engine's statistics report. No gRPC, no proto, nothing of rpc/.
+add_library(srdh_http STATIC
+  http/dashboard_page.cc
+  http/http_endpoint.cc
+  http/http_server.cc
+  http/metrics.cc
+  http/stats_json.cc
+)
+target_include_directories(srdh_http PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(srdh_http PUBLIC srdh_engine srdh_core prometheus-cpp::core OpenSSL::SSL ZLIB::ZLIB)
 
 add_executable(srdh-server srdh_server.cc)
-target_link_libraries(srdh-server PRIVATE srdh_service gRPC::grpc++_reflection CLI11::CLI11)
+target_link_libraries(srdh-server PRIVATE srdh_rpc srdh_http gRPC::grpc++_reflection CLI11::CLI11)

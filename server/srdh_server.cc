@@ -23,14 +23,14 @@
 
 #include "core/util/timer.h"
 #include "grpc/health/v1/health.pb.h"
-#include "service/auth.h"
-#include "service/convert.h"
-#include "service/http_endpoint.h"
-#include "service/metrics.h"
-#include "service/rebuild.h"
+#include "rpc/auth.h"
+#include "rpc/convert.h"
+#include "http/http_endpoint.h"
+#include "http/metrics.h"
+#include "rebuild/rebuild.h"
 #include "store/scene_store.h"
-#include "service/srdh_service.h"
-#include "service/store_poller.h"
+#include "rpc/srdh_service.h"
+#include "rebuild/store_poller.h"
 
 int main(int argc, char** argv) {
   using namespace srdh::service;
@@ -306,9 +306,8 @@ int main(int argc, char** argv) {
     return 1;
   }
   std::unique_ptr<HttpEndpoint> http;
-  auto collectable = std::make_shared<StatsCollectable>(service, store);
   if (!metrics_listen.empty()) {
-    absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(metrics_listen, service, collectable, service.auth(),
+    absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(metrics_listen, [&service] { return service.Report(); }, service.auth(),
                                                                            {.cert_file = tls_cert, .key_file = tls_key}, http_limits);
     if (!h.ok()) {
       std::fprintf(stderr, "srdh-server: %s\n", std::string(h.status().message()).c_str());

@@ -56,7 +56,7 @@ const std::vector<TreeKind>& kKinds = *new std::vector<TreeKind>{
        // Embree's scene is built robust and answers robust: the ends of [tmin, tmax] too.
        return TraceOccludedEmbree(*s.embree, r, EmbreeVariant::kOccluded1M, q.threads, occ, q.alpha, Precision::kRobust);
      },
-     [](const SceneSnapshot&) { return std::string(); }},
+     [](const SceneSnapshot&) { return std::string(); }, Precision::kRobust},
     {"srdh", TreeId::kSrdh, KindLayout::kBinary, true, &VersionStats::srdh,
      [](const SceneSnapshot& s) { return s.srdh != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.srdh ? s.srdh->MemoryBytes() : 0; },
@@ -140,6 +140,7 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
     return absl::FailedPreconditionError(absl::StrCat("scene ", o.scene_id, " has no ", kind ? kind->name : TreeIdName(tree), " tree"));
   QueryResult out;
   out.kind = kind;
+  out.precision = kind->fixed_precision.value_or(o.precision);
   out.occluded.resize(rays.size());
   if (o.want_steps) out.steps.resize(rays.size());
   KindQuery q{.kernel = kernel, .seed = o.seed, .threads = o.threads, .precision = o.precision, .alpha = o.alpha,

@@ -50,6 +50,9 @@ struct TreeKind {
   uint64_t (*memory)(const SceneSnapshot&);
   TraceStats (*occluded)(const SceneSnapshot&, std::span<const Ray>, const KindQuery&, uint8_t* occluded, uint32_t* steps);
   std::string (*layout_name)(const SceneSnapshot&);  ///< "binary", "wide8", "wide4", "wide8-stream", "wide4-stream", ""
+  /// The precision this kind answers in whatever a query asks (Embree's scene is built
+  /// robust); nullopt: the query's.
+  std::optional<Precision> fixed_precision = std::nullopt;
 };
 
 /// Every kind, fastest paths first.
@@ -85,6 +88,7 @@ struct QueryResult {
   std::vector<uint32_t> steps;    ///< per ray, when asked
   TraceStats stats;
   const TreeKind* kind = nullptr;
+  Precision precision = Precision::kFast;  ///< what the answers were computed in (the kind's, else the query's)
 };
 
 /// Answers `rays` (validated) on `snap`, and records the batch in the snapshot's stats

@@ -1,21 +1,20 @@
-// The srdh.v1.Srdh handlers: thin, over the store, the rebuild manager and the core.
+// The srdh.v1.Srdh handlers: each admits its caller (the method-to-role table, rpc/auth.h),
+// converts its request (rpc/convert.h) and delegates to the store, the rebuild manager or the
+// engine (engine/query_engine.h, engine/intersect.h, engine/traffic.h, engine/drift.h).
 #pragma once
 
 #include <atomic>
-#include <condition_variable>
-#include <map>
 #include <memory>
-#include <mutex>
-#include <thread>
 
-#include "service/auth.h"
 #include "engine/query_engine.h"
-#include "service/rebuild.h"
+#include "engine/stats_report.h"
+#include "rpc/auth.h"
+#include "rpc/stream_table.h"
+#include "rebuild/rebuild.h"
 #include "store/scene_store.h"
 #include "srdh/v1/srdh.grpc.pb.h"
 
 namespace srdh::service {
-
 struct ServiceOptions {
   /// Batches of at least this many rays are traced on all --threads cores; smaller ones on
   /// the handler's own thread (gRPC runs handlers concurrently).
@@ -66,75 +65,6 @@ struct CallCounts {
   uint64_t sample_clamped = 0;      ///< requests whose sample_fraction was lowered, since start
 };
 
-/// The streams open now: the per-caller bound, and a watchdog that ends a stream blocked on
-/// its client past the idle time. The synchronous server's Read blocks until a message comes
-/// or the call ends, so the watchdog ends the call (grpc_call_cancel_with_status, which
-/// TryCancel calls with CANCELLED), and the blocked Read returns false.
-class StreamTable {
- public:
-  StreamTable(double idle_seconds, int max_per_client);
-  ~StreamTable();
-  StreamTable(const StreamTable&) = delete;
-  StreamTable& operator=(const StreamTable&) = delete;
-
-  struct Entry {
-    grpc::ServerContext* ctx = nullptr;
-    std::string identity;
-    const char* rpc = "";
-    std::atomic<int64_t> waiting_since_ns{0};  ///< steady clock; 0: not waiting on the client
-    std::atomic<bool> reading{false};          ///< waiting for a message (else: for the client to take one)
-    std::atomic<bool> ended_idle{false};
-  };
-
-  /// An open stream, registered until it is destroyed (before its handler returns).
-  class Handle {
-   public:
-    Handle(StreamTable& table, std::shared_ptr<Entry> e) : table_(table), e_(std::move(e)) {}
-    ~Handle();
-    Handle(const Handle&) = delete;
-    Handle& operator=(const Handle&) = delete;
-    /// `io` (the stream's Read, or Write) counted as waiting on the client.
-    template <class F>
-    bool Wait(bool reading, F io) {
-      e_->reading.store(reading, std::memory_order_relaxed);
-      e_->waiting_since_ns.store(Now(), std::memory_order_relaxed);
-      bool ok = io();
-      e_->waiting_since_ns.store(0, std::memory_order_relaxed);
-      return ok;
-    }
-    /// `s`, or the idle status when the watchdog ended the stream.
-    grpc::Status Finish(grpc::Status s) const;
-
-   private:
-    StreamTable& table_;
-    std::shared_ptr<Entry> e_;
-  };
-
-  /// Registers a stream of `identity`; RESOURCE_EXHAUSTED naming the bound when it holds
-  /// max_per_client already.
-  absl::StatusOr<std::unique_ptr<Handle>> Open(grpc::ServerContext* ctx, const std::string& identity, const char* rpc);
-  uint64_t open() const;
-  uint64_t refused() const { return refused_.load(); }
-  uint64_t idle_ended() const { return idle_ended_.load(); }
-  double idle_seconds() const { return idle_seconds_; }
-
- private:
-  static int64_t Now();
-  std::string IdleMessage(const Entry& e) const;
-  void Watch();
-  void Close(const std::shared_ptr<Entry>& e);
-
-  const double idle_seconds_;
-  const int max_per_client_;
-  mutable std::mutex mu_;
-  std::condition_variable cv_;
-  bool stopping_ = false;
-  std::map<Entry*, std::shared_ptr<Entry>> entries_;
-  std::map<std::string, int> per_client_;
-  std::atomic<uint64_t> refused_{0}, idle_ended_{0};
-  std::thread watchdog_;
-};
-
 class SrdhService final : public v1::Srdh::Service {
  public:
   SrdhService(SceneStore& store, RebuildManager& rebuilds, ServiceOptions options, Authorizer auth = {})
@@ -154,26 +84,32 @@ class SrdhService final : public v1::Srdh::Service {
   grpc::Status WatchRebuild(grpc::ServerContext*, const v1::WatchRebuildRequest*, grpc::ServerWriter<v1::RebuildStatus>*) override;
   grpc::Status GetStats(grpc::ServerContext*, const v1::GetStatsRequest*, v1::GetStatsResponse*) override;
 
-  /// Fills GetStats' answer; also what the Prometheus endpoint exports.
+  /// The statistics of one scene (empty: every scene) and of the process: what GetStats,
+  /// /api/stats and /metrics each format.
+  StatsReport Report(const std::string& scene_id = "") const;
+  /// Report, as GetStats answers it.
   void CollectStats(const std::string& scene_id, v1::GetStatsResponse* out) const;
   const Authorizer& auth() const { return auth_; }
-  /// A rebuild job's status as WatchRebuild and GetStats send it.
-  void FillRebuildStatus(const JobStatus& s, v1::RebuildStatus* out) const;
   /// Calls and streams now, and the refusals since start.
   CallCounts Counts() const;
   const ServiceOptions& options() const { return options_; }
 
  private:
+  /// The caller of `method`, checked against the role MethodRoles() gives it.
+  absl::StatusOr<Caller> Admit(grpc::ServerContext* ctx, const char* method) const;
+  /// Admit, then the caller's stream registered (the per-caller bound).
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> OpenStream(grpc::ServerContext* ctx, const char* method, Caller* caller = nullptr);
   /// `caller` decides how much of the batch may be sampled into the ray set; `clamp_noted`:
   /// whether this call's trailing metadata already says its sample_fraction was lowered.
-  absl::Status AnswerOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out, const Caller& caller,
-                              bool* clamp_noted);
-  /// The caller's check, then its stream registered (the per-caller bound).
-  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> OpenStream(grpc::ServerContext* ctx, Role needed, const char* what, Caller* caller = nullptr);
-  absl::Status AnswerIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out);
+  absl::Status ServeOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out, const Caller& caller,
+                             bool* clamp_noted);
+  absl::Status ServeIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out);
+  /// The fraction of a batch sampled into the ray set: the request's, else --sample-traffic;
+  /// below the write role at most --sample-traffic (noted in the trailing metadata and the log).
+  double SampleFraction(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller, bool* clamp_noted);
   void MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e);
-  /// Traces a query's sampled rays counted on the SRDH and the SAH tree (ObservedSteps).
-  void ObserveSteps(const SceneSnapshot& snap, std::span<const Ray> sample);
+  /// A rebuild job's status as WatchRebuild and GetStats send it.
+  RebuildReport ReportJob(const JobStatus& s) const;
 
   SceneStore& store_;
   RebuildManager& rebuilds_;

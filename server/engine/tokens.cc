@@ -1,7 +1,8 @@
-#include "service/auth.h"
+#include "engine/tokens.h"
 
 #include <fstream>
 #include <sstream>
+#include <vector>
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/match.h"
@@ -67,20 +68,6 @@ std::optional<Role> TokenTable::LookupDigest(const std::string& digest) const {
   return it->second;
 }
 
-absl::Status Authorizer::Check(const grpc::ServerContext* ctx, Role needed, const char* what) const {
-  if (!enabled_) return absl::OkStatus();
-  return Authenticate(ctx, needed, what).status();
-}
-
-absl::StatusOr<Caller> Authorizer::Authenticate(const grpc::ServerContext* ctx, Role needed, const char* what) const {
-  if (!enabled_) return Caller{Role::kAdmin, absl::StrCat("peer ", PeerHost(ctx->peer()))};
-  const auto& md = ctx->client_metadata();
-  auto it = md.find("authorization");
-  if (it == md.end())
-    return absl::UnauthenticatedError(absl::StrCat(what, ": no token; send 'authorization: Bearer TOKEN' metadata (srdh --token or $SRDH_TOKEN)"));
-  return AuthenticateAuthorization(std::string(it->second.data(), it->second.size()), needed, what);
-}
-
 absl::Status Authorizer::CheckAuthorization(const std::string& value, Role needed, const char* what) const {
   if (!enabled_) return absl::OkStatus();
   return AuthenticateAuthorization(value, needed, what).status();
@@ -97,24 +84,6 @@ absl::StatusOr<Caller> Authorizer::AuthenticateAuthorization(const std::string& 
   if (static_cast<int>(*role) < static_cast<int>(needed))
     return absl::PermissionDeniedError(absl::StrCat(what, " needs the ", RoleName(needed), " role; this token has ", RoleName(*role)));
   return Caller{*role, absl::StrCat("token sha256:", digest.substr(0, 12))};
-}
-
-std::string PeerHost(const std::string& peer) {
-  if (absl::StartsWith(peer, "unix:") || peer.empty()) return peer.empty() ? "unknown" : peer;
-  size_t colon = peer.rfind(':');
-  size_t scheme = peer.find(':');
-  if (colon == std::string::npos || colon == scheme) return peer;  // no port
-  std::string host = peer.substr(scheme + 1, colon - scheme - 1);
-  if (host.size() >= 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
-  return host;
-}
-
-bool IsLoopbackListen(const std::string& listen) {
-  if (absl::StartsWith(listen, "unix:")) return true;
-  std::string host = listen.substr(0, listen.rfind(':'));
-  if (host.size() >= 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
-  if (absl::StartsWith(listen, "ipv4:") || absl::StartsWith(listen, "ipv6:")) host = host.substr(5);
-  return host == "localhost" || host == "::1" || absl::StartsWith(host, "127.");
 }
 
 }  // namespace srdh::service

@@ -1,4 +1,4 @@
-// The HTTP side of the server (--metrics-listen), on HttpServer (service/http_server.h): the
+// The HTTP side of the server (--metrics-listen), on HttpServer (http/http_server.h): the
 // Prometheus text at /metrics, GetStats as JSON at /api/stats, and the built-in dashboard at /
 // (one page whose HTML, script and styles are compiled into the binary; it loads nothing from
 // elsewhere). With --auth-tokens, every path asks for a token of the query role (read-only is
@@ -13,14 +13,14 @@
 // clients are HttpEndpoint::Limits below (HttpServer::Options says what each one does).
 #pragma once
 
+#include <functional>
 #include <memory>
 #include <string>
 
 #include "absl/status/statusor.h"
-#include "service/auth.h"
-#include "service/http_server.h"
-#include "service/metrics.h"
-#include "service/srdh_service.h"
+#include "engine/stats_report.h"
+#include "engine/tokens.h"
+#include "http/http_server.h"
 
 namespace srdh::service {
 
@@ -43,29 +43,24 @@ class HttpEndpoint {
     std::string cert_file, key_file;  ///< PEM; both empty: plain HTTP
   };
   using Limits = HttpLimits;
+  /// The statistics now, as /metrics and /api/stats format them (called on a worker thread).
+  using StatsSource = std::function<StatsReport()>;
   /// Listens on `listen` (HOST:PORT; port 0 picks a free one) until destroyed.
-  static absl::StatusOr<std::unique_ptr<HttpEndpoint>> Start(const std::string& listen, const SrdhService& service,
-                                                             std::shared_ptr<StatsCollectable> metrics, const Authorizer& auth,
+  static absl::StatusOr<std::unique_ptr<HttpEndpoint>> Start(const std::string& listen, StatsSource stats, const Authorizer& auth,
                                                              const Tls& tls = {}, const Limits& limits = {});
   ~HttpEndpoint();
   int port() const { return server_->port(); }
   const HttpServer& server() const { return *server_; }
 
-  // What the request handler (on HttpServer's worker threads) reads.
-  const SrdhService& service() const { return service_; }
-  const StatsCollectable& metrics() const { return *metrics_; }
-  const Authorizer& auth() const { return auth_; }
-
  private:
-  HttpEndpoint(const SrdhService& service, std::shared_ptr<StatsCollectable> metrics, const Authorizer& auth);
+  HttpEndpoint(StatsSource stats, const Authorizer& auth);
   void Serve(const HttpRequest& req, HttpResponse& res) const;
-  const SrdhService& service_;
-  std::shared_ptr<StatsCollectable> metrics_;
+  const StatsSource stats_;
   const Authorizer& auth_;
   std::unique_ptr<HttpServer> server_;
 };
 
-/// The dashboard page (server/service/dashboard_page.cc).
+/// The dashboard page (server/http/dashboard_page.cc).
 const std::string& DashboardPage();
 
 }  // namespace srdh::service

@@ -2,7 +2,7 @@
 // step and nothing loaded from elsewhere. It polls /api/stats (GetStats as JSON) every few
 // seconds and keeps the history of the figures in the page for its plots. Elements carry
 // data-* attributes that the browser test (tests/browser/) reads.
-#include "service/http_endpoint.h"
+#include "http/http_endpoint.h"
 
 namespace srdh::service {
 

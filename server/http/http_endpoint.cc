@@ -1,10 +1,11 @@
-#include "service/http_endpoint.h"
+#include "http/http_endpoint.h"
 
-#include <google/protobuf/util/json_util.h>
 #include <prometheus/text_serializer.h>
 
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
+#include "http/metrics.h"
+#include "http/stats_json.h"
 
 namespace srdh::service {
 namespace {
@@ -42,8 +43,7 @@ Page PageOf(const std::string& path) {
 
 }  // namespace
 
-HttpEndpoint::HttpEndpoint(const SrdhService& service, std::shared_ptr<StatsCollectable> metrics, const Authorizer& auth)
-    : service_(service), metrics_(std::move(metrics)), auth_(auth) {}
+HttpEndpoint::HttpEndpoint(StatsSource stats, const Authorizer& auth) : stats_(std::move(stats)), auth_(auth) {}
 
 void HttpEndpoint::Serve(const HttpRequest& req, HttpResponse& res) const {
   Headers(res);
@@ -70,22 +70,12 @@ void HttpEndpoint::Serve(const HttpRequest& req, HttpResponse& res) const {
   switch (page) {
     case Page::kMetrics:
       res.content_type = "text/plain; version=0.0.4; charset=utf-8";
-      res.body = prometheus::TextSerializer().Serialize(metrics_->Collect());
+      res.body = prometheus::TextSerializer().Serialize(MetricFamilies(stats_()));
       return;
-    case Page::kStats: {
-      v1::GetStatsResponse r;
-      service_.CollectStats("", &r);
-      google::protobuf::util::JsonPrintOptions o;
-      o.always_print_primitive_fields = true;
-      o.preserve_proto_field_names = true;
-      if (!google::protobuf::util::MessageToJsonString(r, &res.body, o).ok()) {
-        res.status = 500;
-        res.body = "could not encode the statistics\n";
-        return;
-      }
+    case Page::kStats:
       res.content_type = "application/json";
+      res.body = StatsJson(stats_());
       return;
-    }
     case Page::kDashboard:
       res.content_type = "text/html; charset=utf-8";
       res.body = DashboardPage();
@@ -95,8 +85,7 @@ void HttpEndpoint::Serve(const HttpRequest& req, HttpResponse& res) const {
   }
 }
 
-absl::StatusOr<std::unique_ptr<HttpEndpoint>> HttpEndpoint::Start(const std::string& listen, const SrdhService& service,
-                                                                  std::shared_ptr<StatsCollectable> metrics, const Authorizer& auth,
+absl::StatusOr<std::unique_ptr<HttpEndpoint>> HttpEndpoint::Start(const std::string& listen, StatsSource stats, const Authorizer& auth,
                                                                   const Tls& tls, const Limits& limits) {
   size_t colon = listen.rfind(':');
   int port = 0;
@@ -104,7 +93,7 @@ absl::StatusOr<std::unique_ptr<HttpEndpoint>> HttpEndpoint::Start(const std::str
     return absl::InvalidArgumentError(absl::StrCat("--metrics-listen '", listen, "': not HOST:PORT"));
   std::string host = listen.substr(0, colon);
   if (host.size() >= 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
-  std::unique_ptr<HttpEndpoint> ep(new HttpEndpoint(service, std::move(metrics), auth));
+  std::unique_ptr<HttpEndpoint> ep(new HttpEndpoint(std::move(stats), auth));
   HttpServer::Options o;
   o.head_timeout_s = limits.head_timeout_s;
   o.keep_alive_s = limits.keep_alive_s;

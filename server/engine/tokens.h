@@ -1,9 +1,8 @@
-// Token authentication and roles: `authorization: Bearer TOKEN` metadata, checked by every
-// srdh.v1 handler before it does anything. grpc.health.v1 stays open (it is not ours);
-// reflection is a server flag.
+// Tokens and roles without gRPC: the --auth-tokens table, and the check of an authorization
+// value ("Bearer TOKEN"). The gRPC side (rpc/auth.h) reads the value from a call's metadata
+// and decides the role each method needs; the HTTP side (http/http_endpoint.h) reads it from
+// a header. Both check it here.
 #pragma once
-
-#include <grpcpp/grpcpp.h>
 
 #include <map>
 #include <optional>
@@ -13,7 +12,8 @@
 
 namespace srdh::service {
 
-/// What a token may do. Each role includes the ones below it: admin > write > query.
+/// What a token may do. Each role includes the ones below it: admin > write > query. Which
+/// srdh.v1 method needs which role is the table in rpc/auth.cc (MethodRoles()).
 enum class Role {
   kQuery = 1,  ///< Occluded, Intersect (and streams), ListScenes, GetScene, GetStats, WatchRebuild
   kWrite = 2,  ///< UploadScene, SubmitRays, Rebuild
@@ -52,20 +52,16 @@ struct Caller {
   std::string identity;
 };
 
-/// Checks calls against a token table; with no table every call is allowed.
+/// Checks authorization values against a token table; with no table every call is allowed.
 class Authorizer {
  public:
   Authorizer() = default;
   explicit Authorizer(TokenTable tokens) : tokens_(std::move(tokens)), enabled_(true) {}
   bool enabled() const { return enabled_; }
 
-  /// OK when the call's token has at least `needed`; UNAUTHENTICATED when the token is
-  /// missing, malformed or unknown; PERMISSION_DENIED when its role is too low. `what`
-  /// names the rpc in the message.
-  absl::Status Check(const grpc::ServerContext* ctx, Role needed, const char* what) const;
-  /// Check, and on OK who the caller is (its role and identity).
-  absl::StatusOr<Caller> Authenticate(const grpc::ServerContext* ctx, Role needed, const char* what) const;
-  /// The same on an authorization value ("Bearer TOKEN"), e.g. an HTTP header.
+  /// OK when the value ("Bearer TOKEN") names a token of at least `needed`; UNAUTHENTICATED
+  /// when it is malformed or the token unknown; PERMISSION_DENIED when its role is too low.
+  /// `what` names the call in the message.
   absl::Status CheckAuthorization(const std::string& value, Role needed, const char* what) const;
   /// CheckAuthorization, and on OK the caller (its identity is the token's).
   absl::StatusOr<Caller> AuthenticateAuthorization(const std::string& value, Role needed, const char* what) const;
@@ -74,12 +70,5 @@ class Authorizer {
   TokenTable tokens_;
   bool enabled_ = false;
 };
-
-/// A peer address as gRPC writes it ("ipv4:10.0.0.7:51234", "ipv6:[::1]:51234", "unix:/run/s")
-/// without its port: the host that connected.
-std::string PeerHost(const std::string& peer);
-
-/// Whether `listen` (host:port, [v6]:port or unix:path) binds only the loopback interface.
-bool IsLoopbackListen(const std::string& listen);
 
 }  // namespace srdh::service

@@ -1,10 +1,8 @@
-#include "service/metrics.h"
+#include "http/metrics.h"
 
 #include <prometheus/metric_family.h>
 
 #include <map>
-
-#include "engine/query_engine.h"
 
 namespace srdh::service {
 namespace {
@@ -32,7 +30,8 @@ void Add(MetricFamily& f, std::vector<ClientMetric::Label> labels, double v) {
 /// version that answered anything.
 struct TreeSum {
   double queries = 0, rays = 0, occluded = 0, steps = 0, counted = 0, busy_seconds = 0;
-  const v1::TreeStats* newest = nullptr;
+  bool counted_tree = false;  ///< the registry counts this tree's steps (not Embree's)
+  const TreeReport* newest = nullptr;
 };
 
 }  // namespace
@@ -42,9 +41,7 @@ struct TreeSum {
 // per family a fixed set more (phase, quantile, batch size class, layout); no label per tree
 // version, which would grow with every rebuild: counters are summed over a scene's versions
 // and `srdh_tree_version` says which version serves.
-std::vector<MetricFamily> StatsCollectable::Collect() const {
-  v1::GetStatsResponse stats;
-  service_.CollectStats("", &stats);
+std::vector<MetricFamily> MetricFamilies(const StatsReport& report) {
   MetricFamily queries = Family("srdh_queries_total", "Occlusion batches answered", MetricType::Counter);
   MetricFamily rays = Family("srdh_rays_total", "Shadow rays answered", MetricType::Counter);
   MetricFamily occluded = Family("srdh_occluded_rays_total", "Shadow rays answered occluded", MetricType::Counter);
@@ -89,16 +86,17 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
                                      "client", MetricType::Counter);
   MetricFamily clamped = Family("srdh_sample_fraction_clamped_total", "Occluded requests below the write role whose sample_fraction "
                                 "was lowered to --sample-traffic", MetricType::Counter);
-  for (const auto& s : stats.scenes()) {
-    const std::string& id = s.scene_id();
+  for (const SceneReport& s : report.scenes) {
+    const std::string& id = s.scene_id;
     std::map<std::string, TreeSum> trees;
-    const uint64_t newest_version = s.version();  // the serving one, also after a restart loaded a stored tree
-    for (const auto& t : s.trees()) {
-      TreeSum& ts = trees[t.tree()];
-      ts.queries += t.queries(), ts.rays += t.rays(), ts.occluded += t.occluded(), ts.steps += t.traversal_steps();
-      ts.counted += t.counted_rays();
-      ts.busy_seconds += t.busy_seconds();
-      if (!ts.newest || t.version() > ts.newest->version()) ts.newest = &t;
+    const uint64_t newest_version = s.version;  // the serving one, also after a restart loaded a stored tree
+    for (const TreeReport& t : s.trees) {
+      TreeSum& ts = trees[t.tree];
+      ts.queries += t.queries, ts.rays += t.rays, ts.occluded += t.occluded, ts.steps += t.traversal_steps;
+      ts.counted += t.counted_rays;
+      ts.busy_seconds += t.busy_seconds;
+      ts.counted_tree = t.counted;
+      if (!ts.newest || t.version > ts.newest->version) ts.newest = &t;
     }
     for (const auto& [tree, ts] : trees) {
       std::vector<ClientMetric::Label> l = {{"scene", id}, {"tree", tree}};
@@ -106,55 +104,55 @@ std::vector<MetricFamily> StatsCollectable::Collect() const {
       Add(rays, l, ts.rays);
       Add(occluded, l, ts.occluded);
       Add(busy, l, ts.busy_seconds);
-      if (tree != "embree") {  // Embree's traversal is not ours to count: no series, not 0
+      if (ts.counted_tree) {  // a tree whose traversal is not counted (Embree's) has no series, not 0
         Add(steps, l, ts.steps);
         Add(counted, l, ts.counted);
       }
-      auto quantiles = [&](const v1::LatencyPercentiles& p, const std::string& batch) {
-        for (auto [q, v] : {std::pair{"0.5", p.p50_ms()}, std::pair{"0.9", p.p90_ms()}, std::pair{"0.99", p.p99_ms()}}) {
+      auto quantiles = [&](const LatencyReport& p, const std::string& batch) {
+        for (auto [q, v] : {std::pair{"0.5", p.p50_ms}, std::pair{"0.9", p.p90_ms}, std::pair{"0.99", p.p99_ms}}) {
           std::vector<ClientMetric::Label> ql = l;
           ql.push_back({"batch_rays", batch});
           ql.push_back({"quantile", q});
           Add(latency, ql, v / 1000);
         }
       };
-      quantiles(ts.newest->latency(), "+Inf");
-      for (const auto& b : ts.newest->by_batch())
-        if (b.max_rays() != 0) quantiles(b.latency(), std::to_string(b.max_rays()));
+      quantiles(ts.newest->latency, "+Inf");
+      for (const BatchLatencyReport& b : ts.newest->by_batch)
+        if (b.max_rays != 0) quantiles(b.latency, std::to_string(b.max_rays));
     }
     Add(version, {{"scene", id}}, static_cast<double>(newest_version));
-    for (const std::string& tree : TreeNames()) Add(answering, {{"scene", id}, {"tree", tree}}, s.auto_tree() == tree ? 1 : 0);
-    for (const auto& t : s.timings()) {
-      std::vector<ClientMetric::Label> l = {{"scene", id}, {"tree", t.tree()}, {"layout", t.layout()}};
-      Add(timed, l, t.rays_per_second());
-      Add(answering_layout, l, t.tree() == s.auto_tree() && t.layout() == s.auto_layout() ? 1 : 0);
+    for (const std::string& tree : TreeNames()) Add(answering, {{"scene", id}, {"tree", tree}}, s.auto_tree == tree ? 1 : 0);
+    for (const TreeTiming& t : s.timings) {
+      std::vector<ClientMetric::Label> l = {{"scene", id}, {"tree", t.tree}, {"layout", t.layout}};
+      Add(timed, l, t.rays_per_second);
+      Add(answering_layout, l, t.tree == s.auto_tree && t.layout == s.auto_layout ? 1 : 0);
     }
-    Add(ray_set, {{"scene", id}}, static_cast<double>(s.ray_set_size()));
-    Add(growth, {{"scene", id}}, static_cast<double>(s.rays_since_rebuild()));
-    std::map<std::string, double> by_phase = {{"PHASE_DONE", 0}, {"PHASE_FAILED", 0}, {"PHASE_CANCELLED", 0}};
-    for (const auto& r : s.rebuilds()) by_phase[v1::Phase_Name(r.phase())] += 1;
+    Add(ray_set, {{"scene", id}}, static_cast<double>(s.ray_set_size));
+    Add(growth, {{"scene", id}}, static_cast<double>(s.rays_since_rebuild));
+    std::map<std::string, double> by_phase = {{PhaseName(kPhaseDone), 0}, {PhaseName(kPhaseFailed), 0}, {PhaseName(kPhaseCancelled), 0}};
+    for (const RebuildRecordReport& r : s.rebuilds) by_phase[PhaseName(r.phase)] += 1;
     for (const auto& [phase, n] : by_phase) Add(rebuilds, {{"scene", id}, {"phase", phase}}, n);
-    bool busy_now = s.has_rebuild() && s.rebuild().phase() < v1::PHASE_DONE;
+    bool busy_now = s.rebuild && s.rebuild->phase < kPhaseDone;
     Add(running, {{"scene", id}}, busy_now ? 1 : 0);
-    if (s.has_rebuild()) Add(progress, {{"scene", id}}, s.rebuild().progress());
-    for (const auto& r : s.rebuilds())
-      if (r.phase() == v1::PHASE_DONE && r.version() == newest_version) {
-        Add(predicted, {{"scene", id}}, r.predicted_step_reduction());
-        if (r.observed_rays() > 0) Add(observed, {{"scene", id}}, r.observed_step_reduction());
+    if (s.rebuild) Add(progress, {{"scene", id}}, s.rebuild->progress);
+    for (const RebuildRecordReport& r : s.rebuilds)
+      if (r.phase == kPhaseDone && r.version == newest_version) {
+        Add(predicted, {{"scene", id}}, r.predicted_step_reduction);
+        if (r.observed_rays > 0) Add(observed, {{"scene", id}}, r.observed_step_reduction);
       }
   }
-  Add(scenes, {}, static_cast<double>(store_.Stored()));
-  Add(resident, {}, static_cast<double>(store_.List().size()));
-  Add(loads, {}, static_cast<double>(store_.Loads()));
-  Add(evictions, {}, static_cast<double>(store_.Evictions()));
-  Add(memory, {}, static_cast<double>(store_.MemoryInUse()));
-  CallCounts calls = service_.Counts();
-  Add(in_flight, {}, static_cast<double>(calls.calls_in_flight));
-  Add(threads, {}, static_cast<double>(service_.options().max_threads));
-  Add(streams_open, {}, static_cast<double>(calls.streams_open));
-  Add(streams_refused, {}, static_cast<double>(calls.streams_refused));
-  Add(streams_idle, {}, static_cast<double>(calls.streams_idle_ended));
-  Add(clamped, {}, static_cast<double>(calls.sample_clamped));
+  const ServerReport& server = report.server;
+  Add(scenes, {}, static_cast<double>(server.scenes_stored));
+  Add(resident, {}, static_cast<double>(server.scenes_resident));
+  Add(loads, {}, static_cast<double>(server.scene_loads));
+  Add(evictions, {}, static_cast<double>(server.scene_evictions));
+  Add(memory, {}, static_cast<double>(server.memory_bytes));
+  Add(in_flight, {}, static_cast<double>(server.calls_in_flight));
+  Add(threads, {}, static_cast<double>(server.handler_threads));
+  Add(streams_open, {}, static_cast<double>(server.streams_open));
+  Add(streams_refused, {}, static_cast<double>(server.streams_refused));
+  Add(streams_idle, {}, static_cast<double>(server.streams_idle_ended));
+  Add(clamped, {}, static_cast<double>(server.sample_clamped));
   return {queries, rays,     occluded, steps,    counted,   busy,      latency,   version, answering, answering_layout, timed,
           ray_set, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  resident, loads, evictions, memory,
           in_flight, threads, streams_open, streams_refused, streams_idle, clamped};

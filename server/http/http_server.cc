@@ -1,4 +1,4 @@
-#include "service/http_server.h"
+#include "http/http_server.h"
 
 #include <fcntl.h>
 #include <netdb.h>

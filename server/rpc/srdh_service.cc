@@ -1,0 +1,405 @@
+#include "rpc/srdh_service.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <limits>
+
+#include "absl/strings/str_cat.h"
+#include "engine/drift.h"
+#include "engine/intersect.h"
+#include "engine/traffic.h"
+#include "rpc/convert.h"
+
+namespace srdh::service {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+absl::Status CheckBatch(size_t rays, const ServerLimits& limits) {
+  if (rays > limits.max_rays_per_batch)
+    return absl::ResourceExhaustedError(absl::StrCat("rays per batch limit: ", rays, " rays exceeds --max-rays-per-batch ", limits.max_rays_per_batch));
+  return absl::OkStatus();
+}
+
+/// What a scene load asks while it runs: whether the call has gone (cancelled, or its
+/// deadline passed).
+LoadCancel CallGone(grpc::ServerContext* ctx) {
+  if (!ctx) return nullptr;
+  return [ctx] { return ctx->IsCancelled() || ctx->deadline() <= std::chrono::system_clock::now(); };
+}
+
+/// A load stopped because its call's deadline passed answers DEADLINE_EXCEEDED.
+absl::Status LoadStatus(grpc::ServerContext* ctx, absl::Status s) {
+  if (s.code() == absl::StatusCode::kCancelled && ctx && ctx->deadline() <= std::chrono::system_clock::now())
+    return absl::DeadlineExceededError(absl::StrCat("the call's deadline passed: ", s.message()));
+  return s;
+}
+
+absl::Status Cancelled(grpc::ServerContext* ctx) {
+  if (ctx && ctx->IsCancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
+  return absl::OkStatus();
+}
+
+/// A bidirectional batch stream: each request answered in order; later requests may leave
+/// the scene id out; the first bad batch ends the call, naming its batch number.
+template <class Request, class Response, class Answer>
+grpc::Status ServeStream(grpc::ServerReaderWriter<Response, Request>* stream, StreamTable::Handle& h, Answer answer) {
+  Request req;
+  std::string scene;
+  while (h.Wait(true, [&] { return stream->Read(&req); })) {
+    if (req.scene_id().empty()) req.set_scene_id(scene);
+    scene = req.scene_id();
+    Response out;
+    absl::Status s = answer(req, &out);
+    if (!s.ok()) return ToGrpc(absl::Status(s.code(), absl::StrCat("batch ", req.batch(), ": ", s.message())));
+    if (!h.Wait(false, [&] { return stream->Write(out); })) break;
+  }
+  return h.Finish(grpc::Status::OK);
+}
+
+/// Counts a handler in flight for its duration.
+class InFlight {
+ public:
+  explicit InFlight(std::atomic<uint64_t>& n) : n_(n) { n_.fetch_add(1, std::memory_order_relaxed); }
+  ~InFlight() { n_.fetch_sub(1, std::memory_order_relaxed); }
+
+ private:
+  std::atomic<uint64_t>& n_;
+};
+
+}  // namespace
+
+// --- Callers and streams --------------------------------------------------------------------
+
+absl::StatusOr<Caller> SrdhService::Admit(grpc::ServerContext* ctx, const char* method) const {
+  const MethodRole* m = FindMethodRole(method);
+  if (!m) return absl::InternalError(absl::StrCat(method, ": no role is given for this method"));  // rpc_test keeps the table whole
+  return Authenticate(auth_, ctx, m->role, method);
+}
+
+absl::StatusOr<std::unique_ptr<StreamTable::Handle>> SrdhService::OpenStream(grpc::ServerContext* ctx, const char* method, Caller* caller) {
+  absl::StatusOr<Caller> c = Admit(ctx, method);
+  if (!c.ok()) return c.status();
+  if (caller) *caller = *c;
+  return streams_.Open(ctx, c->identity, method);
+}
+
+CallCounts SrdhService::Counts() const {
+  CallCounts c;
+  c.calls_in_flight = calls_in_flight_.load(std::memory_order_relaxed);
+  c.streams_open = streams_.open();
+  c.streams_refused = streams_.refused();
+  c.streams_idle_ended = streams_.idle_ended();
+  c.sample_clamped = sample_clamped_.load(std::memory_order_relaxed);
+  return c;
+}
+
+// --- Scenes ---------------------------------------------------------------------------------
+
+grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerReader<v1::UploadSceneChunk>* reader, v1::SceneInfo* out) {
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "UploadScene");
+  if (!h.ok()) return ToGrpc(h.status());
+  absl::StatusOr<std::unique_ptr<PendingUpload>> up = store_.StartUpload();
+  if (!up.ok()) return ToGrpc(up.status());
+  v1::UploadSceneChunk chunk;
+  bool first = true;
+  while ((*h)->Wait(true, [&] { return reader->Read(&chunk); })) {
+    absl::Status s;
+    if (first) {
+      if (!chunk.has_header()) return ToGrpc(absl::InvalidArgumentError("the first chunk must be the header"));
+      const v1::UploadHeader& h = chunk.header();
+      if (h.files_size() == 0 && !h.positions().empty()) {
+        s = (*up)->BeginRaw(h.positions(), h.indices(), h.name());
+      } else {
+        std::vector<StoredFile> files;
+        for (const auto& f : h.files()) files.push_back({f.path(), f.size()});
+        s = (*up)->Begin(h.main_file(), std::move(files), h.name());
+      }
+      absl::StatusOr<std::optional<Precision>> p = ToPrecision(h.default_precision(), "default_precision");
+      if (!p.ok()) return ToGrpc(p.status());
+      if (*p) (*up)->SetDefaultPrecision(**p);
+      first = false;
+    } else if (chunk.has_data()) {
+      s = (*up)->Append(chunk.data().path(), chunk.data().data());
+    } else {
+      s = absl::InvalidArgumentError("a header after the first chunk");
+    }
+    if (!s.ok()) return ToGrpc(s);
+    if (absl::Status c = Cancelled(ctx); !c.ok()) return (*h)->Finish(ToGrpc(c));
+  }
+  if (grpc::Status idle = (*h)->Finish(grpc::Status::OK); !idle.ok()) return idle;  // ended idle: nothing is committed
+  if (first) return ToGrpc(absl::InvalidArgumentError("empty upload: no header"));
+  bool already = false;
+  absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Commit(std::move(*up), &already, CallGone(ctx));
+  if (!e.ok()) return ToGrpc(LoadStatus(ctx, e.status()));
+  FillSceneInfo(**e, out);
+  out->set_already_stored(already);
+  return grpc::Status::OK;
+}
+
+grpc::Status SrdhService::ListScenes(grpc::ServerContext* ctx, const v1::ListScenesRequest*, v1::ListScenesResponse* out) {
+  InFlight in_flight(calls_in_flight_);
+  if (absl::StatusOr<Caller> c = Admit(ctx, "ListScenes"); !c.ok()) return ToGrpc(c.status());
+  // Every stored scene; those not in this replica's memory with their id and name only.
+  for (const SceneStore::Listed& l : store_.Catalog()) {
+    v1::SceneInfo* info = out->add_scenes();
+    if (l.loaded) {
+      FillSceneInfo(*l.loaded, info);
+    } else {
+      info->set_scene_id(l.id);
+      info->set_name(l.name);
+    }
+  }
+  return grpc::Status::OK;
+}
+
+grpc::Status SrdhService::GetScene(grpc::ServerContext* ctx, const v1::GetSceneRequest* req, v1::SceneInfo* out) {
+  InFlight in_flight(calls_in_flight_);
+  if (absl::StatusOr<Caller> c = Admit(ctx, "GetScene"); !c.ok()) return ToGrpc(c.status());
+  auto e = store_.Get(req->scene_id(), CallGone(ctx));
+  if (!e.ok()) return ToGrpc(LoadStatus(ctx, e.status()));
+  FillSceneInfo(**e, out);
+  return grpc::Status::OK;
+}
+
+grpc::Status SrdhService::DeleteScene(grpc::ServerContext* ctx, const v1::DeleteSceneRequest* req, v1::DeleteSceneResponse*) {
+  InFlight in_flight(calls_in_flight_);
+  if (absl::StatusOr<Caller> c = Admit(ctx, "DeleteScene"); !c.ok()) return ToGrpc(c.status());
+  absl::Status s = LoadStatus(ctx, store_.Delete(req->scene_id(), CallGone(ctx)));
+  if (s.ok()) rebuilds_.CancelScene(req->scene_id());  // its running rebuild stops and lets go of the scene
+  return ToGrpc(s);
+}
+
+// --- Queries --------------------------------------------------------------------------------
+
+double SrdhService::SampleFraction(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller, bool* clamp_noted) {
+  double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
+  // Sampling a query's rays in writes the ray set (and may start a rebuild): SubmitRays'
+  // role. Below it, a caller samples at most what the server's --sample-traffic does; the
+  // query is answered all the same, and its trailing metadata says what applied.
+  if (static_cast<int>(caller.role) >= static_cast<int>(Role::kWrite) || fraction <= options_.sample_traffic) return fraction;
+  sample_clamped_.fetch_add(1, std::memory_order_relaxed);
+  if (ctx && !*clamp_noted) {
+    ctx->AddTrailingMetadata(kSampleClampedKey, absl::StrCat("asked ", fraction, ", applied ", options_.sample_traffic,
+                                                              " (--sample-traffic): sampling more needs the write role"));
+    *clamp_noted = true;
+  }
+  if (LogAllowed(last_clamp_log_ns_))
+    std::fprintf(stderr, "srdh-server: %s (role %s) asked sample_fraction %g; lowered to --sample-traffic %g (%llu such requests since start)\n",
+                 caller.identity.c_str(), RoleName(caller.role), fraction, options_.sample_traffic, (unsigned long long)sample_clamped_.load());
+  return options_.sample_traffic;
+}
+
+absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out,
+                                        const Caller& caller, bool* clamp_noted) {
+  auto t0 = Clock::now();
+  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), CallGone(ctx));
+  if (!entry.ok()) return LoadStatus(ctx, entry.status());
+  if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
+  absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
+  if (!rays.ok()) return rays.status();
+  std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call
+  if (absl::Status f = snap->scene->frame.ToLocal(*rays); !f.ok()) return f;  // identity for nearly every scene
+  if (!(req.sample_fraction() >= 0 && req.sample_fraction() <= 1))  // NaN fails both
+    return absl::InvalidArgumentError(absl::StrCat("sample_fraction: ", req.sample_fraction(), " is not in [0, 1]"));
+  QueryOptions o;
+  QueryDefaults defaults{(*entry)->DefaultPrecision().value_or(options_.precision), options_.alpha, options_.stats};
+  if (absl::Status s = ToQueryOptions(req, defaults, &o); !s.ok()) return s;
+  o.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
+  // The deadline is checked here too, not only through IsCancelled(): gRPC's timer may fire
+  // after a fast batch is done, and a passed deadline must not answer OK.
+  auto deadline_passed = [ctx] { return ctx && ctx->deadline() <= std::chrono::system_clock::now(); };
+  o.cancelled = [ctx, deadline_passed] { return ctx && (ctx->IsCancelled() || deadline_passed()); };
+  absl::StatusOr<QueryResult> r = AnswerOccluded(*snap, *rays, o, t0);
+  if (!r.ok() && r.status().code() == absl::StatusCode::kCancelled && deadline_passed())
+    return absl::DeadlineExceededError("the call's deadline passed before its rays were answered");
+  if (!r.ok()) return r.status();
+  ToProto(*r, o, snap->version, req.batch(), out);
+  double fraction = SampleFraction(ctx, req, caller, clamp_noted);
+  if (fraction > 0 && !rays->empty()) {
+    std::vector<Ray> sample = SampleRays(*rays, fraction);
+    if (o.stats != StatsMode::kOff) ObserveSteps(*snap, sample, options_.drift_window_rays);
+    (*entry)->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted
+    MaybeAutoRebuild(*entry);
+  }
+  return absl::OkStatus();
+}
+
+grpc::Status SrdhService::Occluded(grpc::ServerContext* ctx, const v1::OccludedRequest* req, v1::OccludedResponse* out) {
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<Caller> caller = Admit(ctx, "Occluded");
+  if (!caller.ok()) return ToGrpc(caller.status());
+  bool clamp_noted = false;
+  return ToGrpc(ServeOccluded(ctx, *req, out, *caller, &clamp_noted));
+}
+
+grpc::Status SrdhService::OccludedStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::OccludedResponse, v1::OccludedRequest>* stream) {
+  InFlight in_flight(calls_in_flight_);
+  Caller caller;
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "OccludedStream", &caller);
+  if (!h.ok()) return ToGrpc(h.status());
+  bool clamp_noted = false;
+  return ServeStream(stream, **h, [&](const v1::OccludedRequest& req, v1::OccludedResponse* out) {
+    return ServeOccluded(ctx, req, out, caller, &clamp_noted);
+  });
+}
+
+absl::Status SrdhService::ServeIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out) {
+  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), CallGone(ctx));
+  if (!entry.ok()) return LoadStatus(ctx, entry.status());
+  if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
+  absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
+  if (!rays.ok()) return rays.status();
+  std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();
+  if (absl::Status f = snap->scene->frame.ToLocal(*rays); !f.ok()) return f;  // t is the same in both frames
+  ToProto(AnswerIntersect(*snap, *rays, rays->size() >= options_.parallel_batch_rays ? options_.threads : 1), req.packed_only(), req.batch(), out);
+  return Cancelled(ctx);
+}
+
+grpc::Status SrdhService::Intersect(grpc::ServerContext* ctx, const v1::IntersectRequest* req, v1::IntersectResponse* out) {
+  InFlight in_flight(calls_in_flight_);
+  if (absl::StatusOr<Caller> c = Admit(ctx, "Intersect"); !c.ok()) return ToGrpc(c.status());
+  return ToGrpc(ServeIntersect(ctx, *req, out));
+}
+
+grpc::Status SrdhService::IntersectStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::IntersectResponse, v1::IntersectRequest>* stream) {
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "IntersectStream");
+  if (!h.ok()) return ToGrpc(h.status());
+  return ServeStream(stream, **h, [&](const v1::IntersectRequest& req, v1::IntersectResponse* out) { return ServeIntersect(ctx, req, out); });
+}
+
+// --- Ray sets and rebuilds ------------------------------------------------------------------
+
+void SrdhService::MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e) {
+  if (!options_.auto_rebuild || rebuilds_.Busy(e->id())) return;
+  RebuildPolicy policy{options_.auto_rebuild, options_.auto_rebuild_min_rays, options_.rebuild_drift, options_.drift_window_rays};
+  std::shared_ptr<const SceneSnapshot> snap = e->Snapshot();
+  RebuildDecision d = DecideRebuild(policy, e->RaySetSize(), e->RaysSinceBuild(), *snap);
+  if (d.why == RebuildDecision::kDrift)
+    std::fprintf(stderr, "srdh-server: scene %s v%llu: the step reduction on live rays fell from %.1f%% to %.1f%%: rebuilding\n",
+                 e->id().c_str(), (unsigned long long)snap->version, 100 * d.baseline, 100 * d.last_window);
+  if (d.rebuild()) rebuilds_.Start(e).IgnoreError();
+}
+
+grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReader<v1::SubmitRaysRequest>* reader, v1::SubmitRaysResponse* out) {
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "SubmitRays");
+  if (!h.ok()) return ToGrpc(h.status());
+  v1::SubmitRaysRequest req;
+  std::shared_ptr<SceneEntry> entry;
+  std::vector<Ray> staged;
+  uint64_t index = 0;
+  // All or nothing: every message is checked and staged first; the set changes (in memory
+  // and on disk, in that order of durability) only when the whole stream was good.
+  const uint64_t max_rays = std::max(store_.limits().max_rays_per_batch, store_.limits().ray_set_cap);
+  while ((*h)->Wait(true, [&] { return reader->Read(&req); })) {
+    if (!entry) {
+      absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req.scene_id(), CallGone(ctx));
+      if (!e.ok()) return ToGrpc(e.status());
+      entry = *e;
+    } else if (!req.scene_id().empty() && req.scene_id() != entry->id()) {
+      return ToGrpc(absl::InvalidArgumentError(absl::StrCat("message ", index, ": scene_id differs from the stream's first; one stream feeds one scene")));
+    }
+    absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), absl::StrCat("message ", index, " rays").c_str());
+    if (!rays.ok()) return ToGrpc(rays.status());
+    // The ray set is kept in the scene's frame, as the trees are.
+    if (absl::Status f = entry->Snapshot()->scene->frame.ToLocal(*rays); !f.ok())
+      return ToGrpc(absl::InvalidArgumentError(absl::StrCat("message ", index, " rays: ", f.message())));
+    if (staged.size() + rays->size() > max_rays)
+      return ToGrpc(absl::ResourceExhaustedError(absl::StrCat("message ", index, ": one SubmitRays call takes at most ", max_rays,
+                                                              " rays (max of --max-rays-per-batch and --ray-set-cap); nothing was applied")));
+    staged.insert(staged.end(), rays->begin(), rays->end());
+    ++index;
+    if (absl::Status c = Cancelled(ctx); !c.ok()) return (*h)->Finish(ToGrpc(c));
+  }
+  if (grpc::Status idle = (*h)->Finish(grpc::Status::OK); !idle.ok()) return idle;  // ended idle: nothing was applied
+  if (!entry) return ToGrpc(absl::InvalidArgumentError("scene_id: no message named a scene"));
+  absl::StatusOr<uint64_t> size = entry->AddRaysDurably(staged, store_.limits().ray_set_cap);  // durable before we say so
+  if (!size.ok()) return ToGrpc(size.status());
+  out->set_accepted(staged.size());
+  out->set_ray_set_size(*size);
+  out->set_capacity(store_.limits().ray_set_cap);
+  MaybeAutoRebuild(entry);
+  return grpc::Status::OK;
+}
+
+grpc::Status SrdhService::Rebuild(grpc::ServerContext* ctx, const v1::RebuildRequest* req, v1::RebuildResponse* out) {
+  InFlight in_flight(calls_in_flight_);
+  if (absl::StatusOr<Caller> c = Admit(ctx, "Rebuild"); !c.ok()) return ToGrpc(c.status());
+  absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req->scene_id(), CallGone(ctx));
+  if (!e.ok()) return ToGrpc(LoadStatus(ctx, e.status()));
+  absl::StatusOr<std::string> job = rebuilds_.Start(*e);
+  if (!job.ok()) return ToGrpc(job.status());
+  out->set_job_id(*job);
+  return grpc::Status::OK;
+}
+
+RebuildReport SrdhService::ReportJob(const JobStatus& s) const {
+  RebuildReport r{.job_id = s.job_id, .scene_id = s.scene_id, .phase = s.phase, .progress = s.progress, .eta_seconds = s.eta_seconds,
+                  .ray_set_size = s.ray_set_size, .predicted_step_reduction = s.predicted_step_reduction, .version = s.version,
+                  .error = s.error, .all_hits_ms = s.all_hits_ms, .build_ms = s.build_ms, .note = s.note, .replica = store_.replica()};
+  if (s.phase == kPhaseDone)
+    if (std::shared_ptr<SceneEntry> e = store_.Find(s.scene_id)) FillObserved(e->History(), s.version, &r.observed_step_reduction, nullptr);
+  return r;
+}
+
+grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::WatchRebuildRequest* req, grpc::ServerWriter<v1::RebuildStatus>* writer) {
+  InFlight in_flight(calls_in_flight_);
+  // The client sends nothing after its request: only a Write it does not take counts as idle.
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "WatchRebuild");
+  if (!h.ok()) return ToGrpc(h.status());
+  uint64_t seen = std::numeric_limits<uint64_t>::max();
+  double last_progress = -1;
+  for (;;) {
+    if (ctx->IsCancelled()) return (*h)->Finish(grpc::Status(grpc::StatusCode::CANCELLED, "watch cancelled"));
+    absl::StatusOr<JobStatus> s = rebuilds_.Wait(req->job_id(), seen, Clock::now() + std::chrono::milliseconds(250));
+    if (!s.ok()) return ToGrpc(s.status());
+    if (s->seq != seen || s->progress != last_progress) {
+      v1::RebuildStatus m;
+      ToProto(ReportJob(*s), &m);
+      if (!(*h)->Wait(false, [&] { return writer->Write(m); })) return (*h)->Finish(grpc::Status::OK);
+      seen = s->seq;
+      last_progress = s->progress;
+    }
+    if (s->Final()) return grpc::Status::OK;
+  }
+}
+
+// --- Statistics -----------------------------------------------------------------------------
+
+StatsReport SrdhService::Report(const std::string& scene_id) const {
+  StatsReport report;
+  for (const auto& e : store_.List()) {
+    if (!scene_id.empty() && e->id() != scene_id) continue;
+    SceneStatsInput in{.id = e->id(), .name = e->name(), .snapshot = e->Snapshot(), .history = e->History(),
+                       .ray_set_size = e->RaySetSize(), .rays_since_rebuild = e->RaysSinceBuild()};
+    for (const RebuildRecord& r : e->Rebuilds())
+      in.rebuilds.push_back({.job_id = r.job_id, .version = r.version, .phase = r.phase, .ray_set_size = r.ray_set_size,
+                             .build_ms = r.build_ms, .predicted_step_reduction = r.predicted_step_reduction, .error = r.error});
+    if (std::optional<JobStatus> j = rebuilds_.Latest(e->id())) in.latest = ReportJob(*j);
+    report.scenes.push_back(ReportScene(in));
+  }
+  CallCounts calls = Counts();
+  report.server = {.scenes_stored = store_.Stored(), .scenes_resident = store_.List().size(), .scene_loads = store_.Loads(),
+                   .scene_evictions = store_.Evictions(), .memory_bytes = store_.MemoryInUse(), .calls_in_flight = calls.calls_in_flight,
+                   .handler_threads = static_cast<uint64_t>(std::max(0, options_.max_threads)), .streams_open = calls.streams_open,
+                   .streams_refused = calls.streams_refused, .streams_idle_ended = calls.streams_idle_ended,
+                   .sample_clamped = calls.sample_clamped};
+  return report;
+}
+
+void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse* out) const { ToProto(Report(scene_id), out); }
+
+grpc::Status SrdhService::GetStats(grpc::ServerContext* ctx, const v1::GetStatsRequest* req, v1::GetStatsResponse* out) {
+  InFlight in_flight(calls_in_flight_);
+  if (absl::StatusOr<Caller> c = Admit(ctx, "GetStats"); !c.ok()) return ToGrpc(c.status());
+  if (!req->scene_id().empty() && !store_.Has(req->scene_id()))
+    return ToGrpc(absl::NotFoundError(absl::StrCat("scene '", req->scene_id().substr(0, 100), "' not found")));
+  CollectStats(req->scene_id(), out);
+  return grpc::Status::OK;
+}
+
+}  // namespace srdh::service
