@@ -133,15 +133,14 @@ TraceStats TraceStream(const WideBvh<W>& wide, const Scene& real_scene, std::spa
                        const TraceOptions& o, uint8_t* occluded, StreamCounters* counted) {
   auto start = std::chrono::steady_clock::now();
   const Scene& scene = AlphaSceneFor(real_scene, o.alpha);
-  const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
+  const WidthKernels<W>& kw = KernelsFor(o.simd.value_or(ActiveSimdPath())).template Width<W>();
   WideView<W> view = ViewOf(wide);
   const StreamParams params = o.stream.value_or(StreamParams{});
-  const WidthKernels<W>& kw = k.template Width<W>();
-  const int robust = o.precision == Precision::kRobust ? 1 : 0;
   std::mutex mu;
   ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
     StreamCounters c;
-    kw.stream[robust][counted ? 1 : 0](view, scene, rays.data() + b, e - b, occluded + b, params, &c);
+    kw.occluded(view, scene, rays.data() + b, e - b, occluded + b,
+                {.precision = o.precision, .stream = &params, .stream_counters = counted ? &c : nullptr});
     if (counted) {
       std::lock_guard<std::mutex> lock(mu);
       *counted += c;
@@ -162,19 +161,17 @@ TraceStats TraceWide(const WideBvh<W>& wide, const Scene& real_scene, std::span<
   }
   auto start = std::chrono::steady_clock::now();
   const Scene& scene = AlphaSceneFor(real_scene, o.alpha);
-  const WideKernels& k = KernelsFor(o.simd.value_or(ActiveSimdPath()));
+  const WidthKernels<W>& kw = KernelsFor(o.simd.value_or(ActiveSimdPath())).template Width<W>();
   WideView<W> view = ViewOf(wide);
   std::mutex mu;
-  const WidthKernels<W>& kw = k.template Width<W>();
-  const int robust = o.precision == Precision::kRobust ? 1 : 0;
   ParallelChunks(rays.size(), o.threads, [&](size_t b, size_t e) {
     if (counted) {
       WideCounters c;
-      kw.occluded[robust][1](view, scene, rays.data() + b, e - b, occluded + b, &c);
+      kw.occluded(view, scene, rays.data() + b, e - b, occluded + b, {.precision = o.precision, .counters = &c});
       std::lock_guard<std::mutex> lock(mu);
       *counted += c;
     } else {
-      kw.occluded[robust][0](view, scene, rays.data() + b, e - b, occluded + b, nullptr);
+      kw.occluded(view, scene, rays.data() + b, e - b, occluded + b, {.precision = o.precision});
     }
     return TraversalCounters{};
   });
@@ -255,13 +252,15 @@ std::vector<uint32_t> LeafSequence(const Bvh& bvh, const Scene& scene, const Ray
 std::vector<uint32_t> LeafSequence(const Wide4Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd) {
   std::vector<uint32_t> out;
   LeafRecorder rec{wide.packs.data(), &out};
-  KernelsFor(simd).w4.leaves(ViewOf(wide), scene, ray, &LeafRecorder::Visit, &rec);
+  uint8_t occluded;
+  KernelsFor(simd).w4.occluded(ViewOf(wide), scene, &ray, 1, &occluded, {.leaf_visit = &LeafRecorder::Visit, .leaf_ctx = &rec});
   return out;
 }
 std::vector<uint32_t> LeafSequence(const Wide8Bvh& wide, const Scene& scene, const Ray& ray, SimdPath simd) {
   std::vector<uint32_t> out;
   LeafRecorder rec{wide.packs.data(), &out};
-  KernelsFor(simd).w8.leaves(ViewOf(wide), scene, ray, &LeafRecorder::Visit, &rec);
+  uint8_t occluded;
+  KernelsFor(simd).w8.occluded(ViewOf(wide), scene, &ray, 1, &occluded, {.leaf_visit = &LeafRecorder::Visit, .leaf_ctx = &rec});
   return out;
 }
 

@@ -1,5 +1,5 @@
 // Run-time choice of the SIMD path. One binary runs on any x86-64 CPU: the wide traversal is
-// compiled three times (SSE2, AVX2+FMA, AVX-512), each in its own translation unit and
+// compiled three times (SSE2; AVX2 with FMA and BMI2; AVX-512 F, VL, DQ, BW), each in its own translation unit and
 // namespace, and the best path the CPU supports is picked at start. SRDH_SIMD (or a tool's
 // --simd flag) forces a path, so that tests can run every path the CPU has.
 #pragma once
@@ -47,20 +47,35 @@ struct WideView {
 /// Called with each leaf's first pack, in visiting order (tests' leaf-order check).
 using LeafVisitFn = void (*)(void* ctx, uint32_t first_pack, uint32_t packs);
 
+/// How one call of the any-hit kernel runs: every switch it has, read once per call to pick
+/// the template instance compiled for that combination (the hot loops keep their
+/// specialisation; nothing is decided per node), so a new switch adds no table entry. Plain
+/// data: the kernels only read it.
+struct WideOptions {
+  /// kRobust: the watertight triangle test, the same traversal.
+  Precision precision = Precision::kFast;
+  /// Set: the rays as octant ray streams with these parameters (the same answers, bit for
+  /// bit); null: one ray at a time.
+  const StreamParams* stream = nullptr;
+  /// One ray at a time, set: the counted variant of the same code adds its exact work here.
+  WideCounters* counters = nullptr;
+  /// Streams, set: the counted stream variant adds its exact work here.
+  StreamCounters* stream_counters = nullptr;
+  /// One ray at a time, set: each leaf reported in visiting order, to leaf_visit(leaf_ctx,
+  /// ...), always at kFast (the leaf order does not depend on the triangle test; no extra
+  /// instance is compiled), and counters are not kept.
+  LeafVisitFn leaf_visit = nullptr;
+  void* leaf_ctx = nullptr;
+};
+
 /// The kernels of one width on one path. Every function takes a range of rays (already
-/// validated). Indexed [precision][counted]: 1 is Precision::kRobust (the watertight triangle
-/// test, the same traversal) and the counted variant of the same code, which adds its exact
-/// work to the counters it is given (the others ignore them).
+/// validated).
 template <int W>
 struct WidthKernels {
-  /// Any-hit, one ray at a time.
-  void (*occluded[2][2])(WideView<W>, const Scene&, const Ray*, size_t, uint8_t* occluded, WideCounters*);
-  /// Any-hit as octant ray streams: the same answers, bit for bit.
-  void (*stream[2][2])(WideView<W>, const Scene&, const Ray*, size_t, uint8_t* occluded, const StreamParams&, StreamCounters*);
+  /// Any-hit, occluded[i] for rays[i], run as `options` says.
+  void (*occluded)(WideView<W>, const Scene&, const Ray*, size_t, uint8_t* occluded, const WideOptions& options);
   /// Closest hits (FAST), into hits[i].
   void (*intersect)(WideView<W>, const Scene&, const Ray*, size_t, Hit* hits);
-  /// One ray's any-hit traversal, each leaf reported in visiting order; whether it is occluded.
-  bool (*leaves)(WideView<W>, const Scene&, const Ray&, LeafVisitFn, void* ctx);
 };
 
 /// The kernels of one path, both widths.

@@ -33,6 +33,10 @@
 namespace srdh::SRDH_SIMD_NS {
 namespace {
 
+// The instances, one per combination of switches: each is reached through a pointer (the
+// tables in OccludedDispatch), so that each is compiled as a function of its own whatever the
+// dispatch around it, as when each was an entry of WidthKernels.
+
 template <int W, bool kRobust, bool kCounted>
 void OccludedEntry(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, WideCounters* c) {
   if constexpr (kCounted) OccludedCountedRange<W, kRobust>(t, scene, rays, n, occ, c);
@@ -40,16 +44,34 @@ void OccludedEntry(WideView<W> t, const Scene& scene, const Ray* rays, size_t n,
 }
 
 template <int W, bool kRobust, bool kCounted>
-void StreamEntryPoint(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& p, StreamCounters* c) {
+void StreamEntryPoint(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& p,
+                      StreamCounters* c) {
   OccludedStream<W, kRobust, kCounted, typename GroupFor<W, kRobust>::type>(t, scene, rays, n, occ, p, c);
+}
+
+/// The one any-hit entry point of a width: the options pick the instance, once per call.
+template <int W>
+void OccludedDispatch(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const WideOptions& o) {
+  using OneByOne = void (*)(WideView<W>, const Scene&, const Ray*, size_t, uint8_t*, WideCounters*);
+  using Streamed = void (*)(WideView<W>, const Scene&, const Ray*, size_t, uint8_t*, const StreamParams&, StreamCounters*);
+  // [precision][counted]
+  static constexpr OneByOne kOneByOne[2][2] = {{OccludedEntry<W, false, false>, OccludedEntry<W, false, true>},
+                                               {OccludedEntry<W, true, false>, OccludedEntry<W, true, true>}};
+  static constexpr Streamed kStreamed[2][2] = {{StreamEntryPoint<W, false, false>, StreamEntryPoint<W, false, true>},
+                                               {StreamEntryPoint<W, true, false>, StreamEntryPoint<W, true, true>}};
+  const int robust = o.precision == Precision::kRobust ? 1 : 0;
+  if (o.stream) {
+    kStreamed[robust][o.stream_counters ? 1 : 0](t, scene, rays, n, occ, *o.stream, o.stream_counters);
+  } else if (o.leaf_visit) {
+    for (size_t i = 0; i < n; ++i) occ[i] = RecordLeaves<W>(t, scene, rays[i], o.leaf_visit, o.leaf_ctx);  // FAST only (WideOptions)
+  } else {
+    kOneByOne[robust][o.counters ? 1 : 0](t, scene, rays, n, occ, o.counters);
+  }
 }
 
 template <int W>
 WidthKernels<W> Table() {
-  return {{{OccludedEntry<W, false, false>, OccludedEntry<W, false, true>}, {OccludedEntry<W, true, false>, OccludedEntry<W, true, true>}},
-          {{StreamEntryPoint<W, false, false>, StreamEntryPoint<W, false, true>}, {StreamEntryPoint<W, true, false>, StreamEntryPoint<W, true, true>}},
-          IntersectRange<W>,
-          RecordLeaves<W>};
+  return {OccludedDispatch<W>, IntersectRange<W>};
 }
 
 }  // namespace
