@@ -42,38 +42,68 @@ struct CountingVisit {
   void Triangle() { ++c.triangles_tested; }
 };
 
-/// The binary traversal skeleton, which every binary traversal uses: a stack loop over the
-/// flat nodes, parameterised by
+/// Counts traversal steps and nothing else: the builders' exact cost of a subtree.
+struct StepCountVisit {
+  uint32_t steps = 0;
+  void Step() { ++steps; }
+  template <class NodeT>
+  void Leaf(const NodeT&) {}
+  void Triangle() {}
+};
+
+/// The flat nodes of a Bvh as the skeleton walks them: a node is an index, its left child
+/// follows it, its right child is at `offset`.
+struct FlatTree {
+  using Ref = uint32_t;
+  static constexpr int kStackSize = kMaxTreeDepth + 2;
+  const Node* nodes;
+  const Node& At(Ref index) const { return nodes[index]; }
+  static const float* Box(const Node& n) { return n.bounds; }
+  static Ref Left(Ref index, const Node&) { return index + 1; }
+  static Ref Right(Ref, const Node& n) { return n.offset; }
+};
+
+/// The binary traversal skeleton, which every binary traversal uses: a stack loop over a
+/// tree's nodes from `start`, parameterised by
+///  - the tree (FlatTree; a builder's own nodes bring their own: Ref, kStackSize, At, Box,
+///    Left, Right, and nodes with IsLeaf()),
 ///  - the child-order policy (`kernel.LeftFirst(node, ray)`),
 ///  - the leaf action (`leaf(node, ray, visit)` tests the leaf's triangles and returns true
 ///    to stop; `leaf.TMax()` is the far end boxes are tested against, which a closest-hit
 ///    action shrinks),
 ///  - the visitor (counters, the leaf-order record, or nothing).
 /// A node's box is tested when it is popped, and the second child is reached only after the
-/// first child's subtree, so the step count follows the SRDH cost model exactly.
-template <class KernelT, class LeafAction, class Visit>
-bool Traverse(const Bvh& bvh, const RayPrecomp& r, KernelT& kernel, LeafAction& leaf, Visit& visit) {
-  uint32_t stack[kMaxTreeDepth + 2];
+/// first child's subtree, so the step count follows the SRDH cost model exactly. Always
+/// inlined, so that the loop is compiled in its caller, as it was when each had its own.
+template <class Tree, class KernelT, class LeafAction, class Visit>
+[[gnu::always_inline]] inline bool TraverseFrom(const Tree& tree, typename Tree::Ref start, const RayPrecomp& r, KernelT& kernel, LeafAction& leaf,
+                  Visit& visit) {
+  typename Tree::Ref stack[Tree::kStackSize];
   int top = 0;
-  stack[top++] = 0;
-  const Node* nodes = bvh.nodes.data();
+  stack[top++] = start;
   while (top > 0) {
-    uint32_t index = stack[--top];
-    const Node& node = nodes[index];
+    const typename Tree::Ref ref = stack[--top];
+    const auto& node = tree.At(ref);
     visit.Step();
     float t_entry;
-    if (!IntersectBox(node, r, leaf.TMax(), &t_entry)) continue;
+    if (!IntersectBox(Tree::Box(node), r, leaf.TMax(), &t_entry)) continue;
     if (node.IsLeaf()) {
       visit.Leaf(node);
       if (leaf(node, r, visit)) return true;
       continue;
     }
     bool left_first = kernel.LeftFirst(node, r);
-    uint32_t left = index + 1, right = node.offset;
+    const typename Tree::Ref left = Tree::Left(ref, node), right = Tree::Right(ref, node);
     stack[top++] = left_first ? right : left;
     stack[top++] = left_first ? left : right;
   }
   return false;
+}
+
+/// The skeleton over a whole flat tree, from the root.
+template <class KernelT, class LeafAction, class Visit>
+bool Traverse(const Bvh& bvh, const RayPrecomp& r, KernelT& kernel, LeafAction& leaf, Visit& visit) {
+  return TraverseFrom(FlatTree{bvh.nodes.data()}, 0, r, kernel, leaf, visit);
 }
 
 /// Leaf action of the any-hit traversal: stop at the first triangle the alpha mask keeps.

@@ -30,31 +30,12 @@ struct SubtreeResult {
 };
 
 SubtreeResult SubtreeCost(const Bvh& bvh, const Scene& scene, uint32_t start, const RayPrecomp& r) {
-  uint32_t stack[kMaxTreeDepth + 2];
-  int top = 0;
-  stack[top++] = start;
-  const Node* nodes = bvh.nodes.data();
   AnyHitLeaf leaf{bvh, scene, r.tmax};
-  NoTraversalVisit none;
+  StoredKernel stored;
+  StepCountVisit steps;
   SubtreeResult out;
-  while (top > 0) {
-    const Node& node = nodes[stack[--top]];
-    uint32_t index = static_cast<uint32_t>(&node - nodes);
-    ++out.steps;
-    float t_entry;
-    if (!IntersectBox(node, r, leaf.TMax(), &t_entry)) continue;
-    if (node.IsLeaf()) {
-      if (leaf(node, r, none)) {
-        out.found = true;
-        return out;
-      }
-      continue;
-    }
-    bool left_first = StoredLeftFirst(static_cast<Kernel>(node.order), node.axis, r);
-    uint32_t left = index + 1, right = node.offset;
-    stack[top++] = left_first ? right : left;
-    stack[top++] = left_first ? left : right;
-  }
+  out.found = TraverseFrom(FlatTree{bvh.nodes.data()}, start, r, stored, leaf, steps);
+  out.steps = steps.steps;
   return out;
 }
 

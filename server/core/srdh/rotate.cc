@@ -32,6 +32,36 @@ struct TNode {
   bool IsLeaf() const { return count != 0; }
 };
 
+/// The tree being rotated as the traversal skeleton (TraverseFrom in core/bvh/traverse.h)
+/// walks it: a node is a pointer, its children are its own. Two stack entries more than
+/// FlatTree's: rotations may deepen a subtree before Export checks the depth.
+struct TNodeTree {
+  using Ref = const TNode*;
+  static constexpr int kStackSize = kMaxTreeDepth + 4;
+  const TNode& At(Ref n) const { return *n; }
+  static const float* Box(const TNode& n) { return &n.box.min.x; }
+  static Ref Left(Ref, const TNode& n) { return n.child[0]; }
+  static Ref Right(Ref, const TNode& n) { return n.child[1]; }
+};
+
+/// Each node's stored order (StoredKernel, on the rotated nodes).
+struct TNodeStoredOrder {
+  bool LeftFirst(const TNode& n, const RayPrecomp& r) const { return StoredLeftFirst(static_cast<Kernel>(n.order), n.axis, r); }
+};
+
+/// The any-hit leaf action on a rotated leaf: its range of the input's leaf triangles.
+struct TNodeLeaf {
+  AnyHitLeaf any;
+  float TMax() const { return any.TMax(); }
+  template <class Visit>
+  bool operator()(const TNode& n, const RayPrecomp& r, Visit& visit) const {
+    Node flat{};
+    flat.offset = n.first;
+    flat.count = static_cast<uint16_t>(n.count);
+    return any(flat, r, visit);
+  }
+};
+
 /// What a ray costs in a subtree it is popped at (its box test included), and whether it
 /// finds a hit there.
 struct Cost {
@@ -85,6 +115,7 @@ class Rotator {
     out.nodes.reserve(bvh_.nodes.size());
     out.triangles.reserve(bvh_.triangles.size());
     int depth = 0;
+    // Not the traversal skeleton: no ray, every node visited once, writing the flat layout.
     struct Item { const TNode* n; int depth; int64_t parent; };
     std::vector<Item> stack = {{root_, 1, -1}};
     while (!stack.empty()) {
@@ -140,31 +171,12 @@ class Rotator {
 
   /// The any-hit traversal of the subtree at `start` under its stored orders.
   Cost Measure(const TNode* start, const RayPrecomp& r) const {
-    const TNode* stack[kMaxTreeDepth + 4];
-    int top = 0;
-    stack[top++] = start;
+    TNodeLeaf leaf{AnyHitLeaf{bvh_, scene_, r.tmax}};
+    TNodeStoredOrder stored;
+    StepCountVisit steps;
     Cost c;
-    AnyHitLeaf leaf{bvh_, scene_, r.tmax};
-    NoTraversalVisit none;
-    while (top > 0) {
-      const TNode* n = stack[--top];
-      ++c.steps;
-      float t;
-      if (!IntersectBox(&n->box.min.x, r, r.tmax, &t)) continue;
-      if (n->IsLeaf()) {
-        Node flat{};
-        flat.offset = n->first;
-        flat.count = static_cast<uint16_t>(n->count);
-        if (leaf(flat, r, none)) {
-          c.found = true;
-          return c;
-        }
-        continue;
-      }
-      bool lf = LeftFirst(static_cast<Kernel>(n->order), n->axis, r);
-      stack[top++] = n->child[lf ? 1 : 0];
-      stack[top++] = n->child[lf ? 0 : 1];
-    }
+    c.found = TraverseFrom(TNodeTree{}, start, r, stored, leaf, steps);
+    c.steps = steps.steps;
     return c;
   }
 
