@@ -206,8 +206,8 @@ struct BoxTester<8> {
 #endif
 };
 
-/// The single-ray slab test on one box, operation for operation as BoxMask4/8 lane does it
-/// (maxps/minps keep their second operand when the first is NaN).
+/// The single-ray slab test on one box, operation for operation as a lane of Planes4/Planes8::Test
+/// does it (maxps/minps keep their second operand when the first is NaN).
 inline bool BoxHit(const float* box, const RayS& r) {
   auto max2 = [](float a, float b) { return a > b ? a : b; };
   auto min2 = [](float a, float b) { return a < b ? a : b; };

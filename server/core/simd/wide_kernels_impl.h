@@ -11,7 +11,8 @@
 //  - the slab test takes near and far planes by the direction's sign, drops a NaN plane
 //    (maxps/minps return their second operand when the first is NaN, as MaxOrSecond does),
 //    widens the exit distance by kBoxExitScale, and is inclusive at tmin and tmax;
-//  - the triangle test is the same Moller-Trumbore, two-sided, edges inclusive.
+//  - the triangle test is the same Moller-Trumbore, two-sided, edges inclusive (FAST), or the
+//    same watertight test, finished in double by the scalar code where it must be (ROBUST).
 //
 // The parts, each in the per-path namespace below (an anonymous one inside it):
 //  - wide_boxes.h: ray values and the slab tests (Planes4, Planes8, BoxTester, BoxHit);
