@@ -120,8 +120,10 @@ target_link_libraries(srdh_rpc PUBLIC srdh_service srdh_store srdh_engine srdh_c
 # engine's statistics report. No gRPC, no proto, nothing of rpc/.
 add_library(srdh_http STATIC
   http/dashboard_page.cc
+  http/http_connection.cc
   http/http_endpoint.cc
   http/http_server.cc
+  http/http_wire.cc
   http/metrics.cc
   http/stats_json.cc
 )
