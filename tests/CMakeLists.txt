@@ -33,6 +33,9 @@ srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
 # The engine alone: no gRPC, no HTTP, no store linked in.
 srdh_test(engine_test engine/engine_test.cc)
 target_link_libraries(engine_test PRIVATE srdh_engine)
+# The gRPC and HTTP sides in process (no server): tables, conversion, the stats report and its formats.
+add_subdirectory(rpc)
+add_subdirectory(http)
 
 srdh_test(server_test service/server_test.cc)
 target_link_libraries(server_test PRIVATE srdh_client)
@@ -44,7 +47,7 @@ srdh_test(tools_test service/tools_test.cc)
 srdh_test(hostile_test service/hostile_test.cc)
 target_link_libraries(hostile_test PRIVATE srdh_client ZLIB::ZLIB)
 srdh_test(concurrency_test service/concurrency_test.cc)
-target_link_libraries(concurrency_test PRIVATE srdh_service)
+target_link_libraries(concurrency_test PRIVATE srdh_rpc)
 srdh_test(auth_test service/auth_test.cc)
 target_link_libraries(auth_test PRIVATE srdh_client)
 
