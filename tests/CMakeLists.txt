@@ -33,6 +33,8 @@ srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
 # The engine alone: no gRPC, no HTTP, no store linked in.
 srdh_test(engine_test engine/engine_test.cc)
 target_link_libraries(engine_test PRIVATE srdh_engine)
+# The store and the replicas' rebuild claim alone (tests/store/).
+add_subdirectory(store)
 # The gRPC and HTTP sides in process (no server): tables, conversion, the stats report and its formats.
 add_subdirectory(rpc)
 add_subdirectory(http)

@@ -7,9 +7,9 @@
 
 #include <filesystem>
 
-#include "service/rebuild.h"
+#include "rebuild/rebuild.h"
 #include "store/scene_store.h"
-#include "service/srdh_service.h"
+#include "rpc/srdh_service.h"
 
 namespace {
 

@@ -10,10 +10,10 @@
 #include <thread>
 
 #include "core/trace.h"
-#include "service/rebuild.h"
+#include "rebuild/rebuild.h"
 #include "store/scene_store.h"
-#include "service/srdh_service.h"
-#include "service/store_poller.h"
+#include "rpc/srdh_service.h"
+#include "rebuild/store_poller.h"
 #include "core/bvh/tree_file.h"
 #include "test_env.h"
 

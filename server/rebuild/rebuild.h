@@ -15,14 +15,16 @@
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "engine/stats_report.h"
+#include "replica/rebuild_claim.h"
 #include "store/scene_store.h"
 
 namespace srdh::service {
 
-/// What a watcher sees. `phase` is srdh.v1.Phase.
+/// What a watcher sees.
 struct JobStatus {
   std::string job_id, scene_id;
-  int phase = 0;
+  int phase = kPhaseQueued;  ///< kPhase* (engine/stats_report.h)
   double progress = 0, eta_seconds = -1;
   uint64_t ray_set_size = 0;
   double predicted_step_reduction = 0;
@@ -31,7 +33,7 @@ struct JobStatus {
   std::string note;  ///< across replicas: what the job waits for, or who did its work
   double all_hits_ms = 0, build_ms = 0;
   uint64_t seq = 0;  ///< bumped on every phase change
-  bool Final() const { return phase >= 4; }
+  bool Final() const { return phase >= kPhaseDone; }
 };
 
 struct RebuildOptions {
@@ -52,14 +54,14 @@ class RebuildManager {
 
   /// Queues a rebuild of the scene from its ray set and returns the job id at once. An
   /// older queued or running job of the same scene is cancelled. The request is written
-  /// into the store (rebuild.wanted), so that if this replica dies before it finishes,
-  /// another takes it over (`takeover`: this job is such a one).
+  /// into the store, so that if this replica dies before it finishes, another takes it
+  /// over (`takeover`: this job is such a one).
   ///
-  /// Across replicas sharing the store, one rebuild of a scene runs at a time: a job takes
-  /// the scene's lease (rebuild.lease) before it reads the merged ray set, and stores its
-  /// tree with a version above every stored one before it lets go. A job that gets the
-  /// lease after another replica built the scene since the request ends DONE with that
-  /// version and builds nothing.
+  /// Across replicas sharing the store, one rebuild of a scene runs at a time
+  /// (replica/rebuild_claim.h): a job claims the scene before it reads the merged ray set,
+  /// and stores its tree with a version above every stored one before it lets go. A job
+  /// that claims it after another replica built the scene since the request ends DONE with
+  /// that version and builds nothing.
   absl::StatusOr<std::string> Start(const std::shared_ptr<SceneEntry>& entry, bool takeover = false);
   /// Cancels the scene's queued and running jobs (the scene was deleted).
   void CancelScene(const std::string& scene_id);
@@ -87,8 +89,8 @@ class RebuildManager {
   };
   void WorkerLoop();
   void Run(Job& job);
-  /// Run's work once the lease is held.
-  void RunLeased(Job& job);
+  /// Run's work once the scene is claimed.
+  void RunLeased(Job& job, const RebuildClaim& claim);
   void SetPhase(Job& job, int phase, const std::string& error = "");
   /// The job's status with progress and ETA as of now (mu_ held).
   JobStatus Now(const Job& job) const;

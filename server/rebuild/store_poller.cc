@@ -1,8 +1,9 @@
-#include "service/store_poller.h"
+#include "rebuild/store_poller.h"
 
 #include <chrono>
 #include <cstdio>
-#include <filesystem>
+
+#include "replica/rebuild_claim.h"
 
 namespace srdh::service {
 
@@ -39,7 +40,8 @@ void StorePoller::PollOnce() {
     rebuilds_.CancelScene(id);
   }
   for (const auto& [id, v] : r.new_versions) std::fprintf(stderr, "srdh-server: scene %s: v%llu from the store now answers\n", id.c_str(), (unsigned long long)v);
-  for (const std::string& id : r.orphaned_rebuilds) {
+  for (const std::string& id : r.stored) {
+    if (!RebuildClaim::Orphaned(store_.layout().Scene(id))) continue;
     if (rebuilds_.Busy(id)) continue;  // this replica's own job, queued for a worker
     absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(id);
     if (!e.ok()) continue;
@@ -50,8 +52,7 @@ void StorePoller::PollOnce() {
       // It can never run (too few rays): answered, so that no poll tries it again.
       std::fprintf(stderr, "srdh-server: scene %s: a rebuild left without a builder cannot run: %s\n", id.c_str(),
                    std::string(job.status().message()).c_str());
-      std::error_code ec;
-      std::filesystem::remove(std::filesystem::path((*e)->dir()) / kRebuildWanted, ec);
+      RebuildClaim::Drop((*e)->paths());
     }
   }
 }

@@ -8,7 +8,7 @@
 #include <mutex>
 #include <thread>
 
-#include "service/rebuild.h"
+#include "rebuild/rebuild.h"
 #include "store/scene_store.h"
 
 namespace srdh::service {
@@ -18,7 +18,8 @@ class StorePoller {
   /// Polls every `seconds` (> 0) on its own thread until Stop.
   StorePoller(SceneStore& store, RebuildManager& rebuilds, double seconds);
   ~StorePoller();
-  /// One poll, acted on: deleted scenes' rebuilds cancelled, orphaned rebuilds started here.
+  /// One poll, acted on: deleted scenes' rebuilds cancelled, orphaned rebuild requests
+  /// (replica/rebuild_claim.h) taken over here.
   void PollOnce();
   void Stop();
   uint64_t Polls() const { return polls_.load(); }

@@ -1,4 +1,4 @@
-#include "service/rebuild.h"
+#include "rebuild/rebuild.h"
 
 #include <filesystem>
 #include <limits>
@@ -10,16 +10,14 @@
 #include "core/srdh/srdh_builder.h"
 #include "core/trace.h"
 #include "core/util/timer.h"
-#include "core/bvh/tree_file.h"
-#include "core/rays/ray_io.h"
-#include "store/store_lease.h"
 
 namespace srdh::service {
 namespace {
 std::string CancelReason(const auto& job) {
   return job.entry && job.entry->Deleted() ? "the scene was deleted" : "superseded by a newer rebuild request";
 }
-constexpr int kQueued = 0, kAllHits = 1, kBuilding = 2, kEvaluating = 3, kDone = 4, kFailed = 5, kCancelled = 6;
+constexpr int kQueued = kPhaseQueued, kAllHits = kPhaseAllHits, kBuilding = kPhaseBuilding, kEvaluating = kPhaseEvaluating,
+              kDone = kPhaseDone, kFailed = kPhaseFailed, kCancelled = kPhaseCancelled;
 }  // namespace
 
 RebuildManager::RebuildManager(SceneStore& store, RebuildOptions options)
@@ -59,8 +57,7 @@ absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEnt
   job->entry = entry;
   job->takeover = takeover;
   // The stored version when asked: a newer one found under the lease was built after this request.
-  absl::StatusOr<uint64_t> stored_now = ReadTreeFileVersion(entry->dir() + "/" + kTreeFile);
-  job->stored_version_at_request = stored_now.ok() ? *stored_now : 0;
+  job->stored_version_at_request = RebuildClaim::StoredVersion(entry->paths());
   job->triangles = std::max<uint64_t>(1, entry->Snapshot()->scene->TriangleCount());
   std::lock_guard<std::mutex> lock(mu_);
   if (stopping_) return absl::UnavailableError("server is shutting down");
@@ -71,9 +68,7 @@ absl::StatusOr<std::string> RebuildManager::Start(const std::shared_ptr<SceneEnt
   if (takeover) job->status.note = "taking over a rebuild that a replica asked for and did not finish";
   if (!takeover) {
     // The request, in the store: another replica takes it over if this one dies first.
-    std::string text = absl::StrCat("job ", job->status.job_id, " replica ", store_.replica(), "\n");
-    if (absl::Status s = WriteFileAtomically(absl::StrCat(entry->dir(), "/", kRebuildWanted), {reinterpret_cast<const uint8_t*>(text.data()), text.size()});
-        !s.ok())
+    if (absl::Status s = RebuildClaim::Request(entry->paths(), job->status.job_id, store_.replica()); !s.ok())
       std::fprintf(stderr, "srdh-server: scene %s: rebuild request not written to the store: %s\n", entry->id().c_str(), std::string(s.message()).c_str());
   }
   if (auto it = latest_.find(entry->id()); it != latest_.end() && !it->second->status.Final()) it->second->cancel = true;
@@ -176,22 +171,20 @@ void RebuildManager::Run(Job& job) {
   Update(job, [&](JobStatus&) { job.started = std::chrono::steady_clock::now(); });  // Wait reads it under mu_
   if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
   // One rebuild of a scene at a time across the replicas that share the store.
-  const std::string dir = job.entry->dir(), lease_path = dir + "/" + kRebuildLease, wanted_path = dir + "/" + kRebuildWanted;
-  std::optional<StoreLease> lease;
+  const ScenePaths& scene = job.entry->paths();
+  std::optional<RebuildClaim> claim;
   for (bool waited = false;;) {
-    absl::StatusOr<std::optional<StoreLease>> got =
-        StoreLease::TryAcquire(lease_path, absl::StrCat("replica ", store_.replica(), " job ", job.status.job_id, "\n"));
-    if (!got.ok()) return SetPhase(job, job.entry->Deleted() || !std::filesystem::exists(dir) ? kCancelled : kFailed,
-                                   job.entry->Deleted() || !std::filesystem::exists(dir) ? "the scene was deleted" : std::string(got.status().message()));
+    absl::StatusOr<std::optional<RebuildClaim>> got = RebuildClaim::TryClaim(scene, store_.replica(), job.status.job_id);
+    if (!got.ok()) return SetPhase(job, job.entry->Deleted() || !std::filesystem::exists(scene.dir()) ? kCancelled : kFailed,
+                                   job.entry->Deleted() || !std::filesystem::exists(scene.dir()) ? "the scene was deleted" : std::string(got.status().message()));
     if (*got) {
-      lease.emplace(std::move(**got));
+      claim.emplace(std::move(**got));
       if (waited)  // what it waited for is over; a takeover keeps saying what it is
         Update(job, [&](JobStatus& s) { s.note = job.takeover ? "took over a rebuild that a replica asked for and did not finish" : ""; });
       break;
     }
     if (!waited) {
-      std::string holder = StoreLease::Holder(lease_path);
-      while (!holder.empty() && holder.back() == '\n') holder.pop_back();
+      std::string holder = RebuildClaim::Holder(scene);
       Update(job, [&](JobStatus& s) {
         s.note = absl::StrCat("waiting for the rebuild lease held by ", holder.empty() ? "another replica" : holder);
         ++s.seq;
@@ -208,9 +201,7 @@ void RebuildManager::Run(Job& job) {
   }
   // Built elsewhere since this request (another replica held the lease, or took this one's
   // request over)? Then that tree answers, and nothing is built twice.
-  // (Versions, not file times: the replicas' clocks and the store's need not agree.)
-  absl::StatusOr<uint64_t> stored = ReadTreeFileVersion(dir + "/" + kTreeFile);
-  if (!std::filesystem::exists(wanted_path) && stored.ok() && *stored > job.stored_version_at_request) {
+  if (claim->BuiltSince(job.stored_version_at_request)) {
     absl::StatusOr<uint64_t> v = store_.LoadStoredTree(*job.entry);
     if (v.ok()) {
       Update(job, [&](JobStatus& s) {
@@ -220,15 +211,14 @@ void RebuildManager::Run(Job& job) {
       return SetPhase(job, kDone);
     }
   }
-  if (job.takeover && !std::filesystem::exists(wanted_path)) return SetPhase(job, kCancelled, "another replica finished the rebuild it took over");
-  RunLeased(job);
-  // Failed, the request is answered (done, RunLeased removed it); cancelled (superseded
+  if (job.takeover && claim->Answered()) return SetPhase(job, kCancelled, "another replica finished the rebuild it took over");
+  RunLeased(job, *claim);
+  // Failed, the request is answered (done, RunLeased answered it); cancelled (superseded
   // here, or shutting down), it stays for the next job or another replica.
-  std::error_code ec;
-  if (job.status.phase == kFailed) std::filesystem::remove(wanted_path, ec);
+  if (job.status.phase == kFailed) claim->Finish();
 }
 
-void RebuildManager::RunLeased(Job& job) {
+void RebuildManager::RunLeased(Job& job, const RebuildClaim& claim) {
   std::shared_ptr<const SceneSnapshot> base = job.entry->Snapshot();
   job.entry->PersistRaySet().IgnoreError();  // sampled traffic, if any, becomes durable here
   RaySet set;
@@ -286,9 +276,8 @@ void RebuildManager::RunLeased(Job& job) {
   ChooseAutoTree(*next, set.rays);
   // The versions this tree has had: its file's (when the checksum holds, either format) and
   // its version record's, so that a damaged or lost tree file never takes the versions back.
-  const std::string tree_path = job.entry->dir() + "/" + kTreeFile;
   std::vector<std::string> unread;
-  const uint64_t recorded = HighestTreeVersion(tree_path, &unread);
+  const uint64_t recorded = claim.HighestVersion(&unread);
   for (const std::string& why : unread)
     std::fprintf(stderr, "srdh-server: scene %s: %s (the next version stays above every one known)\n", job.status.scene_id.c_str(), why.c_str());
   // A scene deleted and stored again meanwhile (another generation in its directory): this
@@ -325,15 +314,14 @@ void RebuildManager::RunLeased(Job& job) {
   }
   // Durable: a restart loads this tree, and its version, instead of rebuilding. The record
   // first: it must never be below the stored tree.
-  if (absl::Status s = WriteTreeVersionRecord(tree_path, next->version); !s.ok())
+  if (absl::Status s = claim.RecordVersion(next->version); !s.ok())
     std::fprintf(stderr, "srdh-server: scene %s: version record of v%llu not written: %s\n", job.status.scene_id.c_str(),
                  (unsigned long long)next->version, std::string(s.message()).c_str());
-  if (absl::Status s = StoreTree(*job.entry, *next); !s.ok())
+  if (absl::Status s = claim.StoreTree(job.status.scene_id, *next); !s.ok())
     std::fprintf(stderr, "srdh-server: scene %s: SRDH tree v%llu not stored (a restart rebuilds it): %s\n", job.status.scene_id.c_str(),
                  (unsigned long long)next->version, std::string(s.message()).c_str());
   // The request is answered before the watcher hears so (the lease is still held).
-  std::error_code ec;
-  std::filesystem::remove(job.entry->dir() + "/" + kRebuildWanted, ec);
+  claim.Finish();
   SetPhase(job, kDone);
 }
 

@@ -1,4 +1,4 @@
-#include "store/store_lease.h"
+#include "store/file_lock.h"
 
 #include <fcntl.h>
 #include <unistd.h>
@@ -21,29 +21,29 @@ bool TryLock(int fd) {
 }
 }  // namespace
 
-StoreLease::~StoreLease() {
+FileLock::~FileLock() {
   if (fd_ >= 0) ::close(fd_);  // closing the last descriptor of the description drops the lock
 }
 
-absl::StatusOr<std::optional<StoreLease>> StoreLease::TryAcquire(const std::string& path, const std::string& holder) {
+absl::StatusOr<std::optional<FileLock>> FileLock::TryAcquire(const std::string& path, const std::string& holder) {
   int fd = OpenRegularFile(path, O_RDWR | O_CREAT);
   if (fd < 0) return absl::UnavailableError(absl::StrCat("lease: cannot open", errno == EINVAL ? " (not a regular file)" : "", ": ", std::strerror(errno)));
   if (!TryLock(fd)) {
     int e = errno;
     ::close(fd);
-    if (e == EAGAIN || e == EACCES) return std::optional<StoreLease>();
+    if (e == EAGAIN || e == EACCES) return std::optional<FileLock>();
     return absl::UnavailableError(absl::StrCat("lease: cannot lock: ", std::strerror(e)));
   }
-  StoreLease lease(fd);
+  FileLock lock(fd);
   // The holder's name, for whoever waits; the lock, not this text, is the lease.
   if (::ftruncate(fd, 0) == 0) {
     ssize_t w = ::pwrite(fd, holder.data(), holder.size(), 0);
     (void)w;
   }
-  return std::optional<StoreLease>(std::move(lease));
+  return std::optional<FileLock>(std::move(lock));
 }
 
-bool StoreLease::Held(const std::string& path) {
+bool FileLock::Held(const std::string& path) {
   int fd = OpenRegularFile(path);
   if (fd < 0) return false;
   struct flock fl;
@@ -55,7 +55,7 @@ bool StoreLease::Held(const std::string& path) {
   return held;
 }
 
-std::string StoreLease::Holder(const std::string& path) {
+std::string FileLock::Holder(const std::string& path) {
   int fd = OpenRegularFile(path);
   if (fd < 0) return "";
   char buf[512];
