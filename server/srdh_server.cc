@@ -19,8 +19,10 @@
 #include <optional>
 #include <thread>
 
+#include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
 #include "core/simd/simd.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/util/timer.h"
 #include "grpc/health/v1/health.pb.h"
 #include "http/http_endpoint.h"
@@ -29,6 +31,7 @@
 #include "rpc/auth.h"
 #include "rpc/convert.h"
 #include "rpc/srdh_service.h"
+#include "rpc/unix_socket.h"
 #include "store/scene_store.h"
 
 namespace srdh::service {
@@ -51,11 +54,18 @@ struct ServerOptions {
   std::string tls_cert, tls_key, tls_client_ca, auth_tokens;
   bool insecure_listen = false, reflection = true;
   int max_threads = 64, max_streams_per_client = 0;
+  std::string unix_socket_mode = "0600";
+  uint64_t shm_max_mib = RegionLimits{}.max_bytes >> 20;
 };
 
 /// Where gRPC listens and the store: the data directory and this replica in it.
 void AddStoreFlags(CLI::App& app, ServerOptions& o) {
-  app.add_option("--listen", o.listen, "address:port to serve gRPC on (port 0: any free port)")->capture_default_str();
+  app.add_option("--listen", o.listen,
+                 "address:port to serve gRPC on (port 0: any free port), or unix:PATH for a unix socket (local clients only, "
+                 "tokens as on TCP; PATH must not exist unless it is a stale socket; removed at shutdown)")->capture_default_str();
+  app.add_option("--unix-socket-mode", o.unix_socket_mode,
+                 "with --listen unix:PATH, the socket's mode (octal): 0600 lets only the server's user connect, 0660 its group "
+                 "too; it is created under umask 0077 and then set to this")->capture_default_str();
   app.add_option("--data-dir", o.data_dir,
                  "where scenes, ray sets and SRDH trees are kept; replicas may share one (a ReadWriteMany volume: NFSv4, "
                  "CephFS), each with its own --replica-name")->capture_default_str();
@@ -189,6 +199,14 @@ void AddSecurityFlags(CLI::App& app, ServerOptions& o) {
                  "naming this flag; unary calls are not counted; 0: a quarter of --max-threads (16 of the default 64)")
       ->check(CLI::Range(0, 4096))->capture_default_str();
   app.add_option("--reflection", o.reflection, "serve gRPC server reflection (grpcurl list/describe)")->capture_default_str();
+  app.add_option("--shared-memory", o.service.shared_memory,
+                 "let local clients (unix socket or loopback, write role) register sealed memfds of their own process "
+                 "(RegisterRegion) and send batches through them instead of in messages (OccludedRequest.shm)")
+      ->capture_default_str();
+  app.add_option("--shm-max-regions", o.service.regions.max_regions, "shared-memory regions mapped at once, all clients together")
+      ->capture_default_str()->check(CLI::Range(0, 4096));
+  app.add_option("--shm-max-mib", o.shm_max_mib, "MiB of shared-memory regions mapped at once, all clients together (one region at most this)")
+      ->capture_default_str()->check(CLI::Range(uint64_t{1}, uint64_t{1} << 20));
 }
 
 /// Fills `o` from the command line; an exit status when the process ends here (--help, a bad
@@ -224,6 +242,7 @@ std::optional<int> ParseFlags(int argc, char** argv, ServerOptions& o) {
   o.service.stream_idle_seconds = o.stream_idle_seconds;
   o.service.max_streams_per_client = o.max_streams_per_client > 0 ? o.max_streams_per_client : std::max(1, o.max_threads / 4);
   o.rebuild.build_threads = o.threads;
+  o.service.regions.max_bytes = o.shm_max_mib << 20;
   return std::nullopt;
 }
 
@@ -250,6 +269,16 @@ int CheckOptions(const ServerOptions& o) {
                  "could read every scene's statistics. Give --tls-cert, --tls-key and --auth-tokens, or --insecure-listen.\n",
                  o.metrics_listen.c_str());
     return 2;
+  }
+  if (absl::StatusOr<mode_t> m = ParseSocketMode(o.unix_socket_mode); !m.ok()) {
+    std::fprintf(stderr, "srdh-server: %s\n", std::string(m.status().message()).c_str());
+    return 2;
+  }
+  if (std::string path = UnixSocketPath(o.listen); absl::StartsWith(o.listen, "unix:")) {
+    if (absl::Status s = PrepareUnixSocket(path); !s.ok()) {
+      std::fprintf(stderr, "srdh-server: %s\n", std::string(s.message()).c_str());
+      return 2;
+    }
   }
   if (!IsLoopbackListen(o.listen) && !secured && !o.insecure_listen) {
     std::fprintf(stderr,
@@ -329,8 +358,8 @@ void WritePortFile(const std::string& file, int port) {
 /// Where it listens, said once it does, and the port files (--port-file last: a script waiting
 /// on it finds both).
 void Announce(const ServerOptions& o, int port, const HttpEndpoint* http) {
-  std::string host = o.listen.substr(0, o.listen.rfind(':'));
-  std::fprintf(stderr, "srdh-server: listening on %s:%d (%s%s, %s)%s\n", host.c_str(), port, o.tls_cert.empty() ? "plaintext" : "TLS",
+  std::string where = absl::StartsWith(o.listen, "unix:") ? o.listen : absl::StrCat(o.listen.substr(0, o.listen.rfind(':')), ":", port);
+  std::fprintf(stderr, "srdh-server: listening on %s (%s%s, %s)%s\n", where.c_str(), o.tls_cert.empty() ? "plaintext" : "TLS",
                o.tls_client_ca.empty() ? "" : " with client certificates", o.auth_tokens.empty() ? "no tokens" : "bearer tokens",
                !http ? ""
                      : absl::StrCat(", dashboard and metrics on ", o.tls_cert.empty() ? "http" : "https", "://",
@@ -405,6 +434,18 @@ int Serve(const ServerOptions& o) {
   int port = 0;
   std::unique_ptr<grpc::Server> server = StartGrpc(o, service, &port);
   if (!server) return 1;
+  // A unix socket is bound under the umask above (0700 at most), then given its mode.
+  const std::string socket_path = UnixSocketPath(o.listen);
+  ino_t socket_inode = 0;
+  if (absl::StartsWith(o.listen, "unix:")) {
+    absl::StatusOr<ino_t> ino = SecureUnixSocket(socket_path, *ParseSocketMode(o.unix_socket_mode));
+    if (!ino.ok()) {
+      std::fprintf(stderr, "srdh-server: %s\n", std::string(ino.status().message()).c_str());
+      server->Shutdown();
+      return 1;
+    }
+    socket_inode = *ino;
+  }
   std::unique_ptr<HttpEndpoint> http;
   if (!o.metrics_listen.empty()) {
     absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(o.metrics_listen, [&service] { return service.Report(); },
@@ -425,7 +466,9 @@ int Serve(const ServerOptions& o) {
   int sig = 0;
   sigwait(&signals, &sig);
   std::fprintf(stderr, "srdh-server: %s: draining (up to %.0f s)\n", sig == SIGTERM ? "SIGTERM" : "SIGINT", o.drain_seconds);
+  service.EndRegions();  // their streams end now, not at the drain's end
   Drain(o, *server, store);
+  if (!socket_path.empty()) RemoveUnixSocket(socket_path, socket_inode);
   if (poller) poller->Stop();
   rebuilds.Stop();
   for (const auto& e : store.List())

@@ -17,6 +17,7 @@ constexpr MethodRole kMethodRoles[] = {
     {"Intersect", Role::kQuery, false},       {"IntersectStream", Role::kQuery, true},
     {"SubmitRays", Role::kWrite, true},       {"Rebuild", Role::kWrite, false},
     {"WatchRebuild", Role::kQuery, true},     {"GetStats", Role::kQuery, false},
+    {"RegisterRegion", Role::kWrite, true},
 };
 
 }  // namespace

@@ -197,8 +197,18 @@ absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::Occl
   auto t0 = Clock::now();
   absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), CallGone(ctx));
   if (!entry.ok()) return LoadStatus(ctx, entry.status());
-  if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
-  absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
+  std::shared_ptr<Region> region;  // held for this call: an unregister meanwhile unmaps after it
+  absl::StatusOr<std::vector<Ray>> rays;
+  if (req.has_shm()) {
+    absl::StatusOr<std::shared_ptr<Region>> r = SharedRegion(ctx, req, caller);
+    if (!r.ok()) return r.status();
+    region = std::move(*r);
+    if (absl::Status s = CheckBatch(req.shm().ray_count(), store_.limits()); !s.ok()) return s;
+    rays = region->ReadRays(req.shm().rays_offset(), req.shm().ray_count());
+  } else {
+    if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
+    rays = UnpackRays(req.rays(), "rays");
+  }
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call
   if (absl::Status f = snap->scene->frame.ToLocal(*rays); !f.ok()) return f;  // identity for nearly every scene
@@ -212,11 +222,25 @@ absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::Occl
   // after a fast batch is done, and a passed deadline must not answer OK.
   auto deadline_passed = [ctx] { return ctx && ctx->deadline() <= std::chrono::system_clock::now(); };
   o.cancelled = [ctx, deadline_passed] { return ctx && (ctx->IsCancelled() || deadline_passed()); };
+  auto t1 = Clock::now();
   absl::StatusOr<QueryResult> r = AnswerOccluded(*snap, *rays, o, t0);
   if (!r.ok() && r.status().code() == absl::StatusCode::kCancelled && deadline_passed())
     return absl::DeadlineExceededError("the call's deadline passed before its rays were answered");
   if (!r.ok()) return r.status();
+  auto t2 = Clock::now();
   ToProto(*r, o, snap->version, req.batch(), out);
+  if (region) {
+    if (absl::Status s = region->WriteAnswers(req.shm().answers_offset(), out->occluded()); !s.ok()) return s;
+    out->clear_occluded();
+  }
+  if (req.want_timing()) {
+    auto ms = [](Clock::time_point a, Clock::time_point b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
+    auto t3 = Clock::now();
+    out->mutable_timing()->set_unpack_ms(ms(t0, t1));
+    out->mutable_timing()->set_trace_ms(ms(t1, t2));
+    out->mutable_timing()->set_pack_ms(ms(t2, t3));
+    out->mutable_timing()->set_handler_ms(ms(t0, t3));
+  }
   double fraction = SampleFraction(ctx, req, caller, clamp_noted);
   if (fraction > 0 && !rays->empty()) {
     std::vector<Ray> sample = SampleRays(*rays, fraction);
@@ -225,6 +249,21 @@ absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::Occl
     MaybeAutoRebuild(*entry);
   }
   return absl::OkStatus();
+}
+
+absl::StatusOr<std::shared_ptr<Region>> SrdhService::SharedRegion(grpc::ServerContext* ctx, const v1::OccludedRequest& req,
+                                                                  const Caller& caller) const {
+  if (!req.rays().empty()) return absl::InvalidArgumentError("rays and shm: a batch names its rays one way");
+  if (!options_.shared_memory) return absl::FailedPreconditionError("shm: shared memory is off on this server (--shared-memory false)");
+  if (ctx && !IsLocalPeer(ctx->peer()))
+    return absl::PermissionDeniedError(absl::StrCat("shm: only over a unix socket or loopback, not from ", PeerHost(ctx->peer())));
+  absl::StatusOr<std::shared_ptr<Region>> region = regions_.Find(req.shm().region_id(), caller.identity);
+  if (!region.ok()) return region.status();
+  const v1::SharedBatch& b = req.shm();
+  if (b.ray_count() > (*region)->size() / sizeof(Ray) || !WithinRegion((*region)->size(), b.answers_offset(), (b.ray_count() + 7) / 8))
+    return absl::OutOfRangeError(absl::StrCat("shm: the answers of ", b.ray_count(), " rays at byte ", b.answers_offset(),
+                                              " do not lie within region ", b.region_id(), " of ", (*region)->size(), " bytes"));
+  return region;
 }
 
 grpc::Status SrdhService::Occluded(grpc::ServerContext* ctx, const v1::OccludedRequest* req, v1::OccludedResponse* out) {
@@ -399,7 +438,63 @@ grpc::Status SrdhService::GetStats(grpc::ServerContext* ctx, const v1::GetStatsR
   if (!req->scene_id().empty() && !store_.Has(req->scene_id()))
     return ToGrpc(absl::NotFoundError(absl::StrCat("scene '", req->scene_id().substr(0, 100), "' not found")));
   CollectStats(req->scene_id(), out);
+  out->set_shm_regions(regions_.count());
+  out->set_shm_bytes(regions_.bytes());
   return grpc::Status::OK;
+}
+
+// --- Shared memory --------------------------------------------------------------------------
+
+grpc::Status SrdhService::RegisterRegion(grpc::ServerContext* ctx,
+                                         grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream) {
+  InFlight in_flight(calls_in_flight_);
+  Caller caller;
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "RegisterRegion", &caller);
+  if (!h.ok()) return ToGrpc(h.status());
+  if (!options_.shared_memory)
+    return ToGrpc(absl::FailedPreconditionError("RegisterRegion: shared memory is off on this server (--shared-memory false)"));
+  // A memfd can only be opened through /proc on the same host; a loopback or unix peer says the
+  // caller is here too, before anything is opened.
+  if (!IsLocalPeer(ctx->peer()))
+    return ToGrpc(absl::PermissionDeniedError(
+        absl::StrCat("RegisterRegion: only over a unix socket or loopback, not from ", PeerHost(ctx->peer()))));
+  v1::RegisterRegionRequest req;
+  if (!(*h)->Wait(true, [&] { return stream->Read(&req); })) return (*h)->Finish(grpc::Status::OK);
+  absl::StatusOr<std::shared_ptr<Region>> region = regions_.Register(static_cast<pid_t>(req.pid()), req.fd(), req.size(), caller.identity);
+  if (!region.ok()) return ToGrpc(region.status());
+  const std::string id = (*region)->id();
+  v1::RegisterRegionResponse resp;
+  resp.set_region_id(id);
+  resp.set_size((*region)->size());
+  region->reset();  // the table holds it now
+  {
+    std::lock_guard<std::mutex> lock(region_calls_mu_);
+    if (regions_ended_) {
+      regions_.Unregister(id);
+      return ToGrpc(absl::UnavailableError("RegisterRegion: the server is shutting down"));
+    }
+    region_calls_.insert(ctx);
+  }
+  // Mapped while the stream is open: the client ends it to unregister; a cancelled call or a
+  // lost connection ends the Read too. Not counted as idle: holding a region is this call's work.
+  bool open = stream->Write(resp);
+  while (open && stream->Read(&req)) {
+  }
+  regions_.Unregister(id);
+  {
+    std::lock_guard<std::mutex> lock(region_calls_mu_);
+    region_calls_.erase(ctx);
+  }
+  return (*h)->Finish(grpc::Status::OK);
+}
+
+void SrdhService::EndRegions() {
+  {
+    std::lock_guard<std::mutex> lock(region_calls_mu_);
+    regions_ended_ = true;
+    for (grpc::ServerContext* ctx : region_calls_) ctx->TryCancel();
+  }
+  regions_.Clear();
 }
 
 }  // namespace srdh::service

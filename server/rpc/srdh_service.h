@@ -5,10 +5,13 @@
 
 #include <atomic>
 #include <memory>
+#include <mutex>
+#include <set>
 
 #include "engine/query_engine.h"
 #include "engine/stats_report.h"
 #include "rpc/auth.h"
+#include "rpc/regions.h"
 #include "rpc/stream_table.h"
 #include "rebuild/rebuild.h"
 #include "store/scene_store.h"
@@ -50,6 +53,9 @@ struct ServiceOptions {
   int max_streams_per_client = 0;
   /// The server's handler threads (--max-threads), reported beside the calls in flight.
   int max_threads = 0;
+  /// RegisterRegion and OccludedRequest.shm (--shared-memory), and their limits.
+  bool shared_memory = true;
+  RegionLimits regions;
 };
 
 /// The trailing metadata key of an Occluded answer (or OccludedStream) whose sample_fraction
@@ -69,7 +75,7 @@ class SrdhService final : public v1::Srdh::Service {
  public:
   SrdhService(SceneStore& store, RebuildManager& rebuilds, ServiceOptions options, Authorizer auth = {})
       : store_(store), rebuilds_(rebuilds), options_(options), auth_(std::move(auth)),
-        streams_(options.stream_idle_seconds, options.max_streams_per_client) {}
+        streams_(options.stream_idle_seconds, options.max_streams_per_client), regions_(options.regions) {}
 
   grpc::Status UploadScene(grpc::ServerContext*, grpc::ServerReader<v1::UploadSceneChunk>*, v1::SceneInfo*) override;
   grpc::Status ListScenes(grpc::ServerContext*, const v1::ListScenesRequest*, v1::ListScenesResponse*) override;
@@ -83,6 +89,12 @@ class SrdhService final : public v1::Srdh::Service {
   grpc::Status Rebuild(grpc::ServerContext*, const v1::RebuildRequest*, v1::RebuildResponse*) override;
   grpc::Status WatchRebuild(grpc::ServerContext*, const v1::WatchRebuildRequest*, grpc::ServerWriter<v1::RebuildStatus>*) override;
   grpc::Status GetStats(grpc::ServerContext*, const v1::GetStatsRequest*, v1::GetStatsResponse*) override;
+  grpc::Status RegisterRegion(grpc::ServerContext*,
+                              grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>*) override;
+  /// Ends every RegisterRegion stream and unmaps every region (at shutdown, before the drain:
+  /// a region's stream would otherwise hold the drain for its whole time).
+  void EndRegions();
+  const RegionTable& regions() const { return regions_; }
 
   /// The statistics of one scene (empty: every scene) and of the process: what GetStats,
   /// /api/stats and /metrics each format.
@@ -108,6 +120,9 @@ class SrdhService final : public v1::Srdh::Service {
   /// below the write role at most --sample-traffic (noted in the trailing metadata and the log).
   double SampleFraction(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller, bool* clamp_noted);
   void MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e);
+  /// The region of a request's `shm`, checked: shared memory on, a local peer, the caller's own
+  /// region, the answers' range within it.
+  absl::StatusOr<std::shared_ptr<Region>> SharedRegion(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller) const;
   /// A rebuild job's status as WatchRebuild and GetStats send it.
   RebuildReport ReportJob(const JobStatus& s) const;
 
@@ -118,6 +133,10 @@ class SrdhService final : public v1::Srdh::Service {
   StreamTable streams_;
   std::atomic<uint64_t> calls_in_flight_{0}, sample_clamped_{0};
   std::atomic<int64_t> last_clamp_log_ns_{0};
+  RegionTable regions_;
+  std::mutex region_calls_mu_;
+  std::set<grpc::ServerContext*> region_calls_;  ///< RegisterRegion streams holding a region
+  bool regions_ended_ = false;
 };
 
 }  // namespace srdh::service

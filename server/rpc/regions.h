@@ -1,0 +1,110 @@
+// Shared-memory regions of local clients (RegisterRegion, OccludedRequest.shm): sealed memfds
+// the server maps after checking that they are what the client claims. The deliberate exception
+// to "the server touches only its data directory" (docs/security.md): memory of a process of
+// the server's own user, sealed so that it cannot shrink under the mapping (touching pages a
+// shrink had removed would raise SIGBUS here).
+#pragma once
+
+#include <sys/types.h>
+
+#include <atomic>
+#include <condition_variable>
+#include <cstdint>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <span>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "core/ray.h"
+
+namespace srdh::service {
+
+struct RegionLimits {
+  int max_regions = 64;                 ///< mapped at once, all clients together (--shm-max-regions)
+  uint64_t max_bytes = uint64_t{1} << 30;  ///< mapped at once, all clients together (--shm-max-mib)
+};
+
+/// One mapped region. Unmapped when the last holder lets go: the table, and each query that
+/// is using it, so that an unregister in the middle of a query never pulls pages from under it.
+class Region {
+ public:
+  Region(std::string id, std::string owner, pid_t pid, uint64_t start_time, uint8_t* base, uint64_t size)
+      : id_(std::move(id)), owner_(std::move(owner)), pid_(pid), start_time_(start_time), base_(base), size_(size) {}
+  ~Region();
+  Region(const Region&) = delete;
+  Region& operator=(const Region&) = delete;
+
+  const std::string& id() const { return id_; }
+  const std::string& owner() const { return owner_; }
+  pid_t pid() const { return pid_; }
+  uint64_t start_time() const { return start_time_; }
+  uint64_t size() const { return size_; }
+
+  /// The `count` rays at byte `offset`, copied out and checked (as a `rays` field is);
+  /// OUT_OF_RANGE when they do not lie within the region. The client may rewrite them
+  /// meanwhile: the copy is what is checked and traced.
+  absl::StatusOr<std::vector<Ray>> ReadRays(uint64_t offset, uint64_t count) const;
+  /// Writes `bits` at byte `offset`; OUT_OF_RANGE when they do not fit.
+  absl::Status WriteAnswers(uint64_t offset, const std::string& bits) const;
+
+ private:
+  const std::string id_, owner_;
+  const pid_t pid_;
+  const uint64_t start_time_;
+  uint8_t* const base_;
+  const uint64_t size_;
+};
+
+/// Whether `size` bytes at `offset` lie within a region of `region_size` bytes, without
+/// overflow.
+bool WithinRegion(uint64_t region_size, uint64_t offset, uint64_t size);
+
+/// Whether a gRPC peer ("unix:...", "ipv4:127.0.0.1:5000", "ipv6:[::1]:5000") is on this host's
+/// loopback or a unix socket.
+bool IsLocalPeer(const std::string& peer);
+
+/// The start time of process `pid` (field 22 of /proc/PID/stat, clock ticks since boot), or 0
+/// when there is no such process.
+uint64_t ProcessStartTime(pid_t pid);
+
+/// The mapped regions, their limits, and a reaper that drops the regions of processes that
+/// ended (checked every second, by pid and start time, so that a reused pid does not count).
+class RegionTable {
+ public:
+  explicit RegionTable(RegionLimits limits);
+  ~RegionTable();
+  RegionTable(const RegionTable&) = delete;
+  RegionTable& operator=(const RegionTable&) = delete;
+
+  /// Opens /proc/PID/fd/FD, checks it (a regular file of this user, `size` bytes, within the
+  /// limits, sealed against shrinking), maps it and adds it for `owner` (Caller::identity).
+  /// Errors name what was wrong: NOT_FOUND (no such process or descriptor), FAILED_PRECONDITION
+  /// (not a memfd, not sealed, another user's, a size that differs), RESOURCE_EXHAUSTED (a limit).
+  absl::StatusOr<std::shared_ptr<Region>> Register(pid_t pid, int fd, uint64_t size, const std::string& owner);
+  /// Drops `id` from the table (unmapped once no query holds it). Nothing for an unknown id.
+  void Unregister(const std::string& id);
+  /// The region `id` of `owner`: NOT_FOUND for an unknown id, PERMISSION_DENIED for another
+  /// caller's.
+  absl::StatusOr<std::shared_ptr<Region>> Find(const std::string& id, const std::string& owner) const;
+  /// Drops every region (shutdown).
+  void Clear();
+  uint64_t count() const;
+  uint64_t bytes() const;
+
+ private:
+  void Reap();
+
+  const RegionLimits limits_;
+  mutable std::mutex mu_;
+  std::condition_variable cv_;
+  bool stopping_ = false;
+  std::map<std::string, std::shared_ptr<Region>> regions_;
+  uint64_t bytes_ = 0;
+  std::thread reaper_;
+};
+
+}  // namespace srdh::service
