@@ -26,9 +26,9 @@ add_library(srdh_core STATIC
   core/rays/ray_io.cc
   core/workload/view.cc
   core/workload/shadow_rays.cc
-  core/embree/device.cc
+  core/device/embree_device.cc
   core/embree/embree_scene.cc
-  core/trace.cc
+  core/trace/trace.cc
   core/srdh/all_hits.cc
   core/srdh/srdh_builder.cc
   core/srdh/refine.cc
@@ -101,10 +101,6 @@ add_library(srdh_rebuild STATIC
 target_include_directories(srdh_rebuild PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(srdh_rebuild PUBLIC srdh_replica srdh_store srdh_engine srdh_core)
 
-# What service/ was: nothing of its own now, the rebuilds for what still links it.
-add_library(srdh_service INTERFACE)
-target_link_libraries(srdh_service INTERFACE srdh_rebuild)
-
 # The gRPC side: the srdh.v1 handlers, proto conversion (rpc/convert.cc), the method-to-role
 # table and the stream bounds. gRPC and the proto live here and in nothing below.
 add_library(srdh_rpc STATIC
@@ -116,7 +112,7 @@ add_library(srdh_rpc STATIC
   rpc/unix_socket.cc
 )
 target_include_directories(srdh_rpc PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(srdh_rpc PUBLIC srdh_service srdh_store srdh_engine srdh_core srdh_proto gRPC::grpc++)
+target_link_libraries(srdh_rpc PUBLIC srdh_rebuild srdh_store srdh_engine srdh_core srdh_proto gRPC::grpc++)
 
 # The HTTP side: the epoll server, the dashboard, /api/stats and /metrics, formatted from the
 # engine's statistics report. No gRPC, no proto, nothing of rpc/.

@@ -22,7 +22,7 @@
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "core/simd/simd.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/util/timer.h"
 #include "grpc/health/v1/health.pb.h"
 #include "http/http_endpoint.h"

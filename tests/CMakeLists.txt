@@ -93,6 +93,9 @@ set_tests_properties(prometheus_test PROPERTIES
   TIMEOUT 300)
 
 # deploy/: the Kubernetes manifests rendered and validated offline, the Dockerfile's build steps.
+# The source layout: no include loops between server/ folders, gRPC only in rpc/, no file
+# over 700 lines (docs/design.md, "The system").
+add_test(NAME layers_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${CMAKE_CURRENT_SOURCE_DIR}/layout/layers_test.py)
 add_test(NAME deploy_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${CMAKE_CURRENT_SOURCE_DIR}/deploy/deploy_test.py)
 set_tests_properties(deploy_test PROPERTIES TIMEOUT 120)
 

@@ -2,7 +2,7 @@
 
 #include <limits>
 
-#include "core/trace.h"
+#include "core/trace/trace.h"
 
 namespace srdh::service {
 

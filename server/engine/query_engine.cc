@@ -27,29 +27,29 @@ bool WalksWide(KindLayout l) { return l == KindLayout::kWide || l == KindLayout:
 // Never destroyed: a rebuild worker still running at process exit (a harness that exits
 // without stopping its RebuildManager, fuzz_rpc) must not read a destroyed registry.
 const std::vector<TreeKind>& kKinds = *new std::vector<TreeKind>{
-    {"srdh-wide", TreeId::kSrdh, KindLayout::kWide, false, &VersionStats::srdh,
+    {"srdh-wide", TreeId::kSrdh, KindLayout::kWide, false,
      [](const SceneSnapshot& s) { return s.srdh_wide != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.srdh_wide ? s.srdh_wide->MemoryBytes() : 0; },
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.srdh_wide, s, r, q, false, occ); },
      [](const SceneSnapshot& s) { return std::string(LayoutName(s.srdh_wide->layout)); }},
     // The stream kinds walk the wide kinds' trees: they hold no memory of their own (0 here,
     // so that TreeBytes counts each wide tree once) and add to the same counters.
-    {"srdh-stream", TreeId::kSrdh, KindLayout::kStream, false, &VersionStats::srdh,
+    {"srdh-stream", TreeId::kSrdh, KindLayout::kStream, false,
      [](const SceneSnapshot& s) { return s.srdh_wide != nullptr; },
      [](const SceneSnapshot&) -> uint64_t { return 0; },
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.srdh_wide, s, r, q, true, occ); },
      [](const SceneSnapshot& s) { return std::string(LayoutName(s.srdh_wide->layout)) + "-stream"; }},
-    {"sah-wide", TreeId::kSah, KindLayout::kWide, false, &VersionStats::sah,
+    {"sah-wide", TreeId::kSah, KindLayout::kWide, false,
      [](const SceneSnapshot& s) { return s.sah_wide != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.sah_wide ? s.sah_wide->MemoryBytes() : 0; },
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.sah_wide, s, r, q, false, occ); },
      [](const SceneSnapshot& s) { return std::string(LayoutName(s.sah_wide->layout)); }},
-    {"sah-stream", TreeId::kSah, KindLayout::kStream, false, &VersionStats::sah,
+    {"sah-stream", TreeId::kSah, KindLayout::kStream, false,
      [](const SceneSnapshot& s) { return s.sah_wide != nullptr; },
      [](const SceneSnapshot&) -> uint64_t { return 0; },  // sah-wide's tree
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) { return WideOccluded(*s.sah_wide, s, r, q, true, occ); },
      [](const SceneSnapshot& s) { return std::string(LayoutName(s.sah_wide->layout)) + "-stream"; }},
-    {"embree", TreeId::kEmbree, KindLayout::kEmbree, false, &VersionStats::embree,
+    {"embree", TreeId::kEmbree, KindLayout::kEmbree, false,
      [](const SceneSnapshot& s) { return s.embree != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.sah ? s.sah->MemoryBytes() : 0; },  // Embree's own tree: about the binary tree's size
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t*) {
@@ -57,14 +57,14 @@ const std::vector<TreeKind>& kKinds = *new std::vector<TreeKind>{
        return TraceOccludedEmbree(*s.embree, r, EmbreeVariant::kOccluded1M, q.threads, occ, q.alpha, Precision::kRobust);
      },
      [](const SceneSnapshot&) { return std::string(); }, Precision::kRobust},
-    {"srdh", TreeId::kSrdh, KindLayout::kBinary, true, &VersionStats::srdh,
+    {"srdh", TreeId::kSrdh, KindLayout::kBinary, true,
      [](const SceneSnapshot& s) { return s.srdh != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.srdh ? s.srdh->MemoryBytes() : 0; },
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t* steps) {
        return TraceOccluded(*s.srdh, *s.scene, r, {.kernel = Kernel::kStored, .seed = q.seed, .threads = q.threads, .precision = q.precision, .alpha = q.alpha}, occ, steps);
      },
      [](const SceneSnapshot&) { return std::string("binary"); }},
-    {"sah", TreeId::kSah, KindLayout::kBinary, true, &VersionStats::sah,
+    {"sah", TreeId::kSah, KindLayout::kBinary, true,
      [](const SceneSnapshot& s) { return s.sah != nullptr; },
      [](const SceneSnapshot& s) -> uint64_t { return s.sah ? s.sah->MemoryBytes() : 0; },
      [](const SceneSnapshot& s, std::span<const Ray> r, const KindQuery& q, uint8_t* occ, uint32_t* steps) {
@@ -158,7 +158,7 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
   }
   if (o.cancelled && o.cancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
   if (o.stats == StatsMode::kOff) return out;  // no statistics work at all
-  TreeCounters& c = snap.stats.get()->*(kind->counters);
+  TreeCounters& c = snap.stats->of(kind->tree);
   c.Record(out.stats.rays, out.stats.occluded, out.stats.counters.traversal_steps,
            std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - started).count(), kind->counted);
   if (q.count_wide && WalksWide(kind->layout)) c.RecordWide(out.stats.rays, out.stats.wide_nodes);

@@ -15,15 +15,12 @@
 #include "absl/status/statusor.h"
 #include "core/bvh/kernel.h"
 #include "core/ray.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "engine/snapshot.h"
 #include "engine/stats.h"
+#include "engine/tree_id.h"
 
 namespace srdh::service {
-
-/// The trees, with srdh.v1.Tree's values.
-enum class TreeId : uint8_t { kAuto = 0, kSrdh = 1, kSah = 2, kEmbree = 3 };
-const char* TreeIdName(TreeId t);  ///< auto, srdh, sah, embree
 
 /// How a kind lays out its nodes: the counted binary tree, the wide tree (wide8 or wide4 by
 /// the CPU) one ray at a time, the same wide tree walked as octant ray streams, or Embree's own.
@@ -45,7 +42,6 @@ struct TreeKind {
   TreeId tree;
   KindLayout layout;
   bool counted;      ///< exact traversal steps (the paper's measure) come with the answers
-  TreeCounters VersionStats::*counters;
   bool (*available)(const SceneSnapshot&);
   uint64_t (*memory)(const SceneSnapshot&);
   TraceStats (*occluded)(const SceneSnapshot&, std::span<const Ray>, const KindQuery&, uint8_t* occluded, uint32_t* steps);

@@ -15,7 +15,7 @@
 #include "core/bvh/node.h"
 #include "core/embree/embree_scene.h"
 #include "core/scene/scene.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "engine/stats.h"
 
 namespace srdh::service {

@@ -9,6 +9,8 @@
 #include <optional>
 #include <string>
 
+#include "engine/tree_id.h"
+
 namespace srdh::service {
 
 /// Log-linear latency buckets (8 per power of two of microseconds), enough for p50/p90/p99
@@ -112,7 +114,10 @@ class ObservedSteps {
 struct VersionStats {
   explicit VersionStats(uint64_t v) : version(v) {}
   const uint64_t version;
-  TreeCounters sah, srdh, embree;
+  /// One set of counters per tree (every kind of a tree adds to its tree's).
+  TreeCounters& of(TreeId t) { return trees[static_cast<size_t>(t)]; }
+  const TreeCounters& of(TreeId t) const { return trees[static_cast<size_t>(t)]; }
+  std::array<TreeCounters, kTreeIdCount> trees;
   ObservedSteps observed;
 };
 

@@ -40,7 +40,7 @@ std::vector<TreeReport> ReportTrees(const VersionStats& v) {
   // One row per tree: the kinds of a tree (its layouts) share its counters.
   std::vector<std::pair<TreeId, const TreeCounters*>> trees;
   for (const TreeKind& k : TreeKinds()) {
-    const TreeCounters* c = &(v.*(k.counters));
+    const TreeCounters* c = &v.of(k.tree);
     if (std::none_of(trees.begin(), trees.end(), [&](const auto& t) { return t.second == c; })) trees.push_back({k.tree, c});
   }
   std::vector<TreeReport> out;

@@ -4,7 +4,7 @@
 #include <atomic>
 
 #include "core/bvh/traverse.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/util/hash.h"
 
 namespace srdh::service {

@@ -8,7 +8,7 @@
 #include "absl/strings/str_format.h"
 #include "engine/query_engine.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/util/timer.h"
 
 namespace srdh::service {

@@ -11,7 +11,7 @@
 #include <vector>
 
 #include "absl/status/statusor.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "store/layout.h"
 #include "store/posix_file.h"
 

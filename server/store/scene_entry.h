@@ -16,7 +16,7 @@
 
 #include "absl/status/statusor.h"
 #include "core/ray.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "engine/snapshot.h"
 #include "engine/stats.h"
 #include "engine/stats_report.h"

@@ -24,7 +24,7 @@
 #include "core/ray.h"
 #include "core/scene/file_source.h"
 #include "core/scene/scene.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "engine/snapshot.h"
 #include "engine/stats.h"
 #include "store/file_lock.h"

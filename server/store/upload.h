@@ -9,7 +9,7 @@
 #include <vector>
 
 #include "absl/status/status.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "store/layout.h"
 #include "store/limits.h"
 #include "store/manifest.h"

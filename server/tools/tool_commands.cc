@@ -13,7 +13,7 @@
 #include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/simd/simd.h"
 #include "core/util/timer.h"
 

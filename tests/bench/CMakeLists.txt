@@ -4,7 +4,7 @@ target_link_libraries(srdh-bench-core PRIVATE srdh_core CLI11::CLI11)
 add_executable(srdh-experiment experiment.cc heldout.cc)
 target_link_libraries(srdh-experiment PRIVATE srdh_core CLI11::CLI11)
 add_executable(srdh-bench-service bench_service.cc)
-target_link_libraries(srdh-bench-service PRIVATE srdh_core srdh_client srdh_service CLI11::CLI11)
+target_link_libraries(srdh-bench-service PRIVATE srdh_core srdh_client srdh_engine CLI11::CLI11)
 # The server fixture (tests/fixtures/server_process.h) reports through GoogleTest.
 target_include_directories(srdh-bench-service PRIVATE ${CMAKE_SOURCE_DIR}/tests)
 target_link_libraries(srdh-bench-service PRIVATE GTest::gtest)
@@ -14,7 +14,7 @@ target_link_libraries(srdh-bench-replicas PRIVATE srdh_core srdh_client CLI11::C
 add_executable(srdh-bench-wide bench_wide.cc)
 target_link_libraries(srdh-bench-wide PRIVATE srdh_core CLI11::CLI11)
 add_executable(srdh-bench-trades bench_trades.cc)
-target_link_libraries(srdh-bench-trades PRIVATE srdh_core srdh_service CLI11::CLI11)
+target_link_libraries(srdh-bench-trades PRIVATE srdh_core srdh_engine CLI11::CLI11)
 # Quantized child boxes, an experiment: the kernel is built with the AVX2 path's
 # flags and run only where the CPU has AVX2.
 add_executable(srdh-bench-quantized bench_quantized.cc quantized.cc quantized_avx2.cc)

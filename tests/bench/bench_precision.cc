@@ -19,7 +19,7 @@
 #include "core/scene/loaders.h"
 #include "core/simd/simd.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 
 namespace fs = std::filesystem;
 using namespace srdh;

@@ -16,7 +16,7 @@
 #include "core/scene/loaders.h"
 #include "core/simd/simd.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "quantized.h"
 
 namespace fs = std::filesystem;

@@ -13,7 +13,7 @@
 #include "core/bvh/sah_builder.h"
 #include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "engine/stats.h"
 #include "bench_util.h"
 #include "fixtures/server_process.h"

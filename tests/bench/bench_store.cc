@@ -21,7 +21,7 @@
 #include "core/embree/embree_scene.h"
 #include "core/rays/ray_io.h"
 #include "core/scene/loaders.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/util/sha256.h"
 
 namespace fs = std::filesystem;

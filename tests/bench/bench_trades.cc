@@ -26,7 +26,7 @@
 #include "core/simd/simd.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/scene/frame.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "engine/stats.h"
 
 namespace fs = std::filesystem;

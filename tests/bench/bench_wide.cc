@@ -22,12 +22,12 @@
 #include "core/scene/loaders.h"
 #include "core/simd/simd.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/util/timer.h"
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
 #include <tbb/task_arena.h>
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 
 #include <embree3/rtcore.h>
 #include <chrono>

@@ -20,7 +20,7 @@
 #include "core/srdh/refine.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/embree/embree_scene.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/util/timer.h"
 
 namespace srdh::bench {

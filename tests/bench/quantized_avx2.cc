@@ -6,7 +6,7 @@
 // skeleton with the box test reading the quantized rows.
 #define SRDH_SIMD_NS bench_quantized_avx2
 #include "core/simd/wide_kernels_impl.h"
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 #include "quantized.h"
 
 #include <cmath>

@@ -11,7 +11,7 @@
 #include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "engine/query_engine.h"
 #include "engine/snapshot.h"
 #include "test_env.h"
@@ -74,7 +74,7 @@ TEST(EngineTest, EveryKindIsBuiltAnsweredCountedAndSized) {
     // Answered through the engine, as a query names it; recorded in that tree's counters.
     QueryOptions o{.scene_id = "room", .tree = k.tree};
     if (k.layout != KindLayout::kEmbree) o.layout = k.layout;
-    const TreeCounters& counters = s.stats.get()->*(k.counters);
+    const TreeCounters& counters = s.stats->of(k.tree);
     const uint64_t before = counters.rays.load();
     absl::StatusOr<QueryResult> r = AnswerOccluded(s, f.rays, o, std::chrono::steady_clock::now());
     ASSERT_TRUE(r.ok()) << r.status();

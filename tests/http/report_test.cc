@@ -12,7 +12,7 @@
 
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/workload/shadow_rays.h"
 #include "engine/drift.h"
 #include "engine/query_engine.h"

@@ -9,7 +9,7 @@
 #include <random>
 #include <thread>
 
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "rebuild/rebuild.h"
 #include "store/scene_store.h"
 #include "rpc/srdh_service.h"
@@ -87,7 +87,7 @@ TEST(ConcurrencyTest, QueriesRebuildsRaysUploadsDeletesAndStatsAtOnce) {
           TraceOccluded(*snap->srdh, *snap->scene, rays, {.kernel = Kernel::kStored, .threads = 1}, srdh.data());
           wrong += sah != srdh;
         }
-        snap->stats->sah.Record(rays.size(), 0, 0, 1000);
+        snap->stats->of(TreeId::kSah).Record(rays.size(), 0, 0, 1000);
         main->AddRays({rays.data(), 8}, limits.ray_set_cap).IgnoreError();  // sampled traffic
         ++queries;
       }

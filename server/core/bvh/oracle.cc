@@ -5,7 +5,7 @@
 #include <tbb/task_arena.h>
 
 #include "core/bvh/intersect.h"
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 
 namespace srdh {
 namespace {

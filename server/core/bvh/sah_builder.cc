@@ -10,7 +10,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "core/bvh/flatten.h"
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 #include "core/util/timer.h"
 
 namespace srdh {

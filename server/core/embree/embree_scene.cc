@@ -16,7 +16,7 @@
 #include "core/bvh/intersect.h"
 #include "core/bvh/sah_builder.h"
 #include "core/bvh/traverse.h"
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 #include "core/util/timer.h"
 
 namespace srdh {

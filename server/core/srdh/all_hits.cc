@@ -6,7 +6,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "core/bvh/traverse.h"
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 #include "core/srdh/ray_set.h"
 
 namespace srdh {

@@ -13,7 +13,7 @@
 #include "absl/strings/str_cat.h"
 #include "core/bvh/kernel.h"
 #include "core/bvh/traverse.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/util/timer.h"
 
 namespace srdh {

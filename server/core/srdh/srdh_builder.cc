@@ -19,9 +19,9 @@
 #include "core/bvh/oracle.h"
 #include "core/bvh/sah_builder.h"
 #include "core/bvh/traverse.h"
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 #include "core/srdh/refine.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "core/util/timer.h"
 
 namespace srdh {

@@ -17,7 +17,7 @@
 #include "core/embree/embree_scene.h"
 #include "core/scene/loaders.h"
 #include "core/simd/simd.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "closed_meshes.h"
 #include "ref_fixture.h"
 #include "test_env.h"

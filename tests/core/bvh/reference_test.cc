@@ -18,7 +18,7 @@
 #include "core/scene/frame.h"
 #include "core/scene/loaders.h"
 #include "core/simd/simd.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "closed_meshes.h"
 #include "reference_tracer.h"
 #include "ref_fixture.h"

@@ -9,7 +9,7 @@
 #include "core/rays/ray_io.h"
 #include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "ref_fixture.h"
 #include "reference_tracer.h"
 #include "test_env.h"

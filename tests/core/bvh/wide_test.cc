@@ -13,7 +13,7 @@
 #include "core/scene/loaders.h"
 #include "core/simd/simd.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "ref_fixture.h"
 #include "test_env.h"
 

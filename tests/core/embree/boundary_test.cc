@@ -24,12 +24,12 @@
 #include "core/bvh/intersect.h"
 #include "core/bvh/sah_builder.h"
 #include "core/bvh/wide.h"
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 #include "core/embree/embree_scene.h"
 #include "core/rays/ray_io.h"
 #include "core/simd/simd.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 
 namespace srdh {
 namespace {

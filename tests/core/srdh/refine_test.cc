@@ -13,7 +13,7 @@
 #include "core/bvh/bvh.h"
 #include "core/srdh/refine.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "test_env.h"
 
 namespace srdh {

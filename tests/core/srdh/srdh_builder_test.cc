@@ -9,7 +9,7 @@
 #include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "test_env.h"
 
 namespace srdh {

@@ -8,7 +8,7 @@
 #include "core/rays/ray_io.h"
 #include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
-#include "core/trace.h"
+#include "core/trace/trace.h"
 #include "test_env.h"
 
 namespace srdh {

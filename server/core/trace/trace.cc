@@ -1,4 +1,4 @@
-#include "core/trace.h"
+#include "core/trace/trace.h"
 
 #include <tbb/blocked_range.h>
 #include <tbb/parallel_for.h>
@@ -8,7 +8,7 @@
 #include <mutex>
 #include <chrono>
 
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 
 namespace srdh {
 namespace {

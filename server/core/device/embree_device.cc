@@ -1,4 +1,4 @@
-#include "core/embree/device.h"
+#include "core/device/embree_device.h"
 
 #include <pmmintrin.h>
 #include <xmmintrin.h>
