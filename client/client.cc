@@ -1,4 +1,5 @@
 #include "client/client.h"
+#include "client/shm.h"
 
 #include "core/util/scene_id.h"
 #include "core/util/sha256.h"
@@ -325,10 +326,14 @@ absl::StatusOr<std::unique_ptr<Client>> Client::Connect(const std::string& targe
   std::unique_ptr<Client> c(new Client());
   c->stub_ = v1::Srdh::NewStub(grpc::experimental::CreateCustomChannelWithInterceptors(ChannelTarget(target), creds, args, std::move(interceptors)));
   c->call_ = options.call;
+  c->target_ = target;
+  c->transport_ = options.transport;
   return c;
 }
 
-Client::Client(const std::string& target, int max_message_bytes) {
+Client::~Client() = default;
+
+Client::Client(const std::string& target, int max_message_bytes) : target_(target) {
   grpc::ChannelArguments args;
   SetChannelArgs(args, max_message_bytes);
   stub_ = v1::Srdh::NewStub(grpc::CreateCustomChannel(ChannelTarget(target), grpc::InsecureChannelCredentials(), args));
@@ -444,8 +449,27 @@ absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, con
   req.set_precision(precision);
   req.set_alpha(modes.alpha);
   req.set_stats(modes.stats);
+  if (transport_ != Transport::kBytes && rays.size() % 32 == 0) {
+    std::lock_guard<std::mutex> lock(shm_mu_);
+    absl::StatusOr<SharedRegion*> region = RegionFor(SharedRegion::BatchBytes(rays.size() / 32));
+    if (!region.ok()) return region.status();
+    if (*region) {
+      size_t n = rays.size() / 32;
+      v1::OccludedRequest shm = req;
+      (*region)->Fill(0, rays.data(), n, &shm);
+      absl::StatusOr<v1::OccludedResponse> r = Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, shm);
+      if (r.ok()) {
+        last_transport_ = Transport::kShm;
+        r->set_occluded((*region)->Answers(0, n), (n + 7) / 8);  // the same response the bytes path gives
+        return r;
+      }
+      if (!DropRegion(r.status())) return r;
+    }
+  }
+  last_transport_ = Transport::kBytes;
   return Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, req);
 }
+
 
 namespace {
 
@@ -495,6 +519,19 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
                                                               QueryModes modes) {
   if (absl::Status s = CheckWholeRays(rays); !s.ok()) return s;
   size_t n = rays.size() / 32;
+  // Through the region: one slot per batch in flight, batch b in slot b % slots (a slot is
+  // written again only after its answer was read).
+  std::unique_lock<std::mutex> shm_lock(shm_mu_, std::defer_lock);
+  SharedRegion* region = nullptr;
+  size_t slots = std::max<size_t>(1, std::min<size_t>(std::max(1, in_flight), (n + batch_rays - 1) / std::max<size_t>(1, batch_rays)));
+  uint64_t slot_bytes = SharedRegion::BatchBytes(std::min(batch_rays, n));
+  if (transport_ != Transport::kBytes && n > 0) {
+    shm_lock.lock();
+    absl::StatusOr<SharedRegion*> r = RegionFor(slots * slot_bytes);
+    if (!r.ok()) return r.status();
+    region = *r;
+  }
+  last_transport_ = region ? Transport::kShm : Transport::kBytes;
   grpc::ClientContext ctx;
   Apply(ctx, call_);
   auto stream = stub_->OccludedStream(&ctx);
@@ -504,7 +541,8 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
   auto make = [&](size_t batch, size_t begin, size_t count) {
     v1::OccludedRequest req;
     if (batch == 0) req.set_scene_id(id);
-    req.set_rays(rays.substr(begin * 32, count * 32));
+    if (region) region->Fill((batch % slots) * slot_bytes, rays.data() + begin * 32, count, &req);
+    else req.set_rays(rays.substr(begin * 32, count * 32));
     req.set_tree(tree);
     req.set_kernel(kernel);
     req.set_layout(layout);
@@ -516,10 +554,12 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     return req;
   };
   auto take = [&](const v1::OccludedResponse& r, size_t begin, size_t expect) {
-    if (r.ray_count() != expect || r.occluded().size() < (expect + 7) / 8 || (want_steps && static_cast<size_t>(r.steps_size()) != expect))
+    size_t bytes = region ? (expect + 7) / 8 : r.occluded().size();
+    if (r.ray_count() != expect || bytes < (expect + 7) / 8 || (want_steps && static_cast<size_t>(r.steps_size()) != expect))
       return absl::InternalError(absl::StrCat("batch ", r.batch(), ": a reply of ", r.ray_count(), " rays (", r.occluded().size(),
                                               " bytes, ", r.steps_size(), " steps) for ", expect, " rays sent"));
-    for (size_t i = 0; i < expect; ++i) out.occluded[begin + i] = Bit(r.occluded(), i);
+    const char* bits = region ? region->Answers((r.batch() % slots) * slot_bytes, expect) : r.occluded().data();
+    for (size_t i = 0; i < expect; ++i) out.occluded[begin + i] = (static_cast<uint8_t>(bits[i / 8]) >> (i % 8)) & 1;
     if (want_steps)
       for (size_t i = 0; i < expect; ++i) out.steps[begin + i] = r.steps(static_cast<int>(i));
     out.traversal_steps += r.traversal_steps();

@@ -7,6 +7,7 @@
 #include <cstdint>
 #include <functional>
 #include <memory>
+#include <mutex>
 #include <string>
 #include <utility>
 #include <vector>
@@ -39,6 +40,17 @@ struct CallOptions {
   std::vector<std::pair<std::string, std::string>> metadata;
 };
 
+/// How Occluded and OccludedStreamed carry rays and answers. kAuto: through a shared-memory
+/// region (client/shm.h) when the target is this host (a unix: target, or loopback) and the
+/// server lets it be registered, else in the messages; kShm: shared memory or an error;
+/// kBytes: in the messages always.
+enum class Transport { kAuto, kShm, kBytes };
+/// "auto", "shm", "bytes"; INVALID_ARGUMENT for anything else.
+absl::StatusOr<Transport> ParseTransport(const std::string& name);
+const char* TransportName(Transport t);
+
+class SharedRegion;
+
 struct ConnectOptions {
   std::string tls_ca_file;    ///< PEM CA that signed the server's certificate; turns TLS on
   std::string tls_cert_file;  ///< PEM client certificate (mutual TLS), with tls_key_file
@@ -46,6 +58,7 @@ struct ConnectOptions {
   std::string token;          ///< sent as `authorization: Bearer TOKEN` on every call
   int max_message_bytes = 64 << 20;  ///< large enough for big ray batches (gRPC's default is 4 MiB)
   CallOptions call;                  ///< the per-call deadline and metadata
+  Transport transport = Transport::kAuto;
 };
 
 /// gRPC's name for `target`. A comma-separated list of replicas ("10.0.0.1:50051,10.0.0.2:50051")
@@ -73,6 +86,7 @@ class Client {
   /// A plaintext channel with large enough messages for big ray batches. `target`: host:port,
   /// a comma-separated list of them, or any gRPC target (ChannelTarget).
   explicit Client(const std::string& target, int max_message_bytes = 64 << 20);
+  ~Client();
   /// A channel per `options`; fails when a TLS file cannot be read.
   static absl::StatusOr<std::unique_ptr<Client>> Connect(const std::string& target, const ConnectOptions& options);
 
@@ -136,11 +150,26 @@ class Client {
   /// The deadline and metadata of the calls that follow.
   void SetCallOptions(CallOptions call) { call_ = std::move(call); }
   const CallOptions& call_options() const { return call_; }
+  /// How the queries that follow carry their rays (ConnectOptions::transport).
+  void SetTransport(Transport t);
+  Transport transport() const { return transport_; }
+  /// What the last Occluded or OccludedStreamed used: kShm or kBytes.
+  Transport last_transport() const { return last_transport_; }
 
  private:
   Client() = default;
+  /// The region for a query of `bytes` bytes (one per client, grown when a batch needs more;
+  /// shm_mu_ held), or null for the bytes path; an error only when kShm cannot be used.
+  absl::StatusOr<SharedRegion*> RegionFor(uint64_t bytes);
+  /// After a query through the region failed with `s`: whether to send it again as bytes (kAuto, a region error).
+  bool DropRegion(const absl::Status& s);
   std::unique_ptr<v1::Srdh::Stub> stub_;
   CallOptions call_;
+  std::string target_;
+  Transport transport_ = Transport::kAuto, last_transport_ = Transport::kBytes;
+  bool shm_failed_ = false;  ///< kAuto: registering failed once; bytes from then on
+  std::mutex shm_mu_;        ///< one query at a time uses the region
+  std::unique_ptr<SharedRegion> region_;
 };
 
 /// The names the CLI, the renderer and the Python package give a srdh.v1 enum's values: the

@@ -117,7 +117,12 @@ int main(int argc, char** argv) {
                "  srdh stats $id --watch"};
   app.require_subcommand(1);
   std::string server, tls_ca, tls_cert, tls_key, token;
-  app.add_option("--server", server, "host:port of srdh-server");
+  std::string transport = "auto";
+  app.add_option("--server", server, "host:port of srdh-server, or unix:PATH for its unix socket (--listen unix:PATH)");
+  app.add_option("--transport", transport,
+                 "how query sends rays: auto (shared memory when the server is on this host and lets it, else in the "
+                 "messages), shm (shared memory or an error), bytes (in the messages)")
+      ->check(CLI::IsMember({"auto", "shm", "bytes"}))->capture_default_str();
   app.add_option("--tls-ca", tls_ca, "PEM CA of the server's certificate: connect over TLS")->check(CLI::ExistingFile);
   app.add_option("--tls-cert", tls_cert, "PEM client certificate for mutual TLS (with --tls-key)")->check(CLI::ExistingFile);
   app.add_option("--tls-key", tls_key, "PEM private key of --tls-cert")->check(CLI::ExistingFile);
@@ -205,7 +210,7 @@ int main(int argc, char** argv) {
   }
   auto connected = client::Client::Connect(client::ServerAddress(server),
                                            {.tls_ca_file = tls_ca, .tls_cert_file = tls_cert, .tls_key_file = tls_key,
-                                            .token = client::TokenFrom(token)});
+                                            .token = client::TokenFrom(token), .transport = *client::ParseTransport(transport)});
   if (!connected.ok()) return Fail(connected.status());
   client::Client& c = **connected;
 
@@ -265,13 +270,15 @@ int main(int argc, char** argv) {
                             ? absl::StrFormat("%.2f steps/ray", double(r->traversal_steps) / r->occluded.size())
                         : r->wide_nodes && !r->occluded.empty() ? absl::StrFormat("%.2f wide nodes/ray", double(r->wide_nodes) / r->occluded.size())
                                                                 : std::string("steps not counted");
-    std::printf("%zu rays, %llu occluded, tree %s v%llu (%s layout, %s precision, %s alpha), %s, %.3f s, %.2f Mrays/s -> %s\n",
+    std::printf("%zu rays, %llu occluded, tree %s v%llu (%s layout, %s precision, %s alpha), %s, %.3f s, %.2f Mrays/s, %s -> %s\n",
                 r->occluded.size(), (unsigned long long)occluded, client::TreeLabel(r->tree), (unsigned long long)r->version, layout_name,
                 r->precision == v1::PRECISION_ROBUST ? "robust" : "fast", r->alpha == v1::ALPHA_OPAQUE ? "opaque" : "exact", steps.c_str(), seconds,
-                r->occluded.size() / seconds / 1e6, out_path.c_str());
+                r->occluded.size() / seconds / 1e6, c.last_transport() == client::Transport::kShm ? "shared memory" : "in messages",
+                out_path.c_str());
     if (!stats_json.empty()) {
       json j = {{"rays", r->occluded.size()}, {"occluded", occluded}, {"traversal_steps", r->traversal_steps},
-                {"seconds", seconds}, {"tree", client::TreeLabel(r->tree)}, {"version", r->version}, {"layout", layout_name}};
+                {"seconds", seconds}, {"tree", client::TreeLabel(r->tree)}, {"version", r->version}, {"layout", layout_name},
+                {"transport", client::TransportName(c.last_transport())}};
       std::ofstream(stats_json) << j.dump(2) << "\n";
     }
   } else if (*submit) {

@@ -34,7 +34,7 @@ using Clock = std::chrono::steady_clock;
 namespace fs = std::filesystem;
 
 struct Options {
-  std::string scene, view, out, heatmap, server, tree = "auto", tls_ca, tls_cert, tls_key, token;
+  std::string scene, view, out, heatmap, server, tree = "auto", tls_ca, tls_cert, tls_key, token, transport = "auto";
   int res = 256, spp = 4, prerender = 0, in_flight = 4;
   size_t batch_rays = 65536;
   float albedo = 0.8f;
@@ -259,7 +259,11 @@ int main(int argc, char** argv) {
   app.add_option("--prerender", o.prerender, "the paper's pipeline: render, pre-render N x N, submit its shadow rays, rebuild, render again (0: off)")
       ->capture_default_str()->check(CLI::Range(0, 1024));
   app.add_option("--heatmap", o.heatmap, "also write traversal steps per pixel (binary counted traversal) as a PNG with a legend");
-  app.add_option("--server", o.server, "host:port of srdh-server");
+  app.add_option("--server", o.server, "host:port of srdh-server, or unix:PATH for its unix socket");
+  app.add_option("--transport", o.transport,
+                 "how shadow rays travel: auto (shared memory when the server is on this host and lets it, else in the "
+                 "messages), shm (shared memory or an error), bytes (in the messages)")
+      ->check(CLI::IsMember({"auto", "shm", "bytes"}))->capture_default_str();
   app.add_option("--batch-rays", o.batch_rays, "rays per batch on the streams")->capture_default_str()->check(CLI::Range(1, 1 << 22));
   app.add_option("--in-flight", o.in_flight, "batches outstanding at once")->capture_default_str()->check(CLI::Range(1, 1024));
   app.add_option("--tls-ca", o.tls_ca, "CA bundle: connect with TLS");
@@ -279,6 +283,7 @@ int main(int argc, char** argv) {
   if (!scene.ok()) return Fail(scene.status());
   std::string target = !o.server.empty() ? o.server : std::getenv("SRDH_SERVER") ? std::getenv("SRDH_SERVER") : "127.0.0.1:50051";
   client::ConnectOptions co{o.tls_ca, o.tls_cert, o.tls_key, client::TokenFrom(o.token)};
+  co.transport = *client::ParseTransport(o.transport);
   auto conn = client::Client::Connect(target, co);
   if (!conn.ok()) return Fail(conn.status());
   client::Client& c = **conn;
@@ -311,6 +316,7 @@ int main(int argc, char** argv) {
   auto frame = Render(c, info->scene_id(), *scene, *view, o, o.res, tree, want_steps);
   if (!frame.ok()) return Fail(frame.status());
   Report(o.prerender > 0 ? "after" : "frame", *frame);
+  std::printf("shadow rays %s\n", c.last_transport() == client::Transport::kShm ? "through shared memory" : "in messages");
   if (o.prerender > 0 && tree == v1::TREE_AUTO) {
     // What auto answers with at full speed, after the rebuild timed the trees.
     auto fast = Render(c, info->scene_id(), *scene, *view, o, o.res, v1::TREE_AUTO, false);

@@ -1,0 +1,121 @@
+#include "client/shm.h"
+
+#include <fcntl.h>
+#include <sys/mman.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cerrno>
+#include <cstring>
+
+#include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
+
+namespace srdh::client {
+
+bool IsLocalTarget(const std::string& target) {
+  if (absl::StartsWith(target, "unix:") || absl::StartsWith(target, "unix-abstract:")) return true;
+  std::string t = target;
+  for (const char* scheme : {"dns:///", "ipv4:", "ipv6:"})
+    if (absl::StartsWith(t, scheme)) t = t.substr(std::strlen(scheme));
+  if (t.find(',') != std::string::npos) return false;  // several replicas
+  return absl::StartsWith(t, "127.") || absl::StartsWith(t, "localhost:") || t == "localhost" || absl::StartsWith(t, "[::1]:");
+}
+
+absl::StatusOr<std::unique_ptr<SharedRegion>> SharedRegion::Create(v1::Srdh::Stub& stub, const CallOptions& call, uint64_t size) {
+  static std::atomic<uint64_t> serial{0};
+  std::unique_ptr<SharedRegion> r(new SharedRegion());
+  r->name_ = absl::StrCat("srdh-shm-", ::getpid(), "-", serial.fetch_add(1));
+  r->fd_ = ::memfd_create(r->name_.c_str(), MFD_CLOEXEC | MFD_ALLOW_SEALING);
+  if (r->fd_ < 0) return absl::UnavailableError(absl::StrCat("shm: memfd_create: ", std::strerror(errno)));
+  // Sealed before the server sees it: it cannot shrink under the server's mapping.
+  if (::ftruncate(r->fd_, static_cast<off_t>(size)) != 0 || ::fcntl(r->fd_, F_ADD_SEALS, F_SEAL_SHRINK | F_SEAL_GROW | F_SEAL_SEAL) != 0)
+    return absl::UnavailableError(absl::StrCat("shm: sizing and sealing the memfd: ", std::strerror(errno)));
+  void* base = ::mmap(nullptr, size, PROT_READ | PROT_WRITE, MAP_SHARED, r->fd_, 0);
+  if (base == MAP_FAILED) return absl::UnavailableError(absl::StrCat("shm: mmap: ", std::strerror(errno)));
+  r->base_ = static_cast<uint8_t*>(base);
+  r->size_ = size;
+  r->ctx_ = std::make_unique<grpc::ClientContext>();
+  for (const auto& [k, v] : call.metadata) r->ctx_->AddMetadata(k, v);
+  r->stream_ = stub.RegisterRegion(r->ctx_.get());
+  v1::RegisterRegionRequest req;
+  req.set_pid(static_cast<uint32_t>(::getpid()));
+  req.set_fd(r->fd_);
+  req.set_size(size);
+  v1::RegisterRegionResponse resp;
+  if (!r->stream_->Write(req) || !r->stream_->Read(&resp)) {
+    r->stream_->WritesDone();
+    grpc::Status s = r->stream_->Finish();
+    r->stream_.reset();
+    if (s.ok()) return absl::UnavailableError("shm: the server ended RegisterRegion without an answer");
+    return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+  }
+  r->id_ = resp.region_id();
+  return r;
+}
+
+SharedRegion::~SharedRegion() {
+  if (stream_) {
+    stream_->WritesDone();  // the unregister: the server unmaps and ends the call
+    v1::RegisterRegionResponse ignored;
+    while (stream_->Read(&ignored)) {
+    }
+    (void)stream_->Finish();
+  }
+  if (base_) ::munmap(base_, size_);
+  if (fd_ >= 0) ::close(fd_);
+}
+
+void SharedRegion::Fill(uint64_t offset, const char* rays, size_t count, v1::OccludedRequest* req) const {
+  std::memcpy(base_ + offset, rays, 32 * count);
+  v1::SharedBatch* b = req->mutable_shm();
+  b->set_region_id(id_);
+  b->set_rays_offset(offset);
+  b->set_ray_count(count);
+  b->set_answers_offset(offset + 32 * count);
+}
+
+absl::StatusOr<Transport> ParseTransport(const std::string& name) {
+  if (name == "auto") return Transport::kAuto;
+  if (name == "shm") return Transport::kShm;
+  if (name == "bytes") return Transport::kBytes;
+  return absl::InvalidArgumentError(absl::StrCat("transport '", name, "': auto, shm or bytes"));
+}
+
+const char* TransportName(Transport t) { return t == Transport::kShm ? "shm" : t == Transport::kBytes ? "bytes" : "auto"; }
+
+void Client::SetTransport(Transport t) {
+  std::lock_guard<std::mutex> lock(shm_mu_);
+  transport_ = t;
+  shm_failed_ = false;
+  if (t == Transport::kBytes) region_.reset();
+}
+
+absl::StatusOr<SharedRegion*> Client::RegionFor(uint64_t bytes) {
+  if (transport_ == Transport::kBytes) return nullptr;
+  if (transport_ == Transport::kAuto && (shm_failed_ || !IsLocalTarget(target_))) return nullptr;
+  if (region_ && region_->size() >= bytes) return region_.get();
+  // Grown to at least twice the old size, so that a growing batch re-registers rarely.
+  uint64_t size = std::max<uint64_t>({bytes, region_ ? 2 * region_->size() : 0, uint64_t{1} << 20});
+  region_.reset();
+  absl::StatusOr<std::unique_ptr<SharedRegion>> r = SharedRegion::Create(*stub_, call_, size);
+  if (!r.ok()) {
+    if (transport_ == Transport::kShm)
+      return absl::Status(r.status().code(), absl::StrCat("transport shm: cannot use shared memory: ", r.status().message()));
+    shm_failed_ = true;  // auto: the messages from now on
+    return nullptr;
+  }
+  region_ = std::move(*r);
+  return region_.get();
+}
+
+bool Client::DropRegion(const absl::Status& s) {
+  // A region the server no longer holds (it restarted, or the stream broke): auto sends the
+  // batch as bytes and registers afresh next time; shm reports it.
+  if (transport_ != Transport::kAuto || !absl::StartsWith(s.message(), "shm:")) return false;
+  region_.reset();
+  return true;
+}
+
+}  // namespace srdh::client
