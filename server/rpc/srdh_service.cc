@@ -438,8 +438,8 @@ grpc::Status SrdhService::GetStats(grpc::ServerContext* ctx, const v1::GetStatsR
   if (!req->scene_id().empty() && !store_.Has(req->scene_id()))
     return ToGrpc(absl::NotFoundError(absl::StrCat("scene '", req->scene_id().substr(0, 100), "' not found")));
   CollectStats(req->scene_id(), out);
-  out->set_shm_regions(regions_.count());
-  out->set_shm_bytes(regions_.bytes());
+  out->mutable_shm()->set_regions(regions_.count());
+  out->mutable_shm()->set_bytes(regions_.bytes());
   return grpc::Status::OK;
 }
 

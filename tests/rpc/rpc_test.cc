@@ -107,6 +107,7 @@ TEST(MethodRolesTest, EveryRpcOfTheServiceHasItsRole) {
       {"UploadScene", Role::kWrite},  {"ListScenes", Role::kQuery}, {"GetScene", Role::kQuery},      {"DeleteScene", Role::kAdmin},
       {"Occluded", Role::kQuery},     {"OccludedStream", Role::kQuery}, {"Intersect", Role::kQuery}, {"IntersectStream", Role::kQuery},
       {"SubmitRays", Role::kWrite},   {"Rebuild", Role::kWrite},    {"WatchRebuild", Role::kQuery},  {"GetStats", Role::kQuery},
+      {"RegisterRegion", Role::kWrite},
   };
   std::set<std::string> in_proto;
   for (int i = 0; i < service->method_count(); ++i) {

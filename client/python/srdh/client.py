@@ -1,9 +1,13 @@
 """srdh.Client: the srdh.v1 service from Python, numpy in and out."""
 from __future__ import annotations
 
+import fcntl
 import hashlib
+import itertools
 import json
+import mmap
 import os
+import threading
 import urllib.parse
 from typing import Callable, Iterator, Optional
 
@@ -69,11 +73,93 @@ def _call(fn, *args, **kwargs):
         raise Error(e.code(), e.details() or "") from None
 
 
-def _rays_bytes(rays) -> bytes:
+def _rays_array(rays) -> np.ndarray:
     a = np.ascontiguousarray(rays, dtype="<f4")
     if a.ndim != 2 or a.shape[1] != 8:
         raise ValueError(f"rays: shape {a.shape}; want (N, 8) float32: ox oy oz tmin dx dy dz tmax")
-    return a.tobytes()
+    return a
+
+
+def _rays_bytes(rays) -> bytes:
+    return _rays_array(rays).tobytes()
+
+
+_TRANSPORTS = ("auto", "shm", "bytes")
+_REGION_SERIAL = itertools.count()
+
+
+def is_local_target(target: str) -> bool:
+    """Whether `target` is this host: unix:PATH, localhost, 127.x.y.z or [::1] (with a port)."""
+    if target.startswith(("unix:", "unix-abstract:")):
+        return True
+    for scheme in ("dns:///", "ipv4:", "ipv6:"):
+        if target.startswith(scheme):
+            target = target[len(scheme):]
+    if "," in target:
+        return False
+    return target.startswith(("127.", "localhost:", "[::1]:")) or target == "localhost"
+
+
+def _batch_bytes(n: int) -> int:
+    """Bytes one batch of n rays takes in a region: its rays, then its answer bits, 64-aligned."""
+    return (32 * n + (n + 7) // 8 + 63) // 64 * 64
+
+
+class SharedRegion:
+    """A sealed memfd of `size` bytes (sealed against shrinking and growing), mapped here and
+    registered with the server while its RegisterRegion stream is open; close() ends the stream
+    (the server unmaps it). `name` is the memfd's name, as /proc/PID/maps shows it."""
+
+    def __init__(self, stub, metadata, size: int):
+        self.size = size
+        self.name = f"srdh-shm-{os.getpid()}-{next(_REGION_SERIAL)}"
+        self.fd = os.memfd_create(self.name, os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
+        self.map = self.view = self._call = None
+        self._done = threading.Event()
+        try:
+            os.ftruncate(self.fd, size)
+            fcntl.fcntl(self.fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW | fcntl.F_SEAL_SEAL)
+            self.map = mmap.mmap(self.fd, size)
+            self.view = np.frombuffer(self.map, dtype=np.uint8)
+            first = pb.RegisterRegionRequest(pid=os.getpid(), fd=self.fd, size=size)
+
+            def requests():
+                yield first
+                self._done.wait()  # the stream stays open, and the region mapped, until close()
+
+            self._call = stub.RegisterRegion(requests(), metadata=metadata)
+            self.id = _call(next, self._call).region_id
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self):
+        self._done.set()
+        if self._call is not None:
+            try:
+                for _ in self._call:
+                    pass
+            except grpc.RpcError:
+                pass
+            self._call = None
+        self.view = None
+        if self.map is not None:
+            self.map.close()
+            self.map = None
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+    def fill(self, offset: int, rays: np.ndarray) -> pb.SharedBatch:
+        """Copies the (n, 8) float32 rays to byte `offset`; the batch naming them, answers right after."""
+        n = len(rays)
+        self.view[offset:offset + 32 * n] = rays.view(np.uint8).reshape(-1)
+        return pb.SharedBatch(region_id=self.id, rays_offset=offset, ray_count=n, answers_offset=offset + 32 * n)
+
+    def answers(self, offset: int, n: int) -> np.ndarray:
+        """The n answers of the batch fill() placed at `offset`, as bools."""
+        at = offset + 32 * n
+        return np.unpackbits(self.view[at:at + (n + 7) // 8], bitorder="little")[:n].astype(bool)
 
 
 def _add_if_exists(root: str, rel: str, out: list):
@@ -262,11 +348,21 @@ class Client:
     target: host:port (default $SRDH_SERVER, else 127.0.0.1:50051).
     credentials: grpc.ChannelCredentials for TLS (e.g. grpc.ssl_channel_credentials(ca)); None
     for plaintext on loopback. token: a bearer token (default $SRDH_TOKEN). timeout: seconds per
-    call (None: no deadline).
+    call (None: no deadline). transport: how occluded and occluded_stream carry rays: "auto"
+    (shared memory when the target is this host, a unix:PATH or loopback target, and the server
+    lets a region be registered; else in the messages), "shm" (shared memory, or srdh.Error),
+    "bytes" (in the messages). last_transport says what the last query used.
     """
 
     def __init__(self, target: Optional[str] = None, credentials: Optional[grpc.ChannelCredentials] = None,
-                 timeout: Optional[float] = None, token: Optional[str] = None):
+                 timeout: Optional[float] = None, token: Optional[str] = None, transport: str = "auto"):
+        if transport not in _TRANSPORTS:
+            raise ValueError(f"transport must be one of {_TRANSPORTS}, not {transport!r}")
+        self.transport = transport
+        self.last_transport = None
+        self._region = None
+        self._shm_failed = False
+        self._shm_lock = threading.Lock()
         self.target = target or os.environ.get("SRDH_SERVER") or "127.0.0.1:50051"
         options = [("grpc.max_send_message_length", _MAX_MESSAGE), ("grpc.max_receive_message_length", _MAX_MESSAGE),
                    ("grpc.service_config", _SERVICE_CONFIG), ("grpc.enable_retries", 1)]
@@ -279,7 +375,35 @@ class Client:
         self._metadata = [("authorization", f"Bearer {token}")] if token else None
 
     def close(self):
+        with self._shm_lock:
+            if self._region is not None:
+                self._region.close()
+                self._region = None
         self._channel.close()
+
+    def _region_for(self, nbytes: int, transport: Optional[str]):
+        """The client's one region, grown to at least nbytes (lock held), or None for the bytes path.
+        An error only when shared memory was asked for and cannot be had."""
+        transport = transport or self.transport
+        if transport not in _TRANSPORTS:
+            raise ValueError(f"transport must be one of {_TRANSPORTS}, not {transport!r}")
+        if transport == "bytes" or (transport == "auto" and (self._shm_failed or not is_local_target(self.target))):
+            return None
+        if self._region is not None and self._region.size >= nbytes:
+            return self._region
+        size = max(nbytes, 2 * self._region.size if self._region else 0, 1 << 20)
+        if self._region is not None:
+            self._region.close()
+            self._region = None
+        try:
+            self._region = SharedRegion(self._stub, self._metadata, size)
+        except (Error, OSError) as e:
+            if transport == "shm":
+                code = e.code if isinstance(e, Error) else grpc.StatusCode.UNAVAILABLE
+                raise Error(code, f"transport shm: cannot use shared memory: {e}") from None
+            self._shm_failed = True
+            return None
+        return self._region
 
     def __enter__(self):
         return self
@@ -352,7 +476,8 @@ class Client:
                                   precision=_PRECISIONS[precision], alpha=_ALPHAS[alpha], stats=_STATS[stats])
 
     def occluded(self, scene: str, rays, tree: str = "auto", kernel: str = "front-to-back", layout: str = "default",
-                 want_steps: bool = False, precision: str = "default", alpha: str = "default", stats: str = "default"):
+                 want_steps: bool = False, precision: str = "default", alpha: str = "default", stats: str = "default",
+                 transport: Optional[str] = None):
         """One batch: a bool array, True where the ray is occluded. With want_steps, also the
         per-ray traversal steps (uint32) of the binary counted traversal: (occluded, steps).
         layout: "wide" (one ray at a time), "stream" (the same wide tree walked by octant ray
@@ -361,41 +486,64 @@ class Client:
         precision: "fast" (Moller-Trumbore), "robust" (watertight) or the server's default.
         alpha: "exact" (masks honoured), "opaque" (alpha-tested triangles solid) or the server's.
         stats: what the query adds to the server's statistics: "sampled", "exact", "off", or the
-        server's default."""
-        data = _rays_bytes(rays)
-        r = _call(self._stub.Occluded, self._occluded_request(scene, data, tree, kernel, layout, want_steps, precision=precision,
-                                                              alpha=alpha, stats=stats),
-                  **self._kw())
-        occ = np.unpackbits(np.frombuffer(r.occluded, dtype=np.uint8), bitorder="little")[: r.ray_count].astype(bool)
+        server's default. transport: this call's ("auto", "shm", "bytes"; None: the client's)."""
+        a = _rays_array(rays)
+        occ = None
+        with self._shm_lock:
+            region = self._region_for(_batch_bytes(len(a)), transport) if len(a) else None
+            if region is not None:
+                req = self._occluded_request(scene, b"", tree, kernel, layout, want_steps, precision=precision, alpha=alpha, stats=stats)
+                req.shm.CopyFrom(region.fill(0, a))
+                r = _call(self._stub.Occluded, req, **self._kw())
+                occ = region.answers(0, len(a))
+                self.last_transport = "shm"
+        if occ is None:
+            r = _call(self._stub.Occluded, self._occluded_request(scene, a.tobytes(), tree, kernel, layout, want_steps, precision=precision,
+                                                                  alpha=alpha, stats=stats),
+                      **self._kw())
+            occ = np.unpackbits(np.frombuffer(r.occluded, dtype=np.uint8), bitorder="little")[: r.ray_count].astype(bool)
+            self.last_transport = "bytes"
         if want_steps:
             return occ, np.array(r.steps, dtype=np.uint32)
         return occ
 
     def occluded_stream(self, scene: str, rays, batch_rays: int = 65536, in_flight: int = 4, tree: str = "auto",
-                        kernel: str = "front-to-back", layout: str = "default") -> np.ndarray:
+                        kernel: str = "front-to-back", layout: str = "default", transport: Optional[str] = None) -> np.ndarray:
         """Many batches on one OccludedStream with up to `in_flight` outstanding; answers in
-        order, as one bool array."""
-        data = _rays_bytes(rays)
-        n = len(data) // 32
+        order, as one bool array. transport: as occluded's (through shared memory, one slot of
+        the region per batch in flight)."""
+        a = _rays_array(rays)
+        n = len(a)
         batches = max(1, (n + batch_rays - 1) // batch_rays) if n else 0
         out = np.zeros(n, dtype=bool)
-        import threading
-        window = threading.Semaphore(max(1, in_flight))
+        in_flight = max(1, in_flight)
+        window = threading.Semaphore(in_flight)
+        slots = max(1, min(in_flight, batches))
+        slot_bytes = _batch_bytes(min(batch_rays, n))
+        with self._shm_lock:
+            region = self._region_for(slots * slot_bytes, transport) if n else None
+            self.last_transport = "shm" if region is not None else "bytes"
 
-        def requests():
-            for b in range(batches):
-                window.acquire()
-                req = self._occluded_request(scene if b == 0 else "", data[b * batch_rays * 32:(b + 1) * batch_rays * 32],
-                                             tree, kernel, layout, False, batch=b)
-                yield req
+            def requests():
+                for b in range(batches):
+                    window.acquire()
+                    part = a[b * batch_rays:(b + 1) * batch_rays]
+                    req = self._occluded_request(scene if b == 0 else "", b"" if region else part.tobytes(), tree, kernel, layout, False,
+                                                 batch=b)
+                    if region is not None:
+                        req.shm.CopyFrom(region.fill((b % slots) * slot_bytes, part))
+                    yield req
 
-        got = 0
-        for r in _call(self._stub.OccludedStream, requests(), **self._kw()):
-            begin = r.batch * batch_rays
-            bits = np.unpackbits(np.frombuffer(r.occluded, dtype=np.uint8), bitorder="little")[: r.ray_count]
-            out[begin:begin + r.ray_count] = bits.astype(bool)
-            got += 1
-            window.release()
+            got = 0
+            for r in _call(self._stub.OccludedStream, requests(), **self._kw()):
+                begin = r.batch * batch_rays
+                if region is not None:
+                    out[begin:begin + r.ray_count] = region.answers((r.batch % slots) * slot_bytes, r.ray_count)
+                else:
+                    bits = np.unpackbits(np.frombuffer(r.occluded, dtype=np.uint8), bitorder="little")[: r.ray_count]
+                    out[begin:begin + r.ray_count] = bits.astype(bool)
+                got += 1
+                window.release()
         if got != batches:
             raise Error(grpc.StatusCode.INTERNAL, f"stream ended after {got} of {batches} batches")
         return out

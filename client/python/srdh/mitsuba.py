@@ -217,18 +217,18 @@ def unpack_answers(lanes, occluded: np.ndarray, n: int):
 def srdh_transport(client: Client, scene_id: str, batch_rays: int = 1 << 20, in_flight: int = 4, **query) -> Callable:
     """A transport over the client's channel: one Occluded call for up to batch_rays rays, an
     OccludedStream of batches past that. `query`: Client.occluded's tree, layout, precision,
-    alpha, stats."""
+    alpha, stats, transport ("auto", "shm": the client's shared-memory region, "bytes")."""
 
     def send(packed: np.ndarray) -> np.ndarray:
         if len(packed) <= batch_rays:
             return client.occluded(scene_id, packed, **query)
-        keep = {k: v for k, v in query.items() if k in ("tree", "kernel", "layout")}
+        keep = {k: v for k, v in query.items() if k in ("tree", "kernel", "layout", "transport")}
         return client.occluded_stream(scene_id, packed, batch_rays=batch_rays, in_flight=in_flight, **keep)
 
     return send
 
 
-def ray_test(client: Optional[Client], scene_id: str, rays, active=True, transport: Optional[Callable] = None,
+def ray_test(client: Optional[Client], scene_id: str, rays, active=True, transport=None,
              timings: Optional[dict] = None, **query):
     """scene.ray_test(rays, active) answered by srdh-server: a mi.Bool, True where a ray hits a
     triangle within [0, rays.maxt]. Mitsuba's shadow rays (Interaction.spawn_ray_to) already
@@ -236,14 +236,19 @@ def ray_test(client: Optional[Client], scene_id: str, rays, active=True, transpo
     are not sent and answer False.
 
     transport: a callable taking the packed (M, 8) float32 rays and returning M bools; default
-    srdh_transport(client, scene_id, **query) over gRPC (the hook for other transports).
+    srdh_transport(client, scene_id, **query) over gRPC (the hook for other transports); or
+    "auto", "shm" or "bytes": srdh_transport with that transport (shm: the rays and answers
+    through the client's shared-memory region).
     timings: a dict to which "pack", "rpc" and "unpack" seconds are added."""
     mi, dr = _modules()
     t0 = time.perf_counter()
     n = dr.width(rays)
     lanes, packed = pack_rays(rays, active)
     t1 = time.perf_counter()
-    send = transport or srdh_transport(client, scene_id, **query)
+    if isinstance(transport, str):
+        send = srdh_transport(client, scene_id, transport=transport, **query)
+    else:
+        send = transport or srdh_transport(client, scene_id, **query)
     occluded = send(packed) if len(packed) else np.zeros(0, bool)
     if len(occluded) != len(packed):
         raise RuntimeError(f"srdh.mitsuba: the transport answered {len(occluded)} rays of {len(packed)}")

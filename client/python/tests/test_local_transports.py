@@ -1,0 +1,399 @@
+"""The local transports against real servers (started here, in a temporary directory): a unix
+socket (mode, tokens as on TCP), and shared-memory batches (sealed memfds registered with
+RegisterRegion): answers identical to the bytes path, every refusal named, regions unmapped
+on unregister, on a client's kill -9 and at shutdown, and a client that rewrites or tries to
+truncate its memory mid-query does not hurt the server."""
+import importlib.util
+import json
+import os
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import grpc
+import numpy as np
+import pytest
+
+import srdh
+from srdh.v1 import srdh_pb2 as pb
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
+SERVER = os.environ.get("SRDH_SERVER_BIN", os.path.join(ROOT, "build", "server", "srdh-server"))
+SCENES = os.environ.get("SRDH_BUNDLED_SCENES", os.path.join(ROOT, "build", "bundled-scenes"))
+ROOM = os.path.join(SCENES, "room")
+WRITE, WRITE2, QUERY = "write-token-local-0001", "write-token-local-0002", "query-token-local-0001"
+
+
+def _server_fixture():
+    path = os.path.join(os.environ.get("SRDH_FIXTURES") or os.path.join(ROOT, "tests", "fixtures"), "server.py")
+    spec = importlib.util.spec_from_file_location("srdh_fixtures_server", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+ServerProcess = _server_fixture().ServerProcess
+
+
+def view_rays(n=4000, seed=1):
+    with open(os.path.join(ROOM, "view.json")) as f:
+        cam = json.load(f)["camera"]
+    eye, target = np.array(cam["eye"], dtype=np.float32), np.array(cam["target"], dtype=np.float32)
+    rng = np.random.default_rng(seed)
+    ends = target + rng.uniform(-1.0, 1.0, size=(n, 3)).astype(np.float32) * np.linalg.norm(target - eye)
+    rays = np.zeros((n, 8), dtype=np.float32)
+    rays[:, 0:3] = eye
+    rays[:, 4:7] = ends - eye
+    rays[:, 7] = 1.0
+    return rays
+
+
+def maps_of(pid):
+    with open(f"/proc/{pid}/maps") as f:
+        return f.read()
+
+
+def wait_unmapped(pid, name, seconds):
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if name not in maps_of(pid):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.fixture(scope="module")
+def tmp():
+    with tempfile.TemporaryDirectory(prefix="srdh-local-") as d:
+        yield d
+
+
+@pytest.fixture(scope="module")
+def unix_server(tmp):
+    d = os.path.join(tmp, "unix")
+    os.makedirs(d)
+    with ServerProcess(["--auto-rebuild", "false", "--shm-max-regions", "4", "--shm-max-mib", "64"], directory=d, bin=SERVER,
+                       listen=f"unix:{d}/srdh.sock") as s:
+        with srdh.Client(s.address, transport="bytes") as c:
+            s.scene = c.upload(ROOM)
+        yield s
+
+
+class RawRegion:
+    """A RegisterRegion stream held open by hand: the first message as given."""
+
+    def __init__(self, client, pid, fd, size):
+        self.done = threading.Event()
+        req = pb.RegisterRegionRequest(pid=pid, fd=fd, size=size)
+
+        def requests():
+            yield req
+            self.done.wait()
+
+        self.call = client._stub.RegisterRegion(requests(), metadata=client._metadata, timeout=30)
+        try:
+            self.id = next(self.call).region_id
+        except grpc.RpcError:
+            self.done.set()
+            raise
+
+    def close(self):
+        self.done.set()
+        for _ in self.call:
+            pass
+
+
+def sealed_memfd(size, seals=None):
+    import fcntl
+    fd = os.memfd_create("srdh-test", os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
+    os.ftruncate(fd, size)
+    if seals is None:
+        seals = fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW
+    if seals:
+        fcntl.fcntl(fd, fcntl.F_ADD_SEALS, seals)
+    return fd
+
+
+def test_unix_socket_is_0600_and_answers(unix_server):
+    path = unix_server.listen[len("unix:"):]
+    st = os.lstat(path)
+    assert stat.S_ISSOCK(st.st_mode)
+    assert stat.S_IMODE(st.st_mode) == 0o600
+    with srdh.Client(unix_server.address, transport="bytes") as c:
+        assert c.scene(unix_server.scene).triangles > 0
+        assert c.last_transport is None
+
+
+def test_shm_answers_equal_bytes_on_a_unix_socket(unix_server):
+    rays = view_rays(5000)
+    with srdh.Client(unix_server.address, transport="bytes") as b, srdh.Client(unix_server.address, transport="shm") as s:
+        want = b.occluded(unix_server.scene, rays)
+        assert b.last_transport == "bytes"
+        got = s.occluded(unix_server.scene, rays)
+        assert s.last_transport == "shm"
+        assert want.any() and not want.all()
+        np.testing.assert_array_equal(got, want)
+        # Steps come in the response as before.
+        _, steps_b = b.occluded(unix_server.scene, rays, tree="sah", layout="binary", want_steps=True)
+        _, steps_s = s.occluded(unix_server.scene, rays, tree="sah", layout="binary", want_steps=True)
+        np.testing.assert_array_equal(steps_s, steps_b)
+        # Streamed, several slots in flight, a last partial batch; the region grows for larger batches.
+        many = view_rays(20000, seed=3)
+        np.testing.assert_array_equal(s.occluded_stream(unix_server.scene, many, batch_rays=3000, in_flight=3),
+                                      b.occluded_stream(unix_server.scene, many, batch_rays=3000, in_flight=3))
+        assert s.last_transport == "shm"
+        big = view_rays(70000, seed=4)
+        np.testing.assert_array_equal(s.occluded(unix_server.scene, big), b.occluded(unix_server.scene, big))
+        assert s._region.size >= 70000 * 32
+        stats = s.stats()
+        assert stats.shm.regions == 1 and stats.shm.bytes == s._region.size
+
+
+def test_auto_uses_shm_on_loopback_and_falls_back_when_off(tmp):
+    d = os.path.join(tmp, "loopback")
+    os.makedirs(d)
+    rays = view_rays(3000)
+    with ServerProcess(["--auto-rebuild", "false"], directory=d, bin=SERVER) as s:
+        with srdh.Client(s.address) as c:
+            sid = c.upload(ROOM)
+            got = c.occluded(sid, rays)
+            assert c.last_transport == "shm"
+            np.testing.assert_array_equal(got, c.occluded(sid, rays, transport="bytes"))
+    d2 = os.path.join(tmp, "shm-off")
+    os.makedirs(d2)
+    with ServerProcess(["--auto-rebuild", "false", "--shared-memory", "false"], directory=d2, bin=SERVER) as s:
+        with srdh.Client(s.address) as c:
+            sid = c.upload(ROOM)
+            c.occluded(sid, rays)
+            assert c.last_transport == "bytes"  # auto fell back
+        with srdh.Client(s.address, transport="shm") as c:
+            with pytest.raises(srdh.Error) as e:
+                c.occluded(sid, rays)  # forced: an error, not a silent fallback
+            assert e.value.code == grpc.StatusCode.FAILED_PRECONDITION and "--shared-memory false" in e.value.message
+
+
+def test_refusals_name_what_was_wrong(unix_server):
+    import fcntl
+    with srdh.Client(unix_server.address, transport="bytes") as c:
+        me = os.getpid()
+
+        def refused(pid, fd, size, code, words):
+            with pytest.raises(grpc.RpcError) as e:
+                RawRegion(c, pid, fd, size).close()
+            assert e.value.code() == code, e.value.details()
+            assert words in e.value.details(), e.value.details()
+
+        unsealed = sealed_memfd(1 << 16, seals=0)
+        refused(me, unsealed, 1 << 16, grpc.StatusCode.FAILED_PRECONDITION, "not sealed against shrinking")
+        fd = sealed_memfd(1 << 16)
+        refused(me, fd, (1 << 16) + 4096, grpc.StatusCode.FAILED_PRECONDITION, "size mismatch")
+        refused(me, 999999, 1 << 16, grpc.StatusCode.NOT_FOUND, "has no descriptor 999999")
+        refused(4194304 + 12345, fd, 1 << 16, grpc.StatusCode.NOT_FOUND, "no process")
+        refused(me, fd, 65 << 20, grpc.StatusCode.RESOURCE_EXHAUSTED, "--shm-max-mib")
+        with open(os.path.join(ROOM, "view.json"), "rb") as f:  # a regular file, not a memfd
+            refused(me, f.fileno(), os.fstat(f.fileno()).st_size, grpc.StatusCode.FAILED_PRECONDITION, "not a memfd")
+
+        # A good region, then batches that reach outside it.
+        r = RawRegion(c, me, fd, 1 << 16)
+        try:
+            req = lambda **kw: pb.OccludedRequest(scene_id=unix_server.scene, shm=pb.SharedBatch(region_id=r.id, **kw))  # noqa: E731
+            cases = [
+                (dict(rays_offset=0, ray_count=2049, answers_offset=0), grpc.StatusCode.OUT_OF_RANGE),  # 2049 * 32 > 65536
+                (dict(rays_offset=65536 - 31, ray_count=1, answers_offset=0), grpc.StatusCode.OUT_OF_RANGE),
+                (dict(rays_offset=2**64 - 1, ray_count=1, answers_offset=0), grpc.StatusCode.OUT_OF_RANGE),
+                (dict(rays_offset=32, ray_count=2**59, answers_offset=0), grpc.StatusCode.OUT_OF_RANGE),  # 32 * count wraps
+                (dict(rays_offset=0, ray_count=8, answers_offset=65536), grpc.StatusCode.OUT_OF_RANGE),
+                (dict(rays_offset=0, ray_count=8, answers_offset=2**64 - 1), grpc.StatusCode.OUT_OF_RANGE),
+            ]
+            for kw, code in cases:
+                with pytest.raises(grpc.RpcError) as e:
+                    c._stub.Occluded(req(**kw), timeout=30)
+                assert e.value.code() == code, (kw, e.value.details())
+                assert "do not lie within region" in e.value.details()
+            # Zeroed memory is 1 ray of tmin 0 = tmax 0 with a zero direction: named, not crashed.
+            with pytest.raises(grpc.RpcError) as e:
+                c._stub.Occluded(req(rays_offset=0, ray_count=1, answers_offset=64), timeout=30)
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            with pytest.raises(grpc.RpcError) as e:
+                c._stub.Occluded(pb.OccludedRequest(scene_id=unix_server.scene, rays=b"\0" * 32,
+                                                    shm=pb.SharedBatch(region_id=r.id, ray_count=1)), timeout=30)
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "one way" in e.value.details()
+            with pytest.raises(grpc.RpcError) as e:
+                c._stub.Occluded(pb.OccludedRequest(scene_id=unix_server.scene, shm=pb.SharedBatch(region_id="r-unknown", ray_count=1)),
+                                 timeout=30)
+            assert e.value.code() == grpc.StatusCode.NOT_FOUND
+            # Too many regions: this server maps at most 4.
+            extra = []
+            with pytest.raises(grpc.RpcError) as e:
+                for _ in range(4):
+                    extra.append(RawRegion(c, me, sealed_memfd(4096), 4096))
+            assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "--shm-max-regions" in e.value.details()
+            assert len(extra) == 3
+            for x in extra:
+                x.close()
+        finally:
+            r.close()
+        for x in (unsealed, fd):
+            os.close(x)
+
+
+def test_unregister_unmaps_and_the_region_cannot_shrink(unix_server):
+    pid = unix_server.pid
+    with srdh.Client(unix_server.address, transport="shm") as c:
+        rays = view_rays(2000)
+        c.occluded(unix_server.scene, rays)
+        region = c._region
+        assert f"/memfd:{region.name}" in maps_of(pid)
+        with pytest.raises(OSError):  # sealed: the creator cannot shrink it under the server
+            os.ftruncate(region.fd, 4096)
+        # A client rewriting its memory during queries: answers or INVALID_ARGUMENT, never a crash.
+        stop = threading.Event()
+
+        def scribble():
+            rng = np.random.default_rng(5)
+            while not stop.is_set():
+                region.view[: 32 * 2000] = rng.integers(0, 256, 32 * 2000, dtype=np.uint8)
+
+        t = threading.Thread(target=scribble)
+        t.start()
+        try:
+            for _ in range(30):
+                req = pb.OccludedRequest(scene_id=unix_server.scene, shm=pb.SharedBatch(region_id=region.id, ray_count=2000,
+                                                                                       answers_offset=32 * 2000))
+                try:
+                    c._stub.Occluded(req, timeout=30)
+                except grpc.RpcError as e:
+                    assert e.code() == grpc.StatusCode.INVALID_ARGUMENT, e.details()
+        finally:
+            stop.set()
+            t.join()
+        np.testing.assert_array_equal(c.occluded(unix_server.scene, rays), c.occluded(unix_server.scene, rays, transport="bytes"))
+        name = region.name
+    assert wait_unmapped(pid, f"/memfd:{name}", 2.0), "the region is still mapped after close()"
+    with srdh.Client(unix_server.address) as c:
+        assert c.stats().shm.regions == 0
+
+
+KILLED_CLIENT = r"""
+import sys, time
+import numpy as np
+import srdh
+c = srdh.Client(sys.argv[1], transport="shm")
+rays = np.zeros((16, 8), np.float32); rays[:, 4] = 1; rays[:, 7] = 1
+c.occluded(sys.argv[2], rays)
+print(c._region.name, flush=True)
+time.sleep(60)
+"""
+
+
+def test_a_killed_client_leaves_nothing_mapped(unix_server):
+    p = subprocess.Popen([sys.executable, "-c", KILLED_CLIENT, unix_server.address, unix_server.scene], stdout=subprocess.PIPE, text=True)
+    try:
+        name = p.stdout.readline().strip()
+        assert name.startswith("srdh-shm-"), name
+        assert f"/memfd:{name}" in maps_of(unix_server.pid)
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        assert wait_unmapped(unix_server.pid, f"/memfd:{name}", 3.0), "still mapped 3 s after the client's kill -9"
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
+def test_tokens_over_a_unix_socket_as_on_tcp(tmp):
+    d = os.path.join(tmp, "tokens")
+    os.makedirs(d)
+    tokens = os.path.join(d, "tokens")
+    with open(tokens, "w") as f:
+        f.write(f"{WRITE} write\n{WRITE2} write\n{QUERY} query\n")
+    with ServerProcess(["--auto-rebuild", "false", "--auth-tokens", tokens], directory=d, bin=SERVER, listen=f"unix:{d}/s.sock") as s:
+        with srdh.Client(s.address, token="", transport="bytes") as c:
+            with pytest.raises(srdh.Error) as e:
+                c.scenes()
+            assert e.value.code == grpc.StatusCode.UNAUTHENTICATED
+        rays = view_rays(1000)
+        with srdh.Client(s.address, token=WRITE, transport="shm") as w:
+            sid = w.upload(ROOM)
+            want = w.occluded(sid, rays, transport="bytes")
+            np.testing.assert_array_equal(w.occluded(sid, rays), want)
+            region_id = w._region.id
+            # Another caller (another token) cannot use it.
+            with srdh.Client(s.address, token=WRITE2, transport="bytes") as other:
+                with pytest.raises(grpc.RpcError) as e2:
+                    other._stub.Occluded(pb.OccludedRequest(scene_id=sid, shm=pb.SharedBatch(region_id=region_id, ray_count=1, answers_offset=32)),
+                                         metadata=other._metadata, timeout=30)
+                assert e2.value.code() == grpc.StatusCode.PERMISSION_DENIED and "another caller" in e2.value.details()
+        # The query role answers queries but registers nothing: shm forced is an error, auto falls back.
+        with srdh.Client(s.address, token=QUERY, transport="shm") as q:
+            with pytest.raises(srdh.Error) as e:
+                q.occluded(sid, rays)
+            assert e.value.code == grpc.StatusCode.PERMISSION_DENIED
+        with srdh.Client(s.address, token=QUERY) as q:
+            np.testing.assert_array_equal(q.occluded(sid, rays), want)
+            assert q.last_transport == "bytes"
+
+
+def _outside_address():
+    """An address of this host that is not loopback, or None."""
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
+            u.connect(("10.255.255.255", 1))
+            ip = u.getsockname()[0]
+    except OSError:
+        return None
+    return None if ip.startswith("127.") else ip
+
+
+def test_registration_refused_from_a_peer_that_is_not_local(tmp):
+    ip = _outside_address()
+    if not ip:
+        pytest.skip("no non-loopback address on this host")
+    d = os.path.join(tmp, "outside")
+    os.makedirs(d)
+    with ServerProcess(["--auto-rebuild", "false", "--insecure-listen"], directory=d, bin=SERVER, listen="0.0.0.0:0") as s:
+        with srdh.Client(f"{ip}:{s.port}", transport="bytes") as c:
+            fd = sealed_memfd(4096)
+            with pytest.raises(grpc.RpcError) as e:
+                RawRegion(c, os.getpid(), fd, 4096)
+            os.close(fd)
+            assert e.value.code() == grpc.StatusCode.PERMISSION_DENIED and "only over a unix socket or loopback" in e.value.details()
+        with srdh.Client(f"{ip}:{s.port}") as c:  # auto: not local, so bytes without trying
+            sid = c.upload(ROOM)
+            c.occluded(sid, view_rays(100))
+            assert c.last_transport == "bytes"
+
+
+def test_shutdown_with_regions_mapped_is_clean_and_removes_the_socket(tmp):
+    d = os.path.join(tmp, "shutdown")
+    os.makedirs(d)
+    s = ServerProcess(["--auto-rebuild", "false"], directory=d, bin=SERVER, listen=f"unix:{d}/s.sock")
+    try:
+        c = srdh.Client(s.address, transport="shm")
+        sid = c.upload(ROOM)
+        c.occluded(sid, view_rays(500))
+        assert c.stats().shm.regions == 1
+        t0 = time.monotonic()
+        assert s.stop() == 0
+        assert time.monotonic() - t0 < 5, "a held region delayed the shutdown"
+        assert not os.path.exists(f"{d}/s.sock")
+        c.close()  # the server is gone: closing the region does not hang
+    finally:
+        s.close()
+
+
+def test_a_path_that_is_not_a_socket_is_refused(tmp):
+    d = os.path.join(tmp, "notsock")
+    os.makedirs(d)
+    with open(f"{d}/file", "w") as f:
+        f.write("keep me")
+    with pytest.raises(RuntimeError) as e:
+        ServerProcess([], directory=d, bin=SERVER, listen=f"unix:{d}/file", wait_s=10)
+    assert "exists and is not a socket" in str(e.value)
+    with open(f"{d}/file") as f:
+        assert f.read() == "keep me"
