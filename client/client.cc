@@ -456,6 +456,7 @@ absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, con
     if (*region) {
       size_t n = rays.size() / 32;
       v1::OccludedRequest shm = req;
+      shm.clear_rays();
       (*region)->Fill(0, rays.data(), n, &shm);
       absl::StatusOr<v1::OccludedResponse> r = Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, shm);
       if (r.ok()) {

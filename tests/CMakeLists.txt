@@ -115,3 +115,10 @@ target_link_libraries(images_test PRIVATE PkgConfig::OIIO)
 srdh_test(boundary_test core/embree/boundary_test.cc)
 srdh_test(images_server_test service/images_server_test.cc)
 target_link_libraries(images_server_test PRIVATE srdh_client)
+
+# Unix sockets and shared-memory batches from C++, the CLI and srdh-render (the hostile cases:
+# client/python/tests/test_local_transports.py).
+srdh_test(local_transport_test service/local_transport_test.cc)
+target_link_libraries(local_transport_test PRIVATE srdh_client)
+add_dependencies(local_transport_test srdh-render)
+set_property(TEST local_transport_test APPEND PROPERTY ENVIRONMENT "SRDH_RENDER=$<TARGET_FILE:srdh-render>")

@@ -1,0 +1,221 @@
+// The local transports from C++, the srdh CLI and srdh-render, against real servers: a unix
+// socket (its mode, its flag, a path that is not a socket, removal at shutdown, a stale
+// socket replaced) and shared-memory batches (answers identical to the bytes path, the region
+// unmapped when the client lets go, a forced shm refused where the server has none). The
+// hostile cases are in client/python/tests/test_local_transports.py.
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+#include <sys/stat.h>
+
+#include <cmath>
+#include <fstream>
+#include <random>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "client/client.h"
+#include "fixtures/server_process.h"
+#include "test_env.h"
+
+namespace srdh {
+namespace {
+
+using ::testing::HasSubstr;
+using srdh::testing::ServerProcess;
+using srdh::testing::Sh;
+using srdh::testing::TempDir;
+
+std::string Cli() { return std::getenv("SRDH_CLI"); }
+std::string Render() {
+  const char* r = std::getenv("SRDH_RENDER");
+  return r ? r : "";
+}
+std::string Room() { return srdh::testing::BundledScenes() + "/room"; }
+
+/// Rays from the middle of the scene's bounds in every direction, ending at the bounds' size.
+std::string RoomRays(const v1::SceneInfo& info, size_t n, uint32_t seed) {
+  std::mt19937 rng(seed);
+  std::normal_distribution<float> g;
+  float c[3], extent = 0;
+  for (int k = 0; k < 3; ++k) {
+    c[k] = 0.5f * (info.bounds().min(k) + info.bounds().max(k));
+    extent = std::max(extent, info.bounds().max(k) - info.bounds().min(k));
+  }
+  std::vector<float> r(n * 8);
+  for (size_t i = 0; i < n; ++i) {
+    float d[3] = {g(rng), g(rng), g(rng)};
+    float len = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) + 1e-6f;
+    float* p = &r[i * 8];
+    p[0] = c[0], p[1] = c[1], p[2] = c[2], p[3] = 0;
+    p[4] = d[0] / len, p[5] = d[1] / len, p[6] = d[2] / len, p[7] = 0.4f * extent;
+  }
+  return std::string(reinterpret_cast<const char*>(r.data()), r.size() * 4);
+}
+
+mode_t ModeOf(const std::string& path) {
+  struct stat st {};
+  if (::lstat(path.c_str(), &st) != 0) return 0;
+  return S_ISSOCK(st.st_mode) ? (st.st_mode & 0777) : 01000;
+}
+
+std::string Maps(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/maps");
+  return std::string(std::istreambuf_iterator<char>(in), {});
+}
+
+std::unique_ptr<client::Client> Connect(const std::string& target, client::Transport t) {
+  auto c = client::Client::Connect(target, {.transport = t});
+  EXPECT_TRUE(c.ok()) << c.status();
+  return std::move(*c);
+}
+
+TEST(LocalTransportTest, UnixSocketServesTheClientTheCliAndTheRendererThroughSharedMemory) {
+  TempDir dir;
+  const std::string sock = dir / "srdh.sock";
+  ServerProcess server(dir / "data", {"--listen", "unix:" + sock, "--auto-rebuild", "false"});
+  ASSERT_TRUE(server.ok()) << server.Log();
+  EXPECT_EQ(server.Address(), "unix:" + sock);
+  EXPECT_EQ(ModeOf(sock), 0600u);
+  EXPECT_THAT(server.Log(), HasSubstr("listening on unix:" + sock));
+
+  auto bytes = Connect(server.Address(), client::Transport::kBytes);
+  auto shm = Connect(server.Address(), client::Transport::kShm);
+  auto info = bytes->Upload(Room());
+  ASSERT_TRUE(info.ok()) << info.status();
+  const std::string id = info->scene_id();
+  std::string rays = RoomRays(*info, 5000, 1);
+
+  // One batch: the same response, answers in the region instead of the message.
+  auto want = bytes->Occluded(id, rays);
+  ASSERT_TRUE(want.ok()) << want.status();
+  EXPECT_EQ(bytes->last_transport(), client::Transport::kBytes);
+  auto got = shm->Occluded(id, rays);
+  ASSERT_TRUE(got.ok()) << got.status();
+  EXPECT_EQ(shm->last_transport(), client::Transport::kShm);
+  EXPECT_EQ(got->occluded(), want->occluded());
+  EXPECT_EQ(got->occluded_count(), want->occluded_count());
+  EXPECT_GT(want->occluded_count(), 0u);
+  EXPECT_LT(want->occluded_count(), 5000u);
+
+  // Streamed: three slots in flight, a partial last batch, and a region grown for it.
+  std::string many = RoomRays(*info, 70000, 2);
+  auto sb = bytes->OccludedStreamed(id, many, 16384, 3);
+  auto ss = shm->OccludedStreamed(id, many, 16384, 3);
+  ASSERT_TRUE(sb.ok() && ss.ok()) << sb.status() << ss.status();
+  EXPECT_EQ(ss->occluded, sb->occluded);
+  EXPECT_EQ(shm->last_transport(), client::Transport::kShm);
+  auto stats = shm->Stats();
+  ASSERT_TRUE(stats.ok());
+  EXPECT_EQ(stats->shm().regions(), 1u);
+  EXPECT_GE(stats->shm().bytes(), 3u * 16384 * 32);
+  EXPECT_THAT(Maps(server.pid()), HasSubstr("/memfd:srdh-shm-" + std::to_string(::getpid()) + "-"));
+  shm.reset();  // the region's stream ends: the server unmaps it
+  bool gone = false;
+  for (int i = 0; i < 40 && !gone; ++i) {
+    gone = Maps(server.pid()).find("/memfd:srdh-shm-" + std::to_string(::getpid()) + "-") == std::string::npos;
+    if (!gone) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  EXPECT_TRUE(gone) << "the region is still mapped after its client let go";
+
+  // The CLI over the socket, each transport: the same answers.
+  std::ofstream(dir / "q.rays", std::ios::binary) << rays;
+  auto query = [&](const std::string& transport, const std::string& out) {
+    return Sh(Cli() + " --server unix:" + sock + " --transport " + transport + " query " + id + " --rays " + (dir / "q.rays") + " --out " + out);
+  };
+  auto r1 = query("shm", dir / "shm.occ");
+  ASSERT_EQ(r1.code, 0) << r1.err;
+  EXPECT_THAT(r1.out, HasSubstr("shared memory"));
+  auto r2 = query("bytes", dir / "bytes.occ");
+  ASSERT_EQ(r2.code, 0) << r2.err;
+  EXPECT_THAT(r2.out, HasSubstr("in messages"));
+  EXPECT_EQ(client::ReadFile(dir / "shm.occ").value(), client::ReadFile(dir / "bytes.occ").value());
+  auto bad = query("carrier-pigeon", dir / "x.occ");
+  EXPECT_NE(bad.code, 0) << "an unknown transport is a usage error";
+  EXPECT_THAT(bad.err, HasSubstr("--transport"));
+
+  // srdh-render over the socket: the same image either way.
+  ASSERT_FALSE(Render().empty()) << "SRDH_RENDER not set (run through ctest)";
+  std::string render = Render() + " " + Room() + " --server unix:" + sock + " --res 48 --spp 2 -q";
+  auto i1 = Sh(render + " --transport shm --out " + (dir / "shm.png"));
+  ASSERT_EQ(i1.code, 0) << i1.err;
+  EXPECT_THAT(i1.out, HasSubstr("shadow rays through shared memory"));
+  auto i2 = Sh(render + " --transport bytes --out " + (dir / "bytes.png"));
+  ASSERT_EQ(i2.code, 0) << i2.err;
+  EXPECT_THAT(i2.out, HasSubstr("shadow rays in messages"));
+  EXPECT_EQ(client::ReadFile(dir / "shm.png").value(), client::ReadFile(dir / "bytes.png").value());
+  auto i3 = Sh(render + " --out " + (dir / "auto.png"));  // auto on a unix socket: shared memory
+  ASSERT_EQ(i3.code, 0) << i3.err;
+  EXPECT_THAT(i3.out, HasSubstr("shadow rays through shared memory"));
+
+  // Shutdown removes the socket.
+  EXPECT_EQ(server.Stop(SIGTERM), 0);
+  EXPECT_EQ(ModeOf(sock), 0u) << "the socket is still there after shutdown";
+}
+
+TEST(LocalTransportTest, SocketModeFlagAPathThatIsNotASocketAndAStaleSocket) {
+  TempDir dir;
+  {
+    ServerProcess server(dir / "data", {"--listen", "unix:" + (dir / "g.sock"), "--unix-socket-mode", "0660"});
+    ASSERT_TRUE(server.ok()) << server.Log();
+    EXPECT_EQ(ModeOf(dir / "g.sock"), 0660u);
+    // A second server on a socket a live one answers on is refused.
+    auto r = Sh(std::string(std::getenv("SRDH_SERVER_BIN")) + " --listen unix:" + (dir / "g.sock") + " --data-dir " + (dir / "d2"));
+    EXPECT_EQ(r.code, 2);
+    EXPECT_THAT(r.err, HasSubstr("another server listens on this socket"));
+    // Killed: it cannot remove its socket, which stays behind, stale.
+    server.Stop(SIGKILL);
+    EXPECT_EQ(ModeOf(dir / "g.sock"), 0660u);
+  }
+  {
+    ServerProcess server(dir / "data", {"--listen", "unix:" + (dir / "g.sock")});  // the stale socket is replaced
+    ASSERT_TRUE(server.ok()) << server.Log();
+    EXPECT_EQ(ModeOf(dir / "g.sock"), 0600u);
+  }
+  std::ofstream(dir / "plain") << "not a socket";
+  std::string bin = std::getenv("SRDH_SERVER_BIN");
+  auto r = Sh(bin + " --listen unix:" + (dir / "plain") + " --data-dir " + (dir / "d3"));
+  EXPECT_EQ(r.code, 2);
+  EXPECT_THAT(r.err, HasSubstr("exists and is not a socket"));
+  EXPECT_EQ(client::ReadFile(dir / "plain").value(), "not a socket");
+  auto m = Sh(bin + " --listen unix:" + (dir / "m.sock") + " --unix-socket-mode 999 --data-dir " + (dir / "d4"));
+  EXPECT_EQ(m.code, 2);
+  EXPECT_THAT(m.err, HasSubstr("--unix-socket-mode '999'"));
+}
+
+TEST(LocalTransportTest, LoopbackAutoUsesSharedMemoryAndAForcedShmIsAnErrorWhereThereIsNone) {
+  TempDir dir;
+  {
+    ServerProcess server(dir / "on", {"--auto-rebuild", "false"});
+    auto c = Connect(server.Address(), client::Transport::kAuto);
+    auto info = c->Upload(Room());
+    ASSERT_TRUE(info.ok()) << info.status();
+    std::string rays = RoomRays(*info, 3000, 3);
+    auto a = c->Occluded(info->scene_id(), rays);
+    ASSERT_TRUE(a.ok()) << a.status();
+    EXPECT_EQ(c->last_transport(), client::Transport::kShm);
+    c->SetTransport(client::Transport::kBytes);
+    auto b = c->Occluded(info->scene_id(), rays);
+    ASSERT_TRUE(b.ok());
+    EXPECT_EQ(c->last_transport(), client::Transport::kBytes);
+    EXPECT_EQ(a->occluded(), b->occluded());
+  }
+  ServerProcess server(dir / "off", {"--auto-rebuild", "false", "--shared-memory", "false"});
+  auto c = Connect(server.Address(), client::Transport::kAuto);
+  auto info = c->Upload(Room());
+  ASSERT_TRUE(info.ok());
+  std::string rays = RoomRays(*info, 1000, 4);
+  auto a = c->Occluded(info->scene_id(), rays);
+  ASSERT_TRUE(a.ok()) << a.status();
+  EXPECT_EQ(c->last_transport(), client::Transport::kBytes);  // auto fell back
+  auto forced = Connect(server.Address(), client::Transport::kShm);
+  auto f = forced->Occluded(info->scene_id(), rays);
+  ASSERT_FALSE(f.ok());
+  EXPECT_EQ(f.status().code(), absl::StatusCode::kFailedPrecondition);
+  EXPECT_THAT(std::string(f.status().message()), HasSubstr("transport shm"));
+  auto fs = forced->OccludedStreamed(info->scene_id(), rays, 512, 2);
+  EXPECT_FALSE(fs.ok());
+}
+
+}  // namespace
+}  // namespace srdh
