@@ -294,6 +294,10 @@ int main(int argc, char** argv) {
   app.add_flag("--held-out", held_out,
                "instead: train on a 16x16 pre-render and evaluate on rays the trees never saw (other seeds, moved "
                "cameras, a camera path); writes heldout.md, heldout.csv and staleness.csv (use --res 256)");
+  bool held_out_wide = false;
+  app.add_flag("--held-out-wide", held_out_wide,
+               "instead: the held-out sets on wide8 trees, the greedy collapse against the one for the training rays "
+               "(heldout_wide.md, heldout_wide.csv)");
   CLI11_PARSE(app, argc, argv);
   std::string command;
   for (int i = 0; i < argc; ++i) command += (i ? " " : "") + std::string(i ? argv[i] : "srdh-experiment");
@@ -307,6 +311,7 @@ int main(int argc, char** argv) {
     return fs::path(a).filename() < fs::path(b).filename();
   });
   if (held_out) return srdh::bench::RunHeldOut(dirs, out, res, command);
+  if (held_out_wide) return srdh::bench::RunHeldOutWide(dirs, out, res, command);
   Experiment experiment(out, res, repeats);
   std::vector<SceneResult> results;
   for (const std::string& d : dirs) {

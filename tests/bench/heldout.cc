@@ -15,6 +15,7 @@
 #include "absl/strings/str_format.h"
 #include "core/bvh/oracle.h"
 #include "core/bvh/sah_builder.h"
+#include "core/bvh/wide.h"
 #include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/srdh/refine.h"
@@ -299,6 +300,118 @@ void Write(const std::string& out, const std::vector<SceneHeldOut>& results, con
     }
 }
 
+
+/// --held-out-wide: wide8 nodes per ray (the counted kernel) on the held-out sets, for the
+/// SAH tree collapsed under each fixed order (the best on each set: the baseline), the SRDH
+/// tree collapsed greedily (today) and for its training rays (CollapseBvhForRays, variants).
+struct WideVariant {
+  std::string name;
+  CollapseForRaysOptions o;
+};
+const WideVariant kWideVariants[] = {{"rays", {}},
+                                     {"rays-no-reorder", {.reorder = false}},
+                                     {"rays-prior0", {.prior_rays = 0}},
+                                     {"rays-min4", {.reorder_min_rays = 4}},
+                                     {"rays-prior64", {.prior_rays = 64}}};
+
+struct WideRow {
+  std::string scene, set;
+  size_t rays = 0;
+  double sah_best = 0;
+  std::string sah_best_name;
+  std::map<std::string, double> nodes, leaves;  ///< per ray
+};
+
+double WideNodes(const Wide8Bvh& w, const Scene& scene, const std::vector<Ray>& rays, double* leaves = nullptr) {
+  std::vector<uint8_t> occ(rays.size());
+  WideCounters c;
+  TraceOccluded(w, scene, rays, {.threads = 0}, occ.data(), &c);
+  if (leaves) *leaves = double(c.leaves_visited) / std::max<size_t>(1, rays.size());
+  return double(c.nodes_visited) / std::max<size_t>(1, rays.size());
+}
+
+bool RunSceneWide(const std::string& dir, int res, std::vector<WideRow>* rows, std::string* notes) {
+  const std::string name = fs::path(dir).filename().string();
+  absl::StatusOr<Scene> scene = LoadScene(dir);
+  absl::StatusOr<View> view = LoadView(dir + "/view.json");
+  if (!scene.ok() || !view.ok()) return false;
+  Note(name + ": wide trees");
+  Bvh sah = *BuildSahBvh(*scene, {});
+  float diagonal = scene->ComputeBounds().Diagonal();
+  auto embree = *EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+  RaySet train;
+  train.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = 16, .seed = 7})->rays;
+  train.hits = *AllHitsEmbree(*embree, train.rays);
+  SrdhBuildOptions dflt;
+  ChooseFallbackOrder(sah, *scene, train.rays, &dflt);
+  Bvh srdh = *BuildSrdhBvh(*scene, train, dflt);
+  std::vector<std::pair<std::string, Wide8Bvh>> sah_trees;
+  for (Kernel k : kFixed) sah_trees.push_back({std::string(KernelName(k)), *CollapseBvh<8>(sah, k)});
+  sah_trees.push_back({"larger-area-first", *CollapseBvh<8>(LargerAreaFirst(sah), Kernel::kStored)});
+  std::vector<std::pair<std::string, Wide8Bvh>> trees;
+  trees.push_back({"srdh-greedy", *CollapseBvh<8>(srdh, Kernel::kStored)});
+  for (const WideVariant& v : kWideVariants) {
+    CollapseForRaysStats st;
+    Wide8Bvh w = *CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays, v.o, &st);
+    if (absl::Status ok = ValidateWide(w, srdh, *scene); !ok.ok()) Note(name + ": " + std::string(ok.message()));
+    *notes += absl::StrFormat("| %s | %s | %zu | %.3f | %.3f | %.3f | %.3f | %s | %llu | %.1f | %.1f |\n", name, v.name, train.rays.size(),
+                              double(st.greedy.nodes_visited) / train.rays.size(), double(st.treelets.nodes_visited) / train.rays.size(),
+                              double(st.greedy_reordered.nodes_visited) / train.rays.size(), double(st.chosen.nodes_visited) / train.rays.size(),
+                              st.kept_greedy ? "greedy" : "treelets", (unsigned long long)st.reordered, trees[0].second.build_ms, w.build_ms);
+    trees.push_back({v.name, std::move(w)});
+  }
+  auto eval = [&](const std::string& set, const std::vector<Ray>& rays) {
+    WideRow r;
+    r.scene = name, r.set = set, r.rays = rays.size(), r.sah_best = 1e30;
+    for (const auto& [k, w] : sah_trees)
+      if (double v = WideNodes(w, *scene, rays); v < r.sah_best) r.sah_best = v, r.sah_best_name = k;
+    for (const auto& [k, w] : trees) r.nodes[k] = WideNodes(w, *scene, rays, &r.leaves[k]);
+    rows->push_back(std::move(r));
+  };
+  eval("training", train.rays);
+  eval("same view, seed 2", GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays);
+  struct Move { const char* name; float shift, forward, yaw; };
+  const Move moves[] = {{"moved right 3%, 3 deg", 0.03f, 0, 3}, {"moved left 3%, -3 deg", -0.03f, 0, -3},
+                        {"moved forward 3%, 5 deg", 0, 0.03f, 5}};
+  uint64_t seed = 3;
+  for (const Move& m : moves) {
+    float scale = InsideScale(*embree, *view, diagonal, m.shift, m.forward);
+    if (scale == 0) continue;
+    eval(scale == 1 ? std::string(m.name) : absl::StrFormat("%s (x%.2f)", m.name, scale),
+         GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw), {.resolution = res, .seed = seed++})->rays);
+  }
+  return true;
+}
+
+void WriteWide(const std::string& out, const std::vector<WideRow>& rows, const std::string& notes, const std::string& command) {
+  std::ofstream md(fs::path(out) / "heldout_wide.md");
+  md << "Command: `" << command << "`\n\nWide8 nodes per ray (exact, the counted kernel); `sah best`: the SAH tree collapsed under\n"
+        "each fixed order and larger-area-first, the best on each set itself. Percentages against it; leaves per ray in brackets.\n\n";
+  std::vector<std::string> names = {"srdh-greedy"};
+  for (const WideVariant& v : kWideVariants) names.push_back(v.name);
+  md << "| scene | set | rays | sah best |";
+  for (const auto& n : names) md << " " << n << " |";
+  md << "\n|---|---|---:|---:|";
+  for (size_t i = 0; i < names.size(); ++i) md << "---:|";
+  md << "\n";
+  std::ofstream csv(fs::path(out) / "heldout_wide.csv");
+  csv << "scene,set,rays,sah_best,sah_best_order";
+  for (const auto& n : names) csv << "," << n << "," << n << "_leaves";
+  csv << "\n";
+  for (const WideRow& r : rows) {
+    md << absl::StrFormat("| %s | %s | %zu | %.3f (%s) |", r.scene, r.set, r.rays, r.sah_best, r.sah_best_name);
+    csv << r.scene << ",\"" << r.set << "\"," << r.rays << "," << r.sah_best << "," << r.sah_best_name;
+    for (const auto& n : names) {
+      md << absl::StrFormat(" %.3f (%+.1f%%) [%.2f] |", r.nodes.at(n), 100 * (r.nodes.at(n) / r.sah_best - 1), r.leaves.at(n));
+      csv << "," << r.nodes.at(n) << "," << r.leaves.at(n);
+    }
+    md << "\n";
+    csv << "\n";
+  }
+  md << "\n### On the training rays (wide8 nodes per ray, exact: WideCost)\n\n"
+        "| scene | variant | rays | greedy | treelets (orders kept) | greedy reordered | chosen | kept | octant orders changed | greedy ms | for-rays ms |\n"
+        "|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|\n" << notes;
+}
 }  // namespace
 
 int RunHeldOut(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
@@ -309,6 +422,17 @@ int RunHeldOut(const std::vector<std::string>& dirs, const std::string& out, int
     Write(out, results, command);
   }
   std::printf("%s\n", (fs::path(out) / "heldout.md").string().c_str());
+  return 0;
+}
+
+int RunHeldOutWide(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
+  std::vector<WideRow> rows;
+  std::string notes;
+  for (const std::string& d : dirs) {
+    RunSceneWide(d, res, &rows, &notes);
+    WriteWide(out, rows, notes, command);
+  }
+  std::printf("%s\n", (fs::path(out) / "heldout_wide.md").string().c_str());
   return 0;
 }
 

@@ -10,4 +10,8 @@ namespace srdh::bench {
 /// cameras and a camera path; writes heldout.md, heldout.csv and staleness.csv into `out`.
 int RunHeldOut(const std::vector<std::string>& scene_dirs, const std::string& out, int res, const std::string& command);
 
+/// The wide collapse on the same sets: wide8 nodes per ray of the SRDH tree collapsed greedily
+/// and for its training rays, against the SAH tree's best fixed order; writes heldout_wide.md/csv.
+int RunHeldOutWide(const std::vector<std::string>& scene_dirs, const std::string& out, int res, const std::string& command);
+
 }  // namespace srdh::bench

@@ -139,6 +139,44 @@ struct WideCounters {
   }
 };
 
+/// Settings of the ray-aware collapse (CollapseBvhForRays).
+struct CollapseForRaysOptions {
+  /// At a binary node n training rays reach, the fraction of them that reach a child is
+  /// blended with the child's share of the box area, weight n/(n + prior_rays) on the rays
+  /// (as the SRDH builder blends its costs); 0: the rays alone wherever any reach.
+  float prior_rays = 16;
+  /// Per-octant child orders chosen again by the exact cost of the octant's training rays
+  /// that reach the node (a node keeps the binary tree's order where fewer than
+  /// `reorder_min_rays` reach it, and wherever no other order is strictly cheaper).
+  bool reorder = true;
+  int reorder_min_rays = 2;
+};
+
+/// What the ray-aware collapse measured on its training rays (exact: WideCost).
+struct CollapseForRaysStats {
+  WideCounters greedy;          ///< today's greedy collapse (CollapseBvh)
+  WideCounters greedy_reordered;
+  WideCounters treelets;        ///< the treelets chosen for the rays, orders kept
+  WideCounters chosen;          ///< the tree returned
+  bool kept_greedy = false;     ///< the greedy treelets were cheaper (then reordered)
+  uint64_t reordered = 0;       ///< node octants whose order was changed
+};
+
+/// Collapses `bvh` for the training `rays`: each wide node's treelet (which binary nodes it
+/// opens) is chosen by an exact dynamic programme that minimises the wide nodes the rays
+/// visit, with an area prior where few rays reach; then (o.reorder) each node's per-octant
+/// child order by the exact cost of the rays reaching it. Floor: the greedy collapse is
+/// built too and the cheaper of the two on the rays (WideCost nodes + leaves) is returned.
+/// The leaves, boxes and triangles are the binary tree's: the answers are the same.
+template <int W>
+absl::StatusOr<WideBvh<W>> CollapseBvhForRays(const Bvh& bvh, Kernel kernel, const Scene& scene, std::span<const Ray> rays,
+                                             const CollapseForRaysOptions& o = {}, CollapseForRaysStats* stats = nullptr);
+
+/// The exact work of `rays`' any-hit traversals of `wide` (scalar, in the kernels' order and
+/// with their box and triangle tests): the counted kernel's WideCounters, computed in core.
+template <int W>
+WideCounters WideCost(const WideBvh<W>& wide, const Scene& scene, std::span<const Ray> rays);
+
 /// Settings of the stream kernel: rays are bucketed by direction octant in arrival order and
 /// walk the tree together in groups, each group following its octant's stored child order.
 struct StreamParams {

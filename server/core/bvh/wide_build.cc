@@ -27,7 +27,10 @@ bool LeftFirstFor(Kernel kernel, const Node& node, uint32_t octant) {
 template <int W>
 class Collapser {
  public:
-  Collapser(const Bvh& bvh, Kernel kernel, WideBvh<W>& out) : bvh_(bvh), kernel_(kernel), out_(out) {}
+  /// `open`, if given: the binary nodes each treelet opens (open[b] set: b's children go
+  /// into the wide node instead of b); else the greedy choice by area.
+  Collapser(const Bvh& bvh, Kernel kernel, WideBvh<W>& out, const std::vector<uint8_t>* open = nullptr)
+      : bvh_(bvh), kernel_(kernel), out_(out), open_(open) {}
 
   /// Fills nodes[index] from the treelet rooted at binary node `bin`. A node's inner
   /// children are allocated next to each other, so that the siblings a ray goes on to share
@@ -44,7 +47,18 @@ class Collapser {
     } else {
       children[count++] = bin + 1;
       children[count++] = root.offset;
-      while (count < W) {
+      for (int i = 0; open_ && i < count;) {  // the chosen treelet, children in binary order
+        uint32_t b = children[i];
+        if (bvh_.nodes[b].IsLeaf() || !(*open_)[b] || count == W) {
+          ++i;
+          continue;
+        }
+        for (int j = count; j > i + 1; --j) children[j] = children[j - 1];
+        children[i] = b + 1;
+        children[i + 1] = bvh_.nodes[b].offset;
+        ++count;
+      }
+      while (!open_ && count < W) {
         int pick = -1;
         float area = -1;
         for (int i = 0; i < count; ++i) {
@@ -163,6 +177,296 @@ class Collapser {
   const Bvh& bvh_;
   Kernel kernel_;
   WideBvh<W>& out_;
+  const std::vector<uint8_t>* open_;
+};
+
+
+template <int W>
+uint32_t OrderWord(const WideNode<W>& n, uint32_t octant) {
+  uint32_t word = 0;
+  for (int b = 0; b < WideNode<W>::kOrderBytes; ++b) word |= uint32_t(n.orders[WideNode<W>::kOrderBytes * octant + b]) << (8 * b);
+  return word;
+}
+
+template <int W>
+void SetOrderWord(WideNode<W>& n, uint32_t octant, uint32_t word) {
+  for (int b = 0; b < WideNode<W>::kOrderBytes; ++b) n.orders[WideNode<W>::kOrderBytes * octant + b] = static_cast<uint8_t>(word >> (8 * b));
+}
+
+uint32_t OctantOf(const RayPrecomp& r) { return r.dir_neg[0] | (r.dir_neg[1] << 1) | (r.dir_neg[2] << 2); }
+
+/// Whether a leaf (its child reference) stops the ray; every real triangle of its packs
+/// counted into `tested`, as the counted kernel counts them.
+bool LeafStops(const TrianglePack* packs, uint32_t ref, const Scene& scene, const RayPrecomp& r, uint64_t* tested) {
+  bool stops = false;
+  const TrianglePack* p = packs + (ref & 0xffffff);
+  for (uint32_t k = 0, n = (ref >> 24) & 0x7f; k < n; ++k)
+    for (int lane = 0; lane < 4; ++lane) {
+      const uint32_t id = p[k].id[lane];
+      if (id == kWideEmpty) continue;
+      ++*tested;
+      if (stops) continue;
+      LeafTriangle tri{{p[k].v0[0][lane], p[k].v0[1][lane], p[k].v0[2][lane]},
+                       {p[k].v1[0][lane], p[k].v1[1][lane], p[k].v1[2][lane]},
+                       {p[k].v2[0][lane], p[k].v2[1][lane], p[k].v2[2][lane]}, id};
+      float t, u, v;
+      stops = IntersectTriangle(tri, r, r.tmax, &t, &u, &v) && (!tri.AlphaTested() || scene.AlphaPasses(tri.SceneId(), u, v));
+    }
+  return stops;
+}
+
+/// One ray's any-hit walk from `start` (a node or leaf reference) in the kernels' order, its
+/// work added to `c`: true when a leaf stops it.
+template <int W>
+bool WalkWide(const WideBvh<W>& wide, const Scene& scene, const RayPrecomp& r, uint32_t start, WideCounters& c,
+              std::vector<uint32_t>& stack) {
+  const uint32_t octant = OctantOf(r);
+  stack.assign(1, start);
+  while (!stack.empty()) {
+    const uint32_t ref = stack.back();
+    stack.pop_back();
+    if (ref & kWideLeafBit) {
+      ++c.leaves_visited;
+      if (LeafStops(wide.packs.data(), ref, scene, r, &c.triangles_tested)) return true;
+      continue;
+    }
+    const WideNode<W>& n = wide.nodes[ref];
+    ++c.nodes_visited;
+    c.boxes_tested += n.count;
+    const uint32_t order = OrderWord(n, octant);
+    uint32_t slots[W];
+    int hits = 0;
+    for (int k = 0; k < W; ++k) {
+      const uint32_t slot = (order >> (WideNode<W>::kSlotBits * k)) & (W - 1);
+      if (slot >= n.count) continue;
+      float box[6], entry;
+      for (int b = 0; b < 6; ++b) box[b] = n.bounds[b][slot];
+      if (IntersectBox(box, r, r.tmax, &entry)) slots[hits++] = slot;
+    }
+    for (int k = hits - 1; k >= 0; --k) stack.push_back(n.child[slots[k]]);
+  }
+  return false;
+}
+
+/// How many of `rays` reach each binary node (its box hit and popped before a leaf stops
+/// the ray) in the binary traversal under `kernel`: the wide traversal, whose orders keep the
+/// binary ones, visits a wide node exactly when the binary traversal reaches its root.
+std::vector<uint32_t> BinaryReach(const Bvh& bvh, Kernel kernel, const Scene& scene, std::span<const Ray> rays) {
+  std::vector<uint32_t> n(bvh.nodes.size(), 0), stack;
+  for (const Ray& ray : rays) {
+    const RayPrecomp r(ray);
+    const uint32_t octant = OctantOf(r);
+    float t;
+    if (!IntersectBox(bvh.nodes[0], r, r.tmax, &t)) continue;
+    stack.assign(1, 0);
+    bool stop = false;
+    while (!stack.empty() && !stop) {
+      const uint32_t b = stack.back();
+      stack.pop_back();
+      ++n[b];
+      const Node& node = bvh.nodes[b];
+      if (node.IsLeaf()) {
+        for (uint32_t i = 0; i < node.count && !stop; ++i) {
+          const LeafTriangle& tri = bvh.triangles[node.offset + i];
+          float u, v;
+          stop = IntersectTriangle(tri, r, r.tmax, &t, &u, &v) && (!tri.AlphaTested() || scene.AlphaPasses(tri.SceneId(), u, v));
+        }
+        continue;
+      }
+      const bool lf = LeftFirstFor(kernel, node, octant);
+      const uint32_t first = lf ? b + 1 : node.offset, second = lf ? node.offset : b + 1;
+      if (IntersectBox(bvh.nodes[second], r, r.tmax, &t)) stack.push_back(second);
+      if (IntersectBox(bvh.nodes[first], r, r.tmax, &t)) stack.push_back(first);
+    }
+  }
+  return n;
+}
+
+/// The treelets that minimise the expected wide nodes visited: at each binary node the
+/// expected rays reaching it (the training counts, blended top-down with area shares where
+/// few rays reach), then an exact programme over (node, child slots left). Returns open[b].
+template <int W>
+std::vector<uint8_t> ChooseTreelets(const Bvh& bvh, const std::vector<uint32_t>& reach, float prior_rays) {
+  const size_t nodes = bvh.nodes.size();
+  const double rays = std::max<uint32_t>(1, reach[0]);
+  const double root_area = std::max(1e-30f, bvh.nodes[0].Box().Area());
+  std::vector<float> cost(nodes);
+  std::vector<double> p(nodes);
+  p[0] = 1;
+  for (size_t b = 0; b < nodes; ++b) {
+    const Node& node = bvh.nodes[b];
+    const double area = node.Box().Area();
+    cost[b] = static_cast<float>(rays * p[b] + 1e-3 * rays * area / root_area);  // the area term breaks ties
+    if (node.IsLeaf()) continue;
+    const double n = reach[b];
+    const double w = n == 0 ? 0 : prior_rays > 0 ? n / (n + prior_rays) : 1;
+    for (uint32_t c : {uint32_t(b + 1), node.offset}) {
+      const double ray_share = n > 0 ? reach[c] / n : 0;
+      const double area_share = area > 0 ? bvh.nodes[c].Box().Area() / area : 1;
+      p[c] = p[b] * (w * ray_share + (1 - w) * area_share);
+    }
+  }
+  // h[W*b + k-1]: the least cost of b's subtree when b is in a treelet with at most k slots
+  // for b's part of it; pick: 0 when b is a slot (a wide node of its own), else the left's slots.
+  std::vector<float> h(nodes * W, 0);
+  std::vector<uint8_t> pick(nodes * W, 0), root_split(nodes, 1);
+  for (size_t b = nodes; b-- > 0;) {
+    const Node& node = bvh.nodes[b];
+    if (node.IsLeaf()) continue;
+    const size_t l = b + 1, r = node.offset;
+    auto split = [&](int k, uint8_t* best_a) {
+      float best = std::numeric_limits<float>::infinity();
+      for (int a = 1; a < k; ++a) {
+        float v = h[W * l + a - 1] + h[W * r + k - a - 1];
+        if (v < best) best = v, *best_a = static_cast<uint8_t>(a);
+      }
+      return best;
+    };
+    const float own = cost[b] + split(W, &root_split[b]);
+    h[W * b] = own;
+    for (int k = 2; k <= W; ++k) {
+      uint8_t a = 0;
+      const float v = split(k, &a);
+      h[W * b + k - 1] = v < own ? v : own;
+      pick[W * b + k - 1] = v < own ? a : 0;
+    }
+  }
+  std::vector<uint8_t> open(nodes, 0);
+  std::vector<std::pair<uint32_t, int>> work;  // (node, slots), inside a treelet
+  std::vector<uint32_t> roots{0};
+  while (!roots.empty()) {
+    const uint32_t u = roots.back();
+    roots.pop_back();
+    if (bvh.nodes[u].IsLeaf()) continue;  // a wide node's own root is opened by Emit, and a slot of its parent's
+    work.assign({{u + 1, root_split[u]}, {bvh.nodes[u].offset, W - root_split[u]}});
+    while (!work.empty()) {
+      auto [v, k] = work.back();
+      work.pop_back();
+      if (bvh.nodes[v].IsLeaf()) continue;
+      const int a = k == 1 ? 0 : pick[W * v + k - 1];
+      if (a == 0) {
+        roots.push_back(v);
+        continue;
+      }
+      open[v] = 1;
+      work.push_back({v + 1, a});
+      work.push_back({bvh.nodes[v].offset, k - a});
+    }
+  }
+  return open;
+}
+
+/// Chooses each wide node's per-octant child order again, top-down, by the exact cost
+/// (nodes + leaves visited) of the training rays of that octant that reach it, the orders
+/// below as they are: each change lowers the rays' total by exactly what it measured.
+template <int W>
+class Reorderer {
+ public:
+  Reorderer(WideBvh<W>& wide, const Scene& scene, std::span<const Ray> rays, int min_rays)
+      : wide_(wide), scene_(scene), min_rays_(std::max(1, min_rays)) {
+    for (const Ray& r : rays) rays_.emplace_back(r);
+  }
+  uint64_t Run() {
+    std::vector<uint32_t> all(rays_.size());
+    for (uint32_t i = 0; i < all.size(); ++i) all[i] = i;
+    Node(0, all);
+    wide_.per_octant_nodes = 0;
+    for (WideNode<W>& n : wide_.nodes) {
+      bool same = true;
+      for (uint32_t o = 1; o < 8; ++o) same = same && OrderWord(n, o) == OrderWord(n, 0);
+      n.flags = same ? n.flags & ~WideNode<W>::kPerOctant : n.flags | WideNode<W>::kPerOctant;
+      wide_.per_octant_nodes += !same;
+    }
+    return changed_;
+  }
+
+ private:
+  void Node(uint32_t index, const std::vector<uint32_t>& ids) {
+    const int count = wide_.nodes[index].count;
+    std::vector<std::vector<uint32_t>> reach(count);
+    for (uint32_t o = 0; o < 8; ++o) {
+      std::vector<uint32_t> rs;
+      for (uint32_t id : ids)
+        if (OctantOf(rays_[id]) == o) rs.push_back(id);
+      if (rs.empty()) continue;
+      const WideNode<W>& n = wide_.nodes[index];
+      // Per ray and slot: hit, the subtree's cost, whether it stops the ray.
+      std::vector<float> cost(rs.size() * W, 0);
+      std::vector<uint8_t> hit(rs.size() * W, 0), stops(rs.size() * W, 0);
+      double sum_cost[W] = {}, sum_stops[W] = {};
+      for (size_t i = 0; i < rs.size(); ++i)
+        for (int s = 0; s < count; ++s) {
+          float box[6], entry;
+          for (int b = 0; b < 6; ++b) box[b] = n.bounds[b][s];
+          if (!IntersectBox(box, rays_[rs[i]], rays_[rs[i]].tmax, &entry)) continue;
+          WideCounters c;
+          hit[W * i + s] = 1;
+          stops[W * i + s] = WalkWide(wide_, scene_, rays_[rs[i]], n.child[s], c, stack_);
+          cost[W * i + s] = static_cast<float>(c.nodes_visited + c.leaves_visited);
+          sum_cost[s] += cost[W * i + s];
+          sum_stops[s] += stops[W * i + s];
+        }
+      const uint32_t word = OrderWord(n, o);
+      int perm[W];
+      for (int k = 0; k < count; ++k) perm[k] = (word >> (WideNode<W>::kSlotBits * k)) & (W - 1);
+      auto eval = [&](const int* q) {
+        double total = 0;
+        for (size_t i = 0; i < rs.size(); ++i)
+          for (int k = 0; k < count; ++k) {
+            const size_t e = W * i + q[k];
+            if (!hit[e]) continue;
+            total += cost[e];
+            if (stops[e]) break;
+          }
+        return total;
+      };
+      if (static_cast<int>(rs.size()) >= min_rays_ && count > 1) {
+        const double current = eval(perm);
+        int best[W], trial[W];
+        std::copy(perm, perm + count, best);
+        double best_cost = current;
+        // Smith's rule (least cost per stopped ray first), then pairwise swaps while they gain.
+        std::copy(perm, perm + count, trial);
+        auto ratio = [&](int s) { return sum_stops[s] > 0 ? sum_cost[s] / sum_stops[s] : std::numeric_limits<double>::infinity(); };
+        std::stable_sort(trial, trial + count, [&](int a, int b) { return ratio(a) < ratio(b); });
+        if (double v = eval(trial); v < best_cost) best_cost = v, std::copy(trial, trial + count, best);
+        for (bool gained = true; gained;) {
+          gained = false;
+          for (int a = 0; a < count; ++a)
+            for (int b = a + 1; b < count; ++b) {
+              std::swap(best[a], best[b]);
+              if (double v = eval(best); v < best_cost) best_cost = v, gained = true;
+              else std::swap(best[a], best[b]);
+            }
+        }
+        if (best_cost < current) {
+          uint32_t w = word & ~((1u << (WideNode<W>::kSlotBits * count)) - 1);
+          for (int k = 0; k < count; ++k) w |= static_cast<uint32_t>(best[k]) << (WideNode<W>::kSlotBits * k);
+          SetOrderWord(wide_.nodes[index], o, w);
+          std::copy(best, best + count, perm);
+          ++changed_;
+        }
+      }
+      for (size_t i = 0; i < rs.size(); ++i)
+        for (int k = 0; k < count; ++k) {
+          const size_t e = W * i + perm[k];
+          if (!hit[e]) continue;
+          reach[perm[k]].push_back(rs[i]);
+          if (stops[e]) break;
+        }
+    }
+    for (int s = 0; s < count; ++s) {
+      const uint32_t child = wide_.nodes[index].child[s];
+      if (!(child & kWideLeafBit) && !reach[s].empty()) Node(child, reach[s]);
+    }
+  }
+
+  WideBvh<W>& wide_;
+  const Scene& scene_;
+  int min_rays_;
+  std::vector<RayPrecomp> rays_;
+  std::vector<uint32_t> stack_;
+  uint64_t changed_ = 0;
 };
 
 }  // namespace
@@ -181,6 +485,52 @@ absl::StatusOr<WideBvh<W>> CollapseBvh(const Bvh& bvh, Kernel kernel) {
   if (absl::Status s = c.Emit(0, 0, 1); !s.ok()) return s;
   out.nodes.shrink_to_fit();
   out.packs.shrink_to_fit();
+  out.build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  return out;
+}
+
+template <int W>
+WideCounters WideCost(const WideBvh<W>& wide, const Scene& scene, std::span<const Ray> rays) {
+  WideCounters c;
+  std::vector<uint32_t> stack;
+  if (!wide.nodes.empty())
+    for (const Ray& ray : rays) WalkWide(wide, scene, RayPrecomp(ray), 0, c, stack);
+  return c;
+}
+
+template <int W>
+absl::StatusOr<WideBvh<W>> CollapseBvhForRays(const Bvh& bvh, Kernel kernel, const Scene& scene, std::span<const Ray> rays,
+                                             const CollapseForRaysOptions& o, CollapseForRaysStats* stats) {
+  auto t0 = std::chrono::steady_clock::now();
+  CollapseForRaysStats local;
+  CollapseForRaysStats& st = stats ? *stats : local;
+  st = {};
+  absl::StatusOr<WideBvh<W>> greedy = CollapseBvh<W>(bvh, kernel);
+  if (!greedy.ok() || rays.empty()) return greedy;
+  st.greedy = WideCost(*greedy, scene, rays);
+  const std::vector<uint8_t> open = ChooseTreelets<W>(bvh, BinaryReach(bvh, kernel, scene, rays), o.prior_rays);
+  WideBvh<W> dp;
+  dp.nodes.reserve(bvh.nodes.size() / (W - 1) + 1);
+  dp.packs.reserve(bvh.triangles.size() / 2 + 1);
+  dp.nodes.resize(1);
+  Collapser<W> c(bvh, kernel, dp, &open);
+  if (absl::Status s = c.Emit(0, 0, 1); !s.ok()) return s;
+  dp.nodes.shrink_to_fit();
+  dp.packs.shrink_to_fit();
+  st.treelets = WideCost(dp, scene, rays);
+  uint64_t changed_dp = 0, changed_greedy = 0;
+  st.greedy_reordered = st.greedy;
+  if (o.reorder) {
+    changed_dp = Reorderer<W>(dp, scene, rays, o.reorder_min_rays).Run();
+    changed_greedy = Reorderer<W>(*greedy, scene, rays, o.reorder_min_rays).Run();
+    st.greedy_reordered = WideCost(*greedy, scene, rays);
+  }
+  const WideCounters dp_cost = o.reorder ? WideCost(dp, scene, rays) : st.treelets;
+  auto visits = [](const WideCounters& w) { return w.nodes_visited + w.leaves_visited; };
+  st.kept_greedy = visits(st.greedy_reordered) <= visits(dp_cost);
+  WideBvh<W> out = st.kept_greedy ? std::move(*greedy) : std::move(dp);
+  st.chosen = st.kept_greedy ? st.greedy_reordered : dp_cost;
+  st.reordered = st.kept_greedy ? changed_greedy : changed_dp;
   out.build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   return out;
 }
@@ -267,25 +617,14 @@ void LearnOccluders(WideBvh<W>& wide, const Scene& scene, std::span<const Ray> r
   std::vector<Entry> stack;
   for (const Ray& ray : rays) {
     const RayPrecomp r(ray);
-    const uint32_t octant = r.dir_neg[0] | (r.dir_neg[1] << 1) | (r.dir_neg[2] << 2);
+    const uint32_t octant = OctantOf(r);
     stack.assign(1, {0, 0, 0});
     while (!stack.empty()) {
       const Entry e = stack.back();
       stack.pop_back();
       if (e.ref & kWideLeafBit) {
-        bool stops = false;
-        const TrianglePack* p = wide.packs.data() + (e.ref & 0xffffff);
-        for (uint32_t k = 0, n = (e.ref >> 24) & 0x7f; k < n && !stops; ++k)
-          for (int lane = 0; lane < 4 && !stops; ++lane) {
-            const uint32_t id = p[k].id[lane];
-            if (id == kWideEmpty) continue;
-            LeafTriangle tri{{p[k].v0[0][lane], p[k].v0[1][lane], p[k].v0[2][lane]},
-                             {p[k].v1[0][lane], p[k].v1[1][lane], p[k].v1[2][lane]},
-                             {p[k].v2[0][lane], p[k].v2[1][lane], p[k].v2[2][lane]}, id};
-            float t, u, v;
-            stops = IntersectTriangle(tri, r, r.tmax, &t, &u, &v) && (!tri.AlphaTested() || scene.AlphaPasses(tri.SceneId(), u, v));
-          }
-        if (stops) {
+        uint64_t tested = 0;
+        if (LeafStops(wide.packs.data(), e.ref, scene, r, &tested)) {
           Seen& s = seen[octant][e.ref];
           if (s.rays++ == 0) {
             const WideNode<W>& parent = wide.nodes[e.parent];
@@ -297,12 +636,7 @@ void LearnOccluders(WideBvh<W>& wide, const Scene& scene, std::span<const Ray> r
         continue;
       }
       const WideNode<W>& n = wide.nodes[e.ref];
-      uint32_t order;
-      if constexpr (W == 8) {
-        order = n.orders[3 * octant] | (n.orders[3 * octant + 1] << 8) | (n.orders[3 * octant + 2] << 16);
-      } else {
-        order = n.orders[octant];
-      }
+      const uint32_t order = OrderWord(n, octant);
       uint32_t slots[W];
       int hits = 0;
       for (int k = 0; k < W; ++k) {
@@ -334,6 +668,12 @@ template absl::Status ValidateWide<4>(const WideBvh<4>&, const Bvh&, const Scene
 template absl::Status ValidateWide<8>(const WideBvh<8>&, const Bvh&, const Scene&, bool);
 template void LearnOccluders<4>(WideBvh<4>&, const Scene&, std::span<const Ray>, int);
 template void LearnOccluders<8>(WideBvh<8>&, const Scene&, std::span<const Ray>, int);
+template absl::StatusOr<WideBvh<4>> CollapseBvhForRays<4>(const Bvh&, Kernel, const Scene&, std::span<const Ray>,
+                                                        const CollapseForRaysOptions&, CollapseForRaysStats*);
+template absl::StatusOr<WideBvh<8>> CollapseBvhForRays<8>(const Bvh&, Kernel, const Scene&, std::span<const Ray>,
+                                                        const CollapseForRaysOptions&, CollapseForRaysStats*);
+template WideCounters WideCost<4>(const WideBvh<4>&, const Scene&, std::span<const Ray>);
+template WideCounters WideCost<8>(const WideBvh<8>&, const Scene&, std::span<const Ray>);
 
 std::string_view LayoutName(Layout l) {
   switch (l) {
