@@ -31,7 +31,9 @@ def main():
     ap.add_argument("scene", help="scene directory with view.json (or a scene file beside one)")
     ap.add_argument("out", help="output PNG")
     ap.add_argument("--res", type=int, default=256)
-    ap.add_argument("--server", default=None, help="host:port (default $SRDH_SERVER, else 127.0.0.1:50051)")
+    ap.add_argument("--server", default=None, help="host:port or unix:PATH (default $SRDH_SERVER, else 127.0.0.1:50051)")
+    ap.add_argument("--transport", default="auto", choices=("auto", "shm", "bytes"),
+                    help="shadow rays through shared memory when the server is on this host (auto), always (shm), or in the messages (bytes)")
     a = ap.parse_args()
     scene_dir = a.scene if os.path.isdir(a.scene) else os.path.dirname(a.scene)
     with open(os.path.join(scene_dir, "view.json")) as f:
@@ -52,7 +54,7 @@ def main():
     rays[:, 0:3] = eye
     rays[:, 4:7] = dirs.reshape(-1, 3)
     rays[:, 7] = np.inf
-    with srdh.Client(a.server) as c:
+    with srdh.Client(a.server, transport=a.transport) as c:
         sid = c.upload(a.scene)
         hits = c.intersect(sid, rays)
         hit = hits["triangle"] != 0xFFFFFFFF
@@ -88,7 +90,7 @@ def main():
     scale = np.percentile(img[img > 0], 95) if (img > 0).any() else 1.0
     v = np.clip(img / max(scale, 1e-6), 0, 1) ** (1 / 2.2)
     write_png(a.out, np.repeat((v * 255).astype(np.uint8)[..., None], 3, axis=2))
-    print(f"{n}x{n}, {int(hit.sum())} primary hits -> {a.out}")
+    print(f"{n}x{n}, {int(hit.sum())} primary hits, shadow rays {'through shared memory' if c.last_transport == 'shm' else 'in messages'} -> {a.out}")
 
 
 if __name__ == "__main__":

@@ -397,3 +397,15 @@ def test_a_path_that_is_not_a_socket_is_refused(tmp):
     assert "exists and is not a socket" in str(e.value)
     with open(f"{d}/file") as f:
         assert f.read() == "keep me"
+
+
+def test_example_render_over_a_unix_socket_through_shared_memory(unix_server, tmp_path):
+    script = os.path.join(ROOT, "client", "python", "examples", "render.py")
+    outs = {}
+    for transport in ("shm", "bytes"):
+        out = tmp_path / f"{transport}.png"
+        r = subprocess.run([sys.executable, script, ROOM, str(out), "--server", unix_server.address, "--res", "48", "--transport", transport],
+                           check=True, capture_output=True, text=True)
+        assert ("through shared memory" if transport == "shm" else "in messages") in r.stdout
+        outs[transport] = out.read_bytes()
+    assert outs["shm"] == outs["bytes"]
