@@ -8,6 +8,9 @@ target_link_libraries(srdh-bench-service PRIVATE srdh_core srdh_client srdh_engi
 # The server fixture (tests/fixtures/server_process.h) reports through GoogleTest.
 target_include_directories(srdh-bench-service PRIVATE ${CMAKE_SOURCE_DIR}/tests)
 target_link_libraries(srdh-bench-service PRIVATE GTest::gtest)
+add_executable(srdh-bench-local-transports bench_local_transports.cc)
+target_include_directories(srdh-bench-local-transports PRIVATE ${CMAKE_SOURCE_DIR} ${CMAKE_SOURCE_DIR}/tests)
+target_link_libraries(srdh-bench-local-transports PRIVATE srdh_core srdh_client CLI11::CLI11 GTest::gtest)
 add_executable(srdh-bench-replicas bench_replicas.cc)
 target_include_directories(srdh-bench-replicas PRIVATE ${CMAKE_SOURCE_DIR} ${CMAKE_SOURCE_DIR}/tests)
 target_link_libraries(srdh-bench-replicas PRIVATE srdh_core srdh_client CLI11::CLI11 GTest::gtest)

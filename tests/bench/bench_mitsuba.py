@@ -112,6 +112,8 @@ def main():
     ap.add_argument("--out", default=os.path.join(ROOT, "tests", "bench", "results", "mitsuba.md"))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--resolution", type=int, default=256)
+    ap.add_argument("--transport", default="bytes", choices=("auto", "shm", "bytes"),
+                    help="how srdh.mitsuba.ray_test sends the rays: in the messages (bytes) or through shared memory (shm)")
     args = ap.parse_args()
 
     import drjit as dr
@@ -143,7 +145,7 @@ def main():
                 timings = {}
                 before = busy(client, sid)
                 t = time.perf_counter()
-                ours = smi.ray_test(client, sid, batch, timings=timings).numpy()
+                ours = smi.ray_test(client, sid, batch, timings=timings, transport=args.transport).numpy()
                 b = time.perf_counter() - t
                 answered = busy(client, sid) - before
                 if rep:
@@ -158,8 +160,10 @@ def main():
                          "occluded": float(ours.mean())})
 
     cmd = "cd /work/main && .venv/bin/python tests/bench/bench_mitsuba.py" + ("" if args.scene.endswith("/bedroom") else f" --scene {args.scene}")
+    if args.transport != "bytes":
+        cmd += f" --transport {args.transport} --out {os.path.relpath(args.out, ROOT)}"
     lines = [
-        "# Mitsuba 3: scene.ray_test against srdh.mitsuba.ray_test over TCP",
+        "# Mitsuba 3: scene.ray_test against srdh.mitsuba.ray_test over TCP" + ("" if args.transport == "bytes" else f", transport {args.transport}"),
         "",
         f"Command: `{cmd}` (written by tests/bench/bench_mitsuba.py; its docstring says what each column times).",
         "",
