@@ -116,6 +116,7 @@ struct Trees {
   Kernel sah_kernel;
   Wide4Bvh w4_sah, w4_srdh;
   Wide8Bvh w8_sah, w8_srdh;
+  Wide8Bvh w8_rays;  ///< the SRDH tree collapsed for the 16x16 rays (CollapseBvhForRays): w8-srdh-rays[-stream]
   std::unique_ptr<EmbreeScene> embree;
   RawEmbree raw;
   double sah_ms = 0, srdh_ms = 0;
@@ -148,7 +149,10 @@ double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int
   int width = 0;
   bool srdh_tree = false;
   StreamParams sp;
-  if (ParseStream(v, &width, &srdh_tree, &sp)) {
+  if (v == "w8-srdh-rays" || v == "w8-srdh-rays-stream") {
+    if (v == "w8-srdh-rays") s = TraceOccluded(t.w8_rays, t.scene, rays, o, occ);
+    else o.stream = StreamParams{}, s = TraceOccludedStream(t.w8_rays, t.scene, rays, o, occ, counted);
+  } else if (ParseStream(v, &width, &srdh_tree, &sp)) {
     o.stream = sp;
     if (width == 4) s = TraceOccludedStream(srdh_tree ? t.w4_srdh : t.w4_sah, t.scene, rays, o, occ, counted);
     else s = TraceOccludedStream(srdh_tree ? t.w8_srdh : t.w8_sah, t.scene, rays, o, occ, counted);
@@ -201,11 +205,13 @@ bool Prepare(const std::string& dir, Trees* t, View* view) {
   t->w8_sah = *CollapseBvh<8>(t->sah, t->sah_kernel);
   t->w4_srdh = *CollapseBvh<4>(t->srdh, Kernel::kStored);
   t->w8_srdh = *CollapseBvh<8>(t->srdh, Kernel::kStored);
+  t->w8_rays = *CollapseBvhForRays<8>(t->srdh, Kernel::kStored, t->scene, set.rays);
   // The learned test-first sets, from the same 16x16 ray set.
   LearnOccluders(t->w4_sah, t->scene, set.rays, kMaxHotLeaves);
   LearnOccluders(t->w8_sah, t->scene, set.rays, kMaxHotLeaves);
   LearnOccluders(t->w4_srdh, t->scene, set.rays, kMaxHotLeaves);
   LearnOccluders(t->w8_srdh, t->scene, set.rays, kMaxHotLeaves);
+  LearnOccluders(t->w8_rays, t->scene, set.rays, kMaxHotLeaves);
   std::fprintf(stderr, "srdh-bench-wide: learned sets: %.1f%% of the %llu training rays stopped first by one of them (wide8 SRDH)\n",
                100.0 * t->w8_srdh.hot_stopped / std::max<uint64_t>(1, t->w8_srdh.hot_rays), (unsigned long long)t->w8_srdh.hot_rays);
   t->embree = *EmbreeScene::Create(t->scene);
@@ -238,7 +244,7 @@ int main(int argc, char** argv) {
   app.add_option("--explore-threads", explore_threads, "threads for --explore (each a run of its own)")->capture_default_str();
   app.add_option("--explore", explore,
                  "only time these variants against rtcOccluded1M (--explore-threads) and print one table with the stream\n"
-                 "counters. Names: bin-sah, bin-srdh, w4-sah, w8-sah, w4-srdh, w8-srdh (one ray at a time), w8-srdh-stream\n"
+                 "counters. Names: bin-sah, bin-srdh, w4-sah, w8-sah, w4-srdh, w8-srdh, w8-srdh-rays (collapsed for the rays; one ray at a time), w8-srdh-stream, w8-srdh-rays-stream\n"
                  "(the stream defaults), e1, e16, e1m (the service's Embree), e1m-raw, e1m-raw-coherent, e1-raw (plain\n"
                  "Embree); any stream setting as w4|w8-sah|srdh-s<width>-c<cache>[-o<single below>[-h<learned>]],\n"
                  "e.g. w8-srdh-s64-c4-o2-h4 (groups of 64, 4 cached occluders per octant, rays go on alone at nodes 2\n"
