@@ -47,7 +47,7 @@ absl::StatusOr<std::vector<Ray>> Region::ReadRays(uint64_t offset, uint64_t coun
   if (count > (size_ / sizeof(Ray)) || !WithinRegion(size_, offset, count * sizeof(Ray)))
     return absl::OutOfRangeError(absl::StrCat("shm: ", count, " rays at byte ", offset, " do not lie within region ", id_, " of ",
                                               size_, " bytes"));
-  return ParseRays({base_ + offset, count * sizeof(Ray)}, "shm rays");
+  return ParseRays({base_ + offset, count * sizeof(Ray)}, "rays");  // named as the bytes field is: the same errors either way
 }
 
 absl::Status Region::WriteAnswers(uint64_t offset, const std::string& bits) const {
