@@ -1,4 +1,4 @@
-add_library(srdh_client STATIC client.cc shm.cc)
+add_library(srdh_client STATIC client.cc mesh.cc shm.cc)
 target_include_directories(srdh_client PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/..> $<INSTALL_INTERFACE:include>)
 target_link_libraries(srdh_client PUBLIC srdh_proto srdh_util absl::status absl::statusor absl::strings nlohmann_json::nlohmann_json)
 
@@ -16,7 +16,7 @@ include(GNUInstallDirs)
 include(CMakePackageConfigHelpers)
 install(TARGETS srdh_client srdh_proto srdh_util EXPORT srdhTargets
         ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} INCLUDES DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
-install(FILES client.h shm.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/client)
+install(FILES client.h mesh.h shm.h DESTINATION ${CMAKE_INSTALL_INCLUDEDIR}/client)
 install(TARGETS srdh srdh-render RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 install(EXPORT srdhTargets NAMESPACE srdh:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/srdh)
 file(WRITE ${CMAKE_CURRENT_BINARY_DIR}/srdhConfig.cmake [=[

@@ -8,6 +8,7 @@
 #include <functional>
 #include <memory>
 #include <mutex>
+#include <span>
 #include <string>
 #include <utility>
 #include <vector>
@@ -100,6 +101,14 @@ class Client {
                                        std::function<void(uint64_t sent, uint64_t total)> progress = nullptr,
                                        v1::Precision default_precision = v1::PRECISION_DEFAULT);
   absl::StatusOr<v1::SceneInfo> UploadRaw(const std::string& positions, const std::string& indices, const std::string& name = "");
+  /// Raw triangles from memory: positions x y z per vertex, indices three per triangle
+  /// (triangle k = indices[3k .. 3k+2]), sent as one message. Checked first (CheckMesh in
+  /// client/mesh.h: INVALID_ARGUMENT naming the problem, nothing sent); the id is the one
+  /// RawSceneIdOf computes, a hash of the arrays' bytes, not the id of an OBJ or glTF file of
+  /// the same triangles. `name` empty: "mesh". The server's limits (--max-triangles,
+  /// --max-scene-mib) come back as RESOURCE_EXHAUSTED.
+  absl::StatusOr<v1::SceneInfo> UploadMesh(std::span<const float> positions_xyz, std::span<const uint32_t> indices,
+                                           const std::string& name = "", v1::Precision default_precision = v1::PRECISION_DEFAULT);
   absl::StatusOr<std::vector<v1::SceneInfo>> ListScenes();
   absl::StatusOr<v1::SceneInfo> GetScene(const std::string& scene_id);
   absl::Status DeleteScene(const std::string& scene_id);

@@ -13,6 +13,7 @@
 
 #include "absl/strings/str_format.h"
 #include "client/client.h"
+#include "client/mesh.h"
 #include "client/progress.h"
 
 namespace {
@@ -140,6 +141,35 @@ int main(int argc, char** argv) {
   bool dry_run = false;
   upload->add_flag("--dry-run", dry_run, "print the scene's id (computed here, as the server will) without uploading or connecting");
 
+  std::string mesh_positions, mesh_indices;
+  bool mesh_raw = false;
+  CLI::App* upload_mesh = app.add_subcommand(
+      "upload-mesh", "upload raw triangles from two array files (a mesh made in memory, no scene file); prints the id last");
+  upload_mesh->add_option("POSITIONS", mesh_positions, ".npy of float32 '<f4', shape (N, 3): x y z per vertex")->required();
+  upload_mesh->add_option("INDICES", mesh_indices,
+                          ".npy of uint32 '<u4' or int32 '<i4' (int64/uint64 taken when every value fits uint32), shape (M, 3): "
+                          "triangle k's three vertex indices")->required();
+  upload_mesh->add_option("--name", name, "a name for listings (default: mesh)");
+  std::string mesh_precision = "default";
+  upload_mesh->add_option("--precision", mesh_precision,
+                          "the scene's precision for queries that do not say: fast, robust (watertight), or the server's --precision")
+      ->check(CLI::IsMember(client::EnumLabels(v1::Precision_descriptor())))->capture_default_str();
+  upload_mesh->add_flag("--raw", mesh_raw,
+                        "the files are the wire's bytes, not .npy: POSITIONS little-endian float32 x y z, INDICES little-endian "
+                        "uint32 triples (each a multiple of 12 bytes)");
+  bool mesh_dry_run = false;
+  upload_mesh->add_flag("--dry-run", mesh_dry_run, "print the mesh's id (computed here, as the server will) without uploading or connecting");
+  upload_mesh->footer(
+      "The files are checked before anything is sent: C-order arrays of those dtypes and shapes, no NaN or infinite\n"
+      "coordinate, every index below N, at least one triangle, at most 64 MiB together (one message; larger meshes:\n"
+      "upload an OBJ or glTF file). The id hashes the arrays' bytes, as the Python client's raw_scene_id_of does: the\n"
+      "same triangles in an OBJ file get another id (that one hashes the file).\n"
+      "Example (a unit quad):\n"
+      "  python3 -c 'import numpy as np; np.save(\"p.npy\", np.array([[0,0,0],[1,0,0],[1,1,0],[0,1,0]], np.float32));\n"
+      "              np.save(\"t.npy\", np.array([[0,1,2],[0,2,3]], np.uint32))'\n"
+      "  id=$(srdh upload-mesh p.npy t.npy --name quad | tail -n 1)\n"
+      "  srdh upload-mesh --raw p.f32 t.u32    # the same arrays as raw bytes (numpy: a.astype('<f4').tofile('p.f32'))");
+
   bool long_list = false;
   CLI::App* scenes = app.add_subcommand("scenes", "list the stored scene ids");
   scenes->add_flag("-l,--long", long_list, "with triangles, version and ray set");
@@ -208,18 +238,32 @@ int main(int argc, char** argv) {
     std::printf("%s\n", id->c_str());
     return 0;
   }
+  client::MeshArrays mesh;
+  if (*upload_mesh) {
+    absl::StatusOr<client::MeshArrays> read = client::ReadMeshFiles(mesh_positions, mesh_indices, mesh_raw);
+    if (!read.ok()) return Fail(read.status());
+    mesh = std::move(*read);
+    if (absl::Status s = client::CheckMesh(mesh.positions_xyz, mesh.indices); !s.ok()) return Fail(s);
+    if (mesh_dry_run) {
+      std::printf("%s\n", client::RawSceneIdOf(mesh.positions_xyz, mesh.indices)->c_str());
+      return 0;
+    }
+  }
   auto connected = client::Client::Connect(client::ServerAddress(server),
                                            {.tls_ca_file = tls_ca, .tls_cert_file = tls_cert, .tls_key_file = tls_key,
                                             .token = client::TokenFrom(token), .transport = *client::ParseTransport(transport)});
   if (!connected.ok()) return Fail(connected.status());
   client::Client& c = **connected;
 
-  if (*upload) {
+  if (*upload || *upload_mesh) {
     bool tty = isatty(STDERR_FILENO);
-    auto info = c.Upload(scene_path, name, [&](uint64_t sent, uint64_t total) {
+    auto info = *upload_mesh
+                    ? c.UploadMesh(mesh.positions_xyz, mesh.indices, name,
+                                   static_cast<v1::Precision>(EnumValue(v1::Precision_descriptor(), mesh_precision)))
+                    : c.Upload(scene_path, name, [&](uint64_t sent, uint64_t total) {
       if (tty) std::fprintf(stderr, "\rsrdh: uploading %.1f / %.1f MiB", sent / 1048576.0, total / 1048576.0);
     }, static_cast<v1::Precision>(EnumValue(v1::Precision_descriptor(), upload_precision)));
-    if (tty) std::fprintf(stderr, "\n");
+    if (tty && *upload) std::fprintf(stderr, "\n");
     if (!info.ok()) return Fail(info.status());
     PrintScene(*info);
     if (info->already_stored()) {
