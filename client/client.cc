@@ -441,7 +441,6 @@ absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, con
                                                       v1::Kernel kernel, bool want_steps, v1::Layout layout, v1::Precision precision,
                                                       QueryModes modes) {
   v1::OccludedRequest req = ForScene<v1::OccludedRequest>(id);
-  req.set_rays(rays);
   req.set_tree(tree);
   req.set_kernel(kernel);
   req.set_want_steps(want_steps);
@@ -451,22 +450,30 @@ absl::StatusOr<v1::OccludedResponse> Client::Occluded(const std::string& id, con
   req.set_stats(modes.stats);
   if (transport_ != Transport::kBytes && rays.size() % 32 == 0) {
     std::lock_guard<std::mutex> lock(shm_mu_);
-    absl::StatusOr<SharedRegion*> region = RegionFor(SharedRegion::BatchBytes(rays.size() / 32));
+    size_t n = rays.size() / 32;
+    const uint64_t at = SharedRegion::kBatchOffset;  // after the doorbell's control block
+    absl::StatusOr<SharedRegion*> region = RegionFor(at + SharedRegion::BatchBytes(n));
     if (!region.ok()) return region.status();
     if (*region) {
-      size_t n = rays.size() / 32;
       v1::OccludedRequest shm = req;
-      shm.clear_rays();
-      (*region)->Fill(0, rays.data(), n, &shm);
-      absl::StatusOr<v1::OccludedResponse> r = Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, shm);
+      (*region)->Fill(at, rays.data(), n, &shm);
+      absl::StatusOr<v1::OccludedResponse> r;
+      if (!want_steps) {
+        // The doorbell: no call per batch (steps do not fit its control block: those go by call).
+        absl::Status bound = (*region)->Bind(req);
+        r = bound.ok() ? (*region)->Ring(at, n, 0, call_.timeout_seconds) : absl::StatusOr<v1::OccludedResponse>(bound);
+      } else {
+        r = Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, shm);
+      }
       if (r.ok()) {
         last_transport_ = Transport::kShm;
-        r->set_occluded((*region)->Answers(0, n), (n + 7) / 8);  // the same response the bytes path gives
+        r->set_occluded((*region)->Answers(at, n), (n + 7) / 8);  // the same response the bytes path gives
         return r;
       }
       if (!DropRegion(r.status())) return r;
     }
   }
+  req.set_rays(rays);
   last_transport_ = Transport::kBytes;
   return Unary<v1::OccludedResponse>(*stub_, call_, &v1::Srdh::Stub::Occluded, req);
 }
@@ -528,7 +535,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
   uint64_t slot_bytes = SharedRegion::BatchBytes(std::min(batch_rays, n));
   if (transport_ != Transport::kBytes && n > 0) {
     shm_lock.lock();
-    absl::StatusOr<SharedRegion*> r = RegionFor(slots * slot_bytes);
+    absl::StatusOr<SharedRegion*> r = RegionFor(SharedRegion::kBatchOffset + slots * slot_bytes);
     if (!r.ok()) return r.status();
     region = *r;
   }
@@ -542,7 +549,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
   auto make = [&](size_t batch, size_t begin, size_t count) {
     v1::OccludedRequest req;
     if (batch == 0) req.set_scene_id(id);
-    if (region) region->Fill((batch % slots) * slot_bytes, rays.data() + begin * 32, count, &req);
+    if (region) region->Fill(SharedRegion::kBatchOffset + (batch % slots) * slot_bytes, rays.data() + begin * 32, count, &req);
     else req.set_rays(rays.substr(begin * 32, count * 32));
     req.set_tree(tree);
     req.set_kernel(kernel);
@@ -559,7 +566,7 @@ absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string&
     if (r.ray_count() != expect || bytes < (expect + 7) / 8 || (want_steps && static_cast<size_t>(r.steps_size()) != expect))
       return absl::InternalError(absl::StrCat("batch ", r.batch(), ": a reply of ", r.ray_count(), " rays (", r.occluded().size(),
                                               " bytes, ", r.steps_size(), " steps) for ", expect, " rays sent"));
-    const char* bits = region ? region->Answers((r.batch() % slots) * slot_bytes, expect) : r.occluded().data();
+    const char* bits = region ? region->Answers(SharedRegion::kBatchOffset + (r.batch() % slots) * slot_bytes, expect) : r.occluded().data();
     for (size_t i = 0; i < expect; ++i) out.occluded[begin + i] = (static_cast<uint8_t>(bits[i / 8]) >> (i % 8)) & 1;
     if (want_steps)
       for (size_t i = 0; i < expect; ++i) out.steps[begin + i] = r.steps(static_cast<int>(i));

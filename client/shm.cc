@@ -1,18 +1,25 @@
 #include "client/shm.h"
 
 #include <fcntl.h>
+#include <linux/futex.h>
+#include <signal.h>
 #include <sys/mman.h>
+#include <sys/syscall.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
 #include <cerrno>
+#include <chrono>
 #include <cstring>
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "srdh/v1/doorbell.h"
 
 namespace srdh::client {
+
+static_assert(SharedRegion::kBatchOffset == v1::doorbell::kDoorbellBytes, "batches start after the control block");
 
 bool IsLocalTarget(const std::string& target) {
   if (absl::StartsWith(target, "unix:") || absl::StartsWith(target, "unix-abstract:")) return true;
@@ -52,7 +59,65 @@ absl::StatusOr<std::unique_ptr<SharedRegion>> SharedRegion::Create(v1::Srdh::Stu
     return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
   }
   r->id_ = resp.region_id();
+  r->server_pid_ = resp.server_pid();
   return r;
+}
+
+absl::Status SharedRegion::Bind(const v1::OccludedRequest& request) {
+  std::string wanted = request.SerializeAsString();
+  if (!bound_.empty() && wanted == bound_) return absl::OkStatus();
+  if (size_ < v1::doorbell::kDoorbellBytes) return absl::FailedPreconditionError("shm: the region is smaller than a doorbell's control block");
+  v1::RegisterRegionRequest req;
+  req.mutable_doorbell()->set_control_offset(0);
+  *req.mutable_doorbell()->mutable_request() = request;
+  v1::RegisterRegionResponse resp;
+  bound_.clear();
+  if (!stream_->Write(req) || !stream_->Read(&resp)) return absl::UnavailableError("shm: the server ended the region's stream");
+  if (!resp.doorbell_bound()) return absl::Status(static_cast<absl::StatusCode>(resp.error_code()), resp.error_message());
+  // The server set done to the ring it found; batches count on from there.
+  ring_ = std::atomic_ref<uint32_t>(reinterpret_cast<v1::doorbell::Block*>(base_)->done).load(std::memory_order_acquire);
+  bound_ = std::move(wanted);
+  return absl::OkStatus();
+}
+
+absl::StatusOr<v1::OccludedResponse> SharedRegion::Ring(uint64_t offset, size_t count, uint64_t batch, double timeout_seconds) {
+  using Clock = std::chrono::steady_clock;
+  auto* b = reinterpret_cast<v1::doorbell::Block*>(base_);
+  std::atomic_ref<uint64_t>(b->rays_offset).store(offset, std::memory_order_relaxed);
+  std::atomic_ref<uint64_t>(b->ray_count).store(count, std::memory_order_relaxed);
+  std::atomic_ref<uint64_t>(b->answers_offset).store(offset + 32 * uint64_t{count}, std::memory_order_relaxed);
+  std::atomic_ref<uint64_t>(b->batch).store(batch, std::memory_order_relaxed);
+  const uint32_t ring = ++ring_;
+  std::atomic_ref<uint32_t>(b->ring).store(ring, std::memory_order_release);
+  ::syscall(SYS_futex, &b->ring, FUTEX_WAKE, 1, nullptr, nullptr, 0);
+  std::atomic_ref<uint32_t> done(b->done), closed(b->closed);
+  const auto start = Clock::now();
+  // Spin while a short batch is answered (a wake-up costs tens of microseconds), then sleep.
+  while (done.load(std::memory_order_acquire) != ring && Clock::now() - start < std::chrono::microseconds(50)) __builtin_ia32_pause();
+  for (;;) {
+    uint32_t seen = done.load(std::memory_order_acquire);
+    if (seen == ring) break;
+    if (closed.load(std::memory_order_acquire)) {
+      bound_.clear();
+      return absl::UnavailableError("shm: the server closed the doorbell (its region was unregistered)");
+    }
+    if (server_pid_ && ::kill(static_cast<pid_t>(server_pid_), 0) != 0 && errno == ESRCH) {
+      bound_.clear();
+      return absl::UnavailableError(absl::StrCat("shm: the server (pid ", server_pid_, ") is gone"));
+    }
+    if (timeout_seconds > 0 && Clock::now() - start > std::chrono::duration<double>(timeout_seconds)) {
+      bound_.clear();  // the batch may still be answered later: bind afresh before the next
+      return absl::DeadlineExceededError(absl::StrCat("shm: no answer to the doorbell within ", timeout_seconds, " s"));
+    }
+    timespec ts{0, 50'000'000};
+    ::syscall(SYS_futex, &b->done, FUTEX_WAIT, seen, &ts, nullptr, 0);
+  }
+  int32_t code = std::atomic_ref<int32_t>(b->code).load(std::memory_order_relaxed);
+  uint32_t size = std::min<uint32_t>(std::atomic_ref<uint32_t>(b->payload_size).load(std::memory_order_relaxed), sizeof(b->payload));
+  if (code != 0) return absl::Status(static_cast<absl::StatusCode>(code), std::string(reinterpret_cast<const char*>(b->payload), size));
+  v1::OccludedResponse out;
+  if (!out.ParseFromArray(b->payload, static_cast<int>(size))) return absl::InternalError("shm: the doorbell's answer does not parse");
+  return out;
 }
 
 SharedRegion::~SharedRegion() {

@@ -36,6 +36,19 @@ class SharedRegion {
   const std::string& name() const { return name_; }
   int fd() const { return fd_; }
 
+  /// Binds the region's doorbell (its control block at byte 0, kDoorbellBytes long) to
+  /// `request` (no rays, shm, want_steps or want_timing), unless it is bound to it already.
+  /// The server's refusal as the status.
+  absl::Status Bind(const v1::OccludedRequest& request);
+  /// Rings the bound doorbell for the `count` rays at byte `offset` (answers right after them,
+  /// as Fill places them) and waits for the answer: spinning briefly, then asleep on the
+  /// block's futex, checking every 50 ms that the server lives and still serves the block.
+  /// UNAVAILABLE ("shm: ...") when it does not; DEADLINE_EXCEEDED after `timeout_seconds` (0:
+  /// none). The response's `occluded` is left empty: the answers are in the region.
+  absl::StatusOr<v1::OccludedResponse> Ring(uint64_t offset, size_t count, uint64_t batch, double timeout_seconds);
+  /// Where batches start when the doorbell is used: after its control block.
+  static constexpr uint64_t kBatchOffset = 4096;
+
   /// Copies `count` rays to byte `offset` and points `req` at them, with the answers right after.
   void Fill(uint64_t offset, const char* rays, size_t count, v1::OccludedRequest* req) const;
   /// The answer bits of a batch Fill placed at `offset`.
@@ -49,6 +62,9 @@ class SharedRegion {
   uint8_t* base_ = nullptr;
   uint64_t size_ = 0;
   std::string id_, name_;
+  uint32_t server_pid_ = 0;
+  std::string bound_;   ///< the serialized request the doorbell is bound to ("": unbound)
+  uint32_t ring_ = 0;   ///< the last batch rung
   std::unique_ptr<grpc::ClientContext> ctx_;
   std::unique_ptr<grpc::ClientReaderWriter<v1::RegisterRegionRequest, v1::RegisterRegionResponse>> stream_;
 };

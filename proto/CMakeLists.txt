@@ -17,7 +17,9 @@ foreach(entry "${CMAKE_CURRENT_SOURCE_DIR}|srdh/v1/srdh" "${SRDH_HEALTH_PROTO_DI
   list(APPEND srcs "${gen}/${stem}.pb.cc" "${gen}/${stem}.grpc.pb.cc")
 endforeach()
 add_library(srdh_proto STATIC ${srcs})
-target_include_directories(srdh_proto PUBLIC "$<BUILD_INTERFACE:${gen}>" "$<INSTALL_INTERFACE:include>")
+target_include_directories(srdh_proto PUBLIC "$<BUILD_INTERFACE:${gen}>" "$<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}>"
+                                              "$<INSTALL_INTERFACE:include>")
 target_link_libraries(srdh_proto PUBLIC gRPC::grpc++ protobuf::libprotobuf)
 target_compile_options(srdh_proto PRIVATE -Wno-unused-parameter)
 install(DIRECTORY "${gen}/srdh" DESTINATION include FILES_MATCHING PATTERN "*.pb.h")
+install(FILES srdh/v1/doorbell.h DESTINATION include/srdh/v1)

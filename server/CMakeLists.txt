@@ -107,6 +107,7 @@ add_library(srdh_rpc STATIC
   rpc/auth.cc
   rpc/convert.cc
   rpc/regions.cc
+  rpc/doorbell.cc
   rpc/srdh_service.cc
   rpc/stream_table.cc
   rpc/unix_socket.cc

@@ -88,6 +88,9 @@ struct ServerReport {
   uint64_t scenes_stored = 0, scenes_resident = 0, scene_loads = 0, scene_evictions = 0, memory_bytes = 0;
   uint64_t calls_in_flight = 0, handler_threads = 0, streams_open = 0, streams_refused = 0, streams_idle_ended = 0,
            sample_clamped = 0;
+  /// Shared memory: regions and bytes mapped now, doorbells bound now, and the batches answered
+  /// through a region since start, by call (OccludedRequest.shm) and by doorbell.
+  uint64_t shm_regions = 0, shm_bytes = 0, shm_doorbells = 0, shm_batches = 0, shm_doorbell_batches = 0;
 };
 
 struct StatsReport {

@@ -86,6 +86,12 @@ std::vector<MetricFamily> MetricFamilies(const StatsReport& report) {
                                      "client", MetricType::Counter);
   MetricFamily clamped = Family("srdh_sample_fraction_clamped_total", "Occluded requests below the write role whose sample_fraction "
                                 "was lowered to --sample-traffic", MetricType::Counter);
+  MetricFamily shm_regions = Family("srdh_shm_regions", "Shared-memory regions mapped now (RegisterRegion), all clients together", MetricType::Gauge);
+  MetricFamily shm_bytes = Family("srdh_shm_bytes", "Bytes of shared-memory regions mapped now", MetricType::Gauge);
+  MetricFamily shm_doorbells = Family("srdh_shm_doorbells", "Doorbells bound now (each serves one region's control block on a thread)",
+                                      MetricType::Gauge);
+  MetricFamily shm_batches = Family("srdh_shm_batches_total", "Batches answered through shared memory: by a call naming the region "
+                                    "(path=\"call\") or rung on a doorbell (path=\"doorbell\")", MetricType::Counter);
   for (const SceneReport& s : report.scenes) {
     const std::string& id = s.scene_id;
     std::map<std::string, TreeSum> trees;
@@ -153,9 +159,15 @@ std::vector<MetricFamily> MetricFamilies(const StatsReport& report) {
   Add(streams_refused, {}, static_cast<double>(server.streams_refused));
   Add(streams_idle, {}, static_cast<double>(server.streams_idle_ended));
   Add(clamped, {}, static_cast<double>(server.sample_clamped));
+  Add(shm_regions, {}, static_cast<double>(server.shm_regions));
+  Add(shm_bytes, {}, static_cast<double>(server.shm_bytes));
+  Add(shm_doorbells, {}, static_cast<double>(server.shm_doorbells));
+  Add(shm_batches, {{"path", "call"}}, static_cast<double>(server.shm_batches));
+  Add(shm_batches, {{"path", "doorbell"}}, static_cast<double>(server.shm_doorbell_batches));
   return {queries, rays,     occluded, steps,    counted,   busy,      latency,   version, answering, answering_layout, timed,
           ray_set, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  resident, loads, evictions, memory,
-          in_flight, threads, streams_open, streams_refused, streams_idle, clamped};
+          in_flight, threads, streams_open, streams_refused, streams_idle, clamped, shm_regions, shm_bytes, shm_doorbells,
+          shm_batches};
 }
 
 }  // namespace srdh::service

@@ -28,6 +28,10 @@ struct RegionLimits {
   uint64_t max_bytes = uint64_t{1} << 30;  ///< mapped at once, all clients together (--shm-max-mib)
 };
 
+/// Whether `size` bytes at `offset` lie within a region of `region_size` bytes, without
+/// overflow.
+bool WithinRegion(uint64_t region_size, uint64_t offset, uint64_t size);
+
 /// One mapped region. Unmapped when the last holder lets go: the table, and each query that
 /// is using it, so that an unregister in the middle of a query never pulls pages from under it.
 class Region {
@@ -48,6 +52,9 @@ class Region {
   /// OUT_OF_RANGE when they do not lie within the region. The client may rewrite them
   /// meanwhile: the copy is what is checked and traced.
   absl::StatusOr<std::vector<Ray>> ReadRays(uint64_t offset, uint64_t count) const;
+  /// The `size` bytes at `offset`, or null when they do not lie within the region (a doorbell's
+  /// control block). The client may write them at any time.
+  uint8_t* At(uint64_t offset, uint64_t size) const { return WithinRegion(size_, offset, size) ? base_ + offset : nullptr; }
   /// Writes `bits` at byte `offset`; OUT_OF_RANGE when they do not fit.
   absl::Status WriteAnswers(uint64_t offset, const std::string& bits) const;
 
@@ -58,10 +65,6 @@ class Region {
   uint8_t* const base_;
   const uint64_t size_;
 };
-
-/// Whether `size` bytes at `offset` lie within a region of `region_size` bytes, without
-/// overflow.
-bool WithinRegion(uint64_t region_size, uint64_t offset, uint64_t size);
 
 /// Whether a gRPC peer ("unix:...", "ipv4:127.0.0.1:5000", "ipv6:[::1]:5000") is on this host's
 /// loopback or a unix socket.

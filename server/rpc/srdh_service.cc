@@ -1,5 +1,7 @@
 #include "rpc/srdh_service.h"
 
+#include <unistd.h>
+
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -10,6 +12,7 @@
 #include "engine/intersect.h"
 #include "engine/traffic.h"
 #include "rpc/convert.h"
+#include "rpc/doorbell.h"
 
 namespace srdh::service {
 namespace {
@@ -92,6 +95,9 @@ CallCounts SrdhService::Counts() const {
   c.streams_refused = streams_.refused();
   c.streams_idle_ended = streams_.idle_ended();
   c.sample_clamped = sample_clamped_.load(std::memory_order_relaxed);
+  c.shm_batches = shm_batches_.load(std::memory_order_relaxed);
+  c.doorbell_batches = doorbell_batches_.load(std::memory_order_relaxed);
+  c.doorbells = doorbells_.load(std::memory_order_relaxed);
   return c;
 }
 
@@ -232,6 +238,7 @@ absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::Occl
   if (region) {
     if (absl::Status s = region->WriteAnswers(req.shm().answers_offset(), out->occluded()); !s.ok()) return s;
     out->clear_occluded();
+    (ctx ? shm_batches_ : doorbell_batches_).fetch_add(1, std::memory_order_relaxed);
   }
   if (req.want_timing()) {
     auto ms = [](Clock::time_point a, Clock::time_point b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
@@ -426,7 +433,8 @@ StatsReport SrdhService::Report(const std::string& scene_id) const {
                    .scene_evictions = store_.Evictions(), .memory_bytes = store_.MemoryInUse(), .calls_in_flight = calls.calls_in_flight,
                    .handler_threads = static_cast<uint64_t>(std::max(0, options_.max_threads)), .streams_open = calls.streams_open,
                    .streams_refused = calls.streams_refused, .streams_idle_ended = calls.streams_idle_ended,
-                   .sample_clamped = calls.sample_clamped};
+                   .sample_clamped = calls.sample_clamped, .shm_regions = regions_.count(), .shm_bytes = regions_.bytes(),
+                   .shm_doorbells = calls.doorbells, .shm_batches = calls.shm_batches, .shm_doorbell_batches = calls.doorbell_batches};
   return report;
 }
 
@@ -438,8 +446,12 @@ grpc::Status SrdhService::GetStats(grpc::ServerContext* ctx, const v1::GetStatsR
   if (!req->scene_id().empty() && !store_.Has(req->scene_id()))
     return ToGrpc(absl::NotFoundError(absl::StrCat("scene '", req->scene_id().substr(0, 100), "' not found")));
   CollectStats(req->scene_id(), out);
+  CallCounts calls = Counts();
   out->mutable_shm()->set_regions(regions_.count());
   out->mutable_shm()->set_bytes(regions_.bytes());
+  out->mutable_shm()->set_batches(calls.shm_batches);
+  out->mutable_shm()->set_doorbell_batches(calls.doorbell_batches);
+  out->mutable_shm()->set_doorbells(calls.doorbells);
   return grpc::Status::OK;
 }
 
@@ -466,6 +478,7 @@ grpc::Status SrdhService::RegisterRegion(grpc::ServerContext* ctx,
   v1::RegisterRegionResponse resp;
   resp.set_region_id(id);
   resp.set_size((*region)->size());
+  resp.set_server_pid(static_cast<uint32_t>(::getpid()));
   region->reset();  // the table holds it now
   {
     std::lock_guard<std::mutex> lock(region_calls_mu_);
@@ -477,15 +490,46 @@ grpc::Status SrdhService::RegisterRegion(grpc::ServerContext* ctx,
   }
   // Mapped while the stream is open: the client ends it to unregister; a cancelled call or a
   // lost connection ends the Read too. Not counted as idle: holding a region is this call's work.
-  bool open = stream->Write(resp);
-  while (open && stream->Read(&req)) {
-  }
+  if (stream->Write(resp)) ServeRegionStream(stream, id, caller);
   regions_.Unregister(id);
   {
     std::lock_guard<std::mutex> lock(region_calls_mu_);
     region_calls_.erase(ctx);
   }
   return (*h)->Finish(grpc::Status::OK);
+}
+
+void SrdhService::ServeRegionStream(grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
+                                    const std::string& region_id, const Caller& caller) {
+  std::unique_ptr<Doorbell> bell;
+  v1::RegisterRegionRequest req;
+  while (stream->Read(&req)) {
+    v1::RegisterRegionResponse resp;
+    resp.set_region_id(region_id);
+    absl::StatusOr<std::shared_ptr<Region>> region = regions_.Find(region_id, caller.identity);
+    absl::Status s = region.ok() ? absl::OkStatus() : region.status();
+    if (s.ok() && !req.has_doorbell())
+      s = absl::InvalidArgumentError("RegisterRegion: a later message carries a doorbell and nothing else");
+    if (s.ok()) s = Doorbell::Check(**region, req.doorbell());
+    if (s.ok() && bell && bell->offset() == req.doorbell().control_offset()) {
+      bell->Rebind(req.doorbell().request());
+    } else if (s.ok()) {
+      if (bell) doorbells_.fetch_sub(1, std::memory_order_relaxed);
+      bell.reset();  // the old block closed before the new one is served
+      // A batch is Occluded's: the caller was admitted when the region was registered (the
+      // write role, above Occluded's), and tokens do not change while the server runs.
+      bell = std::make_unique<Doorbell>(*region, req.doorbell(), [this, caller](const v1::OccludedRequest& r, v1::OccludedResponse* out) {
+        bool clamp_noted = true;  // no trailing metadata to note it in
+        return ServeOccluded(nullptr, r, out, caller, &clamp_noted);
+      });
+      doorbells_.fetch_add(1, std::memory_order_relaxed);
+    }
+    resp.set_doorbell_bound(s.ok());
+    resp.set_error_code(static_cast<int32_t>(s.code()));
+    resp.set_error_message(std::string(s.message()));
+    if (!stream->Write(resp)) break;
+  }
+  if (bell) doorbells_.fetch_sub(1, std::memory_order_relaxed);
 }
 
 void SrdhService::EndRegions() {

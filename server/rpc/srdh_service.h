@@ -69,6 +69,9 @@ struct CallCounts {
   uint64_t streams_refused = 0;     ///< by max_streams_per_client, since start
   uint64_t streams_idle_ended = 0;  ///< by stream_idle_seconds, since start
   uint64_t sample_clamped = 0;      ///< requests whose sample_fraction was lowered, since start
+  uint64_t shm_batches = 0;         ///< OccludedRequest.shm batches answered, since start
+  uint64_t doorbell_batches = 0;    ///< batches rung on a doorbell, since start
+  uint64_t doorbells = 0;           ///< doorbells bound now
 };
 
 class SrdhService final : public v1::Srdh::Service {
@@ -123,6 +126,10 @@ class SrdhService final : public v1::Srdh::Service {
   /// The region of a request's `shm`, checked: shared memory on, a local peer, the caller's own
   /// region, the answers' range within it.
   absl::StatusOr<std::shared_ptr<Region>> SharedRegion(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller) const;
+  /// RegisterRegion's later messages: each DoorbellBind binds (or rebinds) the region's doorbell,
+  /// answered on `stream`, until the stream ends; then the doorbell stops.
+  void ServeRegionStream(grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
+                         const std::string& region_id, const Caller& caller);
   /// A rebuild job's status as WatchRebuild and GetStats send it.
   RebuildReport ReportJob(const JobStatus& s) const;
 
@@ -131,7 +138,7 @@ class SrdhService final : public v1::Srdh::Service {
   const ServiceOptions options_;
   const Authorizer auth_;
   StreamTable streams_;
-  std::atomic<uint64_t> calls_in_flight_{0}, sample_clamped_{0};
+  std::atomic<uint64_t> calls_in_flight_{0}, sample_clamped_{0}, shm_batches_{0}, doorbell_batches_{0}, doorbells_{0};
   std::atomic<int64_t> last_clamp_log_ns_{0};
   RegionTable regions_;
   std::mutex region_calls_mu_;

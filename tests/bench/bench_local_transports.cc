@@ -1,6 +1,6 @@
 // srdh-bench-local-transports: one Occluded batch (4096 and 65,536 view shadow rays) carried
-// four ways, TCP loopback bytes, unix-socket bytes, shared memory over the unix socket and over
-// TCP, against the server's own tracing rate on the same batches (GetStats: rays over the
+// five ways, TCP loopback bytes, unix-socket bytes, shared memory named by a call over the unix
+// socket and over TCP, and shared memory rung on a doorbell (no call per batch), against the server's own tracing rate on the same batches (GetStats: rays over the
 // time spent answering, taken before and after each run). Per batch: client serialization,
 // the server's unpack / trace / pack (OccludedRequest.want_timing) and the rest of the round
 // trip (transport and queueing). Two servers on the same tree: one on a unix socket, one on
@@ -45,17 +45,30 @@ std::pair<double, double> Busy(client::Client& c) {
   return {rays, busy};
 }
 
-/// `reps` batches of `rays` one way, after two warm-ups; medians.
-Figures Run(client::Client& c, const std::string& id, const std::string& rays, bool shm, int reps) {
+enum class Way { kBytes, kShmCall, kDoorbell };
+
+/// `reps` batches of `rays` one way, after two warm-ups; medians. The doorbell's batches carry
+/// no server timing (it does not fit the control block): its server time per batch is the
+/// batch over the server's own rate, and transport+queue the round trip less that.
+Figures Run(client::Client& c, const std::string& id, const std::string& rays, Way way, int reps) {
   size_t n = rays.size() / 32;
+  const uint64_t at = client::SharedRegion::kBatchOffset;
   std::unique_ptr<client::SharedRegion> region;
-  if (shm) {
-    auto r = client::SharedRegion::Create(c.stub(), {}, client::SharedRegion::BatchBytes(n));
+  if (way != Way::kBytes) {
+    auto r = client::SharedRegion::Create(c.stub(), {}, at + client::SharedRegion::BatchBytes(n));
     if (!r.ok()) {
       std::fprintf(stderr, "RegisterRegion: %s\n", std::string(r.status().message()).c_str());
       std::exit(1);
     }
     region = std::move(*r);
+  }
+  if (way == Way::kDoorbell) {
+    v1::OccludedRequest bound;
+    bound.set_scene_id(id);
+    if (absl::Status s = region->Bind(bound); !s.ok()) {
+      std::fprintf(stderr, "DoorbellBind: %s\n", std::string(s.message()).c_str());
+      std::exit(1);
+    }
   }
   std::vector<double> whole, rtt, ser, unpack, trace, pack, rest;
   auto before = Busy(c);
@@ -64,20 +77,29 @@ Figures Run(client::Client& c, const std::string& id, const std::string& rays, b
     v1::OccludedRequest req;
     req.set_scene_id(id);
     req.set_want_timing(true);
-    if (region) region->Fill(0, rays.data(), n, &req);
+    if (region) region->Fill(at, rays.data(), n, &req);
     else req.set_rays(rays);
     auto built = Clock::now();
-    std::string wire = req.SerializeAsString();  // what the call does again below: its cost, measured apart
+    std::string wire = way == Way::kDoorbell ? "" : req.SerializeAsString();  // what the call does again below: its cost, measured apart
     auto t1 = Clock::now();
-    grpc::ClientContext ctx;
     v1::OccludedResponse resp;
-    grpc::Status s = c.stub().Occluded(&ctx, req, &resp);
-    auto t2 = Clock::now();
-    if (!s.ok()) {
-      std::fprintf(stderr, "Occluded: %s\n", s.error_message().c_str());
-      std::exit(1);
+    if (way == Way::kDoorbell) {
+      absl::StatusOr<v1::OccludedResponse> r = region->Ring(at, n, 0, 60);
+      if (!r.ok()) {
+        std::fprintf(stderr, "doorbell: %s\n", std::string(r.status().message()).c_str());
+        std::exit(1);
+      }
+      resp = std::move(*r);
+    } else {
+      grpc::ClientContext ctx;
+      grpc::Status s = c.stub().Occluded(&ctx, req, &resp);
+      if (!s.ok()) {
+        std::fprintf(stderr, "Occluded: %s\n", s.error_message().c_str());
+        std::exit(1);
+      }
     }
-    const char* bits = region ? region->Answers(0, n) : resp.occluded().data();
+    auto t2 = Clock::now();
+    const char* bits = region ? region->Answers(at, n) : resp.occluded().data();
     volatile uint8_t sink = static_cast<uint8_t>(bits[0]);  // the answers read where they are
     (void)sink;
     if (i < 0) continue;
@@ -91,7 +113,9 @@ Figures Run(client::Client& c, const std::string& id, const std::string& rays, b
   }
   auto after = Busy(c);
   double server = (after.second - before.second) > 0 ? (after.first - before.first) / (after.second - before.second) / 1e6 : 0;
-  return {Median(whole), Median(rtt), Median(ser), Median(unpack), Median(trace), Median(pack), Median(rest), server};
+  Figures f{Median(whole), Median(rtt), Median(ser), Median(unpack), Median(trace), Median(pack), Median(rest), server};
+  if (way == Way::kDoorbell && server > 0) f.rest_ms = f.rtt_ms - n / server / 1e3;
+  return f;
 }
 
 }  // namespace
@@ -134,16 +158,21 @@ int main(int argc, char** argv) {
       const char* name;
       client::Client* c;
       const std::string* id;
-      bool shm;
-    } modes[] = {{"TCP bytes", &tc, &ti->scene_id(), false},
-                 {"unix bytes", &uc, &ui->scene_id(), false},
-                 {"shm (unix)", &uc, &ui->scene_id(), true},
-                 {"shm (TCP loopback)", &tc, &ti->scene_id(), true}};
+      Way way;
+    } modes[] = {{"TCP bytes", &tc, &ti->scene_id(), Way::kBytes},
+                 {"unix bytes", &uc, &ui->scene_id(), Way::kBytes},
+                 {"shm call (unix)", &uc, &ui->scene_id(), Way::kShmCall},
+                 {"shm call (TCP loopback)", &tc, &ti->scene_id(), Way::kShmCall},
+                 {"shm doorbell", &uc, &ui->scene_id(), Way::kDoorbell}};
     for (const Mode& m : modes) {
-      Figures f = Run(*m.c, *m.id, rays, m.shm, reps);
+      Figures f = Run(*m.c, *m.id, rays, m.way, reps);
       double mrays = n / f.batch_ms / 1e3;
-      std::printf("| %zu | %s | %.2f | %.2f | %.2f | %.3f | %.3f | %.3f | %.3f | %.3f | %.3f |\n", n, m.name, mrays, f.server_mrays,
-                  f.server_mrays > 0 ? mrays / f.server_mrays : 0, f.rtt_ms, f.serialize_ms, f.unpack_ms, f.trace_ms, f.pack_ms, f.rest_ms);
+      if (m.way == Way::kDoorbell)  // no per-stage server timing on the doorbell
+        std::printf("| %zu | %s | %.2f | %.2f | %.2f | %.3f | %.3f | - | - | - | %.3f |\n", n, m.name, mrays, f.server_mrays,
+                    f.server_mrays > 0 ? mrays / f.server_mrays : 0, f.rtt_ms, f.serialize_ms, f.rest_ms);
+      else
+        std::printf("| %zu | %s | %.2f | %.2f | %.2f | %.3f | %.3f | %.3f | %.3f | %.3f | %.3f |\n", n, m.name, mrays, f.server_mrays,
+                    f.server_mrays > 0 ? mrays / f.server_mrays : 0, f.rtt_ms, f.serialize_ms, f.unpack_ms, f.trace_ms, f.pack_ms, f.rest_ms);
     }
   }
   return 0;

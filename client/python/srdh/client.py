@@ -1,11 +1,8 @@
 """srdh.Client: the srdh.v1 service from Python, numpy in and out."""
 from __future__ import annotations
 
-import fcntl
 import hashlib
-import itertools
 import json
-import mmap
 import os
 import threading
 import urllib.parse
@@ -16,6 +13,8 @@ import numpy as np
 
 from .v1 import srdh_pb2 as pb
 from .v1 import srdh_pb2_grpc as pb_grpc
+from ._errors import Error, _call
+from .shm import BATCH_OFFSET, SharedRegion, batch_bytes, is_local_target
 
 
 def enum_labels(enum) -> dict:
@@ -57,22 +56,6 @@ def channel_target(target: str) -> str:
 _MAX_MESSAGE = 64 << 20
 
 
-class Error(Exception):
-    """A failed call: `code` is the gRPC status code, the message the server's."""
-
-    def __init__(self, code: grpc.StatusCode, message: str):
-        super().__init__(f"{code.name}: {message}")
-        self.code = code
-        self.message = message
-
-
-def _call(fn, *args, **kwargs):
-    try:
-        return fn(*args, **kwargs)
-    except grpc.RpcError as e:  # noqa: PERF203
-        raise Error(e.code(), e.details() or "") from None
-
-
 def _rays_array(rays) -> np.ndarray:
     a = np.ascontiguousarray(rays, dtype="<f4")
     if a.ndim != 2 or a.shape[1] != 8:
@@ -85,83 +68,6 @@ def _rays_bytes(rays) -> bytes:
 
 
 _TRANSPORTS = ("auto", "shm", "bytes")
-_REGION_SERIAL = itertools.count()
-
-
-def is_local_target(target: str) -> bool:
-    """Whether `target` is this host: unix:PATH, localhost, 127.x.y.z or [::1] (with a port)."""
-    if target.startswith(("unix:", "unix-abstract:")):
-        return True
-    for scheme in ("dns:///", "ipv4:", "ipv6:"):
-        if target.startswith(scheme):
-            target = target[len(scheme):]
-    if "," in target:
-        return False
-    return target.startswith(("127.", "localhost:", "[::1]:")) or target == "localhost"
-
-
-def _batch_bytes(n: int) -> int:
-    """Bytes one batch of n rays takes in a region: its rays, then its answer bits, 64-aligned."""
-    return (32 * n + (n + 7) // 8 + 63) // 64 * 64
-
-
-class SharedRegion:
-    """A sealed memfd of `size` bytes (sealed against shrinking and growing), mapped here and
-    registered with the server while its RegisterRegion stream is open; close() ends the stream
-    (the server unmaps it). `name` is the memfd's name, as /proc/PID/maps shows it."""
-
-    def __init__(self, stub, metadata, size: int):
-        self.size = size
-        self.name = f"srdh-shm-{os.getpid()}-{next(_REGION_SERIAL)}"
-        self.fd = os.memfd_create(self.name, os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
-        self.map = self.view = self._call = None
-        self._done = threading.Event()
-        try:
-            os.ftruncate(self.fd, size)
-            fcntl.fcntl(self.fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW | fcntl.F_SEAL_SEAL)
-            self.map = mmap.mmap(self.fd, size)
-            self.view = np.frombuffer(self.map, dtype=np.uint8)
-            first = pb.RegisterRegionRequest(pid=os.getpid(), fd=self.fd, size=size)
-
-            def requests():
-                yield first
-                self._done.wait()  # the stream stays open, and the region mapped, until close()
-
-            self._call = stub.RegisterRegion(requests(), metadata=metadata)
-            self.id = _call(next, self._call).region_id
-        except BaseException:
-            self.close()
-            raise
-
-    def close(self):
-        self._done.set()
-        if self._call is not None:
-            try:
-                for _ in self._call:
-                    pass
-            except grpc.RpcError:
-                pass
-            self._call = None
-        self.view = None
-        if self.map is not None:
-            self.map.close()
-            self.map = None
-        if self.fd >= 0:
-            os.close(self.fd)
-            self.fd = -1
-
-    def fill(self, offset: int, rays: np.ndarray) -> pb.SharedBatch:
-        """Copies the (n, 8) float32 rays to byte `offset`; the batch naming them, answers right after."""
-        n = len(rays)
-        self.view[offset:offset + 32 * n] = rays.view(np.uint8).reshape(-1)
-        return pb.SharedBatch(region_id=self.id, rays_offset=offset, ray_count=n, answers_offset=offset + 32 * n)
-
-    def answers(self, offset: int, n: int) -> np.ndarray:
-        """The n answers of the batch fill() placed at `offset`, as bools."""
-        at = offset + 32 * n
-        return np.unpackbits(self.view[at:at + (n + 7) // 8], bitorder="little")[:n].astype(bool)
-
-
 def _add_if_exists(root: str, rel: str, out: list):
     """A companion file the scene names, kept only if it lies inside `root` and is a regular
     file that is not a symlink (as the C++ client and the server require)."""
@@ -490,12 +396,18 @@ class Client:
         a = _rays_array(rays)
         occ = None
         with self._shm_lock:
-            region = self._region_for(_batch_bytes(len(a)), transport) if len(a) else None
+            region = self._region_for(BATCH_OFFSET + batch_bytes(len(a)), transport) if len(a) else None
             if region is not None:
                 req = self._occluded_request(scene, b"", tree, kernel, layout, want_steps, precision=precision, alpha=alpha, stats=stats)
-                req.shm.CopyFrom(region.fill(0, a))
-                r = _call(self._stub.Occluded, req, **self._kw())
-                occ = region.answers(0, len(a))
+                shm = region.fill(BATCH_OFFSET, a)
+                if not want_steps and region.has_doorbell:
+                    # The doorbell: no call per batch (steps do not fit its control block: those go by call).
+                    region.bind(req)
+                    r = region.ring(BATCH_OFFSET, len(a), self.timeout)
+                else:
+                    req.shm.CopyFrom(shm)
+                    r = _call(self._stub.Occluded, req, **self._kw())
+                occ = region.answers(BATCH_OFFSET, len(a))
                 self.last_transport = "shm"
         if occ is None:
             r = _call(self._stub.Occluded, self._occluded_request(scene, a.tobytes(), tree, kernel, layout, want_steps, precision=precision,
@@ -519,9 +431,9 @@ class Client:
         in_flight = max(1, in_flight)
         window = threading.Semaphore(in_flight)
         slots = max(1, min(in_flight, batches))
-        slot_bytes = _batch_bytes(min(batch_rays, n))
+        slot_bytes = batch_bytes(min(batch_rays, n))
         with self._shm_lock:
-            region = self._region_for(slots * slot_bytes, transport) if n else None
+            region = self._region_for(BATCH_OFFSET + slots * slot_bytes, transport) if n else None
             self.last_transport = "shm" if region is not None else "bytes"
 
             def requests():
@@ -531,14 +443,14 @@ class Client:
                     req = self._occluded_request(scene if b == 0 else "", b"" if region else part.tobytes(), tree, kernel, layout, False,
                                                  batch=b)
                     if region is not None:
-                        req.shm.CopyFrom(region.fill((b % slots) * slot_bytes, part))
+                        req.shm.CopyFrom(region.fill(BATCH_OFFSET + (b % slots) * slot_bytes, part))
                     yield req
 
             got = 0
             for r in _call(self._stub.OccludedStream, requests(), **self._kw()):
                 begin = r.batch * batch_rays
                 if region is not None:
-                    out[begin:begin + r.ray_count] = region.answers((r.batch % slots) * slot_bytes, r.ray_count)
+                    out[begin:begin + r.ray_count] = region.answers(BATCH_OFFSET + (r.batch % slots) * slot_bytes, r.ray_count)
                 else:
                     bits = np.unpackbits(np.frombuffer(r.occluded, dtype=np.uint8), bitorder="little")[: r.ray_count]
                     out[begin:begin + r.ray_count] = bits.astype(bool)

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 import srdh
+from srdh.shm import BATCH_OFFSET, DOORBELL_BYTES
 from srdh.v1 import srdh_pb2 as pb
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
@@ -257,14 +258,15 @@ def test_unregister_unmaps_and_the_region_cannot_shrink(unix_server):
         def scribble():
             rng = np.random.default_rng(5)
             while not stop.is_set():
-                region.view[: 32 * 2000] = rng.integers(0, 256, 32 * 2000, dtype=np.uint8)
+                region.view[at:at + 32 * 2000] = rng.integers(0, 256, 32 * 2000, dtype=np.uint8)
 
+        at = BATCH_OFFSET
         t = threading.Thread(target=scribble)
         t.start()
         try:
             for _ in range(30):
-                req = pb.OccludedRequest(scene_id=unix_server.scene, shm=pb.SharedBatch(region_id=region.id, ray_count=2000,
-                                                                                       answers_offset=32 * 2000))
+                req = pb.OccludedRequest(scene_id=unix_server.scene, shm=pb.SharedBatch(region_id=region.id, rays_offset=at, ray_count=2000,
+                                                                                       answers_offset=at + 32 * 2000))
                 try:
                     c._stub.Occluded(req, timeout=30)
                 except grpc.RpcError as e:
@@ -286,6 +288,7 @@ import srdh
 c = srdh.Client(sys.argv[1], transport="shm")
 rays = np.zeros((16, 8), np.float32); rays[:, 4] = 1; rays[:, 7] = 1
 c.occluded(sys.argv[2], rays)
+assert c._region._bound is not None  # the doorbell: a thread on the server serves its block
 print(c._region.name, flush=True)
 time.sleep(60)
 """
@@ -300,6 +303,8 @@ def test_a_killed_client_leaves_nothing_mapped(unix_server):
         p.send_signal(signal.SIGKILL)
         p.wait()
         assert wait_unmapped(unix_server.pid, f"/memfd:{name}", 3.0), "still mapped 3 s after the client's kill -9"
+        with srdh.Client(unix_server.address, transport="bytes") as c:
+            assert c.stats().shm.doorbells == 0, "the killed client's doorbell is still served"
     finally:
         if p.poll() is None:
             p.kill()
@@ -409,3 +414,84 @@ def test_example_render_over_a_unix_socket_through_shared_memory(unix_server, tm
         assert ("through shared memory" if transport == "shm" else "in messages") in r.stdout
         outs[transport] = out.read_bytes()
     assert outs["shm"] == outs["bytes"]
+
+
+def test_the_doorbell_answers_as_occluded_does(unix_server):
+    """Batches rung on the doorbell: the answers, counts and errors of Occluded, no call each."""
+    rays = view_rays(3000, seed=4)
+    with srdh.Client(unix_server.address, transport="bytes") as ref:
+        before = ref.stats().shm
+        with srdh.Client(unix_server.address, transport="shm") as c:
+            for tree in ("auto", "sah", "embree", "sah"):  # a change of query rebinds the doorbell
+                want = ref.occluded(unix_server.scene, rays, tree=tree)
+                np.testing.assert_array_equal(c.occluded(unix_server.scene, rays, tree=tree), want)
+                assert c.last_transport == "shm" and c._region._bound is not None
+            assert ref.stats().shm.doorbells == 1
+            # Steps do not fit the control block: that query goes by call, through the region.
+            occ, steps = c.occluded(unix_server.scene, rays, tree="sah", want_steps=True)
+            assert len(steps) == len(rays) and steps.sum() > 0
+            # The errors of Occluded, named the same.
+            bad = rays.copy()
+            bad[7, 4] = np.nan
+            with pytest.raises(srdh.Error) as e_shm:
+                c.occluded(unix_server.scene, bad)
+            with pytest.raises(srdh.Error) as e_bytes:
+                ref.occluded(unix_server.scene, bad)
+            assert e_shm.value.code == e_bytes.value.code == grpc.StatusCode.INVALID_ARGUMENT
+            assert e_shm.value.message == e_bytes.value.message and "7" in e_shm.value.message
+            with pytest.raises(srdh.Error) as e:
+                c.occluded("f" * 64, rays)
+            assert e.value.code == grpc.StatusCode.NOT_FOUND
+            np.testing.assert_array_equal(c.occluded(unix_server.scene, rays), ref.occluded(unix_server.scene, rays))
+        after = ref.stats().shm
+        assert after.doorbell_batches - before.doorbell_batches == 5, (before, after)  # answered: 4 trees + the last (not the refused)
+        assert after.batches - before.batches == 1  # the steps query
+        assert after.doorbells == 0  # closed with the client
+
+
+def test_a_hostile_doorbell_harms_only_its_own_region(unix_server):
+    """Binds refused by name; a client scribbling over its control block while ringing gets
+    answers or errors, the server neither crashes nor writes outside the region."""
+    rays = view_rays(2000, seed=6)
+    with srdh.Client(unix_server.address, transport="shm") as c:
+        want = c.occluded(unix_server.scene, rays, transport="bytes")
+        c.occluded(unix_server.scene, rays)
+        region = c._region
+        ok = pb.OccludedRequest(scene_id=unix_server.scene)
+        for bind, code, words in [
+            (pb.DoorbellBind(control_offset=60, request=ok), grpc.StatusCode.INVALID_ARGUMENT, "multiple of 64"),
+            (pb.DoorbellBind(control_offset=region.size - 64, request=ok), grpc.StatusCode.OUT_OF_RANGE, "does not lie within"),
+            (pb.DoorbellBind(control_offset=2**64 - 64, request=ok), grpc.StatusCode.OUT_OF_RANGE, "does not lie within"),
+            (pb.DoorbellBind(request=pb.OccludedRequest(scene_id=unix_server.scene, rays=b"x" * 32)), grpc.StatusCode.INVALID_ARGUMENT, "rays"),
+            (pb.DoorbellBind(request=pb.OccludedRequest(scene_id=unix_server.scene, want_steps=True)), grpc.StatusCode.INVALID_ARGUMENT, "want_steps"),
+            (pb.DoorbellBind(request=pb.OccludedRequest()), grpc.StatusCode.INVALID_ARGUMENT, "scene_id"),
+        ]:
+            region._outbox.put(pb.RegisterRegionRequest(doorbell=bind))
+            r = next(region._call)
+            assert not r.doorbell_bound and r.error_code == code.value[0] and words in r.error_message, (bind, r)
+        region._bound = None  # the refused binds left the old binding; bind again all the same
+        np.testing.assert_array_equal(c.occluded(unix_server.scene, rays), want)
+        # Scribbling over the whole control block and the batch while ringing by hand.
+        stop = threading.Event()
+
+        def scribble():
+            rng = np.random.default_rng(9)
+            while not stop.is_set():
+                region.view[:DOORBELL_BYTES + 32 * 2000] = rng.integers(0, 256, DOORBELL_BYTES + 32 * 2000, dtype=np.uint8)
+
+        t = threading.Thread(target=scribble)
+        t.start()
+        errors = 0
+        try:
+            for _ in range(40):
+                try:
+                    region.ring(BATCH_OFFSET, 2000, timeout=0.5)
+                except srdh.Error:
+                    errors += 1
+        finally:
+            stop.set()
+            t.join()
+        assert unix_server.process.poll() is None, "the server died under a scribbled control block"
+        region._bound = None
+        np.testing.assert_array_equal(c.occluded(unix_server.scene, rays), want)
+        assert c.last_transport == "shm"
