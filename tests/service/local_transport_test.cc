@@ -1,13 +1,20 @@
 // The local transports from C++, the srdh CLI and srdh-render, against real servers: a unix
 // socket (its mode, its flag, a path that is not a socket, removal at shutdown, a stale
 // socket replaced) and shared-memory batches (answers identical to the bytes path, the region
-// unmapped when the client lets go, a forced shm refused where the server has none). The
+// unmapped when the client lets go, a forced shm refused where the server has none; the
+// doorbell's answers, errors, counts in GetStats and /metrics, and a server that dies). The
 // hostile cases are in client/python/tests/test_local_transports.py.
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
 #include <sys/stat.h>
+#include <unistd.h>
 
+#include <chrono>
 #include <cmath>
+#include <cstring>
 #include <fstream>
 #include <random>
 #include <string>
@@ -62,6 +69,22 @@ mode_t ModeOf(const std::string& path) {
 std::string Maps(pid_t pid) {
   std::ifstream in("/proc/" + std::to_string(pid) + "/maps");
   return std::string(std::istreambuf_iterator<char>(in), {});
+}
+
+/// GET /metrics from 127.0.0.1:port.
+std::string Metrics(int port) {
+  int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+  sockaddr_in addr{};
+  addr.sin_family = AF_INET;
+  addr.sin_port = htons(port);
+  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) != 0) return ::close(fd), "";
+  std::string get = "GET /metrics HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n", body;
+  if (::write(fd, get.data(), get.size()) != static_cast<ssize_t>(get.size())) return ::close(fd), "";
+  char buf[4096];
+  for (ssize_t n; (n = ::read(fd, buf, sizeof buf)) > 0;) body.append(buf, n);
+  ::close(fd);
+  return body;
 }
 
 std::unique_ptr<client::Client> Connect(const std::string& target, client::Transport t) {
@@ -215,6 +238,60 @@ TEST(LocalTransportTest, LoopbackAutoUsesSharedMemoryAndAForcedShmIsAnErrorWhere
   EXPECT_THAT(std::string(f.status().message()), HasSubstr("transport shm"));
   auto fs = forced->OccludedStreamed(info->scene_id(), rays, 512, 2);
   EXPECT_FALSE(fs.ok());
+}
+
+TEST(LocalTransportTest, TheDoorbellAnswersAsOccludedCountsItsBatchesAndGivesUpOnADeadServer) {
+  TempDir dir;
+  const int port = 20000 + (::getpid() + 7) % 20000;
+  ServerProcess server(dir / "data", {"--listen", "unix:" + (dir / "s.sock"), "--auto-rebuild", "false", "--metrics-listen",
+                                      "127.0.0.1:" + std::to_string(port)});
+  ASSERT_TRUE(server.ok()) << server.Log();
+  auto bytes = Connect(server.Address(), client::Transport::kBytes);
+  auto shm = Connect(server.Address(), client::Transport::kShm);
+  auto info = bytes->Upload(Room());
+  ASSERT_TRUE(info.ok()) << info.status();
+  const std::string id = info->scene_id();
+  std::string rays = RoomRays(*info, 3000, 3);
+  // Two queries (a rebind between them), each the bytes path's answer.
+  for (v1::Tree tree : {v1::TREE_SAH, v1::TREE_EMBREE}) {
+    auto want = bytes->Occluded(id, rays, tree);
+    auto got = shm->Occluded(id, rays, tree);
+    ASSERT_TRUE(want.ok() && got.ok()) << want.status() << got.status();
+    EXPECT_EQ(got->occluded(), want->occluded());
+    EXPECT_EQ(got->occluded_count(), want->occluded_count());
+    EXPECT_EQ(got->tree(), tree);
+    EXPECT_EQ(shm->last_transport(), client::Transport::kShm);
+  }
+  // Steps go by call (they do not fit the control block), through the region all the same.
+  auto steps = shm->Occluded(id, rays, v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, true);
+  ASSERT_TRUE(steps.ok()) << steps.status();
+  EXPECT_EQ(steps->steps_size(), 3000);
+  // A NaN ray: Occluded's error, word for word.
+  std::string bad = rays;
+  float nan = std::nanf("");
+  std::memcpy(&bad[32 * 11 + 16], &nan, 4);
+  auto eb = bytes->Occluded(id, bad), es = shm->Occluded(id, bad);
+  EXPECT_EQ(es.status().code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_EQ(es.status().message(), eb.status().message());
+  auto stats = bytes->Stats();
+  ASSERT_TRUE(stats.ok());
+  EXPECT_EQ(stats->shm().doorbell_batches(), 2u);
+  EXPECT_EQ(stats->shm().batches(), 1u);
+  EXPECT_EQ(stats->shm().doorbells(), 1u);
+  std::string m = Metrics(port);
+  EXPECT_THAT(m, HasSubstr("srdh_shm_batches_total{path=\"doorbell\"} 2"));
+  EXPECT_THAT(m, HasSubstr("srdh_shm_batches_total{path=\"call\"} 1"));
+  EXPECT_THAT(m, HasSubstr("srdh_shm_doorbells 1"));
+  EXPECT_THAT(m, HasSubstr("srdh_shm_regions 1"));
+
+  // The server killed: the next batch is an error naming it, in bounded time, not a hang.
+  EXPECT_NE(server.Stop(SIGKILL), 0);
+  auto t0 = std::chrono::steady_clock::now();
+  auto gone = shm->Occluded(id, rays);  // the query the doorbell is bound to (the NaN batch's): rung, not rebound
+  double waited = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  EXPECT_EQ(gone.status().code(), absl::StatusCode::kUnavailable) << gone.status();
+  EXPECT_THAT(std::string(gone.status().message()), HasSubstr("is gone"));
+  EXPECT_LT(waited, 5.0) << "a doorbell whose server died must not wait for it";
 }
 
 }  // namespace
