@@ -47,6 +47,7 @@ struct ServerOptions {
   HttpLimits http;
   int threads = 0;
   std::string simd = "auto";
+  std::string wide_collapse = "rays";  // --wide-collapse: rays or greedy
   uint64_t max_message_mib = ServerLimits{}.max_message_bytes >> 20, max_scene_mib = ServerLimits{}.max_scene_bytes >> 20,
            memory_mib = ServerLimits{}.memory_budget_bytes >> 20;
   std::string precision = "fast", alpha = "exact", stats = "sampled";
@@ -168,6 +169,12 @@ void AddQueryFlags(CLI::App& app, ServerOptions& o) {
   app.add_option("--srdh-refine", o.rebuild.refine,
                  "after each SRDH build (and its rotations), every node's order chosen again by the exact steps of the ray set")
       ->capture_default_str();
+  app.add_option("--wide-collapse", o.wide_collapse,
+                 "how the SRDH tree's wide layout (what queries walk) is made from its binary tree, at a rebuild and when a "
+                 "stored tree is loaded: rays (which nodes each wide node opens and its per-octant child orders chosen by the "
+                 "exact wide cost of the ray set, at most 65,536 of its rays; never costlier on them than greedy: "
+                 "docs/core.md) or greedy (by box area)")
+      ->check(CLI::IsMember({"rays", "greedy"}))->capture_default_str();
 }
 
 /// Shutdown, TLS and tokens, handler threads and streams, reflection.
@@ -243,6 +250,7 @@ std::optional<int> ParseFlags(int argc, char** argv, ServerOptions& o) {
   o.service.max_streams_per_client = o.max_streams_per_client > 0 ? o.max_streams_per_client : std::max(1, o.max_threads / 4);
   o.rebuild.build_threads = o.threads;
   o.service.regions.max_bytes = o.shm_max_mib << 20;
+  o.rebuild.wide_for_rays = o.store.wide_for_rays = o.wide_collapse == "rays";
   return std::nullopt;
 }
 

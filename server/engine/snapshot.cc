@@ -12,10 +12,11 @@
 namespace srdh::service {
 namespace fs = std::filesystem;
 
-absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id) {
+absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id,
+                                                              std::span<const Ray> rays) {
   absl::StatusOr<StoredTree> stored = ReadTreeFile(path, *base.scene, id);
   if (!stored.ok()) return stored.status();
-  absl::StatusOr<WideTree> srdh_wide = WideTree::Build(stored->bvh, Kernel::kStored);
+  absl::StatusOr<WideTree> srdh_wide = WideTree::BuildForRays(stored->bvh, Kernel::kStored, *base.scene, rays);
   if (!srdh_wide.ok()) return srdh_wide.status();
   auto next = std::make_shared<SceneSnapshot>(base);
   if (stored->sah_kernel != base.sah_kernel || !base.sah_wide) {  // the SAH tree answers under the order its rebuild chose

@@ -51,7 +51,8 @@ using LoadCancel = std::function<bool()>;
 
 /// `base` with the SRDH tree stored at `path` (its version, and the SAH tree's order it
 /// names), both collapsed to wide trees; the auto choice is left to the caller.
-absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id);
+absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id,
+                                                              std::span<const Ray> rays = {});
 
 /// The snapshot of a freshly loaded scene: SAH tree, Embree scene, version 1. With
 /// `sah_tree_path`, the SAH tree is read from that file when it is there and sound, and built

@@ -255,9 +255,10 @@ void RebuildManager::RunLeased(Job& job, const RebuildClaim& claim) {
     return SetPhase(job, cancelled ? kCancelled : kFailed,
                     cancelled ? CancelReason(job) : std::string(srdh.status().message()));
   }
-  // The wide trees are part of the build: the SRDH tree collapsed keeping its order, and
-  // the SAH tree re-collapsed under its best fixed order.
-  absl::StatusOr<WideTree> srdh_wide = WideTree::Build(*srdh, Kernel::kStored);
+  // The wide trees are part of the build: the SRDH tree collapsed keeping its order (for the
+  // ray set, unless --wide-collapse greedy), and the SAH tree re-collapsed under its best fixed order.
+  absl::StatusOr<WideTree> srdh_wide =
+      WideTree::BuildForRays(*srdh, Kernel::kStored, *base->scene, options_.wide_for_rays ? std::span<const Ray>(set.rays) : std::span<const Ray>());
   if (!srdh_wide.ok()) return SetPhase(job, kFailed, std::string(srdh_wide.status().message()));
   absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base->sah, bo.fallback_kernel);
   if (!sah_wide.ok()) return SetPhase(job, kFailed, std::string(sah_wide.status().message()));

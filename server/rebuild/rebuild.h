@@ -42,6 +42,7 @@ struct RebuildOptions {
   uint64_t min_rays = 16;       ///< below: FAILED_PRECONDITION
   int rotate_passes = 4;        ///< SrdhBuildOptions::rotate_passes; 0: no rotations
   bool refine = true;           ///< SrdhBuildOptions::refine
+  bool wide_for_rays = true;    ///< the SRDH tree's wide layout collapsed for the ray set (WideTree::BuildForRays), else greedily
 };
 
 /// Finished jobs kept for WatchRebuild; older ones are forgotten (NOT_FOUND).

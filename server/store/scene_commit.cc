@@ -164,7 +164,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
     entry = NewEntry(*id, up->name(), {up->files(), up->main_file(), who.generation, who.first_version, std::move(warnings)});
     entry->SetDefaultPrecisionInMemory(up->precision());
     entry->Publish(*snap);
-    PublishStoredTreeOrAbove(*entry, *snap);
+    PublishStoredTreeOrAbove(*entry, *snap, options_.wide_for_rays);
   } else {
     up->Kept();  // nothing left to clean up
     // The new manifest carries the version floor now; a later delete writes a new tombstone.

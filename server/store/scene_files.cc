@@ -48,12 +48,14 @@ absl::StatusOr<Scene> LoadRaw(const ScenePaths& scene) {
   return s;
 }
 
-void PublishStoredTreeOrAbove(SceneEntry& entry, const std::shared_ptr<SceneSnapshot>& first) {
+void PublishStoredTreeOrAbove(SceneEntry& entry, const std::shared_ptr<SceneSnapshot>& first, bool wide_for_rays) {
   const std::string tree_path = entry.paths().SrdhTree(), &id = entry.id();
   if (std::filesystem::exists(tree_path)) {
-    absl::StatusOr<std::shared_ptr<SceneSnapshot>> next = WithStoredTree(*first, tree_path, id);
+    std::vector<Ray> rays = entry.MergedRaySet();
+    absl::StatusOr<std::shared_ptr<SceneSnapshot>> next =
+        WithStoredTree(*first, tree_path, id, wide_for_rays ? std::span<const Ray>(rays) : std::span<const Ray>());
     if (next.ok()) {
-      ChooseAutoTree(**next, entry.MergedRaySet());
+      ChooseAutoTree(**next, rays);
       entry.Publish(*next);
       entry.MarkBuilt();
       return;

@@ -27,6 +27,6 @@ std::vector<std::string> CleanWarnings(const Scene& scene, const std::string& fi
 /// there and sound (its version continued); otherwise, when the store is known to have held
 /// trees up to some version (a refused or lost file), `first` again above that version, so
 /// that a version never goes back nor names another tree.
-void PublishStoredTreeOrAbove(SceneEntry& entry, const std::shared_ptr<SceneSnapshot>& first);
+void PublishStoredTreeOrAbove(SceneEntry& entry, const std::shared_ptr<SceneSnapshot>& first, bool wide_for_rays);
 
 }  // namespace srdh::service

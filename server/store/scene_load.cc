@@ -107,9 +107,11 @@ absl::StatusOr<uint64_t> SceneStore::LoadStoredTree(SceneEntry& entry) {
   std::string path = entry.paths().SrdhTree();
   absl::StatusOr<uint64_t> stored = ReadTreeFileVersion(path);
   if (!stored.ok() || *stored <= base->version) return base->version;
-  absl::StatusOr<std::shared_ptr<SceneSnapshot>> next = WithStoredTree(*base, path, entry.id());
+  std::vector<Ray> rays = entry.MergedRaySet();
+  absl::StatusOr<std::shared_ptr<SceneSnapshot>> next =
+      WithStoredTree(*base, path, entry.id(), options_.wide_for_rays ? std::span<const Ray>(rays) : std::span<const Ray>());
   if (!next.ok()) return next.status();
-  ChooseAutoTree(**next, entry.MergedRaySet());
+  ChooseAutoTree(**next, rays);
   entry.PublishIfNewer(*next);
   entry.MarkBuilt();
   return entry.Snapshot()->version;
@@ -148,7 +150,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadEntry(const std::str
     std::fprintf(stderr, "srdh-server: scene %s: ray set dropped: %s\n", id.c_str(), std::string(s.message()).c_str());
   lap("ray set");
   // The stored SRDH tree, if any: loaded instead of rebuilt, its version continued.
-  PublishStoredTreeOrAbove(*entry, *snap);
+  PublishStoredTreeOrAbove(*entry, *snap, options_.wide_for_rays);
   lap("stored SRDH tree");
   *ms = MsSince(t0);
   return entry;

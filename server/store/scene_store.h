@@ -47,6 +47,9 @@ struct StoreOptions {
   /// At Open, load every stored scene that fits in the memory budget; the rest (and all
   /// of them without it) load on their first query.
   bool preload = true;
+  /// A stored SRDH tree is collapsed to its wide layout for the scene's ray set (the
+  /// ray-aware collapse, as its rebuild collapsed it); false: greedily by area.
+  bool wide_for_rays = true;
 };
 
 /// What a poll of the store found (SceneStore::Poll).

@@ -283,6 +283,31 @@ absl::StatusOr<WideTree> WideTree::Build(const Bvh& bvh, Kernel kernel, Layout l
   return t;
 }
 
+absl::StatusOr<WideTree> WideTree::BuildForRays(const Bvh& bvh, Kernel kernel, const Scene& scene, std::span<const Ray> rays,
+                                                 Layout layout) {
+  if (rays.empty()) return Build(bvh, kernel, layout);
+  std::vector<Ray> strided;
+  if (rays.size() > kCollapseRays) {
+    strided.reserve(kCollapseRays);
+    for (size_t i = 0; i < kCollapseRays; ++i) strided.push_back(rays[i * rays.size() / kCollapseRays]);
+    rays = strided;
+  }
+  WideTree t;
+  t.layout = layout;
+  if (layout == Layout::kWide4) {
+    absl::StatusOr<Wide4Bvh> w = CollapseBvhForRays<4>(bvh, kernel, scene, rays);
+    if (!w.ok()) return w.status();
+    t.w4 = std::move(*w);
+  } else if (layout == Layout::kWide8) {
+    absl::StatusOr<Wide8Bvh> w = CollapseBvhForRays<8>(bvh, kernel, scene, rays);
+    if (!w.ok()) return w.status();
+    t.w8 = std::move(*w);
+  } else {
+    return absl::InvalidArgumentError("a wide tree is wide4 or wide8");
+  }
+  return t;
+}
+
 TraceStats WideTree::Occluded(const Scene& scene, std::span<const Ray> rays, const TraceOptions& o, uint8_t* occluded,
                               WideCounters* counted) const {
   return w8 ? TraceOccluded(*w8, scene, rays, o, occluded, counted) : TraceOccluded(*w4, scene, rays, o, occluded, counted);

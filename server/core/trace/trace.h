@@ -72,8 +72,15 @@ struct WideTree {
   std::optional<Wide4Bvh> w4;
   std::optional<Wide8Bvh> w8;
 
-  /// Collapses `bvh` under `kernel` into `layout` (kWide4 or kWide8).
+  /// Collapses `bvh` under `kernel` into `layout` (kWide4 or kWide8), greedily by area.
   static absl::StatusOr<WideTree> Build(const Bvh& bvh, Kernel kernel, Layout layout = DefaultWideLayout());
+  /// Collapses `bvh` for the rays it will answer (CollapseBvhForRays: the treelets and the
+  /// per-octant orders chosen by the exact wide cost of `rays`, never costlier on them than
+  /// the greedy collapse); greedily when `rays` is empty. At most kCollapseRays rays are used,
+  /// evenly strided, so that the time stays bounded on a large ray set.
+  static absl::StatusOr<WideTree> BuildForRays(const Bvh& bvh, Kernel kernel, const Scene& scene, std::span<const Ray> rays,
+                                               Layout layout = DefaultWideLayout());
+  static constexpr size_t kCollapseRays = 65536;
   TraceStats Occluded(const Scene& scene, std::span<const Ray> rays, const TraceOptions& o, uint8_t* occluded,
                       WideCounters* counted = nullptr) const;
   void Intersect(const Scene& scene, std::span<const Ray> rays, const TraceOptions& o, Hit* hits) const;
