@@ -43,7 +43,6 @@ absl::Status Doorbell::Check(const Region& region, const v1::DoorbellBind& bind)
     return absl::OutOfRangeError(absl::StrCat("doorbell: the ", kDoorbellBytes, "-byte control block at byte ", bind.control_offset(),
                                               " does not lie within region ", region.id(), " of ", region.size(), " bytes"));
   const v1::OccludedRequest& r = bind.request();
-  if (r.scene_id().empty()) return absl::InvalidArgumentError("doorbell: request.scene_id is empty");
   if (!r.rays().empty() || r.has_shm())
     return absl::InvalidArgumentError("doorbell: request.rays and request.shm must be unset (each batch names its rays in the control block)");
   if (r.want_steps() || r.want_timing())

@@ -24,8 +24,9 @@ class Doorbell {
   using Answer = std::function<absl::Status(const v1::OccludedRequest& req, v1::OccludedResponse* out)>;
 
   /// Whether `bind` may be served on `region`: the block 64-aligned and within the region, the
-  /// request naming a scene and leaving rays, shm, want_steps and want_timing unset. The error
-  /// names the field.
+  /// request leaving rays, shm, want_steps and want_timing unset. The error names the field.
+  /// The rest of the request (its scene, its options) is checked at each batch, as Occluded
+  /// checks it, so that its errors are Occluded's.
   static absl::Status Check(const Region& region, const v1::DoorbellBind& bind);
 
   /// Starts serving (after Check). Batches rung before this are not answered: the block's

@@ -298,6 +298,11 @@ int main(int argc, char** argv) {
   app.add_flag("--held-out-wide", held_out_wide,
                "instead: the held-out sets on wide8 trees, the greedy collapse against the one for the training rays "
                "(heldout_wide.md, heldout_wide.csv)");
+  bool sparse_rays = false;
+  app.add_flag("--sparse-rays", sparse_rays,
+               "instead: training sets denser than one shadow ray per light from a 16x16 pre-render (4 light samples, "
+               "a second bounce, both; and 32x32), judged on the held-out sets in binary steps and wide8 nodes, with "
+               "build times (sparse_rays.md, sparse_rays.csv)");
   CLI11_PARSE(app, argc, argv);
   std::string command;
   for (int i = 0; i < argc; ++i) command += (i ? " " : "") + std::string(i ? argv[i] : "srdh-experiment");
@@ -312,6 +317,7 @@ int main(int argc, char** argv) {
   });
   if (held_out) return srdh::bench::RunHeldOut(dirs, out, res, command);
   if (held_out_wide) return srdh::bench::RunHeldOutWide(dirs, out, res, command);
+  if (sparse_rays) return srdh::bench::RunSparseRays(dirs, out, res, command);
   Experiment experiment(out, res, repeats);
   std::vector<SceneResult> results;
   for (const std::string& d : dirs) {

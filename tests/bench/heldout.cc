@@ -6,6 +6,7 @@
 #include "heldout.h"
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
@@ -412,6 +413,98 @@ void WriteWide(const std::string& out, const std::vector<WideRow>& rows, const s
         "| scene | variant | rays | greedy | treelets (orders kept) | greedy reordered | chosen | kept | octant orders changed | greedy ms | for-rays ms |\n"
         "|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|\n" << notes;
 }
+
+/// --sparse-rays: more signal from a 16x16 pre-render. Each training set is built into an SRDH
+/// tree (the server's defaults) and its wide8 collapse for those rays; judged on the held-out
+/// sets in binary steps (against the SAH tree's best fixed order) and wide8 nodes (against the
+/// SAH wide8 tree's best fixed order), with the build's whole time against the SAH build's.
+struct SparseVariant {
+  std::string name;
+  ShadowRayOptions o;
+};
+const SparseVariant kSparseVariants[] = {
+    {"16x16", {.resolution = 16, .seed = 7}},
+    {"16x16, 4 light samples", {.resolution = 16, .seed = 7, .light_samples = 4}},
+    {"16x16 + bounce", {.resolution = 16, .seed = 7, .bounces = 1}},
+    {"16x16, 4 samples + bounce", {.resolution = 16, .seed = 7, .light_samples = 4, .bounces = 1}},
+    {"32x32 (4x the pixels)", {.resolution = 32, .seed = 7}},
+};
+
+struct SparseRow {
+  std::string scene, variant;
+  size_t triangles = 0, rays = 0;
+  double build_ms = 0, sah_ms = 0;
+  std::vector<double> binary, wide;  ///< per held-out set: fraction against the baseline (-0.2: 20% fewer)
+};
+
+bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* rows) {
+  const std::string name = fs::path(dir).filename().string();
+  absl::StatusOr<Scene> scene = LoadScene(dir);
+  absl::StatusOr<View> view = LoadView(dir + "/view.json");
+  if (!scene.ok() || !view.ok()) return false;
+  Note(name + ": sparse rays");
+  double sah_ms = 0;
+  Bvh sah = *BuildSahBvh(*scene, {}, &sah_ms);
+  float diagonal = scene->ComputeBounds().Diagonal();
+  auto embree = *EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+  Bvh larger = LargerAreaFirst(sah);
+  std::vector<std::vector<Ray>> sets = {GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays};
+  struct Move { float shift, forward, yaw; };
+  uint64_t seed = 3;
+  for (Move m : {Move{0.03f, 0, 3}, Move{-0.03f, 0, -3}, Move{0, 0.03f, 5}})
+    if (float scale = InsideScale(*embree, *view, diagonal, m.shift, m.forward); scale > 0)
+      sets.push_back(GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw),
+                                        {.resolution = res, .seed = seed++})->rays);
+  std::vector<double> best_binary, best_wide;
+  std::vector<Wide8Bvh> sah_wides;
+  for (Kernel k : kFixed) sah_wides.push_back(*CollapseBvh<8>(sah, k));
+  sah_wides.push_back(*CollapseBvh<8>(larger, Kernel::kStored));
+  for (const auto& rays : sets) {
+    best_binary.push_back(Evaluate("", {}, *scene, sah, rays, larger).best_fixed);
+    double b = 1e30;
+    for (const Wide8Bvh& w : sah_wides) b = std::min(b, WideNodes(w, *scene, rays));
+    best_wide.push_back(b);
+  }
+  for (const SparseVariant& v : kSparseVariants) {
+    auto t0 = std::chrono::steady_clock::now();
+    RaySet train;
+    train.rays = GenerateShadowRays(*scene, sah, *view, v.o)->rays;
+    train.hits = *AllHitsEmbree(*embree, train.rays);
+    SrdhBuildOptions o;
+    ChooseFallbackOrder(sah, *scene, train.rays, &o);
+    Bvh srdh = *BuildSrdhBvh(*scene, train, o);
+    Wide8Bvh wide = *CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays);
+    SparseRow r{name, v.name, scene->TriangleCount(), train.rays.size(), MsSince(t0), sah_ms, {}, {}};
+    for (size_t i = 0; i < sets.size(); ++i) {
+      r.binary.push_back(StepsPerRay({"", srdh, Kernel::kStored}, *scene, sets[i]) / best_binary[i] - 1);
+      r.wide.push_back(WideNodes(wide, *scene, sets[i]) / best_wide[i] - 1);
+    }
+    rows->push_back(std::move(r));
+  }
+  return true;
+}
+
+void WriteSparse(const std::string& out, const std::vector<SparseRow>& rows, const std::string& command) {
+  std::ofstream md(fs::path(out) / "sparse_rays.md");
+  md << "Command: `" << command << "`\n\n"
+        "Training sets from the scene's view (light-sample seed 7); evaluation on the held-out sets (the same view at --res "
+        "with seed 2, and the moved cameras). binary: SRDH steps per ray against the SAH tree's best fixed order on each "
+        "set; wide8: the SRDH tree collapsed for its training rays, wide8 nodes per ray against the SAH wide8 tree's best "
+        "fixed order on each set; mean over the sets (worst in brackets). build: the training rays' all-hits, the fallback "
+        "order, the SRDH build with rotations and refinement, and the wide collapse, against the SAH build.\n\n"
+        "| scene | training | rays | binary steps | wide8 nodes | build ms | x SAH build |\n|---|---|---:|---:|---:|---:|---:|\n";
+  std::ofstream csv(fs::path(out) / "sparse_rays.csv");
+  csv << "scene,training,triangles,rays,binary_mean,binary_worst,wide_mean,wide_worst,build_ms,sah_ms\n";
+  for (const SparseRow& r : rows) {
+    auto mean = [](const std::vector<double>& v) { double s = 0; for (double x : v) s += x; return v.empty() ? 0 : s / v.size(); };
+    auto worst = [](const std::vector<double>& v) { return v.empty() ? 0 : *std::max_element(v.begin(), v.end()); };
+    md << absl::StrFormat("| %s | %s | %zu | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %.0f | %.2f |\n", r.scene, r.variant, r.rays,
+                          100 * mean(r.binary), 100 * worst(r.binary), 100 * mean(r.wide), 100 * worst(r.wide), r.build_ms,
+                          r.build_ms / std::max(1e-9, r.sah_ms));
+    csv << r.scene << ",\"" << r.variant << "\"," << r.triangles << "," << r.rays << "," << mean(r.binary) << "," << worst(r.binary) << ","
+        << mean(r.wide) << "," << worst(r.wide) << "," << r.build_ms << "," << r.sah_ms << "\n";
+  }
+}
 }  // namespace
 
 int RunHeldOut(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
@@ -433,6 +526,20 @@ int RunHeldOutWide(const std::vector<std::string>& dirs, const std::string& out,
     WriteWide(out, rows, notes, command);
   }
   std::printf("%s\n", (fs::path(out) / "heldout_wide.md").string().c_str());
+  return 0;
+}
+
+}  // namespace srdh::bench
+
+namespace srdh::bench {
+
+int RunSparseRays(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
+  std::vector<SparseRow> rows;
+  for (const std::string& d : dirs) {
+    RunSceneSparse(d, res, &rows);
+    WriteSparse(out, rows, command);
+  }
+  std::printf("%s\n", (fs::path(out) / "sparse_rays.md").string().c_str());
   return 0;
 }
 

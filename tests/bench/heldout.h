@@ -14,4 +14,9 @@ int RunHeldOut(const std::vector<std::string>& scene_dirs, const std::string& ou
 /// and for its training rays, against the SAH tree's best fixed order; writes heldout_wide.md/csv.
 int RunHeldOutWide(const std::vector<std::string>& scene_dirs, const std::string& out, int res, const std::string& command);
 
+/// Denser training sets from the same 16x16 pre-render (several light samples, a second
+/// bounce's shadow rays) and a 32x32 one, judged on the held-out sets in binary steps and
+/// wide8 nodes, with their build times; writes sparse_rays.md/csv.
+int RunSparseRays(const std::vector<std::string>& scene_dirs, const std::string& out, int res, const std::string& command);
+
 }  // namespace srdh::bench

@@ -172,7 +172,7 @@ scrape_configs:
         series = [line for line in text.splitlines() if line and not line.startswith("#")]
         self.assertNotIn('version="', text, "no label per tree version: it grows with every rebuild")
         labels = {k for line in series for k in re.findall(r'(\w+)="', line)}
-        self.assertLessEqual(labels, {"scene", "tree", "phase", "quantile", "batch_rays", "layout"})
+        self.assertLessEqual(labels, {"scene", "tree", "phase", "quantile", "batch_rays", "layout", "path"})  # path: call or doorbell
         self.assertLess(len(series), 200, "series per scene stay bounded")
 
 

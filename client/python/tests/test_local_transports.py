@@ -439,9 +439,12 @@ def test_the_doorbell_answers_as_occluded_does(unix_server):
                 ref.occluded(unix_server.scene, bad)
             assert e_shm.value.code == e_bytes.value.code == grpc.StatusCode.INVALID_ARGUMENT
             assert e_shm.value.message == e_bytes.value.message and "7" in e_shm.value.message
-            with pytest.raises(srdh.Error) as e:
-                c.occluded("f" * 64, rays)
-            assert e.value.code == grpc.StatusCode.NOT_FOUND
+            for scene in ("f" * 64, ""):  # unknown, and empty: checked at the batch, as Occluded checks them
+                with pytest.raises(srdh.Error) as e_shm:
+                    c.occluded(scene, rays)
+                with pytest.raises(srdh.Error) as e_bytes:
+                    ref.occluded(scene, rays)
+                assert (e_shm.value.code, e_shm.value.message) == (e_bytes.value.code, e_bytes.value.message)
             np.testing.assert_array_equal(c.occluded(unix_server.scene, rays), ref.occluded(unix_server.scene, rays))
         after = ref.stats().shm
         assert after.doorbell_batches - before.doorbell_batches == 5, (before, after)  # answered: 4 trees + the last (not the refused)
@@ -464,7 +467,6 @@ def test_a_hostile_doorbell_harms_only_its_own_region(unix_server):
             (pb.DoorbellBind(control_offset=2**64 - 64, request=ok), grpc.StatusCode.OUT_OF_RANGE, "does not lie within"),
             (pb.DoorbellBind(request=pb.OccludedRequest(scene_id=unix_server.scene, rays=b"x" * 32)), grpc.StatusCode.INVALID_ARGUMENT, "rays"),
             (pb.DoorbellBind(request=pb.OccludedRequest(scene_id=unix_server.scene, want_steps=True)), grpc.StatusCode.INVALID_ARGUMENT, "want_steps"),
-            (pb.DoorbellBind(request=pb.OccludedRequest()), grpc.StatusCode.INVALID_ARGUMENT, "scene_id"),
         ]:
             region._outbox.put(pb.RegisterRegionRequest(doorbell=bind))
             r = next(region._call)

@@ -15,9 +15,11 @@
 namespace srdh {
 namespace {
 
-/// Two uniform numbers in [0, 1) for (seed, pixel, light).
-void Sample2(uint64_t seed, uint32_t pixel, size_t light, float* a, float* b) {
+/// Two uniform numbers in [0, 1) for (seed, pixel, light), and a stream (0: the first light
+/// sample; others: further samples and the bounce, independent of it).
+void Sample2(uint64_t seed, uint32_t pixel, size_t light, float* a, float* b, uint64_t stream = 0) {
   uint64_t h = SplitMix64(seed ^ SplitMix64((uint64_t{pixel} << 8) | light));
+  if (stream != 0) h = SplitMix64(h ^ SplitMix64(stream * 0x9e3779b97f4a7c15ull));
   *a = static_cast<float>(h >> 40) * 0x1p-24f;
   *b = static_cast<float>((h >> 16) & 0xffffff) * 0x1p-24f;
 }
@@ -105,12 +107,35 @@ absl::StatusOr<ShadowRaySet> GenerateShadowRays(const Scene& scene, const Bvh& b
   int res = options.resolution;
   if (res <= 0 || res > 16384)
     return absl::InvalidArgumentError(absl::StrCat("resolution ", res, " is outside 1..16384"));
+  if (options.light_samples < 1 || options.light_samples > 64)
+    return absl::InvalidArgumentError(absl::StrCat("light_samples ", options.light_samples, " is outside 1..64"));
+  if (options.bounces < 0 || options.bounces > 1) return absl::InvalidArgumentError(absl::StrCat("bounces ", options.bounces, " is not 0 or 1"));
   float diagonal = scene.ComputeBounds().Diagonal();
-  size_t nl = view.lights.size();
+  const size_t nl = view.lights.size(), ns = static_cast<size_t>(options.light_samples);
+  const size_t per_hit = nl * ns, per_pixel = per_hit * (1 + options.bounces);
   size_t pixels = static_cast<size_t>(res) * res;
-  // Per pixel and light: the ray, or dir = 0 for none; compacted afterwards.
-  std::vector<Ray> slots(pixels * nl, Ray{});
+  // Per pixel: its rays, or dir = 0 for none; compacted afterwards.
+  std::vector<Ray> slots(pixels * per_pixel, Ray{});
   std::vector<uint8_t> hit(pixels, 0);
+  // The surface point and normal (facing the incoming ray) of a hit.
+  auto surface = [&](const Hit& h, const Ray& in, Vec3* origin, Vec3* normal) {
+    Vec3 c0 = scene.Vertex(h.triangle, 0), c1 = scene.Vertex(h.triangle, 1), c2 = scene.Vertex(h.triangle, 2);
+    Vec3 p;
+    for (int a = 0; a < 3; ++a) p[a] = static_cast<float>((1.0 - h.u - h.v) * c0[a] + double{h.u} * c1[a] + double{h.v} * c2[a]);
+    Vec3 n = Normalize(Cross(c1 - c0, c2 - c0));
+    if (Dot(n, in.dir) > 0) n = -n;
+    *origin = OffsetOrigin(p, n, diagonal);
+    *normal = n;
+  };
+  auto shadow_rays = [&](uint32_t pixel, Vec3 origin, Vec3 n, uint64_t stream0, Ray* out) {
+    for (size_t k = 0; k < ns; ++k)
+      for (size_t l = 0; l < nl; ++l) {
+        float s, t;
+        Sample2(options.seed, pixel, l, &s, &t, stream0 + k);
+        Ray r;
+        if (ShadowRayTo(view.lights[l], origin, n, s, t, &r)) out[k * nl + l] = r;
+      }
+  };
   tbb::task_arena arena(options.threads > 0 ? options.threads : tbb::task_arena::automatic);
   arena.execute([&] {
     tbb::parallel_for(tbb::blocked_range<int>(0, res), [&](const tbb::blocked_range<int>& rows) {
@@ -123,19 +148,19 @@ absl::StatusOr<ShadowRaySet> GenerateShadowRays(const Scene& scene, const Bvh& b
           Hit h = Intersect(bvh, scene, primary, counters);
           if (!h.Valid()) continue;
           hit[pixel] = 1;
-          Vec3 c0 = scene.Vertex(h.triangle, 0), c1 = scene.Vertex(h.triangle, 1), c2 = scene.Vertex(h.triangle, 2);
-          Vec3 p;
-          for (int a = 0; a < 3; ++a)
-            p[a] = static_cast<float>((1.0 - h.u - h.v) * c0[a] + double{h.u} * c1[a] + double{h.v} * c2[a]);
-          Vec3 n = Normalize(Cross(c1 - c0, c2 - c0));
-          if (Dot(n, primary.dir) > 0) n = -n;
-          Vec3 origin = OffsetOrigin(p, n, diagonal);
-          for (size_t l = 0; l < nl; ++l) {
-            float s, t;
-            Sample2(options.seed, pixel, l, &s, &t);
-            Ray r;
-            if (ShadowRayTo(view.lights[l], origin, n, s, t, &r)) slots[pixel * nl + l] = r;
-          }
+          Vec3 origin, n;
+          surface(h, primary, &origin, &n);
+          shadow_rays(pixel, origin, n, 0, &slots[pixel * per_pixel]);
+          if (options.bounces == 0) continue;
+          float s, t;
+          Sample2(options.seed, pixel, 255, &s, &t, 1000);
+          Ray bounce{origin, 0.0f, AroundAxis(n, std::sqrt(1.0f - s), 2.0f * std::numbers::pi_v<float> * t),
+                     std::numeric_limits<float>::infinity()};
+          Hit h2 = Intersect(bvh, scene, bounce, counters);
+          if (!h2.Valid()) continue;
+          Vec3 origin2, n2;
+          surface(h2, bounce, &origin2, &n2);
+          shadow_rays(pixel, origin2, n2, 2000, &slots[pixel * per_pixel + per_hit]);
         }
       }
     });
@@ -144,8 +169,8 @@ absl::StatusOr<ShadowRaySet> GenerateShadowRays(const Scene& scene, const Bvh& b
   out.resolution = res;
   for (size_t pixel = 0; pixel < pixels; ++pixel) {
     out.primary_hits += hit[pixel];
-    for (size_t l = 0; l < nl; ++l) {
-      const Ray& r = slots[pixel * nl + l];
+    for (size_t l = 0; l < per_pixel; ++l) {
+      const Ray& r = slots[pixel * per_pixel + l];
       if (r.dir.x == 0 && r.dir.y == 0 && r.dir.z == 0) continue;
       out.rays.push_back(r);
       out.pixel_of_ray.push_back(static_cast<uint32_t>(pixel));

@@ -16,9 +16,17 @@ struct ShadowRayOptions {
   int resolution = 64;  ///< square frame, resolution x resolution pixels (centres)
   uint64_t seed = 1;    ///< for the light sample of each (pixel, light)
   int threads = 0;      ///< 0: all cores
+  /// Shadow rays per (pixel, light), each to its own light sample (the first is the one a
+  /// single sample gives). More signal from the same primary hits, for a sparse pre-render.
+  int light_samples = 1;
+  /// 1: also one diffuse bounce per pixel (cosine-weighted about the primary hit's normal),
+  /// and from its hit light_samples shadow rays to every light: the shadow rays a second
+  /// bounce of a path tracer casts.
+  int bounces = 0;
 };
 
-/// Rays in pixel order (row 0 at the top), lights in view order within a pixel.
+/// Rays in pixel order (row 0 at the top); within a pixel, by sample then light in view order,
+/// then the bounce's rays the same way.
 struct ShadowRaySet {
   std::vector<Ray> rays;
   std::vector<uint32_t> pixel_of_ray;  ///< y * resolution + x, for per-pixel pictures
