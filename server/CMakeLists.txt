@@ -19,6 +19,7 @@ add_library(srdh_core STATIC
   core/bvh/traverse.cc
   core/bvh/oracle.cc
   core/bvh/wide_build.cc
+  core/bvh/wide_validate.cc
   core/simd/simd.cc
   core/simd/wide_kernels_sse.cc
   core/simd/wide_kernels_avx2.cc

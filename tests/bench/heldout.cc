@@ -435,6 +435,7 @@ struct SparseRow {
   size_t triangles = 0, rays = 0;
   double build_ms = 0, sah_ms = 0;
   std::vector<double> binary, wide;  ///< per held-out set: fraction against the baseline (-0.2: 20% fewer)
+  std::vector<double> phases;        ///< ms: all hits, fallback order, SRDH build, rotations + refinement, wide collapse
 };
 
 bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* rows) {
@@ -469,12 +470,19 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
     auto t0 = std::chrono::steady_clock::now();
     RaySet train;
     train.rays = GenerateShadowRays(*scene, sah, *view, v.o)->rays;
+    auto t1 = std::chrono::steady_clock::now();
     train.hits = *AllHitsEmbree(*embree, train.rays);
+    auto t2 = std::chrono::steady_clock::now();
     SrdhBuildOptions o;
     ChooseFallbackOrder(sah, *scene, train.rays, &o);
-    Bvh srdh = *BuildSrdhBvh(*scene, train, o);
+    auto t3 = std::chrono::steady_clock::now();
+    SrdhBuildStats st;
+    Bvh srdh = *BuildSrdhBvh(*scene, train, o, &st);
+    auto t4 = std::chrono::steady_clock::now();
     Wide8Bvh wide = *CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays);
-    SparseRow r{name, v.name, scene->TriangleCount(), train.rays.size(), MsSince(t0), sah_ms, {}, {}};
+    auto ms = [](auto a, auto b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
+    SparseRow r{name, v.name, scene->TriangleCount(), train.rays.size(), MsSince(t0) - ms(t0, t1), sah_ms, {}, {}};
+    r.phases = {ms(t1, t2), ms(t2, t3), ms(t3, t4) - st.refine_ms, st.refine_ms, ms(t4, std::chrono::steady_clock::now())};
     for (size_t i = 0; i < sets.size(); ++i) {
       r.binary.push_back(StepsPerRay({"", srdh, Kernel::kStored}, *scene, sets[i]) / best_binary[i] - 1);
       r.wide.push_back(WideNodes(wide, *scene, sets[i]) / best_wide[i] - 1);
@@ -492,15 +500,17 @@ void WriteSparse(const std::string& out, const std::vector<SparseRow>& rows, con
         "set; wide8: the SRDH tree collapsed for its training rays, wide8 nodes per ray against the SAH wide8 tree's best "
         "fixed order on each set; mean over the sets (worst in brackets). build: the training rays' all-hits, the fallback "
         "order, the SRDH build with rotations and refinement, and the wide collapse, against the SAH build.\n\n"
-        "| scene | training | rays | binary steps | wide8 nodes | build ms | x SAH build |\n|---|---|---:|---:|---:|---:|---:|\n";
+        "Phases of the build, ms: all hits (Embree), the fallback order, the SRDH build, its rotations and refinement, the "
+        "wide collapse for the rays (the pre-render itself is not counted).\n\n"
+        "| scene | training | rays | binary steps | wide8 nodes | build ms | x SAH build | phases ms |\n|---|---|---:|---:|---:|---:|---:|---|\n";
   std::ofstream csv(fs::path(out) / "sparse_rays.csv");
   csv << "scene,training,triangles,rays,binary_mean,binary_worst,wide_mean,wide_worst,build_ms,sah_ms\n";
   for (const SparseRow& r : rows) {
     auto mean = [](const std::vector<double>& v) { double s = 0; for (double x : v) s += x; return v.empty() ? 0 : s / v.size(); };
     auto worst = [](const std::vector<double>& v) { return v.empty() ? 0 : *std::max_element(v.begin(), v.end()); };
-    md << absl::StrFormat("| %s | %s | %zu | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %.0f | %.2f |\n", r.scene, r.variant, r.rays,
-                          100 * mean(r.binary), 100 * worst(r.binary), 100 * mean(r.wide), 100 * worst(r.wide), r.build_ms,
-                          r.build_ms / std::max(1e-9, r.sah_ms));
+    md << absl::StrFormat("| %s | %s | %zu | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %.0f | %.2f | %.0f / %.0f / %.0f / %.0f / %.0f |\n", r.scene,
+                          r.variant, r.rays, 100 * mean(r.binary), 100 * worst(r.binary), 100 * mean(r.wide), 100 * worst(r.wide),
+                          r.build_ms, r.build_ms / std::max(1e-9, r.sah_ms), r.phases[0], r.phases[1], r.phases[2], r.phases[3], r.phases[4]);
     csv << r.scene << ",\"" << r.variant << "\"," << r.triangles << "," << r.rays << "," << mean(r.binary) << "," << worst(r.binary) << ","
         << mean(r.wide) << "," << worst(r.wide) << "," << r.build_ms << "," << r.sah_ms << "\n";
   }

@@ -8,6 +8,8 @@
 #include <string>
 
 #include "core/bvh/sah_builder.h"
+#include "core/bvh/tree_file.h"
+#include "core/bvh/wide.h"
 #include "core/workload/shadow_rays.h"
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
@@ -133,6 +135,49 @@ TEST(EngineTest, OptionsThatDoNotFitAreRefusedNamingThem) {
   first->srdh_wide.reset();
   absl::StatusOr<QueryResult> r = AnswerOccluded(*first, f.rays, {.scene_id = "room", .tree = TreeId::kSrdh}, std::chrono::steady_clock::now());
   EXPECT_EQ(r.status().code(), absl::StatusCode::kFailedPrecondition);
+}
+
+TEST(EngineTest, AStoredTreeIsCollapsedForTheRaySetAndNeverCostlierThanGreedily) {
+  Fixture f = Load();
+  ASSERT_TRUE(f.snap);
+  const SceneSnapshot& s = *f.snap;
+  srdh::testing::TempDir dir;
+  const std::string path = dir / "srdh.tree";
+  const std::string id(64, 'a');  // a content id's shape
+  ASSERT_TRUE(WriteTreeFile(path, *s.srdh, 3, s.sah_kernel, id).ok());
+  auto greedy = WithStoredTree(s, path, id);
+  auto for_rays = WithStoredTree(s, path, id, f.training);
+  ASSERT_TRUE(greedy.ok() && for_rays.ok()) << greedy.status().message() << " | " << for_rays.status().message();
+  const WideTree& g = *(*greedy)->srdh_wide;
+  const WideTree& r = *(*for_rays)->srdh_wide;
+  // Wide8, or wide4 where the machine's SIMD path is SSE2 (DefaultWideLayout).
+  auto check = [&](const auto& gw, const auto& rw, auto pick) {
+    // The same leaves and answers; on the training rays, never more wide work than greedy (the
+    // floor), and on this room strictly less.
+    ASSERT_TRUE(ValidateWide(rw, *s.srdh, *s.scene).ok());
+    auto work = [&](const auto& w, const std::vector<Ray>& rays) {
+      WideCounters c = WideCost(w, *s.scene, rays);
+      return c.nodes_visited + c.leaves_visited;
+    };
+    EXPECT_LE(work(rw, f.training), work(gw, f.training));
+    EXPECT_LT(work(rw, f.training), work(gw, f.training)) << "the room's 16x16 rays gain nothing from the collapse";
+    std::vector<uint8_t> a(f.rays.size()), b(f.rays.size());
+    g.Occluded(*s.scene, f.rays, {}, a.data());
+    r.Occluded(*s.scene, f.rays, {}, b.data());
+    EXPECT_EQ(a, b);
+    // What the rebuild builds for the same rays is what a reload builds: the same tree.
+    auto rebuilt = WideTree::BuildForRays(*s.srdh, Kernel::kStored, *s.scene, f.training, r.layout);
+    ASSERT_TRUE(rebuilt.ok());
+    EXPECT_EQ(work(pick(*rebuilt), f.rays), work(rw, f.rays));
+    // A ray set past kCollapseRays is strided, not refused.
+    std::vector<Ray> many;
+    while (many.size() <= WideTree::kCollapseRays) many.insert(many.end(), f.rays.begin(), f.rays.end());
+    auto strided = WideTree::BuildForRays(*s.srdh, Kernel::kStored, *s.scene, many, r.layout);
+    ASSERT_TRUE(strided.ok()) << strided.status();
+    EXPECT_TRUE(ValidateWide(pick(*strided), *s.srdh, *s.scene).ok());
+  };
+  if (r.w8) check(*g.w8, *r.w8, [](const WideTree& t) -> const Wide8Bvh& { return *t.w8; });
+  else check(*g.w4, *r.w4, [](const WideTree& t) -> const Wide4Bvh& { return *t.w4; });
 }
 
 }  // namespace
