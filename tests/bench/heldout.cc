@@ -4,6 +4,7 @@
 // diagonal and turned by a few degrees). Staleness: a camera path of 10 views moving steadily
 // away from the training view. Every figure is an exact count of traversal steps per ray.
 #include "heldout.h"
+#include "octant_orders.h"
 
 #include <algorithm>
 #include <chrono>
@@ -428,6 +429,8 @@ const SparseVariant kSparseVariants[] = {
     {"16x16 + bounce", {.resolution = 16, .seed = 7, .bounces = 1}},
     {"16x16, 4 samples + bounce", {.resolution = 16, .seed = 7, .light_samples = 4, .bounces = 1}},
     {"32x32 (4x the pixels)", {.resolution = 32, .seed = 7}},
+    {"64x64 (16x the pixels)", {.resolution = 64, .seed = 7}},
+    {"128x128 (64x)", {.resolution = 128, .seed = 7}},
 };
 
 struct SparseRow {
@@ -436,6 +439,8 @@ struct SparseRow {
   double build_ms = 0, sah_ms = 0;
   std::vector<double> binary, wide;  ///< per held-out set: fraction against the baseline (-0.2: 20% fewer)
   std::vector<double> phases;        ///< ms: all hits, fallback order, SRDH build, rotations + refinement, wide collapse
+  std::vector<double> octant;        ///< binary, with per-octant orders refined on the training rays (octant_orders.h)
+  double octant_ms = 0;
 };
 
 bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* rows) {
@@ -483,8 +488,17 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
     auto ms = [](auto a, auto b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
     SparseRow r{name, v.name, scene->TriangleCount(), train.rays.size(), MsSince(t0) - ms(t0, t1), sah_ms, {}, {}};
     r.phases = {ms(t1, t2), ms(t2, t3), ms(t3, t4) - st.refine_ms, st.refine_ms, ms(t4, std::chrono::steady_clock::now())};
+    // Direction-aware binary orders (an experiment beside the tree: octant_orders.h).
+    std::vector<uint8_t> masks = MasksOfStoredOrders(srdh);
+    if (std::abs(OctantStepsPerRay(srdh, *scene, sets[0], masks) - StepsPerRay({"", srdh, Kernel::kStored}, *scene, sets[0])) > 1e-9)
+      Note(name + ": the stored orders' masks do not traverse as the stored orders");
+    auto t5 = std::chrono::steady_clock::now();
+    const int octant_min_rays = 16;  // of an octant at a node: below, too few to tell (4 and 64 measured within 0.5 points of it)
+    RefineOctantOrders(srdh, *scene, train.rays, masks, octant_min_rays);
+    r.octant_ms = MsSince(t5);
     for (size_t i = 0; i < sets.size(); ++i) {
       r.binary.push_back(StepsPerRay({"", srdh, Kernel::kStored}, *scene, sets[i]) / best_binary[i] - 1);
+      r.octant.push_back(OctantStepsPerRay(srdh, *scene, sets[i], masks) / best_binary[i] - 1);
       r.wide.push_back(WideNodes(wide, *scene, sets[i]) / best_wide[i] - 1);
     }
     rows->push_back(std::move(r));
@@ -502,17 +516,23 @@ void WriteSparse(const std::string& out, const std::vector<SparseRow>& rows, con
         "order, the SRDH build with rotations and refinement, and the wide collapse, against the SAH build.\n\n"
         "Phases of the build, ms: all hits (Embree), the fallback order, the SRDH build, its rotations and refinement, the "
         "wide collapse for the rays (the pre-render itself is not counted).\n\n"
-        "| scene | training | rays | binary steps | wide8 nodes | build ms | x SAH build | phases ms |\n|---|---|---:|---:|---:|---:|---:|---|\n";
+        "`binary, octant orders`: the same SRDH tree with each node's child order chosen per direction octant by the exact "
+        "steps of the training rays (an experiment kept beside the tree, tests/bench/octant_orders.h; `ms`: that refinement's "
+        "time).\n\n"
+        "| scene | training | rays | binary steps | binary, octant orders | wide8 nodes | build ms | x SAH build | phases ms | octant ms |\n"
+        "|---|---|---:|---:|---:|---:|---:|---:|---|---:|\n";
   std::ofstream csv(fs::path(out) / "sparse_rays.csv");
-  csv << "scene,training,triangles,rays,binary_mean,binary_worst,wide_mean,wide_worst,build_ms,sah_ms\n";
+  csv << "scene,training,triangles,rays,binary_mean,binary_worst,octant_mean,octant_worst,wide_mean,wide_worst,build_ms,sah_ms,octant_ms\n";
   for (const SparseRow& r : rows) {
     auto mean = [](const std::vector<double>& v) { double s = 0; for (double x : v) s += x; return v.empty() ? 0 : s / v.size(); };
     auto worst = [](const std::vector<double>& v) { return v.empty() ? 0 : *std::max_element(v.begin(), v.end()); };
-    md << absl::StrFormat("| %s | %s | %zu | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %.0f | %.2f | %.0f / %.0f / %.0f / %.0f / %.0f |\n", r.scene,
-                          r.variant, r.rays, 100 * mean(r.binary), 100 * worst(r.binary), 100 * mean(r.wide), 100 * worst(r.wide),
-                          r.build_ms, r.build_ms / std::max(1e-9, r.sah_ms), r.phases[0], r.phases[1], r.phases[2], r.phases[3], r.phases[4]);
+    md << absl::StrFormat("| %s | %s | %zu | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %.0f | %.2f | %.0f / %.0f / %.0f / %.0f / %.0f | %.0f |\n",
+                          r.scene, r.variant, r.rays, 100 * mean(r.binary), 100 * worst(r.binary), 100 * mean(r.octant), 100 * worst(r.octant),
+                          100 * mean(r.wide), 100 * worst(r.wide), r.build_ms, r.build_ms / std::max(1e-9, r.sah_ms), r.phases[0], r.phases[1],
+                          r.phases[2], r.phases[3], r.phases[4], r.octant_ms);
     csv << r.scene << ",\"" << r.variant << "\"," << r.triangles << "," << r.rays << "," << mean(r.binary) << "," << worst(r.binary) << ","
-        << mean(r.wide) << "," << worst(r.wide) << "," << r.build_ms << "," << r.sah_ms << "\n";
+        << mean(r.octant) << "," << worst(r.octant) << "," << mean(r.wide) << "," << worst(r.wide) << "," << r.build_ms << "," << r.sah_ms
+        << "," << r.octant_ms << "\n";
   }
 }
 }  // namespace
