@@ -303,6 +303,10 @@ int main(int argc, char** argv) {
                "instead: training sets denser than one shadow ray per light from a 16x16 pre-render (4 light samples, "
                "a second bounce, both; and 32x32), judged on the held-out sets in binary steps and wide8 nodes, with "
                "build times (sparse_rays.md, sparse_rays.csv)");
+  bool wide_cost_fit = false;
+  app.add_flag("--wide-cost-fit", wide_cost_fit,
+               "instead: how well the wide cost (exact wide8 nodes and leaf packs per ray) predicts the single-ray wide kernel's "
+               "time per ray, one fit across every scene (wide_cost_fit.md; use --res 256)");
   CLI11_PARSE(app, argc, argv);
   std::string command;
   for (int i = 0; i < argc; ++i) command += (i ? " " : "") + std::string(i ? argv[i] : "srdh-experiment");
@@ -318,6 +322,7 @@ int main(int argc, char** argv) {
   if (held_out) return srdh::bench::RunHeldOut(dirs, out, res, command);
   if (held_out_wide) return srdh::bench::RunHeldOutWide(dirs, out, res, command);
   if (sparse_rays) return srdh::bench::RunSparseRays(dirs, out, res, command);
+  if (wide_cost_fit) return srdh::bench::RunWideCostFit(dirs, out, res, command);
   Experiment experiment(out, res, repeats);
   std::vector<SceneResult> results;
   for (const std::string& d : dirs) {

@@ -7,6 +7,7 @@
 #include "octant_orders.h"
 
 #include <algorithm>
+#include <array>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -535,6 +536,120 @@ void WriteSparse(const std::string& out, const std::vector<SparseRow>& rows, con
         << "," << r.octant_ms << "\n";
   }
 }
+
+/// --wide-cost-fit: does the wide cost (nodes and leaf packs a ray visits, the counted kernel's
+/// exact counts) predict the time per ray? Per scene, the SAH tree under every fixed order and
+/// the SRDH tree collapsed greedily and for its 16x16 rays, all wide8, on the held-out view set;
+/// one least-squares fit across every scene: ns/ray = a * nodes + b * leaves + c.
+struct CostPoint {
+  std::string scene, tree;
+  double nodes = 0, leaves = 0, ns = 0;
+};
+
+double MedianNsPerRay(const Wide8Bvh& w, const Scene& scene, const std::vector<Ray>& rays, int repeats) {
+  std::vector<uint8_t> occ(rays.size());
+  std::vector<double> ns;
+  for (int i = 0; i < repeats; ++i)
+    ns.push_back(1e9 * TraceOccluded(w, scene, rays, {.threads = 1}, occ.data()).seconds / std::max<size_t>(1, rays.size()));
+  std::sort(ns.begin(), ns.end());
+  return ns[ns.size() / 2];
+}
+
+void CostPoints(const std::string& dir, int res, int repeats, std::vector<CostPoint>* out) {
+  const std::string name = fs::path(dir).filename().string();
+  absl::StatusOr<Scene> scene = LoadScene(dir);
+  absl::StatusOr<View> view = LoadView(dir + "/view.json");
+  if (!scene.ok() || !view.ok()) return;
+  Note(name + ": wide cost against time");
+  Bvh sah = *BuildSahBvh(*scene, {});
+  auto embree = *EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+  RaySet train;
+  train.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = 16, .seed = 7})->rays;
+  train.hits = *AllHitsEmbree(*embree, train.rays);
+  SrdhBuildOptions o;
+  ChooseFallbackOrder(sah, *scene, train.rays, &o);
+  Bvh srdh = *BuildSrdhBvh(*scene, train, o);
+  std::vector<std::pair<std::string, Wide8Bvh>> trees;
+  for (Kernel k : kFixed) trees.push_back({"sah " + std::string(KernelName(k)), *CollapseBvh<8>(sah, k)});
+  trees.push_back({"sah larger-area-first", *CollapseBvh<8>(LargerAreaFirst(sah), Kernel::kStored)});
+  trees.push_back({"srdh greedy", *CollapseBvh<8>(srdh, Kernel::kStored)});
+  trees.push_back({"srdh for rays", *CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays)});
+  std::vector<Ray> rays = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays;
+  for (const auto& [tree, w] : trees) {
+    WideCounters c = WideCost(w, *scene, rays);
+    double n = std::max<size_t>(1, rays.size());
+    out->push_back({name, tree, c.nodes_visited / n, c.leaves_visited / n, MedianNsPerRay(w, *scene, rays, repeats)});
+  }
+}
+
+/// Least squares for ns = a * nodes + b * leaves + c (normal equations, 3x3).
+std::array<double, 3> FitCost(const std::vector<CostPoint>& p) {
+  double m[3][4] = {};
+  for (const CostPoint& q : p) {
+    const double x[3] = {q.nodes, q.leaves, 1};
+    for (int i = 0; i < 3; ++i) {
+      for (int j = 0; j < 3; ++j) m[i][j] += x[i] * x[j];
+      m[i][3] += x[i] * q.ns;
+    }
+  }
+  for (int i = 0; i < 3; ++i) {  // Gauss-Jordan with partial pivoting
+    int piv = i;
+    for (int r = i + 1; r < 3; ++r) if (std::fabs(m[r][i]) > std::fabs(m[piv][i])) piv = r;
+    for (int c = 0; c < 4; ++c) std::swap(m[i][c], m[piv][c]);
+    if (m[i][i] == 0) return {0, 0, 0};
+    for (int r = 0; r < 3; ++r) {
+      if (r == i) continue;
+      double f = m[r][i] / m[i][i];
+      for (int c = i; c < 4; ++c) m[r][c] -= f * m[i][c];
+    }
+  }
+  return {m[0][3] / m[0][0], m[1][3] / m[1][1], m[2][3] / m[2][2]};
+}
+
+void WriteCostFit(const std::string& out, const std::vector<CostPoint>& p, int res, int repeats, const std::string& command) {
+  std::array<double, 3> f = FitCost(p);
+  double mean = 0, ss_tot = 0, ss_res = 0;
+  for (const CostPoint& q : p) mean += q.ns / p.size();
+  std::vector<double> rel;
+  for (const CostPoint& q : p) {
+    double pred = f[0] * q.nodes + f[1] * q.leaves + f[2];
+    ss_tot += (q.ns - mean) * (q.ns - mean);
+    ss_res += (q.ns - pred) * (q.ns - pred);
+    rel.push_back(std::fabs(pred / q.ns - 1));
+  }
+  std::vector<double> sorted = rel;
+  std::sort(sorted.begin(), sorted.end());
+  // Per scene: is the tree the model calls cheapest the fastest measured, and how far is it?
+  std::map<std::string, std::vector<const CostPoint*>> by;
+  for (const CostPoint& q : p) by[q.scene].push_back(&q);
+  int agree = 0;
+  std::ofstream md(fs::path(out) / "wide_cost_fit.md");
+  md << "Command: `" << command << "`\n\nWide8 trees (the SAH tree under each fixed order and larger-area-first, the SRDH tree from a 16x16 "
+     << "pre-render collapsed greedily and for its rays) on the view's shadow rays at " << res << "x" << res << " (seed 2, which the trees "
+     << "never saw); nodes and leaves per ray are the counted kernel's exact counts, ns per ray the single-ray wide kernel on one thread "
+     << "(median of " << repeats << "). One fit across every scene: ns/ray = a * nodes + b * leaves + c.\n\n"
+     << absl::StrFormat("**a = %.2f ns per node, b = %.2f ns per leaf pack, c = %.1f ns per ray; R^2 = %.3f over %zu trees; |error| median "
+                        "%.1f%%, 90th percentile %.1f%%, max %.1f%%.**\n\n",
+                        f[0], f[1], f[2], ss_tot > 0 ? 1 - ss_res / ss_tot : 0, p.size(), 100 * sorted[sorted.size() / 2],
+                        100 * sorted[sorted.size() * 9 / 10], 100 * sorted.back())
+     << "| scene | tree | nodes/ray | leaves/ray | ns/ray | predicted | error |\n|---|---|---:|---:|---:|---:|---:|\n";
+  for (size_t i = 0; i < p.size(); ++i) {
+    const CostPoint& q = p[i];
+    double pred = f[0] * q.nodes + f[1] * q.leaves + f[2];
+    md << absl::StrFormat("| %s | %s | %.3f | %.3f | %.1f | %.1f | %+.1f%% |\n", q.scene, q.tree, q.nodes, q.leaves, q.ns, pred, 100 * (pred / q.ns - 1));
+  }
+  md << "\n| scene | cheapest by the model | fastest measured | the model's pick, ns/ray over the fastest |\n|---|---|---|---:|\n";
+  for (const auto& [scene, qs] : by) {
+    const CostPoint *model = qs[0], *fast = qs[0];
+    for (const CostPoint* q : qs) {
+      if (f[0] * q->nodes + f[1] * q->leaves < f[0] * model->nodes + f[1] * model->leaves) model = q;
+      if (q->ns < fast->ns) fast = q;
+    }
+    agree += model == fast;
+    md << absl::StrFormat("| %s | %s | %s | %.3f |\n", scene, model->tree, fast->tree, model->ns / fast->ns);
+  }
+  md << absl::StrFormat("\nThe model's cheapest tree is the fastest measured on %d of %zu scenes.\n", agree, by.size());
+}
 }  // namespace
 
 int RunHeldOut(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
@@ -570,6 +685,20 @@ int RunSparseRays(const std::vector<std::string>& dirs, const std::string& out, 
     WriteSparse(out, rows, command);
   }
   std::printf("%s\n", (fs::path(out) / "sparse_rays.md").string().c_str());
+  return 0;
+}
+
+}  // namespace srdh::bench
+
+namespace srdh::bench {
+
+int RunWideCostFit(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
+  std::vector<CostPoint> points;
+  for (const std::string& d : dirs) {
+    CostPoints(d, res, 5, &points);
+    WriteCostFit(out, points, res, 5, command);
+  }
+  std::printf("%s\n", (fs::path(out) / "wide_cost_fit.md").string().c_str());
   return 0;
 }
 

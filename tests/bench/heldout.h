@@ -19,4 +19,8 @@ int RunHeldOutWide(const std::vector<std::string>& scene_dirs, const std::string
 /// wide8 nodes, with their build times; writes sparse_rays.md/csv.
 int RunSparseRays(const std::vector<std::string>& scene_dirs, const std::string& out, int res, const std::string& command);
 
+/// Whether the wide cost (exact nodes and leaf packs per ray) predicts the single-ray wide
+/// kernel's time per ray: one least-squares fit across every scene; writes wide_cost_fit.md.
+int RunWideCostFit(const std::vector<std::string>& scene_dirs, const std::string& out, int res, const std::string& command);
+
 }  // namespace srdh::bench
