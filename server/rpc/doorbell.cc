@@ -32,7 +32,11 @@ void FutexWake(uint32_t* word) { ::syscall(SYS_futex, word, FUTEX_WAKE, INT_MAX,
 
 inline void Pause() { __builtin_ia32_pause(); }
 
-bool Overlap(uint64_t a, uint64_t a_size, uint64_t b, uint64_t b_size) { return a < b + b_size && b < a + a_size; }
+/// Whether [a, a + a_size) and [b, b + b_size) share a byte, without overflow.
+bool Overlap(uint64_t a, uint64_t a_size, uint64_t b, uint64_t b_size) {
+  if (a_size == 0 || b_size == 0) return false;
+  return a <= b ? a_size > b - a : b_size > a - b;
+}
 
 }  // namespace
 
@@ -55,9 +59,10 @@ Doorbell::Doorbell(std::shared_ptr<Region> region, const v1::DoorbellBind& bind,
       block_(reinterpret_cast<Block*>(region_->At(bind.control_offset(), kDoorbellBytes))), answer_(std::move(answer)),
       request_(bind.request()) {
   request_.mutable_shm()->set_region_id(region_->id());
+  const uint32_t ring = std::atomic_ref<uint32_t>(block_->ring).load(std::memory_order_acquire);
+  seen_.store(ring);
   std::atomic_ref<uint32_t>(block_->closed).store(0, std::memory_order_relaxed);
-  std::atomic_ref<uint32_t>(block_->done).store(std::atomic_ref<uint32_t>(block_->ring).load(std::memory_order_acquire),
-                                                std::memory_order_release);
+  std::atomic_ref<uint32_t>(block_->done).store(ring, std::memory_order_release);
   thread_ = std::thread([this] { Serve(); });
 }
 
@@ -74,20 +79,29 @@ void Doorbell::Rebind(const v1::OccludedRequest& request) {
   request_ = request;
   request_.mutable_shm()->set_region_id(region_->id());
   // As a fresh bind leaves the block: a client that scribbled over it starts again from here.
+  // A batch rung and not yet taken is refused, never answered after this under the new request.
+  const uint32_t ring = std::atomic_ref<uint32_t>(block_->ring).load(std::memory_order_acquire);
   std::atomic_ref<uint32_t>(block_->closed).store(0, std::memory_order_relaxed);
-  std::atomic_ref<uint32_t>(block_->done).store(std::atomic_ref<uint32_t>(block_->ring).load(std::memory_order_acquire),
-                                                std::memory_order_release);
+  if (ring != seen_.load()) {
+    FinishLocked(ring, absl::AbortedError("doorbell: rebound before this batch was taken; ring it again"), nullptr);
+  } else {
+    std::atomic_ref<uint32_t>(block_->done).store(ring, std::memory_order_release);
+  }
+  seen_.store(ring);
 }
 
 void Doorbell::Serve() {
   std::atomic_ref<uint32_t> ring(block_->ring);
-  uint32_t seen = std::atomic_ref<uint32_t>(block_->done).load(std::memory_order_acquire);
   auto last = Clock::now();
   while (!stop_.load(std::memory_order_acquire)) {
-    uint32_t r = ring.load(std::memory_order_acquire);
-    if (r != seen) {
-      seen = r;
-      Answer1(r);
+    uint32_t seen = seen_.load();
+    if (ring.load(std::memory_order_acquire) != seen) {
+      std::lock_guard<std::mutex> lock(mu_);
+      uint32_t r = ring.load(std::memory_order_acquire);  // again, with Rebind excluded
+      if (r != seen_.load()) {
+        seen_.store(r);
+        AnswerLocked(r);
+      }
       last = Clock::now();
       continue;
     }
@@ -101,8 +115,7 @@ void Doorbell::Serve() {
   }
 }
 
-void Doorbell::Answer1(uint32_t ring) {
-  std::lock_guard<std::mutex> lock(mu_);  // the request, and the block, against Rebind
+void Doorbell::AnswerLocked(uint32_t ring) {
   // Each field read once: the client may be rewriting them, and what is checked is what is used.
   uint64_t rays_offset = std::atomic_ref<uint64_t>(block_->rays_offset).load(std::memory_order_relaxed);
   uint64_t count = std::atomic_ref<uint64_t>(block_->ray_count).load(std::memory_order_relaxed);
@@ -120,11 +133,16 @@ void Doorbell::Answer1(uint32_t ring) {
     request_.set_batch(batch);
     s = answer_(request_, &out);
   }
+  FinishLocked(ring, s, &out);
+}
+
+void Doorbell::FinishLocked(uint32_t ring, const absl::Status& status, const v1::OccludedResponse* out) {
+  absl::Status s = status;
   uint32_t size = 0;
   if (s.ok()) {
-    size_t bytes = out.ByteSizeLong();
+    size_t bytes = out->ByteSizeLong();
     if (bytes <= sizeof(block_->payload)) {
-      out.SerializeToArray(block_->payload, static_cast<int>(bytes));
+      out->SerializeToArray(block_->payload, static_cast<int>(bytes));
       size = static_cast<uint32_t>(bytes);
     } else {
       s = absl::ResourceExhaustedError(absl::StrCat("doorbell: the answer's ", bytes, " bytes do not fit the control block"));

@@ -38,20 +38,24 @@ class Doorbell {
   Doorbell& operator=(const Doorbell&) = delete;
 
   uint64_t offset() const { return offset_; }
-  /// Serves `request` from the next batch on (same block; Check it first).
+  /// Serves `request` from the next batch on (same block; Check it first). A batch rung but not
+  /// yet taken is answered ABORTED, not served later under the new request.
   void Rebind(const v1::OccludedRequest& request);
 
  private:
   void Serve();
-  /// Answers the batch rung as `ring`: the block's fields read once, the answer written.
-  void Answer1(uint32_t ring);
+  /// Answers the batch rung as `ring` (mu_ held): the block's fields read once, the answer written.
+  void AnswerLocked(uint32_t ring);
+  /// Writes an answer into the block and marks `ring` done (mu_ held).
+  void FinishLocked(uint32_t ring, const absl::Status& s, const v1::OccludedResponse* out);
 
   const std::shared_ptr<Region> region_;  // held: mapped while served, even once unregistered
   const uint64_t offset_;
   v1::doorbell::Block* const block_;
   const Answer answer_;
-  std::mutex mu_;  // the request, against Rebind
+  std::mutex mu_;  // the request, the block and seen_, between batches and Rebind
   v1::OccludedRequest request_;
+  std::atomic<uint32_t> seen_{0};  ///< the ring value last taken (written under mu_)
   std::atomic<bool> stop_{false};
   std::thread thread_;
 };

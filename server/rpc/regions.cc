@@ -185,6 +185,11 @@ uint64_t RegionTable::bytes() const {
   return bytes_;
 }
 
+void RegionTable::SetOnReaped(std::function<void(const std::string& id)> f) {
+  std::lock_guard<std::mutex> lock(mu_);
+  on_reaped_ = std::move(f);
+}
+
 void RegionTable::Reap() {
   std::unique_lock<std::mutex> lock(mu_);
   while (!cv_.wait_for(lock, std::chrono::seconds(1), [this] { return stopping_; })) {
@@ -196,6 +201,11 @@ void RegionTable::Reap() {
       if (ProcessStartTime(r->pid()) != r->start_time()) dead.push_back(r->id());
     check.clear();
     for (const std::string& id : dead) Unregister(id);
+    lock.lock();
+    std::function<void(const std::string&)> reaped = on_reaped_;
+    lock.unlock();
+    if (reaped)
+      for (const std::string& id : dead) reaped(id);
     lock.lock();
   }
 }

@@ -9,6 +9,7 @@
 
 #include <atomic>
 #include <condition_variable>
+#include <functional>
 #include <cstdint>
 #include <map>
 #include <memory>
@@ -95,6 +96,9 @@ class RegionTable {
   absl::StatusOr<std::shared_ptr<Region>> Find(const std::string& id, const std::string& owner) const;
   /// Drops every region (shutdown).
   void Clear();
+  /// Called (from the reaper's thread, no lock held) with the id of each region it dropped
+  /// because its process ended, so that what else holds the region lets go too.
+  void SetOnReaped(std::function<void(const std::string& id)> f);
   uint64_t count() const;
   uint64_t bytes() const;
 
@@ -107,6 +111,7 @@ class RegionTable {
   bool stopping_ = false;
   std::map<std::string, std::shared_ptr<Region>> regions_;
   uint64_t bytes_ = 0;
+  std::function<void(const std::string&)> on_reaped_;  // under mu_
   std::thread reaper_;
 };
 

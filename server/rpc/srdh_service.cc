@@ -6,6 +6,7 @@
 #include <chrono>
 #include <cstdio>
 #include <limits>
+#include <system_error>
 
 #include "absl/strings/str_cat.h"
 #include "engine/drift.h"
@@ -486,16 +487,22 @@ grpc::Status SrdhService::RegisterRegion(grpc::ServerContext* ctx,
       regions_.Unregister(id);
       return ToGrpc(absl::UnavailableError("RegisterRegion: the server is shutting down"));
     }
-    region_calls_.insert(ctx);
+    region_calls_[ctx] = id;
   }
+  // Unregistered and forgotten however this call ends (an exception included).
+  struct EndRegion {
+    SrdhService* s;
+    grpc::ServerContext* ctx;
+    std::string id;
+    ~EndRegion() {
+      s->regions_.Unregister(id);
+      std::lock_guard<std::mutex> lock(s->region_calls_mu_);
+      s->region_calls_.erase(ctx);
+    }
+  } end_region{this, ctx, id};
   // Mapped while the stream is open: the client ends it to unregister; a cancelled call or a
   // lost connection ends the Read too. Not counted as idle: holding a region is this call's work.
   if (stream->Write(resp)) ServeRegionStream(stream, id, caller);
-  regions_.Unregister(id);
-  {
-    std::lock_guard<std::mutex> lock(region_calls_mu_);
-    region_calls_.erase(ctx);
-  }
   return (*h)->Finish(grpc::Status::OK);
 }
 
@@ -514,15 +521,18 @@ void SrdhService::ServeRegionStream(grpc::ServerReaderWriter<v1::RegisterRegionR
     if (s.ok() && bell && bell->offset() == req.doorbell().control_offset()) {
       bell->Rebind(req.doorbell().request());
     } else if (s.ok()) {
-      if (bell) doorbells_.fetch_sub(1, std::memory_order_relaxed);
-      bell.reset();  // the old block closed before the new one is served
       // A batch is Occluded's: the caller was admitted when the region was registered (the
       // write role, above Occluded's), and tokens do not change while the server runs.
-      bell = std::make_unique<Doorbell>(*region, req.doorbell(), [this, caller](const v1::OccludedRequest& r, v1::OccludedResponse* out) {
-        bool clamp_noted = true;  // no trailing metadata to note it in
-        return ServeOccluded(nullptr, r, out, caller, &clamp_noted);
-      });
-      doorbells_.fetch_add(1, std::memory_order_relaxed);
+      try {
+        auto next = std::make_unique<Doorbell>(*region, req.doorbell(), [this, caller](const v1::OccludedRequest& r, v1::OccludedResponse* out) {
+          bool clamp_noted = true;  // no trailing metadata to note it in
+          return ServeOccluded(nullptr, r, out, caller, &clamp_noted);
+        });
+        if (!bell) doorbells_.fetch_add(1, std::memory_order_relaxed);
+        bell = std::move(next);  // the old block (another offset) closed
+      } catch (const std::system_error& e) {  // no thread to serve it (a process or cgroup thread limit)
+        s = absl::ResourceExhaustedError(absl::StrCat("doorbell: no thread to serve it: ", e.what()));
+      }
     }
     resp.set_doorbell_bound(s.ok());
     resp.set_error_code(static_cast<int32_t>(s.code()));
@@ -532,11 +542,17 @@ void SrdhService::ServeRegionStream(grpc::ServerReaderWriter<v1::RegisterRegionR
   if (bell) doorbells_.fetch_sub(1, std::memory_order_relaxed);
 }
 
+void SrdhService::EndRegionCall(const std::string& id) {
+  std::lock_guard<std::mutex> lock(region_calls_mu_);
+  for (const auto& [ctx, held] : region_calls_)
+    if (held == id) ctx->TryCancel();
+}
+
 void SrdhService::EndRegions() {
   {
     std::lock_guard<std::mutex> lock(region_calls_mu_);
     regions_ended_ = true;
-    for (grpc::ServerContext* ctx : region_calls_) ctx->TryCancel();
+    for (const auto& [ctx, id] : region_calls_) ctx->TryCancel();
   }
   regions_.Clear();
 }

@@ -6,6 +6,7 @@
 #include <atomic>
 #include <memory>
 #include <mutex>
+#include <map>
 #include <set>
 
 #include "engine/query_engine.h"
@@ -78,7 +79,9 @@ class SrdhService final : public v1::Srdh::Service {
  public:
   SrdhService(SceneStore& store, RebuildManager& rebuilds, ServiceOptions options, Authorizer auth = {})
       : store_(store), rebuilds_(rebuilds), options_(options), auth_(std::move(auth)),
-        streams_(options.stream_idle_seconds, options.max_streams_per_client), regions_(options.regions) {}
+        streams_(options.stream_idle_seconds, options.max_streams_per_client), regions_(options.regions) {
+    regions_.SetOnReaped([this](const std::string& id) { EndRegionCall(id); });
+  }
 
   grpc::Status UploadScene(grpc::ServerContext*, grpc::ServerReader<v1::UploadSceneChunk>*, v1::SceneInfo*) override;
   grpc::Status ListScenes(grpc::ServerContext*, const v1::ListScenesRequest*, v1::ListScenesResponse*) override;
@@ -130,6 +133,9 @@ class SrdhService final : public v1::Srdh::Service {
   /// answered on `stream`, until the stream ends; then the doorbell stops.
   void ServeRegionStream(grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
                          const std::string& region_id, const Caller& caller);
+  /// Ends the RegisterRegion stream holding region `id` (its process ended: the reaper dropped
+  /// it), so that its doorbell stops and its mapping goes.
+  void EndRegionCall(const std::string& id);
   /// A rebuild job's status as WatchRebuild and GetStats send it.
   RebuildReport ReportJob(const JobStatus& s) const;
 
@@ -140,10 +146,11 @@ class SrdhService final : public v1::Srdh::Service {
   StreamTable streams_;
   std::atomic<uint64_t> calls_in_flight_{0}, sample_clamped_{0}, shm_batches_{0}, doorbell_batches_{0}, doorbells_{0};
   std::atomic<int64_t> last_clamp_log_ns_{0};
-  RegionTable regions_;
   std::mutex region_calls_mu_;
-  std::set<grpc::ServerContext*> region_calls_;  ///< RegisterRegion streams holding a region
+  std::map<grpc::ServerContext*, std::string> region_calls_;  ///< RegisterRegion streams holding a region, and its id
   bool regions_ended_ = false;
+  // After region_calls_: destroyed first, so that its reaper (which ends those calls) has stopped.
+  RegionTable regions_;
 };
 
 }  // namespace srdh::service

@@ -3,6 +3,7 @@ socket (mode, tokens as on TCP), and shared-memory batches (sealed memfds regist
 RegisterRegion): answers identical to the bytes path, every refusal named, regions unmapped
 on unregister, on a client's kill -9 and at shutdown, and a client that rewrites or tries to
 truncate its memory mid-query does not hurt the server."""
+import fcntl
 import importlib.util
 import json
 import os
@@ -497,3 +498,83 @@ def test_a_hostile_doorbell_harms_only_its_own_region(unix_server):
         region._bound = None
         np.testing.assert_array_equal(c.occluded(unix_server.scene, rays), want)
         assert c.last_transport == "shm"
+
+
+def test_a_reaped_region_takes_its_doorbell_with_it(unix_server):
+    """A region registered under another process's pid, its doorbell bound, then that process
+    ends: the reaper drops the region, and the stream holding it is ended, so that neither the
+    doorbell's thread nor its mapping outlives the region (nor --shm-max-*)."""
+    fd = os.memfd_create("srdh-reaped", os.MFD_ALLOW_SEALING)
+    os.ftruncate(fd, 1 << 20)
+    fcntl.fcntl(fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW)
+    holder = subprocess.Popen(["sleep", "60"], pass_fds=[fd])
+    try:
+        with srdh.Client(unix_server.address, transport="bytes") as c:
+            out = __import__("queue").Queue()
+            out.put(pb.RegisterRegionRequest(pid=holder.pid, fd=fd, size=1 << 20))
+            out.put(pb.RegisterRegionRequest(doorbell=pb.DoorbellBind(request=pb.OccludedRequest(scene_id=unix_server.scene))))
+
+            def requests():
+                while (m := out.get()) is not None:
+                    yield m
+
+            call = c._stub.RegisterRegion(requests(), timeout=30)
+            assert next(call).region_id
+            assert next(call).doorbell_bound
+            assert c.stats().shm.doorbells >= 1
+            holder.kill()
+            holder.wait()
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and (c.stats().shm.doorbells or c.stats().shm.regions):
+                time.sleep(0.1)
+            st = c.stats().shm
+            assert (st.regions, st.doorbells) == (0, 0), st
+            assert wait_unmapped(unix_server.pid, "/memfd:srdh-reaped", 2.0), "the reaped region is still mapped"
+            with pytest.raises(grpc.RpcError) as e:  # the stream was ended by the server
+                next(call)
+            assert e.value.code() == grpc.StatusCode.CANCELLED
+            out.put(None)
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+        os.close(fd)
+
+
+def test_a_rebind_refuses_a_batch_rung_and_not_taken(unix_server):
+    """A batch rung while the doorbell is rebound is answered ABORTED (or served before the
+    rebind), never served afterwards under the new query."""
+    rays = view_rays(3000, seed=8)
+    with srdh.Client(unix_server.address, transport="shm") as c:
+        want = c.occluded(unix_server.scene, rays, transport="bytes")
+        c.occluded(unix_server.scene, rays)
+        region = c._region
+        region.fill(BATCH_OFFSET, rays)
+        aborted = answered = 0
+        for i in range(60):
+            # Ring by hand without waiting, then rebind at once (another tree) on the stream.
+            region._u64[3], region._u64[4], region._u64[5], region._u64[6] = BATCH_OFFSET, len(rays), BATCH_OFFSET + 32 * len(rays), i
+            region._ring = ring = (region._ring + 1) & 0xFFFFFFFF
+            region._u32[0] = ring
+            srdh.shm._futex(region._addr, srdh.shm._FUTEX_WAKE, 1)
+            region._bound = None
+            region.bind(pb.OccludedRequest(scene_id=unix_server.scene, tree=pb.TREE_SAH if i % 2 else pb.TREE_EMBREE))
+            assert int(region._u32[1]) == ring, "the rebind left the rung batch pending"
+            code = int(region._u32[4])
+            if code == grpc.StatusCode.ABORTED.value[0]:
+                aborted += 1
+                assert b"rebound before this batch was taken" in region.map[64:64 + int(region._u32[3])]
+            else:
+                assert code == 0
+                answered += 1
+            # Nothing is written into the region after the rebind answered: a sentinel over the
+            # batch's answers and the block's code stays.
+            at = BATCH_OFFSET + 32 * len(rays)
+            region.view[at:at + (len(rays) + 7) // 8] = 0xA5
+            region._u32[4] = 0xDEAD
+            time.sleep(0.01)
+            assert int(region._u32[4]) == 0xDEAD and (region.view[at:at + (len(rays) + 7) // 8] == 0xA5).all(), \
+                "a batch was answered after the rebind"
+            assert int(region._u32[1]) == ring
+        print(f"rebinds with a batch pending: {aborted} refused, {answered} served before the rebind")
+        region._bound = None
+        np.testing.assert_array_equal(c.occluded(unix_server.scene, rays), want)
