@@ -201,14 +201,19 @@ class Rotator {
     if (!n->child[0]->IsLeaf()) parts[2] = n->child[0]->child[0], parts[3] = n->child[0]->child[1];
     if (!n->child[1]->IsLeaf()) parts[4] = n->child[1]->child[0], parts[5] = n->child[1]->child[1];
     bool any_rotation = parts[2] || parts[4];
-    if (any_rotation && inside.size() >= static_cast<size_t>(std::max(1, o_.min_rays))) TryRotations(n, parts, inside);
+    // Whether each ray finds a hit in each child of the node's final shape, when TryRotations
+    // measured it already (else measured here).
+    std::vector<std::array<uint8_t, 2>> found;
+    if (any_rotation && inside.size() >= static_cast<size_t>(std::max(1, o_.min_rays))) TryRotations(n, parts, inside, &found);
     // Route the rays to the children under the node's (possibly new) shape and order.
     std::vector<uint32_t> to[2];
-    for (uint32_t r : inside) {
+    for (size_t k = 0; k < inside.size(); ++k) {
+      const uint32_t r = inside[k];
       bool lf = LeftFirst(static_cast<Kernel>(n->order), n->axis, pre_[r]);
       int first = lf ? 0 : 1;
       to[first].push_back(r);
-      if (!Measure(n->child[first], pre_[r]).found) to[1 - first].push_back(r);
+      bool hit = found.empty() ? Measure(n->child[first], pre_[r]).found : found[k][first] != 0;
+      if (!hit) to[1 - first].push_back(r);
     }
     // Disjoint subtrees: the top levels in parallel, whatever their ray counts.
     if (depth < kParallelDepth)
@@ -218,13 +223,32 @@ class Rotator {
       Visit(n->child[0], std::move(to[0]), depth + 1), Visit(n->child[1], std::move(to[1]), depth + 1);
   }
 
-  void TryRotations(TNode* n, TNode* const parts[6], const std::vector<uint32_t>& inside) {
+  /// Cost and hit in an inner node whose two children cost `a` and `b` (the traversal's own
+  /// count: one step for the node, its box, then its children in its stored order).
+  Cost Combine(const TNode* node, const Cost& a, const Cost& b, const RayPrecomp& r) const {
+    Cost out;
+    out.steps = 1;
+    float t;
+    if (!IntersectBox(&node->box.min.x, r, r.tmax, &t)) return out;
+    bool lf = LeftFirst(static_cast<Kernel>(node->order), node->axis, r);
+    const Cost& f = lf ? a : b;
+    const Cost& s = lf ? b : a;
+    out.steps += f.steps + (f.found ? 0 : s.steps);
+    out.found = f.found || s.found;
+    return out;
+  }
+
+  void TryRotations(TNode* n, TNode* const parts[6], const std::vector<uint32_t>& inside, std::vector<std::array<uint8_t, 2>>* found) {
     const size_t m = inside.size();
-    // Each ray's cost and hit in every part, measured once.
+    // Each ray's cost and hit in every part, measured once; an inner child's from its two
+    // children's (what its own traversal would count), not traversed again.
     std::vector<std::array<Cost, 6>> cost(m);
     auto measure = [&](size_t k) {
-      for (int p = 0; p < 6; ++p)
-        if (parts[p]) cost[k][p] = Measure(parts[p], pre_[inside[k]]);
+      const RayPrecomp& r = pre_[inside[k]];
+      for (int p = 2; p < 6; ++p)
+        if (parts[p]) cost[k][p] = Measure(parts[p], r);
+      for (int c = 0; c < 2; ++c)
+        cost[k][c] = parts[2 + 2 * c] ? Combine(parts[c], cost[k][2 + 2 * c], cost[k][3 + 2 * c], r) : Measure(parts[c], r);
     };
     if (m >= kParallelRays) tbb::parallel_for(size_t{0}, m, measure);
     else for (size_t k = 0; k < m; ++k) measure(k);
@@ -299,7 +323,11 @@ class Rotator {
         }
       }
     }
-    if (best_c < 0) return;
+    found->resize(m);
+    if (best_c < 0) {
+      for (size_t k = 0; k < m; ++k) (*found)[k] = {cost[k][0].found, cost[k][1].found};
+      return;
+    }
     const Candidate& c = candidates[best_c];
     TNode* inner = New();
     inner->box = Union(parts[c.p]->box, parts[c.q]->box);
@@ -311,6 +339,12 @@ class Rotator {
     n->child[best_new_left ? 1 : 0] = parts[c.direct];
     n->axis = static_cast<uint8_t>(best_outer_axis);
     n->order = static_cast<uint8_t>(best_outer);
+    for (size_t k = 0; k < m; ++k) {
+      float t;
+      const bool enters = IntersectBox(&inner->box.min.x, pre_[inside[k]], pre_[inside[k]].tmax, &t);
+      const uint8_t in_new = enters && (cost[k][c.p].found || cost[k][c.q].found), in_direct = cost[k][c.direct].found;
+      (*found)[k] = best_new_left ? std::array<uint8_t, 2>{in_new, in_direct} : std::array<uint8_t, 2>{in_direct, in_new};
+    }
     ++rotations_;
   }
 
