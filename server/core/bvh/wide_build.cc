@@ -1,6 +1,5 @@
-#include <tbb/parallel_invoke.h>
-
 #include <algorithm>
+#include <thread>
 #include <chrono>
 #include <unordered_map>
 #include <limits>
@@ -514,29 +513,32 @@ absl::StatusOr<WideBvh<W>> CollapseBvhForRays(const Bvh& bvh, Kernel kernel, con
   absl::Status dp_ok;
   WideCounters dp_cost;
   uint64_t changed_dp = 0, changed_greedy = 0;
-  tbb::parallel_invoke(
-      [&] {
-        greedy = CollapseBvh<W>(bvh, kernel);
-        if (!greedy.ok()) return;
-        st.greedy = st.greedy_reordered = WideCost(*greedy, scene, rays);
-        if (!o.reorder) return;
-        changed_greedy = Reorderer<W>(*greedy, scene, rays, o.reorder_min_rays).Run();
-        st.greedy_reordered = WideCost(*greedy, scene, rays);
-      },
-      [&] {
-        const std::vector<uint8_t> open = ChooseTreelets<W>(bvh, BinaryReach(bvh, kernel, scene, rays), o.prior_rays);
-        dp.nodes.reserve(bvh.nodes.size() / (W - 1) + 1);
-        dp.packs.reserve(bvh.triangles.size() / 2 + 1);
-        dp.nodes.resize(1);
-        Collapser<W> c(bvh, kernel, dp, &open);
-        if (dp_ok = c.Emit(0, 0, 1); !dp_ok.ok()) return;
-        dp.nodes.shrink_to_fit();
-        dp.packs.shrink_to_fit();
-        dp_cost = st.treelets = WideCost(dp, scene, rays);
-        if (!o.reorder) return;
-        changed_dp = Reorderer<W>(dp, scene, rays, o.reorder_min_rays).Run();
-        dp_cost = WideCost(dp, scene, rays);
-      });
+  {
+    // A thread of its own for the floor (joined at the end of this scope, whatever happens):
+    // its join is what ThreadSanitizer sees, where a TBB task's completion it cannot.
+    std::jthread floor([&] {
+      greedy = CollapseBvh<W>(bvh, kernel);
+      if (!greedy.ok()) return;
+      st.greedy = st.greedy_reordered = WideCost(*greedy, scene, rays);
+      if (!o.reorder) return;
+      changed_greedy = Reorderer<W>(*greedy, scene, rays, o.reorder_min_rays).Run();
+      st.greedy_reordered = WideCost(*greedy, scene, rays);
+    });
+    [&] {
+      const std::vector<uint8_t> open = ChooseTreelets<W>(bvh, BinaryReach(bvh, kernel, scene, rays), o.prior_rays);
+      dp.nodes.reserve(bvh.nodes.size() / (W - 1) + 1);
+      dp.packs.reserve(bvh.triangles.size() / 2 + 1);
+      dp.nodes.resize(1);
+      Collapser<W> c(bvh, kernel, dp, &open);
+      if (dp_ok = c.Emit(0, 0, 1); !dp_ok.ok()) return;
+      dp.nodes.shrink_to_fit();
+      dp.packs.shrink_to_fit();
+      dp_cost = st.treelets = WideCost(dp, scene, rays);
+      if (!o.reorder) return;
+      changed_dp = Reorderer<W>(dp, scene, rays, o.reorder_min_rays).Run();
+      dp_cost = WideCost(dp, scene, rays);
+    }();
+  }
   if (!greedy.ok()) return greedy.status();
   if (!dp_ok.ok()) return dp_ok;
   auto visits = [](const WideCounters& w) { return w.nodes_visited + w.leaves_visited; };
