@@ -279,6 +279,47 @@ TEST(ServerTest, StreamLayoutAnswersAsWideAndAutoAnswersOnTheKindItTimedFastest)
   EXPECT_EQ(steps.occluded(), binary.occluded());
 }
 
+TEST(ServerTest, WideCollapseForTheRaysIsNeverCostlierThanGreedyAndARestartKeepsIt) {
+  const std::string room = srdh::testing::BundledScenes() + "/room";
+  Scene scene = *LoadScene(room);
+  Bvh sah = *BuildSahBvh(scene);
+  const std::string train = Bytes(GenerateShadowRays(scene, sah, *LoadView(room + "/view.json"), {.resolution = 16, .seed = 7})->rays);
+  // Exact wide nodes the SRDH tree's wide layout visits for the training rays, and its answers.
+  auto ask = [&](client::Client& c, const std::string& id) {
+    client::QueryModes exact;
+    exact.stats = v1::STATS_EXACT;
+    auto r = c.Occluded(id, train, v1::TREE_SRDH, v1::KERNEL_FRONT_TO_BACK, false, v1::LAYOUT_WIDE, v1::PRECISION_DEFAULT, exact);
+    EXPECT_TRUE(r.ok()) << r.status();
+    return r.ok() ? std::pair{r->wide_nodes(), r->occluded()} : std::pair{uint64_t{0}, std::string()};
+  };
+  std::map<std::string, std::pair<uint64_t, std::string>> got;
+  for (const std::string mode : {"greedy", "rays"}) {
+    SCOPED_TRACE(mode);
+    TempDir dir;
+    ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0", "--wide-collapse", mode});
+    ASSERT_TRUE(server.ok()) << server.Log();
+    client::Client c(server.Address());
+    auto info = c.Upload(room);
+    ASSERT_TRUE(info.ok()) << info.status();
+    ASSERT_TRUE(c.SubmitRays(info->scene_id(), train).ok());
+    auto job = c.Rebuild(info->scene_id());
+    ASSERT_TRUE(job.ok()) << job.status();
+    auto done = c.WatchRebuild(*job, nullptr);
+    ASSERT_TRUE(done.ok() && done->phase() == v1::PHASE_DONE) << done.status();
+    got[mode] = ask(c, info->scene_id());
+    EXPECT_GT(got[mode].first, 0u);
+    // Restarted, the stored tree is collapsed again for the stored ray set: the same tree.
+    ASSERT_EQ(server.Restart(), 0) << server.Log();
+    client::Client again(server.Address());
+    EXPECT_EQ(ask(again, info->scene_id()), got[mode]);
+  }
+  EXPECT_LT(got["rays"].first, got["greedy"].first) << "the collapse for the room's 16x16 rays visits fewer wide nodes on them";
+  EXPECT_EQ(got["rays"].second, got["greedy"].second) << "the same answers";
+  auto bad = srdh::testing::Sh(std::string(std::getenv("SRDH_SERVER_BIN")) + " --wide-collapse sideways");
+  EXPECT_NE(bad.code, 0);
+  EXPECT_THAT(bad.err + bad.out, HasSubstr("--wide-collapse"));
+}
+
 TEST(ServerTest, NewerRebuildSupersedesOlder) {
   TempDir dir;
   ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
