@@ -71,7 +71,18 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
     case 1: Call<v1::IntersectRequest, v1::IntersectResponse>(data, size, &S::Intersect, pin); break;
     case 2: Call<v1::GetSceneRequest, v1::SceneInfo>(data, size, &S::GetScene, pin); break;
     case 3: Call<v1::GetStatsRequest, v1::GetStatsResponse>(data, size, &S::GetStats, pin); break;
-    case 4: Call<v1::RebuildRequest, v1::RebuildResponse>(data, size, &S::Rebuild, pin); break;
+    case 4: {
+      Call<v1::RebuildRequest, v1::RebuildResponse>(data, size, &S::Rebuild, pin);
+      // The rebuild runs on the manager's thread: waited for here, so that none is still
+      // running when the fuzzer exits (OpenSSL's exit handler would pull the digest's lock from
+      // under it; the service is never destroyed, as a fuzz target's world is not).
+      for (int i = 0; i < 2000; ++i) {
+        std::optional<srdh::service::JobStatus> j = Get().rebuilds->Latest(Get().scene_id);
+        if (!j || j->Final()) break;
+        usleep(1000);
+      }
+      break;
+    }
   }
   return 0;
 }
