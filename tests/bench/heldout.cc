@@ -359,7 +359,7 @@ bool RunSceneWide(const std::string& dir, int res, std::vector<WideRow>* rows, s
     if (absl::Status ok = ValidateWide(w, srdh, *scene); !ok.ok()) Note(name + ": " + std::string(ok.message()));
     *notes += absl::StrFormat("| %s | %s | %zu | %.3f | %.3f | %.3f | %.3f | %s | %llu | %.1f | %.1f |\n", name, v.name, train.rays.size(),
                               double(st.greedy.nodes_visited) / train.rays.size(), double(st.treelets.nodes_visited) / train.rays.size(),
-                              double(st.greedy_reordered.nodes_visited) / train.rays.size(), double(st.chosen.nodes_visited) / train.rays.size(),
+                              st.emit_ms, double(st.chosen.nodes_visited) / train.rays.size(),
                               st.kept_greedy ? "greedy" : "treelets", (unsigned long long)st.reordered, trees[0].second.build_ms, w.build_ms);
     trees.push_back({v.name, std::move(w)});
   }
@@ -412,7 +412,7 @@ void WriteWide(const std::string& out, const std::vector<WideRow>& rows, const s
     csv << "\n";
   }
   md << "\n### On the training rays (wide8 nodes per ray, exact: WideCost)\n\n"
-        "| scene | variant | rays | greedy | treelets (orders kept) | greedy reordered | chosen | kept | octant orders changed | greedy ms | for-rays ms |\n"
+        "| scene | variant | rays | greedy | treelets (orders kept) | emit ms | chosen | kept | octant orders changed | greedy ms | for-rays ms |\n"
         "|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|\n" << notes;
 }
 

@@ -152,21 +152,26 @@ struct CollapseForRaysOptions {
   int reorder_min_rays = 2;
 };
 
-/// What the ray-aware collapse measured on its training rays (exact: WideCost).
+/// What the ray-aware collapse measured on its training rays (exact counts) and its time.
 struct CollapseForRaysStats {
-  WideCounters greedy;          ///< today's greedy collapse (CollapseBvh)
-  WideCounters greedy_reordered;
-  WideCounters treelets;        ///< the treelets chosen for the rays, orders kept
-  WideCounters chosen;          ///< the tree returned
-  bool kept_greedy = false;     ///< the greedy treelets were cheaper (then reordered)
+  WideCounters greedy;          ///< today's greedy collapse (CollapseBvh): nodes and leaves visited
+  WideCounters treelets;        ///< the treelets chosen for the rays, binary orders: nodes and leaves
+  WideCounters chosen;          ///< the tree returned, after reordering (WideCost: every counter)
+  bool kept_greedy = false;     ///< the greedy treelets were no dearer (then built and reordered)
   uint64_t reordered = 0;       ///< node octants whose order was changed
+  double reach_ms = 0;          ///< the binary traversal's reach counts on the rays
+  double treelets_ms = 0;       ///< both sets of treelets chosen and judged
+  double emit_ms = 0;           ///< the chosen wide tree written
+  double reorder_ms = 0;        ///< the per-octant orders chosen again
 };
 
 /// Collapses `bvh` for the training `rays`: each wide node's treelet (which binary nodes it
 /// opens) is chosen by an exact dynamic programme that minimises the wide nodes the rays
 /// visit, with an area prior where few rays reach; then (o.reorder) each node's per-octant
-/// child order by the exact cost of the rays reaching it. Floor: the greedy collapse is
-/// built too and the cheaper of the two on the rays (WideCost nodes + leaves) is returned.
+/// child order by the exact cost of the rays reaching it. Floor: the greedy treelets are
+/// judged too, exactly, from the same reach counts, and the cheaper of the two (nodes +
+/// leaves visited) is built; reordering only lowers that cost, so the result is never above
+/// the greedy collapse on the rays. Only one wide tree is built.
 /// The leaves, boxes and triangles are the binary tree's: the answers are the same.
 template <int W>
 absl::StatusOr<WideBvh<W>> CollapseBvhForRays(const Bvh& bvh, Kernel kernel, const Scene& scene, std::span<const Ray> rays,

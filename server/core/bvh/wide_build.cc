@@ -1,5 +1,4 @@
 #include <algorithm>
-#include <thread>
 #include <chrono>
 #include <unordered_map>
 #include <limits>
@@ -28,9 +27,9 @@ bool LeftFirstFor(Kernel kernel, const Node& node, uint32_t octant) {
 template <int W>
 class Collapser {
  public:
-  /// `open`, if given: the binary nodes each treelet opens (open[b] set: b's children go
-  /// into the wide node instead of b); else the greedy choice by area.
-  Collapser(const Bvh& bvh, Kernel kernel, WideBvh<W>& out, const std::vector<uint8_t>* open = nullptr)
+  /// `open`: the binary nodes each treelet opens (open[b] set: b's children go into the wide
+  /// node instead of b; GreedyTreelets or ChooseTreelets).
+  Collapser(const Bvh& bvh, Kernel kernel, WideBvh<W>& out, const std::vector<uint8_t>& open)
       : bvh_(bvh), kernel_(kernel), out_(out), open_(open) {}
 
   /// Fills nodes[index] from the treelet rooted at binary node `bin`. A node's inner
@@ -39,7 +38,6 @@ class Collapser {
   absl::Status Emit(uint32_t bin, uint32_t index, int depth) {
     if (depth > kMaxTreeDepth) return absl::ResourceExhaustedError(absl::StrCat("wide tree deeper than ", kMaxTreeDepth));
     out_.depth = std::max(out_.depth, depth);
-    // The treelet: open the inner child of largest area until W children.
     uint32_t children[W];
     int count = 0;
     const Node& root = bvh_.nodes[bin];
@@ -48,31 +46,15 @@ class Collapser {
     } else {
       children[count++] = bin + 1;
       children[count++] = root.offset;
-      for (int i = 0; open_ && i < count;) {  // the chosen treelet, children in binary order
+      for (int i = 0; i < count;) {  // the treelet, children in binary order
         uint32_t b = children[i];
-        if (bvh_.nodes[b].IsLeaf() || !(*open_)[b] || count == W) {
+        if (bvh_.nodes[b].IsLeaf() || !open_[b] || count == W) {
           ++i;
           continue;
         }
         for (int j = count; j > i + 1; --j) children[j] = children[j - 1];
         children[i] = b + 1;
         children[i + 1] = bvh_.nodes[b].offset;
-        ++count;
-      }
-      while (!open_ && count < W) {
-        int pick = -1;
-        float area = -1;
-        for (int i = 0; i < count; ++i) {
-          const Node& c = bvh_.nodes[children[i]];
-          if (c.IsLeaf()) continue;
-          float a = c.Box().Area();
-          if (a > area) area = a, pick = i;
-        }
-        if (pick < 0) break;
-        uint32_t b = children[pick];
-        for (int i = count; i > pick + 1; --i) children[i] = children[i - 1];
-        children[pick] = b + 1;
-        children[pick + 1] = bvh_.nodes[b].offset;
         ++count;
       }
     }
@@ -86,11 +68,7 @@ class Collapser {
     node.count = static_cast<uint8_t>(count);
     // Orders per octant, from the binary decisions inside the treelet.
     uint32_t orders[8] = {};
-    if (!root.IsLeaf())
-      for (uint32_t oct = 0; oct < 8; ++oct) {
-        int k = 0;
-        Walk(bin, oct, children, count, &orders[oct], &k);
-      }
+    if (!root.IsLeaf()) Sequence(bin, children, count, orders);
     // Positions past the children name the empty slots, so that a traversal may read all W.
     for (uint32_t oct = 0; oct < 8; ++oct)
       for (int k = count; k < W; ++k) orders[oct] |= static_cast<uint32_t>(k) << (WideNode<W>::kSlotBits * k);
@@ -130,19 +108,21 @@ class Collapser {
   }
 
  private:
-  /// Depth-first from `b` in the binary traversal's order: appends the slot of each treelet
-  /// child reached.
-  void Walk(uint32_t b, uint32_t octant, const uint32_t* children, int count, uint32_t* word, int* k) {
+  /// The treelet children reached from `b` in the binary traversal's order, for every
+  /// octant at once: word[octant] holds their slots in that order; returns how many.
+  int Sequence(uint32_t b, const uint32_t* children, int count, uint32_t word[8]) const {
     for (int s = 0; s < count; ++s)
       if (children[s] == b) {
-        *word |= static_cast<uint32_t>(s) << (WideNode<W>::kSlotBits * (*k)++);
-        return;
+        for (int o = 0; o < 8; ++o) word[o] = static_cast<uint32_t>(s);
+        return 1;
       }
     const Node& n = bvh_.nodes[b];
-    uint32_t left = b + 1, right = n.offset;
-    bool lf = LeftFirstFor(kernel_, n, octant);
-    Walk(lf ? left : right, octant, children, count, word, k);
-    Walk(lf ? right : left, octant, children, count, word, k);
+    uint32_t left[8], right[8];
+    const int nl = Sequence(b + 1, children, count, left), nr = Sequence(n.offset, children, count, right);
+    for (uint32_t o = 0; o < 8; ++o)
+      word[o] = LeftFirstFor(kernel_, n, o) ? left[o] | (right[o] << (WideNode<W>::kSlotBits * nl))
+                                            : right[o] | (left[o] << (WideNode<W>::kSlotBits * nr));
+    return nl + nr;
   }
 
   absl::StatusOr<uint32_t> EmitLeaf(const Node& leaf) {
@@ -178,7 +158,7 @@ class Collapser {
   const Bvh& bvh_;
   Kernel kernel_;
   WideBvh<W>& out_;
-  const std::vector<uint8_t>* open_;
+  const std::vector<uint8_t>& open_;
 };
 
 
@@ -287,23 +267,23 @@ std::vector<uint32_t> BinaryReach(const Bvh& bvh, Kernel kernel, const Scene& sc
 /// expected rays reaching it (the training counts, blended top-down with area shares where
 /// few rays reach), then an exact programme over (node, child slots left). Returns open[b].
 template <int W>
-std::vector<uint8_t> ChooseTreelets(const Bvh& bvh, const std::vector<uint32_t>& reach, float prior_rays) {
+std::vector<uint8_t> ChooseTreelets(const Bvh& bvh, const std::vector<float>& areas, const std::vector<uint32_t>& reach, float prior_rays) {
   const size_t nodes = bvh.nodes.size();
   const double rays = std::max<uint32_t>(1, reach[0]);
-  const double root_area = std::max(1e-30f, bvh.nodes[0].Box().Area());
+  const double root_area = std::max(1e-30f, areas[0]);
   std::vector<float> cost(nodes);
   std::vector<double> p(nodes);
   p[0] = 1;
   for (size_t b = 0; b < nodes; ++b) {
     const Node& node = bvh.nodes[b];
-    const double area = node.Box().Area();
+    const double area = areas[b];
     cost[b] = static_cast<float>(rays * p[b] + 1e-3 * rays * area / root_area);  // the area term breaks ties
     if (node.IsLeaf()) continue;
     const double n = reach[b];
     const double w = n == 0 ? 0 : prior_rays > 0 ? n / (n + prior_rays) : 1;
     for (uint32_t c : {uint32_t(b + 1), node.offset}) {
       const double ray_share = n > 0 ? reach[c] / n : 0;
-      const double area_share = area > 0 ? bvh.nodes[c].Box().Area() / area : 1;
+      const double area_share = area > 0 ? areas[c] / area : 1;
       p[c] = p[b] * (w * ray_share + (1 - w) * area_share);
     }
   }
@@ -313,6 +293,7 @@ std::vector<uint8_t> ChooseTreelets(const Bvh& bvh, const std::vector<uint32_t>&
   std::vector<uint8_t> pick(nodes * W, 0), root_split(nodes, 1);
   for (size_t b = nodes; b-- > 0;) {
     const Node& node = bvh.nodes[b];
+    if (b >= 8 && !bvh.nodes[b - 8].IsLeaf()) __builtin_prefetch(&h[W * bvh.nodes[b - 8].offset]);  // a right child's row is far away
     if (node.IsLeaf()) continue;
     const size_t l = b + 1, r = node.offset;
     auto split = [&](int k, uint8_t* best_a) {
@@ -355,6 +336,80 @@ std::vector<uint8_t> ChooseTreelets(const Bvh& bvh, const std::vector<uint32_t>&
     }
   }
   return open;
+}
+
+/// The greedy treelets (as open[b], like ChooseTreelets): from each wide node's root, the
+/// inner child of largest box area is opened until the node has W children.
+/// Each node's box area (the greedy collapse and the treelets' area prior read them often).
+std::vector<float> NodeAreas(const Bvh& bvh) {
+  std::vector<float> a(bvh.nodes.size());
+  for (size_t b = 0; b < a.size(); ++b) a[b] = bvh.nodes[b].Box().Area();
+  return a;
+}
+
+template <int W>
+std::vector<uint8_t> GreedyTreelets(const Bvh& bvh, const std::vector<float>& areas) {
+  std::vector<uint8_t> open(bvh.nodes.size(), 0);
+  std::vector<uint32_t> roots{0};
+  while (!roots.empty()) {
+    const uint32_t u = roots.back();
+    roots.pop_back();
+    if (bvh.nodes[u].IsLeaf()) continue;
+    uint32_t children[W] = {u + 1, bvh.nodes[u].offset};
+    int count = 2;
+    while (count < W) {
+      int pick = -1;
+      float area = -1;
+      for (int i = 0; i < count; ++i) {
+        if (bvh.nodes[children[i]].IsLeaf()) continue;
+        if (float a = areas[children[i]]; a > area) area = a, pick = i;
+      }
+      if (pick < 0) break;
+      const uint32_t b = children[pick];  // replaced in place: ties go to the first in binary order
+      open[b] = 1;
+      for (int i = count; i > pick + 1; --i) children[i] = children[i - 1];
+      children[pick] = b + 1;
+      children[pick + 1] = bvh.nodes[b].offset;
+      ++count;
+    }
+    for (int i = 0; i < count; ++i) roots.push_back(children[i]);
+  }
+  return open;
+}
+
+/// The exact nodes and leaves `rays` visit in the collapse with treelets `open` before any
+/// reordering: the root for every ray, and each other wide node and each leaf as often as
+/// the binary traversal reaches its binary root (`reach`).
+WideCounters TreeletCost(const Bvh& bvh, const std::vector<uint8_t>& open, const std::vector<uint32_t>& reach, size_t rays) {
+  WideCounters c;
+  c.nodes_visited = rays;
+  for (size_t b = 1; b < bvh.nodes.size(); ++b) {
+    if (bvh.nodes[b].IsLeaf()) c.leaves_visited += reach[b];
+    else if (!open[b]) c.nodes_visited += reach[b];
+  }
+  return c;
+}
+
+/// The wide tree whose nodes open the binary nodes `open` names, storage reserved exactly:
+/// one wide node per inner binary node left closed (and the root), ceil(n/4) packs per leaf.
+template <int W>
+absl::StatusOr<WideBvh<W>> CollapseWithTreelets(const Bvh& bvh, Kernel kernel, const std::vector<uint8_t>& open) {
+  WideBvh<W> out;
+  size_t nodes = 1, packs = 0;
+  for (size_t b = 1; b < bvh.nodes.size(); ++b) {
+    const Node& n = bvh.nodes[b];
+    if (n.IsLeaf()) packs += (n.count + 3) / 4;
+    else nodes += !open[b];
+  }
+  if (bvh.nodes[0].IsLeaf()) packs += (bvh.nodes[0].count + 3) / 4;
+  out.nodes.reserve(nodes);
+  out.packs.reserve(packs);
+  out.nodes.resize(1);
+  Collapser<W> c(bvh, kernel, out, open);
+  if (absl::Status s = c.Emit(0, 0, 1); !s.ok()) return s;
+  out.nodes.shrink_to_fit();
+  out.packs.shrink_to_fit();
+  return out;
 }
 
 /// Chooses each wide node's per-octant child order again, top-down, by the exact cost
@@ -478,15 +533,8 @@ absl::StatusOr<WideBvh<W>> CollapseBvh(const Bvh& bvh, Kernel kernel) {
     return absl::InvalidArgumentError("the wide layout stores one order per node; kernel 'random' has none");
   if (bvh.nodes.empty()) return absl::InvalidArgumentError("empty tree");
   auto t0 = std::chrono::steady_clock::now();
-  WideBvh<W> out;
-  out.nodes.reserve(bvh.nodes.size() / (W - 1) + 1);
-  out.packs.reserve(bvh.triangles.size() / 2 + 1);
-  Collapser<W> c(bvh, kernel, out);
-  out.nodes.resize(1);
-  if (absl::Status s = c.Emit(0, 0, 1); !s.ok()) return s;
-  out.nodes.shrink_to_fit();
-  out.packs.shrink_to_fit();
-  out.build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  absl::StatusOr<WideBvh<W>> out = CollapseWithTreelets<W>(bvh, kernel, GreedyTreelets<W>(bvh, NodeAreas(bvh)));
+  if (out.ok()) out->build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
   return out;
 }
 
@@ -506,47 +554,32 @@ absl::StatusOr<WideBvh<W>> CollapseBvhForRays(const Bvh& bvh, Kernel kernel, con
   CollapseForRaysStats local;
   CollapseForRaysStats& st = stats ? *stats : local;
   st = {};
-  if (rays.empty()) return CollapseBvh<W>(bvh, kernel);
-  // The greedy collapse (the floor) and the one for the rays are independent: built side by side.
-  absl::StatusOr<WideBvh<W>> greedy = absl::UnknownError("");
-  WideBvh<W> dp;
-  absl::Status dp_ok;
-  WideCounters dp_cost;
-  uint64_t changed_dp = 0, changed_greedy = 0;
-  {
-    // A thread of its own for the floor (joined at the end of this scope, whatever happens):
-    // its join is what ThreadSanitizer sees, where a TBB task's completion it cannot.
-    std::jthread floor([&] {
-      greedy = CollapseBvh<W>(bvh, kernel);
-      if (!greedy.ok()) return;
-      st.greedy = st.greedy_reordered = WideCost(*greedy, scene, rays);
-      if (!o.reorder) return;
-      changed_greedy = Reorderer<W>(*greedy, scene, rays, o.reorder_min_rays).Run();
-      st.greedy_reordered = WideCost(*greedy, scene, rays);
-    });
-    [&] {
-      const std::vector<uint8_t> open = ChooseTreelets<W>(bvh, BinaryReach(bvh, kernel, scene, rays), o.prior_rays);
-      dp.nodes.reserve(bvh.nodes.size() / (W - 1) + 1);
-      dp.packs.reserve(bvh.triangles.size() / 2 + 1);
-      dp.nodes.resize(1);
-      Collapser<W> c(bvh, kernel, dp, &open);
-      if (dp_ok = c.Emit(0, 0, 1); !dp_ok.ok()) return;
-      dp.nodes.shrink_to_fit();
-      dp.packs.shrink_to_fit();
-      dp_cost = st.treelets = WideCost(dp, scene, rays);
-      if (!o.reorder) return;
-      changed_dp = Reorderer<W>(dp, scene, rays, o.reorder_min_rays).Run();
-      dp_cost = WideCost(dp, scene, rays);
-    }();
-  }
-  if (!greedy.ok()) return greedy.status();
-  if (!dp_ok.ok()) return dp_ok;
-  auto visits = [](const WideCounters& w) { return w.nodes_visited + w.leaves_visited; };
-  st.kept_greedy = visits(st.greedy_reordered) <= visits(dp_cost);
-  WideBvh<W> out = st.kept_greedy ? std::move(*greedy) : std::move(dp);
-  st.chosen = st.kept_greedy ? st.greedy_reordered : dp_cost;
-  st.reordered = st.kept_greedy ? changed_greedy : changed_dp;
-  out.build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  if (rays.empty() || bvh.nodes.empty()) return CollapseBvh<W>(bvh, kernel);
+  // Both sets of treelets are judged before either is built: with the binary tree's orders a
+  // wide node is visited exactly when the binary traversal reaches its root, so the reach
+  // counts give each collapse's exact nodes and leaves on the rays.
+  const std::vector<uint32_t> reach = BinaryReach(bvh, kernel, scene, rays);
+  auto t1 = std::chrono::steady_clock::now();
+  const std::vector<float> areas = NodeAreas(bvh);
+  const std::vector<uint8_t> greedy_open = GreedyTreelets<W>(bvh, areas);
+  std::vector<uint8_t> open = ChooseTreelets<W>(bvh, areas, reach, o.prior_rays);
+  st.greedy = TreeletCost(bvh, greedy_open, reach, rays.size());
+  st.treelets = TreeletCost(bvh, open, reach, rays.size());
+  st.kept_greedy = st.greedy.nodes_visited + st.greedy.leaves_visited <= st.treelets.nodes_visited + st.treelets.leaves_visited;
+  if (st.kept_greedy) open = greedy_open;
+  auto t2 = std::chrono::steady_clock::now();
+  absl::StatusOr<WideBvh<W>> out = CollapseWithTreelets<W>(bvh, kernel, open);
+  if (!out.ok()) return out.status();
+  auto t3 = std::chrono::steady_clock::now();
+  if (o.reorder) st.reordered = Reorderer<W>(*out, scene, rays, o.reorder_min_rays).Run();
+  auto t4 = std::chrono::steady_clock::now();
+  st.chosen = WideCost(*out, scene, rays);
+  auto ms = [](auto a, auto b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
+  st.reach_ms = ms(t0, t1);
+  st.treelets_ms = ms(t1, t2);
+  st.emit_ms = ms(t2, t3);
+  st.reorder_ms = ms(t3, t4);
+  out->build_ms = ms(t0, std::chrono::steady_clock::now());
   return out;
 }
 

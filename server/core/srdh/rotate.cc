@@ -1,4 +1,5 @@
 // Tree rotations under the exact cost of training rays (refine.h).
+#include <tbb/concurrent_vector.h>
 #include <tbb/parallel_for.h>
 #include <tbb/parallel_invoke.h>
 #include <tbb/task_arena.h>
@@ -92,7 +93,7 @@ class Rotator {
   Rotator(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, const RotateOptions& o)
       : bvh_(bvh), scene_(scene), o_(o), start_(std::chrono::steady_clock::now()) {
     for (const Ray& r : rays) pre_.emplace_back(r);
-    nodes_.reserve(2 * bvh.nodes.size() + 16);
+    nodes_.reserve(bvh.nodes.size() + bvh.nodes.size() / 8 + 16);
     root_ = Import(0);
   }
 
@@ -145,11 +146,9 @@ class Rotator {
   }
 
  private:
-  TNode* New() {
-    std::lock_guard<std::mutex> lock(new_mu_);
-    nodes_.emplace_back(std::make_unique<TNode>());
-    return nodes_.back().get();
-  }
+  /// One pool for the imported tree and the rotations' new nodes: its elements never move,
+  /// and growing it is safe from the passes' concurrent tasks.
+  TNode* New() { return &*nodes_.grow_by(1); }
 
   TNode* Import(uint32_t index) {
     const Node& n = bvh_.nodes[index];
@@ -353,10 +352,9 @@ class Rotator {
   const RotateOptions o_;
   std::chrono::steady_clock::time_point start_;
   std::vector<RayPrecomp> pre_;
-  std::vector<std::unique_ptr<TNode>> nodes_;
+  tbb::concurrent_vector<TNode> nodes_;
   TNode* root_ = nullptr;
   std::atomic<uint64_t> rotations_{0};
-  std::mutex new_mu_;
 };
 
 }  // namespace

@@ -74,8 +74,17 @@ void Check(const Case& c, const std::string& name, uint64_t* greedy_total, uint6
   }
   // (b) never above the greedy collapse on the training rays.
   WideCounters g = WideCost(greedy, c.scene, c.train), mine = WideCost(*w, c.scene, c.train);
+  // The greedy treelets are judged from the binary reach counts without being built: exact.
   EXPECT_EQ(g.nodes_visited, st.greedy.nodes_visited);
+  EXPECT_EQ(g.leaves_visited, st.greedy.leaves_visited);
   EXPECT_EQ(mine.nodes_visited, st.chosen.nodes_visited);
+  // And so are the treelets for the rays: without reordering, the tree built costs what was judged.
+  CollapseForRaysStats plain;
+  WideBvh<W> unordered = *CollapseBvhForRays<W>(c.srdh, Kernel::kStored, c.scene, c.train, {.reorder = false}, &plain);
+  WideCounters built = WideCost(unordered, c.scene, c.train);
+  const WideCounters& judged = plain.kept_greedy ? plain.greedy : plain.treelets;
+  EXPECT_EQ(built.nodes_visited, judged.nodes_visited);
+  EXPECT_EQ(built.leaves_visited, judged.leaves_visited);
   EXPECT_LE(mine.nodes_visited + mine.leaves_visited, g.nodes_visited + g.leaves_visited);
   *greedy_total += g.nodes_visited;
   *chosen_total += mine.nodes_visited;
