@@ -34,6 +34,7 @@ add_library(srdh_core STATIC
   core/srdh/srdh_builder.cc
   core/srdh/refine.cc
   core/srdh/rotate.cc
+  core/srdh/sah_subset.cc
   core/bvh/watertight.cc
 )
 target_include_directories(srdh_core PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})

@@ -48,6 +48,7 @@ struct ServerOptions {
   int threads = 0;
   std::string simd = "auto";
   std::string wide_collapse = "rays";  // --wide-collapse: rays or greedy
+  std::string srdh_silent = "fresh";   // --srdh-silent: fresh or restrict
   uint64_t max_message_mib = ServerLimits{}.max_message_bytes >> 20, max_scene_mib = ServerLimits{}.max_scene_bytes >> 20,
            memory_mib = ServerLimits{}.memory_budget_bytes >> 20;
   std::string precision = "fast", alpha = "exact", stats = "sampled";
@@ -175,6 +176,11 @@ void AddQueryFlags(CLI::App& app, ServerOptions& o) {
                  "exact wide cost of the ray set, at most 65,536 of its rays; never costlier on them than greedy: "
                  "docs/core.md) or greedy (by box area)")
       ->check(CLI::IsMember({"rays", "greedy"}))->capture_default_str();
+  app.add_option("--srdh-silent", o.srdh_silent,
+                 "how a rebuild makes the SRDH tree's subtrees that no ray of the set reaches: fresh (an SAH build over their "
+                 "triangles) or restrict (the scene's SAH tree restricted to them: the SRDH build in about half the time, "
+                 "0-9% more wide nodes on unseen rays; tests/bench/RESULTS.md, \"The build's time\")")
+      ->check(CLI::IsMember({"fresh", "restrict"}))->capture_default_str();
 }
 
 /// Shutdown, TLS and tokens, handler threads and streams, reflection.
@@ -251,6 +257,7 @@ std::optional<int> ParseFlags(int argc, char** argv, ServerOptions& o) {
   o.rebuild.build_threads = o.threads;
   o.service.regions.max_bytes = o.shm_max_mib << 20;
   o.rebuild.wide_for_rays = o.store.wide_for_rays = o.wide_collapse == "rays";
+  o.rebuild.restrict_silent = o.srdh_silent == "restrict";
   return std::nullopt;
 }
 

@@ -247,6 +247,7 @@ void RebuildManager::RunLeased(Job& job, const RebuildClaim& claim) {
   // The SAH tree's best fixed order (what it answers with), and for the SRDH tree's silent
   // subtrees that or larger-area-first, whichever is cheaper on the ray set.
   ChooseFallbackOrder(*base->sah, *base->scene, set.rays, &bo, options_.build_threads);
+  if (options_.restrict_silent) bo.sah_tree = base->sah.get();  // base holds it past the build
   t = std::chrono::steady_clock::now();
   SrdhBuildStats st;
   absl::StatusOr<Bvh> srdh = BuildSrdhBvh(*base->scene, set, bo, &st);

@@ -43,6 +43,7 @@ struct RebuildOptions {
   int rotate_passes = 4;        ///< SrdhBuildOptions::rotate_passes; 0: no rotations
   bool refine = true;           ///< SrdhBuildOptions::refine
   bool wide_for_rays = true;    ///< the SRDH tree's wide layout collapsed for the ray set (WideTree::BuildForRays), else greedily
+  bool restrict_silent = false; ///< silent subtrees: the SAH tree restricted to them (SrdhBuildOptions::sah_tree), else built afresh
 };
 
 /// Finished jobs kept for WatchRebuild; older ones are forgotten (NOT_FOUND).

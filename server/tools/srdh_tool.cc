@@ -71,6 +71,10 @@ int main(int argc, char** argv) {
                          "SRDH: after the build, choose every node's order again by the exact steps of the training rays "
                          "(never raises them; 2-16% fewer steps on unseen rays on the shared scenes)")
       ->capture_default_str();
+  trace_cmd->add_option("--srdh-silent", trace.srdh_silent,
+                         "SRDH: subtrees no training ray reaches: fresh (an SAH build over their triangles) or restrict (the "
+                         "SAH tree restricted to them: faster to build, slightly more work on unseen rays)")
+      ->check(CLI::IsMember({"fresh", "restrict"}))->capture_default_str();
   trace_cmd->add_option("--srdh-min-rays", trace.srdh_min_rays, "SRDH: fewer rays than this at a node: SAH below it")
       ->capture_default_str();
   trace_cmd->add_option("--srdh-prior-rays", trace.srdh_prior_rays,

@@ -102,11 +102,13 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
   bo.rotate = o.srdh_rotate_passes > 0;
   bo.rotate_passes = o.srdh_rotate_passes;
   ChooseFallbackOrder(l.bvh, l.scene, set.rays, &bo, c.threads);
+  if (o.srdh_silent == "restrict") bo.sah_tree = &l.bvh;
   Note(c, absl::StrFormat("%zu hits in %.0f ms; building the SRDH tree", set.hits.triangles.size(), all_hits_ms));
   SrdhBuildStats st;
   absl::StatusOr<Bvh> bvh = BuildSrdhBvh(l.scene, set, bo, &st);
   if (!bvh.ok()) return bvh.status();
   (*j)["build_ms"] = {{"sah", l.build_ms}, {"all_hits", all_hits_ms}, {"srdh", st.build_ms}};
+  (*j)["srdh_silent"] = o.srdh_silent;
   (*j)["training_rays"] = set.rays.size();
   (*j)["training_hits"] = set.hits.triangles.size();
   (*j)["srdh"] = {{"nodes", bvh->nodes.size()}, {"depth", bvh->depth}, {"bytes", bvh->MemoryBytes()},

@@ -307,6 +307,12 @@ int main(int argc, char** argv) {
   app.add_flag("--wide-cost-fit", wide_cost_fit,
                "instead: how well the wide cost (exact wide8 nodes and leaf packs per ray) predicts the single-ray wide kernel's "
                "time per ray, one fit across every scene (wide_cost_fit.md; use --res 256)");
+  bool build_time = false;
+  app.add_flag("--build-time", build_time,
+               "instead: a rebuild's phases from a 16x16 pre-render (all-hits, fallback order, SRDH build, rotations "
+               "and refinement, the wide8 collapse for the rays) against the SAH build, --repeats interleaved runs, "
+               "medians, with the silent subtrees built afresh and restricted from the SAH tree, and what each tree costs "
+               "on the view's rays at --res (build_time.md; use --res 256)");
   CLI11_PARSE(app, argc, argv);
   std::string command;
   for (int i = 0; i < argc; ++i) command += (i ? " " : "") + std::string(i ? argv[i] : "srdh-experiment");
@@ -322,6 +328,7 @@ int main(int argc, char** argv) {
   if (held_out) return srdh::bench::RunHeldOut(dirs, out, res, command);
   if (held_out_wide) return srdh::bench::RunHeldOutWide(dirs, out, res, command);
   if (sparse_rays) return srdh::bench::RunSparseRays(dirs, out, res, command);
+  if (build_time) return srdh::bench::RunBuildTime(dirs, out, repeats, res, command);
   if (wide_cost_fit) return srdh::bench::RunWideCostFit(dirs, out, res, command);
   Experiment experiment(out, res, repeats);
   std::vector<SceneResult> results;

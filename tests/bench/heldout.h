@@ -23,4 +23,9 @@ int RunSparseRays(const std::vector<std::string>& scene_dirs, const std::string&
 /// kernel's time per ray: one least-squares fit across every scene; writes wide_cost_fit.md.
 int RunWideCostFit(const std::vector<std::string>& scene_dirs, const std::string& out, int res, const std::string& command);
 
+/// A rebuild's phases from a 16x16 pre-render against the SAH build, interleaved runs, medians,
+/// with the silent subtrees built afresh and restricted from the SAH tree, and what each tree
+/// costs on the view's rays at `res` (build_time.cc); writes build_time.md.
+int RunBuildTime(const std::vector<std::string>& scene_dirs, const std::string& out, int repeats, int res, const std::string& command);
+
 }  // namespace srdh::bench

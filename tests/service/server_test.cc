@@ -320,6 +320,42 @@ TEST(ServerTest, WideCollapseForTheRaysIsNeverCostlierThanGreedyAndARestartKeeps
   EXPECT_THAT(bad.err + bad.out, HasSubstr("--wide-collapse"));
 }
 
+TEST(ServerTest, SilentSubtreesRestrictedFromTheSahTreeAnswerTheSame) {
+  const std::string room = srdh::testing::BundledScenes() + "/room";
+  Scene scene = *LoadScene(room);
+  Bvh sah = *BuildSahBvh(scene);
+  const View view = *LoadView(room + "/view.json");
+  const std::string train = Bytes(GenerateShadowRays(scene, sah, view, {.resolution = 16, .seed = 7})->rays);
+  const std::string eval = Bytes(GenerateShadowRays(scene, sah, view, {.resolution = 48, .seed = 2})->rays);
+  std::map<std::string, std::string> got;
+  for (const std::string mode : {"fresh", "restrict"}) {
+    SCOPED_TRACE(mode);
+    TempDir dir;
+    ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0", "--srdh-silent", mode});
+    ASSERT_TRUE(server.ok()) << server.Log();
+    client::Client c(server.Address());
+    auto info = c.Upload(room);
+    ASSERT_TRUE(info.ok()) << info.status();
+    ASSERT_TRUE(c.SubmitRays(info->scene_id(), train).ok());
+    auto job = c.Rebuild(info->scene_id());
+    ASSERT_TRUE(job.ok()) << job.status();
+    auto done = c.WatchRebuild(*job, nullptr);
+    ASSERT_TRUE(done.ok() && done->phase() == v1::PHASE_DONE) << done.status();
+    auto sah_answers = c.Occluded(info->scene_id(), eval, v1::TREE_SAH);
+    ASSERT_TRUE(sah_answers.ok()) << sah_answers.status();
+    for (v1::Layout layout : {v1::LAYOUT_BINARY, v1::LAYOUT_WIDE}) {
+      auto r = c.Occluded(info->scene_id(), eval, v1::TREE_SRDH, v1::KERNEL_FRONT_TO_BACK, false, layout);
+      ASSERT_TRUE(r.ok()) << r.status();
+      EXPECT_EQ(r->occluded(), sah_answers->occluded()) << "the rebuilt tree answers as the SAH tree does";
+      got[mode] = r->occluded();
+    }
+  }
+  EXPECT_EQ(got["fresh"], got["restrict"]);
+  auto bad = srdh::testing::Sh(std::string(std::getenv("SRDH_SERVER_BIN")) + " --srdh-silent sometimes");
+  EXPECT_NE(bad.code, 0);
+  EXPECT_THAT(bad.err + bad.out, HasSubstr("--srdh-silent"));
+}
+
 TEST(ServerTest, NewerRebuildSupersedesOlder) {
   TempDir dir;
   ServerProcess server(dir / "data", {"--auto-rebuild", "false"});

@@ -20,6 +20,7 @@
 #include "core/bvh/sah_builder.h"
 #include "core/bvh/traverse.h"
 #include "core/device/embree_device.h"
+#include "core/srdh/sah_subset.h"
 #include "core/srdh/refine.h"
 #include "core/trace/trace.h"
 #include "core/util/timer.h"
@@ -90,6 +91,7 @@ class SrdhBuilder {
       refs_.centroid[t] = refs_.box[t].Center();
       root_box.Extend(refs_.box[t]);
     }
+    if (o_.sah_tree) subsets_ = SahSubsets::Of(*o_.sah_tree, n);
     ids_.resize(n);
     pos_.resize(n);
     for (uint32_t t = 0; t < n; ++t) ids_[t] = pos_[t] = t;
@@ -190,10 +192,24 @@ class SrdhBuilder {
     AdoptSubtree(n->child[1]);
   }
 
-  /// The binned SAH over [begin, end), for subtrees the rays do not reach. Large ones go to
-  /// Embree's SAH builder (several times faster than ours), small ones stay here.
+  /// The binned SAH over [begin, end), for subtrees the rays do not reach: the SAH tree
+  /// restricted to them where the options name it; else large ones go to Embree's SAH
+  /// builder (several times faster than ours), small ones stay here.
   BuildNode* Sah(uint32_t begin, uint32_t end, const Bounds3& box, int depth) {
     uint32_t n = end - begin;
+    if (subsets_ && depth + subsets_->depth() < kMaxTreeDepth && !Cancelled()) {
+      const SahSubsets::Sink sink{[this] { return NewNode(); },
+                                  [this](BuildNode* node) {
+                                    ++fallback_;
+                                    SetFallbackOrder(node);
+                                  },
+                                  [this](BuildNode* leaf) {
+                                    if (o_.triangles_done) o_.triangles_done->fetch_add(leaf->count, std::memory_order_relaxed);
+                                  }};
+      Bounds3 restricted;
+      const SahSubsets::LeafRule rule{o_.max_leaf_size, o_.cost_box, o_.cost_triangle};
+      return subsets_->Restrict({ids_.data() + begin, n}, refs_.box, rule, sink, &restricted);
+    }
     if (n >= kEmbreeSubtreeTriangles && !Cancelled()) {
       SahBuildOptions so;
       so.max_leaf_size = o_.max_leaf_size;
@@ -450,6 +466,7 @@ class SrdhBuilder {
   std::vector<RayPrecomp> pre_;
   tbb::concurrent_vector<BuildNode> nodes_;
   EmbreeSubtrees embree_;  // owns the Embree-built subtrees until the builder is gone
+  std::unique_ptr<SahSubsets> subsets_;  // o_.sah_tree, restricted to silent subtrees
   std::atomic<uint64_t> inner_{0}, fallback_{0};
   std::atomic<uint64_t> kernel_count_[4] = {};
 };

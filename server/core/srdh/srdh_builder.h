@@ -71,6 +71,14 @@ struct SrdhBuildOptions {
   /// classroom). ChooseFallbackOrder picks between the two.
   bool fallback_larger_area_first = false;
 
+  /// The scene's SAH tree, when given: a subtree no training ray reaches is that tree
+  /// restricted to the subtree's triangles (SahSubsets, core/srdh/sah_subset.h) instead of
+  /// a fresh SAH build over them. It halves the SRDH build and costs 0-7% more wide nodes on
+  /// unseen rays (tests/bench/RESULTS.md, "The build's time"). It must outlive the build.
+  /// Null (the default): a fresh build (Embree's builder for large subtrees, the binned SAH
+  /// for small ones).
+  const Bvh* sah_tree = nullptr;
+
   /// After the build, choose every inner node's stored order again by the exact cost on the
   /// ray set (RefineOrders, core/srdh/refine.h), among all four storable orders. It never
   /// raises the cost on the ray set; on rays it never saw it took 2-16% fewer steps than the

@@ -103,14 +103,19 @@ TEST_P(SrdhSharedTest, AnswersEqualEmbreeOnRef64) {
   SRDH_NEED_SHARED_SCENES();
   std::string dir = srdh::testing::SharedScenes() + "/" + GetParam();
   auto l = Load(dir, true);
-  Bvh tree = BuildSrdh(*l, Train(*l, ViewRays(*l, dir, 16)));
-  EXPECT_EQ(DisagreementsWithEmbree(*l, tree, l->ref_rays), 0u);
-  std::vector<uint8_t> ours(l->ref_rays.size());
-  TraceOccluded(tree, l->scene, l->ref_rays, {.kernel = Kernel::kStored}, ours.data());
-  for (size_t i = 0; i < ours.size(); ++i)
-    if (!l->dont_care[i]) {
-      ASSERT_EQ(ours[i], l->ref_occ[i]) << "ray " << i;
-    }
+  const RaySet set = Train(*l, ViewRays(*l, dir, 16));
+  // Silent subtrees built afresh, and restricted from the SAH tree.
+  for (const Bvh* sah : {static_cast<const Bvh*>(nullptr), static_cast<const Bvh*>(&l->sah)}) {
+    SCOPED_TRACE(sah ? "restricted SAH subtrees" : "fresh SAH subtrees");
+    Bvh tree = BuildSrdh(*l, set, {.sah_tree = sah});
+    EXPECT_EQ(DisagreementsWithEmbree(*l, tree, l->ref_rays), 0u);
+    std::vector<uint8_t> ours(l->ref_rays.size());
+    TraceOccluded(tree, l->scene, l->ref_rays, {.kernel = Kernel::kStored}, ours.data());
+    for (size_t i = 0; i < ours.size(); ++i)
+      if (!l->dont_care[i]) {
+        ASSERT_EQ(ours[i], l->ref_occ[i]) << "ray " << i;
+      }
+  }
 }
 
 INSTANTIATE_TEST_SUITE_P(AllShared, SrdhSharedTest, ::testing::ValuesIn(srdh::testing::SharedSceneNames()),
