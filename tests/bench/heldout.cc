@@ -13,6 +13,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <map>
 
 #include "absl/strings/str_format.h"
@@ -333,7 +334,54 @@ double WideNodes(const Wide8Bvh& w, const Scene& scene, const std::vector<Ray>& 
   return double(c.nodes_visited) / std::max<size_t>(1, rays.size());
 }
 
-bool RunSceneWide(const std::string& dir, int res, std::vector<WideRow>* rows, std::string* notes) {
+/// How far child orders alone could take `w` on `rays`: an occluded ray needs only the wide
+/// nodes down to its shallowest occluding leaf (each node of that path taking it first); an
+/// unoccluded one visits every node it enters whatever the orders. Per ray, with the actual.
+struct OrderBound {
+  double actual = 0, bound = 0, occluded = 0, unoccluded_share = 0;
+};
+
+OrderBound WideOrderBound(const Wide8Bvh& w, const Scene& scene, const std::vector<Ray>& rays, const RayHits& hits) {
+  std::vector<uint16_t> depth(scene.TriangleCount(), std::numeric_limits<uint16_t>::max());
+  std::vector<std::pair<uint32_t, uint16_t>> stack = {{0, 1}};
+  while (!stack.empty()) {
+    auto [index, d] = stack.back();
+    stack.pop_back();
+    const WideNode<8>& n = w.nodes[index];
+    for (int s = 0; s < n.count; ++s) {
+      const uint32_t ref = n.child[s];
+      if (!(ref & kWideLeafBit)) {
+        stack.push_back({ref, static_cast<uint16_t>(d + 1)});
+        continue;
+      }
+      const TrianglePack* p = w.packs.data() + (ref & 0xffffff);
+      for (uint32_t k = 0, m = (ref >> 24) & 0x7f; k < m; ++k)
+        for (int lane = 0; lane < 4; ++lane)
+          if (p[k].id[lane] != kWideEmpty) depth[p[k].id[lane] & ~LeafTriangle::kAlphaBit] = std::min(depth[p[k].id[lane] & ~LeafTriangle::kAlphaBit], d);
+    }
+  }
+  OrderBound b;
+  double unoccluded = 0;
+  for (size_t i = 0; i < rays.size(); ++i) {
+    const double actual = double(WideCost(w, scene, std::span<const Ray>(&rays[i], 1)).nodes_visited);
+    uint16_t best = std::numeric_limits<uint16_t>::max();
+    for (uint32_t t : hits.Of(i)) best = std::min(best, depth[t]);
+    b.actual += actual;
+    if (best == std::numeric_limits<uint16_t>::max()) {
+      b.bound += actual;
+      unoccluded += actual;
+    } else {
+      b.bound += std::min<double>(actual, best);
+      b.occluded += 1;
+    }
+  }
+  const double n = std::max<size_t>(1, rays.size());
+  b.unoccluded_share = b.actual > 0 ? unoccluded / b.actual : 0;
+  b.actual /= n, b.bound /= n, b.occluded /= n;
+  return b;
+}
+
+bool RunSceneWide(const std::string& dir, int res, std::vector<WideRow>* rows, std::string* notes, std::string* bounds) {
   const std::string name = fs::path(dir).filename().string();
   absl::StatusOr<Scene> scene = LoadScene(dir);
   absl::StatusOr<View> view = LoadView(dir + "/view.json");
@@ -372,7 +420,23 @@ bool RunSceneWide(const std::string& dir, int res, std::vector<WideRow>* rows, s
     rows->push_back(std::move(r));
   };
   eval("training", train.rays);
-  eval("same view, seed 2", GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays);
+  const std::vector<Ray> same_view = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays;
+  eval("same view, seed 2", same_view);
+  {
+    const RayHits hits = *AllHitsEmbree(*embree, same_view);
+    const Wide8Bvh* best = nullptr;
+    for (const auto& [k, w] : sah_trees)
+      if (k == rows->back().sah_best_name) best = &w;
+    const Wide8Bvh* mine = nullptr;
+    for (const auto& [k, w] : trees)
+      if (k == "rays") mine = &w;
+    if (best && mine) {
+      const OrderBound a = WideOrderBound(*best, *scene, same_view, hits), b = WideOrderBound(*mine, *scene, same_view, hits);
+      *bounds += absl::StrFormat("| %s | %.1f%% | %.3f | %.3f | %.0f%% | %.3f | %.3f | %.0f%% | %+.1f%% | %+.1f%% |\n", name, 100 * a.occluded,
+                                 a.actual, a.bound, 100 * a.unoccluded_share, b.actual, b.bound, 100 * b.unoccluded_share,
+                                 100 * (b.actual / a.actual - 1), 100 * (b.bound / a.actual - 1));
+    }
+  }
   struct Move { const char* name; float shift, forward, yaw; };
   const Move moves[] = {{"moved right 3%, 3 deg", 0.03f, 0, 3}, {"moved left 3%, -3 deg", -0.03f, 0, -3},
                         {"moved forward 3%, 5 deg", 0, 0.03f, 5}};
@@ -386,7 +450,8 @@ bool RunSceneWide(const std::string& dir, int res, std::vector<WideRow>* rows, s
   return true;
 }
 
-void WriteWide(const std::string& out, const std::vector<WideRow>& rows, const std::string& notes, const std::string& command) {
+void WriteWide(const std::string& out, const std::vector<WideRow>& rows, const std::string& notes, const std::string& bounds,
+               const std::string& command) {
   std::ofstream md(fs::path(out) / "heldout_wide.md");
   md << "Command: `" << command << "`\n\nWide8 nodes per ray (exact, the counted kernel); `sah best`: the SAH tree collapsed under\n"
         "each fixed order and larger-area-first, the best on each set itself. Percentages against it; leaves per ray in brackets.\n\n";
@@ -414,6 +479,13 @@ void WriteWide(const std::string& out, const std::vector<WideRow>& rows, const s
   md << "\n### On the training rays (wide8 nodes per ray, exact: WideCost)\n\n"
         "| scene | variant | rays | greedy | treelets (orders kept) | emit ms | chosen | kept | octant orders changed | greedy ms | for-rays ms |\n"
         "|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|\n" << notes;
+  md << "\n### How far child orders alone could go (same view, seed 2)\n\n"
+        "Per ray, the fewest wide8 nodes any per-node child order could visit: an occluded ray the nodes down to its "
+        "shallowest occluding leaf (every hit from Embree's all-hits pass), an unoccluded one every node it enters (orders "
+        "cannot change that). `unoccl.`: the share of the visits made by rays nothing occludes. Last two columns: the SRDH "
+        "tree collapsed for the rays against the SAH tree's best fixed order, as it is and at its order bound.\n\n"
+        "| scene | occluded | SAH best: nodes | its order bound | unoccl. | SRDH for rays: nodes | its order bound | unoccl. | "
+        "SRDH vs SAH | SRDH's bound vs SAH |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n" << bounds;
 }
 
 /// --sparse-rays: more signal from a 16x16 pre-render. Each training set is built into an SRDH
@@ -429,6 +501,7 @@ const SparseVariant kSparseVariants[] = {
     {"16x16, 4 light samples", {.resolution = 16, .seed = 7, .light_samples = 4}},
     {"16x16 + bounce", {.resolution = 16, .seed = 7, .bounces = 1}},
     {"16x16, 4 samples + bounce", {.resolution = 16, .seed = 7, .light_samples = 4, .bounces = 1}},
+    {"16x16, 16 samples + bounce", {.resolution = 16, .seed = 7, .light_samples = 16, .bounces = 1}},
     {"32x32 (4x the pixels)", {.resolution = 32, .seed = 7}},
     {"64x64 (16x the pixels)", {.resolution = 64, .seed = 7}},
     {"128x128 (64x)", {.resolution = 128, .seed = 7}},
@@ -441,6 +514,7 @@ struct SparseRow {
   std::vector<double> binary, wide;  ///< per held-out set: fraction against the baseline (-0.2: 20% fewer)
   std::vector<double> phases;        ///< ms: all hits, fallback order, SRDH build, rotations + refinement, wide collapse
   std::vector<double> octant;        ///< binary, with per-octant orders refined on the training rays (octant_orders.h)
+  std::vector<double> vs_all;        ///< binary steps per held-out set against the all-rays tree's (0.06: 6% more)
   double octant_ms = 0;
 };
 
@@ -451,6 +525,7 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
   if (!scene.ok() || !view.ok()) return false;
   Note(name + ": sparse rays");
   double sah_ms = 0;
+  BuildSahBvh(*scene, {}).IgnoreError();  // a warm-up: the process's first build also pays for its first page faults
   Bvh sah = *BuildSahBvh(*scene, {}, &sah_ms);
   float diagonal = scene->ComputeBounds().Diagonal();
   auto embree = *EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
@@ -471,6 +546,18 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
     double b = 1e30;
     for (const Wide8Bvh& w : sah_wides) b = std::min(b, WideNodes(w, *scene, rays));
     best_wide.push_back(b);
+  }
+  // The all-rays tree the sparse sets are measured against (as --held-out builds it: every
+  // ray of the view at --res, seed 1; still held out, the evaluation sets use other seeds).
+  std::vector<double> all_steps;
+  {
+    RaySet all;
+    all.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 1})->rays;
+    all.hits = *AllHitsEmbree(*embree, all.rays);
+    SrdhBuildOptions o;
+    ChooseFallbackOrder(sah, *scene, all.rays, &o);
+    Bvh all_tree = *BuildSrdhBvh(*scene, all, o);
+    for (const auto& rays : sets) all_steps.push_back(StepsPerRay({"", all_tree, Kernel::kStored}, *scene, rays));
   }
   for (const SparseVariant& v : kSparseVariants) {
     auto t0 = std::chrono::steady_clock::now();
@@ -498,7 +585,9 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
     RefineOctantOrders(srdh, *scene, train.rays, masks, octant_min_rays);
     r.octant_ms = MsSince(t5);
     for (size_t i = 0; i < sets.size(); ++i) {
-      r.binary.push_back(StepsPerRay({"", srdh, Kernel::kStored}, *scene, sets[i]) / best_binary[i] - 1);
+      const double steps = StepsPerRay({"", srdh, Kernel::kStored}, *scene, sets[i]);
+      r.binary.push_back(steps / best_binary[i] - 1);
+      r.vs_all.push_back(steps / all_steps[i] - 1);
       r.octant.push_back(OctantStepsPerRay(srdh, *scene, sets[i], masks) / best_binary[i] - 1);
       r.wide.push_back(WideNodes(wide, *scene, sets[i]) / best_wide[i] - 1);
     }
@@ -520,19 +609,22 @@ void WriteSparse(const std::string& out, const std::vector<SparseRow>& rows, con
         "`binary, octant orders`: the same SRDH tree with each node's child order chosen per direction octant by the exact "
         "steps of the training rays (an experiment kept beside the tree, tests/bench/octant_orders.h; `ms`: that refinement's "
         "time).\n\n"
-        "| scene | training | rays | binary steps | binary, octant orders | wide8 nodes | build ms | x SAH build | phases ms | octant ms |\n"
-        "|---|---|---:|---:|---:|---:|---:|---:|---|---:|\n";
+        "`vs all rays`: binary steps against the SRDH tree built from every ray of the view at --res (seed 1), mean over "
+        "the held-out sets (worst in brackets).\n\n"
+        "| scene | training | rays | binary steps | vs all rays | binary, octant orders | wide8 nodes | build ms | x SAH build | phases ms | octant ms |\n"
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|\n";
   std::ofstream csv(fs::path(out) / "sparse_rays.csv");
-  csv << "scene,training,triangles,rays,binary_mean,binary_worst,octant_mean,octant_worst,wide_mean,wide_worst,build_ms,sah_ms,octant_ms\n";
+  csv << "scene,training,triangles,rays,binary_mean,binary_worst,vs_all_mean,vs_all_worst,octant_mean,octant_worst,wide_mean,wide_worst,build_ms,sah_ms,octant_ms\n";
   for (const SparseRow& r : rows) {
     auto mean = [](const std::vector<double>& v) { double s = 0; for (double x : v) s += x; return v.empty() ? 0 : s / v.size(); };
     auto worst = [](const std::vector<double>& v) { return v.empty() ? 0 : *std::max_element(v.begin(), v.end()); };
-    md << absl::StrFormat("| %s | %s | %zu | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %.0f | %.2f | %.0f / %.0f / %.0f / %.0f / %.0f | %.0f |\n",
-                          r.scene, r.variant, r.rays, 100 * mean(r.binary), 100 * worst(r.binary), 100 * mean(r.octant), 100 * worst(r.octant),
+    md << absl::StrFormat("| %s | %s | %zu | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %.0f | %.2f | %.0f / %.0f / %.0f / %.0f / %.0f | %.0f |\n",
+                          r.scene, r.variant, r.rays, 100 * mean(r.binary), 100 * worst(r.binary), 100 * mean(r.vs_all), 100 * worst(r.vs_all),
+                          100 * mean(r.octant), 100 * worst(r.octant),
                           100 * mean(r.wide), 100 * worst(r.wide), r.build_ms, r.build_ms / std::max(1e-9, r.sah_ms), r.phases[0], r.phases[1],
                           r.phases[2], r.phases[3], r.phases[4], r.octant_ms);
     csv << r.scene << ",\"" << r.variant << "\"," << r.triangles << "," << r.rays << "," << mean(r.binary) << "," << worst(r.binary) << ","
-        << mean(r.octant) << "," << worst(r.octant) << "," << mean(r.wide) << "," << worst(r.wide) << "," << r.build_ms << "," << r.sah_ms
+        << mean(r.vs_all) << "," << worst(r.vs_all) << "," << mean(r.octant) << "," << worst(r.octant) << "," << mean(r.wide) << "," << worst(r.wide) << "," << r.build_ms << "," << r.sah_ms
         << "," << r.octant_ms << "\n";
   }
 }
@@ -665,10 +757,10 @@ int RunHeldOut(const std::vector<std::string>& dirs, const std::string& out, int
 
 int RunHeldOutWide(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
   std::vector<WideRow> rows;
-  std::string notes;
+  std::string notes, bounds;
   for (const std::string& d : dirs) {
-    RunSceneWide(d, res, &rows, &notes);
-    WriteWide(out, rows, notes, command);
+    RunSceneWide(d, res, &rows, &notes, &bounds);
+    WriteWide(out, rows, notes, bounds, command);
   }
   std::printf("%s\n", (fs::path(out) / "heldout_wide.md").string().c_str());
   return 0;

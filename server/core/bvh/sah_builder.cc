@@ -90,7 +90,8 @@ EmbreeSubtrees::~EmbreeSubtrees() {
 }
 
 absl::StatusOr<BuildNode*> EmbreeSubtrees::Build(const Scene& scene, std::span<const uint32_t> ids,
-                                                 const SahBuildOptions& options, int max_depth) {
+                                                 const SahBuildOptions& options, int max_depth,
+                                                 const std::vector<Bounds3>* boxes) {
   absl::StatusOr<RTCDevice> device = SharedEmbreeDevice();
   if (!device.ok()) return device.status();
   size_t n = ids.size();
@@ -98,7 +99,7 @@ absl::StatusOr<BuildNode*> EmbreeSubtrees::Build(const Scene& scene, std::span<c
   ClearEmbreeError();
   std::vector<RTCBuildPrimitive> prims(options.spatial_splits ? 2 * n : n);
   for (size_t i = 0; i < n; ++i) {
-    Bounds3 b = scene.TriangleBounds(ids[i]);
+    const Bounds3 b = boxes ? (*boxes)[ids[i]] : scene.TriangleBounds(ids[i]);
     prims[i] = {b.min.x, b.min.y, b.min.z, 0, b.max.x, b.max.y, b.max.z, ids[i]};
   }
   RTCBVH rtc_bvh = rtcNewBVH(*device);

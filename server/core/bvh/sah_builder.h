@@ -37,8 +37,10 @@ class EmbreeSubtrees {
   EmbreeSubtrees& operator=(const EmbreeSubtrees&) = delete;
 
   /// The subtree over scene triangles `ids`, at most `max_depth` levels. Thread-safe.
+  /// `boxes`, if given: every scene triangle's box, already computed (else from the scene).
   absl::StatusOr<BuildNode*> Build(const Scene& scene, std::span<const uint32_t> ids,
-                                   const SahBuildOptions& options, int max_depth);
+                                   const SahBuildOptions& options, int max_depth,
+                                   const std::vector<Bounds3>* boxes = nullptr);
 
  private:
   std::mutex mu_;

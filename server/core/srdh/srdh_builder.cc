@@ -4,6 +4,7 @@
 
 #include <tbb/concurrent_vector.h>
 #include <tbb/parallel_for.h>
+#include <tbb/parallel_reduce.h>
 #include <tbb/parallel_invoke.h>
 #include <tbb/task_arena.h>
 
@@ -31,7 +32,7 @@ namespace {
 constexpr float kInf = std::numeric_limits<float>::infinity();
 constexpr size_t kParallelRays = 8192;        // split a node's ray loop above this
 constexpr uint32_t kParallelTriangles = 2048; // build children concurrently above this
-constexpr uint32_t kEmbreeSubtreeTriangles = 4096;  // SAH subtrees this big go to Embree
+constexpr uint32_t kEmbreeSubtreeTriangles = 1024;  // SAH subtrees this big go to Embree
 
 /// Counts over a node's rays, per axis and per direction sign on that axis (group 0:
 /// non-negative, 1: negative), as histograms over candidate split indices. With
@@ -85,12 +86,20 @@ class SrdhBuilder {
     uint32_t n = static_cast<uint32_t>(scene_.TriangleCount());
     refs_.box.resize(n);
     refs_.centroid.resize(n);
-    Bounds3 root_box;
-    for (uint32_t t = 0; t < n; ++t) {
-      refs_.box[t] = scene_.TriangleBounds(t);
-      refs_.centroid[t] = refs_.box[t].Center();
-      root_box.Extend(refs_.box[t]);
-    }
+    const Bounds3 root_box = tbb::parallel_reduce(
+        tbb::blocked_range<uint32_t>(0, n, 16384), Bounds3{},
+        [&](const tbb::blocked_range<uint32_t>& range, Bounds3 box) {
+          for (uint32_t t = range.begin(); t < range.end(); ++t) {
+            refs_.box[t] = scene_.TriangleBounds(t);
+            refs_.centroid[t] = refs_.box[t].Center();
+            box.Extend(refs_.box[t]);
+          }
+          return box;
+        },
+        [](Bounds3 a, const Bounds3& b) {
+          a.Extend(b);
+          return a;
+        });
     if (o_.sah_tree) subsets_ = SahSubsets::Of(*o_.sah_tree, n);
     ids_.resize(n);
     pos_.resize(n);
@@ -215,7 +224,7 @@ class SrdhBuilder {
       so.max_leaf_size = o_.max_leaf_size;
       so.traversal_cost = o_.cost_box;
       so.intersection_cost = o_.cost_triangle;
-      absl::StatusOr<BuildNode*> sub = embree_.Build(scene_, {ids_.data() + begin, n}, so, kMaxTreeDepth - depth - 1);
+      absl::StatusOr<BuildNode*> sub = embree_.Build(scene_, {ids_.data() + begin, n}, so, kMaxTreeDepth - depth - 1, &refs_.box);
       if (sub.ok()) {
         AdoptSubtree(*sub);
         return *sub;
