@@ -1,5 +1,6 @@
 #include <algorithm>
 #include <chrono>
+#include <thread>
 #include <unordered_map>
 #include <limits>
 
@@ -561,10 +562,17 @@ absl::StatusOr<WideBvh<W>> CollapseBvhForRays(const Bvh& bvh, Kernel kernel, con
   const std::vector<uint32_t> reach = BinaryReach(bvh, kernel, scene, rays);
   auto t1 = std::chrono::steady_clock::now();
   const std::vector<float> areas = NodeAreas(bvh);
-  const std::vector<uint8_t> greedy_open = GreedyTreelets<W>(bvh, areas);
-  std::vector<uint8_t> open = ChooseTreelets<W>(bvh, areas, reach, o.prior_rays);
-  st.greedy = TreeletCost(bvh, greedy_open, reach, rays.size());
-  st.treelets = TreeletCost(bvh, open, reach, rays.size());
+  std::vector<uint8_t> greedy_open, open;
+  {
+    // The greedy treelets on a thread of their own, joined at the end of this scope (a join
+    // ThreadSanitizer sees, where a TBB task's completion it cannot).
+    std::jthread floor([&] {
+      greedy_open = GreedyTreelets<W>(bvh, areas);
+      st.greedy = TreeletCost(bvh, greedy_open, reach, rays.size());
+    });
+    open = ChooseTreelets<W>(bvh, areas, reach, o.prior_rays);
+    st.treelets = TreeletCost(bvh, open, reach, rays.size());
+  }
   st.kept_greedy = st.greedy.nodes_visited + st.greedy.leaves_visited <= st.treelets.nodes_visited + st.treelets.leaves_visited;
   if (st.kept_greedy) open = greedy_open;
   auto t2 = std::chrono::steady_clock::now();

@@ -93,8 +93,7 @@ class Rotator {
   Rotator(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, const RotateOptions& o)
       : bvh_(bvh), scene_(scene), o_(o), start_(std::chrono::steady_clock::now()) {
     for (const Ray& r : rays) pre_.emplace_back(r);
-    nodes_.reserve(bvh.nodes.size() + bvh.nodes.size() / 8 + 16);
-    root_ = Import(0);
+    root_ = Import();
   }
 
   bool OutOfTime() const {
@@ -146,24 +145,30 @@ class Rotator {
   }
 
  private:
-  /// One pool for the imported tree and the rotations' new nodes: its elements never move,
-  /// and growing it is safe from the passes' concurrent tasks.
+  /// The rotations' new nodes: the pool's elements never move, and growing it is safe from
+  /// the passes' concurrent tasks.
   TNode* New() { return &*nodes_.grow_by(1); }
 
-  TNode* Import(uint32_t index) {
-    const Node& n = bvh_.nodes[index];
-    TNode* t = New();
-    t->box = n.Box();
-    if (n.IsLeaf()) {
-      t->first = n.offset;
-      t->count = n.count;
-      return t;
+  /// The whole input as TNodes, in one array that never grows: TNode i is flat node i.
+  TNode* Import() {
+    const size_t n = bvh_.nodes.size();
+    imported_.resize(n);
+    TNode* base = imported_.data();
+    for (size_t i = 0; i < n; ++i) {
+      const Node& f = bvh_.nodes[i];
+      TNode& t = base[i];
+      t.box = f.Box();
+      if (f.IsLeaf()) {
+        t.first = f.offset;
+        t.count = f.count;
+        continue;
+      }
+      t.axis = f.axis;
+      t.order = f.order;
+      t.child[0] = base + i + 1;
+      t.child[1] = base + f.offset;
     }
-    t->axis = n.axis;
-    t->order = n.order;
-    t->child[0] = Import(index + 1);
-    t->child[1] = Import(n.offset);
-    return t;
+    return base;
   }
 
   bool LeftFirst(Kernel k, int axis, const RayPrecomp& r) const { return StoredLeftFirst(k, axis, r); }
@@ -352,7 +357,8 @@ class Rotator {
   const RotateOptions o_;
   std::chrono::steady_clock::time_point start_;
   std::vector<RayPrecomp> pre_;
-  tbb::concurrent_vector<TNode> nodes_;
+  std::vector<TNode> imported_;         // the input, node for node
+  tbb::concurrent_vector<TNode> nodes_;  // nodes the rotations made
   TNode* root_ = nullptr;
   std::atomic<uint64_t> rotations_{0};
 };
