@@ -73,8 +73,9 @@ struct SrdhBuildOptions {
 
   /// The scene's SAH tree, when given: a subtree no training ray reaches is that tree
   /// restricted to the subtree's triangles (SahSubsets, core/srdh/sah_subset.h) instead of
-  /// a fresh SAH build over them. It halves the SRDH build and costs 0-7% more wide nodes on
-  /// unseen rays (tests/bench/RESULTS.md, "The build's time"). It must outlive the build.
+  /// a fresh SAH build over them. It about halves the SRDH build, for 1-4 points more wide8
+  /// nodes on unseen rays against the best SAH order on the shared scenes (tests/bench/RESULTS.md,
+  /// "The build's time, measured again"). It must outlive the build.
   /// Null (the default): a fresh build (Embree's builder for large subtrees, the binned SAH
   /// for small ones).
   const Bvh* sah_tree = nullptr;
