@@ -279,6 +279,22 @@ TEST(ServerTest, StreamLayoutAnswersAsWideAndAutoAnswersOnTheKindItTimedFastest)
   EXPECT_EQ(steps.occluded(), binary.occluded());
 }
 
+/// Uploads `dir` to `server`, submits `rays` and rebuilds, waiting: the scene's id, or empty
+/// (with the failure recorded).
+std::string UploadAndRebuild(const ServerProcess& server, const std::string& dir, const std::string& rays) {
+  client::Client c(server.Address());
+  auto info = c.Upload(dir);
+  EXPECT_TRUE(info.ok()) << info.status();
+  if (!info.ok()) return "";
+  EXPECT_TRUE(c.SubmitRays(info->scene_id(), rays).ok());
+  auto job = c.Rebuild(info->scene_id());
+  EXPECT_TRUE(job.ok()) << job.status();
+  if (!job.ok()) return "";
+  auto done = c.WatchRebuild(*job, nullptr);
+  EXPECT_TRUE(done.ok() && done->phase() == v1::PHASE_DONE) << done.status();
+  return done.ok() && done->phase() == v1::PHASE_DONE ? info->scene_id() : "";
+}
+
 TEST(ServerTest, WideCollapseForTheRaysIsNeverCostlierThanGreedyAndARestartKeepsIt) {
   const std::string room = srdh::testing::BundledScenes() + "/room";
   Scene scene = *LoadScene(room);
@@ -298,20 +314,15 @@ TEST(ServerTest, WideCollapseForTheRaysIsNeverCostlierThanGreedyAndARestartKeeps
     TempDir dir;
     ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0", "--wide-collapse", mode});
     ASSERT_TRUE(server.ok()) << server.Log();
+    const std::string id = UploadAndRebuild(server, room, train);
+    ASSERT_FALSE(id.empty());
     client::Client c(server.Address());
-    auto info = c.Upload(room);
-    ASSERT_TRUE(info.ok()) << info.status();
-    ASSERT_TRUE(c.SubmitRays(info->scene_id(), train).ok());
-    auto job = c.Rebuild(info->scene_id());
-    ASSERT_TRUE(job.ok()) << job.status();
-    auto done = c.WatchRebuild(*job, nullptr);
-    ASSERT_TRUE(done.ok() && done->phase() == v1::PHASE_DONE) << done.status();
-    got[mode] = ask(c, info->scene_id());
+    got[mode] = ask(c, id);
     EXPECT_GT(got[mode].first, 0u);
     // Restarted, the stored tree is collapsed again for the stored ray set: the same tree.
     ASSERT_EQ(server.Restart(), 0) << server.Log();
     client::Client again(server.Address());
-    EXPECT_EQ(ask(again, info->scene_id()), got[mode]);
+    EXPECT_EQ(ask(again, id), got[mode]);
   }
   EXPECT_LT(got["rays"].first, got["greedy"].first) << "the collapse for the room's 16x16 rays visits fewer wide nodes on them";
   EXPECT_EQ(got["rays"].second, got["greedy"].second) << "the same answers";
@@ -333,18 +344,13 @@ TEST(ServerTest, SilentSubtreesRestrictedFromTheSahTreeAnswerTheSame) {
     TempDir dir;
     ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0", "--srdh-silent", mode});
     ASSERT_TRUE(server.ok()) << server.Log();
+    const std::string id = UploadAndRebuild(server, room, train);
+    ASSERT_FALSE(id.empty());
     client::Client c(server.Address());
-    auto info = c.Upload(room);
-    ASSERT_TRUE(info.ok()) << info.status();
-    ASSERT_TRUE(c.SubmitRays(info->scene_id(), train).ok());
-    auto job = c.Rebuild(info->scene_id());
-    ASSERT_TRUE(job.ok()) << job.status();
-    auto done = c.WatchRebuild(*job, nullptr);
-    ASSERT_TRUE(done.ok() && done->phase() == v1::PHASE_DONE) << done.status();
-    auto sah_answers = c.Occluded(info->scene_id(), eval, v1::TREE_SAH);
+    auto sah_answers = c.Occluded(id, eval, v1::TREE_SAH);
     ASSERT_TRUE(sah_answers.ok()) << sah_answers.status();
     for (v1::Layout layout : {v1::LAYOUT_BINARY, v1::LAYOUT_WIDE}) {
-      auto r = c.Occluded(info->scene_id(), eval, v1::TREE_SRDH, v1::KERNEL_FRONT_TO_BACK, false, layout);
+      auto r = c.Occluded(id, eval, v1::TREE_SRDH, v1::KERNEL_FRONT_TO_BACK, false, layout);
       ASSERT_TRUE(r.ok()) << r.status();
       EXPECT_EQ(r->occluded(), sah_answers->occluded()) << "the rebuilt tree answers as the SAH tree does";
       got[mode] = r->occluded();
