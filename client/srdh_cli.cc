@@ -11,6 +11,7 @@
 #include <nlohmann/json.hpp>
 #include <thread>
 
+#include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "client/client.h"
 #include "client/mesh.h"
@@ -357,9 +358,13 @@ int main(int argc, char** argv) {
     if (!final_status.ok()) return Fail(final_status.status());
     if (final_status->phase() != v1::PHASE_DONE)
       return Fail(absl::AbortedError(absl::StrCat("rebuild ", v1::Phase_Name(final_status->phase()), ": ", final_status->error())));
-    std::printf("done: version %llu on replica %s, %llu rays, all-hits %.0f ms, build %.0f ms, predicted %.1f%% fewer steps on the ray set\n",
+    std::printf("done: version %llu on replica %s, %llu rays, all-hits %.0f ms, build %.0f ms%s, predicted %.1f%% fewer steps on the ray set\n",
                 (unsigned long long)final_status->version(), final_status->replica().c_str(), (unsigned long long)final_status->ray_set_size(),
-                final_status->all_hits_ms(), final_status->build_ms(), 100 * final_status->predicted_step_reduction());
+                final_status->all_hits_ms(), final_status->build_ms(),
+                final_status->restricted_subtrees() > 0
+                    ? absl::StrCat(" (", final_status->restricted_subtrees(), " silent subtrees restricted from the SAH tree)").c_str()
+                    : "",
+                100 * final_status->predicted_step_reduction());
   } else if (*stats) {
     for (;;) {
       auto r = c.Stats(id);

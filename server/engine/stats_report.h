@@ -57,6 +57,7 @@ struct RebuildReport {
   uint64_t version = 0;
   std::string error;
   double all_hits_ms = 0, build_ms = 0;
+  uint64_t restricted_subtrees = 0;
   std::string note, replica;
 };
 

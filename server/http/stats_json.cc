@@ -135,6 +135,7 @@ void Rebuild(std::string& out, const RebuildReport& r) {
   o.Dbl("build_ms", r.build_ms);
   o.Str("note", r.note);
   o.Str("replica", r.replica);
+  o.U64("restricted_subtrees", r.restricted_subtrees);
 }
 
 void Scene(std::string& out, const SceneReport& s) {

@@ -263,7 +263,10 @@ void RebuildManager::RunLeased(Job& job, const RebuildClaim& claim) {
   if (!srdh_wide.ok()) return SetPhase(job, kFailed, std::string(srdh_wide.status().message()));
   absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base->sah, bo.fallback_kernel);
   if (!sah_wide.ok()) return SetPhase(job, kFailed, std::string(sah_wide.status().message()));
-  Update(job, [&, ms = MsSince(t)](JobStatus& s) { s.build_ms = ms; });
+  Update(job, [&, ms = MsSince(t)](JobStatus& s) {
+    s.build_ms = ms;
+    s.restricted_subtrees = st.restricted_subtrees;
+  });
   SetPhase(job, kEvaluating);
   // Predicted gain: exact steps on the training rays, SRDH against the best SAH order.
   std::vector<uint8_t> occ(set.rays.size());

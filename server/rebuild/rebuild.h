@@ -32,6 +32,7 @@ struct JobStatus {
   std::string error;
   std::string note;  ///< across replicas: what the job waits for, or who did its work
   double all_hits_ms = 0, build_ms = 0;
+  uint64_t restricted_subtrees = 0;  ///< SrdhBuildStats::restricted_subtrees
   uint64_t seq = 0;  ///< bumped on every phase change
   bool Final() const { return phase >= kPhaseDone; }
 };

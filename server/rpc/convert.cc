@@ -190,6 +190,7 @@ void ToProto(const RebuildReport& s, v1::RebuildStatus* m) {
   m->set_error(s.error);
   m->set_all_hits_ms(s.all_hits_ms);
   m->set_build_ms(s.build_ms);
+  m->set_restricted_subtrees(s.restricted_subtrees);
   m->set_note(s.note);
   m->set_replica(s.replica);
 }

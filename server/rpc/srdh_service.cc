@@ -387,7 +387,8 @@ grpc::Status SrdhService::Rebuild(grpc::ServerContext* ctx, const v1::RebuildReq
 RebuildReport SrdhService::ReportJob(const JobStatus& s) const {
   RebuildReport r{.job_id = s.job_id, .scene_id = s.scene_id, .phase = s.phase, .progress = s.progress, .eta_seconds = s.eta_seconds,
                   .ray_set_size = s.ray_set_size, .predicted_step_reduction = s.predicted_step_reduction, .version = s.version,
-                  .error = s.error, .all_hits_ms = s.all_hits_ms, .build_ms = s.build_ms, .note = s.note, .replica = store_.replica()};
+                  .error = s.error, .all_hits_ms = s.all_hits_ms, .build_ms = s.build_ms, .restricted_subtrees = s.restricted_subtrees, .note = s.note,
+                  .replica = store_.replica()};
   if (s.phase == kPhaseDone)
     if (std::shared_ptr<SceneEntry> e = store_.Find(s.scene_id)) FillObserved(e->History(), s.version, &r.observed_step_reduction, nullptr);
   return r;

@@ -108,7 +108,12 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
   absl::StatusOr<Bvh> bvh = BuildSrdhBvh(l.scene, set, bo, &st);
   if (!bvh.ok()) return bvh.status();
   (*j)["build_ms"] = {{"sah", l.build_ms}, {"all_hits", all_hits_ms}, {"srdh", st.build_ms}};
-  (*j)["srdh_silent"] = o.srdh_silent;
+  // What was done: restrict falls back to fresh builds where the SAH tree cannot be restricted
+  // (built with spatial splits, it references some triangles twice).
+  if (o.srdh_silent == "restrict" && st.restricted_subtrees == 0 && st.sah_fallback_nodes > 0)
+    Note(c, "the SAH tree references some triangles twice (spatial splits) and cannot be restricted: silent subtrees built afresh");
+  (*j)["srdh_silent"] = st.restricted_subtrees > 0 ? "restrict" : "fresh";
+  (*j)["srdh_restricted_subtrees"] = st.restricted_subtrees;
   (*j)["training_rays"] = set.rays.size();
   (*j)["training_hits"] = set.hits.triangles.size();
   (*j)["srdh"] = {{"nodes", bvh->nodes.size()}, {"depth", bvh->depth}, {"bytes", bvh->MemoryBytes()},

@@ -280,8 +280,9 @@ TEST(ServerTest, StreamLayoutAnswersAsWideAndAutoAnswersOnTheKindItTimedFastest)
 }
 
 /// Uploads `dir` to `server`, submits `rays` and rebuilds, waiting: the scene's id, or empty
-/// (with the failure recorded).
-std::string UploadAndRebuild(const ServerProcess& server, const std::string& dir, const std::string& rays) {
+/// (with the failure recorded); `done`, if given, receives the rebuild's final status.
+std::string UploadAndRebuild(const ServerProcess& server, const std::string& dir, const std::string& rays,
+                             v1::RebuildStatus* final_status = nullptr) {
   client::Client c(server.Address());
   auto info = c.Upload(dir);
   EXPECT_TRUE(info.ok()) << info.status();
@@ -292,6 +293,7 @@ std::string UploadAndRebuild(const ServerProcess& server, const std::string& dir
   if (!job.ok()) return "";
   auto done = c.WatchRebuild(*job, nullptr);
   EXPECT_TRUE(done.ok() && done->phase() == v1::PHASE_DONE) << done.status();
+  if (done.ok() && final_status) *final_status = *done;
   return done.ok() && done->phase() == v1::PHASE_DONE ? info->scene_id() : "";
 }
 
@@ -344,8 +346,11 @@ TEST(ServerTest, SilentSubtreesRestrictedFromTheSahTreeAnswerTheSame) {
     TempDir dir;
     ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0", "--srdh-silent", mode});
     ASSERT_TRUE(server.ok()) << server.Log();
-    const std::string id = UploadAndRebuild(server, room, train);
+    v1::RebuildStatus done;
+    const std::string id = UploadAndRebuild(server, room, train, &done);
     ASSERT_FALSE(id.empty());
+    if (mode == "restrict") EXPECT_GT(done.restricted_subtrees(), 0u) << "the room's silent subtrees come from its SAH tree";
+    else EXPECT_EQ(done.restricted_subtrees(), 0u);
     client::Client c(server.Address());
     auto sah_answers = c.Occluded(id, eval, v1::TREE_SAH);
     ASSERT_TRUE(sah_answers.ok()) << sah_answers.status();

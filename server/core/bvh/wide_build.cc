@@ -339,8 +339,6 @@ std::vector<uint8_t> ChooseTreelets(const Bvh& bvh, const std::vector<float>& ar
   return open;
 }
 
-/// The greedy treelets (as open[b], like ChooseTreelets): from each wide node's root, the
-/// inner child of largest box area is opened until the node has W children.
 /// Each node's box area (the greedy collapse and the treelets' area prior read them often).
 std::vector<float> NodeAreas(const Bvh& bvh) {
   std::vector<float> a(bvh.nodes.size());
@@ -348,6 +346,8 @@ std::vector<float> NodeAreas(const Bvh& bvh) {
   return a;
 }
 
+/// The greedy treelets (as open[b], like ChooseTreelets): from each wide node's root, the
+/// inner child of largest box area is opened until the node has W children.
 template <int W>
 std::vector<uint8_t> GreedyTreelets(const Bvh& bvh, const std::vector<float>& areas) {
   std::vector<uint8_t> open(bvh.nodes.size(), 0);
@@ -384,6 +384,7 @@ std::vector<uint8_t> GreedyTreelets(const Bvh& bvh, const std::vector<float>& ar
 WideCounters TreeletCost(const Bvh& bvh, const std::vector<uint8_t>& open, const std::vector<uint32_t>& reach, size_t rays) {
   WideCounters c;
   c.nodes_visited = rays;
+  if (bvh.nodes[0].IsLeaf()) c.leaves_visited = reach[0];  // the root wide node's one child
   for (size_t b = 1; b < bvh.nodes.size(); ++b) {
     if (bvh.nodes[b].IsLeaf()) c.leaves_visited += reach[b];
     else if (!open[b]) c.nodes_visited += reach[b];
@@ -555,7 +556,7 @@ absl::StatusOr<WideBvh<W>> CollapseBvhForRays(const Bvh& bvh, Kernel kernel, con
   CollapseForRaysStats local;
   CollapseForRaysStats& st = stats ? *stats : local;
   st = {};
-  if (rays.empty() || bvh.nodes.empty()) return CollapseBvh<W>(bvh, kernel);
+  if (rays.empty() || bvh.nodes.empty() || kernel == Kernel::kRandom) return CollapseBvh<W>(bvh, kernel);  // (its errors)
   // Both sets of treelets are judged before either is built: with the binary tree's orders a
   // wide node is visited exactly when the binary traversal reaches its root, so the reach
   // counts give each collapse's exact nodes and leaves on the rays.

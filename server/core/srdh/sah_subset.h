@@ -1,8 +1,9 @@
 // The SAH tree restricted to a subset of its triangles: the subtrees of the SRDH tree that no
 // training ray reaches are built by the SAH, and the scene's SAH tree is already there.
 // Restricting it keeps its nodes over those triangles (an inner node with one side left empty
-// gives way to the other side; boxes are refit), in time linear in the subset, where a fresh
-// SAH build over the same triangles costs about as much as the whole SAH tree did.
+// gives way to the other side; boxes are refit): one sort of the subset and one walk of the
+// tree's nodes over it, where a fresh SAH build over the same triangles costs about as much as
+// the whole SAH tree did.
 #pragma once
 
 #include <cstdint>

@@ -115,6 +115,7 @@ class SrdhBuilder {
     if (stats) {
       stats->inner_nodes = inner_;
       stats->sah_fallback_nodes = fallback_;
+      stats->restricted_subtrees = restricted_;
       for (int k = 0; k < 4; ++k) stats->kernel_count[k] = kernel_count_[k];
     }
     return bvh;
@@ -216,6 +217,7 @@ class SrdhBuilder {
                                     if (o_.triangles_done) o_.triangles_done->fetch_add(leaf->count, std::memory_order_relaxed);
                                   }};
       Bounds3 restricted;
+      ++restricted_;
       const SahSubsets::LeafRule rule{o_.max_leaf_size, o_.cost_box, o_.cost_triangle};
       return subsets_->Restrict({ids_.data() + begin, n}, refs_.box, rule, sink, &restricted);
     }
@@ -476,7 +478,7 @@ class SrdhBuilder {
   tbb::concurrent_vector<BuildNode> nodes_;
   EmbreeSubtrees embree_;  // owns the Embree-built subtrees until the builder is gone
   std::unique_ptr<SahSubsets> subsets_;  // o_.sah_tree, restricted to silent subtrees
-  std::atomic<uint64_t> inner_{0}, fallback_{0};
+  std::atomic<uint64_t> inner_{0}, fallback_{0}, restricted_{0};
   std::atomic<uint64_t> kernel_count_[4] = {};
 };
 

@@ -114,6 +114,7 @@ struct SrdhBuildStats {
   double build_ms = 0;
   uint64_t inner_nodes = 0;
   uint64_t sah_fallback_nodes = 0;  ///< nodes built by the SAH for lack of rays
+  uint64_t restricted_subtrees = 0; ///< of those subtrees, the ones restricted from options.sah_tree
   uint64_t kernel_count[4] = {};    ///< stored kernels of inner nodes, by Kernel value (after refinement)
   double refine_ms = 0;             ///< of build_ms: rotations and order refinement
   uint64_t rotations = 0;

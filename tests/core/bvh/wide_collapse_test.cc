@@ -115,6 +115,57 @@ TEST(WideCollapseTest, FewerNodesOnTheRoom) {
   EXPECT_LT(mine.nodes_visited, greedy.nodes_visited);
 }
 
+/// The greedy collapse by its definition, checked node by node: from each wide node's binary
+/// root, the inner child of largest box area opened (the first in binary order on a tie)
+/// until W children, the children in binary order, each with its binary node's box.
+template <int W>
+void ExpectGreedy(const WideBvh<W>& w, const Bvh& bvh, uint32_t wide, uint32_t bin, int* checked) {
+  std::vector<uint32_t> kids;
+  if (bvh.nodes[bin].IsLeaf()) kids = {bin};
+  else kids = {bin + 1, bvh.nodes[bin].offset};
+  while (!bvh.nodes[bin].IsLeaf() && kids.size() < W) {
+    int pick = -1;
+    float area = -1;
+    for (size_t i = 0; i < kids.size(); ++i)
+      if (!bvh.nodes[kids[i]].IsLeaf() && bvh.nodes[kids[i]].Box().Area() > area) area = bvh.nodes[kids[i]].Box().Area(), pick = int(i);
+    if (pick < 0) break;
+    const uint32_t b = kids[pick];
+    kids[pick] = b + 1;
+    kids.insert(kids.begin() + pick + 1, bvh.nodes[b].offset);
+  }
+  const WideNode<W>& n = w.nodes[wide];
+  ASSERT_EQ(n.count, kids.size()) << "wide node " << wide;
+  ++*checked;
+  for (size_t s = 0; s < kids.size(); ++s) {
+    const Node& c = bvh.nodes[kids[s]];
+    for (int a = 0; a < 6; ++a) ASSERT_EQ(n.bounds[a][s], c.bounds[a]) << "wide node " << wide << " slot " << s;
+    const bool leaf = (n.child[s] & kWideLeafBit) != 0;
+    ASSERT_EQ(leaf, c.IsLeaf());
+    if (leaf) ASSERT_EQ((n.child[s] >> 24) & 0x7f, (c.count + 3u) / 4);
+    else ExpectGreedy(w, bvh, n.child[s], kids[s], checked);
+  }
+}
+
+TEST(WideCollapseTest, TheGreedyCollapseOpensTheLargestChildFirst) {
+  for (const std::string& name : srdh::testing::BundledSceneNames()) {
+    SCOPED_TRACE(name);
+    Case c = Load(srdh::testing::BundledScenes() + "/" + name);
+    for (const Bvh* bvh : {&c.sah, &c.srdh}) {
+      int checked4 = 0, checked8 = 0;
+      ExpectGreedy(*CollapseBvh<4>(*bvh, Kernel::kStored), *bvh, 0, 0, &checked4);
+      ExpectGreedy(*CollapseBvh<8>(*bvh, Kernel::kStored), *bvh, 0, 0, &checked8);
+      EXPECT_EQ(size_t(checked4), CollapseBvh<4>(*bvh, Kernel::kStored)->nodes.size());
+      EXPECT_EQ(size_t(checked8), CollapseBvh<8>(*bvh, Kernel::kStored)->nodes.size());
+    }
+  }
+}
+
+TEST(WideCollapseTest, KernelRandomIsRefusedWithRaysToo) {
+  Case c = Load(srdh::testing::BundledScenes() + "/room");
+  EXPECT_FALSE(CollapseBvhForRays<8>(c.srdh, Kernel::kRandom, c.scene, c.train).ok());
+  EXPECT_FALSE(CollapseBvhForRays<8>(c.srdh, Kernel::kRandom, c.scene, {}).ok());
+}
+
 TEST(WideCollapseTest, NoRaysIsTheGreedyCollapse) {
   Case c = Load(srdh::testing::BundledScenes() + "/room");
   Wide8Bvh a = *CollapseBvhForRays<8>(c.srdh, Kernel::kStored, c.scene, {});

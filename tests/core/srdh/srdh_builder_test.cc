@@ -48,9 +48,9 @@ RaySet Train(const Loaded& l, std::vector<Ray> rays) {
   return set;
 }
 
-Bvh BuildSrdh(const Loaded& l, const RaySet& set, SrdhBuildOptions o = {}) {
+Bvh BuildSrdh(const Loaded& l, const RaySet& set, SrdhBuildOptions o = {}, SrdhBuildStats* stats = nullptr) {
   o.fallback_kernel = BestSahKernel(l.sah, l.scene, set.rays);
-  absl::StatusOr<Bvh> bvh = BuildSrdhBvh(l.scene, set, o);
+  absl::StatusOr<Bvh> bvh = BuildSrdhBvh(l.scene, set, o, stats);
   EXPECT_TRUE(bvh.ok()) << bvh.status();
   absl::Status valid = ValidateBvh(*bvh, l.scene);
   EXPECT_TRUE(valid.ok()) << valid;
@@ -107,7 +107,10 @@ TEST_P(SrdhSharedTest, AnswersEqualEmbreeOnRef64) {
   // Silent subtrees built afresh, and restricted from the SAH tree.
   for (const Bvh* sah : {static_cast<const Bvh*>(nullptr), static_cast<const Bvh*>(&l->sah)}) {
     SCOPED_TRACE(sah ? "restricted SAH subtrees" : "fresh SAH subtrees");
-    Bvh tree = BuildSrdh(*l, set, {.sah_tree = sah});
+    SrdhBuildStats st;
+    Bvh tree = BuildSrdh(*l, set, {.sah_tree = sah}, &st);
+    if (sah) EXPECT_GT(st.restricted_subtrees, 0u);
+    else EXPECT_EQ(st.restricted_subtrees, 0u);
     EXPECT_EQ(DisagreementsWithEmbree(*l, tree, l->ref_rays), 0u);
     std::vector<uint8_t> ours(l->ref_rays.size());
     TraceOccluded(tree, l->scene, l->ref_rays, {.kernel = Kernel::kStored}, ours.data());
