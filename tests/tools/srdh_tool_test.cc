@@ -175,6 +175,26 @@ TEST(SrdhToolTest, TraceWithAnSrdhTreeTrainedOnAPreRender) {
   nlohmann::json base = nlohmann::json::parse(srdh::testing::ReadText(dir / "sah.json"));
   // The room's best SAH order is right-first; SRDH from a 16x16 pre-render beats it.
   EXPECT_LT(j["traversal_steps"].get<uint64_t>(), base["traversal_steps"].get<uint64_t>());
+  EXPECT_EQ(j["srdh_silent"], "fresh");
+  EXPECT_EQ(j["srdh_restricted_subtrees"].get<uint64_t>(), 0u);
+  // Silent subtrees restricted from the SAH tree: the same answers, and said so; with spatial
+  // splits the SAH tree cannot be restricted, and the tool says what it did instead.
+  Result restricted = RunTool("trace " + Room() + " --rays " + (dir / "e.rays") + " --tree srdh --train " + (dir / "t.rays") +
+                              " --srdh-silent restrict --out " + (dir / "r.occ") + " --stats-json " + (dir / "r.json"));
+  ASSERT_EQ(restricted.code, 0) << restricted.err;
+  EXPECT_EQ(srdh::testing::ReadText(dir / "r.occ"), srdh::testing::ReadText(dir / "ref.occ"));
+  nlohmann::json r = nlohmann::json::parse(srdh::testing::ReadText(dir / "r.json"));
+  EXPECT_EQ(r["srdh_silent"], "restrict");
+  EXPECT_GT(r["srdh_restricted_subtrees"].get<uint64_t>(), 0u);
+  Result split = RunTool("--spatial-splits trace " + Room() + " --rays " + (dir / "e.rays") + " --tree srdh --train " + (dir / "t.rays") +
+                         " --srdh-silent restrict --out " + (dir / "s.occ") + " --stats-json " + (dir / "s.json"));
+  ASSERT_EQ(split.code, 0) << split.err;
+  nlohmann::json sj = nlohmann::json::parse(srdh::testing::ReadText(dir / "s.json"));
+  if (sj["srdh_silent"] == "fresh") EXPECT_THAT(split.err, HasSubstr("cannot be restricted"));
+  Result bad = RunTool("trace " + Room() + " --rays " + (dir / "e.rays") + " --tree srdh --train " + (dir / "t.rays") +
+                       " --srdh-silent sometimes --out " + (dir / "b.occ"));
+  EXPECT_NE(bad.code, 0);
+  EXPECT_THAT(bad.err + bad.out, HasSubstr("--srdh-silent"));
   Result no_train = RunTool("trace " + Room() + " --rays " + (dir / "e.rays") + " --tree srdh --out " + (dir / "x.occ"));
   EXPECT_EQ(no_train.code, 1);
   EXPECT_THAT(no_train.err, HasSubstr("--train"));
