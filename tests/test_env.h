@@ -3,7 +3,11 @@
 
 #include <gtest/gtest.h>
 
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
 #include <sys/wait.h>
+#include <unistd.h>
 
 #include <cstdio>
 #include <cstdlib>
@@ -126,6 +130,26 @@ struct CommandResult {
   std::string out, err;
   std::string all() const { return out + err; }  ///< stdout, then stderr: for messages
 };
+
+/// GET `path` over HTTP/1.0 from 127.0.0.1:`port`: the whole response, headers included, or
+/// empty when the connection or the request fails.
+inline std::string HttpGet(int port, const std::string& path) {
+  const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
+  if (fd < 0) return "";
+  sockaddr_in addr{};
+  addr.sin_family = AF_INET;
+  addr.sin_port = htons(static_cast<uint16_t>(port));
+  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+  std::string body;
+  const std::string get = "GET " + path + " HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n";
+  if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) == 0 &&
+      ::write(fd, get.data(), get.size()) == static_cast<ssize_t>(get.size())) {
+    char buf[4096];
+    for (ssize_t n; (n = ::read(fd, buf, sizeof buf)) > 0;) body.append(buf, static_cast<size_t>(n));
+  }
+  ::close(fd);
+  return body;
+}
 
 /// Runs a shell command line (`sh -c`; all of it, when it has several commands, writes to the
 /// captured stdout and stderr) and waits for it: the one way the tests run commands.

@@ -72,20 +72,7 @@ std::string Maps(pid_t pid) {
 }
 
 /// GET /metrics from 127.0.0.1:port.
-std::string Metrics(int port) {
-  int fd = ::socket(AF_INET, SOCK_STREAM, 0);
-  sockaddr_in addr{};
-  addr.sin_family = AF_INET;
-  addr.sin_port = htons(port);
-  addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
-  if (::connect(fd, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)) != 0) return ::close(fd), "";
-  std::string get = "GET /metrics HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n", body;
-  if (::write(fd, get.data(), get.size()) != static_cast<ssize_t>(get.size())) return ::close(fd), "";
-  char buf[4096];
-  for (ssize_t n; (n = ::read(fd, buf, sizeof buf)) > 0;) body.append(buf, n);
-  ::close(fd);
-  return body;
-}
+std::string Metrics(int port) { return srdh::testing::HttpGet(port, "/metrics"); }
 
 std::unique_ptr<client::Client> Connect(const std::string& target, client::Transport t) {
   auto c = client::Client::Connect(target, {.transport = t});
