@@ -16,7 +16,6 @@
 #include "core/embree/embree_scene.h"
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
-#include "core/bvh/oracle.h"
 #include "core/trace/trace.h"
 #include "core/util/timer.h"
 #include "core/workload/shadow_rays.h"
@@ -36,16 +35,6 @@ struct BuildRow {
   double binary = 0, wide = 0;  ///< held out: steps and wide8 nodes per ray against the SAH tree's best fixed order
 };
 
-const Kernel kFixedOrders[] = {Kernel::kLeftFirst, Kernel::kRightFirst, Kernel::kFrontToBack, Kernel::kBackToFront};
-
-double Steps(const Bvh& bvh, Kernel k, const Scene& scene, const std::vector<Ray>& rays) {
-  std::vector<uint8_t> occ(rays.size());
-  return double(TraceOccluded(bvh, scene, rays, {.kernel = k}, occ.data()).counters.traversal_steps) / std::max<size_t>(1, rays.size());
-}
-
-double Nodes(const Wide8Bvh& w, const Scene& scene, const std::vector<Ray>& rays) {
-  return double(WideCost(w, scene, rays).nodes_visited) / std::max<size_t>(1, rays.size());
-}
 
 bool RunSceneBuild(const std::string& dir, int repeats, int res, std::vector<BuildRow>* rows) {
   const std::string name = fs::path(dir).filename().string();
@@ -81,36 +70,31 @@ bool RunSceneBuild(const std::string& dir, int repeats, int res, std::vector<Bui
       CollapseForRaysStats cs;
       wides[v] = *CollapseBvhForRays<8>(trees[v], Kernel::kStored, *scene, train.rays, {}, &cs);
       auto t4 = std::chrono::steady_clock::now();
-      auto ms = [](auto a, auto b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
       row->sah.push_back(sah_ms);
-      row->all_hits.push_back(ms(t0, t1));
-      row->fallback.push_back(ms(t1, t2));
-      row->srdh.push_back(ms(t2, t3) - st.refine_ms);
+      row->all_hits.push_back(MsBetween(t0, t1));
+      row->fallback.push_back(MsBetween(t1, t2));
+      row->srdh.push_back(MsBetween(t2, t3) - st.refine_ms);
       row->refine.push_back(st.refine_ms);
       row->reach.push_back(cs.reach_ms);
       row->treelets.push_back(cs.treelets_ms);
       row->emit.push_back(cs.emit_ms);
       row->reorder.push_back(cs.reorder_ms);
-      row->collapse.push_back(ms(t3, t4));
-      row->total.push_back(ms(t0, t4));
-      row->ratio.push_back(ms(t0, t4) / sah_ms);
+      row->collapse.push_back(MsBetween(t3, t4));
+      row->total.push_back(MsBetween(t0, t4));
+      row->ratio.push_back(MsBetween(t0, t4) / sah_ms);
       row->kept_greedy = cs.kept_greedy;
     }
   }
   // Rays the trees never saw: the view at --res, another seed.
   std::vector<Ray> eval = GenerateShadowRays(*scene, first, *view, {.resolution = res, .seed = 2})->rays;
-  double best_steps = 1e30, best_nodes = 1e30;
-  const Bvh larger = LargerAreaFirst(first);
-  for (Kernel k : kFixedOrders) {
-    best_steps = std::min(best_steps, Steps(first, k, *scene, eval));
-    best_nodes = std::min(best_nodes, Nodes(*CollapseBvh<8>(first, k), *scene, eval));
-  }
-  best_steps = std::min(best_steps, Steps(larger, Kernel::kStored, *scene, eval));
-  best_nodes = std::min(best_nodes, Nodes(*CollapseBvh<8>(larger, Kernel::kStored), *scene, eval));
+  const SahBaseline baseline(first);
+  const double best_steps = baseline.BestSteps(*scene, eval), best_nodes = baseline.BestWideNodes(*scene, eval);
   for (int v = 0; v < 2; ++v) {
     BuildRow* row = v ? &restricted : &fresh;
-    row->binary = Steps(trees[v], Kernel::kStored, *scene, eval) / best_steps - 1;
-    row->wide = Nodes(wides[v], *scene, eval) / best_nodes - 1;
+    std::vector<uint8_t> occ(eval.size());
+    const double n = std::max<size_t>(1, eval.size());
+    row->binary = TraceOccluded(trees[v], *scene, eval, {.kernel = Kernel::kStored}, occ.data()).counters.traversal_steps / n / best_steps - 1;
+    row->wide = WideCost(wides[v], *scene, eval).nodes_visited / n / best_nodes - 1;
   }
   rows->push_back(std::move(fresh));
   rows->push_back(std::move(restricted));

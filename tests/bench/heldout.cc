@@ -70,11 +70,13 @@ struct Tree {
   double build_ms = 0;
 };
 
-double StepsPerRay(const Tree& t, const Scene& scene, const std::vector<Ray>& rays) {
+double StepsPerRay(const Bvh& bvh, Kernel kernel, const Scene& scene, const std::vector<Ray>& rays) {
   if (rays.empty()) return 0;
   std::vector<uint8_t> occ(rays.size());
-  return double(TraceOccluded(t.bvh, scene, rays, {.kernel = t.kernel}, occ.data()).counters.traversal_steps) / rays.size();
+  return double(TraceOccluded(bvh, scene, rays, {.kernel = kernel}, occ.data()).counters.traversal_steps) / rays.size();
 }
+
+double StepsPerRay(const Tree& t, const Scene& scene, const std::vector<Ray>& rays) { return StepsPerRay(t.bvh, t.kernel, scene, rays); }
 
 const Kernel kFixed[] = {Kernel::kLeftFirst, Kernel::kRightFirst, Kernel::kFrontToBack, Kernel::kBackToFront};
 
@@ -113,7 +115,7 @@ SetResult Evaluate(const std::string& name, const std::vector<Tree>& trees, cons
     double v = double(st.counters.traversal_steps) / std::max<size_t>(1, rays.size());
     if (v < s.best_fixed) s.best_fixed = v, s.best_fixed_name = std::string(KernelName(k));
   }
-  double la = StepsPerRay({"", larger, Kernel::kStored}, scene, rays);
+  double la = StepsPerRay(larger, Kernel::kStored, scene, rays);
   if (la < s.best_fixed) s.best_fixed = la, s.best_fixed_name = "larger-area-first";
   for (const Tree& t : trees) s.steps[t.name] = StepsPerRay(t, scene, rays);
   return s;
@@ -165,17 +167,11 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
   four.kernels = SrdhBuildOptions::KernelSet::kAll;
   build("srdh-4-kernels", four);
   {
-    // The same builder on every ray of the view at --res (seed 1): the all-rays tree a 16x16
-    // pre-render is measured against. Still held out: the evaluation sets use other seeds.
-    RaySet all;
-    all.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 1})->rays;
-    all.hits = *AllHitsEmbree(*embree, all.rays);
-    SrdhBuildOptions o;
-    ChooseFallbackOrder(sah, *scene, all.rays, &o);
+    // The same builder on every ray of the view at --res: the all-rays tree a 16x16 pre-render
+    // is measured against. Still held out: the evaluation sets use other seeds.
     SrdhBuildStats st;
-    trees.push_back({"srdh-all-rays", *BuildSrdhBvh(*scene, all, o, &st), Kernel::kStored, st.build_ms});
-    Note(absl::StrFormat("%s: all-rays tree on %zu rays: %.0f ms, %.0f of them rotations and orders", out->name, all.rays.size(),
-                         st.build_ms, st.refine_ms));
+    trees.push_back({"srdh-all-rays", AllRaysTree(*scene, sah, *view, res, &st), Kernel::kStored, st.build_ms});
+    Note(absl::StrFormat("%s: all-rays tree: %.0f ms, %.0f of them rotations and orders", out->name, st.build_ms, st.refine_ms));
   }
   {
     auto t0 = std::chrono::steady_clock::now();
@@ -192,7 +188,7 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
     out->build_ms[t.name] = t.build_ms;
   }
   out->train_steps["best-fixed"] = 1e30;
-  for (Kernel k : kFixed) out->train_steps["best-fixed"] = std::min(out->train_steps["best-fixed"], StepsPerRay({"", sah, k}, *scene, train.rays));
+  for (Kernel k : kFixed) out->train_steps["best-fixed"] = std::min(out->train_steps["best-fixed"], StepsPerRay(sah, k, *scene, train.rays));
 
   Note(out->name + ": evaluation sets");
   {
@@ -357,7 +353,10 @@ OrderBound WideOrderBound(const Wide8Bvh& w, const Scene& scene, const std::vect
       const TrianglePack* p = w.packs.data() + (ref & 0xffffff);
       for (uint32_t k = 0, m = (ref >> 24) & 0x7f; k < m; ++k)
         for (int lane = 0; lane < 4; ++lane)
-          if (p[k].id[lane] != kWideEmpty) depth[p[k].id[lane] & ~LeafTriangle::kAlphaBit] = std::min(depth[p[k].id[lane] & ~LeafTriangle::kAlphaBit], d);
+          if (const uint32_t id = p[k].id[lane]; id != kWideEmpty) {
+            uint16_t& at = depth[id & ~LeafTriangle::kAlphaBit];
+            at = std::min(at, d);
+          }
     }
   }
   OrderBound b;
@@ -538,26 +537,17 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
       sets.push_back(GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw),
                                         {.resolution = res, .seed = seed++})->rays);
   std::vector<double> best_binary, best_wide;
-  std::vector<Wide8Bvh> sah_wides;
-  for (Kernel k : kFixed) sah_wides.push_back(*CollapseBvh<8>(sah, k));
-  sah_wides.push_back(*CollapseBvh<8>(larger, Kernel::kStored));
+  const SahBaseline baseline(sah);
   for (const auto& rays : sets) {
-    best_binary.push_back(Evaluate("", {}, *scene, sah, rays, larger).best_fixed);
-    double b = 1e30;
-    for (const Wide8Bvh& w : sah_wides) b = std::min(b, WideNodes(w, *scene, rays));
-    best_wide.push_back(b);
+    best_binary.push_back(baseline.BestSteps(*scene, rays));
+    best_wide.push_back(baseline.BestWideNodes(*scene, rays));
   }
-  // The all-rays tree the sparse sets are measured against (as --held-out builds it: every
-  // ray of the view at --res, seed 1; still held out, the evaluation sets use other seeds).
+  // The all-rays tree the sparse sets are measured against (still held out: the evaluation
+  // sets use other seeds).
   std::vector<double> all_steps;
   {
-    RaySet all;
-    all.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 1})->rays;
-    all.hits = *AllHitsEmbree(*embree, all.rays);
-    SrdhBuildOptions o;
-    ChooseFallbackOrder(sah, *scene, all.rays, &o);
-    Bvh all_tree = *BuildSrdhBvh(*scene, all, o);
-    for (const auto& rays : sets) all_steps.push_back(StepsPerRay({"", all_tree, Kernel::kStored}, *scene, rays));
+    Bvh all_tree = AllRaysTree(*scene, sah, *view, res);
+    for (const auto& rays : sets) all_steps.push_back(StepsPerRay(all_tree, Kernel::kStored, *scene, rays));
   }
   for (const SparseVariant& v : kSparseVariants) {
     auto t0 = std::chrono::steady_clock::now();
@@ -573,19 +563,18 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
     Bvh srdh = *BuildSrdhBvh(*scene, train, o, &st);
     auto t4 = std::chrono::steady_clock::now();
     Wide8Bvh wide = *CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays);
-    auto ms = [](auto a, auto b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
-    SparseRow r{name, v.name, scene->TriangleCount(), train.rays.size(), MsSince(t0) - ms(t0, t1), sah_ms, {}, {}};
-    r.phases = {ms(t1, t2), ms(t2, t3), ms(t3, t4) - st.refine_ms, st.refine_ms, ms(t4, std::chrono::steady_clock::now())};
+    SparseRow r{name, v.name, scene->TriangleCount(), train.rays.size(), MsSince(t0) - MsBetween(t0, t1), sah_ms, {}, {}};
+    r.phases = {MsBetween(t1, t2), MsBetween(t2, t3), MsBetween(t3, t4) - st.refine_ms, st.refine_ms, MsBetween(t4, std::chrono::steady_clock::now())};
     // Direction-aware binary orders (an experiment beside the tree: octant_orders.h).
     std::vector<uint8_t> masks = MasksOfStoredOrders(srdh);
-    if (std::abs(OctantStepsPerRay(srdh, *scene, sets[0], masks) - StepsPerRay({"", srdh, Kernel::kStored}, *scene, sets[0])) > 1e-9)
+    if (std::abs(OctantStepsPerRay(srdh, *scene, sets[0], masks) - StepsPerRay(srdh, Kernel::kStored, *scene, sets[0])) > 1e-9)
       Note(name + ": the stored orders' masks do not traverse as the stored orders");
     auto t5 = std::chrono::steady_clock::now();
     const int octant_min_rays = 16;  // of an octant at a node: below, too few to tell (4 and 64 measured within 0.5 points of it)
     RefineOctantOrders(srdh, *scene, train.rays, masks, octant_min_rays);
     r.octant_ms = MsSince(t5);
     for (size_t i = 0; i < sets.size(); ++i) {
-      const double steps = StepsPerRay({"", srdh, Kernel::kStored}, *scene, sets[i]);
+      const double steps = StepsPerRay(srdh, Kernel::kStored, *scene, sets[i]);
       r.binary.push_back(steps / best_binary[i] - 1);
       r.vs_all.push_back(steps / all_steps[i] - 1);
       r.octant.push_back(OctantStepsPerRay(srdh, *scene, sets[i], masks) / best_binary[i] - 1);
@@ -743,6 +732,33 @@ void WriteCostFit(const std::string& out, const std::vector<CostPoint>& p, int r
   md << absl::StrFormat("\nThe model's cheapest tree is the fastest measured on %d of %zu scenes.\n", agree, by.size());
 }
 }  // namespace
+
+SahBaseline::SahBaseline(const Bvh& sah) : sah_(sah), larger_(LargerAreaFirst(sah)) {
+  for (Kernel k : kFixed) wides_.push_back(*CollapseBvh<8>(sah, k));
+  wides_.push_back(*CollapseBvh<8>(larger_, Kernel::kStored));
+}
+
+double SahBaseline::BestSteps(const Scene& scene, const std::vector<Ray>& rays) const {
+  double best = StepsPerRay(larger_, Kernel::kStored, scene, rays);
+  for (Kernel k : kFixed) best = std::min(best, StepsPerRay(sah_, k, scene, rays));
+  return best;
+}
+
+double SahBaseline::BestWideNodes(const Scene& scene, const std::vector<Ray>& rays) const {
+  double best = std::numeric_limits<double>::infinity();
+  for (const Wide8Bvh& w : wides_) best = std::min(best, WideNodes(w, scene, rays));
+  return best;
+}
+
+Bvh AllRaysTree(const Scene& scene, const Bvh& sah, const View& view, int res, SrdhBuildStats* stats) {
+  auto embree = *EmbreeScene::Create(scene, {.robust = true, .context_filter = true});
+  RaySet all;
+  all.rays = GenerateShadowRays(scene, sah, view, {.resolution = res, .seed = 1})->rays;
+  all.hits = *AllHitsEmbree(*embree, all.rays);
+  SrdhBuildOptions o;
+  ChooseFallbackOrder(sah, scene, all.rays, &o);
+  return *BuildSrdhBvh(scene, all, o, stats);
+}
 
 int RunHeldOut(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
   std::vector<SceneHeldOut> results;

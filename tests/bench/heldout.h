@@ -4,7 +4,32 @@
 #include <string>
 #include <vector>
 
+#include "core/bvh/bvh.h"
+#include "core/bvh/wide.h"
+#include "core/ray.h"
+#include "core/scene/scene.h"
+#include "core/srdh/srdh_builder.h"
+#include "core/workload/view.h"
+
 namespace srdh::bench {
+
+/// The baseline every held-out figure is against, chosen on each ray set itself: the SAH tree
+/// under each fixed order and larger-area-first, in binary steps and in wide8 nodes per ray.
+class SahBaseline {
+ public:
+  explicit SahBaseline(const Bvh& sah);
+  double BestSteps(const Scene& scene, const std::vector<Ray>& rays) const;
+  double BestWideNodes(const Scene& scene, const std::vector<Ray>& rays) const;
+
+ private:
+  const Bvh& sah_;
+  Bvh larger_;
+  std::vector<Wide8Bvh> wides_;
+};
+
+/// The SRDH tree (the server's defaults) built from every shadow ray of `view` at `res`x`res`,
+/// seed 1: the all-rays tree a sparse training set is measured against.
+Bvh AllRaysTree(const Scene& scene, const Bvh& sah, const View& view, int res, SrdhBuildStats* stats = nullptr);
 
 /// Trains on a 16x16 pre-render of each scene's view and evaluates on other seeds, moved
 /// cameras and a camera path; writes heldout.md, heldout.csv and staleness.csv into `out`.

@@ -9,6 +9,7 @@
 #include "core/bvh/kernel.h"
 #include "core/bvh/traverse.h"
 #include "core/bvh/wide.h"
+#include "core/util/timer.h"
 
 namespace srdh {
 namespace {
@@ -536,7 +537,7 @@ absl::StatusOr<WideBvh<W>> CollapseBvh(const Bvh& bvh, Kernel kernel) {
   if (bvh.nodes.empty()) return absl::InvalidArgumentError("empty tree");
   auto t0 = std::chrono::steady_clock::now();
   absl::StatusOr<WideBvh<W>> out = CollapseWithTreelets<W>(bvh, kernel, GreedyTreelets<W>(bvh, NodeAreas(bvh)));
-  if (out.ok()) out->build_ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  if (out.ok()) out->build_ms = MsSince(t0);
   return out;
 }
 
@@ -583,12 +584,11 @@ absl::StatusOr<WideBvh<W>> CollapseBvhForRays(const Bvh& bvh, Kernel kernel, con
   if (o.reorder) st.reordered = Reorderer<W>(*out, scene, rays, o.reorder_min_rays).Run();
   auto t4 = std::chrono::steady_clock::now();
   st.chosen = WideCost(*out, scene, rays);
-  auto ms = [](auto a, auto b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
-  st.reach_ms = ms(t0, t1);
-  st.treelets_ms = ms(t1, t2);
-  st.emit_ms = ms(t2, t3);
-  st.reorder_ms = ms(t3, t4);
-  out->build_ms = ms(t0, std::chrono::steady_clock::now());
+  st.reach_ms = MsBetween(t0, t1);
+  st.treelets_ms = MsBetween(t1, t2);
+  st.emit_ms = MsBetween(t2, t3);
+  st.reorder_ms = MsBetween(t3, t4);
+  out->build_ms = MsSince(t0);
   return out;
 }
 

@@ -6,9 +6,6 @@
 
 #include <array>
 #include <chrono>
-#include <deque>
-#include <memory>
-#include <mutex>
 #include <vector>
 
 #include "absl/strings/str_cat.h"

@@ -21,17 +21,12 @@ std::unique_ptr<SahSubsets> SahSubsets::Of(const Bvh& sah, size_t triangles) {
     if (t >= triangles || s->pos_[t] != kNone) return nullptr;  // out of range, or referenced twice
     s->pos_[t] = i;
   }
-  // Depth-first layout: an inner node's left child is next, its right child's subtree follows
-  // the left one's, so a subtree's triangles are one range of sah.triangles.
+  // Depth-first layout (ValidateBvh checks it): an inner node's left child is next, its right
+  // child's subtree follows the left one's, so a subtree's triangles are one range of
+  // sah.triangles.
   const size_t n = sah.nodes.size();
   s->first_.resize(n);
   for (size_t b = n; b-- > 0;) s->first_[b] = sah.nodes[b].IsLeaf() ? sah.nodes[b].offset : s->first_[b + 1];
-  std::vector<uint16_t> depth(n, 0);
-  depth[0] = 1;
-  for (size_t b = 0; b < n; ++b) {
-    s->depth_ = std::max<int>(s->depth_, depth[b]);
-    if (!sah.nodes[b].IsLeaf()) depth[b + 1] = depth[sah.nodes[b].offset] = static_cast<uint16_t>(depth[b] + 1);
-  }
   return s;
 }
 
@@ -53,8 +48,8 @@ void Report(BuildNode* n, const SahSubsets::Sink& sink) {
 }
 }  // namespace
 
-BuildNode* SahSubsets::Restrict(std::span<uint32_t> ids, const std::vector<Bounds3>& boxes, const LeafRule& rule, const Sink& sink,
-                                Bounds3* box) const {
+BuildNode* SahSubsets::Restrict(std::span<uint32_t> ids, const std::vector<Bounds3>& boxes, const LeafRule& rule,
+                                const Sink& sink) const {
   std::vector<uint32_t> pos(ids.size());
   for (size_t i = 0; i < ids.size(); ++i) pos[i] = pos_[ids[i]];
   if (pos.size() >= kParallelTriangles) tbb::parallel_sort(pos.begin(), pos.end());
@@ -62,7 +57,8 @@ BuildNode* SahSubsets::Restrict(std::span<uint32_t> ids, const std::vector<Bound
   for (size_t i = 0; i < ids.size(); ++i) ids[i] = sah_->triangles[pos[i]].SceneId();
   const Context c{pos.data(), ids.data(), boxes, rule, sink};
   float cost = 0;
-  BuildNode* root = Visit(c, 0, 0, static_cast<uint32_t>(pos.size()), box, &cost);
+  Bounds3 box;
+  BuildNode* root = Visit(c, 0, 0, static_cast<uint32_t>(pos.size()), &box, &cost);
   Report(root, sink);
   return root;
 }

@@ -25,7 +25,7 @@ class SahSubsets {
   static std::unique_ptr<SahSubsets> Of(const Bvh& sah, size_t triangles);
 
   /// The depth of the SAH tree (the root at 1): a restriction is no deeper.
-  int depth() const { return depth_; }
+  int depth() const { return sah_->depth; }
 
   /// What Restrict calls: a new node (zeroed), and each node of the result once it is
   /// filled in (nodes merged away are not reported).
@@ -46,9 +46,8 @@ class SahSubsets {
 
   /// The SAH tree restricted to `ids` (distinct scene triangles): `ids` is reordered in place
   /// into the restricted tree's leaf order, and its leaves point into it. `boxes[t]` is
-  /// triangle t's box; `*box` receives the root's. `ids` must not be empty.
-  BuildNode* Restrict(std::span<uint32_t> ids, const std::vector<Bounds3>& boxes, const LeafRule& rule, const Sink& sink,
-                      Bounds3* box) const;
+  /// triangle t's box. `ids` must not be empty.
+  BuildNode* Restrict(std::span<uint32_t> ids, const std::vector<Bounds3>& boxes, const LeafRule& rule, const Sink& sink) const;
 
  private:
   struct Context;
@@ -57,7 +56,6 @@ class SahSubsets {
   const Bvh* sah_ = nullptr;
   std::vector<uint32_t> pos_;    ///< per scene triangle: its index in sah.triangles
   std::vector<uint32_t> first_;  ///< per SAH node: the first index in sah.triangles of its subtree
-  int depth_ = 0;
 };
 
 }  // namespace srdh

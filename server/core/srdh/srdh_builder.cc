@@ -216,10 +216,9 @@ class SrdhBuilder {
                                   [this](BuildNode* leaf) {
                                     if (o_.triangles_done) o_.triangles_done->fetch_add(leaf->count, std::memory_order_relaxed);
                                   }};
-      Bounds3 restricted;
       ++restricted_;
       const SahSubsets::LeafRule rule{o_.max_leaf_size, o_.cost_box, o_.cost_triangle};
-      return subsets_->Restrict({ids_.data() + begin, n}, refs_.box, rule, sink, &restricted);
+      return subsets_->Restrict({ids_.data() + begin, n}, refs_.box, rule, sink);
     }
     if (n >= kEmbreeSubtreeTriangles && !Cancelled()) {
       SahBuildOptions so;

@@ -21,7 +21,6 @@ struct Restricted {
   tbb::concurrent_vector<BuildNode> nodes;
   size_t inner = 0, leaves = 0;
   BuildNode* root = nullptr;
-  Bounds3 box;
 };
 
 std::unique_ptr<Restricted> Restrict(const SahSubsets& s, std::vector<uint32_t>& ids, const std::vector<Bounds3>& boxes, int max_leaf = 8) {
@@ -30,7 +29,7 @@ std::unique_ptr<Restricted> Restrict(const SahSubsets& s, std::vector<uint32_t>&
   SahSubsets::Sink sink{[&] { return &*r->nodes.grow_by(1); },
                         [&](BuildNode*) { std::lock_guard<std::mutex> l(mu); ++r->inner; },
                         [&](BuildNode*) { std::lock_guard<std::mutex> l(mu); ++r->leaves; }};
-  r->root = s.Restrict(ids, boxes, {.max_leaf_size = max_leaf}, sink, &r->box);
+  r->root = s.Restrict(ids, boxes, {.max_leaf_size = max_leaf}, sink);
   return r;
 }
 
