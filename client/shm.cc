@@ -4,12 +4,15 @@
 #include <linux/futex.h>
 #include <signal.h>
 #include <sys/mman.h>
+#include <sys/socket.h>
 #include <sys/syscall.h>
+#include <sys/un.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
 #include <cerrno>
+#include <cstddef>
 #include <chrono>
 #include <cstring>
 
@@ -47,20 +50,69 @@ absl::StatusOr<std::unique_ptr<SharedRegion>> SharedRegion::Create(v1::Srdh::Stu
   for (const auto& [k, v] : call.metadata) r->ctx_->AddMetadata(k, v);
   r->stream_ = stub.RegisterRegion(r->ctx_.get());
   v1::RegisterRegionRequest req;
-  req.set_pid(static_cast<uint32_t>(::getpid()));
-  req.set_fd(r->fd_);
   req.set_size(size);
-  v1::RegisterRegionResponse resp;
-  if (!r->stream_->Write(req) || !r->stream_->Read(&resp)) {
-    r->stream_->WritesDone();
-    grpc::Status s = r->stream_->Finish();
-    r->stream_.reset();
-    if (s.ok()) return absl::UnavailableError("shm: the server ended RegisterRegion without an answer");
-    return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+  v1::RegisterRegionResponse offer, resp;
+  absl::Status handed = absl::OkStatus();
+  // The server names a socket and a nonce; the memfd itself goes there, then the region's id
+  // comes back on the stream.
+  const bool offered = r->stream_->Write(req) && r->stream_->Read(&offer);
+  if (offered) {
+    handed = HandOverMemfd(offer.handoff_socket(), offer.handoff_nonce(), r->fd_);
+    if (handed.ok() && r->stream_->Read(&resp) && !resp.region_id().empty()) {
+      r->id_ = resp.region_id();
+      r->server_pid_ = resp.server_pid();
+      return r;
+    }
   }
-  r->id_ = resp.region_id();
-  r->server_pid_ = resp.server_pid();
-  return r;
+  if (!handed.ok()) r->ctx_->TryCancel();  // the server still waits for the memfd
+  else r->stream_->WritesDone();
+  grpc::Status s = r->stream_->Finish();
+  r->stream_.reset();
+  if (!handed.ok()) return handed;
+  if (!s.ok()) return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+  return absl::UnavailableError("shm: the server ended RegisterRegion without an answer");
+}
+
+absl::Status HandOverMemfd(const std::string& socket_name, const std::string& nonce, int fd) {
+  if (socket_name.size() < 2 || socket_name[0] != '@' || nonce.empty())
+    return absl::UnavailableError("shm: the server named no descriptor handoff socket (a server older than this client?)");
+  sockaddr_un addr{};
+  const std::string name = socket_name.substr(1);
+  if (name.size() + 1 > sizeof addr.sun_path) return absl::InvalidArgumentError("shm: the handoff socket's name is too long");
+  addr.sun_family = AF_UNIX;
+  std::memcpy(addr.sun_path + 1, name.data(), name.size());
+  int s = ::socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
+  if (s < 0) return absl::UnavailableError(absl::StrCat("shm: socket: ", std::strerror(errno)));
+  struct Closer {
+    int fd;
+    ~Closer() { ::close(fd); }
+  } closer{s};
+  timeval tv{5, 0};
+  ::setsockopt(s, SOL_SOCKET, SO_RCVTIMEO, &tv, sizeof tv);
+  if (::connect(s, reinterpret_cast<sockaddr*>(&addr), static_cast<socklen_t>(offsetof(sockaddr_un, sun_path) + 1 + name.size())) != 0)
+    return absl::UnavailableError(absl::StrCat("shm: cannot reach the server's handoff socket ", socket_name, ": ", std::strerror(errno),
+                                               " (shared memory needs the server's host and network namespace)"));
+  alignas(cmsghdr) char control[CMSG_SPACE(sizeof(int))] = {};
+  iovec iov{const_cast<char*>(nonce.data()), nonce.size()};
+  msghdr msg{};
+  msg.msg_iov = &iov;
+  msg.msg_iovlen = 1;
+  msg.msg_control = control;
+  msg.msg_controllen = sizeof control;
+  cmsghdr* c = CMSG_FIRSTHDR(&msg);
+  c->cmsg_level = SOL_SOCKET;
+  c->cmsg_type = SCM_RIGHTS;
+  c->cmsg_len = CMSG_LEN(sizeof(int));
+  std::memcpy(CMSG_DATA(c), &fd, sizeof fd);
+  if (::sendmsg(s, &msg, MSG_NOSIGNAL) != static_cast<ssize_t>(nonce.size()))
+    return absl::UnavailableError(absl::StrCat("shm: handing the memfd over: ", std::strerror(errno)));
+  char line[512];
+  ssize_t n = ::recv(s, line, sizeof line - 1, 0);
+  std::string answer(line, n > 0 ? static_cast<size_t>(n) : 0);
+  while (!answer.empty() && answer.back() == '\n') answer.pop_back();
+  if (answer == "ok") return absl::OkStatus();
+  if (answer.empty()) return absl::UnavailableError("shm: the handoff socket closed without an answer");
+  return absl::FailedPreconditionError(absl::StrCat("shm: the server refused the memfd: ", answer));
 }
 
 absl::Status SharedRegion::Bind(const v1::OccludedRequest& request) {

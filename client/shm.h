@@ -18,12 +18,19 @@ namespace srdh::client {
 /// Whether `target` is this host: unix:PATH, localhost, 127.x.y.z or [::1] (with a port).
 bool IsLocalTarget(const std::string& target);
 
+/// Sends the memfd `fd` with `nonce` to the server's abstract socket `socket_name` ("@name"),
+/// as RegisterRegion's first answer names them, and reads its one-line answer: OK for "ok",
+/// FAILED_PRECONDITION with the server's reason, UNAVAILABLE when the socket cannot be reached.
+absl::Status HandOverMemfd(const std::string& socket_name, const std::string& nonce, int fd);
+
 /// One region: a memfd of `size` bytes sealed against shrinking and growing, mapped here,
 /// registered with the server until destroyed (its stream ended: the server unmaps it).
 class SharedRegion {
  public:
-  /// Registers a new region over `stub`; the server's refusal as its status. `call`'s
-  /// metadata goes with the stream (not its deadline: the stream lasts as long as the region).
+  /// Registers a new region over `stub`: asks for it, hands the memfd itself to the socket the
+  /// server names (SCM_RIGHTS, with the nonce it gave), and takes the region's id. The server's
+  /// refusal as its status. `call`'s metadata goes with the stream (not its deadline: the
+  /// stream lasts as long as the region).
   static absl::StatusOr<std::unique_ptr<SharedRegion>> Create(v1::Srdh::Stub& stub, const CallOptions& call, uint64_t size);
   ~SharedRegion();
   SharedRegion(const SharedRegion&) = delete;

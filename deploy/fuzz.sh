@@ -4,7 +4,7 @@
 # tests/fuzz/make_seeds.py writes (the bundled scenes and small hand-made inputs).
 # Findings (crashes, hangs over 10 s, leaks, UBSan reports) land in build-fuzz/findings/ and
 # fail the run. A summary table of executions goes to build-fuzz/fuzz-results.md.
-#   deploy/fuzz.sh 20                  # the smoke that deploy/test.sh runs
+#   deploy/fuzz.sh 20                  # the smoke that deploy/test.sh --full runs
 #   deploy/fuzz.sh 3600 fuzz_gltf      # one target for an hour
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -13,9 +13,10 @@ shift || true
 cd "$root"
 command -v clang++ >/dev/null && [[ -d /usr/lib/llvm-14/lib/clang ]] || "$root/deploy/install-deps.sh"
 b="$root/build-fuzz"
+launcher=""; command -v ccache >/dev/null && launcher=ccache  # compiles through ccache when present
 flags="-fsanitize=address,undefined,fuzzer-no-link -fno-sanitize-recover=undefined -fno-omit-frame-pointer -g"
 CC=clang CXX=clang++ cmake -S . -B "$b" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DSRDH_FUZZ=ON \
-  -DCMAKE_CXX_FLAGS="$flags" -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=address,undefined" >/dev/null
+  -DCMAKE_CXX_COMPILER_LAUNCHER="$launcher" -DCMAKE_CXX_FLAGS="$flags" -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=address,undefined" >/dev/null
 cmake --build "$b" --target fuzz_all bundled_scenes -j "$(nproc)" | grep -v "^\[" || true
 targets=("$@")
 ((${#targets[@]})) || targets=(fuzz_gltf fuzz_glb fuzz_obj fuzz_rays fuzz_manifest fuzz_upload fuzz_rpc)

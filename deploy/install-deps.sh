@@ -2,7 +2,7 @@
 # Installs the Debian 12 packages srdh builds against (listed below), only those
 # missing. Uses sudo when not root.
 set -euo pipefail
-packages=(cmake ninja-build pkg-config g++
+packages=(cmake ninja-build pkg-config g++ ccache
   libembree-dev libtbb-dev libopenimageio-dev openimageio-tools
   libtinygltf-dev nlohmann-json3-dev libstb-dev libtinyobjloader-dev
   libgrpc++-dev libgrpc-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler grpc-proto

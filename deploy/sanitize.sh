@@ -12,9 +12,10 @@ cd "$root"
 "$root/deploy/install-deps.sh"
 "$root/deploy/install-go-tools.sh"
 supp="$root/tests/sanitizers"
+launcher=""; command -v ccache >/dev/null && launcher=ccache  # compiles through ccache when present
 if [[ ${1:-} == --tsan ]]; then
   b="$root/build-tsan"
-  cmake -S . -B "$b" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo \
+  cmake -S . -B "$b" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_COMPILER_LAUNCHER="$launcher" \
     -DCMAKE_CXX_FLAGS="-fsanitize=thread -fno-omit-frame-pointer -g" -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=thread" >/dev/null
   cmake --build "$b" --target concurrency_test ray_io_test -j "$(nproc)"
   export TSAN_OPTIONS="suppressions=$supp/tsan.supp halt_on_error=0 exitcode=66 second_deadlock_stack=1"
@@ -23,7 +24,7 @@ if [[ ${1:-} == --tsan ]]; then
   exit
 fi
 b="$root/build-sanitize"
-cmake -S . -B "$b" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo \
+cmake -S . -B "$b" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_COMPILER_LAUNCHER="$launcher" \
   -DCMAKE_CXX_FLAGS="-fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer -g" \
   -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=address,undefined" >/dev/null
 cmake --build "$b" -j "$(nproc)"

@@ -110,6 +110,7 @@ add_library(srdh_rpc STATIC
   rpc/convert.cc
   rpc/regions.cc
   rpc/doorbell.cc
+  rpc/fd_handoff.cc
   rpc/srdh_service.cc
   rpc/stream_table.cc
   rpc/unix_socket.cc

@@ -118,6 +118,10 @@ void AddLimitFlags(CLI::App& app, ServerOptions& o) {
   app.add_option("--max-rays-per-batch", o.limits.max_rays_per_batch, "rays in one query batch")->capture_default_str();
   app.add_option("--max-scene-mib", o.max_scene_mib, "bytes of one upload, MiB")->capture_default_str();
   app.add_option("--max-triangles", o.limits.max_triangles, "triangles of one scene")->capture_default_str();
+  app.add_option("--max-triangles-per-byte", o.limits.max_triangles_per_byte,
+                 "triangles one scene may expand to per byte of its upload (instancing lets a few KiB name millions), at least 2^20; "
+                 "0: only --max-triangles bounds it")
+      ->capture_default_str();
   app.add_option("--max-node-instances", o.limits.max_node_instances,
                  "node instances one glTF scene may expand to (a node reached by k paths from the roots counts k times), "
                  "counted before anything is expanded")

@@ -53,6 +53,10 @@ target_link_libraries(tools_test PRIVATE srdh_client)
 target_compile_definitions(tools_test PRIVATE SRDH_VENV_PYTHON="${CMAKE_SOURCE_DIR}/.venv/bin/python")
 srdh_test(hostile_test service/hostile_test.cc)
 target_link_libraries(hostile_test PRIVATE srdh_client ZLIB::ZLIB)
+# Far triangles, geometry beyond the rays' range, tiny directions and a 1e-40 scene, on every
+# configuration through a real server.
+srdh_test(numeric_extremes_test service/numeric_extremes_test.cc)
+target_link_libraries(numeric_extremes_test PRIVATE srdh_client)
 srdh_test(concurrency_test service/concurrency_test.cc)
 target_link_libraries(concurrency_test PRIVATE srdh_rpc)
 srdh_test(auth_test service/auth_test.cc)
@@ -121,9 +125,12 @@ srdh_test(boundary_test core/embree/boundary_test.cc)
 srdh_test(images_server_test service/images_server_test.cc)
 target_link_libraries(images_server_test PRIVATE srdh_client)
 
-# Unix sockets and shared-memory batches from C++, the CLI and srdh-render (the hostile cases:
-# client/python/tests/test_local_transports.py).
+# Unix sockets and shared-memory batches from C++, the CLI and srdh-render, and regions that
+# another user's process or another token tries to take over (shm_attacker, run as another
+# uid; more hostile cases: client/python/tests/test_local_transports.py).
+add_executable(shm_attacker service/shm_attacker.cc)
+target_link_libraries(shm_attacker PRIVATE srdh_client)
 srdh_test(local_transport_test service/local_transport_test.cc)
 target_link_libraries(local_transport_test PRIVATE srdh_client)
-add_dependencies(local_transport_test srdh-render)
-set_property(TEST local_transport_test APPEND PROPERTY ENVIRONMENT "SRDH_RENDER=$<TARGET_FILE:srdh-render>")
+add_dependencies(local_transport_test srdh-render shm_attacker)
+set_property(TEST local_transport_test APPEND PROPERTY ENVIRONMENT "SRDH_RENDER=$<TARGET_FILE:srdh-render>;SRDH_SHM_ATTACKER=$<TARGET_FILE:shm_attacker>")

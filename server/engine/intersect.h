@@ -6,7 +6,9 @@
 #include <span>
 #include <vector>
 
+#include "absl/status/status.h"
 #include "core/ray.h"
+#include "core/scene/frame.h"
 #include "engine/snapshot.h"
 
 namespace srdh::service {
@@ -24,5 +26,12 @@ struct IntersectResult {
 
 /// The closest hit of each of `rays` (in the scene's frame) on the wide SAH tree.
 IntersectResult AnswerIntersect(const SceneSnapshot& snap, std::span<const Ray> rays, int threads);
+
+/// Each hit's t back in its world ray's terms, where SceneFrame::ToLocal rescaled the
+/// direction; INVALID_ARGUMENT naming the ray when that t lies beyond float's range.
+absl::Status HitsToWorld(const SceneFrame::Moves& moves, IntersectResult* hits);
+
+/// Removes the rays at `indices` (ascending) from `rays`, keeping the order of the rest.
+void DropRays(std::span<const uint32_t> indices, std::vector<Ray>* rays);
 
 }  // namespace srdh::service

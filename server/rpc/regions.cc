@@ -29,14 +29,6 @@ std::string NewRegionId() {
   return id;
 }
 
-/// Closes a descriptor at scope end.
-struct Fd {
-  int fd = -1;
-  ~Fd() {
-    if (fd >= 0) ::close(fd);
-  }
-};
-
 }  // namespace
 
 Region::~Region() { ::munmap(base_, size_); }
@@ -93,32 +85,15 @@ RegionTable::~RegionTable() {
   Clear();
 }
 
-absl::StatusOr<std::shared_ptr<Region>> RegionTable::Register(pid_t pid, int fd, uint64_t size, const std::string& owner) {
-  if (pid <= 0 || fd < 0) return absl::InvalidArgumentError(absl::StrCat("RegisterRegion: pid ", pid, " and fd ", fd, " must be positive"));
+absl::StatusOr<std::shared_ptr<Region>> RegionTable::Register(HandedFd handed, uint64_t size, const std::string& owner) {
+  const int fd = handed.fd.get();
   if (size == 0) return absl::InvalidArgumentError("RegisterRegion: size 0");
   if (size > limits_.max_bytes)
     return absl::ResourceExhaustedError(absl::StrCat("RegisterRegion: ", size, " bytes exceeds --shm-max-mib (", limits_.max_bytes >> 20, " MiB)"));
-  uint64_t started = ProcessStartTime(pid);
-  if (started == 0) return absl::NotFoundError(absl::StrCat("RegisterRegion: no process ", pid, " on this host"));
-  std::string path = absl::StrCat("/proc/", pid, "/fd/", fd);
-  Fd f{::open(path.c_str(), O_RDWR | O_CLOEXEC | O_NOCTTY | O_NONBLOCK)};
-  if (f.fd < 0) {
-    int e = errno;
-    if (e == ENOENT) return absl::NotFoundError(absl::StrCat("RegisterRegion: process ", pid, " has no descriptor ", fd));
-    return absl::PermissionDeniedError(absl::StrCat("RegisterRegion: cannot open descriptor ", fd, " of process ", pid, ": ", std::strerror(e)));
-  }
-  struct stat st {};
-  if (::fstat(f.fd, &st) != 0 || !S_ISREG(st.st_mode))
-    return absl::FailedPreconditionError(absl::StrCat("RegisterRegion: descriptor ", fd, " of process ", pid, " is not a memfd (not a regular file)"));
-  if (st.st_uid != ::geteuid())
-    return absl::FailedPreconditionError(absl::StrCat("RegisterRegion: descriptor ", fd, " of process ", pid, " belongs to uid ", st.st_uid,
-                                                      ", not the server's ", ::geteuid()));
-  if (static_cast<uint64_t>(st.st_size) != size)
-    return absl::FailedPreconditionError(absl::StrCat("RegisterRegion: size mismatch: the memfd holds ", st.st_size, " bytes, ", size, " were claimed"));
-  int seals = ::fcntl(f.fd, F_GET_SEALS);
+  // The seals first: once it cannot shrink, the size read below holds for the mapping's life.
+  int seals = ::fcntl(fd, F_GET_SEALS);
   if (seals < 0)
-    return absl::FailedPreconditionError(absl::StrCat("RegisterRegion: descriptor ", fd, " of process ", pid,
-                                                      " is not a memfd that takes seals (memfd_create with MFD_ALLOW_SEALING)"));
+    return absl::FailedPreconditionError("RegisterRegion: the descriptor passed is not a memfd that takes seals (memfd_create with MFD_ALLOW_SEALING)");
   if (!(seals & F_SEAL_SHRINK))
     return absl::FailedPreconditionError("RegisterRegion: the memfd is not sealed against shrinking (fcntl F_ADD_SEALS F_SEAL_SHRINK)");
 #ifndef F_SEAL_FUTURE_WRITE
@@ -126,26 +101,43 @@ absl::StatusOr<std::shared_ptr<Region>> RegionTable::Register(pid_t pid, int fd,
 #endif
   if (seals & (F_SEAL_WRITE | F_SEAL_FUTURE_WRITE))
     return absl::FailedPreconditionError("RegisterRegion: the memfd is sealed against writes; the server writes the answers into it");
+  struct stat st {};
+  if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode))
+    return absl::FailedPreconditionError("RegisterRegion: the descriptor passed is not a memfd (not a regular file)");
+  if (st.st_uid != ::geteuid())
+    return absl::FailedPreconditionError(absl::StrCat("RegisterRegion: the memfd belongs to uid ", st.st_uid, ", not the server's ", ::geteuid()));
+  if ((::fcntl(fd, F_GETFL) & O_ACCMODE) != O_RDWR)
+    return absl::FailedPreconditionError("RegisterRegion: the memfd was passed open read-only; the server writes the answers into it");
+  if (static_cast<uint64_t>(st.st_size) != size)
+    return absl::FailedPreconditionError(absl::StrCat("RegisterRegion: size mismatch: the memfd holds ", st.st_size, " bytes, ", size, " were claimed"));
+  uint64_t started = ProcessStartTime(handed.pid);
+  if (started == 0) return absl::NotFoundError("RegisterRegion: the process that passed the memfd has ended");
+  const Region::Object object{st.st_dev, st.st_ino};
   {
     std::lock_guard<std::mutex> lock(mu_);
+    if (objects_.count(object))
+      return absl::AlreadyExistsError("RegisterRegion: this memory object is registered already (one region per memfd, by one caller)");
     if (regions_.size() >= static_cast<size_t>(limits_.max_regions))
       return absl::ResourceExhaustedError(absl::StrCat("RegisterRegion: too many regions: ", regions_.size(), " mapped, --shm-max-regions ",
                                                        limits_.max_regions));
     if (bytes_ + size > limits_.max_bytes)
       return absl::ResourceExhaustedError(absl::StrCat("RegisterRegion: ", bytes_, " bytes mapped and ", size, " more exceeds --shm-max-mib (",
                                                        limits_.max_bytes >> 20, " MiB)"));
-    bytes_ += size;  // reserved; given back below when mapping fails
+    bytes_ += size;              // reserved; given back below when mapping fails
+    objects_[object] = "";       // claimed; named below
   }
-  void* base = ::mmap(nullptr, size, PROT_READ | PROT_WRITE, MAP_SHARED, f.fd, 0);
+  void* base = ::mmap(nullptr, size, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
   if (base == MAP_FAILED) {
     int e = errno;
     std::lock_guard<std::mutex> lock(mu_);
     bytes_ -= size;
+    objects_.erase(object);
     return absl::FailedPreconditionError(absl::StrCat("RegisterRegion: cannot map the memfd: ", std::strerror(e)));
   }
-  auto region = std::make_shared<Region>(NewRegionId(), owner, pid, started, static_cast<uint8_t*>(base), size);
+  auto region = std::make_shared<Region>(NewRegionId(), owner, handed.pid, started, object, static_cast<uint8_t*>(base), size);
   std::lock_guard<std::mutex> lock(mu_);
   regions_[region->id()] = region;
+  objects_[object] = region->id();
   return region;
 }
 
@@ -156,6 +148,7 @@ void RegionTable::Unregister(const std::string& id) {
   if (it == regions_.end()) return;
   gone = std::move(it->second);
   bytes_ -= gone->size();
+  objects_.erase(gone->object());
   regions_.erase(it);
 }
 
@@ -172,6 +165,7 @@ void RegionTable::Clear() {
   std::map<std::string, std::shared_ptr<Region>> gone;
   std::lock_guard<std::mutex> lock(mu_);
   gone.swap(regions_);
+  objects_.clear();
   bytes_ = 0;
 }
 

@@ -1,7 +1,8 @@
 // Shared-memory regions of local clients (RegisterRegion, OccludedRequest.shm): sealed memfds
-// the server maps after checking that they are what the client claims. The deliberate exception
-// to "the server touches only its data directory" (docs/security.md): memory of a process of
-// the server's own user, sealed so that it cannot shrink under the mapping (touching pages a
+// that the client itself handed to the server (rpc/fd_handoff.h), mapped after checking that
+// they are what the client claims. The deliberate exception to "the server touches only its
+// data directory" (docs/security.md): memory of a process of the server's own user that the
+// process passed in, sealed so that it cannot shrink under the mapping (touching pages a
 // shrink had removed would raise SIGBUS here).
 #pragma once
 
@@ -21,6 +22,7 @@
 
 #include "absl/status/statusor.h"
 #include "core/ray.h"
+#include "rpc/fd_handoff.h"
 
 namespace srdh::service {
 
@@ -37,8 +39,14 @@ bool WithinRegion(uint64_t region_size, uint64_t offset, uint64_t size);
 /// is using it, so that an unregister in the middle of a query never pulls pages from under it.
 class Region {
  public:
-  Region(std::string id, std::string owner, pid_t pid, uint64_t start_time, uint8_t* base, uint64_t size)
-      : id_(std::move(id)), owner_(std::move(owner)), pid_(pid), start_time_(start_time), base_(base), size_(size) {}
+  /// The memory object's identity: one region per object at a time.
+  struct Object {
+    dev_t dev = 0;
+    ino_t ino = 0;
+    auto operator<=>(const Object&) const = default;
+  };
+  Region(std::string id, std::string owner, pid_t pid, uint64_t start_time, Object object, uint8_t* base, uint64_t size)
+      : id_(std::move(id)), owner_(std::move(owner)), pid_(pid), start_time_(start_time), object_(object), base_(base), size_(size) {}
   ~Region();
   Region(const Region&) = delete;
   Region& operator=(const Region&) = delete;
@@ -47,6 +55,7 @@ class Region {
   const std::string& owner() const { return owner_; }
   pid_t pid() const { return pid_; }
   uint64_t start_time() const { return start_time_; }
+  Object object() const { return object_; }
   uint64_t size() const { return size_; }
 
   /// The `count` rays at byte `offset`, copied out and checked (as a `rays` field is);
@@ -63,6 +72,7 @@ class Region {
   const std::string id_, owner_;
   const pid_t pid_;
   const uint64_t start_time_;
+  const Object object_;
   uint8_t* const base_;
   const uint64_t size_;
 };
@@ -84,11 +94,14 @@ class RegionTable {
   RegionTable(const RegionTable&) = delete;
   RegionTable& operator=(const RegionTable&) = delete;
 
-  /// Opens /proc/PID/fd/FD, checks it (a regular file of this user, `size` bytes, within the
-  /// limits, sealed against shrinking), maps it and adds it for `owner` (Caller::identity).
-  /// Errors name what was wrong: NOT_FOUND (no such process or descriptor), FAILED_PRECONDITION
-  /// (not a memfd, not sealed, another user's, a size that differs), RESOURCE_EXHAUSTED (a limit).
-  absl::StatusOr<std::shared_ptr<Region>> Register(pid_t pid, int fd, uint64_t size, const std::string& owner);
+  /// Checks the descriptor a client handed over (its seals first, then: a regular file of this
+  /// user, open for reading and writing, `size` bytes, within the limits, not registered
+  /// already), maps it and adds it for `owner` (Caller::identity), alive while the process that
+  /// sent it lives. Nothing is opened: the descriptor is the client's own. Errors name what was
+  /// wrong: FAILED_PRECONDITION (not a memfd, not sealed, another user's, read-only, a size that
+  /// differs), ALREADY_EXISTS (the object is registered, by this caller or another),
+  /// RESOURCE_EXHAUSTED (a limit), NOT_FOUND (the sender has ended).
+  absl::StatusOr<std::shared_ptr<Region>> Register(HandedFd handed, uint64_t size, const std::string& owner);
   /// Drops `id` from the table (unmapped once no query holds it). Nothing for an unknown id.
   void Unregister(const std::string& id);
   /// The region `id` of `owner`: NOT_FOUND for an unknown id, PERMISSION_DENIED for another
@@ -110,6 +123,7 @@ class RegionTable {
   std::condition_variable cv_;
   bool stopping_ = false;
   std::map<std::string, std::shared_ptr<Region>> regions_;
+  std::map<Region::Object, std::string> objects_;  ///< the memory objects registered, and their region
   uint64_t bytes_ = 0;
   std::function<void(const std::string&)> on_reaped_;  // under mu_
   std::thread reaper_;

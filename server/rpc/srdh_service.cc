@@ -218,7 +218,8 @@ absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::Occl
   }
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call
-  if (absl::Status f = snap->scene->frame.ToLocal(*rays); !f.ok()) return f;  // identity for nearly every scene
+  SceneFrame::Moves moves;  // a miss from beyond float's range is not sampled
+  if (absl::Status f = snap->scene->frame.ToLocal(*rays, &moves); !f.ok()) return f;  // identity for nearly every ray
   if (!(req.sample_fraction() >= 0 && req.sample_fraction() <= 1))  // NaN fails both
     return absl::InvalidArgumentError(absl::StrCat("sample_fraction: ", req.sample_fraction(), " is not in [0, 1]"));
   QueryOptions o;
@@ -251,6 +252,7 @@ absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::Occl
   }
   double fraction = SampleFraction(ctx, req, caller, clamp_noted);
   if (fraction > 0 && !rays->empty()) {
+    DropRays(moves.misses, &*rays);
     std::vector<Ray> sample = SampleRays(*rays, fraction);
     if (o.stats != StatsMode::kOff) ObserveSteps(*snap, sample, options_.drift_window_rays);
     (*entry)->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted
@@ -300,8 +302,11 @@ absl::Status SrdhService::ServeIntersect(grpc::ServerContext* ctx, const v1::Int
   absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();
-  if (absl::Status f = snap->scene->frame.ToLocal(*rays); !f.ok()) return f;  // t is the same in both frames
-  ToProto(AnswerIntersect(*snap, *rays, rays->size() >= options_.parallel_batch_rays ? options_.threads : 1), req.packed_only(), req.batch(), out);
+  SceneFrame::Moves moves;
+  if (absl::Status f = snap->scene->frame.ToLocal(*rays, &moves); !f.ok()) return f;  // t is the same in both frames
+  IntersectResult hits = AnswerIntersect(*snap, *rays, rays->size() >= options_.parallel_batch_rays ? options_.threads : 1);
+  if (absl::Status s = HitsToWorld(moves, &hits); !s.ok()) return s;
+  ToProto(hits, req.packed_only(), req.batch(), out);
   return Cancelled(ctx);
 }
 
@@ -353,8 +358,10 @@ grpc::Status SrdhService::SubmitRays(grpc::ServerContext* ctx, grpc::ServerReade
     absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), absl::StrCat("message ", index, " rays").c_str());
     if (!rays.ok()) return ToGrpc(rays.status());
     // The ray set is kept in the scene's frame, as the trees are.
-    if (absl::Status f = entry->Snapshot()->scene->frame.ToLocal(*rays); !f.ok())
+    SceneFrame::Moves moves;  // a miss from beyond float's range teaches nothing: dropped
+    if (absl::Status f = entry->Snapshot()->scene->frame.ToLocal(*rays, &moves); !f.ok())
       return ToGrpc(absl::InvalidArgumentError(absl::StrCat("message ", index, " rays: ", f.message())));
+    DropRays(moves.misses, &*rays);
     if (staged.size() + rays->size() > max_rays)
       return ToGrpc(absl::ResourceExhaustedError(absl::StrCat("message ", index, ": one SubmitRays call takes at most ", max_rays,
                                                               " rays (max of --max-rays-per-batch and --ray-set-cap); nothing was applied")));
@@ -467,14 +474,14 @@ grpc::Status SrdhService::RegisterRegion(grpc::ServerContext* ctx,
   if (!h.ok()) return ToGrpc(h.status());
   if (!options_.shared_memory)
     return ToGrpc(absl::FailedPreconditionError("RegisterRegion: shared memory is off on this server (--shared-memory false)"));
-  // A memfd can only be opened through /proc on the same host; a loopback or unix peer says the
-  // caller is here too, before anything is opened.
+  // A memfd can only be handed over on the same host; a loopback or unix peer says the caller
+  // is here too.
   if (!IsLocalPeer(ctx->peer()))
     return ToGrpc(absl::PermissionDeniedError(
         absl::StrCat("RegisterRegion: only over a unix socket or loopback, not from ", PeerHost(ctx->peer()))));
   v1::RegisterRegionRequest req;
   if (!(*h)->Wait(true, [&] { return stream->Read(&req); })) return (*h)->Finish(grpc::Status::OK);
-  absl::StatusOr<std::shared_ptr<Region>> region = regions_.Register(static_cast<pid_t>(req.pid()), req.fd(), req.size(), caller.identity);
+  absl::StatusOr<std::shared_ptr<Region>> region = RegisterHandedRegion(ctx, stream, req, caller);
   if (!region.ok()) return ToGrpc(region.status());
   const std::string id = (*region)->id();
   v1::RegisterRegionResponse resp;
@@ -505,6 +512,34 @@ grpc::Status SrdhService::RegisterRegion(grpc::ServerContext* ctx,
   // lost connection ends the Read too. Not counted as idle: holding a region is this call's work.
   if (stream->Write(resp)) ServeRegionStream(stream, id, caller);
   return (*h)->Finish(grpc::Status::OK);
+}
+
+absl::StatusOr<std::shared_ptr<Region>> SrdhService::RegisterHandedRegion(
+    grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
+    const v1::RegisterRegionRequest& first, const Caller& caller) {
+  // A pid and descriptor number named by the caller would have the server open another
+  // process's files with its own rights: the memfd itself is handed over instead.
+  if (first.pid() != 0 || first.fd() != 0)
+    return absl::InvalidArgumentError(
+        "RegisterRegion: pid and fd are not accepted; send size only and hand the memfd itself (SCM_RIGHTS) to the socket the "
+        "first answer names (RegisterRegionResponse.handoff_socket, docs/clients.md)");
+  if (first.has_doorbell()) return absl::InvalidArgumentError("RegisterRegion: the first message registers the region; a doorbell comes later");
+  if (first.size() == 0) return absl::InvalidArgumentError("RegisterRegion: size 0 (the memfd's size in bytes)");
+  if (!handoff_) return absl::UnavailableError(absl::StrCat("RegisterRegion: no descriptor handoff socket: ", handoff_error_.message()));
+  v1::RegisterRegionResponse offer;
+  const std::string nonce = handoff_->Expect();
+  offer.set_handoff_socket(handoff_->address());
+  offer.set_handoff_nonce(nonce);
+  offer.set_server_pid(static_cast<uint32_t>(::getpid()));
+  auto deadline = std::min(ctx->deadline(), std::chrono::system_clock::now() + std::chrono::seconds(10));
+  auto steady_deadline = std::chrono::steady_clock::now() + (deadline - std::chrono::system_clock::now());
+  if (!stream->Write(offer)) {
+    (void)handoff_->Await(nonce, std::chrono::steady_clock::now(), [] { return true; });  // spends the nonce
+    return absl::CancelledError("RegisterRegion: the client went away");
+  }
+  absl::StatusOr<HandedFd> handed = handoff_->Await(nonce, steady_deadline, [ctx] { return ctx->IsCancelled(); });
+  if (!handed.ok()) return handed.status();
+  return regions_.Register(std::move(*handed), first.size(), caller.identity);
 }
 
 void SrdhService::ServeRegionStream(grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,

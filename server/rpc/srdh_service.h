@@ -81,6 +81,11 @@ class SrdhService final : public v1::Srdh::Service {
       : store_(store), rebuilds_(rebuilds), options_(options), auth_(std::move(auth)),
         streams_(options.stream_idle_seconds, options.max_streams_per_client), regions_(options.regions) {
     regions_.SetOnReaped([this](const std::string& id) { EndRegionCall(id); });
+    if (options_.shared_memory) {
+      absl::StatusOr<std::unique_ptr<FdHandoff>> h = FdHandoff::Start();
+      if (h.ok()) handoff_ = std::move(*h);
+      else handoff_error_ = h.status();
+    }
   }
 
   grpc::Status UploadScene(grpc::ServerContext*, grpc::ServerReader<v1::UploadSceneChunk>*, v1::SceneInfo*) override;
@@ -129,6 +134,11 @@ class SrdhService final : public v1::Srdh::Service {
   /// The region of a request's `shm`, checked: shared memory on, a local peer, the caller's own
   /// region, the answers' range within it.
   absl::StatusOr<std::shared_ptr<Region>> SharedRegion(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller) const;
+  /// RegisterRegion's first step: the client's memfd, handed over the handoff socket with the
+  /// nonce this call sends it, checked and mapped.
+  absl::StatusOr<std::shared_ptr<Region>> RegisterHandedRegion(
+      grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
+      const v1::RegisterRegionRequest& first, const Caller& caller);
   /// RegisterRegion's later messages: each DoorbellBind binds (or rebinds) the region's doorbell,
   /// answered on `stream`, until the stream ends; then the doorbell stops.
   void ServeRegionStream(grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
@@ -151,6 +161,8 @@ class SrdhService final : public v1::Srdh::Service {
   bool regions_ended_ = false;
   // After region_calls_: destroyed first, so that its reaper (which ends those calls) has stopped.
   RegionTable regions_;
+  std::unique_ptr<FdHandoff> handoff_;  ///< where clients hand their memfds over (null: shared memory off, or handoff_error_)
+  absl::Status handoff_error_;
 };
 
 }  // namespace srdh::service

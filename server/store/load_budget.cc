@@ -46,6 +46,29 @@ absl::Status SceneStore::Reservation::Take(uint64_t want, const std::string& id,
   }
 }
 
+absl::Status SceneStore::Reservation::Ensure(uint64_t need, const std::string& id, const LoadCancel& cancelled,
+                                            const std::function<bool()>& evict_one, const std::string& what) {
+  need = std::min(need, store_.limits_.memory_budget_bytes);  // a first estimate may exceed it: the loader says if it must
+  for (;;) {
+    if (absl::Status r = Take(need, id, cancelled); !r.ok()) return r;
+    while (bytes_ < need && evict_one && evict_one())
+      if (absl::Status r = Take(need, id, cancelled); !r.ok()) return r;
+    if (bytes_ >= need || need > store_.limits_.memory_budget_bytes) break;
+    {
+      std::unique_lock<std::mutex> lock(store_.mu_);
+      if (store_.reserved_ == bytes_) break;  // no other load holds any: nothing to wait for
+    }
+    // Others hold what is missing: let go, so that no two loads wait on each other, and queue.
+    Release();
+    if (cancelled && cancelled()) return LoadCancelled(id);
+    std::unique_lock<std::mutex> lock(store_.mu_);
+    store_.released_.wait_for(lock, std::chrono::milliseconds(100));
+  }
+  if (bytes_ >= need) return absl::OkStatus();
+  return absl::ResourceExhaustedError(absl::StrCat("memory budget: ", what, " needs ", need, " bytes; ", store_.MemoryInUse(), " of --memory-budget-mib ",
+                                                   store_.limits_.memory_budget_bytes >> 20, " MiB are held by scenes that calls are using"));
+}
+
 void SceneStore::Reservation::Release() {
   if (bytes_ == 0) return;
   {

@@ -8,6 +8,7 @@
 #include <chrono>
 #include <condition_variable>
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <mutex>
 #include <string>
@@ -39,9 +40,16 @@ class SceneStore::Reservation {
   /// or after that, it takes what is free even if less. CANCELLED when `cancelled` says so.
   absl::Status Take(uint64_t want, const std::string& id, const LoadCancel& cancelled);
   /// Twice what it holds (at least 64 MiB): a loader that needed more than estimated.
-  absl::Status Grow(const std::string& id, const LoadCancel& cancelled) {
-    return Take(std::max<uint64_t>(64ull << 20, bytes_ > UINT64_MAX / 2 ? UINT64_MAX : 2 * bytes_), id, cancelled);
-  }
+  uint64_t Doubled() const { return std::max<uint64_t>(64ull << 20, bytes_ > UINT64_MAX / 2 ? UINT64_MAX : 2 * bytes_); }
+  /// The one way a load makes room: holds at least `need` bytes, taking what is free, then
+  /// evicting (`evict_one`: the least recently used scene no call holds; false when none is
+  /// left), and, while other loads hold what is still missing, giving back what it holds and
+  /// waiting for them, as a load that would fit alone on this server queues behind the
+  /// others instead of failing (until `cancelled`: its call's deadline, its client gone, the
+  /// server stopping). RESOURCE_EXHAUSTED, naming `what` and the budget, only when nothing
+  /// more can be evicted and no other load holds any of the budget.
+  absl::Status Ensure(uint64_t need, const std::string& id, const LoadCancel& cancelled, const std::function<bool()>& evict_one,
+                      const std::string& what);
   /// The bytes become the scene's, counted in MemoryInUse from now: called with the store's
   /// mu_ held, in the same section that puts the scene into memory.
   void HandOverLocked() {

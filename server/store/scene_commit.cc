@@ -4,6 +4,7 @@
 #include <cstdio>
 #include <filesystem>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "core/scene/frame.h"
 #include "core/scene/loaders.h"
@@ -92,18 +93,22 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   for (const StoredFile& f : up->files()) upload_bytes += f.size;
   LoadCancel stop = CancelOf(cancelled);
   Reservation reserved(*this);
-  if (absl::Status r = reserved.Take(FirstReservation(upload_bytes), *id, stop); !r.ok()) return r;
+  auto evict = [&] { return EvictOne(*id); };
+  if (absl::Status r = reserved.Ensure(FirstReservation(upload_bytes), *id, stop, evict, "parsing this upload"); !r.ok()) return r;
   auto parse = [&] {
-    return up->raw() ? LoadRaw(staged) : LoadScene(SourceOf(staged, up->files()), up->main_file(), LoadLimitsFor(reserved.bytes(), cancelled));
+    return up->raw() ? LoadRaw(staged) : LoadScene(SourceOf(staged, up->files()), up->main_file(), LoadLimitsFor(reserved.bytes(), cancelled, upload_bytes));
   };
   absl::StatusOr<Scene> scene = parse();
   // Over what it holds: take what is free, then evict the least recently used scenes no
   // call holds, and try again.
-  while (!scene.ok() && scene.status().code() == absl::StatusCode::kResourceExhausted && !up->raw()) {
-    uint64_t held = reserved.bytes();
-    if (absl::Status r = reserved.Grow(*id, stop); !r.ok()) return r;
-    if (reserved.bytes() <= held && !EvictOne(*id)) break;
-    if (absl::Status r = reserved.Grow(*id, stop); !r.ok()) return r;
+  // Only the load budget grows: a triangle or instance limit stays what it is, and must not
+  // evict other scenes on its way to the same refusal.
+  auto over_budget = [&] {
+    return !scene.ok() && scene.status().code() == absl::StatusCode::kResourceExhausted &&
+           absl::StrContains(scene.status().message(), "--memory-budget-mib");
+  };
+  while (over_budget() && !up->raw() && reserved.bytes() < limits_.memory_budget_bytes) {
+    if (absl::Status r = reserved.Ensure(reserved.Doubled(), *id, stop, evict, "parsing this upload"); !r.ok()) return r;
     scene = parse();
   }
   if (!scene.ok() && scene.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(*id);
@@ -117,20 +122,19 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   }
   if (scene->TriangleCount() > limits_.max_triangles)
     return absl::ResourceExhaustedError(absl::StrCat("triangle limit: ", scene->TriangleCount(), " triangles exceeds --max-triangles ", limits_.max_triangles));
+  if (scene->TriangleCount() > upload_bytes)  // instancing at work: say how far it expanded
+    scene->warnings.push_back(absl::StrCat("instancing: ", upload_bytes, " bytes uploaded expand to ", scene->TriangleCount(), " triangles (",
+                                           scene->TriangleCount() / std::max<uint64_t>(upload_bytes, 1), " per byte; --max-triangles-per-byte ",
+                                           limits_.max_triangles_per_byte, " allows ", limits_.TriangleAllowance(upload_bytes), ")"));
   std::vector<Vec3>().swap(scene->base_colour);  // shading only: the server never reads it
   ApplySceneFrame(*scene);  // tiny or huge scenes: scaled by a power of two (core/scene/frame.h)
   // The budget is reserved before the trees are built, and again for their real size, and
   // held until the scene counts in MemoryInUse. Room for it: the least recently used scenes
   // that no call holds are evicted (they reload on their next query); what is held stays.
   auto room = [&](uint64_t need, const char* about) -> absl::Status {
-    if (absl::Status r = reserved.Take(need, *id, stop); !r.ok()) return r;
-    while (reserved.bytes() < need && EvictOne(*id))
-      if (absl::Status r = reserved.Take(need, *id, stop); !r.ok()) return r;
-    if (reserved.bytes() >= need) return absl::OkStatus();
-    return absl::ResourceExhaustedError(absl::StrCat("memory budget: this scene needs ", about, need, " bytes, ", MemoryInUse(), " of --memory-budget-mib ",
-                                                     limits_.memory_budget_bytes >> 20, " MiB are in use and ", Reserved(), " reserved by loads in progress"));
+    return reserved.Ensure(need, *id, stop, evict, absl::StrCat("this scene (", about, "its trees included)"));
   };
-  if (absl::Status r = room(EstimateFirstSnapshotBytes(*scene), "about "); !r.ok()) return r;
+  if (absl::Status r = room(EstimateFirstSnapshotBytes(*scene), "an estimate, "); !r.ok()) return r;
   // The SAH tree is stored with the upload (staging, then renamed in with it).
   auto snap = MakeFirstSnapshot(std::make_shared<const Scene>(std::move(*scene)), staged.SahTree(), *id, stop);
   if (!snap.ok() && snap.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(*id);

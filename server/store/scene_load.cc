@@ -3,6 +3,7 @@
 #include <cstdio>
 #include <filesystem>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "core/bvh/tree_file.h"
@@ -45,13 +46,15 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
   }
   LoadCancel stop = CancelOf(cancelled);
   Reservation reserved(*this);
-  if (absl::Status r = reserved.Take(FirstReservation(bytes), id, stop); !r.ok()) return r;
+  std::function<bool()> evict;  // what a lazy load may evict; the start's loads evict nothing
+  if (may_evict) evict = [&] { return EvictOne(id); };
+  if (absl::Status r = reserved.Ensure(FirstReservation(bytes), id, stop, evict, absl::StrCat("loading scene ", id)); !r.ok()) return r;
   for (;;) {
     double ms = 0;
     std::string phases;
     absl::StatusOr<std::shared_ptr<SceneEntry>> entry;
     try {
-      entry = manifest.ok() ? LoadEntry(id, *manifest, &ms, LoadLimitsFor(reserved.bytes(), cancelled), &phases)
+      entry = manifest.ok() ? LoadEntry(id, *manifest, &ms, LoadLimitsFor(reserved.bytes(), cancelled, bytes), &phases)
                             : absl::StatusOr<std::shared_ptr<SceneEntry>>(manifest.status());
     } catch (const std::bad_alloc&) {
       entry = absl::ResourceExhaustedError(absl::StrCat("scene ", id, ": out of memory while loading"));
@@ -60,17 +63,13 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
     }
     if (!entry.ok()) {
       if (entry.status().code() == absl::StatusCode::kCancelled) return LoadCancelled(id);
-      if (entry.status().code() == absl::StatusCode::kResourceExhausted) {
-        // More than reserved: take what is free, then what evictions free, before refusing.
-        uint64_t held = reserved.bytes();
-        if (absl::Status r = reserved.Grow(id, stop); !r.ok()) return r;
-        if (reserved.bytes() > held) continue;
-        if (may_evict && EvictOne(id)) {
-          if (absl::Status r = reserved.Grow(id, stop); !r.ok()) return r;
-          continue;
-        }
-        return entry.status();
+      if (entry.status().code() == absl::StatusCode::kResourceExhausted &&
+          absl::StrContains(entry.status().message(), "--memory-budget-mib") && reserved.bytes() < limits_.memory_budget_bytes) {
+        // More than reserved: room made as for any load (free, evicted, or queued for).
+        if (absl::Status r = reserved.Ensure(reserved.Doubled(), id, stop, evict, absl::StrCat("loading scene ", id)); !r.ok()) return r;
+        continue;
       }
+      if (entry.status().code() == absl::StatusCode::kResourceExhausted) return entry.status();
       std::fprintf(stderr, "srdh-server: skipping stored scene %s: %s\n", id.c_str(), std::string(entry.status().message()).c_str());
       std::lock_guard<std::mutex> lock(mu_);
       broken_[id] = {std::string(entry.status().message()), stamp};
@@ -79,13 +78,7 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
     }
     // What the scene holds stays reserved until it counts in MemoryInUse.
     uint64_t need = SnapshotBytes(*(*entry)->Snapshot()) + (*entry)->LocalRaySetSize() * sizeof(Ray);
-    if (absl::Status r = reserved.Take(need, id, stop); !r.ok()) return r;
-    while (reserved.bytes() < need && may_evict && EvictOne(id))
-      if (absl::Status r = reserved.Take(need, id, stop); !r.ok()) return r;
-    if (reserved.bytes() < need)
-      return absl::ResourceExhaustedError(absl::StrCat("memory budget: scene ", id, " needs ", need, " bytes, ", MemoryInUse(), " of --memory-budget-mib ",
-                                                       limits_.memory_budget_bytes >> 20, " MiB are held by scenes in use and ", Reserved(),
-                                                       " by loads in progress"));
+    if (absl::Status r = reserved.Ensure(need, id, stop, evict, absl::StrCat("scene ", id)); !r.ok()) return r;
     if (!fs::exists(scene.dir())) return absl::NotFoundError(absl::StrCat("scene '", id, "' not found (it was deleted)"));
     (*entry)->SetManifestStamp(stamp);
     {

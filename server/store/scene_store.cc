@@ -36,10 +36,13 @@ LoadCancel SceneStore::CancelOf(const LoadCancel& cancelled) const {
   return [this, cancelled] { return stopping_.load() || (cancelled && cancelled()); };
 }
 
-LoadLimits SceneStore::LoadLimitsFor(uint64_t reserved, const LoadCancel& cancelled) const {
+LoadLimits SceneStore::LoadLimitsFor(uint64_t reserved, const LoadCancel& cancelled, uint64_t upload_bytes) const {
   LoadLimits l;
   l.max_load_bytes = reserved;
-  l.max_triangles = limits_.max_triangles;
+  l.max_triangles = limits_.TriangleAllowance(upload_bytes);
+  if (l.max_triangles < limits_.max_triangles)
+    l.triangle_limit_flag = absl::StrCat("what ", upload_bytes, " bytes uploaded may expand to (--max-triangles-per-byte ", limits_.max_triangles_per_byte,
+                                         ", at least ", ServerLimits::kMinTriangleAllowance, ")");
   l.max_node_visits = limits_.max_node_instances;
   l.max_texture_texels = limits_.max_texture_texels;
   l.cancelled = CancelOf(cancelled);

@@ -133,7 +133,9 @@ class SceneStore {
   /// `cancelled`, or the server stopping.
   LoadCancel CancelOf(const LoadCancel& cancelled) const;
   /// What a loader may use: the bytes it reserved, the triangle, node and texture limits.
-  LoadLimits LoadLimitsFor(uint64_t reserved, const LoadCancel& cancelled) const;
+  /// The loader's limits for a load holding `reserved` bytes of the budget, of a scene whose
+  /// upload is `upload_bytes` long (what it may expand to: ServerLimits::TriangleAllowance).
+  LoadLimits LoadLimitsFor(uint64_t reserved, const LoadCancel& cancelled, uint64_t upload_bytes) const;
   /// `phases`, if given, receives where the time went ("hash 88, parse 216, ...", ms).
   absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const Manifest& manifest, double* ms, const LoadLimits& limits,
                                                         std::string* phases = nullptr);

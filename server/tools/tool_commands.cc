@@ -282,7 +282,8 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
   if (!rays.ok()) return rays.status();
   absl::StatusOr<Loaded> l = LoadAndBuild(c, o.scene, /*frame=*/true);
   if (!l.ok()) return l.status();
-  if (absl::Status f = l->scene.frame.ToLocal(*rays); !f.ok()) return f;
+  SceneFrame::Moves moves;  // a ray from beyond float's range whose segment misses the scene: traced as a miss
+  if (absl::Status f = l->scene.frame.ToLocal(*rays, &moves); !f.ok()) return f;
   std::vector<uint8_t> occ(rays->size());
   TraceStats stats;
   json j;
@@ -312,7 +313,8 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
     if (o.train.empty()) return absl::InvalidArgumentError("--tree srdh needs --train TRAIN.rays");
     absl::StatusOr<std::vector<Ray>> train = ReadRaysFile(o.train);
     if (!train.ok()) return train.status();
-    if (absl::Status f = l->scene.frame.ToLocal(*train); !f.ok()) return f;
+    SceneFrame::Moves train_moves;
+    if (absl::Status f = l->scene.frame.ToLocal(*train, &train_moves); !f.ok()) return f;
     absl::StatusOr<SrdhTree> srdh = BuildSrdhFromRays(c, o, *l, std::move(*train), &j);
     if (!srdh.ok()) return srdh.status();
     absl::StatusOr<TraceStats> st = TraceOnLayout(c, o, srdh->bvh, l->scene, *rays, Kernel::kStored, o.seed, occ.data(), &j);

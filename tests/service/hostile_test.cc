@@ -586,15 +586,77 @@ TEST_F(HostileTest, NodeGraphsThatShareChildrenAreCountedBeforeTheyAreExpanded) 
     absl::Status s = RawUpload(c, "d.gltf", {{"d.gltf", json}, {"d.bin", bin}}, {}, &info);
     ASSERT_TRUE(s.ok()) << s;
     EXPECT_EQ(info.triangles(), 2048u);
-    EXPECT_EQ(info.warnings_size(), 1) << "the POINTS primitive's warning, once: " << info.DebugString();
+    ASSERT_EQ(info.warnings_size(), 2) << "the POINTS primitive's warning, once, and the expansion: " << info.DebugString();
+    EXPECT_THAT(info.warnings(1), HasSubstr("bytes uploaded expand to 2048 triangles"));
   }
   EXPECT_LT(RssKib(server.pid()), rss_before + 64 * 1024) << "the refused DAGs grew the server's memory";
   EXPECT_EQ(StagingEntries(data), 0u);
   EXPECT_EQ(server.Stop(SIGTERM), 0);
 }
 
+/// Peak resident memory of a process (VmHWM), in KiB.
+long PeakRssKib(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
+  std::string line;
+  while (std::getline(in, line))
+    if (line.rfind("VmHWM:", 0) == 0) return std::stol(line.substr(6));
+  return -1;
+}
+
+TEST_F(HostileTest, LoadsThatFitAloneQueueWhenTheyArriveTogether) {
+  // Six raw uploads of about 24 MB each against a 400 MiB budget: each fits alone (evicting
+  // the last), so sent at once each waits its turn and evicts as a sequential load does.
+  ServerProcess server(data, {"--auto-rebuild", "false", "--memory-budget-mib", "400"});
+  ASSERT_TRUE(server.ok()) << server.Log();
+  constexpr int kScenes = 6, kTriangles = 500'000;
+  std::vector<absl::Status> got(kScenes);
+  std::vector<std::thread> uploads;
+  for (int k = 0; k < kScenes; ++k)
+    uploads.emplace_back([&, k] {
+      std::vector<float> positions;
+      std::vector<uint32_t> indices;
+      std::mt19937 rng(k);
+      std::uniform_real_distribution<float> u(0, 100);
+      for (uint32_t t = 0; t < kTriangles; ++t) {
+        float x = u(rng), y = u(rng), z = u(rng);
+        for (float p : {x, y, z, x + 1, y, z, x, y + 1, z + 0.5f}) positions.push_back(p);
+        for (uint32_t i = 0; i < 3; ++i) indices.push_back(3 * t + i);
+      }
+      client::Client c(server.Address());
+      got[k] = c.UploadMesh(positions, indices, "load " + std::to_string(k)).status();
+    });
+  for (auto& t : uploads) t.join();
+  for (int k = 0; k < kScenes; ++k) EXPECT_TRUE(got[k].ok()) << "upload " << k << ": " << got[k];
+  long peak_mib = PeakRssKib(server.pid()) / 1024;
+  std::printf("six concurrent 24 MB uploads, --memory-budget-mib 400: peak RSS %ld MiB\n", peak_mib);
+  // The budget bounds the scenes, trees and parses; the uploads' bytes in flight (gRPC's
+  // buffers, at most --max-message-mib each), the process and its libraries come on top.
+  EXPECT_LT(peak_mib, 400 + 6 * 24 * 2 + 128) << "the loads went past the budget";
+  EXPECT_EQ(server.Stop(SIGTERM), 0);
+}
+
+TEST_F(HostileTest, AnUploadExpandsToAtMostItsAllowancePerByte) {
+  // 2^17 instances of 96 triangles (12.6M) from about 5 KB: within --max-node-instances and
+  // --max-triangles, but not within what 5 KB may expand to; refused before it is expanded,
+  // and no memory kept.
+  ServerProcess server(data);
+  client::Client c(server.Address());
+  long rss_before = RssKib(server.pid());
+  auto [json, bin] = DagGltf(18, 2, 48, false);
+  auto t0 = std::chrono::steady_clock::now();
+  ExpectRefused(RawUpload(c, "d.gltf", {{"d.gltf", json}, {"d.bin", bin}}), absl::StatusCode::kResourceExhausted,
+                "--max-triangles-per-byte 64, at least 1048576");
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(5));
+  EXPECT_LT(RssKib(server.pid()), rss_before + 64 * 1024);
+  // The allowance is a flag: 0 lifts it (--max-triangles still holds).
+  ServerProcess lifted(dir / "lifted", {"--max-triangles-per-byte", "0", "--max-triangles", "1000000"});
+  client::Client l(lifted.Address());
+  ExpectRefused(RawUpload(l, "d.gltf", {{"d.gltf", json}, {"d.bin", bin}}), absl::StatusCode::kResourceExhausted, "--max-triangles 1000000");
+}
+
 TEST_F(HostileTest, ASlowLoadStopsAtItsDeadlineAndNeverBlocksOtherScenes) {
-  ServerProcess server(data, {"--drain-seconds", "1"});
+  // The slow load is a small upload instanced 2^17 times: its allowance per byte is lifted.
+  ServerProcess server(data, {"--drain-seconds", "1", "--max-triangles-per-byte", "0"});
   client::Client c(server.Address());
   // About 2.4M triangles from 2^17 instances of an 18-triangle mesh: seconds to parse and build.
   auto [slow_json, slow_bin] = DagGltf(18, 2, 9, false);

@@ -2,11 +2,14 @@
 // socket (its mode, its flag, a path that is not a socket, removal at shutdown, a stale
 // socket replaced) and shared-memory batches (answers identical to the bytes path, the region
 // unmapped when the client lets go, a forced shm refused where the server has none; the
-// doorbell's answers, errors, counts in GetStats and /metrics, and a server that dies). The
-// hostile cases are in client/python/tests/test_local_transports.py.
+// doorbell's answers, errors, counts in GetStats and /metrics, and a server that dies), and a
+// victim's region that a process of another user, or a caller with another token, tries to
+// take over. More hostile cases are in client/python/tests/test_local_transports.py.
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 #include <arpa/inet.h>
+#include <fcntl.h>
+#include <sys/mman.h>
 #include <netinet/in.h>
 #include <sys/socket.h>
 #include <sys/stat.h>
@@ -22,6 +25,7 @@
 #include <vector>
 
 #include "client/client.h"
+#include "client/shm.h"
 #include "fixtures/server_process.h"
 #include "test_env.h"
 
@@ -279,6 +283,158 @@ TEST(LocalTransportTest, TheDoorbellAnswersAsOccludedCountsItsBatchesAndGivesUpO
   EXPECT_EQ(gone.status().code(), absl::StatusCode::kUnavailable) << gone.status();
   EXPECT_THAT(std::string(gone.status().message()), HasSubstr("is gone"));
   EXPECT_LT(waited, 5.0) << "a doorbell whose server died must not wait for it";
+}
+
+/// Writes tokens for two write callers and returns the file's path.
+std::string TwoWriteTokens(const TempDir& dir) {
+  std::string path = dir / "tokens";
+  srdh::testing::WriteText(path, "victim-token-0123456789 write\nattacker-token-0123456789 write\n");
+  return path;
+}
+
+client::CallOptions Bearer(const std::string& token) { return {.metadata = {{"authorization", "Bearer " + token}}}; }
+
+/// Occluded through `region` (its batch at kBatchOffset) as the caller of `call`.
+absl::StatusOr<std::string> OccludedInRegion(client::Client& c, client::SharedRegion& region, const client::CallOptions& call,
+                                             const std::string& id, const std::string& rays) {
+  v1::OccludedRequest req;
+  req.set_scene_id(id);
+  const size_t n = rays.size() / 32;
+  region.Fill(client::SharedRegion::kBatchOffset, rays.data(), n, &req);
+  grpc::ClientContext ctx;
+  for (const auto& [k, v] : call.metadata) ctx.AddMetadata(k, v);
+  v1::OccludedResponse resp;
+  grpc::Status s = c.stub().Occluded(&ctx, req, &resp);
+  if (!s.ok()) return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+  return std::string(region.Answers(client::SharedRegion::kBatchOffset, n), (n + 7) / 8);
+}
+
+/// RegisterRegion by hand: `first` sent, and `fd` (when >= 0) handed over as the offer says.
+/// The status the call ends with, or OK with the region's id in `*id`.
+absl::Status RegisterByHand(client::Client& c, const client::CallOptions& call, const v1::RegisterRegionRequest& first, int fd,
+                            std::string* id = nullptr) {
+  grpc::ClientContext ctx;
+  for (const auto& [k, v] : call.metadata) ctx.AddMetadata(k, v);
+  ctx.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(20));
+  auto stream = c.stub().RegisterRegion(&ctx);
+  v1::RegisterRegionResponse offer, resp;
+  absl::Status handed = absl::OkStatus();
+  if (stream->Write(first) && stream->Read(&offer) && fd >= 0) {
+    handed = client::HandOverMemfd(offer.handoff_socket(), offer.handoff_nonce(), fd);
+    if (handed.ok() && stream->Read(&resp) && !resp.region_id().empty()) {
+      if (id) *id = resp.region_id();
+      ctx.TryCancel();
+      (void)stream->Finish();
+      return absl::OkStatus();
+    }
+  }
+  stream->WritesDone();
+  if (!handed.ok()) ctx.TryCancel();
+  grpc::Status s = stream->Finish();
+  if (!handed.ok()) return handed;
+  return absl::Status(static_cast<absl::StatusCode>(s.error_code()), s.error_message());
+}
+
+TEST(LocalTransportTest, ARegionCannotBeTakenOverByAnotherTokenOrByNamingAPidAndDescriptor) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--auth-tokens", TwoWriteTokens(dir)});  // TCP loopback
+  ASSERT_TRUE(server.ok()) << server.Log();
+  const auto victim_call = Bearer("victim-token-0123456789"), attacker_call = Bearer("attacker-token-0123456789");
+  auto c = client::Client::Connect(server.Address(), {.token = "victim-token-0123456789", .transport = client::Transport::kBytes});
+  ASSERT_TRUE(c.ok());
+  auto info = (*c)->Upload(Room());
+  ASSERT_TRUE(info.ok()) << info.status();
+  const std::string id = info->scene_id();
+  std::string rays = RoomRays(*info, 3000, 8);
+  auto want = (*c)->Occluded(id, rays);
+  ASSERT_TRUE(want.ok()) << want.status();
+  auto victim = client::SharedRegion::Create((*c)->stub(), victim_call, 1 << 20);
+  ASSERT_TRUE(victim.ok()) << victim.status();
+
+  // Naming a pid and descriptor, the victim's or one's own, is refused before anything is opened.
+  v1::RegisterRegionRequest named;
+  named.set_pid(static_cast<uint32_t>(::getpid()));
+  named.set_fd((*victim)->fd());
+  named.set_size(1 << 20);
+  absl::Status s = RegisterByHand(**c, attacker_call, named, -1);
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+  EXPECT_THAT(std::string(s.message()), HasSubstr("pid and fd are not accepted"));
+
+  // The same memory object, opened anew by a second token's caller and handed over: refused.
+  int again = ::open(("/proc/self/fd/" + std::to_string((*victim)->fd())).c_str(), O_RDWR | O_CLOEXEC);
+  ASSERT_GE(again, 0);
+  v1::RegisterRegionRequest first;
+  first.set_size(1 << 20);
+  s = RegisterByHand(**c, attacker_call, first, again);
+  EXPECT_EQ(s.code(), absl::StatusCode::kAlreadyExists) << s;
+  // The victim's own caller cannot register it twice either (two doorbells on one block).
+  s = RegisterByHand(**c, victim_call, first, again);
+  EXPECT_EQ(s.code(), absl::StatusCode::kAlreadyExists) << s;
+  // Read-only, or a file that is not a memfd: refused by name.
+  int read_only = ::open(("/proc/self/fd/" + std::to_string((*victim)->fd())).c_str(), O_RDONLY | O_CLOEXEC);
+  ASSERT_GE(read_only, 0);
+  int fresh = ::memfd_create("ro", MFD_CLOEXEC | MFD_ALLOW_SEALING);
+  ASSERT_EQ(::ftruncate(fresh, 4096), 0);
+  ASSERT_EQ(::fcntl(fresh, F_ADD_SEALS, F_SEAL_SHRINK), 0);
+  int fresh_ro = ::open(("/proc/self/fd/" + std::to_string(fresh)).c_str(), O_RDONLY | O_CLOEXEC);
+  first.set_size(4096);
+  s = RegisterByHand(**c, attacker_call, first, fresh_ro);
+  EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+  EXPECT_THAT(std::string(s.message()), HasSubstr("read-only"));
+  int plain = ::open((Room() + "/view.json").c_str(), O_RDWR | O_CLOEXEC);
+  s = RegisterByHand(**c, attacker_call, first, plain >= 0 ? plain : read_only);
+  EXPECT_EQ(s.code(), absl::StatusCode::kFailedPrecondition) << s;
+  EXPECT_THAT(std::string(s.message()), HasSubstr("not a memfd"));
+  for (int f : {again, read_only, fresh, fresh_ro, plain})
+    if (f >= 0) ::close(f);
+
+  // The attacker's token does not reach the victim's region; the victim's answers stay right.
+  auto theirs = OccludedInRegion(**c, **victim, attacker_call, id, rays);
+  EXPECT_EQ(theirs.status().code(), absl::StatusCode::kPermissionDenied) << theirs.status();
+  auto mine = OccludedInRegion(**c, **victim, victim_call, id, rays);
+  ASSERT_TRUE(mine.ok()) << mine.status();
+  EXPECT_EQ(*mine, want->occluded());
+  auto stats = (*c)->Stats();
+  ASSERT_TRUE(stats.ok());
+  EXPECT_EQ(stats->shm().regions(), 1u) << "only the victim's region is mapped";
+}
+
+TEST(LocalTransportTest, AProcessOfAnotherUserCannotRegisterAVictimsRegion) {
+  if (::geteuid() != 0) GTEST_SKIP() << "needs root to run the attacker as another user (uid 65534)";
+  const char* attacker = std::getenv("SRDH_SHM_ATTACKER");
+  ASSERT_TRUE(attacker) << "SRDH_SHM_ATTACKER not set (run through ctest)";
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false"});  // TCP loopback: nothing ties a caller to a pid
+  ASSERT_TRUE(server.ok()) << server.Log();
+  auto c = Connect(server.Address(), client::Transport::kBytes);
+  auto info = c->Upload(Room());
+  ASSERT_TRUE(info.ok()) << info.status();
+  std::string rays = RoomRays(*info, 2000, 9);
+  auto want = c->Occluded(info->scene_id(), rays);
+  ASSERT_TRUE(want.ok());
+  auto victim = client::SharedRegion::Create(c->stub(), {}, 1 << 20);
+  ASSERT_TRUE(victim.ok()) << victim.status();
+  std::memset((*victim)->data(), 0x5a, (*victim)->size());
+  // The attacker binary must be reachable by uid 65534: copy it to a directory it can read.
+  std::string copy = "/tmp/srdh-shm-attacker-" + std::to_string(::getpid());
+  ASSERT_EQ(Sh("cp " + std::string(attacker) + " " + copy + " && chmod 755 " + copy).code, 0);
+  auto r = Sh("setpriv --reuid=65534 --regid=65534 --clear-groups " + copy + " " + server.Address() + " " + std::to_string(::getpid()) + " " +
+              std::to_string((*victim)->fd()) + " " + std::to_string((*victim)->size()));
+  ::unlink(copy.c_str());
+  ASSERT_EQ(r.code, 0) << r.err << r.out;
+  // The kernel refuses the attacker the victim's descriptor, and so does the server now.
+  EXPECT_THAT(r.out, HasSubstr("open=Permission denied"));
+  EXPECT_THAT(r.out, HasSubstr("named=3:RegisterRegion: pid and fd are not accepted"));  // INVALID_ARGUMENT
+  EXPECT_THAT(r.out, HasSubstr("handoff=shm: the server refused the memfd: error: shared memory is only for processes of the server's user"));
+  EXPECT_THAT(r.out, ::testing::Not(HasSubstr("registered r")));
+  // Nothing of the victim's was written; its region answers as before.
+  for (size_t i = client::SharedRegion::kBatchOffset; i < (*victim)->size(); i += 4093) ASSERT_EQ((*victim)->data()[i], 0x5a) << i;
+  auto mine = OccludedInRegion(*c, **victim, {}, info->scene_id(), rays);
+  ASSERT_TRUE(mine.ok()) << mine.status();
+  EXPECT_EQ(*mine, want->occluded());
+  auto stats = c->Stats();
+  ASSERT_TRUE(stats.ok());
+  EXPECT_EQ(stats->shm().regions(), 1u);
 }
 
 }  // namespace

@@ -248,6 +248,21 @@ def _raw_upload_message(p: np.ndarray, t: np.ndarray, name: str, precision: int)
     return b"".join([b"\x0a", _varint(inner)] + parts)
 
 
+def query_fields(tree: str = "auto", kernel: str = "front-to-back", layout: str = "default", precision: str = "default",
+                 alpha: str = "default", stats: str = "default") -> dict:
+    """The OccludedRequest fields of a query's options, by the names Client.occluded takes
+    (every one of them goes on each request of occluded and occluded_stream alike): a dict of
+    field name to enum value. ValueError naming the option and its allowed values for one that
+    is not one of them."""
+    out = {}
+    for name, value, table in (("tree", tree, _TREES), ("kernel", kernel, _KERNELS), ("layout", layout, _LAYOUTS),
+                               ("precision", precision, _PRECISIONS), ("alpha", alpha, _ALPHAS), ("stats", stats, _STATS)):
+        if not isinstance(value, str) or value not in table:
+            raise ValueError(f"{name} must be one of {sorted(table)}, not {value!r}")
+        out[name] = table[value]
+    return out
+
+
 class Client:
     """A channel to srdh-server.
 
@@ -373,13 +388,8 @@ class Client:
 
     def _occluded_request(self, scene, data, tree, kernel, layout, want_steps, batch=0, precision="default",
                           alpha="default", stats="default"):
-        for name, value, table in (("layout", layout, _LAYOUTS), ("precision", precision, _PRECISIONS), ("alpha", alpha, _ALPHAS),
-                                   ("stats", stats, _STATS)):
-            if value not in table:
-                raise ValueError(f"{name} must be one of {sorted(table)}, not {value!r}")
-        return pb.OccludedRequest(scene_id=scene, rays=data, tree=_TREES[tree], kernel=_KERNELS[kernel],
-                                  layout=_LAYOUTS[layout], want_steps=want_steps, batch=batch,
-                                  precision=_PRECISIONS[precision], alpha=_ALPHAS[alpha], stats=_STATS[stats])
+        return pb.OccludedRequest(scene_id=scene, rays=data, want_steps=want_steps, batch=batch,
+                                  **query_fields(tree, kernel, layout, precision, alpha, stats))
 
     def occluded(self, scene: str, rays, tree: str = "auto", kernel: str = "front-to-back", layout: str = "default",
                  want_steps: bool = False, precision: str = "default", alpha: str = "default", stats: str = "default",
@@ -392,7 +402,9 @@ class Client:
         precision: "fast" (Moller-Trumbore), "robust" (watertight) or the server's default.
         alpha: "exact" (masks honoured), "opaque" (alpha-tested triangles solid) or the server's.
         stats: what the query adds to the server's statistics: "sampled", "exact", "off", or the
-        server's default. transport: this call's ("auto", "shm", "bytes"; None: the client's)."""
+        server's default. transport: this call's ("auto", "shm", "bytes"; None: the client's).
+        A bad value of any option is a ValueError naming it, before any call."""
+        query_fields(tree, kernel, layout, precision, alpha, stats)
         a = _rays_array(rays)
         occ = None
         with self._shm_lock:
@@ -420,10 +432,16 @@ class Client:
         return occ
 
     def occluded_stream(self, scene: str, rays, batch_rays: int = 65536, in_flight: int = 4, tree: str = "auto",
-                        kernel: str = "front-to-back", layout: str = "default", transport: Optional[str] = None) -> np.ndarray:
+                        kernel: str = "front-to-back", layout: str = "default", precision: str = "default",
+                        alpha: str = "default", stats: str = "default", transport: Optional[str] = None) -> np.ndarray:
         """Many batches on one OccludedStream with up to `in_flight` outstanding; answers in
-        order, as one bool array. transport: as occluded's (through shared memory, one slot of
-        the region per batch in flight)."""
+        order, as one bool array. tree, kernel, layout, precision, alpha and stats: as
+        occluded's, checked before anything is sent and set on every batch of the stream (on
+        both transports). transport: as occluded's (through shared memory, one slot of the
+        region per batch in flight)."""
+        if batch_rays < 1:
+            raise ValueError(f"batch_rays must be at least 1, not {batch_rays!r}")
+        query_fields(tree, kernel, layout, precision, alpha, stats)  # a bad value: ValueError before the stream opens
         a = _rays_array(rays)
         n = len(a)
         batches = max(1, (n + batch_rays - 1) // batch_rays) if n else 0
@@ -441,7 +459,7 @@ class Client:
                     window.acquire()
                     part = a[b * batch_rays:(b + 1) * batch_rays]
                     req = self._occluded_request(scene if b == 0 else "", b"" if region else part.tobytes(), tree, kernel, layout, False,
-                                                 batch=b)
+                                                 batch=b, precision=precision, alpha=alpha, stats=stats)
                     if region is not None:
                         req.shm.CopyFrom(region.fill(BATCH_OFFSET + (b % slots) * slot_bytes, part))
                     yield req

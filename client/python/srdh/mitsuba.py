@@ -22,12 +22,14 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from .client import Client
+from .client import _TRANSPORTS, Client, query_fields
 
 # Past this magnitude the server refuses a ray (docs/design.md: Embree's FLT_LARGE); such rays,
 # and rays with a NaN, no direction or a negative maxt, are answered "not occluded" here without
 # being sent, which is what Mitsuba's own traversal answers for them in practice.
 _LARGE = 1.844e18
+# What srdh_transport passes on: the options Client.occluded and Client.occluded_stream both take.
+_STREAM_QUERY = ("tree", "kernel", "layout", "precision", "alpha", "stats", "transport")
 
 
 def _modules():
@@ -216,14 +218,25 @@ def unpack_answers(lanes, occluded: np.ndarray, n: int):
 
 def srdh_transport(client: Client, scene_id: str, batch_rays: int = 1 << 20, in_flight: int = 4, **query) -> Callable:
     """A transport over the client's channel: one Occluded call for up to batch_rays rays, an
-    OccludedStream of batches past that. `query`: Client.occluded's tree, layout, precision,
-    alpha, stats, transport ("auto", "shm": the client's shared-memory region, "bytes")."""
+    OccludedStream of batches past that. `query`: the options both carry alike, whatever the
+    pass's size: Client.occluded's tree, kernel, layout, precision, alpha, stats, and transport
+    ("auto", "shm": the client's shared-memory region, "bytes"). Anything else is a TypeError
+    here, and a bad value a ValueError, before any ray is sent."""
+    unknown = sorted(set(query) - set(_STREAM_QUERY))
+    if unknown:
+        raise TypeError(f"srdh_transport: unknown query option(s) {', '.join(unknown)}; "
+                        f"it takes {', '.join(_STREAM_QUERY)}")
+    if batch_rays < 1:
+        raise ValueError(f"srdh_transport: batch_rays must be at least 1, not {batch_rays!r}")
+    # A bad value fails now, not at the first pass large enough to stream.
+    query_fields(**{k: v for k, v in query.items() if k != "transport"})
+    if query.get("transport") not in (None, *_TRANSPORTS):
+        raise ValueError(f"transport must be one of {_TRANSPORTS}, not {query['transport']!r}")
 
     def send(packed: np.ndarray) -> np.ndarray:
         if len(packed) <= batch_rays:
             return client.occluded(scene_id, packed, **query)
-        keep = {k: v for k, v in query.items() if k in ("tree", "kernel", "layout", "transport")}
-        return client.occluded_stream(scene_id, packed, batch_rays=batch_rays, in_flight=in_flight, **keep)
+        return client.occluded_stream(scene_id, packed, batch_rays=batch_rays, in_flight=in_flight, **query)
 
     return send
 
@@ -239,6 +252,8 @@ def ray_test(client: Optional[Client], scene_id: str, rays, active=True, transpo
     srdh_transport(client, scene_id, **query) over gRPC (the hook for other transports); or
     "auto", "shm" or "bytes": srdh_transport with that transport (shm: the rays and answers
     through the client's shared-memory region).
+    query: srdh_transport's batch_rays and in_flight, and the query options it carries on every
+    request (tree, kernel, layout, precision, alpha, stats), whatever the number of rays.
     timings: a dict to which "pack", "rpc" and "unpack" seconds are added."""
     mi, dr = _modules()
     t0 = time.perf_counter()

@@ -69,6 +69,25 @@ def batch_bytes(n: int) -> int:
     return (32 * n + (n + 7) // 8 + 63) // 64 * 64
 
 
+def hand_over(socket_name: str, nonce: str, fd: int):
+    """Sends the memfd `fd` with `nonce` to the server's abstract handoff socket `socket_name`
+    ("@name", from RegisterRegionResponse.handoff_socket) and checks its one-line answer;
+    srdh.Error naming the refusal otherwise."""
+    import socket
+    if not socket_name.startswith("@") or not nonce:
+        raise Error(grpc.StatusCode.UNAVAILABLE, "shm: the server named no descriptor handoff socket")
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(5)
+        try:
+            s.connect("\0" + socket_name[1:])
+            socket.send_fds(s, [nonce.encode()], [fd])
+            answer = s.recv(512).decode(errors="replace").strip()
+        except OSError as e:
+            raise Error(grpc.StatusCode.UNAVAILABLE, f"shm: cannot hand the memfd to {socket_name}: {e}") from None
+    if answer != "ok":
+        raise Error(grpc.StatusCode.FAILED_PRECONDITION, f"shm: the server refused the memfd: {answer or 'no answer'}")
+
+
 class SharedRegion:
     """A sealed memfd of `size` bytes (sealed against shrinking and growing), mapped here and
     registered with the server while its RegisterRegion stream is open; close() ends the stream
@@ -92,7 +111,7 @@ class SharedRegion:
             # The mapping's address for the futex calls (the ctypes object is let go at once: it
             # would keep the map from closing; the address stays valid while the map is open).
             self._addr = ctypes.addressof(ctypes.c_char.from_buffer(self.map))
-            first = pb.RegisterRegionRequest(pid=os.getpid(), fd=self.fd, size=size)
+            first = pb.RegisterRegionRequest(size=size)
             outbox = self._outbox
 
             def requests():
@@ -102,10 +121,14 @@ class SharedRegion:
                     yield m
 
             self._call = stub.RegisterRegion(requests(), metadata=metadata)
-            first_answer = _call(next, self._call)
-            self.id = first_answer.region_id
-            self.server_pid = first_answer.server_pid
+            offer = _call(next, self._call)
+            hand_over(offer.handoff_socket, offer.handoff_nonce, self.fd)
+            registered = _call(next, self._call)
+            self.id = registered.region_id
+            self.server_pid = registered.server_pid
         except BaseException:
+            if self._call is not None:
+                self._call.cancel()  # the server may still wait for the memfd
             self.close()
             raise
 

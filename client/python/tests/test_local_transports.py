@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import srdh
-from srdh.shm import BATCH_OFFSET, DOORBELL_BYTES
+from srdh.shm import BATCH_OFFSET, DOORBELL_BYTES, hand_over
 from srdh.v1 import srdh_pb2 as pb
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
@@ -87,11 +87,12 @@ def unix_server(tmp):
 
 
 class RawRegion:
-    """A RegisterRegion stream held open by hand: the first message as given."""
+    """A RegisterRegion stream held open by hand: `size` asked for, then the memfd `fd` handed
+    over the socket the server names (as srdh.shm does). `first` replaces the first message."""
 
-    def __init__(self, client, pid, fd, size):
+    def __init__(self, client, fd, size, first=None):
         self.done = threading.Event()
-        req = pb.RegisterRegionRequest(pid=pid, fd=fd, size=size)
+        req = first or pb.RegisterRegionRequest(size=size)
 
         def requests():
             yield req
@@ -99,9 +100,12 @@ class RawRegion:
 
         self.call = client._stub.RegisterRegion(requests(), metadata=client._metadata, timeout=30)
         try:
+            offer = next(self.call)
+            hand_over(offer.handoff_socket, offer.handoff_nonce, fd)
             self.id = next(self.call).region_id
-        except grpc.RpcError:
+        except (grpc.RpcError, srdh.Error):
             self.done.set()
+            self.call.cancel()
             raise
 
     def close(self):
@@ -184,24 +188,49 @@ def test_refusals_name_what_was_wrong(unix_server):
     with srdh.Client(unix_server.address, transport="bytes") as c:
         me = os.getpid()
 
-        def refused(pid, fd, size, code, words):
-            with pytest.raises(grpc.RpcError) as e:
-                RawRegion(c, pid, fd, size).close()
-            assert e.value.code() == code, e.value.details()
-            assert words in e.value.details(), e.value.details()
+        def refused(fd, size, code, words, first=None):
+            with pytest.raises((grpc.RpcError, srdh.Error)) as e:
+                RawRegion(c, fd, size, first).close()
+            got = (e.value.code(), e.value.details()) if isinstance(e.value, grpc.RpcError) else (e.value.code, str(e.value))
+            assert got[0] == code, got
+            assert words in got[1], got
 
         unsealed = sealed_memfd(1 << 16, seals=0)
-        refused(me, unsealed, 1 << 16, grpc.StatusCode.FAILED_PRECONDITION, "not sealed against shrinking")
+        refused(unsealed, 1 << 16, grpc.StatusCode.FAILED_PRECONDITION, "not sealed against shrinking")
         fd = sealed_memfd(1 << 16)
-        refused(me, fd, (1 << 16) + 4096, grpc.StatusCode.FAILED_PRECONDITION, "size mismatch")
-        refused(me, 999999, 1 << 16, grpc.StatusCode.NOT_FOUND, "has no descriptor 999999")
-        refused(4194304 + 12345, fd, 1 << 16, grpc.StatusCode.NOT_FOUND, "no process")
-        refused(me, fd, 65 << 20, grpc.StatusCode.RESOURCE_EXHAUSTED, "--shm-max-mib")
+        refused(fd, (1 << 16) + 4096, grpc.StatusCode.FAILED_PRECONDITION, "size mismatch")
+        refused(fd, 65 << 20, grpc.StatusCode.RESOURCE_EXHAUSTED, "--shm-max-mib")
+        # A pid and descriptor named (the server would open /proc/PID/fd/FD): refused, whoever's.
+        refused(fd, 1 << 16, grpc.StatusCode.INVALID_ARGUMENT, "pid and fd are not accepted",
+                first=pb.RegisterRegionRequest(pid=me, fd=fd, size=1 << 16))
+        refused(fd, 0, grpc.StatusCode.INVALID_ARGUMENT, "size 0")
+        # Nothing about other processes comes back: a live pid and a pid that cannot exist read the same.
+        msgs = set()
+        for pid in (1, 4194304 + 12345):
+            with pytest.raises(grpc.RpcError) as e:
+                RawRegion(c, fd, 1 << 16, first=pb.RegisterRegionRequest(pid=pid, fd=3, size=1 << 16))
+            msgs.add((e.value.code(), e.value.details()))
+        assert len(msgs) == 1, msgs
         with open(os.path.join(ROOM, "view.json"), "rb") as f:  # a regular file, not a memfd
-            refused(me, f.fileno(), os.fstat(f.fileno()).st_size, grpc.StatusCode.FAILED_PRECONDITION, "not a memfd")
+            refused(f.fileno(), os.fstat(f.fileno()).st_size, grpc.StatusCode.FAILED_PRECONDITION, "not a memfd")
+        # The handoff socket itself: a nonce never given, none at all, or a descriptor missing.
+        pending = c._stub.RegisterRegion(iter([pb.RegisterRegionRequest(size=4096)]), metadata=c._metadata, timeout=30)
+        try:
+            offer = next(pending)
+            assert offer.handoff_socket.startswith("@srdh-handoff-") and len(offer.handoff_nonce) == 32
+            with pytest.raises(srdh.Error) as e:
+                hand_over(offer.handoff_socket, "0" * 32, fd)
+            assert "unknown or spent nonce" in str(e.value)
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as raw:
+                raw.settimeout(5)
+                raw.connect("\0" + offer.handoff_socket[1:])
+                raw.sendall(offer.handoff_nonce.encode())  # the right nonce, no descriptor
+                assert "carries 0 descriptors" in raw.recv(512).decode()
+        finally:
+            pending.cancel()
 
         # A good region, then batches that reach outside it.
-        r = RawRegion(c, me, fd, 1 << 16)
+        r = RawRegion(c, fd, 1 << 16)
         try:
             req = lambda **kw: pb.OccludedRequest(scene_id=unix_server.scene, shm=pb.SharedBatch(region_id=r.id, **kw))  # noqa: E731
             cases = [
@@ -233,7 +262,7 @@ def test_refusals_name_what_was_wrong(unix_server):
             extra = []
             with pytest.raises(grpc.RpcError) as e:
                 for _ in range(4):
-                    extra.append(RawRegion(c, me, sealed_memfd(4096), 4096))
+                    extra.append(RawRegion(c, sealed_memfd(4096), 4096))
             assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "--shm-max-regions" in e.value.details()
             assert len(extra) == 3
             for x in extra:
@@ -242,6 +271,48 @@ def test_refusals_name_what_was_wrong(unix_server):
             r.close()
         for x in (unsealed, fd):
             os.close(x)
+
+
+def test_a_memfd_shrunk_and_sealed_during_its_registration_is_never_mapped(unix_server):
+    """The seals are read before the size: a client that hands over an unsealed 1 MiB memfd,
+    then shrinks it to 4 KiB and seals it, is refused whichever check the change meets, so the
+    server never maps past the file's end (where its next answer write would raise SIGBUS)."""
+    with srdh.Client(unix_server.address, transport="bytes") as c:
+        registered = []
+        for i in range(40):
+            fd = os.memfd_create("srdh-race", os.MFD_ALLOW_SEALING)
+            os.ftruncate(fd, 1 << 20)
+            out = __import__("queue").Queue()
+            out.put(pb.RegisterRegionRequest(size=1 << 20))
+
+            def requests():
+                while (m := out.get()) is not None:
+                    yield m
+
+            call = c._stub.RegisterRegion(requests(), metadata=c._metadata, timeout=30)
+            try:
+                offer = next(call)
+                hand_over(offer.handoff_socket, offer.handoff_nonce, fd)
+                if i % 2:
+                    time.sleep(0.0005 * (i % 7))
+                os.ftruncate(fd, 4096)
+                fcntl.fcntl(fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_SHRINK)
+                try:
+                    rid = next(call).region_id
+                    registered.append(rid)
+                    req = pb.OccludedRequest(scene_id=unix_server.scene,
+                                             shm=pb.SharedBatch(region_id=rid, rays_offset=0, ray_count=1, answers_offset=(1 << 20) - 1))
+                    with pytest.raises(grpc.RpcError):
+                        c._stub.Occluded(req, timeout=30)
+                except grpc.RpcError as e:
+                    assert e.code() == grpc.StatusCode.FAILED_PRECONDITION, e.details()
+                    assert "not sealed" in e.details() or "size mismatch" in e.details(), e.details()
+            finally:
+                out.put(None)
+                call.cancel()
+                os.close(fd)
+        assert unix_server.process.poll() is None, "the server died (a mapping past the end of a shrunk memfd)"
+        assert registered == [], "a memfd that shrank before it was sealed was registered"
 
 
 def test_unregister_unmaps_and_the_region_cannot_shrink(unix_server):
@@ -366,7 +437,7 @@ def test_registration_refused_from_a_peer_that_is_not_local(tmp):
         with srdh.Client(f"{ip}:{s.port}", transport="bytes") as c:
             fd = sealed_memfd(4096)
             with pytest.raises(grpc.RpcError) as e:
-                RawRegion(c, os.getpid(), fd, 4096)
+                RawRegion(c, fd, 4096)
             os.close(fd)
             assert e.value.code() == grpc.StatusCode.PERMISSION_DENIED and "only over a unix socket or loopback" in e.value.details()
         with srdh.Client(f"{ip}:{s.port}") as c:  # auto: not local, so bytes without trying
@@ -500,26 +571,40 @@ def test_a_hostile_doorbell_harms_only_its_own_region(unix_server):
         assert c.last_transport == "shm"
 
 
+HOLDER = r"""
+import os, sys, time
+from srdh.shm import hand_over
+hand_over(sys.argv[1], sys.argv[2], int(sys.argv[3]))
+print("handed", flush=True)
+time.sleep(60)
+"""
+
+
 def test_a_reaped_region_takes_its_doorbell_with_it(unix_server):
-    """A region registered under another process's pid, its doorbell bound, then that process
-    ends: the reaper drops the region, and the stream holding it is ended, so that neither the
-    doorbell's thread nor its mapping outlives the region (nor --shm-max-*)."""
+    """A region handed over by another process, its doorbell bound, then that process ends:
+    the reaper drops the region (it lives as long as the process that handed the memfd over),
+    and the stream holding it is ended, so that neither the doorbell's thread nor its mapping
+    outlives the region (nor --shm-max-*)."""
     fd = os.memfd_create("srdh-reaped", os.MFD_ALLOW_SEALING)
     os.ftruncate(fd, 1 << 20)
     fcntl.fcntl(fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_GROW)
-    holder = subprocess.Popen(["sleep", "60"], pass_fds=[fd])
+    holder = None
     try:
         with srdh.Client(unix_server.address, transport="bytes") as c:
             out = __import__("queue").Queue()
-            out.put(pb.RegisterRegionRequest(pid=holder.pid, fd=fd, size=1 << 20))
-            out.put(pb.RegisterRegionRequest(doorbell=pb.DoorbellBind(request=pb.OccludedRequest(scene_id=unix_server.scene))))
+            out.put(pb.RegisterRegionRequest(size=1 << 20))
 
             def requests():
                 while (m := out.get()) is not None:
                     yield m
 
             call = c._stub.RegisterRegion(requests(), timeout=30)
+            offer = next(call)
+            holder = subprocess.Popen([sys.executable, "-c", HOLDER, offer.handoff_socket, offer.handoff_nonce, str(fd)], pass_fds=[fd],
+                                      stdout=subprocess.PIPE, text=True)
+            assert holder.stdout.readline().strip() == "handed"
             assert next(call).region_id
+            out.put(pb.RegisterRegionRequest(doorbell=pb.DoorbellBind(request=pb.OccludedRequest(scene_id=unix_server.scene))))
             assert next(call).doorbell_bound
             assert c.stats().shm.doorbells >= 1
             holder.kill()
@@ -535,7 +620,7 @@ def test_a_reaped_region_takes_its_doorbell_with_it(unix_server):
             assert e.value.code() == grpc.StatusCode.CANCELLED
             out.put(None)
     finally:
-        if holder.poll() is None:
+        if holder is not None and holder.poll() is None:
             holder.kill()
         os.close(fd)
 

@@ -12,10 +12,17 @@
 
 namespace srdh {
 
-/// Widening of a box's exit distance so that rounding in the slab test never drops a box
-/// the ray really enters: 1 + 2 gamma(3), gamma(n) = n eps / (1 - n eps), eps = 2^-24
-/// (Pharr, Jakob, Humphreys, "Physically Based Rendering", 3rd ed., 3.9.2).
-inline constexpr float kBoxExitScale = 1.0f + 2.0f * (3 * 0x1p-24f) / (1 - 3 * 0x1p-24f);
+/// Widening of the far end of the slab test, min(box exit, t_max), so that rounding never
+/// drops a box holding a hit the triangle test accepts within [tmin, tmax]. Two errors meet
+/// there: the slab test's own (the computed entry may exceed the true one by 2 gamma(3),
+/// gamma(n) = n eps / (1 - n eps), eps = 2^-24: Ize, "Robust BVH Ray Traversal", JCGT 2013),
+/// and the triangle test's t, which for an origin far from the triangle (up to the 1.844e18
+/// rays are held to) carries an error of several ulps of t. So t_max is widened with the
+/// exit, by 2^-20 (64 ulps of t): a triangle the test accepts at t = tmax (or tmin) is never
+/// lost to its leaf box. A box entered just beyond tmax is visited and finds nothing; the
+/// triangle test alone decides the interval's ends. Every box test (binary, wide, stream,
+/// every SIMD path) computes exactly this.
+inline constexpr float kBoxExitScale = 1.0f + 0x1p-20f;
 
 /// Per-ray values the tests reuse at every node. `inv_dir` is the exact reciprocal, so a
 /// zero direction component gives +-inf (by the sign of the zero).
@@ -57,7 +64,7 @@ inline bool IntersectBox(const float* b, const RayPrecomp& r, float t_max, float
   float tnear = MaxOrSecond(nx, MaxOrSecond(ny, MaxOrSecond(nz, r.tmin)));
   constexpr float kInf = std::numeric_limits<float>::infinity();
   float tfar = MinOrSecond(fx, MinOrSecond(fy, MinOrSecond(fz, kInf)));
-  tfar = std::min(tfar * kBoxExitScale, t_max);
+  tfar = std::min(tfar, t_max) * kBoxExitScale;
   *t_entry = tnear;
   return tnear <= tfar;
 }

@@ -28,6 +28,8 @@ struct LoadLimits {
   /// Triangles of the scene, checked as each primitive or shape is added (node instancing
   /// lets a small file name billions).
   uint64_t max_triangles = 50'000'000;
+  /// The flag (and why) that max_triangles comes from, as a refusal names it.
+  std::string triangle_limit_flag = "--max-triangles";
   /// Node instances a glTF scene may expand to: every path from a root to a node counts
   /// once, so a node graph that shares children (a DAG) is counted, with its triangles,
   /// before anything is expanded.

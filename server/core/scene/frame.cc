@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <limits>
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
@@ -22,7 +23,8 @@ SceneFrame SceneFrame::Choose(const Scene& scene, const ChooseOptions& options) 
     // The centre is a float, so a position minus it is (nearly always) exact in float.
     for (int a = 0; a < 3; ++a) f.centre[a] = static_cast<float>((double{b.min[a]} + double{b.max[a]}) / 2);
   }
-  if (extent < 0x1p-30 || extent > 0x1p60) f.exponent = -std::ilogb(extent);
+  if (extent < 0x1p-30) f.exponent = -std::ilogb(extent);
+  if (extent > 0x1p60) f.exponent = 59 - std::ilogb(extent);  // extent * 2^exponent in [2^59, 2^60)
   if (!f.Identity()) {
     f.reason = absl::StrFormat("%s%s%s: coordinates up to %g for an extent of %g", f.centre[0] || f.centre[1] || f.centre[2] ? "relative to the centre" : "",
                                f.exponent && (f.centre[0] || f.centre[1] || f.centre[2]) ? ", " : "",
@@ -31,22 +33,85 @@ SceneFrame SceneFrame::Choose(const Scene& scene, const ChooseOptions& options) 
   return f;
 }
 
-absl::Status SceneFrame::ToLocal(std::span<Ray> rays) const {
-  if (Identity()) return absl::OkStatus();
+namespace {
+
+/// The limit ParseRays holds world rays to (Embree's FLT_LARGE), held in the frame too.
+constexpr double kLimit = 1.844e18;
+/// A direction whose largest component is below this is rescaled (exactly) before tracing.
+constexpr double kShortDirection = 0x1p-32;
+
+/// Whether the segment o + t d, t in [tmin, tmax], meets `box` widened by `margin` on every
+/// side, in double.
+bool SegmentMeetsBox(const double o[3], const double d[3], double tmin, double tmax, const Bounds3& box, double margin) {
+  for (int a = 0; a < 3; ++a) {
+    const double lo = double{box.min[a]} - margin, hi = double{box.max[a]} + margin;
+    if (d[a] == 0) {
+      if (o[a] < lo || o[a] > hi) return false;
+      continue;
+    }
+    double t0 = (lo - o[a]) / d[a], t1 = (hi - o[a]) / d[a];
+    if (t0 > t1) std::swap(t0, t1);
+    tmin = std::max(tmin, t0);
+    tmax = std::min(tmax, t1);
+    if (tmin > tmax) return false;
+  }
+  return true;
+}
+
+}  // namespace
+
+absl::Status SceneFrame::ToLocal(std::span<Ray> rays, Moves* moves) const {
+  const bool identity = Identity();
   const double scale = std::ldexp(1.0, exponent);  // a power of two: the products are exact (ldexp's)
   for (size_t i = 0; i < rays.size(); ++i) {
     Ray& r = rays[i];
+    double o[3], d[3];
+    double longest = 0;
     for (int a = 0; a < 3; ++a) {
-      r.org[a] = static_cast<float>((double{r.org[a]} - centre[a]) * scale);
-      r.dir[a] = static_cast<float>(double{r.dir[a]} * scale);
+      o[a] = (double{r.org[a]} - centre[a]) * scale;
+      d[a] = double{r.dir[a]} * scale;
+      longest = std::max(longest, std::fabs(d[a]));
     }
-    // The limits ParseRays holds world rays to (Embree's FLT_LARGE, a non-zero direction)
-    // hold for the moved ray too.
-    constexpr float kLimit = 1.844e18f;
-    auto beyond = [&](const Vec3& v) { return !(std::fabs(v.x) <= kLimit && std::fabs(v.y) <= kLimit && std::fabs(v.z) <= kLimit); };
-    if (beyond(r.org) || beyond(r.dir) || (r.dir.x == 0 && r.dir.y == 0 && r.dir.z == 0))
-      return absl::InvalidArgumentError(absl::StrCat("ray ", i, ": beyond float's range in the scene's frame (", Describe(),
-                                                     "): its direction, moved there, is zero or beyond +-1.844e18"));
+    double tmin = r.tmin, tmax = r.tmax;
+    // A direction too short or (moved into a tiny scene's frame) too long for float's tests:
+    // scaled to a largest component in [1, 2), and t by the inverse, both exact in double.
+    int k = 0;
+    if (longest < kShortDirection || longest > kLimit) k = -std::ilogb(longest);
+    if (identity && k == 0) continue;  // nearly every ray of nearly every scene: untouched
+    if (k != 0) {
+      for (double& c : d) c = std::ldexp(c, k);
+      tmin = std::ldexp(tmin, -k);
+      tmax = std::ldexp(tmax, -k);
+      if (moves) {
+        if (moves->t_exponent.empty()) moves->t_exponent.assign(rays.size(), 0);
+        moves->t_exponent[i] = static_cast<int16_t>(k);
+      }
+    }
+    bool far = false;
+    for (double c : o) far |= !(std::fabs(c) <= kLimit);
+    if (far || tmin > std::numeric_limits<float>::max()) {
+      // From beyond float's range: a miss when the segment passes outside the scene's bounds,
+      // the move's rounding (a few ulps of the origin, in double) as margin.
+      double magnitude = std::max({std::fabs(o[0]), std::fabs(o[1]), std::fabs(o[2])});
+      if (SegmentMeetsBox(o, d, tmin, tmax, local_bounds, magnitude * 0x1p-48 + 1e-300))
+        return absl::InvalidArgumentError(absl::StrCat("ray ", i, ": starts beyond float's range in the scene's frame (", Describe(),
+                                                       ") and passes through the scene's bounds; start it nearer the scene"));
+      if (!moves) return absl::InternalError("SceneFrame::ToLocal: a ray from beyond float's range, and nowhere to note its miss");
+      moves->misses.push_back(static_cast<uint32_t>(i));
+      // A ray that misses on every tree: from outside the bounds, pointing away, of length 0.
+      for (int a = 0; a < 3; ++a) {
+        r.org[a] = local_bounds.max[a] + 1;
+        r.dir[a] = 1;
+      }
+      r.tmin = r.tmax = 0;
+      continue;
+    }
+    for (int a = 0; a < 3; ++a) {
+      r.org[a] = static_cast<float>(o[a]);
+      r.dir[a] = static_cast<float>(d[a]);
+    }
+    r.tmin = static_cast<float>(tmin);
+    r.tmax = static_cast<float>(tmax);  // may round to inf: the world tmax lies beyond float in the frame
   }
   return absl::OkStatus();
 }
@@ -91,6 +156,7 @@ void ApplySceneFrame(Scene& scene, const SceneFrame::ChooseOptions& options) {
     for (Vec3& p : scene.positions)
       for (int a = 0; a < 3; ++a) p[a] = static_cast<float>(std::ldexp(double{p[a]} - f.centre[a], f.exponent));
   scene.frame = std::move(f);
+  scene.frame.local_bounds = scene.ComputeBounds();
 }
 
 }  // namespace srdh

@@ -189,7 +189,7 @@ class GltfReader {
                                                        limits_.max_node_visits, " (srdh-server --max-node-instances)"));
     if (total.triangles > limits_.max_triangles)
       return absl::ResourceExhaustedError(absl::StrCat(path_, ": the default scene instances ", Shown(total.triangles),
-                                                       " triangles, which exceeds --max-triangles ", limits_.max_triangles));
+                                                       " triangles, which exceeds ", limits_.triangle_limit_flag, " ", limits_.max_triangles));
     if (uint64_t bytes = total.triangles > kSaturated / 32 ? kSaturated : total.triangles * 24; bytes > limits_.max_load_bytes)
       return absl::ResourceExhaustedError(absl::StrCat(path_, ": the default scene instances ", Shown(total.triangles), " triangles, about ",
                                                        Shown(bytes), " bytes, over the load budget left by --memory-budget-mib: ",
@@ -536,7 +536,7 @@ class GltfReader {
     uint64_t triangles = scene_.TriangleCount() + tris->size();
     if (triangles > limits_.max_triangles)
       return absl::ResourceExhaustedError(absl::StrCat(path_, ": ", what, " brings the scene to ", triangles,
-                                                       " triangles, which exceeds --max-triangles ", limits_.max_triangles));
+                                                       " triangles, which exceeds ", limits_.triangle_limit_flag, " ", limits_.max_triangles));
     uint64_t grow = pos->count * sizeof(Vec3) + tris->size() * (12 + (has_alpha_ ? 4 + sizeof(AlphaTriangle) : 0));
     if (scene_.MemoryBytes() + grow > limits_.max_load_bytes)
       return absl::ResourceExhaustedError(absl::StrCat(path_, ": ", what, " brings the scene to ", scene_.MemoryBytes() + grow,

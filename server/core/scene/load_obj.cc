@@ -210,7 +210,7 @@ absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, 
   uint64_t triangles = 0;
   for (const tinyobj::shape_t& shape : shapes) triangles += shape.mesh.num_face_vertices.size();
   if (triangles > limits.max_triangles)
-    return absl::ResourceExhaustedError(absl::StrCat(path, ": ", triangles, " triangles, which exceeds --max-triangles ", limits.max_triangles));
+    return absl::ResourceExhaustedError(absl::StrCat(path, ": ", triangles, " triangles, which exceeds ", limits.triangle_limit_flag, " ", limits.max_triangles));
   for (const tinyobj::shape_t& shape : shapes) {
     const auto& idx = shape.mesh.indices;
     for (size_t f = 0; f < shape.mesh.num_face_vertices.size(); ++f) {

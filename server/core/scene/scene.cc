@@ -80,6 +80,11 @@ bool Scene::AlphaPasses(uint32_t triangle, float b1, float b2) const {
   return alpha_textures[a.texture].Sample(u, v) * a.alpha_scale >= a.cutoff;
 }
 
+namespace {
+/// Embree's FLT_LARGE: the bound ParseRays holds ray origins and directions to.
+constexpr float kMaxCoordinate = 1.844e18f;
+}  // namespace
+
 absl::Status Scene::Validate() const {
   if (indices.empty()) return absl::InvalidArgumentError(absl::StrCat(source, ": no triangles"));
   if (indices.size() % 3 != 0)
@@ -91,6 +96,14 @@ absl::Status Scene::Validate() const {
       return absl::InvalidArgumentError(absl::StrCat(
           source, ": vertex ", i, " has a NaN or infinite coordinate (", positions[i].x, ", ",
           positions[i].y, ", ", positions[i].z, ")"));
+    // Rays are held to the same bound (ParseRays): geometry beyond it lies where no ray's
+    // origin may be, and one such vertex would push the scene's frame so far down that the
+    // products of every ordinary triangle's tests underflow.
+    for (int a = 0; a < 3; ++a)
+      if (std::fabs(positions[i][a]) > kMaxCoordinate)
+        return absl::InvalidArgumentError(absl::StrCat(source, ": vertex ", i, " has a coordinate beyond +-1.844e18 (", positions[i].x, ", ",
+                                                       positions[i].y, ", ", positions[i].z,
+                                                       "), the range ray origins and directions are held to (Embree's limit)"));
   }
   for (size_t i = 0; i < indices.size(); ++i) {
     if (indices[i] >= positions.size())

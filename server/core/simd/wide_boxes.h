@@ -83,7 +83,7 @@ struct Planes4 {
     }
     const __m128 tnear = _mm_max_ps(nt[0], _mm_max_ps(nt[1], _mm_max_ps(nt[2], tmin)));
     __m128 tfar = _mm_min_ps(ft[0], _mm_min_ps(ft[1], _mm_min_ps(ft[2], inf)));
-    tfar = _mm_min_ps(t_max, _mm_mul_ps(tfar, scale));
+    tfar = _mm_mul_ps(_mm_min_ps(t_max, tfar), scale);  // both ends widened: see kBoxExitScale
     if (t_entry) *t_entry = tnear;
     return _mm_cmple_ps(tnear, tfar);
   }
@@ -141,7 +141,7 @@ struct Planes8 {
     }
     const __m256 tnear = _mm256_max_ps(nt[0], _mm256_max_ps(nt[1], _mm256_max_ps(nt[2], tmin)));
     __m256 tfar = _mm256_min_ps(ft[0], _mm256_min_ps(ft[1], _mm256_min_ps(ft[2], inf)));
-    tfar = _mm256_min_ps(t_max, _mm256_mul_ps(tfar, scale));
+    tfar = _mm256_mul_ps(_mm256_min_ps(t_max, tfar), scale);  // both ends widened: see kBoxExitScale
     if (t_entry) *t_entry = tnear;
     return _mm256_cmp_ps(tnear, tfar, _CMP_LE_OQ);
   }
@@ -218,7 +218,7 @@ inline bool BoxHit(const float* box, const RayS& r) {
   }
   float tnear = max2(n[0], max2(n[1], max2(n[2], r.tmin)));
   float tfar = min2(f[0], min2(f[1], min2(f[2], __builtin_inff())));
-  tfar = min2(r.tmax, tfar * kBoxExitScale);
+  tfar = min2(r.tmax, tfar) * kBoxExitScale;
   return tnear <= tfar;
 }
 

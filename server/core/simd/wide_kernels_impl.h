@@ -10,7 +10,8 @@
 // bits as the scalar code it replaces:
 //  - the slab test takes near and far planes by the direction's sign, drops a NaN plane
 //    (maxps/minps return their second operand when the first is NaN, as MaxOrSecond does),
-//    widens the exit distance by kBoxExitScale, and is inclusive at tmin and tmax;
+//    widens min(exit, t_max) by kBoxExitScale (both ends conservative), and is inclusive at
+//    tmin and tmax;
 //  - the triangle test is the same Moller-Trumbore, two-sided, edges inclusive (FAST), or the
 //    same watertight test, finished in double by the scalar code where it must be (ROBUST).
 //

@@ -6,8 +6,8 @@
 // lie a few float steps either side of their hit. Every tree kind gives exactly the answer of
 // the test applied to every triangle: the SAH and SRDH binary trees, their wide layouts on
 // every SIMD path, and Embree through rtcOccluded1, rtcOccluded16 and rtcOccluded1M in both of
-// its modes, with alpha-tested triangles and in AlphaMode::kOpaque. (Our own trees are checked
-// by the DISABLED_ tests: their box tests lose some of these hits, see below.)
+// its modes, with alpha-tested triangles and in AlphaMode::kOpaque; our own trees on every
+// layout and SIMD path are held to the same cases.
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -378,14 +378,13 @@ TEST(BoundaryTest, EmbreeFollowsOurIntervalConventionOnClosedMeshes) { ClosedMes
 
 TEST(BoundaryTest, EmbreeFollowsItOnAlphaTestedTrianglesInBothAlphaModes) { AlphaQuadsEverywhere(false); }
 
-// Our trees' box tests (IntersectBox, and BoxMask4/BoxMask8 of the wide kernels) clip the box
-// to the ray's exact [tmin, tmax]: where the triangle's computed t equals tmax (or tmin) and
-// its leaf box's computed entry (or exit) lies a float step beyond it, as for a leaf box flat
-// in an axis-aligned face, the box is culled and a hit the triangle test accepts is lost. Run
-// with --gtest_also_run_disabled_tests to see which.
-TEST(BoundaryTest, DISABLED_OurTreesFollowItTooOnClosedMeshes) { ClosedMeshes(true); }
+// Our own trees follow it too: their box tests (IntersectBox, Planes4/Planes8 and BoxHit of
+// the wide and stream kernels) widen min(box exit, tmax) by kBoxExitScale, so a hit that the
+// triangle test accepts at t = tmax (or tmin) is never lost to a leaf box whose computed entry
+// lies a float step beyond it, as for a leaf box flat in an axis-aligned face.
+TEST(BoundaryTest, OurTreesFollowItTooOnClosedMeshes) { ClosedMeshes(true); }
 
-TEST(BoundaryTest, DISABLED_OurTreesFollowItTooOnAlphaTestedTriangles) { AlphaQuadsEverywhere(true); }
+TEST(BoundaryTest, OurTreesFollowItTooOnAlphaTestedTriangles) { AlphaQuadsEverywhere(true); }
 
 /// A unit quad at z = 0 of two triangles, alpha-tested: texels with x < 0.5 opaque, the rest
 /// transparent; plus an opaque quad at z = -1 under it.
