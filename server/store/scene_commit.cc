@@ -94,7 +94,9 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::Commit(std::unique_ptr<P
   LoadCancel stop = CancelOf(cancelled);
   Reservation reserved(*this);
   auto evict = [&] { return EvictOne(*id); };
-  if (absl::Status r = reserved.Ensure(FirstReservation(upload_bytes), *id, stop, evict, "parsing this upload"); !r.ok()) return r;
+  // A first estimate only: taken from what is free (queued while other loads hold it), never
+  // evicting; a parse that needs more says so, and then room is made as for the trees.
+  if (absl::Status r = reserved.Take(FirstReservation(upload_bytes), *id, stop); !r.ok()) return r;
   auto parse = [&] {
     return up->raw() ? LoadRaw(staged) : LoadScene(SourceOf(staged, up->files()), up->main_file(), LoadLimitsFor(reserved.bytes(), cancelled, upload_bytes));
   };

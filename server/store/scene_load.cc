@@ -48,7 +48,8 @@ absl::StatusOr<std::shared_ptr<SceneEntry>> SceneStore::LoadLazily(const std::st
   Reservation reserved(*this);
   std::function<bool()> evict;  // what a lazy load may evict; the start's loads evict nothing
   if (may_evict) evict = [&] { return EvictOne(id); };
-  if (absl::Status r = reserved.Ensure(FirstReservation(bytes), id, stop, evict, absl::StrCat("loading scene ", id)); !r.ok()) return r;
+  // A first estimate only (see Commit): free bytes, never an eviction.
+  if (absl::Status r = reserved.Take(FirstReservation(bytes), id, stop); !r.ok()) return r;
   for (;;) {
     double ms = 0;
     std::string phases;

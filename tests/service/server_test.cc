@@ -1187,11 +1187,15 @@ TEST(ServerTest, ATinySceneIsScaledIntoFloatsRange) {
   ASSERT_TRUE(done.ok()) << done.status();
   ASSERT_EQ(done->phase(), v1::PHASE_DONE) << done->error();
   all_occluded(v1::TREE_SRDH);
-  // A direction beyond float's range once scaled is refused, naming the ray.
-  std::vector<Ray> huge = {{{0, 0, 0}, 0, {1e17f, 0, 0}, 1}};
-  auto bad = c.Occluded(info->scene_id(), Bytes(huge), v1::TREE_SAH);
-  EXPECT_EQ(bad.status().code(), absl::StatusCode::kInvalidArgument);
-  EXPECT_THAT(std::string(bad.status().message()), HasSubstr("ray 0: beyond float's range in the scene's frame"));
+  // A direction beyond float's range once scaled is rescaled by a power of two (its t
+  // inversely): the ray from the centre along x still meets the face at x = 1e-25.
+  std::vector<Ray> huge = {{{0, 0, 0}, 0, {1e17f, 0, 0}, 1}, {{0, 0, 0}, 0, {1e17f, 0, 0}, 1e-43f}};
+  for (v1::Tree tree : {v1::TREE_SAH, v1::TREE_SRDH, v1::TREE_EMBREE}) {
+    auto far = c.Occluded(info->scene_id(), Bytes(huge), tree);
+    ASSERT_TRUE(far.ok()) << far.status();
+    EXPECT_TRUE(client::Bit(far->occluded(), 0)) << "tree " << tree << ": the long ray reaches the face";
+    EXPECT_FALSE(client::Bit(far->occluded(), 1)) << "tree " << tree << ": the ray that stops at 1e-26 does not";
+  }
 }
 
 TEST(ServerTest, RobustPrecisionLetsNoRayOutOfAClosedMesh) {
