@@ -6,9 +6,8 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
+#include "engine/next_snapshot.h"
 #include "engine/query_engine.h"
-#include "core/srdh/srdh_builder.h"
-#include "core/trace/trace.h"
 #include "core/util/timer.h"
 
 namespace srdh::service {
@@ -221,64 +220,39 @@ void RebuildManager::Run(Job& job) {
 void RebuildManager::RunLeased(Job& job, const RebuildClaim& claim) {
   std::shared_ptr<const SceneSnapshot> base = job.entry->Snapshot();
   job.entry->PersistRaySet().IgnoreError();  // sampled traffic, if any, becomes durable here
-  RaySet set;
   std::vector<std::string> skipped;
-  set.rays = job.entry->MergedRaySet(&skipped);  // every replica's part
+  std::vector<Ray> rays = job.entry->MergedRaySet(&skipped);  // every replica's part
   for (const std::string& why : skipped)
     std::fprintf(stderr, "srdh-server: scene %s: a ray set part skipped: %s\n", job.status.scene_id.c_str(), why.c_str());
-  if (set.rays.size() < options_.min_rays)
-    return SetPhase(job, kFailed, absl::StrCat("the ray set holds ", set.rays.size(), " rays; a rebuild needs at least ", options_.min_rays));
-  Update(job, [&](JobStatus& s) { s.ray_set_size = set.rays.size(); });
-  SetPhase(job, kAllHits);
-  auto t = std::chrono::steady_clock::now();
-  absl::StatusOr<RayHits> hits = AllHitsEmbree(*base->embree, set.rays, {.threads = options_.build_threads});
-  if (!hits.ok()) return SetPhase(job, kFailed, std::string(hits.status().message()));
-  set.hits = std::move(*hits);
-  Update(job, [&, ms = MsSince(t)](JobStatus& s) { s.all_hits_ms = ms; });
-  if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
-  SetPhase(job, kBuilding);
-  SrdhBuildOptions bo;
-  bo.threads = options_.build_threads;
-  bo.cancel = &job.cancel;
-  bo.triangles_done = &job.triangles_done;
-  bo.rotate = options_.rotate_passes > 0;
-  bo.rotate_passes = options_.rotate_passes;
-  bo.refine = options_.refine;
-  // The SAH tree's best fixed order (what it answers with), and for the SRDH tree's silent
-  // subtrees that or larger-area-first, whichever is cheaper on the ray set.
-  ChooseFallbackOrder(*base->sah, *base->scene, set.rays, &bo, options_.build_threads);
-  if (options_.restrict_silent) bo.sah_tree = base->sah.get();  // base holds it past the build
-  t = std::chrono::steady_clock::now();
-  SrdhBuildStats st;
-  absl::StatusOr<Bvh> srdh = BuildSrdhBvh(*base->scene, set, bo, &st);
-  if (!srdh.ok()) {
-    bool cancelled = srdh.status().code() == absl::StatusCode::kCancelled;
-    return SetPhase(job, cancelled ? kCancelled : kFailed,
-                    cancelled ? CancelReason(job) : std::string(srdh.status().message()));
+  if (rays.size() < options_.min_rays)
+    return SetPhase(job, kFailed, absl::StrCat("the ray set holds ", rays.size(), " rays; a rebuild needs at least ", options_.min_rays));
+  Update(job, [&](JobStatus& s) { s.ray_set_size = rays.size(); });
+  // What was measured reaches the watchers as each phase begins, as it did inline.
+  NextSnapshotReport report;
+  NextSnapshotOptions no{.threads = options_.build_threads, .rotate_passes = options_.rotate_passes, .refine = options_.refine,
+                         .restrict_silent = options_.restrict_silent, .wide_for_rays = options_.wide_for_rays,
+                         .cancel = &job.cancel, .triangles_done = &job.triangles_done};
+  auto measured = [&](JobStatus& s) {
+    s.all_hits_ms = report.all_hits_ms;
+    s.build_ms = report.build_ms;
+    s.restricted_subtrees = report.restricted_subtrees;
+  };
+  no.on_phase = [&](int phase) {
+    Update(job, measured);
+    SetPhase(job, phase);
+  };
+  absl::StatusOr<std::shared_ptr<SceneSnapshot>> built = BuildNextSnapshot(*base, std::move(rays), no, &report);
+  Update(job, measured);
+  if (!built.ok()) {
+    bool cancelled = built.status().code() == absl::StatusCode::kCancelled;
+    return SetPhase(job, cancelled ? kCancelled : kFailed, cancelled ? CancelReason(job) : std::string(built.status().message()));
   }
-  // The wide trees are part of the build: the SRDH tree collapsed keeping its order (for the
-  // ray set, unless --wide-collapse greedy), and the SAH tree re-collapsed under its best fixed order.
-  absl::StatusOr<WideTree> srdh_wide =
-      WideTree::BuildForRays(*srdh, Kernel::kStored, *base->scene, options_.wide_for_rays ? std::span<const Ray>(set.rays) : std::span<const Ray>());
-  if (!srdh_wide.ok()) return SetPhase(job, kFailed, std::string(srdh_wide.status().message()));
-  absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base->sah, bo.fallback_kernel);
-  if (!sah_wide.ok()) return SetPhase(job, kFailed, std::string(sah_wide.status().message()));
-  Update(job, [&, ms = MsSince(t)](JobStatus& s) {
-    s.build_ms = ms;
-    s.restricted_subtrees = st.restricted_subtrees;
-  });
-  SetPhase(job, kEvaluating);
-  // Predicted gain: exact steps on the training rays, SRDH against the best SAH order.
-  std::vector<uint8_t> occ(set.rays.size());
-  uint64_t sah_steps = TraceOccluded(*base->sah, *base->scene, set.rays, {.kernel = bo.fallback_kernel, .threads = options_.build_threads}, occ.data()).counters.traversal_steps;
-  uint64_t srdh_steps = TraceOccluded(*srdh, *base->scene, set.rays, {.kernel = Kernel::kStored, .threads = options_.build_threads}, occ.data()).counters.traversal_steps;
-  if (job.cancel) return SetPhase(job, kCancelled, CancelReason(job));
-  auto next = std::make_shared<SceneSnapshot>(*base);
-  next->srdh = std::make_shared<const Bvh>(std::move(*srdh));
-  next->sah_kernel = bo.fallback_kernel;
-  next->srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
-  next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
-  ChooseAutoTree(*next, set.rays);
+  std::shared_ptr<SceneSnapshot> next = std::move(*built);
+  Publish(job, claim, next, report);
+}
+
+void RebuildManager::Publish(Job& job, const RebuildClaim& claim, const std::shared_ptr<SceneSnapshot>& next,
+                             const NextSnapshotReport& report) {
   // The versions this tree has had: its file's (when the checksum holds, either format) and
   // its version record's, so that a damaged or lost tree file never takes the versions back.
   std::vector<std::string> unread;
@@ -315,7 +289,7 @@ void RebuildManager::RunLeased(Job& job, const RebuildClaim& claim) {
     job.entry->Publish(next);
     job.entry->MarkBuilt();
     job.status.version = next->version;
-    job.status.predicted_step_reduction = sah_steps ? 1.0 - double(srdh_steps) / sah_steps : 0.0;
+    job.status.predicted_step_reduction = report.PredictedStepReduction();
   }
   // Durable: a restart loads this tree, and its version, instead of rebuilding. The record
   // first: it must never be below the stored tree.

@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "absl/status/statusor.h"
+#include "engine/next_snapshot.h"
 #include "engine/stats_report.h"
 #include "replica/rebuild_claim.h"
 #include "store/scene_store.h"
@@ -94,6 +95,9 @@ class RebuildManager {
   void Run(Job& job);
   /// Run's work once the scene is claimed.
   void RunLeased(Job& job, const RebuildClaim& claim);
+  /// The built snapshot published (if this job is still the scene's newest) under the next
+  /// version, and stored.
+  void Publish(Job& job, const RebuildClaim& claim, const std::shared_ptr<SceneSnapshot>& next, const NextSnapshotReport& report);
   void SetPhase(Job& job, int phase, const std::string& error = "");
   /// The job's status with progress and ETA as of now (mu_ held).
   JobStatus Now(const Job& job) const;
