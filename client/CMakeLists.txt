@@ -33,3 +33,8 @@ install(FILES ${CMAKE_CURRENT_BINARY_DIR}/srdhConfig.cmake ${CMAKE_CURRENT_BINAR
         DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/srdh)
 configure_file(${CMAKE_CURRENT_SOURCE_DIR}/srdh-client.pc.in ${CMAKE_CURRENT_BINARY_DIR}/srdh-client.pc @ONLY)
 install(FILES ${CMAKE_CURRENT_BINARY_DIR}/srdh-client.pc DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig)
+
+# The engine in the renderer's own process (client/local_tracer.h): no gRPC, no server.
+add_library(srdh_local STATIC local_tracer.cc)
+target_include_directories(srdh_local PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/..>)
+target_link_libraries(srdh_local PUBLIC srdh_engine absl::status absl::statusor absl::strings)

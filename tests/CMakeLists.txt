@@ -134,3 +134,7 @@ srdh_test(local_transport_test service/local_transport_test.cc)
 target_link_libraries(local_transport_test PRIVATE srdh_client)
 add_dependencies(local_transport_test srdh-render shm_attacker)
 set_property(TEST local_transport_test APPEND PROPERTY ENVIRONMENT "SRDH_RENDER=$<TARGET_FILE:srdh-render>;SRDH_SHM_ATTACKER=$<TARGET_FILE:shm_attacker>")
+
+# The embedded library (client/local_tracer.h): the engine in the caller's process, no gRPC.
+srdh_test(local_tracer_test client/local_tracer_test.cc)
+target_link_libraries(local_tracer_test PRIVATE srdh_local)

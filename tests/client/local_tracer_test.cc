@@ -1,0 +1,272 @@
+// The embedded library (client/local_tracer.h) on the bundled room: its answers are the
+// engine's on the same snapshot and Embree's robust ones, before and after the background
+// rebuild swaps; queries from several threads across the swap; hostile input; and no thread
+// left behind by a thousand tracers.
+#include <gtest/gtest.h>
+
+#include <dirent.h>
+
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <thread>
+#include <vector>
+
+#include "client/local_tracer.h"
+#include "core/bvh/sah_builder.h"
+#include "core/embree/embree_scene.h"
+#include "core/scene/loaders.h"
+#include "core/workload/shadow_rays.h"
+#include "core/workload/view.h"
+#include "engine/query_engine.h"
+#include "test_env.h"
+
+namespace srdh {
+namespace {
+
+using namespace std::chrono_literals;
+
+struct Room {
+  Scene scene;            ///< world coordinates, as loaded
+  std::vector<Ray> rays;  ///< 32x32 view shadow rays
+  std::vector<uint8_t> embree;  ///< Embree's robust answers
+};
+
+const Room& TheRoom() {
+  static const Room room = [] {
+    Room r;
+    const std::string dir = testing::BundledScenes() + "/room";
+    r.scene = *LoadScene(dir);
+    Bvh sah = *BuildSahBvh(r.scene);
+    r.rays = GenerateShadowRays(r.scene, sah, *LoadView(dir + "/view.json"), {.resolution = 32})->rays;
+    r.embree.resize(r.rays.size());
+    (*EmbreeScene::Create(r.scene, {.robust = true, .precision = Precision::kRobust}))
+        ->Occluded(r.rays, EmbreeVariant::kOccluded1, r.embree.data());
+    return r;
+  }();
+  return room;
+}
+
+std::vector<uint8_t> Answers(LocalTracer& t, std::span<const Ray> rays, const LocalQuery& q = {}) {
+  std::vector<uint8_t> out(rays.size(), 7);
+  absl::Status s = t.Occluded(rays, out.data(), q);
+  EXPECT_TRUE(s.ok()) << s;
+  return out;
+}
+
+/// The engine's own answers on `snap`, the rays moved into its frame as the server does.
+std::vector<uint8_t> EngineAnswers(const service::SceneSnapshot& snap, std::vector<Ray> rays, service::TreeId tree) {
+  EXPECT_TRUE(snap.scene->frame.ToLocal(rays).ok());
+  auto r = service::AnswerOccluded(snap, rays, {.tree = tree}, std::chrono::steady_clock::now());
+  EXPECT_TRUE(r.ok()) << r.status();
+  return r.ok() ? r->occluded : std::vector<uint8_t>();
+}
+
+size_t Differ(const std::vector<uint8_t>& a, const std::vector<uint8_t>& b) {
+  size_t n = 0;
+  for (size_t i = 0; i < a.size(); ++i) n += a[i] != b[i];
+  return n;
+}
+
+size_t Threads() {
+  size_t n = 0;
+  DIR* d = opendir("/proc/self/task");
+  while (dirent* e = readdir(d)) n += e->d_name[0] != '.';
+  closedir(d);
+  return n;
+}
+
+TEST(LocalTracerTest, BeforeLearningAnswersAreEmbreesAndTheEngines) {
+  const Room& room = TheRoom();
+  auto t = LocalTracer::Create(room.scene, {.learn = false});
+  ASSERT_TRUE(t.ok()) << t.status();
+  ASSERT_GT(room.rays.size(), 1000u);
+  std::vector<uint8_t> a = Answers(**t, room.rays);
+  size_t occluded = 0;
+  for (uint8_t x : a) occluded += x;
+  EXPECT_GT(occluded, 0u);
+  EXPECT_LT(occluded, a.size()) << "a room with both lit and shadowed points";
+  EXPECT_EQ(a, room.embree) << "auto answers on Embree's robust scene until learning";
+  EXPECT_EQ(a, EngineAnswers(*(*t)->Snapshot(), room.rays, service::TreeId::kAuto)) << "bit for bit the engine's";
+  for (service::TreeId tree : {service::TreeId::kSah, service::TreeId::kEmbree})
+    EXPECT_EQ(Answers(**t, room.rays, {.tree = tree}), EngineAnswers(*(*t)->Snapshot(), room.rays, tree));
+  LocalTracerStats s = (*t)->Stats();
+  EXPECT_EQ(s.version, 1u);
+  EXPECT_EQ(s.tree, "embree");
+  EXPECT_EQ(s.rays_answered, 3 * room.rays.size());
+  EXPECT_EQ(s.rays_sampled, 0u) << "learn = false samples nothing";
+  EXPECT_FALSE((*t)->Rebuild().ok()) << "nothing to rebuild from";
+  EXPECT_GT(s.bytes_held, room.scene.MemoryBytes());
+}
+
+TEST(LocalTracerTest, LearnsInTheBackgroundAndAnswersTheSameAfterTheSwap) {
+  const Room& room = TheRoom();
+  auto t = LocalTracer::Create(room.scene, {.sample_share = 0.5, .max_sampled_rays = 8192, .min_rebuild_rays = 512, .build_threads = 2});
+  ASSERT_TRUE(t.ok()) << t.status();
+  std::vector<uint8_t> sah_before = Answers(**t, room.rays, {.tree = service::TreeId::kSah, .sample = false});
+  EXPECT_EQ((*t)->Stats().rays_sampled, 0u) << "sample = false teaches nothing";
+  std::vector<uint8_t> before = Answers(**t, room.rays);  // samples about half: more than 512, a rebuild starts
+  EXPECT_EQ(before, room.embree);
+  ASSERT_TRUE((*t)->WaitForRebuild(120s));
+  LocalTracerStats s = (*t)->Stats();
+  EXPECT_EQ(s.version, 2u);
+  EXPECT_EQ(s.rebuilds_done, 1u) << s.last_error;
+  EXPECT_EQ(s.rebuilds_failed, 0u);
+  EXPECT_GE(s.rays_sampled, 512u);
+  EXPECT_LT(s.rays_sampled, room.rays.size());
+  EXPECT_GT(s.last_build_ms, 0);
+  EXPECT_FALSE(s.rebuilding);
+  std::shared_ptr<const service::SceneSnapshot> snap = (*t)->Snapshot();
+  ASSERT_TRUE(snap->srdh && snap->srdh_wide) << "the swapped-in snapshot has the SRDH tree";
+  EXPECT_NE(s.tree, "embree") << "the rebuild timed the trees: " << s.auto_reason;
+  EXPECT_EQ(s.kind, service::AutoKind(*snap)->name);
+  EXPECT_EQ(s.tree, "srdh") << "the SRDH tree is the fastest on the room's own rays: " << s.auto_reason;
+  // Our trees answer alike, whichever order and layout: the SRDH tree as the SAH tree did.
+  EXPECT_EQ(Answers(**t, room.rays, {.tree = service::TreeId::kSrdh, .sample = false}), sah_before);
+  EXPECT_EQ(Answers(**t, room.rays, {.tree = service::TreeId::kSah, .sample = false}), sah_before);
+  std::vector<uint8_t> after = Answers(**t, room.rays, {.sample = false});
+  EXPECT_EQ(after, EngineAnswers(*snap, room.rays, service::TreeId::kAuto)) << "bit for bit the engine's";
+  // Embree's robust test and ours may disagree at a shared edge (docs/design.md), rarely.
+  EXPECT_LE(Differ(after, room.embree), room.rays.size() / 500);
+  EXPECT_GT(s.bytes_held, service::SnapshotBytes(*snap) - 1);
+}
+
+TEST(LocalTracerTest, QueriesFromSeveralThreadsAcrossTheSwap) {
+  const Room& room = TheRoom();
+  auto t = LocalTracer::Create(room.scene, {.learn = false, .build_threads = 1});
+  ASSERT_TRUE(t.ok()) << t.status();
+  const std::vector<uint8_t> sah = Answers(**t, room.rays, {.tree = service::TreeId::kSah});
+  ASSERT_TRUE((*t)->SubmitRays(room.rays).ok());
+  std::atomic<bool> stop{false};
+  std::atomic<int> bad{0}, batches{0};
+  std::vector<std::thread> threads;
+  for (int i = 0; i < 4; ++i)
+    threads.emplace_back([&] {
+      uint64_t seen = 0;
+      while (!stop) {
+        // A call holds one snapshot: its batch is Embree's answers or our trees', whole.
+        std::vector<uint8_t> out(room.rays.size());
+        uint64_t v = (*t)->Stats().version;
+        if (!(*t)->Occluded(room.rays, out.data()).ok() || (out != room.embree && out != sah) || v < seen) ++bad;
+        seen = v;
+        ++batches;
+      }
+    });
+  ASSERT_TRUE((*t)->Rebuild().ok());
+  EXPECT_TRUE((*t)->WaitForRebuild(120s));
+  while (batches < 40) std::this_thread::sleep_for(5ms);
+  stop = true;
+  for (std::thread& th : threads) th.join();
+  EXPECT_EQ(bad.load(), 0);
+  EXPECT_EQ((*t)->Stats().version, 2u);
+  EXPECT_EQ((*t)->Stats().rebuilds_done, 1u);
+}
+
+TEST(LocalTracerTest, HostileInputIsRefusedNamingIt) {
+  const std::vector<float> pos = {0, 0, 0, 1, 0, 0, 0, 1, 0};
+  auto refused = [](const absl::StatusOr<std::unique_ptr<LocalTracer>>& t, const std::string& names) {
+    EXPECT_FALSE(t.ok());
+    if (t.ok()) return;
+    EXPECT_EQ(t.status().code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_NE(t.status().message().find(names), std::string::npos) << t.status();
+  };
+  refused(LocalTracer::Create(std::vector<float>{0, 0, 0, 1}, std::vector<uint32_t>{0, 1, 2}), "positions");
+  refused(LocalTracer::Create(pos, std::vector<uint32_t>{0, 1}), "indices");
+  refused(LocalTracer::Create(pos, std::vector<uint32_t>{0, 1, 3}), "uses vertex 3");
+  refused(LocalTracer::Create(pos, std::vector<uint32_t>{}), "no triangles");
+  std::vector<float> nan = pos;
+  nan[4] = std::nanf("");
+  refused(LocalTracer::Create(nan, std::vector<uint32_t>{0, 1, 2}), "vertex 1 has a NaN");
+  refused(LocalTracer::Create(pos, std::vector<uint32_t>{0, 1, 2}, {.sample_share = 2}), "sample_share");
+
+  auto t = LocalTracer::Create(pos, std::vector<uint32_t>{0, 1, 2});
+  ASSERT_TRUE(t.ok()) << t.status();
+  // Four rays down the z axis onto the triangle at z = 0; two hit it.
+  std::vector<Ray> rays(4, Ray{{0.2f, 0.2f, 1}, 0, {0, 0, -1}, 10});
+  rays[1].org = {5, 5, 1};
+  rays[3].org = {0.1f, 0.3f, 1};
+  EXPECT_EQ(Answers(**t, rays), (std::vector<uint8_t>{1, 0, 1, 1}));
+  auto ray_refused = [&](std::vector<Ray> bad, const std::string& names) {
+    std::vector<uint8_t> out(bad.size());
+    absl::Status s = (*t)->Occluded(bad, out.data());
+    EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument) << s;
+    EXPECT_NE(s.message().find(names), std::string::npos) << s;
+  };
+  std::vector<Ray> bad = rays;
+  bad[2].org.x = std::nanf("");
+  ray_refused(bad, "ray 2: origin is NaN");
+  bad = rays;
+  bad[3].dir = {0, 0, 0};
+  ray_refused(bad, "ray 3: direction is zero");
+  bad = rays;
+  bad[1].tmax = std::nanf("");
+  ray_refused(bad, "ray 1: tmin or tmax is NaN");
+
+  // Columns: inactive rays answer 0 untraced (even a NaN one); an error names the caller's index.
+  std::vector<float> ox, oy, oz, dx, dy, dz, tmax;
+  for (const Ray& r : rays) {
+    ox.push_back(r.org.x), oy.push_back(r.org.y), oz.push_back(r.org.z);
+    dx.push_back(r.dir.x), dy.push_back(r.dir.y), dz.push_back(r.dir.z), tmax.push_back(r.tmax);
+  }
+  std::vector<uint8_t> active = {1, 1, 0, 1}, out(4, 9);
+  ox[2] = std::nanf("");
+  RayColumns cols{ox, oy, oz, dx, dy, dz, {}, tmax, active};
+  ASSERT_TRUE((*t)->Occluded(cols, out.data()).ok());
+  EXPECT_EQ(out, (std::vector<uint8_t>{1, 0, 0, 1}));
+  active[2] = 1;
+  dz[3] = 0, dx[3] = 0, dy[3] = 0;
+  active[1] = 0;
+  ox[2] = 0.2f;
+  absl::Status s = (*t)->Occluded(cols, out.data());
+  EXPECT_NE(s.message().find("ray 3: direction is zero"), std::string::npos) << s << " (the caller's index, not the gathered one)";
+  cols.dir_y = std::span<const float>(dy).first(3);
+  s = (*t)->Occluded(cols, out.data());
+  EXPECT_EQ(s.code(), absl::StatusCode::kInvalidArgument);
+  EXPECT_NE(s.message().find("dir_y: 3 values for 4 rays"), std::string::npos) << s;
+  std::vector<float> tmin = {0, 0, 0};
+  cols.dir_y = dy;
+  cols.tmin = tmin;
+  EXPECT_NE((*t)->Occluded(cols, out.data()).message().find("tmin"), std::string::npos);
+  EXPECT_FALSE((*t)->Occluded(rays, nullptr).ok());
+}
+
+TEST(LocalTracerTest, AThousandTracersLeaveNoThreadBehind) {
+  const std::vector<float> pos = {0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0, 1};
+  const std::vector<uint32_t> idx = {0, 1, 2, 0, 1, 3, 0, 2, 3};
+  std::vector<Ray> rays(64);
+  for (size_t i = 0; i < rays.size(); ++i) rays[i] = Ray{{0.1f + 0.01f * i, 0.1f, 2}, 0, {0, 0, -1}, 10};
+  auto cycle = [&](int i) {
+    auto t = LocalTracer::Create(pos, idx, {.sample_share = 1, .max_sampled_rays = 64, .min_rebuild_rays = 32, .build_threads = 1});
+    ASSERT_TRUE(t.ok()) << t.status();
+    std::vector<uint8_t> out(rays.size());
+    ASSERT_TRUE((*t)->Occluded(rays, out.data()).ok());
+    EXPECT_EQ(out[0], 1);
+    // Every cycle samples all 64 rays: a rebuild is asked; every tenth waits for it, the rest
+    // are destroyed with it asked or running.
+    if (i % 10 == 0) {
+      EXPECT_TRUE((*t)->WaitForRebuild(30s));
+      EXPECT_EQ((*t)->Stats().version, 2u) << (*t)->Stats().last_error;
+    }
+  };
+  for (int i = 0; i < 5; ++i) cycle(i);  // the thread pools Embree and TBB keep
+  const size_t threads = Threads();
+  for (int i = 0; i < 1000; ++i) cycle(i);
+  EXPECT_EQ(Threads(), threads) << "every builder thread is joined";
+}
+
+TEST(LocalTracerTest, DestroyingCancelsARunningBuildPromptly) {
+  const Room& room = TheRoom();
+  auto t = LocalTracer::Create(room.scene, {.learn = false, .build_threads = 1});
+  ASSERT_TRUE(t.ok()) << t.status();
+  std::vector<Ray> many;
+  for (int i = 0; i < 8; ++i) many.insert(many.end(), room.rays.begin(), room.rays.end());
+  ASSERT_TRUE((*t)->SubmitRays(many).ok());
+  ASSERT_TRUE((*t)->Rebuild().ok());
+  std::this_thread::sleep_for(20ms);
+  auto t0 = std::chrono::steady_clock::now();
+  t->reset();
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, 5s);
+}
+
+}  // namespace
+}  // namespace srdh
