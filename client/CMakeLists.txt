@@ -5,9 +5,10 @@ target_link_libraries(srdh_client PUBLIC srdh_proto srdh_util absl::status absl:
 add_executable(srdh srdh_cli.cc)
 target_link_libraries(srdh PRIVATE srdh_client CLI11::CLI11 nlohmann_json::nlohmann_json)
 
-# The renderer: the scene read locally for shading, all visibility from the service.
+# The renderer: the scene read locally for shading, all visibility from the service (or, with
+# --local, from the engine in its own process).
 add_executable(srdh-render srdh_render.cc)
-target_link_libraries(srdh-render PRIVATE srdh_client srdh_core CLI11::CLI11 PkgConfig::OIIO)
+target_link_libraries(srdh-render PRIVATE srdh_client srdh_local srdh_core CLI11::CLI11 PkgConfig::OIIO)
 
 # The client as a library for renderers: `cmake --install build --prefix P`, then
 # find_package(srdh CONFIG) and target_link_libraries(app srdh::srdh_client), or pkg-config

@@ -124,9 +124,15 @@ absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, c
     index_of.push_back(static_cast<uint32_t>(i));
   }
   if (absl::Status s = ValidateRays(rays); !s.ok()) return Renamed(s, index_of);
+  if (q.steps_out) std::fill(q.steps_out, q.steps_out + n, 0u);
+  if (rays.empty()) return absl::OkStatus();
   std::vector<uint8_t> answers(rays.size());
-  if (absl::Status s = Answer(rays, answers.data(), q, index_of); !s.ok()) return s;
+  std::vector<uint32_t> steps(q.steps_out ? rays.size() : 0);
+  LocalQuery gathered = q;
+  if (q.steps_out) gathered.steps_out = steps.data();
+  if (absl::Status s = Answer(rays, answers.data(), gathered, index_of); !s.ok()) return s;
   for (size_t j = 0; j < index_of.size(); ++j) occluded_out[index_of[j]] = answers[j];
+  for (size_t j = 0; j < steps.size(); ++j) q.steps_out[index_of[j]] = steps[j];
   return absl::OkStatus();
 }
 
@@ -140,9 +146,12 @@ absl::Status LocalTracer::Answer(std::vector<Ray>& rays, uint8_t* occluded_out, 
   o.precision = q.precision.value_or(options_.precision);
   o.alpha = q.alpha.value_or(options_.alpha);
   o.threads = q.threads > 0 ? q.threads : options_.threads;
+  o.want_steps = q.steps_out != nullptr;
   absl::StatusOr<service::QueryResult> r = service::AnswerOccluded(*snap, rays, o, std::chrono::steady_clock::now());
   if (!r.ok()) return r.status();
   std::memcpy(occluded_out, r->occluded.data(), r->occluded.size());
+  if (q.steps_out) std::memcpy(q.steps_out, r->steps.data(), r->steps.size() * sizeof(uint32_t));
+  if (q.info) *q.info = {service::TreeIdName(r->kind->tree), r->kind->name, snap->version, r->stats.counters.traversal_steps};
   rays_answered_.fetch_add(rays.size(), std::memory_order_relaxed);
   if (options_.learn && q.sample && options_.sample_share > 0) {
     service::DropRays(moves.misses, &rays);

@@ -55,6 +55,14 @@ struct LocalTracerOptions {
   bool wide_for_rays = true;
 };
 
+/// What answered one call.
+struct LocalAnswerInfo {
+  std::string tree;    ///< embree, sah or srdh
+  std::string kind;    ///< the registry's kind, e.g. srdh-wide, sah (binary, counted)
+  uint64_t version = 0;
+  uint64_t traversal_steps = 0;  ///< with steps_out: their sum
+};
+
 /// One call's choices.
 struct LocalQuery {
   service::TreeId tree = service::TreeId::kAuto;  ///< kAuto: Embree until learning timed the trees, then the fastest
@@ -62,6 +70,10 @@ struct LocalQuery {
   std::optional<AlphaMode> alpha;                 ///< nullopt: the tracer's
   int threads = 0;                                ///< 0: the tracer's
   bool sample = true;                             ///< false: this call teaches nothing
+  /// Non-null: each ray's exact traversal steps (the binary counted traversal of our trees;
+  /// kAuto counts on the SRDH tree when there is one, else the SAH tree), one per ray.
+  uint32_t* steps_out = nullptr;
+  LocalAnswerInfo* info = nullptr;  ///< non-null: filled in
 };
 
 /// Rays as columns (structure of arrays), all of one length.

@@ -80,6 +80,25 @@ TEST(RenderTest, EveryTreeRendersTheSameImageAndThePipelineRunsInOneCommand) {
   EXPECT_GT(heat.height, 48) << "the legend below the image";
 }
 
+TEST(RenderTest, LocalRendersTheServersImageWithNoServer) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+  std::string room = srdh::testing::BundledScenes() + "/room";
+  std::string args = " --res 48 --spp 2 -q --prerender 16";
+  Result remote = Sh(Render() + " " + room + " --server " + server.Address() + args + " --out " + (dir / "server.exr"));
+  ASSERT_EQ(remote.code, 0) << remote.err;
+  // No --server, and none needed: a target that nothing listens on.
+  Result local = Sh(Render() + " " + room + " --local --server 127.0.0.1:1" + args + " --threads 2 --out " + (dir / "local.exr"));
+  ASSERT_EQ(local.code, 0) << local.err;
+  EXPECT_THAT(local.out, HasSubstr("in this process"));
+  EXPECT_THAT(local.out, HasSubstr("rebuild: version 2"));
+  EXPECT_THAT(local.out, HasSubstr("after: 48x48"));
+  EXPECT_THAT(local.out, HasSubstr("tree srdh v2"));
+  Image a = Read(dir / "server.exr"), b = Read(dir / "local.exr");
+  ASSERT_EQ(a.width, 48);
+  EXPECT_EQ(a.data, b.data) << "the engine in process answers as the server does";
+}
+
 TEST(RenderTest, MatchesTheStoredReference) {
   TempDir dir;
   ServerProcess server(dir / "data");
