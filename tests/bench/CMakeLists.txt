@@ -29,3 +29,6 @@ target_include_directories(srdh-bench-precision PRIVATE ${CMAKE_SOURCE_DIR}/test
 target_link_libraries(srdh-bench-precision PRIVATE srdh_core CLI11::CLI11)
 add_executable(srdh-bench-store bench_store.cc)
 target_link_libraries(srdh-bench-store PRIVATE srdh_core CLI11::CLI11)
+# The embedded library against Embree in the same process (client/local_tracer.h).
+add_executable(srdh-bench-local bench_local.cc)
+target_link_libraries(srdh-bench-local PRIVATE srdh_local CLI11::CLI11)
