@@ -18,6 +18,7 @@
 #include "core/scene/loaders.h"
 #include "core/workload/shadow_rays.h"
 #include "core/workload/view.h"
+#include "engine/intersect.h"
 #include "engine/query_engine.h"
 #include "test_env.h"
 
@@ -160,6 +161,59 @@ TEST(LocalTracerTest, QueriesFromSeveralThreadsAcrossTheSwap) {
   EXPECT_EQ(bad.load(), 0);
   EXPECT_EQ((*t)->Stats().version, 2u);
   EXPECT_EQ((*t)->Stats().rebuilds_done, 1u);
+}
+
+TEST(LocalTracerTest, ColumnsStepsAndHitsAreTheEngines) {
+  const Room& room = TheRoom();
+  auto t = LocalTracer::Create(room.scene, {.learn = false});
+  ASSERT_TRUE(t.ok()) << t.status();
+  std::shared_ptr<const service::SceneSnapshot> snap = (*t)->Snapshot();
+  // Steps: the counted binary SAH traversal, as the engine counts it.
+  std::vector<uint32_t> steps(room.rays.size());
+  LocalAnswerInfo info;
+  std::vector<uint8_t> a = Answers(**t, room.rays, {.steps_out = steps.data(), .info = &info});
+  std::vector<Ray> local = room.rays;
+  ASSERT_TRUE(snap->scene->frame.ToLocal(local).ok());
+  auto r = service::AnswerOccluded(*snap, local, {.want_steps = true}, std::chrono::steady_clock::now());
+  ASSERT_TRUE(r.ok()) << r.status();
+  EXPECT_EQ(a, r->occluded);
+  EXPECT_EQ(steps, r->steps);
+  EXPECT_EQ(info.kind, "sah") << "auto counts on the SAH tree before learning";
+  EXPECT_EQ(info.version, 1u);
+  uint64_t sum = 0;
+  for (uint32_t x : steps) sum += x;
+  EXPECT_EQ(info.traversal_steps, sum);
+  EXPECT_GT(sum, room.rays.size());
+  // Columns, every other ray active: the active ones answer and count as in a batch of rays.
+  std::vector<float> c[7];
+  std::vector<uint8_t> active;
+  for (size_t i = 0; i < room.rays.size(); ++i) {
+    const Ray& ray = room.rays[i];
+    for (int k = 0; k < 3; ++k) c[k].push_back(ray.org[k]), c[3 + k].push_back(ray.dir[k]);
+    c[6].push_back(ray.tmax);
+    active.push_back(i % 2);
+  }
+  std::vector<float> tmin(room.rays.size(), 0);
+  for (size_t i = 0; i < room.rays.size(); ++i) tmin[i] = room.rays[i].tmin;
+  std::vector<uint8_t> occ(room.rays.size(), 9);
+  std::vector<uint32_t> col_steps(room.rays.size(), 9);
+  ASSERT_TRUE((*t)->Occluded(RayColumns{c[0], c[1], c[2], c[3], c[4], c[5], tmin, c[6], active}, occ.data(), {.steps_out = col_steps.data()}).ok());
+  for (size_t i = 0; i < room.rays.size(); ++i) {
+    EXPECT_EQ(occ[i], i % 2 ? a[i] : 0) << i;
+    EXPECT_EQ(col_steps[i], i % 2 ? steps[i] : 0) << i;
+  }
+  // Closest hits: the engine's on the wide SAH tree.
+  std::vector<Hit> hits(room.rays.size());
+  ASSERT_TRUE((*t)->Intersect(room.rays, hits.data()).ok());
+  service::IntersectResult want = service::AnswerIntersect(*snap, local, 1);
+  size_t hit = 0;
+  for (size_t i = 0; i < room.rays.size(); ++i) {
+    EXPECT_EQ(hits[i].triangle, want.triangle[i]);
+    EXPECT_EQ(hits[i].t, want.t[i]);
+    hit += hits[i].Valid();
+    EXPECT_EQ(hits[i].Valid(), bool(a[i])) << "a shadow ray is occluded where it hits something within [tmin, tmax]";
+  }
+  EXPECT_GT(hit, 0u);
 }
 
 TEST(LocalTracerTest, HostileInputIsRefusedNamingIt) {
