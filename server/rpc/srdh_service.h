@@ -25,11 +25,13 @@ struct ServiceOptions {
   uint64_t parallel_batch_rays = 16384;
   int threads = 0;
   /// Fraction of query rays sampled into the scene's ray set when a request leaves
-  /// sample_fraction unset (0: none). Also the most a caller below the write role may sample:
+  /// sample_fraction unset (0: none). On by default so that a renderer that only queries gets
+  /// a learned tree without another call: with auto_rebuild, 1% of 25.6k query rays start the
+  /// first rebuild. Also the most a caller below the write role may sample:
   /// sampling a query's rays in writes the ray set, which is SubmitRays' role; such a caller's
   /// larger sample_fraction is lowered to this, and the answer's trailing metadata
   /// (kSampleClampedKey) says so.
-  double sample_traffic = 0;
+  double sample_traffic = 0.01;
   /// Rebuild on its own once the ray set has grown by max(auto_rebuild_min_rays, 25%)
   /// since the last build.
   bool auto_rebuild = true;
