@@ -118,7 +118,10 @@ grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerRead
       if (!chunk.has_header()) return ToGrpc(absl::InvalidArgumentError("the first chunk must be the header"));
       const v1::UploadHeader& h = chunk.header();
       if (h.files_size() == 0 && !h.positions().empty()) {
-        s = (*up)->BeginRaw(h.positions(), h.indices(), h.name());
+        // Moved, not copied: the upload writes them to its files, and nothing of them stays
+        // in memory through the load.
+        v1::UploadHeader* m = chunk.mutable_header();
+        s = (*up)->BeginRaw(std::move(*m->mutable_positions()), std::move(*m->mutable_indices()), h.name());
       } else {
         std::vector<StoredFile> files;
         for (const auto& f : h.files()) files.push_back({f.path(), f.size()});
@@ -138,6 +141,7 @@ grpc::Status SrdhService::UploadScene(grpc::ServerContext* ctx, grpc::ServerRead
   }
   if (grpc::Status idle = (*h)->Finish(grpc::Status::OK); !idle.ok()) return idle;  // ended idle: nothing is committed
   if (first) return ToGrpc(absl::InvalidArgumentError("empty upload: no header"));
+  v1::UploadSceneChunk().Swap(&chunk);  // the last chunk's buffers freed before the load, which the budget counts
   bool already = false;
   absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Commit(std::move(*up), &already, CallGone(ctx));
   if (!e.ok()) return ToGrpc(LoadStatus(ctx, e.status()));
