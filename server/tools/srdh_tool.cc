@@ -80,6 +80,11 @@ int main(int argc, char** argv) {
   trace_cmd->add_option("--srdh-prior-rays", trace.srdh_prior_rays,
                         "SRDH: at a node n rays reach, weigh their cost n/(n+K) against the SAH's (0: the rays' cost alone)")
       ->check(CLI::NonNegativeNumber)->capture_default_str();
+  trace_cmd->add_option("--wide-collapse", trace.wide_collapse,
+                        "SRDH: how its wide layouts are made from the binary tree, as srdh-server's --wide-collapse: rays "
+                        "(treelets and per-octant orders chosen by the exact wide cost of the training rays, at most 65,536 of "
+                        "them; the tree the server serves) or greedy (by box area)")
+      ->check(CLI::IsMember({"rays", "greedy"}))->capture_default_str();
   trace_cmd->add_option("--all-hits", trace.all_hits, "SRDH stage 2 on our traversal or on Embree (context filter)")
       ->check(CLI::IsMember({"ours", "embree"}))->capture_default_str();
   trace_cmd->add_option("--layout", trace.layout,

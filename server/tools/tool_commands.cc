@@ -65,6 +65,7 @@ absl::Status WriteJson(const std::string& path, const json& j) {
 
 struct SrdhTree {
   Bvh bvh;
+  std::vector<Ray> train;  ///< in the scene's frame: what the wide collapse is chosen for
 };
 
 /// Stages 2 and 3 on the loaded scene's SAH tree; records their times and figures in `j`.
@@ -125,14 +126,17 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
                   {"kernels", o.srdh_kernels}, {"miss_weight", o.srdh_miss}, {"subtree_cost", o.srdh_subtree},
                   {"stored_kernels", {{"left", st.kernel_count[0]}, {"right", st.kernel_count[1]},
                                       {"front-to-back", st.kernel_count[2]}, {"back-to-front", st.kernel_count[3]}}}};
-  return SrdhTree{std::move(*bvh)};
+  return SrdhTree{std::move(*bvh), std::move(set.rays)};
 }
 
 /// Traces `rays` on `bvh` (binary under `kernel`) or its wide collapse, one ray at a time or
 /// as octant streams, as --layout asks, and records the work in `j`: the binary traversal's
 /// steps, the wide counted variant's, and the stream kernel's own counters.
+/// The wide layouts are collapsed for `collapse_rays` (as the server collapses an SRDH tree
+/// for its ray set), greedily by area when it is empty (as the server's SAH tree).
 absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdOptions& o, const Bvh& bvh, const Scene& scene,
-                                         std::span<const Ray> rays, Kernel kernel, uint64_t seed, uint8_t* occ, json* j) {
+                                         std::span<const Ray> rays, Kernel kernel, uint64_t seed, uint8_t* occ, json* j,
+                                         std::span<const Ray> collapse_rays = {}) {
   std::string_view name = o.layout;
   const bool stream = name == "stream" || name.ends_with("-stream");
   if (name.ends_with("-stream")) name.remove_suffix(std::string_view("-stream").size());
@@ -163,9 +167,11 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
     binary_counts(stats);
     return stats;
   }
-  absl::StatusOr<WideTree> wide = WideTree::Build(bvh, kernel, *layout);
+  absl::StatusOr<WideTree> wide = collapse_rays.empty() ? WideTree::Build(bvh, kernel, *layout)
+                                                        : WideTree::BuildForRays(bvh, kernel, scene, collapse_rays, *layout);
   if (!wide.ok()) return wide.status();
-  Note(c, absl::StrFormat("collapsed to %s in %.1f ms (%.1f MiB); tracing %zu rays with %s%s", LayoutName(*layout), wide->BuildMs(),
+  const char* collapse = collapse_rays.empty() ? "greedy" : "rays";
+  Note(c, absl::StrFormat("collapsed to %s (%s) in %.1f ms (%.1f MiB); tracing %zu rays with %s%s", LayoutName(*layout), collapse, wide->BuildMs(),
                           wide->MemoryBytes() / 1048576.0, rays.size(), SimdSummary(),
                           stream ? absl::StrFormat(", as octant streams (groups of %d, %d cached occluders per octant, one by one "
                                                    "at %d rays or fewer)", o.stream.width, o.stream.cache, o.stream.single_below)
@@ -190,7 +196,7 @@ absl::StatusOr<TraceStats> TraceOnLayout(const CommonOptions& c, const TraceCmdO
   binary_counts(TraceOccluded(bvh, scene, rays, {.kernel = kernel, .seed = seed, .threads = c.threads, .precision = precision, .alpha = alpha}, again.data()));
   (*j)["wide"] = {{"nodes_visited", w.nodes_visited}, {"boxes_tested", w.boxes_tested}, {"leaves_visited", w.leaves_visited},
                   {"triangles_tested", w.triangles_tested}, {"nodes_per_ray", w.nodes_visited / n},
-                  {"boxes_per_ray", w.boxes_tested / n}, {"bytes", wide->MemoryBytes()}, {"collapse_ms", wide->BuildMs()},
+                  {"boxes_per_ray", w.boxes_tested / n}, {"bytes", wide->MemoryBytes()}, {"collapse", collapse}, {"collapse_ms", wide->BuildMs()},
                   {"simd", std::string(SimdPathName(ActiveSimdPath()))}};
   if (stream)
     (*j)["stream"] = {{"width", o.stream.width}, {"cache", o.stream.cache}, {"single_below", o.stream.single_below},
@@ -317,7 +323,11 @@ absl::Status RunTrace(const CommonOptions& c, const TraceCmdOptions& o) {
     if (absl::Status f = l->scene.frame.ToLocal(*train, &train_moves); !f.ok()) return f;
     absl::StatusOr<SrdhTree> srdh = BuildSrdhFromRays(c, o, *l, std::move(*train), &j);
     if (!srdh.ok()) return srdh.status();
-    absl::StatusOr<TraceStats> st = TraceOnLayout(c, o, srdh->bvh, l->scene, *rays, Kernel::kStored, o.seed, occ.data(), &j);
+    if (o.wide_collapse != "rays" && o.wide_collapse != "greedy")
+      return absl::InvalidArgumentError(absl::StrCat("unknown --wide-collapse '", o.wide_collapse, "' (rays, greedy)"));
+    std::span<const Ray> collapse_rays;
+    if (o.wide_collapse == "rays") collapse_rays = srdh->train;
+    absl::StatusOr<TraceStats> st = TraceOnLayout(c, o, srdh->bvh, l->scene, *rays, Kernel::kStored, o.seed, occ.data(), &j, collapse_rays);
     if (!st.ok()) return st.status();
     stats = *st;
     j["kernel"] = "stored";

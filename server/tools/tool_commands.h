@@ -52,6 +52,9 @@ struct TraceCmdOptions {
   int srdh_rotate_passes = 4;
   std::string srdh_subtree = "count";
   std::string all_hits = "embree";
+  /// How --tree srdh's wide layouts are made from its binary tree, as the server's
+  /// --wide-collapse: rays (for the training rays) or greedy (by box area).
+  std::string wide_collapse = "rays";
 };
 
 absl::Status RunInfo(const CommonOptions& common, const InfoOptions& o);

@@ -193,7 +193,7 @@ TEST(RolesStreamsTest, AQueryRoleTokenSamplesNoMoreThanSampleTraffic) {
 TEST(RolesStreamsTest, OneClientHoldsAtMostItsStreamsAndIdleStreamsEnd) {
   TempDir dir;
   ServerProcess server(dir / "data", WithMetrics(dir, {"--auth-tokens", WriteTokens(dir), "--max-threads", "16", "--max-streams-per-client", "3",
-                                                       "--stream-idle-seconds", "2"}));
+                                                       "--stream-idle-seconds", "2", "--sample-traffic", "0"}));  // ray sets counted exactly
   auto write = Connect(server.Address(), kWriteToken);
   auto query = Connect(server.Address(), kQueryToken);
   auto other = Connect(server.Address(), kOtherQueryToken);

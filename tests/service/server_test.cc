@@ -803,6 +803,36 @@ TEST(ServerTest, SampledTrafficFillsTheRaySet) {
   EXPECT_EQ(after.GetScene(info->scene_id())->ray_set_size(), sampled);
 }
 
+TEST(ServerTest, AServerThatIsOnlyQueriedLearnsByDefault) {
+  // Default flags, no SubmitRays, no Rebuild: the server samples 1% of the queries' rays into
+  // the ray set, rebuilds on its own, and auto moves to a tree it timed.
+  const std::string room = srdh::testing::BundledScenes() + "/room";
+  Scene scene = *LoadScene(room);
+  Bvh sah = *BuildSahBvh(scene);
+  const std::string rays = Bytes(GenerateShadowRays(scene, sah, *LoadView(room + "/view.json"), {.resolution = 64, .seed = 3})->rays);
+  TempDir dir;
+  ServerProcess server(dir / "data");
+  client::Client c(server.Address());
+  auto info = c.Upload(room);
+  ASSERT_TRUE(info.ok()) << info.status();
+  auto first = c.Occluded(info->scene_id(), rays);
+  ASSERT_TRUE(first.ok()) << first.status();
+  uint64_t version = 1;
+  for (int pass = 0; pass < 200 && version < 2; ++pass) {
+    auto r = c.Occluded(info->scene_id(), rays);
+    ASSERT_TRUE(r.ok()) << r.status();
+    EXPECT_EQ(r->occluded(), first->occluded()) << "pass " << pass << ": the same answers on every tree";
+    version = r->version();
+    if (version < 2) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  EXPECT_EQ(version, 2u) << "no rebuild from sampled queries";
+  auto stats = c.Stats(info->scene_id());
+  ASSERT_TRUE(stats.ok()) << stats.status();
+  ASSERT_EQ(stats->scenes_size(), 1);
+  EXPECT_GE(stats->scenes(0).ray_set_size(), 256u) << "the ray set grew from the queries alone";
+  EXPECT_NE(stats->scenes(0).auto_reason(), "") << "auto says what it answers with";
+}
+
 TEST(ServerTest, LimitsNameThemselves) {
   TempDir dir;
   bool shared = srdh::testing::HaveSharedScenes();

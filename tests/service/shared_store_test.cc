@@ -79,7 +79,7 @@ struct Replicas {
   explicit Replicas(int n, std::vector<std::string> extra = {}) {
     for (int i = 0; i < n; ++i) {
       std::vector<std::string> flags = {"--auto-rebuild", "false", "--poll-seconds", std::to_string(kPoll), "--replica-name", "r" + std::to_string(i),
-                                        "--threads", "1"};
+                                        "--threads", "1", "--sample-traffic", "0"};  // ray sets counted exactly
       flags.insert(flags.end(), extra.begin(), extra.end());
       r.push_back(std::make_unique<ServerProcess>(data, flags, dir / ("r" + std::to_string(i))));
       c.push_back(std::make_unique<client::Client>(r.back()->Address()));
@@ -247,7 +247,7 @@ TEST(SharedStoreTest, ScenesPastTheMemoryBudgetAreEvictedAndReloadOnDemand) {
   const double bytes = std::max(2.6 * double(one), 8.8 * double(fs::file_size(dir / "cube0.obj")));
   ASSERT_LT(bytes, 3.0 * double(one)) << "the cubes no longer fit the test's arithmetic";
   const std::string budget = std::to_string(static_cast<uint64_t>(std::ceil(bytes / (1 << 20))));
-  ServerProcess server(dir / "data", {"--memory-budget-mib", budget, "--poll-seconds", "0", "--auto-rebuild", "false"});
+  ServerProcess server(dir / "data", {"--memory-budget-mib", budget, "--poll-seconds", "0", "--auto-rebuild", "false", "--sample-traffic", "0"});
   client::Client c(server.Address());
   std::vector<std::string> ids;
   for (int i = 0; i < 3; ++i) {

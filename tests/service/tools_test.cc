@@ -39,7 +39,7 @@ std::string LastLine(const std::string& s) {
 
 TEST(CliTest, UploadQuerySubmitRebuildStats) {
   TempDir dir;
-  ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0"});  // the ray set counted exactly
   std::string srv = " --server " + server.Address() + " ";
   // Sponza and its ref64 files, or the bundled courtyard with the same files made here.
   const srdh::testing::RefFixture& fixture = srdh::testing::SharedOrBundled("sponza-dabrovic", "courtyard");

@@ -200,6 +200,29 @@ TEST(SrdhToolTest, TraceWithAnSrdhTreeTrainedOnAPreRender) {
   EXPECT_THAT(no_train.err, HasSubstr("--train"));
 }
 
+TEST(SrdhToolTest, TheSrdhTreesWideLayoutIsCollapsedForItsTrainingRaysAsTheServers) {
+  // The tree the server serves: the wide collapse chosen for the ray set by default; greedy
+  // on request. Same answers; on the training rays the collapse for them is never dearer.
+  srdh::testing::TempDir dir;
+  ASSERT_EQ(RunTool("rays " + Room() + " --view " + Room() + "/view.json --res 16 --out " + (dir / "t.rays")).code, 0);
+  auto trace = [&](const std::string& rays, const std::string& extra, const std::string& name) {
+    Result r = RunTool("trace " + Room() + " --rays " + rays + " --tree srdh --train " + (dir / "t.rays") + " --layout wide8 --out " +
+                       (dir / (name + ".occ")) + " --stats-json " + (dir / (name + ".json")) + extra);
+    EXPECT_EQ(r.code, 0) << r.err;
+    return nlohmann::json::parse(srdh::testing::ReadText(dir / (name + ".json")));
+  };
+  nlohmann::json rays = trace(dir / "t.rays", "", "rays"), greedy = trace(dir / "t.rays", " --wide-collapse greedy", "greedy");
+  EXPECT_EQ(rays["wide"]["collapse"], "rays");
+  EXPECT_EQ(greedy["wide"]["collapse"], "greedy");
+  EXPECT_EQ(srdh::testing::ReadText(dir / "rays.occ"), srdh::testing::ReadText(dir / "greedy.occ"));
+  EXPECT_LE(rays["wide"]["nodes_visited"].get<uint64_t>() + rays["wide"]["leaves_visited"].get<uint64_t>(),
+            greedy["wide"]["nodes_visited"].get<uint64_t>() + greedy["wide"]["leaves_visited"].get<uint64_t>());
+  Result bad = RunTool("trace " + Room() + " --rays " + (dir / "t.rays") + " --tree srdh --train " + (dir / "t.rays") +
+                       " --wide-collapse sometimes --out " + (dir / "b.occ"));
+  EXPECT_NE(bad.code, 0);
+  EXPECT_THAT(bad.err + bad.out, HasSubstr("--wide-collapse"));
+}
+
 TEST(SrdhToolTest, ErrorsAreClearAndExitNonZero) {
   srdh::testing::TempDir dir;
   Result missing = RunTool("info " + (dir / "nothing.obj"));
