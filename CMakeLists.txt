@@ -9,17 +9,24 @@ if(NOT CMAKE_BUILD_TYPE)
 endif()
 
 
+# SRDH_PYTHON_ONLY: only the libraries the Python package's native extension links (srdh_local
+# and what it stands on: the engine, the core, Embree), for client/python/CMakeLists.txt, which
+# adds this directory with it ON. No gRPC, no protobuf, no server, no tests or benchmarks.
+option(SRDH_PYTHON_ONLY "build only srdh_local and the libraries below it (the Python extension's)" OFF)
+
 find_package(embree 3 REQUIRED)
 find_package(TBB REQUIRED)
 find_package(TinyGLTF CONFIG REQUIRED)
 find_package(tinyobjloader CONFIG REQUIRED)
 find_package(nlohmann_json REQUIRED)
 find_package(absl CONFIG REQUIRED)
-find_package(CLI11 CONFIG REQUIRED)
-find_package(GTest CONFIG REQUIRED)
-find_package(Protobuf REQUIRED)
-find_package(gRPC CONFIG REQUIRED)
-find_package(prometheus-cpp CONFIG REQUIRED)
+if(NOT SRDH_PYTHON_ONLY)
+  find_package(CLI11 CONFIG REQUIRED)
+  find_package(GTest CONFIG REQUIRED)
+  find_package(Protobuf REQUIRED)
+  find_package(gRPC CONFIG REQUIRED)
+  find_package(prometheus-cpp CONFIG REQUIRED)
+endif()
 
 # OpenImageIO's CMake config needs openimageio-tools and exports /usr/include/opencv4, which exists
 # only with libopencv-dev. pkg-config gives the same library without that.
@@ -34,6 +41,12 @@ add_compile_options(-Wall -Wextra -Wno-unused-parameter -Wno-missing-field-initi
 # not in another, so the tests run the bits that ship and every SIMD path agrees with the
 # scalar traversal (server/core/simd/wide_kernels_impl.h).
 add_compile_options(-ffp-contract=off)
+
+if(SRDH_PYTHON_ONLY)
+  add_subdirectory(server)
+  add_subdirectory(client)
+  return()
+endif()
 
 add_subdirectory(proto)
 add_subdirectory(server)

@@ -1,3 +1,11 @@
+# The engine in the renderer's own process (client/local_tracer.h): no gRPC, no server.
+add_library(srdh_local STATIC local_tracer.cc)
+target_include_directories(srdh_local PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/..>)
+target_link_libraries(srdh_local PUBLIC srdh_engine absl::status absl::statusor absl::strings)
+if(SRDH_PYTHON_ONLY)
+  return()  # the Python extension links srdh_local only
+endif()
+
 add_library(srdh_client STATIC client.cc mesh.cc shm.cc)
 target_include_directories(srdh_client PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/..> $<INSTALL_INTERFACE:include>)
 target_link_libraries(srdh_client PUBLIC srdh_proto srdh_util absl::status absl::statusor absl::strings nlohmann_json::nlohmann_json)
@@ -34,8 +42,3 @@ install(FILES ${CMAKE_CURRENT_BINARY_DIR}/srdhConfig.cmake ${CMAKE_CURRENT_BINAR
         DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/srdh)
 configure_file(${CMAKE_CURRENT_SOURCE_DIR}/srdh-client.pc.in ${CMAKE_CURRENT_BINARY_DIR}/srdh-client.pc @ONLY)
 install(FILES ${CMAKE_CURRENT_BINARY_DIR}/srdh-client.pc DESTINATION ${CMAKE_INSTALL_LIBDIR}/pkgconfig)
-
-# The engine in the renderer's own process (client/local_tracer.h): no gRPC, no server.
-add_library(srdh_local STATIC local_tracer.cc)
-target_include_directories(srdh_local PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/..>)
-target_link_libraries(srdh_local PUBLIC srdh_engine absl::status absl::statusor absl::strings)

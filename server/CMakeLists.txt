@@ -47,8 +47,10 @@ target_link_libraries(srdh_core
   PUBLIC srdh_util embree TBB::tbb absl::status absl::statusor absl::strings nlohmann_json::nlohmann_json
   PRIVATE TinyGLTF::TinyGLTF tinyobjloader::tinyobjloader PkgConfig::OIIO)
 
-add_executable(srdh-tool tools/srdh_tool.cc tools/tool_commands.cc)
-target_link_libraries(srdh-tool PRIVATE srdh_core CLI11::CLI11)
+if(NOT SRDH_PYTHON_ONLY)
+  add_executable(srdh-tool tools/srdh_tool.cc tools/tool_commands.cc)
+  target_link_libraries(srdh-tool PRIVATE srdh_core CLI11::CLI11)
+endif()
 
 # The engine: snapshots of a scene's trees, the registry of tree kinds, the query path and its
 # statistics. No gRPC, no HTTP, no store: the service builds on it, never the other way.
@@ -65,6 +67,9 @@ add_library(srdh_engine STATIC
 )
 target_include_directories(srdh_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(srdh_engine PUBLIC srdh_core absl::status absl::statusor absl::strings)
+if(SRDH_PYTHON_ONLY)
+  return()  # the Python extension's libraries end here (srdh_local: client/CMakeLists.txt)
+endif()
 
 # The store: content-addressed scenes on disk, uploads, ray sets and their replica parts, the
 # catalog with lazy load and eviction. It publishes the engine's snapshots; no gRPC, no HTTP.
