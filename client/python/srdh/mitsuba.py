@@ -1,9 +1,13 @@
-"""srdh for Mitsuba 3: a loaded scene's triangles uploaded to srdh-server, Mitsuba rays answered
-there, and a direct-lighting integrator, `srdh_direct`, whose shadow rays all go to the server.
+"""srdh for Mitsuba 3: Mitsuba rays answered by srdh's engine, either in this process
+("embedded": a srdh.LocalTracer made from the scene's world-space triangles, kept per scene) or
+by srdh-server ("service": the triangles uploaded, the rays sent), and a direct-lighting
+integrator, `srdh_direct`, whose shadow rays all go to one of them.
 
     import mitsuba as mi, srdh, srdh.mitsuba as smi
-    mi.set_variant("llvm_ad_rgb")          # or any variant: the arrays go through numpy
+    mi.set_variant("llvm_ad_rgb")          # embedded: a CPU (llvm or scalar) variant; service: any
     scene = mi.load_file("scene.xml")
+    occluded = smi.ray_test(scene, rays)                  # embedded: mi.Bool, as scene.ray_test(rays)
+    image = mi.render(scene, integrator=smi.integrator(emitter_samples=4), spp=16)   # embedded
     client = srdh.Client("127.0.0.1:50051")
     sid = smi.upload(client, scene)        # world-space triangles of every mesh and instance
     occluded = smi.ray_test(client, sid, rays)            # mi.Bool, as scene.ray_test(rays)
@@ -16,13 +20,16 @@ docs/clients.md, "Mitsuba 3".
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
+import weakref
 from typing import Callable, Optional
 
 import numpy as np
 
 from .client import _TRANSPORTS, Client, query_fields
+from .local import LocalTracer, default_threads
 
 # Past this magnitude the server refuses a ray (docs/design.md: Embree's FLT_LARGE); such rays,
 # and rays with a NaN, no direction or a negative maxt, are answered "not occluded" here without
@@ -30,6 +37,12 @@ from .client import _TRANSPORTS, Client, query_fields
 _LARGE = 1.844e18
 # What srdh_transport passes on: the options Client.occluded and Client.occluded_stream both take.
 _STREAM_QUERY = ("tree", "kernel", "layout", "precision", "alpha", "stats", "transport")
+# Where the rays are answered: "embedded" (srdh.LocalTracer in this process), "service"
+# (srdh-server through a srdh.Client), "attached" (reserved: a server's engine shared with this
+# process; not available yet).
+MODES = ("embedded", "service", "attached")
+# What LocalTracer.occluded takes per call in embedded mode.
+_EMBEDDED_QUERY = ("tree", "precision", "alpha", "threads", "sample", "info")
 
 
 def _modules():
@@ -241,9 +254,47 @@ def srdh_transport(client: Client, scene_id: str, batch_rays: int = 1 << 20, in_
     return send
 
 
-def ray_test(client: Optional[Client], scene_id: str, rays, active=True, transport=None,
-             timings: Optional[dict] = None, **query):
-    """scene.ray_test(rays, active) answered by srdh-server: a mi.Bool, True where a ray hits a
+def _check_mode(mode: str):
+    if mode == "attached":
+        raise NotImplementedError("srdh.mitsuba: mode 'attached' (a server's engine shared with this process) is not available yet; "
+                                  "use 'embedded' or 'service'")
+    if mode not in MODES:
+        raise ValueError(f"srdh.mitsuba: mode must be one of {MODES}, not {mode!r}")
+
+
+def ray_test(first, *args, mode: Optional[str] = None, **kw):
+    """scene.ray_test(rays, active) answered by srdh: a mi.Bool, True where a ray hits a
+    triangle within [0, rays.maxt]. Inactive lanes answer False.
+
+    ray_test(scene, rays, active=True, mode="embedded", tracer=None, timings=None, **query):
+    in this process, by the scene's srdh.LocalTracer (local_tracer(scene), made at the first
+    call and kept; or `tracer`); query: LocalTracer.occluded's tree, precision, alpha, threads,
+    sample, info.
+
+    ray_test(client, scene_id, rays, active=True, transport=None, timings=None, **query)
+    (mode "service", the default with a client): by srdh-server (_ray_test_service).
+
+    Mitsuba's shadow rays (Interaction.spawn_ray_to) already end a shadow epsilon short of
+    their target, so their maxt is used as it is. Rays with a NaN or huge coordinate, no
+    direction, or a NaN or negative maxt are answered False without being traced, which is
+    what Mitsuba's own traversal answers for them in practice."""
+    mi, _ = _modules()
+    if isinstance(first, mi.Scene):
+        mode = mode or "embedded"
+        _check_mode(mode)
+        if mode == "service":
+            raise ValueError("srdh.mitsuba.ray_test: mode 'service' takes a client and a scene id: ray_test(client, scene_id, rays)")
+        return _ray_test_embedded(first, *args, **kw)
+    mode = mode or "service"
+    _check_mode(mode)
+    if mode != "service":
+        raise ValueError(f"srdh.mitsuba.ray_test: mode {mode!r} takes the mi.Scene: ray_test(scene, rays, mode={mode!r})")
+    return _ray_test_service(first, *args, **kw)
+
+
+def _ray_test_service(client: Optional[Client], scene_id: str, rays, active=True, transport=None,
+                      timings: Optional[dict] = None, **query):
+    """ray_test(client, scene_id, rays, ...): scene.ray_test(rays, active) answered by srdh-server: a mi.Bool, True where a ray hits a
     triangle within [0, rays.maxt]. Mitsuba's shadow rays (Interaction.spawn_ray_to) already
     end a shadow epsilon short of their target, so their maxt is sent as it is. Inactive lanes
     are not sent and answer False.
@@ -277,6 +328,88 @@ def ray_test(client: Optional[Client], scene_id: str, rays, active=True, transpo
     return out
 
 
+# --- embedded: the engine in this process --------------------------------------------------
+
+_tracers = {}  # id(scene) -> (weak or strong reference to the scene, {options: LocalTracer})
+
+
+def local_tracer(scene, **options) -> LocalTracer:
+    """The srdh.LocalTracer of `scene` (its world-space triangles, scene_triangles), made at the
+    first call with these options and kept for the scene while it lives (forget(scene) drops
+    it). options: LocalTracer's (threads: default every core; precision "fast"; learn, ...)."""
+    options.setdefault("threads", default_threads())
+    key = tuple(sorted(options.items()))
+    entry = _tracers.get(id(scene))
+    if entry is not None and entry[0]() is not scene:
+        entry = None
+    if entry is None:
+        try:
+            ref = weakref.ref(scene, lambda _r, k=id(scene): _tracers.pop(k, None))
+        except TypeError:  # not weakly referenceable: held until forget(scene)
+            ref = (lambda s: (lambda: s))(scene)
+        entry = (ref, {})
+        _tracers[id(scene)] = entry
+    tracer = entry[1].get(key)
+    if tracer is None:
+        positions, indices = scene_triangles(scene)
+        tracer = LocalTracer(positions, indices, **options)
+        entry[1][key] = tracer
+    return tracer
+
+
+def forget(scene):
+    """Drops the LocalTracers kept for `scene` (local_tracer)."""
+    entry = _tracers.pop(id(scene), None)
+    if entry is not None:
+        for t in entry[1].values():
+            t.close()
+
+
+def _full(mi, dr, v, n):
+    """v as an array of n lanes (a width-1 array or a literal broadcast)."""
+    return v if dr.width(v) == n else dr.gather(type(v), v, dr.zeros(mi.UInt32, n))
+
+
+def embedded_columns(rays, active=True):
+    """The columns LocalTracer.occluded reads for a mi.Ray3f, evaluated in one Dr.Jit launch,
+    with no copy and no compaction: ((o.x, o.y, o.z), (d.x, d.y, d.z), maxt, keep), keep the
+    lanes to trace (active, and sendable: no NaN or huge coordinate, a direction, a maxt >= 0)."""
+    mi, dr = _modules()
+    n = dr.width(rays)
+    o, d, maxt = rays.o, rays.d, mi.Float(rays.maxt)
+    keep = mi.Bool(active) & (maxt >= 0)
+    for v in (o.x, o.y, o.z, d.x, d.y, d.z):
+        keep &= dr.abs(v) <= _LARGE  # false for NaN
+    keep &= (d.x != 0) | (d.y != 0) | (d.z != 0)
+    cols = [_full(mi, dr, v, n) for v in (o.x, o.y, o.z, d.x, d.y, d.z, maxt, keep)]
+    dr.eval(*cols)
+    # The LLVM backend runs kernels asynchronously: the tracer reads this memory next, so this
+    # is the one wait a pass needs (the rays' own kernel and the mask's, together).
+    dr.sync_thread()
+    return tuple(cols[0:3]), tuple(cols[3:6]), cols[6], cols[7]
+
+
+def _ray_test_embedded(scene, rays, active=True, tracer: Optional[LocalTracer] = None, timings: Optional[dict] = None, **query):
+    mi, dr = _modules()
+    unknown = sorted(set(query) - set(_EMBEDDED_QUERY))
+    if unknown:
+        raise TypeError(f"srdh.mitsuba.ray_test (embedded): unknown option(s) {', '.join(unknown)}; it takes {', '.join(_EMBEDDED_QUERY)}")
+    t0 = time.perf_counter()
+    tracer = tracer or local_tracer(scene)
+    n = dr.width(rays)
+    org, dir, maxt, keep = embedded_columns(rays, active)
+    t1 = time.perf_counter()
+    out = np.empty(n, np.bool_)
+    tracer.occluded(org, dir, maxt, active=keep, out=out, **query)
+    t2 = time.perf_counter()
+    answers = mi.Bool(out)
+    t3 = time.perf_counter()
+    if timings is not None:
+        for k, v in (("pack", t1 - t0), ("trace", t2 - t1), ("unpack", t3 - t2)):
+            timings[k] = timings.get(k, 0.0) + v
+    return answers
+
+
 # --- the integrator ------------------------------------------------------------------------
 
 
@@ -295,13 +428,17 @@ def _integrator_class():
         hit (and `bsdf_samples` BSDF samples, with MIS, if asked), every emitter sample's shadow
         ray answered by srdh-server in one batch per sample pass.
 
-        Properties: server (host:port; default $SRDH_SERVER), scene_id (default: the scene is
-        uploaded at its first render), emitter_samples (1), bsdf_samples (0), hide_emitters
-        (false), visibility ("srdh", or "mitsuba": scene.ray_test on the same rays, a
-        baseline), precision ("default", "fast", "robust"), batch_rays (1048576).
+        Properties: mode ("embedded": the scene's srdh.LocalTracer in this process, made at
+        its first render and kept; "service": srdh-server; default "service" when a server,
+        scene_id, client or transport is given, or $SRDH_SERVER is set, else "embedded"),
+        server (host:port; default $SRDH_SERVER), scene_id (default: the scene is uploaded at
+        its first render), emitter_samples (1), bsdf_samples (0), hide_emitters (false),
+        visibility ("srdh", or "mitsuba": scene.ray_test on the same rays, a baseline),
+        precision ("default", "fast", "robust"), tree ("auto"), batch_rays (1048576);
+        embedded: threads (0: every core), learn (true).
         Attributes: client (a srdh.Client, made from `server` if not set), transport (see
-        ray_test), on_shadow_rays (a callable given each batch's packed rays, lanes and
-        answers)."""
+        ray_test), tracer (embedded: a srdh.LocalTracer to use instead of the scene's),
+        on_shadow_rays (a callable given each batch's packed rays, lanes and answers)."""
 
         def __init__(self, props):
             super().__init__(props)
@@ -313,12 +450,20 @@ def _integrator_class():
             self.visibility = props.get("visibility", "srdh")
             self.precision = props.get("precision", "default")
             self.batch_rays = int(props.get("batch_rays", 1 << 20))
+            self.mode = props.get("mode", "") or None
+            self.tree = props.get("tree", "auto")
+            self.threads = int(props.get("threads", 0))
+            self.learn = bool(props.get("learn", True))
+            if self.mode is not None:
+                _check_mode(self.mode)
             if self.visibility not in ("srdh", "mitsuba"):
                 raise ValueError(f"srdh_direct: visibility must be 'srdh' or 'mitsuba', not {self.visibility!r}")
             if self.emitter_samples < 0 or self.bsdf_samples < 0 or self.emitter_samples + self.bsdf_samples == 0:
                 raise ValueError("srdh_direct: emitter_samples and bsdf_samples must be >= 0 and not both 0")
             self.client = None
             self.transport = None
+            self.tracer = None
+            self.timings = None  # a dict: gains "rays" (the shadow rays' kernel) and ray_test's seconds
             self.on_shadow_rays = None
             self._uploaded = {}  # id(scene) -> (scene, scene id)
             self.shadow_rays = 0
@@ -337,11 +482,36 @@ def _integrator_class():
                 self.client = Client(self.server)
             return self.client
 
+        def chosen_mode(self):
+            """mode, or the default: service when a server is named, else embedded."""
+            if self.mode:
+                return self.mode
+            named = self.client or self.server or self.scene_id or self.transport or os.environ.get("SRDH_SERVER")
+            return "service" if named else "embedded"
+
+        def _tracer(self, scene):
+            if self.tracer is not None:
+                return self.tracer
+            precision = "fast" if self.precision == "default" else self.precision
+            return local_tracer(scene, threads=self.threads or default_threads(), precision=precision, learn=self.learn)
+
         def occluded(self, scene, rays, active):
             """The shadow rays' answers from the chosen source; `on_shadow_rays` sees them."""
             n = dr.width(active)
             if self.visibility == "mitsuba" and self.on_shadow_rays is None:
                 return scene.ray_test(rays, active)
+            if self.visibility == "srdh" and self.chosen_mode() == "embedded":
+                # The columns are read where Dr.Jit holds them, the mask passed, nothing compacted.
+                tracer = self._tracer(scene)
+                before = tracer.stats()["rays_answered"]
+                out = _ray_test_embedded(scene, rays, active, tracer=tracer, tree=self.tree, timings=self.timings)
+                self.shadow_rays += tracer.stats()["rays_answered"] - before  # the lanes traced
+                if self.on_shadow_rays is not None:
+                    lanes, packed = pack_rays(rays, active)
+                    answers = dr.gather(mi.Bool, out, lanes).numpy() if len(packed) else np.zeros(0, bool)
+                    self.on_shadow_rays(packed, lanes.numpy(), answers)
+                return out
+            _check_mode(self.chosen_mode())
             lanes, packed = pack_rays(rays, active)
             if self.visibility == "mitsuba":
                 occ = scene.ray_test(rays, active)
@@ -349,7 +519,7 @@ def _integrator_class():
                 out = occ
             else:
                 send = self.transport or srdh_transport(self._client(), self._scene_id(scene), batch_rays=self.batch_rays,
-                                                        precision=self.precision)
+                                                        precision=self.precision, tree=self.tree)
                 answers = send(packed) if len(packed) else np.zeros(0, bool)
                 out = unpack_answers(lanes, answers, n)
             self.shadow_rays += len(packed)
@@ -378,7 +548,11 @@ def _integrator_class():
                 contribution = bsdf_val * emitter_weight * weight / ne
                 # The rays and what they would add are evaluated before the visibility, on
                 # either source, so that both renders run the same kernels.
+                t0 = time.perf_counter() if self.timings is not None else 0
                 dr.eval(shadow, contribution, act)
+                if self.timings is not None:
+                    dr.sync_thread()  # profiling only: the kernel's own time
+                    self.timings["rays"] = self.timings.get("rays", 0.0) + time.perf_counter() - t0
                 occluded = self.occluded(scene, shadow, act)
                 result += dr.select(act & ~occluded, contribution, 0.0)
             for _ in range(nb):
@@ -397,7 +571,7 @@ def _integrator_class():
             return result, si.is_valid() | ~active, []
 
         def to_string(self):
-            return (f"SrdhDirect[visibility={self.visibility}, emitter_samples={self.emitter_samples}, "
+            return (f"SrdhDirect[mode={self.chosen_mode()}, visibility={self.visibility}, emitter_samples={self.emitter_samples}, "
                     f"bsdf_samples={self.bsdf_samples}]")
 
     return SrdhDirect
@@ -418,9 +592,10 @@ def register():
 
 
 def integrator(client: Optional[Client] = None, scene_id: Optional[str] = None, **props):
-    """An srdh_direct integrator using `client` (and `scene_id`, or the scene uploaded at its
-    first render). props: the integrator's properties (emitter_samples=4, visibility="mitsuba",
-    ...)."""
+    """An srdh_direct integrator: with `client` (and `scene_id`, or the scene uploaded at its
+    first render) mode "service" by default; without, "embedded" (unless $SRDH_SERVER or a
+    server property names one). props: the integrator's properties (mode="embedded",
+    emitter_samples=4, visibility="mitsuba", ...)."""
     mi, _ = _modules()
     register()
     d = {"type": "srdh_direct", **props}

@@ -1,0 +1,328 @@
+// srdh._native: srdh::LocalTracer (client/local_tracer.h) in Python's own process, with
+// nanobind. The Python side is srdh/local.py (srdh.LocalTracer); this module only checks what
+// it is given and calls the engine.
+//
+// Arrays are read where the caller keeps them: anything nanobind's nb::ndarray takes (numpy,
+// Dr.Jit after dr.eval, or any object speaking DLPack or the buffer protocol) on the CPU. An
+// array of another dtype, or one whose elements are not contiguous, is refused with a
+// ValueError naming the argument, never copied behind the caller's back. Answers are written
+// into the caller's own `out` (uint8 or bool, one byte per ray). The GIL is released while the
+// engine traces, builds or waits. A non-OK absl::Status becomes a ValueError
+// (INVALID_ARGUMENT, OUT_OF_RANGE: the message names the bad ray's index) or a RuntimeError.
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+#include <nanobind/stl/optional.h>
+#include <nanobind/stl/string.h>
+
+#include <chrono>
+#include <cstdint>
+#include <memory>
+#include <optional>
+#include <span>
+#include <stdexcept>
+#include <string>
+
+#include "absl/status/status.h"
+#include "absl/strings/str_cat.h"
+#include "client/local_tracer.h"
+
+namespace nb = nanobind;
+using namespace nb::literals;
+
+namespace srdh {
+namespace {
+
+using In = nb::ndarray<nb::ro, nb::device::cpu>;
+using Out = nb::ndarray<nb::device::cpu>;
+
+[[noreturn]] void Raise(const absl::Status& s) {
+  std::string msg(s.message());
+  if (s.code() == absl::StatusCode::kInvalidArgument || s.code() == absl::StatusCode::kOutOfRange) throw std::invalid_argument(msg);
+  throw std::runtime_error(absl::StrCat(absl::StatusCodeToString(s.code()), ": ", msg));
+}
+
+void Check(const absl::Status& s) {
+  if (!s.ok()) Raise(s);
+}
+
+std::string DtypeName(nb::dlpack::dtype d) {
+  const char* code = "?";
+  switch (static_cast<nb::dlpack::dtype_code>(d.code)) {
+    case nb::dlpack::dtype_code::Int: code = "int"; break;
+    case nb::dlpack::dtype_code::UInt: code = "uint"; break;
+    case nb::dlpack::dtype_code::Float: code = "float"; break;
+    case nb::dlpack::dtype_code::Bool: return "bool";
+    default: code = "other"; break;
+  }
+  return absl::StrCat(code, d.bits);
+}
+
+enum class Kind { kFloat32, kUint32, kByte };  // kByte: uint8 or bool
+
+bool Matches(nb::dlpack::dtype d, Kind k) {
+  using C = nb::dlpack::dtype_code;
+  if (d.lanes != 1) return false;
+  switch (k) {
+    case Kind::kFloat32: return d.code == uint8_t(C::Float) && d.bits == 32;
+    case Kind::kUint32: return d.code == uint8_t(C::UInt) && d.bits == 32;
+    case Kind::kByte: return (d.code == uint8_t(C::UInt) || d.code == uint8_t(C::Bool)) && d.bits == 8;
+  }
+  return false;
+}
+
+const char* Wanted(Kind k) {
+  switch (k) {
+    case Kind::kFloat32: return "float32";
+    case Kind::kUint32: return "uint32";
+    case Kind::kByte: return "uint8 or bool";
+  }
+  return "";
+}
+
+/// `a`'s element count, after checking its dtype and that its elements are C-contiguous.
+/// `ndim` 0: any number of dimensions; `inner` non-zero: the last dimension must be that.
+template <class A>
+size_t Checked(const A& a, const char* name, Kind k, size_t ndim = 1, size_t inner = 0) {
+  if (!Matches(a.dtype(), k))
+    throw std::invalid_argument(absl::StrCat(name, ": a ", DtypeName(a.dtype()), " array; srdh reads the caller's memory without copying, "
+                                             "so it must be ", Wanted(k), " (convert it first, e.g. numpy.asarray(x, numpy.",
+                                             k == Kind::kByte ? "uint8" : Wanted(k), "))"));
+  if (ndim && a.ndim() != ndim)
+    throw std::invalid_argument(absl::StrCat(name, ": ", a.ndim(), " dimensions, not ", ndim));
+  if (inner && (a.ndim() < 1 || a.shape(a.ndim() - 1) != inner))
+    throw std::invalid_argument(absl::StrCat(name, ": the last dimension is ", a.ndim() ? a.shape(a.ndim() - 1) : 0, ", not ", inner));
+  size_t count = 1;
+  for (size_t i = 0; i < a.ndim(); ++i) count *= a.shape(i);
+  int64_t want = 1;
+  for (size_t i = a.ndim(); i-- > 0;) {
+    if (a.shape(i) > 1 && a.stride(i) != want)
+      throw std::invalid_argument(absl::StrCat(name, ": not contiguous (dimension ", i, " has a stride of ", a.stride(i), " elements, not ", want,
+                                               "); srdh reads the caller's memory without copying: pass a contiguous array "
+                                               "(numpy.ascontiguousarray, or one column per component)"));
+    want *= static_cast<int64_t>(a.shape(i));
+  }
+  return count;
+}
+
+template <class T>
+std::span<const T> Span(const In& a, const char* name, Kind k) {
+  size_t n = Checked(a, name, k);
+  return {static_cast<const T*>(a.data()), n};
+}
+
+service::TreeId ParseTree(const std::string& s) {
+  if (s == "auto") return service::TreeId::kAuto;
+  if (s == "srdh") return service::TreeId::kSrdh;
+  if (s == "sah") return service::TreeId::kSah;
+  if (s == "embree") return service::TreeId::kEmbree;
+  throw std::invalid_argument(absl::StrCat("tree: '", s, "' is not one of auto, srdh, sah, embree"));
+}
+
+std::optional<Precision> ParsePrecision(const std::optional<std::string>& s) {
+  if (!s || *s == "default") return std::nullopt;
+  if (*s == "fast") return Precision::kFast;
+  if (*s == "robust") return Precision::kRobust;
+  throw std::invalid_argument(absl::StrCat("precision: '", *s, "' is not one of fast, robust (or None: the tracer's)"));
+}
+
+std::optional<AlphaMode> ParseAlpha(const std::optional<std::string>& s) {
+  if (!s || *s == "default") return std::nullopt;
+  if (*s == "exact") return AlphaMode::kExact;
+  if (*s == "opaque") return AlphaMode::kOpaque;
+  throw std::invalid_argument(absl::StrCat("alpha: '", *s, "' is not one of exact, opaque"));
+}
+
+/// The answers' buffer: one byte per ray, the caller's, written in place.
+uint8_t* OutBytes(const Out& out, size_t n) {
+  size_t m = Checked(out, "out", Kind::kByte, 0);
+  if (m != n) throw std::invalid_argument(absl::StrCat("out: ", m, " elements for ", n, " rays"));
+  return static_cast<uint8_t*>(out.data());
+}
+
+uint32_t* StepsOut(const std::optional<Out>& steps, size_t n) {
+  if (!steps) return nullptr;
+  size_t m = Checked(*steps, "steps", Kind::kUint32, 0);
+  if (m != n) throw std::invalid_argument(absl::StrCat("steps: ", m, " elements for ", n, " rays"));
+  return static_cast<uint32_t*>(steps->data());
+}
+
+std::span<const Ray> RaysOf(const In& rays) {
+  size_t count = Checked(rays, "rays", Kind::kFloat32, 2, 8);
+  return {reinterpret_cast<const Ray*>(rays.data()), count / 8};
+}
+
+nb::tuple InfoTuple(const LocalAnswerInfo& info) { return nb::make_tuple(info.tree, info.kind, info.version, info.traversal_steps); }
+
+class Tracer {
+ public:
+  Tracer(const In& positions, const In& indices, int threads, const std::string& precision, const std::string& alpha, bool learn,
+         double sample_share, uint64_t max_sampled_rays, uint64_t min_rebuild_rays, double rebuild_drift, int build_threads,
+         int rotate_passes, bool refine) {
+    size_t np = Checked(positions, "positions", Kind::kFloat32, 0);
+    size_t ni = Checked(indices, "indices", Kind::kUint32, 0);
+    LocalTracerOptions o;
+    o.threads = threads;
+    o.precision = ParsePrecision(precision).value_or(Precision::kFast);
+    o.alpha = ParseAlpha(alpha).value_or(AlphaMode::kExact);
+    o.learn = learn;
+    o.sample_share = sample_share;
+    o.max_sampled_rays = max_sampled_rays;
+    o.min_rebuild_rays = min_rebuild_rays;
+    o.rebuild_drift = rebuild_drift;
+    o.build_threads = build_threads;
+    o.rotate_passes = rotate_passes;
+    o.refine = refine;
+    std::span<const float> p(static_cast<const float*>(positions.data()), np);
+    std::span<const uint32_t> i(static_cast<const uint32_t*>(indices.data()), ni);
+    absl::StatusOr<std::unique_ptr<LocalTracer>> t;
+    {
+      nb::gil_scoped_release release;  // the SAH build and Embree's scene
+      t = LocalTracer::Create(p, i, o);
+    }
+    if (!t.ok()) Raise(t.status());
+    tracer_ = std::move(*t);
+  }
+
+  nb::tuple OccludedColumns(const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz, const std::optional<In>& tmin,
+                            const In& tmax, const std::optional<In>& active, const Out& out, const std::optional<Out>& steps,
+                            const std::string& tree, const std::optional<std::string>& precision, const std::optional<std::string>& alpha,
+                            int threads, bool sample) {
+    RayColumns c;
+    c.org_x = Span<float>(ox, "org x", Kind::kFloat32);
+    c.org_y = Span<float>(oy, "org y", Kind::kFloat32);
+    c.org_z = Span<float>(oz, "org z", Kind::kFloat32);
+    c.dir_x = Span<float>(dx, "dir x", Kind::kFloat32);
+    c.dir_y = Span<float>(dy, "dir y", Kind::kFloat32);
+    c.dir_z = Span<float>(dz, "dir z", Kind::kFloat32);
+    if (tmin) c.tmin = Span<float>(*tmin, "tmin", Kind::kFloat32);
+    c.tmax = Span<float>(tmax, "maxt", Kind::kFloat32);
+    if (active) c.active = Span<uint8_t>(*active, "active", Kind::kByte);
+    const size_t n = c.org_x.size();
+    uint8_t* o = OutBytes(out, n);
+    LocalAnswerInfo info;
+    LocalQuery q = Query(tree, precision, alpha, threads, sample, &info);
+    q.steps_out = StepsOut(steps, n);
+    absl::Status s;
+    {
+      nb::gil_scoped_release release;
+      s = tracer_->Occluded(c, o, q);
+    }
+    Check(s);
+    return InfoTuple(info);
+  }
+
+  nb::tuple OccludedRays(const In& rays, const Out& out, const std::optional<Out>& steps, const std::string& tree,
+                         const std::optional<std::string>& precision, const std::optional<std::string>& alpha, int threads, bool sample) {
+    std::span<const Ray> r = RaysOf(rays);
+    uint8_t* o = OutBytes(out, r.size());
+    LocalAnswerInfo info;
+    LocalQuery q = Query(tree, precision, alpha, threads, sample, &info);
+    q.steps_out = StepsOut(steps, r.size());
+    absl::Status s;
+    {
+      nb::gil_scoped_release release;
+      s = tracer_->Occluded(r, o, q);
+    }
+    Check(s);
+    return InfoTuple(info);
+  }
+
+  /// Closest hits into `hits` ((N, 4) float32: t, the triangle's bits as uint32, u, v).
+  void Intersect(const In& rays, const Out& hits, int threads) {
+    std::span<const Ray> r = RaysOf(rays);
+    size_t m = Checked(hits, "hits", Kind::kFloat32, 2, 4);
+    if (m / 4 != r.size()) throw std::invalid_argument(absl::StrCat("hits: ", m / 4, " rows for ", r.size(), " rays"));
+    static_assert(sizeof(Hit) == 16);
+    Hit* h = static_cast<Hit*>(hits.data());
+    absl::Status s;
+    {
+      nb::gil_scoped_release release;
+      s = tracer_->Intersect(r, h, threads);
+    }
+    Check(s);
+  }
+
+  void SubmitRays(const In& rays) {
+    std::span<const Ray> r = RaysOf(rays);
+    absl::Status s;
+    {
+      nb::gil_scoped_release release;
+      s = tracer_->SubmitRays(r);
+    }
+    Check(s);
+  }
+
+  void Rebuild() { Check(tracer_->Rebuild()); }
+
+  bool WaitForRebuild(double timeout_s) {
+    if (!(timeout_s >= 0)) throw std::invalid_argument(absl::StrCat("timeout_s: ", timeout_s, " is not a non-negative number of seconds"));
+    auto ms = std::chrono::milliseconds(static_cast<int64_t>(std::min(timeout_s, 1e9) * 1000.0));
+    nb::gil_scoped_release release;
+    return tracer_->WaitForRebuild(ms);
+  }
+
+  nb::dict Stats() const {
+    LocalTracerStats s = tracer_->Stats();
+    nb::dict d;
+    d["version"] = s.version;
+    d["tree"] = s.tree;
+    d["kind"] = s.kind;
+    d["layout"] = s.layout;
+    d["auto_reason"] = s.auto_reason;
+    d["rays_answered"] = s.rays_answered;
+    d["rays_sampled"] = s.rays_sampled;
+    d["reservoir_rays"] = s.reservoir_rays;
+    d["fresh_rays"] = s.fresh_rays;
+    d["rebuilds_done"] = s.rebuilds_done;
+    d["rebuilds_failed"] = s.rebuilds_failed;
+    d["last_error"] = s.last_error;
+    d["last_build_ms"] = s.last_build_ms;
+    d["last_all_hits_ms"] = s.last_all_hits_ms;
+    d["last_predicted_step_reduction"] = s.last_predicted_step_reduction;
+    d["rebuilding"] = s.rebuilding;
+    d["bytes_held"] = s.bytes_held;
+    return d;
+  }
+
+  uint64_t Version() const { return tracer_->Snapshot()->version; }
+
+ private:
+  static LocalQuery Query(const std::string& tree, const std::optional<std::string>& precision, const std::optional<std::string>& alpha,
+                          int threads, bool sample, LocalAnswerInfo* info) {
+    if (threads < 0) throw std::invalid_argument(absl::StrCat("threads: ", threads, " is negative (0: the tracer's)"));
+    LocalQuery q;
+    q.tree = ParseTree(tree);
+    q.precision = ParsePrecision(precision);
+    q.alpha = ParseAlpha(alpha);
+    q.threads = threads;
+    q.sample = sample;
+    q.info = info;
+    return q;
+  }
+
+  std::unique_ptr<LocalTracer> tracer_;
+};
+
+}  // namespace
+}  // namespace srdh
+
+NB_MODULE(_native, m) {
+  using srdh::Tracer;
+  m.doc() = "srdh::LocalTracer, the engine in Python's own process (use srdh.LocalTracer)";
+  nb::class_<Tracer>(m, "Tracer")
+      .def(nb::init<const srdh::In&, const srdh::In&, int, const std::string&, const std::string&, bool, double, uint64_t, uint64_t, double,
+                    int, int, bool>(),
+           "positions"_a.noconvert(), "indices"_a.noconvert(), "threads"_a, "precision"_a, "alpha"_a, "learn"_a, "sample_share"_a,
+           "max_sampled_rays"_a, "min_rebuild_rays"_a, "rebuild_drift"_a, "build_threads"_a, "rotate_passes"_a, "refine"_a)
+      .def("occluded_columns", &Tracer::OccludedColumns, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(),
+           "dy"_a.noconvert(), "dz"_a.noconvert(), "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(),
+           "out"_a.noconvert(), "steps"_a.noconvert().none(), "tree"_a, "precision"_a.none(), "alpha"_a.none(), "threads"_a, "sample"_a)
+      .def("occluded_rays", &Tracer::OccludedRays, "rays"_a.noconvert(), "out"_a.noconvert(), "steps"_a.noconvert().none(), "tree"_a,
+           "precision"_a.none(), "alpha"_a.none(), "threads"_a, "sample"_a)
+      .def("intersect", &Tracer::Intersect, "rays"_a.noconvert(), "hits"_a.noconvert(), "threads"_a)
+      .def("submit_rays", &Tracer::SubmitRays, "rays"_a.noconvert())
+      .def("rebuild", &Tracer::Rebuild)
+      .def("wait_for_rebuild", &Tracer::WaitForRebuild, "timeout_s"_a)
+      .def("stats", &Tracer::Stats)
+      .def_prop_ro("version", &Tracer::Version);
+}

@@ -1,0 +1,169 @@
+"""srdh.mitsuba in "embedded" mode (a srdh.LocalTracer in this process, made from the scene's
+world-space triangles and kept per scene) with the real Mitsuba 3 (llvm_ad_rgb): ray_test
+answering as scene.ray_test and as the service bit for bit on the same tree, Dr.Jit's arrays
+read in place, inactive and unsendable lanes, the modes chosen, and srdh_direct's images equal
+pixel for pixel between the embedded and service modes."""
+import importlib.util
+import os
+
+import numpy as np
+import pytest
+
+mi = pytest.importorskip("mitsuba", reason="mitsuba not importable (the package's mitsuba extra)", exc_type=ImportError)
+dr = pytest.importorskip("drjit", exc_type=ImportError)
+
+import srdh  # noqa: E402
+import srdh.mitsuba as smi  # noqa: E402
+
+ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def variant():
+    mi.set_variant("llvm_ad_rgb")
+
+
+@pytest.fixture(scope="module")
+def client():
+    path = os.path.join(os.environ.get("SRDH_FIXTURES") or os.path.join(ROOT, "tests", "fixtures"), "server.py")
+    spec = importlib.util.spec_from_file_location("srdh_fixture_server_embedded", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    with module.ServerProcess(["--auto-rebuild", "false", "--sample-traffic", "0"]) as s, srdh.Client(s.address) as c:
+        yield c
+
+
+def T():
+    return mi.ScalarTransform4f()
+
+
+def boxes_scene():
+    return mi.load_dict({
+        "type": "scene",
+        "a": {"type": "cube", "to_world": T().translate([1.5, 0, 0]) @ T().scale(0.6)},
+        "b": {"type": "cube", "to_world": T().translate([-1.5, 0.5, 0.5]) @ T().rotate([0, 1, 1], 30) @ T().scale(0.8)},
+        "c": {"type": "rectangle", "to_world": T().translate([0, 1.5, -1]) @ T().scale(1.2)},
+        "floor": {"type": "rectangle", "to_world": T().translate([0, -1, 0]) @ T().rotate([1, 0, 0], -90) @ T().scale(5)},
+        "light": {"type": "point", "position": [0, 4, 0]},
+    })
+
+
+def rays_through(n=6000, seed=2):
+    rng = np.random.default_rng(seed)
+    a = rng.uniform([-4, 2, -3], [4, 4, 3], (n, 3))
+    b = rng.uniform([-4, -2, -3], [4, 0.5, 3], (n, 3))
+    d = b - a
+    dist = np.linalg.norm(d, axis=1)
+    d /= dist[:, None]
+    r = mi.Ray3f(mi.Point3f(*a.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    r.maxt = mi.Float((dist * rng.uniform(0.3, 1.0, n)).astype(np.float32))
+    return r
+
+
+def test_embedded_ray_test_answers_as_scene_ray_test():
+    scene = boxes_scene()
+    rays = rays_through()
+    theirs = scene.ray_test(rays).numpy()
+    timings = {}
+    ours = smi.ray_test(scene, rays, timings=timings)
+    assert isinstance(ours, mi.Bool)
+    ours = ours.numpy()
+    assert 0.05 < theirs.mean() < 0.95
+    assert (ours != theirs).sum() <= 2, np.flatnonzero(ours != theirs)  # at most a grazing ray or two
+    assert set(timings) == {"pack", "trace", "unpack"} and all(v >= 0 for v in timings.values())
+    # The tracer is made once per scene and kept.
+    assert smi.local_tracer(scene) is smi.local_tracer(scene)
+    other = boxes_scene()
+    assert smi.local_tracer(other) is not smi.local_tracer(scene)
+
+
+def test_embedded_equals_the_service_bit_for_bit_on_the_same_tree(client):
+    scene = boxes_scene()
+    sid = smi.upload(client, scene, precision="fast")
+    rays = rays_through(20000, seed=5)
+    tracer = smi.local_tracer(scene, learn=False, precision="fast")
+    for tree in ("sah", "embree"):
+        theirs = smi.ray_test(client, sid, rays, tree=tree, precision="fast").numpy()
+        ours = smi.ray_test(scene, rays, tracer=tracer, tree=tree).numpy()
+        assert np.array_equal(ours, theirs), tree
+
+
+def test_dr_jit_columns_are_read_in_place():
+    scene = boxes_scene()
+    rays = rays_through(3000)
+    tracer = smi.local_tracer(scene, learn=False)
+    o, d, maxt = rays.o, rays.d, mi.Float(rays.maxt)
+    dr.eval(o, d, maxt)
+    out = np.zeros(3000, np.uint8)
+    got = tracer.occluded(o, d, maxt, out=out)  # mi.Float columns through DLPack, no numpy round trip
+    assert got is out
+    assert (out.astype(bool) != scene.ray_test(rays).numpy()).sum() <= 2
+    assert np.array_equal(out.astype(bool), smi.ray_test(scene, rays, tracer=tracer).numpy())
+    mask = mi.Bool(np.arange(3000) % 2 == 0)
+    dr.eval(mask)
+    half = tracer.occluded(o, d, maxt, active=mask)
+    assert np.array_equal(half[0::2], out[0::2].astype(bool)) and not half[1::2].any()
+    with pytest.raises(ValueError, match="float32"):
+        tracer.occluded(o, d, mi.Float64(maxt))
+
+
+def test_embedded_masks_inactive_and_unsendable_lanes():
+    scene = mi.load_dict({"type": "scene", "quad": {"type": "rectangle"}})  # z = 0, |x|, |y| <= 1
+    nan = float("nan")
+    o = mi.Point3f([0, 0, 0, 0, nan, 0, 0], [0, 0, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1, 1])
+    d = mi.Vector3f([0, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0], [-1, -1, -1, -1, -1, 0, -1])
+    maxt = mi.Float([0.5, 2, 2, 0.999, 2, 2, -1])
+    active = mi.Bool([True, True, False, True, True, True, True])
+    rays = mi.Ray3f(o, d)
+    rays.maxt = maxt
+    got = smi.ray_test(scene, rays, active).numpy().tolist()
+    assert got == [False, True, False, False, False, False, False]
+    assert got == scene.ray_test(rays, active).numpy().tolist()
+    # A scalar direction (width 1) is broadcast to the rays' width.
+    r2 = mi.Ray3f(mi.Point3f([0, 0.5, 3], [0, 0.5, 0], [1, 1, 1]), mi.Vector3f(0, 0, -1))
+    r2.maxt = mi.Float([2, 2, 2])
+    assert smi.ray_test(scene, r2).numpy().tolist() == [True, True, False]
+
+
+def test_the_modes_are_chosen_and_checked(client):
+    scene = boxes_scene()
+    rays = rays_through(100)
+    with pytest.raises(NotImplementedError, match="attached"):
+        smi.ray_test(scene, rays, mode="attached")
+    with pytest.raises(ValueError, match="mode must be one of"):
+        smi.ray_test(scene, rays, mode="remote")
+    with pytest.raises(ValueError, match="takes a client"):
+        smi.ray_test(scene, rays, mode="service")
+    with pytest.raises(TypeError, match="unknown option"):
+        smi.ray_test(scene, rays, kernel="left")
+    saved = os.environ.pop("SRDH_SERVER", None)
+    try:
+        assert smi.integrator().chosen_mode() == "embedded"
+        assert smi.integrator(client).chosen_mode() == "service"
+        assert smi.integrator(mode="embedded").chosen_mode() == "embedded"
+        with pytest.raises(Exception, match="attached"):
+            smi.integrator(mode="attached")
+    finally:
+        if saved is not None:
+            os.environ["SRDH_SERVER"] = saved
+
+
+def render(scene, it, spp=4):
+    return np.array(mi.render(scene, integrator=it, spp=spp, seed=3))
+
+
+def test_srdh_direct_images_are_equal_in_embedded_and_service_modes(client):
+    scene = mi.load_dict(mi.cornell_box())
+    sensor = scene.sensors()[0]
+    params = mi.traverse(sensor.film())
+    params["size"] = [48, 48]
+    params.update()
+    tracer = smi.local_tracer(scene, learn=False, precision="fast")
+    emb = smi.integrator(mode="embedded", emitter_samples=2, tree="sah", precision="fast")
+    emb.tracer = tracer
+    svc = smi.integrator(client, emitter_samples=2, tree="sah", precision="fast")
+    base = smi.integrator(visibility="mitsuba", emitter_samples=2)
+    a, b, c = render(scene, emb), render(scene, svc), render(scene, base)
+    assert emb.shadow_rays > 0 and emb.shadow_rays == svc.shadow_rays
+    assert np.array_equal(a, b)  # the same tree, the same answers: the same image, pixel for pixel
+    assert a.mean() > 0.01 and np.abs(a - c).mean() < 1e-3  # and Mitsuba's visibility, but for a grazing ray or two
