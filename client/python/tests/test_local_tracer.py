@@ -207,7 +207,7 @@ def test_hostile_rays_and_scenes_are_named():
             neg = rays.copy()
             neg[5, 3] = -1
             t.submit_rays(neg)
-    with pytest.raises(ValueError, match=r"index|out of range|past"):
+    with pytest.raises(ValueError, match=rf"triangle 0 uses vertex {len(p)} but there are only {len(p)} vertices"):
         srdh.LocalTracer(p, np.array([[0, 1, len(p)]], np.uint32))
     with pytest.raises(ValueError, match=r"negative"):
         srdh.LocalTracer(p, np.array([[0, 1, -2]], np.int64))
