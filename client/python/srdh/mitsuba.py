@@ -402,7 +402,7 @@ def _ray_test_embedded(scene, rays, active=True, tracer: Optional[LocalTracer] =
     out = np.empty(n, np.bool_)
     tracer.occluded(org, dir, maxt, active=keep, out=out, **query)
     t2 = time.perf_counter()
-    answers = mi.Bool(out)
+    answers = mi.Bool(out)  # Dr.Jit maps the numpy buffer (it holds a reference): no copy
     t3 = time.perf_counter()
     if timings is not None:
         for k, v in (("pack", t1 - t0), ("trace", t2 - t1), ("unpack", t3 - t2)):

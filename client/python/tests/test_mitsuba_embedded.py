@@ -153,11 +153,12 @@ def render(scene, it, spp=4):
 
 
 def test_srdh_direct_images_are_equal_in_embedded_and_service_modes(client):
-    scene = mi.load_dict(mi.cornell_box())
-    sensor = scene.sensors()[0]
-    params = mi.traverse(sensor.film())
-    params["size"] = [48, 48]
-    params.update()
+    d = mi.cornell_box()
+    # A box filter: each sample lands in one pixel. The default (Gaussian) splats samples into
+    # neighbours by atomic adds, whose order, and so the float sums, vary from render to render
+    # whatever the visibility.
+    d["sensor"]["film"].update({"width": 48, "height": 48, "rfilter": {"type": "box"}})
+    scene = mi.load_dict(d)
     tracer = smi.local_tracer(scene, learn=False, precision="fast")
     emb = smi.integrator(mode="embedded", emitter_samples=2, tree="sah", precision="fast")
     emb.tracer = tracer
@@ -165,5 +166,5 @@ def test_srdh_direct_images_are_equal_in_embedded_and_service_modes(client):
     base = smi.integrator(visibility="mitsuba", emitter_samples=2)
     a, b, c = render(scene, emb), render(scene, svc), render(scene, base)
     assert emb.shadow_rays > 0 and emb.shadow_rays == svc.shadow_rays
-    assert np.array_equal(a, b)  # the same tree, the same answers: the same image, pixel for pixel
+    assert np.array_equal(a, b), (np.argwhere(a != b)[:10], int((a != b).sum()))  # the same tree, the same answers: the same image
     assert a.mean() > 0.01 and np.abs(a - c).mean() < 1e-3  # and Mitsuba's visibility, but for a grazing ray or two
