@@ -1,7 +1,24 @@
 #!/usr/bin/env python3
-"""Mitsuba's scene.ray_test against srdh.mitsuba.ray_test over TCP, on the same shadow rays.
+"""Mitsuba 3 with srdh's visibility against Mitsuba's own: renders and shadow-ray batches.
 
-    .venv/bin/python tests/bench/bench_mitsuba.py [--scene DIR] [--out tests/bench/results/mitsuba.md]
+    .venv/bin/python tests/bench/bench_mitsuba.py [--scenes sibenik bedroom] [--out FILE]
+    .venv/bin/python tests/bench/bench_mitsuba.py --batches [--scene DIR] [--out tests/bench/results/mitsuba.md]
+
+Without --batches (render()): on Mitsuba's Cornell box (mi.cornell_box(), 256 x 256) and on the
+shared scenes named by --scenes under $SRDH_SCENES (OBJ scenes through Mitsuba's obj plugin,
+their view.json camera and lights: point lights as they are, a quad light as a point at its
+centre, a directional light as Mitsuba's, an environment as a constant emitter; glTF scenes are
+skipped, Mitsuba 3 has no glTF loader), srdh_direct (emitter_samples 4, 16 spp) is rendered with
+visibility "mitsuba" (scene.ray_test), mode "embedded" (a srdh.LocalTracer in this process,
+threads = every core) and mode "service" (a local srdh-server over TCP, the server's defaults:
+it learns from the traffic), in turn, --repeats times after warm-up renders that let both learn
+(the embedded tracer's rebuild waited for, the server's rebuild asked and waited for); medians
+and ratios reported (mitsuba time / srdh time: above 1, srdh faster). One embedded pass is
+profiled (srdh.mitsuba's pack, trace and unpack seconds against the pass). Then ray_test on
+Mitsuba's own shadow rays (one 16 spp pass's, captured by on_shadow_rays): scene.ray_test
+against srdh.mitsuba.ray_test embedded, on a fresh tracer (auto: Embree) and after it learned.
+
+With --batches (batches()): the older ray_test benchmark over TCP by batch size, below.
 
 The scene ($SRDH_SCENES/bedroom by default) is loaded by Mitsuba's obj plugin (llvm_ad_rgb);
 its view's shadow rays are made by Mitsuba: the camera's primary rays at 256 x 256 (one per
@@ -106,15 +123,16 @@ def busy(client, sid):
     return sum(t.busy_seconds for s in client.stats(sid).scenes for t in s.trees)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def batches(argv=None):
+    ap = argparse.ArgumentParser(description="scene.ray_test against srdh.mitsuba.ray_test over TCP, by batch size")
+    ap.add_argument("--batches", action="store_true")
     ap.add_argument("--scene", default=os.path.join(os.environ.get("SRDH_SCENES", os.path.join(ROOT, "..", "shared", "scenes")), "bedroom"))
     ap.add_argument("--out", default=os.path.join(ROOT, "tests", "bench", "results", "mitsuba.md"))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--resolution", type=int, default=256)
     ap.add_argument("--transport", default="bytes", choices=("auto", "shm", "bytes"),
                     help="how srdh.mitsuba.ray_test sends the rays: in the messages (bytes) or through shared memory (shm)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
 
     import drjit as dr
     import mitsuba as mi
@@ -159,7 +177,7 @@ def main():
                          "unpack": med(parts["unpack"]), "server": med(server_s), "differ": int((ours != theirs).sum()),
                          "occluded": float(ours.mean())})
 
-    cmd = "cd /work/main && .venv/bin/python tests/bench/bench_mitsuba.py" + ("" if args.scene.endswith("/bedroom") else f" --scene {args.scene}")
+    cmd = "cd /work/main && .venv/bin/python tests/bench/bench_mitsuba.py --batches" + ("" if args.scene.endswith("/bedroom") else f" --scene {args.scene}")
     if args.transport != "bytes":
         cmd += f" --transport {args.transport} --out {os.path.relpath(args.out, ROOT)}"
     lines = [
@@ -188,6 +206,227 @@ def main():
     if args.out:
         with open(args.out, "w") as f:
             f.write(text)
+
+
+
+
+# --- renders: srdh_direct with each visibility -----------------------------------------------
+
+
+def load_view_scene(mi, directory, res):
+    """An OBJ scene of the shared set with its view's camera and lights, or None (no OBJ)."""
+    objs = sorted(f for f in os.listdir(directory) if f.endswith(".obj"))
+    if not objs:
+        return None
+    with open(os.path.join(directory, "view.json")) as f:
+        view = json.load(f)
+    cam = view["camera"]
+    d = {
+        "type": "scene",
+        "mesh": {"type": "obj", "filename": os.path.join(directory, objs[0]), "bsdf": {"type": "diffuse"}},
+        "sensor": {"type": "perspective", "fov": cam["vfov_deg"], "fov_axis": "y",
+                   "to_world": mi.ScalarTransform4f().look_at(origin=cam["eye"], target=cam["target"], up=cam["up"]),
+                   "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent"}},
+    }
+    for i, light in enumerate(view["lights"]):
+        kind = light["type"]
+        if kind == "point":
+            d[f"light{i}"] = {"type": "point", "position": light["position"],
+                              "intensity": {"type": "rgb", "value": light.get("intensity", [100, 100, 100])}}
+        elif kind == "quad":
+            c, e1, e2 = (np.array(light[k], np.float64) for k in ("corner", "edge1", "edge2"))
+            area = float(np.linalg.norm(np.cross(e1, e2)))
+            d[f"light{i}"] = {"type": "point", "position": (c + 0.5 * e1 + 0.5 * e2).tolist(),
+                              "intensity": {"type": "rgb", "value": (np.array(light["radiance"]) * area).tolist()}}
+        elif kind == "directional":
+            d[f"light{i}"] = {"type": "directional", "direction": (-np.array(light["direction"], np.float64)).tolist(),
+                              "irradiance": {"type": "rgb", "value": light["irradiance"]}}
+        elif kind == "environment":
+            d[f"light{i}"] = {"type": "constant", "radiance": {"type": "rgb", "value": light["radiance"]}}
+    return mi.load_dict(d)
+
+
+def cornell(mi, res):
+    d = mi.cornell_box()
+    d["sensor"]["film"]["width"] = d["sensor"]["film"]["height"] = res
+    return mi.load_dict(d)
+
+
+def timed_render(mi, dr, scene, it, spp, seed):
+    t = time.perf_counter()
+    img = mi.render(scene, integrator=it, spp=spp, seed=seed)
+    dr.eval(img)
+    dr.sync_thread()
+    return time.perf_counter() - t, img
+
+
+def captured_shadow_rays(mi, dr, smi, scene, spp):
+    """The shadow rays of one srdh_direct pass (visibility mitsuba), as one mi.Ray3f."""
+    it = smi.integrator(visibility="mitsuba", emitter_samples=4)
+    got = []
+    it.on_shadow_rays = lambda packed, lanes, answers: got.append(packed.copy())
+    mi.render(scene, integrator=it, spp=spp, seed=1)
+    packed = np.concatenate(got)
+    r = mi.Ray3f(mi.Point3f(*packed[:, 0:3].T), mi.Vector3f(*packed[:, 4:7].T))
+    r.maxt = mi.Float(packed[:, 7])
+    dr.eval(r)
+    return r, len(packed)
+
+
+def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
+    med = statistics.median
+    row = {"scene": name, "triangles": len(smi.scene_triangles(scene)[1])}
+    sid = smi.upload(client, scene, name=name)
+    modes = {
+        "mitsuba": smi.integrator(visibility="mitsuba", emitter_samples=4),
+        "embedded": smi.integrator(mode="embedded", emitter_samples=4),
+        "service": smi.integrator(client, sid, emitter_samples=4),
+    }
+    # The embedded tracer once learned, the passes no longer sampled (no background rebuild).
+    frozen = smi.integrator(mode="embedded", emitter_samples=4, sample_passes=False)
+    # Warm-up: kernels compiled, both learn; then the embedded rebuild and a server rebuild.
+    for _ in range(2):
+        for it in modes.values():
+            timed_render(mi, dr, scene, it, args.spp, 0)
+    tracer = modes["embedded"]._tracer(scene)
+    tracer.wait_for_rebuild(600)
+    frozen.tracer = tracer
+    modes["frozen"] = frozen
+    try:
+        client.rebuild(sid, wait=True)
+    except srdh.Error as e:
+        row["service_rebuild"] = f"failed: {e}"
+    times = {k: [] for k in modes}
+    for rep in range(args.repeats):  # alternating, the order rotated each round
+        order = list(modes)[rep % len(modes):] + list(modes)[:rep % len(modes)]
+        for k in order:
+            times[k].append(timed_render(mi, dr, scene, modes[k], args.spp, rep + 1)[0])
+    for k in modes:
+        row[k] = med(times[k])
+    st = tracer.stats()
+    row["embedded_tree"] = f"{st['kind']} v{st['version']}, {st['rebuilds_done']} rebuilds ({st['last_build_ms'] / 1e3:.1f} s the last)"
+    row["service_tree"] = ", ".join(f"{t.tree}" for s in client.stats(sid).scenes for t in s.trees if getattr(t, "rays", 1)) or "?"
+    # One embedded pass profiled: srdh.mitsuba's own seconds within the render.
+    row["profiles"] = []
+    for sample in (False, True):
+        timings = {}
+        prof = smi.integrator(mode="embedded", emitter_samples=4, sample_passes=sample)
+        prof.tracer = tracer
+        prof.timings = timings
+        total = timed_render(mi, dr, scene, prof, args.spp, 99)[0]
+        row["profiles"].append((sample, total, dict(timings)))
+        tracer.wait_for_rebuild(600)
+    # ray_test on Mitsuba's own shadow rays: before learning (a fresh tracer) and after.
+    rays, n = captured_shadow_rays(mi, dr, smi, scene, args.spp)
+    row["rays"] = n
+
+    def mitsuba_s():
+        t = time.perf_counter()
+        r = scene.ray_test(rays)
+        dr.eval(r)
+        dr.sync_thread()
+        return time.perf_counter() - t
+
+    def ours_s(tr, **q):
+        t = time.perf_counter()
+        r = smi.ray_test(scene, rays, tracer=tr, **q)
+        dr.eval(r)
+        return time.perf_counter() - t
+
+    fresh = srdh.LocalTracer(*smi.scene_triangles(scene), threads=srdh.local.default_threads(), learn=False)
+    pairs = {"before": [], "after": [], "sah": []}
+    mit = []
+    ours_s(fresh), ours_s(tracer), mitsuba_s()
+    for _ in range(args.repeats):
+        mit.append(mitsuba_s())
+        pairs["before"].append(ours_s(fresh, sample=False))
+        pairs["after"].append(ours_s(tracer, sample=False))
+        pairs["sah"].append(ours_s(fresh, sample=False, tree="sah"))
+    row["ray_test_mitsuba"] = med(mit)
+    for k, v in pairs.items():
+        row[f"ray_test_{k}"] = med(v)
+    fresh.close()
+    return row
+
+
+def render(argv=None):
+    ap = argparse.ArgumentParser(description="srdh_direct with srdh's visibility (embedded, service) against Mitsuba's own")
+    ap.add_argument("--scenes", nargs="*", default=["sibenik", "bedroom"], help="names under $SRDH_SCENES (skipped without it)")
+    ap.add_argument("--resolution", type=int, default=256)
+    ap.add_argument("--spp", type=int, default=16)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-cornell", action="store_true")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args(argv)
+
+    import drjit as dr
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    import srdh
+    import srdh.local
+    import srdh.mitsuba as smi
+
+    scenes, skipped = [], []
+    if not args.no_cornell:
+        scenes.append(("cornell-box", lambda: cornell(mi, args.resolution)))
+    root = os.environ.get("SRDH_SCENES")
+    for name in args.scenes if root else []:
+        directory = os.path.join(root, name)
+        if not os.path.isfile(os.path.join(directory, "view.json")):
+            skipped.append(f"{name} (no view.json)")
+            continue
+        if not any(f.endswith(".obj") for f in os.listdir(directory)):
+            skipped.append(f"{name} (glTF: Mitsuba 3 has no glTF loader)")
+            continue
+        scenes.append((name, lambda d=directory: load_view_scene(mi, d, args.resolution)))
+    if args.scenes and not root:
+        skipped.append("the shared scenes ($SRDH_SCENES is not set)")
+    rows = []
+    with fixture_server().ServerProcess([]) as server, srdh.Client(server.address) as client:
+        for name, make in scenes:
+            print(f"bench_mitsuba: {name} ...", file=sys.stderr, flush=True)
+            rows.append(bench_scene(mi, dr, srdh, smi, name, make(), client, args))
+
+    argv_s = " ".join(argv if argv is not None else sys.argv[1:])
+    lines = [
+        f"- Command: `SRDH_SCENES={root or '(unset)'} .venv/bin/python tests/bench/bench_mitsuba.py {argv_s}`".rstrip() + "`" * 0,
+        f"- Date: {datetime.date.today().isoformat()}; CPU: {cpu_model()} ({os.cpu_count()} logical CPUs, shared with other jobs: noisy); "
+        f"Mitsuba {mi.__version__}, Dr.Jit {dr.__version__} (llvm_ad_rgb); srdh_direct emitter_samples 4, {args.spp} spp, "
+        f"{args.resolution}x{args.resolution}; medians of {args.repeats} alternating renders after 2 warm-up rounds",
+        "",
+        "| scene | triangles | mitsuba s | embedded s | embedded, frozen s | service s | mitsuba / embedded | mitsuba / embedded, frozen | mitsuba / service | embedded tree at the end | shadow rays in a render | ray_test: mitsuba ms | embedded, fresh (auto: Embree) | embedded, sah | embedded, learned |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        m = r["ray_test_mitsuba"]
+        lines.append(f"| {r['scene']} | {r['triangles']} | {r['mitsuba']:.3f} | {r['embedded']:.3f} | {r['frozen']:.3f} | {r['service']:.3f} | "
+                     f"{r['mitsuba'] / r['embedded']:.2f}x | {r['mitsuba'] / r['frozen']:.2f}x | {r['mitsuba'] / r['service']:.2f}x | "
+                     f"{r['embedded_tree']} | {r['rays']} | "
+                     f"{m * 1e3:.1f} | {m / r['ray_test_before']:.2f}x | {m / r['ray_test_sah']:.2f}x | {m / r['ray_test_after']:.2f}x |")
+    lines += ["", "Ratios: Mitsuba's render time (or ray_test time) over srdh's; above 1, srdh is faster. embedded: the "
+              "tracer learning as it renders (each pass sampled; a rebuild runs in the background on every core when "
+              "the policy says so); frozen: the same tracer after learning, its passes not sampled. ray_test columns: "
+              "the captured rays of one render, sample=False.", ""]
+    for r in rows:
+        for sample, total, p in r["profiles"]:
+            lines.append(f"- Profile of one embedded render ({'sampled' if sample else 'frozen'}), {r['scene']}: {total * 1e3:.0f} ms in all; "
+                         + ", ".join(f"{k} {v * 1e3:.0f} ms" for k, v in p.items())
+                         + f"; the rest {(total - sum(p.values())) * 1e3:.0f} ms (Mitsuba's primary rays, BSDFs, film)")
+    for s_ in skipped:
+        lines.append(f"- Skipped: {s_}")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text)
+
+
+def main():
+    if "--batches" in sys.argv[1:]:
+        return batches()
+    return render()
 
 
 if __name__ == "__main__":

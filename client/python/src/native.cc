@@ -325,4 +325,8 @@ NB_MODULE(_native, m) {
       .def("wait_for_rebuild", &Tracer::WaitForRebuild, "timeout_s"_a)
       .def("stats", &Tracer::Stats)
       .def_prop_ro("version", &Tracer::Version);
+  // For the tests: the address an array's memory is read at, as the tracer would take it (the
+  // same checks, no conversion), to show that nothing was copied on the way in.
+  m.def(
+      "_address_of", [](const srdh::In& a) { return reinterpret_cast<uintptr_t>(a.data()); }, "array"_a.noconvert());
 }

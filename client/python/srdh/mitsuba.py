@@ -435,7 +435,8 @@ def _integrator_class():
         its first render), emitter_samples (1), bsdf_samples (0), hide_emitters (false),
         visibility ("srdh", or "mitsuba": scene.ray_test on the same rays, a baseline),
         precision ("default", "fast", "robust"), tree ("auto"), batch_rays (1048576);
-        embedded: threads (0: every core), learn (true).
+        embedded: threads (0: every core), learn (true), sample_passes (true; false: the passes
+        teach the tracer nothing, its tree stays as it is).
         Attributes: client (a srdh.Client, made from `server` if not set), transport (see
         ray_test), tracer (embedded: a srdh.LocalTracer to use instead of the scene's),
         on_shadow_rays (a callable given each batch's packed rays, lanes and answers)."""
@@ -454,6 +455,7 @@ def _integrator_class():
             self.tree = props.get("tree", "auto")
             self.threads = int(props.get("threads", 0))
             self.learn = bool(props.get("learn", True))
+            self.sample_passes = bool(props.get("sample_passes", True))
             if self.mode is not None:
                 _check_mode(self.mode)
             if self.visibility not in ("srdh", "mitsuba"):
@@ -504,7 +506,8 @@ def _integrator_class():
                 # The columns are read where Dr.Jit holds them, the mask passed, nothing compacted.
                 tracer = self._tracer(scene)
                 before = tracer.stats()["rays_answered"]
-                out = _ray_test_embedded(scene, rays, active, tracer=tracer, tree=self.tree, timings=self.timings)
+                out = _ray_test_embedded(scene, rays, active, tracer=tracer, tree=self.tree, sample=self.sample_passes,
+                                         timings=self.timings)
                 self.shadow_rays += tracer.stats()["rays_answered"] - before  # the lanes traced
                 if self.on_shadow_rays is not None:
                     lanes, packed = pack_rays(rays, active)

@@ -150,6 +150,15 @@ def test_out_is_the_callers_array_written_in_place():
         assert np.array_equal(t.occluded(ro), want)
 
 
+def test_inputs_are_read_where_they_lie():
+    from srdh import _native
+
+    rays = segments(100)
+    org, dir, maxt = columns(rays)
+    for a in (rays, org[0], maxt, rays[10:20], np.ones(5, np.bool_)):
+        assert _native._address_of(a) == a.__array_interface__["data"][0]  # the array's own memory, not a copy
+
+
 def test_wrong_dtype_and_strided_inputs_are_refused_by_name():
     p, i = soup(500)
     rays = segments(1000)

@@ -94,6 +94,9 @@ def test_dr_jit_columns_are_read_in_place():
     tracer = smi.local_tracer(scene, learn=False)
     o, d, maxt = rays.o, rays.d, mi.Float(rays.maxt)
     dr.eval(o, d, maxt)
+    from srdh import _native
+    for v in (o.x, d.z, maxt):  # Dr.Jit's own memory, through DLPack: the address numpy's view of it has
+        assert _native._address_of(v) == np.from_dlpack(v).__array_interface__["data"][0]
     out = np.zeros(3000, np.uint8)
     got = tracer.occluded(o, d, maxt, out=out)  # mi.Float columns through DLPack, no numpy round trip
     assert got is out
