@@ -278,21 +278,32 @@ def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
     med = statistics.median
     row = {"scene": name, "triangles": len(smi.scene_triangles(scene)[1])}
     sid = smi.upload(client, scene, name=name)
+    learner = smi.integrator(mode="embedded", emitter_samples=4)
+    tracer = learner._tracer(scene)
+    # Learning, timed on its own: renders on a fresh tracer (Embree answers, each pass sampled)
+    # until its first rebuild is in, then its builds waited for. Nothing else is timed while a
+    # build runs (it takes every core).
+    t0 = time.perf_counter()
+    first = [timed_render(mi, dr, scene, learner, args.spp, 0)[0]]
+    while tracer.version < 2 and len(first) < 6:
+        first.append(timed_render(mi, dr, scene, learner, args.spp, len(first))[0])
+        if tracer.version < 2 and not tracer.stats()["rebuilding"]:
+            continue
+        tracer.wait_for_rebuild(900)
+    tracer.wait_for_rebuild(900)
+    row["learn_renders"] = first
+    row["learn_s"] = time.perf_counter() - t0
     modes = {
         "mitsuba": smi.integrator(visibility="mitsuba", emitter_samples=4),
-        "embedded": smi.integrator(mode="embedded", emitter_samples=4),
+        # The tracer once learned, its passes no longer sampled (no rebuild while timing).
+        "frozen": smi.integrator(mode="embedded", emitter_samples=4, sample_passes=False),
         "service": smi.integrator(client, sid, emitter_samples=4),
     }
-    # The embedded tracer once learned, the passes no longer sampled (no background rebuild).
-    frozen = smi.integrator(mode="embedded", emitter_samples=4, sample_passes=False)
-    # Warm-up: kernels compiled, both learn; then the embedded rebuild and a server rebuild.
+    modes["frozen"].tracer = tracer
+    # Warm-up: kernels compiled; the server samples this traffic, then rebuilds once, asked.
     for _ in range(2):
         for it in modes.values():
             timed_render(mi, dr, scene, it, args.spp, 0)
-    tracer = modes["embedded"]._tracer(scene)
-    tracer.wait_for_rebuild(600)
-    frozen.tracer = tracer
-    modes["frozen"] = frozen
     try:
         client.rebuild(sid, wait=True)
     except srdh.Error as e:
@@ -306,7 +317,6 @@ def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
         row[k] = med(times[k])
     st = tracer.stats()
     row["embedded_tree"] = f"{st['kind']} v{st['version']}, {st['rebuilds_done']} rebuilds ({st['last_build_ms'] / 1e3:.1f} s the last)"
-    row["service_tree"] = ", ".join(f"{t.tree}" for s in client.stats(sid).scenes for t in s.trees if getattr(t, "rays", 1)) or "?"
     # One embedded pass profiled: srdh.mitsuba's own seconds within the render.
     row["profiles"] = []
     for sample in (False, True):
@@ -384,7 +394,9 @@ def render(argv=None):
     if args.scenes and not root:
         skipped.append("the shared scenes ($SRDH_SCENES is not set)")
     rows = []
-    with fixture_server().ServerProcess([]) as server, srdh.Client(server.address) as client:
+    # The server samples its traffic (its default) but rebuilds only when asked: no build of its
+    # own runs while anything is timed.
+    with fixture_server().ServerProcess(["--auto-rebuild", "false"]) as server, srdh.Client(server.address) as client:
         for name, make in scenes:
             print(f"bench_mitsuba: {name} ...", file=sys.stderr, flush=True)
             rows.append(bench_scene(mi, dr, srdh, smi, name, make(), client, args))
@@ -396,19 +408,21 @@ def render(argv=None):
         f"Mitsuba {mi.__version__}, Dr.Jit {dr.__version__} (llvm_ad_rgb); srdh_direct emitter_samples 4, {args.spp} spp, "
         f"{args.resolution}x{args.resolution}; medians of {args.repeats} alternating renders after 2 warm-up rounds",
         "",
-        "| scene | triangles | mitsuba s | embedded s | embedded, frozen s | service s | mitsuba / embedded | mitsuba / embedded, frozen | mitsuba / service | embedded tree at the end | shadow rays in a render | ray_test: mitsuba ms | embedded, fresh (auto: Embree) | embedded, sah | embedded, learned |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|",
+        "| scene | triangles | mitsuba s | embedded s | service s | mitsuba / embedded | mitsuba / service | learning: renders until v2, their s | learned in s | embedded tree | shadow rays in a render | ray_test: mitsuba ms | embedded, fresh (auto: Embree) | embedded, sah | embedded, learned |",
+        "|---|---:|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         m = r["ray_test_mitsuba"]
-        lines.append(f"| {r['scene']} | {r['triangles']} | {r['mitsuba']:.3f} | {r['embedded']:.3f} | {r['frozen']:.3f} | {r['service']:.3f} | "
-                     f"{r['mitsuba'] / r['embedded']:.2f}x | {r['mitsuba'] / r['frozen']:.2f}x | {r['mitsuba'] / r['service']:.2f}x | "
+        lines.append(f"| {r['scene']} | {r['triangles']} | {r['mitsuba']:.3f} | {r['frozen']:.3f} | {r['service']:.3f} | "
+                     f"{r['mitsuba'] / r['frozen']:.2f}x | {r['mitsuba'] / r['service']:.2f}x | "
+                     f"{len(r['learn_renders'])}: {', '.join(f'{x:.2f}' for x in r['learn_renders'])} | {r['learn_s']:.1f} | "
                      f"{r['embedded_tree']} | {r['rays']} | "
                      f"{m * 1e3:.1f} | {m / r['ray_test_before']:.2f}x | {m / r['ray_test_sah']:.2f}x | {m / r['ray_test_after']:.2f}x |")
     lines += ["", "Ratios: Mitsuba's render time (or ray_test time) over srdh's; above 1, srdh is faster. embedded: the "
-              "tracer learning as it renders (each pass sampled; a rebuild runs in the background on every core when "
-              "the policy says so); frozen: the same tracer after learning, its passes not sampled. ray_test columns: "
-              "the captured rays of one render, sample=False.", ""]
+              "scene's tracer once it has learned (renders on a fresh tracer, sampled, until its first rebuild is in, "
+              "then its builds waited for: the learning columns), its timed passes not sampled; service: a local "
+              "srdh-server over TCP after one rebuild on the traffic it sampled. ray_test: the captured shadow rays of "
+              "one render (visibility mitsuba), sample=False.", ""]
     for r in rows:
         for sample, total, p in r["profiles"]:
             lines.append(f"- Profile of one embedded render ({'sampled' if sample else 'frozen'}), {r['scene']}: {total * 1e3:.0f} ms in all; "
