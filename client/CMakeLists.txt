@@ -8,7 +8,7 @@ target_link_libraries(srdh PRIVATE srdh_client CLI11::CLI11 nlohmann_json::nlohm
 # The renderer: the scene read locally for shading, all visibility from the service (or, with
 # --local, from the engine in its own process).
 add_executable(srdh-render srdh_render.cc)
-target_link_libraries(srdh-render PRIVATE srdh_client srdh_local srdh_core CLI11::CLI11 PkgConfig::OIIO)
+target_link_libraries(srdh-render PRIVATE srdh_client srdh_local srdh_attached srdh_core CLI11::CLI11 PkgConfig::OIIO)
 
 # The client as a library for renderers: `cmake --install build --prefix P`, then
 # find_package(srdh CONFIG) and target_link_libraries(app srdh::srdh_client), or pkg-config
@@ -39,3 +39,9 @@ install(FILES ${CMAKE_CURRENT_BINARY_DIR}/srdh-client.pc DESTINATION ${CMAKE_INS
 add_library(srdh_local STATIC local_tracer.cc)
 target_include_directories(srdh_local PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/..>)
 target_link_libraries(srdh_local PUBLIC srdh_engine absl::status absl::statusor absl::strings)
+
+# Attached mode (client/attached_tracer.h): the embedded engine on the server's trees, streamed
+# by WatchTree. Links gRPC, so it is its own target: srdh_local stays gRPC-free.
+add_library(srdh_attached STATIC attached_tracer.cc)
+target_include_directories(srdh_attached PUBLIC $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/..>)
+target_link_libraries(srdh_attached PUBLIC srdh_local srdh_client srdh_engine)

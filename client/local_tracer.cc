@@ -63,8 +63,7 @@ absl::StatusOr<std::unique_ptr<LocalTracer>> LocalTracer::Create(std::span<const
   return Create(std::move(s), options);
 }
 
-absl::StatusOr<std::unique_ptr<LocalTracer>> LocalTracer::Create(Scene scene, const LocalTracerOptions& options) {
-  if (absl::Status s = CheckOptions(options); !s.ok()) return s;
+absl::Status PrepareLocalScene(Scene& scene) {
   if (absl::Status s = scene.Validate(); !s.ok()) return absl::InvalidArgumentError(s.message());
   // As the server stores an upload: shading data dropped, the scene moved into its frame.
   std::vector<Vec3>().swap(scene.base_colour);
@@ -72,12 +71,40 @@ absl::StatusOr<std::unique_ptr<LocalTracer>> LocalTracer::Create(Scene scene, co
   std::vector<uint32_t>().swap(scene.colour_texture);
   std::vector<std::array<float, 6>>().swap(scene.colour_uv);
   ApplySceneFrame(scene);
+  return absl::OkStatus();
+}
+
+absl::StatusOr<std::unique_ptr<LocalTracer>> LocalTracer::Create(Scene scene, const LocalTracerOptions& options) {
+  if (absl::Status s = CheckOptions(options); !s.ok()) return s;
+  if (absl::Status s = PrepareLocalScene(scene); !s.ok()) return s;
   absl::StatusOr<std::shared_ptr<SceneSnapshot>> first = service::MakeFirstSnapshot(std::make_shared<const Scene>(std::move(scene)));
   if (!first.ok()) return first.status();
   std::unique_ptr<LocalTracer> t(new LocalTracer(options));
   t->snap_ = std::move(*first);
   t->reservoir_.reserve(std::min<uint64_t>(options.max_sampled_rays, 4096));
   return t;
+}
+
+absl::StatusOr<std::unique_ptr<LocalTracer>> LocalTracer::CreateOver(std::shared_ptr<const SceneSnapshot> first, const LocalTracerOptions& options,
+                                                                     SampleSink sink) {
+  if (absl::Status s = CheckOptions(options); !s.ok()) return s;
+  if (!first || !first->scene || !first->sah || !first->embree || !first->stats) return absl::InvalidArgumentError("first: not a whole snapshot");
+  if (!sink) return absl::InvalidArgumentError("sink: null (attached mode sends its samples somewhere)");
+  std::unique_ptr<LocalTracer> t(new LocalTracer(options));
+  t->snap_ = std::move(first);
+  t->sink_ = std::move(sink);
+  return t;
+}
+
+absl::Status LocalTracer::Swap(std::shared_ptr<const SceneSnapshot> next) {
+  if (!sink_) return absl::FailedPreconditionError("Swap: only an attached tracer takes its snapshots from outside");
+  if (!next || !next->sah || !next->embree || !next->stats) return absl::InvalidArgumentError("next: not a whole snapshot");
+  std::lock_guard<std::mutex> lock(snap_mu_);
+  if (next->scene != snap_->scene) return absl::FailedPreconditionError("next: a snapshot of another scene");
+  if (next->version <= snap_->version)
+    return absl::FailedPreconditionError(absl::StrCat("version ", next->version, " does not follow ", snap_->version, " (a version never goes back)"));
+  snap_ = std::move(next);
+  return absl::OkStatus();
 }
 
 LocalTracer::~LocalTracer() {
@@ -177,6 +204,12 @@ absl::Status LocalTracer::Intersect(std::span<const Ray> rays, Hit* hits_out, in
 void LocalTracer::Learn(const SceneSnapshot& snap, std::span<const Ray> rays) {
   std::vector<Ray> sample = service::SampleRays(rays, options_.sample_share);
   if (sample.empty()) return;
+  if (sink_) {  // attached: the server keeps the ray set, judges drift and rebuilds
+    sink_(sample);
+    std::lock_guard<std::mutex> lock(mu_);
+    sampled_ += sample.size();
+    return;
+  }
   // The gain on live rays, window by window: what drift is judged by.
   if (options_.rebuild_drift > 0) service::ObserveSteps(snap, sample, std::min<uint64_t>(4096, options_.min_rebuild_rays));
   std::lock_guard<std::mutex> lock(mu_);
@@ -191,6 +224,10 @@ absl::Status LocalTracer::SubmitRays(std::span<const Ray> rays) {
   SceneFrame::Moves moves;  // the ray set lives in the scene's frame, as the server's
   if (absl::Status f = snap->scene->frame.ToLocal(local, &moves); !f.ok()) return Renamed(f, {});
   service::DropRays(moves.misses, &local);
+  if (sink_) {
+    sink_(local);
+    return absl::OkStatus();
+  }
   std::lock_guard<std::mutex> lock(mu_);
   AddToReservoir(local, true);
   if (options_.learn) MaybeRebuild(*snap);
@@ -237,6 +274,7 @@ void LocalTracer::AskRebuild() {
 }
 
 absl::Status LocalTracer::Rebuild() {
+  if (sink_) return absl::FailedPreconditionError("attached: the server rebuilds (Rebuild on the server, or let its ray set grow)");
   std::lock_guard<std::mutex> lock(mu_);
   if (reservoir_.size() < kMinRebuildRays)
     return absl::FailedPreconditionError(absl::StrCat("the reservoir holds ", reservoir_.size(), " rays; a rebuild needs at least ", kMinRebuildRays,

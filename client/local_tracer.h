@@ -21,6 +21,7 @@
 #include <chrono>
 #include <condition_variable>
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <mutex>
 #include <optional>
@@ -99,8 +100,17 @@ struct LocalTracerStats {
   uint64_t bytes_held = 0;    ///< scene and trees (SnapshotBytes) and the reservoir
 };
 
+/// `scene` made what the engine answers on, as LocalTracer::Create and the server do with an
+/// upload: validated (INVALID_ARGUMENT naming the fault), shading data dropped, moved into its
+/// frame (core/scene/frame.h).
+absl::Status PrepareLocalScene(Scene& scene);
+
 class LocalTracer {
  public:
+  /// Where an attached tracer's sampled rays go (in the scene's frame, misses from beyond
+  /// float's range dropped), instead of its reservoir.
+  using SampleSink = std::function<void(std::span<const Ray>)>;
+
   /// A scene of `positions` (x, y, z per vertex) and `indices` (3 per triangle), opaque.
   /// INVALID_ARGUMENT naming what is wrong: a length not a multiple of 3, an index out of
   /// range, a NaN or infinite position, no triangle; or an option out of range.
@@ -108,6 +118,16 @@ class LocalTracer {
                                                              const LocalTracerOptions& options = {});
   /// A scene as the loaders give it (alpha masks kept; shading data dropped).
   static absl::StatusOr<std::unique_ptr<LocalTracer>> Create(Scene scene, const LocalTracerOptions& options = {});
+  /// Attached mode (client/attached_tracer.h): a tracer answering on `first` and on each
+  /// snapshot Swap() hands it, which never rebuilds: each call's sample (with `learn`) and
+  /// SubmitRays' rays go to `sink`, and Rebuild() is FAILED_PRECONDITION.
+  static absl::StatusOr<std::unique_ptr<LocalTracer>> CreateOver(std::shared_ptr<const service::SceneSnapshot> first,
+                                                                 const LocalTracerOptions& options, SampleSink sink);
+  /// Attached mode: answers on `next` from the next call on (calls running keep theirs).
+  /// FAILED_PRECONDITION when its version is not above the one answering, or its scene is
+  /// not this tracer's.
+  absl::Status Swap(std::shared_ptr<const service::SceneSnapshot> next);
+  bool attached() const { return static_cast<bool>(sink_); }
   /// Cancels a running build and joins its thread.
   ~LocalTracer();
   LocalTracer(const LocalTracer&) = delete;
@@ -147,6 +167,7 @@ class LocalTracer {
   void BuildOnce(std::vector<Ray> rays);
 
   const LocalTracerOptions options_;
+  SampleSink sink_;  // attached mode: set once, before the tracer is shared
   mutable std::mutex snap_mu_;
   std::shared_ptr<const service::SceneSnapshot> snap_;
   std::atomic<uint64_t> rays_answered_{0};

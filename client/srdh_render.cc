@@ -23,6 +23,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "client/client.h"
+#include "client/attached_tracer.h"
 #include "client/local_tracer.h"
 #include "client/progress.h"
 #include "core/workload/shadow_rays.h"
@@ -43,7 +44,7 @@ struct Options {
   int res = 256, spp = 4, prerender = 0, in_flight = 4, threads = 0;
   size_t batch_rays = 65536;
   float albedo = 0.8f;
-  bool quiet = false, local = false;
+  bool quiet = false, local = false, attach = false;
 };
 
 struct Frame {
@@ -284,6 +285,56 @@ absl::Status LocalVisibility::LearnFrom(const std::vector<Ray>& rays) {
   return absl::OkStatus();
 }
 
+/// Visibility from the engine in this process on the server's trees (--attach): answered here,
+/// the frames' sampled rays and counts reported to the server, which rebuilds; --prerender's
+/// rays go to the server's ray set and its rebuild, whose version this process then takes up.
+class AttachedVisibility : public Visibility {
+ public:
+  AttachedVisibility(std::unique_ptr<AttachedTracer> t, client::Client& c, const Options& o, int threads)
+      : t_(std::move(t)), c_(c), server_(c, t_->scene_id(), o), threads_(threads) {}
+  absl::StatusOr<std::vector<HitResult>> Primary(const std::vector<Ray>& rays) override {
+    std::vector<Hit> hits(rays.size());
+    if (absl::Status s = t_->Intersect(rays, hits.data(), threads_); !s.ok()) return s;
+    std::vector<HitResult> out(rays.size());
+    for (size_t i = 0; i < rays.size(); ++i) out[i] = {hits[i].t, hits[i].triangle, hits[i].u, hits[i].v};
+    return out;
+  }
+  absl::StatusOr<ShadowAnswers> Shadow(const std::vector<Ray>& rays, v1::Tree tree, bool want_steps) override {
+    ShadowAnswers a;
+    a.occluded.resize(rays.size());
+    a.steps.resize(want_steps ? rays.size() : 0);
+    LocalAnswerInfo info;
+    LocalQuery q{.tree = static_cast<service::TreeId>(tree), .threads = threads_, .steps_out = want_steps ? a.steps.data() : nullptr, .info = &info};
+    if (absl::Status s = t_->Occluded(rays, a.occluded.data(), q); !s.ok()) return s;
+    a.traversal_steps = info.traversal_steps;
+    a.version = info.version;
+    a.tree = info.tree.empty() ? "auto" : info.tree;
+    return a;
+  }
+  absl::Status LearnFrom(const std::vector<Ray>& rays) override {
+    if (absl::Status s = server_.LearnFrom(rays); !s.ok()) return s;
+    auto stats = c_.Stats(t_->scene_id());
+    if (!stats.ok()) return stats.status();
+    uint64_t v = stats->scenes_size() ? stats->scenes(0).version() : 0;
+    if (!t_->WaitForVersion(v, std::chrono::minutes(10))) return absl::DeadlineExceededError(absl::StrCat("version ", v, " did not arrive within 10 minutes"));
+    std::printf("attached: version %llu arrived from the server\n", (unsigned long long)v);
+    return absl::OkStatus();
+  }
+  const char* HowShadowRaysTravelled() const override { return "answered in this process on the server's trees (--attach)"; }
+  ~AttachedVisibility() override {
+    t_->Flush().IgnoreError();
+    AttachedStats s = t_->Stats();
+    std::printf("attached: %llu rays answered here and reported, %llu sampled rays taken by the server, %s\n", (unsigned long long)s.rays_reported,
+                (unsigned long long)s.rays_sent, s.connected ? "connected" : "disconnected");
+  }
+
+ private:
+  std::unique_ptr<AttachedTracer> t_;
+  client::Client& c_;
+  ServerVisibility server_;
+  const int threads_;
+};
+
 absl::Status WriteImage(const std::string& path, int res, int channels, const std::vector<float>& data) {
   auto out = OIIO::ImageOutput::create(path);
   if (!out) return absl::InvalidArgumentError(absl::StrCat(path, ": no image format for this name (use .png or .exr): ", OIIO::geterror()));
@@ -379,7 +430,11 @@ void AddOptions(CLI::App& app, Options& o) {
   app.add_flag("--local", o.local,
                "no server: the engine runs in this process (the srdh_local library). It answers as the server would, samples the "
                "frames' shadow rays and rebuilds in a background thread; --prerender rebuilds from the pre-render's rays first");
-  app.add_option("--threads", o.threads, "with --local: threads per query (0: every core)")->capture_default_str()->check(CLI::Range(0, 1024));
+  app.add_flag("--attach", o.attach,
+               "the scene uploaded, then answered in this process on the server's trees (WatchTree): the same answers as the "
+               "server's for the same version, without the rays travelling; sampled rays and counts are reported to the server, "
+               "which rebuilds")->excludes("--local");
+  app.add_option("--threads", o.threads, "with --local or --attach: threads per query (0: every core)")->capture_default_str()->check(CLI::Range(0, 1024));
   app.add_option("--server", o.server, "host:port of srdh-server, or unix:PATH for its unix socket");
   app.add_option("--transport", o.transport,
                  "how shadow rays travel: auto (shared memory when the server is on this host and lets it, else in the "
@@ -423,6 +478,24 @@ int RenderAndWrite(Visibility& vis, const Scene& scene, const View& view, const 
   return 0;
 }
 
+/// The scene uploaded, answered in this process on the server's trees (--attach).
+int RenderAttached(client::Client& c, const std::string& target, const std::string& id, const Scene& scene, const View& view, const Options& o) {
+  absl::StatusOr<Scene> copy = LoadScene(o.scene);  // visibility's own copy, as the server loaded it
+  if (!copy.ok()) return Fail(copy.status());
+  AttachOptions ao;
+  ao.connect = {o.tls_ca, o.tls_cert, o.tls_key, client::TokenFrom(o.token)};
+  ao.local.threads = 1;
+  auto t0 = Clock::now();
+  absl::StatusOr<std::unique_ptr<AttachedTracer>> t = AttachedTracer::Attach(target, id, std::move(*copy), ao);
+  if (!t.ok()) return Fail(t.status());
+  AttachedStats st = (*t)->Stats();
+  std::printf("attached: version %llu (%s) in %.0f ms, %.1f MiB held\n", (unsigned long long)st.local.version, st.local.kind.c_str(),
+              std::chrono::duration<double, std::milli>(Clock::now() - t0).count(), st.bytes_held / 1048576.0);
+  int threads = o.threads > 0 ? o.threads : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  AttachedVisibility vis(std::move(*t), c, o, threads);
+  return RenderAndWrite(vis, scene, view, o);
+}
+
 /// The scene uploaded to srdh-server, which answers every ray.
 int RenderOnServer(const Scene& scene, const View& view, const Options& o) {
   std::string target = !o.server.empty() ? o.server : std::getenv("SRDH_SERVER") ? std::getenv("SRDH_SERVER") : "127.0.0.1:50051";
@@ -436,6 +509,7 @@ int RenderOnServer(const Scene& scene, const View& view, const Options& o) {
   if (info->triangles() != scene.TriangleCount())
     return Fail(absl::FailedPreconditionError(absl::StrCat("the server's scene has ", info->triangles(), " triangles, the local one ", scene.TriangleCount())));
   std::printf("scene %s (%llu triangles) on %s\n", info->scene_id().c_str(), (unsigned long long)info->triangles(), target.c_str());
+  if (o.attach) return RenderAttached(c, target, info->scene_id(), scene, view, o);
   ServerVisibility vis(c, info->scene_id(), o);
   return RenderAndWrite(vis, scene, view, o);
 }

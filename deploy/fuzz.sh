@@ -19,8 +19,10 @@ CC=clang CXX=clang++ cmake -S . -B "$b" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebIn
   -DCMAKE_CXX_COMPILER_LAUNCHER="$launcher" -DCMAKE_CXX_FLAGS="$flags" -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=address,undefined" >/dev/null
 cmake --build "$b" --target fuzz_all bundled_scenes -j "$(nproc)" | grep -v "^\[" || true
 targets=("$@")
-((${#targets[@]})) || targets=(fuzz_gltf fuzz_glb fuzz_obj fuzz_rays fuzz_manifest fuzz_upload fuzz_rpc)
+((${#targets[@]})) || targets=(fuzz_gltf fuzz_glb fuzz_obj fuzz_rays fuzz_manifest fuzz_upload fuzz_rpc fuzz_tree_bundle)
 rm -rf "$b/seeds" && python3 tests/fuzz/make_seeds.py "$b/seeds" "$b/bundled-scenes"
+# The tree bundle's seeds are encoded by the engine itself (fuzz_tree_bundle.cc).
+mkdir -p "$b/seeds/fuzz_tree_bundle" && SRDH_FUZZ_WRITE_SEEDS="$b/seeds/fuzz_tree_bundle" "$b/tests/fuzz/fuzz_tree_bundle"
 mkdir -p "$b/findings" "$b/logs"
 export ASAN_OPTIONS="detect_leaks=1:allocator_may_return_null=1:abort_on_error=0"
 export LSAN_OPTIONS="suppressions=$root/tests/sanitizers/lsan.supp:print_suppressions=0"

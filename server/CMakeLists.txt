@@ -61,6 +61,7 @@ add_library(srdh_engine STATIC
   engine/traffic.cc
   engine/drift.cc
   engine/next_snapshot.cc
+  engine/tree_bundle.cc
   engine/tokens.cc
 )
 target_include_directories(srdh_engine PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})

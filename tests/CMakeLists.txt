@@ -35,6 +35,9 @@ srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
 # The engine alone: no gRPC, no HTTP, no store linked in.
 srdh_test(engine_test engine/engine_test.cc)
 target_link_libraries(engine_test PRIVATE srdh_engine)
+# The tree bundle WatchTree sends attached clients: round trips and refusals.
+srdh_test(tree_bundle_test engine/tree_bundle_test.cc)
+target_link_libraries(tree_bundle_test PRIVATE srdh_local)
 # The store and the replicas' rebuild claim alone (tests/store/).
 add_subdirectory(store)
 # The gRPC and HTTP sides in process (no server): tables, conversion, the stats report and its formats.
@@ -138,3 +141,8 @@ set_property(TEST local_transport_test APPEND PROPERTY ENVIRONMENT "SRDH_RENDER=
 # The embedded library (client/local_tracer.h): the engine in the caller's process, no gRPC.
 srdh_test(local_tracer_test client/local_tracer_test.cc)
 target_link_libraries(local_tracer_test PRIVATE srdh_local)
+
+# Attached mode (client/attached_tracer.h) against a real server: the same answers as the
+# server's, version after version; its traffic in GetStats and /metrics; the server gone and back.
+srdh_test(attached_test client/attached_test.cc)
+target_link_libraries(attached_test PRIVATE srdh_attached)

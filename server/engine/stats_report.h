@@ -73,8 +73,15 @@ struct RebuildRecordReport {
   uint64_t observed_rays = 0;  ///< 0: nothing observed yet
 };
 
+/// Attached clients of one scene (WatchTree, ReportTraffic), since the server started.
+struct AttachedReport {
+  uint64_t watchers = 0;       ///< WatchTree streams open now
+  uint64_t rays_answered = 0;  ///< rays attached clients reported answering on their own
+  uint64_t batches = 0, rays_sampled = 0, reports = 0, bundles_sent = 0, bundle_bytes_sent = 0;
+};
 struct SceneReport {
   std::string scene_id, name;
+  AttachedReport attached;
   std::vector<TreeReport> trees;  ///< per version, oldest first, each version's trees in the registry's order
   std::vector<RebuildRecordReport> rebuilds;
   std::string auto_tree, auto_reason, auto_layout;

@@ -59,6 +59,11 @@ std::vector<MetricFamily> MetricFamilies(const StatsReport& report) {
   MetricFamily timed = Family("srdh_tree_measured_rays_per_second", "Each tree's rate in each layout on a sample of the ray set after "
                               "the last rebuild (one thread): what TREE_AUTO chose by", MetricType::Gauge);
   MetricFamily ray_set = Family("srdh_ray_set_rays", "Representative rays held", MetricType::Gauge);
+  MetricFamily attached_rays = Family("srdh_attached_rays_total", "Shadow rays attached clients answered on their own copy of the "
+                                      "scene's trees (WatchTree), as they reported them (ReportTraffic)", MetricType::Counter);
+  MetricFamily attached_sampled = Family("srdh_attached_sampled_rays_total", "Attached clients' sampled rays taken into the ray set",
+                                         MetricType::Counter);
+  MetricFamily watchers = Family("srdh_attached_watchers", "WatchTree streams open now", MetricType::Gauge);
   MetricFamily growth = Family("srdh_ray_set_added_since_rebuild_rays", "Rays added to the ray set since the serving version was built",
                                MetricType::Gauge);
   MetricFamily rebuilds = Family("srdh_rebuilds_total", "Rebuild jobs finished, by phase", MetricType::Counter);
@@ -134,6 +139,9 @@ std::vector<MetricFamily> MetricFamilies(const StatsReport& report) {
       Add(answering_layout, l, t.tree == s.auto_tree && t.layout == s.auto_layout ? 1 : 0);
     }
     Add(ray_set, {{"scene", id}}, static_cast<double>(s.ray_set_size));
+    Add(attached_rays, {{"scene", id}}, static_cast<double>(s.attached.rays_answered));
+    Add(attached_sampled, {{"scene", id}}, static_cast<double>(s.attached.rays_sampled));
+    Add(watchers, {{"scene", id}}, static_cast<double>(s.attached.watchers));
     Add(growth, {{"scene", id}}, static_cast<double>(s.rays_since_rebuild));
     std::map<std::string, double> by_phase = {{PhaseName(kPhaseDone), 0}, {PhaseName(kPhaseFailed), 0}, {PhaseName(kPhaseCancelled), 0}};
     for (const RebuildRecordReport& r : s.rebuilds) by_phase[PhaseName(r.phase)] += 1;
@@ -165,7 +173,7 @@ std::vector<MetricFamily> MetricFamilies(const StatsReport& report) {
   Add(shm_batches, {{"path", "call"}}, static_cast<double>(server.shm_batches));
   Add(shm_batches, {{"path", "doorbell"}}, static_cast<double>(server.shm_doorbell_batches));
   return {queries, rays,     occluded, steps,    counted,   busy,      latency,   version, answering, answering_layout, timed,
-          ray_set, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  resident, loads, evictions, memory,
+          ray_set, attached_rays, attached_sampled, watchers, growth,   rebuilds, running,  progress,  predicted, observed,  scenes,  resident, loads, evictions, memory,
           in_flight, threads, streams_open, streams_refused, streams_idle, clamped, shm_regions, shm_bytes, shm_doorbells,
           shm_batches};
 }

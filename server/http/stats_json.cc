@@ -173,6 +173,15 @@ void Scene(std::string& out, const SceneReport& s) {
   o.Str("name", s.name);
   o.U64("version", s.version);
   o.Str("auto_layout", s.auto_layout);
+  o.Key("attached");
+  Object ao(out);
+  ao.U64("watchers", s.attached.watchers);
+  ao.U64("rays_answered", s.attached.rays_answered);
+  ao.U64("batches", s.attached.batches);
+  ao.U64("rays_sampled", s.attached.rays_sampled);
+  ao.U64("reports", s.attached.reports);
+  ao.U64("bundles_sent", s.attached.bundles_sent);
+  ao.U64("bundle_bytes_sent", s.attached.bundle_bytes_sent);
 }
 
 }  // namespace

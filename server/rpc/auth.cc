@@ -17,7 +17,8 @@ constexpr MethodRole kMethodRoles[] = {
     {"Intersect", Role::kQuery, false},       {"IntersectStream", Role::kQuery, true},
     {"SubmitRays", Role::kWrite, true},       {"Rebuild", Role::kWrite, false},
     {"WatchRebuild", Role::kQuery, true},     {"GetStats", Role::kQuery, false},
-    {"RegisterRegion", Role::kWrite, true},
+    {"RegisterRegion", Role::kWrite, true},   {"WatchTree", Role::kQuery, true},
+    {"ReportTraffic", Role::kQuery, false},
 };
 
 }  // namespace

@@ -201,6 +201,14 @@ void ToProto(const SceneReport& s, v1::SceneStats* ss) {
   ss->set_auto_tree(s.auto_tree);
   ss->set_auto_reason(s.auto_reason);
   ss->set_auto_layout(s.auto_layout);
+  v1::AttachedStats* at = ss->mutable_attached();
+  at->set_watchers(s.attached.watchers);
+  at->set_rays_answered(s.attached.rays_answered);
+  at->set_batches(s.attached.batches);
+  at->set_rays_sampled(s.attached.rays_sampled);
+  at->set_reports(s.attached.reports);
+  at->set_bundles_sent(s.attached.bundles_sent);
+  at->set_bundle_bytes_sent(s.attached.bundle_bytes_sent);
   for (const TreeTiming& tt : s.timings) {
     v1::TreeTiming* t = ss->add_timings();
     t->set_tree(tt.tree);

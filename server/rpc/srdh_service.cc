@@ -4,14 +4,17 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <cstdio>
 #include <limits>
 #include <system_error>
+#include <thread>
 
 #include "absl/strings/str_cat.h"
 #include "engine/drift.h"
 #include "engine/intersect.h"
 #include "engine/traffic.h"
+#include "engine/tree_bundle.h"
 #include "rpc/convert.h"
 #include "rpc/doorbell.h"
 
@@ -436,6 +439,7 @@ StatsReport SrdhService::Report(const std::string& scene_id) const {
                              .build_ms = r.build_ms, .predicted_step_reduction = r.predicted_step_reduction, .error = r.error});
     if (std::optional<JobStatus> j = rebuilds_.Latest(e->id())) in.latest = ReportJob(*j);
     report.scenes.push_back(ReportScene(in));
+    report.scenes.back().attached = AttachedOf(e->id());
   }
   CallCounts calls = Counts();
   report.server = {.scenes_stored = store_.Stored(), .scenes_resident = store_.List().size(), .scene_loads = store_.Loads(),
@@ -591,6 +595,136 @@ void SrdhService::EndRegions() {
     for (const auto& [ctx, id] : region_calls_) ctx->TryCancel();
   }
   regions_.Clear();
+}
+
+}  // namespace srdh::service
+
+// --- Attached clients -----------------------------------------------------------------------
+
+namespace srdh::service {
+namespace {
+
+constexpr size_t kTreeChunkBytes = size_t{1} << 20;  // far below gRPC's 4 MiB message default
+constexpr auto kWatchPoll = std::chrono::milliseconds(100);
+
+}  // namespace
+
+void SrdhService::CountAttached(const std::string& id, const std::function<void(AttachedReport&)>& f) {
+  std::lock_guard<std::mutex> lock(attached_mu_);
+  AttachedReport& a = attached_[id];
+  f(a);
+  if (a.watchers == 0) bundles_.erase(id);
+}
+
+AttachedReport SrdhService::AttachedOf(const std::string& id) const {
+  std::lock_guard<std::mutex> lock(attached_mu_);
+  auto it = attached_.find(id);
+  return it == attached_.end() ? AttachedReport{} : it->second;
+}
+
+std::shared_ptr<const std::vector<uint8_t>> SrdhService::Bundle(const std::string& id, const SceneSnapshot& snap) {
+  {
+    std::lock_guard<std::mutex> lock(attached_mu_);
+    auto it = bundles_.find(id);
+    if (it != bundles_.end() && it->second.first == snap.version) return it->second.second;
+  }
+  // Encoded outside the lock (SHA-256 over the trees); two watchers meeting a new version
+  // at once may both encode it, and the bytes are the same.
+  auto b = std::make_shared<const std::vector<uint8_t>>(EncodeTreeBundle(snap, id));
+  std::lock_guard<std::mutex> lock(attached_mu_);
+  if (attached_[id].watchers > 0) bundles_[id] = {snap.version, b};
+  return b;
+}
+
+bool SrdhService::SendBundle(grpc::ServerWriter<v1::TreeUpdate>* writer, StreamTable::Handle& h, uint64_t version,
+                             const std::vector<uint8_t>& bundle) {
+  for (size_t at = 0; at < bundle.size(); at += kTreeChunkBytes) {
+    v1::TreeUpdate m;
+    m.set_version(version);
+    m.set_bundle_bytes(bundle.size());
+    m.set_offset(at);
+    size_t n = std::min(kTreeChunkBytes, bundle.size() - at);
+    m.set_data(reinterpret_cast<const char*>(bundle.data()) + at, n);
+    m.set_last(at + n == bundle.size());
+    if (!h.Wait(false, [&] { return writer->Write(m); })) return false;
+  }
+  return true;
+}
+
+grpc::Status SrdhService::WatchTree(grpc::ServerContext* ctx, const v1::WatchTreeRequest* req, grpc::ServerWriter<v1::TreeUpdate>* writer) {
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "WatchTree");
+  if (!h.ok()) return ToGrpc(h.status());
+  absl::StatusOr<std::shared_ptr<SceneEntry>> first = store_.Get(req->scene_id(), CallGone(ctx));
+  if (!first.ok()) return ToGrpc(LoadStatus(ctx, first.status()));
+  const std::string id = (*first)->id();
+  first->reset();  // held only while sending: the store may evict the scene between versions
+  CountAttached(id, [](AttachedReport& a) { ++a.watchers; });
+  // At once, so that a client knows the watch is taken before any version is due.
+  ctx->AddInitialMetadata("srdh-watch", std::to_string(req->after_version()));
+  writer->SendInitialMetadata();
+  struct Leave {
+    SrdhService* s;
+    std::string id;
+    ~Leave() { s->CountAttached(id, [](AttachedReport& a) { --a.watchers; }); }
+  } leave{this, id};
+  uint64_t sent = req->after_version();
+  while (!ctx->IsCancelled()) {
+    absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(id, CallGone(ctx));
+    if (!e.ok()) return ToGrpc(LoadStatus(ctx, e.status()));  // deleted: NOT_FOUND ends the watch
+    std::shared_ptr<const SceneSnapshot> snap = (*e)->Snapshot();
+    e->reset();
+    if (snap->version > sent) {
+      std::shared_ptr<const std::vector<uint8_t>> b = Bundle(id, *snap);
+      if (b->size() > kMaxTreeBundleBytes)
+        return ToGrpc(absl::ResourceExhaustedError(absl::StrCat("version ", snap->version, "'s tree bundle of ", b->size(), " bytes is over 4 GiB")));
+      if (!SendBundle(writer, **h, snap->version, *b)) return (*h)->Finish(grpc::Status::OK);
+      sent = snap->version;
+      CountAttached(id, [&](AttachedReport& a) {
+        ++a.bundles_sent;
+        a.bundle_bytes_sent += b->size();
+      });
+    }
+    std::this_thread::sleep_for(kWatchPoll);
+  }
+  return (*h)->Finish(grpc::Status(grpc::StatusCode::CANCELLED, "watch cancelled"));
+}
+
+grpc::Status SrdhService::ReportTraffic(grpc::ServerContext* ctx, const v1::ReportTrafficRequest* req, v1::ReportTrafficResponse* out) {
+  InFlight in_flight(calls_in_flight_);
+  absl::StatusOr<Caller> caller = Admit(ctx, "ReportTraffic");
+  if (!caller.ok()) return ToGrpc(caller.status());
+  if (req->client().size() > 128) return ToGrpc(absl::InvalidArgumentError("client: over 128 bytes"));
+  absl::StatusOr<std::shared_ptr<SceneEntry>> e = store_.Get(req->scene_id(), CallGone(ctx));
+  if (!e.ok()) return ToGrpc(LoadStatus(ctx, e.status()));
+  if (absl::Status s = CheckBatch(req->sampled_rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return ToGrpc(s);
+  absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req->sampled_rays(), "sampled_rays");
+  if (!rays.ok()) return ToGrpc(rays.status());
+  // Sampled rays write the ray set: below the write role, at most what --sample-traffic would
+  // have sampled of the rays reported answered (as Occluded's sample_fraction is clamped).
+  if (static_cast<int>(caller->role) < static_cast<int>(Role::kWrite)) {
+    double allowed = std::ceil(options_.sample_traffic * static_cast<double>(req->rays_answered()));
+    if (static_cast<double>(rays->size()) > allowed) {
+      rays->resize(static_cast<size_t>(allowed));
+      sample_clamped_.fetch_add(1, std::memory_order_relaxed);
+    }
+  }
+  std::shared_ptr<const SceneSnapshot> snap = (*e)->Snapshot();
+  if (!rays->empty()) {
+    ObserveSteps(*snap, *rays, options_.drift_window_rays);  // live traffic, as a query's sample
+    (*e)->AddRays(*rays, store_.limits().ray_set_cap).IgnoreError();
+    MaybeAutoRebuild(*e);
+  }
+  CountAttached((*e)->id(), [&](AttachedReport& a) {
+    a.rays_answered += req->rays_answered();
+    a.batches += req->batches();
+    a.rays_sampled += rays->size();
+    ++a.reports;
+  });
+  out->set_rays_accepted(rays->size());
+  out->set_ray_set_size((*e)->RaySetSize());
+  out->set_version(snap->version);
+  return grpc::Status::OK;
 }
 
 }  // namespace srdh::service

@@ -99,6 +99,28 @@ TEST(RenderTest, LocalRendersTheServersImageWithNoServer) {
   EXPECT_EQ(a.data, b.data) << "the engine in process answers as the server does";
 }
 
+TEST(RenderTest, AttachRendersTheServersImageOnTheServersTrees) {
+  TempDir dir;
+  std::string room = srdh::testing::BundledScenes() + "/room";
+  std::string args = " --res 48 --spp 2 -q --prerender 16";
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false"});
+  Result remote = Sh(Render() + " " + room + " --server " + server.Address() + args + " --out " + (dir / "server.exr"));
+  ASSERT_EQ(remote.code, 0) << remote.err;
+  // A second server, fresh: the attached run meets the versions the first run met.
+  ServerProcess other(dir / "data2", {"--auto-rebuild", "false"});
+  Result attached = Sh(Render() + " " + room + " --attach --server " + other.Address() + args + " --threads 2 --out " + (dir / "attached.exr"));
+  ASSERT_EQ(attached.code, 0) << attached.err;
+  EXPECT_THAT(attached.out, HasSubstr("attached: version 1"));
+  EXPECT_THAT(attached.out, HasSubstr("rebuild: version 2"));
+  EXPECT_THAT(attached.out, HasSubstr("attached: version 2 arrived from the server"));
+  EXPECT_THAT(attached.out, HasSubstr("tree srdh v2"));
+  EXPECT_THAT(attached.out, HasSubstr("on the server's trees (--attach)"));
+  EXPECT_THAT(attached.out, HasSubstr("connected"));
+  Image a = Read(dir / "server.exr"), b = Read(dir / "attached.exr");
+  ASSERT_EQ(a.width, 48);
+  EXPECT_EQ(a.data, b.data) << "the attached engine answers as the server does";
+}
+
 TEST(RenderTest, MatchesTheStoredReference) {
   TempDir dir;
   ServerProcess server(dir / "data");

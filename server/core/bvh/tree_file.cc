@@ -1,4 +1,5 @@
 #include "core/bvh/tree_file.h"
+#include "core/bvh/traverse.h"
 
 #include <fcntl.h>
 #include <unistd.h>
@@ -84,9 +85,7 @@ constexpr absl::string_view kRecordTag = "srdh-tree-version";
 
 }  // namespace
 
-absl::Status WriteTreeFile(const std::string& path, const Bvh& tree, uint64_t version, Kernel sah_kernel,
-                           const std::string& scene_id) {
-  if (absl::Status v = CheckVersion(version); !v.ok()) return absl::InvalidArgumentError(v.message());
+std::vector<uint8_t> EncodeTreeFile(const Bvh& tree, uint64_t version, Kernel sah_kernel, const std::string& scene_id) {
   Header h{};
   std::memcpy(h.f.magic, kMagic, sizeof kMagic);
   h.f.format = kFormat;
@@ -111,7 +110,13 @@ absl::Status WriteTreeFile(const std::string& path, const Bvh& tree, uint64_t ve
   }
   std::string digest = Digest(out.data(), out.size());
   out.insert(out.end(), digest.begin(), digest.end());
-  return WriteFileAtomically(path, out);
+  return out;
+}
+
+absl::Status WriteTreeFile(const std::string& path, const Bvh& tree, uint64_t version, Kernel sah_kernel,
+                           const std::string& scene_id) {
+  if (absl::Status v = CheckVersion(version); !v.ok()) return absl::InvalidArgumentError(v.message());
+  return WriteFileAtomically(path, EncodeTreeFile(tree, version, sah_kernel, scene_id));
 }
 
 absl::StatusOr<uint64_t> ReadTreeFileVersion(const std::string& path) {
@@ -147,7 +152,10 @@ absl::StatusOr<uint64_t> RecoverTreeFileVersion(const std::string& path) {
 absl::StatusOr<StoredTree> ReadTreeFile(const std::string& path, const Scene& scene, const std::string& scene_id) {
   absl::StatusOr<std::vector<uint8_t>> bytes = ReadFileBytes(path);
   if (!bytes.ok()) return bytes.status();
-  const std::vector<uint8_t>& b = *bytes;
+  return DecodeTreeFile(*bytes, scene, scene_id);
+}
+
+absl::StatusOr<StoredTree> DecodeTreeFile(std::span<const uint8_t> b, const Scene& scene, const std::string& scene_id) {
   Header h{};
   if (b.size() >= sizeof(Fields)) {
     std::memcpy(&h.f, b.data(), sizeof h.f);
@@ -182,6 +190,8 @@ absl::StatusOr<StoredTree> ReadTreeFile(const std::string& path, const Scene& sc
   for (const Node& node : out.bvh.nodes)
     if (!node.IsLeaf() && node.order > static_cast<uint8_t>(Kernel::kBackToFront)) return absl::DataLossError("tree file: a node's order is unknown");
   if (absl::Status s = ValidateBvh(out.bvh, scene); !s.ok()) return absl::DataLossError(absl::StrCat("tree file: ", s.message()));
+  // The traversals' stacks hold kMaxTreeDepth levels: a deeper tree is never traversed.
+  if (out.bvh.depth > kMaxTreeDepth) return absl::DataLossError(absl::StrCat("tree file: depth ", out.bvh.depth, " is over the traversal's ", kMaxTreeDepth));
   return out;
 }
 

@@ -20,6 +20,7 @@
 #pragma once
 
 #include <cstdint>
+#include <span>
 #include <string>
 #include <vector>
 
@@ -35,6 +36,13 @@ struct StoredTree {
   uint64_t version = 0;
   Kernel sah_kernel = Kernel::kFrontToBack;  ///< the order the SAH tree answered under
 };
+
+/// A tree file's bytes (format 2), as WriteTreeFile writes them: what WatchTree sends an
+/// attached client inside its tree bundle (engine/tree_bundle.h).
+std::vector<uint8_t> EncodeTreeFile(const Bvh& tree, uint64_t version, Kernel sah_kernel, const std::string& scene_id);
+
+/// Tree file bytes decoded for `scene`, with every check and error of ReadTreeFile.
+absl::StatusOr<StoredTree> DecodeTreeFile(std::span<const uint8_t> bytes, const Scene& scene, const std::string& scene_id);
 
 /// Writes `tree` to `path` atomically (temp file, fsync, rename), in format 2.
 absl::Status WriteTreeFile(const std::string& path, const Bvh& tree, uint64_t version, Kernel sah_kernel,
