@@ -271,7 +271,9 @@ std::vector<uint8_t> EncodeTreeBundle(const SceneSnapshot& snap, const std::stri
   PutValue<uint32_t>(out, kFormat);
   PutValue<uint32_t>(out, srdh ? 5 : 3);
   PutPart(out, kMeta, MetaPart(snap));
-  PutPart(out, kSahTree, EncodeTreeFile(*snap.sah, 1, snap.sah_kernel, scene_id));
+  // As the store writes the SAH tree: its order field front-to-back whatever META says, so that
+  // the same SAH tree has the same bytes (and checksum) in every version's bundle.
+  PutPart(out, kSahTree, EncodeTreeFile(*snap.sah, 1, Kernel::kFrontToBack, scene_id));
   std::vector<uint8_t> part;
   PutWideTree(part, *snap.sah_wide);
   PutPart(out, kSahWide, part);
@@ -293,14 +295,14 @@ absl::StatusOr<DecodedBundle> DecodeTreeBundle(std::span<const uint8_t> bytes, c
   if (!parts.ok()) return parts.status();
   DecodedBundle b;
   if (absl::Status s = ReadMeta((*parts)[0].second, scene, &b); !s.ok()) return s;
-  auto tree = [&](std::span<const uint8_t> part, uint64_t version, const char* what) -> absl::StatusOr<Bvh> {
+  auto tree = [&](std::span<const uint8_t> part, uint64_t version, Kernel order, const char* what) -> absl::StatusOr<Bvh> {
     absl::StatusOr<StoredTree> t = DecodeTreeFile(part, scene, scene_id);
     if (!t.ok()) return Loss(absl::StrCat(what, ": ", t.status().message()));
-    if (t->version != version || t->sah_kernel != b.sah_kernel) return Loss(absl::StrCat(what, ": its version or SAH order is not the bundle's"));
+    if (t->version != version || t->sah_kernel != order) return Loss(absl::StrCat(what, ": its version or SAH order is not the bundle's"));
     return std::move(t->bvh);
   };
   std::span<const uint8_t> sah_part = (*parts)[1].second;
-  absl::StatusOr<Bvh> sah = tree(sah_part, 1, "SAH tree");
+  absl::StatusOr<Bvh> sah = tree(sah_part, 1, Kernel::kFrontToBack, "SAH tree");
   if (!sah.ok()) return sah.status();
   b.sah = std::move(*sah);
   b.sah_checksum.assign(reinterpret_cast<const char*>(sah_part.data()) + sah_part.size() - kDigest, kDigest);
@@ -308,7 +310,7 @@ absl::StatusOr<DecodedBundle> DecodeTreeBundle(std::span<const uint8_t> bytes, c
   if (!sah_wide.ok()) return sah_wide.status();
   b.sah_wide = std::move(*sah_wide);
   if (parts->size() == 5) {
-    absl::StatusOr<Bvh> srdh = tree((*parts)[3].second, b.version, "SRDH tree");
+    absl::StatusOr<Bvh> srdh = tree((*parts)[3].second, b.version, b.sah_kernel, "SRDH tree");
     if (!srdh.ok()) return srdh.status();
     b.srdh = std::move(*srdh);
     absl::StatusOr<WideTree> srdh_wide = ReadWideTree((*parts)[4].second, *b.srdh, scene);

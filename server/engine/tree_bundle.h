@@ -8,7 +8,8 @@
 //  - 'META': u64 version, i32 auto_tree (a srdh.v1.Tree value), i32 auto_layout (a KindLayout,
 //    -1: none), u32 the SAH tree's order (Kernel), u32 0, u64 triangles, 64 bytes: the scene
 //    digest (SceneDigest, hex), u32 the auto reason's length, u32 0, the reason (at most 4096);
-//  - 'SAHT': the SAH tree as a tree file (core/bvh/tree_file.h, format 2, version 1);
+//  - 'SAHT': the SAH tree as a tree file (core/bvh/tree_file.h, format 2, version 1, its order
+//    field front-to-back as the store writes it: META's order is the one that applies);
 //  - 'SAHW': the SAH tree's wide layout (below);
 //  - 'SRDT' and 'SRDW': the SRDH tree's tree file (at the bundle's version) and wide layout,
 //    both or neither.

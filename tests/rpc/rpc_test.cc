@@ -107,7 +107,7 @@ TEST(MethodRolesTest, EveryRpcOfTheServiceHasItsRole) {
       {"UploadScene", Role::kWrite},  {"ListScenes", Role::kQuery}, {"GetScene", Role::kQuery},      {"DeleteScene", Role::kAdmin},
       {"Occluded", Role::kQuery},     {"OccludedStream", Role::kQuery}, {"Intersect", Role::kQuery}, {"IntersectStream", Role::kQuery},
       {"SubmitRays", Role::kWrite},   {"Rebuild", Role::kWrite},    {"WatchRebuild", Role::kQuery},  {"GetStats", Role::kQuery},
-      {"RegisterRegion", Role::kWrite},
+      {"RegisterRegion", Role::kWrite}, {"WatchTree", Role::kQuery},  {"ReportTraffic", Role::kQuery},
   };
   std::set<std::string> in_proto;
   for (int i = 0; i < service->method_count(); ++i) {
@@ -205,6 +205,8 @@ StatsReport SampleReport() {
   s.auto_tree = "srdh", s.auto_reason = "fastest", s.auto_layout = "wide8-stream";
   s.timings = {{"srdh", "wide8", 2.5e7, 16384}, {"embree", "", 1e7, 16384}};
   s.simd = "avx2", s.ray_set_size = 65536, s.rays_since_rebuild = 0, s.version = 3;
+  s.attached = {.watchers = 2, .rays_answered = 1ull << 41, .batches = 17, .rays_sampled = 300, .reports = 9, .bundles_sent = 3,
+                .bundle_bytes_sent = 123456789};
   s.rebuild = RebuildReport{.job_id = "rb-1", .scene_id = "0123abcd", .phase = kPhaseBuilding, .progress = 0.5, .eta_seconds = -1,
                             .version = 4, .note = "waits for the lease", .replica = "r0"};
   SceneReport empty;  // no trees, no rebuilds, no timings, no job: every list printed empty
@@ -238,6 +240,10 @@ TEST(ConvertTest, StatsReportAsGetStats) {
   EXPECT_EQ(s.rebuilds(1).phase(), v1::PHASE_FAILED);
   EXPECT_EQ(s.rebuild().phase(), v1::PHASE_BUILDING);
   EXPECT_EQ(s.rebuild().replica(), "r0");
+  EXPECT_EQ(s.attached().watchers(), 2u);
+  EXPECT_EQ(s.attached().rays_answered(), 1ull << 41);
+  EXPECT_EQ(s.attached().bundle_bytes_sent(), 123456789u);
+  EXPECT_EQ(proto.scenes(1).attached().rays_answered(), 0u);
   EXPECT_FALSE(proto.scenes(1).has_rebuild());
 }
 
