@@ -34,14 +34,17 @@ bool Fatal(const absl::Status& s) {
 class BundleAssembler {
  public:
   explicit BundleAssembler(uint64_t max_bytes) : max_(max_bytes) {}
-  /// The whole bundle once `m` is its last chunk; a chunk out of order or over the bound
-  /// drops the version (`error` says why) until the next one begins.
+  /// The whole bundle once `m` is its last chunk; a chunk out of order or over the bound, or
+  /// a version that ends without its last chunk, drops the version (`error` says why) until the
+  /// next one begins.
   std::optional<std::string> Take(const v1::TreeUpdate& m, std::string* error) {
     if (m.offset() == 0) {
+      if (!skipping_)  // the version before never sent its last chunk
+        *error = absl::StrCat("version ", version_, ": truncated, ", buf_.size(), " bytes and no last chunk before version ", m.version());
       buf_.clear();
       version_ = m.version();
       skipping_ = m.bundle_bytes() > max_;
-      if (skipping_) *error = absl::StrCat("version ", m.version(), ": a tree bundle of ", m.bundle_bytes(), " bytes is over max_bundle_bytes ", max_);
+      if (skipping_) *error += absl::StrCat("version ", m.version(), ": a tree bundle of ", m.bundle_bytes(), " bytes is over max_bundle_bytes ", max_);
       else buf_.reserve(m.bundle_bytes());
     }
     if (skipping_) return std::nullopt;

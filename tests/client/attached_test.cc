@@ -3,7 +3,9 @@
 // (the SAH version, then the SRDH version a server rebuild publishes, which arrives by itself);
 // its traffic shows in GetStats and /metrics; with the server killed it keeps answering,
 // keeps its queue bounded and says it is disconnected, and it reconnects to the restarted
-// server; another copy of the scene, or no such scene, is refused at Attach.
+// server; another copy of the scene, or no such scene, is refused at Attach; and bundles a
+// server sends damaged, out of order or going back are refused while the last good version
+// answers.
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
@@ -22,6 +24,9 @@
 #include "core/scene/loaders.h"
 #include "core/workload/shadow_rays.h"
 #include "core/workload/view.h"
+#include "engine/next_snapshot.h"
+#include "engine/query_engine.h"
+#include "engine/tree_bundle.h"
 #include "fixtures/server_process.h"
 #include "test_env.h"
 
@@ -209,6 +214,90 @@ TEST(AttachedTest, AnotherCopyOfTheSceneOrNoSuchSceneIsRefusedAtAttach) {
   EXPECT_THAT(std::string(other.status().message()), HasSubstr("not the server's"));
   auto none = AttachedTracer::Attach(server.Address(), std::string(64, 'a'), *LoadScene(Room()), FastOptions());
   EXPECT_EQ(none.status().code(), absl::StatusCode::kNotFound) << none.status();
+}
+
+/// A server that sends WatchTree's `updates` in order, then holds the stream open.
+class ScriptedWatch final : public v1::Srdh::Service {
+ public:
+  explicit ScriptedWatch(std::vector<v1::TreeUpdate> updates) : updates_(std::move(updates)) {}
+  grpc::Status WatchTree(grpc::ServerContext* ctx, const v1::WatchTreeRequest*, grpc::ServerWriter<v1::TreeUpdate>* w) override {
+    ctx->AddInitialMetadata("srdh-watch", "0");
+    w->SendInitialMetadata();
+    for (const v1::TreeUpdate& u : updates_)
+      if (!w->Write(u)) return grpc::Status::OK;
+    while (!ctx->IsCancelled()) std::this_thread::sleep_for(20ms);
+    return grpc::Status::OK;
+  }
+
+ private:
+  const std::vector<v1::TreeUpdate> updates_;
+};
+
+/// `bundle` as WatchTree's chunks of `chunk` bytes.
+std::vector<v1::TreeUpdate> Chunks(const std::vector<uint8_t>& bundle, uint64_t version, size_t chunk = 65536) {
+  std::vector<v1::TreeUpdate> out;
+  for (size_t at = 0; at < bundle.size(); at += chunk) {
+    v1::TreeUpdate m;
+    m.set_version(version);
+    m.set_bundle_bytes(bundle.size());
+    m.set_offset(at);
+    size_t n = std::min(chunk, bundle.size() - at);
+    m.set_data(reinterpret_cast<const char*>(bundle.data()) + at, n);
+    m.set_last(at + n == bundle.size());
+    out.push_back(std::move(m));
+  }
+  return out;
+}
+
+TEST(AttachedTest, BadBundlesAreRefusedAndTheLastGoodVersionAnswers) {
+  const std::string id(64, 'c');
+  Scene prepared = *LoadScene(Room());
+  ASSERT_TRUE(PrepareLocalScene(prepared).ok());
+  auto scene = std::make_shared<const Scene>(std::move(prepared));
+  std::shared_ptr<service::SceneSnapshot> first = *service::MakeFirstSnapshot(scene);
+  auto second = service::BuildNextSnapshot(*first, RoomRays(), {.threads = 2}, nullptr);
+  ASSERT_TRUE(second.ok()) << second.status();
+  (*second)->version = 2;
+  const std::vector<uint8_t> good1 = service::EncodeTreeBundle(*first, id), good2 = service::EncodeTreeBundle(**second, id);
+  std::vector<uint8_t> flipped = good2;
+  flipped[flipped.size() / 2] ^= 1;
+  std::vector<v1::TreeUpdate> script = Chunks(good1, 1);
+  for (auto& m : Chunks(flipped, 2)) script.push_back(m);           // a checksum mismatch
+  std::vector<v1::TreeUpdate> gap = Chunks(good2, 2, 16384);
+  ASSERT_GE(gap.size(), 3u);
+  gap.erase(gap.begin() + 1);                                       // a chunk missing
+  script.insert(script.end(), gap.begin(), gap.end());
+  std::vector<v1::TreeUpdate> cut = Chunks(good2, 2, 16384);
+  cut.pop_back();                                                   // no last chunk before the next version
+  script.insert(script.end(), cut.begin(), cut.end());
+  for (auto& m : Chunks(good1, 1)) script.push_back(m);             // a version going back
+
+  ScriptedWatch service(script);
+  int port = 0;
+  grpc::ServerBuilder b;
+  b.AddListeningPort("127.0.0.1:0", grpc::InsecureServerCredentials(), &port);
+  b.RegisterService(&service);
+  std::unique_ptr<grpc::Server> server = b.BuildAndStart();
+  ASSERT_GT(port, 0);
+  auto t = AttachedTracer::Attach("127.0.0.1:" + std::to_string(port), id, *LoadScene(Room()), FastOptions());
+  ASSERT_TRUE(t.ok()) << t.status();
+  ASSERT_TRUE(Eventually([&] { return (*t)->Stats().bundles_refused >= 4; }, 30s))
+      << (*t)->Stats().bundles_refused << " refused; " << (*t)->Stats().last_error;
+  AttachedStats s = (*t)->Stats();
+  EXPECT_EQ(s.bundles_refused, 4u) << "damaged, a chunk missing, no last chunk, going back";
+  EXPECT_EQ(s.versions_received, 1u);
+  EXPECT_EQ(s.local.version, 1u) << "the last good version answers";
+  EXPECT_EQ(s.server_version, 2u);
+  EXPECT_THAT(s.last_error, HasSubstr("goes back"));
+  std::vector<uint8_t> want(RoomRays().size());
+  std::vector<Ray> local = RoomRays();
+  ASSERT_TRUE(scene->frame.ToLocal(local).ok());
+  service::QueryOptions q;
+  q.threads = 1;
+  want = service::AnswerOccluded(*first, local, q, std::chrono::steady_clock::now())->occluded;
+  EXPECT_EQ(LocalAnswers(**t, RoomRays(), v1::TREE_AUTO), want) << "answers on version 1, as its server would";
+  t->reset();
+  server->Shutdown();
 }
 
 }  // namespace
