@@ -113,6 +113,7 @@ target_link_libraries(srdh_rebuild PUBLIC srdh_replica srdh_store srdh_engine sr
 # The gRPC side: the srdh.v1 handlers, proto conversion (rpc/convert.cc), the method-to-role
 # table and the stream bounds. gRPC and the proto live here and in nothing below.
 add_library(srdh_rpc STATIC
+  rpc/attached_clients.cc
   rpc/auth.cc
   rpc/convert.cc
   rpc/regions.cc

@@ -443,7 +443,7 @@ StatsReport SrdhService::Report(const std::string& scene_id) const {
                              .build_ms = r.build_ms, .predicted_step_reduction = r.predicted_step_reduction, .error = r.error});
     if (std::optional<JobStatus> j = rebuilds_.Latest(e->id())) in.latest = ReportJob(*j);
     report.scenes.push_back(ReportScene(in));
-    report.scenes.back().attached = AttachedOf(e->id());
+    report.scenes.back().attached = attached_.Of(e->id());
   }
   CallCounts calls = Counts();
   report.server = {.scenes_stored = store_.Stored(), .scenes_resident = store_.List().size(), .scene_loads = store_.Loads(),
@@ -608,52 +608,9 @@ void SrdhService::EndRegions() {
 namespace srdh::service {
 namespace {
 
-constexpr size_t kTreeChunkBytes = size_t{1} << 20;  // far below gRPC's 4 MiB message default
 constexpr auto kWatchPoll = std::chrono::milliseconds(100);
 
 }  // namespace
-
-void SrdhService::CountAttached(const std::string& id, const std::function<void(AttachedReport&)>& f) {
-  std::lock_guard<std::mutex> lock(attached_mu_);
-  AttachedReport& a = attached_[id];
-  f(a);
-  if (a.watchers == 0) bundles_.erase(id);
-}
-
-AttachedReport SrdhService::AttachedOf(const std::string& id) const {
-  std::lock_guard<std::mutex> lock(attached_mu_);
-  auto it = attached_.find(id);
-  return it == attached_.end() ? AttachedReport{} : it->second;
-}
-
-std::shared_ptr<const std::vector<uint8_t>> SrdhService::Bundle(const std::string& id, const SceneSnapshot& snap) {
-  {
-    std::lock_guard<std::mutex> lock(attached_mu_);
-    auto it = bundles_.find(id);
-    if (it != bundles_.end() && it->second.first == snap.version) return it->second.second;
-  }
-  // Encoded outside the lock (SHA-256 over the trees); two watchers meeting a new version
-  // at once may both encode it, and the bytes are the same.
-  auto b = std::make_shared<const std::vector<uint8_t>>(EncodeTreeBundle(snap, id));
-  std::lock_guard<std::mutex> lock(attached_mu_);
-  if (attached_[id].watchers > 0) bundles_[id] = {snap.version, b};
-  return b;
-}
-
-bool SrdhService::SendBundle(grpc::ServerWriter<v1::TreeUpdate>* writer, StreamTable::Handle& h, uint64_t version,
-                             const std::vector<uint8_t>& bundle) {
-  for (size_t at = 0; at < bundle.size(); at += kTreeChunkBytes) {
-    v1::TreeUpdate m;
-    m.set_version(version);
-    m.set_bundle_bytes(bundle.size());
-    m.set_offset(at);
-    size_t n = std::min(kTreeChunkBytes, bundle.size() - at);
-    m.set_data(reinterpret_cast<const char*>(bundle.data()) + at, n);
-    m.set_last(at + n == bundle.size());
-    if (!h.Wait(false, [&] { return writer->Write(m); })) return false;
-  }
-  return true;
-}
 
 grpc::Status SrdhService::WatchTree(grpc::ServerContext* ctx, const v1::WatchTreeRequest* req, grpc::ServerWriter<v1::TreeUpdate>* writer) {
   InFlight in_flight(calls_in_flight_);
@@ -663,14 +620,14 @@ grpc::Status SrdhService::WatchTree(grpc::ServerContext* ctx, const v1::WatchTre
   if (!first.ok()) return ToGrpc(LoadStatus(ctx, first.status()));
   const std::string id = (*first)->id();
   first->reset();  // held only while sending: the store may evict the scene between versions
-  CountAttached(id, [](AttachedReport& a) { ++a.watchers; });
+  attached_.Count(id, [](AttachedReport& a) { ++a.watchers; });
   // At once, so that a client knows the watch is taken before any version is due.
   ctx->AddInitialMetadata("srdh-watch", std::to_string(req->after_version()));
   writer->SendInitialMetadata();
   struct Leave {
     SrdhService* s;
     std::string id;
-    ~Leave() { s->CountAttached(id, [](AttachedReport& a) { --a.watchers; }); }
+    ~Leave() { s->attached_.Count(id, [](AttachedReport& a) { --a.watchers; }); }
   } leave{this, id};
   uint64_t sent = req->after_version();
   while (!ctx->IsCancelled()) {
@@ -679,12 +636,12 @@ grpc::Status SrdhService::WatchTree(grpc::ServerContext* ctx, const v1::WatchTre
     std::shared_ptr<const SceneSnapshot> snap = (*e)->Snapshot();
     e->reset();
     if (snap->version > sent) {
-      std::shared_ptr<const std::vector<uint8_t>> b = Bundle(id, *snap);
+      std::shared_ptr<const std::vector<uint8_t>> b = attached_.Bundle(id, *snap);
       if (b->size() > kMaxTreeBundleBytes)
         return ToGrpc(absl::ResourceExhaustedError(absl::StrCat("version ", snap->version, "'s tree bundle of ", b->size(), " bytes is over 4 GiB")));
-      if (!SendBundle(writer, **h, snap->version, *b)) return (*h)->Finish(grpc::Status::OK);
+      if (!SendTreeBundle(writer, **h, snap->version, *b)) return (*h)->Finish(grpc::Status::OK);
       sent = snap->version;
-      CountAttached(id, [&](AttachedReport& a) {
+      attached_.Count(id, [&](AttachedReport& a) {
         ++a.bundles_sent;
         a.bundle_bytes_sent += b->size();
       });
@@ -719,7 +676,7 @@ grpc::Status SrdhService::ReportTraffic(grpc::ServerContext* ctx, const v1::Repo
     (*e)->AddRays(*rays, store_.limits().ray_set_cap).IgnoreError();
     MaybeAutoRebuild(*e);
   }
-  CountAttached((*e)->id(), [&](AttachedReport& a) {
+  attached_.Count((*e)->id(), [&](AttachedReport& a) {
     a.rays_answered += req->rays_answered();
     a.batches += req->batches();
     a.rays_sampled += rays->size();

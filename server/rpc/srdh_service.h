@@ -12,6 +12,7 @@
 
 #include "engine/query_engine.h"
 #include "engine/stats_report.h"
+#include "rpc/attached_clients.h"
 #include "rpc/auth.h"
 #include "rpc/regions.h"
 #include "rpc/stream_table.h"
@@ -151,15 +152,6 @@ class SrdhService final : public v1::Srdh::Service {
   /// Ends the RegisterRegion stream holding region `id` (its process ended: the reaper dropped
   /// it), so that its doorbell stops and its mapping goes.
   void EndRegionCall(const std::string& id);
-  /// The tree bundle of `snap` (engine/tree_bundle.h), encoded once per scene and version
-  /// while the scene has watchers.
-  std::shared_ptr<const std::vector<uint8_t>> Bundle(const std::string& id, const SceneSnapshot& snap);
-  /// Sends `bundle` (of `version`) as WatchTree's chunks; false when the client went.
-  bool SendBundle(grpc::ServerWriter<v1::TreeUpdate>* writer, StreamTable::Handle& h, uint64_t version, const std::vector<uint8_t>& bundle);
-  /// Runs `f` on the attached counters of scene `id` (a watcher's end drops its cached bundle
-  /// when it was the last).
-  void CountAttached(const std::string& id, const std::function<void(AttachedReport&)>& f);
-  AttachedReport AttachedOf(const std::string& id) const;
   /// A rebuild job's status as WatchRebuild and GetStats send it.
   RebuildReport ReportJob(const JobStatus& s) const;
 
@@ -175,9 +167,7 @@ class SrdhService final : public v1::Srdh::Service {
   bool regions_ended_ = false;
   // After region_calls_: destroyed first, so that its reaper (which ends those calls) has stopped.
   RegionTable regions_;
-  mutable std::mutex attached_mu_;  // guards attached_ and bundles_
-  std::map<std::string, AttachedReport> attached_;  ///< by scene id, since start
-  std::map<std::string, std::pair<uint64_t, std::shared_ptr<const std::vector<uint8_t>>>> bundles_;  ///< by scene id: version, bundle
+  AttachedClients attached_;  ///< WatchTree watchers and ReportTraffic reporters, by scene
   std::unique_ptr<FdHandoff> handoff_;  ///< where clients hand their memfds over (null: shared memory off, or handoff_error_)
   absl::Status handoff_error_;
 };
