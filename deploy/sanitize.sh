@@ -3,7 +3,8 @@
 #   deploy/sanitize.sh          ASan + UBSan (gcc) into build-sanitize, then the whole ctest suite
 #   deploy/sanitize.sh --tsan   TSan into build-tsan, then the tests written for it: the store,
 #                               rebuild manager, stats and snapshot swap under many threads,
-#                               without gRPC (tests/service/concurrency_test.cc)
+#                               without gRPC (tests/service/concurrency_test.cc), and the embedded
+#                               library swapping its tree under queries (local_tracer_test)
 # Debian's gRPC, absl, TBB and Embree are not instrumented; tests/sanitizers/*.supp holds the
 # suppressions for those system libraries, each with its reason. Our own code has none.
 set -euo pipefail
@@ -17,10 +18,10 @@ if [[ ${1:-} == --tsan ]]; then
   b="$root/build-tsan"
   cmake -S . -B "$b" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_COMPILER_LAUNCHER="$launcher" \
     -DCMAKE_CXX_FLAGS="-fsanitize=thread -fno-omit-frame-pointer -g" -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=thread" >/dev/null
-  cmake --build "$b" --target concurrency_test ray_io_test -j "$(nproc)"
+  cmake --build "$b" --target concurrency_test ray_io_test local_tracer_test -j "$(nproc)"
   export TSAN_OPTIONS="suppressions=$supp/tsan.supp halt_on_error=0 exitcode=66 second_deadlock_stack=1"
   cd "$b"
-  ctest --output-on-failure -R '^(concurrency_test|ray_io_test)$' --timeout 900
+  ctest --output-on-failure -R '^(concurrency_test|ray_io_test|local_tracer_test)$' --timeout 900
   exit
 fi
 b="$root/build-sanitize"

@@ -29,7 +29,7 @@ Usage: deploy/test.sh [--full]
   --full       Everything, what .ci/run runs: the quick tier, then
                  - the ctest entries left out above: ctest -R '$second_build'
                  - deploy/fuzz.sh 20          every libFuzzer target 20 s, ASan + UBSan (build-fuzz/)
-                 - deploy/sanitize.sh --tsan  concurrency_test and ray_io_test under TSan (build-tsan/)
+                 - deploy/sanitize.sh --tsan  concurrency_test, ray_io_test and local_tracer_test under TSan (build-tsan/)
                  - deploy/faults.sh 3         kill -9 mid-operation, 3 tries each; a full disk
 
   -h, --help   Prints this.
