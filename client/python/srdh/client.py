@@ -272,11 +272,14 @@ class Client:
     call (None: no deadline). transport: how occluded and occluded_stream carry rays: "auto"
     (shared memory when the target is this host, a unix:PATH or loopback target, and the server
     lets a region be registered; else in the messages), "shm" (shared memory, or srdh.Error),
-    "bytes" (in the messages). last_transport says what the last query used.
+    "bytes" (in the messages). last_transport says what the last query used. channel_options:
+    more grpc channel arguments, after the client's own (srdh.AttachedTracer sets the
+    reconnect backoff with them).
     """
 
     def __init__(self, target: Optional[str] = None, credentials: Optional[grpc.ChannelCredentials] = None,
-                 timeout: Optional[float] = None, token: Optional[str] = None, transport: str = "auto"):
+                 timeout: Optional[float] = None, token: Optional[str] = None, transport: str = "auto",
+                 channel_options: Optional[list] = None):
         if transport not in _TRANSPORTS:
             raise ValueError(f"transport must be one of {_TRANSPORTS}, not {transport!r}")
         self.transport = transport
@@ -286,7 +289,7 @@ class Client:
         self._shm_lock = threading.Lock()
         self.target = target or os.environ.get("SRDH_SERVER") or "127.0.0.1:50051"
         options = [("grpc.max_send_message_length", _MAX_MESSAGE), ("grpc.max_receive_message_length", _MAX_MESSAGE),
-                   ("grpc.service_config", _SERVICE_CONFIG), ("grpc.enable_retries", 1)]
+                   ("grpc.service_config", _SERVICE_CONFIG), ("grpc.enable_retries", 1)] + list(channel_options or ())
         address = channel_target(self.target)
         self._channel = (grpc.secure_channel(address, credentials, options) if credentials
                          else grpc.insecure_channel(address, options))

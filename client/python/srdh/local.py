@@ -71,37 +71,31 @@ def _maxt(maxt, n: int):
     return maxt
 
 
-class LocalTracer:
-    """One scene's trees and Embree scene in this process (srdh::LocalTracer).
+def _scene_arrays(positions, indices):
+    """positions as contiguous float32 and indices as contiguous uint32, checked: integers,
+    none negative, each fitting 32 bits (the engine checks the rest, naming it)."""
+    p = np.ascontiguousarray(positions, dtype=np.float32)
+    i = np.asarray(indices)
+    if i.dtype.kind not in "iu":
+        raise ValueError(f"indices: {i.dtype} values; they must be integers")
+    if i.dtype.kind == "i" and i.size and i.min() < 0:
+        raise ValueError(f"indices: index {int(i.min())} at position {int(np.argmin(i.ravel()))} is negative")
+    if i.size and i.max() > 0xFFFFFFFF:
+        raise ValueError(f"indices: index {int(i.max())} does not fit 32 bits")
+    return p, np.ascontiguousarray(i, dtype=np.uint32)
 
-    positions: (V, 3) float32 (or anything numpy turns into it); indices: (T, 3) non-negative
-    integers. Both are copied once into the tracer's scene. Options (docs/clients.md, "The
-    embedded library"): threads per call (the calling thread is one of them), precision of
-    our trees' triangle test ("fast" or "robust"; Embree's scene is always robust), alpha,
-    learn (sample each call's rays and rebuild in the background), sample_share,
-    max_sampled_rays, min_rebuild_rays, rebuild_drift (0: drift never rebuilds),
-    build_threads (0: every core), rotate_passes, refine. ValueError for a bad scene or option,
-    naming it."""
 
-    def __init__(self, positions, indices, *, threads: int = 1, precision: str = "fast", alpha: str = "exact",
-                 learn: bool = True, sample_share: float = 1.0 / 32, max_sampled_rays: int = 65536,
-                 min_rebuild_rays: int = 4096, rebuild_drift: float = 0.10, build_threads: int = 0,
-                 rotate_passes: int = 4, refine: bool = True):
-        native = _need_native()
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, not {precision!r}")
-        p = np.ascontiguousarray(positions, dtype=np.float32)
-        i = np.asarray(indices)
-        if i.dtype.kind not in "iu":
-            raise ValueError(f"indices: {i.dtype} values; they must be integers")
-        if i.dtype.kind == "i" and i.size and i.min() < 0:
-            raise ValueError(f"indices: index {int(i.min())} at position {int(np.argmin(i.ravel()))} is negative")
-        if i.size and i.max() > 0xFFFFFFFF:
-            raise ValueError(f"indices: index {int(i.max())} does not fit 32 bits")
-        i = np.ascontiguousarray(i, dtype=np.uint32)
-        self._t = native.Tracer(p, i, int(threads), precision, alpha, bool(learn), float(sample_share), int(max_sampled_rays),
-                                int(min_rebuild_rays), float(rebuild_drift), int(build_threads), int(rotate_passes), bool(refine))
-        self.threads = int(threads)
+class _Queries:
+    """The queries LocalTracer and AttachedTracer (srdh/attached.py) share, on the native
+    engine in self._t (srdh._native.Engine)."""
+
+    _t = None
+
+    def _engine(self):
+        t = self._t
+        if t is None:
+            raise ValueError(f"{type(self).__name__} is closed")
+        return t
 
     def occluded(self, org, dir=None, maxt=None, *, tmin=None, active=None, out=None, steps=None, tree: str = "auto",
                  precision: Optional[str] = None, alpha: Optional[str] = None, threads: int = 0, sample: bool = True,
@@ -120,7 +114,7 @@ class LocalTracer:
         embree. precision, alpha, threads (0): this call's, else the tracer's. sample: False
         keeps this call out of the learning. info: a dict given the tree, kind and version that
         answered, and the steps' sum with `steps`."""
-        t = self._t
+        t = self._engine()
         if dir is None:
             if maxt is not None or tmin is not None or active is not None:
                 raise TypeError("occluded(rays) takes no maxt, tmin or active: they are the (N, 8) array's columns")
@@ -146,8 +140,38 @@ class LocalTracer:
         (N, 2) float32, views of one array filled in place. Teaches nothing."""
         n = _length(rays)
         hits = np.empty((n, 4), np.float32)
-        self._t.intersect(rays, hits, int(threads))
+        self._engine().intersect(rays, hits, int(threads))
         return {"t": hits[:, 0], "triangle": hits[:, 1].view(np.uint32), "uv": hits[:, 2:4]}
+
+    @property
+    def version(self) -> int:
+        """The version of the snapshot answering now."""
+        return self._engine().version
+
+
+class LocalTracer(_Queries):
+    """One scene's trees and Embree scene in this process (srdh::LocalTracer).
+
+    positions: (V, 3) float32 (or anything numpy turns into it); indices: (T, 3) non-negative
+    integers. Both are copied once into the tracer's scene. Options (docs/clients.md, "The
+    embedded library"): threads per call (the calling thread is one of them), precision of
+    our trees' triangle test ("fast" or "robust"; Embree's scene is always robust), alpha,
+    learn (sample each call's rays and rebuild in the background), sample_share,
+    max_sampled_rays, min_rebuild_rays, rebuild_drift (0: drift never rebuilds),
+    build_threads (0: every core), rotate_passes, refine. ValueError for a bad scene or option,
+    naming it."""
+
+    def __init__(self, positions, indices, *, threads: int = 1, precision: str = "fast", alpha: str = "exact",
+                 learn: bool = True, sample_share: float = 1.0 / 32, max_sampled_rays: int = 65536,
+                 min_rebuild_rays: int = 4096, rebuild_drift: float = 0.10, build_threads: int = 0,
+                 rotate_passes: int = 4, refine: bool = True):
+        native = _need_native()
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, not {precision!r}")
+        p, i = _scene_arrays(positions, indices)
+        self._t = native.Tracer(p, i, int(threads), precision, alpha, bool(learn), float(sample_share), int(max_sampled_rays),
+                                int(min_rebuild_rays), float(rebuild_drift), int(build_threads), int(rotate_passes), bool(refine))
+        self.threads = int(threads)
 
     def submit_rays(self, rays):
         """Adds (N, 8) float32 rays to the reservoir whole (a pre-render's shadow rays), and
@@ -172,11 +196,6 @@ class LocalTracer:
         rebuilds_failed, last_error, last_build_ms, last_all_hits_ms,
         last_predicted_step_reduction, rebuilding, bytes_held."""
         return self._t.stats()
-
-    @property
-    def version(self) -> int:
-        """The version of the snapshot answering now."""
-        return self._t.version
 
     def close(self):
         """Cancels a running build and frees the scene (also when the tracer is collected)."""
