@@ -110,7 +110,8 @@ class _Assembler:
 class AttachedTracer(_Queries):
     """The engine in this process on the trees srdh-server keeps for scene `scene_id`.
 
-    target: the server (host:port, unix:PATH, a comma-separated list: srdh.Client's forms).
+    target: the server (host:port, unix:PATH, a comma-separated list: srdh.Client's forms), or
+    a srdh.Client (its target, credentials and token; the tracer opens its own channel).
     scene_id: the scene on it. positions (V, 3) float32 and indices (T, 3) integers: this
     process's copy of that scene, the arrays it was uploaded from (Client.upload_mesh), copied
     once; checked against the server's by digest at attach (another copy is srdh.Error
@@ -141,6 +142,10 @@ class AttachedTracer(_Queries):
             raise ValueError(f"max_report_rays must be at least 1, not {max_report_rays!r}")
         if not (0 < backoff_min <= backoff_max):
             raise ValueError(f"backoff_min ({backoff_min!r}) and backoff_max ({backoff_max!r}): want 0 < min <= max")
+        if isinstance(target, Client):
+            credentials = credentials if credentials is not None else target.credentials
+            token = token if token is not None else target.token
+            target = target.target
         p, i = _scene_arrays(positions, indices)
         core = native.Attached(p, i, str(scene_id), int(threads), precision, alpha, bool(learn), float(sample_share),
                                int(max_queued_rays))

@@ -296,6 +296,7 @@ class Client:
         self._stub = pb_grpc.SrdhStub(self._channel)
         self.timeout = timeout
         token = token if token is not None else os.environ.get("SRDH_TOKEN")
+        self.credentials, self.token = credentials, token  # srdh.AttachedTracer(client, ...) opens its channel with them
         self._metadata = [("authorization", f"Bearer {token}")] if token else None
 
     def close(self):

@@ -1,7 +1,9 @@
 """srdh for Mitsuba 3: Mitsuba rays answered by srdh's engine, either in this process
-("embedded": a srdh.LocalTracer made from the scene's world-space triangles, kept per scene) or
-by srdh-server ("service": the triangles uploaded, the rays sent), and a direct-lighting
-integrator, `srdh_direct`, whose shadow rays all go to one of them.
+("embedded": a srdh.LocalTracer made from the scene's world-space triangles, kept per scene),
+by srdh-server ("service": the triangles uploaded, the rays sent), or in this process on the
+server's trees ("attached": a srdh.AttachedTracer over the uploaded triangles, kept per scene,
+the server's versions streamed in, the traffic reported), and a direct-lighting integrator,
+`srdh_direct`, whose shadow rays all go to one of them.
 
     import mitsuba as mi, srdh, srdh.mitsuba as smi
     mi.set_variant("llvm_ad_rgb")          # embedded: a CPU (llvm or scalar) variant; service: any
@@ -13,6 +15,8 @@ integrator, `srdh_direct`, whose shadow rays all go to one of them.
     occluded = smi.ray_test(client, sid, rays)            # mi.Bool, as scene.ray_test(rays)
     integrator = smi.integrator(client, sid)              # or {"type": "srdh_direct", ...}
     image = mi.render(scene, integrator=integrator, spp=16)
+    occluded = smi.ray_test(scene, rays, mode="attached", client=client)   # uploads, attaches, keeps it
+    image = mi.render(scene, integrator=smi.integrator(client, mode="attached"), spp=16)
 
 Mitsuba is imported when a function here is first called (install it with the package's
 `mitsuba` extra), so `import srdh` never needs it. What is modelled and what is not:
@@ -29,6 +33,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .client import _TRANSPORTS, Client, query_fields
+from .attached import AttachedTracer
 from .local import LocalTracer, default_threads
 
 # Past this magnitude the server refuses a ray (docs/design.md: Embree's FLT_LARGE); such rays,
@@ -38,8 +43,8 @@ _LARGE = 1.844e18
 # What srdh_transport passes on: the options Client.occluded and Client.occluded_stream both take.
 _STREAM_QUERY = ("tree", "kernel", "layout", "precision", "alpha", "stats", "transport")
 # Where the rays are answered: "embedded" (srdh.LocalTracer in this process), "service"
-# (srdh-server through a srdh.Client), "attached" (reserved: a server's engine shared with this
-# process; not available yet).
+# (srdh-server through a srdh.Client), "attached" (srdh.AttachedTracer in this process, on the
+# server's trees).
 MODES = ("embedded", "service", "attached")
 # What LocalTracer.occluded takes per call in embedded mode.
 _EMBEDDED_QUERY = ("tree", "precision", "alpha", "threads", "sample", "info")
@@ -255,9 +260,6 @@ def srdh_transport(client: Client, scene_id: str, batch_rays: int = 1 << 20, in_
 
 
 def _check_mode(mode: str):
-    if mode == "attached":
-        raise NotImplementedError("srdh.mitsuba: mode 'attached' (a server's engine shared with this process) is not available yet; "
-                                  "use 'embedded' or 'service'")
     if mode not in MODES:
         raise ValueError(f"srdh.mitsuba: mode must be one of {MODES}, not {mode!r}")
 
@@ -270,6 +272,13 @@ def ray_test(first, *args, mode: Optional[str] = None, **kw):
     in this process, by the scene's srdh.LocalTracer (local_tracer(scene), made at the first
     call and kept; or `tracer`); query: LocalTracer.occluded's tree, precision, alpha, threads,
     sample, info.
+
+    ray_test(scene, rays, active=True, mode="attached", client=None, scene_id=None, tracer=None,
+    timings=None, **query): in this process on the server's trees, by the scene's
+    srdh.AttachedTracer (attached_tracer(scene, client, scene_id): the scene's triangles uploaded
+    through `client` unless scene_id names them, attached at the first call and kept; or
+    `tracer`); client: a srdh.Client or a server address (default $SRDH_SERVER); query as
+    embedded.
 
     ray_test(client, scene_id, rays, active=True, transport=None, timings=None, **query)
     (mode "service", the default with a client): by srdh-server (_ray_test_service).
@@ -284,6 +293,10 @@ def ray_test(first, *args, mode: Optional[str] = None, **kw):
         _check_mode(mode)
         if mode == "service":
             raise ValueError("srdh.mitsuba.ray_test: mode 'service' takes a client and a scene id: ray_test(client, scene_id, rays)")
+        if mode == "attached":
+            return _ray_test_attached(first, *args, **kw)
+        if "client" in kw or "scene_id" in kw:
+            raise TypeError("srdh.mitsuba.ray_test (embedded): client and scene_id are mode 'attached''s (mode='attached')")
         return _ray_test_embedded(first, *args, **kw)
     mode = mode or "service"
     _check_mode(mode)
@@ -333,22 +346,38 @@ def _ray_test_service(client: Optional[Client], scene_id: str, rays, active=True
 _tracers = {}  # id(scene) -> (weak or strong reference to the scene, {options: LocalTracer})
 
 
+def _closed_with(k):
+    """The weak reference's callback: the scene is gone; its tracers are closed."""
+    def gone(_ref):
+        entry = _tracers.pop(k, None)
+        if entry is not None:
+            for t in entry[1].values():
+                t.close()
+    return gone
+
+
+def _entry(scene):
+    """(reference to the scene, {key: tracer}) kept for `scene`."""
+    entry = _tracers.get(id(scene))
+    if entry is not None and entry[0]() is not scene:
+        entry = None
+    if entry is None:
+        try:
+            ref = weakref.ref(scene, _closed_with(id(scene)))
+        except TypeError:  # not weakly referenceable: held until forget(scene)
+            ref = (lambda s: (lambda: s))(scene)
+        entry = (ref, {})
+        _tracers[id(scene)] = entry
+    return entry
+
+
 def local_tracer(scene, **options) -> LocalTracer:
     """The srdh.LocalTracer of `scene` (its world-space triangles, scene_triangles), made at the
     first call with these options and kept for the scene while it lives (forget(scene) drops
     it). options: LocalTracer's (threads: default every core; precision "fast"; learn, ...)."""
     options.setdefault("threads", default_threads())
     key = tuple(sorted(options.items()))
-    entry = _tracers.get(id(scene))
-    if entry is not None and entry[0]() is not scene:
-        entry = None
-    if entry is None:
-        try:
-            ref = weakref.ref(scene, lambda _r, k=id(scene): _tracers.pop(k, None))
-        except TypeError:  # not weakly referenceable: held until forget(scene)
-            ref = (lambda s: (lambda: s))(scene)
-        entry = (ref, {})
-        _tracers[id(scene)] = entry
+    entry = _entry(scene)
     tracer = entry[1].get(key)
     if tracer is None:
         positions, indices = scene_triangles(scene)
@@ -357,8 +386,41 @@ def local_tracer(scene, **options) -> LocalTracer:
     return tracer
 
 
+def attached_tracer(scene, client=None, scene_id: Optional[str] = None, **options) -> AttachedTracer:
+    """The srdh.AttachedTracer of `scene` on a server (mode "attached"): made at the first call
+    with this server, scene id and options, and kept for the scene while it lives (forget(scene)
+    closes it). client: a srdh.Client, or a server address (default $SRDH_SERVER); scene_id:
+    the server's id of the scene's triangles (scene_triangles), default: uploaded through the
+    client (upload: the same arrays, so the same triangles bit for bit). options:
+    AttachedTracer's (threads: default every core; precision "fast"; learn, sample_share, ...)."""
+    if client is None or isinstance(client, str):
+        client = Client(client)
+    options.setdefault("threads", default_threads())
+    positions = indices = None
+    if not scene_id:
+        positions, indices = scene_triangles(scene)
+        scene_id = client.upload_mesh(positions, indices, name="mitsuba")
+    key = ("attached", client.target, scene_id) + tuple(sorted(options.items()))
+    entry = _entry(scene)
+    tracer = entry[1].get(key)
+    if tracer is None:
+        if positions is None:
+            positions, indices = scene_triangles(scene)
+        tracer = AttachedTracer(client, scene_id, positions, indices, **options)
+        entry[1][key] = tracer
+    return tracer
+
+
+def _ray_test_attached(scene, rays, active=True, client=None, scene_id: Optional[str] = None, tracer: Optional[AttachedTracer] = None,
+                       timings: Optional[dict] = None, **query):
+    if tracer is None:
+        tracer = attached_tracer(scene, client, scene_id)
+    return _ray_test_embedded(scene, rays, active, tracer=tracer, timings=timings, **query)
+
+
 def forget(scene):
-    """Drops the LocalTracers kept for `scene` (local_tracer)."""
+    """Drops the LocalTracers and AttachedTracers kept for `scene` (local_tracer,
+    attached_tracer), closing them."""
     entry = _tracers.pop(id(scene), None)
     if entry is not None:
         for t in entry[1].values():
@@ -429,16 +491,21 @@ def _integrator_class():
         ray answered by srdh-server in one batch per sample pass.
 
         Properties: mode ("embedded": the scene's srdh.LocalTracer in this process, made at
-        its first render and kept; "service": srdh-server; default "service" when a server,
-        scene_id, client or transport is given, or $SRDH_SERVER is set, else "embedded"),
+        its first render and kept; "service": srdh-server; "attached": the scene's
+        srdh.AttachedTracer on the server's trees (its triangles uploaded unless scene_id is
+        given), made at its first render and kept; default "service" when a server, scene_id,
+        client or transport is given, or $SRDH_SERVER is set, else "embedded": attached is
+        only ever chosen by name),
         server (host:port; default $SRDH_SERVER), scene_id (default: the scene is uploaded at
         its first render), emitter_samples (1), bsdf_samples (0), hide_emitters (false),
         visibility ("srdh", or "mitsuba": scene.ray_test on the same rays, a baseline),
         precision ("default", "fast", "robust"), tree ("auto"), batch_rays (1048576);
-        embedded: threads (0: every core), learn (true), sample_passes (true; false: the passes
-        teach the tracer nothing, its tree stays as it is).
+        embedded and attached: threads (0: every core), learn (true; attached: the traffic
+        sampled for the server), sample_passes (true; false: the passes teach the tracer
+        nothing, its tree stays as it is).
         Attributes: client (a srdh.Client, made from `server` if not set), transport (see
-        ray_test), tracer (embedded: a srdh.LocalTracer to use instead of the scene's),
+        ray_test), tracer (embedded, attached: a srdh.LocalTracer or srdh.AttachedTracer to use
+        instead of the scene's),
         on_shadow_rays (a callable given each batch's packed rays, lanes and answers)."""
 
         def __init__(self, props):
@@ -495,6 +562,9 @@ def _integrator_class():
             if self.tracer is not None:
                 return self.tracer
             precision = "fast" if self.precision == "default" else self.precision
+            if self.chosen_mode() == "attached":
+                return attached_tracer(scene, self._client(), self._scene_id(scene), threads=self.threads or default_threads(),
+                                       precision=precision, learn=self.learn)
             return local_tracer(scene, threads=self.threads or default_threads(), precision=precision, learn=self.learn)
 
         def occluded(self, scene, rays, active):
@@ -502,7 +572,7 @@ def _integrator_class():
             n = dr.width(active)
             if self.visibility == "mitsuba" and self.on_shadow_rays is None:
                 return scene.ray_test(rays, active)
-            if self.visibility == "srdh" and self.chosen_mode() == "embedded":
+            if self.visibility == "srdh" and self.chosen_mode() in ("embedded", "attached"):
                 # The columns are read where Dr.Jit holds them, the mask passed, nothing compacted.
                 tracer = self._tracer(scene)
                 before = tracer.stats()["rays_answered"]

@@ -131,8 +131,8 @@ def test_embedded_masks_inactive_and_unsendable_lanes():
 def test_the_modes_are_chosen_and_checked(client):
     scene = boxes_scene()
     rays = rays_through(100)
-    with pytest.raises(NotImplementedError, match="attached"):
-        smi.ray_test(scene, rays, mode="attached")
+    with pytest.raises(ValueError, match="takes the mi.Scene"):
+        smi.ray_test(client, "0" * 64, rays, mode="attached")
     with pytest.raises(ValueError, match="mode must be one of"):
         smi.ray_test(scene, rays, mode="remote")
     with pytest.raises(ValueError, match="takes a client"):
@@ -144,8 +144,8 @@ def test_the_modes_are_chosen_and_checked(client):
         assert smi.integrator().chosen_mode() == "embedded"
         assert smi.integrator(client).chosen_mode() == "service"
         assert smi.integrator(mode="embedded").chosen_mode() == "embedded"
-        with pytest.raises(Exception, match="attached"):
-            smi.integrator(mode="attached")
+        assert smi.integrator(mode="attached").chosen_mode() == "attached"  # attached only by name
+        assert smi.integrator(client, mode="attached").chosen_mode() == "attached"
     finally:
         if saved is not None:
             os.environ["SRDH_SERVER"] = saved
