@@ -447,8 +447,8 @@ class Attached : public Engine {
     }
   }
 
-  /// The local stats, with queued_rays, dropped_rays and bytes_held (the snapshot's scene and
-  /// trees, and the queue).
+  /// The local stats, with queued_rays, dropped_rays, versions_received and bytes_held (the
+  /// snapshot's scene and trees, and the queue).
   nb::dict AttachedStats() const {
     LocalTracer* t = live();
     nb::dict d = t ? LocalStats(t->Stats()) : nb::dict();
@@ -458,6 +458,7 @@ class Attached : public Engine {
     d["dropped_rays"] = dropped_;
     d["bytes_held"] = snapshot + queue_.size() * sizeof(Ray);
     d["calls"] = Calls();
+    d["versions_received"] = received_;
     if (!t) d["version"] = uint64_t{0};
     return d;
   }
@@ -487,6 +488,7 @@ class Attached : public Engine {
     sah_checksum_ = checksum;
     std::lock_guard<std::mutex> lock(mu_);
     version_ = v;
+    ++received_;  // with the version, so that a waiter woken by it sees both
     return absl::OkStatus();
   }
 
@@ -509,7 +511,7 @@ class Attached : public Engine {
   std::string sah_checksum_;
   mutable std::mutex mu_;  // everything below
   std::condition_variable cv_;
-  uint64_t version_ = 0, dropped_ = 0;
+  uint64_t version_ = 0, dropped_ = 0, received_ = 0;
   bool closed_ = false;
   std::deque<Ray> queue_;
 };

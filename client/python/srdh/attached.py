@@ -170,7 +170,7 @@ class AttachedTracer(_Queries):
         self._call = None  # the open WatchTree call, to cancel it
         self._connected = False
         self._fatal = None
-        self._reconnects = self._received = self._refused = self._server_version = self._receiving = 0
+        self._reconnects = self._refused = self._server_version = self._receiving = 0
         self._last_error = ""
         self._reported_answered = self._reported_calls = self._sent = self._reports = self._reports_failed = 0
         self._reporter = None
@@ -269,9 +269,7 @@ class AttachedTracer(_Queries):
         code, message = core.apply(np.frombuffer(bundle, np.uint8), int(version))
         code = _CODES.get(code, grpc.StatusCode.UNKNOWN)
         with self._lock:
-            if code == grpc.StatusCode.OK:
-                self._received += 1
-            else:
+            if code != grpc.StatusCode.OK:
                 self._refused += 1
                 answers = f"version {before} answers on" if before is not None else "none yet"
                 self._last_error = f"version {version} refused, {answers}: {message}"
@@ -346,8 +344,7 @@ class AttachedTracer(_Queries):
         bundle being received)."""
         d = self._engine().stats()
         with self._lock:
-            d.update(connected=self._connected, reconnects=self._reconnects, versions_received=self._received,
-                     bundles_refused=self._refused, server_version=max(self._server_version, d["version"]),
+            d.update(connected=self._connected, reconnects=self._reconnects, bundles_refused=self._refused, server_version=max(self._server_version, d["version"]),
                      last_error=self._last_error, rays_reported=self._reported_answered, rays_sent=self._sent,
                      reports=self._reports, reports_failed=self._reports_failed)
             d["bytes_held"] += self._receiving
