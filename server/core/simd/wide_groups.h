@@ -1,8 +1,8 @@
 // Part of the wide kernels (core/simd/wide_kernels_impl.h), compiled once per SIMD path: the
 // group policies of the stream kernel (wide_stream.h), which hold a group's rays and test
 // boxes, leaves and nodes for them. RowGroup keeps each ray's single-ray values (every width
-// and precision); ColumnGroup8 (wide8 FAST, AVX2 and up) keeps them as structure of arrays and
-// tests one box or triangle against 8 rays at once.
+// and precision); ColumnGroup8 (wide8, AVX2 and up) keeps them as structure of arrays and
+// tests one box (and at FAST one triangle) against 8 rays at once.
 #pragma once
 
 #ifndef SRDH_SIMD_NS
@@ -227,11 +227,15 @@ inline RayS RayOf(const GroupRays& g, int j) {
   return r;
 }
 
-/// A group's rays as the wide8 FAST kernel on AVX2 and up holds them: structure of arrays,
-/// loaded 8 at a time with one transpose; node tests broadcast a ray's values from there, and
-/// box and triangle tests of one box or triangle run on 8 rays at once.
+/// A group's rays as the wide8 kernel on AVX2 and up holds them: structure of arrays, loaded
+/// 8 at a time with one transpose; node tests broadcast a ray's values from there, and box
+/// tests of one box run on 8 rays at once. At FAST a leaf's triangles are tested on 8 rays at
+/// once too; at ROBUST each ray keeps its watertight setup and takes the single-ray leaf test,
+/// so the boxes and the triangles are each exactly the single-ray kernel's.
+template <bool kRobust>
 struct ColumnGroup8 {
   GroupRays soa;
+  WatertightRay wr[kRobust ? kMaxStreamWidth : 1];
   int m = 0;
 
   void Load(const Ray* const* rays, int count) {
@@ -241,6 +245,8 @@ struct ColumnGroup8 {
       for (int i = 0; i < 8; ++i) r8[i] = rays[8 * b + i < m ? 8 * b + i : m - 1];
       LoadRays8(soa, b, r8);
     }
+    if constexpr (kRobust)
+      for (int j = 0; j < m; ++j) wr[j] = MakeWatertightRay(*rays[j]);
   }
   uint64_t BoxHits(const float* box, uint64_t rays, const int* near_row, const int* far_row) const {
     uint64_t out = 0;
@@ -252,6 +258,13 @@ struct ColumnGroup8 {
   }
   uint64_t LeafHits(const TrianglePack* packs, uint32_t ref, const Scene& scene, uint64_t rays) const {
     uint64_t out = 0;
+    if constexpr (kRobust) {
+      for (uint64_t a = rays; a; a &= a - 1) {
+        const int j = __builtin_ctzll(a);
+        if (LeafOccludesRobust(packs, ref, scene, wr[j])) out |= uint64_t{1} << j;
+      }
+      return out;
+    }
     if (__builtin_popcountll(rays) >= kRaysPerLeafForSoa) {
       // Many rays at one leaf: each triangle against 8 rays at once.
       for (int b = 0; 8 * b < m; ++b) {
@@ -294,7 +307,7 @@ struct ColumnGroup8 {
     r.octant = static_cast<uint32_t>(octant);
     return r;
   }
-  const WatertightRay* Watertight(int) const { return nullptr; }
+  const WatertightRay* Watertight(int j) const { return kRobust ? &wr[j] : nullptr; }
 };
 #endif
 

@@ -79,7 +79,7 @@ struct OccluderCache {
   }
 };
 
-/// The stream kernel, over a group policy (RowGroup, or ColumnGroup8 for wide8 FAST on AVX2).
+/// The stream kernel, over a group policy (RowGroup, or ColumnGroup8 for wide8 on AVX2 and up).
 template <int W, bool kRobust, bool kCounted, class Group>
 void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& params,
                     StreamCounters* out) {
@@ -234,9 +234,9 @@ struct GroupFor {
   using type = RowGroup<W, kRobust>;
 };
 #if defined(__AVX2__)
-template <>
-struct GroupFor<8, false> {
-  using type = ColumnGroup8;
+template <bool kRobust>
+struct GroupFor<8, kRobust> {
+  using type = ColumnGroup8<kRobust>;
 };
 #endif
 
