@@ -10,7 +10,8 @@ their view.json camera and lights: point lights as they are, a quad light as a p
 centre, a directional light as Mitsuba's, an environment as a constant emitter; glTF scenes are
 skipped, Mitsuba 3 has no glTF loader), srdh_direct (emitter_samples 4, 16 spp) is rendered with
 visibility "mitsuba" (scene.ray_test), mode "embedded" (a srdh.LocalTracer in this process,
-threads = every core) and mode "service" (a local srdh-server over TCP, the server's defaults:
+threads = every core), mode "attached" (the same engine on the local server's trees, streamed by
+WatchTree, its traffic reported) and mode "service" (a local srdh-server over TCP, the server's defaults:
 it learns from the traffic), in turn, --repeats times after warm-up renders that let both learn
 (the embedded tracer's rebuild waited for, the server's rebuild asked and waited for); medians
 and ratios reported (mitsuba time / srdh time: above 1, srdh faster). One embedded pass is
@@ -298,6 +299,8 @@ def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
         # The tracer once learned, its passes no longer sampled (no rebuild while timing).
         "frozen": smi.integrator(mode="embedded", emitter_samples=4, sample_passes=False),
         "service": smi.integrator(client, sid, emitter_samples=4),
+        # The engine in this process on the server's trees (WatchTree), its traffic reported.
+        "attached": smi.integrator(client, sid, mode="attached", emitter_samples=4),
     }
     modes["frozen"].tracer = tracer
     # Warm-up: kernels compiled; the server samples this traffic, then rebuilds once, asked.
@@ -308,6 +311,8 @@ def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
         client.rebuild(sid, wait=True)
     except srdh.Error as e:
         row["service_rebuild"] = f"failed: {e}"
+    time.sleep(1.0)  # the attached tracer takes the rebuilt version (watched every 100 ms)
+    timed_render(mi, dr, scene, modes["attached"], args.spp, 0)
     times = {k: [] for k in modes}
     for rep in range(args.repeats):  # alternating, the order rotated each round
         order = list(modes)[rep % len(modes):] + list(modes)[:rep % len(modes)]
@@ -361,7 +366,7 @@ def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
 
 
 def render(argv=None):
-    ap = argparse.ArgumentParser(description="srdh_direct with srdh's visibility (embedded, service) against Mitsuba's own")
+    ap = argparse.ArgumentParser(description="srdh_direct with srdh's visibility (embedded, attached, service) against Mitsuba's own")
     ap.add_argument("--scenes", nargs="*", default=["sibenik", "bedroom"], help="names under $SRDH_SCENES (skipped without it)")
     ap.add_argument("--resolution", type=int, default=256)
     ap.add_argument("--spp", type=int, default=16)
@@ -408,19 +413,20 @@ def render(argv=None):
         f"Mitsuba {mi.__version__}, Dr.Jit {dr.__version__} (llvm_ad_rgb); srdh_direct emitter_samples 4, {args.spp} spp, "
         f"{args.resolution}x{args.resolution}; medians of {args.repeats} alternating renders after 2 warm-up rounds",
         "",
-        "| scene | triangles | mitsuba s | embedded s | service s | mitsuba / embedded | mitsuba / service | learning: renders until v2, their s | learned in s | embedded tree | shadow rays in a render | ray_test: mitsuba ms | embedded, fresh (auto: Embree) | embedded, sah | embedded, learned |",
-        "|---|---:|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|---:|---:|",
+        "| scene | triangles | mitsuba s | embedded s | attached s | service s | mitsuba / embedded | mitsuba / attached | mitsuba / service | learning: renders until v2, their s | learned in s | embedded tree | shadow rays in a render | ray_test: mitsuba ms | embedded, fresh (auto: Embree) | embedded, sah | embedded, learned |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         m = r["ray_test_mitsuba"]
-        lines.append(f"| {r['scene']} | {r['triangles']} | {r['mitsuba']:.3f} | {r['frozen']:.3f} | {r['service']:.3f} | "
-                     f"{r['mitsuba'] / r['frozen']:.2f}x | {r['mitsuba'] / r['service']:.2f}x | "
+        lines.append(f"| {r['scene']} | {r['triangles']} | {r['mitsuba']:.3f} | {r['frozen']:.3f} | {r['attached']:.3f} | {r['service']:.3f} | "
+                     f"{r['mitsuba'] / r['frozen']:.2f}x | {r['mitsuba'] / r['attached']:.2f}x | {r['mitsuba'] / r['service']:.2f}x | "
                      f"{len(r['learn_renders'])}: {', '.join(f'{x:.2f}' for x in r['learn_renders'])} | {r['learn_s']:.1f} | "
                      f"{r['embedded_tree']} | {r['rays']} | "
                      f"{m * 1e3:.1f} | {m / r['ray_test_before']:.2f}x | {m / r['ray_test_sah']:.2f}x | {m / r['ray_test_after']:.2f}x |")
     lines += ["", "Ratios: Mitsuba's render time (or ray_test time) over srdh's; above 1, srdh is faster. embedded: the "
               "scene's tracer once it has learned (renders on a fresh tracer, sampled, until its first rebuild is in, "
-              "then its builds waited for: the learning columns), its timed passes not sampled; service: a local "
+              "then its builds waited for: the learning columns), its timed passes not sampled; attached: the engine in this process on the local "
+              "srdh-server's trees (WatchTree), its traffic reported; service: a local "
               "srdh-server over TCP after one rebuild on the traffic it sampled. ray_test: the captured shadow rays of "
               "one render (visibility mitsuba), sample=False.", ""]
     for r in rows:
