@@ -315,8 +315,7 @@ void LocalTracer::BuildOnce(std::vector<Ray> rays) {
   service::NextSnapshotReport report;
   absl::StatusOr<std::shared_ptr<SceneSnapshot>> next = service::BuildNextSnapshot(*base, std::move(rays), o, &report);
   if (next.ok()) {
-    (*next)->version = base->version + 1;  // only this thread swaps: base is still the current one
-    (*next)->stats = std::make_shared<service::VersionStats>((*next)->version);
+    service::SetVersion(**next, base->version + 1);  // only this thread swaps: base is still the current one
     std::lock_guard<std::mutex> lock(snap_mu_);
     snap_ = std::move(*next);
   }

@@ -86,6 +86,7 @@ add_library(srdh_store STATIC
   store/scene_entry.cc
   store/scene_files.cc
   store/scene_load.cc
+  store/scene_catalog.cc
   store/scene_store.cc
   store/store_poll.cc
   store/upload.cc

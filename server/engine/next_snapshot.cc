@@ -34,30 +34,42 @@ SrdhBuildOptions BuildOptions(const SceneSnapshot& base, std::span<const Ray> ra
   return bo;
 }
 
-/// The SRDH tree and both wide trees into `next` (a copy of base).
-absl::Status BuildTrees(SceneSnapshot& next, const RaySet& set, const SrdhBuildOptions& bo, const NextSnapshotOptions& o,
+/// `base` with the SRDH tree built and both wide trees collapsed, into `next`.
+absl::Status BuildTrees(const SceneSnapshot& base, std::shared_ptr<SceneSnapshot>* next, const RaySet& set, const SrdhBuildOptions& bo, const NextSnapshotOptions& o,
                         NextSnapshotReport* report) {
   auto t = std::chrono::steady_clock::now();
   SrdhBuildStats st;
-  absl::StatusOr<Bvh> srdh = BuildSrdhBvh(*next.scene, set, bo, &st);
+  absl::StatusOr<Bvh> srdh = BuildSrdhBvh(*base.scene, set, bo, &st);
   if (!srdh.ok()) return srdh.status();
   // The SRDH tree collapsed keeping its order (for the ray set, unless wide_for_rays is off),
   // and the SAH tree re-collapsed under its best fixed order.
   absl::StatusOr<WideTree> srdh_wide =
-      WideTree::BuildForRays(*srdh, Kernel::kStored, *next.scene, o.wide_for_rays ? std::span<const Ray>(set.rays) : std::span<const Ray>());
+      WideTree::BuildForRays(*srdh, Kernel::kStored, *base.scene, o.wide_for_rays ? std::span<const Ray>(set.rays) : std::span<const Ray>());
   if (!srdh_wide.ok()) return srdh_wide.status();
-  absl::StatusOr<WideTree> sah_wide = WideTree::Build(*next.sah, bo.fallback_kernel);
+  absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base.sah, bo.fallback_kernel);
   if (!sah_wide.ok()) return sah_wide.status();
   report->build_ms = MsSince(t);
   report->restricted_subtrees = st.restricted_subtrees;
-  next.srdh = std::make_shared<const Bvh>(std::move(*srdh));
-  next.sah_kernel = bo.fallback_kernel;
-  next.srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
-  next.sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
+  *next = WithSrdhTree(base, {std::move(*srdh), std::move(*srdh_wide), bo.fallback_kernel, std::move(*sah_wide)}, base.version);
   return absl::OkStatus();
 }
 
 }  // namespace
+
+void SetVersion(SceneSnapshot& snap, uint64_t version) {
+  snap.version = version;
+  snap.stats = std::make_shared<VersionStats>(version);
+}
+
+std::shared_ptr<SceneSnapshot> WithSrdhTree(const SceneSnapshot& base, SrdhTrees trees, uint64_t version) {
+  auto next = std::make_shared<SceneSnapshot>(base);
+  next->srdh = std::make_shared<const Bvh>(std::move(trees.srdh));
+  next->srdh_wide = std::make_shared<const WideTree>(std::move(trees.srdh_wide));
+  next->sah_kernel = trees.sah_kernel;
+  if (trees.sah_wide) next->sah_wide = std::make_shared<const WideTree>(std::move(*trees.sah_wide));
+  SetVersion(*next, version);
+  return next;
+}
 
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> BuildNextSnapshot(const SceneSnapshot& base, std::vector<Ray> rays,
                                                                  const NextSnapshotOptions& o, NextSnapshotReport* report) {
@@ -74,8 +86,8 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> BuildNextSnapshot(const SceneSnap
   if (Cancelled(o)) return absl::CancelledError("cancelled after the all-hits pass");
   Phase(o, kPhaseBuilding);
   const SrdhBuildOptions bo = BuildOptions(base, set.rays, o);
-  auto next = std::make_shared<SceneSnapshot>(base);
-  if (absl::Status s = BuildTrees(*next, set, bo, o, report); !s.ok()) return s;
+  std::shared_ptr<SceneSnapshot> next;
+  if (absl::Status s = BuildTrees(base, &next, set, bo, o, report); !s.ok()) return s;
   Phase(o, kPhaseEvaluating);
   // Predicted gain: exact steps on the training rays, SRDH against the best SAH order.
   std::vector<uint8_t> occ(set.rays.size());

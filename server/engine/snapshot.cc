@@ -7,6 +7,7 @@
 #include "core/bvh/sah_builder.h"
 #include "core/bvh/tree_file.h"
 #include "core/util/timer.h"
+#include "engine/next_snapshot.h"
 #include "engine/query_engine.h"
 
 namespace srdh::service {
@@ -18,27 +19,23 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapsho
   if (!stored.ok()) return stored.status();
   absl::StatusOr<WideTree> srdh_wide = WideTree::BuildForRays(stored->bvh, Kernel::kStored, *base.scene, rays);
   if (!srdh_wide.ok()) return srdh_wide.status();
-  auto next = std::make_shared<SceneSnapshot>(base);
+  SrdhTrees trees{std::move(stored->bvh), std::move(*srdh_wide), stored->sah_kernel, std::nullopt};
   if (stored->sah_kernel != base.sah_kernel || !base.sah_wide) {  // the SAH tree answers under the order its rebuild chose
     absl::StatusOr<WideTree> sah_wide = WideTree::Build(*base.sah, stored->sah_kernel);
     if (!sah_wide.ok()) return sah_wide.status();
-    next->sah_wide = std::make_shared<const WideTree>(std::move(*sah_wide));
+    trees.sah_wide = std::move(*sah_wide);
   }
-  next->srdh = std::make_shared<const Bvh>(std::move(stored->bvh));
-  next->srdh_wide = std::make_shared<const WideTree>(std::move(*srdh_wide));
-  next->sah_kernel = stored->sah_kernel;
-  next->version = stored->version;
-  next->stats = std::make_shared<VersionStats>(next->version);
+  std::shared_ptr<SceneSnapshot> next = WithSrdhTree(base, std::move(trees), stored->version);
   return next;
 }
 
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene, const std::string& path,
-                                                                  const std::string& id, const LoadCancel& cancelled) {
+                                                                  const std::string& id, const LoadCancel& cancelled, uint64_t version) {
   auto stopped = [&] { return cancelled && cancelled(); };
   auto snap = std::make_shared<SceneSnapshot>();
   double ms = 0;
-  // The stored SAH tree reads in 0.62-0.83x the time of building it (srdh-bench-store); a
-  // missing or damaged one is built, and written for the next load (any replica's).
+  // The stored SAH tree is read when it is there and sound; a missing or damaged one is
+  // built, and written for the next load (any replica's).
   absl::StatusOr<Bvh> sah = absl::NotFoundError("no stored SAH tree");
   if (!path.empty() && fs::exists(path)) {
     auto t0 = std::chrono::steady_clock::now();
@@ -71,7 +68,7 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr
   snap->sah_wide = std::make_shared<const WideTree>(std::move(*wide));
   snap->embree = std::shared_ptr<const EmbreeScene>(std::move(*embree));
   snap->sah_build_ms = ms;
-  snap->stats = std::make_shared<VersionStats>(1);
+  SetVersion(*snap, version);
   return snap;
 }
 

@@ -54,11 +54,11 @@ using LoadCancel = std::function<bool()>;
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> WithStoredTree(const SceneSnapshot& base, const std::string& path, const std::string& id,
                                                               std::span<const Ray> rays = {});
 
-/// The snapshot of a freshly loaded scene: SAH tree, Embree scene, version 1. With
+/// The snapshot of a freshly loaded scene: SAH tree, Embree scene, at `version`. With
 /// `sah_tree_path`, the SAH tree is read from that file when it is there and sound, and built
 /// and written there otherwise.
 absl::StatusOr<std::shared_ptr<SceneSnapshot>> MakeFirstSnapshot(std::shared_ptr<const Scene> scene, const std::string& sah_tree_path = "",
-                                                                  const std::string& id = "", const LoadCancel& cancelled = nullptr);
+                                                                  const std::string& id = "", const LoadCancel& cancelled = nullptr, uint64_t version = 1);
 
 /// Bytes a snapshot holds (scene, trees; Embree's BVH estimated like ours).
 uint64_t SnapshotBytes(const SceneSnapshot& s);

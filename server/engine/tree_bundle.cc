@@ -1,5 +1,7 @@
 #include "engine/tree_bundle.h"
 
+#include "engine/next_snapshot.h"
+
 #include <cstring>
 
 #include "absl/strings/str_cat.h"
@@ -343,11 +345,10 @@ absl::StatusOr<std::shared_ptr<SceneSnapshot>> SnapshotFromBundle(DecodedBundle 
     snap->srdh = std::make_shared<const Bvh>(std::move(*b.srdh));
     snap->srdh_wide = std::make_shared<const WideTree>(std::move(*b.srdh_wide));
   }
-  snap->version = b.version;
   snap->auto_tree = b.auto_tree;
   snap->auto_layout = b.auto_layout;
   snap->auto_reason = std::move(b.auto_reason);
-  snap->stats = std::make_shared<VersionStats>(snap->version);
+  SetVersion(*snap, b.version);
   return snap;
 }
 

@@ -284,8 +284,7 @@ void RebuildManager::Publish(Job& job, const RebuildClaim& claim, const std::sha
       changed_.notify_all();
       return;
     }
-    next->version = above + 1;
-    next->stats = std::make_shared<VersionStats>(next->version);
+    SetVersion(*next, above + 1);
     job.entry->Publish(next);
     job.entry->MarkBuilt();
     job.status.version = next->version;

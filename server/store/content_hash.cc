@@ -11,16 +11,10 @@
 
 namespace srdh::service {
 
-absl::StatusOr<std::string> HashFiles(const ScenePaths& scene, const std::vector<StoredFile>& files, const std::string& main_file,
-                                      std::string* legacy) {
-  Sha256 old_scheme;
+absl::StatusOr<std::string> HashFiles(const ScenePaths& scene, const std::vector<StoredFile>& files, const std::string& main_file) {
   std::vector<FileDigest> digests;
   std::vector<char> buf(1 << 20);
   for (const StoredFile& f : files) {
-    if (legacy) {  // only a stored scene's load asks for the old id
-      std::string head = absl::StrCat(f.path, std::string(1, '\0'), f.size, std::string(1, '\0'));
-      old_scheme.Update(head.data(), head.size());
-    }
     int fd = OpenRegularFile(scene.File(f.path));
     if (fd < 0) return absl::DataLossError(absl::StrCat(f.path, errno == EINVAL ? ": not a regular file" : ": missing"));
     Sha256 one;
@@ -30,14 +24,12 @@ absl::StatusOr<std::string> HashFiles(const ScenePaths& scene, const std::vector
       if (n < 0 && errno == EINTR) continue;
       if (n <= 0) break;
       one.Update(buf.data(), static_cast<size_t>(n));
-      if (legacy) old_scheme.Update(buf.data(), static_cast<size_t>(n));
       total += static_cast<uint64_t>(n);
     }
     ::close(fd);
     if (total != f.size) return absl::DataLossError(absl::StrCat(f.path, ": ", total, " bytes, expected ", f.size));
     digests.push_back({f.path, one.HexDigest(), f.size});
   }
-  if (legacy) *legacy = old_scheme.HexDigest();
   return SceneIdOf(main_file, digests);
 }
 

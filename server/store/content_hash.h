@@ -13,10 +13,7 @@ namespace srdh::service {
 
 /// Hashes the files of `scene` (its files/ directory) as listed, so that the id does not
 /// depend on the order in which they were sent; DATA_LOSS when one is missing, not a
-/// regular file or of another size. `legacy`, if given, receives the id that versions before
-/// the canonical manifest made (one hash over path, size and bytes in header order), which a
-/// data directory written by them still holds.
-absl::StatusOr<std::string> HashFiles(const ScenePaths& scene, const std::vector<StoredFile>& files, const std::string& main_file,
-                                      std::string* legacy = nullptr);
+/// regular file or of another size.
+absl::StatusOr<std::string> HashFiles(const ScenePaths& scene, const std::vector<StoredFile>& files, const std::string& main_file);
 
 }  // namespace srdh::service

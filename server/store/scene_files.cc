@@ -9,6 +9,7 @@
 #include "absl/strings/str_cat.h"
 #include "core/bvh/tree_file.h"
 #include "core/rays/ray_io.h"
+#include "engine/next_snapshot.h"
 #include "engine/query_engine.h"
 
 namespace srdh::service {
@@ -65,8 +66,7 @@ void PublishStoredTreeOrAbove(SceneEntry& entry, const std::shared_ptr<SceneSnap
   }
   if (uint64_t highest = HighestTreeVersion(tree_path); highest >= first->version) {
     auto above = std::make_shared<SceneSnapshot>(*first);
-    above->version = highest + 1;
-    above->stats = std::make_shared<VersionStats>(above->version);
+    SetVersion(*above, highest + 1);
     entry.Publish(above);
   }
 }

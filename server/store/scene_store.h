@@ -1,7 +1,9 @@
 // Scenes, their ray sets and their trees: content-addressed on disk (store/layout.h names
-// every path), immutable snapshots in memory. The catalog: every stored scene, those in
-// memory loaded lazily within a memory budget and evicted least recently used; uploads,
-// deletes, default precisions, and what a poll finds that other replicas did.
+// every path), immutable snapshots in memory. SceneStore is the one face the server calls;
+// its parts, each owning its state: the catalog with eviction (store/scene_catalog.h), the
+// load budget (store/load_budget.h), loading (store/scene_load.h), what changes a stored copy
+// (store/scene_commit.h: uploads, repairs, deletes, default precisions), the poll of what
+// other replicas did (store/store_poll.h), and here the replica's name lease.
 #pragma once
 
 #include <atomic>
@@ -62,10 +64,19 @@ struct PollResult {
   std::vector<std::string> stored;
 };
 
+class SceneCatalog;
+class LoadBudget;
+class SceneLoader;
+class SceneWriter;
+class StorePoller;
+struct StoreContext;
+
 class SceneStore {
  public:
-  SceneStore(std::string data_dir, ServerLimits limits, StoreOptions options = {})
-      : layout_(std::move(data_dir)), limits_(limits), options_(std::move(options)) {}
+  SceneStore(std::string data_dir, ServerLimits limits, StoreOptions options = {});
+  ~SceneStore();
+  SceneStore(const SceneStore&) = delete;
+  SceneStore& operator=(const SceneStore&) = delete;
 
   /// Creates the layout, removes this replica's torn uploads, lists every stored scene, and
   /// (with preload) loads those that fit in the memory budget, each checked against its
@@ -104,72 +115,39 @@ class SceneStore {
   };
   std::vector<Listed> Catalog() const;
   size_t Stored() const;
-  const std::string& replica() const { return options_.replica; }
-  const std::string& data_dir() const { return layout_.root(); }
+  const std::string& replica() const;
+  const std::string& data_dir() const { return layout().root(); }
   /// Every path in the data directory.
-  const StoreLayout& layout() const { return layout_; }
-  uint64_t Loads() const { return loads_.load(); }
-  uint64_t Evictions() const { return evictions_.load(); }
+  const StoreLayout& layout() const;
+  uint64_t Loads() const;
+  uint64_t Evictions() const;
   absl::Status Delete(const std::string& id, const LoadCancel& cancelled = nullptr);
   /// Replaces the scene's default precision, durably (its manifest is rewritten atomically)
   /// before in memory.
   absl::Status SetDefaultPrecision(SceneEntry& entry, std::optional<Precision> p);
 
-  const ServerLimits& limits() const { return limits_; }
+  const ServerLimits& limits() const;
   /// Bytes of every stored scene's snapshot (scene and trees) and ray set: what
   /// --memory-budget-mib bounds.
   uint64_t MemoryInUse() const;
   /// Bytes reserved now by loads in progress (part of the budget, not yet in MemoryInUse).
   uint64_t Reserved() const;
   /// Stops every load in progress and every later one (CANCELLED): the server is stopping.
-  void CancelLoads() { stopping_ = true; }
+  void CancelLoads();
 
  private:
-  class Reservation;
-  struct LoadSlot;
-  struct LoadGuard;
-  /// Waits (until `cancelled`) to be the one loader of `id`.
-  absl::StatusOr<LoadGuard> LockLoad(const std::string& id, const LoadCancel& cancelled);
-  /// `cancelled`, or the server stopping.
-  LoadCancel CancelOf(const LoadCancel& cancelled) const;
-  /// What a loader may use: the bytes it reserved, the triangle, node and texture limits.
-  /// The loader's limits for a load holding `reserved` bytes of the budget, of a scene whose
-  /// upload is `upload_bytes` long (what it may expand to: ServerLimits::TriangleAllowance).
-  LoadLimits LoadLimitsFor(uint64_t reserved, const LoadCancel& cancelled, uint64_t upload_bytes) const;
-  /// `phases`, if given, receives where the time went ("hash 88, parse 216, ...", ms).
-  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadEntry(const std::string& id, const Manifest& manifest, double* ms, const LoadLimits& limits,
-                                                        std::string* phases = nullptr);
-  /// A new entry for a scene of this store.
-  std::shared_ptr<SceneEntry> NewEntry(const std::string& id, const std::string& name, SceneContent content) const;
-  /// Drops `e` from memory if it is still the entry held for its id (a stale generation).
-  void DropStale(const std::shared_ptr<SceneEntry>& e);
-  /// Makes the stored copy of `id` whole again from an upload of the same content: a
-  /// damaged or missing manifest is rewritten, damaged files are replaced.
-  absl::Status RepairStored(const std::string& id, PendingUpload& up, const StoredIdentity& who);
-  /// Loads a stored scene into memory (its LockLoad held), evicting for it if need be.
-  absl::StatusOr<std::shared_ptr<SceneEntry>> LoadLazily(const std::string& id, bool may_evict, const LoadCancel& cancelled = nullptr);
-  /// Drops the least recently used scene in memory that no call holds, other than `keep`,
-  /// its ray set part written first; false when there is none.
-  bool EvictOne(const std::string& keep);
-  const StoreLayout layout_;
-  ServerLimits limits_;
-  const StoreOptions options_;
-  mutable std::mutex mu_;
-  std::map<std::string, std::weak_ptr<LoadSlot>> loading_;  // under mu_: scenes being loaded or uploaded
-  uint64_t reserved_ = 0;                                   // under mu_: bytes reserved by loads in progress
-  std::condition_variable released_;                        // a reservation was given back
-  std::mutex manifest_mu_;  // one writer of a manifest at a time
-  std::atomic<bool> stopping_{false};
-  std::map<std::string, std::shared_ptr<SceneEntry>> scenes_;  // in memory
-  std::map<std::string, std::string> known_;   // id -> name: every stored scene as of the last scan
-  struct Broken {
-    std::string why;
-    FileStamp manifest;  ///< a changed manifest (a repair, another generation) is tried again
-  };
-  std::map<std::string, Broken> broken_;  // stored scenes that failed to load
-  std::atomic<uint64_t> loads_{0}, evictions_{0};
+  /// Takes this replica's name in the data directory (replicas/<replica>.lock) and clears its
+  /// staging area of uploads torn by a crash.
+  absl::Status TakeReplicaName();
+  /// Every stored scene with a readable manifest, listed in the catalog.
+  std::vector<std::string> ScanStored();
+  const std::unique_ptr<StoreContext> ctx_;
+  const std::unique_ptr<SceneCatalog> catalog_;
+  const std::unique_ptr<LoadBudget> budget_;
+  const std::unique_ptr<SceneLoader> loader_;
+  const std::unique_ptr<SceneWriter> writer_;
+  const std::unique_ptr<StorePoller> poller_;
   std::optional<FileLock> name_lease_;  // replicas/<replica>.lock: one running server per name
-  std::atomic<uint64_t> upload_counter_{0};
 };
 
 }  // namespace srdh::service

@@ -49,7 +49,7 @@ class PendingUpload {
   void Kept() { keep_ = true; }
 
  private:
-  friend class SceneStore;  // the one maker of uploads (StartUpload)
+  friend class SceneWriter;  // the one maker of uploads (StartUpload)
   PendingUpload(ScenePaths paths, const ServerLimits& limits) : paths_(std::move(paths)), limits_(limits) {}
   absl::Status CloseCurrent();
   /// Empty files need no data chunk: creates them and moves past them.

@@ -257,7 +257,7 @@ TEST(AttachedTest, BadBundlesAreRefusedAndTheLastGoodVersionAnswers) {
   std::shared_ptr<service::SceneSnapshot> first = *service::MakeFirstSnapshot(scene);
   auto second = service::BuildNextSnapshot(*first, RoomRays(), {.threads = 2}, nullptr);
   ASSERT_TRUE(second.ok()) << second.status();
-  (*second)->version = 2;
+  service::SetVersion(**second, 2);
   const std::vector<uint8_t> good1 = service::EncodeTreeBundle(*first, id), good2 = service::EncodeTreeBundle(**second, id);
   std::vector<uint8_t> flipped = good2;
   flipped[flipped.size() / 2] ^= 1;

@@ -14,6 +14,7 @@
 #include "core/scene/loaders.h"
 #include "core/srdh/srdh_builder.h"
 #include "core/trace/trace.h"
+#include "engine/next_snapshot.h"
 #include "engine/query_engine.h"
 #include "engine/snapshot.h"
 #include "test_env.h"
@@ -46,13 +47,9 @@ Fixture Load() {
   set.hits = *AllHitsEmbree(*(*first)->embree, set.rays);
   SrdhBuildOptions o;
   o.fallback_kernel = BestSahKernel(*(*first)->sah, *(*first)->scene, set.rays);
-  auto next = std::make_shared<SceneSnapshot>(**first);
-  next->srdh = std::make_shared<const Bvh>(*BuildSrdhBvh(*next->scene, set, o));
-  next->srdh_wide = std::make_shared<const WideTree>(*WideTree::Build(*next->srdh, Kernel::kStored));
-  next->sah_kernel = o.fallback_kernel;
-  next->sah_wide = std::make_shared<const WideTree>(*WideTree::Build(*next->sah, next->sah_kernel));
-  next->version = 2;
-  next->stats = std::make_shared<VersionStats>(2);
+  Bvh srdh = *BuildSrdhBvh(*(*first)->scene, set, o);
+  WideTree srdh_wide = *WideTree::Build(srdh, Kernel::kStored);
+  auto next = WithSrdhTree(**first, {std::move(srdh), std::move(srdh_wide), o.fallback_kernel, *WideTree::Build(*(*first)->sah, o.fallback_kernel)}, 2);
   f.snap = next;
   return f;
 }

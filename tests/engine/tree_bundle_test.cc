@@ -46,8 +46,7 @@ const Fixture& TheFixture() {
     x.first = *MakeFirstSnapshot(x.scene);
     auto next = BuildNextSnapshot(*x.first, x.rays, {.threads = 2}, nullptr);
     EXPECT_TRUE(next.ok()) << next.status();
-    (*next)->version = 2;
-    (*next)->stats = std::make_shared<VersionStats>(2);
+    SetVersion(**next, 2);
     x.learned = *next;
     return x;
   }();

@@ -74,7 +74,7 @@ void WriteSeeds(const char* dir) {
   for (int i = 0; i < 256; ++i) rays.push_back(Ray{{0.1f + (i % 16) * 0.37f, 0.2f + (i / 16) * 0.35f, -1}, 0, {0.01f * (i % 7), 0.02f, 1}, 10});
   auto next = service::BuildNextSnapshot(**first, rays, {.threads = 1}, nullptr);
   if (!next.ok()) std::abort();
-  (*next)->version = 2;
+  service::SetVersion(**next, 2);
   int k = 0;
   for (const auto& snap : {*first, *next}) {
     std::vector<uint8_t> b = service::EncodeTreeBundle(*snap, kId);

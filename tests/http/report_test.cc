@@ -14,6 +14,7 @@
 #include "core/srdh/srdh_builder.h"
 #include "core/trace/trace.h"
 #include "core/workload/shadow_rays.h"
+#include "engine/next_snapshot.h"
 #include "engine/drift.h"
 #include "engine/query_engine.h"
 #include "engine/snapshot.h"
@@ -85,13 +86,9 @@ Fixture Load() {
   set.hits = *AllHitsEmbree(*(*first)->embree, set.rays);
   SrdhBuildOptions o;
   o.fallback_kernel = BestSahKernel(*(*first)->sah, *(*first)->scene, set.rays);
-  auto next = std::make_shared<SceneSnapshot>(**first);
-  next->srdh = std::make_shared<const Bvh>(*BuildSrdhBvh(*next->scene, set, o));
-  next->srdh_wide = std::make_shared<const WideTree>(*WideTree::Build(*next->srdh, Kernel::kStored));
-  next->sah_kernel = o.fallback_kernel;
-  next->sah_wide = std::make_shared<const WideTree>(*WideTree::Build(*next->sah, next->sah_kernel));
-  next->version = 2;
-  next->stats = std::make_shared<VersionStats>(2);
+  Bvh srdh = *BuildSrdhBvh(*(*first)->scene, set, o);
+  WideTree srdh_wide = *WideTree::Build(srdh, Kernel::kStored);
+  auto next = WithSrdhTree(**first, {std::move(srdh), std::move(srdh_wide), o.fallback_kernel, *WideTree::Build(*(*first)->sah, o.fallback_kernel)}, 2);
   ChooseAutoTree(*next, f.training);
   f.snap = next;
   return f;
@@ -211,7 +208,7 @@ TEST(DriftPolicyTest, GrowthAndDrift) {
   EXPECT_FALSE(DecideRebuild({.auto_rebuild = false}, 1000, 1000, snap).rebuild());
 
   snap.srdh = std::make_shared<const Bvh>();
-  snap.stats = std::make_shared<VersionStats>(2);
+  SetVersion(snap, 2);
   snap.stats->observed.Add(100, 50, 100, 100);  // first window: 50% fewer steps
   EXPECT_FALSE(DecideRebuild(p, 100000, 150, snap).rebuild());  // one window is no drift
   snap.stats->observed.Add(100, 65, 100, 100);  // 35%: 15 points down

@@ -13,6 +13,7 @@
 #include <string>
 
 #include "core/bvh/tree_file.h"
+#include "engine/next_snapshot.h"
 #include "replica/rebuild_claim.h"
 #include "test_env.h"
 
@@ -44,7 +45,7 @@ class RebuildClaimTest : public ::testing::Test {
     EXPECT_TRUE(first.ok()) << first.status();
     SceneSnapshot snap = **first;
     snap.srdh = snap.sah;
-    snap.version = version;
+    SetVersion(snap, version);
     return snap;
   }
 
