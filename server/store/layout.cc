@@ -55,7 +55,6 @@ std::string ScenePaths::SrdhTree() const { return Join(dir_, kTreeFile); }
 std::string ScenePaths::RayParts() const { return Join(dir_, "rays"); }
 std::string ScenePaths::Part(const std::string& replica) const { return Join(RayParts(), ReplicaName(replica) + ".rays"); }
 std::string ScenePaths::PartSeen(const std::string& replica) const { return Join(RayParts(), ReplicaName(replica) + ".seen"); }
-std::string ScenePaths::LegacyRaySet() const { return Join(dir_, "rayset.rays"); }
 std::string ScenePaths::RebuildWanted() const { return Join(dir_, kRebuildWanted); }
 std::string ScenePaths::RebuildLease() const { return Join(dir_, kRebuildLease); }
 

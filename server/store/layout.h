@@ -54,8 +54,6 @@ class ScenePaths {
   /// rays/<replica>.rays and rays/<replica>.seen (how many rays that replica was sent).
   std::string Part(const std::string& replica) const;
   std::string PartSeen(const std::string& replica) const;
-  /// One server's ray set from before replicas, adopted by the first replica that loads it.
-  std::string LegacyRaySet() const;
   std::string RebuildWanted() const;
   std::string RebuildLease() const;
 

@@ -233,13 +233,6 @@ std::vector<Ray> RayReservoir::Merged(std::vector<std::string>* skipped) {
 
 absl::Status RayReservoir::Load() {
   std::string path = scene_.Part(replica_);
-  // A data directory from before replicas holds one rayset.rays: the first replica to load
-  // the scene adopts it as its part (a rename: only one can).
-  std::string legacy = scene_.LegacyRaySet();
-  if (!fs::exists(path) && fs::exists(legacy)) {
-    if ((::mkdir(scene_.RayParts().c_str(), 0700) == 0 || errno == EEXIST) && ::rename(legacy.c_str(), path.c_str()) == 0)
-      SyncDir(scene_.RayParts());
-  }
   CountOtherParts();
   if (!fs::exists(path)) return absl::OkStatus();
   absl::StatusOr<std::vector<Ray>> rays = ReadRaysFile(path);

@@ -38,8 +38,7 @@ class RayReservoir {
   bool Deleted() const;
   /// Writes this replica's part atomically if it changed since last time.
   absl::Status Persist();
-  /// Reads this replica's part from the store (adopting a data directory's ray set from
-  /// before replicas, which only one replica can), and counts the others'.
+  /// Reads this replica's part from the store, and counts the others'.
   absl::Status Load();
 
   /// This replica's part.

@@ -36,7 +36,6 @@ TEST(StoreLayoutTest, EveryPathIsWhereTheDesignSaysItIs) {
   EXPECT_EQ(s.RayParts(), scene + "/rays");
   EXPECT_EQ(s.Part("r1"), scene + "/rays/r1.rays");
   EXPECT_EQ(s.PartSeen("r1"), scene + "/rays/r1.seen");
-  EXPECT_EQ(s.LegacyRaySet(), scene + "/rayset.rays");
   EXPECT_EQ(s.RebuildWanted(), scene + "/rebuild.wanted");
   EXPECT_EQ(s.RebuildLease(), scene + "/rebuild.lease");
   EXPECT_EQ(layout.Staging(), kRoot + "/staging");
@@ -63,7 +62,7 @@ TEST(StoreLayoutTest, NamesFromOutsideStayInsideTheDataDirectory) {
     SCOPED_TRACE("name '" + name + "'");
     ScenePaths s = layout.Scene(name);
     std::vector<std::string> paths = {s.dir(), s.Files(), s.File("a.obj"), s.Manifest(), s.SahTree(), s.SrdhTree(), s.RayParts(),
-                                      s.RebuildWanted(), s.RebuildLease(), s.LegacyRaySet(), s.Part(name), s.PartSeen(name),
+                                      s.RebuildWanted(), s.RebuildLease(), s.Part(name), s.PartSeen(name),
                                       layout.StagingOf(name), layout.Upload(name, 1).dir(), layout.Trash(name, name, 2),
                                       layout.ReplicaLock(name), layout.Tombstone(name), layout.Scene(kId).Part(name),
                                       layout.Scene(kId).File(name)};
