@@ -104,12 +104,16 @@ absl::Status HandOverMemfd(const std::string& socket_name, const std::string& no
   c->cmsg_type = SCM_RIGHTS;
   c->cmsg_len = CMSG_LEN(sizeof(int));
   std::memcpy(CMSG_DATA(c), &fd, sizeof fd);
-  if (::sendmsg(s, &msg, MSG_NOSIGNAL) != static_cast<ssize_t>(nonce.size()))
-    return absl::UnavailableError(absl::StrCat("shm: handing the memfd over: ", std::strerror(errno)));
+  const bool sent = ::sendmsg(s, &msg, MSG_NOSIGNAL) == static_cast<ssize_t>(nonce.size());
+  const int send_errno = errno;
+  // A server that refuses the peer (another uid) answers and closes before reading, so the
+  // send may fail with EPIPE: its answer is still there to read, and says why.
   char line[512];
-  ssize_t n = ::recv(s, line, sizeof line - 1, 0);
+  ssize_t n = ::recv(s, line, sizeof line - 1, sent ? 0 : MSG_DONTWAIT);
   std::string answer(line, n > 0 ? static_cast<size_t>(n) : 0);
   while (!answer.empty() && answer.back() == '\n') answer.pop_back();
+  if (!sent && (answer.empty() || answer == "ok"))
+    return absl::UnavailableError(absl::StrCat("shm: handing the memfd over: ", std::strerror(send_errno)));
   if (answer == "ok") return absl::OkStatus();
   if (answer.empty()) return absl::UnavailableError("shm: the handoff socket closed without an answer");
   return absl::FailedPreconditionError(absl::StrCat("shm: the server refused the memfd: ", answer));

@@ -117,6 +117,7 @@ add_library(srdh_rpc STATIC
   rpc/attached_clients.cc
   rpc/auth.cc
   rpc/convert.cc
+  rpc/region_calls.cc
   rpc/regions.cc
   rpc/doorbell.cc
   rpc/fd_handoff.cc

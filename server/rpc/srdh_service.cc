@@ -101,7 +101,7 @@ CallCounts SrdhService::Counts() const {
   c.sample_clamped = sample_clamped_.load(std::memory_order_relaxed);
   c.shm_batches = shm_batches_.load(std::memory_order_relaxed);
   c.doorbell_batches = doorbell_batches_.load(std::memory_order_relaxed);
-  c.doorbells = doorbells_.load(std::memory_order_relaxed);
+  c.doorbells = region_calls_.doorbells();
   return c;
 }
 
@@ -274,7 +274,7 @@ absl::StatusOr<std::shared_ptr<Region>> SrdhService::SharedRegion(grpc::ServerCo
   if (!options_.shared_memory) return absl::FailedPreconditionError("shm: shared memory is off on this server (--shared-memory false)");
   if (ctx && !IsLocalPeer(ctx->peer()))
     return absl::PermissionDeniedError(absl::StrCat("shm: only over a unix socket or loopback, not from ", PeerHost(ctx->peer())));
-  absl::StatusOr<std::shared_ptr<Region>> region = regions_.Find(req.shm().region_id(), caller.identity);
+  absl::StatusOr<std::shared_ptr<Region>> region = region_calls_.Find(req.shm().region_id(), caller.identity);
   if (!region.ok()) return region.status();
   const v1::SharedBatch& b = req.shm();
   if (b.ray_count() > (*region)->size() / sizeof(Ray) || !WithinRegion((*region)->size(), b.answers_offset(), (b.ray_count() + 7) / 8))
@@ -450,7 +450,7 @@ StatsReport SrdhService::Report(const std::string& scene_id) const {
                    .scene_evictions = store_.Evictions(), .memory_bytes = store_.MemoryInUse(), .calls_in_flight = calls.calls_in_flight,
                    .handler_threads = static_cast<uint64_t>(std::max(0, options_.max_threads)), .streams_open = calls.streams_open,
                    .streams_refused = calls.streams_refused, .streams_idle_ended = calls.streams_idle_ended,
-                   .sample_clamped = calls.sample_clamped, .shm_regions = regions_.count(), .shm_bytes = regions_.bytes(),
+                   .sample_clamped = calls.sample_clamped, .shm_regions = region_calls_.regions(), .shm_bytes = region_calls_.bytes(),
                    .shm_doorbells = calls.doorbells, .shm_batches = calls.shm_batches, .shm_doorbell_batches = calls.doorbell_batches};
   return report;
 }
@@ -464,8 +464,8 @@ grpc::Status SrdhService::GetStats(grpc::ServerContext* ctx, const v1::GetStatsR
     return ToGrpc(absl::NotFoundError(absl::StrCat("scene '", req->scene_id().substr(0, 100), "' not found")));
   CollectStats(req->scene_id(), out);
   CallCounts calls = Counts();
-  out->mutable_shm()->set_regions(regions_.count());
-  out->mutable_shm()->set_bytes(regions_.bytes());
+  out->mutable_shm()->set_regions(region_calls_.regions());
+  out->mutable_shm()->set_bytes(region_calls_.bytes());
   out->mutable_shm()->set_batches(calls.shm_batches);
   out->mutable_shm()->set_doorbell_batches(calls.doorbell_batches);
   out->mutable_shm()->set_doorbells(calls.doorbells);
@@ -480,126 +480,15 @@ grpc::Status SrdhService::RegisterRegion(grpc::ServerContext* ctx,
   Caller caller;
   absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "RegisterRegion", &caller);
   if (!h.ok()) return ToGrpc(h.status());
-  if (!options_.shared_memory)
-    return ToGrpc(absl::FailedPreconditionError("RegisterRegion: shared memory is off on this server (--shared-memory false)"));
-  // A memfd can only be handed over on the same host; a loopback or unix peer says the caller
-  // is here too.
-  if (!IsLocalPeer(ctx->peer()))
-    return ToGrpc(absl::PermissionDeniedError(
-        absl::StrCat("RegisterRegion: only over a unix socket or loopback, not from ", PeerHost(ctx->peer()))));
-  v1::RegisterRegionRequest req;
-  if (!(*h)->Wait(true, [&] { return stream->Read(&req); })) return (*h)->Finish(grpc::Status::OK);
-  absl::StatusOr<std::shared_ptr<Region>> region = RegisterHandedRegion(ctx, stream, req, caller);
-  if (!region.ok()) return ToGrpc(region.status());
-  const std::string id = (*region)->id();
-  v1::RegisterRegionResponse resp;
-  resp.set_region_id(id);
-  resp.set_size((*region)->size());
-  resp.set_server_pid(static_cast<uint32_t>(::getpid()));
-  region->reset();  // the table holds it now
-  {
-    std::lock_guard<std::mutex> lock(region_calls_mu_);
-    if (regions_ended_) {
-      regions_.Unregister(id);
-      return ToGrpc(absl::UnavailableError("RegisterRegion: the server is shutting down"));
-    }
-    region_calls_[ctx] = id;
-  }
-  // Unregistered and forgotten however this call ends (an exception included).
-  struct EndRegion {
-    SrdhService* s;
-    grpc::ServerContext* ctx;
-    std::string id;
-    ~EndRegion() {
-      s->regions_.Unregister(id);
-      std::lock_guard<std::mutex> lock(s->region_calls_mu_);
-      s->region_calls_.erase(ctx);
-    }
-  } end_region{this, ctx, id};
-  // Mapped while the stream is open: the client ends it to unregister; a cancelled call or a
-  // lost connection ends the Read too. Not counted as idle: holding a region is this call's work.
-  if (stream->Write(resp)) ServeRegionStream(stream, id, caller);
-  return (*h)->Finish(grpc::Status::OK);
+  // A rung batch is Occluded's: the caller was admitted here (the write role, above
+  // Occluded's), and tokens do not change while the server runs.
+  return region_calls_.Serve(ctx, stream, **h, caller, [this, caller](const v1::OccludedRequest& r, v1::OccludedResponse* out) {
+    bool clamp_noted = true;  // no trailing metadata to note it in
+    return ServeOccluded(nullptr, r, out, caller, &clamp_noted);
+  });
 }
 
-absl::StatusOr<std::shared_ptr<Region>> SrdhService::RegisterHandedRegion(
-    grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
-    const v1::RegisterRegionRequest& first, const Caller& caller) {
-  // A pid and descriptor number named by the caller would have the server open another
-  // process's files with its own rights: the memfd itself is handed over instead.
-  if (first.pid() != 0 || first.fd() != 0)
-    return absl::InvalidArgumentError(
-        "RegisterRegion: pid and fd are not accepted; send size only and hand the memfd itself (SCM_RIGHTS) to the socket the "
-        "first answer names (RegisterRegionResponse.handoff_socket, docs/clients.md)");
-  if (first.has_doorbell()) return absl::InvalidArgumentError("RegisterRegion: the first message registers the region; a doorbell comes later");
-  if (first.size() == 0) return absl::InvalidArgumentError("RegisterRegion: size 0 (the memfd's size in bytes)");
-  if (!handoff_) return absl::UnavailableError(absl::StrCat("RegisterRegion: no descriptor handoff socket: ", handoff_error_.message()));
-  v1::RegisterRegionResponse offer;
-  const std::string nonce = handoff_->Expect();
-  offer.set_handoff_socket(handoff_->address());
-  offer.set_handoff_nonce(nonce);
-  offer.set_server_pid(static_cast<uint32_t>(::getpid()));
-  auto deadline = std::min(ctx->deadline(), std::chrono::system_clock::now() + std::chrono::seconds(10));
-  auto steady_deadline = std::chrono::steady_clock::now() + (deadline - std::chrono::system_clock::now());
-  if (!stream->Write(offer)) {
-    (void)handoff_->Await(nonce, std::chrono::steady_clock::now(), [] { return true; });  // spends the nonce
-    return absl::CancelledError("RegisterRegion: the client went away");
-  }
-  absl::StatusOr<HandedFd> handed = handoff_->Await(nonce, steady_deadline, [ctx] { return ctx->IsCancelled(); });
-  if (!handed.ok()) return handed.status();
-  return regions_.Register(std::move(*handed), first.size(), caller.identity);
-}
-
-void SrdhService::ServeRegionStream(grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
-                                    const std::string& region_id, const Caller& caller) {
-  std::unique_ptr<Doorbell> bell;
-  v1::RegisterRegionRequest req;
-  while (stream->Read(&req)) {
-    v1::RegisterRegionResponse resp;
-    resp.set_region_id(region_id);
-    absl::StatusOr<std::shared_ptr<Region>> region = regions_.Find(region_id, caller.identity);
-    absl::Status s = region.ok() ? absl::OkStatus() : region.status();
-    if (s.ok() && !req.has_doorbell())
-      s = absl::InvalidArgumentError("RegisterRegion: a later message carries a doorbell and nothing else");
-    if (s.ok()) s = Doorbell::Check(**region, req.doorbell());
-    if (s.ok() && bell && bell->offset() == req.doorbell().control_offset()) {
-      bell->Rebind(req.doorbell().request());
-    } else if (s.ok()) {
-      // A batch is Occluded's: the caller was admitted when the region was registered (the
-      // write role, above Occluded's), and tokens do not change while the server runs.
-      try {
-        auto next = std::make_unique<Doorbell>(*region, req.doorbell(), [this, caller](const v1::OccludedRequest& r, v1::OccludedResponse* out) {
-          bool clamp_noted = true;  // no trailing metadata to note it in
-          return ServeOccluded(nullptr, r, out, caller, &clamp_noted);
-        });
-        if (!bell) doorbells_.fetch_add(1, std::memory_order_relaxed);
-        bell = std::move(next);  // the old block (another offset) closed
-      } catch (const std::system_error& e) {  // no thread to serve it (a process or cgroup thread limit)
-        s = absl::ResourceExhaustedError(absl::StrCat("doorbell: no thread to serve it: ", e.what()));
-      }
-    }
-    resp.set_doorbell_bound(s.ok());
-    resp.set_error_code(static_cast<int32_t>(s.code()));
-    resp.set_error_message(std::string(s.message()));
-    if (!stream->Write(resp)) break;
-  }
-  if (bell) doorbells_.fetch_sub(1, std::memory_order_relaxed);
-}
-
-void SrdhService::EndRegionCall(const std::string& id) {
-  std::lock_guard<std::mutex> lock(region_calls_mu_);
-  for (const auto& [ctx, held] : region_calls_)
-    if (held == id) ctx->TryCancel();
-}
-
-void SrdhService::EndRegions() {
-  {
-    std::lock_guard<std::mutex> lock(region_calls_mu_);
-    regions_ended_ = true;
-    for (const auto& [ctx, id] : region_calls_) ctx->TryCancel();
-  }
-  regions_.Clear();
-}
+void SrdhService::EndRegions() { region_calls_.EndAll(); }
 
 }  // namespace srdh::service
 

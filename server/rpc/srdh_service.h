@@ -14,6 +14,7 @@
 #include "engine/stats_report.h"
 #include "rpc/attached_clients.h"
 #include "rpc/auth.h"
+#include "rpc/region_calls.h"
 #include "rpc/regions.h"
 #include "rpc/stream_table.h"
 #include "rebuild/rebuild.h"
@@ -83,14 +84,7 @@ class SrdhService final : public v1::Srdh::Service {
  public:
   SrdhService(SceneStore& store, RebuildManager& rebuilds, ServiceOptions options, Authorizer auth = {})
       : store_(store), rebuilds_(rebuilds), options_(options), auth_(std::move(auth)),
-        streams_(options.stream_idle_seconds, options.max_streams_per_client), regions_(options.regions) {
-    regions_.SetOnReaped([this](const std::string& id) { EndRegionCall(id); });
-    if (options_.shared_memory) {
-      absl::StatusOr<std::unique_ptr<FdHandoff>> h = FdHandoff::Start();
-      if (h.ok()) handoff_ = std::move(*h);
-      else handoff_error_ = h.status();
-    }
-  }
+        streams_(options.stream_idle_seconds, options.max_streams_per_client), region_calls_(options.regions, options.shared_memory) {}
 
   grpc::Status UploadScene(grpc::ServerContext*, grpc::ServerReader<v1::UploadSceneChunk>*, v1::SceneInfo*) override;
   grpc::Status ListScenes(grpc::ServerContext*, const v1::ListScenesRequest*, v1::ListScenesResponse*) override;
@@ -111,7 +105,6 @@ class SrdhService final : public v1::Srdh::Service {
   /// Ends every RegisterRegion stream and unmaps every region (at shutdown, before the drain:
   /// a region's stream would otherwise hold the drain for its whole time).
   void EndRegions();
-  const RegionTable& regions() const { return regions_; }
 
   /// The statistics of one scene (empty: every scene) and of the process: what GetStats,
   /// /api/stats and /metrics each format.
@@ -140,18 +133,6 @@ class SrdhService final : public v1::Srdh::Service {
   /// The region of a request's `shm`, checked: shared memory on, a local peer, the caller's own
   /// region, the answers' range within it.
   absl::StatusOr<std::shared_ptr<Region>> SharedRegion(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller) const;
-  /// RegisterRegion's first step: the client's memfd, handed over the handoff socket with the
-  /// nonce this call sends it, checked and mapped.
-  absl::StatusOr<std::shared_ptr<Region>> RegisterHandedRegion(
-      grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
-      const v1::RegisterRegionRequest& first, const Caller& caller);
-  /// RegisterRegion's later messages: each DoorbellBind binds (or rebinds) the region's doorbell,
-  /// answered on `stream`, until the stream ends; then the doorbell stops.
-  void ServeRegionStream(grpc::ServerReaderWriter<v1::RegisterRegionResponse, v1::RegisterRegionRequest>* stream,
-                         const std::string& region_id, const Caller& caller);
-  /// Ends the RegisterRegion stream holding region `id` (its process ended: the reaper dropped
-  /// it), so that its doorbell stops and its mapping goes.
-  void EndRegionCall(const std::string& id);
   /// A rebuild job's status as WatchRebuild and GetStats send it.
   RebuildReport ReportJob(const JobStatus& s) const;
 
@@ -160,16 +141,10 @@ class SrdhService final : public v1::Srdh::Service {
   const ServiceOptions options_;
   const Authorizer auth_;
   StreamTable streams_;
-  std::atomic<uint64_t> calls_in_flight_{0}, sample_clamped_{0}, shm_batches_{0}, doorbell_batches_{0}, doorbells_{0};
+  std::atomic<uint64_t> calls_in_flight_{0}, sample_clamped_{0}, shm_batches_{0}, doorbell_batches_{0};
   std::atomic<int64_t> last_clamp_log_ns_{0};
-  std::mutex region_calls_mu_;
-  std::map<grpc::ServerContext*, std::string> region_calls_;  ///< RegisterRegion streams holding a region, and its id
-  bool regions_ended_ = false;
-  // After region_calls_: destroyed first, so that its reaper (which ends those calls) has stopped.
-  RegionTable regions_;
+  RegionCalls region_calls_;  ///< RegisterRegion: memfds mapped, doorbells bound
   AttachedClients attached_;  ///< WatchTree watchers and ReportTraffic reporters, by scene
-  std::unique_ptr<FdHandoff> handoff_;  ///< where clients hand their memfds over (null: shared memory off, or handoff_error_)
-  absl::Status handoff_error_;
 };
 
 }  // namespace srdh::service

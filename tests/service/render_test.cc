@@ -15,6 +15,7 @@
 namespace srdh {
 namespace {
 
+using ::testing::ContainsRegex;
 using ::testing::HasSubstr;
 using srdh::testing::ServerProcess;
 using srdh::testing::TempDir;
@@ -93,7 +94,7 @@ TEST(RenderTest, LocalRendersTheServersImageWithNoServer) {
   EXPECT_THAT(local.out, HasSubstr("in this process"));
   EXPECT_THAT(local.out, HasSubstr("rebuild: version 2"));
   EXPECT_THAT(local.out, HasSubstr("after: 48x48"));
-  EXPECT_THAT(local.out, HasSubstr("tree srdh v2"));
+  EXPECT_THAT(local.out, ContainsRegex("after: 48x48, [0-9]+ primary hits, [0-9]+ shadow rays, tree (srdh|sah) v2"));
   Image a = Read(dir / "server.exr"), b = Read(dir / "local.exr");
   ASSERT_EQ(a.width, 48);
   EXPECT_EQ(a.data, b.data) << "the engine in process answers as the server does";
@@ -113,7 +114,9 @@ TEST(RenderTest, AttachRendersTheServersImageOnTheServersTrees) {
   EXPECT_THAT(attached.out, HasSubstr("attached: version 1"));
   EXPECT_THAT(attached.out, HasSubstr("rebuild: version 2"));
   EXPECT_THAT(attached.out, HasSubstr("attached: version 2 arrived from the server"));
-  EXPECT_THAT(attached.out, HasSubstr("tree srdh v2"));
+  // Version 2's auto tree is the one the server timed faster on its ray set (SRDH or the SAH
+  // tree under the order the rebuild chose): either, on version 2.
+  EXPECT_THAT(attached.out, ContainsRegex("after: 48x48, [0-9]+ primary hits, [0-9]+ shadow rays, tree (srdh|sah) v2"));
   EXPECT_THAT(attached.out, HasSubstr("on the server's trees (--attach)"));
   EXPECT_THAT(attached.out, HasSubstr("connected"));
   Image a = Read(dir / "server.exr"), b = Read(dir / "attached.exr");

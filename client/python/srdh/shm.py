@@ -80,10 +80,22 @@ def hand_over(socket_name: str, nonce: str, fd: int):
         s.settimeout(5)
         try:
             s.connect("\0" + socket_name[1:])
-            socket.send_fds(s, [nonce.encode()], [fd])
-            answer = s.recv(512).decode(errors="replace").strip()
         except OSError as e:
             raise Error(grpc.StatusCode.UNAVAILABLE, f"shm: cannot hand the memfd to {socket_name}: {e}") from None
+        sent = None
+        try:
+            socket.send_fds(s, [nonce.encode()], [fd])
+        except OSError as e:
+            # A server that refuses the peer answers and closes before reading: its answer is
+            # still there to read, and says why.
+            sent = e
+        try:
+            answer = s.recv(512, socket.MSG_DONTWAIT if sent else 0).decode(errors="replace").strip()
+        except OSError as e:
+            answer = ""
+            sent = sent or e
+        if sent and answer in ("", "ok"):
+            raise Error(grpc.StatusCode.UNAVAILABLE, f"shm: cannot hand the memfd to {socket_name}: {sent}")
     if answer != "ok":
         raise Error(grpc.StatusCode.FAILED_PRECONDITION, f"shm: the server refused the memfd: {answer or 'no answer'}")
 
