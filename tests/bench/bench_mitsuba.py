@@ -298,7 +298,7 @@ def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
         "mitsuba": smi.integrator(visibility="mitsuba", emitter_samples=4),
         # The tracer once learned, its passes no longer sampled (no rebuild while timing).
         "frozen": smi.integrator(mode="embedded", emitter_samples=4, sample_passes=False),
-        "service": smi.integrator(client, sid, emitter_samples=4),
+        "service": smi.integrator(client, sid, mode="service", emitter_samples=4),
         # The engine in this process on the server's trees (WatchTree), its traffic reported.
         "attached": smi.integrator(client, sid, mode="attached", emitter_samples=4),
     }

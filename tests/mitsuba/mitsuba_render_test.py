@@ -64,7 +64,7 @@ def main():
 
         images, batches = {}, {}
         for source in ("mitsuba", "srdh"):
-            it = smi.integrator(client, sid, visibility=source, precision="robust", **opts)
+            it = smi.integrator(client, sid, mode="service", visibility=source, precision="robust", **opts)
             got = []
             it.on_shadow_rays = lambda packed, lanes, answers, got=got: got.append((packed.copy(), lanes.copy(), answers.copy()))
             images[source] = np.array(mi.render(scene, integrator=it, spp=spp, seed=11))

@@ -552,11 +552,17 @@ def _integrator_class():
             return self.client
 
         def chosen_mode(self):
-            """mode, or the default: service when a server is named, else embedded."""
+            """mode, or the default: attached when a server is named (the engine in this process
+            on the server's trees: faster than service in every render measured), service when a
+            transport is named (a service option) or the variant is not a CPU one, else embedded."""
             if self.mode:
                 return self.mode
-            named = self.client or self.server or self.scene_id or self.transport or os.environ.get("SRDH_SERVER")
-            return "service" if named else "embedded"
+            if self.transport:
+                return "service"
+            named = self.client or self.server or self.scene_id or os.environ.get("SRDH_SERVER")
+            if named and not _host_variant():
+                return "service"  # a GPU variant's rays are not in host memory
+            return "attached" if named else "embedded"
 
         def _tracer(self, scene):
             if self.tracer is not None:
@@ -653,6 +659,14 @@ def _integrator_class():
 _registered = set()
 
 
+def _host_variant() -> bool:
+    """Whether Mitsuba's variant keeps its arrays in host memory (scalar and llvm), which the
+    in-process tracers read."""
+    mi, _ = _modules()
+    v = mi.variant() or ""
+    return v.startswith("scalar") or v.startswith("llvm")
+
+
 def register():
     """Registers `srdh_direct` for the current Mitsuba variant (done by integrator(); call it
     before loading a scene description that names srdh_direct)."""
@@ -666,7 +680,7 @@ def register():
 
 def integrator(client: Optional[Client] = None, scene_id: Optional[str] = None, **props):
     """An srdh_direct integrator: with `client` (and `scene_id`, or the scene uploaded at its
-    first render) mode "service" by default; without, "embedded" (unless $SRDH_SERVER or a
+    first render) mode "attached" by default ("service" with a transport named); without, "embedded" (unless $SRDH_SERVER or a
     server property names one). props: the integrator's properties (mode="embedded",
     emitter_samples=4, visibility="mitsuba", ...)."""
     mi, _ = _modules()

@@ -101,7 +101,7 @@ def test_srdh_direct_images_are_equal_in_attached_and_service_modes(client):
     scene = mi.load_dict(d)
     try:
         att = smi.integrator(client, mode="attached", emitter_samples=2, precision="fast")
-        svc = smi.integrator(client, emitter_samples=2, precision="fast")
+        svc = smi.integrator(client, mode="service", emitter_samples=2, precision="fast")
         assert att.chosen_mode() == "attached" and svc.chosen_mode() == "service"
         a, b = render(scene, att), render(scene, svc)
         assert att.shadow_rays > 0 and att.shadow_rays == svc.shadow_rays

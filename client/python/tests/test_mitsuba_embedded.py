@@ -142,10 +142,15 @@ def test_the_modes_are_chosen_and_checked(client):
     saved = os.environ.pop("SRDH_SERVER", None)
     try:
         assert smi.integrator().chosen_mode() == "embedded"
-        assert smi.integrator(client).chosen_mode() == "service"
+        # A server named: attached (the engine here on the server's trees), the faster of the
+        # two modes that use a server; a transport named is the service's.
+        assert smi.integrator(client).chosen_mode() == "attached"
+        with_transport = smi.integrator(client)
+        with_transport.transport = smi.srdh_transport(client, "0" * 64)
+        assert with_transport.chosen_mode() == "service"
+        assert smi.integrator(client, mode="service").chosen_mode() == "service"
         assert smi.integrator(mode="embedded").chosen_mode() == "embedded"
-        assert smi.integrator(mode="attached").chosen_mode() == "attached"  # attached only by name
-        assert smi.integrator(client, mode="attached").chosen_mode() == "attached"
+        assert smi.integrator(mode="attached").chosen_mode() == "attached"
     finally:
         if saved is not None:
             os.environ["SRDH_SERVER"] = saved
@@ -165,7 +170,7 @@ def test_srdh_direct_images_are_equal_in_embedded_and_service_modes(client):
     tracer = smi.local_tracer(scene, learn=False, precision="fast")
     emb = smi.integrator(mode="embedded", emitter_samples=2, tree="sah", precision="fast")
     emb.tracer = tracer
-    svc = smi.integrator(client, emitter_samples=2, tree="sah", precision="fast")
+    svc = smi.integrator(client, mode="service", emitter_samples=2, tree="sah", precision="fast")
     base = smi.integrator(visibility="mitsuba", emitter_samples=2)
     a, b, c = render(scene, emb), render(scene, svc), render(scene, base)
     assert emb.shadow_rays > 0 and emb.shadow_rays == svc.shadow_rays
