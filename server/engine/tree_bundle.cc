@@ -129,7 +129,7 @@ absl::Status CheckWideReach(const WideBvh<W>& w) {
     const WideNode<W>& n = w.nodes[i];
     for (int s = 0; s < n.count && s < W; ++s) {
       uint32_t ref = n.child[s];
-      if (ref & kWideLeafBit) continue;
+      if (IsWideLeaf(ref)) continue;
       if (ref >= w.nodes.size() || reached[ref]++) return Loss(absl::StrCat("a wide layout's node ", ref, " is out of range or reached twice"));
       stack.push_back({ref, level + 1});
     }
@@ -162,8 +162,8 @@ absl::StatusOr<WideBvh<W>> ReadWide(Cursor& c, const Bvh& source, const Scene& s
   for (int o = 0; o < 8; ++o) {
     if (w.hot_count[o] > kMaxHotLeaves) return Loss("a wide layout's test-first set is over its bound");
     for (int k = 0; k < w.hot_count[o]; ++k) {
-      uint32_t ref = w.hot[kMaxHotLeaves * o + k].ref, first = ref & 0xffffff, n = (ref >> 24) & 0x7f;
-      if (!(ref & kWideLeafBit) || n == 0 || first + n > w.packs.size()) return Loss("a wide layout's test-first leaf is out of range");
+      uint32_t ref = w.hot[kMaxHotLeaves * o + k].ref, first = LeafFirstPack(ref), n = LeafPackCount(ref);
+      if (!IsWideLeaf(ref) || n == 0 || first + n > w.packs.size()) return Loss("a wide layout's test-first leaf is out of range");
     }
   }
   if (absl::Status s = ValidateWide(w, source, scene); !s.ok()) return Loss(absl::StrCat("wide layout: ", s.message()));

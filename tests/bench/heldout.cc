@@ -346,12 +346,12 @@ OrderBound WideOrderBound(const Wide8Bvh& w, const Scene& scene, const std::vect
     const WideNode<8>& n = w.nodes[index];
     for (int s = 0; s < n.count; ++s) {
       const uint32_t ref = n.child[s];
-      if (!(ref & kWideLeafBit)) {
+      if (!IsWideLeaf(ref)) {
         stack.push_back({ref, static_cast<uint16_t>(d + 1)});
         continue;
       }
-      const TrianglePack* p = w.packs.data() + (ref & 0xffffff);
-      for (uint32_t k = 0, m = (ref >> 24) & 0x7f; k < m; ++k)
+      const TrianglePack* p = w.packs.data() + LeafFirstPack(ref);
+      for (uint32_t k = 0, m = LeafPackCount(ref); k < m; ++k)
         for (int lane = 0; lane < 4; ++lane)
           if (const uint32_t id = p[k].id[lane]; id != kWideEmpty) {
             uint16_t& at = depth[id & ~LeafTriangle::kAlphaBit];

@@ -48,7 +48,7 @@ bool OccludedOne(const QuantizedWide8& t, const Scene& scene, const Ray& ray, ui
   Ray8 v(r);
   uint32_t ref = 0;
   for (;;) {
-    if (ref & kWideLeafBit) {
+    if (IsWideLeaf(ref)) {
       if (LeafOccludes(t.packs.data(), ref, scene, r)) return true;
     } else {
       const QuantizedNode8& n = t.nodes[ref];
@@ -57,14 +57,13 @@ bool OccludedOne(const QuantizedWide8& t, const Scene& scene, const Ray& ray, ui
       // min and max can meet, so they are masked off here.
       uint32_t mask = QuantizedMask(n, r, v) & ((1u << n.count) - 1);
       if (mask != 0) {
-        uint32_t order;
-        __builtin_memcpy(&order, n.orders + 3 * r.octant, 4);
+        uint32_t order = WideOrder<8>::Load(n.orders, r.octant);
         uint32_t hit[8];
         int count = 0;
 #pragma GCC unroll 8
         for (int k = 0; k < 8; ++k) {
-          uint32_t slot = order & 7;
-          order >>= 3;
+          uint32_t slot = WideOrder<8>::Slot(order, 0);
+          order >>= WideOrder<8>::kSlotBits;
           hit[count] = n.child[slot];
           count += (mask >> slot) & 1;
         }

@@ -4,7 +4,7 @@
 // The collapse keeps every binary leaf as a leaf and every binary box as a child box, and
 // each wide node stores the order in which the binary traversal (under its kernel) would
 // reach the node's children: one permutation when that order does not depend on the ray's
-// direction, else one per direction octant (in a side table). A wide any-hit traversal that
+// direction, else one per direction octant (in the node's padding). A wide any-hit traversal that
 // tests all child boxes at once and pushes the hit ones in that order therefore visits the
 // same leaves in the same sequence as the binary traversal: the learned order survives.
 #pragma once
@@ -20,17 +20,11 @@
 #include "absl/status/statusor.h"
 #include "core/bvh/bvh.h"
 #include "core/bvh/node.h"
+#include "core/bvh/wide_encoding.h"
 #include "core/ray.h"
 #include "core/scene/scene.h"
 
 namespace srdh {
-
-/// A reference to a wide child: an inner node's index, or (with kLeafBit) a leaf's first
-/// triangle pack in bits 0..23 and its pack count in bits 24..30.
-inline constexpr uint32_t kWideLeafBit = 0x80000000u;
-inline constexpr uint32_t kWideMaxPacks = 127;
-inline constexpr uint32_t kWideMaxFirstPack = (1u << 24) - 1;
-inline constexpr uint32_t kWideEmpty = 0xffffffffu;
 
 /// A wide node. Child boxes are SoA: bounds[0..2] the min x, y, z of each child, bounds[3..5]
 /// the max, so a ray picks its near and far planes per axis once. Unused slots hold empty
@@ -39,22 +33,23 @@ template <int W>
 struct alignas(64) WideNode {
   static_assert(W == 4 || W == 8);
   float bounds[6][W];
-  uint32_t child[W];
-  /// The order in which the binary traversal reaches the children, per direction octant
-  /// (octant bit a set when the ray's direction on axis a is negative): for octant o, the
-  /// slot of the k-th child is bits kSlotBits*k.. of the kOrderBytes-byte word at
-  /// orders[kOrderBytes * o]. Eight words fit in the padding that the 64-byte alignment
-  /// leaves anyway, so a node whose order depends on the direction costs no extra memory
-  /// and no extra load; kPerOctant in `flags` marks such nodes (for statistics).
-  static constexpr int kSlotBits = W == 8 ? 3 : 2;
-  static constexpr int kOrderBytes = W == 8 ? 3 : 1;
-  uint8_t orders[8 * kOrderBytes];
+  uint32_t child[W];  ///< child references (wide_encoding.h)
+  /// The order in which the binary traversal reaches the children, one word per direction
+  /// octant (WideOrder<W> in wide_encoding.h reads and writes them). The eight words fit in
+  /// the padding that the 64-byte alignment leaves anyway, so a node whose order depends on
+  /// the direction costs no extra memory and no extra load; kPerOctant in `flags` marks such
+  /// nodes (for statistics).
+  using Order = WideOrder<W>;
+  uint8_t orders[Order::kArrayBytes];
   uint8_t count;  ///< children in use (1..W)
   uint8_t flags;
   static constexpr uint8_t kPerOctant = 1;
 };
 static_assert(sizeof(WideNode<4>) == 128);
 static_assert(sizeof(WideNode<8>) == 256);
+// WideOrder<8>::Load reads 4 bytes from the last word on: a member follows the orders.
+static_assert(offsetof(WideNode<4>, orders) + sizeof(WideNode<4>::orders) < sizeof(WideNode<4>));
+static_assert(offsetof(WideNode<8>, orders) + sizeof(WideNode<8>::orders) < sizeof(WideNode<8>));
 
 /// Four triangles, SoA, their corners as the binary tree's LeafTriangle holds them (the
 /// kernels form the edges as it does). Unused lanes are degenerate (all corners 0): no ray

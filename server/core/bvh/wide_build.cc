@@ -17,7 +17,7 @@ namespace {
 /// What the binary traversal under `kernel` decides at `node` for rays of `octant`.
 bool LeftFirstFor(Kernel kernel, const Node& node, uint32_t octant) {
   Kernel k = kernel == Kernel::kStored ? static_cast<Kernel>(node.order) : kernel;
-  bool neg = (octant >> node.axis) & 1;
+  bool neg = OctantNegative(octant, node.axis);
   switch (k) {
     case Kernel::kRightFirst: return false;
     case Kernel::kFrontToBack: return !neg;
@@ -28,6 +28,8 @@ bool LeftFirstFor(Kernel kernel, const Node& node, uint32_t octant) {
 
 template <int W>
 class Collapser {
+  using Order = WideOrder<W>;
+
  public:
   /// `open`: the binary nodes each treelet opens (open[b] set: b's children go into the wide
   /// node instead of b; GreedyTreelets or ChooseTreelets).
@@ -73,12 +75,11 @@ class Collapser {
     if (!root.IsLeaf()) Sequence(bin, children, count, orders);
     // Positions past the children name the empty slots, so that a traversal may read all W.
     for (uint32_t oct = 0; oct < 8; ++oct)
-      for (int k = count; k < W; ++k) orders[oct] |= static_cast<uint32_t>(k) << (WideNode<W>::kSlotBits * k);
+      for (int k = count; k < W; ++k) orders[oct] |= Order::AtPosition(static_cast<uint32_t>(k), k);
     bool same = true;
     for (uint32_t oct = 0; oct < 8; ++oct) {
       same = same && orders[oct] == orders[0];
-      for (int b = 0; b < WideNode<W>::kOrderBytes; ++b)
-        node.orders[WideNode<W>::kOrderBytes * oct + b] = static_cast<uint8_t>(orders[oct] >> (8 * b));
+      Order::Write(node.orders, oct, orders[oct]);
     }
     if (!same) {
       node.flags |= WideNode<W>::kPerOctant;
@@ -104,7 +105,7 @@ class Collapser {
     }
     out_.nodes[index] = node;
     for (int s = 0; s < count; ++s)
-      if (!(node.child[s] & kWideLeafBit))
+      if (!IsWideLeaf(node.child[s]))
         if (absl::Status st = Emit(kids[s], node.child[s], depth + 1); !st.ok()) return st;
     return absl::OkStatus();
   }
@@ -122,8 +123,7 @@ class Collapser {
     uint32_t left[8], right[8];
     const int nl = Sequence(b + 1, children, count, left), nr = Sequence(n.offset, children, count, right);
     for (uint32_t o = 0; o < 8; ++o)
-      word[o] = LeftFirstFor(kernel_, n, o) ? left[o] | (right[o] << (WideNode<W>::kSlotBits * nl))
-                                            : right[o] | (left[o] << (WideNode<W>::kSlotBits * nr));
+      word[o] = LeftFirstFor(kernel_, n, o) ? left[o] | Order::AtPosition(right[o], nl) : right[o] | Order::AtPosition(left[o], nr);
     return nl + nr;
   }
 
@@ -154,7 +154,7 @@ class Collapser {
     }
     ++out_.leaves;
     out_.triangles += leaf.count;
-    return kWideLeafBit | (packs << 24) | first;
+    return WideLeafRef(first, packs);
   }
 
   const Bvh& bvh_;
@@ -164,26 +164,14 @@ class Collapser {
 };
 
 
-template <int W>
-uint32_t OrderWord(const WideNode<W>& n, uint32_t octant) {
-  uint32_t word = 0;
-  for (int b = 0; b < WideNode<W>::kOrderBytes; ++b) word |= uint32_t(n.orders[WideNode<W>::kOrderBytes * octant + b]) << (8 * b);
-  return word;
-}
-
-template <int W>
-void SetOrderWord(WideNode<W>& n, uint32_t octant, uint32_t word) {
-  for (int b = 0; b < WideNode<W>::kOrderBytes; ++b) n.orders[WideNode<W>::kOrderBytes * octant + b] = static_cast<uint8_t>(word >> (8 * b));
-}
-
-uint32_t OctantOf(const RayPrecomp& r) { return r.dir_neg[0] | (r.dir_neg[1] << 1) | (r.dir_neg[2] << 2); }
+uint32_t OctantOf(const RayPrecomp& r) { return DirectionOctant(r.dir_neg[0], r.dir_neg[1], r.dir_neg[2]); }
 
 /// Whether a leaf (its child reference) stops the ray; every real triangle of its packs
 /// counted into `tested`, as the counted kernel counts them.
 bool LeafStops(const TrianglePack* packs, uint32_t ref, const Scene& scene, const RayPrecomp& r, uint64_t* tested) {
   bool stops = false;
-  const TrianglePack* p = packs + (ref & 0xffffff);
-  for (uint32_t k = 0, n = (ref >> 24) & 0x7f; k < n; ++k)
+  const TrianglePack* p = packs + LeafFirstPack(ref);
+  for (uint32_t k = 0, n = LeafPackCount(ref); k < n; ++k)
     for (int lane = 0; lane < 4; ++lane) {
       const uint32_t id = p[k].id[lane];
       if (id == kWideEmpty) continue;
@@ -208,7 +196,7 @@ bool WalkWide(const WideBvh<W>& wide, const Scene& scene, const RayPrecomp& r, u
   while (!stack.empty()) {
     const uint32_t ref = stack.back();
     stack.pop_back();
-    if (ref & kWideLeafBit) {
+    if (IsWideLeaf(ref)) {
       ++c.leaves_visited;
       if (LeafStops(wide.packs.data(), ref, scene, r, &c.triangles_tested)) return true;
       continue;
@@ -216,11 +204,11 @@ bool WalkWide(const WideBvh<W>& wide, const Scene& scene, const RayPrecomp& r, u
     const WideNode<W>& n = wide.nodes[ref];
     ++c.nodes_visited;
     c.boxes_tested += n.count;
-    const uint32_t order = OrderWord(n, octant);
+    const uint32_t order = WideOrder<W>::Read(n.orders, octant);
     uint32_t slots[W];
     int hits = 0;
     for (int k = 0; k < W; ++k) {
-      const uint32_t slot = (order >> (WideNode<W>::kSlotBits * k)) & (W - 1);
+      const uint32_t slot = WideOrder<W>::Slot(order, k);
       if (slot >= n.count) continue;
       float box[6], entry;
       for (int b = 0; b < 6; ++b) box[b] = n.bounds[b][slot];
@@ -432,7 +420,7 @@ class Reorderer {
     wide_.per_octant_nodes = 0;
     for (WideNode<W>& n : wide_.nodes) {
       bool same = true;
-      for (uint32_t o = 1; o < 8; ++o) same = same && OrderWord(n, o) == OrderWord(n, 0);
+      for (uint32_t o = 1; o < 8; ++o) same = same && WideOrder<W>::Read(n.orders, o) == WideOrder<W>::Read(n.orders, 0);
       n.flags = same ? n.flags & ~WideNode<W>::kPerOctant : n.flags | WideNode<W>::kPerOctant;
       wide_.per_octant_nodes += !same;
     }
@@ -465,9 +453,9 @@ class Reorderer {
           sum_cost[s] += cost[W * i + s];
           sum_stops[s] += stops[W * i + s];
         }
-      const uint32_t word = OrderWord(n, o);
+      const uint32_t word = WideOrder<W>::Read(n.orders, o);
       int perm[W];
-      for (int k = 0; k < count; ++k) perm[k] = (word >> (WideNode<W>::kSlotBits * k)) & (W - 1);
+      for (int k = 0; k < count; ++k) perm[k] = static_cast<int>(WideOrder<W>::Slot(word, k));
       auto eval = [&](const int* q) {
         double total = 0;
         for (size_t i = 0; i < rs.size(); ++i)
@@ -499,9 +487,9 @@ class Reorderer {
             }
         }
         if (best_cost < current) {
-          uint32_t w = word & ~((1u << (WideNode<W>::kSlotBits * count)) - 1);
-          for (int k = 0; k < count; ++k) w |= static_cast<uint32_t>(best[k]) << (WideNode<W>::kSlotBits * k);
-          SetOrderWord(wide_.nodes[index], o, w);
+          uint32_t w = word & ~WideOrder<W>::FirstPositions(count);
+          for (int k = 0; k < count; ++k) w |= WideOrder<W>::AtPosition(static_cast<uint32_t>(best[k]), k);
+          WideOrder<W>::Write(wide_.nodes[index].orders, o, w);
           std::copy(best, best + count, perm);
           ++changed_;
         }
@@ -516,7 +504,7 @@ class Reorderer {
     }
     for (int s = 0; s < count; ++s) {
       const uint32_t child = wide_.nodes[index].child[s];
-      if (!(child & kWideLeafBit) && !reach[s].empty()) Node(child, reach[s]);
+      if (!IsWideLeaf(child) && !reach[s].empty()) Node(child, reach[s]);
     }
   }
 
@@ -615,7 +603,7 @@ void LearnOccluders(WideBvh<W>& wide, const Scene& scene, std::span<const Ray> r
     while (!stack.empty()) {
       const Entry e = stack.back();
       stack.pop_back();
-      if (e.ref & kWideLeafBit) {
+      if (IsWideLeaf(e.ref)) {
         uint64_t tested = 0;
         if (LeafStops(wide.packs.data(), e.ref, scene, r, &tested)) {
           Seen& s = seen[octant][e.ref];
@@ -629,11 +617,11 @@ void LearnOccluders(WideBvh<W>& wide, const Scene& scene, std::span<const Ray> r
         continue;
       }
       const WideNode<W>& n = wide.nodes[e.ref];
-      const uint32_t order = OrderWord(n, octant);
+      const uint32_t order = WideOrder<W>::Read(n.orders, octant);
       uint32_t slots[W];
       int hits = 0;
       for (int k = 0; k < W; ++k) {
-        const uint32_t slot = (order >> (WideNode<W>::kSlotBits * k)) & (W - 1);
+        const uint32_t slot = WideOrder<W>::Slot(order, k);
         if (slot >= n.count || n.child[slot] == kWideEmpty) continue;
         float box[6], entry;
         for (int b = 0; b < 6; ++b) box[b] = n.bounds[b][slot];

@@ -14,9 +14,9 @@ absl::Status ValidateWide(const WideBvh<W>& wide, const Bvh& source, const Scene
     const WideNode<W>& n = wide.nodes[i];
     if (n.count < 1 || n.count > W) return absl::InternalError(absl::StrCat("wide node ", i, ": ", int(n.count), " children"));
     for (uint32_t oct = 0; oct < 8; ++oct) {  // each octant's order a permutation of the children
-      uint32_t word = 0, used = 0;
-      for (int b = 0; b < WideNode<W>::kOrderBytes; ++b) word |= uint32_t(n.orders[WideNode<W>::kOrderBytes * oct + b]) << (8 * b);
-      for (int k = 0; k < W; ++k) used |= 1u << ((word >> (WideNode<W>::kSlotBits * k)) & (W - 1));
+      const uint32_t word = WideOrder<W>::Read(n.orders, oct);
+      uint32_t used = 0;
+      for (int k = 0; k < W; ++k) used |= 1u << WideOrder<W>::Slot(word, k);
       if (used != (1u << W) - 1) return absl::InternalError(absl::StrCat("wide node ", i, ": octant ", oct, "'s order is no permutation"));
     }
     for (int s = 0; s < W; ++s) {
@@ -27,8 +27,8 @@ absl::Status ValidateWide(const WideBvh<W>& wide, const Bvh& source, const Scene
         continue;
       }
       Bounds3 box{{n.bounds[0][s], n.bounds[1][s], n.bounds[2][s]}, {n.bounds[3][s], n.bounds[4][s], n.bounds[5][s]}};
-      if (ref & kWideLeafBit) {
-        uint32_t first = ref & 0xffffff, packs = (ref >> 24) & 0x7f;
+      if (IsWideLeaf(ref)) {
+        uint32_t first = LeafFirstPack(ref), packs = LeafPackCount(ref);
         if (packs == 0 || first + packs > wide.packs.size())
           return absl::InternalError(absl::StrCat("wide node ", i, " slot ", s, ": leaf packs out of range"));
         for (uint32_t p = first; p < first + packs; ++p)

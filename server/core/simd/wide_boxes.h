@@ -37,7 +37,7 @@ struct RayS {
       bool neg = __builtin_signbit(d[a]);
       near_row[a] = a + (neg ? 3 : 0);
       far_row[a] = a + (neg ? 0 : 3);
-      octant |= (neg ? 1u : 0u) << a;
+      octant |= OctantBit(neg, a);
     }
     tmin = r.tmin;
     tmax = r.tmax;

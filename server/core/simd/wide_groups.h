@@ -48,8 +48,8 @@ inline uint32_t LeafRays8(const GroupRays& g, int b, const TrianglePack* packs, 
   const __m256 abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
   const __m256 lo = _mm256_set1_ps(-kEdgeMargin), hi = _mm256_set1_ps(1.0f + kEdgeMargin);
   uint32_t occluded = 0;
-  const TrianglePack* p = packs + LeafFirst(ref);
-  for (uint32_t k = 0, np = LeafPacks(ref); k < np; ++k) {
+  const TrianglePack* p = packs + LeafFirstPack(ref);
+  for (uint32_t k = 0, np = LeafPackCount(ref); k < np; ++k) {
     for (int l = 0; l < 4; ++l) {
       const uint32_t id = p[k].id[l];
       if (id == kWideEmpty) continue;

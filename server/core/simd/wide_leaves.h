@@ -62,14 +62,11 @@ __attribute__((always_inline)) inline uint32_t TriangleMask(const TrianglePack& 
   return mask;
 }
 
-inline uint32_t LeafPacks(uint32_t ref) { return (ref >> 24) & 0x7f; }
-inline uint32_t LeafFirst(uint32_t ref) { return ref & 0xffffff; }
-
 /// Whether any triangle of a leaf blocks the ray (alpha honoured, lanes in leaf order).
 template <bool kEarlyExit = true>
 __attribute__((always_inline)) inline bool LeafOccludes(const TrianglePack* packs, uint32_t ref, const Scene& scene, const RayS& r) {
-  const TrianglePack* p = packs + LeafFirst(ref);
-  for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k) {
+  const TrianglePack* p = packs + LeafFirstPack(ref);
+  for (uint32_t k = 0, n = LeafPackCount(ref); k < n; ++k) {
     float t[4], u[4], v[4];
     uint32_t m = TriangleMask<kEarlyExit>(p[k], r, r.tmax, t, u, v);
     while (m) {
@@ -128,8 +125,8 @@ inline uint32_t WatertightMask(const TrianglePack& p, const WatertightRay& w, fl
 /// The same at Precision::kRobust: the watertight test on the pack's own vertices, the lanes
 /// that need it finished in double by the scalar test (out of line), in lane order.
 inline bool LeafOccludesRobust(const TrianglePack* packs, uint32_t ref, const Scene& scene, const WatertightRay& w) {
-  const TrianglePack* p = packs + LeafFirst(ref);
-  for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k) {
+  const TrianglePack* p = packs + LeafFirstPack(ref);
+  for (uint32_t k = 0, n = LeafPackCount(ref); k < n; ++k) {
     float t[4], u[4], v[4];
     uint32_t exact = 0;
     uint32_t hit = WatertightMask(p[k], w, w.tmax, t, u, v, &exact);

@@ -33,8 +33,8 @@ struct CountVisit {
   }
   void Leaf(const TrianglePack* packs, uint32_t ref) {
     ++c.leaves_visited;
-    const TrianglePack* p = packs + LeafFirst(ref);
-    for (uint32_t k = 0, n = LeafPacks(ref); k < n; ++k)
+    const TrianglePack* p = packs + LeafFirstPack(ref);
+    for (uint32_t k = 0, n = LeafPackCount(ref); k < n; ++k)
       for (int lane = 0; lane < 4; ++lane) c.triangles_tested += p[k].id[lane] != kWideEmpty;
   }
 };
@@ -43,7 +43,7 @@ struct RecordVisit {
   LeafVisitFn fn;
   void* ctx;
   void Node(uint32_t) {}
-  void Leaf(const TrianglePack*, uint32_t ref) { fn(ctx, LeafFirst(ref), LeafPacks(ref)); }
+  void Leaf(const TrianglePack*, uint32_t ref) { fn(ctx, LeafFirstPack(ref), LeafPackCount(ref)); }
 };
 
 /// One ray's any-hit traversal in progress.
@@ -66,7 +66,7 @@ enum StepResult { kGoOn, kHit, kMiss };
 /// order. Nothing is sorted.
 template <int W, class Visit, bool kRobust = false, bool kEarlyExit = true>
 inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit& visit, const WatertightRay* w = nullptr) {
-  if (s.ref & kWideLeafBit) {
+  if (IsWideLeaf(s.ref)) {
     visit.Leaf(t.packs, s.ref);
     if constexpr (kRobust) {
       if (LeafOccludesRobust(t.packs, s.ref, scene, *w)) return kHit;
@@ -87,8 +87,8 @@ inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit&
         // The hit children in the stored order, pushed last first with one store: the
         // octant's order (3 bits per position) spread to bytes, the children and the hit
         // bits permuted by it, reversed, and the hit ones packed to the front.
-        uint32_t order;
-        __builtin_memcpy(&order, n.orders + 3 * s.r.octant, 4);  // 3 bytes wanted; the 4th is in the node
+        static_assert(WideOrder<8>::kSlotBits == 3 && WideOrder<8>::kSlotMask == 7);  // the constants below
+        uint32_t order = WideOrder<8>::Load(n.orders, s.r.octant);  // bits 24..31 are not the word's: unread
         __m256i perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(static_cast<long long>(_pdep_u64(order, 0x0707070707070707ull))));
         perm = _mm256_permutevar8x32_epi32(perm, _mm256_setr_epi32(7, 6, 5, 4, 3, 2, 1, 0));  // last position first
         __m256i kids = _mm256_permutevar8x32_epi32(_mm256_load_si256(reinterpret_cast<const __m256i*>(n.child)), perm);
@@ -117,20 +117,15 @@ inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit&
         return kGoOn;
       }
 #endif
-      uint32_t order;
-      if constexpr (W == 8) {
-        __builtin_memcpy(&order, n.orders + 3 * s.r.octant, 4);  // 3 bytes wanted; the 4th is in the node
-      } else {
-        order = n.orders[s.r.octant];
-      }
+      uint32_t order = WideOrder<W>::Load(n.orders, s.r.octant);
       uint32_t hit[W];
       int count = 0;
       // All W positions, unrolled: positions past the node's children name its empty
       // slots, whose mask bit is 0.
 #pragma GCC unroll 8
       for (int k = 0; k < W; ++k) {
-        uint32_t slot = order & (W - 1);
-        order >>= WideNode<W>::kSlotBits;
+        uint32_t slot = WideOrder<W>::Slot(order, 0);
+        order >>= WideOrder<W>::kSlotBits;
         hit[count] = n.child[slot];
         count += (mask >> slot) & 1;
       }
@@ -175,9 +170,9 @@ inline Hit Intersect(WideView<W> t, const Scene& scene, const Ray& ray) {
   while (top > 0) {
     Entry e = stack[--top];
     if (e.t > t_best) continue;
-    if (e.ref & kWideLeafBit) {
-      const TrianglePack* p = t.packs + LeafFirst(e.ref);
-      for (uint32_t k = 0, n = LeafPacks(e.ref); k < n; ++k) {
+    if (IsWideLeaf(e.ref)) {
+      const TrianglePack* p = t.packs + LeafFirstPack(e.ref);
+      for (uint32_t k = 0, n = LeafPackCount(e.ref); k < n; ++k) {
         float th[4], u[4], v[4];
         uint32_t m = TriangleMask(p[k], r, t_best, th, u, v);
         while (m) {

@@ -40,6 +40,10 @@ inline void SlotBox(const WideNode<W>& n, int slot, float* box) {
   for (int k = 0; k < 6; ++k) box[k] = n.bounds[k][slot];
 }
 
+/// DirectionOctant (wide_encoding.h) of the ray's direction, its three bits spelled out here:
+/// through the helper GCC inlines the stream kernel differently.
+static_assert(DirectionOctant(true, false, false) == 1u && DirectionOctant(false, true, false) == 2u &&
+              DirectionOctant(false, false, true) == 4u);
 inline uint32_t OctantOf(const Ray& r) {
   return (__builtin_signbit(r.dir.x) ? 1u : 0u) | (__builtin_signbit(r.dir.y) ? 2u : 0u) | (__builtin_signbit(r.dir.z) ? 4u : 0u);
 }
@@ -115,7 +119,7 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
       OccluderCache& cache = caches[o];
       int near_row[3], far_row[3];
       for (int a = 0; a < 3; ++a) {
-        const bool neg = (o >> a) & 1;
+        const bool neg = (o >> a) & 1;  // OctantNegative(o, a), spelled out as OctantOf is
         near_row[a] = a + (neg ? 3 : 0);
         far_row[a] = a + (neg ? 0 : 3);
       }
@@ -203,17 +207,13 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
           }
           uint64_t cm[W];
           group.NodeMasks(node, active, near_row, far_row, cm);
-          uint32_t ord;
-          if constexpr (W == 8) {
-            __builtin_memcpy(&ord, node.orders + 3 * o, 4);  // 3 bytes wanted; the 4th is in the node
-          } else {
-            ord = node.orders[o];
-          }
+          const uint32_t ord = WideOrder<W>::Load(node.orders, o);
           // Last position first, so that the first is popped first. Without a branch: each
-          // entry is written and kept when it has rays.
+          // entry is written and kept when it has rays. (WideOrder<W>::Slot(ord, k), spelled
+          // out as OctantOf is.)
 #pragma GCC unroll 8
           for (int k = W - 1; k >= 0; --k) {
-            const uint32_t slot = (ord >> (WideNode<W>::kSlotBits * k)) & (W - 1);
+            const uint32_t slot = (ord >> (WideOrder<W>::kSlotBits * k)) & WideOrder<W>::kSlotMask;
             stack[top] = {node.child[slot], e.ref * 8 + slot, cm[slot]};
             top += cm[slot] != 0;
           }

@@ -139,9 +139,9 @@ void ExpectGreedy(const WideBvh<W>& w, const Bvh& bvh, uint32_t wide, uint32_t b
   for (size_t s = 0; s < kids.size(); ++s) {
     const Node& c = bvh.nodes[kids[s]];
     for (int a = 0; a < 6; ++a) ASSERT_EQ(n.bounds[a][s], c.bounds[a]) << "wide node " << wide << " slot " << s;
-    const bool leaf = (n.child[s] & kWideLeafBit) != 0;
+    const bool leaf = IsWideLeaf(n.child[s]);
     ASSERT_EQ(leaf, c.IsLeaf());
-    if (leaf) ASSERT_EQ((n.child[s] >> 24) & 0x7f, (c.count + 3u) / 4);
+    if (leaf) ASSERT_EQ(LeafPackCount(n.child[s]), (c.count + 3u) / 4);
     else ExpectGreedy(w, bvh, n.child[s], kids[s], checked);
   }
 }

@@ -101,7 +101,7 @@ void CheckWide(const Loaded& l, const Case& c, const std::vector<Ray>& rays, con
       EXPECT_LE(wide->hot_count[o], 4);
       for (int k = 0; k < wide->hot_count[o]; ++k) {
         const OccluderLeaf& leaf = wide->hot[kMaxHotLeaves * o + k];
-        EXPECT_TRUE(leaf.ref & kWideLeafBit) << "a learned entry is a leaf";
+        EXPECT_TRUE(IsWideLeaf(leaf.ref)) << "a learned entry is a leaf";
         EXPECT_LE(leaf.box[0], leaf.box[3]);
         EXPECT_LE(leaf.box[1], leaf.box[4]);
         EXPECT_LE(leaf.box[2], leaf.box[5]);
