@@ -110,7 +110,7 @@ class SrdhBuilder {
       pre_.emplace_back(set_.rays[i]);
       if (IntersectBox(root_box, pre_.back())) rays.push_back(i);
     }
-    BuildNode* root = Node(0, n, root_box, std::move(rays), 1);
+    BuildNode* root = BuildForRays(0, n, root_box, std::move(rays), 1);
     absl::StatusOr<Bvh> bvh = FlattenBuildTree(root, root_box, scene_);
     if (stats) {
       stats->inner_nodes = inner_;
@@ -205,7 +205,7 @@ class SrdhBuilder {
   /// The binned SAH over [begin, end), for subtrees the rays do not reach: the SAH tree
   /// restricted to them where the options name it; else large ones go to Embree's SAH
   /// builder (several times faster than ours), small ones stay here.
-  BuildNode* Sah(uint32_t begin, uint32_t end, const Bounds3& box, int depth) {
+  BuildNode* BuildSahSubtree(uint32_t begin, uint32_t end, const Bounds3& box, int depth) {
     uint32_t n = end - begin;
     if (subsets_ && depth + subsets_->depth() < kMaxTreeDepth && !Cancelled()) {
       const SahSubsets::Sink sink{[this] { return NewNode(); },
@@ -339,12 +339,12 @@ class SrdhBuilder {
     float inv_area = box.Area() > 0 ? 1.0f / box.Area() : 0.0f;
     for (int a = 0; a < 3; ++a) {
       if (!ab[a].usable) continue;
-      Cumulative tl[2], tr[2], mnb[2], mxb[2], m1[2], m2[2];
+      Cumulative t_left[2], t_right[2], min_bin[2], max_bin1[2], m1[2], m2[2];
       for (int g = 0; g < 2; ++g) {
-        tl[g].From(c.t_left[a][g], bins + 1);
-        tr[g].From(c.t_right[a][g], bins + 1);
-        mnb[g].From(c.min_bin[a][g], bins + 1);
-        mxb[g].From(c.max_bin1[a][g], bins + 1);
+        t_left[g].From(c.t_left[a][g], bins + 1);
+        t_right[g].From(c.t_right[a][g], bins + 1);
+        min_bin[g].From(c.min_bin[a][g], bins + 1);
+        max_bin1[g].From(c.max_bin1[a][g], bins + 1);
         m1[g].From(c.m1[a][g], bins + 1);
         m2[g].From(c.m2[a][g], bins + 1);
       }
@@ -354,34 +354,34 @@ class SrdhBuilder {
         float pl = ab[a].LeftBox(i).Area() * inv_area, pr = ab[a].RightBox(i).Area() * inv_area;
         float hit_l = hit_aware ? 2.0f * std::log2(nl) + 1.0f : nl;
         float hit_r = hit_aware ? 2.0f * std::log2(nr) + 1.0f : nr;
-        float lf[2], rf[2];  // cost of each order, per direction group
+        float left_first[2], right_first[2];  // cost of each order, per direction group
         for (int g = 0; g < 2; ++g) {
           float rays = static_cast<float>(c.rays[a][g]);
           float hit = static_cast<float>(c.hit_rays[a][g]);
-          float h_left = static_cast<float>(mnb[g].at_most[i]);              // #H(L)
-          float h_right = rays - static_cast<float>(mxb[g].at_most[i + 1]); // #H(R): max_bin > i
-          float i_left, i_right, nohl_ir, nohr_il;
+          float h_left = static_cast<float>(min_bin[g].at_most[i]);              // #H(L)
+          float h_right = rays - static_cast<float>(max_bin1[g].at_most[i + 1]); // #H(R): max_bin > i
+          float i_left, i_right, no_left_hit_enter_right, no_right_hit_enter_left;
           if (exact) {
-            i_left = static_cast<float>(tl[g].at_most[i]);
-            i_right = rays - static_cast<float>(tr[g].at_most[i]);
-            nohl_ir = rays - static_cast<float>(m1[g].at_most[i]);
-            nohr_il = static_cast<float>(m2[g].at_most[i]);
+            i_left = static_cast<float>(t_left[g].at_most[i]);
+            i_right = rays - static_cast<float>(t_right[g].at_most[i]);
+            no_left_hit_enter_right = rays - static_cast<float>(m1[g].at_most[i]);
+            no_right_hit_enter_left = static_cast<float>(m2[g].at_most[i]);
           } else {
             i_left = h_left + (rays - h_left) * pl;
             i_right = h_right + (rays - h_right) * pr;
-            nohl_ir = (hit - h_left) + (rays - hit) * pr;
-            nohr_il = (hit - h_right) + (rays - hit) * pl;
+            no_left_hit_enter_right = (hit - h_left) + (rays - hit) * pr;
+            no_right_hit_enter_left = (hit - h_right) + (rays - hit) * pl;
           }
           // Entering rays split into those that hit in the child (cost hit_*) and the rest
           // (cost n): a ray with no hit on one side that enters the other either hits there
           // (hit - h_side of them) or nowhere in the node.
           float l_hit_enter = h_left, l_miss_enter = i_left - h_left;
           float r_hit_enter = h_right, r_miss_enter = i_right - h_right;
-          float r_after_l_hit = hit - h_left, r_after_l_miss = nohl_ir - (hit - h_left);
-          float l_after_r_hit = hit - h_right, l_after_r_miss = nohr_il - (hit - h_right);
-          lf[g] = cb * rays + cp * (hit_l * l_hit_enter + nl * l_miss_enter) + cb * (rays - h_left) +
+          float r_after_l_hit = hit - h_left, r_after_l_miss = no_left_hit_enter_right - (hit - h_left);
+          float l_after_r_hit = hit - h_right, l_after_r_miss = no_right_hit_enter_left - (hit - h_right);
+          left_first[g] = cb * rays + cp * (hit_l * l_hit_enter + nl * l_miss_enter) + cb * (rays - h_left) +
                   cp * (hit_r * r_after_l_hit + nr * r_after_l_miss);
-          rf[g] = cb * rays + cp * (hit_r * r_hit_enter + nr * r_miss_enter) + cb * (rays - h_right) +
+          right_first[g] = cb * rays + cp * (hit_r * r_hit_enter + nr * r_miss_enter) + cb * (rays - h_right) +
                   cp * (hit_l * l_after_r_hit + nl * l_after_r_miss);
         }
         // The SAH's estimate for a ray entering the node, blended in where rays are few.
@@ -393,21 +393,24 @@ class SrdhBuilder {
           if (cost < best.cost) best = {cost, a, i, k};
         };
         if (o_.kernels != SrdhBuildOptions::KernelSet::kFrontBack) {
-          consider(lf[0] + lf[1], Kernel::kLeftFirst);
-          consider(rf[0] + rf[1], Kernel::kRightFirst);
+          consider(left_first[0] + left_first[1], Kernel::kLeftFirst);
+          consider(right_first[0] + right_first[1], Kernel::kRightFirst);
         }
         if (o_.kernels != SrdhBuildOptions::KernelSet::kLeftRight) {
-          consider(lf[0] + rf[1], Kernel::kFrontToBack);  // non-negative direction: lower side first
-          consider(rf[0] + lf[1], Kernel::kBackToFront);
+          consider(left_first[0] + right_first[1], Kernel::kFrontToBack);  // non-negative direction: lower side first
+          consider(right_first[0] + left_first[1], Kernel::kBackToFront);
         }
       }
     }
     return best;
   }
 
-  BuildNode* Node(uint32_t begin, uint32_t end, const Bounds3& box, std::vector<uint32_t> rays, int depth) {
+  /// The subtree over [begin, end) by the SRDH cost of `rays`, the training rays that reach
+  /// it (a leaf, or the best split and kernel, each child built for the rays that reach it);
+  /// with fewer than min_rays of them, BuildSahSubtree's.
+  BuildNode* BuildForRays(uint32_t begin, uint32_t end, const Bounds3& box, std::vector<uint32_t> rays, int depth) {
     uint32_t n = end - begin;
-    if (rays.size() < static_cast<size_t>(std::max(o_.min_rays, 1)) || Cancelled()) return Sah(begin, end, box, depth);
+    if (rays.size() < static_cast<size_t>(std::max(o_.min_rays, 1)) || Cancelled()) return BuildSahSubtree(begin, end, box, depth);
     if (n == 1 || (depth >= kMaxTreeDepth - 1 && n <= 0xffff)) return Leaf(begin, end);
     std::unique_ptr<AxisBins[]> bins(new AxisBins[3]);  // uninitialized; FillBins writes what is read
     AxisBins* ab = bins.get();
@@ -456,12 +459,12 @@ class SrdhBuilder {
   void Recurse(BuildNode* node, uint32_t begin, uint32_t mid, uint32_t end, std::vector<uint32_t> left_rays,
                std::vector<uint32_t> right_rays, int depth, bool sah) {
     auto left = [&] {
-      node->child[0] = sah ? Sah(begin, mid, node->child_box[0], depth + 1)
-                           : Node(begin, mid, node->child_box[0], std::move(left_rays), depth + 1);
+      node->child[0] = sah ? BuildSahSubtree(begin, mid, node->child_box[0], depth + 1)
+                           : BuildForRays(begin, mid, node->child_box[0], std::move(left_rays), depth + 1);
     };
     auto right = [&] {
-      node->child[1] = sah ? Sah(mid, end, node->child_box[1], depth + 1)
-                           : Node(mid, end, node->child_box[1], std::move(right_rays), depth + 1);
+      node->child[1] = sah ? BuildSahSubtree(mid, end, node->child_box[1], depth + 1)
+                           : BuildForRays(mid, end, node->child_box[1], std::move(right_rays), depth + 1);
     };
     if (end - begin >= kParallelTriangles) tbb::parallel_invoke(left, right);
     else left(), right();
@@ -483,27 +486,37 @@ class SrdhBuilder {
 
 }  // namespace
 
-Kernel BestSahKernel(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, int threads) {
-  Kernel best = Kernel::kFrontToBack;
-  uint64_t best_steps = std::numeric_limits<uint64_t>::max();
+namespace {
+
+struct FixedKernelSteps {
+  Kernel kernel = Kernel::kFrontToBack;
+  uint64_t steps = std::numeric_limits<uint64_t>::max();
+};
+
+/// The fixed kernel with the fewest traversal steps on `rays` (front-to-back, back-to-front,
+/// left-first, right-first: the first of equals) and its steps.
+FixedKernelSteps CheapestFixedKernel(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, int threads) {
+  FixedKernelSteps best;
   std::vector<uint8_t> occ(rays.size());
   for (Kernel k : {Kernel::kFrontToBack, Kernel::kBackToFront, Kernel::kLeftFirst, Kernel::kRightFirst}) {
     uint64_t steps = TraceOccluded(bvh, scene, rays, {.kernel = k, .threads = threads}, occ.data()).counters.traversal_steps;
-    if (steps < best_steps) best_steps = steps, best = k;
+    if (steps < best.steps) best = {k, steps};
   }
   return best;
 }
 
+}  // namespace
+
+Kernel BestSahKernel(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, int threads) {
+  return CheapestFixedKernel(bvh, scene, rays, threads).kernel;
+}
+
 uint64_t ChooseFallbackOrder(const Bvh& sah, const Scene& scene, std::span<const Ray> rays, SrdhBuildOptions* o,
                              int threads) {
-  o->fallback_kernel = Kernel::kFrontToBack;
+  const FixedKernelSteps fixed = CheapestFixedKernel(sah, scene, rays, threads);
+  o->fallback_kernel = fixed.kernel;
   o->fallback_larger_area_first = false;
-  uint64_t best = std::numeric_limits<uint64_t>::max();
-  std::vector<uint8_t> occ(rays.size());
-  for (Kernel k : {Kernel::kFrontToBack, Kernel::kBackToFront, Kernel::kLeftFirst, Kernel::kRightFirst}) {
-    uint64_t steps = TraceOccluded(sah, scene, rays, {.kernel = k, .threads = threads}, occ.data()).counters.traversal_steps;
-    if (steps < best) best = steps, o->fallback_kernel = k;
-  }
+  uint64_t best = fixed.steps;
   uint64_t larger = StoredSteps(LargerAreaFirst(sah), scene, rays, threads);
   if (larger < best) best = larger, o->fallback_larger_area_first = true;
   return best;
