@@ -262,19 +262,19 @@ std::vector<uint8_t> ChooseTreelets(const Bvh& bvh, const std::vector<float>& ar
   const double rays = std::max<uint32_t>(1, reach[0]);
   const double root_area = std::max(1e-30f, areas[0]);
   std::vector<float> cost(nodes);
-  std::vector<double> p(nodes);
-  p[0] = 1;
+  std::vector<double> reach_share(nodes);  // the expected share of the rays that reach each node
+  reach_share[0] = 1;
   for (size_t b = 0; b < nodes; ++b) {
     const Node& node = bvh.nodes[b];
     const double area = areas[b];
-    cost[b] = static_cast<float>(rays * p[b] + 1e-3 * rays * area / root_area);  // the area term breaks ties
+    cost[b] = static_cast<float>(rays * reach_share[b] + 1e-3 * rays * area / root_area);  // the area term breaks ties
     if (node.IsLeaf()) continue;
     const double n = reach[b];
     const double w = n == 0 ? 0 : prior_rays > 0 ? n / (n + prior_rays) : 1;
     for (uint32_t c : {uint32_t(b + 1), node.offset}) {
       const double ray_share = n > 0 ? reach[c] / n : 0;
       const double area_share = area > 0 ? areas[c] / area : 1;
-      p[c] = p[b] * (w * ray_share + (1 - w) * area_share);
+      reach_share[c] = reach_share[b] * (w * ray_share + (1 - w) * area_share);
     }
   }
   // h[W*b + k-1]: the least cost of b's subtree when b is in a treelet with at most k slots
@@ -416,7 +416,7 @@ class Reorderer {
   uint64_t Run() {
     std::vector<uint32_t> all(rays_.size());
     for (uint32_t i = 0; i < all.size(); ++i) all[i] = i;
-    Node(0, all);
+    ReorderSubtree(0, all);
     wide_.per_octant_nodes = 0;
     for (WideNode<W>& n : wide_.nodes) {
       bool same = true;
@@ -428,27 +428,29 @@ class Reorderer {
   }
 
  private:
-  void Node(uint32_t index, const std::vector<uint32_t>& ids) {
+  /// Chooses wide node `index`'s per-octant orders for the training rays `ids` that reach
+  /// it, then goes on to each inner child with the rays that reach it in the chosen order.
+  void ReorderSubtree(uint32_t index, const std::vector<uint32_t>& ids) {
     const int count = wide_.nodes[index].count;
     std::vector<std::vector<uint32_t>> reach(count);
     for (uint32_t o = 0; o < 8; ++o) {
-      std::vector<uint32_t> rs;
+      std::vector<uint32_t> octant_ids;
       for (uint32_t id : ids)
-        if (OctantOf(rays_[id]) == o) rs.push_back(id);
-      if (rs.empty()) continue;
+        if (OctantOf(rays_[id]) == o) octant_ids.push_back(id);
+      if (octant_ids.empty()) continue;
       const WideNode<W>& n = wide_.nodes[index];
       // Per ray and slot: hit, the subtree's cost, whether it stops the ray.
-      std::vector<float> cost(rs.size() * W, 0);
-      std::vector<uint8_t> hit(rs.size() * W, 0), stops(rs.size() * W, 0);
+      std::vector<float> cost(octant_ids.size() * W, 0);
+      std::vector<uint8_t> hit(octant_ids.size() * W, 0), stops(octant_ids.size() * W, 0);
       double sum_cost[W] = {}, sum_stops[W] = {};
-      for (size_t i = 0; i < rs.size(); ++i)
+      for (size_t i = 0; i < octant_ids.size(); ++i)
         for (int s = 0; s < count; ++s) {
           float box[6], entry;
           for (int b = 0; b < 6; ++b) box[b] = n.bounds[b][s];
-          if (!IntersectBox(box, rays_[rs[i]], rays_[rs[i]].tmax, &entry)) continue;
+          if (!IntersectBox(box, rays_[octant_ids[i]], rays_[octant_ids[i]].tmax, &entry)) continue;
           WideCounters c;
           hit[W * i + s] = 1;
-          stops[W * i + s] = WalkWide(wide_, scene_, rays_[rs[i]], n.child[s], c, stack_);
+          stops[W * i + s] = WalkWide(wide_, scene_, rays_[octant_ids[i]], n.child[s], c, stack_);
           cost[W * i + s] = static_cast<float>(c.nodes_visited + c.leaves_visited);
           sum_cost[s] += cost[W * i + s];
           sum_stops[s] += stops[W * i + s];
@@ -458,7 +460,7 @@ class Reorderer {
       for (int k = 0; k < count; ++k) perm[k] = static_cast<int>(WideOrder<W>::Slot(word, k));
       auto eval = [&](const int* q) {
         double total = 0;
-        for (size_t i = 0; i < rs.size(); ++i)
+        for (size_t i = 0; i < octant_ids.size(); ++i)
           for (int k = 0; k < count; ++k) {
             const size_t e = W * i + q[k];
             if (!hit[e]) continue;
@@ -467,7 +469,7 @@ class Reorderer {
           }
         return total;
       };
-      if (static_cast<int>(rs.size()) >= min_rays_ && count > 1) {
+      if (static_cast<int>(octant_ids.size()) >= min_rays_ && count > 1) {
         const double current = eval(perm);
         int best[W], trial[W];
         std::copy(perm, perm + count, best);
@@ -494,17 +496,17 @@ class Reorderer {
           ++changed_;
         }
       }
-      for (size_t i = 0; i < rs.size(); ++i)
+      for (size_t i = 0; i < octant_ids.size(); ++i)
         for (int k = 0; k < count; ++k) {
           const size_t e = W * i + perm[k];
           if (!hit[e]) continue;
-          reach[perm[k]].push_back(rs[i]);
+          reach[perm[k]].push_back(octant_ids[i]);
           if (stops[e]) break;
         }
     }
     for (int s = 0; s < count; ++s) {
       const uint32_t child = wide_.nodes[index].child[s];
-      if (!IsWideLeaf(child) && !reach[s].empty()) Node(child, reach[s]);
+      if (!IsWideLeaf(child) && !reach[s].empty()) ReorderSubtree(child, reach[s]);
     }
   }
 
