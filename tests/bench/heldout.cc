@@ -4,17 +4,21 @@
 // diagonal and turned by a few degrees). Staleness: a camera path of 10 views moving steadily
 // away from the training view. Every figure is an exact count of traversal steps per ray.
 #include "heldout.h"
-#include "octant_orders.h"
+#if SRDH_EXPERIMENTS
+#include "octant_orders.h"  // an experiment, built with -DSRDH_EXPERIMENTS=ON only
+#endif
 
 #include <algorithm>
 #include <array>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <limits>
 #include <map>
+#include <string_view>
 
 #include "absl/strings/str_format.h"
 #include "core/bvh/oracle.h"
@@ -29,6 +33,18 @@
 #include "core/util/timer.h"
 
 namespace srdh::bench {
+
+/// The value of `s`, or (when it failed) a message naming `what` and exit status 1: a benchmark
+/// has nothing to report without it.
+template <class T>
+T Must(absl::StatusOr<T> s, std::string_view what) {
+  if (!s.ok()) {
+    std::fprintf(stderr, "srdh-experiment: %s failed: %s\n", std::string(what).c_str(), std::string(s.status().message()).c_str());
+    std::exit(1);
+  }
+  return *std::move(s);
+}
+
 namespace {
 
 namespace fs = std::filesystem;
@@ -133,14 +149,14 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
   }
   out->triangles = scene->TriangleCount();
   Note(out->name + ": SAH tree, training rays");
-  Bvh sah = *BuildSahBvh(*scene, {}, &out->sah_ms);
+  Bvh sah = Must(BuildSahBvh(*scene, {}, &out->sah_ms), "the SAH build");
   Bvh larger = LargerAreaFirst(sah);
   float diagonal = scene->ComputeBounds().Diagonal();
-  auto embree = *EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+  auto embree = Must(EmbreeScene::Create(*scene, {.robust = true, .context_filter = true}), "the Embree scene");
 
   RaySet train;
-  train.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = 16, .seed = 7})->rays;
-  train.hits = *AllHitsEmbree(*embree, train.rays);
+  train.rays = Must(GenerateShadowRays(*scene, sah, *view, {.resolution = 16, .seed = 7}), "the shadow rays").rays;
+  train.hits = Must(AllHitsEmbree(*embree, train.rays), "the training rays' hits (Embree)");
   out->train_rays = train.rays.size();
   Kernel train_best = BestSahKernel(sah, *scene, train.rays);
 
@@ -148,7 +164,7 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
   trees.push_back({"sah-train-order", sah, train_best, 0});
   auto build = [&](const std::string& name, SrdhBuildOptions o) {
     SrdhBuildStats st;
-    trees.push_back({name, *BuildSrdhBvh(*scene, train, o, &st), Kernel::kStored, st.build_ms});
+    trees.push_back({name, Must(BuildSrdhBvh(*scene, train, o, &st), "the SRDH build"), Kernel::kStored, st.build_ms});
   };
   SrdhBuildOptions paper = PaperBuildOptions();
   paper.fallback_kernel = train_best;
@@ -192,7 +208,7 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
 
   Note(out->name + ": evaluation sets");
   {
-    std::vector<Ray> same = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays;
+    std::vector<Ray> same = Must(GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2}), "the shadow rays").rays;
     out->sets.push_back(Evaluate("same view, seed 2", trees, *scene, sah, same, larger));
     out->sets.back().oracle = double(OracleSteps(sah, *scene, same)) / std::max<size_t>(1, same.size());
   }
@@ -208,8 +224,8 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
     }
     std::string name = scale == 1 ? std::string(m.name) : absl::StrFormat("%s (x%.2f: a wall was nearer)", m.name, scale);
     out->sets.push_back(Evaluate(name, trees, *scene, sah,
-                                 GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw),
-                                                    {.resolution = res, .seed = seed++})->rays,
+                                 Must(GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw),
+                                                    {.resolution = res, .seed = seed++}), "the shadow rays").rays,
                                  larger));
   }
   Note(out->name + ": staleness path");
@@ -226,7 +242,7 @@ bool RunScene(const std::string& dir, int res, SceneHeldOut* out) {
     View v = MovedView(*view, diagonal, f * sx, f * sz, 1.0f * i);
     out->path_distance.push_back(d);
     out->path.push_back(Evaluate(absl::StrFormat("%.0f%%", 100 * d), trees, *scene, sah,
-                                 GenerateShadowRays(*scene, sah, v, {.resolution = std::max(32, res / 2), .seed = 20 + uint64_t(i)})->rays,
+                                 Must(GenerateShadowRays(*scene, sah, v, {.resolution = std::max(32, res / 2), .seed = 20 + uint64_t(i)}), "the shadow rays").rays,
                                  larger));
   }
   return true;
@@ -386,23 +402,23 @@ bool RunSceneWide(const std::string& dir, int res, std::vector<WideRow>* rows, s
   absl::StatusOr<View> view = LoadView(dir + "/view.json");
   if (!scene.ok() || !view.ok()) return false;
   Note(name + ": wide trees");
-  Bvh sah = *BuildSahBvh(*scene, {});
+  Bvh sah = Must(BuildSahBvh(*scene, {}), "the SAH build");
   float diagonal = scene->ComputeBounds().Diagonal();
-  auto embree = *EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+  auto embree = Must(EmbreeScene::Create(*scene, {.robust = true, .context_filter = true}), "the Embree scene");
   RaySet train;
-  train.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = 16, .seed = 7})->rays;
-  train.hits = *AllHitsEmbree(*embree, train.rays);
+  train.rays = Must(GenerateShadowRays(*scene, sah, *view, {.resolution = 16, .seed = 7}), "the shadow rays").rays;
+  train.hits = Must(AllHitsEmbree(*embree, train.rays), "the training rays' hits (Embree)");
   SrdhBuildOptions dflt;
   ChooseFallbackOrder(sah, *scene, train.rays, &dflt);
-  Bvh srdh = *BuildSrdhBvh(*scene, train, dflt);
+  Bvh srdh = Must(BuildSrdhBvh(*scene, train, dflt), "the SRDH build");
   std::vector<std::pair<std::string, Wide8Bvh>> sah_trees;
-  for (Kernel k : kFixed) sah_trees.push_back({std::string(KernelName(k)), *CollapseBvh<8>(sah, k)});
-  sah_trees.push_back({"larger-area-first", *CollapseBvh<8>(LargerAreaFirst(sah), Kernel::kStored)});
+  for (Kernel k : kFixed) sah_trees.push_back({std::string(KernelName(k)), Must(CollapseBvh<8>(sah, k), "the wide8 collapse")});
+  sah_trees.push_back({"larger-area-first", Must(CollapseBvh<8>(LargerAreaFirst(sah), Kernel::kStored), "the wide8 collapse")});
   std::vector<std::pair<std::string, Wide8Bvh>> trees;
-  trees.push_back({"srdh-greedy", *CollapseBvh<8>(srdh, Kernel::kStored)});
+  trees.push_back({"srdh-greedy", Must(CollapseBvh<8>(srdh, Kernel::kStored), "the wide8 collapse")});
   for (const WideVariant& v : kWideVariants) {
     CollapseForRaysStats st;
-    Wide8Bvh w = *CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays, v.o, &st);
+    Wide8Bvh w = Must(CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays, v.o, &st), "the wide8 collapse for the rays");
     if (absl::Status ok = ValidateWide(w, srdh, *scene); !ok.ok()) Note(name + ": " + std::string(ok.message()));
     *notes += absl::StrFormat("| %s | %s | %zu | %.3f | %.3f | %.3f | %.3f | %s | %llu | %.1f | %.1f |\n", name, v.name, train.rays.size(),
                               double(st.greedy.nodes_visited) / train.rays.size(), double(st.treelets.nodes_visited) / train.rays.size(),
@@ -419,10 +435,10 @@ bool RunSceneWide(const std::string& dir, int res, std::vector<WideRow>* rows, s
     rows->push_back(std::move(r));
   };
   eval("training", train.rays);
-  const std::vector<Ray> same_view = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays;
+  const std::vector<Ray> same_view = Must(GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2}), "the shadow rays").rays;
   eval("same view, seed 2", same_view);
   {
-    const RayHits hits = *AllHitsEmbree(*embree, same_view);
+    const RayHits hits = Must(AllHitsEmbree(*embree, same_view), "the training rays' hits (Embree)");
     const Wide8Bvh* best = nullptr;
     for (const auto& [k, w] : sah_trees)
       if (k == rows->back().sah_best_name) best = &w;
@@ -444,7 +460,7 @@ bool RunSceneWide(const std::string& dir, int res, std::vector<WideRow>* rows, s
     float scale = InsideScale(*embree, *view, diagonal, m.shift, m.forward);
     if (scale == 0) continue;
     eval(scale == 1 ? std::string(m.name) : absl::StrFormat("%s (x%.2f)", m.name, scale),
-         GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw), {.resolution = res, .seed = seed++})->rays);
+         Must(GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw), {.resolution = res, .seed = seed++}), "the shadow rays").rays);
   }
   return true;
 }
@@ -525,17 +541,17 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
   Note(name + ": sparse rays");
   double sah_ms = 0;
   BuildSahBvh(*scene, {}).IgnoreError();  // a warm-up: the process's first build also pays for its first page faults
-  Bvh sah = *BuildSahBvh(*scene, {}, &sah_ms);
+  Bvh sah = Must(BuildSahBvh(*scene, {}, &sah_ms), "the SAH build");
   float diagonal = scene->ComputeBounds().Diagonal();
-  auto embree = *EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+  auto embree = Must(EmbreeScene::Create(*scene, {.robust = true, .context_filter = true}), "the Embree scene");
   Bvh larger = LargerAreaFirst(sah);
-  std::vector<std::vector<Ray>> sets = {GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays};
+  std::vector<std::vector<Ray>> sets = {Must(GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2}), "the shadow rays").rays};
   struct Move { float shift, forward, yaw; };
   uint64_t seed = 3;
   for (Move m : {Move{0.03f, 0, 3}, Move{-0.03f, 0, -3}, Move{0, 0.03f, 5}})
     if (float scale = InsideScale(*embree, *view, diagonal, m.shift, m.forward); scale > 0)
-      sets.push_back(GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw),
-                                        {.resolution = res, .seed = seed++})->rays);
+      sets.push_back(Must(GenerateShadowRays(*scene, sah, MovedView(*view, diagonal, scale * m.shift, scale * m.forward, m.yaw),
+                                        {.resolution = res, .seed = seed++}), "the shadow rays").rays);
   std::vector<double> best_binary, best_wide;
   const SahBaseline baseline(sah);
   for (const auto& rays : sets) {
@@ -552,19 +568,20 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
   for (const SparseVariant& v : kSparseVariants) {
     auto t0 = std::chrono::steady_clock::now();
     RaySet train;
-    train.rays = GenerateShadowRays(*scene, sah, *view, v.o)->rays;
+    train.rays = Must(GenerateShadowRays(*scene, sah, *view, v.o), "the shadow rays").rays;
     auto t1 = std::chrono::steady_clock::now();
-    train.hits = *AllHitsEmbree(*embree, train.rays);
+    train.hits = Must(AllHitsEmbree(*embree, train.rays), "the training rays' hits (Embree)");
     auto t2 = std::chrono::steady_clock::now();
     SrdhBuildOptions o;
     ChooseFallbackOrder(sah, *scene, train.rays, &o);
     auto t3 = std::chrono::steady_clock::now();
     SrdhBuildStats st;
-    Bvh srdh = *BuildSrdhBvh(*scene, train, o, &st);
+    Bvh srdh = Must(BuildSrdhBvh(*scene, train, o, &st), "the SRDH build");
     auto t4 = std::chrono::steady_clock::now();
-    Wide8Bvh wide = *CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays);
+    Wide8Bvh wide = Must(CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays), "the wide8 collapse for the rays");
     SparseRow r{name, v.name, scene->TriangleCount(), train.rays.size(), MsSince(t0) - MsBetween(t0, t1), sah_ms, {}, {}};
     r.phases = {MsBetween(t1, t2), MsBetween(t2, t3), MsBetween(t3, t4) - st.refine_ms, st.refine_ms, MsBetween(t4, std::chrono::steady_clock::now())};
+#if SRDH_EXPERIMENTS
     // Direction-aware binary orders (an experiment beside the tree: octant_orders.h).
     std::vector<uint8_t> masks = MasksOfStoredOrders(srdh);
     if (std::abs(OctantStepsPerRay(srdh, *scene, sets[0], masks) - StepsPerRay(srdh, Kernel::kStored, *scene, sets[0])) > 1e-9)
@@ -573,11 +590,14 @@ bool RunSceneSparse(const std::string& dir, int res, std::vector<SparseRow>* row
     const int octant_min_rays = 16;  // of an octant at a node: below, too few to tell (4 and 64 measured within 0.5 points of it)
     RefineOctantOrders(srdh, *scene, train.rays, masks, octant_min_rays);
     r.octant_ms = MsSince(t5);
+#endif
     for (size_t i = 0; i < sets.size(); ++i) {
       const double steps = StepsPerRay(srdh, Kernel::kStored, *scene, sets[i]);
       r.binary.push_back(steps / best_binary[i] - 1);
       r.vs_all.push_back(steps / all_steps[i] - 1);
+#if SRDH_EXPERIMENTS
       r.octant.push_back(OctantStepsPerRay(srdh, *scene, sets[i], masks) / best_binary[i] - 1);
+#endif
       r.wide.push_back(WideNodes(wide, *scene, sets[i]) / best_wide[i] - 1);
     }
     rows->push_back(std::move(r));
@@ -597,7 +617,7 @@ void WriteSparse(const std::string& out, const std::vector<SparseRow>& rows, con
         "wide collapse for the rays (the pre-render itself is not counted).\n\n"
         "`binary, octant orders`: the same SRDH tree with each node's child order chosen per direction octant by the exact "
         "steps of the training rays (an experiment kept beside the tree, tests/bench/octant_orders.h; `ms`: that refinement's "
-        "time).\n\n"
+        "time; `-` when srdh-experiment is built without -DSRDH_EXPERIMENTS=ON).\n\n"
         "`vs all rays`: binary steps against the SRDH tree built from every ray of the view at --res (seed 1), mean over "
         "the held-out sets (worst in brackets).\n\n"
         "| scene | training | rays | binary steps | vs all rays | binary, octant orders | wide8 nodes | build ms | x SAH build | phases ms | octant ms |\n"
@@ -607,14 +627,21 @@ void WriteSparse(const std::string& out, const std::vector<SparseRow>& rows, con
   for (const SparseRow& r : rows) {
     auto mean = [](const std::vector<double>& v) { double s = 0; for (double x : v) s += x; return v.empty() ? 0 : s / v.size(); };
     auto worst = [](const std::vector<double>& v) { return v.empty() ? 0 : *std::max_element(v.begin(), v.end()); };
-    md << absl::StrFormat("| %s | %s | %zu | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %.0f | %.2f | %.0f / %.0f / %.0f / %.0f / %.0f | %.0f |\n",
+    const bool octant = !r.octant.empty();  // measured only in a build with the experiments
+    const std::string octant_md = octant ? absl::StrFormat("%+.1f%% (%+.1f%%)", 100 * mean(r.octant), 100 * worst(r.octant)) : "-";
+    const std::string octant_ms_md = octant ? absl::StrFormat("%.0f", r.octant_ms) : "-";
+    md << absl::StrFormat("| %s | %s | %zu | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %s | %+.1f%% (%+.1f%%) | %.0f | %.2f | %.0f / %.0f / %.0f / %.0f / %.0f | %s |\n",
                           r.scene, r.variant, r.rays, 100 * mean(r.binary), 100 * worst(r.binary), 100 * mean(r.vs_all), 100 * worst(r.vs_all),
-                          100 * mean(r.octant), 100 * worst(r.octant),
+                          octant_md,
                           100 * mean(r.wide), 100 * worst(r.wide), r.build_ms, r.build_ms / std::max(1e-9, r.sah_ms), r.phases[0], r.phases[1],
-                          r.phases[2], r.phases[3], r.phases[4], r.octant_ms);
+                          r.phases[2], r.phases[3], r.phases[4], octant_ms_md);
     csv << r.scene << ",\"" << r.variant << "\"," << r.triangles << "," << r.rays << "," << mean(r.binary) << "," << worst(r.binary) << ","
-        << mean(r.vs_all) << "," << worst(r.vs_all) << "," << mean(r.octant) << "," << worst(r.octant) << "," << mean(r.wide) << "," << worst(r.wide) << "," << r.build_ms << "," << r.sah_ms
-        << "," << r.octant_ms << "\n";
+        << mean(r.vs_all) << "," << worst(r.vs_all) << ",";
+    if (octant) csv << mean(r.octant) << "," << worst(r.octant);
+    else csv << ",";  // empty fields: not measured
+    csv << "," << mean(r.wide) << "," << worst(r.wide) << "," << r.build_ms << "," << r.sah_ms << ",";
+    if (octant) csv << r.octant_ms;
+    csv << "\n";
   }
 }
 
@@ -642,20 +669,20 @@ void CostPoints(const std::string& dir, int res, int repeats, std::vector<CostPo
   absl::StatusOr<View> view = LoadView(dir + "/view.json");
   if (!scene.ok() || !view.ok()) return;
   Note(name + ": wide cost against time");
-  Bvh sah = *BuildSahBvh(*scene, {});
-  auto embree = *EmbreeScene::Create(*scene, {.robust = true, .context_filter = true});
+  Bvh sah = Must(BuildSahBvh(*scene, {}), "the SAH build");
+  auto embree = Must(EmbreeScene::Create(*scene, {.robust = true, .context_filter = true}), "the Embree scene");
   RaySet train;
-  train.rays = GenerateShadowRays(*scene, sah, *view, {.resolution = 16, .seed = 7})->rays;
-  train.hits = *AllHitsEmbree(*embree, train.rays);
+  train.rays = Must(GenerateShadowRays(*scene, sah, *view, {.resolution = 16, .seed = 7}), "the shadow rays").rays;
+  train.hits = Must(AllHitsEmbree(*embree, train.rays), "the training rays' hits (Embree)");
   SrdhBuildOptions o;
   ChooseFallbackOrder(sah, *scene, train.rays, &o);
-  Bvh srdh = *BuildSrdhBvh(*scene, train, o);
+  Bvh srdh = Must(BuildSrdhBvh(*scene, train, o), "the SRDH build");
   std::vector<std::pair<std::string, Wide8Bvh>> trees;
-  for (Kernel k : kFixed) trees.push_back({"sah " + std::string(KernelName(k)), *CollapseBvh<8>(sah, k)});
-  trees.push_back({"sah larger-area-first", *CollapseBvh<8>(LargerAreaFirst(sah), Kernel::kStored)});
-  trees.push_back({"srdh greedy", *CollapseBvh<8>(srdh, Kernel::kStored)});
-  trees.push_back({"srdh for rays", *CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays)});
-  std::vector<Ray> rays = GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2})->rays;
+  for (Kernel k : kFixed) trees.push_back({"sah " + std::string(KernelName(k)), Must(CollapseBvh<8>(sah, k), "the wide8 collapse")});
+  trees.push_back({"sah larger-area-first", Must(CollapseBvh<8>(LargerAreaFirst(sah), Kernel::kStored), "the wide8 collapse")});
+  trees.push_back({"srdh greedy", Must(CollapseBvh<8>(srdh, Kernel::kStored), "the wide8 collapse")});
+  trees.push_back({"srdh for rays", Must(CollapseBvhForRays<8>(srdh, Kernel::kStored, *scene, train.rays), "the wide8 collapse for the rays")});
+  std::vector<Ray> rays = Must(GenerateShadowRays(*scene, sah, *view, {.resolution = res, .seed = 2}), "the shadow rays").rays;
   for (const auto& [tree, w] : trees) {
     WideCounters c = WideCost(w, *scene, rays);
     double n = std::max<size_t>(1, rays.size());
@@ -734,8 +761,8 @@ void WriteCostFit(const std::string& out, const std::vector<CostPoint>& p, int r
 }  // namespace
 
 SahBaseline::SahBaseline(const Bvh& sah) : sah_(sah), larger_(LargerAreaFirst(sah)) {
-  for (Kernel k : kFixed) wides_.push_back(*CollapseBvh<8>(sah, k));
-  wides_.push_back(*CollapseBvh<8>(larger_, Kernel::kStored));
+  for (Kernel k : kFixed) wides_.push_back(Must(CollapseBvh<8>(sah, k), "the wide8 collapse"));
+  wides_.push_back(Must(CollapseBvh<8>(larger_, Kernel::kStored), "the wide8 collapse"));
 }
 
 double SahBaseline::BestSteps(const Scene& scene, const std::vector<Ray>& rays) const {
@@ -751,13 +778,13 @@ double SahBaseline::BestWideNodes(const Scene& scene, const std::vector<Ray>& ra
 }
 
 Bvh AllRaysTree(const Scene& scene, const Bvh& sah, const View& view, int res, SrdhBuildStats* stats) {
-  auto embree = *EmbreeScene::Create(scene, {.robust = true, .context_filter = true});
+  auto embree = Must(EmbreeScene::Create(scene, {.robust = true, .context_filter = true}), "the Embree scene");
   RaySet all;
-  all.rays = GenerateShadowRays(scene, sah, view, {.resolution = res, .seed = 1})->rays;
-  all.hits = *AllHitsEmbree(*embree, all.rays);
+  all.rays = Must(GenerateShadowRays(scene, sah, view, {.resolution = res, .seed = 1}), "the shadow rays").rays;
+  all.hits = Must(AllHitsEmbree(*embree, all.rays), "the training rays' hits (Embree)");
   SrdhBuildOptions o;
   ChooseFallbackOrder(sah, scene, all.rays, &o);
-  return *BuildSrdhBvh(scene, all, o, stats);
+  return Must(BuildSrdhBvh(scene, all, o, stats), "the SRDH build");
 }
 
 int RunHeldOut(const std::vector<std::string>& dirs, const std::string& out, int res, const std::string& command) {
