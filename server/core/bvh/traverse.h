@@ -74,7 +74,8 @@ struct FlatTree {
 ///  - the visitor (counters, the leaf-order record, or nothing).
 /// A node's box is tested when it is popped, and the second child is reached only after the
 /// first child's subtree, so the step count follows the SRDH cost model exactly. Always
-/// inlined, so that the loop is compiled in its caller, as it was when each had its own.
+/// inlined: each caller gets the loop compiled for its own tree, kernel, leaf action and
+/// visitor, with no call per node.
 template <class Tree, class KernelT, class LeafAction, class Visit>
 [[gnu::always_inline]] inline bool TraverseFrom(const Tree& tree, typename Tree::Ref start, const RayPrecomp& r, KernelT& kernel, LeafAction& leaf,
                   Visit& visit) {

@@ -149,7 +149,7 @@ struct CollapseForRaysOptions {
 
 /// What the ray-aware collapse measured on its training rays (exact counts) and its time.
 struct CollapseForRaysStats {
-  WideCounters greedy;          ///< today's greedy collapse (CollapseBvh): nodes and leaves visited
+  WideCounters greedy;          ///< the greedy collapse (CollapseBvh): nodes and leaves visited
   WideCounters treelets;        ///< the treelets chosen for the rays, binary orders: nodes and leaves
   WideCounters chosen;          ///< the tree returned, after reordering (WideCost: every counter)
   bool kept_greedy = false;     ///< the greedy treelets were no dearer (then built and reordered)

@@ -62,9 +62,6 @@ class FileSource {
   /// Whether a reference that does not resolve fails the load (an upload: a closed set) or
   /// only warns (local files, where a missing texture is treated as opaque).
   virtual bool Strict() const = 0;
-
-  /// How `name` appears in messages.
-  virtual std::string Display(const std::string& name) const { return name; }
 };
 
 /// The files of one upload: a directory the store wrote, and the list of relative paths the

@@ -1,13 +1,13 @@
 // The wide traversal kernels, written once and compiled once per SIMD path: each including
 // translation unit defines SRDH_SIMD_NS (its namespace) and is built with that path's flags
 // (server/CMakeLists.txt). Everything here lives in an anonymous namespace and touches
-// shared code only through plain data and out-of-line calls (Scene::AlphaPasses), so no
-// inline function is emitted with one path's instructions and picked by the linker for
-// another.
+// shared code only through plain data, out-of-line calls (Scene::AlphaPasses) and the
+// always-inlined bit helpers of core/bvh/wide_encoding.h, so no inline function is emitted
+// with one path's instructions and picked by the linker for another.
 //
 // Numerics are the binary traversal's, operation for operation (intersect.h), and every
 // translation unit is built with -ffp-contract=off, so that a wide kernel computes the same
-// bits as the scalar code it replaces:
+// bits as the scalar code:
 //  - the slab test takes near and far planes by the direction's sign, drops a NaN plane
 //    (maxps/minps return their second operand when the first is NaN, as MaxOrSecond does),
 //    widens min(exit, t_max) by kBoxExitScale (both ends conservative), and is inclusive at
@@ -37,7 +37,7 @@ namespace {
 
 // The instances, one per combination of switches: each is reached through a pointer (the
 // tables in OccludedDispatch), so that each is compiled as a function of its own whatever the
-// dispatch around it, as when each was an entry of WidthKernels.
+// dispatch around it.
 
 template <int W, bool kRobust, bool kCounted>
 void OccludedEntry(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, WideCounters* c) {

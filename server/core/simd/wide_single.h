@@ -104,9 +104,9 @@ inline StepResult Step(WideView<W> t, const Scene& scene, RayState<W>& s, Visit&
         _mm256_storeu_si256(reinterpret_cast<__m256i*>(s.stack + s.top), _mm256_permutevar8x32_epi32(kids, pick));
 #endif
         s.top += count - 1;
-        // The next node from the node's own data and a branch on the mask (as tinybvh's
-        // "branchy" selection): a correct prediction starts the next node's load before
-        // the permutes above are done. It is the entry just stored on top.
+        // The next node from the node's own data and a branch on the mask: a correct
+        // prediction starts the next node's load before the permutes above are done. It is
+        // the entry just stored on top.
         uint32_t ord = order;
         uint32_t slot = ord & 7;
         while (!((mask >> slot) & 1)) {
