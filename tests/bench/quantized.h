@@ -20,7 +20,7 @@ struct alignas(64) QuantizedNode8 {
   uint8_t count;
   uint8_t q[6][8];   ///< rows 0-2: children's min x y z; 3-5: max (empty slots: min 255, max 0)
   uint32_t child[8];
-  uint8_t orders[24];
+  uint8_t orders[WideOrder<8>::kArrayBytes];  ///< as WideNode<8>::orders (wide_encoding.h)
   uint8_t pad2[8];
 };
 static_assert(sizeof(QuantizedNode8) == 128);
