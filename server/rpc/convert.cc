@@ -90,7 +90,6 @@ std::optional<Kernel> ToKernel(v1::Kernel k) {
   }
 }
 
-const char* TreeName(v1::Tree t) { return TreeIdName(static_cast<TreeId>(t)); }
 
 absl::StatusOr<std::optional<Precision>> ToPrecision(v1::Precision p, const char* field) {
   switch (p) {

@@ -39,7 +39,6 @@ absl::StatusOr<std::vector<Ray>> UnpackRays(const std::string& bytes, const char
 std::string PackBits(const std::vector<uint8_t>& occluded);
 
 std::optional<Kernel> ToKernel(v1::Kernel k);
-const char* TreeName(v1::Tree t);
 
 /// A precision field: nullopt for PRECISION_DEFAULT; INVALID_ARGUMENT naming `field` for a
 /// value that is not one.
