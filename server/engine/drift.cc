@@ -13,10 +13,9 @@ RebuildDecision DecideRebuild(const RebuildPolicy& policy, uint64_t ray_set_size
     return d;
   }
   // Drift: the traffic has moved away from what the tree was trained on (a camera that
-  // moved). The staleness curve (tests/bench/RESULTS.md) says how the SRDH tree's gain fades
-  // with the camera's distance; once the latest window of sampled live rays shows a gain more
-  // than --rebuild-drift below the first window's, and a window of fresh rays has come into
-  // the ray set, rebuild.
+  // moved), and the SRDH tree's gain fades with it. Once the latest window of sampled live
+  // rays shows a gain more than --rebuild-drift below the first window's, and a window of
+  // fresh rays has come into the ray set, rebuild.
   if (!snap.srdh || !snap.stats || policy.rebuild_drift <= 0 || fresh < policy.drift_window_rays) return d;
   const ObservedSteps& o = snap.stats->observed;
   std::optional<double> drift = o.Drift();

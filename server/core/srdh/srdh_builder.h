@@ -52,9 +52,8 @@ struct SrdhBuildOptions {
 
   /// Below this many rays reaching a node, its subtree is built by the binned SAH (the ray
   /// set is too thin there to say anything), storing `fallback_kernel`. Rotations too leave
-  /// such nodes alone. 12 with prior_rays 16 took the fewest steps on unseen rays over the
-  /// shared scenes (tests/bench/RESULTS.md, "Held-out evaluation"; the paper's 16 without a
-  /// blend is +14 points worse summed over 9 scenes).
+  /// such nodes alone. The default, with prior_rays 16, is the pair chosen by steps on rays
+  /// the tree never saw (the paper's 16 without a blend takes more).
   int min_rays = 12;
 
   /// Where few rays reach a node, blend their cost with the SAH's: a candidate's cost per
@@ -73,21 +72,18 @@ struct SrdhBuildOptions {
 
   /// The scene's SAH tree, when given: a subtree no training ray reaches is that tree
   /// restricted to the subtree's triangles (SahSubsets, core/srdh/sah_subset.h) instead of
-  /// a fresh SAH build over them. It about halves the SRDH build, for 1-4 points more wide8
-  /// nodes on unseen rays against the best SAH order on the shared scenes (tests/bench/RESULTS.md,
-  /// "The build's time, measured again"). It must outlive the build.
+  /// a fresh SAH build over them: a faster build, for a few more wide nodes on unseen rays.
+  /// It must outlive the build.
   /// Null (the default): a fresh build (Embree's builder for large subtrees, the binned SAH
   /// for small ones).
   const Bvh* sah_tree = nullptr;
 
   /// After the build, choose every inner node's stored order again by the exact cost on the
   /// ray set (RefineOrders, core/srdh/refine.h), among all four storable orders. It never
-  /// raises the cost on the ray set; on rays it never saw it took 2-16% fewer steps than the
-  /// unrefined tree on the shared scenes (tests/bench/RESULTS.md, "Held-out evaluation").
+  /// raises the cost on the ray set.
   bool refine = true;
   /// Before that, tree rotations under the same exact cost (RotateByExactCost), at nodes at
-  /// least `min_rays` training rays reach. On unseen rays from 16x16 training sets it took
-  /// a further 3-24% fewer steps on the shared scenes (tests/bench/RESULTS.md).
+  /// least `min_rays` training rays reach; each rotation kept lowers that cost.
   bool rotate = true;
   int rotate_passes = 4;
   double refine_budget_ms = 0;  ///< for rotations and refinement together; 0: no budget

@@ -1,6 +1,5 @@
 // SHA-256 (FIPS 180-4), for content-addressed scene ids and the store's checksums: OpenSSL's
-// EVP implementation, which takes the CPU's SHA extensions where it has them (the bedroom's
-// files: 23 ms against 122 with the portable code it replaced; tests/bench/RESULTS.md, "Past one machine").
+// EVP implementation, which takes the CPU's SHA extensions where it has them.
 #pragma once
 
 #include <cstddef>
