@@ -660,11 +660,8 @@ _registered = set()
 
 
 def _host_variant() -> bool:
-    """Whether Mitsuba's variant keeps its arrays in host memory (scalar and llvm), which the
-    in-process tracers read."""
-    mi, _ = _modules()
-    v = mi.variant() or ""
-    return v.startswith("scalar") or v.startswith("llvm")
+    """Whether the variant's arrays are in host memory (scalar, llvm), as the tracers need."""
+    return (_modules()[0].variant() or "").startswith(("scalar", "llvm"))
 
 
 def register():
