@@ -608,6 +608,7 @@ TEST_F(HostileTest, LoadsThatFitAloneQueueWhenTheyArriveTogether) {
   // the last), so sent at once each waits its turn and evicts as a sequential load does.
   ServerProcess server(data, {"--auto-rebuild", "false", "--memory-budget-mib", "400"});
   ASSERT_TRUE(server.ok()) << server.Log();
+  const long at_rest_mib = RssKib(server.pid()) / 1024;  // the process and its libraries
   constexpr int kScenes = 6, kTriangles = 500'000;
   std::vector<absl::Status> got(kScenes);
   std::vector<std::thread> uploads;
@@ -628,10 +629,11 @@ TEST_F(HostileTest, LoadsThatFitAloneQueueWhenTheyArriveTogether) {
   for (auto& t : uploads) t.join();
   for (int k = 0; k < kScenes; ++k) EXPECT_TRUE(got[k].ok()) << "upload " << k << ": " << got[k];
   long peak_mib = PeakRssKib(server.pid()) / 1024;
-  std::printf("six concurrent 24 MB uploads, --memory-budget-mib 400: peak RSS %ld MiB\n", peak_mib);
-  // The budget bounds the scenes, trees and parses; the uploads' bytes in flight (gRPC's
-  // buffers, at most --max-message-mib each), the process and its libraries come on top.
-  EXPECT_LT(peak_mib, 400 + 6 * 24 * 2 + 128) << "the loads went past the budget";
+  std::printf("six concurrent 24 MB uploads, --memory-budget-mib 400: peak RSS %ld MiB (%ld at rest)\n", peak_mib, at_rest_mib);
+  // The budget bounds the scenes, trees and parses; the uploads' bytes in flight (twice each
+  // upload's largest message), the process at rest and 32 MiB for the handler threads' stacks
+  // and allocator arenas come on top.
+  EXPECT_LT(peak_mib, 400 + 6 * 24 * 2 + at_rest_mib + 32) << "the loads went past the budget";
   EXPECT_EQ(server.Stop(SIGTERM), 0);
 }
 
