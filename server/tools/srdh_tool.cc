@@ -6,35 +6,30 @@
 #include "core/simd/simd.h"
 #include "tools/tool_commands.h"
 
-int main(int argc, char** argv) {
-  using namespace srdh::tool;
-  CLI::App app{
-      "srdh-tool: offline scene, BVH and shadow-ray tool of srdh.\n"
-      "SCENE is a .gltf/.glb/.obj file, or a directory holding exactly one.\n"
-      "Examples:\n"
-      "  srdh-tool info build/bundled-scenes/room --json\n"
-      "  srdh-tool rays build/bundled-scenes/room --view build/bundled-scenes/room/view.json --res 256 --out room.rays\n"
-      "  srdh-tool trace build/bundled-scenes/room --rays room.rays --out room.occ --kernel back-to-front --stats-json s.json\n"
-      "  srdh-tool trace build/bundled-scenes/room --rays room.rays --tree srdh --train room16.rays --out room.occ\n"
-      "  srdh-tool trace build/bundled-scenes/room --rays room.rays --out room.occ --layout wide8-stream --stream-width 32 --stats-json s.json\n"
-      "Ray files hold 32-byte records (ox oy oz tmin dx dy dz tmax, float32 LE); .occ files one byte per ray."};
+namespace {
+
+using namespace srdh::tool;
+
+/// The options of every command (--spatial-splits, --threads, -q, --simd), also taken after the command.
+void AddCommonOptions(CLI::App& app, CommonOptions& common, std::string& simd) {
   app.require_subcommand(1);
   app.fallthrough();  // --simd, --threads, -q also after the command
-  CommonOptions common;
   app.add_flag("--spatial-splits", common.spatial_splits,
                "build the SAH tree with Embree's spatial-split (HIGH quality) builder");
   app.add_option("--threads", common.threads, "worker threads (0: all cores)")->check(CLI::NonNegativeNumber);
   app.add_flag("-q,--quiet", common.quiet, "no progress lines on stderr");
-  std::string simd = "auto";
   app.add_option("--simd", simd, "SIMD path of the wide traversal: auto (the best this CPU has), sse2, avx2, avx512; "
                                  "the SRDH_SIMD environment variable sets the same")->capture_default_str();
+}
 
-  InfoOptions info;
+CLI::App* AddInfo(CLI::App& app, InfoOptions& info) {
   CLI::App* info_cmd = app.add_subcommand("info", "triangles, bounds, memory, SAH build time, depth and cost");
   info_cmd->add_option("SCENE", info.scene, "scene file or directory")->required();
   info_cmd->add_flag("--json", info.json, "print JSON (keys: triangles, sah_build_ms, tree_depth, sah_cost, ...)");
+  return info_cmd;
+}
 
-  RaysOptions rays;
+CLI::App* AddRays(CLI::App& app, RaysOptions& rays) {
   CLI::App* rays_cmd = app.add_subcommand(
       "rays", "shadow rays of a view: primary hits, then one ray per light per pixel");
   rays_cmd->add_option("SCENE", rays.scene, "scene file or directory")->required();
@@ -42,17 +37,11 @@ int main(int argc, char** argv) {
   rays_cmd->add_option("--res", rays.resolution, "square resolution N (N x N pixels)")->required()->check(CLI::Range(1, 16384));
   rays_cmd->add_option("--out", rays.out, "output .rays file")->required();
   rays_cmd->add_option("--seed", rays.seed, "seed of the light samples")->capture_default_str();
+  return rays_cmd;
+}
 
-  TraceCmdOptions trace;
-  CLI::App* trace_cmd = app.add_subcommand("trace", "answer shadow rays: one byte per ray in OUT (1 occluded)");
-  trace_cmd->add_option("SCENE", trace.scene, "scene file or directory")->required();
-  trace_cmd->add_option("--rays", trace.rays, "input .rays file")->required();
-  trace_cmd->add_option("--out", trace.out, "output .occ file")->required();
-  trace_cmd->add_option("--tree", trace.tree,
-                        "sah: our traversal over the SAH tree; srdh: build the SRDH tree from --train, then "
-                        "trace with its stored kernels; embree: rtcOccluded")
-      ->check(CLI::IsMember({"sah", "srdh", "embree"}))->capture_default_str();
-  trace_cmd->add_option("--train", trace.train, "--tree srdh: the representative rays (e.g. a 16x16 pre-render's)");
+/// trace's SRDH build options (--srdh-*, --wide-collapse, --all-hits).
+void AddTraceSrdhOptions(CLI::App* trace_cmd, TraceCmdOptions& trace) {
   trace_cmd->add_option("--srdh-bins", trace.srdh_bins, "SRDH: candidate buckets per axis")
       ->check(CLI::Range(2, 64))->capture_default_str();
   trace_cmd->add_option("--srdh-kernels", trace.srdh_kernels, "SRDH: kernels tried per node")
@@ -87,11 +76,10 @@ int main(int argc, char** argv) {
       ->check(CLI::IsMember({"rays", "greedy"}))->capture_default_str();
   trace_cmd->add_option("--all-hits", trace.all_hits, "SRDH stage 2 on our traversal or on Embree (context filter)")
       ->check(CLI::IsMember({"ours", "embree"}))->capture_default_str();
-  trace_cmd->add_option("--layout", trace.layout,
-                        "node layout: binary (the paper's counted traversal), wide4, wide8 (one ray at a time); wide4-stream, "
-                        "wide8-stream: the same wide tree walked by octant ray streams (--stream-*; the same answers), stream: "
-                        "that on this CPU's wide width; default: the fastest wide width for this CPU (binary for --kernel random)")
-      ->check(CLI::IsMember({"default", "binary", "wide4", "wide8", "wide4-stream", "wide8-stream", "stream"}))->capture_default_str();
+}
+
+/// trace's stream walk options (--stream-*).
+void AddTraceStreamOptions(CLI::App* trace_cmd, TraceCmdOptions& trace) {
   // The stream walk: rays bucketed by direction octant in arrival order walk the tree in groups.
   trace_cmd->add_option("--stream-width", trace.stream.width,
                         "stream layouts: rays per group, 1-64; wider groups load each node once for more rays (coherent rays "
@@ -107,6 +95,26 @@ int main(int argc, char** argv) {
                         "with the single-ray step (0: never); the group walk pays off where many rays share a node, the "
                         "single-ray step where few do")
       ->check(CLI::Range(0, srdh::kMaxStreamWidth))->capture_default_str();
+}
+
+/// trace, its options registered in the order --help lists them.
+CLI::App* AddTrace(CLI::App& app, TraceCmdOptions& trace) {
+  CLI::App* trace_cmd = app.add_subcommand("trace", "answer shadow rays: one byte per ray in OUT (1 occluded)");
+  trace_cmd->add_option("SCENE", trace.scene, "scene file or directory")->required();
+  trace_cmd->add_option("--rays", trace.rays, "input .rays file")->required();
+  trace_cmd->add_option("--out", trace.out, "output .occ file")->required();
+  trace_cmd->add_option("--tree", trace.tree,
+                        "sah: our traversal over the SAH tree; srdh: build the SRDH tree from --train, then "
+                        "trace with its stored kernels; embree: rtcOccluded")
+      ->check(CLI::IsMember({"sah", "srdh", "embree"}))->capture_default_str();
+  trace_cmd->add_option("--train", trace.train, "--tree srdh: the representative rays (e.g. a 16x16 pre-render's)");
+  AddTraceSrdhOptions(trace_cmd, trace);
+  trace_cmd->add_option("--layout", trace.layout,
+                        "node layout: binary (the paper's counted traversal), wide4, wide8 (one ray at a time); wide4-stream, "
+                        "wide8-stream: the same wide tree walked by octant ray streams (--stream-*; the same answers), stream: "
+                        "that on this CPU's wide width; default: the fastest wide width for this CPU (binary for --kernel random)")
+      ->check(CLI::IsMember({"default", "binary", "wide4", "wide8", "wide4-stream", "wide8-stream", "stream"}))->capture_default_str();
+  AddTraceStreamOptions(trace_cmd, trace);
   trace_cmd->add_option("--precision", trace.precision,
                         "triangle test on our trees: fast (Moller-Trumbore, edges widened by 2^-20) or robust (watertight, Woop et al. "
                         "2013, on the scene's vertices: no ray passes between triangles that share an edge)")
@@ -123,6 +131,31 @@ int main(int argc, char** argv) {
   trace_cmd->add_flag("--embree-robust", trace.embree_robust, "RTC_SCENE_FLAG_ROBUST");
   trace_cmd->add_option("--stats-json", trace.stats_json,
                         "write rays, occluded, traversal_steps (null for embree), seconds, ... ('-': stdout)");
+  return trace_cmd;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{
+      "srdh-tool: offline scene, BVH and shadow-ray tool of srdh.\n"
+      "SCENE is a .gltf/.glb/.obj file, or a directory holding exactly one.\n"
+      "Examples:\n"
+      "  srdh-tool info build/bundled-scenes/room --json\n"
+      "  srdh-tool rays build/bundled-scenes/room --view build/bundled-scenes/room/view.json --res 256 --out room.rays\n"
+      "  srdh-tool trace build/bundled-scenes/room --rays room.rays --out room.occ --kernel back-to-front --stats-json s.json\n"
+      "  srdh-tool trace build/bundled-scenes/room --rays room.rays --tree srdh --train room16.rays --out room.occ\n"
+      "  srdh-tool trace build/bundled-scenes/room --rays room.rays --out room.occ --layout wide8-stream --stream-width 32 --stats-json s.json\n"
+      "Ray files hold 32-byte records (ox oy oz tmin dx dy dz tmax, float32 LE); .occ files one byte per ray."};
+  CommonOptions common;
+  std::string simd = "auto";
+  AddCommonOptions(app, common, simd);
+  InfoOptions info;
+  CLI::App* info_cmd = AddInfo(app, info);
+  RaysOptions rays;
+  CLI::App* rays_cmd = AddRays(app, rays);
+  TraceCmdOptions trace;
+  CLI::App* trace_cmd = AddTrace(app, trace);
 
   CLI11_PARSE(app, argc, argv);
   trace.stream_set = trace_cmd->count("--stream-width") + trace_cmd->count("--stream-cache") + trace_cmd->count("--stream-single-below") > 0;
