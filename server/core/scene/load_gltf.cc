@@ -13,56 +13,15 @@
 
 #include "absl/strings/str_cat.h"
 #include "core/scene/alpha_texture.h"
+#include "core/scene/gltf_transform.h"
 #include "core/scene/loaders.h"
 
 namespace srdh {
 namespace {
 
-using Mat4 = std::array<double, 16>;  // column-major, as glTF stores it
+using namespace gltf;  // Mat4, kIdentity, Multiply, LocalMatrix, TransformPoint
 
-constexpr Mat4 kIdentity = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
 constexpr int kMaxNodeDepth = 1024;
-
-Mat4 Multiply(const Mat4& a, const Mat4& b) {
-  Mat4 r{};
-  for (int c = 0; c < 4; ++c)
-    for (int row = 0; row < 4; ++row) {
-      double s = 0;
-      for (int k = 0; k < 4; ++k) s += a[k * 4 + row] * b[c * 4 + k];
-      r[c * 4 + row] = s;
-    }
-  return r;
-}
-
-/// The node's local transform: its matrix, or T * R * S.
-Mat4 LocalMatrix(const tinygltf::Node& n) {
-  if (n.matrix.size() == 16) {
-    Mat4 m;
-    std::copy(n.matrix.begin(), n.matrix.end(), m.begin());
-    return m;
-  }
-  Mat4 m = kIdentity;
-  if (n.rotation.size() == 4) {
-    double x = n.rotation[0], y = n.rotation[1], z = n.rotation[2], w = n.rotation[3];
-    m = {1 - 2 * (y * y + z * z), 2 * (x * y + z * w),     2 * (x * z - y * w),     0,
-         2 * (x * y - z * w),     1 - 2 * (x * x + z * z), 2 * (y * z + x * w),     0,
-         2 * (x * z + y * w),     2 * (y * z - x * w),     1 - 2 * (x * x + y * y), 0,
-         0,                       0,                       0,                       1};
-  }
-  if (n.scale.size() == 3)
-    for (int c = 0; c < 3; ++c)
-      for (int row = 0; row < 3; ++row) m[c * 4 + row] *= n.scale[c];
-  if (n.translation.size() == 3)
-    for (int row = 0; row < 3; ++row) m[12 + row] = n.translation[row];
-  return m;
-}
-
-Vec3 TransformPoint(const Mat4& m, const float* p) {
-  double r[3];
-  for (int row = 0; row < 3; ++row)
-    r[row] = m[row] * p[0] + m[4 + row] * p[1] + m[8 + row] * p[2] + m[12 + row];
-  return {static_cast<float>(r[0]), static_cast<float>(r[1]), static_cast<float>(r[2])};
-}
 
 /// What the tinygltf callbacks share: the file source, the first refused reference, and
 /// the bytes read so far against the load budget.
@@ -472,11 +431,141 @@ class GltfReader {
     return result;
   }
 
-  absl::Status AddPrimitive(const tinygltf::Primitive& prim, const Mat4& world,
-                            const std::string& what) {
+  /// A primitive's alpha test: its material's cutoff and alpha scale, and the texture and
+  /// coordinates it is tested with (texture -1: its triangles are opaque).
+  struct PrimitiveAlpha {
+    bool alpha = false;  ///< alpha-tested (MASK or BLEND), and not a constant alpha above the cutoff
+    bool skip = false;   ///< fully transparent: the primitive adds nothing
+    float cutoff = kDefaultAlphaCutoff, scale = 1.0f;
+    int texture = -1;
+    AccessorView uv;
+  };
+
+  /// The alpha test of a primitive of `vertices` vertices with material `mat` (null: none),
+  /// decoding its texture on first use; warns where it is skipped or treated as opaque.
+  absl::StatusOr<PrimitiveAlpha> AlphaOf(const tinygltf::Primitive& prim, const tinygltf::Material* mat, size_t vertices,
+                                         const std::string& what) {
+    PrimitiveAlpha a;
+    a.alpha = mat && (mat->alphaMode == "MASK" || mat->alphaMode == "BLEND");
+    a.cutoff = mat && mat->alphaMode == "MASK" ? static_cast<float>(mat->alphaCutoff) : kDefaultAlphaCutoff;
+    a.scale = mat && mat->pbrMetallicRoughness.baseColorFactor.size() == 4
+                  ? static_cast<float>(mat->pbrMetallicRoughness.baseColorFactor[3]) : 1.0f;
+    if (!a.alpha) return a;
+    const tinygltf::TextureInfo& ti = mat->pbrMetallicRoughness.baseColorTexture;
+    if (ti.index < 0) {
+      if (a.scale >= a.cutoff) {
+        a.alpha = false;  // constant alpha above the cutoff: opaque
+      } else {
+        scene_.Warn(absl::StrCat(what, ": material '", mat->name, "' is fully transparent; its triangles are skipped"));
+        a.skip = true;
+      }
+      return a;
+    }
+    int image = ti.index < static_cast<int>(model_.textures.size()) ? model_.textures[ti.index].source : -1;
+    absl::StatusOr<int> t = AlphaTextureOf(image, what);
+    if (!t.ok()) return t.status();
+    a.texture = *t;
+    auto uv_it = prim.attributes.find(absl::StrCat("TEXCOORD_", ti.texCoord));
+    if (a.texture >= 0 && uv_it == prim.attributes.end()) {
+      scene_.Warn(what + ": alpha-tested but has no texture coordinates; treated as opaque");
+      a.texture = -1;
+    } else if (a.texture >= 0) {
+      auto v = View(uv_it->second, TINYGLTF_TYPE_VEC2, what + " TEXCOORD");
+      if (!v.ok()) return v.status();
+      if (v->count < vertices) return Error(what + ": fewer texture coordinates than positions");
+      a.uv = *v;
+    }
+    return a;
+  }
+
+  /// Refuses a primitive whose vertices and triangles would bring the scene past the
+  /// triangle limit or the load budget (counting alpha slots once the scene has them).
+  absl::Status CheckRoom(size_t vertices, size_t triangles_added, const std::string& what) const {
+    uint64_t triangles = scene_.TriangleCount() + triangles_added;
+    if (triangles > limits_.max_triangles)
+      return absl::ResourceExhaustedError(absl::StrCat(path_, ": ", what, " brings the scene to ", triangles,
+                                                       " triangles, which exceeds ", limits_.triangle_limit_flag, " ", limits_.max_triangles));
+    uint64_t grow = vertices * sizeof(Vec3) + triangles_added * (12 + (has_alpha_ ? 4 + sizeof(AlphaTriangle) : 0));
+    if (scene_.MemoryBytes() + grow > limits_.max_load_bytes)
+      return absl::ResourceExhaustedError(absl::StrCat(path_, ": ", what, " brings the scene to ", scene_.MemoryBytes() + grow,
+                                                       " bytes, over the load budget left by --memory-budget-mib: ", limits_.max_load_bytes));
+    return absl::OkStatus();
+  }
+
+  /// Appends the primitive's positions carried to world space; a vertex NaN or infinite there is an error.
+  absl::Status AddPositions(const AccessorView& pos, const Mat4& world, const std::string& what) {
+    for (size_t i = 0; i < pos.count; ++i) {
+      float p[3];
+      memcpy(p, pos.data + i * pos.stride, sizeof(p));
+      Vec3 w = TransformPoint(world, p);
+      if (!IsFinite(w))
+        return Error(absl::StrCat(what, ": vertex ", i, " is NaN or infinite (", p[0], ", ", p[1], ", ", p[2], ") after its node transform"));
+      scene_.positions.push_back(w);
+    }
+    return absl::OkStatus();
+  }
+
+  /// Shading only: the base colour factor, and the base-colour texture and its coordinates
+  /// (texture -1: none, or LoadLimits::shading is off).
+  struct PrimitiveShading { int texture = -1; AccessorView uv; Vec3 colour{1, 1, 1}; };
+
+  PrimitiveShading ShadingOf(const tinygltf::Primitive& prim, const tinygltf::Material* mat, size_t vertices,
+                             const std::string& what) {
+    PrimitiveShading sh;
+    if (limits_.shading && mat && mat->pbrMetallicRoughness.baseColorTexture.index >= 0) {
+      const tinygltf::TextureInfo& ti = mat->pbrMetallicRoughness.baseColorTexture;
+      auto uv_it = prim.attributes.find(absl::StrCat("TEXCOORD_", ti.texCoord));
+      if (uv_it != prim.attributes.end()) {
+        auto v = View(uv_it->second, TINYGLTF_TYPE_VEC2, what + " TEXCOORD");
+        if (v.ok() && v->count >= vertices) {
+          int image = ti.index < static_cast<int>(model_.textures.size()) ? model_.textures[ti.index].source : -1;
+          sh.texture = ColourTextureOf(image, what);
+          sh.uv = *v;
+        }
+      }
+    }
+    if (mat && mat->pbrMetallicRoughness.baseColorFactor.size() >= 3)
+      for (int c = 0; c < 3; ++c) sh.colour[c] = static_cast<float>(mat->pbrMetallicRoughness.baseColorFactor[c]);
+    return sh;
+  }
+
+  /// Appends the triangles (vertex indices from `base`), their colours and shading
+  /// coordinates, and once the scene has alpha slots their slot and alpha-tested triangle.
+  absl::Status AddTriangles(const std::vector<std::array<uint32_t, 3>>& tris, uint32_t base, const PrimitiveShading& sh,
+                            const PrimitiveAlpha& a, const std::string& what) {
+    for (const auto& t : tris) {
+      for (uint32_t c : t) scene_.indices.push_back(base + c);
+      scene_.base_colour.push_back(sh.colour);
+      if (limits_.shading) {
+        std::array<float, 6> uv{};
+        bool textured = sh.texture >= 0;
+        for (int c = 0; c < 3 && textured; ++c) textured = ReadTexcoord(sh.uv, t[c], &uv[2 * c]);
+        scene_.colour_texture.push_back(textured ? static_cast<uint32_t>(sh.texture) : Scene::kOpaque);
+        scene_.colour_uv.push_back(uv);
+      }
+      if (has_alpha_) {
+        uint32_t slot = Scene::kOpaque;
+        if (a.alpha && a.texture >= 0) {
+          AlphaTriangle at{};
+          for (int c = 0; c < 3; ++c)
+            if (!ReadTexcoord(a.uv, t[c], at.uv[c])) return Error(what + ": unsupported TEXCOORD type");
+          at.texture = static_cast<uint32_t>(a.texture);
+          at.cutoff = a.cutoff;
+          at.alpha_scale = a.scale;
+          slot = static_cast<uint32_t>(scene_.alpha_triangles.size());
+          scene_.alpha_triangles.push_back(at);
+        }
+        scene_.alpha_slot.push_back(slot);
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  /// One primitive in world space: its positions, triangles, shading and alpha test, or
+  /// nothing (with a warning) when it is not triangles or is fully transparent.
+  absl::Status AddPrimitive(const tinygltf::Primitive& prim, const Mat4& world, const std::string& what) {
     int mode = prim.mode < 0 ? TINYGLTF_MODE_TRIANGLES : prim.mode;
-    if (mode != TINYGLTF_MODE_TRIANGLES && mode != TINYGLTF_MODE_TRIANGLE_STRIP &&
-        mode != TINYGLTF_MODE_TRIANGLE_FAN) {
+    if (mode != TINYGLTF_MODE_TRIANGLES && mode != TINYGLTF_MODE_TRIANGLE_STRIP && mode != TINYGLTF_MODE_TRIANGLE_FAN) {
       scene_.Warn(absl::StrCat(what, ": mode ", mode, " is not triangles; skipped"));
       return absl::OkStatus();
     }
@@ -488,115 +577,22 @@ class GltfReader {
       return Error(what + ": POSITION must be float (quantized positions are not supported)");
     auto tris = Triangles(prim, pos->count, what);
     if (!tris.ok()) return tris.status();
-
-    // Alpha-tested material?
-    const tinygltf::Material* mat =
-        prim.material >= 0 && prim.material < static_cast<int>(model_.materials.size())
-            ? &model_.materials[prim.material] : nullptr;
-    bool alpha = mat && (mat->alphaMode == "MASK" || mat->alphaMode == "BLEND");
-    float cutoff = mat && mat->alphaMode == "MASK" ? static_cast<float>(mat->alphaCutoff)
-                                                   : kDefaultAlphaCutoff;
-    float scale = mat && mat->pbrMetallicRoughness.baseColorFactor.size() == 4
-                      ? static_cast<float>(mat->pbrMetallicRoughness.baseColorFactor[3]) : 1.0f;
-    int texture = -1;
-    AccessorView uv;
-    if (alpha) {
-      const tinygltf::TextureInfo& ti = mat->pbrMetallicRoughness.baseColorTexture;
-      if (ti.index < 0) {
-        if (scale >= cutoff) {
-          alpha = false;  // constant alpha above the cutoff: opaque
-        } else {
-          scene_.Warn(absl::StrCat(what, ": material '", mat->name,
-                                                 "' is fully transparent; its triangles are skipped"));
-          return absl::OkStatus();
-        }
-      } else {
-        int image = ti.index < static_cast<int>(model_.textures.size()) ? model_.textures[ti.index].source : -1;
-        absl::StatusOr<int> t = AlphaTextureOf(image, what);
-        if (!t.ok()) return t.status();
-        texture = *t;
-        auto uv_it = prim.attributes.find(absl::StrCat("TEXCOORD_", ti.texCoord));
-        if (texture >= 0 && uv_it == prim.attributes.end()) {
-          scene_.Warn(what + ": alpha-tested but has no texture coordinates; treated as opaque");
-          texture = -1;
-        } else if (texture >= 0) {
-          auto v = View(uv_it->second, TINYGLTF_TYPE_VEC2, what + " TEXCOORD");
-          if (!v.ok()) return v.status();
-          if (v->count < pos->count) return Error(what + ": fewer texture coordinates than positions");
-          uv = *v;
-        }
-      }
-    }
+    const tinygltf::Material* mat = prim.material >= 0 && prim.material < static_cast<int>(model_.materials.size())
+                                        ? &model_.materials[prim.material] : nullptr;
+    absl::StatusOr<PrimitiveAlpha> alpha = AlphaOf(prim, mat, pos->count, what);
+    if (!alpha.ok()) return alpha.status();
+    if (alpha->skip) return absl::OkStatus();
     // The first alpha-tested primitive gives every earlier triangle an opaque slot, and
     // every later triangle a slot of its own (even when it is the very first primitive).
-    if (alpha && texture >= 0 && !has_alpha_) {
+    if (alpha->alpha && alpha->texture >= 0 && !has_alpha_) {
       has_alpha_ = true;
       scene_.alpha_slot.assign(scene_.TriangleCount(), Scene::kOpaque);
     }
-    uint64_t triangles = scene_.TriangleCount() + tris->size();
-    if (triangles > limits_.max_triangles)
-      return absl::ResourceExhaustedError(absl::StrCat(path_, ": ", what, " brings the scene to ", triangles,
-                                                       " triangles, which exceeds ", limits_.triangle_limit_flag, " ", limits_.max_triangles));
-    uint64_t grow = pos->count * sizeof(Vec3) + tris->size() * (12 + (has_alpha_ ? 4 + sizeof(AlphaTriangle) : 0));
-    if (scene_.MemoryBytes() + grow > limits_.max_load_bytes)
-      return absl::ResourceExhaustedError(absl::StrCat(path_, ": ", what, " brings the scene to ", scene_.MemoryBytes() + grow,
-                                                       " bytes, over the load budget left by --memory-budget-mib: ", limits_.max_load_bytes));
-
+    if (absl::Status s = CheckRoom(pos->count, tris->size(), what); !s.ok()) return s;
     if (limits_.Cancelled()) return absl::CancelledError(absl::StrCat(path_, ": load cancelled"));
     uint32_t base = static_cast<uint32_t>(scene_.positions.size());
-    for (size_t i = 0; i < pos->count; ++i) {
-      float p[3];
-      memcpy(p, pos->data + i * pos->stride, sizeof(p));
-      Vec3 w = TransformPoint(world, p);
-      if (!IsFinite(w))
-        return Error(absl::StrCat(what, ": vertex ", i, " is NaN or infinite (", p[0], ", ",
-                                  p[1], ", ", p[2], ") after its node transform"));
-      scene_.positions.push_back(w);
-    }
-    // Shading only: the base-colour texture and its coordinates.
-    int colour_texture = -1;
-    AccessorView colour_uv;
-    if (limits_.shading && mat && mat->pbrMetallicRoughness.baseColorTexture.index >= 0) {
-      const tinygltf::TextureInfo& ti = mat->pbrMetallicRoughness.baseColorTexture;
-      auto uv_it = prim.attributes.find(absl::StrCat("TEXCOORD_", ti.texCoord));
-      if (uv_it != prim.attributes.end()) {
-        auto v = View(uv_it->second, TINYGLTF_TYPE_VEC2, what + " TEXCOORD");
-        if (v.ok() && v->count >= pos->count) {
-          int image = ti.index < static_cast<int>(model_.textures.size()) ? model_.textures[ti.index].source : -1;
-          colour_texture = ColourTextureOf(image, what);
-          colour_uv = *v;
-        }
-      }
-    }
-    Vec3 colour{1, 1, 1};
-    if (mat && mat->pbrMetallicRoughness.baseColorFactor.size() >= 3)
-      for (int c = 0; c < 3; ++c) colour[c] = static_cast<float>(mat->pbrMetallicRoughness.baseColorFactor[c]);
-    for (const auto& t : *tris) {
-      for (uint32_t c : t) scene_.indices.push_back(base + c);
-      scene_.base_colour.push_back(colour);
-      if (limits_.shading) {
-        std::array<float, 6> uv{};
-        bool textured = colour_texture >= 0;
-        for (int c = 0; c < 3 && textured; ++c) textured = ReadTexcoord(colour_uv, t[c], &uv[2 * c]);
-        scene_.colour_texture.push_back(textured ? static_cast<uint32_t>(colour_texture) : Scene::kOpaque);
-        scene_.colour_uv.push_back(uv);
-      }
-      if (has_alpha_) {
-        uint32_t slot = Scene::kOpaque;
-        if (alpha && texture >= 0) {
-          AlphaTriangle at{};
-          for (int c = 0; c < 3; ++c)
-            if (!ReadTexcoord(uv, t[c], at.uv[c])) return Error(what + ": unsupported TEXCOORD type");
-          at.texture = static_cast<uint32_t>(texture);
-          at.cutoff = cutoff;
-          at.alpha_scale = scale;
-          slot = static_cast<uint32_t>(scene_.alpha_triangles.size());
-          scene_.alpha_triangles.push_back(at);
-        }
-        scene_.alpha_slot.push_back(slot);
-      }
-    }
-    return absl::OkStatus();
+    if (absl::Status s = AddPositions(*pos, world, what); !s.ok()) return s;
+    return AddTriangles(*tris, base, ShadingOf(prim, mat, pos->count, what), *alpha, what);
   }
 
   const tinygltf::Model& model_;
