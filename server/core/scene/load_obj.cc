@@ -159,9 +159,17 @@ absl::Status CheckLines(const std::string& path, const std::string& text) {
   return absl::OkStatus();
 }
 
-}  // namespace
+/// What tinyobjloader read from an OBJ file (triangulated) and the warnings it gave.
+struct ObjData {
+  tinyobj::attrib_t attrib;
+  std::vector<tinyobj::shape_t> shapes;
+  std::vector<tinyobj::material_t> materials;
+  std::string warn;
+};
 
-absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, const LoadLimits& limits) {
+/// Reads and parses the OBJ file within the load budget, after CheckLines' scan; a material
+/// library outside an upload is refused, one merely not sent leaves default materials.
+absl::StatusOr<ObjData> ParseObj(const FileSource& files, const std::string& path, const LoadLimits& limits) {
   absl::StatusOr<std::string> text = files.Read(path, limits.max_load_bytes);
   if (!text.ok()) return text.status();
   if (uint64_t need = text->size() * kObjPeakFactor; need > limits.max_load_bytes)
@@ -169,16 +177,15 @@ absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, 
                                                      " bytes of memory; the load budget left by --memory-budget-mib is ",
                                                      limits.max_load_bytes));
   if (absl::Status s = CheckLines(path, *text); !s.ok()) return s;
-  tinyobj::attrib_t attrib;
-  std::vector<tinyobj::shape_t> shapes;
-  std::vector<tinyobj::material_t> materials;
-  std::string warn, err;
+  ObjData obj;
+  std::string err;
   SourceMaterialReader mtl(files, path, limits.max_load_bytes / kObjPeakFactor);
   bool ok;
   {
     std::istringstream in(*text);
     text->clear();
-    ok = tinyobj::LoadObj(&attrib, &shapes, &materials, &warn, &err, &in, &mtl, /*triangulate=*/true, /*default_vcols_fallback=*/false);
+    ok = tinyobj::LoadObj(&obj.attrib, &obj.shapes, &obj.materials, &obj.warn, &err, &in, &mtl, /*triangulate=*/true,
+                          /*default_vcols_fallback=*/false);
   }
   if (!mtl.refused.ok() && files.Strict() && mtl.refused.code() != absl::StatusCode::kNotFound)
     return mtl.refused;  // a library outside the upload; one merely not sent leaves default materials
@@ -187,82 +194,122 @@ absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, 
     if (err.size() > 500) err = err.substr(0, 500) + "...";
     return absl::InvalidArgumentError(absl::StrCat(path, ": ", err.empty() ? "cannot parse OBJ" : err));
   }
-  Scene scene;
-  scene.source = path;
+  return obj;
+}
+
+/// tinyobjloader's warnings become the scene's, but one about a face that names a missing
+/// vertex: for us that is a broken file, not a detail (an error).
+absl::Status TakeWarnings(const std::string& path, const std::string& warn, Scene& scene) {
   for (absl::string_view line : absl::StrSplit(warn, '\n', absl::SkipWhitespace())) {
-    // tinyobjloader only warns about faces that name missing vertices; for us that is a
-    // broken file, not a detail.
     if (absl::StrContains(line, "out of bounds") || absl::StrContains(line, "invalid vertex index"))
       return absl::InvalidArgumentError(absl::StrCat(path, ": ", line));
     scene.Warn(std::string(line));
   }
-  std::vector<int> colour_of_material = limits.shading ? LoadColourMaps(materials, files, path, limits, scene) : std::vector<int>();
-  absl::StatusOr<std::vector<int>> maps = LoadAlphaMaps(materials, files, path, limits, scene);
-  if (!maps.ok()) return maps.status();
-  const std::vector<int>& texture_of_material = *maps;
+  return absl::OkStatus();
+}
 
-  size_t vertex_count = attrib.vertices.size() / 3;
+/// The scene textures of the materials, by material index (-1: none): map_Kd's (empty
+/// without LoadLimits::shading or when no material has one) and map_d's.
+struct ObjMaps {
+  std::vector<int> colour_of_material;
+  std::vector<int> texture_of_material;
+};
+
+/// Shading only: a face's map_Kd texture and coordinates (kOpaque where it has none, or a
+/// corner lacks texture coordinates); `idx` is its three corners.
+void AddFaceShading(const ObjData& obj, const tinyobj::index_t* idx, int mat, const ObjMaps& maps, Scene& scene) {
+  size_t texcoord_count = obj.attrib.texcoords.size() / 2;
+  int colour = mat >= 0 && mat < static_cast<int>(maps.colour_of_material.size()) ? maps.colour_of_material[mat] : -1;
+  std::array<float, 6> uv{};
+  for (int c = 0; colour >= 0 && c < 3; ++c) {
+    int ti = idx[c].texcoord_index;
+    if (ti < 0 || static_cast<size_t>(ti) >= texcoord_count) { colour = -1; break; }
+    uv[2 * c] = obj.attrib.texcoords[2 * ti];
+    uv[2 * c + 1] = 1.0f - obj.attrib.texcoords[2 * ti + 1];
+  }
+  scene.colour_texture.push_back(colour >= 0 ? static_cast<uint32_t>(colour) : Scene::kOpaque);
+  scene.colour_uv.push_back(uv);
+}
+
+/// A face's alpha slot: its alpha-tested triangle when its material has a map_d and every
+/// corner texture coordinates, else opaque. The first such face gives every earlier one an
+/// opaque slot; before it, faces have no slot.
+void AddFaceAlpha(const ObjData& obj, const tinyobj::index_t* idx, int mat, const ObjMaps& maps, Scene& scene) {
+  size_t texcoord_count = obj.attrib.texcoords.size() / 2;
+  int tex = mat >= 0 && mat < static_cast<int>(maps.texture_of_material.size()) ? maps.texture_of_material[mat] : -1;
+  bool has_uv = true;
+  AlphaTriangle at{};
+  for (int c = 0; tex >= 0 && c < 3; ++c) {
+    int ti = idx[c].texcoord_index;
+    if (ti < 0 || static_cast<size_t>(ti) >= texcoord_count) { has_uv = false; break; }
+    at.uv[c][0] = obj.attrib.texcoords[2 * ti];
+    at.uv[c][1] = 1.0f - obj.attrib.texcoords[2 * ti + 1];  // OBJ's v points up; ours down
+  }
+  if (tex >= 0 && has_uv) {
+    if (scene.alpha_slot.empty()) scene.alpha_slot.assign(scene.TriangleCount() - 1, Scene::kOpaque);
+    at.texture = static_cast<uint32_t>(tex);
+    at.cutoff = kDefaultAlphaCutoff;
+    at.alpha_scale = 1.0f;
+    scene.alpha_slot.push_back(static_cast<uint32_t>(scene.alpha_triangles.size()));
+    scene.alpha_triangles.push_back(at);
+  } else if (!scene.alpha_slot.empty()) {
+    scene.alpha_slot.push_back(Scene::kOpaque);
+  }
+}
+
+/// Face f of a shape: its three vertex indices (each checked against the vertices), its
+/// base colour (the material's Kd, else white), its shading and its alpha slot.
+absl::Status AddFace(const ObjData& obj, const tinyobj::shape_t& shape, size_t f, const ObjMaps& maps,
+                     const std::string& path, Scene& scene) {
+  size_t vertex_count = obj.attrib.vertices.size() / 3;
+  const auto& idx = shape.mesh.indices;
+  if (shape.mesh.num_face_vertices[f] != 3)
+    return absl::InvalidArgumentError(absl::StrCat(path, ": shape '", shape.name, "' face ", f,
+                                                   " was not triangulated"));
+  for (int c = 0; c < 3; ++c) {
+    int vi = idx[3 * f + c].vertex_index;
+    if (vi < 0 || static_cast<size_t>(vi) >= vertex_count)
+      return absl::InvalidArgumentError(absl::StrCat(path, ": shape '", shape.name, "' face ", f,
+                                                     " names vertex ", vi + 1, " but there are ",
+                                                     vertex_count));
+    scene.indices.push_back(static_cast<uint32_t>(vi));
+  }
+  int mat = f < shape.mesh.material_ids.size() ? shape.mesh.material_ids[f] : -1;
+  if (mat >= 0 && mat < static_cast<int>(obj.materials.size()))
+    scene.base_colour.push_back({obj.materials[mat].diffuse[0], obj.materials[mat].diffuse[1], obj.materials[mat].diffuse[2]});
+  else
+    scene.base_colour.push_back({1, 1, 1});
+  if (!maps.colour_of_material.empty()) AddFaceShading(obj, &idx[3 * f], mat, maps, scene);
+  AddFaceAlpha(obj, &idx[3 * f], mat, maps, scene);
+  return absl::OkStatus();
+}
+
+}  // namespace
+
+absl::StatusOr<Scene> LoadObj(const FileSource& files, const std::string& path, const LoadLimits& limits) {
+  absl::StatusOr<ObjData> obj = ParseObj(files, path, limits);
+  if (!obj.ok()) return obj.status();
+  Scene scene;
+  scene.source = path;
+  if (absl::Status s = TakeWarnings(path, obj->warn, scene); !s.ok()) return s;
+  ObjMaps maps;
+  maps.colour_of_material = limits.shading ? LoadColourMaps(obj->materials, files, path, limits, scene) : std::vector<int>();
+  absl::StatusOr<std::vector<int>> alpha_maps = LoadAlphaMaps(obj->materials, files, path, limits, scene);
+  if (!alpha_maps.ok()) return alpha_maps.status();
+  maps.texture_of_material = std::move(*alpha_maps);
+
+  const auto& v = obj->attrib.vertices;
+  size_t vertex_count = v.size() / 3;
   scene.positions.resize(vertex_count);
-  for (size_t i = 0; i < vertex_count; ++i)
-    scene.positions[i] = {attrib.vertices[3 * i], attrib.vertices[3 * i + 1], attrib.vertices[3 * i + 2]};
-  size_t texcoord_count = attrib.texcoords.size() / 2;
+  for (size_t i = 0; i < vertex_count; ++i) scene.positions[i] = {v[3 * i], v[3 * i + 1], v[3 * i + 2]};
 
   uint64_t triangles = 0;
-  for (const tinyobj::shape_t& shape : shapes) triangles += shape.mesh.num_face_vertices.size();
+  for (const tinyobj::shape_t& shape : obj->shapes) triangles += shape.mesh.num_face_vertices.size();
   if (triangles > limits.max_triangles)
     return absl::ResourceExhaustedError(absl::StrCat(path, ": ", triangles, " triangles, which exceeds ", limits.triangle_limit_flag, " ", limits.max_triangles));
-  for (const tinyobj::shape_t& shape : shapes) {
-    const auto& idx = shape.mesh.indices;
-    for (size_t f = 0; f < shape.mesh.num_face_vertices.size(); ++f) {
-      if (shape.mesh.num_face_vertices[f] != 3)
-        return absl::InvalidArgumentError(absl::StrCat(path, ": shape '", shape.name, "' face ", f,
-                                                       " was not triangulated"));
-      for (int c = 0; c < 3; ++c) {
-        int vi = idx[3 * f + c].vertex_index;
-        if (vi < 0 || static_cast<size_t>(vi) >= vertex_count)
-          return absl::InvalidArgumentError(absl::StrCat(path, ": shape '", shape.name, "' face ", f,
-                                                         " names vertex ", vi + 1, " but there are ",
-                                                         vertex_count));
-        scene.indices.push_back(static_cast<uint32_t>(vi));
-      }
-      int mat = f < shape.mesh.material_ids.size() ? shape.mesh.material_ids[f] : -1;
-      if (mat >= 0 && mat < static_cast<int>(materials.size()))
-        scene.base_colour.push_back({materials[mat].diffuse[0], materials[mat].diffuse[1], materials[mat].diffuse[2]});
-      else
-        scene.base_colour.push_back({1, 1, 1});
-      if (!colour_of_material.empty()) {
-        int colour = mat >= 0 && mat < static_cast<int>(colour_of_material.size()) ? colour_of_material[mat] : -1;
-        std::array<float, 6> uv{};
-        for (int c = 0; colour >= 0 && c < 3; ++c) {
-          int ti = idx[3 * f + c].texcoord_index;
-          if (ti < 0 || static_cast<size_t>(ti) >= texcoord_count) { colour = -1; break; }
-          uv[2 * c] = attrib.texcoords[2 * ti];
-          uv[2 * c + 1] = 1.0f - attrib.texcoords[2 * ti + 1];
-        }
-        scene.colour_texture.push_back(colour >= 0 ? static_cast<uint32_t>(colour) : Scene::kOpaque);
-        scene.colour_uv.push_back(uv);
-      }
-      int tex = mat >= 0 && mat < static_cast<int>(texture_of_material.size()) ? texture_of_material[mat] : -1;
-      bool has_uv = true;
-      AlphaTriangle at{};
-      for (int c = 0; tex >= 0 && c < 3; ++c) {
-        int ti = idx[3 * f + c].texcoord_index;
-        if (ti < 0 || static_cast<size_t>(ti) >= texcoord_count) { has_uv = false; break; }
-        at.uv[c][0] = attrib.texcoords[2 * ti];
-        at.uv[c][1] = 1.0f - attrib.texcoords[2 * ti + 1];  // OBJ's v points up; ours down
-      }
-      if (tex >= 0 && has_uv) {
-        if (scene.alpha_slot.empty()) scene.alpha_slot.assign(scene.TriangleCount() - 1, Scene::kOpaque);
-        at.texture = static_cast<uint32_t>(tex);
-        at.cutoff = kDefaultAlphaCutoff;
-        at.alpha_scale = 1.0f;
-        scene.alpha_slot.push_back(static_cast<uint32_t>(scene.alpha_triangles.size()));
-        scene.alpha_triangles.push_back(at);
-      } else if (!scene.alpha_slot.empty()) {
-        scene.alpha_slot.push_back(Scene::kOpaque);
-      }
-    }
-  }
+  for (const tinyobj::shape_t& shape : obj->shapes)
+    for (size_t f = 0; f < shape.mesh.num_face_vertices.size(); ++f)
+      if (absl::Status s = AddFace(*obj, shape, f, maps, path, scene); !s.ok()) return s;
   if (scene.indices.empty()) return absl::InvalidArgumentError(absl::StrCat(path, ": no triangles"));
   return scene;
 }
