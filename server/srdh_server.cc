@@ -413,12 +413,9 @@ void Drain(const ServerOptions& o, grpc::Server& server, SceneStore& store) {
   canceller.join();
 }
 
-/// Runs the server until SIGTERM or SIGINT; the process's exit status.
-int Serve(const ServerOptions& o) {
-  if (int rc = CheckOptions(o); rc != 0) return rc;
-  std::optional<Authorizer> authorizer = LoadTokens(o);
-  if (!authorizer) return 2;
-  sigset_t signals = BlockStopSignals();
+/// The process's own settings for serving: malloc arenas, the umask, and paths kept out of
+/// the messages clients see.
+void SetUpProcess(const ServerOptions& o) {
   // glibc gives each of up to 8 x cores threads its own malloc arena; with 50 handler threads
   // that made RSS swing by 14% under a steady ghz load (deploy/load.sh). Two arenas per core
   // kept it within 4% and 20 MiB lower, at the same throughput (tests/bench/RESULTS.md).
@@ -426,6 +423,58 @@ int Serve(const ServerOptions& o) {
   // The data directory is the server's alone: files 0600, directories 0700.
   ::umask(0077);
   HidePathsInMessages(o.data_dir);
+}
+
+/// A scene's SRDH tree is stored with its version at each rebuild and loaded at start; a
+/// scene whose ray set survived but whose tree did not gets it rebuilt in the background,
+/// and answers from the SAH tree until then.
+void RebuildMissingTrees(const ServerOptions& o, SceneStore& store, RebuildManager& rebuilds) {
+  if (o.service.auto_rebuild)
+    for (const auto& e : store.List())
+      if (e->RaySetSize() >= o.rebuild.min_rays && !e->Snapshot()->srdh) rebuilds.Start(e).IgnoreError();
+}
+
+/// A unix socket (--listen unix:PATH) is bound under the umask (0700 at most), then given its
+/// mode here: its inode, 0 for a TCP listener, nothing (after saying why) when that failed.
+std::optional<ino_t> SecureListenSocket(const ServerOptions& o, const std::string& socket_path) {
+  if (!absl::StartsWith(o.listen, "unix:")) return ino_t{0};
+  absl::StatusOr<ino_t> ino = SecureUnixSocket(socket_path, *ParseSocketMode(o.unix_socket_mode));
+  if (!ino.ok()) {
+    std::fprintf(stderr, "srdh-server: %s\n", std::string(ino.status().message()).c_str());
+    return std::nullopt;
+  }
+  return *ino;
+}
+
+/// The dashboard and metrics endpoint on --metrics-listen: null when that is not set, an
+/// error (said here) when it cannot start.
+absl::StatusOr<std::unique_ptr<HttpEndpoint>> StartHttp(const ServerOptions& o, SrdhService& service) {
+  if (o.metrics_listen.empty()) return std::unique_ptr<HttpEndpoint>();
+  absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(o.metrics_listen, [&service] { return service.Report(); },
+                                                                         service.auth(), {.cert_file = o.tls_cert, .key_file = o.tls_key}, o.http);
+  if (!h.ok()) std::fprintf(stderr, "srdh-server: %s\n", std::string(h.status().message()).c_str());
+  return h;
+}
+
+/// After the drain: the unix socket removed (when it is still ours), polls and rebuilds
+/// stopped, and every scene's ray set saved (a failure said, not fatal).
+void StopAfterDrain(const std::string& socket_path, ino_t socket_inode, StorePoller* poller, RebuildManager& rebuilds,
+                    SceneStore& store) {
+  if (!socket_path.empty()) RemoveUnixSocket(socket_path, socket_inode);
+  if (poller) poller->Stop();
+  rebuilds.Stop();
+  for (const auto& e : store.List())
+    if (absl::Status s = e->PersistRaySet(); !s.ok())
+      std::fprintf(stderr, "srdh-server: scene %s: ray set not saved: %s\n", e->id().c_str(), std::string(s.message()).c_str());
+}
+
+/// Runs the server until SIGTERM or SIGINT; the process's exit status.
+int Serve(const ServerOptions& o) {
+  if (int rc = CheckOptions(o); rc != 0) return rc;
+  std::optional<Authorizer> authorizer = LoadTokens(o);
+  if (!authorizer) return 2;
+  sigset_t signals = BlockStopSignals();
+  SetUpProcess(o);
   auto t0 = std::chrono::steady_clock::now();
   if (!ValidReplicaName(o.store.replica)) {
     std::fprintf(stderr, "srdh-server: --replica-name '%s': use 1-64 of A-Z a-z 0-9 . _ - (not starting with '.')\n", o.store.replica.c_str());
@@ -443,39 +492,20 @@ int Serve(const ServerOptions& o) {
   std::unique_ptr<StorePoller> poller;
   if (o.poll_seconds > 0) poller = std::make_unique<StorePoller>(store, rebuilds, o.poll_seconds);
   SrdhService service(store, rebuilds, o.service, std::move(*authorizer));
-  // A scene's SRDH tree is stored with its version at each rebuild and loaded at start; a
-  // scene whose ray set survived but whose tree did not gets it rebuilt in the background,
-  // and answers from the SAH tree until then.
-  if (o.service.auto_rebuild)
-    for (const auto& e : store.List())
-      if (e->RaySetSize() >= o.rebuild.min_rays && !e->Snapshot()->srdh) rebuilds.Start(e).IgnoreError();
+  RebuildMissingTrees(o, store, rebuilds);
 
   int port = 0;
   std::unique_ptr<grpc::Server> server = StartGrpc(o, service, &port);
   if (!server) return 1;
-  // A unix socket is bound under the umask above (0700 at most), then given its mode.
   const std::string socket_path = UnixSocketPath(o.listen);
-  ino_t socket_inode = 0;
-  if (absl::StartsWith(o.listen, "unix:")) {
-    absl::StatusOr<ino_t> ino = SecureUnixSocket(socket_path, *ParseSocketMode(o.unix_socket_mode));
-    if (!ino.ok()) {
-      std::fprintf(stderr, "srdh-server: %s\n", std::string(ino.status().message()).c_str());
-      server->Shutdown();
-      return 1;
-    }
-    socket_inode = *ino;
+  std::optional<ino_t> socket_inode = SecureListenSocket(o, socket_path);
+  if (!socket_inode) {
+    server->Shutdown();
+    return 1;
   }
-  std::unique_ptr<HttpEndpoint> http;
-  if (!o.metrics_listen.empty()) {
-    absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(o.metrics_listen, [&service] { return service.Report(); },
-                                                                           service.auth(), {.cert_file = o.tls_cert, .key_file = o.tls_key}, o.http);
-    if (!h.ok()) {
-      std::fprintf(stderr, "srdh-server: %s\n", std::string(h.status().message()).c_str());
-      return 1;
-    }
-    http = std::move(*h);
-  }
-  Announce(o, port, http.get());
+  absl::StatusOr<std::unique_ptr<HttpEndpoint>> http = StartHttp(o, service);
+  if (!http.ok()) return 1;
+  Announce(o, port, http->get());
   // SERVING until the drain: a server whose handler threads are all held still is this
   // replica's to answer (a NOT_SERVING there would let one client take every replica out of
   // its load balancer); /metrics shows it (srdh_calls_in_flight against srdh_handler_threads,
@@ -487,12 +517,7 @@ int Serve(const ServerOptions& o) {
   std::fprintf(stderr, "srdh-server: %s: draining (up to %.0f s)\n", sig == SIGTERM ? "SIGTERM" : "SIGINT", o.drain_seconds);
   service.EndRegions();  // their streams end now, not at the drain's end
   Drain(o, *server, store);
-  if (!socket_path.empty()) RemoveUnixSocket(socket_path, socket_inode);
-  if (poller) poller->Stop();
-  rebuilds.Stop();
-  for (const auto& e : store.List())
-    if (absl::Status s = e->PersistRaySet(); !s.ok())
-      std::fprintf(stderr, "srdh-server: scene %s: ray set not saved: %s\n", e->id().c_str(), std::string(s.message()).c_str());
+  StopAfterDrain(socket_path, *socket_inode, poller.get(), rebuilds, store);
   std::fprintf(stderr, "srdh-server: stopped\n");
   return 0;
 }
