@@ -243,6 +243,17 @@ ReferenceLeaf RunReference(const Bvh& bvh, const Scene& scene, const Ray& ray, P
   return leaf;
 }
 
+/// The rays Embree was not given (`ours`: indices into `rays`), answered any-hit on the
+/// reference tree `ref`; without one (it could not be built) they are answered unoccluded.
+void AnswerOnReference(const Bvh* ref, const Scene& scene, std::span<const Ray> rays, const std::vector<uint32_t>& ours,
+                       Precision precision, bool opaque, uint8_t* occluded) {
+  for (uint32_t i : ours) {
+    bool any = false;
+    if (ref) RunReference(*ref, scene, rays[i], precision, opaque, ReferenceLeaf::Mode::kAny, nullptr, &any);
+    occluded[i] = any;
+  }
+}
+
 }  // namespace
 
 absl::StatusOr<std::unique_ptr<EmbreeScene>> EmbreeScene::Create(const Scene& scene,
@@ -494,12 +505,7 @@ void EmbreeScene::Occluded(std::span<const Ray> rays, EmbreeVariant variant, uin
     }
   }
   if (ours.empty()) return;
-  const Bvh* ref = Reference();
-  for (uint32_t i : ours) {
-    bool any = false;
-    if (ref) RunReference(*ref, *source_, rays[i], precision, opaque, ReferenceLeaf::Mode::kAny, nullptr, &any);
-    occluded[i] = any;
-  }
+  AnswerOnReference(Reference(), *source_, rays, ours, precision, opaque, occluded);
 }
 
 void EmbreeScene::AllHits1(const Ray& ray, std::vector<uint32_t>* out) const {
