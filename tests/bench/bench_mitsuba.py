@@ -443,9 +443,60 @@ def render(argv=None):
             f.write(text)
 
 
+def service_profile(argv=None):
+    """One pass's shadow rays (Cornell box, 256x256, 4 emitter samples, 1 spp: about a million)
+    answered through the service by shared memory (the doorbell) and by bytes, against the
+    embedded tracer on the same rays and the same tree kind: the service's cost per pass beyond
+    the trace, split into packing, the call and unpacking."""
+    ap = argparse.ArgumentParser(description="srdh.mitsuba.ray_test through the service (shm, bytes) against embedded, one pass")
+    ap.add_argument("--service-profile", action="store_true")
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--resolution", type=int, default=256)
+    args = ap.parse_args(argv)
+    import drjit as dr
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    import srdh
+    import srdh.mitsuba as smi
+
+    scene = cornell(mi, args.resolution)
+    rays, n = captured_shadow_rays(mi, dr, smi, scene, 1)
+    med = statistics.median
+    with fixture_server().ServerProcess(["--auto-rebuild", "false"]) as server, srdh.Client(server.address) as client:
+        sid = smi.upload(client, scene, name="cornell")
+        tracer = smi.local_tracer(scene)
+        runs = {"embedded": lambda t: smi.ray_test(scene, rays, tree="sah", timings=t),
+                "service shm": lambda t: smi.ray_test(client, sid, rays, transport="shm", tree="sah", timings=t),
+                "service bytes": lambda t: smi.ray_test(client, sid, rays, transport="bytes", tree="sah", timings=t)}
+        for f in runs.values():
+            f({})
+        got = {k: [] for k in runs}
+        for _ in range(args.repeats):
+            for k, f in runs.items():
+                t = {}
+                f(t)
+                got[k].append(t)
+    print(f"- Command: `.venv/bin/python tests/bench/bench_mitsuba.py --service-profile --repeats {args.repeats}`")
+    print(f"- Date: {datetime.date.today().isoformat()}; CPU: {cpu_model()} ({os.cpu_count()} logical CPUs, shared: noisy); "
+          f"{n} shadow rays of one Cornell pass, tree sah, medians of {args.repeats}, ms")
+    print()
+    print("| path | pack | trace or call | unpack | total |")
+    print("|---|---:|---:|---:|---:|")
+    for k, ts in got.items():
+        keys = sorted({x for t in ts for x in t})
+        parts = {x: med(t.get(x, 0.0) for t in ts) * 1e3 for x in keys}
+        mid = parts.get("trace", parts.get("rpc", 0.0))
+        print(f"| {k} | {parts.get('pack', 0.0):.1f} | {mid:.1f} | {parts.get('unpack', 0.0):.1f} | {sum(parts.values()):.1f} |")
+    del tracer
+    return 0
+
+
 def main():
     if "--batches" in sys.argv[1:]:
         return batches()
+    if "--service-profile" in sys.argv[1:]:
+        return service_profile()
     return render()
 
 
