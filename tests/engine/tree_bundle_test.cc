@@ -6,12 +6,14 @@
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include <cstddef>
 #include <cstring>
 #include <string>
 #include <vector>
 
 #include "client/local_tracer.h"
 #include "core/bvh/sah_builder.h"
+#include "core/bvh/wide.h"
 #include "core/scene/loaders.h"
 #include "core/util/sha256.h"
 #include "core/workload/shadow_rays.h"
@@ -224,6 +226,19 @@ TEST(TreeBundleTest, DamagedBundlesAreRefusedNamingTheFault) {
     std::memcpy(b.data() + node1, &huge, 4);  // node 1, slot 0: min x
     Resign(b);
     EXPECT_THAT(std::string(Decode(b).message()), HasSubstr("outside its parent"));
+  }
+  {  // a child node claiming more children than the width (found by fuzz_tree_bundle: its
+     // boxes were read past their arrays while its parent was checked)
+    std::vector<uint8_t> b = good;
+    uint32_t width;
+    std::memcpy(&width, b.data() + srdh_wide.at, 4);
+    const size_t node1 = srdh_wide.at + 4 + 4 + 7 * 8 + 8 + (width == 8 ? 256 : 128);
+    const size_t count_at = node1 + (width == 8 ? offsetof(WideNode<8>, count) : offsetof(WideNode<4>, count));
+    b[count_at] = static_cast<uint8_t>(width + 1);
+    Resign(b);
+    absl::Status s = Decode(b);
+    EXPECT_EQ(s.code(), absl::StatusCode::kDataLoss);
+    EXPECT_THAT(std::string(s.message()), HasSubstr("children")) << s;
   }
 }
 

@@ -29,7 +29,7 @@ absl::Status ValidateWide(const WideBvh<W>& wide, const Bvh& source, const Scene
       Bounds3 box{{n.bounds[0][s], n.bounds[1][s], n.bounds[2][s]}, {n.bounds[3][s], n.bounds[4][s], n.bounds[5][s]}};
       if (IsWideLeaf(ref)) {
         uint32_t first = LeafFirstPack(ref), packs = LeafPackCount(ref);
-        if (packs == 0 || first + packs > wide.packs.size())
+        if (packs == 0 || uint64_t{first} + packs > wide.packs.size())
           return absl::InternalError(absl::StrCat("wide node ", i, " slot ", s, ": leaf packs out of range"));
         for (uint32_t p = first; p < first + packs; ++p)
           for (int lane = 0; lane < 4; ++lane) {
@@ -52,6 +52,7 @@ absl::Status ValidateWide(const WideBvh<W>& wide, const Bvh& source, const Scene
         if (ref >= wide.nodes.size() || ref <= i)
           return absl::InternalError(absl::StrCat("wide node ", i, " slot ", s, ": child ", ref, " out of range"));
         const WideNode<W>& c = wide.nodes[ref];
+        if (c.count < 1 || c.count > W) return absl::InternalError(absl::StrCat("wide node ", ref, ": ", int(c.count), " children"));
         for (int cs = 0; cs < c.count; ++cs) {
           Bounds3 inner{{c.bounds[0][cs], c.bounds[1][cs], c.bounds[2][cs]}, {c.bounds[3][cs], c.bounds[4][cs], c.bounds[5][cs]}};
           if (!box.Contains(inner))
