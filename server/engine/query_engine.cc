@@ -113,7 +113,7 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
   TreeId tree = o.tree;
   std::optional<KindLayout> layout = o.layout;
   if (tree == TreeId::kAuto) {
-    tree = static_cast<TreeId>(snap.auto_tree);
+    tree = snap.auto_tree;
     // Steps are counted on our trees only: AUTO with want_steps is the best of those.
     if (o.want_steps && tree == TreeId::kEmbree) tree = snap.srdh ? TreeId::kSrdh : TreeId::kSah;
     // With no layout named, the kind that measured fastest (wide or stream) answers.
@@ -174,7 +174,7 @@ void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
   for (size_t i = 0; i < rays.size() && sample.size() < kSample; i += stride) sample.push_back(rays[i]);
   snap.timings.clear();
   if (sample.empty()) {
-    snap.auto_tree = static_cast<int>(TreeId::kEmbree);
+    snap.auto_tree = TreeId::kEmbree;
     snap.auto_layout = KindLayout::kEmbree;
     snap.auto_reason = "the ray set is empty: Embree answers until a rebuild has rays to time the trees on";
     return;
@@ -193,7 +193,7 @@ void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
     snap.timings.push_back({TreeIdName(k.tree), k.layout_name(snap), rate, sample.size()});
     if (!best || rate > best_rate) best = &k, best_row = snap.timings.size() - 1, best_rate = rate;
   }
-  snap.auto_tree = static_cast<int>(best->tree);
+  snap.auto_tree = best->tree;
   snap.auto_layout = best->layout;
   auto label = [](const TreeTiming& t) { return t.layout.empty() ? t.tree : absl::StrCat(t.tree, " ", t.layout); };
   std::string others;
@@ -205,7 +205,7 @@ void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
 }
 
 const TreeKind* AutoKind(const SceneSnapshot& snap) {
-  TreeId tree = static_cast<TreeId>(snap.auto_tree);
+  TreeId tree = snap.auto_tree;
   if (tree == TreeId::kEmbree) return FindKind(tree, KindLayout::kEmbree);
   return FindKind(tree, snap.auto_layout.value_or(KindLayout::kWide));
 }

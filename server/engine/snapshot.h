@@ -33,9 +33,9 @@ struct SceneSnapshot {
   Kernel sah_kernel = Kernel::kFrontToBack;  ///< the SAH tree's best measured fixed order
   std::shared_ptr<const WideTree> sah_wide;   ///< the SAH tree collapsed under sah_kernel
   std::shared_ptr<const WideTree> srdh_wide;  ///< the SRDH tree collapsed (null until a rebuild)
-  /// What TREE_AUTO answers with (a srdh.v1.Tree value): Embree until a rebuild has timed
-  /// the trees on the ray set, then the fastest.
-  int auto_tree = 3;
+  /// What TREE_AUTO answers with (never kAuto): Embree until a rebuild has timed the trees
+  /// on the ray set, then the fastest.
+  TreeId auto_tree = TreeId::kEmbree;
   /// The layout of the kind measured fastest, which TREE_AUTO answers on when a query names
   /// none (nullopt: the tree's default).
   std::optional<KindLayout> auto_layout;

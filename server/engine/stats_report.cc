@@ -91,7 +91,7 @@ SceneReport ReportScene(const SceneStatsInput& in) {
     s.trees.insert(s.trees.end(), std::make_move_iterator(rows.begin()), std::make_move_iterator(rows.end()));
   }
   const SceneSnapshot& snap = *in.snapshot;
-  s.auto_tree = TreeIdName(static_cast<TreeId>(snap.auto_tree));
+  s.auto_tree = TreeIdName(snap.auto_tree);
   s.auto_reason = snap.auto_reason;
   const TreeKind* auto_kind = AutoKind(snap);
   s.auto_layout = auto_kind && auto_kind->available(snap) ? auto_kind->layout_name(snap) : "";

@@ -84,7 +84,7 @@ void PutPart(std::vector<uint8_t>& out, uint32_t tag, const std::vector<uint8_t>
 std::vector<uint8_t> MetaPart(const SceneSnapshot& snap) {
   std::vector<uint8_t> m;
   PutValue<uint64_t>(m, snap.version);
-  PutValue<int32_t>(m, snap.auto_tree);
+  PutValue<int32_t>(m, static_cast<int32_t>(snap.auto_tree));
   PutValue<int32_t>(m, snap.auto_layout ? static_cast<int32_t>(*snap.auto_layout) : -1);
   PutValue<uint32_t>(m, static_cast<uint32_t>(snap.sah_kernel));
   PutValue<uint32_t>(m, 0);
@@ -198,13 +198,16 @@ absl::Status ReadMeta(std::span<const uint8_t> part, const Scene& scene, Decoded
   Cursor c(part);
   int32_t layout = 0;
   uint32_t kernel = 0, zero = 0, reason = 0;
+  int32_t auto_tree = 0;
   uint64_t triangles = 0;
   char digest[kDigest];
-  if (!c.Value(&out->version) || !c.Value(&out->auto_tree) || !c.Value(&layout) || !c.Value(&kernel) || !c.Value(&zero) ||
+  if (!c.Value(&out->version) || !c.Value(&auto_tree) || !c.Value(&layout) || !c.Value(&kernel) || !c.Value(&zero) ||
       !c.Value(&triangles) || !c.Take(digest, kDigest) || !c.Value(&reason) || !c.Value(&zero))
     return Loss("its META part is truncated");
   if (out->version == 0 || out->version == ~uint64_t{0}) return Loss(absl::StrCat("version ", out->version, " is not a tree's"));
-  if (out->auto_tree < 1 || out->auto_tree > 3) return Loss(absl::StrCat("auto tree ", out->auto_tree, " is not a tree"));
+  if (auto_tree < static_cast<int32_t>(TreeId::kSrdh) || auto_tree > static_cast<int32_t>(TreeId::kEmbree))
+    return Loss(absl::StrCat("auto tree ", auto_tree, " is not a tree"));
+  out->auto_tree = static_cast<TreeId>(auto_tree);
   if (layout < -1 || layout > static_cast<int32_t>(KindLayout::kEmbree)) return Loss(absl::StrCat("auto layout ", layout, " is not a layout"));
   if (kernel > static_cast<uint32_t>(Kernel::kBackToFront)) return Loss("the SAH tree's order is unknown");
   if (triangles != scene.TriangleCount() || std::string(digest, kDigest) != SceneDigest(scene))
@@ -318,7 +321,7 @@ absl::StatusOr<DecodedBundle> DecodeTreeBundle(std::span<const uint8_t> bytes, c
     absl::StatusOr<WideTree> srdh_wide = ReadWideTree((*parts)[4].second, *b.srdh, scene);
     if (!srdh_wide.ok()) return srdh_wide.status();
     b.srdh_wide = std::move(*srdh_wide);
-  } else if (b.auto_tree == 1) {
+  } else if (b.auto_tree == TreeId::kSrdh) {
     return Loss("auto answers on an SRDH tree the bundle does not hold");
   }
   return b;

@@ -50,7 +50,7 @@ std::vector<uint8_t> EncodeTreeBundle(const SceneSnapshot& snap, const std::stri
 /// A bundle decoded and checked.
 struct DecodedBundle {
   uint64_t version = 0;
-  int auto_tree = 3;
+  TreeId auto_tree = TreeId::kEmbree;
   std::optional<KindLayout> auto_layout;
   std::string auto_reason;
   Kernel sah_kernel = Kernel::kFrontToBack;

@@ -106,7 +106,7 @@ TEST(EngineTest, AutoAnswersOnTheKindItTimedFastest) {
   ASSERT_EQ(s.timings.size(), fast_kinds) << "one timing per fast kind";
   auto best = std::max_element(s.timings.begin(), s.timings.end(),
                                [](const TreeTiming& a, const TreeTiming& b) { return a.rays_per_second < b.rays_per_second; });
-  EXPECT_EQ(best->tree, TreeIdName(static_cast<TreeId>(s.auto_tree)));
+  EXPECT_EQ(best->tree, TreeIdName(s.auto_tree));
   EXPECT_NE(s.auto_reason.find(best->tree), std::string::npos) << s.auto_reason;
   absl::StatusOr<QueryResult> r = AnswerOccluded(s, f.rays, {.scene_id = "room"}, std::chrono::steady_clock::now());
   ASSERT_TRUE(r.ok()) << r.status();

@@ -157,7 +157,7 @@ TEST(StatsReportTest, EveryRegistryTreeAppearsAndTheCountersAddUp) {
   for (const TreeKind& k : TreeKinds())
     if (!k.counted) fast.insert({TreeIdName(k.tree), k.layout_name(snap)});
   EXPECT_EQ(timed, fast);
-  EXPECT_EQ(s.auto_tree, TreeIdName(static_cast<TreeId>(snap.auto_tree)));
+  EXPECT_EQ(s.auto_tree, TreeIdName(snap.auto_tree));
   EXPECT_EQ(s.auto_layout, AutoKind(snap)->layout_name(snap));
   EXPECT_EQ(s.version, 2u);
   EXPECT_EQ(s.rays_since_rebuild, 3u);
