@@ -523,7 +523,7 @@ absl::Status CheckWholeRays(const std::string& rays) {
 
 absl::StatusOr<Client::StreamResult> Client::OccludedStreamed(const std::string& id, const std::string& rays, size_t batch_rays,
                                                               int in_flight, v1::Tree tree, v1::Kernel kernel,
-                                                              v1::Layout layout, bool want_steps, v1::Precision precision,
+                                                              bool want_steps, v1::Layout layout, v1::Precision precision,
                                                               QueryModes modes) {
   if (absl::Status s = CheckWholeRays(rays); !s.ok()) return s;
   size_t n = rays.size() / 32;

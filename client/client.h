@@ -131,11 +131,11 @@ class Client {
     std::vector<uint32_t> steps;             ///< per ray, with want_steps
   };
   /// Many batches on one stream with up to `in_flight` outstanding (pipelining), answers in
-  /// order.
+  /// order. The query's arguments come in Occluded's order.
   absl::StatusOr<StreamResult> OccludedStreamed(const std::string& scene_id, const std::string& rays, size_t batch_rays = 65536,
                                                 int in_flight = 4, v1::Tree tree = v1::TREE_AUTO,
-                                                v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK,
-                                                v1::Layout layout = v1::LAYOUT_DEFAULT, bool want_steps = false,
+                                                v1::Kernel kernel = v1::KERNEL_FRONT_TO_BACK, bool want_steps = false,
+                                                v1::Layout layout = v1::LAYOUT_DEFAULT,
                                                 v1::Precision precision = v1::PRECISION_DEFAULT, QueryModes modes = {});
 
   /// A closest hit as the client keeps it.

@@ -378,8 +378,8 @@ int RunQuery(client::Client& c, const Options& o) {
   auto bytes = client::ReadFile(o.rays_path);
   if (!bytes.ok()) return Fail(bytes.status());
   auto t0 = std::chrono::steady_clock::now();
-  auto r = c.OccludedStreamed(o.id, *bytes, o.batch_rays, o.in_flight, client::ParseTree(o.tree), ParseKernel(o.kernel),
-                               client::ParseLayout(o.layout), false,
+  auto r = c.OccludedStreamed(o.id, *bytes, o.batch_rays, o.in_flight, client::ParseTree(o.tree), ParseKernel(o.kernel), false,
+                               client::ParseLayout(o.layout),
                                static_cast<v1::Precision>(EnumValue(v1::Precision_descriptor(), o.precision)),
                                {.alpha = static_cast<v1::Alpha>(EnumValue(v1::Alpha_descriptor(), o.alpha)),
                                 .stats = static_cast<v1::StatsMode>(EnumValue(v1::StatsMode_descriptor(), o.stats_mode))});

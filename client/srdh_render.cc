@@ -209,8 +209,8 @@ class ServerVisibility : public Visibility {
     return c_.IntersectStreamed(id_, Bytes(rays), o_.batch_rays, o_.in_flight);
   }
   absl::StatusOr<ShadowAnswers> Shadow(const std::vector<Ray>& rays, v1::Tree tree, bool want_steps) override {
-    auto occ = c_.OccludedStreamed(id_, Bytes(rays), o_.batch_rays, o_.in_flight, tree, v1::KERNEL_FRONT_TO_BACK,
-                                   want_steps ? v1::LAYOUT_BINARY : v1::LAYOUT_DEFAULT, want_steps);
+    auto occ = c_.OccludedStreamed(id_, Bytes(rays), o_.batch_rays, o_.in_flight, tree, v1::KERNEL_FRONT_TO_BACK, want_steps,
+                                   want_steps ? v1::LAYOUT_BINARY : v1::LAYOUT_DEFAULT);
     if (!occ.ok()) return occ.status();
     return ShadowAnswers{std::move(occ->occluded), std::move(occ->steps), occ->traversal_steps, occ->version, client::TreeLabel(occ->tree)};
   }

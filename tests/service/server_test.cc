@@ -874,7 +874,7 @@ TEST(ServerTest, ClientSetsDeadlinesAndMetadataPerCall) {
   short_deadline.timeout_seconds = 0.05;
   plain.SetCallOptions(short_deadline);
   auto t0 = std::chrono::steady_clock::now();
-  auto r = plain.OccludedStreamed(info->scene_id(), rays, 4096, 2, v1::TREE_SAH, v1::KERNEL_RANDOM, v1::LAYOUT_BINARY, true);
+  auto r = plain.OccludedStreamed(info->scene_id(), rays, 4096, 2, v1::TREE_SAH, v1::KERNEL_RANDOM, true, v1::LAYOUT_BINARY);
   EXPECT_EQ(r.status().code(), absl::StatusCode::kDeadlineExceeded) << r.status();
   EXPECT_LT(std::chrono::steady_clock::now() - t0, std::chrono::seconds(5));
 }
