@@ -77,7 +77,7 @@ set -euo pipefail
 source "$root/tests/load/lib.sh"
 mkdir -p "$work/full"
 mount -t tmpfs -o size=2100k tmpfs "$work/full"
-start_server "$work/full/data" --auto-rebuild false
+start_server "$work/full/data" --auto-rebuild false --sample-traffic 0  # the ray set is what was submitted
 id=$("$srdh" upload "$A" | tail -n 1)
 "$srdh" rays submit "$id" --rays "$work/a.rays" >/dev/null
 python3 -c "
@@ -99,7 +99,7 @@ echo "full disk: rays refused: $(tail -n 1 "$work/full.out")"
 "$srdh" query "$id" --rays "$work/a.rays" --out "$work/got.occ" --tree sah >/dev/null
 cmp -s "$work/got.occ" "$work/a.occ" || { echo "FAIL: answers changed on a full disk"; exit 1; }
 stop_server
-start_server "$work/full/data" --auto-rebuild false
+start_server "$work/full/data" --auto-rebuild false --sample-traffic 0  # the ray set is what was submitted
 "$srdh" scenes | grep -qx "$id" || { echo "FAIL: the stored scene was lost"; exit 1; }
 "$srdh" scene "$id" | grep -q "ray set 4096," || { echo "FAIL: the ray set was lost: $("$srdh" scene "$id")"; exit 1; }
 "$srdh" query "$id" --rays "$work/a.rays" --out "$work/got.occ" --tree sah >/dev/null
