@@ -9,6 +9,7 @@
 #include <cstddef>
 #include <cstring>
 #include <string>
+#include <tuple>
 #include <vector>
 
 #include "client/local_tracer.h"
@@ -196,6 +197,18 @@ TEST(TreeBundleTest, DamagedBundlesAreRefusedNamingTheFault) {
     std::memcpy(b.data() + sah_tree.at + kTreeHeader + nodes * sizeof(Node), &bad, 4);
     Resign(b, &sah_tree);
     EXPECT_THAT(std::string(Decode(b).message()), HasSubstr("names triangle"));
+  }
+  {  // the root's split axis past z, and its stored order past the four orders (found by
+     // fuzz_tree_bundle: the kernels index the ray's direction signs by the axis)
+    for (auto [at, value, words] : {std::tuple{offsetof(Node, axis), uint8_t{176}, "split axis 176"},
+                                    std::tuple{offsetof(Node, order), uint8_t{9}, "order"}}) {
+      std::vector<uint8_t> b = good;
+      b[srdh_tree.at + kTreeHeader + at] = value;
+      Resign(b, &srdh_tree);
+      absl::Status s = Decode(b);
+      EXPECT_EQ(s.code(), absl::StatusCode::kDataLoss);
+      EXPECT_THAT(std::string(s.message()), HasSubstr(words)) << s;
+    }
   }
   {  // the root's right child out of range
     std::vector<uint8_t> b = good;

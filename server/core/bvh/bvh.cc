@@ -60,6 +60,10 @@ absl::Status ValidateBvh(const Bvh& bvh, const Scene& scene, bool allow_duplicat
       }
       continue;
     }
+    // The kernels index the ray's direction signs by the axis and dispatch on the order.
+    if (node.axis > 2) return absl::InternalError(absl::StrCat("inner node ", index, " has split axis ", int(node.axis)));
+    if (node.order > static_cast<uint8_t>(Kernel::kBackToFront))
+      return absl::InternalError(absl::StrCat("inner node ", index, " stores order ", int(node.order)));
     uint32_t left = index + 1, right = node.offset;
     if (right <= left || right >= bvh.nodes.size())
       return absl::InternalError(absl::StrCat("inner node ", index, " has right child ", right));
