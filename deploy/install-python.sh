@@ -5,7 +5,7 @@
 # (client/python, imported as `srdh`, with its native extension srdh._native built by CMake from
 # this checkout), reinstalled each run so that it matches the checkout, with its mitsuba extra
 # (Mitsuba 3, and Debian's libllvm19 for Dr.Jit). Skips what is there. The package is built
-# without build isolation, in its persistent build directory (client/python/build/python/), through
+# without build isolation, in its persistent build directory (build-python/ at the top), through
 # ccache when there is one: a reinstall compiles only what changed. Needs the C++ dependencies of
 # deploy/install-deps.sh (Embree, TBB, abseil, ...; not gRPC's C++ side).
 set -euo pipefail

@@ -183,27 +183,27 @@ def test_auto_uses_shm_on_loopback_and_falls_back_when_off(tmp):
             assert e.value.code == grpc.StatusCode.FAILED_PRECONDITION and "--shared-memory false" in e.value.message
 
 
+def refused_registration(c, fd, size, code, words, first=None):
+    """RegisterRegion of `fd` refused with `code`, its message holding `words`."""
+    with pytest.raises((grpc.RpcError, srdh.Error)) as e:
+        RawRegion(c, fd, size, first).close()
+    got = (e.value.code(), e.value.details()) if isinstance(e.value, grpc.RpcError) else (e.value.code, str(e.value))
+    assert got[0] == code, got
+    assert words in got[1], got
+
+
 def test_refusals_name_what_was_wrong(unix_server):
-    import fcntl
     with srdh.Client(unix_server.address, transport="bytes") as c:
         me = os.getpid()
-
-        def refused(fd, size, code, words, first=None):
-            with pytest.raises((grpc.RpcError, srdh.Error)) as e:
-                RawRegion(c, fd, size, first).close()
-            got = (e.value.code(), e.value.details()) if isinstance(e.value, grpc.RpcError) else (e.value.code, str(e.value))
-            assert got[0] == code, got
-            assert words in got[1], got
-
         unsealed = sealed_memfd(1 << 16, seals=0)
-        refused(unsealed, 1 << 16, grpc.StatusCode.FAILED_PRECONDITION, "not sealed against shrinking")
+        refused_registration(c, unsealed, 1 << 16, grpc.StatusCode.FAILED_PRECONDITION, "not sealed against shrinking")
         fd = sealed_memfd(1 << 16)
-        refused(fd, (1 << 16) + 4096, grpc.StatusCode.FAILED_PRECONDITION, "size mismatch")
-        refused(fd, 65 << 20, grpc.StatusCode.RESOURCE_EXHAUSTED, "--shm-max-mib")
+        refused_registration(c, fd, (1 << 16) + 4096, grpc.StatusCode.FAILED_PRECONDITION, "size mismatch")
+        refused_registration(c, fd, 65 << 20, grpc.StatusCode.RESOURCE_EXHAUSTED, "--shm-max-mib")
         # A pid and descriptor named (the server would open /proc/PID/fd/FD): refused, whoever's.
-        refused(fd, 1 << 16, grpc.StatusCode.INVALID_ARGUMENT, "pid and fd are not accepted",
-                first=pb.RegisterRegionRequest(pid=me, fd=fd, size=1 << 16))
-        refused(fd, 0, grpc.StatusCode.INVALID_ARGUMENT, "size 0")
+        refused_registration(c, fd, 1 << 16, grpc.StatusCode.INVALID_ARGUMENT, "pid and fd are not accepted",
+                             first=pb.RegisterRegionRequest(pid=me, fd=fd, size=1 << 16))
+        refused_registration(c, fd, 0, grpc.StatusCode.INVALID_ARGUMENT, "size 0")
         # Nothing about other processes comes back: a live pid and a pid that cannot exist read the same.
         msgs = set()
         for pid in (1, 4194304 + 12345):
@@ -212,8 +212,14 @@ def test_refusals_name_what_was_wrong(unix_server):
             msgs.add((e.value.code(), e.value.details()))
         assert len(msgs) == 1, msgs
         with open(os.path.join(ROOM, "view.json"), "rb") as f:  # a regular file, not a memfd
-            refused(f.fileno(), os.fstat(f.fileno()).st_size, grpc.StatusCode.FAILED_PRECONDITION, "not a memfd")
-        # The handoff socket itself: a nonce never given, none at all, or a descriptor missing.
+            refused_registration(c, f.fileno(), os.fstat(f.fileno()).st_size, grpc.StatusCode.FAILED_PRECONDITION, "not a memfd")
+        for x in (unsealed, fd):
+            os.close(x)
+
+
+def test_the_handoff_socket_refuses_a_wrong_nonce_and_a_missing_descriptor(unix_server):
+    with srdh.Client(unix_server.address, transport="bytes") as c:
+        fd = sealed_memfd(1 << 16)
         pending = c._stub.RegisterRegion(iter([pb.RegisterRegionRequest(size=4096)]), metadata=c._metadata, timeout=30)
         try:
             offer = next(pending)
@@ -228,8 +234,12 @@ def test_refusals_name_what_was_wrong(unix_server):
                 assert "carries 0 descriptors" in raw.recv(512).decode()
         finally:
             pending.cancel()
+            os.close(fd)
 
-        # A good region, then batches that reach outside it.
+
+def test_batches_outside_a_region_and_regions_past_the_bound_are_refused(unix_server):
+    with srdh.Client(unix_server.address, transport="bytes") as c:
+        fd = sealed_memfd(1 << 16)
         r = RawRegion(c, fd, 1 << 16)
         try:
             req = lambda **kw: pb.OccludedRequest(scene_id=unix_server.scene, shm=pb.SharedBatch(region_id=r.id, **kw))  # noqa: E731
@@ -269,8 +279,7 @@ def test_refusals_name_what_was_wrong(unix_server):
                 x.close()
         finally:
             r.close()
-        for x in (unsealed, fd):
-            os.close(x)
+        os.close(fd)
 
 
 def test_a_memfd_shrunk_and_sealed_during_its_registration_is_never_mapped(unix_server):

@@ -83,6 +83,122 @@ struct OccluderCache {
   }
 };
 
+/// One block's rays (kStreamBlock at most; the octants' caches carry over from block to block)
+/// bucketed by direction octant, in arrival order: order[start[o] ..
+/// start[o + 1]) are octant o's indices into the block. Their answers start at 0.
+[[gnu::always_inline]] inline void BucketByOctant(const Ray* rays, size_t n, uint8_t* occ, uint8_t* octant_of, uint32_t* order,
+                                                  size_t start[9]) {
+  for (int o = 0; o < 9; ++o) start[o] = 0;
+  for (size_t i = 0; i < n; ++i) {
+    octant_of[i] = static_cast<uint8_t>(OctantOf(rays[i]));
+    ++start[octant_of[i] + 1];
+    occ[i] = 0;
+  }
+  for (int o = 0; o < 8; ++o) start[o + 1] += start[o];
+  size_t fill[8];
+  for (int o = 0; o < 8; ++o) fill[o] = start[o];
+  for (size_t i = 0; i < n; ++i) order[fill[octant_of[i]]++] = static_cast<uint32_t>(i);
+}
+
+/// The bounds rows a ray of octant `o` enters (near) and leaves (far) a box by, per axis.
+[[gnu::always_inline]] inline void OctantRows(int o, int near_row[3], int far_row[3]) {
+  for (int a = 0; a < 3; ++a) {
+    const bool neg = (o >> a) & 1;  // OctantNegative(o, a), spelled out as OctantOf is
+    near_row[a] = a + (neg ? 3 : 0);
+    far_row[a] = a + (neg ? 0 : 3);
+  }
+}
+
+/// The rays of `active` finish the subtree `ref` alone, each on the single-ray step (no masks
+/// to keep there); `stop` takes each one that is occluded.
+template <int W, bool kRobust, bool kCounted, class Group, class Stop>
+[[gnu::always_inline]] inline void FinishAlone(WideView<W> t, const Scene& scene, const Group& group, uint64_t active, uint32_t ref, int o,
+                                               const int* near_row, const int* far_row, uint32_t* single_stack, CountVisit& count, Stop&& stop) {
+  for (uint64_t a = active; a; a &= a - 1) {
+    const int j = __builtin_ctzll(a);
+    RayState<W> one(group.Single(j, o, near_row, far_row), single_stack);
+    one.ref = ref;
+    StepResult res;
+    if constexpr (kCounted) {
+      do res = Step<W, CountVisit, kRobust, false>(t, scene, one, count, group.Watertight(j)); while (res == kGoOn);
+    } else {
+      NoVisit none;
+      do res = Step<W, NoVisit, kRobust, false>(t, scene, one, none, group.Watertight(j)); while (res == kGoOn);
+    }
+    if (res == kHit) stop(uint64_t{1} << j);
+  }
+}
+
+/// Node `ref`'s children that rays of `cm` enter, pushed last position first (so that the
+/// octant's first is popped first). Without a branch: each entry is written and kept when it
+/// has rays. (WideOrder<W>::Slot(ord, k), spelled out as OctantOf is.)
+template <int W>
+[[gnu::always_inline]] inline void PushChildren(const WideNode<W>& node, uint32_t ref, int o, const uint64_t* cm, StreamEntry* stack, int& top) {
+  const uint32_t ord = WideOrder<W>::Load(node.orders, o);
+#pragma GCC unroll 8
+  for (int k = W - 1; k >= 0; --k) {
+    const uint32_t slot = (ord >> (WideOrder<W>::kSlotBits * k)) & WideOrder<W>::kSlotMask;
+    stack[top] = {node.child[slot], ref * 8 + slot, cm[slot]};
+    top += cm[slot] != 0;
+  }
+}
+
+/// The rays of `live` that cached or learned leaf `leaf` occludes: its box, then its
+/// triangles for the rays that enter it.
+template <int W, bool kCounted, class Group>
+[[gnu::always_inline]] inline uint64_t LeafOccludes(WideView<W> t, const Scene& scene, const Group& group, const OccluderLeaf& leaf,
+                                                    uint64_t live, const int* near_row, const int* far_row, StreamCounters& c) {
+  if constexpr (kCounted) c.cache_boxes += __builtin_popcountll(live);
+  const uint64_t enter = group.BoxHits(leaf.box, live, near_row, far_row);
+  if (!enter) return 0;
+  if constexpr (kCounted) c.cache_leaves += __builtin_popcountll(enter);
+  return group.LeafHits(t.packs, leaf.ref, scene, enter);
+}
+
+/// The rays of `active` that the tree's leaf `e` occludes; a leaf that stops any is cached for
+/// the octant (its box read from its parent's slot).
+template <int W, bool kCounted, class Group>
+[[gnu::always_inline]] inline uint64_t TreeLeafHits(WideView<W> t, const Scene& scene, const Group& group, const StreamEntry& e, uint64_t active,
+                                                    int capacity, OccluderCache& cache, CountVisit& count, StreamCounters& c) {
+  if constexpr (kCounted) {
+    ++c.group_leaves;
+    for (int k = __builtin_popcountll(active); k > 0; --k) count.Leaf(t.packs, e.ref);
+  }
+  const uint64_t hit = group.LeafHits(t.packs, e.ref, scene, active);
+  if (hit && capacity > 0) {
+    float box[6];
+    SlotBox(t.nodes[e.parent / 8], static_cast<int>(e.parent % 8), box);
+    cache.Insert(e.ref, box, capacity);
+  }
+  return hit;
+}
+
+inline uint64_t CountOccluded(const uint8_t* occ, size_t n) {
+  uint64_t k = 0;
+  for (size_t i = 0; i < n; ++i) k += occ[i];
+  return k;
+}
+
+/// The group's rays tested first against the octant's cached occluders (those that stopped
+/// its recent rays, each promoted when it stops one again) and then its learned leaves;
+/// `probe` tests one leaf and stops the rays it occludes, so `live` shrinks as they go.
+template <int W, bool kCounted, class Probe>
+[[gnu::always_inline]] inline void ProbeOccluders(WideView<W> t, const StreamParams& params, int o, int capacity, int m, OccluderCache& cache,
+                                                  const uint64_t& live, Probe&& probe, StreamCounters& c) {
+  if (capacity > 0) {
+    if constexpr (kCounted) c.cache_probes += m;
+    for (int k = 0; k < cache.count && live; ++k) {
+      const uint64_t hit = probe(cache.entry[k]);
+      if constexpr (kCounted) c.cache_hits += __builtin_popcountll(hit);
+      if (hit) cache.Promote(k);  // entries after k keep their places
+    }
+  }
+  for (int k = 0, hot = HotCount(t, params, o); k < hot && live; ++k) {
+    const uint64_t hit = probe(t.hot[kMaxHotLeaves * o + k]);
+    if constexpr (kCounted) c.hot_hits += __builtin_popcountll(hit);
+  }
+}
+
 /// The stream kernel, over a group policy (RowGroup, or ColumnGroup8 for wide8 on AVX2 and up).
 template <int W, bool kRobust, bool kCounted, class Group>
 void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n, uint8_t* occ, const StreamParams& params,
@@ -91,7 +207,6 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
   const int capacity = params.cache < 0 ? 0 : params.cache > kMaxOccluderCache ? kMaxOccluderCache : params.cache;
   StreamCounters c;
   CountVisit count;
-  NoVisit none;
   Group group;
   uint32_t idx[kMaxStreamWidth];
   const Ray* ptr[kMaxStreamWidth];
@@ -101,28 +216,15 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
   uint32_t order[kStreamBlock];
   uint8_t octant_of[kStreamBlock];
   for (size_t block = 0; block < n; block += kStreamBlock) {
-    // Octant buckets in arrival order (blocks of kStreamBlock rays; the caches carry over).
     const size_t bn = n - block < kStreamBlock ? n - block : kStreamBlock;
     const Ray* brays = rays + block;
     uint8_t* bocc = occ + block;
-    size_t start[9] = {};
-    for (size_t i = 0; i < bn; ++i) {
-      octant_of[i] = static_cast<uint8_t>(OctantOf(brays[i]));
-      ++start[octant_of[i] + 1];
-      bocc[i] = 0;
-    }
-    for (int o = 0; o < 8; ++o) start[o + 1] += start[o];
-    size_t fill[8];
-    for (int o = 0; o < 8; ++o) fill[o] = start[o];
-    for (size_t i = 0; i < bn; ++i) order[fill[octant_of[i]]++] = static_cast<uint32_t>(i);
+    size_t start[9];
+    BucketByOctant(brays, bn, bocc, octant_of, order, start);
     for (int o = 0; o < 8; ++o) {
       OccluderCache& cache = caches[o];
       int near_row[3], far_row[3];
-      for (int a = 0; a < 3; ++a) {
-        const bool neg = (o >> a) & 1;  // OctantNegative(o, a), spelled out as OctantOf is
-        near_row[a] = a + (neg ? 3 : 0);
-        far_row[a] = a + (neg ? 0 : 3);
-      }
+      OctantRows(o, near_row, far_row);
       for (size_t g = start[o]; g < start[o + 1]; g += width) {
         const int m = static_cast<int>(start[o + 1] - g < size_t(width) ? start[o + 1] - g : width);
         if constexpr (kCounted) ++c.groups;
@@ -136,28 +238,12 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
           live &= ~hit;
           for (uint64_t a = hit; a; a &= a - 1) bocc[idx[__builtin_ctzll(a)]] = 1;
         };
-        // A cached or learned leaf, tested for the group's live rays: box, then triangles.
-        auto probe = [&](const OccluderLeaf& leaf) -> uint64_t {
-          if constexpr (kCounted) c.cache_boxes += __builtin_popcountll(live);
-          const uint64_t enter = group.BoxHits(leaf.box, live, near_row, far_row);
-          if (!enter) return 0;
-          if constexpr (kCounted) c.cache_leaves += __builtin_popcountll(enter);
-          const uint64_t hit = group.LeafHits(t.packs, leaf.ref, scene, enter);
+        auto probe = [&](const OccluderLeaf& leaf) {
+          const uint64_t hit = LeafOccludes<W, kCounted>(t, scene, group, leaf, live, near_row, far_row, c);
           stop(hit);
           return hit;
         };
-        if (capacity > 0) {
-          if constexpr (kCounted) c.cache_probes += m;
-          for (int k = 0; k < cache.count && live; ++k) {
-            const uint64_t hit = probe(cache.entry[k]);
-            if constexpr (kCounted) c.cache_hits += __builtin_popcountll(hit);
-            if (hit) cache.Promote(k);  // entries after k keep their places
-          }
-        }
-        for (int k = 0, hot = HotCount(t, params, o); k < hot && live; ++k) {
-          const uint64_t hit = probe(t.hot[kMaxHotLeaves * o + k]);
-          if constexpr (kCounted) c.hot_hits += __builtin_popcountll(hit);
-        }
+        ProbeOccluders<W, kCounted>(t, params, o, capacity, m, cache, live, probe, c);
         if (live == 0) continue;
         int top = 0;
         stack[top++] = {0, 0, live};
@@ -166,37 +252,14 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
           const uint64_t active = e.mask & live;
           if (active == 0) continue;
           if (e.ref & kWideLeafBit) {
-            if constexpr (kCounted) {
-              ++c.group_leaves;
-              for (int k = __builtin_popcountll(active); k > 0; --k) count.Leaf(t.packs, e.ref);
-            }
-            const uint64_t hit = group.LeafHits(t.packs, e.ref, scene, active);
-            if (hit) {
+            if (const uint64_t hit = TreeLeafHits<W, kCounted>(t, scene, group, e, active, capacity, cache, count, c)) {
               stop(hit);
-              if (capacity > 0) {
-                float box[6];
-                SlotBox(t.nodes[e.parent / 8], static_cast<int>(e.parent % 8), box);
-                cache.Insert(e.ref, box, capacity);
-              }
               if (live == 0) break;
             }
             continue;
           }
           if (params.single_below > 0 && __builtin_popcountll(active) <= params.single_below) {
-            // Few rays left under this node: each finishes the subtree alone on the
-            // single-ray step, where there are no masks to keep.
-            for (uint64_t a = active; a; a &= a - 1) {
-              const int j = __builtin_ctzll(a);
-              RayState<W> one(group.Single(j, o, near_row, far_row), single_stack);
-              one.ref = e.ref;
-              StepResult res;
-              if constexpr (kCounted) {
-                do res = Step<W, CountVisit, kRobust, false>(t, scene, one, count, group.Watertight(j)); while (res == kGoOn);
-              } else {
-                do res = Step<W, NoVisit, kRobust, false>(t, scene, one, none, group.Watertight(j)); while (res == kGoOn);
-              }
-              if (res == kHit) stop(uint64_t{1} << j);
-            }
+            FinishAlone<W, kRobust, kCounted>(t, scene, group, active, e.ref, o, near_row, far_row, single_stack, count, stop);
             if (live == 0) break;
             continue;
           }
@@ -207,23 +270,14 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
           }
           uint64_t cm[W];
           group.NodeMasks(node, active, near_row, far_row, cm);
-          const uint32_t ord = WideOrder<W>::Load(node.orders, o);
-          // Last position first, so that the first is popped first. Without a branch: each
-          // entry is written and kept when it has rays. (WideOrder<W>::Slot(ord, k), spelled
-          // out as OctantOf is.)
-#pragma GCC unroll 8
-          for (int k = W - 1; k >= 0; --k) {
-            const uint32_t slot = (ord >> (WideOrder<W>::kSlotBits * k)) & WideOrder<W>::kSlotMask;
-            stack[top] = {node.child[slot], e.ref * 8 + slot, cm[slot]};
-            top += cm[slot] != 0;
-          }
+          PushChildren<W>(node, e.ref, o, cm, stack, top);
         }
       }
     }
   }
   if constexpr (kCounted) {
     c.wide += count.c;
-    for (size_t i = 0; i < n; ++i) c.occluded += occ[i];
+    c.occluded += CountOccluded(occ, n);
     *out += c;
   }
 }

@@ -239,11 +239,25 @@ class Rotator {
     return out;
   }
 
-  void TryRotations(TNode* n, TNode* const parts[6], const std::vector<uint32_t>& inside, std::vector<std::array<uint8_t, 2>>* found) {
-    const size_t m = inside.size();
-    // Each ray's cost and hit in every part, measured once; an inner child's from its two
-    // children's (what its own traversal would count), not traversed again.
-    std::vector<std::array<Cost, 6>> cost(m);
+  /// Kensler's four rotations: the node keeps part `direct` and a new inner node over parts
+  /// `p` and `q`.
+  struct Candidate {
+    int direct, p, q;
+  };
+  /// The cheapest rotation found so far, and the arrangement Export will see for it.
+  struct Rotation {
+    uint64_t cost = 0;
+    int candidate = -1;  ///< none: the current shape stays
+    Kernel outer = Kernel::kLeftFirst, inner = Kernel::kLeftFirst;
+    bool new_left = false, inner_swap = false;
+    int outer_axis = 0, inner_axis = 0;
+  };
+  using PartCosts = std::vector<std::array<Cost, 6>>;
+
+  /// Each ray's cost and hit in every part, measured once; an inner child's from its two
+  /// children's (what its own traversal would count), not traversed again.
+  PartCosts MeasureParts(TNode* const parts[6], const std::vector<uint32_t>& inside) {
+    PartCosts cost(inside.size());
     auto measure = [&](size_t k) {
       const RayPrecomp& r = pre_[inside[k]];
       for (int p = 2; p < 6; ++p)
@@ -251,102 +265,110 @@ class Rotator {
       for (int c = 0; c < 2; ++c)
         cost[k][c] = parts[2 + 2 * c] ? Combine(parts[c], cost[k][2 + 2 * c], cost[k][3 + 2 * c], r) : Measure(parts[c], r);
     };
-    if (m >= kParallelRays) tbb::parallel_for(size_t{0}, m, measure);
-    else for (size_t k = 0; k < m; ++k) measure(k);
-    // The current shape's cost under the current order, the bar to beat.
+    if (inside.size() >= kParallelRays) tbb::parallel_for(size_t{0}, inside.size(), measure);
+    else for (size_t k = 0; k < inside.size(); ++k) measure(k);
+    return cost;
+  }
+
+  /// The current shape's cost under the current order: the bar a rotation must beat.
+  uint64_t CurrentCost(const TNode* n, const PartCosts& cost, const std::vector<uint32_t>& inside) const {
     uint64_t current = 0;
-    for (size_t k = 0; k < m; ++k) {
+    for (size_t k = 0; k < inside.size(); ++k) {
       bool lf = LeftFirst(static_cast<Kernel>(n->order), n->axis, pre_[inside[k]]);
       const Cost& f = cost[k][lf ? 0 : 1];
       current += f.steps + (f.found ? 0 : cost[k][lf ? 1 : 0].steps);
     }
-    // Rotations: swap child `keep`'s sibling with one of `keep`'s... Kensler's four: the node
-    // keeps one part directly and a new inner node over the other two of three.
-    struct Candidate { int direct, p, q; };
-    std::vector<Candidate> candidates;
-    if (parts[4]) candidates.push_back({4, 0, 5}), candidates.push_back({5, 0, 4});  // child 0 swapped into child 1
-    if (parts[2]) candidates.push_back({2, 1, 3}), candidates.push_back({3, 1, 2});  // child 1 swapped into child 0
-    uint64_t best = current;
-    int best_c = -1;
-    Kernel best_outer = Kernel::kLeftFirst, best_inner = Kernel::kLeftFirst;
-    bool best_new_left = false;
-    int best_outer_axis = 0, best_inner_axis = 0;
-    bool best_inner_swap = false;
-    for (size_t ci = 0; ci < candidates.size(); ++ci) {
-      const Candidate& c = candidates[ci];
-      Bounds3 inner_box = Union(parts[c.p]->box, parts[c.q]->box);
-      // Arrangement of the new inner node and of the node, as Export will see them.
-      TNode inner_probe;
-      inner_probe.box = inner_box;
-      inner_probe.child[0] = parts[c.p];
-      inner_probe.child[1] = parts[c.q];
-      Arrange(&inner_probe);
-      bool inner_swap = inner_probe.child[0] != parts[c.p];
-      int ip = inner_swap ? c.q : c.p, iq = inner_swap ? c.p : c.q;  // left, right of the new node
-      TNode outer_probe;
-      outer_probe.box = n->box;
-      outer_probe.child[0] = parts[c.direct];
-      outer_probe.child[1] = &inner_probe;
-      Arrange(&outer_probe);
-      bool new_left = outer_probe.child[0] == &inner_probe;
-      // Per ray: whether it enters the new node's box.
-      std::vector<uint8_t> enters(m);
+    return current;
+  }
+
+  /// Candidate `ci` under every pair of orders (outer, inner); `best` takes the cheapest that
+  /// beats it.
+  void TryCandidate(const TNode* n, TNode* const parts[6], const Candidate& c, int ci, const PartCosts& cost,
+                    const std::vector<uint32_t>& inside, Rotation* best) const {
+    const size_t m = inside.size();
+    Bounds3 inner_box = Union(parts[c.p]->box, parts[c.q]->box);
+    // Arrangement of the new inner node and of the node, as Export will see them.
+    TNode inner_probe;
+    inner_probe.box = inner_box;
+    inner_probe.child[0] = parts[c.p];
+    inner_probe.child[1] = parts[c.q];
+    Arrange(&inner_probe);
+    bool inner_swap = inner_probe.child[0] != parts[c.p];
+    int ip = inner_swap ? c.q : c.p, iq = inner_swap ? c.p : c.q;  // left, right of the new node
+    TNode outer_probe;
+    outer_probe.box = n->box;
+    outer_probe.child[0] = parts[c.direct];
+    outer_probe.child[1] = &inner_probe;
+    Arrange(&outer_probe);
+    bool new_left = outer_probe.child[0] == &inner_probe;
+    // Per ray: whether it enters the new node's box.
+    std::vector<uint8_t> enters(m);
+    for (size_t k = 0; k < m; ++k) {
+      float t;
+      enters[k] = IntersectBox(&inner_box.min.x, pre_[inside[k]], pre_[inside[k]].tmax, &t);
+    }
+    for (Kernel inner_order : kOrders) {
+      // Cost and hit of the new node per ray.
+      std::vector<Cost> in(m);
       for (size_t k = 0; k < m; ++k) {
-        float t;
-        enters[k] = IntersectBox(&inner_box.min.x, pre_[inside[k]], pre_[inside[k]].tmax, &t);
+        in[k].steps = 1;
+        if (!enters[k]) continue;
+        bool lf = LeftFirst(inner_order, inner_probe.axis, pre_[inside[k]]);
+        const Cost& f = cost[k][lf ? ip : iq];
+        const Cost& s = cost[k][lf ? iq : ip];
+        in[k].steps += f.steps + (f.found ? 0 : s.steps);
+        in[k].found = f.found || s.found;
       }
-      for (Kernel inner_order : kOrders) {
-        // Cost and hit of the new node per ray.
-        std::vector<Cost> in(m);
-        for (size_t k = 0; k < m; ++k) {
-          in[k].steps = 1;
-          if (!enters[k]) continue;
-          bool lf = LeftFirst(inner_order, inner_probe.axis, pre_[inside[k]]);
-          const Cost& f = cost[k][lf ? ip : iq];
-          const Cost& s = cost[k][lf ? iq : ip];
-          in[k].steps += f.steps + (f.found ? 0 : s.steps);
-          in[k].found = f.found || s.found;
+      for (Kernel outer_order : kOrders) {
+        uint64_t total = 0;
+        for (size_t k = 0; k < m && total < best->cost; ++k) {
+          bool new_first = LeftFirst(outer_order, outer_probe.axis, pre_[inside[k]]) == new_left;
+          const Cost& d = cost[k][c.direct];
+          if (new_first) total += in[k].steps + (in[k].found ? 0 : d.steps);
+          else total += d.steps + (d.found ? 0 : in[k].steps);
         }
-        for (Kernel outer_order : kOrders) {
-          uint64_t total = 0;
-          for (size_t k = 0; k < m && total < best; ++k) {
-            bool lf = LeftFirst(outer_order, outer_probe.axis, pre_[inside[k]]);
-            bool new_first = lf == new_left;
-            const Cost& d = cost[k][c.direct];
-            if (new_first) total += in[k].steps + (in[k].found ? 0 : d.steps);
-            else total += d.steps + (d.found ? 0 : in[k].steps);
-          }
-          if (total < best) {
-            best = total, best_c = static_cast<int>(ci), best_outer = outer_order, best_inner = inner_order;
-            best_new_left = new_left, best_outer_axis = outer_probe.axis, best_inner_axis = inner_probe.axis;
-            best_inner_swap = inner_swap;
-          }
-        }
+        if (total < best->cost)
+          *best = {total, ci, outer_order, inner_order, new_left, inner_swap, outer_probe.axis, inner_probe.axis};
       }
     }
-    found->resize(m);
-    if (best_c < 0) {
-      for (size_t k = 0; k < m; ++k) (*found)[k] = {cost[k][0].found, cost[k][1].found};
-      return;
-    }
-    const Candidate& c = candidates[best_c];
+  }
+
+  /// Rebuilds `n` as rotation `r` and writes, per ray, whether each of its children finds a hit.
+  void ApplyRotation(TNode* n, TNode* const parts[6], const Candidate& c, const Rotation& r, const PartCosts& cost,
+                     const std::vector<uint32_t>& inside, std::vector<std::array<uint8_t, 2>>* found) {
     TNode* inner = New();
     inner->box = Union(parts[c.p]->box, parts[c.q]->box);
-    inner->child[0] = parts[best_inner_swap ? c.q : c.p];
-    inner->child[1] = parts[best_inner_swap ? c.p : c.q];
-    inner->axis = static_cast<uint8_t>(best_inner_axis);
-    inner->order = static_cast<uint8_t>(best_inner);
-    n->child[best_new_left ? 0 : 1] = inner;
-    n->child[best_new_left ? 1 : 0] = parts[c.direct];
-    n->axis = static_cast<uint8_t>(best_outer_axis);
-    n->order = static_cast<uint8_t>(best_outer);
-    for (size_t k = 0; k < m; ++k) {
+    inner->child[0] = parts[r.inner_swap ? c.q : c.p];
+    inner->child[1] = parts[r.inner_swap ? c.p : c.q];
+    inner->axis = static_cast<uint8_t>(r.inner_axis);
+    inner->order = static_cast<uint8_t>(r.inner);
+    n->child[r.new_left ? 0 : 1] = inner;
+    n->child[r.new_left ? 1 : 0] = parts[c.direct];
+    n->axis = static_cast<uint8_t>(r.outer_axis);
+    n->order = static_cast<uint8_t>(r.outer);
+    for (size_t k = 0; k < inside.size(); ++k) {
       float t;
       const bool enters = IntersectBox(&inner->box.min.x, pre_[inside[k]], pre_[inside[k]].tmax, &t);
       const uint8_t in_new = enters && (cost[k][c.p].found || cost[k][c.q].found), in_direct = cost[k][c.direct].found;
-      (*found)[k] = best_new_left ? std::array<uint8_t, 2>{in_new, in_direct} : std::array<uint8_t, 2>{in_direct, in_new};
+      (*found)[k] = r.new_left ? std::array<uint8_t, 2>{in_new, in_direct} : std::array<uint8_t, 2>{in_direct, in_new};
     }
     ++rotations_;
+  }
+
+  void TryRotations(TNode* n, TNode* const parts[6], const std::vector<uint32_t>& inside, std::vector<std::array<uint8_t, 2>>* found) {
+    const PartCosts cost = MeasureParts(parts, inside);
+    std::vector<Candidate> candidates;
+    if (parts[4]) candidates.push_back({4, 0, 5}), candidates.push_back({5, 0, 4});  // child 0 swapped into child 1
+    if (parts[2]) candidates.push_back({2, 1, 3}), candidates.push_back({3, 1, 2});  // child 1 swapped into child 0
+    Rotation best;
+    best.cost = CurrentCost(n, cost, inside);
+    for (size_t ci = 0; ci < candidates.size(); ++ci) TryCandidate(n, parts, candidates[ci], static_cast<int>(ci), cost, inside, &best);
+    found->resize(inside.size());
+    if (best.candidate < 0) {
+      for (size_t k = 0; k < inside.size(); ++k) (*found)[k] = {cost[k][0].found, cost[k][1].found};
+      return;
+    }
+    ApplyRotation(n, parts, candidates[best.candidate], best, cost, inside, found);
   }
 
   const Bvh& bvh_;
