@@ -241,28 +241,38 @@ absl::Status ServerVisibility::LearnFrom(const std::vector<Ray>& rays) {
   return absl::OkStatus();
 }
 
+/// Closest hits from a tracer in this process (LocalTracer or AttachedTracer).
+template <class Tracer>
+absl::StatusOr<std::vector<HitResult>> PrimaryIn(Tracer& t, const std::vector<Ray>& rays, int threads) {
+  std::vector<Hit> hits(rays.size());
+  if (absl::Status s = t.Intersect(rays, hits.data(), threads); !s.ok()) return s;
+  std::vector<HitResult> out(rays.size());
+  for (size_t i = 0; i < rays.size(); ++i) out[i] = {hits[i].t, hits[i].triangle, hits[i].u, hits[i].v};
+  return out;
+}
+
+/// Shadow rays answered by a tracer in this process, with the tree and version that answered.
+template <class Tracer>
+absl::StatusOr<ShadowAnswers> ShadowIn(Tracer& t, const std::vector<Ray>& rays, v1::Tree tree, bool want_steps, int threads) {
+  ShadowAnswers a;
+  a.occluded.resize(rays.size());
+  a.steps.resize(want_steps ? rays.size() : 0);
+  LocalAnswerInfo info;
+  LocalQuery q{.tree = static_cast<service::TreeId>(tree), .threads = threads, .steps_out = want_steps ? a.steps.data() : nullptr, .info = &info};
+  if (absl::Status s = t.Occluded(rays, a.occluded.data(), q); !s.ok()) return s;
+  a.traversal_steps = info.traversal_steps;
+  a.version = info.version;
+  a.tree = info.tree.empty() ? "auto" : info.tree;
+  return a;
+}
+
 /// Visibility from the engine in this process (--local): no server, the same answers.
 class LocalVisibility : public Visibility {
  public:
   LocalVisibility(std::unique_ptr<LocalTracer> t, int threads) : t_(std::move(t)), threads_(threads) {}
-  absl::StatusOr<std::vector<HitResult>> Primary(const std::vector<Ray>& rays) override {
-    std::vector<Hit> hits(rays.size());
-    if (absl::Status s = t_->Intersect(rays, hits.data(), threads_); !s.ok()) return s;
-    std::vector<HitResult> out(rays.size());
-    for (size_t i = 0; i < rays.size(); ++i) out[i] = {hits[i].t, hits[i].triangle, hits[i].u, hits[i].v};
-    return out;
-  }
+  absl::StatusOr<std::vector<HitResult>> Primary(const std::vector<Ray>& rays) override { return PrimaryIn(*t_, rays, threads_); }
   absl::StatusOr<ShadowAnswers> Shadow(const std::vector<Ray>& rays, v1::Tree tree, bool want_steps) override {
-    ShadowAnswers a;
-    a.occluded.resize(rays.size());
-    a.steps.resize(want_steps ? rays.size() : 0);
-    LocalAnswerInfo info;
-    LocalQuery q{.tree = static_cast<service::TreeId>(tree), .threads = threads_, .steps_out = want_steps ? a.steps.data() : nullptr, .info = &info};
-    if (absl::Status s = t_->Occluded(rays, a.occluded.data(), q); !s.ok()) return s;
-    a.traversal_steps = info.traversal_steps;
-    a.version = info.version;
-    a.tree = info.tree.empty() ? "auto" : info.tree;
-    return a;
+    return ShadowIn(*t_, rays, tree, want_steps, threads_);
   }
   absl::Status LearnFrom(const std::vector<Ray>& rays) override;
   const char* HowShadowRaysTravelled() const override { return "answered in this process (--local)"; }
@@ -292,24 +302,9 @@ class AttachedVisibility : public Visibility {
  public:
   AttachedVisibility(std::unique_ptr<AttachedTracer> t, client::Client& c, const Options& o, int threads)
       : t_(std::move(t)), c_(c), server_(c, t_->scene_id(), o), threads_(threads) {}
-  absl::StatusOr<std::vector<HitResult>> Primary(const std::vector<Ray>& rays) override {
-    std::vector<Hit> hits(rays.size());
-    if (absl::Status s = t_->Intersect(rays, hits.data(), threads_); !s.ok()) return s;
-    std::vector<HitResult> out(rays.size());
-    for (size_t i = 0; i < rays.size(); ++i) out[i] = {hits[i].t, hits[i].triangle, hits[i].u, hits[i].v};
-    return out;
-  }
+  absl::StatusOr<std::vector<HitResult>> Primary(const std::vector<Ray>& rays) override { return PrimaryIn(*t_, rays, threads_); }
   absl::StatusOr<ShadowAnswers> Shadow(const std::vector<Ray>& rays, v1::Tree tree, bool want_steps) override {
-    ShadowAnswers a;
-    a.occluded.resize(rays.size());
-    a.steps.resize(want_steps ? rays.size() : 0);
-    LocalAnswerInfo info;
-    LocalQuery q{.tree = static_cast<service::TreeId>(tree), .threads = threads_, .steps_out = want_steps ? a.steps.data() : nullptr, .info = &info};
-    if (absl::Status s = t_->Occluded(rays, a.occluded.data(), q); !s.ok()) return s;
-    a.traversal_steps = info.traversal_steps;
-    a.version = info.version;
-    a.tree = info.tree.empty() ? "auto" : info.tree;
-    return a;
+    return ShadowIn(*t_, rays, tree, want_steps, threads_);
   }
   absl::Status LearnFrom(const std::vector<Ray>& rays) override {
     if (absl::Status s = server_.LearnFrom(rays); !s.ok()) return s;

@@ -6,8 +6,6 @@ at attach; the server killed (answers go on, connected false, the flush fails an
 rays) and restarted on the same data directory and port (reconnected, later versions streamed
 in); a damaged bundle refused with last_error while the last good version answers (a scripted
 WatchTree relaying the real server's bundles); close and the context manager."""
-import importlib.util
-import os
 import signal
 import threading
 import time
@@ -18,52 +16,14 @@ import numpy as np
 import pytest
 
 import srdh
+from helpers import SERVER, columns, segments, server_module, soup
 from srdh.v1 import srdh_pb2 as pb
 from srdh.v1 import srdh_pb2_grpc as pb_grpc
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
-SERVER = os.environ.get("SRDH_SERVER_BIN", os.path.join(ROOT, "build", "server", "srdh-server"))
 TREES = ("auto", "srdh", "sah", "embree")
 
 
-def _server_module():
-    path = os.path.join(os.environ.get("SRDH_FIXTURES") or os.path.join(ROOT, "tests", "fixtures"), "server.py")
-    spec = importlib.util.spec_from_file_location("srdh_fixtures_server_attached", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-ServerProcess = _server_module().ServerProcess
-
-
-def soup(n=3000, seed=7):
-    """A floor and n small random triangles in the box [-4, 4] x [0, 4] x [-4, 4]."""
-    rng = np.random.default_rng(seed)
-    centres = rng.uniform([-4, 0, -4], [4, 4, 4], (n, 3))
-    corners = centres[:, None, :] + rng.normal(0, 0.25, (n, 3, 3))
-    floor = np.array([[-6, 0, -6], [6, 0, -6], [6, 0, 6], [-6, 0, 6]], np.float64)
-    positions = np.concatenate([corners.reshape(-1, 3), floor]).astype(np.float32)
-    base = 3 * n
-    indices = np.concatenate([np.arange(3 * n).reshape(-1, 3), [[base, base + 1, base + 2], [base, base + 2, base + 3]]]).astype(np.uint32)
-    return positions, indices
-
-
-def segments(n=20000, seed=3):
-    """(N, 8) rays between random points above the soup and points near the floor, ending short."""
-    rng = np.random.default_rng(seed)
-    a = rng.uniform([-5, 3, -5], [5, 6, 5], (n, 3))
-    b = rng.uniform([-5, -0.5, -5], [5, 2, 5], (n, 3))
-    rays = np.zeros((n, 8), np.float32)
-    rays[:, 0:3] = a
-    rays[:, 4:7] = b - a
-    rays[:, 7] = rng.uniform(0.2, 1.0, n)
-    return rays
-
-
-def columns(rays):
-    c = np.ascontiguousarray(rays.T)
-    return (c[0], c[1], c[2]), (c[4], c[5], c[6]), c[7]
+ServerProcess = server_module().ServerProcess
 
 
 def wait_until(cond, timeout=20.0, what="condition"):

@@ -3,8 +3,6 @@ trees, made from the scene's world-space triangles, uploaded, and kept per scene
 Mitsuba 3 (llvm_ad_rgb): ray_test answering as the service bit for bit on the same version,
 before and after a rebuild on the server, Dr.Jit's columns read in place, the traffic reported
 to the server, and srdh_direct's images equal pixel for pixel to the service mode's."""
-import importlib.util
-import os
 
 import numpy as np
 import pytest
@@ -14,8 +12,8 @@ dr = pytest.importorskip("drjit", exc_type=ImportError)
 
 import srdh  # noqa: E402
 import srdh.mitsuba as smi  # noqa: E402
+import helpers  # noqa: E402
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -25,39 +23,16 @@ def variant():
 
 @pytest.fixture(scope="module")
 def client():
-    path = os.path.join(os.environ.get("SRDH_FIXTURES") or os.path.join(ROOT, "tests", "fixtures"), "server.py")
-    spec = importlib.util.spec_from_file_location("srdh_fixture_server_attached_mitsuba", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    with module.ServerProcess(["--auto-rebuild", "false"]) as s, srdh.Client(s.address) as c:
+    with helpers.server_module().ServerProcess(["--auto-rebuild", "false"]) as s, srdh.Client(s.address) as c:
         yield c
 
 
-def T():
-    return mi.ScalarTransform4f()
-
-
 def boxes_scene():
-    return mi.load_dict({
-        "type": "scene",
-        "a": {"type": "cube", "to_world": T().translate([1.5, 0, 0]) @ T().scale(0.6)},
-        "b": {"type": "cube", "to_world": T().translate([-1.5, 0.5, 0.5]) @ T().rotate([0, 1, 1], 30) @ T().scale(0.8)},
-        "c": {"type": "rectangle", "to_world": T().translate([0, 1.5, -1]) @ T().scale(1.2)},
-        "floor": {"type": "rectangle", "to_world": T().translate([0, -1, 0]) @ T().rotate([1, 0, 0], -90) @ T().scale(5)},
-        "light": {"type": "point", "position": [0, 4, 0]},
-    })
+    return helpers.boxes_scene(mi)
 
 
 def rays_through(n=6000, seed=2):
-    rng = np.random.default_rng(seed)
-    a = rng.uniform([-4, 2, -3], [4, 4, 3], (n, 3))
-    b = rng.uniform([-4, -2, -3], [4, 0.5, 3], (n, 3))
-    d = b - a
-    dist = np.linalg.norm(d, axis=1)
-    d /= dist[:, None]
-    r = mi.Ray3f(mi.Point3f(*a.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
-    r.maxt = mi.Float((dist * rng.uniform(0.3, 1.0, n)).astype(np.float32))
-    return r
+    return helpers.rays_through(mi, n, seed)
 
 
 def test_attached_ray_test_is_the_services_on_the_same_version(client):
@@ -110,7 +85,7 @@ def test_srdh_direct_images_are_equal_in_attached_and_service_modes(client):
         tracer = att._tracer(scene)
         sid = tracer.scene_id
         assert svc._scene_id(scene) == sid  # the same triangles: the same scene on the server
-        lanes, packed = [], []
+        packed = []
         svc.on_shadow_rays = lambda p, l, ans: packed.append(p)
         render(scene, svc, spp=1)
         svc.on_shadow_rays = None

@@ -3,7 +3,6 @@ world-space triangles and kept per scene) with the real Mitsuba 3 (llvm_ad_rgb):
 answering as scene.ray_test and as the service bit for bit on the same tree, Dr.Jit's arrays
 read in place, inactive and unsendable lanes, the modes chosen, and srdh_direct's images equal
 pixel for pixel between the embedded and service modes."""
-import importlib.util
 import os
 
 import numpy as np
@@ -14,8 +13,8 @@ dr = pytest.importorskip("drjit", exc_type=ImportError)
 
 import srdh  # noqa: E402
 import srdh.mitsuba as smi  # noqa: E402
+import helpers  # noqa: E402
 
-ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -25,39 +24,16 @@ def variant():
 
 @pytest.fixture(scope="module")
 def client():
-    path = os.path.join(os.environ.get("SRDH_FIXTURES") or os.path.join(ROOT, "tests", "fixtures"), "server.py")
-    spec = importlib.util.spec_from_file_location("srdh_fixture_server_embedded", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    with module.ServerProcess(["--auto-rebuild", "false", "--sample-traffic", "0"]) as s, srdh.Client(s.address) as c:
+    with helpers.server_module().ServerProcess(["--auto-rebuild", "false", "--sample-traffic", "0"]) as s, srdh.Client(s.address) as c:
         yield c
 
 
-def T():
-    return mi.ScalarTransform4f()
-
-
 def boxes_scene():
-    return mi.load_dict({
-        "type": "scene",
-        "a": {"type": "cube", "to_world": T().translate([1.5, 0, 0]) @ T().scale(0.6)},
-        "b": {"type": "cube", "to_world": T().translate([-1.5, 0.5, 0.5]) @ T().rotate([0, 1, 1], 30) @ T().scale(0.8)},
-        "c": {"type": "rectangle", "to_world": T().translate([0, 1.5, -1]) @ T().scale(1.2)},
-        "floor": {"type": "rectangle", "to_world": T().translate([0, -1, 0]) @ T().rotate([1, 0, 0], -90) @ T().scale(5)},
-        "light": {"type": "point", "position": [0, 4, 0]},
-    })
+    return helpers.boxes_scene(mi)
 
 
 def rays_through(n=6000, seed=2):
-    rng = np.random.default_rng(seed)
-    a = rng.uniform([-4, 2, -3], [4, 4, 3], (n, 3))
-    b = rng.uniform([-4, -2, -3], [4, 0.5, 3], (n, 3))
-    d = b - a
-    dist = np.linalg.norm(d, axis=1)
-    d /= dist[:, None]
-    r = mi.Ray3f(mi.Point3f(*a.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
-    r.maxt = mi.Float((dist * rng.uniform(0.3, 1.0, n)).astype(np.float32))
-    return r
+    return helpers.rays_through(mi, n, seed)
 
 
 def test_embedded_ray_test_answers_as_scene_ray_test():
