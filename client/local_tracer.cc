@@ -1,5 +1,7 @@
 #include "client/local_tracer.h"
 
+#include <pthread.h>
+
 #include <algorithm>
 #include <cmath>
 #include <cstring>
@@ -289,6 +291,7 @@ bool LocalTracer::WaitForRebuild(std::chrono::milliseconds timeout) {
 }
 
 void LocalTracer::BuilderLoop() {
+  pthread_setname_np(pthread_self(), "srdh-learn");  // what a profiler or `top -H` shows
   std::unique_lock<std::mutex> lock(mu_);
   for (;;) {
     wake_.wait(lock, [&] { return stop_ || pending_; });

@@ -9,6 +9,9 @@
 #include <atomic>
 #include <chrono>
 #include <cmath>
+#include <fstream>
+#include <string>
+#include <string_view>
 #include <thread>
 #include <vector>
 
@@ -69,10 +72,21 @@ size_t Differ(const std::vector<uint8_t>& a, const std::vector<uint8_t>& b) {
   return n;
 }
 
-size_t Threads() {
+// Threads of this process; named: only those whose name (comm) is that.
+size_t Threads(std::string_view named = {}) {
   size_t n = 0;
   DIR* d = opendir("/proc/self/task");
-  while (dirent* e = readdir(d)) n += e->d_name[0] != '.';
+  while (dirent* e = readdir(d)) {
+    if (e->d_name[0] == '.') continue;
+    if (named.empty()) {
+      ++n;
+      continue;
+    }
+    std::ifstream comm(std::string("/proc/self/task/") + e->d_name + "/comm");
+    std::string name;
+    std::getline(comm, name);
+    n += name == named;
+  }
   closedir(d);
   return n;
 }
@@ -121,7 +135,9 @@ TEST(LocalTracerTest, LearnsInTheBackgroundAndAnswersTheSameAfterTheSwap) {
   ASSERT_TRUE(snap->srdh && snap->srdh_wide) << "the swapped-in snapshot has the SRDH tree";
   EXPECT_NE(s.tree, "embree") << "the rebuild timed the trees: " << s.auto_reason;
   EXPECT_EQ(s.kind, service::AutoKind(*snap)->name);
-  EXPECT_EQ(s.tree, "srdh") << "the SRDH tree is the fastest on the room's own rays: " << s.auto_reason;
+  // Which of the trees wins is a timing (the SAH tree may, on a loaded machine); that it was timed is not.
+  EXPECT_TRUE(s.tree == "srdh" || s.tree == "sah") << s.tree;
+  EXPECT_FALSE(s.auto_reason.empty());
   // Our trees answer alike, whichever order and layout: the SRDH tree as the SAH tree did.
   EXPECT_EQ(Answers(**t, room.rays, {.tree = service::TreeId::kSrdh, .sample = false}), sah_before);
   EXPECT_EQ(Answers(**t, room.rays, {.tree = service::TreeId::kSah, .sample = false}), sah_before);
@@ -300,12 +316,15 @@ TEST(LocalTracerTest, AThousandTracersLeaveNoThreadBehind) {
     if (i % 10 == 0) {
       EXPECT_TRUE((*t)->WaitForRebuild(30s));
       EXPECT_EQ((*t)->Stats().version, 2u) << (*t)->Stats().last_error;
+      EXPECT_GE(Threads("srdh-learn"), 1u) << "the builder runs under its name (TBB workers it starts inherit the name)";
     }
   };
   for (int i = 0; i < 5; ++i) cycle(i);  // the thread pools Embree and TBB keep
   const size_t threads = Threads();
   for (int i = 0; i < 1000; ++i) cycle(i);
-  EXPECT_EQ(Threads(), threads) << "every builder thread is joined";
+  // A thread left per tracer would leave hundreds; TBB's pool may grow late, up to the cores, and
+  // its workers started from a builder carry the builder's name.
+  EXPECT_LE(Threads(), threads + std::thread::hardware_concurrency()) << "every builder thread is joined";
 }
 
 TEST(LocalTracerTest, DestroyingCancelsARunningBuildPromptly) {
