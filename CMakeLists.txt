@@ -54,6 +54,7 @@ add_subdirectory(client)
 add_subdirectory(scenes)
 
 option(SRDH_FUZZ "build the libFuzzer targets of tests/fuzz (clang; see deploy/fuzz.sh)" OFF)
+option(SRDH_BENCHMARKS "build the benchmarks of tests/bench (deploy/test.sh's quick tier builds without them)" ON)
 option(SRDH_EXPERIMENTS "build the benchmarks of experiments that ship nothing (tests/bench; see docs/benchmarks.md)" OFF)
 if(SRDH_FUZZ)
   add_subdirectory(tests/fuzz)

@@ -22,11 +22,13 @@ Usage: deploy/test.sh [--full]
                ccache makes the later ones short):
                  - installs what is missing: deploy/install-deps.sh (Debian packages, ccache
                    among them), install-go-tools.sh, install-python.sh, install-browser-tests.sh
-                 - builds into build/ (deploy/build.sh: Release, Ninja, ccache when present)
+                 - builds into build/ without the benchmarks (deploy/build.sh
+                   --no-benchmarks: Release, Ninja, ccache when present)
                  - runs every ctest entry of that build except those that build a second
                    project: ctest -E '$second_build'
 
-  --full       Everything, what .ci/run runs: the quick tier, then
+  --full       Everything, what .ci/run runs: the quick tier, with the benchmarks built
+               too (deploy/build.sh), then
                  - the ctest entries left out above: ctest -R '$second_build'
                  - deploy/fuzz.sh 20          every libFuzzer target 20 s, ASan + UBSan (build-fuzz/)
                  - deploy/sanitize.sh --tsan  concurrency_test, ray_io_test and local_tracer_test under TSan (build-tsan/)
@@ -52,7 +54,7 @@ done
 "$root/deploy/install-go-tools.sh"
 "$root/deploy/install-python.sh"
 "$root/deploy/install-browser-tests.sh"
-"$root/deploy/build.sh"
+if ((full)); then "$root/deploy/build.sh"; else "$root/deploy/build.sh" --no-benchmarks; fi
 (cd "$root/build" && ctest --output-on-failure -j "$(nproc)" --timeout 900 -E "$second_build")
 if ((!full)); then
   echo "test.sh: the quick tier passed; deploy/test.sh --full adds $second_build and the fuzz, TSan and fault smokes"

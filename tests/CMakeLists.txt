@@ -6,8 +6,13 @@ add_library(srdh_test_support STATIC ref_fixture.cc reference_tracer.cc)
 target_include_directories(srdh_test_support PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(srdh_test_support PUBLIC srdh_core GTest::gtest)
 
+# The tests' own code is compiled at -O1 (a third less compile time than -O3); what they
+# exercise, the libraries and srdh_test_support, keeps the build's optimisation.
+set(SRDH_TEST_COMPILE_OPTIONS -O1)
+
 function(srdh_test name)
   add_executable(${name} ${ARGN})
+  target_compile_options(${name} PRIVATE ${SRDH_TEST_COMPILE_OPTIONS})
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   target_link_libraries(${name} PRIVATE srdh_core srdh_test_support GTest::gtest_main GTest::gmock)
   add_dependencies(${name} bundled_scenes srdh-tool srdh-server srdh)
@@ -69,7 +74,9 @@ target_link_libraries(auth_test PRIVATE srdh_client)
 add_test(NAME python_client_test COMMAND ${CMAKE_SOURCE_DIR}/.venv/bin/python ${CMAKE_CURRENT_SOURCE_DIR}/service/python_client_test.py)
 set_tests_properties(python_client_test PROPERTIES ENVIRONMENT "SRDH_SERVER_BIN=$<TARGET_FILE:srdh-server>" TIMEOUT 300)
 
-add_subdirectory(bench)
+if(SRDH_BENCHMARKS)
+  add_subdirectory(bench)
+endif()
 add_subdirectory(mitsuba)
 
 # srdh-render against a real server (tests/data holds its reference image).
@@ -146,3 +153,13 @@ target_link_libraries(local_tracer_test PRIVATE srdh_local)
 # server's, version after version; its traffic in GetStats and /metrics; the server gone and back.
 srdh_test(attached_test client/attached_test.cc)
 target_link_libraries(attached_test PRIVATE srdh_attached)
+
+# The longest entries first, also on a fresh clone where ctest has no timings of its own yet
+# (seconds on two cores), so that `ctest -j` does not leave one of them running alone at the end.
+foreach(entry server_test:60 hostile_test:45 shared_store_test:28 http_test:24 srdh_tool_test:18
+              python_package_test:16 prometheus_test:15 dashboard_test:13 roles_streams_test:12)
+  string(REPLACE ":" ";" entry ${entry})
+  list(GET entry 0 name)
+  list(GET entry 1 seconds)
+  set_tests_properties(${name} PROPERTIES COST ${seconds})
+endforeach()

@@ -4,6 +4,7 @@
 # lease across claimants and processes (srdh_replica).
 function(srdh_store_test name lib)
   add_executable(${name} ${ARGN})
+  target_compile_options(${name} PRIVATE ${SRDH_TEST_COMPILE_OPTIONS})
   target_include_directories(${name} PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/..)
   target_link_libraries(${name} PRIVATE ${lib} GTest::gtest_main GTest::gmock)
   add_test(NAME ${name} COMMAND ${name})
