@@ -1,5 +1,7 @@
 #include "core/scene/frame.h"
 
+#include <emmintrin.h>
+
 #include <algorithm>
 #include <cmath>
 #include <limits>
@@ -60,8 +62,29 @@ bool SegmentMeetsBox(const double o[3], const double d[3], double tmin, double t
 
 }  // namespace
 
+namespace {
+/// Whether ToLocal leaves every ray of an identity frame as it is: no direction too short or too
+/// long for float's tests (the loop's rescaling rule), checked in one branch-free SSE2 pass
+/// that keeps the shortest and the longest of the rays' largest direction components (and
+/// whether any was NaN), compared in double once at the end.
+bool NoneRescaled(std::span<const Ray> rays) {
+  const __m128 abs_mask = _mm_castsi128_ps(_mm_set1_epi32(0x7fffffff));
+  __m128 shortest = _mm_set1_ps(1), longest = _mm_set1_ps(1), nan = _mm_setzero_ps();
+  for (const Ray& r : rays) {
+    const __m128 m = _mm_and_ps(_mm_loadu_ps(&r.dir.x), abs_mask);
+    const __m128 l = _mm_max_ss(_mm_max_ss(m, _mm_shuffle_ps(m, m, 1)), _mm_movehl_ps(m, m));
+    nan = _mm_or_ps(nan, _mm_cmpunord_ps(m, m));  // before the max, which drops a NaN
+    shortest = _mm_min_ss(shortest, l);
+    longest = _mm_max_ss(longest, l);
+  }
+  const double lo = _mm_cvtss_f32(shortest), hi = _mm_cvtss_f32(longest);
+  return !(_mm_movemask_ps(nan) & 7) && lo >= kShortDirection && hi <= kLimit;
+}
+}  // namespace
+
 absl::Status SceneFrame::ToLocal(std::span<Ray> rays, Moves* moves) const {
   const bool identity = Identity();
+  if (identity && NoneRescaled(rays)) return absl::OkStatus();  // nearly every call of nearly every scene
   const double scale = std::ldexp(1.0, exponent);  // a power of two: the products are exact (ldexp's)
   for (size_t i = 0; i < rays.size(); ++i) {
     Ray& r = rays[i];

@@ -41,6 +41,11 @@ TEST(RayIoTest, EachBadRayIsNamedByIndexAndFault) {
       {{{0, 0, 0}, 2, {0, 0, 1}, 1}, "tmin is greater than tmax"},
       {{{0, 0, 0}, -1, {0, 0, 1}, 1}, "tmin is negative"},
       {{{0, 0, 0}, 0, {0, 0, 1}, kNaN}, "NaN"},
+      {{{0, 0, 0}, kNaN, {0, 0, 1}, 1}, "NaN"},
+      {{{0, 0, 0}, kInf, {0, 0, 1}, kInf}, "tmin is infinite"},
+      {{{0, 0, 2e18f}, 0, {0, 0, 1}, 1}, "origin has a component beyond"},
+      {{{0, 0, 0}, 0, {-2e18f, 0, 1}, 1}, "direction has a component beyond"},
+      {{{0, 0, 0}, 0, {0, -kInf, 1}, 1}, "direction is NaN or infinite"},
   };
   for (const Case& c : cases) {
     std::vector<Ray> rays = {Good(), Good(), c.bad, c.bad};
@@ -49,8 +54,14 @@ TEST(RayIoTest, EachBadRayIsNamedByIndexAndFault) {
     EXPECT_THAT(std::string(s.message()), HasSubstr("ray 2: "));
     EXPECT_THAT(std::string(s.message()), HasSubstr(c.fault));
   }
-  std::vector<Ray> ok = {Good(), {{0, 0, 0}, 0, {1, 0, 0}, 0}};  // tmin == tmax is allowed
+  // tmin == tmax, a tmin of -0, an infinite tmax, a denormal direction and the largest
+  // components are allowed; one bad ray among many valid ones is still found.
+  std::vector<Ray> ok = {Good(), {{0, 0, 0}, 0, {1, 0, 0}, 0}, {{0, 0, 0}, -0.0f, {0, 0, 1}, kInf},
+                         {{0, 0, 0}, 0, {0, 1e-40f, 0}, 1}, {{1.8e18f, -1.8e18f, 0}, 0, {1.8e18f, 0, 0}, 1}};
   EXPECT_TRUE(ValidateRays(ok).ok());
+  std::vector<Ray> many(10000, Good());
+  many[7777].dir = {0, 0, 0};
+  EXPECT_THAT(std::string(ValidateRays(many).message()), HasSubstr("ray 7777: direction is zero"));
 }
 
 TEST(RayIoTest, WrongSizesAndMissingFiles) {
