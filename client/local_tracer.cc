@@ -20,6 +20,23 @@
 namespace srdh {
 namespace {
 
+/// The active rays of `c` as 32-byte rays, and the caller's index of each: without branches on
+/// the mask (a ray is written at the next slot, which only an active one keeps), so that a mask
+/// with no pattern costs no mispredictions.
+void GatherColumns(const RayColumns& c, std::vector<Ray>& rays, std::vector<uint32_t>& index_of) {
+  const size_t n = c.org_x.size();
+  rays.resize(n);
+  index_of.resize(n);
+  size_t m = 0;
+  for (size_t i = 0; i < n; ++i) {
+    rays[m] = Ray{{c.org_x[i], c.org_y[i], c.org_z[i]}, c.tmin.empty() ? 0.0f : c.tmin[i], {c.dir_x[i], c.dir_y[i], c.dir_z[i]}, c.tmax[i]};
+    index_of[m] = static_cast<uint32_t>(i);
+    m += c.active.empty() || c.active[i] != 0;
+  }
+  rays.resize(m);
+  index_of.resize(m);
+}
+
 using service::SceneSnapshot;
 constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
 
@@ -144,14 +161,8 @@ absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, c
   if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
   std::vector<Ray> rays;
   std::vector<uint32_t> index_of;
-  rays.reserve(n);
-  index_of.reserve(n);
-  for (size_t i = 0; i < n; ++i) {
-    occluded_out[i] = 0;
-    if (!c.active.empty() && !c.active[i]) continue;
-    rays.push_back(Ray{{c.org_x[i], c.org_y[i], c.org_z[i]}, c.tmin.empty() ? 0.0f : c.tmin[i], {c.dir_x[i], c.dir_y[i], c.dir_z[i]}, c.tmax[i]});
-    index_of.push_back(static_cast<uint32_t>(i));
-  }
+  GatherColumns(c, rays, index_of);
+  std::memset(occluded_out, 0, n);
   if (absl::Status s = ValidateRays(rays); !s.ok()) return Renamed(s, index_of);
   if (q.steps_out) std::fill(q.steps_out, q.steps_out + n, 0u);
   if (rays.empty()) return absl::OkStatus();
