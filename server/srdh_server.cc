@@ -183,7 +183,7 @@ void AddQueryFlags(CLI::App& app, ServerOptions& o) {
   app.add_option("--srdh-silent", o.srdh_silent,
                  "how a rebuild makes the SRDH tree's subtrees that no ray of the set reaches: fresh (an SAH build over their "
                  "triangles) or restrict (the scene's SAH tree restricted to them: the SRDH build in about half the time, "
-                 "1-4 points more wide nodes on unseen rays; tests/bench/RESULTS.md, \"The build's time, measured again\")")
+                 "1-4 points more wide nodes on unseen rays; tests/bench/RESULTS.md, \"The build's time\")")
       ->check(CLI::IsMember({"fresh", "restrict"}))->capture_default_str();
 }
 
