@@ -39,6 +39,8 @@ void GatherColumns(const RayColumns& c, std::vector<Ray>& rays, std::vector<uint
 
 using service::SceneSnapshot;
 constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
+/// Sampled rays that the first snapshot's kinds are timed on before any rebuild.
+constexpr uint64_t kTimingRays = 1024;
 
 absl::Status CheckOptions(const LocalTracerOptions& o) {
   if (o.threads < 1) return absl::InvalidArgumentError(absl::StrCat("threads: ", o.threads, " is below 1"));
@@ -270,7 +272,11 @@ void LocalTracer::MaybeRebuild(const SceneSnapshot& snap) {
   if (pending_ || building_ || stop_) return;
   const uint64_t held = reservoir_.size();
   if (!snap.srdh && trained_on_ == 0) {
-    if (held >= options_.min_rebuild_rays) AskRebuild();
+    if (held >= options_.min_rebuild_rays) return AskRebuild();
+    if (!timed_ && snap.timings.empty() && held >= std::min(kTimingRays, options_.min_rebuild_rays)) {
+      timed_ = timing_pending_ = true;
+      StartBuilder();
+    }
     return;
   }
   // Doubled since the last build, or drifted (DecideRebuild's drift rule alone).
@@ -282,6 +288,10 @@ void LocalTracer::MaybeRebuild(const SceneSnapshot& snap) {
 
 void LocalTracer::AskRebuild() {
   pending_ = true;
+  StartBuilder();
+}
+
+void LocalTracer::StartBuilder() {
   if (!builder_.joinable()) builder_ = std::thread([this] { BuilderLoop(); });
   wake_.notify_one();
 }
@@ -305,8 +315,17 @@ void LocalTracer::BuilderLoop() {
   pthread_setname_np(pthread_self(), "srdh-learn");  // what a profiler or `top -H` shows
   std::unique_lock<std::mutex> lock(mu_);
   for (;;) {
-    wake_.wait(lock, [&] { return stop_ || pending_; });
+    wake_.wait(lock, [&] { return stop_ || pending_ || timing_pending_; });
     if (stop_) break;
+    if (timing_pending_ && !pending_) {  // a rebuild asked meanwhile times the kinds itself
+      timing_pending_ = false;
+      std::vector<Ray> rays = reservoir_;
+      lock.unlock();
+      TimeFirstSnapshot(std::move(rays));
+      lock.lock();
+      continue;
+    }
+    timing_pending_ = false;
     pending_ = false;
     building_ = true;
     std::vector<Ray> rays = reservoir_;  // what this build trains on
@@ -320,6 +339,15 @@ void LocalTracer::BuilderLoop() {
   }
   pending_ = building_ = false;
   idle_.notify_all();
+}
+
+void LocalTracer::TimeFirstSnapshot(std::vector<Ray> rays) {
+  std::shared_ptr<const SceneSnapshot> base = Snapshot();
+  if (base->srdh || !base->timings.empty()) return;
+  auto timed = std::make_shared<SceneSnapshot>(*base);  // the same trees and version, shared
+  service::ChooseAutoTree(*timed, rays);
+  std::lock_guard<std::mutex> lock(snap_mu_);
+  if (snap_ == base) snap_ = std::move(timed);  // only this thread swaps
 }
 
 void LocalTracer::BuildOnce(std::vector<Ray> rays) {

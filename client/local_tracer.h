@@ -9,6 +9,9 @@
 // The learning policy (docs/clients.md, "The embedded library"):
 //  - each call samples about `sample_share` of its rays (SampleRays) into a reservoir of at
 //    most `max_sampled_rays` (Vitter's algorithm R once full: a uniform sample of all sampled rays);
+//  - before any rebuild, once the reservoir holds 1,024 rays (or `min_rebuild_rays`, when
+//    fewer), the first snapshot's kinds (Embree, the SAH tree wide and streamed) are timed on
+//    them (ChooseAutoTree) and auto answers on the fastest, the version unchanged;
 //  - the first rebuild starts once the reservoir holds `min_rebuild_rays`;
 //  - a later one once as many rays have entered the reservoir since the last build as that
 //    build trained on (the reservoir doubled; at least `min_rebuild_rays`), or once the live
@@ -163,8 +166,10 @@ class LocalTracer {
   void AddToReservoir(std::span<const Ray> rays, bool whole);  ///< mu_ held
   void MaybeRebuild(const service::SceneSnapshot& snap);        ///< mu_ held
   void AskRebuild();                                             ///< mu_ held
+  void StartBuilder();                                           ///< mu_ held
   void BuilderLoop();
   void BuildOnce(std::vector<Ray> rays);
+  void TimeFirstSnapshot(std::vector<Ray> rays);
 
   const LocalTracerOptions options_;
   SampleSink sink_;  // attached mode: set once, before the tracer is shared
@@ -178,6 +183,7 @@ class LocalTracer {
   std::vector<Ray> reservoir_;
   uint64_t sampled_ = 0, seen_ = 0, fresh_ = 0, trained_on_ = 0, rng_ = 0x9e3779b97f4a7c15ull;
   bool pending_ = false, building_ = false, stop_ = false;
+  bool timing_pending_ = false, timed_ = false;  // the first snapshot's kinds timed (before a rebuild)
   uint64_t done_ = 0, failed_ = 0;
   std::string last_error_;
   double last_build_ms_ = 0, last_all_hits_ms_ = 0, last_reduction_ = 0;

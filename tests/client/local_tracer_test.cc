@@ -148,6 +148,28 @@ TEST(LocalTracerTest, LearnsInTheBackgroundAndAnswersTheSameAfterTheSwap) {
   EXPECT_GT(s.bytes_held, service::SnapshotBytes(*snap) - 1);
 }
 
+TEST(LocalTracerTest, TimesTheFirstSnapshotOnItsFirstSampledRaysBeforeAnyRebuild) {
+  const Room& room = TheRoom();
+  ASSERT_GT(room.rays.size(), 1536u);
+  auto t = LocalTracer::Create(room.scene, {.sample_share = 1, .max_sampled_rays = 65536, .min_rebuild_rays = 65536, .build_threads = 1});
+  ASSERT_TRUE(t.ok()) << t.status();
+  std::span<const Ray> few(room.rays.data(), 512);
+  EXPECT_EQ(Answers(**t, few), std::vector<uint8_t>(room.embree.begin(), room.embree.begin() + 512));
+  std::this_thread::sleep_for(100ms);
+  EXPECT_EQ((*t)->Stats().tree, "embree") << "512 sampled rays are too few to time on";
+  Answers(**t, room.rays);  // more than 1,024 sampled: the kinds are timed in the background
+  auto until = std::chrono::steady_clock::now() + 60s;
+  while ((*t)->Stats().auto_reason.rfind("fastest on", 0) != 0 && std::chrono::steady_clock::now() < until) std::this_thread::sleep_for(10ms);
+  LocalTracerStats s = (*t)->Stats();
+  EXPECT_EQ(s.auto_reason.rfind("fastest on", 0), 0u) << s.auto_reason;
+  EXPECT_EQ(s.version, 1u) << "timing swaps no trees";
+  EXPECT_EQ(s.rebuilds_done, 0u);
+  std::shared_ptr<const service::SceneSnapshot> snap = (*t)->Snapshot();
+  EXPECT_FALSE(snap->srdh);
+  EXPECT_EQ(snap->timings.size(), 3u) << "Embree and the SAH tree wide and streamed";
+  EXPECT_EQ(Answers(**t, room.rays, {.sample = false}), EngineAnswers(*snap, room.rays, service::TreeId::kAuto)) << "bit for bit the engine's";
+}
+
 TEST(LocalTracerTest, QueriesFromSeveralThreadsAcrossTheSwap) {
   const Room& room = TheRoom();
   auto t = LocalTracer::Create(room.scene, {.learn = false, .build_threads = 1});
