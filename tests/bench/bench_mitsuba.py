@@ -350,11 +350,21 @@ def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
         return time.perf_counter() - t
 
     fresh = srdh.LocalTracer(*smi.scene_triangles(scene), threads=srdh.local.default_threads(), learn=False)
-    pairs = {"before": [], "after": [], "sah": []}
+    # Before learning, as a renderer's first calls leave it: the first sampled rays timed the
+    # SAH tree's kinds against Embree (no rebuild: min_rebuild_rays beyond what is sampled).
+    timed = srdh.LocalTracer(*smi.scene_triangles(scene), threads=srdh.local.default_threads(),
+                             max_sampled_rays=1 << 20, min_rebuild_rays=1 << 20)
+    ours_s(timed)
+    until = time.time() + 60
+    while not timed.stats()["auto_reason"].startswith("fastest") and time.time() < until:
+        time.sleep(0.01)
+    row["timed_tree"] = f"{timed.stats()['kind']}"
+    pairs = {"before": [], "after": [], "sah": [], "timed": []}
     mit = []
     ours_s(fresh), ours_s(tracer), mitsuba_s()
     for _ in range(args.repeats):
         mit.append(mitsuba_s())
+        pairs["timed"].append(ours_s(timed, sample=False))
         pairs["before"].append(ours_s(fresh, sample=False))
         pairs["after"].append(ours_s(tracer, sample=False))
         pairs["sah"].append(ours_s(fresh, sample=False, tree="sah"))
@@ -362,6 +372,7 @@ def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
     for k, v in pairs.items():
         row[f"ray_test_{k}"] = med(v)
     fresh.close()
+    timed.close()
     return row
 
 
@@ -413,8 +424,8 @@ def render(argv=None):
         f"Mitsuba {mi.__version__}, Dr.Jit {dr.__version__} (llvm_ad_rgb); srdh_direct emitter_samples 4, {args.spp} spp, "
         f"{args.resolution}x{args.resolution}; medians of {args.repeats} alternating renders after 2 warm-up rounds",
         "",
-        "| scene | triangles | mitsuba s | embedded s | attached s | service s | mitsuba / embedded | mitsuba / attached | mitsuba / service | learning: renders until v2, their s | learned in s | embedded tree | shadow rays in a render | ray_test: mitsuba ms | embedded, fresh (auto: Embree) | embedded, sah | embedded, learned |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|---:|---:|",
+        "| scene | triangles | mitsuba s | embedded s | attached s | service s | mitsuba / embedded | mitsuba / attached | mitsuba / service | learning: renders until v2, their s | learned in s | embedded tree | shadow rays in a render | ray_test: mitsuba ms | embedded, fresh (auto: Embree) | embedded, sah | embedded, before learning (kinds timed) | embedded, learned |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         m = r["ray_test_mitsuba"]
@@ -422,7 +433,8 @@ def render(argv=None):
                      f"{r['mitsuba'] / r['frozen']:.2f}x | {r['mitsuba'] / r['attached']:.2f}x | {r['mitsuba'] / r['service']:.2f}x | "
                      f"{len(r['learn_renders'])}: {', '.join(f'{x:.2f}' for x in r['learn_renders'])} | {r['learn_s']:.1f} | "
                      f"{r['embedded_tree']} | {r['rays']} | "
-                     f"{m * 1e3:.1f} | {m / r['ray_test_before']:.2f}x | {m / r['ray_test_sah']:.2f}x | {m / r['ray_test_after']:.2f}x |")
+                     f"{m * 1e3:.1f} | {m / r['ray_test_before']:.2f}x | {m / r['ray_test_sah']:.2f}x | "
+                     f"{m / r['ray_test_timed']:.2f}x ({r['timed_tree']}) | {m / r['ray_test_after']:.2f}x |")
     lines += ["", "Ratios: Mitsuba's render time (or ray_test time) over srdh's; above 1, srdh is faster. embedded: the "
               "scene's tracer once it has learned (renders on a fresh tracer, sampled, until its first rebuild is in, "
               "then its builds waited for: the learning columns), its timed passes not sampled; attached: the engine in this process on the local "
