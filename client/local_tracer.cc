@@ -20,15 +20,14 @@
 namespace srdh {
 namespace {
 
-/// The active rays of `c` as 32-byte rays, and the caller's index of each: without branches on
+/// The active rays of `c` in [begin, end) as 32-byte rays, and the caller's index of each: without branches on
 /// the mask (a ray is written at the next slot, which only an active one keeps), so that a mask
 /// with no pattern costs no mispredictions.
-void GatherColumns(const RayColumns& c, std::vector<Ray>& rays, std::vector<uint32_t>& index_of) {
-  const size_t n = c.org_x.size();
-  rays.resize(n);
-  index_of.resize(n);
+void GatherColumns(const RayColumns& c, size_t begin, size_t end, std::vector<Ray>& rays, std::vector<uint32_t>& index_of) {
+  rays.resize(end - begin);
+  index_of.resize(end - begin);
   size_t m = 0;
-  for (size_t i = 0; i < n; ++i) {
+  for (size_t i = begin; i < end; ++i) {
     rays[m] = Ray{{c.org_x[i], c.org_y[i], c.org_z[i]}, c.tmin.empty() ? 0.0f : c.tmin[i], {c.dir_x[i], c.dir_y[i], c.dir_z[i]}, c.tmax[i]};
     index_of[m] = static_cast<uint32_t>(i);
     m += c.active.empty() || c.active[i] != 0;
@@ -39,6 +38,9 @@ void GatherColumns(const RayColumns& c, std::vector<Ray>& rays, std::vector<uint
 
 using service::SceneSnapshot;
 constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
+/// Rays answered at a time: a call's copies (rays, indices, answers) stay this size, in cache
+/// and off fresh pages, however many rays it has.
+constexpr size_t kChunkRays = 1 << 16;
 /// Sampled rays that the first snapshot's kinds are timed on before any rebuild.
 constexpr uint64_t kTimingRays = 1024;
 
@@ -57,13 +59,14 @@ absl::Status CheckOptions(const LocalTracerOptions& o) {
 }
 
 /// `s` (whose message begins "ray I: ", I an index into a gathered batch) with I replaced by
-/// the caller's index `index_of[I]`, and "rays: " before it.
-absl::Status Renamed(const absl::Status& s, std::span<const uint32_t> index_of) {
+/// the caller's index `index_of[I]` (without index_of, `offset + I`), and "rays: " before it.
+absl::Status Renamed(const absl::Status& s, std::span<const uint32_t> index_of, size_t offset = 0) {
   absl::string_view msg = s.message();
   size_t i = 0, digits = 0;
   if (absl::StartsWith(msg, "ray ")) {
     while (4 + digits < msg.size() && msg[4 + digits] >= '0' && msg[4 + digits] <= '9') i = i * 10 + (msg[4 + digits++] - '0');
     if (digits && i < index_of.size()) return absl::Status(s.code(), absl::StrCat("rays: ray ", index_of[i], msg.substr(4 + digits)));
+    if (digits && index_of.empty()) return absl::Status(s.code(), absl::StrCat("rays: ray ", offset + i, msg.substr(4 + digits)));
   }
   return absl::Status(s.code(), absl::StrCat("rays: ", msg));
 }
@@ -147,8 +150,14 @@ absl::Status LocalTracer::Occluded(std::span<const Ray> rays, uint8_t* occluded_
   if (rays.empty()) return absl::OkStatus();
   if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
   if (absl::Status s = ValidateRays(rays); !s.ok()) return Renamed(s, {});
-  std::vector<Ray> local(rays.begin(), rays.end());
-  return Answer(local, occluded_out, q, {});
+  Call call = StartCall(q);
+  for (size_t b = 0; b < rays.size(); b += kChunkRays) {
+    const size_t e = std::min(rays.size(), b + kChunkRays);
+    call.rays.assign(rays.begin() + b, rays.begin() + e);
+    if (absl::Status s = Answer(call, occluded_out + b, q.steps_out ? q.steps_out + b : nullptr, {}, b); !s.ok()) return s;
+  }
+  Finish(call, q);
+  return absl::OkStatus();
 }
 
 absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, const LocalQuery& q) {
@@ -161,45 +170,66 @@ absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, c
   if (!c.active.empty() && c.active.size() != n) return absl::InvalidArgumentError(absl::StrCat("active: ", c.active.size(), " flags for ", n, " rays"));
   if (n == 0) return absl::OkStatus();
   if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
-  std::vector<Ray> rays;
-  std::vector<uint32_t> index_of;
-  GatherColumns(c, rays, index_of);
   std::memset(occluded_out, 0, n);
-  if (absl::Status s = ValidateRays(rays); !s.ok()) return Renamed(s, index_of);
   if (q.steps_out) std::fill(q.steps_out, q.steps_out + n, 0u);
-  if (rays.empty()) return absl::OkStatus();
-  std::vector<uint8_t> answers(rays.size());
-  std::vector<uint32_t> steps(q.steps_out ? rays.size() : 0);
-  LocalQuery gathered = q;
-  if (q.steps_out) gathered.steps_out = steps.data();
-  if (absl::Status s = Answer(rays, answers.data(), gathered, index_of); !s.ok()) return s;
-  for (size_t j = 0; j < index_of.size(); ++j) occluded_out[index_of[j]] = answers[j];
-  for (size_t j = 0; j < steps.size(); ++j) q.steps_out[index_of[j]] = steps[j];
+  Call call = StartCall(q);
+  std::vector<uint32_t> index_of;
+  std::vector<uint8_t> answers;
+  std::vector<uint32_t> steps;
+  for (size_t b = 0; b < n; b += kChunkRays) {
+    GatherColumns(c, b, std::min(n, b + kChunkRays), call.rays, index_of);
+    if (call.rays.empty()) continue;
+    answers.resize(call.rays.size());
+    steps.resize(q.steps_out ? call.rays.size() : 0);
+    absl::Status s = ValidateRays(call.rays);
+    s = s.ok() ? Answer(call, answers.data(), q.steps_out ? steps.data() : nullptr, index_of, 0) : Renamed(s, index_of);
+    if (!s.ok()) {
+      std::memset(occluded_out, 0, n);  // a refused call answers nothing, and teaches nothing
+      return s;
+    }
+    for (size_t j = 0; j < answers.size(); ++j) occluded_out[index_of[j]] = answers[j];
+    for (size_t j = 0; j < steps.size(); ++j) q.steps_out[index_of[j]] = steps[j];
+  }
+  Finish(call, q);
   return absl::OkStatus();
 }
 
-absl::Status LocalTracer::Answer(std::vector<Ray>& rays, uint8_t* occluded_out, const LocalQuery& q, std::span<const uint32_t> index_of) {
-  std::shared_ptr<const SceneSnapshot> snap = Snapshot();  // held for this call: a swap meanwhile frees it after
+absl::Status LocalTracer::Answer(Call& call, uint8_t* occluded_out, uint32_t* steps_out, std::span<const uint32_t> index_of, size_t offset) {
+  const SceneSnapshot& snap = *call.snap;
   SceneFrame::Moves moves;  // a miss from beyond float's range is not sampled
-  if (absl::Status f = snap->scene->frame.ToLocal(rays, &moves); !f.ok()) return Renamed(f, index_of);
-  service::QueryOptions o;
-  o.scene_id = "local";
-  o.tree = q.tree;
-  o.precision = q.precision.value_or(options_.precision);
-  o.alpha = q.alpha.value_or(options_.alpha);
-  o.threads = q.threads > 0 ? q.threads : options_.threads;
-  o.want_steps = q.steps_out != nullptr;
-  absl::StatusOr<service::QueryResult> r = service::AnswerOccluded(*snap, rays, o, std::chrono::steady_clock::now());
+  if (absl::Status f = snap.scene->frame.ToLocal(call.rays, &moves); !f.ok()) return Renamed(f, index_of, offset);
+  call.options.want_steps = steps_out != nullptr;
+  absl::StatusOr<service::QueryResult> r = service::AnswerOccluded(snap, call.rays, call.options, std::chrono::steady_clock::now());
   if (!r.ok()) return r.status();
   std::memcpy(occluded_out, r->occluded.data(), r->occluded.size());
-  if (q.steps_out) std::memcpy(q.steps_out, r->steps.data(), r->steps.size() * sizeof(uint32_t));
-  if (q.info) *q.info = {service::TreeIdName(r->kind->tree), r->kind->name, snap->version, r->stats.counters.traversal_steps};
-  rays_answered_.fetch_add(rays.size(), std::memory_order_relaxed);
-  if (options_.learn && q.sample && options_.sample_share > 0) {
-    service::DropRays(moves.misses, &rays);
-    Learn(*snap, rays);
+  if (steps_out) std::memcpy(steps_out, r->steps.data(), r->steps.size() * sizeof(uint32_t));
+  call.kind = r->kind;
+  call.traversal_steps += r->stats.counters.traversal_steps;
+  call.answered += call.rays.size();
+  if (call.learn) {
+    service::DropRays(moves.misses, &call.rays);
+    std::vector<Ray> part = service::SampleRays(call.rays, options_.sample_share);
+    call.sampled.insert(call.sampled.end(), part.begin(), part.end());
   }
   return absl::OkStatus();
+}
+
+LocalTracer::Call LocalTracer::StartCall(const LocalQuery& q) const {
+  Call call;
+  call.snap = Snapshot();
+  call.options.scene_id = "local";
+  call.options.tree = q.tree;
+  call.options.precision = q.precision.value_or(options_.precision);
+  call.options.alpha = q.alpha.value_or(options_.alpha);
+  call.options.threads = q.threads > 0 ? q.threads : options_.threads;
+  call.learn = options_.learn && q.sample && options_.sample_share > 0;
+  return call;
+}
+
+void LocalTracer::Finish(Call& call, const LocalQuery& q) {
+  if (q.info && call.kind) *q.info = {service::TreeIdName(call.kind->tree), call.kind->name, call.snap->version, call.traversal_steps};
+  rays_answered_.fetch_add(call.answered, std::memory_order_relaxed);
+  if (!call.sampled.empty()) Learn(*call.snap, call.sampled);
 }
 
 absl::Status LocalTracer::Intersect(std::span<const Ray> rays, Hit* hits_out, int threads) {
@@ -216,9 +246,7 @@ absl::Status LocalTracer::Intersect(std::span<const Ray> rays, Hit* hits_out, in
   return absl::OkStatus();
 }
 
-void LocalTracer::Learn(const SceneSnapshot& snap, std::span<const Ray> rays) {
-  std::vector<Ray> sample = service::SampleRays(rays, options_.sample_share);
-  if (sample.empty()) return;
+void LocalTracer::Learn(const SceneSnapshot& snap, std::span<const Ray> sample) {
   if (sink_) {  // attached: the server keeps the ray set, judges drift and rebuilds
     sink_(sample);
     std::lock_guard<std::mutex> lock(mu_);

@@ -38,6 +38,7 @@
 #include "core/bvh/node.h"
 #include "core/ray.h"
 #include "core/scene/scene.h"
+#include "engine/query_engine.h"
 #include "engine/snapshot.h"
 #include "engine/tree_id.h"
 
@@ -161,8 +162,23 @@ class LocalTracer {
   explicit LocalTracer(const LocalTracerOptions& options) : options_(options) {}
   /// Validated world rays, moved into the scene's frame in place and answered; `index_of`
   /// names the caller's index of each in messages (empty: their own).
-  absl::Status Answer(std::vector<Ray>& rays, uint8_t* occluded_out, const LocalQuery& q, std::span<const uint32_t> index_of);
-  void Learn(const service::SceneSnapshot& snap, std::span<const Ray> rays);
+  /// One Occluded call, answered chunk by chunk on the snapshot it began on; what it sampled is
+  /// learned from once every chunk is answered (a refused call teaches nothing).
+  struct Call {
+    std::shared_ptr<const service::SceneSnapshot> snap;  // held for the call: a swap meanwhile frees it after
+    service::QueryOptions options;
+    bool learn = false;
+    std::vector<Ray> rays;  // the chunk being answered, moved into the scene's frame
+    std::vector<Ray> sampled;
+    const service::TreeKind* kind = nullptr;
+    uint64_t traversal_steps = 0, answered = 0;
+  };
+  /// call.rays answered into occluded_out (and steps_out); `index_of`, or `offset` without it,
+  /// names the caller's index of each ray in messages.
+  absl::Status Answer(Call& call, uint8_t* occluded_out, uint32_t* steps_out, std::span<const uint32_t> index_of, size_t offset);
+  Call StartCall(const LocalQuery& q) const;
+  void Finish(Call& call, const LocalQuery& q);
+  void Learn(const service::SceneSnapshot& snap, std::span<const Ray> sample);
   void AddToReservoir(std::span<const Ray> rays, bool whole);  ///< mu_ held
   void MaybeRebuild(const service::SceneSnapshot& snap);        ///< mu_ held
   void AskRebuild();                                             ///< mu_ held

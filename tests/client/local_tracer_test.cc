@@ -6,10 +6,12 @@
 
 #include <dirent.h>
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
 #include <fstream>
+#include <limits>
 #include <string>
 #include <string_view>
 #include <thread>
@@ -168,6 +170,56 @@ TEST(LocalTracerTest, TimesTheFirstSnapshotOnItsFirstSampledRaysBeforeAnyRebuild
   EXPECT_FALSE(snap->srdh);
   EXPECT_EQ(snap->timings.size(), 3u) << "Embree and the SAH tree wide and streamed";
   EXPECT_EQ(Answers(**t, room.rays, {.sample = false}), EngineAnswers(*snap, room.rays, service::TreeId::kAuto)) << "bit for bit the engine's";
+}
+
+TEST(LocalTracerTest, CallsLongerThanAChunkAnswerAsOneAndARefusedOneTeachesNothing) {
+  const Room& room = TheRoom();
+  auto t = LocalTracer::Create(room.scene, {.sample_share = 1, .max_sampled_rays = 65536, .min_rebuild_rays = 65536, .build_threads = 1});
+  ASSERT_TRUE(t.ok()) << t.status();
+  std::vector<Ray> many;
+  while (many.size() < 150000) many.insert(many.end(), room.rays.begin(), room.rays.end());  // three chunks of 65,536
+  std::vector<uint8_t> expected;
+  for (size_t i = 0; i < many.size(); ++i) expected.push_back(room.embree[i % room.rays.size()]);
+  // Columns, every third ray inactive (answered 0), with steps: the engine's, ray for ray.
+  std::vector<float> ox, oy, oz, dx, dy, dz, tmax;
+  std::vector<uint8_t> active;
+  for (size_t i = 0; i < many.size(); ++i) {
+    const Ray& r = many[i];
+    ox.push_back(r.org.x), oy.push_back(r.org.y), oz.push_back(r.org.z);
+    dx.push_back(r.dir.x), dy.push_back(r.dir.y), dz.push_back(r.dir.z), tmax.push_back(r.tmax);
+    active.push_back(i % 3 != 0);
+  }
+  RayColumns cols{ox, oy, oz, dx, dy, dz, {}, tmax, active};
+  std::vector<uint8_t> out(many.size(), 7);
+  std::vector<uint32_t> steps(many.size(), 7);
+  LocalAnswerInfo info;
+  ASSERT_TRUE((*t)->Occluded(cols, out.data(), {.tree = service::TreeId::kSah, .sample = false, .steps_out = steps.data(), .info = &info}).ok());
+  std::vector<uint32_t> one_steps(room.rays.size());
+  std::vector<uint8_t> one(room.rays.size());
+  ASSERT_TRUE((*t)->Occluded(room.rays, one.data(), {.tree = service::TreeId::kSah, .sample = false, .steps_out = one_steps.data()}).ok());
+  uint64_t total = 0;
+  for (size_t i = 0; i < many.size(); ++i) {
+    const size_t k = i % room.rays.size();
+    ASSERT_EQ(out[i], active[i] ? one[k] : 0) << i;
+    ASSERT_EQ(steps[i], active[i] ? one_steps[k] : 0u) << i;
+    total += steps[i];
+  }
+  EXPECT_EQ(info.traversal_steps, total) << "summed over the chunks";
+  // 32-byte rays: Embree's answers over every chunk; a call samples what all its chunks sampled.
+  std::vector<uint8_t> whole(many.size());
+  ASSERT_TRUE((*t)->Occluded(many, whole.data()).ok());
+  EXPECT_EQ(whole, expected);
+  const uint64_t sampled = (*t)->Stats().rays_sampled;
+  EXPECT_EQ(sampled, many.size()) << "sample_share 1: every ray of every chunk";
+  // A bad ray in the third chunk: named by the caller's index; nothing answered or learned.
+  many[140001].dir = {0, 0, 0};
+  EXPECT_NE((*t)->Occluded(many, whole.data()).message().find("ray 140001: direction is zero"), std::string::npos);
+  dz[140002] = std::numeric_limits<float>::quiet_NaN();
+  std::fill(out.begin(), out.end(), 7);
+  absl::Status s = (*t)->Occluded(cols, out.data());
+  EXPECT_NE(s.message().find("ray 140002: direction is NaN"), std::string::npos) << s;
+  EXPECT_EQ(std::count(out.begin(), out.end(), 0), static_cast<long>(out.size())) << "a refused call answers nothing";
+  EXPECT_EQ((*t)->Stats().rays_sampled, sampled) << "a refused call teaches nothing";
 }
 
 TEST(LocalTracerTest, QueriesFromSeveralThreadsAcrossTheSwap) {
