@@ -11,17 +11,23 @@
 #include "core/rays/ray_io.h"
 #include "core/scene/frame.h"
 #include "core/util/hash.h"
-#include "engine/drift.h"
 #include "engine/intersect.h"
 #include "engine/next_snapshot.h"
 #include "engine/query_engine.h"
-#include "engine/traffic.h"
 
 namespace srdh {
 namespace {
 
 using service::SceneSnapshot;
 constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
+
+/// The server's learning policy with the tracer's share and drift: live rays observed in
+/// windows of min_rebuild_rays (at most 4096). Growth is the tracer's own rule (MaybeRebuild).
+service::LearningOptions LearningOf(const LocalTracerOptions& o) {
+  return {.sample_traffic = o.sample_share,
+          .rebuild = {.auto_rebuild = o.learn, .auto_rebuild_min_rays = o.min_rebuild_rays, .rebuild_drift = o.rebuild_drift,
+                      .drift_window_rays = std::min<uint64_t>(4096, o.min_rebuild_rays)}};
+}
 
 absl::Status CheckOptions(const LocalTracerOptions& o) {
   if (o.threads < 1) return absl::InvalidArgumentError(absl::StrCat("threads: ", o.threads, " is below 1"));
@@ -50,6 +56,8 @@ absl::Status Renamed(const absl::Status& s, std::span<const uint32_t> index_of) 
 }
 
 }  // namespace
+
+LocalTracer::LocalTracer(const LocalTracerOptions& options) : options_(options), learning_(LearningOf(options)) {}
 
 absl::StatusOr<std::unique_ptr<LocalTracer>> LocalTracer::Create(std::span<const float> positions, std::span<const uint32_t> indices,
                                                                  const LocalTracerOptions& options) {
@@ -204,7 +212,7 @@ absl::Status LocalTracer::Intersect(std::span<const Ray> rays, Hit* hits_out, in
 }
 
 void LocalTracer::Learn(const SceneSnapshot& snap, std::span<const Ray> rays) {
-  std::vector<Ray> sample = service::SampleRays(rays, options_.sample_share);
+  std::vector<Ray> sample = learning_.Sample(rays, options_.sample_share);
   if (sample.empty()) return;
   if (sink_) {  // attached: the server keeps the ray set, judges drift and rebuilds
     sink_(sample);
@@ -213,7 +221,7 @@ void LocalTracer::Learn(const SceneSnapshot& snap, std::span<const Ray> rays) {
     return;
   }
   // The gain on live rays, window by window: what drift is judged by.
-  if (options_.rebuild_drift > 0) service::ObserveSteps(snap, sample, std::min<uint64_t>(4096, options_.min_rebuild_rays));
+  if (options_.rebuild_drift > 0) learning_.Observe(snap, sample);
   std::lock_guard<std::mutex> lock(mu_);
   AddToReservoir(sample, false);
   MaybeRebuild(snap);
@@ -262,11 +270,9 @@ void LocalTracer::MaybeRebuild(const SceneSnapshot& snap) {
     if (held >= options_.min_rebuild_rays) AskRebuild();
     return;
   }
-  // Doubled since the last build, or drifted (DecideRebuild's drift rule alone).
+  // Doubled since the last build, or drifted (the learning policy's drift rule).
   if (fresh_ >= std::max(options_.min_rebuild_rays, trained_on_)) return AskRebuild();
-  service::RebuildPolicy drift{.auto_rebuild_min_rays = UINT64_MAX, .rebuild_drift = options_.rebuild_drift,
-                               .drift_window_rays = std::min<uint64_t>(4096, options_.min_rebuild_rays)};
-  if (service::DecideRebuild(drift, held, fresh_, snap).rebuild()) AskRebuild();
+  if (learning_.Drifted(fresh_, snap).rebuild()) AskRebuild();
 }
 
 void LocalTracer::AskRebuild() {

@@ -13,7 +13,8 @@
 //  - a later one once as many rays have entered the reservoir since the last build as that
 //    build trained on (the reservoir doubled; at least `min_rebuild_rays`), or once the live
 //    rays' step reduction on the SRDH tree has fallen more than `rebuild_drift` below what it
-//    was at first (the camera moved; ObservedSteps, as the server's DecideRebuild);
+//    was at first (the camera moved; ObservedSteps, the drift rule of the server's learning
+//    policy, engine/learning.h);
 //  - one build at a time; queries never wait for it: each holds the snapshot it started on.
 #pragma once
 
@@ -35,6 +36,7 @@
 #include "core/bvh/node.h"
 #include "core/ray.h"
 #include "core/scene/scene.h"
+#include "engine/learning.h"
 #include "engine/snapshot.h"
 #include "engine/tree_id.h"
 
@@ -155,7 +157,7 @@ class LocalTracer {
   std::shared_ptr<const service::SceneSnapshot> Snapshot() const;
 
  private:
-  explicit LocalTracer(const LocalTracerOptions& options) : options_(options) {}
+  explicit LocalTracer(const LocalTracerOptions& options);
   /// Validated world rays, moved into the scene's frame in place and answered; `index_of`
   /// names the caller's index of each in messages (empty: their own).
   absl::Status Answer(std::vector<Ray>& rays, uint8_t* occluded_out, const LocalQuery& q, std::span<const uint32_t> index_of);
@@ -167,6 +169,7 @@ class LocalTracer {
   void BuildOnce(std::vector<Ray> rays);
 
   const LocalTracerOptions options_;
+  const service::LearningPolicy learning_;  ///< sampling, observed steps and the drift rule, from options_
   SampleSink sink_;  // attached mode: set once, before the tracer is shared
   mutable std::mutex snap_mu_;
   std::shared_ptr<const service::SceneSnapshot> snap_;

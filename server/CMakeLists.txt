@@ -62,6 +62,7 @@ add_library(srdh_engine STATIC
   engine/intersect.cc
   engine/traffic.cc
   engine/drift.cc
+  engine/learning.cc
   engine/next_snapshot.cc
   engine/tree_bundle.cc
   engine/tokens.cc

@@ -12,6 +12,11 @@ RebuildDecision DecideRebuild(const RebuildPolicy& policy, uint64_t ray_set_size
     d.why = RebuildDecision::kGrowth;
     return d;
   }
+  return DecideDrift(policy, fresh, snap);
+}
+
+RebuildDecision DecideDrift(const RebuildPolicy& policy, uint64_t fresh, const SceneSnapshot& snap) {
+  RebuildDecision d;
   // Drift: the traffic has moved away from what the tree was trained on (a camera that
   // moved), and the SRDH tree's gain fades with it. Once the latest window of sampled live
   // rays shows a gain more than --rebuild-drift below the first window's, and a window of

@@ -25,7 +25,12 @@ struct RebuildDecision {
 };
 
 /// Whether a scene whose ray set holds `ray_set_size` rays, `fresh` of them added since the
-/// serving version `snap` was built, should rebuild now (no rebuild of it queued or running).
+/// serving version `snap` was built, should rebuild now (no rebuild of it queued or running):
+/// never without auto_rebuild; on growth, kGrowth; else DecideDrift's answer.
 RebuildDecision DecideRebuild(const RebuildPolicy& policy, uint64_t ray_set_size, uint64_t fresh, const SceneSnapshot& snap);
+/// The drift rule alone, whatever auto_rebuild says: kDrift once `snap` has an SRDH tree and
+/// statistics, rebuild_drift is above 0, `fresh` is at least drift_window_rays, and the latest
+/// window's step reduction on live rays lies more than rebuild_drift below the first's.
+RebuildDecision DecideDrift(const RebuildPolicy& policy, uint64_t fresh, const SceneSnapshot& snap);
 
 }  // namespace srdh::service
