@@ -107,6 +107,7 @@ target_link_libraries(srdh_replica PUBLIC srdh_store srdh_engine srdh_core)
 # Background SRDH rebuilds and the store poller, on the replicas' claim. No gRPC, no HTTP.
 add_library(srdh_rebuild STATIC
   rebuild/rebuild.cc
+  rebuild/rebuild_stats.cc
   rebuild/store_poller.cc
 )
 target_include_directories(srdh_rebuild PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
@@ -120,6 +121,7 @@ add_library(srdh_rpc STATIC
   rpc/convert.cc
   rpc/region_calls.cc
   rpc/regions.cc
+  rpc/request_origin.cc
   rpc/doorbell.cc
   rpc/fd_handoff.cc
   rpc/srdh_service.cc

@@ -27,6 +27,7 @@
 #include "grpc/health/v1/health.pb.h"
 #include "http/http_endpoint.h"
 #include "rebuild/rebuild.h"
+#include "rebuild/rebuild_stats.h"
 #include "rebuild/store_poller.h"
 #include "rpc/auth.h"
 #include "rpc/convert.h"
@@ -137,15 +138,15 @@ void AddLimitFlags(CLI::App& app, ServerOptions& o) {
 
 /// What queries that do not say get, traffic sampling and rebuilds.
 void AddQueryFlags(CLI::App& app, ServerOptions& o) {
-  app.add_option("--sample-traffic", o.service.sample_traffic,
+  app.add_option("--sample-traffic", o.service.learning.sample_traffic,
                  "fraction of query rays sampled into the ray set when a request does not say; also the most that a token "
                  "below the write role may sample (sampling writes the ray set, as SubmitRays does): its larger "
                  "sample_fraction is lowered to this, the query is answered all the same, and the answer's trailing "
                  "metadata 'srdh-sample-fraction-clamped' says so")
       ->check(CLI::Range(0.0, 1.0))->capture_default_str();
-  app.add_option("--auto-rebuild", o.service.auto_rebuild,
+  app.add_option("--auto-rebuild", o.service.learning.rebuild.auto_rebuild,
                  "rebuild on its own once the ray set grew by max(--auto-rebuild-min-rays, 25%)")->capture_default_str();
-  app.add_option("--auto-rebuild-min-rays", o.service.auto_rebuild_min_rays, "see --auto-rebuild")->capture_default_str();
+  app.add_option("--auto-rebuild-min-rays", o.service.learning.rebuild.auto_rebuild_min_rays, "see --auto-rebuild")->capture_default_str();
   app.add_option("--precision", o.precision,
                  "triangle test of queries that do not say: fast (Moller-Trumbore) or robust (watertight: no ray passes "
                  "between triangles sharing an edge; 0.89-1.05x fast's speed)")
@@ -159,12 +160,12 @@ void AddQueryFlags(CLI::App& app, ServerOptions& o) {
                  "the observed steps of the rays --sample-traffic samples), exact (also every ray's wide node visits, on the "
                  "counted wide kernels) or off (no statistics work at all)")
       ->check(CLI::IsMember({"sampled", "exact", "off"}))->capture_default_str();
-  app.add_option("--rebuild-drift", o.service.rebuild_drift,
+  app.add_option("--rebuild-drift", o.service.learning.rebuild.rebuild_drift,
                  "with --auto-rebuild: also rebuild when the step reduction of the SRDH tree over the SAH tree, measured on "
                  "sampled live rays (--sample-traffic), falls by this much (0.10: ten points) from the first window of "
                  "--drift-window-rays rays after a rebuild to the latest window; 0: never")
       ->check(CLI::Range(0.0, 1.0))->capture_default_str();
-  app.add_option("--drift-window-rays", o.service.drift_window_rays, "see --rebuild-drift")
+  app.add_option("--drift-window-rays", o.service.learning.rebuild.drift_window_rays, "see --rebuild-drift")
       ->check(CLI::PositiveNumber)->capture_default_str();
   app.add_option("--rebuild-workers", o.rebuild.workers, "rebuilds running at once")->capture_default_str();
   app.add_option("--srdh-rotate-passes", o.rebuild.rotate_passes,
@@ -429,7 +430,7 @@ void SetUpProcess(const ServerOptions& o) {
 /// scene whose ray set survived but whose tree did not gets it rebuilt in the background,
 /// and answers from the SAH tree until then.
 void RebuildMissingTrees(const ServerOptions& o, SceneStore& store, RebuildManager& rebuilds) {
-  if (o.service.auto_rebuild)
+  if (o.service.learning.rebuild.auto_rebuild)
     for (const auto& e : store.List())
       if (e->RaySetSize() >= o.rebuild.min_rays && !e->Snapshot()->srdh) rebuilds.Start(e).IgnoreError();
 }
@@ -448,10 +449,10 @@ std::optional<ino_t> SecureListenSocket(const ServerOptions& o, const std::strin
 
 /// The dashboard and metrics endpoint on --metrics-listen: null when that is not set, an
 /// error (said here) when it cannot start.
-absl::StatusOr<std::unique_ptr<HttpEndpoint>> StartHttp(const ServerOptions& o, SrdhService& service) {
+absl::StatusOr<std::unique_ptr<HttpEndpoint>> StartHttp(const ServerOptions& o, const StatsReporter& stats, const Authorizer& auth) {
   if (o.metrics_listen.empty()) return std::unique_ptr<HttpEndpoint>();
-  absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(o.metrics_listen, [&service] { return service.Report(); },
-                                                                         service.auth(), {.cert_file = o.tls_cert, .key_file = o.tls_key}, o.http);
+  absl::StatusOr<std::unique_ptr<HttpEndpoint>> h = HttpEndpoint::Start(o.metrics_listen, stats, auth,
+                                                                         {.cert_file = o.tls_cert, .key_file = o.tls_key}, o.http);
   if (!h.ok()) std::fprintf(stderr, "srdh-server: %s\n", std::string(h.status().message()).c_str());
   return h;
 }
@@ -491,7 +492,11 @@ int Serve(const ServerOptions& o) {
   RebuildManager rebuilds(store, o.rebuild);
   std::unique_ptr<StorePoller> poller;
   if (o.poll_seconds > 0) poller = std::make_unique<StorePoller>(store, rebuilds, o.poll_seconds);
-  SrdhService service(store, rebuilds, o.service, std::move(*authorizer));
+  // The one report that GetStats, /api/stats, /metrics and the dashboard read: the store and
+  // the rebuild jobs hand it their part, the service its calls, streams and regions.
+  StatsReporter stats;
+  AddStoreStats(stats, store, rebuilds);
+  SrdhService service(store, rebuilds, stats, o.service, std::move(*authorizer));
   RebuildMissingTrees(o, store, rebuilds);
 
   int port = 0;
@@ -503,7 +508,7 @@ int Serve(const ServerOptions& o) {
     server->Shutdown();
     return 1;
   }
-  absl::StatusOr<std::unique_ptr<HttpEndpoint>> http = StartHttp(o, service);
+  absl::StatusOr<std::unique_ptr<HttpEndpoint>> http = StartHttp(o, stats, service.auth());
   if (!http.ok()) return 1;
   Announce(o, port, http->get());
   // SERVING until the drain: a server whose handler threads are all held still is this

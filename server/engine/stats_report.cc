@@ -108,4 +108,15 @@ SceneReport ReportScene(const SceneStatsInput& in) {
   return s;
 }
 
+StatsReport StatsReporter::Report(const std::string& scene_id) const {
+  StatsReport report;
+  if (scenes_)
+    for (const SceneStatsInput& in : scenes_(scene_id)) {
+      report.scenes.push_back(ReportScene(in));
+      if (attached_) report.scenes.back().attached = attached_(in.id);
+    }
+  for (const ServerSource& fill : server_) fill(report.server);
+  return report;
+}
+
 }  // namespace srdh::service

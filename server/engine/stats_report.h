@@ -1,11 +1,12 @@
-// The statistics as plain data: one report, built at read time from the counters the query
-// path bumps (engine/stats.h) and the scenes' snapshots. GetStats (rpc/convert.cc), /api/stats
-// (http/stats_json.cc) and /metrics (http/metrics.cc) each format this report; none of them
-// reads a counter itself. No proto here: the fields mirror srdh.v1's GetStatsResponse, which
-// comments each one.
+// The statistics as plain data: one report, built at read time (StatsReporter) from the
+// counters the query path bumps (engine/stats.h), the scenes' snapshots, and what the layers
+// above hand in. GetStats (rpc/convert.cc), /api/stats (http/stats_json.cc), /metrics
+// (http/metrics.cc) and the dashboard each format this report; none of them reads a counter
+// itself. No proto here: the fields mirror srdh.v1's GetStatsResponse, which comments each one.
 #pragma once
 
 #include <cstdint>
+#include <functional>
 #include <memory>
 #include <optional>
 #include <string>
@@ -123,6 +124,34 @@ std::vector<TreeReport> ReportTrees(const VersionStats& v);
 SceneReport ReportScene(const SceneStatsInput& in);
 /// The observed step reduction of `version` in `history` (rays 0 when it observed nothing).
 void FillObserved(const std::vector<std::shared_ptr<VersionStats>>& history, uint64_t version, double* reduction, uint64_t* rays);
+
+/// The one report that GetStats, /api/stats, /metrics and the dashboard read, built at each
+/// Report from its sources: the layers that hold scenes, rebuild jobs, calls and regions each
+/// hand in what they keep. Every source is set while the server is wired, before the first
+/// Report; Report may then run on any number of threads at once, and each source's holder
+/// outlives the reads.
+class StatsReporter {
+ public:
+  /// The inputs of every resident scene, or of `scene_id` alone when it is not empty.
+  using SceneSource = std::function<std::vector<SceneStatsInput>(const std::string& scene_id)>;
+  /// The attached clients of one scene.
+  using AttachedSource = std::function<AttachedReport(const std::string& scene_id)>;
+  /// Fills the fields of the process's part that one layer keeps.
+  using ServerSource = std::function<void(ServerReport&)>;
+
+  void SetScenes(SceneSource source) { scenes_ = std::move(source); }
+  void SetAttached(AttachedSource source) { attached_ = std::move(source); }
+  void AddServer(ServerSource source) { server_.push_back(std::move(source)); }
+
+  /// The statistics of one scene (empty: of every resident scene) and of the process; a
+  /// source not set leaves its part empty.
+  StatsReport Report(const std::string& scene_id = "") const;
+
+ private:
+  SceneSource scenes_;
+  AttachedSource attached_;
+  std::vector<ServerSource> server_;
+};
 
 /// Whether some kind of `tree` counts its traversal steps (the registry's `counted`).
 bool TreeCounted(TreeId tree);

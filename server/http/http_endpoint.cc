@@ -43,7 +43,7 @@ Page PageOf(const std::string& path) {
 
 }  // namespace
 
-HttpEndpoint::HttpEndpoint(StatsSource stats, const Authorizer& auth) : stats_(std::move(stats)), auth_(auth) {}
+HttpEndpoint::HttpEndpoint(const StatsReporter& stats, const Authorizer& auth) : stats_(stats), auth_(auth) {}
 
 void HttpEndpoint::Serve(const HttpRequest& req, HttpResponse& res) const {
   Headers(res);
@@ -70,11 +70,11 @@ void HttpEndpoint::Serve(const HttpRequest& req, HttpResponse& res) const {
   switch (page) {
     case Page::kMetrics:
       res.content_type = "text/plain; version=0.0.4; charset=utf-8";
-      res.body = prometheus::TextSerializer().Serialize(MetricFamilies(stats_()));
+      res.body = prometheus::TextSerializer().Serialize(MetricFamilies(stats_.Report()));
       return;
     case Page::kStats:
       res.content_type = "application/json";
-      res.body = StatsJson(stats_());
+      res.body = StatsJson(stats_.Report());
       return;
     case Page::kDashboard:
       res.content_type = "text/html; charset=utf-8";
@@ -85,7 +85,7 @@ void HttpEndpoint::Serve(const HttpRequest& req, HttpResponse& res) const {
   }
 }
 
-absl::StatusOr<std::unique_ptr<HttpEndpoint>> HttpEndpoint::Start(const std::string& listen, StatsSource stats, const Authorizer& auth,
+absl::StatusOr<std::unique_ptr<HttpEndpoint>> HttpEndpoint::Start(const std::string& listen, const StatsReporter& stats, const Authorizer& auth,
                                                                   const Tls& tls, const Limits& limits) {
   size_t colon = listen.rfind(':');
   int port = 0;
@@ -93,7 +93,7 @@ absl::StatusOr<std::unique_ptr<HttpEndpoint>> HttpEndpoint::Start(const std::str
     return absl::InvalidArgumentError(absl::StrCat("--metrics-listen '", listen, "': not HOST:PORT"));
   std::string host = listen.substr(0, colon);
   if (host.size() >= 2 && host.front() == '[' && host.back() == ']') host = host.substr(1, host.size() - 2);
-  std::unique_ptr<HttpEndpoint> ep(new HttpEndpoint(std::move(stats), auth));
+  std::unique_ptr<HttpEndpoint> ep(new HttpEndpoint(stats, auth));
   HttpServer::Options o;
   o.head_timeout_s = limits.head_timeout_s;
   o.keep_alive_s = limits.keep_alive_s;

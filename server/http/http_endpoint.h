@@ -43,19 +43,19 @@ class HttpEndpoint {
     std::string cert_file, key_file;  ///< PEM; both empty: plain HTTP
   };
   using Limits = HttpLimits;
-  /// The statistics now, as /metrics and /api/stats format them (called on a worker thread).
-  using StatsSource = std::function<StatsReport()>;
-  /// Listens on `listen` (HOST:PORT; port 0 picks a free one) until destroyed.
-  static absl::StatusOr<std::unique_ptr<HttpEndpoint>> Start(const std::string& listen, StatsSource stats, const Authorizer& auth,
+  /// Listens on `listen` (HOST:PORT; port 0 picks a free one) until destroyed. /metrics and
+  /// /api/stats format `stats`' report, read at each request on a worker thread; `stats` and
+  /// `auth` outlive the endpoint.
+  static absl::StatusOr<std::unique_ptr<HttpEndpoint>> Start(const std::string& listen, const StatsReporter& stats, const Authorizer& auth,
                                                              const Tls& tls = {}, const Limits& limits = {});
   ~HttpEndpoint();
   int port() const { return server_->port(); }
   const HttpServer& server() const { return *server_; }
 
  private:
-  HttpEndpoint(StatsSource stats, const Authorizer& auth);
+  HttpEndpoint(const StatsReporter& stats, const Authorizer& auth);
   void Serve(const HttpRequest& req, HttpResponse& res) const;
-  const StatsSource stats_;
+  const StatsReporter& stats_;
   const Authorizer& auth_;
   std::unique_ptr<HttpServer> server_;
 };

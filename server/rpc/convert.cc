@@ -239,6 +239,14 @@ void ToProto(const StatsReport& report, v1::GetStatsResponse* out) {
   for (const SceneReport& s : report.scenes) ToProto(s, out->add_scenes());
 }
 
+void ToProto(const ServerReport& server, v1::SharedMemoryStats* out) {
+  out->set_regions(server.shm_regions);
+  out->set_bytes(server.shm_bytes);
+  out->set_batches(server.shm_batches);
+  out->set_doorbell_batches(server.shm_doorbell_batches);
+  out->set_doorbells(server.shm_doorbells);
+}
+
 void FillSceneInfo(const SceneEntry& e, v1::SceneInfo* out) {
   std::shared_ptr<const SceneSnapshot> s = e.Snapshot();
   out->set_scene_id(e.id());

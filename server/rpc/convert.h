@@ -60,8 +60,10 @@ void ToProto(const QueryResult& r, const QueryOptions& o, uint64_t version, uint
 /// Closest hits as the response: packed columns, and one record per ray unless `packed_only`.
 void ToProto(const IntersectResult& r, bool packed_only, uint32_t batch, v1::IntersectResponse* out);
 
-/// The statistics report as GetStats answers it.
+/// The statistics report's scenes as GetStats answers them (and /api/stats prints them).
 void ToProto(const StatsReport& report, v1::GetStatsResponse* out);
+/// The report's shared-memory counters, which GetStats adds (not in /api/stats).
+void ToProto(const ServerReport& server, v1::SharedMemoryStats* out);
 void ToProto(const SceneReport& scene, v1::SceneStats* out);
 void ToProto(const RebuildReport& r, v1::RebuildStatus* out);
 

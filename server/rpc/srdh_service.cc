@@ -11,10 +11,9 @@
 #include <thread>
 
 #include "absl/strings/str_cat.h"
-#include "engine/drift.h"
 #include "engine/intersect.h"
-#include "engine/traffic.h"
 #include "engine/tree_bundle.h"
+#include "rebuild/rebuild_stats.h"
 #include "rpc/convert.h"
 #include "rpc/doorbell.h"
 
@@ -29,24 +28,10 @@ absl::Status CheckBatch(size_t rays, const ServerLimits& limits) {
   return absl::OkStatus();
 }
 
-/// What a scene load asks while it runs: whether the call has gone (cancelled, or its
-/// deadline passed).
-LoadCancel CallGone(grpc::ServerContext* ctx) {
-  if (!ctx) return nullptr;
-  return [ctx] { return ctx->IsCancelled() || ctx->deadline() <= std::chrono::system_clock::now(); };
-}
-
-/// A load stopped because its call's deadline passed answers DEADLINE_EXCEEDED.
-absl::Status LoadStatus(grpc::ServerContext* ctx, absl::Status s) {
-  if (s.code() == absl::StatusCode::kCancelled && ctx && ctx->deadline() <= std::chrono::system_clock::now())
-    return absl::DeadlineExceededError(absl::StrCat("the call's deadline passed: ", s.message()));
-  return s;
-}
-
-absl::Status Cancelled(grpc::ServerContext* ctx) {
-  if (ctx && ctx->IsCancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
-  return absl::OkStatus();
-}
+// The gRPC-only handlers' shorthands for their call's RequestOrigin.
+LoadCancel CallGone(grpc::ServerContext* ctx) { return RequestOrigin::Call(*ctx).LoadCancelled(); }
+absl::Status LoadStatus(grpc::ServerContext* ctx, absl::Status s) { return RequestOrigin::Call(*ctx).LoadStatus(std::move(s)); }
+absl::Status Cancelled(grpc::ServerContext* ctx) { return RequestOrigin::Call(*ctx).Cancelled(); }
 
 /// A bidirectional batch stream: each request answered in order; later requests may leave
 /// the scene id out; the first bad batch ends the call, naming its batch number.
@@ -79,6 +64,13 @@ class InFlight {
 
 // --- Callers and streams --------------------------------------------------------------------
 
+SrdhService::SrdhService(SceneStore& store, RebuildManager& rebuilds, StatsReporter& stats, ServiceOptions options, Authorizer auth)
+    : store_(store), rebuilds_(rebuilds), stats_(stats), options_(options), learning_(options.learning), auth_(std::move(auth)),
+      streams_(options.stream_idle_seconds, options.max_streams_per_client), region_calls_(options.regions, options.shared_memory) {
+  stats_.SetAttached([this](const std::string& scene_id) { return attached_.Of(scene_id); });
+  stats_.AddServer([this](ServerReport& r) { FillServerReport(r); });
+}
+
 absl::StatusOr<Caller> SrdhService::Admit(grpc::ServerContext* ctx, const char* method) const {
   const MethodRole* m = FindMethodRole(method);
   if (!m) return absl::InternalError(absl::StrCat(method, ": no role is given for this method"));  // rpc_test keeps the table whole
@@ -89,20 +81,21 @@ absl::StatusOr<std::unique_ptr<StreamTable::Handle>> SrdhService::OpenStream(grp
   absl::StatusOr<Caller> c = Admit(ctx, method);
   if (!c.ok()) return c.status();
   if (caller) *caller = *c;
-  return streams_.Open(ctx, c->identity, method);
+  return streams_.Open(*ctx, c->identity, method);
 }
 
-CallCounts SrdhService::Counts() const {
-  CallCounts c;
-  c.calls_in_flight = calls_in_flight_.load(std::memory_order_relaxed);
-  c.streams_open = streams_.open();
-  c.streams_refused = streams_.refused();
-  c.streams_idle_ended = streams_.idle_ended();
-  c.sample_clamped = sample_clamped_.load(std::memory_order_relaxed);
-  c.shm_batches = shm_batches_.load(std::memory_order_relaxed);
-  c.doorbell_batches = doorbell_batches_.load(std::memory_order_relaxed);
-  c.doorbells = region_calls_.doorbells();
-  return c;
+void SrdhService::FillServerReport(ServerReport& r) const {
+  r.calls_in_flight = calls_in_flight_.load(std::memory_order_relaxed);
+  r.handler_threads = static_cast<uint64_t>(std::max(0, options_.max_threads));
+  r.streams_open = streams_.open();
+  r.streams_refused = streams_.refused();
+  r.streams_idle_ended = streams_.idle_ended();
+  r.sample_clamped = sample_clamped_.load(std::memory_order_relaxed);
+  r.shm_regions = region_calls_.regions();
+  r.shm_bytes = region_calls_.bytes();
+  r.shm_doorbells = region_calls_.doorbells();
+  r.shm_batches = shm_batches_.load(std::memory_order_relaxed);
+  r.shm_doorbell_batches = doorbell_batches_.load(std::memory_order_relaxed);
 }
 
 // --- Scenes ---------------------------------------------------------------------------------
@@ -188,33 +181,40 @@ grpc::Status SrdhService::DeleteScene(grpc::ServerContext* ctx, const v1::Delete
 
 // --- Queries --------------------------------------------------------------------------------
 
-double SrdhService::SampleFraction(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller, bool* clamp_noted) {
-  double fraction = req.sample_fraction() > 0 ? req.sample_fraction() : options_.sample_traffic;
+double SrdhService::SampleShareOf(const RequestOrigin& from, const v1::OccludedRequest& req, const Caller& caller, bool* clamp_noted) {
   // Sampling a query's rays in writes the ray set (and may start a rebuild): SubmitRays'
   // role. Below it, a caller samples at most what the server's --sample-traffic does; the
   // query is answered all the same, and its trailing metadata says what applied.
-  if (static_cast<int>(caller.role) >= static_cast<int>(Role::kWrite) || fraction <= options_.sample_traffic) return fraction;
+  SampleShare share = learning_.Share(req.sample_fraction(), caller.role);
+  if (!share.clamped) return share.applied;
   sample_clamped_.fetch_add(1, std::memory_order_relaxed);
-  if (ctx && !*clamp_noted) {
-    ctx->AddTrailingMetadata(kSampleClampedKey, absl::StrCat("asked ", fraction, ", applied ", options_.sample_traffic,
-                                                              " (--sample-traffic): sampling more needs the write role"));
-    *clamp_noted = true;
-  }
+  if (!*clamp_noted)
+    *clamp_noted = from.AddTrailingMetadata(
+        kSampleClampedKey, absl::StrCat("asked ", share.asked, ", applied ", share.applied, " (--sample-traffic): sampling more needs the write role"));
   if (LogAllowed(last_clamp_log_ns_))
     std::fprintf(stderr, "srdh-server: %s (role %s) asked sample_fraction %g; lowered to --sample-traffic %g (%llu such requests since start)\n",
-                 caller.identity.c_str(), RoleName(caller.role), fraction, options_.sample_traffic, (unsigned long long)sample_clamped_.load());
-  return options_.sample_traffic;
+                 caller.identity.c_str(), RoleName(caller.role), share.asked, share.applied, (unsigned long long)sample_clamped_.load());
+  return share.applied;
 }
 
-absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out,
+void SrdhService::LearnFrom(const std::shared_ptr<SceneEntry>& e, const SceneSnapshot& snap, std::vector<Ray>& rays,
+                            const SceneFrame::Moves& moves, double fraction, StatsMode stats) {
+  DropRays(moves.misses, &rays);
+  std::vector<Ray> sample = learning_.Sample(rays, fraction);
+  if (stats != StatsMode::kOff) learning_.Observe(snap, sample);
+  e->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted
+  MaybeAutoRebuild(e);
+}
+
+absl::Status SrdhService::ServeOccluded(const RequestOrigin& from, const v1::OccludedRequest& req, v1::OccludedResponse* out,
                                         const Caller& caller, bool* clamp_noted) {
   auto t0 = Clock::now();
-  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), CallGone(ctx));
-  if (!entry.ok()) return LoadStatus(ctx, entry.status());
+  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), from.LoadCancelled());
+  if (!entry.ok()) return from.LoadStatus(entry.status());
   std::shared_ptr<Region> region;  // held for this call: an unregister meanwhile unmaps after it
   absl::StatusOr<std::vector<Ray>> rays;
   if (req.has_shm()) {
-    absl::StatusOr<std::shared_ptr<Region>> r = SharedRegion(ctx, req, caller);
+    absl::StatusOr<std::shared_ptr<Region>> r = SharedRegion(from, req, caller);
     if (!r.ok()) return r.status();
     region = std::move(*r);
     if (absl::Status s = CheckBatch(req.shm().ray_count(), store_.limits()); !s.ok()) return s;
@@ -235,11 +235,10 @@ absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::Occl
   o.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
   // The deadline is checked here too, not only through IsCancelled(): gRPC's timer may fire
   // after a fast batch is done, and a passed deadline must not answer OK.
-  auto deadline_passed = [ctx] { return ctx && ctx->deadline() <= std::chrono::system_clock::now(); };
-  o.cancelled = [ctx, deadline_passed] { return ctx && (ctx->IsCancelled() || deadline_passed()); };
+  o.cancelled = [from] { return from.Gone(); };
   auto t1 = Clock::now();
   absl::StatusOr<QueryResult> r = AnswerOccluded(*snap, *rays, o, t0);
-  if (!r.ok() && r.status().code() == absl::StatusCode::kCancelled && deadline_passed())
+  if (!r.ok() && r.status().code() == absl::StatusCode::kCancelled && from.DeadlinePassed())
     return absl::DeadlineExceededError("the call's deadline passed before its rays were answered");
   if (!r.ok()) return r.status();
   auto t2 = Clock::now();
@@ -247,7 +246,7 @@ absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::Occl
   if (region) {
     if (absl::Status s = region->WriteAnswers(req.shm().answers_offset(), out->occluded()); !s.ok()) return s;
     out->clear_occluded();
-    (ctx ? shm_batches_ : doorbell_batches_).fetch_add(1, std::memory_order_relaxed);
+    (from.kind() == RequestOrigin::Kind::kDoorbell ? doorbell_batches_ : shm_batches_).fetch_add(1, std::memory_order_relaxed);
   }
   if (req.want_timing()) {
     auto ms = [](Clock::time_point a, Clock::time_point b) { return std::chrono::duration<double, std::milli>(b - a).count(); };
@@ -257,23 +256,16 @@ absl::Status SrdhService::ServeOccluded(grpc::ServerContext* ctx, const v1::Occl
     out->mutable_timing()->set_pack_ms(ms(t2, t3));
     out->mutable_timing()->set_handler_ms(ms(t0, t3));
   }
-  double fraction = SampleFraction(ctx, req, caller, clamp_noted);
-  if (fraction > 0 && !rays->empty()) {
-    DropRays(moves.misses, &*rays);
-    std::vector<Ray> sample = SampleRays(*rays, fraction);
-    if (o.stats != StatsMode::kOff) ObserveSteps(*snap, sample, options_.drift_window_rays);
-    (*entry)->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted
-    MaybeAutoRebuild(*entry);
-  }
+  double fraction = SampleShareOf(from, req, caller, clamp_noted);
+  if (fraction > 0 && !rays->empty()) LearnFrom(*entry, *snap, *rays, moves, fraction, o.stats);
   return absl::OkStatus();
 }
 
-absl::StatusOr<std::shared_ptr<Region>> SrdhService::SharedRegion(grpc::ServerContext* ctx, const v1::OccludedRequest& req,
+absl::StatusOr<std::shared_ptr<Region>> SrdhService::SharedRegion(const RequestOrigin& from, const v1::OccludedRequest& req,
                                                                   const Caller& caller) const {
   if (!req.rays().empty()) return absl::InvalidArgumentError("rays and shm: a batch names its rays one way");
   if (!options_.shared_memory) return absl::FailedPreconditionError("shm: shared memory is off on this server (--shared-memory false)");
-  if (ctx && !IsLocalPeer(ctx->peer()))
-    return absl::PermissionDeniedError(absl::StrCat("shm: only over a unix socket or loopback, not from ", PeerHost(ctx->peer())));
+  if (!from.Local()) return absl::PermissionDeniedError(absl::StrCat("shm: only over a unix socket or loopback, not from ", from.Peer()));
   absl::StatusOr<std::shared_ptr<Region>> region = region_calls_.Find(req.shm().region_id(), caller.identity);
   if (!region.ok()) return region.status();
   const v1::SharedBatch& b = req.shm();
@@ -288,7 +280,7 @@ grpc::Status SrdhService::Occluded(grpc::ServerContext* ctx, const v1::OccludedR
   absl::StatusOr<Caller> caller = Admit(ctx, "Occluded");
   if (!caller.ok()) return ToGrpc(caller.status());
   bool clamp_noted = false;
-  return ToGrpc(ServeOccluded(ctx, *req, out, *caller, &clamp_noted));
+  return ToGrpc(ServeOccluded(RequestOrigin::Call(*ctx), *req, out, *caller, &clamp_noted));
 }
 
 grpc::Status SrdhService::OccludedStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::OccludedResponse, v1::OccludedRequest>* stream) {
@@ -297,14 +289,15 @@ grpc::Status SrdhService::OccludedStream(grpc::ServerContext* ctx, grpc::ServerR
   absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "OccludedStream", &caller);
   if (!h.ok()) return ToGrpc(h.status());
   bool clamp_noted = false;
+  const RequestOrigin from = RequestOrigin::Call(*ctx);
   return ServeStream(stream, **h, [&](const v1::OccludedRequest& req, v1::OccludedResponse* out) {
-    return ServeOccluded(ctx, req, out, caller, &clamp_noted);
+    return ServeOccluded(from, req, out, caller, &clamp_noted);
   });
 }
 
-absl::Status SrdhService::ServeIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out) {
-  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), CallGone(ctx));
-  if (!entry.ok()) return LoadStatus(ctx, entry.status());
+absl::Status SrdhService::ServeIntersect(const RequestOrigin& from, const v1::IntersectRequest& req, v1::IntersectResponse* out) {
+  absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), from.LoadCancelled());
+  if (!entry.ok()) return from.LoadStatus(entry.status());
   if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
   absl::StatusOr<std::vector<Ray>> rays = UnpackRays(req.rays(), "rays");
   if (!rays.ok()) return rays.status();
@@ -314,29 +307,29 @@ absl::Status SrdhService::ServeIntersect(grpc::ServerContext* ctx, const v1::Int
   IntersectResult hits = AnswerIntersect(*snap, *rays, rays->size() >= options_.parallel_batch_rays ? options_.threads : 1);
   if (absl::Status s = HitsToWorld(moves, &hits); !s.ok()) return s;
   ToProto(hits, req.packed_only(), req.batch(), out);
-  return Cancelled(ctx);
+  return from.Cancelled();
 }
 
 grpc::Status SrdhService::Intersect(grpc::ServerContext* ctx, const v1::IntersectRequest* req, v1::IntersectResponse* out) {
   InFlight in_flight(calls_in_flight_);
   if (absl::StatusOr<Caller> c = Admit(ctx, "Intersect"); !c.ok()) return ToGrpc(c.status());
-  return ToGrpc(ServeIntersect(ctx, *req, out));
+  return ToGrpc(ServeIntersect(RequestOrigin::Call(*ctx), *req, out));
 }
 
 grpc::Status SrdhService::IntersectStream(grpc::ServerContext* ctx, grpc::ServerReaderWriter<v1::IntersectResponse, v1::IntersectRequest>* stream) {
   InFlight in_flight(calls_in_flight_);
   absl::StatusOr<std::unique_ptr<StreamTable::Handle>> h = OpenStream(ctx, "IntersectStream");
   if (!h.ok()) return ToGrpc(h.status());
-  return ServeStream(stream, **h, [&](const v1::IntersectRequest& req, v1::IntersectResponse* out) { return ServeIntersect(ctx, req, out); });
+  const RequestOrigin from = RequestOrigin::Call(*ctx);
+  return ServeStream(stream, **h, [&](const v1::IntersectRequest& req, v1::IntersectResponse* out) { return ServeIntersect(from, req, out); });
 }
 
 // --- Ray sets and rebuilds ------------------------------------------------------------------
 
 void SrdhService::MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e) {
-  if (!options_.auto_rebuild || rebuilds_.Busy(e->id())) return;
-  RebuildPolicy policy{options_.auto_rebuild, options_.auto_rebuild_min_rays, options_.rebuild_drift, options_.drift_window_rays};
+  if (!learning_.auto_rebuild() || rebuilds_.Busy(e->id())) return;
   std::shared_ptr<const SceneSnapshot> snap = e->Snapshot();
-  RebuildDecision d = DecideRebuild(policy, e->RaySetSize(), e->RaysSinceBuild(), *snap);
+  RebuildDecision d = learning_.Decide(e->RaySetSize(), e->RaysSinceBuild(), *snap);
   if (d.why == RebuildDecision::kDrift)
     std::fprintf(stderr, "srdh-server: scene %s v%llu: the step reduction on live rays fell from %.1f%% to %.1f%%: rebuilding\n",
                  e->id().c_str(), (unsigned long long)snap->version, 100 * d.baseline, 100 * d.last_window);
@@ -398,16 +391,6 @@ grpc::Status SrdhService::Rebuild(grpc::ServerContext* ctx, const v1::RebuildReq
   return grpc::Status::OK;
 }
 
-RebuildReport SrdhService::ReportJob(const JobStatus& s) const {
-  RebuildReport r{.job_id = s.job_id, .scene_id = s.scene_id, .phase = s.phase, .progress = s.progress, .eta_seconds = s.eta_seconds,
-                  .ray_set_size = s.ray_set_size, .predicted_step_reduction = s.predicted_step_reduction, .version = s.version,
-                  .error = s.error, .all_hits_ms = s.all_hits_ms, .build_ms = s.build_ms, .restricted_subtrees = s.restricted_subtrees, .note = s.note,
-                  .replica = store_.replica()};
-  if (s.phase == kPhaseDone)
-    if (std::shared_ptr<SceneEntry> e = store_.Find(s.scene_id)) FillObserved(e->History(), s.version, &r.observed_step_reduction, nullptr);
-  return r;
-}
-
 grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::WatchRebuildRequest* req, grpc::ServerWriter<v1::RebuildStatus>* writer) {
   InFlight in_flight(calls_in_flight_);
   // The client sends nothing after its request: only a Write it does not take counts as idle.
@@ -421,7 +404,7 @@ grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::Watch
     if (!s.ok()) return ToGrpc(s.status());
     if (s->seq != seen || s->progress != last_progress) {
       v1::RebuildStatus m;
-      ToProto(ReportJob(*s), &m);
+      ToProto(ReportJob(store_, *s), &m);
       if (!(*h)->Wait(false, [&] { return writer->Write(m); })) return (*h)->Finish(grpc::Status::OK);
       seen = s->seq;
       last_progress = s->progress;
@@ -432,43 +415,14 @@ grpc::Status SrdhService::WatchRebuild(grpc::ServerContext* ctx, const v1::Watch
 
 // --- Statistics -----------------------------------------------------------------------------
 
-StatsReport SrdhService::Report(const std::string& scene_id) const {
-  StatsReport report;
-  for (const auto& e : store_.List()) {
-    if (!scene_id.empty() && e->id() != scene_id) continue;
-    SceneStatsInput in{.id = e->id(), .name = e->name(), .snapshot = e->Snapshot(), .history = e->History(),
-                       .ray_set_size = e->RaySetSize(), .rays_since_rebuild = e->RaysSinceBuild()};
-    for (const RebuildRecord& r : e->Rebuilds())
-      in.rebuilds.push_back({.job_id = r.job_id, .version = r.version, .phase = r.phase, .ray_set_size = r.ray_set_size,
-                             .build_ms = r.build_ms, .predicted_step_reduction = r.predicted_step_reduction, .error = r.error});
-    if (std::optional<JobStatus> j = rebuilds_.Latest(e->id())) in.latest = ReportJob(*j);
-    report.scenes.push_back(ReportScene(in));
-    report.scenes.back().attached = attached_.Of(e->id());
-  }
-  CallCounts calls = Counts();
-  report.server = {.scenes_stored = store_.Stored(), .scenes_resident = store_.List().size(), .scene_loads = store_.Loads(),
-                   .scene_evictions = store_.Evictions(), .memory_bytes = store_.MemoryInUse(), .calls_in_flight = calls.calls_in_flight,
-                   .handler_threads = static_cast<uint64_t>(std::max(0, options_.max_threads)), .streams_open = calls.streams_open,
-                   .streams_refused = calls.streams_refused, .streams_idle_ended = calls.streams_idle_ended,
-                   .sample_clamped = calls.sample_clamped, .shm_regions = region_calls_.regions(), .shm_bytes = region_calls_.bytes(),
-                   .shm_doorbells = calls.doorbells, .shm_batches = calls.shm_batches, .shm_doorbell_batches = calls.doorbell_batches};
-  return report;
-}
-
-void SrdhService::CollectStats(const std::string& scene_id, v1::GetStatsResponse* out) const { ToProto(Report(scene_id), out); }
-
 grpc::Status SrdhService::GetStats(grpc::ServerContext* ctx, const v1::GetStatsRequest* req, v1::GetStatsResponse* out) {
   InFlight in_flight(calls_in_flight_);
   if (absl::StatusOr<Caller> c = Admit(ctx, "GetStats"); !c.ok()) return ToGrpc(c.status());
   if (!req->scene_id().empty() && !store_.Has(req->scene_id()))
     return ToGrpc(absl::NotFoundError(absl::StrCat("scene '", req->scene_id().substr(0, 100), "' not found")));
-  CollectStats(req->scene_id(), out);
-  CallCounts calls = Counts();
-  out->mutable_shm()->set_regions(region_calls_.regions());
-  out->mutable_shm()->set_bytes(region_calls_.bytes());
-  out->mutable_shm()->set_batches(calls.shm_batches);
-  out->mutable_shm()->set_doorbell_batches(calls.doorbell_batches);
-  out->mutable_shm()->set_doorbells(calls.doorbells);
+  StatsReport report = stats_.Report(req->scene_id());
+  ToProto(report, out);
+  ToProto(report.server, out->mutable_shm());
   return grpc::Status::OK;
 }
 
@@ -483,8 +437,8 @@ grpc::Status SrdhService::RegisterRegion(grpc::ServerContext* ctx,
   // A rung batch is Occluded's: the caller was admitted here (the write role, above
   // Occluded's), and tokens do not change while the server runs.
   return region_calls_.Serve(ctx, stream, **h, caller, [this, caller](const v1::OccludedRequest& r, v1::OccludedResponse* out) {
-    bool clamp_noted = true;  // no trailing metadata to note it in
-    return ServeOccluded(nullptr, r, out, caller, &clamp_noted);
+    bool clamp_noted = false;  // stays so: a doorbell's answer has no metadata to note it in
+    return ServeOccluded(RequestOrigin::Doorbell(r.shm().region_id()), r, out, caller, &clamp_noted);
   });
 }
 
@@ -552,16 +506,13 @@ grpc::Status SrdhService::ReportTraffic(grpc::ServerContext* ctx, const v1::Repo
   if (!rays.ok()) return ToGrpc(rays.status());
   // Sampled rays write the ray set: below the write role, at most what --sample-traffic would
   // have sampled of the rays reported answered (as Occluded's sample_fraction is clamped).
-  if (static_cast<int>(caller->role) < static_cast<int>(Role::kWrite)) {
-    double allowed = std::ceil(options_.sample_traffic * static_cast<double>(req->rays_answered()));
-    if (static_cast<double>(rays->size()) > allowed) {
-      rays->resize(static_cast<size_t>(allowed));
-      sample_clamped_.fetch_add(1, std::memory_order_relaxed);
-    }
+  if (uint64_t kept = learning_.ReportedKept(rays->size(), req->rays_answered(), caller->role); kept < rays->size()) {
+    rays->resize(kept);
+    sample_clamped_.fetch_add(1, std::memory_order_relaxed);
   }
   std::shared_ptr<const SceneSnapshot> snap = (*e)->Snapshot();
   if (!rays->empty()) {
-    ObserveSteps(*snap, *rays, options_.drift_window_rays);  // live traffic, as a query's sample
+    learning_.Observe(*snap, *rays);  // live traffic, as a query's sample
     (*e)->AddRays(*rays, store_.limits().ray_set_cap).IgnoreError();
     MaybeAutoRebuild(*e);
   }

@@ -1,6 +1,6 @@
 // The srdh.v1.Srdh handlers: each admits its caller (the method-to-role table, rpc/auth.h),
 // converts its request (rpc/convert.h) and delegates to the store, the rebuild manager or the
-// engine (engine/query_engine.h, engine/intersect.h, engine/traffic.h, engine/drift.h).
+// engine (engine/query_engine.h, engine/intersect.h, engine/learning.h, engine/stats_report.h).
 #pragma once
 
 #include <atomic>
@@ -10,12 +10,14 @@
 #include <map>
 #include <set>
 
+#include "engine/learning.h"
 #include "engine/query_engine.h"
 #include "engine/stats_report.h"
 #include "rpc/attached_clients.h"
 #include "rpc/auth.h"
 #include "rpc/region_calls.h"
 #include "rpc/regions.h"
+#include "rpc/request_origin.h"
 #include "rpc/stream_table.h"
 #include "rebuild/rebuild.h"
 #include "store/scene_store.h"
@@ -27,30 +29,17 @@ struct ServiceOptions {
   /// the handler's own thread (gRPC runs handlers concurrently).
   uint64_t parallel_batch_rays = 16384;
   int threads = 0;
-  /// Fraction of query rays sampled into the scene's ray set when a request leaves
-  /// sample_fraction unset (0: none). On by default so that a renderer that only queries gets
-  /// a learned tree without another call: with auto_rebuild, 1% of 25.6k query rays start the
-  /// first rebuild. Also the most a caller below the write role may sample:
-  /// sampling a query's rays in writes the ray set, which is SubmitRays' role; such a caller's
-  /// larger sample_fraction is lowered to this, and the answer's trailing metadata
-  /// (kSampleClampedKey) says so.
-  double sample_traffic = 0.01;
-  /// Rebuild on its own once the ray set has grown by max(auto_rebuild_min_rays, 25%)
-  /// since the last build.
-  bool auto_rebuild = true;
-  uint64_t auto_rebuild_min_rays = 256;
-  /// Rebuild also when the step reduction observed on sampled live traffic (ObservedSteps) has
-  /// fallen this far (a fraction of the SAH tree's steps) from its first window of
-  /// drift_window_rays rays to its latest, and drift_window_rays fresh rays have come in.
-  /// 0: never.
-  double rebuild_drift = 0.10;
+  /// Which query rays are sampled into the scene's ray set (--sample-traffic, the most a caller
+  /// below the write role may sample: such a caller's larger sample_fraction is lowered, and
+  /// the answer's trailing metadata, kSampleClampedKey, says so) and when a scene rebuilds on
+  /// its own (--auto-rebuild, --rebuild-drift): engine/learning.h.
+  LearningOptions learning;
   /// The triangle test of a query that does not say (PRECISION_DEFAULT).
   Precision precision = Precision::kFast;
   /// How alpha-tested triangles count in a query that does not say (ALPHA_DEFAULT).
   AlphaMode alpha = AlphaMode::kExact;
   /// What a query that does not say adds to the statistics (STATS_DEFAULT).
   StatsMode stats = StatsMode::kSampled;
-  uint64_t drift_window_rays = 4096;
   /// A stream blocked on its client this long (waiting for its next message, or for it to
   /// take an answer) is ended DEADLINE_EXCEEDED, freeing its handler thread. 0: never.
   double stream_idle_seconds = 0;
@@ -68,23 +57,12 @@ struct ServiceOptions {
 /// was lowered to --sample-traffic because the caller is below the write role.
 inline constexpr const char* kSampleClampedKey = "srdh-sample-fraction-clamped";
 
-/// What the streams and handlers hold now, for /metrics.
-struct CallCounts {
-  uint64_t calls_in_flight = 0;     ///< srdh.v1 handlers running (each holds a handler thread)
-  uint64_t streams_open = 0;
-  uint64_t streams_refused = 0;     ///< by max_streams_per_client, since start
-  uint64_t streams_idle_ended = 0;  ///< by stream_idle_seconds, since start
-  uint64_t sample_clamped = 0;      ///< requests whose sample_fraction was lowered, since start
-  uint64_t shm_batches = 0;         ///< OccludedRequest.shm batches answered, since start
-  uint64_t doorbell_batches = 0;    ///< batches rung on a doorbell, since start
-  uint64_t doorbells = 0;           ///< doorbells bound now
-};
-
 class SrdhService final : public v1::Srdh::Service {
  public:
-  SrdhService(SceneStore& store, RebuildManager& rebuilds, ServiceOptions options, Authorizer auth = {})
-      : store_(store), rebuilds_(rebuilds), options_(options), auth_(std::move(auth)),
-        streams_(options.stream_idle_seconds, options.max_streams_per_client), region_calls_(options.regions, options.shared_memory) {}
+  /// Adds its calls, streams, regions and attached clients to `stats`, which GetStats reads
+  /// (the store's part is AddStoreStats', rebuild/rebuild_stats.h); `stats` is read only while
+  /// the service lives.
+  SrdhService(SceneStore& store, RebuildManager& rebuilds, StatsReporter& stats, ServiceOptions options, Authorizer auth = {});
 
   grpc::Status UploadScene(grpc::ServerContext*, grpc::ServerReader<v1::UploadSceneChunk>*, v1::SceneInfo*) override;
   grpc::Status ListScenes(grpc::ServerContext*, const v1::ListScenesRequest*, v1::ListScenesResponse*) override;
@@ -106,14 +84,7 @@ class SrdhService final : public v1::Srdh::Service {
   /// a region's stream would otherwise hold the drain for its whole time).
   void EndRegions();
 
-  /// The statistics of one scene (empty: every scene) and of the process: what GetStats,
-  /// /api/stats and /metrics each format.
-  StatsReport Report(const std::string& scene_id = "") const;
-  /// Report, as GetStats answers it.
-  void CollectStats(const std::string& scene_id, v1::GetStatsResponse* out) const;
   const Authorizer& auth() const { return auth_; }
-  /// Calls and streams now, and the refusals since start.
-  CallCounts Counts() const;
   const ServiceOptions& options() const { return options_; }
 
  private:
@@ -121,24 +92,33 @@ class SrdhService final : public v1::Srdh::Service {
   absl::StatusOr<Caller> Admit(grpc::ServerContext* ctx, const char* method) const;
   /// Admit, then the caller's stream registered (the per-caller bound).
   absl::StatusOr<std::unique_ptr<StreamTable::Handle>> OpenStream(grpc::ServerContext* ctx, const char* method, Caller* caller = nullptr);
-  /// `caller` decides how much of the batch may be sampled into the ray set; `clamp_noted`:
-  /// whether this call's trailing metadata already says its sample_fraction was lowered.
-  absl::Status ServeOccluded(grpc::ServerContext* ctx, const v1::OccludedRequest& req, v1::OccludedResponse* out, const Caller& caller,
+  /// One Occluded batch from `from` (a call, or a doorbell of `caller`'s region); `caller`
+  /// decides how much of it may be sampled into the ray set; `clamp_noted`: whether the call's
+  /// trailing metadata already says its sample_fraction was lowered.
+  absl::Status ServeOccluded(const RequestOrigin& from, const v1::OccludedRequest& req, v1::OccludedResponse* out, const Caller& caller,
                              bool* clamp_noted);
-  absl::Status ServeIntersect(grpc::ServerContext* ctx, const v1::IntersectRequest& req, v1::IntersectResponse* out);
-  /// The fraction of a batch sampled into the ray set: the request's, else --sample-traffic;
-  /// below the write role at most --sample-traffic (noted in the trailing metadata and the log).
-  double SampleFraction(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller, bool* clamp_noted);
+  absl::Status ServeIntersect(const RequestOrigin& from, const v1::IntersectRequest& req, v1::IntersectResponse* out);
+  /// The share of a batch sampled into the ray set (LearningPolicy::Share); a lowered share is
+  /// counted, logged, and said once in the call's trailing metadata (a doorbell has none).
+  double SampleShareOf(const RequestOrigin& from, const v1::OccludedRequest& req, const Caller& caller, bool* clamp_noted);
+  /// A query's sample of `rays` (their misses from beyond float's range dropped first) into
+  /// the scene's ray set, its steps observed unless `stats` is off; then MaybeAutoRebuild.
+  void LearnFrom(const std::shared_ptr<SceneEntry>& e, const SceneSnapshot& snap, std::vector<Ray>& rays, const SceneFrame::Moves& moves,
+                 double fraction, StatsMode stats);
+  /// Starts a rebuild when the learning policy says (LearningPolicy::Decide) and none runs.
   void MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e);
-  /// The region of a request's `shm`, checked: shared memory on, a local peer, the caller's own
-  /// region, the answers' range within it.
-  absl::StatusOr<std::shared_ptr<Region>> SharedRegion(grpc::ServerContext* ctx, const v1::OccludedRequest& req, const Caller& caller) const;
-  /// A rebuild job's status as WatchRebuild and GetStats send it.
-  RebuildReport ReportJob(const JobStatus& s) const;
+  /// The region of a request's `shm`, checked: shared memory on, a local origin, the caller's
+  /// own region, the answers' range within it.
+  absl::StatusOr<std::shared_ptr<Region>> SharedRegion(const RequestOrigin& from, const v1::OccludedRequest& req, const Caller& caller) const;
+  /// The calls, streams, refusals, sample clamps and shared memory: this layer's part of the
+  /// report's process counters.
+  void FillServerReport(ServerReport& r) const;
 
   SceneStore& store_;
   RebuildManager& rebuilds_;
+  StatsReporter& stats_;
   const ServiceOptions options_;
+  const LearningPolicy learning_;
   const Authorizer auth_;
   StreamTable streams_;
   std::atomic<uint64_t> calls_in_flight_{0}, sample_clamped_{0}, shm_batches_{0}, doorbell_batches_{0};

@@ -36,9 +36,9 @@ StreamTable::~StreamTable() {
 
 int64_t StreamTable::Now() { return Clock::now().time_since_epoch().count(); }
 
-absl::StatusOr<std::unique_ptr<StreamTable::Handle>> StreamTable::Open(grpc::ServerContext* ctx, const std::string& identity, const char* rpc) {
+absl::StatusOr<std::unique_ptr<StreamTable::Handle>> StreamTable::Open(grpc::ServerContext& ctx, const std::string& identity, const char* rpc) {
   auto e = std::make_shared<Entry>();
-  e->ctx = ctx;
+  e->ctx = &ctx;
   e->identity = identity;
   e->rpc = rpc;
   {
@@ -89,7 +89,7 @@ void StreamTable::Watch() {
       e->ended_idle = true;
       std::string message = IdleMessage(*e);
       // What TryCancel does, with a status that says why (TryCancel's is a bare CANCELLED).
-      if (grpc_call* call = e->ctx ? e->ctx->c_call() : nullptr) grpc_call_cancel_with_status(call, GRPC_STATUS_DEADLINE_EXCEEDED, message.c_str(), nullptr);
+      if (grpc_call* call = e->ctx->c_call()) grpc_call_cancel_with_status(call, GRPC_STATUS_DEADLINE_EXCEEDED, message.c_str(), nullptr);
       idle_ended_.fetch_add(1, std::memory_order_relaxed);
       if (ended++ == 0) example = absl::StrCat(e->rpc, " of ", e->identity);
     }

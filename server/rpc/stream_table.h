@@ -33,7 +33,7 @@ class StreamTable {
   StreamTable& operator=(const StreamTable&) = delete;
 
   struct Entry {
-    grpc::ServerContext* ctx = nullptr;
+    grpc::ServerContext* ctx = nullptr;  ///< the stream's call (Open's)
     std::string identity;
     const char* rpc = "";
     std::atomic<int64_t> waiting_since_ns{0};  ///< steady clock; 0: not waiting on the client
@@ -65,9 +65,9 @@ class StreamTable {
     std::shared_ptr<Entry> e_;
   };
 
-  /// Registers a stream of `identity`; RESOURCE_EXHAUSTED naming the bound when it holds
-  /// max_per_client already.
-  absl::StatusOr<std::unique_ptr<Handle>> Open(grpc::ServerContext* ctx, const std::string& identity, const char* rpc);
+  /// Registers the stream of call `ctx` (which outlives its handle) of `identity`;
+  /// RESOURCE_EXHAUSTED naming the bound when it holds max_per_client already.
+  absl::StatusOr<std::unique_ptr<Handle>> Open(grpc::ServerContext& ctx, const std::string& identity, const char* rpc);
   uint64_t open() const;
   uint64_t refused() const { return refused_.load(); }
   uint64_t idle_ended() const { return idle_ended_.load(); }

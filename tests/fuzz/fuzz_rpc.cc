@@ -8,6 +8,7 @@
 #include <filesystem>
 
 #include "rebuild/rebuild.h"
+#include "rebuild/rebuild_stats.h"
 #include "store/scene_store.h"
 #include "rpc/srdh_service.h"
 
@@ -17,6 +18,7 @@ struct World {
   std::string dir;
   srdh::service::SceneStore* store;
   srdh::service::RebuildManager* rebuilds;
+  srdh::service::StatsReporter* stats;
   srdh::service::SrdhService* service;
   std::string scene_id;
 };
@@ -32,7 +34,9 @@ World& Get() {
     w.store = new srdh::service::SceneStore(w.dir, limits);
     (void)w.store->Open();
     w.rebuilds = new srdh::service::RebuildManager(*w.store, {.workers = 1, .build_threads = 1});
-    w.service = new srdh::service::SrdhService(*w.store, *w.rebuilds, {.threads = 1, .auto_rebuild = false});
+    w.stats = new srdh::service::StatsReporter();
+    srdh::service::AddStoreStats(*w.stats, *w.store, *w.rebuilds);
+    w.service = new srdh::service::SrdhService(*w.store, *w.rebuilds, *w.stats, {.threads = 1, .learning = {.rebuild = {.auto_rebuild = false}}});
     // Two triangles of a unit quad.
     float pos[12] = {0, 0, 0, 1, 0, 0, 1, 1, 0, 0, 1, 0};
     uint32_t idx[6] = {0, 1, 2, 0, 2, 3};

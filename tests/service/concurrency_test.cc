@@ -11,7 +11,9 @@
 
 #include "core/trace/trace.h"
 #include "rebuild/rebuild.h"
+#include "rebuild/rebuild_stats.h"
 #include "store/scene_store.h"
+#include "rpc/convert.h"
 #include "rpc/srdh_service.h"
 #include "rebuild/store_poller.h"
 #include "core/bvh/tree_file.h"
@@ -65,7 +67,9 @@ TEST(ConcurrencyTest, QueriesRebuildsRaysUploadsDeletesAndStatsAtOnce) {
   SceneStore store(dir / "data", limits);
   ASSERT_TRUE(store.Open().ok());
   RebuildManager rebuilds(store, {.workers = 2, .build_threads = 1, .min_rays = 16});
-  SrdhService service(store, rebuilds, {.threads = 1, .auto_rebuild = false});
+  StatsReporter stats;
+  AddStoreStats(stats, store, rebuilds);
+  SrdhService service(store, rebuilds, stats, {.threads = 1, .learning = {.rebuild = {.auto_rebuild = false}}});
   std::shared_ptr<SceneEntry> main = UploadCloud(store, 2000, 1);
   ASSERT_TRUE(main);
   ASSERT_TRUE(main->AddRaysDurably(RandomRays(1024, 2), limits.ray_set_cap).ok());
@@ -130,7 +134,7 @@ TEST(ConcurrencyTest, QueriesRebuildsRaysUploadsDeletesAndStatsAtOnce) {
   threads.emplace_back([&] {  // dashboards
     while (!stop) {
       v1::GetStatsResponse r;
-      service.CollectStats("", &r);
+      ToProto(stats.Report(), &r);
       for (const auto& s : r.scenes()) EXPECT_LE(s.trees_size(), 3 * static_cast<int>(kStatsVersionsKept));
       store.MemoryInUse();
       ++stats_reads;
