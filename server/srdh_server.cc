@@ -417,9 +417,9 @@ void Drain(const ServerOptions& o, grpc::Server& server, SceneStore& store) {
 /// The process's own settings for serving: malloc arenas, the umask, and paths kept out of
 /// the messages clients see.
 void SetUpProcess(const ServerOptions& o) {
-  // glibc gives each of up to 8 x cores threads its own malloc arena; with 50 handler threads
-  // that made RSS swing by 14% under a steady ghz load (deploy/load.sh). Two arenas per core
-  // kept it within 4% and 20 MiB lower, at the same throughput (tests/bench/RESULTS.md).
+  // Two malloc arenas per core (at least two), whatever --max-threads is: the memory that
+  // idle arenas hold grows with the cores, not with the handler threads, which glibc's default
+  // (up to eight arenas per core) would give one arena each.
   ::mallopt(M_ARENA_MAX, static_cast<int>(std::max(2u, 2 * std::thread::hardware_concurrency())));
   // The data directory is the server's alone: files 0600, directories 0700.
   ::umask(0077);
