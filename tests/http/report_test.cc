@@ -1,7 +1,8 @@
 // The statistics report and what the HTTP side makes of it, in process and without gRPC (this
 // test links srdh_http and the engine only): the latency histogram's buckets and percentiles,
 // a report built from an engine snapshot that answered on every kind of the registry (every
-// tree appears, the counters add up), the drift policy, and the Prometheus families.
+// tree appears, the counters add up), the reporter that assembles it from its sources, the
+// drift and learning policies, and the Prometheus families.
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -16,6 +17,7 @@
 #include "core/workload/shadow_rays.h"
 #include "engine/next_snapshot.h"
 #include "engine/drift.h"
+#include "engine/learning.h"
 #include "engine/query_engine.h"
 #include "engine/snapshot.h"
 #include "engine/stats_report.h"
@@ -219,6 +221,80 @@ TEST(DriftPolicyTest, GrowthAndDrift) {
   EXPECT_FALSE(DecideRebuild(p, 100000, 99, snap).rebuild());  // not a window of fresh rays yet
   EXPECT_FALSE(DecideRebuild({.rebuild_drift = 0.2, .drift_window_rays = 100}, 100000, 150, snap).rebuild());
   EXPECT_FALSE(DecideRebuild({.rebuild_drift = 0, .drift_window_rays = 100}, 100000, 150, snap).rebuild());
+}
+
+TEST(LearningPolicyTest, ShareAndClampByRole) {
+  LearningPolicy p({.sample_traffic = 0.01});
+  SampleShare unset = p.Share(0, Role::kQuery);
+  EXPECT_EQ(unset.applied, 0.01);
+  EXPECT_FALSE(unset.clamped);
+  SampleShare low = p.Share(0.005, Role::kQuery);  // below the server's share: as asked
+  EXPECT_EQ(low.applied, 0.005);
+  EXPECT_FALSE(low.clamped);
+  SampleShare high = p.Share(0.5, Role::kQuery);
+  EXPECT_TRUE(high.clamped);
+  EXPECT_EQ(high.asked, 0.5);
+  EXPECT_EQ(high.applied, 0.01);
+  SampleShare writer = p.Share(0.5, Role::kWrite);
+  EXPECT_FALSE(writer.clamped);
+  EXPECT_EQ(writer.applied, 0.5);
+  // A reported sample: at most ceil(1% of the rays answered) below the write role.
+  EXPECT_EQ(p.ReportedKept(500, 10000, Role::kQuery), 100u);
+  EXPECT_EQ(p.ReportedKept(500, 10001, Role::kQuery), 101u);
+  EXPECT_EQ(p.ReportedKept(50, 10000, Role::kQuery), 50u);
+  EXPECT_EQ(p.ReportedKept(500, 10000, Role::kAdmin), 500u);
+}
+
+TEST(LearningPolicyTest, DecidesAsTheRebuildPolicy) {
+  RebuildPolicy r{.auto_rebuild = true, .auto_rebuild_min_rays = 256, .rebuild_drift = 0.1, .drift_window_rays = 100};
+  LearningPolicy p({.rebuild = r});
+  SceneSnapshot snap;
+  snap.srdh = std::make_shared<const Bvh>();
+  SetVersion(snap, 2);
+  snap.stats->observed.Add(100, 50, 100, 100);
+  snap.stats->observed.Add(100, 65, 100, 100);
+  EXPECT_EQ(p.Decide(1000, 256, snap).why, RebuildDecision::kGrowth);
+  EXPECT_EQ(p.Decide(100000, 150, snap).why, RebuildDecision::kDrift);
+  EXPECT_EQ(p.Drifted(100000, snap).why, RebuildDecision::kDrift);  // drift alone, whatever the growth
+  EXPECT_FALSE(p.Drifted(99, snap).rebuild());
+  LearningPolicy off({.rebuild = {.auto_rebuild = false, .rebuild_drift = 0.1, .drift_window_rays = 100}});
+  EXPECT_FALSE(off.Decide(100000, 150, snap).rebuild());
+  EXPECT_EQ(off.Drifted(150, snap).why, RebuildDecision::kDrift);
+}
+
+TEST(StatsReporterTest, EachSourceFillsItsPart) {
+  StatsReporter empty;
+  StatsReport none = empty.Report();
+  EXPECT_TRUE(none.scenes.empty());
+  EXPECT_EQ(none.server.scenes_stored, 0u);
+
+  SceneSnapshot snap;
+  SetVersion(snap, 3);
+  auto shared = std::make_shared<const SceneSnapshot>(snap);
+  StatsReporter stats;
+  std::vector<std::string> asked;
+  stats.SetScenes([&](const std::string& id) {
+    asked.push_back(id);
+    std::vector<SceneStatsInput> in;
+    for (const char* s : {"a", "b"})
+      if (id.empty() || id == s) in.push_back({.id = s, .name = s, .snapshot = shared, .history = {snap.stats}, .ray_set_size = 7});
+    return in;
+  });
+  stats.SetAttached([](const std::string& id) { return AttachedReport{.watchers = id == "b" ? 2u : 0u}; });
+  stats.AddServer([](ServerReport& r) { r.scenes_stored = 5; });
+  stats.AddServer([](ServerReport& r) { r.calls_in_flight = 1; });
+  StatsReport all = stats.Report();
+  ASSERT_EQ(all.scenes.size(), 2u);
+  EXPECT_EQ(all.scenes[0].scene_id, "a");
+  EXPECT_EQ(all.scenes[0].version, 3u);
+  EXPECT_EQ(all.scenes[0].ray_set_size, 7u);
+  EXPECT_EQ(all.scenes[1].attached.watchers, 2u);
+  EXPECT_EQ(all.server.scenes_stored, 5u);
+  EXPECT_EQ(all.server.calls_in_flight, 1u);
+  StatsReport one = stats.Report("b");
+  ASSERT_EQ(one.scenes.size(), 1u);
+  EXPECT_EQ(one.scenes[0].scene_id, "b");
+  EXPECT_EQ(asked, (std::vector<std::string>{"", "b"}));
 }
 
 TEST(TrafficTest, SamplesAreIndependentDrawsOfTheFraction) {

@@ -1,6 +1,7 @@
 // The gRPC side in process (no server): the token table and its check, the method-to-role
-// table against the proto's own service, the conversion of a request's options, and the
-// /api/stats JSON against protobuf's printer of the same report as GetStats answers it.
+// table against the proto's own service, the conversion of a request's options, the
+// /api/stats JSON against protobuf's printer of the same report as GetStats answers it, and
+// what a doorbell's request origin lets a handler do.
 #include <google/protobuf/descriptor.h>
 #include <google/protobuf/util/json_util.h>
 #include <gtest/gtest.h>
@@ -19,6 +20,7 @@
 #include "http/stats_json.h"
 #include "rpc/auth.h"
 #include "rpc/convert.h"
+#include "rpc/request_origin.h"
 #include "srdh/v1/srdh.grpc.pb.h"
 
 namespace srdh::service {
@@ -245,6 +247,29 @@ TEST(ConvertTest, StatsReportAsGetStats) {
   EXPECT_EQ(s.attached().bundle_bytes_sent(), 123456789u);
   EXPECT_EQ(proto.scenes(1).attached().rays_answered(), 0u);
   EXPECT_FALSE(proto.scenes(1).has_rebuild());
+}
+
+TEST(RequestOriginTest, ADoorbellHasNoCallOfItsOwn) {
+  RequestOrigin bell = RequestOrigin::Doorbell("r-7");
+  EXPECT_EQ(bell.kind(), RequestOrigin::Kind::kDoorbell);
+  EXPECT_EQ(bell.region_id(), "r-7");
+  EXPECT_FALSE(bell.Gone());
+  EXPECT_FALSE(bell.DeadlinePassed());
+  EXPECT_FALSE(bell.LoadCancelled());
+  EXPECT_TRUE(bell.Cancelled().ok());
+  EXPECT_TRUE(bell.Local());
+  EXPECT_FALSE(bell.AddTrailingMetadata("k", "v"));
+  EXPECT_EQ(bell.LoadStatus(absl::CancelledError("x")).code(), absl::StatusCode::kCancelled);
+  EXPECT_EQ(bell.Peer(), "the doorbell of region r-7");
+
+  grpc::ServerContext ctx;  // no deadline, not cancelled
+  RequestOrigin call = RequestOrigin::Call(ctx);
+  EXPECT_EQ(call.kind(), RequestOrigin::Kind::kCall);
+  EXPECT_FALSE(call.Gone());
+  EXPECT_FALSE(call.DeadlinePassed());
+  ASSERT_TRUE(call.LoadCancelled());
+  EXPECT_FALSE(call.LoadCancelled()());
+  EXPECT_TRUE(call.AddTrailingMetadata("k", "v"));
 }
 
 }  // namespace
