@@ -59,9 +59,9 @@ inline constexpr const char* kSampleClampedKey = "srdh-sample-fraction-clamped";
 
 class SrdhService final : public v1::Srdh::Service {
  public:
-  /// Adds its calls, streams, regions and attached clients to `stats`, which GetStats reads
-  /// (the store's part is AddStoreStats', rebuild/rebuild_stats.h); `stats` is read only while
-  /// the service lives.
+  /// Adds its calls, streams, regions and attached clients to `stats`, the report GetStats
+  /// answers from (the store's part is AddStoreStats', rebuild/rebuild_stats.h). Those sources
+  /// read the service: `stats` is not read once the service is destroyed.
   SrdhService(SceneStore& store, RebuildManager& rebuilds, StatsReporter& stats, ServiceOptions options, Authorizer auth = {});
 
   grpc::Status UploadScene(grpc::ServerContext*, grpc::ServerReader<v1::UploadSceneChunk>*, v1::SceneInfo*) override;
