@@ -1,5 +1,5 @@
 # The Python package's compiled part, built by scikit-build-core (pyproject.toml): srdh._native
-# (src/native.cc, nanobind) on srdh_local, from the repository root with SRDH_PYTHON_ONLY (the
+# (src/native.cc and src/wire.cc, nanobind) on srdh_local, from the repository root with SRDH_PYTHON_ONLY (the
 # engine, the core and Embree; no gRPC, no server), and the gRPC stubs srdh/v1/*_pb2*.py
 # generated from ../../proto by grpc_tools.protoc. The repository must be reachable at ../..:
 # pip builds a local directory in place, so `pip install ./client/python` from a checkout does.
@@ -29,7 +29,8 @@ add_subdirectory("${SRDH_ROOT}" srdh EXCLUDE_FROM_ALL)
 
 find_package(Python 3.9 REQUIRED COMPONENTS Interpreter Development.Module)
 find_package(nanobind CONFIG REQUIRED)
-nanobind_add_module(_native NB_STATIC src/native.cc)
+# NOMINSIZE: the packing loops of wire.cc run per ray, on every batch (nanobind would build for size).
+nanobind_add_module(_native NB_STATIC NOMINSIZE src/native.cc src/wire.cc)
 target_link_libraries(_native PRIVATE srdh_local)
 install(TARGETS _native LIBRARY DESTINATION srdh)
 

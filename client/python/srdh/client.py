@@ -5,6 +5,7 @@ import hashlib
 import json
 import os
 import threading
+import time
 import urllib.parse
 from typing import Callable, Iterator, Optional
 
@@ -15,6 +16,7 @@ from .v1 import srdh_pb2 as pb
 from .v1 import srdh_pb2_grpc as pb_grpc
 from ._errors import Error, _call
 from .shm import BATCH_OFFSET, SharedRegion, batch_bytes, is_local_target
+from .local import _columns, _length, _maxt, _need_native
 
 
 def enum_labels(enum) -> dict:
@@ -294,6 +296,9 @@ class Client:
         self._channel = (grpc.secure_channel(address, credentials, options) if credentials
                          else grpc.insecure_channel(address, options))
         self._stub = pb_grpc.SrdhStub(self._channel)
+        # Occluded with the request already serialized (occluded_columns packs it natively).
+        self._occluded_raw = self._channel.unary_unary("/srdh.v1.Srdh/Occluded", request_serializer=None,
+                                                       response_deserializer=pb.OccludedResponse.FromString)
         self.timeout = timeout
         token = token if token is not None else os.environ.get("SRDH_TOKEN")
         self.credentials, self.token = credentials, token  # srdh.AttachedTracer(client, ...) opens its channel with them
@@ -434,6 +439,91 @@ class Client:
         if want_steps:
             return occ, np.array(r.steps, dtype=np.uint32)
         return occ
+
+    def occluded_columns(self, scene: str, org, dir, maxt, *, tmin=None, active=None, out=None, batch_rays: int = 1 << 20,
+                         in_flight: int = 4, tree: str = "auto", kernel: str = "front-to-back", layout: str = "default",
+                         precision: str = "default", alpha: str = "default", stats: str = "default", transport: Optional[str] = None,
+                         info: Optional[dict] = None) -> np.ndarray:
+        """Occlusion of rays given as columns, as srdh.LocalTracer.occluded takes them: org and
+        dir as (x, y, z) (three arrays, an object with .x .y .z such as Mitsuba's Point3f, or a
+        (3, N) array), maxt an array (or one number for all), tmin an array or None (0), active
+        a uint8 or bool mask or None. Every array is read where it lies (numpy, or Dr.Jit after
+        dr.eval), float32 and contiguous, else a ValueError naming it.
+
+        Only the active lanes are sent, packed by the native extension straight where they go:
+        into the shared-memory region (transport shm or auto on this host; the doorbell, no call
+        per batch), or into the request's bytes (one copy of the rays, into the message). Their
+        answers are written into `out` (uint8 or bool, N elements, default a new bool array;
+        inactive lanes False), read straight from the region or the response. A bad active ray
+        is a ValueError naming its lane, before anything is sent. Past batch_rays active rays,
+        an OccludedStream of batches (in_flight outstanding). Query options as occluded's.
+        info: a dict given "rays" (the rays sent), "transport", and the seconds of "pack" (the
+        rays packed), "call" (sent, answered) and "unpack" (the answers written)."""
+        query_fields(tree, kernel, layout, precision, alpha, stats)
+        native = _need_native()
+        ox, oy, oz = _columns(org, "org")
+        dx, dy, dz = _columns(dir, "dir")
+        n = _length(ox)
+        cols = (ox, oy, oz, dx, dy, dz, tmin, _maxt(maxt, n), active)
+        out = np.empty(n, np.bool_) if out is None else out
+        m = native.count_active(active, n)
+        t = [time.perf_counter()]
+        q = {"tree": tree, "kernel": kernel, "layout": layout, "precision": precision, "alpha": alpha, "stats": stats}
+        if m == 0:
+            t += [t[0], t[0]]
+            native.unpack_answers(np.zeros(0, np.uint8), 0, 0, active, out)
+        elif m > batch_rays:
+            packed = np.empty((m, 8), np.float32)
+            native.pack_rays(*cols, packed.reshape(-1).view(np.uint8), 0)
+            t.append(time.perf_counter())
+            occ = self.occluded_stream(scene, packed, batch_rays=batch_rays, in_flight=in_flight, transport=transport, **q)
+            t.append(time.perf_counter())
+            native.unpack_answers(np.packbits(occ, bitorder="little"), 0, m, active, out)
+        elif not self._columns_by_shm(scene, cols, m, out, transport, q, t):
+            self._columns_by_bytes(scene, cols, m, out, q, t)
+        t.append(time.perf_counter())
+        if info is not None:
+            info.update(rays=m, transport=self.last_transport, pack=t[1] - t[0], call=t[2] - t[1], unpack=t[3] - t[2])
+        return out
+
+    def _columns_by_shm(self, scene, cols, m, out, transport, q, t) -> bool:
+        """occluded_columns' one batch through the region, if there is one: packed into it,
+        the doorbell rung (or Occluded called without one), the answers read from it."""
+        native = _need_native()
+        with self._shm_lock:
+            region = self._region_for(BATCH_OFFSET + batch_bytes(m), transport)
+            if region is None:
+                return False
+            native.pack_rays(*cols, region.view, BATCH_OFFSET)
+            t.append(time.perf_counter())
+            req = self._occluded_request(scene, b"", want_steps=False, **q)
+            if region.has_doorbell:
+                region.bind(req)
+                r = region.ring(BATCH_OFFSET, m, self.timeout)
+            else:
+                req.shm.CopyFrom(pb.SharedBatch(region_id=region.id, rays_offset=BATCH_OFFSET, ray_count=m,
+                                                answers_offset=BATCH_OFFSET + 32 * m))
+                r = _call(self._stub.Occluded, req, **self._kw())
+            t.append(time.perf_counter())
+            if r.ray_count != m:
+                raise Error(grpc.StatusCode.INTERNAL, f"shm: the server answered {r.ray_count} rays of {m}")
+            native.unpack_answers(region.view, BATCH_OFFSET + 32 * m, m, cols[-1], out)
+            self.last_transport = "shm"
+        return True
+
+    def _columns_by_bytes(self, scene, cols, m, out, q, t):
+        """occluded_columns' one batch in the messages: the request serialized once with its
+        rays packed into it natively, the answer bits spread from the response."""
+        native = _need_native()
+        prefix = self._occluded_request(scene, b"", want_steps=False, **q).SerializeToString()
+        message, _ = native.request_bytes(prefix, *cols)
+        t.append(time.perf_counter())
+        r = _call(self._occluded_raw, message, **self._kw())
+        t.append(time.perf_counter())
+        if r.ray_count != m or len(r.occluded) < (m + 7) // 8:
+            raise Error(grpc.StatusCode.INTERNAL, f"the server answered {r.ray_count} rays of {m}")
+        native.unpack_answers(np.frombuffer(r.occluded, dtype=np.uint8), 0, m, cols[-1], out)
+        self.last_transport = "bytes"
 
     def occluded_stream(self, scene: str, rays, batch_rays: int = 65536, in_flight: int = 4, tree: str = "auto",
                         kernel: str = "front-to-back", layout: str = "default", precision: str = "default",

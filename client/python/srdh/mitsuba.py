@@ -238,7 +238,9 @@ def srdh_transport(client: Client, scene_id: str, batch_rays: int = 1 << 20, in_
     OccludedStream of batches past that. `query`: the options both carry alike, whatever the
     pass's size: Client.occluded's tree, kernel, layout, precision, alpha, stats, and transport
     ("auto", "shm": the client's shared-memory region, "bytes"). Anything else is a TypeError
-    here, and a bad value a ValueError, before any ray is sent."""
+    here, and a bad value a ValueError, before any ray is sent. The callable's `options` are
+    the same choices as Client.occluded_columns' keywords (ray_test's own path: the columns
+    packed natively where they are sent)."""
     unknown = sorted(set(query) - set(_STREAM_QUERY))
     if unknown:
         raise TypeError(f"srdh_transport: unknown query option(s) {', '.join(unknown)}; "
@@ -255,6 +257,7 @@ def srdh_transport(client: Client, scene_id: str, batch_rays: int = 1 << 20, in_
             return client.occluded(scene_id, packed, **query)
         return client.occluded_stream(scene_id, packed, batch_rays=batch_rays, in_flight=in_flight, **query)
 
+    send.options = dict(query, batch_rays=batch_rays, in_flight=in_flight)  # what Client.occluded_columns takes
     return send
 
 
@@ -311,23 +314,49 @@ def _ray_test_service(client: Optional[Client], scene_id: str, rays, active=True
     end a shadow epsilon short of their target, so their maxt is sent as it is. Inactive lanes
     are not sent and answer False.
 
-    transport: a callable taking the packed (M, 8) float32 rays and returning M bools; default
-    srdh_transport(client, scene_id, **query) over gRPC (the hook for other transports); or
-    "auto", "shm" or "bytes": srdh_transport with that transport (shm: the rays and answers
-    through the client's shared-memory region).
+    transport: None, "auto", "shm" or "bytes": Client.occluded_columns with that transport
+    (default the client's). The rays' columns are evaluated in one Dr.Jit launch and read
+    where Dr.Jit holds them; the native extension packs the lanes worth sending straight into
+    the client's shared-memory region (shm) or into the request's bytes, and writes the
+    answers into a numpy array that the returned mi.Bool maps without a copy. Or a callable
+    (the hook for other transports) taking the packed (M, 8) float32 rays (pack_rays) and
+    returning M bools.
     query: srdh_transport's batch_rays and in_flight, and the query options it carries on every
     request (tree, kernel, layout, precision, alpha, stats), whatever the number of rays.
     timings: a dict to which "pack", "rpc" and "unpack" seconds are added."""
+    out, _ = _service_answers(client, scene_id, rays, active, transport, timings, **query)
+    return out
+
+
+def _service_answers(client, scene_id, rays, active, transport, timings, **query):
+    """(answers as a mi.Bool, the number of rays sent) for _ray_test_service and srdh_direct."""
+    mi, dr = _modules()
+    if transport is not None and not isinstance(transport, str):
+        return _service_by_hook(client, scene_id, rays, active, transport, timings, **query)
+    send = srdh_transport(client, scene_id, transport=transport, **query)  # the options checked, as the hook's
+    t0 = time.perf_counter()
+    org, dir, maxt, keep = embedded_columns(rays, active)
+    t1 = time.perf_counter()
+    out = np.empty(dr.width(rays), np.bool_)
+    info = {}
+    client.occluded_columns(scene_id, org, dir, maxt, active=keep, out=out, info=info, **send.options)
+    t2 = time.perf_counter()
+    answers = mi.Bool(out)  # Dr.Jit maps the numpy buffer (it holds a reference): no copy
+    t3 = time.perf_counter()
+    if timings is not None:
+        for k, v in (("pack", t1 - t0 + info["pack"]), ("rpc", info["call"]), ("unpack", info["unpack"] + t3 - t2)):
+            timings[k] = timings.get(k, 0.0) + v
+    return answers, info["rays"]
+
+
+def _service_by_hook(client, scene_id, rays, active, transport, timings, **query):
+    """_service_answers through a transport callable: the rays packed as (M, 8) records by Dr.Jit."""
     mi, dr = _modules()
     t0 = time.perf_counter()
     n = dr.width(rays)
     lanes, packed = pack_rays(rays, active)
     t1 = time.perf_counter()
-    if isinstance(transport, str):
-        send = srdh_transport(client, scene_id, transport=transport, **query)
-    else:
-        send = transport or srdh_transport(client, scene_id, **query)
-    occluded = send(packed) if len(packed) else np.zeros(0, bool)
+    occluded = transport(packed) if len(packed) else np.zeros(0, bool)
     if len(occluded) != len(packed):
         raise RuntimeError(f"srdh.mitsuba: the transport answered {len(occluded)} rays of {len(packed)}")
     t2 = time.perf_counter()
@@ -337,7 +366,7 @@ def _ray_test_service(client: Optional[Client], scene_id: str, rays, active=True
     if timings is not None:
         for k, v in (("pack", t1 - t0), ("rpc", t2 - t1), ("unpack", t3 - t2)):
             timings[k] = timings.get(k, 0.0) + v
-    return out
+    return out, len(packed)
 
 
 # --- embedded: the engine in this process --------------------------------------------------

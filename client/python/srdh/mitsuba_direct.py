@@ -8,8 +8,8 @@ import time
 import numpy as np
 
 from .client import Client
-from .mitsuba import (_check_mode, _host_variant, _mis, _modules, _ray_test_embedded, attached_tracer, default_threads,
-                      local_tracer, pack_rays, srdh_transport, unpack_answers, upload)
+from .mitsuba import (_check_mode, _host_variant, _mis, _modules, _ray_test_embedded, _service_answers, attached_tracer,
+                      default_threads, local_tracer, pack_rays, srdh_transport, unpack_answers, upload)
 
 
 class SrdhDirectBase:  # its methods, copied onto a subclass of mi.SamplingIntegrator
@@ -119,14 +119,21 @@ class SrdhDirectBase:  # its methods, copied onto a subclass of mi.SamplingInteg
                 self.on_shadow_rays(packed, lanes.numpy(), answers)
             return out
         _check_mode(self.chosen_mode())
+        if self.visibility == "srdh" and self.on_shadow_rays is None and _host_variant() and not callable(self.transport):
+            # The service's own path: the columns packed natively into the region or the request.
+            out, sent = _service_answers(self._client(), self._scene_id(scene), rays, active, self.transport, self.timings,
+                                         batch_rays=self.batch_rays, precision=self.precision, tree=self.tree)
+            self.shadow_rays += sent
+            return out
         lanes, packed = pack_rays(rays, active)
         if self.visibility == "mitsuba":
             occ = scene.ray_test(rays, active)
             answers = dr.gather(mi.Bool, occ, lanes).numpy() if len(packed) else np.zeros(0, bool)
             out = occ
         else:
-            send = self.transport or srdh_transport(self._client(), self._scene_id(scene), batch_rays=self.batch_rays,
-                                                    precision=self.precision, tree=self.tree)
+            send = self.transport if callable(self.transport) else srdh_transport(
+                self._client(), self._scene_id(scene), batch_rays=self.batch_rays, precision=self.precision, tree=self.tree,
+                transport=self.transport)
             answers = send(packed) if len(packed) else np.zeros(0, bool)
             out = unpack_answers(lanes, answers, n)
         self.shadow_rays += len(packed)
