@@ -455,15 +455,55 @@ def render(argv=None):
             f.write(text)
 
 
+def _profile_runs(mi, dr, smi, scene, rays, client, sid, tracer):
+    """The ray_test paths the service profile times, each a function of a timings dict."""
+    hook = {t: smi.srdh_transport(client, sid, transport=t, tree="sah") for t in ("shm", "bytes")}
+    return {
+        "embedded": lambda t: smi.ray_test(scene, rays, tracer=tracer, tree="sah", sample=False, timings=t),
+        "service shm": lambda t: smi.ray_test(client, sid, rays, transport="shm", tree="sah", timings=t),
+        "service bytes": lambda t: smi.ray_test(client, sid, rays, transport="bytes", tree="sah", timings=t),
+        # The path before the native packing: Dr.Jit packs an (M, 8) array, Client.occluded sends
+        # it (copied into the region, or into the message), the answers scattered back by Dr.Jit.
+        "service shm, packed array (before)": lambda t: smi.ray_test(client, sid, rays, transport=hook["shm"], timings=t),
+        "service bytes, packed array (before)": lambda t: smi.ray_test(client, sid, rays, transport=hook["bytes"], timings=t),
+        "scene.ray_test (Mitsuba)": lambda t: scene.ray_test(rays),
+    }
+
+
+def _profile_renders(mi, dr, smi, scene, client, sid, args):
+    """srdh_direct (4 emitter samples) with Mitsuba's visibility and in service mode (the native
+    path by shm and bytes, and the packed-array path before it): median seconds of alternating
+    renders after a warm-up round."""
+    its = {"mitsuba": smi.integrator(visibility="mitsuba", emitter_samples=4)}
+    for t in ("shm", "bytes"):
+        its[f"service {t}"] = smi.integrator(client, sid, mode="service", emitter_samples=4, tree="sah")
+        its[f"service {t}"].transport = t
+        its[f"service {t}, packed array (before)"] = smi.integrator(client, sid, mode="service", emitter_samples=4)
+        its[f"service {t}, packed array (before)"].transport = smi.srdh_transport(client, sid, transport=t, tree="sah")
+    for it in its.values():
+        timed_render(mi, dr, scene, it, args.spp, 0)
+    got = {k: [] for k in its}
+    for rep in range(args.repeats):
+        order = list(its)[rep % len(its):] + list(its)[:rep % len(its)]
+        for k in order:
+            got[k].append(timed_render(mi, dr, scene, its[k], args.spp, rep + 1)[0])
+    return {k: statistics.median(v) for k, v in got.items()}
+
+
 def service_profile(argv=None):
-    """One pass's shadow rays (Cornell box, 256x256, 4 emitter samples, 1 spp: about a million)
-    answered through the service by shared memory (the doorbell) and by bytes, against the
-    embedded tracer on the same rays and the same tree kind: the service's cost per pass beyond
-    the trace, split into packing, the call and unpacking."""
+    """One pass's shadow rays (Cornell box, 256x256, 4 emitter samples, 1 spp: about a million
+    lanes, 244k rays) answered through the service by shared memory (the doorbell) and by bytes,
+    both by the native path (columns packed straight into the region or the request) and by the
+    packed-array path before it (the transport hook), against the embedded tracer and Mitsuba's
+    scene.ray_test on the same rays (the SAH tree for srdh): the service's cost per pass beyond
+    the trace, split into packing, the call and unpacking, and the wall time of each call with
+    Dr.Jit's queue drained. Then srdh_direct renders (4 emitter samples, --spp) with Mitsuba's
+    visibility against service mode on each path."""
     ap = argparse.ArgumentParser(description="srdh.mitsuba.ray_test through the service (shm, bytes) against embedded, one pass")
     ap.add_argument("--service-profile", action="store_true")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--resolution", type=int, default=256)
+    ap.add_argument("--spp", type=int, default=4)
     args = ap.parse_args(argv)
     import drjit as dr
     import mitsuba as mi
@@ -475,31 +515,40 @@ def service_profile(argv=None):
     scene = cornell(mi, args.resolution)
     rays, n = captured_shadow_rays(mi, dr, smi, scene, 1)
     med = statistics.median
-    with fixture_server().ServerProcess(["--auto-rebuild", "false"]) as server, srdh.Client(server.address) as client:
+    with fixture_server().ServerProcess(["--auto-rebuild", "false", "--sample-traffic", "0"]) as server, srdh.Client(server.address) as client:
         sid = smi.upload(client, scene, name="cornell")
-        tracer = smi.local_tracer(scene)
-        runs = {"embedded": lambda t: smi.ray_test(scene, rays, tree="sah", timings=t),
-                "service shm": lambda t: smi.ray_test(client, sid, rays, transport="shm", tree="sah", timings=t),
-                "service bytes": lambda t: smi.ray_test(client, sid, rays, transport="bytes", tree="sah", timings=t)}
-        for f in runs.values():
-            f({})
+        tracer = smi.local_tracer(scene, learn=False)
+        runs = _profile_runs(mi, dr, smi, scene, rays, client, sid, tracer)
+        answers = {k: f({}).numpy() for k, f in runs.items()}
         got = {k: [] for k in runs}
         for _ in range(args.repeats):
             for k, f in runs.items():
                 t = {}
+                start = time.perf_counter()
                 f(t)
+                dr.sync_thread()
+                t["wall"] = time.perf_counter() - start
                 got[k].append(t)
-    print(f"- Command: `.venv/bin/python tests/bench/bench_mitsuba.py --service-profile --repeats {args.repeats}`")
+        renders = _profile_renders(mi, dr, smi, scene, client, sid, args)
+    print(f"- Command: `.venv/bin/python tests/bench/bench_mitsuba.py --service-profile --repeats {args.repeats} --spp {args.spp}`")
     print(f"- Date: {datetime.date.today().isoformat()}; CPU: {cpu_model()} ({os.cpu_count()} logical CPUs, shared: noisy); "
           f"{n} shadow rays of one Cornell pass, tree sah, medians of {args.repeats}, ms")
     print()
-    print("| path | pack | trace or call | unpack | total |")
-    print("|---|---:|---:|---:|---:|")
+    print("| path | pack | trace or call | unpack | wall | scene.ray_test / this | answers differ from embedded |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    mitsuba_wall = med(t["wall"] for t in got["scene.ray_test (Mitsuba)"])
     for k, ts in got.items():
-        keys = sorted({x for t in ts for x in t})
-        parts = {x: med(t.get(x, 0.0) for t in ts) * 1e3 for x in keys}
-        mid = parts.get("trace", parts.get("rpc", 0.0))
-        print(f"| {k} | {parts.get('pack', 0.0):.1f} | {mid:.1f} | {parts.get('unpack', 0.0):.1f} | {sum(parts.values()):.1f} |")
+        parts = {x: med(t.get(x, 0.0) for t in ts) * 1e3 for x in ("pack", "trace", "rpc", "unpack", "wall")}
+        mid = parts["trace"] or parts["rpc"]
+        print(f"| {k} | {parts['pack']:.1f} | {mid:.1f} | {parts['unpack']:.1f} | {parts['wall']:.1f} | "
+              f"{mitsuba_wall * 1e3 / parts['wall']:.2f}x | {int((answers[k] != answers['embedded']).sum())} |")
+    print()
+    print(f"srdh_direct, {args.resolution}x{args.resolution}, 4 emitter samples, {args.spp} spp, medians of {args.repeats} alternating renders:")
+    print()
+    print("| visibility | render s | this / mitsuba |")
+    print("|---|---:|---:|")
+    for k, v in renders.items():
+        print(f"| {k} | {v:.3f} | {v / renders['mitsuba']:.2f}x |")
     del tracer
     return 0
 

@@ -196,13 +196,17 @@ char* PutVarint(char* p, uint64_t v) {
 
 void BindWire(nb::module_& m) {
   m.def(
-      "count_active", [](const std::optional<In>& active, size_t n) {
+      "count_active",
+      [](const std::optional<In>& active, size_t n, const std::optional<Out>& out) {
+        if (out && Checked(*out, "out", Kind::kByte) != n)
+          throw std::invalid_argument(absl::StrCat("out: ", Checked(*out, "out", Kind::kByte), " elements for ", n, " rays"));
         if (!active) return n;
         size_t k = Checked(*active, "active", Kind::kByte);
         if (k != n) throw std::invalid_argument(absl::StrCat("active: ", k, " elements for ", n, " rays"));
         return CountActive(static_cast<const uint8_t*>(active->data()), n);
       },
-      "active"_a.noconvert().none(), "n"_a, "The number of lanes `active` (uint8 or bool, or None: all n) marks.");
+      "active"_a.noconvert().none(), "n"_a, "out"_a.noconvert().none() = nb::none(),
+      "The number of lanes `active` (uint8 or bool, or None: all n) marks; `out`, if given, checked to hold n answers.");
   m.def(
       "pack_rays",
       [](const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz, const std::optional<In>& tmin, const In& tmax,

@@ -466,7 +466,7 @@ class Client:
         n = _length(ox)
         cols = (ox, oy, oz, dx, dy, dz, tmin, _maxt(maxt, n), active)
         out = np.empty(n, np.bool_) if out is None else out
-        m = native.count_active(active, n)
+        m = native.count_active(active, n, out)
         t = [time.perf_counter()]
         q = {"tree": tree, "kernel": kernel, "layout": layout, "precision": precision, "alpha": alpha, "stats": stats}
         if m == 0:

@@ -110,6 +110,25 @@ def test_maxt_active_lanes_and_unsendable_rays(client):
     got = smi.ray_test(client, sid, rays, active).numpy().tolist()
     assert got == [False, True, False, False, False, False]
     assert got == scene.ray_test(rays, active).numpy().tolist()
+    for transport in ("shm", "bytes", smi.srdh_transport(client, sid)):  # the native path on each transport, and the hook's
+        assert smi.ray_test(client, sid, rays, active, transport=transport).numpy().tolist() == got
+
+
+def test_the_transports_and_the_hook_give_the_same_answers(client):
+    scene = instanced_scene()
+    sid = smi.upload(client, scene)
+    rays = rays_through(scene, 30000, seed=4)
+    active = mi.Bool(np.random.default_rng(1).random(30000) < 0.6)
+    want = smi.ray_test(client, sid, rays, active, transport=smi.srdh_transport(client, sid, tree="sah"), tree="sah").numpy()
+    assert 0.05 < want.mean() < 0.95
+    for transport in ("shm", "bytes"):
+        for batch_rays in (1 << 20, 5000):  # one call, or a stream of batches
+            timings = {}
+            got = smi.ray_test(client, sid, rays, active, transport=transport, tree="sah", batch_rays=batch_rays, timings=timings)
+            assert isinstance(got, mi.Bool) and np.array_equal(got.numpy(), want), (transport, batch_rays)
+            assert set(timings) == {"pack", "rpc", "unpack"}
+    with pytest.raises(TypeError, match="unknown query option"):
+        smi.ray_test(client, sid, rays, transport="shm", threads=2)
 
 
 def test_the_transport_hook_gets_the_packed_rays():

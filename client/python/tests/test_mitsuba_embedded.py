@@ -151,4 +151,9 @@ def test_srdh_direct_images_are_equal_in_embedded_and_service_modes(client):
     a, b, c = render(scene, emb), render(scene, svc), render(scene, base)
     assert emb.shadow_rays > 0 and emb.shadow_rays == svc.shadow_rays
     assert np.array_equal(a, b), (np.argwhere(a != b)[:10], int((a != b).sum()))  # the same tree, the same answers: the same image
+    # Service mode by each transport, and through the transport hook (the packed-array path).
+    for transport in ("bytes", "shm", smi.srdh_transport(client, smi.upload(client, scene, precision="fast"), tree="sah", precision="fast")):
+        other = smi.integrator(client, mode="service", emitter_samples=2, tree="sah", precision="fast")
+        other.transport = transport
+        assert np.array_equal(a, render(scene, other)) and other.shadow_rays == emb.shadow_rays, transport
     assert a.mean() > 0.01 and np.abs(a - c).mean() < 1e-3  # and Mitsuba's visibility, but for a grazing ray or two
