@@ -466,15 +466,21 @@ def _profile_runs(mi, dr, smi, scene, rays, client, sid, tracer):
         # it (copied into the region, or into the message), the answers scattered back by Dr.Jit.
         "service shm, packed array (before)": lambda t: smi.ray_test(client, sid, rays, transport=hook["shm"], timings=t),
         "service bytes, packed array (before)": lambda t: smi.ray_test(client, sid, rays, transport=hook["bytes"], timings=t),
-        "scene.ray_test (Mitsuba)": lambda t: scene.ray_test(rays),
+        "scene.ray_test (Mitsuba)": lambda t: _evaluated(dr, scene.ray_test(rays)),
     }
 
 
+def _evaluated(dr, v):
+    dr.eval(v)
+    return v
+
+
 def _profile_renders(mi, dr, smi, scene, client, sid, args):
-    """srdh_direct (4 emitter samples) with Mitsuba's visibility and in service mode (the native
-    path by shm and bytes, and the packed-array path before it): median seconds of alternating
-    renders after a warm-up round."""
-    its = {"mitsuba": smi.integrator(visibility="mitsuba", emitter_samples=4)}
+    """srdh_direct (4 emitter samples) with Mitsuba's visibility, in embedded mode (the same SAH
+    tree, its passes not sampled) and in service mode (the native path by shm and bytes, and the
+    packed-array path before it): median seconds of alternating renders after a warm-up round."""
+    its = {"mitsuba": smi.integrator(visibility="mitsuba", emitter_samples=4),
+           "embedded": smi.integrator(mode="embedded", emitter_samples=4, tree="sah", sample_passes=False)}
     for t in ("shm", "bytes"):
         its[f"service {t}"] = smi.integrator(client, sid, mode="service", emitter_samples=4, tree="sah")
         its[f"service {t}"].transport = t
@@ -496,8 +502,9 @@ def service_profile(argv=None):
     both by the native path (columns packed straight into the region or the request) and by the
     packed-array path before it (the transport hook), against the embedded tracer and Mitsuba's
     scene.ray_test on the same rays (the SAH tree for srdh): the service's cost per pass beyond
-    the trace, split into packing, the call and unpacking, and the wall time of each call with
-    Dr.Jit's queue drained. Then srdh_direct renders (4 emitter samples, --spp) with Mitsuba's
+    the trace, split into packing, the call and unpacking, the wall time of each call with
+    Dr.Jit's queue drained, and this process's CPU time in it (every thread: for the service
+    paths the client's own cost, for embedded and scene.ray_test the trace too). Then srdh_direct renders (4 emitter samples, --spp) with Mitsuba's
     visibility against service mode on each path."""
     ap = argparse.ArgumentParser(description="srdh.mitsuba.ray_test through the service (shm, bytes) against embedded, one pass")
     ap.add_argument("--service-profile", action="store_true")
@@ -524,24 +531,24 @@ def service_profile(argv=None):
         for _ in range(args.repeats):
             for k, f in runs.items():
                 t = {}
-                start = time.perf_counter()
+                start, cpu = time.perf_counter(), time.process_time()
                 f(t)
                 dr.sync_thread()
-                t["wall"] = time.perf_counter() - start
+                t["wall"], t["cpu"] = time.perf_counter() - start, time.process_time() - cpu
                 got[k].append(t)
         renders = _profile_renders(mi, dr, smi, scene, client, sid, args)
     print(f"- Command: `.venv/bin/python tests/bench/bench_mitsuba.py --service-profile --repeats {args.repeats} --spp {args.spp}`")
     print(f"- Date: {datetime.date.today().isoformat()}; CPU: {cpu_model()} ({os.cpu_count()} logical CPUs, shared: noisy); "
           f"{n} shadow rays of one Cornell pass, tree sah, medians of {args.repeats}, ms")
     print()
-    print("| path | pack | trace or call | unpack | wall | scene.ray_test / this | answers differ from embedded |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("| path | pack | trace or call | unpack | wall | scene.ray_test / this | client CPU | answers differ from embedded |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     mitsuba_wall = med(t["wall"] for t in got["scene.ray_test (Mitsuba)"])
     for k, ts in got.items():
-        parts = {x: med(t.get(x, 0.0) for t in ts) * 1e3 for x in ("pack", "trace", "rpc", "unpack", "wall")}
+        parts = {x: med(t.get(x, 0.0) for t in ts) * 1e3 for x in ("pack", "trace", "rpc", "unpack", "wall", "cpu")}
         mid = parts["trace"] or parts["rpc"]
         print(f"| {k} | {parts['pack']:.1f} | {mid:.1f} | {parts['unpack']:.1f} | {parts['wall']:.1f} | "
-              f"{mitsuba_wall * 1e3 / parts['wall']:.2f}x | {int((answers[k] != answers['embedded']).sum())} |")
+              f"{mitsuba_wall * 1e3 / parts['wall']:.2f}x | {parts['cpu']:.1f} | {int((answers[k] != answers['embedded']).sum())} |")
     print()
     print(f"srdh_direct, {args.resolution}x{args.resolution}, 4 emitter samples, {args.spp} spp, medians of {args.repeats} alternating renders:")
     print()

@@ -192,89 +192,85 @@ char* PutVarint(char* p, uint64_t v) {
   return p;
 }
 
+size_t CountActiveOf(const std::optional<In>& active, size_t n, const std::optional<Out>& out) {
+  if (out && Checked(*out, "out", Kind::kByte) != n)
+    throw std::invalid_argument(absl::StrCat("out: ", Checked(*out, "out", Kind::kByte), " elements for ", n, " rays"));
+  if (!active) return n;
+  size_t k = Checked(*active, "active", Kind::kByte);
+  if (k != n) throw std::invalid_argument(absl::StrCat("active: ", k, " elements for ", n, " rays"));
+  return CountActive(static_cast<const uint8_t*>(active->data()), n);
+}
+
+size_t PackRays(const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz, const std::optional<In>& tmin,
+                const In& tmax, const std::optional<In>& active, const Out& dest, uint64_t offset) {
+  Columns c = ColumnsOf(ox, oy, oz, dx, dy, dz, tmin, tmax, active);
+  size_t m = CountActive(c.active, c.n);
+  size_t room = Checked(dest, "dest", Kind::kByte);
+  if (offset > room || (room - offset) / sizeof(Ray) < m)
+    throw std::invalid_argument(absl::StrCat("dest: ", m, " rays take ", m * sizeof(Ray), " bytes at byte ", offset, "; it has ", room));
+  Pack(c, m, static_cast<char*>(dest.data()) + offset);
+  return m;
+}
+
+nb::tuple RequestBytes(nb::bytes prefix, const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz,
+                       const std::optional<In>& tmin, const In& tmax, const std::optional<In>& active) {
+  Columns c = ColumnsOf(ox, oy, oz, dx, dy, dz, tmin, tmax, active);
+  size_t m = CountActive(c.active, c.n);
+  const uint64_t data = m * sizeof(Ray);
+  const size_t head = prefix.size() + 1 + VarintBytes(data);
+  // The message is made once, in its final bytes object: the fields before the rays as
+  // protobuf serialized them, then `rays` (field 2, length-delimited), packed in place.
+  // A message's fields may come in any order.
+  PyObject* raw = PyBytes_FromStringAndSize(nullptr, static_cast<Py_ssize_t>(head + data));
+  if (!raw) throw nb::python_error();
+  nb::bytes out = nb::steal<nb::bytes>(raw);
+  char* p = PyBytes_AS_STRING(raw);
+  std::memcpy(p, prefix.c_str(), prefix.size());
+  p[prefix.size()] = 0x12;
+  char* rays = PutVarint(p + prefix.size() + 1, data);
+  Pack(c, m, rays);
+  return nb::make_tuple(out, m);
+}
+
+void UnpackAnswers(const In& bits, uint64_t offset, uint64_t count, const std::optional<In>& active, const Out& out) {
+  size_t have = Checked(bits, "bits", Kind::kByte, 0);
+  size_t n = Checked(out, "out", Kind::kByte);
+  const uint8_t* a = nullptr;
+  if (active) {
+    if (Checked(*active, "active", Kind::kByte) != n) throw std::invalid_argument("active: not one element per element of out");
+    a = static_cast<const uint8_t*>(active->data());
+  }
+  if (CountActive(a, n) != count) throw std::invalid_argument(absl::StrCat("answers: ", count, " for ", CountActive(a, n), " active lanes"));
+  if (offset > have || have - offset < (count + 7) / 8)
+    throw std::invalid_argument(absl::StrCat("bits: ", count, " answers need ", (count + 7) / 8, " bytes at byte ", offset, "; it has ", have));
+  const uint8_t* b = static_cast<const uint8_t*>(bits.data()) + offset;
+  uint8_t* o = static_cast<uint8_t*>(out.data());
+  nb::gil_scoped_release release;
+  size_t j = 0;
+  for (size_t i = 0; i < n; ++i) {
+    if (a && !a[i]) {
+      o[i] = 0;
+      continue;
+    }
+    o[i] = j < count ? (b[j >> 3] >> (j & 7)) & 1 : 0;  // j < count unless the mask changed meanwhile
+    ++j;
+  }
+}
+
 }  // namespace
 
 void BindWire(nb::module_& m) {
-  m.def(
-      "count_active",
-      [](const std::optional<In>& active, size_t n, const std::optional<Out>& out) {
-        if (out && Checked(*out, "out", Kind::kByte) != n)
-          throw std::invalid_argument(absl::StrCat("out: ", Checked(*out, "out", Kind::kByte), " elements for ", n, " rays"));
-        if (!active) return n;
-        size_t k = Checked(*active, "active", Kind::kByte);
-        if (k != n) throw std::invalid_argument(absl::StrCat("active: ", k, " elements for ", n, " rays"));
-        return CountActive(static_cast<const uint8_t*>(active->data()), n);
-      },
-      "active"_a.noconvert().none(), "n"_a, "out"_a.noconvert().none() = nb::none(),
-      "The number of lanes `active` (uint8 or bool, or None: all n) marks; `out`, if given, checked to hold n answers.");
-  m.def(
-      "pack_rays",
-      [](const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz, const std::optional<In>& tmin, const In& tmax,
-         const std::optional<In>& active, const Out& dest, uint64_t offset) {
-        Columns c = ColumnsOf(ox, oy, oz, dx, dy, dz, tmin, tmax, active);
-        size_t m = CountActive(c.active, c.n);
-        size_t room = Checked(dest, "dest", Kind::kByte);
-        if (offset > room || (room - offset) / sizeof(Ray) < m)
-          throw std::invalid_argument(absl::StrCat("dest: ", m, " rays take ", m * sizeof(Ray), " bytes at byte ", offset, "; it has ", room));
-        Pack(c, m, static_cast<char*>(dest.data()) + offset);
-        return m;
-      },
-      "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(), "dy"_a.noconvert(), "dz"_a.noconvert(),
-      "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(), "dest"_a.noconvert(), "offset"_a,
-      "Packs the active lanes' rays as 32-byte records at byte `offset` of `dest` (a writable uint8 array); returns their number.");
-  m.def(
-      "request_bytes",
-      [](nb::bytes prefix, const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz, const std::optional<In>& tmin,
-         const In& tmax, const std::optional<In>& active) {
-        Columns c = ColumnsOf(ox, oy, oz, dx, dy, dz, tmin, tmax, active);
-        size_t m = CountActive(c.active, c.n);
-        const uint64_t data = m * sizeof(Ray);
-        const size_t head = prefix.size() + 1 + VarintBytes(data);
-        // The message is made once, in its final bytes object: the fields before the rays as
-        // protobuf serialized them, then `rays` (field 2, length-delimited), packed in place.
-        // A message's fields may come in any order.
-        PyObject* raw = PyBytes_FromStringAndSize(nullptr, static_cast<Py_ssize_t>(head + data));
-        if (!raw) throw nb::python_error();
-        nb::bytes out = nb::steal<nb::bytes>(raw);
-        char* p = PyBytes_AS_STRING(raw);
-        std::memcpy(p, prefix.c_str(), prefix.size());
-        p[prefix.size()] = 0x12;
-        char* rays = PutVarint(p + prefix.size() + 1, data);
-        Pack(c, m, rays);
-        return nb::make_tuple(out, m);
-      },
-      "prefix"_a, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(), "dy"_a.noconvert(), "dz"_a.noconvert(),
-      "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(),
-      "(message, count): the serialized OccludedRequest `prefix` (no rays) with the active lanes' rays as its `rays` field.");
-  m.def(
-      "unpack_answers",
-      [](const In& bits, uint64_t offset, uint64_t count, const std::optional<In>& active, const Out& out) {
-        size_t have = Checked(bits, "bits", Kind::kByte, 0);
-        size_t n = Checked(out, "out", Kind::kByte);
-        const uint8_t* a = nullptr;
-        if (active) {
-          if (Checked(*active, "active", Kind::kByte) != n) throw std::invalid_argument("active: not one element per element of out");
-          a = static_cast<const uint8_t*>(active->data());
-        }
-        if (CountActive(a, n) != count) throw std::invalid_argument(absl::StrCat("answers: ", count, " for ", CountActive(a, n), " active lanes"));
-        if (offset > have || have - offset < (count + 7) / 8)
-          throw std::invalid_argument(absl::StrCat("bits: ", count, " answers need ", (count + 7) / 8, " bytes at byte ", offset, "; it has ", have));
-        const uint8_t* b = static_cast<const uint8_t*>(bits.data()) + offset;
-        uint8_t* o = static_cast<uint8_t*>(out.data());
-        nb::gil_scoped_release release;
-        size_t j = 0;
-        for (size_t i = 0; i < n; ++i) {
-          if (a && !a[i]) {
-            o[i] = 0;
-            continue;
-          }
-          o[i] = j < count ? (b[j >> 3] >> (j & 7)) & 1 : 0;  // j < count unless the mask changed meanwhile
-          ++j;
-        }
-      },
-      "bits"_a.noconvert(), "offset"_a, "count"_a, "active"_a.noconvert().none(), "out"_a.noconvert(),
-      "Writes out[i] (uint8 or bool) = the next of `count` answer bits (least significant first, from byte `offset` of `bits`) "
-      "for each active lane, 0 for the others.");
+  m.def("count_active", &CountActiveOf, "active"_a.noconvert().none(), "n"_a, "out"_a.noconvert().none() = nb::none(),
+        "The number of lanes `active` (uint8 or bool, or None: all n) marks; `out`, if given, checked to hold n answers.");
+  m.def("pack_rays", &PackRays, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(), "dy"_a.noconvert(),
+        "dz"_a.noconvert(), "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(), "dest"_a.noconvert(), "offset"_a,
+        "Packs the active lanes' rays as 32-byte records at byte `offset` of `dest` (a writable uint8 array); returns their number.");
+  m.def("request_bytes", &RequestBytes, "prefix"_a, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(),
+        "dy"_a.noconvert(), "dz"_a.noconvert(), "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(),
+        "(message, count): the serialized OccludedRequest `prefix` (no rays) with the active lanes' rays as its `rays` field.");
+  m.def("unpack_answers", &UnpackAnswers, "bits"_a.noconvert(), "offset"_a, "count"_a, "active"_a.noconvert().none(), "out"_a.noconvert(),
+        "Writes out[i] (uint8 or bool) = the next of `count` answer bits (least significant first, from byte `offset` of `bits`) "
+        "for each active lane, 0 for the others.");
 }
 
 }  // namespace srdh
