@@ -475,6 +475,41 @@ def _evaluated(dr, v):
     return v
 
 
+def _profile_packing(mi, dr, smi, rays, client, sid, repeats):
+    """The rays made ready to send, before (Dr.Jit's packed array, then copied into the region,
+    or into the serialized request by protobuf) and after (the columns packed natively straight
+    into the region or the request's bytes): median (wall, CPU) ms of each, interleaved."""
+    from srdh import _native
+    from srdh.shm import BATCH_OFFSET
+    from srdh.v1 import srdh_pb2 as pb
+    region = client._region_for(BATCH_OFFSET + 32 * dr.width(rays) + dr.width(rays), "shm")
+
+    def old_shm():
+        _, packed = smi.pack_rays(rays)
+        region.fill(BATCH_OFFSET, packed)
+
+    def old_bytes():
+        _, packed = smi.pack_rays(rays)
+        pb.OccludedRequest(scene_id=sid, rays=packed.tobytes(), tree=pb.TREE_SAH).SerializeToString()
+
+    def new_shm():
+        org, d, maxt, keep = smi.embedded_columns(rays)
+        _native.pack_rays(*org, *d, None, maxt, keep, region.view, BATCH_OFFSET)
+
+    def new_bytes():
+        org, d, maxt, keep = smi.embedded_columns(rays)
+        _native.request_bytes(pb.OccludedRequest(scene_id=sid, tree=pb.TREE_SAH).SerializeToString(), *org, *d, None, maxt, keep)
+
+    runs = {"shm, before": old_shm, "shm, after": new_shm, "bytes, before": old_bytes, "bytes, after": new_bytes}
+    got = {k: [] for k in runs}
+    for _ in range(repeats + 1):
+        for k, f in runs.items():
+            w, c = time.perf_counter(), time.process_time()
+            f()
+            got[k].append(((time.perf_counter() - w) * 1e3, (time.process_time() - c) * 1e3))
+    return {k: (statistics.median(x[0] for x in v[1:]), statistics.median(x[1] for x in v[1:])) for k, v in got.items()}
+
+
 def _profile_renders(mi, dr, smi, scene, client, sid, args):
     """srdh_direct (4 emitter samples) with Mitsuba's visibility, in embedded mode (the same SAH
     tree, its passes not sampled) and in service mode (the native path by shm and bytes, and the
@@ -497,8 +532,8 @@ def _profile_renders(mi, dr, smi, scene, client, sid, args):
 
 
 def service_profile(argv=None):
-    """One pass's shadow rays (Cornell box, 256x256, 4 emitter samples, 1 spp: about a million
-    lanes, 244k rays) answered through the service by shared memory (the doorbell) and by bytes,
+    """One pass's shadow rays (the Cornell box, or --scene, 256x256, 4 emitter samples, 1 spp:
+    about a million lanes, 244k rays on the Cornell box) answered through the service by shared memory (the doorbell) and by bytes,
     both by the native path (columns packed straight into the region or the request) and by the
     packed-array path before it (the transport hook), against the embedded tracer and Mitsuba's
     scene.ray_test on the same rays (the SAH tree for srdh): the service's cost per pass beyond
@@ -511,6 +546,7 @@ def service_profile(argv=None):
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--resolution", type=int, default=256)
     ap.add_argument("--spp", type=int, default=4)
+    ap.add_argument("--scene", default="cornell-box", help="cornell-box, or an OBJ scene's name under $SRDH_SCENES")
     args = ap.parse_args(argv)
     import drjit as dr
     import mitsuba as mi
@@ -519,11 +555,14 @@ def service_profile(argv=None):
     import srdh
     import srdh.mitsuba as smi
 
-    scene = cornell(mi, args.resolution)
+    if args.scene == "cornell-box":
+        scene = cornell(mi, args.resolution)
+    else:
+        scene = load_view_scene(mi, os.path.join(os.environ.get("SRDH_SCENES", ""), args.scene), args.resolution)
     rays, n = captured_shadow_rays(mi, dr, smi, scene, 1)
     med = statistics.median
     with fixture_server().ServerProcess(["--auto-rebuild", "false", "--sample-traffic", "0"]) as server, srdh.Client(server.address) as client:
-        sid = smi.upload(client, scene, name="cornell")
+        sid = smi.upload(client, scene, name=args.scene)
         tracer = smi.local_tracer(scene, learn=False)
         runs = _profile_runs(mi, dr, smi, scene, rays, client, sid, tracer)
         answers = {k: f({}).numpy() for k, f in runs.items()}
@@ -536,10 +575,13 @@ def service_profile(argv=None):
                 dr.sync_thread()
                 t["wall"], t["cpu"] = time.perf_counter() - start, time.process_time() - cpu
                 got[k].append(t)
+        packing = _profile_packing(mi, dr, smi, rays, client, sid, args.repeats)
         renders = _profile_renders(mi, dr, smi, scene, client, sid, args)
-    print(f"- Command: `.venv/bin/python tests/bench/bench_mitsuba.py --service-profile --repeats {args.repeats} --spp {args.spp}`")
+    where = "" if args.scene == "cornell-box" else f"SRDH_SCENES={os.environ.get('SRDH_SCENES')} "
+    print(f"- Command: `{where}.venv/bin/python tests/bench/bench_mitsuba.py --service-profile --repeats {args.repeats} --spp {args.spp}"
+          + ("" if args.scene == "cornell-box" else f" --scene {args.scene}") + "`")
     print(f"- Date: {datetime.date.today().isoformat()}; CPU: {cpu_model()} ({os.cpu_count()} logical CPUs, shared: noisy); "
-          f"{n} shadow rays of one Cornell pass, tree sah, medians of {args.repeats}, ms")
+          f"{n} shadow rays of one {args.scene} pass, tree sah, medians of {args.repeats}, ms")
     print()
     print("| path | pack | trace or call | unpack | wall | scene.ray_test / this | client CPU | answers differ from embedded |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
@@ -549,6 +591,13 @@ def service_profile(argv=None):
         mid = parts["trace"] or parts["rpc"]
         print(f"| {k} | {parts['pack']:.1f} | {mid:.1f} | {parts['unpack']:.1f} | {parts['wall']:.1f} | "
               f"{mitsuba_wall * 1e3 / parts['wall']:.2f}x | {parts['cpu']:.1f} | {int((answers[k] != answers['embedded']).sum())} |")
+    print()
+    print("The rays made ready to send (columns or packed array, then into the region or the serialized request), ms:")
+    print()
+    print("| transport, path | wall | CPU (every thread) |")
+    print("|---|---:|---:|")
+    for k, (w, c) in packing.items():
+        print(f"| {k} | {w:.2f} | {c:.2f} |")
     print()
     print(f"srdh_direct, {args.resolution}x{args.resolution}, 4 emitter samples, {args.spp} spp, medians of {args.repeats} alternating renders:")
     print()
