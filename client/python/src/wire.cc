@@ -192,6 +192,33 @@ char* PutVarint(char* p, uint64_t v) {
   return p;
 }
 
+/// out[i] = 1 where lane i is active and its ray is one the server takes (Sendable), else 0;
+/// the number marked.
+template <bool kTmin, bool kActive>
+size_t MarkLanes(const Columns& c, uint8_t* out) {
+  size_t m = 0;
+  for (size_t i = 0; i < c.n; ++i) {
+    float r[8];
+    RayAt<kTmin>(c, i, r);
+    uint8_t s = Sendable(r);
+    if constexpr (kActive) s &= c.active[i] != 0;
+    out[i] = s;
+    m += s;
+  }
+  return m;
+}
+
+size_t MarkSendable(const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz, const std::optional<In>& tmin,
+                    const In& tmax, const std::optional<In>& active, const Out& out) {
+  Columns c = ColumnsOf(ox, oy, oz, dx, dy, dz, tmin, tmax, active);
+  if (Checked(out, "out", Kind::kByte) != c.n)
+    throw std::invalid_argument(absl::StrCat("out: ", Checked(out, "out", Kind::kByte), " elements for ", c.n, " rays"));
+  uint8_t* o = static_cast<uint8_t*>(out.data());
+  nb::gil_scoped_release release;
+  const bool t = c.c[3] != nullptr, a = c.active != nullptr;
+  return t ? (a ? MarkLanes<true, true>(c, o) : MarkLanes<true, false>(c, o)) : (a ? MarkLanes<false, true>(c, o) : MarkLanes<false, false>(c, o));
+}
+
 size_t CountActiveOf(const std::optional<In>& active, size_t n, const std::optional<Out>& out) {
   if (out && Checked(*out, "out", Kind::kByte) != n)
     throw std::invalid_argument(absl::StrCat("out: ", Checked(*out, "out", Kind::kByte), " elements for ", n, " rays"));
@@ -262,6 +289,10 @@ void UnpackAnswers(const In& bits, uint64_t offset, uint64_t count, const std::o
 void BindWire(nb::module_& m) {
   m.def("count_active", &CountActiveOf, "active"_a.noconvert().none(), "n"_a, "out"_a.noconvert().none() = nb::none(),
         "The number of lanes `active` (uint8 or bool, or None: all n) marks; `out`, if given, checked to hold n answers.");
+  m.def("mark_sendable", &MarkSendable, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(),
+        "dy"_a.noconvert(), "dz"_a.noconvert(), "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(),
+        "out"_a.noconvert(),
+        "Writes out[i] (uint8 or bool) = whether lane i is active and its ray one the server takes; returns how many are.");
   m.def("pack_rays", &PackRays, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(), "dy"_a.noconvert(),
         "dz"_a.noconvert(), "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(), "dest"_a.noconvert(), "offset"_a,
         "Packs the active lanes' rays as 32-byte records at byte `offset` of `dest` (a writable uint8 array); returns their number.");

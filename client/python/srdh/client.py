@@ -443,7 +443,7 @@ class Client:
     def occluded_columns(self, scene: str, org, dir, maxt, *, tmin=None, active=None, out=None, batch_rays: int = 1 << 20,
                          in_flight: int = 4, tree: str = "auto", kernel: str = "front-to-back", layout: str = "default",
                          precision: str = "default", alpha: str = "default", stats: str = "default", transport: Optional[str] = None,
-                         info: Optional[dict] = None) -> np.ndarray:
+                         skip_unsendable: bool = False, info: Optional[dict] = None) -> np.ndarray:
         """Occlusion of rays given as columns, as srdh.LocalTracer.occluded takes them: org and
         dir as (x, y, z) (three arrays, an object with .x .y .z such as Mitsuba's Point3f, or a
         (3, N) array), maxt an array (or one number for all), tmin an array or None (0), active
@@ -455,7 +455,8 @@ class Client:
         per batch), or into the request's bytes (one copy of the rays, into the message). Their
         answers are written into `out` (uint8 or bool, N elements, default a new bool array;
         inactive lanes False), read straight from the region or the response. A bad active ray
-        is a ValueError naming its lane, before anything is sent. Past batch_rays active rays,
+        is a ValueError naming its lane, before anything is sent; with skip_unsendable, it is not
+        sent and answers False (as a renderer's NaN or degenerate rays). Past batch_rays active rays,
         an OccludedStream of batches (in_flight outstanding). Query options as occluded's.
         info: a dict given "rays" (the rays sent), "transport", and the seconds of "pack" (the
         rays packed), "call" (sent, answered) and "unpack" (the answers written)."""
@@ -466,7 +467,14 @@ class Client:
         n = _length(ox)
         cols = (ox, oy, oz, dx, dy, dz, tmin, _maxt(maxt, n), active)
         out = np.empty(n, np.bool_) if out is None else out
-        m = native.count_active(active, n, out)
+        if skip_unsendable:
+            # The lanes to send marked in `out` itself, then read from it as the mask (the
+            # answers overwrite it lane by lane, each after its mark is read).
+            m = native.mark_sendable(*cols, out)
+            cols = cols[:-1] + (out,)
+            active = out
+        else:
+            m = native.count_active(active, n, out)
         t = [time.perf_counter()]
         q = {"tree": tree, "kernel": kernel, "layout": layout, "precision": precision, "alpha": alpha, "stats": stats}
         if m == 0:
@@ -483,7 +491,7 @@ class Client:
             self._columns_by_bytes(scene, cols, m, out, q, t)
         t.append(time.perf_counter())
         if info is not None:
-            info.update(rays=m, transport=self.last_transport, pack=t[1] - t[0], call=t[2] - t[1], unpack=t[3] - t[2])
+            info.update(rays=m, transport=self.last_transport if m else None, pack=t[1] - t[0], call=t[2] - t[1], unpack=t[3] - t[2])
         return out
 
     def _columns_by_shm(self, scene, cols, m, out, transport, q, t) -> bool:

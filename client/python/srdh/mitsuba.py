@@ -318,9 +318,10 @@ def _ray_test_service(client: Optional[Client], scene_id: str, rays, active=True
     (default the client's). The rays' columns are evaluated in one Dr.Jit launch and read
     where Dr.Jit holds them; the native extension packs the lanes worth sending straight into
     the client's shared-memory region (shm) or into the request's bytes, and writes the
-    answers into a numpy array that the returned mi.Bool maps without a copy. Or a callable
-    (the hook for other transports) taking the packed (M, 8) float32 rays (pack_rays) and
-    returning M bools.
+    answers into a numpy array that the returned mi.Bool maps without a copy (on a GPU variant,
+    whose arrays are not in host memory, the rays go as the hook's, packed by Dr.Jit). Or a
+    callable (the hook for other transports) taking the packed (M, 8) float32 rays (pack_rays)
+    and returning M bools.
     query: srdh_transport's batch_rays and in_flight, and the query options it carries on every
     request (tree, kernel, layout, precision, alpha, stats), whatever the number of rays.
     timings: a dict to which "pack", "rpc" and "unpack" seconds are added."""
@@ -332,14 +333,16 @@ def _service_answers(client, scene_id, rays, active, transport, timings, **query
     """(answers as a mi.Bool, the number of rays sent) for _ray_test_service and srdh_direct."""
     mi, dr = _modules()
     if transport is not None and not isinstance(transport, str):
-        return _service_by_hook(client, scene_id, rays, active, transport, timings, **query)
+        return _service_by_hook(rays, active, transport, timings)
     send = srdh_transport(client, scene_id, transport=transport, **query)  # the options checked, as the hook's
+    if not _host_variant():  # a GPU variant's arrays: packed by Dr.Jit, read back as numpy
+        return _service_by_hook(rays, active, send, timings)
     t0 = time.perf_counter()
-    org, dir, maxt, keep = embedded_columns(rays, active)
+    org, dir, maxt, act = service_columns(rays, active)
     t1 = time.perf_counter()
     out = np.empty(dr.width(rays), np.bool_)
     info = {}
-    client.occluded_columns(scene_id, org, dir, maxt, active=keep, out=out, info=info, **send.options)
+    client.occluded_columns(scene_id, org, dir, maxt, active=act, out=out, skip_unsendable=True, info=info, **send.options)
     t2 = time.perf_counter()
     answers = mi.Bool(out)  # Dr.Jit maps the numpy buffer (it holds a reference): no copy
     t3 = time.perf_counter()
@@ -349,7 +352,7 @@ def _service_answers(client, scene_id, rays, active, transport, timings, **query
     return answers, info["rays"]
 
 
-def _service_by_hook(client, scene_id, rays, active, transport, timings, **query):
+def _service_by_hook(rays, active, transport, timings):
     """_service_answers through a transport callable: the rays packed as (M, 8) records by Dr.Jit."""
     mi, dr = _modules()
     t0 = time.perf_counter()
@@ -477,6 +480,20 @@ def embedded_columns(rays, active=True):
     # is the one wait a pass needs (the rays' own kernel and the mask's, together).
     dr.sync_thread()
     return tuple(cols[0:3]), tuple(cols[3:6]), cols[6], cols[7]
+
+
+def service_columns(rays, active=True):
+    """The columns Client.occluded_columns reads for a mi.Ray3f: ((o.x, o.y, o.z), (d.x, d.y,
+    d.z), maxt, active or None for every lane), evaluated (nothing is launched for arrays that
+    are evaluated already, as a renderer's shadow rays are), with no copy and no mask kernel:
+    the lanes worth sending are found as they are packed (skip_unsendable)."""
+    mi, dr = _modules()
+    n = dr.width(rays)
+    cols = [_full(mi, dr, v, n) for v in (rays.o.x, rays.o.y, rays.o.z, rays.d.x, rays.d.y, rays.d.z, mi.Float(rays.maxt))]
+    act = None if active is True else _full(mi, dr, mi.Bool(active), n)
+    dr.eval(*cols, *(() if act is None else (act,)))
+    dr.sync_thread()  # the one wait: the native packing reads this memory next
+    return tuple(cols[0:3]), tuple(cols[3:6]), cols[6], act
 
 
 def _ray_test_embedded(scene, rays, active=True, tracer: Optional[LocalTracer] = None, timings: Optional[dict] = None, **query):

@@ -119,8 +119,9 @@ class SrdhDirectBase:  # its methods, copied onto a subclass of mi.SamplingInteg
                 self.on_shadow_rays(packed, lanes.numpy(), answers)
             return out
         _check_mode(self.chosen_mode())
-        if self.visibility == "srdh" and self.on_shadow_rays is None and _host_variant() and not callable(self.transport):
-            # The service's own path: the columns packed natively into the region or the request.
+        if self.visibility == "srdh" and self.on_shadow_rays is None:
+            # ray_test's service pass: on a CPU variant the columns packed natively into the
+            # region or the request; a transport callable or a GPU variant's rays by Dr.Jit.
             out, sent = _service_answers(self._client(), self._scene_id(scene), rays, active, self.transport, self.timings,
                                          batch_rays=self.batch_rays, precision=self.precision, tree=self.tree)
             self.shadow_rays += sent

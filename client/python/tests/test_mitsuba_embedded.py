@@ -102,6 +102,14 @@ def test_embedded_masks_inactive_and_unsendable_lanes():
     r2 = mi.Ray3f(mi.Point3f([0, 0.5, 3], [0, 0.5, 0], [1, 1, 1]), mi.Vector3f(0, 0, -1))
     r2.maxt = mi.Float([2, 2, 2])
     assert smi.ray_test(scene, r2).numpy().tolist() == [True, True, False]
+    # The service pass finds the lanes to send natively: the same lanes as this mask.
+    from srdh import _native
+    for r, a in ((rays, active), (r2, True)):
+        org, dir, maxt, keep = smi.embedded_columns(r, a)
+        o2, d2, m2, act = smi.service_columns(r, a)
+        marks = np.zeros(dr.width(r), np.uint8)
+        _native.mark_sendable(*o2, *d2, None, m2, act, marks)
+        assert marks.astype(bool).tolist() == keep.numpy().tolist()
 
 
 def test_the_modes_are_chosen_and_checked(client):

@@ -107,3 +107,31 @@ def test_the_native_helpers_check_their_bounds():
         _native.unpack_answers(bits, 0, 60, half, out)
     with pytest.raises(ValueError, match="50 answers need 7 bytes at byte 2"):
         _native.unpack_answers(bits, 2, 50, half, out)
+
+
+def test_skip_unsendable_answers_false_for_rays_the_server_would_refuse(served):
+    c, sid = served
+    rays = helpers.segments(4000, seed=11)
+    org, dir, maxt = (tuple(x.copy() for x in v) if isinstance(v, tuple) else v.copy() for v in helpers.columns(rays))
+    bad = {3: ("org", 0, np.nan), 40: ("dir", 1, np.inf), 41: ("org", 2, 2e18), 99: ("maxt", 0, -1.0), 100: ("maxt", 0, np.nan)}
+    for lane, (what, k, v) in bad.items():
+        (maxt if what == "maxt" else (org if what == "org" else dir)[k])[lane] = v
+    for x in dir:
+        x[7] = 0  # no direction
+    lanes = sorted(bad) + [7]
+    with pytest.raises(ValueError, match=r"^ray 3: origin is NaN"):
+        c.occluded_columns(sid, org, dir, maxt)
+    active = np.ones(len(rays), np.bool_)
+    active[500:600] = False
+    sent = np.ones(len(rays), np.bool_)
+    sent[lanes] = False
+    sent[500:600] = False
+    want = c.occluded(sid, rays[sent], tree="sah")
+    for transport in ("shm", "bytes"):
+        info = {}
+        got = c.occluded_columns(sid, org, dir, maxt, active=active, skip_unsendable=True, tree="sah", transport=transport, info=info)
+        assert info["rays"] == sent.sum() and np.array_equal(got[sent], want) and not got[~sent].any()
+    # Mitsuba's own definition of a sendable lane (srdh.mitsuba.embedded_columns' mask) is this one.
+    marks = np.zeros(len(rays), np.uint8)
+    assert _native.mark_sendable(*org, *dir, None, maxt, active, marks) == sent.sum()
+    assert np.array_equal(marks.astype(bool), sent)
