@@ -492,13 +492,17 @@ def _profile_packing(mi, dr, smi, rays, client, sid, repeats):
         _, packed = smi.pack_rays(rays)
         pb.OccludedRequest(scene_id=sid, rays=packed.tobytes(), tree=pb.TREE_SAH).SerializeToString()
 
-    def new_shm():
-        org, d, maxt, keep = smi.embedded_columns(rays)
-        _native.pack_rays(*org, *d, None, maxt, keep, region.view, BATCH_OFFSET)
+    marks = np.empty(dr.width(rays), np.bool_)
+
+    def new_shm():  # as Client.occluded_columns with skip_unsendable: the lanes marked, then packed
+        org, d, maxt, act = smi.service_columns(rays)
+        _native.mark_sendable(*org, *d, None, maxt, act, marks)
+        _native.pack_rays(*org, *d, None, maxt, marks, region.view, BATCH_OFFSET)
 
     def new_bytes():
-        org, d, maxt, keep = smi.embedded_columns(rays)
-        _native.request_bytes(pb.OccludedRequest(scene_id=sid, tree=pb.TREE_SAH).SerializeToString(), *org, *d, None, maxt, keep)
+        org, d, maxt, act = smi.service_columns(rays)
+        _native.mark_sendable(*org, *d, None, maxt, act, marks)
+        _native.request_bytes(pb.OccludedRequest(scene_id=sid, tree=pb.TREE_SAH).SerializeToString(), *org, *d, None, maxt, marks)
 
     runs = {"shm, before": old_shm, "shm, after": new_shm, "bytes, before": old_bytes, "bytes, after": new_bytes}
     got = {k: [] for k in runs}
