@@ -514,6 +514,31 @@ def _profile_packing(mi, dr, smi, rays, client, sid, repeats):
     return {k: (statistics.median(x[0] for x in v[1:]), statistics.median(x[1] for x in v[1:])) for k, v in got.items()}
 
 
+def _profile_learned(mi, dr, smi, scene, rays, client, sid, tracer, repeats):
+    """ray_test after learning: the pass's rays given to the server and to the embedded tracer
+    as representative rays, one rebuild each, then tree auto (what each measured fastest)
+    against scene.ray_test, interleaved: median wall ms."""
+    _, packed = smi.pack_rays(rays)
+    client.submit_rays(sid, packed)
+    client.rebuild(sid, wait=True)
+    tracer.submit_rays(packed)
+    tracer.rebuild(wait=True)
+    runs = {"scene.ray_test (Mitsuba)": lambda: _evaluated(dr, scene.ray_test(rays)),
+            "embedded, auto after a rebuild": lambda: smi.ray_test(scene, rays, tracer=tracer, sample=False),
+            "service shm, auto after a rebuild": lambda: smi.ray_test(client, sid, rays, transport="shm"),
+            "service bytes, auto after a rebuild": lambda: smi.ray_test(client, sid, rays, transport="bytes")}
+    got = {k: [] for k in runs}
+    for rep in range(repeats + 1):
+        for k, f in runs.items():
+            start = time.perf_counter()
+            f()
+            dr.sync_thread()
+            if rep:
+                got[k].append((time.perf_counter() - start) * 1e3)
+    tree = tracer.stats()
+    return {k: statistics.median(v) for k, v in got.items()}, f"embedded {tree['kind']} v{tree['version']}"
+
+
 def _profile_renders(mi, dr, smi, scene, client, sid, args):
     """srdh_direct (4 emitter samples) with Mitsuba's visibility, in embedded mode (the same SAH
     tree, its passes not sampled) and in service mode (the native path by shm and bytes, and the
@@ -581,6 +606,9 @@ def service_profile(argv=None):
                 got[k].append(t)
         packing = _profile_packing(mi, dr, smi, rays, client, sid, args.repeats)
         renders = _profile_renders(mi, dr, smi, scene, client, sid, args)
+        learned, tree = _profile_learned(mi, dr, smi, scene, rays, client, sid, tracer, args.repeats)
+        st = client.stats(sid).scenes[0]
+        tree += f", server {st.auto_tree} {st.auto_layout} v{st.version}"
     where = "" if args.scene == "cornell-box" else f"SRDH_SCENES={os.environ.get('SRDH_SCENES')} "
     print(f"- Command: `{where}.venv/bin/python tests/bench/bench_mitsuba.py --service-profile --repeats {args.repeats} --spp {args.spp}"
           + ("" if args.scene == "cornell-box" else f" --scene {args.scene}") + "`")
@@ -609,6 +637,13 @@ def service_profile(argv=None):
     print("|---|---:|---:|")
     for k, v in renders.items():
         print(f"| {k} | {v:.3f} | {v / renders['mitsuba']:.2f}x |")
+    print()
+    print(f"ray_test after one rebuild on the pass's rays, tree auto ({tree}), medians of {args.repeats}:")
+    print()
+    print("| path | wall ms | scene.ray_test / this |")
+    print("|---|---:|---:|")
+    for k, v in learned.items():
+        print(f"| {k} | {v:.1f} | {learned['scene.ray_test (Mitsuba)'] / v:.2f}x |")
     del tracer
     return 0
 
