@@ -5,9 +5,10 @@
 //
 // Only the active lanes are packed, in order; the columns are read where they lie (numpy, or
 // Dr.Jit through DLPack after dr.eval), float32 and contiguous, or refused with a ValueError
-// naming the argument. The packed rays are checked as the server checks them (ValidateRays),
-// and a bad one is a ValueError naming its lane, before anything is sent. The GIL is released
-// while the rays are copied.
+// naming the argument. The packed rays are checked by the server's rules (ValidateRays), and a
+// bad one is a ValueError naming its lane, before anything is sent; or, marked first by
+// mark_sendable (the same rules), the lanes the server would refuse are left out. The GIL is
+// released while the rays are read and written.
 #include <Python.h>
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
@@ -68,7 +69,7 @@ size_t CountActive(const uint8_t* active, size_t n) {
   return m;
 }
 
-/// Whether the server takes the ray (ValidateRays' rules, never looser: a ray this refuses is
+/// Whether the server takes the ray: ValidateRays' rules, branch-free (a ray this refuses is
 /// checked again by ValidateRays itself, which names the fault).
 inline bool Sendable(const float r[8]) {
   constexpr float kLarge = 1.844e18f;  // Embree's FLT_LARGE, as ValidateRays bounds a component
