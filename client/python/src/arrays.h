@@ -79,7 +79,8 @@ size_t Checked(const A& a, const char* name, Kind k, size_t ndim = 1, size_t inn
 }
 
 
-/// The service path's wire helpers (wire.cc): count_active, mark_sendable, pack_rays, request_bytes, unpack_answers.
+/// The service path's wire helpers (wire.cc): count_active, mark_sendable, pack_rays, request_bytes, unpack_answers,
+/// batch_bounds.
 void BindWire(nb::module_& m);
 
 }  // namespace srdh

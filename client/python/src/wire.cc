@@ -13,6 +13,7 @@
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
 #include <nanobind/stl/optional.h>
+#include <nanobind/stl/vector.h>
 
 #include <algorithm>
 #include <cmath>
@@ -21,6 +22,7 @@
 #include <stdexcept>
 #include <string>
 #include <utility>
+#include <vector>
 
 #if defined(__SSE2__)
 #include <immintrin.h>
@@ -59,6 +61,23 @@ Columns ColumnsOf(const In& ox, const In& oy, const In& oz, const In& dx, const 
     if (m != c.n) throw std::invalid_argument(absl::StrCat("active: ", m, " elements, org x has ", c.n));
     c.active = static_cast<const uint8_t*>(active->data());
   }
+  return c;
+}
+
+/// The lanes [begin, end) of `n`, checked (end -1: n).
+std::pair<size_t, size_t> Range(int64_t begin, int64_t end, size_t n) {
+  size_t e = end < 0 ? n : static_cast<size_t>(end);
+  if (begin < 0 || static_cast<size_t>(begin) > e || e > n)
+    throw std::invalid_argument(absl::StrCat("lanes [", begin, ", ", end, "): not within the ", n, " lanes"));
+  return {static_cast<size_t>(begin), e};
+}
+
+/// `c` narrowed to its lanes [begin, end).
+Columns Narrowed(Columns c, std::pair<size_t, size_t> lanes) {
+  for (const float*& col : c.c)
+    if (col) col += lanes.first;
+  if (c.active) c.active += lanes.first;
+  c.n = lanes.second - lanes.first;
   return c;
 }
 
@@ -164,8 +183,9 @@ size_t PackLanes(const Columns& c, size_t m, char* dest, absl::Status* why) {
 }
 
 /// Writes the active rays to `dest` (PackLanes, without the GIL); a bad ray is a ValueError
-/// naming its lane ("ray LANE: ..."), and then nothing is sent.
-void Pack(const Columns& c, size_t m, char* dest) {
+/// naming its lane ("ray LANE: ...", counted from `first_lane`, the columns' first), and then
+/// nothing is sent.
+void Pack(const Columns& c, size_t m, char* dest, size_t first_lane) {
   absl::Status s;
   size_t lane;
   {
@@ -178,7 +198,7 @@ void Pack(const Columns& c, size_t m, char* dest) {
   if (s.code() != absl::StatusCode::kInvalidArgument) throw std::runtime_error(std::string(s.message()));
   std::string msg(s.message());  // "ray 0: why (...)": the one ray checked
   size_t colon = msg.find(':');
-  throw std::invalid_argument(absl::StrCat("ray ", lane, colon == std::string::npos ? ": " + msg : msg.substr(colon)));
+  throw std::invalid_argument(absl::StrCat("ray ", first_lane + lane, colon == std::string::npos ? ": " + msg : msg.substr(colon)));
 }
 
 size_t VarintBytes(uint64_t v) {
@@ -230,19 +250,23 @@ size_t CountActiveOf(const std::optional<In>& active, size_t n, const std::optio
 }
 
 size_t PackRays(const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz, const std::optional<In>& tmin,
-                const In& tmax, const std::optional<In>& active, const Out& dest, uint64_t offset) {
-  Columns c = ColumnsOf(ox, oy, oz, dx, dy, dz, tmin, tmax, active);
+                const In& tmax, const std::optional<In>& active, const Out& dest, uint64_t offset, int64_t begin, int64_t end) {
+  Columns all = ColumnsOf(ox, oy, oz, dx, dy, dz, tmin, tmax, active);
+  auto lanes = Range(begin, end, all.n);
+  Columns c = Narrowed(all, lanes);
   size_t m = CountActive(c.active, c.n);
   size_t room = Checked(dest, "dest", Kind::kByte);
   if (offset > room || (room - offset) / sizeof(Ray) < m)
     throw std::invalid_argument(absl::StrCat("dest: ", m, " rays take ", m * sizeof(Ray), " bytes at byte ", offset, "; it has ", room));
-  Pack(c, m, static_cast<char*>(dest.data()) + offset);
+  Pack(c, m, static_cast<char*>(dest.data()) + offset, lanes.first);
   return m;
 }
 
 nb::tuple RequestBytes(nb::bytes prefix, const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz,
-                       const std::optional<In>& tmin, const In& tmax, const std::optional<In>& active) {
-  Columns c = ColumnsOf(ox, oy, oz, dx, dy, dz, tmin, tmax, active);
+                       const std::optional<In>& tmin, const In& tmax, const std::optional<In>& active, int64_t begin, int64_t end) {
+  Columns all = ColumnsOf(ox, oy, oz, dx, dy, dz, tmin, tmax, active);
+  auto lanes = Range(begin, end, all.n);
+  Columns c = Narrowed(all, lanes);
   size_t m = CountActive(c.active, c.n);
   const uint64_t data = m * sizeof(Ray);
   const size_t head = prefix.size() + 1 + VarintBytes(data);
@@ -256,23 +280,26 @@ nb::tuple RequestBytes(nb::bytes prefix, const In& ox, const In& oy, const In& o
   std::memcpy(p, prefix.c_str(), prefix.size());
   p[prefix.size()] = 0x12;
   char* rays = PutVarint(p + prefix.size() + 1, data);
-  Pack(c, m, rays);
+  Pack(c, m, rays, lanes.first);
   return nb::make_tuple(out, m);
 }
 
-void UnpackAnswers(const In& bits, uint64_t offset, uint64_t count, const std::optional<In>& active, const Out& out) {
+void UnpackAnswers(const In& bits, uint64_t offset, uint64_t count, const std::optional<In>& active, const Out& out, int64_t begin,
+                   int64_t end) {
   size_t have = Checked(bits, "bits", Kind::kByte, 0);
-  size_t n = Checked(out, "out", Kind::kByte);
+  size_t all = Checked(out, "out", Kind::kByte);
+  auto lanes = Range(begin, end, all);
+  const size_t n = lanes.second - lanes.first;
   const uint8_t* a = nullptr;
   if (active) {
-    if (Checked(*active, "active", Kind::kByte) != n) throw std::invalid_argument("active: not one element per element of out");
-    a = static_cast<const uint8_t*>(active->data());
+    if (Checked(*active, "active", Kind::kByte) != all) throw std::invalid_argument("active: not one element per element of out");
+    a = static_cast<const uint8_t*>(active->data()) + lanes.first;
   }
   if (CountActive(a, n) != count) throw std::invalid_argument(absl::StrCat("answers: ", count, " for ", CountActive(a, n), " active lanes"));
   if (offset > have || have - offset < (count + 7) / 8)
     throw std::invalid_argument(absl::StrCat("bits: ", count, " answers need ", (count + 7) / 8, " bytes at byte ", offset, "; it has ", have));
   const uint8_t* b = static_cast<const uint8_t*>(bits.data()) + offset;
-  uint8_t* o = static_cast<uint8_t*>(out.data());
+  uint8_t* o = static_cast<uint8_t*>(out.data()) + lanes.first;
   nb::gil_scoped_release release;
   size_t j = 0;
   for (size_t i = 0; i < n; ++i) {
@@ -283,6 +310,27 @@ void UnpackAnswers(const In& bits, uint64_t offset, uint64_t count, const std::o
     o[i] = j < count ? (b[j >> 3] >> (j & 7)) & 1 : 0;  // j < count unless the mask changed meanwhile
     ++j;
   }
+}
+
+/// The lanes where each batch of `batch` active lanes starts, then n: [0, ..., n].
+std::vector<size_t> BatchBounds(const std::optional<In>& active, size_t n, uint64_t batch) {
+  if (batch == 0) throw std::invalid_argument("batch: 0");
+  const uint8_t* a = nullptr;
+  if (active) {
+    if (Checked(*active, "active", Kind::kByte) != n) throw std::invalid_argument(absl::StrCat("active: not ", n, " elements"));
+    a = static_cast<const uint8_t*>(active->data());
+  }
+  std::vector<size_t> bounds{0};
+  uint64_t k = 0;
+  for (size_t i = 0; i < n; ++i) {
+    if (a && !a[i]) continue;
+    if (k++ == batch) {
+      bounds.push_back(i);
+      k = 1;
+    }
+  }
+  bounds.push_back(n);
+  return bounds;
 }
 
 }  // namespace
@@ -296,13 +344,20 @@ void BindWire(nb::module_& m) {
         "Writes out[i] (uint8 or bool) = whether lane i is active and its ray one the server takes; returns how many are.");
   m.def("pack_rays", &PackRays, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(), "dy"_a.noconvert(),
         "dz"_a.noconvert(), "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(), "dest"_a.noconvert(), "offset"_a,
-        "Packs the active lanes' rays as 32-byte records at byte `offset` of `dest` (a writable uint8 array); returns their number.");
+        "begin"_a = 0, "end"_a = -1,
+        "Packs the rays of the active lanes in [begin, end) (end -1: all) as 32-byte records at byte `offset` of `dest` (a writable "
+        "uint8 array); returns their number.");
   m.def("request_bytes", &RequestBytes, "prefix"_a, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(),
         "dy"_a.noconvert(), "dz"_a.noconvert(), "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(),
-        "(message, count): the serialized OccludedRequest `prefix` (no rays) with the active lanes' rays as its `rays` field.");
+        "begin"_a = 0, "end"_a = -1,
+        "(message, count): the serialized OccludedRequest `prefix` (no rays) with the rays of the active lanes in [begin, end) as "
+        "its `rays` field.");
   m.def("unpack_answers", &UnpackAnswers, "bits"_a.noconvert(), "offset"_a, "count"_a, "active"_a.noconvert().none(), "out"_a.noconvert(),
-        "Writes out[i] (uint8 or bool) = the next of `count` answer bits (least significant first, from byte `offset` of `bits`) "
-        "for each active lane, 0 for the others.");
+        "begin"_a = 0, "end"_a = -1,
+        "Writes out[i] (uint8 or bool) for i in [begin, end) = the next of `count` answer bits (least significant first, from "
+        "byte `offset` of `bits`) for each active lane, 0 for the others.");
+  m.def("batch_bounds", &BatchBounds, "active"_a.noconvert().none(), "n"_a, "batch"_a,
+        "The lanes where each batch of `batch` active lanes starts, then n: batch b is the lanes [bounds[b], bounds[b + 1]).");
 }
 
 }  // namespace srdh

@@ -299,6 +299,8 @@ class Client:
         # Occluded with the request already serialized (occluded_columns packs it natively).
         self._occluded_raw = self._channel.unary_unary("/srdh.v1.Srdh/Occluded", request_serializer=None,
                                                        response_deserializer=pb.OccludedResponse.FromString)
+        self._occluded_stream_raw = self._channel.stream_stream("/srdh.v1.Srdh/OccludedStream", request_serializer=None,
+                                                                response_deserializer=pb.OccludedResponse.FromString)
         self.timeout = timeout
         token = token if token is not None else os.environ.get("SRDH_TOKEN")
         self.credentials, self.token = credentials, token  # srdh.AttachedTracer(client, ...) opens its channel with them
@@ -456,8 +458,9 @@ class Client:
         answers are written into `out` (uint8 or bool, N elements, default a new bool array;
         inactive lanes False), read straight from the region or the response. A bad active ray
         is a ValueError naming its lane, before anything is sent; with skip_unsendable, it is not
-        sent and answers False (as a renderer's NaN or degenerate rays). Past batch_rays active rays,
-        an OccludedStream of batches (in_flight outstanding). Query options as occluded's.
+        sent and answers False (as a renderer's NaN or degenerate rays). Past batch_rays active
+        rays, an OccludedStream of batches (in_flight outstanding), each packed as it is sent
+        into its slot of the region or its request's bytes. Query options as occluded's.
         info: a dict given "rays" (the rays sent), "transport", and the seconds of "pack" (the
         rays packed), "call" (sent, answered) and "unpack" (the answers written)."""
         query_fields(tree, kernel, layout, precision, alpha, stats)
@@ -481,12 +484,7 @@ class Client:
             t += [t[0], t[0]]
             native.unpack_answers(np.zeros(0, np.uint8), 0, 0, active, out)
         elif m > batch_rays:
-            packed = np.empty((m, 8), np.float32)
-            native.pack_rays(*cols, packed.reshape(-1).view(np.uint8), 0)
-            t.append(time.perf_counter())
-            occ = self.occluded_stream(scene, packed, batch_rays=batch_rays, in_flight=in_flight, transport=transport, **q)
-            t.append(time.perf_counter())
-            native.unpack_answers(np.packbits(occ, bitorder="little"), 0, m, active, out)
+            self._columns_stream(scene, cols, m, out, batch_rays, in_flight, transport, q, t)
         elif not self._columns_by_shm(scene, cols, m, out, transport, q, t):
             self._columns_by_bytes(scene, cols, m, out, q, t)
         t.append(time.perf_counter())
@@ -518,6 +516,60 @@ class Client:
             native.unpack_answers(region.view, BATCH_OFFSET + 32 * m, m, cols[-1], out)
             self.last_transport = "shm"
         return True
+
+    def _columns_stream(self, scene, cols, m, out, batch_rays, in_flight, transport, q, t):
+        """occluded_columns past batch_rays: an OccludedStream of batches of batch_rays active
+        lanes (the last the rest), each packed as it is sent straight into its slot of the region
+        (one per batch in flight) or into its request's bytes, each answer spread into `out`
+        as it comes; up to in_flight outstanding. t gains the time to the first batch's packing
+        ("pack") and the rest ("call")."""
+        native = _need_native()
+        active, n = cols[-1], _length(cols[0])
+        marks = np.empty(n, np.uint8)
+        if native.mark_sendable(*cols, marks) != m:
+            # A bad ray is refused here, naming its lane, before the stream opens (the batches
+            # are packed on gRPC's thread, where an error would only cancel the call).
+            lane = int(np.flatnonzero((marks == 0) & (np.ones(n, bool) if active is None else np.asarray(active, dtype=bool)))[0])
+            native.pack_rays(*cols, np.empty(32, np.uint8), 0, lane, lane + 1)
+        bounds = native.batch_bounds(active, n, batch_rays)
+        batches = len(bounds) - 1
+        window = threading.Semaphore(max(1, in_flight))
+        slots = max(1, min(in_flight, batches))
+        slot_bytes = batch_bytes(batch_rays)
+        with self._shm_lock:
+            region = self._region_for(BATCH_OFFSET + slots * slot_bytes, transport)
+            self.last_transport = "shm" if region is not None else "bytes"
+
+            def requests():
+                for b in range(batches):
+                    window.acquire()
+                    req = self._occluded_request(scene if b == 0 else "", b"", want_steps=False, batch=b, **q)
+                    if region is None:
+                        message, _ = native.request_bytes(req.SerializeToString(), *cols, bounds[b], bounds[b + 1])
+                    else:
+                        at = BATCH_OFFSET + (b % slots) * slot_bytes
+                        k = native.pack_rays(*cols, region.view, at, bounds[b], bounds[b + 1])
+                        req.shm.CopyFrom(pb.SharedBatch(region_id=region.id, rays_offset=at, ray_count=k, answers_offset=at + 32 * k))
+                        message = req.SerializeToString()
+                    if b == 0:
+                        t.append(time.perf_counter())
+                    yield message
+
+            got = 0
+            for r in _call(self._occluded_stream_raw, requests(), **self._kw()):
+                if not 0 <= r.batch < batches:
+                    raise Error(grpc.StatusCode.INTERNAL, f"stream: an answer for batch {r.batch} of {batches}")
+                lo, hi = bounds[r.batch], bounds[r.batch + 1]
+                if region is not None:
+                    at = BATCH_OFFSET + (r.batch % slots) * slot_bytes
+                    native.unpack_answers(region.view, at + 32 * r.ray_count, r.ray_count, active, out, lo, hi)
+                else:
+                    native.unpack_answers(np.frombuffer(r.occluded, dtype=np.uint8), 0, r.ray_count, active, out, lo, hi)
+                got += 1
+                window.release()
+        if got != batches:
+            raise Error(grpc.StatusCode.INTERNAL, f"stream ended after {got} of {batches} batches")
+        t.append(time.perf_counter())
 
     def _columns_by_bytes(self, scene, cols, m, out, q, t):
         """occluded_columns' one batch in the messages: the request serialized once with its

@@ -135,3 +135,26 @@ def test_skip_unsendable_answers_false_for_rays_the_server_would_refuse(served):
     marks = np.zeros(len(rays), np.uint8)
     assert _native.mark_sendable(*org, *dir, None, maxt, active, marks) == sent.sum()
     assert np.array_equal(marks.astype(bool), sent)
+
+
+def test_a_stream_packs_each_batch_where_it_is_sent_and_refuses_a_bad_ray_first(served):
+    c, sid = served
+    rays = helpers.segments(9000, seed=12)
+    org, dir, maxt = helpers.columns(rays)
+    active = np.random.default_rng(3).random(len(rays)) < 0.5
+    want = c.occluded(sid, rays[active], tree="sah")
+    for transport in ("shm", "bytes"):
+        for batch_rays, in_flight in ((1000, 2), (777, 4), (4499, 1)):
+            info = {}
+            got = c.occluded_columns(sid, org, dir, maxt, active=active, batch_rays=batch_rays, in_flight=in_flight, tree="sah",
+                                     transport=transport, info=info)
+            assert np.array_equal(got[active], want) and not got[~active].any(), (transport, batch_rays)
+            assert info["transport"] == transport and info["rays"] == active.sum()
+        bad = maxt.copy()
+        lane = int(np.flatnonzero(active)[3000])
+        bad[lane] = -2
+        with pytest.raises(ValueError, match=rf"^ray {lane}: tmin is greater than tmax"):
+            c.occluded_columns(sid, org, dir, bad, active=active, batch_rays=1000, transport=transport)
+    bounds = _native.batch_bounds(active, len(rays), 1000)
+    assert bounds[0] == 0 and bounds[-1] == len(rays)
+    assert all(active[lo:hi].sum() == 1000 for lo, hi in zip(bounds[:-2], bounds[1:-1]))
