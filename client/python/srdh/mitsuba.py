@@ -315,9 +315,10 @@ def _ray_test_service(client: Optional[Client], scene_id: str, rays, active=True
     are not sent and answer False.
 
     transport: None, "auto", "shm" or "bytes": Client.occluded_columns with that transport
-    (default the client's). The rays' columns are evaluated in one Dr.Jit launch and read
-    where Dr.Jit holds them; the native extension packs the lanes worth sending straight into
-    the client's shared-memory region (shm) or into the request's bytes, and writes the
+    (default the client's). The rays' columns are evaluated (service_columns: nothing is
+    launched for evaluated arrays) and read where Dr.Jit holds them; the native extension
+    marks the lanes worth sending and packs them straight into the client's shared-memory
+    region (shm) or into the request's bytes, and writes the
     answers into a numpy array that the returned mi.Bool maps without a copy (on a GPU variant,
     whose arrays are not in host memory, the rays go as the hook's, packed by Dr.Jit). Or a
     callable (the hook for other transports) taking the packed (M, 8) float32 rays (pack_rays)
