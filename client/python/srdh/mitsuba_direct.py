@@ -80,7 +80,7 @@ class SrdhDirectBase:  # its methods, copied onto a subclass of mi.SamplingInteg
 
     def chosen_mode(self):
         """mode, or the default: attached when a server is named (the engine in this process
-        on the server's trees: faster than service in every render measured), service when a
+        on the server's trees: no server work per pass), service when a
         transport is named (a service option) or the variant is not a CPU one, else embedded."""
         if self.mode:
             return self.mode
