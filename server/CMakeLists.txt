@@ -32,6 +32,7 @@ add_library(srdh_core STATIC
   core/trace/trace.cc
   core/srdh/all_hits.cc
   core/srdh/srdh_builder.cc
+  core/srdh/occluders.cc
   core/srdh/refine.cc
   core/srdh/rotate.cc
   core/srdh/sah_subset.cc

@@ -185,6 +185,10 @@ void AddQueryFlags(CLI::App& app, ServerOptions& o) {
                  "triangles) or restrict (the scene's SAH tree restricted to them: the SRDH build in about half the time, "
                  "1-4 points more wide nodes on unseen rays; tests/bench/RESULTS.md, \"The build's time, measured again\")")
       ->check(CLI::IsMember({"fresh", "restrict"}))->capture_default_str();
+  app.add_option("--srdh-occluders", o.rebuild.occluders,
+                 "beside the planes, the occluder split: where the triangles that stop most of the rays reaching a node pay "
+                 "for a leaf of their own, that leaf is the node's first child and the rest its second (docs/core.md)")
+      ->capture_default_str();
 }
 
 /// Shutdown, TLS and tokens, handler threads and streams, reflection.

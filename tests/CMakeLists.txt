@@ -31,6 +31,7 @@ srdh_test(shadow_rays_test core/workload/shadow_rays_test.cc)
 srdh_test(srdh_builder_test core/srdh/srdh_builder_test.cc)
 srdh_test(refine_test core/srdh/refine_test.cc)
 srdh_test(sah_subset_test core/srdh/sah_subset_test.cc)
+srdh_test(occluders_test core/srdh/occluders_test.cc)
 srdh_test(srdh_tool_test tools/srdh_tool_test.cc)
 # The engine alone: no gRPC, no HTTP, no store linked in.
 srdh_test(engine_test engine/engine_test.cc)

@@ -29,6 +29,7 @@ SrdhBuildOptions BuildOptions(const SceneSnapshot& base, std::span<const Ray> ra
   bo.rotate = o.rotate_passes > 0;
   bo.rotate_passes = o.rotate_passes;
   bo.refine = o.refine;
+  bo.occluders = o.occluders;
   ChooseFallbackOrder(*base.sah, *base.scene, rays, &bo, o.threads);
   if (o.restrict_silent) bo.sah_tree = base.sah.get();  // base holds it past the build
   return bo;

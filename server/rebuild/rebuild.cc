@@ -230,7 +230,7 @@ void RebuildManager::RunLeased(Job& job, const RebuildClaim& claim) {
   // What was measured reaches the watchers as each phase begins, as it did inline.
   NextSnapshotReport report;
   NextSnapshotOptions no{.threads = options_.build_threads, .rotate_passes = options_.rotate_passes, .refine = options_.refine,
-                         .restrict_silent = options_.restrict_silent, .wide_for_rays = options_.wide_for_rays,
+                         .restrict_silent = options_.restrict_silent, .occluders = options_.occluders, .wide_for_rays = options_.wide_for_rays,
                          .cancel = &job.cancel, .triangles_done = &job.triangles_done};
   auto measured = [&](JobStatus& s) {
     s.all_hits_ms = report.all_hits_ms;

@@ -64,6 +64,10 @@ void AddTraceSrdhOptions(CLI::App* trace_cmd, TraceCmdOptions& trace) {
                          "SRDH: subtrees no training ray reaches: fresh (an SAH build over their triangles) or restrict (the "
                          "SAH tree restricted to them: faster to build, slightly more work on unseen rays)")
       ->check(CLI::IsMember({"fresh", "restrict"}))->capture_default_str();
+  trace_cmd->add_option("--srdh-occluders", trace.srdh_occluders,
+                         "SRDH: beside the planes, the occluder split (a node's first child a leaf of the triangles that stop "
+                         "most of the training rays reaching it, where that pays; the rest its second)")
+      ->capture_default_str();
   trace_cmd->add_option("--srdh-min-rays", trace.srdh_min_rays, "SRDH: fewer rays than this at a node: SAH below it")
       ->capture_default_str();
   trace_cmd->add_option("--srdh-prior-rays", trace.srdh_prior_rays,

@@ -100,6 +100,7 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
                                               : SrdhBuildOptions::SubtreeCost::kHitAware;
   bo.threads = c.threads;
   bo.refine = o.srdh_refine;
+  bo.occluders = o.srdh_occluders;
   bo.rotate = o.srdh_rotate_passes > 0;
   bo.rotate_passes = o.srdh_rotate_passes;
   ChooseFallbackOrder(l.bvh, l.scene, set.rays, &bo, c.threads);
@@ -119,6 +120,7 @@ absl::StatusOr<SrdhTree> BuildSrdhFromRays(const CommonOptions& c, const TraceCm
   (*j)["training_hits"] = set.hits.triangles.size();
   (*j)["srdh"] = {{"nodes", bvh->nodes.size()}, {"depth", bvh->depth}, {"bytes", bvh->MemoryBytes()},
                   {"sah_fallback_nodes", st.sah_fallback_nodes}, {"bins", bo.bins},
+                  {"occluders", {{"on", bo.occluders}, {"nodes", st.occluder_nodes}, {"triangles", st.occluder_triangles}}},
                   {"fallback_kernel", bo.fallback_larger_area_first ? std::string("larger-area-first") : std::string(KernelName(bo.fallback_kernel))},
                   {"refine", {{"orders", bo.refine}, {"rotate_passes", bo.rotate ? bo.rotate_passes : 0}, {"rotations", st.rotations},
                               {"ms", st.refine_ms}, {"training_steps_built", st.steps_built},

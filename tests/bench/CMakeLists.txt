@@ -3,7 +3,7 @@
 # -DSRDH_EXPERIMENTS=ON (docs/benchmarks.md).
 add_executable(srdh-bench-core bench_core.cc)
 target_link_libraries(srdh-bench-core PRIVATE srdh_core CLI11::CLI11)
-add_executable(srdh-experiment experiment.cc heldout.cc build_time.cc)
+add_executable(srdh-experiment experiment.cc heldout.cc build_time.cc occluders.cc)
 target_link_libraries(srdh-experiment PRIVATE srdh_core CLI11::CLI11)
 # --sparse-rays' direction-aware binary orders (octant_orders.cc, a fork of the refiner the
 # service does not run) are an experiment: measured only with SRDH_EXPERIMENTS.

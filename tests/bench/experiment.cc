@@ -313,6 +313,11 @@ int main(int argc, char** argv) {
                "and refinement, the wide8 collapse for the rays) against the SAH build, --repeats interleaved runs, "
                "medians, with the silent subtrees built afresh and restricted from the SAH tree, and what each tree costs "
                "on the view's rays at --res (build_time.md; use --res 256)");
+  bool occluders = false;
+  app.add_flag("--occluders", occluders,
+               "instead: the default rebuild with and without the occluder split (and with it and restricted silent "
+               "subtrees), judged on the held-out sets in binary steps, wide8 nodes and leaf packs, answers checked, "
+               "rebuild time against the SAH build over --repeats interleaved runs (occluders.md; use --res 256)");
   CLI11_PARSE(app, argc, argv);
   std::string command;
   for (int i = 0; i < argc; ++i) command += (i ? " " : "") + std::string(i ? argv[i] : "srdh-experiment");
@@ -329,6 +334,7 @@ int main(int argc, char** argv) {
   if (held_out_wide) return srdh::bench::RunHeldOutWide(dirs, out, res, command);
   if (sparse_rays) return srdh::bench::RunSparseRays(dirs, out, res, command);
   if (build_time) return srdh::bench::RunBuildTime(dirs, out, repeats, res, command);
+  if (occluders) return srdh::bench::RunOccluders(dirs, out, repeats, res, command);
   if (wide_cost_fit) return srdh::bench::RunWideCostFit(dirs, out, res, command);
   Experiment experiment(out, res, repeats);
   std::vector<SceneResult> results;

@@ -777,6 +777,21 @@ double SahBaseline::BestWideNodes(const Scene& scene, const std::vector<Ray>& ra
   return best;
 }
 
+std::vector<std::pair<std::string, std::vector<Ray>>> HeldOutSets(const Scene& scene, const Bvh& sah, const View& view, int res) {
+  auto embree = Must(EmbreeScene::Create(scene, {.robust = true}), "the Embree scene");
+  const float diagonal = scene.ComputeBounds().Diagonal();
+  std::vector<std::pair<std::string, std::vector<Ray>>> sets;
+  sets.push_back({"same view, seed 2", Must(GenerateShadowRays(scene, sah, view, {.resolution = res, .seed = 2}), "the shadow rays").rays});
+  struct Move { const char* name; float shift, forward, yaw; };
+  uint64_t seed = 3;
+  for (Move m : {Move{"moved right 3%, 3 deg", 0.03f, 0, 3}, Move{"moved left 3%, -3 deg", -0.03f, 0, -3}, Move{"moved forward 3%, 5 deg", 0, 0.03f, 5}})
+    if (float scale = InsideScale(*embree, view, diagonal, m.shift, m.forward); scale > 0)
+      sets.push_back({scale == 1 ? std::string(m.name) : absl::StrFormat("%s (x%.2f)", m.name, scale),
+                      Must(GenerateShadowRays(scene, sah, MovedView(view, diagonal, scale * m.shift, scale * m.forward, m.yaw),
+                                              {.resolution = res, .seed = seed++}), "the shadow rays").rays});
+  return sets;
+}
+
 Bvh AllRaysTree(const Scene& scene, const Bvh& sah, const View& view, int res, SrdhBuildStats* stats) {
   auto embree = Must(EmbreeScene::Create(scene, {.robust = true, .context_filter = true}), "the Embree scene");
   RaySet all;

@@ -27,6 +27,11 @@ class SahBaseline {
   std::vector<Wide8Bvh> wides_;
 };
 
+/// The held-out sets every held-out figure uses: the view at `res`x`res` with light seed 2, and
+/// the three moved cameras (seeds 3..; a move that would pass through geometry is shortened,
+/// or skipped when even an eighth of it would). Names as heldout.md gives them.
+std::vector<std::pair<std::string, std::vector<Ray>>> HeldOutSets(const Scene& scene, const Bvh& sah, const View& view, int res);
+
 /// The SRDH tree (the server's defaults) built from every shadow ray of `view` at `res`x`res`,
 /// seed 1: the all-rays tree a sparse training set is measured against.
 Bvh AllRaysTree(const Scene& scene, const Bvh& sah, const View& view, int res, SrdhBuildStats* stats = nullptr);
@@ -52,5 +57,10 @@ int RunWideCostFit(const std::vector<std::string>& scene_dirs, const std::string
 /// with the silent subtrees built afresh and restricted from the SAH tree, and what each tree
 /// costs on the view's rays at `res` (build_time.cc); writes build_time.md.
 int RunBuildTime(const std::vector<std::string>& scene_dirs, const std::string& out, int repeats, int res, const std::string& command);
+
+/// The default rebuild with and without the occluder split (occluders.cc): held-out binary steps,
+/// wide8 nodes and leaf packs against the SAH tree's best fixed order, answers against the SAH
+/// tree's, the rebuild's time against the SAH build; writes occluders.md.
+int RunOccluders(const std::vector<std::string>& scene_dirs, const std::string& out, int repeats, int res, const std::string& command);
 
 }  // namespace srdh::bench

@@ -21,6 +21,7 @@
 #include "core/bvh/sah_builder.h"
 #include "core/bvh/traverse.h"
 #include "core/device/embree_device.h"
+#include "core/srdh/occluders.h"
 #include "core/srdh/sah_subset.h"
 #include "core/srdh/refine.h"
 #include "core/trace/trace.h"
@@ -116,6 +117,10 @@ class SrdhBuilder {
       stats->inner_nodes = inner_;
       stats->sah_fallback_nodes = fallback_;
       stats->restricted_subtrees = restricted_;
+      stats->occluder_nodes = occluder_nodes_;
+      stats->occluder_triangles = occluder_triangles_;
+      stats->occluder_subtree_triangles = occluder_subtree_;
+      stats->occluder_cluster = occluder_cluster_;
       for (int k = 0; k < 4; ++k) stats->kernel_count[k] = kernel_count_[k];
     }
     return bvh;
@@ -412,6 +417,10 @@ class SrdhBuilder {
     uint32_t n = end - begin;
     if (rays.size() < static_cast<size_t>(std::max(o_.min_rays, 1)) || Cancelled()) return BuildSahSubtree(begin, end, box, depth);
     if (n == 1 || (depth >= kMaxTreeDepth - 1 && n <= 0xffff)) return Leaf(begin, end);
+    if (o_.occluders && o_.cluster_tree && depth == 1)
+      if (BuildNode* node = OccluderSubtree(begin, end, rays, depth)) return node;
+    if (o_.occluders && depth + 8 < kMaxTreeDepth)
+      if (BuildNode* node = OccluderSplit(begin, end, rays, depth)) return node;
     std::unique_ptr<AxisBins[]> bins(new AxisBins[3]);  // uninitialized; FillBins writes what is read
     AxisBins* ab = bins.get();
     FillBins(refs_, ids_.data() + begin, n, BinsFor(n), ab);
@@ -426,8 +435,56 @@ class SrdhBuilder {
     BuildNode* node = Inner(begin, mid, end, axis, best.axis >= 0 ? best.kernel : Kernel::kLeftFirst,
                             best.axis >= 0 ? &ab[best.axis] : nullptr, best.split, /*track_positions=*/true);
     bins.reset();
-    // The rays each child sees: the first child every ray that enters it; the second only
-    // those that found no hit in the first (the traversal stops at the first hit).
+    RouteAndRecurse(node, begin, mid, end, std::move(rays), depth);
+    return node;
+  }
+
+  /// The occluder split at [begin, end) when it pays (occluders.h): the chosen triangles moved
+  /// to the front of the range, the leaf of them first; null when none pays.
+  BuildNode* OccluderSplit(uint32_t begin, uint32_t end, std::vector<uint32_t>& rays, int depth) {
+    const OccluderCosts costs{o_.cost_box, o_.cost_triangle, o_.max_leaf_size, o_.occluder_min_rays};
+    const OccluderPick pick = PickOccluders(rays, set_.hits, end - begin, [&](uint32_t t) {
+      const uint32_t p = Pos(t);
+      return p >= begin && p < end;
+    }, costs);
+    if (pick.triangles.empty()) return nullptr;
+    const uint32_t mid = begin + static_cast<uint32_t>(pick.triangles.size());
+    for (uint32_t q = begin; q < mid; ++q) {
+      const uint32_t p = Pos(pick.triangles[q - begin]);
+      std::swap(ids_[p], ids_[q]);
+      SetPos(ids_[p], p);
+      SetPos(ids_[q], q);
+    }
+    BuildNode* node = Inner(begin, mid, end, /*axis=*/-1, Kernel::kLeftFirst, nullptr, -1, /*track_positions=*/true);
+    ++occluder_nodes_;
+    occluder_triangles_ += mid - begin;
+    RouteAndRecurse(node, begin, mid, end, std::move(rays), depth);
+    return node;
+  }
+
+  /// The root's occluder subtree split when it pays (PickOccluderClusters): the clusters'
+  /// triangles moved to the front of the range, their subtree first; null when none pays.
+  BuildNode* OccluderSubtree(uint32_t begin, uint32_t end, std::vector<uint32_t>& rays, int depth) {
+    const ClusterPick pick = PickOccluderClusters(*o_.cluster_tree, static_cast<uint32_t>(scene_.TriangleCount()), rays, set_.hits,
+                                                  static_cast<uint32_t>(std::max(1, o_.occluder_min_rays)));
+    if (pick.in.empty()) return nullptr;
+    const uint32_t mid = static_cast<uint32_t>(
+        std::partition(ids_.begin() + begin, ids_.begin() + end, [&](uint32_t t) { return pick.in[t] != 0; }) - ids_.begin());
+    if (mid == begin || mid == end) {  // nothing to split: the positions as the range now is
+      for (uint32_t i = begin; i < end; ++i) SetPos(ids_[i], i);
+      return nullptr;
+    }
+    BuildNode* node = Inner(begin, mid, end, /*axis=*/-1, Kernel::kLeftFirst, nullptr, -1, /*track_positions=*/true);
+    occluder_subtree_ = mid - begin;
+    occluder_cluster_ = pick.max_cluster;
+    RouteAndRecurse(node, begin, mid, end, std::move(rays), depth);
+    return node;
+  }
+
+  /// The rays each child of `node` sees (the first child every ray that enters it; the second
+  /// only those that found no hit in the first: the traversal stops at the first hit), and
+  /// the children built for them.
+  void RouteAndRecurse(BuildNode* node, uint32_t begin, uint32_t mid, uint32_t end, std::vector<uint32_t> rays, int depth) {
     std::vector<uint8_t> to(rays.size());
     auto route = [&](size_t k) {
       uint32_t r = rays[k];
@@ -453,7 +510,6 @@ class SrdhBuilder {
     }
     std::vector<uint32_t>().swap(rays);
     Recurse(node, begin, mid, end, std::move(left_rays), std::move(right_rays), depth, false);
-    return node;
   }
 
   void Recurse(BuildNode* node, uint32_t begin, uint32_t mid, uint32_t end, std::vector<uint32_t> left_rays,
@@ -480,8 +536,10 @@ class SrdhBuilder {
   tbb::concurrent_vector<BuildNode> nodes_;
   EmbreeSubtrees embree_;  // owns the Embree-built subtrees until the builder is gone
   std::unique_ptr<SahSubsets> subsets_;  // o_.sah_tree, restricted to silent subtrees
-  std::atomic<uint64_t> inner_{0}, fallback_{0}, restricted_{0};
+  std::atomic<uint64_t> inner_{0}, fallback_{0}, restricted_{0}, occluder_nodes_{0}, occluder_triangles_{0};
   std::atomic<uint64_t> kernel_count_[4] = {};
+  uint64_t occluder_subtree_ = 0;  // set once, at the root
+  uint32_t occluder_cluster_ = 0;
 };
 
 }  // namespace
@@ -516,6 +574,7 @@ uint64_t ChooseFallbackOrder(const Bvh& sah, const Scene& scene, std::span<const
   const FixedKernelSteps fixed = CheapestFixedKernel(sah, scene, rays, threads);
   o->fallback_kernel = fixed.kernel;
   o->fallback_larger_area_first = false;
+  o->cluster_tree = &sah;
   uint64_t best = fixed.steps;
   uint64_t larger = StoredSteps(LargerAreaFirst(sah), scene, rays, threads);
   if (larger < best) best = larger, o->fallback_larger_area_first = true;
