@@ -25,7 +25,7 @@ struct NextSnapshotOptions {
   int rotate_passes = 4;        ///< SrdhBuildOptions::rotate_passes; 0: no rotations
   bool refine = true;           ///< SrdhBuildOptions::refine
   bool restrict_silent = false; ///< silent subtrees: the SAH tree restricted to them (SrdhBuildOptions::sah_tree)
-  bool occluders = true;        ///< SrdhBuildOptions::occluders: the occluder split beside the planes
+  bool occluders = false;       ///< SrdhBuildOptions::occluders: the occluder split beside the planes
   bool wide_for_rays = true;    ///< the SRDH tree's wide layout collapsed for the ray set (WideTree::BuildForRays)
   /// Polled by the build, and between the phases: set, the call returns CANCELLED.
   const std::atomic<bool>* cancel = nullptr;

@@ -46,7 +46,7 @@ struct RebuildOptions {
   bool refine = true;           ///< SrdhBuildOptions::refine
   bool wide_for_rays = true;    ///< the SRDH tree's wide layout collapsed for the ray set (WideTree::BuildForRays), else greedily
   bool restrict_silent = false; ///< silent subtrees: the SAH tree restricted to them (SrdhBuildOptions::sah_tree), else built afresh
-  bool occluders = true;        ///< SrdhBuildOptions::occluders: the occluder split beside the planes
+  bool occluders = false;       ///< SrdhBuildOptions::occluders: the occluder split beside the planes
 };
 
 /// Finished jobs kept for WatchRebuild; older ones are forgotten (NOT_FOUND).

@@ -48,7 +48,7 @@ struct TraceCmdOptions {
   int srdh_min_rays = 12;
   float srdh_prior_rays = 16;
   bool srdh_refine = true;
-  bool srdh_occluders = true;
+  bool srdh_occluders = false;
   std::string srdh_silent = "fresh";
   int srdh_rotate_passes = 4;
   std::string srdh_subtree = "count";

@@ -31,26 +31,120 @@ namespace fs = std::filesystem;
 
 struct Variant {
   const char* name;
-  bool occluders, subtree, restrict_silent;
+  bool occluders, restrict_silent;
 };
-const Variant kVariants[] = {{"planes", false, false, false},
-                             {"occluder leaves", true, false, false},
-                             {"occluders", true, true, false},
-                             {"occluders, restrict", true, true, true}};
+const Variant kVariants[] = {{"planes (default)", false, false}, {"occluders", true, false}, {"occluders, restrict", true, true}};
 constexpr int kVariantCount = sizeof(kVariants) / sizeof(kVariants[0]);
 
 struct VariantRow {
   std::vector<double> binary, wide, ratio;  ///< per held-out set: against the best fixed SAH order; per repeat: x SAH
   double leaves = 0, sah_leaves = 0, triangles = 0, sah_triangles = 0;  ///< per ray, mean over the sets
-  uint64_t occluder_nodes = 0, occluder_triangles = 0, subtree = 0, cluster = 0, wrong = 0;
+  uint64_t occluder_nodes = 0, occluder_triangles = 0, wrong = 0;
   double train_binary = 0, train_wide = 0;
+};
+
+/// How concentrated the occlusion is: the share of the training rays and of the view's held-out
+/// set (seed 2) stopped by the heaviest occluders of the training rays (greedy: the one stopping
+/// most rays not yet stopped, then the next), single triangles and the SAH tree's clusters (its
+/// subtrees of at most 64 triangles); and by every triangle a training ray hits.
+struct Coverage {
+  double triangles_train[3] = {}, triangles_eval[3] = {};  ///< the 1, 8, 64 heaviest triangles
+  double clusters_train[2] = {}, clusters_eval[2] = {};    ///< the 8, 32 heaviest clusters
+  uint32_t cluster_triangles[2] = {};
+  uint32_t hit = 0;  ///< triangles a training ray hits
+  double hit_eval = 0, occluded_eval = 0;
 };
 
 struct SceneRow {
   std::string scene;
   size_t triangles = 0, rays = 0, sets = 0;
   VariantRow v[kVariantCount];
+  Coverage coverage;
 };
+
+/// The units (triangles or clusters; unit[t] per scene triangle) in greedy order of the training
+/// rays they stop, up to `k`.
+std::vector<uint32_t> Heaviest(const std::vector<uint32_t>& unit, uint32_t units, const RayHits& hits, int k) {
+  std::vector<std::vector<uint32_t>> rays_of(units);
+  for (uint32_t r = 0; r < hits.RayCount(); ++r)
+    for (uint32_t t : hits.Of(r))
+      if (rays_of[unit[t]].empty() || rays_of[unit[t]].back() != r) rays_of[unit[t]].push_back(r);
+  std::vector<uint8_t> stopped(hits.RayCount(), 0);
+  std::vector<uint32_t> order;
+  for (int i = 0; i < k; ++i) {
+    uint32_t best = 0;
+    size_t most = 0;
+    for (uint32_t u = 0; u < units; ++u) {
+      size_t fresh = 0;
+      for (uint32_t r : rays_of[u]) fresh += !stopped[r];
+      if (fresh > most) most = fresh, best = u;
+    }
+    if (most == 0) break;
+    order.push_back(best);
+    for (uint32_t r : rays_of[best]) stopped[r] = 1;
+  }
+  return order;
+}
+
+/// The share of rays with a hit in one of the first `k` of `units`.
+double Stopped(const std::vector<uint32_t>& unit, uint32_t units, const std::vector<uint32_t>& order, size_t k, const RayHits& hits) {
+  std::vector<uint8_t> in(units, 0);
+  for (size_t i = 0; i < std::min(k, order.size()); ++i) in[order[i]] = 1;
+  size_t n = 0;
+  for (uint32_t r = 0; r < hits.RayCount(); ++r) {
+    bool s = false;
+    for (uint32_t t : hits.Of(r)) s = s || in[unit[t]];
+    n += s;
+  }
+  return double(n) / std::max<size_t>(1, hits.RayCount());
+}
+
+Coverage MeasureCoverage(const Bvh& sah, uint32_t n, const RayHits& train, const RayHits& eval) {
+  Coverage c;
+  std::vector<uint32_t> tri(n), cluster(n);
+  for (uint32_t t = 0; t < n; ++t) tri[t] = t;
+  const std::vector<uint32_t> by_triangle = Heaviest(tri, n, train, 64);
+  const size_t ks[3] = {1, 8, 64};
+  for (int i = 0; i < 3; ++i) {
+    c.triangles_train[i] = Stopped(tri, n, by_triangle, ks[i], train);
+    c.triangles_eval[i] = Stopped(tri, n, by_triangle, ks[i], eval);
+  }
+  // Clusters: the maximal subtrees of at most 64 triangles, contiguous in leaf order.
+  std::vector<uint32_t> count(sah.nodes.size()), first(sah.nodes.size()), size;
+  for (size_t i = sah.nodes.size(); i-- > 0;) {
+    const Node& nd = sah.nodes[i];
+    first[i] = nd.IsLeaf() ? nd.offset : first[i + 1];
+    count[i] = nd.IsLeaf() ? nd.count : count[i + 1] + count[nd.offset];
+  }
+  for (std::vector<uint32_t> stack = {0}; !stack.empty();) {
+    const uint32_t i = stack.back();
+    stack.pop_back();
+    if (!sah.nodes[i].IsLeaf() && count[i] > 64) {
+      stack.push_back(i + 1), stack.push_back(sah.nodes[i].offset);
+      continue;
+    }
+    for (uint32_t k = first[i]; k < first[i] + count[i]; ++k) cluster[sah.triangles[k].SceneId()] = static_cast<uint32_t>(size.size());
+    size.push_back(count[i]);
+  }
+  const uint32_t clusters = static_cast<uint32_t>(size.size());
+  const std::vector<uint32_t> by_cluster = Heaviest(cluster, clusters, train, 32);
+  const size_t kc[2] = {8, 32};
+  for (int i = 0; i < 2; ++i) {
+    c.clusters_train[i] = Stopped(cluster, clusters, by_cluster, kc[i], train);
+    c.clusters_eval[i] = Stopped(cluster, clusters, by_cluster, kc[i], eval);
+    for (size_t j = 0; j < std::min(kc[i], by_cluster.size()); ++j) c.cluster_triangles[i] += size[by_cluster[j]];
+  }
+  std::vector<uint32_t> every;
+  std::vector<uint8_t> seen(n, 0);
+  for (uint32_t t : train.triangles)
+    if (!seen[t]) seen[t] = 1, every.push_back(t);
+  c.hit = static_cast<uint32_t>(every.size());
+  c.hit_eval = Stopped(tri, n, every, every.size(), eval);
+  size_t occluded = 0;
+  for (uint32_t r = 0; r < eval.RayCount(); ++r) occluded += !eval.Of(r).empty();
+  c.occluded_eval = double(occluded) / std::max<size_t>(1, eval.RayCount());
+  return c;
+}
 
 /// The SAH wide8 tree under its best fixed order on `rays`: nodes, leaf packs per ray.
 std::pair<double, double> BestSahWide(const std::vector<Wide8Bvh>& sah, const Scene& scene, const std::vector<Ray>& rays) {
@@ -90,7 +184,6 @@ double Rebuild(const Scene& scene, const EmbreeScene& embree, const Bvh& sah, co
   SrdhBuildOptions o;
   ChooseFallbackOrder(sah, scene, train.rays, &o);
   o.occluders = v.occluders;
-  if (!v.subtree) o.cluster_tree = nullptr;
   if (v.restrict_silent) o.sah_tree = &sah;
   out->bvh = *BuildSrdhBvh(scene, train, o, &out->stats);
   out->wide = *CollapseBvhForRays<8>(out->bvh, Kernel::kStored, scene, train.rays);
@@ -133,6 +226,8 @@ bool RunSceneOccluders(const std::string& dir, int repeats, int res, std::vector
   }
   const auto sets = HeldOutSets(*scene, first, *view, res);
   row.sets = sets.size();
+  row.coverage = MeasureCoverage(first, static_cast<uint32_t>(scene->TriangleCount()), *AllHitsEmbree(*embree, rays),
+                                 *AllHitsEmbree(*embree, sets[0].second));
   const SahBaseline base(first);
   std::vector<Wide8Bvh> sah_wide;
   for (Kernel k : {Kernel::kLeftFirst, Kernel::kRightFirst, Kernel::kFrontToBack, Kernel::kBackToFront})
@@ -142,8 +237,6 @@ bool RunSceneOccluders(const std::string& dir, int repeats, int res, std::vector
     VariantRow& r = row.v[v];
     r.occluder_nodes = built[v].stats.occluder_nodes;
     r.occluder_triangles = built[v].stats.occluder_triangles;
-    r.subtree = built[v].stats.occluder_subtree_triangles;
-    r.cluster = built[v].stats.occluder_cluster;
     for (const auto& [set, eval] : sets) Judge(*scene, first, built[v], eval, base, sah_wide, &r, sets.size());
     const double n = std::max<size_t>(1, rays.size());
     std::vector<uint8_t> occ(rays.size());
@@ -166,26 +259,40 @@ void WriteOccluders(const std::string& out, const std::vector<SceneRow>& rows, i
   std::ofstream md(fs::path(out) / "occluders.md");
   md << "Command: `" << command << "`\n\n"
      << "Trained on each scene's 16x16 pre-render (seed 7); judged on the held-out sets (the view at " << res << "x" << res
-     << " with seed 2 and the moved cameras). `planes`: the default rebuild without the occluder split; `occluder leaves`: with the occluder leaves alone; `occluders`: with the root's occluder subtree too (the default); "
-     << "`occluders, restrict`: with it and the silent subtrees restricted from the SAH tree. Binary steps and wide8 nodes per ray "
+     << " with seed 2 and the moved cameras). `planes (default)`: the default rebuild, without the occluder split; `occluders`: "
+     << "with it; `occluders, restrict`: with it and the silent subtrees restricted from the SAH tree. Binary steps and wide8 nodes per ray "
      << "(exact counts; the wide8 tree is the SRDH tree collapsed for its training rays) against the SAH tree's best fixed order "
      << "on each set (binary and wide8 each; the four kernels and larger-area-first), mean over the sets (worst in brackets); "
      << "`train`: the same on the training rays. Leaf packs and triangle tests per ray, mean over the sets, with the best SAH "
      << "order's after the slash. `wrong`: answers (binary and wide8) that differ from the SAH tree's. `x SAH`: median over "
      << repeats << " interleaved runs of the whole rebuild (all hits, fallback order, SRDH build with rotations and orders, "
      << "wide8 collapse) over that run's SAH build.\n\n"
-     << "| scene | triangles | rays | variant | occluder subtree (cluster) | occluder leaves (triangles) | binary steps | wide8 nodes | train: binary / wide8 | "
-        "wide8 leaf packs | binary triangle tests | wrong | x SAH |\n|---|---:|---:|---|---:|---:|---:|---:|---|---:|---:|---:|---:|\n";
+     << "| scene | triangles | rays | variant | occluder leaves (triangles) | binary steps | wide8 nodes | train: binary / wide8 | "
+        "wide8 leaf packs | binary triangle tests | wrong | x SAH |\n|---|---:|---:|---|---:|---:|---:|---|---:|---:|---:|---:|\n";
   for (const SceneRow& s : rows)
     for (int v = 0; v < kVariantCount; ++v) {
       const VariantRow& r = s.v[v];
-      md << absl::StrFormat("| %s | %zu | %zu | %s | %llu (%llu) | %llu (%llu) | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %+.1f%% / %+.1f%% | %.2f / %.2f | %.1f / %.1f | %llu | %.2f |\n",
-                            s.scene, s.triangles, s.rays, kVariants[v].name, (unsigned long long)r.subtree, (unsigned long long)r.cluster,
-                            (unsigned long long)r.occluder_nodes,
+      md << absl::StrFormat("| %s | %zu | %zu | %s | %llu (%llu) | %+.1f%% (%+.1f%%) | %+.1f%% (%+.1f%%) | %+.1f%% / %+.1f%% | %.2f / %.2f | %.1f / %.1f | %llu | %.2f |\n",
+                            s.scene, s.triangles, s.rays, kVariants[v].name, (unsigned long long)r.occluder_nodes,
                             (unsigned long long)r.occluder_triangles, 100 * Mean(r.binary), 100 * Worst(r.binary), 100 * Mean(r.wide),
                             100 * Worst(r.wide), 100 * r.train_binary, 100 * r.train_wide, r.leaves, r.sah_leaves, r.triangles,
                             r.sah_triangles, (unsigned long long)r.wrong, Median(r.ratio));
     }
+  md << "\n### How concentrated the occlusion is\n\n"
+        "Of the training rays (train) and of the view's held-out set, seed 2 (unseen): the share stopped by the heaviest "
+        "occluders of the training rays, chosen greedily (the one stopping most rays not yet stopped, then the next): single "
+        "triangles, and the SAH tree's clusters (its subtrees of at most 64 triangles; their triangles in brackets); and by "
+        "every triangle a training ray hits.\n\n"
+        "| scene | 1 triangle: train / unseen | 8 triangles | 64 triangles | 8 clusters | 32 clusters | every hit triangle: unseen | "
+        "occluded (unseen) |\n|---|---|---|---|---|---|---|---:|\n";
+  for (const SceneRow& s : rows) {
+    const Coverage& c = s.coverage;
+    md << absl::StrFormat("| %s | %.1f%% / %.1f%% | %.1f%% / %.1f%% | %.1f%% / %.1f%% | %.1f%% / %.1f%% (%u) | %.1f%% / %.1f%% (%u) | %.1f%% (%u) | %.1f%% |\n",
+                          s.scene, 100 * c.triangles_train[0], 100 * c.triangles_eval[0], 100 * c.triangles_train[1],
+                          100 * c.triangles_eval[1], 100 * c.triangles_train[2], 100 * c.triangles_eval[2], 100 * c.clusters_train[0],
+                          100 * c.clusters_eval[0], c.cluster_triangles[0], 100 * c.clusters_train[1], 100 * c.clusters_eval[1],
+                          c.cluster_triangles[1], 100 * c.hit_eval, c.hit, 100 * c.occluded_eval);
+  }
 }
 
 }  // namespace

@@ -333,7 +333,7 @@ TEST(ServerTest, WideCollapseForTheRaysIsNeverCostlierThanGreedyAndARestartKeeps
   EXPECT_THAT(bad.err + bad.out, HasSubstr("--wide-collapse"));
 }
 
-TEST(ServerTest, SilentSubtreesRestrictedFromTheSahTreeAnswerTheSame) {
+TEST(ServerTest, SilentSubtreesRestrictedAndTheOccluderSplitAnswerTheSame) {
   const std::string room = srdh::testing::BundledScenes() + "/room";
   Scene scene = *LoadScene(room);
   Bvh sah = *BuildSahBvh(scene);
@@ -341,10 +341,11 @@ TEST(ServerTest, SilentSubtreesRestrictedFromTheSahTreeAnswerTheSame) {
   const std::string train = Bytes(GenerateShadowRays(scene, sah, view, {.resolution = 16, .seed = 7})->rays);
   const std::string eval = Bytes(GenerateShadowRays(scene, sah, view, {.resolution = 48, .seed = 2})->rays);
   std::map<std::string, std::string> got;
-  for (const std::string mode : {"fresh", "restrict"}) {
+  for (const std::string mode : {"fresh", "restrict", "occluders"}) {  // occluders: fresh, with the occluder split
     SCOPED_TRACE(mode);
     TempDir dir;
-    ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0", "--srdh-silent", mode});
+    ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--sample-traffic", "0", "--srdh-silent", mode == "restrict" ? "restrict" : "fresh",
+                                        "--srdh-occluders", mode == "occluders" ? "true" : "false"});
     ASSERT_TRUE(server.ok()) << server.Log();
     v1::RebuildStatus done;
     const std::string id = UploadAndRebuild(server, room, train, &done);
@@ -362,6 +363,7 @@ TEST(ServerTest, SilentSubtreesRestrictedFromTheSahTreeAnswerTheSame) {
     }
   }
   EXPECT_EQ(got["fresh"], got["restrict"]);
+  EXPECT_EQ(got["fresh"], got["occluders"]);
   auto bad = srdh::testing::Sh(std::string(std::getenv("SRDH_SERVER_BIN")) + " --srdh-silent sometimes");
   EXPECT_NE(bad.code, 0);
   EXPECT_THAT(bad.err + bad.out, HasSubstr("--srdh-silent"));

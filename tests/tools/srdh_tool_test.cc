@@ -177,6 +177,16 @@ TEST(SrdhToolTest, TraceWithAnSrdhTreeTrainedOnAPreRender) {
   EXPECT_LT(j["traversal_steps"].get<uint64_t>(), base["traversal_steps"].get<uint64_t>());
   EXPECT_EQ(j["srdh_silent"], "fresh");
   EXPECT_EQ(j["srdh_restricted_subtrees"].get<uint64_t>(), 0u);
+  EXPECT_EQ(j["srdh"]["occluders"]["on"], false);
+  EXPECT_EQ(j["srdh"]["occluders"]["nodes"].get<uint64_t>(), 0u);
+  // The occluder split: the same answers, and what it did said.
+  Result occ = RunTool("trace " + Room() + " --rays " + (dir / "e.rays") + " --tree srdh --train " + (dir / "t.rays") +
+                       " --srdh-occluders true --out " + (dir / "o.occ") + " --stats-json " + (dir / "o.json"));
+  ASSERT_EQ(occ.code, 0) << occ.err;
+  EXPECT_EQ(srdh::testing::ReadText(dir / "o.occ"), srdh::testing::ReadText(dir / "ref.occ"));
+  nlohmann::json oj = nlohmann::json::parse(srdh::testing::ReadText(dir / "o.json"));
+  EXPECT_EQ(oj["srdh"]["occluders"]["on"], true);
+  EXPECT_GE(oj["srdh"]["occluders"]["triangles"].get<uint64_t>(), oj["srdh"]["occluders"]["nodes"].get<uint64_t>());
   // Silent subtrees restricted from the SAH tree: the same answers, and said so; with spatial
   // splits the SAH tree cannot be restricted, and the tool says what it did instead.
   Result restricted = RunTool("trace " + Room() + " --rays " + (dir / "e.rays") + " --tree srdh --train " + (dir / "t.rays") +

@@ -9,7 +9,6 @@
 #include <span>
 #include <vector>
 
-#include "core/bvh/bvh.h"
 #include "core/srdh/ray_set.h"
 
 namespace srdh {
@@ -39,26 +38,5 @@ struct OccluderPick {
 /// largest gain is returned when that gain is positive.
 OccluderPick PickOccluders(std::span<const uint32_t> rays, const RayHits& hits, uint32_t triangles,
                            const std::function<bool(uint32_t)>& in_node, const OccluderCosts& costs = {});
-
-/// The occluder subtree: the root's first child holds the clusters of the scene's SAH tree
-/// (its subtrees of at most `max_cluster` triangles) that hold a triangle a training ray hits,
-/// its second the rest. On rays the tree never saw, the triangles near the training rays' hits
-/// stop most of the rays where occlusion is spread over many small triangles.
-struct ClusterPick {
-  std::vector<uint8_t> in;  ///< per scene triangle: 1 in the occluder subtree; empty: none pays
-  uint32_t triangles = 0;   ///< how many
-  uint32_t max_cluster = 0; ///< the cluster size chosen
-  float coverage = 0;       ///< estimated share of unseen rays the subtree stops
-  float gain = 0;           ///< estimated box tests saved per ray
-};
-
-/// Chooses the cluster size among 4, 16, 64, 256 triangles, or none. The share of unseen rays
-/// the clusters stop is estimated by two-fold cross-validation on the rays (the clusters of the
-/// even rays' hits judged on the odd rays, and the other way round). A ray they stop walks one
-/// box and about one path down the occluder subtree, log2 |O| + 1, instead of one path down the
-/// whole tree, log2 n + 1; a ray they do not stop pays that box and path on top. The size of
-/// largest gain is taken when it is positive and the subtree holds at most half the triangles.
-ClusterPick PickOccluderClusters(const Bvh& sah, uint32_t triangles, std::span<const uint32_t> rays, const RayHits& hits,
-                                 uint32_t min_rays = 4);
 
 }  // namespace srdh

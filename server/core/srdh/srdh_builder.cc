@@ -119,8 +119,6 @@ class SrdhBuilder {
       stats->restricted_subtrees = restricted_;
       stats->occluder_nodes = occluder_nodes_;
       stats->occluder_triangles = occluder_triangles_;
-      stats->occluder_subtree_triangles = occluder_subtree_;
-      stats->occluder_cluster = occluder_cluster_;
       for (int k = 0; k < 4; ++k) stats->kernel_count[k] = kernel_count_[k];
     }
     return bvh;
@@ -417,8 +415,6 @@ class SrdhBuilder {
     uint32_t n = end - begin;
     if (rays.size() < static_cast<size_t>(std::max(o_.min_rays, 1)) || Cancelled()) return BuildSahSubtree(begin, end, box, depth);
     if (n == 1 || (depth >= kMaxTreeDepth - 1 && n <= 0xffff)) return Leaf(begin, end);
-    if (o_.occluders && o_.cluster_tree && depth == 1)
-      if (BuildNode* node = OccluderSubtree(begin, end, rays, depth)) return node;
     if (o_.occluders && depth + 8 < kMaxTreeDepth)
       if (BuildNode* node = OccluderSplit(begin, end, rays, depth)) return node;
     std::unique_ptr<AxisBins[]> bins(new AxisBins[3]);  // uninitialized; FillBins writes what is read
@@ -458,25 +454,6 @@ class SrdhBuilder {
     BuildNode* node = Inner(begin, mid, end, /*axis=*/-1, Kernel::kLeftFirst, nullptr, -1, /*track_positions=*/true);
     ++occluder_nodes_;
     occluder_triangles_ += mid - begin;
-    RouteAndRecurse(node, begin, mid, end, std::move(rays), depth);
-    return node;
-  }
-
-  /// The root's occluder subtree split when it pays (PickOccluderClusters): the clusters'
-  /// triangles moved to the front of the range, their subtree first; null when none pays.
-  BuildNode* OccluderSubtree(uint32_t begin, uint32_t end, std::vector<uint32_t>& rays, int depth) {
-    const ClusterPick pick = PickOccluderClusters(*o_.cluster_tree, static_cast<uint32_t>(scene_.TriangleCount()), rays, set_.hits,
-                                                  static_cast<uint32_t>(std::max(1, o_.occluder_min_rays)));
-    if (pick.in.empty()) return nullptr;
-    const uint32_t mid = static_cast<uint32_t>(
-        std::partition(ids_.begin() + begin, ids_.begin() + end, [&](uint32_t t) { return pick.in[t] != 0; }) - ids_.begin());
-    if (mid == begin || mid == end) {  // nothing to split: the positions as the range now is
-      for (uint32_t i = begin; i < end; ++i) SetPos(ids_[i], i);
-      return nullptr;
-    }
-    BuildNode* node = Inner(begin, mid, end, /*axis=*/-1, Kernel::kLeftFirst, nullptr, -1, /*track_positions=*/true);
-    occluder_subtree_ = mid - begin;
-    occluder_cluster_ = pick.max_cluster;
     RouteAndRecurse(node, begin, mid, end, std::move(rays), depth);
     return node;
   }
@@ -538,8 +515,6 @@ class SrdhBuilder {
   std::unique_ptr<SahSubsets> subsets_;  // o_.sah_tree, restricted to silent subtrees
   std::atomic<uint64_t> inner_{0}, fallback_{0}, restricted_{0}, occluder_nodes_{0}, occluder_triangles_{0};
   std::atomic<uint64_t> kernel_count_[4] = {};
-  uint64_t occluder_subtree_ = 0;  // set once, at the root
-  uint32_t occluder_cluster_ = 0;
 };
 
 }  // namespace
@@ -574,7 +549,6 @@ uint64_t ChooseFallbackOrder(const Bvh& sah, const Scene& scene, std::span<const
   const FixedKernelSteps fixed = CheapestFixedKernel(sah, scene, rays, threads);
   o->fallback_kernel = fixed.kernel;
   o->fallback_larger_area_first = false;
-  o->cluster_tree = &sah;
   uint64_t best = fixed.steps;
   uint64_t larger = StoredSteps(LargerAreaFirst(sah), scene, rays, threads);
   if (larger < best) best = larger, o->fallback_larger_area_first = true;

@@ -83,13 +83,11 @@ struct SrdhBuildOptions {
   /// of their own (at most `max_leaf_size`, each stopping at least `occluder_min_rays` rays
   /// the ones before it did not), the node's first child is that leaf and its second child
   /// the rest, built for the rays the leaf does not stop.
-  /// With `cluster_tree` (the scene's SAH tree) given, the root may instead be the occluder
-  /// subtree split (PickOccluderClusters): its first child the SAH tree's small subtrees that hold
-  /// a triangle a training ray hits, its second the rest. ChooseFallbackOrder names its SAH tree
-  /// here; it must outlive the build.
-  bool occluders = true;
+  /// Off by default: on unseen rays it saves wide nodes only where single triangles stop a
+  /// large share of the rays, and costs more leaf tests than that saves (tests/bench/RESULTS.md,
+  /// "Occluders nearer the root").
+  bool occluders = false;
   int occluder_min_rays = 4;
-  const Bvh* cluster_tree = nullptr;
 
   /// After the build, choose every inner node's stored order again by the exact cost on the
   /// ray set (RefineOrders, core/srdh/refine.h), among all four storable orders. It never
@@ -109,12 +107,11 @@ struct SrdhBuildOptions {
   std::atomic<uint64_t>* triangles_done = nullptr;
 };
 
-/// The paper's builder alone, as the reproduction of its experiment used it: no rotations, no order refinement, no
-/// occluder split, the hard threshold of 16 rays, no blend (srdh-experiment's paper tables use it).
+/// The paper's builder alone, as the reproduction of its experiment used it: no rotations, no order refinement, the
+/// hard threshold of 16 rays, no blend (srdh-experiment's paper tables use it).
 inline SrdhBuildOptions PaperBuildOptions() {
   SrdhBuildOptions o;
   o.rotate = o.refine = false;
-  o.occluders = false;
   o.min_rays = 16;
   o.prior_rays = 0;
   return o;
@@ -127,8 +124,6 @@ struct SrdhBuildStats {
   uint64_t restricted_subtrees = 0; ///< of those subtrees, the ones restricted from options.sah_tree
   uint64_t occluder_nodes = 0;      ///< occluder splits (options.occluders)
   uint64_t occluder_triangles = 0;  ///< triangles in their leaves
-  uint64_t occluder_subtree_triangles = 0;  ///< triangles in the root's occluder subtree (0: none)
-  uint32_t occluder_cluster = 0;            ///< its cluster size
   uint64_t kernel_count[4] = {};    ///< stored kernels of inner nodes, by Kernel value (after refinement)
   double refine_ms = 0;             ///< of build_ms: rotations and order refinement
   uint64_t rotations = 0;
@@ -141,9 +136,8 @@ struct SrdhBuildStats {
 Kernel BestSahKernel(const Bvh& bvh, const Scene& scene, std::span<const Ray> rays, int threads = 0);
 
 /// The best fixed order of the SAH tree on `rays` among the four storable kernels and
-/// larger-area-first, written into `o` (fallback_kernel, fallback_larger_area_first), and `sah`
-/// as the occluder subtree's cluster tree (cluster_tree: it must outlive the build); returns its
-/// steps on `rays`.
+/// larger-area-first, written into `o` (fallback_kernel, fallback_larger_area_first); returns
+/// its steps on `rays`.
 uint64_t ChooseFallbackOrder(const Bvh& sah, const Scene& scene, std::span<const Ray> rays, SrdhBuildOptions* o,
                              int threads = 0);
 
