@@ -187,7 +187,8 @@ void AddQueryFlags(CLI::App& app, ServerOptions& o) {
       ->check(CLI::IsMember({"fresh", "restrict"}))->capture_default_str();
   app.add_option("--srdh-occluders", o.rebuild.occluders,
                  "beside the planes, the occluder split: where the triangles that stop most of the rays reaching a node pay "
-                 "for a leaf of their own, that leaf is the node's first child and the rest its second (docs/core.md)")
+                 "for a leaf of their own, that leaf is the node's first child and the rest its second; off: on unseen rays it "
+                 "costs more leaf tests than it saves nodes (docs/design.md, \"The cost model\")")
       ->capture_default_str();
 }
 

@@ -32,10 +32,8 @@ namespace fs = std::filesystem;
 struct Variant {
   const char* name;
   bool occluders, restrict_silent;
-  uint32_t cluster;  ///< 0: triangles only
 };
-const Variant kVariants[] = {{"planes (default)", false, false, 0}, {"occluders", true, false, 0}, {"occluders, restrict", true, true, 0},
-                             {"clusters 16", true, false, 16}, {"clusters 64", true, false, 64}, {"clusters 256", true, false, 256}};
+const Variant kVariants[] = {{"planes (default)", false, false}, {"occluders", true, false}, {"occluders, restrict", true, true}};
 constexpr int kVariantCount = sizeof(kVariants) / sizeof(kVariants[0]);
 
 struct VariantRow {
@@ -186,7 +184,6 @@ double Rebuild(const Scene& scene, const EmbreeScene& embree, const Bvh& sah, co
   SrdhBuildOptions o;
   ChooseFallbackOrder(sah, scene, train.rays, &o);
   o.occluders = v.occluders;
-  if (v.cluster) o.cluster_tree = &sah, o.occluder_cluster = v.cluster;
   if (v.restrict_silent) o.sah_tree = &sah;
   out->bvh = *BuildSrdhBvh(scene, train, o, &out->stats);
   out->wide = *CollapseBvhForRays<8>(out->bvh, Kernel::kStored, scene, train.rays);
@@ -239,8 +236,7 @@ bool RunSceneOccluders(const std::string& dir, int repeats, int res, std::vector
   for (int v = 0; v < kVariantCount; ++v) {
     VariantRow& r = row.v[v];
     r.occluder_nodes = built[v].stats.occluder_nodes;
-    r.occluder_triangles = built[v].stats.occluder_triangles + built[v].stats.occluder_cluster_triangles;
-    r.occluder_nodes += built[v].stats.occluder_clusters;
+    r.occluder_triangles = built[v].stats.occluder_triangles;
     for (const auto& [set, eval] : sets) Judge(*scene, first, built[v], eval, base, sah_wide, &r, sets.size());
     const double n = std::max<size_t>(1, rays.size());
     std::vector<uint8_t> occ(rays.size());

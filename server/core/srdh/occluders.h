@@ -9,7 +9,6 @@
 #include <span>
 #include <vector>
 
-#include "core/bvh/bvh.h"
 #include "core/srdh/ray_set.h"
 
 namespace srdh {
@@ -39,22 +38,5 @@ struct OccluderPick {
 /// largest gain is returned when that gain is positive.
 OccluderPick PickOccluders(std::span<const uint32_t> rays, const RayHits& hits, uint32_t triangles,
                            const std::function<bool(uint32_t)>& in_node, const OccluderCosts& costs = {});
-
-/// Per scene triangle, its cluster in the scene's SAH tree: the largest subtree of at most
-/// `max_cluster` triangles that holds it (or its leaf); `*clusters` says how many there are.
-std::vector<uint32_t> SahClusters(const Bvh& sah, uint32_t triangles, uint32_t max_cluster, uint32_t* clusters);
-
-/// The cluster whose triangles in the node stop most of `rays` (hits counted where `in_node`),
-/// and how many rays it stops; {0, 0} when none has a hit.
-std::pair<uint32_t, uint32_t> HeaviestCluster(std::span<const uint32_t> rays, const RayHits& hits,
-                                              const std::vector<uint32_t>& cluster_of, uint32_t clusters,
-                                              const std::function<bool(uint32_t)>& in_node);
-
-/// The occluder cluster split's estimate, in box tests over the node's N rays: a cluster C of
-/// |C| triangles stopping s of them and entered (its box) by e of them, in a node of n triangles:
-///   s (log2 n - log2 |C|) - N c_b - (e - s)(log2 |C| + 1):
-/// a ray C stops walks one path down C instead of down the node's subtree; every ray pays C's
-/// box, and a ray that enters it without being stopped about one path through it.
-float ClusterGain(uint32_t n, uint32_t cluster_triangles, uint32_t stopped, uint32_t entered, uint32_t rays, float cost_box);
 
 }  // namespace srdh

@@ -102,7 +102,6 @@ class SrdhBuilder {
           return a;
         });
     if (o_.sah_tree) subsets_ = SahSubsets::Of(*o_.sah_tree, n);
-    if (o_.occluders && o_.cluster_tree) cluster_of_ = SahClusters(*o_.cluster_tree, n, std::max(1u, o_.occluder_cluster), &clusters_);
     ids_.resize(n);
     pos_.resize(n);
     for (uint32_t t = 0; t < n; ++t) ids_[t] = pos_[t] = t;
@@ -120,8 +119,6 @@ class SrdhBuilder {
       stats->restricted_subtrees = restricted_;
       stats->occluder_nodes = occluder_nodes_;
       stats->occluder_triangles = occluder_triangles_;
-      stats->occluder_clusters = occluder_clusters_;
-      stats->occluder_cluster_triangles = occluder_cluster_triangles_;
       for (int k = 0; k < 4; ++k) stats->kernel_count[k] = kernel_count_[k];
     }
     return bvh;
@@ -418,8 +415,6 @@ class SrdhBuilder {
     uint32_t n = end - begin;
     if (rays.size() < static_cast<size_t>(std::max(o_.min_rays, 1)) || Cancelled()) return BuildSahSubtree(begin, end, box, depth);
     if (n == 1 || (depth >= kMaxTreeDepth - 1 && n <= 0xffff)) return Leaf(begin, end);
-    if (o_.occluders && !cluster_of_.empty() && depth + 8 < kMaxTreeDepth)
-      if (BuildNode* node = OccluderCluster(begin, end, rays, depth)) return node;
     if (o_.occluders && depth + 8 < kMaxTreeDepth)
       if (BuildNode* node = OccluderSplit(begin, end, rays, depth)) return node;
     std::unique_ptr<AxisBins[]> bins(new AxisBins[3]);  // uninitialized; FillBins writes what is read
@@ -459,39 +454,6 @@ class SrdhBuilder {
     BuildNode* node = Inner(begin, mid, end, /*axis=*/-1, Kernel::kLeftFirst, nullptr, -1, /*track_positions=*/true);
     ++occluder_nodes_;
     occluder_triangles_ += mid - begin;
-    RouteAndRecurse(node, begin, mid, end, std::move(rays), depth);
-    return node;
-  }
-
-  /// The occluder split by a cluster at [begin, end) when ClusterGain says it pays: the
-  /// cluster's triangles in the range moved to its front, their subtree first; null otherwise
-  /// (the range untouched).
-  BuildNode* OccluderCluster(uint32_t begin, uint32_t end, std::vector<uint32_t>& rays, int depth) {
-    auto in_node = [&](uint32_t t) {
-      const uint32_t p = Pos(t);
-      return p >= begin && p < end;
-    };
-    const auto [cluster, stopped] = HeaviestCluster(rays, set_.hits, cluster_of_, clusters_, in_node);
-    if (stopped < static_cast<uint32_t>(std::max(1, o_.occluder_min_rays))) return nullptr;
-    Bounds3 box;
-    uint32_t m = 0;
-    for (uint32_t i = begin; i < end; ++i)
-      if (cluster_of_[ids_[i]] == cluster) box.Extend(refs_.box[ids_[i]]), ++m;
-    if (m == 0 || m == end - begin) return nullptr;
-    uint32_t entered = 0;
-    for (uint32_t r : rays) {
-      bool in = IntersectBox(box, pre_[r]);
-      for (uint32_t t : set_.hits.Of(r)) in = in || (cluster_of_[t] == cluster && in_node(t));
-      entered += in;
-    }
-    const uint32_t n = end - begin, count = static_cast<uint32_t>(rays.size());
-    if (ClusterGain(n, m, stopped, entered, count, o_.cost_box) <= 0) return nullptr;
-    uint32_t mid = begin;
-    for (uint32_t i = begin; i < end; ++i)
-      if (cluster_of_[ids_[i]] == cluster) std::swap(ids_[i], ids_[mid++]);
-    BuildNode* node = Inner(begin, mid, end, /*axis=*/-1, Kernel::kLeftFirst, nullptr, -1, /*track_positions=*/true);
-    ++occluder_clusters_;
-    occluder_cluster_triangles_ += m;
     RouteAndRecurse(node, begin, mid, end, std::move(rays), depth);
     return node;
   }
@@ -551,10 +513,7 @@ class SrdhBuilder {
   tbb::concurrent_vector<BuildNode> nodes_;
   EmbreeSubtrees embree_;  // owns the Embree-built subtrees until the builder is gone
   std::unique_ptr<SahSubsets> subsets_;  // o_.sah_tree, restricted to silent subtrees
-  std::vector<uint32_t> cluster_of_;     // per triangle, its cluster of o_.cluster_tree (occluders)
-  uint32_t clusters_ = 0;
-  std::atomic<uint64_t> inner_{0}, fallback_{0}, restricted_{0}, occluder_nodes_{0}, occluder_triangles_{0},
-      occluder_clusters_{0}, occluder_cluster_triangles_{0};
+  std::atomic<uint64_t> inner_{0}, fallback_{0}, restricted_{0}, occluder_nodes_{0}, occluder_triangles_{0};
   std::atomic<uint64_t> kernel_count_[4] = {};
 };
 

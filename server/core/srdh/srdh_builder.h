@@ -88,13 +88,6 @@ struct SrdhBuildOptions {
   /// "Occluders nearer the root").
   bool occluders = false;
   int occluder_min_rays = 4;
-  /// With `cluster_tree` (the scene's SAH tree, which must outlive the build) the occluder
-  /// split is tried first with a cluster of that tree (its largest subtree of at most
-  /// `occluder_cluster` triangles) for the leaf: the cluster whose triangles in the node stop
-  /// most of its rays, when ClusterGain (occluders.h) says it pays; the triangles and then the
-  /// planes otherwise.
-  const Bvh* cluster_tree = nullptr;
-  uint32_t occluder_cluster = 64;
 
   /// After the build, choose every inner node's stored order again by the exact cost on the
   /// ray set (RefineOrders, core/srdh/refine.h), among all four storable orders. It never
@@ -131,8 +124,6 @@ struct SrdhBuildStats {
   uint64_t restricted_subtrees = 0; ///< of those subtrees, the ones restricted from options.sah_tree
   uint64_t occluder_nodes = 0;      ///< occluder splits (options.occluders)
   uint64_t occluder_triangles = 0;  ///< triangles in their leaves
-  uint64_t occluder_clusters = 0;   ///< occluder splits by a cluster (options.cluster_tree)
-  uint64_t occluder_cluster_triangles = 0;
   uint64_t kernel_count[4] = {};    ///< stored kernels of inner nodes, by Kernel value (after refinement)
   double refine_ms = 0;             ///< of build_ms: rotations and order refinement
   uint64_t rotations = 0;

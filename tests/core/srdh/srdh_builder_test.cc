@@ -119,6 +119,9 @@ TEST_P(SrdhSharedTest, AnswersEqualEmbreeOnRef64) {
         ASSERT_EQ(ours[i], l->ref_occ[i]) << "ray " << i;
       }
   }
+  // With the occluder split beside the planes: the same answers.
+  Bvh occluders = BuildSrdh(*l, set, {.occluders = true});
+  EXPECT_EQ(DisagreementsWithEmbree(*l, occluders, l->ref_rays), 0u);
 }
 
 INSTANTIATE_TEST_SUITE_P(AllShared, SrdhSharedTest, ::testing::ValuesIn(srdh::testing::SharedSceneNames()),
