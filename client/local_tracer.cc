@@ -20,8 +20,27 @@
 namespace srdh {
 namespace {
 
+/// The active rays of `c` as 32-byte rays, and the caller's index of each: without branches on
+/// the mask (a ray is written at the next slot, which only an active one keeps), so that a mask
+/// with no pattern costs no mispredictions.
+void GatherColumns(const RayColumns& c, std::vector<Ray>& rays, std::vector<uint32_t>& index_of) {
+  const size_t n = c.org_x.size();
+  rays.resize(n);
+  index_of.resize(n);
+  size_t m = 0;
+  for (size_t i = 0; i < n; ++i) {
+    rays[m] = Ray{{c.org_x[i], c.org_y[i], c.org_z[i]}, c.tmin.empty() ? 0.0f : c.tmin[i], {c.dir_x[i], c.dir_y[i], c.dir_z[i]}, c.tmax[i]};
+    index_of[m] = static_cast<uint32_t>(i);
+    m += c.active.empty() || c.active[i] != 0;
+  }
+  rays.resize(m);
+  index_of.resize(m);
+}
+
 using service::SceneSnapshot;
 constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
+/// Sampled rays that the first snapshot's kinds are timed on before any rebuild.
+constexpr uint64_t kTimingRays = 1024;
 
 absl::Status CheckOptions(const LocalTracerOptions& o) {
   if (o.threads < 1) return absl::InvalidArgumentError(absl::StrCat("threads: ", o.threads, " is below 1"));
@@ -144,14 +163,8 @@ absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, c
   if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
   std::vector<Ray> rays;
   std::vector<uint32_t> index_of;
-  rays.reserve(n);
-  index_of.reserve(n);
-  for (size_t i = 0; i < n; ++i) {
-    occluded_out[i] = 0;
-    if (!c.active.empty() && !c.active[i]) continue;
-    rays.push_back(Ray{{c.org_x[i], c.org_y[i], c.org_z[i]}, c.tmin.empty() ? 0.0f : c.tmin[i], {c.dir_x[i], c.dir_y[i], c.dir_z[i]}, c.tmax[i]});
-    index_of.push_back(static_cast<uint32_t>(i));
-  }
+  GatherColumns(c, rays, index_of);
+  std::memset(occluded_out, 0, n);
   if (absl::Status s = ValidateRays(rays); !s.ok()) return Renamed(s, index_of);
   if (q.steps_out) std::fill(q.steps_out, q.steps_out + n, 0u);
   if (rays.empty()) return absl::OkStatus();
@@ -259,7 +272,11 @@ void LocalTracer::MaybeRebuild(const SceneSnapshot& snap) {
   if (pending_ || building_ || stop_) return;
   const uint64_t held = reservoir_.size();
   if (!snap.srdh && trained_on_ == 0) {
-    if (held >= options_.min_rebuild_rays) AskRebuild();
+    if (held >= options_.min_rebuild_rays) return AskRebuild();
+    if (!timed_ && snap.timings.empty() && held >= std::min(kTimingRays, options_.min_rebuild_rays)) {
+      timed_ = timing_pending_ = true;
+      StartBuilder();
+    }
     return;
   }
   // Doubled since the last build, or drifted (DecideRebuild's drift rule alone).
@@ -271,6 +288,10 @@ void LocalTracer::MaybeRebuild(const SceneSnapshot& snap) {
 
 void LocalTracer::AskRebuild() {
   pending_ = true;
+  StartBuilder();
+}
+
+void LocalTracer::StartBuilder() {
   if (!builder_.joinable()) builder_ = std::thread([this] { BuilderLoop(); });
   wake_.notify_one();
 }
@@ -294,8 +315,17 @@ void LocalTracer::BuilderLoop() {
   pthread_setname_np(pthread_self(), "srdh-learn");  // what a profiler or `top -H` shows
   std::unique_lock<std::mutex> lock(mu_);
   for (;;) {
-    wake_.wait(lock, [&] { return stop_ || pending_; });
+    wake_.wait(lock, [&] { return stop_ || pending_ || timing_pending_; });
     if (stop_) break;
+    if (timing_pending_ && !pending_) {  // a rebuild asked meanwhile times the kinds itself
+      timing_pending_ = false;
+      std::vector<Ray> rays = reservoir_;
+      lock.unlock();
+      TimeFirstSnapshot(std::move(rays));
+      lock.lock();
+      continue;
+    }
+    timing_pending_ = false;
     pending_ = false;
     building_ = true;
     std::vector<Ray> rays = reservoir_;  // what this build trains on
@@ -309,6 +339,15 @@ void LocalTracer::BuilderLoop() {
   }
   pending_ = building_ = false;
   idle_.notify_all();
+}
+
+void LocalTracer::TimeFirstSnapshot(std::vector<Ray> rays) {
+  std::shared_ptr<const SceneSnapshot> base = Snapshot();
+  if (base->srdh || !base->timings.empty()) return;
+  auto timed = std::make_shared<SceneSnapshot>(*base);  // the same trees and version, shared
+  service::ChooseAutoTree(*timed, rays);
+  std::lock_guard<std::mutex> lock(snap_mu_);
+  if (snap_ == base) snap_ = std::move(timed);  // only this thread swaps
 }
 
 void LocalTracer::BuildOnce(std::vector<Ray> rays) {
