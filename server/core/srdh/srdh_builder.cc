@@ -436,7 +436,8 @@ class SrdhBuilder {
   }
 
   /// The occluder split at [begin, end) when it pays (occluders.h): the chosen triangles moved
-  /// to the front of the range, the leaf of them first; null when none pays.
+  /// to the front of the range, their child first (built for the rays that enter it, like
+  /// any child); null when none pays.
   BuildNode* OccluderSplit(uint32_t begin, uint32_t end, std::vector<uint32_t>& rays, int depth) {
     const OccluderCosts costs{o_.cost_box, o_.cost_triangle, o_.max_leaf_size, o_.occluder_min_rays};
     const OccluderPick pick = PickOccluders(rays, set_.hits, end - begin, [&](uint32_t t) {

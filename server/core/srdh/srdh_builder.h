@@ -81,8 +81,9 @@ struct SrdhBuildOptions {
   /// The occluder split (core/srdh/occluders.h), tried at every node `min_rays` training rays
   /// reach before the planes: when the triangles that stop most of those rays pay for a leaf
   /// of their own (at most `max_leaf_size`, each stopping at least `occluder_min_rays` rays
-  /// the ones before it did not), the node's first child is that leaf and its second child
-  /// the rest, built for the rays the leaf does not stop.
+  /// the ones before it did not), the node's first child holds them (a leaf, unless splitting
+  /// them pays by the same rules) and its second child the rest, built for the rays they do
+  /// not stop.
   /// Off by default: on unseen rays it saves wide nodes only where single triangles stop a
   /// large share of the rays, and costs more leaf tests than that saves (tests/bench/RESULTS.md,
   /// "Occluders nearer the root").
