@@ -78,6 +78,18 @@ struct SrdhBuildOptions {
   /// for small ones).
   const Bvh* sah_tree = nullptr;
 
+  /// The occluder split (core/srdh/occluders.h), tried at every node `min_rays` training rays
+  /// reach before the planes: when the triangles that stop most of those rays pay for a leaf
+  /// of their own (at most `max_leaf_size`, each stopping at least `occluder_min_rays` rays
+  /// the ones before it did not), the node's first child holds them (a leaf, unless splitting
+  /// them pays by the same rules) and its second child the rest, built for the rays they do
+  /// not stop.
+  /// Off by default: on unseen rays it saves wide nodes only where single triangles stop a
+  /// large share of the rays, and costs more leaf tests than that saves (tests/bench/RESULTS.md,
+  /// "Occluders nearer the root").
+  bool occluders = false;
+  int occluder_min_rays = 4;
+
   /// After the build, choose every inner node's stored order again by the exact cost on the
   /// ray set (RefineOrders, core/srdh/refine.h), among all four storable orders. It never
   /// raises the cost on the ray set.
@@ -111,6 +123,8 @@ struct SrdhBuildStats {
   uint64_t inner_nodes = 0;
   uint64_t sah_fallback_nodes = 0;  ///< nodes built by the SAH for lack of rays
   uint64_t restricted_subtrees = 0; ///< of those subtrees, the ones restricted from options.sah_tree
+  uint64_t occluder_nodes = 0;      ///< occluder splits (options.occluders)
+  uint64_t occluder_triangles = 0;  ///< triangles in their leaves
   uint64_t kernel_count[4] = {};    ///< stored kernels of inner nodes, by Kernel value (after refinement)
   double refine_ms = 0;             ///< of build_ms: rotations and order refinement
   uint64_t rotations = 0;
