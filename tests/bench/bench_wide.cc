@@ -82,7 +82,8 @@ struct RawEmbree {
     rtcCommitScene(scene);
     return rtcGetDeviceError(device) == RTC_ERROR_NONE;
   }
-  void Occluded(std::span<const Ray> rays, uint8_t* occ, bool coherent = false, bool single = false) const {
+  // Out of line, so that a profile (callgrind's inclusive counts) names it.
+  [[gnu::noinline]] void Occluded(std::span<const Ray> rays, uint8_t* occ, bool coherent = false, bool single = false) const {
     FlushToZeroScope ftz;
     RTCIntersectContext ctx;
     rtcInitIntersectContext(&ctx);
@@ -295,9 +296,9 @@ int main(int argc, char** argv) {
           if (ParseStream(v, &w, &b, &sp)) {
             Time(t, v, set.rays, 1, occ.data(), &sc);
             double n = std::max<size_t>(1, set.rays.size());
-            extra = absl::StrFormat("nodes/ray %.2f, group nodes/ray %.3f, leaves/ray %.2f, group leaves/ray %.3f, cache hits %.1f%% of rays, cache boxes/ray %.2f, cache leaves/ray %.2f, learned-set hits %.1f%%",
-                                    sc.wide.nodes_visited / n, sc.group_nodes / n, sc.wide.leaves_visited / n, sc.group_leaves / n, 100.0 * sc.cache_hits / n,
-                                    sc.cache_boxes / n, sc.cache_leaves / n, 100.0 * sc.hot_hits / n);
+            extra = absl::StrFormat("rays %zu, nodes/ray %.2f, group nodes/ray %.3f, leaves/ray %.2f, triangles/ray %.2f, group leaves/ray %.3f, cache hits %.1f%% of rays, cache boxes/ray %.2f, cache leaves/ray %.2f, learned-set hits %.1f%%, occluded %.1f%%",
+                                    set.rays.size(), sc.wide.nodes_visited / n, sc.group_nodes / n, sc.wide.leaves_visited / n, sc.wide.triangles_tested / n, sc.group_leaves / n, 100.0 * sc.cache_hits / n,
+                                    sc.cache_boxes / n, sc.cache_leaves / n, 100.0 * sc.hot_hits / n, 100.0 * sc.occluded / n);
           }
           double m = Median(runs[v]);
           std::printf("| %s | %d | %d | %s | %.2f | %.2f | %s |\n", name.c_str(), res, threads, v.c_str(), m, m / e, extra.c_str());
