@@ -57,12 +57,6 @@ inline int HotCount(WideView<W> t, const StreamParams& p, int o) {
   return p.hot < t.hot_count[o] ? p.hot : t.hot_count[o];
 }
 
-struct StreamEntry {
-  uint32_t ref;
-  uint32_t parent;  ///< for a leaf: its node * 8 + slot (where its box is stored)
-  uint64_t mask;
-};
-
 /// The per-octant occluder cache, most recent first.
 struct OccluderCache {
   OccluderLeaf entry[kMaxOccluderCache];
@@ -126,20 +120,6 @@ template <int W, bool kRobust, bool kCounted, class Group, class Stop>
       do res = Step<W, NoVisit, kRobust, false>(t, scene, one, none, group.Watertight(j)); while (res == kGoOn);
     }
     if (res == kHit) stop(uint64_t{1} << j);
-  }
-}
-
-/// Node `ref`'s children that rays of `cm` enter, pushed last position first (so that the
-/// octant's first is popped first). Without a branch: each entry is written and kept when it
-/// has rays. (WideOrder<W>::Slot(ord, k), spelled out as OctantOf is.)
-template <int W>
-[[gnu::always_inline]] inline void PushChildren(const WideNode<W>& node, uint32_t ref, int o, const uint64_t* cm, StreamEntry* stack, int& top) {
-  const uint32_t ord = WideOrder<W>::Load(node.orders, o);
-#pragma GCC unroll 8
-  for (int k = W - 1; k >= 0; --k) {
-    const uint32_t slot = (ord >> (WideOrder<W>::kSlotBits * k)) & WideOrder<W>::kSlotMask;
-    stack[top] = {node.child[slot], ref * 8 + slot, cm[slot]};
-    top += cm[slot] != 0;
   }
 }
 
@@ -210,7 +190,7 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
   Group group;
   uint32_t idx[kMaxStreamWidth];
   const Ray* ptr[kMaxStreamWidth];
-  StreamEntry stack[kStackSize];
+  StreamStack stack;
   uint32_t single_stack[kStackSize];
   OccluderCache caches[8];
   uint32_t order[kStreamBlock];
@@ -246,9 +226,9 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
         ProbeOccluders<W, kCounted>(t, params, o, capacity, m, cache, live, probe, c);
         if (live == 0) continue;
         int top = 0;
-        stack[top++] = {0, 0, live};
+        stack.Put(top++, {0, 0, live});
         while (top > 0) {
-          const StreamEntry e = stack[--top];
+          const StreamEntry e = stack.Get(--top);
           const uint64_t active = e.mask & live;
           if (active == 0) continue;
           if (e.ref & kWideLeafBit) {
@@ -268,9 +248,7 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
             ++c.group_nodes;
             for (int k = __builtin_popcountll(active); k > 0; --k) count.Node(node.count);
           }
-          uint64_t cm[W];
-          group.NodeMasks(node, active, near_row, far_row, cm);
-          PushChildren<W>(node, e.ref, o, cm, stack, top);
+          group.Expand(node, e.ref, o, active, near_row, far_row, stack, top);
         }
       }
     }
