@@ -63,6 +63,12 @@ constexpr int kRaysPerLeafForSoa = 8;
 struct GroupRays {
   alignas(32) float org[3][kMaxStreamWidth], dir[3][kMaxStreamWidth], inv[3][kMaxStreamWidth];
   alignas(32) float tmin[kMaxStreamWidth], tmax[kMaxStreamWidth];
+#if !(defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__))
+  /// Each ray's node-test values broadcast (origin, reciprocal, tmin, tmax), written once
+  /// when the group is loaded: the node test reads them as memory operands, with no
+  /// broadcast per node.
+  __m256 splat[kMaxStreamWidth][8];
+#endif
 };
 
 /// Rays 8b..8b+7 against one box (min x y z, max x y z): the lanes that enter it.
@@ -310,10 +316,19 @@ inline void LoadRays8(GroupRays& g, int b, const Ray* const* r) {
   _mm256_store_ps(g.inv[2] + 8 * b, _mm256_div_ps(one, dz));
   _mm256_store_ps(g.tmin + 8 * b, tmin);
   _mm256_store_ps(g.tmax + 8 * b, tmax);
+#if !(defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__))
+  const __m256 column[8] = {ox, oy, oz, _mm256_load_ps(g.inv[0] + 8 * b), _mm256_load_ps(g.inv[1] + 8 * b), _mm256_load_ps(g.inv[2] + 8 * b), tmin, tmax};
+  for (int i = 0; i < 8; ++i)
+    for (int c = 0; c < 8; ++c) g.splat[8 * b + i][c] = _mm256_permutevar8x32_ps(column[c], _mm256_set1_epi32(i));
+#endif
 }
 
 /// A node's 8 child boxes (planes in registers) for ray j of `g`, its values broadcast.
 inline __m256 PlanesHit(const Planes8& p, const GroupRays& g, int j) {
+#if !(defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__))
+  const __m256* v = g.splat[j];
+  return p.Test(v, v + 3, v[6], v[7]);
+#endif
   const __m256 org[3] = {_mm256_broadcast_ss(g.org[0] + j), _mm256_broadcast_ss(g.org[1] + j), _mm256_broadcast_ss(g.org[2] + j)};
   const __m256 inv[3] = {_mm256_broadcast_ss(g.inv[0] + j), _mm256_broadcast_ss(g.inv[1] + j), _mm256_broadcast_ss(g.inv[2] + j)};
   return p.Test(org, inv, _mm256_broadcast_ss(g.tmin + j), _mm256_broadcast_ss(g.tmax + j));
@@ -522,7 +537,7 @@ struct ColumnGroup8 {
     }
     return out;
   }
-  uint64_t LeafHits(const TrianglePack* packs, uint32_t ref, const Scene& scene, uint64_t rays) const {
+  [[gnu::always_inline]] uint64_t LeafHits(const TrianglePack* packs, uint32_t ref, const Scene& scene, uint64_t rays) const {
     uint64_t out = 0;
     if constexpr (kRobust) {
       for (uint64_t a = rays; a; a &= a - 1) {
@@ -568,7 +583,7 @@ struct ColumnGroup8 {
   /// Node `ref`'s children that rays of `active` enter, pushed in the octant's order: each
   /// ray's test of the 8 child boxes (two rays per test on AVX-512), then the children
   /// permuted into the order, those with rays packed and stored with a few vector stores.
-  void Expand(const WideNode<8>& node, uint32_t ref, int o, uint64_t active, const int* near_row, const int* far_row, StreamStack& stack,
+  [[gnu::always_inline]] void Expand(const WideNode<8>& node, uint32_t ref, int o, uint64_t active, const int* near_row, const int* far_row, StreamStack& stack,
               int& top) const {
     const Planes8 planes(&node.bounds[0][0], near_row, far_row);
 #if defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__)
