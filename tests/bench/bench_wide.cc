@@ -31,6 +31,7 @@
 
 #include <embree3/rtcore.h>
 #include <chrono>
+#include <ctime>
 
 namespace {
 
@@ -143,8 +144,18 @@ bool ParseStream(const std::string& v, int* width, bool* srdh_tree, StreamParams
   return true;
 }
 
+bool cpu_time = false;  ///< --cpu-time
+
+/// The calling thread's CPU time, seconds.
+double ThreadCpuSeconds() {
+  timespec ts;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+
 double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int threads, uint8_t* occ,
             StreamCounters* counted = nullptr) {
+  const double cpu0 = ThreadCpuSeconds();
   TraceStats s;
   TraceOptions o{.threads = threads};
   int width = 0;
@@ -181,6 +192,8 @@ double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int
   else if (v == "e1") s = TraceOccludedEmbree(*t.embree, rays, EmbreeVariant::kOccluded1, threads, occ);
   else if (v == "e16") s = TraceOccludedEmbree(*t.embree, rays, EmbreeVariant::kOccluded16, threads, occ);
   else s = TraceOccludedEmbree(*t.embree, rays, EmbreeVariant::kOccluded1M, threads, occ);
+  // One thread runs on this one (ParallelChunks and RawEmbree run a single thread inline).
+  if (cpu_time && threads == 1) return s.rays / (ThreadCpuSeconds() - cpu0) / 1e6;
   return s.rays / s.seconds / 1e6;
 }
 
@@ -239,6 +252,8 @@ int main(int argc, char** argv) {
   app.add_option("--repeats", repeats, "timed runs per figure (the median is reported)")->capture_default_str();
   app.add_option("--simd", simd, "SIMD path of the wide kernels: auto, sse2, avx2, avx512")->capture_default_str();
   app.add_flag("!--no-two-threads", two_threads, "skip the two-thread column");
+  app.add_flag("--cpu-time", cpu_time, "one-thread figures by this thread's CPU time instead of wall-clock: on a machine shared\n"
+               "with other jobs the time it is preempted is left out (caches shared with them still count)");
   app.add_option("--embree-isa", embree_isa, "ISA of the plain Embree device (rtcNewDevice(\"isa=...\")): sse2, sse4.2, avx, avx2, avx512; empty: Embree's best");
   std::vector<std::string> explore;
   std::vector<int> explore_threads = {1};
