@@ -63,12 +63,6 @@ constexpr int kRaysPerLeafForSoa = 8;
 struct GroupRays {
   alignas(32) float org[3][kMaxStreamWidth], dir[3][kMaxStreamWidth], inv[3][kMaxStreamWidth];
   alignas(32) float tmin[kMaxStreamWidth], tmax[kMaxStreamWidth];
-#if !(defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__))
-  /// Each ray's node-test values broadcast (origin, reciprocal, tmin, tmax), written once
-  /// when the group is loaded: the node test reads them as memory operands, with no
-  /// broadcast per node.
-  __m256 splat[kMaxStreamWidth][8];
-#endif
 };
 
 /// Rays 8b..8b+7 against one box (min x y z, max x y z): the lanes that enter it.
@@ -316,19 +310,10 @@ inline void LoadRays8(GroupRays& g, int b, const Ray* const* r) {
   _mm256_store_ps(g.inv[2] + 8 * b, _mm256_div_ps(one, dz));
   _mm256_store_ps(g.tmin + 8 * b, tmin);
   _mm256_store_ps(g.tmax + 8 * b, tmax);
-#if !(defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__))
-  const __m256 column[8] = {ox, oy, oz, _mm256_load_ps(g.inv[0] + 8 * b), _mm256_load_ps(g.inv[1] + 8 * b), _mm256_load_ps(g.inv[2] + 8 * b), tmin, tmax};
-  for (int i = 0; i < 8; ++i)
-    for (int c = 0; c < 8; ++c) g.splat[8 * b + i][c] = _mm256_permutevar8x32_ps(column[c], _mm256_set1_epi32(i));
-#endif
 }
 
 /// A node's 8 child boxes (planes in registers) for ray j of `g`, its values broadcast.
 inline __m256 PlanesHit(const Planes8& p, const GroupRays& g, int j) {
-#if !(defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__))
-  const __m256* v = g.splat[j];
-  return p.Test(v, v + 3, v[6], v[7]);
-#endif
   const __m256 org[3] = {_mm256_broadcast_ss(g.org[0] + j), _mm256_broadcast_ss(g.org[1] + j), _mm256_broadcast_ss(g.org[2] + j)};
   const __m256 inv[3] = {_mm256_broadcast_ss(g.inv[0] + j), _mm256_broadcast_ss(g.inv[1] + j), _mm256_broadcast_ss(g.inv[2] + j)};
   return p.Test(org, inv, _mm256_broadcast_ss(g.tmin + j), _mm256_broadcast_ss(g.tmax + j));
@@ -383,14 +368,18 @@ inline RayS RayOf(const GroupRays& g, int j) {
   }
   __m512i acc = _mm512_setzero_si512();
   uint64_t a = active;
-  while (a) {
+  while (a & (a - 1)) {
     const int j = __builtin_ctzll(a);
     a &= a - 1;
-    const int k = a ? __builtin_ctzll(a) : j;  // an odd ray last: tested twice, its bit or-ed twice
+    const int k = __builtin_ctzll(a);
     a &= a - 1;
     const __mmask16 hit = PairHit16(n, f, g, j, k);
     acc = _mm512_mask_or_epi64(acc, static_cast<__mmask8>(hit), acc, _mm512_set1_epi64(static_cast<long long>(uint64_t{1} << j)));
     acc = _mm512_mask_or_epi64(acc, static_cast<__mmask8>(hit >> 8), acc, _mm512_set1_epi64(static_cast<long long>(uint64_t{1} << k)));
+  }
+  if (a) {  // an odd ray last: the 8-lane test
+    const __mmask8 hit = static_cast<__mmask8>(_mm256_movemask_ps(PlanesHit(planes, g, __builtin_ctzll(a))));
+    acc = _mm512_mask_or_epi64(acc, hit, acc, _mm512_set1_epi64(static_cast<long long>(a)));
   }
   return acc;
 }
@@ -554,21 +543,21 @@ struct ColumnGroup8 {
       }
       return out;
     }
+    uint64_t a = rays;
 #if defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__)
-    // Fewer rays, on AVX-512: four at a time (the last repeated where fewer are left).
-    for (uint64_t a = rays; a;) {
-      int r[4];
-      for (int q = 0; q < 4; ++q) {
+    // Three or more rays, on AVX-512: four at a time (the last repeated where three are left).
+    while (__builtin_popcountll(a) >= 3) {
+      int r[4] = {__builtin_ctzll(a), 0, 0, 0};
+      a &= a - 1;
+      for (int q = 1; q < 4; ++q) {
         r[q] = a ? __builtin_ctzll(a) : r[q - 1];
         a &= a - 1;
       }
       const uint32_t hit = LeafQuad16(soa, r, packs, ref, scene);
       for (int q = 0; q < 4; ++q) out |= uint64_t{(hit >> q) & 1u} << r[q];
     }
-    return out;
 #endif
     // Fewer rays: two at a time, each pack against both in one 8-lane test; an odd one alone.
-    uint64_t a = rays;
     while (a & (a - 1)) {
       const int j = __builtin_ctzll(a);
       a &= a - 1;
