@@ -368,18 +368,14 @@ inline RayS RayOf(const GroupRays& g, int j) {
   }
   __m512i acc = _mm512_setzero_si512();
   uint64_t a = active;
-  while (a & (a - 1)) {
+  while (a) {
     const int j = __builtin_ctzll(a);
     a &= a - 1;
-    const int k = __builtin_ctzll(a);
+    const int k = a ? __builtin_ctzll(a) : j;  // an odd ray last: tested twice, its bit or-ed twice
     a &= a - 1;
     const __mmask16 hit = PairHit16(n, f, g, j, k);
     acc = _mm512_mask_or_epi64(acc, static_cast<__mmask8>(hit), acc, _mm512_set1_epi64(static_cast<long long>(uint64_t{1} << j)));
     acc = _mm512_mask_or_epi64(acc, static_cast<__mmask8>(hit >> 8), acc, _mm512_set1_epi64(static_cast<long long>(uint64_t{1} << k)));
-  }
-  if (a) {  // an odd ray last: the 8-lane test
-    const __mmask8 hit = static_cast<__mmask8>(_mm256_movemask_ps(PlanesHit(planes, g, __builtin_ctzll(a))));
-    acc = _mm512_mask_or_epi64(acc, hit, acc, _mm512_set1_epi64(static_cast<long long>(a)));
   }
   return acc;
 }
@@ -433,70 +429,6 @@ inline RayS RayOf(const GroupRays& g, int j) {
 }
 #endif
 
-#if defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__)
-/// Four rays' values in the four quarters of a 16-lane register, ray r[q] in lanes 4q..4q+3.
-[[gnu::always_inline]] inline __m512 QuadOf16(const float* column, const int* r) {
-  __m512 v = _mm512_set1_ps(column[r[0]]);
-  v = _mm512_mask_broadcastss_ps(v, 0x00f0, _mm_load_ss(column + r[1]));
-  v = _mm512_mask_broadcastss_ps(v, 0x0f00, _mm_load_ss(column + r[2]));
-  return _mm512_mask_broadcastss_ps(v, 0xf000, _mm_load_ss(column + r[3]));
-}
-
-/// A pack's row in every quarter.
-[[gnu::always_inline]] inline __m512 Row16(const float* row) { return _mm512_maskz_broadcast_f32x4(0xffff, _mm_load_ps(row)); }
-
-/// LeafPair for four rays on AVX-512 (r[0..3], repeats allowed): each pack's 4 triangles
-/// against the 4 rays in one 16-lane test, lane for lane TriangleMask's; bit q set when ray
-/// r[q] is occluded.
-inline uint32_t LeafQuad16(const GroupRays& g, const int* r, const TrianglePack* packs, uint32_t ref, const Scene& scene) {
-  const __m512 dx = QuadOf16(g.dir[0], r), dy = QuadOf16(g.dir[1], r), dz = QuadOf16(g.dir[2], r);
-  const __m512 ox = QuadOf16(g.org[0], r), oy = QuadOf16(g.org[1], r), oz = QuadOf16(g.org[2], r);
-  const __m512 tmin = QuadOf16(g.tmin, r), tmax = QuadOf16(g.tmax, r);
-  const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f), inf = _mm512_set1_ps(__builtin_inff());
-  const __m512 lo = _mm512_set1_ps(-kEdgeMargin), hi = _mm512_set1_ps(1.0f + kEdgeMargin);
-  uint32_t occluded = 0;
-  const TrianglePack* p = packs + LeafFirstPack(ref);
-  for (uint32_t q = 0, np = LeafPackCount(ref); q < np; ++q) {
-    const TrianglePack& t = p[q];
-    const __m512 v0x = Row16(t.v0[0]), v0y = Row16(t.v0[1]), v0z = Row16(t.v0[2]);
-    const __m512 e1x = _mm512_sub_ps(Row16(t.v1[0]), v0x), e1y = _mm512_sub_ps(Row16(t.v1[1]), v0y), e1z = _mm512_sub_ps(Row16(t.v1[2]), v0z);
-    const __m512 e2x = _mm512_sub_ps(Row16(t.v2[0]), v0x), e2y = _mm512_sub_ps(Row16(t.v2[1]), v0y), e2z = _mm512_sub_ps(Row16(t.v2[2]), v0z);
-    const __m512 px = _mm512_sub_ps(_mm512_mul_ps(dy, e2z), _mm512_mul_ps(dz, e2y));
-    const __m512 py = _mm512_sub_ps(_mm512_mul_ps(dz, e2x), _mm512_mul_ps(dx, e2z));
-    const __m512 pz = _mm512_sub_ps(_mm512_mul_ps(dx, e2y), _mm512_mul_ps(dy, e2x));
-    const __m512 det = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(e1x, px), _mm512_mul_ps(e1y, py)), _mm512_mul_ps(e1z, pz));
-    const __m512 abs_det = _mm512_castsi512_ps(_mm512_and_si512(_mm512_castps_si512(det), _mm512_set1_epi32(0x7fffffff)));
-    __mmask16 ok = _mm512_cmp_ps_mask(det, zero, _CMP_NEQ_UQ) & _mm512_cmp_ps_mask(abs_det, inf, _CMP_LT_OQ);
-    if (ok == 0) continue;
-    const __m512 inv_det = _mm512_div_ps(one, det);
-    const __m512 tx = _mm512_sub_ps(ox, v0x), ty = _mm512_sub_ps(oy, v0y), tz = _mm512_sub_ps(oz, v0z);
-    const __m512 bu = _mm512_mul_ps(_mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(tx, px), _mm512_mul_ps(ty, py)), _mm512_mul_ps(tz, pz)), inv_det);
-    ok &= _mm512_cmp_ps_mask(bu, lo, _CMP_GE_OQ) & _mm512_cmp_ps_mask(bu, hi, _CMP_LE_OQ);
-    if (ok == 0) continue;
-    const __m512 qx = _mm512_sub_ps(_mm512_mul_ps(ty, e1z), _mm512_mul_ps(tz, e1y));
-    const __m512 qy = _mm512_sub_ps(_mm512_mul_ps(tz, e1x), _mm512_mul_ps(tx, e1z));
-    const __m512 qz = _mm512_sub_ps(_mm512_mul_ps(tx, e1y), _mm512_mul_ps(ty, e1x));
-    const __m512 bv = _mm512_mul_ps(_mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, qx), _mm512_mul_ps(dy, qy)), _mm512_mul_ps(dz, qz)), inv_det);
-    ok &= _mm512_cmp_ps_mask(bv, lo, _CMP_GE_OQ) & _mm512_cmp_ps_mask(_mm512_add_ps(bu, bv), hi, _CMP_LE_OQ);
-    const __m512 th = _mm512_mul_ps(_mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(e2x, qx), _mm512_mul_ps(e2y, qy)), _mm512_mul_ps(e2z, qz)), inv_det);
-    ok &= _mm512_cmp_ps_mask(th, tmin, _CMP_GE_OQ) & _mm512_cmp_ps_mask(th, tmax, _CMP_LE_OQ);
-    uint32_t m = ok;
-    for (int k = 0; k < 4; ++k) m &= (occluded >> k) & 1 ? ~(0xfu << (4 * k)) : ~0u;  // rays already occluded
-    if (m == 0) continue;
-    alignas(64) float u[16], v[16];
-    _mm512_store_ps(u, bu);
-    _mm512_store_ps(v, bv);
-    for (; m; m &= m - 1) {
-      const int lane = __builtin_ctz(m);
-      const uint32_t id = t.id[lane & 3];
-      if (!(id & LeafTriangle::kAlphaBit) || scene.AlphaPasses(id & ~LeafTriangle::kAlphaBit, u[lane], v[lane])) occluded |= 1u << (lane >> 2);
-    }
-    if (occluded == 0xf) return occluded;
-  }
-  return occluded;
-}
-#endif
-
 /// A group's rays as the wide8 kernel on AVX2 and up holds them: structure of arrays, loaded
 /// 8 at a time with one transpose; node tests broadcast a ray's values from there, and box
 /// tests of one box run on 8 rays at once. At FAST a leaf's triangles are tested on 8 rays at
@@ -526,7 +458,7 @@ struct ColumnGroup8 {
     }
     return out;
   }
-  [[gnu::always_inline]] uint64_t LeafHits(const TrianglePack* packs, uint32_t ref, const Scene& scene, uint64_t rays) const {
+  uint64_t LeafHits(const TrianglePack* packs, uint32_t ref, const Scene& scene, uint64_t rays) const {
     uint64_t out = 0;
     if constexpr (kRobust) {
       for (uint64_t a = rays; a; a &= a - 1) {
@@ -543,21 +475,8 @@ struct ColumnGroup8 {
       }
       return out;
     }
-    uint64_t a = rays;
-#if defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__)
-    // Three or more rays, on AVX-512: four at a time (the last repeated where three are left).
-    while (__builtin_popcountll(a) >= 3) {
-      int r[4] = {__builtin_ctzll(a), 0, 0, 0};
-      a &= a - 1;
-      for (int q = 1; q < 4; ++q) {
-        r[q] = a ? __builtin_ctzll(a) : r[q - 1];
-        a &= a - 1;
-      }
-      const uint32_t hit = LeafQuad16(soa, r, packs, ref, scene);
-      for (int q = 0; q < 4; ++q) out |= uint64_t{(hit >> q) & 1u} << r[q];
-    }
-#endif
     // Fewer rays: two at a time, each pack against both in one 8-lane test; an odd one alone.
+    uint64_t a = rays;
     while (a & (a - 1)) {
       const int j = __builtin_ctzll(a);
       a &= a - 1;
@@ -572,7 +491,7 @@ struct ColumnGroup8 {
   /// Node `ref`'s children that rays of `active` enter, pushed in the octant's order: each
   /// ray's test of the 8 child boxes (two rays per test on AVX-512), then the children
   /// permuted into the order, those with rays packed and stored with a few vector stores.
-  [[gnu::always_inline]] void Expand(const WideNode<8>& node, uint32_t ref, int o, uint64_t active, const int* near_row, const int* far_row, StreamStack& stack,
+  void Expand(const WideNode<8>& node, uint32_t ref, int o, uint64_t active, const int* near_row, const int* far_row, StreamStack& stack,
               int& top) const {
     const Planes8 planes(&node.bounds[0][0], near_row, far_row);
 #if defined(__AVX512F__) && defined(__AVX512VL__) && defined(__AVX512DQ__)
