@@ -153,6 +153,14 @@ template <int W, bool kCounted, class Group>
   return hit;
 }
 
+/// Starts the loads of the entry below the one being processed (popped next unless this one
+/// pushes children): its node's four lines, or its leaf's first pack.
+template <int W>
+[[gnu::always_inline]] inline void PrefetchEntry(WideView<W> t, uint32_t ref) {
+  const char* p = (ref & kWideLeafBit) ? reinterpret_cast<const char*>(t.packs + LeafFirstPack(ref)) : reinterpret_cast<const char*>(t.nodes + ref);
+  for (int k = 0; k < 4; ++k) _mm_prefetch(p + 64 * k, _MM_HINT_T0);
+}
+
 inline uint64_t CountOccluded(const uint8_t* occ, size_t n) {
   uint64_t k = 0;
   for (size_t i = 0; i < n; ++i) k += occ[i];
@@ -231,6 +239,7 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
           const StreamEntry e = stack.Get(--top);
           const uint64_t active = e.mask & live;
           if (active == 0) continue;
+          if (top > 0) PrefetchEntry(t, stack.ref[top - 1]);
           if (e.ref & kWideLeafBit) {
             if (const uint64_t hit = TreeLeafHits<W, kCounted>(t, scene, group, e, active, capacity, cache, count, c)) {
               stop(hit);
