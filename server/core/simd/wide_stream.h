@@ -24,8 +24,10 @@ namespace {
 // tests all its child boxes at once (the single-ray test, bit for bit), which gives one ray
 // mask per child; the children are pushed in the octant's stored order, shared by every
 // ray of the bucket, so the group follows the learned order exactly as each of its rays
-// would. Leaves are tested ray by ray, or each triangle against 8 rays at once where many rays
-// reach it (wide_groups.h); an occluded ray leaves every mask at once.
+// would. Leaves are tested ray by ray, two rays at a time (wide8 at FAST), or each triangle
+// against 8 rays at once where many rays reach it (wide_groups.h); an occluded ray leaves every
+// mask at once. While an entry is
+// processed, the one below it on the stack (next, unless this one pushes children) is prefetched.
 //
 // The occluder cache: per octant, the last leaves that occluded a ray (most recent first),
 // each with its box as its parent node stores it. A new ray tests those first. A ray that
