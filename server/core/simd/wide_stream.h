@@ -242,6 +242,7 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
           const uint64_t active = e.mask & live;
           if (active == 0) continue;
           if (top > 0) PrefetchEntry(t, stack.ref[top - 1]);
+          if (top > 1) PrefetchEntry(t, stack.ref[top - 2]);
           if (e.ref & kWideLeafBit) {
             if (const uint64_t hit = TreeLeafHits<W, kCounted>(t, scene, group, e, active, capacity, cache, count, c)) {
               stop(hit);
