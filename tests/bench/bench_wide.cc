@@ -31,6 +31,7 @@
 
 #include <embree3/rtcore.h>
 #include <chrono>
+#include <ctime>
 
 namespace {
 
@@ -82,7 +83,8 @@ struct RawEmbree {
     rtcCommitScene(scene);
     return rtcGetDeviceError(device) == RTC_ERROR_NONE;
   }
-  void Occluded(std::span<const Ray> rays, uint8_t* occ, bool coherent = false, bool single = false) const {
+  // Out of line, so that a profile (callgrind's inclusive counts) names it.
+  [[gnu::noinline]] void Occluded(std::span<const Ray> rays, uint8_t* occ, bool coherent = false, bool single = false) const {
     FlushToZeroScope ftz;
     RTCIntersectContext ctx;
     rtcInitIntersectContext(&ctx);
@@ -142,8 +144,18 @@ bool ParseStream(const std::string& v, int* width, bool* srdh_tree, StreamParams
   return true;
 }
 
+bool cpu_time = false;  ///< --cpu-time
+
+/// The calling thread's CPU time, seconds.
+double ThreadCpuSeconds() {
+  timespec ts;
+  clock_gettime(CLOCK_THREAD_CPUTIME_ID, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+
 double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int threads, uint8_t* occ,
             StreamCounters* counted = nullptr) {
+  const double cpu0 = ThreadCpuSeconds();
   TraceStats s;
   TraceOptions o{.threads = threads};
   int width = 0;
@@ -180,6 +192,8 @@ double Time(const Trees& t, const std::string& v, std::span<const Ray> rays, int
   else if (v == "e1") s = TraceOccludedEmbree(*t.embree, rays, EmbreeVariant::kOccluded1, threads, occ);
   else if (v == "e16") s = TraceOccludedEmbree(*t.embree, rays, EmbreeVariant::kOccluded16, threads, occ);
   else s = TraceOccludedEmbree(*t.embree, rays, EmbreeVariant::kOccluded1M, threads, occ);
+  // One thread runs on this one (ParallelChunks and RawEmbree run a single thread inline).
+  if (cpu_time && threads == 1) return s.rays / (ThreadCpuSeconds() - cpu0) / 1e6;
   return s.rays / s.seconds / 1e6;
 }
 
@@ -238,6 +252,8 @@ int main(int argc, char** argv) {
   app.add_option("--repeats", repeats, "timed runs per figure (the median is reported)")->capture_default_str();
   app.add_option("--simd", simd, "SIMD path of the wide kernels: auto, sse2, avx2, avx512")->capture_default_str();
   app.add_flag("!--no-two-threads", two_threads, "skip the two-thread column");
+  app.add_flag("--cpu-time", cpu_time, "one-thread figures by this thread's CPU time instead of wall-clock: on a machine shared\n"
+               "with other jobs the time it is preempted is left out (caches shared with them still count)");
   app.add_option("--embree-isa", embree_isa, "ISA of the plain Embree device (rtcNewDevice(\"isa=...\")): sse2, sse4.2, avx, avx2, avx512; empty: Embree's best");
   std::vector<std::string> explore;
   std::vector<int> explore_threads = {1};
@@ -295,9 +311,9 @@ int main(int argc, char** argv) {
           if (ParseStream(v, &w, &b, &sp)) {
             Time(t, v, set.rays, 1, occ.data(), &sc);
             double n = std::max<size_t>(1, set.rays.size());
-            extra = absl::StrFormat("nodes/ray %.2f, group nodes/ray %.3f, leaves/ray %.2f, group leaves/ray %.3f, cache hits %.1f%% of rays, cache boxes/ray %.2f, cache leaves/ray %.2f, learned-set hits %.1f%%",
-                                    sc.wide.nodes_visited / n, sc.group_nodes / n, sc.wide.leaves_visited / n, sc.group_leaves / n, 100.0 * sc.cache_hits / n,
-                                    sc.cache_boxes / n, sc.cache_leaves / n, 100.0 * sc.hot_hits / n);
+            extra = absl::StrFormat("rays %zu, nodes/ray %.2f, group nodes/ray %.3f, leaves/ray %.2f, triangles/ray %.2f, group leaves/ray %.3f, cache hits %.1f%% of rays, cache boxes/ray %.2f, cache leaves/ray %.2f, learned-set hits %.1f%%, occluded %.1f%%",
+                                    set.rays.size(), sc.wide.nodes_visited / n, sc.group_nodes / n, sc.wide.leaves_visited / n, sc.wide.triangles_tested / n, sc.group_leaves / n, 100.0 * sc.cache_hits / n,
+                                    sc.cache_boxes / n, sc.cache_leaves / n, 100.0 * sc.hot_hits / n, 100.0 * sc.occluded / n);
           }
           double m = Median(runs[v]);
           std::printf("| %s | %d | %d | %s | %.2f | %.2f | %s |\n", name.c_str(), res, threads, v.c_str(), m, m / e, extra.c_str());

@@ -24,8 +24,10 @@ namespace {
 // tests all its child boxes at once (the single-ray test, bit for bit), which gives one ray
 // mask per child; the children are pushed in the octant's stored order, shared by every
 // ray of the bucket, so the group follows the learned order exactly as each of its rays
-// would. Leaves are tested ray by ray, or each triangle against 8 rays at once where many rays
-// reach it (wide_groups.h); an occluded ray leaves every mask at once.
+// would. Leaves are tested ray by ray, two rays at a time (wide8 at FAST), or each triangle
+// against 8 rays at once where many rays reach it (wide_groups.h); an occluded ray leaves every
+// mask at once. While an entry is
+// processed, the one below it on the stack (next, unless this one pushes children) is prefetched.
 //
 // The occluder cache: per octant, the last leaves that occluded a ray (most recent first),
 // each with its box as its parent node stores it. A new ray tests those first. A ray that
@@ -56,12 +58,6 @@ inline int HotCount(WideView<W> t, const StreamParams& p, int o) {
   if (!t.hot || !t.hot_count || p.hot <= 0) return 0;
   return p.hot < t.hot_count[o] ? p.hot : t.hot_count[o];
 }
-
-struct StreamEntry {
-  uint32_t ref;
-  uint32_t parent;  ///< for a leaf: its node * 8 + slot (where its box is stored)
-  uint64_t mask;
-};
 
 /// The per-octant occluder cache, most recent first.
 struct OccluderCache {
@@ -129,20 +125,6 @@ template <int W, bool kRobust, bool kCounted, class Group, class Stop>
   }
 }
 
-/// Node `ref`'s children that rays of `cm` enter, pushed last position first (so that the
-/// octant's first is popped first). Without a branch: each entry is written and kept when it
-/// has rays. (WideOrder<W>::Slot(ord, k), spelled out as OctantOf is.)
-template <int W>
-[[gnu::always_inline]] inline void PushChildren(const WideNode<W>& node, uint32_t ref, int o, const uint64_t* cm, StreamEntry* stack, int& top) {
-  const uint32_t ord = WideOrder<W>::Load(node.orders, o);
-#pragma GCC unroll 8
-  for (int k = W - 1; k >= 0; --k) {
-    const uint32_t slot = (ord >> (WideOrder<W>::kSlotBits * k)) & WideOrder<W>::kSlotMask;
-    stack[top] = {node.child[slot], ref * 8 + slot, cm[slot]};
-    top += cm[slot] != 0;
-  }
-}
-
 /// The rays of `live` that cached or learned leaf `leaf` occludes: its box, then its
 /// triangles for the rays that enter it.
 template <int W, bool kCounted, class Group>
@@ -171,6 +153,14 @@ template <int W, bool kCounted, class Group>
     cache.Insert(e.ref, box, capacity);
   }
   return hit;
+}
+
+/// Starts the loads of the entry below the one being processed (popped next unless this one
+/// pushes children): its node's four lines, or its leaf's first pack.
+template <int W>
+[[gnu::always_inline]] inline void PrefetchEntry(WideView<W> t, uint32_t ref) {
+  const char* p = (ref & kWideLeafBit) ? reinterpret_cast<const char*>(t.packs + LeafFirstPack(ref)) : reinterpret_cast<const char*>(t.nodes + ref);
+  for (int k = 0; k < 4; ++k) _mm_prefetch(p + 64 * k, _MM_HINT_T0);
 }
 
 inline uint64_t CountOccluded(const uint8_t* occ, size_t n) {
@@ -210,7 +200,7 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
   Group group;
   uint32_t idx[kMaxStreamWidth];
   const Ray* ptr[kMaxStreamWidth];
-  StreamEntry stack[kStackSize];
+  StreamStack stack;
   uint32_t single_stack[kStackSize];
   OccluderCache caches[8];
   uint32_t order[kStreamBlock];
@@ -246,11 +236,13 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
         ProbeOccluders<W, kCounted>(t, params, o, capacity, m, cache, live, probe, c);
         if (live == 0) continue;
         int top = 0;
-        stack[top++] = {0, 0, live};
+        stack.Put(top++, {0, 0, live});
         while (top > 0) {
-          const StreamEntry e = stack[--top];
+          const StreamEntry e = stack.Get(--top);
           const uint64_t active = e.mask & live;
           if (active == 0) continue;
+          if (top > 0) PrefetchEntry(t, stack.ref[top - 1]);
+          if (top > 1) PrefetchEntry(t, stack.ref[top - 2]);
           if (e.ref & kWideLeafBit) {
             if (const uint64_t hit = TreeLeafHits<W, kCounted>(t, scene, group, e, active, capacity, cache, count, c)) {
               stop(hit);
@@ -268,9 +260,7 @@ void OccludedStream(WideView<W> t, const Scene& scene, const Ray* rays, size_t n
             ++c.group_nodes;
             for (int k = __builtin_popcountll(active); k > 0; --k) count.Node(node.count);
           }
-          uint64_t cm[W];
-          group.NodeMasks(node, active, near_row, far_row, cm);
-          PushChildren<W>(node, e.ref, o, cm, stack, top);
+          group.Expand(node, e.ref, o, active, near_row, far_row, stack, top);
         }
       }
     }
