@@ -17,9 +17,9 @@ usage() {
   cat <<EOF
 Usage: deploy/test.sh [--full]
 
-  (no option)  The quick tier, for a newcomer (its ctest takes about 4 minutes on two cores
-               with the shared scenes; a cold compile of the Release build comes on top, and
-               ccache makes the later ones short):
+  (no option)  The quick tier, for a newcomer (about 10 minutes on two cores from a fresh
+               clone with nothing compiled, ctest 3 of them with the shared scenes; ccache
+               makes the later builds short):
                  - installs what is missing: deploy/install-deps.sh (Debian packages, ccache
                    among them), install-go-tools.sh, install-python.sh, install-browser-tests.sh
                  - builds into build/ without the benchmarks (deploy/build.sh
