@@ -4,7 +4,6 @@ RegisterRegion): answers identical to the bytes path, every refusal named, regio
 on unregister, on a client's kill -9 and at shutdown, and a client that rewrites or tries to
 truncate its memory mid-query does not hurt the server."""
 import fcntl
-import importlib.util
 import json
 import os
 import signal
@@ -24,6 +23,8 @@ import srdh
 from srdh.shm import BATCH_OFFSET, DOORBELL_BYTES, hand_over
 from srdh.v1 import srdh_pb2 as pb
 
+from helpers import server_module
+
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 SERVER = os.environ.get("SRDH_SERVER_BIN", os.path.join(ROOT, "build", "server", "srdh-server"))
 SCENES = os.environ.get("SRDH_BUNDLED_SCENES", os.path.join(ROOT, "build", "bundled-scenes"))
@@ -31,15 +32,7 @@ ROOM = os.path.join(SCENES, "room")
 WRITE, WRITE2, QUERY = "write-token-local-0001", "write-token-local-0002", "query-token-local-0001"
 
 
-def _server_fixture():
-    path = os.path.join(os.environ.get("SRDH_FIXTURES") or os.path.join(ROOT, "tests", "fixtures"), "server.py")
-    spec = importlib.util.spec_from_file_location("srdh_fixtures_server", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-ServerProcess = _server_fixture().ServerProcess
+ServerProcess = server_module().ServerProcess
 
 
 def view_rays(n=4000, seed=1):

@@ -14,6 +14,8 @@ dr = pytest.importorskip("drjit", exc_type=ImportError)
 import srdh  # noqa: E402
 import srdh.mitsuba as smi  # noqa: E402
 
+import helpers  # noqa: E402
+
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 
 
@@ -48,18 +50,6 @@ def instanced_scene():
     })
 
 
-def rays_through(scene, n=4000, seed=2):
-    """Rays between random points of a box around the scene: from above to below, ending short."""
-    rng = np.random.default_rng(seed)
-    a = rng.uniform([-4, 2, -3], [4, 4, 3], (n, 3))
-    b = rng.uniform([-4, -2, -3], [4, 0.5, 3], (n, 3))
-    d = b - a
-    dist = np.linalg.norm(d, axis=1)
-    d /= dist[:, None]
-    return ray3f(mi.Point3f(*a.T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)),
-                 mi.Float((dist * rng.uniform(0.3, 1.0, n)).astype(np.float32)))
-
-
 def ray3f(o, d, maxt):
     r = mi.Ray3f(o, d)  # (o, d, time, ...): maxt is set as an attribute
     r.maxt = maxt
@@ -87,7 +77,7 @@ def test_ray_test_answers_as_scene_ray_test(client):
     scene = instanced_scene()
     sid = smi.upload(client, scene)
     assert sid == srdh.raw_scene_id_of(*smi.scene_triangles(scene))
-    rays = rays_through(scene)
+    rays = helpers.rays_through(mi, 4000)
     theirs = scene.ray_test(rays).numpy()
     timings = {}
     ours = smi.ray_test(client, sid, rays, timings=timings)
@@ -117,7 +107,7 @@ def test_maxt_active_lanes_and_unsendable_rays(client):
 def test_the_transports_and_the_hook_give_the_same_answers(client):
     scene = instanced_scene()
     sid = smi.upload(client, scene)
-    rays = rays_through(scene, 30000, seed=4)
+    rays = helpers.rays_through(mi, 30000, seed=4)
     active = mi.Bool(np.random.default_rng(1).random(30000) < 0.6)
     want = smi.ray_test(client, sid, rays, active, transport=smi.srdh_transport(client, sid, tree="sah"), tree="sah").numpy()
     assert 0.05 < want.mean() < 0.95

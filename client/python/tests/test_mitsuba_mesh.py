@@ -2,7 +2,6 @@
 here and does not depend on how the arrays arrived; an OBJ file of the same triangles has its
 own id (the id hashes what was uploaded) and the same answers; bad arrays are refused by name
 before anything is sent; arrays of the wire's types are not copied."""
-import importlib.util
 import os
 
 import numpy as np
@@ -11,21 +10,14 @@ import pytest
 import srdh
 from srdh.client import _raw_upload_message
 from srdh.v1 import srdh_pb2 as pb
+from helpers import server_module  # noqa: E402
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 
 
-def _fixture():
-    path = os.path.join(os.environ.get("SRDH_FIXTURES") or os.path.join(ROOT, "tests", "fixtures"), "server.py")
-    spec = importlib.util.spec_from_file_location("srdh_fixture_server", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def server():
-    with _fixture().ServerProcess(["--auto-rebuild", "false"]) as s:
+    with server_module().ServerProcess(["--auto-rebuild", "false"]) as s:
         yield s.address
 
 

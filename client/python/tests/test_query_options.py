@@ -17,7 +17,6 @@ Each request sent (OccludedRequest on Occluded and OccludedStream, DoorbellBind.
 RegisterRegion) is also captured by a client interceptor and its precision, alpha and stats
 checked, so that the test names the request that lost one. Small batch_rays (64) send the
 stream paths a few hundred rays."""
-import importlib.util
 import json
 import os
 import struct
@@ -31,21 +30,14 @@ import srdh
 import srdh.mitsuba as smi  # srdh_transport needs no Mitsuba (only ray_test and the integrator do)
 from srdh.v1 import srdh_pb2 as pb
 from srdh.v1 import srdh_pb2_grpc as pb_grpc
+from helpers import server_module  # noqa: E402
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 SERVER = os.environ.get("SRDH_SERVER_BIN", os.path.join(ROOT, "build", "server", "srdh-server"))
 BATCH = 64  # rays per batch on the stream paths
 
 
-def _server_fixture():
-    path = os.path.join(os.environ.get("SRDH_FIXTURES") or os.path.join(ROOT, "tests", "fixtures"), "server.py")
-    spec = importlib.util.spec_from_file_location("srdh_fixtures_server", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-ServerProcess = _server_fixture().ServerProcess
+ServerProcess = server_module().ServerProcess
 
 # The server's defaults, and the options asked of it: each the value its default is not.
 SERVERS = {
