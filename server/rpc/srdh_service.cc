@@ -482,12 +482,20 @@ grpc::Status SrdhService::WatchTree(grpc::ServerContext* ctx, const v1::WatchTre
       std::shared_ptr<const std::vector<uint8_t>> b = attached_.Bundle(id, *snap);
       if (b->size() > kMaxTreeBundleBytes)
         return ToGrpc(absl::ResourceExhaustedError(absl::StrCat("version ", snap->version, "'s tree bundle of ", b->size(), " bytes is over 4 GiB")));
-      if (!SendTreeBundle(writer, **h, snap->version, *b)) return (*h)->Finish(grpc::Status::OK);
+      // Counted before the write: the client may read the bundle and ask for the stats before
+      // the write returns here. A write that fails takes the count back.
+      const auto count = [&](int64_t n) {
+        attached_.Count(id, [&](AttachedReport& a) {
+          a.bundles_sent += n;
+          a.bundle_bytes_sent += n * static_cast<int64_t>(b->size());
+        });
+      };
+      count(1);
+      if (!SendTreeBundle(writer, **h, snap->version, *b)) {
+        count(-1);
+        return (*h)->Finish(grpc::Status::OK);
+      }
       sent = snap->version;
-      attached_.Count(id, [&](AttachedReport& a) {
-        ++a.bundles_sent;
-        a.bundle_bytes_sent += b->size();
-      });
     }
     std::this_thread::sleep_for(kWatchPoll);
   }
