@@ -1,6 +1,8 @@
 #include "client/local_tracer.h"
 
 #include <pthread.h>
+#include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
 
 #include <algorithm>
 #include <cmath>
@@ -8,6 +10,7 @@
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "core/rays/ray_check.h"
 #include "core/rays/ray_io.h"
 #include "core/scene/frame.h"
 #include "core/util/hash.h"
@@ -18,17 +21,19 @@
 namespace srdh {
 namespace {
 
-/// The active rays of `c` in [begin, end) as 32-byte rays, and the caller's index of each: without branches on
-/// the mask (a ray is written at the next slot, which only an active one keeps), so that a mask
-/// with no pattern costs no mispredictions.
-void GatherColumns(const RayColumns& c, size_t begin, size_t end, std::vector<Ray>& rays, std::vector<uint32_t>& index_of) {
+/// The rays of [begin, end) that a call traces, as 32-byte rays, and the caller's index of each:
+/// `ray(i)` for each i whose `keep(i)` is true and (with `skip_invalid`) that passes the checks.
+/// Without branches on either (a ray is written at the next slot, which only a kept one keeps),
+/// so that a mask with no pattern costs no mispredictions.
+template <class RayAt, class Keep>
+void GatherRays(size_t begin, size_t end, bool skip_invalid, RayAt ray, Keep keep, std::vector<Ray>& rays, std::vector<uint32_t>& index_of) {
   rays.resize(end - begin);
   index_of.resize(end - begin);
   size_t m = 0;
   for (size_t i = begin; i < end; ++i) {
-    rays[m] = Ray{{c.org_x[i], c.org_y[i], c.org_z[i]}, c.tmin.empty() ? 0.0f : c.tmin[i], {c.dir_x[i], c.dir_y[i], c.dir_z[i]}, c.tmax[i]};
+    rays[m] = ray(i);
     index_of[m] = static_cast<uint32_t>(i);
-    m += c.active.empty() || c.active[i] != 0;
+    m += keep(i) & (!skip_invalid || RayPassesChecks(rays[m]));
   }
   rays.resize(m);
   index_of.resize(m);
@@ -36,9 +41,10 @@ void GatherColumns(const RayColumns& c, size_t begin, size_t end, std::vector<Ra
 
 using service::SceneSnapshot;
 constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
-/// Rays answered at a time: a call's copies (rays, indices, answers) stay this size, in cache
-/// and off fresh pages, however many rays it has.
-constexpr size_t kChunkRays = 1 << 16;
+/// A block's bounds: at most enough rays for full octant buckets in the stream kernel, so that a
+/// block's copies (rays, indices, answers) stay in cache and off fresh pages; at least enough
+/// that a block's fixed cost (a snapshot's kind chosen, its statistics counted) stays small.
+constexpr size_t kMaxBlockRays = 16384, kMinBlockRays = 4096;
 /// Sampled rays that the first snapshot's kinds are timed on before any rebuild.
 constexpr uint64_t kTimingRays = 1024;
 
@@ -79,7 +85,13 @@ absl::Status Renamed(const absl::Status& s, std::span<const uint32_t> index_of, 
 
 }  // namespace
 
-LocalTracer::LocalTracer(const LocalTracerOptions& options) : options_(options), learning_(LearningOf(options)) {}
+struct LocalTracer::Arena {
+  explicit Arena(int threads) : arena(threads) {}
+  tbb::task_arena arena;
+};
+
+LocalTracer::LocalTracer(const LocalTracerOptions& options)
+    : options_(options), arena_(options.threads > 1 ? std::make_unique<Arena>(options.threads) : nullptr), learning_(LearningOf(options)) {}
 
 absl::StatusOr<std::unique_ptr<LocalTracer>> LocalTracer::Create(std::span<const float> positions, std::span<const uint32_t> indices,
                                                                  const LocalTracerOptions& options) {
@@ -154,18 +166,59 @@ std::shared_ptr<const SceneSnapshot> LocalTracer::Snapshot() const {
   return snap_;
 }
 
-absl::Status LocalTracer::Occluded(std::span<const Ray> rays, uint8_t* occluded_out, const LocalQuery& q) {
-  if (rays.empty()) return absl::OkStatus();
-  if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
-  if (absl::Status s = ValidateRays(rays); !s.ok()) return Renamed(s, {});
-  Call call = StartCall(q);
-  for (size_t b = 0; b < rays.size(); b += kChunkRays) {
-    const size_t e = std::min(rays.size(), b + kChunkRays);
-    call.rays.assign(rays.begin() + b, rays.begin() + e);
-    if (absl::Status s = Answer(call, occluded_out + b, q.steps_out ? q.steps_out + b : nullptr, {}, b); !s.ok()) return s;
+size_t LocalTracer::BlockRays(size_t rays, int threads) {
+  const size_t even = (rays + static_cast<size_t>(threads) - 1) / static_cast<size_t>(threads);
+  return std::clamp(even, kMinBlockRays, kMaxBlockRays);
+}
+
+void LocalTracer::RunBlocks(size_t blocks, int threads, const std::function<void(size_t)>& body) {
+  if (blocks == 1 || threads == 1) {
+    for (size_t i = 0; i < blocks; ++i) body(i);
+  } else if (options_.parallel_for) {
+    options_.parallel_for(blocks, body);
+  } else {
+    const auto loop = [&] { tbb::parallel_for(size_t{0}, blocks, [&](size_t i) { body(i); }); };
+    if (arena_ && threads == options_.threads) {
+      arena_->arena.execute(loop);
+    } else {
+      tbb::task_arena arena(threads);
+      arena.execute(loop);
+    }
+  }
+}
+
+template <class Gather>
+absl::Status LocalTracer::RunCall(Call& call, size_t blocks, size_t n, uint8_t* occluded_out, const LocalQuery& q, Gather gather) {
+  call.blocks.assign(blocks, {});
+  const size_t per = BlockRays(n, call.threads);
+  RunBlocks(blocks, call.threads, [&](size_t i) {
+    // Each thread's copies, kept between calls: a block never starts on fresh pages.
+    thread_local std::vector<Ray> rays;
+    thread_local std::vector<uint32_t> index_of;
+    const size_t b = i * per, e = std::min(n, b + per);
+    std::memset(occluded_out + b, 0, e - b);
+    if (q.steps_out) std::fill(q.steps_out + b, q.steps_out + e, 0u);
+    gather(b, e, rays, index_of);
+    if (!rays.empty()) AnswerBlock(call, call.blocks[i], rays, index_of, occluded_out, q.steps_out);
+  });
+  for (const Block& k : call.blocks) {
+    if (k.status.ok()) continue;
+    std::memset(occluded_out, 0, n);  // a refused call answers nothing, and teaches nothing
+    if (q.steps_out) std::fill(q.steps_out, q.steps_out + n, 0u);
+    return k.status;
   }
   Finish(call, q);
   return absl::OkStatus();
+}
+
+absl::Status LocalTracer::Occluded(std::span<const Ray> rays, uint8_t* occluded_out, const LocalQuery& q) {
+  if (rays.empty()) return absl::OkStatus();
+  if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
+  Call call = StartCall(q);
+  const size_t n = rays.size(), per = BlockRays(n, call.threads);
+  return RunCall(call, (n + per - 1) / per, n, occluded_out, q, [&](size_t b, size_t e, std::vector<Ray>& out, std::vector<uint32_t>& index_of) {
+    GatherRays(b, e, call.skip_invalid, [&](size_t i) { return rays[i]; }, [](size_t) { return true; }, out, index_of);
+  });
 }
 
 absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, const LocalQuery& q) {
@@ -178,48 +231,49 @@ absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, c
   if (!c.active.empty() && c.active.size() != n) return absl::InvalidArgumentError(absl::StrCat("active: ", c.active.size(), " flags for ", n, " rays"));
   if (n == 0) return absl::OkStatus();
   if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
-  std::memset(occluded_out, 0, n);
-  if (q.steps_out) std::fill(q.steps_out, q.steps_out + n, 0u);
   Call call = StartCall(q);
-  std::vector<uint32_t> index_of;
-  std::vector<uint8_t> answers;
-  std::vector<uint32_t> steps;
-  for (size_t b = 0; b < n; b += kChunkRays) {
-    GatherColumns(c, b, std::min(n, b + kChunkRays), call.rays, index_of);
-    if (call.rays.empty()) continue;
-    answers.resize(call.rays.size());
-    steps.resize(q.steps_out ? call.rays.size() : 0);
-    absl::Status s = ValidateRays(call.rays);
-    s = s.ok() ? Answer(call, answers.data(), q.steps_out ? steps.data() : nullptr, index_of, 0) : Renamed(s, index_of);
-    if (!s.ok()) {
-      std::memset(occluded_out, 0, n);  // a refused call answers nothing, and teaches nothing
-      return s;
+  const size_t per = BlockRays(n, call.threads);
+  const auto ray = [&](size_t i) {
+    return Ray{{c.org_x[i], c.org_y[i], c.org_z[i]}, c.tmin.empty() ? 0.0f : c.tmin[i], {c.dir_x[i], c.dir_y[i], c.dir_z[i]}, c.tmax[i]};
+  };
+  return RunCall(call, (n + per - 1) / per, n, occluded_out, q, [&](size_t b, size_t e, std::vector<Ray>& out, std::vector<uint32_t>& index_of) {
+    if (c.active.empty()) {
+      GatherRays(b, e, call.skip_invalid, ray, [](size_t) { return true; }, out, index_of);
+    } else {
+      GatherRays(b, e, call.skip_invalid, ray, [&](size_t i) { return c.active[i] != 0; }, out, index_of);
     }
-    for (size_t j = 0; j < answers.size(); ++j) occluded_out[index_of[j]] = answers[j];
-    for (size_t j = 0; j < steps.size(); ++j) q.steps_out[index_of[j]] = steps[j];
-  }
-  Finish(call, q);
-  return absl::OkStatus();
+  });
 }
 
-absl::Status LocalTracer::Answer(Call& call, uint8_t* occluded_out, uint32_t* steps_out, std::span<const uint32_t> index_of, size_t offset) {
+void LocalTracer::AnswerBlock(const Call& call, Block& block, std::vector<Ray>& rays, std::span<const uint32_t> index_of, uint8_t* occluded_out,
+                              uint32_t* steps_out) const {
   const SceneSnapshot& snap = *call.snap;
-  SceneFrame::Moves moves;  // a miss from beyond float's range is not sampled
-  if (absl::Status f = snap.scene->frame.ToLocal(call.rays, &moves); !f.ok()) return Renamed(f, index_of, offset);
-  call.options.want_steps = steps_out != nullptr;
-  absl::StatusOr<service::QueryResult> r = service::AnswerOccluded(snap, call.rays, call.options, std::chrono::steady_clock::now());
-  if (!r.ok()) return r.status();
-  std::memcpy(occluded_out, r->occluded.data(), r->occluded.size());
-  if (steps_out) std::memcpy(steps_out, r->steps.data(), r->steps.size() * sizeof(uint32_t));
-  call.kind = r->kind;
-  call.traversal_steps += r->stats.counters.traversal_steps;
-  call.answered += call.rays.size();
-  if (call.learn) {
-    service::DropRays(moves.misses, &call.rays);
-    std::vector<Ray> part = learning_.Sample(call.rays, options_.sample_share);
-    call.sampled.insert(call.sampled.end(), part.begin(), part.end());
+  if (!call.skip_invalid) {
+    if (absl::Status s = ValidateRays(rays); !s.ok()) {
+      block.status = Renamed(s, index_of);
+      return;
+    }
   }
-  return absl::OkStatus();
+  SceneFrame::Moves moves;  // a miss from beyond float's range is not sampled
+  if (absl::Status f = snap.scene->frame.ToLocal(rays, &moves); !f.ok()) {
+    block.status = Renamed(f, index_of);
+    return;
+  }
+  absl::StatusOr<service::QueryResult> r = service::AnswerOccluded(snap, rays, call.options, std::chrono::steady_clock::now());
+  if (!r.ok()) {
+    block.status = r.status();
+    return;
+  }
+  for (size_t j = 0; j < rays.size(); ++j) occluded_out[index_of[j]] = r->occluded[j];
+  if (steps_out)
+    for (size_t j = 0; j < rays.size(); ++j) steps_out[index_of[j]] = r->steps[j];
+  block.kind = r->kind;
+  block.traversal_steps = r->stats.counters.traversal_steps;
+  block.answered = rays.size();
+  if (call.learn) {
+    service::DropRays(moves.misses, &rays);
+    block.sampled = learning_.Sample(rays, options_.sample_share);
+  }
 }
 
 LocalTracer::Call LocalTracer::StartCall(const LocalQuery& q) const {
@@ -229,15 +283,27 @@ LocalTracer::Call LocalTracer::StartCall(const LocalQuery& q) const {
   call.options.tree = q.tree;
   call.options.precision = q.precision.value_or(options_.precision);
   call.options.alpha = q.alpha.value_or(options_.alpha);
-  call.options.threads = q.threads > 0 ? q.threads : options_.threads;
+  call.options.want_steps = q.steps_out != nullptr;
+  call.options.threads = 1;  // a block is one thread's; the blocks run in parallel
+  call.threads = q.threads > 0 ? q.threads : options_.threads;
   call.learn = options_.learn && q.sample && options_.sample_share > 0;
+  call.skip_invalid = q.skip_invalid;
   return call;
 }
 
 void LocalTracer::Finish(Call& call, const LocalQuery& q) {
-  if (q.info && call.kind) *q.info = {service::TreeIdName(call.kind->tree), call.kind->name, call.snap->version, call.traversal_steps};
-  rays_answered_.fetch_add(call.answered, std::memory_order_relaxed);
-  if (!call.sampled.empty()) Learn(*call.snap, call.sampled);
+  std::vector<Ray> sampled;
+  uint64_t steps = 0, answered = 0;
+  const service::TreeKind* kind = nullptr;
+  for (Block& k : call.blocks) {
+    kind = kind ? kind : k.kind;
+    steps += k.traversal_steps;
+    answered += k.answered;
+    sampled.insert(sampled.end(), k.sampled.begin(), k.sampled.end());
+  }
+  if (q.info && kind) *q.info = {service::TreeIdName(kind->tree), kind->name, call.snap->version, steps};
+  rays_answered_.fetch_add(answered, std::memory_order_relaxed);
+  if (!sampled.empty()) Learn(*call.snap, sampled);
 }
 
 absl::Status LocalTracer::Intersect(std::span<const Ray> rays, Hit* hits_out, int threads) {

@@ -46,8 +46,14 @@
 
 namespace srdh {
 
+/// Runs body(i) for every i in [0, tasks) on the threads it has, and returns once each has run
+/// (body never throws). A renderer hands its own pool (srdh.mitsuba hands Dr.Jit's), so that a
+/// call's blocks run on threads that are awake already instead of beside them.
+using ParallelFor = std::function<void(size_t tasks, const std::function<void(size_t)>& body)>;
+
 struct LocalTracerOptions {
   int threads = 1;                     ///< threads per query (the caller's own thread is one of them)
+  ParallelFor parallel_for;            ///< where a call's blocks run when threads > 1; empty: a TBB arena of `threads`
   Precision precision = Precision::kFast;  ///< our trees' triangle test (Embree's scene is always robust)
   AlphaMode alpha = AlphaMode::kExact;
   bool learn = true;                   ///< false: no sampling, no rebuild unless Rebuild() is called
@@ -77,6 +83,9 @@ struct LocalQuery {
   std::optional<AlphaMode> alpha;                 ///< nullopt: the tracer's
   int threads = 0;                                ///< 0: the tracer's
   bool sample = true;                             ///< false: this call teaches nothing
+  /// true: a ray that fails the checks (ValidateRays) answers 0, untraced, as an inactive one
+  /// does, instead of refusing the call.
+  bool skip_invalid = false;
   /// Non-null: each ray's exact traversal steps (the binary counted traversal of our trees;
   /// kAuto counts on the SRDH tree when there is one, else the SAH tree), one per ray.
   uint32_t* steps_out = nullptr;
@@ -162,22 +171,35 @@ class LocalTracer {
 
  private:
   explicit LocalTracer(const LocalTracerOptions& options);
-  /// Validated world rays, moved into the scene's frame in place and answered; `index_of`
-  /// names the caller's index of each in messages (empty: their own).
-  /// One Occluded call, answered chunk by chunk on the snapshot it began on; what it sampled is
-  /// learned from once every chunk is answered (a refused call teaches nothing).
+  /// Rays a call answers as one block, on one thread from the gather to the answers' scatter:
+  /// a block's copies stay in that thread's cache, and the blocks of a call run in parallel.
+  static size_t BlockRays(size_t rays, int threads);
+  /// One Occluded call: its blocks answered on the snapshot it began on, each block's outcome
+  /// kept apart; what it sampled is learned from once every block is answered (a refused call
+  /// answers nothing and teaches nothing).
+  struct Block {
+    absl::Status status;
+    const service::TreeKind* kind = nullptr;
+    uint64_t traversal_steps = 0, answered = 0;
+    std::vector<Ray> sampled;
+  };
   struct Call {
     std::shared_ptr<const service::SceneSnapshot> snap;  // held for the call: a swap meanwhile frees it after
     service::QueryOptions options;
-    bool learn = false;
-    std::vector<Ray> rays;  // the chunk being answered, moved into the scene's frame
-    std::vector<Ray> sampled;
-    const service::TreeKind* kind = nullptr;
-    uint64_t traversal_steps = 0, answered = 0;
+    bool learn = false, skip_invalid = false;
+    int threads = 1;
+    std::vector<Block> blocks;
   };
-  /// call.rays answered into occluded_out (and steps_out); `index_of`, or `offset` without it,
-  /// names the caller's index of each ray in messages.
-  absl::Status Answer(Call& call, uint8_t* occluded_out, uint32_t* steps_out, std::span<const uint32_t> index_of, size_t offset);
+  /// `rays` (world rays gathered from the caller's, `index_of` the caller's index of each)
+  /// checked, moved into the scene's frame and answered into occluded_out and steps_out at the
+  /// caller's indices.
+  void AnswerBlock(const Call& call, Block& block, std::vector<Ray>& rays, std::span<const uint32_t> index_of, uint8_t* occluded_out,
+                   uint32_t* steps_out) const;
+  /// `gather(i, rays, index_of)` then AnswerBlock for each of `blocks` blocks, in parallel;
+  /// then the first refused block's status (every answer zeroed), or the call's figures.
+  template <class Gather>
+  absl::Status RunCall(Call& call, size_t blocks, size_t n, uint8_t* occluded_out, const LocalQuery& q, Gather gather);
+  void RunBlocks(size_t blocks, int threads, const std::function<void(size_t)>& body);
   Call StartCall(const LocalQuery& q) const;
   void Finish(Call& call, const LocalQuery& q);
   void Learn(const service::SceneSnapshot& snap, std::span<const Ray> sample);
@@ -189,7 +211,9 @@ class LocalTracer {
   void BuildOnce(std::vector<Ray> rays);
   void TimeFirstSnapshot(std::vector<Ray> rays);
 
+  struct Arena;                   // the TBB arena of options_.threads, made once
   const LocalTracerOptions options_;
+  std::unique_ptr<Arena> arena_;
   const service::LearningPolicy learning_;  ///< sampling, observed steps and the drift rule, from options_
   SampleSink sink_;  // attached mode: set once, before the tracer is shared
   mutable std::mutex snap_mu_;

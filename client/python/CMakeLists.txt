@@ -30,8 +30,8 @@ add_subdirectory("${SRDH_ROOT}" srdh EXCLUDE_FROM_ALL)
 find_package(Python 3.9 REQUIRED COMPONENTS Interpreter Development.Module)
 find_package(nanobind CONFIG REQUIRED)
 # NOMINSIZE: the packing loops of wire.cc run per ray, on every batch (nanobind would build for size).
-nanobind_add_module(_native NB_STATIC NOMINSIZE src/native.cc src/wire.cc)
-target_link_libraries(_native PRIVATE srdh_local)
+nanobind_add_module(_native NB_STATIC NOMINSIZE src/native.cc src/wire.cc src/drjit_pool.cc)
+target_link_libraries(_native PRIVATE srdh_local ${CMAKE_DL_LIBS})
 install(TARGETS _native LIBRARY DESTINATION srdh)
 
 # The stubs, as protoc writes them for srdh/v1/srdh.proto (package srdh.v1: srdh/v1/srdh_pb2.py

@@ -495,12 +495,12 @@ def _profile_packing(mi, dr, smi, rays, client, sid, repeats):
     marks = np.empty(dr.width(rays), np.bool_)
 
     def new_shm():  # as Client.occluded_columns with skip_unsendable: the lanes marked, then packed
-        org, d, maxt, act = smi.service_columns(rays)
+        org, d, maxt, act = smi.ray_columns(rays)
         _native.mark_sendable(*org, *d, None, maxt, act, marks)
         _native.pack_rays(*org, *d, None, maxt, marks, region.view, BATCH_OFFSET)
 
     def new_bytes():
-        org, d, maxt, act = smi.service_columns(rays)
+        org, d, maxt, act = smi.ray_columns(rays)
         _native.mark_sendable(*org, *d, None, maxt, act, marks)
         _native.request_bytes(pb.OccludedRequest(scene_id=sid, tree=pb.TREE_SAH).SerializeToString(), *org, *d, None, maxt, marks)
 

@@ -222,6 +222,62 @@ TEST(LocalTracerTest, CallsLongerThanAChunkAnswerAsOneAndARefusedOneTeachesNothi
   EXPECT_EQ((*t)->Stats().rays_sampled, sampled) << "a refused call teaches nothing";
 }
 
+TEST(LocalTracerTest, BlocksRunOnTheCallersPoolAndBadRaysAreNamedOrSkipped) {
+  const Room& room = TheRoom();
+  // The renderer's pool: blocks run last to first, each counted.
+  std::atomic<size_t> pool_calls{0}, tasks{0};
+  ParallelFor pool = [&](size_t n, const std::function<void(size_t)>& body) {
+    ++pool_calls;
+    for (size_t i = n; i-- > 0;) {
+      ++tasks;
+      body(i);
+    }
+  };
+  auto t = LocalTracer::Create(room.scene, {.threads = 2, .parallel_for = pool, .learn = false});
+  ASSERT_TRUE(t.ok()) << t.status();
+  std::vector<Ray> many;
+  while (many.size() < 150000) many.insert(many.end(), room.rays.begin(), room.rays.end());
+  std::vector<uint8_t> expected;
+  for (size_t i = 0; i < many.size(); ++i) expected.push_back(room.embree[i % room.rays.size()]);
+  EXPECT_EQ(Answers(**t, many, {.tree = service::TreeId::kEmbree}), expected);
+  EXPECT_EQ(pool_calls.load(), 1u);
+  EXPECT_EQ(tasks.load(), (many.size() + 16383) / 16384) << "blocks of 16,384 rays";
+  // One thread asked: the caller's thread answers, the pool is not used.
+  EXPECT_EQ(Answers(**t, many, {.tree = service::TreeId::kEmbree, .threads = 1}), expected);
+  EXPECT_EQ(pool_calls.load(), 1u);
+  // Two bad rays in different blocks: the call names the first, however the blocks ran.
+  many[20000].dir = {0, 0, 0};
+  many[140001].org.x = std::numeric_limits<float>::quiet_NaN();
+  std::vector<uint8_t> out(many.size(), 7);
+  absl::Status s = (*t)->Occluded(many, out.data(), {.tree = service::TreeId::kEmbree});
+  EXPECT_NE(s.message().find("ray 20000: direction is zero"), std::string::npos) << s;
+  EXPECT_EQ(std::count(out.begin(), out.end(), 0), static_cast<long>(out.size())) << "a refused call answers nothing";
+  // skip_invalid: they answer 0 untraced, the rest as before, on 32-byte rays and on columns.
+  const uint64_t before = (*t)->Stats().rays_answered;
+  std::vector<uint8_t> want = expected;
+  want[20000] = want[140001] = 0;
+  EXPECT_EQ(Answers(**t, many, {.tree = service::TreeId::kEmbree, .skip_invalid = true}), want);
+  EXPECT_EQ((*t)->Stats().rays_answered - before, many.size() - 2) << "the two bad rays were not traced";
+  std::vector<float> ox, oy, oz, dx, dy, dz, tmax;
+  for (const Ray& r : many) {
+    ox.push_back(r.org.x), oy.push_back(r.org.y), oz.push_back(r.org.z);
+    dx.push_back(r.dir.x), dy.push_back(r.dir.y), dz.push_back(r.dir.z), tmax.push_back(r.tmax);
+  }
+  tmax[7] = -1;  // a negative maxt: refused, or skipped
+  want[7] = 0;
+  RayColumns cols{ox, oy, oz, dx, dy, dz, {}, tmax, {}};
+  s = (*t)->Occluded(cols, out.data(), {.tree = service::TreeId::kEmbree});
+  EXPECT_NE(s.message().find("ray 7: tmin is greater than tmax"), std::string::npos) << s;
+  ASSERT_TRUE((*t)->Occluded(cols, out.data(), {.tree = service::TreeId::kEmbree, .skip_invalid = true}).ok());
+  EXPECT_EQ(out, want);
+  // The engine's own TBB threads give the same answers.
+  auto tbb = LocalTracer::Create(room.scene, {.threads = 2, .learn = false});
+  ASSERT_TRUE(tbb.ok()) << tbb.status();
+  std::vector<uint8_t> theirs(many.size(), 7);
+  ASSERT_TRUE((*tbb)->Occluded(cols, theirs.data(), {.tree = service::TreeId::kEmbree, .skip_invalid = true}).ok());
+  EXPECT_EQ(theirs, want);
+}
+
 TEST(LocalTracerTest, QueriesFromSeveralThreadsAcrossTheSwap) {
   const Room& room = TheRoom();
   auto t = LocalTracer::Create(room.scene, {.learn = false, .build_threads = 1});

@@ -31,6 +31,7 @@
 #include "absl/status/status.h"
 #include "absl/strings/str_cat.h"
 #include "arrays.h"
+#include "drjit_pool.h"
 #include "client/local_tracer.h"
 #include "engine/tree_bundle.h"
 
@@ -113,7 +114,7 @@ class Engine {
   nb::tuple OccludedColumns(const In& ox, const In& oy, const In& oz, const In& dx, const In& dy, const In& dz, const std::optional<In>& tmin,
                             const In& tmax, const std::optional<In>& active, const Out& out, const std::optional<Out>& steps,
                             const std::string& tree, const std::optional<std::string>& precision, const std::optional<std::string>& alpha,
-                            int threads, bool sample) {
+                            int threads, bool sample, bool skip_invalid) {
     RayColumns c;
     c.org_x = Span<float>(ox, "org x", Kind::kFloat32);
     c.org_y = Span<float>(oy, "org y", Kind::kFloat32);
@@ -128,6 +129,7 @@ class Engine {
     uint8_t* o = OutBytes(out, n);
     LocalAnswerInfo info;
     LocalQuery q = Query(tree, precision, alpha, threads, sample, &info);
+    q.skip_invalid = skip_invalid;
     q.steps_out = StepsOut(steps, n);
     LocalTracer* t = T();
     absl::Status s;
@@ -141,11 +143,12 @@ class Engine {
   }
 
   nb::tuple OccludedRays(const In& rays, const Out& out, const std::optional<Out>& steps, const std::string& tree,
-                         const std::optional<std::string>& precision, const std::optional<std::string>& alpha, int threads, bool sample) {
+                         const std::optional<std::string>& precision, const std::optional<std::string>& alpha, int threads, bool sample, bool skip_invalid) {
     std::span<const Ray> r = RaysOf(rays);
     uint8_t* o = OutBytes(out, r.size());
     LocalAnswerInfo info;
     LocalQuery q = Query(tree, precision, alpha, threads, sample, &info);
+    q.skip_invalid = skip_invalid;
     q.steps_out = StepsOut(steps, r.size());
     LocalTracer* t = T();
     absl::Status s;
@@ -258,7 +261,7 @@ class Tracer : public Engine {
  public:
   Tracer(const In& positions, const In& indices, int threads, const std::string& precision, const std::string& alpha, bool learn,
          double sample_share, uint64_t max_sampled_rays, uint64_t min_rebuild_rays, double rebuild_drift, int build_threads,
-         int rotate_passes, bool refine) {
+         int rotate_passes, bool refine, const std::string& pool) {
     size_t np = Checked(positions, "positions", Kind::kFloat32, 0);
     size_t ni = Checked(indices, "indices", Kind::kUint32, 0);
     LocalTracerOptions o;
@@ -273,6 +276,7 @@ class Tracer : public Engine {
     o.build_threads = build_threads;
     o.rotate_passes = rotate_passes;
     o.refine = refine;
+    if (!pool.empty()) o.parallel_for = NanothreadPool(pool);
     std::span<const float> p(static_cast<const float*>(positions.data()), np);
     std::span<const uint32_t> i(static_cast<const uint32_t*>(indices.data()), ni);
     absl::StatusOr<std::unique_ptr<LocalTracer>> t;
@@ -294,7 +298,7 @@ class Tracer : public Engine {
 class Attached : public Engine {
  public:
   Attached(const In& positions, const In& indices, const std::string& scene_id, int threads, const std::string& precision,
-           const std::string& alpha, bool learn, double sample_share, uint64_t max_queued_rays)
+           const std::string& alpha, bool learn, double sample_share, uint64_t max_queued_rays, const std::string& pool)
       : scene_id_(scene_id), max_queued_(max_queued_rays) {
     if (scene_id.empty()) throw std::invalid_argument("scene_id: empty");
     if (max_queued_rays == 0) throw std::invalid_argument("max_queued_rays: 0");
@@ -309,6 +313,7 @@ class Attached : public Engine {
     options_.alpha = ParseAlpha(alpha).value_or(AlphaMode::kExact);
     options_.learn = learn;
     options_.sample_share = sample_share;
+    if (!pool.empty()) options_.parallel_for = NanothreadPool(pool);
     const float* p = static_cast<const float*>(positions.data());
     const uint32_t* i = static_cast<const uint32_t*>(indices.data());
     Scene scene;
@@ -468,9 +473,10 @@ NB_MODULE(_native, m) {
   nb::class_<Engine>(m, "Engine")
       .def("occluded_columns", &Engine::OccludedColumns, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(),
            "dy"_a.noconvert(), "dz"_a.noconvert(), "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(),
-           "out"_a.noconvert(), "steps"_a.noconvert().none(), "tree"_a, "precision"_a.none(), "alpha"_a.none(), "threads"_a, "sample"_a)
+           "out"_a.noconvert(), "steps"_a.noconvert().none(), "tree"_a, "precision"_a.none(), "alpha"_a.none(), "threads"_a, "sample"_a,
+           "skip_invalid"_a)
       .def("occluded_rays", &Engine::OccludedRays, "rays"_a.noconvert(), "out"_a.noconvert(), "steps"_a.noconvert().none(), "tree"_a,
-           "precision"_a.none(), "alpha"_a.none(), "threads"_a, "sample"_a)
+           "precision"_a.none(), "alpha"_a.none(), "threads"_a, "sample"_a, "skip_invalid"_a)
       .def("intersect", &Engine::Intersect, "rays"_a.noconvert(), "hits"_a.noconvert(), "threads"_a)
       .def("submit_rays", &Engine::SubmitRays, "rays"_a.noconvert())
       .def("rebuild", &Engine::Rebuild)
@@ -480,13 +486,13 @@ NB_MODULE(_native, m) {
       .def_prop_ro("calls", &Engine::Calls);
   nb::class_<Tracer, Engine>(m, "Tracer")
       .def(nb::init<const srdh::In&, const srdh::In&, int, const std::string&, const std::string&, bool, double, uint64_t, uint64_t, double,
-                    int, int, bool>(),
+                    int, int, bool, const std::string&>(),
            "positions"_a.noconvert(), "indices"_a.noconvert(), "threads"_a, "precision"_a, "alpha"_a, "learn"_a, "sample_share"_a,
-           "max_sampled_rays"_a, "min_rebuild_rays"_a, "rebuild_drift"_a, "build_threads"_a, "rotate_passes"_a, "refine"_a);
+           "max_sampled_rays"_a, "min_rebuild_rays"_a, "rebuild_drift"_a, "build_threads"_a, "rotate_passes"_a, "refine"_a, "pool"_a);
   nb::class_<Attached, Engine>(m, "Attached")
-      .def(nb::init<const srdh::In&, const srdh::In&, const std::string&, int, const std::string&, const std::string&, bool, double, uint64_t>(),
+      .def(nb::init<const srdh::In&, const srdh::In&, const std::string&, int, const std::string&, const std::string&, bool, double, uint64_t, const std::string&>(),
            "positions"_a.noconvert(), "indices"_a.noconvert(), "scene_id"_a, "threads"_a, "precision"_a, "alpha"_a, "learn"_a,
-           "sample_share"_a, "max_queued_rays"_a)
+           "sample_share"_a, "max_queued_rays"_a, "pool"_a)
       .def("apply", &Attached::Apply, "bundle"_a.noconvert(), "version"_a)
       .def("has_tree", &Attached::HasTree)
       .def("wait_for_version", &Attached::WaitForVersion, "version"_a, "timeout_s"_a)

@@ -41,7 +41,7 @@ import numpy as np
 
 from ._errors import Error
 from .client import Client
-from .local import PRECISIONS, _need_native, _Queries, _scene_arrays
+from .local import PRECISIONS, _need_native, _pool_library, _Queries, _scene_arrays
 from .v1 import srdh_pb2 as pb
 
 _log = logging.getLogger("srdh.attached")
@@ -124,7 +124,8 @@ class AttachedTracer(_Queries):
     the server's --sample-traffic default), max_queued_rays (the oldest dropped beyond it),
     max_report_rays (per ReportTraffic), report_every, backoff_min, backoff_max (seconds),
     first_tree_timeout (seconds the constructor waits for the first version: srdh.Error
-    UNAVAILABLE past it), max_bundle_bytes, client_name (in the server's log).
+    UNAVAILABLE past it), max_bundle_bytes, client_name (in the server's log), pool (where a
+    call's blocks run: "tbb" or "drjit", as srdh.LocalTracer's).
 
     The constructor returns once the first version answers. The queries are srdh.LocalTracer's
     (occluded, intersect, submit_rays: the same columns and arrays, read where they lie, answers
@@ -134,7 +135,8 @@ class AttachedTracer(_Queries):
                  token: Optional[str] = None, threads: int = 1, precision: str = "fast", alpha: str = "exact", learn: bool = True,
                  sample_share: float = 0.01, max_queued_rays: int = 65536, max_report_rays: int = 65536,
                  report_every: float = 0.25, backoff_min: float = 0.1, backoff_max: float = 5.0,
-                 first_tree_timeout: float = 120.0, max_bundle_bytes: int = 1 << 32, client_name: str = "srdh-attached-python"):
+                 first_tree_timeout: float = 120.0, max_bundle_bytes: int = 1 << 32, client_name: str = "srdh-attached-python",
+                 pool: str = "tbb"):
         native = _need_native()
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, not {precision!r}")
@@ -148,7 +150,7 @@ class AttachedTracer(_Queries):
             target = target.target
         p, i = _scene_arrays(positions, indices)
         core = native.Attached(p, i, str(scene_id), int(threads), precision, alpha, bool(learn), float(sample_share),
-                               int(max_queued_rays))
+                               int(max_queued_rays), _pool_library(pool))
         self.scene_id = str(scene_id)
         self.target = target
         self.threads = int(threads)

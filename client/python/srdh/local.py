@@ -20,7 +20,9 @@ The GIL is released while the engine traces. A bad ray is a ValueError naming it
 """
 from __future__ import annotations
 
+import glob
 import os
+import sys
 from typing import Optional
 
 import numpy as np
@@ -33,6 +35,23 @@ except ImportError as e:  # the package was built without its extension
 
 TREES = ("auto", "srdh", "sah", "embree")
 PRECISIONS = ("fast", "robust")
+POOLS = ("tbb", "drjit")
+
+
+def _pool_library(pool: str) -> str:
+    """The native engine's pool argument: "" for its own TBB threads, or the path of the
+    nanothread library that the imported drjit loaded (Dr.Jit's thread pool)."""
+    if pool == "tbb":
+        return ""
+    if pool != "drjit":
+        raise ValueError(f"pool must be one of {POOLS}, not {pool!r}")
+    dr = sys.modules.get("drjit")
+    if dr is None:
+        raise ValueError("pool 'drjit': drjit is not imported in this process (import drjit, or pool='tbb')")
+    found = sorted(glob.glob(os.path.join(os.path.dirname(dr.__file__), "libnanothread.*")))
+    if not found:
+        raise ValueError(f"pool 'drjit': no libnanothread beside {dr.__file__} (pool='tbb' runs on the engine's own threads)")
+    return found[0]
 
 
 def _need_native():
@@ -99,7 +118,7 @@ class _Queries:
 
     def occluded(self, org, dir=None, maxt=None, *, tmin=None, active=None, out=None, steps=None, tree: str = "auto",
                  precision: Optional[str] = None, alpha: Optional[str] = None, threads: int = 0, sample: bool = True,
-                 info: Optional[dict] = None):
+                 skip_invalid: bool = False, info: Optional[dict] = None):
         """Occlusion of each ray: True (1) where a triangle is hit with t in [tmin, maxt].
 
         Either columns, occluded(org, dir, maxt, tmin=None, active=None): org and dir as (x, y, z)
@@ -112,15 +131,17 @@ class _Queries:
         bool array). steps: a uint32 array of N, given each ray's exact traversal steps.
         tree: auto (Embree until a rebuild has timed the trees, then the fastest), srdh, sah,
         embree. precision, alpha, threads (0): this call's, else the tracer's. sample: False
-        keeps this call out of the learning. info: a dict given the tree, kind and version that
-        answered, and the steps' sum with `steps`."""
+        keeps this call out of the learning. skip_invalid: a ray the checks refuse (a NaN or
+        huge coordinate, no direction, a NaN or negative maxt) answers False untraced, as an
+        inactive one, instead of a ValueError. info: a dict given the tree, kind and version
+        that answered, and the steps' sum with `steps`."""
         t = self._engine()
         if dir is None:
             if maxt is not None or tmin is not None or active is not None:
                 raise TypeError("occluded(rays) takes no maxt, tmin or active: they are the (N, 8) array's columns")
             n = _length(org)
             out = np.empty(n, np.bool_) if out is None else out
-            got = t.occluded_rays(org, out, steps, tree, precision, alpha, int(threads), bool(sample))
+            got = t.occluded_rays(org, out, steps, tree, precision, alpha, int(threads), bool(sample), bool(skip_invalid))
         else:
             if maxt is None:
                 raise TypeError("occluded(org, dir, maxt): maxt is missing")
@@ -129,7 +150,7 @@ class _Queries:
             n = _length(ox)
             out = np.empty(n, np.bool_) if out is None else out
             got = t.occluded_columns(ox, oy, oz, dx, dy, dz, tmin, _maxt(maxt, n), active, out, steps, tree, precision, alpha,
-                                     int(threads), bool(sample))
+                                     int(threads), bool(sample), bool(skip_invalid))
         if info is not None:
             info.update(zip(("tree", "kind", "version", "traversal_steps"), got))
         return out
@@ -158,19 +179,22 @@ class LocalTracer(_Queries):
     our trees' triangle test ("fast" or "robust"; Embree's scene is always robust), alpha,
     learn (sample each call's rays and rebuild in the background), sample_share,
     max_sampled_rays, min_rebuild_rays, rebuild_drift (0: drift never rebuilds),
-    build_threads (0: every core), rotate_passes, refine. ValueError for a bad scene or option,
-    naming it."""
+    build_threads (0: every core), rotate_passes, refine; pool: where a call's blocks run when
+    threads > 1, "tbb" (the engine's own threads) or "drjit" (Dr.Jit's thread pool, drjit
+    imported: a renderer's calls run on the threads that ran its last kernel, which otherwise
+    spin beside the engine's). ValueError for a bad scene or option, naming it."""
 
     def __init__(self, positions, indices, *, threads: int = 1, precision: str = "fast", alpha: str = "exact",
                  learn: bool = True, sample_share: float = 1.0 / 32, max_sampled_rays: int = 65536,
                  min_rebuild_rays: int = 4096, rebuild_drift: float = 0.10, build_threads: int = 0,
-                 rotate_passes: int = 4, refine: bool = True):
+                 rotate_passes: int = 4, refine: bool = True, pool: str = "tbb"):
         native = _need_native()
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, not {precision!r}")
         p, i = _scene_arrays(positions, indices)
         self._t = native.Tracer(p, i, int(threads), precision, alpha, bool(learn), float(sample_share), int(max_sampled_rays),
-                                int(min_rebuild_rays), float(rebuild_drift), int(build_threads), int(rotate_passes), bool(refine))
+                                int(min_rebuild_rays), float(rebuild_drift), int(build_threads), int(rotate_passes), bool(refine),
+                                _pool_library(pool))
         self.threads = int(threads)
 
     def submit_rays(self, rays):

@@ -315,7 +315,7 @@ def _ray_test_service(client: Optional[Client], scene_id: str, rays, active=True
     are not sent and answer False.
 
     transport: None, "auto", "shm" or "bytes": Client.occluded_columns with that transport
-    (default the client's). The rays' columns are evaluated (service_columns: nothing is
+    (default the client's). The rays' columns are evaluated (ray_columns: nothing is
     launched for evaluated arrays) and read where Dr.Jit holds them; the native extension
     marks the lanes worth sending and packs them straight into the client's shared-memory
     region (shm) or into the request's bytes, and writes the
@@ -339,7 +339,7 @@ def _service_answers(client, scene_id, rays, active, transport, timings, **query
     if not _host_variant():  # a GPU variant's arrays: packed by Dr.Jit, read back as numpy
         return _service_by_hook(rays, active, send, timings)
     t0 = time.perf_counter()
-    org, dir, maxt, act = service_columns(rays, active)
+    org, dir, maxt, act = ray_columns(rays, active)
     t1 = time.perf_counter()
     out = np.empty(dr.width(rays), np.bool_)
     info = {}
@@ -406,8 +406,10 @@ def _entry(scene):
 def local_tracer(scene, **options) -> LocalTracer:
     """The srdh.LocalTracer of `scene` (its world-space triangles, scene_triangles), made at the
     first call with these options and kept for the scene while it lives (forget(scene) drops
-    it). options: LocalTracer's (threads: default every core; precision "fast"; learn, ...)."""
+    it). options: LocalTracer's (threads: default every core; pool: default "drjit", the calls
+    run on Dr.Jit's thread pool; precision "fast"; learn, ...)."""
     options.setdefault("threads", default_threads())
+    options.setdefault("pool", "drjit")
     key = tuple(sorted(options.items()))
     entry = _entry(scene)
     tracer = entry[1].get(key)
@@ -424,10 +426,12 @@ def attached_tracer(scene, client=None, scene_id: Optional[str] = None, **option
     closes it). client: a srdh.Client, or a server address (default $SRDH_SERVER); scene_id:
     the server's id of the scene's triangles (scene_triangles), default: uploaded through the
     client (upload: the same arrays, so the same triangles bit for bit). options:
-    AttachedTracer's (threads: default every core; precision "fast"; learn, sample_share, ...)."""
+    AttachedTracer's (threads: default every core; pool: default "drjit"; precision "fast";
+    learn, sample_share, ...)."""
     if client is None or isinstance(client, str):
         client = Client(client)
     options.setdefault("threads", default_threads())
+    options.setdefault("pool", "drjit")
     positions = indices = None
     if not scene_id:
         positions, indices = scene_triangles(scene)
@@ -464,36 +468,21 @@ def _full(mi, dr, v, n):
     return v if dr.width(v) == n else dr.gather(type(v), v, dr.zeros(mi.UInt32, n))
 
 
-def embedded_columns(rays, active=True):
-    """The columns LocalTracer.occluded reads for a mi.Ray3f, evaluated in one Dr.Jit launch,
-    with no copy and no compaction: ((o.x, o.y, o.z), (d.x, d.y, d.z), maxt, keep), keep the
-    lanes to trace (active, and sendable: no NaN or huge coordinate, a direction, a maxt >= 0)."""
-    mi, dr = _modules()
-    n = dr.width(rays)
-    o, d, maxt = rays.o, rays.d, mi.Float(rays.maxt)
-    keep = mi.Bool(active) & (maxt >= 0)
-    for v in (o.x, o.y, o.z, d.x, d.y, d.z):
-        keep &= dr.abs(v) <= _LARGE  # false for NaN
-    keep &= (d.x != 0) | (d.y != 0) | (d.z != 0)
-    cols = [_full(mi, dr, v, n) for v in (o.x, o.y, o.z, d.x, d.y, d.z, maxt, keep)]
-    dr.eval(*cols)
-    # The LLVM backend runs kernels asynchronously: the tracer reads this memory next, so this
-    # is the one wait a pass needs (the rays' own kernel and the mask's, together).
-    dr.sync_thread()
-    return tuple(cols[0:3]), tuple(cols[3:6]), cols[6], cols[7]
-
-
-def service_columns(rays, active=True):
-    """The columns Client.occluded_columns reads for a mi.Ray3f: ((o.x, o.y, o.z), (d.x, d.y,
+def ray_columns(rays, active=True):
+    """The columns a native path reads for a mi.Ray3f (LocalTracer.occluded in embedded and
+    attached modes, Client.occluded_columns in service mode): ((o.x, o.y, o.z), (d.x, d.y,
     d.z), maxt, active or None for every lane), evaluated (nothing is launched for arrays that
     are evaluated already, as a renderer's shadow rays are), with no copy and no mask kernel:
-    the lanes worth sending are found as they are packed (skip_unsendable)."""
+    the lanes worth tracing are found natively as the rays are read (LocalTracer's
+    skip_invalid, Client.occluded_columns' skip_unsendable: the same rule as pack_rays')."""
     mi, dr = _modules()
     n = dr.width(rays)
     cols = [_full(mi, dr, v, n) for v in (rays.o.x, rays.o.y, rays.o.z, rays.d.x, rays.d.y, rays.d.z, mi.Float(rays.maxt))]
     act = None if active is True else _full(mi, dr, mi.Bool(active), n)
     dr.eval(*cols, *(() if act is None else (act,)))
-    dr.sync_thread()  # the one wait: the native packing reads this memory next
+    # The LLVM backend runs kernels asynchronously: the native path reads this memory next, so
+    # this is the one wait a pass needs.
+    dr.sync_thread()
     return tuple(cols[0:3]), tuple(cols[3:6]), cols[6], act
 
 
@@ -505,10 +494,10 @@ def _ray_test_embedded(scene, rays, active=True, tracer: Optional[LocalTracer] =
     t0 = time.perf_counter()
     tracer = tracer or local_tracer(scene)
     n = dr.width(rays)
-    org, dir, maxt, keep = embedded_columns(rays, active)
+    org, dir, maxt, act = ray_columns(rays, active)
     t1 = time.perf_counter()
     out = np.empty(n, np.bool_)
-    tracer.occluded(org, dir, maxt, active=keep, out=out, **query)
+    tracer.occluded(org, dir, maxt, active=act, out=out, skip_invalid=True, **query)
     t2 = time.perf_counter()
     answers = mi.Bool(out)  # Dr.Jit maps the numpy buffer (it holds a reference): no copy
     t3 = time.perf_counter()

@@ -53,6 +53,30 @@ def test_embedded_ray_test_answers_as_scene_ray_test():
     assert smi.local_tracer(other) is not smi.local_tracer(scene)
 
 
+def test_the_calls_run_on_dr_jits_pool_and_answer_as_on_the_engines_own_threads():
+    scene = boxes_scene()
+    rays = rays_through(70000, seed=8)  # five blocks of 16,384 rays
+    tracer = smi.local_tracer(scene)
+    assert tracer is smi.local_tracer(scene, pool="drjit")  # the default in srdh.mitsuba
+    own = smi.local_tracer(scene, pool="tbb")
+    org, dir, maxt, act = smi.ray_columns(rays)
+    for tree in ("embree", "sah"):
+        ours = tracer.occluded(org, dir, maxt, tree=tree, sample=False)
+        theirs = own.occluded(org, dir, maxt, tree=tree, sample=False)
+        assert 0.05 < ours.mean() < 0.95 and np.array_equal(ours, theirs)
+    # A Dr.Jit kernel and a call on its pool, from two Python threads at once.
+    import threading
+    results = []
+    worker = threading.Thread(target=lambda: results.append(tracer.occluded(org, dir, maxt, tree="sah", sample=False)))
+    worker.start()
+    dr.eval(dr.sum(rays.o.x * 2))
+    worker.join(60)
+    assert len(results) == 1 and np.array_equal(results[0], theirs)
+    p, i = smi.scene_triangles(scene)
+    with pytest.raises(ValueError, match="pool must be one of"):
+        srdh.LocalTracer(p, i, pool="openmp")
+
+
 def test_embedded_equals_the_service_bit_for_bit_on_the_same_tree(client):
     scene = boxes_scene()
     sid = smi.upload(client, scene, precision="fast")
@@ -102,14 +126,25 @@ def test_embedded_masks_inactive_and_unsendable_lanes():
     r2 = mi.Ray3f(mi.Point3f([0, 0.5, 3], [0, 0.5, 0], [1, 1, 1]), mi.Vector3f(0, 0, -1))
     r2.maxt = mi.Float([2, 2, 2])
     assert smi.ray_test(scene, r2).numpy().tolist() == [True, True, False]
-    # The service pass finds the lanes to send natively: the same lanes as this mask.
+    # The native paths find the lanes to trace as they read the rays (the tracer's skip_invalid,
+    # the service's mark_sendable): the same lanes as pack_rays' mask.
     from srdh import _native
+    tracer = smi.local_tracer(scene)
     for r, a in ((rays, active), (r2, True)):
-        org, dir, maxt, keep = smi.embedded_columns(r, a)
-        o2, d2, m2, act = smi.service_columns(r, a)
+        lanes, _ = smi.pack_rays(r, a)
+        keep = np.zeros(dr.width(r), bool)
+        keep[lanes.numpy()] = True
+        o2, d2, m2, act = smi.ray_columns(r, a)
         marks = np.zeros(dr.width(r), np.uint8)
         _native.mark_sendable(*o2, *d2, None, m2, act, marks)
-        assert marks.astype(bool).tolist() == keep.numpy().tolist()
+        assert marks.astype(bool).tolist() == keep.tolist()
+        if r is rays:
+            with pytest.raises(ValueError, match="rays: ray 4: origin is NaN"):
+                tracer.occluded(o2, d2, m2, active=act, sample=False)  # without skip_invalid a bad lane is refused
+        before = tracer.stats()["rays_answered"]
+        got = tracer.occluded(o2, d2, m2, active=act, sample=False, skip_invalid=True)
+        assert tracer.stats()["rays_answered"] - before == keep.sum()  # exactly the kept lanes were traced
+        assert not got[~keep].any()
 
 
 def test_the_modes_are_chosen_and_checked(client):

@@ -131,7 +131,7 @@ def test_skip_unsendable_answers_false_for_rays_the_server_would_refuse(served):
         info = {}
         got = c.occluded_columns(sid, org, dir, maxt, active=active, skip_unsendable=True, tree="sah", transport=transport, info=info)
         assert info["rays"] == sent.sum() and np.array_equal(got[sent], want) and not got[~sent].any()
-    # Mitsuba's own definition of a sendable lane (srdh.mitsuba.embedded_columns' mask) is this one.
+    # The lanes sent are those mark_sendable marks (the rule LocalTracer's skip_invalid keeps).
     marks = np.zeros(len(rays), np.uint8)
     assert _native.mark_sendable(*org, *dir, None, maxt, active, marks) == sent.sum()
     assert np.array_equal(marks.astype(bool), sent)

@@ -3,8 +3,6 @@
 #include <fcntl.h>
 #include <sys/stat.h>
 #include <unistd.h>
-#include <xmmintrin.h>
-#include <emmintrin.h>
 
 #include <atomic>
 #include <cerrno>
@@ -15,46 +13,22 @@
 #include <limits>
 
 #include "absl/strings/str_cat.h"
+#include "core/rays/ray_check.h"
 #include "core/scene/file_source.h"
 
 namespace srdh {
 
 namespace {
-/// Embree's FLT_LARGE (common/math/constants.h): rays with a larger origin or direction
-/// component fail its ray.valid() assertion, which Debian's build keeps on; fuzz_rpc found
-/// that aborting the server through a sampled ray and a rebuild.
-constexpr float kMaxRayComponent = 1.844e18f;
 bool Beyond(const Vec3& v) {
   return std::fabs(v.x) > kMaxRayComponent || std::fabs(v.y) > kMaxRayComponent || std::fabs(v.z) > kMaxRayComponent;
 }
 
-/// Whether every ray passes ValidateRays' checks, in one branch-free SSE2 pass over the two
-/// halves of each ray (ox oy oz tmin, dx dy dz tmax), so that the common case costs a few
-/// instructions a ray; ValidateRays names the first fault when this says there is one. Each
-/// lane's test is false for NaN: |c| <= 1.844e18 for the six components (which also excludes
-/// infinities), 0 <= tmin <= FLT_MAX, tmax >= tmin, and |dx| + |dy| + |dz| > 0 (a sum of
-/// magnitudes is zero only when each is).
+/// Whether every ray passes (RayPassesChecks), without a branch per ray: the common case costs
+/// a few instructions a ray; ValidateRays names the first fault when this says there is one.
 bool AllRaysValid(std::span<const Ray> rays) {
-  const __m128 abs_mask = _mm_castsi128_ps(_mm_set1_epi32(0x7fffffff));
-  const float big = std::numeric_limits<float>::max(), inf = std::numeric_limits<float>::infinity();
-  const __m128 org_max = _mm_setr_ps(kMaxRayComponent, kMaxRayComponent, kMaxRayComponent, big);
-  const __m128 org_min = _mm_setr_ps(-inf, -inf, -inf, 0);
-  const __m128 dir_max = _mm_setr_ps(kMaxRayComponent, kMaxRayComponent, kMaxRayComponent, inf);
-  const __m128 lane3 = _mm_castsi128_ps(_mm_setr_epi32(0, 0, 0, -1));
-  const __m128 minus_inf = _mm_set1_ps(-inf);
-  __m128 ok = _mm_castsi128_ps(_mm_set1_epi32(-1));
-  __m128 length = _mm_set1_ps(1);  // the smallest |dx| + |dy| + |dz| seen, in lane 0
-  for (const Ray& r : rays) {
-    const __m128 a = _mm_loadu_ps(&r.org.x), b = _mm_loadu_ps(&r.dir.x);
-    // (-inf, -inf, -inf, tmin): lane 3 of the second test is tmax >= tmin.
-    const __m128 dir_min = _mm_or_ps(_mm_and_ps(lane3, a), _mm_andnot_ps(lane3, minus_inf));
-    ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmple_ps(_mm_and_ps(a, abs_mask), org_max), _mm_cmpge_ps(a, org_min)));
-    ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmple_ps(_mm_and_ps(b, abs_mask), dir_max), _mm_cmpge_ps(b, dir_min)));
-    const __m128 m = _mm_and_ps(b, abs_mask);
-    const __m128 sum = _mm_add_ss(_mm_add_ss(m, _mm_shuffle_ps(m, m, 1)), _mm_movehl_ps(m, m));
-    length = _mm_min_ss(length, sum);
-  }
-  return _mm_movemask_ps(ok) == 0xf && (_mm_movemask_ps(_mm_cmpgt_ss(length, _mm_setzero_ps())) & 1);
+  bool ok = true;
+  for (const Ray& r : rays) ok &= RayPassesChecks(r);
+  return ok;
 }
 }  // namespace
 
