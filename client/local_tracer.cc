@@ -1,6 +1,7 @@
 #include "client/local_tracer.h"
 
 #include <pthread.h>
+#include <xmmintrin.h>
 #include <tbb/parallel_for.h>
 #include <tbb/task_arena.h>
 
@@ -10,6 +11,7 @@
 
 #include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
+#include "core/device/embree_device.h"
 #include "core/rays/ray_check.h"
 #include "core/rays/ray_io.h"
 #include "core/scene/frame.h"
@@ -39,6 +41,46 @@ void GatherRays(size_t begin, size_t end, bool skip_invalid, RayAt ray, Keep kee
   index_of.resize(m);
 }
 
+/// GatherRays for columns, four rays at a time in SSE2 (seven or eight column loads, the checks
+/// on the columns as they are, two 4x4 transposes, two stores a ray), the rest one at a time.
+template <bool kTmin, bool kActive, bool kSkip>
+size_t GatherColumns(const RayColumns& c, size_t begin, size_t end, Ray* rays, uint32_t* index_of) {
+  size_t m = 0, i = begin;
+  for (; i + 4 <= end; i += 4) {
+    __m128 a0 = _mm_loadu_ps(&c.org_x[i]), a1 = _mm_loadu_ps(&c.org_y[i]), a2 = _mm_loadu_ps(&c.org_z[i]);
+    __m128 a3 = kTmin ? _mm_loadu_ps(&c.tmin[i]) : _mm_setzero_ps();
+    __m128 b0 = _mm_loadu_ps(&c.dir_x[i]), b1 = _mm_loadu_ps(&c.dir_y[i]), b2 = _mm_loadu_ps(&c.dir_z[i]), b3 = _mm_loadu_ps(&c.tmax[i]);
+    int keep = kSkip ? RaysPassChecks4(a0, a1, a2, a3, b0, b1, b2, b3) : 0xf;
+    if constexpr (kActive)
+      keep &= (c.active[i] != 0) | (c.active[i + 1] != 0) << 1 | (c.active[i + 2] != 0) << 2 | (c.active[i + 3] != 0) << 3;
+    _MM_TRANSPOSE4_PS(a0, a1, a2, a3);  // a_k: ox oy oz tmin of ray i + k
+    _MM_TRANSPOSE4_PS(b0, b1, b2, b3);  // b_k: dx dy dz tmax
+    const __m128 o[4] = {a0, a1, a2, a3}, d[4] = {b0, b1, b2, b3};
+    for (int k = 0; k < 4; ++k) {
+      _mm_storeu_ps(&rays[m].org.x, o[k]);
+      _mm_storeu_ps(&rays[m].dir.x, d[k]);
+      index_of[m] = static_cast<uint32_t>(i + k);
+      m += (keep >> k) & 1;
+    }
+  }
+  for (; i < end; ++i) {
+    rays[m] = Ray{{c.org_x[i], c.org_y[i], c.org_z[i]}, kTmin ? c.tmin[i] : 0.0f, {c.dir_x[i], c.dir_y[i], c.dir_z[i]}, c.tmax[i]};
+    index_of[m] = static_cast<uint32_t>(i);
+    m += (!kActive || c.active[i] != 0) & (!kSkip || RayPassesChecks(rays[m]));
+  }
+  return m;
+}
+
+using GatherFn = size_t (*)(const RayColumns&, size_t, size_t, Ray*, uint32_t*);
+
+/// The GatherColumns that fits the columns and the call.
+GatherFn GatherFor(const RayColumns& c, bool skip_invalid) {
+  static constexpr GatherFn kFns[8] = {&GatherColumns<false, false, false>, &GatherColumns<false, false, true>, &GatherColumns<false, true, false>,
+                                       &GatherColumns<false, true, true>,   &GatherColumns<true, false, false>,  &GatherColumns<true, false, true>,
+                                       &GatherColumns<true, true, false>,   &GatherColumns<true, true, true>};
+  return kFns[(c.tmin.empty() ? 0 : 4) + (c.active.empty() ? 0 : 2) + (skip_invalid ? 1 : 0)];
+}
+
 using service::SceneSnapshot;
 constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
 /// A block's bounds: at most enough rays for full octant buckets in the stream kernel, so that a
@@ -47,6 +89,9 @@ constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
 constexpr size_t kMaxBlockRays = 16384, kMinBlockRays = 4096;
 /// Sampled rays that the first snapshot's kinds are timed on before any rebuild.
 constexpr uint64_t kTimingRays = 1024;
+/// Of each call's sampled rays, those the drift rule observes (an even stride), and the most
+/// that wait for the background thread (beyond them, a call's are not observed).
+constexpr size_t kObservedPerCall = 512, kMaxObserveQueue = 8192;
 
 /// The server's learning policy with the tracer's share and drift: live rays observed in
 /// windows of min_rebuild_rays (at most 4096). Growth is the tracer's own rule (MaybeRebuild).
@@ -192,6 +237,7 @@ absl::Status LocalTracer::RunCall(Call& call, size_t blocks, size_t n, uint8_t* 
   call.blocks.assign(blocks, {});
   const size_t per = BlockRays(n, call.threads);
   RunBlocks(blocks, call.threads, [&](size_t i) {
+    DenormalsScope ieee;  // the checks as on any thread; the trace sets its own flush-to-zero
     // Each thread's copies, kept between calls: a block never starts on fresh pages.
     thread_local std::vector<Ray> rays;
     thread_local std::vector<uint32_t> index_of;
@@ -233,15 +279,13 @@ absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, c
   if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
   Call call = StartCall(q);
   const size_t per = BlockRays(n, call.threads);
-  const auto ray = [&](size_t i) {
-    return Ray{{c.org_x[i], c.org_y[i], c.org_z[i]}, c.tmin.empty() ? 0.0f : c.tmin[i], {c.dir_x[i], c.dir_y[i], c.dir_z[i]}, c.tmax[i]};
-  };
+  const GatherFn gather = GatherFor(c, call.skip_invalid);
   return RunCall(call, (n + per - 1) / per, n, occluded_out, q, [&](size_t b, size_t e, std::vector<Ray>& out, std::vector<uint32_t>& index_of) {
-    if (c.active.empty()) {
-      GatherRays(b, e, call.skip_invalid, ray, [](size_t) { return true; }, out, index_of);
-    } else {
-      GatherRays(b, e, call.skip_invalid, ray, [&](size_t i) { return c.active[i] != 0; }, out, index_of);
-    }
+    out.resize(e - b);
+    index_of.resize(e - b);
+    const size_t m = gather(c, b, e, out.data(), index_of.data());
+    out.resize(m);
+    index_of.resize(m);
   });
 }
 
@@ -303,7 +347,7 @@ void LocalTracer::Finish(Call& call, const LocalQuery& q) {
   }
   if (q.info && kind) *q.info = {service::TreeIdName(kind->tree), kind->name, call.snap->version, steps};
   rays_answered_.fetch_add(answered, std::memory_order_relaxed);
-  if (!sampled.empty()) Learn(*call.snap, sampled);
+  if (!sampled.empty()) Learn(call.snap, sampled);
 }
 
 absl::Status LocalTracer::Intersect(std::span<const Ray> rays, Hit* hits_out, int threads) {
@@ -320,18 +364,37 @@ absl::Status LocalTracer::Intersect(std::span<const Ray> rays, Hit* hits_out, in
   return absl::OkStatus();
 }
 
-void LocalTracer::Learn(const SceneSnapshot& snap, std::span<const Ray> sample) {
+void LocalTracer::Learn(const std::shared_ptr<const SceneSnapshot>& snap, std::span<const Ray> sample) {
   if (sink_) {  // attached: the server keeps the ray set, judges drift and rebuilds
     sink_(sample);
     std::lock_guard<std::mutex> lock(mu_);
     sampled_ += sample.size();
     return;
   }
-  // The gain on live rays, window by window: what drift is judged by.
-  if (options_.rebuild_drift > 0) learning_.Observe(snap, sample);
   std::lock_guard<std::mutex> lock(mu_);
+  if (options_.rebuild_drift > 0 && snap->srdh) QueueObservation(snap, sample);
   AddToReservoir(sample, false);
-  MaybeRebuild(snap);
+  MaybeRebuild(*snap);
+}
+
+void LocalTracer::QueueObservation(const std::shared_ptr<const SceneSnapshot>& snap, std::span<const Ray> sample) {
+  if (observe_snap_ != snap) {  // a new version: what waits was answered on the last one
+    observe_snap_ = snap;
+    observe_.clear();
+  }
+  const size_t k = std::min({sample.size(), kObservedPerCall, kMaxObserveQueue - observe_.size()});
+  for (size_t i = 0; i < k; ++i) observe_.push_back(sample[i * sample.size() / k]);
+  StartBuilder();
+}
+
+void LocalTracer::ObserveQueued(std::unique_lock<std::mutex>& lock) {
+  std::shared_ptr<const SceneSnapshot> snap = std::move(observe_snap_);
+  std::vector<Ray> rays = std::move(observe_);
+  observe_snap_.reset();
+  observe_.clear();
+  lock.unlock();
+  learning_.Observe(*snap, rays);  // the gain on live rays, window by window: what drift is judged by
+  lock.lock();
 }
 
 absl::Status LocalTracer::SubmitRays(std::span<const Ray> rays) {
@@ -415,8 +478,12 @@ void LocalTracer::BuilderLoop() {
   pthread_setname_np(pthread_self(), "srdh-learn");  // what a profiler or `top -H` shows
   std::unique_lock<std::mutex> lock(mu_);
   for (;;) {
-    wake_.wait(lock, [&] { return stop_ || pending_ || timing_pending_; });
+    wake_.wait(lock, [&] { return stop_ || pending_ || timing_pending_ || !observe_.empty(); });
     if (stop_) break;
+    if (!observe_.empty() && !pending_ && !timing_pending_) {
+      ObserveQueued(lock);
+      continue;
+    }
     if (timing_pending_ && !pending_) {  // a rebuild asked meanwhile times the kinds itself
       timing_pending_ = false;
       std::vector<Ray> rays = reservoir_;

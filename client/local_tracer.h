@@ -17,7 +17,8 @@
 //    build trained on (the reservoir doubled; at least `min_rebuild_rays`), or once the live
 //    rays' step reduction on the SRDH tree has fallen more than `rebuild_drift` below what it
 //    was at first (the camera moved; ObservedSteps, the drift rule of the server's learning
-//    policy, engine/learning.h);
+//    policy, engine/learning.h), observed on at most 512 of each call's sampled rays, traced
+//    counted by the background thread rather than the caller's;
 //  - one build at a time; queries never wait for it: each holds the snapshot it started on.
 #pragma once
 
@@ -202,7 +203,9 @@ class LocalTracer {
   void RunBlocks(size_t blocks, int threads, const std::function<void(size_t)>& body);
   Call StartCall(const LocalQuery& q) const;
   void Finish(Call& call, const LocalQuery& q);
-  void Learn(const service::SceneSnapshot& snap, std::span<const Ray> sample);
+  void Learn(const std::shared_ptr<const service::SceneSnapshot>& snap, std::span<const Ray> sample);
+  void QueueObservation(const std::shared_ptr<const service::SceneSnapshot>& snap, std::span<const Ray> sample);  ///< mu_ held
+  void ObserveQueued(std::unique_lock<std::mutex>& lock);  ///< the builder thread, mu_ held
   void AddToReservoir(std::span<const Ray> rays, bool whole);  ///< mu_ held
   void MaybeRebuild(const service::SceneSnapshot& snap);        ///< mu_ held
   void AskRebuild();                                             ///< mu_ held
@@ -227,6 +230,10 @@ class LocalTracer {
   uint64_t sampled_ = 0, seen_ = 0, fresh_ = 0, trained_on_ = 0, rng_ = 0x9e3779b97f4a7c15ull;
   bool pending_ = false, building_ = false, stop_ = false;
   bool timing_pending_ = false, timed_ = false;  // the first snapshot's kinds timed (before a rebuild)
+  // Sampled rays waiting for the builder thread to trace them counted on both trees (the drift
+  // rule's observations), off the callers' path; of one snapshot, bounded.
+  std::shared_ptr<const service::SceneSnapshot> observe_snap_;
+  std::vector<Ray> observe_;
   uint64_t done_ = 0, failed_ = 0;
   std::string last_error_;
   double last_build_ms_ = 0, last_all_hits_ms_ = 0, last_reduction_ = 0;

@@ -11,6 +11,7 @@
 #include <chrono>
 #include <cmath>
 #include <fstream>
+#include <functional>
 #include <limits>
 #include <string>
 #include <string_view>
@@ -19,6 +20,7 @@
 
 #include "client/local_tracer.h"
 #include "core/bvh/sah_builder.h"
+#include "core/device/embree_device.h"
 #include "core/embree/embree_scene.h"
 #include "core/scene/loaders.h"
 #include "core/workload/shadow_rays.h"
@@ -270,12 +272,70 @@ TEST(LocalTracerTest, BlocksRunOnTheCallersPoolAndBadRaysAreNamedOrSkipped) {
   EXPECT_NE(s.message().find("ray 7: tmin is greater than tmax"), std::string::npos) << s;
   ASSERT_TRUE((*t)->Occluded(cols, out.data(), {.tree = service::TreeId::kEmbree, .skip_invalid = true}).ok());
   EXPECT_EQ(out, want);
+  // A pool whose threads flush denormals (Dr.Jit's do): a denormal direction still counts as
+  // one, is rescaled and answered as on the caller's own thread.
+  ParallelFor flushing = [](size_t n, const std::function<void(size_t)>& body) {
+    for (size_t i = 0; i < n; ++i) {
+      FlushToZeroScope ftz;
+      body(i);
+    }
+  };
+  std::vector<Ray> tiny(room.rays.begin(), room.rays.end());
+  for (Ray& r : tiny) {
+    for (int a = 0; a < 3; ++a) r.dir[a] = std::ldexp(r.dir[a], -135);  // below 2^-126: denormal
+    r.tmax = std::numeric_limits<float>::infinity();
+  }
+  while (tiny.size() < 40000) tiny.insert(tiny.end(), tiny.begin(), tiny.begin() + room.rays.size());
+  auto flushed = LocalTracer::Create(room.scene, {.threads = 2, .parallel_for = flushing, .learn = false});
+  ASSERT_TRUE(flushed.ok()) << flushed.status();
+  for (service::TreeId tree : {service::TreeId::kEmbree, service::TreeId::kSah}) {
+    const std::vector<uint8_t> own = Answers(**t, tiny, {.tree = tree, .threads = 1});
+    EXPECT_GT(std::count(own.begin(), own.end(), 1), 1000) << "a closed room: rays without an end hit a wall";
+    EXPECT_EQ(Answers(**flushed, tiny, {.tree = tree}), own);
+    EXPECT_EQ(Answers(**flushed, tiny, {.tree = tree, .skip_invalid = true}), own) << "no ray skipped: none is zero";
+  }
   // The engine's own TBB threads give the same answers.
   auto tbb = LocalTracer::Create(room.scene, {.threads = 2, .learn = false});
   ASSERT_TRUE(tbb.ok()) << tbb.status();
   std::vector<uint8_t> theirs(many.size(), 7);
   ASSERT_TRUE((*tbb)->Occluded(cols, theirs.data(), {.tree = service::TreeId::kEmbree, .skip_invalid = true}).ok());
   EXPECT_EQ(theirs, want);
+}
+
+TEST(LocalTracerTest, ACameraThatMovesRebuildsByDriftOnAFewObservedRaysACall) {
+  const Room& room = TheRoom();
+  const std::string dir = testing::BundledScenes() + "/room";
+  Bvh sah = *BuildSahBvh(room.scene);
+  View a = *LoadView(dir + "/view.json"), b = a;
+  const Vec3 centre = room.scene.ComputeBounds().Center();
+  b.camera.eye = centre + 0.6f * (centre - a.camera.eye);
+  b.camera.eye.y = a.camera.eye.y;
+  b.camera.target = a.camera.eye;
+  std::vector<Ray> rays_a = GenerateShadowRays(room.scene, sah, a, {.resolution = 48, .seed = 2})->rays;
+  std::vector<Ray> rays_b = GenerateShadowRays(room.scene, sah, b, {.resolution = 48, .seed = 3})->rays;
+  // Growth never rebuilds here (min_rebuild_rays is the reservoir's bound): only drift can.
+  auto t = LocalTracer::Create(room.scene, {.sample_share = 1, .max_sampled_rays = 1 << 20, .min_rebuild_rays = 1 << 20,
+                                            .rebuild_drift = 0.05, .build_threads = 1});
+  ASSERT_TRUE(t.ok()) << t.status();
+  ASSERT_TRUE((*t)->SubmitRays(rays_a).ok());
+  ASSERT_TRUE((*t)->Rebuild().ok());
+  ASSERT_TRUE((*t)->WaitForRebuild(120s));
+  ASSERT_EQ((*t)->Stats().version, 2u);
+  // View A's traffic: the first windows (4,096 observed rays each, at most 512 a call).
+  const auto observed = [&] { return (*t)->Snapshot()->stats->observed.Rays(); };
+  const uint64_t want = 12u * std::min<size_t>(512, rays_a.size());
+  for (int i = 0; i < 12; ++i) Answers(**t, rays_a);
+  for (auto until = std::chrono::steady_clock::now() + 60s; observed() < want && std::chrono::steady_clock::now() < until;)
+    std::this_thread::sleep_for(10ms);
+  EXPECT_EQ(observed(), want) << "at most 512 of a call's sampled rays, each observed once";
+  EXPECT_EQ((*t)->Stats().version, 2u) << "no drift on the view it was trained on";
+  EXPECT_GT((*t)->Snapshot()->stats->observed.Reduction(), 0.1) << "the SRDH tree's gain, seen on live rays";
+  // View B's: the gain falls and a rebuild starts on its own.
+  for (auto until = std::chrono::steady_clock::now() + 60s; (*t)->Stats().version < 3 && std::chrono::steady_clock::now() < until;) {
+    Answers(**t, rays_b);
+    std::this_thread::sleep_for(5ms);
+  }
+  EXPECT_EQ((*t)->Stats().version, 3u) << "drift rebuilt";
 }
 
 TEST(LocalTracerTest, QueriesFromSeveralThreadsAcrossTheSwap) {

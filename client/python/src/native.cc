@@ -470,6 +470,9 @@ NB_MODULE(_native, m) {
   using srdh::Tracer;
   m.doc() = "srdh::LocalTracer, the engine in Python's own process (use srdh.LocalTracer, srdh.AttachedTracer), and the service path's packing";
   srdh::BindWire(m);
+  nb::class_<srdh::PoolPark>(m, "PoolPark")
+      .def(nb::init<const std::string&>(), "library"_a)
+      .def("release", &srdh::PoolPark::Release, nb::call_guard<nb::gil_scoped_release>());
   nb::class_<Engine>(m, "Engine")
       .def("occluded_columns", &Engine::OccludedColumns, "ox"_a.noconvert(), "oy"_a.noconvert(), "oz"_a.noconvert(), "dx"_a.noconvert(),
            "dy"_a.noconvert(), "dz"_a.noconvert(), "tmin"_a.noconvert().none(), "tmax"_a.noconvert(), "active"_a.noconvert().none(),

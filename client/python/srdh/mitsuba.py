@@ -33,7 +33,7 @@ import numpy as np
 
 from .client import _TRANSPORTS, Client, query_fields
 from .attached import AttachedTracer
-from .local import LocalTracer, default_threads
+from .local import LocalTracer, _need_native, _pool_library, default_threads
 
 # Past this magnitude the server refuses a ray (docs/design.md: Embree's FLT_LARGE); such rays,
 # and rays with a NaN, no direction or a negative maxt, are answered "not occluded" here without
@@ -343,7 +343,13 @@ def _service_answers(client, scene_id, rays, active, transport, timings, **query
     t1 = time.perf_counter()
     out = np.empty(dr.width(rays), np.bool_)
     info = {}
-    client.occluded_columns(scene_id, org, dir, maxt, active=act, out=out, skip_unsendable=True, info=info, **send.options)
+    # Dr.Jit's workers, done with the rays' kernel, would spin for work for milliseconds on the
+    # cores a local server answers on: parked asleep for the call.
+    park = _need_native().PoolPark(_pool_library("drjit"))
+    try:
+        client.occluded_columns(scene_id, org, dir, maxt, active=act, out=out, skip_unsendable=True, info=info, **send.options)
+    finally:
+        park.release()
     t2 = time.perf_counter()
     answers = mi.Bool(out)  # Dr.Jit maps the numpy buffer (it holds a reference): no copy
     t3 = time.perf_counter()

@@ -52,4 +52,11 @@ FlushToZeroScope::FlushToZeroScope() : saved_(_mm_getcsr()) {
 
 FlushToZeroScope::~FlushToZeroScope() { _mm_setcsr(saved_); }
 
+DenormalsScope::DenormalsScope() : saved_(_mm_getcsr()) {
+  _MM_SET_FLUSH_ZERO_MODE(_MM_FLUSH_ZERO_OFF);
+  _MM_SET_DENORMALS_ZERO_MODE(_MM_DENORMALS_ZERO_OFF);
+}
+
+DenormalsScope::~DenormalsScope() { _mm_setcsr(saved_); }
+
 }  // namespace srdh

@@ -32,4 +32,19 @@ class FlushToZeroScope {
   unsigned int saved_;
 };
 
+/// Denormals honoured, neither flushed nor read as zero, on this thread for the scope's lifetime
+/// (the previous MXCSR restored after): for the checks and moves of rays on a thread whose owner
+/// flushes them (Dr.Jit's workers do), where a denormal direction must still count as non-zero
+/// and be rescaled (core/scene/frame.h), as on any other thread.
+class DenormalsScope {
+ public:
+  DenormalsScope();
+  ~DenormalsScope();
+  DenormalsScope(const DenormalsScope&) = delete;
+  DenormalsScope& operator=(const DenormalsScope&) = delete;
+
+ private:
+  unsigned int saved_;
+};
+
 }  // namespace srdh

@@ -35,4 +35,19 @@ inline bool RayPassesChecks(const Ray& r) {
   return _mm_movemask_ps(ok) == 0xf && (_mm_movemask_ps(_mm_cmpgt_ss(length, _mm_setzero_ps())) & 1);
 }
 
+/// RayPassesChecks for four rays given as columns (lane k of each register: ray k's ox, oy, oz,
+/// tmin, dx, dy, dz, tmax), as a 4-bit mask (bit k: ray k passes). The same tests, in the same
+/// order of additions for the direction's length, so that the two never disagree.
+inline int RaysPassChecks4(__m128 ox, __m128 oy, __m128 oz, __m128 tmin, __m128 dx, __m128 dy, __m128 dz, __m128 tmax) {
+  const __m128 abs_mask = _mm_castsi128_ps(_mm_set1_epi32(0x7fffffff));
+  const __m128 limit = _mm_set1_ps(kMaxRayComponent), big = _mm_set1_ps(std::numeric_limits<float>::max()), zero = _mm_setzero_ps();
+  const auto within = [&](__m128 v) { return _mm_cmple_ps(_mm_and_ps(v, abs_mask), limit); };  // false for NaN and inf
+  __m128 ok = _mm_and_ps(_mm_and_ps(within(ox), within(oy)), within(oz));
+  ok = _mm_and_ps(ok, _mm_and_ps(_mm_and_ps(within(dx), within(dy)), within(dz)));
+  ok = _mm_and_ps(ok, _mm_and_ps(_mm_cmpge_ps(tmin, zero), _mm_cmple_ps(tmin, big)));
+  ok = _mm_and_ps(ok, _mm_cmpge_ps(tmax, tmin));
+  const __m128 length = _mm_add_ps(_mm_add_ps(_mm_and_ps(dx, abs_mask), _mm_and_ps(dy, abs_mask)), _mm_and_ps(dz, abs_mask));
+  return _mm_movemask_ps(_mm_and_ps(ok, _mm_cmpgt_ps(length, zero)));
+}
+
 }  // namespace srdh
