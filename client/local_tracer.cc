@@ -89,9 +89,9 @@ constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
 constexpr size_t kMaxBlockRays = 16384, kMinBlockRays = 4096;
 /// Sampled rays that the first snapshot's kinds are timed on before any rebuild.
 constexpr uint64_t kTimingRays = 1024;
-/// Of each call's sampled rays, those the drift rule observes (an even stride), and the most
-/// that wait for the background thread (beyond them, a call's are not observed).
-constexpr size_t kObservedPerCall = 512, kMaxObserveQueue = 8192;
+/// Observed rays (LearningPolicy::ObservedPart of each call's sample) that may wait for the
+/// background thread; past them, a call's are not observed.
+constexpr size_t kMaxObserveQueue = 8192;
 
 /// The server's learning policy with the tracer's share and drift: live rays observed in
 /// windows of min_rebuild_rays (at most 4096). Growth is the tracer's own rule (MaybeRebuild).
@@ -382,8 +382,9 @@ void LocalTracer::QueueObservation(const std::shared_ptr<const SceneSnapshot>& s
     observe_snap_ = snap;
     observe_.clear();
   }
-  const size_t k = std::min({sample.size(), kObservedPerCall, kMaxObserveQueue - observe_.size()});
-  for (size_t i = 0; i < k; ++i) observe_.push_back(sample[i * sample.size() / k]);
+  if (observe_.size() >= kMaxObserveQueue) return;  // the background thread is behind: this call's are not observed
+  const std::vector<Ray> part = service::LearningPolicy::ObservedPart(sample);
+  observe_.insert(observe_.end(), part.begin(), part.end());
   StartBuilder();
 }
 

@@ -5,6 +5,8 @@
 // sample to its ray set and starts the rebuild.
 #pragma once
 
+#include <algorithm>
+
 #include <cstdint>
 #include <span>
 #include <vector>
@@ -55,6 +57,15 @@ class LearningPolicy {
   /// windows of drift_window_rays (ObserveSteps).
   void Observe(const SceneSnapshot& snap, std::span<const Ray> sample) const {
     ObserveSteps(snap, sample, options_.rebuild.drift_window_rays);
+  }
+  /// Of a call's sampled rays, those the drift rule observes: at most kObservedPerCall, an even
+  /// stride of them, so that observing costs a bounded few counted traversals a call.
+  static constexpr size_t kObservedPerCall = 512;
+  static std::vector<Ray> ObservedPart(std::span<const Ray> sample) {
+    const size_t k = std::min(sample.size(), kObservedPerCall);
+    std::vector<Ray> part(k);
+    for (size_t i = 0; i < k; ++i) part[i] = sample[i * sample.size() / k];
+    return part;
   }
   /// Whether the scene rebuilds now (DecideRebuild), no rebuild of it queued or running.
   RebuildDecision Decide(uint64_t ray_set_size, uint64_t fresh, const SceneSnapshot& snap) const {

@@ -201,7 +201,7 @@ void SrdhService::LearnFrom(const std::shared_ptr<SceneEntry>& e, const SceneSna
                             const SceneFrame::Moves& moves, double fraction, StatsMode stats) {
   DropRays(moves.misses, &rays);
   std::vector<Ray> sample = learning_.Sample(rays, fraction);
-  if (stats != StatsMode::kOff) learning_.Observe(snap, sample);
+  if (stats != StatsMode::kOff) learning_.Observe(snap, LearningPolicy::ObservedPart(sample));
   e->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted
   MaybeAutoRebuild(e);
 }

@@ -16,17 +16,21 @@ namespace srdh::service {
 namespace fs = std::filesystem;
 
 namespace {
-/// Algorithm R over `rays` into `set`, `seen` rays offered before.
-void Sample(std::span<const Ray> rays, uint64_t cap, std::vector<Ray>& set, uint64_t& seen, std::mt19937_64& rng) {
+/// Algorithm R over `rays` into `set`, `seen` rays offered before: the rays that entered it.
+uint64_t Sample(std::span<const Ray> rays, uint64_t cap, std::vector<Ray>& set, uint64_t& seen, std::mt19937_64& rng) {
+  uint64_t entered = 0;
   for (const Ray& r : rays) {
     ++seen;
     if (set.size() < cap) {
       set.push_back(r);
+      ++entered;
     } else {
       uint64_t j = std::uniform_int_distribution<uint64_t>(0, seen - 1)(rng);
       if (j < cap) set[j] = r;
+      entered += j < cap;
     }
   }
+  return entered;
 }
 
 /// The count of rays a part's replica was sent (its .seen file); the part's size when the
@@ -62,19 +66,22 @@ absl::Status RayReservoir::Gone() const {
 }
 
 absl::StatusOr<uint64_t> RayReservoir::Add(std::span<const Ray> rays, uint64_t cap) {
-  uint64_t size;
+  uint64_t size, entered;
   {
     std::lock_guard<std::mutex> lock(mu_);
     if (deleted_) return Gone();
     dirty_ |= !rays.empty();
-    Sample(rays, cap, set_, seen_, rng_);
+    entered = Sample(rays, cap, set_, seen_, rng_);
     // A durable write in progress replaces the set when it is done: what is sampled
     // meanwhile is kept aside (at most a set's worth) and sampled in again after it.
     if (durable_writes_ > 0)
       for (size_t i = 0; i < rays.size() && traffic_during_write_.size() < cap; ++i) traffic_during_write_.push_back(rays[i]);
     size = set_.size();
   }
-  since_build_ += rays.size();
+  // Traffic counts as it enters the set: once the set is full, fewer and fewer of a sampled
+  // ray stream's rays do (cap / seen), so a steady stream rebuilds at longer and longer
+  // intervals instead of every quarter set.
+  since_build_ += entered;
   return size;
 }
 

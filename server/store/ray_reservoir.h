@@ -54,7 +54,8 @@ class RayReservoir {
   /// rays its replica was sent, so the result is a uniform sample of all of them. Parts that
   /// cannot be read are skipped and named in `skipped`.
   std::vector<Ray> Merged(std::vector<std::string>* skipped = nullptr);
-  /// Rays offered since the last successful rebuild.
+  /// Rays since the last successful rebuild: every ray AddDurably was given (SubmitRays), and
+  /// those of Add (sampled traffic) that entered the set.
   uint64_t SinceBuild() const { return since_build_.load(); }
   void MarkBuilt() { since_build_ = 0; }
 
