@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <cmath>
 
 #include "core/bvh/traverse.h"
 #include "core/trace/trace.h"
@@ -14,9 +15,21 @@ std::vector<Ray> SampleRays(std::span<const Ray> rays, double fraction) {
   if (!(fraction > 0) || rays.empty()) return sample;
   static std::atomic<uint64_t> calls{0};
   uint64_t salt = SplitMix64(calls.fetch_add(1, std::memory_order_relaxed) + 0x5a17);
-  double p = std::min(1.0, fraction);
-  for (size_t i = 0; i < rays.size(); ++i)
-    if (static_cast<double>(SplitMix64(salt ^ i) >> 11) * 0x1p-53 < p) sample.push_back(rays[i]);
+  const double p = std::min(1.0, fraction);
+  if (p >= 1) return std::vector<Ray>(rays.begin(), rays.end());
+  // Independent draws of probability p, taken as the gaps between the rays drawn: each gap is
+  // geometric, floor(ln u / ln(1 - p)) for a uniform u in (0, 1], so the cost is per ray drawn
+  // rather than per ray offered (at 1%, a hundredth of a hash per ray).
+  const double scale = 1.0 / std::log1p(-p);
+  sample.reserve(static_cast<size_t>(p * static_cast<double>(rays.size()) * 1.1) + 16);
+  uint64_t draw = 0;
+  for (size_t i = 0;; ++i) {
+    const double u = static_cast<double>((SplitMix64(salt ^ draw++) >> 11) + 1) * 0x1p-53;  // (0, 1]
+    const double gap = std::floor(std::log(u) * scale);
+    if (!(gap < static_cast<double>(rays.size() - i))) break;
+    i += static_cast<size_t>(gap);
+    sample.push_back(rays[i]);
+  }
   return sample;
 }
 

@@ -12,9 +12,10 @@
 
 namespace srdh::service {
 
-/// Each ray independently with probability `fraction` (clamped to [0, 1]), by a hash of a
-/// per-call salt and its index: a fixed stride would keep one light of every pixel when it
-/// divides the number of lights. Successive calls draw different samples.
+/// Each ray independently with probability `fraction` (clamped to [0, 1]), drawn as geometric
+/// gaps from hashes of a per-call salt (the cost is per ray drawn): a fixed stride would keep
+/// one light of every pixel when it divides the number of lights. Successive calls draw
+/// different samples.
 std::vector<Ray> SampleRays(std::span<const Ray> rays, double fraction);
 
 /// Traces `sample` counted on the snapshot's SRDH tree and on its SAH tree under the SAH

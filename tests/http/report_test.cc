@@ -305,6 +305,21 @@ TEST(TrafficTest, SamplesAreIndependentDrawsOfTheFraction) {
   std::vector<Ray> a = SampleRays(rays, 0.1), b = SampleRays(rays, 0.1);
   EXPECT_NEAR(double(a.size()), 2000, 200);
   EXPECT_NEAR(double(b.size()), 2000, 200);
+  // Independent draws: every ray as likely, whatever its place (the first and last quarters
+  // alike), and the gaps between drawn rays geometric (about 10% of them are 1).
+  size_t first = 0, last = 0, adjacent = 0;
+  for (int k = 0; k < 50; ++k) {
+    std::vector<Ray> s = SampleRays(rays, 0.1);
+    for (size_t j = 0; j < s.size(); ++j) {
+      first += s[j].org.x < 5000, last += s[j].org.x >= 15000;
+      adjacent += j > 0 && s[j].org.x == s[j - 1].org.x + 1;
+      if (j > 0) ASSERT_GT(s[j].org.x, s[j - 1].org.x) << "each ray at most once, in order";
+    }
+  }
+  EXPECT_NEAR(double(first), 50 * 500, 50 * 500 * 0.05);
+  EXPECT_NEAR(double(last), 50 * 500, 50 * 500 * 0.05);
+  EXPECT_NEAR(double(adjacent) / (50 * 2000), 0.1, 0.01);
+  EXPECT_NEAR(double(SampleRays(rays, 0.001).size()), 20, 15);
   bool same = a.size() == b.size() && std::equal(a.begin(), a.end(), b.begin(), [](const Ray& x, const Ray& y) { return x.org.x == y.org.x; });
   EXPECT_FALSE(same);  // another call, another salt
 }
