@@ -1,5 +1,6 @@
 #include "rpc/convert.h"
 
+#include <cstring>
 #include <filesystem>
 
 #include "absl/strings/str_cat.h"
@@ -68,13 +69,21 @@ grpc::Status ToGrpc(const absl::Status& s) {
   return grpc::Status(static_cast<grpc::StatusCode>(s.code()), msg);
 }
 
-absl::StatusOr<std::vector<Ray>> UnpackRays(const std::string& bytes, const char* field) {
-  return ParseRays({reinterpret_cast<const uint8_t*>(bytes.data()), bytes.size()}, field);
+absl::StatusOr<std::vector<Ray>> UnpackRays(const std::string& bytes, const char* field, int threads) {
+  return ParseRays({reinterpret_cast<const uint8_t*>(bytes.data()), bytes.size()}, field, threads);
 }
 
 std::string PackBits(const std::vector<uint8_t>& occluded) {
   std::string bits((occluded.size() + 7) / 8, '\0');
-  for (size_t i = 0; i < occluded.size(); ++i)
+  size_t i = 0;
+  // Eight answers (bytes of 0 or 1) into one byte at a time: the multiply moves byte k's low
+  // bit to bit 56 + k, and no two partial products meet.
+  for (; i + 8 <= occluded.size(); i += 8) {
+    uint64_t v;
+    std::memcpy(&v, occluded.data() + i, 8);
+    bits[i / 8] = static_cast<char>(((v & 0x0101010101010101ull) * 0x0102040810204080ull) >> 56);
+  }
+  for (; i < occluded.size(); ++i)
     if (occluded[i]) bits[i / 8] = static_cast<char>(bits[i / 8] | (1 << (i % 8)));
   return bits;
 }

@@ -61,7 +61,8 @@ class Region {
   /// The `count` rays at byte `offset`, copied out and checked (as a `rays` field is);
   /// OUT_OF_RANGE when they do not lie within the region. The client may rewrite them
   /// meanwhile: the copy is what is checked and traced.
-  absl::StatusOr<std::vector<Ray>> ReadRays(uint64_t offset, uint64_t count) const;
+  /// Checked on `threads` threads (a large batch).
+  absl::StatusOr<std::vector<Ray>> ReadRays(uint64_t offset, uint64_t count, int threads = 1) const;
   /// The `size` bytes at `offset`, or null when they do not lie within the region (a doorbell's
   /// control block). The client may write them at any time.
   uint8_t* At(uint64_t offset, uint64_t size) const { return WithinRegion(size_, offset, size) ? base_ + offset : nullptr; }

@@ -218,10 +218,10 @@ absl::Status SrdhService::ServeOccluded(const RequestOrigin& from, const v1::Occ
     if (!r.ok()) return r.status();
     region = std::move(*r);
     if (absl::Status s = CheckBatch(req.shm().ray_count(), store_.limits()); !s.ok()) return s;
-    rays = region->ReadRays(req.shm().rays_offset(), req.shm().ray_count());
+    rays = region->ReadRays(req.shm().rays_offset(), req.shm().ray_count(), ThreadsFor(req.shm().ray_count()));
   } else {
     if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
-    rays = UnpackRays(req.rays(), "rays");
+    rays = UnpackRays(req.rays(), "rays", ThreadsFor(req.rays().size() / sizeof(Ray)));
   }
   if (!rays.ok()) return rays.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call
@@ -232,7 +232,7 @@ absl::Status SrdhService::ServeOccluded(const RequestOrigin& from, const v1::Occ
   QueryOptions o;
   QueryDefaults defaults{(*entry)->DefaultPrecision().value_or(options_.precision), options_.alpha, options_.stats};
   if (absl::Status s = ToQueryOptions(req, defaults, &o); !s.ok()) return s;
-  o.threads = rays->size() >= options_.parallel_batch_rays ? options_.threads : 1;
+  o.threads = ThreadsFor(rays->size());
   // The deadline is checked here too, not only through IsCancelled(): gRPC's timer may fire
   // after a fast batch is done, and a passed deadline must not answer OK.
   o.cancelled = [from] { return from.Gone(); };

@@ -25,7 +25,7 @@
 
 namespace srdh::service {
 struct ServiceOptions {
-  /// Batches of at least this many rays are traced on all --threads cores; smaller ones on
+  /// Batches of at least this many rays are checked and traced on all --threads cores; smaller ones on
   /// the handler's own thread (gRPC runs handlers concurrently).
   uint64_t parallel_batch_rays = 16384;
   int threads = 0;
@@ -88,6 +88,9 @@ class SrdhService final : public v1::Srdh::Service {
   const ServiceOptions& options() const { return options_; }
 
  private:
+  /// Threads a batch of `rays` is checked and traced on: all --threads from
+  /// parallel_batch_rays on, else the handler's own.
+  int ThreadsFor(uint64_t rays) const { return rays >= options_.parallel_batch_rays ? options_.threads : 1; }
   /// The caller of `method`, checked against the role MethodRoles() gives it.
   absl::StatusOr<Caller> Admit(grpc::ServerContext* ctx, const char* method) const;
   /// Admit, then the caller's stream registered (the per-caller bound).

@@ -187,6 +187,13 @@ TEST(ConvertTest, QueryOptionsAndTheFirstUnknownValue) {
 TEST(ConvertTest, PackedBits) {
   EXPECT_EQ(PackBits({1, 0, 0, 0, 0, 0, 0, 1, 1}), std::string("\x81\x01", 2));
   EXPECT_EQ(PackBits({}), "");
+  // Eight at a time and the rest one by one: every bit where its ray is, for any pattern.
+  std::vector<uint8_t> answers(1003);
+  for (size_t i = 0; i < answers.size(); ++i) answers[i] = (i * 2654435761u >> 7) % 3 == 0;
+  const std::string bits = PackBits(answers);
+  ASSERT_EQ(bits.size(), 126u);
+  for (size_t i = 0; i < answers.size(); ++i) ASSERT_EQ((bits[i / 8] >> (i % 8)) & 1, answers[i]) << i;
+  for (size_t i = answers.size(); i < 8 * bits.size(); ++i) ASSERT_EQ((bits[i / 8] >> (i % 8)) & 1, 0) << i;
 }
 
 StatsReport SampleReport() {

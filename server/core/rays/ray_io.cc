@@ -4,6 +4,10 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <tbb/parallel_for.h>
+#include <tbb/task_arena.h>
+
+#include <algorithm>
 #include <atomic>
 #include <cerrno>
 #include <random>
@@ -54,13 +58,33 @@ absl::Status ValidateRays(std::span<const Ray> rays) {
   return absl::OkStatus();
 }
 
-absl::StatusOr<std::vector<Ray>> ParseRays(std::span<const uint8_t> bytes, const std::string& what) {
+absl::Status ValidateRays(std::span<const Ray> rays, int threads) {
+  constexpr size_t kChunk = 16384;
+  if (threads == 1 || rays.size() < 4 * kChunk) return ValidateRays(rays);
+  std::atomic<bool> all{true};
+  tbb::task_arena arena(threads > 0 ? threads : tbb::task_arena::automatic);
+  arena.execute([&] {
+    tbb::parallel_for(size_t{0}, (rays.size() + kChunk - 1) / kChunk, [&](size_t c) {
+      if (!AllRaysValid(rays.subspan(c * kChunk, std::min(kChunk, rays.size() - c * kChunk)))) all = false;
+    });
+  });
+  return all ? absl::OkStatus() : ValidateRays(rays);  // names the first bad ray
+}
+
+absl::StatusOr<std::vector<Ray>> ParseRays(std::span<const uint8_t> bytes, const std::string& what, int threads) {
   if (bytes.size() % sizeof(Ray) != 0)
     return absl::InvalidArgumentError(absl::StrCat(what, ": ", bytes.size(),
                                                    " bytes is not a whole number of 32-byte rays"));
-  std::vector<Ray> rays(bytes.size() / sizeof(Ray));
-  if (!bytes.empty()) std::memcpy(rays.data(), bytes.data(), bytes.size());
-  if (absl::Status s = ValidateRays(rays); !s.ok())
+  std::vector<Ray> rays;
+  if (reinterpret_cast<uintptr_t>(bytes.data()) % alignof(Ray) == 0) {
+    // Copied straight in (no zeroed vector first): the records are Rays where they lie.
+    const Ray* first = reinterpret_cast<const Ray*>(bytes.data());
+    rays.assign(first, first + bytes.size() / sizeof(Ray));
+  } else {
+    rays.resize(bytes.size() / sizeof(Ray));
+    if (!bytes.empty()) std::memcpy(rays.data(), bytes.data(), bytes.size());
+  }
+  if (absl::Status s = ValidateRays(rays, threads); !s.ok())
     return absl::InvalidArgumentError(absl::StrCat(what, ": ", s.message()));
   return rays;
 }

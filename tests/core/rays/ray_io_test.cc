@@ -3,8 +3,10 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstring>
 #include <limits>
 
+#include "core/rays/ray_check.h"
 #include "core/rays/ray_io.h"
 #include "test_env.h"
 
@@ -62,6 +64,37 @@ TEST(RayIoTest, EachBadRayIsNamedByIndexAndFault) {
   std::vector<Ray> many(10000, Good());
   many[7777].dir = {0, 0, 0};
   EXPECT_THAT(std::string(ValidateRays(many).message()), HasSubstr("ray 7777: direction is zero"));
+  // Each case through the four-ray column check too (RaysPassChecks4 and RayPassesChecks agree
+  // on every lane), and with the good ones.
+  for (const Case& c : cases) {
+    const Ray four[4] = {Good(), c.bad, ok[3], ok[4]};
+    __m128 col[8];
+    for (int k = 0; k < 8; ++k)
+      col[k] = _mm_setr_ps(reinterpret_cast<const float*>(&four[0])[k], reinterpret_cast<const float*>(&four[1])[k],
+                           reinterpret_cast<const float*>(&four[2])[k], reinterpret_cast<const float*>(&four[3])[k]);
+    EXPECT_EQ(RaysPassChecks4(col[0], col[1], col[2], col[3], col[4], col[5], col[6], col[7]), 0b1101) << c.fault;
+    EXPECT_FALSE(RayPassesChecks(c.bad)) << c.fault;
+  }
+  for (const Ray& r : ok) EXPECT_TRUE(RayPassesChecks(r));
+}
+
+TEST(RayIoTest, ALargeBatchIsCheckedOnSeveralThreadsAndNamesTheSameRay) {
+  std::vector<Ray> many(300000, Good());
+  EXPECT_TRUE(ValidateRays(many, 2).ok());
+  many[250001].tmin = -1;
+  many[123456].dir = {0, 0, 0};  // the first bad one, in another chunk
+  EXPECT_EQ(ValidateRays(many, 2), ValidateRays(many));
+  EXPECT_THAT(std::string(ValidateRays(many, 0).message()), HasSubstr("ray 123456: direction is zero"));
+  // ParseRays from bytes that are not aligned as rays are: the same rays, the same checks.
+  std::vector<uint8_t> bytes(1 + many.size() * sizeof(Ray));
+  std::memcpy(bytes.data() + 1, many.data(), many.size() * sizeof(Ray));
+  absl::StatusOr<std::vector<Ray>> parsed = ParseRays({bytes.data() + 1, many.size() * sizeof(Ray)}, "rays", 2);
+  EXPECT_THAT(std::string(parsed.status().message()), HasSubstr("rays: ray 123456: direction is zero"));
+  many[123456] = many[250001] = Good();
+  std::memcpy(bytes.data() + 1, many.data(), many.size() * sizeof(Ray));
+  parsed = ParseRays({bytes.data() + 1, many.size() * sizeof(Ray)}, "rays", 2);
+  ASSERT_TRUE(parsed.ok()) << parsed.status();
+  EXPECT_EQ(std::memcmp(parsed->data(), many.data(), many.size() * sizeof(Ray)), 0);
 }
 
 TEST(RayIoTest, WrongSizesAndMissingFiles) {
