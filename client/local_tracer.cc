@@ -9,9 +9,7 @@
 #include <cmath>
 #include <cstring>
 
-#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
-#include "core/device/embree_device.h"
 #include "core/rays/ray_check.h"
 #include "core/rays/ray_io.h"
 #include "core/scene/frame.h"
@@ -83,10 +81,6 @@ GatherFn GatherFor(const RayColumns& c, bool skip_invalid) {
 
 using service::SceneSnapshot;
 constexpr uint64_t kMinRebuildRays = 16;  // the server's --min-rays default
-/// A block's bounds: at most enough rays for full octant buckets in the stream kernel, so that a
-/// block's copies (rays, indices, answers) stay in cache and off fresh pages; at least enough
-/// that a block's fixed cost (a snapshot's kind chosen, its statistics counted) stays small.
-constexpr size_t kMaxBlockRays = 16384, kMinBlockRays = 4096;
 /// Sampled rays that the first snapshot's kinds are timed on before any rebuild.
 constexpr uint64_t kTimingRays = 1024;
 /// Observed rays (LearningPolicy::ObservedPart of each call's sample) that may wait for the
@@ -115,19 +109,6 @@ absl::Status CheckOptions(const LocalTracerOptions& o) {
   return absl::OkStatus();
 }
 
-/// `s` (whose message begins "ray I: ", I an index into a gathered batch) with I replaced by
-/// the caller's index `index_of[I]` (without index_of, `offset + I`), and "rays: " before it.
-absl::Status Renamed(const absl::Status& s, std::span<const uint32_t> index_of, size_t offset = 0) {
-  absl::string_view msg = s.message();
-  size_t i = 0, digits = 0;
-  if (absl::StartsWith(msg, "ray ")) {
-    while (4 + digits < msg.size() && msg[4 + digits] >= '0' && msg[4 + digits] <= '9') i = i * 10 + (msg[4 + digits++] - '0');
-    if (digits && i < index_of.size()) return absl::Status(s.code(), absl::StrCat("rays: ray ", index_of[i], msg.substr(4 + digits)));
-    if (digits && index_of.empty()) return absl::Status(s.code(), absl::StrCat("rays: ray ", offset + i, msg.substr(4 + digits)));
-  }
-  return absl::Status(s.code(), absl::StrCat("rays: ", msg));
-}
-
 }  // namespace
 
 struct LocalTracer::Arena {
@@ -136,7 +117,12 @@ struct LocalTracer::Arena {
 };
 
 LocalTracer::LocalTracer(const LocalTracerOptions& options)
-    : options_(options), arena_(options.threads > 1 ? std::make_unique<Arena>(options.threads) : nullptr), learning_(LearningOf(options)) {}
+    : options_(options), arena_(options.threads > 1 ? std::make_unique<Arena>(options.threads) : nullptr), learning_(LearningOf(options)) {
+  if (arena_)
+    on_arena_ = [arena = arena_.get()](size_t tasks, const std::function<void(size_t)>& body) {
+      arena->arena.execute([&] { tbb::parallel_for(size_t{0}, tasks, [&](size_t i) { body(i); }); });
+    };
+}
 
 absl::StatusOr<std::unique_ptr<LocalTracer>> LocalTracer::Create(std::span<const float> positions, std::span<const uint32_t> indices,
                                                                  const LocalTracerOptions& options) {
@@ -211,60 +197,33 @@ std::shared_ptr<const SceneSnapshot> LocalTracer::Snapshot() const {
   return snap_;
 }
 
-size_t LocalTracer::BlockRays(size_t rays, int threads) {
-  const size_t even = (rays + static_cast<size_t>(threads) - 1) / static_cast<size_t>(threads);
-  return std::clamp(even, kMinBlockRays, kMaxBlockRays);
-}
-
-void LocalTracer::RunBlocks(size_t blocks, int threads, const std::function<void(size_t)>& body) {
-  if (blocks == 1 || threads == 1) {
-    for (size_t i = 0; i < blocks; ++i) body(i);
-  } else if (options_.parallel_for) {
-    options_.parallel_for(blocks, body);
-  } else {
-    const auto loop = [&] { tbb::parallel_for(size_t{0}, blocks, [&](size_t i) { body(i); }); };
-    if (arena_ && threads == options_.threads) {
-      arena_->arena.execute(loop);
-    } else {
-      tbb::task_arena arena(threads);
-      arena.execute(loop);
-    }
-  }
-}
-
-template <class Gather>
-absl::Status LocalTracer::RunCall(Call& call, size_t blocks, size_t n, uint8_t* occluded_out, const LocalQuery& q, Gather gather) {
-  call.blocks.assign(blocks, {});
-  const size_t per = BlockRays(n, call.threads);
-  RunBlocks(blocks, call.threads, [&](size_t i) {
-    DenormalsScope ieee;  // the checks as on any thread; the trace sets its own flush-to-zero
-    // Each thread's copies, kept between calls: a block never starts on fresh pages.
-    thread_local std::vector<Ray> rays;
-    thread_local std::vector<uint32_t> index_of;
-    const size_t b = i * per, e = std::min(n, b + per);
-    std::memset(occluded_out + b, 0, e - b);
-    if (q.steps_out) std::fill(q.steps_out + b, q.steps_out + e, 0u);
-    gather(b, e, rays, index_of);
-    if (!rays.empty()) AnswerBlock(call, call.blocks[i], rays, index_of, occluded_out, q.steps_out);
-  });
-  for (const Block& k : call.blocks) {
-    if (k.status.ok()) continue;
-    std::memset(occluded_out, 0, n);  // a refused call answers nothing, and teaches nothing
-    if (q.steps_out) std::fill(q.steps_out, q.steps_out + n, 0u);
-    return k.status;
-  }
-  Finish(call, q);
+absl::Status LocalTracer::Answer(size_t n, const LocalQuery& q, const service::GatherBlock& gather, uint8_t* occluded_out) {
+  std::shared_ptr<const SceneSnapshot> snap = Snapshot();  // held for the call: a swap meanwhile frees it after
+  service::BlockedCall call;
+  call.options.scene_id = "local";
+  call.options.tree = q.tree;
+  call.options.precision = q.precision.value_or(options_.precision);
+  call.options.alpha = q.alpha.value_or(options_.alpha);
+  call.options.want_steps = q.steps_out != nullptr;
+  call.options.threads = q.threads > 0 ? q.threads : options_.threads;
+  call.checked = q.skip_invalid;  // the gather kept only the rays that pass
+  call.sample_fraction = options_.learn && q.sample ? options_.sample_share : 0;
+  call.parallel_for = options_.parallel_for ? options_.parallel_for : call.options.threads == options_.threads ? on_arena_ : ParallelFor();
+  absl::StatusOr<service::BlockedResult> r =
+      service::AnswerOccludedInBlocks(*snap, n, call, gather, occluded_out, q.steps_out, std::chrono::steady_clock::now());
+  if (!r.ok()) return r.status();
+  if (q.info && r->kind) *q.info = {service::TreeIdName(r->kind->tree), r->kind->name, snap->version, r->stats.counters.traversal_steps};
+  rays_answered_.fetch_add(r->stats.rays, std::memory_order_relaxed);
+  if (!r->sampled.empty()) Learn(snap, r->sampled);
   return absl::OkStatus();
 }
 
 absl::Status LocalTracer::Occluded(std::span<const Ray> rays, uint8_t* occluded_out, const LocalQuery& q) {
   if (rays.empty()) return absl::OkStatus();
   if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
-  Call call = StartCall(q);
-  const size_t n = rays.size(), per = BlockRays(n, call.threads);
-  return RunCall(call, (n + per - 1) / per, n, occluded_out, q, [&](size_t b, size_t e, std::vector<Ray>& out, std::vector<uint32_t>& index_of) {
-    GatherRays(b, e, call.skip_invalid, [&](size_t i) { return rays[i]; }, [](size_t) { return true; }, out, index_of);
-  });
+  return Answer(rays.size(), q, [&](size_t b, size_t e, std::vector<Ray>& out, std::vector<uint32_t>& index_of) {
+    GatherRays(b, e, q.skip_invalid, [&](size_t i) { return rays[i]; }, [](size_t) { return true; }, out, index_of);
+  }, occluded_out);
 }
 
 absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, const LocalQuery& q) {
@@ -277,89 +236,26 @@ absl::Status LocalTracer::Occluded(const RayColumns& c, uint8_t* occluded_out, c
   if (!c.active.empty() && c.active.size() != n) return absl::InvalidArgumentError(absl::StrCat("active: ", c.active.size(), " flags for ", n, " rays"));
   if (n == 0) return absl::OkStatus();
   if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
-  Call call = StartCall(q);
-  const size_t per = BlockRays(n, call.threads);
-  const GatherFn gather = GatherFor(c, call.skip_invalid);
-  return RunCall(call, (n + per - 1) / per, n, occluded_out, q, [&](size_t b, size_t e, std::vector<Ray>& out, std::vector<uint32_t>& index_of) {
+  const GatherFn gather = GatherFor(c, q.skip_invalid);
+  return Answer(n, q, [&](size_t b, size_t e, std::vector<Ray>& out, std::vector<uint32_t>& index_of) {
     out.resize(e - b);
     index_of.resize(e - b);
     const size_t m = gather(c, b, e, out.data(), index_of.data());
     out.resize(m);
     index_of.resize(m);
-  });
-}
-
-void LocalTracer::AnswerBlock(const Call& call, Block& block, std::vector<Ray>& rays, std::span<const uint32_t> index_of, uint8_t* occluded_out,
-                              uint32_t* steps_out) const {
-  const SceneSnapshot& snap = *call.snap;
-  if (!call.skip_invalid) {
-    if (absl::Status s = ValidateRays(rays); !s.ok()) {
-      block.status = Renamed(s, index_of);
-      return;
-    }
-  }
-  SceneFrame::Moves moves;  // a miss from beyond float's range is not sampled
-  if (absl::Status f = snap.scene->frame.ToLocal(rays, &moves); !f.ok()) {
-    block.status = Renamed(f, index_of);
-    return;
-  }
-  absl::StatusOr<service::QueryResult> r = service::AnswerOccluded(snap, rays, call.options, std::chrono::steady_clock::now());
-  if (!r.ok()) {
-    block.status = r.status();
-    return;
-  }
-  for (size_t j = 0; j < rays.size(); ++j) occluded_out[index_of[j]] = r->occluded[j];
-  if (steps_out)
-    for (size_t j = 0; j < rays.size(); ++j) steps_out[index_of[j]] = r->steps[j];
-  block.kind = r->kind;
-  block.traversal_steps = r->stats.counters.traversal_steps;
-  block.answered = rays.size();
-  if (call.learn) {
-    service::DropRays(moves.misses, &rays);
-    block.sampled = learning_.Sample(rays, options_.sample_share);
-  }
-}
-
-LocalTracer::Call LocalTracer::StartCall(const LocalQuery& q) const {
-  Call call;
-  call.snap = Snapshot();
-  call.options.scene_id = "local";
-  call.options.tree = q.tree;
-  call.options.precision = q.precision.value_or(options_.precision);
-  call.options.alpha = q.alpha.value_or(options_.alpha);
-  call.options.want_steps = q.steps_out != nullptr;
-  call.options.threads = 1;  // a block is one thread's; the blocks run in parallel
-  call.threads = q.threads > 0 ? q.threads : options_.threads;
-  call.learn = options_.learn && q.sample && options_.sample_share > 0;
-  call.skip_invalid = q.skip_invalid;
-  return call;
-}
-
-void LocalTracer::Finish(Call& call, const LocalQuery& q) {
-  std::vector<Ray> sampled;
-  uint64_t steps = 0, answered = 0;
-  const service::TreeKind* kind = nullptr;
-  for (Block& k : call.blocks) {
-    kind = kind ? kind : k.kind;
-    steps += k.traversal_steps;
-    answered += k.answered;
-    sampled.insert(sampled.end(), k.sampled.begin(), k.sampled.end());
-  }
-  if (q.info && kind) *q.info = {service::TreeIdName(kind->tree), kind->name, call.snap->version, steps};
-  rays_answered_.fetch_add(answered, std::memory_order_relaxed);
-  if (!sampled.empty()) Learn(call.snap, sampled);
+  }, occluded_out);
 }
 
 absl::Status LocalTracer::Intersect(std::span<const Ray> rays, Hit* hits_out, int threads) {
   if (rays.empty()) return absl::OkStatus();
   if (!hits_out) return absl::InvalidArgumentError("hits_out: null");
-  if (absl::Status s = ValidateRays(rays); !s.ok()) return Renamed(s, {});
+  if (absl::Status s = ValidateRays(rays); !s.ok()) return service::RenamedToCall(s, {});
   std::vector<Ray> local(rays.begin(), rays.end());
   std::shared_ptr<const SceneSnapshot> snap = Snapshot();
   SceneFrame::Moves moves;
-  if (absl::Status f = snap->scene->frame.ToLocal(local, &moves); !f.ok()) return Renamed(f, {});
+  if (absl::Status f = snap->scene->frame.ToLocal(local, &moves); !f.ok()) return service::RenamedToCall(f, {});
   service::IntersectResult r = service::AnswerIntersect(*snap, local, threads > 0 ? threads : options_.threads);
-  if (absl::Status s = service::HitsToWorld(moves, &r); !s.ok()) return Renamed(s, {});
+  if (absl::Status s = service::HitsToWorld(moves, &r); !s.ok()) return service::RenamedToCall(s, {});
   for (size_t i = 0; i < r.size(); ++i) hits_out[i] = Hit{r.t[i], r.triangle[i], r.uv[2 * i], r.uv[2 * i + 1]};
   return absl::OkStatus();
 }
@@ -399,11 +295,11 @@ void LocalTracer::ObserveQueued(std::unique_lock<std::mutex>& lock) {
 }
 
 absl::Status LocalTracer::SubmitRays(std::span<const Ray> rays) {
-  if (absl::Status s = ValidateRays(rays); !s.ok()) return Renamed(s, {});
+  if (absl::Status s = ValidateRays(rays); !s.ok()) return service::RenamedToCall(s, {});
   std::vector<Ray> local(rays.begin(), rays.end());
   std::shared_ptr<const SceneSnapshot> snap = Snapshot();
   SceneFrame::Moves moves;  // the ray set lives in the scene's frame, as the server's
-  if (absl::Status f = snap->scene->frame.ToLocal(local, &moves); !f.ok()) return Renamed(f, {});
+  if (absl::Status f = snap->scene->frame.ToLocal(local, &moves); !f.ok()) return service::RenamedToCall(f, {});
   service::DropRays(moves.misses, &local);
   if (sink_) {
     sink_(local);

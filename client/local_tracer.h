@@ -40,17 +40,13 @@
 #include "core/bvh/node.h"
 #include "core/ray.h"
 #include "core/scene/scene.h"
+#include "engine/blocks.h"
 #include "engine/learning.h"
 #include "engine/query_engine.h"
 #include "engine/snapshot.h"
 #include "engine/tree_id.h"
 
 namespace srdh {
-
-/// Runs body(i) for every i in [0, tasks) on the threads it has, and returns once each has run
-/// (body never throws). A renderer hands its own pool (srdh.mitsuba hands Dr.Jit's), so that a
-/// call's blocks run on threads that are awake already instead of beside them.
-using ParallelFor = std::function<void(size_t tasks, const std::function<void(size_t)>& body)>;
 
 struct LocalTracerOptions {
   int threads = 1;                     ///< threads per query (the caller's own thread is one of them)
@@ -172,37 +168,10 @@ class LocalTracer {
 
  private:
   explicit LocalTracer(const LocalTracerOptions& options);
-  /// Rays a call answers as one block, on one thread from the gather to the answers' scatter:
-  /// a block's copies stay in that thread's cache, and the blocks of a call run in parallel.
-  static size_t BlockRays(size_t rays, int threads);
-  /// One Occluded call: its blocks answered on the snapshot it began on, each block's outcome
-  /// kept apart; what it sampled is learned from once every block is answered (a refused call
-  /// answers nothing and teaches nothing).
-  struct Block {
-    absl::Status status;
-    const service::TreeKind* kind = nullptr;
-    uint64_t traversal_steps = 0, answered = 0;
-    std::vector<Ray> sampled;
-  };
-  struct Call {
-    std::shared_ptr<const service::SceneSnapshot> snap;  // held for the call: a swap meanwhile frees it after
-    service::QueryOptions options;
-    bool learn = false, skip_invalid = false;
-    int threads = 1;
-    std::vector<Block> blocks;
-  };
-  /// `rays` (world rays gathered from the caller's, `index_of` the caller's index of each)
-  /// checked, moved into the scene's frame and answered into occluded_out and steps_out at the
-  /// caller's indices.
-  void AnswerBlock(const Call& call, Block& block, std::vector<Ray>& rays, std::span<const uint32_t> index_of, uint8_t* occluded_out,
-                   uint32_t* steps_out) const;
-  /// `gather(i, rays, index_of)` then AnswerBlock for each of `blocks` blocks, in parallel;
-  /// then the first refused block's status (every answer zeroed), or the call's figures.
-  template <class Gather>
-  absl::Status RunCall(Call& call, size_t blocks, size_t n, uint8_t* occluded_out, const LocalQuery& q, Gather gather);
-  void RunBlocks(size_t blocks, int threads, const std::function<void(size_t)>& body);
-  Call StartCall(const LocalQuery& q) const;
-  void Finish(Call& call, const LocalQuery& q);
+  /// One call of `n` rays that `gather` reads block by block (AnswerOccludedInBlocks, on this
+  /// tracer's threads or pool), then what it sampled learned from (a refused call answers
+  /// nothing and teaches nothing).
+  absl::Status Answer(size_t n, const LocalQuery& q, const service::GatherBlock& gather, uint8_t* occluded_out);
   void Learn(const std::shared_ptr<const service::SceneSnapshot>& snap, std::span<const Ray> sample);
   void QueueObservation(const std::shared_ptr<const service::SceneSnapshot>& snap, std::span<const Ray> sample);  ///< mu_ held
   void ObserveQueued(std::unique_lock<std::mutex>& lock);  ///< the builder thread, mu_ held
@@ -217,6 +186,7 @@ class LocalTracer {
   struct Arena;                   // the TBB arena of options_.threads, made once
   const LocalTracerOptions options_;
   std::unique_ptr<Arena> arena_;
+  ParallelFor on_arena_;          // blocks on arena_ (calls of options_.threads, without a pool)
   const service::LearningPolicy learning_;  ///< sampling, observed steps and the drift rule, from options_
   SampleSink sink_;  // attached mode: set once, before the tracer is shared
   mutable std::mutex snap_mu_;

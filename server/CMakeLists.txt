@@ -57,6 +57,7 @@ endif()
 # statistics. No gRPC, no HTTP, no store: the service builds on it, never the other way.
 add_library(srdh_engine STATIC
   engine/query_engine.cc
+  engine/blocks.cc
   engine/snapshot.cc
   engine/stats.cc
   engine/stats_report.cc

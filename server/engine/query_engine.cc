@@ -157,12 +157,17 @@ absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<
     out.stats.wide_nodes += p.wide_nodes;
   }
   if (o.cancelled && o.cancelled()) return absl::CancelledError("the call was cancelled or its deadline passed");
-  if (o.stats == StatsMode::kOff) return out;  // no statistics work at all
-  TreeCounters& c = snap.stats->of(kind->tree);
-  c.Record(out.stats.rays, out.stats.occluded, out.stats.counters.traversal_steps,
-           std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - started).count(), kind->counted);
-  if (q.count_wide && WalksWide(kind->layout)) c.RecordWide(out.stats.rays, out.stats.wide_nodes);
+  if (o.record_stats) RecordCall(snap, *kind, out.stats, o, started);
   return out;
+}
+
+void RecordCall(const SceneSnapshot& snap, const TreeKind& kind, const TraceStats& stats, const QueryOptions& o,
+                std::chrono::steady_clock::time_point started) {
+  if (o.stats == StatsMode::kOff) return;  // no statistics work at all
+  TreeCounters& c = snap.stats->of(kind.tree);
+  c.Record(stats.rays, stats.occluded, stats.counters.traversal_steps,
+           std::chrono::duration_cast<std::chrono::nanoseconds>(std::chrono::steady_clock::now() - started).count(), kind.counted);
+  if (o.stats == StatsMode::kExact && WalksWide(kind.layout)) c.RecordWide(stats.rays, stats.wide_nodes);
 }
 
 void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {

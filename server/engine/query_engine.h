@@ -77,6 +77,7 @@ struct QueryOptions {
   int threads = 1;
   size_t chunk_rays = 65536;             ///< cancellation is checked between chunks
   std::function<bool()> cancelled;       ///< true: stop with CANCELLED
+  bool record_stats = true;              ///< false: the caller records the batch itself (RecordCall)
 };
 
 struct QueryResult {
@@ -92,6 +93,11 @@ struct QueryResult {
 /// INVALID_ARGUMENT for options that do not fit together, CANCELLED between chunks.
 absl::StatusOr<QueryResult> AnswerOccluded(const SceneSnapshot& snap, std::span<const Ray> rays, const QueryOptions& o,
                                            std::chrono::steady_clock::time_point started);
+
+/// One batch of `stats` on `kind` added to the snapshot's statistics (latency from `started`),
+/// as `o.stats` asks (nothing when off; wide node visits when exact).
+void RecordCall(const SceneSnapshot& snap, const TreeKind& kind, const TraceStats& stats, const QueryOptions& o,
+                std::chrono::steady_clock::time_point started);
 
 /// Times every fast kind the snapshot has on an even sample of `rays` (one thread, best of
 /// 5) and sets auto_tree, auto_layout, auto_reason and timings to the fastest.

@@ -35,11 +35,11 @@ Region::~Region() { ::munmap(base_, size_); }
 
 bool WithinRegion(uint64_t region_size, uint64_t offset, uint64_t size) { return offset <= region_size && size <= region_size - offset; }
 
-absl::StatusOr<std::vector<Ray>> Region::ReadRays(uint64_t offset, uint64_t count, int threads) const {
+absl::StatusOr<std::span<const uint8_t>> Region::RayBytes(uint64_t offset, uint64_t count) const {
   if (count > (size_ / sizeof(Ray)) || !WithinRegion(size_, offset, count * sizeof(Ray)))
     return absl::OutOfRangeError(absl::StrCat("shm: ", count, " rays at byte ", offset, " do not lie within region ", id_, " of ",
                                               size_, " bytes"));
-  return ParseRays({base_ + offset, count * sizeof(Ray)}, "rays", threads);  // named as the bytes field is: the same errors either way
+  return std::span<const uint8_t>(base_ + offset, count * sizeof(Ray));
 }
 
 absl::Status Region::WriteAnswers(uint64_t offset, const std::string& bits) const {

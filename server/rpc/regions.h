@@ -58,11 +58,10 @@ class Region {
   Object object() const { return object_; }
   uint64_t size() const { return size_; }
 
-  /// The `count` rays at byte `offset`, copied out and checked (as a `rays` field is);
-  /// OUT_OF_RANGE when they do not lie within the region. The client may rewrite them
-  /// meanwhile: the copy is what is checked and traced.
-  /// Checked on `threads` threads (a large batch).
-  absl::StatusOr<std::vector<Ray>> ReadRays(uint64_t offset, uint64_t count, int threads = 1) const;
+  /// The bytes of the `count` rays at byte `offset`, where they lie; OUT_OF_RANGE when they do
+  /// not lie within the region. The client may rewrite them at any time: they are copied out
+  /// (a block at a time, or whole) before they are checked and traced.
+  absl::StatusOr<std::span<const uint8_t>> RayBytes(uint64_t offset, uint64_t count) const;
   /// The `size` bytes at `offset`, or null when they do not lie within the region (a doorbell's
   /// control block). The client may write them at any time.
   uint8_t* At(uint64_t offset, uint64_t size) const { return WithinRegion(size_, offset, size) ? base_ + offset : nullptr; }

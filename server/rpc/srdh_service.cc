@@ -6,11 +6,14 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstring>
 #include <limits>
 #include <system_error>
 #include <thread>
 
 #include "absl/strings/str_cat.h"
+#include "core/rays/ray_io.h"
+#include "engine/blocks.h"
 #include "engine/intersect.h"
 #include "engine/tree_bundle.h"
 #include "rebuild/rebuild_stats.h"
@@ -197,13 +200,57 @@ double SrdhService::SampleShareOf(const RequestOrigin& from, const v1::OccludedR
   return share.applied;
 }
 
-void SrdhService::LearnFrom(const std::shared_ptr<SceneEntry>& e, const SceneSnapshot& snap, std::vector<Ray>& rays,
-                            const SceneFrame::Moves& moves, double fraction, StatsMode stats) {
-  DropRays(moves.misses, &rays);
-  std::vector<Ray> sample = learning_.Sample(rays, fraction);
+void SrdhService::LearnFrom(const std::shared_ptr<SceneEntry>& e, const SceneSnapshot& snap, std::span<const Ray> sample, StatsMode stats) {
   if (stats != StatsMode::kOff) learning_.Observe(snap, LearningPolicy::ObservedPart(sample));
   e->AddRays(sample, store_.limits().ray_set_cap).IgnoreError();  // written at the next SubmitRays, rebuild or shutdown; NOT_FOUND once deleted
   MaybeAutoRebuild(e);
+}
+
+namespace {
+/// A batch's rays as the request carries them: 32-byte records where they lie (the client's
+/// region, or the request's bytes), not yet copied or checked.
+absl::StatusOr<std::span<const uint8_t>> BytesOf(const std::string& field) {
+  if (field.size() % sizeof(Ray) != 0)
+    return absl::InvalidArgumentError(absl::StrCat("rays: ", field.size(), " bytes is not a whole number of 32-byte rays"));
+  return std::span<const uint8_t>(reinterpret_cast<const uint8_t*>(field.data()), field.size());
+}
+}  // namespace
+
+absl::StatusOr<QueryResult> SrdhService::AnswerBatch(const SceneSnapshot& snap, std::span<const uint8_t> bytes, const QueryOptions& o,
+                                                     double fraction, Clock::time_point t0, std::vector<Ray>* sample) const {
+  const size_t n = bytes.size() / sizeof(Ray);
+  if (n < options_.parallel_batch_rays) {  // on the handler's thread: copied whole, checked, moved, traced
+    absl::StatusOr<std::vector<Ray>> rays = ParseRays(bytes, "rays");
+    if (!rays.ok()) return rays.status();
+    SceneFrame::Moves moves;  // a miss from beyond float's range is not sampled
+    if (absl::Status f = snap.scene->frame.ToLocal(*rays, &moves); !f.ok()) return f;  // identity for nearly every ray
+    absl::StatusOr<QueryResult> r = AnswerOccluded(snap, *rays, o, t0);
+    if (r.ok() && fraction > 0) {
+      DropRays(moves.misses, &*rays);
+      *sample = learning_.Sample(*rays, fraction);
+    }
+    return r;
+  }
+  // In blocks on --threads cores, each copied out of the request or the region, checked, moved
+  // and traced on one thread (engine/blocks.h): the client may rewrite the region meanwhile,
+  // and only the copy is checked and traced.
+  QueryResult r;
+  r.occluded.resize(n);
+  if (o.want_steps) r.steps.resize(n);
+  BlockedCall call{.options = o, .sample_fraction = fraction};
+  const GatherBlock gather = [&](size_t b, size_t e, std::vector<Ray>& rays, std::vector<uint32_t>& index_of) {
+    rays.resize(e - b);
+    std::memcpy(rays.data(), bytes.data() + b * sizeof(Ray), (e - b) * sizeof(Ray));
+    index_of.resize(e - b);
+    for (size_t i = b; i < e; ++i) index_of[i - b] = static_cast<uint32_t>(i);
+  };
+  absl::StatusOr<BlockedResult> blocked = AnswerOccludedInBlocks(snap, n, call, gather, r.occluded.data(), o.want_steps ? r.steps.data() : nullptr, t0);
+  if (!blocked.ok()) return blocked.status();
+  r.kind = blocked->kind;
+  r.precision = blocked->precision;
+  r.stats = blocked->stats;
+  *sample = std::move(blocked->sampled);
+  return r;
 }
 
 absl::Status SrdhService::ServeOccluded(const RequestOrigin& from, const v1::OccludedRequest& req, v1::OccludedResponse* out,
@@ -212,32 +259,32 @@ absl::Status SrdhService::ServeOccluded(const RequestOrigin& from, const v1::Occ
   absl::StatusOr<std::shared_ptr<SceneEntry>> entry = store_.Get(req.scene_id(), from.LoadCancelled());
   if (!entry.ok()) return from.LoadStatus(entry.status());
   std::shared_ptr<Region> region;  // held for this call: an unregister meanwhile unmaps after it
-  absl::StatusOr<std::vector<Ray>> rays;
+  absl::StatusOr<std::span<const uint8_t>> bytes;
   if (req.has_shm()) {
     absl::StatusOr<std::shared_ptr<Region>> r = SharedRegion(from, req, caller);
     if (!r.ok()) return r.status();
     region = std::move(*r);
     if (absl::Status s = CheckBatch(req.shm().ray_count(), store_.limits()); !s.ok()) return s;
-    rays = region->ReadRays(req.shm().rays_offset(), req.shm().ray_count(), ThreadsFor(req.shm().ray_count()));
+    bytes = region->RayBytes(req.shm().rays_offset(), req.shm().ray_count());
   } else {
     if (absl::Status s = CheckBatch(req.rays().size() / sizeof(Ray), store_.limits()); !s.ok()) return s;
-    rays = UnpackRays(req.rays(), "rays", ThreadsFor(req.rays().size() / sizeof(Ray)));
+    bytes = BytesOf(req.rays());
   }
-  if (!rays.ok()) return rays.status();
+  if (!bytes.ok()) return bytes.status();
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();  // held for this call
-  SceneFrame::Moves moves;  // a miss from beyond float's range is not sampled
-  if (absl::Status f = snap->scene->frame.ToLocal(*rays, &moves); !f.ok()) return f;  // identity for nearly every ray
   if (!(req.sample_fraction() >= 0 && req.sample_fraction() <= 1))  // NaN fails both
     return absl::InvalidArgumentError(absl::StrCat("sample_fraction: ", req.sample_fraction(), " is not in [0, 1]"));
   QueryOptions o;
   QueryDefaults defaults{(*entry)->DefaultPrecision().value_or(options_.precision), options_.alpha, options_.stats};
   if (absl::Status s = ToQueryOptions(req, defaults, &o); !s.ok()) return s;
-  o.threads = ThreadsFor(rays->size());
+  o.threads = ThreadsFor(bytes->size() / sizeof(Ray));
   // The deadline is checked here too, not only through IsCancelled(): gRPC's timer may fire
   // after a fast batch is done, and a passed deadline must not answer OK.
   o.cancelled = [from] { return from.Gone(); };
+  const double fraction = SampleShareOf(from, req, caller, clamp_noted);
   auto t1 = Clock::now();
-  absl::StatusOr<QueryResult> r = AnswerOccluded(*snap, *rays, o, t0);
+  std::vector<Ray> sample;
+  absl::StatusOr<QueryResult> r = AnswerBatch(*snap, *bytes, o, fraction, t0, &sample);
   if (!r.ok() && r.status().code() == absl::StatusCode::kCancelled && from.DeadlinePassed())
     return absl::DeadlineExceededError("the call's deadline passed before its rays were answered");
   if (!r.ok()) return r.status();
@@ -256,8 +303,7 @@ absl::Status SrdhService::ServeOccluded(const RequestOrigin& from, const v1::Occ
     out->mutable_timing()->set_pack_ms(ms(t2, t3));
     out->mutable_timing()->set_handler_ms(ms(t0, t3));
   }
-  double fraction = SampleShareOf(from, req, caller, clamp_noted);
-  if (fraction > 0 && !rays->empty()) LearnFrom(*entry, *snap, *rays, moves, fraction, o.stats);
+  if (!sample.empty()) LearnFrom(*entry, *snap, sample, o.stats);
   return absl::OkStatus();
 }
 

@@ -104,10 +104,15 @@ class SrdhService final : public v1::Srdh::Service {
   /// The share of a batch sampled into the ray set (LearningPolicy::Share); a lowered share is
   /// counted, logged, and said once in the call's trailing metadata (a doorbell has none).
   double SampleShareOf(const RequestOrigin& from, const v1::OccludedRequest& req, const Caller& caller, bool* clamp_noted);
-  /// A query's sample of `rays` (their misses from beyond float's range dropped first) into
-  /// the scene's ray set, its steps observed unless `stats` is off; then MaybeAutoRebuild.
-  void LearnFrom(const std::shared_ptr<SceneEntry>& e, const SceneSnapshot& snap, std::vector<Ray>& rays, const SceneFrame::Moves& moves,
-                 double fraction, StatsMode stats);
+  /// A batch of `bytes` (32-byte rays, not yet copied or checked) answered on `snap`: copied,
+  /// checked, moved into the scene's frame and traced, whole on the handler's thread or, from
+  /// parallel_batch_rays on, in blocks on --threads cores; `sample` given `fraction` of the
+  /// traced rays (misses from beyond float's range left out).
+  absl::StatusOr<QueryResult> AnswerBatch(const SceneSnapshot& snap, std::span<const uint8_t> bytes, const QueryOptions& o, double fraction,
+                                          std::chrono::steady_clock::time_point t0, std::vector<Ray>* sample) const;
+  /// A query's sample into the scene's ray set, its steps observed (at most 512 of them)
+  /// unless `stats` is off; then MaybeAutoRebuild.
+  void LearnFrom(const std::shared_ptr<SceneEntry>& e, const SceneSnapshot& snap, std::span<const Ray> sample, StatsMode stats);
   /// Starts a rebuild when the learning policy says (LearningPolicy::Decide) and none runs.
   void MaybeAutoRebuild(const std::shared_ptr<SceneEntry>& e);
   /// The region of a request's `shm`, checked: shared memory on, a local origin, the caller's

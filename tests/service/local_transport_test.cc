@@ -19,6 +19,7 @@
 #include <cmath>
 #include <cstring>
 #include <fstream>
+#include <limits>
 #include <random>
 #include <string>
 #include <thread>
@@ -229,6 +230,57 @@ TEST(LocalTransportTest, LoopbackAutoUsesSharedMemoryAndAForcedShmIsAnErrorWhere
   EXPECT_THAT(std::string(f.status().message()), HasSubstr("transport shm"));
   auto fs = forced->OccludedStreamed(info->scene_id(), rays, 512, 2);
   EXPECT_FALSE(fs.ok());
+}
+
+TEST(LocalTransportTest, ALargeBatchAnsweredInBlocksAnswersAsSmallOnesAndNamesItsFirstBadRay) {
+  TempDir dir;
+  ServerProcess server(dir / "data", {"--auto-rebuild", "false", "--threads", "2"});
+  auto c = Connect(server.Address(), client::Transport::kAuto);
+  auto info = c->Upload(Room());
+  ASSERT_TRUE(info.ok()) << info.status();
+  // 50,000 rays: past --parallel-batch-rays' 16,384, so answered in blocks on two threads;
+  // the same rays 5,000 at a time are answered whole on the handler's thread.
+  const std::string rays = RoomRays(*info, 50000, 9);
+  for (client::Transport t : {client::Transport::kShm, client::Transport::kBytes}) {
+    c->SetTransport(t);
+    for (bool steps : {false, true}) {
+      const v1::Layout layout = steps ? v1::LAYOUT_BINARY : v1::LAYOUT_DEFAULT;
+      auto whole = c->Occluded(info->scene_id(), rays, v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, steps, layout);
+      ASSERT_TRUE(whole.ok()) << whole.status();
+      EXPECT_EQ(c->last_transport(), t);
+      EXPECT_EQ(whole->ray_count(), 50000u);
+      std::string bits;
+      uint64_t total_steps = 0;
+      for (size_t b = 0; b < 50000; b += 5000) {
+        auto part = c->Occluded(info->scene_id(), rays.substr(b * 32, 5000 * 32), v1::TREE_SAH, v1::KERNEL_FRONT_TO_BACK, steps, layout);
+        ASSERT_TRUE(part.ok()) << part.status();
+        bits += part->occluded();
+        total_steps += part->traversal_steps();
+        for (int i = 0; steps && i < 5000; ++i) ASSERT_EQ(part->steps(i), whole->steps(static_cast<int>(b) + i)) << b + i;
+      }
+      EXPECT_EQ(whole->occluded(), bits) << client::TransportName(t);
+      EXPECT_EQ(whole->traversal_steps(), total_steps);
+      EXPECT_GT(whole->occluded_count(), 1000u);
+    }
+    // Two bad rays in different blocks: the first is named by its index in the batch.
+    std::string bad = rays;
+    float nan = std::numeric_limits<float>::quiet_NaN(), zero = 0;
+    std::memcpy(&bad[45001 * 32 + 20], &nan, 4);  // dir.y
+    for (int k = 0; k < 3; ++k) std::memcpy(&bad[20002 * 32 + 16 + 4 * k], &zero, 4);  // dir
+    auto refused = c->Occluded(info->scene_id(), bad, v1::TREE_SAH);
+    ASSERT_FALSE(refused.ok());
+    EXPECT_EQ(refused.status().code(), absl::StatusCode::kInvalidArgument);
+    EXPECT_THAT(std::string(refused.status().message()), HasSubstr("rays: ray 20002: direction is zero")) << client::TransportName(t);
+  }
+  // The statistics count a batch answered in blocks as one batch: per transport and steps
+  // setting, one of 50,000 rays and ten of 5,000.
+  auto stats = c->Stats(info->scene_id());
+  ASSERT_TRUE(stats.ok()) << stats.status();
+  uint64_t queries = 0, counted_rays = 0;
+  for (const v1::TreeStats& t : stats->scenes(0).trees())
+    if (t.tree() == "sah") queries += t.queries(), counted_rays += t.rays();
+  EXPECT_EQ(queries, 4u * 11u);
+  EXPECT_EQ(counted_rays, 4u * 100000u);
 }
 
 TEST(LocalTransportTest, TheDoorbellAnswersAsOccludedCountsItsBatchesAndGivesUpOnADeadServer) {
