@@ -69,8 +69,8 @@ grpc::Status ToGrpc(const absl::Status& s) {
   return grpc::Status(static_cast<grpc::StatusCode>(s.code()), msg);
 }
 
-absl::StatusOr<std::vector<Ray>> UnpackRays(const std::string& bytes, const char* field, int threads) {
-  return ParseRays({reinterpret_cast<const uint8_t*>(bytes.data()), bytes.size()}, field, threads);
+absl::StatusOr<std::vector<Ray>> UnpackRays(const std::string& bytes, const char* field) {
+  return ParseRays({reinterpret_cast<const uint8_t*>(bytes.data()), bytes.size()}, field);
 }
 
 std::string PackBits(const std::vector<uint8_t>& occluded) {

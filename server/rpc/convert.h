@@ -33,7 +33,7 @@ void HidePathsInMessages(const std::string& data_dir);
 
 /// Unpacks and validates a `bytes` field of 32-byte rays; errors name `field` and the first
 /// bad ray's index.
-absl::StatusOr<std::vector<Ray>> UnpackRays(const std::string& bytes, const char* field, int threads = 1);
+absl::StatusOr<std::vector<Ray>> UnpackRays(const std::string& bytes, const char* field);
 
 /// One bit per ray, bit i of byte i/8, least significant first.
 std::string PackBits(const std::vector<uint8_t>& occluded);

@@ -4,9 +4,6 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
-#include <tbb/parallel_for.h>
-#include <tbb/task_arena.h>
-
 #include <algorithm>
 #include <atomic>
 #include <cerrno>
@@ -58,20 +55,7 @@ absl::Status ValidateRays(std::span<const Ray> rays) {
   return absl::OkStatus();
 }
 
-absl::Status ValidateRays(std::span<const Ray> rays, int threads) {
-  constexpr size_t kChunk = 16384;
-  if (threads == 1 || rays.size() < 4 * kChunk) return ValidateRays(rays);
-  std::atomic<bool> all{true};
-  tbb::task_arena arena(threads > 0 ? threads : tbb::task_arena::automatic);
-  arena.execute([&] {
-    tbb::parallel_for(size_t{0}, (rays.size() + kChunk - 1) / kChunk, [&](size_t c) {
-      if (!AllRaysValid(rays.subspan(c * kChunk, std::min(kChunk, rays.size() - c * kChunk)))) all = false;
-    });
-  });
-  return all ? absl::OkStatus() : ValidateRays(rays);  // names the first bad ray
-}
-
-absl::StatusOr<std::vector<Ray>> ParseRays(std::span<const uint8_t> bytes, const std::string& what, int threads) {
+absl::StatusOr<std::vector<Ray>> ParseRays(std::span<const uint8_t> bytes, const std::string& what) {
   if (bytes.size() % sizeof(Ray) != 0)
     return absl::InvalidArgumentError(absl::StrCat(what, ": ", bytes.size(),
                                                    " bytes is not a whole number of 32-byte rays"));
@@ -84,7 +68,7 @@ absl::StatusOr<std::vector<Ray>> ParseRays(std::span<const uint8_t> bytes, const
     rays.resize(bytes.size() / sizeof(Ray));
     if (!bytes.empty()) std::memcpy(rays.data(), bytes.data(), bytes.size());
   }
-  if (absl::Status s = ValidateRays(rays, threads); !s.ok())
+  if (absl::Status s = ValidateRays(rays); !s.ok())
     return absl::InvalidArgumentError(absl::StrCat(what, ": ", s.message()));
   return rays;
 }

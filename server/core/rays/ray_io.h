@@ -18,12 +18,9 @@ namespace srdh {
 /// index and what is wrong with it. Rays are checked once here, so the traversal loop has
 /// no error path.
 absl::Status ValidateRays(std::span<const Ray> rays);
-/// The same, on `threads` threads (0: every core) for a large batch; the same message.
-absl::Status ValidateRays(std::span<const Ray> rays, int threads);
 
-/// Parses a batch of 32-byte records, then ValidateRays (on `threads` threads). `what` names
-/// the source in messages.
-absl::StatusOr<std::vector<Ray>> ParseRays(std::span<const uint8_t> bytes, const std::string& what, int threads = 1);
+/// Parses a batch of 32-byte records, then ValidateRays. `what` names the source in messages.
+absl::StatusOr<std::vector<Ray>> ParseRays(std::span<const uint8_t> bytes, const std::string& what);
 
 absl::StatusOr<std::vector<Ray>> ReadRaysFile(const std::string& path);
 

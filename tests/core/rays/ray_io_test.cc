@@ -78,21 +78,17 @@ TEST(RayIoTest, EachBadRayIsNamedByIndexAndFault) {
   for (const Ray& r : ok) EXPECT_TRUE(RayPassesChecks(r));
 }
 
-TEST(RayIoTest, ALargeBatchIsCheckedOnSeveralThreadsAndNamesTheSameRay) {
-  std::vector<Ray> many(300000, Good());
-  EXPECT_TRUE(ValidateRays(many, 2).ok());
-  many[250001].tmin = -1;
-  many[123456].dir = {0, 0, 0};  // the first bad one, in another chunk
-  EXPECT_EQ(ValidateRays(many, 2), ValidateRays(many));
-  EXPECT_THAT(std::string(ValidateRays(many, 0).message()), HasSubstr("ray 123456: direction is zero"));
-  // ParseRays from bytes that are not aligned as rays are: the same rays, the same checks.
+TEST(RayIoTest, BytesThatAreNotAlignedAsRaysParseTheSame) {
+  std::vector<Ray> many(3000, Good());
+  many[2345].dir = {0, 0, 0};
   std::vector<uint8_t> bytes(1 + many.size() * sizeof(Ray));
   std::memcpy(bytes.data() + 1, many.data(), many.size() * sizeof(Ray));
-  absl::StatusOr<std::vector<Ray>> parsed = ParseRays({bytes.data() + 1, many.size() * sizeof(Ray)}, "rays", 2);
-  EXPECT_THAT(std::string(parsed.status().message()), HasSubstr("rays: ray 123456: direction is zero"));
-  many[123456] = many[250001] = Good();
+  absl::StatusOr<std::vector<Ray>> parsed = ParseRays({bytes.data() + 1, many.size() * sizeof(Ray)}, "rays");
+  EXPECT_THAT(std::string(parsed.status().message()), HasSubstr("rays: ray 2345: direction is zero"));
+  many[2345] = Good();
+  many[7].tmax = 3;
   std::memcpy(bytes.data() + 1, many.data(), many.size() * sizeof(Ray));
-  parsed = ParseRays({bytes.data() + 1, many.size() * sizeof(Ray)}, "rays", 2);
+  parsed = ParseRays({bytes.data() + 1, many.size() * sizeof(Ray)}, "rays");
   ASSERT_TRUE(parsed.ok()) << parsed.status();
   EXPECT_EQ(std::memcmp(parsed->data(), many.data(), many.size() * sizeof(Ray)), 0);
 }
