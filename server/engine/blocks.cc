@@ -67,9 +67,16 @@ void AnswerBlock(const SceneSnapshot& snap, const BlockedCall& call, std::vector
     block.status = r.status();
     return;
   }
-  for (size_t j = 0; j < rays.size(); ++j) occluded_out[index_of[j]] = r->occluded[j];
-  if (steps_out)
-    for (size_t j = 0; j < rays.size(); ++j) steps_out[index_of[j]] = r->steps[j];
+  // Through local pointers: a byte store may alias anything, so a loop over the vectors would
+  // reload their bounds (and the thread's buffers' address) on every ray.
+  const size_t m = rays.size();
+  const uint32_t* at = index_of.data();
+  const uint8_t* occ = r->occluded.data();
+  for (size_t j = 0; j < m; ++j) occluded_out[at[j]] = occ[j];
+  if (steps_out) {
+    const uint32_t* steps = r->steps.data();
+    for (size_t j = 0; j < m; ++j) steps_out[at[j]] = steps[j];
+  }
   block.kind = r->kind;
   block.precision = r->precision;
   block.stats = r->stats;

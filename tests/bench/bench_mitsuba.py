@@ -17,7 +17,8 @@ it learns from the traffic), in turn, --repeats times after warm-up renders that
 and ratios reported (mitsuba time / srdh time: above 1, srdh faster). One embedded pass is
 profiled (srdh.mitsuba's pack, trace and unpack seconds against the pass). Then ray_test on
 Mitsuba's own shadow rays (one 16 spp pass's, captured by on_shadow_rays): scene.ray_test
-against srdh.mitsuba.ray_test embedded, on a fresh tracer (auto: Embree) and after it learned.
+against srdh.mitsuba.ray_test embedded, on a fresh tracer (auto: Embree) and after it learned,
+and attached, on the server's learned trees.
 
 With --batches (batches()): the older ray_test benchmark over TCP by batch size, below.
 
@@ -359,15 +360,18 @@ def bench_scene(mi, dr, srdh, smi, name, scene, client, args):
     while not timed.stats()["auto_reason"].startswith("fastest") and time.time() < until:
         time.sleep(0.01)
     row["timed_tree"] = f"{timed.stats()['kind']}"
-    pairs = {"before": [], "after": [], "sah": [], "timed": []}
+    # Attached, on the server's learned trees (the version it serves now), teaching nothing.
+    attached = smi.attached_tracer(scene, client, sid, learn=False)
+    pairs = {"before": [], "after": [], "sah": [], "timed": [], "attached": []}
     mit = []
-    ours_s(fresh), ours_s(tracer), mitsuba_s()
+    ours_s(fresh), ours_s(tracer), ours_s(attached, sample=False), mitsuba_s()
     for _ in range(args.repeats):
         mit.append(mitsuba_s())
         pairs["timed"].append(ours_s(timed, sample=False))
         pairs["before"].append(ours_s(fresh, sample=False))
         pairs["after"].append(ours_s(tracer, sample=False))
         pairs["sah"].append(ours_s(fresh, sample=False, tree="sah"))
+        pairs["attached"].append(ours_s(attached, sample=False))
     row["ray_test_mitsuba"] = med(mit)
     for k, v in pairs.items():
         row[f"ray_test_{k}"] = med(v)
@@ -424,8 +428,8 @@ def render(argv=None):
         f"Mitsuba {mi.__version__}, Dr.Jit {dr.__version__} (llvm_ad_rgb); srdh_direct emitter_samples 4, {args.spp} spp, "
         f"{args.resolution}x{args.resolution}; medians of {args.repeats} alternating renders after 2 warm-up rounds",
         "",
-        "| scene | triangles | mitsuba s | embedded s | attached s | service s | mitsuba / embedded | mitsuba / attached | mitsuba / service | learning: renders until v2, their s | learned in s | embedded tree | shadow rays in a render | ray_test: mitsuba ms | embedded, fresh (auto: Embree) | embedded, sah | embedded, before learning (kinds timed) | embedded, learned |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|---:|---:|---:|",
+        "| scene | triangles | mitsuba s | embedded s | attached s | service s | mitsuba / embedded | mitsuba / attached | mitsuba / service | learning: renders until v2, their s | learned in s | embedded tree | shadow rays in a render | ray_test: mitsuba ms | embedded, fresh (auto: Embree) | embedded, sah | embedded, before learning (kinds timed) | embedded, learned | attached, learned |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         m = r["ray_test_mitsuba"]
@@ -434,13 +438,15 @@ def render(argv=None):
                      f"{len(r['learn_renders'])}: {', '.join(f'{x:.2f}' for x in r['learn_renders'])} | {r['learn_s']:.1f} | "
                      f"{r['embedded_tree']} | {r['rays']} | "
                      f"{m * 1e3:.1f} | {m / r['ray_test_before']:.2f}x | {m / r['ray_test_sah']:.2f}x | "
-                     f"{m / r['ray_test_timed']:.2f}x ({r['timed_tree']}) | {m / r['ray_test_after']:.2f}x |")
+                     f"{m / r['ray_test_timed']:.2f}x ({r['timed_tree']}) | {m / r['ray_test_after']:.2f}x | "
+                     f"{m / r['ray_test_attached']:.2f}x |")
     lines += ["", "Ratios: Mitsuba's render time (or ray_test time) over srdh's; above 1, srdh is faster. embedded: the "
               "scene's tracer once it has learned (renders on a fresh tracer, sampled, until its first rebuild is in, "
               "then its builds waited for: the learning columns), its timed passes not sampled; attached: the engine in this process on the local "
               "srdh-server's trees (WatchTree), its traffic reported; service: a local "
               "srdh-server over TCP after one rebuild on the traffic it sampled. ray_test: the captured shadow rays of "
-              "one render (visibility mitsuba), sample=False.", ""]
+              "one render (visibility mitsuba), sample=False; attached, learned: an AttachedTracer (learn=False) on the "
+              "version the server serves after its rebuild.", ""]
     for r in rows:
         for sample, total, p in r["profiles"]:
             lines.append(f"- Profile of one embedded render ({'sampled' if sample else 'frozen'}), {r['scene']}: {total * 1e3:.0f} ms in all; "

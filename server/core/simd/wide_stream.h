@@ -46,7 +46,7 @@ inline void SlotBox(const WideNode<W>& n, int slot, float* box) {
 /// through the helper GCC inlines the stream kernel differently.
 static_assert(DirectionOctant(true, false, false) == 1u && DirectionOctant(false, true, false) == 2u &&
               DirectionOctant(false, false, true) == 4u);
-inline uint32_t OctantOf(const Ray& r) {
+[[gnu::always_inline]] inline uint32_t OctantOf(const Ray& r) {
   return (__builtin_signbit(r.dir.x) ? 1u : 0u) | (__builtin_signbit(r.dir.y) ? 2u : 0u) | (__builtin_signbit(r.dir.z) ? 4u : 0u);
 }
 
@@ -84,13 +84,16 @@ struct OccluderCache {
 /// start[o + 1]) are octant o's indices into the block. Their answers start at 0.
 [[gnu::always_inline]] inline void BucketByOctant(const Ray* rays, size_t n, uint8_t* occ, uint8_t* octant_of, uint32_t* order,
                                                   size_t start[9]) {
-  for (int o = 0; o < 9; ++o) start[o] = 0;
+  // Four histograms, summed after: coherent rays (one octant after another) would otherwise
+  // wait on the last ray's increment of the same counter.
+  size_t count[4][8] = {};
   for (size_t i = 0; i < n; ++i) {
     octant_of[i] = static_cast<uint8_t>(OctantOf(rays[i]));
-    ++start[octant_of[i] + 1];
+    ++count[i & 3][octant_of[i]];
     occ[i] = 0;
   }
-  for (int o = 0; o < 8; ++o) start[o + 1] += start[o];
+  start[0] = 0;
+  for (int o = 0; o < 8; ++o) start[o + 1] = start[o] + count[0][o] + count[1][o] + count[2][o] + count[3][o];
   size_t fill[8];
   for (int o = 0; o < 8; ++o) fill[o] = start[o];
   for (size_t i = 0; i < n; ++i) order[fill[octant_of[i]]++] = static_cast<uint32_t>(i);
