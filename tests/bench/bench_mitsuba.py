@@ -3,6 +3,7 @@
 
     .venv/bin/python tests/bench/bench_mitsuba.py [--scenes sibenik bedroom] [--out FILE]
     .venv/bin/python tests/bench/bench_mitsuba.py --batches [--scene DIR] [--out tests/bench/results/mitsuba.md]
+    .venv/bin/python tests/bench/bench_mitsuba.py --call-sizes [--repeats 100]
 
 Without --batches (render()): on Mitsuba's Cornell box (mi.cornell_box(), 256 x 256) and on the
 shared scenes named by --scenes under $SRDH_SCENES (OBJ scenes through Mitsuba's obj plugin,
@@ -19,6 +20,9 @@ profiled (srdh.mitsuba's pack, trace and unpack seconds against the pass). Then 
 Mitsuba's own shadow rays (one 16 spp pass's, captured by on_shadow_rays): scene.ray_test
 against srdh.mitsuba.ray_test embedded, on a fresh tracer (auto: Embree) and after it learned,
 and attached, on the server's learned trees.
+
+With --call-sizes (call_sizes()): the embedded tracer's calls by size on the Cornell box, on
+Dr.Jit's pool, on TBB and on one thread, against scene.ray_test.
 
 With --batches (batches()): the older ray_test benchmark over TCP by batch size, below.
 
@@ -654,7 +658,67 @@ def service_profile(argv=None):
     return 0
 
 
+def call_sizes(argv=None):
+    """--call-sizes: the Cornell box's shadow rays (4 spp's worth, one call each) in calls of 8k to
+    976k rays, the embedded tracer learned: ns a ray for srdh.mitsuba's tracer on Dr.Jit's pool,
+    on the engine's own TBB threads, on one thread, and scene.ray_test, interleaved, medians; and
+    the CPU Dr.Jit's workers spend in the 200 ms after a kernel (they spin for work)."""
+    ap = argparse.ArgumentParser(description="embedded calls by size on the Cornell box against scene.ray_test")
+    ap.add_argument("--call-sizes", action="store_true")
+    ap.add_argument("--repeats", type=int, default=100)
+    args = ap.parse_args(argv)
+    import timeit
+    import mitsuba as mi
+    mi.set_variant("llvm_ad_rgb")
+    import drjit as dr
+    import srdh
+    import srdh.mitsuba as smi
+    med = statistics.median
+    x = dr.arange(mi.Float, 1 << 20)
+    spins = []
+    for k in range(5):
+        dr.eval(dr.sin(x + k))
+        dr.sync_thread()
+        c0 = time.process_time()
+        time.sleep(0.2)
+        spins.append((time.process_time() - c0) * 1e3)
+    scene = cornell(mi, 256)
+    rays, n = captured_shadow_rays(mi, dr, smi, scene, 4)
+    tracers = {"drjit": smi.local_tracer(scene), "tbb": smi.local_tracer(scene, pool="tbb")}
+    for t in tracers.values():
+        for _ in range(4):
+            smi.ray_test(scene, rays, tracer=t)
+            t.wait_for_rebuild(300)
+    print(f"- Dr.Jit's workers after a kernel: {med(spins):.1f} ms of CPU in the next 200 ms (median of 5)")
+    print(f"- Cornell box, {n} shadow rays of 4 spp; tracers {tracers['drjit'].stats()['kind']} v{tracers['drjit'].stats()['version']}; "
+          f"{args.repeats} calls each, interleaved, medians; {os.cpu_count()} logical CPUs")
+    print()
+    print("| rays a call | Dr.Jit's pool ns/ray | TBB ns/ray | one thread ns/ray | scene.ray_test ns/ray | scene.ray_test / Dr.Jit's pool |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for m in (8000, 61000, 244000, min(976000, n)):
+        sub = dr.gather(mi.Ray3f, rays, mi.UInt32(np.arange(0, m, dtype=np.uint32)))
+        dr.eval(sub)
+        org, d, maxt, _ = smi.ray_columns(sub)
+        out = np.empty(m, np.bool_)
+        calls = {
+            "drjit": lambda: tracers["drjit"].occluded(org, d, maxt, out=out, sample=False, skip_invalid=True),
+            "tbb": lambda: tracers["tbb"].occluded(org, d, maxt, out=out, sample=False, skip_invalid=True),
+            "one": lambda: tracers["tbb"].occluded(org, d, maxt, out=out, sample=False, skip_invalid=True, threads=1),
+            "mitsuba": lambda: (dr.eval(scene.ray_test(sub)), dr.sync_thread()),
+        }
+        got = {k: [] for k in calls}
+        reps = args.repeats if m < 500000 else max(5, args.repeats // 10)
+        for _ in range(reps):
+            for k, f in calls.items():
+                got[k].append(timeit.timeit(f, number=1))
+        ns = {k: med(v) * 1e9 / m for k, v in got.items()}
+        print(f"| {m} | {ns['drjit']:.2f} | {ns['tbb']:.2f} | {ns['one']:.2f} | {ns['mitsuba']:.2f} | {ns['mitsuba'] / ns['drjit']:.2f}x |")
+    return 0
+
+
 def main():
+    if "--call-sizes" in sys.argv[1:]:
+        return call_sizes()
     if "--batches" in sys.argv[1:]:
         return batches()
     if "--service-profile" in sys.argv[1:]:
