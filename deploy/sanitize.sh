@@ -19,7 +19,9 @@ if [[ ${1:-} == --tsan ]]; then
   cmake -S . -B "$b" -G Ninja -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_COMPILER_LAUNCHER="$launcher" \
     -DCMAKE_CXX_FLAGS="-fsanitize=thread -fno-omit-frame-pointer -g" -DCMAKE_EXE_LINKER_FLAGS="-fsanitize=thread" >/dev/null
   cmake --build "$b" --target concurrency_test ray_io_test local_tracer_test -j "$(nproc)"
-  export TSAN_OPTIONS="suppressions=$supp/tsan.supp halt_on_error=0 exitcode=66 second_deadlock_stack=1"
+  # history_size=7: the stack of an access a while back (a TBB worker's, in a call that has
+  # returned) is kept, so that the suppression for TBB's own synchronisation can match it.
+  export TSAN_OPTIONS="suppressions=$supp/tsan.supp halt_on_error=0 exitcode=66 second_deadlock_stack=1 history_size=7"
   cd "$b"
   ctest --output-on-failure -R '^(concurrency_test|ray_io_test|local_tracer_test)$' --timeout 900
   exit
