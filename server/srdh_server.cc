@@ -145,11 +145,12 @@ void AddQueryFlags(CLI::App& app, ServerOptions& o) {
                  "metadata 'srdh-sample-fraction-clamped' says so")
       ->check(CLI::Range(0.0, 1.0))->capture_default_str();
   app.add_option("--auto-rebuild", o.service.learning.rebuild.auto_rebuild,
-                 "rebuild on its own once the ray set grew by max(--auto-rebuild-min-rays, 25%)")->capture_default_str();
+                 "rebuild on its own once the ray set grew by max(--auto-rebuild-min-rays, 25%) (submitted rays count, sampled "
+                 "ones as they enter the set), or the camera moved (--rebuild-drift)")->capture_default_str();
   app.add_option("--auto-rebuild-min-rays", o.service.learning.rebuild.auto_rebuild_min_rays, "see --auto-rebuild")->capture_default_str();
   app.add_option("--precision", o.precision,
                  "triangle test of queries that do not say: fast (Moller-Trumbore) or robust (watertight: no ray passes "
-                 "between triangles sharing an edge; 0.89-1.05x fast's speed)")
+                 "between triangles sharing an edge; its price on each tree and SIMD path: docs/TRADES.md)")
       ->check(CLI::IsMember({"fast", "robust"}))->capture_default_str();
   app.add_option("--alpha", o.alpha,
                  "alpha-tested triangles in queries that do not say: exact (a hit counts where the mask lets it) or opaque "
