@@ -1,8 +1,9 @@
 // The engine in the renderer's own process ("embedded" mode): a library a renderer links
 // instead of talking to srdh-server. It holds one scene's snapshot (the SAH tree, Embree's
-// scene, and after learning an SRDH tree), answers occlusion on the caller's threads through
-// the engine's AnswerOccluded, exactly as the server answers it (the same scene frame, the same
-// ray checks, the same trees), and learns without being told: each call samples a share of its
+// scene, and after learning an SRDH tree), answers occlusion in blocks on the caller's threads
+// (AnswerOccludedInBlocks, engine/blocks.h: a TBB arena the tracer keeps, or the renderer's own
+// pool), exactly as the server answers it (the same scene frame, the same ray checks, the same
+// trees), and learns without being told: each call samples a share of its
 // rays into a bounded reservoir, and a background thread builds the next snapshot from it
 // (BuildNextSnapshot, engine/next_snapshot.h) and swaps it in. No gRPC is linked.
 //

@@ -1,7 +1,8 @@
 // The embedded library (client/local_tracer.h) on the bundled room: its answers are the
 // engine's on the same snapshot and Embree's robust ones, before and after the background
-// rebuild swaps; queries from several threads across the swap; hostile input; and no thread
-// left behind by a thousand tracers.
+// rebuild swaps; calls of many blocks, on the tracer's threads or a caller's pool (one that
+// flushes denormals too), bad rays named or skipped; a rebuild by drift; queries from several
+// threads across the swap; hostile input; and no thread left behind by a thousand tracers.
 #include <gtest/gtest.h>
 
 #include <dirent.h>
@@ -174,12 +175,12 @@ TEST(LocalTracerTest, TimesTheFirstSnapshotOnItsFirstSampledRaysBeforeAnyRebuild
   EXPECT_EQ(Answers(**t, room.rays, {.sample = false}), EngineAnswers(*snap, room.rays, service::TreeId::kAuto)) << "bit for bit the engine's";
 }
 
-TEST(LocalTracerTest, CallsLongerThanAChunkAnswerAsOneAndARefusedOneTeachesNothing) {
+TEST(LocalTracerTest, CallsOfManyBlocksAnswerAsOneAndARefusedOneTeachesNothing) {
   const Room& room = TheRoom();
   auto t = LocalTracer::Create(room.scene, {.sample_share = 1, .max_sampled_rays = 65536, .min_rebuild_rays = 65536, .build_threads = 1});
   ASSERT_TRUE(t.ok()) << t.status();
   std::vector<Ray> many;
-  while (many.size() < 150000) many.insert(many.end(), room.rays.begin(), room.rays.end());  // three chunks of 65,536
+  while (many.size() < 150000) many.insert(many.end(), room.rays.begin(), room.rays.end());  // ten blocks of 16,384
   std::vector<uint8_t> expected;
   for (size_t i = 0; i < many.size(); ++i) expected.push_back(room.embree[i % room.rays.size()]);
   // Columns, every third ray inactive (answered 0), with steps: the engine's, ray for ray.
@@ -206,14 +207,14 @@ TEST(LocalTracerTest, CallsLongerThanAChunkAnswerAsOneAndARefusedOneTeachesNothi
     ASSERT_EQ(steps[i], active[i] ? one_steps[k] : 0u) << i;
     total += steps[i];
   }
-  EXPECT_EQ(info.traversal_steps, total) << "summed over the chunks";
-  // 32-byte rays: Embree's answers over every chunk; a call samples what all its chunks sampled.
+  EXPECT_EQ(info.traversal_steps, total) << "summed over the blocks";
+  // 32-byte rays: Embree's answers over every block; a call samples what all its blocks sampled.
   std::vector<uint8_t> whole(many.size());
   ASSERT_TRUE((*t)->Occluded(many, whole.data()).ok());
   EXPECT_EQ(whole, expected);
   const uint64_t sampled = (*t)->Stats().rays_sampled;
-  EXPECT_EQ(sampled, many.size()) << "sample_share 1: every ray of every chunk";
-  // A bad ray in the third chunk: named by the caller's index; nothing answered or learned.
+  EXPECT_EQ(sampled, many.size()) << "sample_share 1: every ray of every block";
+  // A bad ray in the ninth block: named by the caller's index; nothing answered or learned.
   many[140001].dir = {0, 0, 0};
   EXPECT_NE((*t)->Occluded(many, whole.data()).message().find("ray 140001: direction is zero"), std::string::npos);
   dz[140002] = std::numeric_limits<float>::quiet_NaN();
