@@ -77,6 +77,37 @@ def test_the_calls_run_on_dr_jits_pool_and_answer_as_on_the_engines_own_threads(
         srdh.LocalTracer(p, i, pool="openmp")
 
 
+def test_dr_jits_workers_park_asleep_and_come_back():
+    """PoolPark, which the service mode holds around a call: Dr.Jit's workers, which spin for
+    work after a kernel, sleep while it is held, and run kernels again once it is released."""
+    import time
+    from srdh import _native
+    from srdh.local import _pool_library
+
+    x = dr.arange(mi.Float, 1 << 20)
+
+    def cpu_after_a_kernel(park):
+        dr.eval(dr.sin(x + 1))
+        dr.sync_thread()
+        held = _native.PoolPark(_pool_library("drjit")) if park else None
+        c0 = time.process_time()
+        time.sleep(0.2)
+        spent = time.process_time() - c0
+        if held is not None:
+            held.release()
+            held.release()  # a second release is a no-op
+        return spent
+
+    if dr.thread_count() < 2:
+        pytest.skip("Dr.Jit has no worker threads here (one core)")
+    free = sorted(cpu_after_a_kernel(False) for _ in range(3))[1]
+    parked = sorted(cpu_after_a_kernel(True) for _ in range(3))[1]
+    assert parked < 0.5 * free, (parked, free)
+    y = x * 2 + 1  # the pool runs kernels again
+    dr.eval(y)
+    assert np.array_equal(y.numpy(), np.arange(1 << 20, dtype=np.float32) * 2 + 1)
+
+
 def test_embedded_equals_the_service_bit_for_bit_on_the_same_tree(client):
     scene = boxes_scene()
     sid = smi.upload(client, scene, precision="fast")
