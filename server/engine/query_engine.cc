@@ -171,8 +171,9 @@ void RecordCall(const SceneSnapshot& snap, const TreeKind& kind, const TraceStat
 }
 
 void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
-  // An even sample of the ray set, one thread, best of 5 runs per kind: what TREE_AUTO
-  // serves is chosen by measured time, not by steps.
+  // An even sample of the ray set, one thread, best of 5 runs per kind, the kinds in turn in
+  // each of 5 rounds (a slow spell of a shared machine falls on every kind, not on one): what
+  // TREE_AUTO serves is chosen by measured time, not by steps.
   constexpr size_t kSample = 16384;
   std::vector<Ray> sample;
   size_t stride = std::max<size_t>(1, rays.size() / kSample);
@@ -188,15 +189,18 @@ void ChooseAutoTree(SceneSnapshot& snap, std::span<const Ray> rays) {
   const TreeKind* best = nullptr;
   size_t best_row = 0;
   double best_rate = 0;
-  for (const TreeKind& k : kKinds) {
-    if (k.counted || !k.available(snap)) continue;  // the fast paths only
-    double rate = 0;
-    for (int i = 0; i < 5; ++i) {
-      TraceStats st = k.occluded(snap, sample, {.kernel = snap.sah_kernel, .threads = 1}, occ.data(), nullptr);
-      if (st.seconds > 0) rate = std::max(rate, st.rays / st.seconds);
+  std::vector<const TreeKind*> kinds;
+  for (const TreeKind& k : kKinds)
+    if (!k.counted && k.available(snap)) kinds.push_back(&k);  // the fast paths only
+  std::vector<double> rates(kinds.size(), 0);
+  for (int round = 0; round < 5; ++round)
+    for (size_t j = 0; j < kinds.size(); ++j) {
+      TraceStats st = kinds[j]->occluded(snap, sample, {.kernel = snap.sah_kernel, .threads = 1}, occ.data(), nullptr);
+      if (st.seconds > 0) rates[j] = std::max(rates[j], st.rays / st.seconds);
     }
-    snap.timings.push_back({TreeIdName(k.tree), k.layout_name(snap), rate, sample.size()});
-    if (!best || rate > best_rate) best = &k, best_row = snap.timings.size() - 1, best_rate = rate;
+  for (size_t j = 0; j < kinds.size(); ++j) {
+    snap.timings.push_back({TreeIdName(kinds[j]->tree), kinds[j]->layout_name(snap), rates[j], sample.size()});
+    if (!best || rates[j] > best_rate) best = kinds[j], best_row = snap.timings.size() - 1, best_rate = rates[j];
   }
   snap.auto_tree = best->tree;
   snap.auto_layout = best->layout;
