@@ -344,12 +344,13 @@ def _service_answers(client, scene_id, rays, active, transport, timings, **query
     out = np.empty(dr.width(rays), np.bool_)
     info = {}
     # Dr.Jit's workers, done with the rays' kernel, would spin for work for milliseconds on the
-    # cores a local server answers on: parked asleep for the call.
-    park = _need_native().PoolPark(_pool_library("drjit"))
+    # cores a local server answers on: parked asleep for the call (where their pool is found).
+    park = _parked_pool()
     try:
         client.occluded_columns(scene_id, org, dir, maxt, active=act, out=out, skip_unsendable=True, info=info, **send.options)
     finally:
-        park.release()
+        if park is not None:
+            park.release()
     t2 = time.perf_counter()
     answers = mi.Bool(out)  # Dr.Jit maps the numpy buffer (it holds a reference): no copy
     t3 = time.perf_counter()
@@ -357,6 +358,15 @@ def _service_answers(client, scene_id, rays, active, transport, timings, **query
         for k, v in (("pack", t1 - t0 + info["pack"]), ("rpc", info["call"]), ("unpack", info["unpack"] + t3 - t2)):
             timings[k] = timings.get(k, 0.0) + v
     return answers, info["rays"]
+
+
+def _parked_pool():
+    """Dr.Jit's workers parked asleep (srdh._native.PoolPark), or None where its pool is not
+    found (a drjit without nanothread beside it): the call then goes as it is."""
+    try:
+        return _need_native().PoolPark(_pool_library("drjit"))
+    except ValueError:
+        return None
 
 
 def _service_by_hook(rays, active, transport, timings):
