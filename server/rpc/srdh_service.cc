@@ -223,7 +223,8 @@ absl::StatusOr<QueryResult> SrdhService::AnswerBatch(const SceneSnapshot& snap, 
     absl::StatusOr<std::vector<Ray>> rays = ParseRays(bytes, "rays");
     if (!rays.ok()) return rays.status();
     SceneFrame::Moves moves;  // a miss from beyond float's range is not sampled
-    if (absl::Status f = snap.scene->frame.ToLocal(*rays, &moves); !f.ok()) return f;  // identity for nearly every ray
+    // Identity for nearly every ray; a refusal named as the blocks name theirs ("rays: ray I: ...").
+    if (absl::Status f = snap.scene->frame.ToLocal(*rays, &moves); !f.ok()) return RenamedToCall(f, {});
     absl::StatusOr<QueryResult> r = AnswerOccluded(snap, *rays, o, t0);
     if (r.ok() && fraction > 0) {
       DropRays(moves.misses, &*rays);
