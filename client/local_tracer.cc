@@ -21,25 +21,23 @@
 namespace srdh {
 namespace {
 
-/// The rays of [begin, end) that a call traces, as 32-byte rays, and the caller's index of each:
-/// `ray(i)` for each i whose `keep(i)` is true and (with `skip_invalid`) that passes the checks.
-/// Without branches on either (a ray is written at the next slot, which only a kept one keeps),
-/// so that a mask with no pattern costs no mispredictions.
-template <class RayAt, class Keep>
-void GatherRays(size_t begin, size_t end, bool skip_invalid, RayAt ray, Keep keep, std::vector<Ray>& rays, std::vector<uint32_t>& index_of) {
+/// The rays of [begin, end) of `in` that a call traces, and the caller's index of each: every
+/// one, or (with `skip_invalid`) those that pass the checks, without a branch on them (a ray is
+/// written at the next slot, which only a kept one keeps).
+void GatherRays(std::span<const Ray> in, size_t begin, size_t end, bool skip_invalid, std::vector<Ray>& rays, std::vector<uint32_t>& index_of) {
   rays.resize(end - begin);
   index_of.resize(end - begin);
   size_t m = 0;
   for (size_t i = begin; i < end; ++i) {
-    rays[m] = ray(i);
+    rays[m] = in[i];
     index_of[m] = static_cast<uint32_t>(i);
-    m += keep(i) & (!skip_invalid || RayPassesChecks(rays[m]));
+    m += !skip_invalid || RayPassesChecks(rays[m]);
   }
   rays.resize(m);
   index_of.resize(m);
 }
 
-/// GatherRays for columns, four rays at a time in SSE2 (seven or eight column loads, the checks
+/// GatherRays for columns (and their `active` mask), four rays at a time in SSE2 (seven or eight column loads, the checks
 /// on the columns as they are, two 4x4 transposes, two stores a ray), the rest one at a time.
 template <bool kTmin, bool kActive, bool kSkip>
 size_t GatherColumns(const RayColumns& c, size_t begin, size_t end, Ray* rays, uint32_t* index_of) {
@@ -222,7 +220,7 @@ absl::Status LocalTracer::Occluded(std::span<const Ray> rays, uint8_t* occluded_
   if (rays.empty()) return absl::OkStatus();
   if (!occluded_out) return absl::InvalidArgumentError("occluded_out: null");
   return Answer(rays.size(), q, [&](size_t b, size_t e, std::vector<Ray>& out, std::vector<uint32_t>& index_of) {
-    GatherRays(b, e, q.skip_invalid, [&](size_t i) { return rays[i]; }, [](size_t) { return true; }, out, index_of);
+    GatherRays(rays, b, e, q.skip_invalid, out, index_of);
   }, occluded_out);
 }
 

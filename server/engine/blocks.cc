@@ -42,8 +42,9 @@ void RunBlocks(size_t blocks, const BlockedCall& call, const std::function<void(
 
 /// `rays` (gathered, `index_of` their indices in the call) checked, moved into the scene's frame,
 /// traced, and the answers written at their indices.
-void AnswerBlock(const SceneSnapshot& snap, const BlockedCall& call, std::vector<Ray>& rays, std::span<const uint32_t> index_of,
-                 uint8_t* occluded_out, uint32_t* steps_out, Block& block) {
+/// `o`: the call's options for one block (BlockOptions).
+void AnswerBlock(const SceneSnapshot& snap, const BlockedCall& call, const QueryOptions& o, std::vector<Ray>& rays,
+                 std::span<const uint32_t> index_of, uint8_t* occluded_out, uint32_t* steps_out, Block& block) {
   if (call.options.cancelled && call.options.cancelled()) {
     block.status = absl::CancelledError("the call was cancelled or its deadline passed");
     return;
@@ -58,10 +59,6 @@ void AnswerBlock(const SceneSnapshot& snap, const BlockedCall& call, std::vector
     block.status = RenamedToCall(f, index_of);
     return;
   }
-  QueryOptions o = call.options;
-  o.threads = 1;  // a block is one thread's; the blocks run in parallel
-  o.record_stats = false;  // the call is recorded once, after its blocks
-  o.cancelled = nullptr;
   absl::StatusOr<QueryResult> r = AnswerOccluded(snap, rays, o, std::chrono::steady_clock::now());
   if (!r.ok()) {
     block.status = r.status();
@@ -86,6 +83,16 @@ void AnswerBlock(const SceneSnapshot& snap, const BlockedCall& call, std::vector
   }
 }
 
+/// The call's options as each block answers with them: one thread (the blocks run in parallel),
+/// not recorded (the call is, once, after its blocks), cancellation checked by the runner.
+QueryOptions BlockOptions(const QueryOptions& call) {
+  QueryOptions o = call;
+  o.threads = 1;
+  o.record_stats = false;
+  o.cancelled = nullptr;
+  return o;
+}
+
 }  // namespace
 
 size_t BlockRays(size_t rays, int threads) {
@@ -108,6 +115,7 @@ absl::StatusOr<BlockedResult> AnswerOccludedInBlocks(const SceneSnapshot& snap, 
                                                      uint8_t* occluded_out, uint32_t* steps_out, std::chrono::steady_clock::time_point started) {
   const size_t per = BlockRays(n, call.options.threads), blocks = (n + per - 1) / per;
   std::vector<Block> outcome(blocks);
+  const QueryOptions block_options = BlockOptions(call.options);
   RunBlocks(blocks, call, [&](size_t i) {
     DenormalsScope ieee;  // the checks as on any thread; the trace sets its own flush-to-zero
     // Each thread's copies, kept between calls: a block never starts on fresh pages.
@@ -117,7 +125,7 @@ absl::StatusOr<BlockedResult> AnswerOccludedInBlocks(const SceneSnapshot& snap, 
     std::memset(occluded_out + b, 0, e - b);
     if (steps_out) std::fill(steps_out + b, steps_out + e, 0u);
     gather(b, e, rays, index_of);
-    if (!rays.empty()) AnswerBlock(snap, call, rays, index_of, occluded_out, steps_out, outcome[i]);
+    if (!rays.empty()) AnswerBlock(snap, call, block_options, rays, index_of, occluded_out, steps_out, outcome[i]);
   });
   BlockedResult out;
   for (Block& k : outcome) {

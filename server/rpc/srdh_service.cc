@@ -351,7 +351,7 @@ absl::Status SrdhService::ServeIntersect(const RequestOrigin& from, const v1::In
   std::shared_ptr<const SceneSnapshot> snap = (*entry)->Snapshot();
   SceneFrame::Moves moves;
   if (absl::Status f = snap->scene->frame.ToLocal(*rays, &moves); !f.ok()) return f;  // t is the same in both frames
-  IntersectResult hits = AnswerIntersect(*snap, *rays, rays->size() >= options_.parallel_batch_rays ? options_.threads : 1);
+  IntersectResult hits = AnswerIntersect(*snap, *rays, ThreadsFor(rays->size()));
   if (absl::Status s = HitsToWorld(moves, &hits); !s.ok()) return s;
   ToProto(hits, req.packed_only(), req.batch(), out);
   return from.Cancelled();

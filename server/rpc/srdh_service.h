@@ -88,7 +88,7 @@ class SrdhService final : public v1::Srdh::Service {
   const ServiceOptions& options() const { return options_; }
 
  private:
-  /// Threads a batch of `rays` is checked and traced on: all --threads from
+  /// Threads a batch of `rays` (Occluded's or Intersect's) is answered on: all --threads from
   /// parallel_batch_rays on, else the handler's own.
   int ThreadsFor(uint64_t rays) const { return rays >= options_.parallel_batch_rays ? options_.threads : 1; }
   /// The caller of `method`, checked against the role MethodRoles() gives it.

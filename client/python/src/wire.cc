@@ -30,6 +30,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "arrays.h"
+#include "core/rays/ray_check.h"
 #include "core/rays/ray_io.h"
 
 namespace srdh {
@@ -88,15 +89,12 @@ size_t CountActive(const uint8_t* active, size_t n) {
   return m;
 }
 
-/// Whether the server takes the ray: ValidateRays' rules, branch-free (a ray this refuses is
+/// Whether the server takes the ray (RayPassesChecks, ValidateRays' rule; a ray this refuses is
 /// checked again by ValidateRays itself, which names the fault).
 inline bool Sendable(const float r[8]) {
-  constexpr float kLarge = 1.844e18f;  // Embree's FLT_LARGE, as ValidateRays bounds a component
-  bool ok = true;
-  for (int k : {0, 1, 2, 4, 5, 6}) ok &= std::fabs(r[k]) <= kLarge;  // false for NaN and inf
-  ok &= (r[4] != 0) | (r[5] != 0) | (r[6] != 0);
-  ok &= (r[3] >= 0) & (r[3] < INFINITY) & (r[3] <= r[7]);  // false for a NaN tmin or tmax
-  return ok;
+  Ray ray;
+  std::memcpy(&ray, r, sizeof(Ray));
+  return RayPassesChecks(ray);
 }
 
 template <bool kTmin>
